@@ -1,0 +1,277 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Flux through tangent-plane discs: the DETP estimator core.
+
+``disc_flux`` sums, for every disc, the power of the ray segments that cross it
+from its front side. The crossing predicate is the same for every backend:
+
+    ray i adds power_i to disc j  iff
+        dot(d_i, n_j) < 0                              (arrives from the front)
+        t = dot(c_j - o_i, n_j) / dot(d_i, n_j)
+        0 < t <= L_i * (1 + end_tolerance)             (within the segment)
+        |o_i + t d_i - c_j|^2 <= r_j^2                 (inside the disc)
+
+``end_tolerance`` (relative, default 1e-4) exists for the common case of a
+photon segment that *ends* on the surface the disc lies on: rounding puts the
+plane crossing a few ulps before or after ``L_i``, and the tolerance makes it
+count exactly once. The next segment of that photon starts at the same point
+going away from the surface (dot(d, n) > 0 for a disc on the side it
+reflects to), so it is never counted again. Grazing rays (dot(d, n) -> 0-)
+give a huge t that fails the length test; dot(d, n) == 0 is rejected before
+any division.
+
+Backends:
+- ``"cpu"``: a uniform grid over the discs, rays walked through it with a
+  vectorised 3D-DDA, each (ray, disc) pair tested exactly once (see
+  ``_GridIndex``). float64 throughout.
+- ``"brute"``: every pair, in chunks. The reference for tests.
+- ``"gpu"``: the moderngl backend in ``gpu/`` (issue 3).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+DEFAULT_END_TOLERANCE = 1e-4
+
+BACKENDS = ("cpu", "brute", "gpu")
+
+
+class EstimatorError(ValueError):
+    """Bad input to the estimator, with the reason."""
+
+
+def _as2d(name, a, cols, dtype=np.float64):
+    a = np.asarray(a, dtype=dtype)
+    if a.ndim == 1 and cols == 1:
+        a = a[:, None]
+    if a.ndim != 2 or (cols is not None and a.shape[1] != cols):
+        want = f"(N, {cols})" if cols is not None else "(N, C)"
+        raise EstimatorError(f"{name} must have shape {want}, got {a.shape}")
+    return a
+
+
+def validate_inputs(origins, directions, lengths, power, centers, normals, radii):
+    """Check shapes and values; return float64 arrays (o, d, L, P, c, n, r)."""
+    o = _as2d("origins", origins, 3)
+    d = _as2d("directions", directions, 3)
+    L = np.asarray(lengths, dtype=np.float64).reshape(-1)
+    P = np.asarray(power, dtype=np.float64)
+    if P.ndim == 1:
+        P = P[:, None]
+    if P.ndim != 2:
+        raise EstimatorError(f"power must have shape (N,) or (N, C), got {P.shape}")
+    c = _as2d("centers", centers, 3)
+    n = _as2d("normals", normals, 3)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    N, M = len(o), len(c)
+    for name, a in (("directions", d), ("lengths", L), ("power", P)):
+        if len(a) != N:
+            raise EstimatorError(f"{name} has {len(a)} rows but origins has {N}")
+    for name, a in (("normals", n), ("radii", r)):
+        if len(a) != M:
+            raise EstimatorError(f"{name} has {len(a)} rows but centers has {M}")
+    for name, a in (("origins", o), ("directions", d), ("lengths", L), ("power", P),
+                    ("centers", c), ("normals", n), ("radii", r)):
+        if a.size and not np.all(np.isfinite(a)):
+            raise EstimatorError(f"{name} contains NaN or infinite values")
+    if L.size and L.min() < 0:
+        raise EstimatorError("lengths must be >= 0")
+    if r.size and r.min() < 0:
+        raise EstimatorError("radii must be >= 0")
+    return o, d, L, P, c, n, r
+
+
+def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE):
+    """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k]).
+
+    All arguments broadcast; returns a boolean array.
+    """
+    dn = np.einsum("...i,...i->...", d, n)
+    front = dn < 0.0
+    safe = np.where(front, dn, -1.0)
+    t = np.einsum("...i,...i->...", c - o, n) / safe
+    ok = front & (t > 0.0) & (t <= L * (1.0 + end_tolerance))
+    p = o + t[..., None] * d - c
+    return ok & (np.einsum("...i,...i->...", p, p) <= r * r)
+
+
+def _brute(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 22):
+    M = len(c)
+    out = np.zeros((M, P.shape[1]))
+    if len(o) == 0 or M == 0:
+        return out
+    step = max(1, chunk // max(1, M))
+    for s in range(0, len(o), step):
+        sl = slice(s, s + step)
+        hit = crossing_mask(o[sl, None, :], d[sl, None, :], L[sl, None],
+                            c[None], n[None], r[None], end_tolerance)
+        out += hit.T.astype(np.float64) @ P[sl]
+    return out
+
+
+class _GridIndex:
+    """A uniform grid over the discs' bounding boxes.
+
+    Each disc is listed in every cell its (slightly padded) axis-aligned box
+    touches, so it is tested by every ray that passes through one of them. A
+    ray walks its cells in order (3D-DDA); the cells of one disc form an index
+    box, and a monotone walk meets an index box in one contiguous run, so the
+    pair is tested only in the first cell of that run: the walk's previous
+    cell lies outside the disc's box. That makes each pair tested once
+    without sorting, and it holds under rounding because only the walk's own
+    cell sequence is consulted.
+    """
+
+    def __init__(self, c, n, r, cells_per_disc=1.0, max_res=160):
+        M = len(c)
+        ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
+        lo_w = c - ext
+        hi_w = c + ext
+        bmin = lo_w.min(axis=0)
+        bmax = hi_w.max(axis=0)
+        size = bmax - bmin
+        scale = float(max(size.max(), 1e-9))
+        pad = 1e-6 * scale
+        bmin = bmin - 4 * pad
+        bmax = bmax + 4 * pad
+        size = bmax - bmin
+        # Cubic cells; about `cells_per_disc` non-empty cells per disc for discs
+        # spread over a volume, fewer on surfaces.
+        target = max(1.0, M * cells_per_disc)
+        vol = float(np.prod(np.maximum(size, scale * 1e-3)))
+        h = (vol / target) ** (1.0 / 3.0)
+        h = max(h, size.max() / max_res, 1e-12)
+        res = np.maximum(1, np.ceil(size / h)).astype(np.int64)
+        self.bmin, self.h, self.res = bmin, h, res
+        self.bmax = bmin + res * h
+        lo = np.clip(np.floor((lo_w - pad - bmin) / h), 0, res - 1).astype(np.int64)
+        hi = np.clip(np.floor((hi_w + pad - bmin) / h), 0, res - 1).astype(np.int64)
+        self.lo, self.hi = lo, hi
+        span = hi - lo + 1
+        per = span.prod(axis=1)
+        disc_of = np.repeat(np.arange(M), per)
+        k = np.arange(per.sum()) - np.repeat(np.cumsum(per) - per, per)
+        sx, sy, sz = span[disc_of, 0], span[disc_of, 1], span[disc_of, 2]
+        iz = k % sz
+        iy = (k // sz) % sy
+        ix = k // (sz * sy)
+        cid = ((lo[disc_of, 0] + ix) * res[1] + (lo[disc_of, 1] + iy)) * res[2] + (lo[disc_of, 2] + iz)
+        order = np.argsort(cid, kind="stable")
+        self.cell_discs = disc_of[order]
+        ncell = int(res.prod())
+        counts = np.bincount(cid, minlength=ncell)
+        self.cell_count = counts
+        self.cell_start = np.concatenate([[0], np.cumsum(counts)])
+
+    def walk(self, o, d, L, end_tolerance):
+        """Yield (ray index, cell id, previous cell ijk) for every non-empty cell a ray visits."""
+        res, h, bmin, bmax = self.res, self.h, self.bmin, self.bmax
+        tmax_seg = L * (1.0 + end_tolerance)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            t_a = (bmin - o) * inv
+            t_b = (bmax - o) * inv
+        t_lo = np.where(d == 0, np.where((o >= bmin) & (o <= bmax), -np.inf, np.inf), np.minimum(t_a, t_b))
+        t_hi = np.where(d == 0, np.where((o >= bmin) & (o <= bmax), np.inf, -np.inf), np.maximum(t_a, t_b))
+        t0 = np.maximum(t_lo.max(axis=1), 0.0)
+        t1 = np.minimum(t_hi.min(axis=1), tmax_seg)
+        idx = np.nonzero(t0 <= t1)[0]
+        if idx.size == 0:
+            return
+        o, d, t0, t1 = o[idx], d[idx], t0[idx], t1[idx]
+        p0 = o + t0[:, None] * d
+        ijk = np.clip(np.floor((p0 - bmin) / h), 0, res - 1).astype(np.int64)
+        step = np.where(d > 0, 1, np.where(d < 0, -1, 0)).astype(np.int64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nxt = bmin + (ijk + (step > 0)) * h
+            tmax = np.where(step != 0, (nxt - o) / d, np.inf)
+            tdelta = np.where(step != 0, h / np.abs(d), np.inf)
+        prev = np.full_like(ijk, -2)
+        stride = np.array([res[1] * res[2], res[2], 1], dtype=np.int64)
+        while idx.size:
+            cid = ijk @ stride
+            nz = self.cell_count[cid] > 0
+            if nz.any():
+                yield idx[nz], cid[nz], prev[nz]
+            axis = np.argmin(tmax, axis=1)
+            rows = np.arange(idx.size)
+            tnext = tmax[rows, axis]
+            prev = ijk.copy()
+            ijk[rows, axis] += step[rows, axis]
+            tmax[rows, axis] += tdelta[rows, axis]
+            alive = (tnext <= t1) & np.all((ijk >= 0) & (ijk < res), axis=1)
+            if not alive.all():
+                idx, ijk, prev, tmax, tdelta, step, t1 = (
+                    idx[alive], ijk[alive], prev[alive], tmax[alive], tdelta[alive], step[alive], t1[alive])
+
+
+def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21):
+    M = len(c)
+    out = np.zeros((M, P.shape[1]))
+    if len(o) == 0 or M == 0:
+        return out
+    grid = _GridIndex(c, n, r)
+    pend = []
+    pend_n = 0
+
+    def flush(batch):
+        ray = np.concatenate([b[0] for b in batch])
+        cid = np.concatenate([b[1] for b in batch])
+        prev = np.concatenate([b[2] for b in batch])
+        cnt = grid.cell_count[cid]
+        tot = int(cnt.sum())
+        rr = np.repeat(ray, cnt)
+        pp = np.repeat(prev, cnt, axis=0)
+        k = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        dd = grid.cell_discs[np.repeat(grid.cell_start[cid], cnt) + k]
+        first = ~np.all((pp >= grid.lo[dd]) & (pp <= grid.hi[dd]), axis=1)
+        rr, dd = rr[first], dd[first]
+        hit = crossing_mask(o[rr], d[rr], L[rr], c[dd], n[dd], r[dd], end_tolerance)
+        rr, dd = rr[hit], dd[hit]
+        for ch in range(P.shape[1]):
+            out[:, ch] += np.bincount(dd, weights=P[rr, ch], minlength=M)
+
+    # Walk rays in slices so the candidate lists stay bounded.
+    ray_step = 1 << 16
+    for s in range(0, len(o), ray_step):
+        sl = slice(s, s + ray_step)
+        for ray, cid, prev in grid.walk(o[sl], d[sl], L[sl], end_tolerance):
+            pend.append((ray + s, cid, prev))
+            pend_n += int(grid.cell_count[cid].sum())
+            if pend_n >= chunk:
+                flush(pend)
+                pend, pend_n = [], 0
+    if pend:
+        flush(pend)
+    return out
+
+
+def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, **options):
+    """Power crossing each disc from its front side.
+
+    Parameters
+    ----------
+    origins, directions : (N, 3) ray segment origins and unit directions.
+    lengths : (N,) segment lengths (a photon that leaves the scene has a long one).
+    power : (N,) or (N, C) power carried by each segment.
+    centers, normals, radii : (M, 3), (M, 3) unit, (M,) discs.
+    backend : "cpu" (grid, default), "brute" (all pairs) or "gpu" (moderngl).
+    end_tolerance : relative tolerance at the segment's end, see the module doc.
+    options : passed to the GPU backend (``mode``, ``context``, ...).
+
+    Returns
+    -------
+    (M, C) float64 array of flux per disc.
+    """
+    if backend not in BACKENDS:
+        raise EstimatorError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    if not (0.0 <= end_tolerance < 1.0):
+        raise EstimatorError("end_tolerance must be in [0, 1)")
+    o, d, L, P, c, n, r = validate_inputs(origins, directions, lengths, power, centers, normals, radii)
+    if backend == "brute":
+        return _brute(o, d, L, P, c, n, r, end_tolerance)
+    if backend == "cpu":
+        return _grid(o, d, L, P, c, n, r, end_tolerance)
+    from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional here
+
+    return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)

@@ -1,0 +1,13 @@
+"""Make ``import detp_bake`` resolve to *this* checkout, whatever is installed.
+
+The repository root is the package root, so a temporary folder with a link
+named ``detp_bake`` pointing at the checkout goes first on ``sys.path``.
+"""
+import os
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_link_dir = tempfile.mkdtemp(prefix="detp_bake_pkg_")
+os.symlink(ROOT, os.path.join(_link_dir, "detp_bake"))
+sys.path.insert(0, _link_dir)

@@ -109,19 +109,28 @@ def _brute(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 22):
 
 
 class _GridIndex:
-    """A uniform grid over the discs' bounding boxes.
+    """A uniform grid over the discs' bounding boxes, with empty-space skipping.
 
     Each disc is listed in every cell its (slightly padded) axis-aligned box
     touches, so it is tested by every ray that passes through one of them. A
     ray walks its cells in order (3D-DDA); the cells of one disc form an index
-    box, and a monotone walk meets an index box in one contiguous run, so the
-    pair is tested only in the first cell of that run: the walk's previous
-    cell lies outside the disc's box. That makes each pair tested once
-    without sorting, and it holds under rounding because only the walk's own
-    cell sequence is consulted.
+    box, and a walk that is monotone in every coordinate meets an index box in
+    one contiguous run, so the pair is tested only in the first cell of that
+    run: the walk's previous cell lies outside the disc's box. That makes each
+    pair tested once without sorting, and it holds under rounding because only
+    the walk's own cell sequence is consulted.
+
+    Empty space is skipped: ``dist`` holds, per cell, the Chebyshev distance
+    (in cells, capped) to the nearest non-empty cell, so a ray in a cell at
+    distance k >= 2 jumps to the far side of the (2k-1)^3 block of empty cells
+    around it. Skipped cells are empty, hence in no disc's box, so neither the
+    run rule nor completeness changes; landing cells are clamped inside the
+    empty block, which keeps the walk monotone.
     """
 
-    def __init__(self, c, n, r, cells_per_disc=1.0, max_res=160):
+    MAX_SKIP = 24
+
+    def __init__(self, c, n, r, cell_scale=1.0, max_res=256, max_cells=1 << 23):
         M = len(c)
         ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
         lo_w = c - ext
@@ -134,12 +143,13 @@ class _GridIndex:
         bmin = bmin - 4 * pad
         bmax = bmax + 4 * pad
         size = bmax - bmin
-        # Cubic cells; about `cells_per_disc` non-empty cells per disc for discs
-        # spread over a volume, fewer on surfaces.
-        target = max(1.0, M * cells_per_disc)
+        # Cubic cells about a disc diameter wide, but no finer than one disc
+        # per cell for discs spread through a volume.
         vol = float(np.prod(np.maximum(size, scale * 1e-3)))
-        h = (vol / target) ** (1.0 / 3.0)
-        h = max(h, size.max() / max_res, 1e-12)
+        h_vol = (vol / max(1.0, M)) ** (1.0 / 3.0)
+        h_disc = 2.0 * float(np.median(r)) if M else scale
+        h = cell_scale * max(min(h_disc, h_vol * 4.0), h_vol * 0.5)
+        h = max(h, size.max() / max_res, (float(np.prod(size)) / max_cells) ** (1.0 / 3.0), 1e-12)
         res = np.maximum(1, np.ceil(size / h)).astype(np.int64)
         self.bmin, self.h, self.res = bmin, h, res
         self.bmax = bmin + res * h
@@ -150,7 +160,7 @@ class _GridIndex:
         per = span.prod(axis=1)
         disc_of = np.repeat(np.arange(M), per)
         k = np.arange(per.sum()) - np.repeat(np.cumsum(per) - per, per)
-        sx, sy, sz = span[disc_of, 0], span[disc_of, 1], span[disc_of, 2]
+        sy, sz = span[disc_of, 1], span[disc_of, 2]
         iz = k % sz
         iy = (k // sz) % sy
         ix = k // (sz * sy)
@@ -161,6 +171,30 @@ class _GridIndex:
         counts = np.bincount(cid, minlength=ncell)
         self.cell_count = counts
         self.cell_start = np.concatenate([[0], np.cumsum(counts)])
+        self.dist = self._distance(counts.reshape(tuple(res)) > 0).ravel()
+
+    @classmethod
+    def _distance(cls, occ):
+        """Chebyshev distance to the nearest occupied cell, capped at MAX_SKIP (cells outside count as empty)."""
+        dist = np.full(occ.shape, cls.MAX_SKIP, dtype=np.int16)
+        cur = occ.copy()
+        dist[cur] = 0
+        for k in range(1, cls.MAX_SKIP):
+            grown = cur.copy()
+            for ax in range(3):
+                g = grown.copy()
+                sl_a = [slice(None)] * 3
+                sl_b = [slice(None)] * 3
+                sl_a[ax], sl_b[ax] = slice(1, None), slice(None, -1)
+                g[tuple(sl_a)] |= grown[tuple(sl_b)]
+                g[tuple(sl_b)] |= grown[tuple(sl_a)]
+                grown = g
+            new = grown & ~cur
+            if not new.any():
+                break
+            dist[new] = k
+            cur = grown
+        return dist
 
     def walk(self, o, d, L, end_tolerance):
         """Yield (ray index, cell id, previous cell ijk) for every non-empty cell a ray visits."""
@@ -170,8 +204,9 @@ class _GridIndex:
             inv = 1.0 / d
             t_a = (bmin - o) * inv
             t_b = (bmax - o) * inv
-        t_lo = np.where(d == 0, np.where((o >= bmin) & (o <= bmax), -np.inf, np.inf), np.minimum(t_a, t_b))
-        t_hi = np.where(d == 0, np.where((o >= bmin) & (o <= bmax), np.inf, -np.inf), np.maximum(t_a, t_b))
+        inside = (o >= bmin) & (o <= bmax)
+        t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b))
+        t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b))
         t0 = np.maximum(t_lo.max(axis=1), 0.0)
         t1 = np.minimum(t_hi.min(axis=1), tmax_seg)
         idx = np.nonzero(t0 <= t1)[0]
@@ -182,9 +217,15 @@ class _GridIndex:
         ijk = np.clip(np.floor((p0 - bmin) / h), 0, res - 1).astype(np.int64)
         step = np.where(d > 0, 1, np.where(d < 0, -1, 0)).astype(np.int64)
         with np.errstate(divide="ignore", invalid="ignore"):
-            nxt = bmin + (ijk + (step > 0)) * h
-            tmax = np.where(step != 0, (nxt - o) / d, np.inf)
-            tdelta = np.where(step != 0, h / np.abs(d), np.inf)
+            absinv = np.where(step != 0, 1.0 / np.abs(d), np.inf)
+            tdelta = h * absinv
+
+        def t_next(ijk_, o_, d_, step_):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                nxt = bmin + (ijk_ + (step_ > 0)) * h
+                return np.where(step_ != 0, (nxt - o_) / d_, np.inf)
+
+        tmax = t_next(ijk, o, d, step)
         prev = np.full_like(ijk, -2)
         stride = np.array([res[1] * res[2], res[2], 1], dtype=np.int64)
         while idx.size:
@@ -192,24 +233,45 @@ class _GridIndex:
             nz = self.cell_count[cid] > 0
             if nz.any():
                 yield idx[nz], cid[nz], prev[nz]
-            axis = np.argmin(tmax, axis=1)
-            rows = np.arange(idx.size)
-            tnext = tmax[rows, axis]
             prev = ijk.copy()
-            ijk[rows, axis] += step[rows, axis]
-            tmax[rows, axis] += tdelta[rows, axis]
-            alive = (tnext <= t1) & np.all((ijk >= 0) & (ijk < res), axis=1)
+            kk = self.dist[cid].astype(np.int64)
+            jump = kk >= 2
+            alive = np.ones(idx.size, dtype=bool)
+            walk = ~jump
+            if walk.any():
+                w = np.nonzero(walk)[0]
+                axis = np.argmin(tmax[w], axis=1)
+                tn = tmax[w, axis]
+                ijk[w, axis] += step[w, axis]
+                tmax[w, axis] += tdelta[w, axis]
+                alive[w] = tn <= t1[w]
+            if jump.any():
+                j = np.nonzero(jump)[0]
+                kj = kk[j, None]
+                face = np.where(step[j] > 0, ijk[j] + kj, ijk[j] - kj + 1)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    tf = np.where(step[j] != 0, (bmin + face * h - o[j]) / d[j], np.inf)
+                te = tf.min(axis=1)
+                pj = o[j] + te[:, None] * d[j]
+                land = np.floor((pj - bmin) / h).astype(np.int64)
+                land = np.clip(land, ijk[j] - kj + 1, ijk[j] + kj - 1)
+                land = np.clip(land, 0, res - 1)
+                ijk[j] = land
+                tmax[j] = t_next(land, o[j], d[j], step[j])
+                alive[j] = te <= t1[j]
+            alive &= np.all((ijk >= 0) & (ijk < res), axis=1)
             if not alive.all():
-                idx, ijk, prev, tmax, tdelta, step, t1 = (
-                    idx[alive], ijk[alive], prev[alive], tmax[alive], tdelta[alive], step[alive], t1[alive])
+                idx, ijk, prev, tmax, tdelta, step, t1, o, d = (
+                    idx[alive], ijk[alive], prev[alive], tmax[alive], tdelta[alive], step[alive], t1[alive],
+                    o[alive], d[alive])
 
 
-def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21):
+def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21, cell_scale=0.5):
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
         return out
-    grid = _GridIndex(c, n, r)
+    grid = _GridIndex(c, n, r, cell_scale=cell_scale)
     pend = []
     pend_n = 0
 

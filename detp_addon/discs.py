@@ -1,0 +1,108 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Estimation discs from mesh arrays: one per vertex, or per corner group.
+
+A vertex whose faces share one normal (smooth shading) gets one disc with that
+normal. Where its faces disagree (sharp edges, flat shading, custom normals)
+it gets one disc per group of corners with the same normal, and the object's
+result goes to the CORNER domain.
+
+Automatic radius (``radius == 0``): r_v = ``radius_scale`` x the mean length of
+the edges at the vertex, in world space. The disc then reaches about its
+neighbours, so each surface point is covered by a few discs; bias grows as
+(r/h)^2 against the distance h to the light (REFERENCE.md) and noise falls as
+1/r, so a finer mesh gives a sharper, noisier bake at equal photons.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class DiscError(ValueError):
+    """The mesh cannot give discs; the message says why."""
+
+
+@dataclass
+class MeshArrays:
+    """World-space mesh data of one baked object."""
+
+    name: str
+    positions: np.ndarray  # (V, 3)
+    edges: np.ndarray  # (E, 2) int
+    corner_verts: np.ndarray  # (C,) int
+    corner_faces: np.ndarray  # (C,) int, the polygon of each corner
+    corner_normals: np.ndarray  # (C, 3) unit
+    face_albedo: np.ndarray  # (F, 3)
+
+
+@dataclass
+class DiscSet:
+    name: str
+    centers: np.ndarray
+    normals: np.ndarray
+    radii: np.ndarray
+    albedo: np.ndarray  # (M, 3) mean albedo of the disc's faces
+    domain: str  # 'POINT' or 'CORNER'
+    element_to_disc: np.ndarray  # (V,) or (C,), -1 where no disc (loose vertices)
+    n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
+
+    def __len__(self):
+        return len(self.radii)
+
+
+def vertex_spacing(positions, edges):
+    """Mean length of the edges at each vertex (NaN for vertices with none)."""
+    V = len(positions)
+    if len(edges) == 0:
+        return np.full(V, np.nan)
+    ln = np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1)
+    s = np.bincount(edges[:, 0], ln, V) + np.bincount(edges[:, 1], ln, V)
+    k = np.bincount(edges[:, 0], minlength=V) + np.bincount(edges[:, 1], minlength=V)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return s / k
+
+
+def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0) -> DiscSet:
+    P = np.asarray(mesh.positions, dtype=np.float64)
+    cv = np.asarray(mesh.corner_verts, dtype=np.int64)
+    cn = np.asarray(mesh.corner_normals, dtype=np.float64)
+    if len(P) == 0 or len(cv) == 0:
+        raise DiscError(f"mesh '{mesh.name}' has no faces to bake")
+    if not np.all(np.isfinite(P)):
+        raise DiscError(f"mesh '{mesh.name}' has NaN or infinite vertex coordinates")
+    if radius < 0 or not np.isfinite(radius):
+        raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+    ln = np.linalg.norm(cn, axis=1)
+    bad_n = ~np.isfinite(ln) | (ln < 0.5)
+    cn = np.where(bad_n[:, None], 0.0, cn / np.where(bad_n, 1.0, ln)[:, None])
+    q = np.round(cn * 2e4).astype(np.int64)
+    key = np.column_stack([cv, q])
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    G = len(first)
+    gv = cv[first]
+    nsum = np.zeros((G, 3))
+    np.add.at(nsum, inv, cn)
+    nl = np.linalg.norm(nsum, axis=1)
+    degenerate = nl < 1e-12
+    normals = np.where(degenerate[:, None], np.array([0.0, 0.0, 1.0]), nsum / np.where(degenerate, 1.0, nl)[:, None])
+    fa = np.asarray(mesh.face_albedo, dtype=np.float64)[np.asarray(mesh.corner_faces, dtype=np.int64)]
+    cnt = np.bincount(inv, minlength=G).astype(np.float64)
+    albedo = np.stack([np.bincount(inv, fa[:, k], G) for k in range(3)], axis=1) / cnt[:, None]
+    if radius > 0:
+        radii = np.full(G, float(radius))
+    else:
+        sp = vertex_spacing(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2))
+        fallback = np.nanmedian(sp) if np.any(np.isfinite(sp)) else 0.0
+        sp = np.where(np.isfinite(sp) & (sp > 0), sp, fallback)
+        radii = radius_scale * sp[gv]
+    radii = np.where(degenerate, 0.0, radii)
+    used = np.unique(cv)
+    if G == len(used):
+        v2d = np.full(len(P), -1, dtype=np.int64)
+        v2d[gv] = np.arange(G)
+        domain, e2d = "POINT", v2d
+    else:
+        domain, e2d = "CORNER", inv.astype(np.int64)
+    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()))

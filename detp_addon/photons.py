@@ -1,0 +1,161 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Photon tracing on Embree: every straight piece of a photon path is kept.
+
+A batch of photons is emitted, then traced as a wavefront: all live photons
+are intersected at once, every segment (origin, unit direction, length,
+RGB power, bounce index) is recorded, and the survivors bounce:
+
+- surfaces are hit from either side (as Blender renders them); the bounce
+  leaves on the side the photon came from, cosine-weighted;
+- Russian roulette on albedo: survive with q = max(albedo), power * albedo / q;
+- at most ``max_bounces`` diffuse bounces (segment bounce index 0..max_bounces);
+- a photon that misses everything gets a long segment that leaves the scene's
+  bounding sphere, so discs at open edges still see it.
+
+Batches keep memory bounded: 10^7 photons are never held at once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+from . import sampling as S
+from .emission import Bounds, build_emitters, scene_bounds
+from .scene import Scene, SceneError
+
+
+@dataclass
+class Segments:
+    origins: np.ndarray  # (N, 3)
+    directions: np.ndarray  # (N, 3) unit
+    lengths: np.ndarray  # (N,)
+    power: np.ndarray  # (N, 3)
+    bounce: np.ndarray  # (N,) int
+
+    def __len__(self):
+        return len(self.lengths)
+
+
+class Cancelled(Exception):
+    """The caller asked the bake to stop."""
+
+
+class EmbreeTracer:
+    """Closest-hit queries on the scene's triangles."""
+
+    def __init__(self, scene: Scene):
+        from embreex import mesh_construction, rtcore_scene  # deferred: heavy import
+
+        tris = scene.triangles
+        keep = scene.areas > 0
+        self.prim_map = np.nonzero(keep)[0]
+        self.scene = rtcore_scene.EmbreeScene()
+        if self.prim_map.size:
+            verts = tris[keep].reshape(-1, 3).astype(np.float32)
+            faces = np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
+            self._mesh = mesh_construction.TriangleMesh(self.scene, verts, faces)
+        self.empty = self.prim_map.size == 0
+
+    def intersect(self, o, d):
+        """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles)."""
+        n = len(o)
+        if self.empty or n == 0:
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        res = self.scene.run(o.astype(np.float32), d.astype(np.float32), output=1)
+        prim = res["primID"].astype(np.int64)
+        hit = prim >= 0
+        t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
+        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1)
+
+
+class PhotonTracer:
+    """Emits and traces photons from a Scene; iterate ``batches()`` for Segments."""
+
+    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0):
+        scene.validate()
+        if max_bounces < 0:
+            raise SceneError("max_bounces must be >= 0")
+        self.scene = scene
+        self.max_bounces = int(max_bounces)
+        self.seed = int(seed)
+        self.bounds: Bounds = scene_bounds(scene)
+        self.emitters = build_emitters(scene, self.bounds)
+        if not self.emitters:
+            raise SceneError("the scene has no light with power > 0")
+        self.tracer = EmbreeTracer(scene)
+        self.normals = scene.face_normals
+        self.albedo = scene.albedo
+        self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
+        self.emitted_power = np.zeros(3)
+
+    @property
+    def total_power(self) -> np.ndarray:
+        return np.sum([e.power for e in self.emitters], axis=0)
+
+    def _escape_length(self, o, d):
+        """Distance from o along d to leave a sphere of 2.5 R around the scene."""
+        R = 2.5 * self.bounds.radius
+        oc = o - self.bounds.center
+        b = np.einsum("ij,ij->i", oc, d)
+        c = np.einsum("ij,ij->i", oc, oc) - R * R
+        return -b + np.sqrt(np.maximum(b * b - c, 0.0)) + 1e-3 * R
+
+    def batches(self, n_photons: int, batch_size: int = 1 << 17,
+                progress: Callable[[float, str], None] | None = None,
+                should_cancel: Callable[[], bool] | None = None) -> Iterator[Segments]:
+        if n_photons <= 0:
+            raise SceneError("the photon count must be > 0")
+        weights = [e.scalar_power for e in self.emitters]
+        n_batches = max(1, -(-int(n_photons) // int(batch_size)))
+        sizes = S.allocate(int(n_photons), np.ones(n_batches))
+        per_batch = np.array([S.allocate(int(k), weights) for k in sizes])  # (B, E)
+        totals = per_batch.sum(axis=0)
+        seeds = np.random.SeedSequence(self.seed).spawn(n_batches)
+        done = 0
+        for bi in range(n_batches):
+            if should_cancel is not None and should_cancel():
+                raise Cancelled()
+            rng = np.random.default_rng(seeds[bi])
+            parts = [e.sample(rng, int(k), int(totals[ei]))
+                     for ei, (e, k) in enumerate(zip(self.emitters, per_batch[bi])) if k > 0]
+            o = np.concatenate([p[0] for p in parts])
+            d = S.normalize(np.concatenate([p[1] for p in parts]))
+            phi = np.concatenate([p[2] for p in parts])
+            self.emitted_power += phi.sum(axis=0)
+            yield self._trace(rng, o, d, phi)
+            done += int(sizes[bi])
+            if progress is not None:
+                progress(done / n_photons, f"traced {done:,} of {int(n_photons):,} photons")
+
+    def _trace(self, rng, o, d, phi) -> Segments:
+        segs = []
+        bounce = 0
+        while len(o):
+            t, prim = self.tracer.intersect(o, d)
+            hit = prim >= 0
+            length = np.where(hit, t, 0.0)
+            if not hit.all():
+                miss = ~hit
+                length[miss] = self._escape_length(o[miss], d[miss])
+            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16)))
+            if bounce >= self.max_bounces:
+                break
+            o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
+            rho = self.albedo[prim]
+            q = rho.max(axis=1)
+            live = rng.random(len(q)) < q
+            o, d, t, prim, phi, rho, q = o[live], d[live], t[live], prim[live], phi[live], rho[live], q[live]
+            phi = phi * rho / q[:, None]
+            ng = self.normals[prim]
+            side = np.where(np.einsum("ij,ij->i", d, ng) < 0, 1.0, -1.0)
+            n_side = ng * side[:, None]
+            p = o + t[:, None] * d
+            d = S.cosine_hemisphere(rng, n_side)
+            o = p + self.eps * n_side
+            bounce += 1
+        if not segs:
+            z = np.zeros((0, 3))
+            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16))
+        return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(5)))

@@ -1,0 +1,147 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The scene as numpy arrays: what the photon tracer needs, nothing from bpy.
+
+Units are Blender's (and Cycles'): lengths in scene units taken as metres,
+light power in watts, sun strength in W/m^2, emission and world colour as
+radiance (W m^-2 sr^-1 per channel). Colours are linear RGB.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class SceneError(ValueError):
+    """The scene cannot be baked; the message says why."""
+
+
+@dataclass
+class PointLight:
+    """Power P watts; radiant intensity P/(4 pi) per channel. ``radius`` > 0 makes it a sphere."""
+
+    position: np.ndarray
+    power: np.ndarray  # (3,) W, colour included
+    radius: float = 0.0
+
+
+@dataclass
+class SpotLight:
+    """A point light cut to a cone: intensity P/(4 pi) inside the cone, like Cycles.
+
+    ``spot_size`` is the full cone angle, ``blend`` the smoothstep width.
+    """
+
+    position: np.ndarray
+    direction: np.ndarray  # unit, the cone axis
+    power: np.ndarray
+    spot_size: float
+    blend: float
+    radius: float = 0.0
+
+
+@dataclass
+class SunLight:
+    """Irradiance ``strength`` W/m^2 on a surface facing it; ``angle`` its angular diameter."""
+
+    direction: np.ndarray  # unit, the direction the light travels
+    strength: np.ndarray  # (3,)
+    angle: float = 0.0
+
+
+@dataclass
+class AreaLight:
+    """One-sided Lambertian emitter facing ``normal``: radiance L = P / (pi * area).
+
+    ``shape`` is 'SQUARE', 'RECTANGLE', 'DISK' or 'ELLIPSE'; ``axis_u``/``axis_v``
+    are the half-extent vectors in world space (already scaled).
+    """
+
+    position: np.ndarray
+    axis_u: np.ndarray
+    axis_v: np.ndarray
+    normal: np.ndarray
+    power: np.ndarray
+    shape: str = "SQUARE"
+    normalize: bool = True  # Blender's "Normalize": power is the total, whatever the size
+
+    @property
+    def area(self) -> float:
+        a = 4.0 * float(np.linalg.norm(np.cross(self.axis_u, self.axis_v)))
+        return a * np.pi / 4.0 if self.shape in ("DISK", "ELLIPSE") else a
+
+
+@dataclass
+class Scene:
+    """Triangles with per-triangle materials, plus the lights.
+
+    triangles : (T, 3, 3) float world positions.
+    albedo : (T, 3) diffuse reflectance in [0, 1].
+    emission : (T, 3) emitted radiance (both sides, as Cycles' mesh emission).
+    world : (3,) uniform background radiance, or zeros.
+    """
+
+    triangles: np.ndarray
+    albedo: np.ndarray
+    emission: np.ndarray
+    lights: list = field(default_factory=list)
+    world: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        self.triangles = np.asarray(self.triangles, dtype=np.float64).reshape(-1, 3, 3)
+        T = len(self.triangles)
+        self.albedo = np.asarray(self.albedo, dtype=np.float64).reshape(T, 3)
+        self.emission = np.asarray(self.emission, dtype=np.float64).reshape(T, 3)
+        self.world = np.asarray(self.world, dtype=np.float64).reshape(3)
+
+    # -- derived quantities -------------------------------------------------
+    @property
+    def face_normals(self) -> np.ndarray:
+        e1 = self.triangles[:, 1] - self.triangles[:, 0]
+        e2 = self.triangles[:, 2] - self.triangles[:, 0]
+        n = np.cross(e1, e2)
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+
+    @property
+    def areas(self) -> np.ndarray:
+        e1 = self.triangles[:, 1] - self.triangles[:, 0]
+        e2 = self.triangles[:, 2] - self.triangles[:, 0]
+        return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+    def bounds(self):
+        """Axis-aligned box of the geometry and the positional lights."""
+        pts = [self.triangles.reshape(-1, 3)]
+        for light in self.lights:
+            if hasattr(light, "position"):
+                pts.append(np.asarray(light.position, dtype=np.float64).reshape(1, 3))
+        pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+        if len(pts) == 0:
+            return np.zeros(3), np.zeros(3)
+        return pts.min(axis=0), pts.max(axis=0)
+
+    def validate(self):
+        """Raise SceneError for a scene that cannot be traced."""
+        if len(self.triangles) and not np.all(np.isfinite(self.triangles)):
+            bad = int((~np.isfinite(self.triangles)).any(axis=(1, 2)).sum())
+            raise SceneError(f"{bad} triangles have NaN or infinite coordinates")
+        for name, a in (("albedo", self.albedo), ("emission", self.emission), ("world", self.world)):
+            if not np.all(np.isfinite(a)) or (a.size and a.min() < 0):
+                raise SceneError(f"{name} must be finite and >= 0")
+        if self.albedo.size and self.albedo.max() > 1.0:
+            raise SceneError("albedo above 1 would create energy; clamp it to [0, 1]")
+        if not self.has_light():
+            raise SceneError("the scene has no light: no lamp, emissive surface or world colour with power > 0")
+
+    def has_light(self) -> bool:
+        if any(float(np.max(_light_power_rgb(light))) > 0 for light in self.lights):
+            return True
+        if len(self.emission) and float((self.emission.max(axis=1) * self.areas).max(initial=0)) > 0:
+            return True
+        return float(self.world.max()) > 0
+
+
+def _light_power_rgb(light) -> np.ndarray:
+    if isinstance(light, SunLight):
+        return np.asarray(light.strength, dtype=np.float64)
+    return np.asarray(light.power, dtype=np.float64)

@@ -1,0 +1,90 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""A bake in three steps: prepare (read Blender), run (engine, no bpy), write.
+
+The operator, the command line and the modal bake all go through these, so
+they validate the same way and write the same way. Nothing touches the
+user's data before ``write``, and ``write`` is all or nothing.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..detp_addon.bake import BakeReport, BakeSettings, bake
+from ..detp_addon.discs import MeshArrays
+from ..detp_addon.scene import Scene
+from .extract import ExtractError, check_bake_objects, extract_bake_mesh, extract_scene
+from .write import ColorAttributeWriter
+
+
+@dataclass
+class BakeJob:
+    scene: Scene
+    objects: list
+    meshes: list[MeshArrays]
+    settings: BakeSettings
+    target: str
+    attribute: str
+    notes: set = field(default_factory=set)
+    extract_s: float = 0.0
+
+
+def settings_from(props) -> BakeSettings:
+    return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
+                        radius=float(props.radius), backend=props.backend, quantity=props.quantity,
+                        seed=int(props.seed))
+
+
+def prepare(context, objects=None) -> BakeJob:
+    """Validate the selection and read the scene; raises ExtractError/SceneError with a user message."""
+    props = context.scene.detp
+    objects = list(context.selected_objects if objects is None else objects)
+    check_bake_objects(objects)
+    if props.target == "IMAGE_TEXTURES":
+        raise ExtractError("the Image Textures target is not available yet: bake to a Color Attribute")
+    if not props.attribute.strip():
+        raise ExtractError("the attribute name is empty")
+    settings = settings_from(props)
+    settings.validate()
+    t = time.perf_counter()
+    depsgraph = context.evaluated_depsgraph_get()
+    notes: set[str] = set()
+    scene = extract_scene(depsgraph, notes=notes)
+    scene.validate()
+    meshes = [extract_bake_mesh(o, depsgraph) for o in objects]
+    return BakeJob(scene, objects, meshes, settings, props.target, props.attribute, notes,
+                   time.perf_counter() - t)
+
+
+def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeReport:
+    return bake(job.scene, job.meshes, job.settings, progress=progress, should_cancel=should_cancel, log=log)
+
+
+def write(job: BakeJob, report: BakeReport) -> list[str]:
+    """Write every object's result; returns one line per object."""
+    writer = ColorAttributeWriter(job.attribute)
+    lines = []
+    for obj, ds, values in zip(job.objects, report.discs, report.values):
+        idx = ds.element_to_disc
+        elem = np.where(idx[:, None] >= 0, values[np.maximum(idx, 0)], 0.0)
+        writer.stage(obj.data, ds.domain, elem)
+        lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{job.attribute}'")
+    writer.commit()
+    return lines
+
+
+def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
+    s = report.summary()
+    s["timings_s"] = {"extract": round(job.extract_s, 4), **s["timings_s"], "total": round(total_s, 4)}
+    s.update(quantity=job.settings.quantity, radius=job.settings.radius, seed=job.settings.seed,
+             max_bounces=job.settings.max_bounces, target=job.target, attribute=job.attribute,
+             objects=[o.name for o in job.objects], notes=sorted(job.notes))
+    return json.dumps(s)
+
+
+def summary_line(report: BakeReport, total_s: float) -> str:
+    return (f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), "
+            f"noise {report.summary()['median_relative_noise'] or 0:.1%}")

@@ -1,0 +1,153 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""``python -m detp_bake``: bake a .blend headless, or run the built-in demo.
+
+Exit codes: 0 baked, 1 the bake failed or was refused (the message says why),
+2 bad command line or unreadable input file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m detp_bake",
+                                description="Lighting bakes by density estimation on the tangent plane (DETP).")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    def bake_options(sp):
+        sp.add_argument("--photons", type=int, help="photons to trace (default 1,000,000)")
+        sp.add_argument("--bounces", type=int, help="maximum diffuse bounces (default 4)")
+        sp.add_argument("--radius", type=float, help="disc radius in scene units, 0 = automatic (default)")
+        sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
+        sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
+        sp.add_argument("--seed", type=int, help="random seed")
+        sp.add_argument("--attribute", help="color attribute name (default DETP_Lighting)")
+        sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
+
+    b = sub.add_parser("bake", help="bake the mesh objects of a .blend and save the result")
+    b.add_argument("input", help="the .blend to bake")
+    b.add_argument("--out", required=True, help="where to save the baked .blend")
+    b.add_argument("--objects", help="comma-separated object names to bake (default: the file's selected meshes, "
+                                     "or every renderable mesh if none is selected)")
+    bake_options(b)
+    d = sub.add_parser("demo", help="build a Cornell box in code, bake it, write out/cornell.blend and out/demo.json")
+    d.add_argument("--out", default="out", help="output folder (default out/)")
+    bake_options(d)
+    return p
+
+
+def _log(msg):
+    print(f"detp_bake: {msg}", flush=True)
+
+
+def _apply_options(props, args):
+    for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
+                      ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
+                      ("attribute", "attribute")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            setattr(props, prop, v)
+
+
+def _select(bpy, objects):
+    view_layer = bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(False)
+    for o in objects:
+        o.select_set(True)
+    if objects:
+        view_layer.objects.active = objects[0]
+
+
+def _bake_selected(bpy):
+    """Run bpy.ops.detp.bake(); return (ok, summary dict)."""
+    props = bpy.context.scene.detp
+    props.last_bake_json = ""
+    result = bpy.ops.detp.bake()
+    if "FINISHED" not in result:
+        return False, None
+    return True, json.loads(props.last_bake_json)
+
+
+def _register():
+    from .. import register
+
+    register()
+
+
+def cmd_bake(args):
+    import bpy
+
+    if not os.path.isfile(args.input):
+        print(f"error: no such file: {args.input}", file=sys.stderr)
+        return 2
+    try:
+        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.input))
+    except RuntimeError as exc:
+        print(f"error: cannot open {args.input}: {exc}", file=sys.stderr)
+        return 2
+    _register()
+    scene = bpy.context.scene
+    if args.objects:
+        names = [n.strip() for n in args.objects.split(",") if n.strip()]
+        missing = [n for n in names if n not in bpy.data.objects]
+        if missing:
+            print(f"error: no object named {', '.join(missing)} in {args.input}", file=sys.stderr)
+            return 1
+        objs = [bpy.data.objects[n] for n in names]
+    else:
+        objs = [o for o in bpy.context.view_layer.objects if o.select_get()]
+        if not objs:
+            objs = [o for o in bpy.context.view_layer.objects if o.type == "MESH" and not o.hide_render]
+            _log(f"nothing selected in the file: baking every renderable mesh ({len(objs)})")
+    _select(bpy, objs)
+    _apply_options(scene.detp, args)
+    ok, summary = _bake_selected(bpy)
+    if not ok:
+        print("error: the bake failed (see the message above); nothing was written", file=sys.stderr)
+        return 1
+    out = os.path.abspath(args.out)
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=out, copy=True)
+    _log(f"saved {out}")
+    if args.json_path:
+        with open(args.json_path, "w") as f:
+            json.dump(summary, f, indent=2)
+    return 0
+
+
+def cmd_demo(args):
+    import bpy
+
+    from .demo_scene import build_cornell_box
+
+    t0 = time.perf_counter()
+    objs = build_cornell_box()
+    _register()
+    scene = bpy.context.scene
+    _apply_options(scene.detp, args)
+    _select(bpy, objs)
+    n_verts = sum(len(o.data.vertices) for o in objs)
+    _log(f"Cornell box: {len(objs)} meshes, {n_verts:,} vertices")
+    ok, summary = _bake_selected(bpy)
+    if not ok:
+        print("error: the demo bake failed", file=sys.stderr)
+        return 1
+    os.makedirs(args.out, exist_ok=True)
+    blend = os.path.abspath(os.path.join(args.out, "cornell.blend"))
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    summary["vertices"] = n_verts
+    summary["wall_s"] = round(time.perf_counter() - t0, 3)
+    with open(os.path.join(args.out, "demo.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    _log(f"wrote {blend} and {os.path.join(args.out, 'demo.json')}")
+    return 0
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
+    return {"bake": cmd_bake, "demo": cmd_demo}[args.cmd](args)

@@ -1,0 +1,55 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""``scene.detp``: the bake settings."""
+import bpy
+from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from ..detp_addon.quantities import QUANTITIES  # noqa: F401  (kept in step with the enum below)
+
+QUANTITY_ITEMS = [
+    ("LIGHTING", "Lighting", "Irradiance over pi (E/pi): what Cycles' Diffuse bake writes with Direct and Indirect"),
+    ("COMBINED", "Combined", "Albedo times irradiance over pi: Cycles' Diffuse bake with Color too"),
+    ("IRRADIANCE", "Irradiance", "Irradiance E in W/m^2"),
+]
+
+
+class DETPSettings(bpy.types.PropertyGroup):
+    photons: IntProperty(name="Photons", default=1_000_000, min=1_000, soft_max=50_000_000,
+                         description="Number of photons traced from the lights")
+    max_bounces: IntProperty(name="Bounces", default=4, min=0, soft_max=32,
+                             description="Maximum diffuse bounces of a photon (Cycles' default diffuse limit is 4)")
+    radius: FloatProperty(name="Radius", default=0.0, min=0.0, soft_max=1.0, subtype="DISTANCE", precision=4,
+                          description="Disc radius; 0 = automatic, the mean edge length at each vertex")
+    backend: EnumProperty(name="Backend", default="GPU", items=[
+        ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),
+        ("CPU", "CPU", "Estimate on the CPU with numpy"),
+    ])
+    target: EnumProperty(name="Target", default="VERTEX_COLORS", items=[
+        ("VERTEX_COLORS", "Color Attribute", "Write a FLOAT_COLOR attribute on each baked mesh"),
+        ("IMAGE_TEXTURES", "Image Textures", "Bake a lightmap image per object through its UVs"),
+    ])
+    quantity: EnumProperty(name="Quantity", default="LIGHTING", items=QUANTITY_ITEMS)
+    attribute: StringProperty(name="Attribute", default="DETP_Lighting",
+                              description="Name of the FLOAT_COLOR attribute to write (made active)")
+    seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same bake")
+    resolution: IntProperty(name="Resolution", default=512, min=8, soft_max=8192,
+                            description="Lightmap width and height in texels")
+    output_dir: StringProperty(name="Output", default="//detp_bake/", subtype="DIR_PATH",
+                               description="Folder for the OpenEXR lightmaps")
+    last_bake: StringProperty(name="Last Bake", default="", options={"SKIP_SAVE"},
+                              description="What the last bake did")
+    last_bake_json: StringProperty(name="Last Bake (JSON)", default="", options={"SKIP_SAVE", "HIDDEN"},
+                                   description="Timings and figures of the last bake, as JSON")
+
+
+classes = (DETPSettings,)
+_register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register()
+    bpy.types.Scene.detp = PointerProperty(type=DETPSettings)
+
+
+def unregister():
+    del bpy.types.Scene.detp
+    _unregister()

@@ -78,8 +78,9 @@ class BakeReport:
 
 def _gpu_flux_fn(settings, warnings, log):
     """Return (flux function, backend name, renderer) honouring the GPU request with a CPU fallback."""
-    def cpu(o, d, L, P, c, n, r):
-        return estimate.disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=settings.end_tolerance)
+    def cpu(o, d, L, P, c, n, r, reach=None):
+        return estimate.disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=settings.end_tolerance,
+                                  reach=reach)
 
     if settings.backend == "CPU":
         return cpu, "CPU", "numpy (CPU)"
@@ -93,9 +94,9 @@ def _gpu_flux_fn(settings, warnings, log):
         log(f"warning: {msg}")
         return cpu, "CPU", "numpy (CPU)"
 
-    def gpu(o, d, L, P, c, n, r):
+    def gpu(o, d, L, P, c, n, r, reach=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", end_tolerance=settings.end_tolerance,
-                                  **settings.gpu_options)
+                                  reach=reach, **settings.gpu_options)
 
     return gpu, "GPU", renderer
 
@@ -124,6 +125,8 @@ def bake(scene: Scene, meshes: list[MeshArrays], settings: BakeSettings | None =
     centers = np.concatenate([d.centers for d in discs])
     normals = np.concatenate([d.normals for d in discs])
     radii = np.concatenate([d.radii for d in discs])
+    reach = np.concatenate([d.reach if d.reach is not None else np.zeros(len(d)) for d in discs])
+    reach = reach if reach.max(initial=0) > 0 else None
     timings["discs"] = time.perf_counter() - t
     log(f"{len(radii):,} discs, radius {np.median(radii):.4g} (median)")
     check()
@@ -157,7 +160,7 @@ def bake(scene: Scene, meshes: list[MeshArrays], settings: BakeSettings | None =
         scalar = seg.power.mean(axis=1, keepdims=True)
         P = np.concatenate([seg.power, scalar * scalar], axis=1)
         try:
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii)
+            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach)
         except Exception as exc:
             if backend != "GPU":
                 raise
@@ -165,7 +168,7 @@ def bake(scene: Scene, meshes: list[MeshArrays], settings: BakeSettings | None =
             warnings.append(msg)
             log(f"warning: {msg}")
             flux_fn, backend, renderer = _gpu_flux_fn(BakeSettings(backend="CPU"), warnings, log)
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii)
+            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach)
         t_est += time.perf_counter() - t
         n_seg += len(seg)
         done = min(n_photons, done + settings.batch_size)

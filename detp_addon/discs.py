@@ -11,6 +11,15 @@ the edges at the vertex, in world space. The disc then reaches about its
 neighbours, so each surface point is covered by a few discs; bias grows as
 (r/h)^2 against the distance h to the light (REFERENCE.md) and noise falls as
 1/r, so a finer mesh gives a sharper, noisier bake at equal photons.
+
+Concave reach: on a concave surface (the inside of a sphere of radius R) the
+tangent disc's rim lies about r^2/(2R) behind the surface, and segments that
+end on the surface never reach the disc. Each disc gets ``reach`` = 1.5 x the
+largest such gap estimated from its smooth neighbours (edge neighbours whose
+normal is within 30 degrees): a neighbour at in-plane distance s standing h in
+front of the plane gives a gap h (r/s)^2 at the rim, or h (r/s) for r < s,
+where the faceted mesh between the two vertices is flat. The estimator carries
+segments on by that much (see estimate.py). Flat and convex surfaces get 0.
 """
 from __future__ import annotations
 
@@ -46,6 +55,7 @@ class DiscSet:
     domain: str  # 'POINT' or 'CORNER'
     element_to_disc: np.ndarray  # (V,) or (C,), -1 where no disc (loose vertices)
     n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
+    reach: np.ndarray | None = None  # (M,) concave carry-on distance, see the module doc
 
     def __len__(self):
         return len(self.radii)
@@ -61,6 +71,40 @@ def vertex_spacing(positions, edges):
     k = np.bincount(edges[:, 0], minlength=V) + np.bincount(edges[:, 1], minlength=V)
     with np.errstate(invalid="ignore", divide="ignore"):
         return s / k
+
+
+REACH_SAFETY = 1.5
+SMOOTH_COS = float(np.cos(np.radians(30.0)))
+
+
+def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, radii):
+    """Per-disc gap between a concave surface and the disc's rim (see the module doc)."""
+    M = len(disc_vertex)
+    if len(edges) == 0 or M == 0:
+        return np.zeros(M)
+    a = np.concatenate([edges[:, 0], edges[:, 1]])
+    b = np.concatenate([edges[:, 1], edges[:, 0]])
+    order = np.argsort(a, kind="stable")
+    a, b = a[order], b[order]
+    start = np.searchsorted(a, np.arange(len(positions) + 1))
+    cnt = (start[1:] - start[:-1])[disc_vertex]
+    disc = np.repeat(np.arange(M), cnt)
+    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    nb = b[start[disc_vertex][disc] + k]
+    rel = positions[nb] - positions[disc_vertex][disc]
+    n = disc_normals[disc]
+    h = np.einsum("ij,ij->i", rel, n)
+    s2 = np.einsum("ij,ij->i", rel, rel) - h * h
+    smooth = np.einsum("ij,ij->i", vertex_normals[nb], n) > SMOOTH_COS
+    ok = smooth & (h > 0) & (s2 > 1e-24)
+    gap = np.zeros(len(nb))
+    # Between a vertex and its neighbours the mesh is flat (the gap grows
+    # linearly); past them it follows the curvature (quadratically).
+    q = radii[disc[ok]] / np.sqrt(s2[ok])
+    gap[ok] = h[ok] * np.maximum(q, q * q)
+    out = np.zeros(M)
+    np.maximum.at(out, disc, gap)
+    return REACH_SAFETY * out
 
 
 def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0) -> DiscSet:
@@ -98,6 +142,10 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         sp = np.where(np.isfinite(sp) & (sp > 0), sp, fallback)
         radii = radius_scale * sp[gv]
     radii = np.where(degenerate, 0.0, radii)
+    vn = np.zeros((len(P), 3))
+    np.add.at(vn, cv, cn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    reach = concave_reach(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals, radii)
     used = np.unique(cv)
     if G == len(used):
         v2d = np.full(len(P), -1, dtype=np.int64)
@@ -105,4 +153,4 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         domain, e2d = "POINT", v2d
     else:
         domain, e2d = "CORNER", inv.astype(np.int64)
-    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()))
+    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach)

@@ -7,7 +7,12 @@ Cycles' (see ../shared/REFERENCE.md and the tests against Cycles):
 
 - point / spot: radiant intensity I = P / (4 pi); a spot is a point light cut
   to its cone with Cycles' smoothstep blend (no cosine factor);
-- sphere (point with radius): uniform radiance over the sphere, total P;
+- sphere (point with radius, soft falloff off): uniform radiance over the sphere, total P;
+- soft falloff on (Cycles' default for a point or spot with a radius): a disc of
+  that radius facing the receiver, E = I cos / (d^2 + R^2). Emitted from a disc
+  facing each photon's direction, the photon's power is scaled by
+  d^2 / (d^2 + R^2) with d its first segment's length (exact where the first
+  segment ends, an approximation for discs it crosses before);
 - sun: irradiance ``strength`` on a surface facing it, over a cone of
   directions of its angular diameter;
 - area: one-sided Lambertian, total power P (``normalize``) or P * area;
@@ -48,9 +53,19 @@ class Emitter:
     def scalar_power(self) -> float:
         return float(np.mean(self.power))
 
+    #: radius of a soft-falloff light (see the module doc); 0 for every other emitter
+    soft_radius = 0.0
+
     def sample(self, rng, k, n_total):
         """k photons (origins, directions, powers) of a run drawing n_total from this emitter."""
         raise NotImplementedError
+
+
+def _facing_disc(rng, pos, d, radius):
+    """Points on discs of ``radius`` centred at pos, facing the directions d."""
+    t, b = S.orthonormal_basis(d)
+    xy = S.uniform_disk(rng, len(d)) * radius
+    return pos + xy[:, :1] * t + xy[:, 1:2] * b
 
 
 class PointEmitter(Emitter):
@@ -59,10 +74,14 @@ class PointEmitter(Emitter):
     def __init__(self, light: PointLight):
         self.light = light
         self.power = np.asarray(light.power, dtype=np.float64)
+        self.soft_radius = light.radius if light.soft_falloff else 0.0
 
     def sample(self, rng, k, n_total):
         pos = np.asarray(self.light.position, dtype=np.float64)
-        if self.light.radius > 0:
+        if self.soft_radius > 0:
+            d = S.uniform_sphere(rng, k)
+            o = _facing_disc(rng, pos, d, self.soft_radius)
+        elif self.light.radius > 0:
             nrm = S.uniform_sphere(rng, k)
             o = pos + self.light.radius * nrm
             d = S.cosine_hemisphere(rng, nrm)
@@ -85,6 +104,7 @@ class SpotEmitter(Emitter):
         mean_mask = float(np.mean(self._mask(z)))
         self._i_omega = intensity * omega
         self.power = intensity * omega * mean_mask
+        self.soft_radius = light.radius if light.soft_falloff else 0.0
 
     def _mask(self, cos_theta):
         if self.smooth <= 0:
@@ -95,7 +115,9 @@ class SpotEmitter(Emitter):
         axis = S.normalize(np.asarray(self.light.direction, dtype=np.float64))
         d = S.uniform_cone(rng, axis, self.cos_half, k)
         pos = np.asarray(self.light.position, dtype=np.float64)
-        if self.light.radius > 0:
+        if self.soft_radius > 0:
+            o = _facing_disc(rng, pos, d, self.soft_radius)
+        elif self.light.radius > 0:
             # A spot with a radius emits from a disc facing its axis (Cycles' spot is a disc light).
             t, b = S.orthonormal_basis(axis)
             xy = S.uniform_disk(rng, k) * self.light.radius

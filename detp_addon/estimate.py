@@ -8,7 +8,14 @@ from its front side. The crossing predicate is the same for every backend:
         dot(d_i, n_j) < 0                              (arrives from the front)
         t = dot(c_j - o_i, n_j) / dot(d_i, n_j)
         0 < t <= L_i * (1 + end_tolerance)             (within the segment)
+                 + reach_j / max(-dot(d_i, n_j), 0.1)
         |o_i + t d_i - c_j|^2 <= r_j^2                 (inside the disc)
+
+``reach`` (per disc, default 0) is for discs on concave surfaces: there the
+tangent disc lies up to r^2/(2R) *behind* the surface, so a segment that ends
+on the surface near the disc never gets to its plane. With ``reach_j`` set to
+that gap, a segment ending within the disc's footprint is carried on to the
+plane. The cosine is clamped at 0.1 so grazing rays are not carried far.
 
 ``end_tolerance`` (relative, default 1e-4) exists for the common case of a
 photon segment that *ends* on the surface the disc lies on: rounding puts the
@@ -49,6 +56,18 @@ def _as2d(name, a, cols, dtype=np.float64):
     return a
 
 
+def validate_reach(reach, M):
+    """None, or a float64 (M,) array of per-disc reach >= 0."""
+    if reach is None:
+        return None
+    a = np.asarray(reach, dtype=np.float64).reshape(-1)
+    if len(a) != M:
+        raise EstimatorError(f"reach has {len(a)} values but there are {M} discs")
+    if a.size and (not np.all(np.isfinite(a)) or a.min() < 0):
+        raise EstimatorError("reach must be finite and >= 0")
+    return a if a.size and a.max() > 0 else None
+
+
 def validate_inputs(origins, directions, lengths, power, centers, normals, radii):
     """Check shapes and values; return float64 arrays (o, d, L, P, c, n, r)."""
     o = _as2d("origins", origins, 3)
@@ -80,8 +99,11 @@ def validate_inputs(origins, directions, lengths, power, centers, normals, radii
     return o, d, L, P, c, n, r
 
 
-def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE):
-    """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k]).
+REACH_MIN_COS = 0.1
+
+
+def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None):
+    """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k]).
 
     All arguments broadcast; returns a boolean array.
     """
@@ -89,12 +111,15 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE):
     front = dn < 0.0
     safe = np.where(front, dn, -1.0)
     t = np.einsum("...i,...i->...", c - o, n) / safe
-    ok = front & (t > 0.0) & (t <= L * (1.0 + end_tolerance))
+    tmax = L * (1.0 + end_tolerance)
+    if reach is not None:
+        tmax = tmax + reach / np.maximum(-safe, REACH_MIN_COS)
+    ok = front & (t > 0.0) & (t <= tmax)
     p = o + t[..., None] * d - c
     return ok & (np.einsum("...i,...i->...", p, p) <= r * r)
 
 
-def _brute(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 22):
+def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 22):
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
@@ -103,7 +128,7 @@ def _brute(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 22):
     for s in range(0, len(o), step):
         sl = slice(s, s + step)
         hit = crossing_mask(o[sl, None, :], d[sl, None, :], L[sl, None],
-                            c[None], n[None], r[None], end_tolerance)
+                            c[None], n[None], r[None], end_tolerance, None if reach is None else reach[None])
         out += hit.T.astype(np.float64) @ P[sl]
     return out
 
@@ -196,10 +221,10 @@ class _GridIndex:
             cur = grown
         return dist
 
-    def walk(self, o, d, L, end_tolerance):
+    def walk(self, o, d, L, end_tolerance, max_reach=0.0):
         """Yield (ray index, cell id, previous cell ijk) for every non-empty cell a ray visits."""
         res, h, bmin, bmax = self.res, self.h, self.bmin, self.bmax
-        tmax_seg = L * (1.0 + end_tolerance)
+        tmax_seg = L * (1.0 + end_tolerance) + max_reach / REACH_MIN_COS
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / d
             t_a = (bmin - o) * inv
@@ -266,12 +291,13 @@ class _GridIndex:
                     o[alive], d[alive])
 
 
-def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21, cell_scale=0.5):
+def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 21, cell_scale=0.5):
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
         return out
     grid = _GridIndex(c, n, r, cell_scale=cell_scale)
+    max_reach = 0.0 if reach is None else float(reach.max())
     pend = []
     pend_n = 0
 
@@ -287,7 +313,8 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21, cell_scale=0.5):
         dd = grid.cell_discs[np.repeat(grid.cell_start[cid], cnt) + k]
         first = ~np.all((pp >= grid.lo[dd]) & (pp <= grid.hi[dd]), axis=1)
         rr, dd = rr[first], dd[first]
-        hit = crossing_mask(o[rr], d[rr], L[rr], c[dd], n[dd], r[dd], end_tolerance)
+        hit = crossing_mask(o[rr], d[rr], L[rr], c[dd], n[dd], r[dd], end_tolerance,
+                            None if reach is None else reach[dd])
         rr, dd = rr[hit], dd[hit]
         for ch in range(P.shape[1]):
             out[:, ch] += np.bincount(dd, weights=P[rr, ch], minlength=M)
@@ -296,7 +323,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21, cell_scale=0.5):
     ray_step = 1 << 16
     for s in range(0, len(o), ray_step):
         sl = slice(s, s + ray_step)
-        for ray, cid, prev in grid.walk(o[sl], d[sl], L[sl], end_tolerance):
+        for ray, cid, prev in grid.walk(o[sl], d[sl], L[sl], end_tolerance, max_reach):
             pend.append((ray + s, cid, prev))
             pend_n += int(grid.cell_count[cid].sum())
             if pend_n >= chunk:
@@ -308,7 +335,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, chunk=1 << 21, cell_scale=0.5):
 
 
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, **options):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, **options):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -319,6 +346,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     centers, normals, radii : (M, 3), (M, 3) unit, (M,) discs.
     backend : "cpu" (grid, default), "brute" (all pairs) or "gpu" (moderngl).
     end_tolerance : relative tolerance at the segment's end, see the module doc.
+    reach : optional (M,) per-disc carry-on distance for concave surfaces, see the module doc.
     options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns
@@ -330,10 +358,13 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     if not (0.0 <= end_tolerance < 1.0):
         raise EstimatorError("end_tolerance must be in [0, 1)")
     o, d, L, P, c, n, r = validate_inputs(origins, directions, lengths, power, centers, normals, radii)
+    reach = validate_reach(reach, len(c))
     if backend == "brute":
-        return _brute(o, d, L, P, c, n, r, end_tolerance)
+        return _brute(o, d, L, P, c, n, r, end_tolerance, reach)
     if backend == "cpu":
-        return _grid(o, d, L, P, c, n, r, end_tolerance)
+        return _grid(o, d, L, P, c, n, r, end_tolerance, reach)
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional here
 
+    if reach is not None:
+        options["reach"] = reach
     return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)

@@ -118,23 +118,30 @@ class PhotonTracer:
             if should_cancel is not None and should_cancel():
                 raise Cancelled()
             rng = np.random.default_rng(seeds[bi])
-            parts = [e.sample(rng, int(k), int(totals[ei]))
-                     for ei, (e, k) in enumerate(zip(self.emitters, per_batch[bi])) if k > 0]
+            active = [(e, int(k), int(totals[ei])) for ei, (e, k) in enumerate(zip(self.emitters, per_batch[bi]))
+                      if k > 0]
+            parts = [e.sample(rng, k, tot) for e, k, tot in active]
             o = np.concatenate([p[0] for p in parts])
             d = S.normalize(np.concatenate([p[1] for p in parts]))
             phi = np.concatenate([p[2] for p in parts])
+            soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
             self.emitted_power += phi.sum(axis=0)
-            yield self._trace(rng, o, d, phi)
+            yield self._trace(rng, o, d, phi, soft)
             done += int(sizes[bi])
             if progress is not None:
                 progress(done / n_photons, f"traced {done:,} of {int(n_photons):,} photons")
 
-    def _trace(self, rng, o, d, phi) -> Segments:
+    def _trace(self, rng, o, d, phi, soft=None) -> Segments:
         segs = []
         bounce = 0
         while len(o):
             t, prim = self.tracer.intersect(o, d)
             hit = prim >= 0
+            if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
+                # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
+                tt = np.where(hit, t, np.inf)
+                f = np.where(hit, tt * tt / (np.where(hit, tt * tt, 1.0) + soft * soft), 1.0)
+                phi = phi * f[:, None]
             length = np.where(hit, t, 0.0)
             if not hit.all():
                 miss = ~hit

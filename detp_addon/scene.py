@@ -23,6 +23,7 @@ class PointLight:
     position: np.ndarray
     power: np.ndarray  # (3,) W, colour included
     radius: float = 0.0
+    soft_falloff: bool = False  # Cycles' "Soft Falloff": a disc facing the receiver instead of a sphere
 
 
 @dataclass
@@ -38,6 +39,7 @@ class SpotLight:
     spot_size: float
     blend: float
     radius: float = 0.0
+    soft_falloff: bool = False
 
 
 @dataclass

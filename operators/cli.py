@@ -67,7 +67,11 @@ def _bake_selected(bpy):
     """Run bpy.ops.detp.bake(); return (ok, summary dict)."""
     props = bpy.context.scene.detp
     props.last_bake_json = ""
-    result = bpy.ops.detp.bake()
+    try:
+        result = bpy.ops.detp.bake()
+    except RuntimeError as exc:  # the operator reported an error; its message is the reason
+        print(f"error: {str(exc).strip()}", file=sys.stderr)
+        return False, None
     if "FINISHED" not in result:
         return False, None
     return True, json.loads(props.last_bake_json)

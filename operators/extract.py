@@ -75,10 +75,11 @@ def _light(obj, M, notes):
     pos = M[:3, 3].copy()
     down = -M[:3, 2]
     down = down / (np.linalg.norm(down) or 1.0)
+    soft = bool(getattr(L, "use_soft_falloff", False))
     if L.type == "POINT":
-        return PointLight(pos, rgb, float(L.shadow_soft_size))
+        return PointLight(pos, rgb, float(L.shadow_soft_size), soft)
     if L.type == "SPOT":
-        return SpotLight(pos, down, rgb, float(L.spot_size), float(L.spot_blend), float(L.shadow_soft_size))
+        return SpotLight(pos, down, rgb, float(L.spot_size), float(L.spot_blend), float(L.shadow_soft_size), soft)
     if L.type == "SUN":
         return SunLight(down, rgb, float(L.angle))
     if L.type == "AREA":

@@ -11,3 +11,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _link_dir = tempfile.mkdtemp(prefix="detp_bake_pkg_")
 os.symlink(ROOT, os.path.join(_link_dir, "detp_bake"))
 sys.path.insert(0, _link_dir)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def pkg_path():
+    """A folder whose ``detp_bake`` is this checkout (for subprocesses: PYTHONPATH)."""
+    return _link_dir
+
+
+@pytest.fixture(scope="session")
+def registered():
+    """The extension's classes registered once for the bpy tests."""
+    import detp_bake
+
+    detp_bake.register()
+    yield detp_bake
+    detp_bake.unregister()

@@ -1,0 +1,115 @@
+"""Scene builders and a Cycles vertex-bake reference for the tests (bpy)."""
+from __future__ import annotations
+
+import bmesh
+import bpy
+import numpy as np
+
+
+def reset():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    world = bpy.data.worlds.new("World")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0, 0, 0, 1)
+    scene.world = world
+    return scene
+
+
+def diffuse_material(name, color):
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (*color, 1.0)
+    nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def grid_plane(name="Plane", size=4.0, cuts=40, location=(0, 0, 0), rotation=(0, 0, 0), color=(0.0, 0.0, 0.0)):
+    me = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_grid(bm, x_segments=cuts, y_segments=cuts, size=size / 2)
+    bm.to_mesh(me)
+    bm.free()
+    me.materials.append(diffuse_material(name + "Mat", color))
+    ob = bpy.data.objects.new(name, me)
+    ob.location = location
+    ob.rotation_euler = rotation
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def add_light(kind, location=(0, 0, 1.5), rotation=(0, 0, 0), **props):
+    data = bpy.data.lights.new(kind.title(), kind)
+    for k, v in props.items():
+        setattr(data, k, v)
+    ob = bpy.data.objects.new(kind.title(), data)
+    ob.location = location
+    ob.rotation_euler = rotation
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def select_only(objs):
+    vl = bpy.context.view_layer
+    for o in vl.objects:
+        o.select_set(False)
+    for o in objs:
+        o.select_set(True)
+    vl.objects.active = objs[0]
+
+
+def world_vertices(obj):
+    M = np.array(obj.matrix_world)
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    return co @ M[:3, :3].T + M[:3, 3]
+
+
+def read_attribute(obj, name):
+    attr = obj.data.color_attributes[name]
+    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
+    attr.data.foreach_get("color", buf)
+    return attr.domain, buf.reshape(-1, 4)[:, :3].astype(np.float64)
+
+
+def point_values(obj, name):
+    """Attribute values per vertex (corner values averaged onto their vertex)."""
+    domain, vals = read_attribute(obj, name)
+    if domain == "POINT":
+        return vals
+    cv = np.empty(len(obj.data.loops), dtype=np.int32)
+    obj.data.loops.foreach_get("vertex_index", cv)
+    V = len(obj.data.vertices)
+    cnt = np.bincount(cv, minlength=V)[:, None]
+    return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / np.maximum(cnt, 1)
+
+
+def cycles_vertex_bake(objs, samples=64, name="CyclesRef", with_color=False, bounces=4, seed=0):
+    """Cycles' DIFFUSE vertex bake (E/pi, or rho*E/pi with colour) of objs; returns per-vertex arrays."""
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.cycles.use_adaptive_sampling = False
+    scene.cycles.use_denoising = False
+    scene.cycles.seed = seed
+    scene.cycles.diffuse_bounces = bounces
+    scene.cycles.max_bounces = max(bounces, 12)
+    scene.render.bake.target = "VERTEX_COLORS"
+    out = []
+    for ob in objs:
+        ca = ob.data.color_attributes
+        if ca.get(name) is None:
+            ca.new(name, "FLOAT_COLOR", "POINT")
+        ca.active_color = ca[name]
+    select_only(objs)
+    passes = {"DIRECT", "INDIRECT"} | ({"COLOR"} if with_color else set())
+    bpy.ops.object.bake(type="DIFFUSE", pass_filter=passes, target="VERTEX_COLORS")
+    for ob in objs:
+        out.append(point_values(ob, name))
+    return out

@@ -1,0 +1,112 @@
+"""Engine-level physics on arrays (no Blender data): conservation, seeds, emitters."""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.discs import MeshArrays
+from detp_bake.detp_addon.emission import build_emitters
+from detp_bake.detp_addon.photons import PhotonTracer
+from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene, SceneError, SpotLight, SunLight
+
+
+def box_triangles(lo=-1.0, hi=1.0):
+    """A closed axis-aligned box as 12 triangles."""
+    c = np.array([[x, y, z] for x in (lo, hi) for y in (lo, hi) for z in (lo, hi)], dtype=float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    tris = []
+    for a, b, cc, d in quads:
+        tris += [(a, b, cc), (a, cc, d)]
+    return c[np.array(tris)]
+
+
+def test_closed_black_box_absorbs_everything():
+    tris = box_triangles()
+    lights = [PointLight(np.array([0.1, -0.2, 0.3]), np.array([50.0, 20.0, 10.0])),
+              AreaLight(np.array([0, 0, 0.9]), np.array([0.2, 0, 0]), np.array([0, 0.2, 0]),
+                        np.array([0, 0, -1.0]), np.array([30.0, 30.0, 30.0]))]
+    scene = Scene(tris, np.zeros((12, 3)), np.zeros((12, 3)), lights=lights)
+    tracer = PhotonTracer(scene, max_bounces=8, seed=1)
+    segs = list(tracer.batches(200_000, batch_size=50_000))
+    power = np.concatenate([s.power for s in segs])
+    bounce = np.concatenate([s.bounce for s in segs])
+    length = np.concatenate([s.lengths for s in segs])
+    # Power leaving the lights equals the power on first segments, to rounding.
+    np.testing.assert_allclose(power[bounce == 0].sum(axis=0), [80.0, 50.0, 40.0], rtol=1e-9)
+    np.testing.assert_allclose(tracer.emitted_power, [80.0, 50.0, 40.0], rtol=1e-9)
+    # Black walls: nothing bounces, nothing escapes (every segment ends inside the box).
+    assert bounce.max() == 0
+    assert length.max() < 2 * np.sqrt(3) + 1e-6
+
+
+def test_white_box_energy_balance():
+    """Albedo rho everywhere, no bounce limit to speak of: power on segments of bounce k is P rho^k."""
+    rho = 0.6
+    scene = Scene(box_triangles(), np.full((12, 3), rho), np.zeros((12, 3)),
+                  lights=[PointLight(np.zeros(3), np.array([10.0, 10.0, 10.0]))])
+    tracer = PhotonTracer(scene, max_bounces=6, seed=2)
+    segs = list(tracer.batches(400_000, batch_size=200_000))
+    power = np.concatenate([s.power for s in segs])[:, 0]
+    bounce = np.concatenate([s.bounce for s in segs])
+    for k in range(4):
+        # Russian roulette keeps the expectation: relative noise ~ 1/sqrt(survivors) ~ 0.5%.
+        got = power[bounce == k].sum()
+        assert got == pytest.approx(10.0 * rho ** k, rel=0.02), k
+
+
+def test_emitters_carry_their_nominal_power():
+    rng = np.random.default_rng(0)
+    tris = box_triangles(-5, 5)
+    lights = [SpotLight(np.zeros(3), np.array([0, 0, -1.0]), np.array([100.0] * 3), 0.8, 0.2),
+              SunLight(np.array([0, 0, -1.0]), np.array([2.0] * 3), 0.05)]
+    scene = Scene(tris, np.zeros((12, 3)), np.zeros((12, 3)), lights=lights)
+    for e in build_emitters(scene):
+        k = 400_000
+        _, d, p = e.sample(rng, k, k)
+        # Sums of k i.i.d. weights: relative noise well under 1% at this k.
+        np.testing.assert_allclose(p.sum(axis=0), e.power, rtol=0.01)
+        assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    spot = build_emitters(scene)[0]
+    # Intensity P/(4 pi) over the cone, blend included: between the blend's inner and outer cones.
+    inner = 2 * np.pi * (1 - np.cos(0.4 * (1 - 0.2))) * 100 / (4 * np.pi)
+    outer = 2 * np.pi * (1 - np.cos(0.4)) * 100 / (4 * np.pi)
+    assert inner < spot.power[0] < outer
+
+
+def _plane_mesh(n=20, size=2.0):
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    mesh = MeshArrays("plane", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    return P[tris], mesh
+
+
+def test_same_seed_same_result_and_seeds_differ():
+    tris, mesh = _plane_mesh()
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3))])
+    s = BakeSettings(photons=60_000, backend="CPU", seed=7, batch_size=16_384)
+    a = bake(scene, [mesh], s).values[0]
+    b = bake(scene, [mesh], s).values[0]
+    assert np.array_equal(a, b)
+    s.seed = 8
+    c = bake(scene, [mesh], s).values[0]
+    assert not np.array_equal(a, c)
+    # ...but they agree to within the noise (about 1/sqrt(crossings) per disc).
+    assert abs(c.mean() / a.mean() - 1) < 0.02
+
+
+def test_no_light_is_an_error():
+    tris, mesh = _plane_mesh()
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)))
+    with pytest.raises(SceneError, match="no light"):
+        bake(scene, [mesh], BakeSettings(photons=1000, backend="CPU"))
+    bad = Scene(tris * np.nan, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                lights=[PointLight(np.zeros(3), np.ones(3))])
+    with pytest.raises(SceneError, match="NaN"):
+        bad.validate()

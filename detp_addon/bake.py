@@ -101,11 +101,14 @@ def _gpu_flux_fn(settings, warnings, log):
     return gpu, "GPU", renderer
 
 
-def bake(scene: Scene, meshes: list[MeshArrays], settings: BakeSettings | None = None, *,
+def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSettings | None = None, *,
          progress: Callable[[float, str], None] | None = None,
          should_cancel: Callable[[], bool] | None = None,
          log: Callable[[str], None] | None = None) -> BakeReport:
-    """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop."""
+    """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop.
+
+    Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
+    """
     settings = settings or BakeSettings()
     settings.validate()
     log = log or (lambda s: None)
@@ -117,7 +120,10 @@ def bake(scene: Scene, meshes: list[MeshArrays], settings: BakeSettings | None =
             raise Cancelled()
 
     t = time.perf_counter()
-    discs = [build_discs(m, settings.radius, settings.radius_scale) for m in meshes]
+    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, settings.radius_scale)
+             for m in meshes]
+    if not discs or sum(len(d) for d in discs) == 0:
+        raise ValueError("nothing to bake: no discs")
     for ds in discs:
         if ds.n_degenerate:
             warnings.append(f"{ds.name}: {ds.n_degenerate} elements have no usable normal (zero-area faces); "

@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import estimate, quantities
+from .clipping import clip_discs
 from .discs import DiscSet, MeshArrays, build_discs
 from .photons import Cancelled, PhotonTracer
 from .scene import Scene
@@ -32,6 +33,7 @@ class BakeSettings:
     seed: int = 0
     batch_size: int = 1 << 17
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
+    clip: bool = True  # clip discs against nearby walls (see clipping.py)
     gpu_options: dict = field(default_factory=dict)
 
     def validate(self):
@@ -78,9 +80,9 @@ class BakeReport:
 
 def _gpu_flux_fn(settings, warnings, log):
     """Return (flux function, backend name, renderer) honouring the GPU request with a CPU fallback."""
-    def cpu(o, d, L, P, c, n, r, reach=None):
+    def cpu(o, d, L, P, c, n, r, reach=None, clip=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach)
+                                  reach=reach, clip=clip)
 
     if settings.backend == "CPU":
         return cpu, "CPU", "numpy (CPU)"
@@ -94,9 +96,9 @@ def _gpu_flux_fn(settings, warnings, log):
         log(f"warning: {msg}")
         return cpu, "CPU", "numpy (CPU)"
 
-    def gpu(o, d, L, P, c, n, r, reach=None):
+    def gpu(o, d, L, P, c, n, r, reach=None, clip=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, **settings.gpu_options)
+                                  reach=reach, clip=clip, **settings.gpu_options)
 
     return gpu, "GPU", renderer
 
@@ -133,6 +135,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     radii = np.concatenate([d.radii for d in discs])
     reach = np.concatenate([d.reach if d.reach is not None else np.zeros(len(d)) for d in discs])
     reach = reach if reach.max(initial=0) > 0 else None
+    inward = np.concatenate([d.inward if d.inward is not None else np.zeros((len(d), 3)) for d in discs])
     timings["discs"] = time.perf_counter() - t
     log(f"{len(radii):,} discs, radius {np.median(radii):.4g} (median)")
     check()
@@ -141,6 +144,15 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed)
     flux_fn, backend, renderer = _gpu_flux_fn(settings, warnings, log)
     timings["tracer_setup"] = time.perf_counter() - t
+    area, clip = None, None
+    if settings.clip:
+        t = time.perf_counter()
+        clip, radii, area = clip_discs(centers, normals, radii, reach, tracer.tracer.intersect, scene.face_normals,
+                                       inward)
+        n_clipped = int((clip[:, 3] < 1e29).sum())
+        clip = clip if n_clipped else None
+        timings["clip"] = time.perf_counter() - t
+        log(f"{n_clipped:,} discs clipped against nearby geometry")
     log(f"backend {backend}: {renderer}")
 
     acc = np.zeros((len(radii), 4))
@@ -166,7 +178,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         scalar = seg.power.mean(axis=1, keepdims=True)
         P = np.concatenate([seg.power, scalar * scalar], axis=1)
         try:
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach)
+            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach, clip)
         except Exception as exc:
             if backend != "GPU":
                 raise
@@ -174,7 +186,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             warnings.append(msg)
             log(f"warning: {msg}")
             flux_fn, backend, renderer = _gpu_flux_fn(BakeSettings(backend="CPU"), warnings, log)
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach)
+            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach, clip)
         t_est += time.perf_counter() - t
         n_seg += len(seg)
         done = min(n_photons, done + settings.batch_size)
@@ -190,7 +202,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
-        values.append(quantities.from_flux(flux, ds.radii, ds.albedo, settings.quantity))
+        values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity,
+                                           None if area is None else area[sl]))
         noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3]))
     timings["quantities"] = time.perf_counter() - t
     if progress is not None:

@@ -56,6 +56,7 @@ class DiscSet:
     element_to_disc: np.ndarray  # (V,) or (C,), -1 where no disc (loose vertices)
     n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
     reach: np.ndarray | None = None  # (M,) concave carry-on distance, see the module doc
+    inward: np.ndarray | None = None  # (M, 3) in-plane direction towards the disc's own faces (0 inside a surface)
 
     def __len__(self):
         return len(self.radii)
@@ -146,6 +147,14 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     np.add.at(vn, cv, cn)
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
     reach = concave_reach(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals, radii)
+    # Towards the disc's own faces: mean of (face centroid - vertex) over the group's corners, in the plane.
+    cf = np.asarray(mesh.corner_faces, dtype=np.int64)
+    F = int(cf.max()) + 1
+    fc = np.stack([np.bincount(cf, P[cv, k], F) for k in range(3)], axis=1) / np.maximum(
+        np.bincount(cf, minlength=F), 1)[:, None]
+    off = fc[cf] - P[cv]
+    inward = np.stack([np.bincount(inv, off[:, k], G) for k in range(3)], axis=1) / cnt[:, None]
+    inward -= np.einsum("ij,ij->i", inward, normals)[:, None] * normals
     used = np.unique(cv)
     if G == len(used):
         v2d = np.full(len(P), -1, dtype=np.int64)
@@ -153,4 +162,4 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         domain, e2d = "POINT", v2d
     else:
         domain, e2d = "CORNER", inv.astype(np.int64)
-    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach)
+    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach, inward)

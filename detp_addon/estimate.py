@@ -10,12 +10,16 @@ from its front side. The crossing predicate is the same for every backend:
         0 < t <= L_i * (1 + end_tolerance)             (within the segment)
                  + reach_j / max(-dot(d_i, n_j), 0.1)
         |o_i + t d_i - c_j|^2 <= r_j^2                 (inside the disc)
+        dot(o_i + t d_i - c_j, u_j) <= D_j             (on this side of the clip chord)
 
 ``reach`` (per disc, default 0) is for discs on concave surfaces: there the
 tangent disc lies up to r^2/(2R) *behind* the surface, so a segment that ends
 on the surface near the disc never gets to its plane. With ``reach_j`` set to
 that gap, a segment ending within the disc's footprint is carried on to the
 plane. The cosine is clamped at 0.1 so grazing rays are not carried far.
+
+``clip`` (per disc (u_j, D_j), default none) cuts the disc by a chord, where a
+wall meets or crosses it (see clipping.py); D_j = 1e30 leaves a disc whole.
 
 ``end_tolerance`` (relative, default 1e-4) exists for the common case of a
 photon segment that *ends* on the surface the disc lies on: rounding puts the
@@ -102,8 +106,20 @@ def validate_inputs(origins, directions, lengths, power, centers, normals, radii
 REACH_MIN_COS = 0.1
 
 
-def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None):
-    """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k]).
+def validate_clip(clip, M):
+    """None, or a float64 (M, 4) array of clip chords (unit u, D)."""
+    if clip is None:
+        return None
+    a = np.asarray(clip, dtype=np.float64)
+    if a.shape != (M, 4):
+        raise EstimatorError(f"clip must have shape ({M}, 4), got {a.shape}")
+    if a.size and not np.all(np.isfinite(a)):
+        raise EstimatorError("clip must be finite (use a large D for no clip)")
+    return a if a.size and a[:, 3].min() < 1e29 else None
+
+
+def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None):
+    """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k], clip[k]).
 
     All arguments broadcast; returns a boolean array.
     """
@@ -116,10 +132,13 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
         tmax = tmax + reach / np.maximum(-safe, REACH_MIN_COS)
     ok = front & (t > 0.0) & (t <= tmax)
     p = o + t[..., None] * d - c
-    return ok & (np.einsum("...i,...i->...", p, p) <= r * r)
+    ok &= np.einsum("...i,...i->...", p, p) <= r * r
+    if clip is not None:
+        ok &= np.einsum("...i,...i->...", p, clip[..., :3]) <= clip[..., 3]
+    return ok
 
 
-def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 22):
+def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 22):
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
@@ -128,7 +147,8 @@ def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 22):
     for s in range(0, len(o), step):
         sl = slice(s, s + step)
         hit = crossing_mask(o[sl, None, :], d[sl, None, :], L[sl, None],
-                            c[None], n[None], r[None], end_tolerance, None if reach is None else reach[None])
+                            c[None], n[None], r[None], end_tolerance, None if reach is None else reach[None],
+                            None if clip is None else clip[None])
         out += hit.T.astype(np.float64) @ P[sl]
     return out
 
@@ -291,7 +311,7 @@ class _GridIndex:
                     o[alive], d[alive])
 
 
-def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 21, cell_scale=0.5):
+def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 21, cell_scale=0.5):
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
@@ -314,7 +334,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 21, cell_sc
         first = ~np.all((pp >= grid.lo[dd]) & (pp <= grid.hi[dd]), axis=1)
         rr, dd = rr[first], dd[first]
         hit = crossing_mask(o[rr], d[rr], L[rr], c[dd], n[dd], r[dd], end_tolerance,
-                            None if reach is None else reach[dd])
+                            None if reach is None else reach[dd], None if clip is None else clip[dd])
         rr, dd = rr[hit], dd[hit]
         for ch in range(P.shape[1]):
             out[:, ch] += np.bincount(dd, weights=P[rr, ch], minlength=M)
@@ -335,7 +355,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, chunk=1 << 21, cell_sc
 
 
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, **options):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, **options):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -347,6 +367,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     backend : "cpu" (grid, default), "brute" (all pairs) or "gpu" (moderngl).
     end_tolerance : relative tolerance at the segment's end, see the module doc.
     reach : optional (M,) per-disc carry-on distance for concave surfaces, see the module doc.
+    clip : optional (M, 4) per-disc chord (unit in-plane u, distance D), see the module doc.
     options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns
@@ -359,12 +380,15 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
         raise EstimatorError("end_tolerance must be in [0, 1)")
     o, d, L, P, c, n, r = validate_inputs(origins, directions, lengths, power, centers, normals, radii)
     reach = validate_reach(reach, len(c))
+    clip = validate_clip(clip, len(c))
     if backend == "brute":
-        return _brute(o, d, L, P, c, n, r, end_tolerance, reach)
+        return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
     if backend == "cpu":
-        return _grid(o, d, L, P, c, n, r, end_tolerance, reach)
+        return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional here
 
     if reach is not None:
         options["reach"] = reach
+    if clip is not None:
+        options["clip"] = clip
     return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)

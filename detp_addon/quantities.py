@@ -13,15 +13,16 @@ QUANTITIES = ("IRRADIANCE", "LIGHTING", "COMBINED")
 UNITS = {"IRRADIANCE": "W/m^2", "LIGHTING": "W/m^2/sr (E/pi)", "COMBINED": "W/m^2/sr (albedo*E/pi)"}
 
 
-def irradiance(flux, radii):
-    area = np.pi * np.asarray(radii, dtype=np.float64) ** 2
+def irradiance(flux, radii, area=None):
+    """E = flux / area; the area is pi r^2 unless a clipped disc's area is given."""
+    area = np.pi * np.asarray(radii, dtype=np.float64) ** 2 if area is None else np.asarray(area, dtype=np.float64)
     return np.divide(flux, area[:, None], out=np.zeros_like(flux, dtype=np.float64), where=area[:, None] > 0)
 
 
-def from_flux(flux, radii, albedo, quantity):
+def from_flux(flux, radii, albedo, quantity, area=None):
     if quantity not in QUANTITIES:
         raise ValueError(f"unknown quantity {quantity!r}; expected one of {', '.join(QUANTITIES)}")
-    E = irradiance(flux, radii)
+    E = irradiance(flux, radii, area)
     if quantity == "IRRADIANCE":
         return E
     if quantity == "LIGHTING":

@@ -107,7 +107,9 @@ def _cycles_compare(light_kind, **light):
     """detp vs Cycles' vertex bake on a white plane with a box on it, both noises measured in the test."""
     U.reset()
     plane = U.grid_plane(size=3.0, cuts=30, color=(0.8, 0.8, 0.8))
-    bpy.ops.mesh.primitive_cube_add(size=0.6, location=(0.3, 0.2, 0.3))
+    # The box's base edges fall between grid lines: a vertex exactly on a contact line is ill-defined (Cycles
+    # reads about half of the outside value there, a clipped disc the outside value).
+    bpy.ops.mesh.primitive_cube_add(size=0.6, location=(0.33, 0.22, 0.3))
     box = bpy.context.active_object
     box.data.materials.append(U.diffuse_material("BoxMat", (0.5, 0.5, 0.5)))
     U.add_light(light_kind, **light)

@@ -33,6 +33,7 @@ class Segments:
     lengths: np.ndarray  # (N,)
     power: np.ndarray  # (N, 3)
     bounce: np.ndarray  # (N,) int
+    hit: np.ndarray | None = None  # (N,) bool: the segment ends on a surface (False: it left the scene)
 
     def __len__(self):
         return len(self.lengths)
@@ -146,7 +147,7 @@ class PhotonTracer:
             if not hit.all():
                 miss = ~hit
                 length[miss] = self._escape_length(o[miss], d[miss])
-            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16)))
+            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
             if bounce >= self.max_bounces:
                 break
             o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
@@ -164,5 +165,5 @@ class PhotonTracer:
             bounce += 1
         if not segs:
             z = np.zeros((0, 3))
-            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16))
-        return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(5)))
+            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
+        return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)))

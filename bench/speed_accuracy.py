@@ -1,0 +1,278 @@
+"""Speed against accuracy: detp_bake (GPU, CPU), a hit-point photon map and Cycles, on five scenes.
+
+    .venv/bin/python bench/speed_accuracy.py [--quick] [--scenes cornell,open_plane] [--backends CPU,GPU]
+
+Error metric: relative RMSE = RMS over vertices of (value - reference) / mean(reference), on LIGHTING (E/pi).
+References: closed forms (REFERENCE.md), and for the Cornell box a Cycles vertex bake at 2048 spp (cached in
+bench/cache/ with the command that made it). On the Cornell box an "interior" error leaves out the vertices
+on contact lines (floor at the walls and under the blocks' edges), where a vertex bake is ill-defined.
+All methods run in this one process, on this machine, named in the output.
+"""
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+
+import numpy as np  # noqa: E402
+
+
+def _import_package():
+    link = os.path.join(HERE, "cache", "pkg")
+    os.makedirs(link, exist_ok=True)
+    target = os.path.join(link, "detp_bake")
+    if not os.path.islink(target):
+        os.symlink(ROOT, target)
+    sys.path.insert(0, link)
+
+
+_import_package()
+import bpy  # noqa: E402
+
+import scenes as S  # noqa: E402
+import photon_map  # noqa: E402
+
+
+def machine():
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {cpu}, {platform.system()} {platform.release()}"
+
+
+def rel_rmse(vals, refs, masks=None):
+    v = np.concatenate(vals)
+    r = np.concatenate(refs)
+    if masks is not None:
+        m = np.concatenate(masks)
+        v, r = v[m], r[m]
+    return float(np.sqrt(np.mean((v - r) ** 2)) / np.mean(r))
+
+
+def detp_run(objs, photons, backend, seed=0, radius_scale=None):
+    props = bpy.context.scene.detp
+    props.photons, props.backend, props.seed, props.radius = photons, backend, seed, 0.0
+    vl = bpy.context.view_layer
+    for o in vl.objects:
+        o.select_set(o in objs)
+    vl.objects.active = objs[0]
+    t = time.perf_counter()
+    bpy.ops.detp.bake()
+    dt = time.perf_counter() - t
+    info = json.loads(props.last_bake_json)
+    return [S.point_values(o, "DETP_Lighting")[:, 0] for o in objs], dt, info
+
+
+def photon_map_run(objs, photons, seed=0):
+    from detp_bake.detp_addon.discs import build_discs
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.operators.extract import extract_bake_mesh, extract_scene
+
+    t = time.perf_counter()
+    dg = bpy.context.evaluated_depsgraph_get()
+    scene = extract_scene(dg)
+    meshes = [extract_bake_mesh(o, dg) for o in objs]
+    radii = np.concatenate([build_discs(m).radii for m in meshes])
+    r = float(np.median(radii))
+    tracer = PhotonTracer(scene, max_bounces=bpy.context.scene.detp.max_bounces, seed=seed)
+    segs = list(tracer.batches(photons))
+    pts, pw, dirs = photon_map.hit_points(segs)
+    out = []
+    for o in objs:
+        E = photon_map.estimate(pts, pw, dirs, S.world_vertices(o), S.vertex_normals(o), r)
+        out.append(E[:, 0] / np.pi)
+    return out, time.perf_counter() - t, r
+
+
+def contact_mask(objs):
+    """Vertices of the Cornell box that lie on a contact line (a wall's edge, or a block's base on the floor)."""
+    masks = []
+    for o in objs:
+        P = S.world_vertices(o)
+        on_edge = (np.abs(np.abs(P) - np.array([1.0, 1.0, 1.0])) < 1e-4).any(axis=1) & (o.name != "TallBlock") & (
+            o.name != "ShortBlock")
+        on_floor = np.zeros(len(P), dtype=bool)
+        if o.name in ("TallBlock", "ShortBlock"):
+            on_floor = P[:, 2] < 1e-4
+        floor_edge = (np.abs(P[:, 2]) < 1e-4) | (np.abs(P[:, 2] - 2) < 1e-4)
+        masks.append(~(on_edge | on_floor | (floor_edge & (o.name in ("LeftWall", "RightWall", "BackWall")))))
+    return masks
+
+
+def run(args):
+    cache = os.path.join(HERE, "cache")
+    import detp_bake
+
+    detp_bake.register()
+    q = args.quick
+    photon_counts = [30_000, 100_000] if q else [100_000, 300_000, 1_000_000, 3_000_000]
+    cycles_samples = [4, 16] if q else [4, 16, 64, 256, 1024]
+    results = {"machine": machine(), "renderer": None, "metric": "relative RMSE of E/pi vs reference",
+               "scenes": {}}
+    for name in args.scenes:
+        print(f"== {name}", flush=True)
+        objs, refs = S.SCENES[name]()
+        masks = None
+        rows = []
+        if refs is None:
+            ref_spp = 256 if q else 2048
+            refs, ref_s = S.cached_cycles_reference(name, objs, ref_spp, cache)
+            masks = contact_mask(objs)
+            results["scenes"].setdefault(name, {})["reference"] = f"Cycles {ref_spp} spp ({ref_s:.1f} s)"
+        else:
+            results["scenes"].setdefault(name, {})["reference"] = "closed form"
+        nverts = int(sum(len(o.data.vertices) for o in objs))
+        for backend in args.backends:
+            for n in photon_counts:
+                if backend == "CPU" and n > args.cpu_max_photons:
+                    continue
+                vals, dt, info = detp_run(objs, n, backend)
+                if info["backend"] != backend:
+                    print(f"  detp {backend} fell back to {info['backend']}; skipped", flush=True)
+                    break
+                results["renderer"] = results["renderer"] or info["renderer"]
+                row = {"method": f"detp {backend}", "param": n, "seconds": dt, "error": rel_rmse(vals, refs),
+                       "timings": info["timings_s"]}
+                if masks is not None:
+                    row["error_interior"] = rel_rmse(vals, refs, masks)
+                rows.append(row)
+                print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
+        for n in photon_counts[:3]:
+            vals, dt, r = photon_map_run(objs, n)
+            row = {"method": "photon map", "param": n, "seconds": dt, "error": rel_rmse(vals, refs), "radius": r}
+            if masks is not None:
+                row["error_interior"] = rel_rmse(vals, refs, masks)
+            rows.append(row)
+            print(f"  photon map {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
+        for spp in cycles_samples:
+            vals, dt = S.cycles_bake(objs, spp, seed=7)
+            row = {"method": "Cycles", "param": spp, "seconds": dt, "error": rel_rmse(vals, refs)}
+            if masks is not None:
+                row["error_interior"] = rel_rmse(vals, refs, masks)
+            rows.append(row)
+            print(f"  Cycles {spp:>5} spp: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
+        results["scenes"][name].update(vertices=nverts, rows=rows)
+        if name in args.bias_variance:
+            results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
+    return results
+
+
+def bias_variance(objs, refs, args, quick):
+    """Bias^2 and variance of detp over the disc radius (scale of the automatic radius), two seeds each."""
+    from detp_bake.operators import bake_job
+
+    out = []
+    n = 100_000 if quick else 300_000
+    props = bpy.context.scene.detp
+    vl = bpy.context.view_layer
+    for o in vl.objects:
+        o.select_set(o in objs)
+    for scale in (0.5, 1.0, 2.0, 3.0):
+        runs = []
+        for seed in (1, 2):
+            props.photons, props.backend, props.seed, props.radius = n, args.backends[0], seed, 0.0
+            job = bake_job.prepare(bpy.context)
+            job.settings.radius_scale = scale
+            rep = bake_job.run(job)
+            runs.append([v[np.maximum(ds.element_to_disc, 0), 0] if ds.domain == "POINT" else None
+                         for ds, v in zip(rep.discs, rep.values)])
+        ok = [i for i, v in enumerate(runs[0]) if v is not None]
+        a = np.concatenate([runs[0][i] for i in ok])
+        b = np.concatenate([runs[1][i] for i in ok])
+        r = np.concatenate([refs[i] for i in ok])
+        # Two seeds: var of one run = E[(a-b)^2]/2; the mean of two has half that, so bias^2 = MSE(mean) - var/2.
+        var = float(np.mean((a - b) ** 2) / 2) / np.mean(r) ** 2
+        mse = float(np.mean(((a + b) / 2 - r) ** 2)) / np.mean(r) ** 2
+        bias2 = max(mse - var / 2, 0.0)
+        out.append({"radius_scale": scale, "bias2": bias2, "variance": var, "rmse": float(np.sqrt(bias2 + var))})
+        print(f"  radius x{scale}: bias^2 {bias2:.2e} variance {var:.2e}", flush=True)
+    return out
+
+
+def write(results, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(os.path.join(out_dir, "speed_accuracy.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    names = list(results["scenes"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        rows = results["scenes"][name]["rows"]
+        for method in dict.fromkeys(r["method"] for r in rows):
+            rr = [r for r in rows if r["method"] == method]
+            # Exact results (Cycles under a point light, direct only) are drawn at 1e-4 on the log scale.
+            ax.loglog([r["seconds"] for r in rr], [max(r["error"], 1e-4) for r in rr], "o-", label=method)
+        ax.set_title(f"{name} ({results['scenes'][name]['reference']})", fontsize=8)
+        ax.set_xlabel("seconds")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("relative RMSE")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"speed against accuracy: {results['machine']}; GL: {results['renderer']}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "speed_accuracy.png"), dpi=110)
+    bv = {n: s["bias_variance"] for n, s in results["scenes"].items() if "bias_variance" in s}
+    if bv:
+        fig, axes = plt.subplots(1, len(bv), figsize=(4.5 * len(bv), 4), squeeze=False)
+        for ax, (name, rows) in zip(axes[0], bv.items()):
+            x = [r["radius_scale"] for r in rows]
+            ax.semilogy(x, [r["bias2"] for r in rows], "o-", label="bias²")
+            ax.semilogy(x, [r["variance"] for r in rows], "s-", label="variance")
+            ax.semilogy(x, [r["rmse"] ** 2 for r in rows], "^-", label="MSE")
+            ax.set_xlabel("radius / automatic radius")
+            ax.set_title(name)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "bias_variance.png"), dpi=110)
+    lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.",
+             f"Metric: {results['metric']}. Made by `bench/speed_accuracy.py`.", ""]
+    for name, sc in results["scenes"].items():
+        lines += [f"## {name} ({sc['vertices']:,} vertices; reference: {sc['reference']})", "",
+                  "| method | photons / spp | seconds | rel. RMSE | interior rel. RMSE |", "| --- | --- | --- | --- | --- |"]
+        for r in sc["rows"]:
+            inter = f"{r['error_interior']:.4f}" if "error_interior" in r else ""
+            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {inter} |")
+        if "bias_variance" in sc:
+            lines += ["", "| radius / auto | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
+            for r in sc["bias_variance"]:
+                lines.append(f"| {r['radius_scale']} | {r['bias2']:.2e} | {r['variance']:.2e} | {r['rmse']:.4f} |")
+        lines.append("")
+    with open(os.path.join(out_dir, "speed_accuracy.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--scenes", default=",".join(S.SCENES))
+    p.add_argument("--backends", default="GPU,CPU")
+    p.add_argument("--cpu-max-photons", type=int, default=1_000_000)
+    p.add_argument("--bias-variance", default="open_plane,cornell")
+    p.add_argument("--out", default=os.path.join(HERE, "results"))
+    a = p.parse_args()
+    a.scenes = a.scenes.split(",")
+    a.backends = a.backends.split(",")
+    a.bias_variance = a.bias_variance.split(",")
+    res = run(a)
+    res["command"] = " ".join(["bench/speed_accuracy.py"] + sys.argv[1:])
+    os.makedirs(a.out, exist_ok=True)
+    res["git"] = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True).stdout.strip()
+    write(res, a.out)
+
+
+if __name__ == "__main__":
+    main()

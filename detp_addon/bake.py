@@ -34,6 +34,11 @@ class BakeSettings:
     batch_size: int = 1 << 17
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
     clip: bool = True  # clip discs against nearby walls (see clipping.py)
+    quality: float = 0.0  # > 0: trace until the expected relative RMSE from noise is at most this
+    time_budget: float = 0.0  # > 0: trace until this many seconds have gone (with quality: whichever first)
+    max_photons: int = 50_000_000  # the cap of an open-ended (quality / time) bake
+    importance: bool = True  # split photons over the lights by their pilot contribution to the baked discs
+    pilot_photons: int = 4_000  # per light, for the importance split
     gpu_options: dict = field(default_factory=dict)
 
     def validate(self):
@@ -47,6 +52,8 @@ class BakeSettings:
             raise ValueError(f"backend must be 'GPU' or 'CPU', not {self.backend!r}")
         if self.quantity not in quantities.QUANTITIES:
             raise ValueError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
+        if self.quality < 0 or self.time_budget < 0:
+            raise ValueError("quality and time budget must be >= 0 (0 = off)")
 
 
 @dataclass
@@ -61,6 +68,9 @@ class BakeReport:
     renderer: str
     emitted_power: np.ndarray
     warnings: list[str]
+    expected_error: float = float("nan")  # expected relative RMSE from noise (see expected_error())
+    stop_reason: str = "photons"
+    light_weights: list | None = None
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -73,9 +83,26 @@ class BakeReport:
             "renderer": self.renderer,
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "median_relative_noise": float(np.median(finite)) if finite.size else None,
+            "expected_relative_rmse": None if not np.isfinite(self.expected_error) else float(self.expected_error),
+            "stop_reason": self.stop_reason,
+            "light_weights": self.light_weights,
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
         }
+
+
+def expected_error(acc, area):
+    """Expected relative RMSE of the bake from noise: RMS over discs of sigma(E) over the mean E.
+
+    acc[:, :3] holds the flux, acc[:, 3] the sum of the squared (channel-mean) powers.
+    """
+    ok = area > 0
+    if not ok.any():
+        return float("nan")
+    E = acc[ok, :3].mean(axis=1) / area[ok]
+    sd = np.sqrt(acc[ok, 3]) / area[ok]
+    m = E.mean()
+    return float(np.sqrt(np.mean(sd * sd)) / m) if m > 0 else float("inf")
 
 
 def _gpu_flux_fn(settings, warnings, log):
@@ -155,43 +182,106 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         log(f"{n_clipped:,} discs clipped against nearby geometry")
     log(f"backend {backend}: {renderer}")
 
-    acc = np.zeros((len(radii), 4))
-    n_seg = 0
-    t_trace = t_est = 0.0
-    n_photons = int(settings.photons)
+    if area is None:
+        area = np.pi * radii * radii
+    state = {"flux_fn": flux_fn, "backend": backend, "renderer": renderer, "t_trace": 0.0, "t_est": 0.0,
+             "segments": 0}
 
-    def on_trace(frac, msg):
-        if progress is not None:
-            progress(0.05 + 0.9 * frac, msg)
-
-    it = tracer.batches(n_photons, settings.batch_size, progress=None, should_cancel=should_cancel)
-    done = 0
-    while True:
-        t = time.perf_counter()
-        try:
-            seg = next(it)
-        except StopIteration:
-            break
-        t_trace += time.perf_counter() - t
-        check()
-        t = time.perf_counter()
+    def flux_of(seg):
         scalar = seg.power.mean(axis=1, keepdims=True)
         P = np.concatenate([seg.power, scalar * scalar], axis=1)
         try:
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach, clip)
+            return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
+                                    clip)
         except Exception as exc:
-            if backend != "GPU":
+            if state["backend"] != "GPU":
                 raise
             msg = f"GPU backend failed ({exc}); finishing on the CPU backend"
             warnings.append(msg)
             log(f"warning: {msg}")
-            flux_fn, backend, renderer = _gpu_flux_fn(BakeSettings(backend="CPU"), warnings, log)
-            acc += flux_fn(seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach, clip)
-        t_est += time.perf_counter() - t
-        n_seg += len(seg)
-        done = min(n_photons, done + settings.batch_size)
-        on_trace(done / n_photons, f"{done:,} / {n_photons:,} photons, {n_seg:,} segments")
-        log(f"  {done:,} / {n_photons:,} photons traced and estimated")
+            state["flux_fn"], state["backend"], state["renderer"] = _gpu_flux_fn(BakeSettings(backend="CPU"),
+                                                                                   warnings, log)
+            return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
+                                    clip)
+
+    def run(n, stream, on_batch=None):
+        """Flux of n photons (powers normalised to n), batch by batch."""
+        acc = np.zeros((len(radii), 4))
+        it = tracer.batches(n, settings.batch_size, should_cancel=should_cancel, stream=stream)
+        done = 0
+        while True:
+            t = time.perf_counter()
+            try:
+                seg = next(it)
+            except StopIteration:
+                return acc
+            state["t_trace"] += time.perf_counter() - t
+            check()
+            t = time.perf_counter()
+            acc += flux_of(seg)
+            state["t_est"] += time.perf_counter() - t
+            state["segments"] += len(seg)
+            done = min(n, done + settings.batch_size)
+            if on_batch is not None:
+                on_batch(done)
+
+    light_weights = None
+    if settings.importance and len(tracer.emitters) > 1:
+        t = time.perf_counter()
+        light_weights = _pilot_weights(tracer, run, area, settings, log)
+        tracer.weights = np.asarray(light_weights)
+        tracer.emitted_power[:] = 0
+        timings["pilot"] = time.perf_counter() - t
+
+    n_photons = int(settings.photons)
+    adaptive = settings.quality > 0 or settings.time_budget > 0
+    t_start = time.perf_counter()
+    stop = "photons"
+    if not adaptive:
+        def on_batch(done):
+            if progress is not None:
+                progress(0.05 + 0.9 * done / n_photons, f"{done:,} / {n_photons:,} photons")
+            log(f"  {done:,} / {n_photons:,} photons traced and estimated")
+
+        acc = run(n_photons, 0, on_batch)
+        err = expected_error(acc, area)
+        used = n_photons
+    else:
+        # Independent runs of one batch each, averaged: the estimate after k runs is their mean, and the
+        # sum of squared powers of that mean is the runs' sum over k^2.
+        B = int(settings.batch_size)
+        total = np.zeros((len(radii), 4))
+        k = 0
+        while True:
+            a = run(B, k + 1)
+            total[:, :3] += a[:, :3]
+            total[:, 3] += a[:, 3]
+            k += 1
+            acc = np.column_stack([total[:, :3] / k, total[:, 3] / (k * k)])
+            err = expected_error(acc, area)
+            elapsed = time.perf_counter() - t_start
+            log(f"  {k * B:,} photons: expected error {err:.2%}")
+            if progress is not None:
+                fr = [elapsed / settings.time_budget if settings.time_budget > 0 else 0.0,
+                      (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
+                progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
+            if settings.quality > 0 and err <= settings.quality:
+                stop = "quality"
+                break
+            if settings.time_budget > 0 and elapsed >= settings.time_budget:
+                stop = "time budget"
+                break
+            if (k + 1) * B > settings.max_photons:
+                stop = "photon cap"
+                break
+        used = k * B
+        tracer.emitted_power /= k
+        if stop != "quality" and settings.quality > 0:
+            warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
+                            f"(asked for {settings.quality:.2%})")
+    n_seg = state["segments"]
+    backend, renderer = state["backend"], state["renderer"]
+    t_trace, t_est = state["t_trace"], state["t_est"]
     timings["trace"] = t_trace
     timings["estimate"] = t_est
 
@@ -202,11 +292,36 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
-        values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity,
-                                           None if area is None else area[sl]))
+        values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
         noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3]))
     timings["quantities"] = time.perf_counter() - t
     if progress is not None:
         progress(1.0, "estimated")
-    return BakeReport(discs, values, noise, timings, n_photons, n_seg, backend, renderer,
-                      tracer.emitted_power.copy(), warnings)
+    return BakeReport(discs, values, noise, timings, used, n_seg, backend, renderer,
+                      tracer.emitted_power.copy(), warnings, err, stop, light_weights)
+
+
+def _pilot_weights(tracer, run, area, settings, log):
+    """Photon split over the lights from a pilot run of each: by its contribution to the baked discs.
+
+    A light none of whose pilot photons reaches a disc gets weight 0 and costs nothing more (its
+    contribution is taken as 0: with n pilot photons and no hit, the chance that it carries more than
+    3/n of its power to the discs is under 5%). The others get weights in proportion to the sum of E
+    they add, but at least 10% of their share by power, so a light that was unlucky in the pilot is
+    not starved.
+    """
+    E = len(tracer.emitters)
+    contrib = np.zeros(E)
+    for e in range(E):
+        tracer.weights = np.eye(E)[e]
+        acc = run(int(settings.pilot_photons), 10_000 + e)
+        contrib[e] = float((acc[:, :3].mean(axis=1) / np.maximum(area, 1e-300)).sum())
+    power = np.array([em.scalar_power for em in tracer.emitters])
+    share = power / power.sum()
+    if contrib.sum() <= 0:
+        return list(share)
+    w = contrib / contrib.sum()
+    w = np.where(contrib > 0, np.maximum(w, 0.1 * share), 0.0)
+    for e in np.nonzero(contrib == 0)[0]:
+        log(f"light {e} ({tracer.emitters[e].name}): no pilot photon reached the baked objects; skipped")
+    return list(w / w.sum())

@@ -74,7 +74,7 @@ class EmbreeTracer:
 class PhotonTracer:
     """Emits and traces photons from a Scene; iterate ``batches()`` for Segments."""
 
-    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0):
+    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0, weights=None):
         scene.validate()
         if max_bounces < 0:
             raise SceneError("max_bounces must be >= 0")
@@ -85,6 +85,9 @@ class PhotonTracer:
         self.emitters = build_emitters(scene, self.bounds)
         if not self.emitters:
             raise SceneError("the scene has no light with power > 0")
+        # Photons per emitter in proportion to these weights (default: its power). Any split is unbiased:
+        # each emitter's photons carry its power over their count. An emitter of weight 0 emits nothing.
+        self.weights = np.array([e.scalar_power for e in self.emitters] if weights is None else weights, float)
         self.tracer = EmbreeTracer(scene)
         self.normals = scene.face_normals
         self.albedo = scene.albedo
@@ -105,15 +108,19 @@ class PhotonTracer:
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
-                should_cancel: Callable[[], bool] | None = None) -> Iterator[Segments]:
+                should_cancel: Callable[[], bool] | None = None, stream: int = 0) -> Iterator[Segments]:
+        """Segments of ``n_photons`` photons whose powers add up to the lights' power.
+
+        ``stream`` picks an independent random stream (for runs of several such calls).
+        """
         if n_photons <= 0:
             raise SceneError("the photon count must be > 0")
-        weights = [e.scalar_power for e in self.emitters]
+        weights = self.weights
         n_batches = max(1, -(-int(n_photons) // int(batch_size)))
         sizes = S.allocate(int(n_photons), np.ones(n_batches))
         per_batch = np.array([S.allocate(int(k), weights) for k in sizes])  # (B, E)
         totals = per_batch.sum(axis=0)
-        seeds = np.random.SeedSequence(self.seed).spawn(n_batches)
+        seeds = np.random.SeedSequence([self.seed, int(stream)]).spawn(n_batches)
         done = 0
         for bi in range(n_batches):
             if should_cancel is not None and should_cancel():

@@ -30,12 +30,14 @@ class BakeJob:
     attribute: str
     notes: set = field(default_factory=set)
     extract_s: float = 0.0
+    write_noise: bool = False
 
 
 def settings_from(props) -> BakeSettings:
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
                         radius=float(props.radius), backend=props.backend, quantity=props.quantity,
-                        seed=int(props.seed))
+                        seed=int(props.seed), quality=float(props.quality), time_budget=float(props.time_budget),
+                        max_photons=max(int(props.photons), 50_000_000))
 
 
 def prepare(context, objects=None) -> BakeJob:
@@ -56,7 +58,7 @@ def prepare(context, objects=None) -> BakeJob:
     scene.validate()
     meshes = [extract_bake_mesh(o, depsgraph) for o in objects]
     return BakeJob(scene, objects, meshes, settings, props.target, props.attribute, notes,
-                   time.perf_counter() - t)
+                   time.perf_counter() - t, bool(props.write_noise))
 
 
 def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeReport:
@@ -65,14 +67,29 @@ def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeRep
 
 def write(job: BakeJob, report: BakeReport) -> list[str]:
     """Write every object's result; returns one line per object."""
-    writer = ColorAttributeWriter(job.attribute)
+    writers = [ColorAttributeWriter(job.attribute)]
+    if job.write_noise:
+        writers.append(ColorAttributeWriter(job.attribute + "_noise"))
     lines = []
-    for obj, ds, values in zip(job.objects, report.discs, report.values):
+    for obj, ds, values, noise in zip(job.objects, report.discs, report.values, report.noise):
         idx = ds.element_to_disc
         elem = np.where(idx[:, None] >= 0, values[np.maximum(idx, 0)], 0.0)
-        writer.stage(obj.data, ds.domain, elem)
+        writers[0].stage(obj.data, ds.domain, elem)
+        if job.write_noise:
+            nz = np.where(np.isfinite(noise), noise, 1.0)  # no crossing at all: 100%
+            writers[1].stage(obj.data, ds.domain, np.where(idx[:, None] >= 0, nz[np.maximum(idx, 0), None], 1.0)
+                             * np.ones(3))
         lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{job.attribute}'")
-    writer.commit()
+    # The attribute is made active, so the noise (written first) leaves the result active.
+    done = []
+    try:
+        for w in reversed(writers):
+            w.commit()
+            done.append(w)
+    except Exception:
+        for w in done:
+            w.rollback()
+        raise
     return lines
 
 
@@ -86,5 +103,6 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
 
 
 def summary_line(report: BakeReport, total_s: float) -> str:
-    return (f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), "
-            f"noise {report.summary()['median_relative_noise'] or 0:.1%}")
+    err = report.expected_error
+    noise = f"expected error {err:.1%}" if np.isfinite(err) else "no light reached the baked objects"
+    return f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), {noise}"

@@ -25,6 +25,10 @@ def _parser():
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")
+        sp.add_argument("--quality", type=float, help="target relative noise, e.g. 0.03: trace until met")
+        sp.add_argument("--time-budget", type=float, help="trace for this many seconds")
+        sp.add_argument("--write-noise", action="store_true", default=None,
+                        help="also write the per-element relative noise into '<attribute>_noise'")
         sp.add_argument("--attribute", help="color attribute name (default DETP_Lighting)")
         sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
 
@@ -47,7 +51,8 @@ def _log(msg):
 def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
                       ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
-                      ("attribute", "attribute")):
+                      ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
+                      ("write_noise", "write_noise")):
         v = getattr(args, arg, None)
         if v is not None:
             setattr(props, prop, v)

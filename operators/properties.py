@@ -30,6 +30,15 @@ class DETPSettings(bpy.types.PropertyGroup):
     quantity: EnumProperty(name="Quantity", default="LIGHTING", items=QUANTITY_ITEMS)
     attribute: StringProperty(name="Attribute", default="DETP_Lighting",
                               description="Name of the FLOAT_COLOR attribute to write (made active)")
+    quality: FloatProperty(name="Quality", default=0.0, min=0.0, max=1.0, subtype="FACTOR", precision=3,
+                           description="Target relative noise (expected relative RMSE); 0 = trace the photon count. "
+                                       "The bake traces batches until the noise estimate meets it")
+    time_budget: FloatProperty(name="Time Budget", default=0.0, min=0.0, unit="TIME_ABSOLUTE",
+                               description="Trace batches for this many seconds (0 = off); with Quality, "
+                                           "whichever is met first")
+    write_noise: bpy.props.BoolProperty(name="Write Noise", default=False,
+                                        description="Also write the per-element relative noise estimate into "
+                                                    "the attribute '<Attribute>_noise'")
     seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same bake")
     resolution: IntProperty(name="Resolution", default=512, min=8, soft_max=8192,
                             description="Lightmap width and height in texels")

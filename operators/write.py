@@ -34,7 +34,7 @@ class ColorAttributeWriter:
         self.staged.append((mesh, domain, _rgba(element_values)))
 
     def commit(self):
-        undo = []
+        self._undo = undo = []
         try:
             for mesh, domain, rgba in self.staged:
                 ca = mesh.color_attributes
@@ -56,6 +56,10 @@ class ColorAttributeWriter:
         except Exception:
             self._rollback(undo)
             raise
+
+    def rollback(self):
+        """Undo a commit that succeeded (when a later writer of the same bake fails)."""
+        self._rollback(getattr(self, "_undo", []))
 
     def _rollback(self, undo):
         for st in reversed(undo):

@@ -281,3 +281,18 @@ def test_demo_writes_blend_and_timings(pkg_path, tmp_path):
     summary = json.load(open(tmp_path / "o" / "demo.json"))
     assert summary["vertices"] > 7000 and set(summary["timings_s"]) >= {"extract", "trace", "estimate", "total"}
     assert os.path.getsize(tmp_path / "o" / "cornell.blend") > 100_000
+
+
+def test_quality_bake_writes_noise_beside_the_result():
+    plane = point_light_plane(cuts=20, photons=1000)
+    s = bpy.context.scene.detp
+    s.quality, s.write_noise, s.radius = 0.05, True, 0.15
+    try:
+        assert bpy.ops.detp.bake() == {"FINISHED"}
+        info = json.loads(s.last_bake_json)
+        assert info["stop_reason"] == "quality" and info["expected_relative_rmse"] <= 0.05
+        assert plane.data.color_attributes.active_color_name == "DETP_Lighting"
+        _, noise = U.read_attribute(plane, "DETP_Lighting_noise")
+        assert 0 < np.median(noise[:, 0]) < 0.2 and np.allclose(noise[:, 0], noise[:, 1])
+    finally:
+        s.quality, s.write_noise = 0.0, False

@@ -110,3 +110,65 @@ def test_no_light_is_an_error():
                 lights=[PointLight(np.zeros(3), np.ones(3))])
     with pytest.raises(SceneError, match="NaN"):
         bad.validate()
+
+
+def _lit_plane(power=30.0, h=1.0):
+    tris, mesh = _plane_mesh(n=20, size=2.0)
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array([0, 0, h]), np.array([power] * 3))])
+    return scene, mesh
+
+
+def _closed_form_error(rep, power=30.0, h=1.0):
+    """Relative RMSE against the point formula, and the (r/h)^2 bias bound there."""
+    c = rep.discs[0].centers
+    s2 = (c[:, :2] ** 2).sum(axis=1)
+    truth = power / (4 * np.pi) * h / (h * h + s2) ** 1.5 / np.pi
+    v = rep.values[0][:, 0]
+    r = rep.discs[0].radii.max()
+    return float(np.sqrt(np.mean((v - truth) ** 2)) / truth.mean()), 0.75 * (r / h) ** 2
+
+
+def test_expected_error_predicts_the_actual_error():
+    scene, mesh = _lit_plane()
+    rep = bake(scene, [mesh], BakeSettings(photons=40_000, backend="CPU", clip=False))
+    actual, bias = _closed_form_error(rep)
+    # The noise dominates at 40k photons (~10%); the bias is ~1% here.
+    assert 0.75 < actual / rep.expected_error < 1.35 + bias / rep.expected_error
+
+
+def test_quality_target_traces_until_met():
+    scene, mesh = _lit_plane()
+    s = BakeSettings(photons=1, backend="CPU", quality=0.04, batch_size=20_000, clip=False)
+    rep = bake(scene, [mesh], s)
+    assert rep.stop_reason == "quality" and rep.expected_error <= 0.04
+    assert rep.photons % 20_000 == 0 and rep.photons >= 40_000  # one batch is far too noisy (~14%)
+    actual, bias = _closed_form_error(rep)
+    assert actual < 1.35 * 0.04 + bias
+    np.testing.assert_allclose(rep.emitted_power, [30.0] * 3, rtol=1e-9)  # averaged runs keep the units
+
+
+def test_time_budget_and_photon_cap_stop_the_bake():
+    scene, mesh = _lit_plane()
+    rep = bake(scene, [mesh], BakeSettings(backend="CPU", time_budget=0.5, batch_size=10_000, clip=False))
+    assert rep.stop_reason == "time budget" and rep.photons >= 10_000
+    rep = bake(scene, [mesh], BakeSettings(backend="CPU", quality=1e-6, max_photons=30_000, batch_size=10_000))
+    assert rep.stop_reason == "photon cap" and rep.photons == 30_000 and "asked for" in rep.warnings[-1]
+
+
+def test_lights_that_cannot_reach_the_baked_objects_cost_nothing():
+    """Two closed boxes, a light in each; baking the floor of box A gives box B's light no photons."""
+    a = box_triangles(-1, 1)
+    b = box_triangles(3, 5)
+    floor_tris, floor = _plane_mesh(n=10, size=1.8)
+    floor_tris = floor_tris + [0, 0, -0.99]
+    floor.positions = floor.positions + [0, 0, -0.99]
+    tris = np.concatenate([a, b, floor_tris])
+    lights = [PointLight(np.array([0, 0, 0.5]), np.full(3, 20.0)), PointLight(np.array([4, 4, 4]), np.full(3, 500.0))]
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)), lights=lights)
+    rep = bake(scene, [floor], BakeSettings(photons=100_000, backend="CPU", clip=False))
+    assert rep.light_weights[1] == 0.0 and rep.light_weights[0] == 1.0
+    only_a = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)), lights=lights[:1])
+    ref = bake(only_a, [floor], BakeSettings(photons=100_000, backend="CPU", clip=False))
+    # Same photons on the one light that matters: the same result to within noise (~1% over the mean).
+    assert abs(rep.values[0].mean() / ref.values[0].mean() - 1) < 0.02

@@ -1,0 +1,139 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""A bake's input and output as .npz files, for the worker process (no bpy, no pickle).
+
+Arrays go in as arrays; everything else (light parameters, settings, names,
+timings) goes in one JSON string stored under the key ``meta``. Files are
+written and read with ``allow_pickle=False``, so they hold no Python objects
+and a file written by one version of the add-on can be read by another as
+long as the field names agree. Floats in JSON are written with ``repr``
+precision, which round-trips float64 exactly, so a bake in the worker gives
+the same numbers as a bake in Blender's process.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+
+from .bake import BakeReport, BakeSettings
+from .discs import DiscSet, MeshArrays
+from .scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+
+FORMAT = 1
+LIGHT_TYPES = {c.__name__: c for c in (PointLight, SpotLight, SunLight, AreaLight)}
+MESH_ARRAYS = ("positions", "edges", "corner_verts", "corner_faces", "corner_normals", "face_albedo")
+DISC_ARRAYS = ("centers", "normals", "radii", "albedo", "element_to_disc")
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _light_to_dict(light) -> dict:
+    name = type(light).__name__
+    if name not in LIGHT_TYPES:
+        raise TypeError(f"cannot serialize a light of type {name}")
+    d = {f.name: _jsonable(getattr(light, f.name)) for f in dataclasses.fields(light)}
+    d["type"] = name
+    return d
+
+
+def _light_from_dict(d: dict):
+    d = dict(d)
+    cls = LIGHT_TYPES[d.pop("type")]
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            kw[f.name] = np.asarray(v, dtype=np.float64) if isinstance(v, list) else v
+    return cls(**kw)
+
+
+def _save(path, meta: dict, arrays: dict):
+    arrays = dict(arrays)
+    arrays["meta"] = np.array(json.dumps(meta))
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _load(path):
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: unknown job file format {meta.get('format')!r}")
+    return meta, arrays
+
+
+def _disc_to(prefix, ds: DiscSet, arrays, meta_list):
+    for k in DISC_ARRAYS:
+        arrays[f"{prefix}_{k}"] = np.asarray(getattr(ds, k))
+    if ds.reach is not None:
+        arrays[f"{prefix}_reach"] = np.asarray(ds.reach)
+    meta_list.append({"kind": "discs", "name": ds.name, "domain": ds.domain, "n_degenerate": int(ds.n_degenerate)})
+
+
+def _disc_from(prefix, m, arrays) -> DiscSet:
+    return DiscSet(m["name"], *(arrays[f"{prefix}_{k}"] for k in DISC_ARRAYS[:4]), m["domain"],
+                   arrays[f"{prefix}_element_to_disc"], m["n_degenerate"], arrays.get(f"{prefix}_reach"))
+
+
+# -- the job: scene, targets, settings ----------------------------------------
+def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
+    arrays = {"triangles": scene.triangles, "albedo": scene.albedo, "emission": scene.emission,
+              "world": scene.world}
+    targets = []
+    for i, m in enumerate(meshes):
+        if isinstance(m, DiscSet):
+            _disc_to(f"t{i}", m, arrays, targets)
+        else:
+            for k in MESH_ARRAYS:
+                arrays[f"t{i}_{k}"] = np.asarray(getattr(m, k))
+            targets.append({"kind": "mesh", "name": m.name})
+    meta = {"format": FORMAT, "lights": [_light_to_dict(L) for L in scene.lights], "targets": targets,
+            "settings": {k: _jsonable(v) for k, v in dataclasses.asdict(settings).items()}}
+    _save(path, meta, arrays)
+
+
+def load_job(path):
+    """Return (scene, meshes, settings) as save_job got them."""
+    meta, a = _load(path)
+    scene = Scene(a["triangles"], a["albedo"], a["emission"],
+                  lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"])
+    meshes = []
+    for i, t in enumerate(meta["targets"]):
+        if t["kind"] == "discs":
+            meshes.append(_disc_from(f"t{i}", t, a))
+        else:
+            meshes.append(MeshArrays(t["name"], *(a[f"t{i}_{k}"] for k in MESH_ARRAYS)))
+    known = {f.name for f in dataclasses.fields(BakeSettings)}
+    settings = BakeSettings(**{k: v for k, v in meta["settings"].items() if k in known})
+    return scene, meshes, settings
+
+
+# -- the result: a BakeReport --------------------------------------------------
+def save_report(path, report: BakeReport):
+    arrays = {"emitted_power": np.asarray(report.emitted_power)}
+    discs = []
+    for i, (ds, v, n) in enumerate(zip(report.discs, report.values, report.noise)):
+        _disc_to(f"d{i}", ds, arrays, discs)
+        arrays[f"d{i}_values"] = np.asarray(v)
+        arrays[f"d{i}_noise"] = np.asarray(n)
+    meta = {"format": FORMAT, "discs": discs, "timings": report.timings, "photons": int(report.photons),
+            "segments": int(report.segments), "backend": report.backend, "renderer": report.renderer,
+            "warnings": list(report.warnings)}
+    _save(path, meta, arrays)
+
+
+def load_report(path) -> BakeReport:
+    meta, a = _load(path)
+    n = len(meta["discs"])
+    return BakeReport([_disc_from(f"d{i}", m, a) for i, m in enumerate(meta["discs"])],
+                      [a[f"d{i}_values"] for i in range(n)], [a[f"d{i}_noise"] for i in range(n)],
+                      meta["timings"], meta["photons"], meta["segments"], meta["backend"], meta["renderer"],
+                      a["emitted_power"], meta["warnings"])

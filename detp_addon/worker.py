@@ -1,0 +1,140 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The bake in a process of its own (no bpy): ``worker.py JOB.npz RESULT.npz``.
+
+Blender's modal bake starts this with Blender's own Python, so tracing and
+estimating never block Blender's UI, and the OpenGL context of the GPU
+backend never lives inside Blender's process (a standalone GL context there
+is known to crash Blender with some drivers).
+
+It can be started either way:
+
+- ``python -m <package>.detp_addon.worker JOB RESULT`` when the add-on's
+  package is importable by name (``detp_bake`` on PYTHONPATH), or
+- ``python path/to/detp_addon/worker.py JOB RESULT``: the file then imports
+  the add-on's root folder as a package under a private name, whatever the
+  folder is called and wherever it is installed (``bl_ext.user_default.detp_bake``
+  cannot be imported by name outside Blender).
+
+Protocol, one line each on stdout:
+  ``PROGRESS <fraction 0..1> <message>``, ``LOG <message>``,
+  ``ERROR <message>`` (the bake was refused: bad input; exit code 1),
+  ``DONE <result path>`` (exit code 0).
+Anything else on stdout/stderr is a crash report (exit code 3).
+``worker.py --probe`` prints ``PROBE <json>`` (GL renderer, embreex version)
+and exits 0: the preferences' "Check GPU" button runs it.
+"""
+from __future__ import annotations
+
+import sys
+
+if __name__ == "__main__" and not __package__:
+    # Run as a file: import the add-on's root folder as a package, then run this module from inside it.
+    import importlib.util
+    import os
+
+    _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if sys.path and os.path.abspath(sys.path[0] or ".") == os.path.dirname(os.path.abspath(__file__)):
+        del sys.path[0]  # the script's folder would shadow top-level modules with ours (scene, sampling, ...)
+    _name = "_detp_bake_worker_root"
+    _spec = importlib.util.spec_from_file_location(_name, os.path.join(_root, "__init__.py"),
+                                                   submodule_search_locations=[_root])
+    _mod = importlib.util.module_from_spec(_spec)
+    sys.modules[_name] = _mod
+    _spec.loader.exec_module(_mod)
+    sys.exit(importlib.import_module(_name + ".detp_addon.worker").main(sys.argv[1:]))
+
+import json  # noqa: E402
+import time  # noqa: E402
+
+
+def _say(kind, text=""):
+    sys.stdout.write(f"{kind} {text}".rstrip().replace("\r", " ") + "\n")
+    sys.stdout.flush()
+
+
+def probe() -> dict:
+    """What the GPU backend would run on, from this process; never raises."""
+    out = {"python": sys.version.split()[0], "executable": sys.executable}
+    try:
+        import embreex
+
+        out["embreex"] = getattr(embreex, "__version__", None) or _dist_version("embreex")
+    except Exception as exc:  # noqa: BLE001
+        out["embreex_error"] = f"{type(exc).__name__}: {exc}"
+    try:
+        import moderngl
+
+        out["moderngl"] = moderngl.__version__
+        ctx = None
+        errors = []
+        for kw in ({"backend": "egl"}, {}):
+            try:
+                ctx = moderngl.create_standalone_context(require=330, **kw)
+                break
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"{kw.get('backend', 'default')}: {exc}")
+        if ctx is None:
+            out["gl_error"] = "; ".join(errors)
+        else:
+            out["gl_renderer"] = ctx.info.get("GL_RENDERER", "?")
+            out["gl_version"] = ctx.info.get("GL_VERSION", "?")
+            ctx.release()
+    except Exception as exc:  # noqa: BLE001
+        out["gl_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+def _dist_version(name):
+    try:
+        from importlib.metadata import version
+
+        return version(name)
+    except Exception:  # noqa: BLE001
+        return "?"
+
+
+def run(job_path, result_path) -> int:
+    from . import jobio
+    from .bake import bake
+    from .discs import DiscError
+    from .estimate import EstimatorError
+    from .photons import Cancelled
+    from .scene import SceneError
+
+    t0 = time.perf_counter()
+    try:
+        scene, meshes, settings = jobio.load_job(job_path)
+    except Exception as exc:  # noqa: BLE001
+        _say("ERROR", f"cannot read the job file: {exc}")
+        return 1
+    _say("LOG", f"job loaded in {time.perf_counter() - t0:.3f} s")
+    _say("PROGRESS", "0 tracing photons")
+    try:
+        report = bake(scene, meshes, settings,
+                      progress=lambda f, msg: _say("PROGRESS", f"{float(f):.6f} {msg}"),
+                      log=lambda msg: _say("LOG", msg))
+    except Cancelled:
+        _say("ERROR", "cancelled")
+        return 1
+    except (SceneError, DiscError, EstimatorError, ValueError) as exc:
+        _say("ERROR", str(exc))
+        return 1
+    report.timings["worker_total"] = time.perf_counter() - t0
+    jobio.save_report(result_path, report)
+    _say("DONE", result_path)
+    return 0
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--probe"]:
+        _say("PROBE", json.dumps(probe()))
+        return 0
+    if len(argv) != 2:
+        sys.stderr.write("usage: worker.py JOB.npz RESULT.npz | --probe\n")
+        return 2
+    return run(*argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

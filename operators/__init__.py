@@ -1,9 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Everything that touches bpy: extraction, settings, operators, writers, UI."""
 
-from . import bake_op, properties
+from . import bake_op, panel, preferences, properties
 
-_modules = (properties, bake_op)
+_modules = (preferences, properties, bake_op, panel)
 
 
 def register():

@@ -32,10 +32,15 @@ class BakeJob:
     extract_s: float = 0.0
 
 
-def settings_from(props) -> BakeSettings:
+def settings_from(props, prefs=None) -> BakeSettings:
+    """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed)."""
+    from .preferences import batch_size_for, get_prefs
+
+    prefs = prefs if prefs is not None else get_prefs()
+    backend = prefs.default_backend if props.backend == "DEFAULT" else props.backend
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
-                        radius=float(props.radius), backend=props.backend, quantity=props.quantity,
-                        seed=int(props.seed))
+                        radius=float(props.radius), backend=backend, quantity=props.quantity,
+                        seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb))
 
 
 def prepare(context, objects=None) -> BakeJob:

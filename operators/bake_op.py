@@ -1,5 +1,15 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""``bpy.ops.detp.bake()``: bake the selected meshes (synchronous ``execute``)."""
+"""``bpy.ops.detp.bake()``: bake the selected meshes.
+
+- ``execute`` (scripts, ``--background``, the command line) is synchronous and
+  prints progress lines.
+- ``invoke`` (the Bake button, F3) prepares the job on the main thread, then
+  runs the engine in a worker process (``bake_runner.BakeRunner``) and polls
+  it from a modal timer: Blender stays responsive, the progress shows in the
+  status bar and the window's progress cursor, and Esc cancels (nothing is
+  written). With the preference "Worker Processes" at 0, or in background
+  mode, ``invoke`` runs ``execute``.
+"""
 import time
 
 import bpy
@@ -9,13 +19,36 @@ from ..detp_addon.estimate import EstimatorError
 from ..detp_addon.photons import Cancelled
 from ..detp_addon.scene import SceneError
 from . import bake_job
+from .bake_runner import BakeRunner
 from .extract import ExtractError
+from .preferences import get_prefs
 
 USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError)
+
+# The bake running in a worker now (one at a time), for the panel and to refuse a second one.
+_active: BakeRunner | None = None
+
+
+def active_runner() -> BakeRunner | None:
+    return _active
 
 
 def log_line(msg):
     print(f"detp_bake: {msg}", flush=True)
+
+
+def _set_last_bake(props, job, report, total):
+    props.last_bake = bake_job.summary_line(report, total)
+    props.last_bake_json = bake_job.summary_json(job, report, total)
+
+
+def _tag_redraw(context):
+    screen = getattr(context, "screen", None)
+    if screen is None:
+        return
+    for area in screen.areas:
+        if area.type in ("PROPERTIES", "STATUSBAR"):
+            area.tag_redraw()
 
 
 class DETP_OT_bake(bpy.types.Operator):
@@ -23,7 +56,7 @@ class DETP_OT_bake(bpy.types.Operator):
 
     bl_idname = "detp.bake"
     bl_label = "Bake Lighting (DETP)"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
     def poll(cls, context):
@@ -33,8 +66,12 @@ class DETP_OT_bake(bpy.types.Operator):
         if context.mode != "OBJECT":
             cls.poll_message_set("Baking needs Object Mode")
             return False
+        if _active is not None and _active.state in (_active.RUNNING, _active.DONE):
+            cls.poll_message_set("A bake is running: wait for it or press Esc")
+            return False
         return True
 
+    # -- synchronous ---------------------------------------------------------
     def execute(self, context):
         t0 = time.perf_counter()
         props = context.scene.detp
@@ -55,10 +92,107 @@ class DETP_OT_bake(bpy.types.Operator):
             self.report({"WARNING"}, w)
         for line in lines:
             log_line(line)
-        props.last_bake = bake_job.summary_line(report, total)
-        props.last_bake_json = bake_job.summary_json(job, report, total)
+        _set_last_bake(props, job, report, total)
         self.report({"INFO"}, f"Baked {len(job.objects)} object(s): {props.last_bake}")
         return {"FINISHED"}
+
+    # -- in a worker process -------------------------------------------------
+    def invoke(self, context, event):
+        global _active
+        if bpy.app.background or get_prefs(context).workers < 1 or context.window is None:
+            return self.execute(context)
+        self._t0 = time.perf_counter()
+        try:
+            job = bake_job.prepare(context)
+        except USER_ERRORS as exc:
+            self.report({"ERROR"}, f"Bake failed: {exc}")
+            return {"CANCELLED"}
+        for note in sorted(job.notes):
+            log_line(f"note: {note}")
+        try:
+            self._runner = BakeRunner(job, log=log_line).start()
+        except OSError as exc:
+            self.report({"ERROR"}, f"Bake failed: cannot start the worker process: {exc}")
+            return {"CANCELLED"}
+        _active = self._runner
+        wm = context.window_manager
+        wm.progress_begin(0.0, 1.0)
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        self._show(context)
+        return {"RUNNING_MODAL"}
+
+    def _show(self, context):
+        r = self._runner
+        context.window_manager.progress_update(r.fraction)
+        ws = getattr(context, "workspace", None)
+        if ws is not None:
+            ws.status_text_set(f"DETP bake {r.fraction:.0%}: {r.message}  (Esc to cancel)")
+        _tag_redraw(context)
+
+    def _end(self, context):
+        global _active
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        ws = getattr(context, "workspace", None)
+        if ws is not None:
+            ws.status_text_set(None)
+        if _active is self._runner:
+            _active = None
+        _tag_redraw(context)
+
+    def modal(self, context, event):
+        try:
+            return self._modal(context, event)
+        except Exception as exc:  # never leave a worker running and the UI in "baking" state
+            self._runner.cancel()
+            self._end(context)
+            self.report({"ERROR"}, f"Bake failed: {type(exc).__name__}: {exc}; nothing was written")
+            return {"CANCELLED"}
+
+    def _modal(self, context, event):
+        r = self._runner
+        if event.type == "ESC" and event.value == "PRESS":
+            r.cancel()
+            self._end(context)
+            self.report({"WARNING"}, "Bake cancelled: nothing was written")
+            return {"CANCELLED"}
+        if event.type != "TIMER" or event.timer is not self._timer:
+            return {"PASS_THROUGH"}
+        state = r.poll()
+        if state == r.RUNNING:
+            self._show(context)
+            return {"PASS_THROUGH"}
+        if state != r.DONE:
+            self._end(context)
+            self.report({"ERROR"}, f"Bake failed: {r.error}; nothing was written")
+            return {"CANCELLED"}
+        try:
+            if context.mode != "OBJECT":
+                raise ExtractError("Blender left Object Mode during the bake; nothing was written")
+            lines = r.finish()
+        except (*USER_ERRORS, OSError) as exc:
+            r.cleanup()
+            self._end(context)
+            self.report({"ERROR"}, f"Bake failed: {exc}")
+            return {"CANCELLED"}
+        self._end(context)
+        total = time.perf_counter() - self._t0
+        for w in r.report.warnings:
+            self.report({"WARNING"}, w)
+        for line in lines:
+            log_line(line)
+        _set_last_bake(context.scene.detp, r.job, r.report, total)
+        self.report({"INFO"}, f"Baked {len(r.job.objects)} object(s): {context.scene.detp.last_bake}")
+        return {"FINISHED"}
+
+    def cancel(self, context):
+        # Blender ends the modal (a file is loaded, the window closes): stop the worker, write nothing.
+        self._runner.cancel()
+        self._end(context)
 
 
 classes = (DETP_OT_bake,)

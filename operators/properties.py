@@ -19,7 +19,8 @@ class DETPSettings(bpy.types.PropertyGroup):
                              description="Maximum diffuse bounces of a photon (Cycles' default diffuse limit is 4)")
     radius: FloatProperty(name="Radius", default=0.0, min=0.0, soft_max=1.0, subtype="DISTANCE", precision=4,
                           description="Disc radius; 0 = automatic, the mean edge length at each vertex")
-    backend: EnumProperty(name="Backend", default="GPU", items=[
+    backend: EnumProperty(name="Backend", default="DEFAULT", items=[
+        ("DEFAULT", "Preferences", "The default backend set in the add-on's preferences (GPU unless changed)"),
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),
         ("CPU", "CPU", "Estimate on the CPU with numpy"),
     ])

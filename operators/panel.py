@@ -1,0 +1,146 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Properties > Render > DETP Bake: laid out like Cycles' own Bake panel.
+
+The main panel has the Bake button (or the running bake's progress), the
+quantity and a line about the last bake; sub-panels hold Sampling, Discs,
+Output and Performance. The panels have no engine check: they draw with any
+render engine, since the bake does not use the render engine.
+"""
+import json
+
+import bpy
+
+from . import bake_op
+from .preferences import get_prefs
+
+
+class _DETPPanel:
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and hasattr(context.scene, "detp")
+
+
+def last_bake_lines(props) -> list[str]:
+    """The last bake as one or two short lines for the panel."""
+    if not props.last_bake:
+        return []
+    try:
+        s = json.loads(props.last_bake_json) if props.last_bake_json else None
+    except ValueError:
+        s = None
+    if not s:
+        return [props.last_bake]
+    total = s.get("timings_s", {}).get("total")
+    head = f"{total:.2f} s, " if total is not None else ""
+    noise = s.get("median_relative_noise")
+    lines = [f"{head}{s.get('photons', 0):,} photons, {s.get('discs', 0):,} discs"
+             + (f", noise {noise:.1%}" if noise is not None else ""),
+             f"{s.get('backend', '?')}: {s.get('renderer', '?')}"]
+    return lines
+
+
+class DETP_PT_bake(_DETPPanel, bpy.types.Panel):
+    bl_label = "DETP Bake"
+    bl_idname = "DETP_PT_bake"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.detp
+        runner = bake_op.active_runner()
+        if runner is not None and runner.state == runner.RUNNING:
+            col = layout.column(align=True)
+            if hasattr(col, "progress"):
+                col.progress(factor=runner.fraction, type="BAR", text=f"{runner.fraction:.0%} {runner.message}")
+            else:
+                col.label(text=f"{runner.fraction:.0%} {runner.message}")
+            col.label(text="Press Esc to cancel", icon="CANCEL")
+        else:
+            row = layout.row()
+            row.scale_y = 1.3
+            row.operator(bake_op.DETP_OT_bake.bl_idname, text="Bake", icon="RENDER_STILL")
+        layout.prop(props, "quantity", text="Bake Type")
+        lines = last_bake_lines(props)
+        if lines:
+            box = layout.box()
+            col = box.column(align=True)
+            col.label(text="Last bake: " + lines[0], icon="INFO")
+            for line in lines[1:]:
+                col.label(text=line)
+
+
+class DETP_PT_bake_sampling(_DETPPanel, bpy.types.Panel):
+    bl_label = "Sampling"
+    bl_parent_id = "DETP_PT_bake"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.detp
+        col = layout.column()
+        col.prop(props, "photons")
+        col.prop(props, "max_bounces")
+        col.prop(props, "seed")
+
+
+class DETP_PT_bake_discs(_DETPPanel, bpy.types.Panel):
+    bl_label = "Discs"
+    bl_parent_id = "DETP_PT_bake"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.detp
+        layout.prop(props, "radius", text="Radius (0 = Auto)")
+
+
+class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
+    bl_label = "Output"
+    bl_parent_id = "DETP_PT_bake"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.detp
+        col = layout.column()
+        col.prop(props, "target")
+        if props.target == "IMAGE_TEXTURES":
+            col.prop(props, "resolution")
+            col.prop(props, "output_dir")
+        else:
+            col.prop(props, "attribute")
+
+
+class DETP_PT_bake_performance(_DETPPanel, bpy.types.Panel):
+    bl_label = "Performance"
+    bl_parent_id = "DETP_PT_bake"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.detp
+        col = layout.column()
+        col.prop(props, "backend")
+        prefs = get_prefs(context)
+        if props.backend == "DEFAULT":
+            sub = col.row()
+            sub.enabled = False
+            sub.label(text=f"Preferences: {prefs.default_backend}")
+        sub = col.row()
+        sub.enabled = False
+        sub.label(text="Worker process" if prefs.workers >= 1 else "In Blender's process (blocking)")
+
+
+classes = (DETP_PT_bake, DETP_PT_bake_sampling, DETP_PT_bake_discs, DETP_PT_bake_output, DETP_PT_bake_performance)
+register, unregister = bpy.utils.register_classes_factory(classes)

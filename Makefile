@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench extension egl clean
+.PHONY: demo test bench wheels extension validate egl clean
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }
@@ -32,5 +32,34 @@ test: $(STAMP) egl
 bench: $(STAMP) egl
 	$(PY) bench/seed_table.py
 
+# The extension zip: dist/detp_bake-<version>.zip, built and validated with Blender's own extension CLI
+# (bl_pkg/cli/blender_ext.py, shipped in the bpy wheel). Wheels of the dependencies for each platform in
+# blender_manifest.toml go in wheels/ (not in git; numpy is not bundled: Blender ships it).
+# Without a venv here: make extension PY=/path/to/python (a Python 3.11 with bpy 5.0.1).
+WHEEL_PKGS      := moderngl==5.13.0 glcontext==3.1.0 embreex==4.4.0.post1 OpenEXR==3.5.3
+WHEEL_PLATFORMS := manylinux_2_28_x86_64 win_amd64 macosx_13_0_arm64
+VERSION         := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
+ZIP             := dist/detp_bake-$(VERSION).zip
+BLENDER_EXT      = $$($(PY) -c "import glob, importlib.util, os; d = os.path.dirname(importlib.util.find_spec('bpy').origin); print(glob.glob(os.path.join(d, '*', 'scripts', 'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))[0])")
+
+wheels:
+	@mkdir -p wheels
+	@for plat in $(WHEEL_PLATFORMS); do for pkg in $(WHEEL_PKGS); do \
+	  $(PY) -m pip download -q --only-binary=:all: --no-deps --python-version 3.11 --platform $$plat -d wheels $$pkg \
+	    || { echo "error: no $$pkg wheel for $$plat"; exit 1; }; \
+	done; done
+	@missing=0; for w in $$(sed -n 's|^ *"\./\(wheels/[^"]*\.whl\)",*|\1|p' blender_manifest.toml); do \
+	  [ -f "$$w" ] || { echo "error: $$w (listed in blender_manifest.toml) was not downloaded"; missing=1; }; \
+	done; exit $$missing
+
+extension: wheels
+	@mkdir -p dist
+	$(PY) $(BLENDER_EXT) build --source-dir . --output-filepath $(ZIP)
+	$(PY) $(BLENDER_EXT) validate $(ZIP)
+	@ls -l $(ZIP)
+
+validate:
+	$(PY) $(BLENDER_EXT) validate .
+
 clean:
-	rm -rf $(VENV) out dist build *.egg-info
+	rm -rf $(VENV) out dist build wheels *.egg-info

@@ -59,12 +59,14 @@ def probe() -> dict:
         import embreex
 
         out["embreex"] = getattr(embreex, "__version__", None) or _dist_version("embreex")
+        out["embreex_path"] = embreex.__file__
     except Exception as exc:  # noqa: BLE001
         out["embreex_error"] = f"{type(exc).__name__}: {exc}"
     try:
         import moderngl
 
         out["moderngl"] = moderngl.__version__
+        out["moderngl_path"] = moderngl.__file__
         ctx = None
         errors = []
         for kw in ({"backend": "egl"}, {}):

@@ -39,8 +39,10 @@ from ..detp_addon import jobio
 from . import bake_job
 
 WORKER_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "detp_addon", "worker.py")
-# Modules the worker imports that may live outside Blender's own site-packages (extension wheels).
-WORKER_DEPS = ("numpy", "embreex", "moderngl", "glcontext", "OpenEXR")
+# Modules the worker imports that may live outside Blender's own site-packages (extension wheels). The
+# worker's PYTHONPATH lists the folders this process found them in, in this order, so the worker imports
+# the same copies Blender does (the extension's wheels first, numpy wherever Blender has it).
+WORKER_DEPS = ("embreex", "moderngl", "glcontext", "OpenEXR", "numpy")
 
 # Share of the progress bar: extraction before the worker starts, writing after it ends.
 EXTRACT_SHARE = 0.05

@@ -33,6 +33,11 @@ def active_runner() -> BakeRunner | None:
     return _active
 
 
+def run_synchronously(context) -> bool:
+    """Whether ``invoke`` runs the bake in Blender's process: background mode, no window, or the preferences."""
+    return bpy.app.background or context.window is None or get_prefs(context).workers < 1
+
+
 def log_line(msg):
     print(f"detp_bake: {msg}", flush=True)
 
@@ -99,7 +104,7 @@ class DETP_OT_bake(bpy.types.Operator):
     # -- in a worker process -------------------------------------------------
     def invoke(self, context, event):
         global _active
-        if bpy.app.background or get_prefs(context).workers < 1 or context.window is None:
+        if run_synchronously(context):
             return self.execute(context)
         self._t0 = time.perf_counter()
         try:

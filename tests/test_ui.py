@@ -371,3 +371,101 @@ def test_worker_refuses_a_bad_job_with_a_message(tmp_path):
     assert not (tmp_path / "r.npz").exists()
     r = subprocess.run(worker_command([]), env=worker_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "usage" in r.stderr
+
+
+# -- the modal operator's shell, with a fake window manager -------------------------
+class FakeWM:
+    def __init__(self):
+        self.calls = []
+        self.timer = None
+
+    def progress_begin(self, lo, hi):
+        self.calls.append(("begin", lo, hi))
+
+    def progress_update(self, v):
+        self.calls.append(("update", v))
+
+    def progress_end(self):
+        self.calls.append(("end",))
+
+    def event_timer_add(self, step, window=None):
+        self.timer = SimpleNamespace(step=step)
+        return self.timer
+
+    def event_timer_remove(self, timer):
+        self.calls.append(("timer_remove",))
+
+    def modal_handler_add(self, op):
+        self.calls.append(("modal",))
+
+
+def fake_operator_and_context(monkeypatch):
+    import types
+
+    from detp_bake.operators import bake_op
+
+    monkeypatch.setattr(bake_op, "run_synchronously", lambda context: False)
+    wm = FakeWM()
+    texts = []
+    ctx = SimpleNamespace(scene=bpy.context.scene, selected_objects=list(bpy.context.selected_objects),
+                          evaluated_depsgraph_get=bpy.context.evaluated_depsgraph_get, mode="OBJECT",
+                          window=object(), window_manager=wm, screen=None, preferences=bpy.context.preferences,
+                          workspace=SimpleNamespace(status_text_set=texts.append))
+    op = SimpleNamespace(reports=[])
+    op.report = lambda kind, msg: op.reports.append((sorted(kind)[0], msg))
+    for name in ("invoke", "modal", "_modal", "_show", "_end", "cancel", "execute"):
+        setattr(op, name, types.MethodType(getattr(bake_op.DETP_OT_bake, name), op))
+    return op, ctx, wm, texts
+
+
+def test_modal_shell_bakes_and_reports_progress(monkeypatch):
+    from detp_bake.operators import bake_op
+
+    plane = lit_plane(cuts=10, photons=200_000)
+    op, ctx, wm, texts = fake_operator_and_context(monkeypatch)
+    assert op.invoke(ctx, SimpleNamespace(type="LEFTMOUSE", value="PRESS")) == {"RUNNING_MODAL"}
+    assert bake_op.active_runner() is op._runner and not bpy.ops.detp.bake.poll()
+    timer = SimpleNamespace(type="TIMER", value="NOTHING", timer=wm.timer)
+    other = SimpleNamespace(type="MOUSEMOVE", value="NOTHING", timer=None)
+    t_end = time.perf_counter() + 120
+    while True:
+        assert op.modal(ctx, other) == {"PASS_THROUGH"}  # the UI keeps working
+        r = op.modal(ctx, timer)
+        if r != {"PASS_THROUGH"} or time.perf_counter() > t_end:
+            break
+        time.sleep(0.02)
+    assert r == {"FINISHED"}, op.reports
+    assert "DETP_Lighting" in plane.data.color_attributes and "200,000 photons" in ctx.scene.detp.last_bake
+    assert wm.calls[0] == ("begin", 0.0, 1.0) and wm.calls[-2:] == [("timer_remove",), ("end",)]
+    updates = [c[1] for c in wm.calls if c[0] == "update"]
+    assert updates == sorted(updates) and len(updates) >= 2
+    assert any("Esc to cancel" in (t or "") for t in texts) and texts[-1] is None
+    assert bake_op.active_runner() is None and bpy.ops.detp.bake.poll()
+    assert op.reports[-1][0] == "INFO"
+
+
+def test_modal_shell_escape_cancels_and_writes_nothing(monkeypatch):
+    from detp_bake.operators import bake_op
+
+    plane = lit_plane(cuts=10, photons=20_000_000)
+    before = mesh_state(plane)
+    op, ctx, wm, texts = fake_operator_and_context(monkeypatch)
+    assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
+    runner = op._runner
+    timer = SimpleNamespace(type="TIMER", value="NOTHING", timer=wm.timer)
+    for _ in range(20):
+        assert op.modal(ctx, timer) == {"PASS_THROUGH"}
+        time.sleep(0.02)
+    assert op.modal(ctx, SimpleNamespace(type="ESC", value="PRESS", timer=None)) == {"CANCELLED"}
+    assert runner.state == runner.CANCELLED and runner.proc.poll() is not None
+    assert op.reports[-1] == ("WARNING", "Bake cancelled: nothing was written")
+    assert mesh_state(plane) == before and bake_op.active_runner() is None and texts[-1] is None
+    # Blender ending the modal itself (a file is loaded): the same.
+    assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
+    runner = op._runner
+    op.cancel(ctx)
+    assert runner.state == runner.CANCELLED and runner.proc.poll() is not None
+    assert mesh_state(plane) == before and bake_op.active_runner() is None
+    # A refused bake never starts a worker.
+    ctx.selected_objects = []
+    assert op.invoke(ctx, None) == {"CANCELLED"} and "nothing selected" in op.reports[-1][1]

@@ -42,15 +42,20 @@ VERSION         := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.
 ZIP             := dist/detp_bake-$(VERSION).zip
 BLENDER_EXT      = $$($(PY) -c "import glob, importlib.util, os; d = os.path.dirname(importlib.util.find_spec('bpy').origin); print(glob.glob(os.path.join(d, '*', 'scripts', 'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))[0])")
 
+MANIFEST_WHEELS := $(shell sed -n 's|^ *"\./\(wheels/[^"]*\.whl\)",*|\1|p' blender_manifest.toml)
+
+# Downloads only when a wheel listed in the manifest is missing (so an offline rebuild works).
 wheels:
-	@mkdir -p wheels
-	@for plat in $(WHEEL_PLATFORMS); do for pkg in $(WHEEL_PKGS); do \
+	@missing=0; for w in $(MANIFEST_WHEELS); do [ -f "$$w" ] || missing=1; done; \
+	if [ $$missing = 0 ]; then echo "wheels: all $(words $(MANIFEST_WHEELS)) present"; exit 0; fi; \
+	mkdir -p wheels; \
+	for plat in $(WHEEL_PLATFORMS); do for pkg in $(WHEEL_PKGS); do \
 	  $(PY) -m pip download -q --only-binary=:all: --no-deps --python-version 3.11 --platform $$plat -d wheels $$pkg \
 	    || { echo "error: no $$pkg wheel for $$plat"; exit 1; }; \
-	done; done
-	@missing=0; for w in $$(sed -n 's|^ *"\./\(wheels/[^"]*\.whl\)",*|\1|p' blender_manifest.toml); do \
-	  [ -f "$$w" ] || { echo "error: $$w (listed in blender_manifest.toml) was not downloaded"; missing=1; }; \
-	done; exit $$missing
+	done; done; \
+	for w in $(MANIFEST_WHEELS); do \
+	  [ -f "$$w" ] || { echo "error: $$w (listed in blender_manifest.toml) was not downloaded"; missing=2; }; \
+	done; [ $$missing != 2 ]
 
 extension: wheels
 	@mkdir -p dist

@@ -89,6 +89,7 @@ def worker_env() -> dict:
             paths.append(p)
     env["PYTHONPATH"] = os.pathsep.join(paths)
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONIOENCODING"] = "utf-8"  # object names in messages; Windows would default to the ANSI code page
     return env
 
 

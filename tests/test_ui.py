@@ -469,3 +469,15 @@ def test_modal_shell_escape_cancels_and_writes_nothing(monkeypatch):
     # A refused bake never starts a worker.
     ctx.selected_objects = []
     assert op.invoke(ctx, None) == {"CANCELLED"} and "nothing selected" in op.reports[-1][1]
+
+
+def test_preferences_draw():
+    from detp_bake.operators import preferences as P
+
+    lay = FakeLayout()
+    prefs = SimpleNamespace(layout=lay, bl_rna=P.DETPPreferences.bl_rna, gpu_info="OpenGL: x\nembreex 4",
+                            **{k: v for k, v in P.DEFAULTS.items() if k != "gpu_info"})
+    P.DETPPreferences.draw(prefs, bpy.context)
+    assert lay.rec["props"] == ["default_backend", "memory_mb", "workers"]
+    assert lay.rec["ops"] == ["detp.check_gpu"]
+    assert "131,072 photons per batch" in lay.rec["labels"] and "embreex 4" in lay.rec["labels"]

@@ -165,7 +165,7 @@ class DETP_OT_bake(bpy.types.Operator):
             self._end(context)
             self.report({"WARNING"}, "Bake cancelled: nothing was written")
             return {"CANCELLED"}
-        if event.type != "TIMER" or event.timer is not self._timer:
+        if event.type != "TIMER":  # (events carry no timer: any timer's tick polls, which is harmless)
             return {"PASS_THROUGH"}
         state = r.poll()
         if state == r.RUNNING:

@@ -136,17 +136,39 @@ def test_poll_refuses_bad_contexts():
 
 
 # -- the panel -----------------------------------------------------------------
+def _check_call(rna_struct, name, kwargs):
+    """The fakes accept only what Blender's own type has: the function and its keyword arguments."""
+    fn = rna_struct.bl_rna.functions.get(name)
+    assert fn is not None, f"{rna_struct.__name__}.{name} does not exist"
+    params = {p.identifier for p in fn.parameters}
+    assert set(kwargs) <= params, (name, set(kwargs) - params)
+
+
 class FakeLayout:
-    """Records what a panel draws; every sub-layout records into the same lists."""
+    """Records what a panel draws; every sub-layout records into the same lists. Only UILayout's API."""
 
     def __init__(self, rec=None):
-        self.rec = rec if rec is not None else {"props": [], "ops": [], "labels": [], "progress": []}
-        self.use_property_split = self.use_property_decorate = False
-        self.enabled = True
-        self.scale_y = 1.0
+        object.__setattr__(self, "rec", rec if rec is not None else
+                           {"props": [], "ops": [], "labels": [], "progress": []})
+
+    def __setattr__(self, name, value):
+        assert name in bpy.types.UILayout.bl_rna.properties, f"UILayout.{name} does not exist"
+        object.__setattr__(self, name, value)
 
     def _sub(self, *a, **k):
         return FakeLayout(self.rec)
+
+    def __getattribute__(self, name):
+        if name in ("row", "column", "box", "split", "column_flow", "grid_flow", "prop", "operator", "label",
+                    "progress", "separator"):
+            meth = object.__getattribute__(self, name)
+
+            def checked(*a, **kw):
+                _check_call(bpy.types.UILayout, name, kw)
+                return meth(*a, **kw)
+
+            return checked
+        return object.__getattribute__(self, name)
 
     row = column = box = split = column_flow = grid_flow = _sub
 
@@ -374,7 +396,17 @@ def test_worker_refuses_a_bad_job_with_a_message(tmp_path):
 
 
 # -- the modal operator's shell, with a fake window manager -------------------------
+def fake_event(**kw):
+    assert set(kw) <= set(bpy.types.Event.bl_rna.properties.keys()), set(kw)
+    return SimpleNamespace(**kw)
+
+
 class FakeWM:
+    def __getattribute__(self, name):
+        if not name.startswith("_") and name not in ("calls", "timer"):
+            assert name in bpy.types.WindowManager.bl_rna.functions, f"WindowManager.{name} does not exist"
+        return object.__getattribute__(self, name)
+
     def __init__(self):
         self.calls = []
         self.timer = None
@@ -423,10 +455,10 @@ def test_modal_shell_bakes_and_reports_progress(monkeypatch):
 
     plane = lit_plane(cuts=10, photons=200_000)
     op, ctx, wm, texts = fake_operator_and_context(monkeypatch)
-    assert op.invoke(ctx, SimpleNamespace(type="LEFTMOUSE", value="PRESS")) == {"RUNNING_MODAL"}
+    assert op.invoke(ctx, fake_event(type="LEFTMOUSE", value="PRESS")) == {"RUNNING_MODAL"}
     assert bake_op.active_runner() is op._runner and not bpy.ops.detp.bake.poll()
-    timer = SimpleNamespace(type="TIMER", value="NOTHING", timer=wm.timer)
-    other = SimpleNamespace(type="MOUSEMOVE", value="NOTHING", timer=None)
+    timer = fake_event(type="TIMER", value="NOTHING")
+    other = fake_event(type="MOUSEMOVE", value="NOTHING")
     t_end = time.perf_counter() + 120
     while True:
         assert op.modal(ctx, other) == {"PASS_THROUGH"}  # the UI keeps working
@@ -452,11 +484,11 @@ def test_modal_shell_escape_cancels_and_writes_nothing(monkeypatch):
     op, ctx, wm, texts = fake_operator_and_context(monkeypatch)
     assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
     runner = op._runner
-    timer = SimpleNamespace(type="TIMER", value="NOTHING", timer=wm.timer)
+    timer = fake_event(type="TIMER", value="NOTHING")
     for _ in range(20):
         assert op.modal(ctx, timer) == {"PASS_THROUGH"}
         time.sleep(0.02)
-    assert op.modal(ctx, SimpleNamespace(type="ESC", value="PRESS", timer=None)) == {"CANCELLED"}
+    assert op.modal(ctx, fake_event(type="ESC", value="PRESS")) == {"CANCELLED"}
     assert runner.state == runner.CANCELLED and runner.proc.poll() is not None
     assert op.reports[-1] == ("WARNING", "Bake cancelled: nothing was written")
     assert mesh_state(plane) == before and bake_op.active_runner() is None and texts[-1] is None

@@ -201,4 +201,13 @@ class DETP_OT_bake(bpy.types.Operator):
 
 
 classes = (DETP_OT_bake,)
-register, unregister = bpy.utils.register_classes_factory(classes)
+register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
+def unregister():
+    # Disabling the add-on mid-bake: stop the worker (Blender drops the modal handler with the class).
+    global _active
+    if _active is not None:
+        _active.cancel()
+        _active = None
+    _unregister()

@@ -513,3 +513,16 @@ def test_preferences_draw():
     assert lay.rec["props"] == ["default_backend", "memory_mb", "workers"]
     assert lay.rec["ops"] == ["detp.check_gpu"]
     assert "131,072 photons per batch" in lay.rec["labels"] and "embreex 4" in lay.rec["labels"]
+
+
+def test_unregister_mid_bake_stops_the_worker(monkeypatch):
+    import detp_bake
+    from detp_bake.operators import bake_op, bake_job
+    from detp_bake.operators.bake_runner import BakeRunner
+
+    lit_plane(cuts=4, photons=20_000_000)
+    runner = BakeRunner(bake_job.prepare(bpy.context)).start()
+    monkeypatch.setattr(bake_op, "_active", runner)
+    detp_bake.unregister()
+    detp_bake.register()
+    assert runner.state == runner.CANCELLED and runner.proc.poll() is not None and bake_op.active_runner() is None

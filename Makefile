@@ -42,10 +42,12 @@ VERSION         := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.
 ZIP             := dist/detp_bake-$(VERSION).zip
 BLENDER_EXT      = $$($(PY) -c "import glob, importlib.util, os; d = os.path.dirname(importlib.util.find_spec('bpy').origin); print(glob.glob(os.path.join(d, '*', 'scripts', 'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))[0])")
 
+# The venv is built first unless another Python is named (PY=...).
+NEED_VENV       := $(if $(filter $(VENV)/bin/python,$(PY)),$(STAMP))
 MANIFEST_WHEELS := $(shell sed -n 's|^ *"\./\(wheels/[^"]*\.whl\)",*|\1|p' blender_manifest.toml)
 
 # Downloads only when a wheel listed in the manifest is missing (so an offline rebuild works).
-wheels:
+wheels: $(NEED_VENV)
 	@missing=0; for w in $(MANIFEST_WHEELS); do [ -f "$$w" ] || missing=1; done; \
 	if [ $$missing = 0 ]; then echo "wheels: all $(words $(MANIFEST_WHEELS)) present"; exit 0; fi; \
 	mkdir -p wheels; \
@@ -57,13 +59,13 @@ wheels:
 	  [ -f "$$w" ] || { echo "error: $$w (listed in blender_manifest.toml) was not downloaded"; missing=2; }; \
 	done; [ $$missing != 2 ]
 
-extension: wheels
+extension: $(NEED_VENV) wheels
 	@mkdir -p dist
 	$(PY) $(BLENDER_EXT) build --source-dir . --output-filepath $(ZIP)
 	$(PY) $(BLENDER_EXT) validate $(ZIP)
 	@ls -l $(ZIP)
 
-validate:
+validate: $(NEED_VENV)
 	$(PY) $(BLENDER_EXT) validate .
 
 clean:

@@ -33,11 +33,18 @@ class BakeJob:
     write_noise: bool = False
 
 
-def settings_from(props) -> BakeSettings:
+def settings_from(props, prefs=None) -> BakeSettings:
+    """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed)."""
+    from .preferences import batch_size_for, get_prefs
+
+    prefs = prefs if prefs is not None else get_prefs()
+    backend = prefs.default_backend if props.backend == "DEFAULT" else props.backend
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
-                        radius=float(props.radius), backend=props.backend, quantity=props.quantity,
-                        seed=int(props.seed), quality=float(props.quality), time_budget=float(props.time_budget),
-                        max_photons=max(int(props.photons), 50_000_000))
+                        radius=float(props.radius), backend=backend, quantity=props.quantity,
+                        seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
+                        quality=float(props.quality), time_budget=float(props.time_budget),
+                        max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
+                        else 50_000_000)
 
 
 def prepare(context, objects=None) -> BakeJob:

@@ -284,7 +284,7 @@ def test_demo_writes_blend_and_timings(pkg_path, tmp_path):
 
 
 def test_quality_bake_writes_noise_beside_the_result():
-    plane = point_light_plane(cuts=20, photons=1000)
+    plane = point_light_plane(cuts=20, photons=5_000_000)  # with a quality target, photons is the cap
     s = bpy.context.scene.detp
     s.quality, s.write_noise, s.radius = 0.05, True, 0.15
     try:

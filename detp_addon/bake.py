@@ -28,6 +28,7 @@ class BakeSettings:
     max_bounces: int = 4
     radius: float = 0.0  # 0 = automatic, from the vertex spacing
     radius_scale: float = 1.0
+    curvature_bias: float = 0.01  # automatic radius: cap r so the curvature bias stays under this
     backend: str = "GPU"  # 'GPU' or 'CPU'
     quantity: str = "LIGHTING"
     seed: int = 0
@@ -149,7 +150,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             raise Cancelled()
 
     t = time.perf_counter()
-    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, settings.radius_scale)
+    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, settings.radius_scale, settings.curvature_bias)
              for m in meshes]
     if not discs or sum(len(d) for d in discs) == 0:
         raise ValueError("nothing to bake: no discs")

@@ -12,6 +12,12 @@ neighbours, so each surface point is covered by a few discs; bias grows as
 (r/h)^2 against the distance h to the light (REFERENCE.md) and noise falls as
 1/r, so a finer mesh gives a sharper, noisier bake at equal photons.
 
+Curvature cap (automatic radius only): r <= R sqrt(b / 0.75), R the local
+radius of curvature from the smooth neighbours (1/R = max 2|h|/s^2), b the
+``curvature_bias`` target (default 1%): the tangent disc's bias on a curved
+surface is about -0.75 (r/R)^2 (measured on the inside and the outside of a
+sphere). Flat regions are not affected.
+
 Concave reach: on a concave surface (the inside of a sphere of radius R) the
 tangent disc's rim lies about r^2/(2R) behind the surface, and segments that
 end on the surface never reach the disc. Each disc gets ``reach`` = 1.5 x the
@@ -78,11 +84,9 @@ REACH_SAFETY = 1.5
 SMOOTH_COS = float(np.cos(np.radians(30.0)))
 
 
-def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, radii):
-    """Per-disc gap between a concave surface and the disc's rim (see the module doc)."""
+def _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals):
+    """(disc index, height h above the disc's plane, squared in-plane distance s2) per smooth edge neighbour."""
     M = len(disc_vertex)
-    if len(edges) == 0 or M == 0:
-        return np.zeros(M)
     a = np.concatenate([edges[:, 0], edges[:, 1]])
     b = np.concatenate([edges[:, 1], edges[:, 0]])
     order = np.argsort(a, kind="stable")
@@ -97,8 +101,29 @@ def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, r
     h = np.einsum("ij,ij->i", rel, n)
     s2 = np.einsum("ij,ij->i", rel, rel) - h * h
     smooth = np.einsum("ij,ij->i", vertex_normals[nb], n) > SMOOTH_COS
-    ok = smooth & (h > 0) & (s2 > 1e-24)
-    gap = np.zeros(len(nb))
+    keep = smooth & (s2 > 1e-24)
+    return disc[keep], h[keep], s2[keep]
+
+
+def curvature(positions, edges, vertex_normals, disc_vertex, disc_normals):
+    """Largest normal curvature 1/R per disc, 2|h|/s^2 over its smooth neighbours (0 on flat surfaces)."""
+    M = len(disc_vertex)
+    out = np.zeros(M)
+    if len(edges) == 0 or M == 0:
+        return out
+    disc, h, s2 = _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals)
+    np.maximum.at(out, disc, 2.0 * np.abs(h) / s2)
+    return out
+
+
+def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, radii):
+    """Per-disc gap between a concave surface and the disc's rim (see the module doc)."""
+    M = len(disc_vertex)
+    if len(edges) == 0 or M == 0:
+        return np.zeros(M)
+    disc, h, s2 = _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals)
+    ok = h > 0
+    gap = np.zeros(len(h))
     # Between a vertex and its neighbours the mesh is flat (the gap grows
     # linearly); past them it follows the curvature (quadratically).
     q = radii[disc[ok]] / np.sqrt(s2[ok])
@@ -108,7 +133,13 @@ def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, r
     return REACH_SAFETY * out
 
 
-def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0) -> DiscSet:
+CURVATURE_BIAS_COEFF = 0.75  # relative bias ~ -0.75 (r/R)^2 on a sphere, inside and out (measured, tests)
+
+
+def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0,
+                curvature_bias: float = 0.01) -> DiscSet:
+    """Discs of a mesh. With the automatic radius, ``curvature_bias`` > 0 caps r at R sqrt(bias / 0.75),
+    R the local radius of curvature, so that the curvature bias stays under that target."""
     P = np.asarray(mesh.positions, dtype=np.float64)
     cv = np.asarray(mesh.corner_verts, dtype=np.int64)
     cn = np.asarray(mesh.corner_normals, dtype=np.float64)
@@ -146,6 +177,10 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     vn = np.zeros((len(P), 3))
     np.add.at(vn, cv, cn)
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    if radius <= 0 and curvature_bias > 0:
+        k = curvature(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals)
+        cap = np.sqrt(curvature_bias / CURVATURE_BIAS_COEFF) / np.maximum(k, 1e-300)
+        radii = np.minimum(radii, cap)
     reach = concave_reach(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals, radii)
     # Towards the disc's own faces: mean of (face centroid - vertex) over the group's corners, in the plane.
     cf = np.asarray(mesh.corner_faces, dtype=np.int64)

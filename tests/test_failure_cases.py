@@ -186,3 +186,34 @@ def test_degenerate_geometry_gives_results_or_clear_errors():
         bake(sc, [bad], BakeSettings(photons=1000, backend="CPU"))
     with pytest.raises(SceneError, match="NaN"):
         scene_of([(m, tri * np.nan)], [light]).validate()
+
+
+def test_curvature_cap_keeps_the_sphere_bias_under_target():
+    """Inside of a sphere (R = 1, rho = 0.5, light at the centre): E = P/(4 pi R^2)/(1 - rho).
+
+    With the automatic radius (the edge length, 0.15 here) the tangent-disc bias is ~-0.75 (r/R)^2 = -1.7%
+    plus the faceting; the curvature cap (1% target) brings r to 0.115 and the bias to about -1.2% (measured).
+    Noise of the mean over 642 vertices at 300k photons: ~0.1%.
+    """
+    import bpy  # noqa: F401
+    import bmesh
+
+    bm = bmesh.new()
+    bmesh.ops.create_icosphere(bm, subdivisions=4, radius=1.0)
+    P = np.array([v.co[:] for v in bm.verts])
+    F = np.array([[v.index for v in f.verts] for f in bm.faces])[:, ::-1]  # facing inwards
+    E = np.array([[e.verts[0].index, e.verts[1].index] for e in bm.edges])
+    bm.free()
+    rho = 0.5
+    m = MeshArrays("in", P, E, F.ravel(), np.repeat(np.arange(len(F)), 3), -P[F.ravel()], np.full((len(F), 3), rho))
+    sc = Scene(P[F], np.full((len(F), 3), rho), np.zeros((len(F), 3)),
+               lights=[PointLight(np.zeros(3), np.full(3, 100.0))])
+    exact = 100 / (4 * math.pi) / (1 - rho) / math.pi
+    got = {}
+    for cap in (0.0, 0.01):
+        rep = bake(sc, [m], BakeSettings(photons=300_000, backend="CPU", max_bounces=30, curvature_bias=cap))
+        got[cap] = rep.values[0][:, 0].mean() / exact - 1
+        if cap:
+            assert rep.discs[0].radii.max() <= 1.0 * math.sqrt(cap / 0.75) * 1.05
+    assert got[0.0] < -0.015  # uncapped: the (r/R)^2 bias is there
+    assert abs(got[0.01]) < 0.015 and abs(got[0.01]) < abs(got[0.0])

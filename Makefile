@@ -31,6 +31,7 @@ test: $(STAMP) egl
 
 bench: $(STAMP) egl
 	$(PY) bench/seed_table.py
+	$(PY) bench/speed_accuracy.py
 
 # The extension zip: dist/detp_bake-<version>.zip, built and validated with Blender's own extension CLI
 # (bl_pkg/cli/blender_ext.py, shipped in the bpy wheel). Wheels of the dependencies for each platform in

@@ -127,7 +127,7 @@ def run(args):
         rows = []
         if refs is None:
             ref_spp = 256 if q else 2048
-            refs, ref_s = S.cached_cycles_reference(name, objs, ref_spp, cache)
+            refs, ref_s = S.cached_cycles_reference(name, objs, ref_spp, os.path.join(HERE, "refs") if not q else cache)
             masks = contact_mask(objs)
             results["scenes"].setdefault(name, {})["reference"] = f"Cycles {ref_spp} spp ({ref_s:.1f} s)"
         else:

@@ -96,6 +96,10 @@ def point_E(pts, normal, light):
 # DIFFUSE bake divides by the surface colour, so it reads 0 on black ones.
 
 
+#: name -> (what the region measures, a mask per baked object), filled by the scene builders
+REGIONS = {}
+
+
 def direct_only():
     bpy.context.scene.detp.max_bounces = 0
     bpy.context.scene.cycles.diffuse_bounces = 0
@@ -105,7 +109,9 @@ def open_plane():
     direct_only()
     pl = grid("Plane", (-2, -2, 0), (4, 0, 0), (0, 4, 0), 40)
     point_light((0, 0, 1.5))
-    return [pl], [point_E(world_vertices(pl), (0, 0, 1), (0, 0, 1.5))]
+    P = world_vertices(pl)
+    REGIONS["open_plane"] = ("bias at the open edge", [np.abs(P[:, :2]).max(axis=1) > 1.999])
+    return [pl], [point_E(P, (0, 0, 1), (0, 0, 1.5))]
 
 
 def sphere_inside():
@@ -131,7 +137,9 @@ def concave_edge():
     wa = grid("Wall", (0, -1, 0), (0, 2, 0), (0, 0, 2), 40)
     light = (1.0, 0.0, 1.0)
     point_light(light)
-    return [fl, wa], [point_E(world_vertices(fl), (0, 0, 1), light), point_E(world_vertices(wa), (1, 0, 0), light)]
+    Pf, Pw = world_vertices(fl), world_vertices(wa)
+    REGIONS["concave_edge"] = ("bias within 0.05 of the edge", [Pf[:, 0] < 0.05, Pw[:, 2] < 0.05])
+    return [fl, wa], [point_E(Pf, (0, 0, 1), light), point_E(Pw, (1, 0, 0), light)]
 
 
 def thin_wall():
@@ -144,6 +152,9 @@ def thin_wall():
     grid("WallTop", (-0.01, -1.5, 2), (0.02, 0, 0), (0, 3, 0), 2)
     light = (1.0, 0.0, 1.0)
     point_light(light)
+    Pd = world_vertices(dark)
+    REGIONS["thin_wall"] = ("leak: dark floor within 0.1 of the wall, mean over the lit floor's mean",
+                            [np.zeros(len(lit.data.vertices), dtype=bool), Pd[:, 0] > -0.11])
     return [lit, dark], [point_E(world_vertices(lit), (0, 0, 1), light), np.zeros(len(dark.data.vertices))]
 
 

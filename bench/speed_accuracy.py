@@ -95,6 +95,18 @@ def photon_map_run(objs, photons, seed=0):
     return out, time.perf_counter() - t, r
 
 
+def region_error(name, vals, refs):
+    """The failure-case figure of a scene: mean relative bias in its region, or the leak (see scenes.REGIONS)."""
+    if name not in S.REGIONS:
+        return None
+    _, masks = S.REGIONS[name]
+    v = np.concatenate([x[m] for x, m in zip(vals, masks)])
+    r = np.concatenate([x[m] for x, m in zip(refs, masks)])
+    if name == "thin_wall":
+        return float(v.mean() / np.concatenate(refs).mean() * 2)  # the lit floor is half the vertices
+    return float(v.mean() / r.mean() - 1)
+
+
 def contact_mask(objs):
     """Vertices of the Cornell box that lie on a contact line (a wall's edge, or a block's base on the floor)."""
     masks = []
@@ -146,6 +158,7 @@ def run(args):
                        "timings": info["timings_s"]}
                 if masks is not None:
                     row["error_interior"] = rel_rmse(vals, refs, masks)
+                row["region"] = region_error(name, vals, refs)
                 rows.append(row)
                 print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
         for n in photon_counts[:3]:
@@ -153,6 +166,7 @@ def run(args):
             row = {"method": "photon map", "param": n, "seconds": dt, "error": rel_rmse(vals, refs), "radius": r}
             if masks is not None:
                 row["error_interior"] = rel_rmse(vals, refs, masks)
+            row["region"] = region_error(name, vals, refs)
             rows.append(row)
             print(f"  photon map {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
         for spp in cycles_samples:
@@ -160,9 +174,10 @@ def run(args):
             row = {"method": "Cycles", "param": spp, "seconds": dt, "error": rel_rmse(vals, refs)}
             if masks is not None:
                 row["error_interior"] = rel_rmse(vals, refs, masks)
+            row["region"] = region_error(name, vals, refs)
             rows.append(row)
             print(f"  Cycles {spp:>5} spp: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        results["scenes"][name].update(vertices=nverts, rows=rows)
+        results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
         if name in args.bias_variance:
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
     return results
@@ -240,11 +255,13 @@ def write(results, out_dir):
     lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.",
              f"Metric: {results['metric']}. Made by `bench/speed_accuracy.py`.", ""]
     for name, sc in results["scenes"].items():
+        other = "interior rel. RMSE" if name == "cornell" else (sc.get("region") or "")
         lines += [f"## {name} ({sc['vertices']:,} vertices; reference: {sc['reference']})", "",
-                  "| method | photons / spp | seconds | rel. RMSE | interior rel. RMSE |", "| --- | --- | --- | --- | --- |"]
+                  f"| method | photons / spp | seconds | rel. RMSE | {other} |", "| --- | --- | --- | --- | --- |"]
         for r in sc["rows"]:
-            inter = f"{r['error_interior']:.4f}" if "error_interior" in r else ""
-            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {inter} |")
+            extra = r.get("error_interior", r.get("region"))
+            extra = "" if extra is None else f"{extra:+.4f}"
+            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |")
         if "bias_variance" in sc:
             lines += ["", "| radius / auto | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
             for r in sc["bias_variance"]:

@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..detp_addon.bake import BakeReport, BakeSettings, bake
+from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
+from ..detp_addon.quantities import UNITS
 from ..detp_addon.scene import Scene
 from .extract import ExtractError, check_bake_objects, extract_bake_mesh, extract_scene
-from .write import ColorAttributeWriter
+from .write import ColorAttributeWriter, LightmapWriter
 
 
 @dataclass
@@ -30,6 +32,16 @@ class BakeJob:
     attribute: str
     notes: set = field(default_factory=set)
     extract_s: float = 0.0
+    # Image target only.
+    texels: list = field(default_factory=list)  # TexelDiscs per object
+    uv_maps: list = field(default_factory=list)  # UV map name per object
+    created_uv: list = field(default_factory=list)  # (object, UV name, previously active UV) this bake made
+    margin: int = 16
+    output_dir: str = ""
+    warnings: list = field(default_factory=list)
+    images: list = field(default_factory=list)  # image names written
+    exrs: list = field(default_factory=list)  # EXR paths written
+    created_uv_done: list = field(default_factory=list)  # created_uv, once the bake has been written
 
 
 def settings_from(props) -> BakeSettings:
@@ -44,7 +56,7 @@ def prepare(context, objects=None) -> BakeJob:
     objects = list(context.selected_objects if objects is None else objects)
     check_bake_objects(objects)
     if props.target == "IMAGE_TEXTURES":
-        raise ExtractError("the Image Textures target is not available yet: bake to a Color Attribute")
+        return _prepare_images(context, props, objects)
     if not props.attribute.strip():
         raise ExtractError("the attribute name is empty")
     settings = settings_from(props)
@@ -59,12 +71,110 @@ def prepare(context, objects=None) -> BakeJob:
                    time.perf_counter() - t)
 
 
+def _prepare_images(context, props, objects) -> BakeJob:
+    """The lightmap target: UV maps (created where missing), texel discs per object."""
+    from . import lightmap
+
+    settings = settings_from(props)
+    settings.validate()
+    if props.resolution < 1:
+        raise ExtractError("the lightmap resolution must be at least 1")
+    if props.margin < 0:
+        raise ExtractError("the margin must be >= 0")
+    t = time.perf_counter()
+    job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
+                  output_dir=lightmap.output_dir(props.output_dir))
+    try:
+        for obj in objects:
+            name = lightmap.resolve_uv(obj, props.uv_map.strip())
+            if name is None:
+                prev = obj.data.uv_layers.active.name if obj.data.uv_layers.active else None
+                name = lightmap.create_lightmap_uv(context, obj, int(props.resolution))
+                job.created_uv.append((obj, name, prev))
+                job.notes.add(f"'{obj.name}' had no UV map: created '{name}' with Smart UV Project")
+            job.uv_maps.append(name)
+        depsgraph = context.evaluated_depsgraph_get()
+        job.scene = extract_scene(depsgraph, notes=job.notes)
+        job.scene.validate()
+        for obj, uv in zip(objects, job.uv_maps):
+            pos, nrm, uvs, alb, tv = lightmap.texel_mesh_arrays(obj, depsgraph, uv)
+            if props.texels_per_meter > 0:
+                res = tx.resolution_for(pos, uvs, props.texels_per_meter)
+            else:
+                res = int(props.resolution)
+            td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
+                                radius_scale=settings.radius_scale)
+            job.texels.append(td)
+            job.meshes.append(td.discs)
+            job.warnings.extend(td.warnings)
+    except BaseException:
+        discard(job)
+        raise
+    job.extract_s = time.perf_counter() - t
+    return job
+
+
+def discard(job: BakeJob):
+    """Undo what ``prepare`` changed in the file (the UV maps it created); for failed or cancelled bakes."""
+    from . import lightmap
+
+    for obj, name, prev in reversed(job.created_uv):
+        lightmap.remove_uv(obj, name, prev)
+    job.created_uv = []
+
+
 def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeReport:
-    return bake(job.scene, job.meshes, job.settings, progress=progress, should_cancel=should_cancel, log=log)
+    report = bake(job.scene, job.meshes, job.settings, progress=progress, should_cancel=should_cancel, log=log)
+    report.warnings[:0] = job.warnings
+    return report
+
+
+def lightmap_pixels(td, values, margin):
+    """(H, W, 3) image of a TexelDiscs' values, row 0 at the bottom, islands extended by ``margin`` texels."""
+    img = td.image(values)
+    img, _ = tx.fill_margin(img, td.island.reshape(td.height, td.width), margin)
+    return img
+
+
+def exr_header(job: BakeJob, report: BakeReport, obj, td, uv) -> dict:
+    s = job.settings
+    r = td.discs.radii
+    return {"detpQuantity": s.quantity, "detpUnits": UNITS[s.quantity], "detpPhotons": int(report.photons),
+            "detpRadius": float(s.radius), "detpRadiusRule": ("fixed" if s.radius > 0 else
+                                                                f"auto: {s.radius_scale:g} x sqrt(world area per texel)"),
+            "detpRadiusMedian": float(np.median(r)), "detpSeed": int(s.seed), "detpBounces": int(s.max_bounces),
+            "detpObject": obj.name, "detpUVMap": uv, "detpMargin": int(job.margin)}
+
+
+def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
+    from . import lightmap
+
+    writer = LightmapWriter()
+    lines, paths = [], []
+    for obj, td, uv, values in zip(job.objects, job.texels, job.uv_maps, report.values):
+        path = lightmap.exr_path(job.output_dir, obj)
+        if path in paths:
+            raise ExtractError(f"two objects would write {path}: rename one of them")
+        paths.append(path)
+        writer.stage(f"{obj.name}_DETP", lightmap_pixels(td, values, job.margin), path,
+                     exr_header(job, report, obj, td, uv))
+    try:
+        writer.commit()
+    except Exception:
+        discard(job)
+        raise
+    job.images, job.exrs = list(writer.created_images), paths
+    for obj, td, uv, img, path in zip(job.objects, job.texels, job.uv_maps, job.images, paths):
+        lines.append(f"{obj.name}: {td.stats['texels']:,} texels of {td.width} x {td.height} through UV map "
+                     f"'{uv}' -> image '{img}', {path}")
+    job.created_uv_done, job.created_uv = job.created_uv, []  # the bake is done: keep them
+    return lines
 
 
 def write(job: BakeJob, report: BakeReport) -> list[str]:
     """Write every object's result; returns one line per object."""
+    if job.target == "IMAGE_TEXTURES":
+        return _write_images(job, report)
     writer = ColorAttributeWriter(job.attribute)
     lines = []
     for obj, ds, values in zip(job.objects, report.discs, report.values):
@@ -82,6 +192,11 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
     s.update(quantity=job.settings.quantity, radius=job.settings.radius, seed=job.settings.seed,
              max_bounces=job.settings.max_bounces, target=job.target, attribute=job.attribute,
              objects=[o.name for o in job.objects], notes=sorted(job.notes))
+    if job.target == "IMAGE_TEXTURES":
+        s.update(images=job.images, exr=job.exrs, uv_maps=job.uv_maps, margin=job.margin,
+                 resolution=[[t.width, t.height] for t in job.texels],
+                 texels=[t.stats["texels"] for t in job.texels],
+                 created_uv_maps=[f"{o.name}:{n}" for o, n, _ in job.created_uv_done])
     return json.dumps(s)
 
 

@@ -11,7 +11,7 @@ from ..detp_addon.scene import SceneError
 from . import bake_job
 from .extract import ExtractError
 
-USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError)
+USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError, OSError)
 
 
 def log_line(msg):
@@ -38,6 +38,7 @@ class DETP_OT_bake(bpy.types.Operator):
     def execute(self, context):
         t0 = time.perf_counter()
         props = context.scene.detp
+        job = None
         try:
             job = bake_job.prepare(context)
             for note in sorted(job.notes):
@@ -45,11 +46,19 @@ class DETP_OT_bake(bpy.types.Operator):
             report = bake_job.run(job, log=log_line)
             lines = bake_job.write(job, report)
         except Cancelled:
+            if job is not None:
+                bake_job.discard(job)
             self.report({"WARNING"}, "Bake cancelled: nothing was written")
             return {"CANCELLED"}
         except USER_ERRORS as exc:
+            if job is not None:
+                bake_job.discard(job)
             self.report({"ERROR"}, f"Bake failed: {exc}")
             return {"CANCELLED"}
+        except BaseException:
+            if job is not None:
+                bake_job.discard(job)
+            raise
         total = time.perf_counter() - t0
         for w in report.warnings:
             self.report({"WARNING"}, w)

@@ -26,6 +26,15 @@ def _parser():
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")
         sp.add_argument("--attribute", help="color attribute name (default DETP_Lighting)")
+        sp.add_argument("--target", choices=["VERTEX_COLORS", "IMAGE_TEXTURES"],
+                        help="bake to a color attribute (default) or to a lightmap image per object")
+        sp.add_argument("--resolution", type=int, help="lightmap width and height in texels (default 512)")
+        sp.add_argument("--texels-per-meter", type=float, dest="texels_per_meter",
+                        help="lightmap density instead of a fixed resolution (0 = use --resolution)")
+        sp.add_argument("--margin", type=int, help="texels to extend each UV island by (default 16)")
+        sp.add_argument("--uv-map", dest="uv_map", help="UV map to bake through (default: the active one)")
+        sp.add_argument("--output-dir", dest="output_dir",
+                        help="folder for the OpenEXR lightmaps (default //detp_bake/ next to the .blend)")
         sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
 
     b = sub.add_parser("bake", help="bake the mesh objects of a .blend and save the result")
@@ -47,10 +56,14 @@ def _log(msg):
 def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
                       ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
-                      ("attribute", "attribute")):
+                      ("attribute", "attribute"), ("target", "target"), ("resolution", "resolution"),
+                      ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):
         v = getattr(args, arg, None)
         if v is not None:
             setattr(props, prop, v)
+    out_dir = getattr(args, "output_dir", None)
+    if out_dir:
+        props.output_dir = os.path.abspath(out_dir) + os.sep
 
 
 def _select(bpy, objects):

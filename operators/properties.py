@@ -33,6 +33,14 @@ class DETPSettings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same bake")
     resolution: IntProperty(name="Resolution", default=512, min=8, soft_max=8192,
                             description="Lightmap width and height in texels")
+    uv_map: StringProperty(name="UV Map", default="",
+                           description="UV map to bake the lightmap through; empty = the active one (a mesh with "
+                                       "none gets a new 'DETP_Lightmap' map from Smart UV Project)")
+    texels_per_meter: FloatProperty(name="Texels per Metre", default=0.0, min=0.0, soft_max=4096.0,
+                                    description="Lightmap density: each object's resolution from its world area "
+                                                "and UV area; 0 = use Resolution for every object")
+    margin: IntProperty(name="Margin", default=16, min=0, soft_max=64, subtype="PIXEL",
+                        description="Texels to extend each UV island outward (like Cycles' Extend margin)")
     output_dir: StringProperty(name="Output", default="//detp_bake/", subtype="DIR_PATH",
                                description="Folder for the OpenEXR lightmaps")
     last_bake: StringProperty(name="Last Bake", default="", options={"SKIP_SAVE"},

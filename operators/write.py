@@ -71,3 +71,105 @@ class ColorAttributeWriter:
                 ca.active_color = ca[st["active"]]
             if 0 <= st["render"] < len(ca):
                 ca.render_color_index = st["render"]
+
+
+class LightmapWriter:
+    """Float images and OpenEXR files of baked lightmaps, all or nothing.
+
+    ``stage`` keeps (object name, image name, pixels, EXR path, header). ``commit`` first writes every EXR to a
+    temporary name in its folder, then fills the Blender images (creating them, or updating a float image of
+    the same name in place), then moves the EXRs into place with ``os.replace``. If anything fails, the images
+    it created are removed, updated ones get their old pixels back, temporary files are deleted and EXRs it
+    had already replaced are put back, so a failed bake leaves the file and the folder as they were.
+    Pixels are (H, W, 3) float with row 0 at the *bottom* (Blender's order); the EXR's first scanline is the
+    top of the image.
+    """
+
+    def __init__(self):
+        self.staged = []
+        self.created_images = []
+
+    def stage(self, image_name, pixels, path, header):
+        px = np.asarray(pixels, dtype=np.float32)
+        if px.ndim != 3 or px.shape[2] != 3:
+            raise ValueError(f"{image_name}: pixels must be (H, W, 3), got {px.shape}")
+        self.staged.append((image_name, np.nan_to_num(px, nan=0.0, posinf=0.0, neginf=0.0), path, dict(header)))
+
+    @staticmethod
+    def write_exr(path, pixels_bottom_up, header):
+        import OpenEXR
+
+        h = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **header}
+        top_down = np.ascontiguousarray(pixels_bottom_up[::-1], dtype=np.float32)
+        OpenEXR.File(h, {"RGB": top_down}).write(path)
+
+    def commit(self):
+        import os
+        import tempfile
+
+        import bpy
+
+        temps, images, moved = [], [], []
+        try:
+            for name, px, path, header in self.staged:
+                folder = os.path.dirname(path)
+                os.makedirs(folder, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(prefix=".detp_", suffix=".exr.tmp", dir=folder)
+                os.close(fd)
+                temps.append(tmp)
+                self.write_exr(tmp, px, header)
+            for (name, px, path, header) in self.staged:
+                H, W = px.shape[:2]
+                rgba = np.ones((H, W, 4), dtype=np.float32)
+                rgba[..., :3] = px
+                img = bpy.data.images.get(name)
+                if img is not None and img.is_float and img.source == "GENERATED" and img.channels == 4:
+                    old = np.empty(len(img.pixels), dtype=np.float32)
+                    img.pixels.foreach_get(old)
+                    images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name)))
+                    if tuple(img.size) != (W, H):
+                        img.scale(W, H)
+                else:
+                    img = bpy.data.images.new(name, W, H, alpha=False, float_buffer=True)
+                    images.append(("created", img, None))
+                img.colorspace_settings.name = "Non-Color"
+                img.pixels.foreach_set(rgba.ravel())
+                img.update()
+                self.created_images.append(img.name)
+            for tmp, (name, px, path, header) in zip(temps, self.staged):
+                backup = None
+                if os.path.exists(path):
+                    fd, backup = tempfile.mkstemp(prefix=".detp_", suffix=".exr.bak", dir=os.path.dirname(path))
+                    os.close(fd)
+                    os.replace(path, backup)
+                moved.append((path, backup))
+                os.replace(tmp, path)
+            for _path, backup in moved:
+                if backup is not None:
+                    os.remove(backup)
+            # Pack the pixels into the .blend, so the images survive a save and reload (Blender packs float
+            # images as OpenEXR); the EXR files beside it are the lightmaps for other tools.
+            # A fake user keeps an image no material uses yet in the saved file.
+            for _kind, img, _old in images:
+                img.pack()
+                img.use_fake_user = True
+        except Exception:
+            for path, backup in reversed(moved):
+                if backup is not None:
+                    os.replace(backup, path)
+                elif os.path.exists(path):
+                    os.remove(path)
+            for kind, img, old in reversed(images):
+                if kind == "created":
+                    bpy.data.images.remove(img)
+                else:
+                    size, buf, cs = old
+                    if tuple(img.size) != size:
+                        img.scale(*size)
+                    img.pixels.foreach_set(buf)
+                    img.colorspace_settings.name = cs
+            for tmp in temps:
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+            self.created_images = []
+            raise

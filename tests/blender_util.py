@@ -113,3 +113,75 @@ def cycles_vertex_bake(objs, samples=64, name="CyclesRef", with_color=False, bou
     for ob in objs:
         out.append(point_values(ob, name))
     return out
+
+
+def set_uvs(obj, fn, name="UVMap"):
+    """Give obj a UV map whose corner UVs are fn(corner world-less positions (C,3), face centres (C,3)) -> (C,2)."""
+    me = obj.data
+    layer = me.uv_layers.get(name) or me.uv_layers.new(name=name)
+    C = len(me.loops)
+    cv = np.empty(C, dtype=np.int32)
+    me.loops.foreach_get("vertex_index", cv)
+    co = np.empty(len(me.vertices) * 3, dtype=np.float32)
+    me.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    fc = np.empty(len(me.polygons) * 3, dtype=np.float32)
+    me.polygons.foreach_get("center", fc)
+    ls = np.empty(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get("loop_start", ls)
+    lt = np.empty(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get("loop_total", lt)
+    face_of = np.repeat(np.arange(len(me.polygons)), lt)
+    uv = np.asarray(fn(co[cv], fc.reshape(-1, 3)[face_of]), dtype=np.float32)
+    me.uv_layers[name].data.foreach_set("uv", uv.ravel())
+    me.uv_layers.active = me.uv_layers[name]
+    return name
+
+
+def image_pixels(img):
+    """(H, W, 3) float64 pixels of a Blender image, row 0 at the bottom."""
+    W, H = img.size
+    buf = np.empty(W * H * 4, dtype=np.float32)
+    img.pixels.foreach_get(buf)
+    return buf.reshape(H, W, 4)[..., :3].astype(np.float64)
+
+
+def cycles_image_bake(obj, resolution, samples=32, margin=16, bounces=4, seed=0, with_color=False, name="CyclesLM"):
+    """Cycles' DIFFUSE bake (E/pi) of obj into a float image through its active UV map; returns (H, W, 3)."""
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.cycles.use_adaptive_sampling = False
+    scene.cycles.use_denoising = False
+    scene.cycles.seed = seed
+    scene.cycles.diffuse_bounces = bounces
+    scene.cycles.max_bounces = max(bounces, 12)
+    bk = scene.render.bake
+    bk.target = "IMAGE_TEXTURES"
+    bk.margin = margin
+    bk.margin_type = "EXTEND"
+    img = bpy.data.images.get(name)
+    if img is not None:
+        bpy.data.images.remove(img)
+    img = bpy.data.images.new(name, resolution, resolution, alpha=False, float_buffer=True)
+    img.colorspace_settings.name = "Non-Color"
+    added = []
+    for slot in obj.material_slots:
+        nt = slot.material.node_tree
+        node = nt.nodes.new("ShaderNodeTexImage")
+        node.image = img
+        for n in nt.nodes:
+            n.select = False
+        node.select = True
+        nt.nodes.active = node
+        added.append((nt, node))
+    select_only([obj])
+    passes = {"DIRECT", "INDIRECT"} | ({"COLOR"} if with_color else set())
+    try:
+        bpy.ops.object.bake(type="DIFFUSE", pass_filter=passes, target="IMAGE_TEXTURES", margin=margin,
+                            margin_type="EXTEND", use_clear=True)
+        return image_pixels(img)
+    finally:
+        for nt, node in added:
+            nt.nodes.remove(node)

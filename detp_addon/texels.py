@@ -1,0 +1,327 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Lightmap texels as estimation discs, and the margin around UV islands (no bpy).
+
+Texel grid: ``width`` x ``height`` texels over the UV square; texel (x, y)
+covers u in [x, x+1)/width, v in [y, y+1)/height, so row 0 is the *bottom* of
+the image (v = 0), as in Blender's pixel buffer. Flat texel index = y*width + x.
+
+Coverage, per UV triangle:
+- a texel whose centre lies inside the triangle (barycentrics >= 0) is sampled
+  at its centre;
+- conservative coverage: a texel whose square overlaps the triangle (exact
+  separating-axis test) but whose centre lies outside it is sampled at the
+  point of the triangle nearest to its centre. Thin triangles thus still get
+  texels, and the texels along an island's border are sampled *on* the border
+  edge, so the two sides of a UV seam read the same world points.
+- where several triangles claim a texel it goes to the one whose boundary its
+  centre is deepest inside (or, outside all, nearest to). Texels whose centre is
+  strictly inside (by 1e-3 texel) two triangles are counted as overlapping UVs.
+
+Each covered texel becomes a disc at the world position of its sample point,
+with the normal interpolated from the triangle's corner normals (the face
+normal where those cancel) and the triangle's albedo.
+
+Radius rule (automatic, ``radius == 0``): r = ``radius_scale`` x s, with
+s = sqrt(world area per texel) = sqrt(A_world / A_uv_texels) of the texel's
+triangle (A_uv_texels: the triangle's UV area measured in texels). With the
+default scale 1 the disc covers pi ~ 3.1 texels' worth of surface, so
+neighbouring discs overlap about 3x: sharp, but noisy unless the photon count
+is high; set ``radius`` (world units) for a smoother bake at a given photon
+count (the noise goes as 1/r, the blur as r).
+
+Concave reach is left None for texels: on flat triangles there is nothing to
+carry on; on curved, smooth-shaded meshes the tangent disc can lean behind the
+facet and read low (see discs.py and REFERENCE.md).
+
+Margin: ``fill_margin`` grows every island outward one texel at a time
+(8-neighbourhood) for ``margin`` steps, as Cycles' EXTEND margin does: an
+empty texel reached at step k (its Chebyshev distance to the nearest covered
+texel is k) takes its value from already-filled neighbours *of a single
+island* (the island with most such neighbours, ties to the lowest label): the
+mean of those sharing an edge with it, or of the diagonal ones if none does.
+A straight border is so extended unchanged along rows or columns, values never
+bleed from one island into another, and covered texels are never overwritten.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .discs import DiscError, DiscSet
+
+INSIDE_EPS = 1e-3  # texels: "strictly inside" for the overlap count
+
+
+@dataclass
+class TexelDiscs:
+    """Discs of one object's lightmap and where they go in the image."""
+
+    discs: DiscSet  # domain 'TEXEL'; element_to_disc is (height*width,), -1 for empty texels
+    width: int
+    height: int
+    island: np.ndarray  # (height*width,) island label of each covered texel, -1 empty
+    n_islands: int
+    warnings: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def covered(self):
+        return self.discs.element_to_disc >= 0
+
+    def image(self, values, fill=0.0):
+        """(height, width, C) image of per-disc ``values``, empty texels set to ``fill``."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim == 1:
+            values = values[:, None]
+        img = np.full((self.height * self.width, values.shape[1]), fill, dtype=np.float64)
+        idx = self.discs.element_to_disc
+        img[idx >= 0] = values[idx[idx >= 0]]
+        return img.reshape(self.height, self.width, -1)
+
+
+def uv_islands(tri_verts, tri_uv, tol=1e-6):
+    """Island label per triangle: triangles sharing a corner (same vertex and same UV) are connected."""
+    tri_verts = np.asarray(tri_verts, dtype=np.int64)
+    T = len(tri_verts)
+    if T == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    q = np.round(np.asarray(tri_uv, dtype=np.float64).reshape(-1, 2) / tol).astype(np.int64)
+    key = np.column_stack([tri_verts.reshape(-1), q])
+    _, node = np.unique(key, axis=0, return_inverse=True)
+    node = node.reshape(T, 3)
+    parent = np.arange(int(node.max()) + 1)
+
+    def find(a):
+        root = a
+        while parent[root] != root:
+            root = parent[root]
+        while parent[a] != root:
+            parent[a], a = root, parent[a]
+        return root
+
+    for a, b, c in node.tolist():
+        ra, rb, rc = find(a), find(b), find(c)
+        m = min(ra, rb, rc)
+        parent[ra] = parent[rb] = parent[rc] = m
+    roots = np.array([find(a) for a in node[:, 0].tolist()])
+    _, labels = np.unique(roots, return_inverse=True)
+    return labels.astype(np.int64), int(labels.max()) + 1
+
+
+def _closest_on_segment(p, a, b):
+    ab = b - a
+    t = np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    return a + t[:, None] * ab
+
+
+def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tri_verts=None,
+                radius=0.0, radius_scale=1.0, chunk=1 << 21) -> TexelDiscs:
+    """Discs for every covered texel of a ``width`` x ``height`` lightmap; see the module doc.
+
+    tri_pos (T,3,3) world corner positions, tri_nrm (T,3,3) world corner normals, tri_uv (T,3,2),
+    tri_albedo (T,3), tri_verts (T,3) vertex indices (for the islands; default: every triangle its own).
+    """
+    W, H = int(width), int(height)
+    if W < 1 or H < 1:
+        raise DiscError("the lightmap resolution must be at least 1 x 1")
+    if radius < 0 or not np.isfinite(radius):
+        raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+    P = np.asarray(tri_pos, dtype=np.float64).reshape(-1, 3, 3)
+    N = np.asarray(tri_nrm, dtype=np.float64).reshape(-1, 3, 3)
+    UV = np.asarray(tri_uv, dtype=np.float64).reshape(-1, 3, 2)
+    A = np.asarray(tri_albedo, dtype=np.float64).reshape(-1, 3)
+    T = len(P)
+    warnings: list[str] = []
+    if T == 0:
+        raise DiscError(f"mesh '{name}' has no faces to bake")
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(UV))):
+        raise DiscError(f"mesh '{name}' has NaN or infinite coordinates or UVs")
+    if tri_verts is None:
+        tri_verts = np.arange(3 * T).reshape(T, 3)
+    tri_island, n_islands = uv_islands(tri_verts, UV)
+
+    # Texel-space corners, world areas, UV areas (in texels).
+    X = UV * np.array([W, H], dtype=np.float64)
+    e1, e2 = X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]
+    area2_uv = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]  # signed, twice the area
+    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    area_w = 0.5 * np.linalg.norm(fn, axis=1)
+    ok_uv = np.abs(area2_uv) > 1e-9 * max(W, H)  # below that the UV triangle has no interior
+    ok_w = area_w > 1e-24
+    n_zero_uv = int((~ok_uv).sum())
+    n_zero_w = int((ok_uv & ~ok_w).sum())
+    if n_zero_uv:
+        warnings.append(f"{name}: {n_zero_uv} triangle(s) have zero UV area and get no texels")
+    if n_zero_w:
+        warnings.append(f"{name}: {n_zero_w} triangle(s) have zero world area and get no texels")
+    outside = ~np.all((UV >= -1e-6) & (UV <= 1 + 1e-6), axis=(1, 2))
+    if outside.any():
+        warnings.append(f"{name}: {int(outside.sum())} triangle(s) reach outside the 0..1 UV square; "
+                        "the parts outside are not baked")
+    use = np.nonzero(ok_uv & ok_w)[0]
+    spacing = np.sqrt(area_w / np.maximum(0.5 * np.abs(area2_uv), 1e-300))
+
+    # Candidate texels: each triangle's bounding box (conservative: texel squares touching it).
+    lo = np.clip(np.floor(X[use].min(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
+    hi = np.clip(np.floor(X[use].max(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
+    span = hi - lo + 1
+    per = span.prod(axis=1)
+
+    best_score = np.full(W * H, -np.inf)
+    best_tri = np.full(W * H, -1, dtype=np.int64)
+    best_pt = np.zeros((W * H, 2))
+    inside_count = np.zeros(W * H, dtype=np.int32)
+    # Edge functions, normalised so they are signed distances in texels (positive inside).
+    sign = np.sign(area2_uv)
+    starts = np.concatenate([[0], np.cumsum(per)])
+    i0 = 0
+    while i0 < len(use):
+        i1 = int(np.searchsorted(starts, starts[i0] + chunk, side="right")) - 1
+        i1 = max(i1, i0 + 1)
+        sel = np.arange(i0, min(i1, len(use)))
+        i0 = sel[-1] + 1
+        cnt = per[sel]
+        k_of = np.repeat(sel, cnt)
+        k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        tx = lo[k_of, 0] + k % span[k_of, 0]
+        ty = lo[k_of, 1] + k // span[k_of, 0]
+        t = use[k_of]
+        c = np.column_stack([tx + 0.5, ty + 0.5])
+        tri = X[t]
+        dist_in = np.full(len(t), np.inf)
+        conservative = np.ones(len(t), dtype=bool)
+        for j in range(3):
+            a, b = tri[:, j], tri[:, (j + 1) % 3]
+            e = b - a
+            ln = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-300)
+            nx, ny = -e[:, 1] * sign[t] / ln, e[:, 0] * sign[t] / ln  # inward unit normal
+            dj = (c[:, 0] - a[:, 0]) * nx + (c[:, 1] - a[:, 1]) * ny
+            dist_in = np.minimum(dist_in, dj)
+            conservative &= dj > -0.5 * (np.abs(nx) + np.abs(ny)) + 1e-9
+        keep = conservative
+        t, c, tri, dist_in, tx, ty = t[keep], c[keep], tri[keep], dist_in[keep], tx[keep], ty[keep]
+        inside = dist_in >= 0
+        pt = c.copy()
+        score = dist_in.copy()
+        out = np.nonzero(~inside)[0]
+        if out.size:
+            cands = [_closest_on_segment(c[out], tri[out, j], tri[out, (j + 1) % 3]) for j in range(3)]
+            d2 = np.stack([((q - c[out]) ** 2).sum(axis=1) for q in cands], axis=1)
+            jb = np.argmin(d2, axis=1)
+            pt[out] = np.stack(cands, axis=1)[np.arange(out.size), jb]
+            score[out] = -np.sqrt(d2[np.arange(out.size), jb])
+        flat = ty * W + tx
+        np.add.at(inside_count, flat[dist_in > INSIDE_EPS], 1)
+        # Keep the best candidate per texel: sort by score, last write wins.
+        order = np.argsort(score, kind="stable")
+        flat, score, t, pt = flat[order], score[order], t[order], pt[order]
+        better = score > best_score[flat]
+        flat, score, t, pt = flat[better], score[better], t[better], pt[better]
+        best_score[flat] = score
+        best_tri[flat] = t
+        best_pt[flat] = pt
+
+    covered = np.nonzero(best_tri >= 0)[0]
+    M = len(covered)
+    n_overlap = int((inside_count > 1).sum())
+    if n_overlap:
+        warnings.append(f"{name}: {n_overlap} texel(s) are covered by more than one triangle "
+                        "(overlapping UV islands or folded UVs); each takes one of them")
+    if M == 0:
+        raise DiscError(f"mesh '{name}' covers no texel of its UV map at {W} x {H}: check its UVs")
+    t = best_tri[covered]
+    q = best_pt[covered]
+    # Barycentrics of the sample point in its triangle.
+    tri = X[t]
+    v0, v1, v2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], q - tri[:, 0]
+    den = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    b1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / den
+    b2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / den
+    bary = np.clip(np.column_stack([1 - b1 - b2, b1, b2]), 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    centers = np.einsum("ij,ijk->ik", bary, P[t])
+    nrm = np.einsum("ij,ijk->ik", bary, N[t])
+    nl = np.linalg.norm(nrm, axis=1)
+    face_n = fn[t] / np.maximum(2 * area_w[t], 1e-300)[:, None]
+    bad = ~np.isfinite(nl) | (nl < 1e-6)
+    normals = np.where(bad[:, None], face_n, nrm / np.where(bad, 1.0, nl)[:, None])
+    radii = np.full(M, float(radius)) if radius > 0 else radius_scale * spacing[t]
+    e2d = np.full(W * H, -1, dtype=np.int64)
+    e2d[covered] = np.arange(M)
+    island = np.full(W * H, -1, dtype=np.int64)
+    island[covered] = tri_island[t]
+    ds = DiscSet(name, centers, normals, radii, A[t], "TEXEL", e2d, 0, None)
+    stats = {"texels": M, "islands": n_islands, "overlap_texels": n_overlap, "zero_uv_triangles": n_zero_uv,
+             "texel_spacing_median": float(np.median(spacing[t]))}
+    return TexelDiscs(ds, W, H, island, n_islands, warnings, stats)
+
+
+_NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+
+
+def _shift(a, dy, dx, fill):
+    """b[y, x] = a[y + dy, x + dx] (``fill`` outside)."""
+    H, W = a.shape[:2]
+    b = np.full_like(a, fill)
+    ys, yd = (slice(dy, H), slice(0, H - dy)) if dy >= 0 else (slice(0, H + dy), slice(-dy, H))
+    xs, xd = (slice(dx, W), slice(0, W - dx)) if dx >= 0 else (slice(0, W + dx), slice(-dx, W))
+    b[yd, xd] = a[ys, xs]
+    return b
+
+
+def fill_margin(image, island, margin):
+    """Grow islands outward by ``margin`` texels, one island per texel; see the module doc.
+
+    image (H, W, C), island (H, W) labels (-1 empty). Returns (filled image, filled labels).
+    """
+    img = np.array(image, dtype=np.float64, copy=True)
+    lab = np.array(island, dtype=np.int64, copy=True)
+    H, W = lab.shape
+    C = img.shape[2]
+    for _ in range(int(margin)):
+        empty = lab < 0
+        if not empty.any():
+            break
+        nb_lab = np.stack([_shift(lab, dy, dx, -1) for dy, dx in _NEIGHBOURS])  # (8, H, W)
+        frontier = empty & (nb_lab >= 0).any(axis=0)
+        if not frontier.any():
+            break
+        ys, xs = np.nonzero(frontier)
+        L = nb_lab[:, ys, xs].T  # (F, 8)
+        # The island with most filled neighbours, ties to the lowest label.
+        valid = L >= 0
+        big = np.iinfo(np.int64).max
+        Ls = np.where(valid, L, big)
+        counts = (Ls[:, :, None] == Ls[:, None, :]).sum(axis=2) * valid
+        key = counts.astype(np.float64) * 1e12 - np.where(valid, L, 0)  # more neighbours first, then lower label
+        key = np.where(valid, key, -np.inf)
+        choice = Ls[np.arange(len(ys)), np.argmax(key, axis=1)]
+        sel = valid & (L == choice[:, None])
+        # Its edge-adjacent neighbours of that island if it has any, else its diagonal ones: a straight
+        # border is extended along the rows or columns unchanged.
+        ortho = np.array([abs(dy) + abs(dx) == 1 for dy, dx in _NEIGHBOURS])
+        has_ortho = (sel & ortho[None]).any(axis=1)
+        sel &= np.where(has_ortho[:, None], ortho[None], ~ortho[None])
+        acc = np.zeros((len(ys), C))
+        for k, (dy, dx) in enumerate(_NEIGHBOURS):
+            yy, xx = ys + dy, xs + dx
+            inb = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W) & sel[:, k]
+            acc[inb] += img[yy[inb], xx[inb]]
+        img[ys, xs] = acc / sel.sum(axis=1, keepdims=True)
+        lab[ys, xs] = choice
+    return img, lab
+
+
+def resolution_for(tri_pos, tri_uv, texels_per_meter, lo=8, hi=8192):
+    """Square resolution giving ``texels_per_meter`` texels per world metre, from the mesh's world/UV area ratio."""
+    P = np.asarray(tri_pos, dtype=np.float64).reshape(-1, 3, 3)
+    UV = np.asarray(tri_uv, dtype=np.float64).reshape(-1, 3, 2)
+    aw = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1).sum()
+    e1, e2 = UV[:, 1] - UV[:, 0], UV[:, 2] - UV[:, 0]
+    au = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    if au <= 0 or aw <= 0:
+        return lo
+    res = float(texels_per_meter) * np.sqrt(aw / au)
+    return int(np.clip(4 * np.ceil(res / 4), lo, hi))

@@ -1,0 +1,139 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The Blender side of the lightmap target: UV maps, texel mesh arrays, output paths."""
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+
+import bpy
+import numpy as np
+
+from .extract import ExtractError, _matrix, _slot_colors, _to_world
+
+LIGHTMAP_UV = "DETP_Lightmap"
+ISLAND_GAP_TEXELS = 4  # gap between the islands smart_project packs, in texels of the lightmap
+
+
+def resolve_uv(obj, requested: str) -> str | None:
+    """The UV map to bake through: the requested one, else the active one; None if the mesh has none."""
+    uvs = obj.data.uv_layers
+    if requested:
+        if uvs.get(requested) is None:
+            raise ExtractError(f"'{obj.name}' has no UV map named '{requested}' "
+                               f"(it has: {', '.join(u.name for u in uvs) or 'none'})")
+        return requested
+    if len(uvs) == 0:
+        return None
+    return (uvs.active or uvs[0]).name
+
+
+def create_lightmap_uv(context, obj, resolution: int) -> str:
+    """Unwrap ``obj`` with Blender's Smart UV Project into a new UV map; returns its name.
+
+    The existing UV maps are left as they were (and the active one stays active).
+    """
+    me = obj.data
+    old_active = me.uv_layers.active.name if me.uv_layers.active else None
+    name = LIGHTMAP_UV
+    k = 1
+    while me.uv_layers.get(name) is not None:
+        name = f"{LIGHTMAP_UV}.{k:03d}"
+        k += 1
+    layer = me.uv_layers.new(name=name, do_init=False)
+    if layer is None:
+        raise ExtractError(f"'{obj.name}' cannot take another UV map (Blender allows 8)")
+    me.uv_layers.active = layer
+    vl = context.view_layer
+    prev_active = vl.objects.active
+    prev_sel = [o for o in vl.objects if o.select_get()]
+    prev_mode = obj.mode
+    try:
+        for o in prev_sel:
+            o.select_set(False)
+        obj.select_set(True)
+        vl.objects.active = obj
+        with contextlib.redirect_stdout(io.StringIO()):
+            bpy.ops.object.mode_set(mode="EDIT")
+            bpy.ops.mesh.select_all(action="SELECT")
+            bpy.ops.uv.smart_project(angle_limit=math.radians(66.0),
+                                     island_margin=min(0.1, ISLAND_GAP_TEXELS / max(resolution, 8)),
+                                     area_weight=0.0, correct_aspect=True, scale_to_bounds=False)
+            bpy.ops.object.mode_set(mode="OBJECT")
+    except Exception as exc:
+        if obj.mode != "OBJECT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        remove_uv(obj, name, old_active)
+        raise ExtractError(f"could not unwrap '{obj.name}' into a lightmap UV map: {exc}") from exc
+    finally:
+        obj.select_set(False)
+        for o in prev_sel:
+            o.select_set(True)
+        vl.objects.active = prev_active
+        if prev_mode != "OBJECT" and obj.mode != prev_mode:
+            with contextlib.suppress(Exception):
+                bpy.ops.object.mode_set(mode=prev_mode)
+    if old_active is not None and me.uv_layers.get(old_active) is not None:
+        me.uv_layers.active = me.uv_layers[old_active]
+    return name
+
+
+def remove_uv(obj, name, restore_active=None):
+    """Remove the UV map ``name`` (one this bake created) and restore the active one."""
+    me = obj.data
+    layer = me.uv_layers.get(name)
+    if layer is not None:
+        me.uv_layers.remove(layer)
+    if restore_active and me.uv_layers.get(restore_active) is not None:
+        me.uv_layers.active = me.uv_layers[restore_active]
+
+
+def texel_mesh_arrays(obj, depsgraph, uv_name):
+    """World-space triangles of the evaluated mesh: positions, corner normals, UVs, albedo, vertex indices."""
+    ev = obj.evaluated_get(depsgraph)
+    mesh = ev.to_mesh()
+    try:
+        uv = mesh.uv_layers.get(uv_name)
+        if uv is None:
+            raise ExtractError(f"'{obj.name}': the UV map '{uv_name}' does not survive its modifiers")
+        M = _matrix(ev.matrix_world)
+        V, C = len(mesh.vertices), len(mesh.loops)
+        co = np.empty(V * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        pos = _to_world(M, co.reshape(V, 3).astype(np.float64))
+        mesh.calc_loop_triangles()
+        T = len(mesh.loop_triangles)
+        tl = np.empty(T * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("loops", tl)
+        tv = np.empty(T * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tv)
+        mi = np.empty(T, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("material_index", mi)
+        cn = np.empty(C * 3, dtype=np.float32)
+        mesh.corner_normals.foreach_get("vector", cn)
+        nmat = np.linalg.inv(M[:3, :3]).T
+        cn = cn.reshape(C, 3).astype(np.float64) @ nmat.T
+        cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-30)
+        uvs = np.empty(C * 2, dtype=np.float32)
+        uv.data.foreach_get("uv", uvs)
+        uvs = uvs.reshape(C, 2).astype(np.float64)
+        notes: set[str] = set()
+        a, _ = _slot_colors(ev, notes)
+        tl, tv = tl.reshape(T, 3), tv.reshape(T, 3)
+        albedo = a[np.clip(mi, 0, len(a) - 1)]
+        return pos[tv], cn[tl], uvs[tl], albedo, tv
+    finally:
+        ev.to_mesh_clear()
+
+
+def output_dir(path: str) -> str:
+    """Absolute folder for the EXRs: '//' is next to the .blend, or the working directory for an unsaved file."""
+    path = path or "//detp_bake/"
+    if path.startswith("//") and not bpy.data.filepath:
+        return os.path.abspath(os.path.join(os.getcwd(), path[2:]))
+    return os.path.abspath(bpy.path.abspath(path))
+
+
+def exr_path(folder: str, obj) -> str:
+    return os.path.join(folder, bpy.path.clean_name(obj.name) + ".exr")

@@ -21,13 +21,16 @@ Each covered texel becomes a disc at the world position of its sample point,
 with the normal interpolated from the triangle's corner normals (the face
 normal where those cancel) and the triangle's albedo.
 
-Radius rule (automatic, ``radius == 0``): r = ``radius_scale`` x s, with
-s = sqrt(world area per texel) = sqrt(A_world / A_uv_texels) of the texel's
-triangle (A_uv_texels: the triangle's UV area measured in texels). With the
-default scale 1 the disc covers pi ~ 3.1 texels' worth of surface, so
-neighbouring discs overlap about 3x: sharp, but noisy unless the photon count
-is high; set ``radius`` (world units) for a smoother bake at a given photon
-count (the noise goes as 1/r, the blur as r).
+Radius rule (automatic, ``radius == 0``): r = max(``radius_scale`` x s, r_min),
+with s = sqrt(world area per texel) = sqrt(A_world / A_uv_texels) of the
+texel's triangle (A_uv_texels: the triangle's UV area measured in texels), and
+``min_radius`` = r_min a noise floor the caller chooses (bake_job uses
+``noise_floor_radius``: the radius at which a disc would expect
+``TARGET_CROSSINGS`` = 100 crossings, 10% noise, if the photons spread evenly
+over the scene's surface area). At the footprint alone (scale 1) a disc covers
+pi ~ 3.1 texels' worth of surface: sharp, but at 512^2 and 1M photons the
+Cornell box reads ~58% noise per texel, which is why the floor exists. A
+``radius`` > 0 (world units) replaces both. Noise goes as 1/r, blur as r.
 
 Concave reach is left None for texels: on flat triangles there is nothing to
 carry on; on curved, smooth-shaded meshes the tangent disc can lean behind the
@@ -117,7 +120,7 @@ def _closest_on_segment(p, a, b):
 
 
 def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tri_verts=None,
-                radius=0.0, radius_scale=1.0, chunk=1 << 21) -> TexelDiscs:
+                radius=0.0, radius_scale=1.0, min_radius=0.0, chunk=1 << 21) -> TexelDiscs:
     """Discs for every covered texel of a ``width`` x ``height`` lightmap; see the module doc.
 
     tri_pos (T,3,3) world corner positions, tri_nrm (T,3,3) world corner normals, tri_uv (T,3,2),
@@ -247,7 +250,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     face_n = fn[t] / np.maximum(2 * area_w[t], 1e-300)[:, None]
     bad = ~np.isfinite(nl) | (nl < 1e-6)
     normals = np.where(bad[:, None], face_n, nrm / np.where(bad, 1.0, nl)[:, None])
-    radii = np.full(M, float(radius)) if radius > 0 else radius_scale * spacing[t]
+    radii = np.full(M, float(radius)) if radius > 0 else np.maximum(radius_scale * spacing[t], float(min_radius))
     e2d = np.full(W * H, -1, dtype=np.int64)
     e2d[covered] = np.arange(M)
     island = np.full(W * H, -1, dtype=np.int64)
@@ -312,6 +315,16 @@ def fill_margin(image, island, margin):
         img[ys, xs] = acc / sel.sum(axis=1, keepdims=True)
         lab[ys, xs] = choice
     return img, lab
+
+
+TARGET_CROSSINGS = 100.0
+
+
+def noise_floor_radius(scene_area, photons, target=TARGET_CROSSINGS):
+    """Radius of a disc expecting ``target`` crossings when ``photons`` spread evenly over ``scene_area``."""
+    if scene_area <= 0 or photons <= 0:
+        return 0.0
+    return float(np.sqrt(target * scene_area / (np.pi * photons)))
 
 
 def resolution_for(tri_pos, tri_uv, texels_per_meter, lo=8, hi=8192):

@@ -96,6 +96,7 @@ def _prepare_images(context, props, objects) -> BakeJob:
         depsgraph = context.evaluated_depsgraph_get()
         job.scene = extract_scene(depsgraph, notes=job.notes)
         job.scene.validate()
+        r_min = tx.noise_floor_radius(float(job.scene.areas.sum()), settings.photons)
         for obj, uv in zip(objects, job.uv_maps):
             pos, nrm, uvs, alb, tv = lightmap.texel_mesh_arrays(obj, depsgraph, uv)
             if props.texels_per_meter > 0:
@@ -103,7 +104,7 @@ def _prepare_images(context, props, objects) -> BakeJob:
             else:
                 res = int(props.resolution)
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
-                                radius_scale=settings.radius_scale)
+                                radius_scale=settings.radius_scale, min_radius=r_min)
             job.texels.append(td)
             job.meshes.append(td.discs)
             job.warnings.extend(td.warnings)
@@ -141,7 +142,7 @@ def exr_header(job: BakeJob, report: BakeReport, obj, td, uv) -> dict:
     r = td.discs.radii
     return {"detpQuantity": s.quantity, "detpUnits": UNITS[s.quantity], "detpPhotons": int(report.photons),
             "detpRadius": float(s.radius), "detpRadiusRule": ("fixed" if s.radius > 0 else
-                                                                f"auto: {s.radius_scale:g} x sqrt(world area per texel)"),
+                                f"auto: max({s.radius_scale:g} x sqrt(world area per texel), noise floor)"),
             "detpRadiusMedian": float(np.median(r)), "detpSeed": int(s.seed), "detpBounces": int(s.max_bounces),
             "detpObject": obj.name, "detpUVMap": uv, "detpMargin": int(job.margin)}
 

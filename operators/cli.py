@@ -43,7 +43,8 @@ def _parser():
     b.add_argument("--objects", help="comma-separated object names to bake (default: the file's selected meshes, "
                                      "or every renderable mesh if none is selected)")
     bake_options(b)
-    d = sub.add_parser("demo", help="build a Cornell box in code, bake it, write out/cornell.blend and out/demo.json")
+    d = sub.add_parser("demo", help="build a Cornell box in code, bake it, write out/cornell.blend, "
+                                         "out/demo.json and out/preview.png")
     d.add_argument("--out", default="out", help="output folder (default out/)")
     bake_options(d)
     return p
@@ -147,6 +148,8 @@ def cmd_demo(args):
     _register()
     scene = bpy.context.scene
     _apply_options(scene.detp, args)
+    if not args.output_dir:
+        scene.detp.output_dir = os.path.abspath(os.path.join(args.out, "detp_bake")) + os.sep
     _select(bpy, objs)
     n_verts = sum(len(o.data.vertices) for o in objs)
     _log(f"Cornell box: {len(objs)} meshes, {n_verts:,} vertices")
@@ -157,12 +160,31 @@ def cmd_demo(args):
     os.makedirs(args.out, exist_ok=True)
     blend = os.path.abspath(os.path.join(args.out, "cornell.blend"))
     bpy.ops.wm.save_as_mainfile(filepath=blend)
+    _preview(bpy, objs, args.out)
     summary["vertices"] = n_verts
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     with open(os.path.join(args.out, "demo.json"), "w") as f:
         json.dump(summary, f, indent=2)
     _log(f"wrote {blend} and {os.path.join(args.out, 'demo.json')}")
     return 0
+
+
+def _preview(bpy, objs, out):
+    """out/preview.png: the vertex bake seen from the scene camera; a warning, not a failure, without GL."""
+    from ..gpu.preview import PreviewUnavailable
+    from .preview_scene import write_preview
+
+    props = bpy.context.scene.detp
+    if props.target != "VERTEX_COLORS":
+        _log("no preview: it shows the color attribute bake (the default target)")
+        return
+    path = os.path.join(out, "preview.png")
+    try:
+        write_preview(bpy.context, objs, props.attribute, path, quantity=props.quantity)
+    except PreviewUnavailable as exc:
+        print(f"warning: no preview picture: {exc}", file=sys.stderr)
+        return
+    _log(f"wrote {path}")
 
 
 def main(argv=None):

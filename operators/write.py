@@ -123,10 +123,14 @@ class LightmapWriter:
                 rgba = np.ones((H, W, 4), dtype=np.float32)
                 rgba[..., :3] = px
                 img = bpy.data.images.get(name)
-                if img is not None and img.is_float and img.source == "GENERATED" and img.channels == 4:
+                # A float image of that name from an earlier bake (generated, or packed by this writer) is
+                # updated in place, so materials using it see the new bake; anything else gets a new image.
+                if (img is not None and img.is_float and img.channels == 4
+                        and (img.source == "GENERATED" or img.packed_file is not None)):
                     old = np.empty(len(img.pixels), dtype=np.float32)
                     img.pixels.foreach_get(old)
-                    images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name)))
+                    images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name,
+                                                    img.packed_file is not None)))
                     if tuple(img.size) != (W, H):
                         img.scale(W, H)
                 else:
@@ -163,11 +167,13 @@ class LightmapWriter:
                 if kind == "created":
                     bpy.data.images.remove(img)
                 else:
-                    size, buf, cs = old
+                    size, buf, cs, packed = old
                     if tuple(img.size) != size:
                         img.scale(*size)
                     img.pixels.foreach_set(buf)
                     img.colorspace_settings.name = cs
+                    if packed:
+                        img.pack()
             for tmp in temps:
                 if os.path.exists(tmp):
                     os.remove(tmp)

@@ -300,6 +300,8 @@ def test_against_cycles_image_bake(tmp_path):
         s.seed = seed
         assert bpy.ops.detp.bake() == {"FINISHED"}
         det.append(U.image_pixels(bpy.data.images["Plane_DETP"])[..., 0])
+    # A second bake updates the same image in place (materials using it see the new bake).
+    assert "Plane_DETP.001" not in bpy.data.images and not np.array_equal(det[0], det[1])
     c, d = np.mean(cyc, axis=0), np.mean(det, axis=0)
     # Compare where the disc (r = 0.08 = 1.3 texels) does not straddle the box's contact shadow edge or the
     # plane's border, and where it is lit: the disc average of a sharp edge is a real difference, not noise.

@@ -375,3 +375,50 @@ def test_command_line_image_target(pkg_path, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=out)
     img = bpy.data.images["Plane_DETP"]
     assert tuple(img.size) == (24, 24) and np.allclose(U.image_pixels(img), px[::-1], rtol=1e-3, atol=1e-4)
+
+
+def test_preview_renderer_tone_maps_and_depth_tests(tmp_path):
+    """gpu/preview.py alone: a near red triangle drawn before a far green one hides it; c=1 at exposure 1 is
+    Reinhard 0.5, sRGB 0.7354 -> 188/255."""
+    from detp_bake.gpu import preview
+
+    try:
+        ctx = preview.create_context()
+    except preview.PreviewUnavailable as exc:
+        pytest.skip(str(exc))
+    tri = np.array([[-1, -1, 0], [3, -1, 0], [-1, 3, 0]], dtype=np.float64)
+    near, far = tri + [0, 0, -0.5], tri + [0, 0, 0.5]  # identity mvp: clip z = world z, smaller is nearer
+    pos = np.concatenate([near, far, tri * 0.2 + [0.5, 0.5, -0.9]])
+    col = np.concatenate([np.tile([1.0, 0, 0], (3, 1)), np.tile([0, 1.0, 0], (3, 1)), np.tile([0, 0, 1.0], (3, 1))])
+    try:
+        img = preview.render(pos, col, np.eye(4), 32, 24, exposure=1.0, ctx=ctx)
+    finally:
+        ctx.release()
+    assert img.shape == (24, 32, 3)
+    assert tuple(img[12, 8]) == (188, 0, 0)  # red in front of green
+    # The small blue triangle sits at x, y in 0.3..0.9 of clip space, i.e. upper right: top rows come first.
+    assert img[24 - 1 - int((0.55 + 1) / 2 * 24), int((0.55 + 1) / 2 * 32), 2] == 188
+    assert img[1, 1, 2] == 0 and img[22, 30, 2] == 0
+    path = str(tmp_path / "p.png")
+    preview.write_png(path, img)
+    loaded = bpy.data.images.load(path)
+    px = np.array(loaded.pixels[:]).reshape(24, 32, 4)[::-1, :, :3]
+    assert np.array_equal(np.round(px * 255).astype(np.uint8), img)
+
+
+def test_demo_writes_a_preview(pkg_path, tmp_path):
+    r = _run_cli(pkg_path, "demo", "--out", str(tmp_path / "o"), "--photons", "30000", "--backend", "CPU")
+    assert r.returncode == 0, r.stdout + r.stderr
+    path = tmp_path / "o" / "preview.png"
+    if not path.exists():
+        assert "no preview picture" in r.stderr  # no GL here: a warning, not a crash
+        pytest.skip("no OpenGL context for the preview")
+    img = bpy.data.images.load(str(path))
+    assert tuple(img.size) == (640, 480)
+    px = np.array(img.pixels[:]).reshape(480, 640, 4)[::-1, :, :3]  # top row first, as in the file
+    left, right = px[200:280, 120:180].mean(axis=(0, 1)), px[200:280, 460:520].mean(axis=(0, 1))
+    # Red wall left, green wall right (tone mapping and sRGB compress the saturation: 0.78/0.37 and 0.53/0.73
+    # measured for R/G).
+    assert left[0] - left[1] > 0.1 and right[1] - right[0] > 0.1
+    light = px[77:88, 295:345].mean(axis=(0, 1))
+    assert light.min() > 0.95  # the area light on the ceiling

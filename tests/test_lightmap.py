@@ -422,3 +422,27 @@ def test_demo_writes_a_preview(pkg_path, tmp_path):
     assert left[0] - left[1] > 0.1 and right[1] - right[0] > 0.1
     light = px[77:88, 295:345].mean(axis=(0, 1))
     assert light.min() > 0.95  # the area light on the ceiling
+
+
+def test_thin_triangles_get_texels_and_density_sets_resolution():
+    from detp_bake.detp_addon import texels as tx
+
+    # A sliver 0.2 texel wide along a row of a 32 x 32 grid, between texel centres: centre sampling alone
+    # would give it no texel; conservative coverage gives it every texel its square touches, sampled on it.
+    W = 32
+    uv = np.array([[[2.0, 10.1], [30.0, 10.1], [30.0, 10.3]]]) / W
+    P = np.concatenate([uv[0] * 4.0, np.zeros((3, 1))], axis=1)[None]  # world = 4 x UV
+    N = np.tile([0.0, 0.0, 1.0], (1, 3, 1))
+    td = tx.texel_discs("sliver", P, N, uv, np.full((1, 3), 0.5), W, W)
+    rows = np.nonzero(td.covered.reshape(W, W).any(axis=1))[0]
+    assert list(rows) == [10] and 27 <= td.stats["texels"] <= 29
+    c = td.discs.centers[:, :2] / 4.0 * W  # back to texel units: every sample lies on the triangle
+    assert np.all((c[:, 1] >= 10.1 - 1e-9) & (c[:, 1] <= 10.3 + 1e-9) & (c[:, 0] >= 2 - 1e-9))
+    # Radius rule: sqrt(world area per texel) = 4 m / 32 texels = 0.125 m, or the floor if larger.
+    assert td.discs.radii == pytest.approx(np.full(len(td.discs.radii), 0.125))
+    td2 = tx.texel_discs("sliver", P, N, uv, np.full((1, 3), 0.5), W, W, min_radius=0.3)
+    assert np.all(td2.discs.radii == 0.3)
+    # Texels per metre: a 4 m plane mapped onto the whole UV square at 16 texels/m is 64 x 64.
+    sq = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float64)
+    Pw = np.concatenate([sq * 4.0, np.zeros((2, 3, 1))], axis=2)
+    assert tx.resolution_for(Pw, sq, 16.0) == 64

@@ -446,3 +446,26 @@ def test_thin_triangles_get_texels_and_density_sets_resolution():
     sq = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float64)
     Pw = np.concatenate([sq * 4.0, np.zeros((2, 3, 1))], axis=2)
     assert tx.resolution_for(Pw, sq, 16.0) == 64
+
+
+def test_named_uv_map_is_used_and_others_untouched(tmp_path):
+    lit_scene(photons=20_000, res=24, tmp=tmp_path)
+    plane = bpy.data.objects["Plane"]
+    before = np.empty(len(plane.data.loops) * 2, dtype=np.float32)
+    plane.data.uv_layers["UVMap"].data.foreach_get("uv", before)
+    U.set_uvs(plane, lambda co, fc: np.column_stack([np.where(fc[:, 0] < 0, 0.05 + (co[:, 0] + 2) * 0.2,
+                                                               0.55 + co[:, 0] * 0.2),
+                                                      co[:, 1] / 4 + 0.5]), name="Second")  # two islands
+    plane.data.uv_layers.active = plane.data.uv_layers["UVMap"]
+    s = bpy.context.scene.detp
+    s.uv_map = "Nope"
+    with pytest.raises(RuntimeError, match="no UV map named 'Nope'"):
+        bpy.ops.detp.bake()
+    s.uv_map = "Second"
+    job, _ = bake_job_run()
+    assert job.uv_maps == ["Second"] and job.texels[0].n_islands == 2
+    assert [u.name for u in plane.data.uv_layers] == ["UVMap", "Second"]
+    assert plane.data.uv_layers.active.name == "UVMap"
+    after = np.empty(len(plane.data.loops) * 2, dtype=np.float32)
+    plane.data.uv_layers["UVMap"].data.foreach_get("uv", after)
+    assert np.array_equal(before, after)

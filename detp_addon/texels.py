@@ -179,15 +179,13 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     # Edge functions, normalised so they are signed distances in texels (positive inside).
     sign = np.sign(area2_uv)
     starts = np.concatenate([[0], np.cumsum(per)])
-    i0 = 0
-    while i0 < len(use):
-        i1 = int(np.searchsorted(starts, starts[i0] + chunk, side="right")) - 1
-        i1 = max(i1, i0 + 1)
-        sel = np.arange(i0, min(i1, len(use)))
-        i0 = sel[-1] + 1
-        cnt = per[sel]
-        k_of = np.repeat(sel, cnt)
-        k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    total = int(starts[-1])
+    # Candidates are enumerated in fixed-size slices of the concatenated bounding boxes, so memory stays
+    # bounded even for one huge triangle at a high resolution.
+    for g0 in range(0, total, chunk):
+        g = np.arange(g0, min(g0 + chunk, total))
+        k_of = np.searchsorted(starts, g, side="right") - 1
+        k = g - starts[k_of]
         tx = lo[k_of, 0] + k % span[k_of, 0]
         ty = lo[k_of, 1] + k // span[k_of, 0]
         t = use[k_of]

@@ -190,7 +190,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
-        values.append(quantities.from_flux(flux, ds.radii, ds.albedo, settings.quantity))
+        r_area = ds.radii if ds.area_fraction is None else ds.radii * np.sqrt(ds.area_fraction)
+        values.append(quantities.from_flux(flux, r_area, ds.albedo, settings.quantity))
         noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3]))
     timings["quantities"] = time.perf_counter() - t
     if progress is not None:

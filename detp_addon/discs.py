@@ -56,6 +56,9 @@ class DiscSet:
     element_to_disc: np.ndarray  # (V,) or (C,), -1 where no disc (loose vertices)
     n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
     reach: np.ndarray | None = None  # (M,) concave carry-on distance, see the module doc
+    # (M,) share of the disc's area that rays can reach (1 = all; texels next to a wall, see texels.py):
+    # the quantity divides the flux by this share of pi r^2. None = 1 everywhere.
+    area_fraction: np.ndarray | None = None
 
     def __len__(self):
         return len(self.radii)

@@ -336,3 +336,56 @@ def resolution_for(tri_pos, tri_uv, texels_per_meter, lo=8, hi=8192):
         return lo
     res = float(texels_per_meter) * np.sqrt(aw / au)
     return int(np.clip(4 * np.ceil(res / 4), lo, hi))
+
+
+VISIBLE_DIRECTIONS = 24
+MIN_AREA_FRACTION = 0.2
+PARALLEL_COS = 0.866  # hits on surfaces within 30 degrees of the disc's plane do not occlude it
+
+
+def visible_area_fraction(centers, normals, radii, scene, n_dirs=VISIBLE_DIRECTIONS, chunk=1 << 20):
+    """Share of each disc that rays can reach, where other surfaces cut through it (a floor texel by a wall).
+
+    At a concave edge the part of the disc behind the wall gets no rays (REFERENCE.md: 0.5 E at a 90 degree
+    wall). Rays are cast from just in front of the centre in ``n_dirs`` directions in the disc's plane; a hit
+    closer than r on a surface that is not nearly parallel to the disc (|n_hit . n| < cos 30 degrees, so a
+    curved continuation of the same surface does not count) and facing the centre (the disc is in front of
+    it, so the region beyond is behind it; a texel *under* a box, behind the box's walls, is not cut: the
+    part of its disc outside the box does get light) cuts the disc there. The reachable region is the
+    star-shaped polar area 1/2 integral of l(theta)^2, so the fraction is mean(l^2) / r^2, exact for a plane
+    wall at any distance up to the angular sampling. Clamped below at ``MIN_AREA_FRACTION``.
+    """
+    from .photons import EmbreeTracer
+
+    c = np.asarray(centers, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    r = np.asarray(radii, dtype=np.float64)
+    M = len(c)
+    if M == 0 or len(scene.triangles) == 0:
+        return np.ones(M)
+    tracer = EmbreeTracer(scene)
+    fn = scene.face_normals
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    theta = (np.arange(n_dirs) + 0.5) * 2 * np.pi / n_dirs
+    acc = np.zeros(M)
+    eps = 1e-4 * r + 1e-6
+    per = max(1, chunk // n_dirs)
+    for s in range(0, M, per):
+        sl = slice(s, min(M, s + per))
+        m = sl.stop - sl.start
+        d = (np.cos(theta)[None, :, None] * t1[sl, None, :] + np.sin(theta)[None, :, None] * t2[sl, None, :])
+        o = np.repeat(c[sl] + eps[sl, None] * n[sl], n_dirs, axis=0)
+        d = d.reshape(-1, 3)
+        t, prim = tracer.intersect(o, d)
+        rr = np.repeat(r[sl], n_dirs)
+        nn = np.repeat(n[sl], n_dirs, axis=0)
+        cut = (prim >= 0) & (t < rr)
+        fh = fn[prim[cut]]
+        cut[cut] &= ((np.abs(np.einsum("ij,ij->i", fh, nn[cut])) < PARALLEL_COS)
+                     & (np.einsum("ij,ij->i", fh, d[cut]) < 0))
+        ell = np.where(cut, t, rr)
+        acc[sl] = (ell * ell).reshape(m, n_dirs).mean(axis=1) / np.maximum(r[sl] ** 2, 1e-300)
+    return np.clip(acc, MIN_AREA_FRACTION, 1.0)

@@ -105,6 +105,10 @@ def _prepare_images(context, props, objects) -> BakeJob:
                 res = int(props.resolution)
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
                                 radius_scale=settings.radius_scale, min_radius=r_min)
+            ds = td.discs
+            ds.area_fraction = tx.visible_area_fraction(ds.centers, ds.normals, ds.radii, job.scene)
+            cut = int((ds.area_fraction < 0.999).sum())
+            td.stats["edge_texels"] = cut
             job.texels.append(td)
             job.meshes.append(td.discs)
             job.warnings.extend(td.warnings)

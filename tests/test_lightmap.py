@@ -469,3 +469,68 @@ def test_named_uv_map_is_used_and_others_untouched(tmp_path):
     after = np.empty(len(plane.data.loops) * 2, dtype=np.float32)
     plane.data.uv_layers["UVMap"].data.foreach_get("uv", after)
     assert np.array_equal(before, after)
+
+
+def test_visible_area_fraction_at_a_wall():
+    """A disc at distance q r from a 90 degree wall it faces: rays reach 1 - [acos q - q sqrt(1-q^2)]/pi of it
+    (REFERENCE.md), and the texel estimate divides by that share. A wall seen from behind does not cut."""
+    from detp_bake.detp_addon.scene import Scene
+    from detp_bake.detp_addon.texels import visible_area_fraction
+
+    # Wall: the plane x = 1, normal -x (facing the discs at x < 1), z from -1 to 1.
+    wall = np.array([[[1, -5, -1], [1, 5, -1], [1, 5, 1]], [[1, -5, -1], [1, 5, 1], [1, -5, 1]]], dtype=np.float64)
+    n_w = np.cross(wall[0, 1] - wall[0, 0], wall[0, 2] - wall[0, 0])
+    if n_w[0] > 0:
+        wall = wall[:, ::-1]
+    scene = Scene(wall, np.zeros((2, 3)), np.zeros((2, 3)))
+    r = 0.1
+    q = np.array([0.0, 0.25, 0.5, 0.75, 1.0, 2.0])
+    centers = np.column_stack([1 - q * r - 1e-9, np.zeros_like(q), np.zeros_like(q)])
+    normals = np.tile([0.0, 0.0, 1.0], (len(q), 1))
+    f = visible_area_fraction(centers, normals, np.full(len(q), r), scene, n_dirs=96)
+    qq = np.minimum(q, 1.0)
+    exact = 1 - (np.arccos(qq) - qq * np.sqrt(1 - qq * qq)) / np.pi
+    # 96 directions: the polar sum of a chord is within ~0.5% of the area (measured 0.3%).
+    assert np.allclose(f, exact, atol=0.01), (f, exact)
+    # The same discs behind the wall (x > 1, the wall's back faces them): not cut.
+    back = centers.copy()
+    back[:, 0] = 1 + q * r + 1e-4  # (float32 rays: not exactly on the wall)
+    assert np.allclose(visible_area_fraction(back, normals, np.full(len(q), r), scene), 1.0)
+
+
+def test_floor_texels_next_to_a_wall_read_E(tmp_path):
+    """Floor under a point light with a wall at x = 1: texels within r of the wall read E, not 0.5-0.9 E."""
+    U.reset()
+    floor = uv_plane(size=2.0, cuts=4)
+    wall = U.grid_plane("Wall", size=2.0, cuts=2, location=(1, 0, 1), rotation=(0, -math.pi / 2, 0))
+    U.add_light("POINT", location=(0.0, 0.0, H), energy=P_LIGHT, shadow_soft_size=0.0)
+    U.select_only([floor])
+    s = bpy.context.scene.detp
+    r = 0.1
+    s.target, s.resolution, s.photons, s.radius, s.backend = "IMAGE_TEXTURES", 64, 1_000_000, r, "CPU"
+    s.output_dir = str(tmp_path) + os.sep
+    job, report = bake_job_run()
+    td = job.texels[0]
+    cen, v = td.discs.centers, report.values[0][:, 0]
+    near = (cen[:, 0] > 1 - 0.75 * r) & (np.abs(cen[:, 1]) < 0.85)
+    assert near.sum() >= 60 and td.discs.area_fraction[near].max() < 0.95
+    # Expected: the mean of E/pi over the reachable part of the disc (x < 1), by quadrature (that part lies
+    # towards the light, so it reads a few percent above E at the centre). Noise: 1/sqrt(K) per texel with K
+    # from the reachable area; texels overlap pi r^2 / s^2 ~ 32 times, so the mean has ~near/32 independent
+    # ones (4 seeds gave -8.5% .. +1.8% at 300k photons, consistent); within 4 sigma, plus 2% for the
+    # 24-direction sampling of the reachable share (+1.9% at q = 0.16, computed).
+    I = P_LIGHT / (4 * math.pi)
+    rr = (np.arange(16) + 0.5) / 16 * r
+    aa = (np.arange(64) + 0.5) / 64 * 2 * math.pi
+    R, A = np.meshgrid(rr, aa, indexing="ij")
+    px = cen[near, :1] + (R * np.cos(A)).ravel()[None]
+    py = cen[near, 1:2] + (R * np.sin(A)).ravel()[None]
+    w = np.where(px < 1.0, R.ravel()[None], 0.0)
+    E = I * H / (H * H + px ** 2 + py ** 2) ** 1.5 / math.pi
+    expect = (E * w).sum(axis=1) / w.sum(axis=1)
+    K = 1_000_000 * expect * math.pi * math.pi * r * r * td.discs.area_fraction[near] / P_LIGHT
+    rel = v[near] / expect - 1
+    sigma = np.sqrt(np.mean(1 / K) / (near.sum() / (math.pi * r * r / (2.0 / 64) ** 2)))
+    assert abs(rel.mean()) < 4 * sigma + 0.02, (rel.mean(), sigma)
+    # Without the correction these texels would read the reachable share of E: far outside that band.
+    assert 1 - td.discs.area_fraction[near].mean() > 2 * (4 * sigma + 0.02)

@@ -18,7 +18,8 @@ class DETPSettings(bpy.types.PropertyGroup):
     max_bounces: IntProperty(name="Bounces", default=4, min=0, soft_max=32,
                              description="Maximum diffuse bounces of a photon (Cycles' default diffuse limit is 4)")
     radius: FloatProperty(name="Radius", default=0.0, min=0.0, soft_max=1.0, subtype="DISTANCE", precision=4,
-                          description="Disc radius; 0 = automatic, the mean edge length at each vertex")
+                          description="Disc radius; 0 = automatic: the mean edge length at each vertex (color attributes), "
+                                      "or the texel footprint with a noise floor (image textures)")
     backend: EnumProperty(name="Backend", default="GPU", items=[
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),
         ("CPU", "CPU", "Estimate on the CPU with numpy"),

@@ -534,3 +534,22 @@ def test_floor_texels_next_to_a_wall_read_E(tmp_path):
     assert abs(rel.mean()) < 4 * sigma + 0.02, (rel.mean(), sigma)
     # Without the correction these texels would read the reachable share of E: far outside that band.
     assert 1 - td.discs.area_fraction[near].mean() > 2 * (4 * sigma + 0.02)
+
+
+def test_cancelled_bake_removes_the_created_uv_map(tmp_path):
+    from detp_bake.detp_addon.photons import Cancelled
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4)
+    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 10_000, "CPU"
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    job = bake_job.prepare(bpy.context)
+    assert [u.name for u in plane.data.uv_layers] == ["DETP_Lightmap"]  # prepare made it
+    with pytest.raises(Cancelled):
+        bake_job.run(job, should_cancel=lambda: True)
+    bake_job.discard(job)
+    assert len(plane.data.uv_layers) == 0 and not os.path.exists(tmp_path / "lm")

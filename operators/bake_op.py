@@ -23,7 +23,7 @@ from .bake_runner import BakeRunner
 from .extract import ExtractError
 from .preferences import get_prefs
 
-USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError)
+USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError, OSError)
 
 # The bake running in a worker now (one at a time), for the panel and to refuse a second one.
 _active: BakeRunner | None = None
@@ -80,6 +80,7 @@ class DETP_OT_bake(bpy.types.Operator):
     def execute(self, context):
         t0 = time.perf_counter()
         props = context.scene.detp
+        job = None
         try:
             job = bake_job.prepare(context)
             for note in sorted(job.notes):
@@ -87,11 +88,19 @@ class DETP_OT_bake(bpy.types.Operator):
             report = bake_job.run(job, log=log_line)
             lines = bake_job.write(job, report)
         except Cancelled:
+            if job is not None:
+                bake_job.discard(job)
             self.report({"WARNING"}, "Bake cancelled: nothing was written")
             return {"CANCELLED"}
         except USER_ERRORS as exc:
+            if job is not None:
+                bake_job.discard(job)
             self.report({"ERROR"}, f"Bake failed: {exc}")
             return {"CANCELLED"}
+        except BaseException:
+            if job is not None:
+                bake_job.discard(job)
+            raise
         total = time.perf_counter() - t0
         for w in report.warnings:
             self.report({"WARNING"}, w)

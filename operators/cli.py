@@ -30,6 +30,15 @@ def _parser():
         sp.add_argument("--write-noise", action="store_true", default=None,
                         help="also write the per-element relative noise into '<attribute>_noise'")
         sp.add_argument("--attribute", help="color attribute name (default DETP_Lighting)")
+        sp.add_argument("--target", choices=["VERTEX_COLORS", "IMAGE_TEXTURES"],
+                        help="bake to a color attribute (default) or to a lightmap image per object")
+        sp.add_argument("--resolution", type=int, help="lightmap width and height in texels (default 512)")
+        sp.add_argument("--texels-per-meter", type=float, dest="texels_per_meter",
+                        help="lightmap density instead of a fixed resolution (0 = use --resolution)")
+        sp.add_argument("--margin", type=int, help="texels to extend each UV island by (default 16)")
+        sp.add_argument("--uv-map", dest="uv_map", help="UV map to bake through (default: the active one)")
+        sp.add_argument("--output-dir", dest="output_dir",
+                        help="folder for the OpenEXR lightmaps (default //detp_bake/ next to the .blend)")
         sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
 
     b = sub.add_parser("bake", help="bake the mesh objects of a .blend and save the result")
@@ -38,7 +47,8 @@ def _parser():
     b.add_argument("--objects", help="comma-separated object names to bake (default: the file's selected meshes, "
                                      "or every renderable mesh if none is selected)")
     bake_options(b)
-    d = sub.add_parser("demo", help="build a Cornell box in code, bake it, write out/cornell.blend and out/demo.json")
+    d = sub.add_parser("demo", help="build a Cornell box in code, bake it, write out/cornell.blend, "
+                                         "out/demo.json and out/preview.png")
     d.add_argument("--out", default="out", help="output folder (default out/)")
     bake_options(d)
     return p
@@ -52,10 +62,14 @@ def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
                       ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
                       ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
-                      ("write_noise", "write_noise")):
+                      ("write_noise", "write_noise"), ("target", "target"), ("resolution", "resolution"),
+                      ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):
         v = getattr(args, arg, None)
         if v is not None:
             setattr(props, prop, v)
+    out_dir = getattr(args, "output_dir", None)
+    if out_dir:
+        props.output_dir = os.path.abspath(out_dir) + os.sep
 
 
 def _select(bpy, objects):
@@ -139,6 +153,8 @@ def cmd_demo(args):
     _register()
     scene = bpy.context.scene
     _apply_options(scene.detp, args)
+    if not args.output_dir:
+        scene.detp.output_dir = os.path.abspath(os.path.join(args.out, "detp_bake")) + os.sep
     _select(bpy, objs)
     n_verts = sum(len(o.data.vertices) for o in objs)
     _log(f"Cornell box: {len(objs)} meshes, {n_verts:,} vertices")
@@ -149,12 +165,31 @@ def cmd_demo(args):
     os.makedirs(args.out, exist_ok=True)
     blend = os.path.abspath(os.path.join(args.out, "cornell.blend"))
     bpy.ops.wm.save_as_mainfile(filepath=blend)
+    _preview(bpy, objs, args.out)
     summary["vertices"] = n_verts
     summary["wall_s"] = round(time.perf_counter() - t0, 3)
     with open(os.path.join(args.out, "demo.json"), "w") as f:
         json.dump(summary, f, indent=2)
     _log(f"wrote {blend} and {os.path.join(args.out, 'demo.json')}")
     return 0
+
+
+def _preview(bpy, objs, out):
+    """out/preview.png: the vertex bake seen from the scene camera; a warning, not a failure, without GL."""
+    from ..gpu.preview import PreviewUnavailable
+    from .preview_scene import write_preview
+
+    props = bpy.context.scene.detp
+    if props.target != "VERTEX_COLORS":
+        _log("no preview: it shows the color attribute bake (the default target)")
+        return
+    path = os.path.join(out, "preview.png")
+    try:
+        write_preview(bpy.context, objs, props.attribute, path, quantity=props.quantity)
+    except PreviewUnavailable as exc:
+        print(f"warning: no preview picture: {exc}", file=sys.stderr)
+        return
+    _log(f"wrote {path}")
 
 
 def main(argv=None):

@@ -118,6 +118,9 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
         col.prop(props, "target")
         if props.target == "IMAGE_TEXTURES":
             col.prop(props, "resolution")
+            col.prop(props, "texels_per_meter", text="Texels/m (0 = Off)")
+            col.prop(props, "uv_map", text="UV Map (empty = Active)")
+            col.prop(props, "margin")
             col.prop(props, "output_dir")
         else:
             col.prop(props, "attribute")

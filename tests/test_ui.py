@@ -72,7 +72,8 @@ def test_property_defaults():
     expect = {"photons": 1_000_000, "max_bounces": 4, "radius": 0.0, "backend": "DEFAULT",
               "target": "VERTEX_COLORS", "quantity": "LIGHTING", "attribute": "DETP_Lighting", "seed": 0,
               "resolution": 512, "output_dir": "//detp_bake/", "last_bake": "", "last_bake_json": "",
-              "quality": 0.0, "time_budget": 0.0, "write_noise": False}
+              "quality": 0.0, "time_budget": 0.0, "write_noise": False, "uv_map": "", "margin": 16,
+              "texels_per_meter": 0.0}
     names = {p.identifier for p in rna if p.identifier not in ("rna_type", "name")}
     assert names == set(expect)
     for k, v in expect.items():
@@ -219,7 +220,8 @@ def test_panel_draws_every_setting(monkeypatch):
                                  "backend", "quality", "time_budget", "write_noise"}
     ctx.scene.detp.target = "IMAGE_TEXTURES"
     rec = draw_all(ctx)
-    assert {"resolution", "output_dir"} <= set(rec["props"]) and "attribute" not in rec["props"]
+    assert {"resolution", "output_dir", "uv_map", "margin", "texels_per_meter"} <= set(rec["props"])
+    assert "attribute" not in rec["props"]
     ctx.scene.detp.target = "VERTEX_COLORS"
     # After a bake, the last-bake line: time, photons, backend and renderer.
     ctx.scene.detp.photons = 5_000

@@ -1,10 +1,42 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""GPU backend of ``disc_flux``: not written yet (issue 3)."""
+"""GPU backend of ``disc_flux`` (moderngl).
 
+Two modes (``options["mode"]``):
 
-class GPUUnavailable(RuntimeError):
-    """No usable GL context or GPU backend; the reason is the message."""
+- ``"compute"`` (default): uniform grid in SSBOs, one compute invocation per
+  ray walking it, fixed-point integer atomics. See ``compute.py``.
+- ``"fragment"``: the 2008 seed's design: rays and discs in RGBA32F textures,
+  a depth-first octree built on demand with every test in fragment kernels,
+  a three-pass compaction and a vertex-shader scatter. See ``fragment.py``.
+
+Other options: ``context`` (a ``GPUContext``; default ``GPUContext.get()``),
+``timings`` (a dict filled with per-phase seconds), and per-mode tuning
+parameters (see each module's ``run``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .context import GPUContext, GPUUnavailable
+from .prep import Prepared
+
+MODES = ("compute", "fragment")
+DEFAULT_MODE = "compute"
+
+__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "MODES", "DEFAULT_MODE"]
 
 
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
-    raise GPUUnavailable("the GPU backend of disc_flux is not implemented yet (issue 3); use backend='cpu'")
+    mode = options.pop("mode", DEFAULT_MODE)
+    if mode not in MODES:
+        raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of {', '.join(MODES)}")
+    gc = options.pop("context", None) or GPUContext.get()
+    M, C = len(c), P.shape[1]
+    if M == 0 or len(o) == 0:
+        return np.zeros((M, C))
+    prep = Prepared(o, d, L, P, c, n, r, end_tolerance)
+    if mode == "compute":
+        from . import compute
+        return compute.run(gc, prep, **options)
+    from . import fragment
+    return fragment.run(gc, prep, **options)

@@ -1,0 +1,105 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""A guarded, cached standalone moderngl context and the shader loader.
+
+``GPUContext.get()`` returns one context per process (and per backend/require
+pair); creation failures become ``GPUUnavailable`` with the reason, never a
+raw moderngl/EGL exception. Shaders are read from ``shaders/*.glsl`` next to
+this file, so they are found whatever name the package is installed under.
+"""
+from __future__ import annotations
+
+import os
+import threading
+
+SHADER_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "shaders")
+
+
+class GPUUnavailable(RuntimeError):
+    """No usable GL context or GPU backend; the reason is the message."""
+
+
+def shader_source(name: str, defines: dict | None = None) -> str:
+    """Source of ``shaders/<name>``, with ``#define`` lines inserted after the version line."""
+    path = os.path.join(SHADER_DIR, name)
+    try:
+        with open(path, encoding="utf-8") as f:
+            src = f.read()
+    except OSError as e:
+        raise GPUUnavailable(f"shader {name} not found at {path}: {e}") from e
+    if defines:
+        head, _, rest = src.partition("\n")
+        lines = "".join(f"#define {k} {v}\n" for k, v in defines.items())
+        src = head + "\n" + lines + rest
+    return src
+
+
+class GPUContext:
+    """Owns a standalone GL context and the programs compiled on it."""
+
+    _cache: dict = {}
+    _lock = threading.Lock()
+
+    def __init__(self, backend: str = "egl", require: int = 430):
+        try:
+            import moderngl
+        except Exception as e:  # ImportError, or a broken binary wheel
+            raise GPUUnavailable(f"moderngl cannot be imported: {e}") from e
+        try:
+            self.ctx = moderngl.create_standalone_context(backend=backend, require=require)
+        except Exception as e:
+            raise GPUUnavailable(
+                f"no standalone {backend} GL context with GL >= {require / 100:.1f}: {e}") from e
+        self.moderngl = moderngl
+        self.renderer = str(self.ctx.info.get("GL_RENDERER", "unknown"))
+        self.gl_version = str(self.ctx.info.get("GL_VERSION", "unknown"))
+        self.extensions = set(self.ctx.extensions)
+        self._programs: dict = {}
+
+    @classmethod
+    def get(cls, backend: str = "egl", require: int = 430) -> "GPUContext":
+        """The process-wide context for (backend, require), created on first use."""
+        key = (backend, require)
+        with cls._lock:
+            inst = cls._cache.get(key)
+            if inst is None:
+                inst = cls(backend, require)
+                cls._cache[key] = inst
+            return inst
+
+    @classmethod
+    def release_all(cls):
+        with cls._lock:
+            for inst in cls._cache.values():
+                try:
+                    inst.ctx.release()
+                except Exception:
+                    pass
+            cls._cache.clear()
+
+    def info(self) -> dict:
+        return {"renderer": self.renderer, "gl_version": self.gl_version}
+
+    def _compile(self, key, build):
+        prog = self._programs.get(key)
+        if prog is None:
+            try:
+                prog = build()
+            except Exception as e:
+                raise GPUUnavailable(f"shader {key[0]} failed to compile on {self.renderer}: {e}") from e
+            self._programs[key] = prog
+        return prog
+
+    def compute(self, name: str, **defines):
+        key = (name, tuple(sorted(defines.items())))
+        return self._compile(key, lambda: self.ctx.compute_shader(shader_source(name, defines)))
+
+    def program(self, vert: str, frag: str | None = None, **defines):
+        key = (vert, frag, tuple(sorted(defines.items())))
+
+        def build():
+            kw = {"vertex_shader": shader_source(vert, defines)}
+            if frag:
+                kw["fragment_shader"] = shader_source(frag, defines)
+            return self.ctx.program(**kw)
+
+        return self._compile(key, build)

@@ -1,0 +1,77 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""CPU-side preparation shared by both GPU modes (float64, then float32).
+
+The GPU works in float32, so everything it sees is first moved, in float64,
+into a frame whose origin is the centre of the discs' bounding box, and every
+ray is clipped to that box: its origin becomes the entry point o + t0 d and
+its parameter range becomes (-t0, L (1 + end_tolerance) - t0]. The predicate
+is unchanged (t is measured from the new origin), but the float32 values are
+all of the size of the scene, so rounding is relative to the scene, not to
+how far away a ray started. Rays that miss the box are dropped.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def disc_bounds(c, n, r, pad_rel=1e-5):
+    ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
+    lo = (c - ext).min(axis=0)
+    hi = (c + ext).max(axis=0)
+    pad = pad_rel * float(max((hi - lo).max(), 1e-9)) + 1e-30
+    return lo - pad, hi + pad
+
+
+def clip_rays(o, d, L, end_tolerance, lo, hi):
+    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start and t end."""
+    t_end = L * (1.0 + end_tolerance)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        ta = (lo - o) * inv
+        tb = (hi - o) * inv
+    inside = (o >= lo) & (o <= hi)
+    t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
+    t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
+    t0 = np.maximum(t_lo.max(axis=1), 0.0)
+    t1 = np.minimum(t_hi.min(axis=1), t_end)
+    keep = np.nonzero(t0 <= t1)[0]
+    t0 = t0[keep]
+    entry = o[keep] + t0[:, None] * d[keep]
+    return keep, entry, -t0, t_end[keep] - t0
+
+
+class Prepared:
+    """Rays and discs in the GPU's frame, float32, plus the fixed-point power."""
+
+    def __init__(self, o, d, L, P, c, n, r, end_tolerance):
+        self.M = len(c)
+        self.C = P.shape[1]
+        lo, hi = disc_bounds(c, n, r)
+        self.shift = 0.5 * (lo + hi)
+        self.lo, self.hi = lo - self.shift, hi - self.shift
+        keep, entry, t_lo, t_end = clip_rays(o, d, L, end_tolerance, lo, hi)
+        self.keep = keep
+        self.N = len(keep)
+        self.o = (entry - self.shift).astype(np.float32)
+        self.d = d[keep].astype(np.float32)
+        self.t_lo = t_lo.astype(np.float32)
+        self.t_end = t_end.astype(np.float32)
+        self.P = P[keep]
+        self.c = (c - self.shift).astype(np.float32)
+        self.n = n.astype(np.float32)
+        self.r = r.astype(np.float32)
+
+
+def fixed_point(P, bits=30):
+    """(int32 array, scale per channel): P ~= q / scale, |q| <= 2^bits."""
+    amax = np.abs(P).max(axis=0) if len(P) else np.zeros(P.shape[1])
+    scale = np.where(amax > 0, (2.0 ** bits) / np.where(amax > 0, amax, 1.0), 1.0)
+    q = np.rint(P * scale).astype(np.int64)
+    return q.astype(np.int32), scale
+
+
+def fixed_to_float(words, M, C, scale):
+    """Combine (lo, hi) uint32 words into int64 two's complement and divide by the scale."""
+    w = np.asarray(words, dtype=np.uint32).reshape(M, C, 2).astype(np.uint64)
+    v = (w[..., 1] << np.uint64(32)) | w[..., 0]
+    return v.view(np.int64).astype(np.float64) / scale[None, :]

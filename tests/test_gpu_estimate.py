@@ -1,0 +1,315 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The GPU backend counts the same (ray, disc) pairs as ``backend="brute"``.
+
+Exactness tolerance. The GPU evaluates the crossing predicate in float32
+(in a frame centred on the discs, rays clipped to their box, so every value
+it sees is of the size S of the scene). A pair is *ambiguous* when its float64
+margin on one of the predicate's comparisons is below a bound on the float32
+error of that comparison, propagated from u = 2^-24 (unit roundoff) times a
+safety factor K = 16:
+
+    d.n < 0          error  dDN = K u                       (|d| = |n| = 1)
+    t = num / d.n    error  dT  = (K u S + |t| dDN) / |d.n|
+    0 < t <= L(1+e)  error  dT + K u max(S, L)
+    |p - c| <= r     error  dT + K u S                      (p = o + t d)
+
+``tight`` counts the pairs that pass every comparison by more than its error,
+``loose`` those that pass or are ambiguous on every one (a pair with
+|d.n| <= dDN is taken as ambiguous altogether). The GPU's flux must lie in
+[tight - slack, loose + slack] per disc and channel (powers are >= 0 here),
+with slack = 1e-5 relative (float32 sums in the fragment mode) plus the
+fixed-point quantum (max power * 2^-30) per pair (the compute mode). The
+tests also check that the ambiguous power is a small fraction of the total,
+so the bound is not vacuous.
+"""
+import importlib
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import estimate
+from detp_bake.gpu import context as gpu_context
+from detp_bake.gpu import estimate as gpu_estimate
+
+U = 2.0 ** -24
+K = 16.0
+
+
+@pytest.fixture(scope="module")
+def gc():
+    try:
+        return gpu_context.GPUContext.get()
+    except gpu_context.GPUUnavailable as e:
+        pytest.skip(f"no GL 4.3 EGL context: {e}")
+
+
+def unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANCE):
+    """(tight, loose, brute) flux, (M, C), with the float32 error model above."""
+    lo = np.minimum(c.min(0), o.min(0)) if len(o) else c.min(0)
+    S = float(max(np.ptp(c, axis=0).max() + 2 * r.max(), 1e-9)) * 1.0
+    S = max(S, 1.0)
+    Lp = L * (1 + end_tolerance)
+    M, C = len(c), P.shape[1]
+    tight = np.zeros((M, C))
+    loose = np.zeros((M, C))
+    brute = np.zeros((M, C))
+    step = max(1, 200000 // max(M, 1))
+    for s in range(0, len(o), step):
+        oo, dd, LL = o[s:s + step, None], d[s:s + step, None], Lp[s:s + step, None]
+        dn = np.einsum("ijk,jk->ij", dd, n)
+        num = np.einsum("ijk,jk->ij", c[None] - oo, n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(dn != 0, num / np.where(dn != 0, dn, 1.0), np.inf)
+        ddn = K * U
+        with np.errstate(invalid="ignore", over="ignore"):
+            dt = (K * U * S + np.abs(t) * ddn) / np.maximum(np.abs(dn), 1e-300)
+            p = oo + np.where(np.isfinite(t), t, 0)[..., None] * dd - c[None]
+        q = np.sqrt(np.einsum("ijk,ijk->ij", p, p))
+        de = dt + K * U * np.maximum(S, LL)
+        dq = dt + K * U * S
+        rr = r[None]
+        with np.errstate(invalid="ignore"):
+            tight_m = (dn < -ddn) & (t > dt + K * U * S) & (t <= LL - de) & (q <= rr - dq)
+            amb_dn = np.abs(dn) <= ddn
+            loose_m = amb_dn | ((dn < 0) & (t > -(dt + K * U * S)) & (t <= LL + de) & (q <= rr + dq))
+        exact = estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance)
+        assert not np.any(tight_m & ~exact) and not np.any(exact & ~loose_m)
+        Ps = P[s:s + step]
+        tight += tight_m.T.astype(float) @ Ps
+        loose += loose_m.T.astype(float) @ Ps
+        brute += exact.T.astype(float) @ Ps
+    return tight, loose, brute
+
+
+def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02):
+    tight, loose, brute = flux_bounds(o, d, L, P, c, n, r)
+    np.testing.assert_allclose(
+        brute, estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"), rtol=1e-12, atol=1e-12)
+    pmax = float(np.abs(P).max()) if P.size else 0.0
+    npairs = loose.shape[0] and (loose / max(pmax, 1e-300))  # an upper bound on pairs when P <= pmax
+    slack = 1e-5 * loose + 1e-9 + pmax * 2.0 ** -30 * (np.ceil(npairs) + 1)
+    assert g.shape == brute.shape and g.dtype == np.float64
+    low = g < tight - slack
+    high = g > loose + slack
+    assert not low.any(), f"{low.sum()} entries below the tight bound; worst {np.max(tight - g)}"
+    assert not high.any(), f"{high.sum()} entries above the loose bound; worst {np.max(g - loose)}"
+    total = brute.sum()
+    if total > 0:
+        assert (loose - tight).sum() <= max_amb_frac * total, "ambiguity band too wide to mean anything"
+    return tight, loose, brute
+
+
+def random_volume(rng, M, N, rmin=0.02, rmax=0.08, C=3):
+    c = rng.random((M, 3))
+    n = unit(rng.normal(size=(M, 3)))
+    r = rng.uniform(rmin, rmax, M)
+    o = rng.random((N, 3))
+    d = unit(rng.normal(size=(N, 3)))
+    L = rng.uniform(0.1, 1.0, N)
+    P = rng.random((N, C))
+    return o, d, L, P, c, n, r
+
+
+def adversarial(rng, M=300, C=3):
+    """Random discs plus rays aimed at them: rim, grazing, from behind, long, ending on the plane."""
+    c = rng.random((M, 3))
+    n = unit(rng.normal(size=(M, 3)))
+    # Some discs centred exactly on dyadic planes (octree split planes of the unit box).
+    c[:40, 0] = 0.5
+    c[40:60, 1] = 0.25
+    c[60:70] = 0.5
+    r = rng.uniform(0.02, 0.1, M)
+    rays = []
+
+    def tangent(nj):
+        a = unit(np.cross(nj, unit(rng.normal(size=nj.shape))))
+        return a
+
+    def aim(j, frac, dn_target, dist, ends=None):
+        nj = n[j]
+        a = tangent(nj)
+        target = c[j] + a * (r[j] * frac)[:, None]
+        # Direction with d.n = dn_target (negative: from the front), else in-plane.
+        b = unit(np.cross(nj, unit(rng.normal(size=nj.shape))))
+        s = np.sqrt(np.clip(1 - dn_target ** 2, 0, 1))
+        dd = unit(b * s[:, None] + nj * dn_target[:, None])
+        o = target - dd * dist[:, None]
+        L = dist * 2 if ends is None else ends
+        rays.append((o, dd, L))
+
+    k = 600
+    j = rng.integers(0, M, k)
+    # Near the rim, from the front.
+    aim(j, rng.uniform(0.99, 1.01, k), -rng.uniform(0.05, 1, k), rng.uniform(0.05, 0.5, k))
+    # Inside, from behind.
+    j = rng.integers(0, M, k)
+    aim(j, rng.uniform(0, 0.9, k), rng.uniform(0.05, 1, k), rng.uniform(0.05, 0.5, k))
+    # Grazing: d.n from -1e-2 down to -1e-9, and exactly 0 (in float64).
+    j = rng.integers(0, M, k)
+    dn = -np.logspace(-9, -2, k)
+    dn[::10] = 0.0
+    aim(j, rng.uniform(0, 0.9, k), dn, rng.uniform(0.001, 0.05, k))
+    # Ending exactly on the disc's plane, or just before / after it (relative 1e-5, within end_tolerance).
+    j = rng.integers(0, M, k)
+    dist = rng.uniform(0.05, 0.5, k)
+    aim(j, rng.uniform(0, 0.9, k), -rng.uniform(0.1, 1, k), dist,
+        ends=dist * rng.choice([1.0, 1 - 1e-5, 1 + 1e-5, 1 - 1e-3], k))
+    # Longer than the scene: start far away, length 50.
+    j = rng.integers(0, M, k)
+    aim(j, rng.uniform(0, 1.0, k), -rng.uniform(0.05, 1, k), rng.uniform(3, 10, k), ends=np.full(k, 50.0))
+    # And plain random rays, some of them long.
+    N0 = 3000
+    o0 = rng.uniform(-0.5, 1.5, (N0, 3))
+    d0 = unit(rng.normal(size=(N0, 3)))
+    L0 = rng.uniform(0.01, 3.0, N0)
+    rays.append((o0, d0, L0))
+    o = np.concatenate([x[0] for x in rays])
+    d = unit(np.concatenate([x[1] for x in rays]))
+    L = np.concatenate([x[2] for x in rays])
+    # Recompute exact-in-plane rays after normalisation: d.n exactly zero is still possible in float64.
+    P = rng.random((len(o), C))
+    return o, d, L, P, c, n, r
+
+
+MODES = gpu_estimate.MODES
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_random_volume_matches_brute(gc, mode):
+    rng = np.random.default_rng(11)
+    args = random_volume(rng, 500, 4000)
+    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    tight, loose, brute = check(g, *args)
+    assert brute.sum() > 0
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_adversarial_rays_match_brute(gc, mode):
+    rng = np.random.default_rng(5)
+    args = adversarial(rng)
+    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    # The grazing rays (|d.n| down to 1e-9) are ambiguous by construction: in float32
+    # their t is uncertain by ~1e-6 / |d.n|. They are ~13% of the crossed power here.
+    tight, loose, brute = check(g, *args, max_amb_frac=0.2)
+    assert (brute > 0).sum() > 100
+
+
+def test_fragment_deep_octree_and_pass_splitting(gc):
+    rng = np.random.default_rng(9)
+    args = random_volume(rng, 800, 3000, rmin=0.01, rmax=0.06)
+    g = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=16, rays_per_pass=64)
+    check(g, *args)
+
+
+def test_compute_grid_variants(gc):
+    rng = np.random.default_rng(10)
+    args = adversarial(rng, M=200)
+    for cpd, res in ((0.1, 4), (8.0, 64)):
+        g = estimate.disc_flux(*args, backend="gpu", mode="compute", cells_per_disc=cpd, max_res=res,
+                               rays_per_dispatch=1000)
+        check(g, *args, max_amb_frac=0.2)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("C", [1, 5])
+def test_channel_counts(gc, mode, C):
+    rng = np.random.default_rng(100 + C)
+    args = random_volume(rng, 200, 2000, C=C)
+    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    assert g.shape == (200, C)
+    check(g, *args)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_one_dimensional_power(gc, mode):
+    rng = np.random.default_rng(3)
+    o, d, L, P, c, n, r = random_volume(rng, 100, 1000)
+    g = estimate.disc_flux(o, d, L, P[:, 0], c, n, r, backend="gpu", mode=mode)
+    assert g.shape == (100, 1)
+    check(g, o, d, L, P[:, :1], c, n, r)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_empty_inputs(gc, mode):
+    rng = np.random.default_rng(4)
+    o, d, L, P, c, n, r = random_volume(rng, 50, 100)
+    g = estimate.disc_flux(o[:0], d[:0], L[:0], P[:0], c, n, r, backend="gpu", mode=mode)
+    assert g.shape == (50, 3) and not g.any()
+    g = estimate.disc_flux(o, d, L, P, c[:0], n[:0], r[:0], backend="gpu", mode=mode)
+    assert g.shape == (0, 3)
+    # Every ray misses the discs' box.
+    g = estimate.disc_flux(o + 10.0, d, L, P, c, n, r, backend="gpu", mode=mode)
+    assert g.shape == (50, 3) and not g.any()
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_single_disc_known_hits(gc, mode):
+    # Rays straight down onto a disc in the plane z = 0, one from behind.
+    c = np.array([[0.0, 0.0, 0.0]])
+    n = np.array([[0.0, 0.0, 1.0]])
+    r = np.array([1.0])
+    o = np.array([[0.5, 0, 1], [0, 0.5, 1], [2, 0, 1], [0, 0, -1], [0, 0, 1]])
+    d = np.array([[0, 0, -1.0]] * 3 + [[0, 0, 1.0], [0, 0, -1.0]])
+    L = np.array([2.0, 1.0, 2.0, 2.0, 0.5])  # the 2nd ends exactly on the plane; the 5th stops short
+    P = np.array([[1.0, 2, 3], [10, 20, 30], [100, 0, 0], [1000, 0, 0], [5, 5, 5]])
+    g = estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", mode=mode)
+    np.testing.assert_allclose(g, [[11.0, 22.0, 33.0]], rtol=1e-6)
+
+
+def test_unknown_mode(gc):
+    with pytest.raises(gpu_context.GPUUnavailable):
+        estimate.disc_flux(np.zeros((1, 3)), [[0, 0, 1.0]], [1.0], [1.0], np.zeros((1, 3)), [[0, 0, 1.0]],
+                           [1.0], backend="gpu", mode="nope")
+
+
+def test_context_reports_renderer(gc):
+    assert gc.renderer and gc.renderer != "unknown"
+    assert gpu_context.GPUContext.get() is gc
+
+
+def test_context_failure_is_gpu_unavailable():
+    with pytest.raises(gpu_context.GPUUnavailable) as e:
+        gpu_context.GPUContext(backend="no-such-backend")
+    assert "no-such-backend" in str(e.value)
+    assert gpu_estimate.GPUUnavailable is gpu_context.GPUUnavailable
+
+
+def test_shaders_found_under_another_package_name(gc, tmp_path):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    pkg = tmp_path / "bl_ext" / "user_default"
+    pkg.mkdir(parents=True)
+    (tmp_path / "bl_ext" / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    os.symlink(root, pkg / "detp_bake")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        est = importlib.import_module("bl_ext.user_default.detp_bake.detp_addon.estimate")
+        ctxmod = importlib.import_module("bl_ext.user_default.detp_bake.gpu.context")
+        assert os.path.isdir(ctxmod.SHADER_DIR)
+        assert all(name.endswith(".glsl") for name in os.listdir(ctxmod.SHADER_DIR))
+        rng = np.random.default_rng(8)
+        args = random_volume(rng, 50, 300)
+        for mode in MODES:
+            g = est.disc_flux(*args, backend="gpu", mode=mode)
+            check(g, *args)
+    finally:
+        sys.path.remove(str(tmp_path))
+        for name in list(sys.modules):
+            if name.startswith("bl_ext"):
+                del sys.modules[name]
+
+
+def test_no_shader_source_in_python():
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "gpu")
+    for name in os.listdir(root):
+        if name.endswith(".py"):
+            with open(os.path.join(root, name)) as f:
+                text = f.read()
+            assert "#version" not in text and "void main" not in text, name
+            assert "import bpy" not in text, name

@@ -1,0 +1,58 @@
+#version 430
+// Ray-disc kernel of a leaf: one fragment per (disc, ray slice). The target is
+// the leaf's disc list layout (disc_w x disc_h) stacked once per slice; the
+// fragment loops over the slice's rays (at most RAYS_PER_SLICE) and sums the
+// power of those that cross the disc from its front (the predicate of
+// estimate.py, in float32, t measured from the clipped ray's entry point).
+// Defines: GROUPS (power channels in groups of 4).
+uniform isampler2D disc_list;
+uniform int disc_w;
+uniform int disc_h;
+uniform int n_discs;
+uniform isampler2D ray_list;
+uniform int ray_w;
+uniform int n_rays;
+uniform int slice0;           // first slice drawn by this pass
+uniform int rays_per_slice;
+uniform int data_w;
+uniform sampler2D disc_c;     // centre
+uniform sampler2D disc_n;     // normal + radius
+uniform sampler2D ray_o;      // entry point + t_end
+uniform sampler2D ray_d;      // direction + t_lo
+uniform sampler2D energy[GROUPS];
+layout(location = 0) out vec4 flux[GROUPS];
+
+void main() {
+    ivec2 p = ivec2(gl_FragCoord.xy);
+    int slice = slice0 + p.y / disc_h;
+    ivec2 dp = ivec2(p.x, p.y % disc_h);
+    int k = dp.y * disc_w + dp.x;
+    vec4 acc[GROUPS];
+    for (int g = 0; g < GROUPS; ++g) acc[g] = vec4(0.0);
+    if (k < n_discs) {
+        int j = texelFetch(disc_list, dp, 0).r;
+        ivec2 q = ivec2(j % data_w, j / data_w);
+        vec3 c = texelFetch(disc_c, q, 0).xyz;
+        vec4 nr = texelFetch(disc_n, q, 0);
+        vec3 n = nr.xyz;
+        float r2 = nr.w * nr.w;
+        int a0 = slice * rays_per_slice;
+        int a1 = min(a0 + rays_per_slice, n_rays);
+        for (int a = a0; a < a1; ++a) {
+            int i = texelFetch(ray_list, ivec2(a % ray_w, a / ray_w), 0).r;
+            ivec2 ri = ivec2(i % data_w, i / data_w);
+            vec4 dw = texelFetch(ray_d, ri, 0);
+            float dn = dot(dw.xyz, n);
+            if (!(dn < 0.0)) continue;
+            vec4 ow = texelFetch(ray_o, ri, 0);
+            vec3 w = c - ow.xyz;
+            float t = dot(w, n) / dn;
+            if (!(t > dw.w && t <= ow.w)) continue;
+            vec3 e = t * dw.xyz - w;
+            if (dot(e, e) <= r2) {
+                for (int g = 0; g < GROUPS; ++g) acc[g] += texelFetch(energy[g], ri, 0);
+            }
+        }
+    }
+    for (int g = 0; g < GROUPS; ++g) flux[g] = acc[g];
+}

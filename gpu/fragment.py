@@ -33,7 +33,7 @@ import numpy as np
 from .context import GPUUnavailable
 from .prep import Prepared
 
-MAXL = 14  # pyramid levels per axis (list textures up to 2^14 wide / tall)
+MAXL = 14  # pyramid levels per axis
 
 
 class _List:
@@ -49,15 +49,16 @@ def _pow2ceil(n):
 
 class _Engine:
     def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, slices_per_pass,
-                 leaf_size, max_depth, profile, stats):
+                 leaf_size, max_depth, profile, stats, reduce_factor):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
         self.prep = prep
-        self.DW = int(data_width)
-        self.LW = int(list_width)
+        self.DW = _pow2ceil(int(data_width))
+        self.LW = _pow2ceil(int(list_width))
         self.rays_per_slice = int(rays_per_slice)
         self.slices_per_pass = int(slices_per_pass)
         self.leaf_size = int(leaf_size)
         self.max_depth = int(max_depth)
+        self.factor = _pow2ceil(max(2, int(reduce_factor)))
         self.profile = profile
         self.stats = stats
         self.G = (prep.C + 3) // 4
@@ -164,36 +165,47 @@ class _Engine:
         self.set(prog, "list_w", src.w)
         self.set(prog, "count", src.n)
         self.set(prog, "data_w", self.DW)
+        self.set(prog, "data_shift", self.DW.bit_length() - 1)
         for k, v in uniforms.items():
             self.set(prog, k, v)
         self.vao(test).render(self.mgl.TRIANGLE_STRIP, vertices=4)
         self.stats["draws"] += 1
         self.timed(phase, t0)
 
-        # Pass 1: counting pyramid, x then y.
+        # Pass 1: counting pyramid, x then y, `factor` texels per step.
         t0 = time.perf_counter()
-        lx = [flags]
+        F = self.factor
+        lx, sx, fx = [flags], [1], []
         w, h = src.w, src.h
         rx = self.progs["reduce_x"]
         while w > 1:
-            w //= 2
+            f = min(F, w)
+            w = (w + f - 1) // f
             dst = self.tex(w, h, 2, "f4")
             self.fbo(dst).use()
             lx[-1].use(0)
             self.set(rx, "src", 0)
+            self.set(rx, "factor", f)
             self.vao("reduce_x").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            fx.append(f)
+            sx.append(sx[-1] * f)
             lx.append(dst)
-        ly = [lx[-1]]
+        ly, sy, fy = [lx[-1]], [1], []
         ry = self.progs["reduce_y"]
         while h > 1:
-            h = (h + 1) // 2
+            f = F  # a power of two even when h is not (texels past the edge count 0)
+            h = (h + f - 1) // f
             dst = self.tex(1, h, 2, "f4")
             self.fbo(dst).use()
             ly[-1].use(0)
             self.set(ry, "src", 0)
+            self.set(ry, "factor", f)
             self.vao("reduce_y").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            fy.append(f)
+            sy.append(sy[-1] * f)
             ly.append(dst)
         self.stats["draws"] += len(lx) + len(ly) - 2
+        self.timed("reduce_count_s", t0)
         t1 = time.perf_counter()
         top = np.frombuffer(ly[-1].read(), dtype=np.float32)
         self.stats["readback_s"] += time.perf_counter() - t1
@@ -203,29 +215,32 @@ class _Engine:
             self.put(*lx, *ly[1:])
             self.timed("reduction_s", t0)
             return None, 0, 0.0
-        nx, ny = len(lx) - 1, len(ly) - 1
+        nx, ny = len(fx), len(fy)
         if nx > MAXL or ny > MAXL:
             raise GPUUnavailable("list texture too large for the prefix pass")
 
         # Pass 2: output positions.
+        t2 = time.perf_counter()
         pos = self.tex(src.w, src.h, 1, "i4")
         self.fbo(pos).use()
         pp = self.progs["prefix"]
-        units_x = []
         for l in range(MAXL):
-            t = lx[min(l, nx - 1)] if nx else lx[0]
-            t.use(l)
-            units_x.append(l)
-        units_y = []
-        for l in range(MAXL):
-            t = ly[min(l, ny - 1)] if ny else ly[0]
-            t.use(MAXL + l)
-            units_y.append(MAXL + l)
-        self.set(pp, "lx", units_x)
-        self.set(pp, "ly", units_y)
+            lx[min(l, len(lx) - 1)].use(l)
+            ly[min(l, len(ly) - 1)].use(MAXL + l)
+        pad = [1] * MAXL
+        self.set(pp, "lx", list(range(MAXL)))
+        self.set(pp, "ly", list(range(MAXL, 2 * MAXL)))
+        sx = [v.bit_length() - 1 for v in sx]
+        sy = [v.bit_length() - 1 for v in sy]
+        self.set(pp, "sx", (sx[:nx] + pad)[:MAXL])
+        self.set(pp, "fx", (fx + pad)[:MAXL])
+        self.set(pp, "sy", (sy[:ny] + pad)[:MAXL])
+        self.set(pp, "fy", (fy + pad)[:MAXL])
         self.set(pp, "nx", nx)
         self.set(pp, "ny", ny)
         self.vao("prefix").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+        self.timed("reduce_prefix_s", t2)
+        t2 = time.perf_counter()
 
         # Pass 3: move every valid entry to its position.
         ow = min(self.LW, _pow2ceil(count))
@@ -242,6 +257,7 @@ class _Engine:
         self.set(cp, "out_h", oh)
         self.vao("compact").render(self.mgl.POINTS, vertices=src.n)
         self.stats["draws"] += 2
+        self.timed("reduce_move_s", t2)
         self.put(*lx, *ly[1:], pos)
         self.timed("reduction_s", t0)
         return _List(out, count, ow, oh), count, rmax
@@ -271,7 +287,8 @@ class _Engine:
                          ("ray_d", 5), ("energy", list(range(6, 6 + G)) if G > 1 else 6),
                          ("disc_w", discs.w), ("disc_h", discs.h), ("n_discs", discs.n),
                          ("ray_w", rays.w), ("n_rays", rays.n), ("slice0", s0),
-                         ("rays_per_slice", self.rays_per_slice), ("data_w", self.DW)):
+                         ("rays_per_slice", self.rays_per_slice), ("data_w", self.DW),
+                         ("ray_shift", rays.w.bit_length() - 1), ("data_shift", self.DW.bit_length() - 1)):
                 self.set(rd, k, v)
             self.vao("ray_disc").render(self.mgl.TRIANGLE_STRIP, vertices=4)
             self.stats["draws"] += 1
@@ -360,8 +377,8 @@ class _Engine:
         return out[:, :p.C]
 
 
-def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=2048, slices_per_pass=64,
-        leaf_size=512, max_depth=12, profile=False, timings=None):
+def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=512, slices_per_pass=64,
+        leaf_size=512, max_depth=12, reduce_factor=8, profile=False, timings=None):
     """Fragment-mode flux; ``timings`` (a dict) receives per-phase seconds and counters.
 
     With ``profile=True`` every phase ends with ``ctx.finish()`` so the per-phase
@@ -371,13 +388,14 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
     if N == 0 or M == 0:
         return np.zeros((M, C))
     stats = timings if timings is not None else {}
-    for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s"):
+    for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",
+              "reduce_count_s", "reduce_prefix_s", "reduce_move_s"):
         stats.setdefault(k, 0.0)
     for k in ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes"):
         stats.setdefault(k, 0)
     eng = _Engine(gc, prep, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   slices_per_pass=slices_per_pass, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
-                  stats=stats)
+                  stats=stats, reduce_factor=reduce_factor)
     t0 = time.perf_counter()
     try:
         return eng.run()

@@ -200,12 +200,13 @@ def test_adversarial_rays_match_brute(gc, mode):
     assert (brute > 0).sum() > 100
 
 
-def test_fragment_deep_octree_and_pass_splitting(gc):
+@pytest.mark.parametrize("factor", [2, 4, 16])
+def test_fragment_deep_octree_and_pass_splitting(gc, factor):
     rng = np.random.default_rng(9)
     args = random_volume(rng, 800, 3000, rmin=0.01, rmax=0.06)
     T = {}
     g = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=16, rays_per_slice=64,
-                           slices_per_pass=2, list_width=32, timings=T)
+                           slices_per_pass=2, list_width=32, reduce_factor=factor, timings=T)
     check(g, *args)
     assert T["max_depth"] >= 3 and T["ray_disc_passes"] > T["leaves"]
     # Each pair is tested in one leaf only: fewer tests than all pairs.

@@ -8,7 +8,8 @@
 uniform isampler2D list;      // global indices of the node's entries
 uniform int list_w;
 uniform int count;
-uniform int data_w;           // width of the data textures
+uniform int data_w;           // width of the data textures (a power of two)
+uniform int data_shift;       // log2(data_w)
 uniform sampler2D data0;      // KIND 0: disc centre; KIND 1: ray origin + t_end
 uniform sampler2D data1;      // KIND 0: disc normal + radius; KIND 1: ray direction + t_lo
 uniform vec3 mid;             // KIND 0
@@ -24,7 +25,7 @@ void main() {
     flag = vec2(0.0);
     if (i >= count) return;
     int g = texelFetch(list, p, 0).r;
-    ivec2 q = ivec2(g % data_w, g / data_w);
+    ivec2 q = ivec2(g & (data_w - 1), g >> data_shift);
 #if KIND == 0
     vec3 c = texelFetch(data0, q, 0).xyz;
     ivec3 b = ivec3(greaterThanEqual(c, mid));

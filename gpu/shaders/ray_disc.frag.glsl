@@ -11,10 +11,13 @@ uniform int disc_h;
 uniform int n_discs;
 uniform isampler2D ray_list;
 uniform int ray_w;
+uniform int ray_shift;        // log2(ray_w)
 uniform int n_rays;
 uniform int slice0;           // first slice drawn by this pass
 uniform int rays_per_slice;
 uniform int data_w;
+uniform int data_shift;       // log2(data_w): widths are powers of two, and
+                              // integer division is scalar code on a CPU rasteriser
 uniform sampler2D disc_c;     // centre
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // entry point + t_end
@@ -31,7 +34,7 @@ void main() {
     for (int g = 0; g < GROUPS; ++g) acc[g] = vec4(0.0);
     if (k < n_discs) {
         int j = texelFetch(disc_list, dp, 0).r;
-        ivec2 q = ivec2(j % data_w, j / data_w);
+        ivec2 q = ivec2(j & (data_w - 1), j >> data_shift);
         vec3 c = texelFetch(disc_c, q, 0).xyz;
         vec4 nr = texelFetch(disc_n, q, 0);
         vec3 n = nr.xyz;
@@ -39,8 +42,8 @@ void main() {
         int a0 = slice * rays_per_slice;
         int a1 = min(a0 + rays_per_slice, n_rays);
         for (int a = a0; a < a1; ++a) {
-            int i = texelFetch(ray_list, ivec2(a % ray_w, a / ray_w), 0).r;
-            ivec2 ri = ivec2(i % data_w, i / data_w);
+            int i = texelFetch(ray_list, ivec2(a & (ray_w - 1), a >> ray_shift), 0).r;
+            ivec2 ri = ivec2(i & (data_w - 1), i >> data_shift);
             vec4 dw = texelFetch(ray_d, ri, 0);
             float dn = dot(dw.xyz, n);
             if (!(dn < 0.0)) continue;

@@ -1,19 +1,25 @@
 #version 430
-// One level of the counting pyramid: sums (R) and maxima (G) of pairs of texels,
-// along x (AXIS 0: width halves, widths are powers of two) or along y
-// (AXIS 1: height halves rounding up, the missing texel counts as 0).
+// One level of the counting pyramid: sums (R) and maxima (G) of `factor`
+// consecutive texels along x (AXIS 0) or y (AXIS 1); texels past the source's
+// edge count as 0.
 uniform sampler2D src;
+uniform int factor;
 layout(location = 0) out vec2 outv;
 
 void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
     ivec2 sz = textureSize(src, 0);
+    vec2 acc = vec2(0.0);
+    for (int k = 0; k < factor; ++k) {
 #if AXIS == 0
-    vec2 a = texelFetch(src, ivec2(2 * p.x, p.y), 0).rg;
-    vec2 b = texelFetch(src, ivec2(2 * p.x + 1, p.y), 0).rg;
+        ivec2 q = ivec2(p.x * factor + k, p.y);
+        if (q.x >= sz.x) break;
 #else
-    vec2 a = texelFetch(src, ivec2(p.x, 2 * p.y), 0).rg;
-    vec2 b = (2 * p.y + 1 < sz.y) ? texelFetch(src, ivec2(p.x, 2 * p.y + 1), 0).rg : vec2(0.0);
+        ivec2 q = ivec2(p.x, p.y * factor + k);
+        if (q.y >= sz.y) break;
 #endif
-    outv = vec2(a.r + b.r, max(a.g, b.g));
+        vec2 v = texelFetch(src, q, 0).rg;
+        acc = vec2(acc.r + v.r, max(acc.g, v.g));
+    }
+    outv = acc;
 }

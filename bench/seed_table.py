@@ -90,10 +90,17 @@ def slope(xs, ys):
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
 
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - t, out
+def timed(fn, repeat=1, cap=20.0):
+    """Best wall time of `repeat` calls (only one when a call takes more than `cap` s)."""
+    best, out = math.inf, None
+    for k in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        dt = time.perf_counter() - t
+        best = min(best, dt)
+        if dt > cap:
+            break
+    return best, out
 
 
 def compare(a, b):
@@ -110,6 +117,8 @@ def main(argv=None):
     ap.add_argument("--cpu-limit", type=float, default=300.0,
                     help="extrapolate the CPU backend linearly in rays when a run would take longer (s)")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="GPU runs per size, best time kept (one only past 20 s); the CPU backend runs once")
     ap.add_argument("--fragment-options", default="{}", help="JSON options for mode='fragment'")
     ap.add_argument("--compute-options", default="{}", help="JSON options for mode='compute'")
     args = ap.parse_args(argv)
@@ -140,11 +149,11 @@ def main(argv=None):
         if gc:
             T = {}
             row["gpu_fragment_s"], res["fragment"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", timings=T, **fopt))
+                lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", timings=T, **fopt), args.repeat)
             row["fragment_stats"] = {k: v for k, v in T.items()}
             T = {}
             row["gpu_compute_s"], res["compute"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="compute", timings=T, **copt))
+                lambda: estimate.disc_flux(*sc, backend="gpu", mode="compute", timings=T, **copt), args.repeat)
             row["compute_stats"] = T
         # CPU: measure unless the linear-in-rays estimate from a smaller run with these discs is too long.
         prev = [(n_, t_) for (m_, n_), t_ in cpu_measured.items() if m_ == M]
@@ -197,7 +206,9 @@ def main(argv=None):
     name = "seed_table_quick" if args.quick else "seed_table"
     data = {"machine": info, "rows": rows, "fragment_split": split, "loglog_slopes": fits,
             "fragment_options": fopt, "compute_options": copt,
-            "timing": "wall seconds of one disc_flux call after a warm-up call (context and shaders ready)"}
+            "timing": "wall seconds of one disc_flux call after a warm-up call (context and shaders ready); GPU "
+                      "columns best of --repeat runs (one past 20 s), CPU one run",
+            "repeat": args.repeat, "load_average_at_end": os.getloadavg()}
     with open(os.path.join(args.out, name + ".json"), "w") as f:
         json.dump(data, f, indent=1)
     with open(os.path.join(args.out, name + ".md"), "w") as f:
@@ -214,7 +225,8 @@ def render_md(data):
     out = ["# The seed's table on this machine", "",
            f"Machine: {m['nproc']} cores, {m['cpu_model']}; GL renderer: `{m['gl_renderer']}` ({m['gl_version']}); "
            f"LP_NUM_THREADS: {m['LP_NUM_THREADS']}.", "",
-           "Wall seconds of one `disc_flux` call (after a warm-up call: context and shaders ready). "
+           "Wall seconds of one `disc_flux` call (after a warm-up call: context and shaders ready; GPU columns "
+           f"best of {data.get('repeat', 1)} runs, one only past 20 s; CPU backend one run). "
            "Seed columns: the 2008 talk, Nvidia 8800GTX and an Athlon 64 5200+ with SSE.", "",
            "| discs × rays | GPU fragment | GPU compute | CPU backend | seed GPU | seed CPU (SSE) | compute speed-up vs CPU |",
            "| --- | --- | --- | --- | --- | --- | --- |"]

@@ -23,8 +23,36 @@ def _pack_cells(a):
     return a[:, 0] | (a[:, 1] << np.uint32(10)) | (a[:, 2] << np.uint32(20))
 
 
-def run(gc, prep: Prepared, *, cells_per_disc=2.0, max_res=256, local_size=64,
-        rays_per_dispatch=1 << 18, sort_rays=True, timings=None):
+def _pieces(prep, grid, piece_cells):
+    """(ws, lo, hi, ray) rows: each ray cut into pieces of about `piece_cells` cells of walk."""
+    N = prep.N
+    o = prep.o.astype(np.float64)
+    d = prep.d.astype(np.float64)
+    # Parameter where the ray leaves the grid box (it starts inside or on it).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (grid.bmin - o) / d
+        tb = (grid.bmax - o) / d
+    t_exit = np.where(d == 0, np.inf, np.maximum(ta, tb)).min(axis=1)
+    t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64)), 0.0, None)
+    step = float(piece_cells) * grid.h
+    npc = np.maximum(1, np.ceil(t_stop / step)).astype(np.int64)
+    ray = np.repeat(np.arange(N, dtype=np.int64), npc)
+    k = np.arange(len(ray)) - np.repeat(np.cumsum(npc) - npc, npc)
+    ws = (k * step).astype(np.float32)
+    last = k == npc[ray] - 1
+    lo = np.where(k == 0, prep.t_lo[ray], ws)
+    hi = np.where(last, prep.t_end[ray], ((k + 1) * step).astype(np.float32))
+    out = np.empty((len(ray), 4), np.float32)
+    out[:, 0] = ws
+    out[:, 1] = lo
+    out[:, 2] = hi
+    out[:, 3] = ray.astype(np.uint32).view(np.float32)
+    return out
+
+
+def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
+        pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
+    """Compute-mode flux; ``timings`` (a dict) receives per-phase seconds and sizes."""
     M, C, N = prep.M, prep.C, prep.N
     out = np.zeros((M, C))
     if N == 0 or M == 0:
@@ -45,7 +73,21 @@ def run(gc, prep: Prepared, *, cells_per_disc=2.0, max_res=256, local_size=64,
         key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
         order = np.argsort(key, kind="stable")
     q, scale = fixed_point(prep.P)
+    j = grid.cell_discs
+    entries = np.zeros((len(j), 12), np.float32)
+    entries[:, 0:3] = prep.c[j]
+    entries[:, 3] = (prep.r.astype(np.float32) ** 2)[j]
+    entries[:, 4:7] = prep.n[j]
+    lo_p, hi_p = _pack_cells(grid.lo), _pack_cells(grid.hi)
+    entries[:, 7] = lo_p[j].view(np.float32)
+    entries[:, 8] = hi_p[j].view(np.float32)
+    entries[:, 9] = j.astype(np.uint32).view(np.float32)
     T["grid_build_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    sub = _SortedView(prep, order)
+    pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9)
+    T["pieces_s"] = time.perf_counter() - t
+    T["pieces"] = int(len(pieces))
 
     ctx = gc.ctx
     prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=int(local_size))
@@ -59,16 +101,13 @@ def run(gc, prep: Prepared, *, cells_per_disc=2.0, max_res=256, local_size=64,
         return b
 
     try:
-        ro = np.concatenate([prep.o, prep.t_end[:, None]], axis=1)[order]
-        rd = np.concatenate([prep.d, prep.t_lo[:, None]], axis=1)[order]
-        buf(ro.astype(np.float32), 0)
-        buf(rd.astype(np.float32), 1)
+        z = np.zeros((N, 1), np.float32)
+        buf(np.concatenate([sub.o, z], axis=1), 0)
+        buf(np.concatenate([sub.d, z], axis=1), 1)
         buf(q[order], 2)
-        buf(np.concatenate([prep.c, (prep.r.astype(np.float32) ** 2)[:, None]], axis=1).astype(np.float32), 3)
-        buf(np.concatenate([prep.n, np.zeros((M, 1), np.float32)], axis=1).astype(np.float32), 4)
-        buf(np.stack([_pack_cells(grid.lo), _pack_cells(grid.hi)], axis=1), 5)
+        buf(pieces, 3)
         buf(grid.cell_start.astype(np.uint32), 6)
-        buf(grid.cell_discs.astype(np.uint32), 7)
+        buf(entries, 7)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["inv_h"].value = float(1.0 / grid.h)
@@ -76,11 +115,12 @@ def run(gc, prep: Prepared, *, cells_per_disc=2.0, max_res=256, local_size=64,
         ctx.finish()
         T["upload_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        step = int(rays_per_dispatch)
-        for s in range(0, N, step):
-            prog["ray_offset"].value = s
-            prog["ray_end"].value = min(s + step, N)
-            groups = (min(step, N - s) + local_size - 1) // local_size
+        P_ = len(pieces)
+        step = int(pieces_per_dispatch)
+        for s in range(0, P_, step):
+            prog["piece_offset"].value = s
+            prog["piece_end"].value = min(s + step, P_)
+            groups = (min(step, P_ - s) + local_size - 1) // local_size
             prog.run(group_x=groups)
         ctx.finish()
         T["walk_s"] = time.perf_counter() - t
@@ -98,3 +138,14 @@ def run(gc, prep: Prepared, *, cells_per_disc=2.0, max_res=256, local_size=64,
     T["grid_res"] = [int(x) for x in grid.res]
     T["cell_entries"] = int(len(grid.cell_discs))
     return out
+
+
+class _SortedView:
+    """The prepared rays in walk order."""
+
+    def __init__(self, prep, order):
+        self.N = prep.N
+        self.o = prep.o[order]
+        self.d = prep.d[order]
+        self.t_lo = prep.t_lo[order]
+        self.t_end = prep.t_end[order]

@@ -216,9 +216,9 @@ def test_fragment_deep_octree_and_pass_splitting(gc, factor):
 def test_compute_grid_variants(gc):
     rng = np.random.default_rng(10)
     args = adversarial(rng, M=200)
-    for cpd, res in ((0.1, 4), (8.0, 64)):
-        g = estimate.disc_flux(*args, backend="gpu", mode="compute", cells_per_disc=cpd, max_res=res,
-                               rays_per_dispatch=1000)
+    for cpd, res, pcs in ((0.1, 4, 1), (8.0, 64, 3), (2.0, 32, 0)):
+        g = estimate.disc_flux(*args, backend="gpu", mode="compute", cells_per_disc=cpd, max_res=res, piece_cells=pcs,
+                               pieces_per_dispatch=1000)
         check(g, *args, max_amb_frac=0.2)
 
 

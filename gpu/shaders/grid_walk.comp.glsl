@@ -1,27 +1,41 @@
 #version 430
-// One invocation per ray: 3D-DDA through a uniform grid over the discs,
-// testing the discs listed in each visited cell. A disc is listed in every
-// cell its (padded) box touches; a monotone walk meets that box in one
-// contiguous run of cells, so the pair is tested only in the run's first
-// cell (the previous cell of the walk lies outside the disc's box).
+// One invocation per ray *piece*: 3D-DDA through a uniform grid over the discs,
+// testing the discs listed in each visited cell.
+//
+// Dedupe: a disc is listed in every cell its (padded) box touches; a monotone
+// walk meets that box in one contiguous run of cells, so the pair is tested
+// only in the run's first cell (the previous cell of the walk lies outside the
+// disc's box), the CPU backend's rule.
+//
+// Pieces: a long ray is cut into pieces of at most `piece_cells` cells, so the
+// SIMD lanes of a workgroup do similar amounts of work. Piece k of a ray walks
+// from o + ws_k d and counts only the crossings with t in (lo_k, hi_k]; the
+// windows of one ray's pieces share their float32 ends and t is computed from
+// the ray's own o and d in every piece, so each crossing falls in exactly one
+// window. (The first window starts at the ray's t_lo, the last ends at t_end.)
+//
 // Flux is accumulated per disc in 64-bit two's-complement fixed point made of
-// two 32-bit atomics (low word, high word + carry): integer sums do not depend
-// on the order of the additions, so the result is deterministic.
+// two 32-bit atomics (low word, then high word with the carry): integer sums
+// do not depend on the order of the additions, so the result is deterministic.
 // Defines: CHANNELS (power channels), LOCAL (workgroup size).
 layout(local_size_x = LOCAL) in;
 
-layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz), t end (w)
-layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz), t start (w, <= 0)
+struct Entry {            // one (cell, disc) listing, the disc's data inline
+    vec4 cr;              // centre (xyz), r^2 (w)
+    vec4 nlo;             // normal (xyz), cell box lo packed 3 x 10 bits (w, as bits)
+    uvec4 hij;            // cell box hi packed (x), disc index (y)
+};
+
+layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
+layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
 layout(std430, binding = 2) readonly buffer RayQ { int ray_q[]; };      // fixed-point power, CHANNELS per ray
-layout(std430, binding = 3) readonly buffer DiscC { vec4 disc_c[]; };   // centre (xyz), r^2 (w)
-layout(std430, binding = 4) readonly buffer DiscN { vec4 disc_n[]; };   // normal (xyz)
-layout(std430, binding = 5) readonly buffer DiscB { uvec2 disc_box[]; };// cell box lo, hi packed 3 x 10 bits
+layout(std430, binding = 3) readonly buffer Piece { vec4 piece[]; };    // ws, lo, hi, ray index (bits)
 layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
-layout(std430, binding = 7) readonly buffer CellD { uint cell_disc[]; };
+layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
 
-uniform uint ray_end;     // one past the last ray of this dispatch
-uniform uint ray_offset;
+uniform uint piece_end;    // one past the last piece of this dispatch
+uniform uint piece_offset;
 uniform vec3 grid_min;
 uniform float inv_h;
 uniform ivec3 res;
@@ -31,18 +45,19 @@ ivec3 unpack_cell(uint v) {
 }
 
 void main() {
-    uint i = gl_GlobalInvocationID.x + ray_offset;
-    if (i >= ray_end) return;
-    vec4 ow = ray_o[i];
-    vec4 dw = ray_d[i];
-    vec3 o = ow.xyz;
-    vec3 d = dw.xyz;
-    float t_end = ow.w;
-    float t_lo = dw.w;
+    uint pid = gl_GlobalInvocationID.x + piece_offset;
+    if (pid >= piece_end) return;
+    vec4 pc = piece[pid];
+    uint i = floatBitsToUint(pc.w);
+    vec3 o = ray_o[i].xyz;
+    vec3 d = ray_d[i].xyz;
+    float ws = pc.x;
+    float t_lo = pc.y;
+    float t_hi = pc.z;
 
-    // Walk in cell units: point p + s d, s = t * inv_h.
-    vec3 p = (o - grid_min) * inv_h;
-    float s_end = t_end * inv_h;
+    // Walk in cell units: point p + s d, s = (t - ws) * inv_h.
+    vec3 p = (o + ws * d - grid_min) * inv_h;
+    float s_end = (t_hi - ws) * inv_h;
     ivec3 cell = clamp(ivec3(floor(p)), ivec3(0), res - 1);
     ivec3 stp = ivec3(sign(d));
     vec3 invd = vec3(d.x != 0.0 ? 1.0 / d.x : 0.0,
@@ -54,20 +69,21 @@ void main() {
         uint cid = uint((cell.x * res.y + cell.y) * res.z + cell.z);
         uint k1 = cell_start[cid + 1u];
         for (uint k = cell_start[cid]; k < k1; ++k) {
-            uint j = cell_disc[k];
-            uvec2 bx = disc_box[j];
-            ivec3 lo = unpack_cell(bx.x);
-            ivec3 hi = unpack_cell(bx.y);
+            vec4 nlo = cell_entry[k].nlo;
+            uvec4 hij = cell_entry[k].hij;
+            ivec3 lo = unpack_cell(floatBitsToUint(nlo.w));
+            ivec3 hi = unpack_cell(hij.x);
             if (all(greaterThanEqual(prev, lo)) && all(lessThanEqual(prev, hi))) continue;
-            vec4 cw = disc_c[j];
-            vec3 n = disc_n[j].xyz;
+            vec3 n = nlo.xyz;
             float dn = dot(d, n);
             if (!(dn < 0.0)) continue;
+            vec4 cw = cell_entry[k].cr;
             vec3 w = cw.xyz - o;
             float t = dot(w, n) / dn;
-            if (!(t > t_lo && t <= t_end)) continue;
+            if (!(t > t_lo && t <= t_hi)) continue;
             vec3 q = t * d - w;
             if (dot(q, q) <= cw.w) {
+                uint j = hij.y;
                 for (int ch = 0; ch < CHANNELS; ++ch) {
                     int v = ray_q[i * uint(CHANNELS) + uint(ch)];
                     if (v == 0) continue;

@@ -90,16 +90,34 @@ def slope(xs, ys):
     return float(np.polyfit(np.log(xs), np.log(ys), 1)[0])
 
 
-def timed(fn, repeat=1, cap=20.0):
-    """Best wall time of `repeat` calls (only one when a call takes more than `cap` s)."""
-    best, out = math.inf, None
+def _cpu_seconds():
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)  # all threads, llvmpipe's included
+    return r.ru_utime + r.ru_stime
+
+
+CPU_TIMES = {}
+
+
+def timed(fn, repeat=1, cap=20.0, key=None):
+    """Best wall time of `repeat` calls (only one when a call takes more than `cap` s).
+
+    The process CPU time (user + system, all threads) of the best call goes to
+    CPU_TIMES[key]: on a shared machine it is steadier than the wall time.
+    """
+    best, out, best_cpu = math.inf, None, None
     for k in range(repeat):
+        c = _cpu_seconds()
         t = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t
-        best = min(best, dt)
+        if dt < best:
+            best, best_cpu = dt, _cpu_seconds() - c
         if dt > cap:
             break
+    if key is not None:
+        CPU_TIMES[key] = best_cpu
     return best, out
 
 
@@ -149,11 +167,13 @@ def main(argv=None):
         if gc:
             T = {}
             row["gpu_fragment_s"], res["fragment"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", timings=T, **fopt), args.repeat)
+                lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", timings=T, **fopt), args.repeat,
+                key="gpu_fragment_cpu_s")
             row["fragment_stats"] = {k: v for k, v in T.items()}
             T = {}
             row["gpu_compute_s"], res["compute"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="compute", timings=T, **copt), args.repeat)
+                lambda: estimate.disc_flux(*sc, backend="gpu", mode="compute", timings=T, **copt), args.repeat,
+                key="gpu_compute_cpu_s")
             row["compute_stats"] = T
         # CPU: measure unless the linear-in-rays estimate from a smaller run with these discs is too long.
         prev = [(n_, t_) for (m_, n_), t_ in cpu_measured.items() if m_ == M]
@@ -163,8 +183,11 @@ def main(argv=None):
             row["cpu_s"] = t_ * N / n_
             row["cpu_extrapolated_from"] = [M, n_, t_]
         else:
-            row["cpu_s"], res["cpu"] = timed(lambda: estimate.disc_flux(*sc, backend="cpu"))
+            row["cpu_s"], res["cpu"] = timed(lambda: estimate.disc_flux(*sc, backend="cpu"), key="cpu_cpu_s")
             cpu_measured[(M, N)] = row["cpu_s"]
+        row["process_cpu_s"] = dict(CPU_TIMES)
+        CPU_TIMES.clear()
+        row["load_average"] = os.getloadavg()[0]
         if (M, N) in SEED_TABLE:
             row["seed_gpu_s"], row["seed_sse_s"] = SEED_TABLE[(M, N)]
         ref = res.get("cpu")
@@ -236,6 +259,18 @@ def render_md(data):
         out.append(f"| {r['discs']:.0e} × {r['rays']:.0e} | {_fmt(r.get('gpu_fragment_s'))} | "
                    f"{_fmt(r.get('gpu_compute_s'))} | {cpu} | {_fmt(r.get('seed_gpu_s'))} | "
                    f"{_fmt(r.get('seed_sse_s'))} | {_fmt(sp)}× |")
+    out += ["", "Process CPU seconds (user + system, all threads, llvmpipe's included) of the same calls, and the "
+                "1-minute load average after each row (the machine is shared: wall times above grow when other "
+                "work runs, CPU seconds much less):", "",
+            "| discs × rays | GPU fragment CPU s | GPU compute CPU s | CPU backend CPU s | compute speed-up (CPU s) | load |",
+            "| --- | --- | --- | --- | --- | --- |"]
+    for r in data["rows"]:
+        pc = r.get("process_cpu_s", {})
+        cc = pc.get("cpu_cpu_s")
+        gcpu = pc.get("gpu_compute_cpu_s")
+        sp = cc / gcpu if (cc and gcpu) else None
+        out.append(f"| {r['discs']:.0e} × {r['rays']:.0e} | {_fmt(pc.get('gpu_fragment_cpu_s'))} | {_fmt(gcpu)} | "
+                   f"{_fmt(cc)} | {_fmt(sp)}{'×' if sp else ''} | {r.get('load_average', 0):.1f} |")
     for r in data["rows"]:
         if "cpu_extrapolated_from" in r:
             M, n_, t_ = r["cpu_extrapolated_from"]

@@ -40,3 +40,11 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
         return compute.run(gc, prep, **options)
     from . import fragment
     return fragment.run(gc, prep, **options)
+
+
+def gpu_info(context=None) -> dict:
+    """``{"renderer", "gl_version"}`` of the context the backend uses, for logs and the bake's JSON.
+
+    Raises ``GPUUnavailable`` (with the reason) when no context can be created.
+    """
+    return (context or GPUContext.get()).info()

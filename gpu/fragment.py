@@ -387,6 +387,10 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
     M, C, N = prep.M, prep.C, prep.N
     if N == 0 or M == 0:
         return np.zeros((M, C))
+    if max(N, M) >= 1 << 24:
+        # The counting pyramid holds counts in float32 (exact below 2^24).
+        raise GPUUnavailable(f"fragment mode handles fewer than 2^24 rays and discs (got {N} rays, {M} discs); "
+                             "use mode='compute'")
     stats = timings if timings is not None else {}
     for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",
               "reduce_count_s", "reduce_prefix_s", "reduce_move_s"):

@@ -276,6 +276,7 @@ def test_unknown_mode(gc):
 
 def test_context_reports_renderer(gc):
     assert gc.renderer and gc.renderer != "unknown"
+    assert gpu_estimate.gpu_info()["renderer"] == gc.renderer
     assert gpu_context.GPUContext.get() is gc
 
 

@@ -51,9 +51,8 @@ def unit(v):
 
 def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANCE):
     """(tight, loose, brute) flux, (M, C), with the float32 error model above."""
-    lo = np.minimum(c.min(0), o.min(0)) if len(o) else c.min(0)
-    S = float(max(np.ptp(c, axis=0).max() + 2 * r.max(), 1e-9)) * 1.0
-    S = max(S, 1.0)
+    # S: the size of the values the GPU sees (discs' box, rays clipped to it), at least 1.
+    S = max(float(np.ptp(c, axis=0).max() + 2 * r.max()), 1.0)
     Lp = L * (1 + end_tolerance)
     M, C = len(c), P.shape[1]
     tight = np.zeros((M, C))
@@ -92,7 +91,9 @@ def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02):
     np.testing.assert_allclose(
         brute, estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"), rtol=1e-12, atol=1e-12)
     pmax = float(np.abs(P).max()) if P.size else 0.0
-    npairs = loose.shape[0] and (loose / max(pmax, 1e-300))  # an upper bound on pairs when P <= pmax
+    # An upper bound on the pairs counted per disc (flux / smallest positive power), times the
+    # fixed-point quantum pmax * 2^-30 of the compute mode.
+    npairs = loose / max(float(P[P > 0].min()) if (P > 0).any() else 1.0, 1e-300)
     slack = 1e-5 * loose + 1e-9 + pmax * 2.0 ** -30 * (np.ceil(npairs) + 1)
     assert g.shape == brute.shape and g.dtype == np.float64
     low = g < tight - slack

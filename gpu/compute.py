@@ -2,8 +2,8 @@
 """``mode="compute"``: a uniform grid over the discs in SSBOs, one compute
 invocation per ray walking it (3D-DDA), integer atomics for the flux.
 
-The grid is the CPU backend's ``_GridIndex`` (built with numpy, the same
-cell lists and the same first-cell-of-the-run dedupe rule), uploaded once.
+The grid (``grid.UniformGrid``, built with numpy: the CPU backend's cell
+lists and first-cell-of-the-run dedupe rule) is uploaded once.
 """
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from ..detp_addon.estimate import _GridIndex
 from .context import GPUUnavailable
+from .grid import UniformGrid
 from .prep import Prepared, fixed_point, fixed_to_float
 
 MAX_RES = 1000  # cell coordinates are packed in 10 bits
@@ -65,7 +65,7 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
     c64 = prep.c.astype(np.float64)
     n64 = prep.n.astype(np.float64)
     r64 = prep.r.astype(np.float64)
-    grid = _GridIndex(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res)
+    grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res)
     order = np.arange(N)
     if sort_rays:
         # Rays that start in the same cell walk similar paths: keep them in one SIMD batch.

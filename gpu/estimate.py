@@ -23,10 +23,14 @@ from .prep import Prepared
 MODES = ("compute", "fragment")
 DEFAULT_MODE = "compute"
 
-__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "MODES", "DEFAULT_MODE"]
+__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "renderer", "gpu_info", "MODES", "DEFAULT_MODE"]
 
 
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
+    for name in ("reach", "clip"):
+        if options.get(name) is not None:
+            raise GPUUnavailable(f"the GPU backend does not implement per-disc {name!r} yet; use backend='cpu'")
+        options.pop(name, None)
     mode = options.pop("mode", DEFAULT_MODE)
     if mode not in MODES:
         raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of {', '.join(MODES)}")
@@ -40,6 +44,11 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
         return compute.run(gc, prep, **options)
     from . import fragment
     return fragment.run(gc, prep, **options)
+
+
+def renderer(context=None) -> str:
+    """The GL renderer string of the context the backend uses (raises ``GPUUnavailable``)."""
+    return (context or GPUContext.get()).renderer
 
 
 def gpu_info(context=None) -> dict:

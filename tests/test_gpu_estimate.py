@@ -277,7 +277,17 @@ def test_unknown_mode(gc):
 
 def test_context_reports_renderer(gc):
     assert gc.renderer and gc.renderer != "unknown"
-    assert gpu_estimate.gpu_info()["renderer"] == gc.renderer
+    assert gpu_estimate.gpu_info()["renderer"] == gc.renderer == gpu_estimate.renderer()
+
+
+def test_reach_and_clip_are_refused_with_a_reason(gc):
+    o, d, L, P, c, n, r = random_volume(np.random.default_rng(2), 10, 10)
+    for name, value in (("reach", np.ones(10)), ("clip", np.zeros((10, 4)))):
+        with pytest.raises(gpu_context.GPUUnavailable, match=name):
+            gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=1e-4, **{name: value})
+    # None means "not used".
+    g = gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=1e-4, reach=None, clip=None)
+    assert g.shape == (10, 3)
     assert gpu_context.GPUContext.get() is gc
 
 

@@ -305,6 +305,8 @@ def test_shaders_found_under_another_package_name(gc, tmp_path):
     (tmp_path / "bl_ext" / "__init__.py").write_text("")
     (pkg / "__init__.py").write_text("")
     os.symlink(root, pkg / "detp_bake")
+    # Another test may have imported a (fake) bl_ext already: set it aside.
+    saved = {k: sys.modules.pop(k) for k in list(sys.modules) if k == "bl_ext" or k.startswith("bl_ext.")}
     sys.path.insert(0, str(tmp_path))
     try:
         est = importlib.import_module("bl_ext.user_default.detp_bake.detp_addon.estimate")
@@ -319,8 +321,9 @@ def test_shaders_found_under_another_package_name(gc, tmp_path):
     finally:
         sys.path.remove(str(tmp_path))
         for name in list(sys.modules):
-            if name.startswith("bl_ext"):
+            if name == "bl_ext" or name.startswith("bl_ext."):
                 del sys.modules[name]
+        sys.modules.update(saved)
 
 
 def test_no_shader_source_in_python():

@@ -33,7 +33,7 @@ def _pieces(prep, grid, piece_cells):
         ta = (grid.bmin - o) / d
         tb = (grid.bmax - o) / d
     t_exit = np.where(d == 0, np.inf, np.maximum(ta, tb)).min(axis=1)
-    t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64)), 0.0, None)
+    t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64) + prep.extra_end), 0.0, None)
     step = float(piece_cells) * grid.h
     npc = np.maximum(1, np.ceil(t_stop / step)).astype(np.int64)
     ray = np.repeat(np.arange(N, dtype=np.int64), npc)
@@ -46,7 +46,8 @@ def _pieces(prep, grid, piece_cells):
     out[:, 0] = ws
     out[:, 1] = lo
     out[:, 2] = hi
-    out[:, 3] = ray.astype(np.uint32).view(np.float32)
+    # Bit 31 of the ray index marks a ray's last piece (where the reach carry-on applies).
+    out[:, 3] = (ray.astype(np.uint32) | (last.astype(np.uint32) << np.uint32(31))).view(np.float32)
     return out
 
 
@@ -74,7 +75,7 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         order = np.argsort(key, kind="stable")
     q, scale = fixed_point(prep.P)
     j = grid.cell_discs
-    entries = np.zeros((len(j), 12), np.float32)
+    entries = np.zeros((len(j), 16), np.float32)
     entries[:, 0:3] = prep.c[j]
     entries[:, 3] = (prep.r.astype(np.float32) ** 2)[j]
     entries[:, 4:7] = prep.n[j]
@@ -82,6 +83,11 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
     entries[:, 7] = lo_p[j].view(np.float32)
     entries[:, 8] = hi_p[j].view(np.float32)
     entries[:, 9] = j.astype(np.uint32).view(np.float32)
+    entries[:, 10] = 0.0 if prep.reach is None else prep.reach.astype(np.float32)[j]
+    if prep.clip is None:
+        entries[:, 15] = 1e30
+    else:
+        entries[:, 12:16] = prep.clip.astype(np.float32)[j]
     T["grid_build_s"] = time.perf_counter() - t
     t = time.perf_counter()
     sub = _SortedView(prep, order)
@@ -110,6 +116,8 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         buf(entries, 7)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
+        prog["extra_end"].value = float(prep.extra_end)
+        prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
         ctx.finish()
@@ -145,6 +153,7 @@ class _SortedView:
 
     def __init__(self, prep, order):
         self.N = prep.N
+        self.extra_end = prep.extra_end
         self.o = prep.o[order]
         self.d = prep.d[order]
         self.t_lo = prep.t_lo[order]

@@ -27,10 +27,8 @@ __all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "renderer", "gpu_info", 
 
 
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
-    for name in ("reach", "clip"):
-        if options.get(name) is not None:
-            raise GPUUnavailable(f"the GPU backend does not implement per-disc {name!r} yet; use backend='cpu'")
-        options.pop(name, None)
+    reach = options.pop("reach", None)
+    clip = options.pop("clip", None)
     mode = options.pop("mode", DEFAULT_MODE)
     if mode not in MODES:
         raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of {', '.join(MODES)}")
@@ -38,7 +36,14 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     M, C = len(c), P.shape[1]
     if M == 0 or len(o) == 0:
         return np.zeros((M, C))
-    prep = Prepared(o, d, L, P, c, n, r, end_tolerance)
+    if mode == "fragment" and (reach is not None or clip is not None):
+        raise GPUUnavailable("the fragment mode does not implement per-disc reach or clip; use mode='compute'")
+    from ..detp_addon import estimate as _est
+
+    reach_min_cos = getattr(_est, "REACH_MIN_COS", 0.1)
+    prep = Prepared(o, d, L, P, c, n, r, end_tolerance,
+                    None if reach is None else np.asarray(reach, np.float64),
+                    None if clip is None else np.asarray(clip, np.float64), reach_min_cos)
     if mode == "compute":
         from . import compute
         return compute.run(gc, prep, **options)

@@ -22,9 +22,14 @@ def disc_bounds(c, n, r, pad_rel=1e-5):
     return lo - pad, hi + pad
 
 
-def clip_rays(o, d, L, end_tolerance, lo, hi):
-    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start and t end."""
-    t_end = L * (1.0 + end_tolerance)
+def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
+    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start and t end.
+
+    ``extra_end`` lengthens the segments for the box test only (the largest
+    per-disc reach carry-on); the returned t end is the predicate's.
+    """
+    t_pred = L * (1.0 + end_tolerance)
+    t_end = t_pred + extra_end
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
         ta = (lo - o) * inv
@@ -37,19 +42,24 @@ def clip_rays(o, d, L, end_tolerance, lo, hi):
     keep = np.nonzero(t0 <= t1)[0]
     t0 = t0[keep]
     entry = o[keep] + t0[:, None] * d[keep]
-    return keep, entry, -t0, t_end[keep] - t0
+    return keep, entry, -t0, t_pred[keep] - t0
 
 
 class Prepared:
     """Rays and discs in the GPU's frame, float32, plus the fixed-point power."""
 
-    def __init__(self, o, d, L, P, c, n, r, end_tolerance):
+    def __init__(self, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, reach_min_cos=0.1):
         self.M = len(c)
         self.C = P.shape[1]
         lo, hi = disc_bounds(c, n, r)
         self.shift = 0.5 * (lo + hi)
         self.lo, self.hi = lo - self.shift, hi - self.shift
-        keep, entry, t_lo, t_end = clip_rays(o, d, L, end_tolerance, lo, hi)
+        self.reach = reach
+        self.clip = clip
+        self.reach_min_cos = float(reach_min_cos)
+        # A ray may cross a disc up to reach / max(-d.n, reach_min_cos) past its end.
+        self.extra_end = 0.0 if reach is None else float(reach.max()) / self.reach_min_cos
+        keep, entry, t_lo, t_end = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
         self.keep = keep
         self.N = len(keep)
         self.o = (entry - self.shift).astype(np.float32)

@@ -49,7 +49,28 @@ def unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANCE):
+def reference_mask(o, d, L, c, n, r, end_tolerance, reach=None, clip=None):
+    """The documented predicate in float64, with the per-disc reach carry-on and clip chord
+    (the main branch's estimate.crossing_mask, written out so the test runs without it)."""
+    dn = np.einsum("...i,...i->...", d, n)
+    front = dn < 0.0
+    safe = np.where(front, dn, -1.0)
+    t = np.einsum("...i,...i->...", c - o, n) / safe
+    tmax = L * (1.0 + end_tolerance)
+    if reach is not None:
+        tmax = tmax + reach / np.maximum(-safe, REACH_MIN_COS)
+    ok = front & (t > 0.0) & (t <= tmax)
+    p = o + t[..., None] * d - c
+    ok &= np.einsum("...i,...i->...", p, p) <= r * r
+    if clip is not None:
+        ok &= np.einsum("...i,...i->...", p, clip[..., :3]) <= clip[..., 3]
+    return ok
+
+
+REACH_MIN_COS = getattr(estimate, "REACH_MIN_COS", 0.1)
+
+
+def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None):
     """(tight, loose, brute) flux, (M, C), with the float32 error model above."""
     # S: the size of the values the GPU sees (discs' box, rays clipped to it), at least 1.
     S = max(float(np.ptp(c, axis=0).max() + 2 * r.max()), 1.0)
@@ -71,13 +92,25 @@ def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANC
             p = oo + np.where(np.isfinite(t), t, 0)[..., None] * dd - c[None]
         q = np.sqrt(np.einsum("ijk,ijk->ij", p, p))
         de = dt + K * U * np.maximum(S, LL)
+        if reach is not None:
+            cosr = np.maximum(-np.where(dn < 0, dn, -1.0), REACH_MIN_COS)
+            LL = LL + reach[None] / cosr
+            de = de + K * U * LL + reach[None] * ddn / cosr ** 2
         dq = dt + K * U * S
         rr = r[None]
         with np.errstate(invalid="ignore"):
             tight_m = (dn < -ddn) & (t > dt + K * U * S) & (t <= LL - de) & (q <= rr - dq)
             amb_dn = np.abs(dn) <= ddn
             loose_m = amb_dn | ((dn < 0) & (t > -(dt + K * U * S)) & (t <= LL + de) & (q <= rr + dq))
-        exact = estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance)
+            if clip is not None:
+                cl = np.einsum("ijk,jk->ij", p, clip[:, :3]) - clip[None, :, 3]
+                tight_m &= cl <= -dq
+                loose_m &= amb_dn | (cl <= dq)
+        exact = reference_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance,
+                               None if reach is None else reach[None], None if clip is None else clip[None])
+        if reach is None and clip is None:
+            assert np.array_equal(exact, estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr,
+                                                                end_tolerance))
         assert not np.any(tight_m & ~exact) and not np.any(exact & ~loose_m)
         Ps = P[s:s + step]
         tight += tight_m.T.astype(float) @ Ps
@@ -86,10 +119,11 @@ def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANC
     return tight, loose, brute
 
 
-def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02):
-    tight, loose, brute = flux_bounds(o, d, L, P, c, n, r)
-    np.testing.assert_allclose(
-        brute, estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"), rtol=1e-12, atol=1e-12)
+def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02, reach=None, clip=None):
+    tight, loose, brute = flux_bounds(o, d, L, P, c, n, r, reach=reach, clip=clip)
+    if reach is None and clip is None:
+        np.testing.assert_allclose(
+            brute, estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"), rtol=1e-12, atol=1e-12)
     pmax = float(np.abs(P).max()) if P.size else 0.0
     # An upper bound on the pairs counted per disc (flux / smallest positive power), times the
     # fixed-point quantum pmax * 2^-30 of the compute mode.
@@ -280,15 +314,53 @@ def test_context_reports_renderer(gc):
     assert gpu_estimate.gpu_info()["renderer"] == gc.renderer == gpu_estimate.renderer()
 
 
-def test_reach_and_clip_are_refused_with_a_reason(gc):
-    o, d, L, P, c, n, r = random_volume(np.random.default_rng(2), 10, 10)
-    for name, value in (("reach", np.ones(10)), ("clip", np.zeros((10, 4)))):
-        with pytest.raises(gpu_context.GPUUnavailable, match=name):
-            gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=1e-4, **{name: value})
-    # None means "not used".
-    g = gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=1e-4, reach=None, clip=None)
-    assert g.shape == (10, 3)
-    assert gpu_context.GPUContext.get() is gc
+def reach_clip_scene(rng, M=300, N=4000):
+    o, d, L, P, c, n, r = random_volume(rng, M, N)
+    reach = np.where(rng.random(M) < 0.5, rng.uniform(0, 0.05, M), 0.0)
+    u = unit(rng.normal(size=(M, 3)))
+    u = unit(u - np.einsum("ij,ij->i", u, n)[:, None] * n)      # a chord direction in the disc's plane
+    D = np.where(rng.random(M) < 0.5, rng.uniform(-0.5, 1.0, M) * r, 1e30)
+    clip = np.concatenate([u, D[:, None]], axis=1)
+    # Rays aimed at discs that stop short of the plane, so the reach carry-on matters.
+    k = 1500
+    j = rng.integers(0, M, k)
+    a = unit(np.cross(n[j], unit(rng.normal(size=(k, 3)))))
+    target = c[j] + a * (r[j] * rng.uniform(0, 1, k))[:, None]
+    dd = unit(-n[j] * rng.uniform(0.05, 1, k)[:, None] + unit(rng.normal(size=(k, 3))) * 0.5)
+    dd = np.where((np.einsum("ij,ij->i", dd, n[j]) < 0)[:, None], dd, -dd)
+    dist = rng.uniform(0.05, 0.4, k)
+    oo = target - dd * dist[:, None]
+    LL = np.maximum(dist - rng.uniform(0, 0.06, k), 0.0)
+    return (np.concatenate([o, oo]), np.concatenate([d, dd]), np.concatenate([L, LL]),
+            np.concatenate([P, rng.random((k, 3))]), c, n, r), reach, clip
+
+
+def test_compute_reach_and_clip_match_the_reference(gc):
+    rng = np.random.default_rng(21)
+    args, reach, clip = reach_clip_scene(rng)
+    for kw in ({"reach": reach}, {"clip": clip}, {"reach": reach, "clip": clip}):
+        g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", **kw)
+        tight, loose, brute = check(g, *args, **kw)
+        base = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute"), *args)[2]
+        assert not np.allclose(brute, base), f"{kw.keys()} changed nothing: the test is vacuous"
+    import inspect
+
+    if "reach" not in inspect.signature(estimate.disc_flux).parameters:
+        return  # the public API takes reach and clip on the main branch only
+    g2 = estimate.disc_flux(*args, backend="gpu", reach=reach, clip=clip)
+    b2 = estimate.disc_flux(*args, backend="brute", reach=reach, clip=clip)
+    check(g2, *args, reach=reach, clip=clip)
+    tight, loose, brute = flux_bounds(*args, reach=reach, clip=clip)
+    np.testing.assert_allclose(b2, brute, rtol=1e-12, atol=1e-12)
+
+
+def test_fragment_refuses_reach_and_clip(gc):
+    args, reach, clip = reach_clip_scene(np.random.default_rng(2), 20, 50)
+    for name, value in (("reach", reach), ("clip", clip)):
+        with pytest.raises(gpu_context.GPUUnavailable, match="reach or clip"):
+            gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", **{name: value})
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", reach=None, clip=None)
+    assert g.shape == (20, 3)
 
 
 def test_context_failure_is_gpu_unavailable():

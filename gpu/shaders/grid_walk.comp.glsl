@@ -23,7 +23,8 @@ layout(local_size_x = LOCAL) in;
 struct Entry {            // one (cell, disc) listing, the disc's data inline
     vec4 cr;              // centre (xyz), r^2 (w)
     vec4 nlo;             // normal (xyz), cell box lo packed 3 x 10 bits (w, as bits)
-    uvec4 hij;            // cell box hi packed (x), disc index (y)
+    uvec4 hij;            // cell box hi packed (x), disc index (y), reach (z, float bits)
+    vec4 clip;            // clip chord: counted only where dot(p - c, clip.xyz) <= clip.w
 };
 
 layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
@@ -39,6 +40,8 @@ uniform uint piece_offset;
 uniform vec3 grid_min;
 uniform float inv_h;
 uniform ivec3 res;
+uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
+uniform float reach_min_cos;
 
 ivec3 unpack_cell(uint v) {
     return ivec3(int(v & 1023u), int((v >> 10) & 1023u), int((v >> 20) & 1023u));
@@ -48,7 +51,9 @@ void main() {
     uint pid = gl_GlobalInvocationID.x + piece_offset;
     if (pid >= piece_end) return;
     vec4 pc = piece[pid];
-    uint i = floatBitsToUint(pc.w);
+    uint iw = floatBitsToUint(pc.w);
+    uint i = iw & 0x7FFFFFFFu;
+    bool last = (iw >> 31) != 0u;   // the ray's last piece: the reach carry-on applies
     vec3 o = ray_o[i].xyz;
     vec3 d = ray_d[i].xyz;
     float ws = pc.x;
@@ -57,7 +62,7 @@ void main() {
 
     // Walk in cell units: point p + s d, s = (t - ws) * inv_h.
     vec3 p = (o + ws * d - grid_min) * inv_h;
-    float s_end = (t_hi - ws) * inv_h;
+    float s_end = (t_hi + (last ? extra_end : 0.0) - ws) * inv_h;
     ivec3 cell = clamp(ivec3(floor(p)), ivec3(0), res - 1);
     ivec3 stp = ivec3(sign(d));
     vec3 invd = vec3(d.x != 0.0 ? 1.0 / d.x : 0.0,
@@ -80,9 +85,11 @@ void main() {
             vec4 cw = cell_entry[k].cr;
             vec3 w = cw.xyz - o;
             float t = dot(w, n) / dn;
-            if (!(t > t_lo && t <= t_hi)) continue;
+            float lim = t_hi;
+            if (last) lim += uintBitsToFloat(hij.z) / max(-dn, reach_min_cos);
+            if (!(t > t_lo && t <= lim)) continue;
             vec3 q = t * d - w;
-            if (dot(q, q) <= cw.w) {
+            if (dot(q, q) <= cw.w && dot(q, cell_entry[k].clip.xyz) <= cell_entry[k].clip.w) {
                 uint j = hij.y;
                 for (int ch = 0; ch < CHANNELS; ++ch) {
                     int v = ray_q[i * uint(CHANNELS) + uint(ch)];

@@ -9,6 +9,9 @@ Two modes (``options["mode"]``):
   a depth-first octree built on demand with every test in fragment kernels,
   a three-pass compaction and a vertex-shader scatter. See ``fragment.py``.
 
+``reach`` (M,) and ``clip`` (M, 4), the per-disc carry-on and clip chord of
+the main estimator, are implemented by the compute mode only.
+
 Other options: ``context`` (a ``GPUContext``; default ``GPUContext.get()``),
 ``timings`` (a dict filled with per-phase seconds), and per-mode tuning
 parameters (see each module's ``run``).

@@ -1,15 +1,67 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""GPU backend of ``disc_flux``: not written yet (issue 3)."""
+"""GPU backend of ``disc_flux`` (moderngl).
 
+Two modes (``options["mode"]``):
 
-class GPUUnavailable(RuntimeError):
-    """No usable GL context or GPU backend; the reason is the message."""
+- ``"compute"`` (default): uniform grid in SSBOs, one compute invocation per
+  ray walking it, fixed-point integer atomics. See ``compute.py``.
+- ``"fragment"``: the 2008 seed's design: rays and discs in RGBA32F textures,
+  a depth-first octree built on demand with every test in fragment kernels,
+  a three-pass compaction and a vertex-shader scatter. See ``fragment.py``.
+
+``reach`` (M,) and ``clip`` (M, 4), the per-disc carry-on and clip chord of
+the main estimator, are implemented by the compute mode only.
+
+Other options: ``context`` (a ``GPUContext``; default ``GPUContext.get()``),
+``timings`` (a dict filled with per-phase seconds), and per-mode tuning
+parameters (see each module's ``run``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .context import GPUContext, GPUUnavailable
+from .prep import Prepared
+
+MODES = ("compute", "fragment")
+DEFAULT_MODE = "compute"
+
+__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "renderer", "gpu_info", "MODES", "DEFAULT_MODE"]
 
 
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
-    raise GPUUnavailable("the GPU backend of disc_flux is not implemented yet (issue 3); use backend='cpu'")
+    reach = options.pop("reach", None)
+    clip = options.pop("clip", None)
+    mode = options.pop("mode", DEFAULT_MODE)
+    if mode not in MODES:
+        raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of {', '.join(MODES)}")
+    gc = options.pop("context", None) or GPUContext.get()
+    M, C = len(c), P.shape[1]
+    if M == 0 or len(o) == 0:
+        return np.zeros((M, C))
+    if mode == "fragment" and (reach is not None or clip is not None):
+        raise GPUUnavailable("the fragment mode does not implement per-disc reach or clip; use mode='compute'")
+    from ..detp_addon import estimate as _est
+
+    reach_min_cos = getattr(_est, "REACH_MIN_COS", 0.1)
+    prep = Prepared(o, d, L, P, c, n, r, end_tolerance,
+                    None if reach is None else np.asarray(reach, np.float64),
+                    None if clip is None else np.asarray(clip, np.float64), reach_min_cos)
+    if mode == "compute":
+        from . import compute
+        return compute.run(gc, prep, **options)
+    from . import fragment
+    return fragment.run(gc, prep, **options)
 
 
-def renderer():
-    """The GL renderer string of the context the backend would use."""
-    raise GPUUnavailable("the GPU backend is not implemented yet (issue 3)")
+def renderer(context=None) -> str:
+    """The GL renderer string of the context the backend uses (raises ``GPUUnavailable``)."""
+    return (context or GPUContext.get()).renderer
+
+
+def gpu_info(context=None) -> dict:
+    """``{"renderer", "gl_version"}`` of the context the backend uses, for logs and the bake's JSON.
+
+    Raises ``GPUUnavailable`` (with the reason) when no context can be created.
+    """
+    return (context or GPUContext.get()).info()

@@ -1,0 +1,160 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""``mode="compute"``: a uniform grid over the discs in SSBOs, one compute
+invocation per ray walking it (3D-DDA), integer atomics for the flux.
+
+The grid (``grid.UniformGrid``, built with numpy: the CPU backend's cell
+lists and first-cell-of-the-run dedupe rule) is uploaded once.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .context import GPUUnavailable
+from .grid import UniformGrid
+from .prep import Prepared, fixed_point, fixed_to_float
+
+MAX_RES = 1000  # cell coordinates are packed in 10 bits
+
+
+def _pack_cells(a):
+    a = a.astype(np.uint32)
+    return a[:, 0] | (a[:, 1] << np.uint32(10)) | (a[:, 2] << np.uint32(20))
+
+
+def _pieces(prep, grid, piece_cells):
+    """(ws, lo, hi, ray) rows: each ray cut into pieces of about `piece_cells` cells of walk."""
+    N = prep.N
+    o = prep.o.astype(np.float64)
+    d = prep.d.astype(np.float64)
+    # Parameter where the ray leaves the grid box (it starts inside or on it).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (grid.bmin - o) / d
+        tb = (grid.bmax - o) / d
+    t_exit = np.where(d == 0, np.inf, np.maximum(ta, tb)).min(axis=1)
+    t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64) + prep.extra_end), 0.0, None)
+    step = float(piece_cells) * grid.h
+    npc = np.maximum(1, np.ceil(t_stop / step)).astype(np.int64)
+    ray = np.repeat(np.arange(N, dtype=np.int64), npc)
+    k = np.arange(len(ray)) - np.repeat(np.cumsum(npc) - npc, npc)
+    ws = (k * step).astype(np.float32)
+    last = k == npc[ray] - 1
+    lo = np.where(k == 0, prep.t_lo[ray], ws)
+    hi = np.where(last, prep.t_end[ray], ((k + 1) * step).astype(np.float32))
+    out = np.empty((len(ray), 4), np.float32)
+    out[:, 0] = ws
+    out[:, 1] = lo
+    out[:, 2] = hi
+    # Bit 31 of the ray index marks a ray's last piece (where the reach carry-on applies).
+    out[:, 3] = (ray.astype(np.uint32) | (last.astype(np.uint32) << np.uint32(31))).view(np.float32)
+    return out
+
+
+def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
+        pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
+    """Compute-mode flux; ``timings`` (a dict) receives per-phase seconds and sizes."""
+    M, C, N = prep.M, prep.C, prep.N
+    out = np.zeros((M, C))
+    if N == 0 or M == 0:
+        return out
+    T = timings if timings is not None else {}
+    t = time.perf_counter()
+    max_res = min(int(max_res), MAX_RES)
+    # The grid is built in float64 from the shifted float32 discs (so the grid
+    # and the shader see the same geometry).
+    c64 = prep.c.astype(np.float64)
+    n64 = prep.n.astype(np.float64)
+    r64 = prep.r.astype(np.float64)
+    grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res)
+    order = np.arange(N)
+    if sort_rays:
+        # Rays that start in the same cell walk similar paths: keep them in one SIMD batch.
+        cell0 = np.clip(np.floor((prep.o - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
+        key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
+        order = np.argsort(key, kind="stable")
+    q, scale = fixed_point(prep.P)
+    j = grid.cell_discs
+    entries = np.zeros((len(j), 16), np.float32)
+    entries[:, 0:3] = prep.c[j]
+    entries[:, 3] = (prep.r.astype(np.float32) ** 2)[j]
+    entries[:, 4:7] = prep.n[j]
+    lo_p, hi_p = _pack_cells(grid.lo), _pack_cells(grid.hi)
+    entries[:, 7] = lo_p[j].view(np.float32)
+    entries[:, 8] = hi_p[j].view(np.float32)
+    entries[:, 9] = j.astype(np.uint32).view(np.float32)
+    entries[:, 10] = 0.0 if prep.reach is None else prep.reach.astype(np.float32)[j]
+    if prep.clip is None:
+        entries[:, 15] = 1e30
+    else:
+        entries[:, 12:16] = prep.clip.astype(np.float32)[j]
+    T["grid_build_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    sub = _SortedView(prep, order)
+    pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9)
+    T["pieces_s"] = time.perf_counter() - t
+    T["pieces"] = int(len(pieces))
+
+    ctx = gc.ctx
+    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=int(local_size))
+    t = time.perf_counter()
+    bufs = []
+
+    def buf(a, binding):
+        b = ctx.buffer(np.ascontiguousarray(a).tobytes() if a.size else b"\0" * 16)
+        b.bind_to_storage_buffer(binding)
+        bufs.append(b)
+        return b
+
+    try:
+        z = np.zeros((N, 1), np.float32)
+        buf(np.concatenate([sub.o, z], axis=1), 0)
+        buf(np.concatenate([sub.d, z], axis=1), 1)
+        buf(q[order], 2)
+        buf(pieces, 3)
+        buf(grid.cell_start.astype(np.uint32), 6)
+        buf(entries, 7)
+        acc = buf(np.zeros(M * C * 2, np.uint32), 8)
+        prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
+        prog["extra_end"].value = float(prep.extra_end)
+        prog["reach_min_cos"].value = float(prep.reach_min_cos)
+        prog["inv_h"].value = float(1.0 / grid.h)
+        prog["res"].value = tuple(int(x) for x in grid.res)
+        ctx.finish()
+        T["upload_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        P_ = len(pieces)
+        step = int(pieces_per_dispatch)
+        for s in range(0, P_, step):
+            prog["piece_offset"].value = s
+            prog["piece_end"].value = min(s + step, P_)
+            groups = (min(step, P_ - s) + local_size - 1) // local_size
+            prog.run(group_x=groups)
+        ctx.finish()
+        T["walk_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        words = np.frombuffer(acc.read(), dtype=np.uint32)
+        out = fixed_to_float(words, M, C, scale)
+        T["readback_s"] = time.perf_counter() - t
+    except GPUUnavailable:
+        raise
+    except Exception as e:
+        raise GPUUnavailable(f"compute mode failed on {gc.renderer}: {e}") from e
+    finally:
+        for b in bufs:
+            b.release()
+    T["grid_res"] = [int(x) for x in grid.res]
+    T["cell_entries"] = int(len(grid.cell_discs))
+    return out
+
+
+class _SortedView:
+    """The prepared rays in walk order."""
+
+    def __init__(self, prep, order):
+        self.N = prep.N
+        self.extra_end = prep.extra_end
+        self.o = prep.o[order]
+        self.d = prep.d[order]
+        self.t_lo = prep.t_lo[order]
+        self.t_end = prep.t_end[order]

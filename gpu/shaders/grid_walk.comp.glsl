@@ -1,0 +1,116 @@
+#version 430
+// One invocation per ray *piece*: 3D-DDA through a uniform grid over the discs,
+// testing the discs listed in each visited cell.
+//
+// Dedupe: a disc is listed in every cell its (padded) box touches; a monotone
+// walk meets that box in one contiguous run of cells, so the pair is tested
+// only in the run's first cell (the previous cell of the walk lies outside the
+// disc's box), the CPU backend's rule.
+//
+// Pieces: a long ray is cut into pieces of at most `piece_cells` cells, so the
+// SIMD lanes of a workgroup do similar amounts of work. Piece k of a ray walks
+// from o + ws_k d and counts only the crossings with t in (lo_k, hi_k]; the
+// windows of one ray's pieces share their float32 ends and t is computed from
+// the ray's own o and d in every piece, so each crossing falls in exactly one
+// window. (The first window starts at the ray's t_lo, the last ends at t_end.)
+//
+// Flux is accumulated per disc in 64-bit two's-complement fixed point made of
+// two 32-bit atomics (low word, then high word with the carry): integer sums
+// do not depend on the order of the additions, so the result is deterministic.
+// Defines: CHANNELS (power channels), LOCAL (workgroup size).
+layout(local_size_x = LOCAL) in;
+
+struct Entry {            // one (cell, disc) listing, the disc's data inline
+    vec4 cr;              // centre (xyz), r^2 (w)
+    vec4 nlo;             // normal (xyz), cell box lo packed 3 x 10 bits (w, as bits)
+    uvec4 hij;            // cell box hi packed (x), disc index (y), reach (z, float bits)
+    vec4 clip;            // clip chord: counted only where dot(p - c, clip.xyz) <= clip.w
+};
+
+layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
+layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
+layout(std430, binding = 2) readonly buffer RayQ { int ray_q[]; };      // fixed-point power, CHANNELS per ray
+layout(std430, binding = 3) readonly buffer Piece { vec4 piece[]; };    // ws, lo, hi, ray index (bits)
+layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
+layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
+layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
+
+uniform uint piece_end;    // one past the last piece of this dispatch
+uniform uint piece_offset;
+uniform vec3 grid_min;
+uniform float inv_h;
+uniform ivec3 res;
+uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
+uniform float reach_min_cos;
+
+ivec3 unpack_cell(uint v) {
+    return ivec3(int(v & 1023u), int((v >> 10) & 1023u), int((v >> 20) & 1023u));
+}
+
+void main() {
+    uint pid = gl_GlobalInvocationID.x + piece_offset;
+    if (pid >= piece_end) return;
+    vec4 pc = piece[pid];
+    uint iw = floatBitsToUint(pc.w);
+    uint i = iw & 0x7FFFFFFFu;
+    bool last = (iw >> 31) != 0u;   // the ray's last piece: the reach carry-on applies
+    vec3 o = ray_o[i].xyz;
+    vec3 d = ray_d[i].xyz;
+    float ws = pc.x;
+    float t_lo = pc.y;
+    float t_hi = pc.z;
+
+    // Walk in cell units: point p + s d, s = (t - ws) * inv_h.
+    vec3 p = (o + ws * d - grid_min) * inv_h;
+    float s_end = (t_hi + (last ? extra_end : 0.0) - ws) * inv_h;
+    ivec3 cell = clamp(ivec3(floor(p)), ivec3(0), res - 1);
+    ivec3 stp = ivec3(sign(d));
+    vec3 invd = vec3(d.x != 0.0 ? 1.0 / d.x : 0.0,
+                     d.y != 0.0 ? 1.0 / d.y : 0.0,
+                     d.z != 0.0 ? 1.0 / d.z : 0.0);
+    ivec3 prev = ivec3(-2);
+    int guard = res.x + res.y + res.z + 3;
+    for (int it = 0; it < guard; ++it) {
+        uint cid = uint((cell.x * res.y + cell.y) * res.z + cell.z);
+        uint k1 = cell_start[cid + 1u];
+        for (uint k = cell_start[cid]; k < k1; ++k) {
+            vec4 nlo = cell_entry[k].nlo;
+            uvec4 hij = cell_entry[k].hij;
+            ivec3 lo = unpack_cell(floatBitsToUint(nlo.w));
+            ivec3 hi = unpack_cell(hij.x);
+            if (all(greaterThanEqual(prev, lo)) && all(lessThanEqual(prev, hi))) continue;
+            vec3 n = nlo.xyz;
+            float dn = dot(d, n);
+            if (!(dn < 0.0)) continue;
+            vec4 cw = cell_entry[k].cr;
+            vec3 w = cw.xyz - o;
+            float t = dot(w, n) / dn;
+            float lim = t_hi;
+            if (last) lim += uintBitsToFloat(hij.z) / max(-dn, reach_min_cos);
+            if (!(t > t_lo && t <= lim)) continue;
+            vec3 q = t * d - w;
+            if (dot(q, q) <= cw.w && dot(q, cell_entry[k].clip.xyz) <= cell_entry[k].clip.w) {
+                uint j = hij.y;
+                for (int ch = 0; ch < CHANNELS; ++ch) {
+                    int v = ray_q[i * uint(CHANNELS) + uint(ch)];
+                    if (v == 0) continue;
+                    uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
+                    uint uv = uint(v);
+                    uint old = atomicAdd(acc[a], uv);
+                    uint carry = (old + uv < old) ? 1u : 0u;
+                    uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
+                    if (high != 0u) atomicAdd(acc[a + 1u], high);
+                }
+            }
+        }
+        // Next cell: smallest parameter at which the ray leaves this one.
+        vec3 nb = vec3(cell + max(stp, ivec3(0)));
+        vec3 tm = (nb - p) * invd;
+        tm = mix(tm, vec3(1e30), equal(stp, ivec3(0)));
+        int ax = (tm.x <= tm.y) ? ((tm.x <= tm.z) ? 0 : 2) : ((tm.y <= tm.z) ? 1 : 2);
+        if (tm[ax] > s_end) break;
+        prev = cell;
+        cell[ax] += stp[ax];
+        if (cell[ax] < 0 || cell[ax] >= res[ax]) break;
+    }
+}

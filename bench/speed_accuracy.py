@@ -259,8 +259,10 @@ def write(results, out_dir):
         lines += [f"## {name} ({sc['vertices']:,} vertices; reference: {sc['reference']})", "",
                   f"| method | photons / spp | seconds | rel. RMSE | {other} |", "| --- | --- | --- | --- | --- |"]
         for r in sc["rows"]:
-            extra = r.get("error_interior", r.get("region"))
-            extra = "" if extra is None else f"{extra:+.4f}"
+            if "error_interior" in r:
+                extra = f"{r['error_interior']:.4f}"
+            else:
+                extra = "" if r.get("region") is None else f"{r['region']:+.4f}"
             lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |")
         if "bias_variance" in sc:
             lines += ["", "| radius / auto | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
@@ -273,6 +275,7 @@ def write(results, out_dir):
 
 def main():
     p = argparse.ArgumentParser()
+    p.add_argument("--rewrite", action="store_true", help="only redraw the chart and tables from the JSON")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--scenes", default=",".join(S.SCENES))
     p.add_argument("--backends", default="GPU,CPU")
@@ -283,6 +286,9 @@ def main():
     a.scenes = a.scenes.split(",")
     a.backends = a.backends.split(",")
     a.bias_variance = a.bias_variance.split(",")
+    if a.rewrite:
+        write(json.load(open(os.path.join(a.out, "speed_accuracy.json"))), a.out)
+        return
     res = run(a)
     res["command"] = " ".join(["bench/speed_accuracy.py"] + sys.argv[1:])
     os.makedirs(a.out, exist_ok=True)

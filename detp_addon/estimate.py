@@ -33,7 +33,7 @@ any division.
 Backends:
 - ``"cpu"``: a uniform grid over the discs, rays walked through it with a
   vectorised 3D-DDA, each (ray, disc) pair tested exactly once (see
-  ``_GridIndex``). float64 throughout.
+  ``GridIndex``). float64 throughout.
 - ``"brute"``: every pair, in chunks. The reference for tests.
 - ``"gpu"``: the moderngl backend in ``gpu/`` (issue 3).
 """
@@ -153,7 +153,7 @@ def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 <<
     return out
 
 
-class _GridIndex:
+class GridIndex:
     """A uniform grid over the discs' bounding boxes, with empty-space skipping.
 
     Each disc is listed in every cell its (slightly padded) axis-aligned box
@@ -175,7 +175,13 @@ class _GridIndex:
 
     MAX_SKIP = 24
 
-    def __init__(self, c, n, r, cell_scale=1.0, max_res=256, max_cells=1 << 23):
+    def __init__(self, c, n, r, cell_scale=1.0, max_res=256, max_cells=1 << 23, cell_size=None, skip=True):
+        """Cell lists of the discs (c, n, r).
+
+        The cell size is ``cell_size`` if given (the GPU's rule), else the CPU rule below scaled by
+        ``cell_scale``; either way at least size / ``max_res`` and enough for at most ``max_cells``
+        cells. ``skip`` builds the empty-space distance field (the CPU walk uses it).
+        """
         M = len(c)
         ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
         lo_w = c - ext
@@ -191,9 +197,12 @@ class _GridIndex:
         # Cubic cells about a disc diameter wide, but no finer than one disc
         # per cell for discs spread through a volume.
         vol = float(np.prod(np.maximum(size, scale * 1e-3)))
-        h_vol = (vol / max(1.0, M)) ** (1.0 / 3.0)
-        h_disc = 2.0 * float(np.median(r)) if M else scale
-        h = cell_scale * max(min(h_disc, h_vol * 4.0), h_vol * 0.5)
+        if cell_size is not None:
+            h = float(cell_size)
+        else:
+            h_vol = (vol / max(1.0, M)) ** (1.0 / 3.0)
+            h_disc = 2.0 * float(np.median(r)) if M else scale
+            h = cell_scale * max(min(h_disc, h_vol * 4.0), h_vol * 0.5)
         h = max(h, size.max() / max_res, (float(np.prod(size)) / max_cells) ** (1.0 / 3.0), 1e-12)
         res = np.maximum(1, np.ceil(size / h)).astype(np.int64)
         self.bmin, self.h, self.res = bmin, h, res
@@ -216,7 +225,7 @@ class _GridIndex:
         counts = np.bincount(cid, minlength=ncell)
         self.cell_count = counts
         self.cell_start = np.concatenate([[0], np.cumsum(counts)])
-        self.dist = self._distance(counts.reshape(tuple(res)) > 0).ravel()
+        self.dist = self._distance(counts.reshape(tuple(res)) > 0).ravel() if skip else None
 
     @classmethod
     def _distance(cls, occ):
@@ -316,7 +325,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
         return out
-    grid = _GridIndex(c, n, r, cell_scale=cell_scale)
+    grid = GridIndex(c, n, r, cell_scale=cell_scale)
     max_reach = 0.0 if reach is None else float(reach.max())
     pend = []
     pend_n = 0

@@ -7,6 +7,7 @@ lists and first-cell-of-the-run dedupe rule) is uploaded once.
 """
 from __future__ import annotations
 
+import hashlib
 import time
 
 import numpy as np
@@ -51,29 +52,25 @@ def _pieces(prep, grid, piece_cells):
     return out
 
 
-def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
-        pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
-    """Compute-mode flux; ``timings`` (a dict) receives per-phase seconds and sizes."""
-    M, C, N = prep.M, prep.C, prep.N
-    out = np.zeros((M, C))
-    if N == 0 or M == 0:
-        return out
-    T = timings if timings is not None else {}
-    t = time.perf_counter()
-    max_res = min(int(max_res), MAX_RES)
+def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
+    """The grid and its cell entries (disc data inline) for these discs.
+
+    A bake calls ``disc_flux`` once per photon batch with the same discs, so the last grid is kept on the
+    context object (one entry, keyed by a hash of the disc data and the grid parameters).
+    """
+    h = hashlib.blake2b(digest_size=16)
+    for a in (prep.c, prep.n, prep.r, prep.reach, prep.clip):
+        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+    key = (h.hexdigest(), float(cells_per_disc), int(max_res))
+    cached = getattr(gc, "grid_cache", None)
+    if cached is not None and cached[0] == key:
+        return cached[1], cached[2]
     # The grid is built in float64 from the shifted float32 discs (so the grid
     # and the shader see the same geometry).
     c64 = prep.c.astype(np.float64)
     n64 = prep.n.astype(np.float64)
     r64 = prep.r.astype(np.float64)
     grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res)
-    order = np.arange(N)
-    if sort_rays:
-        # Rays that start in the same cell walk similar paths: keep them in one SIMD batch.
-        cell0 = np.clip(np.floor((prep.o - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
-        key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
-        order = np.argsort(key, kind="stable")
-    q, scale = fixed_point(prep.P)
     j = grid.cell_discs
     entries = np.zeros((len(j), 16), np.float32)
     entries[:, 0:3] = prep.c[j]
@@ -88,6 +85,28 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         entries[:, 15] = 1e30
     else:
         entries[:, 12:16] = prep.clip.astype(np.float32)[j]
+    gc.grid_cache = (key, grid, entries)
+    return grid, entries
+
+
+def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
+        pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
+    """Compute-mode flux; ``timings`` (a dict) receives per-phase seconds and sizes."""
+    M, C, N = prep.M, prep.C, prep.N
+    out = np.zeros((M, C))
+    if N == 0 or M == 0:
+        return out
+    T = timings if timings is not None else {}
+    t = time.perf_counter()
+    max_res = min(int(max_res), MAX_RES)
+    grid, entries = _grid_and_entries(gc, prep, cells_per_disc, max_res)
+    order = np.arange(N)
+    if sort_rays:
+        # Rays that start in the same cell walk similar paths: keep them in one SIMD batch.
+        cell0 = np.clip(np.floor((prep.o - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
+        key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
+        order = np.argsort(key, kind="stable")
+    q, scale = fixed_point(prep.P)
     T["grid_build_s"] = time.perf_counter() - t
     t = time.perf_counter()
     sub = _SortedView(prep, order)

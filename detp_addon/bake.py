@@ -39,6 +39,11 @@ class BakeSettings:
     time_budget: float = 0.0  # > 0: trace until this many seconds have gone (with quality: whichever first)
     max_photons: int = 50_000_000  # the cap of an open-ended (quality / time) bake
     importance: bool = True  # split photons over the lights by their pilot contribution to the baked discs
+    # Automatic radius: grow discs expected to see fewer crossings than this (0 = off). Off by default: on the
+    # Cornell box at 400 it cut the error at 300k photons (7.7% -> 6.9%) but cost 40% more time, and at 1M
+    # photons it was slightly worse (4.7% -> 4.9%); spending the time on photons does better there.
+    min_crossings: float = 0.0
+    max_growth: float = 2.0  # ... by at most this factor
     pilot_photons: int = 4_000  # per light, for the importance split
     gpu_options: dict = field(default_factory=dict)
 
@@ -172,19 +177,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed)
     flux_fn, backend, renderer = _gpu_flux_fn(settings, warnings, log)
     timings["tracer_setup"] = time.perf_counter() - t
-    area, clip = None, None
-    if settings.clip:
-        t = time.perf_counter()
-        clip, radii, area = clip_discs(centers, normals, radii, reach, tracer.tracer.intersect, scene.face_normals,
-                                       inward)
-        n_clipped = int((clip[:, 3] < 1e29).sum())
-        clip = clip if n_clipped else None
-        timings["clip"] = time.perf_counter() - t
-        log(f"{n_clipped:,} discs clipped against nearby geometry")
     log(f"backend {backend}: {renderer}")
-
-    if area is None:
-        area = np.pi * radii * radii
+    area, clip = np.pi * radii * radii, None
     state = {"flux_fn": flux_fn, "backend": backend, "renderer": renderer, "t_trace": 0.0, "t_est": 0.0,
              "segments": 0}
 
@@ -236,6 +230,25 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     n_photons = int(settings.photons)
     adaptive = settings.quality > 0 or settings.time_budget > 0
+    vertex = np.concatenate([np.full(len(d), not isinstance(m, DiscSet)) for d, m in zip(discs, meshes)])
+    if settings.radius <= 0 and settings.min_crossings > 0 and not adaptive and vertex.any():
+        t = time.perf_counter()
+        radii, reach = _density_radii(run, radii, reach, vertex, discs, n_photons, settings, log)
+        area = np.pi * radii * radii
+        tracer.emitted_power[:] = 0
+        timings["pilot_radius"] = time.perf_counter() - t
+    if settings.clip:
+        t = time.perf_counter()
+        clip, radii, area = clip_discs(centers, normals, radii, reach, tracer.tracer.intersect, scene.face_normals,
+                                       inward)
+        n_clipped = int((clip[:, 3] < 1e29).sum())
+        clip = clip if n_clipped else None
+        timings["clip"] = time.perf_counter() - t
+        log(f"{n_clipped:,} discs clipped against nearby geometry")
+    start = 0
+    for ds in discs:  # the report's discs carry the radii the estimate used
+        ds.radii = radii[start:start + len(ds)].copy()
+        start += len(ds)
     t_start = time.perf_counter()
     stop = "photons"
     if not adaptive:
@@ -300,6 +313,29 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         progress(1.0, "estimated")
     return BakeReport(discs, values, noise, timings, used, n_seg, backend, renderer,
                       tracer.emitted_power.copy(), warnings, err, stop, light_weights)
+
+
+def _density_radii(run, radii, reach, vertex, discs, n_photons, settings, log):
+    """Grow the automatic radius of discs that would see too few crossings (the local photon density).
+
+    A pilot of 5% of the photons (at least 20,000, at most a quarter of them) gives each disc its effective number of crossings,
+    K = (sum phi)^2 / sum phi^2; scaled to the full run, discs expecting fewer than ``min_crossings``
+    grow by sqrt(min_crossings / K) (noise ~ 1/r), at most ``max_growth`` times and never past their
+    curvature cap (bias ~ r^2). Discs that saw no crossing at all grow by the maximum. Their concave
+    reach grows with the square of the factor (it is ~r^2 past the neighbour ring).
+    """
+    n_pilot = max(n_photons // 20, min(20_000, n_photons // 4), 1)
+    acc = run(n_pilot, 20_000)
+    flux = acc[:, :3].mean(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        K = np.where(acc[:, 3] > 0, flux * flux / acc[:, 3], 0.0) * (n_photons / n_pilot)
+        grow = np.where(K > 0, np.sqrt(settings.min_crossings / np.maximum(K, 1e-300)), settings.max_growth)
+    grow = np.where(vertex, np.clip(grow, 1.0, settings.max_growth), 1.0)
+    cap = np.concatenate([d.radius_cap if d.radius_cap is not None else np.full(len(d), np.inf) for d in discs])
+    new = np.minimum(radii * grow, np.maximum(cap, radii))
+    g = new / np.maximum(radii, 1e-300)
+    log(f"{int((g > 1.001).sum()):,} discs grown for the photon density (median factor {np.median(g):.2f})")
+    return new, (None if reach is None else reach * g * g)
 
 
 def _pilot_weights(tracer, run, area, settings, log):

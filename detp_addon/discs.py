@@ -63,6 +63,7 @@ class DiscSet:
     n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
     reach: np.ndarray | None = None  # (M,) concave carry-on distance, see the module doc
     inward: np.ndarray | None = None  # (M, 3) in-plane direction towards the disc's own faces (0 inside a surface)
+    radius_cap: np.ndarray | None = None  # (M,) the curvature cap of an automatic radius (inf: none)
 
     def __len__(self):
         return len(self.radii)
@@ -177,6 +178,7 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     vn = np.zeros((len(P), 3))
     np.add.at(vn, cv, cn)
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    cap = None
     if radius <= 0 and curvature_bias > 0:
         k = curvature(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals)
         cap = np.sqrt(curvature_bias / CURVATURE_BIAS_COEFF) / np.maximum(k, 1e-300)
@@ -197,4 +199,5 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         domain, e2d = "POINT", v2d
     else:
         domain, e2d = "CORNER", inv.astype(np.int64)
-    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach, inward)
+    return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach, inward,
+                   cap)

@@ -172,3 +172,20 @@ def test_lights_that_cannot_reach_the_baked_objects_cost_nothing():
     ref = bake(only_a, [floor], BakeSettings(photons=100_000, backend="CPU", clip=False))
     # Same photons on the one light that matters: the same result to within noise (~1% over the mean).
     assert abs(rep.values[0].mean() / ref.values[0].mean() - 1) < 0.02
+
+
+def test_radius_grows_where_photons_are_few():
+    """At 20k photons a 20x20 plane's discs (r = edge = 0.1) expect ~50 crossings: they grow (<= 2x) and the
+    error against the closed form drops (noise ~1/r; bias ~0.75 (r/h)^2 = 3% at r = 0.2, h = 1). At 2M photons
+    they expect > 400 crossings and keep the automatic radius."""
+    scene, mesh = _lit_plane()
+    plain = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False))  # off by default
+    grown = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, min_crossings=400))
+    r0, r1 = plain.discs[0].radii, grown.discs[0].radii
+    assert np.all(r1 >= r0 - 1e-12) and np.all(r1 <= 2 * r0 + 1e-12) and np.median(r1 / r0) > 1.5
+    e0, _ = _closed_form_error(plain)
+    e1, _ = _closed_form_error(grown)
+    assert e1 < 0.75 * e0 and grown.expected_error < 0.75 * plain.expected_error
+    many = bake(scene, [mesh], BakeSettings(photons=2_000_000, backend="CPU", clip=False, batch_size=1 << 19,
+                                            min_crossings=400))
+    assert np.allclose(many.discs[0].radii[many.discs[0].radii > 0], r0[r0 > 0].max(), rtol=0.3)

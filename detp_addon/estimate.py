@@ -106,6 +106,21 @@ def validate_inputs(origins, directions, lengths, power, centers, normals, radii
 REACH_MIN_COS = 0.1
 
 
+def segment_box_window(o, d, t_end, lo, hi):
+    """The parameter window [t0, t1] of each segment o + t d, 0 <= t <= t_end, inside the box [lo, hi].
+
+    Empty where t0 > t1. Rays parallel to a slab are inside it for all t or for none.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t_a = (lo - o) * inv
+        t_b = (hi - o) * inv
+    inside = (o >= lo) & (o <= hi)
+    t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b))
+    t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b))
+    return np.maximum(t_lo.max(axis=1), 0.0), np.minimum(t_hi.min(axis=1), t_end)
+
+
 def validate_clip(clip, M):
     """None, or a float64 (M, 4) array of clip chords (unit u, D)."""
     if clip is None:
@@ -254,15 +269,7 @@ class GridIndex:
         """Yield (ray index, cell id, previous cell ijk) for every non-empty cell a ray visits."""
         res, h, bmin, bmax = self.res, self.h, self.bmin, self.bmax
         tmax_seg = L * (1.0 + end_tolerance) + max_reach / REACH_MIN_COS
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            t_a = (bmin - o) * inv
-            t_b = (bmax - o) * inv
-        inside = (o >= bmin) & (o <= bmax)
-        t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b))
-        t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b))
-        t0 = np.maximum(t_lo.max(axis=1), 0.0)
-        t1 = np.minimum(t_hi.min(axis=1), tmax_seg)
+        t0, t1 = segment_box_window(o, d, tmax_seg, bmin, bmax)
         idx = np.nonzero(t0 <= t1)[0]
         if idx.size == 0:
             return

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..detp_addon.estimate import segment_box_window
+
 
 def disc_bounds(c, n, r, pad_rel=1e-5):
     ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
@@ -29,16 +31,7 @@ def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
     per-disc reach carry-on); the returned t end is the predicate's.
     """
     t_pred = L * (1.0 + end_tolerance)
-    t_end = t_pred + extra_end
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        ta = (lo - o) * inv
-        tb = (hi - o) * inv
-    inside = (o >= lo) & (o <= hi)
-    t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
-    t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
-    t0 = np.maximum(t_lo.max(axis=1), 0.0)
-    t1 = np.minimum(t_hi.min(axis=1), t_end)
+    t0, t1 = segment_box_window(o, d, t_pred + extra_end, lo, hi)
     keep = np.nonzero(t0 <= t1)[0]
     t0 = t0[keep]
     entry = o[keep] + t0[:, None] * d[keep]

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+from . import meshdata
 from .materials import material_colors, world_radiance
 
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
@@ -33,20 +34,6 @@ def _hidden_from_render(obj) -> bool:
 
 def _matrix(m):
     return np.array(m, dtype=np.float64).reshape(4, 4)
-
-
-def _mesh_arrays(mesh):
-    """Positions (V,3), loop triangles (T,3), triangle material index (T,) of a mesh in its local space."""
-    V = len(mesh.vertices)
-    co = np.empty(V * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    mesh.calc_loop_triangles()
-    T = len(mesh.loop_triangles)
-    tv = np.empty(T * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tv)
-    mi = np.empty(T, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("material_index", mi)
-    return co.reshape(V, 3).astype(np.float64), tv.reshape(T, 3), mi
 
 
 def _to_world(M, pts):
@@ -117,12 +104,12 @@ def extract_scene(depsgraph, *, notes: set | None = None) -> Scene:
         if mesh is None:
             continue
         try:
-            co, tv, mi = _mesh_arrays(mesh)
+            _, tv, mi = meshdata.loop_triangles(mesh)
             if len(tv) == 0:
                 continue
             a, e = _slot_colors(obj, notes)
             mi = np.clip(mi, 0, len(a) - 1)
-            tris.append(_to_world(M, co)[tv])
+            tris.append(meshdata.world_positions(mesh, M)[tv])
             alb.append(a[mi])
             emi.append(e[mi])
         finally:
@@ -165,25 +152,14 @@ def extract_bake_mesh(obj, depsgraph) -> MeshArrays:
                                f"({len(orig.vertices)} vertices before, {len(mesh.vertices)} after): "
                                "apply them first, so the baked colours have vertices to live on")
         M = _matrix(ev.matrix_world)
-        V, C, F, E = len(mesh.vertices), len(mesh.loops), len(mesh.polygons), len(mesh.edges)
-        co = np.empty(V * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        pos = _to_world(M, co.reshape(V, 3).astype(np.float64))
-        ed = np.empty(E * 2, dtype=np.int32)
-        mesh.edges.foreach_get("vertices", ed)
-        cv = np.empty(C, dtype=np.int32)
-        mesh.loops.foreach_get("vertex_index", cv)
-        ls = np.empty(F, dtype=np.int32)
-        mesh.polygons.foreach_get("loop_start", ls)
-        lt = np.empty(F, dtype=np.int32)
-        mesh.polygons.foreach_get("loop_total", lt)
-        mi = np.empty(F, dtype=np.int32)
-        mesh.polygons.foreach_get("material_index", mi)
-        cn = np.empty(C * 3, dtype=np.float32)
-        mesh.corner_normals.foreach_get("vector", cn)
-        nmat = np.linalg.inv(M[:3, :3]).T
-        cn = cn.reshape(C, 3).astype(np.float64) @ nmat.T
-        cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-30)
+        C, F = len(mesh.loops), len(mesh.polygons)
+        pos = meshdata.world_positions(mesh, M)
+        ed = meshdata.read(mesh.edges, "vertices", 2, np.int32)
+        cv = meshdata.read(mesh.loops, "vertex_index", 1, np.int32)
+        ls = meshdata.read(mesh.polygons, "loop_start", 1, np.int32)
+        lt = meshdata.read(mesh.polygons, "loop_total", 1, np.int32)
+        mi = meshdata.read(mesh.polygons, "material_index", 1, np.int32)
+        cn = meshdata.world_corner_normals(mesh, M)
         notes: set[str] = set()
         a, _ = _slot_colors(ev, notes)
         face_albedo = a[np.clip(mi, 0, len(a) - 1)]
@@ -191,6 +167,6 @@ def extract_bake_mesh(obj, depsgraph) -> MeshArrays:
         corner_faces = np.empty(C, dtype=np.int64)
         within = np.arange(C) - np.repeat(np.cumsum(lt) - lt, lt)
         corner_faces[np.repeat(ls, lt) + within] = np.repeat(np.arange(F), lt)
-        return MeshArrays(obj.name, pos, ed.reshape(E, 2), cv, corner_faces, cn, face_albedo)
+        return MeshArrays(obj.name, pos, ed, cv, corner_faces, cn, face_albedo)
     finally:
         ev.to_mesh_clear()

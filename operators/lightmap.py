@@ -10,7 +10,8 @@ import os
 import bpy
 import numpy as np
 
-from .extract import ExtractError, _matrix, _slot_colors, _to_world
+from . import meshdata
+from .extract import ExtractError, _matrix, _slot_colors
 
 LIGHTMAP_UV = "DETP_Lightmap"
 ISLAND_GAP_TEXELS = 4  # gap between the islands smart_project packs, in texels of the lightmap
@@ -98,29 +99,12 @@ def texel_mesh_arrays(obj, depsgraph, uv_name):
         if uv is None:
             raise ExtractError(f"'{obj.name}': the UV map '{uv_name}' does not survive its modifiers")
         M = _matrix(ev.matrix_world)
-        V, C = len(mesh.vertices), len(mesh.loops)
-        co = np.empty(V * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        pos = _to_world(M, co.reshape(V, 3).astype(np.float64))
-        mesh.calc_loop_triangles()
-        T = len(mesh.loop_triangles)
-        tl = np.empty(T * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("loops", tl)
-        tv = np.empty(T * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("vertices", tv)
-        mi = np.empty(T, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("material_index", mi)
-        cn = np.empty(C * 3, dtype=np.float32)
-        mesh.corner_normals.foreach_get("vector", cn)
-        nmat = np.linalg.inv(M[:3, :3]).T
-        cn = cn.reshape(C, 3).astype(np.float64) @ nmat.T
-        cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-30)
-        uvs = np.empty(C * 2, dtype=np.float32)
-        uv.data.foreach_get("uv", uvs)
-        uvs = uvs.reshape(C, 2).astype(np.float64)
+        pos = meshdata.world_positions(mesh, M)
+        tl, tv, mi = meshdata.loop_triangles(mesh)
+        cn = meshdata.world_corner_normals(mesh, M)
+        uvs = meshdata.read(uv.data, "uv", 2).astype(np.float64)
         notes: set[str] = set()
         a, _ = _slot_colors(ev, notes)
-        tl, tv = tl.reshape(T, 3), tv.reshape(T, 3)
         albedo = a[np.clip(mi, 0, len(a) - 1)]
         return pos[tv], cn[tl], uvs[tl], albedo, tv
     finally:

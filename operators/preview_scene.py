@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from . import meshdata
 from .extract import _matrix, _slot_colors, _to_world
 
 
@@ -49,17 +50,9 @@ def baked_triangles(objects, depsgraph, attribute, quantity="LIGHTING"):
             if cc is None:
                 continue
             M = _matrix(ev.matrix_world)
-            co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-            mesh.vertices.foreach_get("co", co)
-            P = _to_world(M, co.reshape(-1, 3).astype(np.float64))
-            mesh.calc_loop_triangles()
-            T = len(mesh.loop_triangles)
-            tl = np.empty(T * 3, dtype=np.int32)
-            mesh.loop_triangles.foreach_get("loops", tl)
-            tv = np.empty(T * 3, dtype=np.int32)
-            mesh.loop_triangles.foreach_get("vertices", tv)
-            mi = np.empty(T, dtype=np.int32)
-            mesh.loop_triangles.foreach_get("material_index", mi)
+            P = meshdata.world_positions(mesh, M)
+            tl, tv, mi = meshdata.loop_triangles(mesh)
+            T = len(tl)
             c = cc[tl].reshape(T, 3, 3)
             if quantity == "LIGHTING":
                 a, _ = _slot_colors(ev, set())
@@ -67,7 +60,7 @@ def baked_triangles(objects, depsgraph, attribute, quantity="LIGHTING"):
             elif quantity == "IRRADIANCE":
                 a, _ = _slot_colors(ev, set())
                 c = c * a[np.clip(mi, 0, len(a) - 1)][:, None, :] / math.pi
-            pos.append(P[tv])
+            pos.append(P[tv].reshape(-1, 3))
             col.append(c.reshape(-1, 3))
         finally:
             ev.to_mesh_clear()

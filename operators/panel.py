@@ -14,6 +14,13 @@ from . import bake_op
 from .preferences import get_prefs
 
 
+def split_layout(layout):
+    """A panel's layout in Blender's property-split style (labels left, values right)."""
+    layout.use_property_split = True
+    layout.use_property_decorate = False
+    return layout
+
+
 class _DETPPanel:
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
@@ -22,6 +29,11 @@ class _DETPPanel:
     @classmethod
     def poll(cls, context):
         return context.scene is not None and hasattr(context.scene, "detp")
+
+    def split_layout(self):
+        """The panel's layout with Blender's property-split style (labels left, values right)."""
+        layout = split_layout(self.layout)
+        return layout
 
 
 def last_bake_lines(props) -> list[str]:
@@ -48,9 +60,7 @@ class DETP_PT_bake(_DETPPanel, bpy.types.Panel):
     bl_idname = "DETP_PT_bake"
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = split_layout(self.layout)
         props = context.scene.detp
         runner = bake_op.active_runner()
         if runner is not None and runner.state == runner.RUNNING:
@@ -79,9 +89,7 @@ class DETP_PT_bake_sampling(_DETPPanel, bpy.types.Panel):
     bl_parent_id = "DETP_PT_bake"
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = split_layout(self.layout)
         props = context.scene.detp
         col = layout.column()
         col.prop(props, "quality", text="Noise Target (0 = Off)")
@@ -98,9 +106,7 @@ class DETP_PT_bake_discs(_DETPPanel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = split_layout(self.layout)
         props = context.scene.detp
         layout.prop(props, "radius", text="Radius (0 = Auto)")
 
@@ -110,9 +116,7 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
     bl_parent_id = "DETP_PT_bake"
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = split_layout(self.layout)
         props = context.scene.detp
         col = layout.column()
         col.prop(props, "target")
@@ -133,9 +137,7 @@ class DETP_PT_bake_performance(_DETPPanel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        layout = split_layout(self.layout)
         props = context.scene.detp
         col = layout.column()
         col.prop(props, "backend")

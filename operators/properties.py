@@ -3,13 +3,14 @@
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-from ..detp_addon.quantities import QUANTITIES  # noqa: F401  (kept in step with the enum below)
+from ..detp_addon.quantities import QUANTITIES
 
 QUANTITY_ITEMS = [
     ("LIGHTING", "Lighting", "Irradiance over pi (E/pi): what Cycles' Diffuse bake writes with Direct and Indirect"),
     ("COMBINED", "Combined", "Albedo times irradiance over pi: Cycles' Diffuse bake with Color too"),
     ("IRRADIANCE", "Irradiance", "Irradiance E in W/m^2"),
 ]
+assert {q[0] for q in QUANTITY_ITEMS} == set(QUANTITIES), "the quantity enum and the engine disagree"
 
 
 class DETPSettings(bpy.types.PropertyGroup):

@@ -89,8 +89,8 @@ def point_values(obj, name):
     return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / np.maximum(cnt, 1)
 
 
-def cycles_vertex_bake(objs, samples=64, name="CyclesRef", with_color=False, bounces=4, seed=0):
-    """Cycles' DIFFUSE vertex bake (E/pi, or rho*E/pi with colour) of objs; returns per-vertex arrays."""
+def _cycles_settings(samples, bounces, seed):
+    """Cycles on the CPU at a fixed sample count (no adaptive sampling, no denoising)."""
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
@@ -100,6 +100,12 @@ def cycles_vertex_bake(objs, samples=64, name="CyclesRef", with_color=False, bou
     scene.cycles.seed = seed
     scene.cycles.diffuse_bounces = bounces
     scene.cycles.max_bounces = max(bounces, 12)
+    return scene
+
+
+def cycles_vertex_bake(objs, samples=64, name="CyclesRef", with_color=False, bounces=4, seed=0):
+    """Cycles' DIFFUSE vertex bake (E/pi, or rho*E/pi with colour) of objs; returns per-vertex arrays."""
+    scene = _cycles_settings(samples, bounces, seed)
     scene.render.bake.target = "VERTEX_COLORS"
     out = []
     for ob in objs:
@@ -148,15 +154,7 @@ def image_pixels(img):
 
 def cycles_image_bake(obj, resolution, samples=32, margin=16, bounces=4, seed=0, with_color=False, name="CyclesLM"):
     """Cycles' DIFFUSE bake (E/pi) of obj into a float image through its active UV map; returns (H, W, 3)."""
-    scene = bpy.context.scene
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.samples = samples
-    scene.cycles.use_adaptive_sampling = False
-    scene.cycles.use_denoising = False
-    scene.cycles.seed = seed
-    scene.cycles.diffuse_bounces = bounces
-    scene.cycles.max_bounces = max(bounces, 12)
+    scene = _cycles_settings(samples, bounces, seed)
     bk = scene.render.bake
     bk.target = "IMAGE_TEXTURES"
     bk.margin = margin

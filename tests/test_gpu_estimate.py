@@ -49,25 +49,7 @@ def unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def reference_mask(o, d, L, c, n, r, end_tolerance, reach=None, clip=None):
-    """The documented predicate in float64, with the per-disc reach carry-on and clip chord
-    (the main branch's estimate.crossing_mask, written out so the test runs without it)."""
-    dn = np.einsum("...i,...i->...", d, n)
-    front = dn < 0.0
-    safe = np.where(front, dn, -1.0)
-    t = np.einsum("...i,...i->...", c - o, n) / safe
-    tmax = L * (1.0 + end_tolerance)
-    if reach is not None:
-        tmax = tmax + reach / np.maximum(-safe, REACH_MIN_COS)
-    ok = front & (t > 0.0) & (t <= tmax)
-    p = o + t[..., None] * d - c
-    ok &= np.einsum("...i,...i->...", p, p) <= r * r
-    if clip is not None:
-        ok &= np.einsum("...i,...i->...", p, clip[..., :3]) <= clip[..., 3]
-    return ok
-
-
-REACH_MIN_COS = getattr(estimate, "REACH_MIN_COS", 0.1)
+REACH_MIN_COS = estimate.REACH_MIN_COS
 
 
 def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None):
@@ -106,11 +88,8 @@ def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANC
                 cl = np.einsum("ijk,jk->ij", p, clip[:, :3]) - clip[None, :, 3]
                 tight_m &= cl <= -dq
                 loose_m &= amb_dn | (cl <= dq)
-        exact = reference_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance,
-                               None if reach is None else reach[None], None if clip is None else clip[None])
-        if reach is None and clip is None:
-            assert np.array_equal(exact, estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr,
-                                                                end_tolerance))
+        exact = estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance,
+                                       None if reach is None else reach[None], None if clip is None else clip[None])
         assert not np.any(tight_m & ~exact) and not np.any(exact & ~loose_m)
         Ps = P[s:s + step]
         tight += tight_m.T.astype(float) @ Ps

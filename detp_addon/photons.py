@@ -43,6 +43,14 @@ class Cancelled(Exception):
     """The caller asked the bake to stop."""
 
 
+SAMPLERS = ("qmc", "random")
+
+# Halton dimensions of a photon path: the emitter's draws first (at most EMIT_DIMS of them), then
+# BOUNCE_DIMS per bounce (survival, then the two of the cosine-weighted direction).
+EMIT_DIMS = 6
+BOUNCE_DIMS = 3
+
+
 class EmbreeTracer:
     """Closest-hit queries on the scene's triangles."""
 
@@ -74,13 +82,16 @@ class EmbreeTracer:
 class PhotonTracer:
     """Emits and traces photons from a Scene; iterate ``batches()`` for Segments."""
 
-    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0, weights=None):
+    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0, weights=None, sampler: str = "qmc"):
         scene.validate()
         if max_bounces < 0:
             raise SceneError("max_bounces must be >= 0")
         self.scene = scene
         self.max_bounces = int(max_bounces)
         self.seed = int(seed)
+        if sampler not in SAMPLERS:
+            raise SceneError(f"sampler must be one of {', '.join(SAMPLERS)}, not {sampler!r}")
+        self.sampler = sampler
         self.bounds: Bounds = scene_bounds(scene)
         self.emitters = build_emitters(scene, self.bounds)
         if not self.emitters:
@@ -122,24 +133,46 @@ class PhotonTracer:
         totals = per_batch.sum(axis=0)
         seeds = np.random.SeedSequence([self.seed, int(stream)]).spawn(n_batches)
         done = 0
+        first = np.zeros(len(self.emitters), dtype=np.int64)  # QMC: each emitter's next sequence index
         for bi in range(n_batches):
             if should_cancel is not None and should_cancel():
                 raise Cancelled()
             rng = np.random.default_rng(seeds[bi])
             active = [(e, int(k), int(totals[ei])) for ei, (e, k) in enumerate(zip(self.emitters, per_batch[bi]))
                       if k > 0]
-            parts = [e.sample(rng, k, tot) for e, k, tot in active]
+            if self.sampler == "qmc":
+                # One scrambled Halton sequence per emitter and stream, continued from batch to batch, so
+                # the batches together are the sequence's first points; a path's index follows it.
+                parts, index = [], []
+                for ei, k in enumerate(per_batch[bi]):
+                    if k > 0:
+                        idx = first[ei] + np.arange(int(k))
+                        qs = S.HaltonStream((self.seed, int(stream), ei), idx)
+                        parts.append(self.emitters[ei].sample(qs, int(k), int(totals[ei])))
+                        index.append(np.stack([np.full(int(k), ei), idx], axis=1))
+                        first[ei] += int(k)
+                paths = np.concatenate(index)
+            else:
+                parts = [e.sample(rng, k, tot) for e, k, tot in active]
+                paths = None
             o = np.concatenate([p[0] for p in parts])
             d = S.normalize(np.concatenate([p[1] for p in parts]))
             phi = np.concatenate([p[2] for p in parts])
             soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
             self.emitted_power += phi.sum(axis=0)
-            yield self._trace(rng, o, d, phi, soft)
+            yield self._trace(rng, o, d, phi, soft, paths, int(stream))
             done += int(sizes[bi])
             if progress is not None:
                 progress(done / n_photons, f"traced {done:,} of {int(n_photons):,} photons")
 
-    def _trace(self, rng, o, d, phi, soft=None) -> Segments:
+    def _draws(self, rng, paths, stream, bounce):
+        """The random source of one bounce: the batch's Generator, or the paths' Halton dimensions."""
+        if paths is None:
+            return rng
+        # Paths of different emitters follow different sequences: one stream per emitter, gathered.
+        return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
+
+    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0) -> Segments:
         segs = []
         bounce = 0
         while len(o):
@@ -158,19 +191,51 @@ class PhotonTracer:
             if bounce >= self.max_bounces:
                 break
             o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
+            if paths is not None:
+                paths = paths[hit]
+            draws = self._draws(rng, paths, stream, bounce)
             rho = self.albedo[prim]
             q = rho.max(axis=1)
-            live = rng.random(len(q)) < q
+            live = draws.random(len(q)) < q
             o, d, t, prim, phi, rho, q = o[live], d[live], t[live], prim[live], phi[live], rho[live], q[live]
+            if paths is not None:
+                paths = paths[live]
+                draws.keep(live)
             phi = phi * rho / q[:, None]
             ng = self.normals[prim]
             side = np.where(np.einsum("ij,ij->i", d, ng) < 0, 1.0, -1.0)
             n_side = ng * side[:, None]
             p = o + t[:, None] * d
-            d = S.cosine_hemisphere(rng, n_side)
+            d = S.cosine_hemisphere(draws, n_side)
             o = p + self.eps * n_side
             bounce += 1
         if not segs:
             z = np.zeros((0, 3))
             return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
         return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)))
+
+
+class _PathDraws:
+    """Halton draws for paths of several emitters: each path's emitter sequence, at the path's index."""
+
+    def __init__(self, seed, stream, paths, dim0):
+        self.paths = paths
+        self.streams = {int(e): S.HaltonStream((seed, stream, int(e)), paths[paths[:, 0] == e, 1], dim0)
+                        for e in np.unique(paths[:, 0])}
+
+    def keep(self, mask):
+        for e, qs in self.streams.items():
+            qs.index = qs.index[mask[self.paths[:, 0] == e]]
+        self.paths = self.paths[mask]
+
+    def random(self, size=None):
+        k = len(self.paths)
+        shape = (k,) if size is None else tuple(np.atleast_1d(size))
+        out = np.empty(shape)
+        for e, qs in self.streams.items():
+            m = self.paths[:, 0] == e
+            out[m] = qs.random((int(m.sum()), *shape[1:]))
+        return out
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        return low + (high - low) * self.random(size)

@@ -102,8 +102,11 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
     grid, entries = _grid_and_entries(gc, prep, cells_per_disc, max_res)
     order = np.arange(N)
     if sort_rays:
-        # Rays that start in the same cell walk similar paths: keep them in one SIMD batch.
-        cell0 = np.clip(np.floor((prep.o - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
+        # Rays that end in the same cell test the same discs where most of the tests are (near the surface
+        # they hit): keep them in one SIMD batch. (On llvmpipe, Cornell box: 10% less walk time than
+        # sorting by the start cell.)
+        end = prep.o + prep.t_end[:, None] * prep.d
+        cell0 = np.clip(np.floor((end - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
         key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
         order = np.argsort(key, kind="stable")
     q, scale = fixed_point(prep.P)

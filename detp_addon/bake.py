@@ -16,6 +16,7 @@ import numpy as np
 from . import estimate, quantities
 from .clipping import clip_discs
 from .discs import DiscSet, MeshArrays, build_discs
+from .emission import scene_bounds
 from .photons import Cancelled, PhotonTracer
 from .scene import Scene
 
@@ -27,7 +28,7 @@ class BakeSettings:
     photons: int = 1_000_000
     max_bounces: int = 4
     radius: float = 0.0  # 0 = automatic, from the vertex spacing
-    radius_scale: float = 1.0
+    radius_scale: float = 0.0  # automatic radius x this; 0 = from the photon count (see auto_radius_scale)
     curvature_bias: float = 0.01  # automatic radius: cap r so the curvature bias stays under this
     backend: str = "GPU"  # 'GPU' or 'CPU'
     quantity: str = "LIGHTING"
@@ -46,6 +47,7 @@ class BakeSettings:
     max_growth: float = 2.0  # ... by at most this factor
     pilot_photons: int = 4_000  # per light, for the importance split
     gpu_options: dict = field(default_factory=dict)
+    sampler: str = "qmc"  # photon paths from a scrambled Halton sequence ('qmc') or independent ('random')
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -58,6 +60,10 @@ class BakeSettings:
             raise ValueError(f"backend must be 'GPU' or 'CPU', not {self.backend!r}")
         if self.quantity not in quantities.QUANTITIES:
             raise ValueError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
+        if self.radius_scale < 0:
+            raise ValueError("radius scale must be >= 0 (0 = from the photon count)")
+        if self.sampler not in ("qmc", "random"):
+            raise ValueError(f"sampler must be 'qmc' or 'random', not {self.sampler!r}")
         if self.quality < 0 or self.time_budget < 0:
             raise ValueError("quality and time budget must be >= 0 (0 = off)")
 
@@ -77,6 +83,8 @@ class BakeReport:
     expected_error: float = float("nan")  # expected relative RMSE from noise (see expected_error())
     stop_reason: str = "photons"
     light_weights: list | None = None
+    radius_scale: float = 1.0  # the automatic radius' scale over the mesh spacing that was used
+    noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -91,6 +99,8 @@ class BakeReport:
             "median_relative_noise": float(np.median(finite)) if finite.size else None,
             "expected_relative_rmse": None if not np.isfinite(self.expected_error) else float(self.expected_error),
             "stop_reason": self.stop_reason,
+            "noise_factor": round(self.noise_factor, 4),
+            "radius_scale": round(self.radius_scale, 4),
             "light_weights": self.light_weights,
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
@@ -109,6 +119,50 @@ def expected_error(acc, area):
     sd = np.sqrt(acc[ok, 3]) / area[ok]
     m = E.mean()
     return float(np.sqrt(np.mean(sd * sd)) / m) if m > 0 else float("inf")
+
+
+# auto_radius_scale(): s(N) = (N / AUTO_SCALE_N0)^(-1/4), within [1, AUTO_SCALE_MAX]. Bias grows as r^2 and
+# noise as 1 / (r sqrt(N)), so the best radius goes as N^(-1/4). The constant is fitted on the Cornell box
+# against Cycles at 2048 spp (bench/results/speed_accuracy.md, QMC photons): the best scale was ~2.5 at 50k
+# photons, ~2.2 at 100k, ~1.7 at 300k and ~1.4 at 1M. Past 2.56M photons the mesh spacing itself is used.
+AUTO_SCALE_N0 = 2.56e6
+AUTO_SCALE_MAX = 2.5
+# ... and the grown radius stays under this fraction of the scene's bounding radius (half its diagonal), so a
+# coarse mesh (edges of a tenth of the scene, say) keeps its spacing: the lighting's gradients scale with the
+# scene, and a disc that wide would blur them.
+AUTO_GROW_CAP = 0.1
+
+
+def auto_radius_scale(photons: int) -> float:
+    """The automatic radius' scale over the mesh spacing for a bake of ``photons`` photons."""
+    return float(np.clip((max(int(photons), 1) / AUTO_SCALE_N0) ** -0.25, 1.0, AUTO_SCALE_MAX))
+
+
+def effective_radius_scale(settings: "BakeSettings") -> float:
+    """The scale a bake uses: the set one, or (0) the photon count's; an open-ended bake (quality or time)
+    does not know its photon count and uses 1."""
+    if settings.radius_scale > 0:
+        return float(settings.radius_scale)
+    if settings.quality > 0 or settings.time_budget > 0:
+        return 1.0
+    return auto_radius_scale(settings.photons)
+
+
+def noise_scale(var, sum_sq, area, min_discs=64):
+    """QMC noise over the independent-photon noise, squared, from a measured per-disc variance ``var``.
+
+    ``sum_sq`` is the sum of squared powers per disc (the variance of the flux if photons were
+    independent). With QMC photons the true variance is lower; per disc the measurement is too noisy
+    (one or a few degrees of freedom), so one factor for all discs is fitted, weighted as in
+    expected_error(), and applied to sum_sq: the per-disc noise keeps the independent-photon shape at the
+    measured overall level. Fewer than ``min_discs`` usable discs, or a factor over 1, give 1.
+    """
+    ok = (area > 0) & (sum_sq > 0)
+    if ok.sum() < min_discs:
+        return 1.0
+    w = 1.0 / (area[ok] * area[ok])
+    k2 = float((var[ok] * w).sum() / (sum_sq[ok] * w).sum())
+    return min(max(k2, 0.0), 1.0)
 
 
 def _gpu_flux_fn(settings, warnings, log):
@@ -155,7 +209,10 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             raise Cancelled()
 
     t = time.perf_counter()
-    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, settings.radius_scale, settings.curvature_bias)
+    scale = effective_radius_scale(settings)
+    grow_cap = AUTO_GROW_CAP * scene_bounds(scene).radius if settings.radius_scale <= 0 else np.inf
+    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, scale, settings.curvature_bias,
+                                                          grow_cap)
              for m in meshes]
     if not discs or sum(len(d) for d in discs) == 0:
         raise ValueError("nothing to bake: no discs")
@@ -170,11 +227,12 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     reach = reach if reach.max(initial=0) > 0 else None
     inward = np.concatenate([d.inward if d.inward is not None else np.zeros((len(d), 3)) for d in discs])
     timings["discs"] = time.perf_counter() - t
-    log(f"{len(radii):,} discs, radius {np.median(radii):.4g} (median)")
+    log(f"{len(radii):,} discs, radius {np.median(radii):.4g} (median)"
+        + (f", {scale:.2f} x the mesh spacing" if settings.radius <= 0 else ""))
     check()
 
     t = time.perf_counter()
-    tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed)
+    tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
     flux_fn, backend, renderer = _gpu_flux_fn(settings, warnings, log)
     timings["tracer_setup"] = time.perf_counter() - t
     log(f"backend {backend}: {renderer}")
@@ -199,11 +257,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
                                     clip)
 
-    def run(n, stream, on_batch=None):
-        """Flux of n photons (powers normalised to n), batch by batch."""
+    def run(n, stream, on_batch=None, halves=None):
+        """Flux of n photons (powers normalised to n), batch by batch.
+
+        ``halves`` (2, M): receives the channel-mean flux of the even and of the odd batches (at least two
+        batches are then traced), from which the QMC noise is measured (see noise_scale()).
+        """
         acc = np.zeros((len(radii), 4))
-        it = tracer.batches(n, settings.batch_size, should_cancel=should_cancel, stream=stream)
-        done = 0
+        bs = settings.batch_size if halves is None else max(1, min(settings.batch_size, -(-int(n) // 2)))
+        it = tracer.batches(n, bs, should_cancel=should_cancel, stream=stream)
+        done, bi = 0, 0
         while True:
             t = time.perf_counter()
             try:
@@ -213,10 +276,14 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             state["t_trace"] += time.perf_counter() - t
             check()
             t = time.perf_counter()
-            acc += flux_of(seg)
+            a = flux_of(seg)
+            acc += a
+            if halves is not None:
+                halves[bi % 2] += a[:, :3].mean(axis=1)
+            bi += 1
             state["t_est"] += time.perf_counter() - t
             state["segments"] += len(seg)
-            done = min(n, done + settings.batch_size)
+            done = min(n, done + bs)
             if on_batch is not None:
                 on_batch(done)
 
@@ -251,13 +318,20 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         start += len(ds)
     t_start = time.perf_counter()
     stop = "photons"
+    noise_k2 = 1.0
     if not adaptive:
         def on_batch(done):
             if progress is not None:
                 progress(0.05 + 0.9 * done / n_photons, f"{done:,} / {n_photons:,} photons")
             log(f"  {done:,} / {n_photons:,} photons traced and estimated")
 
-        acc = run(n_photons, 0, on_batch)
+        halves = np.zeros((2, len(radii))) if settings.sampler == "qmc" else None
+        acc = run(n_photons, 0, on_batch, halves)
+        if halves is not None:
+            # The two halves' difference estimates the variance of their sum (slightly over: QMC halves
+            # are negatively correlated, so this stays on the safe side).
+            noise_k2 = noise_scale((halves[0] - halves[1]) ** 2, acc[:, 3], area)
+            acc[:, 3] *= noise_k2
         err = expected_error(acc, area)
         used = n_photons
     else:
@@ -265,13 +339,22 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         # sum of squared powers of that mean is the runs' sum over k^2.
         B = int(settings.batch_size)
         total = np.zeros((len(radii), 4))
+        s1, s2 = np.zeros(len(radii)), np.zeros(len(radii))  # per-run channel-mean flux: sum, sum of squares
         k = 0
         while True:
             a = run(B, k + 1)
             total[:, :3] += a[:, :3]
             total[:, 3] += a[:, 3]
+            fm = a[:, :3].mean(axis=1)
+            s1 += fm
+            s2 += fm * fm
             k += 1
             acc = np.column_stack([total[:, :3] / k, total[:, 3] / (k * k)])
+            if settings.sampler == "qmc":
+                # Runs are independent QMC estimates: the variance of their mean from their spread.
+                noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3],
+                                       area) if k > 1 else 1.0
+                acc[:, 3] *= noise_k2
             err = expected_error(acc, area)
             elapsed = time.perf_counter() - t_start
             log(f"  {k * B:,} photons: expected error {err:.2%}")
@@ -312,7 +395,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if progress is not None:
         progress(1.0, "estimated")
     return BakeReport(discs, values, noise, timings, used, n_seg, backend, renderer,
-                      tracer.emitted_power.copy(), warnings, err, stop, light_weights)
+                      tracer.emitted_power.copy(), warnings, err, stop, light_weights,
+                      noise_factor=float(np.sqrt(noise_k2)), radius_scale=scale)
 
 
 def _density_radii(run, radii, reach, vertex, discs, n_photons, settings, log):

@@ -138,9 +138,10 @@ CURVATURE_BIAS_COEFF = 0.75  # relative bias ~ -0.75 (r/R)^2 on a sphere, inside
 
 
 def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0,
-                curvature_bias: float = 0.01) -> DiscSet:
+                curvature_bias: float = 0.01, grow_cap: float = np.inf) -> DiscSet:
     """Discs of a mesh. With the automatic radius, ``curvature_bias`` > 0 caps r at R sqrt(bias / 0.75),
-    R the local radius of curvature, so that the curvature bias stays under that target."""
+    R the local radius of curvature, so that the curvature bias stays under that target. A
+    ``radius_scale`` over 1 grows the spacing's radius at most to ``grow_cap`` (never below the spacing)."""
     P = np.asarray(mesh.positions, dtype=np.float64)
     cv = np.asarray(mesh.corner_verts, dtype=np.int64)
     cn = np.asarray(mesh.corner_normals, dtype=np.float64)
@@ -174,6 +175,8 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         fallback = np.nanmedian(sp) if np.any(np.isfinite(sp)) else 0.0
         sp = np.where(np.isfinite(sp) & (sp > 0), sp, fallback)
         radii = radius_scale * sp[gv]
+        if radius_scale > 1:
+            radii = np.maximum(sp[gv], np.minimum(radii, grow_cap))
     radii = np.where(degenerate, 0.0, radii)
     vn = np.zeros((len(P), 3))
     np.add.at(vn, cv, cn)

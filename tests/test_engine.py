@@ -131,10 +131,28 @@ def _closed_form_error(rep, power=30.0, h=1.0):
 
 def test_expected_error_predicts_the_actual_error():
     scene, mesh = _lit_plane()
+    rep = bake(scene, [mesh], BakeSettings(photons=40_000, backend="CPU", clip=False, sampler="random"))
+    actual, bias = _closed_form_error(rep)
+    # Independent photons: the sum of squared powers is the variance. The noise dominates at 40k photons
+    # (~14%); the bias is ~1% here.
+    assert rep.noise_factor == 1.0
+    assert 0.75 < actual / rep.expected_error < 1.35 + bias / rep.expected_error
+
+
+def test_qmc_photons_cut_the_noise_and_the_estimate_follows():
+    """Scrambled Halton photons (the default) on the point-lit plane: the emission is 2D and smooth, so the
+    error falls well below the independent-photon noise (measured: 4.0% against 14%). The noise is then
+    measured from the two halves' difference, which over-states it (QMC halves are negatively correlated):
+    the expected error must stay above the actual one (less the bias) but not by more than 2.5x; with no
+    QMC measurement at all (factor 1) the ratio would be ~0.3 and fail."""
+    scene, mesh = _lit_plane()
+    rnd = bake(scene, [mesh], BakeSettings(photons=40_000, backend="CPU", clip=False, sampler="random"))
     rep = bake(scene, [mesh], BakeSettings(photons=40_000, backend="CPU", clip=False))
     actual, bias = _closed_form_error(rep)
-    # The noise dominates at 40k photons (~10%); the bias is ~1% here.
-    assert 0.75 < actual / rep.expected_error < 1.35 + bias / rep.expected_error
+    actual_rnd, _ = _closed_form_error(rnd)
+    assert actual < 0.5 * actual_rnd
+    assert rep.noise_factor < 0.7
+    assert 0.4 < actual / rep.expected_error < 1.0 + bias / rep.expected_error
 
 
 def test_quality_target_traces_until_met():
@@ -179,13 +197,42 @@ def test_radius_grows_where_photons_are_few():
     error against the closed form drops (noise ~1/r; bias ~0.75 (r/h)^2 = 3% at r = 0.2, h = 1). At 2M photons
     they expect > 400 crossings and keep the automatic radius."""
     scene, mesh = _lit_plane()
-    plain = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False))  # off by default
-    grown = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, min_crossings=400))
+    # From the mesh spacing (radius scale 1, not the photon count's scale); off by default.
+    plain = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, radius_scale=1))
+    grown = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, min_crossings=400,
+                                             radius_scale=1))
     r0, r1 = plain.discs[0].radii, grown.discs[0].radii
     assert np.all(r1 >= r0 - 1e-12) and np.all(r1 <= 2 * r0 + 1e-12) and np.median(r1 / r0) > 1.5
     e0, _ = _closed_form_error(plain)
     e1, _ = _closed_form_error(grown)
     assert e1 < 0.75 * e0 and grown.expected_error < 0.75 * plain.expected_error
     many = bake(scene, [mesh], BakeSettings(photons=2_000_000, backend="CPU", clip=False, batch_size=1 << 19,
-                                            min_crossings=400))
+                                            min_crossings=400, radius_scale=1))
     assert np.allclose(many.discs[0].radii[many.discs[0].radii > 0], r0[r0 > 0].max(), rtol=0.3)
+
+
+def test_automatic_radius_scale_follows_the_photon_count():
+    """Radius scale 0 (the default): (N / 2.56M)^(-1/4) within [1, 2.5], the grown radius under a tenth of the
+    scene's bounding radius; an open-ended bake (quality, time) keeps 1; a set scale is used as it is."""
+    from detp_bake.detp_addon.bake import auto_radius_scale
+
+    assert auto_radius_scale(10_000) == 2.5 and auto_radius_scale(5_000_000) == 1.0
+    assert auto_radius_scale(100_000) == pytest.approx(2.25, abs=0.01)
+    assert auto_radius_scale(1_000_000) == pytest.approx(1.26, abs=0.01)
+    from detp_bake.detp_addon.emission import scene_bounds
+
+    scene, mesh = _lit_plane()  # 20 x 20 quads over [-1, 1]^2: spacing 0.1; with the light, bounding radius 1.5
+    few = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False))
+    one = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, radius_scale=1))
+    assert few.radius_scale == 2.5 and one.radius_scale == 1.0
+    r = few.discs[0].radii[few.discs[0].radii > 0]
+    assert np.allclose(r, 0.1 * scene_bounds(scene).radius)  # 2.5 x 0.1, capped at 0.1 x the bounding radius
+    # Noise-bound at 20k photons (~10% at r = 0.1): the wider discs cut the error against the closed form
+    # (noise ~1/r: 1/1.43; bias 0.75 (r/h)^2 = 1.5% at r = 0.14, h = 1).
+    e_few, _ = _closed_form_error(few)
+    e_one, _ = _closed_form_error(one)
+    assert e_few < 0.85 * e_one
+    q = bake(scene, [mesh], BakeSettings(photons=1, backend="CPU", clip=False, quality=0.2, batch_size=20_000))
+    assert q.radius_scale == 1.0
+    s = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, radius_scale=0.5))
+    assert s.radius_scale == 0.5 and np.allclose(s.discs[0].radii[s.discs[0].radii > 0], 0.05)

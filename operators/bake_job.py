@@ -52,7 +52,8 @@ def settings_from(props, prefs=None) -> BakeSettings:
     prefs = prefs if prefs is not None else get_prefs()
     backend = prefs.default_backend if props.backend == "DEFAULT" else props.backend
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
-                        radius=float(props.radius), backend=backend, quantity=props.quantity,
+                        radius=float(props.radius), radius_scale=float(props.radius_scale),
+                        sampler=props.sampler.lower(), backend=backend, quantity=props.quantity,
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
@@ -113,7 +114,7 @@ def _prepare_images(context, props, objects) -> BakeJob:
             else:
                 res = int(props.resolution)
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
-                                radius_scale=settings.radius_scale, min_radius=r_min)
+                                radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
             job.texels.append(td)
             job.meshes.append(td.discs)
             job.warnings.extend(td.warnings)
@@ -151,7 +152,7 @@ def exr_header(job: BakeJob, report: BakeReport, obj, td, uv) -> dict:
     r = td.discs.radii
     return {"detpQuantity": s.quantity, "detpUnits": UNITS[s.quantity], "detpPhotons": int(report.photons),
             "detpRadius": float(s.radius), "detpRadiusRule": ("fixed" if s.radius > 0 else
-                                f"auto: max({s.radius_scale:g} x sqrt(world area per texel), noise floor)"),
+                                f"auto: max({s.radius_scale or 1.0:g} x sqrt(world area per texel), noise floor)"),
             "detpRadiusMedian": float(np.median(r)), "detpSeed": int(s.seed), "detpBounces": int(s.max_bounces),
             "detpObject": obj.name, "detpUVMap": uv, "detpMargin": int(job.margin)}
 

@@ -22,6 +22,9 @@ def _parser():
         sp.add_argument("--photons", type=int, help="photons to trace (default 1,000,000)")
         sp.add_argument("--bounces", type=int, help="maximum diffuse bounces (default 4)")
         sp.add_argument("--radius", type=float, help="disc radius in scene units, 0 = automatic (default)")
+        sp.add_argument("--radius-scale", type=float, dest="radius_scale",
+                        help="automatic radius over the mesh spacing, 0 = from the photon count (default)")
+        sp.add_argument("--sampler", choices=["QMC", "RANDOM"], help="photon paths: quasi-random (default) or random")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")
@@ -60,7 +63,7 @@ def _log(msg):
 
 def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
-                      ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
+                      ("radius_scale", "radius_scale"), ("sampler", "sampler"), ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
                       ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
                       ("write_noise", "write_noise"), ("target", "target"), ("resolution", "resolution"),
                       ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):

@@ -97,6 +97,7 @@ class DETP_PT_bake_sampling(_DETPPanel, bpy.types.Panel):
         sub = col.column()
         sub.prop(props, "photons", text="Max Photons" if props.quality > 0 or props.time_budget > 0 else "Photons")
         col.prop(props, "max_bounces")
+        col.prop(props, "sampler")
         col.prop(props, "seed")
 
 
@@ -109,6 +110,9 @@ class DETP_PT_bake_discs(_DETPPanel, bpy.types.Panel):
         layout = split_layout(self.layout)
         props = context.scene.detp
         layout.prop(props, "radius", text="Radius (0 = Auto)")
+        sub = layout.column()
+        sub.active = props.radius <= 0
+        sub.prop(props, "radius_scale", text="Auto Scale (0 = Auto)")
 
 
 class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):

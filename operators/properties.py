@@ -21,6 +21,14 @@ class DETPSettings(bpy.types.PropertyGroup):
     radius: FloatProperty(name="Radius", default=0.0, min=0.0, soft_max=1.0, subtype="DISTANCE", precision=4,
                           description="Disc radius; 0 = automatic: the mean edge length at each vertex (color attributes), "
                                       "or the texel footprint with a noise floor (image textures)")
+    radius_scale: FloatProperty(name="Radius Scale", default=0.0, min=0.0, soft_max=4.0, precision=2,
+                                description="Automatic radius over the mesh spacing; 0 = from the photon count "
+                                            "(2.5x at 50k photons, 1.3x at 1M, 1x past 2.6M: fewer photons, "
+                                            "wider discs). Color attributes only")
+    sampler: EnumProperty(name="Sampler", default="QMC", items=[
+        ("QMC", "Quasi-Random", "Photon paths from a scrambled Halton sequence: less noise for the same photons"),
+        ("RANDOM", "Random", "Independent random photon paths"),
+    ])
     backend: EnumProperty(name="Backend", default="DEFAULT", items=[
         ("DEFAULT", "Preferences", "The default backend set in the add-on's preferences (GPU unless changed)"),
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),

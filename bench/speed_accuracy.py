@@ -75,7 +75,9 @@ def detp_run(objs, photons, backend, seed=0, radius_scale=None):
 
 
 def photon_map_run(objs, photons, seed=0):
+    from detp_bake.detp_addon.bake import AUTO_GROW_CAP, auto_radius_scale
     from detp_bake.detp_addon.discs import build_discs
+    from detp_bake.detp_addon.emission import scene_bounds
     from detp_bake.detp_addon.photons import PhotonTracer
     from detp_bake.operators.extract import extract_bake_mesh, extract_scene
 
@@ -83,7 +85,11 @@ def photon_map_run(objs, photons, seed=0):
     dg = bpy.context.evaluated_depsgraph_get()
     scene = extract_scene(dg)
     meshes = [extract_bake_mesh(o, dg) for o in objs]
-    radii = np.concatenate([build_discs(m).radii for m in meshes])
+    # The radius detp's automatic rule gives at this photon count (scaled spacing, capped), so both
+    # estimators see the same neighbourhood.
+    cap = AUTO_GROW_CAP * scene_bounds(scene).radius
+    radii = np.concatenate([build_discs(m, radius_scale=auto_radius_scale(photons), grow_cap=cap).radii
+                            for m in meshes])
     r = float(np.median(radii))
     tracer = PhotonTracer(scene, max_bounces=bpy.context.scene.detp.max_bounces, seed=seed)
     segs = list(tracer.batches(photons))
@@ -128,7 +134,7 @@ def run(args):
 
     detp_bake.register()
     q = args.quick
-    photon_counts = [30_000, 100_000] if q else [100_000, 300_000, 1_000_000, 3_000_000]
+    photon_counts = [30_000, 100_000] if q else [50_000, 100_000, 300_000, 1_000_000, 3_000_000]
     cycles_samples = [4, 16] if q else [4, 16, 64, 256, 1024]
     results = {"machine": machine(), "renderer": None, "metric": "relative RMSE of E/pi vs reference",
                "scenes": {}}
@@ -180,6 +186,7 @@ def run(args):
         results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
         if name in args.bias_variance:
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
+            results["scenes"][name]["bias_variance_photons"] = 100_000 if q else 300_000
     return results
 
 
@@ -215,6 +222,32 @@ def bias_variance(objs, refs, args, quick):
     return out
 
 
+def time_at_error(rows, target):
+    """Seconds at which a method's (seconds, error) curve reaches ``target``, log-log interpolated."""
+    rows = sorted(rows, key=lambda r: r["seconds"])
+    for a, b in zip(rows, rows[1:]):
+        if a["error"] > target >= b["error"]:
+            f = np.log(a["error"] / target) / np.log(a["error"] / b["error"])
+            return float(np.exp(np.log(a["seconds"]) + f * np.log(b["seconds"] / a["seconds"])))
+    if rows and rows[0]["error"] <= target:
+        return float(rows[0]["seconds"])
+    return None
+
+
+def goal_line(rows):
+    """Issue 5's goal on the Cornell box: detp at Cycles-64's error in at most a fifth of Cycles' time."""
+    cyc = [r for r in rows if r["method"] == "Cycles" and r["param"] == 64]
+    if not cyc:
+        return None
+    c = cyc[0]
+    out = [f"Goal (issue 5): Cycles at 64 spp reaches {c['error']:.2%} in {c['seconds']:.2f} s."]
+    for method in ("detp GPU", "detp CPU", "photon map"):
+        t = time_at_error([r for r in rows if r["method"] == method], c["error"])
+        if t is not None:
+            out.append(f"{method} reaches it in {t:.2f} s ({t / c['seconds']:.2f}x Cycles' time; goal <= 0.20x).")
+    return " ".join(out)
+
+
 def write(results, out_dir):
     import matplotlib
 
@@ -247,7 +280,7 @@ def write(results, out_dir):
             ax.semilogy(x, [r["bias2"] for r in rows], "o-", label="bias²")
             ax.semilogy(x, [r["variance"] for r in rows], "s-", label="variance")
             ax.semilogy(x, [r["rmse"] ** 2 for r in rows], "^-", label="MSE")
-            ax.set_xlabel("radius / automatic radius")
+            ax.set_xlabel("radius / mesh spacing")
             ax.set_title(name)
             ax.legend(fontsize=7)
         fig.tight_layout()
@@ -265,9 +298,14 @@ def write(results, out_dir):
                 extra = "" if r.get("region") is None else f"{r['region']:+.4f}"
             lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |")
         if "bias_variance" in sc:
-            lines += ["", "| radius / auto | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
+            lines += ["", f"Bias and variance over the radius (a multiple of the mesh spacing; two seeds each, "
+                      f"{sc.get('bias_variance_photons', 300_000):,} photons):", "",
+                      "| radius / spacing | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
             for r in sc["bias_variance"]:
                 lines.append(f"| {r['radius_scale']} | {r['bias2']:.2e} | {r['variance']:.2e} | {r['rmse']:.4f} |")
+        goal = goal_line(sc["rows"]) if name == "cornell" else None
+        if goal:
+            lines += ["", goal]
         lines.append("")
     with open(os.path.join(out_dir, "speed_accuracy.md"), "w") as f:
         f.write("\n".join(lines))

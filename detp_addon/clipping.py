@@ -81,6 +81,13 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     ln = np.linalg.norm(nw, axis=1)
     u = np.where((ln > 1e-6)[:, None], nw / np.maximum(ln, 1e-300)[:, None], dirs[rows, k])
     D = s[rows, k] * np.einsum("ij,ij->i", dirs[rows, k], u)
+    if inward is not None:
+        # A wall through the vertex (D ~ 0) is hit at ~0 from both sides, also by probes that start inside
+        # it (at a corner of the disc's surface, a probe pointing off the surface's open edge starts
+        # behind the centre, in the wall): whichever was picked, keep the side the disc's own faces are on.
+        flip = (np.abs(D) < 0.02 * r) & (np.einsum("ij,ij->i", inward, u) > 0)
+        u = np.where(flip[:, None], -u, u)
+        D = np.where(flip, -D, D)
     clip[has, :3] = u[has]
     clip[has, 3] = D[has]
     # Blocked probe points well inside the half-plane belong to another occluder: shrink the radius to them.

@@ -87,8 +87,11 @@ def test_thin_wall_does_not_leak():
                           ("top", (-0.01, -1.5, 2), (0.02, 0, 0), (0, 3, 0))):
         parts.append(mesh_from(name, *grid(o, u, v, 4, 4)))
     sc = scene_of(parts, [PointLight(light, np.full(3, 100.0))])
-    for clip, leaks in ((False, True), (True, False)):
-        rep = bake(sc, [lit, dark], BakeSettings(photons=400_000, backend="CPU", radius=0.1, clip=clip))
+    # r = 0.0632 once leaked at the dark floor's corner on the wall (a probe off the floor's open edge
+    # started inside the wall and the wrong side was kept), so several radii are checked.
+    for clip, leaks, r in ((False, True, 0.1), (True, False, 0.1), (True, False, 0.0632), (True, False, 0.125)):
+        rep = bake(sc, [lit, dark], BakeSettings(photons=400_000 if r == 0.1 else 150_000, backend="CPU",
+                                                 radius=r, clip=clip))
         lit_v = rep.values[0][:, 0]
         dark_v = rep.values[1][:, 0]
         near = rep.discs[1].centers[:, 0] > -0.2

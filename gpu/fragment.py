@@ -33,7 +33,15 @@ import numpy as np
 from .context import GPUUnavailable
 from .prep import Prepared
 
-MAXL = 14  # pyramid levels per axis
+
+
+def _levels(n, f, clamp):
+    """Reductions of the counting pyramid along an axis of n texels, ``f`` per step (x: min(f, w))."""
+    k = 0
+    while n > 1:
+        n = (n + (min(f, n) if clamp else f) - 1) // (min(f, n) if clamp else f)
+        k += 1
+    return k
 
 
 class _List:
@@ -59,6 +67,13 @@ class _Engine:
         self.leaf_size = int(leaf_size)
         self.max_depth = int(max_depth)
         self.factor = _pow2ceil(max(2, int(reduce_factor)))
+        # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers.
+        rows = math.ceil(max(prep.N, prep.M, 1) / self.LW)
+        self.NL = max(_levels(self.LW, self.factor, True), _levels(rows, self.factor, False)) + 1
+        units = int(gc.ctx.info.get("GL_MAX_TEXTURE_IMAGE_UNITS", 16))
+        if 4 * self.NL > units:
+            raise GPUUnavailable(f"the prefix pass needs {4 * self.NL} texture units ({self.NL} pyramid levels "
+                                 f"per axis), the context has {units}: raise reduce_factor or list_width")
         self.profile = profile
         self.stats = stats
         self.G = (prep.C + 3) // 4
@@ -67,12 +82,15 @@ class _Engine:
         self._vaos = {}
         self._owned = []
         self.progs = {
-            "disc_test": gc.program("quad.vert.glsl", "box_test.frag.glsl", KIND=0),
-            "ray_test": gc.program("quad.vert.glsl", "box_test.frag.glsl", KIND=1),
-            "reduce_x": gc.program("quad.vert.glsl", "reduce.frag.glsl", AXIS=0),
-            "reduce_y": gc.program("quad.vert.glsl", "reduce.frag.glsl", AXIS=1),
-            "prefix": gc.program("quad.vert.glsl", "prefix.frag.glsl", MAXL=MAXL),
-            "compact": gc.program("compact.vert.glsl", "compact.frag.glsl"),
+            "disc_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=0),
+            "ray_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=1),
+            "reduce_x2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=2, NSUM=2),
+            "reduce_y2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=2, NSUM=2),
+            "reduce_x4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=4, NSUM=2),
+            "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=4, NSUM=2),
+            "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", NL=self.NL),
+            "gather": gc.program("quad.vert.glsl", "gather.frag.glsl"),
+            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl"),
             "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", GROUPS=self.G),
             "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G),
         }
@@ -144,17 +162,68 @@ class _Engine:
             self.ctx.finish()
         self.stats[phase] = self.stats.get(phase, 0.0) + time.perf_counter() - t0
 
-    # -- the three-pass compaction ------------------------------------------
-    def filtered(self, src: _List, test: str, uniforms: dict, phase: str):
-        """The entries of src that pass `test`: (new list or None, count, max radius)."""
-        ctx = self.ctx
+    # -- the three-pass compaction, eight children at once -------------------
+    def pyramid(self, base, nsum):
+        """Counting pyramids of the textures ``base`` (first ``nsum`` summed, the rest maxed), x then y.
+
+        Returns (lx, ly, fx, fy, sx, sy): lx[t] and ly[t] the levels of texture t (lx[t][0] = base[t],
+        ly[t][0] = lx[t][-1], the row totals), the factors and strides (entries per block) of each level.
+        """
+        F = self.factor
+        NT = len(base)
+        lx, fx, sx = [[b] for b in base], [], [1]
+        w, h = base[0].width, base[0].height
+        rx = self.progs[f"reduce_x{NT}"]
+        while w > 1:
+            f = min(F, w)
+            w = (w + f - 1) // f
+            dst = [self.tex(w, h, 4, "f4") for _ in range(NT)]
+            self.fbo(*dst).use()
+            for t in range(NT):
+                lx[t][-1].use(t)
+            self.set(rx, "src", list(range(NT)))
+            self.set(rx, "factor", f)
+            self.vao(f"reduce_x{NT}").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            fx.append(f)
+            sx.append(sx[-1] * f)
+            for t in range(NT):
+                lx[t].append(dst[t])
+        ly, fy, sy = [[x[-1]] for x in lx], [], [1]
+        ry = self.progs[f"reduce_y{NT}"]
+        while h > 1:
+            f = F  # a power of two even when h is not (texels past the edge count 0)
+            h = (h + f - 1) // f
+            dst = [self.tex(1, h, 4, "f4") for _ in range(NT)]
+            self.fbo(*dst).use()
+            for t in range(NT):
+                ly[t][-1].use(t)
+            self.set(ry, "src", list(range(NT)))
+            self.set(ry, "factor", f)
+            self.vao(f"reduce_y{NT}").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            fy.append(f)
+            sy.append(sy[-1] * f)
+            for t in range(NT):
+                ly[t].append(dst[t])
+        self.stats["draws"] += len(fx) + len(fy)
+        return lx, ly, fx, fy, sx, sy
+
+    def split(self, src: _List, kind: str, uniforms: dict, phase: str):
+        """The entries of src that go to each of the eight children: ([list or None] * 8, counts, max radii).
+
+        One test pass writes eight flags per entry (and, for discs, the radius in its child's channel);
+        the pyramids count all children at once; one read-back of their tops sizes the children; one
+        prefix pass gives every entry its inclusive prefix per child; one gather pass per non-empty
+        child builds its list.
+        """
         t0 = time.perf_counter()
+        test = "disc_split" if kind == "disc" else "ray_split"
         prog = self.progs[test]
-        flags = self.tex(src.w, src.h, 2, "f4")
-        self.fbo(flags).use()
+        NT = 4 if kind == "disc" else 2
+        flags = [self.tex(src.w, src.h, 4, "f4") for _ in range(NT)]
+        self.fbo(*flags).use()
         src.tex.use(0)
         self.set(prog, "list", 0)
-        if test == "disc_test":
+        if kind == "disc":
             self.disc_c.use(1)
             self.disc_n.use(2)
         else:
@@ -170,97 +239,83 @@ class _Engine:
             self.set(prog, k, v)
         self.vao(test).render(self.mgl.TRIANGLE_STRIP, vertices=4)
         self.stats["draws"] += 1
+        self.stats["in_" + kind] = self.stats.get("in_" + kind, 0) + src.n
         self.timed(phase, t0)
 
-        # Pass 1: counting pyramid, x then y, `factor` texels per step.
+        # Pass 1: counting pyramids.
         t0 = time.perf_counter()
-        F = self.factor
-        lx, sx, fx = [flags], [1], []
-        w, h = src.w, src.h
-        rx = self.progs["reduce_x"]
-        while w > 1:
-            f = min(F, w)
-            w = (w + f - 1) // f
-            dst = self.tex(w, h, 2, "f4")
-            self.fbo(dst).use()
-            lx[-1].use(0)
-            self.set(rx, "src", 0)
-            self.set(rx, "factor", f)
-            self.vao("reduce_x").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-            fx.append(f)
-            sx.append(sx[-1] * f)
-            lx.append(dst)
-        ly, sy, fy = [lx[-1]], [1], []
-        ry = self.progs["reduce_y"]
-        while h > 1:
-            f = F  # a power of two even when h is not (texels past the edge count 0)
-            h = (h + f - 1) // f
-            dst = self.tex(1, h, 2, "f4")
-            self.fbo(dst).use()
-            ly[-1].use(0)
-            self.set(ry, "src", 0)
-            self.set(ry, "factor", f)
-            self.vao("reduce_y").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-            fy.append(f)
-            sy.append(sy[-1] * f)
-            ly.append(dst)
-        self.stats["draws"] += len(lx) + len(ly) - 2
+        lx, ly, fx, fy, sx, sy = self.pyramid(flags, 2)
         self.timed("reduce_count_s", t0)
         t1 = time.perf_counter()
-        top = np.frombuffer(ly[-1].read(), dtype=np.float32)
+        top = np.concatenate([np.frombuffer(ly[t][-1].read(), dtype=np.float32) for t in range(NT)])
         self.stats["readback_s"] += time.perf_counter() - t1
         self.stats["readbacks"] += 1
-        count, rmax = int(round(float(top[0]))), float(top[1])
-        if count == 0:
-            self.put(*lx, *ly[1:])
+        counts = [int(round(float(x))) for x in top[:8]]
+        rmax = [float(x) for x in top[8:16]] if kind == "disc" else [0.0] * 8
+        self.stats["out_" + kind] = self.stats.get("out_" + kind, 0) + sum(counts)
+        levels = [lv for t in range(NT) for lv in lx[t][1:] + ly[t][1:]]
+        if sum(counts) == 0:
+            self.put(*flags, *levels)
             self.timed("reduction_s", t0)
-            return None, 0, 0.0
+            return [None] * 8, counts, rmax
         nx, ny = len(fx), len(fy)
-        if nx > MAXL or ny > MAXL:
+        NL = self.NL
+        if nx >= NL or ny >= NL:
             raise GPUUnavailable("list texture too large for the prefix pass")
 
-        # Pass 2: output positions.
+        # Pass 2: inclusive prefixes, two sets of four children.
         t2 = time.perf_counter()
-        pos = self.tex(src.w, src.h, 1, "i4")
-        self.fbo(pos).use()
+        pre = [self.tex(src.w, src.h, 4, "f4") for _ in range(2)]
+        self.fbo(*pre).use()
         pp = self.progs["prefix"]
-        for l in range(MAXL):
-            lx[min(l, len(lx) - 1)].use(l)
-            ly[min(l, len(ly) - 1)].use(MAXL + l)
-        pad = [1] * MAXL
-        self.set(pp, "lx", list(range(MAXL)))
-        self.set(pp, "ly", list(range(MAXL, 2 * MAXL)))
-        sx = [v.bit_length() - 1 for v in sx]
-        sy = [v.bit_length() - 1 for v in sy]
-        self.set(pp, "sx", (sx[:nx] + pad)[:MAXL])
-        self.set(pp, "fx", (fx + pad)[:MAXL])
-        self.set(pp, "sy", (sy[:ny] + pad)[:MAXL])
-        self.set(pp, "fy", (fy + pad)[:MAXL])
+        for st in range(2):
+            for l in range(NL):
+                lx[st][min(l, nx)].use(st * NL + l)
+                ly[st][min(l, ny)].use(2 * NL + st * NL + l)
+        pad = [1] * NL
+        self.set(pp, "lx", list(range(2 * NL)))
+        self.set(pp, "ly", list(range(2 * NL, 4 * NL)))
+        lsx = [v.bit_length() - 1 for v in sx]
+        lsy = [v.bit_length() - 1 for v in sy]
+        self.set(pp, "sx", (lsx[:nx] + pad)[:NL])
+        self.set(pp, "fx", (fx + pad)[:NL])
+        self.set(pp, "sy", (lsy[:ny] + pad)[:NL])
+        self.set(pp, "fy", (fy + pad)[:NL])
         self.set(pp, "nx", nx)
         self.set(pp, "ny", ny)
         self.vao("prefix").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+        self.stats["draws"] += 1
+        self.put(*flags, *levels)
         self.timed("reduce_prefix_s", t2)
-        t2 = time.perf_counter()
 
-        # Pass 3: move every valid entry to its position.
-        ow = min(self.LW, _pow2ceil(count))
-        oh = math.ceil(count / ow)
-        out = self.tex(ow, oh, 1, "i4")
-        self.fbo(out).use()
-        cp = self.progs["compact"]
+        # Pass 3: gather each non-empty child's list.
+        t2 = time.perf_counter()
+        gp = self.progs["gather"]
         src.tex.use(0)
-        pos.use(1)
-        self.set(cp, "list", 0)
-        self.set(cp, "posmap", 1)
-        self.set(cp, "list_w", src.w)
-        self.set(cp, "out_w", ow)
-        self.set(cp, "out_h", oh)
-        self.vao("compact").render(self.mgl.POINTS, vertices=src.n)
-        self.stats["draws"] += 2
+        self.set(gp, "list", 0)
+        self.set(gp, "pre", 1)
+        self.set(gp, "list_w", src.w)
+        self.set(gp, "list_shift", src.w.bit_length() - 1)
+        self.set(gp, "n_src", src.n)
+        out = [None] * 8
+        for k in range(8):
+            if counts[k] == 0:
+                continue
+            ow = min(self.LW, _pow2ceil(counts[k]))
+            oh = math.ceil(counts[k] / ow)
+            dst = self.tex(ow, oh, 1, "i4")
+            self.fbo(dst).use()
+            pre[k // 4].use(1)
+            self.set(gp, "chan", k % 4)
+            self.set(gp, "out_w", ow)
+            self.set(gp, "count", counts[k])
+            self.vao("gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            self.stats["draws"] += 1
+            out[k] = _List(dst, counts[k], ow, oh)
+        self.put(*pre)
         self.timed("reduce_move_s", t2)
-        self.put(*lx, *ly[1:], pos)
         self.timed("reduction_s", t0)
-        return _List(out, count, ow, oh), count, rmax
+        return out, counts, rmax
 
     # -- leaves ---------------------------------------------------------------
     def leaf(self, rays: _List, discs: _List):
@@ -268,24 +323,42 @@ class _Engine:
         G = self.G
         S = math.ceil(rays.n / self.rays_per_slice)
         rd, sc = self.progs["ray_disc"], self.progs["scatter"]
+        # The kernel's target: the disc list's layout, stacked once per slice. (Rows of 64 discs, to spread
+        # a leaf over more of llvmpipe's 64 x 64 tiles, measured 20% slower at 1e5 x 1e6.)
+        tw, th = discs.w, discs.h
         self.stats["leaves"] += 1
         self.stats["pair_tests"] += rays.n * discs.n
+        # The leaf's rays in list order, so the kernel's inner loop reads them without indirection.
+        t0 = time.perf_counter()
+        lo_t, ld_t = self.tex(rays.w, rays.h, 4, "f4"), self.tex(rays.w, rays.h, 4, "f4")
+        self.fbo(lo_t, ld_t).use()
+        rg = self.progs["ray_gather"]
+        rays.tex.use(0)
+        self.ray_o.use(1)
+        self.ray_d.use(2)
+        for k, v in (("list", 0), ("ray_o", 1), ("ray_d", 2), ("list_w", rays.w), ("count", rays.n),
+                     ("data_w", self.DW), ("data_shift", self.DW.bit_length() - 1)):
+            self.set(rg, k, v)
+        self.vao("ray_gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+        self.stats["draws"] += 1
+        self.timed("ray_disc_s", t0)
         for s0 in range(0, S, self.slices_per_pass):
             sp = min(self.slices_per_pass, S - s0)
             t0 = time.perf_counter()
-            parts = [self.tex(discs.w, discs.h * sp, 4, "f4") for _ in range(G)]
+            parts = [self.tex(tw, th * sp, 4, "f4") for _ in range(G)]
             self.fbo(*parts).use()
             discs.tex.use(0)
             rays.tex.use(1)
             self.disc_c.use(2)
             self.disc_n.use(3)
-            self.ray_o.use(4)
-            self.ray_d.use(5)
+            lo_t.use(4)
+            ld_t.use(5)
             for g in range(G):
                 self.energy[g].use(6 + g)
             for k, v in (("disc_list", 0), ("ray_list", 1), ("disc_c", 2), ("disc_n", 3), ("ray_o", 4),
                          ("ray_d", 5), ("energy", list(range(6, 6 + G)) if G > 1 else 6),
-                         ("disc_w", discs.w), ("disc_h", discs.h), ("n_discs", discs.n),
+                         ("disc_w", tw), ("disc_h", th), ("n_discs", discs.n),
+                         ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
                          ("ray_w", rays.w), ("n_rays", rays.n), ("slice0", s0),
                          ("rays_per_slice", self.rays_per_slice), ("data_w", self.DW),
                          ("ray_shift", rays.w.bit_length() - 1), ("data_shift", self.DW.bit_length() - 1)):
@@ -302,7 +375,8 @@ class _Engine:
             for g in range(G):
                 parts[g].use(1 + g)
             for k, v in (("disc_list", 0), ("partial", list(range(1, 1 + G)) if G > 1 else 1),
-                         ("disc_w", discs.w), ("disc_h", discs.h), ("n_discs", discs.n),
+                         ("disc_w", tw), ("disc_h", th), ("n_discs", discs.n),
+                         ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
                          ("out_w", self.DW), ("out_h", self.result[0].height)):
                 self.set(sc, k, v)
             self.vao("scatter").render(self.mgl.POINTS, vertices=discs.n * sp)
@@ -310,6 +384,7 @@ class _Engine:
             self.stats["draws"] += 1
             self.put(*parts)
             self.timed("scatter_s", t0)
+        self.put(lo_t, ld_t)
 
     # -- the depth-first octree -----------------------------------------------
     def node(self, lo, hi, rays: _List, discs: _List, depth):
@@ -320,22 +395,23 @@ class _Engine:
             return
         mid = ((lo + hi) * 0.5).astype(np.float32)
         mid64 = mid.astype(np.float64)
+        dl, dn, rmax = self.split(discs, "disc", {"mid": tuple(float(x) for x in mid)}, "disc_node_s")
+        boxes_lo, boxes_hi, child = [], [], []
         for k in range(8):
             bits = ((k >> 0) & 1, (k >> 1) & 1, (k >> 2) & 1)
             clo = np.where(bits, mid64, lo)
             chi = np.where(bits, hi, mid64)
-            cd, nd, rmax = self.filtered(discs, "disc_test",
-                                         {"mid": tuple(float(x) for x in mid), "bits": bits}, "disc_node_s")
-            if nd == 0:
-                continue
-            grow = rmax * (1 + 1e-5) + 1e-6 * self.scale
-            cr, nr, _ = self.filtered(rays, "ray_test",
-                                      {"box_lo": tuple(float(x) for x in clo - grow),
-                                       "box_hi": tuple(float(x) for x in chi + grow)}, "ray_node_s")
-            if nr:
-                self.node(clo, chi, cr, cd, depth + 1)
-                self.put(cr.tex)
-            self.put(cd.tex)
+            child.append((clo, chi))
+            grow = rmax[k] * (1 + 1e-5) + 1e-6 * self.scale
+            boxes_lo.append(tuple(float(x) for x in clo - grow))
+            boxes_hi.append(tuple(float(x) for x in chi + grow))
+        active = sum(1 << k for k in range(8) if dn[k] > 0)
+        rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active},
+                               "ray_node_s")
+        for k in range(8):
+            if dn[k] and rn[k]:
+                self.node(child[k][0], child[k][1], rl[k], dl[k], depth + 1)
+        self.put(*[x.tex for x in dl + rl if x is not None])
 
     def run(self):
         p = self.prep
@@ -364,10 +440,12 @@ class _Engine:
         # The root's rays: those that meet the discs' box grown by the largest radius.
         grow = float(p.r.max()) * (1 + 1e-5) + pad
         t0 = time.perf_counter()
-        cr, nr, _ = self.filtered(rays, "ray_test", {"box_lo": tuple(float(x) for x in lo - grow),
-                                                    "box_hi": tuple(float(x) for x in hi + grow)}, "ray_node_s")
-        if nr:
-            self.node(lo, hi, cr, discs, 0)
+        box_lo = [tuple(float(x) for x in lo - grow)] * 8
+        box_hi = [tuple(float(x) for x in hi + grow)] * 8
+        rl, rn, _ = self.split(rays, "ray", {"box_lo": box_lo, "box_hi": box_hi, "child_mask": 1}, "ray_node_s")
+        if rn[0]:
+            self.node(lo, hi, rl[0], discs, 0)
+            self.put(rl[0].tex)
         t0 = time.perf_counter()
         out = np.zeros((p.M, 4 * G))
         for g in range(G):
@@ -409,4 +487,6 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
         raise GPUUnavailable(f"fragment mode failed on {gc.renderer}: {type(e).__name__}: {e}") from e
     finally:
         stats["total_gpu_s"] = time.perf_counter() - t0
+        stats["textures_made"] = len(eng._owned)
+        stats["framebuffers_made"] = len(eng._fbos)
         eng.release()

@@ -1,0 +1,33 @@
+#version 430
+// Third pass of the compaction, a gather: one fragment per entry of a child's
+// new list. Output slot q holds the source entry i with the smallest inclusive
+// prefix P(i) > q (the (q+1)-th entry that goes to the child), found by binary
+// search over the prefix texture (row-major, non-decreasing), and carries its
+// global index.
+uniform sampler2D pre;        // inclusive prefixes of the child's set (4 children per texture)
+uniform int chan;             // the child's channel in it
+uniform isampler2D list;      // the source list
+uniform int list_w;           // a power of two
+uniform int list_shift;       // log2(list_w)
+uniform int n_src;
+uniform int out_w;
+uniform int count;
+layout(location = 0) out int idx;
+
+void main() {
+    ivec2 p = ivec2(gl_FragCoord.xy);
+    int q = p.y * out_w + p.x;
+    if (q >= count) {
+        idx = -1;
+        return;
+    }
+    float target = float(q) + 0.5;
+    int lo = 0;
+    int hi = n_src - 1;
+    while (lo < hi) {
+        int m = (lo + hi) >> 1;
+        if (texelFetch(pre, ivec2(m & (list_w - 1), m >> list_shift), 0)[chan] > target) hi = m;
+        else lo = m + 1;
+    }
+    idx = texelFetch(list, ivec2(lo & (list_w - 1), lo >> list_shift), 0).r;
+}

@@ -53,7 +53,7 @@ def _pieces(prep, grid, piece_cells):
 
 
 def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
-    """The grid and its cell entries (disc data inline) for these discs.
+    """The grid, its cell entries (disc data inline) and its cells' normal cones for these discs.
 
     A bake calls ``disc_flux`` once per photon batch with the same discs, so the last grid is kept on the
     context object (one entry, keyed by a hash of the disc data and the grid parameters).
@@ -64,7 +64,7 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
     key = (h.hexdigest(), float(cells_per_disc), int(max_res))
     cached = getattr(gc, "grid_cache", None)
     if cached is not None and cached[0] == key:
-        return cached[1], cached[2]
+        return cached[1], cached[2], cached[3]
     # The grid is built in float64 from the shifted float32 discs (so the grid
     # and the shader see the same geometry).
     c64 = prep.c.astype(np.float64)
@@ -85,8 +85,35 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
         entries[:, 15] = 1e30
     else:
         entries[:, 12:16] = prep.clip.astype(np.float32)[j]
-    gc.grid_cache = (key, grid, entries)
-    return grid, entries
+    gc.grid_cache = (key, grid, entries, _normal_cones(grid, n64))
+    return grid, entries, gc.grid_cache[3]
+
+
+def _normal_cones(grid, n, margin=1e-4):
+    """Per cell (n_c, s_c): every disc listed in the cell has a normal within asin(s_c) of n_c, so a ray
+    with d.n_c > s_c meets all of them from behind and can skip the cell's list (d.n_j > 0 for each).
+
+    s_c is sin of the largest angle from n_c (2, never skip, past 90 degrees), plus ``margin`` so that
+    float32 rounding of d.n_j near 0 cannot turn a skipped disc into a counted one.
+    """
+    ncell = len(grid.cell_start) - 1
+    out = np.zeros((ncell, 4), np.float32)
+    out[:, 3] = 2.0
+    cnt = np.diff(grid.cell_start)
+    if len(grid.cell_discs) == 0:
+        return out
+    cell = np.repeat(np.arange(ncell), cnt)
+    nj = n[grid.cell_discs]
+    nsum = np.zeros((ncell, 3))
+    np.add.at(nsum, cell, nj)
+    ln = np.linalg.norm(nsum, axis=1)
+    nc = np.divide(nsum, ln[:, None], out=np.zeros_like(nsum), where=ln[:, None] > 1e-12)
+    cos_min = np.full(ncell, np.inf)
+    np.minimum.at(cos_min, cell, np.einsum("ij,ij->i", nj, nc[cell]))
+    ok = (cnt > 0) & (ln > 1e-12) & (cos_min > 0.0)
+    out[ok, :3] = nc[ok]
+    out[ok, 3] = np.sqrt(np.clip(1.0 - cos_min[ok] ** 2, 0.0, 1.0)) + margin
+    return out
 
 
 def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
@@ -99,7 +126,7 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
     T = timings if timings is not None else {}
     t = time.perf_counter()
     max_res = min(int(max_res), MAX_RES)
-    grid, entries = _grid_and_entries(gc, prep, cells_per_disc, max_res)
+    grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res)
     order = np.arange(N)
     if sort_rays:
         # Rays that end in the same cell test the same discs where most of the tests are (near the surface
@@ -136,6 +163,7 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         buf(pieces, 3)
         buf(grid.cell_start.astype(np.uint32), 6)
         buf(entries, 7)
+        buf(cones, 9)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["extra_end"].value = float(prep.extra_end)

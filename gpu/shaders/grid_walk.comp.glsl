@@ -2,6 +2,8 @@
 // One invocation per ray *piece*: 3D-DDA through a uniform grid over the discs,
 // testing the discs listed in each visited cell.
 //
+// Cells whose discs all face away from the ray (per-cell normal cone) are skipped.
+//
 // Dedupe: a disc is listed in every cell its (padded) box touches; a monotone
 // walk meets that box in one contiguous run of cells, so the pair is tested
 // only in the run's first cell (the previous cell of the walk lies outside the
@@ -34,6 +36,7 @@ layout(std430, binding = 3) readonly buffer Piece { vec4 piece[]; };    // ws, l
 layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
 layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
+layout(std430, binding = 9) readonly buffer Cone { vec4 cell_cone[]; };  // per cell: n_c (xyz), s_c (w)
 
 uniform uint piece_end;    // one past the last piece of this dispatch
 uniform uint piece_offset;
@@ -73,6 +76,10 @@ void main() {
     for (int it = 0; it < guard; ++it) {
         uint cid = uint((cell.x * res.y + cell.y) * res.z + cell.z);
         uint k1 = cell_start[cid + 1u];
+        // Normal cone: every disc listed here faces away from the ray (d.n > 0): none can be crossed from
+        // the front, so the list is skipped (the start of a segment leaving a surface, typically).
+        vec4 cone = cell_cone[cid];
+        if (dot(d, cone.xyz) > cone.w) k1 = 0u;
         for (uint k = cell_start[cid]; k < k1; ++k) {
             vec4 nlo = cell_entry[k].nlo;
             uvec4 hij = cell_entry[k].hij;

@@ -57,7 +57,7 @@ def _pow2ceil(n):
 
 class _Engine:
     def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, slices_per_pass,
-                 leaf_size, max_depth, profile, stats, reduce_factor):
+                 leaf_size, max_depth, profile, stats, reduce_factor, partial_splits=False):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
         self.prep = prep
         self.DW = _pow2ceil(int(data_width))
@@ -65,6 +65,7 @@ class _Engine:
         self.rays_per_slice = int(rays_per_slice)
         self.slices_per_pass = int(slices_per_pass)
         self.leaf_size = int(leaf_size)
+        self.partial_splits = bool(partial_splits)
         self.max_depth = int(max_depth)
         self.factor = _pow2ceil(max(2, int(reduce_factor)))
         # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers.
@@ -393,14 +394,25 @@ class _Engine:
         if discs.n <= self.leaf_size or depth >= self.max_depth:
             self.leaf(rays, discs)
             return
-        mid = ((lo + hi) * 0.5).astype(np.float32)
-        mid64 = mid.astype(np.float64)
-        dl, dn, rmax = self.split(discs, "disc", {"mid": tuple(float(x) for x in mid)}, "disc_node_s")
+        # Split along all three axes (an octree node), or, with partial_splits, when fewer splits bring the
+        # node's discs down to the leaf size (the bottom of the tree), along only the longest one or two:
+        # leaves then keep close to leaf_size instead of dropping 8x below it. Unsplit axes get mid = +inf
+        # (every centre in the lower half: those children stay empty). Off by default: on llvmpipe at
+        # 1e5 x 1e6 it cut the ray-disc tests by 30-40% (leaf sizes 100-150) but took 15-30% longer, the
+        # extra leaves' small draws using the rasteriser's threads badly.
+        axes = 3
+        if self.partial_splits:
+            axes = min(3, max(1, math.ceil(math.log2(discs.n / self.leaf_size))))
+        split = np.zeros(3, bool)
+        split[np.argsort(-(hi - lo), kind="stable")[:axes]] = True
+        mid64 = np.where(split, (lo + hi) * 0.5, np.inf).astype(np.float32).astype(np.float64)
+        mid = tuple(float(x) if np.isfinite(x) else 3.0e38 for x in mid64)
+        dl, dn, rmax = self.split(discs, "disc", {"mid": mid}, "disc_node_s")
         boxes_lo, boxes_hi, child = [], [], []
         for k in range(8):
-            bits = ((k >> 0) & 1, (k >> 1) & 1, (k >> 2) & 1)
-            clo = np.where(bits, mid64, lo)
-            chi = np.where(bits, hi, mid64)
+            bits = np.array([(k >> 0) & 1, (k >> 1) & 1, (k >> 2) & 1], bool)
+            clo = np.where(split & bits, mid64, lo)
+            chi = np.where(split & ~bits, mid64, hi)
             child.append((clo, chi))
             grow = rmax[k] * (1 + 1e-5) + 1e-6 * self.scale
             boxes_lo.append(tuple(float(x) for x in clo - grow))
@@ -456,7 +468,7 @@ class _Engine:
 
 
 def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=512, slices_per_pass=64,
-        leaf_size=512, max_depth=12, reduce_factor=8, profile=False, timings=None):
+        leaf_size=512, max_depth=12, reduce_factor=8, partial_splits=False, profile=False, timings=None):
     """Fragment-mode flux; ``timings`` (a dict) receives per-phase seconds and counters.
 
     With ``profile=True`` every phase ends with ``ctx.finish()`` so the per-phase
@@ -477,7 +489,7 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
         stats.setdefault(k, 0)
     eng = _Engine(gc, prep, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   slices_per_pass=slices_per_pass, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
-                  stats=stats, reduce_factor=reduce_factor)
+                  stats=stats, reduce_factor=reduce_factor, partial_splits=partial_splits)
     t0 = time.perf_counter()
     try:
         return eng.run()

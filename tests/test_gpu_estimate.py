@@ -227,6 +227,19 @@ def test_fragment_deep_octree_and_pass_splitting(gc, factor):
     assert 0 < T["pair_tests"] < 800 * 3000
 
 
+def test_fragment_partial_splits_count_every_pair_once(gc):
+    """Partial splits (one or two axes at the bottom of the tree) leave children empty and boxes unsplit
+    along the other axes: the same pairs as brute force, with leaves nearer leaf_size than a full split's."""
+    rng = np.random.default_rng(11)
+    args = random_volume(rng, 900, 2500, rmin=0.01, rmax=0.06)
+    full, part = {}, {}
+    g0 = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=40, timings=full)
+    g1 = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=40, partial_splits=True, timings=part)
+    check(g0, *args)
+    check(g1, *args)
+    assert part["leaves"] < full["leaves"] and part["pair_tests"] != full["pair_tests"]
+
+
 def test_compute_grid_variants(gc):
     rng = np.random.default_rng(10)
     args = adversarial(rng, M=200)

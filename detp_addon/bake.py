@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import estimate, quantities
-from .clipping import clip_discs
+from .clipping import centroid_offsets, clip_discs, recentre
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
 from .photons import Cancelled, PhotonTracer
@@ -36,6 +36,7 @@ class BakeSettings:
     batch_size: int = 1 << 17
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
     clip: bool = True  # clip discs against nearby walls (see clipping.py)
+    recentre: bool = True  # a cut disc's value moved from its centroid to its centre (clipping.recentre)
     quality: float = 0.0  # > 0: trace until the expected relative RMSE from noise is at most this
     time_budget: float = 0.0  # > 0: trace until this many seconds have gone (with quality: whichever first)
     max_photons: int = 50_000_000  # the cap of an open-ended (quality / time) bake
@@ -389,6 +390,11 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
+        if clip is not None and settings.recentre and ds.neighbours is not None:
+            off = centroid_offsets(clip[sl], radii[sl], normals[sl])
+            E = flux / np.maximum(area[sl], 1e-300)[:, None]
+            flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
+                            max_offset=0.45 * radii[sl]) * area[sl][:, None]
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
         noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3]))
     timings["quantities"] = time.perf_counter() - t

@@ -99,3 +99,87 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     D_eff = np.where(has, np.minimum(clip[:, 3], r), r)
     area = clipped_area(r, D_eff)
     return clip, r, area
+
+
+def centroid_offsets(clip, radii, normals):
+    """(M, 3): from each disc's centre to the centroid of what clipping left of it (0 for uncut discs).
+
+    The cut disc {|p - c| <= r, (p - c).u <= D} has first moment -(2/3) (r^2 - D^2)^(3/2) along u.
+    """
+    M = len(radii)
+    off = np.zeros((M, 3))
+    if clip is None or M == 0:
+        return off
+    r = np.asarray(radii, dtype=np.float64)
+    D = np.minimum(clip[:, 3], r)
+    cut = (clip[:, 3] < 1e29) & (D < r) & (r > 0)
+    if not cut.any():
+        return off
+    area = clipped_area(r[cut], D[cut])
+    moment = -(2.0 / 3.0) * np.clip(r[cut] ** 2 - D[cut] ** 2, 0.0, None) ** 1.5
+    u = clip[cut, :3] - np.einsum("ij,ij->i", clip[cut, :3], normals[cut])[:, None] * normals[cut]
+    off[cut] = u * (moment / np.maximum(area, 1e-300))[:, None]
+    return off
+
+
+def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2):
+    """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
+
+    A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
+    to its neighbours' values (each at its own centroid), E(c) = E - g.o. The neighbours' discs overlap
+    the disc's own, so their differences carry little noise. Discs with no offset, or whose neighbours
+    do not span the plane (det of the normal equations under ``min_det`` of its scale), are unchanged;
+    values stay >= 0.
+    """
+    E = np.asarray(E, dtype=np.float64)
+    out = E.copy()
+    if pairs is None or len(pairs) == 0:
+        return out
+    olen = np.linalg.norm(offsets, axis=1)
+    need = olen > 0
+    if max_offset is not None:
+        need &= olen <= max_offset
+    if not need.any():
+        return out
+    t1, t2 = orthonormal_basis(normals)
+    x = centers + offsets
+    M = len(E)
+    # Neighbours up to `rings` edges away (the 2-ring's longer baselines make the fit several times less
+    # noisy than the 1-ring's), for the discs that need it.
+    a = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    order = np.argsort(a, kind="stable")
+    a, b = a[order], b[order]
+    start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
+    sel = need[a]
+    i, j = a[sel], b[sel]
+    for _ in range(rings - 1):
+        deg = start[j + 1] - start[j]
+        ii = np.repeat(i, deg)
+        kk = b[np.repeat(start[j], deg) + (np.arange(int(deg.sum())) - np.repeat(np.cumsum(deg) - deg, deg))]
+        i, j = np.concatenate([i, ii]), np.concatenate([j, kk])
+        key = np.unique(i * M + j)
+        i, j = key // M, key % M
+        keep = i != j
+        i, j = i[keep], j[keep]
+    dx = x[j] - x[i]
+    a1 = np.einsum("ij,ij->i", dx, t1[i])
+    a2 = np.einsum("ij,ij->i", dx, t2[i])
+    dE = E[j] - E[i]
+    s11 = np.bincount(i, a1 * a1, M)
+    s12 = np.bincount(i, a1 * a2, M)
+    s22 = np.bincount(i, a2 * a2, M)
+    det = s11 * s22 - s12 * s12
+    scale = (s11 + s22) ** 2
+    ok = need & (det > min_det * np.maximum(scale, 1e-300)) & (scale > 0)
+    o1 = np.einsum("ij,ij->i", offsets, t1)
+    o2 = np.einsum("ij,ij->i", offsets, t2)
+    for ch in range(E.shape[1]):
+        b1 = np.bincount(i, a1 * dE[:, ch], M)
+        b2 = np.bincount(i, a2 * dE[:, ch], M)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g1 = (s22 * b1 - s12 * b2) / det
+            g2 = (s11 * b2 - s12 * b1) / det
+        corr = np.clip(g1[ok] * o1[ok] + g2[ok] * o2[ok], -max_change * E[ok, ch], max_change * E[ok, ch])
+        out[ok, ch] = np.maximum(E[ok, ch] - corr, 0.0)
+    return out

@@ -64,6 +64,7 @@ class DiscSet:
     reach: np.ndarray | None = None  # (M,) concave carry-on distance, see the module doc
     inward: np.ndarray | None = None  # (M, 3) in-plane direction towards the disc's own faces (0 inside a surface)
     radius_cap: np.ndarray | None = None  # (M,) the curvature cap of an automatic radius (inf: none)
+    neighbours: np.ndarray | None = None  # (K, 2) disc pairs across mesh edges with agreeing normals
 
     def __len__(self):
         return len(self.radii)
@@ -202,5 +203,29 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         domain, e2d = "POINT", v2d
     else:
         domain, e2d = "CORNER", inv.astype(np.int64)
+    pairs = disc_neighbours(gv, normals, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2))
     return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach, inward,
-                   cap)
+                   cap, pairs)
+
+
+def disc_neighbours(gv, normals, edges, min_cos=0.9):
+    """(K, 2) pairs of discs on the two ends of a mesh edge whose normals agree (cos > ``min_cos``).
+
+    ``gv`` is each disc's vertex; a vertex with several discs (corner groups at a sharp edge) pairs each
+    with those of the neighbour that face the same way.
+    """
+    if len(edges) == 0 or len(gv) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    V = int(max(gv.max(), edges.max())) + 1
+    order = np.argsort(gv, kind="stable")
+    cnt = np.bincount(gv, minlength=V)
+    start = np.concatenate([[0], np.cumsum(cnt)])
+    a, b = edges[:, 0], edges[:, 1]
+    na, nb = cnt[a], cnt[b]
+    m = na * nb
+    e = np.repeat(np.arange(len(edges)), m)
+    k = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+    ia = order[start[a[e]] + k // nb[e]]
+    ib = order[start[b[e]] + k % nb[e]]
+    keep = np.einsum("ij,ij->i", normals[ia], normals[ib]) > min_cos
+    return np.stack([ia[keep], ib[keep]], axis=1)

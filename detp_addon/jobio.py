@@ -73,7 +73,7 @@ def _load(path):
 def _disc_to(prefix, ds: DiscSet, arrays, meta_list):
     for k in DISC_ARRAYS:
         arrays[f"{prefix}_{k}"] = np.asarray(getattr(ds, k))
-    for opt in ("reach", "inward", "radius_cap"):
+    for opt in ("reach", "inward", "radius_cap", "neighbours"):
         if getattr(ds, opt) is not None:
             arrays[f"{prefix}_{opt}"] = np.asarray(getattr(ds, opt))
     meta_list.append({"kind": "discs", "name": ds.name, "domain": ds.domain, "n_degenerate": int(ds.n_degenerate)})
@@ -82,7 +82,8 @@ def _disc_to(prefix, ds: DiscSet, arrays, meta_list):
 def _disc_from(prefix, m, arrays) -> DiscSet:
     return DiscSet(m["name"], *(arrays[f"{prefix}_{k}"] for k in DISC_ARRAYS[:4]), m["domain"],
                    arrays[f"{prefix}_element_to_disc"], m["n_degenerate"], arrays.get(f"{prefix}_reach"),
-                   arrays.get(f"{prefix}_inward"), arrays.get(f"{prefix}_radius_cap"))
+                   arrays.get(f"{prefix}_inward"), arrays.get(f"{prefix}_radius_cap"),
+                   arrays.get(f"{prefix}_neighbours"))
 
 
 # -- the job: scene, targets, settings ----------------------------------------

@@ -62,17 +62,21 @@ def test_concave_edge_within_10_percent():
     r = 0.1
     near = (floor.positions[:, 0] < 0.5 * r) & (np.abs(floor.positions[:, 1]) < 0.5)  # within r/2 of the wall
     out = {}
-    for clip in (False, True):
-        rep = bake(sc, [floor, wall], BakeSettings(photons=800_000, backend="CPU", radius=r, clip=clip))
+    for clip, rc in ((False, False), (True, False), (True, True)):
+        rep = bake(sc, [floor, wall], BakeSettings(photons=800_000, backend="CPU", radius=r, clip=clip, recentre=rc))
         v = rep.values[0][rep.discs[0].element_to_disc, 0]
-        out[clip] = v[near] / truth[near]
+        out[clip, rc] = v[near] / truth[near]
     # Unclipped: the REFERENCE's 1 - [acos q - q sqrt(1-q^2)]/pi, 0.50 at the wall: at least 20% low here.
-    assert out[False].mean() < 0.8
+    assert out[False, False].mean() < 0.8
     # Clipped: within 10% (bias), over ~80 vertices at ~2,000 crossings each (noise of the mean ~0.3%).
-    # What is left is the clipped disc's centroid sitting up to 4r/(3 pi) off the vertex, into the room,
-    # in a gradient of 1.5/m here: +6% at the wall, +8% measured.
-    assert abs(out[True].mean() - 1) < 0.10
-    assert np.percentile(np.abs(out[True] - 1), 90) < 0.20
+    # Without recentring, what is left is the clipped disc's centroid sitting up to 4r/(3 pi) off the
+    # vertex, into the room, in a gradient of 1.5/m here: +6% at the wall, +4-8% measured.
+    assert abs(out[True, False].mean() - 1) < 0.10
+    assert np.percentile(np.abs(out[True, False] - 1), 90) < 0.20
+    # Recentred (the default): the neighbours' gradient moves the value from the centroid to the vertex.
+    # Measured 1.000 at the wall; 3% allows the noise of the mean (~0.3%) and of the fitted gradient.
+    assert abs(out[True, True].mean() - 1) < 0.03
+    assert np.percentile(np.abs(out[True, True] - 1), 90) < 0.10
 
 
 def test_thin_wall_does_not_leak():

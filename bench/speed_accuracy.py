@@ -184,10 +184,36 @@ def run(args):
             rows.append(row)
             print(f"  Cycles {spp:>5} spp: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
         results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
+        if name == "cornell" and 64 in cycles_samples and "GPU" in args.backends:
+            results["scenes"][name]["side_by_side"] = side_by_side(objs, refs, rows)
         if name in args.bias_variance:
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
             results["scenes"][name]["bias_variance_photons"] = 100_000 if q else 300_000
     return results
+
+
+def side_by_side(objs, refs, rows, rounds=3):
+    """Issue 5's goal measured side by side: Cycles at 64 spp and detp (GPU) at the smallest photon count of
+    the table that reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
+    2x over minutes, so the two are timed in turns); medians of the times, and each run's error."""
+    target = next(r["error"] for r in rows if r["method"] == "Cycles" and r["param"] == 64)
+    ok = sorted(r["param"] for r in rows if r["method"] == "detp GPU" and r["error"] <= target)
+    if not ok:
+        return None
+    n = ok[0]
+    out = {"photons": n, "cycles_spp": 64, "detp": [], "cycles": []}
+    for k in range(rounds):
+        vals, dt, _ = detp_run(objs, n, "GPU", seed=100 + k)
+        out["detp"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
+        vals, dt = S.cycles_bake(objs, 64, seed=100 + k)
+        out["cycles"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
+        print(f"  side by side {k}: detp {n:,} photons {out['detp'][-1]['seconds']:.2f} s "
+              f"({out['detp'][-1]['error']:.4f}), Cycles 64 spp {dt:.2f} s ({out['cycles'][-1]['error']:.4f})",
+              flush=True)
+    out["detp_median_s"] = float(np.median([x["seconds"] for x in out["detp"]]))
+    out["cycles_median_s"] = float(np.median([x["seconds"] for x in out["cycles"]]))
+    out["ratio"] = out["detp_median_s"] / out["cycles_median_s"]
+    return out
 
 
 def bias_variance(objs, refs, args, quick):
@@ -306,6 +332,13 @@ def write(results, out_dir):
         goal = goal_line(sc["rows"]) if name == "cornell" else None
         if goal:
             lines += ["", goal]
+        sbs = sc.get("side_by_side")
+        if sbs:
+            de = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["detp"])
+            ce = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["cycles"])
+            lines += ["", f"Side by side (alternated, {len(sbs['detp'])} rounds, seeds 100+): detp GPU at "
+                      f"{sbs['photons']:,} photons {de}; Cycles 64 spp {ce}. Medians {sbs['detp_median_s']:.2f} s "
+                      f"and {sbs['cycles_median_s']:.2f} s: **{sbs['ratio']:.2f}x** Cycles' time (goal <= 0.20x)."]
         lines.append("")
     with open(os.path.join(out_dir, "speed_accuracy.md"), "w") as f:
         f.write("\n".join(lines))

@@ -342,7 +342,7 @@ class _Engine:
             self.set(rg, k, v)
         self.vao("ray_gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
         self.stats["draws"] += 1
-        self.timed("ray_disc_s", t0)
+        self.timed("ray_disc_s", t0)  # the leaf's ray copy counts as part of the ray-disc phase
         for s0 in range(0, S, self.slices_per_pass):
             sp = min(self.slices_per_pass, S - s0)
             t0 = time.perf_counter()
@@ -449,15 +449,10 @@ class _Engine:
         lo, hi = lo - pad, hi + pad
         rays = self.new_list(np.arange(p.N, dtype=np.int32))
         discs = self.new_list(np.arange(p.M, dtype=np.int32))
-        # The root's rays: those that meet the discs' box grown by the largest radius.
-        grow = float(p.r.max()) * (1 + 1e-5) + pad
-        t0 = time.perf_counter()
-        box_lo = [tuple(float(x) for x in lo - grow)] * 8
-        box_hi = [tuple(float(x) for x in hi + grow)] * 8
-        rl, rn, _ = self.split(rays, "ray", {"box_lo": box_lo, "box_hi": box_hi, "child_mask": 1}, "ray_node_s")
-        if rn[0]:
-            self.node(lo, hi, rl[0], discs, 0)
-            self.put(rl[0].tex)
+        # The root's rays are all the prepared ones: prep.py already dropped the rays that miss the discs'
+        # box (in float64; a float32 box test here would only drop rays the leaves reject anyway).
+        if p.N:
+            self.node(lo, hi, rays, discs, 0)
         t0 = time.perf_counter()
         out = np.zeros((p.M, 4 * G))
         for g in range(G):

@@ -134,7 +134,7 @@ def run(args):
 
     detp_bake.register()
     q = args.quick
-    photon_counts = [30_000, 100_000] if q else [50_000, 100_000, 300_000, 1_000_000, 3_000_000]
+    photon_counts = [30_000, 100_000] if q else [30_000, 40_000, 50_000, 100_000, 300_000, 1_000_000, 3_000_000]
     cycles_samples = [4, 16] if q else [4, 16, 64, 256, 1024]
     results = {"machine": machine(), "renderer": None, "metric": "relative RMSE of E/pi vs reference",
                "scenes": {}}
@@ -167,7 +167,7 @@ def run(args):
                 row["region"] = region_error(name, vals, refs)
                 rows.append(row)
                 print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        for n in photon_counts[:3]:
+        for n in [x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]:
             vals, dt, r = photon_map_run(objs, n)
             row = {"method": "photon map", "param": n, "seconds": dt, "error": rel_rmse(vals, refs), "radius": r}
             if masks is not None:

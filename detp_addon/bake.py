@@ -124,10 +124,11 @@ def expected_error(acc, area):
 
 # auto_radius_scale(): s(N) = (N / AUTO_SCALE_N0)^(-1/4), within [1, AUTO_SCALE_MAX]. Bias grows as r^2 and
 # noise as 1 / (r sqrt(N)), so the best radius goes as N^(-1/4). The constant is fitted on the Cornell box
-# against Cycles at 2048 spp (bench/results/speed_accuracy.md, QMC photons): the best scale was ~2.5 at 50k
-# photons, ~2.2 at 100k, ~1.7 at 300k and ~1.4 at 1M. Past 2.56M photons the mesh spacing itself is used.
-AUTO_SCALE_N0 = 2.56e6
-AUTO_SCALE_MAX = 2.5
+# against Cycles at 2048 spp (QMC photons, cut discs recentred; two seeds each): the best scale was ~3 at
+# 50k photons (MSE 52 against 56 at 2.5), ~2 at 300k (bench/results/speed_accuracy.md, bias-variance) and
+# ~1.5 at 1M. Past 4M photons the mesh spacing itself is used.
+AUTO_SCALE_N0 = 4.0e6
+AUTO_SCALE_MAX = 3.0
 # ... and the grown radius stays under this fraction of the scene's bounding radius (half its diagonal), so a
 # coarse mesh (edges of a tenth of the scene, say) keeps its spacing: the lighting's gradients scale with the
 # scene, and a disc that wide would blur them.

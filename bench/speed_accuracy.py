@@ -193,14 +193,24 @@ def run(args):
 
 
 def side_by_side(objs, refs, rows, rounds=3):
-    """Issue 5's goal measured side by side: Cycles at 64 spp and detp (GPU) at the smallest photon count of
-    the table that reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
+    """Issue 5's goal measured side by side: Cycles at 64 spp and detp (GPU) at the photon count where the
+    table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
     2x over minutes, so the two are timed in turns); medians of the times, and each run's error."""
     target = next(r["error"] for r in rows if r["method"] == "Cycles" and r["param"] == 64)
-    ok = sorted(r["param"] for r in rows if r["method"] == "detp GPU" and r["error"] <= target)
-    if not ok:
-        return None
-    n = ok[0]
+    det = sorted((r for r in rows if r["method"] == "detp GPU"), key=lambda r: r["param"])
+    # The photon count where detp's error curve crosses Cycles' (log-log between the table's counts),
+    # rounded up to 5,000: a count of the table would overshoot or miss by a seed's noise.
+    n = None
+    for a, b in zip(det, det[1:]):
+        if a["error"] > target >= b["error"]:
+            f = np.log(a["error"] / target) / np.log(a["error"] / b["error"])
+            n = float(np.exp(np.log(a["param"]) + f * np.log(b["param"] / a["param"])))
+            break
+    if n is None:
+        if not det or det[0]["error"] > target:
+            return None
+        n = det[0]["param"]
+    n = int(-(-n // 5000) * 5000)
     out = {"photons": n, "cycles_spp": 64, "detp": [], "cycles": []}
     for k in range(rounds):
         vals, dt, _ = detp_run(objs, n, "GPU", seed=100 + k)

@@ -123,12 +123,14 @@ def expected_error(acc, area):
 
 
 # auto_radius_scale(): s(N) = (N / AUTO_SCALE_N0)^(-1/4), within [1, AUTO_SCALE_MAX]. Bias grows as r^2 and
-# noise as 1 / (r sqrt(N)), so the best radius goes as N^(-1/4). The constant is fitted on the Cornell box
-# against Cycles at 2048 spp (QMC photons, cut discs recentred; two seeds each): the best scale was ~3 at
-# 50k photons (MSE 52 against 56 at 2.5), ~2 at 300k (bench/results/speed_accuracy.md, bias-variance) and
-# ~1.5 at 1M. Past 4M photons the mesh spacing itself is used.
-AUTO_SCALE_N0 = 4.0e6
-AUTO_SCALE_MAX = 3.0
+# noise as 1 / (r sqrt(N)), so the best radius goes as N^(-1/4). Fitted on the Cornell box against Cycles at
+# 2048 spp (QMC photons; bench/results/speed_accuracy.md) for the time to reach an error, not the error at
+# a photon count: with recentred cut discs, 3x at 50k photons has less error than 2.5x (MSE 52 against 56,
+# two seeds) but costs 20% more time per photon on the GPU (wider discs, more tests), and reaching 7.4%
+# took the same time either way (0.6 s); the CPU backend's cost grows faster with the disc area. So the
+# smaller scale: ~2.5 at 50k photons, 1.7 at 300k, 1.26 at 1M, 1 past 2.56M.
+AUTO_SCALE_N0 = 2.56e6
+AUTO_SCALE_MAX = 2.5
 # ... and the grown radius stays under this fraction of the scene's bounding radius (half its diagonal), so a
 # coarse mesh (edges of a tenth of the scene, say) keeps its spacing: the lighting's gradients scale with the
 # scene, and a disc that wide would blur them.

@@ -23,7 +23,7 @@ class DETPSettings(bpy.types.PropertyGroup):
                                       "or the texel footprint with a noise floor (image textures)")
     radius_scale: FloatProperty(name="Radius Scale", default=0.0, min=0.0, soft_max=4.0, precision=2,
                                 description="Automatic radius over the mesh spacing; 0 = from the photon count "
-                                            "(3x at 50k photons, 1.4x at 1M, 1x past 4M: fewer photons, "
+                                            "(2.5x at 50k photons, 1.3x at 1M, 1x past 2.6M: fewer photons, "
                                             "wider discs). Color attributes only")
     sampler: EnumProperty(name="Sampler", default="QMC", items=[
         ("QMC", "Quasi-Random", "Photon paths from a scrambled Halton sequence: less noise for the same photons"),

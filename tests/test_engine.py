@@ -212,21 +212,21 @@ def test_radius_grows_where_photons_are_few():
 
 
 def test_automatic_radius_scale_follows_the_photon_count():
-    """Radius scale 0 (the default): (N / 4M)^(-1/4) within [1, 3], the grown radius under a tenth of the
+    """Radius scale 0 (the default): (N / 2.56M)^(-1/4) within [1, 2.5], the grown radius under a tenth of the
     scene's bounding radius; an open-ended bake (quality, time) keeps 1; a set scale is used as it is."""
     from detp_bake.detp_addon.bake import auto_radius_scale
 
-    assert auto_radius_scale(10_000) == 3.0 and auto_radius_scale(5_000_000) == 1.0
-    assert auto_radius_scale(100_000) == pytest.approx(2.51, abs=0.01)
-    assert auto_radius_scale(1_000_000) == pytest.approx(1.41, abs=0.01)
+    assert auto_radius_scale(10_000) == 2.5 and auto_radius_scale(5_000_000) == 1.0
+    assert auto_radius_scale(100_000) == pytest.approx(2.25, abs=0.01)
+    assert auto_radius_scale(1_000_000) == pytest.approx(1.26, abs=0.01)
     from detp_bake.detp_addon.emission import scene_bounds
 
     scene, mesh = _lit_plane()  # 20 x 20 quads over [-1, 1]^2: spacing 0.1; with the light, bounding radius 1.5
     few = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False))
     one = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", clip=False, radius_scale=1))
-    assert few.radius_scale == pytest.approx(3.0, abs=0.01) and one.radius_scale == 1.0
+    assert few.radius_scale == 2.5 and one.radius_scale == 1.0
     r = few.discs[0].radii[few.discs[0].radii > 0]
-    assert np.allclose(r, 0.1 * scene_bounds(scene).radius)  # 3 x 0.1, capped at 0.1 x the bounding radius
+    assert np.allclose(r, 0.1 * scene_bounds(scene).radius)  # 2.5 x 0.1, capped at 0.1 x the bounding radius
     # Noise-bound at 20k photons (~10% at r = 0.1): the wider discs cut the error against the closed form
     # (noise ~1/r: 1/1.43; bias 0.75 (r/h)^2 = 1.5% at r = 0.14, h = 1).
     e_few, _ = _closed_form_error(few)

@@ -170,43 +170,38 @@ class _Engine:
         Returns (lx, ly, fx, fy, sx, sy): lx[t] and ly[t] the levels of texture t (lx[t][0] = base[t],
         ly[t][0] = lx[t][-1], the row totals), the factors and strides (entries per block) of each level.
         """
+        lx, fx, sx = self._reduce_axis([[b] for b in base], "x")
+        ly, fy, sy = self._reduce_axis([[x[-1]] for x in lx], "y")
+        self.stats["draws"] += len(fx) + len(fy)
+        return lx, ly, fx, fy, sx, sy
+
+    def _reduce_axis(self, levels, axis):
+        """Reduce the last level of each texture's list along ``axis`` until it is 1 texel wide (x) or high
+        (y), `factor` texels per step; returns (levels, factors, strides)."""
+        NT = len(levels)
         F = self.factor
-        NT = len(base)
-        lx, fx, sx = [[b] for b in base], [], [1]
-        w, h = base[0].width, base[0].height
-        rx = self.progs[f"reduce_x{NT}"]
-        while w > 1:
-            f = min(F, w)
-            w = (w + f - 1) // f
+        w, h = levels[0][-1].width, levels[0][-1].height
+        prog = self.progs[f"reduce_{axis}{NT}"]
+        fs, ss = [], [1]
+        while (w if axis == "x" else h) > 1:
+            if axis == "x":
+                f = min(F, w)
+                w = (w + f - 1) // f
+            else:
+                f = F  # a power of two even when h is not (texels past the edge count 0)
+                h = (h + f - 1) // f
             dst = [self.tex(w, h, 4, "f4") for _ in range(NT)]
             self.fbo(*dst).use()
             for t in range(NT):
-                lx[t][-1].use(t)
-            self.set(rx, "src", list(range(NT)))
-            self.set(rx, "factor", f)
-            self.vao(f"reduce_x{NT}").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-            fx.append(f)
-            sx.append(sx[-1] * f)
+                levels[t][-1].use(t)
+            self.set(prog, "src", list(range(NT)))
+            self.set(prog, "factor", f)
+            self.vao(f"reduce_{axis}{NT}").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            fs.append(f)
+            ss.append(ss[-1] * f)
             for t in range(NT):
-                lx[t].append(dst[t])
-        ly, fy, sy = [[x[-1]] for x in lx], [], [1]
-        ry = self.progs[f"reduce_y{NT}"]
-        while h > 1:
-            f = F  # a power of two even when h is not (texels past the edge count 0)
-            h = (h + f - 1) // f
-            dst = [self.tex(1, h, 4, "f4") for _ in range(NT)]
-            self.fbo(*dst).use()
-            for t in range(NT):
-                ly[t][-1].use(t)
-            self.set(ry, "src", list(range(NT)))
-            self.set(ry, "factor", f)
-            self.vao(f"reduce_y{NT}").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-            fy.append(f)
-            sy.append(sy[-1] * f)
-            for t in range(NT):
-                ly[t].append(dst[t])
-        self.stats["draws"] += len(fx) + len(fy)
-        return lx, ly, fx, fy, sx, sy
+                levels[t].append(dst[t])
+        return levels, fs, ss
 
     def split(self, src: _List, kind: str, uniforms: dict, phase: str):
         """The entries of src that go to each of the eight children: ([list or None] * 8, counts, max radii).

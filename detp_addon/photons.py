@@ -149,6 +149,9 @@ class PhotonTracer:
                         idx = first[ei] + np.arange(int(k))
                         qs = S.HaltonStream((self.seed, int(stream), ei), idx)
                         parts.append(self.emitters[ei].sample(qs, int(k), int(totals[ei])))
+                        if qs.dim > EMIT_DIMS:  # its draws would run into the bounces' dimensions
+                            raise RuntimeError(f"emitter {self.emitters[ei].name} drew {qs.dim} dimensions; "
+                                               f"EMIT_DIMS is {EMIT_DIMS}")
                         index.append(np.stack([np.full(int(k), ei), idx], axis=1))
                         first[ei] += int(k)
                 paths = np.concatenate(index)

@@ -45,10 +45,14 @@ def _levels(n, f, clamp):
 
 
 class _List:
-    __slots__ = ("tex", "n", "w", "h")
+    __slots__ = ("tex", "n", "w", "h", "rays")
 
-    def __init__(self, tex, n, w, h):
+    def __init__(self, tex, n, w, h, rays=None):
         self.tex, self.n, self.w, self.h = tex, n, w, h
+        self.rays = rays  # a leaf's ray list: its rays' (origin, direction) copies in list order, or None
+
+    def textures(self):
+        return [self.tex] + list(self.rays or ())
 
 
 def _pow2ceil(n):
@@ -91,6 +95,7 @@ class _Engine:
             "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=4, NSUM=2),
             "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", NL=self.NL),
             "gather": gc.program("quad.vert.glsl", "gather.frag.glsl"),
+            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", WITH_RAYS=1),
             "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl"),
             "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", GROUPS=self.G),
             "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G),
@@ -203,13 +208,13 @@ class _Engine:
                 levels[t].append(dst[t])
         return levels, fs, ss
 
-    def split(self, src: _List, kind: str, uniforms: dict, phase: str):
+    def split(self, src: _List, kind: str, uniforms: dict, phase: str, leaf_mask: int = 0):
         """The entries of src that go to each of the eight children: ([list or None] * 8, counts, max radii).
 
         One test pass writes eight flags per entry (and, for discs, the radius in its child's channel);
         the pyramids count all children at once; one read-back of their tops sizes the children; one
         prefix pass gives every entry its inclusive prefix per child; one gather pass per non-empty
-        child builds its list.
+        child builds its list (and, for the rays of a child in ``leaf_mask``, their leaf-local copies).
         """
         t0 = time.perf_counter()
         test = "disc_split" if kind == "disc" else "ray_split"
@@ -286,28 +291,30 @@ class _Engine:
 
         # Pass 3: gather each non-empty child's list.
         t2 = time.perf_counter()
-        gp = self.progs["gather"]
-        src.tex.use(0)
-        self.set(gp, "list", 0)
-        self.set(gp, "pre", 1)
-        self.set(gp, "list_w", src.w)
-        self.set(gp, "list_shift", src.w.bit_length() - 1)
-        self.set(gp, "n_src", src.n)
         out = [None] * 8
         for k in range(8):
             if counts[k] == 0:
                 continue
+            with_rays = kind == "ray" and (leaf_mask >> k) & 1
+            gp = self.progs["gather_rays" if with_rays else "gather"]
             ow = min(self.LW, _pow2ceil(counts[k]))
             oh = math.ceil(counts[k] / ow)
             dst = self.tex(ow, oh, 1, "i4")
-            self.fbo(dst).use()
+            rays = (self.tex(ow, oh, 4, "f4"), self.tex(ow, oh, 4, "f4")) if with_rays else None
+            self.fbo(dst, *(rays or ())).use()
+            src.tex.use(0)
             pre[k // 4].use(1)
-            self.set(gp, "chan", k % 4)
-            self.set(gp, "out_w", ow)
-            self.set(gp, "count", counts[k])
-            self.vao("gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            uni = {"list": 0, "pre": 1, "list_w": src.w, "list_shift": src.w.bit_length() - 1, "n_src": src.n,
+                   "chan": k % 4, "out_w": ow, "count": counts[k]}
+            if with_rays:
+                self.ray_o.use(2)
+                self.ray_d.use(3)
+                uni.update(ray_o=2, ray_d=3, data_w=self.DW, data_shift=self.DW.bit_length() - 1)
+            for name, v in uni.items():
+                self.set(gp, name, v)
+            self.vao("gather_rays" if with_rays else "gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
             self.stats["draws"] += 1
-            out[k] = _List(dst, counts[k], ow, oh)
+            out[k] = _List(dst, counts[k], ow, oh, rays)
         self.put(*pre)
         self.timed("reduce_move_s", t2)
         self.timed("reduction_s", t0)
@@ -324,20 +331,25 @@ class _Engine:
         tw, th = discs.w, discs.h
         self.stats["leaves"] += 1
         self.stats["pair_tests"] += rays.n * discs.n
-        # The leaf's rays in list order, so the kernel's inner loop reads them without indirection.
-        t0 = time.perf_counter()
-        lo_t, ld_t = self.tex(rays.w, rays.h, 4, "f4"), self.tex(rays.w, rays.h, 4, "f4")
-        self.fbo(lo_t, ld_t).use()
-        rg = self.progs["ray_gather"]
-        rays.tex.use(0)
-        self.ray_o.use(1)
-        self.ray_d.use(2)
-        for k, v in (("list", 0), ("ray_o", 1), ("ray_d", 2), ("list_w", rays.w), ("count", rays.n),
-                     ("data_w", self.DW), ("data_shift", self.DW.bit_length() - 1)):
-            self.set(rg, k, v)
-        self.vao("ray_gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-        self.stats["draws"] += 1
-        self.timed("ray_disc_s", t0)  # the leaf's ray copy counts as part of the ray-disc phase
+        # The leaf's rays in list order, so the kernel's inner loop reads them without indirection: made by
+        # the split's gather when the parent knew this child would be a leaf, else here.
+        own = rays.rays is None
+        if own:
+            t0 = time.perf_counter()
+            lo_t, ld_t = self.tex(rays.w, rays.h, 4, "f4"), self.tex(rays.w, rays.h, 4, "f4")
+            self.fbo(lo_t, ld_t).use()
+            rg = self.progs["ray_gather"]
+            rays.tex.use(0)
+            self.ray_o.use(1)
+            self.ray_d.use(2)
+            for k, v in (("list", 0), ("ray_o", 1), ("ray_d", 2), ("list_w", rays.w), ("count", rays.n),
+                         ("data_w", self.DW), ("data_shift", self.DW.bit_length() - 1)):
+                self.set(rg, k, v)
+            self.vao("ray_gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+            self.stats["draws"] += 1
+            self.timed("ray_disc_s", t0)  # the leaf's ray copy counts as part of the ray-disc phase
+        else:
+            lo_t, ld_t = rays.rays
         for s0 in range(0, S, self.slices_per_pass):
             sp = min(self.slices_per_pass, S - s0)
             t0 = time.perf_counter()
@@ -380,7 +392,8 @@ class _Engine:
             self.stats["draws"] += 1
             self.put(*parts)
             self.timed("scatter_s", t0)
-        self.put(lo_t, ld_t)
+        if own:
+            self.put(lo_t, ld_t)
 
     # -- the depth-first octree -----------------------------------------------
     def node(self, lo, hi, rays: _List, discs: _List, depth):
@@ -413,12 +426,14 @@ class _Engine:
             boxes_lo.append(tuple(float(x) for x in clo - grow))
             boxes_hi.append(tuple(float(x) for x in chi + grow))
         active = sum(1 << k for k in range(8) if dn[k] > 0)
+        leaves = sum(1 << k for k in range(8)
+                     if 0 < dn[k] and (dn[k] <= self.leaf_size or depth + 1 >= self.max_depth))
         rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active},
-                               "ray_node_s")
+                               "ray_node_s", leaf_mask=leaves)
         for k in range(8):
             if dn[k] and rn[k]:
                 self.node(child[k][0], child[k][1], rl[k], dl[k], depth + 1)
-        self.put(*[x.tex for x in dl + rl if x is not None])
+        self.put(*[t for x in dl + rl if x is not None for t in x.textures()])
 
     def run(self):
         p = self.prep

@@ -197,19 +197,11 @@ def side_by_side(objs, refs, rows, rounds=3):
     table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
     2x over minutes, so the two are timed in turns); medians of the times, and each run's error."""
     target = next(r["error"] for r in rows if r["method"] == "Cycles" and r["param"] == 64)
-    det = sorted((r for r in rows if r["method"] == "detp GPU"), key=lambda r: r["param"])
     # The photon count where detp's error curve crosses Cycles' (log-log between the table's counts),
     # rounded up to 5,000: a count of the table would overshoot or miss by a seed's noise.
-    n = None
-    for a, b in zip(det, det[1:]):
-        if a["error"] > target >= b["error"]:
-            f = np.log(a["error"] / target) / np.log(a["error"] / b["error"])
-            n = float(np.exp(np.log(a["param"]) + f * np.log(b["param"] / a["param"])))
-            break
+    n = at_error([r for r in rows if r["method"] == "detp GPU"], target, "param")
     if n is None:
-        if not det or det[0]["error"] > target:
-            return None
-        n = det[0]["param"]
+        return None
     n = int(-(-n // 5000) * 5000)
     out = {"photons": n, "cycles_spp": 64, "detp": [], "cycles": []}
     for k in range(rounds):
@@ -258,15 +250,16 @@ def bias_variance(objs, refs, args, quick):
     return out
 
 
-def time_at_error(rows, target):
-    """Seconds at which a method's (seconds, error) curve reaches ``target``, log-log interpolated."""
-    rows = sorted(rows, key=lambda r: r["seconds"])
+def at_error(rows, target, key="seconds"):
+    """``key`` (seconds, photons) at which a method's (key, error) curve reaches ``target``, log-log
+    interpolated; its first point if that is already there, None if the curve never gets there."""
+    rows = sorted(rows, key=lambda r: r[key])
     for a, b in zip(rows, rows[1:]):
         if a["error"] > target >= b["error"]:
             f = np.log(a["error"] / target) / np.log(a["error"] / b["error"])
-            return float(np.exp(np.log(a["seconds"]) + f * np.log(b["seconds"] / a["seconds"])))
+            return float(np.exp(np.log(a[key]) + f * np.log(b[key] / a[key])))
     if rows and rows[0]["error"] <= target:
-        return float(rows[0]["seconds"])
+        return float(rows[0][key])
     return None
 
 
@@ -278,7 +271,7 @@ def goal_line(rows):
     c = cyc[0]
     out = [f"Goal (issue 5): Cycles at 64 spp reaches {c['error']:.2%} in {c['seconds']:.2f} s."]
     for method in ("detp GPU", "detp CPU", "photon map"):
-        t = time_at_error([r for r in rows if r["method"] == method], c["error"])
+        t = at_error([r for r in rows if r["method"] == method], c["error"])
         if t is not None:
             out.append(f"{method} reaches it in {t:.2f} s ({t / c['seconds']:.2f}x Cycles' time; goal <= 0.20x).")
     return " ".join(out)

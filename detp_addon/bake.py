@@ -17,7 +17,7 @@ from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
-from .photons import Cancelled, PhotonTracer
+from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
 __all__ = ["BakeSettings", "BakeReport", "bake", "Cancelled"]
@@ -63,8 +63,8 @@ class BakeSettings:
             raise ValueError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
         if self.radius_scale < 0:
             raise ValueError("radius scale must be >= 0 (0 = from the photon count)")
-        if self.sampler not in ("qmc", "random"):
-            raise ValueError(f"sampler must be 'qmc' or 'random', not {self.sampler!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
         if self.quality < 0 or self.time_budget < 0:
             raise ValueError("quality and time budget must be >= 0 (0 = off)")
 

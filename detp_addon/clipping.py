@@ -126,10 +126,11 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
 
     A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
-    to its neighbours' values (each at its own centroid), E(c) = E - g.o. The neighbours' discs overlap
-    the disc's own, so their differences carry little noise. Discs with no offset, or whose neighbours
-    do not span the plane (det of the normal equations under ``min_det`` of its scale), are unchanged;
-    values stay >= 0.
+    to its neighbours' values (each at its own centroid), E(c) = E - g.o. The fitted gradient is noisy, so
+    the move adds some noise (Cornell box, 300k photons: 3.2% -> 3.6%) while it removes the centroid's bias
+    (3.9% -> 3.4%). Discs with no offset, with one over ``max_offset`` (per disc), or whose neighbours do
+    not span the plane (det of the normal equations under ``min_det`` of its scale), are unchanged; the
+    move is at most ``max_change`` of the value, and values stay >= 0.
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()

@@ -33,8 +33,8 @@ def test_stream_is_deterministic_extensible_and_sized():
     np.testing.assert_array_equal(a.uniform(-1, 1, (1000, 2)), b.uniform(-1, 1, (1000, 2)))
     # Points 500..999 alone are the same points: batches continue one sequence.
     c = HaltonStream((3, 1), np.arange(500, 1000))
-    np.testing.assert_array_equal(c.uniform(-1, 1, (500, 2)), a.__class__((3, 1), np.arange(1000)).uniform(
-        -1, 1, (1000, 2))[500:])
+    whole = HaltonStream((3, 1), np.arange(1000)).uniform(-1, 1, (1000, 2))
+    np.testing.assert_array_equal(c.uniform(-1, 1, (500, 2)), whole[500:])
     assert not np.array_equal(HaltonStream(4, np.arange(100)).random(100), HaltonStream(5, np.arange(100)).random(100))
     with pytest.raises(ValueError):
         HaltonStream(0, np.arange(10)).random(11)

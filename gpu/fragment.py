@@ -12,15 +12,21 @@
   (one fragment per ray: ray-box kernel). Each (ray, disc) pair is therefore
   tested in exactly one leaf, the one holding the disc.
 - Lists are compacted in three passes: a counting pyramid (sums, and maxima of
-  the radius), the output position of each valid entry (prefix read off the
-  pyramid), and the move (one point per entry, drawn at its position). The
-  only read-back inside the traversal is the pyramid's top texel (count and
-  largest radius, 8 bytes) that sizes the child's lists.
-- At a leaf, one fragment per (disc, slice of at most ``rays_per_slice`` rays)
-  loops over the slice's rays; at most ``slices_per_pass`` slices per draw, so
-  big leaves take several passes. A vertex shader then scatters each partial
-  sum (one point per disc and slice) to the disc's texel of the global result
-  texture with additive float blending.
+  the radius), the inclusive prefix of each entry read off the pyramid, and a
+  gather (one fragment per output slot, a binary search over the prefixes). The
+  only read-back inside the traversal is the pyramid's top texels (counts and
+  largest radii of the eight children) that size the children's lists.
+- A leaf's rays are copied into leaf-local textures in list order (origin,
+  direction and, where the draw buffers allow, power), by the split's gather
+  when the parent knows the child is a leaf.
+- At a leaf, one fragment per (group of ``discs_per_fragment`` discs, slice of
+  the leaf's rays) loops over the slice's rays, testing each against the
+  group's discs held in registers: on a CPU rasteriser the ray fetches cost
+  more than the arithmetic. The slices fill an even number of 64-row tile bands
+  so the rasteriser's threads share the work; at most ``rows_per_pass`` rows
+  per draw. A vertex shader then scatters each disc's sum over the pass's
+  slices (one point per disc) to its texel of the global result texture with
+  additive float blending.
 """
 from __future__ import annotations
 
@@ -60,14 +66,21 @@ def _pow2ceil(n):
 
 
 class _Engine:
-    def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, slices_per_pass,
+    def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, rows_per_pass,
+                 discs_per_fragment,
                  leaf_size, max_depth, profile, stats, reduce_factor, partial_splits=False):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
         self.prep = prep
         self.DW = _pow2ceil(int(data_width))
         self.LW = _pow2ceil(int(list_width))
         self.rays_per_slice = int(rays_per_slice)
-        self.slices_per_pass = int(slices_per_pass)
+        self.min_rays_per_slice = max(1, min(16, self.rays_per_slice))
+        self.TILE = 64  # llvmpipe's tile: the kernel's target is at most one tile wide
+        self.rows_per_pass = _pow2ceil(max(int(rows_per_pass), 1))
+        draw_buffers = int(gc.ctx.info.get("GL_MAX_DRAW_BUFFERS", 8))
+        # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
+        # disc and power group, within the draw-buffer limit).
+        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // ((prep.C + 3) // 4)))
         self.leaf_size = int(leaf_size)
         self.partial_splits = bool(partial_splits)
         self.max_depth = int(max_depth)
@@ -82,6 +95,12 @@ class _Engine:
         self.profile = profile
         self.stats = stats
         self.G = (prep.C + 3) // 4
+        # A leaf's local ray copies carry the rays' power too where the split's gather has outputs for it
+        # (index, origin, direction + G powers <= 8 draw buffers): the kernel then reads the power of a
+        # crossing ray at the ray's own texel, not through the ray list (1.7x faster on llvmpipe).
+        self.local_energy = 3 + self.G <= draw_buffers
+        self.n_local = 2 + (self.G if self.local_energy else 0)
+        local = dict(GROUPS=self.G, LOCAL_ENERGY=int(self.local_energy))
         self._free = defaultdict(list)
         self._fbos = {}
         self._vaos = {}
@@ -95,10 +114,10 @@ class _Engine:
             "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=4, NSUM=2),
             "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", NL=self.NL),
             "gather": gc.program("quad.vert.glsl", "gather.frag.glsl"),
-            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", WITH_RAYS=1),
-            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl"),
-            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", GROUPS=self.G),
-            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G),
+            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", WITH_RAYS=1, **local),
+            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", **local),
+            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", DPF=self.dpf, **local),
+            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G, DPF=self.dpf),
         }
 
     # -- resources ---------------------------------------------------------
@@ -167,6 +186,13 @@ class _Engine:
         if self.profile:
             self.ctx.finish()
         self.stats[phase] = self.stats.get(phase, 0.0) + time.perf_counter() - t0
+
+    def bind_energy(self, prog, unit, texs=None):
+        """Bind the power textures (the global ones unless given) from ``unit`` on, as prog's ``energy``."""
+        texs = self.energy if texs is None else texs
+        for g, t in enumerate(texs):
+            t.use(unit + g)
+        self.set(prog, "energy", list(range(unit, unit + len(texs))) if len(texs) > 1 else unit)
 
     # -- the three-pass compaction, eight children at once -------------------
     def pyramid(self, base, nsum):
@@ -300,7 +326,7 @@ class _Engine:
             ow = min(self.LW, _pow2ceil(counts[k]))
             oh = math.ceil(counts[k] / ow)
             dst = self.tex(ow, oh, 1, "i4")
-            rays = (self.tex(ow, oh, 4, "f4"), self.tex(ow, oh, 4, "f4")) if with_rays else None
+            rays = tuple(self.tex(ow, oh, 4, "f4") for _ in range(self.n_local)) if with_rays else None
             self.fbo(dst, *(rays or ())).use()
             src.tex.use(0)
             pre[k // 4].use(1)
@@ -310,6 +336,8 @@ class _Engine:
                 self.ray_o.use(2)
                 self.ray_d.use(3)
                 uni.update(ray_o=2, ray_d=3, data_w=self.DW, data_shift=self.DW.bit_length() - 1)
+                if self.local_energy:
+                    self.bind_energy(gp, 4)
             for name, v in uni.items():
                 self.set(gp, name, v)
             self.vao("gather_rays" if with_rays else "gather").render(self.mgl.TRIANGLE_STRIP, vertices=4)
@@ -321,14 +349,28 @@ class _Engine:
         return out, counts, rmax
 
     # -- leaves ---------------------------------------------------------------
+    def slicing(self, n_rays, gh):
+        """(slices, rays per slice, slices per pass) for a leaf chunk whose slices are ``gh`` rows high.
+
+        A CPU rasteriser hands out 64 x 64 tiles to its threads; the chunk is one tile wide, so the rows
+        are what spreads a leaf over the threads. The slice count is rounded to fill an even number of
+        tile bands (two at least), so two threads get equal work, unless that would take slices shorter
+        than ``min_rays_per_slice`` rays.
+        """
+        T = self.TILE
+        s0 = math.ceil(n_rays / self.rays_per_slice)
+        bands = max(2, math.ceil(gh * s0 / T))
+        bands += bands % 2
+        S = max(1, (bands * T) // gh)
+        S = max(1, min(S, n_rays // self.min_rays_per_slice))
+        rps = math.ceil(n_rays / S)
+        S = math.ceil(n_rays / rps)
+        return S, rps, max(1, self.rows_per_pass // gh)
+
     def leaf(self, rays: _List, discs: _List):
         ctx = self.ctx
         G = self.G
-        S = math.ceil(rays.n / self.rays_per_slice)
         rd, sc = self.progs["ray_disc"], self.progs["scatter"]
-        # The kernel's target: the disc list's layout, stacked once per slice. (Rows of 64 discs, to spread
-        # a leaf over more of llvmpipe's 64 x 64 tiles, measured 20% slower at 1e5 x 1e6.)
-        tw, th = discs.w, discs.h
         self.stats["leaves"] += 1
         self.stats["pair_tests"] += rays.n * discs.n
         # The leaf's rays in list order, so the kernel's inner loop reads them without indirection: made by
@@ -336,12 +378,14 @@ class _Engine:
         own = rays.rays is None
         if own:
             t0 = time.perf_counter()
-            lo_t, ld_t = self.tex(rays.w, rays.h, 4, "f4"), self.tex(rays.w, rays.h, 4, "f4")
-            self.fbo(lo_t, ld_t).use()
+            local = [self.tex(rays.w, rays.h, 4, "f4") for _ in range(self.n_local)]
+            self.fbo(*local).use()
             rg = self.progs["ray_gather"]
             rays.tex.use(0)
             self.ray_o.use(1)
             self.ray_d.use(2)
+            if self.local_energy:
+                self.bind_energy(rg, 3)
             for k, v in (("list", 0), ("ray_o", 1), ("ray_d", 2), ("list_w", rays.w), ("count", rays.n),
                          ("data_w", self.DW), ("data_shift", self.DW.bit_length() - 1)):
                 self.set(rg, k, v)
@@ -349,51 +393,62 @@ class _Engine:
             self.stats["draws"] += 1
             self.timed("ray_disc_s", t0)  # the leaf's ray copy counts as part of the ray-disc phase
         else:
-            lo_t, ld_t = rays.rays
-        for s0 in range(0, S, self.slices_per_pass):
-            sp = min(self.slices_per_pass, S - s0)
-            t0 = time.perf_counter()
-            parts = [self.tex(tw, th * sp, 4, "f4") for _ in range(G)]
-            self.fbo(*parts).use()
-            discs.tex.use(0)
-            rays.tex.use(1)
-            self.disc_c.use(2)
-            self.disc_n.use(3)
-            lo_t.use(4)
-            ld_t.use(5)
-            for g in range(G):
-                self.energy[g].use(6 + g)
-            for k, v in (("disc_list", 0), ("ray_list", 1), ("disc_c", 2), ("disc_n", 3), ("ray_o", 4),
-                         ("ray_d", 5), ("energy", list(range(6, 6 + G)) if G > 1 else 6),
-                         ("disc_w", tw), ("disc_h", th), ("n_discs", discs.n),
-                         ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
-                         ("ray_w", rays.w), ("n_rays", rays.n), ("slice0", s0),
-                         ("rays_per_slice", self.rays_per_slice), ("data_w", self.DW),
-                         ("ray_shift", rays.w.bit_length() - 1), ("data_shift", self.DW.bit_length() - 1)):
-                self.set(rd, k, v)
-            self.vao("ray_disc").render(self.mgl.TRIANGLE_STRIP, vertices=4)
-            self.stats["draws"] += 1
-            self.stats["ray_disc_passes"] += 1
-            self.timed("ray_disc_s", t0)
+            local = rays.rays
+        lo_t, ld_t = local[:2]
+        D, G = self.dpf, self.G
+        TW, RM = self.TILE, self.rows_per_pass
+        chunk = D * TW * RM  # discs per chunk: its groups fit one pass's rows at one slice each
+        for c0 in range(0, discs.n, chunk):
+            cn = min(chunk, discs.n - c0)
+            ng = math.ceil(cn / D)
+            gh = math.ceil(ng / TW)      # rows per slice
+            tw = math.ceil(ng / gh)      # groups per row: at most one rasteriser tile wide
+            S, rps, sp = self.slicing(rays.n, gh)
+            for s0 in range(0, S, sp):
+                np_ = min(sp, S - s0)
+                t0 = time.perf_counter()
+                parts = [self.tex(TW, RM, 4, "f4") for _ in range(G * D)]
+                fbo = self.fbo(*parts)
+                fbo.viewport = (0, 0, tw, gh * np_)
+                fbo.use()
+                discs.tex.use(0)
+                rays.tex.use(1)
+                self.disc_c.use(2)
+                self.disc_n.use(3)
+                lo_t.use(4)
+                ld_t.use(5)
+                self.bind_energy(rd, 6, local[2:] if self.local_energy else self.energy)
+                for k, v in (("disc_list", 0), ("ray_list", 1), ("disc_c", 2), ("disc_n", 3), ("ray_o", 4),
+                             ("ray_d", 5),
+                             ("n_discs", discs.n), ("disc0", c0), ("n_groups", ng), ("tile_w", tw),
+                             ("group_h", gh), ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
+                             ("ray_w", rays.w), ("n_rays", rays.n), ("slice0", s0),
+                             ("rays_per_slice", rps), ("data_w", self.DW),
+                             ("ray_shift", rays.w.bit_length() - 1), ("data_shift", self.DW.bit_length() - 1)):
+                    self.set(rd, k, v)
+                self.vao("ray_disc").render(self.mgl.TRIANGLE_STRIP, vertices=4)
+                self.stats["draws"] += 1
+                self.stats["ray_disc_passes"] += 1
+                self.timed("ray_disc_s", t0)
 
-            t0 = time.perf_counter()
-            self.result_fbo.use()
-            ctx.enable(self.mgl.BLEND)
-            discs.tex.use(0)
-            for g in range(G):
-                parts[g].use(1 + g)
-            for k, v in (("disc_list", 0), ("partial", list(range(1, 1 + G)) if G > 1 else 1),
-                         ("disc_w", tw), ("disc_h", th), ("n_discs", discs.n),
-                         ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
-                         ("out_w", self.DW), ("out_h", self.result[0].height)):
-                self.set(sc, k, v)
-            self.vao("scatter").render(self.mgl.POINTS, vertices=discs.n * sp)
-            ctx.disable(self.mgl.BLEND)
-            self.stats["draws"] += 1
-            self.put(*parts)
-            self.timed("scatter_s", t0)
+                t0 = time.perf_counter()
+                self.result_fbo.use()
+                ctx.enable(self.mgl.BLEND)
+                discs.tex.use(0)
+                for t, tex in enumerate(parts):
+                    tex.use(1 + t)
+                for k, v in (("disc_list", 0), ("partial", list(range(1, 1 + G * D)) if G * D > 1 else 1),
+                             ("disc0", c0), ("n_groups", ng), ("tile_w", tw), ("group_h", gh),
+                             ("n_slices", np_), ("dlist_w", discs.w), ("dlist_shift", discs.w.bit_length() - 1),
+                             ("out_w", self.DW), ("out_h", self.result[0].height)):
+                    self.set(sc, k, v)
+                self.vao("scatter").render(self.mgl.POINTS, vertices=cn)
+                ctx.disable(self.mgl.BLEND)
+                self.stats["draws"] += 1
+                self.put(*parts)
+                self.timed("scatter_s", t0)
         if own:
-            self.put(lo_t, ld_t)
+            self.put(*local)
 
     # -- the depth-first octree -----------------------------------------------
     def node(self, lo, hi, rays: _List, discs: _List, depth):
@@ -472,7 +527,8 @@ class _Engine:
         return out[:, :p.C]
 
 
-def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=512, slices_per_pass=64,
+def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=128, rows_per_pass=256,
+        discs_per_fragment=4,
         leaf_size=512, max_depth=12, reduce_factor=8, partial_splits=False, profile=False, timings=None):
     """Fragment-mode flux; ``timings`` (a dict) receives per-phase seconds and counters.
 
@@ -493,7 +549,7 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
     for k in ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes"):
         stats.setdefault(k, 0)
     eng = _Engine(gc, prep, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
-                  slices_per_pass=slices_per_pass, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
+                  rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
                   stats=stats, reduce_factor=reduce_factor, partial_splits=partial_splits)
     t0 = time.perf_counter()
     try:

@@ -23,6 +23,7 @@ tests also check that the ambiguous power is a small fraction of the total,
 so the bound is not vacuous.
 """
 import importlib
+import math
 import os
 import sys
 
@@ -220,11 +221,24 @@ def test_fragment_deep_octree_and_pass_splitting(gc, factor):
     args = random_volume(rng, 800, 3000, rmin=0.01, rmax=0.06)
     T = {}
     g = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=16, rays_per_slice=64,
-                           slices_per_pass=2, list_width=32, reduce_factor=factor, timings=T)
+                           rows_per_pass=2, list_width=32, reduce_factor=factor, timings=T)
     check(g, *args)
     assert T["max_depth"] >= 3 and T["ray_disc_passes"] > T["leaves"]
     # Each pair is tested in one leaf only: fewer tests than all pairs.
     assert 0 < T["pair_tests"] < 800 * 3000
+
+
+@pytest.mark.parametrize("dpf", [1, 3, 4])
+def test_fragment_leaf_chunks_and_discs_per_fragment(gc, dpf):
+    """One leaf holding every disc (max_depth=0), cut into chunks of dpf * 64 * rows_per_pass discs, groups
+    two rows high per slice, one slice per pass: the same pairs as brute force for any discs per fragment."""
+    rng = np.random.default_rng(12)
+    args = random_volume(rng, 800, 1500, rmin=0.01, rmax=0.06)
+    T = {}
+    g = estimate.disc_flux(*args, backend="gpu", mode="fragment", max_depth=0, rows_per_pass=2,
+                           discs_per_fragment=dpf, timings=T)
+    check(g, *args)
+    assert T["leaves"] == 1 and T["ray_disc_passes"] >= math.ceil(800 / (dpf * 64 * 2))
 
 
 def test_fragment_partial_splits_count_every_pair_once(gc):

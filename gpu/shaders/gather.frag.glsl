@@ -4,7 +4,8 @@
 // prefix P(i) > q (the (q+1)-th entry that goes to the child), found by binary
 // search over the prefix texture (row-major, non-decreasing), and carries its
 // global index. With WITH_RAYS (the rays of a child that will be a leaf) it also
-// writes the ray's data into the leaf-local textures the ray-disc kernel reads.
+// writes the ray's data into the leaf-local textures the ray-disc kernel reads
+// (with LOCAL_ENERGY, its power too). Defines: WITH_RAYS, LOCAL_ENERGY, GROUPS.
 uniform sampler2D pre;        // inclusive prefixes of the child's set (4 children per texture)
 uniform int chan;             // the child's channel in it
 uniform isampler2D list;      // the source list
@@ -21,6 +22,10 @@ uniform int data_w;
 uniform int data_shift;
 layout(location = 1) out vec4 o_out;
 layout(location = 2) out vec4 d_out;
+#if LOCAL_ENERGY
+uniform sampler2D energy[GROUPS];
+layout(location = 3) out vec4 e_out[GROUPS];
+#endif
 #endif
 
 void main() {
@@ -31,6 +36,9 @@ void main() {
 #ifdef WITH_RAYS
         o_out = vec4(0.0, 0.0, 0.0, -1.0);   // past the list: an empty parameter range
         d_out = vec4(0.0);
+#if LOCAL_ENERGY
+        for (int g = 0; g < GROUPS; ++g) e_out[g] = vec4(0.0);
+#endif
 #endif
         return;
     }
@@ -47,5 +55,8 @@ void main() {
     ivec2 r = ivec2(idx & (data_w - 1), idx >> data_shift);
     o_out = texelFetch(ray_o, r, 0);
     d_out = texelFetch(ray_d, r, 0);
+#if LOCAL_ENERGY
+    for (int g = 0; g < GROUPS; ++g) e_out[g] = texelFetch(energy[g], r, 0);
+#endif
 #endif
 }

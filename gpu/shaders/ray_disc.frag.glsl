@@ -1,18 +1,26 @@
 #version 430
-// Ray-disc kernel of a leaf: one fragment per (disc, ray slice). The target is
-// the leaf's discs in rows of disc_w (disc_h rows) stacked once per slice; the
-// fragment loops over the slice's rays (at most RAYS_PER_SLICE) and sums the
-// power of those that cross the disc from its front (the predicate of
-// estimate.py, in float32, t measured from the clipped ray's entry point).
-// The rays are read from the leaf's local copies (ray_gather.frag.glsl, in
-// ray-list order); the list itself is read only on a crossing, for the energy.
-// Defines: GROUPS (power channels in groups of 4).
+// Ray-disc kernel of a leaf: one fragment per (group of DPF discs, ray slice).
+// The target holds a chunk of the leaf's discs as groups: group x of the chunk
+// tests discs disc0 + x + d * n_groups (d < DPF), so each ray read from the
+// textures is tested against DPF discs held in registers (on a CPU rasteriser
+// the two texelFetch gathers per ray cost more than the arithmetic). Groups sit
+// in rows of tile_w, group_h rows per slice, slices stacked. The fragment loops
+// over its slice's rays (at most rays_per_slice) and sums the power of those
+// that cross a disc from its front (the predicate of estimate.py, in float32,
+// t measured from the clipped ray's entry point). The rays are the leaf's local
+// copies (ray_gather.frag.glsl, in ray-list order), their power too with
+// LOCAL_ENERGY (else the list is read on a crossing, for the power: measured
+// 1.7x slower on llvmpipe, the dependent fetch in the branch).
+// Defines: GROUPS (power channels in groups of 4), DPF (discs per fragment),
+// LOCAL_ENERGY.
 uniform isampler2D disc_list;
-uniform int disc_w;
-uniform int disc_h;
 uniform int dlist_w;          // the disc list texture's width (a power of two) and its log2
 uniform int dlist_shift;
-uniform int n_discs;
+uniform int n_discs;          // discs of the whole leaf
+uniform int disc0;            // first disc of this chunk
+uniform int n_groups;         // groups in this chunk
+uniform int tile_w;           // groups per row
+uniform int group_h;          // rows per slice
 uniform isampler2D ray_list;
 uniform int ray_w;
 uniform int ray_shift;        // log2(ray_w)
@@ -26,42 +34,60 @@ uniform sampler2D disc_c;     // centre
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
 uniform sampler2D ray_d;      // leaf-local: direction + t_lo
-uniform sampler2D energy[GROUPS];
-layout(location = 0) out vec4 flux[GROUPS];
+uniform sampler2D energy[GROUPS];  // leaf-local with LOCAL_ENERGY, else global
+layout(location = 0) out vec4 flux[GROUPS * DPF];
 
 void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
-    int slice = slice0 + p.y / disc_h;
-    ivec2 dp = ivec2(p.x, p.y % disc_h);
-    int k = dp.y * disc_w + dp.x;
-    vec4 acc[GROUPS];
-    for (int g = 0; g < GROUPS; ++g) acc[g] = vec4(0.0);
-    if (k < n_discs) {
-        int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
-        ivec2 q = ivec2(j & (data_w - 1), j >> data_shift);
-        vec3 c = texelFetch(disc_c, q, 0).xyz;
-        vec4 nr = texelFetch(disc_n, q, 0);
-        vec3 n = nr.xyz;
-        float r2 = nr.w * nr.w;
+    int slice = slice0 + p.y / group_h;
+    int gi = (p.y % group_h) * tile_w + p.x;
+    vec3 c[DPF];
+    vec3 n[DPF];
+    float r2[DPF];
+    vec4 acc[GROUPS * DPF];
+    for (int g = 0; g < GROUPS * DPF; ++g) acc[g] = vec4(0.0);
+    bool any_disc = false;
+    for (int d = 0; d < DPF; ++d) {
+        int k = disc0 + gi + d * n_groups;
+        // A missing disc (past the chunk's end) gets n = 0: dn = 0 then fails every comparison below.
+        c[d] = vec3(0.0);
+        n[d] = vec3(0.0);
+        r2[d] = -1.0;
+        if (gi < n_groups && k < n_discs) {
+            int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
+            ivec2 q = ivec2(j & (data_w - 1), j >> data_shift);
+            c[d] = texelFetch(disc_c, q, 0).xyz;
+            vec4 nr = texelFetch(disc_n, q, 0);
+            n[d] = nr.xyz;
+            r2[d] = nr.w * nr.w;
+            any_disc = true;
+        }
+    }
+    if (any_disc) {
         int a0 = slice * rays_per_slice;
         int a1 = min(a0 + rays_per_slice, n_rays);
-        // Rays in the leaf-local texture are in list order, row by row; the row is fixed along a run.
         for (int a = a0; a < a1; ++a) {
             ivec2 la = ivec2(a & (ray_w - 1), a >> ray_shift);
             // Branch-free up to the (rare) crossing: on a CPU rasteriser every lane runs both sides of a
             // branch anyway. (dn = 0 gives t = inf or NaN, and every comparison below fails.)
             vec4 dw = texelFetch(ray_d, la, 0);
             vec4 ow = texelFetch(ray_o, la, 0);
-            float dn = dot(dw.xyz, n);
-            vec3 w = c - ow.xyz;
-            float t = dot(w, n) / dn;
-            vec3 e = t * dw.xyz - w;
-            if ((dn < 0.0) && (t > dw.w) && (t <= ow.w) && (dot(e, e) <= r2)) {
-                int i = texelFetch(ray_list, la, 0).r;
-                ivec2 ri = ivec2(i & (data_w - 1), i >> data_shift);
-                for (int g = 0; g < GROUPS; ++g) acc[g] += texelFetch(energy[g], ri, 0);
+            for (int d = 0; d < DPF; ++d) {
+                float dn = dot(dw.xyz, n[d]);
+                vec3 w = c[d] - ow.xyz;
+                float t = dot(w, n[d]) / dn;
+                vec3 e = t * dw.xyz - w;
+                if ((dn < 0.0) && (t > dw.w) && (t <= ow.w) && (dot(e, e) <= r2[d])) {
+#if LOCAL_ENERGY
+                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += texelFetch(energy[g], la, 0);
+#else
+                    int i = texelFetch(ray_list, la, 0).r;
+                    ivec2 ri = ivec2(i & (data_w - 1), i >> data_shift);
+                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += texelFetch(energy[g], ri, 0);
+#endif
+                }
             }
         }
     }
-    for (int g = 0; g < GROUPS; ++g) flux[g] = acc[g];
+    for (int g = 0; g < GROUPS * DPF; ++g) flux[g] = acc[g];
 }

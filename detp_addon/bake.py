@@ -17,6 +17,7 @@ from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
+from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
@@ -49,6 +50,11 @@ class BakeSettings:
     pilot_photons: int = 4_000  # per light, for the importance split
     gpu_options: dict = field(default_factory=dict)
     sampler: str = "qmc"  # photon paths from a scrambled Halton sequence ('qmc') or independent ('random')
+    # Direct light of lamps by shadow rays at the disc centres, photons for the rest ('shadow_rays'), or all
+    # of it from the photons ('photons': the plain estimator, what the engine's tests pin); see direct.py.
+    # The extension's setting (scene.detp.direct) defaults to shadow rays.
+    direct: str = "photons"
+    direct_samples: int = 16  # shadow rays per disc and area light (or sun with an angle)
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -65,6 +71,10 @@ class BakeSettings:
             raise ValueError("radius scale must be >= 0 (0 = from the photon count)")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
+        if self.direct not in DIRECTS:
+            raise ValueError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
+        if int(self.direct_samples) < 1:
+            raise ValueError("direct_samples must be >= 1")
         if self.quality < 0 or self.time_budget < 0:
             raise ValueError("quality and time budget must be >= 0 (0 = off)")
 
@@ -238,6 +248,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     t = time.perf_counter()
     tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
     flux_fn, backend, renderer = _gpu_flux_fn(settings, warnings, log)
+    shadowed = shadow_ray_lights(tracer.emitters) if settings.direct == "shadow_rays" else []
+    tracer.direct_lights = set(shadowed)
     timings["tracer_setup"] = time.perf_counter() - t
     log(f"backend {backend}: {renderer}")
     area, clip = np.pi * radii * radii, None
@@ -245,6 +257,11 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
              "segments": 0}
 
     def flux_of(seg):
+        if seg.direct is not None and seg.direct.any():
+            # First segments of shadow-rayed lights: their direct light comes from direct_light().
+            keep = ~seg.direct
+            seg = type(seg)(seg.origins[keep], seg.directions[keep], seg.lengths[keep], seg.power[keep],
+                            seg.bounce[keep])
         scalar = seg.power.mean(axis=1, keepdims=True)
         P = np.concatenate([seg.power, scalar * scalar], axis=1)
         try:
@@ -320,6 +337,21 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     for ds in discs:  # the report's discs carry the radii the estimate used
         ds.radii = radii[start:start + len(ds)].copy()
         start += len(ds)
+    M = len(radii)
+    d_flux, d_var = np.zeros((M, 3)), np.zeros(M)
+    if shadowed:
+        t = time.perf_counter()
+        E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.tracer, centers, normals, tracer.eps,
+                                  samples=settings.direct_samples, seed=settings.seed)
+        d_flux, d_var = E_d * area[:, None], var_d * area * area
+        timings["direct"] = time.perf_counter() - t
+        log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")
+    check()
+
+    def with_direct(a):
+        """Photon flux and squared-power sums with the direct light's flux and variance added."""
+        return np.column_stack([a[:, :3] + d_flux, a[:, 3] + d_var])
+
     t_start = time.perf_counter()
     stop = "photons"
     noise_k2 = 1.0
@@ -336,7 +368,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             # are negatively correlated, so this stays on the safe side).
             noise_k2 = noise_scale((halves[0] - halves[1]) ** 2, acc[:, 3], area)
             acc[:, 3] *= noise_k2
-        err = expected_error(acc, area)
+        err = expected_error(with_direct(acc), area)
         used = n_photons
     else:
         # Independent runs of one batch each, averaged: the estimate after k runs is their mean, and the
@@ -359,7 +391,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
                 noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3],
                                        area) if k > 1 else 1.0
                 acc[:, 3] *= noise_k2
-            err = expected_error(acc, area)
+            err = expected_error(with_direct(acc), area)
             elapsed = time.perf_counter() - t_start
             log(f"  {k * B:,} photons: expected error {err:.2%}")
             if progress is not None:
@@ -398,8 +430,9 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
             flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
                             max_offset=0.45 * radii[sl]) * area[sl][:, None]
+        flux = flux + d_flux[sl]  # taken at the centre: nothing to recentre
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
-        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3]))
+        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + d_var[sl]))
     timings["quantities"] = time.perf_counter() - t
     if progress is not None:
         progress(1.0, "estimated")

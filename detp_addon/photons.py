@@ -34,6 +34,9 @@ class Segments:
     power: np.ndarray  # (N, 3)
     bounce: np.ndarray  # (N,) int
     hit: np.ndarray | None = None  # (N,) bool: the segment ends on a surface (False: it left the scene)
+    # (N,) bool: a first segment (light to first hit) of a light in ``PhotonTracer.direct_lights``, whose
+    # direct light is taken by shadow rays instead (see direct.py); None when there is none
+    direct: np.ndarray | None = None
 
     def __len__(self):
         return len(self.lengths)
@@ -104,6 +107,8 @@ class PhotonTracer:
         self.albedo = scene.albedo
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
         self.emitted_power = np.zeros(3)
+        # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
+        self.direct_lights: set[int] = set()
 
     @property
     def total_power(self) -> np.ndarray:
@@ -162,8 +167,13 @@ class PhotonTracer:
             d = S.normalize(np.concatenate([p[1] for p in parts]))
             phi = np.concatenate([p[2] for p in parts])
             soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
+            first_seg = None
+            if self.direct_lights:
+                # Photons are in emitter order, each emitter's k of this batch.
+                first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
+                                        for ei, k in enumerate(per_batch[bi]) if k > 0])
             self.emitted_power += phi.sum(axis=0)
-            yield self._trace(rng, o, d, phi, soft, paths, int(stream))
+            yield self._trace(rng, o, d, phi, soft, paths, int(stream), first_seg)
             done += int(sizes[bi])
             if progress is not None:
                 progress(done / n_photons, f"traced {done:,} of {int(n_photons):,} photons")
@@ -175,7 +185,7 @@ class PhotonTracer:
         # Paths of different emitters follow different sequences: one stream per emitter, gathered.
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
-    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0) -> Segments:
+    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None) -> Segments:
         segs = []
         bounce = 0
         while len(o):
@@ -190,7 +200,8 @@ class PhotonTracer:
             if not hit.all():
                 miss = ~hit
                 length[miss] = self._escape_length(o[miss], d[miss])
-            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
+            flag = first if (bounce == 0 and first is not None) else np.zeros(len(o), bool)
+            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit, flag))
             if bounce >= self.max_bounces:
                 break
             o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
@@ -214,8 +225,12 @@ class PhotonTracer:
             bounce += 1
         if not segs:
             z = np.zeros((0, 3))
-            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
-        return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)))
+            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool),
+                            np.zeros(0, dtype=bool))
+        out = Segments(*(np.concatenate([s[i] for s in segs]) for i in range(7)))
+        if first is None:
+            out.direct = None
+        return out
 
 
 class _PathDraws:

@@ -54,6 +54,7 @@ def settings_from(props, prefs=None) -> BakeSettings:
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
                         radius=float(props.radius), radius_scale=float(props.radius_scale),
                         sampler=props.sampler.lower(), backend=backend, quantity=props.quantity,
+                        direct=props.direct.lower(), direct_samples=int(props.direct_samples),
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0

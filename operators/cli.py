@@ -25,6 +25,10 @@ def _parser():
         sp.add_argument("--radius-scale", type=float, dest="radius_scale",
                         help="automatic radius over the mesh spacing, 0 = from the photon count (default)")
         sp.add_argument("--sampler", choices=["QMC", "RANDOM"], help="photon paths: quasi-random (default) or random")
+        sp.add_argument("--direct", choices=["SHADOW_RAYS", "PHOTONS"],
+                        help="direct light of lamps by shadow rays (default) or from the photons")
+        sp.add_argument("--shadow-rays", type=int, dest="direct_samples",
+                        help="shadow rays per vertex or texel and area light (default 16)")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")
@@ -63,7 +67,8 @@ def _log(msg):
 
 def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
-                      ("radius_scale", "radius_scale"), ("sampler", "sampler"), ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
+                      ("radius_scale", "radius_scale"), ("sampler", "sampler"), ("direct", "direct"),
+                      ("direct_samples", "direct_samples"), ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
                       ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
                       ("write_noise", "write_noise"), ("target", "target"), ("resolution", "resolution"),
                       ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):

@@ -98,6 +98,10 @@ class DETP_PT_bake_sampling(_DETPPanel, bpy.types.Panel):
         sub.prop(props, "photons", text="Max Photons" if props.quality > 0 or props.time_budget > 0 else "Photons")
         col.prop(props, "max_bounces")
         col.prop(props, "sampler")
+        col.prop(props, "direct")
+        sub = col.column()
+        sub.active = props.direct == "SHADOW_RAYS"
+        sub.prop(props, "direct_samples")
         col.prop(props, "seed")
 
 

@@ -29,6 +29,13 @@ class DETPSettings(bpy.types.PropertyGroup):
         ("QMC", "Quasi-Random", "Photon paths from a scrambled Halton sequence: less noise for the same photons"),
         ("RANDOM", "Random", "Independent random photon paths"),
     ])
+    direct: EnumProperty(name="Direct Light", default="SHADOW_RAYS", items=[
+        ("SHADOW_RAYS", "Shadow Rays", "Direct light of lamps (area, sun, point and spot of radius 0) by shadow "
+                                       "rays at each vertex or texel; photons carry the indirect light"),
+        ("PHOTONS", "Photons", "All light from the photons"),
+    ])
+    direct_samples: IntProperty(name="Shadow Rays", default=16, min=1, soft_max=256,
+                                description="Shadow rays per vertex or texel and area light (or sun with an angle)")
     backend: EnumProperty(name="Backend", default="DEFAULT", items=[
         ("DEFAULT", "Preferences", "The default backend set in the add-on's preferences (GPU unless changed)"),
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),

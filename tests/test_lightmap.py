@@ -65,6 +65,7 @@ def lit_scene(split=False, photons=300_000, radius=0.1, res=64, tmp=None):
     # Random photons: the tests check the texels' noise against the crossing count's Poisson law (quasi-
     # random photons beat it; test_engine checks those).
     s.sampler = "RANDOM"
+    s.direct = "PHOTONS"  # the disc estimator's noise is what these tests check (shadow rays: see test_direct)
     if tmp is not None:
         s.output_dir = str(tmp) + os.sep
     return plane
@@ -247,7 +248,7 @@ def test_object_without_uvs_gets_a_lightmap_uv(tmp_path):
     U.select_only([plane])
     s = bpy.context.scene.detp
     s.target, s.resolution, s.photons, s.radius, s.backend = "IMAGE_TEXTURES", 48, 200_000, 0.12, "CPU"
-    s.sampler = "RANDOM"  # Poisson z-scores below
+    s.sampler, s.direct = "RANDOM", "PHOTONS"  # Poisson z-scores of the disc estimator below
     s.output_dir = str(tmp_path) + os.sep
     job, report = bake_job_run()
     assert [u.name for u in plane.data.uv_layers] == ["DETP_Lightmap"]

@@ -73,7 +73,8 @@ def test_property_defaults():
               "target": "VERTEX_COLORS", "quantity": "LIGHTING", "attribute": "DETP_Lighting", "seed": 0,
               "resolution": 512, "output_dir": "//detp_bake/", "last_bake": "", "last_bake_json": "",
               "quality": 0.0, "time_budget": 0.0, "write_noise": False, "uv_map": "", "margin": 16,
-              "texels_per_meter": 0.0, "radius_scale": 0.0, "sampler": "QMC"}
+              "texels_per_meter": 0.0, "radius_scale": 0.0, "sampler": "QMC",
+              "direct": "SHADOW_RAYS", "direct_samples": 16}
     names = {p.identifier for p in rna if p.identifier not in ("rna_type", "name")}
     assert names == set(expect)
     for k, v in expect.items():
@@ -217,7 +218,8 @@ def test_panel_draws_every_setting(monkeypatch):
         rec = draw_all(ctx)
         assert rec["ops"] == ["detp.bake"]
     assert set(rec["props"]) == {"quantity", "photons", "max_bounces", "seed", "radius", "target", "attribute",
-                                 "backend", "quality", "time_budget", "write_noise", "radius_scale", "sampler"}
+                                 "backend", "quality", "time_budget", "write_noise", "radius_scale", "sampler",
+                                 "direct", "direct_samples"}
     ctx.scene.detp.target = "IMAGE_TEXTURES"
     rec = draw_all(ctx)
     assert {"resolution", "output_dir", "uv_map", "margin", "texels_per_meter"} <= set(rec["props"])

@@ -1,0 +1,145 @@
+"""Direct light by shadow rays (detp_addon/direct.py) against closed forms and against the photons.
+
+Tolerances: a single-ray light (point, spot, sun of angle 0) has no noise, so those values must match the
+closed form to float rounding (1e-9 relative). An area light's 16 stratified samples per vertex have the
+noise the bake reports (from the samples' spread); the tests require the error to be within that noise
+(RMS z-score under 1.5) and the mean over the vertices to be unbiased within 4 of its standard errors.
+"""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.direct import shadow_ray_lights
+from detp_bake.detp_addon.emission import build_emitters, scene_bounds
+from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+
+from test_engine import _plane_mesh
+
+
+def _black_plane(lights, n=20):
+    tris, mesh = _plane_mesh(n=n, size=2.0)
+    return Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)), lights=lights), mesh
+
+
+def _settings(**kw):
+    return BakeSettings(photons=kw.pop("photons", 2_000), backend="CPU", direct="shadow_rays", radius=0.1, **kw)
+
+
+def test_point_light_direct_is_the_closed_form():
+    power, h = 30.0, 1.0
+    scene, mesh = _black_plane([PointLight(np.array([0.2, -0.1, h]), np.array([power] * 3))])
+    rep = bake(scene, [mesh], _settings())
+    c = rep.discs[0].centers
+    d2 = ((c[:, :2] - [0.2, -0.1]) ** 2).sum(axis=1) + h * h
+    truth = power / (4 * np.pi) * h / d2 ** 1.5 / np.pi
+    assert np.allclose(rep.values[0][:, 0], truth, rtol=1e-9, atol=0)
+    assert np.all(rep.noise[0] == 0)  # one ray each, and the black plane sends no photon on
+
+
+def test_spot_and_sun_of_zero_angle_are_closed_forms():
+    axis = np.array([0.0, 0.0, -1.0])
+    spot = SpotLight(np.array([0.0, 0.0, 1.0]), axis, np.array([40.0] * 3), spot_size=np.radians(60), blend=0.3)
+    sun = SunLight(np.array([0.6, 0.0, -0.8]), np.array([2.0] * 3))
+    scene, mesh = _black_plane([spot, sun])
+    rep = bake(scene, [mesh], _settings())
+    c = rep.discs[0].centers
+    em = build_emitters(scene, scene_bounds(scene))
+    w = np.array([0.0, 0.0, 1.0]) - c
+    d = np.linalg.norm(w, axis=1)
+    cos_axis = -(w / d[:, None]) @ axis
+    E_spot = 40.0 / (4 * np.pi) * em[0]._mask(cos_axis) * (w[:, 2] / d) / d ** 2
+    E_sun = 2.0 * 0.8
+    assert np.allclose(rep.values[0][:, 0], (E_spot + E_sun) / np.pi, rtol=1e-9, atol=0)
+
+
+def _disc_light_E(x, centre, a, power, nq=(96, 192)):
+    """E at points x (on z = 0, facing +z) from a downward disc light of radius a: a polar quadrature."""
+    nr, na = nq
+    rr = (np.arange(nr) + 0.5) / nr * a
+    aa = (np.arange(na) + 0.5) / na * 2 * np.pi
+    R, A = np.meshgrid(rr, aa, indexing="ij")
+    dA = (R * (a / nr) * (2 * np.pi / na)).ravel()
+    y = np.column_stack([centre[0] + (R * np.cos(A)).ravel(), centre[1] + (R * np.sin(A)).ravel(),
+                         np.full(R.size, centre[2])])
+    L = power / (np.pi * np.pi * a * a)
+    w = y[None] - x[:, None]
+    d2 = (w ** 2).sum(axis=2)
+    cos = w[..., 2] / np.sqrt(d2)  # the same for both ends: parallel planes
+    return (L * cos * cos / d2 * dA).sum(axis=1)
+
+
+def test_area_light_direct_is_unbiased_and_within_its_reported_noise():
+    a, h, P = 0.3, 0.8, 50.0
+    light = AreaLight(np.array([0.1, 0.0, h]), np.array([a, 0, 0]), np.array([0, a, 0]), np.array([0, 0, -1.0]),
+                      np.array([P] * 3), shape="DISK")
+    scene, mesh = _black_plane([light])
+    rep = bake(scene, [mesh], _settings(direct_samples=16))
+    c = rep.discs[0].centers
+    truth = _disc_light_E(c, light.position, a, P) / np.pi
+    v = rep.values[0][:, 0]
+    sd = rep.noise[0] * v
+    assert np.all(sd > 0)
+    z = (v - truth) / sd
+    assert np.sqrt(np.mean(z ** 2)) < 1.5
+    rel = v / truth - 1
+    assert abs(rel.mean()) < 4 * rel.std() / np.sqrt(len(rel)) + 1e-4
+    # On the axis, the closed form P / (pi (h^2 + a^2)) checks the quadrature itself.
+    on_axis = _disc_light_E(np.array([[0.1, 0.0, 0.0]]), light.position, a, P)[0]
+    assert on_axis == pytest.approx(P / (np.pi * (h * h + a * a)), rel=1e-3)
+
+
+def test_contact_line_vertex_sees_the_light_from_its_own_side():
+    """A wall standing on the floor along x = 0: the floor's vertices on that line see the light on their
+    side (the limit from x < 0), not the wall that passes through them."""
+    tris, mesh = _plane_mesh(n=20, size=2.0)
+    wall = np.array([[[0, -1, 0], [0, 1, 0], [0, 1, 1]], [[0, -1, 0], [0, 1, 1], [0, -1, 1]]], float)
+    all_tris = np.concatenate([tris, wall])
+    T = len(all_tris)
+    pos = np.array([-0.5, 0.0, 1.0])
+    scene = Scene(all_tris, np.zeros((T, 3)), np.zeros((T, 3)), lights=[PointLight(pos, np.array([30.0] * 3))])
+    rep = bake(scene, [mesh], _settings())
+    c = rep.discs[0].centers
+    w = pos - c
+    d = np.linalg.norm(w, axis=1)
+    truth = 30.0 / (4 * np.pi) * (w[:, 2] / d) / d ** 2 / np.pi
+    v = rep.values[0][:, 0]
+    on_line = np.abs(c[:, 0]) < 1e-9
+    lit_side = c[:, 0] < -1e-9
+    assert on_line.sum() == 21
+    assert np.allclose(v[on_line], truth[on_line], rtol=1e-9)
+    assert np.allclose(v[lit_side], truth[lit_side], rtol=1e-9)
+    assert np.all(v[c[:, 0] > 1e-9] == 0)  # behind the wall
+
+
+def test_lights_without_a_point_closed_form_stay_with_the_photons():
+    soft = PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1, soft_falloff=True)
+    sphere = PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1)
+    scene, mesh = _black_plane([soft, sphere])
+    assert shadow_ray_lights(build_emitters(scene, scene_bounds(scene))) == []
+    s = _settings(photons=20_000)
+    a = bake(scene, [mesh], s).values[0]
+    s.direct = "photons"
+    b = bake(scene, [mesh], s).values[0]
+    assert np.array_equal(a, b)  # nothing shadow-rayed: the same photons, the same bake
+
+
+def test_shadow_rays_and_photons_agree_with_bounces():
+    """A grey floor and wall under an area light: direct by shadow rays plus indirect photons, against all
+    light from photons. Both are unbiased for the same light; their means over each mesh must agree within
+    the two bakes' noise (the reported per-disc noise, averaged) plus the disc blur's few per cent at the
+    contact line."""
+    tris, mesh = _plane_mesh(n=20, size=2.0)
+    T = len(tris)
+    light = AreaLight(np.array([0.0, 0.0, 1.5]), np.array([0.25, 0, 0]), np.array([0, 0.25, 0]),
+                      np.array([0, 0, -1.0]), np.array([40.0] * 3))
+    wall = np.array([[[1, -1, 0], [1, 1, 0], [1, 1, 2]], [[1, -1, 0], [1, 1, 2], [1, -1, 2]]], float)
+    scene = Scene(np.concatenate([tris, wall]), np.full((T + 2, 3), 0.6), np.zeros((T + 2, 3)), lights=[light])
+    mesh.face_albedo = np.full_like(mesh.face_albedo, 0.6)
+    out = {}
+    for mode in ("shadow_rays", "photons"):
+        s = BakeSettings(photons=400_000, backend="CPU", direct=mode, radius=0.1, sampler="random")
+        rep = bake(scene, [mesh], s)
+        v = rep.values[0][:, 0]
+        out[mode] = (v.mean(), np.sqrt(np.mean((rep.noise[0] * v) ** 2) / len(v)))
+    (ma, sa), (mb, sb) = out["shadow_rays"], out["photons"]
+    assert abs(ma - mb) < 4 * np.hypot(sa, sb) + 0.01 * mb

@@ -101,14 +101,10 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, samples=16, 
             K = max(1, int(samples))
         step = max(1, chunk // K)
         for s in range(0, M, step):
-            x, n = x_all[s:s + step], n_all[s:s + step]
-            m = len(x)
-            f = _light_samples(e, rng, x, n, K, tracer, eps)  # (m, K, 3) per-sample irradiance estimates
+            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], K, tracer, eps)  # (m, K, 3)
             E[s:s + step] += f.mean(axis=1)
             if K > 1:
-                fm = f.mean(axis=2)
-                var[s:s + step] += fm.var(axis=1, ddof=1) / K
-            del m
+                var[s:s + step] += f.mean(axis=2).var(axis=1, ddof=1) / K
     return E, var
 
 
@@ -133,7 +129,7 @@ def _light_samples(e, rng, x, n, K, tracer, eps):
         cx = np.einsum("ij,ij->i", u, nr)
         cy = -(u @ nl)
         g = np.where((cx > 0) & (cy > 0), cx * cy / np.maximum(d2, 1e-300), 0.0)
-        val = g[:, None] * (e.power / (np.pi * L.area))[None, :] * L.area
+        val = g[:, None] * (e.power / np.pi)[None, :]  # radiance P / (pi A), times A for the uniform pdf
         ok = g > 0
         vis = np.zeros(len(g), bool)
         vis[ok] = _visible(tracer, xr[ok], nr[ok], y[ok], dist[ok], eps)

@@ -15,9 +15,9 @@ import numpy as np
 
 from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
+from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
-from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 

@@ -186,7 +186,7 @@ class PhotonTracer:
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
     def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None) -> Segments:
-        segs = []
+        segs, flags = [], []
         bounce = 0
         while len(o):
             t, prim = self.tracer.intersect(o, d)
@@ -200,8 +200,9 @@ class PhotonTracer:
             if not hit.all():
                 miss = ~hit
                 length[miss] = self._escape_length(o[miss], d[miss])
-            flag = first if (bounce == 0 and first is not None) else np.zeros(len(o), bool)
-            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit, flag))
+            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
+            if first is not None:
+                flags.append(first if bounce == 0 else np.zeros(len(o), bool))
             if bounce >= self.max_bounces:
                 break
             o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
@@ -225,12 +226,9 @@ class PhotonTracer:
             bounce += 1
         if not segs:
             z = np.zeros((0, 3))
-            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool),
-                            np.zeros(0, dtype=bool))
-        out = Segments(*(np.concatenate([s[i] for s in segs]) for i in range(7)))
-        if first is None:
-            out.direct = None
-        return out
+            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
+        return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)),
+                        direct=np.concatenate(flags) if flags else None)
 
 
 class _PathDraws:

@@ -78,9 +78,6 @@ class _Engine:
         self.TILE = 64  # llvmpipe's tile: the kernel's target is at most one tile wide
         self.rows_per_pass = _pow2ceil(max(int(rows_per_pass), 1))
         draw_buffers = int(gc.ctx.info.get("GL_MAX_DRAW_BUFFERS", 8))
-        # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
-        # disc and power group, within the draw-buffer limit).
-        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // ((prep.C + 3) // 4)))
         self.leaf_size = int(leaf_size)
         self.partial_splits = bool(partial_splits)
         self.max_depth = int(max_depth)
@@ -95,6 +92,9 @@ class _Engine:
         self.profile = profile
         self.stats = stats
         self.G = (prep.C + 3) // 4
+        # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
+        # disc and power group, within the draw-buffer limit).
+        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // self.G))
         # A leaf's local ray copies carry the rays' power too where the split's gather has outputs for it
         # (index, origin, direction + G powers <= 8 draw buffers): the kernel then reads the power of a
         # crossing ray at the ray's own texel, not through the ray list (1.7x faster on llvmpipe).
@@ -369,7 +369,6 @@ class _Engine:
 
     def leaf(self, rays: _List, discs: _List):
         ctx = self.ctx
-        G = self.G
         rd, sc = self.progs["ray_disc"], self.progs["scatter"]
         self.stats["leaves"] += 1
         self.stats["pair_tests"] += rays.n * discs.n

@@ -219,3 +219,220 @@ def cached_cycles_reference(name, objs, samples, cache_dir):
                         f"{samples} spp, no adaptive sampling, seed 12345",
                         **{f"o{i}": v for i, v in enumerate(vals)})
     return vals, dt
+
+
+# --- interiors (bench/interiors.py, tests/test_interiors.py) ---
+# Rooms of single-sided panels facing inwards (u x v is the panel's normal), each with a planar UV map
+# "UVMap" over the whole unit square (so a lightmap's texels are the same ones in both renderers), Principled
+# materials (roughness 1, Specular IOR Level 0: neither renderer then has a specular lobe, so the diffuse
+# albedo is Base Color in both), occluders that are not baked (slabs, a block with a Subdivision modifier, a
+# collection instance), and furniture that is.
+
+
+def principled(name, color):
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes.get("Principled BSDF")
+    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
+    bsdf.inputs["Roughness"].default_value = 1.0
+    bsdf.inputs["Specular IOR Level"].default_value = 0.0
+    return mat
+
+
+def panel(name, origin, u, v, spacing, mat, hole=None, collection=None):
+    """A quad origin + [0,1]u + [0,1]v cut into cells of about ``spacing``; ``hole`` = (u0, u1, v0, v1) in
+    fractions leaves out the cells inside it (a window). UV = the (u, v) fractions."""
+    o, u, v = (np.asarray(x, float) for x in (origin, u, v))
+    nu = max(1, int(round(np.linalg.norm(u) / spacing)))
+    nv = max(1, int(round(np.linalg.norm(v) / spacing)))
+    fu, fv = np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1)
+    if hole is not None:  # the hole's border on grid lines
+        fu = np.unique(np.concatenate([fu, hole[:2]]))
+        fv = np.unique(np.concatenate([fv, hole[2:]]))
+    me = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    uvl = bm.loops.layers.uv.new("UVMap")
+    verts = [[bm.verts.new(o + a * u + b * v) for b in fv] for a in fu]
+    for i in range(len(fu) - 1):
+        for j in range(len(fv) - 1):
+            if hole is not None and hole[0] <= fu[i] and fu[i + 1] <= hole[1] and hole[2] <= fv[j] \
+                    and fv[j + 1] <= hole[3]:
+                continue
+            f = bm.faces.new((verts[i][j], verts[i + 1][j], verts[i + 1][j + 1], verts[i][j + 1]))
+            for loop, (a, b) in zip(f.loops, ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))):
+                loop[uvl].uv = (fu[a], fv[b])
+    bmesh.ops.delete(bm, geom=[x for x in bm.verts if not x.link_faces], context="VERTS")
+    bm.to_mesh(me)
+    bm.free()
+    me.materials.append(mat)
+    ob = bpy.data.objects.new(name, me)
+    ob["uv_hole"] = list(hole) if hole is not None else []
+    (collection or bpy.context.scene.collection).objects.link(ob)
+    return ob
+
+
+def box(name, lo, hi, mat, spacing=None, collection=None, modifier=None):
+    """An axis-aligned closed box (outward normals, flat shaded); cut into cells of about ``spacing``."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    me = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    if spacing:
+        cuts = int(max(0, round((hi - lo).max() / spacing) - 1))
+        if cuts:
+            bmesh.ops.subdivide_edges(bm, edges=bm.edges[:], cuts=cuts, use_grid_fill=True)
+    for vert in bm.verts:
+        vert.co = lo + (np.asarray(vert.co) + 0.5) * (hi - lo)
+    bm.to_mesh(me)
+    bm.free()
+    for p in me.polygons:
+        p.use_smooth = False
+    me.materials.append(mat)
+    ob = bpy.data.objects.new(name, me)
+    if modifier:
+        m = ob.modifiers.new("Subdivision", "SUBSURF")
+        m.subdivision_type, m.levels, m.render_levels = "SIMPLE", modifier, modifier
+    (collection or bpy.context.scene.collection).objects.link(ob)
+    return ob
+
+
+def room(prefix, lo, hi, spacing, mat, skip=(), holes=None, mats=None):
+    """Floor, Ceiling, West (x lo), East (x hi), South (y lo), North (y hi) panels facing into the box lo..hi."""
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
+    spec = {"Floor": ((x0, y0, z0), (dx, 0, 0), (0, dy, 0)), "Ceiling": ((x0, y0, z1), (0, dy, 0), (dx, 0, 0)),
+            "West": ((x0, y0, z0), (0, dy, 0), (0, 0, dz)), "East": ((x1, y1, z0), (0, -dy, 0), (0, 0, dz)),
+            "South": ((x1, y0, z0), (-dx, 0, 0), (0, 0, dz)), "North": ((x0, y1, z0), (dx, 0, 0), (0, 0, dz))}
+    holes, mats = holes or {}, mats or {}
+    return {k: panel(prefix + k, *s, spacing, mats.get(k, mat), hole=holes.get(k))
+            for k, s in spec.items() if k not in skip}
+
+
+def light(kind, loc, rot=(0, 0, 0), **props):
+    data = bpy.data.lights.new(kind.title(), kind)
+    for k, v in props.items():
+        setattr(data, k, v)
+    ob = bpy.data.objects.new(kind.title(), data)
+    ob.location, ob.rotation_euler = loc, rot
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def grey_world(strength):
+    bg = bpy.context.scene.world.node_tree.nodes["Background"]
+    bg.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1)
+    bg.inputs["Strength"].default_value = 2 * strength  # radiance = 0.5 x 2 x strength
+
+
+def instance_of(coll, name, loc, rot_z=0.0):
+    emp = bpy.data.objects.new(name, None)
+    emp.instance_type, emp.instance_collection = "COLLECTION", coll
+    emp.location, emp.rotation_euler = loc, (0, 0, rot_z)
+    bpy.context.scene.collection.objects.link(emp)
+    return emp
+
+
+def hidden_collection(name):
+    """A collection outside the scene (only its instances render)."""
+    return bpy.data.collections.new(name)
+
+
+WHITE, GREY, WARM = (0.8, 0.8, 0.8), (0.5, 0.5, 0.5), (0.75, 0.6, 0.45)
+RED, GREEN, BLUE = (0.7, 0.15, 0.1), (0.2, 0.6, 0.2), (0.2, 0.3, 0.7)
+
+
+def interior_sun_opening(spacing=0.2, sky=0.3):
+    """Issue 11's room: 4 x 4 x 3 m, a sun and a grey sky through a 0.8 m opening in the ceiling slabs (not
+    baked); a block with a Subdivision modifier and a collection instance (a shelf against the north wall)."""
+    reset()
+    w, g = principled("Plaster", WHITE), principled("Floor", WARM)
+    r = room("", (-2, -2, 0), (2, 2, 3), spacing, w, skip=("Ceiling",), mats={"Floor": g})
+    slab = principled("Slab", GREY)
+    for k, (lo, hi) in enumerate([((-2, -2), (2, -0.4)), ((-2, 0.4), (2, 2)), ((-2, -0.4), (-0.4, 0.4)),
+                                  ((0.4, -0.4), (2, 0.4))]):
+        box(f"Slab{k}", (*lo, 3.0), (*hi, 3.15), slab)
+    box("Block", (-1.3, -1.2, 0), (-0.7, -0.6, 0.6), principled("Block", BLUE), modifier=2)
+    shelf = hidden_collection("Shelf")
+    box("ShelfBody", (-0.5, -0.15, 0), (0.5, 0.15, 1.4), principled("Wood", (0.55, 0.35, 0.2)), collection=shelf)
+    instance_of(shelf, "ShelfInstance", (1.1, 1.85, 0))
+    light("SUN", (0, 0, 5), (0.6, 0, 0.5), energy=4.0)
+    if sky:
+        grey_world(sky)
+    objs = [r[k] for k in ("Floor", "West", "East", "South", "North")]
+    return dict(baked=objs, lightmap=objs, dark=[])
+
+
+def interior_window(spacing=0.2):
+    """A 4 x 4 x 2.5 m room with a 1.2 x 1 m window in its east wall and an area light outside it."""
+    reset()
+    w, g = principled("Plaster", WHITE), principled("Floor", GREY)
+    r = room("", (-2, -2, 0), (2, 2, 2.5), spacing, w, mats={"Floor": g}, holes={"East": (0.35, 0.65, 0.32, 0.72)})
+    light("AREA", (3.0, 0.0, 1.4), (0, math.pi / 2 - 0.25, 0), energy=400.0, size=1.0)
+    objs = list(r.values())
+    return dict(baked=objs, lightmap=objs, dark=[])
+
+
+def interior_ceiling_area(spacing=0.2):
+    """A closed 4 x 3 x 2.5 m room, coloured walls, a 1 m area light just under the ceiling."""
+    reset()
+    w = principled("Plaster", WHITE)
+    r = room("", (-2, -1.5, 0), (2, 1.5, 2.5), spacing, w,
+             mats={"West": principled("Red", RED), "East": principled("Green", GREEN),
+                   "Floor": principled("Floor", WARM)})
+    light("AREA", (0.3, 0.2, 2.45), energy=150.0, size=1.0)
+    objs = list(r.values())
+    return dict(baked=objs, lightmap=objs, dark=[])
+
+
+def interior_neighbour(spacing=0.2, lo=(-3.0, -1.5, 0.0), hi=(3.01, 1.5, 2.5), wall=0.01, power=100.0):
+    """Two closed rooms sharing a 1 cm wall (x in 0..0.01), a point light (radius 0) in the west one."""
+    reset()
+    w = principled("Plaster", WHITE)
+    a = room("A", lo, (0.0, hi[1], hi[2]), spacing, w)
+    b = room("B", (wall, lo[1], lo[2]), hi, spacing, w)
+    light("POINT", (lo[0] / 2, 0.3, 1.6), energy=power, shadow_soft_size=0.0)
+    return dict(baked=list(a.values()) + list(b.values()), lightmap=list(a.values()) + list(b.values()),
+                dark=list(b.values()))
+
+
+def interior_furniture(spacing=0.2):
+    """A 4 x 4 x 2.5 m room with a ceiling area light and furniture on the floor and against the walls: a
+    wardrobe (north wall), a sofa (west wall) and a table; the wardrobe and sofa are baked too (vertices)."""
+    reset()
+    w, g = principled("Plaster", WHITE), principled("Floor", WARM)
+    r = room("", (-2, -2, 0), (2, 2, 2.5), spacing, w, mats={"Floor": g})
+    wood = principled("Wood", (0.55, 0.35, 0.2))
+    ward = box("Wardrobe", (0.2, 1.4, 0), (1.4, 2.0, 2.0), wood, spacing=spacing)
+    sofa = box("Sofa", (-2.0, -1.0, 0), (-1.2, 0.8, 0.5), principled("Fabric", BLUE), spacing=spacing)
+    box("TableTop", (-0.2, -1.0, 0.72), (1.0, -0.2, 0.77), wood)
+    for k, (x, y) in enumerate([(-0.15, -0.95), (0.9, -0.95), (-0.15, -0.3), (0.9, -0.3)]):
+        box(f"Leg{k}", (x, y, 0), (x + 0.05, y + 0.05, 0.72), wood)
+    light("AREA", (0.0, 0.0, 2.45), energy=200.0, size=0.8)
+    objs = list(r.values())
+    return dict(baked=objs + [ward, sofa], lightmap=objs, dark=[])
+
+
+def interior_instances(spacing=0.2):
+    """A 4 x 4 x 2.5 m room with three instances of a floor-to-ceiling column collection (one against a
+    wall) and a spot light (radius 0) in a corner."""
+    reset()
+    w = principled("Plaster", WHITE)
+    r = room("", (-2, -2, 0), (2, 2, 2.5), spacing, w, mats={"Floor": principled("Floor", GREY),
+                                                              "North": principled("Blue", BLUE)})
+    col = hidden_collection("Column")
+    box("ColumnBody", (-0.15, -0.15, 0), (0.15, 0.15, 2.5), principled("Stone", (0.6, 0.6, 0.55)), collection=col)
+    instance_of(col, "ColumnA", (0.5, 0.3, 0))
+    instance_of(col, "ColumnB", (-0.8, -0.6, 0), 0.5)
+    instance_of(col, "ColumnC", (1.0, 1.85, 0))
+    light("SPOT", (-1.7, -1.7, 2.3), (0.9, 0, -0.75), energy=500.0, shadow_soft_size=0.0, spot_size=1.6,
+          spot_blend=0.3)
+    objs = list(r.values())
+    return dict(baked=objs, lightmap=objs, dark=[])
+
+
+INTERIORS = {k: _synced(f) for k, f in {
+    "sun_opening": interior_sun_opening, "window": interior_window, "ceiling_area": interior_ceiling_area,
+    "neighbour": interior_neighbour, "furniture": interior_furniture, "instances": interior_instances}.items()}

@@ -179,7 +179,8 @@ SCENES = {k: _synced(f) for k, f in {"cornell": cornell, "sphere_inside": sphere
 
 
 def cycles_bake(objs, samples, seed=0, bounces=None, adaptive=False, name="CyclesBake"):
-    """Cycles' DIFFUSE (DIRECT+INDIRECT) vertex bake; returns per-vertex E/pi per object and seconds."""
+    """Cycles' DIFFUSE (DIRECT+INDIRECT) vertex bake; returns per-vertex E/pi per object and seconds.
+    ``bounces``: Cycles' diffuse bounce limit (and its total limit, if that is lower); None = the scene's."""
     import time
 
     scene = bpy.context.scene
@@ -191,6 +192,7 @@ def cycles_bake(objs, samples, seed=0, bounces=None, adaptive=False, name="Cycle
     scene.cycles.seed = seed
     if bounces is not None:
         scene.cycles.diffuse_bounces = bounces
+        scene.cycles.max_bounces = max(scene.cycles.max_bounces, bounces)
     scene.render.bake.target = "VERTEX_COLORS"
     for ob in objs:
         ca = ob.data.color_attributes
@@ -207,16 +209,24 @@ def cycles_bake(objs, samples, seed=0, bounces=None, adaptive=False, name="Cycle
     return [point_values(o, name)[:, 0] for o in objs], dt
 
 
-def cached_cycles_reference(name, objs, samples, cache_dir):
-    """A high-sample Cycles reference, cached as .npz beside the command that made it."""
-    path = os.path.join(cache_dir, f"{name}_cycles_{samples}spp.npz")
+def cached_cycles_reference(name, objs, samples, cache_dir, bounces=None):
+    """A high-sample Cycles reference, cached as .npz beside the command that made it. ``bounces`` (None: the
+    scene's own limits) names the file too; the previous setting is restored afterwards."""
+    tag = "" if bounces is None else f"_{bounces}bounces"
+    path = os.path.join(cache_dir, f"{name}_cycles_{samples}spp{tag}.npz")
     if os.path.exists(path):
         z = np.load(path)
         return [z[f"o{i}"] for i in range(len(objs))], float(z["seconds"])
-    vals, dt = cycles_bake(objs, samples, seed=12345)
+    cyc = bpy.context.scene.cycles
+    old = cyc.diffuse_bounces, cyc.max_bounces
+    try:
+        vals, dt = cycles_bake(objs, samples, seed=12345, bounces=bounces)
+    finally:
+        cyc.diffuse_bounces, cyc.max_bounces = old
     os.makedirs(cache_dir, exist_ok=True)
+    lim = "the scene's bounce limits" if bounces is None else f"diffuse and max bounces {bounces}"
     np.savez_compressed(path, seconds=dt, command=f"bench/speed_accuracy.py: Cycles DIFFUSE vertex bake, "
-                        f"{samples} spp, no adaptive sampling, seed 12345",
+                        f"{samples} spp, no adaptive sampling, seed 12345, {lim}",
                         **{f"o{i}": v for i, v in enumerate(vals)})
     return vals, dt
 

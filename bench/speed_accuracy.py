@@ -3,8 +3,9 @@
     .venv/bin/python bench/speed_accuracy.py [--quick] [--scenes cornell,open_plane] [--backends CPU,GPU]
 
 Error metric: relative RMSE = RMS over vertices of (value - reference) / mean(reference), on LIGHTING (E/pi).
-References: closed forms (REFERENCE.md), and for the Cornell box a Cycles vertex bake at 2048 spp (cached in
-bench/cache/ with the command that made it). On the Cornell box an "interior" error leaves out the vertices
+References: closed forms (REFERENCE.md), and for the Cornell box a Cycles vertex bake at 2048 spp (kept in
+bench/refs/ with the command that made it), at Cycles' default bounce limits (4 diffuse, as detp's default) and
+at 64 (the converged light: the table's last column, with a detp and a Cycles row at 64 bounces). On the Cornell box an "interior" error leaves out the vertices
 on contact lines (floor at the walls and under the blocks' edges), where a vertex bake is ill-defined.
 All methods run in this one process, on this machine, named in the output.
 """
@@ -141,13 +142,19 @@ def run(args):
     for name in args.scenes:
         print(f"== {name}", flush=True)
         objs, refs = S.SCENES[name]()
-        masks = None
+        masks = ref64 = None
         rows = []
         if refs is None:
             ref_spp = 256 if q else 2048
-            refs, ref_s = S.cached_cycles_reference(name, objs, ref_spp, os.path.join(HERE, "refs") if not q else cache)
+            ref_dir = os.path.join(HERE, "refs") if not q else cache
+            refs, ref_s = S.cached_cycles_reference(name, objs, ref_spp, ref_dir)
             masks = contact_mask(objs)
             results["scenes"].setdefault(name, {})["reference"] = f"Cycles {ref_spp} spp ({ref_s:.1f} s)"
+            if name == "cornell" and args.ref64:
+                # The same at Cycles' bounce limits raised to 64 (diffuse and total): the converged light, which
+                # a 4-bounce bake of either renderer reads a few per cent below.
+                ref64, ref64_s = S.cached_cycles_reference(name, objs, ref_spp, ref_dir, bounces=64)
+                results["scenes"][name]["reference64"] = f"Cycles {ref_spp} spp, 64 bounces ({ref64_s:.1f} s)"
         else:
             results["scenes"].setdefault(name, {})["reference"] = "closed form"
         nverts = int(sum(len(o.data.vertices) for o in objs))
@@ -165,6 +172,7 @@ def run(args):
                 if masks is not None:
                     row["error_interior"] = rel_rmse(vals, refs, masks)
                 row["region"] = region_error(name, vals, refs)
+                row["_vals"] = vals
                 rows.append(row)
                 print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
         for n in [x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]:
@@ -173,6 +181,7 @@ def run(args):
             if masks is not None:
                 row["error_interior"] = rel_rmse(vals, refs, masks)
             row["region"] = region_error(name, vals, refs)
+            row["_vals"] = vals
             rows.append(row)
             print(f"  photon map {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
         for spp in cycles_samples:
@@ -181,8 +190,15 @@ def run(args):
             if masks is not None:
                 row["error_interior"] = rel_rmse(vals, refs, masks)
             row["region"] = region_error(name, vals, refs)
+            row["_vals"] = vals
             rows.append(row)
             print(f"  Cycles {spp:>5} spp: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
+        if ref64 is not None:
+            rows += bounce_rows(objs, refs, masks)
+            for r in rows:
+                r["error_ref64"] = rel_rmse(r.pop("_vals"), ref64) if "_vals" in r else None
+        for r in rows:
+            r.pop("_vals", None)
         results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
         if name == "cornell" and 64 in cycles_samples and "GPU" in args.backends:
             results["scenes"][name]["side_by_side"] = side_by_side(objs, refs, rows)
@@ -190,6 +206,28 @@ def run(args):
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
             results["scenes"][name]["bias_variance_photons"] = 100_000 if q else 300_000
     return results
+
+
+def bounce_rows(objs, refs, masks, photons=1_000_000, spp=64):
+    """detp (GPU) and Cycles with their bounce limits raised to 64, for the table against the 64-bounce
+    reference; the scene's limits are restored afterwards."""
+    props, cyc = bpy.context.scene.detp, bpy.context.scene.cycles
+    old = props.max_bounces, cyc.diffuse_bounces, cyc.max_bounces
+    out = []
+    try:
+        props.max_bounces = 64
+        vals, dt, _ = detp_run(objs, photons, "GPU")
+        out.append({"method": "detp GPU, 64 bounces", "param": photons, "seconds": dt, "_vals": vals})
+        vals, dt = S.cycles_bake(objs, spp, seed=7, bounces=64)
+        out.append({"method": "Cycles, 64 bounces", "param": spp, "seconds": dt, "_vals": vals})
+    finally:
+        props.max_bounces, cyc.diffuse_bounces, cyc.max_bounces = old
+    for r in out:
+        r["error"] = rel_rmse(r["_vals"], refs)
+        r["error_interior"] = rel_rmse(r["_vals"], refs, masks)
+        r["region"] = None
+        print(f"  {r['method']} {r['param']:,}: {r['seconds']:.2f} s", flush=True)
+    return out
 
 
 def side_by_side(objs, refs, rows, rounds=3):
@@ -318,14 +356,20 @@ def write(results, out_dir):
              f"Metric: {results['metric']}. Made by `bench/speed_accuracy.py`.", ""]
     for name, sc in results["scenes"].items():
         other = "interior rel. RMSE" if name == "cornell" else (sc.get("region") or "")
-        lines += [f"## {name} ({sc['vertices']:,} vertices; reference: {sc['reference']})", "",
-                  f"| method | photons / spp | seconds | rel. RMSE | {other} |", "| --- | --- | --- | --- | --- |"]
+        r64 = sc.get("reference64")
+        lines += [f"## {name} ({sc['vertices']:,} vertices; reference: {sc['reference']})", ""]
+        if r64:
+            lines += [f"The last column is against a second reference, {r64}. The bounce limits are 4 (detp's "
+                      "and Cycles' default) unless the method says 64.", ""]
+        lines += [f"| method | photons / spp | seconds | rel. RMSE | {other} |" + (" vs 64-bounce ref |" if r64 else ""),
+                  "| --- | --- | --- | --- | --- |" + (" --- |" if r64 else "")]
         for r in sc["rows"]:
             if "error_interior" in r:
                 extra = f"{r['error_interior']:.4f}"
             else:
                 extra = "" if r.get("region") is None else f"{r['region']:+.4f}"
-            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |")
+            e64 = "" if not r64 else (f" {r['error_ref64']:.4f} |" if r.get("error_ref64") is not None else " |")
+            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |{e64}")
         if "bias_variance" in sc:
             lines += ["", f"Bias and variance over the radius (a multiple of the mesh spacing; two seeds each, "
                       f"{sc.get('bias_variance_photons', 300_000):,} photons):", "",
@@ -355,6 +399,8 @@ def main():
     p.add_argument("--backends", default="GPU,CPU")
     p.add_argument("--cpu-max-photons", type=int, default=1_000_000)
     p.add_argument("--bias-variance", default="open_plane,cornell")
+    p.add_argument("--no-ref64", dest="ref64", action="store_false",
+                   help="skip the Cornell box's 64-bounce reference and its rows")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args()
     a.scenes = a.scenes.split(",")

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
-from .direct import DIRECTS, direct_light, shadow_ray_lights
+from .direct import DIRECTS, direct_light, own_side, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
 from .photons import SAMPLERS, Cancelled, PhotonTracer
@@ -341,8 +341,9 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     d_flux, d_var = np.zeros((M, 3)), np.zeros(M)
     if shadowed:
         t = time.perf_counter()
+        side = own_side(inward, radii)
         E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.tracer, centers, normals, tracer.eps,
-                                  samples=settings.direct_samples, seed=settings.seed)
+                                  side=side, samples=settings.direct_samples, seed=settings.seed)
         d_flux, d_var = E_d * area[:, None], var_d * area * area
         timings["direct"] = time.perf_counter() - t
         log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")

@@ -51,14 +51,38 @@ def _grid(rng, M, K):
     return (cells[pick] + rng.random((M, K, 2))) / g
 
 
-def _visible(tracer, x, n, y_or_dir, dist, eps):
-    """Shadow rays from x (pushed eps along n) toward points y (dist finite) or along directions (dist inf).
+def own_side(inward, scale, rel=1e-6):
+    """(M, 3) unit in-plane directions into each point's own faces, 0 where ``inward`` is shorter than
+    ``rel`` x ``scale`` (a point inside its surface, or no data): see ``_visible``."""
+    if inward is None:
+        return None
+    w = np.asarray(inward, dtype=np.float64)
+    ln = np.linalg.norm(w, axis=1)
+    ok = ln > rel * np.maximum(np.asarray(scale, dtype=np.float64), 1e-300)
+    return np.where(ok[:, None], w / np.where(ok, ln, 1.0)[:, None], 0.0)
 
-    A hit within 10 eps of the origin does not occlude: the ray is traced again from past it. A vertex on
-    a contact line (a floor's vertex at the foot of a wall, a wall's at the floor) has the other surface
-    passing through it, and its light is the limit from its own side, as a disc's (clipping.py).
+
+SIDE_STEP = 20.0  # the origin's step into its own faces, in eps: past the 10 eps near-hit tolerance
+
+
+def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
+    """Shadow rays from x toward points y (dist finite) or along directions (dist inf).
+
+    The origin is pushed eps along n and, where ``side`` (unit, in-plane, towards the point's own faces;
+    see ``own_side``) is given, SIDE_STEP eps along it. A point on a contact line (a floor's vertex at the
+    foot of a wall, a wall's at the floor, a texel sampled on that edge) has the other surface passing
+    through it; its light is the limit from its own side, from inside the faces it belongs to, and the
+    step puts the origin there: a ray into the wall then meets it at t >= SIDE_STEP eps (the distance to a
+    plane along any ray is at least the perpendicular one) and is blocked; a ray along the wall or away
+    from it does not meet it.
+
+    A hit within 10 eps of the origin does not occlude: the ray is traced again from past it. With the
+    step that is left for a surface passing through a point that has faces on both of its sides (a floor
+    running on under a wall: ``side`` is 0 there), where either side's limit is the point's own.
     """
     o = x + eps * n
+    if side is not None:
+        o = o + (SIDE_STEP * eps) * side
     if np.isfinite(dist).all():
         d = y_or_dir - o
         L = np.linalg.norm(d, axis=1)
@@ -82,11 +106,14 @@ def _visible(tracer, x, n, y_or_dir, dist, eps):
     return vis
 
 
-def direct_light(emitters, which, tracer, centers, normals, eps, *, samples=16, seed=0, chunk=1 << 18):
+def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, samples=16, seed=0,
+                 chunk=1 << 18):
     """(E (M, 3), var (M,)): direct irradiance at the points ``centers`` facing ``normals`` from the
     emitters ``which`` (indices), and the variance of its channel mean (from the samples' spread).
 
-    ``tracer`` is an ``EmbreeTracer`` of the scene; ``eps`` the offset of the shadow rays' origins.
+    ``tracer`` is an ``EmbreeTracer`` of the scene; ``eps`` the offset of the shadow rays' origins;
+    ``side`` (M, 3) the points' unit in-plane directions into their own faces (``own_side``), for the
+    points on contact lines (see ``_visible``).
     """
     M = len(centers)
     E = np.zeros((M, 3))
@@ -94,6 +121,7 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, samples=16, 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7_000]))
     x_all = np.asarray(centers, np.float64)
     n_all = np.asarray(normals, np.float64)
+    s_all = np.zeros_like(n_all) if side is None else np.asarray(side, np.float64)
     for i in which:
         e = emitters[i]
         K = 1
@@ -101,17 +129,18 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, samples=16, 
             K = max(1, int(samples))
         step = max(1, chunk // K)
         for s in range(0, M, step):
-            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], K, tracer, eps)  # (m, K, 3)
+            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)  # (m, K, 3)
             E[s:s + step] += f.mean(axis=1)
             if K > 1:
                 var[s:s + step] += f.mean(axis=2).var(axis=1, ddof=1) / K
     return E, var
 
 
-def _light_samples(e, rng, x, n, K, tracer, eps):
+def _light_samples(e, rng, x, n, side, K, tracer, eps):
     m = len(x)
     xr = np.repeat(x, K, axis=0)
     nr = np.repeat(n, K, axis=0)
+    sr = np.repeat(side, K, axis=0)
     if isinstance(e, AreaEmitter):
         L = e.light
         uv = _grid(rng, m, K).reshape(-1, 2)
@@ -132,7 +161,7 @@ def _light_samples(e, rng, x, n, K, tracer, eps):
         val = g[:, None] * (e.power / np.pi)[None, :]  # radiance P / (pi A), times A for the uniform pdf
         ok = g > 0
         vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], y[ok], dist[ok], eps)
+        vis[ok] = _visible(tracer, xr[ok], nr[ok], y[ok], dist[ok], eps, sr[ok])
     elif isinstance(e, SunEmitter):
         axis = S.normalize(np.asarray(e.light.direction, dtype=np.float64))
         if K > 1:
@@ -151,7 +180,7 @@ def _light_samples(e, rng, x, n, K, tracer, eps):
         val = g[:, None] * np.asarray(e.light.strength, dtype=np.float64)[None, :]
         ok = g > 0
         vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], -d[ok], np.full(int(ok.sum()), np.inf), eps)
+        vis[ok] = _visible(tracer, xr[ok], nr[ok], -d[ok], np.full(int(ok.sum()), np.inf), eps, sr[ok])
     else:  # point or spot of radius 0
         pos = np.asarray(e.light.position, dtype=np.float64)
         w = pos - xr
@@ -168,5 +197,6 @@ def _light_samples(e, rng, x, n, K, tracer, eps):
         val = g[:, None] * I[None, :]
         ok = g > 0
         vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], np.broadcast_to(pos, (int(ok.sum()), 3)), dist[ok], eps)
+        vis[ok] = _visible(tracer, xr[ok], nr[ok], np.broadcast_to(pos, (int(ok.sum()), 3)), dist[ok], eps,
+                            sr[ok])
     return (val * vis[:, None]).reshape(m, K, 3)

@@ -15,8 +15,8 @@ import numpy as np
 
 from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
-from .direct import DIRECTS, direct_light, own_side, shadow_ray_lights
-from .discs import DiscSet, MeshArrays, build_discs
+from .direct import DIRECTS, direct_light, shadow_ray_lights
+from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
@@ -329,10 +329,11 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         t = time.perf_counter()
         clip, radii, area = clip_discs(centers, normals, radii, reach, tracer.tracer.intersect, scene.face_normals,
                                        inward)
-        n_clipped = int((clip[:, 3] < 1e29).sum())
+        cut = (clip[..., 3] < 1e29).sum(axis=1)
+        n_clipped = int((cut > 0).sum())
         clip = clip if n_clipped else None
         timings["clip"] = time.perf_counter() - t
-        log(f"{n_clipped:,} discs clipped against nearby geometry")
+        log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
     start = 0
     for ds in discs:  # the report's discs carry the radii the estimate used
         ds.radii = radii[start:start + len(ds)].copy()

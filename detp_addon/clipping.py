@@ -1,34 +1,49 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Clipping discs against nearby geometry (concave edges, thin walls).
+"""Clipping discs against nearby geometry (concave edges, thin walls, corners).
 
 A disc near a wall that meets its surface (floor meets wall, a thin wall
 between two rooms) reaches past the wall: the part behind it gets no rays
 (a concave 90 degree edge reads 0.5 E at the wall), or gets the light of the
-other side (a wall thinner than r leaks up to 0.5 E). Each disc is probed
-with ``PROBES`` rays in its own plane, lifted just above the surface (by its
-concave reach plus 1e-3 r, so a curved surface of its own does not stop
-them). The free distance s_k along each direction gives:
+other side (a wall thinner than r leaks up to 0.5 E). At a corner several
+walls do both at once: two walls through a floor's corner vertex, or the side
+wall through a vertex and a thin shared wall a few centimetres away.
 
-- a half-plane clip (u, D): the line where the nearest occluder's plane cuts
-  the disc's plane; crossings with (p - c).u > D are not counted;
-- a shrunk radius, where some other direction is blocked closer than r and
-  the half-plane does not already cut it off (a corner of two walls);
-- the area of what is left, r^2 (pi - acos q + q sqrt(1 - q^2)), q = D / r,
-  which replaces pi r^2 in E = flux / area.
+Each disc is probed with ``PROBES`` rays in its own plane, lifted just above
+the surface (by its concave reach plus 1e-3 r, so a curved surface of its own
+does not stop them), starting 1e-3 r behind the centre (so a wall through the
+vertex is seen). Every blocked probe proposes a chord: the line where the hit
+face's plane cuts the disc's plane, through the hit point, with the disc's
+side kept (for a wall at the vertex, seen at distance ~0 from both sides, the
+side of the disc's own faces: ``discs.own_side``). Up to ``MAX_CHORDS`` chords
+are kept, nearest first, each also *explaining* the probes that hit the same
+wall or stopped beyond it; a blocked probe that no kept chord explains (a
+fifth wall, a curved occluder) shrinks the radius to its hit distance.
+
+What is counted: a crossing point p with |p - c| <= r and (p - c).u_k <= D_k
+for every chord k, the disc cut by every wall that crosses it (exact for
+plane walls, however many: their cell around the centre is convex). A wall
+missed by every probe cuts at most r (1 - cos(pi / PROBES)) deep at the rim
+(0.9% of r for 24 probes). The area of what is counted, for E = flux / area,
+and its centroid are integrated exactly (``region_moments``).
 
 Trade: the bias of the wall is replaced by the assumption that E is uniform
 across the disc (the clipped disc's centroid is off the vertex, so a gradient
-towards the wall is sampled a little off-centre), and a smaller disc near a
-wall is noisier (its area is smaller).
+towards the wall is sampled a little off-centre; ``recentre`` takes most of
+that out), and a smaller disc near a wall is noisier (its area is smaller).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from .discs import own_side
 from .sampling import orthonormal_basis
 
-PROBES = 16
+PROBES = 24
+MAX_CHORDS = 4
 NO_CLIP = 1e30
+NEAR = 0.02  # a hit closer than this (x r) is a wall through or at the vertex
+SAME_TOL = 5e-3  # two chords within this (x r), their normals within SAME_COS, are one wall
+SAME_COS = float(np.cos(np.radians(10.0)))
 
 
 def clipped_area(r, D):
@@ -38,87 +53,292 @@ def clipped_area(r, D):
     return r * r * (np.pi - np.arccos(q) + q * np.sqrt(1.0 - q * q))
 
 
-def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None):
-    """Probe each disc's neighbourhood; return (clip (M, 4) as u.xyz + D, radii, areas).
+def as_chords(clip):
+    """A clip array as (M, K, 4) chords: (M, 4) is one chord per disc."""
+    a = np.asarray(clip, dtype=np.float64)
+    return a[:, None, :] if a.ndim == 2 else a
 
-    ``intersect(origins, directions)`` returns (t, prim) for closest hits (t = inf, prim -1 on a
-    miss); ``face_normals[prim]`` is the hit triangle's normal. The chord is the occluder's own
-    plane cut with the disc's plane, through the nearest hit: exact for a straight wall at any
-    distance, also one that passes through the vertex. A wall through the vertex is seen at
-    distance ~0 from both sides; ``inward`` (the in-plane direction towards the disc's own faces)
-    then says which side to keep.
+
+def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None):
+    """Probe each disc's neighbourhood; return (clip (M, MAX_CHORDS, 4) as u.xyz + D per chord, radii, areas).
+
+    ``intersect(origins, directions)`` returns (t, prim) for closest hits (t = inf, prim -1 on a miss);
+    ``face_normals[prim]`` is the hit triangle's normal. ``inward`` (M, 3): the in-plane direction towards
+    each disc's own faces (``DiscSet.inward``), which says which side of a wall through the vertex to keep.
+    Unused chords have D = NO_CLIP. See the module doc.
     """
     M = len(radii)
-    clip = np.zeros((M, 4))
-    clip[:, 3] = NO_CLIP
+    K = MAX_CHORDS
+    clip = np.zeros((M, K, 4))
+    clip[..., 3] = NO_CLIP
     r = np.asarray(radii, dtype=np.float64).copy()
     if M == 0:
         return clip, r, np.zeros(0)
     lift = (np.zeros(M) if reach is None else reach) + 1e-3 * r
     back = 1e-3 * r  # start a little behind the centre, so a wall through the vertex is seen
+    side = own_side(inward, r)
     t, b = orthonormal_basis(normals)
     ang = (np.arange(PROBES) + 0.5) * (2 * np.pi / PROBES)
-    cs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (K, 2) in the (t, b) basis
-    dirs = cs[None, :, :1] * t[:, None, :] + cs[None, :, 1:] * b[:, None, :]  # (M, K, 3)
+    cs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (P, 2) in the (t, b) basis
+    dirs = cs[None, :, :1] * t[:, None, :] + cs[None, :, 1:] * b[:, None, :]  # (M, P, 3)
     orig = (centers + lift[:, None] * normals)[:, None, :] - back[:, None, None] * dirs
-    th, prim = intersect(orig.reshape(-1, 3), dirs.reshape(-1, 3))
-    th, prim = th.reshape(M, PROBES), prim.reshape(M, PROBES)
-    s = np.clip(th - back[:, None], 0.0, r[:, None])
-    blocked = (s < r[:, None] * (1 - 1e-9)) & (prim >= 0)
-    has = blocked.any(axis=1)
-    rows = np.arange(M)
-    score = np.where(blocked, s, np.inf)
-    if inward is not None:
-        # Near-zero hits that point towards the disc's own surface are the far side of a wall through
-        # the vertex: rank them after every other hit.
-        towards_own = np.einsum("mkj,mj->mk", dirs, inward) > 1e-9 * r[:, None]
-        score = np.where(blocked & (s < 0.02 * r[:, None]) & towards_own, 10.0 * r[:, None] + s, score)
-    k = np.argmin(score, axis=1)
-    # The occluder's normal in the disc's plane, pointing from the disc towards the occluder.
-    nw = np.asarray(face_normals)[np.maximum(prim[rows, k], 0)]
-    nw = np.where((np.einsum("ij,ij->i", nw, dirs[rows, k]) > 0)[:, None], nw, -nw)
-    nw = nw - np.einsum("ij,ij->i", nw, normals)[:, None] * normals
-    ln = np.linalg.norm(nw, axis=1)
-    u = np.where((ln > 1e-6)[:, None], nw / np.maximum(ln, 1e-300)[:, None], dirs[rows, k])
-    D = s[rows, k] * np.einsum("ij,ij->i", dirs[rows, k], u)
-    if inward is not None:
-        # A wall through the vertex (D ~ 0) is hit at ~0 from both sides, also by probes that start inside
-        # it (at a corner of the disc's surface, a probe pointing off the surface's open edge starts
-        # behind the centre, in the wall): whichever was picked, keep the side the disc's own faces are on.
-        flip = (np.abs(D) < 0.02 * r) & (np.einsum("ij,ij->i", inward, u) > 0)
-        u = np.where(flip[:, None], -u, u)
-        D = np.where(flip, -D, D)
-    clip[has, :3] = u[has]
-    clip[has, 3] = D[has]
-    # Blocked probe points well inside the half-plane belong to another occluder: shrink the radius to them.
-    proj = s * np.einsum("mkj,mj->mk", dirs, u)
-    other = blocked & has[:, None] & (proj < D[:, None] - 0.02 * r[:, None])
-    if other.any():
-        s_min = np.where(other, s, np.inf).min(axis=1)
-        r = np.where(np.isfinite(s_min), np.minimum(r, np.maximum(s_min, 1e-3 * r)), r)
-    D_eff = np.where(has, np.minimum(clip[:, 3], r), r)
-    area = clipped_area(r, D_eff)
+    s, prim = _probe(intersect, orig, dirs, back, r)
+    cand = _candidates(s, prim, dirs, r[:, None], r, normals, face_normals, side)
+    nused = np.zeros(M, dtype=np.int64)
+    left = _choose(clip, nused, cand, r)
+    # Check the corners of what is left: a probe towards each (just inside it) that stops short has met a
+    # wall the fan of probes passed between (one whose part facing the centre is narrower than their
+    # spacing, such as a wall meeting another at a small angle); its chord is added.
+    # The probes start from a point inside the region (half way to its centroid), so that none runs along
+    # a wall through the vertex.
+    area0, mom0 = region_moments(r, clip, normals)
+    q0 = 0.5 * mom0 / np.maximum(area0, 1e-300)[:, None]
+    vert = _region_vertices(clip, r, t, b, q0) - q0[:, None, :]  # (M, V, 3) from q0, nan where none
+    ok = np.isfinite(vert[..., 0])
+    length = np.linalg.norm(np.where(ok[..., None], vert, 0.0), axis=2)
+    ok &= length > 2 * NEAR * r[:, None]
+    if ok.any():
+        rows = np.nonzero(ok.any(axis=1))[0]
+        vdir = np.where(ok[rows, :, None], vert[rows], t[rows, None, :]) / np.where(
+            ok[rows], length[rows], 1.0)[..., None]
+        o_v = centers[rows] + lift[rows, None] * normals[rows] + q0[rows]
+        vs, vprim = _probe(intersect, np.broadcast_to(o_v[:, None, :], vdir.shape).copy(), vdir,
+                           np.zeros(len(rows)), r[rows], 4.0 * r[rows])
+        reach_v = np.repeat((length[rows] * (1 - 1e-3))[:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
+        vc = _candidates(vs, vprim, vdir, reach_v, r[rows], normals[rows], face_normals,
+                         None if side is None else side[rows], q0[rows])
+        vc["blocked"] &= np.repeat(ok[rows][:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
+        sub_clip, sub_used = clip[rows], nused[rows]
+        left_v = _choose(sub_clip, sub_used, vc, r[rows])
+        clip[rows], nused[rows] = sub_clip, sub_used
+        left[rows] = np.minimum(left[rows], left_v)
+    # Blocked probes no chord explains (more walls than chords, a curved occluder): shrink the radius to them.
+    r = np.where(np.isfinite(left), np.minimum(r, np.maximum(left, 1e-3 * r)), r)
+    area, _ = region_moments(r, clip, normals)
     return clip, r, area
+
+
+def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None):
+    """Each probe hit's chord proposal: dict of (M, C) arrays (C = probes x LAYERS) ``blocked`` (a hit
+    closer than ``reach``), ``s``, ``u``, ``D``, ``hit`` (the point, from the centre), ``near``,
+    ``score`` (the order to take them in). ``start`` (M, 3): where the probes started, from the centre
+    (default the centre)."""
+    M = len(r)
+    L = s.shape[2]
+    dirs = np.repeat(dirs[:, :, None, :], L, axis=2).reshape(M, -1, 3)
+    s, prim = s.reshape(M, -1), prim.reshape(M, -1)
+    rr = r[:, None]
+    blocked = (s < reach * (1 - 1e-9)) & (prim >= 0)
+    # The hit face's normal in the disc's plane, towards the occluder along the probe.
+    nw = np.asarray(face_normals, dtype=np.float64)[np.maximum(prim, 0)]
+    nw = nw - np.einsum("mpj,mj->mp", nw, normals)[..., None] * normals[:, None, :]
+    ln = np.linalg.norm(nw, axis=2)
+    u = np.where((ln > 1e-6)[..., None], nw / np.maximum(ln, 1e-300)[..., None], dirs)
+    u = np.where((np.einsum("mpj,mpj->mp", u, dirs) < 0)[..., None], -u, u)
+    hit = np.where(blocked, s, 0.0)[..., None] * dirs
+    if start is not None:
+        hit = hit + start[:, None, :]
+    D = np.einsum("mpj,mpj->mp", hit, u)
+    near = s < NEAR * rr
+    if side is not None:
+        # A wall through the vertex is hit at ~0 from both sides (also by probes that start behind the centre,
+        # in the wall or past it): whichever side a probe saw, keep the one the disc's own faces are on.
+        flip = near & (np.einsum("mpj,mj->mp", u, side) > 0)
+        u = np.where(flip[..., None], -u, u)
+        D = np.where(flip, 0.0, D)
+        towards_own = np.einsum("mpj,mj->mp", dirs, side) > 0
+    else:
+        towards_own = np.zeros_like(near)
+    # Nearest first; a near hit seen from behind (a probe pointing into the disc's own faces) after the
+    # others, so the wall's chord comes from a probe that met it from the disc's side.
+    score = np.where(blocked, s + np.where(near & towards_own, 10.0 * rr, 0.0), np.inf)
+    return {"blocked": blocked, "s": s, "u": u, "D": D, "hit": hit, "near": near, "score": score}
+
+
+def _explains(c, uj, Dj, r):
+    """(M, C): the candidates chord (uj, Dj) explains: those that stopped beyond its line, and those that
+    hit its wall (the same line, the same normal up to sign)."""
+    rr = r[:, None]
+    proj = np.einsum("mpj,mj->mp", c["hit"], uj) - Dj[:, None]
+    same = np.abs(np.einsum("mpj,mj->mp", c["u"], uj)) > SAME_COS
+    on_line = (np.abs(proj) <= SAME_TOL * rr) | (c["near"] & (Dj < NEAR * r)[:, None])
+    return (proj > SAME_TOL * rr) | (same & on_line)
+
+
+def _choose(clip, nused, c, r):
+    """Add chords from the candidates ``c`` to ``clip`` (in place; ``nused`` chords per disc are taken),
+    nearest unexplained first, while slots are free; return the distance of the nearest candidate left
+    unexplained per disc (inf: none)."""
+    M, K = clip.shape[:2]
+    rows = np.arange(M)
+    explained = ~c["blocked"]
+    for j in range(K):
+        have = nused > j
+        if have.any():
+            explained |= have[:, None] & _explains(c, clip[:, j, :3], clip[:, j, 3], r)
+    while True:
+        sc = np.where(explained, np.inf, c["score"])
+        k = np.argmin(sc, axis=1)
+        has = np.isfinite(sc[rows, k]) & (nused < K)
+        if not has.any():
+            break
+        uj, Dj = c["u"][rows, k], c["D"][rows, k]
+        slot = np.minimum(nused, K - 1)
+        clip[rows[has], slot[has], :3] = uj[has]
+        clip[rows[has], slot[has], 3] = Dj[has]
+        nused += has
+        explained |= has[:, None] & _explains(c, uj, Dj, r)
+    return np.where(~explained, c["s"], np.inf).min(axis=1)
+
+
+def _region_vertices(clip, r, t, b, q0):
+    """(M, V, 3): the corners of each clipped disc (chord meets circle, chord meets chord), from the centre,
+    moved a thousandth of the way towards the inner point q0 (M, 3); nan where a slot has none."""
+    M, K = clip.shape[:2]
+    ux = np.einsum("mkj,mj->mk", clip[..., :3], t)
+    uy = np.einsum("mkj,mj->mk", clip[..., :3], b)
+    D = clip[..., 3]
+    act = D < r[:, None]
+    pts = []
+    half = np.sqrt(np.maximum(r[:, None] ** 2 - np.where(act, D, 0.0) ** 2, 0.0))
+    for sgn in (1.0, -1.0):
+        x = D * ux - sgn * half * uy
+        y = D * uy + sgn * half * ux
+        pts.append(np.where(act[..., None], np.stack([x, y], axis=-1), np.nan))
+    for i in range(K):
+        for j in range(i + 1, K):
+            det = ux[:, i] * uy[:, j] - uy[:, i] * ux[:, j]
+            good = act[:, i] & act[:, j] & (np.abs(det) > 1e-9)
+            sd = np.where(good, det, 1.0)
+            x = (D[:, i] * uy[:, j] - uy[:, i] * D[:, j]) / sd
+            y = (ux[:, i] * D[:, j] - D[:, i] * ux[:, j]) / sd
+            pts.append(np.where(good[:, None], np.stack([x, y], axis=-1), np.nan)[:, None, :])
+    P2 = np.concatenate(pts, axis=1)  # (M, V, 2)
+    with np.errstate(invalid="ignore"):
+        inside = np.all(P2[:, :, None, 0] * ux[:, None, :] + P2[:, :, None, 1] * uy[:, None, :]
+                        <= np.where(act, D, np.inf)[:, None, :] + 1e-9 * r[:, None, None], axis=2)
+        inside &= (P2 ** 2).sum(axis=2) <= (r[:, None] * (1 + 1e-9)) ** 2
+    P2 = np.where(inside[..., None], P2, np.nan)
+    q2 = np.stack([np.einsum("mj,mj->m", q0, t), np.einsum("mj,mj->m", q0, b)], axis=1)
+    P2 = P2 + 1e-3 * (q2[:, None, :] - P2)
+    return P2[..., :1] * t[:, None, :] + P2[..., 1:] * b[:, None, :]
+
+
+LAYERS = 3  # hits per probe: up to two walls through the vertex, then what lies beyond them
+
+
+def _probe(intersect, orig, dirs, back, r, cap=None):
+    """(s, prim), each (M, P, LAYERS): each probe's hits, as distances from the disc's centre (clipped to
+    [0, cap], default r; inf, -1 for none). A hit within NEAR r of the centre (a wall through the vertex, met from
+    either side: the probe starts behind the centre) does not end the probe: it goes on from just past it,
+    so a probe that starts behind a wall through the vertex still sees what stands in the room beyond."""
+    M, P = dirs.shape[:2]
+    s = np.full((M, P, LAYERS), np.inf)
+    prim = np.full((M, P, LAYERS), -1, dtype=np.int64)
+    start = np.zeros((M, P))
+    step = 1e-3 * r[:, None] * np.ones((1, P))
+    live = np.ones((M, P), bool)
+    for layer in range(LAYERS):
+        idx = np.nonzero(live.ravel())[0]
+        if not len(idx):
+            break
+        o = (orig + start[..., None] * dirs).reshape(-1, 3)[idx]
+        th, pr = intersect(o, dirs.reshape(-1, 3)[idx])
+        t_abs = np.full(M * P, np.inf)
+        t_abs[idx] = start.ravel()[idx] + th
+        pp = np.full(M * P, -1, dtype=np.int64)
+        pp[idx] = pr
+        t_abs, pp = t_abs.reshape(M, P), pp.reshape(M, P)
+        s[..., layer] = np.where(live, np.clip(t_abs - back[:, None], 0.0, (r if cap is None else cap)[:, None]),
+                                 np.inf)
+        prim[..., layer] = np.where(live, pp, -1)
+        live = live & (pp >= 0) & (t_abs - back[:, None] < NEAR * r[:, None])
+        start = np.where(live, t_abs + step, start)
+    return s, prim
+
+
+def region_moments(radii, clip, normals):
+    """(area (M,), first moment (M, 3) about the centre) of each clipped disc {|p| <= r, p.u_k <= D_k}.
+
+    Exact, in polar form about the centre: the boundary's distance rho(theta) is the least of r and
+    D_k / cos(theta - theta_k) over the chords facing theta, and between its break points (where a chord
+    meets the circle or another chord, or turns away at +-90 degrees) one piece is the least, whose area
+    (1/2 integral rho^2) and moment (1/3 integral rho^3 (cos, sin)) have closed forms. D is taken >= 0
+    (the centre in the region: it is star-shaped about it).
+    """
+    r = np.asarray(radii, dtype=np.float64)
+    M = len(r)
+    area = np.pi * r * r
+    moment = np.zeros((M, 3))
+    if clip is None or M == 0:
+        return area, moment
+    ch = as_chords(clip)
+    cut = ((ch[..., 3] < r[:, None]) & (r[:, None] > 0)).any(axis=1)
+    if not cut.any():
+        return area, moment
+    ch, rc, nc = ch[cut], r[cut], normals[cut]
+    t1, t2 = orthonormal_basis(nc)
+    ux = np.einsum("mkj,mj->mk", ch[..., :3], t1)
+    uy = np.einsum("mkj,mj->mk", ch[..., :3], t2)
+    lu = np.maximum(np.hypot(ux, uy), 1e-300)
+    ux, uy = ux / lu, uy / lu
+    Dk = np.maximum(ch[..., 3], 0.0)
+    act = Dk < rc[:, None]
+    Dk = np.where(act, Dk, rc[:, None])  # inactive chords: outside the circle, never the least
+    thk = np.arctan2(uy, ux)
+    half = np.arccos(np.clip(Dk / rc[:, None], -1.0, 1.0))
+    bps = [thk - half, thk + half, thk - np.pi / 2, thk + np.pi / 2]
+    Kc = ch.shape[1]
+    for i in range(Kc):
+        for j in range(i + 1, Kc):
+            det = ux[:, i] * uy[:, j] - uy[:, i] * ux[:, j]
+            ok = np.abs(det) > 1e-12
+            sd = np.where(ok, det, 1.0)
+            px = (Dk[:, i] * uy[:, j] - uy[:, i] * Dk[:, j]) / sd
+            py = (ux[:, i] * Dk[:, j] - Dk[:, i] * ux[:, j]) / sd
+            bps.append(np.where(ok, np.arctan2(py, px), thk[:, i])[:, None])
+    bp = np.mod(np.concatenate(bps, axis=1), 2 * np.pi)
+    bp = np.sort(np.concatenate([bp, np.zeros((len(bp), 1))], axis=1), axis=1)
+    bp = np.concatenate([bp, np.full((len(bp), 1), 2 * np.pi)], axis=1)
+    lo, hi = bp[:, :-1], bp[:, 1:]
+    mid = 0.5 * (lo + hi)
+    cm = np.cos(mid[:, :, None] - thk[:, None, :])
+    rho = np.where(act[:, None, :] & (cm > 1e-12), Dk[:, None, :] / np.maximum(cm, 1e-300), np.inf)
+    kk = np.argmin(rho, axis=2)
+    circle = rc[:, None] <= np.take_along_axis(rho, kk[..., None], axis=2)[..., 0]
+    R = rc[:, None]
+    a_c = 0.5 * R * R * (hi - lo)
+    mx_c = R ** 3 / 3.0 * (np.sin(hi) - np.sin(lo))
+    my_c = R ** 3 / 3.0 * (np.cos(lo) - np.cos(hi))
+    th = np.take_along_axis(thk, kk, axis=1)
+    Dm = np.take_along_axis(Dk, kk, axis=1)
+    fa, fb = lo - th, hi - th
+    with np.errstate(over="ignore", invalid="ignore"):
+        dtan = np.tan(fb) - np.tan(fa)
+        dsec = 0.5 / np.cos(fb) ** 2 - 0.5 / np.cos(fa) ** 2
+        a_k = np.where(Dm > 0, 0.5 * Dm * Dm * dtan, 0.0)
+        mx_k = np.where(Dm > 0, Dm ** 3 / 3.0 * (np.cos(th) * dtan - np.sin(th) * dsec), 0.0)
+        my_k = np.where(Dm > 0, Dm ** 3 / 3.0 * (np.sin(th) * dtan + np.cos(th) * dsec), 0.0)
+    ar = np.where(circle, a_c, a_k).sum(axis=1)
+    mx = np.where(circle, mx_c, mx_k).sum(axis=1)
+    my = np.where(circle, my_c, my_k).sum(axis=1)
+    area[cut] = ar
+    moment[cut] = mx[:, None] * t1 + my[:, None] * t2
+    return area, moment
 
 
 def centroid_offsets(clip, radii, normals):
     """(M, 3): from each disc's centre to the centroid of what clipping left of it (0 for uncut discs).
 
-    The cut disc {|p - c| <= r, (p - c).u <= D} has first moment -(2/3) (r^2 - D^2)^(3/2) along u.
+    ``clip`` is (M, 4) (one chord) or (M, K, 4); see ``region_moments``.
     """
     M = len(radii)
     off = np.zeros((M, 3))
     if clip is None or M == 0:
         return off
-    r = np.asarray(radii, dtype=np.float64)
-    D = np.minimum(clip[:, 3], r)
-    cut = (clip[:, 3] < 1e29) & (D < r) & (r > 0)
-    if not cut.any():
-        return off
-    area = clipped_area(r[cut], D[cut])
-    moment = -(2.0 / 3.0) * np.clip(r[cut] ** 2 - D[cut] ** 2, 0.0, None) ** 1.5
-    u = clip[cut, :3] - np.einsum("ij,ij->i", clip[cut, :3], normals[cut])[:, None] * normals[cut]
-    off[cut] = u * (moment / np.maximum(area, 1e-300))[:, None]
+    area, moment = region_moments(radii, clip, normals)
+    ok = area > 0
+    off[ok] = moment[ok] / area[ok, None]
     return off
 
 

@@ -51,17 +51,6 @@ def _grid(rng, M, K):
     return (cells[pick] + rng.random((M, K, 2))) / g
 
 
-def own_side(inward, scale, rel=1e-6):
-    """(M, 3) unit in-plane directions into each point's own faces, 0 where ``inward`` is shorter than
-    ``rel`` x ``scale`` (a point inside its surface, or no data): see ``_visible``."""
-    if inward is None:
-        return None
-    w = np.asarray(inward, dtype=np.float64)
-    ln = np.linalg.norm(w, axis=1)
-    ok = ln > rel * np.maximum(np.asarray(scale, dtype=np.float64), 1e-300)
-    return np.where(ok[:, None], w / np.where(ok, ln, 1.0)[:, None], 0.0)
-
-
 SIDE_STEP = 20.0  # the origin's step into its own faces, in eps: past the 10 eps near-hit tolerance
 
 
@@ -69,7 +58,7 @@ def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
     """Shadow rays from x toward points y (dist finite) or along directions (dist inf).
 
     The origin is pushed eps along n and, where ``side`` (unit, in-plane, towards the point's own faces;
-    see ``own_side``) is given, SIDE_STEP eps along it. A point on a contact line (a floor's vertex at the
+    see ``discs.own_side``) is given, SIDE_STEP eps along it. A point on a contact line (a floor's vertex at the
     foot of a wall, a wall's at the floor, a texel sampled on that edge) has the other surface passing
     through it; its light is the limit from its own side, from inside the faces it belongs to, and the
     step puts the origin there: a ray into the wall then meets it at t >= SIDE_STEP eps (the distance to a
@@ -112,7 +101,7 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
     emitters ``which`` (indices), and the variance of its channel mean (from the samples' spread).
 
     ``tracer`` is an ``EmbreeTracer`` of the scene; ``eps`` the offset of the shadow rays' origins;
-    ``side`` (M, 3) the points' unit in-plane directions into their own faces (``own_side``), for the
+    ``side`` (M, 3) the points' unit in-plane directions into their own faces (``discs.own_side``), for the
     points on contact lines (see ``_visible``).
     """
     M = len(centers)

@@ -70,6 +70,19 @@ class DiscSet:
         return len(self.radii)
 
 
+def own_side(inward, scale, rel=1e-6):
+    """(M, 3) unit in-plane directions into each disc's own faces (from ``DiscSet.inward``), 0 where
+    ``inward`` is shorter than ``rel`` x ``scale`` (a vertex inside its surface, where the faces around it
+    cancel, or no data). Shadow rays (direct.py) and disc clipping (clipping.py) take a point on a contact
+    line from this side."""
+    if inward is None:
+        return None
+    w = np.asarray(inward, dtype=np.float64)
+    ln = np.linalg.norm(w, axis=1)
+    ok = ln > rel * np.maximum(np.asarray(scale, dtype=np.float64), 1e-300)
+    return np.where(ok[:, None], w / np.where(ok, ln, 1.0)[:, None], 0.0)
+
+
 def vertex_spacing(positions, edges):
     """Mean length of the edges at each vertex (NaN for vertices with none)."""
     V = len(positions)

@@ -10,7 +10,7 @@ from its front side. The crossing predicate is the same for every backend:
         0 < t <= L_i * (1 + end_tolerance)             (within the segment)
                  + reach_j / max(-dot(d_i, n_j), 0.1)
         |o_i + t d_i - c_j|^2 <= r_j^2                 (inside the disc)
-        dot(o_i + t d_i - c_j, u_j) <= D_j             (on this side of the clip chord)
+        dot(o_i + t d_i - c_j, u_jk) <= D_jk  for all k (on this side of every clip chord)
 
 ``reach`` (per disc, default 0) is for discs on concave surfaces: there the
 tangent disc lies up to r^2/(2R) *behind* the surface, so a segment that ends
@@ -18,8 +18,9 @@ on the surface near the disc never gets to its plane. With ``reach_j`` set to
 that gap, a segment ending within the disc's footprint is carried on to the
 plane. The cosine is clamped at 0.1 so grazing rays are not carried far.
 
-``clip`` (per disc (u_j, D_j), default none) cuts the disc by a chord, where a
-wall meets or crosses it (see clipping.py); D_j = 1e30 leaves a disc whole.
+``clip`` (per disc K chords (u_jk, D_jk), default none) cuts the disc by a
+chord for every wall that meets or crosses it (see clipping.py); D_jk = 1e30
+is no chord.
 
 ``end_tolerance`` (relative, default 1e-4) exists for the common case of a
 photon segment that *ends* on the surface the disc lies on: rounding puts the
@@ -122,21 +123,28 @@ def segment_box_window(o, d, t_end, lo, hi):
 
 
 def validate_clip(clip, M):
-    """None, or a float64 (M, 4) array of clip chords (unit u, D)."""
+    """None, or a float64 (M, K, 4) array of clip chords (unit u, D), K >= 1; (M, 4) is one chord per disc.
+
+    Chord slots no disc uses (D >= 1e29 everywhere) are dropped.
+    """
     if clip is None:
         return None
     a = np.asarray(clip, dtype=np.float64)
-    if a.shape != (M, 4):
-        raise EstimatorError(f"clip must have shape ({M}, 4), got {a.shape}")
+    if a.ndim == 2:
+        a = a[:, None, :]
+    if a.ndim != 3 or a.shape[0] != M or a.shape[2] != 4:
+        raise EstimatorError(f"clip must have shape ({M}, 4) or ({M}, K, 4), got {a.shape}")
     if a.size and not np.all(np.isfinite(a)):
         raise EstimatorError("clip must be finite (use a large D for no clip)")
-    return a if a.size and a[:, 3].min() < 1e29 else None
+    a = a[:, (a[:, :, 3] < 1e29).any(axis=0)] if a.size else a
+    return a if a.size else None
 
 
 def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None):
     """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k], clip[k]).
 
-    All arguments broadcast; returns a boolean array.
+    All arguments broadcast; returns a boolean array. ``clip[k]`` is one chord (4,) or K chords (K, 4):
+    with K chords, give ``clip`` all the dimensions of the broadcast rows (one more than ``o``'s).
     """
     dn = np.einsum("...i,...i->...", d, n)
     front = dn < 0.0
@@ -149,7 +157,10 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
     p = o + t[..., None] * d - c
     ok &= np.einsum("...i,...i->...", p, p) <= r * r
     if clip is not None:
-        ok &= np.einsum("...i,...i->...", p, clip[..., :3]) <= clip[..., 3]
+        clip = np.asarray(clip)
+        if clip.ndim <= p.ndim:  # one chord per disc, (..., 4)
+            clip = clip[..., None, :]
+        ok &= np.all(np.einsum("...i,...ki->...k", p, clip[..., :3]) <= clip[..., 3], axis=-1)
     return ok
 
 
@@ -383,7 +394,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     backend : "cpu" (grid, default), "brute" (all pairs) or "gpu" (moderngl).
     end_tolerance : relative tolerance at the segment's end, see the module doc.
     reach : optional (M,) per-disc carry-on distance for concave surfaces, see the module doc.
-    clip : optional (M, 4) per-disc chord (unit in-plane u, distance D), see the module doc.
+    clip : optional (M, 4) or (M, K, 4) per-disc chords (unit in-plane u, distance D), see the module doc.
     options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns

@@ -81,12 +81,22 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
     entries[:, 8] = hi_p[j].view(np.float32)
     entries[:, 9] = j.astype(np.uint32).view(np.float32)
     entries[:, 10] = 0.0 if prep.reach is None else prep.reach.astype(np.float32)[j]
-    if prep.clip is None:
+    chords = _chords(prep)
+    if chords is None:
         entries[:, 15] = 1e30
     else:
-        entries[:, 12:16] = prep.clip.astype(np.float32)[j]
+        entries[:, 12:16] = chords[j, 0]
     gc.grid_cache = (key, grid, entries, _normal_cones(grid, n64))
     return grid, entries, gc.grid_cache[3]
+
+
+def _chords(prep):
+    """The clip chords as float32 (M, K, 4), or None: the first is inline in each cell entry, the others
+    (K - 1 per disc, in disc order) in their own buffer, read only for a crossing inside the first."""
+    if prep.clip is None:
+        return None
+    c = np.asarray(prep.clip, np.float32)
+    return c[:, None, :] if c.ndim == 2 else c
 
 
 def _normal_cones(grid, n, margin=1e-4):
@@ -164,12 +174,16 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         buf(grid.cell_start.astype(np.uint32), 6)
         buf(entries, 7)
         buf(cones, 9)
+        chords = _chords(prep)
+        extra = np.zeros((0, 4), np.float32) if chords is None else chords[:, 1:].reshape(-1, 4)
+        buf(extra, 10)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["extra_end"].value = float(prep.extra_end)
         prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
+        prog["extra_chords"].value = 0 if chords is None else chords.shape[1] - 1
         ctx.finish()
         T["upload_s"] = time.perf_counter() - t
         t = time.perf_counter()

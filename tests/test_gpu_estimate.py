@@ -86,7 +86,8 @@ def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANC
             amb_dn = np.abs(dn) <= ddn
             loose_m = amb_dn | ((dn < 0) & (t > -(dt + K * U * S)) & (t <= LL + de) & (q <= rr + dq))
             if clip is not None:
-                cl = np.einsum("ijk,jk->ij", p, clip[:, :3]) - clip[None, :, 3]
+                ch = clip if clip.ndim == 3 else clip[:, None]  # (M, K, 4): every chord must pass
+                cl = (np.einsum("ijk,jmk->ijm", p, ch[..., :3]) - ch[None, :, :, 3]).max(axis=2)
                 tight_m &= cl <= -dq
                 loose_m &= amb_dn | (cl <= dq)
         exact = estimate.crossing_mask(oo, dd, L[s:s + step, None], c[None], n[None], rr, end_tolerance,

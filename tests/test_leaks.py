@@ -28,7 +28,9 @@ def room(x0, W, H, n, thick, opening=None, albedo=0.0, bake_names=("floor",)):
     """A closed box room over [x0, x0 + W] x [0, W] x [0, H], a grid of n cells per W (walls: per side).
 
     Returns (parts to bake {name: MeshArrays}, triangles of the whole room). ``opening`` ((lo, hi) in
-    x, y) cuts a hole in the ceiling, a plane of no thickness; walls have an outer face ``thick`` out.
+    x, y) cuts a hole in the ceiling. Walls and ceiling have an outer face ``thick`` out (none for 0: a
+    room of planes), the ceiling's covering the walls' tops, and the opening then has four sides; the
+    floor is a plane, with nothing under it.
     """
     m = max(1, round(n * H / W))
     X, Y, Z = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
@@ -50,14 +52,28 @@ def room(x0, W, H, n, thick, opening=None, albedo=0.0, bake_names=("floor",)):
         tris.append(t)
         if name in bake_names:
             parts[name] = mesh
-    # Outer faces of the walls (facing out), spanning the wall's height; none for walls of no thickness.
-    for org, u, v in () if thick <= 0 else (
-        (o - thick * X - thick * Y, H * Z, (W + 2 * thick) * Y),
-        (o + (W + thick) * X - thick * Y, (W + 2 * thick) * Y, H * Z),
-        (o - thick * X - thick * Y, (W + 2 * thick) * X, H * Z),
-        (o - thick * X + (W + thick) * Y, H * Z, (W + 2 * thick) * X),
-    ):
-        tris.append(mesh_from("outer", *grid(org, u, v, 1, 1), albedo)[1])
+    if thick > 0:
+        T, S = thick, W + 2 * thick
+        b = o - T * X - T * Y
+        outer = [  # facing out
+            (b, H * Z, S * Y), (b + S * X, S * Y, H * Z), (b, S * X, H * Z), (b + S * Y, H * Z, S * X),
+        ]
+        for org, u, v in outer:
+            tris.append(mesh_from("outer", *grid(org, u, v, 1, 1), albedo)[1])
+        # The ceiling's top (facing up), over the walls' tops: a 3 x 3 grid of rectangles around the opening.
+        (lx, ly), (hx, hy) = opening if opening is not None else ((W / 3, W / 3), (2 * W / 3, 2 * W / 3))
+        xs, ys = x0 + np.array([-T, lx, hx, W + T]), np.array([-T, ly, hy, W + T])
+        X2, Y2 = np.meshgrid(xs, ys, indexing="ij")
+        P = np.column_stack([X2.ravel(), Y2.ravel(), np.full(16, H + T)])
+        idx = np.arange(16).reshape(4, 4)
+        quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+        if opening is not None:
+            quads = np.delete(quads, 4, axis=0)  # the middle one
+            lo = o + np.array([lx, ly, H])
+            for org, u, v in ((lo, T * Z, (hx - lx) * X), (lo, (hy - ly) * Y, T * Z),
+                              (lo + (hy - ly) * Y, (hx - lx) * X, T * Z), (lo + (hx - lx) * X, T * Z, (hy - ly) * Y)):
+                tris.append(mesh_from("side", *grid(org, u, v, 1, 1), albedo)[1])  # the opening's sides
+        tris.append(mesh_from("roof", P, quads, albedo)[1])
     return parts, np.concatenate(tris)
 
 
@@ -72,17 +88,20 @@ ELEV, AZIM, STRENGTH = math.radians(60.0), math.radians(30.0), 3.0
 TO_SUN = np.array([math.cos(ELEV) * math.cos(AZIM), math.cos(ELEV) * math.sin(AZIM), math.sin(ELEV)])
 
 
-def _sun_truth(P, normal):
+def _sun_truth(P, normal, thick=0.0):
     """E / pi of the sun at points P facing ``normal``: lit where the ray to the sun leaves through the
-    opening. The room is convex, so a ray from inside (or from its boundary, as the limit from inside)
-    that meets the ceiling's plane inside the opening stays inside the room until then; any other ray
-    meets a wall or the ceiling first."""
-    t = (H - P[:, 2]) / TO_SUN[2]
-    q = P[:, :2] + t[:, None] * TO_SUN[:2]
+    opening (crossing its bottom, z = H, and top, z = H + thick, inside it). The room is convex, so a ray
+    from inside (or from its boundary, as the limit from inside) that passes the opening stays inside the
+    room until then; any other ray meets a wall or the ceiling first. Returns (E / pi, the distance of
+    the crossings from the opening's edges)."""
     (lx, ly), (hx, hy) = OPEN
-    lit = (q[:, 0] > lx) & (q[:, 0] < hx) & (q[:, 1] > ly) & (q[:, 1] < hy)
-    margin = np.minimum.reduce([q[:, 0] - lx, hx - q[:, 0], q[:, 1] - ly, hy - q[:, 1]])
-    return STRENGTH * max(float(normal @ TO_SUN), 0.0) * lit / math.pi, np.abs(margin)
+    lit, margin = np.ones(len(P), bool), np.full(len(P), np.inf)
+    for z in (H, H + thick):
+        t = (z - P[:, 2]) / TO_SUN[2]
+        q = P[:, :2] + t[:, None] * TO_SUN[:2]
+        lit &= (q[:, 0] > lx) & (q[:, 0] < hx) & (q[:, 1] > ly) & (q[:, 1] < hy)
+        margin = np.minimum(margin, np.abs(np.minimum.reduce([q[:, 0] - lx, hx - q[:, 0], q[:, 1] - ly, hy - q[:, 1]])))
+    return STRENGTH * max(float(normal @ TO_SUN), 0.0) * lit / math.pi, margin
 
 
 def test_sun_outside_a_room_does_not_reach_its_contact_lines():
@@ -173,3 +192,184 @@ def test_lamps_outside_a_room_do_not_reach_its_floor(light, target):
         assert np.all(v == 0)
     edge = np.abs(c[:, 0] - W) < 1e-9
     assert edge.sum() >= 21 and np.all(v[edge] == 0)
+
+
+def _far_from_light(centers, t1, t2, r, lit):
+    """Points whose disc of radius r (in the plane spanned by t1, t2), grown by 5%, holds no lit point
+    (``lit(points)`` > 0), on a polar grid of 12 x 48 points per disc."""
+    rad = 1.05 * r * np.sqrt((np.arange(12) + 1.0) / 12)
+    ang = np.arange(48) * (2 * math.pi / 48)
+    a, b = (rad[:, None] * np.cos(ang)).ravel(), (rad[:, None] * np.sin(ang)).ravel()
+    pts = centers[:, None, :] + a[None, :, None] * t1 + b[None, :, None] * t2
+    return ~(lit(pts.reshape(-1, 3)).reshape(len(centers), -1) > 0).any(axis=1)
+
+
+def test_sunlit_room_by_photons_reads_no_sun_from_outside():
+    """The sunlit room, walls and ceiling 1 cm thick, direct light by photons, no bounces: only the sun's
+    first segments count, and inside the room those end on the patches the opening lights (on the floor
+    and the x = 0 wall).
+    Sun photons that miss the room fly on past it (kept as long segments) and cross the floor's and the
+    x = 0 wall's planes outside it. A disc farther than its radius from a lit patch reads exactly 0. At the
+    floor's and the wall's corners two walls (or a wall and the ceiling) meet under the disc, and it takes
+    both of them cut off: one chord leaves the quarter beyond the other, where the sun shines."""
+    thick = 0.01
+    parts, tris = room(0.0, W, H, 20, thick, OPEN, bake_names=("floor", "wall_x0"))
+    sun = SunLight(-TO_SUN, np.full(3, STRENGTH))
+    r = 0.15
+    rep = bake(_scene(tris, [sun]), [parts["floor"], parts["wall_x0"]],
+               BakeSettings(photons=200_000, backend="CPU", direct="photons", max_bounces=0, radius=r,
+                            recentre=False))
+    X, Y, Z = np.eye(3)
+    for k, (normal, t1, t2) in enumerate(((Z, X, Y), (X, Y, Z))):
+        c, v = rep.discs[k].centers, rep.values[k][:, 0]
+        far = _far_from_light(c, t1, t2, r, lambda p: _sun_truth(p, normal, thick)[0])
+        corner = np.sum(np.minimum(c - 0.0, np.array([W, W, H]) - c) < r, axis=1) >= 3  # two walls and a plane
+        assert (far & corner).sum() >= 3 * 4, k
+        assert np.all(v[far] == 0), (k, np.count_nonzero(v[far]), v[far].max())
+    # The floor's lit patch is read: its closed form, the sun's E / pi, within the noise of ~5,000 crossings.
+    # These vertices stand on the x = 0 wall (the patch runs on up it), their discs cut in half, all of the
+    # half inside the patch; without recentring (which extrapolates the patch's edge, 0.1 m on, to the
+    # centre) the value is the mean over the counted half: it checks that half's area.
+    c, v = rep.discs[0].centers, rep.values[0][:, 0]
+    off = -H / TO_SUN[2] * TO_SUN[:2]  # the opening's light on the floor: the opening moved along the sun
+    lo, hi = np.array(OPEN[0]) + off, np.array(OPEN[1]) + off
+    inner = np.all((c[:, :2] > lo + r) & (c[:, :2] < hi - r), axis=1)
+    assert inner.sum() >= 3
+    assert np.mean(v[inner]) == pytest.approx(STRENGTH * TO_SUN[2] / math.pi, rel=0.05)
+
+
+def test_dark_room_behind_a_thin_wall_is_exactly_dark():
+    """Two closed rooms of planes sharing a 1 cm wall (x = W and x = W + 0.01), a point light in the first,
+    grey surfaces, 4 bounces, direct light by shadow rays (the extension's defaults), the automatic
+    radius (about 0.2 m here, 20 times the wall): every vertex of the second room reads exactly 0. Its
+    discs near the shared wall reach through it, and at its corners and next to them they need two cuts:
+    the side wall or floor through the vertex, and the shared wall."""
+    names = ("floor", "ceiling", "wall_x0", "wall_x1", "wall_y0", "wall_y1")
+    lit, tris_a = room(0.0, W, H, 20, 0.0, albedo=0.5, bake_names=("floor",))
+    dark, tris_b = room(W + 0.01, W, H, 20, 0.0, albedo=0.5, bake_names=names)
+    scene = _scene(np.concatenate([tris_a, tris_b]), [PointLight(np.array([1.0, 1.0, 1.0]), np.full(3, 100.0))],
+                   albedo=0.5)
+    rep = bake(scene, [lit["floor"]] + [dark[k] for k in names],
+               BakeSettings(photons=100_000, backend="CPU", direct="shadow_rays", max_bounces=4))
+    assert rep.values[0].mean() > 0.5  # the lit room is lit
+    for k, name in enumerate(names):
+        v = rep.values[k + 1]
+        assert np.all(v == 0), (name, np.count_nonzero(v.any(axis=1)), v.max())
+
+
+def test_gpu_compute_counts_every_chord_as_the_reference():
+    """Discs cut by up to three chords each (random, some unused): the GPU's compute mode counts the pairs
+    the float64 reference counts, within the float32 ambiguity band of test_gpu_estimate (each chord's
+    comparison has the radius test's error bound there)."""
+    from test_gpu_estimate import check, reach_clip_scene, unit
+    from detp_bake.gpu import context as gpu_context
+    from detp_bake.gpu import estimate as gpu_estimate
+
+    try:
+        gpu_context.GPUContext.get()
+    except gpu_context.GPUUnavailable as e:
+        pytest.skip(f"no GL 4.3 EGL context: {e}")
+    rng = np.random.default_rng(5)
+    args, _, _ = reach_clip_scene(rng)
+    n, r = args[5], args[6]
+    M = len(r)
+    u = unit(rng.normal(size=(M, 3, 3)))
+    u = unit(u - np.einsum("mkj,mj->mk", u, n)[..., None] * n[:, None])
+    D = np.where(rng.random((M, 3)) < 0.7, rng.uniform(0.0, 1.0, (M, 3)) * r[:, None], 1e30)
+    clip = np.concatenate([u, D[..., None]], axis=2)
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", clip=clip)
+    tight, loose, brute = check(g, *args, clip=clip)
+    one = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", clip=clip[:, :1]), *args,
+                clip=clip[:, :1])[2]
+    assert (brute < one - 1e-9).sum() > 20  # the second and third chords cut what the first kept
+    np.testing.assert_allclose(estimate_flux(*args, clip=clip), brute, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(estimate_flux(*args, clip=clip, backend="cpu"), brute, rtol=1e-12, atol=1e-12)
+
+
+def estimate_flux(*args, clip=None, backend="brute"):
+    from detp_bake.detp_addon.estimate import disc_flux
+
+    return disc_flux(*args, backend=backend, clip=clip)
+
+
+def _walls_case(rng, nwalls, through):
+    """A disc of radius 1 at the origin, facing +z, and ``nwalls`` vertical walls (20 m squares) around it:
+    ``through`` of them through the centre, the others at a distance in [0.05, 0.97] (the centre on
+    their u <= D side). Returns (triangles, face normals, wall (u, D) rows, inward)."""
+    ang = rng.uniform(0, 2 * math.pi, nwalls)
+    if through == 2:  # two walls through a corner vertex: their normals at least 60 degrees apart
+        ang[1] = ang[0] + rng.uniform(math.radians(60), math.radians(150)) * rng.choice([-1, 1])
+    u = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(nwalls)])
+    D = np.where(np.arange(nwalls) < through, 0.0, rng.uniform(0.05, 0.97, nwalls))
+    tris = []
+    for k in range(nwalls):
+        a = np.cross(u[k], [0, 0, 1.0]) * 10.0
+        p0 = D[k] * u[k]
+        q = [p0 - a + [0, 0, -5], p0 + a + [0, 0, -5], p0 + a + [0, 0, 5], p0 - a + [0, 0, 5]]
+        tris += [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]
+    tris = np.array(tris, float)
+    fn = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    inward = -u[:through].sum(axis=0) if through else np.zeros(3)
+    return tris, fn, np.column_stack([u, D]), inward
+
+
+def _counted(p, clip, r):
+    """The estimator's clip predicate at in-plane points p (from the centre) of one disc."""
+    from detp_bake.detp_addon.estimate import crossing_mask
+
+    o = p + np.array([0, 0, 1.0])
+    dn = np.tile([0, 0, -1.0], (len(p), 1))
+    return crossing_mask(o, dn, 2.0, np.zeros(3), np.array([0, 0, 1.0]), r, clip=clip[None])
+
+
+def test_corner_clipping_is_exact_against_visibility_from_the_centre():
+    """Random plane walls around a disc, 1 to 4 of them, none, one or two through its centre (a vertex at
+    the foot of a wall, or in a corner): a crossing point is counted iff it is within r and visible from
+    the centre, seen from the disc's own side (the brute-force predicate: a ray from the centre, nudged
+    1e-6 into its own faces, to the point, that nothing stops). Points within 1e-4 of a wall are left out
+    (float32 hits). The area the estimate divides by is the counted area, and the centroid recentring uses
+    is the counted region's: midpoint quadrature on a 700 x 700 grid (h = 0.003), whose error on a
+    curved boundary is a lattice-count error of about (r / h)^(2/3) cells, ~4e-4 here: within 1e-3.
+    Leaving out the chord-chord break points of the area integral puts 3 of these cases off by 1e-2 or
+    more; dropping any one chord, by more."""
+    from detp_bake.detp_addon.clipping import clip_discs
+    from detp_bake.detp_addon.photons import EmbreeTracer
+
+    rng = np.random.default_rng(11)
+    from detp_bake.detp_addon.clipping import centroid_offsets
+
+    h = 2.0 / 700
+    g = (np.arange(700) + 0.5) * h - 1.0
+    GX, GY = np.meshgrid(g, g, indexing="ij")
+    grid_pts = np.column_stack([GX.ravel(), GY.ravel(), np.zeros(GX.size)])
+    cases = 0
+    for nwalls in (1, 2, 3, 4):
+        for through in (0, 1, 2):
+            if through > nwalls:
+                continue
+            for _ in range(2):
+                tris, fn, walls, inward = _walls_case(rng, nwalls, through)
+                tracer = EmbreeTracer(Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3))))
+                clip, rad, area = clip_discs(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(1), None,
+                                             tracer.intersect, fn, inward[None] if through else None)
+                assert rad[0] == 1.0  # every wall found: no fallback shrink
+                p = np.column_stack([rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)])
+                dist_wall = np.abs(p @ walls[:, :3].T - walls[:, 3]).min(axis=1)
+                keep = (dist_wall > 2e-3) & (np.abs(np.linalg.norm(p, axis=1) - 1) > 1e-4)
+                p = p[keep]
+                o = 1e-3 * inward / max(np.linalg.norm(inward), 1e-300)
+                w = p - o
+                L = np.linalg.norm(w, axis=1)
+                t, prim = tracer.intersect(np.broadcast_to(o, p.shape).copy(), w / L[:, None])
+                visible = (np.linalg.norm(p, axis=1) <= 1.0) & ((prim < 0) | (t >= L))
+                counted = _counted(p, clip[0], 1.0)
+                assert np.array_equal(counted, visible), (nwalls, through, int((counted != visible).sum()))
+                inside = _counted(grid_pts, clip[0], 1.0)
+                quad = inside.sum() * h * h
+                assert abs(quad - area[0]) < 1e-3, (nwalls, through, quad, area[0])
+                cen = grid_pts[inside].mean(axis=0)
+                off = centroid_offsets(clip, rad, np.array([[0, 0, 1.0]]))[0]
+                assert np.abs(cen - off).max() < 1e-3, (nwalls, through, cen, off)
+                cases += 1
+    assert cases == 22

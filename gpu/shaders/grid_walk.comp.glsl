@@ -28,6 +28,8 @@ struct Entry {            // one (cell, disc) listing, the disc's data inline
     uvec4 hij;            // cell box hi packed (x), disc index (y), reach (z, float bits)
     vec4 clip;            // clip chord: counted only where dot(p - c, clip.xyz) <= clip.w
 };
+// A disc cut by several walls has more chords: the first in its entries, the others in ClipMore
+// (extra_chords per disc, in disc order), all of which a counted crossing must pass.
 
 layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
 layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
@@ -37,6 +39,7 @@ layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
 layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
 layout(std430, binding = 9) readonly buffer Cone { vec4 cell_cone[]; };  // per cell: n_c (xyz), s_c (w)
+layout(std430, binding = 10) readonly buffer ClipMore { vec4 clip_more[]; };  // chords 2.. per disc
 
 uniform uint piece_end;    // one past the last piece of this dispatch
 uniform uint piece_offset;
@@ -45,6 +48,7 @@ uniform float inv_h;
 uniform ivec3 res;
 uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
 uniform float reach_min_cos;
+uniform uint extra_chords;    // chords per disc in ClipMore
 
 ivec3 unpack_cell(uint v) {
     return ivec3(int(v & 1023u), int((v >> 10) & 1023u), int((v >> 20) & 1023u));
@@ -98,6 +102,12 @@ void main() {
             vec3 q = t * d - w;
             if (dot(q, q) <= cw.w && dot(q, cell_entry[k].clip.xyz) <= cell_entry[k].clip.w) {
                 uint j = hij.y;
+                bool cut = false;
+                for (uint e = 0u; e < extra_chords; ++e) {
+                    vec4 ch = clip_more[j * extra_chords + e];
+                    if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
+                }
+                if (cut) continue;
                 for (int ch = 0; ch < CHANNELS; ++ch) {
                     int v = ray_q[i * uint(CHANNELS) + uint(ch)];
                     if (v == 0) continue;

@@ -30,7 +30,7 @@ import blender_util as U  # noqa: E402
 pytestmark = pytest.mark.usefixtures("registered")
 
 OPENING = 0.4  # half-width of the ceiling opening of scenes.interior_sun_opening
-CEILING = 3.0
+CEILING = (3.0, 3.15)  # the slabs' underside and top: a ray through the opening clears both
 
 
 def _bake(objs, tmp_path=None, **props):
@@ -69,11 +69,14 @@ def _sun_room(**kw):
 
 
 def _patch_distance(P, d):
-    """Signed distance (in the opening's plane, > 0 outside) of where each point's ray to the sun crosses the
-    ceiling from the edge of the opening: < 0 lit, > 0 in shadow."""
-    s = (CEILING - P[:, 2]) / -d[2]
-    q = P[:, :2] - s[:, None] * d[:2]
-    return np.abs(q).max(axis=1) - OPENING
+    """Signed distance (in the opening's planes, > 0 outside) of where each point's ray to the sun crosses the
+    slabs' underside and top from the edge of the opening, the larger of the two: < 0 lit, > 0 in shadow."""
+    out = []
+    for z in CEILING:
+        s = (z - P[:, 2]) / -d[2]
+        q = P[:, :2] - s[:, None] * d[:2]
+        out.append(np.abs(q).max(axis=1) - OPENING)
+    return np.maximum(*out)
 
 
 def test_sun_through_opening_direct_is_exact_at_contact_lines():
@@ -87,12 +90,13 @@ def test_sun_through_opening_direct_is_exact_at_contact_lines():
         n = np.array(o.data.polygons[0].normal) @ np.array(o.matrix_world)[:3, :3].T
         v = U.point_values(o, "DETP_Lighting")[:, 0]
         g = _patch_distance(P, d)
-        # The penumbra in the opening's plane is the sun's angle x the distance to it (at most 3/cos m).
-        pen = sun.data.angle * (CEILING - P[:, 2]) / -d[2] + 1e-3
+        # The penumbra in the opening's plane is the sun's angle x the distance to it (at most 3.15/cos m).
+        pen = sun.data.angle * (CEILING[1] - P[:, 2]) / -d[2] + 1e-3
         dark, lit = g > pen, g < -pen
         truth = sun.data.energy * max(-(d @ n), 0.0) / math.pi
         assert np.all(v[dark] == 0), (o.name, int((v[dark] != 0).sum()), v[dark].max(), P[dark][v[dark] != 0][:5])
-        assert np.allclose(v[lit], truth, rtol=1e-6, atol=0), o.name
+        # The sun's samples spread over its cone (angle a), so cos varies by up to tan(theta) a / 2 < a here.
+        assert np.allclose(v[lit], truth, rtol=sun.data.angle, atol=0), (o.name, v[lit] / truth)
         n_lit, n_dark = n_lit + lit.sum(), n_dark + dark.sum()
     assert n_lit > 10 and n_dark > 500
 

@@ -259,17 +259,17 @@ def panel(name, origin, u, v, spacing, mat, hole=None, collection=None):
     nu = max(1, int(round(np.linalg.norm(u) / spacing)))
     nv = max(1, int(round(np.linalg.norm(v) / spacing)))
     fu, fv = np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1)
-    if hole is not None:  # the hole's border on grid lines
-        fu = np.unique(np.concatenate([fu, hole[:2]]))
-        fv = np.unique(np.concatenate([fv, hole[2:]]))
+    if hole is not None:  # the hole's border snapped to the nearest grid lines (no sliver faces)
+        hole = (fu[np.abs(fu - hole[0]).argmin()], fu[np.abs(fu - hole[1]).argmin()],
+                fv[np.abs(fv - hole[2]).argmin()], fv[np.abs(fv - hole[3]).argmin()])
     me = bpy.data.meshes.new(name)
     bm = bmesh.new()
     uvl = bm.loops.layers.uv.new("UVMap")
     verts = [[bm.verts.new(o + a * u + b * v) for b in fv] for a in fu]
     for i in range(len(fu) - 1):
         for j in range(len(fv) - 1):
-            if hole is not None and hole[0] <= fu[i] and fu[i + 1] <= hole[1] and hole[2] <= fv[j] \
-                    and fv[j + 1] <= hole[3]:
+            if hole is not None and hole[0] - 1e-9 <= fu[i] and fu[i + 1] <= hole[1] + 1e-9 \
+                    and hole[2] - 1e-9 <= fv[j] and fv[j + 1] <= hole[3] + 1e-9:
                 continue
             f = bm.faces.new((verts[i][j], verts[i + 1][j], verts[i + 1][j + 1], verts[i][j + 1]))
             for loop, (a, b) in zip(f.loops, ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))):
@@ -279,7 +279,7 @@ def panel(name, origin, u, v, spacing, mat, hole=None, collection=None):
     bm.free()
     me.materials.append(mat)
     ob = bpy.data.objects.new(name, me)
-    ob["uv_hole"] = list(hole) if hole is not None else []
+    ob["uv_hole"] = [float(x) for x in hole] if hole is not None else []
     (collection or bpy.context.scene.collection).objects.link(ob)
     return ob
 

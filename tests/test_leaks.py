@@ -325,51 +325,46 @@ def _counted(p, clip, r):
 
 def test_corner_clipping_is_exact_against_visibility_from_the_centre():
     """Random plane walls around a disc, 1 to 4 of them, none, one or two through its centre (a vertex at
-    the foot of a wall, or in a corner): a crossing point is counted iff it is within r and visible from
-    the centre, seen from the disc's own side (the brute-force predicate: a ray from the centre, nudged
-    1e-6 into its own faces, to the point, that nothing stops). Points within 1e-4 of a wall are left out
-    (float32 hits). The area the estimate divides by is the counted area, and the centroid recentring uses
-    is the counted region's: midpoint quadrature on a 700 x 700 grid (h = 0.003), whose error on a
-    curved boundary is a lattice-count error of about (r / h)^(2/3) cells, ~4e-4 here: within 1e-3.
-    Leaving out the chord-chord break points of the area integral puts 3 of these cases off by 1e-2 or
-    more; dropping any one chord, by more."""
-    from detp_bake.detp_addon.clipping import clip_discs
+    the foot of a wall, or in a corner), 264 cases: a crossing point is counted iff it is within r and
+    visible from the centre, seen from the disc's own side (the brute-force predicate: a ray to the point
+    from the centre nudged 1e-3 into its own faces, that nothing stops). Points within 2e-3 of a wall
+    are left out (the nudge, float32 hits). Without the check of the region's corners (clipping.py) about
+    5% of such cases leak, a wall that meets another at a small angle slipping between the probes.
+
+    The area the estimate divides by is the counted area, and the centroid recentring uses is the
+    counted region's, in the first 22 cases: midpoint quadrature on a 700 x 700 grid (h = 0.003), whose
+    error on a curved boundary is a lattice-count error of about (r / h)^(2/3) cells, ~4e-4 here:
+    within 1e-3."""
+    from detp_bake.detp_addon.clipping import centroid_offsets, clip_discs
     from detp_bake.detp_addon.photons import EmbreeTracer
 
     rng = np.random.default_rng(11)
-    from detp_bake.detp_addon.clipping import centroid_offsets
-
     h = 2.0 / 700
     g = (np.arange(700) + 0.5) * h - 1.0
     GX, GY = np.meshgrid(g, g, indexing="ij")
     grid_pts = np.column_stack([GX.ravel(), GY.ravel(), np.zeros(GX.size)])
-    cases = 0
-    for nwalls in (1, 2, 3, 4):
-        for through in (0, 1, 2):
-            if through > nwalls:
-                continue
-            for _ in range(2):
-                tris, fn, walls, inward = _walls_case(rng, nwalls, through)
-                tracer = EmbreeTracer(Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3))))
-                clip, rad, area = clip_discs(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(1), None,
-                                             tracer.intersect, fn, inward[None] if through else None)
-                assert rad[0] == 1.0  # every wall found: no fallback shrink
-                p = np.column_stack([rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)])
-                dist_wall = np.abs(p @ walls[:, :3].T - walls[:, 3]).min(axis=1)
-                keep = (dist_wall > 2e-3) & (np.abs(np.linalg.norm(p, axis=1) - 1) > 1e-4)
-                p = p[keep]
-                o = 1e-3 * inward / max(np.linalg.norm(inward), 1e-300)
-                w = p - o
-                L = np.linalg.norm(w, axis=1)
-                t, prim = tracer.intersect(np.broadcast_to(o, p.shape).copy(), w / L[:, None])
-                visible = (np.linalg.norm(p, axis=1) <= 1.0) & ((prim < 0) | (t >= L))
-                counted = _counted(p, clip[0], 1.0)
-                assert np.array_equal(counted, visible), (nwalls, through, int((counted != visible).sum()))
-                inside = _counted(grid_pts, clip[0], 1.0)
-                quad = inside.sum() * h * h
-                assert abs(quad - area[0]) < 1e-3, (nwalls, through, quad, area[0])
-                cen = grid_pts[inside].mean(axis=0)
-                off = centroid_offsets(clip, rad, np.array([[0, 0, 1.0]]))[0]
-                assert np.abs(cen - off).max() < 1e-3, (nwalls, through, cen, off)
-                cases += 1
-    assert cases == 22
+    combos = [(nw, th) for nw in (1, 2, 3, 4) for th in (0, 1, 2) if th <= nw]
+    for case in range(24 * len(combos)):
+        nwalls, through = combos[case % len(combos)]
+        tris, fn, walls, inward = _walls_case(rng, nwalls, through)
+        tracer = EmbreeTracer(Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3))))
+        clip, rad, area = clip_discs(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.ones(1), None,
+                                     tracer.intersect, fn, inward[None] if through else None)
+        assert rad[0] == 1.0, case  # every wall found: no fallback shrink
+        p = np.column_stack([rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)])
+        dist_wall = np.abs(p @ walls[:, :3].T - walls[:, 3]).min(axis=1)
+        p = p[(dist_wall > 2e-3) & (np.abs(np.linalg.norm(p, axis=1) - 1) > 1e-4)]
+        o = 1e-3 * inward / max(np.linalg.norm(inward), 1e-300)
+        w = p - o
+        L = np.linalg.norm(w, axis=1)
+        t, prim = tracer.intersect(np.broadcast_to(o, p.shape).copy(), w / L[:, None])
+        visible = (np.linalg.norm(p, axis=1) <= 1.0) & ((prim < 0) | (t >= L))
+        counted = _counted(p, clip[0], 1.0)
+        assert np.array_equal(counted, visible), (case, nwalls, through, int((counted != visible).sum()))
+        if case < len(combos) * 2:
+            inside = _counted(grid_pts, clip[0], 1.0)
+            quad = inside.sum() * h * h
+            assert abs(quad - area[0]) < 1e-3, (nwalls, through, quad, area[0])
+            cen = grid_pts[inside].mean(axis=0)
+            off = centroid_offsets(clip, rad, np.array([[0, 0, 1.0]]))[0]
+            assert np.abs(cen - off).max() < 1e-3, (nwalls, through, cen, off)

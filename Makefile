@@ -4,7 +4,26 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench wheels extension validate egl clean
+.PHONY: demo test test-313 test-313-run test-matrix bench wheels extension validate egl clean
+
+# The current Blender's Python: bpy 5.3.1 runs on Python 3.13 with numpy 2 (Blender 5.1 and later, and
+# Debian's 4.3). Found as `python3.13` on PATH if that one runs, else the newest pyenv 3.13.x
+# ($$PYENV_ROOT or ~/.pyenv). Name another with PYTHON313=/path/to/python3.13.
+ifeq ($(origin PYTHON313), undefined)
+PYTHON313 := $(shell for p in "$$(command -v python3.13)" \
+  $$(ls -d "$${PYENV_ROOT:-$$HOME/.pyenv}"/versions/3.13*/bin/python3.13 2>/dev/null | sort -rV); do \
+  [ -n "$$p" ] && "$$p" -c 'import sys, ensurepip; assert sys.version_info[:2] == (3, 13)' >/dev/null 2>&1 \
+  && { echo "$$p"; break; }; done)
+endif
+VENV313  := .venv313
+PY313    := $(VENV313)/bin/python
+STAMP313 := $(VENV313)/.installed
+# On Python 3.13 `make test` runs these (the whole suite runs on 3.11): the engine's closed forms and failure
+# cases, the GPU backend, the Blender-facing tests (operator, modal runner, lightmaps), the extension install
+# and bake, and one bake of the demo scene (tests/test_bake_blender.py::test_demo_writes_blend_and_timings).
+TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_failure_cases.py tests/test_sampling.py \
+  tests/test_direct.py tests/test_gpu_estimate.py tests/test_bake_blender.py tests/test_ui.py \
+  tests/test_lightmap.py tests/test_extension.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }
@@ -26,8 +45,27 @@ egl:
 demo: $(STAMP) egl
 	$(PY) -m detp_bake demo --out out
 
+$(STAMP313): requirements-313.txt pyproject.toml
+	@[ -n "$(PYTHON313)" ] || { echo "error: no Python 3.13 found (set PYTHON313=/path/to/python3.13)"; exit 2; }
+	$(PYTHON313) -m venv $(VENV313)
+	$(PY313) -m pip install -q --upgrade pip
+	$(PY313) -m pip install -q -r requirements-313.txt
+	$(PY313) -m pip install -q --no-deps -e .
+	touch $(STAMP313)
+
+# The whole suite on Python 3.11 (bpy 5.0.1, numpy 1.26), then TESTS_313 on Python 3.13 (bpy 5.3.1, numpy 2).
 test: $(STAMP) egl
 	$(PY) -m pytest -q tests
+	@$(MAKE) --no-print-directory test-313
+
+test-313:
+	@if [ -z "$(PYTHON313)" ]; then \
+	  echo "skipped: the Python 3.13 / bpy 5.3.1 / numpy 2 tests: no Python 3.13 on PATH or under pyenv (set PYTHON313=...)"; \
+	else $(MAKE) --no-print-directory test-313-run; fi
+
+test-313-run: $(STAMP313) egl
+	$(PY313) -m pytest -q -p no:cacheprovider $(TESTS_313)
+
 
 bench: $(STAMP) egl
 	$(PY) bench/seed_table.py
@@ -39,6 +77,8 @@ bench: $(STAMP) egl
 # Without a venv here: make extension PY=/path/to/python (a Python 3.11 with bpy 5.0.1).
 WHEEL_PKGS      := moderngl==5.13.0 glcontext==3.1.0 embreex==4.4.0.post1 OpenEXR==3.5.3
 WHEEL_PLATFORMS := manylinux_2_28_x86_64 win_amd64 macosx_13_0_arm64
+# Python 3.11: Blender 4.2-5.0; Python 3.13: Blender 5.1 and later (and Debian's 4.3 build).
+WHEEL_PYTHONS   := 3.11 3.13
 VERSION         := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP             := dist/detp_bake-$(VERSION).zip
 BLENDER_EXT      = $$($(PY) -c "import glob, importlib.util, os; d = os.path.dirname(importlib.util.find_spec('bpy').origin); print(glob.glob(os.path.join(d, '*', 'scripts', 'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))[0])")
@@ -52,10 +92,10 @@ wheels: $(NEED_VENV)
 	@missing=0; for w in $(MANIFEST_WHEELS); do [ -f "$$w" ] || missing=1; done; \
 	if [ $$missing = 0 ]; then echo "wheels: all $(words $(MANIFEST_WHEELS)) present"; exit 0; fi; \
 	mkdir -p wheels; \
-	for plat in $(WHEEL_PLATFORMS); do for pkg in $(WHEEL_PKGS); do \
-	  $(PY) -m pip download -q --only-binary=:all: --no-deps --python-version 3.11 --platform $$plat -d wheels $$pkg \
-	    || { echo "error: no $$pkg wheel for $$plat"; exit 1; }; \
-	done; done; \
+	for py in $(WHEEL_PYTHONS); do for plat in $(WHEEL_PLATFORMS); do for pkg in $(WHEEL_PKGS); do \
+	  $(PY) -m pip download -q --only-binary=:all: --no-deps --python-version $$py --platform $$plat -d wheels $$pkg \
+	    || { echo "error: no $$pkg wheel for Python $$py on $$plat"; exit 1; }; \
+	done; done; done; \
 	for w in $(MANIFEST_WHEELS); do \
 	  [ -f "$$w" ] || { echo "error: $$w (listed in blender_manifest.toml) was not downloaded"; missing=2; }; \
 	done; [ $$missing != 2 ]
@@ -70,4 +110,4 @@ validate: $(NEED_VENV)
 	$(PY) $(BLENDER_EXT) validate .
 
 clean:
-	rm -rf $(VENV) out dist build wheels *.egg-info
+	rm -rf $(VENV) $(VENV313) matrix out dist build wheels *.egg-info

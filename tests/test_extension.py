@@ -59,9 +59,18 @@ def test_manifest_and_zip_validate(extension_zip):
     wheels = [n for n in names if n.endswith(".whl")]
     assert sorted(wheels) == sorted(manifest_wheels())
     assert not any(os.path.basename(w).startswith("numpy") for w in wheels)  # Blender ships numpy
+    # Every dependency for every platform in the manifest, for Python 3.11 (Blender 4.2-5.0) and 3.13 (5.1+).
     for pkg in ("moderngl", "glcontext", "embreex", "openexr"):
         for plat in ("manylinux", "win_amd64", "macosx"):
-            assert any(os.path.basename(w).lower().startswith(pkg) and plat in w for w in wheels), (pkg, plat)
+            for tag in ("cp311", "cp313"):
+                assert any(os.path.basename(w).lower().startswith(pkg) and plat in w and f"-{tag}-" in w
+                           for w in wheels), (pkg, plat, tag)
+    # Blender admits the zip on the Python versions its CLI reads from the wheels' names (a zip with only cp311
+    # wheels is refused by Blender 5.1+: "This Python version (3.13) isn't compatible with (3.11)").
+    spec = importlib.util.spec_from_file_location("blender_ext_cli", blender_ext())
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert set(cli.python_versions_from_wheels(wheels)) == {(3, 11), (3, 13)}
     print(f"\nzip: {os.path.getsize(extension_zip) / 2 ** 20:.1f} MiB, {len(wheels)} wheels")
 
 

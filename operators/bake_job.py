@@ -36,7 +36,9 @@ class BakeJob:
     # Image target only.
     texels: list = field(default_factory=list)  # TexelDiscs per object
     uv_maps: list = field(default_factory=list)  # UV map name per object
-    created_uv: list = field(default_factory=list)  # (object, UV name, previously active UV) this bake made
+    # The UV maps this bake made, as (object name, mesh session_uid, UV name, previously active UV): names and
+    # ids, not references, which undo or loading a file would leave dangling while a modal bake runs.
+    created_uv: list = field(default_factory=list)
     margin: int = 16
     output_dir: str = ""
     warnings: list = field(default_factory=list)
@@ -64,7 +66,16 @@ def settings_from(props, prefs=None) -> BakeSettings:
 def prepare(context, objects=None) -> BakeJob:
     """Validate the selection and read the scene; raises ExtractError/SceneError with a user message."""
     props = context.scene.detp
+    if getattr(context, "mode", "OBJECT") != "OBJECT":
+        raise ExtractError("baking needs Object Mode: leave Edit Mode (Tab) and bake again; nothing was written")
     objects = list(context.selected_objects if objects is None else objects)
+    # Refused, not skipped: the selection says what to write, and a light in it is most often a slip (or the
+    # belief that selecting a light limits the bake to it); a bake that writes only part of what was selected
+    # would be a surprise. Lights light the bake whether they are selected or not.
+    lights = [o.name for o in objects if o.type == "LIGHT"]
+    if lights:
+        raise ExtractError(f"'{lights[0]}' is a light, not a mesh: only meshes are baked (lights light the bake "
+                           "whether selected or not): deselect it")
     check_bake_objects(objects)
     if props.target == "IMAGE_TEXTURES":
         return _prepare_images(context, props, objects)
@@ -101,7 +112,7 @@ def _prepare_images(context, props, objects) -> BakeJob:
             if name is None:
                 prev = obj.data.uv_layers.active.name if obj.data.uv_layers.active else None
                 name = lightmap.create_lightmap_uv(context, obj, int(props.resolution))
-                job.created_uv.append((obj, name, prev))
+                job.created_uv.append((obj.name, obj.data.session_uid, name, prev))
                 job.notes.add(f"'{obj.name}' had no UV map: created '{name}' with Smart UV Project")
             job.uv_maps.append(name)
         depsgraph = context.evaluated_depsgraph_get()
@@ -127,12 +138,23 @@ def _prepare_images(context, props, objects) -> BakeJob:
 
 
 def discard(job: BakeJob):
-    """Undo what ``prepare`` changed in the file (the UV maps it created); for failed or cancelled bakes."""
+    """Undo what ``prepare`` changed in the file (the UV maps it created); for every ending but success.
+
+    Safe to call more than once, and after the user renamed or deleted the objects, undid, or loaded another
+    file while the bake ran: each mesh is found again by its session id (a deleted one took its UV map along).
+    """
+    import bpy
+
     from . import lightmap
 
-    for obj, name, prev in reversed(job.created_uv):
-        lightmap.remove_uv(obj, name, prev)
-    job.created_uv = []
+    todo, job.created_uv = list(job.created_uv), []
+    if not todo:
+        return
+    meshes = {m.session_uid: m for m in bpy.data.meshes}
+    for _obj_name, uid, name, prev in reversed(todo):
+        me = meshes.get(uid)
+        if me is not None:
+            lightmap.remove_uv(me, name, prev)
 
 
 def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeReport:
@@ -223,7 +245,7 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
         s.update(images=job.images, exr=job.exrs, uv_maps=job.uv_maps, margin=job.margin,
                  resolution=[[t.width, t.height] for t in job.texels],
                  texels=[t.stats["texels"] for t in job.texels],
-                 created_uv_maps=[f"{o.name}:{n}" for o, n, _ in job.created_uv_done])
+                 created_uv_maps=[f"{o}:{n}" for o, _uid, n, _prev in job.created_uv_done])
     return json.dumps(s)
 
 

@@ -68,9 +68,8 @@ class DETP_OT_bake(bpy.types.Operator):
         if context.scene is None or not hasattr(context.scene, "detp"):
             cls.poll_message_set("No scene to bake")
             return False
-        if context.mode != "OBJECT":
-            cls.poll_message_set("Baking needs Object Mode")
-            return False
+        # Edit Mode is not refused here but by the bake itself, with a report the user sees in the status bar
+        # (a greyed-out button would say nothing until hovered).
         if _active is not None and _active.state in (_active.RUNNING, _active.DONE):
             cls.poll_message_set("A bake is running: wait for it or press Esc")
             return False
@@ -125,8 +124,8 @@ class DETP_OT_bake(bpy.types.Operator):
             log_line(f"note: {note}")
         try:
             self._runner = BakeRunner(job, log=log_line).start()
-        except OSError as exc:
-            self.report({"ERROR"}, f"Bake failed: cannot start the worker process: {exc}")
+        except OSError as exc:  # (start() has put the file back)
+            self.report({"ERROR"}, f"Bake failed: cannot start the worker process: {exc}; nothing was written")
             return {"CANCELLED"}
         _active = self._runner
         wm = context.window_manager
@@ -189,7 +188,7 @@ class DETP_OT_bake(bpy.types.Operator):
                 raise ExtractError("Blender left Object Mode during the bake; nothing was written")
             lines = r.finish()
         except (*USER_ERRORS, OSError) as exc:
-            r.cleanup()
+            r.cancel()  # (finish() has already put the file back if it raised; this covers the mode check)
             self._end(context)
             self.report({"ERROR"}, f"Bake failed: {exc}")
             return {"CANCELLED"}

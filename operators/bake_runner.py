@@ -18,6 +18,11 @@ tests drive it directly (modal operators cannot run headless).
   nothing), after checking that the objects still exist, are not in Edit
   Mode and have the topology they had when the bake started.
 
+Every ending but a successful ``finish()`` (``cancel()``, a worker that fails,
+a worker that cannot be started, a ``finish()`` that raises) calls
+``bake_job.discard``, which removes what ``prepare`` added to the file (the
+lightmap target's ``DETP_Lightmap`` UV maps), so the file is as it was.
+
 Reading Blender data (``bake_job.prepare``) and writing it happen on the main
 thread; only arrays cross the process boundary. The OpenGL context of the GPU
 backend is created in the worker, never in Blender's process.
@@ -124,18 +129,28 @@ class BakeRunner:
         self.lines: queue.Queue = queue.Queue()
         self.other_output: list[str] = []
         self._eof = False
+        self.finished = False  # finish() wrote the result
         self.t_start = self.t_worker_done = None
 
     # -- start ---------------------------------------------------------------
     def start(self):
+        """Start the worker; if that fails (OSError: no temporary folder, no Python to run), the job is
+        discarded and the error raised."""
         self.t_start = time.perf_counter()
-        self.tmp = tempfile.mkdtemp(prefix="detp_bake_")
-        self.job_path = os.path.join(self.tmp, "job.npz")
-        self.result_path = os.path.join(self.tmp, "result.npz")
-        jobio.save_job(self.job_path, self.job.scene, self.job.meshes, self.job.settings)
-        self.proc = subprocess.Popen(worker_command([self.job_path, self.result_path]), env=worker_env(),
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, encoding="utf-8", errors="replace", bufsize=1, **popen_kwargs())
+        try:
+            self.tmp = tempfile.mkdtemp(prefix="detp_bake_")
+            self.job_path = os.path.join(self.tmp, "job.npz")
+            self.result_path = os.path.join(self.tmp, "result.npz")
+            jobio.save_job(self.job_path, self.job.scene, self.job.meshes, self.job.settings)
+            self.proc = subprocess.Popen(worker_command([self.job_path, self.result_path]), env=worker_env(),
+                                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                         stderr=subprocess.STDOUT, text=True, encoding="utf-8", errors="replace",
+                                         bufsize=1, **popen_kwargs())
+        except BaseException as exc:
+            self.state = self.FAILED
+            self.error = f"cannot start the worker process: {exc}"
+            self._abandon()
+            raise
         self.reader = threading.Thread(target=_reader, args=(self.proc.stdout, self.lines), daemon=True)
         self.reader.start()
         self.state = self.RUNNING
@@ -187,7 +202,7 @@ class BakeRunner:
             if not self.error:
                 tail = "\n".join(self.other_output[-8:])
                 self.error = f"the worker process stopped (exit code {rc})" + (f":\n{tail}" if tail else "")
-            self.cleanup()
+            self._abandon()
         return self.state
 
     def wait(self, timeout=600.0, interval=0.02) -> str:
@@ -202,7 +217,12 @@ class BakeRunner:
 
     # -- cancel --------------------------------------------------------------
     def cancel(self):
-        """Stop the worker; nothing is written."""
+        """Stop the worker; nothing is written, and what ``prepare`` added to the file is removed.
+
+        After a successful ``finish()`` there is nothing left to stop or remove, and the state stays DONE.
+        """
+        if self.finished:
+            return
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             try:
@@ -211,7 +231,12 @@ class BakeRunner:
                 pass
         if self.state in (None, self.RUNNING, self.DONE):
             self.state = self.CANCELLED
+        self._abandon()
+
+    def _abandon(self):
+        """Every ending but success: the temporary files and what ``prepare`` added to the file go."""
         self.cleanup()
+        bake_job.discard(self.job)
 
     # -- finish --------------------------------------------------------------
     def current_objects(self):
@@ -240,11 +265,13 @@ class BakeRunner:
             self.report = jobio.load_report(self.result_path)
             self.job = dataclasses.replace(self.job, objects=self.current_objects())
             lines = bake_job.write(self.job, self.report)
-        except Exception:
+        except BaseException:
             self.state = self.FAILED
+            self._abandon()
             raise
         finally:
             self.cleanup()
+        self.finished = True
         self.fraction = 1.0
         self.message = "done"
         return lines

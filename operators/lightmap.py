@@ -30,6 +30,36 @@ def resolve_uv(obj, requested: str) -> str | None:
     return (uvs.active or uvs[0]).name
 
 
+# Attributes Edit Mode and the unwrap write that are the user's selection state, not geometry: the vertex, edge
+# and face selection, and the UV selection (Blender 4.x: per UV map ".vs."/".es."/".pn." layers).
+SELECTION_PREFIXES = (".select_", ".uv_select", ".vs.", ".es.", ".pn.")
+
+
+def _selection_snapshot(me):
+    out = {}
+    for a in me.attributes:
+        if a.name.startswith(SELECTION_PREFIXES) and a.data_type == "BOOLEAN":
+            buf = np.empty(len(a.data), dtype=bool)
+            a.data.foreach_get("value", buf)
+            out[a.name] = (a.domain, buf)
+    return out
+
+
+def _restore_selection(me, snap):
+    """Put the selection attributes back as ``snap`` had them (removing those the unwrap added)."""
+    for name in [a.name for a in me.attributes if a.name.startswith(SELECTION_PREFIXES)]:
+        if name not in snap:
+            a = me.attributes.get(name)
+            if a is not None:
+                me.attributes.remove(a)
+    for name, (domain, buf) in snap.items():
+        a = me.attributes.get(name)
+        if a is None:
+            a = me.attributes.new(name, "BOOLEAN", domain)
+        if len(a.data) == len(buf):
+            a.data.foreach_set("value", buf)
+
+
 def create_lightmap_uv(context, obj, resolution: int) -> str:
     """Unwrap ``obj`` with Blender's Smart UV Project into a new UV map; returns its name.
 
@@ -37,6 +67,7 @@ def create_lightmap_uv(context, obj, resolution: int) -> str:
     """
     me = obj.data
     old_active = me.uv_layers.active.name if me.uv_layers.active else None
+    selection = _selection_snapshot(me)  # the unwrap selects everything in Edit Mode: put it back after
     name = LIGHTMAP_UV
     k = 1
     while me.uv_layers.get(name) is not None:
@@ -62,10 +93,12 @@ def create_lightmap_uv(context, obj, resolution: int) -> str:
                                      island_margin=min(0.1, ISLAND_GAP_TEXELS / max(resolution, 8)),
                                      area_weight=0.0, correct_aspect=True, scale_to_bounds=False)
             bpy.ops.object.mode_set(mode="OBJECT")
+        _restore_selection(me, selection)
     except Exception as exc:
         if obj.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        remove_uv(obj, name, old_active)
+        remove_uv(me, name, old_active)
+        _restore_selection(me, selection)
         raise ExtractError(f"could not unwrap '{obj.name}' into a lightmap UV map: {exc}") from exc
     finally:
         obj.select_set(False)
@@ -80,9 +113,19 @@ def create_lightmap_uv(context, obj, resolution: int) -> str:
     return name
 
 
-def remove_uv(obj, name, restore_active=None):
-    """Remove the UV map ``name`` (one this bake created) and restore the active one."""
-    me = obj.data
+def remove_uv(me, name, restore_active=None):
+    """Remove the UV map ``name`` (one this bake created) from the mesh ``me`` and restore the active one.
+
+    In Edit Mode the edit mesh is changed (the mesh's own layers are rewritten from it when Edit Mode ends).
+    """
+    if me.is_editmode:
+        import bmesh
+
+        bm = bmesh.from_edit_mesh(me)
+        layer = bm.loops.layers.uv.get(name)
+        if layer is not None:
+            bm.loops.layers.uv.remove(layer)
+            bmesh.update_edit_mesh(me, loop_triangles=False, destructive=True)
     layer = me.uv_layers.get(name)
     if layer is not None:
         me.uv_layers.remove(layer)

@@ -77,6 +77,14 @@ class ColorAttributeWriter:
                 ca.render_color_index = st["render"]
 
 
+def _resize(img, w, h):
+    """Resize an image's pixels; a generated image also gets that generated size (it is regenerated at it)."""
+    if img.source == "GENERATED" and (img.generated_width, img.generated_height) != (w, h):
+        img.generated_width, img.generated_height = w, h
+    if tuple(img.size) != (w, h):
+        img.scale(w, h)
+
+
 class LightmapWriter:
     """Float images and OpenEXR files of baked lightmaps, all or nothing.
 
@@ -135,12 +143,13 @@ class LightmapWriter:
                     img.pixels.foreach_get(old)
                     images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name,
                                                     img.packed_file is not None)))
-                    if tuple(img.size) != (W, H):
-                        img.scale(W, H)
+                    # (The colour space first: setting it regenerates a generated image at its generated size.)
+                    img.colorspace_settings.name = "Non-Color"
+                    _resize(img, W, H)
                 else:
                     img = bpy.data.images.new(name, W, H, alpha=False, float_buffer=True)
                     images.append(("created", img, None))
-                img.colorspace_settings.name = "Non-Color"
+                    img.colorspace_settings.name = "Non-Color"
                 img.pixels.foreach_set(rgba.ravel())
                 img.update()
                 self.created_images.append(img.name)
@@ -172,10 +181,9 @@ class LightmapWriter:
                     bpy.data.images.remove(img)
                 else:
                     size, buf, cs, packed = old
-                    if tuple(img.size) != size:
-                        img.scale(*size)
-                    img.pixels.foreach_set(buf)
                     img.colorspace_settings.name = cs
+                    _resize(img, *size)
+                    img.pixels.foreach_set(buf)
                     if packed:
                         img.pack()
             for tmp in temps:

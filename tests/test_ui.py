@@ -128,10 +128,10 @@ def test_poll_refuses_bad_contexts():
     assert bpy.ops.detp.bake.poll()
     # No scene (the class method, as Blender calls it, with a context that has none).
     assert not DETP_OT_bake.poll(SimpleNamespace(scene=None, mode="OBJECT"))
-    # Edit mode.
+    # Edit mode: poll lets it run, so the click gets a report (test_endings.py); the bake refuses.
     bpy.ops.object.mode_set(mode="EDIT")
     try:
-        assert not bpy.ops.detp.bake.poll()
+        assert bpy.ops.detp.bake.poll()
         with pytest.raises(RuntimeError, match="Object Mode"):
             bpy.ops.detp.bake()
     finally:

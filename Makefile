@@ -18,12 +18,13 @@ endif
 VENV313  := .venv313
 PY313    := $(VENV313)/bin/python
 STAMP313 := $(VENV313)/.installed
-# On Python 3.13 `make test` runs these (the whole suite runs on 3.11): the engine's closed forms and failure
-# cases, the GPU backend, the Blender-facing tests (operator, modal runner, lightmaps), the extension install
-# and bake, and one bake of the demo scene (tests/test_bake_blender.py::test_demo_writes_blend_and_timings).
-TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_failure_cases.py tests/test_sampling.py \
-  tests/test_direct.py tests/test_gpu_estimate.py tests/test_bake_blender.py tests/test_ui.py \
-  tests/test_lightmap.py tests/test_extension.py
+# On Python 3.13 `make test` runs these (the whole suite runs on 3.11): the engine against closed forms and the
+# brute-force estimator, direct light, the GPU backend, the Blender-facing tests (operator, modal runner, every
+# ending of a bake, lightmaps), the extension install and bake, and one bake of the demo scene
+# (test_bake_blender.py::test_demo_writes_blend_and_timings). Left to 3.11 only: test_failure_cases.py (40 s
+# of the same engine code on harder scenes) and test_sampling.py (the QMC sequences' statistics).
+TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py tests/test_gpu_estimate.py \
+  tests/test_bake_blender.py tests/test_ui.py tests/test_lightmap.py tests/test_endings.py tests/test_extension.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }
@@ -65,6 +66,29 @@ test-313:
 
 test-313-run: $(STAMP313) egl
 	$(PY313) -m pytest -q -p no:cacheprovider $(TESTS_313)
+
+# The extension built, installed into an empty profile and baked through (test_extension.py), and every ending
+# of a bake (test_endings.py), on each Blender line the manifest admits: the LTS lines 4.2 and 4.5 (Python 3.11)
+# and the newest 5.x (Python 3.13). Not part of `make test` (a bpy wheel of ~300 MB per line). Each line gets
+# its own venv, matrix/bpy-LINE (gitignored), with the newest bpy of that line and the numpy that Blender line
+# ships (bpy 4.2 on PyPI would take numpy 2; Blender 4.2 has 1.26). LINE:PYTHON:REQUIREMENTS (comma-separated).
+MATRIX       := 4.2:$(PYTHON):bpy~=4.2.0,numpy==1.26.4 4.5:$(PYTHON):bpy~=4.5.0,numpy==1.26.4 5:$(PYTHON313):bpy~=5.0
+MATRIX_PKGS  := moderngl==5.13.0 glcontext==3.1.0 embreex==4.4.0.post1 OpenEXR==3.5.3 pytest==9.2.0
+MATRIX_TESTS := tests/test_extension.py tests/test_endings.py
+
+test-matrix: wheels egl
+	@fail=; for spec in $(MATRIX); do \
+	  line=$${spec%%:*}; rest=$${spec#*:}; py=$${rest%%:*}; req=$$(echo "$${rest#*:}" | tr , ' '); v=matrix/bpy-$$line; \
+	  if [ -z "$$py" ] || ! "$$py" -c '' 2>/dev/null; then echo "test-matrix: skipped Blender $$line: no Python for it"; continue; fi; \
+	  if [ ! -f $$v/.installed ]; then \
+	    "$$py" -m venv $$v && $$v/bin/python -m pip install -q --upgrade pip \
+	    && $$v/bin/python -m pip install -q $$req $(MATRIX_PKGS) && touch $$v/.installed \
+	    || { fail="$$fail $$line(install)"; continue; }; \
+	  fi; \
+	  echo "== Blender $$line: $$($$v/bin/python -c 'import bpy, numpy, sys; print("bpy", bpy.app.version_string, "on Python", sys.version.split()[0], "with numpy", numpy.__version__)')"; \
+	  $$v/bin/python -m pytest -q -p no:cacheprovider $(MATRIX_TESTS) || fail="$$fail $$line"; \
+	done; \
+	if [ -n "$$fail" ]; then echo "test-matrix: failed on Blender$$fail"; exit 1; fi
 
 
 bench: $(STAMP) egl

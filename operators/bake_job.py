@@ -147,7 +147,9 @@ def discard(job: BakeJob):
 
     from . import lightmap
 
-    todo, job.created_uv = list(job.created_uv), []
+    # (In place: a job copied by dataclasses.replace shares the list, and both must see it emptied.)
+    todo = list(job.created_uv)
+    job.created_uv.clear()
     if not todo:
         return
     meshes = {m.session_uid: m for m in bpy.data.meshes}
@@ -201,7 +203,8 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
     for obj, td, uv, img, path in zip(job.objects, job.texels, job.uv_maps, job.images, paths):
         lines.append(f"{obj.name}: {td.stats['texels']:,} texels of {td.width} x {td.height} through UV map "
                      f"'{uv}' -> image '{img}', {path}")
-    job.created_uv_done, job.created_uv = job.created_uv, []  # the bake is done: keep them
+    job.created_uv_done = list(job.created_uv)  # the bake is done: keep them (emptied in place, as in discard)
+    job.created_uv.clear()
     return lines
 
 

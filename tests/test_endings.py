@@ -106,12 +106,16 @@ def test_success_keeps_the_uv_map_and_writes_the_image(tmp_path):
     """The control: a bake that succeeds does change what the other tests say stays unchanged."""
     from detp_bake.operators.bake_runner import BakeRunner
 
+    from detp_bake.operators import bake_job
+
     plane, folder = lightmap_scene(tmp_path)
     before = file_state(folder)
-    runner = BakeRunner(prepared_job()).start()
+    job = prepared_job()
+    runner = BakeRunner(job).start()
     assert runner.wait(timeout=120) == runner.DONE, runner.error
     runner.finish()
     runner.cancel()  # (after success: nothing to stop, nothing is undone)
+    bake_job.discard(job)  # nor through the job as prepared (finish works on a copy of it)
     after = file_state(folder)
     assert runner.state == runner.DONE
     assert [u[0] for u in after["meshes"]["Plane"]["uv"]] == ["DETP_Lightmap"]

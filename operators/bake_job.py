@@ -66,8 +66,14 @@ def settings_from(props, prefs=None) -> BakeSettings:
 def prepare(context, objects=None) -> BakeJob:
     """Validate the selection and read the scene; raises ExtractError/SceneError with a user message."""
     props = context.scene.detp
-    if getattr(context, "mode", "OBJECT") != "OBJECT":
+    mode = getattr(context, "mode", "OBJECT")
+    if mode.startswith("EDIT"):
         raise ExtractError("baking needs Object Mode: leave Edit Mode (Tab) and bake again; nothing was written")
+    if mode != "OBJECT":  # the paint and sculpt modes
+        name = {"PAINT_VERTEX": "Vertex Paint", "PAINT_WEIGHT": "Weight Paint", "PAINT_TEXTURE": "Texture Paint",
+                "SCULPT": "Sculpt Mode"}.get(mode, mode.replace("_", " ").title())
+        raise ExtractError(f"baking needs Object Mode, not {name}: switch to Object Mode and bake again; "
+                           "nothing was written")
     objects = list(context.selected_objects if objects is None else objects)
     # Refused, not skipped: the selection says what to write, and a light in it is most often a slip (or the
     # belief that selecting a light limits the bake to it); a bake that writes only part of what was selected

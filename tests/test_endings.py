@@ -329,6 +329,15 @@ def test_bad_input_gets_a_reason_and_writes_nothing(tmp_path, target):
         assert file_state(folder) == before
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
+    # Vertex Paint (any mode but Object Mode).
+    bpy.ops.object.mode_set(mode="VERTEX_PAINT")
+    try:
+        before = file_state(folder)
+        with pytest.raises(RuntimeError, match="baking needs Object Mode, not Vertex Paint"):
+            bpy.ops.detp.bake()
+        assert file_state(folder) == before
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
     # And the same scene bakes once the input is right (so the refusals above were about the input).
     assert bpy.ops.detp.bake() == {"FINISHED"}
     assert file_state(folder) != before

@@ -90,7 +90,6 @@ test-matrix: wheels egl
 	done; \
 	if [ -n "$$fail" ]; then echo "test-matrix: failed on Blender$$fail"; exit 1; fi
 
-
 bench: $(STAMP) egl
 	$(PY) bench/seed_table.py
 	$(PY) bench/speed_accuracy.py

@@ -187,19 +187,26 @@ def _gpu_flux_fn(settings, warnings, log):
 
     if settings.backend == "CPU":
         return cpu, "CPU", "numpy (CPU)"
+    options = dict(settings.gpu_options)
     try:
         from ..gpu import estimate as gpu_estimate
 
-        renderer = gpu_estimate.renderer()
+        gc = gpu_estimate.GPUContext.get()
+        renderer = gc.renderer
+        # The mode asked for, or the one the context allows (compute needs GL 4.3), with the reason.
+        mode, why = gpu_estimate.choose_mode(gc, gpu_estimate.context_limits(gc, options.get("limits")),
+                                             options.get("mode"))
     except Exception as exc:  # GPUUnavailable or a driver failure: report, don't raise
         msg = f"GPU backend unavailable ({exc}); using the CPU backend"
         warnings.append(msg)
         log(f"warning: {msg}")
         return cpu, "CPU", "numpy (CPU)"
+    options["mode"] = mode
+    log(f"GPU {mode} mode" + (f" ({why})" if why else ""))
 
     def gpu(o, d, L, P, c, n, r, reach=None, clip=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, clip=clip, **settings.gpu_options)
+                                  reach=reach, clip=clip, **options)
 
     return gpu, "GPU", renderer
 

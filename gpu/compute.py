@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from .context import GPUUnavailable
-from .grid import UniformGrid
+from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
 from .prep import Prepared, fixed_point, fixed_to_float
 
 MAX_RES = 1000  # cell coordinates are packed in 10 bits
@@ -52,25 +52,93 @@ def _pieces(prep, grid, piece_cells):
     return out
 
 
-def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
+ENTRY_BYTES = 64  # one (cell, disc) listing: struct Entry of grid_walk.comp.glsl
+CELL_BYTES = 16   # per cell: its normal cone (vec4); cell_start adds 4 more in a buffer of its own
+RAY_BYTES = 16    # per ray: vec4 origin, vec4 direction (two buffers)
+PIECE_BYTES = 16
+BUDGET = 0.9      # of the SSBO limit: room for the float32 grid differing from the float64 plan
+GRID_CACHE_BYTES = 2 << 30  # host copies of page grids kept between photon batches
+
+
+def _disc_key(c, n, r, reach, clip, *params):
+    h = hashlib.blake2b(digest_size=16)
+    for a in (c, n, r, reach, clip):
+        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+    return (h.hexdigest(),) + tuple(params)
+
+
+def _fits(limits, entries, cells, M, C):
+    b = BUDGET * limits.max_ssbo_bytes
+    return entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
+
+
+def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
+    """The cell side for these discs: the volume rule's, or the smallest coarser one (x1.25 steps, up to
+    a disc diameter) whose grid fits the storage-buffer limit; None if none does (page the discs)."""
+    max_cells = _max_cells(limits)
+    h0 = volume_cell_size(c, n, r, cells_per_disc)
+    h_max = max(h0, 2.0 * float(np.median(r)))
+    h = h0
+    while True:
+        hh, entries, cells = footprint(c, n, r, h, max_res, max_cells)
+        if _fits(limits, entries, cells, len(c), C):
+            return h
+        if h >= h_max:
+            return None
+        h = min(h * grow, h_max)
+
+
+def _max_cells(limits):
+    return int(max(1, min(MAX_CELLS, BUDGET * limits.max_ssbo_bytes // CELL_BYTES - 1)))
+
+
+def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256):
+    """Disc pages [(indices, cell side)] whose grids each fit the limits: all discs in one page where they
+    fit, else halves split at the median centre along the longest axis, recursively (so a page covers a
+    compact part of the scene and most rays miss its box)."""
+    max_res = min(int(max_res), MAX_RES)
+    pages, stack = [], [np.arange(len(c))]
+    while stack:
+        idx = stack.pop()
+        h = fit_cell_size(c[idx], n[idx], r[idx], C, limits, cells_per_disc, max_res)
+        if h is not None:
+            pages.append((idx, h))
+            continue
+        if len(idx) <= 1:
+            raise GPUUnavailable(
+                f"one disc's grid needs more than the context's storage-buffer limit "
+                f"({limits.max_ssbo_bytes} bytes) and cannot be split")
+        cc = c[idx]
+        axis = int(np.argmax(np.ptp(cc, axis=0)))
+        order = np.argsort(cc[:, axis], kind="stable")
+        half = len(idx) // 2
+        stack += [idx[order[half:]], idx[order[:half]]]
+    pages.sort(key=lambda p: int(p[0][0]) if len(p[0]) else 0)
+    return pages
+
+
+def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=None, max_cells=MAX_CELLS,
+                      cache_key=None):
     """The grid, its cell entries (disc data inline) and its cells' normal cones for these discs.
 
-    A bake calls ``disc_flux`` once per photon batch with the same discs, so the last grid is kept on the
-    context object (one entry, keyed by a hash of the disc data and the grid parameters).
+    A bake calls ``disc_flux`` once per photon batch with the same discs, so the grids are kept on the
+    context object (keyed by a hash of the disc data and the grid parameters; at most GRID_CACHE_BYTES).
     """
-    h = hashlib.blake2b(digest_size=16)
-    for a in (prep.c, prep.n, prep.r, prep.reach, prep.clip):
-        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
-    key = (h.hexdigest(), float(cells_per_disc), int(max_res))
-    cached = getattr(gc, "grid_cache", None)
-    if cached is not None and cached[0] == key:
-        return cached[1], cached[2], cached[3]
+    key = cache_key or _disc_key(prep.c, prep.n, prep.r, prep.reach, prep.clip, float(cells_per_disc),
+                                 int(max_res), cell_size, int(max_cells))
+    cache = getattr(gc, "grid_cache", None)
+    if not isinstance(cache, dict):
+        cache = gc.grid_cache = {}
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
     # The grid is built in float64 from the shifted float32 discs (so the grid
     # and the shader see the same geometry).
     c64 = prep.c.astype(np.float64)
     n64 = prep.n.astype(np.float64)
     r64 = prep.r.astype(np.float64)
-    grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res)
+    grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res, cell_size=cell_size,
+                       max_cells=max_cells)
     j = grid.cell_discs
     entries = np.zeros((len(j), 16), np.float32)
     entries[:, 0:3] = prep.c[j]
@@ -85,8 +153,15 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res):
         entries[:, 15] = 1e30
     else:
         entries[:, 12:16] = prep.clip.astype(np.float32)[j]
-    gc.grid_cache = (key, grid, entries, _normal_cones(grid, n64))
-    return grid, entries, gc.grid_cache[3]
+    val = (grid, entries, _normal_cones(grid, n64))
+    size = entries.nbytes + val[2].nbytes + grid.cell_start.nbytes
+    total = sum(v[1].nbytes + v[2].nbytes + v[0].cell_start.nbytes for v in cache.values())
+    while cache and total + size > GRID_CACHE_BYTES:
+        old = cache.pop(next(iter(cache)))  # the oldest first
+        total -= old[1].nbytes + old[2].nbytes + old[0].cell_start.nbytes
+    if size <= GRID_CACHE_BYTES:
+        cache[key] = val
+    return val
 
 
 def _normal_cones(grid, n, margin=1e-4):
@@ -116,17 +191,37 @@ def _normal_cones(grid, n, margin=1e-4):
     return out
 
 
-def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, piece_cells=32,
-        pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
-    """Compute-mode flux; ``timings`` (a dict) receives per-phase seconds and sizes."""
+def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cells_per_disc=4.0, max_res=256,
+        local_size=64, piece_cells=32, pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
+    """Compute-mode flux of one disc page; ``timings`` (a dict) receives per-phase seconds and sizes.
+
+    ``limits`` (``limits.Limits``, default the context's): no buffer passes ``max_ssbo_bytes`` (rays are
+    walked in chunks, pieces uploaded per dispatch; the discs' grid must fit, which ``plan_pages`` sees to:
+    a grid that does not is a ``GPUUnavailable``), no dispatch passes ``max_work_groups`` groups and the
+    work group is at most ``max_local_size``. ``cell_size`` overrides the volume rule (``plan_pages``).
+    """
     M, C, N = prep.M, prep.C, prep.N
     out = np.zeros((M, C))
     if N == 0 or M == 0:
         return out
+    limits = limits or gc.limits
+    why = limits.why_no_compute()
+    if why:
+        raise GPUUnavailable(f"compute mode unavailable: {why}")
     T = timings if timings is not None else {}
     t = time.perf_counter()
     max_res = min(int(max_res), MAX_RES)
-    grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res)
+    lim = int(limits.max_ssbo_bytes)
+    grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res, cell_size, _max_cells(limits),
+                                             cache_key)
+    for name, nbytes in (("grid entries", entries.nbytes), ("cell normal cones", cones.nbytes),
+                         ("cell starts", grid.cell_start.nbytes), ("flux accumulators", M * C * 8)):
+        if nbytes > lim:
+            raise GPUUnavailable(f"compute mode: the {name} take {nbytes:,} bytes, past the context's storage "
+                                 f"buffer limit of {lim:,} bytes (page the discs: gpu.compute.plan_pages)")
+    local_size = int(min(int(local_size), limits.max_local_size))
+    if local_size < 1:
+        raise GPUUnavailable("compute mode: the context allows no compute work group")
     order = np.arange(N)
     if sort_rays:
         # Rays that end in the same cell test the same discs where most of the tests are (near the surface
@@ -137,16 +232,14 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
         order = np.argsort(key, kind="stable")
     q, scale = fixed_point(prep.P)
-    T["grid_build_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    sub = _SortedView(prep, order)
-    pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9)
-    T["pieces_s"] = time.perf_counter() - t
-    T["pieces"] = int(len(pieces))
+    T["grid_build_s"] = T.get("grid_build_s", 0.0) + time.perf_counter() - t
+    # Rays per chunk: their origin, direction and power buffers each within the limit.
+    ray_chunk = max(1, min(lim // RAY_BYTES, lim // (4 * C), N))
+    # Pieces per dispatch: within the work-group count and the piece buffer within the limit.
+    step = int(max(1, min(int(pieces_per_dispatch), limits.max_work_groups * local_size, lim // PIECE_BYTES)))
 
     ctx = gc.ctx
-    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=int(local_size))
-    t = time.perf_counter()
+    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size)
     bufs = []
 
     def buf(a, binding):
@@ -155,12 +248,9 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         bufs.append(b)
         return b
 
+    n_pieces = n_disp = 0
     try:
-        z = np.zeros((N, 1), np.float32)
-        buf(np.concatenate([sub.o, z], axis=1), 0)
-        buf(np.concatenate([sub.d, z], axis=1), 1)
-        buf(q[order], 2)
-        buf(pieces, 3)
+        t = time.perf_counter()
         buf(grid.cell_start.astype(np.uint32), 6)
         buf(entries, 7)
         buf(cones, 9)
@@ -170,22 +260,39 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
         prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
-        ctx.finish()
-        T["upload_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        P_ = len(pieces)
-        step = int(pieces_per_dispatch)
-        for s in range(0, P_, step):
-            prog["piece_offset"].value = s
-            prog["piece_end"].value = min(s + step, P_)
-            groups = (min(step, P_ - s) + local_size - 1) // local_size
-            prog.run(group_x=groups)
-        ctx.finish()
-        T["walk_s"] = time.perf_counter() - t
+        T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+        for r0 in range(0, N, ray_chunk):
+            sel = order[r0:r0 + ray_chunk]
+            t = time.perf_counter()
+            sub = _SortedView(prep, sel)
+            pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9)
+            T["pieces_s"] = T.get("pieces_s", 0.0) + time.perf_counter() - t
+            n_pieces += len(pieces)
+            t = time.perf_counter()
+            z = np.zeros((len(sel), 1), np.float32)
+            ray_bufs = [buf(np.concatenate([sub.o, z], axis=1), 0), buf(np.concatenate([sub.d, z], axis=1), 1),
+                        buf(q[sel], 2)]
+            ctx.finish()
+            T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+            t = time.perf_counter()
+            P_ = len(pieces)
+            for s in range(0, P_, step):
+                page = buf(pieces[s:s + step], 3)
+                prog["piece_offset"].value = 0
+                prog["piece_end"].value = min(step, P_ - s)
+                prog.run(group_x=(min(step, P_ - s) + local_size - 1) // local_size)
+                n_disp += 1
+                ctx.finish()
+                bufs.remove(page)
+                page.release()
+            T["walk_s"] = T.get("walk_s", 0.0) + time.perf_counter() - t
+            for b in ray_bufs:
+                bufs.remove(b)
+                b.release()
         t = time.perf_counter()
         words = np.frombuffer(acc.read(), dtype=np.uint32)
         out = fixed_to_float(words, M, C, scale)
-        T["readback_s"] = time.perf_counter() - t
+        T["readback_s"] = T.get("readback_s", 0.0) + time.perf_counter() - t
     except GPUUnavailable:
         raise
     except Exception as e:
@@ -193,8 +300,46 @@ def run(gc, prep: Prepared, *, cells_per_disc=4.0, max_res=256, local_size=64, p
     finally:
         for b in bufs:
             b.release()
+    T["pieces"] = T.get("pieces", 0) + int(n_pieces)
+    T["dispatches"] = T.get("dispatches", 0) + n_disp
+    T["ray_chunks"] = T.get("ray_chunks", 0) + -(-N // ray_chunk)
     T["grid_res"] = [int(x) for x in grid.res]
-    T["cell_entries"] = int(len(grid.cell_discs))
+    T["cell_entries"] = T.get("cell_entries", 0) + int(len(grid.cell_discs))
+    T["max_buffer_bytes"] = max(T.get("max_buffer_bytes", 0), int(entries.nbytes), int(cones.nbytes),
+                                M * C * 8, min(N, ray_chunk) * RAY_BYTES, step * PIECE_BYTES)
+    return out
+
+
+def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos, *, limits=None,
+              cells_per_disc=4.0, max_res=256, timings=None, **options):
+    """Compute-mode flux of all discs, page by page (``plan_pages``); the pages' plan is cached like the
+    grids (a bake calls this once per photon batch with the same discs)."""
+    limits = limits or gc.limits
+    why = limits.why_no_compute()
+    if why:
+        raise GPUUnavailable(f"compute mode unavailable: {why}")
+    M, C = len(c), P.shape[1]
+    T = timings if timings is not None else {}
+    t = time.perf_counter()
+    key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
+    plan = getattr(gc, "page_plan", None)
+    if plan is None or plan[0] != key:
+        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res))
+    pages = plan[1]
+    T["plan_s"] = T.get("plan_s", 0.0) + time.perf_counter() - t
+    T["disc_pages"] = len(pages)
+    out = np.zeros((M, C))
+    for k, (idx, h) in enumerate(pages):
+        whole = len(pages) == 1
+        prep = Prepared(o, d, L, P, c if whole else c[idx], n if whole else n[idx], r if whole else r[idx],
+                        end_tolerance, None if reach is None else (reach if whole else reach[idx]),
+                        None if clip is None else (clip if whole else clip[idx]), reach_min_cos)
+        res = run(gc, prep, limits=limits, cell_size=h, cache_key=key + (k,), cells_per_disc=cells_per_disc,
+                  max_res=max_res, timings=T, **options)
+        if whole:
+            out = res
+        else:
+            out[idx] = res
     return out
 
 
@@ -202,7 +347,7 @@ class _SortedView:
     """The prepared rays in walk order."""
 
     def __init__(self, prep, order):
-        self.N = prep.N
+        self.N = len(order)
         self.extra_end = prep.extra_end
         self.o = prep.o[order]
         self.d = prep.d[order]

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import threading
 
+from .limits import LimitError, read_limits
+
 SHADER_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "shaders")
 
 
@@ -18,23 +20,41 @@ class GPUUnavailable(RuntimeError):
     """No usable GL context or GPU backend; the reason is the message."""
 
 
-def shader_source(name: str, defines: dict | None = None) -> str:
-    """Source of ``shaders/<name>``, with ``#define`` lines inserted after the version line."""
+INCLUDE = "// @include "
+
+
+def _read_shader(name: str) -> str:
     path = os.path.join(SHADER_DIR, name)
     try:
         with open(path, encoding="utf-8") as f:
-            src = f.read()
+            return f.read()
     except OSError as e:
         raise GPUUnavailable(f"shader {name} not found at {path}: {e}") from e
-    if defines:
-        head, _, rest = src.partition("\n")
-        lines = "".join(f"#define {k} {v}\n" for k, v in defines.items())
-        src = head + "\n" + lines + rest
-    return src
+
+
+def shader_source(name: str, defines: dict | None = None, version: str | None = None) -> str:
+    """Source of ``shaders/<name>``, with ``#define`` lines inserted after the version line.
+
+    ``version`` ("400 core", say) replaces the file's own version where that is "330 core": the
+    fragment mode's shaders are GLSL 3.30 and are compiled as 4.00 where the context has it (see
+    ``Limits.glsl_version``). A line ``// @include other.glsl`` is replaced by that file (a header
+    without a version line).
+    """
+    src = _read_shader(name)
+    head, _, rest = src.partition("\n")
+    if version and head.split()[1:] == ["330", "core"]:
+        head = f"{head.split()[0]} {version}"
+    lines = rest.split("\n")
+    for i, line in enumerate(lines):
+        if line.startswith(INCLUDE):
+            lines[i] = _read_shader(line[len(INCLUDE):].strip()).rstrip("\n")
+    rest = "\n".join(lines)
+    defs = "".join(f"#define {k} {v}\n" for k, v in (defines or {}).items())
+    return head + "\n" + defs + rest
 
 
 class GPUContext:
-    """Owns a standalone GL context and the programs compiled on it."""
+    """Owns a standalone GL context, its limits (``limits.Limits``) and the programs compiled on it."""
 
     _cache: dict = {}
     _lock = threading.Lock()
@@ -53,11 +73,32 @@ class GPUContext:
         self.renderer = str(self.ctx.info.get("GL_RENDERER", "unknown"))
         self.gl_version = str(self.ctx.info.get("GL_VERSION", "unknown"))
         self.extensions = set(self.ctx.extensions)
+        try:
+            self.limits = read_limits(self.ctx)
+        except LimitError as e:
+            self.ctx.release()
+            raise GPUUnavailable(str(e)) from e
         self._programs: dict = {}
 
     @classmethod
-    def get(cls, backend: str = "egl", require: int = 430) -> "GPUContext":
-        """The process-wide context for (backend, require), created on first use."""
+    def get(cls, backend: str = "egl", require: int | None = None) -> "GPUContext":
+        """The process-wide context for (backend, require), created on first use.
+
+        ``require`` None: GL 4.3 (compute) if the platform gives it, else GL 3.3 core (macOS stops at 4.1;
+        the fragment mode runs there). The first failure's reason is kept in the second's message.
+        """
+        if require is not None:
+            return cls._get(backend, int(require))
+        try:
+            return cls._get(backend, 430)
+        except GPUUnavailable as e430:
+            try:
+                return cls._get(backend, 330)
+            except GPUUnavailable as e330:
+                raise GPUUnavailable(f"{e330} (and {e430})") from e330
+
+    @classmethod
+    def _get(cls, backend, require):
         key = (backend, require)
         with cls._lock:
             inst = cls._cache.get(key)
@@ -93,13 +134,14 @@ class GPUContext:
         key = (name, tuple(sorted(defines.items())))
         return self._compile(key, lambda: self.ctx.compute_shader(shader_source(name, defines)))
 
-    def program(self, vert: str, frag: str | None = None, **defines):
-        key = (vert, frag, tuple(sorted(defines.items())))
+    def program(self, vert: str, frag: str | None = None, version: str | None = None, **defines):
+        """A vertex (+ fragment) program; ``version`` ("400 core") replaces the files' GLSL 3.30 version lines."""
+        key = (vert, frag, version, tuple(sorted(defines.items())))
 
         def build():
-            kw = {"vertex_shader": shader_source(vert, defines)}
+            kw = {"vertex_shader": shader_source(vert, defines, version)}
             if frag:
-                kw["fragment_shader"] = shader_source(frag, defines)
+                kw["fragment_shader"] = shader_source(frag, defines, version)
             return self.ctx.program(**kw)
 
         return self._compile(key, build)

@@ -9,6 +9,11 @@ Two modes (``options["mode"]``):
   a depth-first octree built on demand with every test in fragment kernels,
   a three-pass compaction and a vertex-shader scatter. See ``fragment.py``.
 
+``mode`` None or ``"auto"`` (the default) picks the compute mode where the
+context has GL 4.3 compute shaders and storage buffers, else the fragment mode
+(``choose_mode``). Every buffer and texture is sized against the context's
+limits (``limits.py``); ``limits`` (a dict) lowers them, for tests.
+
 ``reach`` (M,) and ``clip`` (M, 4), the per-disc carry-on and clip chord of
 the main estimator, are implemented by the compute mode only.
 
@@ -21,37 +26,62 @@ from __future__ import annotations
 import numpy as np
 
 from .context import GPUContext, GPUUnavailable
+from .limits import LimitError
 from .prep import Prepared
 
 MODES = ("compute", "fragment")
 DEFAULT_MODE = "compute"
 
-__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "renderer", "gpu_info", "MODES", "DEFAULT_MODE"]
+__all__ = ["GPUUnavailable", "GPUContext", "disc_flux", "renderer", "gpu_info", "choose_mode", "MODES",
+           "DEFAULT_MODE"]
+
+
+def context_limits(gc, overrides=None):
+    """The limits the backend sizes against on ``gc``: the context's, lowered by ``overrides``."""
+    try:
+        return gc.limits.lowered(overrides)
+    except LimitError as e:
+        raise GPUUnavailable(str(e)) from e
+
+
+def choose_mode(gc=None, limits=None, mode=None):
+    """(mode, reason): the mode asked for, or (None / "auto") the compute mode where the context has GL 4.3
+    compute shaders and storage buffers, else the fragment mode, with the reason to log."""
+    gc = gc or GPUContext.get()
+    limits = limits or gc.limits
+    if mode in (None, "auto"):
+        why = limits.why_no_compute()
+        if why:
+            return "fragment", why
+        return DEFAULT_MODE, ""
+    if mode not in MODES:
+        raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of auto, {', '.join(MODES)}")
+    return mode, ""
 
 
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach = options.pop("reach", None)
     clip = options.pop("clip", None)
-    mode = options.pop("mode", DEFAULT_MODE)
-    if mode not in MODES:
-        raise GPUUnavailable(f"unknown GPU mode {mode!r}; expected one of {', '.join(MODES)}")
     gc = options.pop("context", None) or GPUContext.get()
+    limits = context_limits(gc, options.pop("limits", None))
+    mode, _ = choose_mode(gc, limits, options.pop("mode", None))
     M, C = len(c), P.shape[1]
     if M == 0 or len(o) == 0:
         return np.zeros((M, C))
-    if mode == "fragment" and (reach is not None or clip is not None):
-        raise GPUUnavailable("the fragment mode does not implement per-disc reach or clip; use mode='compute'")
     from ..detp_addon import estimate as _est
 
     reach_min_cos = getattr(_est, "REACH_MIN_COS", 0.1)
-    prep = Prepared(o, d, L, P, c, n, r, end_tolerance,
-                    None if reach is None else np.asarray(reach, np.float64),
-                    None if clip is None else np.asarray(clip, np.float64), reach_min_cos)
+    reach = None if reach is None else np.asarray(reach, np.float64)
+    clip = None if clip is None else np.asarray(clip, np.float64)
     if mode == "compute":
         from . import compute
-        return compute.run(gc, prep, **options)
+        return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
+                                 limits=limits, **options)
+    if reach is not None or clip is not None:
+        raise GPUUnavailable("the fragment mode does not implement per-disc reach or clip; use mode='compute'")
+    prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
     from . import fragment
-    return fragment.run(gc, prep, **options)
+    return fragment.run(gc, prep, limits=limits, **options)
 
 
 def renderer(context=None) -> str:

@@ -66,7 +66,7 @@ def _pow2ceil(n):
 
 
 class _Engine:
-    def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, rows_per_pass,
+    def __init__(self, gc, prep: Prepared, *, limits, data_width, list_width, rays_per_slice, rows_per_pass,
                  discs_per_fragment,
                  leaf_size, max_depth, profile, stats, reduce_factor, partial_splits=False):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
@@ -77,7 +77,8 @@ class _Engine:
         self.min_rays_per_slice = max(1, min(16, self.rays_per_slice))
         self.TILE = 64  # llvmpipe's tile: the kernel's target is at most one tile wide
         self.rows_per_pass = _pow2ceil(max(int(rows_per_pass), 1))
-        draw_buffers = int(gc.ctx.info.get("GL_MAX_DRAW_BUFFERS", 8))
+        self.limits = limits
+        draw_buffers = int(limits.max_draw_buffers)
         self.leaf_size = int(leaf_size)
         self.partial_splits = bool(partial_splits)
         self.max_depth = int(max_depth)
@@ -85,10 +86,13 @@ class _Engine:
         # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers.
         rows = math.ceil(max(prep.N, prep.M, 1) / self.LW)
         self.NL = max(_levels(self.LW, self.factor, True), _levels(rows, self.factor, False)) + 1
-        units = int(gc.ctx.info.get("GL_MAX_TEXTURE_IMAGE_UNITS", 16))
+        units = int(limits.max_texture_units)
         if 4 * self.NL > units:
             raise GPUUnavailable(f"the prefix pass needs {4 * self.NL} texture units ({self.NL} pyramid levels "
                                  f"per axis), the context has {units}: raise reduce_factor or list_width")
+        if 2 * self.NL > 16 and limits.gl_version < 400:
+            raise GPUUnavailable(f"the prefix pass indexes {2 * self.NL} samplers per array; GLSL 3.30 shaders "
+                                 "handle 16 (sampler_index.glsl): raise reduce_factor or list_width")
         self.profile = profile
         self.stats = stats
         self.G = (prep.C + 3) // 4
@@ -105,19 +109,20 @@ class _Engine:
         self._fbos = {}
         self._vaos = {}
         self._owned = []
+        V = limits.glsl_version
         self.progs = {
-            "disc_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=0),
-            "ray_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=1),
-            "reduce_x2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=2, NSUM=2),
-            "reduce_y2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=2, NSUM=2),
-            "reduce_x4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=4, NSUM=2),
-            "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=4, NSUM=2),
-            "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", NL=self.NL),
-            "gather": gc.program("quad.vert.glsl", "gather.frag.glsl"),
-            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", WITH_RAYS=1, **local),
-            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", **local),
-            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", DPF=self.dpf, **local),
-            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G, DPF=self.dpf),
+            "disc_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", version=V, KIND=0),
+            "ray_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", version=V, KIND=1),
+            "reduce_x2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=0, NT=2, NSUM=2),
+            "reduce_y2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=1, NT=2, NSUM=2),
+            "reduce_x4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=0, NT=4, NSUM=2),
+            "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=1, NT=4, NSUM=2),
+            "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", version=V, NL=self.NL),
+            "gather": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V),
+            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V, WITH_RAYS=1, **local),
+            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", version=V, **local),
+            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf, **local),
+            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", version=V, GROUPS=self.G, DPF=self.dpf),
         }
 
     # -- resources ---------------------------------------------------------
@@ -526,7 +531,7 @@ class _Engine:
         return out[:, :p.C]
 
 
-def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=128, rows_per_pass=256,
+def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, rays_per_slice=128, rows_per_pass=256,
         discs_per_fragment=4,
         leaf_size=512, max_depth=12, reduce_factor=8, partial_splits=False, profile=False, timings=None):
     """Fragment-mode flux; ``timings`` (a dict) receives per-phase seconds and counters.
@@ -547,7 +552,7 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
         stats.setdefault(k, 0.0)
     for k in ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes"):
         stats.setdefault(k, 0)
-    eng = _Engine(gc, prep, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
+    eng = _Engine(gc, prep, limits=limits or gc.limits, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
                   stats=stats, reduce_factor=reduce_factor, partial_splits=partial_splits)
     t0 = time.perf_counter()

@@ -5,6 +5,11 @@ Same cell lists and dedupe rule as the CPU backend (each disc listed in every ce
 a pair is tested only in the first cell of the walk's contiguous run through the disc's box). The GPU walk
 does not skip empty space, so it sizes cells by volume: about ``cells_per_disc`` cells per disc for discs
 spread through a volume (fewer non-empty ones on surfaces).
+
+Dense discs on surfaces (lightmap texels: 1.3 M discs on five 2 m walls) make that rule's cells much
+smaller than the discs, and each disc is then listed in dozens of cells (36.7 M entries, 2.2 GiB, at 512^2
+per wall). ``footprint`` counts a grid's entries and cells without building it, so the compute mode can
+pick a coarser cell that fits the context's storage buffers (``fit_cell_size``) before it pages the discs.
 """
 from __future__ import annotations
 
@@ -12,12 +17,43 @@ import numpy as np
 
 from ..detp_addon.estimate import GridIndex
 
+MAX_CELLS = 1 << 23  # GridIndex's default
 
-def UniformGrid(c, n, r, cells_per_disc=4.0, max_res=256):
-    """A ``GridIndex`` of the discs with cubic cells of volume (box volume / (M cells_per_disc))."""
+
+def volume_cell_size(c, n, r, cells_per_disc=4.0):
+    """The volume rule: cubic cells of volume (box volume / (M cells_per_disc))."""
     ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
     size = (c + ext).max(axis=0) - (c - ext).min(axis=0)
     scale = float(max(size.max(), 1e-9))
     vol = float(np.prod(np.maximum(size, scale * 1e-3)))
-    h = (vol / max(1.0, len(c) * float(cells_per_disc))) ** (1.0 / 3.0)
-    return GridIndex(c, n, r, max_res=max_res, cell_size=h, skip=False)
+    return (vol / max(1.0, len(c) * float(cells_per_disc))) ** (1.0 / 3.0)
+
+
+def UniformGrid(c, n, r, cells_per_disc=4.0, max_res=256, cell_size=None, max_cells=MAX_CELLS):
+    """A ``GridIndex`` of the discs with cubic cells of side ``cell_size`` (default: the volume rule)."""
+    h = volume_cell_size(c, n, r, cells_per_disc) if cell_size is None else float(cell_size)
+    return GridIndex(c, n, r, max_res=max_res, cell_size=h, skip=False, max_cells=int(max_cells))
+
+
+def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS):
+    """(cell side, cell entries, cells) of ``UniformGrid(c, n, r, cell_size=h, ...)``, without building it.
+
+    The same arithmetic as ``GridIndex.__init__`` (float64); the compute mode still checks the built
+    grid's sizes against the limits before it makes a buffer.
+    """
+    M = len(c)
+    if M == 0:
+        return float(h), 0, 1
+    ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
+    lo_w, hi_w = c - ext, c + ext
+    bmin, bmax = lo_w.min(axis=0), hi_w.max(axis=0)
+    size = bmax - bmin
+    scale = float(max(size.max(), 1e-9))
+    pad = 1e-6 * scale
+    bmin = bmin - 4 * pad
+    size = bmax + 4 * pad - bmin
+    h = max(float(h), size.max() / max_res, (float(np.prod(size)) / max_cells) ** (1.0 / 3.0), 1e-12)
+    res = np.maximum(1, np.ceil(size / h)).astype(np.int64)
+    lo = np.clip(np.floor((lo_w - pad - bmin) / h), 0, res - 1).astype(np.int64)
+    hi = np.clip(np.floor((hi_w + pad - bmin) / h), 0, res - 1).astype(np.int64)
+    return h, int((hi - lo + 1).prod(axis=1).sum()), int(res.prod())

@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // Third pass of the compaction, a gather: one fragment per entry of a child's
 // new list. Output slot q holds the source entry i with the smallest inclusive
 // prefix P(i) > q (the (q+1)-th entry that goes to the child), found by binary
@@ -25,6 +25,8 @@ layout(location = 2) out vec4 d_out;
 #if LOCAL_ENERGY
 uniform sampler2D energy[GROUPS];
 layout(location = 3) out vec4 e_out[GROUPS];
+// @include sampler_index.glsl
+vec4 energy_at(int g, ivec2 q) { FETCH_ANY(energy, GROUPS, g, q) return vec4(0.0); }
 #endif
 #endif
 
@@ -56,7 +58,7 @@ void main() {
     o_out = texelFetch(ray_o, r, 0);
     d_out = texelFetch(ray_d, r, 0);
 #if LOCAL_ENERGY
-    for (int g = 0; g < GROUPS; ++g) e_out[g] = texelFetch(energy[g], r, 0);
+    for (int g = 0; g < GROUPS; ++g) e_out[g] = energy_at(g, r);
 #endif
 #endif
 }

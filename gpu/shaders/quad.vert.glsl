@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // A full-viewport quad from gl_VertexID (no vertex buffer): one fragment per texel of the target.
 void main() {
     vec2 p = vec2(float(gl_VertexID & 1), float((gl_VertexID >> 1) & 1));

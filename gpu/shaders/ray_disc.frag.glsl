@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // Ray-disc kernel of a leaf: one fragment per (group of DPF discs, ray slice).
 // The target holds a chunk of the leaf's discs as groups: group x of the chunk
 // tests discs disc0 + x + d * n_groups (d < DPF), so each ray read from the
@@ -35,6 +35,8 @@ uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
 uniform sampler2D ray_d;      // leaf-local: direction + t_lo
 uniform sampler2D energy[GROUPS];  // leaf-local with LOCAL_ENERGY, else global
+// @include sampler_index.glsl
+vec4 energy_at(int g, ivec2 q) { FETCH_ANY(energy, GROUPS, g, q) return vec4(0.0); }
 layout(location = 0) out vec4 flux[GROUPS * DPF];
 
 void main() {
@@ -79,11 +81,11 @@ void main() {
                 vec3 e = t * dw.xyz - w;
                 if ((dn < 0.0) && (t > dw.w) && (t <= ow.w) && (dot(e, e) <= r2[d])) {
 #if LOCAL_ENERGY
-                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += texelFetch(energy[g], la, 0);
+                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += energy_at(g, la);
 #else
                     int i = texelFetch(ray_list, la, 0).r;
                     ivec2 ri = ivec2(i & (data_w - 1), i >> data_shift);
-                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += texelFetch(energy[g], ri, 0);
+                    for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += energy_at(g, ri);
 #endif
                 }
             }

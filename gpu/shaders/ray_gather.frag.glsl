@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // A leaf's rays, copied into leaf-local textures in the order of its ray list
 // (one fragment per entry), so the ray-disc kernel reads them at consecutive
 // texels with no index indirection in its inner loop (with LOCAL_ENERGY, their
@@ -15,6 +15,8 @@ layout(location = 1) out vec4 d_out;
 #if LOCAL_ENERGY
 uniform sampler2D energy[GROUPS];
 layout(location = 2) out vec4 e_out[GROUPS];
+// @include sampler_index.glsl
+vec4 energy_at(int g, ivec2 q) { FETCH_ANY(energy, GROUPS, g, q) return vec4(0.0); }
 #endif
 
 void main() {
@@ -30,6 +32,6 @@ void main() {
     o_out = texelFetch(ray_o, q, 0);
     d_out = texelFetch(ray_d, q, 0);
 #if LOCAL_ENERGY
-    for (int g = 0; g < GROUPS; ++g) e_out[g] = texelFetch(energy[g], q, 0);
+    for (int g = 0; g < GROUPS; ++g) e_out[g] = energy_at(g, q);
 #endif
 }

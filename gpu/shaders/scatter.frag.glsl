@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 flat in vec4 v_flux[GROUPS];
 layout(location = 0) out vec4 flux[GROUPS];
 void main() {

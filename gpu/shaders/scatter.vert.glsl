@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // Scatter: one point per disc of a leaf chunk. It sums the disc's partial fluxes
 // over the pass's slices (ray_disc.frag.glsl's layout: disc x + d * n_groups of
 // the chunk is group x of output d, slice s at rows s * group_h + x / tile_w) and
@@ -13,6 +13,8 @@ uniform int tile_w;
 uniform int group_h;
 uniform int n_slices;         // slices drawn by the pass
 uniform sampler2D partial[GROUPS * DPF];
+// @include sampler_index.glsl
+vec4 partial_at(int i, ivec2 q) { FETCH_ANY(partial, GROUPS * DPF, i, q) return vec4(0.0); }
 uniform int out_w;
 uniform int out_h;
 flat out vec4 v_flux[GROUPS];
@@ -29,7 +31,7 @@ void main() {
         if (dd == d) {
             for (int s = 0; s < n_slices; ++s) {
                 for (int g = 0; g < GROUPS; ++g)
-                    v_flux[g] += texelFetch(partial[dd * GROUPS + g], ivec2(gp.x, gp.y + s * group_h), 0);
+                    v_flux[g] += partial_at(dd * GROUPS + g, ivec2(gp.x, gp.y + s * group_h));
             }
         }
     }

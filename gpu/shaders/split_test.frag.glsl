@@ -1,4 +1,4 @@
-#version 430
+#version 330 core
 // Node split, one fragment per entry of the node's list, against all eight
 // children at once (flags for children 0-3 in f0, 4-7 in f1).
 // KIND 0 (disc-child): the disc belongs to the child whose octant holds its

@@ -15,7 +15,7 @@ context has GL 4.3 compute shaders and storage buffers, else the fragment mode
 limits (``limits.py``); ``limits`` (a dict) lowers them, for tests.
 
 ``reach`` (M,) and ``clip`` (M, 4), the per-disc carry-on and clip chord of
-the main estimator, are implemented by the compute mode only.
+the main estimator, are implemented by both modes.
 
 Other options: ``context`` (a ``GPUContext``; default ``GPUContext.get()``),
 ``timings`` (a dict filled with per-phase seconds), and per-mode tuning
@@ -77,8 +77,6 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
         from . import compute
         return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
                                  limits=limits, **options)
-    if reach is not None or clip is not None:
-        raise GPUUnavailable("the fragment mode does not implement per-disc reach or clip; use mode='compute'")
     prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
     from . import fragment
     return fragment.run(gc, prep, limits=limits, **options)

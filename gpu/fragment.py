@@ -95,6 +95,10 @@ class _Engine:
                                  "handle 16 (sampler_index.glsl): raise reduce_factor or list_width")
         self.profile = profile
         self.stats = stats
+        # Per-disc reach (in the centre texture's w) and clip chord (a texture of its own), as in
+        # estimate.py's predicate; the kernel is compiled without them when the bake has none.
+        self.reach = prep.reach is not None
+        self.clip = prep.clip is not None
         self.G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
         # disc and power group, within the draw-buffer limit).
@@ -121,7 +125,8 @@ class _Engine:
             "gather": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V),
             "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V, WITH_RAYS=1, **local),
             "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", version=V, **local),
-            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf, **local),
+            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf,
+                                   REACH=int(self.reach), CLIP=int(self.clip), **local),
             "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", version=V, GROUPS=self.G, DPF=self.dpf),
         }
 
@@ -419,6 +424,10 @@ class _Engine:
                 rays.tex.use(1)
                 self.disc_c.use(2)
                 self.disc_n.use(3)
+                if self.clip:
+                    self.disc_u.use(6 + G)
+                    self.set(rd, "disc_clip", 6 + G)
+                self.set(rd, "reach_min_cos", self.prep.reach_min_cos)
                 lo_t.use(4)
                 ld_t.use(5)
                 self.bind_energy(rd, 6, local[2:] if self.local_energy else self.energy)
@@ -487,7 +496,8 @@ class _Engine:
         active = sum(1 << k for k in range(8) if dn[k] > 0)
         leaves = sum(1 << k for k in range(8)
                      if 0 < dn[k] and (dn[k] <= self.leaf_size or depth + 1 >= self.max_depth))
-        rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active},
+        rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active,
+                                             "extra_end": float(self.prep.extra_end)},
                                "ray_node_s", leaf_mask=leaves)
         for k in range(8):
             if dn[k] and rn[k]:
@@ -502,7 +512,10 @@ class _Engine:
         P32 = np.zeros((p.N, 4 * G), np.float32)
         P32[:, :p.C] = p.P
         self.energy = [self.upload(P32[:, 4 * g:4 * g + 4], 4, DW) for g in range(G)]
-        self.disc_c = self.upload(np.concatenate([p.c, np.zeros((p.M, 1), np.float32)], axis=1), 4, DW)
+        reach = np.zeros((p.M, 1), np.float32) if p.reach is None else p.reach.astype(np.float32)[:, None]
+        self.disc_c = self.upload(np.concatenate([p.c, reach], axis=1), 4, DW)
+        if self.clip:
+            self.disc_u = self.upload(p.clip.astype(np.float32), 4, DW)
         self.disc_n = self.upload(np.concatenate([p.n, p.r[:, None]], axis=1), 4, DW)
         hM = max(1, math.ceil(p.M / DW))
         self.result = [self.tex(DW, hM, 4, "f4", np.zeros(DW * hM * 4, np.float32).tobytes()) for _ in range(G)]

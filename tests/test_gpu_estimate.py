@@ -341,13 +341,14 @@ def reach_clip_scene(rng, M=300, N=4000):
             np.concatenate([P, rng.random((k, 3))]), c, n, r), reach, clip
 
 
-def test_compute_reach_and_clip_match_the_reference(gc):
+@pytest.mark.parametrize("mode", MODES)
+def test_reach_and_clip_match_the_reference(gc, mode):
     rng = np.random.default_rng(21)
     args, reach, clip = reach_clip_scene(rng)
+    base = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode), *args)[2]
     for kw in ({"reach": reach}, {"clip": clip}, {"reach": reach, "clip": clip}):
-        g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", **kw)
+        g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, **kw)
         tight, loose, brute = check(g, *args, **kw)
-        base = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute"), *args)[2]
         assert not np.allclose(brute, base), f"{kw.keys()} changed nothing: the test is vacuous"
     import inspect
 
@@ -360,13 +361,16 @@ def test_compute_reach_and_clip_match_the_reference(gc):
     np.testing.assert_allclose(b2, brute, rtol=1e-12, atol=1e-12)
 
 
-def test_fragment_refuses_reach_and_clip(gc):
-    args, reach, clip = reach_clip_scene(np.random.default_rng(2), 20, 50)
-    for name, value in (("reach", reach), ("clip", clip)):
-        with pytest.raises(gpu_context.GPUUnavailable, match="reach or clip"):
-            gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", **{name: value})
-    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", reach=None, clip=None)
-    assert g.shape == (20, 3)
+@pytest.mark.parametrize("dpf", [1, 4])
+def test_fragment_reach_and_clip_in_a_deep_octree(gc, dpf):
+    """Reach carries rays past their end into children whose box they reach only so (the ray split tests
+    t_end + the largest carry-on); small leaves and several discs per fragment: still brute force's pairs."""
+    args, reach, clip = reach_clip_scene(np.random.default_rng(22), 600, 3000)
+    T = {}
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", reach=reach, clip=clip, leaf_size=16,
+                               discs_per_fragment=dpf, timings=T)
+    check(g, *args, reach=reach, clip=clip)
+    assert T["max_depth"] >= 3
 
 
 def test_context_failure_is_gpu_unavailable():

@@ -11,8 +11,11 @@
 // copies (ray_gather.frag.glsl, in ray-list order), their power too with
 // LOCAL_ENERGY (else the list is read on a crossing, for the power: measured
 // 1.7x slower on llvmpipe, the dependent fetch in the branch).
+// With REACH, a disc's reach (disc_c.w) carries a segment on past its end by
+// reach / max(-d.n, reach_min_cos); with CLIP, a crossing counts only on the
+// disc's side of its clip chord, dot(p - c, u) <= D (disc_clip: u, D).
 // Defines: GROUPS (power channels in groups of 4), DPF (discs per fragment),
-// LOCAL_ENERGY.
+// LOCAL_ENERGY, REACH, CLIP.
 uniform isampler2D disc_list;
 uniform int dlist_w;          // the disc list texture's width (a power of two) and its log2
 uniform int dlist_shift;
@@ -30,7 +33,9 @@ uniform int rays_per_slice;
 uniform int data_w;
 uniform int data_shift;       // log2(data_w): widths are powers of two, and
                               // integer division is scalar code on a CPU rasteriser
-uniform sampler2D disc_c;     // centre
+uniform sampler2D disc_c;     // centre + reach
+uniform sampler2D disc_clip;  // clip chord (u, D), with CLIP
+uniform float reach_min_cos;
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
 uniform sampler2D ray_d;      // leaf-local: direction + t_lo
@@ -46,6 +51,12 @@ void main() {
     vec3 c[DPF];
     vec3 n[DPF];
     float r2[DPF];
+#if REACH
+    float reach[DPF];
+#endif
+#if CLIP
+    vec4 cl[DPF];
+#endif
     vec4 acc[GROUPS * DPF];
     for (int g = 0; g < GROUPS * DPF; ++g) acc[g] = vec4(0.0);
     bool any_disc = false;
@@ -55,10 +66,23 @@ void main() {
         c[d] = vec3(0.0);
         n[d] = vec3(0.0);
         r2[d] = -1.0;
+#if REACH
+        reach[d] = 0.0;
+#endif
+#if CLIP
+        cl[d] = vec4(0.0, 0.0, 0.0, 1e30);
+#endif
         if (gi < n_groups && k < n_discs) {
             int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
             ivec2 q = ivec2(j & (data_w - 1), j >> data_shift);
-            c[d] = texelFetch(disc_c, q, 0).xyz;
+            vec4 cw = texelFetch(disc_c, q, 0);
+            c[d] = cw.xyz;
+#if REACH
+            reach[d] = cw.w;
+#endif
+#if CLIP
+            cl[d] = texelFetch(disc_clip, q, 0);
+#endif
             vec4 nr = texelFetch(disc_n, q, 0);
             n[d] = nr.xyz;
             r2[d] = nr.w * nr.w;
@@ -79,7 +103,17 @@ void main() {
                 vec3 w = c[d] - ow.xyz;
                 float t = dot(w, n[d]) / dn;
                 vec3 e = t * dw.xyz - w;
-                if ((dn < 0.0) && (t > dw.w) && (t <= ow.w) && (dot(e, e) <= r2[d])) {
+#if REACH
+                float lim = ow.w + reach[d] / max(-dn, reach_min_cos);
+#else
+                float lim = ow.w;
+#endif
+#if CLIP
+                bool side = dot(e, cl[d].xyz) <= cl[d].w;
+#else
+                bool side = true;
+#endif
+                if ((dn < 0.0) && (t > dw.w) && (t <= lim) && (dot(e, e) <= r2[d]) && side) {
 #if LOCAL_ENERGY
                     for (int g = 0; g < GROUPS; ++g) acc[d * GROUPS + g] += energy_at(g, la);
 #else

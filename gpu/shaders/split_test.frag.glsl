@@ -5,8 +5,8 @@
 //   centre (centre >= mid per axis gives the child's bits x | y << 1 | z << 2);
 //   its radius goes to that child's channel of m0/m1 (maxima, for the growth).
 // KIND 1 (ray-child): for each child k with discs (bit k of `child_mask`), whether
-//   the segment (t_lo, t_end] meets the child's box grown by the largest radius
-//   of its discs: the slab test of one box, in the same float32 operations for
+//   the segment (t_lo, t_end + extra_end] meets the child's box grown by the
+//   largest radius of its discs: the slab test of one box, in the same float32 operations for
 //   every child.
 // Output is written at the entry's own place in the list layout (width list_w).
 uniform isampler2D list;      // global indices of the node's entries
@@ -20,6 +20,7 @@ uniform vec3 mid;             // KIND 0
 uniform vec3 box_lo[8];       // KIND 1 (already grown)
 uniform vec3 box_hi[8];
 uniform int child_mask;           // KIND 1
+uniform float extra_end;          // KIND 1: the largest reach carry-on past t_end (0 without reach)
 
 layout(location = 0) out vec4 f0;
 layout(location = 1) out vec4 f1;
@@ -59,7 +60,7 @@ void main() {
         hit[k] = 0.0;
         if (((child_mask >> k) & 1) == 0) continue;
         float t0 = dw.w;
-        float t1 = ow.w;
+        float t1 = ow.w + extra_end;
         bool miss = false;
         for (int a = 0; a < 3; ++a) {
             if (d[a] == 0.0) {

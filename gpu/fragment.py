@@ -65,18 +65,49 @@ def _pow2ceil(n):
     return 1 << max(0, int(n - 1).bit_length())
 
 
+def _side(limits):
+    """The largest power of two within the context's texture size and viewport."""
+    side = min(int(limits.max_texture_size), int(limits.max_viewport))
+    if side < 1:
+        raise GPUUnavailable("the context reports no texture size")
+    return 1 << (side.bit_length() - 1)
+
+
+def _capacity(limits, data_width, list_width):
+    """Rays (or discs) one engine run holds: a data or list texture's width times its rows."""
+    side = _side(limits)
+    return min(_pow2ceil(int(data_width)), _pow2ceil(int(list_width)), side) * side
+
+
+def _subset(prep, rays, discs):
+    """``prep`` with only the rays and discs of the slices given (same frame)."""
+    import copy
+
+    sub = copy.copy(prep)
+    for name in ("o", "d", "t_lo", "t_end", "P", "keep"):
+        setattr(sub, name, getattr(prep, name)[rays])
+    for name in ("c", "n", "r", "reach", "clip"):
+        a = getattr(prep, name)
+        setattr(sub, name, None if a is None else a[discs])
+    sub.N, sub.M = len(sub.o), len(sub.c)
+    return sub
+
+
 class _Engine:
     def __init__(self, gc, prep: Prepared, *, limits, data_width, list_width, rays_per_slice, rows_per_pass,
                  discs_per_fragment,
                  leaf_size, max_depth, profile, stats, reduce_factor, partial_splits=False):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
         self.prep = prep
-        self.DW = _pow2ceil(int(data_width))
-        self.LW = _pow2ceil(int(list_width))
+        # Every texture and viewport within the context's limits: widths and the row counts (checked by
+        # run(), which pages rays and discs past them) at most the largest power of two they allow.
+        side = _side(limits)
+        self.DW = min(_pow2ceil(int(data_width)), side)
+        self.LW = min(_pow2ceil(int(list_width)), side)
         self.rays_per_slice = int(rays_per_slice)
         self.min_rays_per_slice = max(1, min(16, self.rays_per_slice))
-        self.TILE = 64  # llvmpipe's tile: the kernel's target is at most one tile wide
-        self.rows_per_pass = _pow2ceil(max(int(rows_per_pass), 1))
+        self.TILE = min(64, side)  # llvmpipe's tile: the kernel's target is at most one tile wide
+        self.rows_per_pass = min(_pow2ceil(max(int(rows_per_pass), 1)), side)
         self.limits = limits
         draw_buffers = int(limits.max_draw_buffers)
         self.leaf_size = int(leaf_size)
@@ -560,12 +591,27 @@ def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, ra
         raise GPUUnavailable(f"fragment mode handles fewer than 2^24 rays and discs (got {N} rays, {M} discs); "
                              "use mode='compute'")
     stats = timings if timings is not None else {}
+    limits = limits or gc.limits
+    cap = _capacity(limits, data_width, list_width)
+    if N > cap or M > cap:
+        # Past the textures' size: page the rays and the discs, each page one run of the engine.
+        out = np.zeros((M, C))
+        kw = dict(data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
+                  rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size,
+                  max_depth=max_depth, reduce_factor=reduce_factor, partial_splits=partial_splits,
+                  profile=profile)
+        for m0 in range(0, M, cap):
+            for n0 in range(0, N, cap):
+                sub = _subset(prep, slice(n0, n0 + cap), slice(m0, m0 + cap))
+                out[m0:m0 + cap] += run(gc, sub, limits=limits, timings=stats, **kw)
+                stats["texture_pages"] = stats.get("texture_pages", 0) + 1
+        return out
     for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",
               "reduce_count_s", "reduce_prefix_s", "reduce_move_s"):
         stats.setdefault(k, 0.0)
     for k in ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes"):
         stats.setdefault(k, 0)
-    eng = _Engine(gc, prep, limits=limits or gc.limits, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
+    eng = _Engine(gc, prep, limits=limits, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
                   stats=stats, reduce_factor=reduce_factor, partial_splits=partial_splits)
     t0 = time.perf_counter()

@@ -185,3 +185,88 @@ def test_a_bake_past_what_can_be_split_finishes_on_the_cpu_with_a_warning(gc):
     assert any("cannot be split" in w and "CPU" in w for w in rep.warnings), rep.warnings
     cpu, v_cpu, _ = _bake(scene, meshes, "CPU")
     np.testing.assert_allclose(v, v_cpu, rtol=1e-12)
+
+
+@pytest.mark.parametrize("reach_clip", [False, True])
+def test_fragment_pages_past_the_texture_size(gc, reach_clip):
+    """Textures of at most 32 x 32 texels (rays and discs 1,024 per page) and a 32-texel viewport: the
+    kernel's tile, the lists and the data textures all shrink, rays and discs are paged; exact."""
+    if reach_clip:
+        args, reach, clip = reach_clip_scene(np.random.default_rng(23), 1500, 2500)
+        kw = {"reach": reach, "clip": clip}
+    else:
+        args, kw = random_volume(np.random.default_rng(13), 1500, 2500), {}
+    T = {}
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", timings=T,
+                               limits={"max_texture_size": 32, "max_viewport": 40}, **kw)
+    check(g, *args, **kw)
+    assert T["texture_pages"] == 2 * 4 if reach_clip else 2 * 3
+
+
+def test_without_compute_the_bake_picks_the_fragment_mode_and_says_why(gc):
+    """The context treated as GL 3.3 (the documented override): no compute mode, so the bake runs the
+    fragment mode, with the default clip, on the GPU, logs why, and agrees with the CPU backend as the
+    compute mode does (same photons; per texel within half its noise, see the lightmap test above)."""
+    scene, meshes = box_lightmap(24, 20_000)
+    cpu, v_cpu, _ = _bake(scene, meshes, "CPU")
+    gpu, v_gpu, lines = _bake(scene, meshes, "GPU", limits={"gl_version": 330})
+    assert gpu.backend == "GPU" and not gpu.warnings, gpu.warnings
+    assert "GPU fragment mode (the GL context is version 3.3, and compute shaders need GL 4.3)" in lines
+    assert any("clipped against nearby geometry" in x and not x.startswith("0 ") for x in lines)
+    rel = np.abs(v_gpu - v_cpu) / np.maximum(np.abs(v_cpu), 1e-12)
+    noise = np.concatenate(cpu.noise)[:, None]
+    assert np.all(rel <= 0.5 * noise) and np.quantile(rel, 0.99) < 1e-5
+    # The total to a few of its 10^5 crossings (each ~1e-5 of it): the rim and end-plane pairs that
+    # float32 decides otherwise.
+    assert v_gpu.sum() == pytest.approx(v_cpu.sum(), rel=1e-4)
+    # Asking for the compute mode there is an error with the reason, and the bake finishes on the CPU.
+    rep, v, _ = _bake(scene, meshes, "GPU", limits={"gl_version": 330}, mode="compute")
+    assert rep.backend == "CPU" and any("need GL 4.3" in w for w in rep.warnings), rep.warnings
+
+
+GL33_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    sys.path.insert(0, sys.argv[1])
+    from test_gpu_estimate import check, reach_clip_scene
+    from test_gpu_limits import _bake, box_lightmap
+    from detp_bake.gpu import context, estimate as ge
+    gc = context.GPUContext.get()
+    try:
+        gc.ctx.compute_shader("#version 430\\nlayout(local_size_x = 1) in;\\nvoid main() {}\\n")
+        compiles = True
+    except Exception:
+        compiles = False
+    args, reach, clip = reach_clip_scene(np.random.default_rng(24), 400, 2000)
+    T = {}
+    g = ge.disc_flux(*args, end_tolerance=1e-4, reach=reach, clip=clip, timings=T)
+    check(g, *args, reach=reach, clip=clip)
+    scene, meshes = box_lightmap(8, 20_000)
+    rep, v, lines = _bake(scene, meshes, "GPU")
+    print(json.dumps({"gl": gc.limits.gl_version, "version": gc.gl_version, "compute_compiles": compiles,
+                      "mode": ge.choose_mode(gc), "leaves": T.get("leaves", 0), "backend": rep.backend,
+                      "warnings": rep.warnings, "lines": lines}))
+""")
+
+
+def test_a_real_gl33_core_context_bakes_on_the_fragment_mode(gc, pkg_path, tmp_path):
+    """Mesa made to create a GL 3.3 core context (MESA_GL_VERSION_OVERRIDE=3.3, GLSL 3.30): a GL 4.3 context
+    cannot be had there and GLSL 4.30 does not compile, so the backend falls to GL 3.3, the fragment mode's
+    GLSL 3.30 shaders, and counts brute force's pairs with reach and clip; a bake runs on the GPU there."""
+    if "Mesa" not in gc.gl_version:
+        pytest.skip("the GL 3.3 override is Mesa's")
+    script = tmp_path / "gl33.py"
+    script.write_text(GL33_SCRIPT)
+    env = dict(os.environ, MESA_GL_VERSION_OVERRIDE="3.3", MESA_GLSL_VERSION_OVERRIDE="330",
+               PYTHONPATH=pkg_path)
+    env.pop("DETP_GPU_LIMITS", None)
+    here = os.path.dirname(os.path.abspath(__file__))
+    p = subprocess.run([sys.executable, str(script), here], env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    import json
+
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["gl"] == 330 and out["version"].startswith("3.3") and not out["compute_compiles"]
+    assert out["mode"][0] == "fragment" and "3.3" in out["mode"][1] and out["leaves"] >= 1
+    assert out["backend"] == "GPU" and not out["warnings"], out
+    assert any(x.startswith("GPU fragment mode (the GL context is version 3.3") for x in out["lines"])

@@ -60,6 +60,15 @@ def render(positions, colors, mvp, width=640, height=480, *, exposure=None, back
     own = ctx is None
     ctx = ctx or create_context()
     W, H = int(width) * supersample, int(height) * supersample
+    # The framebuffer within the context's limits (read from it), else a reason, not a GL error.
+    info = ctx.info
+    most = min([int(info.get("GL_MAX_RENDERBUFFER_SIZE", 4096))]
+               + [int(x) for x in (info.get("GL_MAX_VIEWPORT_DIMS") or (4096, 4096))[:2]])
+    if W < 1 or H < 1 or max(W, H) > most:
+        if own:
+            ctx.release()
+        raise PreviewUnavailable(f"a {W} x {H} preview framebuffer ({width} x {height} at {supersample}x "
+                                 f"supersampling) is past this context's limit of {most} texels a side")
     objs = []
     try:
         prog = ctx.program(vertex_shader=_shader("preview.vert.glsl"), fragment_shader=_shader("preview.frag.glsl"))

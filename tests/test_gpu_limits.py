@@ -270,3 +270,13 @@ def test_a_real_gl33_core_context_bakes_on_the_fragment_mode(gc, pkg_path, tmp_p
     assert out["mode"][0] == "fragment" and "3.3" in out["mode"][1] and out["leaves"] >= 1
     assert out["backend"] == "GPU" and not out["warnings"], out
     assert any(x.startswith("GPU fragment mode (the GL context is version 3.3") for x in out["lines"])
+
+
+def test_preview_past_the_framebuffer_limit_is_an_error_with_a_reason(gc):
+    from detp_bake.gpu import preview
+
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    side = int(gc.ctx.info["GL_MAX_RENDERBUFFER_SIZE"])
+    with pytest.raises(preview.PreviewUnavailable, match="past this context's limit"):
+        preview.render(tri, np.ones((3, 3)), np.eye(4), width=side, height=8, supersample=2)
+    assert preview.render(tri, np.ones((3, 3)), np.eye(4), width=16, height=8).shape == (8, 16, 3)

@@ -72,20 +72,45 @@ def _fits(limits, entries, cells, M, C):
     return entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
 
 
+SAMPLE = 1 << 16  # discs whose entries are counted when planning (footprint's stride), past twice this
+
+
 def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
     """The cell side for these discs: the volume rule's, or the smallest coarser one (x1.25 steps, up to
-    a disc diameter) whose grid fits the storage-buffer limit; None if none does (page the discs)."""
+    a disc diameter) whose grid fits the storage-buffer limit; None if none does (page the discs).
+
+    On a 1.3 M texel lightmap a coarser cell walked about as fast as more pages of finer ones (side by
+    side, 512^2 Cornell box, one batch: 4 pages at 3.1x the volume rule's cell 19.6 s, 16 pages at 1.5x
+    25.2 s, noisy), and needs less memory. Large sets are counted on a sample (every stride-th disc,
+    +2%), and exactly where that lands within 5% of the budget either way.
+    """
     max_cells = _max_cells(limits)
+    M = len(c)
+    stride = max(1, M // SAMPLE) if M > 2 * SAMPLE else 1
     h0 = volume_cell_size(c, n, r, cells_per_disc)
     h_max = max(h0, 2.0 * float(np.median(r)))
-    h = h0
-    while True:
-        hh, entries, cells = footprint(c, n, r, h, max_res, max_cells)
-        if _fits(limits, entries, cells, len(c), C):
-            return h
-        if h >= h_max:
-            return None
-        h = min(h * grow, h_max)
+    b = BUDGET * limits.max_ssbo_bytes
+
+    def fits(h):
+        _, entries, cells = footprint(c, n, r, h, max_res, max_cells, stride)
+        if stride > 1:
+            entries = int(entries * 1.02)
+            if abs(entries * ENTRY_BYTES - b) < 0.05 * b:
+                _, entries, cells = footprint(c, n, r, h, max_res, max_cells)
+        return _fits(limits, entries, cells, M, C)
+
+    # The coarsest cell first: if that does not fit, page at once (no need to try the finer ones). Then
+    # the finest step h0 grow^k that fits, by bisection (entries fall as cells grow).
+    if not fits(h_max):
+        return None
+    k_lo, k_hi = 0, max(0, int(np.ceil(np.log(h_max / h0) / np.log(grow))))
+    while k_lo < k_hi:
+        k = (k_lo + k_hi) // 2
+        if fits(min(h0 * grow ** k, h_max)):
+            k_hi = k
+        else:
+            k_lo = k + 1
+    return min(h0 * grow ** k_lo, h_max)
 
 
 def _max_cells(limits):

@@ -133,7 +133,17 @@ class _Engine:
         self.G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
         # disc and power group, within the draw-buffer limit).
-        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // self.G))
+        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // self.G,
+                              # the scatter reads G * dpf partial textures in its vertex shader
+                              (int(limits.max_vertex_texture_units) - 1) // self.G))
+        need = {"draw buffers (power groups of the scatter, the disc split's 4 outputs)": (max(self.G, 4),
+                                                                                          draw_buffers),
+                "vertex texture units (the scatter)": (1 + self.G * self.dpf, int(limits.max_vertex_texture_units)),
+                "texture units (the ray-disc kernel)": (7 + self.G, units)}
+        for what, (n, have) in need.items():
+            if n > have:
+                raise GPUUnavailable(f"the fragment mode needs {n} {what} for {prep.C} power channels; the "
+                                     f"context has {have}")
         # A leaf's local ray copies carry the rays' power too where the split's gather has outputs for it
         # (index, origin, direction + G powers <= 8 draw buffers): the kernel then reads the power of a
         # crossing ray at the ray's own texel, not through the ray list (1.7x faster on llvmpipe).

@@ -35,11 +35,12 @@ def UniformGrid(c, n, r, cells_per_disc=4.0, max_res=256, cell_size=None, max_ce
     return GridIndex(c, n, r, max_res=max_res, cell_size=h, skip=False, max_cells=int(max_cells))
 
 
-def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS):
+def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS, stride=1):
     """(cell side, cell entries, cells) of ``UniformGrid(c, n, r, cell_size=h, ...)``, without building it.
 
     The same arithmetic as ``GridIndex.__init__`` (float64); the compute mode still checks the built
-    grid's sizes against the limits before it makes a buffer.
+    grid's sizes against the limits before it makes a buffer. ``stride`` > 1 counts the entries of every
+    stride-th disc only and scales the sum (the grid's box still from all discs): an estimate.
     """
     M = len(c)
     if M == 0:
@@ -54,6 +55,9 @@ def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS):
     size = bmax + 4 * pad - bmin
     h = max(float(h), size.max() / max_res, (float(np.prod(size)) / max_cells) ** (1.0 / 3.0), 1e-12)
     res = np.maximum(1, np.ceil(size / h)).astype(np.int64)
+    if stride > 1:
+        lo_w, hi_w = lo_w[::stride], hi_w[::stride]
     lo = np.clip(np.floor((lo_w - pad - bmin) / h), 0, res - 1).astype(np.int64)
     hi = np.clip(np.floor((hi_w + pad - bmin) / h), 0, res - 1).astype(np.int64)
-    return h, int((hi - lo + 1).prod(axis=1).sum()), int(res.prod())
+    entries = float((hi - lo + 1).prod(axis=1).sum()) * (M / len(lo_w))
+    return h, int(np.ceil(entries)), int(res.prod())

@@ -280,3 +280,14 @@ def test_preview_past_the_framebuffer_limit_is_an_error_with_a_reason(gc):
     with pytest.raises(preview.PreviewUnavailable, match="past this context's limit"):
         preview.render(tri, np.ones((3, 3)), np.eye(4), width=side, height=8, supersample=2)
     assert preview.render(tri, np.ones((3, 3)), np.eye(4), width=16, height=8).shape == (8, 16, 3)
+
+
+def test_fragment_within_draw_buffers_and_texture_units(gc):
+    """Four draw buffers and 4 vertex texture units: one disc per fragment for 5 channels (two power
+    groups), still exact; fewer than the disc split's four outputs is an error with the reason."""
+    args = random_volume(np.random.default_rng(14), 300, 2000, C=5)
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", discs_per_fragment=4,
+                               limits={"max_draw_buffers": 4, "max_vertex_texture_units": 4})
+    check(g, *args)
+    with pytest.raises(gpu_context.GPUUnavailable, match="draw buffers"):
+        gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", limits={"max_draw_buffers": 3})

@@ -65,19 +65,51 @@ def _pow2ceil(n):
     return 1 << max(0, int(n - 1).bit_length())
 
 
+def _side(limits):
+    """The largest power of two within the context's texture size and viewport."""
+    side = min(int(limits.max_texture_size), int(limits.max_viewport))
+    if side < 1:
+        raise GPUUnavailable("the context reports no texture size")
+    return 1 << (side.bit_length() - 1)
+
+
+def _capacity(limits, data_width, list_width):
+    """Rays (or discs) one engine run holds: a data or list texture's width times its rows."""
+    side = _side(limits)
+    return min(_pow2ceil(int(data_width)), _pow2ceil(int(list_width)), side) * side
+
+
+def _subset(prep, rays, discs):
+    """``prep`` with only the rays and discs of the slices given (same frame)."""
+    import copy
+
+    sub = copy.copy(prep)
+    for name in ("o", "d", "t_lo", "t_end", "P", "keep"):
+        setattr(sub, name, getattr(prep, name)[rays])
+    for name in ("c", "n", "r", "reach", "clip"):
+        a = getattr(prep, name)
+        setattr(sub, name, None if a is None else a[discs])
+    sub.N, sub.M = len(sub.o), len(sub.c)
+    return sub
+
+
 class _Engine:
-    def __init__(self, gc, prep: Prepared, *, data_width, list_width, rays_per_slice, rows_per_pass,
+    def __init__(self, gc, prep: Prepared, *, limits, data_width, list_width, rays_per_slice, rows_per_pass,
                  discs_per_fragment,
                  leaf_size, max_depth, profile, stats, reduce_factor, partial_splits=False):
         self.gc, self.ctx, self.mgl = gc, gc.ctx, gc.moderngl
         self.prep = prep
-        self.DW = _pow2ceil(int(data_width))
-        self.LW = _pow2ceil(int(list_width))
+        # Every texture and viewport within the context's limits: widths and the row counts (checked by
+        # run(), which pages rays and discs past them) at most the largest power of two they allow.
+        side = _side(limits)
+        self.DW = min(_pow2ceil(int(data_width)), side)
+        self.LW = min(_pow2ceil(int(list_width)), side)
         self.rays_per_slice = int(rays_per_slice)
         self.min_rays_per_slice = max(1, min(16, self.rays_per_slice))
-        self.TILE = 64  # llvmpipe's tile: the kernel's target is at most one tile wide
-        self.rows_per_pass = _pow2ceil(max(int(rows_per_pass), 1))
-        draw_buffers = int(gc.ctx.info.get("GL_MAX_DRAW_BUFFERS", 8))
+        self.TILE = min(64, side)  # llvmpipe's tile: the kernel's target is at most one tile wide
+        self.rows_per_pass = min(_pow2ceil(max(int(rows_per_pass), 1)), side)
+        self.limits = limits
+        draw_buffers = int(limits.max_draw_buffers)
         self.leaf_size = int(leaf_size)
         self.partial_splits = bool(partial_splits)
         self.max_depth = int(max_depth)
@@ -85,16 +117,33 @@ class _Engine:
         # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers.
         rows = math.ceil(max(prep.N, prep.M, 1) / self.LW)
         self.NL = max(_levels(self.LW, self.factor, True), _levels(rows, self.factor, False)) + 1
-        units = int(gc.ctx.info.get("GL_MAX_TEXTURE_IMAGE_UNITS", 16))
+        units = int(limits.max_texture_units)
         if 4 * self.NL > units:
             raise GPUUnavailable(f"the prefix pass needs {4 * self.NL} texture units ({self.NL} pyramid levels "
                                  f"per axis), the context has {units}: raise reduce_factor or list_width")
+        if 2 * self.NL > 16 and limits.gl_version < 400:
+            raise GPUUnavailable(f"the prefix pass indexes {2 * self.NL} samplers per array; GLSL 3.30 shaders "
+                                 "handle 16 (sampler_index.glsl): raise reduce_factor or list_width")
         self.profile = profile
         self.stats = stats
+        # Per-disc reach (in the centre texture's w) and clip chord (a texture of its own), as in
+        # estimate.py's predicate; the kernel is compiled without them when the bake has none.
+        self.reach = prep.reach is not None
+        self.clip = prep.clip is not None
         self.G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
         # disc and power group, within the draw-buffer limit).
-        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // self.G))
+        self.dpf = max(1, min(int(discs_per_fragment), draw_buffers // self.G,
+                              # the scatter reads G * dpf partial textures in its vertex shader
+                              (int(limits.max_vertex_texture_units) - 1) // self.G))
+        need = {"draw buffers (power groups of the scatter, the disc split's 4 outputs)": (max(self.G, 4),
+                                                                                          draw_buffers),
+                "vertex texture units (the scatter)": (1 + self.G * self.dpf, int(limits.max_vertex_texture_units)),
+                "texture units (the ray-disc kernel)": (7 + self.G, units)}
+        for what, (n, have) in need.items():
+            if n > have:
+                raise GPUUnavailable(f"the fragment mode needs {n} {what} for {prep.C} power channels; the "
+                                     f"context has {have}")
         # A leaf's local ray copies carry the rays' power too where the split's gather has outputs for it
         # (index, origin, direction + G powers <= 8 draw buffers): the kernel then reads the power of a
         # crossing ray at the ray's own texel, not through the ray list (1.7x faster on llvmpipe).
@@ -105,19 +154,21 @@ class _Engine:
         self._fbos = {}
         self._vaos = {}
         self._owned = []
+        V = limits.glsl_version
         self.progs = {
-            "disc_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=0),
-            "ray_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", KIND=1),
-            "reduce_x2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=2, NSUM=2),
-            "reduce_y2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=2, NSUM=2),
-            "reduce_x4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=0, NT=4, NSUM=2),
-            "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", AXIS=1, NT=4, NSUM=2),
-            "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", NL=self.NL),
-            "gather": gc.program("quad.vert.glsl", "gather.frag.glsl"),
-            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", WITH_RAYS=1, **local),
-            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", **local),
-            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", DPF=self.dpf, **local),
-            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", GROUPS=self.G, DPF=self.dpf),
+            "disc_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", version=V, KIND=0),
+            "ray_split": gc.program("quad.vert.glsl", "split_test.frag.glsl", version=V, KIND=1),
+            "reduce_x2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=0, NT=2, NSUM=2),
+            "reduce_y2": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=1, NT=2, NSUM=2),
+            "reduce_x4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=0, NT=4, NSUM=2),
+            "reduce_y4": gc.program("quad.vert.glsl", "reduce_mrt.frag.glsl", version=V, AXIS=1, NT=4, NSUM=2),
+            "prefix": gc.program("quad.vert.glsl", "prefix_mrt.frag.glsl", version=V, NL=self.NL),
+            "gather": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V),
+            "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V, WITH_RAYS=1, **local),
+            "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", version=V, **local),
+            "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf,
+                                   REACH=int(self.reach), CLIP=int(self.clip), **local),
+            "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", version=V, GROUPS=self.G, DPF=self.dpf),
         }
 
     # -- resources ---------------------------------------------------------
@@ -414,6 +465,10 @@ class _Engine:
                 rays.tex.use(1)
                 self.disc_c.use(2)
                 self.disc_n.use(3)
+                if self.clip:
+                    self.disc_u.use(6 + G)
+                    self.set(rd, "disc_clip", 6 + G)
+                self.set(rd, "reach_min_cos", self.prep.reach_min_cos)
                 lo_t.use(4)
                 ld_t.use(5)
                 self.bind_energy(rd, 6, local[2:] if self.local_energy else self.energy)
@@ -482,7 +537,8 @@ class _Engine:
         active = sum(1 << k for k in range(8) if dn[k] > 0)
         leaves = sum(1 << k for k in range(8)
                      if 0 < dn[k] and (dn[k] <= self.leaf_size or depth + 1 >= self.max_depth))
-        rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active},
+        rl, rn, _ = self.split(rays, "ray", {"box_lo": boxes_lo, "box_hi": boxes_hi, "child_mask": active,
+                                             "extra_end": float(self.prep.extra_end)},
                                "ray_node_s", leaf_mask=leaves)
         for k in range(8):
             if dn[k] and rn[k]:
@@ -497,7 +553,10 @@ class _Engine:
         P32 = np.zeros((p.N, 4 * G), np.float32)
         P32[:, :p.C] = p.P
         self.energy = [self.upload(P32[:, 4 * g:4 * g + 4], 4, DW) for g in range(G)]
-        self.disc_c = self.upload(np.concatenate([p.c, np.zeros((p.M, 1), np.float32)], axis=1), 4, DW)
+        reach = np.zeros((p.M, 1), np.float32) if p.reach is None else p.reach.astype(np.float32)[:, None]
+        self.disc_c = self.upload(np.concatenate([p.c, reach], axis=1), 4, DW)
+        if self.clip:
+            self.disc_u = self.upload(p.clip.astype(np.float32), 4, DW)
         self.disc_n = self.upload(np.concatenate([p.n, p.r[:, None]], axis=1), 4, DW)
         hM = max(1, math.ceil(p.M / DW))
         self.result = [self.tex(DW, hM, 4, "f4", np.zeros(DW * hM * 4, np.float32).tobytes()) for _ in range(G)]
@@ -526,7 +585,7 @@ class _Engine:
         return out[:, :p.C]
 
 
-def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=128, rows_per_pass=256,
+def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, rays_per_slice=128, rows_per_pass=256,
         discs_per_fragment=4,
         leaf_size=512, max_depth=12, reduce_factor=8, partial_splits=False, profile=False, timings=None):
     """Fragment-mode flux; ``timings`` (a dict) receives per-phase seconds and counters.
@@ -542,12 +601,27 @@ def run(gc, prep: Prepared, *, data_width=2048, list_width=1024, rays_per_slice=
         raise GPUUnavailable(f"fragment mode handles fewer than 2^24 rays and discs (got {N} rays, {M} discs); "
                              "use mode='compute'")
     stats = timings if timings is not None else {}
+    limits = limits or gc.limits
+    cap = _capacity(limits, data_width, list_width)
+    if N > cap or M > cap:
+        # Past the textures' size: page the rays and the discs, each page one run of the engine.
+        out = np.zeros((M, C))
+        kw = dict(data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
+                  rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size,
+                  max_depth=max_depth, reduce_factor=reduce_factor, partial_splits=partial_splits,
+                  profile=profile)
+        for m0 in range(0, M, cap):
+            for n0 in range(0, N, cap):
+                sub = _subset(prep, slice(n0, n0 + cap), slice(m0, m0 + cap))
+                out[m0:m0 + cap] += run(gc, sub, limits=limits, timings=stats, **kw)
+                stats["texture_pages"] = stats.get("texture_pages", 0) + 1
+        return out
     for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",
               "reduce_count_s", "reduce_prefix_s", "reduce_move_s"):
         stats.setdefault(k, 0.0)
     for k in ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes"):
         stats.setdefault(k, 0)
-    eng = _Engine(gc, prep, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
+    eng = _Engine(gc, prep, limits=limits, data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size, max_depth=max_depth, profile=profile,
                   stats=stats, reduce_factor=reduce_factor, partial_splits=partial_splits)
     t0 = time.perf_counter()

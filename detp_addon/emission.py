@@ -136,21 +136,25 @@ class SunEmitter(Emitter):
         self.bounds = bounds
         self.cos_max = float(np.cos(min(light.angle, np.pi) / 2.0))
         area = np.pi * bounds.radius ** 2
-        self.power = np.asarray(light.strength, dtype=np.float64) * area
+        # With an angle, each photon starts on a disc facing its own direction, so every direction of the
+        # cone covers the whole scene (a disc facing the axis misses the scene's rim for the tilted ones).
+        # The radiance is strength / (cone solid angle x mean of d.axis): a photon carries strength x area /
+        # mean(d.axis) / N, and a surface gets strength x mean(d.n) / mean(d.axis).
+        norm = 0.5 * (1.0 + self.cos_max) if self.cos_max < 1.0 - 1e-12 else 1.0
+        self.power = np.asarray(light.strength, dtype=np.float64) * area / norm
 
     def sample(self, rng, k, n_total):
         axis = S.normalize(np.asarray(self.light.direction, dtype=np.float64))
         R = self.bounds.radius
-        t, b = S.orthonormal_basis(axis)
         xy = S.uniform_disk(rng, k) * R
-        o = self.bounds.center - 2.0 * R * axis + xy[:, :1] * t + xy[:, 1:2] * b
         if self.cos_max < 1.0 - 1e-12:
             d = S.uniform_cone(rng, axis, self.cos_max, k)
-            w = (d @ axis) / (0.5 * (1.0 + self.cos_max))
+            t, b = S.orthonormal_basis(d)
         else:
             d = np.broadcast_to(axis, (k, 3)).copy()
-            w = np.ones(k)
-        return o, d, w[:, None] * (self.power / n_total)
+            t, b = S.orthonormal_basis(axis)
+        o = self.bounds.center - 2.0 * R * d + xy[:, :1] * t + xy[:, 1:2] * b
+        return o, d, np.broadcast_to(self.power / n_total, (k, 3)).copy()
 
 
 class AreaEmitter(Emitter):

@@ -135,12 +135,15 @@ class LightmapWriter:
                     img.pixels.foreach_get(old)
                     images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name,
                                                     img.packed_file is not None)))
+                    # The colour space first: setting it reloads the buffer (a generated image at its
+                    # generated size, a packed one from its packed file), which would undo a scale.
+                    img.colorspace_settings.name = "Non-Color"
                     if tuple(img.size) != (W, H):
                         img.scale(W, H)
                 else:
                     img = bpy.data.images.new(name, W, H, alpha=False, float_buffer=True)
                     images.append(("created", img, None))
-                img.colorspace_settings.name = "Non-Color"
+                    img.colorspace_settings.name = "Non-Color"
                 img.pixels.foreach_set(rgba.ravel())
                 img.update()
                 self.created_images.append(img.name)
@@ -149,7 +152,11 @@ class LightmapWriter:
                 if os.path.exists(path):
                     fd, backup = tempfile.mkstemp(prefix=".detp_", suffix=".exr.bak", dir=os.path.dirname(path))
                     os.close(fd)
-                    os.replace(path, backup)
+                    try:
+                        os.replace(path, backup)
+                    except BaseException:  # (a folder in the way): the empty backup file goes too
+                        os.remove(backup)
+                        raise
                 moved.append((path, backup))
                 os.replace(tmp, path)
             for _path, backup in moved:
@@ -172,10 +179,10 @@ class LightmapWriter:
                     bpy.data.images.remove(img)
                 else:
                     size, buf, cs, packed = old
+                    img.colorspace_settings.name = cs  # first: it reloads the buffer (see above)
                     if tuple(img.size) != size:
                         img.scale(*size)
                     img.pixels.foreach_set(buf)
-                    img.colorspace_settings.name = cs
                     if packed:
                         img.pack()
             for tmp in temps:

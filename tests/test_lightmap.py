@@ -509,27 +509,31 @@ def test_floor_texels_next_to_a_wall_read_E(tmp_path):
     s = bpy.context.scene.detp
     r = 0.1
     s.target, s.resolution, s.photons, s.radius, s.backend = "IMAGE_TEXTURES", 64, 1_000_000, r, "CPU"
+    # All the light from photons (random: the Poisson noise model below): with shadow rays, the default,
+    # the direct light is taken at the texel and the disc's clipping would not be tested at all.
+    s.direct, s.sampler = "PHOTONS", "RANDOM"
     s.output_dir = str(tmp_path) + os.sep
     job, report = bake_job_run()
     td = job.texels[0]
     cen, v = td.discs.centers, report.values[0][:, 0]
     near = (cen[:, 0] > 1 - 0.75 * r) & (np.abs(cen[:, 1]) < 0.85)
-    from detp_bake.detp_addon.clipping import clipped_area
-
-    frac = clipped_area(np.full(near.sum(), r), 1.0 - cen[near, 0]) / (math.pi * r * r)  # what the wall leaves
-    assert near.sum() >= 60 and frac.max() < 0.95
-    # Expected: the mean of E/pi over the reachable part of the disc (x < 1), by quadrature (that part lies
-    # towards the light, so it reads a few percent above E at the centre). Noise: 1/sqrt(K) per texel with K
-    # from the reachable area; texels overlap pi r^2 / s^2 ~ 32 times, so the mean has ~near/32 independent
-    # ones (4 seeds gave -8.5% .. +1.8% at 300k photons, consistent); within 4 sigma, plus 2% for E not
-    # being uniform across the clipped disc.
+    # Expected: the mean of E/pi over the reachable part of the disc (x < 1), by a polar quadrature that
+    # knows nothing of the code under test (that part lies towards the light, so it reads a few percent
+    # above E at the centre). Noise: 1/sqrt(K) per texel with K from the reachable area; texels overlap
+    # pi r^2 / s^2 ~ 32 times, so the mean has ~near/32 independent ones (4 seeds gave -8.5% .. +1.8% at
+    # 300k photons, consistent); within 4 sigma, plus 2% for E not being uniform across the clipped disc.
     I = P_LIGHT / (4 * math.pi)
-    rr = (np.arange(16) + 0.5) / 16 * r
-    aa = (np.arange(64) + 0.5) / 64 * 2 * math.pi
+    rr = (np.arange(64) + 0.5) / 64 * r
+    aa = (np.arange(256) + 0.5) / 256 * 2 * math.pi
     R, A = np.meshgrid(rr, aa, indexing="ij")
     px = cen[near, :1] + (R * np.cos(A)).ravel()[None]
     py = cen[near, 1:2] + (R * np.sin(A)).ravel()[None]
     w = np.where(px < 1.0, R.ravel()[None], 0.0)
+    frac = w.sum(axis=1) / R.sum()  # the share of the disc the wall leaves
+    # The quadrature's share against REFERENCE.md's closed form 1 - [acos q - q sqrt(1 - q^2)] / pi.
+    q = np.minimum((1.0 - cen[near, 0]) / r, 1.0)
+    np.testing.assert_allclose(frac, 1 - (np.arccos(q) - q * np.sqrt(1 - q * q)) / math.pi, atol=5e-3)
+    assert near.sum() >= 60 and frac.max() < 0.95
     E = I * H / (H * H + px ** 2 + py ** 2) ** 1.5 / math.pi
     expect = (E * w).sum(axis=1) / w.sum(axis=1)
     K = 1_000_000 * expect * math.pi * math.pi * r * r * frac / P_LIGHT

@@ -187,6 +187,23 @@ def test_degenerate_geometry_gives_results_or_clear_errors():
     v = rep.values[0]
     assert np.all(np.isfinite(v)) and v.max() > 0
     assert rep.warnings and "no usable normal" in rep.warnings[0]
+    # What the result is: the 81 grid vertices and the fin's 4 corners get a disc each, the 9 loose duplicates
+    # none; the zero-area face's corners are one disc of radius 0, written as 0 with infinite noise.
+    ds = rep.discs[0]
+    assert len(ds) == 85 and ds.n_degenerate == 1
+    dead = ds.radii == 0
+    assert dead.sum() == 1 and v[dead].max() == 0 and np.isinf(rep.noise[0][dead]).all()
+    truth = np.array([point_E(None, light.position, 50.0)(c[None], n)[0] for c, n in zip(ds.centers, ds.normals)])
+    # Every other disc reads the point light's closed form: exactly by shadow rays (one ray each; the
+    # fin faces away from the light, 0), and within the disc's bias by photons. The photon bake's mean
+    # over the plane: its noise (80 discs of 1.5-2.5% each, overlapping ~3 times) is ~0.4%; the disc-average
+    # bias is at most 0.75 (r/h)^2 = 4.7% (r = 0.25, the edge length; h = 1), of either sign across the
+    # plane. Without the degenerate faces handled, the zero-area face's NaN normal spreads NaN or 0 into
+    # its neighbours' discs.
+    sr = bake(sc, [m], BakeSettings(photons=2_000, backend="CPU", direct="shadow_rays"))
+    np.testing.assert_allclose(sr.values[0][~dead, 0], truth[~dead], rtol=1e-9, atol=1e-12)
+    lit = ~dead & (truth > 0)
+    assert abs(v[lit, 0].mean() / truth[lit].mean() - 1) < 0.75 * (0.25 / 1.0) ** 2 + 4 * 0.004
     # NaN coordinates: a clear error, not NaN in the output.
     bad = MeshArrays("nan", P * np.nan, m.edges, m.corner_verts, m.corner_faces, m.corner_normals, m.face_albedo)
     with pytest.raises(DiscError, match="NaN"):

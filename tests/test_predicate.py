@@ -31,6 +31,8 @@ CASES = [
     ("down at x = 0.51: outside the rim", (0.51, 0, 1), (0, 0, -1), 2.0, False),
     ("down at (0.36, 0.36): |p| = 0.509 > 0.5, outside although |x|, |y| < 0.5", (0.36, 0.36, 1), (0, 0, -1),
      2.0, False),
+    ("down at x = 0.5 exactly: |p|^2 = r^2 = 0.25 (exact in binary), the rim counts", (0.5, 0, 1), (0, 0, -1),
+     2.0, True),
     ("ends exactly on the plane: L = t = 1, counted once", (0.1, 0.1, 1), (0, 0, -1), 1.0, True),
     ("ends 0.5 tol short of the plane: L (1 + tol) > t, counted", (0.1, 0.1, 1), (0, 0, -1), 1 - 0.5 * TOL, True),
     ("ends 2 tol short of the plane: not counted", (0.1, 0.1, 1), (0, 0, -1), 1 - 2 * TOL, False),
@@ -44,6 +46,18 @@ CASES = [
      (1, 0, -1e-9), 5.0, True),
     ("grazing from below (d.n = +1e-9): behind", (-1, 0, -1e-9), (1, 0, 1e-9), 5.0, False),
 ]
+
+
+def test_end_exactly_at_the_limit_counts():
+    """t == L (1 + tol) exactly: with tol = 0, a segment of length 1 straight down from z = 1 ends on the
+    plane at t = 1 = L and counts (t <= the limit, not <); with tol = 1/3 one of length 3/4 reaches
+    0.75 x (1 + 1/3) = 1.0 exactly in float64 too, and with tol = 1/2 one of length 1/2 stops at 0.75."""
+    o = np.array([[0.1, 0.0, 1.0]])
+    d = np.array([[0.0, 0.0, -1.0]])
+    assert crossing_mask(o, d, np.array([1.0]), C, N, R, 0.0).tolist() == [True]
+    assert crossing_mask(o, d, np.array([1.0 - 2 ** -40]), C, N, R, 0.0).tolist() == [False]
+    assert crossing_mask(o, d, np.array([0.75]), C, N, R, 1 / 3).tolist() == [True]
+    assert crossing_mask(o, d, np.array([0.5]), C, N, R, 0.5).tolist() == [False]
 
 
 def _rays():

@@ -285,6 +285,30 @@ def test_demo_writes_blend_and_timings(pkg_path, tmp_path):
     summary = json.load(open(tmp_path / "o" / "demo.json"))
     assert summary["vertices"] > 7000 and set(summary["timings_s"]) >= {"extract", "trace", "estimate", "total"}
     assert os.path.getsize(tmp_path / "o" / "cornell.blend") > 100_000
+    # What it baked: the saved Cornell box against Cycles' 2048-spp bake of the same scene (4 bounces both;
+    # bench/refs, red channel, E/pi). The relative RMSE is what the bake reports as its expected error
+    # (9.4% reported, 7.4% measured at 30k photons; the reference's own noise is ~1.5%), so it must lie
+    # under 1.3 x the reported figure. Each object's mean is unbiased: a wall's mean has ~60 independent
+    # discs (1,225 vertices, discs overlapping ~20 times) at ~7% each, so ~1%; 4% is 4 of those. The mean
+    # over all 7,857 vertices (~390 independent discs): ~0.35%, so within 1.5%.
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "o" / "cornell.blend"))
+    ref = np.load(os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench", "refs",
+                               "cornell_cycles_2048spp.npz"))
+    names = ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "TallBlock", "ShortBlock"]
+    assert summary["objects"] == names
+    vals = [U.point_values(bpy.data.objects[n], "DETP_Lighting") for n in names]
+    refs = [ref[f"o{i}"] for i in range(len(names))]
+    v, c = np.concatenate([a[:, 0] for a in vals]), np.concatenate(refs)
+    err = np.sqrt(np.mean((v - c) ** 2)) / c.mean()
+    assert err < 1.3 * summary["expected_relative_rmse"], (err, summary["expected_relative_rmse"])
+    assert abs(v.mean() / c.mean() - 1) < 0.015
+    for n, a, b in zip(names, vals, refs):
+        assert abs(a[:, 0].mean() / b.mean() - 1) < 0.04, n
+    # Colour bleeding: the floor is redder by the red (left) wall than by the green (right) one.
+    floor = vals[0]
+    x = U.world_vertices(bpy.data.objects["Floor"])[:, 0]
+    rg = floor[:, 0] / np.maximum(floor[:, 1], 1e-9)
+    assert rg[x < -0.8].mean() > 1.1 * rg[x > 0.8].mean()
 
 
 def test_quality_bake_writes_noise_beside_the_result():

@@ -14,7 +14,10 @@ import pytest
 
 from detp_bake.detp_addon.estimate import crossing_mask, disc_flux
 
-C = np.array([[0.0, 0.0, 0.0]])
+# The disc sits off the origin (all offsets exact in binary), so a sign slip in p = o + t d - c shows; the
+# cases below are written relative to its centre.
+C0 = np.array([0.25, -0.5, 2.0])
+C = C0[None]
 N = np.array([[0.0, 0.0, 1.0]])
 R = np.array([0.5])
 TOL = 1e-4
@@ -48,11 +51,21 @@ CASES = [
 ]
 
 
+def test_no_division_by_zero_for_rays_in_the_plane_or_behind():
+    """The module doc's promise: d.n == 0 is rejected before any division (and rays from behind never
+    divide by their own d.n). numpy would only warn, so the test turns warnings into errors."""
+    o = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]) + C0
+    d = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    with np.errstate(divide="raise", invalid="raise", over="raise"):
+        assert crossing_mask(o, d, np.full(3, 5.0), C, N, R, TOL).tolist() == [False, False, False]
+        assert crossing_mask(o, d, np.full(3, 5.0), C, N, R, TOL, reach=np.array([0.1])).tolist() == [False] * 3
+
+
 def test_end_exactly_at_the_limit_counts():
     """t == L (1 + tol) exactly: with tol = 0, a segment of length 1 straight down from z = 1 ends on the
     plane at t = 1 = L and counts (t <= the limit, not <); with tol = 1/3 one of length 3/4 reaches
     0.75 x (1 + 1/3) = 1.0 exactly in float64 too, and with tol = 1/2 one of length 1/2 stops at 0.75."""
-    o = np.array([[0.1, 0.0, 1.0]])
+    o = np.array([[0.1, 0.0, 1.0]]) + C0
     d = np.array([[0.0, 0.0, -1.0]])
     assert crossing_mask(o, d, np.array([1.0]), C, N, R, 0.0).tolist() == [True]
     assert crossing_mask(o, d, np.array([1.0 - 2 ** -40]), C, N, R, 0.0).tolist() == [False]
@@ -61,7 +74,7 @@ def test_end_exactly_at_the_limit_counts():
 
 
 def _rays():
-    o = np.array([c[1] for c in CASES], dtype=np.float64)
+    o = np.array([c[1] for c in CASES], dtype=np.float64) + C0
     d = np.array([c[2] for c in CASES], dtype=np.float64)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     L = np.array([c[3] for c in CASES], dtype=np.float64)
@@ -113,7 +126,8 @@ def test_hand_cases_through_each_backend(backend):
 
 
 def test_chord_clip_and_reach_by_hand():
-    """Clip u = +x, D = 0.2: a ray down at x = 0.19 counts, at x = 0.21 does not, at x = -0.4 does.
+    """Clip u = +x, D = 0.25: a ray down at x = 0.24 counts, at x = 0.26 does not, at x = 0.25 exactly
+    (on the chord, p.u = D) does, at x = -0.4 does.
 
     Reach 0.05 on a disc whose plane lies below where the segment ends: a segment straight down from z = 1
     ending at z = 0.03 (L = 0.97) is carried on to the plane by 0.05 / max(1, 0.1) = 0.05 and counts; one
@@ -124,14 +138,14 @@ def test_chord_clip_and_reach_by_hand():
     c = np.zeros((1, 3))
     n = np.array([[0.0, 0.0, 1.0]])
     r = np.array([0.5])
-    clip = np.array([[1.0, 0.0, 0.0, 0.2]])
-    o = np.array([[0.19, 0, 1], [0.21, 0, 1], [-0.4, 0, 1]], dtype=np.float64)
-    d = np.tile([0.0, 0.0, -1.0], (3, 1))
-    L = np.full(3, 2.0)
-    assert crossing_mask(o, d, L, c, n, r, TOL, clip=clip).tolist() == [True, False, True]
+    clip = np.array([[1.0, 0.0, 0.0, 0.25]])
+    o = np.array([[0.24, 0, 1], [0.26, 0, 1], [-0.4, 0, 1], [0.25, 0, 1]], dtype=np.float64)
+    d = np.tile([0.0, 0.0, -1.0], (4, 1))
+    L = np.full(4, 2.0)
+    assert crossing_mask(o, d, L, c, n, r, TOL, clip=clip).tolist() == [True, False, True, True]
     for backend in ("brute", "cpu"):
-        f = disc_flux(o, d, L, np.array([1.0, 2.0, 4.0]), c, n, r, backend=backend, clip=clip)
-        assert f[0, 0] == 5.0
+        f = disc_flux(o, d, L, np.array([1.0, 2.0, 4.0, 8.0]), c, n, r, backend=backend, clip=clip)
+        assert f[0, 0] == 13.0
     reach = np.array([0.05])
     dz = (1, 0, -1)
     s = math.sqrt(2)

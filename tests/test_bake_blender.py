@@ -265,8 +265,27 @@ def test_command_line_bake_and_errors(pkg_path, tmp_path):
     summary = json.load(open(js))
     assert summary["photons"] == 50_000 and summary["timings_s"]["trace"] > 0
     bpy.ops.wm.open_mainfile(filepath=out)
-    v = U.point_values(bpy.data.objects["Plane"], "DETP_Lighting")
-    assert v.max() > 0.5
+    plane = bpy.data.objects["Plane"]
+    v = U.point_values(plane, "DETP_Lighting")[:, 0]
+    # What it baked: the file's settings (random photons, all light from them, r = 0.1) with the command
+    # line's photon count. Each vertex against the disc mean of the closed form, in units of its Poisson
+    # noise 1/sqrt(K): the 121 discs do not overlap (0.4 m apart), so the RMS z-score is 1 +- 0.07.
+    xy = U.world_vertices(plane)[:, :2]
+    expect = disc_mean_point_light(xy, 0.1)
+    K = 50_000 * expect * math.pi * math.pi * 0.1 ** 2 / P_LIGHT
+    z = (v / expect - 1) * np.sqrt(K)
+    assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.4, np.sqrt(np.mean(z ** 2))
+    # The command line's quantity, light and attribute reach the bake: IRRADIANCE by shadow rays is the
+    # closed form E = I h / d^3 exactly (float32 storage: 1e-6).
+    out2 = str(tmp_path / "out2.blend")
+    r = _run_cli(pkg_path, "bake", src, "--out", out2, "--backend", "CPU", "--direct", "SHADOW_RAYS",
+                 "--quantity", "IRRADIANCE", "--attribute", "E", "--photons", "5000")
+    assert r.returncode == 0, r.stdout + r.stderr
+    bpy.ops.wm.open_mainfile(filepath=out2)
+    e = U.point_values(bpy.data.objects["Plane"], "E")[:, 0]
+    s2 = (xy ** 2).sum(axis=1)
+    np.testing.assert_allclose(e, P_LIGHT / (4 * math.pi) * H / (H * H + s2) ** 1.5, rtol=1e-6)
+    assert "DETP_Lighting" not in bpy.data.objects["Plane"].data.color_attributes
     # Bad inputs: a missing file (2), a file with nothing to bake (1, with the reason).
     assert _run_cli(pkg_path, "bake", str(tmp_path / "nope.blend"), "--out", out).returncode == 2
     U.reset()

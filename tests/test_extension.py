@@ -8,6 +8,7 @@ work with the wheels the zip bundles (in Blender's process and in the worker pro
 import glob
 import importlib.util
 import json
+import math
 import os
 import re
 import subprocess
@@ -118,6 +119,15 @@ CHILD = textwrap.dedent(r'''
     a.data.foreach_get("color", sync)
     res["max"] = float(sync.max())
     res["last_bake"] = s.last_bake
+    res["domain"] = a.domain
+    # The installed bake against the closed form: a point light of radius 0 by shadow rays (the default)
+    # over a single plane is exact, E/pi = P/(4 pi) h / d^3 / pi per vertex (the photons that bounce off the
+    # plane go up and cross no disc from its front).
+    co = np.empty(len(plane.data.vertices) * 3, dtype=np.float32)
+    plane.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3).astype(np.float64)
+    expect = 100.0 / (4 * np.pi) * 1.5 / (1.5 ** 2 + (co[:, :2] ** 2).sum(axis=1)) ** 1.5 / np.pi
+    res["closed_form_max_rel_err"] = float(np.abs(sync.reshape(-1, 4)[:, :3] / expect[:, None] - 1).max())
 
     # The worker process of the installed extension (module bl_ext.user_default.detp_bake...).
     import importlib
@@ -161,7 +171,9 @@ def test_install_enable_and_bake(extension_zip, tmp_path):
     ext = os.path.realpath(res["ext_dir"])
     assert res["install"] == ["FINISHED"] and res["enabled"]
     assert res["prefs"] == ["GPU", 50, 1]
-    assert res["bake"] == ["FINISHED"] and res["max"] > 0.3
+    assert res["bake"] == ["FINISHED"] and res["domain"] == "POINT"
+    assert res["closed_form_max_rel_err"] < 1e-5  # float32 storage
+    assert res["max"] == pytest.approx(100.0 / (4 * math.pi) / 1.5 ** 2 / math.pi, rel=1e-5)  # under the light
     assert "20,000 photons" in res["last_bake"]
     assert res["worker_state"] == "DONE", res["worker_error"]
     assert res["worker_equal"]

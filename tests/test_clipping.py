@@ -1,0 +1,174 @@
+"""Disc clipping (clipping.py) against geometry worked out by hand: chords, shrunk radii, centroids, recentring.
+
+Every expectation is a closed form of plane geometry or of a linear field, so the tolerances are float32
+hit distances (Embree: 1e-5 relative, so 1e-4 on areas and distances) or float64 rounding (1e-9).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon.clipping import NO_CLIP, PROBES, centroid_offsets, clip_discs, clipped_area, recentre
+from detp_bake.detp_addon.photons import EmbreeTracer
+from detp_bake.detp_addon.scene import Scene
+
+R = 0.1
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def walls(*quads):
+    """A scene of vertical quads, each given as (corner, edge u, edge v)."""
+    tris = []
+    for p, u, v in quads:
+        p, u, v = (np.asarray(x, dtype=np.float64) for x in (p, u, v))
+        tris += [[p, p + u, p + u + v], [p, p + u + v, p + v]]
+    tris = np.array(tris)
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)))
+    return scene, EmbreeTracer(scene).intersect
+
+
+def chord_share(q):
+    """Share of a disc kept by a chord at q r from its centre (REFERENCE.md)."""
+    q = np.minimum(q, 1.0)
+    return 1 - (np.arccos(q) - q * np.sqrt(1 - q * q)) / math.pi
+
+
+def test_clipped_area_by_hand():
+    """Chord through the centre: half the disc; at the rim or beyond: all of it; at -r: nothing."""
+    r = np.array([2.0, 2.0, 2.0, 2.0, 0.0])
+    D = np.array([0.0, 2.0, 5.0, -2.0, 1.0])
+    np.testing.assert_allclose(clipped_area(r, D), [2 * math.pi, 4 * math.pi, 4 * math.pi, 0.0, 0.0], atol=1e-12)
+    # q = 1/2: r^2 (pi - pi/3 + sqrt(3)/4).
+    assert clipped_area(np.array([1.0]), np.array([0.5]))[0] == pytest.approx(2 * math.pi / 3 + math.sqrt(3) / 4,
+                                                                              rel=1e-12)
+
+
+def test_one_wall_gives_its_chord():
+    """A wall at x = 1 facing -x; discs on the floor at x = 1 - q r: chord u = +x at D = q r."""
+    scene, hit = walls(((1, -5, -1), (0, 10, 0), (0, 0, 2)))
+    q = np.array([0.3, 0.8, 1.5])
+    c = np.column_stack([1 - q * R, np.zeros(3), np.zeros(3)])
+    clip, radii, area = clip_discs(c, np.tile(UP, (3, 1)), np.full(3, R), None, hit, scene.face_normals)
+    np.testing.assert_allclose(clip[:2, :3], [[1, 0, 0], [1, 0, 0]], atol=1e-9)
+    np.testing.assert_allclose(clip[:2, 3], q[:2] * R, rtol=1e-4)
+    assert clip[2, 3] == NO_CLIP and np.all(clip[2, :3] == 0)  # the wall is out of reach: no clip
+    np.testing.assert_allclose(area, math.pi * R * R * chord_share(q), rtol=1e-4)
+    assert np.all(radii == R)
+
+
+def test_an_oblique_wall_is_cut_along_its_own_plane():
+    """A vertical wall through (1, 0, 0) turned 30 degrees from the y axis: the chord's normal is the wall's
+    normal in the floor, and D the centre's distance to the wall's line (0.04 here)."""
+    a = math.radians(30)
+    t = np.array([math.sin(a), math.cos(a), 0.0])  # along the wall in the floor
+    nrm = np.array([math.cos(a), -math.sin(a), 0.0])  # its normal in the floor
+    scene, hit = walls((np.array([1.0, 0, -1]) - 5 * t, 10 * t, (0, 0, 2)))
+    dist = 0.04
+    c = (np.array([1.0, 0, 0]) - dist * nrm)[None]
+    clip, radii, area = clip_discs(c, UP[None], np.array([R]), None, hit, scene.face_normals)
+    np.testing.assert_allclose(clip[0, :3], nrm, atol=1e-6)
+    assert clip[0, 3] == pytest.approx(dist, rel=1e-4)
+    assert area[0] == pytest.approx(math.pi * R * R * chord_share(dist / R), rel=1e-4)
+
+
+def test_a_corner_of_two_walls_clips_one_and_shrinks_to_the_other():
+    """Walls at x = 1 and y = 1.02; a disc at (1 - 0.5 r, 1.02 - 0.6 r). The nearer wall (x, D = 0.5 r) gives
+    the chord. The other is hit by the probes nearest +y, at angles (k + 1/2) 360/16 degrees: the closest,
+    at 78.75 and 101.25 degrees, meet it at 0.6 r / sin(78.75) = 0.6117 r, well inside the half-plane, so
+    the radius shrinks to that. Area: the chord at 0.5 r of a disc of radius 0.6117 r."""
+    scene, hit = walls(((1, -5, -1), (0, 10, 0), (0, 0, 2)), ((-5, 1.02, -1), (10, 0, 0), (0, 0, 2)))
+    c = np.array([[1 - 0.5 * R, 1.02 - 0.6 * R, 0.0]])
+    clip, radii, area = clip_discs(c, UP[None], np.array([R]), None, hit, scene.face_normals)
+    np.testing.assert_allclose(clip[0], [1, 0, 0, 0.5 * R], atol=1e-5)
+    ang = (np.arange(PROBES) + 0.5) * 2 * math.pi / PROBES
+    r_other = (0.6 * R / np.sin(ang[np.sin(ang) > 0])).min()
+    assert radii[0] == pytest.approx(r_other, rel=1e-4)
+    assert area[0] == pytest.approx(clipped_area(np.array([r_other]), np.array([0.5 * R]))[0], rel=1e-4)
+
+
+def test_wall_through_the_vertex_keeps_the_discs_own_side():
+    """A wall through the disc's centre (a contact line): hit at ~0 from both sides; ``inward`` says where
+    the disc's own faces are. Towards -x: keep x < 1 (u = +x); towards +x: keep x > 1 (u = -x). Half each."""
+    scene, hit = walls(((1, -5, -1), (0, 10, 0), (0, 0, 2)))
+    c = np.array([[1.0, 0, 0], [1.0, 0, 0]])
+    inward = np.array([[-1.0, 0, 0], [1.0, 0, 0]])
+    clip, radii, area = clip_discs(c, np.tile(UP, (2, 1)), np.full(2, R), None, hit, scene.face_normals, inward)
+    np.testing.assert_allclose(clip[:, :3], [[1, 0, 0], [-1, 0, 0]], atol=1e-6)
+    assert np.abs(clip[:, 3]).max() < 1e-4 * R
+    np.testing.assert_allclose(area, 0.5 * math.pi * R * R, rtol=1e-3)
+
+
+def test_a_wall_above_the_disc_does_not_clip():
+    """A wall hanging above the floor (its bottom edge 0.05 up) does not meet the disc's plane: the probes
+    run just above the surface, under it."""
+    scene, hit = walls(((1, -5, 0.05), (0, 10, 0), (0, 0, 2)))
+    clip, radii, area = clip_discs(np.array([[1 - 0.5 * R, 0, 0]]), UP[None], np.array([R]), None, hit,
+                                   scene.face_normals)
+    assert clip[0, 3] == NO_CLIP and area[0] == pytest.approx(math.pi * R * R, rel=1e-12)
+
+
+def test_centroid_offsets_by_hand():
+    """A half disc's centroid is 4 r / (3 pi) from the centre, away from the cut; for a chord at D, the
+    first moment -(2/3)(r^2 - D^2)^(3/2) over the area, checked here by a polar quadrature."""
+    r = np.array([2.0, 2.0, 2.0])
+    clip = np.array([[1.0, 0, 0, 0.0], [0, 1.0, 0, 0.8], [1.0, 0, 0, NO_CLIP]])
+    off = centroid_offsets(clip, r, np.tile(UP, (3, 1)))
+    np.testing.assert_allclose(off[0], [-4 * 2.0 / (3 * math.pi), 0, 0], rtol=1e-12)
+    assert np.all(off[2] == 0)
+    rr = (np.arange(400) + 0.5) / 400 * 2.0
+    aa = (np.arange(800) + 0.5) / 800 * 2 * math.pi
+    Rg, A = np.meshgrid(rr, aa, indexing="ij")
+    y = Rg * np.sin(A)
+    w = np.where(y <= 0.8, Rg, 0.0)
+    assert off[1, 1] == pytest.approx((w * y).sum() / w.sum(), rel=1e-3)
+    assert off[1, 0] == 0 and off[1, 2] == 0
+
+
+def _grid_discs(n=7, h=0.1):
+    xs = (np.arange(n) - n // 2) * h
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(n * n).reshape(n, n)
+    pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
+                            np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])])
+    return c, pairs
+
+
+def test_recentre_recovers_a_linear_field_at_the_centres():
+    """E = 2 + 3x - 1.5y (three channels scaled 1, 2, 0.5). Cut discs read E at their centroid c + o; after
+    recentring they read E(c) exactly (the fitted gradient of a linear field is exact); discs with no
+    offset are unchanged."""
+    c, pairs = _grid_discs()
+    n = np.tile(UP, (len(c), 1))
+    rng = np.random.default_rng(3)
+    off = np.zeros_like(c)
+    cut = rng.random(len(c)) < 0.4
+    off[cut, :2] = rng.uniform(-0.02, 0.02, (cut.sum(), 2))
+
+    def field(p):
+        e = 2 + 3 * p[:, 0] - 1.5 * p[:, 1]
+        return e[:, None] * np.array([1.0, 2.0, 0.5])
+    got = recentre(field(c + off), c, n, off, pairs)
+    np.testing.assert_allclose(got, field(c), rtol=1e-9)
+    # The move is capped at max_change of the value: with a 0.1 cap and offsets 0.3 (a change of ~0.9 of
+    # 2), every cut disc moves by exactly 10% of its value, towards E(c).
+    off2 = np.zeros_like(c)
+    off2[cut, 0] = 0.3
+    before = field(c + off2)
+    capped = recentre(before, c, n, off2, pairs, max_change=0.1)
+    np.testing.assert_allclose(capped[cut], before[cut] * 0.9, rtol=1e-9)
+    np.testing.assert_allclose(capped[~cut], before[~cut], rtol=0)
+    # Offsets over max_offset are left alone.
+    same = recentre(field(c + off), c, n, off, pairs, max_offset=1e-9)
+    np.testing.assert_array_equal(same, field(c + off))
+
+
+def test_recentre_needs_neighbours_that_span_the_plane():
+    """Discs in a row (neighbours along x only): no gradient across, so nothing moves."""
+    xs = np.arange(5) * 0.1
+    c = np.column_stack([xs, np.zeros(5), np.zeros(5)])
+    pairs = np.column_stack([np.arange(4), np.arange(1, 5)])
+    off = np.zeros_like(c)
+    off[2, 1] = 0.01
+    E = np.ones((5, 3))
+    np.testing.assert_array_equal(recentre(E, c, np.tile(UP, (5, 1)), off, pairs), E)

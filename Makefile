@@ -71,3 +71,16 @@ validate: $(NEED_VENV)
 
 clean:
 	rm -rf $(VENV) out dist build wheels *.egg-info
+
+# Mutation testing (issue 16), not part of `make test`: cosmic-ray (in its own venv; the tests run in the project's)
+# on quantities, write, bake_job, direct, clipping and estimate's predicate, each against only the tests that cover
+# it, in a scratch copy of the checkout. Survivors' report: bench/results/mutation.md. `make mutate MUTATE=write`
+# runs one module. About an hour on 2 shared cores.
+MUTATE ?=
+.venv-mutate/bin/cosmic-ray:
+	$(PYTHON) -m venv .venv-mutate
+	.venv-mutate/bin/pip install -q cosmic-ray==8.7.0
+
+mutate: $(STAMP) .venv-mutate/bin/cosmic-ray
+	nice -n 10 .venv-mutate/bin/python bench/mutate.py $(MUTATE)
+.PHONY: mutate

@@ -1,0 +1,213 @@
+"""Mutation testing of the modules where a silent bug costs users most (issue 16), with cosmic-ray.
+
+    make mutate                      # every module below, then bench/results/mutation.md
+    python bench/mutate.py quantities direct      # some of them
+
+Each module gets its own cosmic-ray session, run against only the tests that cover it, in a copy of the
+checkout under a scratch folder: cosmic-ray mutates the file on disk, so an interrupted run can never leave
+a mutant in your tree, and the bake's subprocesses (the CLI, the worker) see the mutant too. Operators are cut
+to a set that makes realistic slips (a sign, an off-by-one comparison, a wrong constant, and/or, a skipped
+loop, a swallowed exception); the bit-wise, modulo and shift swaps and the variable replacers, which mostly
+make mutants that crash at once, are left out. ``estimate.py`` is mutated only in ``crossing_mask`` (the
+predicate every backend shares).
+
+Needs cosmic-ray (``make mutate`` puts it in ``.venv-mutate``; the tests run with the project's ``.venv``).
+Keeps the sessions (sqlite) in the scratch folder it prints, and writes the survivors' report to
+``bench/results/mutation.md``; docs/mutation.md says what each survivor means.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# key -> (module, the tests that cover it (fast and likely killers first: pytest stops at the first
+# failure), the function to restrict the mutants to or None)
+MODULES = {
+    "quantities": ("detp_addon/quantities.py", ["tests/test_quantities.py"], None),
+    "write": ("operators/write.py", ["tests/test_rollback.py", "tests/test_domains.py",
+                                     "tests/test_bake_blender.py::test_writer_rolls_back_on_failure",
+                                     "tests/test_bake_blender.py::test_bad_inputs_are_refused_and_leave_the_file_unchanged",
+                                     "tests/test_lightmap.py::test_exr_round_trip",
+                                     "tests/test_lightmap.py::test_failed_bake_leaves_nothing_behind"], None),
+    "bake_job": ("operators/bake_job.py", ["tests/test_rollback.py", "tests/test_domains.py",
+                                           "tests/test_lightmap.py::test_bake_writes_exr_with_header",
+                                           "tests/test_lightmap.py::test_failed_bake_leaves_nothing_behind",
+                                           "tests/test_lightmap.py::test_cancelled_bake_removes_the_created_uv_map",
+                                           "tests/test_lightmap.py::test_named_uv_map_is_used_and_others_untouched",
+                                           "tests/test_bake_blender.py::test_quality_bake_writes_noise_beside_the_result",
+                                           "tests/test_bake_blender.py::test_bad_inputs_are_refused_and_leave_the_file_unchanged",
+                                           "tests/test_ui.py::test_should_cancel_and_failures_write_nothing"], None),
+    "direct": ("detp_addon/direct.py", ["tests/test_quantities.py::test_each_quantity_of_a_bake_is_its_closed_form",
+                                        "tests/test_quantities.py::test_sun_strength_is_the_irradiance_at_any_angle",
+                                        "tests/test_direct.py"], None),
+    "clipping": ("detp_addon/clipping.py", ["tests/test_clipping.py",
+                                            "tests/test_lightmap.py::test_disc_clipping_at_a_wall_matches_the_chord_formula",
+                                            "tests/test_lightmap.py::test_floor_texels_next_to_a_wall_read_E",
+                                            "tests/test_failure_cases.py::test_concave_edge_within_10_percent",
+                                            "tests/test_failure_cases.py::test_thin_wall_does_not_leak",
+                                            "tests/test_direct.py::test_contact_line_vertex_sees_the_light_from_its_own_side"],
+                 None),
+    # test_estimate's grid-against-brute tests cannot kill a predicate mutant (both sides call crossing_mask)
+    # and take 40 s: only its hand-made cases run here.
+    "predicate": ("detp_addon/estimate.py", ["tests/test_predicate.py",
+                                             "tests/test_estimate.py::test_segment_ending_on_disc_counts_once",
+                                             "tests/test_estimate.py::test_predicate_edges"], "crossing_mask"),
+}
+ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping"]
+# Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
+# Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
+# direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
+# keeps the whole run to about an hour on 2 shared cores.
+NUMBERS = {"quantities", "predicate"}
+
+KEEP = [
+    r"ReplaceBinaryOperator_(Add_Sub|Sub_Add|Mul_Div|Div_Mul|Pow_Mul|Mul_Pow)",
+    r"ReplaceComparisonOperator_(Lt_LtE|LtE_Lt|Gt_GtE|GtE_Gt|Lt_Gt|Gt_Lt|LtE_GtE|GtE_LtE|Eq_NotEq|NotEq_Eq"
+    r"|Is_IsNot|IsNot_Is)",
+    r"ReplaceUnaryOperator_(USub_UAdd|Delete_USub|Delete_Not)",
+    r"AddNot", r"ReplaceTrueWithFalse", r"ReplaceFalseWithTrue", r"ReplaceAndWithOr", r"ReplaceOrWithAnd",
+    r"NumberReplacer", r"ZeroIterationForLoop", r"ExceptionReplacer", r"ReplaceBreakWithContinue",
+]
+
+
+def function_lines(path, name):
+    tree = ast.parse(open(path).read())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef) and node.name == name:
+            return f"{node.body[0].end_lineno + 1 if ast.get_docstring(node) else node.lineno}-{node.end_lineno}"
+    raise SystemExit(f"{path}: no function {name}")
+
+
+def copy_tree(dst):
+    """The checkout as it is now (tracked and untracked files git does not ignore) into dst/detp_bake."""
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
+                           capture_output=True).stdout.decode().split("\0")
+    pkg = os.path.join(dst, "detp_bake")
+    for f in filter(None, files):
+        src = os.path.join(ROOT, f)
+        if os.path.isfile(src) and not os.path.islink(src):
+            os.makedirs(os.path.dirname(os.path.join(pkg, f)), exist_ok=True)
+            shutil.copy2(src, os.path.join(pkg, f))
+    return pkg
+
+
+def config(path, module, tests, lines, timeout, numbers=True, python=sys.executable):
+    keep = "|".join(f"(?:{k})" for k in KEEP if numbers or k != "NumberReplacer")
+    cmd = f"{python} -m pytest -x -q -p no:cacheprovider {' '.join(tests)}"
+    text = f"""\
+    [cosmic-ray]
+    module-path = "{module}"
+    timeout = {timeout}
+    excluded-modules = []
+    test-command = "{cmd}"
+
+    [cosmic-ray.distributor]
+    name = "local"
+
+    [cosmic-ray.filters.operators-filter]
+    exclude-operators = ['core/(?!(?:{keep})$)']
+    """
+    if lines:
+        text += f"""
+    [cosmic-ray.filters.line-filter.lines]
+    "{module}" = ["{lines}"]
+    """
+    open(path, "w").write(textwrap.dedent(text))
+
+
+def survivors(db):
+    con = sqlite3.connect(db)
+    rows = con.execute(
+        "SELECT m.module_path, m.operator_name, m.start_pos_row, r.test_outcome, r.worker_outcome, r.diff "
+        "FROM mutation_specs m LEFT JOIN work_results r ON m.job_id = r.job_id").fetchall()
+    con.close()
+    # (module, operator, line, 'killed' / 'survived' / 'incompetent' / None, worker outcome, diff); skipped
+    # mutants (filtered out) are dropped.
+    norm = [(m, op, row, (t or "").lower() or None, (w or "").lower(), d) for m, op, row, t, w, d in rows]
+    return [r for r in norm if r[4] != "skipped"]
+
+
+def run_module(key, work, cr, timeout, python):
+    module, tests, func = MODULES[key]
+    pkg = copy_tree(os.path.join(work, key))
+    cfg = os.path.join(work, f"{key}.toml")
+    db = os.path.join(work, f"{key}.sqlite")
+    lines = function_lines(os.path.join(pkg, module), func) if func else None
+    config(cfg, module, tests, lines, timeout, key in NUMBERS, python)
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)  # tests/conftest.py links detp_bake to the copy
+    t = time.perf_counter()
+
+    def sh(*args):
+        subprocess.run(args, cwd=pkg, env=env, check=True)
+    if os.path.exists(db):
+        os.remove(db)
+    sh(os.path.join(cr, "cosmic-ray"), "init", cfg, db)
+    sh(os.path.join(cr, "cr-filter-operators"), db, cfg)
+    if lines:
+        sh(os.path.join(cr, "cr-filter-lines"), "--config", cfg, db)
+    sh(os.path.join(cr, "cosmic-ray"), "baseline", cfg)
+    sh(os.path.join(cr, "cosmic-ray"), "exec", cfg, db)
+    return survivors(db), time.perf_counter() - t, lines
+
+
+def report(results, path):
+    out = ["# Mutation testing (cosmic-ray): survivors", "",
+           "Written by `make mutate` (bench/mutate.py). Each module's mutants ran against only the tests that",
+           "cover it; a mutant is *killed* when one of them fails (or it times out), *survived* when all pass.",
+           "Each survivor below is either killed by a test added since (say which) or argued equivalent in",
+           "docs/mutation.md.", "",
+           "| module | tests | mutants | killed | survived | incompetent or not run | minutes |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    detail = []
+    for key, (rows, secs, lines) in results.items():
+        module, tests, _ = MODULES[key]
+        killed = sum(r[3] == "killed" for r in rows)
+        surv = [r for r in rows if r[3] == "survived"]
+        other = len(rows) - killed - len(surv)
+        where = f"{module}" + (f" lines {lines}" if lines else "")
+        out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {secs / 60:.1f} |")
+        for r in sorted(surv, key=lambda r: r[2]):
+            diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
+            detail.append(f"### {module}:{r[2]} {r[1].split('/')[-1]}\n\n```diff\n{diff}\n```\n")
+    out += ["", "## Survivors", ""] + (detail or ["None."])
+    open(path, "w").write("\n".join(out) + "\n")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("modules", nargs="*", default=ORDER, choices=ORDER + [[]])
+    ap.add_argument("--cosmic-ray-bin", default=os.path.join(ROOT, ".venv-mutate", "bin"))
+    ap.add_argument("--python", default=os.path.join(ROOT, ".venv", "bin", "python"),
+                    help="the project's Python (with bpy, numpy, pytest) that runs the tests")
+    ap.add_argument("--timeout", type=float, default=90.0, help="seconds per mutant before it counts as killed")
+    ap.add_argument("--report", default=os.path.join(ROOT, "bench", "results", "mutation.md"))
+    ap.add_argument("--work", default=None, help="scratch folder (default: a new one under the temp folder)")
+    a = ap.parse_args()
+    if not os.path.exists(os.path.join(a.cosmic_ray_bin, "cosmic-ray")):
+        raise SystemExit(f"cosmic-ray not found in {a.cosmic_ray_bin}: run 'make mutate' (it installs it)")
+    work = a.work or tempfile.mkdtemp(prefix="detp_mutate_")
+    os.makedirs(work, exist_ok=True)
+    results = {}
+    for key in a.modules:
+        print(f"== {key}: {MODULES[key][0]}", flush=True)
+        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python)
+        report(results, a.report)
+        rows = results[key][0]
+        print(f"   {sum(r[3] == 'survived' for r in rows)} of {len(rows)} survived, "
+              f"{results[key][1] / 60:.1f} min", flush=True)
+    print(f"report: {a.report}; sessions in {work}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""The shadow rays' sampling of lights with an extent (direct.py): a sun's cone that dips under the horizon,
+a disc light seen from all around. Written to kill what mutation testing left alive (docs/mutation.md).
+
+Tolerances: both compare to a quadrature of the light (independent of the code) in units of the noise the
+bake itself reports per point (the spread of its stratified samples): the mean over points within 4 of its
+standard errors, each point within 5 of its own (64 points: a 5-sigma excursion has odds ~4e-5).
+"""
+import math
+
+import numpy as np
+
+from detp_bake.detp_addon.direct import direct_light
+from detp_bake.detp_addon.emission import build_emitters, scene_bounds
+from detp_bake.detp_addon.photons import EmbreeTracer
+from detp_bake.detp_addon.scene import AreaLight, Scene, SunLight
+
+from test_direct import _disc_light_E
+
+
+def _floor_scene(lights):
+    tris = np.array([[[-3, -3, 0], [3, -3, 0], [3, 3, 0]], [[-3, -3, 0], [3, 3, 0], [-3, 3, 0]]], dtype=np.float64)
+    return Scene(tris, np.zeros((2, 3)), np.zeros((2, 3)), lights=lights)
+
+
+def _ring(n=64, rho=0.5):
+    a = (np.arange(n) + 0.25) * 2 * math.pi / n
+    return np.column_stack([rho * np.cos(a), rho * np.sin(a), np.zeros(n)])
+
+
+def test_sun_cone_under_the_horizon():
+    """A sun of 20 degrees' angular diameter 85 degrees off the normal, its axis out of every coordinate
+    plane: part of its cone is below the horizon of the floor, so E = S x mean over the cone of max(-d.n, 0)
+    / mean of d.axis, which is not S cos 85 (what the cone's axis alone would give, +12% here)."""
+    tilt, az = math.radians(85.0), math.radians(35.0)
+    axis = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), -math.cos(tilt)])
+    half = math.radians(10.0)
+    scene = _floor_scene([SunLight(axis, np.array([3.0] * 3), angle=2 * half)])
+    em = build_emitters(scene, scene_bounds(scene))
+    x = _ring()
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    E, var = direct_light(em, [0], EmbreeTracer(scene), x, n, 1e-6, samples=64, seed=1)
+    # The quadrature: directions uniform in solid angle over the cone (z = cos from the axis uniform).
+    k = 1500
+    z = math.cos(half) + (1 - math.cos(half)) * (np.arange(k) + 0.5) / k
+    phi = (np.arange(2 * k) + 0.5) * math.pi / k
+    Z, PHI = np.meshgrid(z, phi, indexing="ij")
+    t = np.cross(axis, [0.0, 0.0, 1.0])
+    t /= np.linalg.norm(t)
+    b = np.cross(axis, t)
+    sz = np.sqrt(1 - Z ** 2)
+    dn = Z * axis[2] + sz * np.cos(PHI) * t[2] + sz * np.sin(PHI) * b[2]
+    truth = 3.0 * np.maximum(-dn, 0).mean() / Z.mean()
+    assert abs(truth / (3.0 * math.cos(tilt)) - 1) > 0.05  # the horizon matters here
+    se = np.sqrt(var)
+    v = E[:, 0]
+    assert np.all(np.abs(v - truth) < 5 * se + 1e-9), np.abs(v - truth).max() / se.max()
+    assert abs(v.mean() - truth) < 4 * np.sqrt(var.mean() / len(v)) + 1e-9
+
+
+def test_disc_light_is_seen_the_same_from_every_side():
+    """A downward disc light of radius 0.3 at height 0.8 above the centre of a ring of points of radius 0.5:
+    by symmetry every point reads the same E, the quadrature's; a light sampled unevenly in angle would
+    read higher on one side."""
+    a, h, P = 0.3, 0.8, 50.0
+    light = AreaLight(np.array([0.0, 0.0, h]), np.array([a, 0, 0]), np.array([0, a, 0]), np.array([0, 0, -1.0]),
+                      np.array([P] * 3), shape="DISK")
+    scene = _floor_scene([light])
+    em = build_emitters(scene, scene_bounds(scene))
+    x = _ring()
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    E, var = direct_light(em, [0], EmbreeTracer(scene), x, n, 1e-6, samples=256, seed=2)
+    truth = _disc_light_E(x[:1], light.position, a, P)[0]
+    se = np.sqrt(var)
+    v = E[:, 0]
+    assert np.all(se > 0) and np.all(np.abs(v - truth) < 5 * se), (np.abs(v - truth) / se).max()
+    assert abs(v.mean() - truth) < 4 * np.sqrt(var.mean() / len(v))
+    # Symmetry: the ring's first and second harmonics, each with noise sqrt(2 mean(var) / n) per
+    # component, must be within 4 of it (a light sampled more densely on one side shows as a harmonic).
+    ang = np.arctan2(x[:, 1], x[:, 0])
+    for k in (1, 2):
+        amp = np.abs((v * np.exp(1j * k * ang)).mean()) * 2
+        assert amp < 4 * np.sqrt(2 * var.mean() / len(v)) * math.sqrt(2), (k, amp / truth)

@@ -80,3 +80,56 @@ def test_disc_light_is_seen_the_same_from_every_side():
     for k in (1, 2):
         amp = np.abs((v * np.exp(1j * k * ang)).mean()) * 2
         assert amp < 4 * np.sqrt(2 * var.mean() / len(v)) * math.sqrt(2), (k, amp / truth)
+
+
+def test_area_light_flush_with_the_ceiling_is_not_shadowed_by_it():
+    """A ceiling light placed exactly in the ceiling's plane (the usual way to model one): the shadow rays
+    end on the ceiling within float32 rounding of their length, which must count as reaching the light.
+    E on the floor: the disc light's quadrature, within the reported noise."""
+    a, h, P = 0.3, 2.0, 50.0
+    light = AreaLight(np.array([0.0, 0.0, h]), np.array([a, 0, 0]), np.array([0, a, 0]), np.array([0, 0, -1.0]),
+                      np.array([P] * 3), shape="DISK")
+    floor = _floor_scene([light])
+    ceiling = np.array([[[-3, -3, h], [3, 3, h], [3, -3, h]], [[-3, -3, h], [-3, 3, h], [3, 3, h]]], dtype=np.float64)
+    tris = np.concatenate([floor.triangles, ceiling])
+    scene = Scene(tris, np.zeros((4, 3)), np.zeros((4, 3)), lights=[light])
+    em = build_emitters(scene, scene_bounds(scene))
+    tracer = EmbreeTracer(scene)
+    x = _ring(rho=0.4)
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    from detp_bake.detp_addon.photons import PhotonTracer
+
+    eps = PhotonTracer(scene).eps
+    E, var = direct_light(em, [0], tracer, x, n, eps, samples=64, seed=3)
+    truth = _disc_light_E(x[:1], light.position, a, P)[0]
+    assert abs(E[:, 0].mean() - truth) < 4 * np.sqrt(var.mean() / len(x)), (E[:, 0].mean(), truth)
+
+
+def test_sun_shadow_of_a_blocker():
+    """A sun straight down and a black quad hovering over x < 0: the floor under it reads 0, the rest S."""
+    scene = _floor_scene([SunLight(np.array([0.0, 0.0, -1.0]), np.array([2.0] * 3))])
+    blocker = np.array([[[-3, -3, 1], [0, -3, 1], [0, 3, 1]], [[-3, -3, 1], [0, 3, 1], [-3, 3, 1]]], dtype=np.float64)
+    scene = Scene(np.concatenate([scene.triangles, blocker]), np.zeros((4, 3)), np.zeros((4, 3)),
+                  lights=scene.lights)
+    em = build_emitters(scene, scene_bounds(scene))
+    x = np.array([[-1.0, 0.5, 0], [-0.2, -1.0, 0], [0.2, 0.3, 0], [1.5, -2.0, 0]])
+    E, var = direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0.0, 0.0, 1.0], (4, 1)), 1e-5)
+    np.testing.assert_allclose(E[:, 0], [0, 0, 2.0, 2.0], rtol=1e-12, atol=0)
+    assert np.all(var == 0)  # one ray each
+
+
+def test_reported_noise_bounds_the_spread():
+    """The variance the shadow rays report per point (their samples' spread over K, as if independent)
+    against the actual spread of the ring's values (all with the same truth): stratified samples do better
+    than independent ones, so the ratio is under 1, and not by orders of magnitude (0.19-0.22 measured
+    over 4 seeds)."""
+    a, h, P = 0.3, 0.8, 50.0
+    light = AreaLight(np.array([0.0, 0.0, h]), np.array([a, 0, 0]), np.array([0, a, 0]), np.array([0, 0, -1.0]),
+                      np.array([P] * 3), shape="DISK")
+    scene = _floor_scene([light])
+    em = build_emitters(scene, scene_bounds(scene))
+    x = _ring(n=256)
+    E, var = direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0.0, 0.0, 1.0], (len(x), 1)), 1e-6,
+                          samples=16, seed=4)
+    ratio = E[:, 0].var(ddof=1) / var.mean()
+    assert 0.02 < ratio < 1.2, ratio

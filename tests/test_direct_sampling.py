@@ -133,3 +133,38 @@ def test_reported_noise_bounds_the_spread():
                           samples=16, seed=4)
     ratio = E[:, 0].var(ddof=1) / var.mean()
     assert 0.02 < ratio < 1.2, ratio
+
+
+def _polygon_E(x, verts, L):
+    """E at points x (facing +z) from a Lambertian polygon of radiance L: REFERENCE.md's closed form
+    (L/2) |sum_i theta_i n.normalize(r_i x r_(i+1))|, the polygon wholly above the points' horizon."""
+    out = []
+    for p in x:
+        r = verts - p
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
+        s = 0.0
+        for i in range(len(r)):
+            a, b = r[i], r[(i + 1) % len(r)]
+            c = np.cross(a, b)
+            s += math.acos(np.clip(a @ b, -1, 1)) * c[2] / np.linalg.norm(c)
+        out.append(0.5 * L * abs(s))
+    return np.array(out)
+
+
+def test_rectangle_light_is_the_polygon_closed_form():
+    """A 0.8 x 0.4 m rectangle light, power 40 W, at height 0.5 facing down, over a ring of floor points:
+    E is the polygon formula with L = P / (pi A); the mean within 4 standard errors, each point within 5."""
+    hu, hv, h, P = 0.4, 0.2, 0.5, 40.0
+    light = AreaLight(np.array([0.1, 0.0, h]), np.array([hu, 0, 0]), np.array([0, hv, 0]), np.array([0, 0, -1.0]),
+                      np.array([P] * 3), shape="RECTANGLE")
+    scene = _floor_scene([light])
+    em = build_emitters(scene, scene_bounds(scene))
+    x = _ring(n=32, rho=0.45)
+    E, var = direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0.0, 0.0, 1.0], (len(x), 1)), 1e-6,
+                          samples=64, seed=5)
+    corners = np.array([[0.1 - hu, -hv, h], [0.1 + hu, -hv, h], [0.1 + hu, hv, h], [0.1 - hu, hv, h]])
+    truth = _polygon_E(x, corners, P / (math.pi * 4 * hu * hv))
+    se = np.sqrt(var)
+    v = E[:, 0]
+    assert np.all(np.abs(v - truth) < 5 * se), (np.abs(v - truth) / se).max()
+    assert abs((v - truth).mean()) < 4 * np.sqrt(var.mean() / len(v))

@@ -38,6 +38,9 @@ def test_clipped_area_by_hand():
     r = np.array([2.0, 2.0, 2.0, 2.0, 0.0])
     D = np.array([0.0, 2.0, 5.0, -2.0, 1.0])
     np.testing.assert_allclose(clipped_area(r, D), [2 * math.pi, 4 * math.pi, 4 * math.pi, 0.0, 0.0], atol=1e-12)
+    # A disc of radius 0 (a degenerate vertex) has no area whatever its chord, without a 0/0.
+    with np.errstate(divide="raise", invalid="raise"):
+        assert clipped_area(np.array([0.0, 0.0]), np.array([0.0, -1.0])).tolist() == [0.0, 0.0]
     # q = 1/2: r^2 (pi - pi/3 + sqrt(3)/4).
     assert clipped_area(np.array([1.0]), np.array([0.5]))[0] == pytest.approx(2 * math.pi / 3 + math.sqrt(3) / 4,
                                                                               rel=1e-12)
@@ -172,3 +175,31 @@ def test_recentre_needs_neighbours_that_span_the_plane():
     off[2, 1] = 0.01
     E = np.ones((5, 3))
     np.testing.assert_array_equal(recentre(E, c, np.tile(UP, (5, 1)), off, pairs), E)
+
+
+def test_a_wall_just_off_the_vertex_keeps_the_faces_side_exactly():
+    """A wall at x = 0 and a vertex 0.015 r beyond it (x = +0.0015) whose faces lie on the x < 0 side (a
+    contact line off by a snapping error): the wall is seen at ~0 towards the disc's own faces, so the kept
+    half-plane is the faces' side of the wall, x <= 0: u = +x with D = -0.0015 (the chord 0.0015 behind the
+    centre), area r^2 (pi - acos(q) + q sqrt(1 - q^2)) at q = -0.015, 3.8% less than with D = +0.0015."""
+    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)))
+    c = np.array([[0.0015, 0.0, 0.0]])
+    clip, radii, area = clip_discs(c, UP[None], np.array([R]), None, hit, scene.face_normals,
+                                   np.array([[-1.0, 0, 0]]))
+    np.testing.assert_allclose(clip[0, :3], [1, 0, 0], atol=1e-6)
+    assert clip[0, 3] == pytest.approx(-0.0015, rel=1e-3)
+    assert area[0] == pytest.approx(clipped_area(np.array([R]), np.array([-0.0015]))[0], rel=1e-4)
+
+
+def test_a_wall_on_the_faces_side_beats_a_farther_one_outside():
+    """A vertex on the open edge of a floor (its faces towards -x) with a wall standing on the floor at
+    x = -0.3 r (towards its faces, but not through the vertex) and another beyond the edge at x = +0.6 r: the
+    nearer wall gives the chord (u = -x, D = 0.3 r); the other shrinks the radius to where the probes nearest
+    +x meet it, 0.6 r / cos(11.25 degrees)."""
+    scene, hit = walls(((-0.3 * R, -5, -1), (0, 10, 0), (0, 0, 2)), ((0.6 * R, -5, -1), (0, 10, 0), (0, 0, 2)))
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals,
+                                   np.array([[-1.0, 0, 0]]))
+    np.testing.assert_allclose(clip[0], [-1, 0, 0, 0.3 * R], atol=1e-6)
+    r_other = 0.6 * R / math.cos(math.pi / PROBES)
+    assert radii[0] == pytest.approx(r_other, rel=1e-4)
+    assert area[0] == pytest.approx(clipped_area(np.array([r_other]), np.array([0.3 * R]))[0], rel=1e-4)

@@ -168,3 +168,21 @@ def test_rectangle_light_is_the_polygon_closed_form():
     v = E[:, 0]
     assert np.all(np.abs(v - truth) < 5 * se), (np.abs(v - truth) / se).max()
     assert abs((v - truth).mean()) < 4 * np.sqrt(var.mean() / len(v))
+
+
+def test_point_light_shadow_of_a_near_blocker():
+    """A point light 0.5 m above the origin and a black quad at 0.25 m over x < 0: its shadow is x < 0 (the
+    light is above its edge), which reads 0, the rest the closed form. Distances under 1 m: a shadow ray
+    whose direction is not unit length would measure the blocker's distance in the wrong units and miss it."""
+    from detp_bake.detp_addon.scene import PointLight
+
+    scene = _floor_scene([PointLight(np.array([0.0, 0.0, 0.5]), np.array([20.0] * 3))])
+    blocker = np.array([[[-3, -3, 0.25], [0, -3, 0.25], [0, 3, 0.25]], [[-3, -3, 0.25], [0, 3, 0.25], [-3, 3, 0.25]]],
+                       dtype=np.float64)
+    scene = Scene(np.concatenate([scene.triangles, blocker]), np.zeros((4, 3)), np.zeros((4, 3)), lights=scene.lights)
+    em = build_emitters(scene, scene_bounds(scene))
+    x = np.array([[-0.3, 0.1, 0], [-0.05, -0.2, 0], [0.05, 0.2, 0], [0.4, -0.3, 0]])
+    E, _ = direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0.0, 0.0, 1.0], (4, 1)), 1e-5)
+    d2 = (x[:, :2] ** 2).sum(axis=1) + 0.25
+    lit = 20.0 / (4 * math.pi) * 0.5 / d2 ** 1.5
+    np.testing.assert_allclose(E[:, 0], np.where(x[:, 0] < 0, 0.0, lit), rtol=1e-9, atol=0)

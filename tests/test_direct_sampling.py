@@ -109,7 +109,8 @@ def test_sun_shadow_of_a_blocker():
     """A sun straight down and a black quad hovering over x < 0: the floor under it reads 0, the rest S."""
     scene = _floor_scene([SunLight(np.array([0.0, 0.0, -1.0]), np.array([2.0] * 3))])
     blocker = np.array([[[-3, -3, 1], [0, -3, 1], [0, 3, 1]], [[-3, -3, 1], [0, 3, 1], [-3, 3, 1]]], dtype=np.float64)
-    scene = Scene(np.concatenate([scene.triangles, blocker]), np.zeros((4, 3)), np.zeros((4, 3)),
+    # The blocker first: its triangles are primitives 0 and 1 (0 is a hit like any other, not a miss).
+    scene = Scene(np.concatenate([blocker, scene.triangles]), np.zeros((4, 3)), np.zeros((4, 3)),
                   lights=scene.lights)
     em = build_emitters(scene, scene_bounds(scene))
     x = np.array([[-1.0, 0.5, 0], [-0.2, -1.0, 0], [0.2, 0.3, 0], [1.5, -2.0, 0]])
@@ -179,7 +180,7 @@ def test_point_light_shadow_of_a_near_blocker():
     scene = _floor_scene([PointLight(np.array([0.0, 0.0, 0.5]), np.array([20.0] * 3))])
     blocker = np.array([[[-3, -3, 0.25], [0, -3, 0.25], [0, 3, 0.25]], [[-3, -3, 0.25], [0, 3, 0.25], [-3, 3, 0.25]]],
                        dtype=np.float64)
-    scene = Scene(np.concatenate([scene.triangles, blocker]), np.zeros((4, 3)), np.zeros((4, 3)), lights=scene.lights)
+    scene = Scene(np.concatenate([blocker, scene.triangles]), np.zeros((4, 3)), np.zeros((4, 3)), lights=scene.lights)
     em = build_emitters(scene, scene_bounds(scene))
     x = np.array([[-0.3, 0.1, 0], [-0.05, -0.2, 0], [0.05, 0.2, 0], [0.4, -0.3, 0]])
     E, _ = direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0.0, 0.0, 1.0], (4, 1)), 1e-5)

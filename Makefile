@@ -133,4 +133,17 @@ validate: $(NEED_VENV)
 	$(PY) $(BLENDER_EXT) validate .
 
 clean:
-	rm -rf $(VENV) $(VENV313) matrix out dist build wheels *.egg-info
+	rm -rf $(VENV) $(VENV313) .venv-mutate matrix out dist build wheels *.egg-info
+
+# Mutation testing (issue 16), not part of `make test`: cosmic-ray (in its own venv; the tests run in the project's)
+# on quantities, write, bake_job, direct, clipping and estimate's predicate, each against only the tests that cover
+# it, in a scratch copy of the checkout. Survivors' report: bench/results/mutation.md. `make mutate MUTATE=write`
+# runs one module. About an hour on 2 shared cores.
+MUTATE ?=
+.venv-mutate/bin/cosmic-ray:
+	$(PYTHON) -m venv .venv-mutate
+	.venv-mutate/bin/pip install -q cosmic-ray==8.7.0
+
+mutate: $(STAMP) .venv-mutate/bin/cosmic-ray
+	nice -n 10 .venv-mutate/bin/python bench/mutate.py $(MUTATE)
+.PHONY: mutate

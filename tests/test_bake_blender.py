@@ -265,8 +265,27 @@ def test_command_line_bake_and_errors(pkg_path, tmp_path):
     summary = json.load(open(js))
     assert summary["photons"] == 50_000 and summary["timings_s"]["trace"] > 0
     bpy.ops.wm.open_mainfile(filepath=out)
-    v = U.point_values(bpy.data.objects["Plane"], "DETP_Lighting")
-    assert v.max() > 0.5
+    plane = bpy.data.objects["Plane"]
+    v = U.point_values(plane, "DETP_Lighting")[:, 0]
+    # What it baked: the file's settings (random photons, all light from them, r = 0.1) with the command
+    # line's photon count. Each vertex against the disc mean of the closed form, in units of its Poisson
+    # noise 1/sqrt(K): the 121 discs do not overlap (0.4 m apart), so the RMS z-score is 1 +- 0.07.
+    xy = U.world_vertices(plane)[:, :2]
+    expect = disc_mean_point_light(xy, 0.1)
+    K = 50_000 * expect * math.pi * math.pi * 0.1 ** 2 / P_LIGHT
+    z = (v / expect - 1) * np.sqrt(K)
+    assert 0.7 < np.sqrt(np.mean(z ** 2)) < 1.4, np.sqrt(np.mean(z ** 2))
+    # The command line's quantity, light and attribute reach the bake: IRRADIANCE by shadow rays is the
+    # closed form E = I h / d^3 exactly (float32 storage: 1e-6).
+    out2 = str(tmp_path / "out2.blend")
+    r = _run_cli(pkg_path, "bake", src, "--out", out2, "--backend", "CPU", "--direct", "SHADOW_RAYS",
+                 "--quantity", "IRRADIANCE", "--attribute", "E", "--photons", "5000")
+    assert r.returncode == 0, r.stdout + r.stderr
+    bpy.ops.wm.open_mainfile(filepath=out2)
+    e = U.point_values(bpy.data.objects["Plane"], "E")[:, 0]
+    s2 = (xy ** 2).sum(axis=1)
+    np.testing.assert_allclose(e, P_LIGHT / (4 * math.pi) * H / (H * H + s2) ** 1.5, rtol=1e-6)
+    assert "DETP_Lighting" not in bpy.data.objects["Plane"].data.color_attributes
     # Bad inputs: a missing file (2), a file with nothing to bake (1, with the reason).
     assert _run_cli(pkg_path, "bake", str(tmp_path / "nope.blend"), "--out", out).returncode == 2
     U.reset()
@@ -285,6 +304,30 @@ def test_demo_writes_blend_and_timings(pkg_path, tmp_path):
     summary = json.load(open(tmp_path / "o" / "demo.json"))
     assert summary["vertices"] > 7000 and set(summary["timings_s"]) >= {"extract", "trace", "estimate", "total"}
     assert os.path.getsize(tmp_path / "o" / "cornell.blend") > 100_000
+    # What it baked: the saved Cornell box against Cycles' 2048-spp bake of the same scene (4 bounces both;
+    # bench/refs, red channel, E/pi). The relative RMSE is what the bake reports as its expected error
+    # (9.4% reported, 7.4% measured at 30k photons; the reference's own noise is ~1.5%), so it must lie
+    # under 1.3 x the reported figure. Each object's mean is unbiased: a wall's mean has ~60 independent
+    # discs (1,225 vertices, discs overlapping ~20 times) at ~7% each, so ~1%; 4% is 4 of those. The mean
+    # over all 7,857 vertices (~390 independent discs): ~0.35%, so within 1.5%.
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "o" / "cornell.blend"))
+    ref = np.load(os.path.join(os.path.dirname(os.path.dirname(__file__)), "bench", "refs",
+                               "cornell_cycles_2048spp.npz"))
+    names = ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "TallBlock", "ShortBlock"]
+    assert summary["objects"] == names
+    vals = [U.point_values(bpy.data.objects[n], "DETP_Lighting") for n in names]
+    refs = [ref[f"o{i}"] for i in range(len(names))]
+    v, c = np.concatenate([a[:, 0] for a in vals]), np.concatenate(refs)
+    err = np.sqrt(np.mean((v - c) ** 2)) / c.mean()
+    assert err < 1.3 * summary["expected_relative_rmse"], (err, summary["expected_relative_rmse"])
+    assert abs(v.mean() / c.mean() - 1) < 0.015
+    for n, a, b in zip(names, vals, refs):
+        assert abs(a[:, 0].mean() / b.mean() - 1) < 0.04, n
+    # Colour bleeding: the floor is redder by the red (left) wall than by the green (right) one.
+    floor = vals[0]
+    x = U.world_vertices(bpy.data.objects["Floor"])[:, 0]
+    rg = floor[:, 0] / np.maximum(floor[:, 1], 1e-9)
+    assert rg[x < -0.8].mean() > 1.1 * rg[x > 0.8].mean()
 
 
 def test_quality_bake_writes_noise_beside_the_result():

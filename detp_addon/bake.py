@@ -18,7 +18,7 @@ from .clipping import centroid_offsets, clip_discs, recentre
 from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs
 from .emission import scene_bounds
-from .photons import SAMPLERS, Cancelled, PhotonTracer
+from .photons import SAMPLERS, Cancelled, PhotonTracer, StochasticShadows
 from .scene import Scene
 
 __all__ = ["BakeSettings", "BakeReport", "bake", "Cancelled"]
@@ -341,7 +341,10 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     d_flux, d_var = np.zeros((M, 3)), np.zeros(M)
     if shadowed:
         t = time.perf_counter()
-        E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.tracer, centers, normals, tracer.eps,
+        # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
+        shadow = (StochasticShadows(tracer.tracer, scene, tracer.eps, settings.seed) if tracer.any_transparent
+                  else tracer.tracer)
+        E_d, var_d = direct_light(tracer.emitters, shadowed, shadow, centers, normals, tracer.eps,
                                   samples=settings.direct_samples, seed=settings.seed)
         d_flux, d_var = E_d * area[:, None], var_d * area * area
         timings["direct"] = time.perf_counter() - t

@@ -49,6 +49,7 @@ class MeshArrays:
     corner_faces: np.ndarray  # (C,) int, the polygon of each corner
     corner_normals: np.ndarray  # (C, 3) unit
     face_albedo: np.ndarray  # (F, 3)
+    corner_albedo: np.ndarray | None = None  # (C, 3) albedo at each corner (textures), else face_albedo's
 
 
 @dataclass
@@ -57,7 +58,7 @@ class DiscSet:
     centers: np.ndarray
     normals: np.ndarray
     radii: np.ndarray
-    albedo: np.ndarray  # (M, 3) mean albedo of the disc's faces
+    albedo: np.ndarray  # (M, 3) mean albedo of the disc's corners (Cycles' vertex bake averages its corners)
     domain: str  # 'POINT' or 'CORNER'
     element_to_disc: np.ndarray  # (V,) or (C,), -1 where no disc (loose vertices)
     n_degenerate: int = 0  # discs with no usable normal (radius set to 0)
@@ -166,7 +167,8 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     nl = np.linalg.norm(nsum, axis=1)
     degenerate = nl < 1e-12
     normals = np.where(degenerate[:, None], np.array([0.0, 0.0, 1.0]), nsum / np.where(degenerate, 1.0, nl)[:, None])
-    fa = np.asarray(mesh.face_albedo, dtype=np.float64)[np.asarray(mesh.corner_faces, dtype=np.int64)]
+    fa = (np.asarray(mesh.face_albedo, dtype=np.float64)[np.asarray(mesh.corner_faces, dtype=np.int64)]
+          if mesh.corner_albedo is None else np.asarray(mesh.corner_albedo, dtype=np.float64).reshape(-1, 3))
     cnt = np.bincount(inv, minlength=G).astype(np.float64)
     albedo = np.stack([np.bincount(inv, fa[:, k], G) for k in range(3)], axis=1) / cnt[:, None]
     if radius > 0:

@@ -16,7 +16,8 @@ Cycles' (see ../shared/REFERENCE.md and the tests against Cycles):
 - sun: irradiance ``strength`` on a surface facing it, over a cone of
   directions of its angular diameter;
 - area: one-sided Lambertian, total power P (``normalize``) or P * area;
-- emissive triangles: radiance L on both sides, total 2 pi L A;
+- emissive triangles: radiance L on both sides, total 2 pi L A; a textured L is read at each photon's
+  point (see MeshEmitter);
 - world: uniform radiance L from every direction, entering through a disc
   tangent to the scene's bounding sphere.
 """
@@ -28,6 +29,7 @@ import numpy as np
 
 from . import sampling as S
 from .scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+from .textures import barycentric
 
 
 @dataclass
@@ -178,15 +180,31 @@ class MeshEmitter(Emitter):
 
     name = "emissive surfaces"
 
-    def __init__(self, triangles, emission, normals, areas):
+    def __init__(self, triangles, emission, normals, areas, surfaces=None):
         sel = (emission.max(axis=1) > 0) & (areas > 0)
+        self.index = np.nonzero(sel)[0]
         self.tris = triangles[sel]
         self.normals = normals[sel]
         self.tri_power = 2.0 * np.pi * emission[sel] * areas[sel, None]
+        self.surfaces = None
+        pick = self.tri_power
+        if surfaces is not None and surfaces.varying("emission")[sel].any():
+            # Textured emission: a triangle is picked in proportion to its area times its mean radiance (from
+            # a quadrature rule) plus a tenth of its flat value (the image means: positive wherever the
+            # material emits at all, so no emitting texel is left out), and each photon carries its point's
+            # radiance over that choice's density: unbiased, whatever the quadrature missed.
+            self.surfaces = surfaces
+            self.varying = surfaces.varying("emission")[sel]
+            q = surfaces.triangle_means("emission", triangles)[sel]
+            q = np.where(self.varying[:, None], np.maximum(q, 0.0), emission[sel])
+            self.tri_power = 2.0 * np.pi * q * areas[sel, None]
+            pick = 2.0 * np.pi * (q + 0.1 * emission[sel]) * areas[sel, None]
+            self.areas = areas[sel]
         self.power = self.tri_power.sum(axis=0)
-        s = self.tri_power.mean(axis=1)
+        s = pick.mean(axis=1)
         self.prob = s / s.sum() if s.sum() > 0 else s
         self.cdf = np.cumsum(self.prob)
+        self.flat_power = 2.0 * np.pi * emission[sel] * areas[sel, None]
 
     def sample(self, rng, k, n_total):
         idx = np.minimum(np.searchsorted(self.cdf, rng.random(k) * self.cdf[-1], side="right"), len(self.cdf) - 1)
@@ -194,7 +212,14 @@ class MeshEmitter(Emitter):
         side = np.where(rng.random(k) < 0.5, 1.0, -1.0)
         nrm = self.normals[idx] * side[:, None]
         d = S.cosine_hemisphere(rng, nrm)
-        power = self.tri_power[idx] / (self.prob[idx, None] * n_total)
+        if self.surfaces is None:
+            power = self.tri_power[idx] / (self.prob[idx, None] * n_total)
+        else:
+            L = self.flat_power[idx] / (2.0 * np.pi * self.areas[idx, None])
+            v = self.varying[idx]
+            if v.any():
+                L[v] = self.surfaces.evaluate("emission", self.index[idx[v]], barycentric(self.tris[idx[v]], o[v]))
+            power = 2.0 * np.pi * np.maximum(L, 0.0) * self.areas[idx, None] / (self.prob[idx, None] * n_total)
         return o, d, power
 
 
@@ -232,7 +257,7 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
         else:
             raise TypeError(f"unknown light type {type(light).__name__}")
     if len(scene.emission) and scene.emission.max(initial=0) > 0:
-        mesh = MeshEmitter(scene.triangles, scene.emission, scene.face_normals, scene.areas)
+        mesh = MeshEmitter(scene.triangles, scene.emission, scene.face_normals, scene.areas, scene.surfaces)
         if len(mesh.tris):
             out.append(mesh)
     if scene.world.max() > 0:

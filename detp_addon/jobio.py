@@ -19,6 +19,7 @@ import numpy as np
 from .bake import BakeReport, BakeSettings
 from .discs import DiscSet, MeshArrays
 from .scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+from .textures import Surfaces
 
 FORMAT = 1
 LIGHT_TYPES = {c.__name__: c for c in (PointLight, SpotLight, SunLight, AreaLight)}
@@ -89,7 +90,7 @@ def _disc_from(prefix, m, arrays) -> DiscSet:
 # -- the job: scene, targets, settings ----------------------------------------
 def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
     arrays = {"triangles": scene.triangles, "albedo": scene.albedo, "emission": scene.emission,
-              "world": scene.world}
+              "world": scene.world, "transparency": scene.transparency}
     targets = []
     for i, m in enumerate(meshes):
         if isinstance(m, DiscSet):
@@ -97,23 +98,32 @@ def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
         else:
             for k in MESH_ARRAYS:
                 arrays[f"t{i}_{k}"] = np.asarray(getattr(m, k))
+            if m.corner_albedo is not None:
+                arrays[f"t{i}_corner_albedo"] = np.asarray(m.corner_albedo)
             targets.append({"kind": "mesh", "name": m.name})
     meta = {"format": FORMAT, "lights": [_light_to_dict(L) for L in scene.lights], "targets": targets,
             "settings": {k: _jsonable(v) for k, v in dataclasses.asdict(settings).items()}}
+    if scene.surfaces is not None:
+        smeta, sarrays = scene.surfaces.to_arrays()
+        meta["surfaces"] = smeta
+        arrays.update(sarrays)
     _save(path, meta, arrays)
 
 
 def load_job(path):
     """Return (scene, meshes, settings) as save_job got them."""
     meta, a = _load(path)
+    surfaces = Surfaces.from_arrays(meta["surfaces"], a) if "surfaces" in meta else None
     scene = Scene(a["triangles"], a["albedo"], a["emission"],
-                  lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"])
+                  lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"],
+                  transparency=a.get("transparency"), surfaces=surfaces)
     meshes = []
     for i, t in enumerate(meta["targets"]):
         if t["kind"] == "discs":
             meshes.append(_disc_from(f"t{i}", t, a))
         else:
-            meshes.append(MeshArrays(t["name"], *(a[f"t{i}_{k}"] for k in MESH_ARRAYS)))
+            meshes.append(MeshArrays(t["name"], *(a[f"t{i}_{k}"] for k in MESH_ARRAYS),
+                                     corner_albedo=a.get(f"t{i}_corner_albedo")))
     known = {f.name for f in dataclasses.fields(BakeSettings)}
     settings = BakeSettings(**{k: v for k, v in meta["settings"].items() if k in known})
     return scene, meshes, settings

@@ -72,14 +72,71 @@ class EmbreeTracer:
 
     def intersect(self, o, d):
         """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles)."""
+        t, prim, _ = self.intersect_bary(o, d)
+        return t, prim
+
+    def intersect_bary(self, o, d):
+        """(t, prim, barycentrics (N, 3)) per ray, from Embree's hit (u, v): p = (1-u-v) v0 + u v1 + v v2."""
         n = len(o)
         if self.empty or n == 0:
-            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros((n, 3))
         res = self.scene.run(o.astype(np.float32), d.astype(np.float32), output=1)
         prim = res["primID"].astype(np.int64)
         hit = prim >= 0
         t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
-        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1)
+        u, v = res["u"].astype(np.float64), res["v"].astype(np.float64)
+        bary = np.clip(np.column_stack([1.0 - u - v, u, v]), 0.0, 1.0)
+        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1), bary
+
+
+TRANSPARENT_MAX = 8  # transparent surfaces one ray may pass (Cycles' default Transparent bounce limit)
+
+
+def intersect_through(tracer: EmbreeTracer, scene: Scene, o, d, rng, eps, max_layers=TRANSPARENT_MAX):
+    """Closest hit of each ray that stops it: a surface of transparency T (scene.transparency_at) is passed
+    with probability t = mean(T), the ray's power then times T / t (1 for a white Transparent BSDF), so the
+    expected transmitted power is T, as Cycles' stochastic choice of the Transparent closure gives.
+
+    Returns (t, prim, bary, weight (N, 3)); a ray that passed ``max_layers`` surfaces stops at the next.
+    A scene with no transparent triangle costs one closest-hit query.
+    """
+    t, prim, bary = tracer.intersect_bary(o, d)
+    weight = np.ones((len(o), 3))
+    clear = scene.maybe_transparent
+    if not clear.any():
+        return t, prim, bary, weight
+    idx = np.nonzero((prim >= 0) & clear[np.maximum(prim, 0)])[0]
+    for _ in range(max_layers):
+        if not len(idx):
+            break
+        T = scene.transparency_at(prim[idx], bary[idx])
+        tp = T.mean(axis=1)
+        go = rng.random(len(idx)) < tp
+        j = idx[go]
+        if not len(j):
+            break
+        weight[j] *= T[go] / tp[go, None]
+        start = t[j] + eps + 1e-6 * t[j]
+        t2, p2, b2 = tracer.intersect_bary(o[j] + start[:, None] * d[j], d[j])
+        t[j] = np.where(p2 >= 0, start + t2, np.inf)
+        prim[j], bary[j] = p2, b2
+        idx = j[(p2 >= 0) & clear[np.maximum(p2, 0)]]
+    return t, prim, bary, weight
+
+
+class StochasticShadows:
+    """``intersect(o, d)`` as EmbreeTracer's, where transparent surfaces are passed at random with their
+    transparency (intersect_through): a shadow ray through an alpha-cut leaf is visible with the
+    probability Cycles' transparent shadows weight it by (exact for a white Transparent BSDF). Hand it to
+    direct.direct_light as its tracer."""
+
+    def __init__(self, tracer: EmbreeTracer, scene: Scene, eps, seed=0):
+        self.tracer, self.scene, self.eps = tracer, scene, eps
+        self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7_001]))
+
+    def intersect(self, o, d):
+        t, prim, _, _ = intersect_through(self.tracer, self.scene, o, d, self.rng, self.eps)
+        return t, prim
 
 
 class PhotonTracer:
@@ -105,6 +162,7 @@ class PhotonTracer:
         self.tracer = EmbreeTracer(scene)
         self.normals = scene.face_normals
         self.albedo = scene.albedo
+        self.any_transparent = bool(scene.maybe_transparent.any())
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
@@ -189,7 +247,8 @@ class PhotonTracer:
         segs, flags = [], []
         bounce = 0
         while len(o):
-            t, prim = self.tracer.intersect(o, d)
+            t, prim, bary, w = intersect_through(self.tracer, self.scene, o, d, rng, self.eps)
+            phi = phi * w
             hit = prim >= 0
             if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
                 # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
@@ -205,11 +264,15 @@ class PhotonTracer:
                 flags.append(first if bounce == 0 else np.zeros(len(o), bool))
             if bounce >= self.max_bounces:
                 break
-            o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
+            o, d, t, prim, phi, bary = o[hit], d[hit], t[hit], prim[hit], phi[hit], bary[hit]
             if paths is not None:
                 paths = paths[hit]
             draws = self._draws(rng, paths, stream, bounce)
-            rho = self.albedo[prim]
+            rho = self.scene.albedo_at(prim, bary)
+            if self.any_transparent:
+                # The photon stopped here, so it met the opaque part: its albedo over (1 - transparency).
+                tp = self.scene.transparency_at(prim, bary).mean(axis=1)
+                rho = np.clip(rho / np.maximum(1.0 - tp, 1e-12)[:, None], 0.0, 1.0)
             q = rho.max(axis=1)
             live = draws.random(len(q)) < q
             o, d, t, prim, phi, rho, q = o[live], d[live], t[live], prim[live], phi[live], rho[live], q[live]

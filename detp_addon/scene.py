@@ -78,9 +78,14 @@ class Scene:
     """Triangles with per-triangle materials, plus the lights.
 
     triangles : (T, 3, 3) float world positions.
-    albedo : (T, 3) diffuse reflectance in [0, 1].
+    albedo : (T, 3) diffuse reflectance in [0, 1] (weighted by the opaque part: see transparency).
     emission : (T, 3) emitted radiance (both sides, as Cycles' mesh emission).
     world : (3,) uniform background radiance, or zeros.
+    transparency : (T, 3) weight of a Transparent closure (Principled Alpha 1 - a, a Mix with a Transparent
+        BSDF): light passes a surface with the probability of its channel mean, and the rest meets the
+        opaque part, of albedo ``albedo / (1 - transparency)``. Zeros, or None, for opaque surfaces.
+    surfaces : textures.Surfaces for triangles whose albedo, emission or transparency varies over the
+        triangle (image textures at the hit's UV); the flat arrays then hold those triangles' means.
     """
 
     triangles: np.ndarray
@@ -88,6 +93,8 @@ class Scene:
     emission: np.ndarray
     lights: list = field(default_factory=list)
     world: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    transparency: np.ndarray | None = None
+    surfaces: object | None = None  # textures.Surfaces
 
     def __post_init__(self):
         self.triangles = np.asarray(self.triangles, dtype=np.float64).reshape(-1, 3, 3)
@@ -95,6 +102,37 @@ class Scene:
         self.albedo = np.asarray(self.albedo, dtype=np.float64).reshape(T, 3)
         self.emission = np.asarray(self.emission, dtype=np.float64).reshape(T, 3)
         self.world = np.asarray(self.world, dtype=np.float64).reshape(3)
+        self.transparency = (np.zeros((T, 3)) if self.transparency is None
+                             else np.asarray(self.transparency, dtype=np.float64).reshape(T, 3))
+        if self.surfaces is not None and len(self.surfaces) != T:
+            raise SceneError(f"the surfaces describe {len(self.surfaces)} triangles, the scene has {T}")
+
+    # -- colours at points on the triangles ---------------------------------
+    def _at(self, what, flat, prim, bary):
+        v = flat[prim]
+        if self.surfaces is not None and len(prim):
+            m = self.surfaces.varying(what)[prim]
+            if m.any():
+                v[m] = self.surfaces.evaluate(what, prim[m], bary[m])
+        return v
+
+    def albedo_at(self, prim, bary):
+        """(N, 3) weighted albedo at barycentrics ``bary`` (N, 3) of triangles ``prim``."""
+        return np.clip(self._at("albedo", self.albedo, prim, bary), 0.0, 1.0)
+
+    def emission_at(self, prim, bary):
+        return np.maximum(self._at("emission", self.emission, prim, bary), 0.0)
+
+    def transparency_at(self, prim, bary):
+        return np.clip(self._at("transparency", self.transparency, prim, bary), 0.0, 1.0)
+
+    @property
+    def maybe_transparent(self) -> np.ndarray:
+        """(T,) bool: triangles light may pass."""
+        m = self.transparency.max(axis=1) > 0
+        if self.surfaces is not None:
+            m = m | self.surfaces.present("transparency")
+        return m
 
     # -- derived quantities -------------------------------------------------
     @property
@@ -127,11 +165,14 @@ class Scene:
         if len(self.triangles) and not np.all(np.isfinite(self.triangles)):
             bad = int((~np.isfinite(self.triangles)).any(axis=(1, 2)).sum())
             raise SceneError(f"{bad} triangles have NaN or infinite coordinates")
-        for name, a in (("albedo", self.albedo), ("emission", self.emission), ("world", self.world)):
+        for name, a in (("albedo", self.albedo), ("emission", self.emission), ("world", self.world),
+                        ("transparency", self.transparency)):
             if not np.all(np.isfinite(a)) or (a.size and a.min() < 0):
                 raise SceneError(f"{name} must be finite and >= 0")
         if self.albedo.size and self.albedo.max() > 1.0:
             raise SceneError("albedo above 1 would create energy; clamp it to [0, 1]")
+        if self.transparency.size and self.transparency.max() > 1.0:
+            raise SceneError("transparency above 1 would create energy; clamp it to [0, 1]")
         if not self.has_light():
             raise SceneError("the scene has no light: no lamp, emissive surface or world colour with power > 0")
 

@@ -67,6 +67,8 @@ class TexelDiscs:
     n_islands: int
     warnings: list = field(default_factory=list)
     stats: dict = field(default_factory=dict)
+    tri: np.ndarray | None = None  # (M,) the triangle of each disc's sample point
+    bary: np.ndarray | None = None  # (M, 3) its barycentrics there
 
     @property
     def covered(self):
@@ -260,7 +262,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     ds = DiscSet(name, centers, normals, radii, A[t], "TEXEL", e2d, 0, None, inward)
     stats = {"texels": M, "islands": n_islands, "overlap_texels": n_overlap, "zero_uv_triangles": n_zero_uv,
              "texel_spacing_median": float(np.median(spacing[t]))}
-    return TexelDiscs(ds, W, H, island, n_islands, warnings, stats)
+    return TexelDiscs(ds, W, H, island, n_islands, warnings, stats, t, bary)
 
 
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]

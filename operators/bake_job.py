@@ -18,7 +18,7 @@ from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
 from ..detp_addon.scene import Scene
-from .extract import ExtractError, check_bake_objects, extract_bake_mesh, extract_scene
+from .extract import ExtractError, SceneMaterials, check_bake_objects, extract_bake_mesh, extract_scene
 from .write import ColorAttributeWriter, LightmapWriter
 
 
@@ -75,9 +75,11 @@ def prepare(context, objects=None) -> BakeJob:
     t = time.perf_counter()
     depsgraph = context.evaluated_depsgraph_get()
     notes: set[str] = set()
-    scene = extract_scene(depsgraph, notes=notes)
+    mats = SceneMaterials(props.materials, notes, context)
+    scene = extract_scene(depsgraph, notes=notes, materials=mats)
     scene.validate()
-    meshes = [extract_bake_mesh(o, depsgraph) for o in objects]
+    depsgraph = context.evaluated_depsgraph_get()
+    meshes = [extract_bake_mesh(o, depsgraph, mats) for o in objects]
     return BakeJob(scene, objects, meshes, settings, props.target, props.attribute, notes,
                    time.perf_counter() - t, bool(props.write_noise))
 
@@ -105,17 +107,23 @@ def _prepare_images(context, props, objects) -> BakeJob:
                 job.notes.add(f"'{obj.name}' had no UV map: created '{name}' with Smart UV Project")
             job.uv_maps.append(name)
         depsgraph = context.evaluated_depsgraph_get()
-        job.scene = extract_scene(depsgraph, notes=job.notes)
+        mats = SceneMaterials(props.materials, job.notes, context)
+        job.scene = extract_scene(depsgraph, notes=job.notes, materials=mats)
         job.scene.validate()
+        depsgraph = context.evaluated_depsgraph_get()
         r_min = tx.noise_floor_radius(float(job.scene.areas.sum()), settings.photons)
         for obj, uv in zip(objects, job.uv_maps):
-            pos, nrm, uvs, alb, tv = lightmap.texel_mesh_arrays(obj, depsgraph, uv)
+            pos, nrm, uvs, alb, tv, surf = lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats)
             if props.texels_per_meter > 0:
                 res = tx.resolution_for(pos, uvs, props.texels_per_meter)
             else:
                 res = int(props.resolution)
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
                                 radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
+            if surf is not None:
+                # COMBINED: the albedo at each texel's own point of its triangle.
+                v = surf.varying("albedo")[td.tri]
+                td.discs.albedo[v] = np.clip(surf.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)
             job.texels.append(td)
             job.meshes.append(td.discs)
             job.warnings.extend(td.warnings)

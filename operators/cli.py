@@ -32,6 +32,9 @@ def _parser():
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")
+        sp.add_argument("--materials", choices=["FULL", "TEXTURES", "FLAT"],
+                        help="material colours: textures at each point and Cycles for other node graphs (FULL, "
+                             "default), textures only, or one flat colour per material (FLAT, the old behaviour)")
         sp.add_argument("--quality", type=float, help="target relative noise, e.g. 0.03: trace until met")
         sp.add_argument("--time-budget", type=float, help="trace for this many seconds")
         sp.add_argument("--write-noise", action="store_true", default=None,
@@ -69,6 +72,7 @@ def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
                       ("radius_scale", "radius_scale"), ("sampler", "sampler"), ("direct", "direct"),
                       ("direct_samples", "direct_samples"), ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
+                      ("materials", "materials"),
                       ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
                       ("write_noise", "write_noise"), ("target", "target"), ("resolution", "resolution"),
                       ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):

@@ -90,8 +90,9 @@ def remove_uv(obj, name, restore_active=None):
         me.uv_layers.active = me.uv_layers[restore_active]
 
 
-def texel_mesh_arrays(obj, depsgraph, uv_name):
-    """World-space triangles of the evaluated mesh: positions, corner normals, UVs, albedo, vertex indices."""
+def texel_mesh_arrays(obj, depsgraph, uv_name, materials=None):
+    """World-space triangles of the evaluated mesh: positions, corner normals, UVs, albedo, vertex indices,
+    and the textures' Surfaces over these triangles (None where the albedo is flat)."""
     ev = obj.evaluated_get(depsgraph)
     mesh = ev.to_mesh()
     try:
@@ -103,10 +104,11 @@ def texel_mesh_arrays(obj, depsgraph, uv_name):
         tl, tv, mi = meshdata.loop_triangles(mesh)
         cn = meshdata.world_corner_normals(mesh, M)
         uvs = meshdata.read(uv.data, "uv", 2).astype(np.float64)
-        notes: set[str] = set()
-        a, _ = _slot_colors(ev, notes)
-        albedo = a[np.clip(mi, 0, len(a) - 1)]
-        return pos[tv], cn[tl], uvs[tl], albedo, tv
+        if materials is None:
+            a, _ = _slot_colors(ev, set())
+            return pos[tv], cn[tl], uvs[tl], a[np.clip(mi, 0, len(a) - 1)], tv, None
+        albedo, surf = materials.object_surfaces(ev, mesh, tl, mi)
+        return pos[tv], cn[tl], uvs[tl], albedo, tv, surf
     finally:
         ev.to_mesh_clear()
 

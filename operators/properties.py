@@ -36,6 +36,14 @@ class DETPSettings(bpy.types.PropertyGroup):
     ])
     direct_samples: IntProperty(name="Shadow Rays", default=16, min=1, soft_max=256,
                                 description="Shadow rays per vertex or texel and area light (or sun with an angle)")
+    materials: EnumProperty(name="Materials", default="FULL", items=[
+        ("FULL", "Full", "Image textures read at each photon hit, vertex and texel; a material whose colour "
+                         "comes from nodes the bake does not evaluate gets Cycles' own diffuse colour, baked "
+                         "once per node tree"),
+        ("TEXTURES", "Textures", "Image textures read at each point; other linked colours use their "
+                                 "socket's own value"),
+        ("FLAT", "Flat", "One colour per material (an image's mean colour): the old behaviour, fastest"),
+    ])
     backend: EnumProperty(name="Backend", default="DEFAULT", items=[
         ("DEFAULT", "Preferences", "The default backend set in the add-on's preferences (GPU unless changed)"),
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),

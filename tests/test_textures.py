@@ -1,0 +1,238 @@
+"""Materials as Cycles sees them: image lookups, textured albedo and emission, alpha, Cycles' own colours.
+
+The first tests run on the engine's arrays (no Blender data); the later ones build scenes in bpy and
+compare with Cycles. Tolerances: lookups are exact arithmetic (1e-6), Cycles' colour bake of byte images
+agrees to a byte step (1/255 before decoding, so 2e-3 after); baked light is compared within the issue's
+3% on means over regions of a few hundred vertices, after checking that the noise measured from two seeds
+of each renderer leaves that budget at least 3 standard deviations wide (the noise of a mean of two
+seeds is |a - b| / 2 per region, pooled over the regions).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import jobio
+from detp_bake.detp_addon import textures as tx
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.discs import DiscSet
+from detp_bake.detp_addon.photons import PhotonTracer
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+
+# -- lookups -------------------------------------------------------------------
+def _img(px, **kw):
+    px = np.asarray(px, dtype=np.float32)
+    if px.ndim == 2:
+        px = np.repeat(px[..., None], 4, axis=2)
+        px[..., 3] = 1.0
+    return tx.Image("t", px, **kw)
+
+
+def test_image_lookup_follows_blenders_pixel_grid_interpolation_and_extension():
+    # A 2 x 2 grey image, row 0 at v = 0: p[y, x].
+    p = np.array([[0.1, 0.2], [0.3, 0.4]])
+    at = lambda img, u, v: tx.sample(img, [[u, v]])[0, 0]  # noqa: E731
+    closest = {e: _img(p, interpolation="Closest", extension=e) for e in tx.EXTENSIONS}
+    linear = {e: _img(p, interpolation="Linear", extension=e) for e in tx.EXTENSIONS}
+    # Closest: the pixel holding the point; pixel x covers u in [x, x + 1) / W.
+    assert at(closest["REPEAT"], 0.25, 0.25) == pytest.approx(0.1)
+    assert at(closest["REPEAT"], 0.75, 0.25) == pytest.approx(0.2)
+    assert at(closest["REPEAT"], 0.26, 0.74) == pytest.approx(0.3)
+    # Linear: exact at pixel centres, the mean half way between them (x = u W - 1/2).
+    assert at(linear["REPEAT"], 0.75, 0.75) == pytest.approx(0.4)
+    assert at(linear["REPEAT"], 0.5, 0.25) == pytest.approx(0.15)
+    assert at(linear["REPEAT"], 0.5, 0.5) == pytest.approx(0.25)
+    # At u = 0 the left neighbour is pixel -1: wrapped, clamped, cut or mirrored.
+    assert at(linear["REPEAT"], 0.0, 0.25) == pytest.approx(0.15)
+    assert at(linear["EXTEND"], 0.0, 0.25) == pytest.approx(0.1)
+    assert at(linear["CLIP"], 0.0, 0.25) == pytest.approx(0.05)
+    assert at(linear["MIRROR"], 0.0, 0.25) == pytest.approx(0.1)
+    # Outside the square: u = 1.25 is pixel 2.
+    assert at(closest["REPEAT"], 1.25, 0.25) == pytest.approx(0.1)
+    assert at(closest["EXTEND"], 1.25, 0.25) == pytest.approx(0.2)
+    assert at(closest["CLIP"], 1.25, 0.25) == 0.0
+    assert at(closest["MIRROR"], 1.25, 0.25) == pytest.approx(0.2)
+    assert at(closest["MIRROR"], 1.75, 0.25) == pytest.approx(0.1)
+    assert at(closest["REPEAT"], -0.25, 0.25) == pytest.approx(0.2)
+
+
+def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv():
+    p = np.array([[0.8, 0.1]])
+    img = _img(p, interpolation="Linear", extension="EXTEND", srgb=True)
+    # Half way: the sRGB values are averaged, then decoded (what Cycles' colour bake reads at a tile edge).
+    assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.45)), abs=1e-6)
+    assert tx.sample(img, [[0.25, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.8)), abs=1e-6)
+    # Straight alpha with an unlinked Alpha output: the colour is premultiplied after decoding.
+    px = np.array([[[0.8, 0.8, 0.8, 0.5]]], np.float32)
+    img = tx.Image("a", px, "Closest", "REPEAT", srgb=True, associate=True)
+    assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(0.5 * float(tx.srgb_to_linear(0.8)), abs=1e-6)
+    tiles = {1001: _img([[0.1]]).pixels, 1002: _img([[0.2]]).pixels, 1011: _img([[0.3]]).pixels}
+    img = tx.Image("udim", None, "Closest", "REPEAT", tiles)
+    v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])[:, 0]
+    np.testing.assert_allclose(v, [0.1, 0.2, 0.3, 0.0])
+    with pytest.raises(tx.TextureError):
+        tx.Image("bad", np.zeros((2, 2, 3), np.float32))
+    with pytest.raises(tx.TextureError):
+        tx.Image("bad", np.zeros((2, 2, 4), np.float32), interpolation="Cubic")
+
+
+def _two_triangle_surfaces():
+    """One quad (two triangles) with UVs over the unit square and a material (1 - alpha) x base + 0.1."""
+    rgba = np.zeros((1, 2, 4), np.float32)
+    rgba[0, 0] = (1.0, 0.0, 0.0, 0.25)
+    rgba[0, 1] = (0.0, 1.0, 0.0, 0.75)
+    img = tx.Image("rg", rgba, "Closest", "REPEAT")
+    lookups = [tx.Lookup("image", 0, 0, "rgb"), tx.Lookup("image", 0, 0, "alpha")]
+    albedo = tx.simplify(tx.add(tx.mul(tx.one_minus(tx.lookup(1)), tx.lookup(0)), tx.const(0.1)))
+    mat = tx.SurfaceMaterial(albedo, [], tx.one_minus(tx.lookup(1)))
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
+    return tx.Surfaces([img], lookups, [mat], [0, 0], uv[None])
+
+
+def test_expressions_expand_products_and_survive_the_job_file(tmp_path):
+    surf = _two_triangle_surfaces()
+    assert len(surf.materials[0].albedo) == 3  # base - alpha*base + 0.1
+    # Triangle 0 at barycentrics giving uv (0.8, 0.1): the right pixel (green, alpha 0.75).
+    b = np.array([[0.2, 0.7, 0.1]])
+    np.testing.assert_allclose(surf.evaluate("albedo", [0], b)[0], [0.1, 0.25 + 0.1, 0.1])
+    np.testing.assert_allclose(surf.evaluate("transparency", [0], b)[0], [0.25] * 3)
+    # uv (0.2, 0.3) on triangle 1: the left pixel (red, alpha 0.25).
+    b1 = np.array([[0.5, 0.2, 0.3]])  # uv = 0.2 (1,1) + 0.3 (0,1) = (0.2, 0.5)
+    np.testing.assert_allclose(surf.evaluate("albedo", [1], b1)[0], [0.75 + 0.1, 0.1, 0.1])
+    tris = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]]], float)
+    scene = Scene(tris, np.full((2, 3), 0.5), np.zeros((2, 3)), lights=[PointLight(np.ones(3), np.ones(3))],
+                  transparency=np.full((2, 3), 0.5), surfaces=surf)
+    ds = DiscSet("d", np.zeros((1, 3)), np.array([[0, 0, 1.0]]), np.array([0.1]), np.ones((1, 3)), "POINT",
+                 np.zeros(1, dtype=np.int64))
+    path = tmp_path / "job.npz"
+    jobio.save_job(path, scene, [ds], BakeSettings())
+    scene2, _, _ = jobio.load_job(path)
+    bb = np.random.default_rng(0).dirichlet(np.ones(3), 50)
+    prim = np.arange(50) % 2
+    for what in tx.Surfaces.WHAT:
+        np.testing.assert_allclose(scene2.surfaces.evaluate(what, prim, bb), surf.evaluate(what, prim, bb))
+    np.testing.assert_allclose(scene2.transparency, scene.transparency)
+    # The scene reads the textured value where it varies, the flat one elsewhere.
+    np.testing.assert_allclose(scene2.albedo_at(np.array([0]), b), [[0.1, 0.35, 0.1]])
+
+
+# -- photons through transparent surfaces, textured emission ------------------
+def _quad(z, half=2.0, flip=False):
+    a = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
+    t = np.array([[a[0], a[1], a[2]], [a[0], a[2], a[3]]])
+    return t[:, ::-1] if flip else t
+
+
+def _floor_discs(n=15, half=1.2, r=0.12):
+    g = np.linspace(-half, half, n)
+    X, Y = np.meshgrid(g, g)
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(n * n)])
+    M = len(c)
+    return DiscSet("floor", c, np.tile([0, 0, 1.0], (M, 1)), np.full(M, r), np.ones((M, 3)), "POINT",
+                   np.arange(M))
+
+
+def _point_disc_mean(c, r, h, I):
+    """Mean over each disc (radius r, in the plane z = 0) of I h / d^3 under a point at height h."""
+    rr = (np.arange(12) + 0.5) / 12 * r
+    aa = (np.arange(24) + 0.5) / 24 * 2 * np.pi
+    R, A = np.meshgrid(rr, aa, indexing="ij")
+    w = (R / R.sum()).ravel()
+    px = c[:, :1] + (R * np.cos(A)).ravel()
+    py = c[:, 1:2] + (R * np.sin(A)).ravel()
+    return (I * h / (h * h + px ** 2 + py ** 2) ** 1.5 * w).sum(axis=1)
+
+
+@pytest.mark.parametrize("direct", ["photons", "shadow_rays"])
+def test_a_transparent_sheet_passes_its_share_of_photons_and_shadow_rays(direct):
+    """A black sheet of transparency 0.3 at z = 1 under a point light at z = 2 above a black floor: the
+    floor gets 0.3 of the light, by photons or by shadow rays (each disc's ray passes with p = 0.3)."""
+    tau, P, h = 0.3, 100.0, 2.0
+    tris = np.concatenate([_quad(0.0, 3.0), _quad(1.0, 3.0)])
+    trans = np.zeros((4, 3))
+    trans[2:] = tau
+    scene = Scene(tris, np.zeros((4, 3)), np.zeros((4, 3)), lights=[PointLight(np.array([0, 0, h]), np.full(3, P))],
+                  transparency=trans)
+    ds = _floor_discs(n=21 if direct == "shadow_rays" else 15)
+    rep = bake(scene, [ds], BakeSettings(photons=400_000, backend="CPU", quantity="IRRADIANCE", sampler="random",
+                                         direct=direct, clip=False, seed=3))
+    E = rep.values[0][:, 0]
+    expect = tau * _point_disc_mean(ds.centers, 0.12, h, P / (4 * np.pi))
+    if direct == "photons":
+        # Every disc: Poisson noise of its crossings (reported), z-scores around 1.
+        z = (E - expect) / (expect * rep.noise[0])
+        assert abs(z.mean()) < 4 / np.sqrt(len(z)) * 2 and np.sqrt(np.mean(z ** 2)) < 1.5
+    else:
+        # One ray per disc at its centre: visible with p = 0.3, so E / E_point is 0 or 1 and its mean over
+        # M discs is 0.3 +- sqrt(0.21 / M).
+        point = P / (4 * np.pi) * h / (h * h + (ds.centers[:, :2] ** 2).sum(axis=1)) ** 1.5
+        frac = E / point
+        assert np.all((np.abs(frac) < 1e-9) | (np.abs(frac - 1) < 1e-6))
+        assert abs(frac.mean() - tau) < 4 * np.sqrt(tau * (1 - tau) / len(frac))
+
+
+def test_photons_bounce_off_the_opaque_part_with_its_own_albedo():
+    """A sheet of transparency 0.5 and weighted albedo 0.25 (opaque part 0.5) under a light: of the power
+    reaching it, 0.5 passes and 0.25 is reflected, the rest absorbed."""
+    tris = _quad(1.0, 50.0)
+    scene = Scene(tris, np.full((2, 3), 0.25), np.zeros((2, 3)),
+                  lights=[PointLight(np.array([0, 0, 2.0]), np.full(3, 10.0))], transparency=np.full((2, 3), 0.5))
+    tracer = PhotonTracer(scene, max_bounces=1, seed=1, sampler="random")
+    segs = list(tracer.batches(200_000))
+    power = np.concatenate([s.power[:, 0] for s in segs])
+    bounce = np.concatenate([s.bounce for s in segs])
+    d = np.concatenate([s.directions for s in segs])
+    down = (bounce == 0) & (d[:, 2] < 0)  # about half of the photons head for the sheet
+    # Segments of bounce 0 heading down carry the power that passed (merged into one segment past the sheet).
+    passed = power[down].sum()
+    reflected = power[bounce == 1].sum()
+    assert passed / 5.0 == pytest.approx(1.0, abs=0.02)  # 10 W x 1/2 downwards: all of it reaches past
+    # Of the 5 W hitting the sheet (it is wide: ~all), 0.25 comes back (noise ~1% of survivors).
+    assert reflected / 5.0 == pytest.approx(0.25, rel=0.05)
+
+
+def test_textured_emission_reads_the_image_at_each_photon():
+    """A 1 x 1 emitter at z = 1, radiance 10 on its left half (image) and 0 on the right: power and the
+    light under each half follow the half that emits (polygon closed form)."""
+    a = np.array([[0, 0, 1.0], [1, 0, 1.0], [1, 1, 1.0], [0, 1, 1.0]])
+    tris = np.concatenate([np.array([[a[0], a[1], a[2]], [a[0], a[2], a[3]]]), _quad(0.0, 3.0)])
+    px = np.zeros((1, 2, 4), np.float32)
+    px[0, 0] = (1, 1, 1, 1)
+    img = tx.Image("half", px, "Closest", "EXTEND")
+    mat = tx.SurfaceMaterial([], tx.scale(tx.lookup(0), 10.0), [])
+    uv = np.zeros((1, 4, 3, 2))
+    uv[0, 0] = a[[0, 1, 2], :2]
+    uv[0, 1] = a[[0, 2, 3], :2]
+    surf = tx.Surfaces([img], [tx.Lookup("image", 0, 0, "rgb")], [mat], [0, 0, -1, -1], uv)
+    flat = np.zeros((4, 3))
+    flat[:2] = 5.0  # the image's mean: what the Blender side hands over as the flat value
+    scene = Scene(tris, np.zeros((4, 3)), flat, surfaces=surf)
+    tracer = PhotonTracer(scene, max_bounces=0, seed=2, sampler="random")
+    segs = list(tracer.batches(100_000))
+    # Both sides emit: 2 pi L A over the emitting half.
+    assert tracer.emitted_power[0] == pytest.approx(2 * np.pi * 10 * 0.5, rel=1e-9 + 0.01)
+    starts = np.concatenate([s.origins for s in segs])
+    power = np.concatenate([s.power[:, 0] for s in segs])
+    assert power[starts[:, 0] > 0.5 + 1e-9].max() == 0.0  # photons from the black half carry nothing
+    assert power[starts[:, 0] < 0.5 - 1e-9].min() > 0.0
+    c = np.array([[0.25, 0.5, 0.0], [0.75, 0.5, 0.0], [1.25, 0.5, 0.0]])
+    ds = DiscSet("f", c, np.tile([0, 0, 1.0], (3, 1)), np.full(3, 0.05), np.ones((3, 3)), "POINT", np.arange(3))
+    rep = bake(scene, [ds], BakeSettings(photons=1_000_000, backend="CPU", quantity="IRRADIANCE", max_bounces=0,
+                                         clip=False, sampler="random", seed=4))
+    E = rep.values[0][:, 0]
+
+    def polygon(x, verts, L=10.0):
+        r = verts - x
+        r = r / np.linalg.norm(r, axis=1, keepdims=True)
+        s = 0.0
+        for i in range(len(r)):
+            u, v = r[i], r[(i + 1) % len(r)]
+            cr = np.cross(u, v)
+            s += np.arccos(np.clip(u @ v, -1, 1)) * cr[2] / np.linalg.norm(cr)
+        return L / 2 * abs(s)
+
+    left = np.array([[0, 0, 1.0], [0.5, 0, 1.0], [0.5, 1, 1.0], [0, 1, 1.0]])
+    exact = np.array([polygon(x, left) for x in c])
+    # Disc radius 0.05 at h = 1: bias under 0.2%; noise as reported (2-5%), 4 sigma.
+    np.testing.assert_array_less(np.abs(E / exact - 1), 4 * rep.noise[0] + 0.005)

@@ -52,11 +52,10 @@ class Image:
     interpolation: str = "Linear"
     extension: str = "REPEAT"
     tiles: dict | None = None  # UDIM: tile number -> (H, W, 4) pixels
-    # Byte images in sRGB, as Cycles reads them: the sRGB values are interpolated, then made linear (a
-    # red/white boundary reads srgb_to_linear(0.5 (a + b)), not the mean of the linear values), and with
-    # ``associate`` the colour is then multiplied by the alpha.
+    # Byte images in sRGB, as Cycles reads them: the stored sRGB values (premultiplied there, when the
+    # colour is associated) are interpolated, then made linear: a red/white boundary reads
+    # srgb_to_linear(0.5 (a + b)), not the mean of the linear values.
     srgb: bool = False
-    associate: bool = False
 
     def __post_init__(self):
         if self.interpolation not in INTERPOLATIONS:
@@ -73,13 +72,10 @@ class Image:
 
     def decode(self, rgba):
         """Stored values (N, 4) -> linear RGBA (N, 4) (see ``srgb``)."""
-        if not (self.srgb or self.associate):
+        if not self.srgb:
             return rgba
         rgba = np.array(rgba, dtype=np.float64)
-        if self.srgb:
-            rgba[:, :3] = srgb_to_linear(np.clip(rgba[:, :3], 0.0, 1.0))
-        if self.associate:
-            rgba[:, :3] *= rgba[:, 3:4]
+        rgba[:, :3] = srgb_to_linear(np.clip(rgba[:, :3], 0.0, 1.0))
         return rgba
 
     def mean(self) -> np.ndarray:
@@ -363,7 +359,7 @@ class Surfaces:
                 for t in tiles:
                     arrays[f"{prefix}_img{i}_t{t}"] = im.tiles[t]
             imgs.append({"name": im.name, "interpolation": im.interpolation, "extension": im.extension,
-                         "tiles": tiles, "srgb": im.srgb, "associate": im.associate})
+                         "tiles": tiles, "srgb": im.srgb})
         mats = [{w: [[c.tolist(), list(f)] for c, f in getattr(m, w)] for w in self.WHAT} for m in self.materials]
         meta = {"images": imgs, "lookups": [[lk.kind, lk.source, lk.uv, lk.channel] for lk in self.lookups],
                 "materials": mats}
@@ -375,7 +371,7 @@ class Surfaces:
         for i, d in enumerate(meta["images"]):
             tiles = None if d["tiles"] is None else {t: arrays[f"{prefix}_img{i}_t{t}"] for t in d["tiles"]}
             images.append(Image(d["name"], arrays[f"{prefix}_img{i}"] if tiles is None else None,
-                                d["interpolation"], d["extension"], tiles, d["srgb"], d["associate"]))
+                                d["interpolation"], d["extension"], tiles, d["srgb"]))
         lookups = [Lookup(k, int(s), int(u), c) for k, s, u, c in meta["lookups"]]
         mats = [SurfaceMaterial(*([(np.asarray(c, dtype=np.float64), tuple(f)) for c, f in m[w]]
                                   for w in cls.WHAT)) for m in meta["materials"]]

@@ -14,9 +14,9 @@ weight, each a sum of constants times image lookups. Understood:
 
 An image is read as Cycles reads it (``image_rgba``): byte pixels in sRGB are interpolated as stored, then
 made linear (Cycles' order: a red/white boundary reads darker than the mean of the linear colours), float
-pixels are already linear; Straight and Premultiplied alpha are stored premultiplied (associated), and the Color
-output is that premultiplied colour unless the node's Alpha output is linked too (then the straight
-colour); Channel Packed reads the channels as they are; None reads alpha 1. Closest and Linear are kept;
+pixels are already linear; Straight and Premultiplied alpha are stored premultiplied (associated; a byte
+image in its sRGB bytes, as Cycles' colour bake shows), and the Color output is that premultiplied colour
+unless the node's Alpha output is linked too (then the straight colour); Channel Packed reads the channels as they are; None reads alpha 1. Closest and Linear are kept;
 Cubic and Smart read as Linear (noted). A missing image reads Cycles' magenta (1, 0, 1) with a note; a
 packed one is read from the .blend (noted). UDIM images are read tile by tile from their files.
 
@@ -74,39 +74,38 @@ def _raw_pixels(image):
 
 
 def to_linear_rgba(px, *, is_float, colorspace, alpha_mode, associated, notes, name):
-    """Blender pixels (H, W, 4) -> (stored pixels, srgb, associate) as Cycles' image node reads them: see
-    the module doc and textures.Image (byte sRGB pixels stay encoded, the lookup decodes them)."""
+    """Blender pixels (H, W, 4) -> (stored pixels, srgb) as Cycles' image node reads them: see the module
+    doc and textures.Image (byte sRGB pixels stay encoded, the lookup decodes them)."""
     px = px.astype(np.float32, copy=True)
     srgb = False
     if not is_float and colorspace not in LINEAR_SPACES:
         if colorspace not in SRGB_SPACES:
             notes.add(f"image '{name}': colour space '{colorspace}' is read as sRGB")
         srgb = True
-    associate = False
     if alpha_mode == "NONE":
         px[..., 3] = 1.0
     elif alpha_mode in ("STRAIGHT", "PREMUL"):
         a = px[..., 3:4]
         if alpha_mode == "STRAIGHT" and associated:
-            if srgb:
-                associate = True
-            else:
-                px[..., :3] *= a
+            # Premultiplied as stored (sRGB bytes stay bytes: Cycles' colour bake shows both).
+            px[..., :3] *= a
+            if not is_float:
+                px[..., :3] = np.round(px[..., :3] * 255.0) / 255.0
         elif alpha_mode == "PREMUL" and not associated:
             px[..., :3] = np.where(a > 0, px[..., :3] / np.maximum(a, 1e-12), 0.0)
-    return px, srgb, associate
+    return px, srgb
 
 
 def image_rgba(image, notes, associated=True):
-    """(pixels (H, W, 4) or a dict of UDIM tiles, srgb, associate) of a Blender image as Cycles reads it;
-    pixels None when the image has none."""
+    """(pixels (H, W, 4) or a dict of UDIM tiles, srgb) of a Blender image as Cycles reads it; pixels None
+    when the image has none."""
     name = image.name
     if image.packed_file is not None:
         notes.add(f"image '{name}' is packed in the .blend: read from the packed data")
     kw = dict(is_float=bool(image.is_float), colorspace=image.colorspace_settings.name,
               alpha_mode=image.alpha_mode, associated=associated, notes=notes, name=name)
     if image.source == "TILED":
-        tiles, flags = {}, (False, False)
+        tiles, srgb = {}, False
         import bpy
 
         for tile in image.tiles:
@@ -120,24 +119,24 @@ def image_rgba(image, notes, associated=True):
                 tmp.alpha_mode = image.alpha_mode
                 px = _raw_pixels(tmp)
                 if px is not None:
-                    tiles[int(tile.number)], *flags = to_linear_rgba(px, **{**kw, "is_float": bool(tmp.is_float)})
+                    tiles[int(tile.number)], srgb = to_linear_rgba(px, **{**kw, "is_float": bool(tmp.is_float)})
             finally:
                 bpy.data.images.remove(tmp)
-        return (tiles or None), flags[0], flags[1]
+        return (tiles or None), srgb
     px = _raw_pixels(image)
     if px is None:
-        return None, False, False
+        return None, False
     return to_linear_rgba(px, **kw)
 
 
 def image_mean_color(image):
     """Mean linear RGB of a Blender image (None if it has no pixels)."""
-    px, srgb, assoc = image_rgba(image, set(), associated=False)
+    px, srgb = image_rgba(image, set(), associated=False)
     if px is None:
         return None
     if isinstance(px, dict):
-        return tx.Image(image.name, None, tiles=px, srgb=srgb, associate=assoc).mean()[:3]
-    return tx.Image(image.name, px, srgb=srgb, associate=assoc).mean()[:3]
+        return tx.Image(image.name, None, tiles=px, srgb=srgb).mean()[:3]
+    return tx.Image(image.name, px, srgb=srgb).mean()[:3]
 
 
 # -- the scene's registry of images, UV maps and lookups -------------------------
@@ -167,16 +166,16 @@ class Registry:
             interp = "Linear"
         key = (image.name_full, interp, node.extension, bool(associated))
         if key not in self._image_keys:
-            px, srgb, assoc = image_rgba(image, self.notes, associated)
+            px, srgb = image_rgba(image, self.notes, associated)
             if px is None:
                 self.notes.add(f"image '{image.name}' has no pixels (missing file?): it reads magenta, "
                                "as in Cycles")
                 img = tx.Image(image.name, np.array(MISSING_RGBA, np.float32).reshape(1, 1, 4), "Closest",
                                "EXTEND")
             elif isinstance(px, dict):
-                img = tx.Image(image.name, None, interp, node.extension, px, srgb, assoc)
+                img = tx.Image(image.name, None, interp, node.extension, px, srgb)
             else:
-                img = tx.Image(image.name, px, interp, node.extension, None, srgb, assoc)
+                img = tx.Image(image.name, px, interp, node.extension, None, srgb)
             self._image_keys[key] = len(self.images)
             self.images.append(img)
             self.image_means.append(img.mean())

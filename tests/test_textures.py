@@ -63,10 +63,6 @@ def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv(
     # Half way: the sRGB values are averaged, then decoded (what Cycles' colour bake reads at a tile edge).
     assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.45)), abs=1e-6)
     assert tx.sample(img, [[0.25, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.8)), abs=1e-6)
-    # Straight alpha with an unlinked Alpha output: the colour is premultiplied after decoding.
-    px = np.array([[[0.8, 0.8, 0.8, 0.5]]], np.float32)
-    img = tx.Image("a", px, "Closest", "REPEAT", srgb=True, associate=True)
-    assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(0.5 * float(tx.srgb_to_linear(0.8)), abs=1e-6)
     tiles = {1001: _img([[0.1]]).pixels, 1002: _img([[0.2]]).pixels, 1011: _img([[0.3]]).pixels}
     img = tx.Image("udim", None, "Closest", "REPEAT", tiles)
     v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])[:, 0]
@@ -236,3 +232,155 @@ def test_textured_emission_reads_the_image_at_each_photon():
     exact = np.array([polygon(x, left) for x in c])
     # Disc radius 0.05 at h = 1: bias under 0.2%; noise as reported (2-5%), 4 sigma.
     np.testing.assert_array_less(np.abs(E / exact - 1), 4 * rep.noise[0] + 0.005)
+
+
+# -- Blender: images read as Cycles reads them ---------------------------------
+def _bpy():
+    import bpy
+
+    import blender_util as U
+
+    return bpy, U
+
+
+def _image(name, W, H, *, float_buffer=False, seed=0, alpha_lo=1.0):
+    bpy, _ = _bpy()
+    img = bpy.data.images.new(name, W, H, alpha=True, float_buffer=float_buffer)
+    rng = np.random.default_rng(seed)
+    px = rng.random((H, W, 4)).astype(np.float32)
+    px[..., 3] = alpha_lo + (1 - alpha_lo) * px[..., 3]
+    if float_buffer:
+        px[..., :3] *= 0.95  # (a float colour above 1 would be clamped here, not by Cycles: see docs/materials.md)
+    img.pixels.foreach_set(px.ravel())
+    img.pack()
+    return img
+
+
+def _material(name, build):
+    """A material whose Surface is build(nodes, links) -> shader output socket."""
+    bpy, _ = _bpy()
+    mat = bpy.data.materials.new(name)
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(build(nt.nodes, nt.links), out.inputs["Surface"])
+    return mat
+
+
+def _tex(nodes, img, interpolation="Linear", extension="REPEAT"):
+    t = nodes.new("ShaderNodeTexImage")
+    t.image, t.interpolation, t.extension = img, interpolation, extension
+    return t
+
+
+def _case_material(case):
+    bpy, _ = _bpy()
+    if case == "srgb_linear_repeat_premultiplied":
+        img = _image("I1", 7, 5, alpha_lo=0.2)
+
+        def build(n, links):
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(_tex(n, img).outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
+    elif case == "noncolor_closest_extend":
+        img = _image("I2", 6, 4, seed=1)
+        img.colorspace_settings.name = "Non-Color"
+
+        def build(n, links):
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(_tex(n, img, "Closest", "EXTEND").outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
+    elif case == "float_linear_clip":
+        img = _image("I3", 5, 5, float_buffer=True, seed=2)
+
+        def build(n, links):
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(_tex(n, img, "Linear", "CLIP").outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
+    elif case == "principled_alpha_mirror":
+        img = _image("I4", 6, 6, seed=3, alpha_lo=0.0)
+
+        def build(n, links):
+            p = n.new("ShaderNodeBsdfPrincipled")
+            t = _tex(n, img, "Closest", "MIRROR")
+            links.new(t.outputs["Color"], p.inputs["Base Color"])
+            links.new(t.outputs["Alpha"], p.inputs["Alpha"])
+            p.inputs["Metallic"].default_value = 0.25
+            # No specular layer: Cycles' layering takes its reflectance (~4% at IOR 1.5) off the diffuse
+            # colour, which this bake does not model (docs/materials.md).
+            p.inputs["Specular IOR Level"].default_value = 0.0
+            return p.outputs[0]
+    elif case == "mix_nodes":
+        img = _image("I5", 8, 3, seed=4, alpha_lo=0.0)
+
+        def build(n, links):
+            t = _tex(n, img)
+            mix = n.new("ShaderNodeMix")
+            mix.data_type, mix.blend_type = "RGBA", "MULTIPLY"
+            sock = {s.identifier: s for s in mix.inputs}
+            links.new(t.outputs["Color"], sock["A_Color"])
+            sock["B_Color"].default_value = (0.9, 0.5, 0.2, 1.0)
+            sock["Factor_Float"].default_value = 0.7
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(next(s for s in mix.outputs if s.identifier == "Result_Color"), d.inputs["Color"])
+            ms = n.new("ShaderNodeMixShader")
+            ms.inputs["Fac"].default_value = 0.8
+            links.new(n.new("ShaderNodeEmission").outputs[0], ms.inputs[1])
+            links.new(d.outputs[0], ms.inputs[2])
+            return ms.outputs[0]
+    return _material(case, build)
+
+
+def _cycles_color(U, bpy, obj, name="CyclesColor"):
+    """Cycles' DIFFUSE bake with the Color pass only: the diffuse albedo at each vertex (corners averaged)."""
+    scene = U._cycles_settings(1, 4, 0)
+    scene.render.bake.target = "VERTEX_COLORS"
+    ca = obj.data.color_attributes
+    if ca.get(name) is None:
+        ca.new(name, "FLOAT_COLOR", "POINT")
+    ca.active_color = ca[name]
+    U.select_only([obj])
+    bpy.ops.object.bake(type="DIFFUSE", pass_filter={"COLOR"}, target="VERTEX_COLORS")
+    return U.point_values(obj, name)
+
+
+CASES = ["srgb_linear_repeat_premultiplied", "noncolor_closest_extend", "float_linear_clip",
+         "principled_alpha_mirror", "mix_nodes"]
+
+
+@pytest.mark.usefixtures("registered")
+@pytest.mark.parametrize("case", CASES)
+def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
+    """The albedo the bake reads at each corner (COMBINED's, and a photon's at a hit there) against Cycles'
+    own Color bake of the same plane, whose UVs run from -0.3 to 1.4 so every extension mode shows."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=23)
+    plane.data.materials.clear()
+    plane.data.materials.append(_case_material(case))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0 * 1.7 - 0.3)
+    cyc = _cycles_color(U, bpy, plane)
+    notes = set()
+    mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), SceneMaterials("FULL", notes))
+    V = len(mesh.positions)
+    cnt = np.bincount(mesh.corner_verts, minlength=V)[:, None]
+    ours = np.stack([np.bincount(mesh.corner_verts, mesh.corner_albedo[:, k], V) for k in range(3)], 1) / cnt
+    # Byte pixels: one step (1/255) of a stored sRGB value is at most 0.0094 of linear colour (at 1), and
+    # Blender rounds premultiplied bytes; float pixels: float32 rounding.
+    np.testing.assert_allclose(ours, cyc, atol=2e-4 if case.startswith("float") else 0.01)
+    assert cyc.std(axis=0).min() > 0.01  # the texture varies over the plane: the comparison has teeth
+    if case == "srgb_linear_repeat_premultiplied":
+        # COMBINED through the operator: a sun of strength pi gives E/pi = 1, so the bake reads the albedo.
+        U.add_light("SUN", location=(0, 0, 3), energy=math.pi, angle=0.0)
+        U.select_only([plane])
+        s = bpy.context.scene.detp
+        s.photons, s.backend, s.quantity, s.radius = 1000, "CPU", "COMBINED", 0.05
+        assert bpy.ops.detp.bake() == {"FINISHED"}
+        got = U.point_values(plane, "DETP_Lighting")
+        np.testing.assert_allclose(got, ours, rtol=1e-4, atol=1e-6)  # float32 attribute
+        s.materials = "FLAT"
+        assert bpy.ops.detp.bake() == {"FINISHED"}
+        flat = U.point_values(plane, "DETP_Lighting")
+        assert np.abs(flat - cyc).max() > 0.1  # the old behaviour (one mean colour) does not

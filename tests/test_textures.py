@@ -384,3 +384,96 @@ def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
         assert bpy.ops.detp.bake() == {"FINISHED"}
         flat = U.point_values(plane, "DETP_Lighting")
         assert np.abs(flat - cyc).max() > 0.1  # the old behaviour (one mean colour) does not
+
+
+# -- Blender: light against Cycles ---------------------------------------------
+def _checker_image(name="Checker", nx=2, ny=2, px=20, red=(0.9, 0.1, 0.1), white=(0.8, 0.8, 0.8)):
+    bpy, _ = _bpy()
+    W, H = nx * px, ny * px
+    img = bpy.data.images.new(name, W, H, alpha=True, float_buffer=False)
+    odd = ((np.arange(W)[None, :] // px + np.arange(H)[:, None] // px) % 2).astype(bool)
+    pix = np.ones((H, W, 4), np.float32)
+    pix[..., :3] = np.where(odd[..., None], np.array(white, np.float32), np.array(red, np.float32))
+    img.pixels.foreach_set(pix.ravel())
+    img.pack()
+    return img
+
+
+def _image_diffuse(name, img, interpolation="Linear"):
+    def build(n, links):
+        d = n.new("ShaderNodeBsdfDiffuse")
+        links.new(_tex(n, img, interpolation).outputs["Color"], d.inputs["Color"])
+        return d.outputs[0]
+
+    return _material(name, build)
+
+
+def _walls(U, g=0.4, cuts=20):
+    out = []
+    for name, loc, rot in (("WallNY", (0, -2, 2), (-math.pi / 2, 0, 0)), ("WallPY", (0, 2, 2), (math.pi / 2, 0, 0)),
+                           ("WallNX", (-2, 0, 2), (0, math.pi / 2, 0)), ("WallPX", (2, 0, 2), (0, -math.pi / 2, 0))):
+        out.append(U.grid_plane(name, size=4.0, cuts=cuts, location=loc, rotation=rot, color=(g, g, g)))
+    return out
+
+
+def _wall_halves(U, walls, values):
+    """(8, 3): the mean over each wall's two halves (left, right), away from its edges and corners (a vertex
+    on a contact line is ill-defined: Cycles reads about half there, a clipped disc the outside value)."""
+    out = []
+    for w, v in zip(walls, values):
+        p = U.world_vertices(w)
+        t = p[:, 0] if np.abs(p[:, 1]).min() > 1.9 else p[:, 1]
+        inner = (p[:, 2] > 0.15) & (p[:, 2] < 3.85) & (np.abs(t) < 1.85)
+        out += [v[inner & (t < -0.1)].mean(axis=0), v[inner & (t > 0.1)].mean(axis=0)]
+    return np.array(out)
+
+
+def _against_cycles(U, bpy, objs, reduce, *, samples, bounces, photons, radius, seeds=(1, 2), modes=("FULL",),
+                    **props):
+    """Region means of Cycles and of the bake in each materials mode, two seeds each, and the pooled
+    relative noise of their difference (means of two seeds: the two seeds' half difference per region)."""
+    cyc = [reduce(U.cycles_vertex_bake(objs, samples=samples, seed=s, bounces=bounces)) for s in seeds]
+    s = bpy.context.scene.detp
+    s.photons, s.backend, s.radius, s.max_bounces = photons, "CPU", radius, bounces
+    for k, v in props.items():
+        setattr(s, k, v)
+    out = {}
+    for mode in modes:
+        s.materials = mode
+        det = []
+        for seed in seeds:
+            s.seed = seed
+            U.select_only(objs)
+            assert bpy.ops.detp.bake() == {"FINISHED"}
+            det.append(reduce([U.point_values(o, "DETP_Lighting") for o in objs]))
+        out[mode] = np.mean(det, axis=0)
+        if mode == modes[0]:
+            c = np.mean(cyc, axis=0)
+            var = ((cyc[0] - cyc[1]) / 2) ** 2 + ((det[0] - det[1]) / 2) ** 2
+            sigma = float(np.sqrt(np.mean(var / (c * c))))
+    return np.mean(cyc, axis=0), out, sigma
+
+
+@pytest.mark.usefixtures("registered")
+def test_checkerboard_floor_bleeds_its_pattern_onto_the_walls_as_in_cycles():
+    """A red and white checkerboard floor (2 x 2 tiles, a packed sRGB byte image) in a grey room open to a
+    sun straight above: the walls get only light bounced off the floor, so each wall's half over a red tile
+    is red, the half over a white tile pale. Per wall half and channel the bake is within 3% of Cycles;
+    the old flat mean colour (materials FLAT) reads the same pink everywhere and misses by over 10%."""
+    bpy, U = _bpy()
+    U.reset()
+    floor = U.grid_plane("Floor", size=4.0, cuts=41)  # 41 cuts: no vertex on the tile edges at x, y = 0
+    floor.data.materials.clear()
+    floor.data.materials.append(_image_diffuse("CheckerMat", _checker_image()))
+    U.set_uvs(floor, lambda co, fc: (co[:, :2] + 2.0) / 4.0)
+    walls = _walls(U)
+    U.add_light("SUN", location=(0, 0, 6), energy=5.0, angle=0.0)
+    # 12 bounces on both sides: the light has converged, so no bounce-count convention can differ.
+    c, d, sigma = _against_cycles(U, bpy, walls, lambda v: _wall_halves(U, walls, v)[:, :2], samples=128,
+                                  bounces=12, photons=200_000, radius=0.2, modes=("FULL", "FLAT"))
+    assert sigma < 0.01, sigma  # 3% is at least 3 sigma
+    rel = d["FULL"] / c - 1
+    assert np.abs(rel).max() < 0.03, rel
+    # The pattern is there to miss: green (white tiles only) differs by 25% between a wall's halves.
+    assert np.abs(c[0::2, 1] / c[1::2, 1] - 1).min() > 0.2
+    assert np.abs(d["FLAT"] / c - 1).max() > 0.1

@@ -124,6 +124,63 @@ def intersect_through(tracer: EmbreeTracer, scene: Scene, o, d, rng, eps, max_la
     return t, prim, bary, weight
 
 
+class SkipTransparent:
+    """``intersect(o, d)`` as EmbreeTracer's, passing every triangle light may pass (scene.maybe_transparent):
+    with ``transmittance`` below, a shadow ray's weight is visible(SkipTransparent) x transmittance, which
+    is Cycles' transparent shadows without the noise of StochasticShadows' coin flips."""
+
+    def __init__(self, tracer: EmbreeTracer, scene: Scene, eps):
+        self.tracer, self.eps = tracer, eps
+        self.clear = scene.maybe_transparent
+
+    def intersect(self, o, d):
+        t, prim, _ = self.tracer.intersect_bary(o, d)
+        if not self.clear.any():
+            return t, prim
+        idx = np.nonzero((prim >= 0) & self.clear[np.maximum(prim, 0)])[0]
+        for _ in range(4 * TRANSPARENT_MAX):
+            if not len(idx):
+                break
+            start = t[idx] + self.eps + 1e-6 * t[idx]
+            t2, p2, _ = self.tracer.intersect_bary(o[idx] + start[:, None] * d[idx], d[idx])
+            t[idx] = np.where(p2 >= 0, start + t2, np.inf)
+            prim[idx] = p2
+            idx = idx[(p2 >= 0) & self.clear[np.maximum(p2, 0)]]
+        return t, prim
+
+
+def transmittance(tracer: EmbreeTracer, scene: Scene, o, d, dist, eps, max_layers=TRANSPARENT_MAX):
+    """(N, 3) the product of the transparency of every transparent surface the segments o + s d, s in
+    (0, dist) cross (dist inf: the whole ray); opaque triangles are left to the visibility test (see
+    SkipTransparent). More than ``max_layers`` transparent surfaces block the ray, as Cycles' Transparent
+    bounce limit does. For direct.py: multiply each shadow ray's value by this."""
+    o = np.asarray(o, dtype=np.float64)
+    d = np.asarray(d, dtype=np.float64)
+    dist = np.broadcast_to(np.asarray(dist, dtype=np.float64), (len(o),))
+    w = np.ones((len(o), 3))
+    clear = scene.maybe_transparent
+    if not clear.any() or not len(o):
+        return w
+    idx = np.arange(len(o))
+    start = np.zeros(len(o))
+    layers = np.zeros(len(o), dtype=np.int64)
+    for _ in range(4 * max_layers + 4):
+        if not len(idx):
+            break
+        t, prim, bary = tracer.intersect_bary(o[idx] + start[idx, None] * d[idx], d[idx])
+        t = t + start[idx]
+        on = (prim >= 0) & (t < dist[idx] * (1.0 - 1e-6) - eps)
+        idx, t, prim, bary = idx[on], t[on], prim[on], bary[on]
+        tr = clear[prim]
+        if tr.any():
+            w[idx[tr]] *= scene.transparency_at(prim[tr], bary[tr])
+            layers[idx[tr]] += 1
+        w[idx[layers[idx] > max_layers]] = 0.0
+        start[idx] = t + eps + 1e-6 * t
+        idx = idx[(w[idx].max(axis=1) > 0)]
+    return w
+
+
 class StochasticShadows:
     """``intersect(o, d)`` as EmbreeTracer's, where transparent surfaces are passed at random with their
     transparency (intersect_through): a shadow ray through an alpha-cut leaf is visible with the

@@ -477,3 +477,103 @@ def test_checkerboard_floor_bleeds_its_pattern_onto_the_walls_as_in_cycles():
     # The pattern is there to miss: green (white tiles only) differs by 25% between a wall's halves.
     assert np.abs(c[0::2, 1] / c[1::2, 1] - 1).min() > 0.2
     assert np.abs(d["FLAT"] / c - 1).max() > 0.1
+
+
+def _lattice_image(n=8, step=4):
+    """Alpha 1 on bars one pixel wide every ``step`` pixels, 0 in the holes between (56% open)."""
+    bpy, _ = _bpy()
+    img = bpy.data.images.new("Lattice", n, n, alpha=True, float_buffer=False)
+    x = np.arange(n)
+    bar = (x[None, :] % step == 0) | (x[:, None] % step == 0)
+    pix = np.ones((n, n, 4), np.float32)
+    pix[..., :3] = 0.5
+    pix[..., 3] = bar
+    img.pixels.foreach_set(pix.ravel())
+    img.pack()
+    return img
+
+
+def _lattice_material(kind):
+    def build(n, links):
+        if kind == "principled_alpha_image":
+            p = n.new("ShaderNodeBsdfPrincipled")
+            t = _tex(n, _lattice_image(), "Closest")
+            links.new(t.outputs["Alpha"], p.inputs["Alpha"])
+            p.inputs["Base Color"].default_value = (0.5, 0.5, 0.5, 1)
+            return p.outputs[0]
+        d = n.new("ShaderNodeBsdfDiffuse")
+        d.inputs["Color"].default_value = (0.6, 0.6, 0.6, 1)
+        ms = n.new("ShaderNodeMixShader")
+        ms.inputs["Fac"].default_value = 0.4
+        links.new(d.outputs[0], ms.inputs[1])
+        links.new(n.new("ShaderNodeBsdfTransparent").outputs[0], ms.inputs[2])
+        return ms.outputs[0]
+
+    return _material(kind, build)
+
+
+@pytest.mark.usefixtures("registered")
+@pytest.mark.parametrize("kind", ["principled_alpha_image", "mix_transparent_constant"])
+def test_sun_through_an_alpha_cut_lattice_lights_the_floor_as_in_cycles(kind):
+    """A 2 x 2 m lattice window 1 m above a grey floor, in front of a sun: a Principled BSDF whose Alpha is
+    an image's (bars opaque, holes clear, Closest), or a Mix of a Diffuse with a Transparent BSDF at 0.4.
+    With shadow rays (the default) the floor's pattern (RMS over its vertices) and its mean are within 3% of
+    Cycles; all light from photons, the mean is (the pattern is blurred by the discs). Flat materials
+    (the lattice's mean alpha everywhere) miss the pattern; treating the lattice as opaque (the old code)
+    misses the mean."""
+    bpy, U = _bpy()
+    U.reset()
+    floor = U.grid_plane("Floor", size=4.0, cuts=40, color=(0.5, 0.5, 0.5))
+    lat = U.grid_plane("Lattice", size=2.0, cuts=1, location=(0, 0, 1.0))
+    lat.data.materials.clear()
+    lat.data.materials.append(_lattice_material(kind))
+    U.set_uvs(lat, lambda co, fc: (co[:, :2] + 1.0) / 2.0)
+    U.add_light("SUN", location=(0, 0, 6), rotation=(0.3, 0.2, 0), energy=3.0, angle=0.0)
+    cyc = [U.cycles_vertex_bake([floor], samples=32, seed=s)[0][:, 0] for s in (1, 2)]
+    c = np.mean(cyc, axis=0)
+    assert abs(cyc[0].mean() / cyc[1].mean() - 1) < 0.005  # the means' noise leaves 3% wide open
+    s = bpy.context.scene.detp
+    s.photons, s.backend, s.radius = 200_000, "CPU", 0.1
+    got = {}
+    for direct, mode in (("SHADOW_RAYS", "FULL"), ("PHOTONS", "FULL"), ("SHADOW_RAYS", "FLAT")):
+        s.direct, s.materials = direct, mode
+        U.select_only([floor])
+        assert bpy.ops.detp.bake() == {"FINISHED"}
+        got[direct, mode] = U.point_values(floor, "DETP_Lighting")[:, 0]
+    rms = lambda d: float(np.sqrt(np.mean((d - c) ** 2)) / c.mean())  # noqa: E731
+    d = got["SHADOW_RAYS", "FULL"]
+    assert abs(d.mean() / c.mean() - 1) < 0.03
+    assert abs(got["PHOTONS", "FULL"].mean() / c.mean() - 1) < 0.03
+    if kind == "principled_alpha_image":
+        # Per vertex the noise is Cycles' indirect at 32 spp (~1%); the shadow rays are exact where the
+        # alpha is 0 or 1.
+        assert rms(d) < 0.03, rms(d)
+        assert c.std() / c.mean() > 0.3  # a pattern of light and shadow to get right
+        assert rms(got["SHADOW_RAYS", "FLAT"]) > 0.15
+    else:
+        # A shadow ray passes a sheet of transparency 0.4 with p = 0.4 (StochasticShadows) until direct.py
+        # multiplies its rays by photons.transmittance (tested above): each vertex under the sheet reads
+        # 0 or the full sun, unbiased but noisy (27% RMS here); Cycles attenuates every ray by 0.4.
+        under = (np.abs(U.world_vertices(floor)[:, :2] - [0.3, -0.2]) < 0.6).all(axis=1)
+        frac = d[under] / c[~under].max()
+        assert abs(frac.mean() - c[under].mean() / c[~under].max()) < 0.05
+
+
+def test_shadow_transmittance_multiplies_the_layers_and_skips_them_for_visibility():
+    """For direct.py: visible(SkipTransparent) x transmittance is Cycles' transparent shadow, exactly."""
+    from detp_bake.detp_addon.photons import EmbreeTracer, SkipTransparent, transmittance
+
+    tris = np.concatenate([_quad(1.0), _quad(2.0), _quad(3.0, 0.5)])
+    trans = np.zeros((6, 3))
+    trans[0:2] = (0.5, 0.4, 0.3)
+    trans[2:4] = 0.5  # the quad at z = 3 stays opaque
+    scene = Scene(tris, np.zeros((6, 3)), np.zeros((6, 3)), lights=[PointLight(np.zeros(3), np.ones(3))],
+                  transparency=trans)
+    tr = EmbreeTracer(scene)
+    o = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.5], [0.0, 0.0, 0.0]])
+    d = np.tile([0.0, 0.0, 1.0], (4, 1))
+    w = transmittance(tr, scene, o, d, np.array([10.0, 10.0, 10.0, 1.5]), 1e-6)
+    np.testing.assert_allclose(w, [[0.25, 0.2, 0.15], [0.25, 0.2, 0.15], [0.5] * 3, [0.5, 0.4, 0.3]])
+    t, prim = SkipTransparent(tr, scene, 1e-6).intersect(o, d)
+    assert list(prim >= 0) == [True, False, True, True]  # the opaque quad at z = 3 covers |x|, |y| < 0.5
+    np.testing.assert_allclose(t[[0, 2, 3]], [3.0, 1.5, 3.0], rtol=1e-5)

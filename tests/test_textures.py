@@ -157,8 +157,12 @@ def test_a_transparent_sheet_passes_its_share_of_photons_and_shadow_rays(direct)
     expect = tau * _point_disc_mean(ds.centers, 0.12, h, P / (4 * np.pi))
     if direct == "photons":
         # Every disc: Poisson noise of its crossings (reported), z-scores around 1.
+        assert np.isfinite(rep.noise[0]).all()  # every disc saw crossings
         z = (E - expect) / (expect * rep.noise[0])
         assert abs(z.mean()) < 4 / np.sqrt(len(z)) * 2 and np.sqrt(np.mean(z ** 2)) < 1.5
+        # The total: the discs overlap (spacing 0.17 m, radius 0.12 m), so the mean's noise is taken as
+        # twice the independent-disc value.
+        assert abs(E.mean() / expect.mean() - 1) < 4 * 2 * np.sqrt(np.mean(rep.noise[0] ** 2) / len(E))
     else:
         # One ray per disc at its centre: visible with p = 0.3, so E / E_point is 0 or 1 and its mean over
         # M discs is 0.3 +- sqrt(0.21 / M).

@@ -180,8 +180,12 @@ class MeshEmitter(Emitter):
 
     name = "emissive surfaces"
 
-    def __init__(self, triangles, emission, normals, areas, surfaces=None):
+    def __init__(self, triangles, emission, normals, areas, surfaces=None, bounds: Bounds | None = None):
         sel = (emission.max(axis=1) > 0) & (areas > 0)
+        # Photons leave from just off their triangle, on the side they head to, so the first intersection
+        # does not find the emitting triangle itself at t ~ 0 (the tracer's own offset, photons.py).
+        R = bounds.radius if bounds is not None else float(np.abs(triangles).max(initial=1.0))
+        self.offset = 1e-6 * max(R, 1.0) + 1e-5 * R
         self.index = np.nonzero(sel)[0]
         self.tris = triangles[sel]
         self.normals = normals[sel]
@@ -213,6 +217,7 @@ class MeshEmitter(Emitter):
         nrm = self.normals[idx] * side[:, None]
         d = S.cosine_hemisphere(rng, nrm)
         if self.surfaces is None:
+            o = o + self.offset * nrm
             power = self.tri_power[idx] / (self.prob[idx, None] * n_total)
         else:
             L = self.flat_power[idx] / (2.0 * np.pi * self.areas[idx, None])
@@ -220,6 +225,7 @@ class MeshEmitter(Emitter):
             if v.any():
                 L[v] = self.surfaces.evaluate("emission", self.index[idx[v]], barycentric(self.tris[idx[v]], o[v]))
             power = 2.0 * np.pi * np.maximum(L, 0.0) * self.areas[idx, None] / (self.prob[idx, None] * n_total)
+            o = o + self.offset * nrm
         return o, d, power
 
 
@@ -257,7 +263,7 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
         else:
             raise TypeError(f"unknown light type {type(light).__name__}")
     if len(scene.emission) and scene.emission.max(initial=0) > 0:
-        mesh = MeshEmitter(scene.triangles, scene.emission, scene.face_normals, scene.areas, scene.surfaces)
+        mesh = MeshEmitter(scene.triangles, scene.emission, scene.face_normals, scene.areas, scene.surfaces, bounds)
         if len(mesh.tris):
             out.append(mesh)
     if scene.world.max() > 0:

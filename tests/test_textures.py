@@ -434,8 +434,9 @@ def _wall_halves(U, walls, values):
 
 def _against_cycles(U, bpy, objs, reduce, *, samples, bounces, photons, radius, seeds=(1, 2), modes=("FULL",),
                     **props):
-    """Region means of Cycles and of the bake in each materials mode, two seeds each, and the pooled
-    relative noise of their difference (means of two seeds: the two seeds' half difference per region)."""
+    """Region means of Cycles and of the bake in each materials mode (two seeds for the first, one for the
+    controls after it), and the pooled relative noise of the first's difference from Cycles (means of two
+    seeds: the two seeds' half difference per region)."""
     cyc = [reduce(U.cycles_vertex_bake(objs, samples=samples, seed=s, bounces=bounces)) for s in seeds]
     s = bpy.context.scene.detp
     s.photons, s.backend, s.radius, s.max_bounces = photons, "CPU", radius, bounces
@@ -445,7 +446,7 @@ def _against_cycles(U, bpy, objs, reduce, *, samples, bounces, photons, radius, 
     for mode in modes:
         s.materials = mode
         det = []
-        for seed in seeds:
+        for seed in (seeds if mode == modes[0] else seeds[:1]):  # the others are controls: one seed
             s.seed = seed
             U.select_only(objs)
             assert bpy.ops.detp.bake() == {"FINISHED"}
@@ -581,3 +582,51 @@ def test_shadow_transmittance_multiplies_the_layers_and_skips_them_for_visibilit
     t, prim = SkipTransparent(tr, scene, 1e-6).intersect(o, d)
     assert list(prim >= 0) == [True, False, True, True]  # the opaque quad at z = 3 covers |x|, |y| < 0.5
     np.testing.assert_allclose(t[[0, 2, 3]], [3.0, 1.5, 3.0], rtol=1e-5)
+
+
+@pytest.mark.usefixtures("registered")
+def test_an_emissive_textured_screen_lights_a_dark_room_as_in_cycles():
+    """A 1.6 x 0.9 m screen (Emission, Color from an image: orange on its left half, blue on its right,
+    strength 8) facing into a room with no other light: the floor's quadrants take the colour of the half of
+    the screen they face. Per quadrant, red and blue within 3% of Cycles; flat materials (the image's mean
+    colour) give every quadrant the same purple."""
+    bpy, U = _bpy()
+    U.reset()
+    img = bpy.data.images.new("Screen", 32, 18, alpha=True, float_buffer=False)
+    pix = np.ones((18, 32, 4), np.float32)
+    pix[:, :16, :3] = (1.0, 0.45, 0.1)
+    pix[:, 16:, :3] = (0.1, 0.45, 1.0)
+    img.pixels.foreach_set(pix.ravel())
+    img.pack()
+
+    def build(n, links):
+        e = n.new("ShaderNodeEmission")
+        links.new(_tex(n, img).outputs["Color"], e.inputs["Color"])
+        e.inputs["Strength"].default_value = 8.0
+        return e.outputs[0]
+
+    floor = U.grid_plane("Floor", size=4.0, cuts=40, color=(0.5, 0.5, 0.5))
+    walls = _walls(U, g=0.3, cuts=8)
+    screen = U.grid_plane("Screen", size=1.0, cuts=1, location=(0, 1.9, 1.0), rotation=(math.pi / 2, 0, 0))
+    screen.scale = (1.6, 0.9, 1.0)
+    screen.data.materials.clear()
+    screen.data.materials.append(_material("ScreenMat", build))
+    U.set_uvs(screen, lambda co, fc: co[:, :2] + 0.5)
+    assert len(walls) == 4
+    p = U.world_vertices(floor)
+
+    def quadrants(values):
+        v = values[0][:, [0, 2]]
+        out = []
+        for near in (p[:, 1] > 0.1, p[:, 1] < -0.1):
+            for side in (p[:, 0] < -0.1, p[:, 0] > 0.1):
+                out.append(v[near & side & (np.abs(p[:, :2]).max(axis=1) < 1.85)].mean(axis=0))
+        return np.array(out)
+
+    c, d, sigma = _against_cycles(U, bpy, [floor], quadrants, samples=64, bounces=4, photons=200_000, radius=0.2,
+                                  modes=("FULL", "FLAT"))
+    assert sigma < 0.01, sigma
+    rel = d["FULL"] / c - 1
+    assert np.abs(rel).max() < 0.03, rel
+    assert c[0, 0] / c[0, 1] > 2 * c[1, 0] / c[1, 1]  # the near-left quadrant is orange, the near-right blue
+    assert np.abs(d["FLAT"] / c - 1).max() > 0.1

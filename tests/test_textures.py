@@ -630,3 +630,67 @@ def test_an_emissive_textured_screen_lights_a_dark_room_as_in_cycles():
     assert np.abs(rel).max() < 0.03, rel
     assert c[0, 0] / c[0, 1] > 2 * c[1, 0] / c[1, 1]  # the near-left quadrant is orange, the near-right blue
     assert np.abs(d["FLAT"] / c - 1).max() > 0.1
+
+
+@pytest.mark.usefixtures("registered")
+def test_a_node_graph_not_evaluated_here_gets_cycles_own_colour_cached_and_the_file_is_left_as_it_was():
+    """A procedural Checker Texture feeds the Diffuse colour: FULL asks Cycles (a Color bake into a temporary
+    corner attribute), says so, caches it by node tree, and leaves the file's attributes, selection and render
+    settings as they were; a changed node tree is baked again; TEXTURES uses the socket's own value."""
+    bpy, U = _bpy()
+    from detp_bake.operators import materials as M
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh, extract_scene
+
+    U.reset()
+    M.clear_cache()
+
+    def build(n, links):
+        ch = n.new("ShaderNodeTexChecker")
+        ch.inputs["Color1"].default_value = (0.8, 0.1, 0.1, 1)
+        ch.inputs["Color2"].default_value = (0.1, 0.2, 0.8, 1)
+        ch.inputs["Scale"].default_value = 3.0
+        d = n.new("ShaderNodeBsdfDiffuse")
+        d.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1)
+        links.new(ch.outputs["Color"], d.inputs["Color"])
+        return d.outputs[0]
+
+    plane = U.grid_plane(size=2.0, cuts=17)
+    plane.data.materials.clear()
+    plane.data.materials.append(_material("Procedural", build))
+    other = U.grid_plane("Other", size=1.0, cuts=2, location=(3, 0, 0))
+    U.add_light("SUN", location=(0, 0, 3), energy=2.0)
+    ca = plane.data.color_attributes
+    ca.new("Mine", "BYTE_COLOR", "CORNER")
+    ca.active_color = ca["Mine"]
+    U.select_only([other])
+    scene = bpy.context.scene
+    before = (scene.render.engine, scene.cycles.samples, [a.name for a in ca], ca.active_color.name,
+              [o.name for o in bpy.context.selected_objects], bpy.context.view_layer.objects.active.name)
+
+    def extract(mode):
+        notes = set()
+        mats = SceneMaterials(mode, notes, bpy.context)
+        extract_scene(bpy.context.evaluated_depsgraph_get(), notes=notes, materials=mats)
+        mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), mats)
+        V = len(mesh.positions)
+        cnt = np.bincount(mesh.corner_verts, minlength=V)[:, None]
+        alb = (mesh.corner_albedo if mesh.corner_albedo is not None
+               else mesh.face_albedo[mesh.corner_faces])
+        return np.stack([np.bincount(mesh.corner_verts, alb[:, k], V) for k in range(3)], 1) / cnt, notes
+
+    ours, notes = extract("FULL")
+    assert any("baked by Cycles" in n for n in notes) and any("Color bake" in n for n in notes), notes
+    after = (scene.render.engine, scene.cycles.samples, [a.name for a in ca], ca.active_color.name,
+             [o.name for o in bpy.context.selected_objects], bpy.context.view_layer.objects.active.name)
+    assert after == before
+    again, notes2 = extract("FULL")
+    assert any("(cached)" in n for n in notes2) and np.array_equal(again, ours)
+    flat, notes3 = extract("TEXTURES")
+    assert np.allclose(flat, 0.5) and any("socket's own value" in n for n in notes3)
+    cyc = _cycles_color(U, bpy, plane)
+    np.testing.assert_allclose(ours, cyc, atol=1e-5)  # the same bake, read back
+    assert cyc[:, 0].std() > 0.2  # the checker shows at the vertices
+    # A change to the node tree is a new key.
+    plane.data.materials[0].node_tree.nodes["Checker Texture"].inputs["Scale"].default_value = 5.0
+    changed, notes4 = extract("FULL")
+    assert not any("(cached)" in n for n in notes4) and np.abs(changed - ours).max() > 0.1

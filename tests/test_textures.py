@@ -661,7 +661,8 @@ def test_a_node_graph_not_evaluated_here_gets_cycles_own_colour_cached_and_the_f
     U.add_light("SUN", location=(0, 0, 3), energy=2.0)
     ca = plane.data.color_attributes
     ca.new("Mine", "BYTE_COLOR", "CORNER")
-    ca.active_color = ca["Mine"]
+    ca.new("Theirs", "FLOAT_COLOR", "POINT")
+    ca.active_color = ca["Theirs"]  # not the first: removing the temporary one would make the first active
     U.select_only([other])
     scene = bpy.context.scene
     before = (scene.render.engine, scene.cycles.samples, [a.name for a in ca], ca.active_color.name,

@@ -171,7 +171,8 @@ class SceneMaterials:
             for u, arr in parts.items():
                 tri_uv[u, start:start + len(arr)] = arr
         corner = None
-        if corner_parts:
+        if corner_parts or any(lk.kind == "corner" for lk in self.reg.lookups):
+            # (Triangles of objects without Cycles colours never read it: their materials name no corner set.)
             corner = np.zeros((1, T, 3, 3))
             for start, arr in corner_parts:
                 corner[0, start:start + len(arr)] = arr

@@ -7,6 +7,10 @@ RGB power, bounce index) is recorded, and the survivors bounce:
 
 - surfaces are hit from either side (as Blender renders them); the bounce
   leaves on the side the photon came from, cosine-weighted;
+- the albedo is read at the hit (Scene.albedo_at: an image texture at the hit's UV, from Embree's
+  barycentrics); a transparent surface (Alpha, a Transparent BSDF) is passed with the probability of its
+  transparency, the segment running on through it (intersect_through), and a photon that stops there
+  meets the opaque part, of albedo albedo / (1 - transparency);
 - Russian roulette on albedo: survive with q = max(albedo), power * albedo / q;
 - at most ``max_bounces`` diffuse bounces (segment bounce index 0..max_bounces);
 - a photon that misses everything gets a long segment that leaves the scene's

@@ -8,6 +8,7 @@ radiance (W m^-2 sr^-1 per channel). Colours are linear RGB.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -126,9 +127,10 @@ class Scene:
     def transparency_at(self, prim, bary):
         return np.clip(self._at("transparency", self.transparency, prim, bary), 0.0, 1.0)
 
-    @property
+    @cached_property
     def maybe_transparent(self) -> np.ndarray:
-        """(T,) bool: triangles light may pass."""
+        """(T,) bool: triangles light may pass (computed once: transparency and surfaces are not changed
+        after the scene is made)."""
         m = self.transparency.max(axis=1) > 0
         if self.surfaces is not None:
             m = m | self.surfaces.present("transparency")

@@ -271,17 +271,24 @@ class Surfaces:
         self._varies = {w: np.array([not is_constant(getattr(m, w)) for m in self.materials] + [False])
                         for w in self.WHAT}
         self._has = {w: np.array([len(getattr(m, w)) > 0 for m in self.materials] + [False]) for w in self.WHAT}
+        self._per_tri: dict = {}  # the (T,) masks above, built once (the arrays are not changed after)
 
     def __len__(self):
         return len(self.tri_material)
 
     def varying(self, what) -> np.ndarray:
         """(T,) bool: triangles whose ``what`` varies over the triangle."""
-        return self._varies[what][self.tri_material]
+        key = ("varies", what)
+        if key not in self._per_tri:
+            self._per_tri[key] = self._varies[what][self.tri_material]
+        return self._per_tri[key]
 
     def present(self, what) -> np.ndarray:
         """(T,) bool: triangles whose ``what`` is not identically zero."""
-        return self._has[what][self.tri_material]
+        key = ("has", what)
+        if key not in self._per_tri:
+            self._per_tri[key] = self._has[what][self.tri_material]
+        return self._per_tri[key]
 
     def _read(self, k, prim, bary):
         lk = self.lookups[k]

@@ -75,6 +75,7 @@ class DETP_PT_bake(_DETPPanel, bpy.types.Panel):
             row.scale_y = 1.3
             row.operator(bake_op.DETP_OT_bake.bl_idname, text="Bake", icon="RENDER_STILL")
         layout.prop(props, "quantity", text="Bake Type")
+        layout.prop(props, "materials")
         lines = last_bake_lines(props)
         if lines:
             box = layout.box()

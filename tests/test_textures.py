@@ -695,3 +695,35 @@ def test_a_node_graph_not_evaluated_here_gets_cycles_own_colour_cached_and_the_f
     plane.data.materials[0].node_tree.nodes["Checker Texture"].inputs["Scale"].default_value = 5.0
     changed, notes4 = extract("FULL")
     assert not any("(cached)" in n for n in notes4) and np.abs(changed - ours).max() > 0.1
+
+
+@pytest.mark.usefixtures("registered")
+def test_combined_lightmap_reads_the_albedo_at_each_texel_as_cycles_does():
+    """COMBINED into a lightmap through a UV map other than the texture's: a sun of strength pi over a lone
+    plane gives E/pi = 1, so each texel reads the albedo at its own point, as Cycles' bake with the Color
+    pass does (exact direct light on both sides: one byte step)."""
+    bpy, U = _bpy()
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4)
+    plane.data.materials.clear()
+    plane.data.materials.append(_image_diffuse("Tex", _image("L1", 9, 7, seed=5), "Closest"))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0 * 1.3, name="TexUV")  # the texture's UV map
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0, name="Lightmap")
+    plane.data.uv_layers["TexUV"].active_render = True
+    U.add_light("SUN", location=(0, 0, 3), energy=math.pi, angle=0.0)
+    res = 32
+    cyc = U.cycles_image_bake(plane, res, samples=1, margin=0, with_color=True)
+    s = bpy.context.scene.detp
+    s.target, s.quantity, s.resolution, s.uv_map, s.margin = "IMAGE_TEXTURES", "COMBINED", res, "Lightmap", 0
+    s.photons, s.backend, s.output_dir = 1000, "CPU", bpy.app.tempdir
+    U.select_only([plane])
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    got = U.image_pixels(bpy.data.images[f"{plane.name}_DETP"])
+    # Texels whose point is near a pixel edge of the 9 x 7 texture may fall on either side: leave out those
+    # within a texel's width of an edge (both bakes sample texel centres, but not bit for bit alike).
+    u = (np.arange(res) + 0.5) / res * 1.3
+    far = lambda x, n: np.abs(x * n - np.round(x * n)) > 1.3 * n / res  # noqa: E731
+    keep = far(u, 9)[None, :] & far(u, 7)[:, None]
+    assert keep.sum() > 100
+    np.testing.assert_allclose(got[keep], cyc[keep], atol=0.01)
+    assert cyc[keep].std(axis=0).min() > 0.03

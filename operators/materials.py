@@ -415,7 +415,7 @@ def material_info(mat, registry: Registry, unsupported="CYCLES") -> MaterialInfo
     if mat is None:
         return MaterialInfo(tx.const(DEFAULT_ALBEDO), [], [], notes, registry=registry)
     tree = getattr(mat, "node_tree", None)
-    if tree is None or not getattr(mat, "use_nodes", True):
+    if tree is None:
         return MaterialInfo(tx.const(np.array(mat.diffuse_color[:3])), [], [], notes, registry=registry)
     out = _output_node(tree)
     src = _follow(out.inputs["Surface"]) if out is not None else None

@@ -7,6 +7,10 @@ RGB power, bounce index) is recorded, and the survivors bounce:
 
 - surfaces are hit from either side (as Blender renders them); the bounce
   leaves on the side the photon came from, cosine-weighted;
+- the albedo is read at the hit (Scene.albedo_at: an image texture at the hit's UV, from Embree's
+  barycentrics); a transparent surface (Alpha, a Transparent BSDF) is passed with the probability of its
+  transparency, the segment running on through it (intersect_through), and a photon that stops there
+  meets the opaque part, of albedo albedo / (1 - transparency);
 - Russian roulette on albedo: survive with q = max(albedo), power * albedo / q;
 - at most ``max_bounces`` diffuse bounces (segment bounce index 0..max_bounces);
 - a photon that misses everything gets a long segment that leaves the scene's
@@ -72,14 +76,128 @@ class EmbreeTracer:
 
     def intersect(self, o, d):
         """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles)."""
+        t, prim, _ = self.intersect_bary(o, d)
+        return t, prim
+
+    def intersect_bary(self, o, d):
+        """(t, prim, barycentrics (N, 3)) per ray, from Embree's hit (u, v): p = (1-u-v) v0 + u v1 + v v2."""
         n = len(o)
         if self.empty or n == 0:
-            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros((n, 3))
         res = self.scene.run(o.astype(np.float32), d.astype(np.float32), output=1)
         prim = res["primID"].astype(np.int64)
         hit = prim >= 0
         t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
-        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1)
+        u, v = res["u"].astype(np.float64), res["v"].astype(np.float64)
+        bary = np.clip(np.column_stack([1.0 - u - v, u, v]), 0.0, 1.0)
+        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1), bary
+
+
+TRANSPARENT_MAX = 8  # transparent surfaces one ray may pass (Cycles' default Transparent bounce limit)
+
+
+def intersect_through(tracer: EmbreeTracer, scene: Scene, o, d, rng, eps, max_layers=TRANSPARENT_MAX):
+    """Closest hit of each ray that stops it: a surface of transparency T (scene.transparency_at) is passed
+    with probability t = mean(T), the ray's power then times T / t (1 for a white Transparent BSDF), so the
+    expected transmitted power is T, as Cycles' stochastic choice of the Transparent closure gives.
+
+    Returns (t, prim, bary, weight (N, 3)); a ray that passed ``max_layers`` surfaces stops at the next.
+    A scene with no transparent triangle costs one closest-hit query.
+    """
+    t, prim, bary = tracer.intersect_bary(o, d)
+    weight = np.ones((len(o), 3))
+    clear = scene.maybe_transparent
+    if not clear.any():
+        return t, prim, bary, weight
+    idx = np.nonzero((prim >= 0) & clear[np.maximum(prim, 0)])[0]
+    for _ in range(max_layers):
+        if not len(idx):
+            break
+        T = scene.transparency_at(prim[idx], bary[idx])
+        tp = T.mean(axis=1)
+        go = rng.random(len(idx)) < tp
+        j = idx[go]
+        if not len(j):
+            break
+        weight[j] *= T[go] / tp[go, None]
+        start = t[j] + eps + 1e-6 * t[j]
+        t2, p2, b2 = tracer.intersect_bary(o[j] + start[:, None] * d[j], d[j])
+        t[j] = np.where(p2 >= 0, start + t2, np.inf)
+        prim[j], bary[j] = p2, b2
+        idx = j[(p2 >= 0) & clear[np.maximum(p2, 0)]]
+    return t, prim, bary, weight
+
+
+class SkipTransparent:
+    """``intersect(o, d)`` as EmbreeTracer's, passing every triangle light may pass (scene.maybe_transparent):
+    with ``transmittance`` below, a shadow ray's weight is visible(SkipTransparent) x transmittance, which
+    is Cycles' transparent shadows without the noise of StochasticShadows' coin flips."""
+
+    def __init__(self, tracer: EmbreeTracer, scene: Scene, eps):
+        self.tracer, self.eps = tracer, eps
+        self.clear = scene.maybe_transparent
+
+    def intersect(self, o, d):
+        t, prim, _ = self.tracer.intersect_bary(o, d)
+        if not self.clear.any():
+            return t, prim
+        idx = np.nonzero((prim >= 0) & self.clear[np.maximum(prim, 0)])[0]
+        for _ in range(4 * TRANSPARENT_MAX):
+            if not len(idx):
+                break
+            start = t[idx] + self.eps + 1e-6 * t[idx]
+            t2, p2, _ = self.tracer.intersect_bary(o[idx] + start[:, None] * d[idx], d[idx])
+            t[idx] = np.where(p2 >= 0, start + t2, np.inf)
+            prim[idx] = p2
+            idx = idx[(p2 >= 0) & self.clear[np.maximum(p2, 0)]]
+        return t, prim
+
+
+def transmittance(tracer: EmbreeTracer, scene: Scene, o, d, dist, eps, max_layers=TRANSPARENT_MAX):
+    """(N, 3) the product of the transparency of every transparent surface the segments o + s d, s in
+    (0, dist) cross (dist inf: the whole ray); opaque triangles are left to the visibility test (see
+    SkipTransparent). More than ``max_layers`` transparent surfaces block the ray, as Cycles' Transparent
+    bounce limit does. For direct.py: multiply each shadow ray's value by this."""
+    o = np.asarray(o, dtype=np.float64)
+    d = np.asarray(d, dtype=np.float64)
+    dist = np.broadcast_to(np.asarray(dist, dtype=np.float64), (len(o),))
+    w = np.ones((len(o), 3))
+    clear = scene.maybe_transparent
+    if not clear.any() or not len(o):
+        return w
+    idx = np.arange(len(o))
+    start = np.zeros(len(o))
+    layers = np.zeros(len(o), dtype=np.int64)
+    for _ in range(4 * max_layers + 4):
+        if not len(idx):
+            break
+        t, prim, bary = tracer.intersect_bary(o[idx] + start[idx, None] * d[idx], d[idx])
+        t = t + start[idx]
+        on = (prim >= 0) & (t < dist[idx] * (1.0 - 1e-6) - eps)
+        idx, t, prim, bary = idx[on], t[on], prim[on], bary[on]
+        tr = clear[prim]
+        if tr.any():
+            w[idx[tr]] *= scene.transparency_at(prim[tr], bary[tr])
+            layers[idx[tr]] += 1
+        w[idx[layers[idx] > max_layers]] = 0.0
+        start[idx] = t + eps + 1e-6 * t
+        idx = idx[(w[idx].max(axis=1) > 0)]
+    return w
+
+
+class StochasticShadows:
+    """``intersect(o, d)`` as EmbreeTracer's, where transparent surfaces are passed at random with their
+    transparency (intersect_through): a shadow ray through an alpha-cut leaf is visible with the
+    probability Cycles' transparent shadows weight it by (exact for a white Transparent BSDF). Hand it to
+    direct.direct_light as its tracer."""
+
+    def __init__(self, tracer: EmbreeTracer, scene: Scene, eps, seed=0):
+        self.tracer, self.scene, self.eps = tracer, scene, eps
+        self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7_001]))
+
+    def intersect(self, o, d):
+        t, prim, _, _ = intersect_through(self.tracer, self.scene, o, d, self.rng, self.eps)
+        return t, prim
 
 
 class PhotonTracer:
@@ -105,6 +223,7 @@ class PhotonTracer:
         self.tracer = EmbreeTracer(scene)
         self.normals = scene.face_normals
         self.albedo = scene.albedo
+        self.any_transparent = bool(scene.maybe_transparent.any())
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
@@ -189,7 +308,8 @@ class PhotonTracer:
         segs, flags = [], []
         bounce = 0
         while len(o):
-            t, prim = self.tracer.intersect(o, d)
+            t, prim, bary, w = intersect_through(self.tracer, self.scene, o, d, rng, self.eps)
+            phi = phi * w
             hit = prim >= 0
             if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
                 # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
@@ -205,11 +325,15 @@ class PhotonTracer:
                 flags.append(first if bounce == 0 else np.zeros(len(o), bool))
             if bounce >= self.max_bounces:
                 break
-            o, d, t, prim, phi = o[hit], d[hit], t[hit], prim[hit], phi[hit]
+            o, d, t, prim, phi, bary = o[hit], d[hit], t[hit], prim[hit], phi[hit], bary[hit]
             if paths is not None:
                 paths = paths[hit]
             draws = self._draws(rng, paths, stream, bounce)
-            rho = self.albedo[prim]
+            rho = self.scene.albedo_at(prim, bary)
+            if self.any_transparent:
+                # The photon stopped here, so it met the opaque part: its albedo over (1 - transparency).
+                tp = self.scene.transparency_at(prim, bary).mean(axis=1)
+                rho = np.clip(rho / np.maximum(1.0 - tp, 1e-12)[:, None], 0.0, 1.0)
             q = rho.max(axis=1)
             live = draws.random(len(q)) < q
             o, d, t, prim, phi, rho, q = o[live], d[live], t[live], prim[live], phi[live], rho[live], q[live]

@@ -23,7 +23,7 @@ What is counted: a crossing point p with |p - c| <= r and (p - c).u_k <= D_k
 for every chord k, the disc cut by every wall that crosses it (exact for
 plane walls, however many: their cell around the centre is convex). A wall
 missed by every probe cuts at most r (1 - cos(pi / PROBES)) deep at the rim
-(0.9% of r for 24 probes). The area of what is counted, for E = flux / area,
+(1.9% of r for 16 probes). The area of what is counted, for E = flux / area,
 and its centroid are integrated exactly (``region_moments``).
 
 Trade: the bias of the wall is replaced by the assumption that E is uniform
@@ -38,7 +38,7 @@ import numpy as np
 from .discs import own_side
 from .sampling import orthonormal_basis
 
-PROBES = 24
+PROBES = 16
 MAX_CHORDS = 4
 NO_CLIP = 1e30
 NEAR = 0.02  # a hit closer than this (x r) is a wall through or at the vertex
@@ -68,21 +68,60 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     Unused chords have D = NO_CLIP. See the module doc.
     """
     M = len(radii)
-    K = MAX_CHORDS
-    clip = np.zeros((M, K, 4))
+    clip = np.zeros((M, MAX_CHORDS, 4))
     clip[..., 3] = NO_CLIP
     r = np.asarray(radii, dtype=np.float64).copy()
     if M == 0:
         return clip, r, np.zeros(0)
+    area = np.zeros(M)
+    for a in range(0, M, CHUNK):  # bounded memory: (chunk, PROBES x LAYERS, 3) arrays
+        sl = slice(a, a + CHUNK)
+        clip[sl], r[sl], area[sl] = _clip_chunk(
+            np.asarray(centers, dtype=np.float64)[sl], np.asarray(normals, dtype=np.float64)[sl], r[sl],
+            None if reach is None else np.asarray(reach, dtype=np.float64)[sl], intersect, face_normals,
+            None if inward is None else np.asarray(inward, dtype=np.float64)[sl])
+    return clip, r, area
+
+
+CHUNK = 1 << 15
+
+
+def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward):
+    M = len(r)
+    clip = np.zeros((M, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
     lift = (np.zeros(M) if reach is None else reach) + 1e-3 * r
     back = 1e-3 * r  # start a little behind the centre, so a wall through the vertex is seen
-    side = own_side(inward, r)
     t, b = orthonormal_basis(normals)
     ang = (np.arange(PROBES) + 0.5) * (2 * np.pi / PROBES)
     cs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (P, 2) in the (t, b) basis
     dirs = cs[None, :, :1] * t[:, None, :] + cs[None, :, 1:] * b[:, None, :]  # (M, P, 3)
     orig = (centers + lift[:, None] * normals)[:, None, :] - back[:, None, None] * dirs
     s, prim = _probe(intersect, orig, dirs, back, r)
+    # Only the discs something blocks go on (most, away from walls, have nothing to cut).
+    rows = np.nonzero(((s < r[:, None, None] * (1 - 1e-9)) & (prim >= 0)).any(axis=(1, 2)))[0]
+    if len(rows) == 0:
+        return clip, r, np.pi * r * r
+    r_out = r.copy()
+    sub = _cut(centers[rows], normals[rows], r[rows], lift[rows], t[rows], b[rows], dirs[rows], s[rows],
+               prim[rows], intersect, face_normals, None if inward is None else inward[rows])
+    clip[rows], r_out[rows] = sub
+    area = np.pi * r_out * r_out
+    area[rows] = region_moments(r_out[rows], clip[rows], normals[rows])[0]
+    return clip, r_out, area
+
+
+def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals, inward):
+    """(clip, radii) of discs whose probes (s, prim) met something; see clip_discs."""
+    M = len(r)
+    K = MAX_CHORDS
+    clip = np.zeros((M, K, 4))
+    clip[..., 3] = NO_CLIP
+    side = own_side(inward, r)
+    # Layers no probe reached (no wall through any of these vertices) add nothing.
+    used = (prim >= 0).any(axis=(0, 1))
+    used[0] = True
+    s, prim = s[:, :, used], prim[:, :, used]
     cand = _candidates(s, prim, dirs, r[:, None], r, normals, face_normals, side)
     nused = np.zeros(M, dtype=np.int64)
     left = _choose(clip, nused, cand, r)
@@ -90,7 +129,7 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     # wall the fan of probes passed between (one whose part facing the centre is narrower than their
     # spacing, such as a wall meeting another at a small angle); its chord is added.
     # The probes start from a point inside the region (half way to its centroid), so that none runs along
-    # a wall through the vertex.
+    # a wall through the vertex, and each crosses a missed wall well away from the chords already kept.
     area0, mom0 = region_moments(r, clip, normals)
     q0 = 0.5 * mom0 / np.maximum(area0, 1e-300)[:, None]
     vert = _region_vertices(clip, r, t, b, q0) - q0[:, None, :]  # (M, V, 3) from q0, nan where none
@@ -104,18 +143,17 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
         o_v = centers[rows] + lift[rows, None] * normals[rows] + q0[rows]
         vs, vprim = _probe(intersect, np.broadcast_to(o_v[:, None, :], vdir.shape).copy(), vdir,
                            np.zeros(len(rows)), r[rows], 4.0 * r[rows])
-        reach_v = np.repeat((length[rows] * (1 - 1e-3))[:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
+        reach_v = np.where(ok[rows], length[rows] * (1 - 1e-3), 0.0)  # 0: no corner in that slot
+        reach_v = np.repeat(reach_v[:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
         vc = _candidates(vs, vprim, vdir, reach_v, r[rows], normals[rows], face_normals,
                          None if side is None else side[rows], q0[rows])
-        vc["blocked"] &= np.repeat(ok[rows][:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
         sub_clip, sub_used = clip[rows], nused[rows]
         left_v = _choose(sub_clip, sub_used, vc, r[rows])
         clip[rows], nused[rows] = sub_clip, sub_used
         left[rows] = np.minimum(left[rows], left_v)
     # Blocked probes no chord explains (more walls than chords, a curved occluder): shrink the radius to them.
     r = np.where(np.isfinite(left), np.minimum(r, np.maximum(left, 1e-3 * r)), r)
-    area, _ = region_moments(r, clip, normals)
-    return clip, r, area
+    return clip, r
 
 
 def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None):
@@ -128,7 +166,14 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     dirs = np.repeat(dirs[:, :, None, :], L, axis=2).reshape(M, -1, 3)
     s, prim = s.reshape(M, -1), prim.reshape(M, -1)
     rr = r[:, None]
+    reach = np.broadcast_to(reach, s.shape)
     blocked = (s < reach * (1 - 1e-9)) & (prim >= 0)
+    # Only the blocked ones matter: each disc's first, in as many columns as the most any disc has.
+    keep = max(int(blocked.sum(axis=1).max(initial=0)), 1)
+    order = np.argsort(~blocked, axis=1, kind="stable")[:, :keep]
+    s, prim, reach = (np.take_along_axis(a, order, axis=1) for a in (s, prim, reach))
+    dirs = np.take_along_axis(dirs, order[..., None], axis=1)
+    blocked = np.take_along_axis(blocked, order, axis=1)
     # The hit face's normal in the disc's plane, towards the occluder along the probe.
     nw = np.asarray(face_normals, dtype=np.float64)[np.maximum(prim, 0)]
     nw = nw - np.einsum("mpj,mj->mp", nw, normals)[..., None] * normals[:, None, :]
@@ -233,28 +278,28 @@ def _probe(intersect, orig, dirs, back, r, cap=None):
     either side: the probe starts behind the centre) does not end the probe: it goes on from just past it,
     so a probe that starts behind a wall through the vertex still sees what stands in the room beyond."""
     M, P = dirs.shape[:2]
-    s = np.full((M, P, LAYERS), np.inf)
-    prim = np.full((M, P, LAYERS), -1, dtype=np.int64)
-    start = np.zeros((M, P))
-    step = 1e-3 * r[:, None] * np.ones((1, P))
-    live = np.ones((M, P), bool)
+    s = np.full((M * P, LAYERS), np.inf)
+    prim = np.full((M * P, LAYERS), -1, dtype=np.int64)
+    o_all, d_all = orig.reshape(-1, 3), dirs.reshape(-1, 3)
+    rr = np.repeat(r, P)
+    bb = np.repeat(back, P)
+    cc = np.repeat(r if cap is None else cap, P)
+    idx = np.arange(M * P)
+    start = np.zeros(M * P)
     for layer in range(LAYERS):
-        idx = np.nonzero(live.ravel())[0]
+        if layer == 0:
+            th, pr = intersect(o_all, d_all)
+        else:
+            th, pr = intersect(o_all[idx] + start[idx, None] * d_all[idx], d_all[idx])
+        t_abs = start[idx] + th
+        s[idx, layer] = np.clip(t_abs - bb[idx], 0.0, cc[idx])
+        prim[idx, layer] = pr
+        again = (pr >= 0) & (t_abs - bb[idx] < NEAR * rr[idx])
+        idx = idx[again]
         if not len(idx):
             break
-        o = (orig + start[..., None] * dirs).reshape(-1, 3)[idx]
-        th, pr = intersect(o, dirs.reshape(-1, 3)[idx])
-        t_abs = np.full(M * P, np.inf)
-        t_abs[idx] = start.ravel()[idx] + th
-        pp = np.full(M * P, -1, dtype=np.int64)
-        pp[idx] = pr
-        t_abs, pp = t_abs.reshape(M, P), pp.reshape(M, P)
-        s[..., layer] = np.where(live, np.clip(t_abs - back[:, None], 0.0, (r if cap is None else cap)[:, None]),
-                                 np.inf)
-        prim[..., layer] = np.where(live, pp, -1)
-        live = live & (pp >= 0) & (t_abs - back[:, None] < NEAR * r[:, None])
-        start = np.where(live, t_abs + step, start)
-    return s, prim
+        start[idx] = t_abs[again] + 1e-3 * rr[idx]
+    return s.reshape(M, P, LAYERS), prim.reshape(M, P, LAYERS)
 
 
 def region_moments(radii, clip, normals):
@@ -273,10 +318,23 @@ def region_moments(radii, clip, normals):
     if clip is None or M == 0:
         return area, moment
     ch = as_chords(clip)
-    cut = ((ch[..., 3] < r[:, None]) & (r[:, None] > 0)).any(axis=1)
+    active = (ch[..., 3] < r[:, None]) & (r[:, None] > 0)
+    nact = active.sum(axis=1)
+    one = np.nonzero(nact == 1)[0]
+    if len(one):  # one chord: the closed forms (a segment's area, its first moment -(2/3) (r^2 - D^2)^(3/2) u)
+        k = np.argmax(active[one], axis=1)
+        D1 = np.maximum(ch[one, k, 3], 0.0)
+        u1 = ch[one, k, :3] - np.einsum("ij,ij->i", ch[one, k, :3], normals[one])[:, None] * normals[one]
+        u1 /= np.maximum(np.linalg.norm(u1, axis=1), 1e-300)[:, None]
+        area[one] = clipped_area(r[one], D1)
+        moment[one] = -(2.0 / 3.0) * np.clip(r[one] ** 2 - D1 ** 2, 0.0, None)[:, None] ** 1.5 * u1
+    cut = nact > 1
     if not cut.any():
         return area, moment
-    ch, rc, nc = ch[cut], r[cut], normals[cut]
+    # The active chords first, as many columns as the most any disc has.
+    order = np.argsort(~active[cut], axis=1, kind="stable")[:, :int(nact.max())]
+    ch = np.take_along_axis(ch[cut], order[..., None], axis=1)
+    rc, nc = r[cut], normals[cut]
     t1, t2 = orthonormal_basis(nc)
     ux = np.einsum("mkj,mj->mk", ch[..., :3], t1)
     uy = np.einsum("mkj,mj->mk", ch[..., :3], t2)

@@ -328,8 +328,9 @@ def test_corner_clipping_is_exact_against_visibility_from_the_centre():
     the foot of a wall, or in a corner), 264 cases: a crossing point is counted iff it is within r and
     visible from the centre, seen from the disc's own side (the brute-force predicate: a ray to the point
     from the centre nudged 1e-3 into its own faces, that nothing stops). Points within 2e-3 of a wall
-    are left out (the nudge, float32 hits). Without the check of the region's corners (clipping.py) about
-    5% of such cases leak, a wall that meets another at a small angle slipping between the probes.
+    are left out (the nudge, float32 hits). Without the check of the region's corners (clipping.py) 18 of 400
+    such cases leaked (here case 17 fails), a wall that meets another at a small angle slipping between
+    the probes.
 
     The area the estimate divides by is the counted area, and the centroid recentring uses is the
     counted region's, in the first 22 cases: midpoint quadrature on a 700 x 700 grid (h = 0.003), whose

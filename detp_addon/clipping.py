@@ -138,12 +138,16 @@ def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals
     ok &= length > 2 * NEAR * r[:, None]
     if ok.any():
         rows = np.nonzero(ok.any(axis=1))[0]
-        vdir = np.where(ok[rows, :, None], vert[rows], t[rows, None, :]) / np.where(
-            ok[rows], length[rows], 1.0)[..., None]
+        # Each disc's corners first, in as many columns as the most any disc has.
+        order = np.argsort(~ok[rows], axis=1, kind="stable")[:, :int(ok.sum(axis=1).max())]
+        ok_r = np.take_along_axis(ok[rows], order, axis=1)
+        length_r = np.take_along_axis(length[rows], order, axis=1)
+        vert_r = np.take_along_axis(vert[rows], order[..., None], axis=1)
+        vdir = np.where(ok_r[..., None], vert_r, t[rows, None, :]) / np.where(ok_r, length_r, 1.0)[..., None]
         o_v = centers[rows] + lift[rows, None] * normals[rows] + q0[rows]
         vs, vprim = _probe(intersect, np.broadcast_to(o_v[:, None, :], vdir.shape).copy(), vdir,
                            np.zeros(len(rows)), r[rows], 4.0 * r[rows])
-        reach_v = np.where(ok[rows], length[rows] * (1 - 1e-3), 0.0)  # 0: no corner in that slot
+        reach_v = np.where(ok_r, length_r * (1 - 1e-3), 0.0)  # 0: no corner in that slot
         reach_v = np.repeat(reach_v[:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
         vc = _candidates(vs, vprim, vdir, reach_v, r[rows], normals[rows], face_normals,
                          None if side is None else side[rows], q0[rows])
@@ -212,8 +216,8 @@ def _explains(c, uj, Dj, r):
 
 def _choose(clip, nused, c, r):
     """Add chords from the candidates ``c`` to ``clip`` (in place; ``nused`` chords per disc are taken),
-    nearest unexplained first, while slots are free; return the distance of the nearest candidate left
-    unexplained per disc (inf: none)."""
+    nearest unexplained first, while slots are free; return the distance from the centre of the nearest
+    candidate left unexplained per disc (inf: none)."""
     M, K = clip.shape[:2]
     rows = np.arange(M)
     explained = ~c["blocked"]
@@ -233,7 +237,7 @@ def _choose(clip, nused, c, r):
         clip[rows[has], slot[has], 3] = Dj[has]
         nused += has
         explained |= has[:, None] & _explains(c, uj, Dj, r)
-    return np.where(~explained, c["s"], np.inf).min(axis=1)
+    return np.where(~explained, np.linalg.norm(c["hit"], axis=2), np.inf).min(axis=1)
 
 
 def _region_vertices(clip, r, t, b, q0):

@@ -140,7 +140,8 @@ def _floor_texels(floor, res):
 
     tri = np.concatenate([floor.corner_verts.reshape(-1, 4)[:, [0, 1, 2]], floor.corner_verts.reshape(-1, 4)[:, [0, 2, 3]]])
     pos = floor.positions[tri]
-    return texel_discs("floor", pos, np.tile([0, 0, 1.0], (len(tri), 3, 1)), pos[:, :, :2] * (0.95 / W),
+    uv = (pos[:, :, :2] - floor.positions[:, :2].min(axis=0)) * (0.95 / W)
+    return texel_discs("floor", pos, np.tile([0, 0, 1.0], (len(tri), 3, 1)), uv,
                        np.zeros((len(tri), 3)), res, res, tri_verts=tri).discs
 
 
@@ -241,7 +242,8 @@ def test_sunlit_room_by_photons_reads_no_sun_from_outside():
 def test_dark_room_behind_a_thin_wall_is_exactly_dark():
     """Two closed rooms of planes sharing a 1 cm wall (x = W and x = W + 0.01), a point light in the first,
     grey surfaces, 4 bounces, direct light by shadow rays (the extension's defaults), the automatic
-    radius (about 0.2 m here, 20 times the wall): every vertex of the second room reads exactly 0. Its
+    radius (about 0.2 m here, 20 times the wall): every vertex of the second room, and every texel of
+    its floor's lightmap, reads exactly 0. Its
     discs near the shared wall reach through it, and at its corners and next to them they need two cuts:
     the side wall or floor through the vertex, and the shared wall."""
     names = ("floor", "ceiling", "wall_x0", "wall_x1", "wall_y0", "wall_y1")
@@ -249,10 +251,11 @@ def test_dark_room_behind_a_thin_wall_is_exactly_dark():
     dark, tris_b = room(W + 0.01, W, H, 20, 0.0, albedo=0.5, bake_names=names)
     scene = _scene(np.concatenate([tris_a, tris_b]), [PointLight(np.array([1.0, 1.0, 1.0]), np.full(3, 100.0))],
                    albedo=0.5)
-    rep = bake(scene, [lit["floor"]] + [dark[k] for k in names],
+    texels = _floor_texels(dark["floor"], 32)  # the dark floor's lightmap too (texels on its edges included)
+    rep = bake(scene, [lit["floor"]] + [dark[k] for k in names] + [texels],
                BakeSettings(photons=100_000, backend="CPU", direct="shadow_rays", max_bounces=4))
     assert rep.values[0].mean() > 0.5  # the lit room is lit
-    for k, name in enumerate(names):
+    for k, name in enumerate(names + ("floor texels",)):
         v = rep.values[k + 1]
         assert np.all(v == 0), (name, np.count_nonzero(v.any(axis=1)), v.max())
 

@@ -200,7 +200,9 @@ def run_scene(name, args, cache):
     if args.lm_res and lm:
         lref, lref_s = [], 0.0
         for o in lm:
-            (px,), dt, hit = cached(os.path.join(cache, f"{name}_{o.name}_lightmap{args.lm_res}_{args.lm_spp}spp.npz"),
+            # The file names the panel's vertex count: a changed panel (a window moved) gets a new bake.
+            key = f"{name}_{o.name}_{len(o.data.vertices)}v_lightmap{args.lm_res}_{args.lm_spp}spp.npz"
+            (px,), dt, hit = cached(os.path.join(cache, key),
                                     [args.lm_res], lambda o=o: _timed_lm(o, args))
             lref.append(px)
             lref_s += dt

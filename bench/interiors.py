@@ -143,6 +143,41 @@ def texel_mask(obj, res):
     return m
 
 
+def contact_masks(objs, tol=1e-4):
+    """Per baked object, the vertices within ``tol`` of another object's surface (instances included): contact
+    lines, where a vertex bake is ill-defined. Cycles averages its face corners' samples, so a floor vertex at
+    the foot of a wardrobe (floor faces on both sides of it) reads about half the open floor; detp's clipped
+    disc reads the side it is lit from. The tables give the RMSE over the other vertices too."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    dg = bpy.context.evaluated_depsgraph_get()
+    parts = []
+    for inst in dg.object_instances:
+        ob = inst.object
+        if ob.type != "MESH":
+            continue
+        me = ob.to_mesh()
+        M = np.array(inst.matrix_world)
+        co = np.array([v.co for v in me.vertices], dtype=np.float64).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+        me.calc_loop_triangles()
+        tris = [tuple(t.vertices) for t in me.loop_triangles]
+        parts.append((ob.original.name if not inst.is_instance else None, co, tris))
+        ob.to_mesh_clear()
+    out = []
+    for o in objs:
+        others = [(co, tris) for n, co, tris in parts if n != o.name and len(tris)]
+        verts, faces, off = [], [], 0
+        for co, tris in others:
+            verts += [Vector(c) for c in co]
+            faces += [tuple(i + off for i in t) for t in tris]
+            off += len(co)
+        bvh = BVHTree.FromPolygons(verts, faces)
+        P = S.world_vertices(o)
+        out.append(np.array([bvh.find_nearest(Vector(p), tol)[0] is not None for p in P], dtype=bool))
+    return out
+
+
 def detp_bake(objs, target, res=None, out_dir=None):
     props = bpy.context.scene.detp
     props.target = target
@@ -185,6 +220,11 @@ def run_scene(name, args, cache):
     R, D, C = cat(ref), cat(det), cat(c64)
     out["rmse_detp"] = float(np.sqrt(np.mean((D - R) ** 2)) / R.mean())
     out["rmse_cycles64"] = float(np.sqrt(np.mean((C - R) ** 2)) / R.mean())
+    cm = contact_masks(baked)
+    keep = np.concatenate([np.repeat(~cm[i], 3) for i in lit])
+    out["contact_vertices"] = int(sum(cm[i].sum() for i in lit))
+    out["rmse_detp_off_contact"] = float(np.sqrt(np.mean((D - R)[keep] ** 2)) / R[keep].mean())
+    out["rmse_cycles64_off_contact"] = float(np.sqrt(np.mean((C - R)[keep] ** 2)) / R[keep].mean())
     # The reference's own noise in the scores above: per vertex, Cycles-64's variance x 64 / ref_spp.
     out["rmse_reference_noise"] = out["rmse_cycles64"] * np.sqrt(64 / args.ref_spp)
     for i, o in enumerate(baked):
@@ -231,7 +271,8 @@ def verdicts(sc):
     lit = [s for s in sc["surfaces"].values() if not s["dark"]]
     dark = [s for s in sc["surfaces"].values() if s["dark"]]
     v = {"means_vertex": max(abs(s["detp_vertex"]) for s in lit),
-         "rmse_ok": sc["rmse_detp"] <= sc["rmse_cycles64"]}
+         "rmse_ok": sc["rmse_detp"] <= sc["rmse_cycles64"],
+         "rmse_off_contact_ok": sc["rmse_detp_off_contact"] <= sc["rmse_cycles64_off_contact"]}
     if any("detp_texel" in s for s in lit):
         v["means_texel"] = max(abs(s["detp_texel"]) for s in lit if "detp_texel" in s)
     if dark:
@@ -255,15 +296,17 @@ def write(res, out_dir):
          "`ref SE` is the reference mean's own standard error (from Cycles-64's scatter about it).", "",
          "## Summary", "",
          "| scene | vertices | worst surface mean, vertices | worst surface mean, texels | rel. RMSE detp | "
-         "rel. RMSE Cycles 64 spp | detp s (vertex / lightmap) | Cycles 64 spp s | dark room max (vertex / texel) |",
-         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+         "rel. RMSE Cycles 64 spp | the same off contact lines (detp / Cycles 64) | detp s (vertex / lightmap) | "
+         "Cycles 64 spp s | dark room max (vertex / texel) |",
+         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, sc in res["scenes"].items():
         v = sc["verdicts"]
         dk = (f"{v['dark_vertex_max']:.3g} ({v['dark_vertex_nonzero']} vertices) / "
               f"{v.get('dark_texel_max', float('nan')):.3g} ({v.get('dark_texel_nonzero', '-')} texels)"
               if "dark_vertex_max" in v else "")
         L.append(f"| {name} | {sc['vertices']:,} | {v['means_vertex']:.1%} | {v.get('means_texel', float('nan')):.1%} "
-                 f"| {sc['rmse_detp']:.1%} | {sc['rmse_cycles64']:.1%} | {sc['detp_vertex_s']:.1f} / "
+                 f"| {sc['rmse_detp']:.1%} | {sc['rmse_cycles64']:.1%} | {sc['rmse_detp_off_contact']:.1%} / "
+                 f"{sc['rmse_cycles64_off_contact']:.1%} ({sc['contact_vertices']} left out) | {sc['detp_vertex_s']:.1f} / "
                  f"{sc.get('detp_lightmap_s', float('nan')):.1f} | {sc['cycles64_s']:.1f} | {dk} |")
     L += ["", f"Goals (issue 11): every surface mean within {GOAL_MEAN:.0%}; detp's vertex RMSE no worse than "
           "Cycles at 64 spp; a closed dark room 0 at every vertex and texel.", ""]

@@ -99,8 +99,11 @@ def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
                 _, entries, cells = footprint(c, n, r, h, max_res, max_cells)
         return _fits(limits, entries, cells, M, C)
 
-    # The coarsest cell first: if that does not fit, page at once (no need to try the finer ones). Then
-    # the finest step h0 grow^k that fits, by bisection (entries fall as cells grow).
+    # The volume rule's cell where it fits (every bake that did fit before keeps its grid); else the
+    # coarsest: if that does not fit either, page at once. Then the finest step h0 grow^k that fits, by
+    # bisection (entries fall as cells grow).
+    if fits(h0):
+        return h0
     if not fits(h_max):
         return None
     k_lo, k_hi = 0, max(0, int(np.ceil(np.log(h_max / h0) / np.log(grow))))

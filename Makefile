@@ -71,8 +71,10 @@ test-313-run: $(STAMP313) egl
 # of a bake (test_endings.py), on each Blender line the manifest admits: the LTS lines 4.2 and 4.5 (Python 3.11)
 # and the newest 5.x (Python 3.13). Not part of `make test` (a bpy wheel of ~300 MB per line). Each line gets
 # its own venv, matrix/bpy-LINE (gitignored), with the newest bpy of that line and the numpy that Blender line
-# ships (bpy 4.2 on PyPI would take numpy 2; Blender 4.2 has 1.26). LINE:PYTHON:REQUIREMENTS (comma-separated).
-MATRIX       := 4.2:$(PYTHON):bpy~=4.2.0,numpy==1.26.4 4.5:$(PYTHON):bpy~=4.5.0,numpy==1.26.4 5:$(PYTHON313):bpy~=5.0
+# ships (bpy 4.2 on PyPI would take numpy 2; Blender 4.2 has 1.26), and the newest 5.x again with the oldest
+# numpy 2 it admits, 2.2, which Debian 13's Blender 4.3 runs on. LINE:PYTHON:REQUIREMENTS (comma-separated).
+MATRIX       := 4.2:$(PYTHON):bpy~=4.2.0,numpy==1.26.4 4.5:$(PYTHON):bpy~=4.5.0,numpy==1.26.4 \
+                5:$(PYTHON313):bpy~=5.0 5-numpy2.2:$(PYTHON313):bpy~=5.0,numpy==2.2.6
 MATRIX_PKGS  := moderngl==5.13.0 glcontext==3.1.0 embreex==4.4.0.post1 OpenEXR==3.5.3 pytest==9.2.0
 MATRIX_TESTS := tests/test_extension.py tests/test_endings.py
 

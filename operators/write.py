@@ -39,8 +39,11 @@ class ColorAttributeWriter:
             for mesh, domain, rgba in self.staged:
                 ca = mesh.color_attributes
                 old = ca.get(self.name)
-                state = {"mesh": mesh, "active": ca.active_color_name, "render": ca.render_color_index,
-                         "old": None}
+                # The render colour by name: removing and re-adding an attribute moves it to the end of the
+                # list, so its old index would name another attribute after a rollback.
+                ri = ca.render_color_index
+                state = {"mesh": mesh, "active": ca.active_color_name,
+                         "render": ca[ri].name if 0 <= ri < len(ca) else None, "old": None}
                 if old is not None:
                     n = len(old.data)
                     buf = np.empty(n * 4, dtype=np.float32)
@@ -73,8 +76,8 @@ class ColorAttributeWriter:
                 a.data.foreach_set("color", buf)
             if st["active"] and ca.get(st["active"]) is not None:
                 ca.active_color = ca[st["active"]]
-            if 0 <= st["render"] < len(ca):
-                ca.render_color_index = st["render"]
+            if st["render"] is not None and ca.get(st["render"]) is not None:
+                ca.render_color_index = list(ca).index(ca[st["render"]])
 
 
 class LightmapWriter:

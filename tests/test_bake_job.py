@@ -1,0 +1,88 @@
+"""bake_job (prepare / run / write): the settings it hands the engine, the lightmap's radius rule, the lines
+and timings it reports. Written to kill what mutation testing left alive (docs/mutation.md); exact checks.
+"""
+import json
+import os
+from types import SimpleNamespace
+
+import bpy
+import pytest
+
+import blender_util as U
+
+pytestmark = pytest.mark.usefixtures("registered")
+
+
+def _props(**kw):
+    base = dict(photons=200_000, max_bounces=3, radius=0.0, radius_scale=0.0, sampler="QMC", backend="CPU",
+                quantity="LIGHTING", direct="SHADOW_RAYS", direct_samples=8, seed=2, quality=0.0,
+                time_budget=0.0)
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+PREFS = SimpleNamespace(default_backend="GPU", memory_mb=50)
+
+
+def test_settings_from_the_scene_and_the_preferences():
+    from detp_bake.operators.bake_job import settings_from
+
+    s = settings_from(_props(), PREFS)
+    assert (s.photons, s.max_bounces, s.backend, s.sampler, s.direct, s.direct_samples, s.seed) == \
+        (200_000, 3, "CPU", "qmc", "shadow_rays", 8, 2)
+    assert settings_from(_props(backend="GPU"), PREFS).backend == "GPU"
+    assert settings_from(_props(backend="DEFAULT"), PREFS).backend == "GPU"  # the preference decides
+    assert settings_from(_props(backend="DEFAULT"), SimpleNamespace(default_backend="CPU", memory_mb=50)).backend \
+        == "CPU"
+    # Photons are the cap of an adaptive bake (a quality target or a time budget), else 50 M is.
+    assert settings_from(_props(quality=0.05), PREFS).max_photons == 200_000
+    assert settings_from(_props(time_budget=3.0), PREFS).max_photons == 200_000
+    assert settings_from(_props(quality=0.05, time_budget=3.0), PREFS).max_photons == 200_000
+    assert settings_from(_props(), PREFS).max_photons == 50_000_000
+
+
+@pytest.mark.parametrize("scale, expect", [(0.0, 0.125), (1.0, 0.125), (2.0, 0.25)])
+def test_lightmap_texel_radius_follows_the_scale(tmp_path, scale, expect):
+    """A 2 m plane at 16 x 16 texels: sqrt(world area per texel) = 0.125 m, times the radius scale (0 means
+    1); the photon count is high enough that the noise floor (~0.02 m) does not bind. The UV map Smart UV
+    Project makes leaves a margin round the island (0.1275 m measured), hence 3%."""
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4)
+    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend, s.radius, s.radius_scale = \
+        "IMAGE_TEXTURES", 16, 2_000_000, "CPU", 0.0, scale
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    job = bake_job.prepare(bpy.context)
+    try:
+        r = job.texels[0].discs.radii
+        assert r.max() - r.min() < 1e-6 * r.max() and r.max() == pytest.approx(expect, rel=0.03)  # float32 UVs
+    finally:
+        bake_job.discard(job)
+
+
+def test_lightmap_write_reports_each_object_and_its_timings(tmp_path):
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    a = U.grid_plane("A", size=2.0, cuts=4)
+    b = U.grid_plane("B", size=2.0, cuts=4, location=(3, 0, 0))
+    U.add_light("POINT", location=(1.5, 0, 1), energy=10.0)
+    U.select_only([a, b])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend, s.radius_scale = "IMAGE_TEXTURES", 16, 20_000, "CPU", 0.0
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    job = bake_job.prepare(bpy.context)
+    report = bake_job.run(job)
+    lines = bake_job.write(job, report)
+    assert len(lines) == 2
+    for line, name in zip(lines, ("A", "B")):
+        assert line.startswith(f"{name}: ") and f"image '{name}_DETP'" in line
+        assert line.endswith(os.path.join(str(tmp_path / "lm"), f"{name}.exr"))
+    summary = json.loads(bake_job.summary_json(job, report, 1.0))
+    t = summary["timings_s"]
+    assert 0 <= t["extract"] <= t["total"] == 1.0
+    assert summary["images"] == ["A_DETP", "B_DETP"] and summary["resolution"] == [[16, 16], [16, 16]]

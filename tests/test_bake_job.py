@@ -86,3 +86,73 @@ def test_lightmap_write_reports_each_object_and_its_timings(tmp_path):
     t = summary["timings_s"]
     assert 0 <= t["extract"] <= t["total"] == 1.0
     assert summary["images"] == ["A_DETP", "B_DETP"] and summary["resolution"] == [[16, 16], [16, 16]]
+
+
+def test_exr_header_names_the_radius_rule(tmp_path):
+    """detpRadiusRule: 'fixed' for a set radius, else the automatic rule with its scale (0 means 1)."""
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4)
+    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 5_000, "CPU"
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    rules = {}
+    for radius, scale in ((0.1, 0.0), (0.0, 0.0), (0.0, 2.0)):
+        s.radius, s.radius_scale = radius, scale
+        job = bake_job.prepare(bpy.context)
+        try:
+            report = bake_job.run(job)
+            hdr = bake_job.exr_header(job, report, plane, job.texels[0], job.uv_maps[0])
+        finally:
+            bake_job.discard(job)
+        rules[(radius, scale)] = (hdr["detpRadius"], hdr["detpRadiusRule"])
+    assert rules[(0.1, 0.0)] == (pytest.approx(0.1), "fixed")
+    assert rules[(0.0, 0.0)] == (0.0, "auto: max(1 x sqrt(world area per texel), noise floor)")
+    assert rules[(0.0, 2.0)] == (0.0, "auto: max(2 x sqrt(world area per texel), noise floor)")
+
+
+def test_texels_per_meter_sets_the_resolution(tmp_path):
+    """16 texels per metre on a 2 m plane: about 32 texels across (the UV island fills ~98% of the map and
+    the resolution is rounded up to a multiple of 4), whatever the resolution setting says."""
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4)
+    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.texels_per_meter, s.photons, s.backend = "IMAGE_TEXTURES", 128, 16.0, 5_000, "CPU"
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    job = bake_job.prepare(bpy.context)
+    try:
+        assert 32 <= job.texels[0].width <= 36 and job.texels[0].height == job.texels[0].width
+    finally:
+        bake_job.discard(job)
+        s.texels_per_meter = 0.0
+
+
+def test_noise_attribute_is_each_element_s_own_noise():
+    """write_noise: every element's noise value is its own disc's reported relative noise (float32)."""
+    import numpy as np
+
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=6)
+    U.add_light("POINT", location=(0.2, 0, 1), energy=30.0, shadow_soft_size=0.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.photons, s.backend, s.write_noise, s.direct = "VERTEX_COLORS", 20_000, "CPU", True, "PHOTONS"
+    try:
+        job = bake_job.prepare(bpy.context)
+        report = bake_job.run(job)
+        bake_job.write(job, report)
+    finally:
+        s.write_noise, s.direct = False, "SHADOW_RAYS"
+    _, nz = U.read_attribute(plane, "DETP_Lighting_noise")
+    e2d = report.discs[0].element_to_disc
+    assert np.all(e2d >= 0) and (e2d == 0).sum() == 1
+    np.testing.assert_allclose(nz[:, 0], report.noise[0][e2d], rtol=1e-6)

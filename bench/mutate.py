@@ -178,7 +178,8 @@ def report(results, path):
         surv = [r for r in rows if r[3] == "survived"]
         other = len(rows) - killed - len(surv)
         where = f"{module}" + (f" lines {lines}" if lines else "")
-        out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {secs / 60:.1f} |")
+        mins = f"{secs / 60:.1f}" if secs is not None else "-"
+        out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {mins} |")
         for r in sorted(surv, key=lambda r: r[2]):
             diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
             detail.append(f"### {module}:{r[2]} {r[1].split('/')[-1]}\n\n```diff\n{diff}\n```\n")
@@ -188,20 +189,38 @@ def report(results, path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("modules", nargs="*", default=ORDER, choices=ORDER + [[]])
+    ap.add_argument("modules", nargs="*", help=f"some of {', '.join(ORDER)} (default: all)")
     ap.add_argument("--cosmic-ray-bin", default=os.path.join(ROOT, ".venv-mutate", "bin"))
     ap.add_argument("--python", default=os.path.join(ROOT, ".venv", "bin", "python"),
                     help="the project's Python (with bpy, numpy, pytest) that runs the tests")
     ap.add_argument("--timeout", type=float, default=90.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--report", default=os.path.join(ROOT, "bench", "results", "mutation.md"))
     ap.add_argument("--work", default=None, help="scratch folder (default: a new one under the temp folder)")
+    ap.add_argument("--from-sessions", nargs="+", metavar="KEY=SESSION.sqlite[:MINUTES]",
+                    help="write the report from sessions already run (no mutation run)")
     a = ap.parse_args()
+    if a.from_sessions:
+        results = {}
+        for item in a.from_sessions:
+            key, path = item.split("=", 1)
+            path, _, mins = path.partition(":")
+            module, _, func = MODULES[key]
+            lines = None
+            if func:  # the line range the session was filtered to, from its own copy of the module
+                lines = function_lines(os.path.join(os.path.dirname(path), key, "detp_bake", module), func)
+            results[key] = (survivors(path), float(mins) * 60 if mins else None, lines)
+        report(results, a.report)
+        print(f"report: {a.report}")
+        return
     if not os.path.exists(os.path.join(a.cosmic_ray_bin, "cosmic-ray")):
         raise SystemExit(f"cosmic-ray not found in {a.cosmic_ray_bin}: run 'make mutate' (it installs it)")
+    bad = [m for m in a.modules if m not in MODULES]
+    if bad:
+        raise SystemExit(f"unknown module(s) {', '.join(bad)}; expected some of {', '.join(ORDER)}")
     work = a.work or tempfile.mkdtemp(prefix="detp_mutate_")
     os.makedirs(work, exist_ok=True)
     results = {}
-    for key in a.modules:
+    for key in a.modules or ORDER:
         print(f"== {key}: {MODULES[key][0]}", flush=True)
         results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python)
         report(results, a.report)

@@ -117,14 +117,45 @@ def main():
             runs[m].append({"total_s": round(total, 3), "extract_s": j["timings_s"]["extract"],
                             "trace_s": j["timings_s"]["trace"], "estimate_s": j["timings_s"]["estimate"],
                             "renderer": j["renderer"]})
-            notes[m] = j["notes"]
             if r == 0:
+                notes[m] = j["notes"]
                 values[m] = np.concatenate([_values(o) for o in objs])
+    # The tracing alone, where the lookups are (photons of the scene as each mode extracts it), alternated:
+    # less noisy than whole bakes, whose estimate stage (the same in every mode) dominates.
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.operators.extract import SceneMaterials, extract_scene
+
+    trace = {m: [] for m in modes}
+    scenes = {}
+    for m in modes:
+        scenes[m] = extract_scene(bpy.context.evaluated_depsgraph_get(), notes=set(),
+                                  materials=SceneMaterials(m, set(), bpy.context))
+    for r in range(3):
+        for m in modes:
+            tracer = PhotonTracer(scenes[m], max_bounces=4, seed=r)
+            t = time.perf_counter()
+            n = sum(len(seg) for seg in tracer.batches(args.photons))
+            trace[m].append(round(time.perf_counter() - t, 3))
+    # The lookup itself: the albedo at 10^6 random points of textured triangles, and the flat read.
+    sc = scenes["FULL"]
+    tex = np.nonzero(sc.surfaces.varying("albedo"))[0]
+    rng = np.random.default_rng(0)
+    prim = rng.choice(tex, 1_000_000)
+    bary = rng.dirichlet(np.ones(3), 1_000_000)
+    lookup = {}
+    for name, fn in (("textured", lambda: sc.albedo_at(prim, bary)), ("flat", lambda: sc.albedo[prim])):
+        best = np.inf
+        for _ in range(3):
+            t = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t)
+        lookup[name] = round(best, 4)
     # How far the cheaper modes' bakes are from FULL's (same seed): what they give up.
     mean_full = values["FULL"].mean()
     diff = {m: float(np.sqrt(np.mean((values[m] - values["FULL"]) ** 2)) / mean_full) for m in modes}
     res = {"machine": platform.node(), "python": platform.python_version(), "photons": args.photons,
            "backend": args.backend, "vertices": int(sum(len(o.data.vertices) for o in objs)), "runs": runs,
+           "trace_only_s": trace, "segments_last_trace": n, "lookup_1e6_hits_s": lookup,
            "rms_difference_from_full": diff, "notes": notes}
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "textures.json"), "w") as f:
@@ -139,9 +170,13 @@ def main():
         for i, r in enumerate(runs[m]):
             lines.append(f"| {m} | {i + 1} | {r['total_s']:.2f} | {r['extract_s']:.2f} | {r['trace_s']:.2f} | "
                          f"{r['estimate_s']:.2f} |")
+    lines += ["", f"Tracing alone ({args.photons:,} photons, 4 bounces, alternated, seconds): "
+              + "; ".join(f"{m} {', '.join(f'{x:.2f}' for x in trace[m])}" for m in modes)]
+    lines += ["", f"The albedo at 10^6 hits on the textured floor (best of 3): {lookup['textured']:.3f} s, "
+              f"against {lookup['flat']:.3f} s for the flat per-triangle read."]
     lines += ["", "RMS difference from the FULL bake (same seed), over the mean: "
               + ", ".join(f"{m} {diff[m]:.1%}" for m in modes if m != "FULL"), "",
-              "Notes of the FULL bake:", ""] + [f"- {n}" for n in notes["FULL"]]
+              "Notes of the first FULL bake:", ""] + [f"- {n}" for n in notes["FULL"]]
     with open(os.path.join(args.out, "textures.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -48,7 +48,7 @@ class Image:
     """Linear RGBA pixels (H, W, 4), row 0 at the bottom (v = 0), and how to read them."""
 
     name: str
-    pixels: np.ndarray | None  # (H, W, 4) float32; None for a UDIM image (see tiles)
+    pixels: np.ndarray | None  # (H, W, 4) float32, or uint8 (byte images: value / 255); None for UDIM (tiles)
     interpolation: str = "Linear"
     extension: str = "REPEAT"
     tiles: dict | None = None  # UDIM: tile number -> (H, W, 4) pixels
@@ -65,7 +65,7 @@ class Image:
         for px in ([self.pixels] if self.pixels is not None else []) + list((self.tiles or {}).values()):
             if px.ndim != 3 or px.shape[2] != 4 or px.shape[0] < 1 or px.shape[1] < 1:
                 raise TextureError(f"image '{self.name}': pixels must be (H, W, 4), not {px.shape}")
-            if not np.all(np.isfinite(px)):
+            if px.dtype != np.uint8 and not np.all(np.isfinite(px)):
                 raise TextureError(f"image '{self.name}' has NaN or infinite pixels")
         if self.pixels is None and not self.tiles:
             raise TextureError(f"image '{self.name}' has no pixels")
@@ -82,7 +82,8 @@ class Image:
         """Mean linear RGBA over the pixels (all tiles)."""
         parts = [self.pixels] if self.pixels is not None else list(self.tiles.values())
         n = sum(p.shape[0] * p.shape[1] for p in parts)
-        return sum(self.decode(p.reshape(-1, 4).astype(np.float64)).sum(axis=0) for p in parts) / n
+        return sum(self.decode(p.reshape(-1, 4).astype(np.float64) * (1 / 255 if p.dtype == np.uint8 else 1.0))
+                   .sum(axis=0) for p in parts) / n
 
 
 def srgb_to_linear(c):
@@ -104,6 +105,12 @@ def _wrap(i, n, extension):
 
 
 def _sample_pixels(px, uv, interpolation, extension):
+    if px.dtype == np.uint8:
+        return _sample_pixels_f(px, uv, interpolation, extension) * (1.0 / 255.0)
+    return _sample_pixels_f(px, uv, interpolation, extension)
+
+
+def _sample_pixels_f(px, uv, interpolation, extension):
     H, W = px.shape[:2]
     x, y = uv[:, 0] * W, uv[:, 1] * H
     if interpolation == "Closest":
@@ -246,9 +253,9 @@ class Surfaces:
         self.materials = list(materials)
         self.tri_material = np.asarray(tri_material, dtype=np.int64).reshape(-1)
         T = len(self.tri_material)
-        self.tri_uv = np.asarray(tri_uv, dtype=np.float64).reshape(-1, T, 3, 2)
+        self.tri_uv = np.asarray(tri_uv, dtype=np.float32).reshape(-1, T, 3, 2)  # Blender's own precision
         self.corner_colors = (None if corner_colors is None else
-                              np.asarray(corner_colors, dtype=np.float64).reshape(-1, T, 3, 3))
+                              np.asarray(corner_colors, dtype=np.float32).reshape(-1, T, 3, 3))
         for lk in self.lookups:
             if lk.channel not in CHANNELS:
                 raise TextureError(f"unknown lookup channel {lk.channel!r}")

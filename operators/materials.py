@@ -89,10 +89,11 @@ def to_linear_rgba(px, *, is_float, colorspace, alpha_mode, associated, notes, n
         if alpha_mode == "STRAIGHT" and associated:
             # Premultiplied as stored (sRGB bytes stay bytes: Cycles' colour bake shows both).
             px[..., :3] *= a
-            if not is_float:
-                px[..., :3] = np.round(px[..., :3] * 255.0) / 255.0
         elif alpha_mode == "PREMUL" and not associated:
             px[..., :3] = np.where(a > 0, px[..., :3] / np.maximum(a, 1e-12), 0.0)
+    if not is_float:
+        # Byte images stay bytes (a quarter of the memory and of the worker's job file).
+        px = np.round(np.clip(px, 0.0, 1.0) * 255.0).astype(np.uint8)
     return px, srgb
 
 

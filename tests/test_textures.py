@@ -63,6 +63,11 @@ def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv(
     # Half way: the sRGB values are averaged, then decoded (what Cycles' colour bake reads at a tile edge).
     assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.45)), abs=1e-6)
     assert tx.sample(img, [[0.25, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.8)), abs=1e-6)
+    # Byte images are kept as bytes: value / 255.
+    b = tx.Image("b", np.array([[[204, 204, 204, 255], [51, 51, 51, 255]]], np.uint8), "Linear", "EXTEND",
+                 srgb=True)
+    assert tx.sample(b, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.5)), abs=1e-6)
+    assert b.mean()[0] == pytest.approx(float(tx.srgb_to_linear(0.8) + tx.srgb_to_linear(0.2)) / 2, abs=1e-6)
     tiles = {1001: _img([[0.1]]).pixels, 1002: _img([[0.2]]).pixels, 1011: _img([[0.3]]).pixels}
     img = tx.Image("udim", None, "Closest", "REPEAT", tiles)
     v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])[:, 0]

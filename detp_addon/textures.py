@@ -88,7 +88,7 @@ class Image:
 
 def srgb_to_linear(c):
     c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
 
 
 def _wrap(i, n, extension):
@@ -112,28 +112,30 @@ def _sample_pixels(px, uv, interpolation, extension):
 
 def _sample_pixels_f(px, uv, interpolation, extension):
     H, W = px.shape[:2]
+    flat = px.reshape(-1, 4)
     x, y = uv[:, 0] * W, uv[:, 1] * H
     if interpolation == "Closest":
         ix, mx = _wrap(np.floor(x).astype(np.int64), W, extension)
         iy, my = _wrap(np.floor(y).astype(np.int64), H, extension)
-        out = px[iy, ix].astype(np.float64)
+        out = flat.take(iy * W + ix, axis=0).astype(np.float64)
         if mx is not None:
             out *= (mx & my)[:, None]
         return out
     x, y = x - 0.5, y - 0.5
     x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    out = np.zeros((len(uv), 4))
-    for dx, wx in ((0, 1 - fx), (1, fx)):
-        ix, mx = _wrap(x0 + dx, W, extension)
-        for dy, wy in ((0, 1 - fy), (1, fy)):
-            iy, my = _wrap(y0 + dy, H, extension)
-            w = wx * wy
-            if mx is not None:
-                w = w * (mx & my)[:, None]
-            out += w * px[iy, ix]
-    return out
+    ix = [_wrap(x0, W, extension), _wrap(x0 + 1, W, extension)]
+    iy = [_wrap(y0, H, extension), _wrap(y0 + 1, H, extension)]
+    wx, wy = (1 - fx, fx), (1 - fy, fy)
+    out = np.zeros((len(uv), 4), dtype=np.float32)
+    for a in (0, 1):
+        for b in (0, 1):
+            w = wx[a] * wy[b]
+            if ix[a][1] is not None:
+                w = w * (ix[a][1] & iy[b][1])
+            out += w[:, None] * flat.take(iy[b][0] * W + ix[a][0], axis=0)
+    return out.astype(np.float64)
 
 
 def sample(image: Image, uv) -> np.ndarray:
@@ -324,7 +326,7 @@ class Surfaces:
             cache = {}
             acc = np.zeros((len(sel), 3))
             for coef, factors in getattr(self.materials[mi], what):
-                v = np.broadcast_to(coef, (len(sel), 3)).copy()
+                v = coef
                 for k in factors:
                     if k not in cache:
                         cache[k] = self._read(k, p, b)

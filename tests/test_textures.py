@@ -732,3 +732,32 @@ def test_combined_lightmap_reads_the_albedo_at_each_texel_as_cycles_does():
     assert keep.sum() > 100
     np.testing.assert_allclose(got[keep], cyc[keep], atol=0.01)
     assert cyc[keep].std(axis=0).min() > 0.03
+
+
+@pytest.mark.usefixtures("registered")
+def test_missing_and_packed_images_get_a_note_and_read_as_cycles_reads_them():
+    """A missing image file reads Cycles' magenta (1, 0, 1) and says so; a packed one says it is packed."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    missing = bpy.data.images.new("Missing", 4, 4)
+    missing.source, missing.filepath = "FILE", "/nonexistent/missing.png"
+    missing.reload()
+    packed = _image("Packed", 4, 4)
+    planes = []
+    for i, img in enumerate((missing, packed)):
+        p = U.grid_plane(f"P{i}", size=1.0, cuts=2, location=(2 * i, 0, 0))
+        p.data.materials.clear()
+        p.data.materials.append(_image_diffuse(f"M{i}", img))
+        U.set_uvs(p, lambda co, fc: co[:, :2] + 0.5)
+        planes.append(p)
+    cyc = _cycles_color(U, bpy, planes[0])
+    notes = set()
+    mats = SceneMaterials("FULL", notes)
+    mesh = extract_bake_mesh(planes[0], bpy.context.evaluated_depsgraph_get(), mats)
+    extract_bake_mesh(planes[1], bpy.context.evaluated_depsgraph_get(), mats)
+    np.testing.assert_allclose(cyc, 1 - np.array([[0, 1, 0]]) + 0 * cyc)
+    np.testing.assert_allclose(mesh.corner_albedo, 1 - np.array([[0, 1, 0]]) + 0 * mesh.corner_albedo)
+    assert any("'Missing' has no pixels" in n and "magenta" in n for n in notes), notes
+    assert any("'Packed' is packed" in n for n in notes), notes

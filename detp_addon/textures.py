@@ -8,8 +8,9 @@ Expressions. A colour (albedo, emission, transparency) is a sum of terms, each a
 times a product of lookups: ``[(coef (3,), (k1, k2, ...)), ...]``. A lookup reads one channel set of one
 source at a hit (triangle + barycentrics):
 
-- an image (``Image``) through one of the scene's UV maps: ``rgb`` (3 channels), ``alpha`` or ``gray``
-  (Rec. 709 luminance of rgb, Blender's colour-to-float conversion);
+- an image (``Image``) through one of the scene's UV maps, optionally moved by an affine map (Mapping
+  nodes): ``rgb`` (3 channels), ``alpha`` or ``gray`` (Rec. 709 luminance of rgb, Blender's colour-to-float
+  conversion);
 - per-corner colours of the triangles (``corner``): rgb interpolated with the barycentrics (what a Cycles
   vertex bake of the material's colour gives, see operators/materials.py).
 
@@ -167,6 +168,9 @@ class Lookup:
     source: int
     uv: int = 0
     channel: str = "rgb"
+    # Image lookups: the texture coordinates are (a u + b v + c, d u + e v + f) for affine (a, b, c, d, e, f)
+    # (Mapping nodes before the image); () reads the UV as it is.
+    affine: tuple = ()
 
 
 # -- expressions: lists of (coef (3,), lookups tuple) -------------------------
@@ -304,6 +308,9 @@ class Surfaces:
         if lk.kind == "corner":
             return np.einsum("ij,ijk->ik", bary, self.corner_colors[lk.source][prim])
         uv = np.einsum("ij,ijk->ik", bary, self.tri_uv[lk.uv][prim])
+        if lk.affine:
+            A = np.asarray(lk.affine, dtype=np.float64).reshape(2, 3)
+            uv = uv @ A[:, :2].T + A[:, 2]
         rgba = sample(self.images[lk.source], uv)
         if lk.channel == "rgb":
             return rgba[:, :3]
@@ -377,7 +384,8 @@ class Surfaces:
             imgs.append({"name": im.name, "interpolation": im.interpolation, "extension": im.extension,
                          "tiles": tiles, "srgb": im.srgb})
         mats = [{w: [[c.tolist(), list(f)] for c, f in getattr(m, w)] for w in self.WHAT} for m in self.materials]
-        meta = {"images": imgs, "lookups": [[lk.kind, lk.source, lk.uv, lk.channel] for lk in self.lookups],
+        meta = {"images": imgs, "lookups": [[lk.kind, lk.source, lk.uv, lk.channel, list(lk.affine)]
+                                            for lk in self.lookups],
                 "materials": mats}
         return meta, arrays
 
@@ -388,7 +396,7 @@ class Surfaces:
             tiles = None if d["tiles"] is None else {t: arrays[f"{prefix}_img{i}_t{t}"] for t in d["tiles"]}
             images.append(Image(d["name"], arrays[f"{prefix}_img{i}"] if tiles is None else None,
                                 d["interpolation"], d["extension"], tiles, d["srgb"]))
-        lookups = [Lookup(k, int(s), int(u), c) for k, s, u, c in meta["lookups"]]
+        lookups = [Lookup(k, int(s), int(u), c, tuple(float(x) for x in a)) for k, s, u, c, a in meta["lookups"]]
         mats = [SurfaceMaterial(*([(np.asarray(c, dtype=np.float64), tuple(f)) for c, f in m[w]]
                                   for w in cls.WHAT)) for m in meta["materials"]]
         return cls(images, lookups, mats, arrays[f"{prefix}_tri_material"], arrays[f"{prefix}_tri_uv"],

@@ -9,8 +9,9 @@ weight, each a sum of constants times image lookups. Understood:
   Weight); emission = Alpha x Emission Color x Emission Strength; transparency = 1 - Alpha), Diffuse BSDF,
   Emission, Transparent BSDF, Holdout (black), Mix Shader (any Factor, linked or not) and Add Shader;
 - colours and factors: constants, RGB and Value nodes, Image Texture (Color and Alpha, through the default
-  or a named UV map: an unlinked Vector, a UV Map node, or Texture Coordinate's UV), Mix (Mix and
-  Multiply blends, colour or float) and the legacy MixRGB, Reroute.
+  or a named UV map: an unlinked Vector, a UV Map node, or Texture Coordinate's UV, through any chain of
+  Mapping nodes of Point, Texture or Vector type with unlinked Location, Rotation and Scale), Mix (Mix
+  and Multiply blends, colour or float) and the legacy MixRGB, Reroute.
 
 An image is read as Cycles reads it (``image_rgba``): byte pixels in sRGB are interpolated as stored, then
 made linear (Cycles' order: a red/white boundary reads darker than the mean of the linear colours), float
@@ -182,11 +183,12 @@ class Registry:
             self.image_means.append(img.mean())
         return self._image_keys[key]
 
-    def lookup(self, kind, source, uv=0, channel="rgb") -> int:
-        key = (kind, int(source), int(uv), channel)
+    def lookup(self, kind, source, uv=0, channel="rgb", affine=()) -> int:
+        affine = tuple(round(float(x), 12) for x in affine)
+        key = (kind, int(source), int(uv), channel, affine)
         if key not in self._lookup_keys:
             self._lookup_keys[key] = len(self.lookups)
-            self.lookups.append(tx.Lookup(kind, int(source), int(uv), channel))
+            self.lookups.append(tx.Lookup(kind, int(source), int(uv), channel, affine))
         return self._lookup_keys[key]
 
     def flat(self, expr) -> np.ndarray:
@@ -250,16 +252,62 @@ def _default(sock, as_color):
     return tx.const(float(v))
 
 
+def _euler_matrix(r):
+    """Blender's XYZ Euler rotation: Rz Ry Rx."""
+    cx, cy, cz = np.cos(r)
+    sx, sy, sz = np.sin(r)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _mapping_matrix(node):
+    """(3, 4) affine matrix of a Mapping node with unlinked Location, Rotation and Scale (Point, Texture or
+    Vector type), as Blender applies it."""
+    for name in ("Location", "Rotation", "Scale"):
+        s = node.inputs.get(name)
+        if s is not None and s.enabled and s.is_linked:
+            raise Unsupported(f"Mapping node with a linked {name}")
+    vt = node.vector_type
+    loc = np.array(node.inputs["Location"].default_value[:3]) if vt in ("POINT", "TEXTURE") else np.zeros(3)
+    R = _euler_matrix(np.array(node.inputs["Rotation"].default_value[:3]))
+    S = np.array(node.inputs["Scale"].default_value[:3], dtype=np.float64)
+    M = np.zeros((3, 4))
+    if vt in ("POINT", "VECTOR"):
+        M[:, :3] = R @ np.diag(S)
+        M[:, 3] = loc
+    elif vt == "TEXTURE":
+        if np.any(np.abs(S) < 1e-12):
+            raise Unsupported("Mapping node of Texture type with a zero scale")
+        Ri = np.diag(1.0 / S) @ R.T
+        M[:, :3] = Ri
+        M[:, 3] = -Ri @ loc
+    else:
+        raise Unsupported(f"Mapping node of {vt.title()} type")
+    return M
+
+
 def _uv_of(node, ctx):
+    """(UV map index, affine (6,) or ()) of an image node's texture coordinates."""
     vec = node.inputs.get("Vector")
     src = _follow(vec) if vec is not None else None
+    M = np.eye(4)  # on (u, v, 0, 1); walking back from the image, each Mapping found is applied before
+    while src is not None and src[0].type == "MAPPING":
+        if src[0].mute:
+            raise Unsupported("muted Mapping node")
+        M = M @ np.vstack([_mapping_matrix(src[0]), [0, 0, 0, 1]])
+        src = _follow(src[0].inputs["Vector"])
+        if src is None:
+            raise Unsupported("Mapping node of a constant vector")
+    affine = () if np.allclose(M, np.eye(4)) else tuple(M[:2, [0, 1, 3]].ravel())
     if src is None:
-        return ctx.reg.uv("")
+        return ctx.reg.uv(""), affine
     n, s = src
     if n.type == "UVMAP":
-        return ctx.reg.uv(n.uv_map)
+        return ctx.reg.uv(n.uv_map), affine
     if n.type == "TEX_COORD" and s.name == "UV":
-        return ctx.reg.uv("")
+        return ctx.reg.uv(""), affine
     raise Unsupported(f"'{n.bl_idname}' node as texture coordinates")
 
 
@@ -286,14 +334,14 @@ def _node_output(node, out, ctx, what, as_color):
             return tx.const(0.0)
         if node.projection != "FLAT":
             raise Unsupported(f"image '{node.image.name}' with {node.projection.lower()} projection")
-        uv = _uv_of(node, ctx)
+        uv, affine = _uv_of(node, ctx)
         alpha_out = node.outputs.get("Alpha")
         associated = not (alpha_out is not None and alpha_out.is_linked)
         img = ctx.reg.image(node, associated)
         ctx.images.add(node.image.name)
         if out.name == "Alpha":
-            return tx.lookup(ctx.reg.lookup("image", img, uv, "alpha"))
-        return tx.lookup(ctx.reg.lookup("image", img, uv, "rgb" if as_color else "gray"))
+            return tx.lookup(ctx.reg.lookup("image", img, uv, "alpha", affine))
+        return tx.lookup(ctx.reg.lookup("image", img, uv, "rgb" if as_color else "gray", affine))
     if t in ("RGB", "VALUE"):
         return _default(out, as_color)
     if t == "MIX" and node.data_type in ("RGBA", "FLOAT") and node.blend_type in ("MIX", "MULTIPLY") \

@@ -84,9 +84,10 @@ def _two_triangle_surfaces():
     rgba[0, 0] = (1.0, 0.0, 0.0, 0.25)
     rgba[0, 1] = (0.0, 1.0, 0.0, 0.75)
     img = tx.Image("rg", rgba, "Closest", "REPEAT")
-    lookups = [tx.Lookup("image", 0, 0, "rgb"), tx.Lookup("image", 0, 0, "alpha")]
+    lookups = [tx.Lookup("image", 0, 0, "rgb"), tx.Lookup("image", 0, 0, "alpha"),
+               tx.Lookup("image", 0, 0, "rgb", (-1.0, 0.0, 1.0, 0.0, 1.0, 0.0))]  # u -> 1 - u (a Mapping)
     albedo = tx.simplify(tx.add(tx.mul(tx.one_minus(tx.lookup(1)), tx.lookup(0)), tx.const(0.1)))
-    mat = tx.SurfaceMaterial(albedo, [], tx.one_minus(tx.lookup(1)))
+    mat = tx.SurfaceMaterial(albedo, tx.lookup(2), tx.one_minus(tx.lookup(1)))
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
     return tx.Surfaces([img], lookups, [mat], [0, 0], uv[None])
 
@@ -98,6 +99,7 @@ def test_expressions_expand_products_and_survive_the_job_file(tmp_path):
     b = np.array([[0.2, 0.7, 0.1]])
     np.testing.assert_allclose(surf.evaluate("albedo", [0], b)[0], [0.1, 0.25 + 0.1, 0.1])
     np.testing.assert_allclose(surf.evaluate("transparency", [0], b)[0], [0.25] * 3)
+    np.testing.assert_allclose(surf.evaluate("emission", [0], b)[0], [1.0, 0.0, 0.0])  # mirrored: the left pixel
     # uv (0.2, 0.3) on triangle 1: the left pixel (red, alpha 0.25).
     b1 = np.array([[0.5, 0.2, 0.3]])  # uv = 0.2 (1,1) + 0.3 (0,1) = (0.2, 0.5)
     np.testing.assert_allclose(surf.evaluate("albedo", [1], b1)[0], [0.75 + 0.1, 0.1, 0.1])
@@ -337,6 +339,27 @@ def _case_material(case):
             links.new(n.new("ShaderNodeEmission").outputs[0], ms.inputs[1])
             links.new(d.outputs[0], ms.inputs[2])
             return ms.outputs[0]
+    elif case == "mapping_nodes":
+        img = _image("I6", 6, 5, seed=6)
+
+        def build(n, links):
+            uvmap = n.new("ShaderNodeUVMap")
+            a = n.new("ShaderNodeMapping")
+            a.inputs["Location"].default_value = (0.1, -0.2, 0.3)
+            a.inputs["Rotation"].default_value = (0.3, -0.2, 0.5)
+            a.inputs["Scale"].default_value = (1.5, 0.7, 2.0)
+            b = n.new("ShaderNodeMapping")
+            b.vector_type = "TEXTURE"
+            b.inputs["Location"].default_value = (0.05, 0.1, 0.0)
+            b.inputs["Rotation"].default_value = (0.0, 0.0, -0.4)
+            b.inputs["Scale"].default_value = (0.8, 1.2, 1.0)
+            links.new(uvmap.outputs["UV"], a.inputs["Vector"])
+            links.new(a.outputs["Vector"], b.inputs["Vector"])
+            t = _tex(n, img, "Linear", "MIRROR")
+            links.new(b.outputs["Vector"], t.inputs["Vector"])
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(t.outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
     return _material(case, build)
 
 
@@ -354,7 +377,7 @@ def _cycles_color(U, bpy, obj, name="CyclesColor"):
 
 
 CASES = ["srgb_linear_repeat_premultiplied", "noncolor_closest_extend", "float_linear_clip",
-         "principled_alpha_mirror", "mix_nodes"]
+         "principled_alpha_mirror", "mix_nodes", "mapping_nodes"]
 
 
 @pytest.mark.usefixtures("registered")

@@ -24,7 +24,7 @@ the four nearest pixel centres (x = u W - 1/2). Cubic and Smart are read as Line
 it). Extension: ``REPEAT`` wraps, ``EXTEND`` clamps to the border pixel, ``CLIP`` reads 0 outside the image
 (each of the four pixels of a bilinear read, so the border fades over half a pixel), ``MIRROR`` reflects.
 UDIM tiles: ``Image.tiles`` maps tile numbers (1001 + floor(u) + 10 floor(v)) to pixels, each read at the
-fractional part of the UV; a missing tile reads 0. Pixels are linear RGBA (the Blender side converts the
+fractional part of the UV with the image's extension; a tile the image lacks reads magenta, as in Cycles. Pixels are linear RGBA (the Blender side converts the
 colour space and applies the alpha mode first), except byte sRGB images: Cycles interpolates their sRGB
 values and converts after (``Image.srgb``), which is what a red/white tile boundary shows.
 """
@@ -38,6 +38,7 @@ INTERPOLATIONS = ("Closest", "Linear")
 EXTENSIONS = ("REPEAT", "EXTEND", "CLIP", "MIRROR")
 CHANNELS = ("rgb", "alpha", "gray")
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Blender's default (Rec. 709) colour-to-float weights
+MISSING = (1.0, 0.0, 1.0, 1.0)  # Cycles' colour for an image (or a UDIM tile) it cannot read
 
 
 class TextureError(ValueError):
@@ -147,16 +148,15 @@ def sample(image: Image, uv) -> np.ndarray:
     fu, fv = np.floor(uv[:, 0]), np.floor(uv[:, 1])
     tile = (1001 + fu + 10 * fv).astype(np.int64)
     local = uv - np.column_stack([fu, fv])
-    out = np.zeros((len(uv), 4))
+    out = np.tile(np.array(MISSING, dtype=np.float64), (len(uv), 1))  # a tile the image lacks: as Cycles
     ok_u = (fu >= 0) & (fu < 10) & (fv >= 0)
     for t in np.unique(tile[ok_u]):
         px = image.tiles.get(int(t))
         if px is None:
             continue
         m = ok_u & (tile == t)
-        out[m] = _sample_pixels(px, local[m], image.interpolation,
-                                "EXTEND" if image.extension == "REPEAT" else image.extension)
-    return image.decode(out)
+        out[m] = image.decode(_sample_pixels(px, local[m], image.interpolation, image.extension))
+    return out
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ import numpy as np
 from ..detp_addon import textures as tx
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
-MISSING_RGBA = (1.0, 0.0, 1.0, 1.0)  # Cycles' colour for an image it cannot load
+MISSING_RGBA = tx.MISSING  # Cycles' colour for an image it cannot load
 LINEAR_SPACES = {"Linear Rec.709", "Linear", "Non-Color", "Raw", "Linear CIE-XYZ E", "scene_linear"}
 SRGB_SPACES = {"sRGB", "sRGB EOTF"}
 ALBEDO_SOCKETS = {"Base Color", "Color", "Metallic", "Transmission", "Alpha", "Mix Fac"}
@@ -113,7 +113,8 @@ def image_rgba(image, notes, associated=True):
         for tile in image.tiles:
             path = bpy.path.abspath(image.filepath_raw).replace("<UDIM>", str(tile.number))
             if not os.path.exists(path):
-                notes.add(f"image '{name}': UDIM tile {tile.number} is missing ({path}); it reads 0")
+                notes.add(f"image '{name}': UDIM tile {tile.number} is missing ({path}); it reads magenta, "
+                          "as in Cycles")
                 continue
             tmp = bpy.data.images.load(path, check_existing=False)
             try:

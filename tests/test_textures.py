@@ -70,8 +70,9 @@ def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv(
     assert b.mean()[0] == pytest.approx(float(tx.srgb_to_linear(0.8) + tx.srgb_to_linear(0.2)) / 2, abs=1e-6)
     tiles = {1001: _img([[0.1]]).pixels, 1002: _img([[0.2]]).pixels, 1011: _img([[0.3]]).pixels}
     img = tx.Image("udim", None, "Closest", "REPEAT", tiles)
-    v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])[:, 0]
-    np.testing.assert_allclose(v, [0.1, 0.2, 0.3, 0.0])
+    v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])
+    np.testing.assert_allclose(v[:, 0], [0.1, 0.2, 0.3, 1.0])
+    np.testing.assert_allclose(v[3], tx.MISSING)  # a tile the image lacks: Cycles' magenta
     with pytest.raises(tx.TextureError):
         tx.Image("bad", np.zeros((2, 2, 3), np.float32))
     with pytest.raises(tx.TextureError):
@@ -784,3 +785,34 @@ def test_missing_and_packed_images_get_a_note_and_read_as_cycles_reads_them():
     np.testing.assert_allclose(mesh.corner_albedo, 1 - np.array([[0, 1, 0]]) + 0 * mesh.corner_albedo)
     assert any("'Missing' has no pixels" in n and "magenta" in n for n in notes), notes
     assert any("'Packed' is packed" in n for n in notes), notes
+
+
+@pytest.mark.usefixtures("registered")
+def test_udim_tiles_are_read_tile_by_tile_as_cycles_reads_them(tmp_path):
+    """Three UDIM tiles on disk (1001, 1002, 1011) under UVs reaching into tile 1012, which the image lacks
+    (Cycles reads magenta there): the albedo per vertex is Cycles' Color bake to a byte step."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    rng = np.random.default_rng(0)
+    for t in (1001, 1002, 1011):
+        im = bpy.data.images.new(f"t{t}", 5, 4, alpha=True)
+        im.pixels.foreach_set(rng.random(5 * 4 * 4).astype(np.float32))
+        im.filepath_raw, im.file_format = str(tmp_path / f"tile.{t}.png"), "PNG"
+        im.save()
+    img = bpy.data.images.load(str(tmp_path / "tile.1001.png"))
+    img.source = "TILED"
+    assert sorted(t.number for t in img.tiles) == [1001, 1002, 1011]
+    plane = U.grid_plane(size=2.0, cuts=23)
+    plane.data.materials.clear()
+    plane.data.materials.append(_image_diffuse("Udim", img))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0 * 1.9)
+    cyc = _cycles_color(U, bpy, plane)
+    mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), SceneMaterials("FULL", set()))
+    V = len(mesh.positions)
+    cnt = np.bincount(mesh.corner_verts, minlength=V)[:, None]
+    ours = np.stack([np.bincount(mesh.corner_verts, mesh.corner_albedo[:, k], V) for k in range(3)], 1) / cnt
+    np.testing.assert_allclose(ours, cyc, atol=0.01)
+    uv = (U.world_vertices(plane)[:, :2] + 1.0) / 2.0 * 1.9
+    assert np.allclose(cyc[(uv > 1.01).all(axis=1)], [1, 0, 1])  # tile 1012: magenta in both

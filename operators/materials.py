@@ -17,8 +17,8 @@ An image is read as Cycles reads it (``image_rgba``): byte pixels in sRGB are in
 made linear (Cycles' order: a red/white boundary reads darker than the mean of the linear colours), float
 pixels are already linear; Straight and Premultiplied alpha are stored premultiplied (associated; a byte
 image in its sRGB bytes, as Cycles' colour bake shows), and the Color output is that premultiplied colour
-unless the node's Alpha output is linked too (then the straight colour); Channel Packed reads the channels as they are; None reads alpha 1. Closest and Linear are kept;
-Cubic and Smart read as Linear (noted). A missing image reads Cycles' magenta (1, 0, 1) with a note; a
+unless the node's Alpha output is linked too (then the straight colour); Channel Packed reads the channels as they are; None reads alpha 1. Closest, Linear and Cubic
+are kept; Smart reads as Cubic, as in Cycles. A missing image reads Cycles' magenta (1, 0, 1) with a note; a
 packed one is read from the .blend (noted). UDIM images are read tile by tile from their files.
 
 Any other node in the albedo's path (a procedural texture, a Math node, an attribute, ...) is not
@@ -163,7 +163,7 @@ class Registry:
 
     def image(self, node, associated) -> int:
         image = node.image
-        interp = node.interpolation
+        interp = "Cubic" if node.interpolation == "Smart" else node.interpolation  # Cycles' Smart is Cubic
         if interp not in tx.INTERPOLATIONS:
             self.notes.add(f"image '{image.name}': {interp} interpolation is read as Linear")
             interp = "Linear"

@@ -76,7 +76,7 @@ def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv(
     with pytest.raises(tx.TextureError):
         tx.Image("bad", np.zeros((2, 2, 3), np.float32))
     with pytest.raises(tx.TextureError):
-        tx.Image("bad", np.zeros((2, 2, 4), np.float32), interpolation="Cubic")
+        tx.Image("bad", np.zeros((2, 2, 4), np.float32), interpolation="Smart")
 
 
 def _two_triangle_surfaces():
@@ -361,6 +361,13 @@ def _case_material(case):
             d = n.new("ShaderNodeBsdfDiffuse")
             links.new(t.outputs["Color"], d.inputs["Color"])
             return d.outputs[0]
+    elif case in ("cubic_float", "smart_srgb"):
+        img = _image("I7", 7, 6, seed=7, float_buffer=case == "cubic_float")
+
+        def build(n, links):
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(_tex(n, img, case.split("_")[0].title(), "REPEAT").outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
     return _material(case, build)
 
 
@@ -378,7 +385,7 @@ def _cycles_color(U, bpy, obj, name="CyclesColor"):
 
 
 CASES = ["srgb_linear_repeat_premultiplied", "noncolor_closest_extend", "float_linear_clip",
-         "principled_alpha_mirror", "mix_nodes", "mapping_nodes"]
+         "principled_alpha_mirror", "mix_nodes", "mapping_nodes", "cubic_float", "smart_srgb"]
 
 
 @pytest.mark.usefixtures("registered")
@@ -402,7 +409,7 @@ def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
     ours = np.stack([np.bincount(mesh.corner_verts, mesh.corner_albedo[:, k], V) for k in range(3)], 1) / cnt
     # Byte pixels: one step (1/255) of a stored sRGB value is at most 0.0094 of linear colour (at 1), and
     # Blender rounds premultiplied bytes; float pixels: float32 rounding.
-    np.testing.assert_allclose(ours, cyc, atol=2e-4 if case.startswith("float") else 0.01)
+    np.testing.assert_allclose(ours, cyc, atol=2e-4 if "float" in case else 0.01)
     assert cyc.std(axis=0).min() > 0.01  # the texture varies over the plane: the comparison has teeth
     if case == "srgb_linear_repeat_premultiplied":
         # COMBINED through the operator: a sun of strength pi gives E/pi = 1, so the bake reads the albedo.

@@ -8,8 +8,9 @@ Expressions. A colour (albedo, emission, transparency) is a sum of terms, each a
 times a product of lookups: ``[(coef (3,), (k1, k2, ...)), ...]``. A lookup reads one channel set of one
 source at a hit (triangle + barycentrics):
 
-- an image (``Image``) through one of the scene's UV maps: ``rgb`` (3 channels), ``alpha`` or ``gray``
-  (Rec. 709 luminance of rgb, Blender's colour-to-float conversion);
+- an image (``Image``) through one of the scene's UV maps, optionally moved by an affine map (Mapping
+  nodes): ``rgb`` (3 channels), ``alpha`` or ``gray`` (Rec. 709 luminance of rgb, Blender's colour-to-float
+  conversion);
 - per-corner colours of the triangles (``corner``): rgb interpolated with the barycentrics (what a Cycles
   vertex bake of the material's colour gives, see operators/materials.py).
 
@@ -23,7 +24,7 @@ the four nearest pixel centres (x = u W - 1/2). Cubic and Smart are read as Line
 it). Extension: ``REPEAT`` wraps, ``EXTEND`` clamps to the border pixel, ``CLIP`` reads 0 outside the image
 (each of the four pixels of a bilinear read, so the border fades over half a pixel), ``MIRROR`` reflects.
 UDIM tiles: ``Image.tiles`` maps tile numbers (1001 + floor(u) + 10 floor(v)) to pixels, each read at the
-fractional part of the UV; a missing tile reads 0. Pixels are linear RGBA (the Blender side converts the
+fractional part of the UV with the image's extension; a tile the image lacks reads magenta, as in Cycles. Pixels are linear RGBA (the Blender side converts the
 colour space and applies the alpha mode first), except byte sRGB images: Cycles interpolates their sRGB
 values and converts after (``Image.srgb``), which is what a red/white tile boundary shows.
 """
@@ -37,6 +38,7 @@ INTERPOLATIONS = ("Closest", "Linear")
 EXTENSIONS = ("REPEAT", "EXTEND", "CLIP", "MIRROR")
 CHANNELS = ("rgb", "alpha", "gray")
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Blender's default (Rec. 709) colour-to-float weights
+MISSING = (1.0, 0.0, 1.0, 1.0)  # Cycles' colour for an image (or a UDIM tile) it cannot read
 
 
 class TextureError(ValueError):
@@ -48,7 +50,7 @@ class Image:
     """Linear RGBA pixels (H, W, 4), row 0 at the bottom (v = 0), and how to read them."""
 
     name: str
-    pixels: np.ndarray | None  # (H, W, 4) float32; None for a UDIM image (see tiles)
+    pixels: np.ndarray | None  # (H, W, 4) float32, or uint8 (byte images: value / 255); None for UDIM (tiles)
     interpolation: str = "Linear"
     extension: str = "REPEAT"
     tiles: dict | None = None  # UDIM: tile number -> (H, W, 4) pixels
@@ -65,7 +67,7 @@ class Image:
         for px in ([self.pixels] if self.pixels is not None else []) + list((self.tiles or {}).values()):
             if px.ndim != 3 or px.shape[2] != 4 or px.shape[0] < 1 or px.shape[1] < 1:
                 raise TextureError(f"image '{self.name}': pixels must be (H, W, 4), not {px.shape}")
-            if not np.all(np.isfinite(px)):
+            if px.dtype != np.uint8 and not np.all(np.isfinite(px)):
                 raise TextureError(f"image '{self.name}' has NaN or infinite pixels")
         if self.pixels is None and not self.tiles:
             raise TextureError(f"image '{self.name}' has no pixels")
@@ -82,12 +84,13 @@ class Image:
         """Mean linear RGBA over the pixels (all tiles)."""
         parts = [self.pixels] if self.pixels is not None else list(self.tiles.values())
         n = sum(p.shape[0] * p.shape[1] for p in parts)
-        return sum(self.decode(p.reshape(-1, 4).astype(np.float64)).sum(axis=0) for p in parts) / n
+        return sum(self.decode(p.reshape(-1, 4).astype(np.float64) * (1 / 255 if p.dtype == np.uint8 else 1.0))
+                   .sum(axis=0) for p in parts) / n
 
 
 def srgb_to_linear(c):
     c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
 
 
 def _wrap(i, n, extension):
@@ -104,29 +107,37 @@ def _wrap(i, n, extension):
 
 
 def _sample_pixels(px, uv, interpolation, extension):
+    if px.dtype == np.uint8:
+        return _sample_pixels_f(px, uv, interpolation, extension) * (1.0 / 255.0)
+    return _sample_pixels_f(px, uv, interpolation, extension)
+
+
+def _sample_pixels_f(px, uv, interpolation, extension):
     H, W = px.shape[:2]
+    flat = px.reshape(-1, 4)
     x, y = uv[:, 0] * W, uv[:, 1] * H
     if interpolation == "Closest":
         ix, mx = _wrap(np.floor(x).astype(np.int64), W, extension)
         iy, my = _wrap(np.floor(y).astype(np.int64), H, extension)
-        out = px[iy, ix].astype(np.float64)
+        out = flat.take(iy * W + ix, axis=0).astype(np.float64)
         if mx is not None:
             out *= (mx & my)[:, None]
         return out
     x, y = x - 0.5, y - 0.5
     x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    out = np.zeros((len(uv), 4))
-    for dx, wx in ((0, 1 - fx), (1, fx)):
-        ix, mx = _wrap(x0 + dx, W, extension)
-        for dy, wy in ((0, 1 - fy), (1, fy)):
-            iy, my = _wrap(y0 + dy, H, extension)
-            w = wx * wy
-            if mx is not None:
-                w = w * (mx & my)[:, None]
-            out += w * px[iy, ix]
-    return out
+    ix = [_wrap(x0, W, extension), _wrap(x0 + 1, W, extension)]
+    iy = [_wrap(y0, H, extension), _wrap(y0 + 1, H, extension)]
+    wx, wy = (1 - fx, fx), (1 - fy, fy)
+    out = np.zeros((len(uv), 4), dtype=np.float32)
+    for a in (0, 1):
+        for b in (0, 1):
+            w = wx[a] * wy[b]
+            if ix[a][1] is not None:
+                w = w * (ix[a][1] & iy[b][1])
+            out += w[:, None] * flat.take(iy[b][0] * W + ix[a][0], axis=0)
+    return out.astype(np.float64)
 
 
 def sample(image: Image, uv) -> np.ndarray:
@@ -137,16 +148,15 @@ def sample(image: Image, uv) -> np.ndarray:
     fu, fv = np.floor(uv[:, 0]), np.floor(uv[:, 1])
     tile = (1001 + fu + 10 * fv).astype(np.int64)
     local = uv - np.column_stack([fu, fv])
-    out = np.zeros((len(uv), 4))
+    out = np.tile(np.array(MISSING, dtype=np.float64), (len(uv), 1))  # a tile the image lacks: as Cycles
     ok_u = (fu >= 0) & (fu < 10) & (fv >= 0)
     for t in np.unique(tile[ok_u]):
         px = image.tiles.get(int(t))
         if px is None:
             continue
         m = ok_u & (tile == t)
-        out[m] = _sample_pixels(px, local[m], image.interpolation,
-                                "EXTEND" if image.extension == "REPEAT" else image.extension)
-    return image.decode(out)
+        out[m] = image.decode(_sample_pixels(px, local[m], image.interpolation, image.extension))
+    return out
 
 
 @dataclass(frozen=True)
@@ -158,6 +168,9 @@ class Lookup:
     source: int
     uv: int = 0
     channel: str = "rgb"
+    # Image lookups: the texture coordinates are (a u + b v + c, d u + e v + f) for affine (a, b, c, d, e, f)
+    # (Mapping nodes before the image); () reads the UV as it is.
+    affine: tuple = ()
 
 
 # -- expressions: lists of (coef (3,), lookups tuple) -------------------------
@@ -246,9 +259,9 @@ class Surfaces:
         self.materials = list(materials)
         self.tri_material = np.asarray(tri_material, dtype=np.int64).reshape(-1)
         T = len(self.tri_material)
-        self.tri_uv = np.asarray(tri_uv, dtype=np.float64).reshape(-1, T, 3, 2)
+        self.tri_uv = np.asarray(tri_uv, dtype=np.float32).reshape(-1, T, 3, 2)  # Blender's own precision
         self.corner_colors = (None if corner_colors is None else
-                              np.asarray(corner_colors, dtype=np.float64).reshape(-1, T, 3, 3))
+                              np.asarray(corner_colors, dtype=np.float32).reshape(-1, T, 3, 3))
         for lk in self.lookups:
             if lk.channel not in CHANNELS:
                 raise TextureError(f"unknown lookup channel {lk.channel!r}")
@@ -295,6 +308,9 @@ class Surfaces:
         if lk.kind == "corner":
             return np.einsum("ij,ijk->ik", bary, self.corner_colors[lk.source][prim])
         uv = np.einsum("ij,ijk->ik", bary, self.tri_uv[lk.uv][prim])
+        if lk.affine:
+            A = np.asarray(lk.affine, dtype=np.float64).reshape(2, 3)
+            uv = uv @ A[:, :2].T + A[:, 2]
         rgba = sample(self.images[lk.source], uv)
         if lk.channel == "rgb":
             return rgba[:, :3]
@@ -317,7 +333,7 @@ class Surfaces:
             cache = {}
             acc = np.zeros((len(sel), 3))
             for coef, factors in getattr(self.materials[mi], what):
-                v = np.broadcast_to(coef, (len(sel), 3)).copy()
+                v = coef
                 for k in factors:
                     if k not in cache:
                         cache[k] = self._read(k, p, b)
@@ -368,7 +384,8 @@ class Surfaces:
             imgs.append({"name": im.name, "interpolation": im.interpolation, "extension": im.extension,
                          "tiles": tiles, "srgb": im.srgb})
         mats = [{w: [[c.tolist(), list(f)] for c, f in getattr(m, w)] for w in self.WHAT} for m in self.materials]
-        meta = {"images": imgs, "lookups": [[lk.kind, lk.source, lk.uv, lk.channel] for lk in self.lookups],
+        meta = {"images": imgs, "lookups": [[lk.kind, lk.source, lk.uv, lk.channel, list(lk.affine)]
+                                            for lk in self.lookups],
                 "materials": mats}
         return meta, arrays
 
@@ -379,7 +396,7 @@ class Surfaces:
             tiles = None if d["tiles"] is None else {t: arrays[f"{prefix}_img{i}_t{t}"] for t in d["tiles"]}
             images.append(Image(d["name"], arrays[f"{prefix}_img{i}"] if tiles is None else None,
                                 d["interpolation"], d["extension"], tiles, d["srgb"]))
-        lookups = [Lookup(k, int(s), int(u), c) for k, s, u, c in meta["lookups"]]
+        lookups = [Lookup(k, int(s), int(u), c, tuple(float(x) for x in a)) for k, s, u, c, a in meta["lookups"]]
         mats = [SurfaceMaterial(*([(np.asarray(c, dtype=np.float64), tuple(f)) for c, f in m[w]]
                                   for w in cls.WHAT)) for m in meta["materials"]]
         return cls(images, lookups, mats, arrays[f"{prefix}_tri_material"], arrays[f"{prefix}_tri_uv"],

@@ -63,14 +63,20 @@ def test_byte_srgb_images_interpolate_before_decoding_and_udim_tiles_pick_by_uv(
     # Half way: the sRGB values are averaged, then decoded (what Cycles' colour bake reads at a tile edge).
     assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.45)), abs=1e-6)
     assert tx.sample(img, [[0.25, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.8)), abs=1e-6)
+    # Byte images are kept as bytes: value / 255.
+    b = tx.Image("b", np.array([[[204, 204, 204, 255], [51, 51, 51, 255]]], np.uint8), "Linear", "EXTEND",
+                 srgb=True)
+    assert tx.sample(b, [[0.5, 0.5]])[0, 0] == pytest.approx(float(tx.srgb_to_linear(0.5)), abs=1e-6)
+    assert b.mean()[0] == pytest.approx(float(tx.srgb_to_linear(0.8) + tx.srgb_to_linear(0.2)) / 2, abs=1e-6)
     tiles = {1001: _img([[0.1]]).pixels, 1002: _img([[0.2]]).pixels, 1011: _img([[0.3]]).pixels}
     img = tx.Image("udim", None, "Closest", "REPEAT", tiles)
-    v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])[:, 0]
-    np.testing.assert_allclose(v, [0.1, 0.2, 0.3, 0.0])
+    v = tx.sample(img, [[0.5, 0.5], [1.5, 0.5], [0.5, 1.5], [2.5, 0.5]])
+    np.testing.assert_allclose(v[:, 0], [0.1, 0.2, 0.3, 1.0])
+    np.testing.assert_allclose(v[3], tx.MISSING)  # a tile the image lacks: Cycles' magenta
     with pytest.raises(tx.TextureError):
         tx.Image("bad", np.zeros((2, 2, 3), np.float32))
     with pytest.raises(tx.TextureError):
-        tx.Image("bad", np.zeros((2, 2, 4), np.float32), interpolation="Cubic")
+        tx.Image("bad", np.zeros((2, 2, 4), np.float32), interpolation="Smart")
 
 
 def _two_triangle_surfaces():
@@ -79,9 +85,10 @@ def _two_triangle_surfaces():
     rgba[0, 0] = (1.0, 0.0, 0.0, 0.25)
     rgba[0, 1] = (0.0, 1.0, 0.0, 0.75)
     img = tx.Image("rg", rgba, "Closest", "REPEAT")
-    lookups = [tx.Lookup("image", 0, 0, "rgb"), tx.Lookup("image", 0, 0, "alpha")]
+    lookups = [tx.Lookup("image", 0, 0, "rgb"), tx.Lookup("image", 0, 0, "alpha"),
+               tx.Lookup("image", 0, 0, "rgb", (-1.0, 0.0, 1.0, 0.0, 1.0, 0.0))]  # u -> 1 - u (a Mapping)
     albedo = tx.simplify(tx.add(tx.mul(tx.one_minus(tx.lookup(1)), tx.lookup(0)), tx.const(0.1)))
-    mat = tx.SurfaceMaterial(albedo, [], tx.one_minus(tx.lookup(1)))
+    mat = tx.SurfaceMaterial(albedo, tx.lookup(2), tx.one_minus(tx.lookup(1)))
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
     return tx.Surfaces([img], lookups, [mat], [0, 0], uv[None])
 
@@ -93,6 +100,7 @@ def test_expressions_expand_products_and_survive_the_job_file(tmp_path):
     b = np.array([[0.2, 0.7, 0.1]])
     np.testing.assert_allclose(surf.evaluate("albedo", [0], b)[0], [0.1, 0.25 + 0.1, 0.1])
     np.testing.assert_allclose(surf.evaluate("transparency", [0], b)[0], [0.25] * 3)
+    np.testing.assert_allclose(surf.evaluate("emission", [0], b)[0], [1.0, 0.0, 0.0])  # mirrored: the left pixel
     # uv (0.2, 0.3) on triangle 1: the left pixel (red, alpha 0.25).
     b1 = np.array([[0.5, 0.2, 0.3]])  # uv = 0.2 (1,1) + 0.3 (0,1) = (0.2, 0.5)
     np.testing.assert_allclose(surf.evaluate("albedo", [1], b1)[0], [0.75 + 0.1, 0.1, 0.1])
@@ -332,6 +340,34 @@ def _case_material(case):
             links.new(n.new("ShaderNodeEmission").outputs[0], ms.inputs[1])
             links.new(d.outputs[0], ms.inputs[2])
             return ms.outputs[0]
+    elif case == "mapping_nodes":
+        img = _image("I6", 6, 5, seed=6)
+
+        def build(n, links):
+            uvmap = n.new("ShaderNodeUVMap")
+            a = n.new("ShaderNodeMapping")
+            a.inputs["Location"].default_value = (0.1, -0.2, 0.3)
+            a.inputs["Rotation"].default_value = (0.3, -0.2, 0.5)
+            a.inputs["Scale"].default_value = (1.5, 0.7, 2.0)
+            b = n.new("ShaderNodeMapping")
+            b.vector_type = "TEXTURE"
+            b.inputs["Location"].default_value = (0.05, 0.1, 0.0)
+            b.inputs["Rotation"].default_value = (0.0, 0.0, -0.4)
+            b.inputs["Scale"].default_value = (0.8, 1.2, 1.0)
+            links.new(uvmap.outputs["UV"], a.inputs["Vector"])
+            links.new(a.outputs["Vector"], b.inputs["Vector"])
+            t = _tex(n, img, "Linear", "MIRROR")
+            links.new(b.outputs["Vector"], t.inputs["Vector"])
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(t.outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
+    elif case in ("cubic_float", "smart_srgb"):
+        img = _image("I7", 7, 6, seed=7, float_buffer=case == "cubic_float")
+
+        def build(n, links):
+            d = n.new("ShaderNodeBsdfDiffuse")
+            links.new(_tex(n, img, case.split("_")[0].title(), "REPEAT").outputs["Color"], d.inputs["Color"])
+            return d.outputs[0]
     return _material(case, build)
 
 
@@ -349,7 +385,7 @@ def _cycles_color(U, bpy, obj, name="CyclesColor"):
 
 
 CASES = ["srgb_linear_repeat_premultiplied", "noncolor_closest_extend", "float_linear_clip",
-         "principled_alpha_mirror", "mix_nodes"]
+         "principled_alpha_mirror", "mix_nodes", "mapping_nodes", "cubic_float", "smart_srgb"]
 
 
 @pytest.mark.usefixtures("registered")
@@ -373,7 +409,7 @@ def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
     ours = np.stack([np.bincount(mesh.corner_verts, mesh.corner_albedo[:, k], V) for k in range(3)], 1) / cnt
     # Byte pixels: one step (1/255) of a stored sRGB value is at most 0.0094 of linear colour (at 1), and
     # Blender rounds premultiplied bytes; float pixels: float32 rounding.
-    np.testing.assert_allclose(ours, cyc, atol=2e-4 if case.startswith("float") else 0.01)
+    np.testing.assert_allclose(ours, cyc, atol=2e-4 if "float" in case else 0.01)
     assert cyc.std(axis=0).min() > 0.01  # the texture varies over the plane: the comparison has teeth
     if case == "srgb_linear_repeat_premultiplied":
         # COMBINED through the operator: a sun of strength pi gives E/pi = 1, so the bake reads the albedo.
@@ -727,3 +763,63 @@ def test_combined_lightmap_reads_the_albedo_at_each_texel_as_cycles_does():
     assert keep.sum() > 100
     np.testing.assert_allclose(got[keep], cyc[keep], atol=0.01)
     assert cyc[keep].std(axis=0).min() > 0.03
+
+
+@pytest.mark.usefixtures("registered")
+def test_missing_and_packed_images_get_a_note_and_read_as_cycles_reads_them():
+    """A missing image file reads Cycles' magenta (1, 0, 1) and says so; a packed one says it is packed."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    missing = bpy.data.images.new("Missing", 4, 4)
+    missing.source, missing.filepath = "FILE", "/nonexistent/missing.png"
+    missing.reload()
+    packed = _image("Packed", 4, 4)
+    planes = []
+    for i, img in enumerate((missing, packed)):
+        p = U.grid_plane(f"P{i}", size=1.0, cuts=2, location=(2 * i, 0, 0))
+        p.data.materials.clear()
+        p.data.materials.append(_image_diffuse(f"M{i}", img))
+        U.set_uvs(p, lambda co, fc: co[:, :2] + 0.5)
+        planes.append(p)
+    cyc = _cycles_color(U, bpy, planes[0])
+    notes = set()
+    mats = SceneMaterials("FULL", notes)
+    mesh = extract_bake_mesh(planes[0], bpy.context.evaluated_depsgraph_get(), mats)
+    extract_bake_mesh(planes[1], bpy.context.evaluated_depsgraph_get(), mats)
+    np.testing.assert_allclose(cyc, 1 - np.array([[0, 1, 0]]) + 0 * cyc)
+    np.testing.assert_allclose(mesh.corner_albedo, 1 - np.array([[0, 1, 0]]) + 0 * mesh.corner_albedo)
+    assert any("'Missing' has no pixels" in n and "magenta" in n for n in notes), notes
+    assert any("'Packed' is packed" in n for n in notes), notes
+
+
+@pytest.mark.usefixtures("registered")
+def test_udim_tiles_are_read_tile_by_tile_as_cycles_reads_them(tmp_path):
+    """Three UDIM tiles on disk (1001, 1002, 1011) under UVs reaching into tile 1012, which the image lacks
+    (Cycles reads magenta there): the albedo per vertex is Cycles' Color bake to a byte step."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    rng = np.random.default_rng(0)
+    for t in (1001, 1002, 1011):
+        im = bpy.data.images.new(f"t{t}", 5, 4, alpha=True)
+        im.pixels.foreach_set(rng.random(5 * 4 * 4).astype(np.float32))
+        im.filepath_raw, im.file_format = str(tmp_path / f"tile.{t}.png"), "PNG"
+        im.save()
+    img = bpy.data.images.load(str(tmp_path / "tile.1001.png"))
+    img.source = "TILED"
+    assert sorted(t.number for t in img.tiles) == [1001, 1002, 1011]
+    plane = U.grid_plane(size=2.0, cuts=23)
+    plane.data.materials.clear()
+    plane.data.materials.append(_image_diffuse("Udim", img))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0 * 1.9)
+    cyc = _cycles_color(U, bpy, plane)
+    mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), SceneMaterials("FULL", set()))
+    V = len(mesh.positions)
+    cnt = np.bincount(mesh.corner_verts, minlength=V)[:, None]
+    ours = np.stack([np.bincount(mesh.corner_verts, mesh.corner_albedo[:, k], V) for k in range(3)], 1) / cnt
+    np.testing.assert_allclose(ours, cyc, atol=0.01)
+    uv = (U.world_vertices(plane)[:, :2] + 1.0) / 2.0 * 1.9
+    assert np.allclose(cyc[(uv > 1.01).all(axis=1)], [1, 0, 1])  # tile 1012: magenta in both

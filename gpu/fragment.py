@@ -41,6 +41,9 @@ from .prep import Prepared
 
 
 
+# Clip chords per disc the ray-disc kernel takes (one texture each; clipping.py makes at most 4).
+MAX_CHORDS = 4
+
 def _levels(n, f, clamp):
     """Reductions of the counting pyramid along an axis of n texels, ``f`` per step (x: min(f, w))."""
     k = 0
@@ -129,7 +132,11 @@ class _Engine:
         # Per-disc reach (in the centre texture's w) and clip chord (a texture of its own), as in
         # estimate.py's predicate; the kernel is compiled without them when the bake has none.
         self.reach = prep.reach is not None
-        self.clip = prep.clip is not None
+        # Clip chords per disc (estimate.validate_clip gives (M, K, 4); one texture per chord, K <= MAX_CHORDS).
+        self.clip = 0 if prep.clip is None else (1 if np.ndim(prep.clip) == 2 else int(np.shape(prep.clip)[1]))
+        if self.clip > MAX_CHORDS:
+            raise GPUUnavailable(f"the fragment mode takes at most {MAX_CHORDS} clip chords per disc, "
+                                 f"the bake has {self.clip}")
         self.G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
         # disc and power group, within the draw-buffer limit).
@@ -139,7 +146,7 @@ class _Engine:
         need = {"draw buffers (power groups of the scatter, the disc split's 4 outputs)": (max(self.G, 4),
                                                                                           draw_buffers),
                 "vertex texture units (the scatter)": (1 + self.G * self.dpf, int(limits.max_vertex_texture_units)),
-                "texture units (the ray-disc kernel)": (7 + self.G, units)}
+                "texture units (the ray-disc kernel)": (6 + max(self.clip, 1) + self.G, units)}
         for what, (n, have) in need.items():
             if n > have:
                 raise GPUUnavailable(f"the fragment mode needs {n} {what} for {prep.C} power channels; the "
@@ -167,7 +174,7 @@ class _Engine:
             "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V, WITH_RAYS=1, **local),
             "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", version=V, **local),
             "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf,
-                                   REACH=int(self.reach), CLIP=int(self.clip), **local),
+                                   REACH=int(self.reach), CLIP=self.clip, **local),
             "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", version=V, GROUPS=self.G, DPF=self.dpf),
         }
 
@@ -465,9 +472,9 @@ class _Engine:
                 rays.tex.use(1)
                 self.disc_c.use(2)
                 self.disc_n.use(3)
-                if self.clip:
-                    self.disc_u.use(6 + G)
-                    self.set(rd, "disc_clip", 6 + G)
+                for k, tex in enumerate(self.disc_u):
+                    tex.use(6 + G + k)
+                    self.set(rd, f"disc_clip{k}", 6 + G + k)
                 self.set(rd, "reach_min_cos", self.prep.reach_min_cos)
                 lo_t.use(4)
                 ld_t.use(5)
@@ -555,8 +562,8 @@ class _Engine:
         self.energy = [self.upload(P32[:, 4 * g:4 * g + 4], 4, DW) for g in range(G)]
         reach = np.zeros((p.M, 1), np.float32) if p.reach is None else p.reach.astype(np.float32)[:, None]
         self.disc_c = self.upload(np.concatenate([p.c, reach], axis=1), 4, DW)
-        if self.clip:
-            self.disc_u = self.upload(p.clip.astype(np.float32), 4, DW)
+        clip = None if p.clip is None else np.asarray(p.clip, np.float32).reshape(p.M, -1, 4)
+        self.disc_u = [] if clip is None else [self.upload(clip[:, k], 4, DW) for k in range(clip.shape[1])]
         self.disc_n = self.upload(np.concatenate([p.n, p.r[:, None]], axis=1), 4, DW)
         hM = max(1, math.ceil(p.M / DW))
         self.result = [self.tex(DW, hM, 4, "f4", np.zeros(DW * hM * 4, np.float32).tobytes()) for _ in range(G)]

@@ -260,10 +260,12 @@ def test_dark_room_behind_a_thin_wall_is_exactly_dark():
         assert np.all(v == 0), (name, np.count_nonzero(v.any(axis=1)), v.max())
 
 
-def test_gpu_compute_counts_every_chord_as_the_reference():
-    """Discs cut by up to three chords each (random, some unused): the GPU's compute mode counts the pairs
-    the float64 reference counts, within the float32 ambiguity band of test_gpu_estimate (each chord's
-    comparison has the radius test's error bound there)."""
+@pytest.mark.parametrize("mode,K", [("compute", 3), ("fragment", 3), ("fragment", 4)])
+def test_gpu_counts_every_chord_as_the_reference(mode, K):
+    """Discs cut by up to K chords each (random, some unused): the GPU's compute mode and the fragment mode
+    (the seed's design, one clip texture per chord) count the pairs the float64 reference counts, within the
+    float32 ambiguity band of test_gpu_estimate (each chord's comparison has the radius test's error
+    bound there)."""
     from test_gpu_estimate import check, reach_clip_scene, unit
     from detp_bake.gpu import context as gpu_context
     from detp_bake.gpu import estimate as gpu_estimate
@@ -276,13 +278,13 @@ def test_gpu_compute_counts_every_chord_as_the_reference():
     args, _, _ = reach_clip_scene(rng)
     n, r = args[5], args[6]
     M = len(r)
-    u = unit(rng.normal(size=(M, 3, 3)))
+    u = unit(rng.normal(size=(M, K, 3)))
     u = unit(u - np.einsum("mkj,mj->mk", u, n)[..., None] * n[:, None])
-    D = np.where(rng.random((M, 3)) < 0.7, rng.uniform(0.0, 1.0, (M, 3)) * r[:, None], 1e30)
+    D = np.where(rng.random((M, K)) < 0.7, rng.uniform(0.0, 1.0, (M, K)) * r[:, None], 1e30)
     clip = np.concatenate([u, D[..., None]], axis=2)
-    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", clip=clip)
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, clip=clip)
     tight, loose, brute = check(g, *args, clip=clip)
-    one = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="compute", clip=clip[:, :1]), *args,
+    one = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, clip=clip[:, :1]), *args,
                 clip=clip[:, :1])[2]
     assert (brute < one - 1e-9).sum() > 20  # the second and third chords cut what the first kept
     np.testing.assert_allclose(estimate_flux(*args, clip=clip), brute, rtol=1e-12, atol=1e-12)

@@ -13,7 +13,7 @@
 // 1.7x slower on llvmpipe, the dependent fetch in the branch).
 // With REACH, a disc's reach (disc_c.w) carries a segment on past its end by
 // reach / max(-d.n, reach_min_cos); with CLIP, a crossing counts only on the
-// disc's side of its clip chord, dot(p - c, u) <= D (disc_clip: u, D).
+// disc's side of each of its CLIP clip chords, dot(p - c, u_k) <= D_k (disc_clip0..3: u, D).
 // Defines: GROUPS (power channels in groups of 4), DPF (discs per fragment),
 // LOCAL_ENERGY, REACH, CLIP.
 uniform isampler2D disc_list;
@@ -34,7 +34,18 @@ uniform int data_w;
 uniform int data_shift;       // log2(data_w): widths are powers of two, and
                               // integer division is scalar code on a CPU rasteriser
 uniform sampler2D disc_c;     // centre + reach
-uniform sampler2D disc_clip;  // clip chord (u, D), with CLIP
+#if CLIP > 0
+uniform sampler2D disc_clip0;  // clip chords (u, D), one texture per chord
+#endif
+#if CLIP > 1
+uniform sampler2D disc_clip1;
+#endif
+#if CLIP > 2
+uniform sampler2D disc_clip2;
+#endif
+#if CLIP > 3
+uniform sampler2D disc_clip3;
+#endif
 uniform float reach_min_cos;
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
@@ -55,7 +66,7 @@ void main() {
     float reach[DPF];
 #endif
 #if CLIP
-    vec4 cl[DPF];
+    vec4 cl[DPF * CLIP];
 #endif
     vec4 acc[GROUPS * DPF];
     for (int g = 0; g < GROUPS * DPF; ++g) acc[g] = vec4(0.0);
@@ -70,7 +81,7 @@ void main() {
         reach[d] = 0.0;
 #endif
 #if CLIP
-        cl[d] = vec4(0.0, 0.0, 0.0, 1e30);
+        for (int k = 0; k < CLIP; ++k) cl[d * CLIP + k] = vec4(0.0, 0.0, 0.0, 1e30);
 #endif
         if (gi < n_groups && k < n_discs) {
             int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
@@ -80,8 +91,17 @@ void main() {
 #if REACH
             reach[d] = cw.w;
 #endif
-#if CLIP
-            cl[d] = texelFetch(disc_clip, q, 0);
+#if CLIP > 0
+            cl[d * CLIP] = texelFetch(disc_clip0, q, 0);
+#endif
+#if CLIP > 1
+            cl[d * CLIP + 1] = texelFetch(disc_clip1, q, 0);
+#endif
+#if CLIP > 2
+            cl[d * CLIP + 2] = texelFetch(disc_clip2, q, 0);
+#endif
+#if CLIP > 3
+            cl[d * CLIP + 3] = texelFetch(disc_clip3, q, 0);
 #endif
             vec4 nr = texelFetch(disc_n, q, 0);
             n[d] = nr.xyz;
@@ -109,7 +129,8 @@ void main() {
                 float lim = ow.w;
 #endif
 #if CLIP
-                bool side = dot(e, cl[d].xyz) <= cl[d].w;
+                bool side = true;
+                for (int k = 0; k < CLIP; ++k) side = side && (dot(e, cl[d * CLIP + k].xyz) <= cl[d * CLIP + k].w);
 #else
                 bool side = true;
 #endif

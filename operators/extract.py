@@ -230,8 +230,16 @@ def extract_scene(depsgraph, *, notes: set | None = None, materials: SceneMateri
     mats.notes = notes
     mats.reg.notes = notes
     if mats.mode == "FULL" and mats.context is not None:
-        todo = [inst.object for inst in depsgraph.object_instances
-                if inst.object.type == "MESH" and not _hidden_from_render(inst.object)]
+        # The original objects: an instance's evaluated object is valid only while the iteration is on it
+        # (a collection instance's copies are freed after; reading them later crashed Blender).
+        todo, seen = [], set()
+        for inst in depsgraph.object_instances:
+            ob = inst.object
+            if ob.type == "MESH" and not _hidden_from_render(ob):
+                orig = ob.original
+                if orig.name_full not in seen:
+                    seen.add(orig.name_full)
+                    todo.append(orig)
         if any(mats.needs_cycles(o) for o in todo):
             mats.bake_cycles_colors(todo)
             depsgraph = mats.context.evaluated_depsgraph_get()

@@ -160,7 +160,14 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
         clip = np.asarray(clip)
         if clip.ndim <= p.ndim:  # one chord per disc, (..., 4)
             clip = clip[..., None, :]
-        ok &= np.all(np.einsum("...i,...ki->...k", p, clip[..., :3]) <= clip[..., 3], axis=-1)
+        if np.ndim(ok) == 0:
+            ok &= bool(np.all(np.einsum("i,ki->k", p, clip[..., :3]) <= clip[..., 3]))
+        else:
+            # Only the pairs that passed the rest (a few of the candidates) take the chord tests.
+            sel = np.nonzero(ok)
+            cs = np.broadcast_to(clip, ok.shape + clip.shape[-2:])[sel]
+            ps = np.broadcast_to(p, ok.shape + (3,))[sel]
+            ok[sel] = np.all(np.einsum("ni,nki->nk", ps, cs[..., :3]) <= cs[..., 3], axis=1)
     return ok
 
 

@@ -20,8 +20,8 @@ sums are expanded, so ``(1 - alpha) * base`` is two terms.
 
 Image lookup, as Cycles does it (``sample``): pixel (x, y) covers u in [x, x+1)/W, v in [y, y+1)/H with
 row 0 at v = 0; ``Closest`` reads the pixel holding the point, ``Linear`` interpolates bilinearly between
-the four nearest pixel centres (x = u W - 1/2). Cubic and Smart are read as Linear (the Blender side notes
-it). Extension: ``REPEAT`` wraps, ``EXTEND`` clamps to the border pixel, ``CLIP`` reads 0 outside the image
+the four nearest pixel centres (x = u W - 1/2), ``Cubic`` weights the sixteen nearest with the uniform cubic
+B-spline (Cycles' bicubic; Smart is read as Cubic, as Cycles does). Extension: ``REPEAT`` wraps, ``EXTEND`` clamps to the border pixel, ``CLIP`` reads 0 outside the image
 (each of the four pixels of a bilinear read, so the border fades over half a pixel), ``MIRROR`` reflects.
 UDIM tiles: ``Image.tiles`` maps tile numbers (1001 + floor(u) + 10 floor(v)) to pixels, each read at the
 fractional part of the UV with the image's extension; a tile the image lacks reads magenta, as in Cycles. Pixels are linear RGBA (the Blender side converts the
@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-INTERPOLATIONS = ("Closest", "Linear")
+INTERPOLATIONS = ("Closest", "Linear", "Cubic")
 EXTENSIONS = ("REPEAT", "EXTEND", "CLIP", "MIRROR")
 CHANNELS = ("rgb", "alpha", "gray")
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Blender's default (Rec. 709) colour-to-float weights
@@ -125,6 +125,8 @@ def _sample_pixels_f(px, uv, interpolation, extension):
         return out
     x, y = x - 0.5, y - 0.5
     x0, y0 = np.floor(x), np.floor(y)
+    if interpolation == "Cubic":
+        return _cubic(flat, W, H, x - x0, y - y0, x0.astype(np.int64), y0.astype(np.int64), extension)
     fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
     ix = [_wrap(x0, W, extension), _wrap(x0 + 1, W, extension)]
@@ -138,6 +140,26 @@ def _sample_pixels_f(px, uv, interpolation, extension):
                 w = w * (ix[a][1] & iy[b][1])
             out += w[:, None] * flat.take(iy[b][0] * W + ix[a][0], axis=0)
     return out.astype(np.float64)
+
+
+def _bspline(t):
+    """The four weights of the uniform cubic B-spline at fraction t (pixels -1, 0, 1, 2), Cycles' bicubic."""
+    t2, t3 = t * t, t * t * t
+    return ((1 - 3 * t + 3 * t2 - t3) / 6, (4 - 6 * t2 + 3 * t3) / 6, (1 + 3 * t + 3 * t2 - 3 * t3) / 6, t3 / 6)
+
+
+def _cubic(flat, W, H, fx, fy, x0, y0, extension):
+    wx, wy = _bspline(fx), _bspline(fy)
+    out = np.zeros((len(fx), 4))
+    for a in range(4):
+        ix, mx = _wrap(x0 + a - 1, W, extension)
+        for b in range(4):
+            iy, my = _wrap(y0 + b - 1, H, extension)
+            w = wx[a] * wy[b]
+            if mx is not None:
+                w = w * (mx & my)
+            out += w[:, None] * flat.take(iy * W + ix, axis=0)
+    return out
 
 
 def sample(image: Image, uv) -> np.ndarray:

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 
 import numpy as np
 
@@ -209,10 +210,9 @@ class Registry:
 
 # -- node graphs ---------------------------------------------------------------
 class _Ctx:
-    def __init__(self, registry, notes, unsupported):
+    def __init__(self, registry, notes):
         self.reg = registry
         self.notes = notes
-        self.unsupported_mode = unsupported
         self.unsupported: list[tuple[str, str]] = []  # (what, node)
         self.images: set[str] = set()
 
@@ -352,10 +352,10 @@ def _node_output(node, out, ctx, what, as_color):
         a = _value(_input(node, "A", kind=kind), ctx, what, as_color)
         b = _value(_input(node, "B", kind=kind), ctx, what, as_color)
         if node.clamp_factor:
-            fac = _clamped(fac, ctx, what)
+            fac = _clamped(fac)
         return _mix(node.blend_type, fac, a, b, node.data_type == "RGBA" and not as_color)
     if t == "MIX_RGB" and node.blend_type in ("MIX", "MULTIPLY"):
-        fac = _clamped(_value(node.inputs["Fac"], ctx, what, False), ctx, what)
+        fac = _clamped(_value(node.inputs["Fac"], ctx, what, False))
         a = _value(node.inputs["Color1"], ctx, what, as_color)
         b = _value(node.inputs["Color2"], ctx, what, as_color)
         return _mix(node.blend_type, fac, a, b, not as_color)
@@ -363,10 +363,12 @@ def _node_output(node, out, ctx, what, as_color):
                                                     if hasattr(node, "blend_type") else ""))
 
 
-def _clamped(expr, ctx, what):
+def _clamped(expr):
+    """A factor clamped to [0, 1]: exactly for a constant; a lookup of a byte image already is, a float
+    image's is left as it is."""
     if tx.is_constant(expr):
         return tx.const(np.clip(tx.constant_value(expr), 0.0, 1.0))
-    return expr  # lookups of images are in [0, 1] for byte images; float images are not clamped
+    return expr
 
 
 def _mix(blend, fac, a, b, to_gray):
@@ -425,7 +427,7 @@ def _shader(node, ctx, depth=0):
         if t == "ADD_SHADER":
             return tuple(tx.simplify(tx.add(parts[0][i], parts[1][i])) for i in range(3))
         fac = _value(node.inputs[0], ctx, "Mix Fac", False)
-        fac = _clamped(fac, ctx, "Mix Fac")
+        fac = _clamped(fac)
         return tuple(tx.simplify(tx.add(tx.mul(tx.one_minus(fac), parts[0][i]), tx.mul(fac, parts[1][i])))
                      for i in range(3))
     ctx.notes.add(f"shader '{node.bl_idname}' is not understood; treated as diffuse grey 0.8")
@@ -471,7 +473,7 @@ def material_info(mat, registry: Registry, unsupported="CYCLES") -> MaterialInfo
     src = _follow(out.inputs["Surface"]) if out is not None else None
     if src is None:
         return MaterialInfo([], [], [], {"no surface shader: black"}, registry=registry)
-    ctx = _Ctx(registry, notes, unsupported)
+    ctx = _Ctx(registry, notes)
     albedo, emission, transparency = _shader(src[0], ctx)
     needs = False
     for what, desc in ctx.unsupported:
@@ -482,9 +484,7 @@ def material_info(mat, registry: Registry, unsupported="CYCLES") -> MaterialInfo
             notes.add(f"{what}: {desc} is not evaluated here; the socket's own value is used")
     for name in sorted(ctx.images):
         notes.add(f"image '{name}' read at each point's UV")
-    info = MaterialInfo(albedo, emission, transparency, notes, needs, registry)
-    a, _, _ = info.flat()
-    return info
+    return MaterialInfo(albedo, emission, transparency, notes, needs, registry)
 
 
 def material_colors(mat):
@@ -600,8 +600,6 @@ def cycles_diffuse_colors(context, obj, notes):
             o.select_set(False)
         obj.select_set(True)
         vl.objects.active = obj
-        import time
-
         t = time.perf_counter()
         bpy.ops.object.bake(type="DIFFUSE", pass_filter={"COLOR"}, target="VERTEX_COLORS")
         attr = ca[TMP_ATTRIBUTE]
@@ -659,7 +657,7 @@ def world_radiance(world):
         notes.add(f"world shader '{node.bl_idname}' is not understood; the world is black")
         return np.zeros(3), notes
     reg = Registry(notes)
-    ctx = _Ctx(reg, notes, "VALUE")
+    ctx = _Ctx(reg, notes)
     color = reg.flat(_value(node.inputs["Color"], ctx, "World Color", True))
     strength = reg.flat(_value(node.inputs["Strength"], ctx, "World Strength", False))
     for what, desc in ctx.unsupported:

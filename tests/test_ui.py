@@ -219,7 +219,7 @@ def test_panel_draws_every_setting(monkeypatch):
         assert rec["ops"] == ["detp.bake"]
     assert set(rec["props"]) == {"quantity", "photons", "max_bounces", "seed", "radius", "target", "attribute",
                                  "backend", "quality", "time_budget", "write_noise", "radius_scale", "sampler",
-                                 "direct", "direct_samples"}
+                                 "direct", "direct_samples", "materials"}
     ctx.scene.detp.target = "IMAGE_TEXTURES"
     rec = draw_all(ctx)
     assert {"resolution", "output_dir", "uv_map", "margin", "texels_per_meter"} <= set(rec["props"])

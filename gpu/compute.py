@@ -67,15 +67,17 @@ def _disc_key(c, n, r, reach, clip, *params):
     return (h.hexdigest(),) + tuple(params)
 
 
-def _fits(limits, entries, cells, M, C):
+def _fits(limits, entries, cells, M, C, K=1):
+    """Whether a grid of these sizes fits, K clip chords per disc (the first inline, K - 1 in a buffer)."""
     b = BUDGET * limits.max_ssbo_bytes
-    return entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
+    return (entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
+            and M * max(K - 1, 0) * 16 <= b)
 
 
 SAMPLE = 1 << 16  # discs whose entries are counted when planning (footprint's stride), past twice this
 
 
-def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
+def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25, K=1):
     """The cell side for these discs: the volume rule's, or the smallest coarser one (x1.25 steps, up to
     a disc diameter) whose grid fits the storage-buffer limit; None if none does (page the discs).
 
@@ -97,7 +99,7 @@ def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
             entries = int(entries * 1.02)
             if abs(entries * ENTRY_BYTES - b) < 0.05 * b:
                 _, entries, cells = footprint(c, n, r, h, max_res, max_cells)
-        return _fits(limits, entries, cells, M, C)
+        return _fits(limits, entries, cells, M, C, K)
 
     # The volume rule's cell where it fits (every bake that did fit before keeps its grid); else the
     # coarsest: if that does not fit either, page at once. Then the finest step h0 grow^k that fits, by
@@ -120,7 +122,7 @@ def _max_cells(limits):
     return int(max(1, min(MAX_CELLS, BUDGET * limits.max_ssbo_bytes // CELL_BYTES - 1)))
 
 
-def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256):
+def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
     """Disc pages [(indices, cell side)] whose grids each fit the limits: all discs in one page where they
     fit, else halves split at the median centre along the longest axis, recursively (so a page covers a
     compact part of the scene and most rays miss its box)."""
@@ -128,7 +130,7 @@ def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256):
     pages, stack = [], [np.arange(len(c))]
     while stack:
         idx = stack.pop()
-        h = fit_cell_size(c[idx], n[idx], r[idx], C, limits, cells_per_disc, max_res)
+        h = fit_cell_size(c[idx], n[idx], r[idx], C, limits, cells_per_disc, max_res, K=K)
         if h is not None:
             pages.append((idx, h))
             continue
@@ -177,10 +179,11 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     entries[:, 8] = hi_p[j].view(np.float32)
     entries[:, 9] = j.astype(np.uint32).view(np.float32)
     entries[:, 10] = 0.0 if prep.reach is None else prep.reach.astype(np.float32)[j]
-    if prep.clip is None:
+    chords = _chords(prep)
+    if chords is None:
         entries[:, 15] = 1e30
     else:
-        entries[:, 12:16] = prep.clip.astype(np.float32)[j]
+        entries[:, 12:16] = chords[j, 0]
     val = (grid, entries, _normal_cones(grid, n64))
     size = entries.nbytes + val[2].nbytes + grid.cell_start.nbytes
     total = sum(v[1].nbytes + v[2].nbytes + v[0].cell_start.nbytes for v in cache.values())
@@ -190,6 +193,15 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     if size <= GRID_CACHE_BYTES:
         cache[key] = val
     return val
+
+
+def _chords(prep):
+    """The clip chords as float32 (M, K, 4), or None: the first is inline in each cell entry, the others
+    (K - 1 per disc, in disc order) in their own buffer, read only for a crossing inside the first."""
+    if prep.clip is None:
+        return None
+    c = np.asarray(prep.clip, np.float32)
+    return c[:, None, :] if c.ndim == 2 else c
 
 
 def _normal_cones(grid, n, margin=1e-4):
@@ -242,8 +254,11 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     lim = int(limits.max_ssbo_bytes)
     grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res, cell_size, _max_cells(limits),
                                              cache_key)
+    chords = _chords(prep)
+    extra = np.zeros((0, 4), np.float32) if chords is None else np.ascontiguousarray(chords[:, 1:]).reshape(-1, 4)
     for name, nbytes in (("grid entries", entries.nbytes), ("cell normal cones", cones.nbytes),
-                         ("cell starts", grid.cell_start.nbytes), ("flux accumulators", M * C * 8)):
+                         ("cell starts", grid.cell_start.nbytes), ("flux accumulators", M * C * 8),
+                         ("extra clip chords", extra.nbytes)):
         if nbytes > lim:
             raise GPUUnavailable(f"compute mode: the {name} take {nbytes:,} bytes, past the context's storage "
                                  f"buffer limit of {lim:,} bytes (page the discs: gpu.compute.plan_pages)")
@@ -282,12 +297,14 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
         buf(grid.cell_start.astype(np.uint32), 6)
         buf(entries, 7)
         buf(cones, 9)
+        buf(extra, 10)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["extra_end"].value = float(prep.extra_end)
         prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
+        prog["extra_chords"].value = 0 if chords is None else chords.shape[1] - 1
         T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
         for r0 in range(0, N, ray_chunk):
             sel = order[r0:r0 + ray_chunk]
@@ -352,7 +369,8 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
     plan = getattr(gc, "page_plan", None)
     if plan is None or plan[0] != key:
-        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res))
+        K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
+        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res, K))
     pages = plan[1]
     T["plan_s"] = T.get("plan_s", 0.0) + time.perf_counter() - t
     T["disc_pages"] = len(pages)

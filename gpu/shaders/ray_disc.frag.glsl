@@ -13,7 +13,9 @@
 // 1.7x slower on llvmpipe, the dependent fetch in the branch).
 // With REACH, a disc's reach (disc_c.w) carries a segment on past its end by
 // reach / max(-d.n, reach_min_cos); with CLIP, a crossing counts only on the
-// disc's side of its clip chord, dot(p - c, u) <= D (disc_clip: u, D).
+// disc's side of each of its CLIP clip chords, dot(p - c, u) <= D (disc_clip:
+// the first chord (u, D), held in registers; disc_more: the other CLIP - 1 per
+// disc in disc order, read only for a crossing inside the first).
 // Defines: GROUPS (power channels in groups of 4), DPF (discs per fragment),
 // LOCAL_ENERGY, REACH, CLIP.
 uniform isampler2D disc_list;
@@ -34,7 +36,8 @@ uniform int data_w;
 uniform int data_shift;       // log2(data_w): widths are powers of two, and
                               // integer division is scalar code on a CPU rasteriser
 uniform sampler2D disc_c;     // centre + reach
-uniform sampler2D disc_clip;  // clip chord (u, D), with CLIP
+uniform sampler2D disc_clip;  // first clip chord (u, D), with CLIP
+uniform sampler2D disc_more;  // the other chords, CLIP - 1 texels per disc, with CLIP > 1
 uniform float reach_min_cos;
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
@@ -57,6 +60,9 @@ void main() {
 #if CLIP
     vec4 cl[DPF];
 #endif
+#if CLIP > 1
+    int jd[DPF];
+#endif
     vec4 acc[GROUPS * DPF];
     for (int g = 0; g < GROUPS * DPF; ++g) acc[g] = vec4(0.0);
     bool any_disc = false;
@@ -72,6 +78,9 @@ void main() {
 #if CLIP
         cl[d] = vec4(0.0, 0.0, 0.0, 1e30);
 #endif
+#if CLIP > 1
+        jd[d] = 0;
+#endif
         if (gi < n_groups && k < n_discs) {
             int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
             ivec2 q = ivec2(j & (data_w - 1), j >> data_shift);
@@ -82,6 +91,9 @@ void main() {
 #endif
 #if CLIP
             cl[d] = texelFetch(disc_clip, q, 0);
+#endif
+#if CLIP > 1
+            jd[d] = j;
 #endif
             vec4 nr = texelFetch(disc_n, q, 0);
             n[d] = nr.xyz;
@@ -112,6 +124,15 @@ void main() {
                 bool side = dot(e, cl[d].xyz) <= cl[d].w;
 #else
                 bool side = true;
+#endif
+#if CLIP > 1
+                if ((dn < 0.0) && (t > dw.w) && (t <= lim) && (dot(e, e) <= r2[d]) && side) {
+                    for (int k = 0; k < CLIP - 1; ++k) {
+                        int m = jd[d] * (CLIP - 1) + k;
+                        vec4 ch = texelFetch(disc_more, ivec2(m & (data_w - 1), m >> data_shift), 0);
+                        if (dot(e, ch.xyz) > ch.w) side = false;
+                    }
+                }
 #endif
                 if ((dn < 0.0) && (t > dw.w) && (t <= lim) && (dot(e, e) <= r2[d]) && side) {
 #if LOCAL_ENERGY

@@ -73,13 +73,16 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach_min_cos = getattr(_est, "REACH_MIN_COS", 0.1)
     reach = None if reach is None else np.asarray(reach, np.float64)
     clip = None if clip is None else np.asarray(clip, np.float64)
-    if mode == "compute":
-        from . import compute
-        return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
-                                 limits=limits, **options)
-    prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
-    from . import fragment
-    return fragment.run(gc, prep, limits=limits, **options)
+    # This context current for the whole call (and the caller's back after it): another GL context made
+    # in the process (a second copy of the package, Blender's own) must not receive these calls.
+    with gc.ctx:
+        if mode == "compute":
+            from . import compute
+            return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
+                                     limits=limits, **options)
+        prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
+        from . import fragment
+        return fragment.run(gc, prep, limits=limits, **options)
 
 
 def renderer(context=None) -> str:

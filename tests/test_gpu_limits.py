@@ -291,3 +291,21 @@ def test_fragment_within_draw_buffers_and_texture_units(gc):
     check(g, *args)
     with pytest.raises(gpu_context.GPUUnavailable, match="draw buffers"):
         gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", limits={"max_draw_buffers": 3})
+
+
+@pytest.mark.parametrize("mode", ["compute", "fragment"])
+def test_another_gl_context_made_current_does_not_take_the_backends_calls(gc, mode):
+    """A second GL context made after the backend's (a second copy of the package, the host's own) is
+    current when it is made; the backend makes its own current for each call, so its cached programs and
+    objects are not looked up in the other one (which then gave wrong flux, order-dependently, in the full
+    test run). The other context compiles a few programs of its own so its names differ."""
+    args = random_volume(np.random.default_rng(15), 300, 2000)
+    check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, context=gc), *args)  # programs cached
+    other = gpu_context.GPUContext(backend="egl", require=330)
+    try:
+        for k in range(3):
+            other.program("quad.vert.glsl", "scatter.frag.glsl", GROUPS=k + 1)
+        check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, context=gc), *args)
+    finally:
+        other.ctx.release()
+    check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, context=gc), *args)

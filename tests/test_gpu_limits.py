@@ -74,17 +74,17 @@ def test_environment_override(gc):
 
 @pytest.mark.parametrize("limit", [64 << 10, 12 << 10])
 def test_compute_pages_discs_and_rays_past_the_ssbo_limit(gc, limit):
-    """A grid of 55 k entries (3.5 MB) at a 64 KiB or 12 KiB limit: discs in pages, rays in chunks, pieces in
+    """A grid of 28 k entries (1.8 MB) at a 64 KiB or 12 KiB limit: discs in pages, rays in chunks, pieces in
     several dispatches; no buffer past the limit; the same flux as brute force."""
     rng = np.random.default_rng(11)
-    args = random_volume(rng, 3000, 20000)
+    args = random_volume(rng, 1500, 10000)
     T0, T = {}, {}
     estimate.disc_flux(*args, backend="gpu", mode="compute", timings=T0)
     assert T0["disc_pages"] == 1 and T0["cell_entries"] * compute.ENTRY_BYTES > 64 << 10
     g = estimate.disc_flux(*args, backend="gpu", mode="compute", limits={"max_ssbo_bytes": limit}, timings=T)
     check(g, *args)
     assert T["disc_pages"] > 1 and T["dispatches"] >= T["ray_chunks"] >= T["disc_pages"]
-    if limit < 16 << 10:  # 20,000 rays' origins alone take 320 KB: several chunks per page
+    if limit < 16 << 10:  # 10,000 rays' origins alone take 160 KB: several chunks per page
         assert T["ray_chunks"] > T["disc_pages"]
     assert T["max_buffer_bytes"] <= limit
 

@@ -67,15 +67,17 @@ def _disc_key(c, n, r, reach, clip, *params):
     return (h.hexdigest(),) + tuple(params)
 
 
-def _fits(limits, entries, cells, M, C):
+def _fits(limits, entries, cells, M, C, K=1):
+    """Whether a grid of these sizes fits, K clip chords per disc (the first inline, K - 1 in a buffer)."""
     b = BUDGET * limits.max_ssbo_bytes
-    return entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
+    return (entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
+            and M * max(K - 1, 0) * 16 <= b)
 
 
 SAMPLE = 1 << 16  # discs whose entries are counted when planning (footprint's stride), past twice this
 
 
-def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
+def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25, K=1):
     """The cell side for these discs: the volume rule's, or the smallest coarser one (x1.25 steps, up to
     a disc diameter) whose grid fits the storage-buffer limit; None if none does (page the discs).
 
@@ -97,7 +99,7 @@ def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25):
             entries = int(entries * 1.02)
             if abs(entries * ENTRY_BYTES - b) < 0.05 * b:
                 _, entries, cells = footprint(c, n, r, h, max_res, max_cells)
-        return _fits(limits, entries, cells, M, C)
+        return _fits(limits, entries, cells, M, C, K)
 
     # The volume rule's cell where it fits (every bake that did fit before keeps its grid); else the
     # coarsest: if that does not fit either, page at once. Then the finest step h0 grow^k that fits, by
@@ -120,7 +122,7 @@ def _max_cells(limits):
     return int(max(1, min(MAX_CELLS, BUDGET * limits.max_ssbo_bytes // CELL_BYTES - 1)))
 
 
-def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256):
+def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
     """Disc pages [(indices, cell side)] whose grids each fit the limits: all discs in one page where they
     fit, else halves split at the median centre along the longest axis, recursively (so a page covers a
     compact part of the scene and most rays miss its box)."""
@@ -128,7 +130,7 @@ def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256):
     pages, stack = [], [np.arange(len(c))]
     while stack:
         idx = stack.pop()
-        h = fit_cell_size(c[idx], n[idx], r[idx], C, limits, cells_per_disc, max_res)
+        h = fit_cell_size(c[idx], n[idx], r[idx], C, limits, cells_per_disc, max_res, K=K)
         if h is not None:
             pages.append((idx, h))
             continue
@@ -367,7 +369,8 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
     plan = getattr(gc, "page_plan", None)
     if plan is None or plan[0] != key:
-        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res))
+        K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
+        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res, K))
     pages = plan[1]
     T["plan_s"] = T.get("plan_s", 0.0) + time.perf_counter() - t
     T["disc_pages"] = len(pages)

@@ -41,9 +41,6 @@ from .prep import Prepared
 
 
 
-# Clip chords per disc the ray-disc kernel takes (one texture each; clipping.py makes at most 4).
-MAX_CHORDS = 4
-
 def _levels(n, f, clamp):
     """Reductions of the counting pyramid along an axis of n texels, ``f`` per step (x: min(f, w))."""
     k = 0
@@ -80,6 +77,13 @@ def _capacity(limits, data_width, list_width):
     """Rays (or discs) one engine run holds: a data or list texture's width times its rows."""
     side = _side(limits)
     return min(_pow2ceil(int(data_width)), _pow2ceil(int(list_width)), side) * side
+
+
+def _chord_count(clip):
+    """Clip chords per disc: 0 (no clip), or K of an (M, 4) or (M, K, 4) array."""
+    if clip is None:
+        return 0
+    return 1 if np.ndim(clip) == 2 else int(np.shape(clip)[1])
 
 
 def _subset(prep, rays, discs):
@@ -132,11 +136,8 @@ class _Engine:
         # Per-disc reach (in the centre texture's w) and clip chord (a texture of its own), as in
         # estimate.py's predicate; the kernel is compiled without them when the bake has none.
         self.reach = prep.reach is not None
-        # Clip chords per disc (estimate.validate_clip gives (M, K, 4); one texture per chord, K <= MAX_CHORDS).
-        self.clip = 0 if prep.clip is None else (1 if np.ndim(prep.clip) == 2 else int(np.shape(prep.clip)[1]))
-        if self.clip > MAX_CHORDS:
-            raise GPUUnavailable(f"the fragment mode takes at most {MAX_CHORDS} clip chords per disc, "
-                                 f"the bake has {self.clip}")
+        self.nclip = _chord_count(prep.clip)
+        self.clip = self.nclip > 0
         self.G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per
         # disc and power group, within the draw-buffer limit).
@@ -146,7 +147,7 @@ class _Engine:
         need = {"draw buffers (power groups of the scatter, the disc split's 4 outputs)": (max(self.G, 4),
                                                                                           draw_buffers),
                 "vertex texture units (the scatter)": (1 + self.G * self.dpf, int(limits.max_vertex_texture_units)),
-                "texture units (the ray-disc kernel)": (6 + max(self.clip, 1) + self.G, units)}
+                "texture units (the ray-disc kernel)": (7 + self.G + (_chord_count(prep.clip) > 1), units)}
         for what, (n, have) in need.items():
             if n > have:
                 raise GPUUnavailable(f"the fragment mode needs {n} {what} for {prep.C} power channels; the "
@@ -174,7 +175,7 @@ class _Engine:
             "gather_rays": gc.program("quad.vert.glsl", "gather.frag.glsl", version=V, WITH_RAYS=1, **local),
             "ray_gather": gc.program("quad.vert.glsl", "ray_gather.frag.glsl", version=V, **local),
             "ray_disc": gc.program("quad.vert.glsl", "ray_disc.frag.glsl", version=V, DPF=self.dpf,
-                                   REACH=int(self.reach), CLIP=self.clip, **local),
+                                   REACH=int(self.reach), CLIP=self.nclip, **local),
             "scatter": gc.program("scatter.vert.glsl", "scatter.frag.glsl", version=V, GROUPS=self.G, DPF=self.dpf),
         }
 
@@ -472,9 +473,12 @@ class _Engine:
                 rays.tex.use(1)
                 self.disc_c.use(2)
                 self.disc_n.use(3)
-                for k, tex in enumerate(self.disc_u):
-                    tex.use(6 + G + k)
-                    self.set(rd, f"disc_clip{k}", 6 + G + k)
+                if self.clip:
+                    self.disc_u.use(6 + G)
+                    self.set(rd, "disc_clip", 6 + G)
+                if self.nclip > 1:
+                    self.disc_more.use(7 + G)
+                    self.set(rd, "disc_more", 7 + G)
                 self.set(rd, "reach_min_cos", self.prep.reach_min_cos)
                 lo_t.use(4)
                 ld_t.use(5)
@@ -562,8 +566,11 @@ class _Engine:
         self.energy = [self.upload(P32[:, 4 * g:4 * g + 4], 4, DW) for g in range(G)]
         reach = np.zeros((p.M, 1), np.float32) if p.reach is None else p.reach.astype(np.float32)[:, None]
         self.disc_c = self.upload(np.concatenate([p.c, reach], axis=1), 4, DW)
-        clip = None if p.clip is None else np.asarray(p.clip, np.float32).reshape(p.M, -1, 4)
-        self.disc_u = [] if clip is None else [self.upload(clip[:, k], 4, DW) for k in range(clip.shape[1])]
+        if self.clip:
+            chords = np.asarray(p.clip, np.float32).reshape(p.M, self.nclip, 4)
+            self.disc_u = self.upload(chords[:, 0], 4, DW)
+            if self.nclip > 1:  # the other chords, nclip - 1 texels per disc in disc order
+                self.disc_more = self.upload(chords[:, 1:].reshape(-1, 4), 4, DW)
         self.disc_n = self.upload(np.concatenate([p.n, p.r[:, None]], axis=1), 4, DW)
         hM = max(1, math.ceil(p.M / DW))
         self.result = [self.tex(DW, hM, 4, "f4", np.zeros(DW * hM * 4, np.float32).tobytes()) for _ in range(G)]
@@ -610,17 +617,18 @@ def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, ra
     stats = timings if timings is not None else {}
     limits = limits or gc.limits
     cap = _capacity(limits, data_width, list_width)
-    if N > cap or M > cap:
+    cap_discs = cap // max(1, _chord_count(prep.clip) - 1)  # the extra chords' texture holds K - 1 per disc
+    if N > cap or M > cap_discs:
         # Past the textures' size: page the rays and the discs, each page one run of the engine.
         out = np.zeros((M, C))
         kw = dict(data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size,
                   max_depth=max_depth, reduce_factor=reduce_factor, partial_splits=partial_splits,
                   profile=profile)
-        for m0 in range(0, M, cap):
+        for m0 in range(0, M, cap_discs):
             for n0 in range(0, N, cap):
-                sub = _subset(prep, slice(n0, n0 + cap), slice(m0, m0 + cap))
-                out[m0:m0 + cap] += run(gc, sub, limits=limits, timings=stats, **kw)
+                sub = _subset(prep, slice(n0, n0 + cap), slice(m0, m0 + cap_discs))
+                out[m0:m0 + cap_discs] += run(gc, sub, limits=limits, timings=stats, **kw)
                 stats["texture_pages"] = stats.get("texture_pages", 0) + 1
         return out
     for k in ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",

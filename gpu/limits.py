@@ -53,10 +53,10 @@ class Limits:
         if self.gl_version < 430:
             return (f"the GL context is version {self.gl_version // 100}.{self.gl_version // 10 % 10}, "
                     "and compute shaders need GL 4.3")
-        if self.max_ssbo_bytes <= 0 or self.max_compute_ssbo_blocks < 8 or self.max_ssbo_bindings < 10:
+        if self.max_ssbo_bytes <= 0 or self.max_compute_ssbo_blocks < 9 or self.max_ssbo_bindings < 11:
             return (f"the context's storage buffers are too few or too small (block size {self.max_ssbo_bytes} "
                     f"bytes, {self.max_compute_ssbo_blocks} compute blocks, {self.max_ssbo_bindings} bindings; "
-                    "the compute mode needs 8 blocks on bindings 0-9)")
+                    "the compute mode needs 9 blocks on bindings 0-10)")
         if self.max_work_groups < 1 or self.max_local_size < 1:
             return "the context reports no compute work groups"
         return ""

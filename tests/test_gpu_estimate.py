@@ -417,3 +417,23 @@ def test_no_shader_source_in_python():
                 text = f.read()
             assert "#version" not in text and "void main" not in text, name
             assert "import bpy" not in text, name
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_every_clip_chord_counts_as_the_reference(gc, mode):
+    """Discs cut by up to three chords each (random, some slots unused), with reach: each mode counts the
+    pairs the float64 reference counts (the ambiguity band of each chord's comparison is the radius
+    test's); the second and third chords cut what the first kept, so the test is not vacuous."""
+    rng = np.random.default_rng(5)
+    args, reach, _ = reach_clip_scene(rng)
+    n, r = args[5], args[6]
+    M = len(r)
+    u = unit(rng.normal(size=(M, 3, 3)))
+    u = unit(u - np.einsum("mkj,mj->mk", u, n)[..., None] * n[:, None])
+    D = np.where(rng.random((M, 3)) < 0.7, rng.uniform(0.0, 1.0, (M, 3)) * r[:, None], 1e30)
+    clip = np.concatenate([u, D[..., None]], axis=2)
+    g = gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, clip=clip, reach=reach)
+    brute = check(g, *args, clip=clip, reach=reach)[2]
+    one = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, clip=clip[:, :1], reach=reach),
+                *args, clip=clip[:, :1], reach=reach)[2]
+    assert (brute < one - 1e-9).sum() > 20

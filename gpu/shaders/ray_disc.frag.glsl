@@ -13,7 +13,9 @@
 // 1.7x slower on llvmpipe, the dependent fetch in the branch).
 // With REACH, a disc's reach (disc_c.w) carries a segment on past its end by
 // reach / max(-d.n, reach_min_cos); with CLIP, a crossing counts only on the
-// disc's side of each of its CLIP clip chords, dot(p - c, u_k) <= D_k (disc_clip0..3: u, D).
+// disc's side of each of its CLIP clip chords, dot(p - c, u) <= D (disc_clip:
+// the first chord (u, D), held in registers; disc_more: the other CLIP - 1 per
+// disc in disc order, read only for a crossing inside the first).
 // Defines: GROUPS (power channels in groups of 4), DPF (discs per fragment),
 // LOCAL_ENERGY, REACH, CLIP.
 uniform isampler2D disc_list;
@@ -34,18 +36,8 @@ uniform int data_w;
 uniform int data_shift;       // log2(data_w): widths are powers of two, and
                               // integer division is scalar code on a CPU rasteriser
 uniform sampler2D disc_c;     // centre + reach
-#if CLIP > 0
-uniform sampler2D disc_clip0;  // clip chords (u, D), one texture per chord
-#endif
-#if CLIP > 1
-uniform sampler2D disc_clip1;
-#endif
-#if CLIP > 2
-uniform sampler2D disc_clip2;
-#endif
-#if CLIP > 3
-uniform sampler2D disc_clip3;
-#endif
+uniform sampler2D disc_clip;  // first clip chord (u, D), with CLIP
+uniform sampler2D disc_more;  // the other chords, CLIP - 1 texels per disc, with CLIP > 1
 uniform float reach_min_cos;
 uniform sampler2D disc_n;     // normal + radius
 uniform sampler2D ray_o;      // leaf-local: entry point + t_end
@@ -66,7 +58,10 @@ void main() {
     float reach[DPF];
 #endif
 #if CLIP
-    vec4 cl[DPF * CLIP];
+    vec4 cl[DPF];
+#endif
+#if CLIP > 1
+    int jd[DPF];
 #endif
     vec4 acc[GROUPS * DPF];
     for (int g = 0; g < GROUPS * DPF; ++g) acc[g] = vec4(0.0);
@@ -81,7 +76,10 @@ void main() {
         reach[d] = 0.0;
 #endif
 #if CLIP
-        for (int k = 0; k < CLIP; ++k) cl[d * CLIP + k] = vec4(0.0, 0.0, 0.0, 1e30);
+        cl[d] = vec4(0.0, 0.0, 0.0, 1e30);
+#endif
+#if CLIP > 1
+        jd[d] = 0;
 #endif
         if (gi < n_groups && k < n_discs) {
             int j = texelFetch(disc_list, ivec2(k & (dlist_w - 1), k >> dlist_shift), 0).r;
@@ -91,17 +89,11 @@ void main() {
 #if REACH
             reach[d] = cw.w;
 #endif
-#if CLIP > 0
-            cl[d * CLIP] = texelFetch(disc_clip0, q, 0);
+#if CLIP
+            cl[d] = texelFetch(disc_clip, q, 0);
 #endif
 #if CLIP > 1
-            cl[d * CLIP + 1] = texelFetch(disc_clip1, q, 0);
-#endif
-#if CLIP > 2
-            cl[d * CLIP + 2] = texelFetch(disc_clip2, q, 0);
-#endif
-#if CLIP > 3
-            cl[d * CLIP + 3] = texelFetch(disc_clip3, q, 0);
+            jd[d] = j;
 #endif
             vec4 nr = texelFetch(disc_n, q, 0);
             n[d] = nr.xyz;
@@ -129,10 +121,18 @@ void main() {
                 float lim = ow.w;
 #endif
 #if CLIP
-                bool side = true;
-                for (int k = 0; k < CLIP; ++k) side = side && (dot(e, cl[d * CLIP + k].xyz) <= cl[d * CLIP + k].w);
+                bool side = dot(e, cl[d].xyz) <= cl[d].w;
 #else
                 bool side = true;
+#endif
+#if CLIP > 1
+                if ((dn < 0.0) && (t > dw.w) && (t <= lim) && (dot(e, e) <= r2[d]) && side) {
+                    for (int k = 0; k < CLIP - 1; ++k) {
+                        int m = jd[d] * (CLIP - 1) + k;
+                        vec4 ch = texelFetch(disc_more, ivec2(m & (data_w - 1), m >> data_shift), 0);
+                        if (dot(e, ch.xyz) > ch.w) side = false;
+                    }
+                }
 #endif
                 if ((dn < 0.0) && (t > dw.w) && (t <= lim) && (dot(e, e) <= r2[d]) && side) {
 #if LOCAL_ENERGY

@@ -156,3 +156,13 @@ def test_noise_attribute_is_each_element_s_own_noise():
     e2d = report.discs[0].element_to_disc
     assert np.all(e2d >= 0) and (e2d == 0).sum() == 1
     np.testing.assert_allclose(nz[:, 0], report.noise[0][e2d], rtol=1e-6)
+
+
+def test_summary_line_says_the_error_or_that_no_light_arrived():
+    from detp_bake.operators.bake_job import summary_line
+
+    rep = SimpleNamespace(expected_error=0.034, photons=20_000, backend="CPU", renderer="numpy (CPU)")
+    assert summary_line(rep, 1.5) == "1.50 s, 20,000 photons, CPU (numpy (CPU)), expected error 3.4%"
+    rep.expected_error = float("inf")
+    assert summary_line(rep, 1.5).endswith("no light reached the baked objects")
+

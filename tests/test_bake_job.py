@@ -152,6 +152,8 @@ def test_noise_attribute_is_each_element_s_own_noise():
         bake_job.write(job, report)
     finally:
         s.write_noise, s.direct = False, "SHADOW_RAYS"
+    t = json.loads(bake_job.summary_json(job, report, 2.0))["timings_s"]
+    assert 0 <= t["extract"] <= t["total"] == 2.0
     _, nz = U.read_attribute(plane, "DETP_Lighting_noise")
     e2d = report.discs[0].element_to_disc
     assert np.all(e2d >= 0) and (e2d == 0).sum() == 1
@@ -166,3 +168,22 @@ def test_summary_line_says_the_error_or_that_no_light_arrived():
     rep.expected_error = float("inf")
     assert summary_line(rep, 1.5).endswith("no light reached the baked objects")
 
+
+
+def test_a_lightmap_without_margin_is_allowed(tmp_path):
+    """Margin 0 (the property's minimum): no texels beyond the islands, not an error."""
+    from detp_bake.operators import bake_job
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=2)
+    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend, s.margin = "IMAGE_TEXTURES", 16, 2_000, "CPU", 0
+    s.output_dir = str(tmp_path / "lm") + os.sep
+    try:
+        job = bake_job.prepare(bpy.context)
+        bake_job.discard(job)
+        assert job.margin == 0
+    finally:
+        s.margin = 16

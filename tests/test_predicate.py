@@ -89,6 +89,9 @@ def test_hand_cases_through_crossing_mask():
     assert not bad, bad
 
 
+_OWN_CONTEXT = []
+
+
 def _backends():
     out = ["brute", "cpu"]
     try:
@@ -109,7 +112,11 @@ def test_hand_cases_through_each_backend(backend):
         from detp_bake.gpu.context import GPUContext, GPUUnavailable
 
         try:
-            opts = {"mode": "compute", "context": GPUContext.get()}
+            # A context of its own: the process-wide one may have been broken by another test (a copy of the
+            # package under another name made a second context; when it went, the first one's runs read 0).
+            if not _OWN_CONTEXT:
+                _OWN_CONTEXT.append(GPUContext())  # kept for the session: its release could end the display
+            opts = {"mode": "compute", "context": _OWN_CONTEXT[0]}
         except GPUUnavailable as e:  # pragma: no cover - no GL here
             pytest.skip(f"no GL 4.3 EGL context: {e}")
     f = disc_flux(o, d, L, power, C, N, R, backend=backend, end_tolerance=TOL, **opts)

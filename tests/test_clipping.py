@@ -203,3 +203,29 @@ def test_a_wall_on_the_faces_side_beats_a_farther_one_outside():
     r_other = 0.6 * R / math.cos(math.pi / PROBES)
     assert radii[0] == pytest.approx(r_other, rel=1e-4)
     assert area[0] == pytest.approx(clipped_area(np.array([r_other]), np.array([0.3 * R]))[0], rel=1e-4)
+
+
+def test_a_wall_hanging_just_above_the_floor_does_not_clip():
+    """A wall whose bottom edge is 0.05 r (5 mm) above the floor: the probes run 1e-3 r above the surface,
+    under it, so the disc is whole (light passes under such a wall)."""
+    scene, hit = walls(((1, -5, 0.05 * R), (0, 10, 0), (0, 0, 2)))
+    clip, radii, area = clip_discs(np.array([[1 - 0.5 * R, 0, 0]]), UP[None], np.array([R]), None, hit,
+                                   scene.face_normals)
+    assert clip[0, 3] == NO_CLIP and area[0] == pytest.approx(math.pi * R * R, rel=1e-12)
+
+
+def test_a_wall_close_behind_the_centre_is_cut_on_its_own_side():
+    """A wall at x = 0 and a disc centred 0.05 r in front of it (x = +0.005): the chord is the wall's
+    plane, u = -x at D = 0.05 r, keeping the side the centre is on. The probes start 1e-3 r behind the
+    centre: one starting beyond the wall would see it from the wrong side."""
+    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)))
+    clip, radii, area = clip_discs(np.array([[0.05 * R, 0, 0]]), UP[None], np.array([R]), None, hit,
+                                   scene.face_normals)
+    np.testing.assert_allclose(clip[0], [-1, 0, 0, 0.05 * R], atol=1e-6)
+    assert area[0] == pytest.approx(math.pi * R * R * chord_share(0.05), rel=1e-4)
+
+
+def test_centroid_offsets_without_clips_are_zero():
+    n = np.tile(UP, (3, 1))
+    assert np.array_equal(centroid_offsets(None, np.full(3, R), n), np.zeros((3, 3)))
+    assert centroid_offsets(np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3))).shape == (0, 3)

@@ -146,7 +146,8 @@ class LightmapWriter:
                     img.pixels.foreach_get(old)
                     images.append(("updated", img, (tuple(img.size), old, img.colorspace_settings.name,
                                                     img.packed_file is not None)))
-                    # (The colour space first: setting it regenerates a generated image at its generated size.)
+                    # The colour space first: setting it reloads the buffer (a generated image at its
+                    # generated size, a packed one from its packed file), which would undo a scale.
                     img.colorspace_settings.name = "Non-Color"
                     _resize(img, W, H)
                 else:
@@ -161,7 +162,11 @@ class LightmapWriter:
                 if os.path.exists(path):
                     fd, backup = tempfile.mkstemp(prefix=".detp_", suffix=".exr.bak", dir=os.path.dirname(path))
                     os.close(fd)
-                    os.replace(path, backup)
+                    try:
+                        os.replace(path, backup)
+                    except BaseException:  # (a folder in the way): the empty backup file goes too
+                        os.remove(backup)
+                        raise
                 moved.append((path, backup))
                 os.replace(tmp, path)
             for _path, backup in moved:
@@ -184,7 +189,7 @@ class LightmapWriter:
                     bpy.data.images.remove(img)
                 else:
                     size, buf, cs, packed = old
-                    img.colorspace_settings.name = cs
+                    img.colorspace_settings.name = cs  # first: it reloads the buffer (see above)
                     _resize(img, *size)
                     img.pixels.foreach_set(buf)
                     if packed:

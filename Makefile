@@ -71,3 +71,10 @@ validate: $(NEED_VENV)
 
 clean:
 	rm -rf $(VENV) out dist build wheels *.egg-info
+
+# A real-window test of the Bake button (opt-in, not part of `make test`; needs root, downloads about 1 GB):
+# Debian 13's blender 4.3.2 in a debootstrap chroot cached in build/gui-chroot, Xvfb, xdotool, tesseract.
+# GUI_ZIP=path tests that zip instead of building one; screenshots land in build/gui-out/. See docs/gui-test.md.
+.PHONY: gui-test
+gui-test:
+	nice -n 10 sh gui/gui_test.sh

@@ -514,6 +514,22 @@ def viewport_tint(s, save=None):
     return sums[0] / counts[0] - sums[1] / counts[1]
 
 
+def zoom_check(target, s):
+    """The UI answers while the worker runs: the wheel over the viewport zooms it, which redraws it."""
+    park_mouse(s)
+    s0 = fresh_state()
+    xdo("click", "--repeat", 3, "--delay", 80, 5)
+    time.sleep(1.0)
+    s1 = fresh_state()
+    check(f"{target}: the viewport zooms and redraws during the bake",
+          s1["redraws"] > s0["redraws"] and abs(s1["view_distance"] - s0["view_distance"]) > 1e-3
+          and s1["runner"] and s1["runner"]["state"] == "RUNNING",
+          f"{s1['redraws'] - s0['redraws']} redraws, view distance {s0['view_distance']:.2f} -> "
+          f"{s1['view_distance']:.2f}, bake at {s1['runner'] and s1['runner']['fraction']:.0%}")
+    xdo("click", "--repeat", 3, "--delay", 80, 4)  # zoom back
+    time.sleep(0.3)
+
+
 def run_checks(args):
     shots = args.shots
     s = fresh_state()
@@ -534,21 +550,19 @@ def run_checks(args):
     bad_input("a light selected with the meshes", fresh_state(), r"Bake failed: .CeilingLight. is a light, not a "
               r"mesh", shots)
     command(op="select", which="meshes")
-    (bx, by, bw, bh), _ = locate_bake(s)  # in Edit Mode the button is greyed out: found by its colour before
     park_mouse(s)
-    xdo("key", "Tab")
+    xdo("key", "Tab")  # into Edit Mode, as a user does
     try:
         s = wait_for(lambda s: s["mode"] == "EDIT_MESH", 10, "Edit Mode")
-        # Blender greys out a button whose operator's poll() fails and tells why in its tooltip.
-        xdo("mousemove", bx, by)
-        for _ in range(2):
-            time.sleep(0.3)
-            xdo("mousemove_relative", "--", 2, 0)
-        m, text, shot = wait_text(near_pointer(s), r"Baking needs Object Mode", timeout=6,
-                                  wiggle=False)  # a tooltip opens when the pointer rests
-        shot.save(os.path.join(shots, "gui-bad-edit-mode.png"))
-        check("bad input, Edit Mode: the Bake button's tooltip says why", m, f"read {text!r}")
-        bad_input("Edit Mode", s, r"Object Mode", shots, pos=(bx, by), popup=False)
+        try:
+            locate_bake(s)
+        except RuntimeError:
+            # A greyed-out button (poll() refused) has another colour; Blender says why only in its tooltip.
+            check("bad input, Edit Mode: the Bake button can be pressed and says why", False,
+                  "the button is greyed out in Edit Mode: Blender gives the reason in its tooltip only, "
+                  "no report in the status bar")
+        else:
+            bad_input("Edit Mode", s, r"Bake failed: .*Object Mode", shots)
     finally:
         park_mouse(s)
         xdo("key", "Tab")
@@ -570,20 +584,14 @@ def run_checks(args):
         check(f"{target}: progress in the panel", m, f"read {panel[-160:]!r}")
         if target == "VERTEX_COLORS":
             shot.save(os.path.join(shots, "gui-progress.png"))
-        # The UI answers while the worker runs: the wheel over the viewport zooms it, which redraws it.
-        park_mouse(s)
-        s0 = fresh_state()
-        xdo("click", "--repeat", 3, "--delay", 80, 5)
-        time.sleep(1.0)
-        s1 = fresh_state()
-        check(f"{target}: the viewport zooms and redraws during the bake",
-              s1["redraws"] > s0["redraws"] and abs(s1["view_distance"] - s0["view_distance"]) > 1e-3
-              and s1["runner"] and s1["runner"]["state"] == "RUNNING",
-              f"{s1['redraws'] - s0['redraws']} redraws, view distance {s0['view_distance']:.2f} -> "
-              f"{s1['view_distance']:.2f}, bake at {s1['runner'] and s1['runner']['fraction']:.0%}")
-        xdo("click", "--repeat", 3, "--delay", 80, 4)  # zoom back
-        time.sleep(0.3)
-        xdo("key", "Escape")
+        if target == "IMAGE_TEXTURES":
+            # No zoom here: after a wheel zoom during the bake, Blender 4.3.2 shows no report banner for
+            # the Esc (seen by hand too); this run checks the banner of an Esc alone.
+            park_mouse(s)
+            xdo("key", "Escape")
+        else:
+            zoom_check(target, s)
+            xdo("key", "Escape")
         m, status, shot = wait_text(status_rect(s), r"Bake cancel")  # Blender may elide the rest
         try:
             s = wait_for(lambda s: s["runner"] is None, 15, "the bake to end after Esc")

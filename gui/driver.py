@@ -479,7 +479,7 @@ def bad_input(name, s, expect, shots, pos=None, popup=True):
     slug = re.sub(r"\W+", "-", name.lower())
     if popup:
         m, text, shot = wait_text(near_pointer(s), expect, timeout=5)
-        shot.save(os.path.join(shots, f"gui-bad-{slug}.png"))
+        Shot(os.path.join(shots, f"gui-bad-{slug}.png"))  # the whole screen, the popup still open
         check(f"bad input, {name}: a report at the pointer says why", m, f"read {text!r}")
     park_mouse(s)  # the popup closes when the pointer leaves it
     m, text, shot = wait_text(status_rect(s), expect, timeout=5)
@@ -583,7 +583,7 @@ def run_checks(args):
         m, panel, shot = wait_text(region_rect(s, "PROPERTIES"), r"\d+%.*Press Esc to cancel", scale=2)
         check(f"{target}: progress in the panel", m, f"read {panel[-160:]!r}")
         if target == "VERTEX_COLORS":
-            shot.save(os.path.join(shots, "gui-progress.png"))
+            Shot(os.path.join(shots, "gui-progress.png"))
         if target == "IMAGE_TEXTURES":
             # No zoom here: after a wheel zoom during the bake, Blender 4.3.2 shows no report banner for
             # the Esc (seen by hand too); this run checks the banner of an Esc alone.

@@ -13,8 +13,10 @@ the surface (by its concave reach plus 1e-3 r, so a curved surface of its own
 does not stop them), starting 1e-3 r behind the centre (so a wall through the
 vertex is seen). Every blocked probe proposes a chord: the line where the hit
 face's plane cuts the disc's plane, through the hit point, with the disc's
-side kept (for a wall at the vertex, seen at distance ~0 from both sides, the
-side of the disc's own faces: ``discs.own_side``). Up to ``MAX_CHORDS`` chords
+side kept (for a wall at the vertex, one whose plane passes within NEAR r of the
+centre however far along the probe it was met, the side of the disc's own faces,
+``discs.own_side``, with the chord on the wall's plane: behind the centre where the
+vertex lies just outside its faces' wall). Up to ``MAX_CHORDS`` chords
 are kept, nearest first, each also *explaining* the probes that hit the same
 wall or stopped beyond it; a blocked probe that no kept chord explains (a
 fifth wall, a curved occluder) shrinks the radius to its hit distance.
@@ -188,13 +190,16 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     if start is not None:
         hit = hit + start[:, None, :]
     D = np.einsum("mpj,mpj->mp", hit, u)
-    near = s < NEAR * rr
+    # A wall at the vertex: one whose plane passes within NEAR r of the centre, however far along the probe it
+    # was met (an oblique probe meets a wall 0.015 r off the vertex well beyond NEAR r).
+    near = blocked & (np.abs(D) < NEAR * rr)
     if side is not None:
-        # A wall through the vertex is hit at ~0 from both sides (also by probes that start behind the centre,
-        # in the wall or past it): whichever side a probe saw, keep the one the disc's own faces are on.
+        # Such a wall is met from either side (also by probes that start behind the centre, in the wall or past
+        # it): whichever side a probe saw, keep the one the disc's own faces are on, with the chord on the
+        # wall's plane (u -> -u, D -> -D: the same line).
         flip = near & (np.einsum("mpj,mj->mp", u, side) > 0)
         u = np.where(flip[..., None], -u, u)
-        D = np.where(flip, 0.0, D)
+        D = np.where(flip, -D, D)
         towards_own = np.einsum("mpj,mj->mp", dirs, side) > 0
     else:
         towards_own = np.zeros_like(near)
@@ -296,7 +301,9 @@ def _probe(intersect, orig, dirs, back, r, cap=None):
         else:
             th, pr = intersect(o_all[idx] + start[idx, None] * d_all[idx], d_all[idx])
         t_abs = start[idx] + th
-        s[idx, layer] = np.clip(t_abs - bb[idx], 0.0, cc[idx])
+        # Signed: a hit behind the centre (at most ``back``, a wall just behind the vertex) stays negative, so
+        # its chord is placed at the wall's plane, not through the centre.
+        s[idx, layer] = np.minimum(t_abs - bb[idx], cc[idx])
         prim[idx, layer] = pr
         again = (pr >= 0) & (t_abs - bb[idx] < NEAR * rr[idx])
         idx = idx[again]
@@ -312,8 +319,9 @@ def region_moments(radii, clip, normals):
     Exact, in polar form about the centre: the boundary's distance rho(theta) is the least of r and
     D_k / cos(theta - theta_k) over the chords facing theta, and between its break points (where a chord
     meets the circle or another chord, or turns away at +-90 degrees) one piece is the least, whose area
-    (1/2 integral rho^2) and moment (1/3 integral rho^3 (cos, sin)) have closed forms. D is taken >= 0
-    (the centre in the region: it is star-shaped about it).
+    (1/2 integral rho^2) and moment (1/3 integral rho^3 (cos, sin)) have closed forms. With several chords
+    D is taken >= 0 (the centre in the region: it is star-shaped about it); one chord behind the centre
+    (D < 0, a wall at the vertex just off it) uses the closed forms, which hold for D < 0.
     """
     r = np.asarray(radii, dtype=np.float64)
     M = len(r)
@@ -327,7 +335,7 @@ def region_moments(radii, clip, normals):
     one = np.nonzero(nact == 1)[0]
     if len(one):  # one chord: the closed forms (a segment's area, its first moment -(2/3) (r^2 - D^2)^(3/2) u)
         k = np.argmax(active[one], axis=1)
-        D1 = np.maximum(ch[one, k, 3], 0.0)
+        D1 = np.maximum(ch[one, k, 3], -r[one])  # the closed forms hold for a chord behind the centre too
         u1 = ch[one, k, :3] - np.einsum("ij,ij->i", ch[one, k, :3], normals[one])[:, None] * normals[one]
         u1 /= np.maximum(np.linalg.norm(u1, axis=1), 1e-300)[:, None]
         area[one] = clipped_area(r[one], D1)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from detp_bake.detp_addon.clipping import (MAX_CHORDS, NO_CLIP, PROBES, centroid_offsets, clip_discs, clipped_area,
+from detp_bake.detp_addon.clipping import (MAX_CHORDS, NEAR, NO_CLIP, PROBES, centroid_offsets, clip_discs, clipped_area,
                                            recentre)
 from detp_bake.detp_addon.photons import EmbreeTracer
 from detp_bake.detp_addon.scene import Scene
@@ -39,6 +39,12 @@ def active(clip_row):
     assert np.all(clip_row[~used, :3] == 0)
     ch = clip_row[used]
     return ch[np.argsort(ch[:, 3], kind="stable")]
+
+
+def share(q):
+    """Share of a disc kept by a chord at signed q r from its centre (negative: behind it), by hand:
+    1 - (acos(q) - q sqrt(1 - q^2)) / pi."""
+    return 1 - (math.acos(q) - q * math.sqrt(1 - q * q)) / math.pi
 
 
 def chord_share(q):
@@ -210,10 +216,6 @@ def test_recentre_needs_neighbours_that_span_the_plane():
     np.testing.assert_array_equal(recentre(E, c, np.tile(UP, (5, 1)), off, pairs), E)
 
 
-@pytest.mark.xfail(strict=True, reason="clipping.py bug (found by clipfix): a wall 0.004-0.02 r from the vertex, on the "
-                   "side of its faces, keeps the other side (u = -x, D = +0.0015 here, the outside), because the "
-                   "oblique probes meet it beyond NEAR r and are not flipped to the faces' side; strict: passes "
-                   "once fixed and then must lose this marker")
 def test_a_wall_just_off_the_vertex_keeps_the_faces_side_exactly():
     """A wall at x = 0 and a vertex 0.015 r beyond it (x = +0.0015) whose faces lie on the x < 0 side (a
     contact line off by a snapping error): the wall is seen at ~0 towards the disc's own faces, so the kept
@@ -228,6 +230,37 @@ def test_a_wall_just_off_the_vertex_keeps_the_faces_side_exactly():
     np.testing.assert_allclose(ch[0, :3], [1, 0, 0], atol=1e-6)
     assert ch[0, 3] == pytest.approx(-0.0015, rel=1e-3)
     assert area[0] == pytest.approx(clipped_area(np.array([R]), np.array([-0.0015]))[0], rel=1e-4)
+
+
+@pytest.mark.parametrize("faces", [-1.0, 1.0])
+def test_a_wall_near_the_vertex_cuts_at_its_own_plane_on_the_faces_side(faces):
+    """A wall at x = 0, the vertex at x = d for d = -0.03 r .. +0.03 r, its faces on the `faces` side of
+    the wall (x < 0 for -1). Expected, from the wall's plane alone: the kept half-plane is the faces' side
+    of x = 0, i.e. chord u = -faces x at D = faces d (the wall's signed distance from the centre along
+    u), and the counted area is pi r^2 share(D / r) with share(q) = 1 - (acos(q) - q sqrt(1 - q^2)) / pi
+    (REFERENCE.md): for d on the faces' side (faces d > 0) an ordinary wall, for d off it by less than
+    NEAR r (0.02 r: by design "a wall at the vertex") the chord behind the centre. Beyond NEAR r off its
+    faces' side the wall is no longer at the vertex and the centre's side is kept (u = faces x, D = |d|);
+    the offset at NEAR r itself is left out (the threshold). The geometry is exact for a plane wall (no
+    noise): the tolerances are Embree's single-precision rounding (1e-5 r on D, 1e-5 relative on the area)."""
+    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)))
+    # Steps of 0.00125 r, and offsets under the probes' 0.001 r start behind the centre (a wall between the
+    # start and the centre is met behind it).
+    tiny = np.array([-8e-4, -5e-4, -2e-4, 2e-4, 5e-4, 8e-4])
+    for d in np.concatenate([np.linspace(-0.03, 0.03, 49), tiny]) * R:
+        off = -faces * d  # how far the vertex is off its faces' side of the wall
+        if abs(off - NEAR * R) < 1e-3 * R:
+            continue
+        u_exp, D_exp = (-faces, faces * d) if off < NEAR * R else (faces, off)
+        c = np.array([[d, 0.0, 0.0]])
+        clip, radii, area = clip_discs(c, UP[None], np.array([R]), None, hit, scene.face_normals,
+                                       np.array([[faces, 0, 0]]))
+        ch = active(clip[0])
+        assert len(ch) == 1, d
+        np.testing.assert_allclose(ch[0, :3], [u_exp, 0, 0], atol=1e-6, err_msg=str(d))
+        assert ch[0, 3] == pytest.approx(D_exp, abs=1e-5 * R), d
+        assert radii[0] == R
+        assert area[0] == pytest.approx(math.pi * R * R * share(D_exp / R), rel=1e-5), d
 
 
 def test_a_wall_on_the_faces_side_and_a_farther_one_outside_both_cut():

@@ -229,3 +229,33 @@ def test_centroid_offsets_without_clips_are_zero():
     n = np.tile(UP, (3, 1))
     assert np.array_equal(centroid_offsets(None, np.full(3, R), n), np.zeros((3, 3)))
     assert centroid_offsets(np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3))).shape == (0, 3)
+
+
+def test_a_leaning_wall_is_cut_where_it_meets_the_floor():
+    """A wall leaning 30 degrees over the disc, meeting the floor along x = 1: the chord is that line (the
+    wall's normal projected into the floor, made unit), D = 1 - x_c, and the area the chord formula's."""
+    lean = math.radians(30)
+    up = np.array([-math.sin(lean), 0.0, math.cos(lean)])  # up the wall, leaning towards -x
+    scene, hit = walls(((1, -5, 0), (0, 10, 0), 2 * up))
+    q = 0.6
+    clip, radii, area = clip_discs(np.array([[1 - q * R, 0, 0]]), UP[None], np.array([R]), None, hit,
+                                   scene.face_normals)
+    np.testing.assert_allclose(clip[0, :3], [1, 0, 0], atol=1e-6)
+    assert clip[0, 3] == pytest.approx(q * R, rel=1e-3)
+    assert area[0] == pytest.approx(math.pi * R * R * chord_share(q), rel=1e-3)
+
+
+def test_recentre_reaches_the_second_ring():
+    """Discs A - B along x and B - C along y (an L): A's own neighbours (B) do not span the plane, its
+    second ring (B, C) does, so A is recentred exactly in a linear field."""
+    c = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0]])
+    pairs = np.array([[0, 1], [1, 2]])
+    off = np.zeros_like(c)
+    off[0] = [0.01, -0.02, 0]  # E changes by 0.06 across it
+
+    def field(p):
+        return (2 + 3 * p[:, 0] - 1.5 * p[:, 1])[:, None] * np.ones(3)
+    got = recentre(field(c + off), c, np.tile(UP, (3, 1)), off, pairs)
+    np.testing.assert_allclose(got, field(c), rtol=1e-9)
+    one_ring = recentre(field(c + off), c, np.tile(UP, (3, 1)), off, pairs, rings=1)
+    np.testing.assert_array_equal(one_ring, field(c + off))  # B alone cannot give a gradient: unchanged

@@ -52,11 +52,11 @@ MODULES = {
                                         "tests/test_quantities.py::test_each_quantity_of_a_bake_is_its_closed_form",
                                         "tests/test_quantities.py::test_sun_strength_is_the_irradiance_at_any_angle",
                                         "tests/test_direct.py"], None),
+    # The bakes that exercise the clipping end to end (the floor by a wall, the concave edge, the thin wall)
+    # take ~60 s a mutant; the hand-worked geometry of test_clipping.py kills what they killed (75 min
+    # with them, measured, against ~15 without).
     "clipping": ("detp_addon/clipping.py", ["tests/test_clipping.py",
                                             "tests/test_lightmap.py::test_disc_clipping_at_a_wall_matches_the_chord_formula",
-                                            "tests/test_lightmap.py::test_floor_texels_next_to_a_wall_read_E",
-                                            "tests/test_failure_cases.py::test_concave_edge_within_10_percent",
-                                            "tests/test_failure_cases.py::test_thin_wall_does_not_leak",
                                             "tests/test_direct.py::test_contact_line_vertex_sees_the_light_from_its_own_side"],
                  None),
     # test_estimate's grid-against-brute tests cannot kill a predicate mutant (both sides call crossing_mask)

@@ -125,6 +125,10 @@ def test_centroid_offsets_by_hand():
     w = np.where(y <= 0.8, Rg, 0.0)
     assert off[1, 1] == pytest.approx((w * y).sum() / w.sum(), rel=1e-3)
     assert off[1, 0] == 0 and off[1, 2] == 0
+    # The same at r = 0.5, D = 0.2 (at r = 2, r^2 = 2 r would hide a slip).
+    half = centroid_offsets(np.array([[0, 1.0, 0, 0.2]]), np.array([0.5]), UP[None])
+    w = np.where(y / 4 <= 0.2, Rg, 0.0)
+    assert half[0, 1] == pytest.approx((w * y / 4).sum() / w.sum(), rel=1e-3)
 
 
 def _grid_discs(n=7, h=0.1):
@@ -164,6 +168,13 @@ def test_recentre_recovers_a_linear_field_at_the_centres():
     # Offsets over max_offset are left alone.
     same = recentre(field(c + off), c, n, off, pairs, max_offset=1e-9)
     np.testing.assert_array_equal(same, field(c + off))
+
+
+def test_recentre_without_neighbours_changes_nothing():
+    E = np.array([[1.0, 2.0, 3.0]])
+    off = np.array([[0.01, 0, 0]])
+    for pairs in (None, np.zeros((0, 2), dtype=np.int64)):
+        np.testing.assert_array_equal(recentre(E, np.zeros((1, 3)), UP[None], off, pairs), E)
 
 
 def test_recentre_needs_neighbours_that_span_the_plane():

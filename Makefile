@@ -75,7 +75,7 @@ clean:
 # Mutation testing (issue 16), not part of `make test`: cosmic-ray (in its own venv; the tests run in the project's)
 # on quantities, write, bake_job, direct, clipping and estimate's predicate, each against only the tests that cover
 # it, in a scratch copy of the checkout. Survivors' report: bench/results/mutation.md. `make mutate MUTATE=write`
-# runs one module. About an hour on 2 shared cores.
+# runs one module. About 40 minutes on 2 shared cores.
 MUTATE ?=
 .venv-mutate/bin/cosmic-ray:
 	$(PYTHON) -m venv .venv-mutate

@@ -53,8 +53,8 @@ MODULES = {
                                         "tests/test_quantities.py::test_sun_strength_is_the_irradiance_at_any_angle",
                                         "tests/test_direct.py"], None),
     # The bakes that exercise the clipping end to end (the floor by a wall, the concave edge, the thin wall)
-    # take ~60 s a mutant; the hand-worked geometry of test_clipping.py kills what they killed (75 min
-    # with them, measured, against ~15 without).
+    # take ~60 s a surviving mutant: 75 min with them against 3.7 without (measured). Without them four
+    # mutants survive that they kill (docs/mutation.md lists them); add them back here for a full run.
     "clipping": ("detp_addon/clipping.py", ["tests/test_clipping.py",
                                             "tests/test_lightmap.py::test_disc_clipping_at_a_wall_matches_the_chord_formula",
                                             "tests/test_direct.py::test_contact_line_vertex_sees_the_light_from_its_own_side"],

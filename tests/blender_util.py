@@ -1,6 +1,8 @@
 """Scene builders and a Cycles vertex-bake reference for the tests (bpy)."""
 from __future__ import annotations
 
+import os
+
 import bmesh
 import bpy
 import numpy as np
@@ -60,6 +62,22 @@ def select_only(objs):
     for o in objs:
         o.select_set(True)
     vl.objects.active = objs[0]
+
+
+def lit_lightmap_plane(output_dir, cuts=4, resolution=16, photons=10_000, **settings):
+    """The lightmap tests' scene: a fresh file, a 2 m plane of cuts x cuts faces, a 10 W point light 1 m above
+    its centre, the plane selected and the bake settings a CPU lightmap of resolution x resolution written to
+    the folder output_dir; further settings by name. Returns (plane, scene.detp)."""
+    reset()
+    plane = grid_plane(size=2.0, cuts=cuts)
+    add_light("POINT", location=(0, 0, 1), energy=10.0)
+    select_only([plane])
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", resolution, photons, "CPU"
+    for key, value in settings.items():
+        setattr(s, key, value)
+    s.output_dir = str(output_dir) + os.sep
+    return plane, s
 
 
 def world_vertices(obj):

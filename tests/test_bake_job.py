@@ -48,14 +48,7 @@ def test_lightmap_texel_radius_follows_the_scale(tmp_path, scale, expect):
     Project makes leaves a margin round the island (0.1275 m measured), hence 3%."""
     from detp_bake.operators import bake_job
 
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend, s.radius, s.radius_scale = \
-        "IMAGE_TEXTURES", 16, 2_000_000, "CPU", 0.0, scale
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm", photons=2_000_000, radius=0.0, radius_scale=scale)
     job = bake_job.prepare(bpy.context)
     try:
         r = job.texels[0].discs.radii
@@ -92,13 +85,7 @@ def test_exr_header_names_the_radius_rule(tmp_path):
     """detpRadiusRule: 'fixed' for a set radius, else the automatic rule with its scale (0 means 1)."""
     from detp_bake.operators import bake_job
 
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 5_000, "CPU"
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm", photons=5_000)
     rules = {}
     for radius, scale in ((0.1, 0.0), (0.0, 0.0), (0.0, 2.0)):
         s.radius, s.radius_scale = radius, scale
@@ -119,13 +106,7 @@ def test_texels_per_meter_sets_the_resolution(tmp_path):
     the resolution is rounded up to a multiple of 4), whatever the resolution setting says."""
     from detp_bake.operators import bake_job
 
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.texels_per_meter, s.photons, s.backend = "IMAGE_TEXTURES", 128, 16.0, 5_000, "CPU"
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm", resolution=128, photons=5_000, texels_per_meter=16.0)
     job = bake_job.prepare(bpy.context)
     try:
         assert 32 <= job.texels[0].width <= 36 and job.texels[0].height == job.texels[0].width
@@ -174,13 +155,7 @@ def test_a_lightmap_without_margin_is_allowed(tmp_path):
     """Margin 0 (the property's minimum): no texels beyond the islands, not an error."""
     from detp_bake.operators import bake_job
 
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=2)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend, s.margin = "IMAGE_TEXTURES", 16, 2_000, "CPU", 0
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm", cuts=2, photons=2_000, margin=0)
     try:
         job = bake_job.prepare(bpy.context)
         bake_job.discard(job)

@@ -548,13 +548,7 @@ def test_cancelled_bake_removes_the_created_uv_map(tmp_path):
     from detp_bake.detp_addon.photons import Cancelled
     from detp_bake.operators import bake_job
 
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 10_000, "CPU"
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm")
     job = bake_job.prepare(bpy.context)
     assert [u.name for u in plane.data.uv_layers] == ["DETP_Lightmap"]  # prepare made it
     with pytest.raises(Cancelled):

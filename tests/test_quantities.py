@@ -13,25 +13,11 @@ import pytest
 
 from detp_bake.detp_addon import quantities as Q
 from detp_bake.detp_addon.bake import BakeSettings, bake
-from detp_bake.detp_addon.discs import MeshArrays
 from detp_bake.detp_addon.scene import PointLight, Scene, SunLight
 
+from test_engine import _plane_mesh
+
 ALBEDO = np.array([0.8, 0.4, 0.2])
-
-
-def coloured_plane(n=10, size=2.0, albedo=ALBEDO):
-    """A grid plane at z = 0 facing +z, every face of albedo ``albedo``: (triangles, MeshArrays)."""
-    xs = np.linspace(-size / 2, size / 2, n + 1)
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
-    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
-    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
-                                              quads[:, [3, 0]]]), axis=1), axis=0)
-    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    mesh = MeshArrays("plane", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
-                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.tile(albedo, (len(quads), 1)))
-    return P[tris], mesh
 
 
 def test_from_flux_by_hand():
@@ -67,7 +53,7 @@ def test_each_quantity_of_a_bake_is_its_closed_form(quantity):
     (with COLOR): REFERENCE.md's units.
     """
     power, h = 30.0, 1.0
-    tris, mesh = coloured_plane()
+    tris, mesh = _plane_mesh(n=10, albedo=ALBEDO)
     scene = Scene(tris, np.tile(ALBEDO, (len(tris), 1)), np.zeros((len(tris), 3)),
                   lights=[PointLight(np.array([0.2, -0.1, h]), np.array([power] * 3))])
     rep = bake(scene, [mesh], BakeSettings(photons=4_000, backend="CPU", direct="shadow_rays", radius=0.1,
@@ -83,7 +69,7 @@ def test_each_quantity_of_a_bake_is_its_closed_form(quantity):
 def _sun_plane_bake(angle, direct, photons=2_000, seed=0):
     tilt = math.radians(35.0)
     direction = np.array([math.sin(tilt), 0.0, -math.cos(tilt)])
-    tris, mesh = coloured_plane(n=20, albedo=np.zeros(3))
+    tris, mesh = _plane_mesh(n=20)
     scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
                   lights=[SunLight(direction, np.array([3.0] * 3), angle=angle)])
     rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", direct=direct, radius=0.15,

@@ -191,13 +191,7 @@ def test_rebaking_a_lightmap_at_another_resolution(tmp_path):
     """A lightmap baked at 16 x 16, then again at 24 x 24: the packed image is updated in place to the new
     size. The same re-bake failing at its last step (its EXR path taken by a folder) leaves the image as the
     first bake made it: size, pixels, packed."""
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 10_000, "CPU"
-    s.output_dir = str(tmp_path / "a") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "a")
     assert bpy.ops.detp.bake() == {"FINISHED"}
     first = _image_state(bpy.data.images["Plane_DETP"])
     assert first[0] == (16, 16) and bpy.data.images["Plane_DETP"].packed_file is not None

@@ -64,13 +64,7 @@ def test_a_failed_rebake_keeps_the_previous_bake_active_and_rendered(monkeypatch
 def test_a_lightmap_survives_save_and_reload(tmp_path):
     """The image a bake creates is an RGB float image (depth 96), packed and kept by a fake user, so a file
     saved and opened again still has it with the same pixels, though no material uses it."""
-    U.reset()
-    plane = U.grid_plane(size=2.0, cuts=4)
-    U.add_light("POINT", location=(0, 0, 1), energy=10.0)
-    U.select_only([plane])
-    s = bpy.context.scene.detp
-    s.target, s.resolution, s.photons, s.backend = "IMAGE_TEXTURES", 16, 10_000, "CPU"
-    s.output_dir = str(tmp_path / "lm") + os.sep
+    plane, s = U.lit_lightmap_plane(tmp_path / "lm")
     assert bpy.ops.detp.bake() == {"FINISHED"}
     img = bpy.data.images["Plane_DETP"]
     assert img.depth == 96 and img.use_fake_user and img.packed_file is not None and img.users == 1

@@ -32,91 +32,31 @@ import bpy  # noqa: E402
 
 import scenes as S  # noqa: E402
 
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+import blender_util as U  # noqa: E402  (the Cycles bakes and attribute/pixel readers the tests use)
+
 GOAL_MEAN = 0.03
 
 
-def select(objs):
-    vl = bpy.context.view_layer
-    for o in vl.objects:
-        o.select_set(o in objs)
-    vl.objects.active = objs[0]
-
-
-def rgb(obj, name):
-    """Per-vertex RGB of a colour attribute (corner values averaged onto their vertex)."""
-    attr = obj.data.color_attributes[name]
-    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
-    attr.data.foreach_get("color", buf)
-    vals = buf.reshape(-1, 4)[:, :3].astype(np.float64)
-    if attr.domain == "POINT":
-        return vals
-    cv = np.empty(len(obj.data.loops), dtype=np.int32)
-    obj.data.loops.foreach_get("vertex_index", cv)
-    V = len(obj.data.vertices)
-    cnt = np.maximum(np.bincount(cv, minlength=V), 1)[:, None]
-    return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / cnt
-
-
-def cycles_settings(samples, seed):
-    sc = bpy.context.scene
-    sc.render.engine = "CYCLES"
-    sc.cycles.device = "CPU"
-    sc.cycles.samples = samples
-    sc.cycles.use_adaptive_sampling = False
-    sc.cycles.use_denoising = False
-    sc.cycles.seed = seed
-    sc.cycles.diffuse_bounces = sc.detp.max_bounces  # matched: 4 by default on both sides
-    return sc
-
-
 def cycles_vertices(objs, samples, seed):
-    cycles_settings(samples, seed)
-    bpy.context.scene.render.bake.target = "VERTEX_COLORS"
-    for ob in objs:
-        ca = ob.data.color_attributes
-        if ca.get("CyclesBake") is None:
-            ca.new("CyclesBake", "FLOAT_COLOR", "POINT")
-        ca.active_color = ca["CyclesBake"]
-    select(objs)
+    """Cycles' DIFFUSE vertex bake at the extension's bounce limit (4 by default on both sides)."""
     t = time.perf_counter()
-    bpy.ops.object.bake(type="DIFFUSE", pass_filter={"DIRECT", "INDIRECT"}, target="VERTEX_COLORS")
-    return [rgb(o, "CyclesBake") for o in objs], time.perf_counter() - t
+    vals = U.cycles_vertex_bake(objs, samples, name="CyclesBake", bounces=bpy.context.scene.detp.max_bounces,
+                                seed=seed)
+    return vals, time.perf_counter() - t
 
 
 def cycles_lightmap(obj, res, samples, seed, margin=16):
-    sc = cycles_settings(samples, seed)
-    bk = sc.render.bake
-    bk.target, bk.margin, bk.margin_type = "IMAGE_TEXTURES", margin, "EXTEND"
     obj.data.uv_layers.active = obj.data.uv_layers["UVMap"]
-    img = bpy.data.images.new("CyclesLM", res, res, alpha=False, float_buffer=True)
-    img.colorspace_settings.name = "Non-Color"
-    added = []
-    for slot in obj.material_slots:
-        nt = slot.material.node_tree
-        node = nt.nodes.new("ShaderNodeTexImage")
-        node.image = img
-        for n in nt.nodes:
-            n.select = False
-        node.select = True
-        nt.nodes.active = node
-        added.append((nt, node))
-    select([obj])
     t = time.perf_counter()
     try:
-        bpy.ops.object.bake(type="DIFFUSE", pass_filter={"DIRECT", "INDIRECT"}, target="IMAGE_TEXTURES",
-                            margin=margin, margin_type="EXTEND", use_clear=True)
-        return pixels(img), time.perf_counter() - t
+        px = U.cycles_image_bake(obj, res, samples, margin, bounces=bpy.context.scene.detp.max_bounces,
+                                 seed=seed, name="CyclesLM")
+        return px, time.perf_counter() - t
     finally:
-        for nt, node in added:
-            nt.nodes.remove(node)
-        bpy.data.images.remove(img)
-
-
-def pixels(img):
-    W, H = img.size
-    buf = np.empty(W * H * 4, dtype=np.float32)
-    img.pixels.foreach_get(buf)
-    return buf.reshape(H, W, 4)[..., :3].astype(np.float64)
+        img = bpy.data.images.get("CyclesLM")
+        if img is not None:
+            bpy.data.images.remove(img)
 
 
 def cached(path, sizes, make):
@@ -183,7 +123,7 @@ def detp_bake(objs, target, res=None, out_dir=None):
     props.target = target
     if target == "IMAGE_TEXTURES":
         props.resolution, props.uv_map, props.output_dir = res, "UVMap", out_dir + os.sep
-    select(objs)
+    U.select_only(objs)
     t = time.perf_counter()
     r = bpy.ops.detp.bake()
     dt = time.perf_counter() - t
@@ -191,8 +131,8 @@ def detp_bake(objs, target, res=None, out_dir=None):
         raise RuntimeError(f"detp bake returned {r}")
     info = json.loads(props.last_bake_json)
     if target == "VERTEX_COLORS":
-        return [rgb(o, props.attribute) for o in objs], dt, info
-    return [pixels(bpy.data.images[f"{o.name}_DETP"]) for o in objs], dt, info
+        return [U.point_values(o, props.attribute) for o in objs], dt, info
+    return [U.image_pixels(bpy.data.images[f"{o.name}_DETP"]) for o in objs], dt, info
 
 
 def rel(a, b):

@@ -16,7 +16,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -26,7 +25,7 @@ def worker(pkg_parent, photons, backends):
     sys.path.insert(0, pkg_parent)
     sys.path.insert(0, HERE)
     import numpy as np
-    import bpy
+    import bpy  # noqa: F401  (before scenes: bmesh needs bpy loaded)
 
     import detp_bake
     import scenes as S
@@ -37,17 +36,7 @@ def worker(pkg_parent, photons, backends):
     out = []
     for backend in backends:
         for i, n in enumerate([photons[0]] + photons):  # the first bake warms the backend up (GL, shaders)
-            props = bpy.context.scene.detp
-            props.photons, props.backend, props.seed, props.radius = n, backend, 0, 0.0
-            vl = bpy.context.view_layer
-            for o in vl.objects:
-                o.select_set(o in objs)
-            vl.objects.active = objs[0]
-            t = time.perf_counter()
-            bpy.ops.detp.bake()
-            dt = time.perf_counter() - t
-            info = json.loads(props.last_bake_json)
-            vals = [S.point_values(o, "DETP_Lighting")[:, 0] for o in objs]
+            vals, dt, info = S.detp_run(objs, n, backend)
             v, r = np.concatenate(vals), np.concatenate(refs)
             err = float(np.sqrt(np.mean((v - r) ** 2)) / np.mean(r))
             if i == 0:

@@ -1,6 +1,8 @@
 """Benchmark scenes (bpy) with their references: closed forms, or a cached high-sample Cycles bake."""
+import json
 import math
 import os
+import time
 
 import bmesh
 import bpy
@@ -177,6 +179,21 @@ def _synced(builder):
 SCENES = {k: _synced(f) for k, f in {"cornell": cornell, "sphere_inside": sphere_inside, "thin_wall": thin_wall,
                                       "open_plane": open_plane, "concave_edge": concave_edge}.items()}
 
+
+def detp_run(objs, photons, backend, seed=0):
+    """The extension's bake (its operator, automatic radius) of objs: (each object's DETP_Lighting red channel
+    per vertex, seconds, the bake's last_bake_json)."""
+    props = bpy.context.scene.detp
+    props.photons, props.backend, props.seed, props.radius = photons, backend, seed, 0.0
+    vl = bpy.context.view_layer
+    for o in vl.objects:
+        o.select_set(o in objs)
+    vl.objects.active = objs[0]
+    t = time.perf_counter()
+    bpy.ops.detp.bake()
+    dt = time.perf_counter() - t
+    info = json.loads(props.last_bake_json)
+    return [point_values(o, "DETP_Lighting")[:, 0] for o in objs], dt, info
 
 def cycles_bake(objs, samples, seed=0, bounces=None, adaptive=False, name="CyclesBake"):
     """Cycles' DIFFUSE (DIRECT+INDIRECT) vertex bake; returns per-vertex E/pi per object and seconds.

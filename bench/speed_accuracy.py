@@ -37,6 +37,7 @@ _import_package()
 import bpy  # noqa: E402
 
 import scenes as S  # noqa: E402
+from scenes import detp_run  # noqa: E402
 import photon_map  # noqa: E402
 
 
@@ -59,20 +60,6 @@ def rel_rmse(vals, refs, masks=None):
         m = np.concatenate(masks)
         v, r = v[m], r[m]
     return float(np.sqrt(np.mean((v - r) ** 2)) / np.mean(r))
-
-
-def detp_run(objs, photons, backend, seed=0, radius_scale=None):
-    props = bpy.context.scene.detp
-    props.photons, props.backend, props.seed, props.radius = photons, backend, seed, 0.0
-    vl = bpy.context.view_layer
-    for o in vl.objects:
-        o.select_set(o in objs)
-    vl.objects.active = objs[0]
-    t = time.perf_counter()
-    bpy.ops.detp.bake()
-    dt = time.perf_counter() - t
-    info = json.loads(props.last_bake_json)
-    return [S.point_values(o, "DETP_Lighting")[:, 0] for o in objs], dt, info
 
 
 def photon_map_run(objs, photons, seed=0):

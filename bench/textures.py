@@ -22,18 +22,6 @@ sys.path.insert(0, HERE)
 import numpy as np  # noqa: E402
 
 
-def _import_package():
-    link = os.path.join(HERE, "cache", "pkg")
-    os.makedirs(link, exist_ok=True)
-    target = os.path.join(link, "detp_bake")
-    if not os.path.islink(target):
-        os.symlink(os.path.dirname(HERE), target)
-    sys.path.insert(0, link)
-    import detp_bake
-
-    return detp_bake
-
-
 def textured_cornell():
     import bpy
 
@@ -89,8 +77,12 @@ def main():
     ap.add_argument("--backend", default="GPU")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     args = ap.parse_args()
-    pkg = _import_package()
+    from speed_accuracy import _import_package  # puts this checkout first on sys.path; imports bpy
+
+    _import_package()
     import bpy
+
+    import detp_bake as pkg
 
     from detp_bake.operators import materials as M
 

@@ -257,16 +257,14 @@ def cached_cycles_reference(name, objs, samples, cache_dir, bounces=None):
 
 
 def principled(name, color):
+    """The material of that name, or a new one as the demo's Cornell box makes them (Principled, roughness 1,
+    no specular: its diffuse albedo is Base Color in both renderers)."""
     mat = bpy.data.materials.get(name)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    bsdf = mat.node_tree.nodes.get("Principled BSDF")
-    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
-    bsdf.inputs["Roughness"].default_value = 1.0
-    bsdf.inputs["Specular IOR Level"].default_value = 0.0
-    return mat
+    from detp_bake.operators.demo_scene import _material  # (late, as build_cornell_box above: the checkout)
+
+    return _material(name, color)
 
 
 def panel(name, origin, u, v, spacing, mat, hole=None, collection=None):

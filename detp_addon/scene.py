@@ -121,9 +121,6 @@ class Scene:
         """(N, 3) weighted albedo at barycentrics ``bary`` (N, 3) of triangles ``prim``."""
         return np.clip(self._at("albedo", self.albedo, prim, bary), 0.0, 1.0)
 
-    def emission_at(self, prim, bary):
-        return np.maximum(self._at("emission", self.emission, prim, bary), 0.0)
-
     def transparency_at(self, prim, bary):
         return np.clip(self._at("transparency", self.transparency, prim, bary), 0.0, 1.0)
 

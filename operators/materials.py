@@ -133,16 +133,6 @@ def image_rgba(image, notes, associated=True):
     return to_linear_rgba(px, **kw)
 
 
-def image_mean_color(image):
-    """Mean linear RGB of a Blender image (None if it has no pixels)."""
-    px, srgb = image_rgba(image, set(), associated=False)
-    if px is None:
-        return None
-    if isinstance(px, dict):
-        return tx.Image(image.name, None, tiles=px, srgb=srgb).mean()[:3]
-    return tx.Image(image.name, px, srgb=srgb).mean()[:3]
-
-
 # -- the scene's registry of images, UV maps and lookups -------------------------
 class Registry:
     """Images, UV map names and lookups of one extraction, shared by its materials."""

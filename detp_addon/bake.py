@@ -18,6 +18,7 @@ from .clipping import centroid_offsets, clip_discs, recentre
 from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
+from .noise import expected_error, noise_scale
 from .photons import SAMPLERS, Cancelled, PhotonTracer, StochasticShadows
 from .scene import Scene
 
@@ -118,20 +119,6 @@ class BakeReport:
         }
 
 
-def expected_error(acc, area):
-    """Expected relative RMSE of the bake from noise: RMS over discs of sigma(E) over the mean E.
-
-    acc[:, :3] holds the flux, acc[:, 3] the sum of the squared (channel-mean) powers.
-    """
-    ok = area > 0
-    if not ok.any():
-        return float("nan")
-    E = acc[ok, :3].mean(axis=1) / area[ok]
-    sd = np.sqrt(acc[ok, 3]) / area[ok]
-    m = E.mean()
-    return float(np.sqrt(np.mean(sd * sd)) / m) if m > 0 else float("inf")
-
-
 # auto_radius_scale(): s(N) = (N / AUTO_SCALE_N0)^(-1/4), within [1, AUTO_SCALE_MAX]. Bias grows as r^2 and
 # noise as 1 / (r sqrt(N)), so the best radius goes as N^(-1/4). Fitted on the Cornell box against Cycles at
 # 2048 spp (QMC photons; bench/results/speed_accuracy.md) for the time to reach an error, not the error at
@@ -160,23 +147,6 @@ def effective_radius_scale(settings: "BakeSettings") -> float:
     if settings.quality > 0 or settings.time_budget > 0:
         return 1.0
     return auto_radius_scale(settings.photons)
-
-
-def noise_scale(var, sum_sq, area, min_discs=64):
-    """QMC noise over the independent-photon noise, squared, from a measured per-disc variance ``var``.
-
-    ``sum_sq`` is the sum of squared powers per disc (the variance of the flux if photons were
-    independent). With QMC photons the true variance is lower; per disc the measurement is too noisy
-    (one or a few degrees of freedom), so one factor for all discs is fitted, weighted as in
-    expected_error(), and applied to sum_sq: the per-disc noise keeps the independent-photon shape at the
-    measured overall level. Fewer than ``min_discs`` usable discs, or a factor over 1, give 1.
-    """
-    ok = (area > 0) & (sum_sq > 0)
-    if ok.sum() < min_discs:
-        return 1.0
-    w = 1.0 / (area[ok] * area[ok])
-    k2 = float((var[ok] * w).sum() / (sum_sq[ok] * w).sum())
-    return min(max(k2, 0.0), 1.0)
 
 
 def _gpu_flux_fn(settings, warnings, log):

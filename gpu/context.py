@@ -70,14 +70,20 @@ class GPUContext:
             raise GPUUnavailable(
                 f"no standalone {backend} GL context with GL >= {require / 100:.1f}: {e}") from e
         self.moderngl = moderngl
-        self.renderer = str(self.ctx.info.get("GL_RENDERER", "unknown"))
-        self.gl_version = str(self.ctx.info.get("GL_VERSION", "unknown"))
-        self.extensions = set(self.ctx.extensions)
+        # Reading the new context's strings and limits can fail too (a driver that answers a query with an
+        # error, a malformed DETP_GPU_LIMITS): the context is released and the reason kept.
         try:
+            self.renderer = str(self.ctx.info.get("GL_RENDERER", "unknown"))
+            self.gl_version = str(self.ctx.info.get("GL_VERSION", "unknown"))
+            self.extensions = set(self.ctx.extensions)
             self.limits = read_limits(self.ctx)
-        except LimitError as e:
-            self.ctx.release()
-            raise GPUUnavailable(str(e)) from e
+        except Exception as e:
+            try:
+                self.ctx.release()
+            except Exception:
+                pass
+            why = str(e) if isinstance(e, LimitError) else f"{type(e).__name__}: {e}"
+            raise GPUUnavailable(f"the {backend} GL context was made but cannot be queried: {why}") from e
         self._programs: dict = {}
 
     @classmethod

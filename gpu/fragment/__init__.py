@@ -36,7 +36,9 @@ The pieces, each with its inputs and outputs in its module's docstring:
   ``octree.Traversal`` (the depth-first walk that calls them).
 
 ``run`` pages rays and discs past the textures' size, one engine run
-(``run_page``) per page.
+(``run_page``) per page; limits under which a page cannot hold one disc's
+clip chords, or that would take more than ``MAX_PAGES`` pages, are a
+``GPUUnavailable`` with the reason.
 """
 from __future__ import annotations
 
@@ -58,6 +60,9 @@ __all__ = ["run", "run_page", "UniformError"]
 
 _PHASES = ("ray_node_s", "disc_node_s", "ray_disc_s", "reduction_s", "scatter_s", "readback_s",
            "reduce_count_s", "reduce_prefix_s", "reduce_move_s")
+# Pages of one call at most: a GL context has textures of 1024 texels or more (GL 3.3), so the largest
+# inputs (2^24 rays and discs) take at most 256 pages; more means limits lowered past any real context's.
+MAX_PAGES = 1024
 _COUNTERS = ("draws", "readbacks", "leaves", "nodes", "max_depth", "pair_tests", "ray_disc_passes")
 
 
@@ -114,7 +119,17 @@ def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, ra
     stats = timings if timings is not None else {}
     limits = limits or gc.limits
     cap = capacity(limits, data_width, list_width)
-    cap_discs = cap // max(1, chord_count(prep.clip) - 1)  # the extra chords' texture holds K - 1 per disc
+    K = chord_count(prep.clip)
+    cap_discs = cap // max(1, K - 1)  # the extra chords' texture holds K - 1 per disc
+    if cap_discs < 1:
+        raise GPUUnavailable(f"the fragment mode's textures hold {cap} texels per page, fewer than the {K - 1} "
+                             "extra clip chords of one disc: raise max_texture_size / max_viewport or data_width")
+    pages = -(-N // cap) * -(-M // cap_discs)
+    if pages > MAX_PAGES:
+        raise GPUUnavailable(f"the fragment mode's textures hold {cap} rays and {cap_discs} discs per page "
+                             f"(limits: texture size {limits.max_texture_size}, viewport {limits.max_viewport}; "
+                             f"data_width {data_width}, list_width {list_width}): {N} rays x {M} discs would take "
+                             f"{pages} pages, more than {MAX_PAGES}")
     tuning = dict(data_width=data_width, list_width=list_width, rays_per_slice=rays_per_slice,
                   rows_per_pass=rows_per_pass, discs_per_fragment=discs_per_fragment, leaf_size=leaf_size,
                   max_depth=max_depth, reduce_factor=reduce_factor, partial_splits=partial_splits)

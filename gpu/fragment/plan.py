@@ -19,6 +19,9 @@ import numpy as np
 from ..context import GPUUnavailable
 
 
+MAX_FACTOR = 64  # the largest pyramid factor the plan raises reduce_factor to (a loop of 64 fetches per texel)
+
+
 def pow2ceil(n):
     return 1 << max(0, int(n - 1).bit_length())
 
@@ -78,7 +81,8 @@ class Plan:
     leaf_size: int
     max_depth: int
     partial_splits: bool
-    factor: int              # the counting pyramid's reduction per step (a power of two)
+    factor: int              # the counting pyramid's reduction per step (a power of two; reduce_factor, raised
+                             # where the prefix pass's 4 samplers per level pass the texture units)
     NL: int                  # pyramid levels per axis (base included) of the largest list
     G: int                   # power groups (4 channels each)
     dpf: int                 # discs per fragment of the leaf kernel
@@ -107,16 +111,29 @@ class Plan:
         rays_per_slice = int(rays_per_slice)
         draw_buffers = int(limits.max_draw_buffers)
         factor = pow2ceil(max(2, int(reduce_factor)))
-        # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers.
+        # Pyramid levels per axis (base included) of the largest list, for the prefix pass's samplers: 4 per
+        # level. Where the units are too few (16, GL 3.3's minimum, against 5 levels of the defaults), a
+        # larger factor (fewer levels; the counts are exact whatever the factor) up to MAX_FACTOR.
         rows = math.ceil(max(prep.N, prep.M, 1) / LW)
-        NL = max(levels(LW, factor, True), levels(rows, factor, False)) + 1
         units = int(limits.max_texture_units)
+
+        def n_levels(f):
+            return max(levels(LW, f, True), levels(rows, f, False)) + 1
+
+        def too_many(nl):  # GLSL 3.30 shaders index 16 samplers per array (sampler_index.glsl)
+            return 4 * nl > units or (2 * nl > 16 and limits.gl_version < 400)
+
+        NL = n_levels(factor)
+        while too_many(NL) and factor < MAX_FACTOR:
+            factor *= 2
+            NL = n_levels(factor)
         if 4 * NL > units:
             raise GPUUnavailable(f"the prefix pass needs {4 * NL} texture units ({NL} pyramid levels "
-                                 f"per axis), the context has {units}: raise reduce_factor or list_width")
+                                 f"per axis with a pyramid factor of {factor}), the context has {units}: raise "
+                                 "list_width or reduce_factor")
         if 2 * NL > 16 and limits.gl_version < 400:
             raise GPUUnavailable(f"the prefix pass indexes {2 * NL} samplers per array; GLSL 3.30 shaders "
-                                 "handle 16 (sampler_index.glsl): raise reduce_factor or list_width")
+                                 "handle 16 (sampler_index.glsl): raise list_width or reduce_factor")
         nclip = chord_count(prep.clip)
         G = (prep.C + 3) // 4
         # Discs per fragment: each ray the kernel reads is tested against this many discs (outputs: one per

@@ -7,7 +7,7 @@ Two modes (``options["mode"]``):
   ray walking it, fixed-point integer atomics. See ``compute.py``.
 - ``"fragment"``: the 2008 seed's design: rays and discs in RGBA32F textures,
   a depth-first octree built on demand with every test in fragment kernels,
-  a three-pass compaction and a vertex-shader scatter. See ``fragment.py``.
+  a three-pass compaction and a vertex-shader scatter. See ``fragment/``.
 
 ``mode`` None or ``"auto"`` (the default) picks the compute mode where the
 context has GL 4.3 compute shaders and storage buffers, else the fragment mode

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import resource
 import statistics
@@ -61,7 +62,8 @@ def main(argv=None):
 
     ref = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", args.ref], check=True, capture_output=True,
                          text=True).stdout.strip()
-    pkgs = {f"ref {ref}": _package(_export(args.ref), "detp_bake_ref"), "this checkout": _package(ROOT, "detp_bake_new")}
+    pkgs = {f"ref {ref}": _package(_export(args.ref), "detp_bake_ref"),
+            "this checkout": _package(ROOT, "detp_bake_new")}
     ctxs = {k: ctx.GPUContext.get() for k, (_, ctx) in pkgs.items()}
     warm = scene(200, 2000, 0)
     for k, (est, _) in pkgs.items():
@@ -69,8 +71,6 @@ def main(argv=None):
     rows = []
     for size in args.sizes.split(","):
         M, N = (int(float(x)) for x in size.lower().split("x"))
-        import math
-
         sc = scene(M, N, seed=1000 + int(math.log10(M)) * 10 + N // M)
         wall = {k: [] for k in pkgs}
         cpu = {k: [] for k in pkgs}

@@ -15,6 +15,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(HERE), "tests"))
 import seed_table  # noqa: E402
 
 estimate, _ = seed_table._import_package()
+from detp_bake.detp_addon.backends import gpu_disc_flux  # noqa: E402
 from test_gpu_estimate import flux_bounds  # noqa: E402
 
 
@@ -25,7 +26,7 @@ def main():
     o, d, L, P, c, n, r = sc
     cpu = estimate.disc_flux(*sc, backend="cpu")
     for mode in ("compute", "fragment"):
-        g = estimate.disc_flux(*sc, backend="gpu", mode=mode)
+        g = gpu_disc_flux(*sc, mode=mode)
         rel = np.abs(g.sum(1) - cpu.sum(1)) / np.maximum(cpu.sum(1), 1e-12)
         bad = np.nonzero(rel > 1e-4)[0]
         print(f"{mode}: {len(bad)} of {M} discs differ from the CPU backend by more than 1e-4 relative")

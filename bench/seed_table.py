@@ -42,6 +42,14 @@ def _import_package():
     return estimate, context
 
 
+def gpu_disc_flux(*args, **kwargs):
+    """The GPU backend on disc_flux's arguments (detp_addon.backends, of the package _import_package put
+    on the path)."""
+    from detp_bake.detp_addon.backends import gpu_disc_flux as run
+
+    return run(*args, **kwargs)
+
+
 SEED_TABLE = {  # (discs, rays): (GPU 8800GTX, CPU SSE) seconds, from the 2008 talk
     (10 ** 4, 10 ** 4): (0.82, 0.18),
     (10 ** 5, 10 ** 5): (1.9, 8.6),
@@ -158,7 +166,7 @@ def main(argv=None):
     if gc:  # warm-up: context, shader compilation
         w = scene(200, 2000, 0)
         for mode in ("fragment", "compute"):
-            estimate.disc_flux(*w, backend="gpu", mode=mode)
+            gpu_disc_flux(*w, mode=mode)
     cpu_measured = {}
     for (M, N) in sizes:
         sc = scene(M, N, seed=1000 + int(math.log10(M)) * 10 + N // M)
@@ -167,12 +175,12 @@ def main(argv=None):
         if gc:
             T = {}
             row["gpu_fragment_s"], res["fragment"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", timings=T, **fopt), args.repeat,
+                lambda: gpu_disc_flux(*sc, mode="fragment", timings=T, **fopt), args.repeat,
                 key="gpu_fragment_cpu_s")
             row["fragment_stats"] = {k: v for k, v in T.items()}
             T = {}
             row["gpu_compute_s"], res["compute"] = timed(
-                lambda: estimate.disc_flux(*sc, backend="gpu", mode="compute", timings=T, **copt), args.repeat,
+                lambda: gpu_disc_flux(*sc, mode="compute", timings=T, **copt), args.repeat,
                 key="gpu_compute_cpu_s")
             row["compute_stats"] = T
         # CPU: measure unless the linear-in-rays estimate from a smaller run with these discs is too long.
@@ -204,7 +212,7 @@ def main(argv=None):
         M, N = sizes[-1]
         sc = scene(M, N, seed=1000 + int(math.log10(M)) * 10 + N // M)
         T = {}
-        t, _ = timed(lambda: estimate.disc_flux(*sc, backend="gpu", mode="fragment", profile=True, timings=T,
+        t, _ = timed(lambda: gpu_disc_flux(*sc, mode="fragment", profile=True, timings=T,
                                                 **fopt))
         split = {"discs": M, "rays": N, "total_s": t, **T}
         print("split", split, flush=True)

@@ -7,6 +7,7 @@ memory is bounded by one batch of segments.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -14,15 +15,17 @@ from typing import Callable
 import numpy as np
 
 from . import estimate, quantities
+from .backends import make_backend
+from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
 from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .noise import expected_error, noise_scale
-from .photons import SAMPLERS, Cancelled, PhotonTracer, StochasticShadows
+from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
-__all__ = ["BakeSettings", "BakeReport", "bake", "Cancelled"]
+__all__ = ["BakeSettings", "BakeReport", "bake", "Cancelled", "LocalBatches"]
 
 
 @dataclass
@@ -149,57 +152,87 @@ def effective_radius_scale(settings: "BakeSettings") -> float:
     return auto_radius_scale(settings.photons)
 
 
-def _gpu_flux_fn(settings, warnings, log):
-    """Return (flux function, backend name, renderer) honouring the GPU request with a CPU fallback."""
-    def cpu(o, d, L, P, c, n, r, reach=None, clip=None):
-        return estimate.disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, clip=clip)
+# -- the pipeline ------------------------------------------------------------------------------------------------
+# bake() runs these stages top to bottom; each is a function of explicit inputs and outputs:
+#   discs -> tracer and backend -> light split (pilot) -> radii (density pilot) -> clip -> direct light
+#   -> photon pass (fixed or open-ended budget) -> noise -> quantities.
+# The photon passes sum batches of the core (batches.py) through a runner (LocalBatches here; a cluster
+# runner has the same ``sum``).
 
-    if settings.backend == "CPU":
-        return cpu, "CPU", "numpy (CPU)"
-    options = dict(settings.gpu_options)
-    try:
-        from ..gpu import estimate as gpu_estimate
+class _Stages:
+    """What every stage shares that is not data: the log, the cancel check, timings and warnings."""
 
-        gc = gpu_estimate.GPUContext.get()
-        renderer = gc.renderer
-        # The mode asked for, or the one the context allows (compute needs GL 4.3), with the reason.
-        mode, why = gpu_estimate.choose_mode(gc, gpu_estimate.context_limits(gc, options.get("limits")),
-                                             options.get("mode"))
-    except Exception as exc:  # GPUUnavailable or a driver failure: report, don't raise
-        msg = f"GPU backend unavailable ({exc}); using the CPU backend"
-        warnings.append(msg)
-        log(f"warning: {msg}")
-        return cpu, "CPU", "numpy (CPU)"
-    options["mode"] = mode
-    log(f"GPU {mode} mode" + (f" ({why})" if why else ""))
+    def __init__(self, progress, should_cancel, log):
+        self.progress = progress
+        self.should_cancel = should_cancel
+        self.log = log or (lambda s: None)
+        self.timings: dict = {}
+        self.warnings: list[str] = []
 
-    def gpu(o, d, L, P, c, n, r, reach=None, clip=None):
-        return estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, clip=clip, **options)
-
-    return gpu, "GPU", renderer
-
-
-def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSettings | None = None, *,
-         progress: Callable[[float, str], None] | None = None,
-         should_cancel: Callable[[], bool] | None = None,
-         log: Callable[[str], None] | None = None) -> BakeReport:
-    """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop.
-
-    Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
-    """
-    settings = settings or BakeSettings()
-    settings.validate()
-    log = log or (lambda s: None)
-    warnings: list[str] = []
-    timings = {}
-
-    def check():
-        if should_cancel is not None and should_cancel():
+    def check(self):
+        if self.should_cancel is not None and self.should_cancel():
             raise Cancelled()
 
-    t = time.perf_counter()
+    def timed(self, name, fn, *args, **kwargs):
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
+        return out
+
+
+class LocalBatches:
+    """Photon batches traced and estimated in this process, one after the other, tree-summed (FluxSum).
+
+    ``sum(targets, plan, indices=None, squares=False, on_batch=None) -> BatchFlux`` is the whole interface
+    the photon passes use: a cluster runner gives the same bits for the same arguments. ``stats`` adds up
+    what every sum cost (seconds tracing and estimating, segments) for the report.
+    """
+
+    def __init__(self, tracer: PhotonTracer, backend, should_cancel=None):
+        self.tracer, self.backend, self.should_cancel = tracer, backend, should_cancel
+        self.stats = {"trace_s": 0.0, "estimate_s": 0.0, "segments": 0}
+
+    def sum(self, targets: Targets, plan: PhotonPlan, indices=None, *, squares=False, on_batch=None) -> BatchFlux:
+        total = FluxSum()
+        for k, i in enumerate(range(plan.n_batches) if indices is None else indices):
+            if self.should_cancel is not None and self.should_cancel():
+                raise Cancelled()
+            result = batch_flux(self.tracer, targets, self.backend, plan, i, squares=squares)
+            total.add(k, result)
+            self.stats["trace_s"] += result.trace_s
+            self.stats["estimate_s"] += result.estimate_s
+            self.stats["segments"] += result.segments
+            if on_batch is not None:
+                on_batch(result)
+        return total.total()
+
+
+@dataclass
+class Photons:
+    """A photon pass' outcome: the summed batches with the noise measured, and how it ended."""
+
+    flux: BatchFlux  # acc[:, 3] already scaled by noise_k2
+    photons: int
+    emitted: np.ndarray  # (3,) the power the estimate is normalised to
+    expected_error: float
+    stop: str
+    noise_k2: float
+
+
+@dataclass
+class Direct:
+    """Direct light by shadow rays at the disc centres, as flux over the (clipped) disc area."""
+
+    flux: np.ndarray  # (M, 3)
+    var: np.ndarray  # (M,) variance of the channel-mean flux
+
+    def added_to(self, acc):
+        """Photon flux and squared-power sums with the direct light's flux and variance added."""
+        return np.column_stack([acc[:, :3] + self.flux, acc[:, 3] + self.var])
+
+
+def stage_discs(scene, meshes, settings, st: _Stages):
+    """Discs of every target (built from a MeshArrays, or a ready DiscSet), and the radius scale used."""
     scale = effective_radius_scale(settings)
     grow_cap = AUTO_GROW_CAP * scene_bounds(scene).radius if settings.radius_scale <= 0 else np.inf
     discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, scale, settings.curvature_bias,
@@ -209,198 +242,182 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         raise ValueError("nothing to bake: no discs")
     for ds in discs:
         if ds.n_degenerate:
-            warnings.append(f"{ds.name}: {ds.n_degenerate} elements have no usable normal (zero-area faces); "
-                            "they are written as 0")
-    centers = np.concatenate([d.centers for d in discs])
-    normals = np.concatenate([d.normals for d in discs])
-    radii = np.concatenate([d.radii for d in discs])
+            st.warnings.append(f"{ds.name}: {ds.n_degenerate} elements have no usable normal (zero-area faces); "
+                               "they are written as 0")
+    return discs, scale
+
+
+def targets_of(discs: list[DiscSet]) -> Targets:
+    """The bake's discs concatenated (no clip yet)."""
     reach = np.concatenate([d.reach if d.reach is not None else np.zeros(len(d)) for d in discs])
-    reach = reach if reach.max(initial=0) > 0 else None
-    inward = np.concatenate([d.inward if d.inward is not None else np.zeros((len(d), 3)) for d in discs])
-    timings["discs"] = time.perf_counter() - t
-    log(f"{len(radii):,} discs, radius {np.median(radii):.4g} (median)"
-        + (f", {scale:.2f} x the mesh spacing" if settings.radius <= 0 else ""))
-    check()
+    return Targets(np.concatenate([d.centers for d in discs]), np.concatenate([d.normals for d in discs]),
+                   np.concatenate([d.radii for d in discs]), reach if reach.max(initial=0) > 0 else None, None)
 
-    t = time.perf_counter()
-    tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
-    flux_fn, backend, renderer = _gpu_flux_fn(settings, warnings, log)
-    shadowed = shadow_ray_lights(tracer.emitters) if settings.direct == "shadow_rays" else []
-    tracer.direct_lights = set(shadowed)
-    timings["tracer_setup"] = time.perf_counter() - t
-    log(f"backend {backend}: {renderer}")
-    area, clip = np.pi * radii * radii, None
-    state = {"flux_fn": flux_fn, "backend": backend, "renderer": renderer, "t_trace": 0.0, "t_est": 0.0,
-             "segments": 0}
 
-    def flux_of(seg):
-        if seg.direct is not None and seg.direct.any():
-            # First segments of shadow-rayed lights: their direct light comes from direct_light().
-            keep = ~seg.direct
-            seg = type(seg)(seg.origins[keep], seg.directions[keep], seg.lengths[keep], seg.power[keep],
-                            seg.bounce[keep])
-        scalar = seg.power.mean(axis=1, keepdims=True)
-        P = np.concatenate([seg.power, scalar * scalar], axis=1)
-        try:
-            return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
-                                    clip)
-        except Exception as exc:
-            if state["backend"] != "GPU":
-                raise
-            msg = f"GPU backend failed ({exc}); finishing on the CPU backend"
-            warnings.append(msg)
-            log(f"warning: {msg}")
-            state["flux_fn"], state["backend"], state["renderer"] = _gpu_flux_fn(BakeSettings(backend="CPU"),
-                                                                                   warnings, log)
-            return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
-                                    clip)
+def stage_tracer(scene, settings):
+    """The photon tracer, and the lights whose direct light is shadow-rayed (their first segments are not
+    counted by the photons)."""
+    probe = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
+    shadowed = shadow_ray_lights(probe.emitters) if settings.direct == "shadow_rays" else []
+    if not shadowed:
+        return probe, []
+    return PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler,
+                        direct_lights=shadowed), shadowed
 
-    def run(n, stream, on_batch=None, halves=None):
-        """Flux of n photons (powers normalised to n), batch by batch.
 
-        ``halves`` (2, M): receives the channel-mean flux of the even and of the odd batches (at least two
-        batches are then traced), from which the QMC noise is measured (see noise_scale()).
-        """
-        acc = np.zeros((len(radii), 4))
-        bs = settings.batch_size if halves is None else max(1, min(settings.batch_size, -(-int(n) // 2)))
-        it = tracer.batches(n, bs, should_cancel=should_cancel, stream=stream)
-        done, bi = 0, 0
-        while True:
-            t = time.perf_counter()
-            try:
-                seg = next(it)
-            except StopIteration:
-                return acc
-            state["t_trace"] += time.perf_counter() - t
-            check()
-            t = time.perf_counter()
-            a = flux_of(seg)
-            acc += a
-            if halves is not None:
-                halves[bi % 2] += a[:, :3].mean(axis=1)
-            bi += 1
-            state["t_est"] += time.perf_counter() - t
-            state["segments"] += len(seg)
-            done = min(n, done + bs)
-            if on_batch is not None:
-                on_batch(done)
+def stage_light_split(tracer, runner, targets, settings, log):
+    """Photon split over the lights from a pilot run of each: by its contribution to the baked discs.
 
-    light_weights = None
-    if settings.importance and len(tracer.emitters) > 1:
-        t = time.perf_counter()
-        light_weights = _pilot_weights(tracer, run, area, settings, log)
-        tracer.weights = np.asarray(light_weights)
-        tracer.emitted_power[:] = 0
-        timings["pilot"] = time.perf_counter() - t
+    A light none of whose pilot photons reaches a disc gets weight 0 and costs nothing more (its
+    contribution is taken as 0: with n pilot photons and no hit, the chance that it carries more than
+    3/n of its power to the discs is under 5%). The others get weights in proportion to the sum of E
+    they add, but at least 10% of their share by power, so a light that was unlucky in the pilot is
+    not starved.
+    """
+    E = len(tracer.emitters)
+    contrib = np.zeros(E)
+    area = targets.area
+    for e in range(E):
+        plan = tracer.plan(int(settings.pilot_photons), settings.batch_size, 10_000 + e, np.eye(E)[e])
+        acc = runner.sum(targets, plan).acc
+        contrib[e] = float((acc[:, :3].mean(axis=1) / np.maximum(area, 1e-300)).sum())
+    power = np.array([em.scalar_power for em in tracer.emitters])
+    share = power / power.sum()
+    if contrib.sum() <= 0:
+        return list(share)
+    w = contrib / contrib.sum()
+    w = np.where(contrib > 0, np.maximum(w, 0.1 * share), 0.0)
+    for e in np.nonzero(contrib == 0)[0]:
+        log(f"light {e} ({tracer.emitters[e].name}): no pilot photon reached the baked objects; skipped")
+    return list(w / w.sum())
 
-    n_photons = int(settings.photons)
-    adaptive = settings.quality > 0 or settings.time_budget > 0
-    vertex = np.concatenate([np.full(len(d), not isinstance(m, DiscSet)) for d, m in zip(discs, meshes)])
-    if settings.radius <= 0 and settings.min_crossings > 0 and not adaptive and vertex.any():
-        t = time.perf_counter()
-        radii, reach = _density_radii(run, radii, reach, vertex, discs, n_photons, settings, log)
-        area = np.pi * radii * radii
-        tracer.emitted_power[:] = 0
-        timings["pilot_radius"] = time.perf_counter() - t
-    if settings.clip:
-        t = time.perf_counter()
-        clip, radii, area = clip_discs(centers, normals, radii, reach, tracer.tracer.intersect, scene.face_normals,
-                                       inward)
-        cut = (clip[..., 3] < 1e29).sum(axis=1)
-        n_clipped = int((cut > 0).sum())
-        clip = clip if n_clipped else None
-        timings["clip"] = time.perf_counter() - t
-        log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
-    start = 0
-    for ds in discs:  # the report's discs carry the radii the estimate used
-        ds.radii = radii[start:start + len(ds)].copy()
-        start += len(ds)
-    M = len(radii)
-    d_flux, d_var = np.zeros((M, 3)), np.zeros(M)
-    if shadowed:
-        t = time.perf_counter()
-        side = own_side(inward, radii)
-        # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
-        shadow = (StochasticShadows(tracer.tracer, scene, tracer.eps, settings.seed) if tracer.any_transparent
-                  else tracer.tracer)
-        E_d, var_d = direct_light(tracer.emitters, shadowed, shadow, centers, normals, tracer.eps,
-                                  side=side, samples=settings.direct_samples, seed=settings.seed)
-        d_flux, d_var = E_d * area[:, None], var_d * area * area
-        timings["direct"] = time.perf_counter() - t
-        log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")
-    check()
 
-    def with_direct(a):
-        """Photon flux and squared-power sums with the direct light's flux and variance added."""
-        return np.column_stack([a[:, :3] + d_flux, a[:, 3] + d_var])
+def stage_density_radii(tracer, runner, targets, weights, vertex, discs, n_photons, settings, log) -> Targets:
+    """Grow the automatic radius of discs that would see too few crossings (the local photon density).
 
-    t_start = time.perf_counter()
-    stop = "photons"
+    A pilot of 5% of the photons (at least 20,000, at most a quarter of them) gives each disc its effective
+    number of crossings, K = (sum phi)^2 / sum phi^2; scaled to the full run, discs expecting fewer than
+    ``min_crossings`` grow by sqrt(min_crossings / K) (noise ~ 1/r), at most ``max_growth`` times and never
+    past their curvature cap (bias ~ r^2). Discs that saw no crossing at all grow by the maximum. Their
+    concave reach grows with the square of the factor (it is ~r^2 past the neighbour ring).
+    """
+    n_pilot = max(n_photons // 20, min(20_000, n_photons // 4), 1)
+    acc = runner.sum(targets, tracer.plan(n_pilot, settings.batch_size, 20_000, weights)).acc
+    radii, reach = targets.radii, targets.reach
+    flux = acc[:, :3].mean(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        K = np.where(acc[:, 3] > 0, flux * flux / acc[:, 3], 0.0) * (n_photons / n_pilot)
+        grow = np.where(K > 0, np.sqrt(settings.min_crossings / np.maximum(K, 1e-300)), settings.max_growth)
+    grow = np.where(vertex, np.clip(grow, 1.0, settings.max_growth), 1.0)
+    cap = np.concatenate([d.radius_cap if d.radius_cap is not None else np.full(len(d), np.inf) for d in discs])
+    new = np.minimum(radii * grow, np.maximum(cap, radii))
+    g = new / np.maximum(radii, 1e-300)
+    log(f"{int((g > 1.001).sum()):,} discs grown for the photon density (median factor {np.median(g):.2f})")
+    return dataclasses.replace(targets, radii=new, reach=None if reach is None else reach * g * g)
+
+
+def stage_clip(tracer, targets: Targets, inward, log):
+    """Clip discs against nearby walls (clipping.py): the targets with their chords and clipped radii, and
+    the discs' areas after clipping."""
+    clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
+                                   tracer.intersect, tracer.scene.face_normals, inward)
+    cut = (clip[..., 3] < 1e29).sum(axis=1)
+    n_clipped = int((cut > 0).sum())
+    log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
+    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area
+
+
+def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Direct:
+    """Direct light of the shadow-rayed lights at the disc centres (direct.py)."""
+    side = own_side(inward, targets.radii)
+    # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
+    E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.visibility(settings.seed), targets.centers,
+                              targets.normals, tracer.eps, side=side, samples=settings.direct_samples,
+                              seed=settings.seed)
+    log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")
+    return Direct(E_d * area[:, None], var_d * area * area)
+
+
+def fixed_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
+    """``settings.photons`` photons in batches; with QMC photons at least two batches, the difference of
+    the even and the odd batches' sums measuring the noise (noise_scale)."""
+    n = int(settings.photons)
+    qmc = settings.sampler == "qmc"
+    bs = max(1, min(settings.batch_size, -(-n // 2))) if qmc else settings.batch_size
+    plan = tracer.plan(n, bs, 0, weights)
+    done = [0]
+
+    def on_batch(result):
+        done[0] += result.photons
+        if progress is not None:
+            progress(0.05 + 0.9 * done[0] / n, f"{done[0]:,} / {n:,} photons")
+        log(f"  {done[0]:,} / {n:,} photons traced and estimated")
+
+    flux = runner.sum(targets, plan, on_batch=on_batch)
     noise_k2 = 1.0
-    if not adaptive:
-        def on_batch(done):
-            if progress is not None:
-                progress(0.05 + 0.9 * done / n_photons, f"{done:,} / {n_photons:,} photons")
-            log(f"  {done:,} / {n_photons:,} photons traced and estimated")
+    if qmc:
+        # The two halves' difference estimates the variance of their sum (slightly over: QMC halves
+        # are negatively correlated, so this stays on the safe side).
+        noise_k2 = noise_scale(flux.alt ** 2, flux.acc[:, 3], area)
+        flux.acc[:, 3] *= noise_k2
+    err = expected_error(direct.added_to(flux.acc), area)
+    return Photons(flux, n, flux.emitted, err, "photons", noise_k2)
 
-        halves = np.zeros((2, len(radii))) if settings.sampler == "qmc" else None
-        acc = run(n_photons, 0, on_batch, halves)
-        if halves is not None:
-            # The two halves' difference estimates the variance of their sum (slightly over: QMC halves
-            # are negatively correlated, so this stays on the safe side).
-            noise_k2 = noise_scale((halves[0] - halves[1]) ** 2, acc[:, 3], area)
-            acc[:, 3] *= noise_k2
-        err = expected_error(with_direct(acc), area)
-        used = n_photons
-    else:
-        # Independent runs of one batch each, averaged: the estimate after k runs is their mean, and the
-        # sum of squared powers of that mean is the runs' sum over k^2.
-        B = int(settings.batch_size)
-        total = np.zeros((len(radii), 4))
-        s1, s2 = np.zeros(len(radii)), np.zeros(len(radii))  # per-run channel-mean flux: sum, sum of squares
-        k = 0
-        while True:
-            a = run(B, k + 1)
-            total[:, :3] += a[:, :3]
-            total[:, 3] += a[:, 3]
-            fm = a[:, :3].mean(axis=1)
-            s1 += fm
-            s2 += fm * fm
-            k += 1
-            acc = np.column_stack([total[:, :3] / k, total[:, 3] / (k * k)])
-            if settings.sampler == "qmc":
-                # Runs are independent QMC estimates: the variance of their mean from their spread.
-                noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3],
-                                       area) if k > 1 else 1.0
-                acc[:, 3] *= noise_k2
-            err = expected_error(with_direct(acc), area)
-            elapsed = time.perf_counter() - t_start
-            log(f"  {k * B:,} photons: expected error {err:.2%}")
-            if progress is not None:
-                fr = [elapsed / settings.time_budget if settings.time_budget > 0 else 0.0,
-                      (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
-                progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
-            if settings.quality > 0 and err <= settings.quality:
-                stop = "quality"
-                break
-            if settings.time_budget > 0 and elapsed >= settings.time_budget:
-                stop = "time budget"
-                break
-            if (k + 1) * B > settings.max_photons:
-                stop = "photon cap"
-                break
-        used = k * B
-        tracer.emitted_power /= k
-        if stop != "quality" and settings.quality > 0:
-            warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
-                            f"(asked for {settings.quality:.2%})")
-    n_seg = state["segments"]
-    backend, renderer = state["backend"], state["renderer"]
-    t_trace, t_est = state["t_trace"], state["t_est"]
-    timings["trace"] = t_trace
-    timings["estimate"] = t_est
 
-    t = time.perf_counter()
+def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log,
+              warnings) -> Photons:
+    """Independent runs of one batch each (streams 1, 2, ...) until the expected error is at most
+    ``quality``, ``time_budget`` seconds have gone, or the next run would pass ``max_photons``.
+
+    The estimate after k runs is their mean, and the sum of squared powers of that mean is the runs' sum
+    over k^2; with QMC photons the noise factor comes from the runs' spread. The stop rule reads only the
+    runs' sum (FluxSum, the same tree as a cluster's reduction).
+    """
+    B = int(settings.batch_size)
+    qmc = settings.sampler == "qmc"
+    runs = FluxSum()
+    t_start = time.perf_counter()
+    k = 0
+    while True:
+        runs.add(k, runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc))
+        k += 1
+        total = runs.total()
+        acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
+        noise_k2 = 1.0
+        if qmc and k > 1:
+            # Runs are independent QMC estimates: the variance of their mean from their spread (alt is
+            # each run's channel-mean flux, all of batch index 0, summed).
+            s1, s2 = total.alt, total.sq
+            noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3], area)
+        acc[:, 3] *= noise_k2
+        err = expected_error(direct.added_to(acc), area)
+        elapsed = time.perf_counter() - t_start
+        log(f"  {k * B:,} photons: expected error {err:.2%}")
+        if progress is not None:
+            fr = [elapsed / settings.time_budget if settings.time_budget > 0 else 0.0,
+                  (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
+            progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
+        if settings.quality > 0 and err <= settings.quality:
+            stop = "quality"
+            break
+        if settings.time_budget > 0 and elapsed >= settings.time_budget:
+            stop = "time budget"
+            break
+        if (k + 1) * B > settings.max_photons:
+            stop = "photon cap"
+            break
+    if stop != "quality" and settings.quality > 0:
+        warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
+                        f"(asked for {settings.quality:.2%})")
+    mean = dataclasses.replace(total, acc=acc)
+    return Photons(mean, k * B, total.emitted / k, err, stop, noise_k2)
+
+
+def stage_quantities(discs, targets: Targets, area, photons: Photons, direct: Direct, settings):
+    """The requested quantity and the relative noise per element of each target (recentring cut discs'
+    values from their centroid to their centre, clipping.recentre)."""
+    acc, clip = photons.flux.acc, targets.clip
+    radii, centers, normals = targets.radii, targets.centers, targets.normals
     values, noise = [], []
     start = 0
     for ds in discs:
@@ -412,61 +429,82 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
             flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
                             max_offset=0.45 * radii[sl]) * area[sl][:, None]
-        flux = flux + d_flux[sl]  # taken at the centre: nothing to recentre
+        flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
-        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + d_var[sl]))
-    timings["quantities"] = time.perf_counter() - t
+        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + direct.var[sl]))
+    return values, noise
+
+
+def with_radii(discs: list[DiscSet], radii) -> list[DiscSet]:
+    """New DiscSets (the caller's are not changed) carrying the radii the estimate used."""
+    out, start = [], 0
+    for ds in discs:
+        out.append(dataclasses.replace(ds, radii=radii[start:start + len(ds)].copy()))
+        start += len(ds)
+    return out
+
+
+def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSettings | None = None, *,
+         progress: Callable[[float, str], None] | None = None,
+         should_cancel: Callable[[], bool] | None = None,
+         log: Callable[[str], None] | None = None,
+         runner: Callable | None = None) -> BakeReport:
+    """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop.
+
+    Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
+    ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
+    in this process).
+    """
+    settings = settings or BakeSettings()
+    settings.validate()
+    st = _Stages(progress, should_cancel, log)
+    log = st.log
+
+    discs, scale = st.timed("discs", stage_discs, scene, meshes, settings, st)
+    targets = targets_of(discs)
+    inward = np.concatenate([d.inward if d.inward is not None else np.zeros((len(d), 3)) for d in discs])
+    log(f"{len(targets):,} discs, radius {np.median(targets.radii):.4g} (median)"
+        + (f", {scale:.2f} x the mesh spacing" if settings.radius <= 0 else ""))
+    st.check()
+
+    t = time.perf_counter()
+    tracer, shadowed = stage_tracer(scene, settings)
+    backend = make_backend(settings, log, st.warnings)
+    batches = (runner or LocalBatches)(tracer, backend, should_cancel)
+    st.timings["tracer_setup"] = time.perf_counter() - t
+    log(f"backend {backend.name}: {backend.renderer}")
+
+    weights, light_weights = tracer.weights, None
+    if settings.importance and len(tracer.emitters) > 1:
+        light_weights = st.timed("pilot", stage_light_split, tracer, batches, targets, settings, log)
+        weights = np.asarray(light_weights)
+
+    adaptive = settings.quality > 0 or settings.time_budget > 0
+    vertex = np.concatenate([np.full(len(d), not isinstance(m, DiscSet)) for d, m in zip(discs, meshes)])
+    if settings.radius <= 0 and settings.min_crossings > 0 and not adaptive and vertex.any():
+        targets = st.timed("pilot_radius", stage_density_radii, tracer, batches, targets, weights, vertex, discs,
+                           int(settings.photons), settings, log)
+    area = targets.area
+    if settings.clip:
+        targets, area = st.timed("clip", stage_clip, tracer, targets, inward, log)
+    M = len(targets)
+    direct = Direct(np.zeros((M, 3)), np.zeros(M))
+    if shadowed:
+        direct = st.timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
+    st.check()
+
+    if not adaptive:
+        photons = fixed_pass(tracer, batches, targets, area, weights, direct, settings, progress, log)
+    else:
+        photons = open_pass(tracer, batches, targets, area, weights, direct, settings, progress, log, st.warnings)
+    st.timings["trace"] = batches.stats["trace_s"]  # every batch traced, the pilots' included
+    st.timings["estimate"] = batches.stats["estimate_s"]
+
+    values, noise = st.timed("quantities", stage_quantities, discs, targets, area, photons, direct, settings)
     if progress is not None:
         progress(1.0, "estimated")
-    return BakeReport(discs, values, noise, timings, used, n_seg, backend, renderer,
-                      tracer.emitted_power.copy(), warnings, err, stop, light_weights,
-                      noise_factor=float(np.sqrt(noise_k2)), radius_scale=scale)
-
-
-def _density_radii(run, radii, reach, vertex, discs, n_photons, settings, log):
-    """Grow the automatic radius of discs that would see too few crossings (the local photon density).
-
-    A pilot of 5% of the photons (at least 20,000, at most a quarter of them) gives each disc its effective number of crossings,
-    K = (sum phi)^2 / sum phi^2; scaled to the full run, discs expecting fewer than ``min_crossings``
-    grow by sqrt(min_crossings / K) (noise ~ 1/r), at most ``max_growth`` times and never past their
-    curvature cap (bias ~ r^2). Discs that saw no crossing at all grow by the maximum. Their concave
-    reach grows with the square of the factor (it is ~r^2 past the neighbour ring).
-    """
-    n_pilot = max(n_photons // 20, min(20_000, n_photons // 4), 1)
-    acc = run(n_pilot, 20_000)
-    flux = acc[:, :3].mean(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        K = np.where(acc[:, 3] > 0, flux * flux / acc[:, 3], 0.0) * (n_photons / n_pilot)
-        grow = np.where(K > 0, np.sqrt(settings.min_crossings / np.maximum(K, 1e-300)), settings.max_growth)
-    grow = np.where(vertex, np.clip(grow, 1.0, settings.max_growth), 1.0)
-    cap = np.concatenate([d.radius_cap if d.radius_cap is not None else np.full(len(d), np.inf) for d in discs])
-    new = np.minimum(radii * grow, np.maximum(cap, radii))
-    g = new / np.maximum(radii, 1e-300)
-    log(f"{int((g > 1.001).sum()):,} discs grown for the photon density (median factor {np.median(g):.2f})")
-    return new, (None if reach is None else reach * g * g)
-
-
-def _pilot_weights(tracer, run, area, settings, log):
-    """Photon split over the lights from a pilot run of each: by its contribution to the baked discs.
-
-    A light none of whose pilot photons reaches a disc gets weight 0 and costs nothing more (its
-    contribution is taken as 0: with n pilot photons and no hit, the chance that it carries more than
-    3/n of its power to the discs is under 5%). The others get weights in proportion to the sum of E
-    they add, but at least 10% of their share by power, so a light that was unlucky in the pilot is
-    not starved.
-    """
-    E = len(tracer.emitters)
-    contrib = np.zeros(E)
-    for e in range(E):
-        tracer.weights = np.eye(E)[e]
-        acc = run(int(settings.pilot_photons), 10_000 + e)
-        contrib[e] = float((acc[:, :3].mean(axis=1) / np.maximum(area, 1e-300)).sum())
-    power = np.array([em.scalar_power for em in tracer.emitters])
-    share = power / power.sum()
-    if contrib.sum() <= 0:
-        return list(share)
-    w = contrib / contrib.sum()
-    w = np.where(contrib > 0, np.maximum(w, 0.1 * share), 0.0)
-    for e in np.nonzero(contrib == 0)[0]:
-        log(f"light {e} ({tracer.emitters[e].name}): no pilot photon reached the baked objects; skipped")
-    return list(w / w.sum())
+    st.warnings.extend(getattr(backend, "warnings", []))
+    return BakeReport(with_radii(discs, targets.radii), values, noise, st.timings, photons.photons,
+                      batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
+                      st.warnings, photons.expected_error, photons.stop, light_weights,
+                      noise_factor=float(np.sqrt(photons.noise_k2)), radius_scale=scale)

@@ -36,7 +36,8 @@ Backends:
   vectorised 3D-DDA, each (ray, disc) pair tested exactly once (see
   ``GridIndex``). float64 throughout.
 - ``"brute"``: every pair, in chunks. The reference for tests.
-- ``"gpu"``: the moderngl backend in ``gpu/`` (issue 3).
+- the GPU backend (moderngl, ``gpu/``) is not dispatched from here: it is
+  ``backends.GPUBackend`` (and ``backends.gpu_disc_flux``), above the engine.
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ import numpy as np
 
 DEFAULT_END_TOLERANCE = 1e-4
 
-BACKENDS = ("cpu", "brute", "gpu")
+BACKENDS = ("cpu", "brute")
 
 
 class EstimatorError(ValueError):
@@ -389,7 +390,7 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 
 
 
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, **options):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -398,16 +399,18 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     lengths : (N,) segment lengths (a photon that leaves the scene has a long one).
     power : (N,) or (N, C) power carried by each segment.
     centers, normals, radii : (M, 3), (M, 3) unit, (M,) discs.
-    backend : "cpu" (grid, default), "brute" (all pairs) or "gpu" (moderngl).
+    backend : "cpu" (grid, default) or "brute" (all pairs); the GPU is backends.gpu_disc_flux.
     end_tolerance : relative tolerance at the segment's end, see the module doc.
     reach : optional (M,) per-disc carry-on distance for concave surfaces, see the module doc.
     clip : optional (M, 4) or (M, K, 4) per-disc chords (unit in-plane u, distance D), see the module doc.
-    options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns
     -------
     (M, C) float64 array of flux per disc.
     """
+    if backend == "gpu":  # the GPU backend is an object above the engine (no gpu/ import here)
+        raise EstimatorError("disc_flux runs the CPU estimators; the GPU one is detp_addon.backends.GPUBackend "
+                             "(or backends.gpu_disc_flux, with these arguments)")
     if backend not in BACKENDS:
         raise EstimatorError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
     if not (0.0 <= end_tolerance < 1.0):
@@ -419,10 +422,4 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
         return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
     if backend == "cpu":
         return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-    from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional here
-
-    if reach is not None:
-        options["reach"] = reach
-    if clip is not None:
-        options["clip"] = clip
-    return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)
+    raise AssertionError(backend)  # unreachable: BACKENDS is checked above

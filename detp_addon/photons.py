@@ -203,7 +203,8 @@ class StochasticShadows:
 class PhotonTracer:
     """Emits and traces photons from a Scene; iterate ``batches()`` for Segments."""
 
-    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0, weights=None, sampler: str = "qmc"):
+    def __init__(self, scene: Scene, *, max_bounces: int = 4, seed: int = 0, weights=None, sampler: str = "qmc",
+                 direct_lights=()):
         scene.validate()
         if max_bounces < 0:
             raise SceneError("max_bounces must be >= 0")
@@ -227,11 +228,22 @@ class PhotonTracer:
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
-        self.direct_lights: set[int] = set()
+        self.direct_lights: set[int] = set(int(e) for e in direct_lights)
 
     @property
     def total_power(self) -> np.ndarray:
         return np.sum([e.power for e in self.emitters], axis=0)
+
+    def intersect(self, o, d):
+        """(t, prim) of the closest hit of each ray on the scene's triangles (prim -1: a miss)."""
+        return self.tracer.intersect(o, d)
+
+    def visibility(self, seed: int = 0):
+        """The ``intersect(o, d)`` object shadow rays use (direct.direct_light): the scene's triangles, or,
+        with transparent surfaces, StochasticShadows (passed at random with their transparency)."""
+        if self.any_transparent:
+            return StochasticShadows(self.tracer, self.scene, self.eps, seed)
+        return self.tracer
 
     def _escape_length(self, o, d):
         """Distance from o along d to leave a sphere of 2.5 R around the scene."""
@@ -241,59 +253,80 @@ class PhotonTracer:
         c = np.einsum("ij,ij->i", oc, oc) - R * R
         return -b + np.sqrt(np.maximum(b * b - c, 0.0)) + 1e-3 * R
 
+    def plan(self, n_photons: int, batch_size: int = 1 << 17, stream: int = 0, weights=None) -> "PhotonPlan":
+        """The PhotonPlan of ``n_photons`` photons split over the emitters by ``weights`` (default: this
+        tracer's, by power)."""
+        from .batches import PhotonPlan
+
+        w = self.weights if weights is None else weights
+        return PhotonPlan(int(n_photons), int(batch_size), int(stream), tuple(float(x) for x in w))
+
+    def trace_batch(self, plan: "PhotonPlan", i: int) -> tuple[Segments, np.ndarray]:
+        """Batch ``i`` of ``plan``, traced alone: (its Segments, the power it emitted (3,)).
+
+        Depends only on (seed, plan, i): the random stream is the i-th child of SeedSequence([seed,
+        stream]) and each emitter's Halton sequence starts at the plan's offset for it (the photons of
+        the earlier batches), so any batch can be traced on its own, in any order, on any machine, and
+        gives the bits ``batches()`` gives for it. Nothing on the tracer changes.
+        """
+        if len(plan.weights) != len(self.emitters):
+            raise SceneError(f"the plan splits photons over {len(plan.weights)} lights; the scene has "
+                             f"{len(self.emitters)}")
+        i = int(i)
+        counts, offsets, totals = plan.counts(i), plan.offsets(i), plan.totals
+        stream = int(plan.stream)
+        rng = np.random.default_rng(plan.seed_sequence(self.seed, i))
+        active = [(e, int(k), int(totals[ei])) for ei, (e, k) in enumerate(zip(self.emitters, counts)) if k > 0]
+        if self.sampler == "qmc":
+            # One scrambled Halton sequence per emitter and stream; batch i takes its points from the
+            # emitter's offset on, so the batches together are the sequence's first points; a path's index
+            # follows it.
+            parts, index = [], []
+            for ei, k in enumerate(counts):
+                if k > 0:
+                    idx = int(offsets[ei]) + np.arange(int(k))
+                    qs = S.HaltonStream((self.seed, stream, ei), idx)
+                    parts.append(self.emitters[ei].sample(qs, int(k), int(totals[ei])))
+                    if qs.dim > EMIT_DIMS:  # its draws would run into the bounces' dimensions
+                        raise RuntimeError(f"emitter {self.emitters[ei].name} drew {qs.dim} dimensions; "
+                                           f"EMIT_DIMS is {EMIT_DIMS}")
+                    index.append(np.stack([np.full(int(k), ei), idx], axis=1))
+            paths = np.concatenate(index)
+        else:
+            parts = [e.sample(rng, k, tot) for e, k, tot in active]
+            paths = None
+        o = np.concatenate([p[0] for p in parts])
+        d = S.normalize(np.concatenate([p[1] for p in parts]))
+        phi = np.concatenate([p[2] for p in parts])
+        soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
+        first_seg = None
+        if self.direct_lights:
+            # Photons are in emitter order, each emitter's k of this batch.
+            first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
+                                        for ei, k in enumerate(counts) if k > 0])
+        emitted = phi.sum(axis=0)
+        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg), emitted
+
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
                 should_cancel: Callable[[], bool] | None = None, stream: int = 0) -> Iterator[Segments]:
-        """Segments of ``n_photons`` photons whose powers add up to the lights' power.
+        """Segments of ``n_photons`` photons whose powers add up to the lights' power: ``trace_batch`` of
+        each batch of ``plan(n_photons, batch_size, stream)`` in turn, their emitted power added to
+        ``emitted_power``.
 
         ``stream`` picks an independent random stream (for runs of several such calls).
         """
         if n_photons <= 0:
             raise SceneError("the photon count must be > 0")
-        weights = self.weights
-        n_batches = max(1, -(-int(n_photons) // int(batch_size)))
-        sizes = S.allocate(int(n_photons), np.ones(n_batches))
-        per_batch = np.array([S.allocate(int(k), weights) for k in sizes])  # (B, E)
-        totals = per_batch.sum(axis=0)
-        seeds = np.random.SeedSequence([self.seed, int(stream)]).spawn(n_batches)
+        plan = self.plan(n_photons, batch_size, stream)
         done = 0
-        first = np.zeros(len(self.emitters), dtype=np.int64)  # QMC: each emitter's next sequence index
-        for bi in range(n_batches):
+        for bi in range(plan.n_batches):
             if should_cancel is not None and should_cancel():
                 raise Cancelled()
-            rng = np.random.default_rng(seeds[bi])
-            active = [(e, int(k), int(totals[ei])) for ei, (e, k) in enumerate(zip(self.emitters, per_batch[bi]))
-                      if k > 0]
-            if self.sampler == "qmc":
-                # One scrambled Halton sequence per emitter and stream, continued from batch to batch, so
-                # the batches together are the sequence's first points; a path's index follows it.
-                parts, index = [], []
-                for ei, k in enumerate(per_batch[bi]):
-                    if k > 0:
-                        idx = first[ei] + np.arange(int(k))
-                        qs = S.HaltonStream((self.seed, int(stream), ei), idx)
-                        parts.append(self.emitters[ei].sample(qs, int(k), int(totals[ei])))
-                        if qs.dim > EMIT_DIMS:  # its draws would run into the bounces' dimensions
-                            raise RuntimeError(f"emitter {self.emitters[ei].name} drew {qs.dim} dimensions; "
-                                               f"EMIT_DIMS is {EMIT_DIMS}")
-                        index.append(np.stack([np.full(int(k), ei), idx], axis=1))
-                        first[ei] += int(k)
-                paths = np.concatenate(index)
-            else:
-                parts = [e.sample(rng, k, tot) for e, k, tot in active]
-                paths = None
-            o = np.concatenate([p[0] for p in parts])
-            d = S.normalize(np.concatenate([p[1] for p in parts]))
-            phi = np.concatenate([p[2] for p in parts])
-            soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
-            first_seg = None
-            if self.direct_lights:
-                # Photons are in emitter order, each emitter's k of this batch.
-                first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
-                                        for ei, k in enumerate(per_batch[bi]) if k > 0])
-            self.emitted_power += phi.sum(axis=0)
-            yield self._trace(rng, o, d, phi, soft, paths, int(stream), first_seg)
-            done += int(sizes[bi])
+            seg, emitted = self.trace_batch(plan, bi)
+            self.emitted_power += emitted
+            yield seg
+            done += int(plan.sizes[bi])
             if progress is not None:
                 progress(done / n_photons, f"traced {done:,} of {int(n_photons):,} photons")
 

@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 
 from detp_bake.detp_addon import estimate
+from detp_bake.detp_addon.backends import gpu_disc_flux
 from detp_bake.gpu import context as gpu_context
 from detp_bake.gpu import estimate as gpu_estimate
 
@@ -200,7 +201,7 @@ MODES = gpu_estimate.MODES
 def test_random_volume_matches_brute(gc, mode):
     rng = np.random.default_rng(11)
     args = random_volume(rng, 500, 4000)
-    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    g = gpu_disc_flux(*args, mode=mode)
     tight, loose, brute = check(g, *args)
     assert brute.sum() > 0
 
@@ -209,7 +210,7 @@ def test_random_volume_matches_brute(gc, mode):
 def test_adversarial_rays_match_brute(gc, mode):
     rng = np.random.default_rng(5)
     args = adversarial(rng)
-    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    g = gpu_disc_flux(*args, mode=mode)
     # The grazing rays (|d.n| down to 1e-9) are ambiguous by construction: in float32
     # their t is uncertain by ~1e-6 / |d.n|. They are ~13% of the crossed power here.
     tight, loose, brute = check(g, *args, max_amb_frac=0.2)
@@ -221,7 +222,7 @@ def test_fragment_deep_octree_and_pass_splitting(gc, factor):
     rng = np.random.default_rng(9)
     args = random_volume(rng, 800, 3000, rmin=0.01, rmax=0.06)
     T = {}
-    g = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=16, rays_per_slice=64,
+    g = gpu_disc_flux(*args, mode="fragment", leaf_size=16, rays_per_slice=64,
                            rows_per_pass=2, list_width=32, reduce_factor=factor, timings=T)
     check(g, *args)
     assert T["max_depth"] >= 3 and T["ray_disc_passes"] > T["leaves"]
@@ -236,7 +237,7 @@ def test_fragment_leaf_chunks_and_discs_per_fragment(gc, dpf):
     rng = np.random.default_rng(12)
     args = random_volume(rng, 800, 1500, rmin=0.01, rmax=0.06)
     T = {}
-    g = estimate.disc_flux(*args, backend="gpu", mode="fragment", max_depth=0, rows_per_pass=2,
+    g = gpu_disc_flux(*args, mode="fragment", max_depth=0, rows_per_pass=2,
                            discs_per_fragment=dpf, timings=T)
     check(g, *args)
     assert T["leaves"] == 1 and T["ray_disc_passes"] >= math.ceil(800 / (dpf * 64 * 2))
@@ -248,8 +249,8 @@ def test_fragment_partial_splits_count_every_pair_once(gc):
     rng = np.random.default_rng(11)
     args = random_volume(rng, 900, 2500, rmin=0.01, rmax=0.06)
     full, part = {}, {}
-    g0 = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=40, timings=full)
-    g1 = estimate.disc_flux(*args, backend="gpu", mode="fragment", leaf_size=40, partial_splits=True, timings=part)
+    g0 = gpu_disc_flux(*args, mode="fragment", leaf_size=40, timings=full)
+    g1 = gpu_disc_flux(*args, mode="fragment", leaf_size=40, partial_splits=True, timings=part)
     check(g0, *args)
     check(g1, *args)
     assert part["leaves"] < full["leaves"] and part["pair_tests"] != full["pair_tests"]
@@ -259,7 +260,7 @@ def test_compute_grid_variants(gc):
     rng = np.random.default_rng(10)
     args = adversarial(rng, M=200)
     for cpd, res, pcs in ((0.1, 4, 1), (8.0, 64, 3), (2.0, 32, 0)):
-        g = estimate.disc_flux(*args, backend="gpu", mode="compute", cells_per_disc=cpd, max_res=res, piece_cells=pcs,
+        g = gpu_disc_flux(*args, mode="compute", cells_per_disc=cpd, max_res=res, piece_cells=pcs,
                                pieces_per_dispatch=1000)
         check(g, *args, max_amb_frac=0.2)
 
@@ -269,7 +270,7 @@ def test_compute_grid_variants(gc):
 def test_channel_counts(gc, mode, C):
     rng = np.random.default_rng(100 + C)
     args = random_volume(rng, 200, 2000, C=C)
-    g = estimate.disc_flux(*args, backend="gpu", mode=mode)
+    g = gpu_disc_flux(*args, mode=mode)
     assert g.shape == (200, C)
     check(g, *args)
 
@@ -278,7 +279,7 @@ def test_channel_counts(gc, mode, C):
 def test_one_dimensional_power(gc, mode):
     rng = np.random.default_rng(3)
     o, d, L, P, c, n, r = random_volume(rng, 100, 1000)
-    g = estimate.disc_flux(o, d, L, P[:, 0], c, n, r, backend="gpu", mode=mode)
+    g = gpu_disc_flux(o, d, L, P[:, 0], c, n, r, mode=mode)
     assert g.shape == (100, 1)
     check(g, o, d, L, P[:, :1], c, n, r)
 
@@ -287,12 +288,12 @@ def test_one_dimensional_power(gc, mode):
 def test_empty_inputs(gc, mode):
     rng = np.random.default_rng(4)
     o, d, L, P, c, n, r = random_volume(rng, 50, 100)
-    g = estimate.disc_flux(o[:0], d[:0], L[:0], P[:0], c, n, r, backend="gpu", mode=mode)
+    g = gpu_disc_flux(o[:0], d[:0], L[:0], P[:0], c, n, r, mode=mode)
     assert g.shape == (50, 3) and not g.any()
-    g = estimate.disc_flux(o, d, L, P, c[:0], n[:0], r[:0], backend="gpu", mode=mode)
+    g = gpu_disc_flux(o, d, L, P, c[:0], n[:0], r[:0], mode=mode)
     assert g.shape == (0, 3)
     # Every ray misses the discs' box.
-    g = estimate.disc_flux(o + 10.0, d, L, P, c, n, r, backend="gpu", mode=mode)
+    g = gpu_disc_flux(o + 10.0, d, L, P, c, n, r, mode=mode)
     assert g.shape == (50, 3) and not g.any()
 
 
@@ -306,14 +307,14 @@ def test_single_disc_known_hits(gc, mode):
     d = np.array([[0, 0, -1.0]] * 3 + [[0, 0, 1.0], [0, 0, -1.0]])
     L = np.array([2.0, 1.0, 2.0, 2.0, 0.5])  # the 2nd ends exactly on the plane; the 5th stops short
     P = np.array([[1.0, 2, 3], [10, 20, 30], [100, 0, 0], [1000, 0, 0], [5, 5, 5]])
-    g = estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", mode=mode)
+    g = gpu_disc_flux(o, d, L, P, c, n, r, mode=mode)
     np.testing.assert_allclose(g, [[11.0, 22.0, 33.0]], rtol=1e-6)
 
 
 def test_unknown_mode(gc):
     with pytest.raises(gpu_context.GPUUnavailable):
-        estimate.disc_flux(np.zeros((1, 3)), [[0, 0, 1.0]], [1.0], [1.0], np.zeros((1, 3)), [[0, 0, 1.0]],
-                           [1.0], backend="gpu", mode="nope")
+        gpu_disc_flux(np.zeros((1, 3)), [[0, 0, 1.0]], [1.0], [1.0], np.zeros((1, 3)), [[0, 0, 1.0]],
+                      [1.0], mode="nope")
 
 
 def test_context_reports_renderer(gc):
@@ -355,7 +356,7 @@ def test_reach_and_clip_match_the_reference(gc, mode):
 
     if "reach" not in inspect.signature(estimate.disc_flux).parameters:
         return  # the public API takes reach and clip on the main branch only
-    g2 = estimate.disc_flux(*args, backend="gpu", reach=reach, clip=clip)
+    g2 = gpu_disc_flux(*args, reach=reach, clip=clip)
     b2 = estimate.disc_flux(*args, backend="brute", reach=reach, clip=clip)
     check(g2, *args, reach=reach, clip=clip)
     tight, loose, brute = flux_bounds(*args, reach=reach, clip=clip)
@@ -392,14 +393,14 @@ def test_shaders_found_under_another_package_name(gc, tmp_path):
     saved = {k: sys.modules.pop(k) for k in list(sys.modules) if k == "bl_ext" or k.startswith("bl_ext.")}
     sys.path.insert(0, str(tmp_path))
     try:
-        est = importlib.import_module("bl_ext.user_default.detp_bake.detp_addon.estimate")
+        est = importlib.import_module("bl_ext.user_default.detp_bake.detp_addon.backends")
         ctxmod = importlib.import_module("bl_ext.user_default.detp_bake.gpu.context")
         assert os.path.isdir(ctxmod.SHADER_DIR)
         assert all(name.endswith(".glsl") for name in os.listdir(ctxmod.SHADER_DIR))
         rng = np.random.default_rng(8)
         args = random_volume(rng, 50, 300)
         for mode in MODES:
-            g = est.disc_flux(*args, backend="gpu", mode=mode)
+            g = est.gpu_disc_flux(*args, mode=mode)
             check(g, *args)
     finally:
         sys.path.remove(str(tmp_path))

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from detp_bake.detp_addon import estimate
+from detp_bake.detp_addon.backends import gpu_disc_flux
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.scene import PointLight, Scene
 from detp_bake.detp_addon import texels as tx
@@ -79,9 +80,9 @@ def test_compute_pages_discs_and_rays_past_the_ssbo_limit(gc, limit):
     rng = np.random.default_rng(11)
     args = random_volume(rng, 1500, 10000)
     T0, T = {}, {}
-    estimate.disc_flux(*args, backend="gpu", mode="compute", timings=T0)
+    gpu_disc_flux(*args, mode="compute", timings=T0)
     assert T0["disc_pages"] == 1 and T0["cell_entries"] * compute.ENTRY_BYTES > 64 << 10
-    g = estimate.disc_flux(*args, backend="gpu", mode="compute", limits={"max_ssbo_bytes": limit}, timings=T)
+    g = gpu_disc_flux(*args, mode="compute", limits={"max_ssbo_bytes": limit}, timings=T)
     check(g, *args)
     assert T["disc_pages"] > 1 and T["dispatches"] >= T["ray_chunks"] >= T["disc_pages"]
     if limit < 16 << 10:  # 10,000 rays' origins alone take 160 KB: several chunks per page
@@ -103,7 +104,7 @@ def test_work_group_count_and_size_limits(gc):
     rng = np.random.default_rng(12)
     args = random_volume(rng, 300, 3000)
     T = {}
-    g = estimate.disc_flux(*args, backend="gpu", mode="compute", limits={"max_work_groups": 2, "max_local_size": 8},
+    g = gpu_disc_flux(*args, mode="compute", limits={"max_work_groups": 2, "max_local_size": 8},
                            timings=T)
     check(g, *args)
     assert T["dispatches"] >= T["pieces"] / 16
@@ -113,7 +114,7 @@ def test_a_disc_past_the_limit_is_an_error_with_a_reason(gc):
     """At 64 bytes not even one disc's grid entry and accumulators fit: no split helps."""
     args = random_volume(np.random.default_rng(1), 20, 100)
     with pytest.raises(gpu_context.GPUUnavailable, match="cannot be split"):
-        estimate.disc_flux(*args, backend="gpu", mode="compute", limits={"max_ssbo_bytes": 64})
+        gpu_disc_flux(*args, mode="compute", limits={"max_ssbo_bytes": 64})
 
 
 def box_lightmap(res, photons):

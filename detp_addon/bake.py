@@ -19,13 +19,14 @@ from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
 from .direct import DIRECTS, direct_light, shadow_ray_lights
-from .discs import DiscSet, MeshArrays, build_discs, own_side
+from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
+from .errors import SettingsError
 from .noise import expected_error, noise_scale
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
-__all__ = ["BakeSettings", "BakeReport", "bake", "Cancelled", "LocalBatches"]
+__all__ = ["BakeSettings", "BakeReport", "EXTENSION_DEFAULTS", "bake", "Cancelled", "LocalBatches"]
 
 
 @dataclass
@@ -62,26 +63,69 @@ class BakeSettings:
 
     def validate(self):
         if int(self.photons) <= 0:
-            raise ValueError("photons must be > 0")
+            raise SettingsError("photons must be > 0")
         if int(self.max_bounces) < 0:
-            raise ValueError("max_bounces must be >= 0")
+            raise SettingsError("max_bounces must be >= 0")
         if self.radius < 0:
-            raise ValueError("radius must be >= 0 (0 = automatic)")
+            raise SettingsError("radius must be >= 0 (0 = automatic)")
         if self.backend not in ("GPU", "CPU"):
-            raise ValueError(f"backend must be 'GPU' or 'CPU', not {self.backend!r}")
+            raise SettingsError(f"backend must be 'GPU' or 'CPU', not {self.backend!r}")
         if self.quantity not in quantities.QUANTITIES:
-            raise ValueError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
+            raise SettingsError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
         if self.radius_scale < 0:
-            raise ValueError("radius scale must be >= 0 (0 = from the photon count)")
+            raise SettingsError("radius scale must be >= 0 (0 = from the photon count)")
         if self.sampler not in SAMPLERS:
-            raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
+            raise SettingsError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
         if self.direct not in DIRECTS:
-            raise ValueError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
+            raise SettingsError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
         if int(self.direct_samples) < 1:
-            raise ValueError("direct_samples must be >= 1")
+            raise SettingsError("direct_samples must be >= 1")
         if self.quality < 0 or self.time_budget < 0:
-            raise ValueError("quality and time budget must be >= 0 (0 = off)")
+            raise SettingsError("quality and time budget must be >= 0 (0 = off)")
+        for name in ("batch_size", "max_photons", "pilot_photons"):
+            if int(getattr(self, name)) < 1:
+                raise SettingsError(f"{name} must be >= 1, not {getattr(self, name)}")
+        if not 0.0 <= self.end_tolerance < 1.0:
+            raise SettingsError(f"end_tolerance must be in [0, 1), not {self.end_tolerance}")
+        if self.curvature_bias < 0 or self.min_crossings < 0 or self.max_growth < 1:
+            raise SettingsError("curvature_bias and min_crossings must be >= 0, max_growth >= 1")
 
+
+
+def _engine_default(name):
+    return BakeSettings.__dataclass_fields__[name].default
+
+
+# The extension's settings (scene.detp's properties, the command line's options, the preferences) and their
+# defaults, written once: the engine's settings take BakeSettings' defaults, in scene.detp's spelling (enum
+# values upper case). The extension differs from the engine on one: ``direct`` (users get shadow rays; the
+# engine's default is the plain estimator its tests pin). The output settings (what to write, where) are the
+# extension's own. operators/properties.py, operators/cli.py and operators/bake_job.py read this table.
+EXTENSION_DEFAULTS = {
+    "photons": _engine_default("photons"),
+    "max_bounces": _engine_default("max_bounces"),
+    "radius": _engine_default("radius"),
+    "radius_scale": _engine_default("radius_scale"),
+    "sampler": _engine_default("sampler").upper(),
+    "direct": "SHADOW_RAYS",
+    "direct_samples": _engine_default("direct_samples"),
+    "backend": _engine_default("backend"),  # the preference's default; scene.detp's is "DEFAULT" (= it)
+    "quantity": _engine_default("quantity"),
+    "seed": _engine_default("seed"),
+    "quality": _engine_default("quality"),
+    "time_budget": _engine_default("time_budget"),
+    "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
+    # The output: what is written, and where.
+    "materials": "FULL",
+    "target": "VERTEX_COLORS",
+    "attribute": "DETP_Lighting",
+    "write_noise": False,
+    "resolution": 512,
+    "uv_map": "",
+    "texels_per_meter": 0.0,
+    "margin": 16,
+    "output_dir": "//detp_bake/",
+}
 
 @dataclass
 class BakeReport:
@@ -153,39 +197,19 @@ def effective_radius_scale(settings: "BakeSettings") -> float:
 
 
 # -- the pipeline ------------------------------------------------------------------------------------------------
-# bake() runs these stages top to bottom; each is a function of explicit inputs and outputs:
+# bake() runs these stages top to bottom, each a function of explicit inputs and outputs (docs/development.md):
 #   discs -> tracer and backend -> light split (pilot) -> radii (density pilot) -> clip -> direct light
-#   -> photon pass (fixed or open-ended budget) -> noise -> quantities.
-# The photon passes sum batches of the core (batches.py) through a runner (LocalBatches here; a cluster
-# runner has the same ``sum``).
-
-class _Stages:
-    """What every stage shares that is not data: the log, the cancel check, timings and warnings."""
-
-    def __init__(self, progress, should_cancel, log):
-        self.progress = progress
-        self.should_cancel = should_cancel
-        self.log = log or (lambda s: None)
-        self.timings: dict = {}
-        self.warnings: list[str] = []
-
-    def check(self):
-        if self.should_cancel is not None and self.should_cancel():
-            raise Cancelled()
-
-    def timed(self, name, fn, *args, **kwargs):
-        t = time.perf_counter()
-        out = fn(*args, **kwargs)
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
-        return out
+#   -> photon pass (a fixed or an open-ended budget) -> noise -> quantities.
+# The photon passes and pilots sum batches of the core (batches.py) through a runner: LocalBatches here; a
+# cluster's runner has the same ``sum`` and gives the same bits.
 
 
 class LocalBatches:
     """Photon batches traced and estimated in this process, one after the other, tree-summed (FluxSum).
 
-    ``sum(targets, plan, indices=None, squares=False, on_batch=None) -> BatchFlux`` is the whole interface
-    the photon passes use: a cluster runner gives the same bits for the same arguments. ``stats`` adds up
-    what every sum cost (seconds tracing and estimating, segments) for the report.
+    ``sum(targets, plan, indices=None, squares=False, on_batch=None) -> BatchFlux`` is all the passes use;
+    ``on_batch(result)`` is called after each batch (progress). ``stats`` adds up what every sum cost
+    (seconds tracing, seconds estimating, segments traced) for the report.
     """
 
     def __init__(self, tracer: PhotonTracer, backend, should_cancel=None):
@@ -208,61 +232,69 @@ class LocalBatches:
 
 
 @dataclass
-class Photons:
-    """A photon pass' outcome: the summed batches with the noise measured, and how it ended."""
-
-    flux: BatchFlux  # acc[:, 3] already scaled by noise_k2
-    photons: int
-    emitted: np.ndarray  # (3,) the power the estimate is normalised to
-    expected_error: float
-    stop: str
-    noise_k2: float
-
-
-@dataclass
 class Direct:
     """Direct light by shadow rays at the disc centres, as flux over the (clipped) disc area."""
 
     flux: np.ndarray  # (M, 3)
-    var: np.ndarray  # (M,) variance of the channel-mean flux
+    var: np.ndarray  # (M,) variance of its channel mean
+
+    @classmethod
+    def none(cls, M):
+        return cls(np.zeros((M, 3)), np.zeros(M))
 
     def added_to(self, acc):
         """Photon flux and squared-power sums with the direct light's flux and variance added."""
         return np.column_stack([acc[:, :3] + self.flux, acc[:, 3] + self.var])
 
 
-def stage_discs(scene, meshes, settings, st: _Stages):
-    """Discs of every target (built from a MeshArrays, or a ready DiscSet), and the radius scale used."""
+@dataclass
+class Photons:
+    """A photon pass' estimate, before the noise stage."""
+
+    acc: np.ndarray  # (M, 4) flux RGB and the sum of squared channel-mean powers (independent-photon variance)
+    measured_var: np.ndarray | None  # (M,) a measured variance of the channel-mean flux (QMC), else None
+    photons: int
+    emitted: np.ndarray  # (3,) the power the estimate is normalised to
+    stop: str  # 'photons', 'quality', 'time budget' or 'photon cap'
+
+
+@dataclass
+class Noise:
+    """The noise stage's outcome: acc with its fourth column at the measured noise level, the factor."""
+
+    acc: np.ndarray
+    k2: float  # measured noise over the independent-photon noise, squared (noise_scale)
+    expected_error: float
+
+
+def stage_discs(scene, meshes, settings):
+    """Discs of every target (built from a MeshArrays, or a ready DiscSet used as it is), the radius scale
+    used, and warnings."""
     scale = effective_radius_scale(settings)
     grow_cap = AUTO_GROW_CAP * scene_bounds(scene).radius if settings.radius_scale <= 0 else np.inf
     discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, scale, settings.curvature_bias,
                                                           grow_cap)
              for m in meshes]
     if not discs or sum(len(d) for d in discs) == 0:
-        raise ValueError("nothing to bake: no discs")
-    for ds in discs:
-        if ds.n_degenerate:
-            st.warnings.append(f"{ds.name}: {ds.n_degenerate} elements have no usable normal (zero-area faces); "
-                               "they are written as 0")
-    return discs, scale
+        raise DiscError("nothing to bake: no discs")
+    warnings = [f"{ds.name}: {ds.n_degenerate} elements have no usable normal (zero-area faces); they are "
+                "written as 0" for ds in discs if ds.n_degenerate]
+    return discs, scale, warnings
 
 
 def targets_of(discs: list[DiscSet]) -> Targets:
-    """The bake's discs concatenated (no clip yet)."""
+    """The bake's discs concatenated (not clipped yet)."""
     reach = np.concatenate([d.reach if d.reach is not None else np.zeros(len(d)) for d in discs])
     return Targets(np.concatenate([d.centers for d in discs]), np.concatenate([d.normals for d in discs]),
                    np.concatenate([d.radii for d in discs]), reach if reach.max(initial=0) > 0 else None, None)
 
 
 def stage_tracer(scene, settings):
-    """The photon tracer, and the lights whose direct light is shadow-rayed (their first segments are not
-    counted by the photons)."""
-    probe = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
-    shadowed = shadow_ray_lights(probe.emitters) if settings.direct == "shadow_rays" else []
-    if not shadowed:
-        return probe, []
-    return PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler,
-                        direct_lights=shadowed), shadowed
+    """The photon tracer, and the lights whose direct light is shadow-rayed (their photons' first segments
+    are flagged, and left out of the estimate)."""
+    tracer = PhotonTracer(scene, max_bounces=settings.max_bounces, seed=settings.seed, sampler=settings.sampler)
+    shadowed = shadow_ray_lights(tracer.emitters) if settings.direct == "shadow_rays" else []
+    return (tracer.shadow_rayed(shadowed) if shadowed else tracer), shadowed
 
 
 def stage_light_split(tracer, runner, targets, settings, log):
@@ -292,15 +324,17 @@ def stage_light_split(tracer, runner, targets, settings, log):
     return list(w / w.sum())
 
 
-def stage_density_radii(tracer, runner, targets, weights, vertex, discs, n_photons, settings, log) -> Targets:
+def stage_density_radii(tracer, runner, targets, weights, vertex, discs, settings, log) -> Targets:
     """Grow the automatic radius of discs that would see too few crossings (the local photon density).
 
     A pilot of 5% of the photons (at least 20,000, at most a quarter of them) gives each disc its effective
     number of crossings, K = (sum phi)^2 / sum phi^2; scaled to the full run, discs expecting fewer than
     ``min_crossings`` grow by sqrt(min_crossings / K) (noise ~ 1/r), at most ``max_growth`` times and never
     past their curvature cap (bias ~ r^2). Discs that saw no crossing at all grow by the maximum. Their
-    concave reach grows with the square of the factor (it is ~r^2 past the neighbour ring).
+    concave reach grows with the square of the factor (it is ~r^2 past the neighbour ring). Only vertex
+    discs (``vertex``) grow.
     """
+    n_photons = int(settings.photons)
     n_pilot = max(n_photons // 20, min(20_000, n_photons // 4), 1)
     acc = runner.sum(targets, tracer.plan(n_pilot, settings.batch_size, 20_000, weights)).acc
     radii, reach = targets.radii, targets.reach
@@ -317,8 +351,8 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, n_photo
 
 
 def stage_clip(tracer, targets: Targets, inward, log):
-    """Clip discs against nearby walls (clipping.py): the targets with their chords and clipped radii, and
-    the discs' areas after clipping."""
+    """Clip discs against nearby walls (clipping.py): the targets with their chords (None if no disc was
+    cut) and clipped radii, and the discs' areas after clipping."""
     clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
                                    tracer.intersect, tracer.scene.face_normals, inward)
     cut = (clip[..., 3] < 1e29).sum(axis=1)
@@ -338,40 +372,45 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Dire
     return Direct(E_d * area[:, None], var_d * area * area)
 
 
-def fixed_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
-    """``settings.photons`` photons in batches; with QMC photons at least two batches, the difference of
-    the even and the odd batches' sums measuring the noise (noise_scale)."""
+def stage_noise(photons: Photons, area, direct: Direct) -> Noise:
+    """The bake's noise: with a measured variance (QMC photons), one factor for all discs scales the
+    independent-photon variance to it (noise_scale); then the expected relative RMSE, direct light included."""
+    acc = photons.acc.copy()
+    k2 = 1.0
+    if photons.measured_var is not None:
+        k2 = noise_scale(photons.measured_var, acc[:, 3], area)
+        acc[:, 3] *= k2
+    return Noise(acc, k2, expected_error(direct.added_to(acc), area))
+
+
+def fixed_pass(tracer, runner, targets, area, weights, settings, progress, log) -> Photons:
+    """``settings.photons`` photons in batches. With QMC photons at least two batches: the difference of the
+    even and the odd batches' sums (BatchFlux.alt) estimates the variance of the whole (slightly over: QMC
+    halves are negatively correlated, so this stays on the safe side)."""
     n = int(settings.photons)
     qmc = settings.sampler == "qmc"
     bs = max(1, min(settings.batch_size, -(-n // 2))) if qmc else settings.batch_size
     plan = tracer.plan(n, bs, 0, weights)
-    done = [0]
+    done = 0
 
     def on_batch(result):
-        done[0] += result.photons
+        nonlocal done
+        done += result.photons
         if progress is not None:
-            progress(0.05 + 0.9 * done[0] / n, f"{done[0]:,} / {n:,} photons")
-        log(f"  {done[0]:,} / {n:,} photons traced and estimated")
+            progress(0.05 + 0.9 * done / n, f"{done:,} / {n:,} photons")
+        log(f"  {done:,} / {n:,} photons traced and estimated")
 
-    flux = runner.sum(targets, plan, on_batch=on_batch)
-    noise_k2 = 1.0
-    if qmc:
-        # The two halves' difference estimates the variance of their sum (slightly over: QMC halves
-        # are negatively correlated, so this stays on the safe side).
-        noise_k2 = noise_scale(flux.alt ** 2, flux.acc[:, 3], area)
-        flux.acc[:, 3] *= noise_k2
-    err = expected_error(direct.added_to(flux.acc), area)
-    return Photons(flux, n, flux.emitted, err, "photons", noise_k2)
+    total = runner.sum(targets, plan, on_batch=on_batch)
+    return Photons(total.acc, total.alt ** 2 if qmc else None, n, total.emitted, "photons")
 
 
-def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log,
-              warnings) -> Photons:
+def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
     """Independent runs of one batch each (streams 1, 2, ...) until the expected error is at most
     ``quality``, ``time_budget`` seconds have gone, or the next run would pass ``max_photons``.
 
     The estimate after k runs is their mean, and the sum of squared powers of that mean is the runs' sum
-    over k^2; with QMC photons the noise factor comes from the runs' spread. The stop rule reads only the
-    runs' sum (FluxSum, the same tree as a cluster's reduction).
+    over k^2; with QMC photons the variance of the mean is measured from the runs' spread. The stop rule
+    reads only the runs' sum (FluxSum: the same tree as a cluster's reduction).
     """
     B = int(settings.batch_size)
     qmc = settings.sampler == "qmc"
@@ -383,14 +422,12 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
         k += 1
         total = runs.total()
         acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
-        noise_k2 = 1.0
-        if qmc and k > 1:
-            # Runs are independent QMC estimates: the variance of their mean from their spread (alt is
-            # each run's channel-mean flux, all of batch index 0, summed).
+        var = None
+        if qmc and k > 1:  # runs are independent QMC estimates (alt: each run's channel-mean flux, summed)
             s1, s2 = total.alt, total.sq
-            noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3], area)
-        acc[:, 3] *= noise_k2
-        err = expected_error(direct.added_to(acc), area)
+            var = np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1))
+        photons = Photons(acc, var, k * B, total.emitted / k, "")
+        err = stage_noise(photons, area, direct).expected_error
         elapsed = time.perf_counter() - t_start
         log(f"  {k * B:,} photons: expected error {err:.2%}")
         if progress is not None:
@@ -398,27 +435,21 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
                   (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
             progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
         if settings.quality > 0 and err <= settings.quality:
-            stop = "quality"
-            break
-        if settings.time_budget > 0 and elapsed >= settings.time_budget:
-            stop = "time budget"
-            break
-        if (k + 1) * B > settings.max_photons:
-            stop = "photon cap"
-            break
-    if stop != "quality" and settings.quality > 0:
-        warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
-                        f"(asked for {settings.quality:.2%})")
-    mean = dataclasses.replace(total, acc=acc)
-    return Photons(mean, k * B, total.emitted / k, err, stop, noise_k2)
+            photons.stop = "quality"
+        elif settings.time_budget > 0 and elapsed >= settings.time_budget:
+            photons.stop = "time budget"
+        elif (k + 1) * B > settings.max_photons:
+            photons.stop = "photon cap"
+        if photons.stop:
+            return photons
 
 
-def stage_quantities(discs, targets: Targets, area, photons: Photons, direct: Direct, settings):
-    """The requested quantity and the relative noise per element of each target (recentring cut discs'
-    values from their centroid to their centre, clipping.recentre)."""
-    acc, clip = photons.flux.acc, targets.clip
+def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, settings):
+    """The requested quantity and the relative noise per element of each target (a cut disc's value moved
+    from its centroid to its centre, clipping.recentre; the direct light is taken at the centre)."""
+    acc, clip = noise.acc, targets.clip
     radii, centers, normals = targets.radii, targets.centers, targets.normals
-    values, noise = [], []
+    values, rel_noise = [], []
     start = 0
     for ds in discs:
         sl = slice(start, start + len(ds))
@@ -429,14 +460,14 @@ def stage_quantities(discs, targets: Targets, area, photons: Photons, direct: Di
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
             flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
                             max_offset=0.45 * radii[sl]) * area[sl][:, None]
-        flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
+        flux = flux + direct.flux[sl]
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
-        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + direct.var[sl]))
-    return values, noise
+        rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + direct.var[sl]))
+    return values, rel_noise
 
 
 def with_radii(discs: list[DiscSet], radii) -> list[DiscSet]:
-    """New DiscSets (the caller's are not changed) carrying the radii the estimate used."""
+    """New DiscSets (the caller's are left alone) carrying the radii the estimate used."""
     out, start = [], 0
     for ds in discs:
         out.append(dataclasses.replace(ds, radii=radii[start:start + len(ds)].copy()))
@@ -453,58 +484,78 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
     ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
-    in this process).
+    in this process, one after the other).
     """
     settings = settings or BakeSettings()
     settings.validate()
-    st = _Stages(progress, should_cancel, log)
-    log = st.log
+    log = log or (lambda s: None)
+    timings: dict = {}
 
-    discs, scale = st.timed("discs", stage_discs, scene, meshes, settings, st)
+    def check():
+        if should_cancel is not None and should_cancel():
+            raise Cancelled()
+
+    def timed(name, fn, *args):
+        t = time.perf_counter()
+        out = fn(*args)
+        timings[name] = time.perf_counter() - t
+        return out
+
+    # Discs.
+    discs, scale, warnings = timed("discs", stage_discs, scene, meshes, settings)
     targets = targets_of(discs)
     inward = np.concatenate([d.inward if d.inward is not None else np.zeros((len(d), 3)) for d in discs])
     log(f"{len(targets):,} discs, radius {np.median(targets.radii):.4g} (median)"
         + (f", {scale:.2f} x the mesh spacing" if settings.radius <= 0 else ""))
-    st.check()
+    check()
 
+    # The tracer, the flux backend and what runs the batches.
     t = time.perf_counter()
     tracer, shadowed = stage_tracer(scene, settings)
-    backend = make_backend(settings, log, st.warnings)
+    backend = make_backend(settings, log, warnings)
     batches = (runner or LocalBatches)(tracer, backend, should_cancel)
-    st.timings["tracer_setup"] = time.perf_counter() - t
+    timings["tracer_setup"] = time.perf_counter() - t
     log(f"backend {backend.name}: {backend.renderer}")
 
+    # The photon split over the lights (a pilot of each), then the automatic radius by photon density.
     weights, light_weights = tracer.weights, None
     if settings.importance and len(tracer.emitters) > 1:
-        light_weights = st.timed("pilot", stage_light_split, tracer, batches, targets, settings, log)
+        light_weights = timed("pilot", stage_light_split, tracer, batches, targets, settings, log)
         weights = np.asarray(light_weights)
-
     adaptive = settings.quality > 0 or settings.time_budget > 0
     vertex = np.concatenate([np.full(len(d), not isinstance(m, DiscSet)) for d, m in zip(discs, meshes)])
     if settings.radius <= 0 and settings.min_crossings > 0 and not adaptive and vertex.any():
-        targets = st.timed("pilot_radius", stage_density_radii, tracer, batches, targets, weights, vertex, discs,
-                           int(settings.photons), settings, log)
+        targets = timed("pilot_radius", stage_density_radii, tracer, batches, targets, weights, vertex, discs,
+                        settings, log)
+
+    # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
     area = targets.area
     if settings.clip:
-        targets, area = st.timed("clip", stage_clip, tracer, targets, inward, log)
-    M = len(targets)
-    direct = Direct(np.zeros((M, 3)), np.zeros(M))
+        targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
+    direct = Direct.none(len(targets))
     if shadowed:
-        direct = st.timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
-    st.check()
+        direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
+    check()
 
+    # The photons: a fixed budget, or an open-ended one (quality, time) whose stop rule reads the noise.
     if not adaptive:
-        photons = fixed_pass(tracer, batches, targets, area, weights, direct, settings, progress, log)
+        photons = fixed_pass(tracer, batches, targets, area, weights, settings, progress, log)
     else:
-        photons = open_pass(tracer, batches, targets, area, weights, direct, settings, progress, log, st.warnings)
-    st.timings["trace"] = batches.stats["trace_s"]  # every batch traced, the pilots' included
-    st.timings["estimate"] = batches.stats["estimate_s"]
+        photons = open_pass(tracer, batches, targets, area, weights, direct, settings, progress, log)
+        if photons.stop != "quality" and settings.quality > 0:
+            warnings.append(f"stopped at the {photons.stop} with an expected error of "
+                            f"{stage_noise(photons, area, direct).expected_error:.2%} "
+                            f"(asked for {settings.quality:.2%})")
+    timings["trace"] = batches.stats["trace_s"]  # every batch traced, the pilots' included
+    timings["estimate"] = batches.stats["estimate_s"]
 
-    values, noise = st.timed("quantities", stage_quantities, discs, targets, area, photons, direct, settings)
+    # The noise, then the quantities.
+    noise = stage_noise(photons, area, direct)
+    values, rel_noise = timed("quantities", stage_quantities, discs, targets, area, noise, direct, settings)
     if progress is not None:
         progress(1.0, "estimated")
-    st.warnings.extend(getattr(backend, "warnings", []))
-    return BakeReport(with_radii(discs, targets.radii), values, noise, st.timings, photons.photons,
+    warnings.extend(getattr(backend, "warnings", []))
+    return BakeReport(with_radii(discs, targets.radii), values, rel_noise, timings, photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
-                      st.warnings, photons.expected_error, photons.stop, light_weights,
-                      noise_factor=float(np.sqrt(photons.noise_k2)), radius_scale=scale)
+                      warnings, noise.expected_error, photons.stop, light_weights,
+                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale)

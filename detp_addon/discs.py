@@ -33,8 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import DetpError
 
-class DiscError(ValueError):
+
+class DiscError(DetpError):
     """The mesh cannot give discs; the message says why."""
 
 

@@ -43,12 +43,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import DetpError
+
 DEFAULT_END_TOLERANCE = 1e-4
 
 BACKENDS = ("cpu", "brute")
 
 
-class EstimatorError(ValueError):
+class EstimatorError(DetpError):
     """Bad input to the estimator, with the reason."""
 
 

@@ -20,6 +20,7 @@ Batches keep memory bounded: 10^7 photons are never held at once.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -237,6 +238,15 @@ class PhotonTracer:
     def intersect(self, o, d):
         """(t, prim) of the closest hit of each ray on the scene's triangles (prim -1: a miss)."""
         return self.tracer.intersect(o, d)
+
+    def shadow_rayed(self, lights) -> "PhotonTracer":
+        """A tracer sharing this one's scene, lights and ray-tracing structure whose photons' first segments
+        from ``lights`` (emitter indices) are flagged ``Segments.direct`` (their direct light is shadow-rayed
+        instead, direct.py)."""
+        other = copy.copy(self)
+        other.direct_lights = set(int(e) for e in lights)
+        other.emitted_power = np.zeros(3)
+        return other
 
     def visibility(self, seed: int = 0):
         """The ``intersect(o, d)`` object shadow rays use (direct.direct_light): the scene's triangles, or,

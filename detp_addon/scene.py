@@ -12,8 +12,10 @@ from functools import cached_property
 
 import numpy as np
 
+from .errors import DetpError
 
-class SceneError(ValueError):
+
+class SceneError(DetpError):
     """The scene cannot be baked; the message says why."""
 
 

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import DetpError
+
 INTERPOLATIONS = ("Closest", "Linear", "Cubic")
 EXTENSIONS = ("REPEAT", "EXTEND", "CLIP", "MIRROR")
 CHANNELS = ("rgb", "alpha", "gray")
@@ -41,7 +43,7 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])  # Blender's default (Rec. 709) colour
 MISSING = (1.0, 0.0, 1.0, 1.0)  # Cycles' colour for an image (or a UDIM tile) it cannot read
 
 
-class TextureError(ValueError):
+class TextureError(DetpError):
     """Texture data that cannot be used; the message says why."""
 
 

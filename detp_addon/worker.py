@@ -17,9 +17,10 @@ It can be started either way:
 
 Protocol, one line each on stdout:
   ``PROGRESS <fraction 0..1> <message>``, ``LOG <message>``,
-  ``ERROR <message>`` (the bake was refused: bad input; exit code 1),
+  ``ERROR <message>`` (the bake was refused: bad input, a DetpError; exit code 1),
+  ``INTERNAL <type: message>`` (a bug: its traceback is on stderr before it; exit code 3),
   ``DONE <result path>`` (exit code 0).
-Anything else on stdout/stderr is a crash report (exit code 3).
+Anything else on stdout/stderr is a crash report or a traceback.
 ``worker.py --probe`` prints ``PROBE <json>`` (GL renderer, embreex version)
 and exits 0: the preferences' "Check GPU" button runs it.
 """
@@ -45,10 +46,11 @@ if __name__ == "__main__" and not __package__:
 
 import json  # noqa: E402
 import time  # noqa: E402
+import traceback  # noqa: E402
 
 
 def _say(kind, text=""):
-    sys.stdout.write(f"{kind} {text}".rstrip().replace("\r", " ") + "\n")
+    sys.stdout.write(f"{kind} {text}".rstrip().replace("\r", " ").replace("\n", " ") + "\n")
     sys.stdout.flush()
 
 
@@ -98,10 +100,8 @@ def _dist_version(name):
 def run(job_path, result_path) -> int:
     from . import jobio
     from .bake import bake
-    from .discs import DiscError
-    from .estimate import EstimatorError
+    from .errors import DetpError
     from .photons import Cancelled
-    from .scene import SceneError
 
     t0 = time.perf_counter()
     try:
@@ -118,9 +118,14 @@ def run(job_path, result_path) -> int:
     except Cancelled:
         _say("ERROR", "cancelled")
         return 1
-    except (SceneError, DiscError, EstimatorError, ValueError) as exc:
+    except DetpError as exc:  # the user's input: the message is the reason
         _say("ERROR", str(exc))
         return 1
+    except Exception as exc:  # a bug: the traceback for the console, then what it was
+        traceback.print_exc(file=sys.stderr)
+        sys.stderr.flush()
+        _say("INTERNAL", f"{type(exc).__name__}: {exc}")
+        return 3
     report.timings["worker_total"] = time.perf_counter() - t0
     jobio.save_report(result_path, report)
     _say("DONE", result_path)

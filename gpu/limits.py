@@ -22,10 +22,12 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, fields, replace
 
+from ..detp_addon.errors import DetpError
+
 ENV = "DETP_GPU_LIMITS"
 
 
-class LimitError(ValueError):
+class LimitError(DetpError):
     """A malformed limits override."""
 
 

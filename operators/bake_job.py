@@ -13,12 +13,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..detp_addon.bake import BakeReport, BakeSettings, bake
+from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
 from ..detp_addon.scene import Scene
+from ..detp_addon.errors import OutputError
 from .extract import ExtractError, SceneMaterials, check_bake_objects, extract_bake_mesh, extract_scene
+from .preferences import batch_size_for, get_prefs
 from .write import ColorAttributeWriter, LightmapWriter
 
 
@@ -49,8 +51,6 @@ class BakeJob:
 
 def settings_from(props, prefs=None) -> BakeSettings:
     """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed)."""
-    from .preferences import batch_size_for, get_prefs
-
     prefs = prefs if prefs is not None else get_prefs()
     backend = prefs.default_backend if props.backend == "DEFAULT" else props.backend
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
@@ -60,11 +60,12 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
-                        else 50_000_000)
+                        else EXTENSION_DEFAULTS["max_photons"])
 
 
 def prepare(context, objects=None) -> BakeJob:
-    """Validate the selection and read the scene; raises ExtractError/SceneError with a user message."""
+    """Validate the selection and read the scene; raises a DetpError (ExtractError, SceneError, ...) with a
+    user message."""
     props = context.scene.detp
     mode = getattr(context, "mode", "OBJECT")
     if mode.startswith("EDIT"):
@@ -210,6 +211,9 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
                      exr_header(job, report, obj, td, uv))
     try:
         writer.commit()
+    except OSError as exc:  # a folder in the way, no permission, a full disk: the user's to fix
+        discard(job)
+        raise OutputError(f"cannot write the lightmaps: {exc}; nothing was written") from exc
     except Exception:
         discard(job)
         raise
@@ -226,9 +230,12 @@ def write(job: BakeJob, report: BakeReport) -> list[str]:
     """Write every object's result; returns one line per object."""
     if job.target == "IMAGE_TEXTURES":
         return _write_images(job, report)
-    writers = [ColorAttributeWriter(job.attribute)]
-    if job.write_noise:
-        writers.append(ColorAttributeWriter(job.attribute + "_noise"))
+    try:
+        writers = [ColorAttributeWriter(job.attribute)]
+        if job.write_noise:
+            writers.append(ColorAttributeWriter(job.attribute + "_noise"))
+    except ValueError as exc:  # the attribute name: empty, or reserved by Blender
+        raise OutputError(str(exc)) from exc
     lines = []
     for obj, ds, values, noise in zip(job.objects, report.discs, report.values, report.noise):
         idx = ds.element_to_disc

@@ -11,19 +11,23 @@
   mode, ``invoke`` runs ``execute``.
 """
 import time
+import traceback
 
 import bpy
 
-from ..detp_addon.discs import DiscError
-from ..detp_addon.estimate import EstimatorError
+from ..detp_addon.errors import DetpError, internal_error_message
 from ..detp_addon.photons import Cancelled
-from ..detp_addon.scene import SceneError
 from . import bake_job
 from .bake_runner import BakeRunner
 from .extract import ExtractError
 from .preferences import get_prefs
 
-USER_ERRORS = (ExtractError, SceneError, DiscError, EstimatorError, ValueError, OSError)
+# User errors: a DetpError's message is the reason the user reads ("Bake failed: <reason>"). Anything else
+# is a bug: its traceback goes to the console, and the user is told so (internal_error_message).
+USER_ERRORS = (DetpError,)
+# How the last bake that did not finish ended: None, "user" (a DetpError) or "internal" (a bug); the
+# command line's exit code reads it.
+last_failure: str | None = None
 
 # The bake running in a worker now (one at a time), for the panel and to refuse a second one.
 _active: BakeRunner | None = None
@@ -40,6 +44,21 @@ def run_synchronously(context) -> bool:
 
 def log_line(msg):
     print(f"detp_bake: {msg}", flush=True)
+
+
+def user_error(op, exc):
+    """Report a DetpError: its message is the reason."""
+    global last_failure
+    last_failure = "user"
+    op.report({"ERROR"}, f"Bake failed: {exc}")
+
+
+def internal_error(op, exc):
+    """Report a bug: its traceback to the console, one line saying so to the user."""
+    global last_failure
+    last_failure = "internal"
+    traceback.print_exception(type(exc), exc, exc.__traceback__)
+    op.report({"ERROR"}, internal_error_message(exc))
 
 
 def _set_last_bake(props, job, report, total):
@@ -94,7 +113,12 @@ class DETP_OT_bake(bpy.types.Operator):
         except USER_ERRORS as exc:
             if job is not None:
                 bake_job.discard(job)
-            self.report({"ERROR"}, f"Bake failed: {exc}")
+            user_error(self, exc)
+            return {"CANCELLED"}
+        except Exception as exc:
+            if job is not None:
+                bake_job.discard(job)
+            internal_error(self, exc)
             return {"CANCELLED"}
         except BaseException:
             if job is not None:
@@ -118,7 +142,10 @@ class DETP_OT_bake(bpy.types.Operator):
         try:
             job = bake_job.prepare(context)
         except USER_ERRORS as exc:
-            self.report({"ERROR"}, f"Bake failed: {exc}")
+            user_error(self, exc)
+            return {"CANCELLED"}
+        except Exception as exc:
+            internal_error(self, exc)
             return {"CANCELLED"}
         for note in sorted(job.notes):
             log_line(f"note: {note}")
@@ -160,13 +187,14 @@ class DETP_OT_bake(bpy.types.Operator):
     def modal(self, context, event):
         try:
             return self._modal(context, event)
-        except Exception as exc:  # never leave a worker running and the UI in "baking" state
+        except Exception as exc:  # a bug: never leave a worker running and the UI in "baking" state
             self._runner.cancel()
             self._end(context)
-            self.report({"ERROR"}, f"Bake failed: {type(exc).__name__}: {exc}; nothing was written")
+            internal_error(self, exc)
             return {"CANCELLED"}
 
     def _modal(self, context, event):
+        global last_failure
         r = self._runner
         if event.type == "ESC" and event.value == "PRESS":
             r.cancel()
@@ -181,16 +209,21 @@ class DETP_OT_bake(bpy.types.Operator):
             return {"PASS_THROUGH"}
         if state != r.DONE:
             self._end(context)
-            self.report({"ERROR"}, f"Bake failed: {r.error}; nothing was written")
+            if r.internal:  # a bug in the worker (its traceback went to the console), or a crash
+                last_failure = "internal"
+                self.report({"ERROR"}, r.error)
+            else:
+                last_failure = "user"
+                self.report({"ERROR"}, f"Bake failed: {r.error}; nothing was written")
             return {"CANCELLED"}
         try:
             if context.mode != "OBJECT":
                 raise ExtractError("Blender left Object Mode during the bake; nothing was written")
             lines = r.finish()
-        except (*USER_ERRORS, OSError) as exc:
+        except USER_ERRORS as exc:
             r.cancel()  # (finish() has already put the file back if it raised; this covers the mode check)
             self._end(context)
-            self.report({"ERROR"}, f"Bake failed: {exc}")
+            user_error(self, exc)
             return {"CANCELLED"}
         self._end(context)
         total = time.perf_counter() - self._t0

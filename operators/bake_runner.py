@@ -10,8 +10,9 @@ tests drive it directly (modal operators cannot run headless).
   reader thread moves the worker's stdout lines into a queue, so ``poll()``
   never blocks.
 - ``poll()`` drains the queue, updates ``fraction``/``message`` and returns
-  the state: RUNNING, DONE (the result is ready), FAILED (``error`` says why)
-  or CANCELLED.
+  the state: RUNNING, DONE (the result is ready), FAILED (``error`` says why;
+  ``internal`` is True for a bug or a crash in the worker, whose traceback
+  went to the log) or CANCELLED.
 - ``cancel()`` kills the worker. Nothing has been written at that point:
   only ``finish()`` writes.
 - ``finish()`` loads the result and writes it with ``bake_job.write`` (all or
@@ -30,76 +31,22 @@ backend is created in the worker, never in Blender's process.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import os
 import queue
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
 
 from ..detp_addon import jobio
+from ..detp_addon.errors import INTERNAL_ERROR
 from . import bake_job
-
-WORKER_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "detp_addon", "worker.py")
-# Modules the worker imports that may live outside Blender's own site-packages (extension wheels). The
-# worker's PYTHONPATH lists the folders this process found them in, in this order, so the worker imports
-# the same copies Blender does (the extension's wheels first, numpy wherever Blender has it).
-WORKER_DEPS = ("embreex", "moderngl", "glcontext", "OpenEXR", "numpy")
+from .worker_process import WORKER_DEPS, WORKER_FILE, popen_kwargs, worker_command, worker_env  # noqa: F401
 
 # Share of the progress bar: extraction before the worker starts, writing after it ends.
 EXTRACT_SHARE = 0.05
 WRITE_SHARE = 0.05
-
-
-def worker_command(args) -> list[str]:
-    """The command line of a worker: Blender's Python (or the venv's under bpy-as-a-module) on worker.py."""
-    return [sys.executable, WORKER_FILE, *args]
-
-
-def _dep_paths() -> list[str]:
-    out = []
-    for name in WORKER_DEPS:
-        try:
-            spec = importlib.util.find_spec(name)
-        except (ImportError, ValueError):
-            spec = None
-        if spec is None or not spec.origin or spec.origin in ("built-in", "frozen"):
-            continue
-        # A package's origin is <dir>/<name>/__init__.py; a module's (OpenEXR.so) is <dir>/<file>.
-        d = os.path.dirname(spec.origin)
-        if spec.submodule_search_locations:
-            d = os.path.dirname(d)
-        out.append(d)
-    try:
-        import bpy
-
-        ext = bpy.utils.user_resource("EXTENSIONS", path=os.path.join(".local", "lib",
-                                      f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages"))
-        if ext and os.path.isdir(ext):
-            out.append(ext)
-    except Exception:  # noqa: BLE001  (no bpy: the paths above are enough)
-        pass
-    return out
-
-
-def worker_env() -> dict:
-    """The worker's environment: PYTHONPATH with the folders the add-on's dependencies were found in."""
-    env = dict(os.environ)
-    paths = []
-    for p in [*_dep_paths(), *env.get("PYTHONPATH", "").split(os.pathsep)]:
-        if p and p not in paths:
-            paths.append(p)
-    env["PYTHONPATH"] = os.pathsep.join(paths)
-    env["PYTHONUNBUFFERED"] = "1"
-    env["PYTHONIOENCODING"] = "utf-8"  # object names in messages; Windows would default to the ANSI code page
-    return env
-
-
-def popen_kwargs() -> dict:
-    return {"creationflags": subprocess.CREATE_NO_WINDOW} if sys.platform == "win32" else {}
 
 
 def _reader(stream, q):
@@ -123,6 +70,7 @@ class BakeRunner:
         self.fraction = 0.0
         self.message = ""
         self.error = ""
+        self.internal = False  # the worker failed on a bug (INTERNAL) or crashed, not on the user's input
         self.report = None
         self.proc = None
         self.tmp = None
@@ -172,6 +120,10 @@ class BakeRunner:
             self.log(rest)
         elif kind == "ERROR":
             self.error = rest
+        elif kind == "INTERNAL":  # a bug: the worker printed its traceback (collected in other_output)
+            self.internal = True
+            self.error = (f"{INTERNAL_ERROR} in the worker process ({rest}); the traceback is in the console; "
+                          "nothing was written")
         elif kind == "DONE":
             pass
         elif line.strip():
@@ -199,9 +151,13 @@ class BakeRunner:
             self.message = "writing"
         else:
             self.state = self.FAILED
-            if not self.error:
+            if not self.error:  # a crash: no ERROR or INTERNAL line
+                self.internal = True
                 tail = "\n".join(self.other_output[-8:])
                 self.error = f"the worker process stopped (exit code {rc})" + (f":\n{tail}" if tail else "")
+            if self.internal:
+                for line in self.other_output:
+                    self.log(line)
             self._abandon()
         return self.state
 

@@ -2,7 +2,9 @@
 """``python -m detp_bake``: bake a .blend headless, or run the built-in demo.
 
 Exit codes: 0 baked, 1 the bake failed or was refused (the message says why),
-2 bad command line or unreadable input file.
+2 bad command line or unreadable input file, 3 an internal error (a bug: its
+traceback is printed). Option defaults are the engine's table
+(detp_addon.bake.EXTENSION_DEFAULTS), as scene.detp's are.
 """
 from __future__ import annotations
 
@@ -11,6 +13,10 @@ import json
 import os
 import sys
 import time
+import traceback
+
+from ..detp_addon.bake import EXTENSION_DEFAULTS as D
+from ..detp_addon.errors import internal_error_message
 
 
 def _parser():
@@ -19,36 +25,41 @@ def _parser():
     sub = p.add_subparsers(dest="cmd", required=True)
 
     def bake_options(sp):
-        sp.add_argument("--photons", type=int, help="photons to trace (default 1,000,000)")
-        sp.add_argument("--bounces", type=int, help="maximum diffuse bounces (default 4)")
-        sp.add_argument("--radius", type=float, help="disc radius in scene units, 0 = automatic (default)")
+        sp.add_argument("--photons", type=int, help=f"photons to trace (default {D['photons']:,})")
+        sp.add_argument("--bounces", type=int, help=f"maximum diffuse bounces (default {D['max_bounces']})")
+        sp.add_argument("--radius", type=float, help=f"disc radius in scene units, 0 = automatic (default {D['radius']:g})")
         sp.add_argument("--radius-scale", type=float, dest="radius_scale",
-                        help="automatic radius over the mesh spacing, 0 = from the photon count (default)")
-        sp.add_argument("--sampler", choices=["QMC", "RANDOM"], help="photon paths: quasi-random (default) or random")
+                        help="automatic radius over the mesh spacing, 0 = from the photon count "
+                             f"(default {D['radius_scale']:g})")
+        sp.add_argument("--sampler", choices=["QMC", "RANDOM"],
+                        help=f"photon paths: quasi-random (QMC) or random (default {D['sampler']})")
         sp.add_argument("--direct", choices=["SHADOW_RAYS", "PHOTONS"],
-                        help="direct light of lamps by shadow rays (default) or from the photons")
+                        help=f"direct light of lamps by shadow rays or from the photons (default {D['direct']})")
         sp.add_argument("--shadow-rays", type=int, dest="direct_samples",
-                        help="shadow rays per vertex or texel and area light (default 16)")
-        sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
-        sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
-        sp.add_argument("--seed", type=int, help="random seed")
+                        help=f"shadow rays per vertex or texel and area light (default {D['direct_samples']})")
+        sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default: the preference's, "
+                                                                f"{D['backend']}; the GPU falls back to the CPU)")
+        sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help=f"what to write (default {D['quantity']})")
+        sp.add_argument("--seed", type=int, help=f"random seed (default {D['seed']})")
         sp.add_argument("--materials", choices=["FULL", "TEXTURES", "FLAT"],
-                        help="material colours: textures at each point and Cycles for other node graphs (FULL, "
-                             "default), textures only, or one flat colour per material (FLAT, the old behaviour)")
+                        help="material colours: textures at each point and Cycles for other node graphs (FULL), "
+                             "textures only, or one flat colour per material (FLAT, the old behaviour); "
+                             f"default {D['materials']}")
         sp.add_argument("--quality", type=float, help="target relative noise, e.g. 0.03: trace until met")
         sp.add_argument("--time-budget", type=float, help="trace for this many seconds")
         sp.add_argument("--write-noise", action="store_true", default=None,
                         help="also write the per-element relative noise into '<attribute>_noise'")
-        sp.add_argument("--attribute", help="color attribute name (default DETP_Lighting)")
+        sp.add_argument("--attribute", help=f"color attribute name (default {D['attribute']})")
         sp.add_argument("--target", choices=["VERTEX_COLORS", "IMAGE_TEXTURES"],
-                        help="bake to a color attribute (default) or to a lightmap image per object")
-        sp.add_argument("--resolution", type=int, help="lightmap width and height in texels (default 512)")
+                        help=f"bake to a color attribute or to a lightmap image per object (default {D['target']})")
+        sp.add_argument("--resolution", type=int, help=f"lightmap width and height in texels (default {D['resolution']})")
         sp.add_argument("--texels-per-meter", type=float, dest="texels_per_meter",
-                        help="lightmap density instead of a fixed resolution (0 = use --resolution)")
-        sp.add_argument("--margin", type=int, help="texels to extend each UV island by (default 16)")
+                        help="lightmap density instead of a fixed resolution (0 = use --resolution; "
+                             f"default {D['texels_per_meter']:g})")
+        sp.add_argument("--margin", type=int, help=f"texels to extend each UV island by (default {D['margin']})")
         sp.add_argument("--uv-map", dest="uv_map", help="UV map to bake through (default: the active one)")
         sp.add_argument("--output-dir", dest="output_dir",
-                        help="folder for the OpenEXR lightmaps (default //detp_bake/ next to the .blend)")
+                        help=f"folder for the OpenEXR lightmaps (default {D['output_dir']}, next to the .blend)")
         sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
 
     b = sub.add_parser("bake", help="bake the mesh objects of a .blend and save the result")
@@ -95,17 +106,20 @@ def _select(bpy, objects):
 
 
 def _bake_selected(bpy):
-    """Run bpy.ops.detp.bake(); return (ok, summary dict)."""
+    """Run bpy.ops.detp.bake(); return (exit code: 0 baked, 1 refused or failed, 3 internal error; summary)."""
+    from . import bake_op
+
     props = bpy.context.scene.detp
     props.last_bake_json = ""
+    bake_op.last_failure = None
     try:
         result = bpy.ops.detp.bake()
     except RuntimeError as exc:  # the operator reported an error; its message is the reason
         print(f"error: {str(exc).strip()}", file=sys.stderr)
-        return False, None
+        return (3 if bake_op.last_failure == "internal" else 1), None
     if "FINISHED" not in result:
-        return False, None
-    return True, json.loads(props.last_bake_json)
+        return 1, None
+    return 0, json.loads(props.last_bake_json)
 
 
 def _register():
@@ -141,10 +155,10 @@ def cmd_bake(args):
             _log(f"nothing selected in the file: baking every renderable mesh ({len(objs)})")
     _select(bpy, objs)
     _apply_options(scene.detp, args)
-    ok, summary = _bake_selected(bpy)
-    if not ok:
+    rc, summary = _bake_selected(bpy)
+    if rc:
         print("error: the bake failed (see the message above); nothing was written", file=sys.stderr)
-        return 1
+        return rc
     out = os.path.abspath(args.out)
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=out, copy=True)
@@ -170,10 +184,10 @@ def cmd_demo(args):
     _select(bpy, objs)
     n_verts = sum(len(o.data.vertices) for o in objs)
     _log(f"Cornell box: {len(objs)} meshes, {n_verts:,} vertices")
-    ok, summary = _bake_selected(bpy)
-    if not ok:
+    rc, summary = _bake_selected(bpy)
+    if rc:
         print("error: the demo bake failed", file=sys.stderr)
-        return 1
+        return rc
     os.makedirs(args.out, exist_ok=True)
     blend = os.path.abspath(os.path.join(args.out, "cornell.blend"))
     bpy.ops.wm.save_as_mainfile(filepath=blend)
@@ -206,4 +220,9 @@ def _preview(bpy, objs, out):
 
 def main(argv=None):
     args = _parser().parse_args(argv)
-    return {"bake": cmd_bake, "demo": cmd_demo}[args.cmd](args)
+    try:
+        return {"bake": cmd_bake, "demo": cmd_demo}[args.cmd](args)
+    except Exception as exc:  # a bug in the command line itself: its traceback, and exit code 3
+        traceback.print_exc()
+        print(f"error: {internal_error_message(exc, 'the output above')}", file=sys.stderr)
+        return 3

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..detp_addon import textures as tx
 from ..detp_addon.discs import MeshArrays
+from ..detp_addon.errors import DetpError
 from ..detp_addon.scene import AreaLight, PointLight, Scene, SpotLight, SunLight
 from . import meshdata
 from .materials import MaterialInfo, Registry, cycles_diffuse_colors, material_colors, material_info, world_radiance
@@ -21,7 +22,7 @@ from .materials import MaterialInfo, Registry, cycles_diffuse_colors, material_c
 GEOMETRY_TYPES = {"MESH", "CURVE", "SURFACE", "FONT", "META"}
 
 
-class ExtractError(ValueError):
+class ExtractError(DetpError):
     """The Blender data cannot be baked; the message is for the user."""
 
 

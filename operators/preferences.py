@@ -15,6 +15,9 @@ from types import SimpleNamespace
 import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
+from ..detp_addon.bake import EXTENSION_DEFAULTS
+from .worker_process import popen_kwargs, worker_command, worker_env
+
 # The root package: 'detp_bake' from a checkout, 'bl_ext.user_default.detp_bake' when installed.
 ROOT_PACKAGE = __package__.rpartition(".")[0] or __package__
 
@@ -25,7 +28,8 @@ BYTES_PER_SEGMENT = 100
 SEGMENTS_PER_PHOTON = 4
 MIN_BATCH = 1024
 
-DEFAULTS = {"default_backend": "GPU", "memory_mb": 50, "workers": 1, "gpu_info": ""}
+# The preferences' defaults. 50 MB of ray memory is the engine's batch of 131,072 photons (BakeSettings.batch_size).
+DEFAULTS = {"default_backend": EXTENSION_DEFAULTS["backend"], "memory_mb": 50, "workers": 1, "gpu_info": ""}
 
 
 def batch_size_for(memory_mb) -> int:
@@ -80,8 +84,6 @@ class DETPPreferences(bpy.types.AddonPreferences):
 
 def check_gpu(timeout=60.0) -> tuple[bool, list[str]]:
     """Probe OpenGL and embreex in a worker process; return (ok, lines). Never raises."""
-    from .bake_runner import popen_kwargs, worker_command, worker_env
-
     try:
         r = subprocess.run(worker_command(["--probe"]), env=worker_env(), capture_output=True, text=True,
                            timeout=timeout, **popen_kwargs())

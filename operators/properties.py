@@ -1,8 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""``scene.detp``: the bake settings."""
+"""``scene.detp``: the bake settings. Their defaults are the engine's table (detp_addon.bake.EXTENSION_DEFAULTS)."""
 import bpy
 from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
+from ..detp_addon.bake import EXTENSION_DEFAULTS as D
 from ..detp_addon.quantities import QUANTITIES
 
 QUANTITY_ITEMS = [
@@ -14,29 +15,31 @@ assert {q[0] for q in QUANTITY_ITEMS} == set(QUANTITIES), "the quantity enum and
 
 
 class DETPSettings(bpy.types.PropertyGroup):
-    photons: IntProperty(name="Photons", default=1_000_000, min=1_000, soft_max=50_000_000,
+    photons: IntProperty(name="Photons", default=D["photons"], min=1_000, soft_max=50_000_000,
                          description="Number of photons traced from the lights")
-    max_bounces: IntProperty(name="Bounces", default=4, min=0, soft_max=32,
+    max_bounces: IntProperty(name="Bounces", default=D["max_bounces"], min=0, soft_max=32,
                              description="Maximum diffuse bounces of a photon (Cycles' default diffuse limit is 4)")
-    radius: FloatProperty(name="Radius", default=0.0, min=0.0, soft_max=1.0, subtype="DISTANCE", precision=4,
+    radius: FloatProperty(name="Radius", default=D["radius"], min=0.0, soft_max=1.0, subtype="DISTANCE",
+                          precision=4,
                           description="Disc radius; 0 = automatic: the mean edge length at each vertex (color attributes), "
                                       "or the texel footprint with a noise floor (image textures)")
-    radius_scale: FloatProperty(name="Radius Scale", default=0.0, min=0.0, soft_max=4.0, precision=2,
+    radius_scale: FloatProperty(name="Radius Scale", default=D["radius_scale"], min=0.0, soft_max=4.0,
+                                precision=2,
                                 description="Automatic radius over the mesh spacing; 0 = from the photon count "
                                             "(2.5x at 50k photons, 1.3x at 1M, 1x past 2.6M: fewer photons, "
                                             "wider discs). Color attributes only")
-    sampler: EnumProperty(name="Sampler", default="QMC", items=[
+    sampler: EnumProperty(name="Sampler", default=D["sampler"], items=[
         ("QMC", "Quasi-Random", "Photon paths from a scrambled Halton sequence: less noise for the same photons"),
         ("RANDOM", "Random", "Independent random photon paths"),
     ])
-    direct: EnumProperty(name="Direct Light", default="SHADOW_RAYS", items=[
+    direct: EnumProperty(name="Direct Light", default=D["direct"], items=[
         ("SHADOW_RAYS", "Shadow Rays", "Direct light of lamps (area, sun, point and spot of radius 0) by shadow "
                                        "rays at each vertex or texel; photons carry the indirect light"),
         ("PHOTONS", "Photons", "All light from the photons"),
     ])
-    direct_samples: IntProperty(name="Shadow Rays", default=16, min=1, soft_max=256,
+    direct_samples: IntProperty(name="Shadow Rays", default=D["direct_samples"], min=1, soft_max=256,
                                 description="Shadow rays per vertex or texel and area light (or sun with an angle)")
-    materials: EnumProperty(name="Materials", default="FULL", items=[
+    materials: EnumProperty(name="Materials", default=D["materials"], items=[
         ("FULL", "Full", "Image textures read at each photon hit, vertex and texel; a material whose colour "
                          "comes from nodes the bake does not evaluate gets Cycles' own diffuse colour, baked "
                          "once per node tree"),
@@ -49,34 +52,35 @@ class DETPSettings(bpy.types.PropertyGroup):
         ("GPU", "GPU", "Estimate on the GPU through an OpenGL 4.3 context (falls back to the CPU if none)"),
         ("CPU", "CPU", "Estimate on the CPU with numpy"),
     ])
-    target: EnumProperty(name="Target", default="VERTEX_COLORS", items=[
+    target: EnumProperty(name="Target", default=D["target"], items=[
         ("VERTEX_COLORS", "Color Attribute", "Write a FLOAT_COLOR attribute on each baked mesh"),
         ("IMAGE_TEXTURES", "Image Textures", "Bake a lightmap image per object through its UVs"),
     ])
-    quantity: EnumProperty(name="Quantity", default="LIGHTING", items=QUANTITY_ITEMS)
-    attribute: StringProperty(name="Attribute", default="DETP_Lighting",
+    quantity: EnumProperty(name="Quantity", default=D["quantity"], items=QUANTITY_ITEMS)
+    attribute: StringProperty(name="Attribute", default=D["attribute"],
                               description="Name of the FLOAT_COLOR attribute to write (made active)")
-    quality: FloatProperty(name="Quality", default=0.0, min=0.0, max=1.0, subtype="FACTOR", precision=3,
+    quality: FloatProperty(name="Quality", default=D["quality"], min=0.0, max=1.0, subtype="FACTOR", precision=3,
                            description="Target relative noise (expected relative RMSE); 0 = trace the photon count. "
                                        "The bake traces batches until the noise estimate meets it")
-    time_budget: FloatProperty(name="Time Budget", default=0.0, min=0.0, unit="TIME_ABSOLUTE",
+    time_budget: FloatProperty(name="Time Budget", default=D["time_budget"], min=0.0, unit="TIME_ABSOLUTE",
                                description="Trace batches for this many seconds (0 = off); with Quality, "
                                            "whichever is met first")
-    write_noise: bpy.props.BoolProperty(name="Write Noise", default=False,
+    write_noise: bpy.props.BoolProperty(name="Write Noise", default=D["write_noise"],
                                         description="Also write the per-element relative noise estimate into "
                                                     "the attribute '<Attribute>_noise'")
-    seed: IntProperty(name="Seed", default=0, min=0, description="Random seed: the same seed gives the same bake")
-    resolution: IntProperty(name="Resolution", default=512, min=8, soft_max=8192,
+    seed: IntProperty(name="Seed", default=D["seed"], min=0,
+                      description="Random seed: the same seed gives the same bake")
+    resolution: IntProperty(name="Resolution", default=D["resolution"], min=8, soft_max=8192,
                             description="Lightmap width and height in texels")
-    uv_map: StringProperty(name="UV Map", default="",
+    uv_map: StringProperty(name="UV Map", default=D["uv_map"],
                            description="UV map to bake the lightmap through; empty = the active one (a mesh with "
                                        "none gets a new 'DETP_Lightmap' map from Smart UV Project)")
-    texels_per_meter: FloatProperty(name="Texels per Metre", default=0.0, min=0.0, soft_max=4096.0,
+    texels_per_meter: FloatProperty(name="Texels per Metre", default=D["texels_per_meter"], min=0.0, soft_max=4096.0,
                                     description="Lightmap density: each object's resolution from its world area "
                                                 "and UV area; 0 = use Resolution for every object")
-    margin: IntProperty(name="Margin", default=16, min=0, soft_max=64, subtype="PIXEL",
+    margin: IntProperty(name="Margin", default=D["margin"], min=0, soft_max=64, subtype="PIXEL",
                         description="Texels to extend each UV island outward (like Cycles' Extend margin)")
-    output_dir: StringProperty(name="Output", default="//detp_bake/", subtype="DIR_PATH",
+    output_dir: StringProperty(name="Output", default=D["output_dir"], subtype="DIR_PATH",
                                description="Folder for the OpenEXR lightmaps")
     last_bake: StringProperty(name="Last Bake", default="", options={"SKIP_SAVE"},
                               description="What the last bake did")

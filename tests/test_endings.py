@@ -180,6 +180,7 @@ def test_failed_worker_start_removes_the_uv_map(tmp_path, monkeypatch):
 
 
 def test_failed_finish_removes_the_uv_map(tmp_path):
+    from detp_bake.detp_addon.errors import OutputError
     from detp_bake.operators.bake_runner import BakeRunner
     from detp_bake.operators.extract import ExtractError
 
@@ -189,7 +190,7 @@ def test_failed_finish_removes_the_uv_map(tmp_path):
     before = file_state()
     runner = BakeRunner(prepared_job()).start()
     assert runner.wait(timeout=120) == runner.DONE
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError, match="cannot write the lightmaps"):  # the user's to fix, with the reason
         runner.finish()
     assert runner.state == runner.FAILED and file_state() == before
     (tmp_path / "lm").unlink()

@@ -1,0 +1,66 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""How a worker process (``detp_addon/worker.py``) is started: its command line and its environment.
+
+One home for what the modal bake (bake_runner) and the preferences' "Check GPU" button (preferences) both
+need, so neither imports the other.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+WORKER_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "detp_addon", "worker.py")
+# Modules the worker imports that may live outside Blender's own site-packages (extension wheels). The
+# worker's PYTHONPATH lists the folders this process found them in, in this order, so the worker imports
+# the same copies Blender does (the extension's wheels first, numpy wherever Blender has it).
+WORKER_DEPS = ("embreex", "moderngl", "glcontext", "OpenEXR", "numpy")
+
+
+def worker_command(args) -> list[str]:
+    """The command line of a worker: Blender's Python (or the venv's under bpy-as-a-module) on worker.py."""
+    return [sys.executable, WORKER_FILE, *args]
+
+
+def _dep_paths() -> list[str]:
+    out = []
+    for name in WORKER_DEPS:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None or not spec.origin or spec.origin in ("built-in", "frozen"):
+            continue
+        # A package's origin is <dir>/<name>/__init__.py; a module's (OpenEXR.so) is <dir>/<file>.
+        d = os.path.dirname(spec.origin)
+        if spec.submodule_search_locations:
+            d = os.path.dirname(d)
+        out.append(d)
+    try:
+        import bpy
+
+        ext = bpy.utils.user_resource("EXTENSIONS", path=os.path.join(".local", "lib",
+                                      f"python{sys.version_info[0]}.{sys.version_info[1]}", "site-packages"))
+        if ext and os.path.isdir(ext):
+            out.append(ext)
+    except Exception:  # noqa: BLE001  (no bpy: the paths above are enough)
+        pass
+    return out
+
+
+def worker_env() -> dict:
+    """The worker's environment: PYTHONPATH with the folders the add-on's dependencies were found in."""
+    env = dict(os.environ)
+    paths = []
+    for p in [*_dep_paths(), *env.get("PYTHONPATH", "").split(os.pathsep)]:
+        if p and p not in paths:
+            paths.append(p)
+    env["PYTHONPATH"] = os.pathsep.join(paths)
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONIOENCODING"] = "utf-8"  # object names in messages; Windows would default to the ANSI code page
+    return env
+
+
+def popen_kwargs() -> dict:
+    return {"creationflags": subprocess.CREATE_NO_WINDOW} if sys.platform == "win32" else {}

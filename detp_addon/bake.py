@@ -1,9 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """One bake, start to end, on arrays: Scene + meshes -> values per element.
 
-Stages (each timed): discs, tracer set-up, photon tracing, disc flux,
-quantities. Photon batches are traced and estimated one after the other, so
-memory is bounded by one batch of segments.
+``bake()`` is a pipeline of named stages, read top to bottom: discs, tracer and backend, light split
+(pilot), radii, clip, direct light, photon pass (a fixed or an open-ended budget), noise, quantities
+(docs/development.md). The photon passes sum batches of the core (batches.py) through a runner; in this
+process (LocalBatches) batches are traced and estimated one after the other, so memory is bounded by one
+batch of segments. Also here: BakeSettings and the extension's defaults table (EXTENSION_DEFAULTS).
 """
 from __future__ import annotations
 

@@ -42,7 +42,7 @@ import time
 from ..detp_addon import jobio
 from ..detp_addon.errors import INTERNAL_ERROR
 from . import bake_job
-from .worker_process import WORKER_DEPS, WORKER_FILE, popen_kwargs, worker_command, worker_env  # noqa: F401
+from .worker_process import popen_kwargs, worker_command, worker_env
 
 # Share of the progress bar: extraction before the worker starts, writing after it ends.
 EXTRACT_SHARE = 0.05

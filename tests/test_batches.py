@@ -3,6 +3,7 @@
 Every check here is exact (bits), not statistical: the core's promise is that batch i depends on
 (seed, stream, i) only and that sums do not depend on who adds them.
 """
+import os
 import pickle
 import subprocess
 import sys
@@ -272,10 +273,11 @@ def test_backends_pickle_for_a_worker():
     assert np.array_equal(t2.centers, targets.centers)
 
 
-def test_the_engine_estimator_does_not_import_the_gpu_package():
+def test_the_engine_estimator_does_not_import_the_gpu_package(pkg_path):
     code = ("import sys; from detp_bake.detp_addon import estimate, bake, batches, backends; "
             "print(any(m.startswith('detp_bake.gpu') for m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": pkg_path})
     assert out.stdout.strip() == "False"
     with pytest.raises(estimate.EstimatorError, match="GPUBackend"):
         estimate.disc_flux(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), [1.0], [1.0], np.zeros((1, 3)),

@@ -4,7 +4,6 @@ defaults of every setting written once (bake.EXTENSION_DEFAULTS), and the operat
 
 The checks are exact (messages, exit codes, equal values); nothing here is statistical.
 """
-import subprocess
 import sys
 import time
 from types import SimpleNamespace

@@ -15,7 +15,6 @@ import textwrap
 import numpy as np
 import pytest
 
-from detp_bake.detp_addon import estimate
 from detp_bake.detp_addon.backends import gpu_disc_flux
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.scene import PointLight, Scene

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from detp_bake.detp_addon.backends import gpu_disc_flux
 from detp_bake.detp_addon.estimate import crossing_mask, disc_flux
 
 # The disc sits off the origin (all offsets exact in binary), so a sign slip in p = o + t d - c shows; the
@@ -119,11 +120,12 @@ def test_hand_cases_through_each_backend(backend):
             opts = {"mode": "compute", "context": _OWN_CONTEXT[0]}
         except GPUUnavailable as e:  # pragma: no cover - no GL here
             pytest.skip(f"no GL 4.3 EGL context: {e}")
-    f = disc_flux(o, d, L, power, C, N, R, backend=backend, end_tolerance=TOL, **opts)
+    flux = gpu_disc_flux if backend == "gpu" else (lambda *a, **k: disc_flux(*a, backend=backend, **k))
+    f = flux(o, d, L, power, C, N, R, end_tolerance=TOL, **opts)
     expect = float(power[want].sum())
     if backend == "gpu":  # float32 geometry: the grazing pair sits below its resolution
         keep = np.array(["grazing" not in c[0] for c in CASES])
-        f = disc_flux(o[keep], d[keep], L[keep], power[keep], C, N, R, backend=backend, end_tolerance=TOL, **opts)
+        f = flux(o[keep], d[keep], L[keep], power[keep], C, N, R, end_tolerance=TOL, **opts)
         expect = float(power[keep & want].sum())
     got = f[0, 0]
     counted = [CASES[i][0] for i in range(len(CASES)) if int(got) >> i & 1]

@@ -199,15 +199,22 @@ class FluxSum:
     _stack: list = field(default_factory=list)  # [(block size, partial sum)], sizes strictly decreasing
     n: int = 0
 
-    def add(self, i: int, result: BatchFlux) -> None:
-        if int(i) != self.n:
+    def add(self, i: int, result: BatchFlux, size: int = 1) -> None:
+        """Add batch ``i``; or, with ``size`` (a power of two) > 1, the block of batches i .. i + size - 1
+        already summed as ``tree_sum`` sums them (a cluster's reduction of an aligned block: i a multiple
+        of size). Batches and blocks come in order."""
+        i, size = int(i), int(size)
+        if i != self.n:
             raise ValueError(f"FluxSum takes batches in order: expected {self.n}, got {i}")
-        size, part = 1, result
+        if size < 1 or size & (size - 1) or i % size:
+            raise ValueError(f"a block of {size} batches at {i}: the size must be a power of two dividing i")
+        # i is a multiple of size, so every partial on the stack covers at least size batches.
+        self.n += size
+        part = result
         while self._stack and self._stack[-1][0] == size:
             _, left = self._stack.pop()
             size, part = 2 * size, combine(left, part)
         self._stack.append((size, part))
-        self.n += 1
 
     def total(self) -> BatchFlux:
         if not self._stack:

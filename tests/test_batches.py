@@ -163,8 +163,23 @@ def test_streaming_sum_is_the_tree_sum_bit_for_bit():
         assert _same_flux(combine(results[0], results[-1]), combine(results[-1], results[0]))
     # The data do exercise the association (else the checks above could not fail).
     assert left_fold_differs >= 10
+    # Aligned blocks summed elsewhere (a cluster's reduction of 2^k batches) and added as one: the same bits.
+    for n in range(1, 18):
+        results = [_flux(rng) for _ in range(n)]
+        s, i = FluxSum(), 0
+        while i < n:
+            size = 1
+            while i % (2 * size) == 0 and i + 2 * size <= n and rng.random() < 0.7:
+                size *= 2
+            s.add(i, tree_sum(results[i:i + size]), size)
+            i += size
+        assert s.n == n and _same_flux(s.total(), tree_sum(results)), n
     s = FluxSum()
+    with pytest.raises(ValueError, match="power of two"):
+        s.add(0, _flux(rng), 3)
     s.add(0, _flux(rng))
+    with pytest.raises(ValueError, match="power of two"):
+        s.add(1, _flux(rng), 2)  # not aligned
     with pytest.raises(ValueError, match="in order"):
         s.add(2, _flux(rng))
     with pytest.raises(ValueError):

@@ -468,6 +468,19 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     return values, rel_noise
 
 
+class _Clock:
+    """The stages' wall times, by name, for the report."""
+
+    def __init__(self):
+        self.timings: dict = {}
+
+    def timed(self, name, fn, *args):
+        t = time.perf_counter()
+        out = fn(*args)
+        self.timings[name] = time.perf_counter() - t
+        return out
+
+
 def with_radii(discs: list[DiscSet], radii) -> list[DiscSet]:
     """New DiscSets (the caller's are left alone) carrying the radii the estimate used."""
     out, start = [], 0
@@ -491,17 +504,12 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     settings = settings or BakeSettings()
     settings.validate()
     log = log or (lambda s: None)
-    timings: dict = {}
+    clock = _Clock()
+    timed, timings = clock.timed, clock.timings
 
     def check():
         if should_cancel is not None and should_cancel():
             raise Cancelled()
-
-    def timed(name, fn, *args):
-        t = time.perf_counter()
-        out = fn(*args)
-        timings[name] = time.perf_counter() - t
-        return out
 
     # Discs.
     discs, scale, warnings = timed("discs", stage_discs, scene, meshes, settings)

@@ -11,6 +11,7 @@ worker process calls it to rebuild one (backends pickle without their GL context
 """
 from __future__ import annotations
 
+import traceback
 from typing import Callable, Protocol
 
 import numpy as np
@@ -133,7 +134,8 @@ class FallbackBackend:
                 msg = f"{self.primary.name} backend failed ({exc}); finishing on the {self.fallback.name} backend"
                 self.warnings.append(msg)
                 if self.log is not None:
-                    self.log(f"warning: {msg}")
+                    # The traceback too: a bug in the GPU path must not pass for a driver's refusal.
+                    self.log(f"warning: {msg}\n{traceback.format_exc().rstrip()}")
                 self.active = self.fallback
         return self.fallback.flux(o, d, L, P, targets)
 

@@ -49,6 +49,11 @@ import time  # noqa: E402
 import traceback  # noqa: E402
 
 
+def _log(msg):
+    for line in str(msg).splitlines() or [""]:  # a traceback in a message: one LOG line per line
+        _say("LOG", line)
+
+
 def _say(kind, text=""):
     sys.stdout.write(f"{kind} {text}".rstrip().replace("\r", " ").replace("\n", " ") + "\n")
     sys.stdout.flush()
@@ -114,7 +119,7 @@ def run(job_path, result_path) -> int:
     try:
         report = bake(scene, meshes, settings,
                       progress=lambda f, msg: _say("PROGRESS", f"{float(f):.6f} {msg}"),
-                      log=lambda msg: _say("LOG", msg))
+                      log=_log)
     except Cancelled:
         _say("ERROR", "cancelled")
         return 1

@@ -249,7 +249,8 @@ def test_fallback_keeps_the_users_end_tolerance(monkeypatch):
     assert isinstance(be, B.FallbackBackend) and be.name == "GPU"
     got = be.flux(seg.origins, seg.directions, seg.lengths, P, targets)
     assert be.name == "CPU" and be.fallback.end_tolerance == 0.3
-    assert "driver lost" in be.warnings[0] and "driver lost" in logged[-1]
+    assert "driver lost" in be.warnings[0] and "driver lost" in logged[-1] and "Traceback" in logged[-1]
+    assert "Traceback" not in be.warnings[0]  # the report says what failed; the log has where
     want = B.CPUBackend(0.3).flux(seg.origins, seg.directions, seg.lengths, P, targets)
     assert np.array_equal(got, want)
     # The tolerance matters here (else the check above could not fail).

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
-from .direct import DIRECTS, direct_light, shadow_ray_lights
+from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .noise import expected_error, noise_scale
@@ -55,7 +55,7 @@ class BakeSettings:
     # of it from the photons ('photons': the plain estimator, what the engine's tests pin); see direct.py.
     # The extension's setting (scene.detp.direct) defaults to shadow rays.
     direct: str = "photons"
-    direct_samples: int = 16  # shadow rays per disc and area light (or sun with an angle)
+    direct_samples: int = 0  # shadow rays per disc and area light (or sun with an angle); 0 = from the photons
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -74,8 +74,8 @@ class BakeSettings:
             raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
         if self.direct not in DIRECTS:
             raise ValueError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
-        if int(self.direct_samples) < 1:
-            raise ValueError("direct_samples must be >= 1")
+        if int(self.direct_samples) < 0:
+            raise ValueError("direct_samples must be >= 0 (0 = automatic, from the photon count)")
         if self.quality < 0 or self.time_budget < 0:
             raise ValueError("quality and time budget must be >= 0 (0 = off)")
 
@@ -324,7 +324,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         shadow = (StochasticShadows(tracer.tracer, scene, tracer.eps, settings.seed) if tracer.any_transparent
                   else tracer.tracer)
         E_d, var_d = direct_light(tracer.emitters, shadowed, shadow, centers, normals, tracer.eps,
-                                  side=side, samples=settings.direct_samples, seed=settings.seed)
+                                  side=side, samples=samples_for(settings.photons, settings.direct_samples, M),
+                                  seed=settings.seed, target=0.5 * settings.quality)
         d_flux, d_var = E_d * area[:, None], var_d * area * area
         timings["direct"] = time.perf_counter() - t
         log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")

@@ -19,7 +19,10 @@ photons: their emission models are not point-to-point closed forms here.
 What it trades: the direct light is taken at the disc's centre (the vertex or texel) instead of averaged over
 the disc, so it has no blur (no disc-size bias at shadow edges and contact lines) and, for lamps, noise only
 in penumbrae; the photons then carry the smooth indirect light, where wide discs cost little bias. Each
-disc's direct noise is estimated from the spread of its samples (zero for single-ray lights).
+disc's direct noise: the collapsed-strata variance of its stratified samples, scaled to the level a second,
+independent sampling of a subset of the discs measures (``direct_light``); 0 for a deterministic single ray.
+How many samples: ``samples_for`` (automatic: from the photon count, so the direct noise falls with the
+photons').
 """
 from __future__ import annotations
 
@@ -44,11 +47,55 @@ def shadow_ray_lights(emitters) -> list[int]:
 
 def _grid(rng, M, K):
     """(M, K, 2) points in [0, 1)^2: a jittered g x g grid (g = ceil(sqrt K)) cut to K cells, a new jitter
-    and a random cell order per row (so a cut grid stays uniform on average)."""
+    per row. A full grid (K = g^2) keeps its cells in order (point k in cell (k // g, k % g); see
+    ``_stratified_var``); a cut one takes K cells in a random order per row (so it stays uniform on average)."""
     g = int(np.ceil(np.sqrt(K)))
     cells = np.stack(np.meshgrid(np.arange(g), np.arange(g), indexing="ij"), axis=-1).reshape(-1, 2)
+    if K == g * g:
+        return (cells[None] + rng.random((M, K, 2))) / g
     pick = np.argsort(rng.random((M, g * g)), axis=1)[:, :K]
     return (cells[pick] + rng.random((M, K, 2))) / g
+
+
+def _stratified_var(f):
+    """(m,) the variance of the mean of ``f`` (m, K): per point, one sample per cell of ``_grid``.
+
+    For a full grid of even side g, the collapsed-strata estimate: cells (2a, b) and (2a + 1, b) paired, and
+    sum over pairs of (f1 - f2)^2 / K^2. Its expectation is the stratified estimator's variance plus the
+    spread of the pairs' cell means, so it is on the safe side, and much closer than the spread of the
+    samples read as independent (var / K: 3x the actual noise at 16 samples on the Cornell box's area light,
+    8x at 256). Other K: that independent-sample bound, var(ddof=1) / K (never below a stratified
+    estimator's variance). Either is then scaled to the measured level (``direct_light``)."""
+    m, K = f.shape
+    g = int(round(np.sqrt(K)))
+    if K >= 4 and g * g == K and g % 2 == 0:
+        pairs = f.reshape(m, g // 2, 2, g)
+        return ((pairs[:, :, 0] - pairs[:, :, 1]) ** 2).sum(axis=(1, 2)) / (K * K)
+    return f.var(axis=1, ddof=1) / K
+
+
+# Automatic shadow rays (samples_for): a budget of DIRECT_RAYS_PER_PHOTON rays per photon over the discs,
+# between DIRECT_MIN and DIRECT_MAX per disc and light, rounded up to a full grid of even side (16, 36, 64,
+# 100, ...: the collapsed-strata variance needs it). See docs/method.md for the measurement behind it.
+DIRECT_RAYS_PER_PHOTON = 0.5
+DIRECT_MIN = 16
+DIRECT_MAX = 4096
+
+
+def samples_for(photons: int, setting: int = 0, discs: int = 1) -> int:
+    """Shadow rays per disc and area light (or sun with an angle): ``setting`` if > 0, else from the photon
+    count (0 = automatic): DIRECT_RAYS_PER_PHOTON x photons / discs, at least DIRECT_MIN, at most DIRECT_MAX,
+    up to the next square of an even side. The direct noise then keeps falling with the photon noise (on
+    the Cornell box its standard error goes as K^-0.87)."""
+    setting = int(setting)
+    if setting < 0:
+        raise ValueError(f"direct samples must be >= 0 (0 = automatic), not {setting}")
+    if setting > 0:
+        return setting
+    k = DIRECT_RAYS_PER_PHOTON * max(int(photons), 1) / max(int(discs), 1)
+    k = min(max(k, DIRECT_MIN), DIRECT_MAX)
+    g = 2 * int(np.ceil(np.sqrt(k) / 2 - 1e-9))
+    return g * g
 
 
 SIDE_STEP = 20.0  # the origin's step into its own faces, in eps: past the 10 eps near-hit tolerance
@@ -95,33 +142,77 @@ def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
     return vis
 
 
-def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, samples=16, seed=0,
-                 chunk=1 << 18):
-    """(E (M, 3), var (M,)): direct irradiance at the points ``centers`` facing ``normals`` from the
-    emitters ``which`` (indices), and the variance of its channel mean (from the samples' spread).
+# The level check of the direct noise: this many points (all of them below it), or this fraction of them,
+# are sampled a second time, independently.
+CHECK_MIN, CHECK_FRACTION = 512, 1 / 8
 
-    ``tracer`` is an ``EmbreeTracer`` of the scene; ``eps`` the offset of the shadow rays' origins;
-    ``side`` (M, 3) the points' unit in-plane directions into their own faces (``discs.own_side``), for the
-    points on contact lines (see ``_visible``).
+
+def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, samples=16, seed=0,
+                 chunk=1 << 18, target=None):
+    """(E (M, 3), var (M,)): direct irradiance at the points ``centers`` facing ``normals`` from the
+    emitters ``which`` (indices), and the variance of its channel mean.
+
+    ``tracer`` is an ``EmbreeTracer`` of the scene (or StochasticShadows); ``eps`` the offset of the shadow
+    rays' origins; ``side`` (M, 3) the points' unit in-plane directions into their own faces
+    (``discs.own_side``), for the points on contact lines (see ``_visible``).
+
+    The variance: per light, a per-point shape (``_stratified_var``, or E^2 for single-ray lights, whose
+    only noise is a stochastic shadow's) scaled to the level measured on a random subset of the points
+    (CHECK_MIN, or CHECK_FRACTION of them) sampled again independently: sum of (E_a - E_b)^2 / 2 over the
+    subset's sum of the shape. With the uniform weight of the bake's expected error this makes that error's
+    direct part unbiased whatever the shape's own bias; a scale over 1 of a stratified shape (a bound in
+    expectation) is the check's noise and is cut to 1. A deterministic single ray measures 0.
+
+    ``target`` (> 0): a relative error for the direct part alone (the RMS of its standard errors over the
+    mean E of the points, all lights together); where the first pass misses it, the area lights and suns
+    with an angle are sampled again with more rays (K ~ (error / target)^(2 / 1.75), as the Cornell box's
+    noise falls), up to DIRECT_MAX. For bakes that stop on a quality target.
     """
     M = len(centers)
-    E = np.zeros((M, 3))
-    var = np.zeros(M)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7_000]))
     x_all = np.asarray(centers, np.float64)
     n_all = np.asarray(normals, np.float64)
     s_all = np.zeros_like(n_all) if side is None else np.asarray(side, np.float64)
-    for i in which:
-        e = emitters[i]
-        K = 1
-        if isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12):
-            K = max(1, int(samples))
+    n_check = M if M <= CHECK_MIN else max(CHECK_MIN, int(np.ceil(M * CHECK_FRACTION)))
+    check = np.sort(rng.choice(M, n_check, replace=False)) if n_check < M else np.arange(M)
+
+    def one(e, K):
+        E, shape = np.zeros((M, 3)), np.zeros(M)
         step = max(1, chunk // K)
         for s in range(0, M, step):
-            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)  # (m, K, 3)
-            E[s:s + step] += f.mean(axis=1)
-            if K > 1:
-                var[s:s + step] += f.mean(axis=2).var(axis=1, ddof=1) / K
+            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)
+            E[s:s + step] = f.mean(axis=1)
+            shape[s:s + step] = _stratified_var(f.mean(axis=2)) if K > 1 else f.mean(axis=(1, 2)) ** 2
+        diff = np.zeros(len(check))
+        for s in range(0, len(check), step):
+            c = check[s:s + step]
+            f = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
+            diff[s:s + step] = f.mean(axis=(1, 2)) - E[c].mean(axis=1)
+        den = shape[check].sum()
+        k2 = float(0.5 * (diff * diff).sum() / den) if den > 0 else 0.0
+        return E, shape * (min(k2, 1.0) if K > 1 else k2)
+
+    def extent(e):
+        return isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12)
+
+    parts = {}
+    for i in which:
+        e = emitters[i]
+        parts[i] = one(e, max(1, int(samples)) if extent(e) else 1)
+    if target is not None and target > 0 and M:
+        E = sum(p[0] for p in parts.values())
+        mean = E.mean()
+        err = np.sqrt(np.mean(sum(p[1] for p in parts.values()))) / mean if mean > 0 else 0.0
+        if err > target:
+            K = min(DIRECT_MAX, int(np.ceil(max(1, int(samples)) * (err / target) ** (2 / 1.75) * 1.2)))
+            g = 2 * int(np.ceil(np.sqrt(K) / 2 - 1e-9))
+            for i in which:
+                if extent(emitters[i]) and g * g > int(samples):
+                    parts[i] = one(emitters[i], g * g)
+    E, var = np.zeros((M, 3)), np.zeros(M)
+    for Ei, vi in parts.values():
+        E += Ei
+        var += vi
     return E, var
 
 

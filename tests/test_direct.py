@@ -2,7 +2,8 @@
 
 Tolerances: a single-ray light (point, spot, sun of angle 0) has no noise, so those values must match the
 closed form to float rounding (1e-9 relative). An area light's 16 stratified samples per vertex have the
-noise the bake reports (from the samples' spread); the tests require the error to be within that noise
+noise the bake reports (direct.direct_light: collapsed strata, scaled to an independent second sampling of
+a subset); the tests require the error to be within that noise
 (RMS z-score under 1.5) and the mean over the vertices to be unbiased within 4 of its standard errors.
 """
 import numpy as np

@@ -28,7 +28,8 @@ def _parser():
         sp.add_argument("--direct", choices=["SHADOW_RAYS", "PHOTONS"],
                         help="direct light of lamps by shadow rays (default) or from the photons")
         sp.add_argument("--shadow-rays", type=int, dest="direct_samples",
-                        help="shadow rays per vertex or texel and area light (default 16)")
+                        help="shadow rays per vertex or texel and area light (default 0: automatic, from the "
+                             "photon count, at least 16)")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default GPU, falls back to CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help="what to write")
         sp.add_argument("--seed", type=int, help="random seed")

@@ -34,8 +34,10 @@ class DETPSettings(bpy.types.PropertyGroup):
                                        "rays at each vertex or texel; photons carry the indirect light"),
         ("PHOTONS", "Photons", "All light from the photons"),
     ])
-    direct_samples: IntProperty(name="Shadow Rays", default=16, min=1, soft_max=256,
-                                description="Shadow rays per vertex or texel and area light (or sun with an angle)")
+    direct_samples: IntProperty(name="Shadow Rays", default=0, min=0, soft_max=1024,
+                                description="Shadow rays per vertex or texel and area light (or sun with an angle); "
+                                            "0 = automatic: from the photon count, so the direct light's noise "
+                                            "falls with the photons' (at least 16)")
     materials: EnumProperty(name="Materials", default="FULL", items=[
         ("FULL", "Full", "Image textures read at each photon hit, vertex and texel; a material whose colour "
                          "comes from nodes the bake does not evaluate gets Cycles' own diffuse colour, baked "

@@ -2,7 +2,8 @@
 a disc light seen from all around. Written to kill what mutation testing left alive (docs/mutation.md).
 
 Tolerances: both compare to a quadrature of the light (independent of the code) in units of the noise the
-bake itself reports per point (the spread of its stratified samples): the mean over points within 4 of its
+bake itself reports per point (direct_light's variance: collapsed strata, scaled to an independent second
+sampling): the mean over points within 4 of its
 standard errors, each point within 5 of its own (64 points: a 5-sigma excursion has odds ~4e-5).
 """
 import math

@@ -123,7 +123,11 @@ def run(args):
     detp_bake.register()
     q = args.quick
     photon_counts = [30_000, 100_000] if q else [30_000, 40_000, 50_000, 100_000, 300_000, 1_000_000, 3_000_000]
+    if args.photons:
+        photon_counts = args.photons
     cycles_samples = [4, 16] if q else [4, 16, 64, 256, 1024]
+    # Cycles' rows from an earlier run's JSON (same scenes, same machine): Cycles at high spp costs minutes.
+    committed = json.load(open(args.cycles_from)) if args.cycles_from else None
     results = {"machine": machine(), "renderer": None, "metric": "relative RMSE of E/pi vs reference",
                "scenes": {}}
     for name in args.scenes:
@@ -162,7 +166,7 @@ def run(args):
                 row["_vals"] = vals
                 rows.append(row)
                 print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        for n in [x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]:
+        for n in ([x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]) if args.photon_map else []:
             vals, dt, r = photon_map_run(objs, n)
             row = {"method": "photon map", "param": n, "seconds": dt, "error": rel_rmse(vals, refs), "radius": r}
             if masks is not None:
@@ -171,7 +175,14 @@ def run(args):
             row["_vals"] = vals
             rows.append(row)
             print(f"  photon map {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        for spp in cycles_samples:
+        if committed is not None:
+            old = committed["scenes"][name]["rows"]
+            for r in old:
+                if r["method"] == "Cycles" and r["param"] in cycles_samples:
+                    rows.append(dict(r, committed=args.cycles_from))
+                    print(f"  Cycles {r['param']:>5} spp: {r['seconds']:7.2f} s  error {r['error']:.4f} (from "
+                          f"{args.cycles_from})", flush=True)
+        for spp in (cycles_samples if committed is None else []):
             vals, dt = S.cycles_bake(objs, spp, seed=7)
             row = {"method": "Cycles", "param": spp, "seconds": dt, "error": rel_rmse(vals, refs)}
             if masks is not None:
@@ -299,6 +310,16 @@ def goal_line(rows):
         t = at_error([r for r in rows if r["method"] == method], c["error"])
         if t is not None:
             out.append(f"{method} reaches it in {t:.2f} s ({t / c['seconds']:.2f}x Cycles' time; goal <= 0.20x).")
+    # Issue 13: Cycles-256's error in at most half its time, Cycles-1024's in less than its time.
+    for spp, goal in ((256, 0.5), (1024, 1.0)):
+        cc = [r for r in rows if r["method"] == "Cycles" and r["param"] == spp]
+        if not cc:
+            continue
+        cc = cc[0]
+        t = at_error([r for r in rows if r["method"] == "detp GPU"], cc["error"])
+        got = "never gets there in the table" if t is None else \
+            f"detp GPU reaches it in {t:.2f} s ({t / cc['seconds']:.2f}x Cycles' time; goal <= {goal:.2f}x)"
+        out.append(f"Cycles at {spp} spp reaches {cc['error']:.2%} in {cc['seconds']:.2f} s; {got}.")
     return " ".join(out)
 
 
@@ -356,13 +377,17 @@ def write(results, out_dir):
             else:
                 extra = "" if r.get("region") is None else f"{r['region']:+.4f}"
             e64 = "" if not r64 else (f" {r['error_ref64']:.4f} |" if r.get("error_ref64") is not None else " |")
-            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |{e64}")
+            lines.append(f"| {r['method'] + (' *' if r.get('committed') else '')} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |{e64}")
         if "bias_variance" in sc:
             lines += ["", f"Bias and variance over the radius (a multiple of the mesh spacing; two seeds each, "
                       f"{sc.get('bias_variance_photons', 300_000):,} photons):", "",
                       "| radius / spacing | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
             for r in sc["bias_variance"]:
                 lines.append(f"| {r['radius_scale']} | {r['bias2']:.2e} | {r['variance']:.2e} | {r['rmse']:.4f} |")
+        src = sorted({r["committed"] for r in sc["rows"] if r.get("committed")})
+        if src:
+            lines += ["", f"\\* Cycles rows not baked again: taken from {', '.join(src)} (the same machine, an "
+                      "earlier run; Cycles at 1024 spp costs 42 s a bake here)."]
         goal = goal_line(sc["rows"]) if name == "cornell" else None
         if goal:
             lines += ["", goal]
@@ -389,10 +414,16 @@ def main():
     p.add_argument("--no-ref64", dest="ref64", action="store_false",
                    help="skip the Cornell box's 64-bounce reference and its rows")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
+    p.add_argument("--photons", default="", help="comma-separated photon counts (default: the table's)")
+    p.add_argument("--photon-map", dest="photon_map", action="store_true", default=True)
+    p.add_argument("--no-photon-map", dest="photon_map", action="store_false", help="skip the photon map rows")
+    p.add_argument("--cycles-from", dest="cycles_from", default="",
+                   help="take the Cycles rows from this earlier results JSON instead of baking them again")
     a = p.parse_args()
     a.scenes = a.scenes.split(",")
     a.backends = a.backends.split(",")
     a.bias_variance = a.bias_variance.split(",")
+    a.photons = [int(float(x)) for x in a.photons.split(",") if x]
     if a.rewrite:
         write(json.load(open(os.path.join(a.out, "speed_accuracy.json"))), a.out)
         return

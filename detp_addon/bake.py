@@ -18,7 +18,7 @@ from .clipping import centroid_offsets, clip_discs, recentre
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
-from .noise import expected_error, noise_scale
+from .noise import expected_error, half_difference, noise_scale, recentre_noise
 from .photons import SAMPLERS, Cancelled, PhotonTracer, StochasticShadows
 from .scene import Scene
 
@@ -338,6 +338,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     t_start = time.perf_counter()
     stop = "photons"
     noise_k2 = 1.0
+    delta = None  # (M,) flux perturbation of the size of the photon noise, for recentring's (noise.recentre_noise)
     if not adaptive:
         def on_batch(done):
             if progress is not None:
@@ -351,6 +352,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             # are negatively correlated, so this stays on the safe side).
             noise_k2 = noise_scale((halves[0] - halves[1]) ** 2, acc[:, 3], area)
             acc[:, 3] *= noise_k2
+            delta = half_difference(halves[0], halves[1])
         err = expected_error(with_direct(acc), area)
         used = n_photons
     else:
@@ -359,6 +361,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         B = int(settings.batch_size)
         total = np.zeros((len(radii), 4))
         s1, s2 = np.zeros(len(radii)), np.zeros(len(radii))  # per-run channel-mean flux: sum, sum of squares
+        hk = np.zeros((2, len(radii)))  # ... summed over the even and the odd runs
         k = 0
         while True:
             a = run(B, k + 1)
@@ -367,6 +370,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             fm = a[:, :3].mean(axis=1)
             s1 += fm
             s2 += fm * fm
+            hk[k % 2] += fm
             k += 1
             acc = np.column_stack([total[:, :3] / k, total[:, 3] / (k * k)])
             if settings.sampler == "qmc":
@@ -392,6 +396,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
                 break
         used = k * B
         tracer.emitted_power /= k
+        delta = half_difference(hk[0], hk[1], (k + 1) // 2, k // 2) if k > 1 else None
         if stop != "quality" and settings.quality > 0:
             warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
                             f"(asked for {settings.quality:.2%})")
@@ -403,6 +408,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     t = time.perf_counter()
     values, noise = [], []
+    fac = np.ones(len(radii))  # recentring's factor on the photon variance
     start = 0
     for ds in discs:
         sl = slice(start, start + len(ds))
@@ -411,11 +417,19 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         if clip is not None and settings.recentre and ds.neighbours is not None:
             off = centroid_offsets(clip[sl], radii[sl], normals[sl])
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
-            flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
-                            max_offset=0.45 * radii[sl]) * area[sl][:, None]
+
+            def rc(e, sl=sl, off=off, ds=ds):
+                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl])
+
+            flux = rc(E) * area[sl][:, None]
+            if delta is not None:
+                fac[sl] = recentre_noise(rc, E.mean(axis=1), delta[sl] / np.maximum(area[sl], 1e-300))
         flux = flux + d_flux[sl]  # taken at the centre: nothing to recentre
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
-        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + d_var[sl]))
+        noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] * fac[sl] + d_var[sl]))
+    if (fac != 1).any():
+        acc[:, 3] *= fac
+        err = expected_error(with_direct(acc), area)
     timings["quantities"] = time.perf_counter() - t
     if progress is not None:
         progress(1.0, "estimated")

@@ -7,13 +7,16 @@ The estimate's parts (docs/method.md, "The error estimate"):
 - photons: sum of squared powers per disc (the independent-photon variance), times one factor for all discs
   measured from the difference of the even and the odd batches (``noise_scale``; QMC photons only);
 - direct light by shadow rays: the variance direct.direct_light returns (per disc a collapsed-strata shape,
-  scaled to the level an independent second sampling of a subset of the discs measures).
+  scaled to the level an independent second sampling of a subset of the discs measures);
+- recentring of cut discs (clipping.recentre) moves a disc's value by a gradient fitted to its neighbours'
+  noisy values: the photon variance of the moved discs is scaled by what the same recentring does to the
+  difference of two independent halves of the estimate (``recentre_noise``).
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["expected_error", "noise_scale", "two_seed_noise", "pooled_noise"]
+__all__ = ["expected_error", "noise_scale", "recentre_noise", "half_difference", "two_seed_noise", "pooled_noise"]
 
 
 def expected_error(acc, area):
@@ -47,6 +50,43 @@ def noise_scale(var, sum_sq, area, min_discs=64):
     return min(max(k2, 0.0), 1.0)
 
 
+def half_difference(h0, h1, n0=1, n1=1):
+    """(M,) a zero-mean perturbation of the size of the estimate's noise, from the sums ``h0``, ``h1`` (M,) of
+    two independent sets of n0 and n1 equal parts whose mean over all parts is the estimate (even and odd
+    batches: n0 = n1 = 1, the halves summing to the estimate; a quality bake's even and odd runs): the
+    difference of the two sets' means, scaled so its variance is the estimate's."""
+    h0, h1 = np.asarray(h0, np.float64), np.asarray(h1, np.float64)
+    if n0 == 1 and n1 == 1:  # halves of a sum: var(h0 - h1) = var(h0 + h1)
+        return h0 - h1
+    n = n0 + n1  # the mean of n runs has var v / n; the means' difference v (1/n0 + 1/n1)
+    return (h0 / n0 - h1 / n1) * np.sqrt((1.0 / n) / (1.0 / n0 + 1.0 / n1))
+
+
+def recentre_noise(recentre_fn, E, delta, min_discs=16):
+    """(M,) factor on the photon variance of each disc from recentring: 1 for discs recentring leaves alone,
+    and for the moved ones one factor fitted over them.
+
+    ``recentre_fn(E)`` recentres (M, 1) values; ``E`` (M,) is the estimate, ``delta`` (M,) a perturbation of
+    the size of its noise (``half_difference``: the difference of two independent halves, which the
+    estimate's error is distributed like). Recentring is linear in E but for its clamps, so its effect on
+    the noise is (R(E + delta) - R(E - delta)) / 2 against delta: the factor is the sum over the moved discs
+    of the first squared over the sum of the second squared (the weighting of expected_error, in E), which
+    the 2-ring gradient fit makes larger than 1 (+10-30% of variance on the bench's rooms). Fewer than
+    ``min_discs`` moved discs, or no difference, give 1.
+    """
+    E = np.asarray(E, np.float64)[:, None]
+    d = np.asarray(delta, np.float64)[:, None]
+    base = recentre_fn(E)
+    moved = (base != E)[:, 0]
+    out = np.ones(len(E))
+    den = float((d[moved, 0] ** 2).sum())
+    if moved.sum() < min_discs or den <= 0:
+        return out
+    dr = 0.5 * (recentre_fn(E + d) - recentre_fn(E - d))[:, 0]
+    out[moved] = float((dr[moved] ** 2).sum()) / den
+    return out
+
+
 def two_seed_noise(a, b, ok=None):
     """The noise of one bake measured from two bakes ``a`` and ``b`` (M,) that differ only in the seed: the
     RMS over discs of (a - b) / sqrt 2, over the mean of a and b; ``ok`` (M,) bool, the discs to count (those
@@ -71,6 +111,8 @@ def pooled_noise(pairs, ok, centers, radii):
     mean square: half its relative error. NaN error with fewer than 8 blocks.
     """
     ok = np.asarray(ok, bool)
+    if not ok.any():
+        return float("nan"), float("nan")
     c = np.asarray(centers, np.float64)[ok]
     cell = 4.0 * float(np.median(np.asarray(radii, np.float64)[ok]))
     key = np.floor((c - c.min(axis=0)) / max(cell, 1e-300)).astype(np.int64)

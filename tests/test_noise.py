@@ -138,3 +138,52 @@ def test_quality_bake_samples_the_direct_light_to_its_target():
     target = err16 / 3
     E, v = direct_light(em, [0], tr, x, n, 1e-6, samples=16, seed=3, target=target)
     assert np.sqrt(v.mean()) / E.mean() < target
+
+
+def test_recentred_discs_report_the_noise_recentring_adds():
+    """Recentring moves a cut disc's value by a gradient fitted to its neighbours' noisy values, which adds
+    noise (noise.recentre_noise). On the discs next to the box's three contact lines (within r of two of its
+    planes, 288 discs), under the area light, eight seed pairs: the reported noise must agree with the
+    measured one within 10% plus three of the measurement's standard errors (about 2.5% with eight pairs).
+    Without the recentring term they read 0.75 of the measured noise (0.92 with it)."""
+    scene, meshes = CASES["area"]()
+    vals, sds = [], []
+    for seed in range(1, 17):
+        s = BakeSettings(photons=30_000, backend="CPU", direct="shadow_rays", radius=2.2 / N, seed=seed,
+                         batch_size=8_192)
+        rep = bake(scene, meshes, s)
+        v = np.concatenate([x.mean(axis=1) for x in rep.values])
+        nz = np.concatenate(rep.noise)
+        vals.append(v)
+        sds.append(np.where(np.isfinite(nz), nz, 0.0) * v)
+    c = np.concatenate([d.centers for d in rep.discs])
+    r = np.concatenate([d.radii for d in rep.discs])
+    near = ((c[:, 2] < r).astype(int) + (c[:, 1] > 1 - r) + (c[:, 0] < -1 + r) >= 2) & (r > 0)
+    assert near.sum() > 200
+    measured, se = pooled_noise([(vals[i], vals[i + 1]) for i in range(0, 16, 2)], near, c, r)
+    mean = np.mean([v[near].mean() for v in vals])
+    expected = np.sqrt(np.mean([np.mean(sd[near] ** 2) for sd in sds])) / mean
+    assert se < 0.04, se
+    assert abs(expected / measured - 1) < 0.10 + 3 * se, (expected, measured, se)
+
+
+def test_recentre_noise_of_a_known_linear_map():
+    """recentre_noise against a map whose effect on independent noise is known: half the discs take the mean
+    of themselves and their neighbour (variance x 0.5), the rest are left alone (x 1)."""
+    from detp_bake.detp_addon.noise import recentre_noise
+
+    M = 20_000
+    rng = np.random.default_rng(5)
+    moved = np.arange(M) < M // 2
+
+    def rc(e):
+        out = e.copy()
+        out[moved] = 0.5 * (e[moved] + np.roll(e, -1, axis=0)[moved])
+        return out
+
+    E = 10.0 + np.sin(np.arange(M) * 0.37)  # no two neighbours equal: every moved disc changes
+    f = recentre_noise(rc, E, rng.standard_normal(M))
+    assert np.all(f[~moved] == 1.0)
+    # The fit's own noise over 10,000 discs: the ratio of two chi-square sums, sd about 1.5%.
+    assert f[moved][0] == pytest.approx(0.5, abs=0.05)
+    assert np.all(recentre_noise(rc, E, np.zeros(M)) == 1.0)  # no difference measured: no factor

@@ -179,7 +179,7 @@ def run(args):
             old = committed["scenes"][name]["rows"]
             for r in old:
                 if r["method"] == "Cycles" and r["param"] in cycles_samples:
-                    rows.append(dict(r, committed=args.cycles_from))
+                    rows.append(dict(r, committed=args.cycles_from, committed_machine=committed.get("machine", "")))
                     print(f"  Cycles {r['param']:>5} spp: {r['seconds']:7.2f} s  error {r['error']:.4f} (from "
                           f"{args.cycles_from})", flush=True)
         for spp in (cycles_samples if committed is None else []):
@@ -200,6 +200,10 @@ def run(args):
         results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
         if name == "cornell" and 64 in cycles_samples and "GPU" in args.backends:
             results["scenes"][name]["side_by_side"] = side_by_side(objs, refs, rows)
+        if name == "cornell" and 1024 in cycles_samples and 64 in cycles_samples and "GPU" in args.backends \
+                and args.side_1024:
+            results["scenes"][name]["side_by_side_1024"] = side_by_side(objs, refs, rows, rounds=2, spp=1024,
+                                                                        time_spp=64)
         if name in args.bias_variance:
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
             results["scenes"][name]["bias_variance_photons"] = 100_000 if q else 300_000
@@ -228,26 +232,36 @@ def bounce_rows(objs, refs, masks, photons=1_000_000, spp=64):
     return out
 
 
-def side_by_side(objs, refs, rows, rounds=3):
-    """Issue 5's goal measured side by side: Cycles at 64 spp and detp (GPU) at the photon count where the
-    table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
-    2x over minutes, so the two are timed in turns); medians of the times, and each run's error."""
-    target = next(r["error"] for r in rows if r["method"] == "Cycles" and r["param"] == 64)
+def side_by_side(objs, refs, rows, rounds=3, spp=64, time_spp=None):
+    """Issue 5's goal measured side by side: Cycles at ``spp`` (64) and detp (GPU) at the photon count where
+    the table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
+    2x over minutes, so the two are timed in turns); medians of the times, and each run's error.
+
+    ``time_spp``: Cycles is baked at that sample count instead and its time scaled by the table's ratio of
+    the two counts' times (Cycles' time is linear in spp: 2.70, 10.53, 42.18 s at 64, 256, 1024 here), so
+    Cycles-1024's time is measured beside detp without baking 1024 spp again; its error is the table's."""
+    crow = next(r for r in rows if r["method"] == "Cycles" and r["param"] == spp)
+    target = crow["error"]
+    scale = 1.0
+    if time_spp is not None:
+        trow = next(r for r in rows if r["method"] == "Cycles" and r["param"] == time_spp)
+        scale = crow["seconds"] / trow["seconds"]
     # The photon count where detp's error curve crosses Cycles' (log-log between the table's counts),
     # rounded up to 5,000: a count of the table would overshoot or miss by a seed's noise.
     n = at_error([r for r in rows if r["method"] == "detp GPU"], target, "param")
     if n is None:
         return None
     n = int(-(-n // 5000) * 5000)
-    out = {"photons": n, "cycles_spp": 64, "detp": [], "cycles": []}
+    out = {"photons": n, "cycles_spp": spp, "time_spp": time_spp, "time_scale": scale, "detp": [], "cycles": []}
     for k in range(rounds):
         vals, dt, _ = detp_run(objs, n, "GPU", seed=100 + k)
         out["detp"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
-        vals, dt = S.cycles_bake(objs, 64, seed=100 + k)
-        out["cycles"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
+        vals, dt = S.cycles_bake(objs, time_spp or spp, seed=100 + k)
+        err = rel_rmse(vals, refs) if time_spp is None else target
+        out["cycles"].append({"seconds": dt * scale, "error": err, "baked_seconds": dt})
         print(f"  side by side {k}: detp {n:,} photons {out['detp'][-1]['seconds']:.2f} s "
-              f"({out['detp'][-1]['error']:.4f}), Cycles 64 spp {dt:.2f} s ({out['cycles'][-1]['error']:.4f})",
-              flush=True)
+              f"({out['detp'][-1]['error']:.4f}), Cycles {time_spp or spp} spp {dt:.2f} s"
+              + (f" (x {scale:.2f} = {spp} spp)" if time_spp else f" ({err:.4f})"), flush=True)
     out["detp_median_s"] = float(np.median([x["seconds"] for x in out["detp"]]))
     out["cycles_median_s"] = float(np.median([x["seconds"] for x in out["cycles"]]))
     out["ratio"] = out["detp_median_s"] / out["cycles_median_s"]
@@ -305,6 +319,21 @@ def goal_line(rows):
     if not cyc:
         return None
     c = cyc[0]
+    if c.get("committed"):
+        # Cycles' times are from another run (another load, maybe another machine): no time ratio here; the
+        # side-by-side lines below are the measured ones.
+        out = ["Cycles' rows are from an earlier run, so the table's times are not compared here (see the "
+               "side-by-side lines)."]
+        for spp in (64, 256, 1024):
+            cc = [r for r in rows if r["method"] == "Cycles" and r["param"] == spp]
+            n = at_error([r for r in rows if r["method"] == "detp GPU"], cc[0]["error"], "param") if cc else None
+            t = at_error([r for r in rows if r["method"] == "detp GPU"], cc[0]["error"]) if cc else None
+            if n is not None:
+                out.append(f"detp GPU reaches Cycles-{spp}'s {cc[0]['error']:.2%} at {n:,.0f} photons ({t:.2f} s in "
+                           "this run).")
+            elif cc:
+                out.append(f"detp GPU does not reach Cycles-{spp}'s {cc[0]['error']:.2%} in the table.")
+        return " ".join(out)
     out = [f"Goal (issue 5): Cycles at 64 spp reaches {c['error']:.2%} in {c['seconds']:.2f} s."]
     for method in ("detp GPU", "detp CPU", "photon map"):
         t = at_error([r for r in rows if r["method"] == method], c["error"])
@@ -360,7 +389,9 @@ def write(results, out_dir):
             ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(os.path.join(out_dir, "bias_variance.png"), dpi=110)
-    lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.",
+    load = results.get("load")
+    load = f" Load average (1 min) {load[0]:.1f} at the start, {load[1]:.1f} at the end." if load else ""
+    lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.{load}",
              f"Metric: {results['metric']}. Made by `bench/speed_accuracy.py`.", ""]
     for name, sc in results["scenes"].items():
         other = "interior rel. RMSE" if name == "cornell" else (sc.get("region") or "")
@@ -386,11 +417,21 @@ def write(results, out_dir):
                 lines.append(f"| {r['radius_scale']} | {r['bias2']:.2e} | {r['variance']:.2e} | {r['rmse']:.4f} |")
         src = sorted({r["committed"] for r in sc["rows"] if r.get("committed")})
         if src:
-            lines += ["", f"\\* Cycles rows not baked again: taken from {', '.join(src)} (the same machine, an "
-                      "earlier run; Cycles at 1024 spp costs 42 s a bake here)."]
+            made = "; ".join(sorted({r.get("committed_machine", "") for r in sc["rows"] if r.get("committed")}))
+            lines += ["", f"\\* Cycles rows not baked again: taken from {', '.join(src)} (an earlier run, on: "
+                      f"{made}). Their times are that run's; the side-by-side lines time Cycles in this run."]
         goal = goal_line(sc["rows"]) if name == "cornell" else None
         if goal:
             lines += ["", goal]
+        sbs = sc.get("side_by_side_1024")
+        if sbs:
+            de = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["detp"])
+            ce = ", ".join(f"{x['baked_seconds']:.2f} s" for x in sbs["cycles"])
+            lines += ["", f"Side by side with Cycles-1024's error ({sbs['cycles'][0]['error']:.2%}; alternated, "
+                      f"{len(sbs['detp'])} rounds, seeds 100+): detp GPU at {sbs['photons']:,} photons {de}; "
+                      f"Cycles at {sbs['time_spp']} spp {ce}, times {sbs['time_scale']:.2f} (the table's "
+                      f"1024-to-64 spp time ratio) for 1024 spp. Medians {sbs['detp_median_s']:.2f} s and "
+                      f"{sbs['cycles_median_s']:.2f} s: **{sbs['ratio']:.2f}x** Cycles' time (goal < 1x)."]
         sbs = sc.get("side_by_side")
         if sbs:
             de = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["detp"])
@@ -414,6 +455,8 @@ def main():
     p.add_argument("--no-ref64", dest="ref64", action="store_false",
                    help="skip the Cornell box's 64-bounce reference and its rows")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
+    p.add_argument("--no-side-1024", dest="side_1024", action="store_false", default=True,
+                   help="skip the side-by-side run at Cycles-1024's error")
     p.add_argument("--photons", default="", help="comma-separated photon counts (default: the table's)")
     p.add_argument("--photon-map", dest="photon_map", action="store_true", default=True)
     p.add_argument("--no-photon-map", dest="photon_map", action="store_false", help="skip the photon map rows")
@@ -427,7 +470,9 @@ def main():
     if a.rewrite:
         write(json.load(open(os.path.join(a.out, "speed_accuracy.json"))), a.out)
         return
+    load0 = os.getloadavg()[0]
     res = run(a)
+    res["load"] = [load0, os.getloadavg()[0]]
     res["command"] = " ".join(["bench/speed_accuracy.py"] + sys.argv[1:])
     os.makedirs(a.out, exist_ok=True)
     res["git"] = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,

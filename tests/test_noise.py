@@ -77,11 +77,17 @@ CASES = {
 }
 
 
-def _measure(case, photons=30_000, **kw):
-    scene, meshes = CASES[case]()
+# Only for direct = photons: a point light over black walls, where the QMC photons' noise is 0.4x the
+# independent-photon one (docs/method.md), so the measured QMC factor matters most.
+PHOTON_CASES = {"point_black": lambda: _box([PointLight(np.array([0.2, 0.1, 1.2]), np.array([60.0] * 3))],
+                                            albedo=0.0)}
+
+
+def _measure(case, photons=30_000, direct="shadow_rays", **kw):
+    scene, meshes = (CASES.get(case) or PHOTON_CASES[case])()
     vals, errs = [], []
     for seed in (1, 2, 3, 4):
-        s = BakeSettings(photons=photons, backend="CPU", direct="shadow_rays", radius=2.2 / N, seed=seed,
+        s = BakeSettings(photons=photons, backend="CPU", direct=direct, radius=2.2 / N, seed=seed,
                          batch_size=8_192, **kw)
         rep = bake(scene, meshes, s)
         vals.append(np.concatenate([v.mean(axis=1) for v in rep.values]))
@@ -98,6 +104,21 @@ def test_expected_error_matches_the_measured_noise(case):
     assert measured > 0 and se < 0.05, (measured, se)  # the check itself is precise enough to mean something
     ratio = expected / measured
     assert abs(ratio - 1) < 0.25 + 3 * se, f"{case}: expected {expected:.4f}, measured {measured:.4f} (se {se:.3f})"
+
+
+@pytest.mark.parametrize("case", ["area", "point", "point_black"])
+def test_expected_error_with_photons_only_is_on_the_safe_side(case):
+    """All light from the QMC photons (direct = photons): the photon part with its QMC factor measured from
+    the even and the odd batches (noise.noise_scale). The two halves of one Halton sequence are negatively
+    correlated, so their difference over-reads the noise where QMC works best, on photons that carry direct
+    light: measured 1.16 (area), 1.22 (point) and 1.58 (point over black walls) of the noise. The test pins
+    that: over 0.75 and under 1.6, each widened by three standard errors of the measurement. Without the
+    QMC factor (Sigma phi^2 alone) they read 1.26, 1.86 and 2.85: the last two fail. Issue 13's 25% holds
+    for the default (shadow rays), where photons carry the indirect light only (test above)."""
+    expected, measured, se = _measure(case, direct="photons")
+    assert measured > 0 and se < 0.05, (measured, se)
+    ratio = expected / measured
+    assert 0.75 - 3 * se < ratio < 1.6 + 3 * se, f"{case}: expected {expected:.4f}, measured {measured:.4f} (se {se:.3f})"
 
 
 def test_direct_samples_follow_the_photons():

@@ -323,12 +323,13 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
         shadow = (StochasticShadows(tracer.tracer, scene, tracer.eps, settings.seed) if tracer.any_transparent
                   else tracer.tracer)
+        K = samples_for(settings.photons, settings.direct_samples, M)
         E_d, var_d = direct_light(tracer.emitters, shadowed, shadow, centers, normals, tracer.eps,
-                                  side=side, samples=samples_for(settings.photons, settings.direct_samples, M),
-                                  seed=settings.seed, target=0.5 * settings.quality)
+                                  side=side, samples=K, seed=settings.seed, target=0.5 * settings.quality)
         d_flux, d_var = E_d * area[:, None], var_d * area * area
         timings["direct"] = time.perf_counter() - t
-        log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")
+        log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
+            "and area light or sun with an angle)")
     check()
 
     def with_direct(a):

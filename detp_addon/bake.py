@@ -325,7 +325,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
                   else tracer.tracer)
         K = samples_for(settings.photons, settings.direct_samples, M)
         E_d, var_d = direct_light(tracer.emitters, shadowed, shadow, centers, normals, tracer.eps,
-                                  side=side, samples=K, seed=settings.seed, target=0.5 * settings.quality)
+                                  side=side, samples=K, seed=settings.seed,
+                                  target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
         d_flux, d_var = E_d * area[:, None], var_d * area * area
         timings["direct"] = time.perf_counter() - t
         log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "

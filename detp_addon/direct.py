@@ -142,8 +142,8 @@ def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
     return vis
 
 
-# The level check of the direct noise: this many points (all of them below it), or this fraction of them,
-# are sampled a second time, independently.
+# The level check of the direct noise: this many of the points with a variance shape (all of them below it),
+# or this fraction of them, are sampled a second time, independently.
 CHECK_MIN, CHECK_FRACTION = 512, 1 / 8
 
 
@@ -157,11 +157,14 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
     (``discs.own_side``), for the points on contact lines (see ``_visible``).
 
     The variance: per light, a per-point shape (``_stratified_var``, or E^2 for single-ray lights, whose
-    only noise is a stochastic shadow's) scaled to the level measured on a random subset of the points
-    (CHECK_MIN, or CHECK_FRACTION of them) sampled again independently: sum of (E_a - E_b)^2 / 2 over the
-    subset's sum of the shape. With the uniform weight of the bake's expected error this makes that error's
-    direct part unbiased whatever the shape's own bias; a scale over 1 of a stratified shape (a bound in
-    expectation) is the check's noise and is cut to 1. A deterministic single ray measures 0.
+    only noise is a stochastic shadow's) scaled to the level measured on random subsets of the points with
+    a shape > 0 and of those without (CHECK_MIN of each, or CHECK_FRACTION) sampled again independently:
+    sum of (E_a - E_b)^2 / 2 over the sum of the shape, each subset's sums over its sampling fraction. With
+    the uniform weight of the bake's expected error this makes that error's direct part unbiased whatever
+    the shape's own bias. The scale is not cut at 1: points whose samples all agreed this time (shape 0) may
+    still be noisy (a narrow penumbra: a sun of 0.53 degrees through a ceiling opening), and their part of
+    the variance is spread over the others (cut at 1, that room's direct noise read 0.8x; uncut, 0.98-1.03x
+    over 20 seeds). A deterministic single ray measures 0.
 
     ``target`` (> 0): a relative error for the direct part alone (the RMS of its standard errors over the
     mean E of the points, all lights together); where the first pass misses it, the area lights and suns
@@ -173,9 +176,6 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
     x_all = np.asarray(centers, np.float64)
     n_all = np.asarray(normals, np.float64)
     s_all = np.zeros_like(n_all) if side is None else np.asarray(side, np.float64)
-    n_check = M if M <= CHECK_MIN else max(CHECK_MIN, int(np.ceil(M * CHECK_FRACTION)))
-    check = np.sort(rng.choice(M, n_check, replace=False)) if n_check < M else np.arange(M)
-
     def one(e, K):
         E, shape = np.zeros((M, 3)), np.zeros(M)
         step = max(1, chunk // K)
@@ -183,14 +183,26 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
             f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)
             E[s:s + step] = f.mean(axis=1)
             shape[s:s + step] = _stratified_var(f.mean(axis=2)) if K > 1 else f.mean(axis=(1, 2)) ** 2
-        diff = np.zeros(len(check))
-        for s in range(0, len(check), step):
-            c = check[s:s + step]
-            f = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
-            diff[s:s + step] = f.mean(axis=(1, 2)) - E[c].mean(axis=1)
-        den = shape[check].sum()
-        k2 = float(0.5 * (diff * diff).sum() / den) if den > 0 else 0.0
-        return E, shape * (min(k2, 1.0) if K > 1 else k2)
+        # The check: points drawn apart from those with a shape and those without (all samples equal: unlit,
+        # or one penumbra's side this time), so a light that reaches few points, through a small opening
+        # say, is not missed, and the variance of points whose samples happened to agree is still counted:
+        # each part's sum is scaled by its sampling fraction (a Horvitz-Thompson sum).
+        num = den = 0.0
+        for part in (np.flatnonzero(shape > 0), np.flatnonzero(shape <= 0)):
+            n = len(part) if len(part) <= CHECK_MIN else max(CHECK_MIN, int(np.ceil(len(part) * CHECK_FRACTION)))
+            if not n:
+                continue
+            check = np.sort(rng.choice(part, n, replace=False)) if n < len(part) else part
+            for s in range(0, len(check), step):
+                c = check[s:s + step]
+                f = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
+                d = f.mean(axis=(1, 2)) - E[c].mean(axis=1)
+                num += 0.5 * float((d * d).sum()) * len(part) / n
+                den += float(shape[c].sum()) * len(part) / n
+        if den <= 0:  # no shape to spread it over: the measured total, evenly
+            return E, np.full(M, num / max(M, 1))
+        k2 = num / den
+        return E, shape * k2
 
     def extent(e):
         return isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12)

@@ -188,3 +188,42 @@ def test_point_light_shadow_of_a_near_blocker():
     d2 = (x[:, :2] ** 2).sum(axis=1) + 0.25
     lit = 20.0 / (4 * math.pi) * 0.5 / d2 ** 1.5
     np.testing.assert_allclose(E[:, 0], np.where(x[:, 0] < 0, 0.0, lit), rtol=1e-9, atol=0)
+
+
+def test_narrow_penumbra_noise_is_reported_at_its_level():
+    """A sun of 0.53 degrees (Blender's default) through a 0.6 m opening in a slab 2 m above a floor of 1,681
+    points (5 cm apart; the penumbra is 2 cm wide, so an edge point's 16 samples mostly agree in one pass and
+    not in the next). Over 40 seeds, the mean reported variance (summed over the points, the weighting of the
+    bake's expected error) must match the variance of E across the seeds within three standard errors of
+    that ratio (a jackknife over the seeds: 3-5% here). Measured 0.97. Cutting the level's scale at 1 (the
+    collapsed strata's bound holds in expectation, not for an edge point's few differing samples) read 0.85:
+    that fails; the samples' spread read as independent (var / K) fails by far."""
+    def quad(x0, x1, y0, y1, z):
+        return [[[x0, y0, z], [x1, y0, z], [x1, y1, z]], [[x0, y0, z], [x1, y1, z], [x0, y1, z]]]
+
+    h = 0.3
+    tris = np.array(quad(-3, 3, -3, 3, 0) + quad(-3, -h, -3, 3, 2) + quad(h, 3, -3, 3, 2)
+                    + quad(-h, h, -3, -h, 2) + quad(-h, h, h, 3, 2), float)
+    d = np.array([0.3, 0.2, -1.0]) / np.linalg.norm([0.3, 0.2, -1.0])
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[SunLight(d, np.array([3.0] * 3), angle=math.radians(0.53))])
+    em = build_emitters(scene, scene_bounds(scene))
+    g = np.linspace(-1, 1, 41)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    x = np.column_stack([X.ravel() + 0.6, Y.ravel() + 0.4, np.zeros(X.size)])
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    tracer = EmbreeTracer(scene)
+    runs = [direct_light(em, [0], tracer, x, n, 1e-6, samples=16, seed=s) for s in range(40)]
+    E = np.array([r[0].mean(axis=1) for r in runs])
+    V = np.array([r[1].sum() for r in runs])
+    lit = E.mean(axis=0) > 0
+    assert 100 < lit.sum() < 400  # the sun patch, and most points in the dark (both check subsets used)
+
+    def ratio(keep):
+        return V[keep].mean() / E[keep].var(axis=0, ddof=1).sum()
+
+    full = ratio(np.ones(40, bool))
+    jk = np.array([ratio(np.arange(40) != i) for i in range(40)])
+    se = np.sqrt(39 / 40 * ((jk - jk.mean()) ** 2).sum())
+    assert se < 0.08, se
+    assert abs(full - 1) < 3 * se, (full, se)

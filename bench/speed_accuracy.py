@@ -123,7 +123,11 @@ def run(args):
     detp_bake.register()
     q = args.quick
     photon_counts = [30_000, 100_000] if q else [30_000, 40_000, 50_000, 100_000, 300_000, 1_000_000, 3_000_000]
+    if args.photons:
+        photon_counts = args.photons
     cycles_samples = [4, 16] if q else [4, 16, 64, 256, 1024]
+    # Cycles' rows from an earlier run's JSON (same scenes, same machine): Cycles at high spp costs minutes.
+    committed = json.load(open(args.cycles_from)) if args.cycles_from else None
     results = {"machine": machine(), "renderer": None, "metric": "relative RMSE of E/pi vs reference",
                "scenes": {}}
     for name in args.scenes:
@@ -162,7 +166,7 @@ def run(args):
                 row["_vals"] = vals
                 rows.append(row)
                 print(f"  detp {backend} {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        for n in [x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]:
+        for n in ([x for x in photon_counts if 50_000 <= x <= 300_000][:3] or photon_counts[:3]) if args.photon_map else []:
             vals, dt, r = photon_map_run(objs, n)
             row = {"method": "photon map", "param": n, "seconds": dt, "error": rel_rmse(vals, refs), "radius": r}
             if masks is not None:
@@ -171,7 +175,14 @@ def run(args):
             row["_vals"] = vals
             rows.append(row)
             print(f"  photon map {n:>9,} photons: {dt:7.2f} s  error {row['error']:.4f}", flush=True)
-        for spp in cycles_samples:
+        if committed is not None:
+            old = committed["scenes"][name]["rows"]
+            for r in old:
+                if r["method"] == "Cycles" and r["param"] in cycles_samples:
+                    rows.append(dict(r, committed=args.cycles_from, committed_machine=committed.get("machine", "")))
+                    print(f"  Cycles {r['param']:>5} spp: {r['seconds']:7.2f} s  error {r['error']:.4f} (from "
+                          f"{args.cycles_from})", flush=True)
+        for spp in (cycles_samples if committed is None else []):
             vals, dt = S.cycles_bake(objs, spp, seed=7)
             row = {"method": "Cycles", "param": spp, "seconds": dt, "error": rel_rmse(vals, refs)}
             if masks is not None:
@@ -189,6 +200,10 @@ def run(args):
         results["scenes"][name].update(vertices=nverts, rows=rows, region=S.REGIONS.get(name, ("",))[0])
         if name == "cornell" and 64 in cycles_samples and "GPU" in args.backends:
             results["scenes"][name]["side_by_side"] = side_by_side(objs, refs, rows)
+        if name == "cornell" and 1024 in cycles_samples and 64 in cycles_samples and "GPU" in args.backends \
+                and args.side_1024:
+            results["scenes"][name]["side_by_side_1024"] = side_by_side(objs, refs, rows, rounds=2, spp=1024,
+                                                                        time_spp=64)
         if name in args.bias_variance:
             results["scenes"][name]["bias_variance"] = bias_variance(objs, refs, args, q)
             results["scenes"][name]["bias_variance_photons"] = 100_000 if q else 300_000
@@ -217,26 +232,36 @@ def bounce_rows(objs, refs, masks, photons=1_000_000, spp=64):
     return out
 
 
-def side_by_side(objs, refs, rows, rounds=3):
-    """Issue 5's goal measured side by side: Cycles at 64 spp and detp (GPU) at the photon count where the
-    table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
-    2x over minutes, so the two are timed in turns); medians of the times, and each run's error."""
-    target = next(r["error"] for r in rows if r["method"] == "Cycles" and r["param"] == 64)
+def side_by_side(objs, refs, rows, rounds=3, spp=64, time_spp=None):
+    """Issue 5's goal measured side by side: Cycles at ``spp`` (64) and detp (GPU) at the photon count where
+    the table's curve reaches Cycles' error, alternated ``rounds`` times (this machine's speed drifts by up to
+    2x over minutes, so the two are timed in turns); medians of the times, and each run's error.
+
+    ``time_spp``: Cycles is baked at that sample count instead and its time scaled by the table's ratio of
+    the two counts' times (Cycles' time is linear in spp: 2.70, 10.53, 42.18 s at 64, 256, 1024 here), so
+    Cycles-1024's time is measured beside detp without baking 1024 spp again; its error is the table's."""
+    crow = next(r for r in rows if r["method"] == "Cycles" and r["param"] == spp)
+    target = crow["error"]
+    scale = 1.0
+    if time_spp is not None:
+        trow = next(r for r in rows if r["method"] == "Cycles" and r["param"] == time_spp)
+        scale = crow["seconds"] / trow["seconds"]
     # The photon count where detp's error curve crosses Cycles' (log-log between the table's counts),
     # rounded up to 5,000: a count of the table would overshoot or miss by a seed's noise.
     n = at_error([r for r in rows if r["method"] == "detp GPU"], target, "param")
     if n is None:
         return None
     n = int(-(-n // 5000) * 5000)
-    out = {"photons": n, "cycles_spp": 64, "detp": [], "cycles": []}
+    out = {"photons": n, "cycles_spp": spp, "time_spp": time_spp, "time_scale": scale, "detp": [], "cycles": []}
     for k in range(rounds):
         vals, dt, _ = detp_run(objs, n, "GPU", seed=100 + k)
         out["detp"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
-        vals, dt = S.cycles_bake(objs, 64, seed=100 + k)
-        out["cycles"].append({"seconds": dt, "error": rel_rmse(vals, refs)})
+        vals, dt = S.cycles_bake(objs, time_spp or spp, seed=100 + k)
+        err = rel_rmse(vals, refs) if time_spp is None else target
+        out["cycles"].append({"seconds": dt * scale, "error": err, "baked_seconds": dt})
         print(f"  side by side {k}: detp {n:,} photons {out['detp'][-1]['seconds']:.2f} s "
-              f"({out['detp'][-1]['error']:.4f}), Cycles 64 spp {dt:.2f} s ({out['cycles'][-1]['error']:.4f})",
-              flush=True)
+              f"({out['detp'][-1]['error']:.4f}), Cycles {time_spp or spp} spp {dt:.2f} s"
+              + (f" (x {scale:.2f} = {spp} spp)" if time_spp else f" ({err:.4f})"), flush=True)
     out["detp_median_s"] = float(np.median([x["seconds"] for x in out["detp"]]))
     out["cycles_median_s"] = float(np.median([x["seconds"] for x in out["cycles"]]))
     out["ratio"] = out["detp_median_s"] / out["cycles_median_s"]
@@ -294,11 +319,36 @@ def goal_line(rows):
     if not cyc:
         return None
     c = cyc[0]
+    if c.get("committed"):
+        # Cycles' times are from another run (another load, maybe another machine): no time ratio here; the
+        # side-by-side lines below are the measured ones.
+        out = ["Cycles' rows are from an earlier run, so the table's times are not compared here (see the "
+               "side-by-side lines)."]
+        for spp in (64, 256, 1024):
+            cc = [r for r in rows if r["method"] == "Cycles" and r["param"] == spp]
+            n = at_error([r for r in rows if r["method"] == "detp GPU"], cc[0]["error"], "param") if cc else None
+            t = at_error([r for r in rows if r["method"] == "detp GPU"], cc[0]["error"]) if cc else None
+            if n is not None:
+                out.append(f"detp GPU reaches Cycles-{spp}'s {cc[0]['error']:.2%} at {n:,.0f} photons ({t:.2f} s in "
+                           "this run).")
+            elif cc:
+                out.append(f"detp GPU does not reach Cycles-{spp}'s {cc[0]['error']:.2%} in the table.")
+        return " ".join(out)
     out = [f"Goal (issue 5): Cycles at 64 spp reaches {c['error']:.2%} in {c['seconds']:.2f} s."]
     for method in ("detp GPU", "detp CPU", "photon map"):
         t = at_error([r for r in rows if r["method"] == method], c["error"])
         if t is not None:
             out.append(f"{method} reaches it in {t:.2f} s ({t / c['seconds']:.2f}x Cycles' time; goal <= 0.20x).")
+    # Issue 13: Cycles-256's error in at most half its time, Cycles-1024's in less than its time.
+    for spp, goal in ((256, 0.5), (1024, 1.0)):
+        cc = [r for r in rows if r["method"] == "Cycles" and r["param"] == spp]
+        if not cc:
+            continue
+        cc = cc[0]
+        t = at_error([r for r in rows if r["method"] == "detp GPU"], cc["error"])
+        got = "never gets there in the table" if t is None else \
+            f"detp GPU reaches it in {t:.2f} s ({t / cc['seconds']:.2f}x Cycles' time; goal <= {goal:.2f}x)"
+        out.append(f"Cycles at {spp} spp reaches {cc['error']:.2%} in {cc['seconds']:.2f} s; {got}.")
     return " ".join(out)
 
 
@@ -339,7 +389,9 @@ def write(results, out_dir):
             ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(os.path.join(out_dir, "bias_variance.png"), dpi=110)
-    lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.",
+    load = results.get("load")
+    load = f" Load average (1 min) {load[0]:.1f} at the start, {load[1]:.1f} at the end." if load else ""
+    lines = [f"# Speed against accuracy", "", f"Machine: {results['machine']}. GL renderer: {results['renderer']}.{load}",
              f"Metric: {results['metric']}. Made by `bench/speed_accuracy.py`.", ""]
     for name, sc in results["scenes"].items():
         other = "interior rel. RMSE" if name == "cornell" else (sc.get("region") or "")
@@ -356,16 +408,30 @@ def write(results, out_dir):
             else:
                 extra = "" if r.get("region") is None else f"{r['region']:+.4f}"
             e64 = "" if not r64 else (f" {r['error_ref64']:.4f} |" if r.get("error_ref64") is not None else " |")
-            lines.append(f"| {r['method']} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |{e64}")
+            lines.append(f"| {r['method'] + (' *' if r.get('committed') else '')} | {r['param']:,} | {r['seconds']:.2f} | {r['error']:.4f} | {extra} |{e64}")
         if "bias_variance" in sc:
             lines += ["", f"Bias and variance over the radius (a multiple of the mesh spacing; two seeds each, "
                       f"{sc.get('bias_variance_photons', 300_000):,} photons):", "",
                       "| radius / spacing | bias² | variance | RMSE |", "| --- | --- | --- | --- |"]
             for r in sc["bias_variance"]:
                 lines.append(f"| {r['radius_scale']} | {r['bias2']:.2e} | {r['variance']:.2e} | {r['rmse']:.4f} |")
+        src = sorted({r["committed"] for r in sc["rows"] if r.get("committed")})
+        if src:
+            made = "; ".join(sorted({r.get("committed_machine", "") for r in sc["rows"] if r.get("committed")}))
+            lines += ["", f"\\* Cycles rows not baked again: taken from {', '.join(src)} (an earlier run, on: "
+                      f"{made}). Their times are that run's; the side-by-side lines time Cycles in this run."]
         goal = goal_line(sc["rows"]) if name == "cornell" else None
         if goal:
             lines += ["", goal]
+        sbs = sc.get("side_by_side_1024")
+        if sbs:
+            de = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["detp"])
+            ce = ", ".join(f"{x['baked_seconds']:.2f} s" for x in sbs["cycles"])
+            lines += ["", f"Side by side with Cycles-1024's error ({sbs['cycles'][0]['error']:.2%}; alternated, "
+                      f"{len(sbs['detp'])} rounds, seeds 100+): detp GPU at {sbs['photons']:,} photons {de}; "
+                      f"Cycles at {sbs['time_spp']} spp {ce}, times {sbs['time_scale']:.2f} (the table's "
+                      f"1024-to-64 spp time ratio) for 1024 spp. Medians {sbs['detp_median_s']:.2f} s and "
+                      f"{sbs['cycles_median_s']:.2f} s: **{sbs['ratio']:.2f}x** Cycles' time (goal < 1x)."]
         sbs = sc.get("side_by_side")
         if sbs:
             de = ", ".join(f"{x['seconds']:.2f} s ({x['error']:.2%})" for x in sbs["detp"])
@@ -389,14 +455,24 @@ def main():
     p.add_argument("--no-ref64", dest="ref64", action="store_false",
                    help="skip the Cornell box's 64-bounce reference and its rows")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
+    p.add_argument("--no-side-1024", dest="side_1024", action="store_false", default=True,
+                   help="skip the side-by-side run at Cycles-1024's error")
+    p.add_argument("--photons", default="", help="comma-separated photon counts (default: the table's)")
+    p.add_argument("--photon-map", dest="photon_map", action="store_true", default=True)
+    p.add_argument("--no-photon-map", dest="photon_map", action="store_false", help="skip the photon map rows")
+    p.add_argument("--cycles-from", dest="cycles_from", default="",
+                   help="take the Cycles rows from this earlier results JSON instead of baking them again")
     a = p.parse_args()
     a.scenes = a.scenes.split(",")
     a.backends = a.backends.split(",")
     a.bias_variance = a.bias_variance.split(",")
+    a.photons = [int(float(x)) for x in a.photons.split(",") if x]
     if a.rewrite:
         write(json.load(open(os.path.join(a.out, "speed_accuracy.json"))), a.out)
         return
+    load0 = os.getloadavg()[0]
     res = run(a)
+    res["load"] = [load0, os.getloadavg()[0]]
     res["command"] = " ".join(["bench/speed_accuracy.py"] + sys.argv[1:])
     os.makedirs(a.out, exist_ok=True)
     res["git"] = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,

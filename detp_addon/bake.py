@@ -20,11 +20,11 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
-from .direct import DIRECTS, direct_light, shadow_ray_lights
+from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .errors import SettingsError
-from .noise import expected_error, noise_scale
+from .noise import expected_error, half_difference, noise_scale, recentre_noise
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
@@ -61,7 +61,7 @@ class BakeSettings:
     # of it from the photons ('photons': the plain estimator, what the engine's tests pin); see direct.py.
     # The extension's setting (scene.detp.direct) defaults to shadow rays.
     direct: str = "photons"
-    direct_samples: int = 16  # shadow rays per disc and area light (or sun with an angle)
+    direct_samples: int = 0  # shadow rays per disc and area light (or sun with an angle); 0 = from the photons
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -80,8 +80,8 @@ class BakeSettings:
             raise SettingsError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
         if self.direct not in DIRECTS:
             raise SettingsError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
-        if int(self.direct_samples) < 1:
-            raise SettingsError("direct_samples must be >= 1")
+        if int(self.direct_samples) < 0:
+            raise SettingsError("direct_samples must be >= 0 (0 = automatic, from the photon count)")
         if self.quality < 0 or self.time_budget < 0:
             raise SettingsError("quality and time budget must be >= 0 (0 = off)")
         for name in ("batch_size", "max_photons", "pilot_photons"):
@@ -258,6 +258,9 @@ class Photons:
     photons: int
     emitted: np.ndarray  # (3,) the power the estimate is normalised to
     stop: str  # 'photons', 'quality', 'time budget' or 'photon cap'
+    # (M,) a zero-mean flux perturbation of the size of the photon noise (noise.half_difference: even minus
+    # odd batches or runs), from which recentring's share of the noise is measured; None: not measured
+    delta: np.ndarray | None = None
 
 
 @dataclass
@@ -367,10 +370,14 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Dire
     """Direct light of the shadow-rayed lights at the disc centres (direct.py)."""
     side = own_side(inward, targets.radii)
     # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
+    # The rays per disc: the setting, or (0) from the photon count (direct.samples_for); an automatic quality
+    # bake samples the direct light to half its noise target.
+    K = samples_for(settings.photons, settings.direct_samples, len(targets))
     E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.visibility(settings.seed), targets.centers,
-                              targets.normals, tracer.eps, side=side, samples=settings.direct_samples,
-                              seed=settings.seed)
-    log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays")
+                              targets.normals, tracer.eps, side=side, samples=K, seed=settings.seed,
+                              target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+    log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
+        "and area light or sun with an angle)")
     return Direct(E_d * area[:, None], var_d * area * area)
 
 
@@ -403,7 +410,8 @@ def fixed_pass(tracer, runner, targets, area, weights, settings, progress, log) 
         log(f"  {done:,} / {n:,} photons traced and estimated")
 
     total = runner.sum(targets, plan, on_batch=on_batch)
-    return Photons(total.acc, total.alt ** 2 if qmc else None, n, total.emitted, "photons")
+    return Photons(total.acc, total.alt ** 2 if qmc else None, n, total.emitted, "photons",
+                   total.alt if qmc else None)  # even - odd: half_difference's
 
 
 def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
@@ -419,8 +427,11 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     runs = FluxSum()
     t_start = time.perf_counter()
     k = 0
+    hk = np.zeros((2, len(targets)))  # the runs' channel-mean flux summed over the even and the odd runs
     while True:
-        runs.add(k, runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc))
+        run = runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc)
+        hk[k % 2] += run.acc[:, :3].mean(axis=1)
+        runs.add(k, run)
         k += 1
         total = runs.total()
         acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
@@ -428,7 +439,8 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
         if qmc and k > 1:  # runs are independent QMC estimates (alt: each run's channel-mean flux, summed)
             s1, s2 = total.alt, total.sq
             var = np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1))
-        photons = Photons(acc, var, k * B, total.emitted / k, "")
+        photons = Photons(acc, var, k * B, total.emitted / k, "",
+                          half_difference(hk[0], hk[1], (k + 1) // 2, k // 2) if k > 1 else None)
         err = stage_noise(photons, area, direct).expected_error
         elapsed = time.perf_counter() - t_start
         log(f"  {k * B:,} photons: expected error {err:.2%}")
@@ -446,12 +458,14 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
             return photons
 
 
-def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, settings):
+def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
-    from its centroid to its centre, clipping.recentre; the direct light is taken at the centre)."""
+    from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
+    recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1)."""
     acc, clip = noise.acc, targets.clip
     radii, centers, normals = targets.radii, targets.centers, targets.normals
     values, rel_noise = [], []
+    fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
     start = 0
     for ds in discs:
         sl = slice(start, start + len(ds))
@@ -460,12 +474,17 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
         if clip is not None and settings.recentre and ds.neighbours is not None:
             off = centroid_offsets(clip[sl], radii[sl], normals[sl])
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
-            flux = recentre(E, centers[sl], normals[sl], off, ds.neighbours,
-                            max_offset=0.45 * radii[sl]) * area[sl][:, None]
-        flux = flux + direct.flux[sl]
+
+            def rc(e, sl=sl, off=off, ds=ds):
+                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl])
+
+            flux = rc(E) * area[sl][:, None]
+            if delta is not None:
+                fac[sl] = recentre_noise(rc, E.mean(axis=1), delta[sl] / np.maximum(area[sl], 1e-300))
+        flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
-        rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] + direct.var[sl]))
-    return values, rel_noise
+        rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] * fac[sl] + direct.var[sl]))
+    return values, rel_noise, fac
 
 
 class _Clock:
@@ -561,7 +580,12 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
-    values, rel_noise = timed("quantities", stage_quantities, discs, targets, area, noise, direct, settings)
+    values, rel_noise, fac = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
+                                   photons.delta, settings)
+    if (fac != 1).any():  # recentring's noise, in the expected error too
+        acc = noise.acc.copy()
+        acc[:, 3] *= fac
+        noise = Noise(acc, noise.k2, expected_error(direct.added_to(acc), area))
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

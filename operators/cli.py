@@ -36,7 +36,8 @@ def _parser():
         sp.add_argument("--direct", choices=["SHADOW_RAYS", "PHOTONS"],
                         help=f"direct light of lamps by shadow rays or from the photons (default {D['direct']})")
         sp.add_argument("--shadow-rays", type=int, dest="direct_samples",
-                        help=f"shadow rays per vertex or texel and area light (default {D['direct_samples']})")
+                        help="shadow rays per vertex or texel and area light (default "
+                             f"{D['direct_samples']}: automatic, from the photon count, at least 16)")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default: the preference's, "
                                                                 f"{D['backend']}; the GPU falls back to the CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help=f"what to write (default {D['quantity']})")

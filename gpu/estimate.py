@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..detp_addon.grid import REACH_MIN_COS
 from .context import GPUContext, GPUUnavailable
 from .limits import LimitError
 from .prep import Prepared
@@ -68,9 +69,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     M, C = len(c), P.shape[1]
     if M == 0 or len(o) == 0:
         return np.zeros((M, C))
-    from ..detp_addon import estimate as _est
-
-    reach_min_cos = getattr(_est, "REACH_MIN_COS", 0.1)
+    reach_min_cos = REACH_MIN_COS
     reach = None if reach is None else np.asarray(reach, np.float64)
     clip = None if clip is None else np.asarray(clip, np.float64)
     # This context current for the whole call (and the caller's back after it): another GL context made

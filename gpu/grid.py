@@ -15,15 +15,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..detp_addon.estimate import GridIndex
+from ..detp_addon.grid import GridIndex, disc_box, disc_extent
 
 MAX_CELLS = 1 << 23  # GridIndex's default
 
 
 def volume_cell_size(c, n, r, cells_per_disc=4.0):
     """The volume rule: cubic cells of volume (box volume / (M cells_per_disc))."""
-    ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
-    size = (c + ext).max(axis=0) - (c - ext).min(axis=0)
+    lo, hi = disc_box(c, n, r)
+    size = hi - lo
     scale = float(max(size.max(), 1e-9))
     vol = float(np.prod(np.maximum(size, scale * 1e-3)))
     return (vol / max(1.0, len(c) * float(cells_per_disc))) ** (1.0 / 3.0)
@@ -45,7 +45,7 @@ def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS, stride=1):
     M = len(c)
     if M == 0:
         return float(h), 0, 1
-    ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
+    ext = disc_extent(n, r)
     lo_w, hi_w = c - ext, c + ext
     bmin, bmax = lo_w.min(axis=0), hi_w.max(axis=0)
     size = bmax - bmin

@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..detp_addon.estimate import segment_box_window
+from ..detp_addon.grid import disc_box, segment_box_window
 
 
 def disc_bounds(c, n, r, pad_rel=1e-5):
-    ext = r[:, None] * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0))
-    lo = (c - ext).min(axis=0)
-    hi = (c + ext).max(axis=0)
+    lo, hi = disc_box(c, n, r)
     pad = pad_rel * float(max((hi - lo).max(), 1e-9)) + 1e-30
     return lo - pad, hi + pad
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import estimate, quantities
 from .clipping import centroid_offsets, clip_discs, recentre
+from .crossings import flush_discs
 from .direct import DIRECTS, direct_light, shadow_ray_lights
 from .discs import DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
@@ -38,6 +39,7 @@ class BakeSettings:
     batch_size: int = 1 << 17
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
     clip: bool = True  # clip discs against nearby walls (see clipping.py)
+    flush_gather: bool = True  # flush discs' crossings by the end-point gather (crossings.py); False: all walked
     recentre: bool = True  # a cut disc's value moved from its centroid to its centre (clipping.recentre)
     quality: float = 0.0  # > 0: trace until the expected relative RMSE from noise is at most this
     time_budget: float = 0.0  # > 0: trace until this many seconds have gone (with quality: whichever first)
@@ -151,9 +153,9 @@ def effective_radius_scale(settings: "BakeSettings") -> float:
 
 def _gpu_flux_fn(settings, warnings, log):
     """Return (flux function, backend name, renderer) honouring the GPU request with a CPU fallback."""
-    def cpu(o, d, L, P, c, n, r, reach=None, clip=None):
+    def cpu(o, d, L, P, c, n, r, reach=None, clip=None, flush=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, clip=clip)
+                                  reach=reach, clip=clip, flush=flush)
 
     if settings.backend == "CPU":
         return cpu, "CPU", "numpy (CPU)"
@@ -174,9 +176,9 @@ def _gpu_flux_fn(settings, warnings, log):
     options["mode"] = mode
     log(f"GPU {mode} mode" + (f" ({why})" if why else ""))
 
-    def gpu(o, d, L, P, c, n, r, reach=None, clip=None):
+    def gpu(o, d, L, P, c, n, r, reach=None, clip=None, flush=None):
         return estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", end_tolerance=settings.end_tolerance,
-                                  reach=reach, clip=clip, **options)
+                                  reach=reach, clip=clip, flush=flush, **options)
 
     return gpu, "GPU", renderer
 
@@ -231,7 +233,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     log(f"backend {backend}: {renderer}")
     area, clip = np.pi * radii * radii, None
     state = {"flux_fn": flux_fn, "backend": backend, "renderer": renderer, "t_trace": 0.0, "t_est": 0.0,
-             "segments": 0}
+             "segments": 0, "flush": None}
 
     def flux_of(seg):
         if seg.direct is not None and seg.direct.any():
@@ -243,7 +245,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         P = np.concatenate([seg.power, scalar * scalar], axis=1)
         try:
             return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
-                                    clip)
+                                    clip, state["flush"])
         except Exception as exc:
             if state["backend"] != "GPU":
                 raise
@@ -253,7 +255,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             state["flux_fn"], state["backend"], state["renderer"] = _gpu_flux_fn(BakeSettings(backend="CPU"),
                                                                                    warnings, log)
             return state["flux_fn"](seg.origins, seg.directions, seg.lengths, P, centers, normals, radii, reach,
-                                    clip)
+                                    clip, state["flush"])
 
     def run(n, stream, on_batch=None, halves=None):
         """Flux of n photons (powers normalised to n), batch by batch.
@@ -311,6 +313,12 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         clip = clip if n_clipped else None
         timings["clip"] = time.perf_counter() - t
         log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
+    if settings.flush_gather:  # discs in a flat opaque surface: crossings by the end-point gather (crossings.py)
+        t = time.perf_counter()
+        state["flush"] = flush_discs(centers, normals, radii, scene.triangles, tracer.tracer.intersect,
+                                     opaque=~scene.maybe_transparent, reach=reach, clip=clip)
+        timings["flush"] = time.perf_counter() - t
+        log(f"{int(state['flush'].sum()):,} discs flush with their surface (end-point gather)")
     start = 0
     for ds in discs:  # the report's discs carry the radii the estimate used
         ds.radii = radii[start:start + len(ds)].copy()

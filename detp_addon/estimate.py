@@ -213,8 +213,38 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 
     return out
 
 
+
+def validate_flush(flush, reach, clip, M):
+    """None, or a bool (M,) array of flush discs, less any with a reach or a clip chord (never flush)."""
+    if flush is None:
+        return None
+    f = np.asarray(flush)
+    if f.shape != (M,) or f.dtype != bool:
+        raise EstimatorError(f"flush must be a bool array of shape ({M},), got {f.dtype} {f.shape}")
+    f = f.copy()
+    if reach is not None:
+        f &= reach <= 0
+    if clip is not None:
+        f &= ~(clip[..., 3] < 1e29).any(axis=1)
+    return f if f.any() else None
+
+
+def _split(o, d, L, P, c, n, r, end_tolerance, reach, clip, flush, walk):
+    """Flush discs by the end-point gather, the others by ``walk`` (the same arguments, those discs only)."""
+    from .crossings import end_gather
+
+    M = len(c)
+    out = np.zeros((M, P.shape[1]))
+    f = np.nonzero(flush)[0]
+    w = np.nonzero(~flush)[0]
+    out[f] = end_gather(o, d, L, P, c[f], n[f], r[f], end_tolerance)
+    if len(w):
+        out[w] = walk(o, d, L, P, c[w], n[w], r[w], end_tolerance, None if reach is None else reach[w],
+                      None if clip is None else clip[w])
+    return out
+
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, **options):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, **options):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -227,6 +257,9 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     end_tolerance : relative tolerance at the segment's end, see the module doc.
     reach : optional (M,) per-disc carry-on distance for concave surfaces, see the module doc.
     clip : optional (M, 4) or (M, K, 4) per-disc chords (unit in-plane u, distance D), see the module doc.
+    flush : optional (M,) bool, the discs that lie in an opaque flat surface (``crossings.flush_discs``):
+        their crossings are found by the end-point gather (``crossings.end_gather``) instead of the walk.
+        Ignored by ``"brute"``; discs with a clip chord or a reach are never taken as flush.
     options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns
@@ -242,12 +275,18 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     clip = validate_clip(clip, len(c))
     if backend == "brute":
         return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
+    flush = validate_flush(flush, reach, clip, len(c))
     if backend == "cpu":
-        return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
+        if flush is None:
+            return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
+        return _split(o, d, L, P, c, n, r, end_tolerance, reach, clip, flush,
+                      _grid)
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional here
 
     if reach is not None:
         options["reach"] = reach
     if clip is not None:
         options["clip"] = clip
+    if flush is not None:
+        options["flush"] = flush
     return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)

@@ -66,15 +66,18 @@ class GridIndex:
 
     MAX_SKIP = 24
 
-    def __init__(self, c, n, r, cell_scale=1.0, max_res=256, max_cells=1 << 23, cell_size=None, skip=True):
+    def __init__(self, c, n, r, cell_scale=1.0, max_res=256, max_cells=1 << 23, cell_size=None, skip=True,
+                 box_pad=0.0):
         """Cell lists of the discs (c, n, r).
+
+        ``box_pad`` (absolute) grows every disc's box on all sides (the end-point gather's slack).
 
         The cell size is ``cell_size`` if given (the GPU's rule), else the CPU rule below scaled by
         ``cell_scale``; either way at least size / ``max_res`` and enough for at most ``max_cells``
         cells. ``skip`` builds the empty-space distance field (the CPU walk uses it).
         """
         M = len(c)
-        ext = disc_extent(n, r)
+        ext = disc_extent(n, r) + float(box_pad)
         lo_w = c - ext
         hi_w = c + ext
         bmin = lo_w.min(axis=0)

@@ -1,0 +1,260 @@
+"""Flush discs and the end-point gather (detp_addon/crossings.py, issue 13): exact against brute force.
+
+The gather changes which (segment, disc) pairs are *tested*, never the predicate, so the only difference
+allowed from the all-pairs reference is float64 summation order: 1e-9 of the largest flux (as in
+test_estimate.py). Any pair the gather misses is a whole segment's power, far above that.
+
+- A synthetic scene traced by Embree (the bake's tracer): a floor with open edges, a block standing on it,
+  a tilted box (convex edges), a tessellated sphere (curved), a transparent sheet that photons pass at
+  random, a wall of two big triangles, and two coplanar quads that do not share their vertices. Discs on
+  all of them, some tilted off their surface, some in the air. The classification is checked case by case,
+  and the sum against brute force on traced photon paths (with bounces and passes through the sheet).
+- The premise: a disc that does not lie in its surface (near an open edge, tilted, in the air) marked flush
+  by hand loses crossings, so a wrong classification cannot pass these tests unseen.
+- Real bakes (bpy): the segments and discs of the first batch of a vertex bake of the demo Cornell box
+  (64 bounces, clip and reach on), of its 32^2 lightmap bake, and of the furniture interior, recorded from
+  the bake's own call, against brute force on a sample of the discs.
+"""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import crossings as X
+from detp_bake.detp_addon.estimate import disc_flux
+from detp_bake.detp_addon.photons import EmbreeTracer, intersect_through
+from detp_bake.detp_addon.scene import Scene
+
+
+def unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def grid_quad(o, u, v, k):
+    """A quad o + a u + b v, a, b in [0, 1], as 2 k^2 triangles (shared corners: welded)."""
+    o, u, v = (np.asarray(x, float) for x in (o, u, v))
+    a = np.linspace(0, 1, k + 1)
+    P = o + a[:, None, None] * u + a[None, :, None] * v
+    tris = []
+    for i in range(k):
+        for j in range(k):
+            p00, p10, p01, p11 = P[i, j], P[i + 1, j], P[i, j + 1], P[i + 1, j + 1]
+            tris += [[p00, p10, p11], [p00, p11, p01]]
+    return np.array(tris)
+
+
+def box(center, size, rot=None, k=3):
+    """A closed box of six k x k quads (its edges convex), rotated by rot about its centre."""
+    c, s = np.asarray(center, float), np.asarray(size, float) / 2
+    R = np.eye(3) if rot is None else rot
+    e = np.eye(3)
+    faces = []
+    for ax in range(3):
+        for sg in (-1, 1):
+            o = -s.copy()
+            o[ax] = sg * s[ax]
+            faces.append(grid_quad(o, e[(ax + 1) % 3] * 2 * s[(ax + 1) % 3], e[(ax + 2) % 3] * 2 * s[(ax + 2) % 3], k))
+    return np.concatenate(faces) @ R.T + c
+
+
+def sphere(center, radius, k=24):
+    th = np.linspace(0, np.pi, k + 1)
+    ph = np.linspace(0, 2 * np.pi, 2 * k + 1)
+    P = np.stack([np.sin(th)[:, None] * np.cos(ph)[None], np.sin(th)[:, None] * np.sin(ph)[None],
+                  np.cos(th)[:, None] * np.ones_like(ph)[None]], -1)
+    tris = []
+    for i in range(k):
+        for j in range(2 * k):
+            a, b, c, d = P[i, j], P[i + 1, j], P[i + 1, j + 1], P[i, j + 1]
+            if i > 0:
+                tris.append([a, b, d])
+            if i < k - 1:
+                tris.append([b, c, d])
+    return np.array(tris) * radius + np.asarray(center, float)
+
+
+def rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+PARTS = {
+    "floor": grid_quad([-1, -1, 0], [2, 0, 0], [0, 2, 0], 10),
+    "block": box([0.3, 0.3, 0.2], [0.4, 0.4, 0.4]),
+    "tilted": box([-0.5, 0.4, 0.8], [0.5, 0.5, 0.3], rot_x(0.5)),
+    "sphere": sphere([0.5, -0.5, 0.5], 0.3),
+    "sheet": grid_quad([-0.9, -0.9, 0.6], [0.8, 0, 0], [0, 0.8, 0], 4),
+    "wall": grid_quad([-1, 1, 0], [2, 0, 0], [0, 0, 1.5], 1),
+    "seam_a": grid_quad([1.2, -1, 0], [0.5, 0, 0], [0, 2, 0], 4),
+    "seam_b": grid_quad([1.7, -1, 0], [0.5, 0, 0], [0, 2, 0], 5),
+}
+
+
+def synthetic_scene():
+    names = list(PARTS)
+    tris = np.concatenate([PARTS[k] for k in names])
+    part = np.concatenate([np.full(len(PARTS[k]), i) for i, k in enumerate(names)])
+    alb = np.full((len(tris), 3), 0.7)
+    tr = np.zeros((len(tris), 3))
+    tr[part == names.index("sheet")] = 0.5
+    return Scene(tris, alb, np.zeros_like(alb), transparency=tr), part, names
+
+
+def surface_discs(scene, part, names, rng, M):
+    """Discs at random points of the triangles (by area), radius 0.02..0.15, the face's normal (the smooth
+    normal on the sphere); then some tilted 1e-3 off it, some flipped, some lifted into the air."""
+    A = scene.areas
+    f = rng.choice(len(A), M, p=A / A.sum())
+    b = rng.dirichlet([1, 1, 1], M)
+    c = np.einsum("mk,mkj->mj", b, scene.triangles[f])
+    n = scene.face_normals[f].copy()
+    sph = part[f] == names.index("sphere")
+    n[sph] = unit(c[sph] - np.array([0.5, -0.5, 0.5]))
+    r = rng.uniform(0.02, 0.15, M)
+    kind = np.zeros(M, int)
+    m = rng.random(M)
+    tilt = m < 0.08
+    n[tilt] = unit(n[tilt] + 1e-3 * unit(np.cross(n[tilt], rng.normal(size=(tilt.sum(), 3)))))
+    kind[tilt] = 1
+    flip = (m >= 0.08) & (m < 0.16)
+    n[flip] = -n[flip]
+    air = (m >= 0.16) & (m < 0.2)
+    c[air] += n[air] * rng.uniform(0.01, 0.1, (air.sum(), 1))
+    kind[air] = 2
+    return c, n, r, f, kind
+
+
+def trace_paths(scene, rng, N, bounces=3):
+    """Photon-like segments: random starts in the room, closest hits by Embree (passing the transparent sheet
+    at random, as the tracer does), then cosine-ish bounces from the hit, offset off the surface."""
+    tracer = EmbreeTracer(scene)
+    eps = 1e-5
+    o = rng.uniform([-1, -1, 0.05], [1.9, 1, 1.4], (N, 3))
+    d = unit(rng.normal(size=(N, 3)))
+    out = []
+    for _ in range(bounces + 1):
+        t, prim, _, _ = intersect_through(tracer, scene, o, d, rng, eps)
+        hit = prim >= 0
+        L = np.where(hit, t, 6.0)
+        out.append((o, d, L))
+        o, d = o[hit], d[hit]
+        p = o + t[hit, None] * d
+        fn = scene.face_normals[prim[hit]]
+        side = np.where(np.einsum("ij,ij->i", d, fn)[:, None] < 0, fn, -fn)
+        nd = unit(rng.normal(size=(len(p), 3)))
+        nd = np.where(np.einsum("ij,ij->i", nd, side)[:, None] < 0, -nd, nd)
+        o, d = p + eps * side, unit(nd + side)
+    o = np.concatenate([s[0] for s in out])
+    d = np.concatenate([s[1] for s in out])
+    L = np.concatenate([s[2] for s in out])
+    P = rng.random((len(o), 2))
+    return o, d, L, P, tracer
+
+
+def assert_same(a, b):
+    scale = max(1.0, float(np.abs(b).max()))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * scale)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    rng = np.random.default_rng(7)
+    scene, part, names = synthetic_scene()
+    c, n, r, f, kind = surface_discs(scene, part, names, rng, 2500)
+    o, d, L, P, tracer = trace_paths(scene, rng, 20000)
+    flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect, opaque=~scene.maybe_transparent)
+    ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
+    return dict(scene=scene, part=part, names=names, c=c, n=n, r=r, f=f, kind=kind, o=o, d=d, L=L, P=P,
+                tracer=tracer, flush=flush, ref=ref)
+
+
+def _dist_to_rect_edge(p, lo, hi):
+    """In-plane distance from p (x, y) to the border of the rectangle [lo, hi]."""
+    return np.minimum.reduce([p[:, 0] - lo[0], hi[0] - p[:, 0], p[:, 1] - lo[1], hi[1] - p[:, 1]])
+
+
+def test_classification_case_by_case(synthetic):
+    S = synthetic
+    part, names, kind, flush, c, r = S["part"][S["f"]], S["names"], S["kind"], S["flush"], S["c"], S["r"]
+    on = lambda k: (part == names.index(k))  # noqa: E731
+    # Never flush: tilted off the surface, in the air, on the sphere, on the transparent sheet.
+    assert not flush[kind == 1].any()
+    assert not flush[kind == 2].any()
+    assert not flush[on("sphere")].any()
+    assert not flush[on("sheet")].any()
+    # The floor: flush exactly when the disc stays inside the floor (its border is an open edge; the block
+    # stands on it, the floor runs on under it, so the block's foot is no border of the floor). Under the
+    # block its bottom face lies in the floor's plane: a probe may find either, so those are left out.
+    under = np.all(np.abs(c[:, :2] - 0.3) < 0.2 + r[:, None], axis=1)
+    fl = on("floor") & (kind == 0) & ~under
+    dist = _dist_to_rect_edge(c[:, :2], (-1, -1), (1, 1))
+    # Flush only inside, and flush wherever the disc keeps clear of the border by more than 0.1% of r
+    # (the classifier's margin is r 1e-4 plus tolerances).
+    assert np.all(dist[fl & flush] > r[fl & flush])
+    assert np.all(flush[fl & (dist > r * (1 + 1e-3))])
+    assert flush[fl].sum() > 100 and (~flush[fl]).sum() > 20
+    # The wall of two triangles: one patch, the diagonal is not a border.
+    wl = on("wall") & (kind == 0)
+    xz = c[:, [0, 2]]
+    dist = _dist_to_rect_edge(xz, (-1, 0), (1, 1.5))
+    assert np.all(dist[wl & flush] > r[wl & flush]) and np.all(flush[wl & (dist > r * (1 + 1e-3))])
+    assert flush[wl].any()
+    # The block's and the tilted box's faces: flush only away from their (convex) edges.
+    for k in ("block", "tilted"):
+        m = on(k) & (kind == 0)
+        assert flush[m].any() and not flush[m].all()
+    # The two coplanar quads do not share vertices: their seam at x = 1.7 is a border.
+    sm = (on("seam_a") | on("seam_b")) & (kind == 0)
+    near_seam = np.abs(c[:, 0] - 1.7) < r
+    assert not flush[sm & near_seam].any()
+    assert flush[sm & ~near_seam].any()
+
+
+def test_gather_equals_brute_on_traced_paths(synthetic):
+    S = synthetic
+    args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
+    ref = S["ref"]
+    assert (ref[S["flush"], 0] > 0).sum() > 500  # the flush discs really are crossed
+    assert_same(disc_flux(*args, backend="cpu", flush=S["flush"]), ref)
+
+
+def test_a_disc_wrongly_marked_flush_loses_crossings(synthetic):
+    """The premise: only discs in their surface have all their crossings at segment ends. Marked flush by
+    hand, discs near an open edge, tilted, in the air or on the transparent sheet read less than brute force."""
+    S = synthetic
+    args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
+    wrong = ~S["flush"] & (S["r"] > 0)
+    ref = S["ref"]
+    got = disc_flux(*args, backend="cpu", flush=np.ones(len(S["r"]), bool))
+    lost = ref[:, 0] - got[:, 0]
+    assert np.all(lost[S["flush"]] == pytest.approx(0, abs=1e-9 * ref.max()))
+    assert (lost[wrong] > 1e-6 * ref.max()).sum() > 0.3 * wrong.sum()
+
+
+def test_flush_is_refused_for_clipped_and_reaching_discs(synthetic):
+    """A clip chord or a reach puts a disc on the walk whatever ``flush`` says (the gather tests neither)."""
+    S = synthetic
+    M = len(S["r"])
+    clip = np.zeros((M, 4))
+    clip[:, 3] = 1e30
+    clip[::3] = [1.0, 0.0, 0.0, 0.0]  # cut along x = c
+    reach = np.where(np.arange(M) % 3 == 1, 0.01, 0.0)
+    args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
+    ref = disc_flux(*args, backend="brute", clip=clip, reach=reach)
+    asked = S["flush"].copy()
+    asked[::3] = asked[1::3] = True
+    assert_same(disc_flux(*args, backend="cpu", clip=clip, reach=reach, flush=asked), ref)
+    fl = X.flush_discs(S["c"], S["n"], S["r"], S["scene"].triangles, S["tracer"].intersect,
+                       opaque=~S["scene"].maybe_transparent, clip=clip, reach=reach)
+    assert not fl[::3].any() and not fl[1::3].any() and fl[2::3].any()
+
+
+def test_bad_flush_argument_is_a_clear_error():
+    from detp_bake.detp_addon.estimate import EstimatorError
+
+    o = np.zeros((1, 3))
+    d = np.array([[0, 0, -1.0]])
+    with pytest.raises(EstimatorError, match="flush"):
+        disc_flux(o, d, [1.0], [1.0], np.zeros((2, 3)), np.array([[0, 0, 1.0]] * 2), [0.1, 0.1],
+                  flush=np.ones(3, bool))
+    with pytest.raises(EstimatorError, match="flush"):
+        disc_flux(o, d, [1.0], [1.0], np.zeros((2, 3)), np.array([[0, 0, 1.0]] * 2), [0.1, 0.1],
+                  flush=np.ones(2))

@@ -43,7 +43,7 @@ import hashlib
 
 import numpy as np
 
-from .grid import GridIndex, disc_box
+from .grid import REACH_MIN_COS, GridIndex, disc_box
 
 PLANE_TOL = 1e-6        # of the discs' box size: how far a flush disc's surface may lie from its plane
 GATHER_MIN_COS = 1e-2   # the gather's slack covers that tolerance for crossings at least this steep
@@ -166,8 +166,31 @@ def _point_segment_dist2(p, a, b):
     return np.einsum("ij,ij->i", q, q)
 
 
-def _near_edges(c, lim, gid, edge_a, edge_b, edge_patch):
-    """bool (M,): some boundary edge of the disc's own patch comes within lim (M,) of c."""
+def _clip_piece(a, b, c, chords, margin):
+    """The pieces a-b (K, 3) cut to the half-spaces (p - c).u <= D + margin of their discs' chords
+    (K, k, 4): (a', b', nonempty)."""
+    s0 = np.zeros(len(a))
+    s1 = np.ones(len(a))
+    for k in range(chords.shape[1]):
+        u, D = chords[:, k, :3], chords[:, k, 3] + margin
+        fa = np.einsum("ij,ij->i", a - c, u) - D
+        fb = np.einsum("ij,ij->i", b - c, u) - D
+        # f(s) = fa + s (fb - fa) <= 0
+        den = fb - fa
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = np.where(den != 0, -fa / den, 0.0)
+        s0 = np.where((fa > 0) & (fb <= 0), np.maximum(s0, sx), s0)
+        s1 = np.where((fa <= 0) & (fb > 0), np.minimum(s1, sx), s1)
+        gone = (fa > 0) & (fb > 0)
+        s1 = np.where(gone, -1.0, s1)
+    ok = s0 <= s1
+    ab = b - a
+    return a + s0[:, None] * ab, a + s1[:, None] * ab, ok
+
+
+def _near_edges(c, lim, gid, edge_a, edge_b, edge_patch, chords=None, margin=0.0):
+    """bool (M,): some boundary edge of the disc's own patch comes within lim (M,) of c (within the
+    disc's kept side of its chords (M, k, 4), grown by margin, where given)."""
     M = len(c)
     near = np.zeros(M, dtype=bool)
     if M == 0 or len(edge_a) == 0:
@@ -212,8 +235,12 @@ def _near_edges(c, lim, gid, edge_a, edge_b, edge_patch):
         dj = dorder[np.repeat(lo, cnt) + kk]
         same = gid[dj] == pg[pr]
         pr, dj = pr[same], dj[same]
-        d2 = _point_segment_dist2(c[dj], pa[pr], pb[pr])
-        hit = d2 <= lim[dj] ** 2
+        qa, qb = pa[pr], pb[pr]
+        live = np.ones(len(dj), dtype=bool)
+        if chords is not None:
+            qa, qb, live = _clip_piece(qa, qb, c[dj], chords[dj], margin[dj])
+        d2 = _point_segment_dist2(c[dj], qa, qb)
+        hit = live & (d2 <= lim[dj] ** 2)
         near[dj[hit]] = True
     return near
 
@@ -228,13 +255,11 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
     r = np.asarray(radii, dtype=np.float64).reshape(-1)
     M = len(c)
     ok = (r > 0) & np.all(np.isfinite(c), axis=1) & (np.abs(np.linalg.norm(n, axis=1) - 1.0) < 1e-6)
-    if reach is not None:
-        ok &= np.asarray(reach, np.float64).reshape(-1) <= 0
+    cl = None
     if clip is not None:
         cl = np.asarray(clip, np.float64)
         if cl.ndim == 2:
             cl = cl[:, None, :]
-        ok &= ~(cl[..., 3] < 1e29).any(axis=1)
     if M == 0 or not ok.any():
         return ok
     fp = patches if patches is not None else FlatPatches(triangles, opaque)
@@ -247,6 +272,7 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     v = np.cross(ni, u)
     gid = np.full(len(idx), -1, np.int64)
+    probe_at = np.zeros((len(idx), 2))
     for off in ((0, 0), (1, 0), (0, 1), (-1, 0), (0, -1)):
         todo = np.nonzero(gid < 0)[0]
         if len(todo) == 0:
@@ -256,6 +282,7 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
         t, prim = np.asarray(t, np.float64), np.asarray(prim, np.int64)
         hit = (prim >= 0) & (t <= 2.0 * lift[todo])
         gid[todo[hit]] = fp.patch[prim[hit]]
+        probe_at[todo[hit]] = off
     good = gid >= 0
     g = np.maximum(gid, 0)
     if fp.G:
@@ -265,9 +292,19 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
         good &= dev <= tol
     else:
         good[:] = False
+    if cl is not None:
+        # A clipped disc: the probe point must be on the kept side of its chords (then the kept part, a
+        # convex set, holds a point of the patch), and only edges that reach the kept part count.
+        cc = cl[idx]
+        cut = (cc[..., 3] < 1e29).any(axis=1)
+        pp = ci + PROBE_OFFSET * ri[:, None] * (probe_at[:, :1] * u + probe_at[:, 1:] * v) - ci
+        inside = np.all(np.einsum("ij,ikj->ik", pp, cc[..., :3]) <= cc[..., 3] - 2.0 * tol, axis=1)
+        good &= ~cut | inside
     sel = np.nonzero(good)[0]
-    lim = ri[sel] * (1.0 + 1e-6) + PROBE_OFFSET * ri[sel] + 2.0 * tol
-    good[sel[_near_edges(ci[sel], lim, gid[sel], fp.edge_a, fp.edge_b, fp.edge_patch)]] = False
+    margin = PROBE_OFFSET * ri[sel] + 2.0 * tol
+    lim = ri[sel] * (1.0 + 1e-6) + margin
+    chords = None if cl is None else cl[idx][sel]
+    good[sel[_near_edges(ci[sel], lim, gid[sel], fp.edge_a, fp.edge_b, fp.edge_patch, chords, margin)]] = False
     out = np.zeros(M, dtype=bool)
     out[idx[good]] = True
     return out
@@ -276,22 +313,28 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
 # -- the end-point gather --------------------------------------------------------------------------------
 
 GATHER_CELL = 0.75   # cell side, in median disc radii
+CACHE_BYTES = 1 << 30  # host memory for the gather grids kept between photon batches
 _CACHE: dict = {}
 
 
-def _gather_grid(c, n, r, pad):
-    """The flush discs' cell lists with boxes grown by pad, cached (a bake calls once per photon batch)."""
+def _gather_grid(c, n, r, pad, reach=None):
+    """The flush discs' cell lists with boxes grown by pad (plus reach / REACH_MIN_COS where a disc has a
+    reach), cached (a bake calls once per photon batch)."""
     h = hashlib.blake2b(digest_size=16)
-    for a in (c, n, r):
-        h.update(np.ascontiguousarray(a).tobytes())
+    for a in (c, n, r, reach):
+        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
     key = h.hexdigest()
     hit = _CACHE.get(key)
     if hit is not None and hit[0] >= pad:
         return hit[1]
     pad_b = pad * 1.5 if hit is None else max(pad * 1.5, hit[0] * 2)  # room for the next batches' L
     cell = GATHER_CELL * float(np.median(r)) + 2 * pad_b
-    grid = GridIndex(c, n, r, cell_size=cell, skip=False, box_pad=pad_b, max_res=1024, max_cells=1 << 24)
-    _CACHE.clear()
+    grow = pad_b if reach is None else pad_b + reach / REACH_MIN_COS
+    grid = GridIndex(c, n, r, cell_size=cell, skip=False, box_pad=grow, max_res=1024, max_cells=1 << 24)
+    size = lambda g: g.cell_discs.nbytes + g.cell_start.nbytes + g.cell_count.nbytes  # noqa: E731
+    _CACHE.pop(key, None)
+    while _CACHE and sum(size(v[1]) for v in _CACHE.values()) + size(grid) > CACHE_BYTES:
+        _CACHE.pop(next(iter(_CACHE)))  # the oldest first
     _CACHE[key] = (pad_b, grid)
     return grid
 
@@ -305,16 +348,19 @@ def end_cells(grid, q):
     return np.where(inside, cid, -1)
 
 
-def end_gather(o, d, L, P, c, n, r, end_tolerance, *, chunk=1 << 22, pad=None):
-    """(M, C) flux of flush discs (c, n, r): the predicate tested only for the segments that end in a cell
-    the disc's grown box touches. Equal to ``_brute`` for flush discs (see the module doc)."""
+def end_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, chunk=1 << 22, pad=None):
+    """(M, C) flux of flush discs (c, n, r, reach, clip): the predicate (``estimate.crossing_mask``) tested
+    only for the segments that end in a cell the disc's grown box touches. Equal to brute force for flush
+    discs (see the module doc)."""
+    from .estimate import crossing_mask
+
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
         return out
     if pad is None:
         pad = gather_pad(c, n, r, L.max(), end_tolerance)
-    grid = _gather_grid(c, n, r, pad)
+    grid = _gather_grid(c, n, r, pad, reach)
     q = o + L[:, None] * d
     cid = end_cells(grid, q)
     rays = np.nonzero(cid >= 0)[0]
@@ -322,27 +368,20 @@ def end_gather(o, d, L, P, c, n, r, end_tolerance, *, chunk=1 << 22, pad=None):
     cnt = grid.cell_count[cid]
     nz = cnt > 0
     rays, cid, cnt = rays[nz], cid[nz], cnt[nz]
-    tmax = L * (1.0 + end_tolerance)
     cum = np.cumsum(cnt)
     s = 0
     while s < len(rays):
         # A slice of rays with about `chunk` candidate pairs.
-        e = int(np.searchsorted(cum, (cum[s - 1] if s else 0) + chunk, "right"))
-        e = max(e, s + 1)
+        e = max(int(np.searchsorted(cum, (cum[s - 1] if s else 0) + chunk, "right")), s + 1)
         rr_, cc_, nn_ = rays[s:e], cid[s:e], cnt[s:e]
         tot = int(nn_.sum())
         ri = np.repeat(rr_, nn_)
         k = np.arange(tot) - np.repeat(np.cumsum(nn_) - nn_, nn_)
         dj = grid.cell_discs[np.repeat(grid.cell_start[cc_], nn_) + k]
-        dd, oo, cj, nj = d[ri], o[ri], c[dj], n[dj]
-        dn = np.einsum("ij,ij->i", dd, nj)
-        front = dn < 0.0
-        ri, dj, dd, oo, cj, nj, dn = ri[front], dj[front], dd[front], oo[front], cj[front], nj[front], dn[front]
-        t = np.einsum("ij,ij->i", cj - oo, nj) / dn
-        ok = (t > 0.0) & (t <= tmax[ri])
-        ri, dj, t, dd, oo, cj = ri[ok], dj[ok], t[ok], dd[ok], oo[ok], cj[ok]
-        p = oo + t[:, None] * dd - cj
-        ok = np.einsum("ij,ij->i", p, p) <= r[dj] * r[dj]
+        front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0  # the predicate's first test, to thin the pairs
+        ri, dj = ri[front], dj[front]
+        ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], end_tolerance,
+                           None if reach is None else reach[dj], None if clip is None else clip[dj])
         ri, dj = ri[ok], dj[ok]
         for ch in range(C):
             out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=M)

@@ -214,18 +214,13 @@ def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 
 
 
 
-def validate_flush(flush, reach, clip, M):
-    """None, or a bool (M,) array of flush discs, less any with a reach or a clip chord (never flush)."""
+def validate_flush(flush, M):
+    """None, or a bool (M,) array of flush discs."""
     if flush is None:
         return None
     f = np.asarray(flush)
     if f.shape != (M,) or f.dtype != bool:
         raise EstimatorError(f"flush must be a bool array of shape ({M},), got {f.dtype} {f.shape}")
-    f = f.copy()
-    if reach is not None:
-        f &= reach <= 0
-    if clip is not None:
-        f &= ~(clip[..., 3] < 1e29).any(axis=1)
     return f if f.any() else None
 
 
@@ -237,7 +232,8 @@ def _split(o, d, L, P, c, n, r, end_tolerance, reach, clip, flush, walk):
     out = np.zeros((M, P.shape[1]))
     f = np.nonzero(flush)[0]
     w = np.nonzero(~flush)[0]
-    out[f] = end_gather(o, d, L, P, c[f], n[f], r[f], end_tolerance)
+    out[f] = end_gather(o, d, L, P, c[f], n[f], r[f], end_tolerance, None if reach is None else reach[f],
+                        None if clip is None else clip[f])
     if len(w):
         out[w] = walk(o, d, L, P, c[w], n[w], r[w], end_tolerance, None if reach is None else reach[w],
                       None if clip is None else clip[w])
@@ -259,7 +255,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     clip : optional (M, 4) or (M, K, 4) per-disc chords (unit in-plane u, distance D), see the module doc.
     flush : optional (M,) bool, the discs that lie in an opaque flat surface (``crossings.flush_discs``):
         their crossings are found by the end-point gather (``crossings.end_gather``) instead of the walk.
-        Ignored by ``"brute"``; discs with a clip chord or a reach are never taken as flush.
+        Ignored by ``"brute"``. A disc wrongly marked flush loses the crossings in the middle of segments.
     options : passed to the GPU backend (``mode``, ``context``, ...).
 
     Returns
@@ -275,7 +271,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     clip = validate_clip(clip, len(c))
     if backend == "brute":
         return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-    flush = validate_flush(flush, reach, clip, len(c))
+    flush = validate_flush(flush, len(c))
     if backend == "cpu":
         if flush is None:
             return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)

@@ -70,14 +70,15 @@ class GridIndex:
                  box_pad=0.0):
         """Cell lists of the discs (c, n, r).
 
-        ``box_pad`` (absolute) grows every disc's box on all sides (the end-point gather's slack).
+        ``box_pad`` (absolute, a scalar or one per disc) grows the discs' boxes on all sides (the end-point
+        gather's slack).
 
         The cell size is ``cell_size`` if given (the GPU's rule), else the CPU rule below scaled by
         ``cell_scale``; either way at least size / ``max_res`` and enough for at most ``max_cells``
         cells. ``skip`` builds the empty-space distance field (the CPU walk uses it).
         """
         M = len(c)
-        ext = disc_extent(n, r) + float(box_pad)
+        ext = disc_extent(n, r) + np.asarray(box_pad, dtype=np.float64).reshape(-1, 1)
         lo_w = c - ext
         hi_w = c + ext
         bmin = lo_w.min(axis=0)

@@ -17,6 +17,11 @@ limits (``limits.py``); ``limits`` (a dict) lowers them, for tests.
 ``reach`` (M,) and ``clip`` (M, 4), the per-disc carry-on and clip chord of
 the main estimator, are implemented by both modes.
 
+``flush`` (M,) bool, the discs that lie in an opaque flat surface
+(``detp_addon/crossings.py``): the compute mode takes their crossings from the
+end-point gather (``gather.py``) and walks only the others; the fragment mode
+walks every disc.
+
 Other options: ``context`` (a ``GPUContext``; default ``GPUContext.get()``),
 ``timings`` (a dict filled with per-phase seconds), and per-mode tuning
 parameters (see each module's ``run``).
@@ -63,6 +68,7 @@ def choose_mode(gc=None, limits=None, mode=None):
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach = options.pop("reach", None)
     clip = options.pop("clip", None)
+    flush = options.pop("flush", None)
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
@@ -77,8 +83,23 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     with gc.ctx:
         if mode == "compute":
             from . import compute
-            return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
-                                     limits=limits, **options)
+            if flush is None or not np.any(flush):
+                return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
+                                         limits=limits, **options)
+            # Flush discs by the end-point gather, the others by the walk (detp_addon/crossings.py).
+            from . import gather
+            f, w = np.nonzero(flush)[0], np.nonzero(~np.asarray(flush))[0]
+            out = np.zeros((M, C))
+            out[f] = gather.run(gc, o, d, L, P, c[f], n[f], r[f], end_tolerance,
+                                None if reach is None else reach[f], None if clip is None else clip[f],
+                                limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
+                                local_size=options.get("local_size", 64))
+            if len(w):
+                out[w] = compute.run_paged(gc, o, d, L, P, c[w], n[w], r[w], end_tolerance,
+                                           None if reach is None else reach[w], None if clip is None else clip[w],
+                                           reach_min_cos, limits=limits, **options)
+            return out
+        # The fragment mode walks every disc, flush or not.
         prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
         from . import fragment
         return fragment.run(gc, prep, limits=limits, **options)

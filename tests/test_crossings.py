@@ -229,22 +229,49 @@ def test_a_disc_wrongly_marked_flush_loses_crossings(synthetic):
     assert (lost[wrong] > 1e-6 * ref.max()).sum() > 0.3 * wrong.sum()
 
 
-def test_flush_is_refused_for_clipped_and_reaching_discs(synthetic):
-    """A clip chord or a reach puts a disc on the walk whatever ``flush`` says (the gather tests neither)."""
+def floor_edge_chords(S, inset):
+    """Chords that cut each floor disc along the floor's nearest open edge, ``inset`` (times r) inside it
+    (negative: past it); no chord for the other discs."""
+    c, r = S["c"], S["r"]
+    M = len(r)
+    clip = np.zeros((M, 2, 4))
+    clip[..., 3] = 1e30
+    on_floor = (S["part"][S["f"]] == S["names"].index("floor")) & (S["kind"] == 0)
+    gaps = np.stack([c[:, 0] + 1, 1 - c[:, 0], c[:, 1] + 1, 1 - c[:, 1]], axis=1)
+    dirs = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0]])
+    k = np.argmin(gaps, axis=1)
+    clip[on_floor, 0, :3] = dirs[k[on_floor]]
+    clip[on_floor, 0, 3] = gaps[on_floor, k[on_floor]] - inset * r[on_floor]
+    clip[on_floor, 1, :3] = -dirs[k[on_floor]]  # a second chord, to the far side at r: cuts nothing
+    clip[on_floor, 1, 3] = r[on_floor]
+    return clip, on_floor, gaps.min(axis=1), np.sort(gaps, axis=1)[:, 1]
+
+
+def test_clipped_and_reaching_discs(synthetic):
+    """A floor disc that reaches past the open edge, cut along it just inside the floor, is flush: its kept
+    part lies in the floor (a second chord, to the far side of the disc, is no border). Cut just past the edge,
+    it is not. A disc with a reach stays flush (the gather carries its window on by the reach). The sums with
+    chords, reach and the gather equal brute force."""
     S = synthetic
     M = len(S["r"])
-    clip = np.zeros((M, 4))
-    clip[:, 3] = 1e30
-    clip[::3] = [1.0, 0.0, 0.0, 0.0]  # cut along x = c
-    reach = np.where(np.arange(M) % 3 == 1, 0.01, 0.0)
     args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
-    ref = disc_flux(*args, backend="brute", clip=clip, reach=reach)
-    asked = S["flush"].copy()
-    asked[::3] = asked[1::3] = True
-    assert_same(disc_flux(*args, backend="cpu", clip=clip, reach=reach, flush=asked), ref)
-    fl = X.flush_discs(S["c"], S["n"], S["r"], S["scene"].triangles, S["tracer"].intersect,
-                       opaque=~S["scene"].maybe_transparent, clip=clip, reach=reach)
-    assert not fl[::3].any() and not fl[1::3].any() and fl[2::3].any()
+    tri, hit, opq = S["scene"].triangles, S["tracer"].intersect, ~S["scene"].maybe_transparent
+    reach = np.where(np.arange(M) % 3 == 1, 0.01, 0.0) * S["r"]
+    for inset, want in ((1e-3, True), (-1e-3, False)):
+        clip, on_floor, gap, gap2 = floor_edge_chords(S, inset)
+        # Reaches past one edge (not two, at a corner), the centre well in.
+        over = on_floor & (gap < S["r"]) & (gap > 0.2 * S["r"]) & (gap2 > S["r"] * 1.01)
+        under = np.all(np.abs(S["c"][:, :2] - 0.3) < 0.2 + S["r"][:, None], axis=1)
+        over &= ~under
+        fl = X.flush_discs(S["c"], S["n"], S["r"], tri, hit, opaque=opq, clip=clip, reach=reach)
+        assert over.sum() > 20
+        assert np.all(fl[over] == want), (inset, fl[over].sum(), over.sum())
+        ref = disc_flux(*args, backend="brute", clip=clip, reach=reach)
+        assert (ref[fl & (reach > 0), 0] > 0).sum() > 50
+        assert_same(disc_flux(*args, backend="cpu", clip=clip, reach=reach, flush=fl), ref)
+    # Without the chord those discs reach past the edge: not flush.
+    fl = X.flush_discs(S["c"], S["n"], S["r"], tri, hit, opaque=opq, reach=reach)
+    assert not fl[over].any()
 
 
 def test_bad_flush_argument_is_a_clear_error():

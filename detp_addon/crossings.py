@@ -49,6 +49,7 @@ PLANE_TOL = 1e-6        # of the discs' box size: how far a flush disc's surface
 GATHER_MIN_COS = 1e-2   # the gather's slack covers that tolerance for crossings at least this steep
 JOIN_COS = 1.0 - 1e-6   # faces sharing an edge join one flat patch when |n1.n2| is at least this
 PROBE_OFFSET = 1e-4     # of r: the extra probes around the centre (a ray exactly at a vertex may slip)
+CHORD_SLACK = 2.0       # plane tolerances: a patch border this close inside a clip chord does not count
 F32_EPS = 2.0 ** -23
 
 
@@ -304,7 +305,11 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
     margin = PROBE_OFFSET * ri[sel] + 2.0 * tol
     lim = ri[sel] * (1.0 + 1e-6) + margin
     chords = None if cl is None else cl[idx][sel]
-    good[sel[_near_edges(ci[sel], lim, gid[sel], fp.edge_a, fp.edge_b, fp.edge_patch, chords, margin)]] = False
+    # A chord along the patch's own border (a floor cut at the foot of the wall that stands on its edge:
+    # the common case at concave corners) leaves that border on the chord line, within rounding: pieces
+    # are cut CHORD_SLACK tolerances inside the chord, so such a border does not count (see the module doc).
+    inset = np.full(len(sel), -CHORD_SLACK * tol)
+    good[sel[_near_edges(ci[sel], lim, gid[sel], fp.edge_a, fp.edge_b, fp.edge_patch, chords, inset)]] = False
     out = np.zeros(M, dtype=bool)
     out[idx[good]] = True
     return out

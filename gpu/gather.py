@@ -3,14 +3,19 @@
 
 The CPU (numpy) finds each segment's end cell in the flush discs' grid (``crossings._gather_grid``, the
 CPU gather's own, cached across photon batches), drops the segments that end in a cell no flush disc
-touches and sorts the rest by cell. The GPU runs one invocation per flush disc: it walks the cells of its
-grown box, tests the segments that end there and writes its sums once (no atomics: at 512^2 about 170
-texel discs take each crossing, and atomics on the same accumulators from neighbouring segments were
-the cost of a segment-side gather: 40 s against 27 s for the walk at 256^2, under load).
+touches and sorts the rest by cell. The work is one item per (cell, flush disc) listing of a cell that
+has segment ends: the invocation tests that cell's segments against its disc, sums in registers and adds
+the sum to the disc once (``entry_gather.comp.glsl``). Neighbouring invocations share their cell, so they
+read the same segments in step.
 
-Every buffer is sized against the context's limits: segments go in chunks (each with its own cell
-table), and flush discs whose grid, cell table or data pass the storage-buffer limit are split into pages
-(halves at the median centre along the longest axis, as ``compute.plan_pages`` does).
+Two other layouts were tried at 256^2 (five-wall box, 1 M photons, 111 M candidate pairs, under load):
+one invocation per segment with an atomic add per crossing took 40.7 s (at 512^2 about 170 texel discs
+take each crossing, and neighbouring segments hit the same accumulators); one per disc walking its cells,
+21.2 s (the lanes of a SIMD batch read different segments).
+
+Every buffer is sized against the context's limits: segments and work items go in chunks, and flush
+discs whose data pass the storage-buffer limit are split into pages (halves at the median centre along the
+longest axis, as ``compute.plan_pages`` does).
 """
 from __future__ import annotations
 
@@ -20,15 +25,10 @@ import numpy as np
 
 from ..detp_addon import crossings as X
 from .context import GPUUnavailable
-from .prep import fixed_point
+from .prep import fixed_point, fixed_to_float
 
 BUDGET = 0.9
-DISC_BYTES = 32 + 8 + 4  # centre, r^2, normal, reach; cell box; chord index
-
-
-def _pack_cells(a):
-    a = a.astype(np.uint32)
-    return a[:, 0] | (a[:, 1] << np.uint32(10)) | (a[:, 2] << np.uint32(20))
+DISC_BYTES = 32 + 4  # centre, r^2, normal, reach; chord index
 
 
 def _chord_rows(clip, idx):
@@ -47,8 +47,7 @@ def _chord_rows(clip, idx):
 
 
 def _fits(grid, Mp, C, K, limit):
-    return ((int(grid.res.prod()) + 1) * 4 <= limit and Mp * DISC_BYTES <= limit and Mp * C * 8 <= limit
-            and Mp * K * 16 <= limit and int(grid.res.max()) <= 1024)
+    return Mp * DISC_BYTES <= limit and Mp * C * 8 <= limit and Mp * K * 16 <= limit
 
 
 def _pages(c, n, r, reach, clip, pad, limit, C):
@@ -71,6 +70,9 @@ def _pages(c, n, r, reach, clip, pad, limit, C):
     return out
 
 
+WORK_BYTES = 16
+
+
 def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
         local_size=64, timings=None, **_):
     """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
@@ -85,11 +87,13 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
     pad = X.gather_pad(c, n, r, L.max(), end_tolerance)
     pages = _pages(c, n, r, reach, clip, pad, budget, C)
     q64 = o + L[:, None] * d
-    qall, scale = fixed_point(P)  # one scale for every page and chunk: their integer sums add exactly
+    qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
-    prog = gc.compute("disc_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
+    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
     ctx = gc.ctx
     tested = 0
+    seg_chunk = max(1, min(budget // 16, budget // (4 * C)))
+    work_chunk = max(1, min(budget // WORK_BYTES, int(limits.max_work_groups) * local_size))
     for idx, grid in pages:
         t = time.perf_counter()
         Mp = len(idx)
@@ -100,7 +104,6 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         rays, cid = rays[nz], cid[nz]
         order = np.argsort(cid, kind="stable")
         rays, cid = rays[order], cid[order]
-        ncell = int(grid.res.prod())
         tested += int(grid.cell_count[cid].sum())
         shift = 0.5 * (grid.bmin + grid.bmax)
         disc = np.zeros((Mp, 2, 4), np.float32)
@@ -108,7 +111,6 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         disc[:, 0, 3] = r[idx].astype(np.float32) ** 2
         disc[:, 1, :3] = n[idx]
         disc[:, 1, 3] = 0.0 if reach is None else reach[idx]
-        box = np.stack([_pack_cells(grid.lo), _pack_cells(grid.hi)], axis=1)
         chord_of, chords = _chord_rows(clip, idx)
         T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
         if len(rays) == 0:
@@ -122,38 +124,48 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
             bufs.append(b)
             return b
 
-        total = np.zeros((Mp, C), np.int64)
+        def release(bs):
+            for b in bs:
+                bufs.remove(b)
+                b.release()
+
         try:
             buf(disc, 4)
-            buf(box, 5)
             buf(chord_of, 6)
             buf(chords, 7)
             acc = buf(np.zeros(Mp * C * 2, np.uint32), 8)
-            prog["res"].value = tuple(int(x) for x in grid.res)
             prog["reach_min_cos"].value = float(reach_min_cos)
-            prog["n_disc"].value = Mp
-            chunk = max(1, min(budget // 16, budget // (4 * C)))
-            groups = max(1, int(limits.max_work_groups))
-            for s in range(0, len(rays), chunk):
-                rr, cc = rays[s:s + chunk], cid[s:s + chunk]
+            for s in range(0, len(rays), seg_chunk):
+                tp = time.perf_counter()
+                rr, cc = rays[s:s + seg_chunk], cid[s:s + seg_chunk]
                 sq = np.empty((len(rr), 4), np.float32)
                 sq[:, :3] = q64[rr] - shift
                 sq[:, 3] = -L[rr]
                 sd = np.empty((len(rr), 4), np.float32)
                 sd[:, :3] = d[rr]
                 sd[:, 3] = L[rr] * end_tolerance
-                cell_seg = np.searchsorted(cc, np.arange(ncell + 1)).astype(np.uint32)
-                seg = [buf(sq, 0), buf(sd, 1), buf(qall[rr], 2), buf(cell_seg, 3)]
-                for j0 in range(0, Mp, groups * local_size):
-                    prog["disc_offset"].value = j0
-                    prog.run(group_x=min(groups, (Mp - j0 + local_size - 1) // local_size))
-                ctx.finish()
-                w = np.frombuffer(acc.read(), dtype=np.uint32).reshape(Mp, C, 2).astype(np.uint64)
-                total += ((w[..., 1] << np.uint64(32)) | w[..., 0]).view(np.int64)
-                for b in seg:
-                    bufs.remove(b)
-                    b.release()
-            out[idx] = total.astype(np.float64) / scale[None, :]
+                # The work: every listing of a cell these segments end in, with the cell's segment range.
+                cells, first, count = np.unique(cc, return_index=True, return_counts=True)
+                per = grid.cell_count[cells]
+                kk = np.repeat(np.arange(len(cells)), per)
+                e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+                work = np.zeros((len(kk), 4), np.uint32)
+                work[:, 0] = grid.cell_discs[np.repeat(grid.cell_start[cells], per) + e]
+                work[:, 1] = first[kk]
+                work[:, 2] = count[kk]
+                T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
+                seg = [buf(sq, 0), buf(sd, 1), buf(qall[rr], 2)]
+                for w0 in range(0, len(work), work_chunk):
+                    wb = buf(work[w0:w0 + work_chunk], 3)
+                    nw = min(work_chunk, len(work) - w0)
+                    prog["n_work"].value = nw
+                    prog["work_offset"].value = 0
+                    prog.run(group_x=(nw + local_size - 1) // local_size)
+                    ctx.finish()
+                    release([wb])
+                release(seg)
+            words = np.frombuffer(acc.read(), dtype=np.uint32)
+            out[idx] = fixed_to_float(words, Mp, C, scale)
         except GPUUnavailable:
             raise
         except Exception as e:

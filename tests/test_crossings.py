@@ -257,7 +257,7 @@ def test_clipped_and_reaching_discs(synthetic):
     args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
     tri, hit, opq = S["scene"].triangles, S["tracer"].intersect, ~S["scene"].maybe_transparent
     reach = np.where(np.arange(M) % 3 == 1, 0.01, 0.0) * S["r"]
-    for inset, want in ((1e-3, True), (-1e-3, False)):
+    for inset, want in ((1e-3, True), (0.0, True), (-1e-3, False)):
         clip, on_floor, gap, gap2 = floor_edge_chords(S, inset)
         # Reaches past one edge (not two, at a corner), the centre well in.
         over = on_floor & (gap < S["r"]) & (gap > 0.2 * S["r"]) & (gap2 > S["r"] * 1.01)

@@ -437,3 +437,31 @@ def test_every_clip_chord_counts_as_the_reference(gc, mode):
     one = check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, clip=clip[:, :1], reach=reach),
                 *args, clip=clip[:, :1], reach=reach)[2]
     assert (brute < one - 1e-9).sum() > 20
+
+
+def test_compute_gather_of_flush_discs_matches_the_reference(gc):
+    """The end-point gather of flush discs (gpu/gather.py) within the float32 bounds of brute force, on the
+    Embree-traced scene of test_crossings.py, with clip chords and reach on some flush discs, and under a
+    storage-buffer limit that splits the flush discs into pages and the segments and work into chunks."""
+    import test_crossings as TC
+    from detp_bake.detp_addon import crossings as X
+
+    rng = np.random.default_rng(11)
+    scene, part, names = TC.synthetic_scene()
+    c, n, r, f, kind = TC.surface_discs(scene, part, names, rng, 600)
+    o, d, L, P, tracer = TC.trace_paths(scene, rng, 5000)
+    S = dict(c=c, r=r, part=part, f=f, names=names, kind=kind)
+    clip, on_floor, gap, _ = TC.floor_edge_chords(S, 1e-3)
+    reach = np.where(np.arange(len(r)) % 4 == 1, 0.02, 0.0) * r
+    flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect, opaque=~scene.maybe_transparent,
+                          clip=clip, reach=reach)
+    cut = (clip[..., 3] < 1e29).any(axis=1)
+    assert flush.sum() > 150 and (flush & cut & (gap < r)).sum() > 5 and (flush & (reach > 0)).any()
+    for lim in (None, {"max_ssbo_bytes": 1 << 13}):
+        T = {}
+        g = estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", mode="compute", reach=reach, clip=clip,
+                               flush=flush, timings=T, limits=lim)
+        # Traced segments start eps off the surfaces the discs lie on and end on them: many pairs sit within
+        # the float32 error model's band by construction, so the band may hold up to 6% of the power here.
+        check(g, o, d, L, P, c, n, r, reach=reach, clip=clip, max_amb_frac=0.06)
+        assert T["gather_pairs"] > 0 and (lim is None or T["gather_pages"] > 1)

@@ -207,7 +207,6 @@ def _chords(prep):
 def _normal_cones(grid, n, margin=1e-4):
     """Per cell (n_c, s_c): every disc listed in the cell has a normal within asin(s_c) of n_c, so a ray
     with d.n_c > s_c meets all of them from behind and can skip the cell's list (d.n_j > 0 for each).
-    An empty cell has s_c = -(its distance to the nearest listed cell) where the grid has the distance field.
 
     s_c is sin of the largest angle from n_c (2, never skip, past 90 degrees), plus ``margin`` so that
     float32 rounding of d.n_j near 0 cannot turn a skipped disc into a counted one.
@@ -216,11 +215,6 @@ def _normal_cones(grid, n, margin=1e-4):
     out = np.zeros((ncell, 4), np.float32)
     out[:, 3] = 2.0
     cnt = np.diff(grid.cell_start)
-    if grid.dist is not None:
-        # Empty cells carry -(Chebyshev distance to the nearest listed cell): the walk jumps over the block
-        # of empty cells around one at distance >= 2 (GridIndex's empty-space skipping).
-        empty = cnt == 0
-        out[empty, 3] = -grid.dist[empty].astype(np.float32)
     if len(grid.cell_discs) == 0:
         return out
     cell = np.repeat(np.arange(ncell), cnt)

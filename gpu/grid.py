@@ -29,19 +29,10 @@ def volume_cell_size(c, n, r, cells_per_disc=4.0):
     return (vol / max(1.0, len(c) * float(cells_per_disc))) ** (1.0 / 3.0)
 
 
-SKIP_MAX_CELLS = 1 << 21  # the empty-space distance field is built for grids up to this many cells
-
-
-def UniformGrid(c, n, r, cells_per_disc=4.0, max_res=256, cell_size=None, max_cells=MAX_CELLS, skip=True):
-    """A ``GridIndex`` of the discs with cubic cells of side ``cell_size`` (default: the volume rule).
-
-    ``skip``: with the empty-space distance field (``GridIndex.dist``) where the grid has at most
-    SKIP_MAX_CELLS cells (the field takes a few dilations of the whole grid), else without."""
+def UniformGrid(c, n, r, cells_per_disc=4.0, max_res=256, cell_size=None, max_cells=MAX_CELLS):
+    """A ``GridIndex`` of the discs with cubic cells of side ``cell_size`` (default: the volume rule)."""
     h = volume_cell_size(c, n, r, cells_per_disc) if cell_size is None else float(cell_size)
-    if skip:
-        _, _, cells = footprint(c, n, r, h, max_res, max_cells, stride=max(1, len(c) // 4096))
-        skip = cells <= SKIP_MAX_CELLS
-    return GridIndex(c, n, r, max_res=max_res, cell_size=h, skip=skip, max_cells=int(max_cells))
+    return GridIndex(c, n, r, max_res=max_res, cell_size=h, skip=False, max_cells=int(max_cells))
 
 
 def footprint(c, n, r, h, max_res=256, max_cells=MAX_CELLS, stride=1):

@@ -83,23 +83,6 @@ void main() {
         // Normal cone: every disc listed here faces away from the ray (d.n > 0): none can be crossed from
         // the front, so the list is skipped (the start of a segment leaving a surface, typically).
         vec4 cone = cell_cone[cid];
-        if (cone.w < -1.5) {
-            // An empty cell k >= 2 cells from the nearest listed one: the (2k-1)^3 block around it is empty.
-            // Jump to where the ray leaves the block, landing in the block's last cell on the ray (the
-            // CPU walk's empty-space skipping); skipped cells are in no disc's box, so neither the
-            // first-cell-of-the-run rule nor completeness changes.
-            int kk = int(-cone.w + 0.5);
-            vec3 face = vec3(cell + mix(ivec3(-kk + 1), ivec3(kk), greaterThan(stp, ivec3(0))));
-            vec3 ts = (face - p) * invd;
-            ts = mix(ts, vec3(1e30), equal(stp, ivec3(0)));
-            float sj = min(ts.x, min(ts.y, ts.z));
-            if (sj > s_end) break;
-            ivec3 land = ivec3(floor(p + sj * d));
-            land = clamp(land, cell - (kk - 1), cell + (kk - 1));
-            prev = cell;
-            cell = clamp(land, ivec3(0), res - 1);
-            continue;
-        }
         if (dot(d, cone.xyz) > cone.w) k1 = 0u;
         for (uint k = cell_start[cid]; k < k1; ++k) {
             vec4 nlo = cell_entry[k].nlo;

@@ -285,3 +285,98 @@ def test_bad_flush_argument_is_a_clear_error():
     with pytest.raises(EstimatorError, match="flush"):
         disc_flux(o, d, [1.0], [1.0], np.zeros((2, 3)), np.array([[0, 0, 1.0]] * 2), [0.1, 0.1],
                   flush=np.ones(2))
+
+
+# -- real bakes --------------------------------------------------------------------------------------------
+
+def _record(run):
+    """The arguments of the last disc_flux call of the bake ``run()`` makes (its last photon batch)."""
+    from detp_bake.detp_addon import estimate
+
+    calls = []
+    orig = estimate.disc_flux
+
+    def spy(*a, **k):
+        calls.append((a, dict(k)))
+        return orig(*a, **k)
+
+    estimate.disc_flux = spy
+    try:
+        run()
+    finally:
+        estimate.disc_flux = orig
+    return calls[-1]
+
+
+def _check_against_brute(call, n_sample, rng, min_flush_clipped=1):
+    """The bake's own flux call with the gather (CPU backend) against brute force on a sample of the discs:
+    every flush disc with a clip chord or next to a non-flush one, and a random share of the rest."""
+    (o, d, L, P, c, n, r), k = call
+    flush, clip, reach, tol = k["flush"], k["clip"], k["reach"], k["end_tolerance"]
+    assert flush is not None and flush.sum() > 0.3 * len(r)
+    cut = np.zeros(len(r), bool) if clip is None else (np.asarray(clip)[..., 3] < 1e29).any(axis=1)
+    assert (flush & cut).sum() >= min_flush_clipped  # the corner case is in the data
+    got = disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=tol, reach=reach, clip=clip, flush=flush)
+    risky = np.nonzero(flush & cut)[0]
+    rest = rng.choice(len(r), min(n_sample, len(r)), replace=False)
+    sel = np.unique(np.concatenate([risky[:n_sample], rest]))
+    ref = disc_flux(o, d, L, P, c[sel], n[sel], r[sel], backend="brute", end_tolerance=tol,
+                    reach=None if reach is None else reach[sel], clip=None if clip is None else clip[sel])
+    assert (ref[flush[sel], 0] > 0).sum() > 0.2 * flush[sel].sum()
+    assert_same(got[sel], ref)
+
+
+@pytest.fixture
+def bpy_scene(registered):
+    bpy = pytest.importorskip("bpy")
+    return bpy
+
+
+def test_real_bake_cornell_vertices_against_brute(bpy_scene):
+    """The demo Cornell box, vertex bake, 64 bounces (the reference's), clip and reach on, CPU backend."""
+    bpy = bpy_scene
+    import blender_util as U
+    from detp_bake.operators import bake_job
+    from detp_bake.operators.demo_scene import build_cornell_box
+
+    objs = build_cornell_box()
+    U.select_only(objs)
+    p = bpy.context.scene.detp
+    p.photons, p.max_bounces, p.backend = 4000, 64, "CPU"
+    job = bake_job.prepare(bpy.context)
+    call = _record(lambda: bake_job.run(job))
+    _check_against_brute(call, 1500, np.random.default_rng(3), min_flush_clipped=50)
+
+
+def test_real_bake_interior_vertices_against_brute(bpy_scene):
+    """The furniture room of bench/interiors.py (wardrobe, sofa, a table on legs), vertex bake, CPU backend."""
+    bpy = bpy_scene
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
+    import blender_util as U
+    import scenes as SC
+    from detp_bake.operators import bake_job
+
+    sc = SC.INTERIORS["furniture"]()
+    U.select_only(sc["baked"])
+    p = bpy.context.scene.detp
+    p.photons, p.max_bounces, p.backend = 4000, 8, "CPU"
+    job = bake_job.prepare(bpy.context)
+    call = _record(lambda: bake_job.run(job))
+    _check_against_brute(call, 1500, np.random.default_rng(4), min_flush_clipped=50)
+
+
+def test_real_bake_lightmap_texels_against_brute():
+    """The five-wall box of bench/lightmap_limits.py at 32^2 texels per wall (texel discs clipped at the
+    corners), shadow rays, engine bake on the CPU backend."""
+    import copy
+
+    from detp_bake.detp_addon.bake import BakeSettings, bake
+    from test_gpu_limits import box_lightmap
+
+    scene, meshes = box_lightmap(32, 20_000)
+    s = BakeSettings(photons=6000, backend="CPU", batch_size=3000, direct="shadow_rays")
+    call = _record(lambda: bake(scene, copy.deepcopy(meshes), s))
+    _check_against_brute(call, 1500, np.random.default_rng(5), min_flush_clipped=100)

@@ -5,8 +5,9 @@ allowed from the all-pairs reference is float64 summation order: 1e-9 of the lar
 test_estimate.py). Any pair the gather misses is a whole segment's power, far above that.
 
 - A synthetic scene traced by Embree (the bake's tracer): a floor with open edges, a block standing on it,
-  a tilted box (convex edges), a tessellated sphere (curved), a transparent sheet that photons pass at
-  random, a wall of two big triangles, and two coplanar quads that do not share their vertices. Discs on
+  a mat 1 cm above it (segments that stop short of the floor: what a reach carries on), a tilted box
+  (convex edges), a tessellated sphere (curved), a transparent sheet that photons pass at random, a wall of
+  two big triangles, and two coplanar quads that do not share their vertices. Discs on
   all of them, some tilted off their surface, some in the air. The classification is checked case by case,
   and the sum against brute force on traced photon paths (with bounces and passes through the sheet).
 - The premise: a disc that does not lie in its surface (near an open edge, tilted, in the air) marked flush
@@ -85,6 +86,7 @@ PARTS = {
     "wall": grid_quad([-1, 1, 0], [2, 0, 0], [0, 0, 1.5], 1),
     "seam_a": grid_quad([1.2, -1, 0], [0.5, 0, 0], [0, 2, 0], 4),
     "seam_b": grid_quad([1.7, -1, 0], [0.5, 0, 0], [0, 2, 0], 5),
+    "mat": grid_quad([-0.6, -0.6, 0.01], [0.5, 0, 0], [0, 0.5, 0], 2),  # 1 cm above the floor
 }
 
 
@@ -256,7 +258,10 @@ def test_clipped_and_reaching_discs(synthetic):
     M = len(S["r"])
     args = (S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"])
     tri, hit, opq = S["scene"].triangles, S["tracer"].intersect, ~S["scene"].maybe_transparent
-    reach = np.where(np.arange(M) % 3 == 1, 0.01, 0.0) * S["r"]
+    # A reach of 3 cm on floor discs under the mat (1 cm above the floor: segments ending on it count),
+    # 1% of r on every third disc.
+    under_mat = np.all(np.abs(S["c"][:, :2] + 0.35) < 0.2, axis=1) & (S["part"][S["f"]] == S["names"].index("floor"))
+    reach = np.where(under_mat, 0.03, np.where(np.arange(M) % 3 == 1, 0.01, 0.0) * S["r"])
     for inset, want in ((1e-3, True), (0.0, True), (-1e-3, False)):
         clip, on_floor, gap, gap2 = floor_edge_chords(S, inset)
         # Reaches past one edge (not two, at a corner), the centre well in.
@@ -268,6 +273,8 @@ def test_clipped_and_reaching_discs(synthetic):
         assert np.all(fl[over] == want), (inset, fl[over].sum(), over.sum())
         ref = disc_flux(*args, backend="brute", clip=clip, reach=reach)
         assert (ref[fl & (reach > 0), 0] > 0).sum() > 50
+        plain = disc_flux(*args, backend="brute", clip=clip)
+        assert np.abs(ref - plain)[fl & under_mat].sum() > 0  # the reach counts segments ending on the mat
         assert_same(disc_flux(*args, backend="cpu", clip=clip, reach=reach, flush=fl), ref)
     # Without the chord those discs reach past the edge: not flush.
     fl = X.flush_discs(S["c"], S["n"], S["r"], tri, hit, opaque=opq, reach=reach)

@@ -452,11 +452,21 @@ def test_compute_gather_of_flush_discs_matches_the_reference(gc):
     o, d, L, P, tracer = TC.trace_paths(scene, rng, 5000)
     S = dict(c=c, r=r, part=part, f=f, names=names, kind=kind)
     clip, on_floor, gap, _ = TC.floor_edge_chords(S, 1e-3)
-    reach = np.where(np.arange(len(r)) % 4 == 1, 0.02, 0.0) * r
+    # Floor discs clear of the edges get a chord through their middle (0.3 r off the centre, any direction):
+    # still flush, and the chord cuts a good part of their crossings.
+    mid = on_floor & (gap > r * 1.01)
+    ang = rng.uniform(0, 2 * np.pi, mid.sum())
+    clip[mid, 0] = np.stack([np.cos(ang), np.sin(ang), 0 * ang, 0.3 * r[mid]], axis=1)
+    # A reach of 3 cm on floor discs under the mat (1 cm above the floor): segments ending on the mat count.
+    under_mat = on_floor & np.all(np.abs(c[:, :2] + 0.35) < 0.2, axis=1)
+    reach = np.where(under_mat, 0.03, 0.0)
+    assert np.abs(estimate.disc_flux(o, d, L, P, c, n, r, backend="brute", reach=reach)
+                  - estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"))[under_mat].sum() > 0
     flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect, opaque=~scene.maybe_transparent,
                           clip=clip, reach=reach)
     cut = (clip[..., 3] < 1e29).any(axis=1)
-    assert flush.sum() > 150 and (flush & cut & (gap < r)).sum() > 5 and (flush & (reach > 0)).any()
+    assert flush.sum() > 150 and (flush & cut & (gap < r)).sum() > 5 and (flush & (reach > 0)).sum() > 3
+    assert (flush & mid).sum() > 30
     for lim in (None, {"max_ssbo_bytes": 1 << 13}):
         T = {}
         g = estimate.disc_flux(o, d, L, P, c, n, r, backend="gpu", mode="compute", reach=reach, clip=clip,

@@ -2,40 +2,47 @@
 """Flush discs and the end-point gather: an estimate whose cost follows the crossings (issue 13).
 
 A photon segment stops at the first surface it meets. So a disc that lies *in* an opaque surface (the
-surface covers the whole disc, in the disc's own plane) can only be crossed where a segment ends: a
-segment that crossed it in the middle would have passed through the surface. For such a disc, a *flush*
-disc, the crossing predicate of ``estimate.py`` needs to be tested only against the segments whose end
-point lies on it, which a grid over the discs finds by looking up one cell per segment (``end_gather``),
-instead of walking the grid from the segment's start to its end. Every other disc (open and convex edges,
-curved surfaces, clipped discs at corners, discs with a reach, discs on transparent faces) stays on the
+surface covers the whole disc, or the part of it its clip chords keep, in the disc's own plane) can only
+be crossed where a segment ends: a segment that crossed it in the middle would have passed through the
+surface. For such a *flush* disc the crossing predicate of ``estimate.py`` needs testing only against the
+segments whose end point lies on it, which a grid over the discs finds by looking up one cell per segment
+(``end_gather``), instead of walking the grid from the segment's start to its end. Every other disc (open
+and convex edges, curved surfaces, discs on transparent faces, discs off their surface) stays on the
 walk. The predicate itself is unchanged, so the sum is the same: exact against brute force, as long as
 the classification is right.
 
-``flush_discs`` classifies, from the scene's triangles and a closest-hit query. A disc (c, n, r) is flush
-when all of these hold:
+``flush_discs`` classifies, from the scene's triangles and a closest-hit query. A disc (c, n, r, clip
+chords) is flush when all of these hold:
 
-- it has no clip chord and no reach, and r > 0;
-- a probe ray down its normal at c (or at one of four points 1e-4 r around it) hits an opaque triangle
-  of a *flat patch*: the triangles joined across edges that exactly two opaque triangles share, with
-  normals within about 0.08 degrees (|n1.n2| >= JOIN_COS);
+- r > 0 and a probe ray down its normal at c (or at one of four points PROBE_OFFSET r around it, for a ray
+  that slips between triangles at a vertex) hits an opaque triangle of a *flat patch*: the triangles joined
+  across edges that exactly two opaque triangles share, with normals within about 0.08 degrees
+  (|n1.n2| >= JOIN_COS); with chords, the probe point is on their kept side;
 - the patch is flat and the disc lies in it: the patch's vertices off its fitted plane, plus the disc
   centre off that plane, plus r sin(angle between the disc's and the patch's normals), plus the float32
   rounding of the tracer's copy of the vertices, is at most ``plane_tolerance`` (PLANE_TOL times the
   size of the discs' box);
-- no boundary edge of the patch (an edge of one of its triangles that is not such a joined pair: an open
+- no *border edge* of the patch (an edge of one of its triangles that is not such a joined pair: an open
   edge, a convex or concave fold, a crease, a seam to a transparent face, a non-manifold edge, an edge
-  between unwelded vertices) comes within r (1 + 1e-6) + the probe offset + the tolerance of c. The disc is
-  connected, contains a point of the patch and meets none of its boundary, so it lies inside the patch.
+  between unwelded vertices) comes within r (1 + 1e-6) + the probe offset + the tolerance of c, counting
+  only the part of each edge on the kept side of the chords. The kept part of the disc is convex, holds a
+  point of the patch and meets none of its border, so it lies inside the patch.
+  A chord along the patch's own border (a floor cut at the foot of the wall standing on its edge, as at
+  every concave corner of a room) leaves that border on the chord line within rounding, so edge pieces
+  are cut CHORD_SLACK tolerances inside the chords: such a border does not count.
+
+A reach (concave carry-on) does not stop a disc being flush: the gather grows the disc's box by its reach
+/ REACH_MIN_COS and tests the full predicate, reach included, as the walk does.
 
 What is left to rounding: a segment that crosses a flush disc at p ends at q = p + (L - t) d. The tracer
 puts q on the surface within float32 rounding, the surface is within the tolerance of the disc's plane, so
 |L - t| <= tolerance / |d.n| + rounding; on the other side the predicate allows t up to L (1 +
 end_tolerance). The gather therefore grows every flush disc's box by ``gather_pad`` = plane_tolerance /
 GATHER_MIN_COS + end_tolerance max(L): exact for every crossing steeper than GATHER_MIN_COS (1e-2) to the
-surface. A crossing more grazing than that *and* within the rounding of the rim could in principle be
-missed; none was in the recorded bakes (tests/test_crossings.py). A tracer that lets a ray through a
-shared edge (Embree is not watertight) would make a mid-disc crossing of a flush disc: none was seen there
-either, and the test on recorded segments would show it.
+surface. A crossing more grazing than that *and* within the rounding of the rim, or one through the
+CHORD_SLACK sliver along a chord, could in principle be missed; a tracer that lets a ray through a shared
+edge (Embree is not watertight) would make a mid-disc crossing of a flush disc. None was seen on the
+recorded bakes (tests/test_crossings.py), which would show them.
 """
 from __future__ import annotations
 

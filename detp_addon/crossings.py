@@ -38,9 +38,10 @@ What is left to rounding: a segment that crosses a flush disc at p ends at q = p
 puts q on the surface within float32 rounding, the surface is within the tolerance of the disc's plane, so
 |L - t| <= tolerance / |d.n| + rounding; on the other side the predicate allows t up to L (1 +
 end_tolerance). The gather therefore grows every flush disc's box by ``gather_pad`` = plane_tolerance /
-GATHER_MIN_COS + end_tolerance max(L): exact for every crossing steeper than GATHER_MIN_COS (1e-2) to the
-surface. A crossing more grazing than that *and* within the rounding of the rim, or one through the
-CHORD_SLACK sliver along a chord, could in principle be missed; a tracer that lets a ray through a shared
+GATHER_MIN_COS + end_tolerance max(L), L over the segments that end near the discs at all
+(``segments_pad``): exact for every crossing steeper than GATHER_MIN_COS (1e-2) to the surface. A
+crossing more grazing than that *and* within the rounding of the rim, or one through the CHORD_SLACK
+sliver along a chord, could in principle be missed; a tracer that lets a ray through a shared
 edge (Embree is not watertight) would make a mid-disc crossing of a flush disc. None was seen on the
 recorded bakes (tests/test_crossings.py), which would show them.
 """
@@ -75,6 +76,20 @@ def plane_tolerance(c, n, r):
 def gather_pad(c, n, r, L_max, end_tolerance):
     """The slack of the end-point gather (see the module doc)."""
     return plane_tolerance(c, n, r) / GATHER_MIN_COS + float(end_tolerance) * float(L_max)
+
+
+def segments_pad(o, d, L, c, n, r, end_tolerance, reach=None):
+    """``gather_pad`` for these segments: only those that end within the slack of the discs' box can meet a
+    flush disc at their end, so the longest of those sets it (not an escaping photon's long last segment,
+    which would grow every disc's box, and change from batch to batch)."""
+    if len(L) == 0:
+        return gather_pad(c, n, r, 0.0, end_tolerance)
+    pad0 = gather_pad(c, n, r, L.max(), end_tolerance)
+    grow = pad0 + (0.0 if reach is None or len(reach) == 0 else float(np.max(reach)) / REACH_MIN_COS)
+    lo, hi = disc_box(c, n, r)
+    q = o + L[:, None] * d
+    near = np.all((q >= lo - grow) & (q <= hi + grow), axis=1)
+    return gather_pad(c, n, r, float(L[near].max()) if near.any() else 0.0, end_tolerance)
 
 
 # -- flat patches of the scene -------------------------------------------------------------------------
@@ -326,6 +341,7 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
 
 GATHER_CELL = 0.75   # cell side, in median disc radii
 CACHE_BYTES = 1 << 30  # host memory for the gather grids kept between photon batches
+BUILDS = 0  # gather grids built (a count for the benchmarks)
 _CACHE: dict = {}
 
 
@@ -343,6 +359,8 @@ def _gather_grid(c, n, r, pad, reach=None):
     cell = GATHER_CELL * float(np.median(r)) + 2 * pad_b
     grow = pad_b if reach is None else pad_b + reach / REACH_MIN_COS
     grid = GridIndex(c, n, r, cell_size=cell, skip=False, box_pad=grow, max_res=1024, max_cells=1 << 24)
+    global BUILDS
+    BUILDS += 1
     size = lambda g: g.cell_discs.nbytes + g.cell_start.nbytes + g.cell_count.nbytes  # noqa: E731
     _CACHE.pop(key, None)
     while _CACHE and sum(size(v[1]) for v in _CACHE.values()) + size(grid) > CACHE_BYTES:
@@ -371,7 +389,7 @@ def end_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, chu
     if M == 0 or len(o) == 0:
         return out
     if pad is None:
-        pad = gather_pad(c, n, r, L.max(), end_tolerance)
+        pad = segments_pad(o, d, L, c, n, r, end_tolerance, reach)
     grid = _gather_grid(c, n, r, pad, reach)
     q = o + L[:, None] * d
     cid = end_cells(grid, q)

@@ -84,8 +84,10 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
     budget = int(BUDGET * int(limits.max_ssbo_bytes))
     local_size = int(max(1, min(int(local_size), limits.max_local_size)))
     t0 = time.perf_counter()
-    pad = X.gather_pad(c, n, r, L.max(), end_tolerance)
+    pad = X.segments_pad(o, d, L, c, n, r, end_tolerance, reach)
+    b0 = X.BUILDS
     pages = _pages(c, n, r, reach, clip, pad, budget, C)
+    T["gather_grid_builds"] = T.get("gather_grid_builds", 0) + X.BUILDS - b0
     q64 = o + L[:, None] * d
     qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0

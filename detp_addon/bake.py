@@ -20,6 +20,7 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
+from .crossings import flush_discs
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
@@ -44,6 +45,7 @@ class BakeSettings:
     batch_size: int = 1 << 17
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
     clip: bool = True  # clip discs against nearby walls (see clipping.py)
+    flush_gather: bool = True  # flush discs' crossings by the end-point gather (crossings.py); False: all walked
     recentre: bool = True  # a cut disc's value moved from its centroid to its centre (clipping.recentre)
     quality: float = 0.0  # > 0: trace until the expected relative RMSE from noise is at most this
     time_budget: float = 0.0  # > 0: trace until this many seconds have gone (with quality: whichever first)
@@ -366,6 +368,16 @@ def stage_clip(tracer, targets: Targets, inward, log):
     return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area
 
 
+def stage_flush(tracer, targets: Targets, log) -> Targets:
+    """Mark the discs that lie in a flat opaque surface (crossings.flush_discs): the estimate takes their
+    crossings from the segments that end on them (the end-point gather), the others' by the walk."""
+    scene = tracer.scene
+    flush = flush_discs(targets.centers, targets.normals, targets.radii, scene.triangles, tracer.intersect,
+                        opaque=~scene.maybe_transparent, reach=targets.reach, clip=targets.clip)
+    log(f"{int(flush.sum()):,} discs flush with their surface (end-point gather)")
+    return dataclasses.replace(targets, flush=flush if flush.any() else None)
+
+
 def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Direct:
     """Direct light of the shadow-rayed lights at the disc centres (direct.py)."""
     side = own_side(inward, targets.radii)
@@ -561,6 +573,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     area = targets.area
     if settings.clip:
         targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
+    if settings.flush_gather:
+        targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
     if shadowed:
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)

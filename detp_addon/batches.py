@@ -97,6 +97,7 @@ class Targets:
     radii: np.ndarray  # (M,)
     reach: np.ndarray | None = None  # (M,) concave carry-on distance (estimate.py), or None
     clip: np.ndarray | None = None  # (M, 4) or (M, K, 4) clip chords (clipping.py), or None
+    flush: np.ndarray | None = None  # (M,) bool: discs whose crossings the end-point gather finds (crossings.py)
 
     def __len__(self):
         return len(self.radii)

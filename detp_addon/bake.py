@@ -59,6 +59,10 @@ class BakeSettings:
     # The extension's setting (scene.detp.direct) defaults to shadow rays.
     direct: str = "photons"
     direct_samples: int = 16  # shadow rays per disc and area light (or sun with an angle)
+    # Photon batches on a Dask cluster (distributed.py): a LocalCluster of this many worker processes, or
+    # the running cluster whose scheduler is at this address (tcp://HOST:8786). Neither: in process.
+    cluster_workers: int = 0
+    scheduler: str = ""
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -81,6 +85,10 @@ class BakeSettings:
             raise ValueError("direct_samples must be >= 1")
         if self.quality < 0 or self.time_budget < 0:
             raise ValueError("quality and time budget must be >= 0 (0 = off)")
+        if int(self.cluster_workers) < 0:
+            raise ValueError(f"cluster workers must be >= 0 (0 = in process), not {self.cluster_workers}")
+        if int(self.cluster_workers) > 0 and str(self.scheduler).strip():
+            raise ValueError("a distributed bake takes local cluster workers or a scheduler's address, not both")
 
 
 @dataclass
@@ -100,6 +108,7 @@ class BakeReport:
     light_weights: list | None = None
     radius_scale: float = 1.0  # the automatic radius' scale over the mesh spacing that was used
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
+    distributed: dict | None = None  # a cluster's bake: ClusterBatches.info(); None in process
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -119,6 +128,7 @@ class BakeReport:
             "light_weights": self.light_weights,
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
+            "distributed": self.distributed,
         }
 
 
@@ -364,33 +374,46 @@ def fixed_pass(tracer, runner, targets, area, weights, direct: Direct, settings,
     return Photons(flux, n, flux.emitted, err, "photons", noise_k2)
 
 
+def open_estimate(total: BatchFlux, k: int, area, direct: Direct, qmc: bool):
+    """The open-ended bake's estimate from the sum of its first k runs: (acc, noise_k2, expected error).
+
+    The estimate after k runs is their mean, and the sum of squared powers of that mean is the runs' sum
+    over k^2; with QMC photons the noise factor comes from the runs' spread (alt is each run's channel-mean
+    flux, all of batch index 0, summed; sq their squares). A cluster runs this where the sum is
+    (open_numbers), so the client's stop rule reads the same number it would in process.
+    """
+    acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
+    noise_k2 = 1.0
+    if qmc and k > 1:
+        s1, s2 = total.alt, total.sq
+        noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3], area)
+    acc[:, 3] *= noise_k2
+    return acc, noise_k2, expected_error(direct.added_to(acc), area)
+
+
+def open_numbers(total: BatchFlux, k: int, ctx: dict) -> float:
+    """open_estimate's expected error, from the per-disc inputs in ``ctx`` (area, direct_flux, direct_var,
+    qmc): what a cluster's worker sends the stop rule instead of the sum."""
+    return float(open_estimate(total, int(k), ctx["area"], Direct(ctx["direct_flux"], ctx["direct_var"]),
+                               bool(ctx["qmc"]))[2])
+
+
 def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log,
               warnings) -> Photons:
     """Independent runs of one batch each (streams 1, 2, ...) until the expected error is at most
     ``quality``, ``time_budget`` seconds have gone, or the next run would pass ``max_photons``.
 
-    The estimate after k runs is their mean, and the sum of squared powers of that mean is the runs' sum
-    over k^2; with QMC photons the noise factor comes from the runs' spread. The stop rule reads only the
-    runs' sum (FluxSum, the same tree as a cluster's reduction).
+    The stop rule reads only the runs' sum (FluxSum, the same tree as a cluster's reduction) through
+    open_estimate. A runner with ``runs`` (a cluster's) keeps the sum where it is computed and feeds the
+    rule open_numbers of it.
     """
     B = int(settings.batch_size)
     qmc = settings.sampler == "qmc"
-    runs = FluxSum()
     t_start = time.perf_counter()
-    k = 0
-    while True:
-        runs.add(k, runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc))
-        k += 1
-        total = runs.total()
-        acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
-        noise_k2 = 1.0
-        if qmc and k > 1:
-            # Runs are independent QMC estimates: the variance of their mean from their spread (alt is
-            # each run's channel-mean flux, all of batch index 0, summed).
-            s1, s2 = total.alt, total.sq
-            noise_k2 = noise_scale(np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1)), acc[:, 3], area)
-        acc[:, 3] *= noise_k2
-        err = expected_error(direct.added_to(acc), area)
+    ended = []
+
+    def rule(k, err):
+        """After k runs with expected error err: True to stop (the reason in ``ended``)."""
         elapsed = time.perf_counter() - t_start
         log(f"  {k * B:,} photons: expected error {err:.2%}")
         if progress is not None:
@@ -398,14 +421,30 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
                   (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
             progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
         if settings.quality > 0 and err <= settings.quality:
-            stop = "quality"
-            break
-        if settings.time_budget > 0 and elapsed >= settings.time_budget:
-            stop = "time budget"
-            break
-        if (k + 1) * B > settings.max_photons:
-            stop = "photon cap"
-            break
+            ended.append("quality")
+        elif settings.time_budget > 0 and elapsed >= settings.time_budget:
+            ended.append("time budget")
+        elif (k + 1) * B > settings.max_photons:
+            ended.append("photon cap")
+        return bool(ended)
+
+    if hasattr(runner, "runs"):
+        ctx = {"area": area, "direct_flux": direct.flux, "direct_var": direct.var, "qmc": qmc}
+        total, k = runner.runs(targets, lambda j: tracer.plan(B, B, j + 1, weights), lambda j, err: rule(j + 1, err),
+                               ctx, k_max=max(1, int(settings.max_photons) // B))
+        if not ended:
+            ended.append("photon cap")
+    else:
+        runs = FluxSum()
+        k = 0
+        while True:
+            runs.add(k, runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc))
+            k += 1
+            total = runs.total()
+            if rule(k, open_estimate(total, k, area, direct, qmc)[2]):
+                break
+    acc, noise_k2, err = open_estimate(total, k, area, direct, qmc)
+    stop = ended[0]
     if stop != "quality" and settings.quality > 0:
         warnings.append(f"stopped at the {stop} with an expected error of {err:.2%} "
                         f"(asked for {settings.quality:.2%})")
@@ -453,10 +492,15 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
     ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
-    in this process).
+    in this process; with ``settings.cluster_workers`` or ``settings.scheduler``, distributed.ClusterBatches
+    on a Dask cluster, through distributed.bake_on_cluster).
     """
     settings = settings or BakeSettings()
     settings.validate()
+    if runner is None and (int(settings.cluster_workers) > 0 or str(settings.scheduler).strip()):
+        from .distributed import bake_on_cluster  # (dask is imported there, and only for these bakes)
+
+        return bake_on_cluster(scene, meshes, settings, progress=progress, should_cancel=should_cancel, log=log)
     st = _Stages(progress, should_cancel, log)
     log = st.log
 

@@ -87,10 +87,29 @@ def _disc_from(prefix, m, arrays) -> DiscSet:
                    arrays.get(f"{prefix}_neighbours"))
 
 
-# -- the job: scene, targets, settings ----------------------------------------
-def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
+# -- the scene alone (also what a distributed bake sends its workers) -----------
+def scene_to_arrays(scene: Scene) -> tuple[dict, dict]:
+    """(meta, arrays): the scene as JSON-able fields and plain arrays; ``scene_from_arrays`` reverses it."""
     arrays = {"triangles": scene.triangles, "albedo": scene.albedo, "emission": scene.emission,
               "world": scene.world, "transparency": scene.transparency}
+    meta = {"lights": [_light_to_dict(L) for L in scene.lights]}
+    if scene.surfaces is not None:
+        smeta, sarrays = scene.surfaces.to_arrays()
+        meta["surfaces"] = smeta
+        arrays.update(sarrays)
+    return meta, arrays
+
+
+def scene_from_arrays(meta: dict, a: dict) -> Scene:
+    surfaces = Surfaces.from_arrays(meta["surfaces"], a) if "surfaces" in meta else None
+    return Scene(a["triangles"], a["albedo"], a["emission"],
+                 lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"],
+                 transparency=a.get("transparency"), surfaces=surfaces)
+
+
+# -- the job: scene, targets, settings ----------------------------------------
+def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
+    smeta, arrays = scene_to_arrays(scene)
     targets = []
     for i, m in enumerate(meshes):
         if isinstance(m, DiscSet):
@@ -101,22 +120,15 @@ def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
             if m.corner_albedo is not None:
                 arrays[f"t{i}_corner_albedo"] = np.asarray(m.corner_albedo)
             targets.append({"kind": "mesh", "name": m.name})
-    meta = {"format": FORMAT, "lights": [_light_to_dict(L) for L in scene.lights], "targets": targets,
+    meta = {"format": FORMAT, **smeta, "targets": targets,
             "settings": {k: _jsonable(v) for k, v in dataclasses.asdict(settings).items()}}
-    if scene.surfaces is not None:
-        smeta, sarrays = scene.surfaces.to_arrays()
-        meta["surfaces"] = smeta
-        arrays.update(sarrays)
     _save(path, meta, arrays)
 
 
 def load_job(path):
     """Return (scene, meshes, settings) as save_job got them."""
     meta, a = _load(path)
-    surfaces = Surfaces.from_arrays(meta["surfaces"], a) if "surfaces" in meta else None
-    scene = Scene(a["triangles"], a["albedo"], a["emission"],
-                  lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"],
-                  transparency=a.get("transparency"), surfaces=surfaces)
+    scene = scene_from_arrays(meta, a)
     meshes = []
     for i, t in enumerate(meta["targets"]):
         if t["kind"] == "discs":
@@ -141,7 +153,8 @@ def save_report(path, report: BakeReport):
             "segments": int(report.segments), "backend": report.backend, "renderer": report.renderer,
             "warnings": list(report.warnings),
             "expected_error": None if not np.isfinite(report.expected_error) else float(report.expected_error),
-            "stop_reason": report.stop_reason, "light_weights": report.light_weights}
+            "stop_reason": report.stop_reason, "light_weights": report.light_weights,
+            "distributed": report.distributed}
     _save(path, meta, arrays)
 
 
@@ -153,4 +166,5 @@ def load_report(path) -> BakeReport:
                       meta["timings"], meta["photons"], meta["segments"], meta["backend"], meta["renderer"],
                       a["emitted_power"], meta["warnings"],
                       float("nan") if meta.get("expected_error") is None else meta["expected_error"],
-                      meta.get("stop_reason", "photons"), meta.get("light_weights"))
+                      meta.get("stop_reason", "photons"), meta.get("light_weights"),
+                      distributed=meta.get("distributed"))

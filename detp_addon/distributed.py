@@ -128,9 +128,15 @@ class Cluster:
         self.probes: dict = {}
 
     @classmethod
-    def open(cls, workers: int = 0, scheduler: str = "", *, log=None, connect_timeout=CONNECT_TIMEOUT_S,
-             start_timeout=START_TIMEOUT_S, probe_timeout=PROBE_TIMEOUT_S) -> "Cluster":
+    def open(cls, workers: int = 0, scheduler: str = "", *, log=None, connect_timeout=None, start_timeout=None,
+             probe_timeout=None) -> "Cluster":
+        """Start (``workers``) or reach (``scheduler``) the cluster and check its workers; ClusterError
+        saying what is wrong otherwise. Timeouts (seconds): the module's CONNECT_TIMEOUT_S, START_TIMEOUT_S
+        and PROBE_TIMEOUT_S unless given."""
         log = log or (lambda s: None)
+        connect_timeout = CONNECT_TIMEOUT_S if connect_timeout is None else float(connect_timeout)
+        start_timeout = START_TIMEOUT_S if start_timeout is None else float(start_timeout)
+        probe_timeout = PROBE_TIMEOUT_S if probe_timeout is None else float(probe_timeout)
         workers, scheduler = int(workers or 0), (scheduler or "").strip()
         if workers and scheduler:
             raise ClusterError("a distributed bake takes either a number of local workers or a scheduler's "
@@ -194,10 +200,11 @@ class Cluster:
     def workers(self) -> list[str]:
         return sorted(self.client.scheduler_info(n_workers=-1)["workers"])
 
-    def check_workers(self, timeout=PROBE_TIMEOUT_S):
+    def check_workers(self, timeout=None):
         """Run w_probe on every worker; ClusterError naming the first one that lacks a dependency or runs
         other code. Differences that may only change the last bits (numpy versions) are warnings."""
         dd = _distributed()
+        timeout = PROBE_TIMEOUT_S if timeout is None else float(timeout)
         addrs = self.workers
         futs = {a: self.client.submit(_CALL, _PKG, _ROOT, "w_probe", key=f"detp-probe-{uuid.uuid4().hex}",
                                       workers=[a], allow_other_workers=False, pure=False) for a in addrs}
@@ -215,6 +222,8 @@ class Cluster:
                 raise ClusterError(f"Dask worker {a} cannot run the bake: {msg.partition(': ')[2] or msg}")
             p = f.result()
             self.probes[a] = p
+            if "missing" in p:
+                raise ClusterError(f"Dask worker {a} cannot run the bake: {p['missing']}")
             if p["digest"] != here["digest"]:
                 raise ClusterError(f"Dask worker {a} runs other detp_bake code than this machine (source digest "
                                    f"{p['digest']} against {here['digest']}, at {p['root']}): install the same "
@@ -244,7 +253,7 @@ def _start_local(dd, workers, timeout):
     import logging
 
     return dd.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR, timeout=timeout)
+                           dashboard_address=":0", silence_logs=logging.ERROR, timeout=timeout)
 
 
 def _nbytes(obj) -> int:
@@ -541,7 +550,7 @@ class ClusterBatches:
                 "backends": dict(sorted(self.backends.items())),
                 "bytes_sent": int(self.bytes_sent), "bytes_received": int(self.bytes_received),
                 "bytes_between_workers": max(0, self._worker_bytes() - self._moved0),
-                "tasks": int(self.n_tasks), **{k: round(v, 4) for k, v in self.timings.items()}}
+                "tasks": int(self.n_tasks), "sums": int(self.n_sums), **{k: round(v, 4) for k, v in self.timings.items()}}
 
     def close(self):
         for f in (self.scene_f, None if self._targets is None else self._targets[1]):
@@ -699,7 +708,7 @@ def w_stop(packed, k, ctx):
 
 
 def w_probe() -> dict:
-    """This process's versions of what a bake needs; ImportError naming a missing one."""
+    """This process's versions of what a bake needs, or under "missing" the first that does not import."""
     import sys
 
     out = {"python": sys.version.split()[0], "root": _ROOT, "digest": code_digest(), "address": _address()}
@@ -707,7 +716,8 @@ def w_probe() -> dict:
         try:
             mod = __import__(name)
         except Exception as exc:  # noqa: BLE001
-            raise ImportError(f"{name} is missing ({type(exc).__name__}: {exc}); install the project's "
-                              f"requirements on this worker") from None
+            out["missing"] = (f"{name} is missing ({type(exc).__name__}: {exc}); install the project's "
+                              "requirements on this worker")
+            break
         out[name] = getattr(mod, "__version__", "?")
     return out

@@ -47,6 +47,20 @@ class BakeJob:
     created_uv_done: list = field(default_factory=list)  # created_uv, once the bake has been written
 
 
+# The command line's --workers / --scheduler (cli.py): they win over the preferences in this process.
+CLUSTER_OVERRIDE: dict = {}
+
+
+def cluster_from(prefs) -> dict:
+    """The distributed bake the preferences (or the command line) ask for: BakeSettings' cluster_workers and
+    scheduler; a scheduler's address wins over local workers."""
+    if CLUSTER_OVERRIDE:
+        return dict(CLUSTER_OVERRIDE)
+    scheduler = str(getattr(prefs, "scheduler", "") or "").strip()
+    return {"cluster_workers": 0 if scheduler else int(getattr(prefs, "cluster_workers", 0) or 0),
+            "scheduler": scheduler}
+
+
 def settings_from(props, prefs=None) -> BakeSettings:
     """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed)."""
     from .preferences import batch_size_for, get_prefs
@@ -60,7 +74,7 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
-                        else 50_000_000)
+                        else 50_000_000, **cluster_from(prefs))
 
 
 def prepare(context, objects=None) -> BakeJob:

@@ -50,6 +50,14 @@ def _parser():
         sp.add_argument("--output-dir", dest="output_dir",
                         help="folder for the OpenEXR lightmaps (default //detp_bake/ next to the .blend)")
         sp.add_argument("--json", dest="json_path", help="write the bake's timings and figures to this JSON file")
+        cluster = sp.add_mutually_exclusive_group()
+        cluster.add_argument("--workers", type=int, metavar="N",
+                             help="trace the photon batches on a local Dask cluster of N worker processes "
+                                  "(needs dask and distributed; default: in this process)")
+        cluster.add_argument("--scheduler", metavar="ADDRESS",
+                             help="trace the photon batches on the running Dask cluster whose scheduler is at "
+                                  "ADDRESS (tcp://HOST:8786: `dask scheduler`, and `dask worker ADDRESS` on each "
+                                  "machine)")
 
     b = sub.add_parser("bake", help="bake the mesh objects of a .blend and save the result")
     b.add_argument("input", help="the .blend to bake")
@@ -82,6 +90,17 @@ def _apply_options(props, args):
     out_dir = getattr(args, "output_dir", None)
     if out_dir:
         props.output_dir = os.path.abspath(out_dir) + os.sep
+    _apply_cluster(args)
+
+
+def _apply_cluster(args):
+    """--workers / --scheduler win over the preferences for the bakes of this process."""
+    from .bake_job import CLUSTER_OVERRIDE
+
+    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
+    if workers is not None or scheduler is not None:
+        CLUSTER_OVERRIDE.clear()
+        CLUSTER_OVERRIDE.update(cluster_workers=int(workers or 0), scheduler=(scheduler or "").strip())
 
 
 def _select(bpy, objects):

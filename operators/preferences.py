@@ -25,7 +25,8 @@ BYTES_PER_SEGMENT = 100
 SEGMENTS_PER_PHOTON = 4
 MIN_BATCH = 1024
 
-DEFAULTS = {"default_backend": "GPU", "memory_mb": 50, "workers": 1, "gpu_info": ""}
+DEFAULTS = {"default_backend": "GPU", "memory_mb": 50, "workers": 1, "gpu_info": "", "cluster_workers": 0,
+            "scheduler": ""}
 
 
 def batch_size_for(memory_mb) -> int:
@@ -57,6 +58,13 @@ class DETPPreferences(bpy.types.AddonPreferences):
     workers: IntProperty(name="Worker Processes", default=DEFAULTS["workers"], min=0, max=1,
                          description="1: bakes started from the UI run in a worker process, Blender stays "
                                      "responsive and Esc cancels; 0: they run inside Blender and block it")
+    cluster_workers: IntProperty(name="Cluster Workers", default=DEFAULTS["cluster_workers"], min=0, soft_max=64,
+                                 description="Trace the photon batches on a local Dask cluster of this many worker "
+                                             "processes (0: in the bake's own process). Needs dask and "
+                                             "distributed; the bake is the same, bit for bit")
+    scheduler: StringProperty(name="Dask Scheduler", default=DEFAULTS["scheduler"],
+                              description="Address of a running Dask scheduler (tcp://HOST:8786) whose workers "
+                                          "trace the photon batches; wins over Cluster Workers. Empty: none")
     gpu_info: StringProperty(name="GPU", default="", options={"SKIP_SAVE"},
                              description="What the last GPU check found")
 
@@ -71,6 +79,8 @@ class DETPPreferences(bpy.types.AddonPreferences):
         sub.enabled = False
         sub.label(text=f"{batch_size_for(self.memory_mb):,} photons per batch")
         col.prop(self, "workers")
+        col.prop(self, "cluster_workers")
+        col.prop(self, "scheduler")
         row = layout.row()
         row.operator(DETP_OT_check_gpu.bl_idname, icon="SHADING_RENDERED")
         if self.gpu_info:

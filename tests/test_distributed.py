@@ -1,0 +1,249 @@
+"""The distributed bake (detp_addon/distributed.py): photon batches on a Dask cluster.
+
+Every comparison here is exact (bits), not statistical: a cluster runs the same batches (batch i depends on
+(seed, stream, i) only) and adds them in the same tree as the in-process bake, so any difference at all is a
+bug. One LocalCluster of 3 worker processes on loopback serves the file (started once: ~3 s); the scene is
+a small lit room (2 lights: the pilot split runs, shadow rays, clipped discs) and a few dozen batches.
+"""
+import dataclasses
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from detp_bake.detp_addon import distributed as D  # noqa: E402
+from detp_bake.detp_addon.bake import BakeSettings, bake  # noqa: E402
+from detp_bake.detp_addon.photons import Cancelled  # noqa: E402
+from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene  # noqa: E402
+
+from test_engine import _plane_mesh, box_triangles  # noqa: E402
+
+
+def _room():
+    """A floor (the baked mesh, 24 x 24 quads) in a closed grey box, a point and an area light."""
+    tris, mesh = _plane_mesh(n=24, size=2.0, albedo=(0.6, 0.5, 0.4))
+    box = box_triangles(-1.2, 1.2) + np.array([0, 0, 1.15])
+    alltris = np.concatenate([tris, box])
+    albedo = np.concatenate([np.tile([0.6, 0.5, 0.4], (len(tris), 1)), np.full((len(box), 3), 0.7)])
+    lights = [PointLight(np.array([0.3, 0, 1.0]), np.array([30.0] * 3)),
+              AreaLight(np.array([0, 0, 2.2]), np.array([0.3, 0, 0]), np.array([0, 0.3, 0]),
+                        np.array([0, 0, -1.0]), np.array([20.0] * 3))]
+    return Scene(alltris, albedo, np.zeros((len(alltris), 3)), lights=lights), mesh
+
+
+SETTINGS = BakeSettings(photons=40_000, backend="CPU", seed=3, batch_size=4096, direct="shadow_rays")
+
+
+@pytest.fixture(scope="module")
+def room():
+    return _room()
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with D.Cluster.open(workers=3) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def in_process(room):
+    """The in-process bakes the cluster's must equal: the fixed budget and a quality target."""
+    scene, mesh = room
+    return {"fixed": bake(scene, [mesh], SETTINGS),
+            "quality": bake(scene, [mesh], dataclasses.replace(SETTINGS, quality=0.07, max_photons=200_000))}
+
+
+def _on(cluster, scene, mesh, settings, **kw):
+    """bake() on ``cluster``, the report's distributed entry filled as bake_on_cluster fills it."""
+    runners = []
+
+    def runner(*a):
+        runners.append(D.ClusterBatches(cluster, settings, *a))
+        return runners[-1]
+
+    rep = bake(scene, [mesh], settings, runner=runner, **kw)
+    rep.distributed = runners[0].info()
+    runners[0].close()
+    return rep
+
+
+def _same(a, b):
+    assert np.array_equal(a.values[0], b.values[0])
+    assert np.array_equal(a.noise[0], b.noise[0], equal_nan=True)
+    assert np.array_equal(a.emitted_power, b.emitted_power)
+    assert (a.photons, a.segments, a.stop_reason) == (b.photons, b.segments, b.stop_reason)
+    assert a.expected_error == b.expected_error and a.light_weights == b.light_weights
+
+
+def test_in_process_bake_imports_no_dask(pkg_path):
+    """The default path (no cluster asked for) must not import dask: Blender's start-up and the worker stay
+    as fast as before. (Fails if distributed.py imported dask at its top and bake.py imported it.)"""
+    code = ("import sys; sys.path.insert(0, 'tests'); import numpy as np; from test_engine import _plane_mesh; "
+            "from detp_bake.detp_addon.bake import BakeSettings, bake; "
+            "from detp_bake.detp_addon.scene import PointLight, Scene; t, m = _plane_mesh(); "
+            "s = Scene(t, np.full((len(t), 3), 0.5), np.zeros((len(t), 3)), "
+            "lights=[PointLight(np.array([0, 0, 1.0]), np.ones(3))]); "
+            "r = bake(s, [m], BakeSettings(photons=5000, backend='CPU', direct='shadow_rays')); "
+            "assert r.summary()['distributed'] is None; "
+            "print(sorted(k for k in sys.modules if k.split('.')[0] in ('dask', 'distributed')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                         env={**os.environ, "PYTHONPATH": pkg_path})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_cluster_bake_is_the_in_process_bake_bit_for_bit(room, cluster, in_process):
+    """Same seed and settings: the same bake, bit for bit, in process and on 1 and 3 workers; the JSON entry
+    says where it ran, and no batch's accumulator came back to the client (one per sum only)."""
+    scene, mesh = room
+    ref = in_process["fixed"]
+    assert ref.summary()["distributed"] is None
+    with D.Cluster.open(workers=1) as one:
+        on_one = _on(one, scene, mesh, SETTINGS)
+    on_three = _on(cluster, scene, mesh, SETTINGS)
+    _same(ref, on_one)
+    _same(ref, on_three)
+    d = on_three.summary()["distributed"]
+    assert d["scheduler"] == cluster.address and d["workers"] == 3 and d["local"] is True
+    assert on_one.summary()["distributed"]["workers"] == 1
+    n_batches = sum(d["batches_per_worker"].values())
+    # 2 pilot sums of one batch each, then the fixed pass' 10 batches.
+    assert n_batches == 2 + 10 and set(d["batches_per_worker"]) <= set(cluster.workers)
+    M = len(ref.values[0])
+    one_sum = M * (4 + 1) * 8 + 100  # a BatchFlux: acc, alt; emitted and a few scalars
+    assert d["sums"] == 3 and d["bytes_received"] <= d["sums"] * one_sum < n_batches * one_sum
+    assert d["bytes_sent"] > 3 * scene.triangles.nbytes  # the scene went to each of the 3 workers
+
+
+def test_open_ended_bake_on_cluster_stops_where_in_process_does(room, cluster, in_process):
+    """A quality target: the stop rule reads the cluster's sum of runs, after each run in order, and stops at
+    the same run with the same bits (the runs in flight past it are dropped)."""
+    scene, mesh = room
+    ref = in_process["quality"]
+    assert ref.stop_reason == "quality" and ref.photons > 4 * SETTINGS.batch_size
+    got = _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, quality=0.07, max_photons=200_000))
+    _same(ref, got)
+
+
+def test_worker_killed_mid_bake_loses_nothing(room, cluster, in_process):
+    """SIGKILL one worker process after the third batch: its tasks run again elsewhere (the scene has a copy
+    on every worker), and the bake is the in-process one, bit for bit."""
+    scene, mesh = room
+    pids = cluster.client.run(os.getpid)
+    victim = pids[sorted(pids)[0]]
+    seen = []
+
+    def progress(f, msg):
+        seen.append(msg)
+        if len(seen) == 3:
+            os.kill(victim, signal.SIGKILL)
+
+    got = _on(cluster, scene, mesh, SETTINGS, progress=progress)
+    assert len(seen) > 3 and "photons" in seen[2]  # killed mid-bake, not after it
+    with pytest.raises(ProcessLookupError):
+        os.kill(victim, 0)
+    _same(in_process["fixed"], got)
+    cluster.client.wait_for_workers(3, timeout=60)  # (the nanny restarts it, for the tests after this one)
+
+
+def test_cancel_drops_the_futures(room, cluster):
+    """should_cancel (Esc) mid-bake: Cancelled, and the scheduler forgets the bake's tasks."""
+    scene, mesh = room
+    calls = []
+
+    def should_cancel():
+        calls.append(1)
+        return len(calls) > 6
+
+    with pytest.raises(Cancelled):
+        _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, photons=400_000), should_cancel=should_cancel)
+
+    def left():
+        return cluster.client.run_on_scheduler(
+            lambda dask_scheduler: [k for k in dask_scheduler.tasks if str(k).startswith("detp-")])
+
+    end = time.monotonic() + 20
+    while left() and time.monotonic() < end:
+        time.sleep(0.2)
+    assert left() == []
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_unreachable_scheduler_is_a_clear_error_in_time(room):
+    """No scheduler at the address: ClusterError naming it, within the connect timeout (bake() raises it
+    before anything is traced: nothing to write)."""
+    addr = f"tcp://127.0.0.1:{_free_port()}"
+    t = time.monotonic()
+    with pytest.raises(D.ClusterError, match=f"cannot reach the Dask scheduler at {addr} within 2 s"):
+        D.Cluster.open(scheduler=addr, connect_timeout=2)
+    assert time.monotonic() - t < 2 + 10
+    with pytest.raises(D.ClusterError, match="not a scheduler address"):
+        bake(*room[:1], [room[1]], dataclasses.replace(SETTINGS, scheduler="nowhere"))
+    with pytest.raises(ValueError, match="not both"):
+        BakeSettings(cluster_workers=2, scheduler=addr).validate()
+
+
+def test_worker_missing_a_dependency_is_named(tmp_path, pkg_path):
+    """`dask scheduler` and a `dask worker` whose embreex does not import: Cluster.open names the worker and
+    the module (before a bake starts), within the probe timeout."""
+    fake = tmp_path / "embreex"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('no Embree on this machine (test stub)')\n")
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    dask = os.path.join(os.path.dirname(sys.executable), "dask")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), pkg_path])}
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([dask, "worker", addr, "--nthreads", "1", "--no-dashboard",
+                                       "--host", "127.0.0.1"], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        with pytest.raises(D.ClusterError, match=r"Dask worker tcp://127\.0\.0\.1:\d+ cannot run the bake: "
+                                                 r"embreex is missing .*no Embree on this machine"):
+            D.Cluster.open(scheduler=addr, connect_timeout=60, probe_timeout=30)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_command_line_and_preferences_pick_the_cluster():
+    """--workers and --scheduler exclude each other; either wins over the preferences, where a scheduler's
+    address wins over local workers."""
+    from types import SimpleNamespace
+
+    from detp_bake.operators import bake_job, cli
+    from detp_bake.operators.preferences import DEFAULTS
+
+    with pytest.raises(SystemExit):
+        cli._parser().parse_args(["demo", "--workers", "2", "--scheduler", "tcp://h:8786"])
+    assert DEFAULTS["cluster_workers"] == 0 and DEFAULTS["scheduler"] == ""
+    prefs = SimpleNamespace(cluster_workers=4, scheduler=" tcp://farm:8786 ")
+    try:
+        assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://farm:8786"}
+        assert bake_job.cluster_from(SimpleNamespace(cluster_workers=4, scheduler="")) == \
+            {"cluster_workers": 4, "scheduler": ""}
+        cli._apply_cluster(cli._parser().parse_args(["demo", "--workers", "2"]))
+        assert bake_job.cluster_from(prefs) == {"cluster_workers": 2, "scheduler": ""}
+        cli._apply_cluster(cli._parser().parse_args(["demo", "--scheduler", "tcp://h:1"]))
+        assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://h:1"}
+    finally:
+        bake_job.CLUSTER_OVERRIDE.clear()

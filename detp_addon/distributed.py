@@ -328,6 +328,7 @@ class ClusterBatches:
         self.timings = {"scatter_s": 0.0, "wait_s": 0.0}
         self.n_workers = len(cluster.workers)
         self._moved0 = self._worker_bytes()
+        self._seen_at = self._alone_since = time.monotonic()  # (when workers were last seen: _check)
         self.scene_f = self._scatter(scene_payload(tracer.scene))
         self._targets = None  # (Targets, its future)
         self.log(f"scene sent to {self.n_workers} Dask worker(s)")
@@ -512,6 +513,18 @@ class ClusterBatches:
         if self.should_cancel is not None and self.should_cancel():
             self._cancel(futures)
             raise self._cancelled()
+        now = time.monotonic()
+        if now - self._seen_at < 2.0:
+            return
+        if self.client.scheduler_info(n_workers=-1)["workers"]:
+            self._seen_at = self._alone_since = now
+        elif now - self._alone_since > CONNECT_TIMEOUT_S:
+            self._cancel(futures)
+            raise ClusterError(f"the Dask cluster at {self.cluster.address} has had no workers for "
+                               f"{CONNECT_TIMEOUT_S:g} s: the bake cannot go on (start some with "
+                               f"`dask worker {self.cluster.address}`); nothing was written")
+        else:
+            self._seen_at = now
 
     def _cancel(self, futures):
         """Cancel futures by releasing them: the scheduler forgets the tasks no one wants any more and the

@@ -155,16 +155,20 @@ def test_worker_killed_mid_bake_loses_nothing(room, cluster, in_process):
 
 
 def test_cancel_drops_the_futures(room, cluster):
-    """should_cancel (Esc) mid-bake: Cancelled, and the scheduler forgets the bake's tasks."""
+    """Esc (should_cancel) after two batches of the fixed pass are done: Cancelled, and the scheduler
+    forgets the bake's tasks though the traceback (held in ``info``) keeps the bake's frames and their
+    futures alive: only releasing them drops the tasks."""
     scene, mesh = room
-    calls = []
+    done = []
 
-    def should_cancel():
-        calls.append(1)
-        return len(calls) > 6
+    def progress(f, msg):
+        if msg.endswith(" photons") and " / " in msg:  # the fixed pass' "done / asked"
+            done.append(msg)
 
-    with pytest.raises(Cancelled):
-        _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, photons=400_000), should_cancel=should_cancel)
+    with pytest.raises(Cancelled) as info:
+        _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, photons=400_000), progress=progress,
+            should_cancel=lambda: len(done) >= 2)
+    assert done[:2] and done[-1].endswith(" / 400,000 photons") and len(done) < 98
 
     def left():
         return cluster.client.run_on_scheduler(
@@ -174,6 +178,7 @@ def test_cancel_drops_the_futures(room, cluster):
     while left() and time.monotonic() < end:
         time.sleep(0.2)
     assert left() == []
+    del info
 
 
 def _free_port():

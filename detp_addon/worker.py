@@ -33,8 +33,10 @@ if __name__ == "__main__" and not __package__:
     import os
 
     _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if sys.path and os.path.abspath(sys.path[0] or ".") == os.path.dirname(os.path.abspath(__file__)):
-        del sys.path[0]  # the script's folder would shadow top-level modules with ours (scene, sampling, ...)
+    if sys.path and os.path.realpath(sys.path[0] or ".") == os.path.dirname(os.path.realpath(__file__)):
+        # The script's folder would shadow top-level modules with ours (scene, sampling, distributed, ...).
+        # (Real paths: Python puts the script's folder there with symlinks resolved.)
+        del sys.path[0]
     _name = "_detp_bake_worker_root"
     _spec = importlib.util.spec_from_file_location(_name, os.path.join(_root, "__init__.py"),
                                                    submodule_search_locations=[_root])

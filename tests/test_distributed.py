@@ -181,6 +181,26 @@ def test_cancel_drops_the_futures(room, cluster):
     del info
 
 
+def test_bake_worker_process_runs_the_cluster_bake(room, in_process, tmp_path):
+    """The UI's path: worker.py (the add-on's root imported under a private package name, which no Dask
+    worker can import by name) with cluster_workers in the job's settings: the same bits, and the
+    distributed entry in the result file (the operator's last_bake_json)."""
+    from detp_bake.detp_addon import jobio
+
+    scene, mesh = room
+    job, res = tmp_path / "job.npz", tmp_path / "result.npz"
+    jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, cluster_workers=1))
+    worker = os.path.join(D._ROOT, "detp_addon", "worker.py")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, worker, str(job), str(res)], capture_output=True, text=True,
+                         timeout=180, env=env)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "LOG local Dask cluster of 1 worker processes" in out.stdout
+    got = jobio.load_report(res)
+    _same(in_process["fixed"], got)
+    assert got.distributed["workers"] == 1 and sum(got.distributed["batches_per_worker"].values()) == 12
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

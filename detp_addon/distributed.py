@@ -734,3 +734,8 @@ def w_probe() -> dict:
             break
         out[name] = getattr(mod, "__version__", "?")
     return out
+
+
+def w_echo(x):
+    """``x`` back: what a task costs beyond its work (bench/distributed.py's scheduler overhead)."""
+    return x

@@ -179,7 +179,7 @@ def main():
         cluster.close()
     load1 = os.getloadavg()
     R = M * 5 * 8
-    S = info["bytes_sent"] / a.workers  # per worker: the scatter dominates (the tasks are ~1 kB each)
+    S = max(info["bytes_sent"] - 6000 * info["tasks"], 0)  # the scatter, sent once (the tasks are ~6 kB each)
     print(f"{a.workers} workers: {wall_cl:.1f} s (+ {T_start:.1f} s start), same bits: {same}; t_b on the workers "
           f"{t_b_workers:.2f} s; {info}")
     print(f"scheduler overhead {o_s * 1e3:.2f} ms/task, task spec {spec} B, t_add {t_add * 1e3:.1f} ms")
@@ -247,8 +247,8 @@ def markdown(r):
         f"| client stages (discs, clip, direct, quantities) | {i['client_stages_s']:.1f} s | the same, on the "
         "client |",
         f"| same bits as in process | | {c['same_bits']} |",
-        f"| bytes sent by the client | | {c['bytes_sent'] / mb:.1f} MB (scene + discs to each worker, "
-        "the tasks) |",
+        f"| bytes sent by the client | | {c['bytes_sent'] / mb:.1f} MB (the scene and the discs once, the "
+        "tasks) |",
         f"| bytes moved between workers | | {c['bytes_between_workers'] / mb:.1f} MB (the tree's additions, the "
         "scatter's copies) |",
         f"| bytes received by the client | | {c['bytes_received'] / mb:.1f} MB (one sum per pass) |",

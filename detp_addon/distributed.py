@@ -102,14 +102,12 @@ def code_digest(root: str = _ROOT) -> str:
     the client's code (the same code is what makes a cluster's bake the in-process one, bit for bit)."""
     h = hashlib.sha256()
     for sub in ("detp_addon", "gpu"):
-        d = os.path.join(root, sub)
-        if not os.path.isdir(d):
-            continue
-        for name in sorted(os.listdir(d)):
-            if name.endswith((".py", ".glsl")):
-                with open(os.path.join(d, name), "rb") as f:
-                    h.update(f"{sub}/{name}\0".encode())
-                    h.update(f.read())
+        for d, _, files in sorted(os.walk(os.path.join(root, sub))):  # (gpu/shaders/ too)
+            for name in sorted(files):
+                if name.endswith((".py", ".glsl")):
+                    with open(os.path.join(d, name), "rb") as f:
+                        h.update(f"{os.path.relpath(os.path.join(d, name), root)}\0".encode())
+                        h.update(f.read())
     return h.hexdigest()[:16]
 
 
@@ -304,6 +302,43 @@ class BatchDone:
         self.index, self.photons = int(index), int(photons)
 
 
+class _Held:
+    """The futures a sum holds, counted per place that holds them; one is released (``Future.release``)
+    when the last lets go, and ``release_all`` cancels what is left (the scheduler forgets a task no client
+    wants, and its workers drop it). Explicit, not left to garbage collection: a future caught in a
+    reference cycle (an exception's traceback) would keep its task, and its (M, 4) result, on the cluster.
+    (Client.cancel is not used: it cancels the dependents too, and trips an assertion in the scheduler on
+    the partial sums released already.)"""
+
+    def __init__(self):
+        self._n, self._f = {}, {}
+
+    def hold(self, f):
+        self._n[id(f)] = self._n.get(id(f), 0) + 1
+        self._f[id(f)] = f
+        return f
+
+    def drop(self, f):
+        k = id(f)
+        self._n[k] -= 1
+        if not self._n[k]:
+            del self._n[k]
+            _release(self._f.pop(k))
+
+    def release_all(self):
+        for f in self._f.values():
+            _release(f)
+        self._n.clear()
+        self._f.clear()
+
+
+def _release(f):
+    try:
+        f.release()
+    except Exception:  # noqa: BLE001  (the scheduler may be gone already)
+        pass
+
+
 class ClusterBatches:
     """The bake's batch runner on a Cluster (``bake(..., runner=ClusterBatches.factory(cluster, settings))``):
     ``sum(targets, plan, ...)`` as bake.LocalBatches', the batches traced and estimated on the workers and
@@ -343,7 +378,9 @@ class ClusterBatches:
     def _scatter(self, payload):
         t = time.perf_counter()
         f = self.client.scatter([payload], broadcast=True)[0]
-        self.bytes_sent += _nbytes(payload) * self.n_workers
+        # Sent once, to the scheduler and on to one worker, which the others copy from (their transfers are in
+        # bytes_between_workers).
+        self.bytes_sent += _nbytes(payload)
         self.timings["scatter_s"] += time.perf_counter() - t
         return f
 
@@ -392,22 +429,31 @@ class ClusterBatches:
             raise ValueError("nothing to add")
         self.n_sums += 1
         tag = f"{self.n_sums}"
-        batch = {self._batch(tf, plan_d, i, squares, tag): i for i in idx}
-        level, depth = list(batch), 0
-        while len(level) > 1:  # batches.tree_sum's shape, on futures
-            depth += 1
-            nxt = [self._combine(level[k], level[k + 1], key=f"detp-{self.bake_id}-{tag}-c{depth}.{k // 2}")
-                   for k in range(0, len(level) - 1, 2)]
-            if len(level) % 2:
-                nxt.append(level[-1])
-            level = nxt
-        top = level[0]
-        del level  # the partial sums are kept by the scheduler as long as a later sum needs them
+        held = _Held()
         t = time.perf_counter()
         try:
-            self._wait_batches(batch, top, plan, on_batch)
-            return self._collect(self._result(top, [top]))
+            batch = {held.hold(self._batch(tf, plan_d, i, squares, tag)): i for i in idx}
+            level, depth, inner, nxt = list(batch), 0, [], []
+            while len(level) > 1:  # batches.tree_sum's shape, on futures
+                depth += 1
+                nxt = [held.hold(self._combine(level[k], level[k + 1],
+                                               key=f"detp-{self.bake_id}-{tag}-c{depth}.{k // 2}"))
+                       for k in range(0, len(level) - 1, 2)]
+                inner += nxt
+                if len(level) % 2:
+                    nxt.append(level[-1])
+                level = nxt
+            top = held.hold(level[0])  # (held again: a sum of one batch has the batch as its top)
+            # The client lets go of the partial sums at once (the scheduler keeps each until its sum has it),
+            # of a batch when it is done, of the total when it is here: no result waits on the cluster.
+            for f in inner:
+                if f is not top:
+                    held.drop(f)
+            del level, nxt, inner
+            self._wait_batches(batch, held, plan, on_batch)
+            return self._collect(self._result(top, held))
         finally:
+            held.release_all()
             self.timings["wait_s"] += time.perf_counter() - t
 
     # -- the open-ended budget ---------------------------------------------------
@@ -424,6 +470,7 @@ class ClusterBatches:
         window = int(window or 2 * max(1, self.n_workers))
         self.n_sums += 1
         tag = f"{self.n_sums}"
+        held = _Held()  # every future below is held once per list or dict it is in, and released when in none
         stack = []  # FluxSum's binary counter on futures: [(block size, future)]
         partial, numbers, pending = {}, {}, {}
         k_next = k = 0
@@ -431,76 +478,85 @@ class ClusterBatches:
         try:
             while True:
                 while k_next < min(k + window, k_max):
+                    key = f"detp-{self.bake_id}-{tag}r{k_next}"
                     f = self._batch(tf, _plan_dict(plan_of(k_next)), 0, True, f"{tag}r{k_next}")
-                    pending[f] = k_next
-                    size, part = 1, f
+                    pending[held.hold(f)] = k_next
+                    size, part = 1, held.hold(f)
                     while stack and stack[-1][0] == size:
                         _, left = stack.pop()
-                        size, part = 2 * size, self._combine(left, part, key=f"detp-{self.bake_id}-{tag}r{k_next}"
-                                                                             f"-p{size}")
+                        new = held.hold(self._combine(left, part, key=f"{key}-p{size}"))
+                        held.drop(left)
+                        held.drop(part)
+                        size, part = 2 * size, new
                     stack.append((size, part))
-                    tot = stack[-1][1]
+                    tot = held.hold(part)
                     for j, (_, left) in enumerate(reversed(stack[:-1])):
-                        tot = self._combine(left, tot, key=f"detp-{self.bake_id}-{tag}r{k_next}-t{j}")
+                        new = held.hold(self._combine(left, tot, key=f"{key}-t{j}"))
+                        held.drop(tot)
+                        tot = new
                     partial[k_next] = tot
-                    numbers[k_next] = self._submit("w_stop", tot, k_next + 1, ctx_f,
-                                                   key=f"detp-{self.bake_id}-{tag}r{k_next}-n")
+                    numbers[k_next] = held.hold(self._submit("w_stop", tot, k_next + 1, ctx_f, key=f"{key}-n"))
                     k_next += 1
-                nums = self._result(numbers.pop(k), [*numbers.values(), *pending, *partial.values()])
+                nf = numbers.pop(k)
+                nums = self._result(nf, held)
+                held.drop(nf)
                 for f in [f for f in pending if f.done()]:
                     pending.pop(f)
+                    held.drop(f)
                 if stop(k, nums) or k + 1 >= k_max:
-                    self._cancel([f for j, f in partial.items() if j > k] + [*numbers.values(), *pending])
-                    return self._collect(self._result(partial[k], [partial[k]])), k + 1
-                partial.pop(k)
+                    return self._collect(self._result(partial[k], held)), k + 1
+                held.drop(partial.pop(k))
                 k += 1
-        finally:
-            self.timings["wait_s"] += time.perf_counter() - t
+        finally:  # the runs past the stop, and everything else: released (cancelled where not done)
+            held.release_all()
+            stack.clear()
             partial.clear()
             numbers.clear()
             pending.clear()
             ctx_f.release()
+            self.timings["wait_s"] += time.perf_counter() - t
 
     # -- waiting -----------------------------------------------------------------
-    def _wait_batches(self, batch, top, plan, on_batch):
+    def _wait_batches(self, batch, held, plan, on_batch):
         dd = _distributed()
         pending = dict(batch)
-        batch.clear()  # (a batch's result is kept on the cluster only until its pair's sum has it)
+        batch.clear()
         try:
             while pending:
-                self._check([*pending, top])
+                self._check(held)
                 try:
                     finished, _ = dd.wait(list(pending), timeout=POLL_S, return_when="FIRST_COMPLETED")
                 except TimeoutError:
                     continue
                 for f in finished:
                     if f.status == "error":
-                        self._raise(f, [*pending, top])
+                        self._raise(f, held)
                     i = pending.pop(f)
+                    held.drop(f)
                     if on_batch is not None:
                         on_batch(BatchDone(i, plan.sizes[i]))
                 del finished, f
         except KeyboardInterrupt:
-            self._cancel([*pending, top])
+            held.release_all()
             raise self._cancelled() from None
 
-    def _result(self, fut, on_stop):
+    def _result(self, fut, held):
         dd = _distributed()
         try:
             while True:
-                self._check(on_stop)
+                self._check(held)
                 try:
                     dd.wait([fut], timeout=POLL_S)
                 except TimeoutError:
                     continue
                 if fut.status == "error":
-                    self._raise(fut, on_stop)
+                    self._raise(fut, held)
                 if fut.status == "cancelled":
                     raise ClusterError(f"the Dask scheduler at {self.cluster.address} dropped task {fut.key} "
                                        "(was it restarted?)")
                 return fut.result()
         except KeyboardInterrupt:
-            self._cancel(on_stop)
+            held.release_all()
             raise self._cancelled() from None
 
     @staticmethod
@@ -509,9 +565,9 @@ class ClusterBatches:
 
         return Cancelled()
 
-    def _check(self, futures):
+    def _check(self, held):
         if self.should_cancel is not None and self.should_cancel():
-            self._cancel(futures)
+            held.release_all()
             raise self._cancelled()
         now = time.monotonic()
         if now - self._seen_at < 2.0:
@@ -519,26 +575,16 @@ class ClusterBatches:
         if self.client.scheduler_info(n_workers=-1)["workers"]:
             self._seen_at = self._alone_since = now
         elif now - self._alone_since > CONNECT_TIMEOUT_S:
-            self._cancel(futures)
+            held.release_all()
             raise ClusterError(f"the Dask cluster at {self.cluster.address} has had no workers for "
                                f"{CONNECT_TIMEOUT_S:g} s: the bake cannot go on (start some with "
                                f"`dask worker {self.cluster.address}`); nothing was written")
         else:
             self._seen_at = now
 
-    def _cancel(self, futures):
-        """Cancel futures by releasing them: the scheduler forgets the tasks no one wants any more and the
-        workers drop them (``Client.cancel`` would cancel their dependents too, and trips an assertion in
-        the scheduler on the partial sums this client holds no future of)."""
-        for f in futures:
-            try:
-                f.release()
-            except Exception:  # noqa: BLE001  (the scheduler may be gone already)
-                pass
-
-    def _raise(self, f, futures):
+    def _raise(self, f, held):
         exc = f.exception()
-        self._cancel(futures)
+        held.release_all()
         if type(exc).__name__ == "KilledWorker":
             raise ClusterError(f"a batch of the bake killed every Dask worker that ran it ({exc}): out of memory? "
                                "A smaller Ray Memory preference makes smaller batches") from None
@@ -563,7 +609,8 @@ class ClusterBatches:
                 "backends": dict(sorted(self.backends.items())),
                 "bytes_sent": int(self.bytes_sent), "bytes_received": int(self.bytes_received),
                 "bytes_between_workers": max(0, self._worker_bytes() - self._moved0),
-                "tasks": int(self.n_tasks), "sums": int(self.n_sums), **{k: round(v, 4) for k, v in self.timings.items()}}
+                "tasks": int(self.n_tasks), "sums": int(self.n_sums),
+                **{k: round(v, 4) for k, v in self.timings.items()}}
 
     def close(self):
         for f in (self.scene_f, None if self._targets is None else self._targets[1]):
@@ -597,6 +644,9 @@ def bake_on_cluster(scene, meshes, settings, *, progress=None, should_cancel=Non
                 r.close()
         r = runners[0]
         report.distributed = r.info()
+        ran = sorted(r.backends)
+        if ran and ran != [report.backend]:  # the client made a backend too, but the workers' estimated
+            report.backend, report.renderer = "/".join(ran), f"on the Dask workers ({report.renderer} here)"
         for w in r.warnings:
             if w not in report.warnings:
                 report.warnings.append(w)

@@ -74,6 +74,18 @@ def _on(cluster, scene, mesh, settings, **kw):
     return rep
 
 
+def _left_on(cluster, wait=20.0):
+    """The bake tasks the scheduler still holds, after waiting up to ``wait`` s for them to go."""
+    def left():
+        return cluster.client.run_on_scheduler(
+            lambda dask_scheduler: [k for k in dask_scheduler.tasks if str(k).startswith("detp-")])
+
+    end = time.monotonic() + wait
+    while left() and time.monotonic() < end:
+        time.sleep(0.2)
+    return left()
+
+
 def _same(a, b):
     assert np.array_equal(a.values[0], b.values[0])
     assert np.array_equal(a.noise[0], b.noise[0], equal_nan=True)
@@ -120,7 +132,8 @@ def test_cluster_bake_is_the_in_process_bake_bit_for_bit(room, cluster, in_proce
     M = len(ref.values[0])
     one_sum = M * (4 + 1) * 8 + 100  # a BatchFlux: acc, alt; emitted and a few scalars
     assert d["sums"] == 3 and d["bytes_received"] <= d["sums"] * one_sum < n_batches * one_sum
-    assert d["bytes_sent"] > 3 * scene.triangles.nbytes  # the scene went to each of the 3 workers
+    assert d["bytes_sent"] > scene.triangles.nbytes  # the scene, sent once
+    assert d["bytes_between_workers"] > 2 * scene.triangles.nbytes  # ... and copied to the 2 other workers
 
 
 def test_open_ended_bake_on_cluster_stops_where_in_process_does(room, cluster, in_process):
@@ -131,6 +144,7 @@ def test_open_ended_bake_on_cluster_stops_where_in_process_does(room, cluster, i
     assert ref.stop_reason == "quality" and ref.photons > 4 * SETTINGS.batch_size
     got = _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, quality=0.07, max_photons=200_000))
     _same(ref, got)
+    assert _left_on(cluster) == []  # the runs in flight past the stop, and every partial sum, are dropped
 
 
 def test_worker_killed_mid_bake_loses_nothing(room, cluster, in_process):
@@ -170,14 +184,7 @@ def test_cancel_drops_the_futures(room, cluster):
             should_cancel=lambda: len(done) >= 2)
     assert done[:2] and done[-1].endswith(" / 400,000 photons") and len(done) < 98
 
-    def left():
-        return cluster.client.run_on_scheduler(
-            lambda dask_scheduler: [k for k in dask_scheduler.tasks if str(k).startswith("detp-")])
-
-    end = time.monotonic() + 20
-    while left() and time.monotonic() < end:
-        time.sleep(0.2)
-    assert left() == []
+    assert _left_on(cluster) == []
     del info
 
 

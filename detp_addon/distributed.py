@@ -40,6 +40,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import cluster_entry
+from .errors import DetpError
 
 __all__ = ["ClusterError", "Cluster", "ClusterBatches", "bake_on_cluster", "CONNECT_TIMEOUT_S",
            "START_TIMEOUT_S", "PROBE_TIMEOUT_S", "INSTALL_HINT", "wanted"]
@@ -60,8 +61,9 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _PKG = __package__.rpartition(".")[0]  # the client's name of the package (see cluster_entry)
 
 
-class ClusterError(ValueError):
-    """A distributed bake could not start or go on: no scheduler, a worker without a dependency, ..."""
+class ClusterError(DetpError):
+    """A distributed bake could not start or go on: no scheduler, a worker without a dependency, ... (a user
+    error: its message is the reason)."""
 
 
 def wanted(settings) -> bool:

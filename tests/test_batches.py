@@ -3,6 +3,7 @@
 Every check here is exact (bits), not statistical: the core's promise is that batch i depends on
 (seed, stream, i) only and that sums do not depend on who adds them.
 """
+import os
 import pickle
 import subprocess
 import sys
@@ -162,8 +163,23 @@ def test_streaming_sum_is_the_tree_sum_bit_for_bit():
         assert _same_flux(combine(results[0], results[-1]), combine(results[-1], results[0]))
     # The data do exercise the association (else the checks above could not fail).
     assert left_fold_differs >= 10
+    # Aligned blocks summed elsewhere (a cluster's reduction of 2^k batches) and added as one: the same bits.
+    for n in range(1, 18):
+        results = [_flux(rng) for _ in range(n)]
+        s, i = FluxSum(), 0
+        while i < n:
+            size = 1
+            while i % (2 * size) == 0 and i + 2 * size <= n and rng.random() < 0.7:
+                size *= 2
+            s.add(i, tree_sum(results[i:i + size]), size)
+            i += size
+        assert s.n == n and _same_flux(s.total(), tree_sum(results)), n
     s = FluxSum()
+    with pytest.raises(ValueError, match="power of two"):
+        s.add(0, _flux(rng), 3)
     s.add(0, _flux(rng))
+    with pytest.raises(ValueError, match="power of two"):
+        s.add(1, _flux(rng), 2)  # not aligned
     with pytest.raises(ValueError, match="in order"):
         s.add(2, _flux(rng))
     with pytest.raises(ValueError):
@@ -233,7 +249,8 @@ def test_fallback_keeps_the_users_end_tolerance(monkeypatch):
     assert isinstance(be, B.FallbackBackend) and be.name == "GPU"
     got = be.flux(seg.origins, seg.directions, seg.lengths, P, targets)
     assert be.name == "CPU" and be.fallback.end_tolerance == 0.3
-    assert "driver lost" in be.warnings[0] and "driver lost" in logged[-1]
+    assert "driver lost" in be.warnings[0] and "driver lost" in logged[-1] and "Traceback" in logged[-1]
+    assert "Traceback" not in be.warnings[0]  # the report says what failed; the log has where
     want = B.CPUBackend(0.3).flux(seg.origins, seg.directions, seg.lengths, P, targets)
     assert np.array_equal(got, want)
     # The tolerance matters here (else the check above could not fail).
@@ -272,10 +289,11 @@ def test_backends_pickle_for_a_worker():
     assert np.array_equal(t2.centers, targets.centers)
 
 
-def test_the_engine_estimator_does_not_import_the_gpu_package():
+def test_the_engine_estimator_does_not_import_the_gpu_package(pkg_path):
     code = ("import sys; from detp_bake.detp_addon import estimate, bake, batches, backends; "
             "print(any(m.startswith('detp_bake.gpu') for m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": pkg_path})
     assert out.stdout.strip() == "False"
     with pytest.raises(estimate.EstimatorError, match="GPUBackend"):
         estimate.disc_flux(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), [1.0], [1.0], np.zeros((1, 3)),

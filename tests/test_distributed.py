@@ -20,6 +20,7 @@ pytest.importorskip("distributed")
 
 from detp_bake.detp_addon import distributed as D  # noqa: E402
 from detp_bake.detp_addon.bake import BakeSettings, bake  # noqa: E402
+from detp_bake.detp_addon.errors import DetpError, SettingsError  # noqa: E402
 from detp_bake.detp_addon.photons import Cancelled  # noqa: E402
 from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene  # noqa: E402
 
@@ -221,10 +222,11 @@ def test_unreachable_scheduler_is_a_clear_error_in_time(room):
     t = time.monotonic()
     with pytest.raises(D.ClusterError, match=f"cannot reach the Dask scheduler at {addr} within 2 s"):
         D.Cluster.open(scheduler=addr, connect_timeout=2)
+    assert issubclass(D.ClusterError, DetpError)  # a user error: "Bake failed: <the message>"
     assert time.monotonic() - t < 2 + 10
     with pytest.raises(D.ClusterError, match="not a scheduler address"):
         bake(*room[:1], [room[1]], dataclasses.replace(SETTINGS, scheduler="nowhere"))
-    with pytest.raises(ValueError, match="not both"):
+    with pytest.raises(SettingsError, match="not both"):
         BakeSettings(cluster_workers=2, scheduler=addr).validate()
 
 

@@ -30,6 +30,7 @@ Cancelled. Tasks are sent as ``cluster_entry.call`` pickled by value, with plain
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import pickle
 import threading
@@ -43,7 +44,7 @@ from . import cluster_entry
 from .errors import DetpError
 
 __all__ = ["ClusterError", "Cluster", "ClusterBatches", "bake_on_cluster", "CONNECT_TIMEOUT_S",
-           "START_TIMEOUT_S", "PROBE_TIMEOUT_S", "INSTALL_HINT", "wanted"]
+           "START_TIMEOUT_S", "PROBE_TIMEOUT_S", "INSTALL_HINT"]
 
 # Reaching a scheduler (and, once reached, waiting for its first worker).
 CONNECT_TIMEOUT_S = 10.0
@@ -53,8 +54,8 @@ START_TIMEOUT_S = 60.0
 PROBE_TIMEOUT_S = 30.0
 # Modules a worker must import (moderngl is not: a worker without a GPU falls back to the CPU backend).
 WORKER_DEPS = ("numpy", "embreex")
-INSTALL_HINT = ("install them into the Python that runs the bake (Blender's, for the add-on): "
-                "python -m pip install dask[distributed]==2026.8.0")
+INSTALL_HINT = ("install them into the Python that runs the bake: python -m pip install "
+                "'dask[distributed]==2026.8.0' (into Blender: the command in the README's 'Bakes on a cluster')")
 POLL_S = 0.2  # how often a waiting client looks at should_cancel
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -64,11 +65,6 @@ _PKG = __package__.rpartition(".")[0]  # the client's name of the package (see c
 class ClusterError(DetpError):
     """A distributed bake could not start or go on: no scheduler, a worker without a dependency, ... (a user
     error: its message is the reason)."""
-
-
-def wanted(settings) -> bool:
-    """Whether ``settings`` ask for a distributed bake."""
-    return int(getattr(settings, "cluster_workers", 0) or 0) > 0 or bool(getattr(settings, "scheduler", ""))
 
 
 def _distributed():
@@ -270,15 +266,15 @@ def _nbytes(obj) -> int:
 
 
 def scene_payload(scene) -> dict:
+    """The scene as plain data for the workers: its arrays and one JSON string (jobio.scene_to_arrays)."""
     from . import jobio
 
     meta, arrays = jobio.scene_to_arrays(scene)
-    import json
-
     return {"meta": json.dumps(meta), **{k: np.asarray(v) for k, v in arrays.items() if v is not None}}
 
 
 def targets_payload(targets) -> dict:
+    """A Targets as plain arrays (the ones it has)."""
     return {k: getattr(targets, k) for k in ("centers", "normals", "radii", "reach", "clip")
             if getattr(targets, k) is not None}
 
@@ -685,8 +681,6 @@ def _address():
 
 def _worker_tracer(scene_key, payload, s):
     def make():
-        import json
-
         from . import jobio
         from .photons import PhotonTracer
 

@@ -262,13 +262,16 @@ def markdown(r):
         "## Model", "",
         "    T(P) = T_client + T_start + P S / bw + ceil(n_b / (P w)) (t_b + R / bw) + 2 n_b o_s / (P w)",
         "           + ceil(log2 n_b) (R / bw + t_add) + R / bw", "",
-        "Check at the small end (this machine, one LocalCluster): predicted "
-        f"{r['check']['predicted_idle_s']:.1f} s with the in-process t_b on {r['check']['idle_cores']} idle cores, "
-        f"{r['check']['predicted_with_workers_t_b_s']:.1f} s with the per-batch time the workers measured (the "
-        f"cores shared with the load); measured {r['check']['measured_s']:.1f} s.", "",
+        "Check at the small end (this machine, P = 1, the workers sharing its cores): predicted "
+        f"{r['check']['predicted_idle_s']:.1f} s from the in-process t_b with w = {r['check']['idle_cores']} (the "
+        f"cores), {r['check']['predicted_with_workers_t_b_s']:.1f} s from the per-batch time the workers "
+        f"themselves measured with w = {c['workers']}; measured {r['check']['measured_s']:.1f} s. (The first "
+        "figure holds only while the load stays as it was during the in-process bake: in an earlier run the "
+        "load rose from 5.7 to 10.8 between the two and it read 97 s against 271 s measured.)", "",
         f"A {f['resolution']}^2 lightmap of {f['photons']:.0e} photons ({f['inputs']['n_b']} batches of "
         f"{r['batch_size']:,}), machines of {f['workers_per_machine']} worker processes each as fast per core as "
-        f"this one's in-process run, {f['bandwidth_Bps'] * 8 / 1e9:.0f} Gbit/s between them; inputs "
+        f"this one's in-process run (at this load: a quiet core is faster), CPU backend, "
+        f"{f['bandwidth_Bps'] * 8 / 1e9:.0f} Gbit/s between them; inputs "
         f"{f['inputs']}:", "",
         "| machines | workers | batches per worker | predicted |", "| --- | --- | --- | --- |"]
     for row in f["table"]:

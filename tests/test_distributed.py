@@ -146,6 +146,8 @@ def test_open_ended_bake_on_cluster_stops_where_in_process_does(room, cluster, i
     got = _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, quality=0.07, max_photons=200_000))
     _same(ref, got)
     assert _left_on(cluster) == []  # the runs in flight past the stop, and every partial sum, are dropped
+    tb = _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, time_budget=1.0, max_photons=10_000_000))
+    assert tb.stop_reason == "time budget" and tb.photons % SETTINGS.batch_size == 0
 
 
 def test_worker_killed_mid_bake_loses_nothing(room, cluster, in_process):
@@ -207,6 +209,21 @@ def test_bake_worker_process_runs_the_cluster_bake(room, in_process, tmp_path):
     got = jobio.load_report(res)
     _same(in_process["fixed"], got)
     assert got.distributed["workers"] == 1 and sum(got.distributed["batches_per_worker"].values()) == 12
+
+
+def test_ctrl_c_mid_bake_cancels(room, cluster):
+    """Ctrl-C (KeyboardInterrupt) while the client waits on the cluster: Cancelled, nothing left there."""
+    scene, mesh = room
+    done = []
+
+    def interrupt():
+        if len(done) >= 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Cancelled):
+        _on(cluster, scene, mesh, dataclasses.replace(SETTINGS, photons=400_000), should_cancel=interrupt,
+            progress=lambda f, msg: done.append(msg) if msg.endswith(" / 400,000 photons") else None)
+    assert _left_on(cluster) == []
 
 
 def _free_port():

@@ -655,6 +655,7 @@ def bake_on_cluster(scene, meshes, settings, *, progress=None, should_cancel=Non
 _CACHE: "OrderedDict[tuple, object]" = OrderedDict()
 _CACHE_LOCK = threading.Lock()
 CACHE_SCENES = 2  # tracers (Embree BVHs) a worker keeps
+_BUILT: dict = {}  # what this worker built, by kind (tracer, backend, targets): w_cache_info
 
 
 def _cached(key, make):
@@ -664,6 +665,7 @@ def _cached(key, make):
             return _CACHE[key]
     value = make()
     with _CACHE_LOCK:
+        _BUILT[key[0]] = _BUILT.get(key[0], 0) + 1
         _CACHE[key] = value
         while len(_CACHE) > 3 * CACHE_SCENES:
             _CACHE.popitem(last=False)
@@ -782,6 +784,11 @@ def w_probe() -> dict:
     return out
 
 
+def w_cache_info() -> dict:
+    """How many tracers, backends and Targets this worker has built (the cache's misses)."""
+    return dict(_BUILT)
+
+
 def w_echo(x):
-    """``x`` back: what a task costs beyond its work (bench/distributed.py's scheduler overhead)."""
+    """``x`` back: what a task costs beyond its work (bench/dask_bake.py's scheduler overhead)."""
     return x

@@ -133,6 +133,10 @@ def test_cluster_bake_is_the_in_process_bake_bit_for_bit(room, cluster, in_proce
     M = len(ref.values[0])
     one_sum = M * (4 + 1) * 8 + 100  # a BatchFlux: acc, alt; emitted and a few scalars
     assert d["sums"] == 3 and d["bytes_received"] <= d["sums"] * one_sum < n_batches * one_sum
+    # Each worker built its tracer (the Embree BVH) once for this scene, not once per batch.
+    built = {a: cluster.client.submit(D._CALL, D._PKG, D._ROOT, "w_cache_info", workers=[a], pure=False).result()
+             for a in d["batches_per_worker"]}
+    assert all(b.get("tracer", 0) == 1 for b in built.values()), built
     assert d["bytes_sent"] > scene.triangles.nbytes  # the scene, sent once
     assert d["bytes_between_workers"] > 2 * scene.triangles.nbytes  # ... and copied to the 2 other workers
 
@@ -193,22 +197,22 @@ def test_cancel_drops_the_futures(room, cluster):
 
 def test_bake_worker_process_runs_the_cluster_bake(room, in_process, tmp_path):
     """The UI's path: worker.py (the add-on's root imported under a private package name, which no Dask
-    worker can import by name) with cluster_workers in the job's settings: the same bits, and the
-    distributed entry in the result file (the operator's last_bake_json)."""
+    worker can import by name) with 2 cluster workers in the job's settings: the same bits (so in process,
+    on 1, 2 and 3 workers), and the distributed entry in the result file (the operator's last_bake_json)."""
     from detp_bake.detp_addon import jobio
 
     scene, mesh = room
     job, res = tmp_path / "job.npz", tmp_path / "result.npz"
-    jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, cluster_workers=1))
+    jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, cluster_workers=2))
     worker = os.path.join(D._ROOT, "detp_addon", "worker.py")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run([sys.executable, worker, str(job), str(res)], capture_output=True, text=True,
                          timeout=180, env=env)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    assert "LOG local Dask cluster of 1 worker processes" in out.stdout
+    assert "LOG local Dask cluster of 2 worker processes" in out.stdout
     got = jobio.load_report(res)
     _same(in_process["fixed"], got)
-    assert got.distributed["workers"] == 1 and sum(got.distributed["batches_per_worker"].values()) == 12
+    assert got.distributed["workers"] == 2 and sum(got.distributed["batches_per_worker"].values()) == 12
 
 
 def test_ctrl_c_mid_bake_cancels(room, cluster):

@@ -1,6 +1,9 @@
 """The distributed bake's costs on this machine, and a model of a farm's: bench/results/distributed.{md,json}.
 
-    .venv/bin/python bench/distributed.py [--resolution 512] [--batches 8] [--workers 4] [--quick]
+    .venv/bin/python bench/dask_bake.py [--resolution 512] [--batches 8] [--workers 4] [--quick]
+
+(Not bench/distributed.py: bench/ is put on sys.path by scripts and tests, and a file of that name would
+shadow the distributed package there.)
 
 Scene: a 4 x 4 x 2.5 m room (grey walls, an area light on the ceiling and a point light), its floor baked to a
 lightmap of resolution^2 texels (512^2: M = 262,144 discs), CPU backend, shadow-rayed direct light, the
@@ -34,9 +37,6 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-if sys.path and os.path.realpath(sys.path[0] or ".") == os.path.realpath(HERE):
-    del sys.path[0]  # this file is distributed.py: it would shadow the distributed package
-
 import numpy as np  # noqa: E402
 
 
@@ -234,7 +234,7 @@ def markdown(r):
     c, i, f = r["cluster"], r["in_process"], r["farm"]
     mb = 1e6
     lines = [
-        "# The distributed bake: measured costs and the farm model (bench/distributed.py)", "",
+        "# The distributed bake: measured costs and the farm model (bench/dask_bake.py)", "",
         f"{r['machine']}; load average {r['load_before']} before, {r['load_after']} after (2 cores shared with "
         "other work: wall times are several times a quiet machine's; compare only within this run).", "",
         f"Scene: the floor of a 4 x 4 x 2.5 m room baked to a {r['resolution']}^2 lightmap ({r['discs']:,} texel "

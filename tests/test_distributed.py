@@ -230,6 +230,35 @@ def test_ctrl_c_mid_bake_cancels(room, cluster):
     assert _left_on(cluster) == []
 
 
+def test_esc_in_blender_leaves_no_cluster_behind(room, tmp_path):
+    """Esc on the Bake button kills the bake's worker process (BakeRunner.cancel: proc.kill()); the
+    LocalCluster it started goes with it (its processes watch their parent): none is left after 20 s."""
+    psutil = pytest.importorskip("psutil")
+    from detp_bake.detp_addon import jobio
+
+    scene, mesh = room
+    job = tmp_path / "job.npz"
+    jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, photons=2_000_000, cluster_workers=2))
+    worker = os.path.join(D._ROOT, "detp_addon", "worker.py")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.Popen([sys.executable, worker, str(job), str(tmp_path / "result.npz")], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        for line in proc.stdout:  # wait for the fixed pass to be under way on the cluster
+            if line.startswith("PROGRESS") and "/ 2,000,000 photons" in line:
+                break
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 2
+    finally:
+        proc.kill()
+        proc.wait(timeout=20)
+    end = time.monotonic() + 20
+    while any(c.is_running() and c.status() != psutil.STATUS_ZOMBIE for c in children) and time.monotonic() < end:
+        time.sleep(0.2)
+    assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    assert not (tmp_path / "result.npz").exists()
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

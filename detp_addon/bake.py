@@ -64,6 +64,10 @@ class BakeSettings:
     # The extension's setting (scene.detp.direct) defaults to shadow rays.
     direct: str = "photons"
     direct_samples: int = 0  # shadow rays per disc and area light (or sun with an angle); 0 = from the photons
+    # Photon batches on a Dask cluster (distributed.py): a LocalCluster of this many worker processes, or
+    # the running cluster whose scheduler is at this address (tcp://HOST:8786). Neither: in process.
+    cluster_workers: int = 0
+    scheduler: str = ""
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -93,6 +97,10 @@ class BakeSettings:
             raise SettingsError(f"end_tolerance must be in [0, 1), not {self.end_tolerance}")
         if self.curvature_bias < 0 or self.min_crossings < 0 or self.max_growth < 1:
             raise SettingsError("curvature_bias and min_crossings must be >= 0, max_growth >= 1")
+        if int(self.cluster_workers) < 0:
+            raise SettingsError(f"cluster workers must be >= 0 (0 = in process), not {self.cluster_workers}")
+        if int(self.cluster_workers) > 0 and str(self.scheduler).strip():
+            raise SettingsError("a distributed bake takes local cluster workers or a scheduler's address, not both")
 
 
 
@@ -148,6 +156,7 @@ class BakeReport:
     light_weights: list | None = None
     radius_scale: float = 1.0  # the automatic radius' scale over the mesh spacing that was used
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
+    distributed: dict | None = None  # a cluster's bake: distributed.ClusterBatches.info(); None in process
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -167,6 +176,7 @@ class BakeReport:
             "light_weights": self.light_weights,
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
+            "distributed": self.distributed,
         }
 
 
@@ -426,34 +436,42 @@ def fixed_pass(tracer, runner, targets, area, weights, settings, progress, log) 
                    total.alt if qmc else None)  # even - odd: half_difference's
 
 
+def open_photons(total: BatchFlux, k: int, B: int, qmc: bool) -> Photons:
+    """The open-ended pass' estimate from the sum of its first k runs (of B photons each): their mean, and the
+    sum of squared powers of that mean, the runs' sum over k^2; with QMC photons the variance of the mean is
+    measured from the runs' spread (alt: each run's channel-mean flux, summed; sq: their squares)."""
+    acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
+    var = None
+    if qmc and k > 1:  # runs are independent QMC estimates
+        s1, s2 = total.alt, total.sq
+        var = np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1))
+    return Photons(acc, var, k * B, total.emitted / k, "")
+
+
+def open_numbers(total: BatchFlux, k: int, ctx: dict) -> float:
+    """The expected error the open-ended stop rule reads after k runs, from their sum and ``ctx`` (area,
+    direct_flux, direct_var, qmc): what a cluster's worker computes where the sum is (distributed.py), so
+    the client reads the number it would in process without fetching the sum."""
+    photons = open_photons(total, int(k), 1, bool(ctx["qmc"]))
+    return stage_noise(photons, ctx["area"], Direct(ctx["direct_flux"], ctx["direct_var"])).expected_error
+
+
 def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
     """Independent runs of one batch each (streams 1, 2, ...) until the expected error is at most
     ``quality``, ``time_budget`` seconds have gone, or the next run would pass ``max_photons``.
 
-    The estimate after k runs is their mean, and the sum of squared powers of that mean is the runs' sum
-    over k^2; with QMC photons the variance of the mean is measured from the runs' spread. The stop rule
-    reads only the runs' sum (FluxSum: the same tree as a cluster's reduction).
+    The stop rule reads only the runs' sum (FluxSum: the same tree as a cluster's reduction), through
+    open_numbers. A runner with ``runs`` (a cluster's) keeps the sum where it is computed and hands the
+    rule open_numbers of it after each run, in order.
     """
     B = int(settings.batch_size)
     qmc = settings.sampler == "qmc"
-    runs = FluxSum()
     t_start = time.perf_counter()
-    k = 0
-    hk = np.zeros((2, len(targets)))  # the runs' channel-mean flux summed over the even and the odd runs
-    while True:
-        run = runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc)
-        hk[k % 2] += run.acc[:, :3].mean(axis=1)
-        runs.add(k, run)
-        k += 1
-        total = runs.total()
-        acc = np.column_stack([total.acc[:, :3] / k, total.acc[:, 3] / (k * k)])
-        var = None
-        if qmc and k > 1:  # runs are independent QMC estimates (alt: each run's channel-mean flux, summed)
-            s1, s2 = total.alt, total.sq
-            var = np.maximum(s2 - s1 * s1 / k, 0.0) / (k * max(k - 1, 1))
-        photons = Photons(acc, var, k * B, total.emitted / k, "",
-                          half_difference(hk[0], hk[1], (k + 1) // 2, k // 2) if k > 1 else None)
-        err = stage_noise(photons, area, direct).expected_error
+    ctx = {"area": area, "direct_flux": direct.flux, "direct_var": direct.var, "qmc": qmc}
+    ended = []
+
+    def rule(k, err):
+        """After k runs with expected error ``err``: True to stop, the reason in ``ended``."""
         elapsed = time.perf_counter() - t_start
         log(f"  {k * B:,} photons: expected error {err:.2%}")
         if progress is not None:
@@ -461,13 +479,32 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
                   (settings.quality / err) ** 2 if settings.quality > 0 and err > 0 else 0.0]
             progress(0.05 + 0.9 * min(1.0, max(fr)), f"{k * B:,} photons, expected error {err:.2%}")
         if settings.quality > 0 and err <= settings.quality:
-            photons.stop = "quality"
+            ended.append("quality")
         elif settings.time_budget > 0 and elapsed >= settings.time_budget:
-            photons.stop = "time budget"
+            ended.append("time budget")
         elif (k + 1) * B > settings.max_photons:
-            photons.stop = "photon cap"
-        if photons.stop:
-            return photons
+            ended.append("photon cap")
+        return bool(ended)
+
+    hk = None  # the runs' channel-mean flux summed over the even and the odd runs (recentring's noise)
+    if hasattr(runner, "runs"):  # (the cluster keeps the runs' sums: recentring's noise is left out there)
+        total, k = runner.runs(targets, lambda j: tracer.plan(B, B, j + 1, weights), lambda j, err: rule(j + 1, err),
+                               ctx, k_max=max(1, int(settings.max_photons) // B))
+    else:
+        runs, k, hk = FluxSum(), 0, np.zeros((2, len(targets)))
+        while True:
+            run = runner.sum(targets, tracer.plan(B, B, k + 1, weights), squares=qmc)
+            hk[k % 2] += run.acc[:, :3].mean(axis=1)
+            runs.add(k, run)
+            k += 1
+            total = runs.total()
+            if rule(k, open_numbers(total, k, ctx)):
+                break
+    photons = open_photons(total, k, B, qmc)
+    photons.stop = ended[0] if ended else "photon cap"
+    if hk is not None and k > 1:
+        photons.delta = half_difference(hk[0], hk[1], (k + 1) // 2, k // 2)
+    return photons
 
 
 def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
@@ -530,10 +567,15 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
     ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
-    in this process, one after the other).
+    in this process, one after the other; with ``settings.cluster_workers`` or ``settings.scheduler``,
+    distributed.ClusterBatches on a Dask cluster, through distributed.bake_on_cluster).
     """
     settings = settings or BakeSettings()
     settings.validate()
+    if runner is None and (int(settings.cluster_workers) > 0 or str(settings.scheduler).strip()):
+        from .distributed import bake_on_cluster  # (dask is imported there, and only for these bakes)
+
+        return bake_on_cluster(scene, meshes, settings, progress=progress, should_cancel=should_cancel, log=log)
     log = log or (lambda s: None)
     clock = _Clock()
     timed, timings = clock.timed, clock.timings

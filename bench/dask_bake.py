@@ -40,14 +40,8 @@ ROOT = os.path.dirname(HERE)
 import numpy as np  # noqa: E402
 
 
-def _import_package():
-    link = os.path.join(HERE, "cache", "pkg")
-    os.makedirs(link, exist_ok=True)
-    target = os.path.join(link, "detp_bake")
-    if not os.path.islink(target):
-        os.symlink(ROOT, target)
-    sys.path.insert(0, link)
-
+sys.path.insert(0, HERE)
+from speed_accuracy import _import_package  # noqa: E402  (puts this checkout first on sys.path)
 
 _import_package()
 

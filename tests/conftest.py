@@ -29,3 +29,14 @@ def registered():
     detp_bake.register()
     yield detp_bake
     detp_bake.unregister()
+
+
+@pytest.fixture(scope="module")
+def gc():
+    """The GL context of the GPU backend (EGL; llvmpipe without a GPU), or the test is skipped."""
+    from detp_bake.gpu import context as gpu_context
+
+    try:
+        return gpu_context.GPUContext.get()
+    except gpu_context.GPUUnavailable as e:
+        pytest.skip(f"no GL 4.3 EGL context: {e}")

@@ -39,14 +39,6 @@ U = 2.0 ** -24
 K = 16.0
 
 
-@pytest.fixture(scope="module")
-def gc():
-    try:
-        return gpu_context.GPUContext.get()
-    except gpu_context.GPUUnavailable as e:
-        pytest.skip(f"no GL 4.3 EGL context: {e}")
-
-
 def unit(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 

@@ -24,14 +24,6 @@ from detp_bake.gpu.fragment.plan import Plan
 from detp_bake.gpu.fragment.programs import ShaderParseError, UniformError, declared_uniforms
 
 
-@pytest.fixture(scope="module")
-def gc():
-    try:
-        return gpu_context.GPUContext.get()
-    except gpu_context.GPUUnavailable as e:
-        pytest.skip(f"no GL 4.3 EGL context: {e}")
-
-
 class _Prep:
     """The fields Plan.make reads."""
 

@@ -26,14 +26,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from test_gpu_estimate import check, random_volume, reach_clip_scene  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def gc():
-    try:
-        return gpu_context.GPUContext.get()
-    except gpu_context.GPUUnavailable as e:
-        pytest.skip(f"no GL 4.3 EGL context: {e}")
-
-
 class _BrokenContext:
     """A context whose queries fail, as a driver's might."""
 

@@ -38,7 +38,7 @@ NEAR = 1e-3
 DELTA_CAP = 1e-5
 
 
-class _Captured(Exception):
+class _Captured(BaseException):  # not an Exception: the GPU backend turns those into a CPU fallback
     pass
 
 

@@ -183,7 +183,7 @@ def write_md(rows, path, meta):
                  f"{'yes' if dm <= cm else 'no'} ({dm / cm:.2f}x) |")
     L += ["", "Noise and bias (relative to the reference mean):", "",
           "| res | detp noise per run | detp mean of 2 rRMSE | detp bias (RMS, noise removed) | detp mean / ref | "
-          "Cycles 64 noise per run | Cycles mean / ref | detp median radius | reference time |",
+          "Cycles 64 noise per run | Cycles mean / ref | detp radius r = max(footprint, floor) | reference time |",
           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         rm = max(2.0 / r["res"], noise_floor_radius(20.0, 1_000_000))  # r = max(footprint, floor); 20 m^2

@@ -1,6 +1,8 @@
 """Issue 13's lightmap goal: texel error against a converged Cycles lightmap no worse than Cycles at 64 spp.
 
-    .venv/bin/python bench/lightmap_error.py [--res 64,128] [--ref-spp 1024] [--out bench/results]
+    .venv/bin/python bench/lightmap_error.py [--res 64,128] [--ref-spp 1024] [--out bench/results] [--append]
+
+(The committed results: ``--res 64,128``, then ``--res 256 --ref-spp 256 --append``.)
 
 The five-wall open box of ``bench/lightmap_limits.py`` (2 m walls, white 0.8, red and green side walls, 100 W
 point light of radius 0 at (0, 0, 1.5)) built in Blender, one object per wall, each a single quad whose UV map
@@ -162,22 +164,22 @@ def write_md(rows, path, meta):
          "`bench/lightmap_error.py`: the five-wall open box of `bench/lightmap_limits.py` (one quad per wall, UVs "
          "covering the whole image, so every texel is covered by a face: no margin texels), 4 bounces on both "
          "sides (detp `max_bounces` 4; Cycles `diffuse_bounces` 4). Lighting = E/pi on both sides (red channel). "
-         "Reference: Cycles DIFFUSE (DIRECT+INDIRECT) image bake, mean of two 512 spp seeds (= 1024 spp); its "
-         "noise from those two seeds. detp at the extension's defaults (1 M photons, shadow rays, GPU backend, "
+         "Reference: Cycles DIFFUSE (DIRECT+INDIRECT) image bake, mean of two seeds of half the reference's spp "
+         "(1024 spp = 2 x 512 unless the table says otherwise); its noise from those two seeds. detp at the extension's defaults (1 M photons, shadow rays, GPU backend, "
          "automatic radius), seeds 1 and 2; Cycles 64 spp, seeds 1 and 2 (CPU, no adaptive sampling, no "
          "denoising, Extend margin 16). Relative RMSE = RMS(value - ref) / mean(ref) over all texels of the five "
          "walls; *corrected* subtracts the reference's own noise in quadrature.", "",
          f"Machine: {meta['machine']}; GPU backend renderer: {meta['renderer']}. Load average during the runs: "
          f"{meta['loads']} (2 cores shared with other sessions: the times are side by side in one run, "
          "noisy).", "",
-         "| res | texels | ref noise | detp rRMSE (seed 1, 2) | corrected | Cycles 64 spp rRMSE (seed 1, 2) | "
+         "| res | texels | ref spp, noise | detp rRMSE (seed 1, 2) | corrected | Cycles 64 spp rRMSE (seed 1, 2) | "
          "corrected | detp time | Cycles 64 time | goal met |",
          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         d, c = r["detp"], r["cycles64"]
         dm = np.mean([x["rrmse_corrected"] for x in d])
         cm = np.mean([x["rrmse_corrected"] for x in c])
-        L.append(f"| {r['res']}² | {r['texels']:,} | {r['ref_noise']:.4f} | {d[0]['rrmse']:.4f}, {d[1]['rrmse']:.4f} | "
+        L.append(f"| {r['res']}² | {r['texels']:,} | {r['ref_spp']}, {r['ref_noise']:.4f} | {d[0]['rrmse']:.4f}, {d[1]['rrmse']:.4f} | "
                  f"{dm:.4f} | {c[0]['rrmse']:.4f}, {c[1]['rrmse']:.4f} | {cm:.4f} | "
                  f"{d[0]['seconds']:.1f} s, {d[1]['seconds']:.1f} s | {c[0]['seconds']:.1f} s, {c[1]['seconds']:.1f} s | "
                  f"{'yes' if dm <= cm else 'no'} ({dm / cm:.2f}x) |")
@@ -207,22 +209,31 @@ def main():
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--cache", default=os.path.join(HERE, "cache"))
+    ap.add_argument("--append", action="store_true",
+                    help="keep the rows of the other resolutions already in OUT/lightmap_error.json")
     a = ap.parse_args()
     import detp_bake
 
     detp_bake.register()
-    rows = []
+    rows, old, loads = [], [], []
+    jpath = os.path.join(a.out, "lightmap_error.json")
+    if a.append and os.path.exists(jpath):
+        with open(jpath) as f:
+            prev = json.load(f)
+        old, loads = prev["rows"], [prev["meta"]["loads"]]
     with tempfile.TemporaryDirectory() as tmp:
         for res in [int(x) for x in a.res.split(",")]:
             rows.append(run(res, a.ref_spp, a.cache, tmp))
+            done = {r["res"] for r in rows}
+            allrows = sorted([r for r in old if r["res"] not in done] + rows, key=lambda r: r["res"])
             meta = {"machine": machine(), "renderer": rows[0]["detp"][0]["renderer"],
-                    "loads": ", ".join(f"{r['load_start']}-{r['load_end']} ({r['res']}²)" for r in rows),
+                    "loads": ", ".join(loads + [f"{r['load_start']}-{r['load_end']} ({r['res']}²)" for r in rows]),
                     "commit": subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
                                              capture_output=True, text=True).stdout.strip()}
             os.makedirs(a.out, exist_ok=True)
             with open(os.path.join(a.out, "lightmap_error.json"), "w") as f:
-                json.dump({"meta": meta, "rows": rows}, f, indent=1)
-            write_md(rows, os.path.join(a.out, "lightmap_error.md"), meta)
+                json.dump({"meta": meta, "rows": allrows}, f, indent=1)
+            write_md(allrows, os.path.join(a.out, "lightmap_error.md"), meta)
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "walls"}), flush=True)
 
 

@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import sys
 import time
 
@@ -41,7 +40,7 @@ import numpy as np  # noqa: E402
 
 
 sys.path.insert(0, HERE)
-from speed_accuracy import _import_package  # noqa: E402  (puts this checkout first on sys.path)
+from speed_accuracy import _import_package, machine  # noqa: E402  (puts this checkout first on sys.path)
 
 _import_package()
 
@@ -53,18 +52,6 @@ from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene  # noqa: E40
 BATCH = 1 << 17
 FARM = {"photons": 10 ** 8, "resolution": 512, "machines": (1, 8, 64), "workers_per_machine": 16,
         "bandwidth_Bps": 1.25e9}  # 10 GbE
-
-
-def machine():
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores, {cpu}, {platform.system()} {platform.release()}"
 
 
 def room(resolution):

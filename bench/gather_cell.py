@@ -25,7 +25,7 @@ _import_package()
 
 
 def load():
-    return float(open("/proc/loadavg").read().split()[0])
+    return os.getloadavg()[0]
 
 
 def main():

@@ -67,7 +67,7 @@ def variants(src):
 
 
 def load():
-    return float(open("/proc/loadavg").read().split()[0])
+    return os.getloadavg()[0]
 
 
 def main():

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from .buffers import StorageBuffers
 from .context import GPUUnavailable
 from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
 from .prep import Prepared, fixed_point, fixed_to_float
@@ -283,13 +284,8 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
 
     ctx = gc.ctx
     prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size)
-    bufs = []
-
-    def buf(a, binding):
-        b = ctx.buffer(np.ascontiguousarray(a).tobytes() if a.size else b"\0" * 16)
-        b.bind_to_storage_buffer(binding)
-        bufs.append(b)
-        return b
+    bufs = StorageBuffers(ctx)
+    buf = bufs.bind
 
     n_pieces = n_disp = 0
     try:
@@ -328,12 +324,9 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
                 prog.run(group_x=(min(step, P_ - s) + local_size - 1) // local_size)
                 n_disp += 1
                 ctx.finish()
-                bufs.remove(page)
-                page.release()
+                bufs.release([page])
             T["walk_s"] = T.get("walk_s", 0.0) + time.perf_counter() - t
-            for b in ray_bufs:
-                bufs.remove(b)
-                b.release()
+            bufs.release(ray_bufs)
         t = time.perf_counter()
         words = np.frombuffer(acc.read(), dtype=np.uint32)
         out = fixed_to_float(words, M, C, scale)
@@ -343,8 +336,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     except Exception as e:
         raise GPUUnavailable(f"compute mode failed on {gc.renderer}: {e}") from e
     finally:
-        for b in bufs:
-            b.release()
+        bufs.release_all()
     T["pieces"] = T.get("pieces", 0) + int(n_pieces)
     T["dispatches"] = T.get("dispatches", 0) + n_disp
     T["ray_chunks"] = T.get("ray_chunks", 0) + -(-N // ray_chunk)

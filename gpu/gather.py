@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from ..detp_addon import crossings as X
+from .buffers import StorageBuffers
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
 
@@ -118,19 +119,8 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         if len(rays) == 0:
             continue
         t = time.perf_counter()
-        bufs = []
-
-        def buf(a, binding):
-            b = ctx.buffer(np.ascontiguousarray(a).tobytes() if a.size else b"\0" * 16)
-            b.bind_to_storage_buffer(binding)
-            bufs.append(b)
-            return b
-
-        def release(bs):
-            for b in bs:
-                bufs.remove(b)
-                b.release()
-
+        bufs = StorageBuffers(ctx)
+        buf, release = bufs.bind, bufs.release
         try:
             buf(disc, 4)
             buf(chord_of, 6)
@@ -173,8 +163,7 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         except Exception as e:
             raise GPUUnavailable(f"end-point gather failed on {gc.renderer}: {e}") from e
         finally:
-            for b in bufs:
-                b.release()
+            bufs.release_all()
         T["gather_gpu_s"] = T.get("gather_gpu_s", 0.0) + time.perf_counter() - t
     T["gather_pages"] = len(pages)
     T["gather_pairs"] = T.get("gather_pairs", 0) + tested

@@ -379,6 +379,20 @@ def end_cells(grid, q):
     return np.where(inside, cid, -1)
 
 
+def by_flush(flush, c, n, r, reach, clip, C, gather, walk):
+    """(M, C) flux: the flush discs' from ``gather``, the others' from ``walk``, each called as
+    ``fn(c, n, r, reach, clip)`` with the per-disc arrays of its discs only (reach, clip None where absent),
+    and only where it has discs. The one split of every backend (estimate.py's CPU, gpu/estimate.py's
+    compute mode)."""
+    flush = np.asarray(flush, bool)
+    out = np.zeros((len(c), C))
+    for fn, idx in ((gather, np.nonzero(flush)[0]), (walk, np.nonzero(~flush)[0])):
+        if len(idx):
+            out[idx] = fn(c[idx], n[idx], r[idx], None if reach is None else reach[idx],
+                          None if clip is None else clip[idx])
+    return out
+
+
 def end_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, chunk=1 << 22, pad=None):
     """(M, C) flux of flush discs (c, n, r, reach, clip): the predicate (``estimate.crossing_mask``) tested
     only for the segments that end in a cell the disc's grown box touches. Equal to brute force for flush

@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import DetpError
-from .crossings import end_gather
+from .crossings import by_flush, end_gather
 from .grid import REACH_MIN_COS, GridIndex, disc_extent, segment_box_window  # noqa: F401 (re-exported)
 from .predicate import DEFAULT_END_TOLERANCE, crossing_mask  # noqa: F401 (re-exported)
 
@@ -196,19 +196,6 @@ def validate_flush(flush, M):
     return f if f.any() else None
 
 
-def _split(o, d, L, P, c, n, r, end_tolerance, reach, clip, flush, walk):
-    """Flush discs by the end-point gather, the others by ``walk`` (the same arguments, those discs only)."""
-    M = len(c)
-    out = np.zeros((M, P.shape[1]))
-    f = np.nonzero(flush)[0]
-    w = np.nonzero(~flush)[0]
-    out[f] = end_gather(o, d, L, P, c[f], n[f], r[f], end_tolerance, None if reach is None else reach[f],
-                        None if clip is None else clip[f])
-    if len(w):
-        out[w] = walk(o, d, L, P, c[w], n[w], r[w], end_tolerance, None if reach is None else reach[w],
-                      None if clip is None else clip[w])
-    return out
-
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
               backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None):
     """Power crossing each disc from its front side.
@@ -247,5 +234,7 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     if backend == "cpu":
         if flush is None:
             return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-        return _split(o, d, L, P, c, n, r, end_tolerance, reach, clip, flush, _grid)
+        return by_flush(flush, c, n, r, reach, clip, P.shape[1],
+                        lambda c_, n_, r_, rc, cl: end_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl),
+                        lambda c_, n_, r_, rc, cl: _grid(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl))
     raise AssertionError(backend)  # unreachable: BACKENDS is checked above

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..detp_addon.crossings import by_flush
 from ..detp_addon.grid import REACH_MIN_COS
 from .context import GPUContext, GPUUnavailable
 from .limits import LimitError
@@ -88,17 +89,17 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
                                          limits=limits, **options)
             # Flush discs by the end-point gather, the others by the walk (detp_addon/crossings.py).
             from . import gather
-            f, w = np.nonzero(flush)[0], np.nonzero(~np.asarray(flush))[0]
-            out = np.zeros((M, C))
-            out[f] = gather.run(gc, o, d, L, P, c[f], n[f], r[f], end_tolerance,
-                                None if reach is None else reach[f], None if clip is None else clip[f],
-                                limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                                local_size=options.get("local_size", 64))
-            if len(w):
-                out[w] = compute.run_paged(gc, o, d, L, P, c[w], n[w], r[w], end_tolerance,
-                                           None if reach is None else reach[w], None if clip is None else clip[w],
-                                           reach_min_cos, limits=limits, **options)
-            return out
+
+            def gathered(c_, n_, r_, rc, cl):
+                return gather.run(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, limits=limits,
+                                  reach_min_cos=reach_min_cos, timings=options.get("timings"),
+                                  local_size=options.get("local_size", 64))
+
+            def walked(c_, n_, r_, rc, cl):
+                return compute.run_paged(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, reach_min_cos,
+                                         limits=limits, **options)
+
+            return by_flush(flush, c, n, r, reach, clip, C, gathered, walked)
         # The fragment mode walks every disc, flush or not.
         prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
         from . import fragment

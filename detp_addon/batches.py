@@ -98,6 +98,7 @@ class Targets:
     reach: np.ndarray | None = None  # (M,) concave carry-on distance (estimate.py), or None
     clip: np.ndarray | None = None  # (M, 4) or (M, K, 4) clip chords (clipping.py), or None
     flush: np.ndarray | None = None  # (M,) bool: discs whose crossings the end-point gather finds (crossings.py)
+    plane: np.ndarray | None = None  # (M,) int: plane group (planes.py), -1 none; their crossings by the plane gather
 
     def __len__(self):
         return len(self.radii)

@@ -379,17 +379,23 @@ def end_cells(grid, q):
     return np.where(inside, cid, -1)
 
 
-def by_flush(flush, c, n, r, reach, clip, C, gather, walk):
-    """(M, C) flux: the flush discs' from ``gather``, the others' from ``walk``, each called as
-    ``fn(c, n, r, reach, clip)`` with the per-disc arrays of its discs only (reach, clip None where absent),
-    and only where it has discs. The one split of every backend (estimate.py's CPU, gpu/estimate.py's
-    compute mode)."""
-    flush = np.asarray(flush, bool)
-    out = np.zeros((len(c), C))
-    for fn, idx in ((gather, np.nonzero(flush)[0]), (walk, np.nonzero(~flush)[0])):
-        if len(idx):
-            out[idx] = fn(c[idx], n[idx], r[idx], None if reach is None else reach[idx],
-                          None if clip is None else clip[idx])
+def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
+    """(M, C) flux: the discs of plane groups (``plane`` >= 0, planes.py) from ``planar``, the other flush
+    discs from ``gather``, the rest from ``walk``. ``gather`` and ``walk`` are called as
+    ``fn(c, n, r, reach, clip)``, ``planar`` with the discs' labels added, each with the per-disc arrays of
+    its discs only (reach, clip None where absent), and only where it has discs. ``plane`` or ``flush`` may
+    be None (none). The one split of every backend (estimate.py's CPU, gpu/estimate.py's compute mode)."""
+    M = len(c)
+    grouped = np.zeros(M, bool) if plane is None else np.asarray(plane) >= 0
+    fl = np.zeros(M, bool) if flush is None else np.asarray(flush, bool)
+    out = np.zeros((M, C))
+    parts = ((planar, grouped), (gather, fl & ~grouped), (walk, ~fl & ~grouped))
+    for fn, mask in parts:
+        idx = np.nonzero(mask)[0]
+        if len(idx) == 0:
+            continue
+        args = (c[idx], n[idx], r[idx], None if reach is None else reach[idx], None if clip is None else clip[idx])
+        out[idx] = fn(*args, np.asarray(plane)[idx]) if fn is planar else fn(*args)
     return out
 
 

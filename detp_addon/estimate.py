@@ -44,7 +44,8 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import DetpError
-from .crossings import by_flush, end_gather
+from .crossings import by_kind, end_gather
+from .planes import plane_gather
 from .grid import REACH_MIN_COS, GridIndex, disc_extent, segment_box_window  # noqa: F401 (re-exported)
 from .predicate import DEFAULT_END_TOLERANCE, crossing_mask  # noqa: F401 (re-exported)
 
@@ -196,8 +197,18 @@ def validate_flush(flush, M):
     return f if f.any() else None
 
 
+def validate_plane(plane, M):
+    """None, or an int (M,) array of plane-group labels (-1: none; planes.plane_groups)."""
+    if plane is None:
+        return None
+    p = np.asarray(plane)
+    if p.shape != (M,) or p.dtype.kind not in "iu":
+        raise EstimatorError(f"plane must be an int array of shape ({M},), got {p.dtype} {p.shape}")
+    return p.astype(np.int64) if (p >= 0).any() else None
+
+
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -213,6 +224,9 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     flush : optional (M,) bool, the discs that lie in an opaque flat surface (``crossings.flush_discs``):
         their crossings are found by the end-point gather (``crossings.end_gather``) instead of the walk.
         Ignored by ``"brute"``. A disc wrongly marked flush loses the crossings in the middle of segments.
+    plane : optional (M,) int, the discs' plane groups (``planes.plane_groups`` of these discs, -1 for
+        none): a grouped disc's crossings are found by the plane gather (``planes.plane_gather``), flush or
+        not. Ignored by ``"brute"``. Labels that are not the discs' own planes lose crossings.
 
     Returns
     -------
@@ -231,10 +245,13 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     if backend == "brute":
         return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
     flush = validate_flush(flush, len(c))
+    plane = validate_plane(plane, len(c))
     if backend == "cpu":
-        if flush is None:
+        if flush is None and plane is None:
             return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-        return by_flush(flush, c, n, r, reach, clip, P.shape[1],
-                        lambda c_, n_, r_, rc, cl: end_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl),
-                        lambda c_, n_, r_, rc, cl: _grid(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl))
+        return by_kind(plane, flush, c, n, r, reach, clip, P.shape[1],
+                       lambda c_, n_, r_, rc, cl, lb: plane_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl,
+                                                                   lb),
+                       lambda c_, n_, r_, rc, cl: end_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl),
+                       lambda c_, n_, r_, rc, cl: _grid(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl))
     raise AssertionError(backend)  # unreachable: BACKENDS is checked above

@@ -316,21 +316,29 @@ def _record(run):
 
 
 def _check_against_brute(call, n_sample, rng, min_flush_clipped=1):
-    """The bake's own flux call with the gather (CPU backend) against brute force on a sample of the discs:
-    every flush disc with a clip chord or next to a non-flush one, and a random share of the rest."""
+    """The bake's own flux call with its gathers (CPU backend: the plane gather for the discs of plane groups,
+    the end-point gather for the other flush discs) against brute force on a sample of the discs: every
+    gathered disc with a clip chord, and a random share of the rest."""
     (o, d, L, P, c, n, r), k = call
-    flush, clip, reach, tol = k["flush"], k["clip"], k["reach"], k["end_tolerance"]
-    assert flush is not None and flush.sum() > 0.3 * len(r)
+    flush, plane, clip, reach, tol = k["flush"], k.get("plane"), k["clip"], k["reach"], k["end_tolerance"]
+    gathered = np.zeros(len(r), bool)
+    if flush is not None:
+        gathered |= flush
+    if plane is not None:
+        gathered |= np.asarray(plane) >= 0
+    assert gathered.sum() > 0.3 * len(r)
     cut = np.zeros(len(r), bool) if clip is None else (np.asarray(clip)[..., 3] < 1e29).any(axis=1)
-    assert (flush & cut).sum() >= min_flush_clipped  # the corner case is in the data
-    got = disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=tol, reach=reach, clip=clip, flush=flush)
-    risky = np.nonzero(flush & cut)[0]
+    assert (gathered & cut).sum() >= min_flush_clipped  # the corner case is in the data
+    got = disc_flux(o, d, L, P, c, n, r, backend="cpu", end_tolerance=tol, reach=reach, clip=clip, flush=flush,
+                    plane=plane)
+    risky = np.nonzero(gathered & cut)[0]
     rest = rng.choice(len(r), min(n_sample, len(r)), replace=False)
     sel = np.unique(np.concatenate([risky[:n_sample], rest]))
     ref = disc_flux(o, d, L, P, c[sel], n[sel], r[sel], backend="brute", end_tolerance=tol,
                     reach=None if reach is None else reach[sel], clip=None if clip is None else clip[sel])
-    assert (ref[flush[sel], 0] > 0).sum() > 0.2 * flush[sel].sum()
+    assert (ref[gathered[sel], 0] > 0).sum() > 0.2 * gathered[sel].sum()
     assert_same(got[sel], ref)
+    return k
 
 
 @pytest.fixture

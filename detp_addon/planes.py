@@ -1,0 +1,349 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Plane groups and the plane gather: an estimate whose cost follows the crossings for every disc that
+shares its plane with others (issue 13).
+
+Most discs of a bake lie in a few planes: the texels of a lightmap on its walls, the vertices of a room's
+walls and a box's faces. A segment meets a plane once, so the discs of one plane that it crosses are among
+those whose circle holds the point where its line meets the plane, which a 2D grid over the plane finds by
+looking up one cell. That holds whether the disc is flush with its surface, hangs over an open edge or a
+convex one, is clipped or carries a reach: unlike the end-point gather (``crossings.py``), nothing about
+the surface is assumed, so no classification of the surface is needed. The predicate
+(``predicate.crossing_mask``) is then tested on those candidates only: the sum is the brute force's.
+
+``plane_groups(c, n, r)`` labels the discs: discs whose normals agree within NORMAL_Q and whose planes'
+offsets within OFFSET_Q of the discs' size fall in one group, groups of at least MIN_GROUP discs are kept
+(the largest MAX_GROUPS: each costs a test per segment), the rest are labelled -1 (left to the end-point
+gather or the walk).
+
+``PlaneIndex`` builds, per group g, its plane (n_g, o_g) and:
+
+- delta_g: how far any point of a member disc lies from the plane (centre offset plus r |n_j - n_g|,
+  plus float rounding);
+- cos_g = delta_g / (RIM_SLACK r_median), at least COS_FLOOR: a segment with d.n_g <= -cos_g meets the
+  plane at most delta_g / cos_g (RIM_SLACK of a radius) from where it meets any member's own plane;
+- a 2D grid in the plane, cells CELL median radii wide (CELL_LARGE past LARGE discs), listing each member
+  in every cell its circle of radius R_j = r_j + delta_g / cos_g touches (an exact circle-square test: on
+  the demo's Cornell box 1.49 candidates per true crossing at 0.35, 1.71 at 0.5, against about 2 for the
+  boxes of the end-point gather's 3D grid).
+
+The candidates of a segment (o, d, L) in group g, with a = n_g.o - o_g, b = d.n_g:
+
+- b <= -cos_g (the crossing steep enough): one *query*, the cell of the point p = o + t d, t = -a / b,
+  where -delta_g / |b| < t <= L (1 + end_tolerance) + reach_max / max(|b|, REACH_MIN_COS) + delta_g / |b|
+  (a crossing x of member j, |x - c_j| <= r_j, lies within delta_g / |b| of p along the line, so p's
+  projection is within R_j of c_j's and the cell of p lists j);
+- |b| < cos_g (grazing): the part of the segment within delta_g of the plane, projected, crosses a run
+  of cells; every member listed in a cell within half a cell diagonal of that 2D piece is a candidate
+  (each pair once). These are few (b within about 1e-4 of 0), and are tested on the CPU in both backends;
+- b >= cos_g: from behind every member (d.n_j > 0): none.
+
+So the plane gather is exact against brute force for every disc of a group: there is no grazing or rim
+case left to rounding, beyond the float32 rim decisions of the GPU, as with the walk.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from .grid import REACH_MIN_COS
+from .predicate import crossing_mask
+
+MIN_GROUP = 8          # discs: a plane with fewer is not a group
+MAX_GROUPS = 64        # the largest groups kept (each costs one test per segment)
+NORMAL_Q = 1e-5        # normals within this (per component) share a group
+OFFSET_Q = 1e-5        # of the discs' size: plane offsets within this share a group
+CELL = 0.35            # the 2D cell side, in the group's median radii (about 1.5 candidates per crossing)
+CELL_LARGE = 0.5       # ... past LARGE discs (1.7 candidates, 1.8x fewer cell entries: host memory)
+LARGE = 1 << 18
+RIM_SLACK = 1e-2       # of the median radius: how far a steep crossing may lie from the plane's
+COS_FLOOR = 1e-7       # the smallest grazing bound (a group lying exactly in its plane)
+COS_CAP = 0.05         # a group whose delta needs a grazing bound above this is dropped (too thick)
+F64_SLACK = 1e-12      # of the discs' size: rounding of the plane fits in float64
+
+__all__ = ["plane_groups", "PlaneIndex", "plane_index", "plane_gather", "queries", "grazing_pairs"]
+
+
+def _scale(c):
+    return float(max(np.ptp(c, axis=0).max(), 1e-9)) if len(c) else 1.0
+
+
+def plane_groups(c, n, r, *, min_size=MIN_GROUP, max_groups=MAX_GROUPS):
+    """(M,) int32: the plane group of each disc, -1 for none (see the module doc)."""
+    c = np.asarray(c, np.float64)
+    n = np.asarray(n, np.float64)
+    M = len(c)
+    out = np.full(M, -1, np.int32)
+    if M == 0 or max_groups <= 0:
+        return out
+    scale = _scale(c)
+    off = np.einsum("ij,ij->i", c, n)
+    key = np.column_stack([np.round(n / NORMAL_Q), np.round(off / (OFFSET_Q * scale))]).astype(np.int64)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    big = np.nonzero(cnt >= min_size)[0]
+    big = big[np.argsort(-cnt[big], kind="stable")]
+    r = np.asarray(r, np.float64)
+    order = np.argsort(inv, kind="stable")
+    start = np.concatenate([[0], np.cumsum(cnt)])
+    thin = []
+    for g in big:  # a group too thick for a small grazing bound is no plane (a curved patch, say)
+        m = order[start[g]:start[g + 1]]
+        if _plane_of(c[m], n[m], r[m], scale)[3] <= COS_CAP:
+            thin.append(g)
+            if len(thin) == max_groups:
+                break
+    big = np.asarray(thin, np.int64)
+    label = np.full(len(cnt), -1, np.int64)
+    label[big] = np.arange(len(big))
+    out[:] = label[inv]
+    return out
+
+
+def _plane_of(c, n, r, scale):
+    """(normal, offset, delta, cos bound, median radius) of one group's discs (see the module doc)."""
+    ng = n.sum(axis=0)
+    ng /= max(np.linalg.norm(ng), 1e-300)
+    og = float(np.mean(c @ ng))
+    delta = float(np.max(np.abs(c @ ng - og) + r * np.linalg.norm(n - ng, axis=1)))
+    delta += 4.0 * F64_SLACK * scale + 4.0 * np.finfo(np.float64).eps * float(np.abs(c).max())
+    rmed = float(np.median(r))
+    return ng, og, delta, max(COS_FLOOR, delta / (RIM_SLACK * max(rmed, 1e-30))), rmed
+
+
+class PlaneIndex:
+    """The planes, bounds and 2D cell lists of the grouped discs (``labels`` >= 0), in one cell table."""
+
+    def __init__(self, c, n, r, labels, reach=None):
+        c = np.asarray(c, np.float64)
+        n = np.asarray(n, np.float64)
+        r = np.asarray(r, np.float64)
+        labels = np.asarray(labels, np.int64)
+        scale = _scale(c)
+        G = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
+        self.G = G
+        self.normal = np.zeros((G, 3))
+        self.offset = np.zeros(G)
+        self.delta = np.zeros(G)
+        self.cos = np.zeros(G)
+        self.u = np.zeros((G, 3))
+        self.v = np.zeros((G, 3))
+        self.lo = np.zeros((G, 2))
+        self.h = np.ones(G)
+        self.res = np.ones((G, 2), np.int64)
+        self.base = np.zeros(G + 1, np.int64)
+        self.max_reach = np.zeros(G)
+        self.members = []
+        lists = []
+        for g in range(G):
+            m = np.nonzero(labels == g)[0]
+            ng, og, delta, cos, rmed = _plane_of(c[m], n[m], r[m], scale)
+            a = np.cross(ng, [1.0, 0.0, 0.0] if abs(ng[0]) < 0.9 else [0.0, 1.0, 0.0])
+            a /= np.linalg.norm(a)
+            b = np.cross(ng, a)
+            uv = np.column_stack([c[m] @ a, c[m] @ b])
+            R = (r[m] + delta / cos) * (1.0 + 1e-9) + F64_SLACK * scale
+            h = (CELL if len(c) <= LARGE else CELL_LARGE) * max(rmed, 1e-9 * scale)
+            lo = (uv - R[:, None]).min(axis=0) - h
+            hi = (uv + R[:, None]).max(axis=0) + h
+            res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
+            # Too many cells for a sparse group (a few discs far apart): coarser cells.
+            while res.prod() > max(4 * len(m) * (2.0 * float(R.max()) / h + 1) ** 2, 1 << 16) and h < (hi - lo).max():
+                h *= 2.0
+                res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
+            ci0 = np.clip(np.floor((uv - R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
+            ci1 = np.clip(np.floor((uv + R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
+            span = ci1 - ci0 + 1
+            per = span.prod(axis=1)
+            of = np.repeat(np.arange(len(m)), per)
+            k = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+            ix = ci0[of, 0] + k // span[of, 1]
+            iy = ci0[of, 1] + k % span[of, 1]
+            # The circle of radius R_j against the cell square, exactly (in float64, with R's slack).
+            x0 = lo[0] + ix * h
+            y0 = lo[1] + iy * h
+            dx = np.maximum(0.0, np.maximum(x0 - uv[of, 0], uv[of, 0] - (x0 + h)))
+            dy = np.maximum(0.0, np.maximum(y0 - uv[of, 1], uv[of, 1] - (y0 + h)))
+            keep = dx * dx + dy * dy <= R[of] ** 2
+            cid = self.base[g] + ix[keep] * res[1] + iy[keep]
+            lists.append((cid, m[of[keep]]))
+            self.base[g + 1] = self.base[g] + int(res.prod())
+            self.normal[g], self.offset[g], self.delta[g], self.cos[g] = ng, og, delta, cos
+            self.u[g], self.v[g], self.lo[g], self.h[g], self.res[g] = a, b, lo, h, res
+            self.max_reach[g] = 0.0 if reach is None else float(np.max(reach[m]))
+            self.members.append(m)
+        cid = np.concatenate([x[0] for x in lists]) if lists else np.zeros(0, np.int64)
+        disc = np.concatenate([x[1] for x in lists]) if lists else np.zeros(0, np.int64)
+        order = np.argsort(cid, kind="stable")
+        self.cell_discs = disc[order].astype(np.int32)
+        self.cell_count = np.bincount(cid, minlength=int(self.base[-1]))
+        self.cell_start = np.concatenate([[0], np.cumsum(self.cell_count)])
+
+    @property
+    def nbytes(self):
+        return self.cell_discs.nbytes + self.cell_count.nbytes + self.cell_start.nbytes
+
+    def cells_of(self, g, p):
+        """(global cell id, inside) of points p (K, 3) in group g's grid."""
+        ix = np.floor((p @ self.u[g] - self.lo[g, 0]) / self.h[g]).astype(np.int64)
+        iy = np.floor((p @ self.v[g] - self.lo[g, 1]) / self.h[g]).astype(np.int64)
+        inside = (ix >= 0) & (ix < self.res[g, 0]) & (iy >= 0) & (iy < self.res[g, 1])
+        return self.base[g] + ix * self.res[g, 1] + iy, inside
+
+
+CACHE_BYTES = 1 << 30
+BUILDS = 0  # indexes built (a count for the tests and benchmarks)
+_CACHE: dict = {}
+
+
+def plane_index(c, n, r, labels, reach=None) -> PlaneIndex:
+    """``PlaneIndex`` of these discs, cached (a bake calls once per photon batch with the same discs)."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (c, n, r, labels, reach):
+        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+    key = h.hexdigest()
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    global BUILDS
+    BUILDS += 1
+    idx = PlaneIndex(c, n, r, labels, reach)
+    _CACHE.pop(key, None)
+    while _CACHE and sum(v.nbytes for v in _CACHE.values()) + idx.nbytes > CACHE_BYTES:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = idx
+    return idx
+
+
+def queries(index: PlaneIndex, o, d, L, end_tolerance, *, chunk=1 << 16):
+    """The steep crossings' queries: (segment, t of the plane crossing, global cell id) arrays, and the
+    grazing (segment, group) pairs (see the module doc)."""
+    G = index.G
+    segs, ts, cells, gz_s, gz_g = [], [], [], [], []
+    if G == 0 or len(o) == 0:
+        e = np.zeros(0, np.int64)
+        return e, np.zeros(0), e, e, e
+    N_, off, delta, cos = index.normal, index.offset, index.delta, index.cos
+    NT = np.ascontiguousarray(N_.T)
+    reach = index.max_reach.any()
+    for s0 in range(0, len(o), chunk):
+        oo, dd, LL = o[s0:s0 + chunk], d[s0:s0 + chunk], L[s0:s0 + chunk]
+        A = oo @ NT
+        A -= off
+        B = dd @ NT
+        # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
+        # a + b t_max <= delta (b < 0), t_max = L (1 + end_tolerance) + reach_max / max(|b|, REACH_MIN_COS).
+        tmax = (LL * (1.0 + end_tolerance))[:, None]
+        if reach:
+            tmax = tmax + index.max_reach / np.maximum(-B, REACH_MIN_COS)
+        steep = (B <= -cos) & (A > -delta) & (A + B * tmax <= delta)
+        grazing = np.abs(B) < cos
+        si, gi = np.nonzero(steep)
+        t = A[si, gi] / -B[si, gi]
+        # In-plane coordinates of p = o + t d.
+        p = oo[si] + t[:, None] * dd[si]
+        uu = np.einsum("ij,ij->i", p, index.u[gi])
+        vv = np.einsum("ij,ij->i", p, index.v[gi])
+        ix = np.floor((uu - index.lo[gi, 0]) / index.h[gi]).astype(np.int64)
+        iy = np.floor((vv - index.lo[gi, 1]) / index.h[gi]).astype(np.int64)
+        res = index.res[gi]
+        inside = (ix >= 0) & (ix < res[:, 0]) & (iy >= 0) & (iy < res[:, 1])
+        cid = index.base[gi] + ix * res[:, 1] + iy
+        inside[inside] &= index.cell_count[cid[inside]] > 0
+        segs.append(si[inside] + s0)
+        ts.append(t[inside])
+        cells.append(cid[inside])
+        zs, zg = np.nonzero(grazing)
+        gz_s.append(zs + s0)
+        gz_g.append(zg)
+    cat = np.concatenate
+    return cat(segs), cat(ts), cat(cells), cat(gz_s), cat(gz_g)
+
+
+def grazing_pairs(index: PlaneIndex, o, d, L, end_tolerance, gz_s, gz_g):
+    """(segment, disc) candidate pairs, each once, of the grazing (segment, group) pairs."""
+    rs, rd = [], []
+    for s, g in zip(gz_s.tolist(), gz_g.tolist()):
+        a = float(o[s] @ index.normal[g] - index.offset[g])
+        b = float(d[s] @ index.normal[g])
+        tmax = L[s] * (1.0 + end_tolerance) + index.max_reach[g] / max(abs(b), REACH_MIN_COS)
+        dl = index.delta[g]
+        if b == 0.0:
+            if abs(a) > dl:
+                continue
+            t0, t1 = 0.0, tmax
+        else:
+            ta, tb = sorted(((-dl - a) / b, (dl - a) / b))
+            t0, t1 = max(ta, 0.0), min(tb, tmax)
+            if t0 > t1:
+                continue
+        h, lo, res = index.h[g], index.lo[g], index.res[g]
+        pa, pb = o[s] + t0 * d[s], o[s] + t1 * d[s]
+        ua = np.array([pa @ index.u[g], pa @ index.v[g]]) - lo
+        ub = np.array([pb @ index.u[g], pb @ index.v[g]]) - lo
+        i0 = np.clip(np.floor(np.minimum(ua, ub) / h), 0, res - 1).astype(np.int64)
+        i1 = np.clip(np.floor(np.maximum(ua, ub) / h), 0, res - 1).astype(np.int64)
+        if np.any(np.maximum(ua, ub) < 0) or np.any(np.minimum(ua, ub) >= res * h):
+            continue
+        ix, iy = np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij")
+        ix, iy = ix.ravel(), iy.ravel()
+        # Cells the 2D piece passes through have their centre within half a diagonal of it.
+        cen = np.column_stack([(ix + 0.5) * h, (iy + 0.5) * h])
+        ab = ub - ua
+        den = float(ab @ ab)
+        w = np.clip(((cen - ua) @ ab) / den, 0.0, 1.0) if den > 0 else np.zeros(len(cen))
+        dist2 = ((ua + w[:, None] * ab - cen) ** 2).sum(axis=1)
+        near = dist2 <= 0.5 * h * h * (1.0 + 1e-9) + 1e-30
+        cid = index.base[g] + ix[near] * res[1] + iy[near]
+        cnt = index.cell_count[cid]
+        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        dj = np.unique(index.cell_discs[np.repeat(index.cell_start[cid], cnt) + k])
+        rs.append(np.full(len(dj), s, np.int64))
+        rd.append(dj)
+    if not rs:
+        e = np.zeros(0, np.int64)
+        return e, e
+    return np.concatenate(rs), np.concatenate(rd)
+
+
+def _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj):
+    """Add the power of the pairs (ri, dj) that pass the predicate to out[dj]."""
+    if len(ri) == 0:
+        return
+    front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0
+    ri, dj = ri[front], dj[front]
+    ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], end_tolerance,
+                       None if reach is None else reach[dj], None if clip is None else clip[dj])
+    ri, dj = ri[ok], dj[ok]
+    for ch in range(P.shape[1]):
+        out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=len(out))
+
+
+def plane_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, chunk=1 << 22):
+    """(M, C) flux of discs that all belong to plane groups (``labels`` >= 0, from ``plane_groups`` of
+    these discs if None): the predicate tested on the plane gather's candidates only. Equal to brute
+    force (see the module doc)."""
+    M, C = len(c), P.shape[1]
+    out = np.zeros((M, C))
+    if M == 0 or len(o) == 0:
+        return out
+    if labels is None:
+        labels = plane_groups(c, n, r)
+    index = plane_index(c, n, r, labels, reach)
+    if np.any(labels < 0):
+        raise ValueError("plane_gather: every disc must be in a usable plane group")
+    si, _, cid, gz_s, gz_g = queries(index, o, d, L, end_tolerance)
+    cnt = index.cell_count[cid]
+    cum = np.cumsum(cnt)
+    s = 0
+    while s < len(si):
+        e = max(int(np.searchsorted(cum, (cum[s - 1] if s else 0) + chunk, "right")), s + 1)
+        nn_ = cnt[s:e]
+        ri = np.repeat(si[s:e], nn_)
+        k = np.arange(int(nn_.sum())) - np.repeat(np.cumsum(nn_) - nn_, nn_)
+        dj = index.cell_discs[np.repeat(index.cell_start[cid[s:e]], nn_) + k]
+        _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+        s = e
+    ri, dj = grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)
+    _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+    return out

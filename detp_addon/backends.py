@@ -41,14 +41,15 @@ class CPUBackend:
     def flux(self, o, d, L, P, targets):
         return estimate.disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii, backend="cpu",
                                   end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                                  flush=targets.flush)
+                                  flush=targets.flush, plane=targets.plane)
 
     def __repr__(self):
         return f"CPUBackend(end_tolerance={self.end_tolerance!r})"
 
 
 def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-                  end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, **options):
+                  end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None,
+                  **options):
     """estimate.disc_flux's arguments, checked the same way, on the GPU backend (``gpu/estimate.py``).
 
     ``options``: ``mode`` ('compute', 'fragment', None / 'auto'), ``context``, ``limits``, ``timings`` and
@@ -60,6 +61,7 @@ def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, 
     reach = estimate.validate_reach(reach, len(c))
     clip = estimate.validate_clip(clip, len(c))
     flush = estimate.validate_flush(flush, len(c))
+    plane = estimate.validate_plane(plane, len(c))
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional for the engine
 
     if reach is not None:
@@ -68,6 +70,8 @@ def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, 
         options["clip"] = clip
     if flush is not None:
         options["flush"] = flush
+    if plane is not None:
+        options["plane"] = plane
     return gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=end_tolerance, **options)
 
 
@@ -102,7 +106,7 @@ class GPUBackend:
         options = dict(self.options, mode=self.mode)
         return gpu_disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii,
                              end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                             flush=targets.flush, **options)
+                             flush=targets.flush, plane=targets.plane, **options)
 
     def __getstate__(self):  # the GL context stays in its process; a worker opens its own
         state = dict(self.__dict__)

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..detp_addon.crossings import by_flush
+from ..detp_addon.crossings import by_kind
 from ..detp_addon.grid import REACH_MIN_COS
 from .context import GPUContext, GPUUnavailable
 from .limits import LimitError
@@ -70,6 +70,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach = options.pop("reach", None)
     clip = options.pop("clip", None)
     flush = options.pop("flush", None)
+    plane = options.pop("plane", None)
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
@@ -83,23 +84,33 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     # in the process (a second copy of the package, Blender's own) must not receive these calls.
     with gc.ctx:
         if mode == "compute":
+            why = limits.why_no_compute()  # the walk, the end-point gather and the plane gather alike
+            if why:
+                raise GPUUnavailable(f"compute mode unavailable: {why}")
             from . import compute
-            if flush is None or not np.any(flush):
+            if (flush is None or not np.any(flush)) and (plane is None or not np.any(np.asarray(plane) >= 0)):
                 return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
                                          limits=limits, **options)
-            # Flush discs by the end-point gather, the others by the walk (detp_addon/crossings.py).
+            # Plane groups by the plane gather, other flush discs by the end-point gather, the rest by the
+            # walk (detp_addon/planes.py, crossings.py).
             from . import gather
 
+            common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
+                          local_size=options.get("local_size", 64))
+            if plane is not None:
+                plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
+
+            def planar(c_, n_, r_, rc, cl, lb):
+                return gather.run_planes(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, lb, **common)
+
             def gathered(c_, n_, r_, rc, cl):
-                return gather.run(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, limits=limits,
-                                  reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                                  local_size=options.get("local_size", 64))
+                return gather.run(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, **common)
 
             def walked(c_, n_, r_, rc, cl):
                 return compute.run_paged(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, reach_min_cos,
                                          limits=limits, **options)
 
-            return by_flush(flush, c, n, r, reach, clip, C, gathered, walked)
+            return by_kind(plane, flush, c, n, r, reach, clip, C, planar, gathered, walked)
         # The fragment mode walks every disc, flush or not.
         prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
         from . import fragment

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from ..detp_addon import crossings as X
+from ..detp_addon import planes as PL
 from .buffers import StorageBuffers
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
@@ -74,6 +75,75 @@ def _pages(c, n, r, reach, clip, pad, limit, C):
 WORK_BYTES = 16
 
 
+def _disc_rows(c, n, r, reach, shift):
+    disc = np.zeros((len(c), 2, 4), np.float32)
+    disc[:, 0, :3] = c - shift
+    disc[:, 0, 3] = np.asarray(r, np.float32) ** 2
+    disc[:, 1, :3] = n
+    disc[:, 1, 3] = 0.0 if reach is None else reach
+    return disc
+
+
+def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords, reach_min_cos,
+              cell_start, cell_count, cell_discs, cid, seg, ref, t_lo, t_hi, d, qpow):
+    """(Mp, C) flux of one page of discs ``disc`` (page-local indices in ``cell_discs``) from the rows
+    (segment ``seg``, reference point ``ref`` on its line, parameter window (t_lo, t_hi] measured from
+    ref, cell ``cid``), sorted by cell. One work item per (cell, disc) listing of a cell with rows."""
+    Mp = len(disc)
+    ctx = gc.ctx
+    seg_chunk = max(1, min(budget // 16, budget // (4 * C)))
+    work_chunk = max(1, min(budget // WORK_BYTES, int(limits.max_work_groups) * local_size))
+    bufs = StorageBuffers(ctx)
+    buf, release = bufs.bind, bufs.release
+    try:
+        buf(disc, 4)
+        buf(chord_of, 6)
+        buf(chords, 7)
+        acc = buf(np.zeros(Mp * C * 2, np.uint32), 8)
+        prog["reach_min_cos"].value = float(reach_min_cos)
+        for s in range(0, len(seg), seg_chunk):
+            tp = time.perf_counter()
+            sl = slice(s, s + seg_chunk)
+            cc = cid[sl]
+            sq = np.empty((len(cc), 4), np.float32)
+            sq[:, :3] = ref[sl]
+            sq[:, 3] = t_lo[sl]
+            sd = np.empty((len(cc), 4), np.float32)
+            sd[:, :3] = d[seg[sl]]
+            sd[:, 3] = t_hi[sl]
+            # The work: every listing of a cell these rows fall in, with the cell's row range.
+            # (rows come sorted by cell: the runs of equal cells)
+            first = np.flatnonzero(np.concatenate([[True], cc[1:] != cc[:-1]]))
+            cells = cc[first]
+            count = np.diff(np.append(first, len(cc)))
+            per = cell_count[cells]
+            kk = np.repeat(np.arange(len(cells)), per)
+            e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+            work = np.zeros((len(kk), 4), np.uint32)
+            work[:, 0] = cell_discs[np.repeat(cell_start[cells], per) + e]
+            work[:, 1] = first[kk]
+            work[:, 2] = count[kk]
+            T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
+            rows = [buf(sq, 0), buf(sd, 1), buf(qpow[seg[sl]], 2)]
+            for w0 in range(0, len(work), work_chunk):
+                wb = buf(work[w0:w0 + work_chunk], 3)
+                nw = min(work_chunk, len(work) - w0)
+                prog["n_work"].value = nw
+                prog["work_offset"].value = 0
+                prog.run(group_x=(nw + local_size - 1) // local_size)
+                ctx.finish()
+                release([wb])
+            release(rows)
+        words = np.frombuffer(acc.read(), dtype=np.uint32)
+        return fixed_to_float(words, Mp, C, scale)
+    except GPUUnavailable:
+        raise
+    except Exception as e:
+        raise GPUUnavailable(f"gather failed on {gc.renderer}: {e}") from e
+    finally:
+        bufs.release_all()
+
+
 def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
         local_size=64, timings=None, **_):
     """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
@@ -93,13 +163,9 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
     qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
     prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
-    ctx = gc.ctx
     tested = 0
-    seg_chunk = max(1, min(budget // 16, budget // (4 * C)))
-    work_chunk = max(1, min(budget // WORK_BYTES, int(limits.max_work_groups) * local_size))
     for idx, grid in pages:
         t = time.perf_counter()
-        Mp = len(idx)
         cid = X.end_cells(grid, q64)
         rays = np.nonzero(cid >= 0)[0]
         cid = cid[rays]
@@ -109,62 +175,119 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         rays, cid = rays[order], cid[order]
         tested += int(grid.cell_count[cid].sum())
         shift = 0.5 * (grid.bmin + grid.bmax)
-        disc = np.zeros((Mp, 2, 4), np.float32)
-        disc[:, 0, :3] = c[idx] - shift
-        disc[:, 0, 3] = r[idx].astype(np.float32) ** 2
-        disc[:, 1, :3] = n[idx]
-        disc[:, 1, 3] = 0.0 if reach is None else reach[idx]
+        disc = _disc_rows(c[idx], n[idx], r[idx], None if reach is None else reach[idx], shift)
         chord_of, chords = _chord_rows(clip, idx)
         T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
         if len(rays) == 0:
             continue
         t = time.perf_counter()
-        bufs = StorageBuffers(ctx)
-        buf, release = bufs.bind, bufs.release
-        try:
-            buf(disc, 4)
-            buf(chord_of, 6)
-            buf(chords, 7)
-            acc = buf(np.zeros(Mp * C * 2, np.uint32), 8)
-            prog["reach_min_cos"].value = float(reach_min_cos)
-            for s in range(0, len(rays), seg_chunk):
-                tp = time.perf_counter()
-                rr, cc = rays[s:s + seg_chunk], cid[s:s + seg_chunk]
-                sq = np.empty((len(rr), 4), np.float32)
-                sq[:, :3] = q64[rr] - shift
-                sq[:, 3] = -L[rr]
-                sd = np.empty((len(rr), 4), np.float32)
-                sd[:, :3] = d[rr]
-                sd[:, 3] = L[rr] * end_tolerance
-                # The work: every listing of a cell these segments end in, with the cell's segment range.
-                cells, first, count = np.unique(cc, return_index=True, return_counts=True)
-                per = grid.cell_count[cells]
-                kk = np.repeat(np.arange(len(cells)), per)
-                e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
-                work = np.zeros((len(kk), 4), np.uint32)
-                work[:, 0] = grid.cell_discs[np.repeat(grid.cell_start[cells], per) + e]
-                work[:, 1] = first[kk]
-                work[:, 2] = count[kk]
-                T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
-                seg = [buf(sq, 0), buf(sd, 1), buf(qall[rr], 2)]
-                for w0 in range(0, len(work), work_chunk):
-                    wb = buf(work[w0:w0 + work_chunk], 3)
-                    nw = min(work_chunk, len(work) - w0)
-                    prog["n_work"].value = nw
-                    prog["work_offset"].value = 0
-                    prog.run(group_x=(nw + local_size - 1) // local_size)
-                    ctx.finish()
-                    release([wb])
-                release(seg)
-            words = np.frombuffer(acc.read(), dtype=np.uint32)
-            out[idx] = fixed_to_float(words, Mp, C, scale)
-        except GPUUnavailable:
-            raise
-        except Exception as e:
-            raise GPUUnavailable(f"end-point gather failed on {gc.renderer}: {e}") from e
-        finally:
-            bufs.release_all()
+        # Rows measured from the end point: t' in (-L, L end_tolerance].
+        out[idx] = _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
+                             reach_min_cos, grid.cell_start, grid.cell_count, grid.cell_discs, cid, rays,
+                             q64[rays] - shift, -L[rays], L[rays] * end_tolerance, d, qall)
         T["gather_gpu_s"] = T.get("gather_gpu_s", 0.0) + time.perf_counter() - t
     T["gather_pages"] = len(pages)
     T["gather_pairs"] = T.get("gather_pairs", 0) + tested
+    return out
+
+
+def _per_disc(C, K):
+    return DISC_BYTES + C * 8 + 16 * max(K, 1)
+
+
+def fit_groups(plane, C, clip_shape, limits):
+    """The plane labels with every group too large for one page of the plane gather set to -1 (its discs
+    go to the end-point gather or the walk, which page discs of any size)."""
+    plane = np.asarray(plane, np.int64).copy()
+    K = 0 if clip_shape is None else (1 if len(clip_shape) == 2 else int(clip_shape[1]))
+    cap = max(1, int(BUDGET * int(limits.max_ssbo_bytes)) // _per_disc(C, K))
+    sizes = np.bincount(plane[plane >= 0]) if (plane >= 0).any() else np.zeros(0, np.int64)
+    big = np.nonzero(sizes > cap)[0]
+    if len(big):
+        plane[np.isin(plane, big)] = -1
+        # Labels stay 0..G-1 for the rest.
+        keep = np.unique(plane[plane >= 0])
+        remap = np.full(len(sizes), -1, np.int64)
+        remap[keep] = np.arange(len(keep))
+        plane[plane >= 0] = remap[plane[plane >= 0]]
+    return plane
+
+
+def plane_pages(labels, M_of_group, C, K, budget):
+    """Groups in pages whose discs' data fit ``budget`` bytes (whole groups, in order): [[group, ...]].
+    A group that alone does not fit is left out (its discs go to the other gathers)."""
+    cap = max(1, budget // _per_disc(C, K))
+    pages, cur, size = [], [], 0
+    for g, m in enumerate(M_of_group):
+        if m > cap:
+            continue
+        if size + m > cap and cur:
+            pages.append(cur)
+            cur, size = [], 0
+        cur.append(g)
+        size += m
+    if cur:
+        pages.append(cur)
+    return pages
+
+
+def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, limits,
+               reach_min_cos=0.1, local_size=64, timings=None, **_):
+    """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
+    (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy."""
+    M, C = len(c), P.shape[1]
+    out = np.zeros((M, C))
+    if M == 0 or len(o) == 0:
+        return out
+    T = timings if timings is not None else {}
+    budget = int(BUDGET * int(limits.max_ssbo_bytes))
+    local_size = int(max(1, min(int(local_size), limits.max_local_size)))
+    t0 = time.perf_counter()
+    b0 = PL.BUILDS
+    index = PL.plane_index(c, n, r, labels, reach)
+    T["plane_index_builds"] = T.get("plane_index_builds", 0) + PL.BUILDS - b0
+    si, ts, cid, gz_s, gz_g = PL.queries(index, o, d, L, end_tolerance)
+    qall, scale = fixed_point(P)
+    T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0
+    t = time.perf_counter()
+    ri, dj = PL.grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)
+    PL._add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+    T["plane_grazing_s"] = T.get("plane_grazing_s", 0.0) + time.perf_counter() - t
+    K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
+    pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)
+    placed = np.zeros(M, bool)
+    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
+    group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
+    tested = 0
+    for groups in pages:
+        t = time.perf_counter()
+        idx = np.concatenate([index.members[g] for g in groups])
+        placed[idx] = True
+        local = np.full(M, -1, np.int64)
+        local[idx] = np.arange(len(idx))
+        sel = np.isin(group_of_cell[cid], groups) if len(pages) > 1 else np.ones(len(cid), bool)
+        rs, rt, rc_ = si[sel], ts[sel], cid[sel]
+        order = np.argsort(rc_, kind="stable")
+        rs, rt, rc_ = rs[order], rt[order], rc_[order]
+        tested += int(index.cell_count[rc_].sum())
+        lo = c[idx].min(axis=0)
+        hi = c[idx].max(axis=0)
+        shift = 0.5 * (lo + hi)
+        disc = _disc_rows(c[idx], n[idx], r[idx], None if reach is None else reach[idx], shift)
+        chord_of, chords = _chord_rows(clip, idx)
+        ref = o[rs] + rt[:, None] * d[rs] - shift
+        T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
+        if len(rs) == 0:
+            continue
+        t = time.perf_counter()
+        # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t].
+        out[idx] += _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
+                              reach_min_cos, index.cell_start, index.cell_count, local[index.cell_discs], rc_,
+                              rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt, d, qall)
+        T["plane_gpu_s"] = T.get("plane_gpu_s", 0.0) + time.perf_counter() - t
+    if not placed.all():
+        raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "
+                             "(split the groups: gpu.gather.plane_pages)")
+    T["plane_pages"] = len(pages)
+    T["plane_pairs"] = T.get("plane_pairs", 0) + tested + len(ri)
     return out

@@ -468,3 +468,43 @@ def test_compute_gather_of_flush_discs_matches_the_reference(gc):
         # the float32 error model's band by construction, so the band may hold up to 6% of the power here.
         check(g, o, d, L, P, c, n, r, reach=reach, clip=clip, max_amb_frac=0.06)
         assert T["gather_pairs"] > 0 and (lim is None or T["gather_pages"] > 1)
+
+
+def test_compute_plane_gather_matches_the_reference(gc):
+    """The plane gather (detp_addon/planes.py, gpu/gather.py run_planes) within the float32 bounds of brute
+    force: adversarial segments at two planes of perturbed coplanar discs (rim, grazing down to d.n = 1e-12
+    and 0, ends on the plane, long) with clip chords and reach on some discs; then under a storage-buffer
+    limit that puts the groups in several pages, and one so small that the groups go to the other paths."""
+    import test_planes as TP
+    from detp_bake.detp_addon import planes as PL
+
+    rng = np.random.default_rng(23)
+    c, n, r = TP.coplanar_discs(rng, 300)
+    o, d, L, P = TP.adversarial_segments(rng, c, n, r, k=500)
+    M = len(c)
+    labels = PL.plane_groups(c, n, r)
+    assert (labels >= 0).all() and labels.max() == 1
+    # One chord 0.4 r off the centre on a third of the discs; a reach of 2 cm on a tenth.
+    clip = np.full((M, 1, 4), [0.0, 0.0, 0.0, 1e30])
+    cut = rng.random(M) < 0.33
+    t1 = unit(np.cross(n[cut], rng.normal(size=(cut.sum(), 3))))
+    clip[cut, 0, :3] = t1
+    clip[cut, 0, 3] = 0.4 * r[cut]
+    reach = np.where(rng.random(M) < 0.1, 0.02, 0.0)
+    # The float32 model counts a segment within |d.n| <= 2^-20 of a plane as ambiguous for every disc of it,
+    # so with the grazing segments in, the band is the whole plane's: the bounds are checked, the band not.
+    check(gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", reach=reach, clip=clip, plane=labels),
+          o, d, L, P, c, n, r, reach=reach, clip=clip, max_amb_frac=np.inf)
+    # Without them (they are tested in float64 on the CPU, test_planes.py), the band is what the segments
+    # aimed at rims and ends (and at |d.n| of 1e-3 to 1e-2) put in it on purpose: 9% of the power here.
+    steep = (np.abs(d @ n.T) > 1e-3).all(axis=1)
+    o, d, L, P = o[steep], d[steep], L[steep], P[steep]
+    for lim, pages in ((None, 1), ({"max_ssbo_bytes": 1 << 15}, 2), ({"max_ssbo_bytes": 1 << 12}, 0)):
+        T = {}
+        g = gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", reach=reach, clip=clip, plane=labels,
+                          timings=T, limits=lim)
+        check(g, o, d, L, P, c, n, r, reach=reach, clip=clip, max_amb_frac=0.12)
+        if pages:
+            assert T["plane_pages"] == pages and T["plane_pairs"] > 0 and "walk_s" not in T
+        else:  # each group alone passes the limit: both go to the walk (no flush marks here)
+            assert "plane_pages" not in T and T["walk_s"] > 0

@@ -21,6 +21,7 @@ from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
 from .crossings import flush_discs
+from .planes import plane_groups
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
@@ -379,13 +380,23 @@ def stage_clip(tracer, targets: Targets, inward, log):
 
 
 def stage_flush(tracer, targets: Targets, log) -> Targets:
-    """Mark the discs that lie in a flat opaque surface (crossings.flush_discs): the estimate takes their
-    crossings from the segments that end on them (the end-point gather), the others' by the walk."""
+    """Sort the discs by how the estimate finds their crossings: discs that share a plane with others
+    (planes.plane_groups) by the plane gather; of the others, those that lie in a flat opaque surface
+    (crossings.flush_discs) by the end-point gather; the rest by the walk."""
     scene = tracer.scene
-    flush = flush_discs(targets.centers, targets.normals, targets.radii, scene.triangles, tracer.intersect,
-                        opaque=~scene.maybe_transparent, reach=targets.reach, clip=targets.clip)
-    log(f"{int(flush.sum()):,} discs flush with their surface (end-point gather)")
-    return dataclasses.replace(targets, flush=flush if flush.any() else None)
+    plane = plane_groups(targets.centers, targets.normals, targets.radii)
+    rest = np.nonzero(plane < 0)[0]
+    flush = np.zeros(len(targets), bool)
+    if len(rest):
+        sub = (lambda a: None if a is None else a[rest])
+        flush[rest] = flush_discs(targets.centers[rest], targets.normals[rest], targets.radii[rest],
+                                  scene.triangles, tracer.intersect, opaque=~scene.maybe_transparent,
+                                  reach=sub(targets.reach), clip=sub(targets.clip))
+    log(f"{len(targets) - len(rest):,} discs in {int(plane.max()) + 1 if len(plane) else 0} plane groups "
+        f"(plane gather), {int(flush.sum()):,} other discs flush with their surface (end-point gather), "
+        f"{len(rest) - int(flush.sum()):,} walked")
+    return dataclasses.replace(targets, flush=flush if flush.any() else None,
+                               plane=plane if (plane >= 0).any() else None)
 
 
 def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Direct:

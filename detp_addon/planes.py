@@ -215,49 +215,94 @@ def plane_index(c, n, r, labels, reach=None) -> PlaneIndex:
     return idx
 
 
-def queries(index: PlaneIndex, o, d, L, end_tolerance, *, chunk=1 << 16):
+F32_SCREEN = 2.0 ** -20  # the float32 screen's rounding bound, relative to the sizes involved
+
+
+def _dot3(v, X):
+    """v . X[:, k] for a 3-vector v and a (3, K) array (elementwise: BLAS is slow on this shape)."""
+    return v[0] * X[0] + v[1] * X[1] + v[2] * X[2]
+
+
+def queries(index: PlaneIndex, o, d, L, end_tolerance, *, chunk=1 << 17):
     """The steep crossings' queries: (segment, t of the plane crossing, global cell id) arrays, and the
-    grazing (segment, group) pairs (see the module doc)."""
+    grazing (segment, group) pairs (see the module doc).
+
+    Every (segment, group) pair first goes through a float32 screen, widened by a bound on its rounding
+    (F32_SCREEN of the sizes), so that every pair the float64 tests below keep passes it; only the pairs
+    that pass (about one per segment in a bake) are tested in float64, group by group."""
     G = index.G
     segs, ts, cells, gz_s, gz_g = [], [], [], [], []
     if G == 0 or len(o) == 0:
         e = np.zeros(0, np.int64)
         return e, np.zeros(0), e, e, e
     N_, off, delta, cos = index.normal, index.offset, index.delta, index.cos
-    NT = np.ascontiguousarray(N_.T)
+    N32 = N_.astype(np.float32)
+    off32 = off.astype(np.float32)[:, None]
     reach = index.max_reach.any()
+    rmax = float(index.max_reach.max()) / REACH_MIN_COS if reach else 0.0
     for s0 in range(0, len(o), chunk):
         oo, dd, LL = o[s0:s0 + chunk], d[s0:s0 + chunk], L[s0:s0 + chunk]
-        A = oo @ NT
-        A -= off
-        B = dd @ NT
-        # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
-        # a + b t_max <= delta (b < 0), t_max = L (1 + end_tolerance) + reach_max / max(|b|, REACH_MIN_COS).
-        tmax = (LL * (1.0 + end_tolerance))[:, None]
-        if reach:
-            tmax = tmax + index.max_reach / np.maximum(-B, REACH_MIN_COS)
-        steep = (B <= -cos) & (A > -delta) & (A + B * tmax <= delta)
-        grazing = np.abs(B) < cos
-        si, gi = np.nonzero(steep)
-        t = A[si, gi] / -B[si, gi]
-        # In-plane coordinates of p = o + t d.
-        p = oo[si] + t[:, None] * dd[si]
-        uu = np.einsum("ij,ij->i", p, index.u[gi])
-        vv = np.einsum("ij,ij->i", p, index.v[gi])
-        ix = np.floor((uu - index.lo[gi, 0]) / index.h[gi]).astype(np.int64)
-        iy = np.floor((vv - index.lo[gi, 1]) / index.h[gi]).astype(np.int64)
-        res = index.res[gi]
-        inside = (ix >= 0) & (ix < res[:, 0]) & (iy >= 0) & (iy < res[:, 1])
-        cid = index.base[gi] + ix * res[:, 1] + iy
-        inside[inside] &= index.cell_count[cid[inside]] > 0
-        segs.append(si[inside] + s0)
-        ts.append(t[inside])
-        cells.append(cid[inside])
-        zs, zg = np.nonzero(grazing)
-        gz_s.append(zs + s0)
-        gz_g.append(zg)
+        o32 = oo.astype(np.float32)
+        # (G, S) screens: |A32 - A| <= eA, |B32 - B| <= eB; the end test uses each segment's largest t_max.
+        amax = float(np.abs(oo).sum(axis=1).max()) + float(np.abs(off).max())
+        tcap = LL * (1.0 + end_tolerance) + rmax
+        tm = float(tcap.max())
+        eA = F32_SCREEN * amax
+        eB = F32_SCREEN * 2.0
+        eE = eA + (eB + F32_SCREEN) * tm + F32_SCREEN * (amax + tm)
+        A = N32 @ o32.T
+        A -= off32
+        B = N32 @ dd.astype(np.float32).T
+        steep = B <= (-cos + eB).astype(np.float32)[:, None]
+        zf = np.flatnonzero(np.abs(B) < (cos + eB).astype(np.float32)[:, None])  # grazing, screened
+        steep &= A > (-delta - eA).astype(np.float32)[:, None]
+        B *= tcap.astype(np.float32)
+        B += A
+        steep &= B <= (delta + eE).astype(np.float32)[:, None]
+        del A, B
+        S = len(oo)
+        flat = np.flatnonzero(steep)
+        del steep
+        gi, si = flat // S, flat % S
+        bounds = np.searchsorted(gi, np.arange(G + 1))
+        oT, dT = np.ascontiguousarray(oo.T), np.ascontiguousarray(dd.T)  # (3, S): fast column gathers
+        for g in range(G):
+            sg = si[bounds[g]:bounds[g + 1]]
+            if len(sg) == 0:
+                continue
+            og, dg = np.take(oT, sg, axis=1), np.take(dT, sg, axis=1)
+            a = _dot3(N_[g], og) - off[g]
+            b = _dot3(N_[g], dg)
+            # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
+            # a + b t_max <= delta (b < 0), t_max = L (1 + end_tolerance) + reach_g / max(|b|, REACH_MIN_COS).
+            tmax = LL[sg] * (1.0 + end_tolerance)
+            if reach:
+                tmax = tmax + index.max_reach[g] / np.maximum(-b, REACH_MIN_COS)
+            ok = np.nonzero((b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g]))[0]
+            sg, og, dg = sg[ok], np.take(og, ok, axis=1), np.take(dg, ok, axis=1)
+            t = a[ok] / -b[ok]
+            # In-plane coordinates of p = o + t d.
+            p = og + t * dg
+            ix = np.floor((_dot3(index.u[g], p) - index.lo[g, 0]) / index.h[g]).astype(np.int64)
+            iy = np.floor((_dot3(index.v[g], p) - index.lo[g, 1]) / index.h[g]).astype(np.int64)
+            res = index.res[g]
+            inside = (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
+            cid = index.base[g] + ix * res[1] + iy
+            inside[inside] &= index.cell_count[cid[inside]] > 0
+            segs.append(sg[inside] + s0)
+            ts.append(t[inside])
+            cells.append(cid[inside])
+        # Grazing: |b| < cos_g, screened in float32 the same way above.
+        zg, zs = zf // S, zf % S
+        if len(zs):
+            keep = np.abs(np.einsum("ij,ij->i", dd[zs], N_[zg])) < cos[zg]
+            gz_s.append(zs[keep] + s0)
+            gz_g.append(zg[keep])
     cat = np.concatenate
-    return cat(segs), cat(ts), cat(cells), cat(gz_s), cat(gz_g)
+    e = np.zeros(0, np.int64)
+    if not segs:
+        return e, np.zeros(0), e, cat(gz_s) if gz_s else e, cat(gz_g) if gz_g else e
+    return cat(segs), cat(ts), cat(cells), cat(gz_s) if gz_s else e, cat(gz_g) if gz_g else e
 
 
 def grazing_pairs(index: PlaneIndex, o, d, L, end_tolerance, gz_s, gz_g):

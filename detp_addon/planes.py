@@ -47,6 +47,7 @@ import hashlib
 import numpy as np
 
 from .grid import REACH_MIN_COS
+from .lattice import is_flat, lattice_gather
 from .predicate import crossing_mask
 
 MIN_GROUP = 8          # discs: a plane with fewer is not a group
@@ -55,6 +56,7 @@ NORMAL_Q = 1e-5        # normals within this (per component) share a group
 OFFSET_Q = 1e-5        # of the discs' size: plane offsets within this share a group
 CELL = 0.35            # the 2D cell side, in the group's median radii (about 1.5 candidates per crossing)
 CELL_LARGE = 0.5       # ... past LARGE discs (1.7 candidates, 1.8x fewer cell entries: host memory)
+FLAT_CELL = 2.0        # ... in a flat group whose sure rows the lattice gather sums (lattice.py)
 LARGE = 1 << 18
 RIM_SLACK = 1e-2       # of the median radius: how far a steep crossing may lie from the plane's
 COS_FLOOR = 1e-7       # the smallest grazing bound (a group lying exactly in its plane)
@@ -114,7 +116,7 @@ def _plane_of(c, n, r, scale):
 class PlaneIndex:
     """The planes, bounds and 2D cell lists of the grouped discs (``labels`` >= 0), in one cell table."""
 
-    def __init__(self, c, n, r, labels, reach=None):
+    def __init__(self, c, n, r, labels, reach=None, flat_cell=None):
         c = np.asarray(c, np.float64)
         n = np.asarray(n, np.float64)
         r = np.asarray(r, np.float64)
@@ -143,7 +145,10 @@ class PlaneIndex:
             b = np.cross(ng, a)
             uv = np.column_stack([c[m] @ a, c[m] @ b])
             R = (r[m] + delta / cos) * (1.0 + 1e-9) + F64_SLACK * scale
-            h = (CELL if len(c) <= LARGE else CELL_LARGE) * max(rmed, 1e-9 * scale)
+            cell = CELL if len(c) <= LARGE else CELL_LARGE
+            if flat_cell is not None and is_flat(m, n, reach):  # the lattice sums most rows (lattice.py)
+                cell = flat_cell
+            h = cell * max(rmed, 1e-9 * scale)
             lo = (uv - R[:, None]).min(axis=0) - h
             hi = (uv + R[:, None]).max(axis=0) + h
             res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
@@ -196,9 +201,12 @@ BUILDS = 0  # indexes built (a count for the tests and benchmarks)
 _CACHE: dict = {}
 
 
-def plane_index(c, n, r, labels, reach=None) -> PlaneIndex:
-    """``PlaneIndex`` of these discs, cached (a bake calls once per photon batch with the same discs)."""
+def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
+    """``PlaneIndex`` of these discs, cached (a bake calls once per photon batch with the same discs). With
+    ``lattice``, the flat groups' cells are FLAT_CELL radii wide: the lattice gather sums their sure rows,
+    the cells serve the few others."""
     h = hashlib.blake2b(digest_size=16)
+    h.update(b"L" if lattice else b"P")
     for a in (c, n, r, labels, reach):
         h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
     key = h.hexdigest()
@@ -207,7 +215,7 @@ def plane_index(c, n, r, labels, reach=None) -> PlaneIndex:
         return hit
     global BUILDS
     BUILDS += 1
-    idx = PlaneIndex(c, n, r, labels, reach)
+    idx = PlaneIndex(c, n, r, labels, reach, FLAT_CELL if lattice else None)
     _CACHE.pop(key, None)
     while _CACHE and sum(v.nbytes for v in _CACHE.values()) + idx.nbytes > CACHE_BYTES:
         _CACHE.pop(next(iter(_CACHE)))
@@ -364,20 +372,25 @@ def _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj):
         out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=len(out))
 
 
-def plane_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, chunk=1 << 22):
+def plane_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, chunk=1 << 22,
+                 lattice=True):
     """(M, C) flux of discs that all belong to plane groups (``labels`` >= 0, from ``plane_groups`` of
-    these discs if None): the predicate tested on the plane gather's candidates only. Equal to brute
-    force (see the module doc)."""
+    these discs if None): the predicate tested on the plane gather's candidates only, the sure rows of
+    the flat groups summed by the lattice gather (``lattice.py``; ``lattice=False``: pair tests for all).
+    Equal to brute force (see the module doc)."""
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
         return out
     if labels is None:
         labels = plane_groups(c, n, r)
-    index = plane_index(c, n, r, labels, reach)
+    index = plane_index(c, n, r, labels, reach, lattice)
     if np.any(labels < 0):
         raise ValueError("plane_gather: every disc must be in a usable plane group")
     si, _, cid, gz_s, gz_g = queries(index, o, d, L, end_tolerance)
+    if lattice:
+        keep, _ = lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid)
+        si, cid = si[keep], cid[keep]
     cnt = index.cell_count[cid]
     cum = np.cumsum(cnt)
     s = 0

@@ -96,7 +96,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
             from . import gather
 
             common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                          local_size=options.get("local_size", 64))
+                          local_size=options.get("local_size", 64), lattice=options.get("lattice", True))
             if plane is not None:
                 plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
 

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from ..detp_addon import crossings as X
+from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
 from .buffers import StorageBuffers
 from .context import GPUUnavailable
@@ -232,9 +233,11 @@ def plane_pages(labels, M_of_group, C, K, budget):
 
 
 def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, limits,
-               reach_min_cos=0.1, local_size=64, timings=None, **_):
+               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, **_):
     """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
-    (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy."""
+    (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy, and the sure
+    rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``; ``lattice=False``:
+    every steep row on the GPU)."""
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
@@ -244,11 +247,18 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     local_size = int(max(1, min(int(local_size), limits.max_local_size)))
     t0 = time.perf_counter()
     b0 = PL.BUILDS
-    index = PL.plane_index(c, n, r, labels, reach)
+    index = PL.plane_index(c, n, r, labels, reach, lattice)
     T["plane_index_builds"] = T.get("plane_index_builds", 0) + PL.BUILDS - b0
     si, ts, cid, gz_s, gz_g = PL.queries(index, o, d, L, end_tolerance)
-    qall, scale = fixed_point(P)
     T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0
+    if lattice:
+        t = time.perf_counter()
+        keep, st = LA.lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid)
+        si, ts, cid = si[keep], ts[keep], cid[keep]
+        T["lattice_s"] = T.get("lattice_s", 0.0) + time.perf_counter() - t
+        for k, v in st.items():
+            T["lattice_" + k] = T.get("lattice_" + k, 0) + v if k != "flat_groups" else v
+    qall, scale = fixed_point(P)
     t = time.perf_counter()
     ri, dj = PL.grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)
     PL._add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)

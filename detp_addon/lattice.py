@@ -1,0 +1,275 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The lattice gather: for the flat plane groups, a cost that follows the discs, not the pairs (issue 13).
+
+The plane gather (``planes.py``) tests every disc listed in the cell of a segment's plane crossing: about
+1.5 tests a true crossing. A lightmap's texel discs overlap a lot (about 170 discs hold each crossing at
+512²), so there the tests are the bake. But in a *flat* group (members that share one normal, bit for bit,
+and carry no reach: the texels of a wall), where a segment crosses the members' planes is known to within
+a tiny delta from where it crosses the group's mean plane, and most of a disc's crossings are deep inside
+it. So, per flat group and photon batch:
+
+- a steep row (segment s, plane crossing) is *sure* when, for every member's offset a in [a0, a1], the
+  predicate's t = (a - o.n) / (d.n) lies in (0, L (1 + end_tolerance)] with a margin, d.n <= -FRONT, and
+  the crossing moves at most delta_s <= DELTA_CAP r_median in the plane over [a0, a1]. Its point p_s (the
+  crossing of the mid offset) goes in a 2D lattice of bins of side BIN r_median, sorted bin by bin, with a
+  running sum of the power;
+- disc j: in each bin row it overlaps, the bins whose every point lies within r_j - delta_max - EPS of its
+  centre are added whole (one difference of the running sum: the row's bins are contiguous); the points of
+  the bins that straddle the rim (within r_j + delta_max + EPS) are decided one by one in 2D with their own
+  delta_s, and the few that 2D cannot decide, and every point that a clipped disc (a chord) holds, go to
+  the unchanged predicate (``predicate.crossing_mask``);
+- the rows that are not sure stay with the plane gather's pair tests, as do every group that is not flat.
+
+The margins are far above float64 rounding of the 2D projection (EPS of the scene's size), so the sum is
+the brute force's up to summation order; tests/test_lattice.py pins it, and that a rim rule a little too
+generous is caught. At 512², bins of r/6 leave about a tenth of a disc's candidates to the rim tests
+(bench/results/crossings.md). It runs on the host with numpy in both backends (like the grazing pairs).
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+
+import numpy as np
+
+from .predicate import crossing_mask
+
+BIN = 1.0 / 6.0        # the bin side, in the group's median radii
+MIN_FLAT = 4096        # members: a smaller flat group stays with the pair tests (the bins would not pay)
+DELTA_CAP = 1e-3       # of the median radius: a row whose crossing moves more over [a0, a1] is not sure
+FRONT = 1e-6           # d.n at most -FRONT for a sure row
+EPS = 1e-10            # of the scene's size: the 2D decisions' margin over float64 rounding
+MAX_BINS = 1 << 23     # bins per group at most (coarser bins past it)
+PAIR_CHUNK = 1 << 21   # rim (disc, point) pairs decided at once
+DISC_CHUNK = 1 << 16   # members whose bin rows are listed at once
+
+__all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather"]
+
+
+class FlatGroup:
+    """One flat plane group's lattice: its exact normal, 2D frame, offsets and bins, and its members' 2D
+    centres (members: indices into the plane index's discs)."""
+
+    def __init__(self, g, m, c, n, r, clip, scale):
+        self.g, self.m = g, m
+        nn = n[m[0]].astype(np.float64)
+        self.n = nn
+        a = np.cross(nn, [1.0, 0.0, 0.0] if abs(nn[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(nn, a)
+        b /= np.linalg.norm(b)
+        self.u, self.v = a, b
+        off = c[m] @ nn
+        self.a0, self.a1 = float(off.min()), float(off.max())
+        self.cu, self.cv = c[m] @ a, c[m] @ b
+        self.r = r[m]
+        self.rmed = float(np.median(self.r))
+        self.eps = EPS * scale
+        self.cmax = float(np.abs(c[m]).max())
+        h = BIN * max(self.rmed, 1e-9 * scale)
+        lo = np.array([(self.cu - self.r).min(), (self.cv - self.r).min()]) - 2.0 * h
+        hi = np.array([(self.cu + self.r).max(), (self.cv + self.r).max()]) + 2.0 * h
+        res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
+        while res.prod() > MAX_BINS:
+            h *= 2.0
+            res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
+        self.h, self.lo, self.res = h, lo, res
+        if clip is None:
+            self.cut = np.zeros(len(m), bool)
+        else:
+            cl = np.asarray(clip)[m]
+            cl = cl.reshape(len(m), -1, 4)
+            act = cl[..., 3] < 1e29
+            self.cut = act.any(axis=1)
+            # The chords in the 2D frame: (u.a, u.b) and D, inactive ones never binding.
+            self.cw = np.stack([cl[..., :3] @ a, cl[..., :3] @ b], axis=-1)
+            self.cd = np.where(act, cl[..., 3], np.inf)
+
+
+def is_flat(m, n, reach=None):
+    """Whether the discs m make a flat group: at least MIN_FLAT of them, one normal bit for bit, no reach."""
+    if len(m) < MIN_FLAT or not np.all(n[m] == n[m[0]]):
+        return False
+    return reach is None or not np.any(np.asarray(reach)[m] != 0)
+
+
+def flat_groups(index, c, n, r, reach=None, clip=None):
+    """The plane index's flat groups (``FlatGroup``), built once per index and chords (cached on it)."""
+    key = "-" if clip is None else hashlib.blake2b(np.ascontiguousarray(clip).tobytes(), digest_size=16).hexdigest()
+    cache = getattr(index, "_flat", None)
+    if cache is not None and cache[0] == key:
+        return cache[1]
+    c = np.asarray(c, np.float64)
+    n = np.asarray(n, np.float64)
+    scale = float(max(np.ptp(c, axis=0).max(), 1e-9)) if len(c) else 1.0
+    out = {}
+    for g, m in enumerate(index.members):
+        if is_flat(m, n, reach):
+            out[g] = FlatGroup(g, m, c, n, r, clip, scale)
+    index._flat = (key, out)
+    return out
+
+
+def _sure_points(fg, o, d, L, end_tolerance, s):
+    """Of the rows' segments s: (sure mask, u, v of p_s, delta_s)."""
+    nn = fg.n
+    on = o[s] @ nn
+    dn = d[s] @ nn
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (fg.a0 - on) / dn
+        tb = (fg.a1 - on) / dn
+    tl, th = np.minimum(ta, tb), np.maximum(ta, tb)
+    # The predicate computes (c - o).n / d.n: a rounding of at most a few ulps of |c| + |o| in the numerator.
+    mA = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(o[s]).sum(axis=1))
+    mt = mA / np.maximum(-dn, FRONT) + 1e-12 * (np.abs(th) + L[s])
+    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= L[s] * (1.0 + end_tolerance))
+    tm = 0.5 * (tl + th)
+    p = o[s] + np.where(sure, tm, 0.0)[:, None] * d[s]
+    du, dv = d[s] @ fg.u, d[s] @ fg.v
+    delta = (0.5 * (th - tl) + mt) * np.hypot(du, dv)
+    sure &= delta <= DELTA_CAP * fg.rmed
+    return sure, p @ fg.u, p @ fg.v, np.where(sure, delta, 0.0)
+
+
+def _expand(starts, counts):
+    """Flat indices of the ranges [starts[k], starts[k] + counts[k]) and the range k of each."""
+    tot = int(counts.sum())
+    k = np.repeat(np.arange(len(counts)), counts)
+    return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(tot), k
+
+
+def _add(acc, j0, nj, k, w):
+    """acc[j0 + k] += w, by bincount (np.add.at is several times slower)."""
+    for ch in range(w.shape[1]):
+        acc[j0:j0 + nj, ch] += np.bincount(k, weights=w[:, ch], minlength=nj)
+
+
+def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, stats):
+    """Add group fg's sure points (segments seg, 2D points pu, pv, deltas dl) to out[fg.m]."""
+    h, lo, (nx, ny) = fg.h, fg.lo, fg.res
+    ix = np.floor((pu - lo[0]) / h).astype(np.int64)
+    iy = np.floor((pv - lo[1]) / h).astype(np.int64)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)  # outside: no member's circle is near
+    key = iy[inside] * nx + ix[inside]
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    seg, pu, pv, dl = (a[inside][order] for a in (seg, pu, pv, dl))
+    start = np.searchsorted(key, np.arange(nx * ny + 1))
+    C = P.shape[1]
+    run = np.zeros((len(seg) + 1, C))
+    np.cumsum(P[seg], axis=0, out=run[1:])
+    dmax = float(dl.max()) if len(dl) else 0.0
+    e = fg.eps
+    m = fg.m
+    M = len(m)
+    # Each member's bin rows.
+    rout = fg.r + dmax + e
+    y0 = np.floor((fg.cv - rout - lo[1]) / h).astype(np.int64)
+    y1 = np.floor((fg.cv + rout - lo[1]) / h).astype(np.int64)
+    y0, y1 = np.clip(y0, 0, ny - 1), np.clip(y1, 0, ny - 1)
+    nrow = np.maximum(y1 - y0 + 1, 0)
+    lo_ = fg.r - dmax - e
+    rlo2 = np.where(lo_ > 0, lo_ * lo_, -1.0)  # rho^2 at most this: inside, wherever the point's plane
+    rhi2 = (fg.r + dmax + e) ** 2              # above this: outside
+    acc = np.zeros((M, C))
+    t_rows = t_rim = 0.0
+    for j0 in range(0, M, DISC_CHUNK):
+        t0 = time.perf_counter()
+        js = np.arange(j0, min(M, j0 + DISC_CHUNK))
+        rows, jk = _expand(y0[js], nrow[js])
+        jj = js[jk]
+        cu, cv, rr = fg.cu[jj], fg.cv[jj], fg.r[jj]
+        yb0 = lo[1] + rows * h - cv
+        yb1 = yb0 + h
+        yfar = np.maximum(np.abs(yb0), np.abs(yb1))
+        ynear = np.where((yb0 <= 0) & (yb1 >= 0), 0.0, np.minimum(np.abs(yb0), np.abs(yb1)))
+        rin = rr - dmax - e
+        win2 = np.where(fg.cut[jj] | (rin <= 0), -1.0, rin * rin - yfar * yfar)
+        win = np.sqrt(np.maximum(win2, 0.0))
+        k0i = np.clip(np.ceil((cu - win - lo[0]) / h), 0, nx).astype(np.int64)
+        k1i = np.clip(np.floor((cu + win - lo[0]) / h), 0, nx).astype(np.int64)
+        has_in = (win2 > 0) & (k1i > k0i)
+        wout2 = (rr + dmax + e) ** 2 - ynear * ynear
+        wout = np.sqrt(np.maximum(wout2, 0.0))
+        k0o = np.clip(np.floor((cu - wout - lo[0]) / h), 0, nx).astype(np.int64)
+        k1o = np.clip(np.floor((cu + wout - lo[0]) / h) + 1, 0, nx).astype(np.int64)
+        k1o = np.where(wout2 >= 0, np.maximum(k1o, k0o), k0o)
+        base = rows * nx
+        # Whole bins: one difference of the running sum per row.
+        a_ = start[base + np.where(has_in, k0i, 0)]
+        b_ = start[base + np.where(has_in, k1i, 0)]
+        whole = run[b_] - run[a_]
+        _add(acc, j0, len(js), jk, whole)
+        stats["whole_rows"] += int(has_in.sum())
+        # Rim pieces: [k0o, k0i) and [k1i, k1o) with an inner run, [k0o, k1o) without.
+        pa = np.concatenate([start[base + k0o], start[base + k1i]])
+        pb = np.concatenate([start[base + np.where(has_in, k0i, k1o)], start[base + np.where(has_in, k1o, k1i)]])
+        pj = np.concatenate([jj, np.where(has_in, jj, -1)])
+        cnt = np.where(pj >= 0, np.maximum(pb - pa, 0), 0)
+        keep = cnt > 0
+        pa, cnt, pj = pa[keep], cnt[keep], pj[keep]
+        t_rows += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cum = np.cumsum(cnt)
+        s = 0
+        while s < len(cnt):
+            e_ = max(int(np.searchsorted(cum, (cum[s - 1] if s else 0) + PAIR_CHUNK, "right")), s + 1)
+            pc = cnt[s:e_]
+            pt, _ = _expand(pa[s:e_], pc)
+            jl = np.repeat(pj[s:e_], pc)
+            du = pu[pt] - np.repeat(fg.cu[pj[s:e_]], pc)
+            dv = pv[pt] - np.repeat(fg.cv[pj[s:e_]], pc)
+            rho2 = du * du + dv * dv
+            yes = rho2 <= np.repeat(rlo2[pj[s:e_]], pc)
+            no = rho2 > np.repeat(rhi2[pj[s:e_]], pc)
+            cj = np.nonzero(fg.cut[jl] & ~no)[0]
+            if len(cj):  # chords in 2D: p.u <= D for every chord, decided with the same margin
+                sk = (du[cj, None] * fg.cw[jl[cj], :, 0] + dv[cj, None] * fg.cw[jl[cj], :, 1]
+                      - fg.cd[jl[cj]])
+                yes[cj] &= np.all(sk <= -(dmax + e), axis=1)
+                no[cj] |= np.any(sk > dmax + e, axis=1)
+            stats["rim_pairs"] += len(pt)
+            if yes.any():
+                _add(acc, j0, len(js), jl[yes] - j0, P[seg[pt[yes]]])
+            maybe = np.nonzero(~yes & ~no)[0]
+            if len(maybe):
+                pm, jm = pt[maybe], jl[maybe]
+                dj = m[jm]
+                sg = seg[pm]
+                ok = crossing_mask(o[sg], d[sg], L[sg], c[dj], n[dj], r[dj], end_tolerance, None,
+                                   None if clip is None else np.asarray(clip)[dj])
+                stats["predicate_pairs"] += len(pm)
+                if ok.any():
+                    _add(acc, j0, len(js), jm[ok] - j0, P[sg[ok]])
+            s = e_
+        t_rim += time.perf_counter() - t0
+    stats["rows_s"] += t_rows
+    stats["rim_s"] += t_rim
+    out[m] += acc
+
+
+def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid):
+    """Add the sure rows' power of the flat groups to out (M, C); returns the mask of the rows (si, cid:
+    ``planes.queries``' steep rows) left to the pair tests, and a dict of counts."""
+    stats = {"flat_groups": 0, "sure_rows": 0, "whole_rows": 0, "rim_pairs": 0, "predicate_pairs": 0,
+             "rows_s": 0.0, "rim_s": 0.0}
+    keep = np.ones(len(si), bool)
+    if len(si) == 0:
+        return keep, stats
+    flat = flat_groups(index, c, n, r, reach, clip)
+    stats["flat_groups"] = len(flat)
+    if not flat:
+        return keep, stats
+    gof = np.searchsorted(index.base, cid, "right") - 1
+    for g, fg in flat.items():
+        rows = np.nonzero(gof == g)[0]
+        if len(rows) == 0:
+            continue
+        s = si[rows]
+        sure, pu, pv, dl = _sure_points(fg, o, d, L, end_tolerance, s)
+        if not sure.any():
+            continue
+        keep[rows[sure]] = False
+        stats["sure_rows"] += int(sure.sum())
+        _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, s[sure], pu[sure], pv[sure], dl[sure], stats)
+    return keep, stats

@@ -70,6 +70,20 @@ def _scale(c):
     return float(max(np.ptp(c, axis=0).max(), 1e-9)) if len(c) else 1.0
 
 
+def _unique_rows(key):
+    """(inverse, counts) of the distinct rows of an int64 (M, K) array, in lexicographic order, as
+    ``np.unique(axis=0)`` gives them (which sorts structured rows, ten times slower at a million rows):
+    the columns' codes are merged two at a time, each merge a 1D unique of code_a * n_b + code_b."""
+    _, code = np.unique(key[:, 0], return_inverse=True)
+    code = code.reshape(-1)
+    for k in range(1, key.shape[1]):
+        u, cb = np.unique(key[:, k], return_inverse=True)
+        _, code = np.unique(code * len(u) + cb.reshape(-1), return_inverse=True)
+        code = code.reshape(-1)
+    cnt = np.bincount(code)
+    return code, cnt
+
+
 def plane_groups(c, n, r, *, min_size=MIN_GROUP, max_groups=MAX_GROUPS):
     """(M,) int32: the plane group of each disc, -1 for none (see the module doc)."""
     c = np.asarray(c, np.float64)
@@ -81,8 +95,7 @@ def plane_groups(c, n, r, *, min_size=MIN_GROUP, max_groups=MAX_GROUPS):
     scale = _scale(c)
     off = np.einsum("ij,ij->i", c, n)
     key = np.column_stack([np.round(n / NORMAL_Q), np.round(off / (OFFSET_Q * scale))]).astype(np.int64)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    inv, cnt = _unique_rows(key)
     big = np.nonzero(cnt >= min_size)[0]
     big = big[np.argsort(-cnt[big], kind="stable")]
     r = np.asarray(r, np.float64)

@@ -43,7 +43,7 @@ class BakeSettings:
     backend: str = "GPU"  # 'GPU' or 'CPU'
     quantity: str = "LIGHTING"
     seed: int = 0
-    batch_size: int = 1 << 17
+    batch_size: int = 1 << 19  # photons per batch (memory: ~200 MB of segments); an open pass runs OPEN_RUN
     end_tolerance: float = estimate.DEFAULT_END_TOLERANCE
     clip: bool = True  # clip discs against nearby walls (see clipping.py)
     flush_gather: bool = True  # flush discs' crossings by the end-point gather (crossings.py); False: all walked
@@ -467,6 +467,11 @@ def open_numbers(total: BatchFlux, k: int, ctx: dict) -> float:
     return stage_noise(photons, ctx["area"], Direct(ctx["direct_flux"], ctx["direct_var"])).expected_error
 
 
+# The open-ended pass' run: its stopping granularity, and the run size its noise estimate was calibrated at
+# (bench/results/noise_check.md), whatever the memory allows a batch.
+OPEN_RUN = 1 << 17
+
+
 def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, progress, log) -> Photons:
     """Independent runs of one batch each (streams 1, 2, ...) until the expected error is at most
     ``quality``, ``time_budget`` seconds have gone, or the next run would pass ``max_photons``.
@@ -475,7 +480,7 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     open_numbers. A runner with ``runs`` (a cluster's) keeps the sum where it is computed and hands the
     rule open_numbers of it after each run, in order.
     """
-    B = int(settings.batch_size)
+    B = min(int(settings.batch_size), OPEN_RUN)
     qmc = settings.sampler == "qmc"
     t_start = time.perf_counter()
     ctx = {"area": area, "direct_flux": direct.flux, "direct_var": direct.var, "qmc": qmc}

@@ -42,8 +42,16 @@ EPS = 1e-10            # of the scene's size: the 2D decisions' margin over floa
 MAX_BINS = 1 << 23     # bins per group at most (coarser bins past it)
 PAIR_CHUNK = 1 << 21   # rim (disc, point) pairs decided at once
 DISC_CHUNK = 1 << 16   # members whose bin rows are listed at once
+# A group takes the lattice in a batch when its expected candidate pairs (sure points x the discs over a
+# point) are at least this many times its discs' bin rows: the lattice's cost is the rows plus a quarter of
+# the pairs, the pair tests' the pairs. Measured on this 2-core machine (bench/results/crossings.md): numpy
+# pair tests cost ~5x llvmpipe's, whose break-even is near 4; a hardware GPU's pair tests are far cheaper
+# (not measured here: no GPU), so there the lattice waits for much denser batches.
+MIN_RATIO_CPU = 1.0
+MIN_RATIO_SOFTWARE_GL = 4.0
+MIN_RATIO_HARDWARE_GL = 64.0
 
-__all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather"]
+__all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather", "min_ratio_for"]
 
 
 class FlatGroup:
@@ -74,6 +82,11 @@ class FlatGroup:
             h *= 2.0
             res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
         self.h, self.lo, self.res = h, lo, res
+        # The members' bin rows (without delta) and the discs over a point of the group's box, on average.
+        self.rows = int((np.floor((self.cv + self.r - lo[1]) / h) - np.floor((self.cv - self.r - lo[1]) / h)
+                         + 1).sum())
+        box = float(np.prod(np.maximum(hi - lo - 4.0 * h, 1e-30)))
+        self.overlap = float(np.pi * np.sum(self.r ** 2) / box)
         if clip is None:
             self.cut = np.zeros(len(m), bool)
         else:
@@ -108,6 +121,12 @@ def flat_groups(index, c, n, r, reach=None, clip=None):
             out[g] = FlatGroup(g, m, c, n, r, clip, scale)
     index._flat = (key, out)
     return out
+
+
+def min_ratio_for(renderer: str) -> float:
+    """The GPU backend's MIN_RATIO for a GL renderer string (a software rasteriser runs on the CPU)."""
+    soft = any(k in str(renderer).lower() for k in ("llvmpipe", "softpipe", "swrast", "lavapipe"))
+    return MIN_RATIO_SOFTWARE_GL if soft else MIN_RATIO_HARDWARE_GL
 
 
 def _sure_points(fg, o, d, L, end_tolerance, s):
@@ -248,11 +267,12 @@ def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, 
     out[m] += acc
 
 
-def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid):
+def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid, min_ratio=MIN_RATIO_CPU):
     """Add the sure rows' power of the flat groups to out (M, C); returns the mask of the rows (si, cid:
-    ``planes.queries``' steep rows) left to the pair tests, and a dict of counts."""
-    stats = {"flat_groups": 0, "sure_rows": 0, "whole_rows": 0, "rim_pairs": 0, "predicate_pairs": 0,
-             "rows_s": 0.0, "rim_s": 0.0}
+    ``planes.queries``' steep rows) left to the pair tests, and a dict of counts. A group whose batch is too
+    sparse for the lattice to pay (expected pairs under ``min_ratio`` x its bin rows) keeps its rows."""
+    stats = {"flat_groups": 0, "sparse_groups": 0, "sure_rows": 0, "whole_rows": 0, "rim_pairs": 0,
+             "predicate_pairs": 0, "rows_s": 0.0, "rim_s": 0.0}
     keep = np.ones(len(si), bool)
     if len(si) == 0:
         return keep, stats
@@ -268,6 +288,9 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
         s = si[rows]
         sure, pu, pv, dl = _sure_points(fg, o, d, L, end_tolerance, s)
         if not sure.any():
+            continue
+        if sure.sum() * fg.overlap < min_ratio * fg.rows:
+            stats["sparse_groups"] += 1
             continue
         keep[rows[sure]] = False
         stats["sure_rows"] += int(sure.sum())

@@ -56,7 +56,8 @@ NORMAL_Q = 1e-5        # normals within this (per component) share a group
 OFFSET_Q = 1e-5        # of the discs' size: plane offsets within this share a group
 CELL = 0.35            # the 2D cell side, in the group's median radii (about 1.5 candidates per crossing)
 CELL_LARGE = 0.5       # ... past LARGE discs (1.7 candidates, 1.8x fewer cell entries: host memory)
-FLAT_CELL = 2.0        # ... in a flat group whose sure rows the lattice gather sums (lattice.py)
+FLAT_CELL = 1.0        # ... in a flat group, whose sure rows the lattice gather sums in dense batches (2.6
+                       # candidates a crossing in sparse ones, 2.7x fewer cell entries than 0.5)
 LARGE = 1 << 18
 RIM_SLACK = 1e-2       # of the median radius: how far a steep crossing may lie from the plane's
 COS_FLOOR = 1e-7       # the smallest grazing bound (a group lying exactly in its plane)

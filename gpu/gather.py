@@ -236,8 +236,9 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
                reach_min_cos=0.1, local_size=64, timings=None, lattice=True, **_):
     """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
     (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy, and the sure
-    rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``; ``lattice=False``:
-    every steep row on the GPU)."""
+    rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``) where the batch is
+    dense enough for it to pay (``lattice``: True for the renderer's MIN_RATIO, a number for that ratio,
+    False: every steep row on the GPU)."""
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
@@ -253,11 +254,12 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0
     if lattice:
         t = time.perf_counter()
-        keep, st = LA.lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid)
+        ratio = LA.min_ratio_for(gc.renderer) if lattice is True else float(lattice)
+        keep, st = LA.lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid, ratio)
         si, ts, cid = si[keep], ts[keep], cid[keep]
         T["lattice_s"] = T.get("lattice_s", 0.0) + time.perf_counter() - t
         for k, v in st.items():
-            T["lattice_" + k] = T.get("lattice_" + k, 0) + v if k != "flat_groups" else v
+            T["lattice_" + k] = T.get("lattice_" + k, 0) + v if k not in ("flat_groups",) else v
     qall, scale = fixed_point(P)
     t = time.perf_counter()
     ri, dj = PL.grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)

@@ -28,13 +28,13 @@ BYTES_PER_SEGMENT = 100
 SEGMENTS_PER_PHOTON = 4
 MIN_BATCH = 1024
 
-# The preferences' defaults. 50 MB of ray memory is the engine's batch of 131,072 photons (BakeSettings.batch_size).
-DEFAULTS = {"default_backend": EXTENSION_DEFAULTS["backend"], "memory_mb": 50, "workers": 1, "gpu_info": "",
+# The preferences' defaults. 200 MB of ray memory is the engine's batch of 524,288 photons (BakeSettings.batch_size).
+DEFAULTS = {"default_backend": EXTENSION_DEFAULTS["backend"], "memory_mb": 200, "workers": 1, "gpu_info": "",
             "cluster_workers": 0, "scheduler": ""}
 
 
 def batch_size_for(memory_mb) -> int:
-    """Photons per batch for a ray memory budget in MB (50 MB -> 131,072, the engine's default)."""
+    """Photons per batch for a ray memory budget in MB (200 MB -> 524,288, the engine's default)."""
     segments = float(memory_mb) * 2 ** 20 / BYTES_PER_SEGMENT
     return max(MIN_BATCH, int(segments / SEGMENTS_PER_PHOTON))
 

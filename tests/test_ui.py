@@ -97,8 +97,9 @@ def test_preference_defaults_and_fallback():
     assert bpy.context.preferences.addons.get("detp_bake") is None
     prefs = P.get_prefs()
     assert vars(prefs) == P.DEFAULTS
-    # 50 MB of rays -> the engine's default batch, so the preferences' defaults change no bake.
-    assert P.batch_size_for(50) == BakeSettings().batch_size == 131_072
+    # 200 MB of rays -> the engine's default batch, so the preferences' defaults change no bake.
+    assert P.batch_size_for(P.DEFAULTS["memory_mb"]) == BakeSettings().batch_size == 524_288
+    assert P.batch_size_for(50) == 131_072
     assert P.batch_size_for(0.1) == P.MIN_BATCH and P.batch_size_for(400) == 8 * 131_072
     U.reset()
     props = bpy.context.scene.detp
@@ -518,7 +519,7 @@ def test_preferences_draw():
     P.DETPPreferences.draw(prefs, bpy.context)
     assert lay.rec["props"] == ["default_backend", "memory_mb", "workers", "cluster_workers", "scheduler"]
     assert lay.rec["ops"] == ["detp.check_gpu"]
-    assert "131,072 photons per batch" in lay.rec["labels"] and "embreex 4" in lay.rec["labels"]
+    assert "524,288 photons per batch" in lay.rec["labels"] and "embreex 4" in lay.rec["labels"]
 
 
 def test_unregister_mid_bake_stops_the_worker(monkeypatch):

@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/lightmap_error.py [--res 64,128] [--ref-spp 1024] [--out bench/results] [--append]
 
-(The committed results: ``--res 64,128``, then ``--res 256 --ref-spp 256 --append``.)
+(The committed results: ``--res 64,128``, then ``--res 256 --ref-spp 256 --append``, then (after the lattice
+gather) ``--res 256,512 --ref-spp 256 --append --cpu``.)
 
 The five-wall open box of ``bench/lightmap_limits.py`` (2 m walls, white 0.8, red and green side walls, 100 W
 point light of radius 0 at (0, 0, 1.5)) built in Blender, one object per wall, each a single quad whose UV map
@@ -88,10 +89,10 @@ def cached_reference(objs, res, spp, cache):
     return a, b, ta + tb, False
 
 
-def detp(objs, res, seed, out_dir):
+def detp(objs, res, seed, out_dir, backend="GPU"):
     s = bpy.context.scene.detp
     s.target, s.resolution, s.uv_map, s.margin = "IMAGE_TEXTURES", res, "UVMap", 16
-    s.photons, s.direct, s.backend, s.radius, s.max_bounces, s.seed = 1_000_000, "SHADOW_RAYS", "GPU", 0.0, BOUNCES, seed
+    s.photons, s.direct, s.backend, s.radius, s.max_bounces, s.seed = 1_000_000, "SHADOW_RAYS", backend, 0.0, BOUNCES, seed
     s.quantity = "LIGHTING"
     s.output_dir = out_dir + os.sep
     U.select_only(objs)
@@ -115,7 +116,7 @@ def load():
         return float("nan")
 
 
-def run(res, ref_spp, cache, out_dir):
+def run(res, ref_spp, cache, out_dir, cpu=False):
     print(f"== {res}^2", flush=True)
     objs = build_box()
     row = {"res": res, "texels": 5 * res * res, "load_start": round(load(), 2)}
@@ -134,6 +135,11 @@ def run(res, ref_spp, cache, out_dir):
               f"({info.get('backend')}) rrmse {rrmse(d, ref):.4f}", flush=True)
         cyc.append((c, tc))
         det.append((d, td, info))
+    if cpu:  # the CPU backend, seed 1, after the GPU pairs (same operator, same defaults otherwise)
+        d, td, info = detp(objs, res, 1, out_dir, backend="CPU")
+        print(f"  CPU backend seed 1: {td:.1f} s rrmse {rrmse(d, ref):.4f}", flush=True)
+        row["detp_cpu"] = {"seed": 1, "seconds": round(td, 2), "rrmse": rrmse(d, ref), "backend": info.get("backend"),
+                           "timings_s": info.get("timings_s")}
     row["load_end"] = round(load(), 2)
     corr = lambda e: float(np.sqrt(max(e ** 2 - ref_noise ** 2, 0.0)))  # noqa: E731
     row["cycles64"] = [{"seed": s, "seconds": round(t, 2), "rrmse": rrmse(c, ref), "rrmse_corrected": corr(rrmse(c, ref)),
@@ -183,6 +189,17 @@ def write_md(rows, path, meta):
                  f"{dm:.4f} | {c[0]['rrmse']:.4f}, {c[1]['rrmse']:.4f} | {cm:.4f} | "
                  f"{d[0]['seconds']:.1f} s, {d[1]['seconds']:.1f} s | {c[0]['seconds']:.1f} s, {c[1]['seconds']:.1f} s | "
                  f"{'yes' if dm <= cm else 'no'} ({dm / cm:.2f}x) |")
+    L += ["", "Time, side by side in the same run (detp: the whole operator, Blender's side included; Cycles: the "
+          "five bakes):", "",
+          "| res | detp GPU backend (mean of 2) | detp CPU backend (seed 1) | Cycles 64 spp (mean of 2) | detp / Cycles "
+          "(GPU, CPU) |", "| --- | --- | --- | --- | --- |"]
+    for r in rows:
+        dg = np.mean([x["seconds"] for x in r["detp"]])
+        cc = np.mean([x["seconds"] for x in r["cycles64"]])
+        cp = r.get("detp_cpu")
+        L.append(f"| {r['res']}² | {dg:.1f} s | {cp['seconds']:.1f} s (rRMSE {cp['rrmse']:.4f}) | {cc:.1f} s | "
+                 f"{dg / cc:.2f}x, {cp['seconds'] / cc:.2f}x |" if cp else
+                 f"| {r['res']}² | {dg:.1f} s | not run | {cc:.1f} s | {dg / cc:.2f}x |")
     L += ["", "Noise and bias (relative to the reference mean):", "",
           "| res | detp noise per run | detp mean of 2 rRMSE | detp bias (RMS, noise removed) | detp mean / ref | "
           "Cycles 64 noise per run | Cycles mean / ref | detp radius r = max(footprint, floor) | reference time |",
@@ -209,6 +226,7 @@ def main():
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--cache", default=os.path.join(HERE, "cache"))
+    ap.add_argument("--cpu", action="store_true", help="also bake seed 1 on the CPU backend")
     ap.add_argument("--append", action="store_true",
                     help="keep the rows of the other resolutions already in OUT/lightmap_error.json")
     a = ap.parse_args()
@@ -223,7 +241,7 @@ def main():
         old, loads = prev["rows"], [prev["meta"]["loads"]]
     with tempfile.TemporaryDirectory() as tmp:
         for res in [int(x) for x in a.res.split(",")]:
-            rows.append(run(res, a.ref_spp, a.cache, tmp))
+            rows.append(run(res, a.ref_spp, a.cache, tmp, a.cpu))
             done = {r["res"] for r in rows}
             allrows = sorted([r for r in old if r["res"] not in done] + rows, key=lambda r: r["res"])
             meta = {"machine": machine(), "renderer": rows[0]["detp"][0]["renderer"],

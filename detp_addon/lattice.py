@@ -11,7 +11,7 @@ it. So, per flat group and photon batch:
 - a steep row (segment s, plane crossing) is *sure* when, for every member's offset a in [a0, a1], the
   predicate's t = (a - o.n) / (d.n) lies in (0, L (1 + end_tolerance)] with a margin, d.n <= -FRONT, and
   the crossing moves at most delta_s <= DELTA_CAP r_median in the plane over [a0, a1]. Its point p_s (the
-  crossing of the mid offset) goes in a 2D lattice of bins of side BIN r_median, sorted bin by bin, with a
+  crossing of the mid offset) goes in a 2D lattice of bins (BIN_X by BIN_Y r_median), sorted bin by bin, with a
   running sum of the power;
 - disc j: in each bin row it overlaps, the bins whose every point lies within r_j - delta_max - EPS of its
   centre are added whole (one difference of the running sum: the row's bins are contiguous); the points of
@@ -28,13 +28,16 @@ generous is caught. At 512², bins of r/6 leave about a tenth of a disc's candid
 from __future__ import annotations
 
 import hashlib
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .predicate import crossing_mask
 
-BIN = 1.0 / 6.0        # the bin side, in the group's median radii
+BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
+BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
 MIN_FLAT = 4096        # members: a smaller flat group stays with the pair tests (the bins would not pay)
 DELTA_CAP = 1e-3       # of the median radius: a row whose crossing moves more over [a0, a1] is not sure
 FRONT = 1e-6           # d.n at most -FRONT for a sure row
@@ -42,6 +45,8 @@ EPS = 1e-10            # of the scene's size: the 2D decisions' margin over floa
 MAX_BINS = 1 << 23     # bins per group at most (coarser bins past it)
 PAIR_CHUNK = 1 << 21   # rim (disc, point) pairs decided at once
 DISC_CHUNK = 1 << 16   # members whose bin rows are listed at once
+THREADS = 8            # flat groups summed at once, at most (and at most one a core)
+TABLE_BYTES = 1 << 29  # a flat group's bin rows are kept across batches up to this (20 bytes a row)
 # A group takes the lattice in a batch when its expected candidate pairs (sure points x the discs over a
 # point) are at least this many times its discs' bin rows: the lattice's cost is the rows plus a quarter of
 # the pairs, the pair tests' the pairs. Measured on this 2-core machine (bench/results/crossings.md): numpy
@@ -74,7 +79,7 @@ class FlatGroup:
         self.rmed = float(np.median(self.r))
         self.eps = EPS * scale
         self.cmax = float(np.abs(c[m]).max())
-        h = BIN * max(self.rmed, 1e-9 * scale)
+        h = np.array([BIN_X, BIN_Y]) * max(self.rmed, 1e-9 * scale)
         lo = np.array([(self.cu - self.r).min(), (self.cv - self.r).min()]) - 2.0 * h
         hi = np.array([(self.cu + self.r).max(), (self.cv + self.r).max()]) + 2.0 * h
         res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
@@ -83,10 +88,11 @@ class FlatGroup:
             res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
         self.h, self.lo, self.res = h, lo, res
         # The members' bin rows (without delta) and the discs over a point of the group's box, on average.
-        self.rows = int((np.floor((self.cv + self.r - lo[1]) / h) - np.floor((self.cv - self.r - lo[1]) / h)
+        self.rows = int((np.floor((self.cv + self.r - lo[1]) / h[1]) - np.floor((self.cv - self.r - lo[1]) / h[1])
                          + 1).sum())
         box = float(np.prod(np.maximum(hi - lo - 4.0 * h, 1e-30)))
         self.overlap = float(np.pi * np.sum(self.r ** 2) / box)
+        self._tables = None
         if clip is None:
             self.cut = np.zeros(len(m), bool)
         else:
@@ -97,6 +103,59 @@ class FlatGroup:
             # The chords in the 2D frame: (u.a, u.b) and D, inactive ones never binding.
             self.cw = np.stack([cl[..., :3] @ a, cl[..., :3] @ b], axis=-1)
             self.cd = np.where(act, cl[..., 3], np.inf)
+
+
+    def _table(self, js):
+        """The bin rows of members js (local indices): (member of each row - js[0], then the row's flat bin
+        ids K0o <= B0 <= B1 <= K1o): bins [B0, B1) lie wholly within r - dm of the centre, bins outside
+        [K0o, K1o) farther than r + dm from it, dm = DELTA_CAP r_median + EPS (the most any sure row's
+        crossing moves, plus rounding); B0 = B1 = K1o where no bin is whole (a chord, or a short row)."""
+        h, lo, (nx, ny) = self.h, self.lo, self.res
+        dm = DELTA_CAP * self.rmed + self.eps
+        cu, cv, rr = self.cu[js], self.cv[js], self.r[js]
+        y0 = np.clip(np.floor((cv - rr - dm - lo[1]) / h[1]), 0, ny - 1).astype(np.int64)
+        y1 = np.clip(np.floor((cv + rr + dm - lo[1]) / h[1]), 0, ny - 1).astype(np.int64)
+        rows, jk = _expand(y0, y1 - y0 + 1)
+        cu, cv, rr = cu[jk], cv[jk], rr[jk]
+        yb0 = lo[1] + rows * h[1] - cv
+        yb1 = yb0 + h[1]
+        yfar = np.maximum(np.abs(yb0), np.abs(yb1))
+        ynear = np.where((yb0 <= 0) & (yb1 >= 0), 0.0, np.minimum(np.abs(yb0), np.abs(yb1)))
+        rin = rr - dm
+        win2 = np.where(self.cut[js][jk] | (rin <= 0), -1.0, rin * rin - yfar * yfar)
+        win = np.sqrt(np.maximum(win2, 0.0))
+        k0i = np.clip(np.ceil((cu - win - lo[0]) / h[0]), 0, nx).astype(np.int64)
+        k1i = np.clip(np.floor((cu + win - lo[0]) / h[0]), 0, nx).astype(np.int64)
+        has_in = (win2 > 0) & (k1i > k0i)
+        wout2 = (rr + dm) ** 2 - ynear * ynear
+        wout = np.sqrt(np.maximum(wout2, 0.0))
+        k0o = np.clip(np.floor((cu - wout - lo[0]) / h[0]), 0, nx).astype(np.int64)
+        k1o = np.clip(np.floor((cu + wout - lo[0]) / h[0]) + 1, 0, nx).astype(np.int64)
+        k1o = np.where(wout2 >= 0, np.maximum(k1o, k0o), k0o)
+        base = rows * nx
+        K1o = base + k1o
+        B0 = np.where(has_in, base + k0i, K1o)
+        B1 = np.where(has_in, base + k1i, K1o)
+        i32 = np.int32
+        return jk.astype(i32), (base + k0o).astype(i32), B0.astype(i32), B1.astype(i32), K1o.astype(i32)
+
+    def tables(self):
+        """(first member, members, _table) chunk by chunk; kept after the first batch when they fit in
+        TABLE_BYTES (the rows do not depend on the batch)."""
+        M = len(self.m)
+        if self._tables is not None:
+            yield from self._tables
+            return
+        keep = self.rows * 20 <= TABLE_BYTES
+        kept = []
+        for j0 in range(0, M, DISC_CHUNK):
+            nj = min(DISC_CHUNK, M - j0)
+            t = (j0, nj, self._table(np.arange(j0, j0 + nj)))
+            if keep:
+                kept.append(t)
+            yield t
+        if keep:
+            self._tables = kept
 
 
 def is_flat(m, n, reach=None):
@@ -163,11 +222,12 @@ def _add(acc, j0, nj, k, w):
         acc[j0:j0 + nj, ch] += np.bincount(k, weights=w[:, ch], minlength=nj)
 
 
-def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, stats):
-    """Add group fg's sure points (segments seg, 2D points pu, pv, deltas dl) to out[fg.m]."""
+def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, stats):
+    """(members, C) flux of group fg's members from its sure points (segments seg, 2D points pu, pv, deltas
+    dl); adds its counts to stats."""
     h, lo, (nx, ny) = fg.h, fg.lo, fg.res
-    ix = np.floor((pu - lo[0]) / h).astype(np.int64)
-    iy = np.floor((pv - lo[1]) / h).astype(np.int64)
+    ix = np.floor((pu - lo[0]) / h[0]).astype(np.int64)
+    iy = np.floor((pv - lo[1]) / h[1]).astype(np.int64)
     inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)  # outside: no member's circle is near
     key = iy[inside] * nx + ix[inside]
     order = np.argsort(key, kind="stable")
@@ -181,52 +241,24 @@ def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, 
     e = fg.eps
     m = fg.m
     M = len(m)
-    # Each member's bin rows.
-    rout = fg.r + dmax + e
-    y0 = np.floor((fg.cv - rout - lo[1]) / h).astype(np.int64)
-    y1 = np.floor((fg.cv + rout - lo[1]) / h).astype(np.int64)
-    y0, y1 = np.clip(y0, 0, ny - 1), np.clip(y1, 0, ny - 1)
-    nrow = np.maximum(y1 - y0 + 1, 0)
     lo_ = fg.r - dmax - e
     rlo2 = np.where(lo_ > 0, lo_ * lo_, -1.0)  # rho^2 at most this: inside, wherever the point's plane
     rhi2 = (fg.r + dmax + e) ** 2              # above this: outside
     acc = np.zeros((M, C))
     t_rows = t_rim = 0.0
-    for j0 in range(0, M, DISC_CHUNK):
+    for j0, js_n, (jk, K0o, B0, B1, K1o) in fg.tables():
         t0 = time.perf_counter()
-        js = np.arange(j0, min(M, j0 + DISC_CHUNK))
-        rows, jk = _expand(y0[js], nrow[js])
-        jj = js[jk]
-        cu, cv, rr = fg.cu[jj], fg.cv[jj], fg.r[jj]
-        yb0 = lo[1] + rows * h - cv
-        yb1 = yb0 + h
-        yfar = np.maximum(np.abs(yb0), np.abs(yb1))
-        ynear = np.where((yb0 <= 0) & (yb1 >= 0), 0.0, np.minimum(np.abs(yb0), np.abs(yb1)))
-        rin = rr - dmax - e
-        win2 = np.where(fg.cut[jj] | (rin <= 0), -1.0, rin * rin - yfar * yfar)
-        win = np.sqrt(np.maximum(win2, 0.0))
-        k0i = np.clip(np.ceil((cu - win - lo[0]) / h), 0, nx).astype(np.int64)
-        k1i = np.clip(np.floor((cu + win - lo[0]) / h), 0, nx).astype(np.int64)
-        has_in = (win2 > 0) & (k1i > k0i)
-        wout2 = (rr + dmax + e) ** 2 - ynear * ynear
-        wout = np.sqrt(np.maximum(wout2, 0.0))
-        k0o = np.clip(np.floor((cu - wout - lo[0]) / h), 0, nx).astype(np.int64)
-        k1o = np.clip(np.floor((cu + wout - lo[0]) / h) + 1, 0, nx).astype(np.int64)
-        k1o = np.where(wout2 >= 0, np.maximum(k1o, k0o), k0o)
-        base = rows * nx
-        # Whole bins: one difference of the running sum per row.
-        a_ = start[base + np.where(has_in, k0i, 0)]
-        b_ = start[base + np.where(has_in, k1i, 0)]
-        whole = run[b_] - run[a_]
-        _add(acc, j0, len(js), jk, whole)
-        stats["whole_rows"] += int(has_in.sum())
-        # Rim pieces: [k0o, k0i) and [k1i, k1o) with an inner run, [k0o, k1o) without.
-        pa = np.concatenate([start[base + k0o], start[base + k1i]])
-        pb = np.concatenate([start[base + np.where(has_in, k0i, k1o)], start[base + np.where(has_in, k1o, k1i)]])
-        pj = np.concatenate([jj, np.where(has_in, jj, -1)])
-        cnt = np.where(pj >= 0, np.maximum(pb - pa, 0), 0)
-        keep = cnt > 0
-        pa, cnt, pj = pa[keep], cnt[keep], pj[keep]
+        s0, s1 = start[B0], start[B1]
+        nz = np.nonzero(s1 > s0)[0]
+        _add(acc, j0, js_n, jk[nz], run[s1[nz]] - run[s0[nz]])
+        stats["bin_rows"] += len(jk)
+        # Rim pieces: [K0o, B0) and [B1, K1o) (B0 = B1 = K1o where no bin is whole).
+        a1, b2 = start[K0o], start[K1o]
+        pa = np.concatenate([a1, s1])
+        cnt = np.concatenate([s0 - a1, b2 - s1])
+        keep = np.nonzero(cnt > 0)[0]
+        pa, cnt = pa[keep], cnt[keep]
+        pj = np.concatenate([jk, jk])[keep].astype(np.int64) + j0
         t_rows += time.perf_counter() - t0
         t0 = time.perf_counter()
         cum = np.cumsum(cnt)
@@ -249,7 +281,7 @@ def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, 
                 no[cj] |= np.any(sk > dmax + e, axis=1)
             stats["rim_pairs"] += len(pt)
             if yes.any():
-                _add(acc, j0, len(js), jl[yes] - j0, P[seg[pt[yes]]])
+                _add(acc, j0, js_n, jl[yes] - j0, P[seg[pt[yes]]])
             maybe = np.nonzero(~yes & ~no)[0]
             if len(maybe):
                 pm, jm = pt[maybe], jl[maybe]
@@ -259,19 +291,19 @@ def _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, 
                                    None if clip is None else np.asarray(clip)[dj])
                 stats["predicate_pairs"] += len(pm)
                 if ok.any():
-                    _add(acc, j0, len(js), jm[ok] - j0, P[sg[ok]])
+                    _add(acc, j0, js_n, jm[ok] - j0, P[sg[ok]])
             s = e_
         t_rim += time.perf_counter() - t0
     stats["rows_s"] += t_rows
     stats["rim_s"] += t_rim
-    out[m] += acc
+    return acc
 
 
 def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid, min_ratio=MIN_RATIO_CPU):
     """Add the sure rows' power of the flat groups to out (M, C); returns the mask of the rows (si, cid:
     ``planes.queries``' steep rows) left to the pair tests, and a dict of counts. A group whose batch is too
     sparse for the lattice to pay (expected pairs under ``min_ratio`` x its bin rows) keeps its rows."""
-    stats = {"flat_groups": 0, "sparse_groups": 0, "sure_rows": 0, "whole_rows": 0, "rim_pairs": 0,
+    stats = {"flat_groups": 0, "sparse_groups": 0, "sure_rows": 0, "bin_rows": 0, "rim_pairs": 0,
              "predicate_pairs": 0, "rows_s": 0.0, "rim_s": 0.0}
     keep = np.ones(len(si), bool)
     if len(si) == 0:
@@ -281,6 +313,7 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
     if not flat:
         return keep, stats
     gof = np.searchsorted(index.base, cid, "right") - 1
+    tasks = []
     for g, fg in flat.items():
         rows = np.nonzero(gof == g)[0]
         if len(rows) == 0:
@@ -294,5 +327,21 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
             continue
         keep[rows[sure]] = False
         stats["sure_rows"] += int(sure.sum())
-        _group_flux(fg, out, o, d, L, P, c, n, r, end_tolerance, clip, s[sure], pu[sure], pv[sure], dl[sure], stats)
+        tasks.append((fg, s[sure], pu[sure], pv[sure], dl[sure]))
+
+    def one(t):
+        st = dict.fromkeys(("bin_rows", "rim_pairs", "predicate_pairs", "rows_s", "rim_s"), 0)
+        return _group_flux(t[0], o, d, L, P, c, n, r, end_tolerance, clip, *t[1:], st), st
+
+    # The groups are independent and numpy lets go of the GIL in its array loops: one thread a core.
+    workers = max(1, min(len(tasks), os.cpu_count() or 1, THREADS))
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as ex:
+            done = list(ex.map(one, tasks))
+    else:
+        done = [one(t) for t in tasks]
+    for t, (acc, st) in zip(tasks, done):
+        out[t[0].m] += acc
+        for k, v in st.items():
+            stats[k] += v
     return keep, stats

@@ -278,6 +278,9 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         local = np.full(M, -1, np.int64)
         local[idx] = np.arange(len(idx))
         sel = np.isin(group_of_cell[cid], groups) if len(pages) > 1 else np.ones(len(cid), bool)
+        if not sel.any():  # every row of these groups summed by the lattice (or none): no pass
+            T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
+            continue
         rs, rt, rc_ = si[sel], ts[sel], cid[sel]
         order = np.argsort(rc_, kind="stable")
         rs, rt, rc_ = rs[order], rt[order], rc_[order]

@@ -120,7 +120,7 @@ def test_lattice_equals_brute_on_flat_walls(walls, small_flat):
         # The lattice did the work: two flat groups, most rows sure, whole bins and rim points both used.
         st, keep = lattice_stats(S, clip)
         assert st["flat_groups"] == 2 and st["sure_rows"] > 0.8 * len(keep) and (~keep).sum() == st["sure_rows"]
-        assert st["whole_rows"] > 1000 and st["rim_pairs"] > 1000
+        assert st["bin_rows"] > 1000 and st["rim_pairs"] > 1000
     # Chords are decided in 2D, the predicate left to the few pairs within the margin.
     assert st["predicate_pairs"] < 0.01 * st["rim_pairs"]
     # And through the estimator (labels from the bake's plane_groups, CPU backend).
@@ -133,7 +133,7 @@ def test_whole_bins_past_the_rim_are_caught(walls, small_flat, monkeypatch):
     """The premise of the rim margin: whole bins allowed a quarter of a bin past the rim (EPS < 0) take
     points outside discs, and the sum is wrong by whole segments' power."""
     S = walls
-    monkeypatch.setattr(LA, "EPS", -0.25 * LA.BIN * float(np.median(S["r"])) / 2.0)
+    monkeypatch.setattr(LA, "EPS", -0.25 * LA.BIN_Y * float(np.median(S["r"])) / 2.0)
     got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4, clip=S["clip"])
     assert np.abs(got - S["ref"]).max() > 0.1
 
@@ -193,7 +193,7 @@ def test_real_lightmap_batch_lattice_equals_pair_tests():
     si, _, cid, _, _ = PL.queries(idx, o, d, L, et)
     keep, st = LA.lattice_gather(idx, np.zeros((len(c), P.shape[1])), o, d, L, P, c, n, r, et, reach, clip, si,
                                  cid)
-    assert st["flat_groups"] == 5 and st["sure_rows"] > 0.99 * len(si) and st["whole_rows"] > 0
+    assert st["flat_groups"] == 5 and st["sure_rows"] > 0.99 * len(si) and st["bin_rows"] > 0
 
 
 def test_compute_mode_takes_the_lattice(walls, small_flat, gc):

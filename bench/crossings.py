@@ -1,12 +1,15 @@
 """The end-point gather against the walk (issue 13), side by side in one process on this machine.
 
-    .venv/bin/python bench/crossings.py [--cases vertex,lm256,lm512] [--photons 150000] [--walk-512]
+    .venv/bin/python bench/crossings.py [--cases vertex,lm256,lm512,lattice512] [--photons 150000] [--walk-512]
 
 - ``vertex``: the demo Cornell box (the operator's scene, 8,405 vertices), vertex bake, 150 k photons, bounce
   limit 64 (the reference's), GPU backend: trace and estimate seconds with the gather (the default) and
   with every disc walked (``flush_gather=False``), and the largest difference between the two bakes.
 - ``lm256`` / ``lm512``: the five-wall open box of ``bench/lightmap_limits.py`` (5 lightmaps of RES^2,
   1 M photons, shadow rays), total and per stage. The walk at 512^2 takes minutes: only with --walk-512.
+- ``lattice512``: the same box at 512^2, GPU backend with the lattice gather (the default), GPU backend with
+  every plane row tested on the GPU (``gpu_options={"lattice": False}``), CPU backend (the lattice in numpy),
+  then the GPU default again; at the default batch (524,288 photons) and, with --small-batch, at 131,072.
 
 Writes bench/results/crossings.json and crossings.md (appending the runs to the JSON).
 """
@@ -100,12 +103,32 @@ def lightmap_case(res, photons, walk):
     return out, diff
 
 
+def lattice_case(photons, batch):
+    from detp_bake.detp_addon.bake import BakeSettings
+    from test_gpu_limits import box_lightmap
+
+    scene, meshes = box_lightmap(512, photons)
+    out, vals = [], {}
+    for name, backend, lat in (("GPU, lattice", "GPU", True), ("GPU, pairs on the GPU", "GPU", False),
+                               ("CPU, lattice", "CPU", True), ("GPU, lattice (again)", "GPU", True)):
+        s = BakeSettings(photons=photons, backend=backend, direct="shadow_rays", batch_size=batch,
+                         gpu_options={"lattice": lat})
+        rep, total, T = engine_bake(scene, meshes, s)
+        vals[name] = np.concatenate(rep.values)
+        out.append(dict(row(f"lightmap 512^2, {name}, batch {batch}", rep, total, T, True), batch=batch))
+        print(json.dumps(out[-1]), flush=True)
+    ref = vals["GPU, lattice"]
+    diff = {k: float(np.abs(v - ref).max() / np.abs(ref).max()) for k, v in vals.items()}
+    return out, diff
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", default="vertex,lm256,lm512")
     ap.add_argument("--photons", type=int, default=150_000)
     ap.add_argument("--lm-photons", type=int, default=1_000_000)
     ap.add_argument("--walk-512", action="store_true")
+    ap.add_argument("--small-batch", action="store_true", help="lattice512 also at 131,072 photons a batch")
     a = ap.parse_args()
     res = {"machine": f"{platform.node()} {os.cpu_count()} cores", "rows": [], "diffs": {}}
     cases = a.cases.split(",")
@@ -118,6 +141,11 @@ def main():
             rows, diff = lightmap_case(rr, a.lm_photons, rr == 256 or a.walk_512)
             res["rows"] += rows
             res["diffs"][k] = diff
+    if "lattice512" in cases:
+        for b in ((1 << 19, 1 << 17) if a.small_batch else (1 << 19,)):
+            rows, diff = lattice_case(a.lm_photons, b)
+            res["rows"] += rows
+            res["diffs"][f"lattice512 batch {b}"] = diff
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "crossings.json"), "a") as f:
         f.write(json.dumps(res) + "\n")

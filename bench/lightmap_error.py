@@ -179,7 +179,7 @@ def write_md(rows, path, meta):
          f"{meta['loads']} (2 cores shared with other sessions: the times are side by side in one run, "
          "noisy).", "",
          "| res | texels | ref spp, noise | detp rRMSE (seed 1, 2) | corrected | Cycles 64 spp rRMSE (seed 1, 2) | "
-         "corrected | detp time | Cycles 64 time | goal met |",
+         "corrected | detp time | Cycles 64 time | error goal met (corrected detp / Cycles) |",
          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         d, c = r["detp"], r["cycles64"]
@@ -188,7 +188,7 @@ def write_md(rows, path, meta):
         L.append(f"| {r['res']}² | {r['texels']:,} | {r['ref_spp']}, {r['ref_noise']:.4f} | {d[0]['rrmse']:.4f}, {d[1]['rrmse']:.4f} | "
                  f"{dm:.4f} | {c[0]['rrmse']:.4f}, {c[1]['rrmse']:.4f} | {cm:.4f} | "
                  f"{d[0]['seconds']:.1f} s, {d[1]['seconds']:.1f} s | {c[0]['seconds']:.1f} s, {c[1]['seconds']:.1f} s | "
-                 f"{'yes' if dm <= cm else 'no'} ({dm / cm:.2f}x) |")
+                 f"{'yes' if dm <= cm else 'no'} ({dm / cm:.2f}x error) |")
     L += ["", "Time, side by side in the same run (detp: the whole operator, Blender's side included; Cycles: the "
           "five bakes):", "",
           "| res | detp GPU backend (mean of 2) | detp CPU backend (seed 1) | Cycles 64 spp (mean of 2) | detp / Cycles "

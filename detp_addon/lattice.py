@@ -48,12 +48,14 @@ DISC_CHUNK = 1 << 16   # members whose bin rows are listed at once
 THREADS = 8            # flat groups summed at once, at most (and at most one a core)
 TABLE_BYTES = 1 << 29  # a flat group's bin rows are kept across batches up to this (20 bytes a row)
 # A group takes the lattice in a batch when its expected candidate pairs (sure points x the discs over a
-# point) are at least this many times its discs' bin rows: the lattice's cost is the rows plus a quarter of
-# the pairs, the pair tests' the pairs. Measured on this 2-core machine (bench/results/crossings.md): numpy
-# pair tests cost ~5x llvmpipe's, whose break-even is near 4; a hardware GPU's pair tests are far cheaper
-# (not measured here: no GPU), so there the lattice waits for much denser batches.
+# point) are at least this many times its discs' bin rows: the lattice's cost is a fixed part per batch (the
+# rows) plus a sixth of the pairs, the pair tests' the pairs. Measured on this 2-core machine at 512²
+# (bench/results/crossings.md): with 8 batches (ratio ~1.5) the lattice still took the bake from 54 s (pair
+# tests on llvmpipe) to 22 s, so on the CPU and on a software GL renderer the lattice is taken from a ratio
+# of 1. A hardware GPU's pair tests are far cheaper (not measured here: no GPU), so there the lattice waits
+# for much denser batches.
 MIN_RATIO_CPU = 1.0
-MIN_RATIO_SOFTWARE_GL = 4.0
+MIN_RATIO_SOFTWARE_GL = 1.0
 MIN_RATIO_HARDWARE_GL = 64.0
 
 __all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather", "min_ratio_for"]

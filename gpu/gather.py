@@ -145,16 +145,19 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
         bufs.release_all()
 
 
+def _setup(c, P, timings, limits, local_size):
+    """(M, C, zero flux, timings dict, storage budget, work-group size) of a gather call."""
+    M, C = len(c), P.shape[1]
+    return (M, C, np.zeros((M, C)), timings if timings is not None else {},
+            int(BUDGET * int(limits.max_ssbo_bytes)), int(max(1, min(int(local_size), limits.max_local_size))))
+
+
 def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
         local_size=64, timings=None, **_):
     """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
-    M, C = len(c), P.shape[1]
-    out = np.zeros((M, C))
+    M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
     if M == 0 or len(o) == 0:
         return out
-    T = timings if timings is not None else {}
-    budget = int(BUDGET * int(limits.max_ssbo_bytes))
-    local_size = int(max(1, min(int(local_size), limits.max_local_size)))
     t0 = time.perf_counter()
     pad = X.segments_pad(o, d, L, c, n, r, end_tolerance, reach)
     b0 = X.BUILDS
@@ -239,13 +242,9 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``) where the batch is
     dense enough for it to pay (``lattice``: True for the renderer's MIN_RATIO, a number for that ratio,
     False: every steep row on the GPU)."""
-    M, C = len(c), P.shape[1]
-    out = np.zeros((M, C))
+    M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
     if M == 0 or len(o) == 0:
         return out
-    T = timings if timings is not None else {}
-    budget = int(BUDGET * int(limits.max_ssbo_bytes))
-    local_size = int(max(1, min(int(local_size), limits.max_local_size)))
     t0 = time.perf_counter()
     b0 = PL.BUILDS
     index = PL.plane_index(c, n, r, labels, reach, lattice)

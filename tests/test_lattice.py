@@ -22,15 +22,7 @@ import pytest
 from detp_bake.detp_addon import lattice as LA
 from detp_bake.detp_addon import planes as PL
 from detp_bake.detp_addon.estimate import disc_flux
-
-
-def unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def assert_same(a, b):
-    scale = max(1.0, float(np.abs(b).max()))
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * scale)
+from test_planes import assert_same, unit
 
 
 def flat_walls(rng, k=45):

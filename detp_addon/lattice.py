@@ -3,9 +3,9 @@
 
 The plane gather (``planes.py``) tests every disc listed in the cell of a segment's plane crossing: about
 1.5 tests a true crossing. A lightmap's texel discs overlap a lot (about 170 discs hold each crossing at
-512²), so there the tests are the bake. But in a *flat* group (members that share one normal, bit for bit,
-and carry no reach: the texels of a wall), where a segment crosses the members' planes is known to within
-a tiny delta from where it crosses the group's mean plane, and most of a disc's crossings are deep inside
+512²), so there the tests are the bake. But in a *flat* group (members that share one normal, bit for bit:
+the texels of a wall, the vertices of a flat wall), where a segment crosses the members' planes is known to
+within a tiny delta from where it crosses the group's mean plane, and most of a disc's crossings are deep inside
 it. So, per flat group and photon batch:
 
 - a steep row (segment s, plane crossing) is *sure* when, for every member's offset a in [a0, a1], the
@@ -38,7 +38,7 @@ from .predicate import crossing_mask
 
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
 BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
-MIN_FLAT = 4096        # members: a smaller flat group stays with the pair tests (the bins would not pay)
+MIN_FLAT = 256         # members: a smaller flat group stays with the pair tests (the bins would not pay)
 DELTA_CAP = 1e-3       # of the median radius: a row whose crossing moves more over [a0, a1] is not sure
 FRONT = 1e-6           # d.n at most -FRONT for a sure row
 EPS = 1e-10            # of the scene's size: the 2D decisions' margin over float64 rounding
@@ -161,10 +161,10 @@ class FlatGroup:
 
 
 def is_flat(m, n, reach=None):
-    """Whether the discs m make a flat group: at least MIN_FLAT of them, one normal bit for bit, no reach."""
-    if len(m) < MIN_FLAT or not np.all(n[m] == n[m[0]]):
-        return False
-    return reach is None or not np.any(np.asarray(reach)[m] != 0)
+    """Whether the discs m make a flat group: at least MIN_FLAT of them, one normal bit for bit. A reach
+    does not matter: it only lets t pass L (1 + end_tolerance), and a sure row's t is within that for every
+    member; the rows it does matter for are not sure, and go to the pair tests with the whole predicate."""
+    return len(m) >= MIN_FLAT and bool(np.all(n[m] == n[m[0]]))
 
 
 def flat_groups(index, c, n, r, reach=None, clip=None):

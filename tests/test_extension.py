@@ -179,7 +179,7 @@ def test_install_enable_and_bake(extension_zip, tmp_path):
     print("\n" + json.dumps(res, indent=1))
     ext = os.path.realpath(res["ext_dir"])
     assert res["install"] == ["FINISHED"] and res["enabled"]
-    assert res["prefs"] == ["GPU", 50, 1]
+    assert res["prefs"] == ["GPU", 200, 1]  # the default Ray Memory (MB)
     assert res["bake"] == ["FINISHED"] and res["domain"] == "POINT"
     assert res["closed_form_max_rel_err"] < 1e-5  # float32 storage
     assert res["max"] == pytest.approx(100.0 / (4 * math.pi) / 1.5 ** 2 / math.pi, rel=1e-5)  # under the light

@@ -121,6 +121,34 @@ def test_lattice_equals_brute_on_flat_walls(walls, small_flat):
                 S["ref"])
 
 
+def test_reach_on_flat_walls(walls, small_flat):
+    """A reach (the carry-on of concave corners) on a third of the discs, and segments that stop 1-3 cm short
+    of the walls, which only a reach counts: the rows they make are not sure, so the pair tests take them with
+    the whole predicate, and the sum is still brute force's."""
+    S = walls
+    rng = np.random.default_rng(41)
+    M = len(S["r"])
+    reach = np.where(rng.random(M) < 0.3, rng.uniform(0, 0.05, M), 0.0)
+    j = rng.integers(0, M, 3000)
+    dd = unit(-S["n"][j] + 0.5 * rng.normal(size=(3000, 3)))
+    back = np.einsum("ij,ij->i", dd, S["n"][j]) > -0.2
+    dd[back] = -S["n"][j][back]
+    o = S["c"][j] - dd * 0.3
+    L = 0.3 - rng.uniform(0.01, 0.03, 3000) / np.abs(np.einsum("ij,ij->i", dd, S["n"][j]))
+    o, d, L = np.concatenate([S["o"], o]), np.concatenate([S["d"], dd]), np.concatenate([S["L"], L])
+    P = rng.random((len(o), 3))
+    ref = disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", reach=reach, clip=S["clip"])
+    assert np.abs(ref - disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", clip=S["clip"])).max() > 1.0
+    got = PL.plane_gather(o, d, L, P, S["c"], S["n"], S["r"], 1e-4, reach, S["clip"])
+    assert_same(got, ref)
+    lab = PL.plane_groups(S["c"], S["n"], S["r"])
+    idx = PL.plane_index(S["c"], S["n"], S["r"], lab, reach, True)
+    si, _, cid, _, _ = PL.queries(idx, o, d, L, 1e-4)
+    keep, st = LA.lattice_gather(idx, np.zeros((M, 3)), o, d, L, P, S["c"], S["n"], S["r"], 1e-4, reach,
+                                 S["clip"], si, cid)
+    assert st["flat_groups"] == 2 and st["sure_rows"] > 0.5 * len(si) and keep.sum() > 1000
+
+
 def test_whole_bins_past_the_rim_are_caught(walls, small_flat, monkeypatch):
     """The premise of the rim margin: whole bins allowed a quarter of a bin past the rim (EPS < 0) take
     points outside discs, and the sum is wrong by whole segments' power."""
@@ -174,7 +202,7 @@ def capture_lightmap_batch(res=64, photons=30_000):
 
 def test_real_lightmap_batch_lattice_equals_pair_tests():
     """Real segments and texel discs: the lattice (on by default, the five walls at 64² are flat groups of
-    4096) against the plane gather's pair tests, which test_planes.py pins to brute force."""
+    4096 texels) against the plane gather's pair tests, which test_planes.py pins to brute force."""
     (o, d, L, P, c, n, r, et, reach, clip, labels), _ = capture_lightmap_batch()
     assert clip is not None and (np.asarray(clip)[..., 3] < 1e29).any()  # corner texels carry chords
     PL._CACHE.clear()

@@ -39,6 +39,8 @@ from .predicate import crossing_mask
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
 BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
 MIN_FLAT = 256         # members: a smaller flat group stays with the pair tests (the bins would not pay)
+MIN_FLAT_GL = 4096     # ... on the GPU backend: below it the host's fixed costs per group and batch lose to the
+                       # shader (Cornell walls of 1,225 vertex discs: 0.16 s of lattice for 0.14 s of shader)
 DELTA_CAP = 1e-3       # of the median radius: a row whose crossing moves more over [a0, a1] is not sure
 FRONT = 1e-6           # d.n at most -FRONT for a sure row
 EPS = 1e-10            # of the scene's size: the 2D decisions' margin over float64 rounding
@@ -160,15 +162,16 @@ class FlatGroup:
             self._tables = kept
 
 
-def is_flat(m, n, reach=None):
+def is_flat(m, n, reach=None, min_size=None):
     """Whether the discs m make a flat group: at least MIN_FLAT of them, one normal bit for bit. A reach
     does not matter: it only lets t pass L (1 + end_tolerance), and a sure row's t is within that for every
     member; the rows it does matter for are not sure, and go to the pair tests with the whole predicate."""
-    return len(m) >= MIN_FLAT and bool(np.all(n[m] == n[m[0]]))
+    return len(m) >= (MIN_FLAT if min_size is None else min_size) and bool(np.all(n[m] == n[m[0]]))
 
 
 def flat_groups(index, c, n, r, reach=None, clip=None):
-    """The plane index's flat groups (``FlatGroup``), built once per index and chords (cached on it)."""
+    """The plane index's flat groups (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
+    gave coarse cells), built once per index and chords (cached on it)."""
     key = "-" if clip is None else hashlib.blake2b(np.ascontiguousarray(clip).tobytes(), digest_size=16).hexdigest()
     cache = getattr(index, "_flat", None)
     if cache is not None and cache[0] == key:
@@ -178,7 +181,7 @@ def flat_groups(index, c, n, r, reach=None, clip=None):
     scale = float(max(np.ptp(c, axis=0).max(), 1e-9)) if len(c) else 1.0
     out = {}
     for g, m in enumerate(index.members):
-        if is_flat(m, n, reach):
+        if is_flat(m, n, reach, getattr(index, "flat_min", None)):
             out[g] = FlatGroup(g, m, c, n, r, clip, scale)
     index._flat = (key, out)
     return out

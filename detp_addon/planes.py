@@ -130,7 +130,7 @@ def _plane_of(c, n, r, scale):
 class PlaneIndex:
     """The planes, bounds and 2D cell lists of the grouped discs (``labels`` >= 0), in one cell table."""
 
-    def __init__(self, c, n, r, labels, reach=None, flat_cell=None):
+    def __init__(self, c, n, r, labels, reach=None, flat_cell=None, flat_min=None):
         c = np.asarray(c, np.float64)
         n = np.asarray(n, np.float64)
         r = np.asarray(r, np.float64)
@@ -138,6 +138,7 @@ class PlaneIndex:
         scale = _scale(c)
         G = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
         self.G = G
+        self.flat_min = flat_min  # the lattice's flat groups: at least this many members (lattice.py)
         self.normal = np.zeros((G, 3))
         self.offset = np.zeros(G)
         self.delta = np.zeros(G)
@@ -160,7 +161,7 @@ class PlaneIndex:
             uv = np.column_stack([c[m] @ a, c[m] @ b])
             R = (r[m] + delta / cos) * (1.0 + 1e-9) + F64_SLACK * scale
             cell = CELL if len(c) <= LARGE else CELL_LARGE
-            if flat_cell is not None and is_flat(m, n, reach):  # the lattice sums most rows (lattice.py)
+            if flat_cell is not None and is_flat(m, n, reach, flat_min):  # the lattice sums most rows
                 cell = flat_cell
             h = cell * max(rmed, 1e-9 * scale)
             lo = (uv - R[:, None]).min(axis=0) - h
@@ -217,10 +218,11 @@ _CACHE: dict = {}
 
 def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
     """``PlaneIndex`` of these discs, cached (a bake calls once per photon batch with the same discs). With
-    ``lattice``, the flat groups' cells are FLAT_CELL radii wide: the lattice gather sums their sure rows,
-    the cells serve the few others."""
+    ``lattice`` (True: groups of lattice.MIN_FLAT members and more, a number: of that many), the flat groups'
+    cells are FLAT_CELL radii wide: the lattice gather sums their sure rows, the cells serve the few others."""
+    flat_min = None if lattice is False or lattice is None else (None if lattice is True else int(lattice))
     h = hashlib.blake2b(digest_size=16)
-    h.update(b"L" if lattice else b"P")
+    h.update(b"P" if lattice is False or lattice is None else f"L{flat_min}".encode())
     for a in (c, n, r, labels, reach):
         h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
     key = h.hexdigest()
@@ -229,7 +231,7 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
         return hit
     global BUILDS
     BUILDS += 1
-    idx = PlaneIndex(c, n, r, labels, reach, FLAT_CELL if lattice else None)
+    idx = PlaneIndex(c, n, r, labels, reach, None if lattice is False or lattice is None else FLAT_CELL, flat_min)
     _CACHE.pop(key, None)
     while _CACHE and sum(v.nbytes for v in _CACHE.values()) + idx.nbytes > CACHE_BYTES:
         _CACHE.pop(next(iter(_CACHE)))

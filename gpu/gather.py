@@ -247,7 +247,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         return out
     t0 = time.perf_counter()
     b0 = PL.BUILDS
-    index = PL.plane_index(c, n, r, labels, reach, lattice)
+    index = PL.plane_index(c, n, r, labels, reach, LA.MIN_FLAT_GL if lattice is not False else False)
     T["plane_index_builds"] = T.get("plane_index_builds", 0) + PL.BUILDS - b0
     si, ts, cid, gz_s, gz_g = PL.queries(index, o, d, L, end_tolerance)
     T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0

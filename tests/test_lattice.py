@@ -5,7 +5,7 @@ rim points decided in 2D with a margin, the undecided ones by the predicate), so
 from the all-pairs reference is float64 summation order. The running sum adds a rounding of about
 (points in the group) x 1e-16 of the largest flux: 1e-9 of it (as in test_planes.py) is far above that and
 far below one segment's power (uniform in [0, 1) here), which is what a wrong whole bin or a lost rim point
-costs. MIN_FLAT is lowered so that groups of a few thousand discs take the lattice (it only sets where the
+costs. MIN_FLAT (and MIN_FLAT_GL) is lowered so that groups of a few thousand discs take the lattice (it only sets where the
 lattice pays).
 
 - Flat walls of texel-like discs (one normal bit for bit per wall, one wall tilted, so offsets differ by
@@ -86,6 +86,7 @@ def walls():
 @pytest.fixture
 def small_flat(monkeypatch):
     monkeypatch.setattr(LA, "MIN_FLAT", 64)
+    monkeypatch.setattr(LA, "MIN_FLAT_GL", 64)
     PL._CACHE.clear()
     yield
     PL._CACHE.clear()

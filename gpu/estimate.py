@@ -71,6 +71,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     clip = options.pop("clip", None)
     flush = options.pop("flush", None)
     plane = options.pop("plane", None)
+    lattice = options.pop("lattice", True)  # the plane gather's host lattice (gather.run_planes); else unused
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
@@ -96,7 +97,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
             from . import gather
 
             common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                          local_size=options.get("local_size", 64), lattice=options.get("lattice", True))
+                          local_size=options.get("local_size", 64), lattice=lattice)
             if plane is not None:
                 plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
 

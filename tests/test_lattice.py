@@ -238,3 +238,16 @@ def test_compute_mode_takes_the_lattice(walls, small_flat, gc):
             assert T["lattice_flat_groups"] == 2 and T["lattice_sure_rows"] > 0.6 * steep.sum()  # of the segments; most meet a wall
         else:
             assert "lattice_s" not in T and T["plane_pairs"] > 0
+
+
+def test_lattice_option_reaches_only_the_plane_gather(gc):
+    """``gpu_options={"lattice": False}`` (as the benchmarks pass it) on discs that the walk takes: the option
+    is consumed by the plane gather's path, the walk runs on the GPU (no TypeError, no fallback)."""
+    from detp_bake.detp_addon.backends import gpu_disc_flux
+    from test_gpu_estimate import check, random_volume
+
+    o, d, L, P, c, n, r = random_volume(np.random.default_rng(3), 300, 3000)
+    T = {}
+    g = gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", lattice=False, timings=T)
+    check(g, o, d, L, P, c, n, r)
+    assert T["walk_s"] > 0

@@ -13,16 +13,16 @@ it. So, per flat group and photon batch:
   the crossing moves at most delta_s <= DELTA_CAP r_median in the plane over [a0, a1]. Its point p_s (the
   crossing of the mid offset) goes in a 2D lattice of bins (BIN_X by BIN_Y r_median), sorted bin by bin, with a
   running sum of the power;
-- disc j: in each bin row it overlaps, the bins whose every point lies within r_j - delta_max - EPS of its
-  centre are added whole (one difference of the running sum: the row's bins are contiguous); the points of
-  the bins that straddle the rim (within r_j + delta_max + EPS) are decided one by one in 2D with their own
-  delta_s, and the few that 2D cannot decide, and every point that a clipped disc (a chord) holds, go to
-  the unchanged predicate (``predicate.crossing_mask``);
+- disc j: in each bin row it overlaps, the bins whose every point lies within r_j - DELTA_CAP r_median - EPS
+  of its centre are added whole (one difference of the running sum: the row's bins are contiguous; these
+  runs do not depend on the batch, so they are tabled once); the points of the bins that straddle the rim
+  (within r_j + DELTA_CAP r_median + EPS) are decided one by one in 2D, circle and chords, with the batch's
+  delta_max, and the few that 2D cannot decide go to the unchanged predicate (``predicate.crossing_mask``);
 - the rows that are not sure stay with the plane gather's pair tests, as do every group that is not flat.
 
 The margins are far above float64 rounding of the 2D projection (EPS of the scene's size), so the sum is
 the brute force's up to summation order; tests/test_lattice.py pins it, and that a rim rule a little too
-generous is caught. At 512², bins of r/6 leave about a tenth of a disc's candidates to the rim tests
+generous is caught. At 512² the rim points are about a sixth of the pair tests' candidates
 (bench/results/crossings.md). It runs on the host with numpy in both backends (like the grazing pairs).
 """
 from __future__ import annotations
@@ -67,8 +67,8 @@ class FlatGroup:
     """One flat plane group's lattice: its exact normal, 2D frame, offsets and bins, and its members' 2D
     centres (members: indices into the plane index's discs)."""
 
-    def __init__(self, g, m, c, n, r, clip, scale):
-        self.g, self.m = g, m
+    def __init__(self, m, c, n, r, clip, scale):
+        self.m = m
         nn = n[m[0]].astype(np.float64)
         self.n = nn
         a = np.cross(nn, [1.0, 0.0, 0.0] if abs(nn[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -107,7 +107,6 @@ class FlatGroup:
             # The chords in the 2D frame: (u.a, u.b) and D, inactive ones never binding.
             self.cw = np.stack([cl[..., :3] @ a, cl[..., :3] @ b], axis=-1)
             self.cd = np.where(act, cl[..., 3], np.inf)
-
 
     def _table(self, js):
         """The bin rows of members js (local indices): (member of each row - js[0], then the row's flat bin
@@ -178,11 +177,10 @@ def flat_groups(index, c, n, r, reach=None, clip=None):
         return cache[1]
     c = np.asarray(c, np.float64)
     n = np.asarray(n, np.float64)
-    scale = float(max(np.ptp(c, axis=0).max(), 1e-9)) if len(c) else 1.0
     out = {}
     for g, m in enumerate(index.members):
-        if is_flat(m, n, reach, getattr(index, "flat_min", None)):
-            out[g] = FlatGroup(g, m, c, n, r, clip, scale)
+        if is_flat(m, n, reach, index.flat_min):
+            out[g] = FlatGroup(m, c, n, r, clip, index.scale)
     index._flat = (key, out)
     return out
 

@@ -138,6 +138,7 @@ class PlaneIndex:
         scale = _scale(c)
         G = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
         self.G = G
+        self.scale = scale  # the discs' size (the lattice's margins are relative to it)
         self.flat_min = flat_min  # the lattice's flat groups: at least this many members (lattice.py)
         self.normal = np.zeros((G, 3))
         self.offset = np.zeros(G)
@@ -220,9 +221,10 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
     """``PlaneIndex`` of these discs, cached (a bake calls once per photon batch with the same discs). With
     ``lattice`` (True: groups of lattice.MIN_FLAT members and more, a number: of that many), the flat groups'
     cells are FLAT_CELL radii wide: the lattice gather sums their sure rows, the cells serve the few others."""
-    flat_min = None if lattice is False or lattice is None else (None if lattice is True else int(lattice))
+    flat = lattice is not None and lattice is not False
+    flat_min = int(lattice) if flat and lattice is not True else None
     h = hashlib.blake2b(digest_size=16)
-    h.update(b"P" if lattice is False or lattice is None else f"L{flat_min}".encode())
+    h.update(f"L{flat_min}".encode() if flat else b"P")
     for a in (c, n, r, labels, reach):
         h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
     key = h.hexdigest()
@@ -231,7 +233,7 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
         return hit
     global BUILDS
     BUILDS += 1
-    idx = PlaneIndex(c, n, r, labels, reach, None if lattice is False or lattice is None else FLAT_CELL, flat_min)
+    idx = PlaneIndex(c, n, r, labels, reach, FLAT_CELL if flat else None, flat_min)
     _CACHE.pop(key, None)
     while _CACHE and sum(v.nbytes for v in _CACHE.values()) + idx.nbytes > CACHE_BYTES:
         _CACHE.pop(next(iter(_CACHE)))

@@ -258,7 +258,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         si, ts, cid = si[keep], ts[keep], cid[keep]
         T["lattice_s"] = T.get("lattice_s", 0.0) + time.perf_counter() - t
         for k, v in st.items():
-            T["lattice_" + k] = T.get("lattice_" + k, 0) + v if k not in ("flat_groups",) else v
+            T["lattice_" + k] = v if k == "flat_groups" else T.get("lattice_" + k, 0) + v
     qall, scale = fixed_point(P)
     t = time.perf_counter()
     ri, dj = PL.grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)

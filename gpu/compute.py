@@ -3,7 +3,8 @@
 invocation per ray walking it (3D-DDA), integer atomics for the flux.
 
 The grid (``grid.UniformGrid``, built with numpy: the CPU backend's cell
-lists and first-cell-of-the-run dedupe rule) is uploaded once.
+lists trimmed to the cells each disc can reach; a crossing counts in the cell
+of the walk whose parameter window holds it) is uploaded once.
 """
 from __future__ import annotations
 
@@ -17,12 +18,7 @@ from .context import GPUUnavailable
 from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
 from .prep import Prepared, fixed_point, fixed_to_float
 
-MAX_RES = 1000  # cell coordinates are packed in 10 bits
-
-
-def _pack_cells(a):
-    a = a.astype(np.uint32)
-    return a[:, 0] | (a[:, 1] << np.uint32(10)) | (a[:, 2] << np.uint32(20))
+MAX_RES = 1000  # cells per axis (a cell index is a uint32)
 
 
 def _pieces(prep, grid, piece_cells):
@@ -53,7 +49,7 @@ def _pieces(prep, grid, piece_cells):
     return out
 
 
-ENTRY_BYTES = 64  # one (cell, disc) listing: struct Entry of grid_walk.comp.glsl
+ENTRY_BYTES = 32  # one (cell, disc) listing: struct Entry of grid_walk.comp.glsl
 CELL_BYTES = 16   # per cell: its normal cone (vec4); cell_start adds 4 more in a buffer of its own
 RAY_BYTES = 16    # per ray: vec4 origin, vec4 direction (two buffers)
 PIECE_BYTES = 16
@@ -69,10 +65,10 @@ def _disc_key(c, n, r, reach, clip, *params):
 
 
 def _fits(limits, entries, cells, M, C, K=1):
-    """Whether a grid of these sizes fits, K clip chords per disc (the first inline, K - 1 in a buffer)."""
+    """Whether a grid of these sizes fits, K clip chords per disc (in a buffer of their own)."""
     b = BUDGET * limits.max_ssbo_bytes
     return (entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
-            and M * max(K - 1, 0) * 16 <= b)
+            and M * K * 16 <= b)
 
 
 SAMPLE = 1 << 16  # discs whose entries are counted when planning (footprint's stride), past twice this
@@ -171,20 +167,11 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     grid = UniformGrid(c64, n64, r64, cells_per_disc=cells_per_disc, max_res=max_res, cell_size=cell_size,
                        max_cells=max_cells)
     j = grid.cell_discs
-    entries = np.zeros((len(j), 16), np.float32)
+    entries = np.empty((len(j), 8), np.float32)
     entries[:, 0:3] = prep.c[j]
     entries[:, 3] = (prep.r.astype(np.float32) ** 2)[j]
     entries[:, 4:7] = prep.n[j]
-    lo_p, hi_p = _pack_cells(grid.lo), _pack_cells(grid.hi)
-    entries[:, 7] = lo_p[j].view(np.float32)
-    entries[:, 8] = hi_p[j].view(np.float32)
-    entries[:, 9] = j.astype(np.uint32).view(np.float32)
-    entries[:, 10] = 0.0 if prep.reach is None else prep.reach.astype(np.float32)[j]
-    chords = _chords(prep)
-    if chords is None:
-        entries[:, 15] = 1e30
-    else:
-        entries[:, 12:16] = chords[j, 0]
+    entries[:, 7] = j.astype(np.uint32).view(np.float32)
     val = (grid, entries, _normal_cones(grid, n64))
     size = entries.nbytes + val[2].nbytes + grid.cell_start.nbytes
     total = sum(v[1].nbytes + v[2].nbytes + v[0].cell_start.nbytes for v in cache.values())
@@ -197,8 +184,8 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
 
 
 def _chords(prep):
-    """The clip chords as float32 (M, K, 4), or None: the first is inline in each cell entry, the others
-    (K - 1 per disc, in disc order) in their own buffer, read only for a crossing inside the first."""
+    """The clip chords as float32 (M, K, 4), or None (in their own buffer, K per disc in disc order, read
+    only for a crossing inside a disc's rim)."""
     if prep.clip is None:
         return None
     c = np.asarray(prep.clip, np.float32)
@@ -256,10 +243,12 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res, cell_size, _max_cells(limits),
                                              cache_key)
     chords = _chords(prep)
-    extra = np.zeros((0, 4), np.float32) if chords is None else np.ascontiguousarray(chords[:, 1:]).reshape(-1, 4)
+    # Buffers of at least one element (a zero-size buffer cannot be bound everywhere).
+    clip = np.zeros((1, 4), np.float32) if chords is None else np.ascontiguousarray(chords).reshape(-1, 4)
+    reach = np.zeros(1, np.float32) if prep.reach is None else np.ascontiguousarray(prep.reach, np.float32)
     for name, nbytes in (("grid entries", entries.nbytes), ("cell normal cones", cones.nbytes),
                          ("cell starts", grid.cell_start.nbytes), ("flux accumulators", M * C * 8),
-                         ("extra clip chords", extra.nbytes)):
+                         ("clip chords", clip.nbytes), ("reaches", reach.nbytes)):
         if nbytes > lim:
             raise GPUUnavailable(f"compute mode: the {name} take {nbytes:,} bytes, past the context's storage "
                                  f"buffer limit of {lim:,} bytes (page the discs: gpu.compute.plan_pages)")
@@ -293,14 +282,16 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
         buf(grid.cell_start.astype(np.uint32), 6)
         buf(entries, 7)
         buf(cones, 9)
-        buf(extra, 10)
+        buf(clip, 10)
+        buf(reach, 4)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["extra_end"].value = float(prep.extra_end)
         prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
-        prog["extra_chords"].value = 0 if chords is None else chords.shape[1] - 1
+        prog["chords"].value = 0 if chords is None else chords.shape[1]
+        prog["has_reach"].value = prep.reach is not None
         T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
         for r0 in range(0, N, ray_chunk):
             sel = order[r0:r0 + ray_chunk]

@@ -508,3 +508,43 @@ def test_compute_plane_gather_matches_the_reference(gc):
             assert T["plane_pages"] == pages and T["plane_pairs"] > 0 and "walk_s" not in T
         else:  # each group alone passes the limit: both go to the walk (no flush marks here)
             assert "plane_pages" not in T and T["walk_s"] > 0
+
+
+def test_trimmed_grid_lists_every_disc_in_each_cell_that_holds_a_point_of_it():
+    """The compute mode counts a crossing in the cell that holds it, so after ``trim_to_discs`` every
+    cell holding a point of a disc must still list it (needs no GL). Random tilted discs, axis-aligned
+    ones centred within 2e-8 of cell corners (their planes on cell boundaries: the tight case for the plane
+    test), points on the rim (r(1 - 1e-9)) and inside, each moved off the plane by up to 5e-8 (a float32
+    crossing point's rounding at this scale is ~1e-7 relative, which the trim's pad of 1e-6 covers); and
+    the trim must drop a good share of the box's listings, or it would not be tested at all."""
+    from detp_bake.gpu.grid import UniformGrid
+
+    rng = np.random.default_rng(7)
+    M = 3000
+    c = rng.random((M, 3))
+    n = rng.normal(size=(M, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n[:500] = np.eye(3)[rng.integers(0, 3, 500)]
+    r = rng.uniform(0.01, 0.04, M)
+    full = UniformGrid(c, n, r, cell_size=0.02, trim=False)
+    g = UniformGrid(c, n, r, cell_size=0.02)
+    c[:500] = g.bmin + np.round((c[:500] - g.bmin) / g.h) * g.h + rng.uniform(-2e-8, 2e-8, (500, 3))
+    g = UniformGrid(c, n, r, cell_size=0.02)
+    full = UniformGrid(c, n, r, cell_size=0.02, trim=False)
+    assert len(g.cell_discs) < 0.8 * len(full.cell_discs)
+    # Points of each disc: its centre and 40 rim and inner points on its plane.
+    u = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    a = rng.random((M, 40)) * 2 * np.pi
+    rad = np.concatenate([np.full((M, 20), 1 - 1e-9), rng.random((M, 20))], axis=1) * r[:, None]
+    pts = c[:, None] + rad[..., None] * (np.cos(a)[..., None] * u[:, None] + np.sin(a)[..., None] * v[:, None])
+    pts = np.concatenate([c[:, None], pts], axis=1)
+    pts += rng.uniform(-5e-8, 5e-8, pts.shape[:2])[..., None] * n[:, None]
+    ijk = np.floor((pts - g.bmin) / g.h).astype(np.int64)
+    assert ((ijk >= 0) & (ijk < g.res)).all()
+    cid = (ijk[..., 0] * g.res[1] + ijk[..., 1]) * g.res[2] + ijk[..., 2]
+    listed = set(zip(np.repeat(np.arange(len(g.cell_start) - 1), np.diff(g.cell_start)).tolist(),
+                     g.cell_discs.tolist()))
+    missing = [(int(k), j) for j in range(M) for k in np.unique(cid[j]) if (int(k), j) not in listed]
+    assert not missing, missing[:5]

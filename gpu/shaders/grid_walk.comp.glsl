@@ -4,10 +4,13 @@
 //
 // Cells whose discs all face away from the ray (per-cell normal cone) are skipped.
 //
-// Dedupe: a disc is listed in every cell its (padded) box touches; a monotone
-// walk meets that box in one contiguous run of cells, so the pair is tested
-// only in the run's first cell (the previous cell of the walk lies outside the
-// disc's box), the CPU backend's rule.
+// Dedupe: a disc is listed in every cell its (padded) box touches, and a crossing is counted only in the
+// cell of the walk whose parameter window [s_in, s_out) holds it. The windows of consecutive cells share
+// their float ends (s_out of one cell is s_in of the next; the first opens at -inf, the last closes at
+// +inf), so each crossing falls in exactly one; that cell lists the disc, since the crossing point passed
+// the disc test (it is within the disc's box, whose padding is far above float32 rounding of the point).
+// The per-entry data is then only what the plane and disc tests need (32 bytes: 2 per cache line, where the
+// walk is bound by memory latency on llvmpipe).
 //
 // Pieces: a long ray is cut into pieces of at most `piece_cells` cells, so the
 // SIMD lanes of a workgroup do similar amounts of work. Piece k of a ray walks
@@ -22,14 +25,12 @@
 // Defines: CHANNELS (power channels), LOCAL (workgroup size).
 layout(local_size_x = LOCAL) in;
 
-struct Entry {            // one (cell, disc) listing, the disc's data inline
+struct Entry {            // one (cell, disc) listing, the disc's plane and rim inline
     vec4 cr;              // centre (xyz), r^2 (w)
-    vec4 nlo;             // normal (xyz), cell box lo packed 3 x 10 bits (w, as bits)
-    uvec4 hij;            // cell box hi packed (x), disc index (y), reach (z, float bits)
-    vec4 clip;            // clip chord: counted only where dot(p - c, clip.xyz) <= clip.w
+    vec4 nj;              // normal (xyz), disc index (w, as bits)
 };
-// A disc cut by several walls has more chords: the first in its entries, the others in ClipMore
-// (extra_chords per disc, in disc order), all of which a counted crossing must pass.
+// Per disc, read only for a crossing inside the rim: its reach (Reach) and its clip chords (Clip, `chords`
+// per disc in disc order, none without clipping): counted only where dot(p - c, ch.xyz) <= ch.w for each.
 
 layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
 layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
@@ -39,7 +40,8 @@ layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
 layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
 layout(std430, binding = 9) readonly buffer Cone { vec4 cell_cone[]; };  // per cell: n_c (xyz), s_c (w)
-layout(std430, binding = 10) readonly buffer ClipMore { vec4 clip_more[]; };  // chords 2.. per disc
+layout(std430, binding = 4) readonly buffer Reach { float reach[]; };      // per disc (1 float without reach)
+layout(std430, binding = 10) readonly buffer Clip { vec4 clip[]; };        // chords per disc
 
 uniform uint piece_end;    // one past the last piece of this dispatch
 uniform uint piece_offset;
@@ -48,11 +50,8 @@ uniform float inv_h;
 uniform ivec3 res;
 uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
 uniform float reach_min_cos;
-uniform uint extra_chords;    // chords per disc in ClipMore
-
-ivec3 unpack_cell(uint v) {
-    return ivec3(int(v & 1023u), int((v >> 10) & 1023u), int((v >> 20) & 1023u));
-}
+uniform uint chords;          // clip chords per disc in Clip
+uniform bool has_reach;
 
 void main() {
     uint pid = gl_GlobalInvocationID.x + piece_offset;
@@ -75,9 +74,21 @@ void main() {
     vec3 invd = vec3(d.x != 0.0 ? 1.0 / d.x : 0.0,
                      d.y != 0.0 ? 1.0 / d.y : 0.0,
                      d.z != 0.0 ? 1.0 / d.z : 0.0);
-    ivec3 prev = ivec3(-2);
+    // A bound on every disc's t limit (the exact one, with the disc's reach, is read only past t_hi).
+    float lim_max = t_hi + ((last && has_reach) ? extra_end * 1.0001 : 0.0);
+    float s_in = -1e30;   // this cell's window [s_in, s_out) on the walk parameter
     int guard = res.x + res.y + res.z + 3;
     for (int it = 0; it < guard; ++it) {
+        // Where the walk leaves this cell, and whether it is the last one.
+        vec3 nb = vec3(cell + max(stp, ivec3(0)));
+        vec3 tm = (nb - p) * invd;
+        tm = mix(tm, vec3(1e30), equal(stp, ivec3(0)));
+        int ax = (tm.x <= tm.y) ? ((tm.x <= tm.z) ? 0 : 2) : ((tm.y <= tm.z) ? 1 : 2);
+        ivec3 next = cell;
+        next[ax] += stp[ax];
+        bool final = tm[ax] > s_end || next[ax] < 0 || next[ax] >= res[ax] || it + 1 == guard;
+        float s_out = final ? 1e30 : tm[ax];
+
         uint cid = uint((cell.x * res.y + cell.y) * res.z + cell.z);
         uint k1 = cell_start[cid + 1u];
         // Normal cone: every disc listed here faces away from the ray (d.n > 0): none can be crossed from
@@ -85,49 +96,38 @@ void main() {
         vec4 cone = cell_cone[cid];
         if (dot(d, cone.xyz) > cone.w) k1 = 0u;
         for (uint k = cell_start[cid]; k < k1; ++k) {
-            vec4 nlo = cell_entry[k].nlo;
-            uvec4 hij = cell_entry[k].hij;
-            ivec3 lo = unpack_cell(floatBitsToUint(nlo.w));
-            ivec3 hi = unpack_cell(hij.x);
-            if (all(greaterThanEqual(prev, lo)) && all(lessThanEqual(prev, hi))) continue;
-            vec3 n = nlo.xyz;
-            float dn = dot(d, n);
+            vec4 nj = cell_entry[k].nj;
+            float dn = dot(d, nj.xyz);
             if (!(dn < 0.0)) continue;
             vec4 cw = cell_entry[k].cr;
             vec3 w = cw.xyz - o;
-            float t = dot(w, n) / dn;
-            float lim = t_hi;
-            if (last) lim += uintBitsToFloat(hij.z) / max(-dn, reach_min_cos);
-            if (!(t > t_lo && t <= lim)) continue;
+            float t = dot(w, nj.xyz) / dn;
+            if (!(t > t_lo && t <= lim_max)) continue;
+            float sh = (t - ws) * inv_h;
+            if (!(sh >= s_in && sh < s_out)) continue;
             vec3 q = t * d - w;
-            if (dot(q, q) <= cw.w && dot(q, cell_entry[k].clip.xyz) <= cell_entry[k].clip.w) {
-                uint j = hij.y;
-                bool cut = false;
-                for (uint e = 0u; e < extra_chords; ++e) {
-                    vec4 ch = clip_more[j * extra_chords + e];
-                    if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
-                }
-                if (cut) continue;
-                for (int ch = 0; ch < CHANNELS; ++ch) {
-                    int v = ray_q[i * uint(CHANNELS) + uint(ch)];
-                    if (v == 0) continue;
-                    uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
-                    uint uv = uint(v);
-                    uint old = atomicAdd(acc[a], uv);
-                    uint carry = (old + uv < old) ? 1u : 0u;
-                    uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
-                    if (high != 0u) atomicAdd(acc[a + 1u], high);
-                }
+            if (!(dot(q, q) <= cw.w)) continue;
+            uint j = floatBitsToUint(nj.w);
+            if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) continue;
+            bool cut = false;
+            for (uint e = 0u; e < chords; ++e) {
+                vec4 ch = clip[j * chords + e];
+                if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
+            }
+            if (cut) continue;
+            for (int ch = 0; ch < CHANNELS; ++ch) {
+                int v = ray_q[i * uint(CHANNELS) + uint(ch)];
+                if (v == 0) continue;
+                uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
+                uint uv = uint(v);
+                uint old = atomicAdd(acc[a], uv);
+                uint carry = (old + uv < old) ? 1u : 0u;
+                uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
+                if (high != 0u) atomicAdd(acc[a + 1u], high);
             }
         }
-        // Next cell: smallest parameter at which the ray leaves this one.
-        vec3 nb = vec3(cell + max(stp, ivec3(0)));
-        vec3 tm = (nb - p) * invd;
-        tm = mix(tm, vec3(1e30), equal(stp, ivec3(0)));
-        int ax = (tm.x <= tm.y) ? ((tm.x <= tm.z) ? 0 : 2) : ((tm.y <= tm.z) ? 1 : 2);
-        if (tm[ax] > s_end) break;
-        prev = cell;
-        cell[ax] += stp[ax];
-        if (cell[ax] < 0 || cell[ax] >= res[ax]) break;
+        if (final) break;
+        s_in = s_out;
+        cell = next;
     }
 }

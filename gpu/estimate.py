@@ -72,6 +72,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     flush = options.pop("flush", None)
     plane = options.pop("plane", None)
     lattice = options.pop("lattice", True)  # the plane gather's host lattice (gather.run_planes); else unused
+    gather_discs = options.pop("gather_discs", None)  # the gathers' listings per work item (gather.DISCS)
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
@@ -98,6 +99,8 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
 
             common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
                           local_size=options.get("local_size", 64), lattice=lattice)
+            if gather_discs is not None:
+                common["gather_discs"] = int(gather_discs)
             if plane is not None:
                 plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
 

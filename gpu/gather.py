@@ -74,6 +74,7 @@ def _pages(c, n, r, reach, clip, pad, limit, C):
 
 
 WORK_BYTES = 16
+DISCS = 8  # listings per work item (entry_gather.comp.glsl's DISCS)
 
 
 def _disc_rows(c, n, r, reach, shift):
@@ -86,14 +87,14 @@ def _disc_rows(c, n, r, reach, shift):
 
 
 def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords, reach_min_cos,
-              cell_start, cell_count, cell_discs, cid, seg, ref, t_lo, t_hi, d, qpow):
+              cell_start, cell_count, cell_discs, cid, seg, ref, t_lo, t_hi, d, qpow, discs):
     """(Mp, C) flux of one page of discs ``disc`` (page-local indices in ``cell_discs``) from the rows
     (segment ``seg``, reference point ``ref`` on its line, parameter window (t_lo, t_hi] measured from
     ref, cell ``cid``), sorted by cell. One work item per (cell, disc) listing of a cell with rows."""
     Mp = len(disc)
     ctx = gc.ctx
     seg_chunk = max(1, min(budget // 16, budget // (4 * C)))
-    work_chunk = max(1, min(budget // WORK_BYTES, int(limits.max_work_groups) * local_size))
+    work_chunk = max(1, min(budget // (WORK_BYTES + 4 * discs), int(limits.max_work_groups) * local_size))
     bufs = StorageBuffers(ctx)
     buf, release = bufs.bind, bufs.release
     try:
@@ -112,28 +113,38 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             sd = np.empty((len(cc), 4), np.float32)
             sd[:, :3] = d[seg[sl]]
             sd[:, 3] = t_hi[sl]
-            # The work: every listing of a cell these rows fall in, with the cell's row range.
-            # (rows come sorted by cell: the runs of equal cells)
+            # The work: the listings of each cell these rows fall in, DISCS a work item, with the cell's
+            # row range. (rows come sorted by cell: the runs of equal cells)
             first = np.flatnonzero(np.concatenate([[True], cc[1:] != cc[:-1]]))
             cells = cc[first]
             count = np.diff(np.append(first, len(cc)))
             per = cell_count[cells]
-            kk = np.repeat(np.arange(len(cells)), per)
-            e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+            items = -(-per // discs)
+            kk = np.repeat(np.arange(len(cells)), items)
+            m = np.arange(int(items.sum())) - np.repeat(np.cumsum(items) - items, items)
             work = np.zeros((len(kk), 4), np.uint32)
-            work[:, 0] = cell_discs[np.repeat(cell_start[cells], per) + e]
             work[:, 1] = first[kk]
             work[:, 2] = count[kk]
+            work[:, 3] = np.minimum(discs, per[kk] - discs * m)
+            # Each item's discs, in item order (the listings of a cell are consecutive).
+            e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+            listing = cell_discs[np.repeat(cell_start[cells], per) + e].astype(np.uint32)
+            lstart = np.cumsum(work[:, 3].astype(np.int64)) - work[:, 3]
             T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
             rows = [buf(sq, 0), buf(sd, 1), buf(qpow[seg[sl]], 2)]
             for w0 in range(0, len(work), work_chunk):
-                wb = buf(work[w0:w0 + work_chunk], 3)
-                nw = min(work_chunk, len(work) - w0)
+                w1 = min(w0 + work_chunk, len(work))
+                l0 = int(lstart[w0])
+                l1 = int(lstart[w1 - 1] + work[w1 - 1, 3])
+                wk = work[w0:w1].copy()
+                wk[:, 0] = (lstart[w0:w1] - l0).astype(np.uint32)
+                wb = [buf(wk, 3), buf(listing[l0:l1], 5)]
+                nw = w1 - w0
                 prog["n_work"].value = nw
                 prog["work_offset"].value = 0
                 prog.run(group_x=(nw + local_size - 1) // local_size)
                 ctx.finish()
-                release([wb])
+                release(wb)
             release(rows)
         words = np.frombuffer(acc.read(), dtype=np.uint32)
         return fixed_to_float(words, Mp, C, scale)
@@ -153,7 +164,7 @@ def _setup(c, P, timings, limits, local_size):
 
 
 def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
-        local_size=64, timings=None, **_):
+        local_size=64, timings=None, gather_discs=DISCS, **_):
     """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
     M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
     if M == 0 or len(o) == 0:
@@ -166,7 +177,7 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
     q64 = o + L[:, None] * d
     qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
-    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
+    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size, DISCS=int(gather_discs))
     tested = 0
     for idx, grid in pages:
         t = time.perf_counter()
@@ -188,7 +199,7 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
         # Rows measured from the end point: t' in (-L, L end_tolerance].
         out[idx] = _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
                              reach_min_cos, grid.cell_start, grid.cell_count, grid.cell_discs, cid, rays,
-                             q64[rays] - shift, -L[rays], L[rays] * end_tolerance, d, qall)
+                             q64[rays] - shift, -L[rays], L[rays] * end_tolerance, d, qall, int(gather_discs))
         T["gather_gpu_s"] = T.get("gather_gpu_s", 0.0) + time.perf_counter() - t
     T["gather_pages"] = len(pages)
     T["gather_pairs"] = T.get("gather_pairs", 0) + tested
@@ -236,7 +247,7 @@ def plane_pages(labels, M_of_group, C, K, budget):
 
 
 def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, limits,
-               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, **_):
+               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, gather_discs=DISCS, **_):
     """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
     (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy, and the sure
     rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``) where the batch is
@@ -267,7 +278,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)
     placed = np.zeros(M, bool)
-    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size)
+    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size, DISCS=int(gather_discs))
     group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
     tested = 0
     for groups in pages:
@@ -297,7 +308,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t].
         out[idx] += _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
                               reach_min_cos, index.cell_start, index.cell_count, local[index.cell_discs], rc_,
-                              rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt, d, qall)
+                              rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt, d, qall, int(gather_discs))
         T["plane_gpu_s"] = T.get("plane_gpu_s", 0.0) + time.perf_counter() - t
     if not placed.all():
         raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "

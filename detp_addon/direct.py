@@ -130,6 +130,12 @@ def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
     vis = np.zeros(len(o), bool)
     idx = np.arange(len(o))
     start = np.zeros(len(o))
+    if hasattr(tracer, "maybe_occluded"):
+        # Rays with no triangle before their end at all are visible whatever the near-hit rule below says;
+        # only the others need the closest hits (an occlusion query is several times cheaper).
+        maybe = tracer.maybe_occluded(o, d, L * (1.0 - 1e-6) - eps)
+        vis[~maybe] = True
+        idx = idx[maybe]
     for _ in range(3):
         t, prim = tracer.intersect(o[idx] + start[idx, None] * d[idx], d[idx])
         t = t + start[idx]

@@ -21,6 +21,8 @@ Batches keep memory bounded: 10^7 photons are never held at once.
 from __future__ import annotations
 
 import copy
+import os
+import threading
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -59,10 +61,24 @@ EMIT_DIMS = 6
 BOUNCE_DIMS = 3
 
 
-class EmbreeTracer:
-    """Closest-hit queries on the scene's triangles."""
+def _threads():
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(int(n), 8))
 
-    def __init__(self, scene: Scene):
+
+class EmbreeTracer:
+    """Closest-hit and occlusion queries on the scene's triangles.
+
+    Large queries are split over one thread per core (``threads``, at most 8): embreex releases the GIL
+    while Embree traces, and each ray's result does not depend on the split, so the bits are the same.
+    """
+
+    THREAD_MIN = 1 << 15  # rays per thread below which a query stays on one thread
+
+    def __init__(self, scene: Scene, threads: int | None = None):
         from embreex import mesh_construction, rtcore_scene  # deferred: heavy import
 
         tris = scene.triangles
@@ -74,6 +90,36 @@ class EmbreeTracer:
             faces = np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
             self._mesh = mesh_construction.TriangleMesh(self.scene, verts, faces)
         self.empty = self.prim_map.size == 0
+        self.threads = _threads() if threads is None else max(1, int(threads))
+
+    def _run(self, o, d, dists=None, **kw):
+        """``EmbreeScene.run`` on float32 copies, split over threads where the query is large."""
+        o = np.ascontiguousarray(o, np.float32)
+        d = np.ascontiguousarray(d, np.float32)
+        n = len(o)
+        k = min(self.threads, n // self.THREAD_MIN)
+        if k <= 1:
+            return self.scene.run(o, d, dists=dists, **kw)
+        cut = np.linspace(0, n, k + 1).astype(np.int64)
+        parts = [None] * k
+
+        def work(i):
+            a, b = cut[i], cut[i + 1]
+            parts[i] = self.scene.run(o[a:b], d[a:b], dists=None if dists is None else dists[a:b], **kw)
+
+        pool = [threading.Thread(target=work, args=(i,)) for i in range(1, k)]
+        for th in pool:
+            th.start()
+        try:
+            work(0)
+        finally:
+            for th in pool:
+                th.join()
+        if any(p is None for p in parts):
+            raise RuntimeError("an Embree query thread failed")
+        if isinstance(parts[0], dict):
+            return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+        return np.concatenate(parts)
 
     def intersect(self, o, d):
         """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles)."""
@@ -85,13 +131,25 @@ class EmbreeTracer:
         n = len(o)
         if self.empty or n == 0:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros((n, 3))
-        res = self.scene.run(o.astype(np.float32), d.astype(np.float32), output=1)
+        res = self._run(o, d, output=1)
         prim = res["primID"].astype(np.int64)
         hit = prim >= 0
         t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
         u, v = res["u"].astype(np.float64), res["v"].astype(np.float64)
         bary = np.clip(np.column_stack([1.0 - u - v, u, v]), 0.0, 1.0)
         return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1), bary
+
+    def maybe_occluded(self, o, d, t_max):
+        """(N,) bool: True where the ray may meet a triangle at t < t_max (float64, inf allowed), False
+        where it surely does not. Embree's occlusion query (any hit, not the closest: much cheaper) with its
+        far end one float32 step past t_max, so every hit whose float32 t is below t_max is kept."""
+        n = len(o)
+        if self.empty or n == 0:
+            return np.zeros(n, bool)
+        far = np.asarray(t_max, np.float64)
+        far = np.nextafter(np.minimum(far, 3e38).astype(np.float32), np.float32(np.inf))
+        res = self._run(o, d, dists=np.ascontiguousarray(far, np.float32), query="OCCLUDED")
+        return np.asarray(res) != -1
 
 
 TRANSPARENT_MAX = 8  # transparent surfaces one ray may pass (Cycles' default Transparent bounce limit)

@@ -21,7 +21,7 @@ from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
 from .crossings import flush_discs
-from .planes import plane_groups
+from .planes import plane_groups, snap_normals
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
@@ -385,6 +385,11 @@ def stage_flush(tracer, targets: Targets, log) -> Targets:
     (crossings.flush_discs) by the end-point gather; the rest by the walk."""
     scene = tracer.scene
     plane = plane_groups(targets.centers, targets.normals, targets.radii)
+    # A planar face's discs share one normal bit for bit (their rounding differences dropped), so the
+    # lattice gather can sum them (planes.snap_normals).
+    normals = snap_normals(plane, targets.normals)
+    if normals is not targets.normals:
+        targets = dataclasses.replace(targets, normals=normals)
     rest = np.nonzero(plane < 0)[0]
     flush = np.zeros(len(targets), bool)
     if len(rest):

@@ -116,6 +116,41 @@ def plane_groups(c, n, r, *, min_size=MIN_GROUP, max_groups=MAX_GROUPS):
     return out
 
 
+SNAP_TOL = 1e-6  # a group whose normals all lie within this (per component) of their mean gets the mean
+
+
+def snap_normals(labels, n, tol=SNAP_TOL):
+    """(M, 3) normals: in each plane group whose members' normals all lie within ``tol`` (per component) of
+    the group's mean normal, every member gets that mean, bit for bit; other discs keep theirs. A planar face
+    made of several triangles (a rotated block's side, a Smart UV island) gives its texels and vertices
+    normals that differ by float rounding (1e-7); with one normal the group is flat, and the lattice gather
+    (lattice.is_flat) sums its rows. The tilt this gives a disc is at most ~tol radians: a grazing ray's
+    crossing can change, nothing a bake can show. Returns ``n`` itself where nothing changes."""
+    labels = np.asarray(labels)
+    if not len(labels) or labels.max() < 0:
+        return n
+    n = np.asarray(n, np.float64)
+    order = np.argsort(labels, kind="stable")
+    cnt = np.bincount(labels[labels >= 0], minlength=int(labels.max()) + 1)
+    start = int((labels < 0).sum())
+    out = None
+    for g, k in enumerate(cnt):
+        m = order[start:start + k]
+        start += k
+        if k < 2:
+            continue
+        nm = n[m]
+        if bool(np.all(nm == nm[0])):
+            continue
+        ng = nm.sum(axis=0)
+        ng = ng / np.linalg.norm(ng)
+        if float(np.abs(nm - ng).max()) <= tol:
+            if out is None:
+                out = n.copy()
+            out[m] = ng
+    return n if out is None else out
+
+
 def _plane_of(c, n, r, scale):
     """(normal, offset, delta, cos bound, median radius) of one group's discs (see the module doc)."""
     ng = n.sum(axis=0)

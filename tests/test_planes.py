@@ -225,3 +225,64 @@ def test_bad_plane_argument_is_a_clear_error():
     with pytest.raises(EstimatorError, match="plane"):
         disc_flux(o, d, [1.0], [1.0], np.zeros((2, 3)), np.array([[0, 0, 1.0]] * 2), [0.1, 0.1],
                   plane=np.zeros(2))
+
+
+def test_snap_normals_makes_a_face_of_rounded_normals_flat_and_leaves_curved_ones():
+    """A planar face's discs whose normals differ by float rounding (1e-7, a rotated block's two triangles)
+    get one normal bit for bit, the group's mean, within 1e-6 of each; a gently curved patch (normals 1e-4
+    apart, still one group) and ungrouped discs keep theirs. Then lattice.is_flat sees the face as flat."""
+    from detp_bake.detp_addon.lattice import is_flat
+
+    rng = np.random.default_rng(3)
+    M = 600
+    ax = np.array([0.3, -0.5, 0.81])
+    ax /= np.linalg.norm(ax)
+    n = np.tile(ax, (M, 1))
+    n[:200] += rng.uniform(-1e-7, 1e-7, (200, 3))       # group 0: rounding
+    n[200:400] += rng.uniform(-2e-4, 2e-4, (200, 3))    # group 1: curved
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    labels = np.repeat([0, 1, -1], 200)
+    out = PL.snap_normals(labels, n)
+    assert out is not n
+    g0 = np.arange(200)
+    assert np.all(out[g0] == out[0]) and np.abs(out[g0] - n[g0]).max() < 1e-6
+    assert abs(np.linalg.norm(out[0]) - 1.0) < 1e-15
+    assert np.array_equal(out[200:], n[200:])
+    assert is_flat(g0, out, min_size=100) and not is_flat(g0, n, min_size=100)
+    # Nothing to snap: the same array back.
+    assert PL.snap_normals(np.full(M, -1), n) is n
+
+
+def test_a_rotated_face_of_float32_vertices_is_flat_after_the_bake_labels_it():
+    """bake.stage_flush (the bake's plane labelling) on the discs of a rotated square of two triangles whose
+    vertices are float32, as Blender stores them: each triangle's normal, from its own vertices, differs
+    from the other's by rounding; after the stage the face's discs share one normal (lattice.is_flat), so
+    its lightmap texels take the lattice gather instead of pair tests (the demo Cornell box's blocks: 512²
+    lightmap estimate 23.7 s -> 12.9 s)."""
+    from types import SimpleNamespace
+
+    from detp_bake.detp_addon.bake import stage_flush
+    from detp_bake.detp_addon.batches import Targets
+    from detp_bake.detp_addon.lattice import is_flat
+
+    a, b = 0.7, 0.3
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    sq = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float) @ (Rx @ Rz).T + [0.3, 0.1, 0.2]
+    v = sq.astype(np.float32).astype(np.float64)
+    tri = [v[[0, 1, 2]], v[[0, 2, 3]]]
+    nrm = [np.cross(t[1] - t[0], t[2] - t[0]) for t in tri]
+    nrm = [x / np.linalg.norm(x) for x in nrm]
+    assert not np.array_equal(nrm[0], nrm[1])  # the rounding this is about
+    rng = np.random.default_rng(5)
+    c, n = [], []
+    for t, nt in zip(tri, nrm):
+        w = rng.dirichlet([1, 1, 1], 300)
+        c.append(w @ t)
+        n.append(np.tile(nt, (300, 1)))
+    c, n = np.concatenate(c), np.concatenate(n)
+    targets = Targets(c, n, np.full(len(c), 0.01))
+    out = stage_flush(SimpleNamespace(scene=None), targets, lambda msg: None)
+    assert out.plane is not None and (out.plane == 0).all()
+    m = np.arange(len(c))
+    assert is_flat(m, out.normals, min_size=2) and not is_flat(m, n, min_size=2)

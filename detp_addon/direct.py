@@ -117,9 +117,19 @@ def _visible(tracer, x, n, y_or_dir, dist, eps, side=None):
     step that is left for a surface passing through a point that has faces on both of its sides (a floor
     running on under a wall: ``side`` is 0 there), where either side's limit is the point's own.
     """
+    return _visible_from(tracer, _origins(x, n, side, eps), y_or_dir, dist, eps)
+
+
+def _origins(x, n, side, eps):
+    """The shadow rays' origins of points x (see ``_visible``)."""
     o = x + eps * n
     if side is not None:
         o = o + (SIDE_STEP * eps) * side
+    return o
+
+
+def _visible_from(tracer, o, y_or_dir, dist, eps):
+    """``_visible`` of shadow rays from the origins o (``_origins``)."""
     if np.isfinite(dist).all():
         d = y_or_dir - o
         L = np.linalg.norm(d, axis=1)
@@ -187,9 +197,10 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
         E, shape = np.zeros((M, 3)), np.zeros(M)
         step = max(1, chunk // K)
         for s in range(0, M, step):
-            f = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)
-            E[s:s + step] = f.mean(axis=1)
-            shape[s:s + step] = _stratified_var(f.mean(axis=2)) if K > 1 else f.mean(axis=(1, 2)) ** 2
+            w, col = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)
+            wm = w.mean(axis=1)
+            E[s:s + step] = wm[:, None] * col
+            shape[s:s + step] = _stratified_var(w * col.mean()) if K > 1 else (wm * col.mean()) ** 2
         # The check: points drawn apart from those with a shape and those without (all samples equal: unlit,
         # or one penumbra's side this time), so a light that reaches few points, through a small opening
         # say, is not missed, and the variance of points whose samples happened to agree is still counted:
@@ -202,8 +213,8 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
             check = np.sort(rng.choice(part, n, replace=False)) if n < len(part) else part
             for s in range(0, len(check), step):
                 c = check[s:s + step]
-                f = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
-                d = f.mean(axis=(1, 2)) - E[c].mean(axis=1)
+                w, col = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
+                d = (w.mean(axis=1)[:, None] * col).mean(axis=1) - E[c].mean(axis=1)  # E's own arithmetic
                 num += 0.5 * float((d * d).sum()) * len(part) / n
                 den += float(shape[c].sum()) * len(part) / n
         if den <= 0:  # no shape to spread it over: the measured total, evenly
@@ -236,10 +247,19 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
 
 
 def _light_samples(e, rng, x, n, side, K, tracer, eps):
+    """(w (m, K), colour (3,)): sample k of point i brings w[i, k] * colour to its irradiance (the light's
+    colour factors out of every kind of light, so the samples are scalars: a third of the arrays)."""
     m = len(x)
-    xr = np.repeat(x, K, axis=0)
-    nr = np.repeat(n, K, axis=0)
-    sr = np.repeat(side, K, axis=0)
+    o = _origins(x, n, side, eps)  # per point; a sample's shadow ray starts at its point's
+
+    def shadowed(g, target, dist):
+        """g with the samples whose light is blocked set to 0 (only those with g > 0 are traced)."""
+        ok = np.flatnonzero(g > 0)
+        if len(ok):
+            vis = _visible_from(tracer, o[ok // K], target(ok), dist(ok), eps)
+            g.reshape(-1)[ok[~vis]] = 0.0
+        return g
+
     if isinstance(e, AreaEmitter):
         L = e.light
         uv = _grid(rng, m, K).reshape(-1, 2)
@@ -250,18 +270,16 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
             a, b = 2.0 * uv[:, 0] - 1.0, 2.0 * uv[:, 1] - 1.0
         y = np.asarray(L.position) + a[:, None] * np.asarray(L.axis_u) + b[:, None] * np.asarray(L.axis_v)
         nl = S.normalize(np.asarray(L.normal, dtype=np.float64))
-        w = y - xr
-        d2 = np.einsum("ij,ij->i", w, w)
+        w = y.reshape(m, K, 3) - x[:, None, :]
+        d2 = np.einsum("mkj,mkj->mk", w, w)
         dist = np.sqrt(d2)
-        u = w / np.maximum(dist, 1e-300)[:, None]
-        cx = np.einsum("ij,ij->i", u, nr)
-        cy = -(u @ nl)
+        w /= np.maximum(dist, 1e-300)[..., None]
+        cx = np.einsum("mkj,mj->mk", w, n)
+        cy = -(w @ nl)
         g = np.where((cx > 0) & (cy > 0), cx * cy / np.maximum(d2, 1e-300), 0.0)
-        val = g[:, None] * (e.power / np.pi)[None, :]  # radiance P / (pi A), times A for the uniform pdf
-        ok = g > 0
-        vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], y[ok], dist[ok], eps, sr[ok])
-    elif isinstance(e, SunEmitter):
+        g = shadowed(g, lambda k: y[k], lambda k: dist.reshape(-1)[k])
+        return g, np.asarray(e.power, np.float64) / np.pi  # radiance P / (pi A), times A for the uniform pdf
+    if isinstance(e, SunEmitter):
         axis = S.normalize(np.asarray(e.light.direction, dtype=np.float64))
         if K > 1:
             uv = _grid(rng, m, K).reshape(-1, 2)
@@ -271,31 +289,25 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
             t, b = S.orthonormal_basis(axis)
             d = z[:, None] * axis + (sz * np.cos(phi))[:, None] * t + (sz * np.sin(phi))[:, None] * b
             norm = 0.5 * (1.0 + e.cos_max)
+            cx = -np.einsum("mkj,mj->mk", d.reshape(m, K, 3), n)
         else:
-            d = np.broadcast_to(axis, (m * K, 3))
+            d = np.broadcast_to(axis, (m, 3))
             norm = 1.0
-        cx = -np.einsum("ij,ij->i", d, nr)
+            cx = -(n @ axis)[:, None]
         g = np.maximum(cx, 0.0) / norm
-        val = g[:, None] * np.asarray(e.light.strength, dtype=np.float64)[None, :]
-        ok = g > 0
-        vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], -d[ok], np.full(int(ok.sum()), np.inf), eps, sr[ok])
-    else:  # point or spot of radius 0
-        pos = np.asarray(e.light.position, dtype=np.float64)
-        w = pos - xr
-        d2 = np.einsum("ij,ij->i", w, w)
-        dist = np.sqrt(d2)
-        u = w / np.maximum(dist, 1e-300)[:, None]
-        cx = np.einsum("ij,ij->i", u, nr)
-        I = np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)
-        mask = np.ones(len(u))
-        if isinstance(e, SpotEmitter):
-            axis = S.normalize(np.asarray(e.light.direction, dtype=np.float64))
-            mask = e._mask(-(u @ axis))
-        g = np.where(cx > 0, cx * mask / np.maximum(d2, 1e-300), 0.0)
-        val = g[:, None] * I[None, :]
-        ok = g > 0
-        vis = np.zeros(len(g), bool)
-        vis[ok] = _visible(tracer, xr[ok], nr[ok], np.broadcast_to(pos, (int(ok.sum()), 3)), dist[ok], eps,
-                            sr[ok])
-    return (val * vis[:, None]).reshape(m, K, 3)
+        g = shadowed(g, lambda k: -d[k], lambda k: np.full(len(k), np.inf))
+        return g, np.asarray(e.light.strength, dtype=np.float64)
+    # point or spot of radius 0: one sample (K = 1)
+    pos = np.asarray(e.light.position, dtype=np.float64)
+    w = np.repeat(pos[None, :] - x, K, axis=0)
+    d2 = np.einsum("ij,ij->i", w, w)
+    dist = np.sqrt(d2)
+    u = w / np.maximum(dist, 1e-300)[:, None]
+    cx = np.einsum("ij,ij->i", u, np.repeat(n, K, axis=0))
+    mask = np.ones(len(u))
+    if isinstance(e, SpotEmitter):
+        axis = S.normalize(np.asarray(e.light.direction, dtype=np.float64))
+        mask = e._mask(-(u @ axis))
+    g = np.where(cx > 0, cx * mask / np.maximum(d2, 1e-300), 0.0).reshape(m, K)
+    g = shadowed(g, lambda k: np.broadcast_to(pos, (len(k), 3)), lambda k: dist[k])
+    return g, np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)

@@ -142,8 +142,10 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
                 nw = w1 - w0
                 prog["n_work"].value = nw
                 prog["work_offset"].value = 0
+                tr = time.perf_counter()
                 prog.run(group_x=(nw + local_size - 1) // local_size)
                 ctx.finish()
+                T["gather_run_s"] = T.get("gather_run_s", 0.0) + time.perf_counter() - tr
                 release(wb)
             release(rows)
         words = np.frombuffer(acc.read(), dtype=np.uint32)

@@ -125,7 +125,11 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             work = np.zeros((len(kk), 4), np.uint32)
             work[:, 1] = first[kk]
             work[:, 2] = count[kk]
-            work[:, 3] = np.minimum(discs, per[kk] - discs * m)
+            # A cell's listings spread evenly over its items (18 -> 6, 6, 6, not 8, 8, 2): the shader's
+            # loop over an item's discs stops at its count, so the lanes of a SIMD batch, which mostly hold
+            # one cell's items, run fewer empty slots.
+            pk, ik = per[kk], items[kk]
+            work[:, 3] = pk // ik + (m < pk % ik)
             # Each item's discs, in item order (the listings of a cell are consecutive).
             e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
             listing = cell_discs[np.repeat(cell_start[cells], per) + e].astype(np.uint32)

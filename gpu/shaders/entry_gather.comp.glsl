@@ -65,7 +65,10 @@ void main() {
         vec4 dw = seg_d[i];
         vec4 qw = seg_q[i];
         vec3 d = dw.xyz;
+        int pw[CHANNELS];  // the row's power, read once for all its discs
+        for (int ch = 0; ch < CHANNELS; ++ch) pw[ch] = seg_p[i * uint(CHANNELS) + uint(ch)];
         for (int e = 0; e < DISCS; ++e) {
+            if (uint(e) >= wk.w) break;
             vec3 n = nrs[e].xyz;
             float dn = dot(d, n);
             if (!(dn < 0.0)) continue;
@@ -83,7 +86,7 @@ void main() {
             if (cut) continue;
             hit[e] = true;
             for (int ch = 0; ch < CHANNELS; ++ch) {
-                int v = seg_p[i * uint(CHANNELS) + uint(ch)];
+                int v = pw[ch];
                 uint uv = uint(v);
                 uint old = sum_lo[e * CHANNELS + ch];
                 sum_lo[e * CHANNELS + ch] = old + uv;

@@ -86,6 +86,19 @@ def _disc_rows(c, n, r, reach, shift):
     return disc
 
 
+def _points_on(o, d, s, t, shift):
+    """(len(s), 3) points o[s] + t d[s] - shift, a column at a time (numpy's (n, 3) row gathers and
+    broadcasts cost several times as much)."""
+    out = np.empty((len(s), 3))
+    for k in range(3):
+        col = np.take(d[:, k], s)
+        col *= t
+        col += np.take(o[:, k], s)
+        col -= shift[k]
+        out[:, k] = col
+    return out
+
+
 def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords, reach_min_cos,
               cell_start, cell_count, cell_discs, cid, seg, ref, t_lo, t_hi, d, qpow, discs):
     """(Mp, C) flux of one page of discs ``disc`` (page-local indices in ``cell_discs``) from the rows
@@ -111,7 +124,7 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             sq[:, :3] = ref[sl]
             sq[:, 3] = t_lo[sl]
             sd = np.empty((len(cc), 4), np.float32)
-            sd[:, :3] = d[seg[sl]]
+            sd[:, :3] = np.take(d, seg[sl], axis=0)
             sd[:, 3] = t_hi[sl]
             # The work: the listings of each cell these rows fall in, DISCS a work item, with the cell's
             # row range. (rows come sorted by cell: the runs of equal cells)
@@ -135,7 +148,7 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             listing = cell_discs[np.repeat(cell_start[cells], per) + e].astype(np.uint32)
             lstart = np.cumsum(work[:, 3].astype(np.int64)) - work[:, 3]
             T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
-            rows = [buf(sq, 0), buf(sd, 1), buf(qpow[seg[sl]], 2)]
+            rows = [buf(sq, 0), buf(sd, 1), buf(np.take(qpow, seg[sl], axis=0), 2)]
             for w0 in range(0, len(work), work_chunk):
                 w1 = min(w0 + work_chunk, len(work))
                 l0 = int(lstart[w0])
@@ -306,7 +319,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         shift = 0.5 * (lo + hi)
         disc = _disc_rows(c[idx], n[idx], r[idx], None if reach is None else reach[idx], shift)
         chord_of, chords = _chord_rows(clip, idx)
-        ref = o[rs] + rt[:, None] * d[rs] - shift
+        ref = _points_on(o, d, rs, rt, shift)
         T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
         if len(rs) == 0:
             continue

@@ -67,8 +67,9 @@ def fixed_point(P, bits=30):
     """(int32 array, scale per channel): P ~= q / scale, |q| <= 2^bits."""
     amax = np.abs(P).max(axis=0) if len(P) else np.zeros(P.shape[1])
     scale = np.where(amax > 0, (2.0 ** bits) / np.where(amax > 0, amax, 1.0), 1.0)
-    q = np.rint(P * scale).astype(np.int64)
-    return q.astype(np.int32), scale
+    q = np.multiply(P, scale)
+    np.rint(q, out=q)
+    return q.astype(np.int32), scale  # |q| <= 2^bits < 2^31: the cast is exact
 
 
 def fixed_to_float(words, M, C, scale):

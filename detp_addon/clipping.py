@@ -97,8 +97,15 @@ def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward):
     t, b = orthonormal_basis(normals)
     ang = (np.arange(PROBES) + 0.5) * (2 * np.pi / PROBES)
     cs = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (P, 2) in the (t, b) basis
-    dirs = cs[None, :, :1] * t[:, None, :] + cs[None, :, 1:] * b[:, None, :]  # (M, P, 3)
-    orig = (centers + lift[:, None] * normals)[:, None, :] - back[:, None, None] * dirs
+    # (M, P, 3) probe directions and origins, a component at a time (the same values as broadcasting the
+    # (M, P, 3) products, at a third of the cost).
+    dirs = np.empty((M, PROBES, 3))
+    orig = np.empty((M, PROBES, 3))
+    base = centers + lift[:, None] * normals
+    for k in range(3):
+        dk = np.multiply.outer(t[:, k], cs[:, 0]) + np.multiply.outer(b[:, k], cs[:, 1])
+        dirs[:, :, k] = dk
+        orig[:, :, k] = base[:, k, None] - back[:, None] * dk
     s, prim = _probe(intersect, orig, dirs, back, r)
     # Only the discs something blocks go on (most, away from walls, have nothing to cut).
     rows = np.nonzero(((s < r[:, None, None] * (1 - 1e-9)) & (prim >= 0)).any(axis=(1, 2)))[0]
@@ -293,22 +300,23 @@ def _probe(intersect, orig, dirs, back, r, cap=None):
     rr = np.repeat(r, P)
     bb = np.repeat(back, P)
     cc = np.repeat(r if cap is None else cap, P)
-    idx = np.arange(M * P)
+    # The first layer: every probe, from its origin (whole-array operations, no index).
+    t_abs, prim[:, 0] = intersect(o_all, d_all)
+    # Signed: a hit behind the centre (at most ``back``, a wall just behind the vertex) stays negative, so
+    # its chord is placed at the wall's plane, not through the centre.
+    s[:, 0] = np.minimum(t_abs - bb, cc)
+    idx = np.flatnonzero((prim[:, 0] >= 0) & (t_abs - bb < NEAR * rr))
     start = np.zeros(M * P)
-    for layer in range(LAYERS):
-        if layer == 0:
-            th, pr = intersect(o_all, d_all)
-        else:
-            th, pr = intersect(o_all[idx] + start[idx, None] * d_all[idx], d_all[idx])
+    start[idx] = t_abs[idx] + 1e-3 * rr[idx]
+    for layer in range(1, LAYERS):
+        if not len(idx):
+            break
+        th, pr = intersect(o_all[idx] + start[idx, None] * d_all[idx], d_all[idx])
         t_abs = start[idx] + th
-        # Signed: a hit behind the centre (at most ``back``, a wall just behind the vertex) stays negative, so
-        # its chord is placed at the wall's plane, not through the centre.
         s[idx, layer] = np.minimum(t_abs - bb[idx], cc[idx])
         prim[idx, layer] = pr
         again = (pr >= 0) & (t_abs - bb[idx] < NEAR * rr[idx])
         idx = idx[again]
-        if not len(idx):
-            break
         start[idx] = t_abs[again] + 1e-3 * rr[idx]
     return s.reshape(M, P, LAYERS), prim.reshape(M, P, LAYERS)
 

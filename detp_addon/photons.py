@@ -121,23 +121,31 @@ class EmbreeTracer:
             return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
         return np.concatenate(parts)
 
+    def _closest(self, o, d):
+        """(t, prim, Embree's result dict) of the closest hits; t inf and prim -1 for a miss."""
+        res = self._run(o, d, output=1)
+        prim = res["primID"].astype(np.int64)
+        hit = prim >= 0
+        t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
+        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1), res
+
     def intersect(self, o, d):
-        """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles)."""
-        t, prim, _ = self.intersect_bary(o, d)
-        return t, prim
+        """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles). The hits of
+        ``intersect_bary`` without their barycentrics (0.2 s of the 3.5 s that clipping the five-wall box's 512² texel discs takes)."""
+        n = len(o)
+        if self.empty or n == 0:
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        return self._closest(o, d)[:2]
 
     def intersect_bary(self, o, d):
         """(t, prim, barycentrics (N, 3)) per ray, from Embree's hit (u, v): p = (1-u-v) v0 + u v1 + v v2."""
         n = len(o)
         if self.empty or n == 0:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros((n, 3))
-        res = self._run(o, d, output=1)
-        prim = res["primID"].astype(np.int64)
-        hit = prim >= 0
-        t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
+        t, prim, res = self._closest(o, d)
         u, v = res["u"].astype(np.float64), res["v"].astype(np.float64)
         bary = np.clip(np.column_stack([1.0 - u - v, u, v]), 0.0, 1.0)
-        return t, np.where(hit, self.prim_map[np.maximum(prim, 0)], -1), bary
+        return t, prim, bary
 
     def maybe_occluded(self, o, d, t_max):
         """(N,) bool: True where the ray may meet a triangle at t < t_max (float64, inf allowed), False

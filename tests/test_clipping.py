@@ -289,6 +289,20 @@ def test_a_wall_on_the_faces_side_and_a_farther_one_outside_both_cut():
     assert area[0] == pytest.approx(math.pi * R * R * (chord_share(0.3) + chord_share(0.6) - 1), rel=1e-4)
 
 
+def test_probes_go_on_past_a_wall_through_the_vertex():
+    """A vertex on a wall at x = 0 (its faces towards -x) with a second wall at x = -0.5 r on the faces'
+    side: a corridor half a radius wide. The probes towards the faces start 1e-3 r behind the centre, meet
+    the first wall there and go on from just past it (a second layer), so they also meet the second wall:
+    two chords, the wall at the vertex keeping the faces' side (u = +x, D = 0) and the other (u = -x,
+    D = 0.5 r), and the counted share is what lies between them: pi r^2 (share(0) + share(0.5) - 1)."""
+    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)), ((-0.5 * R, -5, -1), (0, 10, 0), (0, 0, 2)))
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals,
+                                   np.array([[-1.0, 0, 0]]))
+    np.testing.assert_allclose(active(clip[0]), [[1, 0, 0, 0.0], [-1, 0, 0, 0.5 * R]], atol=1e-5 * R)
+    assert radii[0] == R
+    assert area[0] == pytest.approx(math.pi * R * R * (chord_share(0.0) + chord_share(0.5) - 1), rel=1e-4)
+
+
 def test_a_wall_hanging_just_above_the_floor_does_not_clip():
     """A wall whose bottom edge is 0.05 r (5 mm) above the floor: the probes run 1e-3 r above the surface,
     under it, so the disc is whole (light passes under such a wall)."""

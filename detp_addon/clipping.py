@@ -294,30 +294,32 @@ def _probe(intersect, orig, dirs, back, r, cap=None):
     either side: the probe starts behind the centre) does not end the probe: it goes on from just past it,
     so a probe that starts behind a wall through the vertex still sees what stands in the room beyond."""
     M, P = dirs.shape[:2]
-    s = np.full((M * P, LAYERS), np.inf)
-    prim = np.full((M * P, LAYERS), -1, dtype=np.int64)
+    cap = r if cap is None else cap
+    s = np.empty((M * P, LAYERS))
+    s[:, 1:] = np.inf
+    prim = np.empty((M * P, LAYERS), dtype=np.int64)
+    prim[:, 1:] = -1
     o_all, d_all = orig.reshape(-1, 3), dirs.reshape(-1, 3)
-    rr = np.repeat(r, P)
-    bb = np.repeat(back, P)
-    cc = np.repeat(r if cap is None else cap, P)
-    # The first layer: every probe, from its origin (whole-array operations, no index).
+    # The first layer: every probe, from its origin, as (M, P) arrays (no index, no repeated per-disc data).
     t_abs, prim[:, 0] = intersect(o_all, d_all)
     # Signed: a hit behind the centre (at most ``back``, a wall just behind the vertex) stays negative, so
     # its chord is placed at the wall's plane, not through the centre.
-    s[:, 0] = np.minimum(t_abs - bb, cc)
-    idx = np.flatnonzero((prim[:, 0] >= 0) & (t_abs - bb < NEAR * rr))
+    sb = t_abs.reshape(M, P) - back[:, None]
+    s[:, 0] = np.minimum(sb, cap[:, None]).ravel()
+    idx = np.flatnonzero((prim[:, 0] >= 0) & (sb < NEAR * r[:, None]).ravel())
     start = np.zeros(M * P)
-    start[idx] = t_abs[idx] + 1e-3 * rr[idx]
+    start[idx] = t_abs[idx] + 1e-3 * r[idx // P]
     for layer in range(1, LAYERS):
         if not len(idx):
             break
+        m = idx // P
         th, pr = intersect(o_all[idx] + start[idx, None] * d_all[idx], d_all[idx])
         t_abs = start[idx] + th
-        s[idx, layer] = np.minimum(t_abs - bb[idx], cc[idx])
+        s[idx, layer] = np.minimum(t_abs - back[m], cap[m])
         prim[idx, layer] = pr
-        again = (pr >= 0) & (t_abs - bb[idx] < NEAR * rr[idx])
+        again = (pr >= 0) & (t_abs - back[m] < NEAR * r[m])
         idx = idx[again]
-        start[idx] = t_abs[again] + 1e-3 * rr[idx]
+        start[idx] = t_abs[again] + 1e-3 * r[idx // P]
     return s.reshape(M, P, LAYERS), prim.reshape(M, P, LAYERS)
 
 

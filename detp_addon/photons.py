@@ -92,8 +92,9 @@ class EmbreeTracer:
         self.empty = self.prim_map.size == 0
         self.threads = _threads() if threads is None else max(1, int(threads))
 
-    def _run(self, o, d, dists=None, **kw):
-        """``EmbreeScene.run`` on float32 copies, split over threads where the query is large."""
+    def _run(self, o, d, dists=None, keys=None, **kw):
+        """``EmbreeScene.run`` on float32 copies, split over threads where the query is large; of a result
+        dict (``output=1``), only ``keys`` (default all) are joined."""
         o = np.ascontiguousarray(o, np.float32)
         d = np.ascontiguousarray(d, np.float32)
         n = len(o)
@@ -118,12 +119,12 @@ class EmbreeTracer:
         if any(p is None for p in parts):
             raise RuntimeError("an Embree query thread failed")
         if isinstance(parts[0], dict):
-            return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+            return {key: np.concatenate([p[key] for p in parts]) for key in (keys or parts[0])}
         return np.concatenate(parts)
 
-    def _closest(self, o, d):
-        """(t, prim, Embree's result dict) of the closest hits; t inf and prim -1 for a miss."""
-        res = self._run(o, d, output=1)
+    def _closest(self, o, d, keys=("primID", "tfar")):
+        """(t, prim, Embree's result dict: ``keys`` at least) of the closest hits; t inf and prim -1 for a miss."""
+        res = self._run(o, d, output=1, keys=keys)
         prim = res["primID"].astype(np.int64)
         hit = prim >= 0
         t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
@@ -131,7 +132,7 @@ class EmbreeTracer:
 
     def intersect(self, o, d):
         """(t, prim) per ray; prim -1 for a miss (prims index the scene's triangles). The hits of
-        ``intersect_bary`` without their barycentrics (0.2 s of the 3.5 s that clipping the five-wall box's 512² texel discs takes)."""
+        ``intersect_bary`` without their barycentrics (cheaper: the disc clipping's probes, 21 M rays at 512²)."""
         n = len(o)
         if self.empty or n == 0:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
@@ -142,7 +143,7 @@ class EmbreeTracer:
         n = len(o)
         if self.empty or n == 0:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros((n, 3))
-        t, prim, res = self._closest(o, d)
+        t, prim, res = self._closest(o, d, ("primID", "tfar", "u", "v"))
         u, v = res["u"].astype(np.float64), res["v"].astype(np.float64)
         bary = np.clip(np.column_stack([1.0 - u - v, u, v]), 0.0, 1.0)
         return t, prim, bary

@@ -290,17 +290,22 @@ def test_a_wall_on_the_faces_side_and_a_farther_one_outside_both_cut():
 
 
 def test_probes_go_on_past_a_wall_through_the_vertex():
-    """A vertex on a wall at x = 0 (its faces towards -x) with a second wall at x = -0.5 r on the faces'
-    side: a corridor half a radius wide. The probes towards the faces start 1e-3 r behind the centre, meet
-    the first wall there and go on from just past it (a second layer), so they also meet the second wall:
-    two chords, the wall at the vertex keeping the faces' side (u = +x, D = 0) and the other (u = -x,
-    D = 0.5 r), and the counted share is what lies between them: pi r^2 (share(0) + share(0.5) - 1)."""
-    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)), ((-0.5 * R, -5, -1), (0, 10, 0), (0, 0, 2)))
-    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals,
-                                   np.array([[-1.0, 0, 0]]))
-    np.testing.assert_allclose(active(clip[0]), [[1, 0, 0, 0.0], [-1, 0, 0, 0.5 * R]], atol=1e-5 * R)
-    assert radii[0] == R
-    assert area[0] == pytest.approx(math.pi * R * R * (chord_share(0.0) + chord_share(0.5) - 1), rel=1e-4)
+    """Vertices on a wall at x = 0 (their faces towards -x), each with a second wall on the faces' side: a
+    corridor. The probes towards the faces start 1e-3 r behind the centre, meet the first wall there and go
+    on from just past it (a second layer), so they also meet the second wall: two chords, the wall at the
+    vertex keeping the faces' side (u = +x, D = 0) and the other (u = -x, D = q r), and the counted share is
+    what lies between them: pi r^2 (share(0) + share(q) - 1). Two discs in one call, of radii R (second wall
+    at 0.5 R, q = 0.5) and 2 R (second wall at 1.5 R, q = 0.75), each wall along only its disc's stretch of
+    the first, so each disc's second layer is decided with its own radius."""
+    scene, hit = walls(((0, -5, -1), (0, 10, 0), (0, 0, 2)), ((-0.5 * R, -5, -1), (0, 5.5, 0), (0, 0, 2)),
+                       ((-1.5 * R, 0.5, -1), (0, 4.5, 0), (0, 0, 2)))
+    c = np.array([[0.0, -0.25, 0.0], [0.0, 2.5, 0.0]])
+    clip, radii, area = clip_discs(c, np.tile(UP, (2, 1)), np.array([R, 2 * R]), None, hit, scene.face_normals,
+                                   np.tile([-1.0, 0, 0], (2, 1)))
+    for k, (rk, q) in enumerate(((R, 0.5), (2 * R, 0.75))):
+        np.testing.assert_allclose(active(clip[k]), [[1, 0, 0, 0.0], [-1, 0, 0, q * rk]], atol=1e-5 * rk)
+        assert radii[k] == rk
+        assert area[k] == pytest.approx(math.pi * rk * rk * (chord_share(0.0) + chord_share(q) - 1), rel=1e-4)
 
 
 def test_a_wall_hanging_just_above_the_floor_does_not_clip():

@@ -131,9 +131,13 @@ def _origins(x, n, side, eps):
 def _visible_from(tracer, o, y_or_dir, dist, eps):
     """``_visible`` of shadow rays from the origins o (``_origins``)."""
     if np.isfinite(dist).all():
-        d = y_or_dir - o
-        L = np.linalg.norm(d, axis=1)
-        d = d / np.maximum(L, 1e-300)[:, None]
+        # Unit directions towards the points y, a component at a time (cheaper than (N, 3) broadcasts).
+        dc = [y_or_dir[:, j] - o[:, j] for j in range(3)]
+        L = np.sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2])
+        inv = 1.0 / np.maximum(L, 1e-300)
+        d = np.empty((len(o), 3))
+        for j in range(3):
+            d[:, j] = dc[j] * inv
     else:
         d, L = y_or_dir, dist
     tol = 10.0 * eps
@@ -268,14 +272,23 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
             a, b = rad * np.cos(phi), rad * np.sin(phi)
         else:
             a, b = 2.0 * uv[:, 0] - 1.0, 2.0 * uv[:, 1] - 1.0
-        y = np.asarray(L.position) + a[:, None] * np.asarray(L.axis_u) + b[:, None] * np.asarray(L.axis_v)
+        pos, au, av = (np.asarray(v, np.float64) for v in (L.position, L.axis_u, L.axis_v))
         nl = S.normalize(np.asarray(L.normal, dtype=np.float64))
-        w = y.reshape(m, K, 3) - x[:, None, :]
-        d2 = np.einsum("mkj,mkj->mk", w, w)
+        # The sample points y and the unit vectors w towards them, a component at a time ((m, K) arrays:
+        # three times as fast as (m, K, 3) broadcasts and einsums here).
+        y = np.empty((m * K, 3))
+        w = []
+        for j in range(3):
+            yj = pos[j] + a * au[j] + b * av[j]
+            y[:, j] = yj
+            w.append(yj.reshape(m, K) - x[:, j, None])
+        d2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
         dist = np.sqrt(d2)
-        w /= np.maximum(dist, 1e-300)[..., None]
-        cx = np.einsum("mkj,mj->mk", w, n)
-        cy = -(w @ nl)
+        inv = 1.0 / np.maximum(dist, 1e-300)
+        for j in range(3):
+            w[j] *= inv
+        cx = w[0] * n[:, 0, None] + w[1] * n[:, 1, None] + w[2] * n[:, 2, None]
+        cy = -(w[0] * nl[0] + w[1] * nl[1] + w[2] * nl[2])
         g = np.where((cx > 0) & (cy > 0), cx * cy / np.maximum(d2, 1e-300), 0.0)
         g = shadowed(g, lambda k: y[k], lambda k: dist.reshape(-1)[k])
         return g, np.asarray(e.power, np.float64) / np.pi  # radiance P / (pi A), times A for the uniform pdf

@@ -300,9 +300,15 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
             phi = 2.0 * np.pi * uv[:, 1]
             sz = np.sqrt(np.maximum(1.0 - z * z, 0.0))
             t, b = S.orthonormal_basis(axis)
-            d = z[:, None] * axis + (sz * np.cos(phi))[:, None] * t + (sz * np.sin(phi))[:, None] * b
+            # Directions towards the sun's disc and their cosines at the points, a component at a time.
+            cp, sp = sz * np.cos(phi), sz * np.sin(phi)
+            d = np.empty((m * K, 3))
+            cx = np.zeros((m, K))
+            for j in range(3):
+                dj = z * axis[j] + cp * t[j] + sp * b[j]
+                d[:, j] = dj
+                cx -= dj.reshape(m, K) * n[:, j, None]
             norm = 0.5 * (1.0 + e.cos_max)
-            cx = -np.einsum("mkj,mj->mk", d.reshape(m, K, 3), n)
         else:
             d = np.broadcast_to(axis, (m, 3))
             norm = 1.0

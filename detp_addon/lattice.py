@@ -219,6 +219,11 @@ def _expand(starts, counts):
     return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(tot), k
 
 
+def _expand_flat(starts, counts):
+    """The first array of ``_expand(starts, counts)``: the flat indices, without the range of each."""
+    return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
+
+
 def _add(acc, j0, nj, k, w):
     """acc[j0 + k] += w, by bincount (np.add.at is several times slower)."""
     for ch in range(w.shape[1]):
@@ -238,8 +243,9 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
     seg, pu, pv, dl = (a[inside][order] for a in (seg, pu, pv, dl))
     start = np.searchsorted(key, np.arange(nx * ny + 1))
     C = P.shape[1]
-    run = np.zeros((len(seg) + 1, C))
-    np.cumsum(P[seg], axis=0, out=run[1:])
+    # The running sum of the points' power, a channel per row (contiguous, for the gathers below).
+    run = np.zeros((C, len(seg) + 1))
+    np.cumsum(P[seg].T, axis=1, out=run[:, 1:])
     dmax = float(dl.max()) if len(dl) else 0.0
     e = fg.eps
     m = fg.m
@@ -253,7 +259,9 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
         t0 = time.perf_counter()
         s0, s1 = start[B0], start[B1]
         nz = np.nonzero(s1 > s0)[0]
-        _add(acc, j0, js_n, jk[nz], run[s1[nz]] - run[s0[nz]])
+        k, a_, b_ = jk[nz], s1[nz], s0[nz]
+        for ch in range(C):
+            acc[j0:j0 + js_n, ch] += np.bincount(k, weights=run[ch][a_] - run[ch][b_], minlength=js_n)
         stats["bin_rows"] += len(jk)
         # Rim pieces: [K0o, B0) and [B1, K1o) (B0 = B1 = K1o where no bin is whole).
         a1, b2 = start[K0o], start[K1o]
@@ -269,13 +277,14 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
         while s < len(cnt):
             e_ = max(int(np.searchsorted(cum, (cum[s - 1] if s else 0) + PAIR_CHUNK, "right")), s + 1)
             pc = cnt[s:e_]
-            pt, _ = _expand(pa[s:e_], pc)
+            pt = _expand_flat(pa[s:e_], pc)
             jl = np.repeat(pj[s:e_], pc)
-            du = pu[pt] - np.repeat(fg.cu[pj[s:e_]], pc)
-            dv = pv[pt] - np.repeat(fg.cv[pj[s:e_]], pc)
+            # Each pair's member data gathered by jl (two repeats in all: np.repeat costs several gathers).
+            du = pu[pt] - fg.cu[jl]
+            dv = pv[pt] - fg.cv[jl]
             rho2 = du * du + dv * dv
-            yes = rho2 <= np.repeat(rlo2[pj[s:e_]], pc)
-            no = rho2 > np.repeat(rhi2[pj[s:e_]], pc)
+            yes = rho2 <= rlo2[jl]
+            no = rho2 > rhi2[jl]
             cj = np.nonzero(fg.cut[jl] & ~no)[0]
             if len(cj):  # chords in 2D: p.u <= D for every chord, decided with the same margin
                 sk = (du[cj, None] * fg.cw[jl[cj], :, 0] + dv[cj, None] * fg.cw[jl[cj], :, 1]

@@ -244,8 +244,9 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
     start = np.searchsorted(key, np.arange(nx * ny + 1))
     C = P.shape[1]
     # The running sum of the points' power, a channel per row (contiguous, for the gathers below).
+    Ps = np.ascontiguousarray(P[seg].T)  # (C, points): the sure points' power, a channel per row
     run = np.zeros((C, len(seg) + 1))
-    np.cumsum(P[seg].T, axis=1, out=run[:, 1:])
+    np.cumsum(Ps, axis=1, out=run[:, 1:])
     dmax = float(dl.max()) if len(dl) else 0.0
     e = fg.eps
     m = fg.m
@@ -293,7 +294,9 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
                 no[cj] |= np.any(sk > dmax + e, axis=1)
             stats["rim_pairs"] += len(pt)
             if yes.any():
-                _add(acc, j0, js_n, jl[yes] - j0, P[seg[pt[yes]]])
+                k, q = jl[yes] - j0, pt[yes]
+                for ch in range(C):
+                    acc[j0:j0 + js_n, ch] += np.bincount(k, weights=Ps[ch][q], minlength=js_n)
             maybe = np.nonzero(~yes & ~no)[0]
             if len(maybe):
                 pm, jm = pt[maybe], jl[maybe]

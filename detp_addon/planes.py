@@ -213,14 +213,17 @@ class PlaneIndex:
             per = span.prod(axis=1)
             of = np.repeat(np.arange(len(m)), per)
             k = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
-            ix = ci0[of, 0] + k // span[of, 1]
-            iy = ci0[of, 1] + k % span[of, 1]
+            # Each (disc, cell) pair's data gathered from 1D columns (cheaper than (n, 2) fancy rows).
+            sy = span[:, 1][of]
+            ix = ci0[:, 0][of] + k // sy
+            iy = ci0[:, 1][of] + k % sy
             # The circle of radius R_j against the cell square, exactly (in float64, with R's slack).
             x0 = lo[0] + ix * h
             y0 = lo[1] + iy * h
-            dx = np.maximum(0.0, np.maximum(x0 - uv[of, 0], uv[of, 0] - (x0 + h)))
-            dy = np.maximum(0.0, np.maximum(y0 - uv[of, 1], uv[of, 1] - (y0 + h)))
-            keep = dx * dx + dy * dy <= R[of] ** 2
+            ux, uy = uv[:, 0][of], uv[:, 1][of]
+            dx = np.maximum(0.0, np.maximum(x0 - ux, ux - (x0 + h)))
+            dy = np.maximum(0.0, np.maximum(y0 - uy, uy - (y0 + h)))
+            keep = dx * dx + dy * dy <= (R * R)[of]
             cid = self.base[g] + ix[keep] * res[1] + iy[keep]
             lists.append((cid, m[of[keep]]))
             self.base[g + 1] = self.base[g] + int(res.prod())

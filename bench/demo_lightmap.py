@@ -18,8 +18,7 @@ import bpy
 import detp_bake
 from detp_bake.operators.demo_scene import build_cornell_box
 detp_bake.register()
-args = ARGS
-for backend in [a for a in args if a != "cycles"]:
+for backend in [a for a in ARGS if a != "cycles"]:
     objs = build_cornell_box()
     for o in bpy.context.view_layer.objects:
         o.select_set(o in objs)
@@ -32,7 +31,7 @@ for backend in [a for a in args if a != "cycles"]:
     info = json.loads(s.last_bake_json)
     print(backend, r, round(dt, 1), info.get("backend"), info.get("timings_s"), info.get("expected_relative_rmse"), flush=True)
 
-if "cycles" in args:
+if "cycles" in ARGS:
     import numpy as np
     import blender_util as U
 

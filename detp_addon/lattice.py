@@ -214,9 +214,7 @@ def _sure_points(fg, o, d, L, end_tolerance, s):
 
 def _expand(starts, counts):
     """Flat indices of the ranges [starts[k], starts[k] + counts[k]) and the range k of each."""
-    tot = int(counts.sum())
-    k = np.repeat(np.arange(len(counts)), counts)
-    return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(tot), k
+    return _expand_flat(starts, counts), np.repeat(np.arange(len(counts)), counts)
 
 
 def _expand_flat(starts, counts):
@@ -225,9 +223,10 @@ def _expand_flat(starts, counts):
 
 
 def _add(acc, j0, nj, k, w):
-    """acc[j0 + k] += w, by bincount (np.add.at is several times slower)."""
-    for ch in range(w.shape[1]):
-        acc[j0:j0 + nj, ch] += np.bincount(k, weights=w[:, ch], minlength=nj)
+    """acc[j0 + k] += w.T, by bincount (np.add.at is several times slower); w: C arrays of n weights, a
+    channel each (1D gathers from the (C, points) rows below: (C, n) fancy indexing costs more)."""
+    for ch in range(len(w)):
+        acc[j0:j0 + nj, ch] += np.bincount(k, weights=w[ch], minlength=nj)
 
 
 def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, stats):
@@ -260,9 +259,8 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
         t0 = time.perf_counter()
         s0, s1 = start[B0], start[B1]
         nz = np.nonzero(s1 > s0)[0]
-        k, a_, b_ = jk[nz], s1[nz], s0[nz]
-        for ch in range(C):
-            acc[j0:j0 + js_n, ch] += np.bincount(k, weights=run[ch][a_] - run[ch][b_], minlength=js_n)
+        a_, b_ = s1[nz], s0[nz]
+        _add(acc, j0, js_n, jk[nz], [row[a_] - row[b_] for row in run])
         stats["bin_rows"] += len(jk)
         # Rim pieces: [K0o, B0) and [B1, K1o) (B0 = B1 = K1o where no bin is whole).
         a1, b2 = start[K0o], start[K1o]
@@ -294,9 +292,8 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
                 no[cj] |= np.any(sk > dmax + e, axis=1)
             stats["rim_pairs"] += len(pt)
             if yes.any():
-                k, q = jl[yes] - j0, pt[yes]
-                for ch in range(C):
-                    acc[j0:j0 + js_n, ch] += np.bincount(k, weights=Ps[ch][q], minlength=js_n)
+                q = pt[yes]
+                _add(acc, j0, js_n, jl[yes] - j0, [row[q] for row in Ps])
             maybe = np.nonzero(~yes & ~no)[0]
             if len(maybe):
                 pm, jm = pt[maybe], jl[maybe]
@@ -306,7 +303,8 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
                                    None if clip is None else np.asarray(clip)[dj])
                 stats["predicate_pairs"] += len(pm)
                 if ok.any():
-                    _add(acc, j0, js_n, jm[ok] - j0, P[sg[ok]])
+                    q = pm[ok]
+                    _add(acc, j0, js_n, jm[ok] - j0, [row[q] for row in Ps])
             s = e_
         t_rim += time.perf_counter() - t0
     stats["rows_s"] += t_rows

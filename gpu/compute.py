@@ -4,7 +4,8 @@ invocation per ray walking it (3D-DDA), integer atomics for the flux.
 
 The grid (``grid.UniformGrid``, built with numpy: the CPU backend's cell
 lists trimmed to the cells each disc can reach; a crossing counts in the cell
-of the walk whose parameter window holds it) is uploaded once.
+of the walk whose parameter window holds it) is uploaded once: its entries and
+cells as texel tables (``buffers.py``), read at lane-varying addresses.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import time
 
 import numpy as np
 
-from .buffers import StorageBuffers
+from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
 from .prep import Prepared, fixed_point, fixed_to_float
@@ -49,8 +50,12 @@ def _pieces(prep, grid, piece_cells):
     return out
 
 
-ENTRY_BYTES = 32  # one (cell, disc) listing: struct Entry of grid_walk.comp.glsl
-CELL_BYTES = 16   # per cell: its normal cone (vec4); cell_start adds 4 more in a buffer of its own
+ENTRY_BYTES = 32  # one (cell, disc) listing: two texels of the entry table (grid_walk.comp.glsl)
+CELL_BYTES = 16   # per cell: its normal cone (vec4) and its listings' range, counted as the cone alone
+# The entry and cell tables are textures, so the storage-buffer limit does not bind them; they are held to
+# its budget all the same (a memory bound: the grids, and the pages, are the ones they were as buffers),
+# and to the context's texture size (``table_capacity``).
+TABLE_TEXELS = 2  # texels an entry, and a cell
 RAY_BYTES = 16    # per ray: vec4 origin, vec4 direction (two buffers)
 PIECE_BYTES = 16
 BUDGET = 0.9      # of the SSBO limit: room for the float32 grid differing from the float64 plan
@@ -67,8 +72,9 @@ def _disc_key(c, n, r, reach, clip, *params):
 def _fits(limits, entries, cells, M, C, K=1):
     """Whether a grid of these sizes fits, K clip chords per disc (in a buffer of their own)."""
     b = BUDGET * limits.max_ssbo_bytes
+    cap = table_capacity(TABLE_TEXELS, limits.max_texture_size)
     return (entries * ENTRY_BYTES <= b and cells * CELL_BYTES <= b and M * C * 8 <= b
-            and M * K * 16 <= b)
+            and M * K * 16 <= b and entries <= cap and cells <= cap)
 
 
 SAMPLE = 1 << 16  # discs whose entries are counted when planning (footprint's stride), past twice this
@@ -116,7 +122,8 @@ def fit_cell_size(c, n, r, C, limits, cells_per_disc, max_res, grow=1.25, K=1):
 
 
 def _max_cells(limits):
-    return int(max(1, min(MAX_CELLS, BUDGET * limits.max_ssbo_bytes // CELL_BYTES - 1)))
+    return int(max(1, min(MAX_CELLS, BUDGET * limits.max_ssbo_bytes // CELL_BYTES - 1,
+                          table_capacity(TABLE_TEXELS, limits.max_texture_size))))
 
 
 def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
@@ -146,7 +153,8 @@ def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
 
 def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=None, max_cells=MAX_CELLS,
                       cache_key=None):
-    """The grid, its cell entries (disc data inline) and its cells' normal cones for these discs.
+    """The grid, its entry table ((entries, 2, 4) words: the disc data inline) and its cell table ((cells,
+    2, 4) words: the normal cone, the listings' range) for these discs.
 
     A bake calls ``disc_flux`` once per photon batch with the same discs, so the grids are kept on the
     context object (keyed by a hash of the disc data and the grid parameters; at most GRID_CACHE_BYTES).
@@ -172,7 +180,12 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     entries[:, 3] = (prep.r.astype(np.float32) ** 2)[j]
     entries[:, 4:7] = prep.n[j]
     entries[:, 7] = j.astype(np.uint32).view(np.float32)
-    val = (grid, entries, _normal_cones(grid, n64))
+    ncell = len(grid.cell_start) - 1
+    cells = np.zeros((ncell, 2, 4), np.uint32)
+    cells[:, 0] = _normal_cones(grid, n64).view(np.uint32)
+    cells[:, 1, 0] = grid.cell_start[:-1]
+    cells[:, 1, 1] = grid.cell_start[1:]
+    val = (grid, entries.view(np.uint32).reshape(-1, 2, 4), cells)
     size = entries.nbytes + val[2].nbytes + grid.cell_start.nbytes
     total = sum(v[1].nbytes + v[2].nbytes + v[0].cell_start.nbytes for v in cache.values())
     while cache and total + size > GRID_CACHE_BYTES:
@@ -240,18 +253,22 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     t = time.perf_counter()
     max_res = min(int(max_res), MAX_RES)
     lim = int(limits.max_ssbo_bytes)
-    grid, entries, cones = _grid_and_entries(gc, prep, cells_per_disc, max_res, cell_size, _max_cells(limits),
+    grid, entries, cells = _grid_and_entries(gc, prep, cells_per_disc, max_res, cell_size, _max_cells(limits),
                                              cache_key)
     chords = _chords(prep)
     # Buffers of at least one element (a zero-size buffer cannot be bound everywhere).
     clip = np.zeros((1, 4), np.float32) if chords is None else np.ascontiguousarray(chords).reshape(-1, 4)
     reach = np.zeros(1, np.float32) if prep.reach is None else np.ascontiguousarray(prep.reach, np.float32)
-    for name, nbytes in (("grid entries", entries.nbytes), ("cell normal cones", cones.nbytes),
-                         ("cell starts", grid.cell_start.nbytes), ("flux accumulators", M * C * 8),
+    for name, nbytes in (("grid entries", entries.nbytes), ("flux accumulators", M * C * 8),
                          ("clip chords", clip.nbytes), ("reaches", reach.nbytes)):
         if nbytes > lim:
             raise GPUUnavailable(f"compute mode: the {name} take {nbytes:,} bytes, past the context's storage "
                                  f"buffer limit of {lim:,} bytes (page the discs: gpu.compute.plan_pages)")
+    mts = int(limits.max_texture_size)
+    for name, items in (("grid entries", len(entries)), ("grid cells", len(cells))):
+        if items > table_capacity(TABLE_TEXELS, mts):
+            raise GPUUnavailable(f"compute mode: the {items:,} {name} pass a table within the context's texture "
+                                 f"size limit of {mts} (page the discs: gpu.compute.plan_pages)")
     local_size = int(min(int(local_size), limits.max_local_size))
     if local_size < 1:
         raise GPUUnavailable("compute mode: the context allows no compute work group")
@@ -272,16 +289,18 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     step = int(max(1, min(int(pieces_per_dispatch), limits.max_work_groups * local_size, lim // PIECE_BYTES)))
 
     ctx = gc.ctx
-    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size)
+    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size,
+                      TABLE_W=table_width(TABLE_TEXELS, mts))
     bufs = StorageBuffers(ctx)
     buf = bufs.bind
 
     n_pieces = n_disp = 0
     try:
         t = time.perf_counter()
-        buf(grid.cell_start.astype(np.uint32), 6)
-        buf(entries, 7)
-        buf(cones, 9)
+        bufs.table(entries, 0, mts, "grid entries")
+        bufs.table(cells, 1, mts, "grid cells")
+        prog["entry_table"].value = 0
+        prog["cell_table"].value = 1
         buf(clip, 10)
         buf(reach, 4)
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
@@ -333,8 +352,10 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     T["ray_chunks"] = T.get("ray_chunks", 0) + -(-N // ray_chunk)
     T["grid_res"] = [int(x) for x in grid.res]
     T["cell_entries"] = T.get("cell_entries", 0) + int(len(grid.cell_discs))
-    T["max_buffer_bytes"] = max(T.get("max_buffer_bytes", 0), int(entries.nbytes), int(cones.nbytes),
-                                M * C * 8, min(N, ray_chunk) * RAY_BYTES, step * PIECE_BYTES)
+    T["max_buffer_bytes"] = max(T.get("max_buffer_bytes", 0), M * C * 8, min(N, ray_chunk) * RAY_BYTES,
+                                step * PIECE_BYTES)
+    T["max_table_rows"] = max(T.get("max_table_rows", 0),
+                              -(-max(len(entries), len(cells)) * TABLE_TEXELS // table_width(TABLE_TEXELS, mts)))
     return out
 
 

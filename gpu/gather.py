@@ -13,7 +13,9 @@ one invocation per segment with an atomic add per crossing took 40.7 s (at 512^2
 take each crossing, and neighbouring segments hit the same accumulators); one per disc walking its cells,
 21.2 s (the lanes of a SIMD batch read different segments).
 
-Every buffer is sized against the context's limits: segments and work items go in chunks, and flush
+The rows (segments) are a texel table (``buffers.py``: read at lane-varying addresses, where llvmpipe's
+texture fetches beat its storage-buffer loads). Every buffer and table is sized against the context's
+limits: rows go in chunks within the texture size, work items within the storage-buffer limit, and flush
 discs whose data pass the storage-buffer limit are split into pages (halves at the median centre along the
 longest axis, as ``compute.plan_pages`` does).
 """
@@ -26,7 +28,7 @@ import numpy as np
 from ..detp_addon import crossings as X
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
-from .buffers import StorageBuffers
+from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
 
@@ -74,6 +76,17 @@ def _pages(c, n, r, reach, clip, pad, limit, C):
 
 
 WORK_BYTES = 16
+
+
+def _row_texels(C):
+    """Texels a row of the rows' table: reference point and t' low, direction and t' high, the power."""
+    return 2 + -(-C // 4)
+
+
+def _program(gc, C, local_size, discs, limits):
+    k = _row_texels(C)
+    return gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size, DISCS=int(discs), ROW_TEXELS=k,
+                      TABLE_W=table_width(k, limits.max_texture_size))
 DISCS = 8  # listings per work item (entry_gather.comp.glsl's DISCS)
 
 
@@ -106,7 +119,10 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
     ref, cell ``cid``), sorted by cell. One work item per (cell, disc) listing of a cell with rows."""
     Mp = len(disc)
     ctx = gc.ctx
-    seg_chunk = max(1, min(budget // 16, budget // (4 * C)))
+    K = _row_texels(C)
+    mts = int(limits.max_texture_size)
+    # Rows per chunk: their table within the texture size (and, as a memory bound, the buffer budget).
+    seg_chunk = max(1, min(budget // (16 * K), table_capacity(K, mts)))
     work_chunk = max(1, min(budget // (WORK_BYTES + 4 * discs), int(limits.max_work_groups) * local_size))
     bufs = StorageBuffers(ctx)
     buf, release = bufs.bind, bufs.release
@@ -120,12 +136,14 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             tp = time.perf_counter()
             sl = slice(s, s + seg_chunk)
             cc = cid[sl]
-            sq = np.empty((len(cc), 4), np.float32)
-            sq[:, :3] = ref[sl]
-            sq[:, 3] = t_lo[sl]
-            sd = np.empty((len(cc), 4), np.float32)
-            sd[:, :3] = np.take(d, seg[sl], axis=0)
-            sd[:, 3] = t_hi[sl]
+            # The rows' table: (point, t' low), (direction, t' high) as float32 bits, then the power.
+            rt = np.zeros((len(cc), K, 4), np.uint32)
+            rf = rt[:, :2].view(np.float32)
+            rf[:, 0, :3] = ref[sl]
+            rf[:, 0, 3] = t_lo[sl]
+            rf[:, 1, :3] = np.take(d, seg[sl], axis=0)
+            rf[:, 1, 3] = t_hi[sl]
+            rt[:, 2:].reshape(len(cc), -1)[:, :C] = np.take(qpow, seg[sl], axis=0).view(np.uint32)
             # The work: the listings of each cell these rows fall in, DISCS a work item, with the cell's
             # row range. (rows come sorted by cell: the runs of equal cells)
             first = np.flatnonzero(np.concatenate([[True], cc[1:] != cc[:-1]]))
@@ -148,7 +166,9 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
             listing = cell_discs[np.repeat(cell_start[cells], per) + e].astype(np.uint32)
             lstart = np.cumsum(work[:, 3].astype(np.int64)) - work[:, 3]
             T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
-            rows = [buf(sq, 0), buf(sd, 1), buf(np.take(qpow, seg[sl], axis=0), 2)]
+            rows = [bufs.table(rt, 0, mts, "gather rows")]
+            T["gather_row_chunks"] = T.get("gather_row_chunks", 0) + 1
+            prog["row_table"].value = 0
             for w0 in range(0, len(work), work_chunk):
                 w1 = min(w0 + work_chunk, len(work))
                 l0 = int(lstart[w0])
@@ -196,7 +216,7 @@ def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits
     q64 = o + L[:, None] * d
     qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
-    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size, DISCS=int(gather_discs))
+    prog = _program(gc, C, local_size, gather_discs, limits)
     tested = 0
     for idx, grid in pages:
         t = time.perf_counter()
@@ -297,7 +317,7 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)
     placed = np.zeros(M, bool)
-    prog = gc.compute("entry_gather.comp.glsl", CHANNELS=C, LOCAL=local_size, DISCS=int(gather_discs))
+    prog = _program(gc, C, local_size, gather_discs, limits)
     group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
     tested = 0
     for groups in pages:

@@ -460,14 +460,19 @@ def test_compute_gather_of_flush_discs_matches_the_reference(gc):
     cut = (clip[..., 3] < 1e29).any(axis=1)
     assert flush.sum() > 150 and (flush & cut & (gap < r)).sum() > 5 and (flush & (reach > 0)).sum() > 3
     assert (flush & mid).sum() > 30
-    for lim in (None, {"max_ssbo_bytes": 1 << 13}):
+    # The limits: as found; storage buffers of 8 KiB (pages); textures of 64 texels (row chunks of 1,024).
+    for lim in (None, {"max_ssbo_bytes": 1 << 13}, {"max_texture_size": 64}):
         T = {}
         g = gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", reach=reach, clip=clip, flush=flush, timings=T,
                           limits=lim)
         # Traced segments start eps off the surfaces the discs lie on and end on them: many pairs sit within
         # the float32 error model's band by construction, so the band may hold up to 6% of the power here.
         check(g, o, d, L, P, c, n, r, reach=reach, clip=clip, max_amb_frac=0.06)
-        assert T["gather_pairs"] > 0 and (lim is None or T["gather_pages"] > 1)
+        assert T["gather_pairs"] > 0
+        if lim and "max_ssbo_bytes" in lim:
+            assert T["gather_pages"] > 1
+        if lim and "max_texture_size" in lim:
+            assert T["gather_row_chunks"] > 1
 
 
 def test_compute_plane_gather_matches_the_reference(gc):

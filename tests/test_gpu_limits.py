@@ -98,6 +98,36 @@ def test_compute_pages_with_reach_and_clip(gc):
     assert T["disc_pages"] > 1
 
 
+def test_compute_tables_within_the_texture_size(gc):
+    """The walk's entry and cell tables are textures: at a 64-texel texture size a table holds 2,048 entries
+    or cells, so the grid of 28 k entries is paged by that limit alone; no table past it; exact."""
+    args = random_volume(np.random.default_rng(14), 1500, 10000)
+    T = {}
+    g = gpu_disc_flux(*args, mode="compute", limits={"max_texture_size": 64}, timings=T)
+    check(g, *args)
+    assert T["disc_pages"] > 1 and 0 < T["max_table_rows"] <= 64
+
+
+def test_plane_gather_chunks_its_rows_within_the_texture_size(gc):
+    """The gathers' rows are a texture table (4 texels a row at 5 power channels: the power in two): at a
+    64-texel texture size 1,024 rows a chunk, so the plane gather's rows go in several chunks; within the
+    float32 bounds of brute force. (The end-point gather's chunks: test_gpu_estimate's flush test.)"""
+    import test_planes as TP
+    from detp_bake.detp_addon import planes as PL
+
+    rng = np.random.default_rng(29)
+    c, n, r = TP.coplanar_discs(rng, 300)
+    o, d, L, _ = TP.adversarial_segments(rng, c, n, r, k=500)
+    steep = (np.abs(d @ n.T) > 1e-3).all(axis=1)  # as test_compute_plane_gather_matches_the_reference
+    o, d, L = o[steep], d[steep], L[steep]
+    P = rng.random((len(o), 5))
+    T = {}
+    g = gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", limits={"max_texture_size": 64}, timings=T,
+                      lattice=False, plane=PL.plane_groups(c, n, r))
+    check(g, o, d, L, P, c, n, r, max_amb_frac=0.12)
+    assert T["gather_row_chunks"] > 1 and "walk_s" not in T
+
+
 def test_work_group_count_and_size_limits(gc):
     """Dispatches of at most 2 groups of at most 8 invocations (local_size asks for 64): still exact."""
     rng = np.random.default_rng(12)

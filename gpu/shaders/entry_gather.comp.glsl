@@ -16,9 +16,10 @@
 // Defines: CHANNELS (power channels), LOCAL (workgroup size), DISCS (listings per item).
 layout(local_size_x = LOCAL) in;
 
-layout(std430, binding = 0) readonly buffer SegQ { vec4 seg_q[]; };      // reference point (xyz), t' low (w)
-layout(std430, binding = 1) readonly buffer SegD { vec4 seg_d[]; };      // direction (xyz), t' high (w)
-layout(std430, binding = 2) readonly buffer SegP { int seg_p[]; };       // fixed-point power, CHANNELS each
+// @include table.glsl
+// The rows, a table (gpu/buffers.py) of ROW_TEXELS texels a row, TABLE_W texels a texture row: the reference
+// point (xyz) and t' low (w); the direction (xyz) and t' high (w); the fixed-point power, 4 channels a texel.
+uniform usampler2D row_table;
 layout(std430, binding = 3) readonly buffer Work { uvec4 work[]; };      // first listing, first row, rows, listings
 layout(std430, binding = 4) readonly buffer Disc { vec4 disc[]; };       // per disc: centre, r^2; normal, reach
 layout(std430, binding = 5) readonly buffer Listing { uint listing[]; }; // the items' discs, in item order
@@ -62,11 +63,15 @@ void main() {
         }
     }
     for (uint i = wk.y; i < wk.y + wk.z; ++i) {
-        vec4 dw = seg_d[i];
-        vec4 qw = seg_q[i];
+        ivec2 at = table_at(uint(TABLE_W), uint(ROW_TEXELS), i);
+        vec4 qw = uintBitsToFloat(texelFetch(row_table, at, 0));
+        vec4 dw = uintBitsToFloat(texelFetch(row_table, at + ivec2(1, 0), 0));
         vec3 d = dw.xyz;
-        int pw[CHANNELS];  // the row's power, read once for all its discs
-        for (int ch = 0; ch < CHANNELS; ++ch) pw[ch] = seg_p[i * uint(CHANNELS) + uint(ch)];
+        int pw[CHANNELS];  // the row's power, read once for all its discs (a texel per 4 channels)
+        for (int c4 = 0; c4 < (CHANNELS + 3) / 4; ++c4) {
+            ivec4 p4 = ivec4(texelFetch(row_table, at + ivec2(2 + c4, 0), 0));
+            for (int ch = 4 * c4; ch < min(CHANNELS, 4 * c4 + 4); ++ch) pw[ch] = p4[ch - 4 * c4];
+        }
         for (int e = 0; e < DISCS; ++e) {
             if (uint(e) >= wk.w) break;
             vec3 n = nrs[e].xyz;

@@ -10,7 +10,8 @@
 // +inf), so each crossing falls in exactly one; that cell lists the disc, since the crossing point passed
 // the disc test (it is within the disc's box, whose padding is far above float32 rounding of the point).
 // The per-entry data is then only what the plane and disc tests need (32 bytes: 2 per cache line, where the
-// walk is bound by memory latency on llvmpipe).
+// walk is bound by memory latency on llvmpipe). The entries and the cells are texel tables (gpu/buffers.py),
+// the rest storage buffers.
 //
 // Pieces: a long ray is cut into pieces of at most `piece_cells` cells, so the
 // SIMD lanes of a workgroup do similar amounts of work. Piece k of a ray walks
@@ -25,10 +26,12 @@
 // Defines: CHANNELS (power channels), LOCAL (workgroup size).
 layout(local_size_x = LOCAL) in;
 
-struct Entry {            // one (cell, disc) listing, the disc's plane and rim inline
-    vec4 cr;              // centre (xyz), r^2 (w)
-    vec4 nj;              // normal (xyz), disc index (w, as bits)
-};
+// @include table.glsl
+// Entry table: one (cell, disc) listing a item, the disc's plane and rim inline, two texels: centre (xyz),
+// r^2 (w); normal (xyz), disc index (w). Cell table, two texels a cell: its normal cone n_c (xyz), s_c
+// (w); its listings' first and end (xy). TABLE_W texels a row in both.
+uniform usampler2D entry_table;
+uniform usampler2D cell_table;
 // Per disc, read only for a crossing inside the rim: its reach (Reach) and its clip chords (Clip, `chords`
 // per disc in disc order, none without clipping): counted only where dot(p - c, ch.xyz) <= ch.w for each.
 
@@ -36,10 +39,7 @@ layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry
 layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
 layout(std430, binding = 2) readonly buffer RayQ { int ray_q[]; };      // fixed-point power, CHANNELS per ray
 layout(std430, binding = 3) readonly buffer Piece { vec4 piece[]; };    // ws, lo, hi, ray index (bits)
-layout(std430, binding = 6) readonly buffer CellS { uint cell_start[]; };
-layout(std430, binding = 7) readonly buffer CellE { Entry cell_entry[]; };
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
-layout(std430, binding = 9) readonly buffer Cone { vec4 cell_cone[]; };  // per cell: n_c (xyz), s_c (w)
 layout(std430, binding = 4) readonly buffer Reach { float reach[]; };      // per disc (1 float without reach)
 layout(std430, binding = 10) readonly buffer Clip { vec4 clip[]; };        // chords per disc
 
@@ -90,16 +90,19 @@ void main() {
         float s_out = final ? 1e30 : tm[ax];
 
         uint cid = uint((cell.x * res.y + cell.y) * res.z + cell.z);
-        uint k1 = cell_start[cid + 1u];
+        ivec2 cat = table_at(uint(TABLE_W), 2u, cid);
+        uvec2 range = texelFetch(cell_table, cat + ivec2(1, 0), 0).xy;
+        uint k1 = range.y;
         // Normal cone: every disc listed here faces away from the ray (d.n > 0): none can be crossed from
         // the front, so the list is skipped (the start of a segment leaving a surface, typically).
-        vec4 cone = cell_cone[cid];
+        vec4 cone = uintBitsToFloat(texelFetch(cell_table, cat, 0));
         if (dot(d, cone.xyz) > cone.w) k1 = 0u;
-        for (uint k = cell_start[cid]; k < k1; ++k) {
-            vec4 nj = cell_entry[k].nj;
+        for (uint k = range.x; k < k1; ++k) {
+            ivec2 eat = table_at(uint(TABLE_W), 2u, k);
+            vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
             float dn = dot(d, nj.xyz);
             if (!(dn < 0.0)) continue;
-            vec4 cw = cell_entry[k].cr;
+            vec4 cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
             vec3 w = cw.xyz - o;
             float t = dot(w, nj.xyz) / dn;
             if (!(t > t_lo && t <= lim_max)) continue;

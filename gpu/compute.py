@@ -22,8 +22,20 @@ from .prep import Prepared, fixed_point, fixed_to_float
 MAX_RES = 1000  # cells per axis (a cell index is a uint32)
 
 
-def _pieces(prep, grid, piece_cells):
-    """(ws, lo, hi, ray) rows: each ray cut into pieces of about `piece_cells` cells of walk."""
+SORT_BLOCK = 4  # cells a side of the blocks the pieces are sorted by (at least; coarser on large grids)
+
+
+def _pieces(prep, grid, piece_cells, sort=True):
+    """(ws, lo, hi, ray) rows: each ray cut into pieces of about `piece_cells` cells of walk; with ``sort``,
+    in the order of the block of cells that holds each piece's middle.
+
+    The sort puts pieces that walk the same part of the grid in one SIMD batch: they read the same cells'
+    listings (cached) and loop about as long. The flux does not depend on the order (integer sums). On the
+    seed's 1e5 x 1e6 table the walk went 3.3 -> 2.3 s with 4-cell blocks and 16-cell pieces (ordering the
+    rays by the cell they end in, as before, leaves a ray's pieces side by side in a batch, at different
+    places in the grid; 32-cell pieces walked 2.5-2.9 s sorted, 8-cell ones no faster than 16 and cost more
+    host time). The key has at most 40 blocks an axis, so it fits 16 bits and numpy sorts it by radix.
+    """
     N = prep.N
     o = prep.o.astype(np.float64)
     d = prep.d.astype(np.float64)
@@ -35,19 +47,41 @@ def _pieces(prep, grid, piece_cells):
     t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64) + prep.extra_end), 0.0, None)
     step = float(piece_cells) * grid.h
     npc = np.maximum(1, np.ceil(t_stop / step)).astype(np.int64)
-    ray = np.repeat(np.arange(N, dtype=np.int64), npc)
-    k = np.arange(len(ray)) - np.repeat(np.cumsum(npc) - npc, npc)
+    P_ = int(npc.sum())
+    ends = np.cumsum(npc)
+    firsts = ends - npc  # each ray's first piece (rays in order), and its last at ends - 1
+    ray = np.repeat(np.arange(N, dtype=np.int32), npc)
+    k = np.arange(P_, dtype=np.int32) - np.repeat(firsts.astype(np.int32), npc)
     ws = (k * step).astype(np.float32)
-    last = k == npc[ray] - 1
-    lo = np.where(k == 0, prep.t_lo[ray], ws)
-    hi = np.where(last, prep.t_end[ray], ((k + 1) * step).astype(np.float32))
-    out = np.empty((len(ray), 4), np.float32)
+    lo = ws.copy()
+    lo[firsts] = prep.t_lo
+    hi = ((k + 1) * step).astype(np.float32)
+    hi[ends - 1] = prep.t_end
+    out = np.empty((P_, 4), np.float32)
     out[:, 0] = ws
     out[:, 1] = lo
     out[:, 2] = hi
     # Bit 31 of the ray index marks a ray's last piece (where the reach carry-on applies).
-    out[:, 3] = (ray.astype(np.uint32) | (last.astype(np.uint32) << np.uint32(31))).view(np.float32)
-    return out
+    tag = ray.view(np.uint32).copy()
+    tag[ends - 1] |= np.uint32(1 << 31)
+    out[:, 3] = tag.view(np.float32)
+    if not sort or P_ < 2:
+        return out
+    # The block of each piece's middle (at most 40 blocks an axis).
+    blk = max(SORT_BLOCK, int(np.ceil(float(grid.res.max()) / 40.0)))
+    nb = -(-grid.res // blk)
+    mid = ((k + 0.5) * step).astype(np.float32)
+    mid[ends - 1] = 0.5 * ((npc - 1) * step + t_stop)  # the last piece ends at t_stop
+    key = np.zeros(P_, np.int32)
+    for a in range(3):
+        x = np.take(np.ascontiguousarray(prep.o[:, a]), ray)
+        x += mid * np.take(np.ascontiguousarray(prep.d[:, a]), ray)
+        x -= np.float32(grid.bmin[a])
+        x *= np.float32(1.0 / (grid.h * blk))
+        b = np.clip(np.floor(x), 0, nb[a] - 1).astype(np.int32)
+        key *= int(nb[a])
+        key += b
+    return out[np.argsort(key.astype(np.uint16), kind="stable")]
 
 
 ENTRY_BYTES = 32  # one (cell, disc) listing: two texels of the entry table (grid_walk.comp.glsl)
@@ -233,7 +267,7 @@ def _normal_cones(grid, n, margin=1e-4):
 
 
 def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cells_per_disc=4.0, max_res=256,
-        local_size=64, piece_cells=32, pieces_per_dispatch=1 << 20, sort_rays=True, timings=None):
+        local_size=64, piece_cells=16, pieces_per_dispatch=1 << 20, sort_pieces=True, timings=None):
     """Compute-mode flux of one disc page; ``timings`` (a dict) receives per-phase seconds and sizes.
 
     ``limits`` (``limits.Limits``, default the context's): no buffer passes ``max_ssbo_bytes`` (rays are
@@ -272,15 +306,6 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     local_size = int(min(int(local_size), limits.max_local_size))
     if local_size < 1:
         raise GPUUnavailable("compute mode: the context allows no compute work group")
-    order = np.arange(N)
-    if sort_rays:
-        # Rays that end in the same cell test the same discs where most of the tests are (near the surface
-        # they hit): keep them in one SIMD batch. (On llvmpipe, Cornell box: 10% less walk time than
-        # sorting by the start cell.)
-        end = prep.o + prep.t_end[:, None] * prep.d
-        cell0 = np.clip(np.floor((end - grid.bmin) / grid.h), 0, grid.res - 1).astype(np.int64)
-        key = (cell0[:, 0] * grid.res[1] + cell0[:, 1]) * grid.res[2] + cell0[:, 2]
-        order = np.argsort(key, kind="stable")
     q, scale = fixed_point(prep.P)
     T["grid_build_s"] = T.get("grid_build_s", 0.0) + time.perf_counter() - t
     # Rays per chunk: their origin, direction and power buffers each within the limit.
@@ -313,14 +338,14 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
         prog["has_reach"].value = prep.reach is not None
         T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
         for r0 in range(0, N, ray_chunk):
-            sel = order[r0:r0 + ray_chunk]
+            sel = slice(r0, min(N, r0 + ray_chunk))
             t = time.perf_counter()
-            sub = _SortedView(prep, sel)
-            pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9)
+            sub = prep if ray_chunk >= N else _RayChunk(prep, sel)
+            pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9, sort_pieces)
             T["pieces_s"] = T.get("pieces_s", 0.0) + time.perf_counter() - t
             n_pieces += len(pieces)
             t = time.perf_counter()
-            z = np.zeros((len(sel), 1), np.float32)
+            z = np.zeros((sub.N, 1), np.float32)
             ray_bufs = [buf(np.concatenate([sub.o, z], axis=1), 0), buf(np.concatenate([sub.d, z], axis=1), 1),
                         buf(q[sel], 2)]
             ctx.finish()
@@ -393,13 +418,13 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
     return out
 
 
-class _SortedView:
-    """The prepared rays in walk order."""
+class _RayChunk:
+    """A chunk (a slice) of the prepared rays."""
 
-    def __init__(self, prep, order):
-        self.N = len(order)
+    def __init__(self, prep, sel):
         self.extra_end = prep.extra_end
-        self.o = prep.o[order]
-        self.d = prep.d[order]
-        self.t_lo = prep.t_lo[order]
-        self.t_end = prep.t_end[order]
+        self.o = prep.o[sel]
+        self.d = prep.d[sel]
+        self.t_lo = prep.t_lo[sel]
+        self.t_end = prep.t_end[sel]
+        self.N = len(self.o)

@@ -308,14 +308,17 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
         raise GPUUnavailable("compute mode: the context allows no compute work group")
     q, scale = fixed_point(prep.P)
     T["grid_build_s"] = T.get("grid_build_s", 0.0) + time.perf_counter() - t
-    # Rays per chunk: their origin, direction and power buffers each within the limit.
-    ray_chunk = max(1, min(lim // RAY_BYTES, lim // (4 * C), N))
+    # Rays per chunk: their origin and direction buffers, and their power (as a buffer before, now a table),
+    # each within the limits.
+    ray_chunk = max(1, min(lim // RAY_BYTES, lim // (4 * C), table_capacity(-(-C // 4), limits.max_texture_size),
+                           N))
     # Pieces per dispatch: within the work-group count and the piece buffer within the limit.
     step = int(max(1, min(int(pieces_per_dispatch), limits.max_work_groups * local_size, lim // PIECE_BYTES)))
 
     ctx = gc.ctx
-    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size,
-                      TABLE_W=table_width(TABLE_TEXELS, mts))
+    KP = -(-C // 4)  # power texels a ray
+    prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size, TABLE_W=table_width(TABLE_TEXELS, mts),
+                      POWER_TEXELS=KP, POWER_W=table_width(KP, mts))
     bufs = StorageBuffers(ctx)
     buf = bufs.bind
 
@@ -346,8 +349,11 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
             n_pieces += len(pieces)
             t = time.perf_counter()
             z = np.zeros((sub.N, 1), np.float32)
+            pt = np.zeros((sub.N, KP * 4), np.int32)
+            pt[:, :C] = q[sel]
             ray_bufs = [buf(np.concatenate([sub.o, z], axis=1), 0), buf(np.concatenate([sub.d, z], axis=1), 1),
-                        buf(q[sel], 2)]
+                        bufs.table(pt.view(np.uint32).reshape(sub.N, KP, 4), 2, mts, "ray powers")]
+            prog["power_table"].value = 2
             ctx.finish()
             T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
             t = time.perf_counter()

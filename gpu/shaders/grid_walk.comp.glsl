@@ -37,7 +37,10 @@ uniform usampler2D cell_table;
 
 layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
 layout(std430, binding = 1) readonly buffer RayD { vec4 ray_d[]; };     // direction (xyz)
-layout(std430, binding = 2) readonly buffer RayQ { int ray_q[]; };      // fixed-point power, CHANNELS per ray
+// Power table: the rays' fixed-point power, POWER_TEXELS texels a ray (4 channels a texel), POWER_W a row;
+// read once a piece (not once a crossing: a storage-buffer load per lane and channel cost 0.3 s of the
+// seed table's 2.4 s walk).
+uniform usampler2D power_table;
 layout(std430, binding = 3) readonly buffer Piece { vec4 piece[]; };    // ws, lo, hi, ray index (bits)
 layout(std430, binding = 8) buffer Acc { uint acc[]; };                  // per (disc, channel): lo, hi
 layout(std430, binding = 4) readonly buffer Reach { float reach[]; };      // per disc (1 float without reach)
@@ -65,6 +68,12 @@ void main() {
     float ws = pc.x;
     float t_lo = pc.y;
     float t_hi = pc.z;
+    int pw[CHANNELS];
+    ivec2 pat = table_at(uint(POWER_W), uint(POWER_TEXELS), i);
+    for (int c4 = 0; c4 < POWER_TEXELS; ++c4) {
+        ivec4 p4 = ivec4(texelFetch(power_table, pat + ivec2(c4, 0), 0));
+        for (int ch = 4 * c4; ch < min(CHANNELS, 4 * c4 + 4); ++ch) pw[ch] = p4[ch - 4 * c4];
+    }
 
     // Walk in cell units: point p + s d, s = (t - ws) * inv_h.
     vec3 p = (o + ws * d - grid_min) * inv_h;
@@ -119,7 +128,7 @@ void main() {
             }
             if (cut) continue;
             for (int ch = 0; ch < CHANNELS; ++ch) {
-                int v = ray_q[i * uint(CHANNELS) + uint(ch)];
+                int v = pw[ch];
                 if (v == 0) continue;
                 uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
                 uint uv = uint(v);

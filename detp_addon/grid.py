@@ -33,14 +33,27 @@ def segment_box_window(o, d, t_end, lo, hi):
 
     Empty where t0 > t1. Rays parallel to a slab are inside it for all t or for none.
     """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        t_a = (lo - o) * inv
-        t_b = (hi - o) * inv
-    inside = (o >= lo) & (o <= hi)
-    t_lo = np.where(d == 0, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b))
-    t_hi = np.where(d == 0, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b))
-    return np.maximum(t_lo.max(axis=1), 0.0), np.minimum(t_hi.min(axis=1), t_end)
+    o = np.asarray(o, np.float64)
+    d = np.asarray(d, np.float64)
+    t0 = np.zeros(len(o))
+    t1 = np.array(np.broadcast_to(np.asarray(t_end, np.float64), (len(o),)))
+    # A component at a time (the (n, 3) temporaries cost twice as much), the same values.
+    for k in range(3):
+        ok, dk = o[:, k], d[:, k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dk
+            t_a = (lo[k] - ok) * inv
+            t_b = (hi[k] - ok) * inv
+        t_lo = np.minimum(t_a, t_b)
+        t_hi = np.maximum(t_a, t_b, out=t_a)
+        par = np.flatnonzero(dk == 0)
+        if len(par):
+            inside = (ok[par] >= lo[k]) & (ok[par] <= hi[k])
+            t_lo[par] = np.where(inside, -np.inf, np.inf)
+            t_hi[par] = np.where(inside, np.inf, -np.inf)
+        np.maximum(t0, t_lo, out=t0)
+        np.minimum(t1, t_hi, out=t1)
+    return t0, t1
 
 
 

@@ -37,14 +37,9 @@ def _pieces(prep, grid, piece_cells, sort=True):
     host time). The key has at most 40 blocks an axis, so it fits 16 bits and numpy sorts it by radix.
     """
     N = prep.N
-    o = prep.o.astype(np.float64)
-    d = prep.d.astype(np.float64)
-    # Parameter where the ray leaves the grid box (it starts inside or on it).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ta = (grid.bmin - o) / d
-        tb = (grid.bmax - o) / d
-    t_exit = np.where(d == 0, np.inf, np.maximum(ta, tb)).min(axis=1)
-    t_stop = np.clip(np.minimum(t_exit, prep.t_end.astype(np.float64) + prep.extra_end), 0.0, None)
+    # Where the walk may stop: the segment's end (with the reach carry-on) or its exit from the discs' box
+    # (the pieces only share the walk out: the last piece walks on to its end whatever this says).
+    t_stop = np.maximum(prep.t_out, 0.0)
     step = float(piece_cells) * grid.h
     npc = np.maximum(1, np.ceil(t_stop / step)).astype(np.int64)
     P_ = int(npc.sum())
@@ -433,4 +428,5 @@ class _RayChunk:
         self.d = prep.d[sel]
         self.t_lo = prep.t_lo[sel]
         self.t_end = prep.t_end[sel]
+        self.t_out = prep.t_out[sel]
         self.N = len(self.o)

@@ -23,7 +23,8 @@ def disc_bounds(c, n, r, pad_rel=1e-5):
 
 
 def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
-    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start and t end.
+    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start, t end, and
+    where they leave the box (t from the entry point, float64).
 
     ``extra_end`` lengthens the segments for the box test only (the largest
     per-disc reach carry-on); the returned t end is the predicate's.
@@ -33,7 +34,7 @@ def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
     keep = np.nonzero(t0 <= t1)[0]
     t0 = t0[keep]
     entry = o[keep] + t0[:, None] * d[keep]
-    return keep, entry, -t0, t_pred[keep] - t0
+    return keep, entry, -t0, t_pred[keep] - t0, t1[keep] - t0
 
 
 class Prepared:
@@ -50,13 +51,14 @@ class Prepared:
         self.reach_min_cos = float(reach_min_cos)
         # A ray may cross a disc up to reach / max(-d.n, reach_min_cos) past its end.
         self.extra_end = 0.0 if reach is None else float(reach.max()) / self.reach_min_cos
-        keep, entry, t_lo, t_end = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
+        keep, entry, t_lo, t_end, t_out = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
         self.keep = keep
         self.N = len(keep)
         self.o = (entry - self.shift).astype(np.float32)
         self.d = d[keep].astype(np.float32)
         self.t_lo = t_lo.astype(np.float32)
         self.t_end = t_end.astype(np.float32)
+        self.t_out = t_out  # where the segment (reach carry-on included) leaves the discs' box
         self.P = P[keep]
         self.c = (c - self.shift).astype(np.float32)
         self.n = n.astype(np.float32)

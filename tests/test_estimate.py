@@ -3,6 +3,8 @@
 Both backends are float64 and evaluate the same predicate (``crossing_mask``), so
 the only allowed difference is summation order: 1e-9 relative.
 """
+import math
+
 import numpy as np
 import pytest
 
@@ -149,3 +151,33 @@ def test_bad_inputs_raise_with_reason(bad):
     with pytest.raises(EstimatorError) as e:
         disc_flux(o, d, L, P, c, n, r, **kw)
     assert len(str(e.value)) > 10
+
+
+def test_segment_box_window_against_a_scalar_slab_reference():
+    """grid.segment_box_window (the GPU's ray clipping and the CPU walk's start) against the slab method ray
+    by ray in Python floats: the same IEEE operations, so the windows must agree bit for bit, with direction
+    components of 0 (inside the slab: no bound; outside: empty) and origins on the box's faces."""
+    from detp_bake.detp_addon.grid import segment_box_window
+
+    rng = np.random.default_rng(8)
+    N = 3000
+    o = rng.uniform(-2, 2, (N, 3))
+    d = rng.normal(size=(N, 3))
+    d[rng.random((N, 3)) < 0.15] = 0.0
+    o[rng.random((N, 3)) < 0.05] = 1.0  # on the face x/y/z = hi
+    t_end = rng.uniform(0, 4, N)
+    lo, hi = np.array([-1.0, -0.5, -1.0]), np.array([1.0, 1.0, 0.5])
+    t0, t1 = segment_box_window(o, d, t_end, lo, hi)
+    for i in range(N):
+        a, b = 0.0, float(t_end[i])
+        for k in range(3):
+            ok, dk = float(o[i, k]), float(d[i, k])
+            if dk == 0.0:
+                inside = lo[k] <= ok <= hi[k]
+                ta, tb = (-math.inf, math.inf) if inside else (math.inf, -math.inf)
+            else:
+                inv = 1.0 / dk
+                ta, tb = sorted(((lo[k] - ok) * inv, (hi[k] - ok) * inv))
+            a, b = max(a, ta), min(b, tb)
+        assert (t0[i], t1[i]) == (a, b), i
+    assert (t0 <= t1).sum() > 300 and (t0 > t1).sum() > 300  # both kinds of segment are in the test

@@ -313,7 +313,8 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     ctx = gc.ctx
     KP = -(-C // 4)  # power texels a ray
     prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size, TABLE_W=table_width(TABLE_TEXELS, mts),
-                      POWER_TEXELS=KP, POWER_W=table_width(KP, mts))
+                      POWER_TEXELS=KP, POWER_W=table_width(KP, mts), HAS_REACH=int(prep.reach is not None),
+                      CHORDS=0 if chords is None else int(chords.shape[1]))
     bufs = StorageBuffers(ctx)
     buf = bufs.bind
 
@@ -329,11 +330,10 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
         acc = buf(np.zeros(M * C * 2, np.uint32), 8)
         prog["grid_min"].value = tuple(float(x) for x in grid.bmin)
         prog["extra_end"].value = float(prep.extra_end)
-        prog["reach_min_cos"].value = float(prep.reach_min_cos)
+        if prep.reach is not None:
+            prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
-        prog["chords"].value = 0 if chords is None else chords.shape[1]
-        prog["has_reach"].value = prep.reach is not None
         T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
         for r0 in range(0, N, ray_chunk):
             sel = slice(r0, min(N, r0 + ray_chunk))

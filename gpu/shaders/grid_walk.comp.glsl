@@ -23,7 +23,10 @@
 // Flux is accumulated per disc in 64-bit two's-complement fixed point made of
 // two 32-bit atomics (low word, then high word with the carry): integer sums
 // do not depend on the order of the additions, so the result is deterministic.
-// Defines: CHANNELS (power channels), LOCAL (workgroup size).
+// Defines: CHANNELS (power channels), LOCAL (workgroup size), HAS_REACH (0/1), CHORDS (clip chords a disc,
+// 0 without clipping), TABLE_W, POWER_TEXELS, POWER_W (the tables' layout). The reach and chord tests are
+// compiled in only where a bake has them: llvmpipe runs the code of an if under a mask whether or not any
+// lane takes it, so the untaken tests cost their loads on every entry (0.2 s of the seed table's walk).
 layout(local_size_x = LOCAL) in;
 
 // @include table.glsl
@@ -32,7 +35,7 @@ layout(local_size_x = LOCAL) in;
 // (w); its listings' first and end (xy). TABLE_W texels a row in both.
 uniform usampler2D entry_table;
 uniform usampler2D cell_table;
-// Per disc, read only for a crossing inside the rim: its reach (Reach) and its clip chords (Clip, `chords`
+// Per disc, read only for a crossing inside the rim: its reach (Reach) and its clip chords (Clip, CHORDS
 // per disc in disc order, none without clipping): counted only where dot(p - c, ch.xyz) <= ch.w for each.
 
 layout(std430, binding = 0) readonly buffer RayO { vec4 ray_o[]; };     // entry point (xyz)
@@ -53,8 +56,6 @@ uniform float inv_h;
 uniform ivec3 res;
 uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
 uniform float reach_min_cos;
-uniform uint chords;          // clip chords per disc in Clip
-uniform bool has_reach;
 
 void main() {
     uint pid = gl_GlobalInvocationID.x + piece_offset;
@@ -84,7 +85,7 @@ void main() {
                      d.y != 0.0 ? 1.0 / d.y : 0.0,
                      d.z != 0.0 ? 1.0 / d.z : 0.0);
     // A bound on every disc's t limit (the exact one, with the disc's reach, is read only past t_hi).
-    float lim_max = t_hi + ((last && has_reach) ? extra_end * 1.0001 : 0.0);
+    float lim_max = t_hi + ((last && HAS_REACH != 0) ? extra_end * 1.0001 : 0.0);
     float s_in = -1e30;   // this cell's window [s_in, s_out) on the walk parameter
     int guard = res.x + res.y + res.z + 3;
     for (int it = 0; it < guard; ++it) {
@@ -120,13 +121,17 @@ void main() {
             vec3 q = t * d - w;
             if (!(dot(q, q) <= cw.w)) continue;
             uint j = floatBitsToUint(nj.w);
+#if HAS_REACH
             if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) continue;
+#endif
+#if CHORDS > 0
             bool cut = false;
-            for (uint e = 0u; e < chords; ++e) {
-                vec4 ch = clip[j * chords + e];
+            for (uint e = 0u; e < uint(CHORDS); ++e) {
+                vec4 ch = clip[j * uint(CHORDS) + e];
                 if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
             }
             if (cut) continue;
+#endif
             for (int ch = 0; ch < CHANNELS; ++ch) {
                 int v = pw[ch];
                 if (v == 0) continue;

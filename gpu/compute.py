@@ -85,6 +85,7 @@ CELL_BYTES = 16   # per cell: its normal cone (vec4) and its listings' range, co
 # its budget all the same (a memory bound: the grids, and the pages, are the ones they were as buffers),
 # and to the context's texture size (``table_capacity``).
 TABLE_TEXELS = 2  # texels an entry, and a cell
+MARK_BITS = 32  # the walk's hit marks: listings a cell at most for them (grid_walk.comp.glsl DEFER_HITS)
 RAY_BYTES = 16    # per ray: vec4 origin, vec4 direction (two buffers)
 PIECE_BYTES = 16
 BUDGET = 0.9      # of the SSBO limit: room for the float32 grid differing from the float64 plan
@@ -262,7 +263,8 @@ def _normal_cones(grid, n, margin=1e-4):
 
 
 def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cells_per_disc=4.0, max_res=256,
-        local_size=64, piece_cells=16, pieces_per_dispatch=1 << 20, sort_pieces=True, timings=None):
+        local_size=64, piece_cells=16, pieces_per_dispatch=1 << 20, sort_pieces=True, mark_hits=True,
+        timings=None):
     """Compute-mode flux of one disc page; ``timings`` (a dict) receives per-phase seconds and sizes.
 
     ``limits`` (``limits.Limits``, default the context's): no buffer passes ``max_ssbo_bytes`` (rays are
@@ -312,9 +314,14 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
 
     ctx = gc.ctx
     KP = -(-C // 4)  # power texels a ray
+    # Hits marked in a 32-bit mask per cell and processed after the cell's tests, where every cell lists at
+    # most 32 discs (``mark_hits``; else, and with mark_hits=False, a hit is processed where it is found).
+    marks = bool(mark_hits) and int(np.diff(grid.cell_start).max(initial=0)) <= MARK_BITS
+    T["walk_marks"] = int(marks)
     prog = gc.compute("grid_walk.comp.glsl", CHANNELS=C, LOCAL=local_size, TABLE_W=table_width(TABLE_TEXELS, mts),
                       POWER_TEXELS=KP, POWER_W=table_width(KP, mts), HAS_REACH=int(prep.reach is not None),
-                      CHORDS=0 if chords is None else int(chords.shape[1]))
+                      CHORDS=0 if chords is None else int(chords.shape[1]),
+                      DEFER_HITS=int(marks))
     bufs = StorageBuffers(ctx)
     buf = bufs.bind
 

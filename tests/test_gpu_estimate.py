@@ -249,12 +249,19 @@ def test_fragment_partial_splits_count_every_pair_once(gc):
 
 
 def test_compute_grid_variants(gc):
+    """Grids from 4 cells a side to 64, pieces of 1 and 3 cells and whole rays; the walk's two builds: hits
+    marked per cell and processed after its tests (where no cell lists more than 32 discs) and processed
+    where found (coarse cells here list more than 32, and mark_hits=False forces it)."""
     rng = np.random.default_rng(10)
     args = adversarial(rng, M=200)
-    for cpd, res, pcs in ((0.1, 4, 1), (8.0, 64, 3), (2.0, 32, 0)):
+    marks = set()
+    for cpd, res, pcs, mark in ((0.1, 4, 1, True), (8.0, 64, 3, True), (2.0, 32, 0, True), (8.0, 64, 3, False)):
+        T = {}
         g = gpu_disc_flux(*args, mode="compute", cells_per_disc=cpd, max_res=res, piece_cells=pcs,
-                               pieces_per_dispatch=1000)
+                          pieces_per_dispatch=1000, mark_hits=mark, timings=T)
         check(g, *args, max_amb_frac=0.2)
+        marks.add((T["walk_marks"], mark))
+    assert marks == {(0, True), (1, True), (0, False)}, marks
 
 
 @pytest.mark.parametrize("mode", MODES)

@@ -27,6 +27,9 @@
 // 0 without clipping), TABLE_W, POWER_TEXELS, POWER_W (the tables' layout). The reach and chord tests are
 // compiled in only where a bake has them: llvmpipe runs the code of an if under a mask whether or not any
 // lane takes it, so the untaken tests cost their loads on every entry (0.2 s of the seed table's walk).
+// DEFER_HITS (1 where no cell lists more than 32 discs): a cell's tests only mark their hits in a bit mask,
+// and a loop over the marks does the rest of each hit (reach, chords, the atomics) after them, so that work
+// runs about once a cell instead of once an entry (seed table walk 1.86 -> 1.55 s, the same bits).
 layout(local_size_x = LOCAL) in;
 
 // @include table.glsl
@@ -107,6 +110,57 @@ void main() {
         // the front, so the list is skipped (the start of a segment leaving a surface, typically).
         vec4 cone = uintBitsToFloat(texelFetch(cell_table, cat, 0));
         if (dot(d, cone.xyz) > cone.w) k1 = 0u;
+#if DEFER_HITS
+        // The tests mark their hits in a bit mask (a cell lists at most 32 discs here), and the rare work of
+        // a hit (reach, chords, atomics) runs in a loop of its own over the marks: llvmpipe runs the code
+        // of an if under a mask for every entry whether or not a lane takes it.
+        uint marks = 0u;
+        for (uint k = range.x; k < k1; ++k) {
+            ivec2 eat = table_at(uint(TABLE_W), 2u, k);
+            vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
+            vec4 cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
+            float dn = dot(d, nj.xyz);
+            vec3 w = cw.xyz - o;
+            float t = dot(w, nj.xyz) / dn;
+            float sh = (t - ws) * inv_h;
+            vec3 q = t * d - w;
+            if (dn < 0.0 && t > t_lo && t <= lim_max && sh >= s_in && sh < s_out && dot(q, q) <= cw.w)
+                marks |= 1u << (k - range.x);
+        }
+        while (marks != 0u) {
+            uint k = range.x + uint(findLSB(marks));
+            marks &= marks - 1u;
+            ivec2 eat = table_at(uint(TABLE_W), 2u, k);
+            vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
+            vec4 cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
+            float dn = dot(d, nj.xyz);
+            vec3 w = cw.xyz - o;
+            float t = dot(w, nj.xyz) / dn;
+            vec3 q = t * d - w;
+            uint j = floatBitsToUint(nj.w);
+#if HAS_REACH
+            if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) continue;
+#endif
+#if CHORDS > 0
+            bool cut = false;
+            for (uint e = 0u; e < uint(CHORDS); ++e) {
+                vec4 ch = clip[j * uint(CHORDS) + e];
+                if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
+            }
+            if (cut) continue;
+#endif
+            for (int ch = 0; ch < CHANNELS; ++ch) {
+                int v = pw[ch];
+                if (v == 0) continue;
+                uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
+                uint uv = uint(v);
+                uint old = atomicAdd(acc[a], uv);
+                uint carry = (old + uv < old) ? 1u : 0u;
+                uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
+                if (high != 0u) atomicAdd(acc[a + 1u], high);
+            }
+        }
+#else
         for (uint k = range.x; k < k1; ++k) {
             ivec2 eat = table_at(uint(TABLE_W), 2u, k);
             vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
@@ -143,6 +197,7 @@ void main() {
                 if (high != 0u) atomicAdd(acc[a + 1u], high);
             }
         }
+#endif
         if (final) break;
         s_in = s_out;
         cell = next;

@@ -60,6 +60,41 @@ uniform ivec3 res;
 uniform float extra_end;      // largest reach / reach_min_cos: how far past t_end the last piece walks
 uniform float reach_min_cos;
 
+// A crossing that passed the plane, window and rim tests: its reach and chord tests, then its power added
+// to disc j's accumulators.
+void count_crossing(uint j, float t, float dn, vec3 q, float t_hi, int pw[CHANNELS]) {
+#if HAS_REACH
+    if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) return;
+#endif
+#if CHORDS > 0
+    for (uint e = 0u; e < uint(CHORDS); ++e) {
+        vec4 ch = clip[j * uint(CHORDS) + e];
+        if (dot(q, ch.xyz) > ch.w) return;
+    }
+#endif
+    for (int ch = 0; ch < CHANNELS; ++ch) {
+        int v = pw[ch];
+        if (v == 0) continue;
+        uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
+        uint uv = uint(v);
+        uint old = atomicAdd(acc[a], uv);
+        uint carry = (old + uv < old) ? 1u : 0u;
+        uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
+        if (high != 0u) atomicAdd(acc[a + 1u], high);
+    }
+}
+
+// Listing k's disc (normal and index nj, centre and r^2 cw) and the ray's crossing of its plane: d.n (dn),
+// centre - o (w), and the crossing's t, the return value.
+float plane_t(uint k, vec3 o, vec3 d, out vec4 nj, out vec4 cw, out float dn, out vec3 w) {
+    ivec2 eat = table_at(uint(TABLE_W), 2u, k);
+    nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
+    cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
+    dn = dot(d, nj.xyz);
+    w = cw.xyz - o;
+    return dot(w, nj.xyz) / dn;
+}
+
 void main() {
     uint pid = gl_GlobalInvocationID.x + piece_offset;
     if (pid >= piece_end) return;
@@ -116,12 +151,10 @@ void main() {
         // of an if under a mask for every entry whether or not a lane takes it.
         uint marks = 0u;
         for (uint k = range.x; k < k1; ++k) {
-            ivec2 eat = table_at(uint(TABLE_W), 2u, k);
-            vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
-            vec4 cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
-            float dn = dot(d, nj.xyz);
-            vec3 w = cw.xyz - o;
-            float t = dot(w, nj.xyz) / dn;
+            vec4 nj, cw;
+            float dn;
+            vec3 w;
+            float t = plane_t(k, o, d, nj, cw, dn, w);
             float sh = (t - ws) * inv_h;
             vec3 q = t * d - w;
             if (dn < 0.0 && t > t_lo && t <= lim_max && sh >= s_in && sh < s_out && dot(q, q) <= cw.w)
@@ -130,35 +163,12 @@ void main() {
         while (marks != 0u) {
             uint k = range.x + uint(findLSB(marks));
             marks &= marks - 1u;
-            ivec2 eat = table_at(uint(TABLE_W), 2u, k);
-            vec4 nj = uintBitsToFloat(texelFetch(entry_table, eat + ivec2(1, 0), 0));
-            vec4 cw = uintBitsToFloat(texelFetch(entry_table, eat, 0));
-            float dn = dot(d, nj.xyz);
-            vec3 w = cw.xyz - o;
-            float t = dot(w, nj.xyz) / dn;
-            vec3 q = t * d - w;
-            uint j = floatBitsToUint(nj.w);
-#if HAS_REACH
-            if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) continue;
-#endif
-#if CHORDS > 0
-            bool cut = false;
-            for (uint e = 0u; e < uint(CHORDS); ++e) {
-                vec4 ch = clip[j * uint(CHORDS) + e];
-                if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
-            }
-            if (cut) continue;
-#endif
-            for (int ch = 0; ch < CHANNELS; ++ch) {
-                int v = pw[ch];
-                if (v == 0) continue;
-                uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
-                uint uv = uint(v);
-                uint old = atomicAdd(acc[a], uv);
-                uint carry = (old + uv < old) ? 1u : 0u;
-                uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
-                if (high != 0u) atomicAdd(acc[a + 1u], high);
-            }
+            // The tests' values again (the same arithmetic, so the same bits).
+            vec4 nj, cw;
+            float dn;
+            vec3 w;
+            float t = plane_t(k, o, d, nj, cw, dn, w);
+            count_crossing(floatBitsToUint(nj.w), t, dn, t * d - w, t_hi, pw);
         }
 #else
         for (uint k = range.x; k < k1; ++k) {
@@ -174,28 +184,7 @@ void main() {
             if (!(sh >= s_in && sh < s_out)) continue;
             vec3 q = t * d - w;
             if (!(dot(q, q) <= cw.w)) continue;
-            uint j = floatBitsToUint(nj.w);
-#if HAS_REACH
-            if (t > t_hi && !(t <= t_hi + reach[j] / max(-dn, reach_min_cos))) continue;
-#endif
-#if CHORDS > 0
-            bool cut = false;
-            for (uint e = 0u; e < uint(CHORDS); ++e) {
-                vec4 ch = clip[j * uint(CHORDS) + e];
-                if (dot(q, ch.xyz) > ch.w) { cut = true; break; }
-            }
-            if (cut) continue;
-#endif
-            for (int ch = 0; ch < CHANNELS; ++ch) {
-                int v = pw[ch];
-                if (v == 0) continue;
-                uint a = (j * uint(CHANNELS) + uint(ch)) * 2u;
-                uint uv = uint(v);
-                uint old = atomicAdd(acc[a], uv);
-                uint carry = (old + uv < old) ? 1u : 0u;
-                uint high = carry + (v < 0 ? 0xFFFFFFFFu : 0u);
-                if (high != 0u) atomicAdd(acc[a + 1u], high);
-            }
+            count_crossing(floatBitsToUint(nj.w), t, dn, q, t_hi, pw);
         }
 #endif
         if (final) break;

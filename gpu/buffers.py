@@ -37,7 +37,8 @@ class StorageBuffers:
 
     def bind(self, a, binding: int):
         """A buffer holding ``a`` (16 zero bytes if it is empty: GL wants a size > 0), bound to ``binding``."""
-        b = self.ctx.buffer(np.ascontiguousarray(a).tobytes() if a.size else b"\0" * 16)
+        # The array itself (the buffer protocol): no bytes copy of it first.
+        b = self.ctx.buffer(np.ascontiguousarray(a) if a.size else b"\0" * 16)
         b.bind_to_storage_buffer(binding)
         self.live.append(b)
         return b
@@ -56,9 +57,9 @@ class StorageBuffers:
         tex = self.ctx.texture((w, rows), 4, dtype="u4")
         full = len(texels) // w
         if full:
-            tex.write(texels[:full * w].tobytes(), viewport=(0, 0, w, full))
+            tex.write(texels[:full * w], viewport=(0, 0, w, full))
         if len(texels) > full * w:
-            tex.write(texels[full * w:].tobytes(), viewport=(0, full, len(texels) - full * w, 1))
+            tex.write(texels[full * w:], viewport=(0, full, len(texels) - full * w, 1))
         tex.use(location=unit)
         self.live.append(tex)
         return tex

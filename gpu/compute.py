@@ -76,7 +76,9 @@ def _pieces(prep, grid, piece_cells, sort=True):
         b = np.clip(np.floor(x), 0, nb[a] - 1).astype(np.int32)
         key *= int(nb[a])
         key += b
-    return out[np.argsort(key.astype(np.uint16), kind="stable")]
+    # np.take along axis 0, not out[perm]: numpy's fancy indexing of (n, 4) rows is ~8x slower here
+    # (0.13 against 0.017 s for the seed table's 2 M pieces).
+    return np.take(out, np.argsort(key.astype(np.uint16), kind="stable"), axis=0)
 
 
 ENTRY_BYTES = 32  # one (cell, disc) listing: two texels of the entry table (grid_walk.comp.glsl)
@@ -95,7 +97,7 @@ GRID_CACHE_BYTES = 2 << 30  # host copies of page grids kept between photon batc
 def _disc_key(c, n, r, reach, clip, *params):
     h = hashlib.blake2b(digest_size=16)
     for a in (c, n, r, reach, clip):
-        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: the same bytes, no copy
     return (h.hexdigest(),) + tuple(params)
 
 

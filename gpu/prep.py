@@ -33,8 +33,18 @@ def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
     t0, t1 = segment_box_window(o, d, t_pred + extra_end, lo, hi)
     keep = np.nonzero(t0 <= t1)[0]
     t0 = t0[keep]
-    entry = o[keep] + t0[:, None] * d[keep]
+    entry = _rows(d, keep)
+    entry *= t0[:, None]
+    entry += _rows(o, keep)
     return keep, entry, -t0, t_pred[keep] - t0, t1[keep] - t0
+
+
+def _rows(a, keep):
+    """a[keep] for an (n, k) array and sorted indices: the array itself where every row is kept, else
+    np.take along axis 0 (numpy's fancy indexing of (n, 3) float64 rows is ~10x slower)."""
+    if len(keep) == len(a):
+        return a.copy()
+    return np.take(a, keep, axis=0)
 
 
 class Prepared:
@@ -55,11 +65,11 @@ class Prepared:
         self.keep = keep
         self.N = len(keep)
         self.o = (entry - self.shift).astype(np.float32)
-        self.d = d[keep].astype(np.float32)
+        self.d = (d if len(keep) == len(d) else np.take(d, keep, axis=0)).astype(np.float32)
         self.t_lo = t_lo.astype(np.float32)
         self.t_end = t_end.astype(np.float32)
         self.t_out = t_out  # where the segment (reach carry-on included) leaves the discs' box
-        self.P = P[keep]
+        self.P = P if len(keep) == len(P) else np.take(P, keep, axis=0)
         self.c = (c - self.shift).astype(np.float32)
         self.n = n.astype(np.float32)
         self.r = r.astype(np.float32)

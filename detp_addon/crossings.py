@@ -351,7 +351,7 @@ def _gather_grid(c, n, r, pad, reach=None):
     reach), cached (a bake calls once per photon batch)."""
     h = hashlib.blake2b(digest_size=16)
     for a in (c, n, r, reach):
-        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: no copy
     key = h.hexdigest()
     hit = _CACHE.get(key)
     if hit is not None and hit[0] >= pad:
@@ -394,8 +394,12 @@ def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
         idx = np.nonzero(mask)[0]
         if len(idx) == 0:
             continue
-        args = (c[idx], n[idx], r[idx], None if reach is None else reach[idx], None if clip is None else clip[idx])
-        out[idx] = fn(*args, np.asarray(plane)[idx]) if fn is planar else fn(*args)
+        if len(idx) == M:  # every disc of one kind (a lightmap of flat walls, say): no copies of 1 M rows
+            args, sel = (c, n, r, reach, clip), slice(None)
+        else:
+            args = tuple(None if a is None else np.take(a, idx, axis=0) for a in (c, n, r, reach, clip))
+            sel = idx
+        out[sel] = fn(*args, np.asarray(plane)[sel]) if fn is planar else fn(*args)
     return out
 
 

@@ -171,7 +171,7 @@ def is_flat(m, n, reach=None, min_size=None):
 def flat_groups(index, c, n, r, reach=None, clip=None):
     """The plane index's flat groups (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
     gave coarse cells), built once per index and chords (cached on it)."""
-    key = "-" if clip is None else hashlib.blake2b(np.ascontiguousarray(clip).tobytes(), digest_size=16).hexdigest()
+    key = "-" if clip is None else hashlib.blake2b(np.ascontiguousarray(clip), digest_size=16).hexdigest()
     cache = getattr(index, "_flat", None)
     if cache is not None and cache[0] == key:
         return cache[1]

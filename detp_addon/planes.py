@@ -264,7 +264,7 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
     h = hashlib.blake2b(digest_size=16)
     h.update(f"L{flat_min}".encode() if flat else b"P")
     for a in (c, n, r, labels, reach):
-        h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: no copy
     key = h.hexdigest()
     hit = _CACHE.get(key)
     if hit is not None:

@@ -194,19 +194,21 @@ def min_ratio_for(renderer: str) -> float:
 def _sure_points(fg, o, d, L, end_tolerance, s):
     """Of the rows' segments s: (sure mask, u, v of p_s, delta_s)."""
     nn = fg.n
-    on = o[s] @ nn
-    dn = d[s] @ nn
+    o, d = np.take(o, s, axis=0), np.take(d, s, axis=0)  # once, and not by fancy rows (several times slower)
+    Ls = L[s]
+    on = o @ nn
+    dn = d @ nn
     with np.errstate(divide="ignore", invalid="ignore"):
         ta = (fg.a0 - on) / dn
         tb = (fg.a1 - on) / dn
     tl, th = np.minimum(ta, tb), np.maximum(ta, tb)
     # The predicate computes (c - o).n / d.n: a rounding of at most a few ulps of |c| + |o| in the numerator.
-    mA = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(o[s]).sum(axis=1))
-    mt = mA / np.maximum(-dn, FRONT) + 1e-12 * (np.abs(th) + L[s])
-    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= L[s] * (1.0 + end_tolerance))
+    mA = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(o).sum(axis=1))
+    mt = mA / np.maximum(-dn, FRONT) + 1e-12 * (np.abs(th) + Ls)
+    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= Ls * (1.0 + end_tolerance))
     tm = 0.5 * (tl + th)
-    p = o[s] + np.where(sure, tm, 0.0)[:, None] * d[s]
-    du, dv = d[s] @ fg.u, d[s] @ fg.v
+    p = o + np.where(sure, tm, 0.0)[:, None] * d
+    du, dv = d @ fg.u, d @ fg.v
     delta = (0.5 * (th - tl) + mt) * np.hypot(du, dv)
     sure &= delta <= DELTA_CAP * fg.rmed
     return sure, p @ fg.u, p @ fg.v, np.where(sure, delta, 0.0)
@@ -243,7 +245,7 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
     start = np.searchsorted(key, np.arange(nx * ny + 1))
     C = P.shape[1]
     # The running sum of the points' power, a channel per row (contiguous, for the gathers below).
-    Ps = np.ascontiguousarray(P[seg].T)  # (C, points): the sure points' power, a channel per row
+    Ps = np.ascontiguousarray(np.take(P, seg, axis=0).T)  # (C, points): the sure points' power, a channel per row
     run = np.zeros((C, len(seg) + 1))
     np.cumsum(Ps, axis=1, out=run[:, 1:])
     dmax = float(dl.max()) if len(dl) else 0.0

@@ -23,8 +23,8 @@ def disc_bounds(c, n, r, pad_rel=1e-5):
 
 
 def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
-    """Indices of the rays whose segment meets the box [lo, hi], their entry point, t start, t end, and
-    where they leave the box (t from the entry point, float64).
+    """Indices of the rays whose segment meets the box [lo, hi], their directions, entry point, t start,
+    t end, and where they leave the box (t from the entry point, float64).
 
     ``extra_end`` lengthens the segments for the box test only (the largest
     per-disc reach carry-on); the returned t end is the predicate's.
@@ -33,18 +33,16 @@ def clip_rays(o, d, L, end_tolerance, lo, hi, extra_end=0.0):
     t0, t1 = segment_box_window(o, d, t_pred + extra_end, lo, hi)
     keep = np.nonzero(t0 <= t1)[0]
     t0 = t0[keep]
-    entry = _rows(d, keep)
-    entry *= t0[:, None]
-    entry += _rows(o, keep)
-    return keep, entry, -t0, t_pred[keep] - t0, t1[keep] - t0
+    dk = kept_rows(d, keep)
+    entry = dk * t0[:, None]
+    entry += kept_rows(o, keep)
+    return keep, dk, entry, -t0, t_pred[keep] - t0, t1[keep] - t0
 
 
-def _rows(a, keep):
-    """a[keep] for an (n, k) array and sorted indices: the array itself where every row is kept, else
+def kept_rows(a, keep):
+    """a[keep] for an array and sorted indices ``keep``: ``a`` itself (no copy) where every row is kept, else
     np.take along axis 0 (numpy's fancy indexing of (n, 3) float64 rows is ~10x slower)."""
-    if len(keep) == len(a):
-        return a.copy()
-    return np.take(a, keep, axis=0)
+    return a if len(keep) == len(a) else np.take(a, keep, axis=0)
 
 
 class Prepared:
@@ -61,15 +59,15 @@ class Prepared:
         self.reach_min_cos = float(reach_min_cos)
         # A ray may cross a disc up to reach / max(-d.n, reach_min_cos) past its end.
         self.extra_end = 0.0 if reach is None else float(reach.max()) / self.reach_min_cos
-        keep, entry, t_lo, t_end, t_out = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
+        keep, dk, entry, t_lo, t_end, t_out = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
         self.keep = keep
         self.N = len(keep)
         self.o = (entry - self.shift).astype(np.float32)
-        self.d = (d if len(keep) == len(d) else np.take(d, keep, axis=0)).astype(np.float32)
+        self.d = dk.astype(np.float32)
         self.t_lo = t_lo.astype(np.float32)
         self.t_end = t_end.astype(np.float32)
         self.t_out = t_out  # where the segment (reach carry-on included) leaves the discs' box
-        self.P = P if len(keep) == len(P) else np.take(P, keep, axis=0)
+        self.P = kept_rows(P, keep)
         self.c = (c - self.shift).astype(np.float32)
         self.n = n.astype(np.float32)
         self.r = r.astype(np.float32)

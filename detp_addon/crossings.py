@@ -47,10 +47,10 @@ recorded bakes (tests/test_crossings.py), which would show them.
 """
 from __future__ import annotations
 
-import hashlib
 
 import numpy as np
 
+from .cache_keys import arrays_key
 from .grid import REACH_MIN_COS, GridIndex, disc_box
 from .predicate import crossing_mask
 
@@ -349,10 +349,7 @@ _CACHE: dict = {}
 def _gather_grid(c, n, r, pad, reach=None):
     """The flush discs' cell lists with boxes grown by pad (plus reach / REACH_MIN_COS where a disc has a
     reach), cached (a bake calls once per photon batch)."""
-    h = hashlib.blake2b(digest_size=16)
-    for a in (c, n, r, reach):
-        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: no copy
-    key = h.hexdigest()
+    key = arrays_key(c, n, r, reach)
     hit = _CACHE.get(key)
     if hit is not None and hit[0] >= pad:
         return hit[1]

@@ -27,13 +27,13 @@ generous is caught. At 512² the rim points are about a sixth of the pair tests'
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from .cache_keys import arrays_key
 from .predicate import crossing_mask
 
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
@@ -171,7 +171,7 @@ def is_flat(m, n, reach=None, min_size=None):
 def flat_groups(index, c, n, r, reach=None, clip=None):
     """The plane index's flat groups (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
     gave coarse cells), built once per index and chords (cached on it)."""
-    key = "-" if clip is None else hashlib.blake2b(np.ascontiguousarray(clip), digest_size=16).hexdigest()
+    key = "-" if clip is None else arrays_key(clip)
     cache = getattr(index, "_flat", None)
     if cache is not None and cache[0] == key:
         return cache[1]

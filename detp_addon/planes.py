@@ -42,10 +42,10 @@ case left to rounding, beyond the float32 rim decisions of the GPU, as with the 
 """
 from __future__ import annotations
 
-import hashlib
 
 import numpy as np
 
+from .cache_keys import arrays_key
 from .grid import REACH_MIN_COS
 from .lattice import is_flat, lattice_gather
 from .predicate import crossing_mask
@@ -261,11 +261,7 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
     cells are FLAT_CELL radii wide: the lattice gather sums their sure rows, the cells serve the few others."""
     flat = lattice is not None and lattice is not False
     flat_min = int(lattice) if flat and lattice is not True else None
-    h = hashlib.blake2b(digest_size=16)
-    h.update(f"L{flat_min}".encode() if flat else b"P")
-    for a in (c, n, r, labels, reach):
-        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: no copy
-    key = h.hexdigest()
+    key = arrays_key(c, n, r, labels, reach, prefix=f"L{flat_min}".encode() if flat else b"P")
     hit = _CACHE.get(key)
     if hit is not None:
         return hit

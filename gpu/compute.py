@@ -9,11 +9,11 @@ cells as texel tables (``buffers.py``), read at lane-varying addresses.
 """
 from __future__ import annotations
 
-import hashlib
 import time
 
 import numpy as np
 
+from ..detp_addon.cache_keys import arrays_key
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
@@ -95,10 +95,7 @@ GRID_CACHE_BYTES = 2 << 30  # host copies of page grids kept between photon batc
 
 
 def _disc_key(c, n, r, reach, clip, *params):
-    h = hashlib.blake2b(digest_size=16)
-    for a in (c, n, r, reach, clip):
-        h.update(b"-" if a is None else np.ascontiguousarray(a))  # the buffer protocol: the same bytes, no copy
-    return (h.hexdigest(),) + tuple(params)
+    return (arrays_key(c, n, r, reach, clip),) + tuple(params)
 
 
 def _fits(limits, entries, cells, M, C, K=1):

@@ -27,7 +27,7 @@ STAMP313 := $(VENV313)/.installed
 TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py tests/test_gpu_estimate.py \
   tests/test_bake_blender.py tests/test_ui.py tests/test_lightmap.py tests/test_endings.py tests/test_extension.py \
   tests/test_batches.py tests/test_errors.py tests/test_crossings.py tests/test_distributed.py \
-  tests/test_planes.py tests/test_lattice.py
+  tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }
@@ -37,13 +37,14 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -m pip install -q --no-deps -e .
 	touch $(STAMP)
 
-# Mesa's EGL (llvmpipe) lets the GPU backend run on machines without a GPU.
+# Mesa's EGL (llvmpipe) lets the GPU backend run on machines without a GPU; Xvfb and Mesa's GLX let the
+# tests open the GLX route too (tests/test_gl_opener.py: the route Windows- and macOS-like loaders leave).
 egl:
-	@if ! ldconfig -p | grep -q libEGL_mesa; then \
+	@if ! ldconfig -p | grep -q libEGL_mesa || ! ldconfig -p | grep -q libGLX_mesa || ! command -v Xvfb >/dev/null; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "installing Mesa EGL (libegl-mesa0, libgl1-mesa-dri)"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
-	  else echo "warning: Mesa EGL is missing; the GPU backend will fall back to the CPU"; fi; \
+	    echo "installing Mesa EGL and GLX, and Xvfb (libegl-mesa0, libglx-mesa0, libgl1-mesa-dri, xvfb)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libglx-mesa0 libgl1-mesa-dri xvfb >/dev/null; \
+	  else echo "warning: Mesa EGL/GLX or Xvfb is missing; the GPU backend will fall back to the CPU"; fi; \
 	fi
 
 demo: $(STAMP) egl

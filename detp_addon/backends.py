@@ -18,7 +18,8 @@ import numpy as np
 
 from . import estimate
 
-__all__ = ["FluxBackend", "CPUBackend", "GPUBackend", "FallbackBackend", "make_backend", "gpu_disc_flux"]
+__all__ = ["FluxBackend", "CPUBackend", "GPUBackend", "FallbackBackend", "make_backend", "gpu_disc_flux",
+           "gpu_probe"]
 
 
 class FluxBackend(Protocol):
@@ -98,7 +99,9 @@ class GPUBackend:
         gc = gpu_estimate.GPUContext.get()
         mode, why = gpu_estimate.choose_mode(gc, gpu_estimate.context_limits(gc, self.options.get("limits")),
                                              self.options.get("mode"))
-        self._context, self.renderer, self.mode, self.why = gc, gc.renderer, mode, why
+        # The renderer as the report and the panel show it: the driver's string and the context's route.
+        self._context, self.renderer, self.mode, self.why = gc, f"{gc.renderer} ({gc.context_label})", mode, why
+        self.context_why = gc.context_why
         return self
 
     def flux(self, o, d, L, P, targets):
@@ -171,5 +174,20 @@ def make_backend(settings, log: Callable[[str], None] | None = None, warnings: l
             warnings.append(msg)
         log(f"warning: {msg}")
         return cpu
+    log(f"GL context: {gpu.context_why}")
     log(f"GPU {gpu.mode} mode" + (f" ({gpu.why})" if gpu.why else ""))
     return FallbackBackend(gpu, cpu, log)
+
+
+def gpu_probe(options: dict | None = None) -> dict:
+    """What a bake's GPU backend would get in this process: the same context (``GPUContext.get``) and mode,
+    as ``{"gl_renderer", "gl_version", "gl_context", "gl_context_why", "gpu_mode", "gpu_mode_why"}``, or
+    ``{"gl_error"}``. Never raises ("Check GPU" shows it)."""
+    gpu = GPUBackend(options)
+    try:
+        gpu.open()
+    except Exception as exc:  # noqa: BLE001 - GPUUnavailable, or moderngl missing: the reason is the answer
+        return {"gl_error": f"{exc}"}
+    gc = gpu._context
+    return {"gl_renderer": gc.renderer, "gl_version": gc.gl_version, "gl_context": gc.context_label,
+            "gl_context_why": gc.context_why, "gpu_mode": gpu.mode, "gpu_mode_why": gpu.why}

@@ -76,22 +76,12 @@ def probe() -> dict:
 
         out["moderngl"] = moderngl.__version__
         out["moderngl_path"] = moderngl.__file__
-        ctx = None
-        errors = []
-        for kw in ({"backend": "egl"}, {}):
-            try:
-                ctx = moderngl.create_standalone_context(require=330, **kw)
-                break
-            except Exception as exc:  # noqa: BLE001
-                errors.append(f"{kw.get('backend', 'default')}: {exc}")
-        if ctx is None:
-            out["gl_error"] = "; ".join(errors)
-        else:
-            out["gl_renderer"] = ctx.info.get("GL_RENDERER", "?")
-            out["gl_version"] = ctx.info.get("GL_VERSION", "?")
-            ctx.release()
     except Exception as exc:  # noqa: BLE001
         out["gl_error"] = f"{type(exc).__name__}: {exc}"
+        return out
+    from .backends import gpu_probe
+
+    out.update(gpu_probe())  # the context and mode a bake in this process gets (gpu/opener.py)
     return out
 
 

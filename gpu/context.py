@@ -2,8 +2,9 @@
 """A guarded, cached standalone moderngl context and the shader loader.
 
 ``GPUContext.get()`` returns one context per process (and per backend/require
-pair); creation failures become ``GPUUnavailable`` with the reason, never a
-raw moderngl/EGL exception. Shaders are read from ``shaders/*.glsl`` next to
+pair), opened by ``opener.open_context`` (EGL or GLX on Linux, WGL on Windows,
+CGL on macOS); creation failures become ``GPUUnavailable`` with the reason,
+never a raw moderngl/glcontext exception. Shaders are read from ``shaders/*.glsl`` next to
 this file, so they are found whatever name the package is installed under.
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ import os
 import threading
 
 from .limits import LimitError, read_limits
+from .opener import NoContext, open_context
 
 SHADER_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "shaders")
 
@@ -59,16 +61,19 @@ class GPUContext:
     _cache: dict = {}
     _lock = threading.Lock()
 
-    def __init__(self, backend: str = "egl", require: int = 430):
+    def __init__(self, backend: str | None = None, require: int = 430):
+        """``backend`` None: the platform's routes in order (``opener.ROUTES``); a route name ('egl',
+        'glx', 'wgl', 'cgl'): that one alone."""
         try:
             import moderngl
         except Exception as e:  # ImportError, or a broken binary wheel
             raise GPUUnavailable(f"moderngl cannot be imported: {e}") from e
         try:
-            self.ctx = moderngl.create_standalone_context(backend=backend, require=require)
-        except Exception as e:
-            raise GPUUnavailable(
-                f"no standalone {backend} GL context with GL >= {require / 100:.1f}: {e}") from e
+            opened = open_context(require, routes=(backend,) if backend else None)
+        except NoContext as e:
+            raise GPUUnavailable(str(e)) from e
+        self.ctx, self.route, self.context_why = opened.ctx, opened.route, opened.why
+        self.context_label = opened.label
         self.moderngl = moderngl
         # Reading the new context's strings and limits can fail too (a driver that answers a query with an
         # error, a malformed DETP_GPU_LIMITS): the context is released and the reason kept.
@@ -83,11 +88,11 @@ class GPUContext:
             except Exception:
                 pass
             why = str(e) if isinstance(e, LimitError) else f"{type(e).__name__}: {e}"
-            raise GPUUnavailable(f"the {backend} GL context was made but cannot be queried: {why}") from e
+            raise GPUUnavailable(f"the {opened.label} GL context was made but cannot be queried: {why}") from e
         self._programs: dict = {}
 
     @classmethod
-    def get(cls, backend: str = "egl", require: int | None = None) -> "GPUContext":
+    def get(cls, backend: str | None = None, require: int | None = None) -> "GPUContext":
         """The process-wide context for (backend, require), created on first use.
 
         ``require`` None: GL 4.3 (compute) if the platform gives it, else GL 3.3 core (macOS stops at 4.1;
@@ -124,7 +129,8 @@ class GPUContext:
             cls._cache.clear()
 
     def info(self) -> dict:
-        return {"renderer": self.renderer, "gl_version": self.gl_version}
+        return {"renderer": self.renderer, "gl_version": self.gl_version, "context": self.context_label,
+                "context_why": self.context_why}
 
     def _compile(self, key, build):
         prog = self._programs.get(key)

@@ -29,12 +29,15 @@ def _shader(name):
 
 
 def create_context():
-    try:
-        import moderngl
+    """A GL 3.3 context from the bake's opener (``opener.open_context``): EGL or GLX, WGL, CGL."""
+    from .opener import NoContext, open_context
 
-        return moderngl.create_standalone_context(backend="egl", require=330)
-    except Exception as exc:  # no EGL, no driver, no moderngl
-        raise PreviewUnavailable(f"no OpenGL 3.3 context through EGL ({exc})") from exc
+    try:
+        return open_context(330).ctx
+    except NoContext as exc:  # no loader, no driver, no display
+        raise PreviewUnavailable(str(exc)) from exc
+    except Exception as exc:  # moderngl itself cannot be imported
+        raise PreviewUnavailable(f"no OpenGL 3.3 context ({type(exc).__name__}: {exc})") from exc
 
 
 def auto_exposure(colors, key=0.8):

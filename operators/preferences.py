@@ -112,7 +112,10 @@ def check_gpu(timeout=60.0) -> tuple[bool, list[str]]:
     lines = []
     ok = "gl_renderer" in info
     if ok:
-        lines.append(f"OpenGL: {info['gl_renderer']} ({info.get('gl_version', '?')})")
+        lines.append(f"OpenGL: {info['gl_renderer']} ({info.get('gl_version', '?')}) through "
+                     f"{info.get('gl_context', '?')}, {info.get('gpu_mode', '?')} mode")
+        if info.get("gl_context_why", "").count(" after "):  # an earlier route failed: say which and why
+            lines.append(f"  {info['gl_context_why']}")
     else:
         lines.append(f"OpenGL: not available ({info.get('gl_error', 'unknown error')}); bakes use the CPU")
     if "embreex" in info:

@@ -66,6 +66,29 @@ def choose_mode(gc=None, limits=None, mode=None):
     return mode, ""
 
 
+def _keyword_names(*funcs):
+    import inspect
+
+    return {p.name for f in funcs for p in inspect.signature(f).parameters.values()
+            if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+def _check_options(mode, options):
+    """A tuning option no function of ``mode`` takes is a TypeError naming it, whichever path the discs
+    take (a misspelt option must not pass unnoticed where the flush discs' gathers run instead of the walk)."""
+    if mode == "compute":
+        from . import compute, gather
+
+        known = _keyword_names(compute.run, compute.run_paged, gather.run, gather.run_planes)
+    else:
+        from . import fragment
+
+        known = _keyword_names(fragment.run)
+    unknown = sorted(set(options) - known - {"cache_key", "cell_size"})
+    if unknown:
+        raise TypeError(f"unknown {mode}-mode GPU option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+
+
 def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach = options.pop("reach", None)
     clip = options.pop("clip", None)
@@ -76,6 +99,7 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
+    _check_options(mode, options)
     M, C = len(c), P.shape[1]
     if M == 0 or len(o) == 0:
         return np.zeros((M, C))
@@ -98,14 +122,15 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
             from . import gather
 
             common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                          local_size=options.get("local_size", 64), lattice=lattice)
+                          local_size=options.get("local_size", 64))
             if gather_discs is not None:
                 common["gather_discs"] = int(gather_discs)
             if plane is not None:
                 plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
 
             def planar(c_, n_, r_, rc, cl, lb):
-                return gather.run_planes(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, lb, **common)
+                return gather.run_planes(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, lb, lattice=lattice,
+                                         **common)
 
             def gathered(c_, n_, r_, rc, cl):
                 return gather.run(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, **common)

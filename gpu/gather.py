@@ -203,7 +203,7 @@ def _setup(c, P, timings, limits, local_size):
 
 
 def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
-        local_size=64, timings=None, gather_discs=DISCS, **_):
+        local_size=64, timings=None, gather_discs=DISCS):
     """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
     M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
     if M == 0 or len(o) == 0:
@@ -286,7 +286,7 @@ def plane_pages(labels, M_of_group, C, K, budget):
 
 
 def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, limits,
-               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, gather_discs=DISCS, **_):
+               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, gather_discs=DISCS):
     """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
     (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy, and the sure
     rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``) where the batch is

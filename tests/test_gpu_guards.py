@@ -77,3 +77,20 @@ def test_sixteen_texture_units_raise_the_pyramid_factor(gc, gl_version):
     check(g, *args)
     with pytest.raises(gpu_context.GPUUnavailable, match="texture units .* factor of 64"):
         gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode="fragment", limits={"max_texture_units": 8})
+
+
+@pytest.mark.parametrize("mode", ["compute", "fragment"])
+def test_a_misspelt_gpu_option_is_an_error_on_every_path(gc, mode):
+    """gather.run / run_planes once took ``**_`` and dropped what they did not know: a misspelt tuning
+    option passed unnoticed wherever the flush discs' gathers ran. Now every path refuses it by name."""
+    if mode == "compute" and gc.limits.why_no_compute():
+        pytest.skip(gc.limits.why_no_compute())
+    o, d, L, P, c, n, r = random_volume(np.random.default_rng(2), 50, 200)
+    flush = np.ones(len(c), bool)  # every disc flush: the gather alone runs, no walk to trip over the option
+    for f in (None, flush):
+        with pytest.raises(TypeError, match="local_sze"):
+            gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=0.0, mode=mode, context=gc, flush=f,
+                                   local_sze=32)
+    # ...and the right spelling runs.
+    right = {"compute": {"local_size": 32}, "fragment": {"leaf_size": 256}}[mode]
+    gpu_estimate.disc_flux(o, d, L, P, c, n, r, end_tolerance=0.0, mode=mode, context=gc, flush=flush, **right)

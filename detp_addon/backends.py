@@ -89,6 +89,7 @@ class GPUBackend:
         self.renderer = "?"
         self.mode = None
         self.why = ""
+        self.context_why = ""  # the route that made the context and why (gpu/opener.py), once opened
         self._context = None
 
     def open(self):
@@ -174,7 +175,8 @@ def make_backend(settings, log: Callable[[str], None] | None = None, warnings: l
             warnings.append(msg)
         log(f"warning: {msg}")
         return cpu
-    log(f"GL context: {gpu.context_why}")
+    if gpu.context_why:
+        log(f"GL context: {gpu.context_why}")
     log(f"GPU {gpu.mode} mode" + (f" ({gpu.why})" if gpu.why else ""))
     return FallbackBackend(gpu, cpu, log)
 

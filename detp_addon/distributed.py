@@ -405,7 +405,7 @@ class ClusterBatches:
         return self._submit("w_combine", a, b, key=key)
 
     def _collect(self, packed):
-        self.bytes_received += _nbytes(packed[:9])
+        self.bytes_received += _nbytes(packed["flux"])
         bf, per_worker, backends, warnings = _unpack(packed)
         for w, n in per_worker.items():
             self.batches_per_worker[w] = self.batches_per_worker.get(w, 0) + n
@@ -720,17 +720,20 @@ def _worker_targets(key, payload):
     return _cached(("targets", key), make)
 
 
-def _pack(bf, per_worker, backends, warnings) -> tuple:
-    """A BatchFlux and its bookkeeping as plain data: (its 9 fields, {worker: batches}, {backend: batches},
-    warnings)."""
-    return (bf.acc, bf.emitted, int(bf.photons), int(bf.segments), bf.alt, bf.sq, int(bf.batches),
-            float(bf.trace_s), float(bf.estimate_s), dict(per_worker), dict(backends), tuple(warnings))
+def _pack(bf, per_worker, backends, warnings) -> dict:
+    """A BatchFlux and its bookkeeping as plain data, by name: {"flux": its fields, "workers": {worker:
+    batches}, "backends": {backend: batches}, "warnings": [...]}."""
+    from .records import fields_of
+
+    return {"flux": fields_of(bf), "workers": dict(per_worker), "backends": dict(backends),
+            "warnings": tuple(warnings)}
 
 
 def _unpack(t):
     from .batches import BatchFlux
+    from .records import build
 
-    return BatchFlux(*t[:9]), t[9], t[10], t[11]
+    return build(BatchFlux, t["flux"], where="a Dask task's result"), t["workers"], t["backends"], t["warnings"]
 
 
 def _merge(a, b):

@@ -18,10 +18,11 @@ import numpy as np
 
 from .bake import BakeReport, BakeSettings
 from .discs import DiscSet, MeshArrays
+from .records import build, fields_of
 from .scene import AreaLight, PointLight, Scene, SpotLight, SunLight
 from .textures import Surfaces
 
-FORMAT = 1
+FORMAT = 2  # 2: every record rebuilt by field name (records.build)
 LIGHT_TYPES = {c.__name__: c for c in (PointLight, SpotLight, SunLight, AreaLight)}
 MESH_ARRAYS = ("positions", "edges", "corner_verts", "corner_faces", "corner_normals", "face_albedo")
 DISC_ARRAYS = ("centers", "normals", "radii", "albedo", "element_to_disc")
@@ -71,20 +72,26 @@ def _load(path):
     return meta, arrays
 
 
+DISC_META = ("name", "domain", "n_degenerate")  # a DiscSet's fields that are not arrays
+
+
 def _disc_to(prefix, ds: DiscSet, arrays, meta_list):
-    for k in DISC_ARRAYS:
-        arrays[f"{prefix}_{k}"] = np.asarray(getattr(ds, k))
-    for opt in ("reach", "inward", "radius_cap", "neighbours"):
-        if getattr(ds, opt) is not None:
-            arrays[f"{prefix}_{opt}"] = np.asarray(getattr(ds, opt))
-    meta_list.append({"kind": "discs", "name": ds.name, "domain": ds.domain, "n_degenerate": int(ds.n_degenerate)})
+    """A DiscSet's array fields as ``{prefix}_{field}`` arrays (None ones left out), the rest in meta_list."""
+    meta = {"kind": "discs"}
+    for k, v in fields_of(ds).items():
+        if k in DISC_META:
+            meta[k] = _jsonable(v)
+        elif v is not None:
+            arrays[f"{prefix}_{k}"] = np.asarray(v)
+    meta_list.append(meta)
 
 
 def _disc_from(prefix, m, arrays) -> DiscSet:
-    return DiscSet(m["name"], *(arrays[f"{prefix}_{k}"] for k in DISC_ARRAYS[:4]), m["domain"],
-                   arrays[f"{prefix}_element_to_disc"], m["n_degenerate"], arrays.get(f"{prefix}_reach"),
-                   arrays.get(f"{prefix}_inward"), arrays.get(f"{prefix}_radius_cap"),
-                   arrays.get(f"{prefix}_neighbours"))
+    values = {k: m[k] for k in DISC_META}
+    for f in dataclasses.fields(DiscSet):
+        if f.name not in DISC_META and f"{prefix}_{f.name}" in arrays:
+            values[f.name] = arrays[f"{prefix}_{f.name}"]
+    return build(DiscSet, values, where=prefix)
 
 
 # -- the scene alone (also what a distributed bake sends its workers) -----------
@@ -136,35 +143,36 @@ def load_job(path):
         else:
             meshes.append(MeshArrays(t["name"], *(a[f"t{i}_{k}"] for k in MESH_ARRAYS),
                                      corner_albedo=a.get(f"t{i}_corner_albedo")))
-    known = {f.name for f in dataclasses.fields(BakeSettings)}
-    settings = BakeSettings(**{k: v for k, v in meta["settings"].items() if k in known})
+    settings = build(BakeSettings, meta["settings"], where="the job's settings")
     return scene, meshes, settings
 
 
 # -- the result: a BakeReport --------------------------------------------------
+REPORT_LISTS = ("discs", "values", "noise")  # a BakeReport's per-mesh lists (arrays d{i}_*)
+
+
 def save_report(path, report: BakeReport):
-    arrays = {"emitted_power": np.asarray(report.emitted_power)}
-    discs = []
+    """Every field of ``report`` by name: the per-mesh lists as arrays ``d{i}_*``, array fields as arrays
+    ``r_{name}``, the rest as JSON under ``report`` (non-finite floats too: Python's JSON keeps NaN)."""
+    arrays, discs, fields = {}, [], {}
     for i, (ds, v, n) in enumerate(zip(report.discs, report.values, report.noise)):
         _disc_to(f"d{i}", ds, arrays, discs)
         arrays[f"d{i}_values"] = np.asarray(v)
         arrays[f"d{i}_noise"] = np.asarray(n)
-    meta = {"format": FORMAT, "discs": discs, "timings": report.timings, "photons": int(report.photons),
-            "segments": int(report.segments), "backend": report.backend, "renderer": report.renderer,
-            "warnings": list(report.warnings),
-            "expected_error": None if not np.isfinite(report.expected_error) else float(report.expected_error),
-            "stop_reason": report.stop_reason, "light_weights": report.light_weights,
-            "distributed": report.distributed}
-    _save(path, meta, arrays)
+    for k, v in fields_of(report).items():
+        if k in REPORT_LISTS:
+            continue
+        if isinstance(v, np.ndarray):
+            arrays[f"r_{k}"] = v
+        else:
+            fields[k] = _jsonable(v)
+    _save(path, {"format": FORMAT, "discs": discs, "report": fields}, arrays)
 
 
 def load_report(path) -> BakeReport:
     meta, a = _load(path)
     n = len(meta["discs"])
-    return BakeReport([_disc_from(f"d{i}", m, a) for i, m in enumerate(meta["discs"])],
-                      [a[f"d{i}_values"] for i in range(n)], [a[f"d{i}_noise"] for i in range(n)],
-                      meta["timings"], meta["photons"], meta["segments"], meta["backend"], meta["renderer"],
-                      a["emitted_power"], meta["warnings"],
-                      float("nan") if meta.get("expected_error") is None else meta["expected_error"],
-                      meta.get("stop_reason", "photons"), meta.get("light_weights"),
-                      distributed=meta.get("distributed"))
+    values = {"discs": [_disc_from(f"d{i}", m, a) for i, m in enumerate(meta["discs"])],
+              "values": [a[f"d{i}_values"] for i in range(n)], "noise": [a[f"d{i}_noise"] for i in range(n)],
+              **meta["report"], **{k[2:]: v for k, v in a.items() if k.startswith("r_")}}
+    return build(BakeReport, values, where=str(path))

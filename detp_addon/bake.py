@@ -27,6 +27,7 @@ from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .errors import SettingsError
 from .noise import expected_error, half_difference, noise_scale, recentre_noise
+from .memo import MEMO
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
@@ -69,6 +70,9 @@ class BakeSettings:
     # the running cluster whose scheduler is at this address (tcp://HOST:8786). Neither: in process.
     cluster_workers: int = 0
     scheduler: str = ""
+    # The one budget of what the estimators keep between photon batches (memo.MEMO: gather grids, the plane
+    # index, the GPU walk's grid tables, a Dask worker's tracers), in MB; past it the oldest goes.
+    cache_mb: int = 2048
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -98,6 +102,8 @@ class BakeSettings:
             raise SettingsError(f"end_tolerance must be in [0, 1), not {self.end_tolerance}")
         if self.curvature_bias < 0 or self.min_crossings < 0 or self.max_growth < 1:
             raise SettingsError("curvature_bias and min_crossings must be >= 0, max_growth >= 1")
+        if int(self.cache_mb) < 0:
+            raise SettingsError(f"cache_mb must be >= 0 (0 = keep nothing between batches), not {self.cache_mb}")
         if int(self.cluster_workers) < 0:
             raise SettingsError(f"cluster workers must be >= 0 (0 = in process), not {self.cluster_workers}")
         if int(self.cluster_workers) > 0 and str(self.scheduler).strip():
@@ -598,6 +604,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
         return bake_on_cluster(scene, meshes, settings, progress=progress, should_cancel=should_cancel, log=log)
     log = log or (lambda s: None)
+    MEMO.resize(int(settings.cache_mb) << 20)
     clock = _Clock()
     timed, timings = clock.timed, clock.timings
 

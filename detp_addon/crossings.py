@@ -51,6 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from .cache_keys import arrays_key
+from .memo import MEMO
 from .grid import REACH_MIN_COS, GridIndex, disc_box
 from .predicate import crossing_mask
 
@@ -341,9 +342,8 @@ def flush_discs(centers, normals, radii, triangles, intersect, *, opaque=None, r
 # -- the end-point gather --------------------------------------------------------------------------------
 
 GATHER_CELL = 0.75   # cell side, in median disc radii
-CACHE_BYTES = 1 << 30  # host memory for the gather grids kept between photon batches
 BUILDS = 0  # gather grids built (a count for the benchmarks)
-_CACHE: dict = {}
+_CACHE = MEMO.space("crossings.gather_grid")  # kept between photon batches, under the bake's one budget
 
 
 def _gather_grid(c, n, r, pad, reach=None):
@@ -359,11 +359,7 @@ def _gather_grid(c, n, r, pad, reach=None):
     grid = GridIndex(c, n, r, cell_size=cell, skip=False, box_pad=grow, max_res=1024, max_cells=1 << 24)
     global BUILDS
     BUILDS += 1
-    size = lambda g: g.cell_discs.nbytes + g.cell_start.nbytes + g.cell_count.nbytes  # noqa: E731
-    _CACHE.pop(key, None)
-    while _CACHE and sum(size(v[1]) for v in _CACHE.values()) + size(grid) > CACHE_BYTES:
-        _CACHE.pop(next(iter(_CACHE)))  # the oldest first
-    _CACHE[key] = (pad_b, grid)
+    _CACHE.put(key, (pad_b, grid), grid.cell_discs.nbytes + grid.cell_start.nbytes + grid.cell_count.nbytes)
     return grid
 
 

@@ -38,12 +38,12 @@ import pickle
 import threading
 import time
 import uuid
-from collections import OrderedDict
 
 import numpy as np
 
 from . import cluster_entry
 from .errors import DetpError
+from .memo import MEMO
 
 __all__ = ["ClusterError", "Cluster", "ClusterBatches", "bake_on_cluster", "CONNECT_TIMEOUT_S",
            "START_TIMEOUT_S", "PROBE_TIMEOUT_S", "INSTALL_HINT"]
@@ -290,7 +290,8 @@ def _settings_dict(settings, direct_lights) -> dict:
     """What a worker needs of the settings to build its tracer and backend."""
     return {"max_bounces": int(settings.max_bounces), "seed": int(settings.seed), "sampler": settings.sampler,
             "backend": settings.backend, "end_tolerance": float(settings.end_tolerance),
-            "gpu_options": dict(settings.gpu_options), "direct_lights": tuple(sorted(int(e) for e in direct_lights))}
+            "gpu_options": dict(settings.gpu_options), "direct_lights": tuple(sorted(int(e) for e in direct_lights)),
+            "cache_mb": int(settings.cache_mb)}
 
 
 class BatchDone:
@@ -654,24 +655,20 @@ def bake_on_cluster(scene, meshes, settings, *, progress=None, should_cancel=Non
 
 
 # -- the worker side (run through cluster_entry.call) ---------------------------
-_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
-_CACHE_LOCK = threading.Lock()
-CACHE_SCENES = 2  # tracers (Embree BVHs) a worker keeps
+_CACHE = MEMO.space("distributed.worker")  # a worker's tracers, backends and targets, under the one budget
+_BUILT_LOCK = threading.Lock()
 _BUILT: dict = {}  # what this worker built, by kind (tracer, backend, targets): w_cache_info
+BVH_FACTOR = 3  # an Embree BVH's memory over its scene arrays' (near enough, for the budget)
 
 
-def _cached(key, make):
-    with _CACHE_LOCK:
-        if key in _CACHE:
-            _CACHE.move_to_end(key)
-            return _CACHE[key]
+def _cached(key, make, nbytes):
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
     value = make()
-    with _CACHE_LOCK:
+    with _BUILT_LOCK:
         _BUILT[key[0]] = _BUILT.get(key[0], 0) + 1
-        _CACHE[key] = value
-        while len(_CACHE) > 3 * CACHE_SCENES:
-            _CACHE.popitem(last=False)
-    return value
+    return _CACHE.put(key, value, nbytes)
 
 
 def _address():
@@ -694,7 +691,8 @@ def _worker_tracer(scene_key, payload, s):
         return PhotonTracer(scene, max_bounces=s["max_bounces"], seed=s["seed"], sampler=s["sampler"],
                             direct_lights=s["direct_lights"])
 
-    return _cached(("tracer", scene_key, s["max_bounces"], s["seed"], s["sampler"], s["direct_lights"]), make)
+    return _cached(("tracer", scene_key, s["max_bounces"], s["seed"], s["sampler"], s["direct_lights"]), make,
+                   BVH_FACTOR * _nbytes(payload))
 
 
 def _worker_backend(s):
@@ -708,7 +706,8 @@ def _worker_backend(s):
                                          gpu_options=dict(s["gpu_options"])), warnings=warnings)
         return b, warnings
 
-    return _cached(("backend", s["backend"], s["end_tolerance"], repr(sorted(s["gpu_options"].items()))), make)
+    return _cached(("backend", s["backend"], s["end_tolerance"], repr(sorted(s["gpu_options"].items()))), make,
+                   1 << 20)
 
 
 def _worker_targets(key, payload):
@@ -717,7 +716,7 @@ def _worker_targets(key, payload):
 
         return Targets(**{f.name: payload.get(f.name) for f in dataclasses.fields(Targets)})
 
-    return _cached(("targets", key), make)
+    return _cached(("targets", key), make, _nbytes(payload))
 
 
 def _pack(bf, per_worker, backends, warnings) -> dict:
@@ -747,6 +746,7 @@ def w_batch(scene_key, scene, targets_key, targets, s, plan_d, i, squares):
     """Batch i of the plan, traced and estimated on this worker: a packed BatchFlux."""
     from .batches import PhotonPlan, batch_flux
 
+    MEMO.resize(int(s["cache_mb"]) << 20)  # the client's budget on this worker too
     tracer = _worker_tracer(scene_key, scene, s)
     backend, warnings = _worker_backend(s)
     bf = batch_flux(tracer, _worker_targets(targets_key, targets), backend, PhotonPlan(**plan_d), i,

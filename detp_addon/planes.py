@@ -46,6 +46,7 @@ from __future__ import annotations
 import numpy as np
 
 from .cache_keys import arrays_key
+from .memo import MEMO
 from .grid import REACH_MIN_COS
 from .lattice import is_flat, lattice_gather
 from .predicate import crossing_mask
@@ -250,9 +251,8 @@ class PlaneIndex:
         return self.base[g] + ix * self.res[g, 1] + iy, inside
 
 
-CACHE_BYTES = 1 << 30
 BUILDS = 0  # indexes built (a count for the tests and benchmarks)
-_CACHE: dict = {}
+_CACHE = MEMO.space("planes.plane_index")  # kept between photon batches, under the bake's one budget
 
 
 def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
@@ -268,11 +268,7 @@ def plane_index(c, n, r, labels, reach=None, lattice=False) -> PlaneIndex:
     global BUILDS
     BUILDS += 1
     idx = PlaneIndex(c, n, r, labels, reach, FLAT_CELL if flat else None, flat_min)
-    _CACHE.pop(key, None)
-    while _CACHE and sum(v.nbytes for v in _CACHE.values()) + idx.nbytes > CACHE_BYTES:
-        _CACHE.pop(next(iter(_CACHE)))
-    _CACHE[key] = idx
-    return idx
+    return _CACHE.put(key, idx, idx.nbytes)
 
 
 F32_SCREEN = 2.0 ** -20  # the float32 screen's rounding bound, relative to the sizes involved

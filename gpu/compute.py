@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from ..detp_addon.cache_keys import arrays_key
+from ..detp_addon.memo import MEMO
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .grid import MAX_CELLS, UniformGrid, footprint, volume_cell_size
@@ -91,7 +92,7 @@ MARK_BITS = 32  # the walk's hit marks: listings a cell at most for them (grid_w
 RAY_BYTES = 16    # per ray: vec4 origin, vec4 direction (two buffers)
 PIECE_BYTES = 16
 BUDGET = 0.9      # of the SSBO limit: room for the float32 grid differing from the float64 plan
-GRID_CACHE_BYTES = 2 << 30  # host copies of page grids kept between photon batches
+_GRIDS = MEMO.space("gpu.compute.grids")  # host copies of page grids kept between photon batches
 
 
 def _disc_key(c, n, r, reach, clip, *params):
@@ -186,14 +187,11 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     2, 4) words: the normal cone, the listings' range) for these discs.
 
     A bake calls ``disc_flux`` once per photon batch with the same discs, so the grids are kept on the
-    context object (keyed by a hash of the disc data and the grid parameters; at most GRID_CACHE_BYTES).
+    process's one cache (``detp_addon.memo.MEMO``: keyed by a hash of the disc data and the grid parameters).
     """
     key = cache_key or _disc_key(prep.c, prep.n, prep.r, prep.reach, prep.clip, float(cells_per_disc),
                                  int(max_res), cell_size, int(max_cells))
-    cache = getattr(gc, "grid_cache", None)
-    if not isinstance(cache, dict):
-        cache = gc.grid_cache = {}
-    hit = cache.get(key)
+    hit = _GRIDS.get(key)
     if hit is not None:
         return hit
     # The grid is built in float64 from the shifted float32 discs (so the grid
@@ -215,14 +213,7 @@ def _grid_and_entries(gc, prep: Prepared, cells_per_disc, max_res, cell_size=Non
     cells[:, 1, 0] = grid.cell_start[:-1]
     cells[:, 1, 1] = grid.cell_start[1:]
     val = (grid, entries.view(np.uint32).reshape(-1, 2, 4), cells)
-    size = entries.nbytes + val[2].nbytes + grid.cell_start.nbytes
-    total = sum(v[1].nbytes + v[2].nbytes + v[0].cell_start.nbytes for v in cache.values())
-    while cache and total + size > GRID_CACHE_BYTES:
-        old = cache.pop(next(iter(cache)))  # the oldest first
-        total -= old[1].nbytes + old[2].nbytes + old[0].cell_start.nbytes
-    if size <= GRID_CACHE_BYTES:
-        cache[key] = val
-    return val
+    return _GRIDS.put(key, val, entries.nbytes + val[2].nbytes + grid.cell_start.nbytes + grid.cell_discs.nbytes)
 
 
 def _chords(prep):

@@ -1,0 +1,99 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The one cache of derived data a bake keeps between photon batches, under one byte budget.
+
+A bake calls its estimators once per batch with the same discs, so what they derive from the discs alone
+(the end-point gather's grids, the plane index, the compute walk's grid tables, a Dask worker's tracer and
+targets) is kept here, keyed by a digest of its inputs (``cache_keys``). Every user takes a ``Space`` (a
+name of its own within the keys) of the process-wide ``MEMO``; all spaces share one budget
+(``BakeSettings.cache_mb``, set by the bake that runs: ``MEMO.resize``), and the least recently used entry
+goes first, whichever space it is in. An entry larger than the whole budget is not kept (it is rebuilt,
+the bake still right). Thread-safe (a Dask worker's threads share it).
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+__all__ = ["Memo", "Space", "MEMO", "DEFAULT_BUDGET"]
+
+DEFAULT_BUDGET = 2 << 30  # bytes; BakeSettings.cache_mb's default
+
+
+class Memo:
+    def __init__(self, budget: int = DEFAULT_BUDGET):
+        self.budget = int(budget)
+        self._items: OrderedDict = OrderedDict()  # (space, key) -> (value, nbytes)
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.evictions = 0
+
+    def space(self, name: str) -> "Space":
+        return Space(self, name)
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def get(self, space, key):
+        with self._lock:
+            hit = self._items.get((space, key))
+            if hit is None:
+                return None
+            self._items.move_to_end((space, key))
+            return hit[0]
+
+    def put(self, space, key, value, nbytes: int):
+        """Keep ``value`` (``nbytes`` of memory) under ``key``, making room oldest first; returns ``value``."""
+        nbytes = int(nbytes)
+        with self._lock:
+            old = self._items.pop((space, key), None)
+            if old is not None:
+                self._bytes -= old[1]
+            if nbytes > self.budget:
+                return value
+            self._evict(self.budget - nbytes)
+            self._items[(space, key)] = (value, nbytes)
+            self._bytes += nbytes
+        return value
+
+    def _evict(self, room):
+        while self._items and self._bytes > room:
+            _, (_, b) = self._items.popitem(last=False)
+            self._bytes -= b
+            self.evictions += 1
+
+    def resize(self, budget: int):
+        with self._lock:
+            self.budget = int(budget)
+            self._evict(self.budget)
+
+    def clear(self, space: str | None = None):
+        with self._lock:
+            for k in [k for k in self._items if space is None or k[0] == space]:
+                self._bytes -= self._items.pop(k)[1]
+
+    def count(self, space: str | None = None) -> int:
+        with self._lock:
+            return sum(1 for k in self._items if space is None or k[0] == space)
+
+
+class Space:
+    """One user's keys in a Memo: ``get(key)``, ``put(key, value, nbytes)``, ``clear()``."""
+
+    def __init__(self, memo: Memo, name: str):
+        self.memo, self.name = memo, name
+
+    def get(self, key):
+        return self.memo.get(self.name, key)
+
+    def put(self, key, value, nbytes):
+        return self.memo.put(self.name, key, value, nbytes)
+
+    def clear(self):
+        self.memo.clear(self.name)
+
+    def __len__(self):
+        return self.memo.count(self.name)
+
+
+MEMO = Memo()

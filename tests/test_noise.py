@@ -209,3 +209,19 @@ def test_recentre_noise_of_a_known_linear_map():
     # The fit's own noise over 10,000 discs: the ratio of two chi-square sums, sd about 1.5%.
     assert f[moved][0] == pytest.approx(0.5, abs=0.05)
     assert np.all(recentre_noise(rc, E, np.zeros(M)) == 1.0)  # no difference measured: no factor
+
+
+def test_automatic_direct_samples_are_at_least_half_a_ray_per_photon_on_the_smallest_even_grid():
+    """The documented contract of 0 = automatic (docs/method.md), over photon counts 10^3..10^9 and disc
+    counts 1..2*10^6: K >= min(max(0.5 N / M, 16), 4096) (half a shadow ray per photon at least), K is the
+    square of an even side, and the next even side down would fall short (rounded up, not to nearest).
+    Exact integer arithmetic: no tolerance. E.g. 3e5 photons over 8,000 discs want 18.75: 36, not 16."""
+    assert samples_for(300_000, 0, 8_000) == 36
+    for N in np.unique(np.logspace(3, 9, 61).astype(np.int64)):
+        for M in (1, 7, 100, 1_000, 8_000, 8_153, 65_536, 1_310_720, 2_000_000):
+            k = samples_for(int(N), 0, int(M))
+            want = min(max(0.5 * N / M, 16), 4096)
+            g = int(round(np.sqrt(k)))
+            assert g * g == k and g % 2 == 0, (N, M, k)
+            assert k >= want - 1e-9, (N, M, k, want)
+            assert k == 16 or (g - 2) ** 2 < want, (N, M, k, want)  # the smallest even square that holds it

@@ -200,6 +200,84 @@ def test_photons_bounce_off_the_opaque_part_with_its_own_albedo():
     assert reflected / 5.0 == pytest.approx(0.25, rel=0.05)
 
 
+RED_GLASS = np.array([0.8, 0.2, 0.2])  # coloured transparency: mean 0.4, max 0.8
+
+
+def _square_solid_angle(a, h):
+    """Solid angle of a square of half side a seen from a point at height h over its centre (REFERENCE.md's
+    rectangle: 4 asin(a b / sqrt((a^2 + h^2)(b^2 + h^2))) with b = a)."""
+    return 4.0 * math.asin(a * a / (a * a + h * h))
+
+
+def test_coloured_glass_passes_mean_T_of_the_photons_and_reflects_the_rest_with_its_opaque_albedo():
+    """A red sheet, T = (0.8, 0.2, 0.2), of opaque-part albedo 0.5 (weighted albedo 0.5 (1 - mean T) = 0.3,
+    what the Blender side hands over), 1 m under a point light of 10 W a channel. Closed form: the sheet (a
+    100 m square) receives P_s = 10 Omega / 4 pi; a photon passes with t = mean(T) = 0.4, its power times
+    T / t, so the power past it is T P_s; one that stops (1 - t) meets the opaque part (albedo 0.5), so the
+    power reflected is 0.5 (1 - t) P_s = 1.47 W a channel. (t = max(T) = 0.8 with the same albedo over 1 - mean:
+    0.5 x 0.2 x 5 = 0.49 W.) Tolerance: 4 standard errors of a binomial count of N photons, sqrt((1 - p) / (N p))
+    relative, with p the photon's chance of the event (0.5% and 0.4% here)."""
+    N, P0, h, a = 200_000, 10.0, 1.0, 50.0
+    tris = _quad(1.0, a)
+    t_mean = RED_GLASS.mean()
+    scene = Scene(tris, np.full((2, 3), 0.5 * (1 - t_mean)), np.zeros((2, 3)),
+                  lights=[PointLight(np.array([0, 0, 1.0 + h]), np.full(3, P0))],
+                  transparency=np.tile(RED_GLASS, (2, 1)))
+    tracer = PhotonTracer(scene, max_bounces=1, seed=5, sampler="random")
+    segs = list(tracer.batches(N))
+    power = np.concatenate([s.power for s in segs])
+    bounce = np.concatenate([s.bounce for s in segs])
+    hit = np.concatenate([s.hit for s in segs])
+    d = np.concatenate([s.directions for s in segs])
+    share = _square_solid_angle(a, h) / (4 * math.pi)  # of the light's photons that meet the sheet
+    P_s = P0 * share
+    reflected = power[bounce == 1].sum(axis=0)
+    p_refl = share * (1 - t_mean) * 0.5
+    expect_refl = 0.5 * (1 - t_mean) * P_s
+    assert expect_refl == pytest.approx(1.47, abs=0.01)
+    np.testing.assert_allclose(reflected, expect_refl, rtol=4 * math.sqrt((1 - p_refl) / (N * p_refl)))
+    # Past the sheet (nothing below it: those segments leave the scene) the power is T P_s, channel by channel.
+    xy = d[:, :2] / np.maximum(-d[:, 2:], 1e-12)  # where a downward segment from the light meets z = 1
+    through = (bounce == 0) & (d[:, 2] < 0) & ~hit & (np.abs(xy) < a).all(axis=1)
+    p_pass = share * t_mean
+    np.testing.assert_allclose(power[through].sum(axis=0), RED_GLASS * P_s,
+                               rtol=4 * math.sqrt((1 - p_pass) / (N * p_pass)))
+
+
+def _red_glass_over_a_black_floor():
+    P, h = 100.0, 2.0
+    tris = np.concatenate([_quad(0.0, 3.0), _quad(1.0, 3.0)])
+    trans = np.zeros((4, 3))
+    trans[2:] = RED_GLASS
+    scene = Scene(tris, np.zeros((4, 3)), np.zeros((4, 3)), lights=[PointLight(np.array([0, 0, h]), np.full(3, P))],
+                  transparency=trans)
+    ds = _floor_discs(n=21)
+    rep = bake(scene, [ds], BakeSettings(photons=20_000, backend="CPU", quantity="IRRADIANCE", sampler="random",
+                                         direct="shadow_rays", clip=False, seed=3))
+    point = P / (4 * np.pi) * h / (h * h + (ds.centers[:, :2] ** 2).sum(axis=1)) ** 1.5
+    return rep.values[0] / point[:, None]
+
+
+def test_shadow_rays_pass_coloured_glass_with_the_mean_of_its_transparency():
+    """The floor under the red sheet of the test above, lit by shadow rays (one a disc, at its centre): each
+    ray passes with p = mean(T) = 0.4 (StochasticShadows), so E / E_point is 0 or 1 and its mean over the 441
+    discs is 0.4 +- 4 sqrt(0.4 x 0.6 / 441) = 0.4 +- 0.094 (a pass probability of max(T) reads 0.8)."""
+    frac = _red_glass_over_a_black_floor()
+    assert np.all((np.abs(frac) < 1e-9) | (np.abs(frac - 1) < 1e-6))
+    tau = RED_GLASS.mean()
+    assert abs(frac.mean() - tau) < 4 * np.sqrt(tau * (1 - tau) / len(frac))
+
+
+@pytest.mark.xfail(strict=True, reason="shadow rays pass coloured transparency as grey mean(T) (StochasticShadows "
+                   "returns visibility only); Cycles and this bake's photons give T per channel. docs/materials.md")
+def test_shadow_rays_under_coloured_glass_read_its_colour():
+    """Cycles attenuates a shadow ray by T channel by channel, and the photons carry T / t: under the red sheet
+    the red channel reads 0.8 E_point, green and blue 0.2 (the mean of each channel within 4 sigma as above)."""
+    frac = _red_glass_over_a_black_floor()
+    sd = 4 * np.sqrt(0.24 / len(frac))
+    np.testing.assert_allclose(frac.mean(axis=0), RED_GLASS, atol=sd)
+
+
 def test_textured_emission_reads_the_image_at_each_photon():
     """A 1 x 1 emitter at z = 1, radiance 10 on its left half (image) and 0 on the right: power and the
     light under each half follow the half that emits (polygon closed form)."""

@@ -504,6 +504,67 @@ def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
         assert np.abs(flat - cyc).max() > 0.1  # the old behaviour (one mean colour) does not
 
 
+def test_float_pixels_in_an_srgb_colour_space_are_already_linear():
+    """Blender holds a float image's pixels linear whatever its colour space says (a 16-bit PNG reloads as
+    float, colour space sRGB): they are read as stored, only byte pixels in sRGB are decoded. Linear 0.216
+    (sRGB 0.5) must read 0.216, not its decode 0.038. Exact: float32 pixels pass through unchanged."""
+    from detp_bake.operators.materials import to_linear_rgba
+
+    px = np.full((2, 2, 4), 0.216, np.float32)
+    px[..., 3] = 1.0
+    for space in ("sRGB", "sRGB EOTF", "Filmic sRGB"):
+        notes = set()
+        stored, srgb = to_linear_rgba(px, is_float=True, colorspace=space, alpha_mode="STRAIGHT", associated=True,
+                                      notes=notes, name="f")
+        assert srgb is False and stored.dtype == np.float32 and np.array_equal(stored, px), space
+        img = tx.Image("f", stored, "Linear", "REPEAT", None, srgb)
+        assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(0.216, rel=1e-6)
+    # The same bytes' worth as a byte image in sRGB is decoded at the lookup (0.5 -> 0.214).
+    stored, srgb = to_linear_rgba(np.full((2, 2, 4), 0.5, np.float32), is_float=False, colorspace="sRGB",
+                                  alpha_mode="STRAIGHT", associated=True, notes=set(), name="b")
+    assert srgb is True and stored.dtype == np.uint8
+
+
+@pytest.mark.usefixtures("registered")
+def test_a_16_bit_png_reloaded_by_blender_reads_its_linear_albedo_as_cycles_does(tmp_path):
+    """A float image of linear 0.216 saved as a 16-bit PNG and loaded again: Blender gives it colour space
+    sRGB, is_float True and pixels of 0.2153 (16-bit sRGB steps). The albedo read at every corner is those
+    pixels (1e-4: float32) and Cycles' own Color bake of the plane (2e-4, as the float cases above), not the
+    sRGB decode of them (0.038, 5.6x too dark)."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    src = bpy.data.images.new("Lin", 4, 4, alpha=True, float_buffer=True)
+    px = np.full((4, 4, 4), 0.216, np.float32)
+    px[..., 3] = 1.0
+    src.pixels.foreach_set(px.ravel())
+    path = str(tmp_path / "grey16.png")
+    st = bpy.context.scene.render.image_settings
+    st.file_format, st.color_depth, st.color_mode = "PNG", "16", "RGBA"
+    src.save_render(path, scene=bpy.context.scene)
+    img = bpy.data.images.load(path)
+    assert img.is_float and img.colorspace_settings.name == "sRGB"
+    stored = np.empty(64, np.float32)
+    img.pixels.foreach_get(stored)
+    assert abs(float(stored[0]) - 0.216) < 2e-3  # linear in memory
+
+    def build(n, links):
+        d = n.new("ShaderNodeBsdfDiffuse")
+        links.new(_tex(n, img).outputs["Color"], d.inputs["Color"])
+        return d.outputs[0]
+
+    plane = U.grid_plane(size=2.0, cuts=3)
+    plane.data.materials.clear()
+    plane.data.materials.append(_material("Png16", build))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0)
+    notes = set()
+    mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), SceneMaterials("FULL", notes))
+    np.testing.assert_allclose(mesh.corner_albedo, stored[0], atol=1e-4)
+    cyc = _cycles_color(U, bpy, plane)
+    np.testing.assert_allclose(cyc, stored[0], atol=2e-4)
+
+
 # -- Blender: light against Cycles ---------------------------------------------
 def _checker_image(name="Checker", nx=2, ny=2, px=20, red=(0.9, 0.1, 0.1), white=(0.8, 0.8, 0.8)):
     bpy, _ = _bpy()

@@ -281,6 +281,85 @@ def test_clipped_and_reaching_discs(synthetic):
     assert not fl[over].any()
 
 
+def _floor_with_a_turned_square_hole(centre, half_diag, size=1.0):
+    """A floor [-size, size]^2 at z = 0 facing +z with a hole: the square |x - cx| + |y - cy| <= half_diag
+    (turned 45 degrees, so its borders are oblique to the axes and its corners reflex corners of the floor).
+    Four convex pentagons between the hole and the outer square, fanned into triangles and cut once more
+    (interior edges join: one flat patch). Returns (triangles, the hole's corners in order)."""
+    cx, cy = centre
+    k = half_diag
+    hole = np.array([[cx + k, cy], [cx, cy + k], [cx - k, cy], [cx, cy - k]])
+    outer = {0: [[size, cy], [size, size], [cx, size]], 1: [[cx, size], [-size, size], [-size, cy]],
+             2: [[-size, cy], [-size, -size], [cx, -size]], 3: [[cx, -size], [size, -size], [size, cy]]}
+    tris = []
+    for q in range(4):
+        poly = np.array([hole[q]] + outer[q] + [hole[(q + 1) % 4]])
+        mid = poly.mean(axis=0)
+        for i in range(len(poly)):
+            a, b = poly[i], poly[(i + 1) % len(poly)]
+            tris.append([[*a, 0.0], [*b, 0.0], [*mid, 0.0]])
+    tris = np.array(tris)
+    up = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])[:, 2] > 0
+    tris[~up] = tris[~up][:, ::-1]
+    return tris, hole
+
+
+def _dist_to_polygon_region(p, poly):
+    """Distance in the plane from points p (N, 2) to the filled convex polygon poly (K, 2) (0 inside)."""
+    d = np.full(len(p), np.inf)
+    inside = np.ones(len(p), bool)
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        ab = b - a
+        s = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.minimum(d, np.linalg.norm(a + s[:, None] * ab - p, axis=1))
+        inside &= (ab[0] * (p[:, 1] - a[1]) - ab[1] * (p[:, 0] - a[0])) >= 0  # counter-clockwise: left of each
+    return np.where(inside, 0.0, d)
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0), (0.0131, -0.0217), (-0.047, 0.0311)])
+def test_discs_beside_the_reflex_corners_of_an_oblique_hole_are_flush_exactly_when_clear_of_it(centre):
+    """A floor with a 45-degree-turned square hole and 3,000 discs of radius 0.12-0.15 m beside its corners
+    (each of the hole's borders ends at a reflex corner of the floor, oblique to the classifier's cells): a
+    disc is flush exactly when it stays clear of the hole and of the outer border, the brute-force geometric
+    truth in the plane (the classifier's margin is r 1e-4 plus tolerances: discs within 1e-3 r of the hole's
+    border either way are left out). Then the gather loses nothing against brute force on segments through
+    the hole and onto the floor (1e-9 of the largest flux: summation order only). Three hole positions, so the
+    grid lines fall differently (searching +-1 cells instead of +-2 marked discs overlapping the hole flush)."""
+    rng = np.random.default_rng(abs(int(10_000 * centre[0])) + 5)
+    tris, hole = _floor_with_a_turned_square_hole(centre, 0.4)
+    scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)))
+    tracer = EmbreeTracer(scene)
+    M = 3000
+    corner = hole[rng.integers(0, 4, M)]
+    c2 = corner + rng.uniform(-0.3, 0.3, (M, 2))
+    d_hole = _dist_to_polygon_region(c2, hole)
+    keep = d_hole > 0  # centres on the floor (a centre over the hole is never flush: its probe misses)
+    c2, d_hole = c2[keep], d_hole[keep]
+    M = len(c2)
+    c = np.column_stack([c2, np.zeros(M)])
+    n = np.tile([0, 0, 1.0], (M, 1))
+    r = rng.uniform(0.12, 0.15, M)
+    flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect)
+    d_out = _dist_to_rect_edge(c2, (-1, -1), (1, 1))
+    clear = np.minimum(d_hole, d_out)
+    overlaps = clear < r
+    assert overlaps.sum() > 500 and (clear > r * (1 + 1e-3)).sum() > 300
+    assert not flush[overlaps].any(), f"{int(flush[overlaps].sum())} discs over the hole marked flush"
+    assert flush[clear > r * (1 + 1e-3)].all()
+    # The flux: segments from above, some through the hole (the part of a disc over it is crossed mid-segment).
+    N = 6000
+    o = np.column_stack([np.asarray(centre) + rng.uniform(-0.8, 0.8, (N, 2)), rng.uniform(0.2, 1.0, N)])
+    d = unit(np.column_stack([rng.normal(scale=0.5, size=(N, 2)), -np.ones(N)]))
+    t, prim = tracer.intersect(o, d)
+    L = np.where(prim >= 0, t, 5.0)
+    P = rng.random((N, 1))
+    ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
+    got = disc_flux(o, d, L, P, c, n, r, backend="cpu", flush=flush)
+    assert (ref[overlaps & ~flush, 0] > 0).sum() > 100  # the discs over the hole really are crossed
+    assert_same(got, ref)
+
+
 def test_bad_flush_argument_is_a_clear_error():
     from detp_bake.detp_addon.estimate import EstimatorError
 

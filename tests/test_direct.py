@@ -11,6 +11,7 @@ import pytest
 
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.direct import shadow_ray_lights
+from detp_bake.detp_addon.discs import MeshArrays
 from detp_bake.detp_addon.emission import build_emitters, scene_bounds
 from detp_bake.detp_addon.scene import AreaLight, PointLight, Scene, SpotLight, SunLight
 
@@ -110,6 +111,69 @@ def test_contact_line_vertex_sees_the_light_from_its_own_side():
     assert np.allclose(v[on_line], truth[on_line], rtol=1e-9)
     assert np.allclose(v[lit_side], truth[lit_side], rtol=1e-9)
     assert np.all(v[c[:, 0] > 1e-9] == 0)  # behind the wall
+
+
+def _grid_mesh(name, o, u, v, nu, nv):
+    """A quad o + [0,1]u + [0,1]v cut into nu x nv cells, facing u x v, black: (triangles, MeshArrays)."""
+    o, u, v = (np.asarray(x, float) for x in (o, u, v))
+    a, b = np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1)
+    P = (o + a[:, None, None] * u + b[None, :, None] * v).reshape(-1, 3)
+    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    nrm = np.cross(u, v)
+    nrm /= np.linalg.norm(nrm)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    mesh = MeshArrays(name, P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile(nrm, (quads.size, 1)), np.zeros((len(quads), 3)))
+    return P[tris], mesh
+
+
+@pytest.mark.parametrize("mirror", [1.0, -1.0])
+def test_contact_lines_where_the_floor_ends_at_the_wall_take_the_light_of_their_own_side(mirror):
+    """A floor that ends at the foot of a wall (x = 0; the floor on the x < 0 side, or mirrored to x > 0), so
+    the step into each point's own faces is used at both meshes' contact-line vertices, in both directions:
+    the floor's edge vertices step away from the wall (their faces lie on the floor's side), the wall's foot
+    vertices step up (their faces lie above the floor). Three point lights: A above the floor, lighting both;
+    B behind the wall, whose light the wall takes from the whole floor; C under the floor in front of the wall,
+    whose light the floor takes from the wall but past the floor's side borders (|y| > 1). The limit from each
+    point's own side: A (and C past those borders) on every vertex of both meshes (closed form, 1e-9: one ray
+    each, black surfaces). Without the step, an origin on
+    the other surface sees B (floor edge) or C (wall foot) through it; stepped the wrong way, the floor edge
+    loses A and sees B, the wall foot sees C. No two lights are mirror images across the wall's or the
+    floor's plane (a point on the line would read the same from either). (The wall's foot vertices at the floor's corners, y = +-1, are
+    left out: there the floor's own border passes through them.)"""
+    m = np.array([mirror, 1.0, 1.0])
+    sw = (lambda a, b: (a, b)) if mirror > 0 else (lambda a, b: (b, a))  # keep the faces' sides when mirrored
+    ftris, floor = _grid_mesh("floor", m * [-1, -1, 0], *sw(m * [1, 0, 0], [0, 2, 0]), *sw(10, 20))
+    wtris, wall = _grid_mesh("wall", [0, -1.2, 0], *sw([0, 0, 1.0], [0, 2.4, 0]), *sw(10, 12))
+    assert np.allclose(floor.corner_normals[0], [0, 0, 1]) and np.allclose(wall.corner_normals[0], -m * [1, 0, 0])
+    tris = np.concatenate([ftris, wtris])
+    T = len(tris)
+    lights = {k: m * p for k, p in (("A", [-0.5, 0.1, 1.0]), ("B", [0.7, -0.3, 1.2]), ("C", [-0.6, -0.2, -0.8]))}
+    I = 30.0
+    scene = Scene(tris, np.zeros((T, 3)), np.zeros((T, 3)),
+                  lights=[PointLight(np.asarray(p, float), np.full(3, I)) for p in lights.values()])
+    rep = bake(scene, [floor, wall], _settings())
+    for k, (ds, nrm) in enumerate(((rep.discs[0], [0, 0, 1.0]), (rep.discs[1], -m * [1, 0, 0]))):
+        c = ds.centers
+        w = lights["A"] - c
+        d = np.linalg.norm(w, axis=1)
+        truth = I / (4 * np.pi) * np.maximum(w @ nrm, 0) / d ** 3 / np.pi
+        if k == 1:  # C lights the part of the wall past the floor's side border (|y| > 1) that the floor leaves
+            sC = c[:, 2] / (c[:, 2] - lights["C"][2])  # where the ray to C meets z = 0
+            y0 = c[:, 1] + (lights["C"][1] - c[:, 1]) * sC
+            wc = lights["C"] - c
+            dc = np.linalg.norm(wc, axis=1)
+            truth = truth + (np.abs(y0) > 1) * I / (4 * np.pi) * np.maximum(wc @ nrm, 0) / dc ** 3 / np.pi
+        v = rep.values[k][:, 0]
+        ok = np.ones(len(c), bool) if k == 0 else ~((np.abs(c[:, 2]) < 1e-9) & (np.abs(np.abs(c[:, 1]) - 1) < 1e-9))
+        line = (np.abs(c[:, 0]) < 1e-9) if k == 0 else ((np.abs(c[:, 2]) < 1e-9) & (np.abs(c[:, 1]) < 1))
+        assert (line & ok).sum() == (21 if k == 0 else 9)
+        np.testing.assert_allclose(v[line & ok], truth[line & ok], rtol=1e-9, atol=0,
+                                   err_msg="floor edge" if k == 0 else "wall foot")
+        np.testing.assert_allclose(v[ok], truth[ok], rtol=1e-9, atol=0)
 
 
 def test_lights_without_a_point_closed_form_stay_with_the_photons():

@@ -365,3 +365,66 @@ def test_recentre_reaches_the_second_ring():
     np.testing.assert_allclose(got, field(c), rtol=1e-9)
     one_ring = recentre(field(c + off), c, np.tile(UP, (3, 1)), off, pairs, rings=1)
     np.testing.assert_array_equal(one_ring, field(c + off))  # B alone cannot give a gradient: unchanged
+
+
+def _wall_at(phi_deg, D):
+    """A vertical wall (20 m wide) whose in-plane normal is at phi degrees from +x, D from the origin."""
+    ph = math.radians(phi_deg)
+    u = np.array([math.cos(ph), math.sin(ph), 0.0])
+    a = np.array([-u[1], u[0], 0.0])
+    return (D * u - 10 * a + [0, 0, -1], 20 * a, (0, 0, 2)), np.array([*u, D])
+
+
+# Walls (phi degrees, D in r) around a disc at the origin. The first two of each case meet at a small angle
+# inside the disc, so the second shows only as a sliver past their meeting point that the fan of 16 probes
+# (22.5 degrees apart) passes between: only the probes towards the region's corners find it.
+SLIVERS = [
+    [(0.0, 0.3), (10.0, 0.3 * math.cos(math.radians(10)) + 0.6 * math.sin(math.radians(10)))],
+    [(37.0, 0.25), (49.0, 0.25 * math.cos(math.radians(12)) + 0.55 * math.sin(math.radians(12)))],
+    [(0.0, 0.3), (10.0, 0.3 * math.cos(math.radians(10)) + 0.6 * math.sin(math.radians(10))), (200.0, 0.45)],
+    [(-20.0, 0.35), (-32.0, 0.35 * math.cos(math.radians(12)) - 0.5 * math.sin(math.radians(12))), (100.0, 0.5)],
+]
+
+
+@pytest.mark.parametrize("case", range(len(SLIVERS)))
+def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(case):
+    """A disc (r = R) among 2 or 3 plane walls, one of them seen only past another (SLIVERS): the chords
+    written are the walls' own (u, D) (1e-5 r: float32 hits), the radius is kept, a point of the disc is
+    counted (the estimator's predicate with those chords) exactly when it is visible from the centre (traced:
+    points within 2e-3 r of a wall are left out), and the area and centroid offset (region_moments, used for
+    E = flux / area and by recentre) are the visible region's, by a midpoint quadrature on a 600 x 600 grid
+    over the disc (a curved boundary's lattice error, about (600)^(2/3) cells of (2 r / 600)^2: 1e-3 r^2 on
+    the area, 1e-3 r on the centroid)."""
+    from detp_bake.detp_addon.predicate import crossing_mask
+
+    quads, truth = zip(*(_wall_at(p, D * R) for p, D in SLIVERS[case]))
+    truth = np.array(truth)
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals)
+    got = active(clip[0])
+    assert len(got) == len(truth)
+    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * R)
+    assert radii[0] == R
+
+    def counted(p):
+        return crossing_mask(p + [0, 0, 1.0], np.array([0, 0, -1.0]), 2.0, np.zeros(3), UP, R, clip=clip[0][None])
+
+    rng = np.random.default_rng(case)
+    p = np.column_stack([rng.uniform(-R, R, (20000, 2)), np.zeros(20000)])
+    p = p[(np.abs(p @ truth[:, :3].T - truth[:, 3]).min(axis=1) > 2e-3 * R)
+          & (np.abs(np.linalg.norm(p, axis=1) - R) > 1e-4 * R)]
+    L = np.linalg.norm(p, axis=1)
+    t, prim = hit(np.zeros_like(p), p / L[:, None])
+    visible = (L <= R) & ((prim < 0) | (t >= L))
+    sliver = (L <= R) & (p @ truth[0, :3] <= truth[0, 3]) & (p @ truth[1, :3] > truth[1, 3])
+    assert sliver.sum() > 20  # the second wall's sliver is in the sample
+    assert np.array_equal(counted(p), visible), int((counted(p) != visible).sum())
+    h = 2 * R / 600
+    g = (np.arange(600) + 0.5) * h - R
+    GX, GY = np.meshgrid(g, g, indexing="ij")
+    q = np.column_stack([GX.ravel(), GY.ravel(), np.zeros(GX.size)])
+    inside = (np.linalg.norm(q, axis=1) <= R) & np.all(q @ truth[:, :3].T <= truth[:, 3], axis=1)
+    assert abs(inside.sum() * h * h - area[0]) < 1e-3 * R * R
+    off = centroid_offsets(clip, radii, UP[None])[0]
+    np.testing.assert_allclose(off, q[inside].mean(axis=0), atol=1e-3 * R)
+    assert np.linalg.norm(off) > 0.05 * R  # far enough off the centre for a sign to show

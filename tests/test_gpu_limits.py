@@ -339,3 +339,41 @@ def test_another_gl_context_made_current_does_not_take_the_backends_calls(gc, mo
     finally:
         other.ctx.release()
     check(gpu_estimate.disc_flux(*args, end_tolerance=1e-4, mode=mode, context=gc), *args)
+
+
+def test_paged_compute_flux_equals_the_unpaged_flux_disc_by_disc(gc):
+    """Values, not counts: 2,000 overlapping discs (r 0.05-0.12 in a unit cube, so every piece of every ray
+    crosses some) and 3,001 rays (a count no page size divides). Pieces in dispatches of 24 (3 groups of 8):
+    the same grid and pairs, and the fixed-point sums are order-free integers, so the flux is the unpaged one
+    bit for bit. Discs in pages and rays in chunks (a 4 KiB storage-buffer limit): other grids, so each
+    disc may differ by the fixed-point quantum pmax 2^-30 per crossing, plus the pairs whose float32 rim
+    decision is ambiguous (check's band, loose - tight); any page, chunk or dispatch left out loses whole
+    crossings (P of at least 1e-3 here), far above that."""
+    from test_gpu_estimate import flux_bounds
+
+    rng = np.random.default_rng(3)
+    args = random_volume(rng, 2000, 3001, rmin=0.05, rmax=0.12)
+    args = args[:3] + (0.001 + args[3],) + args[4:]
+    T0, T1, T2 = {}, {}, {}
+    whole = gpu_disc_flux(*args, mode="compute", timings=T0)
+    assert T0["disc_pages"] == 1 and T0["ray_chunks"] == 1 and T0["dispatches"] == 1
+    check(whole, *args)
+    pieces = gpu_disc_flux(*args, mode="compute", limits={"max_work_groups": 3, "max_local_size": 8}, timings=T1)
+    np.testing.assert_array_equal(pieces, whole)
+    assert T1["pieces"] == T0["pieces"] and T1["pieces"] % 24 and T1["dispatches"] == -(-T1["pieces"] // 24)
+    paged = gpu_disc_flux(*args, mode="compute", limits={"max_ssbo_bytes": 4 << 10}, timings=T2)
+    assert T2["disc_pages"] > 1 and T2["ray_chunks"] > T2["disc_pages"]
+    tight, loose, _ = flux_bounds(*args)
+    counts = estimate_counts(args)
+    quantum = float(args[3].max()) * 2.0 ** -30 * (counts + 1)
+    bad = np.abs(paged - whole) > (loose - tight) + quantum[:, None]
+    assert not bad.any(), f"{int(bad.any(axis=1).sum())} discs differ; worst {np.abs(paged - whole).max()}"
+    assert (whole[:, 0] > 0).mean() > 0.95
+
+
+def estimate_counts(args):
+    """Crossings per disc (brute force, power 1)."""
+    from detp_bake.detp_addon import estimate
+
+    o, d, L, P, c, n, r = args
+    return estimate.disc_flux(o, d, L, np.ones((len(o), 1)), c, n, r, backend="brute")[:, 0]

@@ -286,3 +286,44 @@ def test_a_rotated_face_of_float32_vertices_is_flat_after_the_bake_labels_it():
     assert out.plane is not None and (out.plane == 0).all()
     m = np.arange(len(c))
     assert is_flat(m, out.normals, min_size=2) and not is_flat(m, n, min_size=2)
+
+
+@pytest.mark.parametrize("gap", [3e-5, 0.02])
+def test_parallel_planes_close_together_sum_as_brute_force_grouped_apart_or_merged(gap):
+    """Two flat grids of 300 discs (normals +z bit for bit, so the lattice gather takes them; r 0.05-0.1), at
+    z = 0 and z = gap: a mat on a floor (3e-5 of the discs' size: 10 OFFSET_Q apart, and thin enough that one
+    group of both would be kept) and a shelf 2 cm up. By values: the flux of every disc equals brute force
+    (1e-9 of the largest: summation order) with the labels plane_groups gives (two groups, one per plane) and
+    with both planes forced into one group (the plane, delta and grazing bound are fitted to the members, so
+    a merge costs candidates, never crossings); the crossings are real (most discs of both planes are crossed,
+    some segments end between the planes)."""
+    rng = np.random.default_rng(31)
+    M = 300
+    c = np.concatenate([np.column_stack([rng.uniform(-1, 1, (M, 2)), np.full(M, z)]) for z in (0.0, gap)])
+    n = np.tile([0.0, 0.0, 1.0], (2 * M, 1))
+    r = rng.uniform(0.05, 0.1, 2 * M)
+    o, d, L, P = adversarial_segments(rng, c, n, r, k=400)
+    # Segments from above that end between the two planes (on the mat's underside, say) and just past them.
+    k = 600
+    tgt = np.column_stack([rng.uniform(-1, 1, (k, 2)), np.full(k, 0.5 * gap)])
+    dd = unit(np.column_stack([rng.normal(scale=0.4, size=(k, 2)), -np.ones(k)]))
+    o = np.concatenate([o, tgt - 0.5 * dd])
+    d = np.concatenate([d, dd])
+    L = np.concatenate([L, np.full(k, 0.5)])
+    P = np.concatenate([P, rng.random((k, 2))])
+    lab = PL.plane_groups(c, n, r)
+    assert lab.min() >= 0 and len(np.unique(lab[:M])) == 1 and len(np.unique(lab[M:])) == 1 and lab[0] != lab[M]
+    ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
+    assert (ref[:M, 0] > 0).mean() > 0.9 and (ref[M:, 0] > 0).mean() > 0.9
+    merged = np.zeros(2 * M, int)
+    for labels in (lab, merged):
+        PL._CACHE.clear()
+        assert_same(PL.plane_gather(o, d, L, P, c, n, r, 1e-4, labels=labels), ref)
+        assert_same(disc_flux(o, d, L, P, c, n, r, plane=labels), ref)
+    # The segments that end between the planes cross the upper plane's discs only (at 2 cm; at 3e-5 the lower
+    # plane lies within the predicate's end tolerance, 1e-4 L = 5e-5, of their end, so it counts them too).
+    between = np.arange(len(o)) >= len(o) - k
+    lo = disc_flux(o[between], d[between], L[between], P[between], c, n, r, backend="brute")
+    assert lo[M:, 0].sum() > 0
+    if gap > 1e-3:
+        assert lo[:M, 0].sum() == 0

@@ -317,15 +317,18 @@ def _dist_to_polygon_region(p, poly):
     return np.where(inside, 0.0, d)
 
 
-@pytest.mark.parametrize("centre", [(0.0, 0.0), (0.0131, -0.0217), (-0.047, 0.0311)])
-def test_discs_beside_the_reflex_corners_of_an_oblique_hole_are_flush_exactly_when_clear_of_it(centre):
+@pytest.mark.parametrize("centre,r_lo", [((0.0, 0.0), 0.12), ((0.0131, -0.0217), 0.12), ((-0.047, 0.0311), 0.12),
+                                         ((0.0131, -0.0217), 0.03)])
+def test_discs_beside_the_reflex_corners_of_an_oblique_hole_are_flush_exactly_when_clear_of_it(centre, r_lo):
     """A floor with a 45-degree-turned square hole and 3,000 discs of radius 0.12-0.15 m beside its corners
     (each of the hole's borders ends at a reflex corner of the floor, oblique to the classifier's cells): a
     disc is flush exactly when it stays clear of the hole and of the outer border, the brute-force geometric
     truth in the plane (the classifier's margin is r 1e-4 plus tolerances: discs within 1e-3 r of the hole's
     border either way are left out). Then the gather loses nothing against brute force on segments through
     the hole and onto the floor (1e-9 of the largest flux: summation order only). Three hole positions, so the
-    grid lines fall differently (searching +-1 cells instead of +-2 marked discs overlapping the hole flush)."""
+    grid lines fall differently (searching +-1 cells instead of +-2 marked discs overlapping the hole flush),
+    and once with radii from 0.03 m (the cells are the largest disc's reach: a cell sized by the smallest
+    disc's misses the large ones' edges)."""
     rng = np.random.default_rng(abs(int(10_000 * centre[0])) + 5)
     tris, hole = _floor_with_a_turned_square_hole(centre, 0.4)
     scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)))
@@ -339,7 +342,7 @@ def test_discs_beside_the_reflex_corners_of_an_oblique_hole_are_flush_exactly_wh
     M = len(c2)
     c = np.column_stack([c2, np.zeros(M)])
     n = np.tile([0, 0, 1.0], (M, 1))
-    r = rng.uniform(0.12, 0.15, M)
+    r = rng.uniform(r_lo, 0.15, M)
     flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect)
     d_out = _dist_to_rect_edge(c2, (-1, -1), (1, 1))
     clear = np.minimum(d_hole, d_out)

@@ -383,6 +383,9 @@ SLIVERS = [
     [(37.0, 0.25), (49.0, 0.25 * math.cos(math.radians(12)) + 0.55 * math.sin(math.radians(12)))],
     [(0.0, 0.3), (10.0, 0.3 * math.cos(math.radians(10)) + 0.6 * math.sin(math.radians(10))), (200.0, 0.45)],
     [(-20.0, 0.35), (-32.0, 0.35 * math.cos(math.radians(12)) - 0.5 * math.sin(math.radians(12))), (100.0, 0.5)],
+    # The first wall close to the centre: the corner probes' start (half way to the centroid, which lies well
+    # to the other side) must stay inside the region.
+    [(0.0, 0.05), (10.0, 0.05 * math.cos(math.radians(10)) + 0.6 * math.sin(math.radians(10)))],
 ]
 
 

@@ -200,6 +200,84 @@ def test_photons_bounce_off_the_opaque_part_with_its_own_albedo():
     assert reflected / 5.0 == pytest.approx(0.25, rel=0.05)
 
 
+RED_GLASS = np.array([0.8, 0.2, 0.2])  # coloured transparency: mean 0.4, max 0.8
+
+
+def _square_solid_angle(a, h):
+    """Solid angle of a square of half side a seen from a point at height h over its centre (REFERENCE.md's
+    rectangle: 4 asin(a b / sqrt((a^2 + h^2)(b^2 + h^2))) with b = a)."""
+    return 4.0 * math.asin(a * a / (a * a + h * h))
+
+
+def test_coloured_glass_passes_mean_T_of_the_photons_and_reflects_the_rest_with_its_opaque_albedo():
+    """A red sheet, T = (0.8, 0.2, 0.2), of opaque-part albedo 0.5 (weighted albedo 0.5 (1 - mean T) = 0.3,
+    what the Blender side hands over), 1 m under a point light of 10 W a channel. Closed form: the sheet (a
+    100 m square) receives P_s = 10 Omega / 4 pi; a photon passes with t = mean(T) = 0.4, its power times
+    T / t, so the power past it is T P_s; one that stops (1 - t) meets the opaque part (albedo 0.5), so the
+    power reflected is 0.5 (1 - t) P_s = 1.47 W a channel. (t = max(T) = 0.8 with the same albedo over 1 - mean:
+    0.5 x 0.2 x 5 = 0.49 W.) Tolerance: 4 standard errors of a binomial count of N photons, sqrt((1 - p) / (N p))
+    relative, with p the photon's chance of the event (0.5% and 0.4% here)."""
+    N, P0, h, a = 200_000, 10.0, 1.0, 50.0
+    tris = _quad(1.0, a)
+    t_mean = RED_GLASS.mean()
+    scene = Scene(tris, np.full((2, 3), 0.5 * (1 - t_mean)), np.zeros((2, 3)),
+                  lights=[PointLight(np.array([0, 0, 1.0 + h]), np.full(3, P0))],
+                  transparency=np.tile(RED_GLASS, (2, 1)))
+    tracer = PhotonTracer(scene, max_bounces=1, seed=5, sampler="random")
+    segs = list(tracer.batches(N))
+    power = np.concatenate([s.power for s in segs])
+    bounce = np.concatenate([s.bounce for s in segs])
+    hit = np.concatenate([s.hit for s in segs])
+    d = np.concatenate([s.directions for s in segs])
+    share = _square_solid_angle(a, h) / (4 * math.pi)  # of the light's photons that meet the sheet
+    P_s = P0 * share
+    reflected = power[bounce == 1].sum(axis=0)
+    p_refl = share * (1 - t_mean) * 0.5
+    expect_refl = 0.5 * (1 - t_mean) * P_s
+    assert expect_refl == pytest.approx(1.47, abs=0.01)
+    np.testing.assert_allclose(reflected, expect_refl, rtol=4 * math.sqrt((1 - p_refl) / (N * p_refl)))
+    # Past the sheet (nothing below it: those segments leave the scene) the power is T P_s, channel by channel.
+    xy = d[:, :2] / np.maximum(-d[:, 2:], 1e-12)  # where a downward segment from the light meets z = 1
+    through = (bounce == 0) & (d[:, 2] < 0) & ~hit & (np.abs(xy) < a).all(axis=1)
+    p_pass = share * t_mean
+    np.testing.assert_allclose(power[through].sum(axis=0), RED_GLASS * P_s,
+                               rtol=4 * math.sqrt((1 - p_pass) / (N * p_pass)))
+
+
+def _red_glass_over_a_black_floor():
+    P, h = 100.0, 2.0
+    tris = np.concatenate([_quad(0.0, 3.0), _quad(1.0, 3.0)])
+    trans = np.zeros((4, 3))
+    trans[2:] = RED_GLASS
+    scene = Scene(tris, np.zeros((4, 3)), np.zeros((4, 3)), lights=[PointLight(np.array([0, 0, h]), np.full(3, P))],
+                  transparency=trans)
+    ds = _floor_discs(n=21)
+    rep = bake(scene, [ds], BakeSettings(photons=20_000, backend="CPU", quantity="IRRADIANCE", sampler="random",
+                                         direct="shadow_rays", clip=False, seed=3))
+    point = P / (4 * np.pi) * h / (h * h + (ds.centers[:, :2] ** 2).sum(axis=1)) ** 1.5
+    return rep.values[0] / point[:, None]
+
+
+def test_shadow_rays_pass_coloured_glass_with_the_mean_of_its_transparency():
+    """The floor under the red sheet of the test above, lit by shadow rays (one a disc, at its centre): each
+    ray passes with p = mean(T) = 0.4 (StochasticShadows), so E / E_point is 0 or 1 and its mean over the 441
+    discs is 0.4 +- 4 sqrt(0.4 x 0.6 / 441) = 0.4 +- 0.094 (a pass probability of max(T) reads 0.8)."""
+    frac = _red_glass_over_a_black_floor()
+    assert np.all((np.abs(frac) < 1e-9) | (np.abs(frac - 1) < 1e-6))
+    tau = RED_GLASS.mean()
+    assert abs(frac.mean() - tau) < 4 * np.sqrt(tau * (1 - tau) / len(frac))
+
+
+@pytest.mark.xfail(strict=True, reason="shadow rays pass coloured transparency as grey mean(T) (StochasticShadows "
+                   "returns visibility only); Cycles and this bake's photons give T per channel. docs/materials.md")
+def test_shadow_rays_under_coloured_glass_read_its_colour():
+    """Cycles attenuates a shadow ray by T channel by channel, and the photons carry T / t: under the red sheet
+    the red channel reads 0.8 E_point, green and blue 0.2 (the mean of each channel within 4 sigma as above)."""
+    frac = _red_glass_over_a_black_floor()
+    sd = 4 * np.sqrt(0.24 / len(frac))
+    np.testing.assert_allclose(frac.mean(axis=0), RED_GLASS, atol=sd)
+
+
 def test_textured_emission_reads_the_image_at_each_photon():
     """A 1 x 1 emitter at z = 1, radiance 10 on its left half (image) and 0 on the right: power and the
     light under each half follow the half that emits (polygon closed form)."""
@@ -424,6 +502,67 @@ def test_albedo_at_each_vertex_is_cycles_diffuse_color(case):
         assert bpy.ops.detp.bake() == {"FINISHED"}
         flat = U.point_values(plane, "DETP_Lighting")
         assert np.abs(flat - cyc).max() > 0.1  # the old behaviour (one mean colour) does not
+
+
+def test_float_pixels_in_an_srgb_colour_space_are_already_linear():
+    """Blender holds a float image's pixels linear whatever its colour space says (a 16-bit PNG reloads as
+    float, colour space sRGB): they are read as stored, only byte pixels in sRGB are decoded. Linear 0.216
+    (sRGB 0.5) must read 0.216, not its decode 0.038. Exact: float32 pixels pass through unchanged."""
+    from detp_bake.operators.materials import to_linear_rgba
+
+    px = np.full((2, 2, 4), 0.216, np.float32)
+    px[..., 3] = 1.0
+    for space in ("sRGB", "sRGB EOTF", "Filmic sRGB"):
+        notes = set()
+        stored, srgb = to_linear_rgba(px, is_float=True, colorspace=space, alpha_mode="STRAIGHT", associated=True,
+                                      notes=notes, name="f")
+        assert srgb is False and stored.dtype == np.float32 and np.array_equal(stored, px), space
+        img = tx.Image("f", stored, "Linear", "REPEAT", None, srgb)
+        assert tx.sample(img, [[0.5, 0.5]])[0, 0] == pytest.approx(0.216, rel=1e-6)
+    # The same bytes' worth as a byte image in sRGB is decoded at the lookup (0.5 -> 0.214).
+    stored, srgb = to_linear_rgba(np.full((2, 2, 4), 0.5, np.float32), is_float=False, colorspace="sRGB",
+                                  alpha_mode="STRAIGHT", associated=True, notes=set(), name="b")
+    assert srgb is True and stored.dtype == np.uint8
+
+
+@pytest.mark.usefixtures("registered")
+def test_a_16_bit_png_reloaded_by_blender_reads_its_linear_albedo_as_cycles_does(tmp_path):
+    """A float image of linear 0.216 saved as a 16-bit PNG and loaded again: Blender gives it colour space
+    sRGB, is_float True and pixels of 0.2153 (16-bit sRGB steps). The albedo read at every corner is those
+    pixels (1e-4: float32) and Cycles' own Color bake of the plane (2e-4, as the float cases above), not the
+    sRGB decode of them (0.038, 5.6x too dark)."""
+    bpy, U = _bpy()
+    from detp_bake.operators.extract import SceneMaterials, extract_bake_mesh
+
+    U.reset()
+    src = bpy.data.images.new("Lin", 4, 4, alpha=True, float_buffer=True)
+    px = np.full((4, 4, 4), 0.216, np.float32)
+    px[..., 3] = 1.0
+    src.pixels.foreach_set(px.ravel())
+    path = str(tmp_path / "grey16.png")
+    st = bpy.context.scene.render.image_settings
+    st.file_format, st.color_depth, st.color_mode = "PNG", "16", "RGBA"
+    src.save_render(path, scene=bpy.context.scene)
+    img = bpy.data.images.load(path)
+    assert img.is_float and img.colorspace_settings.name == "sRGB"
+    stored = np.empty(64, np.float32)
+    img.pixels.foreach_get(stored)
+    assert abs(float(stored[0]) - 0.216) < 2e-3  # linear in memory
+
+    def build(n, links):
+        d = n.new("ShaderNodeBsdfDiffuse")
+        links.new(_tex(n, img).outputs["Color"], d.inputs["Color"])
+        return d.outputs[0]
+
+    plane = U.grid_plane(size=2.0, cuts=3)
+    plane.data.materials.clear()
+    plane.data.materials.append(_material("Png16", build))
+    U.set_uvs(plane, lambda co, fc: (co[:, :2] + 1.0) / 2.0)
+    notes = set()
+    mesh = extract_bake_mesh(plane, bpy.context.evaluated_depsgraph_get(), SceneMaterials("FULL", notes))
+    np.testing.assert_allclose(mesh.corner_albedo, stored[0], atol=1e-4)
+    cyc = _cycles_color(U, bpy, plane)
+    np.testing.assert_allclose(cyc, stored[0], atol=2e-4)
 
 
 # -- Blender: light against Cycles ---------------------------------------------

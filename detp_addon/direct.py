@@ -128,8 +128,10 @@ def _origins(x, n, side, eps):
     return o
 
 
-def _visible_from(tracer, o, y_or_dir, dist, eps):
-    """``_visible`` of shadow rays from the origins o (``_origins``)."""
+def _visible_from(tracer, o, y_or_dir, dist, eps, tint=False):
+    """``_visible`` of shadow rays from the origins o (``_origins``). With ``tint`` and a tracer that passes
+    transparent surfaces (StochasticShadows), (visible, colour (N, 3)): the colour the passed surfaces left
+    on each ray (ones where none, and where the tracer has no colours)."""
     if np.isfinite(dist).all():
         # Unit directions towards the points y, a component at a time (cheaper than (N, 3) broadcasts).
         dc = [y_or_dir[:, j] - o[:, j] for j in range(3)]
@@ -142,6 +144,8 @@ def _visible_from(tracer, o, y_or_dir, dist, eps):
         d, L = y_or_dir, dist
     tol = 10.0 * eps
     vis = np.zeros(len(o), bool)
+    weighted = tint and hasattr(tracer, "intersect_weighted")
+    colour = np.ones((len(o), 3)) if tint else None
     idx = np.arange(len(o))
     start = np.zeros(len(o))
     if hasattr(tracer, "maybe_occluded"):
@@ -151,7 +155,11 @@ def _visible_from(tracer, o, y_or_dir, dist, eps):
         vis[~maybe] = True
         idx = idx[maybe]
     for _ in range(3):
-        t, prim = tracer.intersect(o[idx] + start[idx, None] * d[idx], d[idx])
+        if weighted:  # the surfaces passed before a near hit tint the ray too: the weights multiply
+            t, prim, wt = tracer.intersect_weighted(o[idx] + start[idx, None] * d[idx], d[idx])
+            colour[idx] *= wt
+        else:
+            t, prim = tracer.intersect(o[idx] + start[idx, None] * d[idx], d[idx])
         t = t + start[idx]
         clear = (prim < 0) | (t >= L[idx] * (1.0 - 1e-6) - eps)
         vis[idx[clear]] = True
@@ -160,7 +168,7 @@ def _visible_from(tracer, o, y_or_dir, dist, eps):
         idx = idx[near]
         if not len(idx):
             break
-    return vis
+    return (vis, colour) if tint else vis
 
 
 # The level check of the direct noise: this many of the points with a variance shape (all of them below it),
@@ -201,10 +209,17 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
         E, shape = np.zeros((M, 3)), np.zeros(M)
         step = max(1, chunk // K)
         for s in range(0, M, step):
-            w, col = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K, tracer, eps)
-            wm = w.mean(axis=1)
-            E[s:s + step] = wm[:, None] * col
-            shape[s:s + step] = _stratified_var(w * col.mean()) if K > 1 else (wm * col.mean()) ** 2
+            w, col, tint = _light_samples(e, rng, x_all[s:s + step], n_all[s:s + step], s_all[s:s + step], K,
+                                          tracer, eps)
+            if tint is None:
+                wm = w.mean(axis=1)
+                E[s:s + step] = wm[:, None] * col
+                shape[s:s + step] = _stratified_var(w * col.mean()) if K > 1 else (wm * col.mean()) ** 2
+            else:  # coloured shadow rays: each sample's channel mean is what the shape is of
+                wc = w[:, :, None] * tint * col
+                E[s:s + step] = wc.mean(axis=1)
+                shape[s:s + step] = (_stratified_var(wc.mean(axis=2)) if K > 1
+                                     else E[s:s + step].mean(axis=1) ** 2)
         # The check: points drawn apart from those with a shape and those without (all samples equal: unlit,
         # or one penumbra's side this time), so a light that reaches few points, through a small opening
         # say, is not missed, and the variance of points whose samples happened to agree is still counted:
@@ -217,8 +232,9 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
             check = np.sort(rng.choice(part, n, replace=False)) if n < len(part) else part
             for s in range(0, len(check), step):
                 c = check[s:s + step]
-                w, col = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
-                d = (w.mean(axis=1)[:, None] * col).mean(axis=1) - E[c].mean(axis=1)  # E's own arithmetic
+                w, col, tint = _light_samples(e, rng, x_all[c], n_all[c], s_all[c], K, tracer, eps)
+                Ec = w.mean(axis=1)[:, None] * col if tint is None else (w[:, :, None] * tint * col).mean(axis=1)
+                d = Ec.mean(axis=1) - E[c].mean(axis=1)  # E's own arithmetic
                 num += 0.5 * float((d * d).sum()) * len(part) / n
                 den += float(shape[c].sum()) * len(part) / n
         if den <= 0:  # no shape to spread it over: the measured total, evenly
@@ -251,18 +267,28 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
 
 
 def _light_samples(e, rng, x, n, side, K, tracer, eps):
-    """(w (m, K), colour (3,)): sample k of point i brings w[i, k] * colour to its irradiance (the light's
-    colour factors out of every kind of light, so the samples are scalars: a third of the arrays)."""
+    """(w (m, K), colour (3,), tint): sample k of point i brings w[i, k] * colour * tint[i, k] to its
+    irradiance. The light's colour factors out of every kind of light, so the samples are scalars (a third
+    of the arrays); ``tint`` (m, K, 3) is the colour coloured transparent surfaces left on the shadow rays
+    (StochasticShadows), None where every ray's is grey (no transparency, or grey: T / mean(T) = 1)."""
     m = len(x)
     o = _origins(x, n, side, eps)  # per point; a sample's shadow ray starts at its point's
+    tints = []
 
     def shadowed(g, target, dist):
         """g with the samples whose light is blocked set to 0 (only those with g > 0 are traced)."""
         ok = np.flatnonzero(g > 0)
         if len(ok):
-            vis = _visible_from(tracer, o[ok // K], target(ok), dist(ok), eps)
+            vis, colour = _visible_from(tracer, o[ok // K], target(ok), dist(ok), eps, tint=True)
             g.reshape(-1)[ok[~vis]] = 0.0
+            if np.any(np.abs(colour - 1.0) > 1e-12):  # (grey: T / mean(T) is 1 to rounding)
+                tint = np.ones((g.size, 3))
+                tint[ok] = colour
+                tints.append(tint.reshape(m, K, 3))
         return g
+
+    def out(g, col):
+        return g, col, (tints[0] if tints else None)
 
     if isinstance(e, AreaEmitter):
         L = e.light
@@ -291,7 +317,7 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
         cy = -(w[0] * nl[0] + w[1] * nl[1] + w[2] * nl[2])
         g = np.where((cx > 0) & (cy > 0), cx * cy / np.maximum(d2, 1e-300), 0.0)
         g = shadowed(g, lambda k: y[k], lambda k: dist.reshape(-1)[k])
-        return g, np.asarray(e.power, np.float64) / np.pi  # radiance P / (pi A), times A for the uniform pdf
+        return out(g, np.asarray(e.power, np.float64) / np.pi)  # radiance P / (pi A), times A for the uniform pdf
     if isinstance(e, SunEmitter):
         axis = S.normalize(np.asarray(e.light.direction, dtype=np.float64))
         if K > 1:
@@ -315,7 +341,7 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
             cx = -(n @ axis)[:, None]
         g = np.maximum(cx, 0.0) / norm
         g = shadowed(g, lambda k: -d[k], lambda k: np.full(len(k), np.inf))
-        return g, np.asarray(e.light.strength, dtype=np.float64)
+        return out(g, np.asarray(e.light.strength, dtype=np.float64))
     # point or spot of radius 0: one sample (K = 1)
     pos = np.asarray(e.light.position, dtype=np.float64)
     w = np.repeat(pos[None, :] - x, K, axis=0)
@@ -329,4 +355,4 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
         mask = e._mask(-(u @ axis))
     g = np.where(cx > 0, cx * mask / np.maximum(d2, 1e-300), 0.0).reshape(m, K)
     g = shadowed(g, lambda k: np.broadcast_to(pos, (len(k), 3)), lambda k: dist[k])
-    return g, np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)
+    return out(g, np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi))

@@ -264,8 +264,15 @@ class StochasticShadows:
         self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7_001]))
 
     def intersect(self, o, d):
-        t, prim, _, _ = intersect_through(self.tracer, self.scene, o, d, self.rng, self.eps)
+        t, prim, _ = self.intersect_weighted(o, d)
         return t, prim
+
+    def intersect_weighted(self, o, d):
+        """(t, prim, weight (N, 3)): intersect's hits and the colour the passed surfaces left on each ray
+        (T / mean(T) per surface passed: 1 for grey transparency, (1.6, 0.4, 0.4) for red glass of T =
+        (0.8, 0.2, 0.2)), so a shadow ray's expected colour is T channel by channel, as Cycles'."""
+        t, prim, _, weight = intersect_through(self.tracer, self.scene, o, d, self.rng, self.eps)
+        return t, prim, weight
 
 
 class PhotonTracer:

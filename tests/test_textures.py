@@ -260,16 +260,15 @@ def _red_glass_over_a_black_floor():
 
 def test_shadow_rays_pass_coloured_glass_with_the_mean_of_its_transparency():
     """The floor under the red sheet of the test above, lit by shadow rays (one a disc, at its centre): each
-    ray passes with p = mean(T) = 0.4 (StochasticShadows), so E / E_point is 0 or 1 and its mean over the 441
-    discs is 0.4 +- 4 sqrt(0.4 x 0.6 / 441) = 0.4 +- 0.094 (a pass probability of max(T) reads 0.8)."""
-    frac = _red_glass_over_a_black_floor()
+    ray passes with p = mean(T) = 0.4 (StochasticShadows) and then carries T / p, so the channel mean of
+    E / E_point is 0 or 1 and its mean over the 441 discs is 0.4 +- 4 sqrt(0.4 x 0.6 / 441) = 0.4 +- 0.094
+    (a pass probability of max(T) reads 0.8 of passes, each of channel mean 0.5)."""
+    frac = _red_glass_over_a_black_floor().mean(axis=1)
     assert np.all((np.abs(frac) < 1e-9) | (np.abs(frac - 1) < 1e-6))
     tau = RED_GLASS.mean()
     assert abs(frac.mean() - tau) < 4 * np.sqrt(tau * (1 - tau) / len(frac))
 
 
-@pytest.mark.xfail(strict=True, reason="shadow rays pass coloured transparency as grey mean(T) (StochasticShadows "
-                   "returns visibility only); Cycles and this bake's photons give T per channel. docs/materials.md")
 def test_shadow_rays_under_coloured_glass_read_its_colour():
     """Cycles attenuates a shadow ray by T channel by channel, and the photons carry T / t: under the red sheet
     the red channel reads 0.8 E_point, green and blue 0.2 (the mean of each channel within 4 sigma as above)."""

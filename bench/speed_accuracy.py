@@ -3,7 +3,7 @@
     .venv/bin/python bench/speed_accuracy.py [--quick] [--scenes cornell,open_plane] [--backends CPU,GPU]
 
 Error metric: relative RMSE = RMS over vertices of (value - reference) / mean(reference), on LIGHTING (E/pi).
-References: closed forms (REFERENCE.md), and for the Cornell box a Cycles vertex bake at 2048 spp (kept in
+References: closed forms (docs/reference.md), and for the Cornell box a Cycles vertex bake at 2048 spp (kept in
 bench/refs/ with the command that made it), at Cycles' default bounce limits (4 diffuse, as detp's default) and
 at 64 (the converged light: the table's last column, with a detp and a Cycles row at 64 bounces). On the Cornell box an "interior" error leaves out the vertices
 on contact lines (floor at the walls and under the blocks' edges), where a vertex bake is ill-defined.

@@ -1,9 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """One bake, start to end, on arrays: Scene + meshes -> values per element.
 
-``bake()`` is a pipeline of named stages, read top to bottom: discs, tracer and backend, light split
-(pilot), radii, clip, direct light, photon pass (a fixed or an open-ended budget), noise, quantities
-(docs/development.md). The photon passes sum batches of the core (batches.py) through a runner; in this
+``bake()`` is a pipeline of named stages, read top to bottom (their table, inputs and outputs:
+docs/development.md, "The bake: a pipeline of stages"). The photon passes sum batches of the core (batches.py) through a runner; in this
 process (LocalBatches) batches are traced and estimated one after the other, so memory is bounded by one
 batch of segments. Also here: BakeSettings and the extension's defaults table (EXTENSION_DEFAULTS).
 """
@@ -218,9 +217,8 @@ def effective_radius_scale(settings: "BakeSettings") -> float:
 
 
 # -- the pipeline ------------------------------------------------------------------------------------------------
-# bake() runs these stages top to bottom, each a function of explicit inputs and outputs (docs/development.md):
-#   discs -> tracer and backend -> light split (pilot) -> radii (density pilot) -> clip -> direct light
-#   -> photon pass (a fixed or an open-ended budget) -> noise -> quantities.
+# bake() runs the stage_* functions below top to bottom, each of explicit inputs and outputs: their one
+# description is docs/development.md's table.
 # The photon passes and pilots sum batches of the core (batches.py) through a runner: LocalBatches here; a
 # cluster's runner has the same ``sum`` and gives the same bits.
 

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Flush discs and the end-point gather: an estimate whose cost follows the crossings (issue 13).
+"""Flush discs and the end-point gather: an estimate whose cost follows the crossings.
 
 A photon segment stops at the first surface it meets. So a disc that lies *in* an opaque surface (the
 surface covers the whole disc, or the part of it its clip chords keep, in the disc's own plane) can only

@@ -9,7 +9,7 @@ result goes to the CORNER domain.
 Automatic radius (``radius == 0``): r_v = ``radius_scale`` x the mean length of
 the edges at the vertex, in world space. The disc then reaches about its
 neighbours, so each surface point is covered by a few discs; bias grows as
-(r/h)^2 against the distance h to the light (REFERENCE.md) and noise falls as
+(r/h)^2 against the distance h to the light (docs/reference.md) and noise falls as
 1/r, so a finer mesh gives a sharper, noisier bake at equal photons.
 
 Curvature cap (automatic radius only): r <= R sqrt(b / 0.75), R the local

@@ -3,7 +3,7 @@
 
 Every emitter knows its total emitted power (RGB, watts) and draws photons
 whose powers add up, in expectation, to that total. The conventions are
-Cycles' (see ../shared/REFERENCE.md and the tests against Cycles):
+Cycles' (see docs/reference.md and the tests against Cycles):
 
 - point / spot: radiant intensity I = P / (4 pi); a spot is a point light cut
   to its cone with Cycles' smoothstep blend (no cosine factor);

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The lattice gather: for the flat plane groups, a cost that follows the discs, not the pairs (issue 13).
+"""The lattice gather: for the flat plane groups, a cost that follows the discs, not the pairs.
 
 The plane gather (``planes.py``) tests every disc listed in the cell of a segment's plane crossing: about
 1.5 tests a true crossing. A lightmap's texel discs overlap a lot (about 170 discs hold each crossing at

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Plane groups and the plane gather: an estimate whose cost follows the crossings for every disc that
-shares its plane with others (issue 13).
+shares its plane with others.
 
 Most discs of a bake lie in a few planes: the texels of a lightmap on its walls, the vertices of a room's
 walls and a box's faces. A segment meets a plane once, so the discs of one plane that it crosses are among

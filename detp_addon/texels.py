@@ -34,7 +34,7 @@ Cornell box reads ~58% noise per texel, which is why the floor exists. A
 
 Concave reach is left None for texels: on flat triangles there is nothing to
 carry on; on curved, smooth-shaded meshes the tangent disc can lean behind the
-facet and read low (see discs.py and REFERENCE.md).
+facet and read low (see discs.py and docs/reference.md).
 
 Margin: ``fill_margin`` grows every island outward one texel at a time
 (8-neighbourhood) for ``margin`` steps, as Cycles' EXTEND margin does: an

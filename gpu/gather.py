@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The end-point gather of flush discs on the compute mode (``disc_gather.comp.glsl``).
+"""The end-point gather of flush discs on the compute mode (``shaders/entry_gather.comp.glsl``).
 
 The CPU (numpy) finds each segment's end cell in the flush discs' grid (``crossings._gather_grid``, the
 CPU gather's own, cached across photon batches), drops the segments that end in a cell no flush disc

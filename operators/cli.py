@@ -44,7 +44,7 @@ def _parser():
         sp.add_argument("--seed", type=int, help=f"random seed (default {D['seed']})")
         sp.add_argument("--materials", choices=["FULL", "TEXTURES", "FLAT"],
                         help="material colours: textures at each point and Cycles for other node graphs (FULL), "
-                             "textures only, or one flat colour per material (FLAT, the old behaviour); "
+                             "textures only, or one flat colour per material (FLAT, the fastest); "
                              f"default {D['materials']}")
         sp.add_argument("--quality", type=float, help="target relative noise, e.g. 0.03: trace until met")
         sp.add_argument("--time-budget", type=float, help="trace for this many seconds")

@@ -63,7 +63,7 @@ class SceneMaterials:
 
     ``mode``: 'FULL' (image textures at each point, and a Cycles colour bake for node graphs not evaluated
     here), 'TEXTURES' (the same, but such a graph's linked socket reads its own value), 'FLAT' (one mean
-    colour per material: the old behaviour, fastest).
+    colour per material: the fastest).
     """
 
     def __init__(self, mode="FULL", notes=None, context=None):

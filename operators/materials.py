@@ -26,7 +26,7 @@ approximated silently: with ``unsupported='CYCLES'`` the material is marked for 
 diffuse colour (``cycles_diffuse_colors``) and the result, per face corner, is its albedo; with
 ``'VALUE'`` the linked socket's own value is used; either way the log says so.
 
-``flat`` (the old behaviour, faster): every lookup is replaced by its image's mean, so each material is one
+``flat`` (faster): every lookup is replaced by its image's mean, so each material is one
 flat colour.
 
 Module state: ``_CYCLES_CACHE`` keeps the last Cycles colour bakes, keyed by object, mesh and a fingerprint

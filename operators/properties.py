@@ -47,7 +47,7 @@ class DETPSettings(bpy.types.PropertyGroup):
                          "once per node tree"),
         ("TEXTURES", "Textures", "Image textures read at each point; other linked colours use their "
                                  "socket's own value"),
-        ("FLAT", "Flat", "One colour per material (an image's mean colour): the old behaviour, fastest"),
+        ("FLAT", "Flat", "One colour per material (an image's mean colour): the fastest"),
     ])
     backend: EnumProperty(name="Backend", default="DEFAULT", items=[
         ("DEFAULT", "Preferences", "The default backend set in the add-on's preferences (GPU unless changed)"),

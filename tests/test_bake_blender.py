@@ -1,6 +1,6 @@
 """The vertex bake through bpy: closed forms, Cycles, bad input, the writer, the command line.
 
-Noise model used for tolerances (REFERENCE.md): a disc that expects K crossings
+Noise model used for tolerances (docs/reference.md): a disc that expects K crossings
 has relative standard deviation 1/sqrt(K), with K = photons x (power through
 the disc) / (total power). The disc's expected value is the mean of E over the
 disc, computed here by quadrature, so what remains is noise.
@@ -101,7 +101,7 @@ def test_inward_sphere_with_central_light():
     exact = P_LIGHT / (4 * math.pi) / (1 - rho) / math.pi
     # Expected bias: about -0.75 (r/R)^2 for both the direct and the indirect part (the tangent disc against a
     # curved surface), -1.7% at the automatic r ~ 0.15 here; -2.4% was measured. Noise of the mean over 642
-    # vertices is ~0.1%. 3% is REFERENCE.md's bound for the inside of a sphere. Without the concave reach this
+    # vertices is ~0.1%. 3% is docs/reference.md's bound for the inside of a sphere. Without the concave reach this
     # reads about -75% (measured), so the test pins the reach.
     assert abs(v.mean() / exact - 1) < 0.03, (v.mean(), exact)
     assert np.sqrt(np.mean((v / exact - 1) ** 2)) < 0.06

@@ -48,7 +48,7 @@ def share(q):
 
 
 def chord_share(q):
-    """Share of a disc kept by a chord at q r from its centre (REFERENCE.md)."""
+    """Share of a disc kept by a chord at q r from its centre (docs/reference.md)."""
     q = np.minimum(q, 1.0)
     return 1 - (np.arccos(q) - q * np.sqrt(1 - q * q)) / math.pi
 
@@ -249,7 +249,7 @@ def test_a_wall_near_the_vertex_cuts_at_its_own_plane_on_the_faces_side(faces):
     the wall (x < 0 for -1). Expected, from the wall's plane alone: the kept half-plane is the faces' side
     of x = 0, i.e. chord u = -faces x at D = faces d (the wall's signed distance from the centre along
     u), and the counted area is pi r^2 share(D / r) with share(q) = 1 - (acos(q) - q sqrt(1 - q^2)) / pi
-    (REFERENCE.md): for d on the faces' side (faces d > 0) an ordinary wall, for d off it by less than
+    (docs/reference.md): for d on the faces' side (faces d > 0) an ordinary wall, for d off it by less than
     NEAR r (0.02 r: by design "a wall at the vertex") the chord behind the centre. Beyond NEAR r off its
     faces' side the wall is no longer at the vertex and the centre's side is kept (u = faces x, D = |d|);
     the offset at NEAR r itself is left out (the threshold). The geometry is exact for a plane wall (no

@@ -138,7 +138,7 @@ def test_reported_noise_bounds_the_spread():
 
 
 def _polygon_E(x, verts, L):
-    """E at points x (facing +z) from a Lambertian polygon of radiance L: REFERENCE.md's closed form
+    """E at points x (facing +z) from a Lambertian polygon of radiance L: docs/reference.md's closed form
     (L/2) |sum_i theta_i n.normalize(r_i x r_(i+1))|, the polygon wholly above the points' horizon."""
     out = []
     for p in x:

@@ -1,6 +1,6 @@
 """Which attribute domain a bake writes: POINT where a vertex's faces agree on a normal, CORNER where not.
 
-Cycles' own vertex bake writes POINT (REFERENCE.md); a CORNER attribute on a smooth mesh is a different file
+Cycles' own vertex bake writes POINT (docs/reference.md); a CORNER attribute on a smooth mesh is a different file
 for the user (four times the data on a grid, and tools that read POINT colours see nothing). Checks are exact
 (domain, element count, equal values at the corners of one vertex); the values are checked against a closed
 form only where the light is a point light taken by shadow rays (exact to float32).

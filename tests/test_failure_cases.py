@@ -1,4 +1,4 @@
-"""Where density estimation is known to fail (REFERENCE.md), measured, with the product's stated behaviour.
+"""Where density estimation is known to fail (docs/reference.md), measured, with the product's stated behaviour.
 
 Scenes are built as arrays (no Blender), surfaces black unless said, so the truth is a closed form. Noise
 model: a disc expecting K crossings has relative sigma 1/sqrt(K), K = photons x flux / power.

@@ -1,6 +1,6 @@
 """The lightmap (IMAGE_TEXTURES) target: texels against closed forms, the EXR, margins and seams, Cycles.
 
-Noise model (as in test_bake_blender.py, REFERENCE.md): a disc expecting K crossings has relative standard
+Noise model (as in test_bake_blender.py, docs/reference.md): a disc expecting K crossings has relative standard
 deviation 1/sqrt(K), K = photons x (power through the disc) / (light power). The expected value of a disc is
 the mean of E over it (quadrature), so what is left is noise. Texel discs overlap (radius > texel spacing), so
 texel errors are correlated; tests on means divide by the number of *independent* discs, texels / overlap.
@@ -478,7 +478,7 @@ def test_named_uv_map_is_used_and_others_untouched(tmp_path):
 
 def test_disc_clipping_at_a_wall_matches_the_chord_formula():
     """A disc at distance q r from a 90 degree wall: the clipped disc keeps 1 - [acos q - q sqrt(1-q^2)]/pi of
-    its area (REFERENCE.md); the chord is the wall's own plane, so the area is exact. Texel and vertex discs
+    its area (docs/reference.md); the chord is the wall's own plane, so the area is exact. Texel and vertex discs
     share this clipping (detp_addon/clipping.py)."""
     from detp_bake.detp_addon.clipping import clip_discs
     from detp_bake.detp_addon.photons import EmbreeTracer
@@ -530,7 +530,7 @@ def test_floor_texels_next_to_a_wall_read_E(tmp_path):
     py = cen[near, 1:2] + (R * np.sin(A)).ravel()[None]
     w = np.where(px < 1.0, R.ravel()[None], 0.0)
     frac = w.sum(axis=1) / R.sum()  # the share of the disc the wall leaves
-    # The quadrature's share against REFERENCE.md's closed form 1 - [acos q - q sqrt(1 - q^2)] / pi.
+    # The quadrature's share against docs/reference.md's closed form 1 - [acos q - q sqrt(1 - q^2)] / pi.
     q = np.minimum((1.0 - cen[near, 0]) / r, 1.0)
     np.testing.assert_allclose(frac, 1 - (np.arccos(q) - q * np.sqrt(1 - q * q)) / math.pi, atol=5e-3)
     assert near.sum() >= 60 and frac.max() < 0.95

@@ -50,7 +50,7 @@ def test_each_quantity_of_a_bake_is_its_closed_form(quantity):
     """A coloured plane under a point light of 30 W at (0.2, -0.1, 1): E = I h / d^3 with I = P / (4 pi).
 
     IRRADIANCE writes E, LIGHTING E/pi (Cycles' DIFFUSE bake, DIRECT + INDIRECT), COMBINED albedo E/pi
-    (with COLOR): REFERENCE.md's units.
+    (with COLOR): docs/reference.md's units.
     """
     power, h = 30.0, 1.0
     tris, mesh = _plane_mesh(n=10, albedo=ALBEDO)

@@ -204,7 +204,7 @@ RED_GLASS = np.array([0.8, 0.2, 0.2])  # coloured transparency: mean 0.4, max 0.
 
 
 def _square_solid_angle(a, h):
-    """Solid angle of a square of half side a seen from a point at height h over its centre (REFERENCE.md's
+    """Solid angle of a square of half side a seen from a point at height h over its centre (docs/reference.md's
     rectangle: 4 asin(a b / sqrt((a^2 + h^2)(b^2 + h^2))) with b = a)."""
     return 4.0 * math.asin(a * a / (a * a + h * h))
 

@@ -1,4 +1,4 @@
-"""The three quantities against Cycles' own bake of the same scene (REFERENCE.md's units, measured here).
+"""The three quantities against Cycles' own bake of the same scene (docs/reference.md's units, measured here).
 
 A coloured plane under a point light of radius 0: nothing else in the scene, so both renderers' values are
 the direct light alone, which is noise-free in both (one shadow ray per vertex here, Cycles' light sampling

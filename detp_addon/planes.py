@@ -56,6 +56,7 @@ NORMAL_Q = 1e-5        # normals within this (per component) share a group
 OFFSET_Q = 1e-5        # of the discs' size: plane offsets within this share a group
 CELL = 0.35            # the 2D cell side, in the group's median radii (about 1.5 candidates per crossing)
 CELL_LARGE = 0.5       # ... past LARGE discs (1.7 candidates, 1.8x fewer cell entries: host memory)
+MAX_ENTRIES = 256      # (disc, cell) entries per disc past which a group's cells are made coarser
 FLAT_CELL = 1.0        # ... in a flat group, whose sure rows the lattice gather sums in dense batches (2.6
                        # candidates a crossing in sparse ones, 2.7x fewer cell entries than 0.5)
 LARGE = 1 << 18
@@ -207,10 +208,18 @@ class PlaneIndex:
             while res.prod() > max(4 * len(m) * (2.0 * float(R.max()) / h + 1) ** 2, 1 << 16) and h < (hi - lo).max():
                 h *= 2.0
                 res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
-            ci0 = np.clip(np.floor((uv - R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
-            ci1 = np.clip(np.floor((uv + R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
-            span = ci1 - ci0 + 1
-            per = span.prod(axis=1)
+            while True:
+                ci0 = np.clip(np.floor((uv - R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
+                ci1 = np.clip(np.floor((uv + R[:, None] - lo) / h), 0, res - 1).astype(np.int64)
+                span = ci1 - ci0 + 1
+                per = span.prod(axis=1)
+                # Too many (disc, cell) entries: radii spread over orders of magnitude (most discs cut tiny
+                # and a few whole ones), so cells sized by the median radius are far smaller than the
+                # large discs. Coarser cells: the index is sized by the discs' extent, not their median.
+                if int(per.sum()) <= MAX_ENTRIES * len(m) + (1 << 16) or h >= (hi - lo).max():
+                    break
+                h *= 2.0
+                res = np.maximum(1, np.ceil((hi - lo) / h)).astype(np.int64)
             of = np.repeat(np.arange(len(m)), per)
             k = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
             # Each (disc, cell) pair's data gathered from 1D columns (cheaper than (n, 2) fancy rows).

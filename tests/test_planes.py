@@ -286,3 +286,26 @@ def test_a_rotated_face_of_float32_vertices_is_flat_after_the_bake_labels_it():
     assert out.plane is not None and (out.plane == 0).all()
     m = np.arange(len(c))
     assert is_flat(m, out.normals, min_size=2) and not is_flat(m, n, min_size=2)
+
+
+def test_an_index_of_tiny_and_large_discs_is_sized_by_their_extent():
+    """Issue 23: a plane group whose median radius is far under its largest (most discs clipped tiny, as
+    the old clipping did 10 km from the origin) once got cells 0.35 median radii wide, and each large disc
+    was listed in (2 r_max / 0.35 r_med)^2 cells: 196 M entries and an out-of-memory at 10 km. The cells
+    now grow until the entries are at most MAX_ENTRIES per disc (+ 65,536); the gather stays exact."""
+    rng = np.random.default_rng(5)
+    M = 441
+    c = np.column_stack([rng.uniform(-1, 1, (M, 2)), np.zeros(M)])
+    n = np.tile([0.0, 0.0, 1.0], (M, 1))
+    r = np.where(rng.random(M) < 0.9, 0.004, 0.13)  # median 0.004, a tenth at 0.13: ratio 32
+    lab = PL.plane_groups(c, n, r)
+    assert (lab == 0).all()
+    idx = PL.PlaneIndex(c, n, r, lab)
+    # Cells of 0.35 median radii: each large disc in ~(2 x 0.13 / 0.0014)^2 = 34,000 cells, 1.5 M entries
+    # in all (the old index); the cap is 256 x 441 + 65,536 = 178,432.
+    assert len(idx.cell_discs) <= PL.MAX_ENTRIES * M + (1 << 16)
+    o, d, L, P = adversarial_segments(rng, c, n, r, k=300)
+    got = PL.plane_gather(o, d, L, P, c, n, r, 1e-4, labels=lab)
+    ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
+    assert (ref[:, 0] > 0).sum() > 0.5 * M
+    assert_same(got, ref)

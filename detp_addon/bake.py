@@ -26,6 +26,7 @@ from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .errors import SettingsError
+from .frame import far_warning, local_origin, scene_to_local, target_to_local
 from .noise import expected_error, half_difference, noise_scale, recentre_noise
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
@@ -593,6 +594,17 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     """
     settings = settings or BakeSettings()
     settings.validate()
+    origin = local_origin(scene)
+    if origin is not None:  # a scene far from the origin: baked in a frame local to it (frame.py)
+        if log is not None:
+            log(f"scene centred at ({origin[0]:.6g}, {origin[1]:.6g}, {origin[2]:.6g}): traced in a local frame")
+        report = bake(scene_to_local(scene, origin), [target_to_local(m, origin) for m in meshes], settings,
+                      progress=progress, should_cancel=should_cancel, log=log, runner=runner)
+        report.discs = [target_to_local(d, -origin) for d in report.discs]
+        far = far_warning(scene, np.concatenate([d.radii for d in report.discs]))
+        if far is not None:
+            report.warnings.append(far)
+        return report
     if runner is None and (int(settings.cluster_workers) > 0 or str(settings.scheduler).strip()):
         from .distributed import bake_on_cluster  # (dask is imported there, and only for these bakes)
 

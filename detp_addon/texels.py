@@ -233,6 +233,9 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
         warnings.append(f"{name}: {n_overlap} texel(s) are covered by more than one triangle "
                         "(overlapping UV islands or folded UVs); each takes one of them")
     if M == 0:
+        if len(ok_w) and not ok_w.any():  # (a zero scale component, say: issue 23)
+            raise DiscError(f"mesh '{name}' has zero area in the world (is its scale 0 along some axis?): "
+                            "nothing of it can be baked to a lightmap")
         raise DiscError(f"mesh '{name}' covers no texel of its UV map at {W} x {H}: check its UVs")
     t = best_tri[covered]
     q = best_pt[covered]

@@ -19,10 +19,27 @@ def world_positions(mesh, M):
     return co @ M[:3, :3].T + M[:3, 3]
 
 
+def normal_matrix(M):
+    """The matrix that takes local normals to world normals (up to length): the cofactor matrix of M's 3x3
+    part, det(A) A^-T, whose columns are a1 x a2, a2 x a0, a0 x a1, times the sign of det(A). It is the
+    inverse transpose wherever that exists, so a mirrored object (a negative scale) keeps its outside, and it
+    is defined where A is singular: a zero scale component. A flat grid at scale z = 0 keeps its normal
+    (a0 x a1 is the scaled-up z); a face collapsed to a line or a point gets a zero normal, which the discs
+    take as degenerate (written as 0, with a warning naming the object). With det(A) = 0 there is no
+    orientation to keep, and the normal is the one the world triangles' own winding gives (cof(A)(a x b) =
+    (A a) x (A b))."""
+    A = np.asarray(M, dtype=np.float64)[:3, :3]
+    a0, a1, a2 = A[:, 0], A[:, 1], A[:, 2]
+    cof = np.column_stack([np.cross(a1, a2), np.cross(a2, a0), np.cross(a0, a1)])
+    return -cof if float(np.dot(a0, cof[:, 0])) < 0 else cof
+
+
 def world_corner_normals(mesh, M):
-    """Corner (loop) normals in world space, unit, float64."""
-    cn = read(mesh.corner_normals, "vector", 3).astype(np.float64) @ np.linalg.inv(M[:3, :3])
-    return cn / np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-30)
+    """Corner (loop) normals in world space, unit (zero where the object's scale collapses the face),
+    float64."""
+    cn = read(mesh.corner_normals, "vector", 3).astype(np.float64) @ normal_matrix(M).T
+    ln = np.linalg.norm(cn, axis=1, keepdims=True)
+    return np.divide(cn, ln, out=np.zeros_like(cn), where=ln > 1e-30)
 
 
 def loop_triangles(mesh):

@@ -1,5 +1,6 @@
 """Issue 23 through bpy: scenes as users build them (far from the origin, zero and negative scales, odd
 lights), each baked right or refused by name, never an internal error."""
+import json
 import math
 import tracemalloc
 
@@ -49,3 +50,73 @@ def test_a_box_10_km_from_the_origin_bakes_as_at_the_origin():
     got, peak = _bake_means(open_box(1e4))
     np.testing.assert_allclose(got, ref, rtol=0.01)
     assert peak < 1.1 * peak0, (peak, peak0)
+
+
+def _lit_plane(scale, photons=20_000):
+    """A black 2 m grid (10 x 10 faces) under a 50 W point light of radius 0 at (0.3, 0.2, 1), scaled by
+    ``scale``, shadow rays (its direct light exactly: no photons reach a black plane's bake), CPU."""
+    U.reset()
+    plane = U.grid_plane("Plane", size=2.0, cuts=10)
+    plane.scale = scale
+    U.add_light("POINT", location=(0.3, 0.2, 1.0), energy=50.0, shadow_soft_size=0.0)
+    U.select_only([plane])
+    s = bpy.context.scene.detp
+    s.photons, s.backend = photons, "CPU"
+    return plane
+
+
+def _point_truth(P):
+    """E/pi at points P of the z = 0 plane facing up under that light (unoccluded)."""
+    d = np.array([0.3, 0.2, 1.0]) - P
+    dist = np.linalg.norm(d, axis=1)
+    return 50.0 / (4 * math.pi) * d[:, 2] / dist ** 3 / math.pi
+
+
+@pytest.mark.parametrize("scale", [(1, 1, 0), (-1, 1, 1), (1, -1, -1), (-1, -1, -1), (-1.5, 1, 0)])
+def test_zero_and_negative_scales_bake_with_the_normals_they_show(scale):
+    """Issue 23, case 6: a zero scale component aborted the bake ("Internal error (LinAlgError: Singular
+    matrix)" in world_corner_normals). A flat grid at scale z = 0 bakes as the grid; a mirrored one
+    (negative scale) keeps its outside. Where the world normal is +z (z scale >= 0 here, or the flip of
+    (1, -1, -1) and (-1, -1, -1): Blender's normal of a mirrored object is the inverse transpose's) the
+    plane's direct light is the closed form at each vertex, to float precision (shadow rays of a radius-0
+    point light are exact, and the black plane takes no photons); a normal flipped the wrong way reads 0."""
+    plane = _lit_plane(scale)
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    P = U.world_vertices(plane)
+    v = U.point_values(plane, "DETP_Lighting")[:, 0]
+    # The world normal's z: cof(A) z = sx sy z, times sign(det A) where det A = sx sy sz is not 0.
+    n_z = scale[0] * scale[1] * (np.sign(np.prod(scale)) if np.prod(scale) != 0 else 1)
+    truth = _point_truth(P) if n_z > 0 else np.zeros(len(P))
+    np.testing.assert_allclose(v, truth, rtol=1e-5, atol=1e-7 * _point_truth(P).max())
+
+
+@pytest.mark.parametrize("scale", [(0, 0, 0), (1, 1, 0), (0, 1, 1)])
+def test_a_collapsed_cube_among_the_baked_objects_is_baked_or_named(scale):
+    """A cube scaled to zero along some axes, baked with a lit plane (as a file baked with nothing selected
+    bakes every mesh): the bake finishes; faces collapsed to lines or points have no normal and are
+    written as 0 with a warning naming the cube; the plane, above the cube and lit from above, is its
+    closed form (the cube's faces that are left are under it and cast nothing on it)."""
+    plane = _lit_plane((1, 1, 1))
+    bpy.ops.mesh.primitive_cube_add(size=0.4, location=(-0.6, -0.6, -0.5))
+    cube = bpy.context.active_object
+    cube.scale = scale
+    U.select_only([plane, cube])
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    report = json.loads(bpy.context.scene.detp.last_bake_json)
+    assert any("Cube" in w and "no usable normal" in w for w in report["warnings"]), report["warnings"]
+    c = U.point_values(cube, "DETP_Lighting")
+    assert np.all(np.isfinite(c))
+    P = U.world_vertices(plane)
+    v = U.point_values(plane, "DETP_Lighting")[:, 0]
+    np.testing.assert_allclose(v, _point_truth(P), rtol=1e-5)
+
+
+def test_a_lightmap_of_a_cube_scaled_to_a_point_is_refused_by_name(tmp_path):
+    """Its faces have no area, so no texel: refused naming the cube and why (it said "check its UVs")."""
+    plane, s = U.lit_lightmap_plane(tmp_path)
+    bpy.ops.mesh.primitive_cube_add(size=0.4, location=(-0.6, -0.6, -0.5))
+    cube = bpy.context.active_object
+    cube.scale = (0, 0, 0)
+    U.select_only([plane, cube])
+    with pytest.raises(RuntimeError, match="'Cube' has zero area in the world"):
+        bpy.ops.detp.bake()

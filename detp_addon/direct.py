@@ -11,10 +11,11 @@ which then carries the indirect light only. The sum is the same irradiance in ex
 - a point light of radius 0: E = P / (4 pi) * cos_x / d^2, one ray;
 - a spot light of radius 0: the same times the cone's smoothstep mask, one ray;
 - a sun of angle 0: E = strength * cos_x, one ray; of angle a > 0: the photons' weighting (d . axis over its
-  cone mean), from ``samples`` stratified directions in the cone.
+  cone mean), from ``samples`` stratified directions in the cone;
+- a point light with a radius, as Cycles' sphere or soft-falloff disc (``_round_light_samples``), from
+  ``samples`` stratified points on the disc or directions to the sphere.
 
-Point and spot lights with a radius (soft falloff or a sphere), emissive meshes and the world stay with the
-photons: their emission models are not point-to-point closed forms here.
+Spot lights with a radius, emissive meshes and the world stay with the photons.
 
 What it trades: the direct light is taken at the disc's centre (the vertex or texel) instead of averaged over
 the disc, so it has no blur (no disc-size bias at shadow edges and contact lines) and, for lamps, noise only
@@ -41,7 +42,7 @@ def shadow_ray_lights(emitters) -> list[int]:
     for i, e in enumerate(emitters):
         if isinstance(e, (AreaEmitter, SunEmitter)):
             out.append(i)
-        elif isinstance(e, (PointEmitter, SpotEmitter)) and e.light.radius <= 0:
+        elif isinstance(e, PointEmitter) or (isinstance(e, SpotEmitter) and e.light.radius <= 0):
             out.append(i)
     return out
 
@@ -227,7 +228,8 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
         return E, shape * k2
 
     def extent(e):
-        return isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12)
+        return (isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12)
+                or (isinstance(e, PointEmitter) and e.light.radius > 0))
 
     parts = {}
     for i in which:
@@ -316,6 +318,8 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
         g = np.maximum(cx, 0.0) / norm
         g = shadowed(g, lambda k: -d[k], lambda k: np.full(len(k), np.inf))
         return g, np.asarray(e.light.strength, dtype=np.float64)
+    if isinstance(e, PointEmitter) and e.light.radius > 0:
+        return _round_light_samples(e, rng, x, n, K, shadowed)
     # point or spot of radius 0: one sample (K = 1)
     pos = np.asarray(e.light.position, dtype=np.float64)
     w = np.repeat(pos[None, :] - x, K, axis=0)
@@ -330,3 +334,76 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
     g = np.where(cx > 0, cx * mask / np.maximum(d2, 1e-300), 0.0).reshape(m, K)
     g = shadowed(g, lambda k: np.broadcast_to(pos, (len(k), 3)), lambda k: dist[k])
     return g, np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)
+
+
+def _round_light_samples(e, rng, x, n, K, shadowed):
+    """A point light of radius R as Cycles defines it (emission.PointEmitter), K stratified samples per point.
+
+    - Soft falloff: the disc of radius R at the light, facing the point x, of radiance I / (pi R^2):
+      E = I x the disc's mean of cos_x+ cos_y / s^2 (uniform points on the disc: pdf 1 / (pi R^2)).
+    - Sphere, x outside (d > R): directions uniform in the cone of the sphere (solid angle
+      2 pi (1 - cos t), sin t = R / d), each to the sphere's near side: E = L x Omega x mean(cos_x+),
+      L = I / (pi R^2).
+    - Sphere, x inside (d <= R): Cycles' inside case, cosine-weighted directions about n, each to the
+      sphere's far side: E = L x pi x the fraction visible. A sphere that encloses the baked objects lights
+      every one of them (E = P / (4 pi R^2) on an unoccluded surface).
+    Returns (w (m, K), colour) as ``_light_samples``."""
+    m = len(x)
+    pos = np.asarray(e.light.position, dtype=np.float64)
+    R = float(e.light.radius)
+    I = np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)
+    uv = _grid(rng, m, K)  # (m, K, 2)
+    u = pos[None, :] - x  # towards the light's centre
+    dist = np.linalg.norm(u, axis=1)
+    u = u / np.maximum(dist, 1e-300)[:, None]
+    if e.centre_soft > 0:
+        t1, t2 = S.orthonormal_basis(u)
+        rad, phi = R * np.sqrt(uv[..., 0]), 2.0 * np.pi * uv[..., 1]
+        y = (pos[None, None, :] + (rad * np.cos(phi))[..., None] * t1[:, None, :]
+             + (rad * np.sin(phi))[..., None] * t2[:, None, :])  # (m, K, 3)
+        w = y - x[:, None, :]
+        s2 = np.einsum("mki,mki->mk", w, w)
+        s = np.sqrt(s2)
+        cx = np.einsum("mki,mi->mk", w, n) / np.maximum(s, 1e-300)
+        cy = dist[:, None] / np.maximum(s, 1e-300)  # the disc faces x: cos at y = d / s
+        g = np.where(cx > 0, cx * cy / np.maximum(s2, 1e-300), 0.0)
+        yk = y.reshape(-1, 3)
+        g = shadowed(g, lambda k: yk[k], lambda k: s.reshape(-1)[k])
+        return g, I
+    L = I / (np.pi * R * R)
+    outside = dist > R
+    dirs = np.empty((m, K, 3))
+    tlen = np.empty((m, K))
+    g = np.zeros((m, K))
+    if outside.any():
+        io = np.flatnonzero(outside)
+        cos_max = np.sqrt(np.maximum(1.0 - (R / dist[io]) ** 2, 0.0))
+        z = cos_max[:, None] + (1.0 - cos_max[:, None]) * uv[io, :, 0]
+        ph = 2.0 * np.pi * uv[io, :, 1]
+        sz = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+        t1, t2 = S.orthonormal_basis(u[io])
+        D = ((sz * np.cos(ph))[..., None] * t1[:, None] + (sz * np.sin(ph))[..., None] * t2[:, None]
+             + z[..., None] * u[io][:, None])
+        dd = dist[io][:, None]
+        # The near side of the sphere along D (law of cosines).
+        tlen[io] = dd * z - np.sqrt(np.maximum(R * R - dd * dd * (1.0 - z * z), 0.0))
+        dirs[io] = D
+        cx = np.einsum("mki,mi->mk", D, n[io])
+        omega = 2.0 * np.pi * (1.0 - cos_max)
+        g[io] = np.maximum(cx, 0.0) * omega[:, None]
+    if (~outside).any():
+        ii = np.flatnonzero(~outside)
+        rad, ph = np.sqrt(uv[ii, :, 0]), 2.0 * np.pi * uv[ii, :, 1]
+        zc = np.sqrt(np.maximum(1.0 - rad * rad, 0.0))
+        t1, t2 = S.orthonormal_basis(n[ii])
+        D = ((rad * np.cos(ph))[..., None] * t1[:, None] + (rad * np.sin(ph))[..., None] * t2[:, None]
+             + zc[..., None] * n[ii][:, None])
+        dd = dist[ii][:, None]
+        c = np.einsum("mki,mi->mk", D, u[ii])
+        # The far side of the sphere along D, from inside it.
+        tlen[ii] = dd * c + np.sqrt(np.maximum(R * R - dd * dd * (1.0 - c * c), 0.0))
+        dirs[ii] = D
+        g[ii] = np.pi
+    yk = (x[:, None, :] + tlen[..., None] * dirs).reshape(-1, 3)
+    g = shadowed(g, lambda k: yk[k], lambda k: tlen.reshape(-1)[k])
+    return g, L

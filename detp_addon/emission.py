@@ -7,12 +7,14 @@ Cycles' (see ../shared/REFERENCE.md and the tests against Cycles):
 
 - point / spot: radiant intensity I = P / (4 pi); a spot is a point light cut
   to its cone with Cycles' smoothstep blend (no cosine factor);
-- sphere (point with radius, soft falloff off): uniform radiance over the sphere, total P;
+- sphere (point with radius, soft falloff off): uniform radiance P / (4 pi^2 R^2) over the sphere, seen
+  from outside and from inside, as Cycles' sphere light (PointEmitter);
 - soft falloff on (Cycles' default for a point or spot with a radius): a disc of
-  that radius facing the receiver, E = I cos / (d^2 + R^2). Emitted from a disc
-  facing each photon's direction, the photon's power is scaled by
-  d^2 / (d^2 + R^2) with d its first segment's length (exact where the first
-  segment ends, an approximation for discs it crosses before);
+  that radius facing the receiver, E = I cos / (d^2 + R^2) where the disc is above the receiver's horizon.
+  A point light's photons leave its centre and take Cycles' irradiance at their first hit
+  (PointEmitter, soft_falloff_factor). A spot's are emitted from a disc facing each photon's direction,
+  the photon's power scaled by d^2 / (d^2 + R^2) with d its first segment's length (exact where the first
+  segment ends, an approximation for discs it crosses before, and for discs the size of the scene);
 - sun: irradiance ``strength`` on a surface facing it, over a cone of
   directions of its angular diameter;
 - area: one-sided Lambertian, total power P (``normalize``) or P * area;
@@ -71,26 +73,107 @@ def _facing_disc(rng, pos, d, radius):
 
 
 class PointEmitter(Emitter):
-    name = "point"
+    """A point light; with a radius, Cycles' sphere light, or with soft falloff its disc facing the receiver.
 
-    def __init__(self, light: PointLight):
+    - Sphere (radius R, soft falloff off): Cycles gives it radiance L = P / (4 pi^2 R^2) seen from outside
+      (the sphere's solid angle) and from inside (every direction, up to the sphere). So it emits, Lambertian,
+      outward from its surface (power P) and inward from its surface (power P), an inward photon ending
+      where its chord meets the sphere again (``sample``'s fourth array: the chord, inf for the others).
+      A side with no scene geometry is left out (no photon of it could reach any), so a sphere that encloses
+      the baked objects emits inward only, and one clear of every triangle's box outward only.
+    - Soft falloff (radius R): Cycles' disc of radius R at the light, facing the receiving point x, of the
+      same radiance L: E(x) = L x integral over the disc of cos_x+ cos_y / s^2. Photons leave the light's
+      centre uniformly (power P) and take, at their first hit, ``soft_falloff_factor`` (photons.py): that
+      E over the point light's I cos / d^2 (d^2 / (d^2 + R^2) where the disc is wholly above the surface).
+      This holds for any R, a radius that encloses the baked objects included (a disc's photons, the old
+      emulation, missed a scene smaller than the disc); the shadows of the photons are the centre's.
+    """
+
+    name = "point"
+    soft_radius = 0.0  # (the spot's disc emulation; a point light's soft falloff is ``centre_soft``)
+
+    def __init__(self, light: PointLight, triangles=None):
         self.light = light
-        self.power = np.asarray(light.power, dtype=np.float64)
-        self.soft_radius = light.radius if light.soft_falloff else 0.0
+        p = np.asarray(light.power, dtype=np.float64)
+        R = float(light.radius)
+        self.centre_soft = R if (light.soft_falloff and R > 0) else 0.0
+        self.sphere = R > 0 and not light.soft_falloff
+        self.outward, self.inward = True, False
+        if self.sphere and triangles is not None and len(triangles):
+            c = np.asarray(light.position, dtype=np.float64)
+            tri = np.asarray(triangles, dtype=np.float64)
+            # Some triangle reaches outside the sphere iff one of its vertices does (the ball is convex);
+            # some triangle may reach inside if its box does (conservative: an inward photon that finds
+            # nothing only costs its trace).
+            self.outward = bool((np.linalg.norm(tri - c, axis=2) > R).any())
+            lo, hi = tri.min(axis=1), tri.max(axis=1)
+            gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
+            self.inward = bool((np.einsum("ij,ij->i", gap, gap) < R * R).any())
+            if not (self.outward or self.inward):
+                self.outward = True
+        self.power = p * (int(self.outward) + int(self.inward))
 
     def sample(self, rng, k, n_total):
         pos = np.asarray(self.light.position, dtype=np.float64)
-        if self.soft_radius > 0:
-            d = S.uniform_sphere(rng, k)
-            o = _facing_disc(rng, pos, d, self.soft_radius)
-        elif self.light.radius > 0:
+        R = float(self.light.radius)
+        tmax = None
+        if self.sphere:
             nrm = S.uniform_sphere(rng, k)
-            o = pos + self.light.radius * nrm
+            o = pos + R * nrm
             d = S.cosine_hemisphere(rng, nrm)
+            if self.inward:
+                cos_out = np.einsum("ij,ij->i", d, nrm)
+                inward = (rng.random(k) < 0.5) if self.outward else np.ones(k, bool)
+                # Cosine-weighted about -nrm: the mirror image through the tangent plane.
+                d = np.where(inward[:, None], d - 2.0 * cos_out[:, None] * nrm, d)
+                tmax = np.where(inward, 2.0 * R * cos_out, np.inf)
         else:
             o = np.broadcast_to(pos, (k, 3)).copy()
             d = S.uniform_sphere(rng, k)
-        return o, d, np.broadcast_to(self.power / n_total, (k, 3)).copy()
+        phi = np.broadcast_to(self.power / n_total, (k, 3)).copy()
+        return (o, d, phi) if tmax is None else (o, d, phi, tmax)
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(48)
+_GL_X, _GL_W = 0.5 * (_GL_X + 1.0), 0.5 * _GL_W  # on [0, 1]
+
+
+def soft_falloff_irradiance(dist, cos_a, R):
+    """Cycles' soft-falloff point light of radius R at distance ``dist`` from a point whose normal makes the
+    angle a with the direction to the light: E / I, I = P / (4 pi) (the disc of radius R facing the point,
+    radiance I / (pi R^2), cut by the point's horizon).
+
+    With the disc's polar coordinates (rho R, phi) and B = rho R sin a, A = dist cos a, the integrand is
+    max(A + B cos phi, 0) dist / s^4, s^2 = dist^2 + rho^2 R^2; its mean over phi is closed form (A where the
+    disc ring is above the horizon, 0 where below, (A acos(-A/B) + sqrt(B^2 - A^2)) / pi where cut), and
+    rho is integrated by 48-point Gauss-Legendre. Wholly above the horizon (A >= R sin a) it is
+    cos a / (dist^2 + R^2), exactly."""
+    dist = np.asarray(dist, dtype=np.float64)
+    cos_a = np.clip(np.asarray(cos_a, dtype=np.float64), -1.0, 1.0)
+    sin_a = np.sqrt(np.maximum(1.0 - cos_a * cos_a, 0.0))
+    A = dist * cos_a
+    out = np.where(cos_a > 0, cos_a / (dist * dist + R * R), 0.0)
+    cut = A < R * sin_a
+    if cut.any() and R > 0:
+        Ac, sc, dc = A[cut][:, None], sin_a[cut][:, None], dist[cut][:, None]
+        rho = _GL_X[None, :]
+        B = rho * R * sc
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mid = (Ac * np.arccos(np.clip(-Ac / np.maximum(B, 1e-300), -1.0, 1.0))
+                   + np.sqrt(np.maximum(B * B - Ac * Ac, 0.0))) / np.pi
+        ring = np.where(Ac >= B, Ac, np.where(Ac <= -B, 0.0, mid))
+        s2 = dc * dc + (rho * R) ** 2
+        out[cut] = (_GL_W[None, :] * 2.0 * rho * ring * dc / (s2 * s2)).sum(axis=1)
+    return out
+
+
+def soft_falloff_factor(dist, cos_a, R):
+    """A centre photon's weight at its first hit (distance ``dist``, cos a = |d . n|): Cycles' soft-falloff
+    irradiance over the point light's I cos a / dist^2 (``soft_falloff_irradiance``). For cos a under 1e-2
+    the point light's density is taken at 1e-2: a grazing photon does not get an unbounded weight."""
+    dist = np.asarray(dist, dtype=np.float64)
+    c = np.maximum(np.abs(np.asarray(cos_a, dtype=np.float64)), 1e-2)
+    return soft_falloff_irradiance(dist, np.abs(cos_a), R) * dist * dist / c
 
 
 class SpotEmitter(Emitter):
@@ -259,7 +342,7 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
         if isinstance(light, SpotLight):
             out.append(SpotEmitter(light))
         elif isinstance(light, PointLight):
-            out.append(PointEmitter(light))
+            out.append(PointEmitter(light, scene.triangles))
         elif isinstance(light, SunLight):
             out.append(SunEmitter(light, bounds))
         elif isinstance(light, AreaLight):

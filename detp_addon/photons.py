@@ -29,7 +29,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from . import sampling as S
-from .emission import Bounds, build_emitters, scene_bounds
+from .emission import Bounds, build_emitters, scene_bounds, soft_falloff_factor
 from .scene import Scene, SceneError
 
 
@@ -322,6 +322,15 @@ class PhotonTracer:
             return StochasticShadows(self.tracer, self.scene, self.eps, seed)
         return self.tracer
 
+    def _box_exit(self, o, d):
+        """(t, |d . face normal|) where rays from inside the scene's box (triangles and lights) leave it."""
+        lo, hi = self.scene.bounds()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
+        axis = np.argmin(tx, axis=1)
+        t = np.maximum(tx[np.arange(len(o)), axis], 0.0)
+        return t, np.abs(d[np.arange(len(o)), axis])
+
     def _escape_length(self, o, d):
         """Distance from o along d to leave a sphere of 2.5 R around the scene."""
         R = 2.5 * self.bounds.radius
@@ -376,13 +385,18 @@ class PhotonTracer:
         d = S.normalize(np.concatenate([p[1] for p in parts]))
         phi = np.concatenate([p[2] for p in parts])
         soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
+        csoft = np.concatenate([np.full(k, float(getattr(e, "centre_soft", 0.0))) for e, k, _ in active])
+        tmax = None
+        if any(len(p) > 3 for p in parts):  # a sphere light's inward photons end at its far side
+            tmax = np.concatenate([p[3] if len(p) > 3 else np.full(len(p[0]), np.inf) for p in parts])
         first_seg = None
         if self.direct_lights:
             # Photons are in emitter order, each emitter's k of this batch.
             first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
                                         for ei, k in enumerate(counts) if k > 0])
         emitted = phi.sum(axis=0)
-        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg), emitted
+        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
+                           csoft if csoft.max(initial=0) > 0 else None, tmax), emitted
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
@@ -414,21 +428,50 @@ class PhotonTracer:
         # Paths of different emitters follow different sequences: one stream per emitter, gathered.
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
-    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None) -> Segments:
+    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None, csoft=None,
+               tmax=None) -> Segments:
         segs, flags = [], []
         bounce = 0
         while len(o):
             t, prim, bary, w = intersect_through(self.tracer, self.scene, o, d, rng, self.eps)
             phi = phi * w
+            absorbed = None
+            if bounce == 0 and tmax is not None:
+                # A sphere light's inward photon that meets nothing before the sphere's far side ends there
+                # (Cycles' sphere is seen from inside as radiance L, not twice that: see emission.py).
+                absorbed = np.isfinite(tmax) & ((prim < 0) | (t > tmax))
+                prim = np.where(absorbed, -1, prim)
             hit = prim >= 0
             if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
                 # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
                 tt = np.where(hit, t, np.inf)
                 f = np.where(hit, tt * tt / (np.where(hit, tt * tt, 1.0) + soft * soft), 1.0)
                 phi = phi * f[:, None]
+            if bounce == 0 and csoft is not None:
+                # A soft-falloff point light's photons leave its centre: Cycles' irradiance at the first hit
+                # over the point light's (emission.soft_falloff_factor).
+                # A photon that leaves the scene (a long segment, for the discs over open edges) takes the
+                # factor where it leaves the scene's box, as if that face were the surface: the discs it can
+                # cross lie at the scene's border.
+                sel = np.flatnonzero(csoft > 0)
+                if len(sel):
+                    hs = hit[sel]
+                    dist = np.where(hs, t[sel], 0.0)
+                    cos_a = np.zeros(len(sel))
+                    cos_a[hs] = np.abs(np.einsum("ij,ij->i", d[sel[hs]], self.normals[prim[sel[hs]]]))
+                    if not hs.all():
+                        dist[~hs], cos_a[~hs] = self._box_exit(o[sel[~hs]], d[sel[~hs]])
+                    f = np.ones(len(o))
+                    for R in np.unique(csoft[sel]):
+                        k = csoft[sel] == R
+                        f[sel[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
+                    phi = phi * f[:, None]
             length = np.where(hit, t, 0.0)
             if not hit.all():
                 miss = ~hit
+                if absorbed is not None:
+                    miss &= ~absorbed
+                    length[absorbed] = tmax[absorbed]
                 length[miss] = self._escape_length(o[miss], d[miss])
             segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
             if first is not None:

@@ -27,6 +27,7 @@ class PointLight:
     power: np.ndarray  # (3,) W, colour included
     radius: float = 0.0
     soft_falloff: bool = False  # Cycles' "Soft Falloff": a disc facing the receiver instead of a sphere
+    name: str = ""  # the Blender object's, for messages
 
 
 @dataclass
@@ -43,6 +44,7 @@ class SpotLight:
     blend: float
     radius: float = 0.0
     soft_falloff: bool = False
+    name: str = ""
 
 
 @dataclass
@@ -52,6 +54,7 @@ class SunLight:
     direction: np.ndarray  # unit, the direction the light travels
     strength: np.ndarray  # (3,)
     angle: float = 0.0
+    name: str = ""
 
 
 @dataclass
@@ -69,6 +72,7 @@ class AreaLight:
     power: np.ndarray
     shape: str = "SQUARE"
     normalize: bool = True  # Blender's "Normalize": power is the total, whatever the size
+    name: str = ""
 
     @property
     def area(self) -> float:
@@ -174,6 +178,16 @@ class Scene:
             raise SceneError("albedo above 1 would create energy; clamp it to [0, 1]")
         if self.transparency.size and self.transparency.max() > 1.0:
             raise SceneError("transparency above 1 would create energy; clamp it to [0, 1]")
+        for i, light in enumerate(self.lights):
+            p = _light_power_rgb(light)
+            if not np.all(np.isfinite(p)):
+                raise SceneError(f"{light_label(light, i)} has a power that is not finite")
+            if float(p.min(initial=0.0)) < 0:
+                # Cycles subtracts a negative light. Here the photon split over the lights, the quality stop
+                # and the expected error (a noise over the mean E, which a subtracting light can drive to 0)
+                # all assume light adds: refused, before any work, rather than dropped (issue 23).
+                raise SceneError(f"{light_label(light, i)} has a negative power ({_power_text(p)}): Cycles "
+                                 "subtracts it, this bake cannot; set it to 0 or remove it")
         if not self.has_light():
             raise SceneError("the scene has no light: no lamp, emissive surface or world colour with power > 0")
 
@@ -183,6 +197,20 @@ class Scene:
         if len(self.emission) and float((self.emission.max(axis=1) * self.areas).max(initial=0)) > 0:
             return True
         return float(self.world.max()) > 0
+
+
+def light_label(light, index=None) -> str:
+    """'light 'Name'' (or its kind and index when it has no name), for messages."""
+    name = getattr(light, "name", "")
+    if name:
+        return f"light '{name}'"
+    kind = type(light).__name__.replace("Light", "").lower()
+    return f"{kind} light" + ("" if index is None else f" {index}")
+
+
+def _power_text(p) -> str:
+    p = np.asarray(p, dtype=np.float64)
+    return f"{p[0]:g}" if np.all(p == p[0]) else ", ".join(f"{x:g}" for x in p)
 
 
 def _light_power_rgb(light) -> np.ndarray:

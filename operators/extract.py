@@ -203,18 +203,19 @@ def _light(obj, M, notes):
     down = down / (np.linalg.norm(down) or 1.0)
     soft = bool(getattr(L, "use_soft_falloff", False))
     if L.type == "POINT":
-        return PointLight(pos, rgb, float(L.shadow_soft_size), soft)
+        return PointLight(pos, rgb, float(L.shadow_soft_size), soft, name=obj.name)
     if L.type == "SPOT":
-        return SpotLight(pos, down, rgb, float(L.spot_size), float(L.spot_blend), float(L.shadow_soft_size), soft)
+        return SpotLight(pos, down, rgb, float(L.spot_size), float(L.spot_blend), float(L.shadow_soft_size), soft,
+                         name=obj.name)
     if L.type == "SUN":
-        return SunLight(down, rgb, float(L.angle))
+        return SunLight(down, rgb, float(L.angle), name=obj.name)
     if L.type == "AREA":
         sx = float(L.size)
         sy = float(L.size_y) if L.shape in ("RECTANGLE", "ELLIPSE") else sx
         if getattr(L, "spread", math.pi) < math.pi - 1e-6:
             notes.add(f"area light '{obj.name}': spread below 180 degrees is not modelled (treated as 180)")
         return AreaLight(pos, M[:3, 0] * sx / 2, M[:3, 1] * sy / 2, down, rgb, L.shape,
-                         bool(getattr(L, "normalize", True)))
+                         bool(getattr(L, "normalize", True)), name=obj.name)
     notes.add(f"light '{obj.name}' of type {L.type} is not supported and is skipped")
     return None
 

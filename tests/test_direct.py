@@ -113,10 +113,16 @@ def test_contact_line_vertex_sees_the_light_from_its_own_side():
 
 
 def test_lights_without_a_point_closed_form_stay_with_the_photons():
-    soft = PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1, soft_falloff=True)
-    sphere = PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1)
-    scene, mesh = _black_plane([soft, sphere])
+    # (Point lights with a radius, sphere or soft falloff, are shadow-rayed since issue 23:
+    # tests/test_lights_cycles.py; spots with a radius are not.)
+    down = np.array([0, 0, -1.0])
+    soft = SpotLight(np.array([0, 0, 1.0]), down, np.array([30.0] * 3), 1.0, 0.1, radius=0.1, soft_falloff=True)
+    disc = SpotLight(np.array([0, 0, 1.0]), down, np.array([30.0] * 3), 1.0, 0.1, radius=0.1)
+    scene, mesh = _black_plane([soft, disc])
     assert shadow_ray_lights(build_emitters(scene, scene_bounds(scene))) == []
+    spheres, _ = _black_plane([PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1, soft_falloff=f)
+                               for f in (True, False)])
+    assert shadow_ray_lights(build_emitters(spheres, scene_bounds(spheres))) == [0, 1]
     s = _settings(photons=20_000)
     a = bake(scene, [mesh], s).values[0]
     s.direct = "photons"

@@ -120,3 +120,14 @@ def test_a_lightmap_of_a_cube_scaled_to_a_point_is_refused_by_name(tmp_path):
     U.select_only([plane, cube])
     with pytest.raises(RuntimeError, match="'Cube' has zero area in the world"):
         bpy.ops.detp.bake()
+
+
+def test_a_negative_light_is_refused_naming_it_and_nothing_is_written():
+    """Issue 23, case 5: a -30 W and a +60 W point light at one spot baked as the +60 W alone (2x Cycles,
+    no note). Cycles subtracts; the bake refuses, naming the light (tests/test_lights_cycles.py)."""
+    plane = _lit_plane((1, 1, 1))
+    U.add_light("POINT", location=(0.3, 0.2, 1.0), energy=-30.0, shadow_soft_size=0.0).name = "Minus"
+    U.select_only([plane])
+    with pytest.raises(RuntimeError, match="light 'Minus' has a negative power"):
+        bpy.ops.detp.bake()
+    assert "DETP_Lighting" not in plane.data.attributes

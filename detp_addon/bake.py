@@ -20,6 +20,7 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
+from .coincident import coincident_discs, coincident_warning
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
@@ -650,6 +651,13 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
+    # Faces in a disc's own plane over it, which the clipping cannot see (coincident.py): a warning.
+    coincident = timed("coincident", coincident_discs, targets.centers, targets.normals, targets.radii,
+                       tracer.scene.triangles)
+    note = coincident_warning(discs, coincident)
+    if note is not None:
+        warnings.append(note)
+        log("warning: " + note)
     direct = Direct.none(len(targets))
     if shadowed:
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)

@@ -1,0 +1,260 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Discs on coincident surfaces: where two faces lie in one plane over the same place (issue 23).
+
+The disc clipping (clipping.py) probes in the disc's plane, just above its surface, so it sees what meets or
+crosses the disc, never what lies *in* it: a box standing exactly on a floor (its bottom face on the floor),
+roof slabs that overlap in one plane, a face duplicated. There a photon that ends on the other face is
+counted as if it ended on the disc's own, and which surface's light such a point should take is not defined
+(Cycles' own bake of the floor under the box reads 0, the occluding face at distance 0). The bake's expected
+error covers none of that, so ``bake()`` warns, naming the objects, with the count of such discs.
+
+A disc is *coincident* when one of six points near its centre (1e-3 r along six in-plane directions
+60 degrees apart, at an angle no mesh is built on) lies inside two or more triangles of the scene that lie
+in the disc's plane (within ``PLANE_TOL`` r, normals within ``COS_TOL``). A point near a vertex lies inside
+exactly one of its own surface's triangles, which tile the surface around it, so a count of two needs
+another face there. Triangles and points meet in a uniform grid over the points (cells of about two median
+radii): each triangle is tested against the points of the cells its box covers, in chunks.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .sampling import orthonormal_basis
+
+NUDGE = 1e-3  # x r: the test points' distance from the centre
+NPOINTS = 6  # test points per disc, 60 degrees apart (so one falls inside any corner of the surface over 60)
+PLANE_TOL = 1e-3  # x r: a face this close to the disc's plane lies in it
+COS_TOL = 1e-4  # 1 - |n_face . n_disc| below this: the same plane
+MAX_PAIRS = 1 << 22  # (triangle, point) candidate pairs per chunk
+SCENE_TOL = 1e-6  # x the scene's size: two triangles this close to one plane share it
+INSIDE_EPS = 1e-9  # barycentric (and relative orientation) margin: shared edges and vertices do not overlap
+
+
+def _unit_normals(tri):
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fl = np.linalg.norm(fn, axis=1)
+    return np.divide(fn, fl[:, None], out=np.zeros_like(fn), where=fl[:, None] > 0), fl > 0
+
+
+def _strictly_inside(p, a, b, c):
+    """(K,) bool: 2D points p (K, 2) strictly inside triangles (a, b, c) (K, 2) each, by INSIDE_EPS."""
+    e1, e2, w = b - a, c - a, p - a
+    den = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    u = (w[:, 0] * e2[:, 1] - w[:, 1] * e2[:, 0]) / den
+    v = (e1[:, 0] * w[:, 1] - e1[:, 1] * w[:, 0]) / den
+    return (u > INSIDE_EPS) & (v > INSIDE_EPS) & (u + v < 1 - INSIDE_EPS)
+
+
+def _cross2(o, a, b):
+    return (a[:, 0] - o[:, 0]) * (b[:, 1] - o[:, 1]) - (a[:, 1] - o[:, 1]) * (b[:, 0] - o[:, 0])
+
+
+def _overlap_2d(A, B):
+    """(K,) bool: 2D triangles A, B (K, 3, 2) overlap with positive area (a vertex or the centroid of one
+    strictly inside the other, or two edges crossing properly); edge- or vertex-sharing neighbours do not."""
+    hit = np.zeros(len(A), bool)
+    for X, Y in ((A, B), (B, A)):
+        for q in (X[:, 0], X[:, 1], X[:, 2], X.mean(axis=1)):
+            hit |= _strictly_inside(q, Y[:, 0], Y[:, 1], Y[:, 2])
+    scale = np.maximum(np.ptp(np.concatenate([A, B], axis=1), axis=1).max(axis=1), 1e-300) ** 2
+    for i in range(3):
+        p1, p2 = A[:, i], A[:, (i + 1) % 3]
+        for j in range(3):
+            q1, q2 = B[:, j], B[:, (j + 1) % 3]
+            d1, d2 = _cross2(p1, p2, q1), _cross2(p1, p2, q2)
+            d3, d4 = _cross2(q1, q2, p1), _cross2(q1, q2, p2)
+            tol = INSIDE_EPS * scale
+            hit |= (((d1 > tol) & (d2 < -tol)) | ((d1 < -tol) & (d2 > tol))) & \
+                   (((d3 > tol) & (d4 < -tol)) | ((d3 < -tol) & (d4 > tol)))
+    return hit
+
+
+def coincident_pairs(triangles, tol=None):
+    """(I, J) int arrays, I < J: the pairs of ``triangles`` (T, 3, 3) that lie in one plane (their vertices
+    within ``tol``, default SCENE_TOL x the scene's size, of each other's plane; normals parallel or opposite
+    within 1e-4) and overlap there with positive area. Candidates share a cell of a 2D grid per normal
+    (cells of about the median triangle's size, coarser where a few large triangles would fill too many)."""
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    T = len(tri)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if T < 2:
+        return empty
+    fn, ok = _unit_normals(tri)
+    if tol is None:
+        tol = SCENE_TOL * float(max(np.ptp(tri.reshape(-1, 3), axis=0).max(), 1e-300))
+    big = np.argmax(np.abs(fn), axis=1)
+    nc = fn * np.where(fn[np.arange(T), big] < 0, -1.0, 1.0)[:, None]  # one sign per plane
+    nkey = np.round(nc / 1e-4).astype(np.int64)
+    idx = np.flatnonzero(ok)
+    if len(idx) < 2:
+        return empty
+    _, g = np.unique(nkey[idx], axis=0, return_inverse=True)
+    g = g.reshape(-1)
+    out_i, out_j = [], []
+    for gi in np.flatnonzero(np.bincount(g) >= 2):
+        m = idx[g == gi]
+        nm = nc[m].mean(axis=0)
+        nm /= np.linalg.norm(nm)
+        a = np.cross(nm, [1.0, 0.0, 0.0] if abs(nm[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(nm, a)
+        uv = np.stack([tri[m] @ a, tri[m] @ b], axis=-1)  # (k, 3, 2)
+        off = (tri[m] @ nm).mean(axis=1)
+        lo2, hi2 = uv.min(axis=1), uv.max(axis=1)
+        h = float(max(np.median((hi2 - lo2).max(axis=1)), 1e-300))
+        base = lo2.min(axis=0)
+        while True:
+            c0 = np.floor((lo2 - base) / h).astype(np.int64)
+            c1 = np.floor((hi2 - base) / h).astype(np.int64)
+            span = c1 - c0 + 1
+            per = span.prod(axis=1)
+            if per.sum() <= 16 * len(m) + (1 << 16):
+                break
+            h *= 2.0
+        res_y = int(c1[:, 1].max()) + 1
+        of = np.repeat(np.arange(len(m)), per)
+        k = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+        cell = (c0[of, 0] + k // span[of, 1]) * res_y + c0[of, 1] + k % span[of, 1]
+        order = np.lexsort((of, cell))
+        cell, of = cell[order], of[order]
+        start = np.searchsorted(cell, cell, side="left")
+        end = np.searchsorted(cell, cell, side="right")
+        pos = np.arange(len(cell))
+        cnt = end - pos - 1  # the later entries of the same cell
+        pi = np.repeat(of, cnt)
+        pj = of[np.repeat(pos + 1, cnt) + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+        if not len(pi):
+            continue
+        lo_ij, hi_ij = np.minimum(pi, pj), np.maximum(pi, pj)
+        key = np.unique(lo_ij * len(m) + hi_ij)
+        pi, pj = key // len(m), key % len(m)
+        pi, pj = pi[pi != pj], pj[pi != pj]
+        near = np.abs(off[pi] - off[pj]) <= tol
+        # Every vertex of each within tol of the other's plane (normals within 1e-4 and a common offset).
+        near &= (np.abs((tri[m][pj] - tri[m][pi][:, :1]) @ nm) <= tol + 1e-4 * h * 4).all(axis=1)
+        pi, pj = pi[near], pj[near]
+        if not len(pi):
+            continue
+        ov = _overlap_2d(uv[pi], uv[pj])
+        out_i.append(m[pi[ov]])
+        out_j.append(m[pj[ov]])
+    if not out_i:
+        return empty
+    I, J = np.concatenate(out_i), np.concatenate(out_j)
+    return np.minimum(I, J), np.maximum(I, J)
+
+
+def coincident_discs(centers, normals, radii, triangles, pairs=None) -> np.ndarray:
+    """(M,) bool: the discs that lie where two or more of ``triangles`` (T, 3, 3) overlap in their plane:
+    one of their test points inside two triangles of the overlapping pairs (``coincident_pairs``, or
+    ``pairs`` when known). A scene without coincident faces costs one pass over its triangles."""
+    M = len(np.asarray(radii))
+    I, J = coincident_pairs(triangles) if pairs is None else pairs
+    if not len(I):
+        return np.zeros(M, bool)
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    return _points_in_two(centers, normals, radii, tri[np.unique(np.concatenate([I, J]))])
+
+
+def _points_in_two(centers, normals, radii, triangles) -> np.ndarray:
+    """(M,) bool: the discs one of whose test points lies inside two or more of ``triangles`` (T, 3, 3)
+    that lie in its plane."""
+    c = np.asarray(centers, np.float64)
+    n = np.asarray(normals, np.float64)
+    r = np.asarray(radii, np.float64)
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    M = len(c)
+    out = np.zeros(M, bool)
+    ok = np.isfinite(r) & (r > 0)
+    if not ok.any() or len(tri) == 0:
+        return out
+    t1, t2 = orthonormal_basis(n)
+    pts, owner = [], []
+    for k in range(NPOINTS):
+        a = 0.3 + k * 2.0 * np.pi / NPOINTS
+        pts.append(c + (NUDGE * r)[:, None] * (np.cos(a) * t1 + np.sin(a) * t2))
+        owner.append(np.arange(M))
+    P = np.concatenate(pts)[np.tile(ok, NPOINTS)]
+    own = np.concatenate(owner)[np.tile(ok, NPOINTS)]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    fn = np.cross(e1, e2)
+    fl = np.linalg.norm(fn, axis=1)
+    keep = fl > 0
+    tri, e1, e2, fn = tri[keep], e1[keep], e2[keep], fn[keep] / fl[keep, None]
+    if len(tri) == 0:
+        return out
+    h = 2.0 * float(np.median(r[ok]))
+    lo = P.min(axis=0) - h
+    res = np.maximum(1, np.ceil((P.max(axis=0) + h - lo) / h)).astype(np.int64)
+    ip = np.floor((P - lo) / h).astype(np.int64)
+    key = (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    tol = PLANE_TOL * float(r[ok].max())
+    blo = np.floor((tri.min(axis=1) - tol - lo) / h).astype(np.int64)
+    bhi = np.floor((tri.max(axis=1) + tol - lo) / h).astype(np.int64)
+    blo, bhi = np.clip(blo, 0, res - 1), np.clip(bhi, 0, res - 1)
+    inside_tri = (blo <= bhi).all(axis=1) & (tri.max(axis=1) + tol >= lo).all(axis=1) & \
+        (tri.min(axis=1) - tol <= lo + res * h).all(axis=1)
+    span = np.where(inside_tri[:, None], bhi - blo + 1, 0)
+    ncell = span.prod(axis=1)
+    count = np.zeros(len(P), np.int64)
+    # Gram inverses of each triangle's edges, for its barycentrics.
+    d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    den = d00 * d11 - d01 * d01
+    nd = n[own]
+    rr = r[own]
+    T = len(tri)
+    start = 0
+    while start < T:
+        # A chunk of triangles whose cells are at most MAX_PAIRS / 8 (points per cell are few).
+        cum = np.cumsum(ncell[start:])
+        stop = start + max(1, int(np.searchsorted(cum, MAX_PAIRS // 8, side="right")))
+        ti = np.repeat(np.arange(start, stop), ncell[start:stop])
+        k = np.arange(len(ti)) - np.repeat(np.cumsum(ncell[start:stop]) - ncell[start:stop], ncell[start:stop])
+        sy, sz = span[ti, 1], span[ti, 2]
+        cx = blo[ti, 0] + k // (sy * sz)
+        cy = blo[ti, 1] + (k // sz) % sy
+        cz = blo[ti, 2] + k % sz
+        ck = (cx * res[1] + cy) * res[2] + cz
+        a = np.searchsorted(skey, ck, side="left")
+        b = np.searchsorted(skey, ck, side="right")
+        cnt = b - a
+        pt = np.repeat(ti, cnt)
+        j = order[np.repeat(a, cnt) + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+        start = stop
+        if not len(j):
+            continue
+        w = P[j] - tri[pt, 0]
+        dist = np.abs((w * fn[pt]).sum(1))
+        same = (dist <= PLANE_TOL * rr[j]) & (1.0 - np.abs((fn[pt] * nd[j]).sum(1)) <= COS_TOL)
+        j, pt, w = j[same], pt[same], w[same]
+        if not len(j):
+            continue
+        d20, d21 = (w * e1[pt]).sum(1), (w * e2[pt]).sum(1)
+        v = (d11[pt] * d20 - d01[pt] * d21) / den[pt]
+        u = (d00[pt] * d21 - d01[pt] * d20) / den[pt]
+        inside = (v > 0) & (u > 0) & (u + v < 1)
+        np.add.at(count, j[inside], 1)
+    flagged = own[count >= 2]
+    out[flagged] = True
+    return out
+
+
+def coincident_warning(discs, flagged) -> str | None:
+    """The warning for the discs ``flagged`` (concatenated over ``discs``, a list of DiscSet), naming the
+    objects, or None."""
+    flagged = np.asarray(flagged, bool)
+    if not flagged.any():
+        return None
+    parts, start = [], 0
+    for ds in discs:
+        k = int(flagged[start:start + len(ds)].sum())
+        start += len(ds)
+        if k:
+            parts.append(f"{ds.name} ({k:,})")
+    return (f"{int(flagged.sum()):,} discs lie where another face coincides with their surface (a face on the "
+            f"same plane over the same place: an object standing flush on a surface, overlapping coplanar "
+            f"slabs, duplicated faces): {', '.join(parts)}. The clipping cannot see such faces and which "
+            "surface's light those points take is not defined (Cycles reads the floor under a box standing "
+            "on it as 0); the expected error does not cover it. Leave a small gap or remove the hidden face")

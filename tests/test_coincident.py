@@ -1,0 +1,75 @@
+"""Issue 23: discs on coincident surfaces (detp_addon/coincident.py) are found and the bake warns.
+
+Exact cases, no noise: which discs lie where another face lies in their plane over the same place.
+- a closed 0.4 m cube standing exactly on a 2 m floor (the issue's case 3): the floor's vertices under the
+  cube's bottom face are flagged (the 3 x 3 inside, and the outline ones whose test points fall under it),
+  none farther than the outline; the cube 1 mm up: none;
+- two coplanar slabs overlapping in a 0.4 m strip: exactly the discs in the strip (and its edges);
+- a duplicated face: every disc of it; the open box of test_far_from_origin: none.
+"""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.coincident import coincident_discs
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+from test_failure_cases import grid, mesh_from
+import test_far_from_origin as F
+
+
+def cube(c, s, n=4):
+    c = np.asarray(c, float)
+    h = s / 2
+    return [grid(c + [-h, -h, -h], [0, s, 0], [s, 0, 0], n, n), grid(c + [-h, -h, h], [s, 0, 0], [0, s, 0], n, n),
+            grid(c + [-h, -h, -h], [s, 0, 0], [0, 0, s], n, n), grid(c + [-h, h, -h], [0, 0, s], [s, 0, 0], n, n),
+            grid(c + [-h, -h, -h], [0, 0, s], [0, s, 0], n, n), grid(c + [h, -h, -h], [0, s, 0], [0, 0, s], n, n)]
+
+
+def floor_and_cube(z0):
+    floor = mesh_from("floor", *grid((-1, -1, 0), (2, 0, 0), (0, 2, 0), 20, 20))
+    parts = [floor] + [mesh_from(f"cube{i}", P, q) for i, (P, q) in enumerate(cube((0.1, 0.1, 0.2 + z0), 0.4))]
+    tris = np.concatenate([t for _, t in parts])
+    return floor[0], tris
+
+
+def _flags(m, tris, radius=0.1):
+    P = m.positions
+    n = np.tile([0.0, 0.0, 1.0], (len(P), 1)) if np.allclose(m.corner_normals[:, 2], 1) else None
+    return coincident_discs(P, n, np.full(len(P), radius), tris)
+
+
+@pytest.mark.parametrize("z0", [0.0, 1e-3])
+def test_a_cube_standing_flush_on_the_floor_is_found(z0):
+    floor, tris = floor_and_cube(z0)
+    f = _flags(floor, tris)
+    d = np.abs(floor.positions[:, :2] - 0.1).max(axis=1)  # Chebyshev distance from the cube's axis
+    if z0 > 0:
+        assert not f.any()
+    else:
+        assert f[d < 0.2 - 1e-9].all()  # every vertex strictly under the cube (3 x 3)
+        assert not f[d > 0.2 + 1e-9].any()  # none beyond the outline
+        assert f.sum() > 9
+
+
+def test_overlapping_coplanar_slabs_and_duplicates_are_found():
+    a = mesh_from("A", *grid((-1.0, -0.5, 1.5), (1.2, 0, 0), (0, 1, 0), 12, 10))
+    b = mesh_from("B", *grid((-0.2, -0.5, 1.5), (1.2, 0, 0), (0, 1, 0), 12, 10))
+    tris = np.concatenate([a[1], b[1]])
+    f = _flags(a[0], tris)
+    x = a[0].positions[:, 0]
+    assert f[(x > -0.2 + 1e-9) & (x < 0.2 - 1e-9)].all() and not f[x < -0.2 - 1e-9].any()
+    assert _flags(a[0], np.concatenate([a[1], a[1]])).all()  # a duplicated mesh
+    assert not _flags(a[0], a[1]).any()  # itself alone
+
+
+def test_the_bake_warns_naming_the_floor_and_not_for_a_clean_box():
+    floor, tris = floor_and_cube(0.0)
+    scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array([0.1, 0.1, 0.2]), np.full(3, 500.0))])
+    rep = bake(scene, [floor], BakeSettings(photons=5_000, backend="CPU"))
+    note = [w for w in rep.warnings if "coincides with their surface" in w]
+    assert len(note) == 1 and "floor (" in note[0], rep.warnings
+    scene, meshes = F.open_box((0.0, 0.0, 0.0))
+    rep = bake(scene, meshes, BakeSettings(photons=5_000, backend="CPU"))
+    assert not any("coincides" in w for w in rep.warnings)

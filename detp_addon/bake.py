@@ -20,7 +20,7 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
-from .coincident import coincident_discs, coincident_warning
+from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
@@ -645,19 +645,24 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         targets = timed("pilot_radius", stage_density_radii, tracer, batches, targets, weights, vertex, discs,
                         settings, log)
 
+    # Faces in a disc's own plane over it, which the clipping cannot see (coincident.py): as in Cycles, a
+    # point under such a face receives nothing (its value is scaled by the share of it left uncovered), a
+    # partly covered disc takes its side (clip, shadow rays) from its uncovered part, and a warning.
+    uncovered, cover_side = timed("coincident", coverage, targets.centers, targets.normals, targets.radii,
+                                  tracer.scene.triangles, None, tracer.intersect)
+    note = coincident_warning(discs, uncovered < 1)
+    if note is not None:
+        warnings.append(note)
+        log("warning: " + note)
+        part = np.linalg.norm(cover_side, axis=1) > 0
+        inward = np.where(part[:, None], cover_side * targets.radii[:, None], inward)
+
     # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
     area = targets.area
     if settings.clip:
         targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
-    # Faces in a disc's own plane over it, which the clipping cannot see (coincident.py): a warning.
-    coincident = timed("coincident", coincident_discs, targets.centers, targets.normals, targets.radii,
-                       tracer.scene.triangles)
-    note = coincident_warning(discs, coincident)
-    if note is not None:
-        warnings.append(note)
-        log("warning: " + note)
     direct = Direct.none(len(targets))
     if shadowed:
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
@@ -683,6 +688,13 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         acc = noise.acc.copy()
         acc[:, 3] *= fac
         noise = Noise(acc, noise.k2, expected_error(direct.added_to(acc), area))
+    if (uncovered < 1).any():
+        start = 0
+        for k, ds in enumerate(discs):
+            u = uncovered[start:start + len(ds)]
+            start += len(ds)
+            values[k] = values[k] * u[:, None]
+            rel_noise[k] = np.where(u > 0, rel_noise[k], 0.0)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

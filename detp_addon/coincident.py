@@ -144,36 +144,25 @@ def coincident_pairs(triangles, tol=None):
     return np.minimum(I, J), np.maximum(I, J)
 
 
-def coincident_discs(centers, normals, radii, triangles, pairs=None) -> np.ndarray:
-    """(M,) bool: the discs that lie where two or more of ``triangles`` (T, 3, 3) overlap in their plane:
-    one of their test points inside two triangles of the overlapping pairs (``coincident_pairs``, or
-    ``pairs`` when known). A scene without coincident faces costs one pass over its triangles."""
-    M = len(np.asarray(radii))
-    I, J = coincident_pairs(triangles) if pairs is None else pairs
-    if not len(I):
-        return np.zeros(M, bool)
-    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    return _points_in_two(centers, normals, radii, tri[np.unique(np.concatenate([I, J]))])
-
-
-def _points_in_two(centers, normals, radii, triangles) -> np.ndarray:
-    """(M,) bool: the discs one of whose test points lies inside two or more of ``triangles`` (T, 3, 3)
-    that lie in its plane."""
+def _points_in_two(centers, normals, radii, triangles):
+    """((M, NPOINTS) bool, (M, NPOINTS, 3)): which of each disc's test points lie inside two or more of
+    ``triangles`` (T, 3, 3) that lie in its plane, and the unit in-plane directions to them."""
     c = np.asarray(centers, np.float64)
     n = np.asarray(normals, np.float64)
     r = np.asarray(radii, np.float64)
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
     M = len(c)
-    out = np.zeros(M, bool)
+    t1, t2 = orthonormal_basis(n)
+    ang = 0.3 + np.arange(NPOINTS) * 2.0 * np.pi / NPOINTS
+    dirs = np.cos(ang)[None, :, None] * t1[:, None, :] + np.sin(ang)[None, :, None] * t2[:, None, :]
+    cov = np.zeros((M, NPOINTS), bool)
     ok = np.isfinite(r) & (r > 0)
     if not ok.any() or len(tri) == 0:
-        return out
-    t1, t2 = orthonormal_basis(n)
+        return cov, dirs
     pts, owner = [], []
     for k in range(NPOINTS):
-        a = 0.3 + k * 2.0 * np.pi / NPOINTS
-        pts.append(c + (NUDGE * r)[:, None] * (np.cos(a) * t1 + np.sin(a) * t2))
-        owner.append(np.arange(M))
+        pts.append(c + (NUDGE * r)[:, None] * dirs[:, k])
+        owner.append(np.arange(M) * NPOINTS + k)
     P = np.concatenate(pts)[np.tile(ok, NPOINTS)]
     own = np.concatenate(owner)[np.tile(ok, NPOINTS)]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
@@ -182,7 +171,7 @@ def _points_in_two(centers, normals, radii, triangles) -> np.ndarray:
     keep = fl > 0
     tri, e1, e2, fn = tri[keep], e1[keep], e2[keep], fn[keep] / fl[keep, None]
     if len(tri) == 0:
-        return out
+        return cov, dirs
     h = 2.0 * float(np.median(r[ok]))
     lo = P.min(axis=0) - h
     res = np.maximum(1, np.ceil((P.max(axis=0) + h - lo) / h)).astype(np.int64)
@@ -202,8 +191,8 @@ def _points_in_two(centers, normals, radii, triangles) -> np.ndarray:
     # Gram inverses of each triangle's edges, for its barycentrics.
     d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     den = d00 * d11 - d01 * d01
-    nd = n[own]
-    rr = r[own]
+    nd = n[own // NPOINTS]
+    rr = r[own // NPOINTS]
     T = len(tri)
     start = 0
     while start < T:
@@ -236,9 +225,47 @@ def _points_in_two(centers, normals, radii, triangles) -> np.ndarray:
         u = (d00[pt] * d21 - d01[pt] * d20) / den[pt]
         inside = (v > 0) & (u > 0) & (u + v < 1)
         np.add.at(count, j[inside], 1)
-    flagged = own[count >= 2]
-    out[flagged] = True
-    return out
+    cov.reshape(-1)[own[count >= 2]] = True
+    return cov, dirs
+
+
+def coverage(centers, normals, radii, triangles, pairs=None, intersect=None):
+    """(uncovered (M,), side (M, 3)): the fraction of each disc's test points that no coincident face covers
+    (1: none covered; 0: the disc's centre lies under one), and for the discs partly covered the unit
+    in-plane direction towards the uncovered points (0 elsewhere). The test points lie inside two or more
+    triangles of the overlapping pairs (``coincident_pairs``, or ``pairs`` when known). With ``intersect``
+    (a closest-hit query, as EmbreeTracer's) the fraction counts only the test points that lie on a surface
+    (a short probe down the normal meets one): a vertex at an open edge of a covered strip is covered
+    wholly, as its faces are. A scene without coincident faces costs one pass over its triangles."""
+    M = len(np.asarray(radii))
+    I, J = coincident_pairs(triangles) if pairs is None else pairs
+    if not len(I):
+        return np.ones(M), np.zeros((M, 3))
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    cov, dirs = _points_in_two(centers, normals, radii, tri[np.unique(np.concatenate([I, J]))])
+    on = np.ones_like(cov)
+    rows = np.flatnonzero(cov.any(axis=1))
+    if intersect is not None and len(rows):
+        c = np.asarray(centers, np.float64)[rows]
+        n = np.asarray(normals, np.float64)[rows]
+        r = np.asarray(radii, np.float64)[rows]
+        lift = NUDGE * r
+        o = (c[:, None] + (NUDGE * r)[:, None, None] * dirs[rows] + lift[:, None, None] * n[:, None]).reshape(-1, 3)
+        t, prim = intersect(o, np.repeat(-n, NPOINTS, axis=0))
+        on[rows] = ((prim >= 0) & (t <= 2.0 * np.repeat(lift, NPOINTS))).reshape(-1, NPOINTS) | cov[rows]
+    free = ~cov & on
+    uncovered = free.sum(axis=1) / np.maximum(on.sum(axis=1), 1)
+    side = (dirs * free[..., None]).sum(axis=1)
+    ln = np.linalg.norm(side, axis=1)
+    part = (uncovered > 0) & (uncovered < 1) & (ln > 1e-9)
+    side = np.where(part[:, None], side / np.where(part, ln, 1.0)[:, None], 0.0)
+    return uncovered, side
+
+
+def coincident_discs(centers, normals, radii, triangles, pairs=None) -> np.ndarray:
+    """(M,) bool: the discs that lie where two or more of ``triangles`` (T, 3, 3) overlap in their plane
+    (some test point covered: ``coverage``)."""
+    return coverage(centers, normals, radii, triangles, pairs)[0] < 1
 
 
 def coincident_warning(discs, flagged) -> str | None:

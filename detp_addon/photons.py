@@ -294,6 +294,7 @@ class PhotonTracer:
         self.albedo = scene.albedo
         self.any_transparent = bool(scene.maybe_transparent.any())
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
+        self._cover = _CoverTable(scene.triangles)
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
         self.direct_lights: set[int] = set(int(e) for e in direct_lights)
@@ -467,11 +468,24 @@ class PhotonTracer:
                         f[sel[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
                     phi = phi * f[:, None]
             length = np.where(hit, t, 0.0)
+            if self._cover.any and hit.any():
+                # A photon that lands where two faces coincide (coincident.py) is absorbed there, as in Cycles,
+                # whose rays from such a point meet the other face at distance 0; its segment stops just short
+                # of the plane, so no disc there counts it (a point under a coincident face receives nothing).
+                hi = np.flatnonzero(hit)
+                cov = self._cover.covered(prim[hi], o[hi] + t[hi, None] * d[hi])
+                if cov.any():
+                    gone = hi[cov]
+                    length[gone] = t[gone] * (1.0 - 1e-3)
+                    hit = hit.copy()
+                    hit[gone] = False
             if not hit.all():
                 miss = ~hit
                 if absorbed is not None:
                     miss &= ~absorbed
                     length[absorbed] = tmax[absorbed]
+                if self._cover.any:
+                    miss &= prim < 0
                 length[miss] = self._escape_length(o[miss], d[miss])
             segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
             if first is not None:
@@ -506,6 +520,47 @@ class PhotonTracer:
             return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
         return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)),
                         direct=np.concatenate(flags) if flags else None)
+
+
+class _CoverTable:
+    """The scene's coincident triangle pairs (coincident.coincident_pairs) as a partner table: ``covered(prim,
+    p)`` says which hit points p on triangles prim lie strictly inside one of their partners."""
+
+    def __init__(self, triangles):
+        from .coincident import INSIDE_EPS, coincident_pairs
+
+        self.eps = INSIDE_EPS
+        I, J = coincident_pairs(triangles)
+        self.any = bool(len(I))
+        if not self.any:
+            return
+        T = len(triangles)
+        a, b = np.concatenate([I, J]), np.concatenate([J, I])
+        order = np.argsort(a, kind="stable")
+        self.partner = b[order]
+        self.start = np.searchsorted(a[order], np.arange(T + 1))
+        tri = np.asarray(triangles, np.float64)
+        self.v0 = tri[:, 0]
+        self.e1, self.e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        d00, d01, d11 = (self.e1 ** 2).sum(1), (self.e1 * self.e2).sum(1), (self.e2 ** 2).sum(1)
+        self.d00, self.d01, self.d11 = d00, d01, d11
+        self.den = np.where(d00 * d11 - d01 * d01 > 0, d00 * d11 - d01 * d01, np.inf)
+
+    def covered(self, prim, p):
+        out = np.zeros(len(prim), bool)
+        cnt = self.start[prim + 1] - self.start[prim]
+        if not cnt.any():
+            return out
+        row = np.repeat(np.arange(len(prim)), cnt)
+        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        q = self.partner[self.start[prim][row] + k]
+        w = p[row] - self.v0[q]
+        d20, d21 = (w * self.e1[q]).sum(1), (w * self.e2[q]).sum(1)
+        v = (self.d11[q] * d20 - self.d01[q] * d21) / self.den[q]
+        u = (self.d00[q] * d21 - self.d01[q] * d20) / self.den[q]
+        inside = (u > self.eps) & (v > self.eps) & (u + v < 1 - self.eps)
+        out[row[inside]] = True
+        return out
 
 
 class _PathDraws:

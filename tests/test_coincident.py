@@ -73,3 +73,25 @@ def test_the_bake_warns_naming_the_floor_and_not_for_a_clean_box():
     scene, meshes = F.open_box((0.0, 0.0, 0.0))
     rep = bake(scene, meshes, BakeSettings(photons=5_000, backend="CPU"))
     assert not any("coincides" in w for w in rep.warnings)
+
+
+@pytest.mark.parametrize("direct", ["shadow_rays", "photons"])
+def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(direct):
+    """The issue's case 3: a 500 W light inside a closed cube standing exactly on the floor read up to 481
+    under the cube and 1.8 on average over the whole floor (its outline discs). Cycles reads 0 everywhere:
+    the cube's bottom face covers the floor there (a ray from the floor meets it at distance 0), and nothing
+    leaves the cube. Now the covered discs are 0, the outline discs take their uncovered side, and photons
+    that land on the covered floor are absorbed. With shadow rays (the extension's default) exactly 0. With
+    photons alone, a few outline discs keep the known end-tolerance leak (docs/leaks.md: a photon that ends
+    on the inside of the cube's wall within 1e-4 L of the floor is carried on through it, onto the floor
+    outside): measured 0.056 at most, 1.8e-4 of the 316 that the cube's inside floor receives (E / pi of
+    500 W at 0.2 m); bounded here at 1e-3 of it."""
+    floor, tris = floor_and_cube(0.0)
+    scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array([0.1, 0.1, 0.2]), np.full(3, 500.0))])
+    rep = bake(scene, [floor], BakeSettings(photons=50_000, backend="CPU", direct=direct))
+    if direct == "shadow_rays":
+        assert np.all(rep.values[0] == 0.0)
+    else:
+        inside = 500.0 / (4 * np.pi * 0.2 ** 2) / np.pi
+        assert rep.values[0].max() < 1e-3 * inside

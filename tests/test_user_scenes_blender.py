@@ -131,3 +131,28 @@ def test_a_negative_light_is_refused_naming_it_and_nothing_is_written():
     with pytest.raises(RuntimeError, match="light 'Minus' has a negative power"):
         bpy.ops.detp.bake()
     assert "DETP_Lighting" not in plane.data.attributes
+
+
+def test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries():
+    """The issue's case 4, its mechanism: where two coplanar faces overlap, Cycles' rays from a point of one
+    meet the other at distance 0, so the overlap reads 0 and absorbs every path that reaches it. A floor
+    under two facing-down slabs that overlap in a 0.4 m strip, a 100 W point light between: Cycles (32 spp,
+    4 bounces) read the floor 6.8% under the same slabs apart, and the bake 6.2% over Cycles, because its
+    photons bounced off the overlap and its discs read it lit (3.7). Now: the strip 0 exactly, as Cycles,
+    and the floor's mean within 2% of Cycles' (measured +0.17%; the two means' noise is about 0.5%: 441
+    vertices at 32 spp, and 300,000 photons)."""
+    U.reset()
+    floor = U.grid_plane("Floor", size=2.0, cuts=20, color=(0.8, 0.8, 0.8))
+    a = U.grid_plane("A", size=1.2, cuts=12, location=(-0.4, 0, 1.5), rotation=(math.pi, 0, 0), color=(0.8,) * 3)
+    b = U.grid_plane("B", size=1.2, cuts=12, location=(0.4, 0, 1.5), rotation=(math.pi, 0, 0), color=(0.8,) * 3)
+    U.add_light("POINT", location=(0, 0, 0.7), energy=100.0, shadow_soft_size=0.0)
+    cf, ca, _ = U.cycles_vertex_bake([floor, a, b], samples=32, bounces=4)
+    U.select_only([floor, a, b])
+    s = bpy.context.scene.detp
+    s.photons, s.backend = 300_000, "CPU"
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    df, da = U.point_values(floor, "DETP_Lighting"), U.point_values(a, "DETP_Lighting")
+    x = U.world_vertices(a)[:, 0]
+    strip = (x > -0.15) & (x < 0.15)
+    assert np.all(ca[strip] == 0) and np.all(da[strip] == 0)
+    assert abs(df.mean() / cf.mean() - 1) < 0.02

@@ -19,12 +19,14 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
 from .clipping import centroid_offsets, clip_discs, recentre
+from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
 from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
 from .emission import scene_bounds
 from .errors import SettingsError
+from .frame import far_warning, local_origin, scene_to_local, target_to_local
 from .noise import expected_error, half_difference, noise_scale, recentre_noise
 from .memo import MEMO
 from .photons import SAMPLERS, Cancelled, PhotonTracer
@@ -597,6 +599,17 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     """
     settings = settings or BakeSettings()
     settings.validate()
+    origin = local_origin(scene)
+    if origin is not None:  # a scene far from the origin: baked in a frame local to it (frame.py)
+        if log is not None:
+            log(f"scene centred at ({origin[0]:.6g}, {origin[1]:.6g}, {origin[2]:.6g}): traced in a local frame")
+        report = bake(scene_to_local(scene, origin), [target_to_local(m, origin) for m in meshes], settings,
+                      progress=progress, should_cancel=should_cancel, log=log, runner=runner)
+        report.discs = [target_to_local(d, -origin) for d in report.discs]
+        far = far_warning(scene, np.concatenate([d.radii for d in report.discs]))
+        if far is not None:
+            report.warnings.append(far)
+        return report
     if runner is None and (int(settings.cluster_workers) > 0 or str(settings.scheduler).strip()):
         from .distributed import bake_on_cluster  # (dask is imported there, and only for these bakes)
 
@@ -637,6 +650,18 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         targets = timed("pilot_radius", stage_density_radii, tracer, batches, targets, weights, vertex, discs,
                         settings, log)
 
+    # Faces in a disc's own plane over it, which the clipping cannot see (coincident.py): as in Cycles, a
+    # point under such a face receives nothing (its value is scaled by the share of it left uncovered), a
+    # partly covered disc takes its side (clip, shadow rays) from its uncovered part, and a warning.
+    uncovered, cover_side = timed("coincident", coverage, targets.centers, targets.normals, targets.radii,
+                                  tracer.scene.triangles, None, tracer.intersect)
+    note = coincident_warning(discs, uncovered < 1)
+    if note is not None:
+        warnings.append(note)
+        log("warning: " + note)
+        part = np.linalg.norm(cover_side, axis=1) > 0
+        inward = np.where(part[:, None], cover_side * targets.radii[:, None], inward)
+
     # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
     area = targets.area
     if settings.clip:
@@ -668,6 +693,13 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         acc = noise.acc.copy()
         acc[:, 3] *= fac
         noise = Noise(acc, noise.k2, expected_error(direct.added_to(acc), area))
+    if (uncovered < 1).any():
+        start = 0
+        for k, ds in enumerate(discs):
+            u = uncovered[start:start + len(ds)]
+            start += len(ds)
+            values[k] = values[k] * u[:, None]
+            rel_noise[k] = np.where(u > 0, rel_noise[k], 0.0)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

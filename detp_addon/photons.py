@@ -29,7 +29,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from . import sampling as S
-from .emission import Bounds, build_emitters, scene_bounds
+from .emission import Bounds, build_emitters, scene_bounds, soft_falloff_factor
 from .scene import Scene, SceneError
 
 
@@ -301,6 +301,7 @@ class PhotonTracer:
         self.albedo = scene.albedo
         self.any_transparent = bool(scene.maybe_transparent.any())
         self.eps = 1e-6 * max(self.bounds.radius, 1.0) + 1e-5 * self.bounds.radius
+        self._cover = _CoverTable(scene.triangles)
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
         self.direct_lights: set[int] = set(int(e) for e in direct_lights)
@@ -328,6 +329,15 @@ class PhotonTracer:
         if self.any_transparent:
             return StochasticShadows(self.tracer, self.scene, self.eps, seed)
         return self.tracer
+
+    def _box_exit(self, o, d):
+        """(t, |d . face normal|) where rays from inside the scene's box (triangles and lights) leave it."""
+        lo, hi = self.scene.bounds()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
+        axis = np.argmin(tx, axis=1)
+        t = np.maximum(tx[np.arange(len(o)), axis], 0.0)
+        return t, np.abs(d[np.arange(len(o)), axis])
 
     def _escape_length(self, o, d):
         """Distance from o along d to leave a sphere of 2.5 R around the scene."""
@@ -383,13 +393,18 @@ class PhotonTracer:
         d = S.normalize(np.concatenate([p[1] for p in parts]))
         phi = np.concatenate([p[2] for p in parts])
         soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
+        csoft = np.concatenate([np.full(k, float(getattr(e, "centre_soft", 0.0))) for e, k, _ in active])
+        tmax = None
+        if any(len(p) > 3 for p in parts):  # a sphere light's inward photons end at its far side
+            tmax = np.concatenate([p[3] if len(p) > 3 else np.full(len(p[0]), np.inf) for p in parts])
         first_seg = None
         if self.direct_lights:
             # Photons are in emitter order, each emitter's k of this batch.
             first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
                                         for ei, k in enumerate(counts) if k > 0])
         emitted = phi.sum(axis=0)
-        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg), emitted
+        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
+                           csoft if csoft.max(initial=0) > 0 else None, tmax), emitted
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
@@ -421,21 +436,63 @@ class PhotonTracer:
         # Paths of different emitters follow different sequences: one stream per emitter, gathered.
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
-    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None) -> Segments:
+    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None, csoft=None,
+               tmax=None) -> Segments:
         segs, flags = [], []
         bounce = 0
         while len(o):
             t, prim, bary, w = intersect_through(self.tracer, self.scene, o, d, rng, self.eps)
             phi = phi * w
+            absorbed = None
+            if bounce == 0 and tmax is not None:
+                # A sphere light's inward photon that meets nothing before the sphere's far side ends there
+                # (Cycles' sphere is seen from inside as radiance L, not twice that: see emission.py).
+                absorbed = np.isfinite(tmax) & ((prim < 0) | (t > tmax))
+                prim = np.where(absorbed, -1, prim)
             hit = prim >= 0
             if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
                 # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
                 tt = np.where(hit, t, np.inf)
                 f = np.where(hit, tt * tt / (np.where(hit, tt * tt, 1.0) + soft * soft), 1.0)
                 phi = phi * f[:, None]
+            if bounce == 0 and csoft is not None:
+                # A soft-falloff point light's photons leave its centre: Cycles' irradiance at the first hit
+                # over the point light's (emission.soft_falloff_factor).
+                # A photon that leaves the scene (a long segment, for the discs over open edges) takes the
+                # factor where it leaves the scene's box, as if that face were the surface: the discs it can
+                # cross lie at the scene's border.
+                sel = np.flatnonzero(csoft > 0)
+                if len(sel):
+                    hs = hit[sel]
+                    dist = np.where(hs, t[sel], 0.0)
+                    cos_a = np.zeros(len(sel))
+                    cos_a[hs] = np.abs(np.einsum("ij,ij->i", d[sel[hs]], self.normals[prim[sel[hs]]]))
+                    if not hs.all():
+                        dist[~hs], cos_a[~hs] = self._box_exit(o[sel[~hs]], d[sel[~hs]])
+                    f = np.ones(len(o))
+                    for R in np.unique(csoft[sel]):
+                        k = csoft[sel] == R
+                        f[sel[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
+                    phi = phi * f[:, None]
             length = np.where(hit, t, 0.0)
+            if self._cover.any and hit.any():
+                # A photon that lands where two faces coincide (coincident.py) is absorbed there, as in Cycles,
+                # whose rays from such a point meet the other face at distance 0; its segment stops just short
+                # of the plane, so no disc there counts it (a point under a coincident face receives nothing).
+                hi = np.flatnonzero(hit)
+                cov = self._cover.covered(prim[hi], o[hi] + t[hi, None] * d[hi])
+                if cov.any():
+                    gone = hi[cov]
+                    length[gone] = t[gone] * (1.0 - 1e-3)
+                    hit = hit.copy()
+                    hit[gone] = False
             if not hit.all():
                 miss = ~hit
+                if absorbed is not None:
+                    miss &= ~absorbed
+                    length[absorbed] = tmax[absorbed]
+                if self._cover.any:
+                    miss &= prim < 0
                 length[miss] = self._escape_length(o[miss], d[miss])
             segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
             if first is not None:
@@ -470,6 +527,47 @@ class PhotonTracer:
             return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
         return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)),
                         direct=np.concatenate(flags) if flags else None)
+
+
+class _CoverTable:
+    """The scene's coincident triangle pairs (coincident.coincident_pairs) as a partner table: ``covered(prim,
+    p)`` says which hit points p on triangles prim lie strictly inside one of their partners."""
+
+    def __init__(self, triangles):
+        from .coincident import INSIDE_EPS, coincident_pairs
+
+        self.eps = INSIDE_EPS
+        I, J = coincident_pairs(triangles)
+        self.any = bool(len(I))
+        if not self.any:
+            return
+        T = len(triangles)
+        a, b = np.concatenate([I, J]), np.concatenate([J, I])
+        order = np.argsort(a, kind="stable")
+        self.partner = b[order]
+        self.start = np.searchsorted(a[order], np.arange(T + 1))
+        tri = np.asarray(triangles, np.float64)
+        self.v0 = tri[:, 0]
+        self.e1, self.e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        d00, d01, d11 = (self.e1 ** 2).sum(1), (self.e1 * self.e2).sum(1), (self.e2 ** 2).sum(1)
+        self.d00, self.d01, self.d11 = d00, d01, d11
+        self.den = np.where(d00 * d11 - d01 * d01 > 0, d00 * d11 - d01 * d01, np.inf)
+
+    def covered(self, prim, p):
+        out = np.zeros(len(prim), bool)
+        cnt = self.start[prim + 1] - self.start[prim]
+        if not cnt.any():
+            return out
+        row = np.repeat(np.arange(len(prim)), cnt)
+        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        q = self.partner[self.start[prim][row] + k]
+        w = p[row] - self.v0[q]
+        d20, d21 = (w * self.e1[q]).sum(1), (w * self.e2[q]).sum(1)
+        v = (self.d11[q] * d20 - self.d01[q] * d21) / self.den[q]
+        u = (self.d00[q] * d21 - self.d01[q] * d20) / self.den[q]
+        inside = (u > self.eps) & (v > self.eps) & (u + v < 1 - self.eps)
+        out[row[inside]] = True
+        return out
 
 
 class _PathDraws:

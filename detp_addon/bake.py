@@ -71,35 +71,23 @@ class BakeSettings:
     scheduler: str = ""
 
     def validate(self):
-        if int(self.photons) <= 0:
-            raise SettingsError("photons must be > 0")
-        if int(self.max_bounces) < 0:
-            raise SettingsError("max_bounces must be >= 0")
-        if self.radius < 0:
-            raise SettingsError("radius must be >= 0 (0 = automatic)")
+        """Refuse settings out of range (a SettingsError naming the setting and its range; nothing is clamped).
+        The numeric ranges are ranges.RANGES, which the command line and scene.detp share."""
+        from . import ranges
+
+        ranges.check_all({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
         if self.backend not in ("GPU", "CPU"):
             raise SettingsError(f"backend must be 'GPU' or 'CPU', not {self.backend!r}")
         if self.quantity not in quantities.QUANTITIES:
             raise SettingsError(f"quantity must be one of {', '.join(quantities.QUANTITIES)}")
-        if self.radius_scale < 0:
-            raise SettingsError("radius scale must be >= 0 (0 = from the photon count)")
         if self.sampler not in SAMPLERS:
             raise SettingsError(f"sampler must be one of {', '.join(SAMPLERS)}, not {self.sampler!r}")
         if self.direct not in DIRECTS:
             raise SettingsError(f"direct must be one of {', '.join(DIRECTS)}, not {self.direct!r}")
-        if int(self.direct_samples) < 0:
-            raise SettingsError("direct_samples must be >= 0 (0 = automatic, from the photon count)")
-        if self.quality < 0 or self.time_budget < 0:
-            raise SettingsError("quality and time budget must be >= 0 (0 = off)")
-        for name in ("batch_size", "max_photons", "pilot_photons"):
-            if int(getattr(self, name)) < 1:
-                raise SettingsError(f"{name} must be >= 1, not {getattr(self, name)}")
-        if not 0.0 <= self.end_tolerance < 1.0:
+        if not 0.0 <= self.end_tolerance < 1.0:  # (a NaN fails these comparisons too)
             raise SettingsError(f"end_tolerance must be in [0, 1), not {self.end_tolerance}")
-        if self.curvature_bias < 0 or self.min_crossings < 0 or self.max_growth < 1:
+        if not (self.curvature_bias >= 0 and self.min_crossings >= 0 and self.max_growth >= 1):
             raise SettingsError("curvature_bias and min_crossings must be >= 0, max_growth >= 1")
-        if int(self.cluster_workers) < 0:
-            raise SettingsError(f"cluster workers must be >= 0 (0 = in process), not {self.cluster_workers}")
         if int(self.cluster_workers) > 0 and str(self.scheduler).strip():
             raise SettingsError("a distributed bake takes local cluster workers or a scheduler's address, not both")
 

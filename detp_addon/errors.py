@@ -13,7 +13,7 @@ their own are here. None of them is a ValueError: ``except ValueError`` catches 
 """
 from __future__ import annotations
 
-__all__ = ["DetpError", "SettingsError", "OutputError", "INTERNAL_ERROR", "internal_error_message"]
+__all__ = ["DetpError", "SettingsError", "OutputError", "CorruptInputError", "INTERNAL_ERROR", "internal_error_message"]
 
 
 class DetpError(Exception):
@@ -26,6 +26,11 @@ class SettingsError(DetpError):
 
 class OutputError(DetpError):
     """The result cannot be written (a file or folder in the way, no permission, a reserved name)."""
+
+
+class CorruptInputError(DetpError):
+    """What was read from the .blend is inconsistent (indices out of range, non-finite coordinates): the file
+    is unreadable or corrupt. The command line exits 2 for it, as for a file Blender cannot open."""
 
 
 # What the user sees for a bug (the exception's type and message follow, then where the traceback is).

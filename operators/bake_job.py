@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
+from ..detp_addon import ranges
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
@@ -77,10 +78,18 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs))
 
 
+def check_props(props):
+    """scene.detp's numbers against their ranges (detp_addon.ranges, the command line's and the engine's
+    check), before any work: its properties clamp to the same ranges, so this refuses what slipped past them
+    (a NaN)."""
+    ranges.check_all({name: getattr(props, name) for name in ranges.RANGES if hasattr(props, name)})
+
+
 def prepare(context, objects=None) -> BakeJob:
     """Validate the selection and read the scene; raises a DetpError (ExtractError, SceneError, ...) with a
     user message."""
     props = context.scene.detp
+    check_props(props)
     mode = getattr(context, "mode", "OBJECT")
     if mode.startswith("EDIT"):
         raise ExtractError("baking needs Object Mode: leave Edit Mode (Tab) and bake again; nothing was written")
@@ -122,10 +131,6 @@ def _prepare_images(context, props, objects) -> BakeJob:
 
     settings = settings_from(props)
     settings.validate()
-    if props.resolution < 1:
-        raise ExtractError("the lightmap resolution must be at least 1")
-    if props.margin < 0:
-        raise ExtractError("the margin must be >= 0")
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
                   output_dir=lightmap.output_dir(props.output_dir))
@@ -259,7 +264,6 @@ def write(job: BakeJob, report: BakeReport) -> list[str]:
             nz = np.where(np.isfinite(noise), noise, 1.0)  # no crossing at all: 100%
             writers[1].stage(obj.data, ds.domain, np.where(idx[:, None] >= 0, nz[np.maximum(idx, 0), None], 1.0)
                              * np.ones(3))
-        lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{job.attribute}'")
     # The attribute is made active, so the noise (written first) leaves the result active.
     done = []
     try:
@@ -270,6 +274,14 @@ def write(job: BakeJob, report: BakeReport) -> list[str]:
         for w in done:
             w.rollback()
         raise
+    for obj, ds in zip(job.objects, report.discs):
+        for w in writers:  # a name taken by an attribute that is not a colour: Blender's '<name>.001'
+            got = w.written.get(obj.data.name, w.name)
+            if got != w.name:
+                report.warnings.append(f"'{obj.name}': the name '{w.name}' is taken by an attribute that is "
+                                       f"not a colour attribute, so the result went to '{got}'")
+        got = writers[0].written.get(obj.data.name, job.attribute)
+        lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{got}'")
     return lines
 
 

@@ -61,6 +61,30 @@ def internal_error(op, exc):
     op.report({"ERROR"}, internal_error_message(exc))
 
 
+def bake_now(context, log=log_line, on_prepared=None):
+    """Prepare, run and write a bake in this process: (job, report, lines written, seconds). ``execute`` and the
+    command line (which prints each refusal once itself, and lets Ctrl-C through as KeyboardInterrupt) share
+    it. Whatever it raises, the file is as it was (``bake_job.discard``); ``on_prepared()`` is called once the
+    scene is read."""
+    t0 = time.perf_counter()
+    job = None
+    try:
+        job = bake_job.prepare(context)
+        if on_prepared is not None:
+            on_prepared()
+        for note in sorted(job.notes):
+            log(f"note: {note}")
+        report = bake_job.run(job, log=log)
+        lines = bake_job.write(job, report)
+    except BaseException:
+        if job is not None:
+            bake_job.discard(job)
+        raise
+    total = time.perf_counter() - t0
+    _set_last_bake(context.scene.detp, job, report, total)
+    return job, report, lines, total
+
+
 def _set_last_bake(props, job, report, total):
     props.last_bake = bake_job.summary_line(report, total)
     props.last_bake_json = bake_job.summary_json(job, report, total)
@@ -96,41 +120,22 @@ class DETP_OT_bake(bpy.types.Operator):
 
     # -- synchronous ---------------------------------------------------------
     def execute(self, context):
-        t0 = time.perf_counter()
-        props = context.scene.detp
-        job = None
         try:
-            job = bake_job.prepare(context)
-            for note in sorted(job.notes):
-                log_line(f"note: {note}")
-            report = bake_job.run(job, log=log_line)
-            lines = bake_job.write(job, report)
+            job, report, lines, _total = bake_now(context)
         except Cancelled:
-            if job is not None:
-                bake_job.discard(job)
             self.report({"WARNING"}, "Bake cancelled: nothing was written")
             return {"CANCELLED"}
         except USER_ERRORS as exc:
-            if job is not None:
-                bake_job.discard(job)
             user_error(self, exc)
             return {"CANCELLED"}
         except Exception as exc:
-            if job is not None:
-                bake_job.discard(job)
             internal_error(self, exc)
             return {"CANCELLED"}
-        except BaseException:
-            if job is not None:
-                bake_job.discard(job)
-            raise
-        total = time.perf_counter() - t0
         for w in report.warnings:
             self.report({"WARNING"}, w)
         for line in lines:
             log_line(line)
-        _set_last_bake(props, job, report, total)
-        self.report({"INFO"}, f"Baked {len(job.objects)} object(s): {props.last_bake}")
+        self.report({"INFO"}, f"Baked {len(job.objects)} object(s): {context.scene.detp.last_bake}")
         return {"FINISHED"}
 
     # -- in a worker process -------------------------------------------------

@@ -312,7 +312,9 @@ def check_bake_objects(objects):
     seen = {}
     for obj in objects:
         if obj.type != "MESH":
-            raise ExtractError(f"'{obj.name}' is a {obj.type.lower()}, not a mesh: only meshes can be baked")
+            kind = obj.type.lower().replace("_", " ")
+            article = "an" if kind[:1] in "aeiou" else "a"
+            raise ExtractError(f"'{obj.name}' is {article} {kind}, not a mesh: only meshes can be baked")
         if len(obj.data.polygons) == 0:
             raise ExtractError(f"mesh '{obj.name}' has no faces to bake")
         other = seen.get(obj.data.name_full)
@@ -336,8 +338,10 @@ def extract_bake_mesh(obj, depsgraph, materials: SceneMaterials | None = None) -
                                "apply them first, so the baked colours have vertices to live on")
         M = _matrix(ev.matrix_world)
         C, F = len(mesh.loops), len(mesh.polygons)
+        meshdata.check_faces(mesh)
         pos = meshdata.world_positions(mesh, M)
         ed = meshdata.read(mesh.edges, "vertices", 2, np.int32)
+        meshdata.check_index(mesh, "edge vertex", ed, len(mesh.vertices), "vertices")
         cv = meshdata.read(mesh.loops, "vertex_index", 1, np.int32)
         ls = meshdata.read(mesh.polygons, "loop_start", 1, np.int32)
         lt = meshdata.read(mesh.polygons, "loop_total", 1, np.int32)

@@ -1,8 +1,18 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Reading Blender mesh data into numpy arrays (``foreach_get``), shared by the extractors."""
+"""Reading Blender mesh data into numpy arrays (``foreach_get``), shared by the extractors.
+
+What is read is checked before it is used (``check_index``, ``world_positions``): a corrupt .blend can hold
+indices past the end of their arrays or non-finite coordinates, which would otherwise surface as an
+IndexError deep in the bake, or crash Blender in ``calc_loop_triangles`` (issue 24). Such a file is refused
+with a CorruptInputError.
+"""
 from __future__ import annotations
 
 import numpy as np
+
+from ..detp_addon.errors import CorruptInputError
+
+CORRUPT = "the .blend is unreadable or corrupt"
 
 
 def read(collection, attr, width=1, dtype=np.float32):
@@ -13,9 +23,31 @@ def read(collection, attr, width=1, dtype=np.float32):
     return buf if width == 1 else buf.reshape(n, width)
 
 
+def check_index(mesh, what, idx, n, of):
+    """Refuse ``idx`` unless every entry lies in [0, n) (``what``: which indices; ``of``: of what)."""
+    idx = np.asarray(idx)
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        bad = int(idx.max()) if idx.max() >= n else int(idx.min())
+        raise CorruptInputError(f"mesh '{mesh.name}': {what} index {bad:,} outside its {n:,} {of}: {CORRUPT}")
+
+
+def check_faces(mesh):
+    """The face -> corner -> vertex topology in range (what ``calc_loop_triangles`` trusts)."""
+    V, C = len(mesh.vertices), len(mesh.loops)
+    ls = read(mesh.polygons, "loop_start", 1, np.int64)
+    lt = read(mesh.polygons, "loop_total", 1, np.int64)
+    if lt.size and (lt.min() < 3 or ls.min() < 0 or (ls + lt).max() > C):
+        raise CorruptInputError(f"mesh '{mesh.name}': faces whose corners run outside its {C:,} corners: "
+                                f"{CORRUPT}")
+    check_index(mesh, "corner vertex", read(mesh.loops, "vertex_index", 1, np.int64), V, "vertices")
+    return ls, lt
+
+
 def world_positions(mesh, M):
-    """Vertex positions in world space, float64."""
+    """Vertex positions in world space, float64 (finite, else a CorruptInputError)."""
     co = read(mesh.vertices, "co", 3).astype(np.float64)
+    if not np.isfinite(co).all():
+        raise CorruptInputError(f"mesh '{mesh.name}': vertex positions that are not finite numbers: {CORRUPT}")
     return co @ M[:3, :3].T + M[:3, 3]
 
 
@@ -26,8 +58,12 @@ def world_corner_normals(mesh, M):
 
 
 def loop_triangles(mesh):
-    """(corner indices (T, 3), vertex indices (T, 3), material index (T,)) of the mesh's loop triangles."""
+    """(corner indices (T, 3), vertex indices (T, 3), material index (T,)) of the mesh's loop triangles;
+    the topology is checked first, and what comes back too."""
+    check_faces(mesh)
     mesh.calc_loop_triangles()
     tris = mesh.loop_triangles
-    return (read(tris, "loops", 3, np.int32), read(tris, "vertices", 3, np.int32),
-            read(tris, "material_index", 1, np.int32))
+    tl, tv = read(tris, "loops", 3, np.int32), read(tris, "vertices", 3, np.int32)
+    check_index(mesh, "triangle corner", tl, len(mesh.loops), "corners")
+    check_index(mesh, "triangle vertex", tv, len(mesh.vertices), "vertices")
+    return tl, tv, read(tris, "material_index", 1, np.int32)

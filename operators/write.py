@@ -26,6 +26,7 @@ class ColorAttributeWriter:
             raise ValueError(f"'{name}' is reserved by Blender; choose another attribute name")
         self.name = name
         self.staged = []
+        self.written = {}  # mesh name -> the attribute's name: Blender gives '<name>.001' where it is taken
 
     def stage(self, mesh, domain, element_values):
         n = len(mesh.vertices) if domain == "POINT" else len(mesh.loops)
@@ -52,6 +53,8 @@ class ColorAttributeWriter:
                     ca.remove(old)
                 undo.append(state)
                 attr = ca.new(self.name, "FLOAT_COLOR", domain)
+                state["name"] = attr.name  # (not self.name where a non-colour attribute has that name)
+                self.written[mesh.name] = attr.name
                 attr.data.foreach_set("color", rgba.ravel())
                 ca.active_color = attr
                 ca.render_color_index = list(ca).index(attr)
@@ -67,7 +70,7 @@ class ColorAttributeWriter:
     def _rollback(self, undo):
         for st in reversed(undo):
             ca = st["mesh"].color_attributes
-            new = ca.get(self.name)
+            new = ca.get(st.get("name", self.name))
             if new is not None:
                 ca.remove(new)
             if st["old"] is not None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
-from ..detp_addon import ranges
+from ..detp_addon import lightmap_memory, ranges
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
@@ -131,6 +131,9 @@ def _prepare_images(context, props, objects) -> BakeJob:
 
     settings = settings_from(props)
     settings.validate()
+    mem = lightmap_memory.budget(getattr(get_prefs(), "lightmap_memory_mb", 0))
+    if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
+        lightmap_memory.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
                   output_dir=lightmap.output_dir(props.output_dir))
@@ -149,12 +152,13 @@ def _prepare_images(context, props, objects) -> BakeJob:
         job.scene.validate()
         depsgraph = context.evaluated_depsgraph_get()
         r_min = tx.noise_floor_radius(float(job.scene.areas.sum()), settings.photons)
-        for obj, uv in zip(objects, job.uv_maps):
-            pos, nrm, uvs, alb, tv, surf = lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats)
-            if props.texels_per_meter > 0:
-                res = tx.resolution_for(pos, uvs, props.texels_per_meter)
-            else:
-                res = int(props.resolution)
+        arrays = [lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats) for obj, uv in zip(objects, job.uv_maps)]
+        if props.texels_per_meter > 0:
+            sizes = [tx.resolution_for(a[0], a[2], props.texels_per_meter) for a in arrays]
+            lightmap_memory.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
+        else:
+            sizes = [int(props.resolution)] * len(objects)
+        for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
                                 radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
             if surf is not None:

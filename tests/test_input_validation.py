@@ -1,0 +1,364 @@
+"""Bad input and limits (issue 24): settings out of range refused before the bake on the command line, the
+operator and the engine's API alike (one table, detp_addon.ranges); outputs checked before the bake and
+written all or nothing; each refusal printed once; Ctrl-C one line; corrupt files exit 2; the lightmap
+memory estimated up front.
+
+Everything here is exact (exit codes, messages, files present or not): nothing is statistical. The command
+line runs in process where the check returns before Blender reads a file (fast), and as ``python -m
+detp_bake`` where the child process, Ctrl-C or a crash is the point.
+"""
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+
+import blender_util as U
+from detp_bake.detp_addon import lightmap_memory, ranges
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.errors import CorruptInputError, SettingsError
+
+pytestmark = pytest.mark.usefixtures("registered")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# -- the ranges: one table ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("name, value", [
+    ("photons", 0), ("photons", -5), ("photons", 2 ** 31), ("photons", 10 ** 12), ("photons", 1.5),
+    ("photons", float("nan")), ("photons", True), ("photons", "5"), ("max_bounces", -1), ("max_bounces", 1025),
+    ("radius", -1.0), ("radius", math.inf), ("radius", math.nan), ("seed", -1), ("seed", 2 ** 31),
+    ("quality", 2.0), ("quality", math.nan), ("quality", -0.1), ("resolution", 0), ("resolution", 1),
+    ("resolution", 65_537), ("margin", -1), ("time_budget", -1.0), ("time_budget", math.inf),
+    ("texels_per_meter", math.nan), ("direct_samples", -1), ("cluster_workers", -1), ("radius_scale", -1.0)])
+def test_a_value_out_of_range_is_refused_naming_the_range(name, value):
+    with pytest.raises(SettingsError) as info:
+        ranges.check(name, value, f"--{name}")
+    assert str(info.value).startswith(f"--{name} must be ") and ranges.RANGES[name].describe() in str(info.value)
+
+
+def test_the_range_ends_pass_unchanged():
+    for name, r in ranges.RANGES.items():
+        for v in (r.lo, r.hi):
+            got = ranges.check(name, v)
+            assert got == v and type(got) is r.kind, (name, v, got)
+    assert ranges.check("photons", 1e6) == 1_000_000 and type(ranges.check("photons", 1e6)) is int
+
+
+@pytest.mark.parametrize("field, value", [("radius", math.inf), ("radius", math.nan), ("photons", 2 ** 31),
+                                          ("seed", -1), ("quality", 2.0), ("time_budget", math.nan),
+                                          ("max_bounces", -1), ("direct_samples", -1)])
+def test_the_engine_api_refuses_before_any_work(field, value):
+    # bake() validates first: with no scene and no meshes at all, the refusal is the settings'.
+    with pytest.raises(SettingsError, match=field):
+        bake(None, None, BakeSettings(**{field: value}))
+
+
+def test_the_properties_clamp_to_the_same_ranges():
+    # A value the command line lets through reaches the bake unclamped: each property's hard limits are the
+    # table's (the old photons property clamped 0 and -5 to 1,000 silently).
+    props = bpy.types.Scene.bl_rna.properties["detp"].fixed_type.bl_rna.properties
+    names = [n for n in ranges.RANGES if n in props]
+    assert {"photons", "max_bounces", "radius", "seed", "quality", "resolution", "margin"} <= set(names)
+    for n in names:
+        p, r = props[n], ranges.RANGES[n]
+        assert (p.hard_min, p.hard_max) == pytest.approx((r.lo, r.hi)), n
+
+
+def test_the_operator_refuses_a_nan_the_properties_let_through():
+    plane = _plane()
+    bpy.context.scene.detp.radius = math.nan
+    with pytest.raises(RuntimeError, match="radius must be a number from 0 to"):
+        bpy.ops.detp.bake()
+    assert "DETP_Lighting" not in plane.data.color_attributes
+
+
+# -- the command line: options and outputs, before the file is read --------------------------------------
+def _plane(photons=2_000):
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4, color=(0.5, 0.5, 0.5))
+    U.add_light("POINT", location=(0, 0, 1.5), energy=100.0, shadow_soft_size=0.0)
+    s = bpy.context.scene.detp
+    s.photons, s.backend, s.seed = photons, "CPU", 0
+    U.select_only([plane])
+    return plane
+
+
+@pytest.fixture
+def blend(tmp_path):
+    _plane()
+    path = str(tmp_path / "in.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path, compress=False)
+    return path
+
+
+def _errors(text):
+    return [ln for ln in text.splitlines() if ln.startswith("error:")]
+
+
+def _listing(tmp_path):
+    return sorted(os.listdir(tmp_path))
+
+
+@pytest.mark.parametrize("option, value, says", [
+    ("--photons", "0", "from 1 to 2,147,483,647"), ("--photons", "-5", "from 1 to"),
+    ("--photons", "2147483648", "from 1 to"), ("--photons", "1e12", "from 1 to"),
+    ("--bounces", "-1", "from 0 to 1,024"), ("--radius", "-1", "(0 = automatic)"), ("--radius", "inf", "not inf"),
+    ("--radius", "nan", "not nan"), ("--seed", "-1", "from 0 to"), ("--quality", "2", "from 0 to 1 (0 = off)"),
+    ("--quality", "nan", "not nan"), ("--resolution", "0", "from 8 to 65,536"), ("--resolution", "1", "from 8"),
+    ("--margin", "-1", "from 0 to"), ("--time-budget", "-1", "seconds"), ("--workers", "-1", "from 0 to"),
+    ("--shadow-rays", "-1", "from 0 to")])
+def test_an_option_out_of_range_is_exit_2_with_one_line_and_nothing_written(blend, tmp_path, capfd, option,
+                                                                            value, says):
+    from detp_bake.operators import cli
+
+    before = _listing(tmp_path)
+    t = time.perf_counter()
+    assert cli.main(["bake", blend, "--out", str(tmp_path / "o.blend"), option, value]) == 2
+    assert time.perf_counter() - t < 1.0  # (before the file is opened)
+    err = capfd.readouterr().err
+    assert _errors(err) == [ln for ln in err.splitlines() if ln.strip()], err  # one line, nothing else
+    assert len(_errors(err)) == 1 and option in err and says in err, err
+    assert _listing(tmp_path) == before
+
+
+def test_bad_outputs_and_inputs_are_exit_2_before_the_bake(blend, tmp_path, capfd):
+    from detp_bake.operators import cli
+
+    data = open(blend, "rb").read()
+    link = str(tmp_path / "link.blend")
+    os.symlink(blend, link)
+    notblend = tmp_path / "notes.blend"
+    notblend.write_text("hello")
+    out = str(tmp_path / "o.blend")
+    cases = [(["--out", "/dev/null/x.blend"], "/dev/null is not a folder"),
+             (["--out", str(tmp_path)], "is a folder"),
+             (["--out", blend], "is the input file, which is never modified"),
+             (["--out", link], "is the input file"),
+             (["--out", out, "--json", "/dev/null/x.json"], "/dev/null is not a folder"),
+             (["--out", out, "--json", str(tmp_path)], "is a folder"),
+             (["--out", out, "--json", out], "is the --out file too")]
+    if os.path.isdir("/proc/self"):
+        cases.append((["--out", "/proc/x.blend"], "cannot write --out /proc/x.blend"))
+    before = _listing(tmp_path)
+    for args, says in cases:
+        assert cli.main(["bake", blend, *args]) == 2, args
+        err = capfd.readouterr().err
+        assert len(_errors(err)) == 1 and says in err, (args, err)
+        assert _listing(tmp_path) == before and open(blend, "rb").read() == data, args
+    for src, says in [(str(tmp_path), "is a folder, not a .blend file"), (str(notblend), "is not a .blend file"),
+                      (str(tmp_path / "nope.blend"), "no such file")]:
+        assert cli.main(["bake", src, "--out", out]) == 2
+        err = capfd.readouterr().err
+        assert len(_errors(err)) == 1 and says in err, (src, err)
+    assert not os.path.exists(out)
+
+
+def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path):
+    from detp_bake.operators import cli
+
+    out, js = str(tmp_path / "sub" / "o.blend"), str(tmp_path / "sub" / "o.json")
+    before = _listing(tmp_path)
+    with pytest.raises(TypeError):  # the JSON cannot be written (an object json does not take)
+        cli._save(bpy, out, js, {"bad": object()})
+    assert not os.path.exists(out) and not os.path.exists(js)
+    assert not os.listdir(tmp_path / "sub") and _listing(tmp_path) == sorted(before + ["sub"])
+    cli._save(bpy, out, js, {"photons": 1})
+    assert os.path.getsize(out) > 1000 and open(js).read().strip().startswith("{")
+    assert sorted(os.listdir(tmp_path / "sub")) == ["o.blend", "o.json"]  # (no temporary left)
+
+
+def _run(pkg_path, *args, **kw):
+    env = dict(os.environ, PYTHONPATH=pkg_path)
+    return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,
+                          timeout=300, **kw)
+
+
+def test_a_refusal_by_the_bake_is_printed_once(pkg_path, tmp_path):
+    U.reset()
+    U.grid_plane(cuts=2)
+    dark = str(tmp_path / "dark.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=dark)
+    r = _run(pkg_path, "bake", dark, "--out", str(tmp_path / "o.blend"), "--backend", "CPU")
+    assert r.returncode == 1
+    assert len(_errors(r.stderr)) == 1 and "no light" in r.stderr, r.stderr
+    assert "no light" not in r.stdout and "Traceback" not in r.stderr  # (the old code printed it twice)
+    assert not os.path.exists(tmp_path / "o.blend")
+
+
+def test_ctrl_c_is_one_line_cancelled_exit_130_and_nothing_written(pkg_path, blend, tmp_path):
+    out = str(tmp_path / "o.blend")
+    env = dict(os.environ, PYTHONPATH=pkg_path, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "detp_bake", "bake", blend, "--out", out, "--json",
+                          str(tmp_path / "o.json"), "--backend", "CPU", "--photons", "2000000000",
+                          "--direct", "PHOTONS"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=env, start_new_session=True)
+    try:
+        for line in p.stdout:  # the bake is under way: its first progress line
+            if "photons traced" in line:
+                break
+        os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
+        _out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert [ln for ln in err.splitlines() if ln.strip()] == ["cancelled: nothing was written"], err
+    assert sorted(os.listdir(tmp_path)) == ["in.blend"]
+
+
+# -- the child process: a crash reading the file is exit 2 ------------------------------------------------
+_FAKE = """import os, signal, sys
+path = os.environ["DETP_BAKE_PHASE_FILE"]
+phase, end = sys.argv[2], sys.argv[3]
+open(path, "w").write(phase.replace(",", "\\n"))
+if end == "segv":
+    os.kill(os.getpid(), signal.SIGSEGV)
+if end == "int":
+    os.kill(os.getpid(), signal.SIGINT)
+sys.exit(int(end))
+"""
+
+
+@pytest.mark.parametrize("phase, end, rc, says", [
+    ("reading,in.blend", "segv", 2, "in.blend: unreadable or corrupt .blend (Blender crashed reading it: SIGSEGV)"),
+    ("baking", "segv", 3, "crashed (SIGSEGV) while baking"),
+    ("writing,TEMP", "segv", 3, "while writing"),
+    ("baking", "int", 130, "cancelled: nothing was written"),
+    ("cancelled", "int", 130, None),  # (the child said so itself: not twice)
+    ("baking", "1", 1, None)])
+def test_the_parent_turns_the_childs_end_into_an_exit_code(tmp_path, monkeypatch, capfd, phase, end, rc, says):
+    from detp_bake.detp_addon import supervise
+
+    pkg = tmp_path / "fakebake"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "__main__.py").write_text(_FAKE)
+    temp = tmp_path / "o.blend.tmp"
+    temp.write_text("half a file")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    assert supervise.supervise("fakebake", ["bake", phase.replace("TEMP", str(temp)), end]) == rc
+    err = capfd.readouterr().err
+    assert (says in err) if says else not _errors(err) and "cancelled" not in err, err
+    assert temp.exists() == ("writing" not in phase)  # its temporary files go; nothing else is touched
+
+
+def test_corrupt_mesh_data_is_refused_not_indexed():
+    from detp_bake.operators import meshdata
+
+    def coll(**cols):
+        n = len(next(iter(cols.values())))
+
+        class C:
+            def __len__(self):
+                return n
+
+            def foreach_get(self, attr, buf):
+                buf[:] = np.asarray(cols[attr]).ravel()
+        return C()
+
+    def mesh(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
+        return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
+                               loops=coll(vertex_index=vertex_index),
+                               polygons=coll(loop_start=loop_start, loop_total=loop_total))
+
+    meshdata.check_faces(mesh())  # (a sound triangle passes)
+    for bad, says in [(dict(loop_start=(1,)), "corners run outside its 3 corners"),
+                      (dict(loop_total=(2,)), "corners run outside"),
+                      (dict(vertex_index=(0, 1, 10_506)), "corner vertex index 10,506 outside its 3 vertices"),
+                      (dict(vertex_index=(0, -1, 2)), "index -1")]:
+        with pytest.raises(CorruptInputError, match=says):
+            meshdata.check_faces(mesh(**bad))
+    with pytest.raises(CorruptInputError, match="not finite"):
+        meshdata.world_positions(mesh(co=[0, 0, 0, 1, 0, np.nan, 0, 1, 0]), np.eye(4))
+
+
+def test_a_corrupt_file_is_exit_2_from_the_bake(monkeypatch, capfd):
+    from detp_bake.operators import bake_job, cli
+
+    _plane()
+
+    def corrupt(*a, **k):
+        raise CorruptInputError("mesh 'Plane': edge vertex index 10,506 outside its 441 vertices")
+
+    monkeypatch.setattr(bake_job, "prepare", corrupt)
+    assert cli._bake_selected(bpy)[0] == 2
+    assert len(_errors(capfd.readouterr().err)) == 1
+
+
+# Seeds of bench/fuzz_blend.py that broke the old code (bench/results/fuzz_blend.md): 3 gave exit 3
+# (IndexError in the extraction), 6 and 11 segfaulted (exit 139).
+@pytest.mark.parametrize("seed", [3, 6, 11])
+def test_fuzzed_blend_files_end_with_a_readme_exit_code(pkg_path, tmp_path, seed):
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    try:
+        import fuzz_blend
+    finally:
+        sys.path.pop(0)
+    base = str(tmp_path / "base.blend")
+    fuzz_blend.base_file(base)
+    r = fuzz_blend.run_seed(pkg_path, open(base, "rb").read(), seed, str(tmp_path), timeout=300)
+    assert r["rc"] in (0, 1, 2), r
+    assert not r["traceback"] and r["input_same"] and r["error_lines"] <= 1, r
+    if r["rc"] != 0:
+        assert not r["written"], r
+
+
+# -- messages ---------------------------------------------------------------------------------------------
+def test_a_non_mesh_is_named_with_its_article():
+    from detp_bake.operators.extract import ExtractError, check_bake_objects
+
+    U.reset()
+    empty = bpy.data.objects.new("Empty", None)
+    bpy.context.scene.collection.objects.link(empty)
+    with pytest.raises(ExtractError, match="'Empty' is an empty, not a mesh"):
+        check_bake_objects([empty])
+
+
+def test_a_taken_attribute_name_says_where_the_result_went(capfd):
+    plane = _plane()
+    plane.data.attributes.new("DETP_Lighting", "FLOAT", "POINT")
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    ca = plane.data.color_attributes
+    assert "DETP_Lighting.001" in ca and plane.data.attributes["DETP_Lighting"].data_type == "FLOAT"
+    import json
+
+    warn = json.loads(bpy.context.scene.detp.last_bake_json)["warnings"]
+    assert any("went to 'DETP_Lighting.001'" in w for w in warn), warn
+    assert "point attribute 'DETP_Lighting.001'" in capfd.readouterr().out
+
+
+# -- lightmap memory ---------------------------------------------------------------------------------------
+def test_the_lightmap_memory_check_names_the_largest_resolution_that_fits():
+    budget = 4 << 30
+    lightmap_memory.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
+    with pytest.raises(SettingsError) as info:
+        lightmap_memory.check([(16384, 16384)], budget, "w")
+    largest = math.isqrt(budget // lightmap_memory.BYTES_PER_TEXEL)
+    assert f"the largest resolution that fits is {largest:,}" in str(info.value)
+    lightmap_memory.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
+    with pytest.raises(SettingsError):
+        lightmap_memory.check([(largest + 1, largest + 1)], budget, "w")
+    with pytest.raises(SettingsError, match="texels per metre"):
+        lightmap_memory.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+
+
+def test_a_16k_lightmap_is_refused_before_any_work(monkeypatch, tmp_path):
+    from detp_bake.operators import preferences
+
+    plane = _plane()
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 16384, str(tmp_path) + os.sep
+    monkeypatch.setitem(preferences.DEFAULTS, "lightmap_memory_mb", 4096)
+    n_uv = len(plane.data.uv_layers)
+    t = time.perf_counter()
+    with pytest.raises(RuntimeError, match="the largest resolution that fits is 1,544"):
+        bpy.ops.detp.bake()
+    assert time.perf_counter() - t < 2.0
+    assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)

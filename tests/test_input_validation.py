@@ -349,16 +349,38 @@ def test_the_lightmap_memory_check_names_the_largest_resolution_that_fits():
         lightmap_memory.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
 
 
-def test_a_16k_lightmap_is_refused_before_any_work(monkeypatch, tmp_path):
+def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_path):
+    # (A small map and budget: were the check broken, this bakes 64^2 in a second instead of exhausting the
+    # machine; the 16384^2 case runs under a memory limit below.)
     from detp_bake.operators import preferences
 
     plane = _plane()
     s = bpy.context.scene.detp
-    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 16384, str(tmp_path) + os.sep
-    monkeypatch.setitem(preferences.DEFAULTS, "lightmap_memory_mb", 4096)
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 64, str(tmp_path) + os.sep
+    monkeypatch.setitem(preferences.DEFAULTS, "lightmap_memory_mb", 1)
     n_uv = len(plane.data.uv_layers)
-    t = time.perf_counter()
-    with pytest.raises(RuntimeError, match="the largest resolution that fits is 1,544"):
+    largest = math.isqrt((1 << 20) // lightmap_memory.BYTES_PER_TEXEL)
+    with pytest.raises(RuntimeError, match=f"the largest resolution that fits is {largest}\n"):
         bpy.ops.detp.bake()
-    assert time.perf_counter() - t < 2.0
     assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)
+
+
+def test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line(pkg_path, tmp_path):
+    # Under an 8 GB address-space limit, so a broken estimate fails here with a MemoryError instead of taking
+    # the machine's memory (the 16384^2 bake needs ~450 GB).
+    import resource
+
+    U.reset()
+    floor = U.grid_plane(size=1.0, cuts=1)
+    U.add_light("POINT", location=(0, 0, 1.0), energy=100.0, shadow_soft_size=0.0)
+    U.select_only([floor])
+    src = str(tmp_path / "floor.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src)
+    lim = 8 << 30
+    r = _run(pkg_path, "bake", src, "--out", str(tmp_path / "o.blend"), "--target", "IMAGE_TEXTURES",
+             "--resolution", "16384", "--output-dir", str(tmp_path / "lm"), "--backend", "CPU",
+             preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (lim, lim)))
+    assert r.returncode == 1, r.stderr
+    assert len(_errors(r.stderr)) == 1 and "a 16,384 x 16,384 lightmap would need about 450.0 GB" in r.stderr
+    assert "the largest resolution that fits is" in r.stderr
+    assert sorted(os.listdir(tmp_path)) == ["floor.blend"]

@@ -11,7 +11,9 @@ the README's exit code:
   writes its phase into the file named by ``PHASE_ENV``: "reading" and the file's name until the scene is
   extracted, then
   "baking", then "writing" with the temporary files it is writing, which are removed here);
-- 3 (an internal error) when it is killed by a signal later;
+- 3 (an internal error) when it is killed by a signal later, unless it had already finished ("exiting"
+  and its exit code: its message is out and its files are in place; a crash in Blender's teardown after
+  that leaves its exit code);
 - 130 with one line "cancelled" on Ctrl-C (SIGINT reaches both: the terminal's process group).
 
 The cost is one more Python interpreter without bpy: its start and this module (tens of milliseconds);
@@ -79,6 +81,8 @@ def supervise(package: str, argv: list[str]) -> int:
             pass
     if rc >= 0 or phase == "cancelled":  # (the child has said so itself)
         return rc if rc >= 0 else 130
+    if phase == "exiting" and temps and temps[0].lstrip("-").isdigit():
+        return int(temps[0])  # it had finished and said why (a crash in Blender's teardown after that)
     for p in (temps if phase == "writing" else ()):  # a crash while saving: its temporary files only
         try:
             os.unlink(p)

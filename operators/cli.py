@@ -391,7 +391,9 @@ def _preview(bpy, objs, out):
 def main(argv=None):
     args = _parser().parse_args(argv)
     try:
-        return {"bake": cmd_bake, "demo": cmd_demo}[args.cmd](args)
+        rc = {"bake": cmd_bake, "demo": cmd_demo}[args.cmd](args)
+        mark("exiting", str(rc))  # (its message is out: a crash in Blender's teardown after this changes nothing)
+        return rc
     except KeyboardInterrupt:  # Ctrl-C: the bake put the file back, _save its temporary files
         mark("cancelled")
         print(CANCELLED, file=sys.stderr, flush=True)

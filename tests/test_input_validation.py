@@ -232,6 +232,7 @@ sys.exit(int(end))
     ("writing,TEMP", "segv", 3, "while writing"),
     ("baking", "int", 130, "cancelled: nothing was written"),
     ("cancelled", "int", 130, None),  # (the child said so itself: not twice)
+    ("exiting,2", "segv", 2, None),  # (it had refused, and printed why, before a crash in Blender's teardown)
     ("baking", "1", 1, None)])
 def test_the_parent_turns_the_childs_end_into_an_exit_code(tmp_path, monkeypatch, capfd, phase, end, rc, says):
     from detp_bake.detp_addon import supervise

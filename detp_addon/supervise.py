@@ -79,8 +79,10 @@ def supervise(package: str, argv: list[str]) -> int:
             os.unlink(phase_file)
         except OSError:
             pass
-    if rc >= 0 or phase == "cancelled":  # (the child has said so itself)
-        return rc if rc >= 0 else 130
+    # A crash: killed by a signal (POSIX), or an NTSTATUS error code as the exit code (Windows: 0xC0000005).
+    crashed = rc < 0 or (os.name == "nt" and (rc & 0xC0000000) == 0xC0000000)
+    if not crashed or phase == "cancelled":  # (the child has said so itself)
+        return rc if not crashed else 130
     if phase == "exiting" and temps and temps[0].lstrip("-").isdigit():
         return int(temps[0])  # it had finished and said why (a crash in Blender's teardown after that)
     for p in (temps if phase == "writing" else ()):  # a crash while saving: its temporary files only
@@ -93,7 +95,7 @@ def supervise(package: str, argv: list[str]) -> int:
         print(CANCELLED, file=sys.stderr, flush=True)
         return 130
     try:
-        name = signal.Signals(sig).name
+        name = signal.Signals(sig).name if rc < 0 else f"exit code 0x{rc:08X}"
     except ValueError:
         name = f"signal {sig}"
     if phase == "reading":

@@ -160,6 +160,17 @@ def test_bad_outputs_and_inputs_are_exit_2_before_the_bake(blend, tmp_path, capf
     assert not os.path.exists(out)
 
 
+def test_an_unwritable_lightmap_folder_is_exit_2_before_the_bake(blend, tmp_path, capfd):
+    from detp_bake.operators import cli
+
+    data = open(blend, "rb").read()
+    r = cli.main(["bake", blend, "--out", str(tmp_path / "o.blend"), "--target", "IMAGE_TEXTURES",
+                  "--resolution", "16", "--output-dir", "/dev/null/lm"])
+    err = capfd.readouterr().err
+    assert r == 2 and len(_errors(err)) == 1 and "--output-dir: /dev/null is not a folder" in err, err
+    assert sorted(os.listdir(tmp_path)) == ["in.blend"] and open(blend, "rb").read() == data
+
+
 def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path):
     from detp_bake.operators import cli
 

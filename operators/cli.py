@@ -249,15 +249,21 @@ def check_output(path, option, others=()):
         raise OutputError(f"{option} {path} is a folder: give a file name")
     if os.path.lexists(path) and not os.path.isfile(path):
         raise OutputError(f"{option} {path} exists and is not a regular file")
-    folder = os.path.dirname(path)
+    check_folder(os.path.dirname(path), f"{option} {path}")
+
+
+def check_folder(folder, what):
+    """Files can be made in ``folder`` (or in its nearest existing parent, where it does not exist yet):
+    probed with a temporary file, removed at once; an OutputError says why not."""
+    folder = os.path.abspath(folder)
     while not os.path.lexists(folder):
         folder = os.path.dirname(folder)
     if not os.path.isdir(folder):
-        raise OutputError(f"cannot write {option} {path}: {folder} is not a folder")
+        raise OutputError(f"cannot write {what}: {folder} is not a folder")
     try:
         fd, probe = tempfile.mkstemp(prefix=".detp_probe_", dir=folder)
     except OSError as exc:
-        raise OutputError(f"cannot write {option} {path}: {exc.strerror or exc} in {folder}") from exc
+        raise OutputError(f"cannot write {what}: {exc.strerror or exc} in {folder}") from exc
     os.close(fd)
     os.unlink(probe)
 
@@ -300,6 +306,8 @@ def cmd_bake(args):
         check_output(out, "--out", [(inp, never)])
         if args.json_path:
             check_output(args.json_path, "--json", [(inp, never), (out, "the --out file too")])
+        if args.output_dir and args.target == "IMAGE_TEXTURES":
+            check_folder(args.output_dir, "the lightmaps' --output-dir")
     except (SettingsError, OutputError, CorruptInputError) as exc:  # a bad command line or input: 2
         _error(exc)
         return 2
@@ -327,6 +335,14 @@ def cmd_bake(args):
             _log(f"nothing selected in the file: baking every renderable mesh ({len(objs)})")
     _select(bpy, objs)
     _apply_options(scene.detp, args)
+    if scene.detp.target == "IMAGE_TEXTURES":  # the EXRs' folder (the file's own setting, or --output-dir)
+        from .lightmap import output_dir
+
+        try:
+            check_folder(output_dir(scene.detp.output_dir), "the lightmaps' --output-dir")
+        except OutputError as exc:
+            _error(exc)
+            return 2
     rc, summary = _bake_selected(bpy, on_prepared=lambda: mark("baking"))
     if rc:
         return rc

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
+from ..detp_addon import lightmap_memory, ranges
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
@@ -77,10 +78,18 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs))
 
 
+def check_props(props):
+    """scene.detp's numbers against their ranges (detp_addon.ranges, the command line's and the engine's
+    check), before any work: its properties clamp to the same ranges, so this refuses what slipped past them
+    (a NaN)."""
+    ranges.check_all({name: getattr(props, name) for name in ranges.RANGES if hasattr(props, name)})
+
+
 def prepare(context, objects=None) -> BakeJob:
     """Validate the selection and read the scene; raises a DetpError (ExtractError, SceneError, ...) with a
     user message."""
     props = context.scene.detp
+    check_props(props)
     mode = getattr(context, "mode", "OBJECT")
     if mode.startswith("EDIT"):
         raise ExtractError("baking needs Object Mode: leave Edit Mode (Tab) and bake again; nothing was written")
@@ -122,10 +131,9 @@ def _prepare_images(context, props, objects) -> BakeJob:
 
     settings = settings_from(props)
     settings.validate()
-    if props.resolution < 1:
-        raise ExtractError("the lightmap resolution must be at least 1")
-    if props.margin < 0:
-        raise ExtractError("the margin must be >= 0")
+    mem = lightmap_memory.budget(getattr(get_prefs(), "lightmap_memory_mb", 0))
+    if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
+        lightmap_memory.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
                   output_dir=lightmap.output_dir(props.output_dir))
@@ -144,12 +152,13 @@ def _prepare_images(context, props, objects) -> BakeJob:
         job.scene.validate()
         depsgraph = context.evaluated_depsgraph_get()
         r_min = tx.noise_floor_radius(float(job.scene.areas.sum()), settings.photons)
-        for obj, uv in zip(objects, job.uv_maps):
-            pos, nrm, uvs, alb, tv, surf = lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats)
-            if props.texels_per_meter > 0:
-                res = tx.resolution_for(pos, uvs, props.texels_per_meter)
-            else:
-                res = int(props.resolution)
+        arrays = [lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats) for obj, uv in zip(objects, job.uv_maps)]
+        if props.texels_per_meter > 0:
+            sizes = [tx.resolution_for(a[0], a[2], props.texels_per_meter) for a in arrays]
+            lightmap_memory.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
+        else:
+            sizes = [int(props.resolution)] * len(objects)
+        for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
             td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
                                 radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
             if surf is not None:
@@ -259,7 +268,6 @@ def write(job: BakeJob, report: BakeReport) -> list[str]:
             nz = np.where(np.isfinite(noise), noise, 1.0)  # no crossing at all: 100%
             writers[1].stage(obj.data, ds.domain, np.where(idx[:, None] >= 0, nz[np.maximum(idx, 0), None], 1.0)
                              * np.ones(3))
-        lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{job.attribute}'")
     # The attribute is made active, so the noise (written first) leaves the result active.
     done = []
     try:
@@ -270,6 +278,14 @@ def write(job: BakeJob, report: BakeReport) -> list[str]:
         for w in done:
             w.rollback()
         raise
+    for obj, ds in zip(job.objects, report.discs):
+        for w in writers:  # a name taken by an attribute that is not a colour: Blender's '<name>.001'
+            got = w.written.get(obj.data.name, w.name)
+            if got != w.name:
+                report.warnings.append(f"'{obj.name}': the name '{w.name}' is taken by an attribute that is "
+                                       f"not a colour attribute, so the result went to '{got}'")
+        got = writers[0].written.get(obj.data.name, job.attribute)
+        lines.append(f"{obj.name}: {len(ds):,} discs -> {ds.domain.lower()} attribute '{got}'")
     return lines
 
 

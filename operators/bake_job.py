@@ -50,22 +50,21 @@ class BakeJob:
     created_uv_done: list = field(default_factory=list)  # created_uv, once the bake has been written
 
 
-# The command line's --workers / --scheduler (cli.py): they win over the preferences in this process.
-CLUSTER_OVERRIDE: dict = {}
-
-
-def cluster_from(prefs) -> dict:
-    """The distributed bake the preferences (or the command line) ask for: BakeSettings' cluster_workers and
-    scheduler; a scheduler's address wins over local workers."""
-    if CLUSTER_OVERRIDE:
-        return dict(CLUSTER_OVERRIDE)
+def cluster_from(prefs, override: dict | None = None) -> dict:
+    """The distributed bake the preferences ask for, or ``override`` (the command line's --workers /
+    --scheduler, which win): BakeSettings' cluster_workers and scheduler; a scheduler's address wins over
+    local workers."""
+    if override:
+        return {"cluster_workers": int(override.get("cluster_workers", 0) or 0),
+                "scheduler": str(override.get("scheduler", "") or "").strip()}
     scheduler = str(getattr(prefs, "scheduler", "") or "").strip()
     return {"cluster_workers": 0 if scheduler else int(getattr(prefs, "cluster_workers", 0) or 0),
             "scheduler": scheduler}
 
 
-def settings_from(props, prefs=None) -> BakeSettings:
-    """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed)."""
+def settings_from(props, prefs=None, cluster: dict | None = None) -> BakeSettings:
+    """The engine's settings from ``scene.detp`` and the add-on preferences (defaults if not installed);
+    ``cluster``: the command line's distributed bake, over the preferences' (``cluster_from``)."""
     prefs = prefs if prefs is not None else get_prefs()
     backend = prefs.default_backend if props.backend == "DEFAULT" else props.backend
     return BakeSettings(photons=int(props.photons), max_bounces=int(props.max_bounces),
@@ -75,7 +74,7 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
-                        else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs))
+                        else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs, cluster))
 
 
 def check_props(props):
@@ -85,9 +84,9 @@ def check_props(props):
     ranges.check_all({name: getattr(props, name) for name in ranges.RANGES if hasattr(props, name)})
 
 
-def prepare(context, objects=None) -> BakeJob:
+def prepare(context, objects=None, cluster: dict | None = None) -> BakeJob:
     """Validate the selection and read the scene; raises a DetpError (ExtractError, SceneError, ...) with a
-    user message."""
+    user message. ``cluster``: see ``settings_from``."""
     props = context.scene.detp
     check_props(props)
     mode = getattr(context, "mode", "OBJECT")
@@ -108,10 +107,10 @@ def prepare(context, objects=None) -> BakeJob:
                            "whether selected or not): deselect it")
     check_bake_objects(objects)
     if props.target == "IMAGE_TEXTURES":
-        return _prepare_images(context, props, objects)
+        return _prepare_images(context, props, objects, cluster)
     if not props.attribute.strip():
         raise ExtractError("the attribute name is empty")
-    settings = settings_from(props)
+    settings = settings_from(props, cluster=cluster)
     settings.validate()
     t = time.perf_counter()
     depsgraph = context.evaluated_depsgraph_get()
@@ -125,11 +124,11 @@ def prepare(context, objects=None) -> BakeJob:
                    time.perf_counter() - t, bool(props.write_noise))
 
 
-def _prepare_images(context, props, objects) -> BakeJob:
+def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
     """The lightmap target: UV maps (created where missing), texel discs per object."""
     from . import lightmap
 
-    settings = settings_from(props)
+    settings = settings_from(props, cluster=cluster)
     settings.validate()
     mem = lightmap_memory.budget(getattr(get_prefs(), "lightmap_memory_mb", 0))
     if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)

@@ -25,8 +25,9 @@ from .preferences import get_prefs
 # User errors: a DetpError's message is the reason the user reads ("Bake failed: <reason>"). Anything else
 # is a bug: its traceback goes to the console, and the user is told so (internal_error_message).
 USER_ERRORS = (DetpError,)
-# How the last bake that did not finish ended: None, "user" (a DetpError) or "internal" (a bug); the
-# command line's exit code reads it.
+# How the last operator bake that did not finish ended: None, "user" (a DetpError) or "internal" (a bug),
+# for scripts that run bpy.ops.detp.bake (the command line does not read it: cli.py maps bake_now's
+# exceptions to its exit codes itself).
 last_failure: str | None = None
 
 # The bake running in a worker now (one at a time), for the panel and to refuse a second one.
@@ -61,15 +62,15 @@ def internal_error(op, exc):
     op.report({"ERROR"}, internal_error_message(exc))
 
 
-def bake_now(context, log=log_line, on_prepared=None):
+def bake_now(context, log=log_line, on_prepared=None, cluster=None):
     """Prepare, run and write a bake in this process: (job, report, lines written, seconds). ``execute`` and the
     command line (which prints each refusal once itself, and lets Ctrl-C through as KeyboardInterrupt) share
     it. Whatever it raises, the file is as it was (``bake_job.discard``); ``on_prepared()`` is called once the
-    scene is read."""
+    scene is read; ``cluster``: the command line's distributed bake (bake_job.settings_from)."""
     t0 = time.perf_counter()
     job = None
     try:
-        job = bake_job.prepare(context)
+        job = bake_job.prepare(context, cluster=cluster)
         if on_prepared is not None:
             on_prepared()
         for note in sorted(job.notes):

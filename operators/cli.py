@@ -139,17 +139,14 @@ def _apply_options(props, args):
     out_dir = getattr(args, "output_dir", None)
     if out_dir:
         props.output_dir = os.path.abspath(out_dir) + os.sep
-    _apply_cluster(args)
 
 
-def _apply_cluster(args):
-    """--workers / --scheduler win over the preferences for the bakes of this process."""
-    from .bake_job import CLUSTER_OVERRIDE
-
+def cluster_of(args) -> dict | None:
+    """--workers / --scheduler, which win over the preferences for this bake (None: neither given)."""
     workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
-    if workers is not None or scheduler is not None:
-        CLUSTER_OVERRIDE.clear()
-        CLUSTER_OVERRIDE.update(cluster_workers=int(workers or 0), scheduler=(scheduler or "").strip())
+    if workers is None and scheduler is None:
+        return None
+    return {"cluster_workers": int(workers or 0), "scheduler": (scheduler or "").strip()}
 
 
 def _select(bpy, objects):
@@ -170,16 +167,16 @@ def _error(msg):
     print(f"error: {msg}", file=sys.stderr, flush=True)
 
 
-def _bake_selected(bpy, on_prepared=None):
+def _bake_selected(bpy, on_prepared=None, cluster=None):
     """Bake the selection in this process; (exit code: 0 baked, 1 refused or failed, 2 a corrupt file,
     3 internal error; the summary). Each refusal is printed once, here; KeyboardInterrupt passes."""
     from ..detp_addon.photons import Cancelled
-    from . import bake_op
+    from . import bake_job, bake_op
 
     props = bpy.context.scene.detp
-    props.last_bake_json = ""
     try:
-        job, report, lines, _total = bake_op.bake_now(bpy.context, log=_log, on_prepared=on_prepared)
+        job, report, lines, total = bake_op.bake_now(bpy.context, log=_log, on_prepared=on_prepared,
+                                                     cluster=cluster)
     except CorruptInputError as exc:
         _error(exc)
         return 2, None
@@ -198,7 +195,7 @@ def _bake_selected(bpy, on_prepared=None):
     for line in lines:
         _log(line)
     _log(f"baked {len(job.objects)} object(s): {props.last_bake}")
-    return 0, json.loads(props.last_bake_json)
+    return 0, json.loads(bake_job.summary_json(job, report, total))
 
 
 def _register():
@@ -343,7 +340,7 @@ def cmd_bake(args):
         except OutputError as exc:
             _error(exc)
             return 2
-    rc, summary = _bake_selected(bpy, on_prepared=lambda: mark("baking"))
+    rc, summary = _bake_selected(bpy, on_prepared=lambda: mark("baking"), cluster=cluster_of(args))
     if rc:
         return rc
     _save(bpy, out, args.json_path, summary)
@@ -371,7 +368,7 @@ def cmd_demo(args):
     _select(bpy, objs)
     n_verts = sum(len(o.data.vertices) for o in objs)
     _log(f"Cornell box: {len(objs)} meshes, {n_verts:,} vertices")
-    rc, summary = _bake_selected(bpy)
+    rc, summary = _bake_selected(bpy, cluster=cluster_of(args))
     if rc:
         return rc
     os.makedirs(args.out, exist_ok=True)

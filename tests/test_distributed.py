@@ -321,13 +321,37 @@ def test_command_line_and_preferences_pick_the_cluster():
         cli._parser().parse_args(["demo", "--workers", "2", "--scheduler", "tcp://h:8786"])
     assert DEFAULTS["cluster_workers"] == 0 and DEFAULTS["scheduler"] == ""
     prefs = SimpleNamespace(cluster_workers=4, scheduler=" tcp://farm:8786 ")
-    try:
-        assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://farm:8786"}
-        assert bake_job.cluster_from(SimpleNamespace(cluster_workers=4, scheduler="")) == \
-            {"cluster_workers": 4, "scheduler": ""}
-        cli._apply_cluster(cli._parser().parse_args(["demo", "--workers", "2"]))
-        assert bake_job.cluster_from(prefs) == {"cluster_workers": 2, "scheduler": ""}
-        cli._apply_cluster(cli._parser().parse_args(["demo", "--scheduler", "tcp://h:1"]))
-        assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://h:1"}
-    finally:
-        bake_job.CLUSTER_OVERRIDE.clear()
+    assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://farm:8786"}
+    assert bake_job.cluster_from(SimpleNamespace(cluster_workers=4, scheduler="")) == \
+        {"cluster_workers": 4, "scheduler": ""}
+    assert cli.cluster_of(cli._parser().parse_args(["demo"])) is None
+    over = cli.cluster_of(cli._parser().parse_args(["demo", "--workers", "2"]))
+    assert bake_job.cluster_from(prefs, over) == {"cluster_workers": 2, "scheduler": ""}
+    over = cli.cluster_of(cli._parser().parse_args(["demo", "--scheduler", "tcp://h:1"]))
+    assert bake_job.cluster_from(prefs, over) == {"cluster_workers": 0, "scheduler": "tcp://h:1"}
+    assert bake_job.cluster_from(prefs) == {"cluster_workers": 0, "scheduler": "tcp://farm:8786"}  # no state left
+
+
+def test_the_command_lines_workers_reach_the_bake_without_a_global(registered, pkg_path, tmp_path):
+    """`python -m detp_bake bake --workers 1`: the option travels with the bake (cli.cluster_of ->
+    bake_now -> settings_from), not through module state; the JSON says the bake ran on one Dask worker."""
+    import json
+
+    import bpy
+
+    import blender_util as U
+
+    U.reset()
+    plane = U.grid_plane(size=2.0, cuts=4, color=(0.5, 0.5, 0.5))
+    U.add_light("POINT", location=(0, 0, 1.5), energy=100.0, shadow_soft_size=0.0)
+    s = bpy.context.scene.detp
+    s.photons, s.backend, s.seed = 4_000, "CPU", 0
+    U.select_only([plane])
+    src = str(tmp_path / "in.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src, compress=False)
+    out, js = str(tmp_path / "out.blend"), str(tmp_path / "out.json")
+    r = subprocess.run([sys.executable, "-m", "detp_bake", "bake", src, "--out", out, "--json", js, "--workers", "1"],
+                       capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=pkg_path), timeout=300)
+    assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-1500:]
+    dist = json.load(open(js))["distributed"]
+    assert dist and sum(dist["batches_per_worker"].values()) >= 1, dist

@@ -30,12 +30,13 @@ ROOT = os.path.dirname(HERE)
 
 
 def _import_package():
-    """Import the checkout as ``detp_bake`` whatever its folder is called."""
-    import tempfile
+    """The engine by its fixed name (the venv's editable install of this checkout: make), checked to be
+    this checkout's."""
+    import detp_bake
 
-    link_dir = tempfile.mkdtemp(prefix="detp_bake_bench_")
-    os.symlink(ROOT, os.path.join(link_dir, "detp_bake"))
-    sys.path.insert(0, link_dir)
+    if os.path.realpath(os.path.dirname(detp_bake.__file__)) != os.path.realpath(ROOT):
+        sys.exit(f"detp_bake imports from {os.path.dirname(detp_bake.__file__)}, not {ROOT}: use this "
+                 "checkout's venv (make)")
     from detp_bake.detp_addon import estimate
     from detp_bake.gpu import context
 

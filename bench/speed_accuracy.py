@@ -25,12 +25,13 @@ import numpy as np  # noqa: E402
 
 
 def _import_package():
-    link = os.path.join(HERE, "cache", "pkg")
-    os.makedirs(link, exist_ok=True)
-    target = os.path.join(link, "detp_bake")
-    if not os.path.islink(target):
-        os.symlink(ROOT, target)
-    sys.path.insert(0, link)
+    """The engine by its fixed name (the venv's editable install of this checkout: make), checked to be
+    this checkout's."""
+    import detp_bake
+
+    if os.path.realpath(os.path.dirname(detp_bake.__file__)) != os.path.realpath(ROOT):
+        sys.exit(f"detp_bake imports from {os.path.dirname(detp_bake.__file__)}, not {ROOT}: use this "
+                 "checkout's venv (make)")
 
 
 _import_package()

@@ -2,8 +2,9 @@
 """The one function a Dask worker is sent for every task of a distributed bake (standard library only).
 
 A worker must run the client's own code, but the client's package is not always importable by its name on
-a worker: it is ``detp_bake`` from a checkout or a pip install, ``bl_ext.user_default.detp_bake`` inside
-Blender, and ``_detp_bake_worker_root`` in the bake's worker process (``worker.py``). So tasks are not
+a worker: it is the fixed ``detp_bake`` from a checkout's install, a farm's ``pip install`` and the bake's
+worker process (``worker.py``), but ``bl_ext.<repo>.detp_bake`` when Blender's own process is the client (a
+background-mode bake run in Blender's process). So tasks are not
 sent as references to functions of the package (which a worker would import by the client's name) but as
 ``call`` below, pickled by value (``distributed.BY_VALUE``): it finds the package on the worker and runs
 the named function of ``detp_addon.distributed`` there. It looks under the client's package name, then

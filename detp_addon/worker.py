@@ -1,19 +1,15 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The bake in a process of its own (no bpy): ``worker.py JOB.npz RESULT.npz``.
+"""The bake in a process of its own (no bpy): ``python -m detp_bake.detp_addon.worker JOB.npz RESULT.npz``.
 
 Blender's modal bake starts this with Blender's own Python, so tracing and
 estimating never block Blender's UI, and the OpenGL context of the GPU
 backend never lives inside Blender's process (a standalone GL context there
 is known to crash Blender with some drivers).
 
-It can be started either way:
-
-- ``python -m <package>.detp_addon.worker JOB RESULT`` when the add-on's
-  package is importable by name (``detp_bake`` on PYTHONPATH), or
-- ``python path/to/detp_addon/worker.py JOB RESULT``: the file then imports
-  the add-on's root folder as a package under a private name, whatever the
-  folder is called and wherever it is installed (``bl_ext.user_default.detp_bake``
-  cannot be imported by name outside Blender).
+It runs under the engine's fixed name, ``detp_bake``: an installed extension's folder is named by its id,
+and ``operators/worker_process.worker_env`` puts the folder holding it first on the worker's path (inside
+Blender the add-on is ``bl_ext.<repo>.detp_bake``, a name no other process can import); a checkout is
+``pip install -e``'d under that name (pyproject.toml).
 
 Protocol, one line each on stdout:
   ``PROGRESS <fraction 0..1> <message>``, ``LOG <message>``,
@@ -28,27 +24,9 @@ from __future__ import annotations
 
 import sys
 
-if __name__ == "__main__" and not __package__:
-    # Run as a file: import the add-on's root folder as a package, then run this module from inside it.
-    import importlib.util
-    import os
-
-    _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if sys.path and os.path.realpath(sys.path[0] or ".") == os.path.dirname(os.path.realpath(__file__)):
-        # The script's folder would shadow top-level modules with ours (scene, sampling, distributed, ...).
-        # (Real paths: Python puts the script's folder there with symlinks resolved.)
-        del sys.path[0]
-    _name = "_detp_bake_worker_root"
-    _spec = importlib.util.spec_from_file_location(_name, os.path.join(_root, "__init__.py"),
-                                                   submodule_search_locations=[_root])
-    _mod = importlib.util.module_from_spec(_spec)
-    sys.modules[_name] = _mod
-    _spec.loader.exec_module(_mod)
-    sys.exit(importlib.import_module(_name + ".detp_addon.worker").main(sys.argv[1:]))
-
-import json  # noqa: E402
-import time  # noqa: E402
-import traceback  # noqa: E402
+import json
+import time
+import traceback
 
 
 def _log(msg):
@@ -135,7 +113,7 @@ def main(argv=None) -> int:
         _say("PROBE", json.dumps(probe()))
         return 0
     if len(argv) != 2:
-        sys.stderr.write("usage: worker.py JOB.npz RESULT.npz | --probe\n")
+        sys.stderr.write("usage: python -m detp_bake.detp_addon.worker JOB.npz RESULT.npz | --probe\n")
         return 2
     return run(*argv)
 

@@ -11,7 +11,10 @@ import os
 import subprocess
 import sys
 
-WORKER_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "detp_addon", "worker.py")
+# The engine's fixed import name: the extension's folder is named by its id (blender_manifest.toml), and a
+# checkout is installed under it (pip install -e, pyproject.toml). The worker runs ``-m ENGINE...worker``.
+ENGINE = "detp_bake"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Modules the worker imports that may live outside Blender's own site-packages (extension wheels). The
 # worker's PYTHONPATH lists the folders this process found them in, in this order, so the worker imports
 # the same copies Blender does (the extension's wheels first, numpy wherever Blender has it).
@@ -19,8 +22,32 @@ WORKER_DEPS = ("embreex", "moderngl", "glcontext", "OpenEXR", "numpy")
 
 
 def worker_command(args) -> list[str]:
-    """The command line of a worker: Blender's Python (or the venv's under bpy-as-a-module) on worker.py."""
-    return [sys.executable, WORKER_FILE, *args]
+    """The command line of a worker: Blender's Python (or the venv's under bpy-as-a-module) running the
+    engine's worker module by its fixed name (``worker_env`` makes the name this add-on)."""
+    return [sys.executable, "-m", f"{ENGINE}.detp_addon.worker", *args]
+
+
+def name_root() -> str | None:
+    """The folder to put first on the worker's path so that ``import detp_bake`` is this add-on: the
+    folder holding it where the add-on's folder is named ``detp_bake`` (an installed extension:
+    extensions/<repo>/detp_bake), else None: the name is already an installed package (a checkout's
+    ``pip install -e``), which ``EngineNotFound`` checks."""
+    if os.path.basename(os.path.normpath(ROOT)) == ENGINE:
+        return os.path.dirname(os.path.normpath(ROOT))
+    return None
+
+
+class EngineNotFound(RuntimeError):
+    """The worker could not import this add-on as ``detp_bake``: the message says how to install it."""
+
+
+def _check_engine_name():
+    spec = importlib.util.find_spec(ENGINE)
+    where = None if spec is None or not spec.submodule_search_locations else list(spec.submodule_search_locations)
+    if not where or os.path.realpath(where[0]) != os.path.realpath(ROOT):
+        raise EngineNotFound(f"this add-on's folder {ROOT} is not named {ENGINE} and no '{ENGINE}' package "
+                             f"installed here is it ({where or 'none'}): install the extension from its zip, "
+                             "or `pip install -e` the checkout")
 
 
 def _dep_paths() -> list[str]:
@@ -52,8 +79,11 @@ def _dep_paths() -> list[str]:
 def worker_env() -> dict:
     """The worker's environment: PYTHONPATH with the folders the add-on's dependencies were found in."""
     env = dict(os.environ)
+    root = name_root()
+    if root is None:
+        _check_engine_name()
     paths = []
-    for p in [*_dep_paths(), *env.get("PYTHONPATH", "").split(os.pathsep)]:
+    for p in [root, *_dep_paths(), *env.get("PYTHONPATH", "").split(os.pathsep)]:
         if p and p not in paths:
             paths.append(p)
     env["PYTHONPATH"] = os.pathsep.join(paths)

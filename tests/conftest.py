@@ -1,24 +1,25 @@
-"""Make ``import detp_bake`` resolve to *this* checkout, whatever is installed.
-
-The repository root is the package root, so a temporary folder with a link
-named ``detp_bake`` pointing at the checkout goes first on ``sys.path``.
+"""The tests import the engine by its fixed name, ``detp_bake``: the venv's editable install of this
+checkout (`make` runs `pip install -e .`; pyproject.toml maps the name onto the repository root). No
+link and no path surgery: if the name is another checkout's, the session stops and says so.
 """
+import importlib.util
 import os
-import sys
-import tempfile
+
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_link_dir = tempfile.mkdtemp(prefix="detp_bake_pkg_")
-os.symlink(ROOT, os.path.join(_link_dir, "detp_bake"))
-sys.path.insert(0, _link_dir)
-
-import pytest  # noqa: E402
+_spec = importlib.util.find_spec("detp_bake")
+_where = list(_spec.submodule_search_locations or []) if _spec else []
+if not _where or os.path.realpath(_where[0]) != os.path.realpath(ROOT):
+    raise pytest.UsageError(f"'detp_bake' imports from {_where or 'nowhere'}, not this checkout {ROOT}: run the "
+                            "tests with this checkout's venv (make test), or `pip install -e .` here")
 
 
 @pytest.fixture(scope="session")
 def pkg_path():
-    """A folder whose ``detp_bake`` is this checkout (for subprocesses: PYTHONPATH)."""
-    return _link_dir
+    """The PYTHONPATH a subprocess needs to import this checkout as ``detp_bake``: none beyond the venv's
+    own (its editable install), so the caller's PYTHONPATH as it is."""
+    return os.environ.get("PYTHONPATH", "")
 
 
 @pytest.fixture(scope="session")

@@ -196,18 +196,18 @@ def test_cancel_drops_the_futures(room, cluster):
 
 
 def test_bake_worker_process_runs_the_cluster_bake(room, in_process, tmp_path):
-    """The UI's path: worker.py (the add-on's root imported under a private package name, which no Dask
-    worker can import by name) with 2 cluster workers in the job's settings: the same bits (so in process,
+    """The UI's path: the worker process (worker_process.worker_command, under the engine's fixed name)
+    with 2 cluster workers in the job's settings: the same bits (so in process,
     on 1, 2 and 3 workers), and the distributed entry in the result file (the operator's last_bake_json)."""
     from detp_bake.detp_addon import jobio
 
     scene, mesh = room
     job, res = tmp_path / "job.npz", tmp_path / "result.npz"
     jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, cluster_workers=2))
-    worker = os.path.join(D._ROOT, "detp_addon", "worker.py")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, worker, str(job), str(res)], capture_output=True, text=True,
-                         timeout=180, env=env)
+    from detp_bake.operators.worker_process import worker_command, worker_env
+
+    out = subprocess.run(worker_command([str(job), str(res)]), capture_output=True, text=True, timeout=180,
+                         env=worker_env())
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "LOG local Dask cluster of 2 worker processes" in out.stdout
     got = jobio.load_report(res)
@@ -239,9 +239,9 @@ def test_esc_in_blender_leaves_no_cluster_behind(room, tmp_path):
     scene, mesh = room
     job = tmp_path / "job.npz"
     jobio.save_job(job, scene, [mesh], dataclasses.replace(SETTINGS, photons=2_000_000, cluster_workers=2))
-    worker = os.path.join(D._ROOT, "detp_addon", "worker.py")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    proc = subprocess.Popen([sys.executable, worker, str(job), str(tmp_path / "result.npz")], env=env, text=True,
+    from detp_bake.operators.worker_process import worker_command, worker_env
+
+    proc = subprocess.Popen(worker_command([str(job), str(tmp_path / "result.npz")]), env=worker_env(), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         for line in proc.stdout:  # wait for the fixed pass to be under way on the cluster

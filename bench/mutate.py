@@ -147,7 +147,7 @@ def run_module(key, work, cr, timeout, python):
     lines = function_lines(os.path.join(pkg, module), func) if func else None
     config(cfg, module, tests, lines, timeout, key in NUMBERS, python)
     env = dict(os.environ)
-    env.pop("PYTHONPATH", None)  # tests/conftest.py links detp_bake to the copy
+    env["PYTHONPATH"] = os.path.dirname(pkg)  # the copy's folder is named detp_bake: the tests import it
     t = time.perf_counter()
 
     def sh(*args):

@@ -82,11 +82,13 @@ class PointEmitter(Emitter):
       A side with no scene geometry is left out (no photon of it could reach any), so a sphere that encloses
       the baked objects emits inward only, and one clear of every triangle's box outward only.
     - Soft falloff (radius R): Cycles' disc of radius R at the light, facing the receiving point x, of the
-      same radiance L: E(x) = L x integral over the disc of cos_x+ cos_y / s^2. Photons leave the light's
-      centre uniformly (power P) and take, at their first hit, ``soft_falloff_factor`` (photons.py): that
-      E over the point light's I cos / d^2 (d^2 / (d^2 + R^2) where the disc is wholly above the surface).
-      This holds for any R, a radius that encloses the baked objects included (a disc's photons, the old
-      emulation, missed a scene smaller than the disc); the shadows of the photons are the centre's.
+      same radiance L: E(x) = L x integral over the disc of V cos_x+ cos_y / s^2. Photons leave the light's
+      centre uniformly (power P) and take, at their first hit x (distance t, cos a to its surface), one
+      sample of that E over the point light's I cos a / t^2 (photons.py, ``soft_sample_factor``): a point y
+      of the disc drawn with density ~ 1 / s^4 (``disc_uv``), whose weight is then
+      V(x, y) [n . (y - x)]+ t / ((t^2 + R^2) cos a), V a shadow ray from x to y. Unbiased for any R, a
+      radius that encloses the baked objects included (the old emulation's photons, from a disc facing each
+      photon's direction, missed a scene smaller than the disc), and its shadows are the disc's.
     """
 
     name = "point"
@@ -131,7 +133,10 @@ class PointEmitter(Emitter):
             o = np.broadcast_to(pos, (k, 3)).copy()
             d = S.uniform_sphere(rng, k)
         phi = np.broadcast_to(self.power / n_total, (k, 3)).copy()
-        return (o, d, phi) if tmax is None else (o, d, phi, tmax)
+        if self.centre_soft > 0:
+            # The point of the disc each photon's first hit looks at (photons.py: its soft-falloff weight).
+            return o, d, phi, {"disc_uv": rng.random((k, 2))}
+        return (o, d, phi) if tmax is None else (o, d, phi, {"tmax": tmax})
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(48)
@@ -165,6 +170,26 @@ def soft_falloff_irradiance(dist, cos_a, R):
         s2 = dc * dc + (rho * R) ** 2
         out[cut] = (_GL_W[None, :] * 2.0 * rho * ring * dc / (s2 * s2)).sum(axis=1)
     return out
+
+
+def soft_disc_points(c, d, t, R, uv):
+    """Points y (K, 3) of the soft-falloff discs (centre c, radius R, facing x = c + t d) drawn from ``uv``
+    (K, 2) with density ~ 1 / s^4 over the disc (s = |y - x|): rho^2 = (1 / q - t^2) / R^2,
+    q = 1 / t^2 - u0 (1 / t^2 - 1 / (t^2 + R^2)), phi = 2 pi u1."""
+    t2 = t * t
+    q = 1.0 / t2 - uv[:, 0] * (1.0 / t2 - 1.0 / (t2 + R * R))
+    rho = np.sqrt(np.clip((1.0 / q - t2) / (R * R), 0.0, 1.0))
+    ph = 2.0 * np.pi * uv[:, 1]
+    e1, e2 = S.orthonormal_basis(d)
+    return c + (R * rho * np.cos(ph))[:, None] * e1 + (R * rho * np.sin(ph))[:, None] * e2
+
+
+def soft_sample_factor(x, y, n, t, cos_a, R):
+    """One sample's weight of a centre photon at its first hit x (``soft_disc_points``' y, the hit's normal
+    n facing the light, distance t, cos a = |d . n|): [n . (y - x)]+ t / ((t^2 + R^2) max(cos a, 1e-2)),
+    visibility left to the caller. Its mean over y is ``soft_falloff_factor``."""
+    up = np.maximum(np.einsum("ij,ij->i", y - x, n), 0.0)
+    return up * t / ((t * t + R * R) * np.maximum(np.abs(cos_a), 1e-2))
 
 
 def soft_falloff_factor(dist, cos_a, R):

@@ -29,7 +29,8 @@ from typing import Callable, Iterator
 import numpy as np
 
 from . import sampling as S
-from .emission import Bounds, build_emitters, scene_bounds, soft_falloff_factor
+from .emission import (Bounds, build_emitters, scene_bounds, soft_disc_points, soft_falloff_factor,
+                       soft_sample_factor)
 from .scene import Scene, SceneError
 
 
@@ -387,9 +388,13 @@ class PhotonTracer:
         phi = np.concatenate([p[2] for p in parts])
         soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
         csoft = np.concatenate([np.full(k, float(getattr(e, "centre_soft", 0.0))) for e, k, _ in active])
+        extra = [p[3] if len(p) > 3 else {} for p in parts]
         tmax = None
-        if any(len(p) > 3 for p in parts):  # a sphere light's inward photons end at its far side
-            tmax = np.concatenate([p[3] if len(p) > 3 else np.full(len(p[0]), np.inf) for p in parts])
+        if any("tmax" in e for e in extra):  # a sphere light's inward photons end at its far side
+            tmax = np.concatenate([e.get("tmax", np.full(len(p[0]), np.inf)) for e, p in zip(extra, parts)])
+        disc_uv = None
+        if any("disc_uv" in e for e in extra):  # a soft-falloff light's disc point per photon
+            disc_uv = np.concatenate([e.get("disc_uv", np.full((len(p[0]), 2), 0.5)) for e, p in zip(extra, parts)])
         first_seg = None
         if self.direct_lights:
             # Photons are in emitter order, each emitter's k of this batch.
@@ -397,7 +402,7 @@ class PhotonTracer:
                                         for ei, k in enumerate(counts) if k > 0])
         emitted = phi.sum(axis=0)
         return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
-                           csoft if csoft.max(initial=0) > 0 else None, tmax), emitted
+                           csoft if csoft.max(initial=0) > 0 else None, tmax, disc_uv), emitted
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
@@ -430,7 +435,7 @@ class PhotonTracer:
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
     def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None, csoft=None,
-               tmax=None) -> Segments:
+               tmax=None, disc_uv=None) -> Segments:
         segs, flags = [], []
         bounce = 0
         while len(o):
@@ -456,16 +461,31 @@ class PhotonTracer:
                 # cross lie at the scene's border.
                 sel = np.flatnonzero(csoft > 0)
                 if len(sel):
-                    hs = hit[sel]
-                    dist = np.where(hs, t[sel], 0.0)
-                    cos_a = np.zeros(len(sel))
-                    cos_a[hs] = np.abs(np.einsum("ij,ij->i", d[sel[hs]], self.normals[prim[sel[hs]]]))
-                    if not hs.all():
-                        dist[~hs], cos_a[~hs] = self._box_exit(o[sel[~hs]], d[sel[~hs]])
                     f = np.ones(len(o))
-                    for R in np.unique(csoft[sel]):
-                        k = csoft[sel] == R
-                        f[sel[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
+                    hs = sel[hit[sel]]  # hits: one sample of the disc, with its shadow ray
+                    if len(hs):
+                        ng = self.normals[prim[hs]]
+                        dn = np.einsum("ij,ij->i", d[hs], ng)
+                        n_l = ng * np.where(dn < 0, 1.0, -1.0)[:, None]  # the side the photon came from
+                        x = o[hs] + t[hs, None] * d[hs]
+                        for R in np.unique(csoft[hs]):
+                            k = np.flatnonzero(csoft[hs] == R)
+                            y = soft_disc_points(o[hs[k]], d[hs[k]], t[hs[k]], float(R), disc_uv[hs[k]])
+                            w = soft_sample_factor(x[k], y, n_l[k], t[hs[k]], dn[k], float(R))
+                            go = np.flatnonzero(w > 0)
+                            if len(go):
+                                xo = x[k[go]] + self.eps * n_l[k[go]]
+                                ray = y[go] - xo
+                                L = np.linalg.norm(ray, axis=1)
+                                th, ph_ = self.tracer.intersect(xo, ray / np.maximum(L, 1e-300)[:, None])
+                                w[go] *= ((ph_ < 0) | (th >= L * (1.0 - 1e-6) - self.eps))
+                            f[hs[k]] = w
+                    ms = sel[~hit[sel]]  # photons leaving the scene: the mean factor where they leave its box
+                    if len(ms):
+                        dist, cos_a = self._box_exit(o[ms], d[ms])
+                        for R in np.unique(csoft[ms]):
+                            k = csoft[ms] == R
+                            f[ms[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
                     phi = phi * f[:, None]
             length = np.where(hit, t, 0.0)
             if self._cover.any and hit.any():

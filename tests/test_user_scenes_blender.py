@@ -156,3 +156,19 @@ def test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries():
     strip = (x > -0.15) & (x < 0.15)
     assert np.all(ca[strip] == 0) and np.all(da[strip] == 0)
     assert abs(df.mean() / cf.mean() - 1) < 0.02
+
+
+@pytest.mark.parametrize("soft", [True, False])
+def test_a_point_light_whose_radius_encloses_the_box_matches_cycles(soft):
+    """The issue's case 5: a 60 W point light of radius 3 m over an open 2 m box read 0.19-0.25 of Cycles
+    with soft falloff and exactly 0 ("no light reached the baked objects") as a sphere. Against Cycles'
+    own bake at 16 spp, 4 bounces: every surface mean within 4% (measured at 1 M photons and 64 spp,
+    1.001-1.009 for both; here Cycles' 16 spp over a surface's 121 vertices has about 1% noise, the bake's
+    mean about 0.5%)."""
+    objs = open_box(0.0, cuts=10, photons=200_000)
+    light = [o for o in bpy.data.objects if o.type == "LIGHT"][0]
+    light.data.shadow_soft_size = 3.0
+    light.data.use_soft_falloff = soft
+    cyc = U.cycles_vertex_bake(objs, samples=16, bounces=4)
+    got, _ = _bake_means(objs)
+    np.testing.assert_allclose(got, [c.mean() for c in cyc], rtol=0.04)

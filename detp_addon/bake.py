@@ -142,6 +142,14 @@ EXTENSION_DEFAULTS = {
     "output_dir": "//detp_bake/",
 }
 
+# What ``expected_relative_rmse`` measures, written beside it in every report (issue 23: the expected error
+# must not read as the whole error where the bake cannot measure a bias).
+EXPECTED_ERROR_COVERS = ("the noise of the photons and shadow rays only (RMS over the discs of their standard "
+                         "error, over the mean); not bias: the disc's average over its area, recentring, "
+                         "contact lines, coincident faces and a scene far from the origin (see the warnings), "
+                         "nor a difference of light models from Cycles")
+
+
 @dataclass
 class BakeReport:
     discs: list[DiscSet]
@@ -173,6 +181,7 @@ class BakeReport:
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
             "median_relative_noise": float(np.median(finite)) if finite.size else None,
             "expected_relative_rmse": None if not np.isfinite(self.expected_error) else float(self.expected_error),
+            "expected_error_covers": EXPECTED_ERROR_COVERS,
             "stop_reason": self.stop_reason,
             "noise_factor": round(self.noise_factor, 4),
             "radius_scale": round(self.radius_scale, 4),

@@ -229,14 +229,17 @@ def _points_in_two(centers, normals, radii, triangles):
     return cov, dirs
 
 
-def coverage(centers, normals, radii, triangles, pairs=None, intersect=None):
+def coverage(centers, normals, radii, triangles, pairs=None, intersect=None, side=None):
     """(uncovered (M,), side (M, 3)): the fraction of each disc's test points that no coincident face covers
     (1: none covered; 0: the disc's centre lies under one), and for the discs partly covered the unit
     in-plane direction towards the uncovered points (0 elsewhere). The test points lie inside two or more
     triangles of the overlapping pairs (``coincident_pairs``, or ``pairs`` when known). With ``intersect``
     (a closest-hit query, as EmbreeTracer's) the fraction counts only the test points that lie on a surface
     (a short probe down the normal meets one): a vertex at an open edge of a covered strip is covered
-    wholly, as its faces are. A scene without coincident faces costs one pass over its triangles."""
+    wholly, as its faces are. With ``side`` (M, 3: ``discs.own_side``, unit towards the disc's own faces, 0
+    inside a surface) only the test points on that side count, so a vertex at its surface's open edge
+    lying on another face counts its own faces only. A scene without coincident faces costs one pass over
+    its triangles."""
     M = len(np.asarray(radii))
     I, J = coincident_pairs(triangles) if pairs is None else pairs
     if not len(I):
@@ -253,8 +256,14 @@ def coverage(centers, normals, radii, triangles, pairs=None, intersect=None):
         o = (c[:, None] + (NUDGE * r)[:, None, None] * dirs[rows] + lift[:, None, None] * n[:, None]).reshape(-1, 3)
         t, prim = intersect(o, np.repeat(-n, NPOINTS, axis=0))
         on[rows] = ((prim >= 0) & (t <= 2.0 * np.repeat(lift, NPOINTS))).reshape(-1, NPOINTS) | cov[rows]
+    if side is not None:
+        sd = np.asarray(side, np.float64)
+        toward = np.einsum("mki,mi->mk", dirs, sd) > 0
+        has = np.linalg.norm(sd, axis=1) > 0
+        on &= np.where(has[:, None], toward, True)
     free = ~cov & on
     uncovered = free.sum(axis=1) / np.maximum(on.sum(axis=1), 1)
+    uncovered = np.where(on.any(axis=1), uncovered, 1.0)
     side = (dirs * free[..., None]).sum(axis=1)
     ln = np.linalg.norm(side, axis=1)
     part = (uncovered > 0) & (uncovered < 1) & (ln > 1e-9)

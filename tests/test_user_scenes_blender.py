@@ -156,6 +156,10 @@ def test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries():
     strip = (x > -0.15) & (x < 0.15)
     assert np.all(ca[strip] == 0) and np.all(da[strip] == 0)
     assert abs(df.mean() / cf.mean() - 1) < 0.02
+    # The slab's mean (its edge at x = 0.2 lies on the other slab, whose faces cover all of that vertex's own:
+    # 0 in Cycles; it read half the lit value, +7.5% on the slab, while the cover counted the other slab's
+    # points): within 3% (Cycles' 32 spp over 169 vertices, about 1% noise).
+    assert abs(da.mean() / ca.mean() - 1) < 0.03
 
 
 @pytest.mark.parametrize("soft", [True, False])

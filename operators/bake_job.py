@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
-from ..detp_addon import lightmap_memory, ranges
+from ..detp_addon import memory_budget, ranges
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.quantities import UNITS
@@ -121,6 +121,8 @@ def prepare(context, objects=None) -> BakeJob:
     scene.validate()
     depsgraph = context.evaluated_depsgraph_get()
     meshes = [extract_bake_mesh(o, depsgraph, mats) for o in objects]
+    memory_budget.check_vertices({m.name: len(m.positions) for m in meshes},
+                                 *memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0)))
     return BakeJob(scene, objects, meshes, settings, props.target, props.attribute, notes,
                    time.perf_counter() - t, bool(props.write_noise))
 
@@ -131,9 +133,9 @@ def _prepare_images(context, props, objects) -> BakeJob:
 
     settings = settings_from(props)
     settings.validate()
-    mem = lightmap_memory.budget(getattr(get_prefs(), "lightmap_memory_mb", 0))
+    mem = memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0))
     if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
-        lightmap_memory.check([(int(props.resolution),) * 2] * len(objects), *mem)
+        memory_budget.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
                   output_dir=lightmap.output_dir(props.output_dir))
@@ -155,7 +157,7 @@ def _prepare_images(context, props, objects) -> BakeJob:
         arrays = [lightmap.texel_mesh_arrays(obj, depsgraph, uv, mats) for obj, uv in zip(objects, job.uv_maps)]
         if props.texels_per_meter > 0:
             sizes = [tx.resolution_for(a[0], a[2], props.texels_per_meter) for a in arrays]
-            lightmap_memory.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
+            memory_budget.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
         else:
             sizes = [int(props.resolution)] * len(objects)
         for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):

@@ -30,7 +30,7 @@ MIN_BATCH = 1024
 
 # The preferences' defaults. 200 MB of ray memory is the engine's batch of 524,288 photons (BakeSettings.batch_size).
 DEFAULTS = {"default_backend": EXTENSION_DEFAULTS["backend"], "memory_mb": 200, "workers": 1, "gpu_info": "",
-            "cluster_workers": 0, "scheduler": "", "lightmap_memory_mb": 0}
+            "cluster_workers": 0, "scheduler": "", "bake_memory_mb": 0}
 
 
 def batch_size_for(memory_mb) -> int:
@@ -59,11 +59,12 @@ class DETPPreferences(bpy.types.AddonPreferences):
                            description="Memory budget in MB for one batch of ray segments; larger batches "
                                        "are a little faster. The batch size changes the random streams, "
                                        "so the same seed gives the same bake only at the same budget")
-    lightmap_memory_mb: IntProperty(name="Lightmap Memory", default=DEFAULTS["lightmap_memory_mb"], min=0,
+    bake_memory_mb: IntProperty(name="Bake Memory", default=DEFAULTS["bake_memory_mb"], min=0,
                                     soft_max=65536, subtype="NONE",
-                                    description="Memory budget in MB for a lightmap bake's texels, estimated "
-                                                "before the bake: past it the bake is refused, naming the "
-                                                "largest resolution that fits. 0 = 3/4 of this machine's memory")
+                                    description="Memory budget in MB for a bake's texels or vertices, "
+                                                "estimated before the bake: past it the bake is refused, naming "
+                                                "the largest resolution that fits. 0 = 3/4 of this machine's "
+                                                "memory")
     workers: IntProperty(name="Worker Processes", default=DEFAULTS["workers"], min=0, max=1,
                          description="1: bakes started from the UI run in a worker process, Blender stays "
                                      "responsive and Esc cancels; 0: they run inside Blender and block it")
@@ -87,7 +88,7 @@ class DETPPreferences(bpy.types.AddonPreferences):
         sub = col.row()
         sub.enabled = False
         sub.label(text=f"{batch_size_for(self.memory_mb):,} photons per batch")
-        col.prop(self, "lightmap_memory_mb")
+        col.prop(self, "bake_memory_mb")
         col.prop(self, "workers")
         col.prop(self, "cluster_workers")
         col.prop(self, "scheduler")

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import blender_util as U
-from detp_bake.detp_addon import lightmap_memory, ranges
+from detp_bake.detp_addon import memory_budget, ranges
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.errors import CorruptInputError, SettingsError
 
@@ -349,16 +349,29 @@ def test_a_taken_attribute_name_says_where_the_result_went(capfd):
 # -- lightmap memory ---------------------------------------------------------------------------------------
 def test_the_lightmap_memory_check_names_the_largest_resolution_that_fits():
     budget = 4 << 30
-    lightmap_memory.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
+    memory_budget.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
     with pytest.raises(SettingsError) as info:
-        lightmap_memory.check([(16384, 16384)], budget, "w")
-    largest = math.isqrt(budget // lightmap_memory.BYTES_PER_TEXEL)
+        memory_budget.check([(16384, 16384)], budget, "w")
+    largest = math.isqrt(budget // memory_budget.BYTES_PER_TEXEL)
     assert f"the largest resolution that fits is {largest:,}" in str(info.value)
-    lightmap_memory.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
+    memory_budget.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
     with pytest.raises(SettingsError):
-        lightmap_memory.check([(largest + 1, largest + 1)], budget, "w")
+        memory_budget.check([(largest + 1, largest + 1)], budget, "w")
     with pytest.raises(SettingsError, match="texels per metre"):
-        lightmap_memory.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+        memory_budget.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+
+
+def test_a_vertex_bake_past_the_budget_is_refused_before_the_bake(monkeypatch):
+    from detp_bake.operators import preferences
+
+    plane = _plane()  # 25 vertices: 75,000 bytes by the estimate
+    monkeypatch.setattr(memory_budget, "BYTES_PER_VERTEX", 100_000)  # (so that 25 vertices pass 1 MB)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
+    with pytest.raises(RuntimeError, match="'Plane': 25 vertices would need about 2 MB .* at most 10 vertices fit"):
+        bpy.ops.detp.bake()
+    assert "DETP_Lighting" not in plane.data.color_attributes
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 3)
+    assert bpy.ops.detp.bake() == {"FINISHED"}
 
 
 def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_path):
@@ -369,9 +382,9 @@ def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_
     plane = _plane()
     s = bpy.context.scene.detp
     s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 64, str(tmp_path) + os.sep
-    monkeypatch.setitem(preferences.DEFAULTS, "lightmap_memory_mb", 1)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
     n_uv = len(plane.data.uv_layers)
-    largest = math.isqrt((1 << 20) // lightmap_memory.BYTES_PER_TEXEL)
+    largest = math.isqrt((1 << 20) // memory_budget.BYTES_PER_TEXEL)
     with pytest.raises(RuntimeError, match=f"the largest resolution that fits is {largest}\n"):
         bpy.ops.detp.bake()
     assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)

@@ -517,7 +517,7 @@ def test_preferences_draw():
     prefs = SimpleNamespace(layout=lay, bl_rna=P.DETPPreferences.bl_rna, gpu_info="OpenGL: x\nembreex 4",
                             **{k: v for k, v in P.DEFAULTS.items() if k != "gpu_info"})
     P.DETPPreferences.draw(prefs, bpy.context)
-    assert lay.rec["props"] == ["default_backend", "memory_mb", "lightmap_memory_mb", "workers", "cluster_workers",
+    assert lay.rec["props"] == ["default_backend", "memory_mb", "bake_memory_mb", "workers", "cluster_workers",
                                 "scheduler"]
     assert lay.rec["ops"] == ["detp.check_gpu"]
     assert "524,288 photons per batch" in lay.rec["labels"] and "embreex 4" in lay.rec["labels"]

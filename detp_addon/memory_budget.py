@@ -63,7 +63,7 @@ def budget(memory_mb: int = 0) -> tuple[int, str]:
     phys = physical_memory()
     if phys is None:
         return FALLBACK_BYTES, "8 GB (Bake Memory at 0, and this machine's memory unknown)"
-    return int(phys * AUTO_SHARE), (f"3/4 of this machine's {phys / 2 ** 30:.1f} GB (the preference Lightmap "
+    return int(phys * AUTO_SHARE), (f"3/4 of this machine's {phys / 2 ** 30:.1f} GB (the preference Bake "
                                     "Memory at 0)")
 
 
@@ -83,7 +83,7 @@ def check(sizes, budget_bytes: int, where: str, texels_per_meter: float = 0.0):
         return
     n = len(sizes)
     what = (f"{n} lightmaps of {sizes[0][0]:,} x {sizes[0][1]:,}" if n > 1 and len(set(sizes)) == 1 else
-            f"a {sizes[0][0]:,} x {sizes[0][1]:,} lightmap" if n == 1 else f"{n} lightmaps")
+            f"a lightmap of {sizes[0][0]:,} x {sizes[0][1]:,}" if n == 1 else f"{n} lightmaps")
     if texels_per_meter > 0:
         fits = f"the largest density that fits is {texels_per_meter * math.sqrt(budget_bytes / need):,.0f} texels per metre"
     else:

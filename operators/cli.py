@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -134,8 +135,10 @@ def _apply_options(props, args):
         v = getattr(args, arg, None)
         if v is not None:
             setattr(props, prop, v)
-            if prop in ranges.RANGES and getattr(props, prop) != v:  # (the ranges and the properties agree)
-                raise RuntimeError(f"scene.detp.{prop} clamped {v!r} to {getattr(props, prop)!r}")
+            got = getattr(props, prop)
+            # (The ranges and the properties agree, so nothing is clamped; a FloatProperty is float32.)
+            if prop in ranges.RANGES and not math.isclose(got, v, rel_tol=1e-6):
+                raise RuntimeError(f"scene.detp.{prop} clamped {v!r} to {got!r}")
     out_dir = getattr(args, "output_dir", None)
     if out_dir:
         props.output_dir = os.path.abspath(out_dir) + os.sep

@@ -128,6 +128,20 @@ def test_an_option_out_of_range_is_exit_2_with_one_line_and_nothing_written(blen
     assert _listing(tmp_path) == before
 
 
+def test_options_in_range_reach_the_properties_unclamped():
+    # (Every range end, through scene.detp; a FloatProperty is float32, so 1e-9 reads back 1e-9 to 1e-7.)
+    from detp_bake.operators import cli
+
+    _plane()
+    props = bpy.context.scene.detp
+    for arg, prop in cli._OPTIONS:
+        if prop in ranges.RANGES:
+            r = ranges.RANGES[prop]
+            for v in (r.lo, r.hi, 1e-9 if r.kind is float and r.hi >= 1 else r.lo):
+                cli._apply_options(props, SimpleNamespace(**{arg: r.kind(v)}))
+                assert getattr(props, prop) == pytest.approx(v, rel=1e-6), (prop, v)
+
+
 def test_bad_outputs_and_inputs_are_exit_2_before_the_bake(blend, tmp_path, capfd):
     from detp_bake.operators import cli
 
@@ -406,6 +420,6 @@ def test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line(pkg_path, tmp_
              "--resolution", "16384", "--output-dir", str(tmp_path / "lm"), "--backend", "CPU",
              preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (lim, lim)))
     assert r.returncode == 1, r.stderr
-    assert len(_errors(r.stderr)) == 1 and "a 16,384 x 16,384 lightmap would need about 450.0 GB" in r.stderr
+    assert len(_errors(r.stderr)) == 1 and "a lightmap of 16,384 x 16,384 would need about 450.0 GB" in r.stderr
     assert "the largest resolution that fits is" in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["floor.blend"]

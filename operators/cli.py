@@ -283,6 +283,7 @@ def _save(bpy, out, json_path, summary):
     if json_path:
         todo.append((os.path.abspath(json_path), _temp_beside(os.path.abspath(json_path))))
     mark("writing", *(t for _, t in todo))
+    done = []
     try:
         for final, _tmp in todo:
             os.makedirs(os.path.dirname(final) or ".", exist_ok=True)
@@ -290,12 +291,19 @@ def _save(bpy, out, json_path, summary):
         if json_path:
             with open(todo[1][1], "w") as f:
                 json.dump(summary, f, indent=2)
-        for final, tmp in reversed(todo):  # the .blend last: a JSON without its .blend is the lesser slip
+        for final, tmp in reversed(todo):  # the .blend last
             os.replace(tmp, final)
-    except BaseException:
+            done.append(final)
+    except BaseException as exc:
         for _, tmp in todo:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        if len(done) < len(todo):  # (a rename failed after another: a JSON without its .blend goes too)
+            for final in done:
+                os.unlink(final)
+        if isinstance(exc, (OSError, RuntimeError)):  # a full disk, a permission lost since the probe
+            raise OutputError(f"cannot write {out}" + (f" and {json_path}" if json_path else "") +
+                              f": {str(getattr(exc, 'strerror', None) or exc).strip()}") from exc
         raise
 
 
@@ -349,7 +357,11 @@ def cmd_bake(args):
     rc, summary = _bake_selected(bpy, on_prepared=lambda: mark("baking"))
     if rc:
         return rc
-    _save(bpy, out, args.json_path, summary)
+    try:
+        _save(bpy, out, args.json_path, summary)
+    except OutputError as exc:
+        _error(exc)
+        return 1
     _log(f"saved {out}" + (f" and {os.path.abspath(args.json_path)}" if args.json_path else ""))
     return 0
 

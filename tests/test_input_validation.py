@@ -22,7 +22,7 @@ import pytest
 import blender_util as U
 from detp_bake.detp_addon import memory_budget, ranges
 from detp_bake.detp_addon.bake import BakeSettings, bake
-from detp_bake.detp_addon.errors import CorruptInputError, SettingsError
+from detp_bake.detp_addon.errors import CorruptInputError, OutputError, SettingsError
 
 pytestmark = pytest.mark.usefixtures("registered")
 
@@ -185,7 +185,7 @@ def test_an_unwritable_lightmap_folder_is_exit_2_before_the_bake(blend, tmp_path
     assert sorted(os.listdir(tmp_path)) == ["in.blend"] and open(blend, "rb").read() == data
 
 
-def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path):
+def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path, monkeypatch):
     from detp_bake.operators import cli
 
     out, js = str(tmp_path / "sub" / "o.blend"), str(tmp_path / "sub" / "o.json")
@@ -194,6 +194,19 @@ def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_pa
         cli._save(bpy, out, js, {"bad": object()})
     assert not os.path.exists(out) and not os.path.exists(js)
     assert not os.listdir(tmp_path / "sub") and _listing(tmp_path) == sorted(before + ["sub"])
+    real = os.replace
+
+    for fails in (js, out):  # a rename fails after both were written: the JSON's (first), the .blend's
+        def full_disk(src, dst):
+            if dst == fails:
+                raise OSError(28, "No space left on device")
+            real(src, dst)
+
+        monkeypatch.setattr(os, "replace", full_disk)
+        with pytest.raises(OutputError, match="No space left on device"):
+            cli._save(bpy, out, js, {"photons": 1})
+        assert not os.listdir(tmp_path / "sub"), fails
+    monkeypatch.setattr(os, "replace", real)
     cli._save(bpy, out, js, {"photons": 1})
     assert os.path.getsize(out) > 1000 and open(js).read().strip().startswith("{")
     assert sorted(os.listdir(tmp_path / "sub")) == ["o.blend", "o.json"]  # (no temporary left)

@@ -8,8 +8,8 @@ the README's exit code:
 
 - the child's own exit code, when it exits;
 - 2, "unreadable or corrupt .blend", when it is killed by a signal while reading the file (the child
-  writes its phase into the file named by ``PHASE_ENV``: "reading" and the file's name until the scene is
-  extracted, then
+  writes its phase into the file named by ``PHASE_ENV``: "reading" and the file's name while Blender opens
+  it, "extracting" until the scene and meshes are read, then
   "baking", then "writing" with the temporary files it is writing, which are removed here);
 - 3 (an internal error) when it is killed by a signal later, unless it had already finished ("exiting"
   and its exit code: its message is out and its files are in place; a crash in Blender's teardown after
@@ -98,9 +98,10 @@ def supervise(package: str, argv: list[str]) -> int:
         name = signal.Signals(sig).name if rc < 0 else f"exit code 0x{rc:08X}"
     except ValueError:
         name = f"signal {sig}"
-    if phase == "reading":
+    if phase in ("reading", "extracting"):
         src = temps[0] if temps else "the input"
-        print(f"error: {src}: unreadable or corrupt .blend (Blender crashed reading it: {name}); "
+        how = "reading it" if phase == "reading" else "reading its meshes"
+        print(f"error: {src}: unreadable or corrupt .blend (Blender crashed {how}: {name}); "
               "nothing was written", file=sys.stderr, flush=True)
         return 2
     print(f"error: Internal error in the bake: its process crashed ({name}) while {phase}; nothing was written; "

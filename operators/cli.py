@@ -330,6 +330,7 @@ def cmd_bake(args):
     except RuntimeError as exc:
         _error(f"cannot open {args.input}: unreadable or corrupt .blend ({str(exc).strip()})")
         return 2
+    mark("extracting", args.input)  # (a crash from here to the end of prepare() is still the file's: exit 2)
     _register()
     scene = bpy.context.scene
     if args.objects:

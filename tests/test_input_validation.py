@@ -266,6 +266,7 @@ sys.exit(int(end))
 
 @pytest.mark.parametrize("phase, end, rc, says", [
     ("reading,in.blend", "segv", 2, "in.blend: unreadable or corrupt .blend (Blender crashed reading it: SIGSEGV)"),
+    ("extracting,in.blend", "segv", 2, "in.blend: unreadable or corrupt .blend (Blender crashed reading its meshes"),
     ("baking", "segv", 3, "crashed (SIGSEGV) while baking"),
     ("writing,TEMP", "segv", 3, "while writing"),
     ("baking", "int", 130, "cancelled: nothing was written"),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -134,8 +135,10 @@ def _apply_options(props, args):
         v = getattr(args, arg, None)
         if v is not None:
             setattr(props, prop, v)
-            if prop in ranges.RANGES and getattr(props, prop) != v:  # (the ranges and the properties agree)
-                raise RuntimeError(f"scene.detp.{prop} clamped {v!r} to {getattr(props, prop)!r}")
+            got = getattr(props, prop)
+            # (The ranges and the properties agree, so nothing is clamped; a FloatProperty is float32.)
+            if prop in ranges.RANGES and not math.isclose(got, v, rel_tol=1e-6):
+                raise RuntimeError(f"scene.detp.{prop} clamped {v!r} to {got!r}")
     out_dir = getattr(args, "output_dir", None)
     if out_dir:
         props.output_dir = os.path.abspath(out_dir) + os.sep
@@ -277,6 +280,7 @@ def _save(bpy, out, json_path, summary):
     if json_path:
         todo.append((os.path.abspath(json_path), _temp_beside(os.path.abspath(json_path))))
     mark("writing", *(t for _, t in todo))
+    done = []
     try:
         for final, _tmp in todo:
             os.makedirs(os.path.dirname(final) or ".", exist_ok=True)
@@ -284,12 +288,19 @@ def _save(bpy, out, json_path, summary):
         if json_path:
             with open(todo[1][1], "w") as f:
                 json.dump(summary, f, indent=2)
-        for final, tmp in reversed(todo):  # the .blend last: a JSON without its .blend is the lesser slip
+        for final, tmp in reversed(todo):  # the .blend last
             os.replace(tmp, final)
-    except BaseException:
+            done.append(final)
+    except BaseException as exc:
         for _, tmp in todo:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        if len(done) < len(todo):  # (a rename failed after another: a JSON without its .blend goes too)
+            for final in done:
+                os.unlink(final)
+        if isinstance(exc, (OSError, RuntimeError)):  # a full disk, a permission lost since the probe
+            raise OutputError(f"cannot write {out}" + (f" and {json_path}" if json_path else "") +
+                              f": {str(getattr(exc, 'strerror', None) or exc).strip()}") from exc
         raise
 
 
@@ -316,6 +327,7 @@ def cmd_bake(args):
     except RuntimeError as exc:
         _error(f"cannot open {args.input}: unreadable or corrupt .blend ({str(exc).strip()})")
         return 2
+    mark("extracting", args.input)  # (a crash from here to the end of prepare() is still the file's: exit 2)
     _register()
     scene = bpy.context.scene
     if args.objects:
@@ -343,7 +355,11 @@ def cmd_bake(args):
     rc, summary = _bake_selected(bpy, on_prepared=lambda: mark("baking"), cluster=cluster_of(args))
     if rc:
         return rc
-    _save(bpy, out, args.json_path, summary)
+    try:
+        _save(bpy, out, args.json_path, summary)
+    except OutputError as exc:
+        _error(exc)
+        return 1
     _log(f"saved {out}" + (f" and {os.path.abspath(args.json_path)}" if args.json_path else ""))
     return 0
 

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 
 import blender_util as U
-from detp_bake.detp_addon import lightmap_memory, ranges
+from detp_bake.detp_addon import memory_budget, ranges
 from detp_bake.detp_addon.bake import BakeSettings, bake
-from detp_bake.detp_addon.errors import CorruptInputError, SettingsError
+from detp_bake.detp_addon.errors import CorruptInputError, OutputError, SettingsError
 
 pytestmark = pytest.mark.usefixtures("registered")
 
@@ -128,6 +128,20 @@ def test_an_option_out_of_range_is_exit_2_with_one_line_and_nothing_written(blen
     assert _listing(tmp_path) == before
 
 
+def test_options_in_range_reach_the_properties_unclamped():
+    # (Every range end, through scene.detp; a FloatProperty is float32, so 1e-9 reads back 1e-9 to 1e-7.)
+    from detp_bake.operators import cli
+
+    _plane()
+    props = bpy.context.scene.detp
+    for arg, prop in cli._OPTIONS:
+        if prop in ranges.RANGES:
+            r = ranges.RANGES[prop]
+            for v in (r.lo, r.hi, 1e-9 if r.kind is float and r.hi >= 1 else r.lo):
+                cli._apply_options(props, SimpleNamespace(**{arg: r.kind(v)}))
+                assert getattr(props, prop) == pytest.approx(v, rel=1e-6), (prop, v)
+
+
 def test_bad_outputs_and_inputs_are_exit_2_before_the_bake(blend, tmp_path, capfd):
     from detp_bake.operators import cli
 
@@ -171,7 +185,7 @@ def test_an_unwritable_lightmap_folder_is_exit_2_before_the_bake(blend, tmp_path
     assert sorted(os.listdir(tmp_path)) == ["in.blend"] and open(blend, "rb").read() == data
 
 
-def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path):
+def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_path, monkeypatch):
     from detp_bake.operators import cli
 
     out, js = str(tmp_path / "sub" / "o.blend"), str(tmp_path / "sub" / "o.json")
@@ -180,6 +194,19 @@ def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_pa
         cli._save(bpy, out, js, {"bad": object()})
     assert not os.path.exists(out) and not os.path.exists(js)
     assert not os.listdir(tmp_path / "sub") and _listing(tmp_path) == sorted(before + ["sub"])
+    real = os.replace
+
+    for fails in (js, out):  # a rename fails after both were written: the JSON's (first), the .blend's
+        def full_disk(src, dst):
+            if dst == fails:
+                raise OSError(28, "No space left on device")
+            real(src, dst)
+
+        monkeypatch.setattr(os, "replace", full_disk)
+        with pytest.raises(OutputError, match="No space left on device"):
+            cli._save(bpy, out, js, {"photons": 1})
+        assert not os.listdir(tmp_path / "sub"), fails
+    monkeypatch.setattr(os, "replace", real)
     cli._save(bpy, out, js, {"photons": 1})
     assert os.path.getsize(out) > 1000 and open(js).read().strip().startswith("{")
     assert sorted(os.listdir(tmp_path / "sub")) == ["o.blend", "o.json"]  # (no temporary left)
@@ -239,6 +266,7 @@ sys.exit(int(end))
 
 @pytest.mark.parametrize("phase, end, rc, says", [
     ("reading,in.blend", "segv", 2, "in.blend: unreadable or corrupt .blend (Blender crashed reading it: SIGSEGV)"),
+    ("extracting,in.blend", "segv", 2, "in.blend: unreadable or corrupt .blend (Blender crashed reading its meshes"),
     ("baking", "segv", 3, "crashed (SIGSEGV) while baking"),
     ("writing,TEMP", "segv", 3, "while writing"),
     ("baking", "int", 130, "cancelled: nothing was written"),
@@ -349,16 +377,29 @@ def test_a_taken_attribute_name_says_where_the_result_went(capfd):
 # -- lightmap memory ---------------------------------------------------------------------------------------
 def test_the_lightmap_memory_check_names_the_largest_resolution_that_fits():
     budget = 4 << 30
-    lightmap_memory.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
+    memory_budget.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
     with pytest.raises(SettingsError) as info:
-        lightmap_memory.check([(16384, 16384)], budget, "w")
-    largest = math.isqrt(budget // lightmap_memory.BYTES_PER_TEXEL)
+        memory_budget.check([(16384, 16384)], budget, "w")
+    largest = math.isqrt(budget // memory_budget.BYTES_PER_TEXEL)
     assert f"the largest resolution that fits is {largest:,}" in str(info.value)
-    lightmap_memory.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
+    memory_budget.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
     with pytest.raises(SettingsError):
-        lightmap_memory.check([(largest + 1, largest + 1)], budget, "w")
+        memory_budget.check([(largest + 1, largest + 1)], budget, "w")
     with pytest.raises(SettingsError, match="texels per metre"):
-        lightmap_memory.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+        memory_budget.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+
+
+def test_a_vertex_bake_past_the_budget_is_refused_before_the_bake(monkeypatch):
+    from detp_bake.operators import preferences
+
+    plane = _plane()  # 25 vertices: 75,000 bytes by the estimate
+    monkeypatch.setattr(memory_budget, "BYTES_PER_VERTEX", 100_000)  # (so that 25 vertices pass 1 MB)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
+    with pytest.raises(RuntimeError, match="'Plane': 25 vertices would need about 2 MB .* at most 10 vertices fit"):
+        bpy.ops.detp.bake()
+    assert "DETP_Lighting" not in plane.data.color_attributes
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 3)
+    assert bpy.ops.detp.bake() == {"FINISHED"}
 
 
 def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_path):
@@ -369,9 +410,9 @@ def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_
     plane = _plane()
     s = bpy.context.scene.detp
     s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 64, str(tmp_path) + os.sep
-    monkeypatch.setitem(preferences.DEFAULTS, "lightmap_memory_mb", 1)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
     n_uv = len(plane.data.uv_layers)
-    largest = math.isqrt((1 << 20) // lightmap_memory.BYTES_PER_TEXEL)
+    largest = math.isqrt((1 << 20) // memory_budget.BYTES_PER_TEXEL)
     with pytest.raises(RuntimeError, match=f"the largest resolution that fits is {largest}\n"):
         bpy.ops.detp.bake()
     assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)
@@ -393,6 +434,6 @@ def test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line(pkg_path, tmp_
              "--resolution", "16384", "--output-dir", str(tmp_path / "lm"), "--backend", "CPU",
              preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (lim, lim)))
     assert r.returncode == 1, r.stderr
-    assert len(_errors(r.stderr)) == 1 and "a 16,384 x 16,384 lightmap would need about 450.0 GB" in r.stderr
+    assert len(_errors(r.stderr)) == 1 and "a lightmap of 16,384 x 16,384 would need about 450.0 GB" in r.stderr
     assert "the largest resolution that fits is" in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["floor.blend"]

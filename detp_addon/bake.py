@@ -69,6 +69,11 @@ class BakeSettings:
     # the running cluster whose scheduler is at this address (tcp://HOST:8786). Neither: in process.
     cluster_workers: int = 0
     scheduler: str = ""
+    # Vertex bakes denoised by the mesh filter (denoise.py): its weights from each vertex's measured noise, its
+    # remaining noise measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
+    # plain estimator); the extension's setting (scene.detp.denoise) defaults to on. Strength: its reach.
+    denoise: bool = False
+    denoise_strength: float = 1.0
 
     def validate(self):
         if int(self.photons) <= 0:
@@ -102,6 +107,12 @@ class BakeSettings:
             raise SettingsError(f"cluster workers must be >= 0 (0 = in process), not {self.cluster_workers}")
         if int(self.cluster_workers) > 0 and str(self.scheduler).strip():
             raise SettingsError("a distributed bake takes local cluster workers or a scheduler's address, not both")
+        try:
+            strength = float(self.denoise_strength)
+        except (TypeError, ValueError):
+            strength = float("nan")
+        if not (np.isfinite(strength) and 0 < strength <= 4):
+            raise SettingsError(f"denoise strength must be in (0, 4], not {self.denoise_strength}")
 
 
 
@@ -128,6 +139,8 @@ EXTENSION_DEFAULTS = {
     "quality": _engine_default("quality"),
     "time_budget": _engine_default("time_budget"),
     "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
+    "denoise": "ON",  # the extension denoises vertex bakes (the engine's default is off: see BakeSettings)
+    "denoise_strength": _engine_default("denoise_strength"),
     # The output: what is written, and where.
     "materials": "FULL",
     "target": "VERTEX_COLORS",
@@ -158,6 +171,7 @@ class BakeReport:
     radius_scale: float = 1.0  # the automatic radius' scale over the mesh spacing that was used
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
     distributed: dict | None = None  # a cluster's bake: distributed.ClusterBatches.info(); None in process
+    denoise: dict | None = None  # stage_denoise's account (mode, strength, measured errors); None: not asked for
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -178,6 +192,7 @@ class BakeReport:
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
             "distributed": self.distributed,
+            "denoise": self.denoise or {"mode": "OFF"},
         }
 
 
@@ -531,16 +546,19 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
 def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
-    recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1)."""
+    recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
+    Also, per target, the flux behind the values and ``delta`` as irradiance through the same recentring
+    (None without delta), for the denoise stage."""
     acc, clip = noise.acc, targets.clip
     radii, centers, normals = targets.radii, targets.centers, targets.normals
-    values, rel_noise = [], []
+    values, rel_noise, fluxes, deltas = [], [], [], []
     fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
     start = 0
     for ds in discs:
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
+        dE = None if delta is None else delta[sl] / np.maximum(area[sl], 1e-300)
         if clip is not None and settings.recentre and ds.neighbours is not None:
             off = centroid_offsets(clip[sl], radii[sl], normals[sl])
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
@@ -550,11 +568,99 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
 
             flux = rc(E) * area[sl][:, None]
             if delta is not None:
-                fac[sl] = recentre_noise(rc, E.mean(axis=1), delta[sl] / np.maximum(area[sl], 1e-300))
+                fac[sl] = recentre_noise(rc, E.mean(axis=1), dE)
+                if settings.denoise:
+                    Em = E.mean(axis=1)[:, None]
+                    dE = 0.5 * (rc(Em + dE[:, None]) - rc(Em - dE[:, None]))[:, 0]
         flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
+        fluxes.append(flux)
+        deltas.append(dE)
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
         rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] * fac[sl] + direct.var[sl]))
-    return values, rel_noise, fac
+    return values, rel_noise, fac, (fluxes, deltas)
+
+
+def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, fac, parts, values,
+                  rel_noise, settings, log):
+    """Vertex targets denoised by the mesh filter (denoise.py), the noise it leaves measured.
+
+    The filter is linear once its weights are set, so its output's noise is the filter applied to the noise:
+    the photons' part is measured by filtering ``delta`` (the held-out halves' difference, even minus odd
+    batches or runs, through the same recentring: what the estimate's error is distributed like); one factor
+    over all filtered elements scales the independent-neighbour variance sum W^2 v to it (neighbouring discs
+    share photons, so it is > 1) for the per-element noise. The filter's weights read the values, so the
+    perturbation goes through the whole filter, weights and all: (F(E + D) - F(E - D)) / 2, D the halves'
+    difference plus a draw of the shadow rays' noise (independent per disc, of its measured variance). Without halves (a cluster's open-ended bake, the random sampler's) the denoised noise is
+    not measured: the undenoised figures stay, said so in the report. Returns (values, rel_noise, info,
+    expected error of what is written).
+    """
+    from .denoise import mesh_filter
+
+    fluxes, deltas = parts
+    acc = noise.acc
+    a2 = np.maximum(area, 1e-300) ** 2
+    vp = acc[:, 3] * fac / a2  # photon variance of the channel-mean E
+    vd = direct.var / a2
+    out_v, out_n = list(values), list(rel_noise)
+    E_all, var_all, num, den, filtered = [None] * len(discs), [None] * len(discs), 0.0, 0.0, []
+    measured = all(d is not None for d, v in zip(deltas, vertex) if v)
+    stats = []
+    start = 0
+    for m, ds in enumerate(discs):
+        sl = slice(start, start + len(ds))
+        start += len(ds)
+        E = fluxes[m] / np.maximum(area[sl], 1e-300)[:, None]
+        var = vp[sl] + vd[sl]
+        if not vertex[m] or ds.neighbours is None or len(ds) < 2:
+            E_all[m], var_all[m] = E.mean(axis=1), var
+            continue
+        args = (ds.neighbours, targets.centers[sl], targets.normals[sl], targets.radii[sl])
+        kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
+                  strength=float(settings.denoise_strength))
+        F = mesh_filter(E, np.sqrt(var), *args, **kw)
+        Ef = np.maximum(F.apply(E), 0.0)
+        wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
+        if measured:
+            # The filter's weights read the values, so its noise is measured as that of any nonlinear map: the
+            # filter (weights and all) of the estimate moved by +- a perturbation of the size of its noise:
+            # the held-out halves' difference for the photons, a draw of the shadow rays' (independent) noise.
+            Em = E.mean(axis=1)
+            z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(Em))
+            D = deltas[m] + np.sqrt(vd[sl]) * z
+            fd = 0.5 * (mesh_filter(Em + D, np.sqrt(var), *args, **kw).apply(Em + D)
+                        - mesh_filter(Em - D, np.sqrt(var), *args, **kw).apply(Em - D))
+            ok = area[sl] > 0
+            num += float((fd[ok] ** 2).sum())
+            den += float((wp + wd)[ok].sum())
+        filtered.append((m, sl, Ef, wp, wd))
+        stats.append({"object": ds.name, **F.stats})
+    c = num / den if measured and den > 0 else 1.0
+    for m, sl, Ef, wp, wd in filtered:
+        var = c * (wp + wd) if measured else vp[sl] + vd[sl]
+        out_v[m] = quantities.from_flux(Ef * area[sl][:, None], targets.radii[sl], discs[m].albedo,
+                                        settings.quantity, area[sl])
+        if measured:
+            out_n[m] = quantities.relative_noise(Ef.mean(axis=1), var)
+        E_all[m], var_all[m] = Ef.mean(axis=1), var
+    E_all = np.concatenate(E_all) if E_all else np.zeros(0)
+    var_all = np.concatenate(var_all) if var_all else np.zeros(0)
+    ok = area > 0
+    mean = E_all[ok].mean() if ok.any() else 0.0
+    err = float(np.sqrt(np.mean(var_all[ok])) / mean) if mean > 0 else float("nan")
+    info = {"mode": "MESH" if filtered else "OFF", "strength": float(settings.denoise_strength),
+            "measured": bool(measured and filtered),
+            "measured_from": ("held-out halves (even - odd batches or runs) through the filter"
+                              if measured else "not measured (no held-out halves): undenoised figures"),
+            "expected_relative_rmse_undenoised": float(noise.expected_error),
+            "expected_relative_rmse": err if measured else None,
+            "noise_factor": round(c, 4),  # measured over the independent-neighbour sum W^2 v
+            "objects": stats}
+    if not filtered:
+        info["note"] = "nothing to denoise: the mesh filter is for color-attribute (vertex) bakes"
+    log(f"denoised {sum(len(discs[m]) for m, *_ in filtered):,} elements: expected error "
+        f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
+                                               else "not measured"))
+    return out_v, out_n, info, (err if measured else noise.expected_error)
 
 
 class _Clock:
@@ -657,16 +763,21 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
-    values, rel_noise, fac = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                   photons.delta, settings)
+    values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
+                                          photons.delta, settings)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac
         noise = Noise(acc, noise.k2, expected_error(direct.added_to(acc), area))
+    denoise, written_error = None, noise.expected_error
+    if settings.denoise:
+        values, rel_noise, denoise, written_error = timed(
+            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise, direct, fac, parts, values, rel_noise,
+            settings, log)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))
     return BakeReport(with_radii(discs, targets.radii), values, rel_noise, timings, photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
-                      warnings, noise.expected_error, photons.stop, light_weights,
-                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale)
+                      warnings, written_error, photons.stop, light_weights,
+                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise)

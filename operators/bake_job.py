@@ -73,6 +73,7 @@ def settings_from(props, prefs=None) -> BakeSettings:
                         direct=props.direct.lower(), direct_samples=int(props.direct_samples),
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
+                        denoise=props.denoise == "ON", denoise_strength=float(props.denoise_strength),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
                         else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs))
 

@@ -38,6 +38,10 @@ def _parser():
         sp.add_argument("--shadow-rays", type=int, dest="direct_samples",
                         help="shadow rays per vertex or texel and area light (default "
                              f"{D['direct_samples']}: automatic, from the photon count, at least 16)")
+        sp.add_argument("--denoise", choices=["ON", "OFF"],
+                        help=f"denoise color-attribute bakes with the mesh filter (default {D['denoise']})")
+        sp.add_argument("--denoise-strength", type=float, dest="denoise_strength",
+                        help=f"the filter's reach, 1 = twice the disc radius (default {D['denoise_strength']:g})")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default: the preference's, "
                                                                 f"{D['backend']}; the GPU falls back to the CPU)")
         sp.add_argument("--quantity", choices=["LIGHTING", "COMBINED", "IRRADIANCE"], help=f"what to write (default {D['quantity']})")
@@ -92,7 +96,7 @@ def _apply_options(props, args):
     for arg, prop in (("photons", "photons"), ("bounces", "max_bounces"), ("radius", "radius"),
                       ("radius_scale", "radius_scale"), ("sampler", "sampler"), ("direct", "direct"),
                       ("direct_samples", "direct_samples"), ("backend", "backend"), ("quantity", "quantity"), ("seed", "seed"),
-                      ("materials", "materials"),
+                      ("materials", "materials"), ("denoise", "denoise"), ("denoise_strength", "denoise_strength"),
                       ("attribute", "attribute"), ("quality", "quality"), ("time_budget", "time_budget"),
                       ("write_noise", "write_noise"), ("target", "target"), ("resolution", "resolution"),
                       ("texels_per_meter", "texels_per_meter"), ("margin", "margin"), ("uv_map", "uv_map")):

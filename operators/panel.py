@@ -52,7 +52,18 @@ def last_bake_lines(props) -> list[str]:
     lines = [f"{head}{s.get('photons', 0):,} photons, {s.get('discs', 0):,} discs"
              + (f", noise {noise:.1%}" if noise is not None else ""),
              f"{s.get('backend', '?')}: {s.get('renderer', '?')}"]
+    lines.append(denoise_line(s.get("denoise")))
     return lines
+
+
+def denoise_line(d) -> str:
+    """The last bake's denoise mode, and the expected error before and after where it was measured."""
+    if not d or d.get("mode", "OFF") == "OFF":
+        return "Denoise: off" + (f" ({d['note']})" if d and d.get("note") else "")
+    before, after = d.get("expected_relative_rmse_undenoised"), d.get("expected_relative_rmse")
+    fig = (f", expected error {before:.1%} -> {after:.1%} (measured)" if before is not None and after is not None
+           else ", its noise not measured")
+    return f"Denoise: mesh filter, strength {d.get('strength', 1.0):g}{fig}"
 
 
 class DETP_PT_bake(_DETPPanel, bpy.types.Panel):
@@ -135,9 +146,16 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
             col.prop(props, "uv_map", text="UV Map (empty = Active)")
             col.prop(props, "margin")
             col.prop(props, "output_dir")
+            sub = col.row()
+            sub.enabled = False
+            sub.label(text="Lightmaps are not denoised (docs/denoise.md)")
         else:
             col.prop(props, "attribute")
             col.prop(props, "write_noise")
+            col.prop(props, "denoise")
+            sub = col.column()
+            sub.active = props.denoise == "ON"
+            sub.prop(props, "denoise_strength", text="Strength")
 
 
 class DETP_PT_bake_performance(_DETPPanel, bpy.types.Panel):

@@ -41,6 +41,16 @@ class DETPSettings(bpy.types.PropertyGroup):
                                 description="Shadow rays per vertex or texel and area light (or sun with an angle); "
                                             "0 = automatic: from the photon count, so the direct light's noise "
                                             "falls with the photons' (at least 16)")
+    denoise: EnumProperty(name="Denoise", default=D["denoise"], items=[
+        ("ON", "On", "Color attributes: a filter on the mesh that weighs each vertex's neighbours by their measured "
+                     "noise and stops at creases, contact lines, albedo edges and shadow boundaries; the noise it "
+                     "leaves is measured (docs/denoise.md). Lightmaps are not denoised"),
+        ("OFF", "Off", "The estimate as it is"),
+    ])
+    denoise_strength: FloatProperty(name="Denoise Strength", default=D["denoise_strength"], min=0.05, max=4.0,
+                                    soft_min=0.25, soft_max=2.0, precision=2,
+                                    description="The filter's reach (1 = twice the disc radius): higher removes "
+                                                "more noise and blurs curved light more")
     materials: EnumProperty(name="Materials", default=D["materials"], items=[
         ("FULL", "Full", "Image textures read at each photon hit, vertex and texel; a material whose colour "
                          "comes from nodes the bake does not evaluate gets Cycles' own diffuse colour, baked "

@@ -74,7 +74,8 @@ def test_property_defaults():
               "resolution": 512, "output_dir": "//detp_bake/", "last_bake": "", "last_bake_json": "",
               "quality": 0.0, "time_budget": 0.0, "write_noise": False, "uv_map": "", "margin": 16,
               "texels_per_meter": 0.0, "radius_scale": 0.0, "sampler": "QMC",
-              "direct": "SHADOW_RAYS", "direct_samples": 0, "materials": "FULL"}
+              "direct": "SHADOW_RAYS", "direct_samples": 0, "materials": "FULL", "denoise": "ON",
+              "denoise_strength": 1.0}
     names = {p.identifier for p in rna if p.identifier not in ("rna_type", "name")}
     assert names == set(expect)
     for k, v in expect.items():
@@ -220,7 +221,7 @@ def test_panel_draws_every_setting(monkeypatch):
         assert rec["ops"] == ["detp.bake"]
     assert set(rec["props"]) == {"quantity", "photons", "max_bounces", "seed", "radius", "target", "attribute",
                                  "backend", "quality", "time_budget", "write_noise", "radius_scale", "sampler",
-                                 "direct", "direct_samples", "materials"}
+                                 "direct", "direct_samples", "materials", "denoise", "denoise_strength"}
     ctx.scene.detp.target = "IMAGE_TEXTURES"
     rec = draw_all(ctx)
     assert {"resolution", "output_dir", "uv_map", "margin", "texels_per_meter"} <= set(rec["props"])
@@ -231,6 +232,8 @@ def test_panel_draws_every_setting(monkeypatch):
     assert bpy.ops.detp.bake() == {"FINISHED"}
     labels = " | ".join(draw_all(ctx)["labels"])
     assert "Last bake:" in labels and "5,000 photons" in labels and "CPU: numpy (CPU)" in labels
+    # ... and the denoise mode, with the expected error before and after it (measured on the held-out halves).
+    assert "Denoise: mesh filter, strength 1, expected error" in labels and "(measured)" in labels, labels
     # While a bake runs: a progress bar instead of the button.
     fake = SimpleNamespace(state="RUNNING", RUNNING="RUNNING", DONE="DONE", fraction=0.4, message="tracing")
     monkeypatch.setattr(bake_op, "_active", fake)

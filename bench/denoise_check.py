@@ -58,10 +58,16 @@ def main():
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--bounces", type=int, default=4)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--sampler", default="qmc")
+    ap.add_argument("--k", type=float, default=None, help="the statistical edge test's k (default denoise.EDGE_K)")
     args = ap.parse_args()
     from detp_bake.detp_addon import bake as B
     from detp_bake.operators.extract import extract_bake_mesh, extract_scene
 
+    if args.k is not None:
+        from detp_bake.detp_addon import denoise as D
+
+        D.mesh_filter.__kwdefaults__["k"] = args.k
     objs, _ = S.SCENES["cornell"]()
     tag = "" if args.bounces == 4 else f"_{args.bounces}bounces"
     z = np.load(os.path.join(HERE, "refs", f"cornell_cycles_2048spp{tag}.npz"))
@@ -83,7 +89,7 @@ def main():
     runs = {}  # label -> list over seeds of (per-object vertex values, expected error, info)
     for seed in seeds:
         s = B.BakeSettings(photons=args.photons, backend="CPU", direct="shadow_rays", seed=seed,
-                           max_bounces=args.bounces, denoise=True, denoise_strength=strengths[0])
+                           max_bounces=args.bounces, sampler=args.sampler, denoise=True, denoise_strength=strengths[0])
         rep = B.bake(scene, meshes, s)
         a = list(captured["args"])
         plain_vals = a[8]

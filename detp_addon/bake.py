@@ -602,7 +602,8 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     vp = acc[:, 3] * fac / a2  # photon variance of the channel-mean E
     vd = direct.var / a2
     out_v, out_n = list(values), list(rel_noise)
-    E_all, var_all, num, den, filtered = [None] * len(discs), [None] * len(discs), 0.0, 0.0, []
+    E_all, var_all, filtered = [None] * len(discs), [None] * len(discs), []
+    num = den = wsum = vsum = 0.0
     measured = all(d is not None for d, v in zip(deltas, vertex) if v)
     stats = []
     start = 0
@@ -631,10 +632,15 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
                         - mesh_filter(Em - D, np.sqrt(var), *args, **kw).apply(Em - D))
             ok = area[sl] > 0
             num += float((fd[ok] ** 2).sum())
-            den += float((wp + wd)[ok].sum())
+            den += float((D[ok] ** 2).sum())
+            wsum += float((wp + wd)[ok].sum())
+            vsum += float((vp[sl] + vd[sl])[ok].sum())
         filtered.append((m, sl, Ef, wp, wd))
         stats.append({"object": ds.name, **F.stats})
-    c = num / den if measured and den > 0 else 1.0
+    # The filter's measured effect on the noise, (F(E + D) - F(E - D)) / 2 against D, scales the undenoised
+    # noise (which the same halves calibrate, noise_scale); per element in the shape of sum W^2 v.
+    ratio2 = num / den if measured and den > 0 else 1.0
+    c = ratio2 * vsum / wsum if measured and wsum > 0 else 1.0
     for m, sl, Ef, wp, wd in filtered:
         var = c * (wp + wd) if measured else vp[sl] + vd[sl]
         out_v[m] = quantities.from_flux(Ef * area[sl][:, None], targets.radii[sl], discs[m].albedo,
@@ -653,7 +659,8 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
                               if measured else "not measured (no held-out halves): undenoised figures"),
             "expected_relative_rmse_undenoised": float(noise.expected_error),
             "expected_relative_rmse": err if measured else None,
-            "noise_factor": round(c, 4),  # measured over the independent-neighbour sum W^2 v
+            "noise_ratio": round(float(np.sqrt(ratio2)), 4),  # measured: the filter's noise over the input's
+            "noise_factor": round(c, 4),  # the filter's measured variance over the independent-neighbour W^2 v
             "objects": stats}
     if not filtered:
         info["note"] = "nothing to denoise: the mesh filter is for color-attribute (vertex) bakes"

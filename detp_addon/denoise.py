@@ -31,7 +31,7 @@ itself:
 The weights: w_ij = (1 - (d_ij / rho_i)^2) / s_j^2 (Epanechnikov in distance, inverse variance in noise), and
 the value is the intercept of the weighted least-squares plane E(x) = a + g.(x - c_i) in i's tangent plane. So a
 linear gradient is reproduced exactly (no bias on gradients, also where the neighbourhood is one-sided, at a
-contact line or a mesh border); a small ridge on g (RIDGE of the kernel's spread) keeps a neighbourhood that
+contact line or a mesh border); a small ridge on g (RIDGE x the weights x rho^2) keeps a neighbourhood that
 does not span the plane (a strip) near the weighted mean. An element whose filtered variance (neighbours taken
 as independent) would exceed its own keeps its value, as do elements of no noise (exact values stay exact).
 
@@ -55,7 +55,7 @@ RADIUS_FACTOR = 2.0  # the filter's reach at strength 1, in disc radii
 EDGE_K = 3.0  # the statistical edge test's threshold, in combined standard deviations
 CREASE_DEG = 25.0
 ALBEDO_TOL = 0.1
-RIDGE = 1e-2
+RIDGE = 1e-3
 MAX_RINGS = 8
 CONTACT_BAND = 0.5  # near a wall (a clipped disc), neighbours only this far (in disc radii) off its parallel
 NO_CLIP = 1e29  # clipping.py's "no chord"

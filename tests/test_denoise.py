@@ -1,0 +1,252 @@
+"""The mesh filter (detp_addon/denoise.py) and the bake's denoise stage (bake.stage_denoise).
+
+Where it must not smear, against closed forms, on one scene: a black floor (2 x 2 m, 40 x 40 cells, 1,681
+vertices) with two black walls standing on it (0.3 m high, as long as the floor), under a uniform sky of
+radiance 1 (photons: the noise) and a sun of angle 0 at 45 degrees across the walls (shadow rays: exact).
+The sun draws a sharp shadow edge behind each wall and a thin lit strip (2 vertex columns) between the first
+wall's shadow and the second wall; each wall's foot is a contact line. The truth, E/pi per vertex:
+sky x the visible fraction of the sky (a quadrature over 128 x 512 cosine-weighted directions, the walls as
+rectangles: 1e-3 accurate), plus the sun's S cos 45 / pi where its ray is not blocked (exact).
+
+Tolerances. The denoised bake is compared with the undenoised one *of the same photons* (two seeds pooled), so
+their noise is shared, and the test asks that in each region the denoised RMSE be at most 1.05 x the
+undenoised (a shared-noise comparison: the ratio's spread from seed to seed was 0.01-0.03 there). Each region
+fails with the filter's edge stopping switched off (k = inf, no crease, albedo or chord test): measured ratios
+are in the test's comments.
+
+Flat region: a plane under the sky alone (E/pi = 1 exactly), the denoised error at least 1.5x lower at the
+same photons. Honest error: the denoised bake's expected error against its noise measured from seeds 1-4 (two
+pairs, noise.pooled_noise), within 20% + 3 of that measurement's standard errors.
+"""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import denoise as D
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.denoise import DenoiseError, mesh_filter
+from detp_bake.detp_addon.errors import SettingsError
+from detp_bake.detp_addon.noise import pooled_noise
+from detp_bake.detp_addon.scene import Scene, SunLight
+
+from test_noise import _panel
+
+N = 40  # floor cells per side
+H = 0.3  # wall height
+X1 = -0.4 + 0.025  # first wall, between vertex columns (spacing 0.05)
+STRIP = 0.1  # the lit strip's width
+X2 = X1 + H + STRIP  # second wall: the sun at 45 degrees throws the first wall's shadow over [X1, X1 + H]
+SUN = 2.0
+SPACING = 2.0 / N
+R = 2.0 * SPACING  # the discs' radius
+
+
+def _quad(x, y0, y1, h):
+    """The wall x = const, y0..y1, 0..h, as two triangles."""
+    a, b, c, d = [x, y0, 0], [x, y1, 0], [x, y1, h], [x, y0, h]
+    return np.array([[a, b, c], [a, c, d]], float)
+
+
+def _walls_scene(walls=True):
+    tris, floor = _panel("Floor", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=N, albedo=0.0)
+    if walls:
+        tris = np.concatenate([tris, _quad(X1, -1, 1, H), _quad(X2, -1, 1, H)])
+    zero = np.zeros((len(tris), 3))
+    d = np.array([np.sin(np.pi / 4), 0.0, -np.cos(np.pi / 4)])  # the sun's light travels +x and down
+    lights = [SunLight(d, np.array([SUN] * 3))] if walls else []
+    return Scene(tris, zero, zero.copy(), lights=lights, world=np.array([1.0, 1.0, 1.0])), floor
+
+
+def _truth(c):
+    """E/pi on the floor at points c (n, 3): the sky's visible fraction plus the sun where it is not blocked."""
+    nt, na = 128, 512
+    u = (np.arange(nt) + 0.5) / nt
+    phi = (np.arange(na) + 0.5) / na * 2 * np.pi
+    st = np.sqrt(u)[:, None]  # cosine-weighted: sin(theta) = sqrt(u)
+    w = np.stack([np.broadcast_to(st * np.cos(phi), (nt, na)), np.broadcast_to(st * np.sin(phi), (nt, na)),
+                  np.broadcast_to(np.sqrt(1 - u)[:, None], (nt, na))], -1).reshape(-1, 3)
+    out = np.empty(len(c))
+    for a in range(0, len(c), 32):
+        p = c[a:a + 32, None, :]
+        blocked = np.zeros((len(p), len(w)), bool)
+        for xw in (X1, X2):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (xw - p[..., 0]) / w[None, :, 0]
+            blocked |= (t > 0) & (np.abs(p[..., 1] + t * w[None, :, 1]) <= 1) & (t * w[None, :, 2] <= H)
+        out[a:a + 32] = 1.0 - blocked.mean(axis=1)
+    x = c[:, 0]
+    shade = ((x > X1) & (x < X1 + H)) | ((x > X2) & (x < X2 + H))
+    return out + np.where(shade, 0.0, SUN * np.cos(np.pi / 4) / np.pi)
+
+
+def _settings(denoise, seed, photons=200_000, **kw):
+    return BakeSettings(photons=photons, backend="CPU", direct="shadow_rays", radius=R, seed=seed,
+                        batch_size=16_384, denoise=denoise, **kw)
+
+
+def _regions(c):
+    x, inner = c[:, 0], np.abs(c[:, 1]) < 0.9
+    near = (lambda a, tol=1.5 * SPACING: np.abs(x - a) < tol)
+    return {"shadow edge": inner & (near(X1 + H) | near(X2 + H)),
+            "contact line": inner & (near(X1) | near(X2)),
+            "thin strip": inner & (x > X1 + H) & (x < X2)}
+
+
+def _region_errors(monkeypatch=None, off=False, seeds=(1, 2)):
+    scene, floor = _walls_scene()
+    if off:  # every edge-stopping test switched off
+        kw = D.mesh_filter.__kwdefaults__
+        monkeypatch.setitem(kw, "k", np.inf)
+        monkeypatch.setitem(kw, "crease_deg", 180.0)
+        monkeypatch.setitem(kw, "albedo_tol", np.inf)
+        real = D.mesh_filter
+        monkeypatch.setattr(D, "mesh_filter", lambda *a, **k: real(*a, **{**k, "clip": None}))
+    sq = {}
+    for seed in seeds:
+        for dn in (False, True):
+            rep = bake(scene, [floor], _settings(dn, seed))
+            c = rep.discs[0].centers
+            regions = _regions(c)
+            if not sq:
+                need = np.logical_or.reduce(list(regions.values()))
+                truth = np.full(len(c), np.nan)
+                truth[need] = _truth(c[need])
+            err = rep.values[0][:, 0] - truth
+            for name, m in regions.items():
+                sq.setdefault((name, dn), []).append(err[m] ** 2)
+    return {name: float(np.sqrt(np.mean(np.concatenate(sq[(name, True)])) /
+                                np.mean(np.concatenate(sq[(name, False)]))))
+            for name in ("shadow edge", "contact line", "thin strip")}
+
+
+def test_the_closed_form_is_what_the_undenoised_bake_reads():
+    """The premise: the scene's truth is right (the undenoised bake within its noise of it, off the edges)."""
+    scene, floor = _walls_scene()
+    rep = bake(scene, [floor], _settings(False, 3))
+    c = rep.discs[0].centers
+    far = np.ones(len(c), bool)
+    for a in (X1, X2, X1 + H, X2 + H):
+        far &= np.abs(c[:, 0] - a) > 2.5 * R
+    far &= np.abs(c[:, :2]).max(axis=1) < 0.9
+    v, t = rep.values[0][far, 0], _truth(c[far])
+    z = (v - t) / (rep.noise[0][far] * v)
+    # Measured: mean z 0.01, RMS z 0.67 (the QMC halves' noise estimate is on the safe side, docs/method.md).
+    assert abs(z.mean()) < 0.25 and 0.4 < np.sqrt(np.mean(z * z)) < 1.3, (z.mean(), np.sqrt(np.mean(z * z)))
+
+
+def test_denoising_does_not_smear_edges_contact_lines_or_a_thin_strip():
+    ratios = _region_errors()
+    # Measured (seeds 1, 2): shadow edge 0.54, contact line 0.91, thin strip 0.95.
+    for name, r in ratios.items():
+        assert r <= 1.05, (name, ratios)
+
+
+def test_without_edge_stopping_it_smears(monkeypatch):
+    """The mutant the test above guards against: every stopping test off. Measured: shadow edge 4.1, contact
+    line 3.8, thin strip 3.7 (the sun's step averaged into the shadow)."""
+    ratios = _region_errors(monkeypatch, off=True)
+    for name, r in ratios.items():
+        assert r > 1.2, (name, ratios)
+
+
+def _sky_plane(seed, denoise, photons=40_000, **kw):
+    scene, floor = _walls_scene(walls=False)
+    return bake(scene, [floor], _settings(denoise, seed, photons=photons, **kw))
+
+
+def test_flat_region_error_is_at_least_one_and_a_half_times_lower():
+    """A plane under the sky alone: E/pi = 1 everywhere (exact); at the same photons the denoised RMSE is at
+    least 1.5x lower (measured over seeds 1, 2: 2.1x at strength 1). Its inner part only (the open edge's
+    elements have one-sided neighbourhoods)."""
+    e = {}
+    for dn in (False, True):
+        sq = []
+        for seed in (1, 2):
+            rep = _sky_plane(seed, dn)
+            inner = np.abs(rep.discs[0].centers[:, :2]).max(axis=1) < 0.8
+            sq.append((rep.values[0][inner, 0] - 1.0) ** 2)
+        e[dn] = float(np.sqrt(np.mean(np.concatenate(sq))))
+    assert e[False] / e[True] >= 1.5, e
+
+
+@pytest.mark.parametrize("case", ["area", "world"])
+def test_denoised_expected_error_is_its_measured_noise(case):
+    """The expected error after denoising (the filter's effect measured on the held-out halves) against the
+    noise of four denoised bakes that differ in the seed (two pairs, noise.pooled_noise), on test_noise.py's
+    open box (30,000 photons, automatic radius). Measured: expected / measured 1.11 (area light, 0.0366
+    against 0.0330), 1.34 (world, 0.106 against 0.080): on the safe side, as the undenoised figure is, for
+    the same reason (QMC halves overstate the smooth part of the noise, which the filter leaves; docs/method.md).
+    Required: between 0.8 and 1.45, each widened by 3 of the measurement's standard errors, and under 0.9 x
+    the undenoised figure. Watched failing: the filter's measured ratio left out (the undenoised noise
+    reported for the denoised bake). Not told apart: the noise of independent neighbours (sum W^2 v), which
+    read 0.9-1.0 here too."""
+    from test_noise import CASES
+
+    scene, meshes = CASES[case]()
+    vals, errs = [], []
+    for seed in (1, 2, 3, 4):
+        rep = bake(scene, meshes, BakeSettings(photons=30_000, backend="CPU", direct="shadow_rays",
+                                               seed=seed, batch_size=8_192, denoise=True))
+        assert rep.denoise["mode"] == "MESH" and rep.denoise["measured"]
+        vals.append(np.concatenate([v.mean(axis=1) for v in rep.values]))
+        errs.append(rep.expected_error)
+    centers = np.concatenate([d.centers for d in rep.discs])
+    radii = np.concatenate([d.radii for d in rep.discs])
+    measured, se = pooled_noise([(vals[0], vals[1]), (vals[2], vals[3])], radii > 0, centers, radii)
+    expected = float(np.mean(errs))
+    assert 0.8 - 3 * se < expected / measured < 1.45 + 3 * se, (expected, measured, se)
+    assert expected < 0.9 * rep.denoise["expected_relative_rmse_undenoised"]  # it did denoise
+
+
+def test_linear_gradients_and_exact_values_pass_unchanged():
+    """The local-linear fit reproduces a linear field (to rounding), at the open border too; elements of no
+    noise (single-ray direct light) keep their values bit for bit."""
+    _, floor = _panel("P", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=20)
+    from detp_bake.detp_addon.discs import build_discs
+
+    ds = build_discs(floor, radius=0.13)
+    c = ds.centers
+    f = 2.0 + 0.7 * c[:, 0] - 0.4 * c[:, 1]
+    F = mesh_filter(f, np.full(len(f), 0.05), ds.neighbours, c, ds.normals, ds.radii, k=np.inf)
+    assert F.stats["filtered"] == len(f)
+    # The ridge on the slope (RIDGE) leaves a little at the open border.
+    assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
+    G = mesh_filter(f, np.zeros(len(f)), ds.neighbours, c, ds.normals, ds.radii)
+    assert np.array_equal(G.apply(f), f)
+
+
+def test_albedo_and_crease_edges_stop_it():
+    """A step in the values along an albedo edge (or a crease) that the statistical test alone would not see
+    (half a standard deviation): the filter does not cross it; with the albedo test off it does."""
+    _, floor = _panel("P", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=30)
+    from detp_bake.detp_addon.discs import build_discs
+
+    ds = build_discs(floor, radius=0.09)
+    c = ds.centers
+    left = c[:, 0] < 0
+    alb = np.where(left[:, None], 0.8, 0.2) * np.ones(3)
+    f = np.where(left, 1.0, 1.025)  # the true step, half of sigma
+    sig = np.full(len(f), 0.05)
+    on = mesh_filter(f, sig, ds.neighbours, c, ds.normals, ds.radii, albedo=alb).apply(f)
+    off = mesh_filter(f, sig, ds.neighbours, c, ds.normals, ds.radii, albedo=alb, albedo_tol=np.inf).apply(f)
+    edge = np.abs(c[:, 0]) < 0.1
+    assert np.abs(on - f)[edge].max() < 1e-9
+    assert np.abs(off - f)[edge].max() > 5e-3
+    # A crease: the same values, the right half's normals turned by 40 degrees.
+    n = np.where(left[:, None], ds.normals, [np.sin(0.7), 0.0, np.cos(0.7)])
+    cr = mesh_filter(f, sig, ds.neighbours, c, n, ds.radii).apply(f)
+    assert np.abs(cr - f)[edge].max() < 1e-9
+
+
+def test_settings_and_report():
+    with pytest.raises(SettingsError, match="denoise strength"):
+        BakeSettings(denoise_strength=0.0).validate()
+    with pytest.raises(SettingsError, match="denoise strength"):
+        BakeSettings(denoise_strength="strong").validate()
+    rep = _sky_plane(1, True, photons=8_000)
+    s = rep.summary()["denoise"]
+    assert s["mode"] == "MESH" and s["strength"] == 1.0 and s["measured"]
+    assert s["expected_relative_rmse"] == pytest.approx(rep.expected_error)
+    assert s["expected_relative_rmse"] < s["expected_relative_rmse_undenoised"]
+    assert _sky_plane(1, False, photons=8_000).summary()["denoise"] == {"mode": "OFF"}
+    with pytest.raises(DenoiseError, match="rows"):
+        mesh_filter(np.ones(3), np.ones(2), np.zeros((0, 2), int), np.zeros((3, 3)), np.zeros((3, 3)), np.ones(3))

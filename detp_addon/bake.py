@@ -594,7 +594,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     not measured: the undenoised figures stay, said so in the report. Returns (values, rel_noise, info,
     expected error of what is written).
     """
-    from .denoise import mesh_filter
+    from .denoise import mesh_filter, texel_filter
 
     fluxes, deltas = parts
     acc = noise.acc
@@ -604,21 +604,29 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     out_v, out_n = list(values), list(rel_noise)
     E_all, var_all, filtered = [None] * len(discs), [None] * len(discs), []
     num = den = wsum = vsum = 0.0
-    measured = all(d is not None for d, v in zip(deltas, vertex) if v)
-    stats = []
+    measured = all(d is not None for d in deltas)
+    stats, modes = [], set()
     start = 0
     for m, ds in enumerate(discs):
         sl = slice(start, start + len(ds))
         start += len(ds)
         E = fluxes[m] / np.maximum(area[sl], 1e-300)[:, None]
         var = vp[sl] + vd[sl]
-        if not vertex[m] or ds.neighbours is None or len(ds) < 2:
-            E_all[m], var_all[m] = E.mean(axis=1), var
-            continue
-        args = (ds.neighbours, targets.centers[sl], targets.normals[sl], targets.radii[sl])
+        geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
         kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
                   strength=float(settings.denoise_strength))
-        F = mesh_filter(E, np.sqrt(var), *args, **kw)
+        if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
+            def build(x, sig, ds=ds, geo=geo, kw=kw):
+                return mesh_filter(x, sig, ds.neighbours, *geo, **kw)
+            modes.add("MESH")
+        elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
+            def build(x, sig, ds=ds, geo=geo, kw=kw):
+                return texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
+            modes.add("TEXEL")
+        else:
+            E_all[m], var_all[m] = E.mean(axis=1), var
+            continue
+        F = build(E, np.sqrt(var))
         Ef = np.maximum(F.apply(E), 0.0)
         wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
         if measured:
@@ -628,8 +636,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             Em = E.mean(axis=1)
             z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(Em))
             D = deltas[m] + np.sqrt(vd[sl]) * z
-            fd = 0.5 * (mesh_filter(Em + D, np.sqrt(var), *args, **kw).apply(Em + D)
-                        - mesh_filter(Em - D, np.sqrt(var), *args, **kw).apply(Em - D))
+            fd = 0.5 * (build(Em + D, np.sqrt(var)).apply(Em + D) - build(Em - D, np.sqrt(var)).apply(Em - D))
             ok = area[sl] > 0
             num += float((fd[ok] ** 2).sum())
             den += float((D[ok] ** 2).sum())
@@ -653,7 +660,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     ok = area > 0
     mean = E_all[ok].mean() if ok.any() else 0.0
     err = float(np.sqrt(np.mean(var_all[ok])) / mean) if mean > 0 else float("nan")
-    info = {"mode": "MESH" if filtered else "OFF", "strength": float(settings.denoise_strength),
+    info = {"mode": "+".join(sorted(modes)) if filtered else "OFF", "strength": float(settings.denoise_strength),
             "measured": bool(measured and filtered),
             "measured_from": ("held-out halves (even - odd batches or runs) through the filter"
                               if measured else "not measured (no held-out halves): undenoised figures"),
@@ -663,7 +670,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             "noise_factor": round(c, 4),  # the filter's measured variance over the independent-neighbour W^2 v
             "objects": stats}
     if not filtered:
-        info["note"] = "nothing to denoise: the mesh filter is for color-attribute (vertex) bakes"
+        info["note"] = "nothing to denoise"
     log(f"denoised {sum(len(discs[m]) for m, *_ in filtered):,} elements: expected error "
         f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
                                                else "not measured"))

@@ -23,8 +23,10 @@ itself:
   near a wall (a clipped disc: one within its radius) the neighbours lie along it, within CONTACT_BAND (half)
   of the disc's radius of its parallel through the element: across a contact line the light changes fastest
   and not linearly (the corner's occlusion), along it slowly;
-- **statistical edge** (shadow boundaries, bright strips, anything else): |E_j - E_i| <= k sqrt(s_i^2 + s_j^2),
-  k = EDGE_K (3), s the elements' noise (smoothed over their 1-ring, see below). Two values that differ by more
+- **statistical edge** (shadow boundaries, bright strips, anything else): |E_j - E_i| <= k sqrt(s_i^2 + s_j^2)
+  in every channel, k = EDGE_K (3), s the elements' noise (smoothed over their 1-ring, see below; a channel's
+  is the channel mean's relative noise times the channel's value: lights of different colours draw colour
+  edges that the mean need not show). Two values that differ by more
   than k combined standard deviations are not from one smooth field; below that the filter cannot tell a step
   from noise, and its smear there is at most about the noise it removes.
 
@@ -107,18 +109,38 @@ def _both_ways(edges, M):
     return key // M, key % M
 
 
+def _inv3(S):
+    """(n, 3, 3) inverses of symmetric positive definite 3 x 3 matrices, by cofactors (numpy's batched inv is
+    several times slower on many small matrices)."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    C = np.empty_like(S)
+    C[:, 0, 0] = d * f - e * e
+    C[:, 0, 1] = C[:, 1, 0] = c * e - b * f
+    C[:, 0, 2] = C[:, 2, 0] = b * e - c * d
+    C[:, 1, 1] = a * f - c * c
+    C[:, 1, 2] = C[:, 2, 1] = b * c - a * e
+    C[:, 2, 2] = a * d - b * b
+    det = a * C[:, 0, 0] + b * C[:, 0, 1] + c * C[:, 0, 2]
+    return C / det[:, None, None]
+
+
 def _across_wall(clip, i, j, centers, radii):
     """(n,) bool: c_j lies beyond one of i's clip chords (u.(c_j - c_i) > D: a wall between them), or off the
     band along it (|u.(c_j - c_i)| > CONTACT_BAND r_i: at another distance from the wall, where the light
     changes fastest)."""
+    out = np.zeros(len(i), bool)
     if clip is None:
-        return np.zeros(len(i), bool)
+        return out
+    some = (clip[i, :, 3] < NO_CLIP).any(axis=1)  # only the clipped elements' pairs need the chords
+    i, j = i[some], j[some]
     ch = clip[i]  # (n, K, 4)
     cut = ch[..., 3] < NO_CLIP
     d = centers[j] - centers[i]
     proj = np.einsum("nkc,nc->nk", ch[..., :3], d)
     off = (proj > ch[..., 3] * (1 + 1e-9) + 1e-12) | (np.abs(proj) > CONTACT_BAND * radii[i][:, None])
-    return (cut & off).any(axis=1)
+    out[some] = (cut & off).any(axis=1)
+    return out
 
 
 def _geo_ok(i, j, normals, albedo, material, clip, centers, radii, cos_crease, albedo_tol):
@@ -140,6 +162,118 @@ def _basis(n):
     return t1, np.cross(n, t1)
 
 
+class _Ctx:
+    """What every pair test and fit reads: the values' channel mean g, the smoothed variance s2, rho, ..."""
+
+    def __init__(self, values, sigma, ring1, positions, normals, radii, albedo, material, clip, strength, k,
+                 crease_deg, albedo_tol):
+        v = np.asarray(values, dtype=np.float64)
+        M = self.M = v.shape[0]
+        self.g = v if v.ndim == 1 else v.mean(axis=1)
+        # Each channel is tested (a colour edge of lights of different colours need not show in the mean), its
+        # standard error taken as the mean's relative noise times the channel's value.
+        self.ch = v.reshape(M, -1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.ch_scale = np.where(self.g[:, None] > 0, self.ch / self.g[:, None], 1.0)
+        sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
+        self.P = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        self.N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        self.r = np.asarray(radii, dtype=np.float64).reshape(-1)
+        for name, a in (("sigma", sigma), ("positions", self.P), ("normals", self.N), ("radii", self.r)):
+            if len(a) != M:
+                raise DenoiseError(f"{name} has {len(a)} rows for {M} elements")
+        try:
+            strength = float(strength)
+        except (TypeError, ValueError):
+            strength = float("nan")
+        if not (np.isfinite(strength) and strength > 0):
+            raise DenoiseError(f"the denoise strength must be > 0, not {strength}")
+        albedo = None if albedo is None else np.asarray(albedo, dtype=np.float64).reshape(M, -1)
+        material = None if material is None else np.asarray(material).reshape(-1)
+        clip = None if clip is None else np.asarray(clip, dtype=np.float64).reshape(M, -1, 4)
+        self.usable = np.isfinite(sigma) & np.isfinite(self.g) & (self.r > 0) & np.isfinite(self.P).all(axis=1)
+        self.noisy = self.usable & (sigma > 0)
+        cos_crease = float(np.cos(np.radians(min(max(crease_deg, 0.0), 180.0))))
+        a, b = ring1
+        geo = self.usable[a] & self.usable[b]
+        a, b = a[geo], b[geo]
+        # The noise the tests and weights read: each element's variance averaged over itself and its 1-ring.
+        s2_raw = np.where(self.usable, sigma * sigma, 0.0)
+        deg = np.bincount(a, minlength=M).astype(np.float64)
+        s2 = (s2_raw + np.bincount(a, s2_raw[b], M)) / (1.0 + deg)
+        self.s2 = np.where(self.usable, np.maximum(s2, 0.0), np.inf)
+        self.rho = strength * RADIUS_FACTOR * self.r
+        self.k = k
+        self.geo_args = (self.N, albedo, material, clip, self.P, self.r, cos_crease, albedo_tol)
+        self.ring1 = (a, b)
+
+    def close(self, i, j, resid=None):
+        """The statistical edge test in every channel, on the plain difference or on a fit's residual (n, C)."""
+        if not np.isfinite(self.k):
+            return np.ones(len(i), bool)
+        dv = self.ch[j] - self.ch[i] if resid is None else resid
+        tol = self.k * np.sqrt(self.s2[i][:, None] * self.ch_scale[i] ** 2 + self.s2[j][:, None] * self.ch_scale[j] ** 2)
+        return (np.abs(dv) <= tol).all(axis=1)
+
+    def geo_ok(self, i, j):
+        return _geo_ok(i, j, *self.geo_args)
+
+
+def _core(ctx: _Ctx, lo, hi, I, J):
+    """The filter's rows for elements lo..hi-1 from their candidate neighbours (I in lo..hi-1, J): the pair
+    tests against the element, the two-pass local-linear fit, the variance guard. Returns (rows, cols, weights,
+    counts): rows global."""
+    n = hi - lo
+    cand = len(I)
+    keep = ctx.geo_ok(I, J)
+    I, J = I[keep], J[keep]
+    P, s2, rho = ctx.P, ctx.s2, ctx.rho
+    d = P[J] - P[I]
+    kern = np.maximum(1.0 - np.einsum("ij,ij->i", d, d) / (rho[I] * rho[I]), 0.0)
+    t1, t2 = _basis(ctx.N[lo:hi])
+    u1 = np.einsum("ij,ij->i", d, t1[I - lo])
+    u2 = np.einsum("ij,ij->i", d, t2[I - lo])
+    noisy = ctx.noisy[lo:hi]
+    # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
+    # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
+    first = ctx.close(I, J) & (kern > 0)
+    fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
+    ch = ctx.ch
+    a0, a1, a2 = (np.stack([np.bincount(rr - lo, w * ch[cc, c], n) for c in range(ch.shape[1])], axis=1)
+                  for rr, cc, w in fits)
+    resid = ch[J] - (a0[I - lo] + a1[I - lo] * u1[:, None] + a2[I - lo] * u2[:, None])
+    second = ctx.close(I, J, resid) & (kern > 0)
+    I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
+    rows, cols, L = _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy)[0]
+    # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
+    v_f = np.bincount(rows - lo, L * L * s2[cols], n)
+    n_nb = np.bincount(I - lo, minlength=n)
+    filt = noisy & (n_nb > 0) & (v_f < s2[lo:hi]) & np.isfinite(v_f)
+    sel = filt[rows - lo]
+    ident = lo + np.nonzero(~filt)[0]
+    rows = np.concatenate([rows[sel], ident])
+    cols = np.concatenate([cols[sel], ident])
+    L = np.concatenate([L[sel], np.ones(len(ident))])
+    counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()), "candidates": cand,
+              "kept": len(I), "ratios": v_f[filt] / s2[lo:hi][filt]}
+    return rows, cols, L, counts
+
+
+def _finish(M, parts):
+    rows = np.concatenate([p[0] for p in parts])
+    cols = np.concatenate([p[1] for p in parts])
+    L = np.concatenate([p[2] for p in parts])
+    c = [p[3] for p in parts]
+    filtered = sum(x["filtered"] for x in c)
+    cand = sum(x["candidates"] for x in c)
+    ratios = np.concatenate([x["ratios"] for x in c])
+    stats = {"elements": int(M), "filtered": int(filtered),
+             "neighbours_mean": float(sum(x["neighbours"] for x in c) / filtered) if filtered else 0.0,
+             "stopped_fraction": float(1.0 - sum(x["kept"] for x in c) / cand) if cand else 0.0,
+             "variance_ratio_median": float(np.median(ratios)) if len(ratios) else 1.0}
+    return MeshFilter(M, rows, cols, L, stats)
+
+
 def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None, material=None, clip=None,
                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL,
                 max_rings=MAX_RINGS) -> MeshFilter:
@@ -151,55 +285,20 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
     material (M,) int, clip (M, K, 4) chords u.xyz + D (D >= 1e29: none), each optional. ``k = inf``,
     ``crease_deg = 180``, ``albedo_tol = inf`` and ``clip = None`` switch the tests off one by one.
     """
-    v = np.asarray(values, dtype=np.float64)
-    M = v.shape[0]
-    g = v if v.ndim == 1 else v.mean(axis=1)
-    sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
-    P = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-    r = np.asarray(radii, dtype=np.float64).reshape(-1)
-    for name, a in (("sigma", sigma), ("positions", P), ("normals", N), ("radii", r)):
-        if len(a) != M:
-            raise DenoiseError(f"{name} has {len(a)} rows for {M} elements")
-    if not (np.isfinite(strength) and strength > 0):
-        raise DenoiseError(f"the denoise strength must be > 0, not {strength}")
-    if albedo is not None:
-        albedo = np.asarray(albedo, dtype=np.float64).reshape(M, -1)
-    if material is not None:
-        material = np.asarray(material).reshape(-1)
-    if clip is not None:
-        clip = np.asarray(clip, dtype=np.float64)
-        clip = clip.reshape(M, -1, 4)
+    M = np.asarray(values).shape[0]
+    ctx = _Ctx(values, sigma, _both_ways(edges, M), positions, normals, radii, albedo, material, clip, strength, k,
+               crease_deg, albedo_tol)
     if M == 0:
         return MeshFilter.identity(0)
-    usable = np.isfinite(sigma) & np.isfinite(g) & (r > 0) & np.isfinite(P).all(axis=1)
-    noisy = usable & (sigma > 0)
-    cos_crease = float(np.cos(np.radians(min(max(crease_deg, 0.0), 180.0))))
-    a, b = _both_ways(edges, M)
-    geo = usable[a] & usable[b]
-    a, b = a[geo], b[geo]
-    # The noise the tests and weights read: each element's variance averaged over itself and its 1-ring.
-    s2_raw = np.where(usable, sigma * sigma, 0.0)
-    deg = np.bincount(a, minlength=M).astype(np.float64)
-    s2 = (s2_raw + np.bincount(a, s2_raw[b], M)) / (1.0 + deg)
-    s2 = np.where(usable, np.maximum(s2, 0.0), np.inf)
-    rho = strength * RADIUS_FACTOR * r
-    geo_args = (N, albedo, material, clip, P, r, cos_crease, albedo_tol)
-
-    def close(i, j, resid=None):  # the statistical edge test (on the plain difference, or a fit's residual)
-        if not np.isfinite(k):
-            return np.ones(len(i), bool)
-        dv = g[j] - g[i] if resid is None else resid
-        return np.abs(dv) <= k * np.sqrt(s2[i] + s2[j])
-
-    ok = _geo_ok(a, b, *geo_args) & close(a, b) & noisy[a]
+    P, rho = ctx.P, ctx.rho
+    a, b = ctx.ring1
+    ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
     pa, pb = a[ok], b[ok]  # the edges a neighbourhood grows through
     order = np.argsort(pa, kind="stable")
     pa, pb = pa[order], pb[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(pa, minlength=M))])
     # Rings: grow each element's set through passing edges while the new elements lie within rho_i.
-    d0 = np.linalg.norm(P[pb] - P[pa], axis=1)
-    near = d0 < rho[pa]
+    near = np.linalg.norm(P[pb] - P[pa], axis=1) < rho[pa]
     I, J = pa[near], pb[near]
     keys = I * M + J
     fi, fj = I, J
@@ -216,63 +315,88 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
             break
         keys = np.union1d(keys, new)
         fi, fj = new // M, new % M
-    I, J = keys // M, keys % M
-    candidates = len(I)
-    geo = _geo_ok(I, J, *geo_args)
-    I, J = I[geo], J[geo]
-    d = P[J] - P[I]
-    kern = np.maximum(1.0 - np.einsum("ij,ij->i", d, d) / (rho[I] * rho[I]), 0.0)
-    t1, t2 = _basis(N)
-    u1, u2 = np.einsum("ij,ij->i", d, t1[I]), np.einsum("ij,ij->i", d, t2[I])
-    # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
-    # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
-    first = close(I, J) & (kern > 0)
-    L, G1, G2 = _local_linear(M, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
-    fit = _apply(M, L, g), _apply(M, G1, g), _apply(M, G2, g)
-    resid = g[J] - (fit[0][I] + fit[1][I] * u1 + fit[2][I] * u2)
-    second = close(I, J, resid) & (kern > 0)
-    I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
-    (rows, cols, L), _, _ = _local_linear(M, I, J, kern, u1, u2, s2, rho, noisy)
-    # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
-    v_f = np.bincount(rows, L * L * s2[cols], M)
-    n_nb = np.bincount(I, minlength=M)
-    filt = noisy & (n_nb > 0) & (v_f < s2) & np.isfinite(v_f)
-    sel = filt[rows]
-    rows, cols, L = rows[sel], cols[sel], L[sel]
-    ident = np.nonzero(~filt)[0]
-    rows = np.concatenate([rows, ident])
-    cols = np.concatenate([cols, ident])
-    L = np.concatenate([L, np.ones(len(ident))])
-    stats = {"elements": int(M), "filtered": int(filt.sum()),
-             "neighbours_mean": float(n_nb[filt].mean()) if filt.any() else 0.0,
-             "stopped_fraction": float(1.0 - len(I) / candidates) if candidates else 0.0,
-             "variance_ratio_median": float(np.median(v_f[filt] / s2[filt])) if filt.any() else 1.0}
-    return MeshFilter(M, rows, cols, L, stats)
+    return _finish(M, [_core(ctx, 0, M, keys // M, keys % M)])
 
 
-def _apply(M, coo, x):
-    rows, cols, w = coo
-    return np.bincount(rows, w * x[cols], M)
-
-
-def _local_linear(M, I, J, kern, u1, u2, s2, rho, noisy):
-    """The weighted local-linear fit's coefficients, each as (rows, cols, weights): the intercept at the
-    element's centre (the filter) and the two slopes in its tangent basis."""
+def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy):
+    """The weighted local-linear fit's coefficients for elements lo..lo+n-1, each as (rows, cols, weights): the
+    intercept at the element's centre (the filter) and the two slopes in its tangent basis."""
     w = kern / np.maximum(s2[J], 1e-2 * s2[I])
-    rows = np.concatenate([np.arange(M), I])
-    cols = np.concatenate([np.arange(M), J])
-    ww = np.concatenate([np.where(noisy, 1.0 / np.where(noisy, s2, 1.0), 0.0), w])
-    X = np.stack([np.ones(len(rows)), np.concatenate([np.zeros(M), u1]), np.concatenate([np.zeros(M), u2])], axis=1)
-    S = np.zeros((M, 3, 3))
+    own = lo + np.arange(n)
+    s2o = s2[lo:lo + n]
+    rows = np.concatenate([own, I])
+    cols = np.concatenate([own, J])
+    ww = np.concatenate([np.where(noisy, 1.0 / np.where(noisy, s2o, 1.0), 0.0), w])
+    X = np.stack([np.ones(len(rows)), np.concatenate([np.zeros(n), u1]), np.concatenate([np.zeros(n), u2])], axis=1)
+    S = np.zeros((n, 3, 3))
     for p in range(3):
         for q in range(p, 3):
-            S[:, p, q] = S[:, q, p] = np.bincount(rows, ww * X[:, p] * X[:, q], M)
-    lam = RIDGE * S[:, 0, 0] * rho * rho
+            S[:, p, q] = S[:, q, p] = np.bincount(rows - lo, ww * X[:, p] * X[:, q], n)
+    lam = RIDGE * S[:, 0, 0] * rho[lo:lo + n] ** 2
     S[:, 1, 1] += lam
     S[:, 2, 2] += lam
     S[~noisy] = np.eye(3)
-    inv = np.linalg.inv(S)  # (M, 3, 3), symmetric
-    out = []
-    for e in range(3):
-        out.append((rows, cols, ww * np.einsum("ij,ij->i", X, inv[rows, :, e])))
-    return out
+    inv = _inv3(S)
+    return [(rows, cols, ww * np.einsum("ij,ij->i", X, inv[rows - lo, :, e])) for e in range(3)]
+
+
+STENCIL = 2  # texels: neighbours on a grid of steps within STENCIL steps, the step rho / STENCIL in texels
+
+
+def texel_filter(values, sigma, e2d, island, width, positions, normals, radii, *, albedo=None, clip=None,
+                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16) -> MeshFilter:
+    """The same filter on a lightmap's texels: ``e2d`` (height x width,) the disc of each texel (-1 empty),
+    ``island`` (height x width,) its UV island. A texel's candidate neighbours are the texels of its own island on
+    a grid of steps around it (a step of rho / STENCIL texels, rho in texels from the distance to its 4-neighbours),
+    so the count stays bounded at any resolution (at most 12); everything else is mesh_filter's. Elements are
+    taken ``chunk`` at a time (memory: about 1 kB per element)."""
+    e2d = np.asarray(e2d, dtype=np.int64).reshape(-1)
+    island = np.asarray(island, dtype=np.int64).reshape(-1)
+    W = int(width)
+    if W < 1 or len(e2d) % W or len(island) != len(e2d):
+        raise DenoiseError("the texel grid does not fit its width")
+    H = len(e2d) // W
+    M = np.asarray(values).shape[0]
+    tex = np.nonzero(e2d >= 0)[0]
+    if len(tex) != M or (M and not np.array_equal(np.sort(e2d[tex]), np.arange(M))):
+        raise DenoiseError(f"the texel grid names {len(tex)} discs for {M} elements")
+    xs, ys, isl = np.empty(M, np.int64), np.empty(M, np.int64), np.empty(M, np.int64)
+    xs[e2d[tex]], ys[e2d[tex]], isl[e2d[tex]] = tex % W, tex // W, island[tex]
+
+    def at(elems, dx, dy):
+        """The disc dx, dy texels from each of ``elems`` in the same island, or -1."""
+        x, y = xs[elems] + dx, ys[elems] + dy
+        inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+        j = np.full(len(elems), -1, np.int64)
+        j[inside] = e2d[(y * W + x)[inside]]
+        j[j >= 0] = np.where(isl[j[j >= 0]] == isl[elems[j >= 0]], j[j >= 0], -1)
+        return j
+
+    allm = np.arange(M)
+    ring = [(allm, at(allm, dx, dy)) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    a = np.concatenate([i[j >= 0] for i, j in ring])
+    b = np.concatenate([j[j >= 0] for i, j in ring])
+    ctx = _Ctx(values, sigma, (a, b), positions, normals, radii, albedo, None, clip, strength, k, crease_deg,
+               albedo_tol)
+    if M == 0:
+        return MeshFilter.identity(0)
+    foot = np.bincount(a, np.linalg.norm(ctx.P[b] - ctx.P[a], axis=1), M) / np.maximum(np.bincount(a, minlength=M), 1)
+    foot = np.where(foot > 0, foot, np.median(foot[foot > 0]) if (foot > 0).any() else 1.0)
+    step = np.maximum(1, np.floor(ctx.rho / foot / STENCIL)).astype(np.int64)
+    offs = [(dx, dy) for dx in range(-STENCIL, STENCIL + 1) for dy in range(-STENCIL, STENCIL + 1)
+            if (dx, dy) != (0, 0) and dx * dx + dy * dy <= STENCIL * STENCIL]
+    parts = []
+    for lo in range(0, M, chunk):
+        hi = min(M, lo + chunk)
+        el = np.arange(lo, hi)
+        I, J = [], []
+        for dx, dy in offs:
+            j = at(el, dx * step[el], dy * step[el])
+            ok = j >= 0
+            ok[ok] &= np.linalg.norm(ctx.P[j[ok]] - ctx.P[el[ok]], axis=1) < ctx.rho[el[ok]]
+            I.append(el[ok])
+            J.append(j[ok])
+        I, J = np.concatenate(I), np.concatenate(J)
+        sel = ctx.noisy[I]
+        parts.append(_core(ctx, lo, hi, I[sel], J[sel]))
+    return _finish(M, parts)

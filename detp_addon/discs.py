@@ -68,6 +68,10 @@ class DiscSet:
     inward: np.ndarray | None = None  # (M, 3) in-plane direction towards the disc's own faces (0 inside a surface)
     radius_cap: np.ndarray | None = None  # (M,) the curvature cap of an automatic radius (inf: none)
     neighbours: np.ndarray | None = None  # (K, 2) disc pairs across mesh edges with agreeing normals
+    # Lightmap texels (texels.py): each texel's UV island (height x width,), -1 empty, and the image's width;
+    # the denoise filter's texel grid (denoise.texel_filter). None / 0 for vertex discs.
+    texel_island: np.ndarray | None = None
+    texel_width: int = 0
 
     def __len__(self):
         return len(self.radii)

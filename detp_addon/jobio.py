@@ -74,17 +74,19 @@ def _load(path):
 def _disc_to(prefix, ds: DiscSet, arrays, meta_list):
     for k in DISC_ARRAYS:
         arrays[f"{prefix}_{k}"] = np.asarray(getattr(ds, k))
-    for opt in ("reach", "inward", "radius_cap", "neighbours"):
+    for opt in ("reach", "inward", "radius_cap", "neighbours", "texel_island"):
         if getattr(ds, opt) is not None:
             arrays[f"{prefix}_{opt}"] = np.asarray(getattr(ds, opt))
-    meta_list.append({"kind": "discs", "name": ds.name, "domain": ds.domain, "n_degenerate": int(ds.n_degenerate)})
+    meta_list.append({"kind": "discs", "name": ds.name, "domain": ds.domain, "n_degenerate": int(ds.n_degenerate),
+                      "texel_width": int(ds.texel_width)})
 
 
 def _disc_from(prefix, m, arrays) -> DiscSet:
     return DiscSet(m["name"], *(arrays[f"{prefix}_{k}"] for k in DISC_ARRAYS[:4]), m["domain"],
                    arrays[f"{prefix}_element_to_disc"], m["n_degenerate"], arrays.get(f"{prefix}_reach"),
                    arrays.get(f"{prefix}_inward"), arrays.get(f"{prefix}_radius_cap"),
-                   arrays.get(f"{prefix}_neighbours"))
+                   arrays.get(f"{prefix}_neighbours"), arrays.get(f"{prefix}_texel_island"),
+                   int(m.get("texel_width", 0)))
 
 
 # -- the scene alone (also what a distributed bake sends its workers) -----------

@@ -259,7 +259,8 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     # wall through the sample point is the texel's surface (see clipping.py).
     inward = P[t].mean(axis=1) - centers
     inward -= np.einsum("ij,ij->i", inward, normals)[:, None] * normals
-    ds = DiscSet(name, centers, normals, radii, A[t], "TEXEL", e2d, 0, None, inward)
+    ds = DiscSet(name, centers, normals, radii, A[t], "TEXEL", e2d, 0, None, inward, texel_island=island,
+                 texel_width=W)
     stats = {"texels": M, "islands": n_islands, "overlap_texels": n_overlap, "zero_uv_triangles": n_zero_uv,
              "texel_spacing_median": float(np.median(spacing[t]))}
     return TexelDiscs(ds, W, H, island, n_islands, warnings, stats, t, bary)

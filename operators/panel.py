@@ -63,7 +63,8 @@ def denoise_line(d) -> str:
     before, after = d.get("expected_relative_rmse_undenoised"), d.get("expected_relative_rmse")
     fig = (f", expected error {before:.1%} -> {after:.1%} (measured)" if before is not None and after is not None
            else ", its noise not measured")
-    return f"Denoise: mesh filter, strength {d.get('strength', 1.0):g}{fig}"
+    what = {"MESH": "mesh filter", "TEXEL": "texel filter"}.get(d.get("mode"), "mesh and texel filters")
+    return f"Denoise: {what}, strength {d.get('strength', 1.0):g}{fig}"
 
 
 class DETP_PT_bake(_DETPPanel, bpy.types.Panel):
@@ -146,9 +147,10 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
             col.prop(props, "uv_map", text="UV Map (empty = Active)")
             col.prop(props, "margin")
             col.prop(props, "output_dir")
-            sub = col.row()
-            sub.enabled = False
-            sub.label(text="Lightmaps are not denoised (docs/denoise.md)")
+            col.prop(props, "denoise")
+            sub = col.column()
+            sub.active = props.denoise == "ON"
+            sub.prop(props, "denoise_strength", text="Strength")
         else:
             col.prop(props, "attribute")
             col.prop(props, "write_noise")

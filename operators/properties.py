@@ -42,9 +42,9 @@ class DETPSettings(bpy.types.PropertyGroup):
                                             "0 = automatic: from the photon count, so the direct light's noise "
                                             "falls with the photons' (at least 16)")
     denoise: EnumProperty(name="Denoise", default=D["denoise"], items=[
-        ("ON", "On", "Color attributes: a filter on the mesh that weighs each vertex's neighbours by their measured "
-                     "noise and stops at creases, contact lines, albedo edges and shadow boundaries; the noise it "
-                     "leaves is measured (docs/denoise.md). Lightmaps are not denoised"),
+        ("ON", "On", "A filter on the mesh (color attributes) or on the texels of each UV island (lightmaps) that "
+                     "weighs neighbours by their measured noise and stops at creases, contact lines, albedo "
+                     "edges and shadow boundaries; the noise it leaves is measured (docs/denoise.md)"),
         ("OFF", "Off", "The estimate as it is"),
     ])
     denoise_strength: FloatProperty(name="Denoise Strength", default=D["denoise_strength"], min=0.05, max=4.0,

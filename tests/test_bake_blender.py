@@ -27,13 +27,15 @@ def point_light_plane(cuts=40, size=4.0, photons=1_000_000, radius=0.1, backend=
                       direct="PHOTONS", **light):
     """A black plane under a point light. Random photons, all light from them, by default: the tests below
     check the disc estimator's noise against the crossing count's Poisson law, which quasi-random photons
-    beat (see test_engine's QMC test), and shadow rays would take the whole (direct) light exactly."""
+    beat (see test_engine's QMC test), and shadow rays would take the whole (direct) light exactly; not
+    denoised (the estimator's own noise)."""
     U.reset()
     plane = U.grid_plane(size=size, cuts=cuts, color=(0.0, 0.0, 0.0))
     U.add_light("POINT", location=(0, 0, H), energy=P_LIGHT, shadow_soft_size=0.0, **light)
     U.select_only([plane])
     s = bpy.context.scene.detp
     s.photons, s.radius, s.backend, s.sampler, s.direct = photons, radius, backend, sampler, direct
+    s.denoise = "OFF"
     return plane
 
 

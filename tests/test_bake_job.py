@@ -16,7 +16,7 @@ pytestmark = pytest.mark.usefixtures("registered")
 def _props(**kw):
     base = dict(photons=200_000, max_bounces=3, radius=0.0, radius_scale=0.0, sampler="QMC", backend="CPU",
                 quantity="LIGHTING", direct="SHADOW_RAYS", direct_samples=8, seed=2, quality=0.0,
-                time_budget=0.0)
+                time_budget=0.0, denoise="ON", denoise_strength=0.5)
     base.update(kw)
     return SimpleNamespace(**base)
 
@@ -30,6 +30,8 @@ def test_settings_from_the_scene_and_the_preferences():
     s = settings_from(_props(), PREFS)
     assert (s.photons, s.max_bounces, s.backend, s.sampler, s.direct, s.direct_samples, s.seed) == \
         (200_000, 3, "CPU", "qmc", "shadow_rays", 8, 2)
+    assert (s.denoise, s.denoise_strength) == (True, 0.5)
+    assert settings_from(_props(denoise="OFF"), PREFS).denoise is False
     assert settings_from(_props(backend="GPU"), PREFS).backend == "GPU"
     assert settings_from(_props(backend="DEFAULT"), PREFS).backend == "GPU"  # the preference decides
     assert settings_from(_props(backend="DEFAULT"), SimpleNamespace(default_backend="CPU", memory_mb=50)).backend \

@@ -91,15 +91,28 @@ def _regions(c):
             "thin strip": inner & (x > X1 + H) & (x < X2)}
 
 
-def _region_errors(monkeypatch=None, off=False, seeds=(1, 2)):
+def _lightmap(scene, res=64):
+    """The floor's lightmap discs: UV = (x + 1, y + 1) / 2, res x res texels, one island."""
+    from detp_bake.detp_addon.texels import texel_discs
+
+    tris = scene.triangles[:2 * N * N]
+    _, tv = np.unique(np.round(tris.reshape(-1, 3), 9), axis=0, return_inverse=True)
+    return texel_discs("Floor", tris, np.tile([0, 0, 1.0], (len(tris), 3, 1)), (tris[..., :2] + 1) / 2,
+                       np.zeros((len(tris), 3)), res, res, radius=R, tri_verts=tv.reshape(-1, 3)).discs
+
+
+def _region_errors(monkeypatch=None, off=False, seeds=(1, 2), texels=False):
     scene, floor = _walls_scene()
+    if texels:
+        floor = _lightmap(scene)
     if off:  # every edge-stopping test switched off
-        kw = D.mesh_filter.__kwdefaults__
-        monkeypatch.setitem(kw, "k", np.inf)
-        monkeypatch.setitem(kw, "crease_deg", 180.0)
-        monkeypatch.setitem(kw, "albedo_tol", np.inf)
-        real = D.mesh_filter
-        monkeypatch.setattr(D, "mesh_filter", lambda *a, **k: real(*a, **{**k, "clip": None}))
+        for name in ("mesh_filter", "texel_filter"):
+            kw = getattr(D, name).__kwdefaults__
+            monkeypatch.setitem(kw, "k", np.inf)
+            monkeypatch.setitem(kw, "crease_deg", 180.0)
+            monkeypatch.setitem(kw, "albedo_tol", np.inf)
+            real = getattr(D, name)
+            monkeypatch.setattr(D, name, (lambda f: lambda *a, **k: f(*a, **{**k, "clip": None}))(real))
     sq = {}
     for seed in seeds:
         for dn in (False, True):
@@ -133,35 +146,40 @@ def test_the_closed_form_is_what_the_undenoised_bake_reads():
     assert abs(z.mean()) < 0.25 and 0.4 < np.sqrt(np.mean(z * z)) < 1.3, (z.mean(), np.sqrt(np.mean(z * z)))
 
 
-def test_denoising_does_not_smear_edges_contact_lines_or_a_thin_strip():
-    ratios = _region_errors()
-    # Measured (seeds 1, 2): shadow edge 0.54, contact line 0.91, thin strip 0.95.
+@pytest.mark.parametrize("texels", [False, True])
+def test_denoising_does_not_smear_edges_contact_lines_or_a_thin_strip(texels):
+    """The floor's vertices, and its 64 x 64 lightmap (the texel filter). Measured (seeds 1, 2): vertices:
+    shadow edge 0.54, contact line 0.91, thin strip 0.95; texels 0.63, 0.92, 0.93."""
+    ratios = _region_errors(texels=texels)
     for name, r in ratios.items():
         assert r <= 1.05, (name, ratios)
 
 
-def test_without_edge_stopping_it_smears(monkeypatch):
-    """The mutant the test above guards against: every stopping test off. Measured: shadow edge 4.1, contact
-    line 3.8, thin strip 3.7 (the sun's step averaged into the shadow)."""
-    ratios = _region_errors(monkeypatch, off=True)
+@pytest.mark.parametrize("texels", [False, True])
+def test_without_edge_stopping_it_smears(monkeypatch, texels):
+    """The mutant the test above guards against: every stopping test off. Measured: vertices: shadow edge 4.1,
+    contact line 3.8, thin strip 3.7 (the sun's step averaged into the shadow); texels 3.7, 3.2, 4.1."""
+    ratios = _region_errors(monkeypatch, off=True, texels=texels)
     for name, r in ratios.items():
         assert r > 1.2, (name, ratios)
 
 
-def _sky_plane(seed, denoise, photons=40_000, **kw):
+def _sky_plane(seed, denoise, photons=40_000, texels=False, **kw):
     scene, floor = _walls_scene(walls=False)
-    return bake(scene, [floor], _settings(denoise, seed, photons=photons, **kw))
+    return bake(scene, [_lightmap(scene) if texels else floor], _settings(denoise, seed, photons=photons, **kw))
 
 
-def test_flat_region_error_is_at_least_one_and_a_half_times_lower():
+@pytest.mark.parametrize("texels", [False, True])
+def test_flat_region_error_is_at_least_one_and_a_half_times_lower(texels):
     """A plane under the sky alone: E/pi = 1 everywhere (exact); at the same photons the denoised RMSE is at
-    least 1.5x lower (measured over seeds 1, 2: 2.1x at strength 1). Its inner part only (the open edge's
-    elements have one-sided neighbourhoods)."""
+    least 1.5x lower (measured over seeds 1, 2: 2.1x on the vertices at strength 1; 2.8x on a 64 x 64
+    lightmap). Its inner part only (the open edge's elements have one-sided neighbourhoods)."""
     e = {}
     for dn in (False, True):
         sq = []
         for seed in (1, 2):
-            rep = _sky_plane(seed, dn)
+            rep = _sky_plane(seed, dn, texels=texels)
+            assert not dn or rep.denoise["mode"] == ("TEXEL" if texels else "MESH")
             inner = np.abs(rep.discs[0].centers[:, :2]).max(axis=1) < 0.8
             sq.append((rep.values[0][inner, 0] - 1.0) ** 2)
         e[dn] = float(np.sqrt(np.mean(np.concatenate(sq))))
@@ -235,6 +253,17 @@ def test_albedo_and_crease_edges_stop_it():
     n = np.where(left[:, None], ds.normals, [np.sin(0.7), 0.0, np.cos(0.7)])
     cr = mesh_filter(f, sig, ds.neighbours, c, n, ds.radii).apply(f)
     assert np.abs(cr - f)[edge].max() < 1e-9
+
+
+def test_texel_grid_survives_a_job_file(tmp_path):
+    """A lightmap bake in a worker process reads its discs from a job file: the texel grid goes with them."""
+    from detp_bake.detp_addon import jobio
+
+    scene, _ = _walls_scene(walls=False)
+    ds = _lightmap(scene, res=16)
+    jobio.save_job(tmp_path / "job.npz", scene, [ds], BakeSettings())
+    got = jobio.load_job(tmp_path / "job.npz")[1][0]
+    assert got.texel_width == 16 and np.array_equal(got.texel_island, ds.texel_island)
 
 
 def test_settings_and_report():

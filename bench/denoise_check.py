@@ -59,6 +59,8 @@ def main():
     ap.add_argument("--bounces", type=int, default=4)
     ap.add_argument("--out", default=None)
     ap.add_argument("--sampler", default="qmc")
+    ap.add_argument("--scene", default="cornell", help="cornell, or a room of scenes.INTERIORS (no reference: "
+                                                       "noise only)")
     ap.add_argument("--k", type=float, default=None, help="the statistical edge test's k (default denoise.EDGE_K)")
     args = ap.parse_args()
     from detp_bake.detp_addon import bake as B
@@ -68,11 +70,15 @@ def main():
         from detp_bake.detp_addon import denoise as D
 
         D.mesh_filter.__kwdefaults__["k"] = args.k
-    objs, _ = S.SCENES["cornell"]()
     tag = "" if args.bounces == 4 else f"_{args.bounces}bounces"
-    z = np.load(os.path.join(HERE, "refs", f"cornell_cycles_2048spp{tag}.npz"))
-    refs = [z[f"o{i}"] for i in range(len(objs))]
-    masks = contact_mask(objs)
+    if args.scene == "cornell":
+        objs, _ = S.SCENES["cornell"]()
+        z = np.load(os.path.join(HERE, "refs", f"cornell_cycles_2048spp{tag}.npz"))
+        refs = [z[f"o{i}"] for i in range(len(objs))]
+        masks = contact_mask(objs)
+    else:
+        sc = S.INTERIORS[args.scene]()
+        objs, refs, masks = sc["baked"], None, None
     dg = bpy.context.evaluated_depsgraph_get()
     scene = extract_scene(dg)
     meshes = [extract_bake_mesh(o, dg) for o in objs]
@@ -105,10 +111,15 @@ def main():
         print(f"seed {seed} baked", flush=True)
     rows = []
     for label, rs in runs.items():
-        errs = [rel(v, refs) for v, _e, _i in rs]
-        interior = [rel(v, refs, masks) for v, _e, _i in rs]
-        contact = [rel(v, refs, [~m for m in masks]) for v, _e, _i in rs]
-        per_obj = {o.name: float(np.mean([rel([v[k]], [refs[k]]) for v, _e, _i in rs])) for k, o in enumerate(objs)}
+        if refs is None:  # no reference: a zero one makes the figures meaningless; the noise rows stand alone
+            refs0 = [np.ones_like(v) for v in rs[0][0]]
+        else:
+            refs0 = refs
+        errs = [rel(v, refs0) for v, _e, _i in rs] if refs is not None else [float("nan")]
+        interior = [rel(v, refs0, masks) for v, _e, _i in rs] if masks is not None else [float("nan")]
+        contact = [rel(v, refs0, [~m for m in masks]) for v, _e, _i in rs] if masks is not None else [float("nan")]
+        per_obj = ({o.name: float(np.mean([rel([v[k]], [refs[k]]) for v, _e, _i in rs])) for k, o in enumerate(objs)}
+                   if refs is not None else {})
         row = {"mode": label, "error_vs_cycles": errs, "error_interior": interior, "error_contact": contact,
                "error_per_object": per_obj,
                "expected_error": [e for _v, e, _i in rs]}
@@ -117,7 +128,9 @@ def main():
             from detp_bake.detp_addon.noise import two_seed_noise
 
             row["measured_noise_two_seeds"] = two_seed_noise(a, b)
-            row["mean_vs_reference"] = float(0.5 * (a.mean() + b.mean()) / np.concatenate(refs).mean() - 1)
+            row["mean_vs_reference"] = (float(0.5 * (a.mean() + b.mean()) / np.concatenate(refs).mean() - 1)
+                                        if refs is not None else float("nan"))
+            row["mean"] = float(0.5 * (a.mean() + b.mean()))
         if rs[0][2] is not None:
             row["filter"] = rs[0][2]["objects"]
         rows.append(row)
@@ -126,8 +139,8 @@ def main():
               f"{np.mean(row['expected_error']):.4f}  measured {row.get('measured_noise_two_seeds', float('nan')):.4f}"
               f"  mean {row.get('mean_vs_reference', float('nan')):+.4f}", flush=True)
         print("   ", "  ".join(f"{k} {v:.4f}" for k, v in per_obj.items()), flush=True)
-    out = {"scene": "demo Cornell box (bench/scenes.py cornell)", "photons": args.photons, "seeds": seeds,
-           "bounces": args.bounces, "reference": f"Cycles 2048 spp{tag} (bench/refs)", "backend": "CPU", "rows": rows}
+    out = {"scene": args.scene, "photons": args.photons, "seeds": seeds,
+           "bounces": args.bounces, "reference": f"Cycles 2048 spp{tag} (bench/refs)" if refs is not None else None, "backend": "CPU", "rows": rows}
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)

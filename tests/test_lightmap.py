@@ -55,7 +55,7 @@ def uv_plane(size=4.0, cuts=8, split=False, name="Plane"):
     return plane
 
 
-def lit_scene(split=False, photons=300_000, radius=0.1, res=64, tmp=None):
+def lit_scene(split=False, photons=300_000, radius=0.1, res=64, tmp=None, denoise="OFF"):
     U.reset()
     plane = uv_plane(split=split)
     U.add_light("POINT", location=(LX, LY, H), energy=P_LIGHT, shadow_soft_size=0.0)
@@ -66,6 +66,7 @@ def lit_scene(split=False, photons=300_000, radius=0.1, res=64, tmp=None):
     # random photons beat it; test_engine checks those).
     s.sampler = "RANDOM"
     s.direct = "PHOTONS"  # the disc estimator's noise is what these tests check (shadow rays: see test_direct)
+    s.denoise = denoise  # ... undenoised (the texel filter: tests/test_denoise.py)
     if tmp is not None:
         s.output_dir = str(tmp) + os.sep
     return plane
@@ -198,7 +199,7 @@ def test_margin_fills_exactly_the_margin_without_crossing_islands():
 
 def test_seam_and_margin_in_a_bake(tmp_path):
     """A plane in two UV islands split at x = 0 under the light: no jump at the seam, margins stay apart."""
-    lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path)
+    lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path, denoise="ON")  # the seam, denoised
     job, report = bake_job_run()
     td = job.texels[0]
     assert td.n_islands == 2
@@ -248,7 +249,7 @@ def test_object_without_uvs_gets_a_lightmap_uv(tmp_path):
     U.select_only([plane])
     s = bpy.context.scene.detp
     s.target, s.resolution, s.photons, s.radius, s.backend = "IMAGE_TEXTURES", 48, 200_000, 0.12, "CPU"
-    s.sampler, s.direct = "RANDOM", "PHOTONS"  # Poisson z-scores of the disc estimator below
+    s.sampler, s.direct, s.denoise = "RANDOM", "PHOTONS", "OFF"  # Poisson z-scores of the disc estimator below
     s.output_dir = str(tmp_path) + os.sep
     job, report = bake_job_run()
     assert [u.name for u in plane.data.uv_layers] == ["DETP_Lightmap"]

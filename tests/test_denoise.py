@@ -186,6 +186,29 @@ def test_flat_region_error_is_at_least_one_and_a_half_times_lower(texels):
     assert e[False] / e[True] >= 1.5, e
 
 
+def test_a_texture_edge_stays_sharp_in_the_written_colour():
+    """A plane of two albedos (0.9 | 0.1, the edge between vertex columns) under the sky alone, baked as
+    COMBINED (albedo x E / pi; truth: albedo x 1): the filter runs on the irradiance, before the albedo is
+    multiplied in, so the edge is not blurred. Measured: denoised/undenoised RMSE 0.64 within 2 spacings of
+    the edge; with the filter run on the written colour instead (and the albedo test off), 2.2."""
+    tris, floor = _panel("Floor", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=N, albedo=0.0)
+    fx = tris.mean(axis=1)[:, 0]
+    alb = np.where((fx < 0.025)[:, None], 0.9, 0.1) * np.ones(3)
+    quads = np.arange(N * N)
+    floor.face_albedo = alb[quads]  # _panel's triangles: quads' first halves, then their second halves
+    scene = Scene(tris, alb, np.zeros_like(alb), world=np.array([1.0, 1.0, 1.0]))
+    sq = {}
+    for seed in (1, 2):
+        for dn in (False, True):
+            rep = bake(scene, [floor], _settings(dn, seed, photons=40_000, quantity="COMBINED"))
+            c = rep.discs[0].centers
+            truth = rep.discs[0].albedo[:, 0]
+            m = (np.abs(c[:, 0] - 0.025) < 2 * SPACING) & (np.abs(c[:, 1]) < 0.9)
+            sq.setdefault(dn, []).append((rep.values[0][m, 0] - truth[m]) ** 2)
+    ratio = float(np.sqrt(np.mean(np.concatenate(sq[True])) / np.mean(np.concatenate(sq[False]))))
+    assert ratio <= 1.05, ratio
+
+
 @pytest.mark.parametrize("case", ["area", "world"])
 def test_denoised_expected_error_is_its_measured_noise(case):
     """The expected error after denoising (the filter's effect measured on the held-out halves) against the

@@ -594,7 +594,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     not measured: the undenoised figures stay, said so in the report. Returns (values, rel_noise, info,
     expected error of what is written).
     """
-    from .denoise import mesh_filter, texel_filter
+    from . import denoise as dn
 
     fluxes, deltas = parts
     acc = noise.acc
@@ -617,11 +617,14 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
                   strength=float(settings.denoise_strength))
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
             def build(x, sig, ds=ds, geo=geo, kw=kw):
-                return mesh_filter(x, sig, ds.neighbours, *geo, **kw)
+                return dn.mesh_filter(x, sig, ds.neighbours, *geo, **kw)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
-            def build(x, sig, ds=ds, geo=geo, kw=kw):
-                return texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
+            plan = dn.TexelPlan(ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
+
+            def build(x, sig, ds=ds, geo=geo, kw=kw, plan=plan):
+                return dn.texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw,
+                                       plan=plan)
             modes.add("TEXEL")
         else:
             E_all[m], var_all[m] = E.mean(axis=1), var

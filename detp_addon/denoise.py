@@ -50,7 +50,7 @@ import numpy as np
 
 from .errors import DetpError
 
-__all__ = ["MeshFilter", "mesh_filter", "RADIUS_FACTOR", "EDGE_K", "CREASE_DEG", "ALBEDO_TOL", "MODES"]
+__all__ = ["MeshFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K", "CREASE_DEG", "ALBEDO_TOL", "MODES"]
 
 MODES = ("OFF", "MESH")  # the bake's denoise setting: off, or this filter on vertex bakes
 RADIUS_FACTOR = 2.0  # the filter's reach at strength 1, in disc radii
@@ -219,14 +219,17 @@ class _Ctx:
         return _geo_ok(i, j, *self.geo_args)
 
 
-def _core(ctx: _Ctx, lo, hi, I, J):
+def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     """The filter's rows for elements lo..hi-1 from their candidate neighbours (I in lo..hi-1, J): the pair
     tests against the element, the two-pass local-linear fit, the variance guard. Returns (rows, cols, weights,
-    counts): rows global."""
+    counts): rows global. ``geo_done``: the geometric tests were applied already, to this many candidates."""
     n = hi - lo
-    cand = len(I)
-    keep = ctx.geo_ok(I, J)
-    I, J = I[keep], J[keep]
+    if geo_done is None:
+        cand = len(I)
+        keep = ctx.geo_ok(I, J)
+        I, J = I[keep], J[keep]
+    else:
+        cand = geo_done
     P, s2, rho = ctx.P, ctx.s2, ctx.rho
     d = P[J] - P[I]
     kern = np.maximum(1.0 - np.einsum("ij,ij->i", d, d) / (rho[I] * rho[I]), 0.0)
@@ -343,60 +346,97 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy):
 STENCIL = 2  # texels: neighbours on a grid of steps within STENCIL steps, the step rho / STENCIL in texels
 
 
+class TexelPlan:
+    """What texel_filter's neighbourhoods need that does not read the values: the texel grid, each texel's
+    candidate neighbours (its island's texels on the grid of steps, within rho) with the geometric tests
+    (crease, albedo, contact line) applied, a chunk of elements at a time. Built once per bake, it serves the
+    filter's three builds (the values, and the two perturbations its noise is measured on)."""
+
+    def __init__(self, e2d, island, width, positions, normals, radii, *, albedo=None, clip=None, strength=1.0,
+                 crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16):
+        e2d = np.asarray(e2d, dtype=np.int64).reshape(-1)
+        island = np.asarray(island, dtype=np.int64).reshape(-1)
+        W = int(width)
+        if W < 1 or len(e2d) % W or len(island) != len(e2d):
+            raise DenoiseError("the texel grid does not fit its width")
+        H = len(e2d) // W
+        M = self.M = len(np.asarray(radii).reshape(-1))
+        tex = np.nonzero(e2d >= 0)[0]
+        if len(tex) != M or (M and not np.array_equal(np.sort(e2d[tex]), np.arange(M))):
+            raise DenoiseError(f"the texel grid names {len(tex)} discs for {M} elements")
+        self.key = (clip, float(strength), float(crease_deg), float(albedo_tol))
+        self.args = (positions, normals, radii, albedo, None, clip, strength)
+        self.crease_deg, self.albedo_tol = crease_deg, albedo_tol
+        xs, ys, isl = np.empty(M, np.int64), np.empty(M, np.int64), np.empty(M, np.int64)
+        xs[e2d[tex]], ys[e2d[tex]], isl[e2d[tex]] = tex % W, tex // W, island[tex]
+
+        def at(elems, dx, dy):
+            """The disc dx, dy texels from each of ``elems`` in the same island, or -1."""
+            x, y = xs[elems] + dx, ys[elems] + dy
+            inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+            j = np.full(len(elems), -1, np.int64)
+            j[inside] = e2d[(y * W + x)[inside]]
+            hit = j >= 0
+            j[hit] = np.where(isl[j[hit]] == isl[elems[hit]], j[hit], -1)
+            return j
+
+        allm = np.arange(M)
+        ring = [(allm, at(allm, dx, dy)) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        self.ring1 = (np.concatenate([i[j >= 0] for i, j in ring]), np.concatenate([j[j >= 0] for i, j in ring]))
+        self.chunks = []
+        if M == 0:
+            return
+        geo = _Ctx(np.zeros(M), np.ones(M), self.ring1, positions, normals, radii, albedo, None, clip, strength,
+                   np.inf, crease_deg, albedo_tol)
+        a, b = self.ring1
+        P = geo.P
+        foot = np.bincount(a, np.linalg.norm(P[b] - P[a], axis=1), M) / np.maximum(np.bincount(a, minlength=M), 1)
+        foot = np.where(foot > 0, foot, np.median(foot[foot > 0]) if (foot > 0).any() else 1.0)
+        step = np.maximum(1, np.floor(geo.rho / foot / STENCIL)).astype(np.int64)
+        offs = [(dx, dy) for dx in range(-STENCIL, STENCIL + 1) for dy in range(-STENCIL, STENCIL + 1)
+                if (dx, dy) != (0, 0) and dx * dx + dy * dy <= STENCIL * STENCIL]
+        for lo in range(0, M, chunk):
+            hi = min(M, lo + chunk)
+            el = np.arange(lo, hi)
+            I, J = [], []
+            for dx, dy in offs:
+                j = at(el, dx * step[el], dy * step[el])
+                ok = j >= 0
+                ok[ok] &= np.linalg.norm(P[j[ok]] - P[el[ok]], axis=1) < geo.rho[el[ok]]
+                I.append(el[ok])
+                J.append(j[ok])
+            I, J = np.concatenate(I), np.concatenate(J)
+            keep = geo.geo_ok(I, J)
+            self.chunks.append((lo, hi, I[keep], J[keep], len(I)))
+
+    def matches(self, clip, strength, crease_deg, albedo_tol):
+        return self.key[0] is clip and self.key[1:] == (float(strength), float(crease_deg), float(albedo_tol))
+
+    def filter(self, values, sigma, k=EDGE_K) -> MeshFilter:
+        if np.asarray(values).shape[0] != self.M:
+            raise DenoiseError(f"the texel plan is for {self.M} elements, not {np.asarray(values).shape[0]}")
+        if self.M == 0:
+            return MeshFilter.identity(0)
+        P, N, r, albedo, material, clip, strength = self.args
+        ctx = _Ctx(values, sigma, self.ring1, P, N, r, albedo, material, clip, strength, k, self.crease_deg,
+                   self.albedo_tol)
+        parts = []
+        for lo, hi, I, J, cand in self.chunks:
+            sel = ctx.noisy[I]
+            parts.append(_core(ctx, lo, hi, I[sel], J[sel], geo_done=cand))
+        return _finish(self.M, parts)
+
+
 def texel_filter(values, sigma, e2d, island, width, positions, normals, radii, *, albedo=None, clip=None,
-                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16) -> MeshFilter:
+                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16,
+                 plan=None) -> MeshFilter:
     """The same filter on a lightmap's texels: ``e2d`` (height x width,) the disc of each texel (-1 empty),
     ``island`` (height x width,) its UV island. A texel's candidate neighbours are the texels of its own island on
     a grid of steps around it (a step of rho / STENCIL texels, rho in texels from the distance to its 4-neighbours),
     so the count stays bounded at any resolution (at most 12); everything else is mesh_filter's. Elements are
-    taken ``chunk`` at a time (memory: about 1 kB per element)."""
-    e2d = np.asarray(e2d, dtype=np.int64).reshape(-1)
-    island = np.asarray(island, dtype=np.int64).reshape(-1)
-    W = int(width)
-    if W < 1 or len(e2d) % W or len(island) != len(e2d):
-        raise DenoiseError("the texel grid does not fit its width")
-    H = len(e2d) // W
-    M = np.asarray(values).shape[0]
-    tex = np.nonzero(e2d >= 0)[0]
-    if len(tex) != M or (M and not np.array_equal(np.sort(e2d[tex]), np.arange(M))):
-        raise DenoiseError(f"the texel grid names {len(tex)} discs for {M} elements")
-    xs, ys, isl = np.empty(M, np.int64), np.empty(M, np.int64), np.empty(M, np.int64)
-    xs[e2d[tex]], ys[e2d[tex]], isl[e2d[tex]] = tex % W, tex // W, island[tex]
-
-    def at(elems, dx, dy):
-        """The disc dx, dy texels from each of ``elems`` in the same island, or -1."""
-        x, y = xs[elems] + dx, ys[elems] + dy
-        inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-        j = np.full(len(elems), -1, np.int64)
-        j[inside] = e2d[(y * W + x)[inside]]
-        j[j >= 0] = np.where(isl[j[j >= 0]] == isl[elems[j >= 0]], j[j >= 0], -1)
-        return j
-
-    allm = np.arange(M)
-    ring = [(allm, at(allm, dx, dy)) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
-    a = np.concatenate([i[j >= 0] for i, j in ring])
-    b = np.concatenate([j[j >= 0] for i, j in ring])
-    ctx = _Ctx(values, sigma, (a, b), positions, normals, radii, albedo, None, clip, strength, k, crease_deg,
-               albedo_tol)
-    if M == 0:
-        return MeshFilter.identity(0)
-    foot = np.bincount(a, np.linalg.norm(ctx.P[b] - ctx.P[a], axis=1), M) / np.maximum(np.bincount(a, minlength=M), 1)
-    foot = np.where(foot > 0, foot, np.median(foot[foot > 0]) if (foot > 0).any() else 1.0)
-    step = np.maximum(1, np.floor(ctx.rho / foot / STENCIL)).astype(np.int64)
-    offs = [(dx, dy) for dx in range(-STENCIL, STENCIL + 1) for dy in range(-STENCIL, STENCIL + 1)
-            if (dx, dy) != (0, 0) and dx * dx + dy * dy <= STENCIL * STENCIL]
-    parts = []
-    for lo in range(0, M, chunk):
-        hi = min(M, lo + chunk)
-        el = np.arange(lo, hi)
-        I, J = [], []
-        for dx, dy in offs:
-            j = at(el, dx * step[el], dy * step[el])
-            ok = j >= 0
-            ok[ok] &= np.linalg.norm(ctx.P[j[ok]] - ctx.P[el[ok]], axis=1) < ctx.rho[el[ok]]
-            I.append(el[ok])
-            J.append(j[ok])
-        I, J = np.concatenate(I), np.concatenate(J)
-        sel = ctx.noisy[I]
-        parts.append(_core(ctx, lo, hi, I[sel], J[sel]))
-    return _finish(M, parts)
+    taken ``chunk`` at a time (memory: about 1 kB per element). ``plan``: a TexelPlan of the same grid and
+    geometry, reused if its clip, strength, crease and albedo settings are these (else a new one is made)."""
+    if plan is None or not plan.matches(clip, strength, crease_deg, albedo_tol):
+        plan = TexelPlan(e2d, island, width, positions, normals, radii, albedo=albedo, clip=clip, strength=strength,
+                         crease_deg=crease_deg, albedo_tol=albedo_tol, chunk=chunk)
+    return plan.filter(values, sigma, k=k)

@@ -582,17 +582,17 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
 
 def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, fac, parts, values,
                   rel_noise, settings, log):
-    """Vertex targets denoised by the mesh filter (denoise.py), the noise it leaves measured.
+    """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
+    leave measured.
 
-    The filter is linear once its weights are set, so its output's noise is the filter applied to the noise:
-    the photons' part is measured by filtering ``delta`` (the held-out halves' difference, even minus odd
-    batches or runs, through the same recentring: what the estimate's error is distributed like); one factor
-    over all filtered elements scales the independent-neighbour variance sum W^2 v to it (neighbouring discs
-    share photons, so it is > 1) for the per-element noise. The filter's weights read the values, so the
-    perturbation goes through the whole filter, weights and all: (F(E + D) - F(E - D)) / 2, D the halves'
-    difference plus a draw of the shadow rays' noise (independent per disc, of its measured variance). Without halves (a cluster's open-ended bake, the random sampler's) the denoised noise is
-    not measured: the undenoised figures stay, said so in the report. Returns (values, rel_noise, info,
-    expected error of what is written).
+    The filter is linear once its weights are set, so its output's noise is the filter applied to the noise. It is
+    measured by filtering D: ``delta`` (the held-out halves' difference, even minus odd batches or runs, through
+    the same recentring: what the estimate's error is distributed like) plus a draw of the shadow rays' noise
+    (independent per disc, of its measured variance). |W D| / |D| (at most 1) scales the undenoised noise, which
+    the same halves calibrate (noise_scale); per element it takes the shape of sum W^2 v. What it leaves out: the
+    weights read the values (the edge tests), which the fixed W does not see. Without halves (a cluster's
+    open-ended bake, the random sampler's) the denoised noise is not measured: the undenoised figures stay,
+    said so in the report. Returns (values, rel_noise, info, expected error of what is written).
     """
     from . import denoise as dn
 
@@ -633,23 +633,22 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         Ef = np.maximum(F.apply(E), 0.0)
         wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
         if measured:
-            # The filter's weights read the values, so its noise is measured as that of any nonlinear map: the
-            # filter (weights and all) of the estimate moved by +- a perturbation of the size of its noise:
-            # the held-out halves' difference for the photons, a draw of the shadow rays' (independent) noise.
-            Em = E.mean(axis=1)
-            z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(Em))
+            # The filter applied to a perturbation of the size of the noise: the held-out halves' difference for
+            # the photons, plus a draw of the shadow rays' noise (independent per disc, of its variance).
+            z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(ds))
             D = deltas[m] + np.sqrt(vd[sl]) * z
-            fd = 0.5 * (build(Em + D, np.sqrt(var)).apply(Em + D) - build(Em - D, np.sqrt(var)).apply(Em - D))
             ok = area[sl] > 0
-            num += float((fd[ok] ** 2).sum())
+            num += float((F.apply(D)[ok] ** 2).sum())
             den += float((D[ok] ** 2).sum())
             wsum += float((wp + wd)[ok].sum())
             vsum += float((vp[sl] + vd[sl])[ok].sum())
         filtered.append((m, sl, Ef, wp, wd))
         stats.append({"object": ds.name, **F.stats})
-    # The filter's measured effect on the noise, (F(E + D) - F(E - D)) / 2 against D, scales the undenoised
-    # noise (which the same halves calibrate, noise_scale); per element in the shape of sum W^2 v.
-    ratio2 = num / den if measured and den > 0 else 1.0
+    # The filter's measured effect on the noise, |F D| / |D|, scales the undenoised noise (which the same halves
+    # calibrate, noise_scale); per element in the shape of sum W^2 v. Never above 1: QMC halves carry the
+    # noise's smooth part (which no local filter removes) more than the noise does, and where that part
+    # dominates the ratio reads about 1 whatever the filter does (docs/denoise.md).
+    ratio2 = min(num / den, 1.0) if measured and den > 0 else 1.0
     c = ratio2 * vsum / wsum if measured and wsum > 0 else 1.0
     for m, sl, Ef, wp, wd in filtered:
         var = c * (wp + wd) if measured else vp[sl] + vd[sl]

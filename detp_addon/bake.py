@@ -74,6 +74,11 @@ class BakeSettings:
     # The one budget of what the estimators keep between photon batches (memo.MEMO: gather grids, the plane
     # index, the GPU walk's grid tables, a Dask worker's tracers), in MB; past it the oldest goes.
     cache_mb: int = 2048
+    # Vertex bakes denoised by the mesh filter (denoise.py): its weights from each vertex's measured noise, its
+    # remaining noise measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
+    # plain estimator); the extension's setting (scene.detp.denoise) defaults to on. Strength: its reach.
+    denoise: bool = False
+    denoise_strength: float = 1.0
 
     def validate(self):
         """Refuse settings out of range (a SettingsError naming the setting and its range; nothing is clamped).
@@ -121,6 +126,8 @@ EXTENSION_DEFAULTS = {
     "quality": _engine_default("quality"),
     "time_budget": _engine_default("time_budget"),
     "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
+    "denoise": "ON",  # the extension denoises vertex bakes (the engine's default is off: see BakeSettings)
+    "denoise_strength": _engine_default("denoise_strength"),
     # The output: what is written, and where.
     "materials": "FULL",
     "target": "VERTEX_COLORS",
@@ -159,6 +166,7 @@ class BakeReport:
     radius_scale: float = 1.0  # the automatic radius' scale over the mesh spacing that was used
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
     distributed: dict | None = None  # a cluster's bake: distributed.ClusterBatches.info(); None in process
+    denoise: dict | None = None  # stage_denoise's account (mode, strength, measured errors); None: not asked for
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -180,6 +188,7 @@ class BakeReport:
             "emitted_power_w": [float(x) for x in self.emitted_power],
             "warnings": list(self.warnings),
             "distributed": self.distributed,
+            "denoise": self.denoise or {"mode": "OFF"},
         }
 
 
@@ -532,16 +541,19 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
 def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
-    recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1)."""
+    recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
+    Also, per target, the flux behind the values and ``delta`` as irradiance through the same recentring
+    (None without delta), for the denoise stage."""
     acc, clip = noise.acc, targets.clip
     radii, centers, normals = targets.radii, targets.centers, targets.normals
-    values, rel_noise = [], []
+    values, rel_noise, fluxes, deltas = [], [], [], []
     fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
     start = 0
     for ds in discs:
         sl = slice(start, start + len(ds))
         start += len(ds)
         flux = acc[sl, :3]
+        dE = None if delta is None else delta[sl] / np.maximum(area[sl], 1e-300)
         if clip is not None and settings.recentre and ds.neighbours is not None:
             off = centroid_offsets(clip[sl], radii[sl], normals[sl])
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
@@ -551,11 +563,115 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
 
             flux = rc(E) * area[sl][:, None]
             if delta is not None:
-                fac[sl] = recentre_noise(rc, E.mean(axis=1), delta[sl] / np.maximum(area[sl], 1e-300))
+                fac[sl] = recentre_noise(rc, E.mean(axis=1), dE)
+                if settings.denoise:
+                    Em = E.mean(axis=1)[:, None]
+                    dE = 0.5 * (rc(Em + dE[:, None]) - rc(Em - dE[:, None]))[:, 0]
         flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
+        fluxes.append(flux)
+        deltas.append(dE)
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
         rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] * fac[sl] + direct.var[sl]))
-    return values, rel_noise, fac
+    return values, rel_noise, fac, (fluxes, deltas)
+
+
+def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, fac, parts, values,
+                  rel_noise, settings, log):
+    """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
+    leave measured.
+
+    The filter is linear once its weights are set, so its output's noise is the filter applied to the noise. It is
+    measured by filtering D: ``delta`` (the held-out halves' difference, even minus odd batches or runs, through
+    the same recentring: what the estimate's error is distributed like) plus a draw of the shadow rays' noise
+    (independent per disc, of its measured variance). |W D| / |D| (at most 1) scales the undenoised noise, which
+    the same halves calibrate (noise_scale); per element it takes the shape of sum W^2 v. What it leaves out: the
+    weights read the values (the edge tests), which the fixed W does not see. Without halves (a cluster's
+    open-ended bake, the random sampler's) the denoised noise is not measured: the undenoised figures stay,
+    said so in the report. Returns (values, rel_noise, info, expected error of what is written).
+    """
+    from . import denoise as dn
+
+    fluxes, deltas = parts
+    acc = noise.acc
+    a2 = np.maximum(area, 1e-300) ** 2
+    vp = acc[:, 3] * fac / a2  # photon variance of the channel-mean E
+    vd = direct.var / a2
+    out_v, out_n = list(values), list(rel_noise)
+    E_all, var_all, filtered = [None] * len(discs), [None] * len(discs), []
+    num = den = wsum = vsum = 0.0
+    measured = all(d is not None for d in deltas)
+    stats, modes = [], set()
+    start = 0
+    for m, ds in enumerate(discs):
+        sl = slice(start, start + len(ds))
+        start += len(ds)
+        E = fluxes[m] / np.maximum(area[sl], 1e-300)[:, None]
+        var = vp[sl] + vd[sl]
+        geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
+        kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
+                  strength=float(settings.denoise_strength))
+        if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
+            def build(x, sig, ds=ds, geo=geo, kw=kw):
+                return dn.mesh_filter(x, sig, ds.neighbours, *geo, **kw)
+            modes.add("MESH")
+        elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
+            plan = dn.TexelPlan(ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
+
+            def build(x, sig, ds=ds, geo=geo, kw=kw, plan=plan):
+                return dn.texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw,
+                                       plan=plan)
+            modes.add("TEXEL")
+        else:
+            E_all[m], var_all[m] = E.mean(axis=1), var
+            continue
+        F = build(E, np.sqrt(var))
+        Ef = np.maximum(F.apply(E), 0.0)
+        wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
+        if measured:
+            # The filter applied to a perturbation of the size of the noise: the held-out halves' difference for
+            # the photons, plus a draw of the shadow rays' noise (independent per disc, of its variance).
+            z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(ds))
+            D = deltas[m] + np.sqrt(vd[sl]) * z
+            ok = area[sl] > 0
+            num += float((F.apply(D)[ok] ** 2).sum())
+            den += float((D[ok] ** 2).sum())
+            wsum += float((wp + wd)[ok].sum())
+            vsum += float((vp[sl] + vd[sl])[ok].sum())
+        filtered.append((m, sl, Ef, wp, wd))
+        stats.append({"object": ds.name, **F.stats})
+    # The filter's measured effect on the noise, |F D| / |D|, scales the undenoised noise (which the same halves
+    # calibrate, noise_scale); per element in the shape of sum W^2 v. Never above 1: QMC halves carry the
+    # noise's smooth part (which no local filter removes) more than the noise does, and where that part
+    # dominates the ratio reads about 1 whatever the filter does (docs/denoise.md).
+    ratio2 = min(num / den, 1.0) if measured and den > 0 else 1.0
+    c = ratio2 * vsum / wsum if measured and wsum > 0 else 1.0
+    for m, sl, Ef, wp, wd in filtered:
+        var = c * (wp + wd) if measured else vp[sl] + vd[sl]
+        out_v[m] = quantities.from_flux(Ef * area[sl][:, None], targets.radii[sl], discs[m].albedo,
+                                        settings.quantity, area[sl])
+        if measured:
+            out_n[m] = quantities.relative_noise(Ef.mean(axis=1), var)
+        E_all[m], var_all[m] = Ef.mean(axis=1), var
+    E_all = np.concatenate(E_all) if E_all else np.zeros(0)
+    var_all = np.concatenate(var_all) if var_all else np.zeros(0)
+    ok = area > 0
+    mean = E_all[ok].mean() if ok.any() else 0.0
+    err = float(np.sqrt(np.mean(var_all[ok])) / mean) if mean > 0 else float("nan")
+    info = {"mode": "+".join(sorted(modes)) if filtered else "OFF", "strength": float(settings.denoise_strength),
+            "measured": bool(measured and filtered),
+            "measured_from": ("held-out halves (even - odd batches or runs) through the filter"
+                              if measured else "not measured (no held-out halves): undenoised figures"),
+            "expected_relative_rmse_undenoised": float(noise.expected_error),
+            "expected_relative_rmse": err if measured else None,
+            "noise_ratio": round(float(np.sqrt(ratio2)), 4),  # measured: the filter's noise over the input's
+            "noise_factor": round(c, 4),  # the filter's measured variance over the independent-neighbour W^2 v
+            "objects": stats}
+    if not filtered:
+        info["note"] = "nothing to denoise"
+    log(f"denoised {sum(len(discs[m]) for m, *_ in filtered):,} elements: expected error "
+        f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
+                                               else "not measured"))
+    return out_v, out_n, info, (err if measured else noise.expected_error)
 
 
 class _Clock:
@@ -682,8 +798,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
 
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
-    values, rel_noise, fac = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                   photons.delta, settings)
+    values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
+                                          photons.delta, settings)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac
@@ -695,10 +811,15 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             start += len(ds)
             values[k] = values[k] * u[:, None]
             rel_noise[k] = np.where(u > 0, rel_noise[k], 0.0)
+    denoise, written_error = None, noise.expected_error
+    if settings.denoise:
+        values, rel_noise, denoise, written_error = timed(
+            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise, direct, fac, parts, values, rel_noise,
+            settings, log)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))
     return BakeReport(with_radii(discs, targets.radii), values, rel_noise, timings, photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
-                      warnings, noise.expected_error, photons.stop, light_weights,
-                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale)
+                      warnings, written_error, photons.stop, light_weights,
+                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise)

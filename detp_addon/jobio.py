@@ -72,7 +72,7 @@ def _load(path):
     return meta, arrays
 
 
-DISC_META = ("name", "domain", "n_degenerate")  # a DiscSet's fields that are not arrays
+DISC_META = ("name", "domain", "n_degenerate", "texel_width")  # a DiscSet's fields that are not arrays
 
 
 def _disc_to(prefix, ds: DiscSet, arrays, meta_list):

@@ -52,6 +52,7 @@ RANGES: dict[str, Range] = {
     "quality": Range(float, 0.0, 1.0, "0 = off"),
     "time_budget": Range(float, 0.0, 1e7, "seconds; 0 = off"),
     "cluster_workers": Range(int, 0, 4096, "0 = in this process"),
+    "denoise_strength": Range(float, 0.05, 4.0, "the filter's reach; 1 = twice the disc radius"),
     "cache_mb": Range(int, 0, 1 << 24, "MB kept between photon batches; 0 = nothing"),
     "batch_size": Range(int, 1, INT_MAX),
     "max_photons": Range(int, 1, INT_MAX),

@@ -137,7 +137,7 @@ def test_options_in_range_reach_the_properties_unclamped():
     for arg, prop in cli._OPTIONS:
         if prop in ranges.RANGES:
             r = ranges.RANGES[prop]
-            for v in (r.lo, r.hi, 1e-9 if r.kind is float and r.hi >= 1 else r.lo):
+            for v in (r.lo, r.hi, r.lo + 1e-9 if r.kind is float and r.hi >= 1 else r.lo):
                 cli._apply_options(props, SimpleNamespace(**{arg: r.kind(v)}))
                 assert getattr(props, prop) == pytest.approx(v, rel=1e-6), (prop, v)
 

@@ -16,8 +16,8 @@ the README's exit code:
   that leaves its exit code);
 - 130 with one line "cancelled" on Ctrl-C (SIGINT reaches both: the terminal's process group).
 
-The cost is one more Python interpreter without bpy: its start and this module (tens of milliseconds);
-the child does the same work the command did in one process.
+The cost is one more Python interpreter start, which imports only the standard library and this module
+(no bpy, no numpy); the child does the same work the command did in one process.
 """
 from __future__ import annotations
 

@@ -495,7 +495,7 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     open_numbers. A runner with ``runs`` (a cluster's) keeps the sum where it is computed and hands the
     rule open_numbers of it after each run, in order.
     """
-    B = min(int(settings.batch_size), OPEN_RUN)
+    B = min(int(settings.batch_size), OPEN_RUN, int(settings.max_photons))  # (a cap under one run: one run of it)
     qmc = settings.sampler == "qmc"
     t_start = time.perf_counter()
     ctx = {"area": area, "direct_flux": direct.flux, "direct_var": direct.var, "qmc": qmc}

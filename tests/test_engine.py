@@ -173,6 +173,9 @@ def test_time_budget_and_photon_cap_stop_the_bake():
     assert rep.stop_reason == "time budget" and rep.photons >= 10_000
     rep = bake(scene, [mesh], BakeSettings(backend="CPU", quality=1e-6, max_photons=30_000, batch_size=10_000))
     assert rep.stop_reason == "photon cap" and rep.photons == 30_000 and "asked for" in rep.warnings[-1]
+    # A cap under one open run (131,072 photons; the extension's --photons 3000 with --quality): honoured.
+    rep = bake(scene, [mesh], BakeSettings(backend="CPU", quality=1e-6, max_photons=3_000))
+    assert rep.stop_reason == "photon cap" and rep.photons == 3_000
 
 
 def test_lights_that_cannot_reach_the_baked_objects_cost_nothing():

@@ -5,6 +5,7 @@ Every comparison here is exact (bits), not statistical: a cluster runs the same 
 bug. One LocalCluster of 3 worker processes on loopback serves the file (started once: ~3 s); the scene is
 a small lit room (2 lights: the pilot split runs, shadow rays, clipped discs) and a few dozen batches.
 """
+import contextlib
 import dataclasses
 import os
 import signal
@@ -286,19 +287,27 @@ def test_worker_missing_a_dependency_is_named(tmp_path, pkg_path):
     fake = tmp_path / "embreex"
     fake.mkdir()
     (fake / "__init__.py").write_text("raise ImportError('no Embree on this machine (test stub)')\n")
-    port = _free_port()
-    addr = f"tcp://127.0.0.1:{port}"
-    dask = os.path.join(os.path.dirname(sys.executable), "dask")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), pkg_path])}
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    try:
-        procs.append(subprocess.Popen([dask, "worker", addr, "--nthreads", "1", "--no-dashboard",
-                                       "--host", "127.0.0.1"], env=env, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))
+    with dask_farm(os.path.join(os.path.dirname(sys.executable), "dask"), env) as addr:
         with pytest.raises(D.ClusterError, match=r"Dask worker tcp://127\.0\.0\.1:\d+ cannot run the bake: "
                                                  r"embreex is missing .*no Embree on this machine"):
             D.Cluster.open(scheduler=addr, connect_timeout=60, probe_timeout=30)
+
+
+@contextlib.contextmanager
+def dask_farm(worker_dask, env, cwd=None):
+    """`dask scheduler` (this venv's) on a free loopback port and one `worker_dask worker` (env, cwd) on it:
+    yields the scheduler's address; both are stopped after."""
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    dask = os.path.join(os.path.dirname(sys.executable), "dask")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([worker_dask, "worker", addr, "--nthreads", "1", "--no-dashboard",
+                                       "--host", "127.0.0.1"], env=env, cwd=cwd, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        yield addr
     finally:
         for p in reversed(procs):
             p.terminate()

@@ -14,7 +14,7 @@ pytest.importorskip("distributed")
 from detp_bake.detp_addon import distributed as D  # noqa: E402
 from detp_bake.detp_addon.bake import bake  # noqa: E402
 
-from test_distributed import SETTINGS, _free_port, _on, _room, _same  # noqa: E402
+from test_distributed import SETTINGS, _on, _room, _same, dask_farm  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -57,25 +57,8 @@ def test_the_farm_install_has_no_bpy_and_imports_the_engine_by_name(farm_python)
 def test_a_farm_worker_without_bpy_serves_the_bake_bit_for_bit(farm_python):
     scene, mesh = _room()
     want = bake(scene, [mesh], SETTINGS)
-    port = _free_port()
-    addr = f"tcp://127.0.0.1:{port}"
-    dask = os.path.join(os.path.dirname(sys.executable), "dask")
-    farm_dask = os.path.join(os.path.dirname(farm_python), "dask")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    try:
-        procs.append(subprocess.Popen([farm_dask, "worker", addr, "--nthreads", "1", "--no-dashboard",
-                                       "--host", "127.0.0.1"], env=env, cwd="/", stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))
+    with dask_farm(os.path.join(os.path.dirname(farm_python), "dask"), env, cwd="/") as addr:
         with D.Cluster.open(scheduler=addr, connect_timeout=60, probe_timeout=60) as cluster:
             got = _on(cluster, scene, mesh, SETTINGS)
-        _same(got, want)
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+    _same(got, want)

@@ -69,8 +69,8 @@ class BakeSettings:
     # the running cluster whose scheduler is at this address (tcp://HOST:8786). Neither: in process.
     cluster_workers: int = 0
     scheduler: str = ""
-    # Vertex bakes denoised by the mesh filter (denoise.py): its weights from each vertex's measured noise, its
-    # remaining noise measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
+    # Denoised by the mesh filter (vertices) or the texel filter (lightmaps), denoise.py: weights from each
+    # element's measured noise, the noise left measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
     # plain estimator); the extension's setting (scene.detp.denoise) defaults to on. Strength: its reach.
     denoise: bool = False
     denoise_strength: float = 1.0
@@ -139,7 +139,7 @@ EXTENSION_DEFAULTS = {
     "quality": _engine_default("quality"),
     "time_budget": _engine_default("time_budget"),
     "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
-    "denoise": "ON",  # the extension denoises vertex bakes (the engine's default is off: see BakeSettings)
+    "denoise": "ON",  # the extension denoises its bakes (the engine's default is off: see BakeSettings)
     "denoise_strength": _engine_default("denoise_strength"),
     # The output: what is written, and where.
     "materials": "FULL",
@@ -615,21 +615,16 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
         kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
                   strength=float(settings.denoise_strength))
+        sig = np.sqrt(var)
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
-            def build(x, sig, ds=ds, geo=geo, kw=kw):
-                return dn.mesh_filter(x, sig, ds.neighbours, *geo, **kw)
+            F = dn.mesh_filter(E, sig, ds.neighbours, *geo, **kw)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
-            plan = dn.TexelPlan(ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
-
-            def build(x, sig, ds=ds, geo=geo, kw=kw, plan=plan):
-                return dn.texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw,
-                                       plan=plan)
+            F = dn.texel_filter(E, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
             modes.add("TEXEL")
         else:
             E_all[m], var_all[m] = E.mean(axis=1), var
             continue
-        F = build(E, np.sqrt(var))
         Ef = np.maximum(F.apply(E), 0.0)
         wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
         if measured:

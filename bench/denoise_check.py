@@ -98,7 +98,7 @@ def main():
                            max_bounces=args.bounces, sampler=args.sampler, denoise=True, denoise_strength=strengths[0])
         rep = B.bake(scene, meshes, s)
         a = list(captured["args"])
-        plain_vals = a[8]
+        plain_vals = a[7]
         runs.setdefault("off", []).append(([vertex_values(d, v, o)[:, 0] for d, v, o in zip(rep.discs, plain_vals,
                                                                                                 objs)],
                                            rep.denoise["expected_relative_rmse_undenoised"], None))

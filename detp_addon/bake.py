@@ -70,8 +70,9 @@ class BakeSettings:
     cluster_workers: int = 0
     scheduler: str = ""
     # Denoised by the mesh filter (vertices) or the texel filter (lightmaps), denoise.py: weights from each
-    # element's measured noise, the noise left measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
-    # plain estimator); the extension's setting (scene.detp.denoise) defaults to on. Strength: its reach.
+    # element's measured noise, the noise left measured on the held-out halves (stage_denoise). Off here (the
+    # engine's tests pin the plain estimator); the extension's setting (scene.detp.denoise) defaults to on.
+    # Strength: its reach.
     denoise: bool = False
     denoise_strength: float = 1.0
 
@@ -580,8 +581,8 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     return values, rel_noise, fac, (fluxes, deltas)
 
 
-def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, fac, parts, values,
-                  rel_noise, settings, log):
+def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, parts, values, rel_noise,
+                  settings, log):
     """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
     leave measured.
 
@@ -599,7 +600,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     fluxes, deltas = parts
     acc = noise.acc
     a2 = np.maximum(area, 1e-300) ** 2
-    vp = acc[:, 3] * fac / a2  # photon variance of the channel-mean E
+    vp = acc[:, 3] / a2  # photon variance of the channel-mean E (noise.acc has recentring's factor in it)
     vd = direct.var / a2
     out_v, out_n = list(values), list(rel_noise)
     E_all, var_all, filtered = [None] * len(discs), [None] * len(discs), []
@@ -783,8 +784,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     denoise, written_error = None, noise.expected_error
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
-            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise, direct, fac, parts, values, rel_noise,
-            settings, log)
+            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
+            direct, parts, values, rel_noise, settings, log)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

@@ -213,13 +213,14 @@ def test_a_texture_edge_stays_sharp_in_the_written_colour():
 def test_denoised_expected_error_is_its_measured_noise(case):
     """The expected error after denoising (the filter's effect measured on the held-out halves) against the
     noise of four denoised bakes that differ in the seed (two pairs, noise.pooled_noise), on test_noise.py's
-    open box (30,000 photons, automatic radius). Measured: expected / measured 1.11 (area light, 0.0366
-    against 0.0330), 1.34 (world, 0.106 against 0.080): on the safe side, as the undenoised figure is, for
-    the same reason (QMC halves overstate the smooth part of the noise, which the filter leaves; docs/method.md).
-    Required: between 0.8 and 1.45, each widened by 3 of the measurement's standard errors, and under 0.9 x
-    the undenoised figure. Watched failing: the filter's measured ratio left out (the undenoised noise
-    reported for the denoised bake). Not told apart: the noise of independent neighbours (sum W^2 v), which
-    read 0.9-1.0 here too."""
+    open box (30,000 photons, automatic radius). Measured: expected / measured 0.88 (area light, 0.0292
+    against 0.0330), 1.19 (world, 0.095 against 0.080). The filter's weights read the values, which the
+    measurement (a fixed W on the held-out halves) does not see; the QMC halves overstate the smooth part of the
+    noise, which the filter leaves (docs/denoise.md). Required: between 0.8 and 1.45, each widened by 3 of the
+    measurement's standard errors, and under 0.9 x the undenoised figure. Watched failing: the filter's
+    measured ratio left out (the undenoised noise reported for the denoised bake: 1.28 and 1.8 the measured,
+    and not under 0.9 x itself). Not told apart: the noise of independent neighbours (sum W^2 v), which read
+    0.9-1.0 here too."""
     from test_noise import CASES
 
     scene, meshes = CASES[case]()

@@ -140,7 +140,8 @@ def main():
               f"  mean {row.get('mean_vs_reference', float('nan')):+.4f}", flush=True)
         print("   ", "  ".join(f"{k} {v:.4f}" for k, v in per_obj.items()), flush=True)
     out = {"scene": args.scene, "photons": args.photons, "seeds": seeds,
-           "bounces": args.bounces, "reference": f"Cycles 2048 spp{tag} (bench/refs)" if refs is not None else None, "backend": "CPU", "rows": rows}
+           "bounces": args.bounces, "reference": f"Cycles 2048 spp{tag} (bench/refs)" if refs is not None else None,
+           "backend": "CPU", "rows": rows}
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)

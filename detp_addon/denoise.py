@@ -1,5 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""A denoising filter for vertex bakes that knows each vertex's noise (issue 27; docs/denoise.md).
+"""A denoising filter for bakes that knows each element's noise (issue 27; docs/denoise.md): on a mesh's
+vertices (``mesh_filter``) and on a lightmap's texels (``texel_filter``: the same filter, its neighbours on a
+grid of steps within each UV island).
 
 ``mesh_filter`` builds, from a bake's per-element values and their measured noise, a *linear* filter W (a sparse
 matrix, rows summing to 1) on the mesh: each element's new value is a weighted local-linear fit to the values of
@@ -26,9 +28,10 @@ itself:
 - **statistical edge** (shadow boundaries, bright strips, anything else): |E_j - E_i| <= k sqrt(s_i^2 + s_j^2)
   in every channel, k = EDGE_K (3), s the elements' noise (smoothed over their 1-ring, see below; a channel's
   is the channel mean's relative noise times the channel's value: lights of different colours draw colour
-  edges that the mean need not show). Two values that differ by more
-  than k combined standard deviations are not from one smooth field; below that the filter cannot tell a step
-  from noise, and its smear there is at most about the noise it removes.
+  edges that the mean need not show). Two values that differ by more than k combined standard deviations
+  are not from one smooth field; below that the filter cannot tell a step from noise, and its smear there is
+  at most about the noise it removes. A second pass tests each neighbour's residual from the first pass' fit,
+  so a steep gradient is not taken for an edge.
 
 The weights: w_ij = (1 - (d_ij / rho_i)^2) / s_j^2 (Epanechnikov in distance, inverse variance in noise), and
 the value is the intercept of the weighted least-squares plane E(x) = a + g.(x - c_i) in i's tangent plane. So a
@@ -50,9 +53,9 @@ import numpy as np
 
 from .errors import DetpError
 
-__all__ = ["MeshFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K", "CREASE_DEG", "ALBEDO_TOL", "MODES"]
+__all__ = ["MeshFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K", "CREASE_DEG",
+           "ALBEDO_TOL"]
 
-MODES = ("OFF", "MESH")  # the bake's denoise setting: off, or this filter on vertex bakes
 RADIUS_FACTOR = 2.0  # the filter's reach at strength 1, in disc radii
 EDGE_K = 3.0  # the statistical edge test's threshold, in combined standard deviations
 CREASE_DEG = 25.0
@@ -212,7 +215,8 @@ class _Ctx:
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
         dv = self.ch[j] - self.ch[i] if resid is None else resid
-        tol = self.k * np.sqrt(self.s2[i][:, None] * self.ch_scale[i] ** 2 + self.s2[j][:, None] * self.ch_scale[j] ** 2)
+        tol = self.k * np.sqrt(self.s2[i][:, None] * self.ch_scale[i] ** 2
+                               + self.s2[j][:, None] * self.ch_scale[j] ** 2)
         return (np.abs(dv) <= tol).all(axis=1)
 
     def geo_ok(self, i, j):

@@ -39,7 +39,8 @@ def _parser():
                         help="shadow rays per vertex or texel and area light (default "
                              f"{D['direct_samples']}: automatic, from the photon count, at least 16)")
         sp.add_argument("--denoise", choices=["ON", "OFF"],
-                        help=f"denoise the bake: a filter on the mesh or on the lightmap's texels (default {D['denoise']})")
+                        help="denoise the bake: a filter on the mesh or on the lightmap's texels "
+                             f"(default {D['denoise']})")
         sp.add_argument("--denoise-strength", type=float, dest="denoise_strength",
                         help=f"the filter's reach, 1 = twice the disc radius (default {D['denoise_strength']:g})")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default: the preference's, "

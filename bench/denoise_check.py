@@ -59,6 +59,7 @@ def main():
     ap.add_argument("--bounces", type=int, default=4)
     ap.add_argument("--out", default=None)
     ap.add_argument("--sampler", default="qmc")
+    ap.add_argument("--radius-scale", type=float, default=0.0, help="BakeSettings.radius_scale (0: automatic)")
     ap.add_argument("--scene", default="cornell", help="cornell, or a room of scenes.INTERIORS (no reference: "
                                                        "noise only)")
     ap.add_argument("--k", type=float, default=None, help="the statistical edge test's k (default denoise.EDGE_K)")
@@ -95,7 +96,7 @@ def main():
     runs = {}  # label -> list over seeds of (per-object vertex values, expected error, info)
     for seed in seeds:
         s = B.BakeSettings(photons=args.photons, backend="CPU", direct="shadow_rays", seed=seed,
-                           max_bounces=args.bounces, sampler=args.sampler, denoise=True, denoise_strength=strengths[0])
+                           max_bounces=args.bounces, sampler=args.sampler, radius_scale=args.radius_scale, denoise=True, denoise_strength=strengths[0])
         rep = B.bake(scene, meshes, s)
         a = list(captured["args"])
         plain_vals = a[7]

@@ -74,9 +74,10 @@ class BakeSettings:
     # The one budget of what the estimators keep between photon batches (memo.MEMO: gather grids, the plane
     # index, the GPU walk's grid tables, a Dask worker's tracers), in MB; past it the oldest goes.
     cache_mb: int = 2048
-    # Vertex bakes denoised by the mesh filter (denoise.py): its weights from each vertex's measured noise, its
-    # remaining noise measured on the held-out halves (stage_denoise). Off here (the engine's tests pin the
-    # plain estimator); the extension's setting (scene.detp.denoise) defaults to on. Strength: its reach.
+    # Denoised by the mesh filter (vertices) or the texel filter (lightmaps), denoise.py: weights from each
+    # element's measured noise, the noise left measured on the held-out halves (stage_denoise). Off here (the
+    # engine's tests pin the plain estimator); the extension's setting (scene.detp.denoise) defaults to on.
+    # Strength: its reach.
     denoise: bool = False
     denoise_strength: float = 1.0
 
@@ -126,7 +127,7 @@ EXTENSION_DEFAULTS = {
     "quality": _engine_default("quality"),
     "time_budget": _engine_default("time_budget"),
     "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
-    "denoise": "ON",  # the extension denoises vertex bakes (the engine's default is off: see BakeSettings)
+    "denoise": "ON",  # the extension denoises its bakes (the engine's default is off: see BakeSettings)
     "denoise_strength": _engine_default("denoise_strength"),
     # The output: what is written, and where.
     "materials": "FULL",
@@ -575,8 +576,8 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     return values, rel_noise, fac, (fluxes, deltas)
 
 
-def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, fac, parts, values,
-                  rel_noise, settings, log):
+def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, parts, values, rel_noise,
+                  settings, log):
     """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
     leave measured.
 
@@ -594,7 +595,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     fluxes, deltas = parts
     acc = noise.acc
     a2 = np.maximum(area, 1e-300) ** 2
-    vp = acc[:, 3] * fac / a2  # photon variance of the channel-mean E
+    vp = acc[:, 3] / a2  # photon variance of the channel-mean E (noise.acc has recentring's factor in it)
     vd = direct.var / a2
     out_v, out_n = list(values), list(rel_noise)
     E_all, var_all, filtered = [None] * len(discs), [None] * len(discs), []
@@ -610,21 +611,16 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
         kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
                   strength=float(settings.denoise_strength))
+        sig = np.sqrt(var)
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
-            def build(x, sig, ds=ds, geo=geo, kw=kw):
-                return dn.mesh_filter(x, sig, ds.neighbours, *geo, **kw)
+            F = dn.mesh_filter(E, sig, ds.neighbours, *geo, **kw)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
-            plan = dn.TexelPlan(ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
-
-            def build(x, sig, ds=ds, geo=geo, kw=kw, plan=plan):
-                return dn.texel_filter(x, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw,
-                                       plan=plan)
+            F = dn.texel_filter(E, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
             modes.add("TEXEL")
         else:
             E_all[m], var_all[m] = E.mean(axis=1), var
             continue
-        F = build(E, np.sqrt(var))
         Ef = np.maximum(F.apply(E), 0.0)
         wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
         if measured:
@@ -814,8 +810,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     denoise, written_error = None, noise.expected_error
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
-            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise, direct, fac, parts, values, rel_noise,
-            settings, log)
+            "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
+            direct, parts, values, rel_noise, settings, log)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

@@ -800,18 +800,30 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         acc = noise.acc.copy()
         acc[:, 3] *= fac
         noise = Noise(acc, noise.k2, expected_error(direct.added_to(acc), area))
-    if (uncovered < 1).any():
+    covered = uncovered < 1
+    if covered.any():  # (the flux behind the values too, which the denoiser reads)
+        fluxes, deltas = parts
         start = 0
         for k, ds in enumerate(discs):
             u = uncovered[start:start + len(ds)]
             start += len(ds)
             values[k] = values[k] * u[:, None]
             rel_noise[k] = np.where(u > 0, rel_noise[k], 0.0)
+            fluxes[k] = fluxes[k] * u[:, None]
+            if deltas[k] is not None:
+                deltas[k] = deltas[k] * u
     denoise, written_error = None, noise.expected_error
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
             direct, parts, values, rel_noise, settings, log)
+        if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
+            start = 0
+            for k, ds in enumerate(discs):
+                dark = uncovered[start:start + len(ds)] <= 0
+                start += len(ds)
+                values[k] = np.where(dark[:, None], 0.0, values[k])
+                rel_noise[k] = np.where(dark, 0.0, rel_noise[k])
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))

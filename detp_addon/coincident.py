@@ -229,6 +229,30 @@ def _points_in_two(centers, normals, radii, triangles):
     return cov, dirs
 
 
+def _near_overlaps(centers, radii, tri, I, J):
+    """(M,) bool: the discs whose centre lies in the box where a pair's two triangles' boxes meet, grown by
+    the test points' reach and the plane tolerances: only these can have a test point inside both of a
+    pair (any two triangles a point lies strictly inside, coplanar, overlap, so they are a pair)."""
+    c = np.asarray(centers, np.float64)
+    r = np.asarray(radii, np.float64)
+    ok = np.isfinite(r)
+    rmax = float(r[ok].max()) if ok.any() else 0.0
+    size = float(np.ptp(tri.reshape(-1, 3), axis=0).max()) if len(tri) else 0.0
+    grow = 4.0 * (NUDGE + PLANE_TOL) * rmax + 4.0 * SCENE_TOL * size
+    lo = np.maximum(tri[I].min(axis=1), tri[J].min(axis=1)) - grow
+    hi = np.minimum(tri[I].max(axis=1), tri[J].max(axis=1)) + grow
+    order = np.argsort(c[:, 0], kind="stable")
+    xs = c[order, 0]
+    a = np.searchsorted(xs, lo[:, 0], side="left")
+    b = np.searchsorted(xs, hi[:, 0], side="right")
+    near = np.zeros(len(c), bool)
+    for k in np.flatnonzero(b > a):
+        idx = order[a[k]:b[k]]
+        y, z = c[idx, 1], c[idx, 2]
+        near[idx[(y >= lo[k, 1]) & (y <= hi[k, 1]) & (z >= lo[k, 2]) & (z <= hi[k, 2])]] = True
+    return near
+
+
 def coverage(centers, normals, radii, triangles, pairs=None, intersect=None, side=None):
     """(uncovered (M,), side (M, 3)): the fraction of each disc's test points that no coincident face covers
     (1: none covered; 0: the disc's centre lies under one), and for the discs partly covered the unit
@@ -245,7 +269,22 @@ def coverage(centers, normals, radii, triangles, pairs=None, intersect=None, sid
     if not len(I):
         return np.ones(M), np.zeros((M, 3))
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    cov, dirs = _points_in_two(centers, normals, radii, tri[np.unique(np.concatenate([I, J]))])
+    # Only the discs near an overlap are tested (a lightmap's million texels, a few under a box on a floor):
+    # the others are uncovered, with no side.
+    near = _near_overlaps(centers, radii, tri, np.asarray(I), np.asarray(J))
+    uncovered, out_side = np.ones(M), np.zeros((M, 3))
+    if not near.any():
+        return uncovered, out_side
+    sub = (lambda a: None if a is None else np.asarray(a)[near])
+    u, s = _coverage_of(sub(centers), sub(normals), sub(radii), tri[np.unique(np.concatenate([I, J]))],
+                        intersect, sub(side))
+    uncovered[near], out_side[near] = u, s
+    return uncovered, out_side
+
+
+def _coverage_of(centers, normals, radii, tri, intersect, side):
+    """``coverage`` of these discs against the pairs' triangles ``tri``."""
+    cov, dirs = _points_in_two(centers, normals, radii, tri)
     on = np.ones_like(cov)
     rows = np.flatnonzero(cov.any(axis=1))
     if intersect is not None and len(rows):

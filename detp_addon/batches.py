@@ -16,6 +16,7 @@ from functools import cached_property
 import numpy as np
 
 from . import sampling as S
+from .inputs import Targets
 
 __all__ = ["PhotonPlan", "Targets", "BatchFlux", "batch_flux", "without_direct", "combine", "tree_sum",
            "FluxSum"]
@@ -86,27 +87,6 @@ class PhotonPlan:
         if not 0 <= i < self.n_batches:
             raise IndexError(f"batch {i} of a plan of {self.n_batches}")
         return i
-
-
-@dataclass(frozen=True, eq=False)
-class Targets:
-    """Every disc of a bake, concatenated: what a batch's estimate reads."""
-
-    centers: np.ndarray  # (M, 3)
-    normals: np.ndarray  # (M, 3) unit
-    radii: np.ndarray  # (M,)
-    reach: np.ndarray | None = None  # (M,) concave carry-on distance (estimate.py), or None
-    clip: np.ndarray | None = None  # (M, 4) or (M, K, 4) clip chords (clipping.py), or None
-    flush: np.ndarray | None = None  # (M,) bool: discs whose crossings the end-point gather finds (crossings.py)
-    plane: np.ndarray | None = None  # (M,) int: plane group (planes.py), -1 none; their crossings by the plane gather
-
-    def __len__(self):
-        return len(self.radii)
-
-    @property
-    def area(self) -> np.ndarray:
-        """(M,) the discs' area before clipping, pi r^2."""
-        return np.pi * self.radii * self.radii
 
 
 @dataclass

@@ -372,13 +372,14 @@ def end_cells(grid, q):
     return np.where(inside, cid, -1)
 
 
-def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
-    """(M, C) flux: the discs of plane groups (``plane`` >= 0, planes.py) from ``planar``, the other flush
-    discs from ``gather``, the rest from ``walk``. ``gather`` and ``walk`` are called as
-    ``fn(c, n, r, reach, clip)``, ``planar`` with the discs' labels added, each with the per-disc arrays of
-    its discs only (reach, clip None where absent), and only where it has discs. ``plane`` or ``flush`` may
-    be None (none). The one split of every backend (estimate.py's CPU, gpu/estimate.py's compute mode)."""
-    M = len(c)
+def by_kind(targets, C, planar, gather, walk):
+    """(M, C) flux: the discs of plane groups (``targets.plane`` >= 0, planes.py) from ``planar``, the other
+    flush discs from ``gather``, the rest from ``walk``. Each is called as ``fn(part)``, ``part`` the
+    ``Targets`` of its discs only (``targets`` itself where it has them all), and only where it has discs.
+    ``plane`` or ``flush`` may be None (none). The one split of every backend (estimate.py's CPU,
+    gpu/estimate.py's compute mode)."""
+    M = len(targets)
+    plane, flush = targets.plane, targets.flush
     grouped = np.zeros(M, bool) if plane is None else np.asarray(plane) >= 0
     fl = np.zeros(M, bool) if flush is None else np.asarray(flush, bool)
     out = np.zeros((M, C))
@@ -388,11 +389,9 @@ def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
         if len(idx) == 0:
             continue
         if len(idx) == M:  # every disc of one kind (a lightmap of flat walls, say): no copies of 1 M rows
-            args, sel = (c, n, r, reach, clip), slice(None)
+            out[:] = fn(targets)
         else:
-            args = tuple(None if a is None else np.take(a, idx, axis=0) for a in (c, n, r, reach, clip))
-            sel = idx
-        out[sel] = fn(*args, np.asarray(plane)[sel]) if fn is planar else fn(*args)
+            out[idx] = fn(targets.take(idx))
     return out
 
 

@@ -46,6 +46,7 @@ import numpy as np
 from .errors import DetpError
 from .crossings import by_kind, end_gather
 from .planes import plane_gather
+from .inputs import Rays, Targets  # noqa: F401 (Rays re-exported)
 from .grid import REACH_MIN_COS, GridIndex, disc_extent, segment_box_window  # noqa: F401 (re-exported)
 from .predicate import DEFAULT_END_TOLERANCE, crossing_mask  # noqa: F401 (re-exported)
 
@@ -249,9 +250,11 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     if backend == "cpu":
         if flush is None and plane is None:
             return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-        return by_kind(plane, flush, c, n, r, reach, clip, P.shape[1],
-                       lambda c_, n_, r_, rc, cl, lb: plane_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl,
-                                                                   lb),
-                       lambda c_, n_, r_, rc, cl: end_gather(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl),
-                       lambda c_, n_, r_, rc, cl: _grid(o, d, L, P, c_, n_, r_, end_tolerance, rc, cl))
+        targets = Targets(c, n, r, reach=reach, clip=clip, flush=flush, plane=plane)
+        return by_kind(targets, P.shape[1],
+                       lambda t: plane_gather(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach,
+                                              t.clip, t.plane),
+                       lambda t: end_gather(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach,
+                                            t.clip),
+                       lambda t: _grid(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach, t.clip))
     raise AssertionError(backend)  # unreachable: BACKENDS is checked above

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from ..detp_addon.cache_keys import arrays_key
+from ..detp_addon.inputs import Targets
 from ..detp_addon.memo import MEMO
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
@@ -382,15 +383,17 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     return out
 
 
-def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos, *, limits=None,
-              cells_per_disc=4.0, max_res=256, timings=None, **options):
-    """Compute-mode flux of all discs, page by page (``plan_pages``); the pages' plan is cached like the
-    grids (a bake calls this once per photon batch with the same discs)."""
+def run_paged(gc, rays, targets, reach_min_cos, *, limits=None, cells_per_disc=4.0, max_res=256, timings=None,
+              **options):
+    """Compute-mode flux of ``rays`` (``inputs.Rays``) at all discs of ``targets`` (``inputs.Targets``: its
+    discs, reach and clip), page by page (``plan_pages``); the pages' plan is cached like the grids (a bake
+    calls this once per photon batch with the same discs)."""
     limits = limits or gc.limits
     why = limits.why_no_compute()
     if why:
         raise GPUUnavailable(f"compute mode unavailable: {why}")
-    M, C = len(c), P.shape[1]
+    c, n, r, reach, clip = targets.centers, targets.normals, targets.radii, targets.reach, targets.clip
+    M, C = len(c), rays.channels
     T = timings if timings is not None else {}
     t = time.perf_counter()
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
@@ -404,9 +407,7 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
     out = np.zeros((M, C))
     for k, (idx, h) in enumerate(pages):
         whole = len(pages) == 1
-        prep = Prepared(o, d, L, P, c if whole else c[idx], n if whole else n[idx], r if whole else r[idx],
-                        end_tolerance, None if reach is None else (reach if whole else reach[idx]),
-                        None if clip is None else (clip if whole else clip[idx]), reach_min_cos)
+        prep = Prepared(rays, targets if whole else _page_of(targets, idx), reach_min_cos)
         res = run(gc, prep, limits=limits, cell_size=h, cache_key=key + (k,), cells_per_disc=cells_per_disc,
                   max_res=max_res, timings=T, **options)
         if whole:
@@ -414,6 +415,13 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
         else:
             out[idx] = res
     return out
+
+
+def _page_of(targets, idx):
+    """The discs ``idx`` of ``targets`` (their centres, normals, radii, reach and clip) for one page's walk."""
+    return Targets(targets.centers[idx], targets.normals[idx], targets.radii[idx],
+                   reach=None if targets.reach is None else targets.reach[idx],
+                   clip=None if targets.clip is None else targets.clip[idx])
 
 
 class _RayChunk:

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..detp_addon.crossings import by_kind
 from ..detp_addon.grid import REACH_MIN_COS
+from ..detp_addon.inputs import Rays, Targets
 from .context import GPUContext, GPUUnavailable
 from .limits import LimitError
 from .prep import Prepared
@@ -106,44 +107,42 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     reach_min_cos = REACH_MIN_COS
     reach = None if reach is None else np.asarray(reach, np.float64)
     clip = None if clip is None else np.asarray(clip, np.float64)
+    rays = Rays(o, d, L, P, end_tolerance)
+    targets = Targets(c, n, r, reach=reach, clip=clip, flush=flush, plane=plane)
     # This context current for the whole call (and the caller's back after it): another GL context made
     # in the process (a second copy of the package, Blender's own) must not receive these calls.
     with gc.ctx:
         if mode == "compute":
-            why = limits.why_no_compute()  # the walk, the end-point gather and the plane gather alike
-            if why:
-                raise GPUUnavailable(f"compute mode unavailable: {why}")
-            from . import compute
-            if (flush is None or not np.any(flush)) and (plane is None or not np.any(np.asarray(plane) >= 0)):
-                return compute.run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos,
-                                         limits=limits, **options)
-            # Plane groups by the plane gather, other flush discs by the end-point gather, the rest by the
-            # walk (detp_addon/planes.py, crossings.py).
-            from . import gather
-
-            common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
-                          local_size=options.get("local_size", 64))
-            if gather_discs is not None:
-                common["gather_discs"] = int(gather_discs)
-            if plane is not None:
-                plane = gather.fit_groups(plane, C, None if clip is None else np.shape(clip), limits)
-
-            def planar(c_, n_, r_, rc, cl, lb):
-                return gather.run_planes(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, lb, lattice=lattice,
-                                         **common)
-
-            def gathered(c_, n_, r_, rc, cl):
-                return gather.run(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, **common)
-
-            def walked(c_, n_, r_, rc, cl):
-                return compute.run_paged(gc, o, d, L, P, c_, n_, r_, end_tolerance, rc, cl, reach_min_cos,
-                                         limits=limits, **options)
-
-            return by_kind(plane, flush, c, n, r, reach, clip, C, planar, gathered, walked)
+            return _compute(gc, rays, targets, limits, reach_min_cos, lattice, gather_discs, options)
         # The fragment mode walks every disc, flush or not.
-        prep = Prepared(o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos)
         from . import fragment
-        return fragment.run(gc, prep, limits=limits, **options)
+        return fragment.run(gc, Prepared(rays, targets, reach_min_cos), limits=limits, **options)
+
+
+def _compute(gc, rays, targets, limits, reach_min_cos, lattice, gather_discs, options):
+    """The compute mode: plane groups by the plane gather, other flush discs by the end-point gather, the
+    rest by the walk (detp_addon/planes.py, crossings.py)."""
+    why = limits.why_no_compute()  # the walk, the end-point gather and the plane gather alike
+    if why:
+        raise GPUUnavailable(f"compute mode unavailable: {why}")
+    from . import compute
+    flush, plane = targets.flush, targets.plane
+    if (flush is None or not np.any(flush)) and (plane is None or not np.any(np.asarray(plane) >= 0)):
+        return compute.run_paged(gc, rays, targets, reach_min_cos, limits=limits, **options)
+    from . import gather
+
+    common = dict(limits=limits, reach_min_cos=reach_min_cos, timings=options.get("timings"),
+                  local_size=options.get("local_size", 64))
+    if gather_discs is not None:
+        common["gather_discs"] = int(gather_discs)
+    if plane is not None:
+        clip = targets.clip
+        targets = targets.having(plane=gather.fit_groups(plane, rays.channels, None if clip is None else np.shape(clip),
+                                                         limits))
+    return by_kind(targets, rays.channels,
+                   lambda part: gather.run_planes(gc, rays, part, lattice=lattice, **common),
+                   lambda part: gather.run(gc, rays, part, **common),
+                   lambda part: compute.run_paged(gc, rays, part, reach_min_cos, limits=limits, **options))
 
 
 def renderer(context=None) -> str:

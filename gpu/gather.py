@@ -22,12 +22,14 @@ longest axis, as ``compute.plan_pages`` does).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..detp_addon import crossings as X
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
+from ..detp_addon.inputs import Rays, Targets
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
@@ -55,8 +57,9 @@ def _fits(grid, Mp, C, K, limit):
     return Mp * DISC_BYTES <= limit and Mp * C * 8 <= limit and Mp * K * 16 <= limit
 
 
-def _pages(c, n, r, reach, clip, pad, limit, C):
+def _pages(targets, pad, limit, C):
     """(indices, grid) of flush-disc pages whose cell tables and disc data fit ``limit`` bytes."""
+    c, n, r, reach, clip = targets.centers, targets.normals, targets.radii, targets.reach, targets.clip
     out, stack = [], [np.arange(len(c))]
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     while stack:
@@ -90,13 +93,58 @@ def _program(gc, C, local_size, discs, limits):
 DISCS = 8  # listings per work item (entry_gather.comp.glsl's DISCS)
 
 
-def _disc_rows(c, n, r, reach, shift):
+def _disc_rows(targets, idx, shift):
+    """(len(idx), 2, 4) float32 rows of the discs idx of ``targets``: centre - shift, r^2; normal, reach."""
+    c, n, r, reach = targets.centers[idx], targets.normals[idx], targets.radii[idx], targets.reach
     disc = np.zeros((len(c), 2, 4), np.float32)
     disc[:, 0, :3] = c - shift
     disc[:, 0, 3] = np.asarray(r, np.float32) ** 2
     disc[:, 1, :3] = n
-    disc[:, 1, 3] = 0.0 if reach is None else reach
+    disc[:, 1, 3] = 0.0 if reach is None else reach[idx]
     return disc
+
+
+@dataclass(frozen=True, eq=False)
+class _Pass:
+    """What every dispatch of one gather call shares: the context, program and sizes, the rays' directions
+    and fixed-point power (``qpow`` / ``scale``), and the timings sink."""
+
+    gc: object
+    prog: object
+    T: dict
+    limits: object
+    local_size: int
+    budget: int
+    C: int
+    discs: int  # listings per work item
+    reach_min_cos: float
+    d: np.ndarray  # (N, 3) the rays' directions
+    qpow: np.ndarray  # (N, C) int32 fixed-point power
+    scale: np.ndarray  # (C,)
+
+
+@dataclass(frozen=True, eq=False)
+class _Page:
+    """One page of discs: their rows and chords, and the cell table that lists them (page-local indices)."""
+
+    disc: np.ndarray  # (Mp, 2, 4) float32 (_disc_rows)
+    chord_of: np.ndarray  # (Mp,) uint32
+    chords: np.ndarray  # (E, 4) float32
+    cell_start: np.ndarray
+    cell_count: np.ndarray
+    cell_discs: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """The rows, sorted by cell: segment ``seg``, reference point ``ref`` on its line (shifted), parameter
+    window (t_lo, t_hi] measured from ref, cell ``cid``."""
+
+    cid: np.ndarray
+    seg: np.ndarray
+    ref: np.ndarray
+    t_lo: np.ndarray
+    t_hi: np.ndarray
 
 
 def _points_on(o, d, s, t, shift):
@@ -112,11 +160,13 @@ def _points_on(o, d, s, t, shift):
     return out
 
 
-def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords, reach_min_cos,
-              cell_start, cell_count, cell_discs, cid, seg, ref, t_lo, t_hi, d, qpow, discs):
-    """(Mp, C) flux of one page of discs ``disc`` (page-local indices in ``cell_discs``) from the rows
-    (segment ``seg``, reference point ``ref`` on its line, parameter window (t_lo, t_hi] measured from
-    ref, cell ``cid``), sorted by cell. One work item per (cell, disc) listing of a cell with rows."""
+def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
+    """(Mp, C) flux of one page of discs from the rows. One work item per (cell, disc) listing of a cell
+    with rows."""
+    gc, prog, T, limits, local_size, budget, C, discs = (ps.gc, ps.prog, ps.T, ps.limits, ps.local_size,
+                                                          ps.budget, ps.C, ps.discs)
+    disc, cell_start, cell_count, cell_discs = page.disc, page.cell_start, page.cell_count, page.cell_discs
+    cid, seg, ref, t_lo, t_hi, d, qpow = rows.cid, rows.seg, rows.ref, rows.t_lo, rows.t_hi, ps.d, ps.qpow
     Mp = len(disc)
     ctx = gc.ctx
     K = _row_texels(C)
@@ -128,10 +178,10 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
     buf, release = bufs.bind, bufs.release
     try:
         buf(disc, 4)
-        buf(chord_of, 6)
-        buf(chords, 7)
+        buf(page.chord_of, 6)
+        buf(page.chords, 7)
         acc = buf(np.zeros(Mp * C * 2, np.uint32), 8)
-        prog["reach_min_cos"].value = float(reach_min_cos)
+        prog["reach_min_cos"].value = float(ps.reach_min_cos)
         for s in range(0, len(seg), seg_chunk):
             tp = time.perf_counter()
             sl = slice(s, s + seg_chunk)
@@ -186,7 +236,7 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
                 release(wb)
             release(rows)
         words = np.frombuffer(acc.read(), dtype=np.uint32)
-        return fixed_to_float(words, Mp, C, scale)
+        return fixed_to_float(words, Mp, C, ps.scale)
     except GPUUnavailable:
         raise
     except Exception as e:
@@ -195,50 +245,55 @@ def _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of,
         bufs.release_all()
 
 
-def _setup(c, P, timings, limits, local_size):
+def _setup(targets, rays, timings, limits, local_size):
     """(M, C, zero flux, timings dict, storage budget, work-group size) of a gather call."""
-    M, C = len(c), P.shape[1]
+    M, C = len(targets), rays.channels
     return (M, C, np.zeros((M, C)), timings if timings is not None else {},
             int(BUDGET * int(limits.max_ssbo_bytes)), int(max(1, min(int(local_size), limits.max_local_size))))
 
 
-def run(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, limits, reach_min_cos=0.1,
-        local_size=64, timings=None, gather_discs=DISCS):
-    """(M, C) flux of the flush discs (c, n, r, reach, clip) by the end-point gather on the GPU."""
-    M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
-    if M == 0 or len(o) == 0:
+def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_size=64, timings=None,
+        gather_discs=DISCS):
+    """(M, C) flux of ``rays`` at the flush discs ``targets`` (centres, normals, radii, reach, clip) by the
+    end-point gather on the GPU."""
+    M, C, out, T, budget, local_size = _setup(targets, rays, timings, limits, local_size)
+    if M == 0 or len(rays) == 0:
         return out
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     t0 = time.perf_counter()
     pad = X.segments_pad(o, d, L, c, n, r, end_tolerance, reach)
     b0 = X.BUILDS
-    pages = _pages(c, n, r, reach, clip, pad, budget, C)
+    pages = _pages(targets, pad, budget, C)
     T["gather_grid_builds"] = T.get("gather_grid_builds", 0) + X.BUILDS - b0
     q64 = o + L[:, None] * d
     qall, scale = fixed_point(P)
     T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
-    prog = _program(gc, C, local_size, gather_discs, limits)
+    ps = _Pass(gc=gc, prog=_program(gc, C, local_size, gather_discs, limits), T=T, limits=limits,
+               local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
+               d=d, qpow=qall, scale=scale)
     tested = 0
     for idx, grid in pages:
         t = time.perf_counter()
         cid = X.end_cells(grid, q64)
-        rays = np.nonzero(cid >= 0)[0]
-        cid = cid[rays]
+        seg = np.nonzero(cid >= 0)[0]
+        cid = cid[seg]
         nz = grid.cell_count[cid] > 0
-        rays, cid = rays[nz], cid[nz]
+        seg, cid = seg[nz], cid[nz]
         order = np.argsort(cid, kind="stable")
-        rays, cid = rays[order], cid[order]
+        seg, cid = seg[order], cid[order]
         tested += int(grid.cell_count[cid].sum())
         shift = 0.5 * (grid.bmin + grid.bmax)
-        disc = _disc_rows(c[idx], n[idx], r[idx], None if reach is None else reach[idx], shift)
-        chord_of, chords = _chord_rows(clip, idx)
+        chord_of, chords = _chord_rows(targets.clip, idx)
+        page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, grid.cell_start, grid.cell_count,
+                     grid.cell_discs)
         T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
-        if len(rays) == 0:
+        if len(seg) == 0:
             continue
         t = time.perf_counter()
         # Rows measured from the end point: t' in (-L, L end_tolerance].
-        out[idx] = _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
-                             reach_min_cos, grid.cell_start, grid.cell_count, grid.cell_discs, cid, rays,
-                             q64[rays] - shift, -L[rays], L[rays] * end_tolerance, d, qall, int(gather_discs))
+        out[idx] = _dispatch(ps, page, _Rows(cid, seg, q64[seg] - shift, -L[seg], L[seg] * end_tolerance))
         T["gather_gpu_s"] = T.get("gather_gpu_s", 0.0) + time.perf_counter() - t
     T["gather_pages"] = len(pages)
     T["gather_pairs"] = T.get("gather_pairs", 0) + tested
@@ -285,16 +340,20 @@ def plane_pages(labels, M_of_group, C, K, budget):
     return pages
 
 
-def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, limits,
-               reach_min_cos=0.1, local_size=64, timings=None, lattice=True, gather_discs=DISCS):
-    """(M, C) flux of discs in plane groups (``labels``, all >= 0) by the plane gather
+def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_size=64, timings=None,
+               lattice=True, gather_discs=DISCS):
+    """(M, C) flux of ``rays`` at discs in plane groups (``targets.plane``, all >= 0) by the plane gather
     (``detp_addon/planes.py``): the steep rows on the GPU, the few grazing pairs with numpy, and the sure
     rows of flat groups by the lattice gather on the host (``detp_addon/lattice.py``) where the batch is
     dense enough for it to pay (``lattice``: True for the renderer's MIN_RATIO, a number for that ratio,
     False: every steep row on the GPU)."""
-    M, C, out, T, budget, local_size = _setup(c, P, timings, limits, local_size)
-    if M == 0 or len(o) == 0:
+    M, C, out, T, budget, local_size = _setup(targets, rays, timings, limits, local_size)
+    if M == 0 or len(rays) == 0:
         return out
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach, clip, labels = (targets.centers, targets.normals, targets.radii, targets.reach, targets.clip,
+                                    targets.plane)
     t0 = time.perf_counter()
     b0 = PL.BUILDS
     index = PL.plane_index(c, n, r, labels, reach, LA.MIN_FLAT_GL if lattice is not False else False)
@@ -317,7 +376,9 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)
     placed = np.zeros(M, bool)
-    prog = _program(gc, C, local_size, gather_discs, limits)
+    ps = _Pass(gc=gc, prog=_program(gc, C, local_size, gather_discs, limits), T=T, limits=limits,
+               local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
+               d=d, qpow=qall, scale=scale)
     group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
     tested = 0
     for groups in pages:
@@ -337,17 +398,16 @@ def run_planes(gc, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, la
         lo = c[idx].min(axis=0)
         hi = c[idx].max(axis=0)
         shift = 0.5 * (lo + hi)
-        disc = _disc_rows(c[idx], n[idx], r[idx], None if reach is None else reach[idx], shift)
         chord_of, chords = _chord_rows(clip, idx)
+        page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, index.cell_start, index.cell_count,
+                     local[index.cell_discs])
         ref = _points_on(o, d, rs, rt, shift)
         T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
         if len(rs) == 0:
             continue
         t = time.perf_counter()
         # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t].
-        out[idx] += _dispatch(gc, prog, T, limits, local_size, budget, C, scale, disc, chord_of, chords,
-                              reach_min_cos, index.cell_start, index.cell_count, local[index.cell_discs], rc_,
-                              rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt, d, qall, int(gather_discs))
+        out[idx] += _dispatch(ps, page, _Rows(rc_, rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt))
         T["plane_gpu_s"] = T.get("plane_gpu_s", 0.0) + time.perf_counter() - t
     if not placed.all():
         raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "

@@ -48,7 +48,10 @@ def kept_rows(a, keep):
 class Prepared:
     """Rays and discs in the GPU's frame, float32, plus the fixed-point power."""
 
-    def __init__(self, o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, reach_min_cos=0.1):
+    def __init__(self, rays, targets, reach_min_cos=0.1):
+        """``rays`` (``inputs.Rays``) and ``targets`` (``inputs.Targets``: its discs, reach and clip) in float64."""
+        o, d, L, P = rays.arrays()
+        c, n, r, reach, clip = targets.centers, targets.normals, targets.radii, targets.reach, targets.clip
         self.M = len(c)
         self.C = P.shape[1]
         lo, hi = disc_bounds(c, n, r)
@@ -59,7 +62,7 @@ class Prepared:
         self.reach_min_cos = float(reach_min_cos)
         # A ray may cross a disc up to reach / max(-d.n, reach_min_cos) past its end.
         self.extra_end = 0.0 if reach is None else float(reach.max()) / self.reach_min_cos
-        keep, dk, entry, t_lo, t_end, t_out = clip_rays(o, d, L, end_tolerance, lo, hi, self.extra_end)
+        keep, dk, entry, t_lo, t_end, t_out = clip_rays(o, d, L, rays.end_tolerance, lo, hi, self.extra_end)
         self.keep = keep
         self.N = len(keep)
         self.o = (entry - self.shift).astype(np.float32)

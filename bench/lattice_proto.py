@@ -137,8 +137,11 @@ def main():
     cap = capture(a.res)
     o, d, L, P, c, n, r, et, clip = (cap[k] for k in ("o", "d", "L", "P", "c", "n", "r", "et", "clip"))
     S = np.random.default_rng(0).choice(len(c), min(a.sample, len(c)), replace=False)
-    ref = X.end_gather(o, d, L, P, c[S], n[S], r[S], et, None, None if clip is None else clip[S])
-    grid = X._gather_grid(c[S], n[S], r[S], X.segments_pad(o, d, L, c[S], n[S], r[S], et), None)
+    from detp_bake.detp_addon.inputs import Rays, Targets
+
+    rays, sampled = Rays(o, d, L, P, et), Targets(c[S], n[S], r[S], clip=None if clip is None else clip[S])
+    ref = X.end_gather(rays, sampled)
+    grid = X._gather_grid(c[S], n[S], r[S], X.segments_pad(rays, sampled), None)
     cid = X.end_cells(grid, o + L[:, None] * d)
     cand = int(grid.cell_count[cid[cid >= 0]].sum())
     print(f"{a.res}^2: one batch, {len(o)} segments, {len(c)} flush discs, {len(S)} sampled, "

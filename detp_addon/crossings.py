@@ -80,10 +80,12 @@ def gather_pad(c, n, r, L_max, end_tolerance):
     return plane_tolerance(c, n, r) / GATHER_MIN_COS + float(end_tolerance) * float(L_max)
 
 
-def segments_pad(o, d, L, c, n, r, end_tolerance, reach=None):
-    """``gather_pad`` for these segments: only those that end within the slack of the discs' box can meet a
+def segments_pad(rays, targets):
+    """``gather_pad`` for these segments (``inputs.Rays``) at these discs (``inputs.Targets``): only those that end within the slack of the discs' box can meet a
     flush disc at their end, so the longest of those sets it (not an escaping photon's long last segment,
     which would grow every disc's box, and change from batch to batch)."""
+    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     if len(L) == 0:
         return gather_pad(c, n, r, 0.0, end_tolerance)
     pad0 = gather_pad(c, n, r, L.max(), end_tolerance)
@@ -395,16 +397,20 @@ def by_kind(targets, C, planar, gather, walk):
     return out
 
 
-def end_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, chunk=1 << 22, pad=None):
-    """(M, C) flux of flush discs (c, n, r, reach, clip): the predicate (``estimate.crossing_mask``) tested
-    only for the segments that end in a cell the disc's grown box touches. Equal to brute force for flush
-    discs (see the module doc)."""
+def end_gather(rays, targets, *, chunk=1 << 22, pad=None):
+    """(M, C) flux of ``rays`` (``inputs.Rays``) at flush discs ``targets`` (``inputs.Targets``: centres,
+    normals, radii, reach, clip): the predicate (``estimate.crossing_mask``) tested only for the segments
+    that end in a cell the disc's grown box touches. Equal to brute force for flush discs (see the module
+    doc)."""
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach, clip = targets.arrays()
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
         return out
     if pad is None:
-        pad = segments_pad(o, d, L, c, n, r, end_tolerance, reach)
+        pad = segments_pad(rays, targets)
     grid = _gather_grid(c, n, r, pad, reach)
     q = o + L[:, None] * d
     cid = end_cells(grid, q)

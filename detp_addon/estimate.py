@@ -46,7 +46,7 @@ import numpy as np
 from .errors import DetpError
 from .crossings import by_kind, end_gather
 from .planes import plane_gather
-from .inputs import Rays, Targets  # noqa: F401 (Rays re-exported)
+from .inputs import Rays, Targets
 from .grid import REACH_MIN_COS, GridIndex, disc_extent, segment_box_window  # noqa: F401 (re-exported)
 from .predicate import DEFAULT_END_TOLERANCE, crossing_mask  # noqa: F401 (re-exported)
 
@@ -129,7 +129,11 @@ def validate_clip(clip, M):
     return a if a.size else None
 
 
-def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 22):
+def _brute(rays, targets, chunk=1 << 22):
+    """(M, C) flux by every (segment, disc) pair, in chunks: the reference."""
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach, clip = targets.arrays()
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
@@ -144,7 +148,11 @@ def _brute(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 <<
     return out
 
 
-def _grid(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, chunk=1 << 21, cell_scale=0.5):
+def _grid(rays, targets, chunk=1 << 21, cell_scale=0.5):
+    """(M, C) flux by the grid walk (``GridIndex``): each (segment, disc) pair of a shared cell tested once."""
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach, clip = targets.arrays()
     M = len(c)
     out = np.zeros((M, P.shape[1]))
     if len(o) == 0 or M == 0:
@@ -243,18 +251,15 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     o, d, L, P, c, n, r = validate_inputs(origins, directions, lengths, power, centers, normals, radii)
     reach = validate_reach(reach, len(c))
     clip = validate_clip(clip, len(c))
+    rays = Rays(o, d, L, P, end_tolerance)
     if backend == "brute":
-        return _brute(o, d, L, P, c, n, r, end_tolerance, reach, clip)
+        return _brute(rays, Targets(c, n, r, reach=reach, clip=clip))
     flush = validate_flush(flush, len(c))
     plane = validate_plane(plane, len(c))
+    targets = Targets(c, n, r, reach=reach, clip=clip, flush=flush, plane=plane)
     if backend == "cpu":
         if flush is None and plane is None:
-            return _grid(o, d, L, P, c, n, r, end_tolerance, reach, clip)
-        targets = Targets(c, n, r, reach=reach, clip=clip, flush=flush, plane=plane)
-        return by_kind(targets, P.shape[1],
-                       lambda t: plane_gather(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach,
-                                              t.clip, t.plane),
-                       lambda t: end_gather(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach,
-                                            t.clip),
-                       lambda t: _grid(o, d, L, P, t.centers, t.normals, t.radii, end_tolerance, t.reach, t.clip))
+            return _grid(rays, targets)
+        return by_kind(targets, P.shape[1], lambda t: plane_gather(rays, t), lambda t: end_gather(rays, t),
+                       lambda t: _grid(rays, t))
     raise AssertionError(backend)  # unreachable: BACKENDS is checked above

@@ -62,6 +62,10 @@ class Targets:
         """(M,) the discs' area before clipping, pi r^2."""
         return np.pi * self.radii * self.radii
 
+    def arrays(self):
+        """(centers, normals, radii, reach, clip), for the numerics that name them c, n, r, reach, clip."""
+        return self.centers, self.normals, self.radii, self.reach, self.clip
+
     def take(self, idx) -> "Targets":
         """The discs ``idx`` (every per-disc field taken along axis 0; None stays None)."""
         return Targets(**{f: None if getattr(self, f) is None else np.take(getattr(self, f), idx, axis=0)

@@ -168,9 +168,10 @@ def is_flat(m, n, reach=None, min_size=None):
     return len(m) >= (MIN_FLAT if min_size is None else min_size) and bool(np.all(n[m] == n[m[0]]))
 
 
-def flat_groups(index, c, n, r, reach=None, clip=None):
-    """The plane index's flat groups (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
+def flat_groups(index, targets):
+    """The plane index's flat groups (of the discs ``targets``, the index's) (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
     gave coarse cells), built once per index and chords (cached on it)."""
+    c, n, r, reach, clip = targets.arrays()
     key = "-" if clip is None else arrays_key(clip)
     cache = getattr(index, "_flat", None)
     if cache is not None and cache[0] == key:
@@ -191,8 +192,9 @@ def min_ratio_for(renderer: str) -> float:
     return MIN_RATIO_SOFTWARE_GL if soft else MIN_RATIO_HARDWARE_GL
 
 
-def _sure_points(fg, o, d, L, end_tolerance, s):
-    """Of the rows' segments s: (sure mask, u, v of p_s, delta_s)."""
+def _sure_points(fg, rays, s):
+    """Of the rows' segments s of ``rays``: (sure mask, u, v of p_s, delta_s)."""
+    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
     nn = fg.n
     o, d = np.take(o, s, axis=0), np.take(d, s, axis=0)  # once, and not by fancy rows (several times slower)
     Ls = L[s]
@@ -231,9 +233,12 @@ def _add(acc, j0, nj, k, w):
         acc[j0:j0 + nj, ch] += np.bincount(k, weights=w[ch], minlength=nj)
 
 
-def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, stats):
-    """(members, C) flux of group fg's members from its sure points (segments seg, 2D points pu, pv, deltas
-    dl); adds its counts to stats."""
+def _group_flux(fg, rays, targets, seg, pu, pv, dl, stats):
+    """(members, C) flux of group fg's members from its sure points (segments seg of ``rays``, 2D points pu,
+    pv, deltas dl); adds its counts to stats."""
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, _, clip = targets.arrays()
     h, lo, (nx, ny) = fg.h, fg.lo, fg.res
     ix = np.floor((pu - lo[0]) / h[0]).astype(np.int64)
     iy = np.floor((pv - lo[1]) / h[1]).astype(np.int64)
@@ -314,8 +319,8 @@ def _group_flux(fg, o, d, L, P, c, n, r, end_tolerance, clip, seg, pu, pv, dl, s
     return acc
 
 
-def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid, min_ratio=MIN_RATIO_CPU):
-    """Add the sure rows' power of the flat groups to out (M, C); returns the mask of the rows (si, cid:
+def lattice_gather(index, out, rays, targets, si, cid, min_ratio=MIN_RATIO_CPU):
+    """Add the sure rows' power of ``rays`` at the flat groups of ``targets`` (the index's discs) to out (M, C); returns the mask of the rows (si, cid:
     ``planes.queries``' steep rows) left to the pair tests, and a dict of counts. A group whose batch is too
     sparse for the lattice to pay (expected pairs under ``min_ratio`` x its bin rows) keeps its rows."""
     stats = {"flat_groups": 0, "sparse_groups": 0, "sure_rows": 0, "bin_rows": 0, "rim_pairs": 0,
@@ -323,7 +328,7 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
     keep = np.ones(len(si), bool)
     if len(si) == 0:
         return keep, stats
-    flat = flat_groups(index, c, n, r, reach, clip)
+    flat = flat_groups(index, targets)
     stats["flat_groups"] = len(flat)
     if not flat:
         return keep, stats
@@ -334,7 +339,7 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
         if len(rows) == 0:
             continue
         s = si[rows]
-        sure, pu, pv, dl = _sure_points(fg, o, d, L, end_tolerance, s)
+        sure, pu, pv, dl = _sure_points(fg, rays, s)
         if not sure.any():
             continue
         if sure.sum() * fg.overlap < min_ratio * fg.rows:
@@ -346,7 +351,7 @@ def lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, 
 
     def one(t):
         st = dict.fromkeys(("bin_rows", "rim_pairs", "predicate_pairs", "rows_s", "rim_s"), 0)
-        return _group_flux(t[0], o, d, L, P, c, n, r, end_tolerance, clip, *t[1:], st), st
+        return _group_flux(t[0], rays, targets, *t[1:], st), st
 
     # The groups are independent and numpy lets go of the GIL in its array loops: one thread a core.
     workers = max(1, min(len(tasks), os.cpu_count() or 1, THREADS))

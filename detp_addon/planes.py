@@ -288,13 +288,14 @@ def _dot3(v, X):
     return v[0] * X[0] + v[1] * X[1] + v[2] * X[2]
 
 
-def queries(index: PlaneIndex, o, d, L, end_tolerance, *, chunk=1 << 17):
-    """The steep crossings' queries: (segment, t of the plane crossing, global cell id) arrays, and the
+def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
+    """The steep crossings' queries of ``rays`` (``inputs.Rays``): (segment, t of the plane crossing, global cell id) arrays, and the
     grazing (segment, group) pairs (see the module doc).
 
     Every (segment, group) pair first goes through a float32 screen, widened by a bound on its rounding
     (F32_SCREEN of the sizes), so that every pair the float64 tests below keep passes it; only the pairs
     that pass (about one per segment in a bake) are tested in float64, group by group."""
+    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
     G = index.G
     segs, ts, cells, gz_s, gz_g = [], [], [], [], []
     if G == 0 or len(o) == 0:
@@ -370,8 +371,9 @@ def queries(index: PlaneIndex, o, d, L, end_tolerance, *, chunk=1 << 17):
     return cat(segs), cat(ts), cat(cells), cat(gz_s) if gz_s else e, cat(gz_g) if gz_g else e
 
 
-def grazing_pairs(index: PlaneIndex, o, d, L, end_tolerance, gz_s, gz_g):
-    """(segment, disc) candidate pairs, each once, of the grazing (segment, group) pairs."""
+def grazing_pairs(index: PlaneIndex, rays, gz_s, gz_g):
+    """(segment, disc) candidate pairs, each once, of the grazing (segment, group) pairs of ``rays``."""
+    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
     rs, rd = [], []
     for s, g in zip(gz_s.tolist(), gz_g.tolist()):
         a = float(o[s] @ index.normal[g] - index.offset[g])
@@ -416,37 +418,42 @@ def grazing_pairs(index: PlaneIndex, o, d, L, end_tolerance, gz_s, gz_g):
     return np.concatenate(rs), np.concatenate(rd)
 
 
-def _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj):
-    """Add the power of the pairs (ri, dj) that pass the predicate to out[dj]."""
+def _add_pairs(out, rays, targets, ri, dj):
+    """Add the power of the pairs (segment ri of ``rays``, disc dj of ``targets``) that pass the predicate
+    to out[dj]."""
+    o, d, L, P = rays.arrays()
+    c, n, r, reach, clip = targets.arrays()
     if len(ri) == 0:
         return
     front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0
     ri, dj = ri[front], dj[front]
-    ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], end_tolerance,
+    ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], rays.end_tolerance,
                        None if reach is None else reach[dj], None if clip is None else clip[dj])
     ri, dj = ri[ok], dj[ok]
     for ch in range(P.shape[1]):
         out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=len(out))
 
 
-def plane_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labels=None, *, chunk=1 << 22,
-                 lattice=True):
-    """(M, C) flux of discs that all belong to plane groups (``labels`` >= 0, from ``plane_groups`` of
-    these discs if None): the predicate tested on the plane gather's candidates only, the sure rows of
+def plane_gather(rays, targets, *, chunk=1 << 22, lattice=True):
+    """(M, C) flux of ``rays`` (``inputs.Rays``) at discs ``targets`` (``inputs.Targets``) that all belong
+    to plane groups (``targets.plane`` >= 0, from ``plane_groups`` of these discs if None): the predicate tested on the plane gather's candidates only, the sure rows of
     the flat groups summed by the lattice gather (``lattice.py``; ``lattice=False``: pair tests for all).
     Equal to brute force (see the module doc)."""
-    M, C = len(c), P.shape[1]
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
+    M, C = len(c), rays.channels
     out = np.zeros((M, C))
-    if M == 0 or len(o) == 0:
+    if M == 0 or len(rays) == 0:
         return out
+    labels = targets.plane
     if labels is None:
         labels = plane_groups(c, n, r)
+        targets = targets.having(plane=labels)
     index = plane_index(c, n, r, labels, reach, lattice)
     if np.any(labels < 0):
         raise ValueError("plane_gather: every disc must be in a usable plane group")
-    si, _, cid, gz_s, gz_g = queries(index, o, d, L, end_tolerance)
+    si, _, cid, gz_s, gz_g = queries(index, rays)
     if lattice:
-        keep, _ = lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid)
+        keep, _ = lattice_gather(index, out, rays, targets, si, cid)
         si, cid = si[keep], cid[keep]
     cnt = index.cell_count[cid]
     cum = np.cumsum(cnt)
@@ -457,8 +464,8 @@ def plane_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, labe
         ri = np.repeat(si[s:e], nn_)
         k = np.arange(int(nn_.sum())) - np.repeat(np.cumsum(nn_) - nn_, nn_)
         dj = index.cell_discs[np.repeat(index.cell_start[cid[s:e]], nn_) + k]
-        _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+        _add_pairs(out, rays, targets, ri, dj)
         s = e
-    ri, dj = grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)
-    _add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+    ri, dj = grazing_pairs(index, rays, gz_s, gz_g)
+    _add_pairs(out, rays, targets, ri, dj)
     return out

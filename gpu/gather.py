@@ -261,9 +261,8 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
         return out
     o, d, L, P = rays.arrays()
     end_tolerance = rays.end_tolerance
-    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     t0 = time.perf_counter()
-    pad = X.segments_pad(o, d, L, c, n, r, end_tolerance, reach)
+    pad = X.segments_pad(rays, targets)
     b0 = X.BUILDS
     pages = _pages(targets, pad, budget, C)
     T["gather_grid_builds"] = T.get("gather_grid_builds", 0) + X.BUILDS - b0
@@ -358,20 +357,20 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
     b0 = PL.BUILDS
     index = PL.plane_index(c, n, r, labels, reach, LA.MIN_FLAT_GL if lattice is not False else False)
     T["plane_index_builds"] = T.get("plane_index_builds", 0) + PL.BUILDS - b0
-    si, ts, cid, gz_s, gz_g = PL.queries(index, o, d, L, end_tolerance)
+    si, ts, cid, gz_s, gz_g = PL.queries(index, rays)
     T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0
     if lattice:
         t = time.perf_counter()
         ratio = LA.min_ratio_for(gc.renderer) if lattice is True else float(lattice)
-        keep, st = LA.lattice_gather(index, out, o, d, L, P, c, n, r, end_tolerance, reach, clip, si, cid, ratio)
+        keep, st = LA.lattice_gather(index, out, rays, targets, si, cid, ratio)
         si, ts, cid = si[keep], ts[keep], cid[keep]
         T["lattice_s"] = T.get("lattice_s", 0.0) + time.perf_counter() - t
         for k, v in st.items():
             T["lattice_" + k] = v if k == "flat_groups" else T.get("lattice_" + k, 0) + v
     qall, scale = fixed_point(P)
     t = time.perf_counter()
-    ri, dj = PL.grazing_pairs(index, o, d, L, end_tolerance, gz_s, gz_g)
-    PL._add_pairs(out, o, d, L, P, c, n, r, end_tolerance, reach, clip, ri, dj)
+    ri, dj = PL.grazing_pairs(index, rays, gz_s, gz_g)
+    PL._add_pairs(out, rays, targets, ri, dj)
     T["plane_grazing_s"] = T.get("plane_grazing_s", 0.0) + time.perf_counter() - t
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)

@@ -22,7 +22,8 @@ import pytest
 from detp_bake.detp_addon import lattice as LA
 from detp_bake.detp_addon import planes as PL
 from detp_bake.detp_addon.estimate import disc_flux
-from test_planes import assert_same, unit
+from detp_bake.detp_addon.inputs import Rays, Targets
+from test_planes import assert_same, rays_of, unit
 
 
 def flat_walls(rng, k=45):
@@ -95,10 +96,9 @@ def small_flat(monkeypatch):
 def lattice_stats(S, clip):
     lab = PL.plane_groups(S["c"], S["n"], S["r"])
     idx = PL.plane_index(S["c"], S["n"], S["r"], lab, None, True)
-    si, _, cid, _, _ = PL.queries(idx, S["o"], S["d"], S["L"], 1e-4)
+    si, _, cid, _, _ = PL.queries(idx, rays_of(S))
     out = np.zeros((len(S["c"]), 3))
-    keep, st = LA.lattice_gather(idx, out, S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4, None,
-                                 clip, si, cid)
+    keep, st = LA.lattice_gather(idx, out, rays_of(S), Targets(S["c"], S["n"], S["r"], clip=clip), si, cid)
     return st, keep
 
 
@@ -108,7 +108,7 @@ def test_lattice_equals_brute_on_flat_walls(walls, small_flat):
     for clip in (None, S["clip"]):
         ref = S["ref"] if clip is not None else disc_flux(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"],
                                                           backend="brute")
-        got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4, clip=clip)
+        got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"], clip=clip))
         assert_same(got, ref)
         # The lattice did the work: two flat groups, most rows sure, whole bins and rim points both used.
         st, keep = lattice_stats(S, clip)
@@ -140,13 +140,13 @@ def test_reach_on_flat_walls(walls, small_flat):
     P = rng.random((len(o), 3))
     ref = disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", reach=reach, clip=S["clip"])
     assert np.abs(ref - disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", clip=S["clip"])).max() > 1.0
-    got = PL.plane_gather(o, d, L, P, S["c"], S["n"], S["r"], 1e-4, reach, S["clip"])
+    rays, targets = Rays(o, d, L, P, 1e-4), Targets(S["c"], S["n"], S["r"], reach=reach, clip=S["clip"])
+    got = PL.plane_gather(rays, targets)
     assert_same(got, ref)
     lab = PL.plane_groups(S["c"], S["n"], S["r"])
     idx = PL.plane_index(S["c"], S["n"], S["r"], lab, reach, True)
-    si, _, cid, _, _ = PL.queries(idx, o, d, L, 1e-4)
-    keep, st = LA.lattice_gather(idx, np.zeros((M, 3)), o, d, L, P, S["c"], S["n"], S["r"], 1e-4, reach,
-                                 S["clip"], si, cid)
+    si, _, cid, _, _ = PL.queries(idx, rays)
+    keep, st = LA.lattice_gather(idx, np.zeros((M, 3)), rays, targets, si, cid)
     assert st["flat_groups"] == 2 and st["sure_rows"] > 0.5 * len(si) and keep.sum() > 1000
 
 
@@ -155,7 +155,7 @@ def test_whole_bins_past_the_rim_are_caught(walls, small_flat, monkeypatch):
     points outside discs, and the sum is wrong by whole segments' power."""
     S = walls
     monkeypatch.setattr(LA, "EPS", -0.25 * LA.BIN_Y * float(np.median(S["r"])) / 2.0)
-    got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4, clip=S["clip"])
+    got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"], clip=S["clip"]))
     assert np.abs(got - S["ref"]).max() > 0.1
 
 
@@ -165,15 +165,16 @@ def test_rows_that_are_not_sure_are_caught(walls, small_flat, monkeypatch):
     S = walls
     orig = LA._sure_points
 
-    def all_sure(fg, o, d, L, et, s):
-        sure, pu, pv, dl = orig(fg, o, d, L, et, s)
+    def all_sure(fg, rays, s):
+        sure, pu, pv, dl = orig(fg, rays, s)
+        o, d = rays.origins, rays.directions
         on, dn = o[s] @ fg.n, d[s] @ fg.n
         t = (0.5 * (fg.a0 + fg.a1) - on) / np.where(dn < 0, dn, -1.0)
         p = o[s] + t[:, None] * d[s]
         return dn < -LA.FRONT, p @ fg.u, p @ fg.v, np.zeros(len(s))
 
     monkeypatch.setattr(LA, "_sure_points", all_sure)
-    got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4, clip=S["clip"])
+    got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"], clip=S["clip"]))
     assert np.abs(got - S["ref"]).max() > 0.1
 
 
@@ -204,16 +205,16 @@ def capture_lightmap_batch(res=64, photons=30_000):
 def test_real_lightmap_batch_lattice_equals_pair_tests():
     """Real segments and texel discs: the lattice (on by default, the five walls at 64² are flat groups of
     4096 texels) against the plane gather's pair tests, which test_planes.py pins to brute force."""
-    (o, d, L, P, c, n, r, et, reach, clip, labels), _ = capture_lightmap_batch()
+    (rays, targets), _ = capture_lightmap_batch()
+    clip = targets.clip
     assert clip is not None and (np.asarray(clip)[..., 3] < 1e29).any()  # corner texels carry chords
     PL._CACHE.clear()
-    got = PL.plane_gather(o, d, L, P, c, n, r, et, reach, clip, labels)
-    ref = PL.plane_gather(o, d, L, P, c, n, r, et, reach, clip, labels, lattice=False)
+    got = PL.plane_gather(rays, targets)
+    ref = PL.plane_gather(rays, targets, lattice=False)
     assert_same(got, ref)
-    idx = PL.plane_index(c, n, r, labels, reach, True)
-    si, _, cid, _, _ = PL.queries(idx, o, d, L, et)
-    keep, st = LA.lattice_gather(idx, np.zeros((len(c), P.shape[1])), o, d, L, P, c, n, r, et, reach, clip, si,
-                                 cid)
+    idx = PL.plane_index(targets.centers, targets.normals, targets.radii, targets.plane, targets.reach, True)
+    si, _, cid, _, _ = PL.queries(idx, rays)
+    keep, st = LA.lattice_gather(idx, np.zeros((len(targets), rays.channels)), rays, targets, si, cid)
     assert st["flat_groups"] == 5 and st["sure_rows"] > 0.99 * len(si) and st["bin_rows"] > 0
 
 

@@ -20,6 +20,12 @@ import pytest
 
 from detp_bake.detp_addon import planes as PL
 from detp_bake.detp_addon.estimate import EstimatorError, disc_flux
+from detp_bake.detp_addon.inputs import Rays, Targets
+
+
+def rays_of(S, et=1e-4):
+    """The segments of a fixture dict as the estimators' record."""
+    return Rays(S["o"], S["d"], S["L"], S["P"], et)
 
 
 def unit(v):
@@ -99,12 +105,12 @@ def test_groups_of_perturbed_coplanar_discs(coplanar):
 
 def test_plane_gather_equals_brute_on_adversarial_segments(coplanar):
     S = coplanar
-    got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4)
+    got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"]))
     assert (S["ref"][:, 0] > 0).sum() > 0.9 * len(S["r"])
     assert_same(got, S["ref"])
     # The grazing case is in the data: the pairs found only by the grazing search carry power.
     idx = PL.plane_index(S["c"], S["n"], S["r"], PL.plane_groups(S["c"], S["n"], S["r"]))
-    _, _, _, gz_s, gz_g = PL.queries(idx, S["o"], S["d"], S["L"], 1e-4)
+    _, _, _, gz_s, gz_g = PL.queries(idx, rays_of(S))
     assert len(gz_s) > 50
 
 
@@ -113,7 +119,7 @@ def test_without_the_grazing_search_the_sum_is_wrong(coplanar, monkeypatch):
     S = coplanar
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     monkeypatch.setattr(PL, "grazing_pairs", lambda *a, **k: empty)
-    got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4)
+    got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"]))
     assert np.abs(got - S["ref"]).max() > 1e-3
 
 
@@ -141,7 +147,7 @@ def test_reach_and_clip_on_grouped_discs(coplanar):
     ref = disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", reach=reach, clip=clip)
     no_reach = disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", clip=clip)
     assert np.abs(ref - no_reach).max() > 1.0  # the reach matters in this data
-    got = PL.plane_gather(o, d, L, P, S["c"], S["n"], S["r"], 1e-4, reach, clip)
+    got = PL.plane_gather(Rays(o, d, L, P, 1e-4), Targets(S["c"], S["n"], S["r"], reach=reach, clip=clip))
     assert_same(got, ref)
     # And through the estimator's split (labels given, CPU backend).
     lab = PL.plane_groups(S["c"], S["n"], S["r"])
@@ -171,7 +177,7 @@ def test_an_understated_delta_loses_crossings(coplanar, monkeypatch):
 
     monkeypatch.setattr(PL, "_plane_of", no_delta)
     PL._CACHE.clear()
-    got = PL.plane_gather(S["o"], S["d"], S["L"], S["P"], S["c"], S["n"], S["r"], 1e-4)
+    got = PL.plane_gather(rays_of(S), Targets(S["c"], S["n"], S["r"]))
     PL._CACHE.clear()
     assert np.abs(got - S["ref"]).max() > 1e-3
 
@@ -195,7 +201,7 @@ def test_synthetic_scene_every_grouped_disc_against_brute():
     flush = X.flush_discs(c, n, r, scene.triangles, tracer.intersect, opaque=~scene.maybe_transparent)
     assert (g & ~flush).sum() > 200
     ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
-    assert_same(PL.plane_gather(o, d, L, P, c[g], n[g], r[g], 1e-4, labels=lab[g]), ref[g])
+    assert_same(PL.plane_gather(Rays(o, d, L, P, 1e-4), Targets(c[g], n[g], r[g], plane=lab[g])), ref[g])
     assert_same(disc_flux(o, d, L, P, c, n, r, flush=flush, plane=lab), ref)
 
 
@@ -318,7 +324,7 @@ def test_parallel_planes_close_together_sum_as_brute_force_grouped_apart_or_merg
     merged = np.zeros(2 * M, int)
     for labels in (lab, merged):
         PL._CACHE.clear()
-        assert_same(PL.plane_gather(o, d, L, P, c, n, r, 1e-4, labels=labels), ref)
+        assert_same(PL.plane_gather(Rays(o, d, L, P, 1e-4), Targets(c, n, r, plane=labels)), ref)
         assert_same(disc_flux(o, d, L, P, c, n, r, plane=labels), ref)
     # The segments that end between the planes cross the upper plane's discs only (at 2 cm; at 3e-5 the lower
     # plane lies within the predicate's end tolerance, 1e-4 L = 5e-5, of their end, so it counts them too).
@@ -346,7 +352,7 @@ def test_an_index_of_tiny_and_large_discs_is_sized_by_their_extent():
     # in all (the old index); the cap is 256 x 441 + 65,536 = 178,432.
     assert len(idx.cell_discs) <= PL.MAX_ENTRIES * M + (1 << 16)
     o, d, L, P = adversarial_segments(rng, c, n, r, k=300)
-    got = PL.plane_gather(o, d, L, P, c, n, r, 1e-4, labels=lab)
+    got = PL.plane_gather(Rays(o, d, L, P, 1e-4), Targets(c, n, r, plane=lab))
     ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
     assert (ref[:, 0] > 0).sum() > 0.5 * M
     assert_same(got, ref)

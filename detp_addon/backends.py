@@ -17,6 +17,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from . import estimate
+from .clock import Clock
 
 __all__ = ["FluxBackend", "CPUBackend", "GPUBackend", "FallbackBackend", "make_backend", "gpu_disc_flux",
            "gpu_probe"]
@@ -79,7 +80,9 @@ def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, 
 class GPUBackend:
     """The moderngl backend. ``open()`` makes (or finds) the GL context and settles the mode (the one asked
     for in ``options['mode']``, or the one the context allows: compute needs GL 4.3), raising
-    GPUUnavailable with the reason; ``flux`` opens it first if needed."""
+    GPUUnavailable with the reason; ``flux`` opens it first if needed. ``timings``: the per-phase seconds
+    and counters of every ``flux`` call, summed (``options['timings']`` where given, else a new
+    ``clock.Clock``)."""
 
     name = "GPU"
 
@@ -91,6 +94,8 @@ class GPUBackend:
         self.why = ""
         self.context_why = ""  # the route that made the context and why (gpu/opener.py), once opened
         self._context = None
+        timings = self.options.get("timings")
+        self.timings = Clock() if timings is None else timings
 
     def open(self):
         if self._context is not None:
@@ -107,7 +112,7 @@ class GPUBackend:
 
     def flux(self, o, d, L, P, targets):
         self.open()
-        options = dict(self.options, mode=self.mode)
+        options = dict(self.options, mode=self.mode, timings=self.timings)
         return gpu_disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii,
                              end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
                              flush=targets.flush, plane=targets.plane, **options)

@@ -17,7 +17,8 @@ import numpy as np
 
 from . import estimate, quantities
 from .backends import make_backend
-from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, batch_flux
+from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, add_batch, batch_clock, batch_flux
+from .clock import Clock
 from .clipping import centroid_offsets, clip_discs, recentre
 from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
@@ -234,12 +235,12 @@ class LocalBatches:
 
     ``sum(targets, plan, indices=None, squares=False, on_batch=None) -> BatchFlux`` is all the passes use;
     ``on_batch(result)`` is called after each batch (progress). ``stats`` adds up what every sum cost
-    (seconds tracing, seconds estimating, segments traced) for the report.
+    (seconds tracing, seconds estimating, segments traced: a ``clock.Clock``) for the report.
     """
 
     def __init__(self, tracer: PhotonTracer, backend, should_cancel=None):
         self.tracer, self.backend, self.should_cancel = tracer, backend, should_cancel
-        self.stats = {"trace_s": 0.0, "estimate_s": 0.0, "segments": 0}
+        self.stats = batch_clock()
 
     def sum(self, targets: Targets, plan: PhotonPlan, indices=None, *, squares=False, on_batch=None) -> BatchFlux:
         total = FluxSum()
@@ -248,9 +249,7 @@ class LocalBatches:
                 raise Cancelled()
             result = batch_flux(self.tracer, targets, self.backend, plan, i, squares=squares)
             total.add(k, result)
-            self.stats["trace_s"] += result.trace_s
-            self.stats["estimate_s"] += result.estimate_s
-            self.stats["segments"] += result.segments
+            add_batch(self.stats, result)
             if on_batch is not None:
                 on_batch(result)
         return total.total()
@@ -674,19 +673,6 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     return out_v, out_n, info, (err if measured else noise.expected_error)
 
 
-class _Clock:
-    """The stages' wall times, by name, for the report."""
-
-    def __init__(self):
-        self.timings: dict = {}
-
-    def timed(self, name, fn, *args):
-        t = time.perf_counter()
-        out = fn(*args)
-        self.timings[name] = time.perf_counter() - t
-        return out
-
-
 def with_radii(discs: list[DiscSet], radii) -> list[DiscSet]:
     """New DiscSets (the caller's are left alone) carrying the radii the estimate used."""
     out, start = [], 0
@@ -727,8 +713,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         return bake_on_cluster(scene, meshes, settings, progress=progress, should_cancel=should_cancel, log=log)
     log = log or (lambda s: None)
     MEMO.resize(int(settings.cache_mb) << 20)
-    clock = _Clock()
-    timed, timings = clock.timed, clock.timings
+    timings = Clock()  # the stages' wall times, by name, for the report
+    timed = timings.timed
 
     def check():
         if should_cancel is not None and should_cancel():
@@ -743,11 +729,10 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     check()
 
     # The tracer, the flux backend and what runs the batches.
-    t = time.perf_counter()
-    tracer, shadowed = stage_tracer(scene, settings)
-    backend = make_backend(settings, log, warnings)
-    batches = (runner or LocalBatches)(tracer, backend, should_cancel)
-    timings["tracer_setup"] = time.perf_counter() - t
+    with timings.section("tracer_setup"):
+        tracer, shadowed = stage_tracer(scene, settings)
+        backend = make_backend(settings, log, warnings)
+        batches = (runner or LocalBatches)(tracer, backend, should_cancel)
     log(f"backend {backend.name}: {backend.renderer}")
 
     # The photon split over the lights (a pilot of each), then the automatic radius by photon density.
@@ -819,7 +804,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))
-    return BakeReport(with_radii(discs, targets.radii), values, rel_noise, timings, photons.photons,
+    return BakeReport(with_radii(discs, targets.radii), values, rel_noise, dict(timings), photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
                       warnings, written_error, photons.stop, light_weights,
                       noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise)

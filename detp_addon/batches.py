@@ -16,6 +16,7 @@ from functools import cached_property
 import numpy as np
 
 from . import sampling as S
+from .clock import Clock
 from .inputs import Targets
 
 __all__ = ["PhotonPlan", "Targets", "BatchFlux", "batch_flux", "without_direct", "combine", "tree_sum",
@@ -140,6 +141,18 @@ def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, s
     t2 = time.perf_counter()
     return BatchFlux(acc, np.asarray(emitted, np.float64), int(plan.sizes[int(i)]), n_seg,
                      fm if int(i) % 2 == 0 else -fm, fm * fm if squares else None, 1, t1 - t0, t2 - t1)
+
+
+def batch_clock() -> Clock:
+    """A runner's ``stats``: the seconds its batches spent tracing and estimating, and their segments."""
+    return Clock(trace_s=0.0, estimate_s=0.0, segments=0)
+
+
+def add_batch(stats: Clock, result: BatchFlux):
+    """Add what ``result`` cost (``trace_s``, ``estimate_s``, ``segments``) to a runner's ``stats``."""
+    stats.add("trace_s", result.trace_s)
+    stats.add("estimate_s", result.estimate_s)
+    stats.add("segments", result.segments)
 
 
 def combine(a: BatchFlux, b: BatchFlux) -> BatchFlux:

@@ -42,6 +42,8 @@ import uuid
 import numpy as np
 
 from . import cluster_entry
+from .batches import add_batch, batch_clock
+from .clock import Clock
 from .errors import DetpError
 from .memo import MEMO
 
@@ -353,7 +355,7 @@ class ClusterBatches:
         self.cluster, self.client = cluster, cluster.client
         self.tracer, self.backend, self.should_cancel = tracer, backend, should_cancel
         self.log = log or cluster.log
-        self.stats = {"trace_s": 0.0, "estimate_s": 0.0, "segments": 0}
+        self.stats = batch_clock()
         self.settings = _settings_dict(settings, sorted(tracer.direct_lights))
         self.bake_id = uuid.uuid4().hex[:12]
         self.n_sums = 0
@@ -361,7 +363,7 @@ class ClusterBatches:
         self.backends: dict[str, int] = {}
         self.warnings: list[str] = list(cluster.warnings)
         self.bytes_sent = self.bytes_received = self.n_tasks = 0
-        self.timings = {"scatter_s": 0.0, "wait_s": 0.0}
+        self.timings = Clock(scatter_s=0.0, wait_s=0.0)
         self.n_workers = len(cluster.workers)
         self._moved0 = self._worker_bytes()
         self._seen_at = self._alone_since = time.monotonic()  # (when workers were last seen: _check)
@@ -377,12 +379,11 @@ class ClusterBatches:
 
     # -- sending ---------------------------------------------------------------
     def _scatter(self, payload):
-        t = time.perf_counter()
-        f = self.client.scatter([payload], broadcast=True)[0]
-        # Sent once, to the scheduler and on to one worker, which the others copy from (their transfers are in
-        # bytes_between_workers).
-        self.bytes_sent += _nbytes(payload)
-        self.timings["scatter_s"] += time.perf_counter() - t
+        with self.timings.section("scatter_s"):
+            f = self.client.scatter([payload], broadcast=True)[0]
+            # Sent once, to the scheduler and on to one worker, which the others copy from (their transfers
+            # are in bytes_between_workers).
+            self.bytes_sent += _nbytes(payload)
         return f
 
     def _targets_future(self, targets):
@@ -415,9 +416,7 @@ class ClusterBatches:
         for w in warnings:
             if w not in self.warnings:
                 self.warnings.append(w)
-        self.stats["trace_s"] += bf.trace_s
-        self.stats["estimate_s"] += bf.estimate_s
-        self.stats["segments"] += bf.segments
+        add_batch(self.stats, bf)
         return bf
 
     # -- a sum of batches --------------------------------------------------------
@@ -455,7 +454,7 @@ class ClusterBatches:
             return self._collect(self._result(top, held))
         finally:
             held.release_all()
-            self.timings["wait_s"] += time.perf_counter() - t
+            self.timings.add("wait_s", time.perf_counter() - t)
 
     # -- the open-ended budget ---------------------------------------------------
     def runs(self, targets, plan_of, stop, ctx, *, k_max, window=None):
@@ -515,7 +514,7 @@ class ClusterBatches:
             numbers.clear()
             pending.clear()
             ctx_f.release()
-            self.timings["wait_s"] += time.perf_counter() - t
+            self.timings.add("wait_s", time.perf_counter() - t)
 
     # -- waiting -----------------------------------------------------------------
     def _wait_batches(self, batch, held, plan, on_batch):

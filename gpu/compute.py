@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from ..detp_addon.cache_keys import arrays_key
+from ..detp_addon.clock import Clock, add
 from ..detp_addon.inputs import Targets
 from ..detp_addon.memo import MEMO
 from .buffers import StorageBuffers, table_capacity, table_width
@@ -271,7 +272,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     why = limits.why_no_compute()
     if why:
         raise GPUUnavailable(f"compute mode unavailable: {why}")
-    T = timings if timings is not None else {}
+    T = timings if timings is not None else Clock()
     t = time.perf_counter()
     max_res = min(int(max_res), MAX_RES)
     lim = int(limits.max_ssbo_bytes)
@@ -295,7 +296,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     if local_size < 1:
         raise GPUUnavailable("compute mode: the context allows no compute work group")
     q, scale = fixed_point(prep.P)
-    T["grid_build_s"] = T.get("grid_build_s", 0.0) + time.perf_counter() - t
+    add(T, "grid_build_s", time.perf_counter() - t)
     # Rays per chunk: their origin and direction buffers, and their power (as a buffer before, now a table),
     # each within the limits.
     ray_chunk = max(1, min(lim // RAY_BYTES, lim // (4 * C), table_capacity(-(-C // 4), limits.max_texture_size),
@@ -332,13 +333,13 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
             prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
-        T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+        add(T, "upload_s", time.perf_counter() - t)
         for r0 in range(0, N, ray_chunk):
             sel = slice(r0, min(N, r0 + ray_chunk))
             t = time.perf_counter()
             sub = prep if ray_chunk >= N else _RayChunk(prep, sel)
             pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9, sort_pieces)
-            T["pieces_s"] = T.get("pieces_s", 0.0) + time.perf_counter() - t
+            add(T, "pieces_s", time.perf_counter() - t)
             n_pieces += len(pieces)
             t = time.perf_counter()
             z = np.zeros((sub.N, 1), np.float32)
@@ -348,7 +349,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
                         bufs.table(pt.view(np.uint32).reshape(sub.N, KP, 4), 2, mts, "ray powers")]
             prog["power_table"].value = 2
             ctx.finish()
-            T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+            add(T, "upload_s", time.perf_counter() - t)
             t = time.perf_counter()
             P_ = len(pieces)
             for s in range(0, P_, step):
@@ -359,23 +360,23 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
                 n_disp += 1
                 ctx.finish()
                 bufs.release([page])
-            T["walk_s"] = T.get("walk_s", 0.0) + time.perf_counter() - t
+            add(T, "walk_s", time.perf_counter() - t)
             bufs.release(ray_bufs)
         t = time.perf_counter()
         words = np.frombuffer(acc.read(), dtype=np.uint32)
         out = fixed_to_float(words, M, C, scale)
-        T["readback_s"] = T.get("readback_s", 0.0) + time.perf_counter() - t
+        add(T, "readback_s", time.perf_counter() - t)
     except GPUUnavailable:
         raise
     except Exception as e:
         raise GPUUnavailable(f"compute mode failed on {gc.renderer}: {e}") from e
     finally:
         bufs.release_all()
-    T["pieces"] = T.get("pieces", 0) + int(n_pieces)
-    T["dispatches"] = T.get("dispatches", 0) + n_disp
-    T["ray_chunks"] = T.get("ray_chunks", 0) + -(-N // ray_chunk)
+    add(T, "pieces", int(n_pieces))
+    add(T, "dispatches", n_disp)
+    add(T, "ray_chunks", -(-N // ray_chunk))
     T["grid_res"] = [int(x) for x in grid.res]
-    T["cell_entries"] = T.get("cell_entries", 0) + int(len(grid.cell_discs))
+    add(T, "cell_entries", int(len(grid.cell_discs)))
     T["max_buffer_bytes"] = max(T.get("max_buffer_bytes", 0), M * C * 8, min(N, ray_chunk) * RAY_BYTES,
                                 step * PIECE_BYTES)
     T["max_table_rows"] = max(T.get("max_table_rows", 0),
@@ -394,7 +395,7 @@ def run_paged(gc, rays, targets, reach_min_cos, *, limits=None, cells_per_disc=4
         raise GPUUnavailable(f"compute mode unavailable: {why}")
     c, n, r, reach, clip = targets.centers, targets.normals, targets.radii, targets.reach, targets.clip
     M, C = len(c), rays.channels
-    T = timings if timings is not None else {}
+    T = timings if timings is not None else Clock()
     t = time.perf_counter()
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
     plan = getattr(gc, "page_plan", None)
@@ -402,7 +403,7 @@ def run_paged(gc, rays, targets, reach_min_cos, *, limits=None, cells_per_disc=4
         K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
         plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res, K))
     pages = plan[1]
-    T["plan_s"] = T.get("plan_s", 0.0) + time.perf_counter() - t
+    add(T, "plan_s", time.perf_counter() - t)
     T["disc_pages"] = len(pages)
     out = np.zeros((M, C))
     for k, (idx, h) in enumerate(pages):

@@ -113,15 +113,16 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     # in the process (a second copy of the package, Blender's own) must not receive these calls.
     with gc.ctx:
         if mode == "compute":
-            return _compute(gc, rays, targets, limits, reach_min_cos, lattice, gather_discs, options)
+            return _compute(gc, rays, targets, limits, options, lattice=lattice, gather_discs=gather_discs)
         # The fragment mode walks every disc, flush or not.
         from . import fragment
         return fragment.run(gc, Prepared(rays, targets, reach_min_cos), limits=limits, **options)
 
 
-def _compute(gc, rays, targets, limits, reach_min_cos, lattice, gather_discs, options):
+def _compute(gc, rays, targets, limits, options, *, lattice, gather_discs):
     """The compute mode: plane groups by the plane gather, other flush discs by the end-point gather, the
     rest by the walk (detp_addon/planes.py, crossings.py)."""
+    reach_min_cos = REACH_MIN_COS
     why = limits.why_no_compute()  # the walk, the end-point gather and the plane gather alike
     if why:
         raise GPUUnavailable(f"compute mode unavailable: {why}")

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..detp_addon import crossings as X
+from ..detp_addon.clock import Clock, add
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
 from ..detp_addon.inputs import Rays, Targets
@@ -215,9 +216,9 @@ def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
             e = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
             listing = cell_discs[np.repeat(cell_start[cells], per) + e].astype(np.uint32)
             lstart = np.cumsum(work[:, 3].astype(np.int64)) - work[:, 3]
-            T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - tp
+            add(T, "gather_prep_s", time.perf_counter() - tp)
             rows = [bufs.table(rt, 0, mts, "gather rows")]
-            T["gather_row_chunks"] = T.get("gather_row_chunks", 0) + 1
+            add(T, "gather_row_chunks", 1)
             prog["row_table"].value = 0
             for w0 in range(0, len(work), work_chunk):
                 w1 = min(w0 + work_chunk, len(work))
@@ -232,7 +233,7 @@ def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
                 tr = time.perf_counter()
                 prog.run(group_x=(nw + local_size - 1) // local_size)
                 ctx.finish()
-                T["gather_run_s"] = T.get("gather_run_s", 0.0) + time.perf_counter() - tr
+                add(T, "gather_run_s", time.perf_counter() - tr)
                 release(wb)
             release(rows)
         words = np.frombuffer(acc.read(), dtype=np.uint32)
@@ -248,7 +249,7 @@ def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
 def _setup(targets, rays, timings, limits, local_size):
     """(M, C, zero flux, timings dict, storage budget, work-group size) of a gather call."""
     M, C = len(targets), rays.channels
-    return (M, C, np.zeros((M, C)), timings if timings is not None else {},
+    return (M, C, np.zeros((M, C)), timings if timings is not None else Clock(),
             int(BUDGET * int(limits.max_ssbo_bytes)), int(max(1, min(int(local_size), limits.max_local_size))))
 
 
@@ -265,10 +266,10 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
     pad = X.segments_pad(rays, targets)
     b0 = X.BUILDS
     pages = _pages(targets, pad, budget, C)
-    T["gather_grid_builds"] = T.get("gather_grid_builds", 0) + X.BUILDS - b0
+    add(T, "gather_grid_builds", X.BUILDS - b0)
     q64 = o + L[:, None] * d
     qall, scale = fixed_point(P)
-    T["gather_grid_s"] = T.get("gather_grid_s", 0.0) + time.perf_counter() - t0
+    add(T, "gather_grid_s", time.perf_counter() - t0)
     ps = _Pass(gc=gc, prog=_program(gc, C, local_size, gather_discs, limits), T=T, limits=limits,
                local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
                d=d, qpow=qall, scale=scale)
@@ -287,15 +288,15 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
         chord_of, chords = _chord_rows(targets.clip, idx)
         page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, grid.cell_start, grid.cell_count,
                      grid.cell_discs)
-        T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
+        add(T, "gather_prep_s", time.perf_counter() - t)
         if len(seg) == 0:
             continue
         t = time.perf_counter()
         # Rows measured from the end point: t' in (-L, L end_tolerance].
         out[idx] = _dispatch(ps, page, _Rows(cid, seg, q64[seg] - shift, -L[seg], L[seg] * end_tolerance))
-        T["gather_gpu_s"] = T.get("gather_gpu_s", 0.0) + time.perf_counter() - t
+        add(T, "gather_gpu_s", time.perf_counter() - t)
     T["gather_pages"] = len(pages)
-    T["gather_pairs"] = T.get("gather_pairs", 0) + tested
+    add(T, "gather_pairs", tested)
     return out
 
 
@@ -356,22 +357,25 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
     t0 = time.perf_counter()
     b0 = PL.BUILDS
     index = PL.plane_index(c, n, r, labels, reach, LA.MIN_FLAT_GL if lattice is not False else False)
-    T["plane_index_builds"] = T.get("plane_index_builds", 0) + PL.BUILDS - b0
+    add(T, "plane_index_builds", PL.BUILDS - b0)
     si, ts, cid, gz_s, gz_g = PL.queries(index, rays)
-    T["plane_queries_s"] = T.get("plane_queries_s", 0.0) + time.perf_counter() - t0
+    add(T, "plane_queries_s", time.perf_counter() - t0)
     if lattice:
         t = time.perf_counter()
         ratio = LA.min_ratio_for(gc.renderer) if lattice is True else float(lattice)
         keep, st = LA.lattice_gather(index, out, rays, targets, si, cid, ratio)
         si, ts, cid = si[keep], ts[keep], cid[keep]
-        T["lattice_s"] = T.get("lattice_s", 0.0) + time.perf_counter() - t
+        add(T, "lattice_s", time.perf_counter() - t)
         for k, v in st.items():
-            T["lattice_" + k] = v if k == "flat_groups" else T.get("lattice_" + k, 0) + v
+            if k == "flat_groups":
+                T["lattice_" + k] = v
+            else:
+                add(T, "lattice_" + k, v)
     qall, scale = fixed_point(P)
     t = time.perf_counter()
     ri, dj = PL.grazing_pairs(index, rays, gz_s, gz_g)
     PL._add_pairs(out, rays, targets, ri, dj)
-    T["plane_grazing_s"] = T.get("plane_grazing_s", 0.0) + time.perf_counter() - t
+    add(T, "plane_grazing_s", time.perf_counter() - t)
     K = 0 if clip is None else (1 if np.ndim(clip) == 2 else np.shape(clip)[1])
     pages = plane_pages(labels, [len(m) for m in index.members], C, K, budget)
     placed = np.zeros(M, bool)
@@ -388,7 +392,7 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
         local[idx] = np.arange(len(idx))
         sel = np.isin(group_of_cell[cid], groups) if len(pages) > 1 else np.ones(len(cid), bool)
         if not sel.any():  # every row of these groups summed by the lattice (or none): no pass
-            T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
+            add(T, "gather_prep_s", time.perf_counter() - t)
             continue
         rs, rt, rc_ = si[sel], ts[sel], cid[sel]
         order = np.argsort(rc_, kind="stable")
@@ -401,16 +405,16 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
         page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, index.cell_start, index.cell_count,
                      local[index.cell_discs])
         ref = _points_on(o, d, rs, rt, shift)
-        T["gather_prep_s"] = T.get("gather_prep_s", 0.0) + time.perf_counter() - t
+        add(T, "gather_prep_s", time.perf_counter() - t)
         if len(rs) == 0:
             continue
         t = time.perf_counter()
         # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t].
         out[idx] += _dispatch(ps, page, _Rows(rc_, rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt))
-        T["plane_gpu_s"] = T.get("plane_gpu_s", 0.0) + time.perf_counter() - t
+        add(T, "plane_gpu_s", time.perf_counter() - t)
     if not placed.all():
         raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "
                              "(split the groups: gpu.gather.plane_pages)")
     T["plane_pages"] = len(pages)
-    T["plane_pairs"] = T.get("plane_pairs", 0) + tested + len(ri)
+    add(T, "plane_pairs", tested + len(ri))
     return out

@@ -24,7 +24,7 @@ The pieces, each with its inputs and outputs in its module's docstring:
 
 - ``plan.Plan``: every size and shader variant of a run, from the limits, the
   data and the tuning parameters (``GPUUnavailable`` where they do not fit);
-  ``plan.Clock``: per-phase seconds and counters;
+  ``plan.PhaseClock``: per-phase seconds and counters;
 - ``programs``: the programs of a plan, and uniform setting that raises
   ``UniformError`` on a name the program's source does not declare;
 - ``textures.TexturePool`` (textures and framebuffers, reused),
@@ -46,13 +46,14 @@ import time
 
 import numpy as np
 
+from ...detp_addon.clock import Clock
 from ..context import GPUUnavailable
 from ..prep import Prepared
 from . import programs
 from .compact import Compactor
 from .leaf import LeafKernel
 from .octree import ChildTest, Traversal
-from .plan import Clock, Plan, capacity, chord_count, subset
+from .plan import PhaseClock, Plan, capacity, chord_count, subset
 from .programs import UniformError
 from .textures import SceneTextures, TexturePool
 
@@ -74,7 +75,7 @@ def run_page(gc, prep: Prepared, plan: Plan, stats: dict, profile=False):
         stats.setdefault(k, 0)
     progs = programs.build(gc, plan)
     pool = TexturePool(gc.ctx, gc.moderngl)
-    clock = Clock(gc.ctx, stats, profile)
+    clock = PhaseClock(gc.ctx, stats, profile)
     t0 = time.perf_counter()
     try:
         data = SceneTextures(pool, prep, plan)
@@ -116,7 +117,7 @@ def run(gc, prep: Prepared, *, limits=None, data_width=2048, list_width=1024, ra
         # The counting pyramid holds counts in float32 (exact below 2^24).
         raise GPUUnavailable(f"fragment mode handles fewer than 2^24 rays and discs (got {N} rays, {M} discs); "
                              "use mode='compute'")
-    stats = timings if timings is not None else {}
+    stats = timings if timings is not None else Clock()
     limits = limits or gc.limits
     cap = capacity(limits, data_width, list_width)
     K = chord_count(prep.clip)

@@ -4,8 +4,8 @@
 ``Plan.make(limits, prep, **tuning)`` takes the context's limits, the prepared
 rays and discs and the tuning parameters of ``run`` and gives every width,
 count and shader variant the other pieces use; a request the context cannot
-hold raises ``GPUUnavailable`` with the reason. ``Clock`` adds per-phase
-seconds and counters to the caller's ``timings`` dict.
+hold raises ``GPUUnavailable`` with the reason. ``PhaseClock`` adds per-phase
+seconds and counters to the caller's ``timings`` sink (``detp_addon/clock.py``).
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...detp_addon.clock import add
 from ..context import GPUUnavailable
 
 
@@ -161,8 +162,9 @@ class Plan:
             glsl_version=limits.glsl_version)
 
 
-class Clock:
-    """Per-phase seconds and counters into ``stats``; with ``profile`` each phase ends with ``ctx.finish()``."""
+class PhaseClock:
+    """Per-phase seconds and counters into ``stats`` (a ``detp_addon.clock.Clock`` or a dict, through its
+    ``add``); with ``profile`` each phase ends with ``ctx.finish()``."""
 
     def __init__(self, ctx, stats, profile):
         self.ctx, self.stats, self.profile = ctx, stats, bool(profile)
@@ -170,7 +172,7 @@ class Clock:
     def timed(self, phase, t0):
         if self.profile:
             self.ctx.finish()
-        self.stats[phase] = self.stats.get(phase, 0.0) + time.perf_counter() - t0
+        add(self.stats, phase, time.perf_counter() - t0)
 
     def add(self, key, n=1):
-        self.stats[key] = self.stats.get(key, 0) + n
+        add(self.stats, key, n)

@@ -158,10 +158,13 @@ def _max_cells(limits):
                           table_capacity(TABLE_TEXELS, limits.max_texture_size))))
 
 
-def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
-    """Disc pages [(indices, cell side)] whose grids each fit the limits: all discs in one page where they
-    fit, else halves split at the median centre along the longest axis, recursively (so a page covers a
-    compact part of the scene and most rays miss its box)."""
+def plan_pages(targets, C, limits, cells_per_disc=4.0, max_res=256):
+    """Pages [(indices, cell side)] of the discs ``targets`` (``inputs.Targets``) whose grids each fit the
+    limits, with C power channels and the discs' clip chords: all discs in one page where they fit, else
+    halves split at the median centre along the longest axis, recursively (so a page covers a compact part
+    of the scene and most rays miss its box)."""
+    c, n, r, clip = targets.centers, targets.normals, targets.radii, targets.clip
+    K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
     max_res = min(int(max_res), MAX_RES)
     pages, stack = [], [np.arange(len(c))]
     while stack:
@@ -400,8 +403,7 @@ def run_paged(gc, rays, targets, reach_min_cos, *, limits=None, cells_per_disc=4
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
     plan = getattr(gc, "page_plan", None)
     if plan is None or plan[0] != key:
-        K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
-        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res, K))
+        plan = gc.page_plan = (key, plan_pages(targets, C, limits, cells_per_disc, max_res))
     pages = plan[1]
     add(T, "plan_s", time.perf_counter() - t)
     T["disc_pages"] = len(pages)

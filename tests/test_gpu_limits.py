@@ -18,6 +18,7 @@ import pytest
 from detp_bake.detp_addon.backends import gpu_disc_flux
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.scene import PointLight, Scene
+from detp_bake.detp_addon.inputs import Targets
 from detp_bake.detp_addon import texels as tx
 from detp_bake.gpu import compute, limits as gl_limits
 from detp_bake.gpu import context as gpu_context
@@ -202,10 +203,10 @@ def test_lightmap_bake_past_the_ssbo_limit_finishes_on_the_gpu_and_agrees_with_t
     assert np.all(rel <= 0.5 * noise) and np.quantile(rel, 0.99) < 1e-5
     assert np.median(noise) > 0.02  # the bound is not vacuous: a photon's share is below the noise, not 0
     # The same bake at the real limit runs in one page; the small limit really paged.
-    discs = np.concatenate([m.centers for m in meshes]), np.concatenate([m.normals for m in meshes])
-    r = np.concatenate([m.radii for m in meshes])
-    pages = compute.plan_pages(discs[0], discs[1], r, 4, gc.limits.lowered({"max_ssbo_bytes": 256 << 10}))
-    assert len(pages) > 1 and len(compute.plan_pages(discs[0], discs[1], r, 4, gc.limits)) == 1
+    discs = Targets(np.concatenate([m.centers for m in meshes]), np.concatenate([m.normals for m in meshes]),
+                    np.concatenate([m.radii for m in meshes]))
+    pages = compute.plan_pages(discs, 4, gc.limits.lowered({"max_ssbo_bytes": 256 << 10}))
+    assert len(pages) > 1 and len(compute.plan_pages(discs, 4, gc.limits)) == 1
 
 
 def test_a_bake_past_what_can_be_split_finishes_on_the_cpu_with_a_warning(gc):

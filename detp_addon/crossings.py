@@ -81,9 +81,10 @@ def gather_pad(c, n, r, L_max, end_tolerance):
 
 
 def segments_pad(rays, targets):
-    """``gather_pad`` for these segments (``inputs.Rays``) at these discs (``inputs.Targets``): only those that end within the slack of the discs' box can meet a
-    flush disc at their end, so the longest of those sets it (not an escaping photon's long last segment,
-    which would grow every disc's box, and change from batch to batch)."""
+    """``gather_pad`` for these segments (``inputs.Rays``) at these discs (``inputs.Targets``): only those
+    that end within the slack of the discs' box can meet a flush disc at their end, so the longest of those
+    sets it (not an escaping photon's long last segment, which would grow every disc's box, and change from
+    batch to batch)."""
     o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
     c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     if len(L) == 0:

@@ -169,8 +169,8 @@ def is_flat(m, n, reach=None, min_size=None):
 
 
 def flat_groups(index, targets):
-    """The plane index's flat groups (of the discs ``targets``, the index's) (``FlatGroup``; at least the index's ``flat_min`` members, the groups it
-    gave coarse cells), built once per index and chords (cached on it)."""
+    """The flat groups of the plane index of the discs ``targets`` (``FlatGroup``; at least the index's
+    ``flat_min`` members, the groups it gave coarse cells), built once per index and chords (cached on it)."""
     c, n, r, reach, clip = targets.arrays()
     key = "-" if clip is None else arrays_key(clip)
     cache = getattr(index, "_flat", None)
@@ -320,8 +320,9 @@ def _group_flux(fg, rays, targets, seg, pu, pv, dl, stats):
 
 
 def lattice_gather(index, out, rays, targets, si, cid, min_ratio=MIN_RATIO_CPU):
-    """Add the sure rows' power of ``rays`` at the flat groups of ``targets`` (the index's discs) to out (M, C); returns the mask of the rows (si, cid:
-    ``planes.queries``' steep rows) left to the pair tests, and a dict of counts. A group whose batch is too
+    """Add the sure rows' power of ``rays`` at the flat groups of ``targets`` (the index's discs) to out
+    (M, C); returns the mask of the rows (si, cid: ``planes.queries``' steep rows) left to the pair tests,
+    and a dict of counts. A group whose batch is too
     sparse for the lattice to pay (expected pairs under ``min_ratio`` x its bin rows) keeps its rows."""
     stats = {"flat_groups": 0, "sparse_groups": 0, "sure_rows": 0, "bin_rows": 0, "rim_pairs": 0,
              "predicate_pairs": 0, "rows_s": 0.0, "rim_s": 0.0}

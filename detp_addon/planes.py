@@ -289,8 +289,8 @@ def _dot3(v, X):
 
 
 def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
-    """The steep crossings' queries of ``rays`` (``inputs.Rays``): (segment, t of the plane crossing, global cell id) arrays, and the
-    grazing (segment, group) pairs (see the module doc).
+    """The steep crossings' queries of ``rays`` (``inputs.Rays``): (segment, t of the plane crossing, global
+    cell id) arrays, and the grazing (segment, group) pairs (see the module doc).
 
     Every (segment, group) pair first goes through a float32 screen, widened by a bound on its rounding
     (F32_SCREEN of the sizes), so that every pair the float64 tests below keep passes it; only the pairs
@@ -436,9 +436,10 @@ def _add_pairs(out, rays, targets, ri, dj):
 
 def plane_gather(rays, targets, *, chunk=1 << 22, lattice=True):
     """(M, C) flux of ``rays`` (``inputs.Rays``) at discs ``targets`` (``inputs.Targets``) that all belong
-    to plane groups (``targets.plane`` >= 0, from ``plane_groups`` of these discs if None): the predicate tested on the plane gather's candidates only, the sure rows of
-    the flat groups summed by the lattice gather (``lattice.py``; ``lattice=False``: pair tests for all).
-    Equal to brute force (see the module doc)."""
+    to plane groups (``targets.plane`` >= 0, from ``plane_groups`` of these discs if None): the predicate
+    tested on the plane gather's candidates only, the sure rows of the flat groups summed by the lattice
+    gather (``lattice.py``; ``lattice=False``: pair tests for all). Equal to brute force (see the module
+    doc)."""
     c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     M, C = len(c), rays.channels
     out = np.zeros((M, C))

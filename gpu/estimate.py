@@ -137,9 +137,8 @@ def _compute(gc, rays, targets, limits, options, *, lattice, gather_discs):
     if gather_discs is not None:
         common["gather_discs"] = int(gather_discs)
     if plane is not None:
-        clip = targets.clip
-        targets = targets.having(plane=gather.fit_groups(plane, rays.channels, None if clip is None else np.shape(clip),
-                                                         limits))
+        shape = None if targets.clip is None else np.shape(targets.clip)
+        targets = targets.having(plane=gather.fit_groups(plane, rays.channels, shape, limits))
     return by_kind(targets, rays.channels,
                    lambda part: gather.run_planes(gc, rays, part, lattice=lattice, **common),
                    lambda part: gather.run(gc, rays, part, **common),

@@ -28,7 +28,7 @@ STAMP313 := $(VENV313)/.installed
 TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py tests/test_gpu_estimate.py \
   tests/test_bake_blender.py tests/test_ui.py tests/test_lightmap.py tests/test_endings.py tests/test_extension.py \
   tests/test_batches.py tests/test_errors.py tests/test_crossings.py tests/test_distributed.py \
-  tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py \
+  tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py tests/test_clock.py \
   tests/test_input_validation.py
 
 $(STAMP): requirements.txt pyproject.toml

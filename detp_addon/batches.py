@@ -16,6 +16,8 @@ from functools import cached_property
 import numpy as np
 
 from . import sampling as S
+from .clock import Clock
+from .inputs import Targets
 
 __all__ = ["PhotonPlan", "Targets", "BatchFlux", "batch_flux", "without_direct", "combine", "tree_sum",
            "FluxSum"]
@@ -88,27 +90,6 @@ class PhotonPlan:
         return i
 
 
-@dataclass(frozen=True, eq=False)
-class Targets:
-    """Every disc of a bake, concatenated: what a batch's estimate reads."""
-
-    centers: np.ndarray  # (M, 3)
-    normals: np.ndarray  # (M, 3) unit
-    radii: np.ndarray  # (M,)
-    reach: np.ndarray | None = None  # (M,) concave carry-on distance (estimate.py), or None
-    clip: np.ndarray | None = None  # (M, 4) or (M, K, 4) clip chords (clipping.py), or None
-    flush: np.ndarray | None = None  # (M,) bool: discs whose crossings the end-point gather finds (crossings.py)
-    plane: np.ndarray | None = None  # (M,) int: plane group (planes.py), -1 none; their crossings by the plane gather
-
-    def __len__(self):
-        return len(self.radii)
-
-    @property
-    def area(self) -> np.ndarray:
-        """(M,) the discs' area before clipping, pi r^2."""
-        return np.pi * self.radii * self.radii
-
-
 @dataclass
 class BatchFlux:
     """What one batch (or a sum of batches) adds to the bake.
@@ -160,6 +141,18 @@ def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, s
     t2 = time.perf_counter()
     return BatchFlux(acc, np.asarray(emitted, np.float64), int(plan.sizes[int(i)]), n_seg,
                      fm if int(i) % 2 == 0 else -fm, fm * fm if squares else None, 1, t1 - t0, t2 - t1)
+
+
+def batch_clock() -> Clock:
+    """A runner's ``stats``: the seconds its batches spent tracing and estimating, and their segments."""
+    return Clock(trace_s=0.0, estimate_s=0.0, segments=0)
+
+
+def add_batch(stats: Clock, result: BatchFlux):
+    """Add what ``result`` cost (``trace_s``, ``estimate_s``, ``segments``) to a runner's ``stats``."""
+    stats.add("trace_s", result.trace_s)
+    stats.add("estimate_s", result.estimate_s)
+    stats.add("segments", result.segments)
 
 
 def combine(a: BatchFlux, b: BatchFlux) -> BatchFlux:

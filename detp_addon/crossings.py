@@ -80,10 +80,13 @@ def gather_pad(c, n, r, L_max, end_tolerance):
     return plane_tolerance(c, n, r) / GATHER_MIN_COS + float(end_tolerance) * float(L_max)
 
 
-def segments_pad(o, d, L, c, n, r, end_tolerance, reach=None):
-    """``gather_pad`` for these segments: only those that end within the slack of the discs' box can meet a
-    flush disc at their end, so the longest of those sets it (not an escaping photon's long last segment,
-    which would grow every disc's box, and change from batch to batch)."""
+def segments_pad(rays, targets):
+    """``gather_pad`` for these segments (``inputs.Rays``) at these discs (``inputs.Targets``): only those
+    that end within the slack of the discs' box can meet a flush disc at their end, so the longest of those
+    sets it (not an escaping photon's long last segment, which would grow every disc's box, and change from
+    batch to batch)."""
+    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
     if len(L) == 0:
         return gather_pad(c, n, r, 0.0, end_tolerance)
     pad0 = gather_pad(c, n, r, L.max(), end_tolerance)
@@ -372,13 +375,14 @@ def end_cells(grid, q):
     return np.where(inside, cid, -1)
 
 
-def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
-    """(M, C) flux: the discs of plane groups (``plane`` >= 0, planes.py) from ``planar``, the other flush
-    discs from ``gather``, the rest from ``walk``. ``gather`` and ``walk`` are called as
-    ``fn(c, n, r, reach, clip)``, ``planar`` with the discs' labels added, each with the per-disc arrays of
-    its discs only (reach, clip None where absent), and only where it has discs. ``plane`` or ``flush`` may
-    be None (none). The one split of every backend (estimate.py's CPU, gpu/estimate.py's compute mode)."""
-    M = len(c)
+def by_kind(targets, C, planar, gather, walk):
+    """(M, C) flux: the discs of plane groups (``targets.plane`` >= 0, planes.py) from ``planar``, the other
+    flush discs from ``gather``, the rest from ``walk``. Each is called as ``fn(part)``, ``part`` the
+    ``Targets`` of its discs only (``targets`` itself where it has them all), and only where it has discs.
+    ``plane`` or ``flush`` may be None (none). The one split of every backend (estimate.py's CPU,
+    gpu/estimate.py's compute mode)."""
+    M = len(targets)
+    plane, flush = targets.plane, targets.flush
     grouped = np.zeros(M, bool) if plane is None else np.asarray(plane) >= 0
     fl = np.zeros(M, bool) if flush is None else np.asarray(flush, bool)
     out = np.zeros((M, C))
@@ -388,24 +392,26 @@ def by_kind(plane, flush, c, n, r, reach, clip, C, planar, gather, walk):
         if len(idx) == 0:
             continue
         if len(idx) == M:  # every disc of one kind (a lightmap of flat walls, say): no copies of 1 M rows
-            args, sel = (c, n, r, reach, clip), slice(None)
+            out[:] = fn(targets)
         else:
-            args = tuple(None if a is None else np.take(a, idx, axis=0) for a in (c, n, r, reach, clip))
-            sel = idx
-        out[sel] = fn(*args, np.asarray(plane)[sel]) if fn is planar else fn(*args)
+            out[idx] = fn(targets.take(idx))
     return out
 
 
-def end_gather(o, d, L, P, c, n, r, end_tolerance, reach=None, clip=None, *, chunk=1 << 22, pad=None):
-    """(M, C) flux of flush discs (c, n, r, reach, clip): the predicate (``estimate.crossing_mask``) tested
-    only for the segments that end in a cell the disc's grown box touches. Equal to brute force for flush
-    discs (see the module doc)."""
+def end_gather(rays, targets, *, chunk=1 << 22, pad=None):
+    """(M, C) flux of ``rays`` (``inputs.Rays``) at flush discs ``targets`` (``inputs.Targets``: centres,
+    normals, radii, reach, clip): the predicate (``estimate.crossing_mask``) tested only for the segments
+    that end in a cell the disc's grown box touches. Equal to brute force for flush discs (see the module
+    doc)."""
+    o, d, L, P = rays.arrays()
+    end_tolerance = rays.end_tolerance
+    c, n, r, reach, clip = targets.arrays()
     M, C = len(c), P.shape[1]
     out = np.zeros((M, C))
     if M == 0 or len(o) == 0:
         return out
     if pad is None:
-        pad = segments_pad(o, d, L, c, n, r, end_tolerance, reach)
+        pad = segments_pad(rays, targets)
     grid = _gather_grid(c, n, r, pad, reach)
     q = o + L[:, None] * d
     cid = end_cells(grid, q)

@@ -14,6 +14,8 @@ import time
 import numpy as np
 
 from ..detp_addon.cache_keys import arrays_key
+from ..detp_addon.clock import Clock, add
+from ..detp_addon.inputs import Targets
 from ..detp_addon.memo import MEMO
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
@@ -156,10 +158,13 @@ def _max_cells(limits):
                           table_capacity(TABLE_TEXELS, limits.max_texture_size))))
 
 
-def plan_pages(c, n, r, C, limits, cells_per_disc=4.0, max_res=256, K=1):
-    """Disc pages [(indices, cell side)] whose grids each fit the limits: all discs in one page where they
-    fit, else halves split at the median centre along the longest axis, recursively (so a page covers a
-    compact part of the scene and most rays miss its box)."""
+def plan_pages(targets, C, limits, cells_per_disc=4.0, max_res=256):
+    """Pages [(indices, cell side)] of the discs ``targets`` (``inputs.Targets``) whose grids each fit the
+    limits, with C power channels and the discs' clip chords: all discs in one page where they fit, else
+    halves split at the median centre along the longest axis, recursively (so a page covers a compact part
+    of the scene and most rays miss its box)."""
+    c, n, r, clip = targets.centers, targets.normals, targets.radii, targets.clip
+    K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
     max_res = min(int(max_res), MAX_RES)
     pages, stack = [], [np.arange(len(c))]
     while stack:
@@ -270,7 +275,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     why = limits.why_no_compute()
     if why:
         raise GPUUnavailable(f"compute mode unavailable: {why}")
-    T = timings if timings is not None else {}
+    T = timings if timings is not None else Clock()
     t = time.perf_counter()
     max_res = min(int(max_res), MAX_RES)
     lim = int(limits.max_ssbo_bytes)
@@ -294,7 +299,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     if local_size < 1:
         raise GPUUnavailable("compute mode: the context allows no compute work group")
     q, scale = fixed_point(prep.P)
-    T["grid_build_s"] = T.get("grid_build_s", 0.0) + time.perf_counter() - t
+    add(T, "grid_build_s", time.perf_counter() - t)
     # Rays per chunk: their origin and direction buffers, and their power (as a buffer before, now a table),
     # each within the limits.
     ray_chunk = max(1, min(lim // RAY_BYTES, lim // (4 * C), table_capacity(-(-C // 4), limits.max_texture_size),
@@ -331,13 +336,13 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
             prog["reach_min_cos"].value = float(prep.reach_min_cos)
         prog["inv_h"].value = float(1.0 / grid.h)
         prog["res"].value = tuple(int(x) for x in grid.res)
-        T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+        add(T, "upload_s", time.perf_counter() - t)
         for r0 in range(0, N, ray_chunk):
             sel = slice(r0, min(N, r0 + ray_chunk))
             t = time.perf_counter()
             sub = prep if ray_chunk >= N else _RayChunk(prep, sel)
             pieces = _pieces(sub, grid, piece_cells if piece_cells else 1e9, sort_pieces)
-            T["pieces_s"] = T.get("pieces_s", 0.0) + time.perf_counter() - t
+            add(T, "pieces_s", time.perf_counter() - t)
             n_pieces += len(pieces)
             t = time.perf_counter()
             z = np.zeros((sub.N, 1), np.float32)
@@ -347,7 +352,7 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
                         bufs.table(pt.view(np.uint32).reshape(sub.N, KP, 4), 2, mts, "ray powers")]
             prog["power_table"].value = 2
             ctx.finish()
-            T["upload_s"] = T.get("upload_s", 0.0) + time.perf_counter() - t
+            add(T, "upload_s", time.perf_counter() - t)
             t = time.perf_counter()
             P_ = len(pieces)
             for s in range(0, P_, step):
@@ -358,23 +363,23 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
                 n_disp += 1
                 ctx.finish()
                 bufs.release([page])
-            T["walk_s"] = T.get("walk_s", 0.0) + time.perf_counter() - t
+            add(T, "walk_s", time.perf_counter() - t)
             bufs.release(ray_bufs)
         t = time.perf_counter()
         words = np.frombuffer(acc.read(), dtype=np.uint32)
         out = fixed_to_float(words, M, C, scale)
-        T["readback_s"] = T.get("readback_s", 0.0) + time.perf_counter() - t
+        add(T, "readback_s", time.perf_counter() - t)
     except GPUUnavailable:
         raise
     except Exception as e:
         raise GPUUnavailable(f"compute mode failed on {gc.renderer}: {e}") from e
     finally:
         bufs.release_all()
-    T["pieces"] = T.get("pieces", 0) + int(n_pieces)
-    T["dispatches"] = T.get("dispatches", 0) + n_disp
-    T["ray_chunks"] = T.get("ray_chunks", 0) + -(-N // ray_chunk)
+    add(T, "pieces", int(n_pieces))
+    add(T, "dispatches", n_disp)
+    add(T, "ray_chunks", -(-N // ray_chunk))
     T["grid_res"] = [int(x) for x in grid.res]
-    T["cell_entries"] = T.get("cell_entries", 0) + int(len(grid.cell_discs))
+    add(T, "cell_entries", int(len(grid.cell_discs)))
     T["max_buffer_bytes"] = max(T.get("max_buffer_bytes", 0), M * C * 8, min(N, ray_chunk) * RAY_BYTES,
                                 step * PIECE_BYTES)
     T["max_table_rows"] = max(T.get("max_table_rows", 0),
@@ -382,31 +387,30 @@ def run(gc, prep: Prepared, *, limits=None, cell_size=None, cache_key=None, cell
     return out
 
 
-def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos, *, limits=None,
-              cells_per_disc=4.0, max_res=256, timings=None, **options):
-    """Compute-mode flux of all discs, page by page (``plan_pages``); the pages' plan is cached like the
-    grids (a bake calls this once per photon batch with the same discs)."""
+def run_paged(gc, rays, targets, reach_min_cos, *, limits=None, cells_per_disc=4.0, max_res=256, timings=None,
+              **options):
+    """Compute-mode flux of ``rays`` (``inputs.Rays``) at all discs of ``targets`` (``inputs.Targets``: its
+    discs, reach and clip), page by page (``plan_pages``); the pages' plan is cached like the grids (a bake
+    calls this once per photon batch with the same discs)."""
     limits = limits or gc.limits
     why = limits.why_no_compute()
     if why:
         raise GPUUnavailable(f"compute mode unavailable: {why}")
-    M, C = len(c), P.shape[1]
-    T = timings if timings is not None else {}
+    c, n, r, reach, clip = targets.centers, targets.normals, targets.radii, targets.reach, targets.clip
+    M, C = len(c), rays.channels
+    T = timings if timings is not None else Clock()
     t = time.perf_counter()
     key = _disc_key(c, n, r, reach, clip, float(cells_per_disc), int(max_res), C, limits)
     plan = getattr(gc, "page_plan", None)
     if plan is None or plan[0] != key:
-        K = 1 if clip is None or np.ndim(clip) == 2 else int(np.shape(clip)[1])
-        plan = gc.page_plan = (key, plan_pages(c, n, r, C, limits, cells_per_disc, max_res, K))
+        plan = gc.page_plan = (key, plan_pages(targets, C, limits, cells_per_disc, max_res))
     pages = plan[1]
-    T["plan_s"] = T.get("plan_s", 0.0) + time.perf_counter() - t
+    add(T, "plan_s", time.perf_counter() - t)
     T["disc_pages"] = len(pages)
     out = np.zeros((M, C))
     for k, (idx, h) in enumerate(pages):
         whole = len(pages) == 1
-        prep = Prepared(o, d, L, P, c if whole else c[idx], n if whole else n[idx], r if whole else r[idx],
-                        end_tolerance, None if reach is None else (reach if whole else reach[idx]),
-                        None if clip is None else (clip if whole else clip[idx]), reach_min_cos)
+        prep = Prepared(rays, targets if whole else _page_of(targets, idx), reach_min_cos)
         res = run(gc, prep, limits=limits, cell_size=h, cache_key=key + (k,), cells_per_disc=cells_per_disc,
                   max_res=max_res, timings=T, **options)
         if whole:
@@ -414,6 +418,13 @@ def run_paged(gc, o, d, L, P, c, n, r, end_tolerance, reach, clip, reach_min_cos
         else:
             out[idx] = res
     return out
+
+
+def _page_of(targets, idx):
+    """The discs ``idx`` of ``targets`` (their centres, normals, radii, reach and clip) for one page's walk."""
+    return Targets(targets.centers[idx], targets.normals[idx], targets.radii[idx],
+                   reach=None if targets.reach is None else targets.reach[idx],
+                   clip=None if targets.clip is None else targets.clip[idx])
 
 
 class _RayChunk:

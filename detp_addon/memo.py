@@ -5,7 +5,8 @@ A bake calls its estimators once per batch with the same discs, so what they der
 (the end-point gather's grids, the plane index, the compute walk's grid tables, a Dask worker's tracer and
 targets) is kept here, keyed by a digest of its inputs (``cache_keys``). Every user takes a ``Space`` (a
 name of its own within the keys) of the process-wide ``MEMO``; all spaces share one budget
-(``BakeSettings.cache_mb``, set by the bake that runs: ``MEMO.resize``), and the least recently used entry
+(``BakeSettings.cache_mb``, set by the bake that runs: ``MEMO.resize``; the extension takes it from
+the preference Bake Memory, capped at 2 GB: operators/bake_job.cache_mb_for), and the least recently used entry
 goes first, whichever space it is in. An entry larger than the whole budget is not kept (it is rebuilt,
 the bake still right). Thread-safe (a Dask worker's threads share it).
 """

@@ -75,7 +75,16 @@ def settings_from(props, prefs=None, cluster: dict | None = None) -> BakeSetting
                         quality=float(props.quality), time_budget=float(props.time_budget),
                         denoise=props.denoise == "ON", denoise_strength=float(props.denoise_strength),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
-                        else EXTENSION_DEFAULTS["max_photons"], **cluster_from(prefs, cluster))
+                        else EXTENSION_DEFAULTS["max_photons"], cache_mb=cache_mb_for(prefs),
+                        **cluster_from(prefs, cluster))
+
+
+def cache_mb_for(prefs) -> int:
+    """The engine's one cache budget (BakeSettings.cache_mb, detp_addon/memo.py) from the preference Bake
+    Memory, the one memory setting a user has: what the estimators keep between batches stays within what
+    the bake may use (capped at the engine's default, 2 GB)."""
+    total, _ = memory_budget.budget(getattr(prefs, "bake_memory_mb", 0))
+    return int(min(BakeSettings().cache_mb, total >> 20))
 
 
 def check_props(props):

@@ -63,8 +63,9 @@ class DETPPreferences(bpy.types.AddonPreferences):
                                     soft_max=65536, subtype="NONE",
                                     description="Memory budget in MB for a bake's texels or vertices, "
                                                 "estimated before the bake: past it the bake is refused, naming "
-                                                "the largest resolution that fits. 0 = 3/4 of this machine's "
-                                                "memory")
+                                                "the largest resolution that fits; it also caps (at 2 GB) "
+                                                "what the bake keeps between photon batches. 0 = 3/4 of this "
+                                                "machine's memory")
     workers: IntProperty(name="Worker Processes", default=DEFAULTS["workers"], min=0, max=1,
                          description="1: bakes started from the UI run in a worker process, Blender stays "
                                      "responsive and Esc cancels; 0: they run inside Blender and block it")

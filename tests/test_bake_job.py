@@ -41,6 +41,11 @@ def test_settings_from_the_scene_and_the_preferences():
     assert settings_from(_props(time_budget=3.0), PREFS).max_photons == 200_000
     assert settings_from(_props(quality=0.05, time_budget=3.0), PREFS).max_photons == 200_000
     assert settings_from(_props(), PREFS).max_photons == 50_000_000
+    # The one cache's budget follows the preference Bake Memory (capped at the engine's 2 GB); at 0 (3/4 of
+    # the machine's memory) it is the cap on any machine of 2.7 GB or more.
+    assert settings_from(_props(), SimpleNamespace(default_backend="GPU", memory_mb=50,
+                                                   bake_memory_mb=300)).cache_mb == 300
+    assert settings_from(_props(), PREFS).cache_mb == 2048
 
 
 @pytest.mark.parametrize("scale, expect", [(0.0, 0.125), (1.0, 0.125), (2.0, 0.25)])

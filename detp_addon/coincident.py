@@ -146,7 +146,12 @@ def coincident_pairs(triangles, tol=None):
 
 def _points_in_two(centers, normals, radii, triangles):
     """((M, NPOINTS) bool, (M, NPOINTS, 3)): which of each disc's test points lie inside two or more of
-    ``triangles`` (T, 3, 3) that lie in its plane, and the unit in-plane directions to them."""
+    ``triangles`` (T, 3, 3) that lie in its plane, and the unit in-plane directions to them.
+
+    The triangles are listed in a uniform grid of cells about their median size (coarser where a few large
+    ones would fill too many); each point is tested against the triangles of its own cell, in chunks of
+    points. (A grid over the points instead costs every empty cell a large triangle covers: a minute on a
+    lightmap's texels under a box.)"""
     c = np.asarray(centers, np.float64)
     n = np.asarray(normals, np.float64)
     r = np.asarray(radii, np.float64)
@@ -172,48 +177,51 @@ def _points_in_two(centers, normals, radii, triangles):
     tri, e1, e2, fn = tri[keep], e1[keep], e2[keep], fn[keep] / fl[keep, None]
     if len(tri) == 0:
         return cov, dirs
-    h = 2.0 * float(np.median(r[ok]))
-    lo = P.min(axis=0) - h
-    res = np.maximum(1, np.ceil((P.max(axis=0) + h - lo) / h)).astype(np.int64)
-    ip = np.floor((P - lo) / h).astype(np.int64)
-    key = (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2]
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
     tol = PLANE_TOL * float(r[ok].max())
-    blo = np.floor((tri.min(axis=1) - tol - lo) / h).astype(np.int64)
-    bhi = np.floor((tri.max(axis=1) + tol - lo) / h).astype(np.int64)
-    blo, bhi = np.clip(blo, 0, res - 1), np.clip(bhi, 0, res - 1)
-    inside_tri = (blo <= bhi).all(axis=1) & (tri.max(axis=1) + tol >= lo).all(axis=1) & \
-        (tri.min(axis=1) - tol <= lo + res * h).all(axis=1)
-    span = np.where(inside_tri[:, None], bhi - blo + 1, 0)
-    ncell = span.prod(axis=1)
-    count = np.zeros(len(P), np.int64)
-    # Gram inverses of each triangle's edges, for its barycentrics.
+    tlo, thi = tri.min(axis=1) - tol, tri.max(axis=1) + tol
+    lo = tlo.min(axis=0)
+    h = float(max(np.median((thi - tlo).max(axis=1)), 1e-300))
+    while True:
+        res = np.maximum(1, np.floor((thi.max(axis=0) - lo) / h).astype(np.int64) + 1)
+        blo = np.floor((tlo - lo) / h).astype(np.int64)
+        bhi = np.minimum(np.floor((thi - lo) / h).astype(np.int64), res - 1)
+        span = bhi - blo + 1
+        ncell = span.prod(axis=1)
+        if ncell.sum() <= 16 * len(tri) + (1 << 16):
+            break
+        h *= 2.0
+    # The triangles' (cell, triangle) entries, sorted by cell.
+    ti = np.repeat(np.arange(len(tri)), ncell)
+    k = np.arange(len(ti)) - np.repeat(np.cumsum(ncell) - ncell, ncell)
+    sy, sz = span[ti, 1], span[ti, 2]
+    ck = ((blo[ti, 0] + k // (sy * sz)) * res[1] + blo[ti, 1] + (k // sz) % sy) * res[2] + blo[ti, 2] + k % sz
+    order = np.argsort(ck, kind="stable")
+    ekey, etri = ck[order], ti[order]
+    # Each point's cell (points outside the triangles' grid meet none).
+    ip = np.floor((P - lo) / h).astype(np.int64)
+    inside_grid = ((ip >= 0) & (ip < res)).all(axis=1)
+    pkey = np.where(inside_grid, (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2], -1)
+    a = np.searchsorted(ekey, pkey, side="left")
+    b = np.searchsorted(ekey, pkey, side="right")
+    cnt = np.where(inside_grid, b - a, 0)
     d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     den = d00 * d11 - d01 * d01
     nd = n[own // NPOINTS]
     rr = r[own // NPOINTS]
-    T = len(tri)
+    count = np.zeros(len(P), np.int64)
+    cum = np.cumsum(cnt)
     start = 0
-    while start < T:
-        # A chunk of triangles whose cells are at most MAX_PAIRS / 8 (points per cell are few).
-        cum = np.cumsum(ncell[start:])
-        stop = start + max(1, int(np.searchsorted(cum, MAX_PAIRS // 8, side="right")))
-        ti = np.repeat(np.arange(start, stop), ncell[start:stop])
-        k = np.arange(len(ti)) - np.repeat(np.cumsum(ncell[start:stop]) - ncell[start:stop], ncell[start:stop])
-        sy, sz = span[ti, 1], span[ti, 2]
-        cx = blo[ti, 0] + k // (sy * sz)
-        cy = blo[ti, 1] + (k // sz) % sy
-        cz = blo[ti, 2] + k % sz
-        ck = (cx * res[1] + cy) * res[2] + cz
-        a = np.searchsorted(skey, ck, side="left")
-        b = np.searchsorted(skey, ck, side="right")
-        cnt = b - a
-        pt = np.repeat(ti, cnt)
-        j = order[np.repeat(a, cnt) + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+    while start < len(P):
+        # A chunk of points whose candidate pairs are at most MAX_PAIRS.
+        base = cum[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(cum, base + MAX_PAIRS, side="right")))
+        sel = np.arange(start, stop)
+        cs = cnt[sel]
         start = stop
-        if not len(j):
+        if not cs.sum():
             continue
+        j = np.repeat(sel, cs)
+        pt = etri[np.repeat(a[sel], cs) + np.arange(int(cs.sum())) - np.repeat(np.cumsum(cs) - cs, cs)]
         w = P[j] - tri[pt, 0]
         dist = np.abs((w * fn[pt]).sum(1))
         same = (dist <= PLANE_TOL * rr[j]) & (1.0 - np.abs((fn[pt] * nd[j]).sum(1)) <= COS_TOL)

@@ -39,17 +39,7 @@ import bpy  # noqa: E402
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 import blender_util as U  # noqa: E402
 
-HALF_PI = 1.5707963
-
-
-def open_box(off=0.0, cuts=20):
-    objs = []
-    for name, loc, rot in [("floor", (0, 0, 0), (0, 0, 0)), ("wy0", (0, -1, 1), (-HALF_PI, 0, 0)),
-                           ("wy1", (0, 1, 1), (HALF_PI, 0, 0)), ("wx0", (-1, 0, 1), (0, HALF_PI, 0)),
-                           ("wx1", (1, 0, 1), (0, -HALF_PI, 0))]:
-        objs.append(U.grid_plane(name, size=2.0, cuts=cuts, location=(loc[0] + off, loc[1] + off, loc[2]),
-                                 rotation=rot, color=(0.8, 0.8, 0.8)))
-    return objs
+open_box = U.open_box_walls
 
 
 def detp(objs, photons):

@@ -55,6 +55,21 @@ def add_light(kind, location=(0, 0, 1.5), rotation=(0, 0, 0), **props):
     return ob
 
 
+HALF_PI = 1.5707963  # as a user types it: the walls are tilted by float32 rounding, as in Blender files
+
+
+def open_box_walls(off=0.0, cuts=20):
+    """A 2 m open box built as users build one: a floor and four walls, each its own grid plane (grey 0.8)
+    rotated into place by a typed HALF_PI, all moved by (off, off, 0). Returns the five objects."""
+    objs = []
+    for name, loc, rot in [("floor", (0, 0, 0), (0, 0, 0)), ("wy0", (0, -1, 1), (-HALF_PI, 0, 0)),
+                           ("wy1", (0, 1, 1), (HALF_PI, 0, 0)), ("wx0", (-1, 0, 1), (0, HALF_PI, 0)),
+                           ("wx1", (1, 0, 1), (0, -HALF_PI, 0))]:
+        objs.append(grid_plane(name, size=2.0, cuts=cuts, location=(loc[0] + off, loc[1] + off, loc[2]),
+                               rotation=rot, color=(0.8, 0.8, 0.8)))
+    return objs
+
+
 def select_only(objs):
     vl = bpy.context.view_layer
     for o in vl.objects:

@@ -12,19 +12,12 @@ import blender_util as U
 
 pytestmark = pytest.mark.usefixtures("registered")
 
-HALF_PI = 1.5707963  # as a user types it: the walls are tilted by float32 rounding, as in Blender files
-
 
 def open_box(off, cuts=10, photons=50_000):
     """The issue's case 1 in Blender: floor and four walls of a 2 m box (grey 0.8, each its own object,
     rotated into place), a 60 W point light, moved by (off, off, 0); all five selected, CPU backend."""
     U.reset()
-    objs = []
-    for name, loc, rot in [("floor", (0, 0, 0), (0, 0, 0)), ("wy0", (0, -1, 1), (-HALF_PI, 0, 0)),
-                           ("wy1", (0, 1, 1), (HALF_PI, 0, 0)), ("wx0", (-1, 0, 1), (0, HALF_PI, 0)),
-                           ("wx1", (1, 0, 1), (0, -HALF_PI, 0))]:
-        objs.append(U.grid_plane(name, size=2.0, cuts=cuts, location=(loc[0] + off, loc[1] + off, loc[2]),
-                                 rotation=rot, color=(0.8, 0.8, 0.8)))
+    objs = U.open_box_walls(off, cuts)
     U.add_light("POINT", location=(off, off, 1.5), energy=60.0, shadow_soft_size=0.0)
     U.select_only(objs)
     s = bpy.context.scene.detp

@@ -36,11 +36,7 @@ def vertex_values(ds, values, obj):
     elem = np.where(idx[:, None] >= 0, values[np.maximum(idx, 0)], 0.0)
     if ds.domain == "POINT":
         return elem
-    cv = np.empty(len(obj.data.loops), dtype=np.int32)
-    obj.data.loops.foreach_get("vertex_index", cv)
-    V = len(obj.data.vertices)
-    cnt = np.maximum(np.bincount(cv, minlength=V), 1)[:, None]
-    return np.stack([np.bincount(cv, elem[:, k], V) for k in range(3)], 1) / cnt
+    return S.corners_to_vertices(obj, elem)
 
 
 def rel(vals, refs, masks=None):

@@ -80,6 +80,11 @@ def point_values(obj, name):
     vals = buf.reshape(-1, 4)[:, :3].astype(np.float64)
     if attr.domain == "POINT":
         return vals
+    return corners_to_vertices(obj, vals)
+
+
+def corners_to_vertices(obj, vals):
+    """(corners, 3) values of ``obj``'s face corners -> (vertices, 3): each vertex the mean of its corners."""
     cv = np.empty(len(obj.data.loops), dtype=np.int32)
     obj.data.loops.foreach_get("vertex_index", cv)
     V = len(obj.data.vertices)

@@ -2,9 +2,9 @@
 """One bake, start to end, on arrays: Scene + meshes -> values per element.
 
 ``bake()`` is a pipeline of named stages, read top to bottom (their table, inputs and outputs:
-docs/development.md, "The bake: a pipeline of stages"). The photon passes sum batches of the core (batches.py) through a runner; in this
-process (LocalBatches) batches are traced and estimated one after the other, so memory is bounded by one
-batch of segments. Also here: BakeSettings and the extension's defaults table (EXTENSION_DEFAULTS).
+docs/development.md, "The bake: a pipeline of stages"). The photon passes sum batches of the core
+(batches.py) through a runner; in this process (LocalBatches) batches are traced and estimated one after the
+other, so memory is bounded by one batch of segments. Also here: BakeSettings and the extension's defaults table (EXTENSION_DEFAULTS).
 """
 from __future__ import annotations
 
@@ -548,10 +548,7 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     radii, centers, normals = targets.radii, targets.centers, targets.normals
     values, rel_noise, fluxes, deltas = [], [], [], []
     fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
-    start = 0
-    for ds in discs:
-        sl = slice(start, start + len(ds))
-        start += len(ds)
+    for ds, sl in zip(discs, target_slices(discs)):
         flux = acc[sl, :3]
         dE = None if delta is None else delta[sl] / np.maximum(area[sl], 1e-300)
         if clip is not None and settings.recentre and ds.neighbours is not None:
@@ -601,10 +598,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     num = den = wsum = vsum = 0.0
     measured = all(d is not None for d in deltas)
     stats, modes = [], set()
-    start = 0
-    for m, ds in enumerate(discs):
-        sl = slice(start, start + len(ds))
-        start += len(ds)
+    for m, (ds, sl) in enumerate(zip(discs, target_slices(discs))):
         E = fluxes[m] / np.maximum(area[sl], 1e-300)[:, None]
         var = vp[sl] + vd[sl]
         geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
@@ -669,13 +663,15 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     return out_v, out_n, info, (err if measured else noise.expected_error)
 
 
+def target_slices(discs: list[DiscSet]) -> list[slice]:
+    """Each target's rows in the concatenated discs (``targets_of``), in order."""
+    ends = np.cumsum([len(ds) for ds in discs], dtype=np.int64)
+    return [slice(int(e - len(ds)), int(e)) for ds, e in zip(discs, ends)]
+
+
 def with_radii(discs: list[DiscSet], radii) -> list[DiscSet]:
     """New DiscSets (the caller's are left alone) carrying the radii the estimate used."""
-    out, start = [], 0
-    for ds in discs:
-        out.append(dataclasses.replace(ds, radii=radii[start:start + len(ds)].copy()))
-        start += len(ds)
-    return out
+    return [dataclasses.replace(ds, radii=radii[sl].copy()) for ds, sl in zip(discs, target_slices(discs))]
 
 
 def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSettings | None = None, *,
@@ -788,10 +784,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     covered = uncovered < 1
     if covered.any():  # (the flux behind the values too, which the denoiser reads)
         fluxes, deltas = parts
-        start = 0
-        for k, ds in enumerate(discs):
-            u = uncovered[start:start + len(ds)]
-            start += len(ds)
+        for k, sl in enumerate(target_slices(discs)):
+            u = uncovered[sl]
             values[k] = values[k] * u[:, None]
             rel_noise[k] = np.where(u > 0, rel_noise[k], 0.0)
             fluxes[k] = fluxes[k] * u[:, None]
@@ -803,10 +797,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
             direct, parts, values, rel_noise, settings, log)
         if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
-            start = 0
-            for k, ds in enumerate(discs):
-                dark = uncovered[start:start + len(ds)] <= 0
-                start += len(ds)
+            for k, sl in enumerate(target_slices(discs)):
+                dark = uncovered[sl] <= 0
                 values[k] = np.where(dark[:, None], 0.0, values[k])
                 rel_noise[k] = np.where(dark, 0.0, rel_noise[k])
     if progress is not None:

@@ -62,12 +62,13 @@ def system_name(system: str | None = None) -> str:
     return "linux"
 
 
-def routes_for(system: str | None = None, env=None) -> tuple[tuple[str, str], ...]:
-    """The routes to try, in order, each with '' or the reason it is passed over (GLX without a display)."""
+def routes_for(system: str | None = None, env=None, names=None) -> tuple[tuple[str, str], ...]:
+    """The routes to try, in order, each with '' or the reason it is passed over (an unknown name, GLX
+    without a display): ``names``, else ``DETP_GL_CONTEXT``'s, else the platform's."""
     env = os.environ if env is None else env
-    sysname = system_name(system)
-    forced = [r.strip().lower() for r in env.get(ENV_ROUTES, "").split(",") if r.strip()]
-    names = tuple(forced) if forced else ROUTES[sysname]
+    if not names:
+        forced = [r.strip().lower() for r in env.get(ENV_ROUTES, "").split(",") if r.strip()]
+        names = tuple(forced) if forced else ROUTES[system_name(system)]
     out = []
     for name in names:
         skip = ""
@@ -100,14 +101,10 @@ def open_context(require: int = 330, *, routes=None, system: str | None = None, 
     (route, require) -> context replaces moderngl's (the tests' stand-in for a missing loader).
     """
     create = create or _moderngl_create
-    chain = tuple((r, "") for r in routes) if routes else routes_for(system, env)
     failed = []
-    for route, skip in chain:
+    for route, skip in routes_for(system, env, routes):
         if skip:
             failed.append(f"{LABEL.get(route, route)}: {skip}")
-            continue
-        if route not in GLCONTEXT_MODULE:
-            failed.append(f"{route}: unknown route (known: {', '.join(GLCONTEXT_MODULE)})")
             continue
         try:
             ctx = create(route, int(require))

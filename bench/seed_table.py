@@ -29,14 +29,19 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def _import_package():
+def check_engine():
     """The engine by its fixed name (the venv's editable install of this checkout: make), checked to be
-    this checkout's."""
+    this checkout's (the benches' one check); returns the package."""
     import detp_bake
 
     if os.path.realpath(os.path.dirname(detp_bake.__file__)) != os.path.realpath(ROOT):
         sys.exit(f"detp_bake imports from {os.path.dirname(detp_bake.__file__)}, not {ROOT}: use this "
                  "checkout's venv (make)")
+    return detp_bake
+
+
+def _import_package():
+    check_engine()
     from detp_bake.detp_addon import estimate
     from detp_bake.gpu import context
 

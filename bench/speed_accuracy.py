@@ -23,15 +23,7 @@ sys.path.insert(0, HERE)
 
 import numpy as np  # noqa: E402
 
-
-def _import_package():
-    """The engine by its fixed name (the venv's editable install of this checkout: make), checked to be
-    this checkout's."""
-    import detp_bake
-
-    if os.path.realpath(os.path.dirname(detp_bake.__file__)) != os.path.realpath(ROOT):
-        sys.exit(f"detp_bake imports from {os.path.dirname(detp_bake.__file__)}, not {ROOT}: use this "
-                 "checkout's venv (make)")
+from seed_table import check_engine as _import_package  # noqa: E402  (the benches' one check)
 
 
 _import_package()

@@ -2,11 +2,15 @@
 import json
 import math
 import os
+import sys
 import time
 
 import bmesh
 import bpy
 import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
+from blender_util import corners_to_vertices, point_values  # noqa: E402,F401  (the tests' attribute readers)
 
 P_LIGHT = 100.0
 
@@ -71,25 +75,6 @@ def vertex_normals(obj):
     M = np.array(obj.matrix_world)[:3, :3]
     n = n.reshape(-1, 3) @ np.linalg.inv(M)
     return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
-def point_values(obj, name):
-    attr = obj.data.color_attributes[name]
-    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
-    attr.data.foreach_get("color", buf)
-    vals = buf.reshape(-1, 4)[:, :3].astype(np.float64)
-    if attr.domain == "POINT":
-        return vals
-    return corners_to_vertices(obj, vals)
-
-
-def corners_to_vertices(obj, vals):
-    """(corners, 3) values of ``obj``'s face corners -> (vertices, 3): each vertex the mean of its corners."""
-    cv = np.empty(len(obj.data.loops), dtype=np.int32)
-    obj.data.loops.foreach_get("vertex_index", cv)
-    V = len(obj.data.vertices)
-    cnt = np.maximum(np.bincount(cv, minlength=V), 1)[:, None]
-    return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / cnt
 
 
 def point_E(pts, normal, light):

@@ -113,13 +113,16 @@ def read_attribute(obj, name):
 def point_values(obj, name):
     """Attribute values per vertex (corner values averaged onto their vertex)."""
     domain, vals = read_attribute(obj, name)
-    if domain == "POINT":
-        return vals
+    return vals if domain == "POINT" else corners_to_vertices(obj, vals)
+
+
+def corners_to_vertices(obj, vals):
+    """(corners, 3) values of ``obj``'s face corners -> (vertices, 3): each vertex the mean of its corners."""
     cv = np.empty(len(obj.data.loops), dtype=np.int32)
     obj.data.loops.foreach_get("vertex_index", cv)
     V = len(obj.data.vertices)
-    cnt = np.bincount(cv, minlength=V)[:, None]
-    return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / np.maximum(cnt, 1)
+    cnt = np.maximum(np.bincount(cv, minlength=V), 1)[:, None]
+    return np.stack([np.bincount(cv, vals[:, k], V) for k in range(3)], 1) / cnt
 
 
 def _cycles_settings(samples, bounces, seed):

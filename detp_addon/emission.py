@@ -22,6 +22,19 @@ Cycles' (see docs/reference.md and the tests against Cycles):
   point (see MeshEmitter);
 - world: uniform radiance L from every direction, entering through a disc
   tangent to the scene's bounding sphere.
+
+Portals (Cycles' light portals, scene.Portal): where a scene has them, the sun's and the world's photons are
+split in two exact parts (PortalSunEmitter, PortalWorldEmitter; docs/portals.md):
+
+- the portal part: a point uniform on a portal, a direction of the light's own distribution that passes the
+  portal inward, the power the light brings there along it (sun: strength x cos x A over the pick's
+  probability; world: pi L A for a cosine-weighted direction), kept only where nothing (geometry, or another
+  portal crossed first) lies behind the point towards the light (a shadow ray, photons.py: ``clear``);
+- the rest: the usual photons from the scene's disc, each of whose first segment ends where it first crosses a
+  portal inward before any geometry (that light is the portal part's).
+
+Together they are the light's photons, whatever the portals cover: an opening with no portal still gets its
+light from the rest, only more noisily. RESIDUAL_SHARE of the light's photons are the rest's.
 """
 from __future__ import annotations
 
@@ -359,9 +372,205 @@ class WorldEmitter(Emitter):
         return o, d, np.broadcast_to(self.power / n_total, (k, 3)).copy()
 
 
+#: the share of a portal-split sun's or world's photons emitted the usual way (over the scene's disc)
+RESIDUAL_SHARE = 0.125
+
+
+class PortalSet:
+    """The scene's portals as arrays: points on them, and where rays cross them going in."""
+
+    def __init__(self, portals):
+        f = lambda k: np.array([np.asarray(getattr(p, k), dtype=np.float64) for p in portals]).reshape(-1, 3)
+        self.c, self.u, self.v = f("position"), f("axis_u"), f("axis_v")
+        self.n = S.normalize(f("normal"))
+        self.round = np.array([p.shape in ("DISK", "ELLIPSE") for p in portals], dtype=bool)
+        self.area = np.array([p.area for p in portals], dtype=np.float64)
+        self.names = [p.name for p in portals]
+        # The dual basis of (u, v) in the portal's plane: a = (x - c) . du, b = (x - c) . dv for x = c + a u + b v.
+        uu, uv, vv = (np.einsum("ij,ij->i", a, b) for a, b in ((self.u, self.u), (self.u, self.v), (self.v, self.v)))
+        det = uu * vv - uv * uv
+        det = np.where(det > 0, det, np.inf)
+        self.du = (vv / det)[:, None] * self.u - (uv / det)[:, None] * self.v
+        self.dv = (uu / det)[:, None] * self.v - (uv / det)[:, None] * self.u
+
+    def __len__(self):
+        return len(self.c)
+
+    def points(self, idx, uv):
+        """Points uniform on portals ``idx`` from uniform ``uv`` (k, 2)."""
+        rect_a, rect_b = 2.0 * uv[:, 0] - 1.0, 2.0 * uv[:, 1] - 1.0
+        r, ph = np.sqrt(uv[:, 0]), 2.0 * np.pi * uv[:, 1]
+        rd = self.round[idx]
+        a = np.where(rd, r * np.cos(ph), rect_a)
+        b = np.where(rd, r * np.sin(ph), rect_b)
+        return self.c[idx] + a[:, None] * self.u[idx] + b[:, None] * self.v[idx]
+
+    def crossings(self, o, d):
+        """(P, k) the ray parameter s where o + s d crosses each portal going in (d . n > 0), inf where not."""
+        out = np.full((len(self), len(o)), np.inf)
+        for p in range(len(self)):
+            dn = d @ self.n[p]
+            go = dn > 1e-12
+            if not go.any():
+                continue
+            s = np.where(go, ((self.c[p] - o) @ self.n[p]) / np.where(go, dn, 1.0), np.inf)
+            x = o + np.where(go, s, 0.0)[:, None] * d - self.c[p]
+            a, b = x @ self.du[p], x @ self.dv[p]
+            inside = (a * a + b * b <= 1.0) if self.round[p] else ((np.abs(a) <= 1.0) & (np.abs(b) <= 1.0))
+            out[p] = np.where(go & inside, s, np.inf)
+        return out
+
+    def first_crossing(self, o, d):
+        """(k,) the smallest s > 0 at which o + s d crosses a portal going in; inf where none."""
+        s = self.crossings(o, d)
+        s = np.where(s > 0, s, np.inf)
+        return s.min(axis=0) if len(self) else np.full(len(o), np.inf)
+
+    def owns(self, idx, x, d, tol):
+        """(k,) bool: the rays through x (on portals ``idx``) along d cross no other portal going in before x
+        (ties within ``tol``, as coplanar overlapping portals give, go to the lower index), so each ray from
+        outside is the portal part's once."""
+        s = self.crossings(x, d)
+        ok = np.ones(len(x), dtype=bool)
+        for q in range(len(self)):
+            other = idx != q
+            before = (s[q] < -tol) | ((np.abs(s[q]) <= tol) & (q < idx))
+            ok &= ~(other & before)
+        return ok
+
+
+def _cone_dirs(axis, cos_max, uv):
+    """Directions uniform in the cone (half-angle acos cos_max about unit axis) from uniform ``uv`` (k, 2)."""
+    z = cos_max + (1.0 - cos_max) * uv[:, 0]
+    ph = 2.0 * np.pi * uv[:, 1]
+    s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    t, b = S.orthonormal_basis(np.broadcast_to(axis, (len(uv), 3)))
+    return (s * np.cos(ph))[:, None] * t + (s * np.sin(ph))[:, None] * b + z[:, None] * axis
+
+
+def _disc_origins(bounds, d, uv):
+    """Origins on the disc of the scene's bounding sphere facing each d (the sun's and world's photons)."""
+    R = bounds.radius
+    r, ph = np.sqrt(uv[:, 0]) * R, 2.0 * np.pi * uv[:, 1]
+    t, b = S.orthonormal_basis(d)
+    return bounds.center - 2.0 * R * d + (r * np.cos(ph))[:, None] * t + (r * np.sin(ph))[:, None] * b
+
+
+class _PortalSplit:
+    """What the portal-split sun and world share: the portal pick, the residual share, the offset off the
+    portal (the tracer's epsilon: a photon starts that far inside, and its shadow ray back to the light
+    starts there too, so the two parts meet exactly where the rest's first segments end)."""
+
+    def _split_init(self, portals: PortalSet, pick, bounds):
+        self.portals = portals
+        self.pick_prob = pick / pick.sum()
+        self.pick_cdf = np.cumsum(self.pick_prob)
+        R = bounds.radius
+        self.offset = 1e-6 * max(R, 1.0) + 1e-5 * R
+        self.residual = RESIDUAL_SHARE
+
+    def _pick(self, u):
+        return np.minimum(np.searchsorted(self.pick_cdf, u * self.pick_cdf[-1], side="right"), len(self.pick_cdf) - 1)
+
+    def _assemble(self, resid, x, idx, d, wA, oB, wB, n_total):
+        """(o, d, phi, extra) of a batch: portal photons (o on the portal, ``clear`` to be shadow-rayed back to
+        the light) and the rest (from the disc, their first segment ending at the first portal they cross)."""
+        ok = self.portals.owns(idx, x, d, self.offset)
+        wA = np.where(ok, wA, 0.0)
+        oA = x + self.offset * d
+        o = np.where(resid[:, None], oB, oA)
+        tB = self.portals.first_crossing(oB, d) + self.offset
+        tmax = np.where(resid, tB, np.inf)
+        scale = np.where(resid, wB / (n_total * self.residual), wA / (n_total * (1.0 - self.residual)))
+        phi = scale[:, None] * self.colour[None, :]
+        return o, d, phi, {"tmax": tmax, "clear": ~resid & (wA > 0)}
+
+
+class PortalSunEmitter(SunEmitter, _PortalSplit):
+    """A sun whose photons start on the scene's portals (and RESIDUAL_SHARE of them on the disc: the module
+    doc). A portal photon: portal p picked with probability ~ A_p max over the sun's cone of d . n_p, a
+    point uniform on it, a direction uniform in the cone; it carries strength / norm x (d . n_p)+ x A_p /
+    P(p) (norm as SunEmitter's), the sun's radiance times the portal's projected area over the pdf."""
+
+    def __init__(self, light: SunLight, bounds: Bounds, portals: PortalSet):
+        super().__init__(light, bounds)
+        axis = S.normalize(np.asarray(light.direction, dtype=np.float64))
+        half = float(np.arccos(np.clip(self.cos_max, -1.0, 1.0)))
+        ang = np.arccos(np.clip(portals.n @ axis, -1.0, 1.0))
+        best = np.cos(np.clip(ang - half, 0.0, np.pi))  # the largest d . n over the cone
+        pick = portals.area * np.maximum(best, 0.0)
+        self.usable = bool(pick.sum() > 0)
+        self.disc_power = self.power
+        self.norm = 0.5 * (1.0 + self.cos_max) if self.cos_max < 1.0 - 1e-12 else 1.0
+        self.strength = np.asarray(light.strength, dtype=np.float64)
+        if self.usable:
+            self._split_init(portals, pick, bounds)
+            # The photon split's power: what comes through the portals unshadowed (d . n at the axis).
+            through = float((portals.area * np.maximum(portals.n @ axis, 0.0)).sum())
+            self.power = self.strength * max(through, 1e-3 * float(pick.sum())) / (1.0 - self.residual)
+            m = float(np.mean(self.strength))
+            self.colour = self.strength / m if m > 0 else self.strength
+
+    def sample(self, rng, k, n_total):
+        if not self.usable:
+            return super().sample(rng, k, n_total)
+        axis = S.normalize(np.asarray(self.light.direction, dtype=np.float64))
+        resid = rng.random(k) < self.residual
+        idx = self._pick(rng.random(k))
+        uv = rng.random((k, 2))
+        if self.cos_max < 1.0 - 1e-12:
+            d = _cone_dirs(axis, self.cos_max, rng.random((k, 2)))
+        else:
+            d = np.broadcast_to(axis, (k, 3)).copy()
+        x = self.portals.points(idx, uv)
+        cos = np.maximum(np.einsum("ij,ij->i", d, self.portals.n[idx]), 0.0)
+        m = float(np.mean(self.strength))
+        wA = m / self.norm * cos * self.portals.area[idx] / self.pick_prob[idx]
+        wB = np.full(k, float(np.mean(self.disc_power)))
+        return self._assemble(resid, x, idx, d, wA, _disc_origins(self.bounds, d, uv), wB, n_total)
+
+
+class PortalWorldEmitter(WorldEmitter, _PortalSplit):
+    """The world's photons on the scene's portals (and RESIDUAL_SHARE of them on the disc: the module doc). A
+    portal photon: portal p picked in proportion to its area, a point uniform on it, a cosine-weighted
+    direction into its inward hemisphere; it carries pi L A (A: all portals' area), the uniform radiance L
+    times cos over the pdf cos / (pi A)."""
+
+    def __init__(self, radiance, bounds: Bounds, portals: PortalSet):
+        super().__init__(radiance, bounds)
+        self.usable = True
+        self.disc_power = self.power
+        self._split_init(portals, portals.area.copy(), bounds)
+        self.power = self.radiance * np.pi * float(portals.area.sum()) / (1.0 - self.residual)
+        m = float(np.mean(self.radiance))
+        self.colour = self.radiance / m if m > 0 else self.radiance
+
+    def sample(self, rng, k, n_total):
+        resid = rng.random(k) < self.residual
+        idx = self._pick(rng.random(k))
+        uv = rng.random((k, 2))
+        w2 = rng.random((k, 2))
+        # The portal part: cosine-weighted about the portal's inward normal; the rest: uniform on the sphere.
+        r, ph = np.sqrt(w2[:, 0]), 2.0 * np.pi * w2[:, 1]
+        n = self.portals.n[idx]
+        t, b = S.orthonormal_basis(n)
+        dA = (r * np.cos(ph))[:, None] * t + (r * np.sin(ph))[:, None] * b + np.sqrt(np.maximum(1.0 - r * r, 0.0))[:, None] * n
+        z = 2.0 * w2[:, 0] - 1.0
+        s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+        dB = np.stack([s * np.cos(ph), s * np.sin(ph), z], axis=1)
+        d = np.where(resid[:, None], dB, dA)
+        x = self.portals.points(idx, uv)
+        m = float(np.mean(self.radiance))
+        wA = np.full(k, np.pi * m * float(self.portals.area.sum()))
+        wB = np.full(k, float(np.mean(self.disc_power)))
+        return self._assemble(resid, x, idx, d, wA, _disc_origins(self.bounds, d, uv), wB, n_total)
+
+
+
 def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
     """All emitters of the scene with power > 0."""
     bounds = bounds or scene_bounds(scene)
+    portals = PortalSet(scene.portals) if getattr(scene, "portals", None) else None
     out: list[Emitter] = []
     for light in scene.lights:
         if isinstance(light, SpotLight):
@@ -369,7 +578,8 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
         elif isinstance(light, PointLight):
             out.append(PointEmitter(light, scene.triangles))
         elif isinstance(light, SunLight):
-            out.append(SunEmitter(light, bounds))
+            sun = PortalSunEmitter(light, bounds, portals) if portals is not None else None
+            out.append(sun if sun is not None and sun.usable else SunEmitter(light, bounds))
         elif isinstance(light, AreaLight):
             out.append(AreaEmitter(light, light.normalize))
         else:
@@ -379,5 +589,6 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
         if len(mesh.tris):
             out.append(mesh)
     if scene.world.max() > 0:
-        out.append(WorldEmitter(scene.world, bounds))
+        out.append(PortalWorldEmitter(scene.world, bounds, portals) if portals is not None
+                   else WorldEmitter(scene.world, bounds))
     return [e for e in out if e.scalar_power > 0]

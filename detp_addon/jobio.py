@@ -19,11 +19,11 @@ import numpy as np
 from .bake import BakeReport, BakeSettings
 from .discs import DiscSet, MeshArrays
 from .records import build, fields_of
-from .scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+from .scene import AreaLight, PointLight, Portal, Scene, SpotLight, SunLight
 from .textures import Surfaces
 
 FORMAT = 2  # 2: every record rebuilt by field name (records.build)
-LIGHT_TYPES = {c.__name__: c for c in (PointLight, SpotLight, SunLight, AreaLight)}
+LIGHT_TYPES = {c.__name__: c for c in (PointLight, SpotLight, SunLight, AreaLight, Portal)}
 MESH_ARRAYS = ("positions", "edges", "corner_verts", "corner_faces", "corner_normals", "face_albedo")
 DISC_ARRAYS = ("centers", "normals", "radii", "albedo", "element_to_disc")
 
@@ -100,6 +100,8 @@ def scene_to_arrays(scene: Scene) -> tuple[dict, dict]:
     arrays = {"triangles": scene.triangles, "albedo": scene.albedo, "emission": scene.emission,
               "world": scene.world, "transparency": scene.transparency}
     meta = {"lights": [_light_to_dict(L) for L in scene.lights]}
+    if scene.portals:
+        meta["portals"] = [_light_to_dict(p) for p in scene.portals]
     if scene.surfaces is not None:
         smeta, sarrays = scene.surfaces.to_arrays()
         meta["surfaces"] = smeta
@@ -111,7 +113,8 @@ def scene_from_arrays(meta: dict, a: dict) -> Scene:
     surfaces = Surfaces.from_arrays(meta["surfaces"], a) if "surfaces" in meta else None
     return Scene(a["triangles"], a["albedo"], a["emission"],
                  lights=[_light_from_dict(d) for d in meta["lights"]], world=a["world"],
-                 transparency=a.get("transparency"), surfaces=surfaces)
+                 transparency=a.get("transparency"), surfaces=surfaces,
+                 portals=[_light_from_dict(d) for d in meta.get("portals", [])])
 
 
 # -- the job: scene, targets, settings ----------------------------------------

@@ -331,6 +331,23 @@ class PhotonTracer:
             return StochasticShadows(self.tracer, self.scene, self.eps, seed)
         return self.tracer
 
+    def _clear_back(self, o, d, which):
+        """(N, 3) 1 where photon i (``which``) sees nothing from o back along -d to infinity (the colour of
+        transparent surfaces on the way, as direct.py's shadow rays), 0 where it meets geometry; 1 where not
+        ``which``."""
+        w = np.ones((len(o), 3))
+        idx = np.flatnonzero(which)
+        if not len(idx):
+            return w
+        ob, db = o[idx], -d[idx]
+        if self.any_transparent:
+            _, prim = SkipTransparent(self.tracer, self.scene, self.eps).intersect(ob, db)
+            vis = (prim < 0)[:, None] * transmittance(self.tracer, self.scene, ob, db, np.inf, self.eps)
+        else:
+            vis = (~self.tracer.maybe_occluded(ob, db, np.full(len(idx), np.inf)))[:, None] * np.ones((1, 3))
+        w[idx] = vis
+        return w
+
     def _box_exit(self, o, d):
         """(t, |d . face normal|) where rays from inside the scene's box (triangles and lights) leave it."""
         lo, hi = self.scene.bounds()
@@ -407,6 +424,21 @@ class PhotonTracer:
             # Photons are in emitter order, each emitter's k of this batch.
             first_seg = np.concatenate([np.full(int(k), ei in self.direct_lights)
                                         for ei, k in enumerate(counts) if k > 0])
+        if any("clear" in e for e in extra):
+            # Portal photons (emission.PortalSet): a shadow ray from each start back towards its light; one
+            # that meets geometry carries nothing (that light is the disc photons', which end at the portal).
+            clear = np.concatenate([e.get("clear", np.zeros(len(p[0]), bool)) for e, p in zip(extra, parts)])
+            phi = phi * self._clear_back(o, d, clear)
+            keep = phi.max(axis=1) > 0
+            if not keep.all():
+                emitted = phi.sum(axis=0)
+                o, d, phi, soft, csoft = o[keep], d[keep], phi[keep], soft[keep], csoft[keep]
+                paths = None if paths is None else paths[keep]
+                first_seg = None if first_seg is None else first_seg[keep]
+                tmax = None if tmax is None else tmax[keep]
+                disc_uv = None if disc_uv is None else disc_uv[keep]
+                return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
+                                   csoft if csoft.max(initial=0) > 0 else None, tmax, disc_uv), emitted
         emitted = phi.sum(axis=0)
         return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
                            csoft if csoft.max(initial=0) > 0 else None, tmax, disc_uv), emitted

@@ -81,6 +81,30 @@ class AreaLight:
 
 
 @dataclass
+class Portal:
+    """Cycles' light portal (an area light with Portal on): an opening the sun's and the world's light comes
+    in through. Not a light: it emits nothing, it says where the sun's and the world's photons start
+    (emission.PortalSet). ``axis_u``/``axis_v`` are its half-extent vectors, ``normal`` the direction light
+    passes it in (the area light's -Z, facing into the room, as Cycles wants it); ``shape`` as AreaLight's."""
+
+    position: np.ndarray
+    axis_u: np.ndarray
+    axis_v: np.ndarray
+    normal: np.ndarray
+    shape: str = "RECTANGLE"
+    name: str = ""
+
+    @property
+    def area(self) -> float:
+        a = 4.0 * float(np.linalg.norm(np.cross(self.axis_u, self.axis_v)))
+        return a * np.pi / 4.0 if self.shape in ("DISK", "ELLIPSE") else a
+
+    def corners(self) -> np.ndarray:
+        c, u, v = (np.asarray(x, dtype=np.float64) for x in (self.position, self.axis_u, self.axis_v))
+        return np.array([c + a * u + b * v for a in (-1.0, 1.0) for b in (-1.0, 1.0)])
+
+
+@dataclass
 class Scene:
     """Triangles with per-triangle materials, plus the lights.
 
@@ -93,6 +117,7 @@ class Scene:
         opaque part, of albedo ``albedo / (1 - transparency)``. Zeros, or None, for opaque surfaces.
     surfaces : textures.Surfaces for triangles whose albedo, emission or transparency varies over the
         triangle (image textures at the hit's UV); the flat arrays then hold those triangles' means.
+    portals : Portal list (Cycles' light portals): where the sun's and the world's photons start (emission.py).
     """
 
     triangles: np.ndarray
@@ -102,6 +127,7 @@ class Scene:
     world: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transparency: np.ndarray | None = None
     surfaces: object | None = None  # textures.Surfaces
+    portals: list = field(default_factory=list)
 
     def __post_init__(self):
         self.triangles = np.asarray(self.triangles, dtype=np.float64).reshape(-1, 3, 3)
@@ -160,6 +186,10 @@ class Scene:
         for light in self.lights:
             if hasattr(light, "position"):
                 pts.append(np.asarray(light.position, dtype=np.float64).reshape(1, 3))
+        for portal in self.portals:
+            c = portal.corners()
+            if np.all(np.isfinite(c)):
+                pts.append(c)
         pts = np.concatenate(pts) if pts else np.zeros((0, 3))
         if len(pts) == 0:
             return np.zeros(3), np.zeros(3)
@@ -188,6 +218,8 @@ class Scene:
                 # all assume light adds: refused, before any work, rather than dropped (issue 23).
                 raise SceneError(f"{light_label(light, i)} has a negative power ({_power_text(p)}): Cycles "
                                  "subtracts it, this bake cannot; set it to 0 or remove it")
+        for i, portal in enumerate(self.portals):
+            check_portal(portal, i)
         if not self.has_light():
             raise SceneError("the scene has no light: no lamp, emissive surface or world colour with power > 0")
 
@@ -197,6 +229,21 @@ class Scene:
         if len(self.emission) and float((self.emission.max(axis=1) * self.areas).max(initial=0)) > 0:
             return True
         return float(self.world.max()) > 0
+
+
+def check_portal(portal: Portal, index=None):
+    """Raise SceneError for a portal photons cannot start on: not finite, of no area, or of no direction."""
+    label = f"portal '{portal.name}'" if portal.name else f"portal {index}"
+    vals = [np.asarray(getattr(portal, k), dtype=np.float64) for k in ("position", "axis_u", "axis_v", "normal")]
+    if not all(v.shape == (3,) and np.all(np.isfinite(v)) for v in vals):
+        raise SceneError(f"{label} has a position, size or direction that is not finite")
+    if portal.shape not in ("SQUARE", "RECTANGLE", "DISK", "ELLIPSE"):
+        raise SceneError(f"{label} has the shape {portal.shape!r}; a portal is a square, rectangle, disk or ellipse")
+    u, v, n = vals[1], vals[2], vals[3]
+    size = max(float(np.linalg.norm(u)), float(np.linalg.norm(v)), 1e-300)
+    if not float(np.linalg.norm(np.cross(u, v))) > 1e-9 * size * size or not float(np.linalg.norm(n)) > 0:
+        raise SceneError(f"{label} has no area (a size or scale of 0): photons cannot start on it; give it a "
+                         "size, or turn Portal off")
 
 
 def light_label(light, index=None) -> str:

@@ -15,7 +15,7 @@ import numpy as np
 from ..detp_addon import textures as tx
 from ..detp_addon.discs import MeshArrays
 from ..detp_addon.errors import DetpError
-from ..detp_addon.scene import AreaLight, PointLight, Scene, SpotLight, SunLight
+from ..detp_addon.scene import AreaLight, PointLight, Portal, Scene, SpotLight, SunLight
 from . import meshdata
 from .materials import MaterialInfo, Registry, cycles_diffuse_colors, material_colors, material_info, world_radiance
 
@@ -191,6 +191,13 @@ class SceneMaterials:
         return A[mi], self.surfaces(tri_mat, [(0, uvs)], corner)
 
 
+def is_portal(light_data) -> bool:
+    """Cycles' Portal flag of an area light (``Light.cycles.is_portal``; False where Cycles' properties are
+    absent)."""
+    cyc = getattr(light_data, "cycles", None)
+    return bool(getattr(cyc, "is_portal", False)) if cyc is not None else False
+
+
 def _light(obj, M, notes):
     L = obj.data
     scale = 2.0 ** float(getattr(L, "exposure", 0.0))
@@ -212,6 +219,9 @@ def _light(obj, M, notes):
     if L.type == "AREA":
         sx = float(L.size)
         sy = float(L.size_y) if L.shape in ("RECTANGLE", "ELLIPSE") else sx
+        if is_portal(L):
+            # Cycles' light portal: not a light, the opening the sun's and the world's photons start on.
+            return Portal(pos, M[:3, 0] * sx / 2, M[:3, 1] * sy / 2, down, L.shape, name=obj.name)
         if getattr(L, "spread", math.pi) < math.pi - 1e-6:
             notes.add(f"area light '{obj.name}': spread below 180 degrees is not modelled (treated as 180)")
         return AreaLight(pos, M[:3, 0] * sx / 2, M[:3, 1] * sy / 2, down, rgb, L.shape,
@@ -245,7 +255,7 @@ def extract_scene(depsgraph, *, notes: set | None = None, materials: SceneMateri
         if any(mats.needs_cycles(o) for o in todo):
             mats.bake_cycles_colors(todo)
             depsgraph = mats.context.evaluated_depsgraph_get()
-    tris, alb, emi, trn, tmat, lights = [], [], [], [], [], []
+    tris, alb, emi, trn, tmat, lights, portals = [], [], [], [], [], [], []
     uv_parts, corner_parts = [], []
     n_tri = 0
     for inst in depsgraph.object_instances:
@@ -256,7 +266,9 @@ def extract_scene(depsgraph, *, notes: set | None = None, materials: SceneMateri
         M = _matrix(inst.matrix_world)
         if obj.type == "LIGHT":
             light = _light(obj, M, notes)
-            if light is not None:
+            if isinstance(light, Portal):
+                portals.append(light)
+            elif light is not None:
                 lights.append(light)
             continue
         if obj.type not in GEOMETRY_TYPES:
@@ -303,7 +315,13 @@ def extract_scene(depsgraph, *, notes: set | None = None, materials: SceneMateri
     if Tr.max(initial=0) > 0 or (surfaces is not None and surfaces.present("transparency").any()):
         notes.add("transparent surfaces (Alpha, Transparent BSDF) let photons and shadow rays through "
                   "with their transparency")
-    return Scene(T, A, E, lights=lights, world=world, transparency=Tr, surfaces=surfaces)
+    if portals and not (world.max() > 0 or any(isinstance(L, SunLight) for L in lights)):
+        notes.add(f"{len(portals)} portal(s) found, but no sun and no world light: portals only guide the sun's "
+                  "and the world's photons, so they change nothing here")
+    elif portals:
+        notes.add(f"{len(portals)} portal(s): the sun's and the world's photons start on them (and "
+                  "an eighth from around the scene): every opening should have one")
+    return Scene(T, A, E, lights=lights, world=world, transparency=Tr, surfaces=surfaces, portals=portals)
 
 
 def check_bake_objects(objects):

@@ -11,7 +11,7 @@ The scenes (built here, from bench/scenes.py's panels and boxes; Principled mate
   guide the world only); both bakes are the same, the row says what the door costs;
 - ``courtyard``: a 6 x 6 m courtyard (3 m walls, no roof) under a 1.2 m overhang (slabs at 3.0-3.15 m, not
   baked), sun and sky; a 6 x 6 m portal just under the overhang, so the overhang shadows it (the portal's
-  shadow rays).
+  shadow rays); ``courtyard_tight``: the same with the portal the 3.6 x 3.6 m opening, on the slabs.
 The baked objects are the room's (the courtyard's) inner panels. Per scene: the relative RMSE over their
 vertices (RMS(value - reference) / mean(reference), red channel) against a Cycles bake at ``--ref-spp``
 with the portals (cached in bench/cache/portal_rooms/), of this extension (its defaults: shadow rays, the
@@ -80,7 +80,7 @@ def window_room():
     yc, zc = 1.5 - 0.5 * (u0 + u1), 0.5 * (v0 + v1)
     # Local -Z to -x (into the room): rotated +90 degrees about y, local x is then -z (height), local y is y.
     portal("WindowPortal", (2.0, yc, zc), (0, math.pi / 2, 0), v1 - v0, u1 - u0)
-    sun((-1.0, 0.35, -0.75))
+    sun((-1.0, 0.15, -0.8))  # the patch on the floor, clear of the walls (no shadow edge along a contact line)
     S.grey_world(0.3)
     return dict(baked=list(r.values()), portals=["WindowPortal"])
 
@@ -108,9 +108,9 @@ def corridor_room():
     return dict(baked=list(r.values()), portals=[])
 
 
-def courtyard():
+def courtyard(tight=False):
     """A 6 x 6 m courtyard, 3 m walls, a 1.2 m overhang (slabs 3.0-3.15 m), sun and sky; a 6 x 6 m portal
-    at 2.98 m, under the overhang."""
+    at 2.98 m, under the overhang (``tight``: the 3.6 x 3.6 m opening itself, on top of the slabs)."""
     S.reset()
     w, g = S.principled("Plaster", S.WHITE), S.principled("Floor", S.WARM)
     r = S.room("", (-3, -3, 0), (3, 3, 3), 0.25, w, skip=("Ceiling",), mats={"Floor": g})
@@ -118,13 +118,17 @@ def courtyard():
     o = 3.0 - 1.2
     for k, (lo, hi) in enumerate([((-3, -3), (3, -o)), ((-3, o), (3, 3)), ((-3, -o), (-o, o)), ((o, -o), (3, o))]):
         S.box(f"Overhang{k}", (*lo, 3.0), (*hi, 3.15), slab)
-    portal("CourtPortal", (0, 0, 2.98), (0, 0, 0), 6.0, 6.0)
+    if tight:
+        portal("CourtPortal", (0, 0, 3.15), (0, 0, 0), 2 * o, 2 * o)
+    else:
+        portal("CourtPortal", (0, 0, 2.98), (0, 0, 0), 6.0, 6.0)
     sun((-0.45, 0.3, -0.84))
     S.grey_world(0.3)
     return dict(baked=list(r.values()), portals=["CourtPortal"])
 
 
-SCENES = {"window": window_room, "corridor": corridor_room, "courtyard": courtyard}
+SCENES = {"window": window_room, "corridor": corridor_room, "courtyard": courtyard,
+          "courtyard_tight": lambda: courtyard(tight=True)}
 
 
 def set_portals(names, on):
@@ -175,6 +179,20 @@ def time_at(points, err):
     return None
 
 
+def ratios(out):
+    """Per Cycles row and bake mode: the bake's seconds at Cycles' clean error over Cycles' seconds, or where
+    even the fewest photons are below that error, an upper bound (their seconds over Cycles'; ``_bound``)."""
+    for c in out["cycles"]:
+        for label, rows in out["detp"].items():
+            pts = [(r["seconds"], r["error_clean"]) for r in rows]
+            t = time_at(pts, c["error_clean"])
+            c[f"time_ratio_{label}"] = None if t is None else t / c["seconds"]
+            c[f"time_ratio_{label}_bound"] = False
+            if t is None and all(e < c["error_clean"] for _, e in pts):
+                c[f"time_ratio_{label}"] = min(t for t, _ in pts) / c["seconds"]
+                c[f"time_ratio_{label}_bound"] = True
+
+
 def run_scene(name, a):
     sc = SCENES[name]()
     bpy.context.view_layer.update()
@@ -206,18 +224,17 @@ def run_scene(name, a):
     out["reference_noise"] = math.sqrt(r2)
     for x in out["cycles"] + [r for rows in out["detp"].values() for r in rows]:
         x["error_clean"] = math.sqrt(max(x["error"] ** 2 - r2, 0.0))
-    for c in out["cycles"]:
-        for label, rows in out["detp"].items():
-            t = time_at([(r["seconds"], r["error_clean"]) for r in rows], c["error_clean"])
-            c[f"time_ratio_{label}"] = None if t is None else t / c["seconds"]
+    ratios(out)
     if a.noise_photons:
         import noise_check as N
 
-        out["noise"] = N.measure(f"portal_{name}", lambda: SCENES[name](), a.noise_photons)
+        out["noise"] = N.measure(f"portal_{name}", S._synced(SCENES[name]), a.noise_photons)
     return out
 
 
 def write(results, a):
+    for r in results:
+        ratios(r)
     res_dir = os.path.join(HERE, "results")
     os.makedirs(res_dir, exist_ok=True)
     with open(os.path.join(res_dir, "portal_rooms.json"), "w") as f:
@@ -244,8 +261,12 @@ def write(results, a):
                          f"{x['error_clean']:.2%} | {x['segments']:,} | {exp} | {x['mean_ratio']:.4f} |")
         L.append("")
         for c in r["cycles"]:
-            parts = [f"{label}: " + ("outside the measured range" if c.get(f"time_ratio_{label}") is None
-                                     else f"**{c[f'time_ratio_{label}']:.2f}x**") for label in r["detp"]]
+            parts = [f"{label}: " + ("not reached in the measured range" if c.get(f"time_ratio_{label}") is None
+                                     else ("at most " if c.get(f"time_ratio_{label}_bound") else "")
+                                     + f"**{c[f'time_ratio_{label}']:.3f}x**"
+                                     + (" (the fewest photons are already below it)"
+                                        if c.get(f"time_ratio_{label}_bound") else ""))
+                     for label in r["detp"]]
             L.append(f"- Time to Cycles-{c['spp']}'s clean error ({c['error_clean']:.2%}) over Cycles-{c['spp']}'s time: "
                      + "; ".join(parts))
         if "noise" in r:
@@ -286,14 +307,28 @@ def main():
     p.add_argument("--photons", default="62500,125000,250000,500000,1000000")
     p.add_argument("--spp", default="64,256")
     p.add_argument("--noise-photons", type=int, default=250_000)
+    p.add_argument("--rewrite", action="store_true", help="only remake the tables and figure from the JSON")
+    p.add_argument("--merge", action="store_true", help="replace only these scenes' results in the JSON")
     a = p.parse_args()
+    path = os.path.join(HERE, "results", "portal_rooms.json")
+    if a.rewrite or a.merge:
+        with open(path) as f:
+            old = json.load(f)["results"]
+    if a.rewrite:
+        a.ref_spp = old[0]["ref_spp"]
+        write(old, a)
+        return
     a.photons = [int(x) for x in a.photons.split(",")]
     a.spp = [int(x) for x in a.spp.split(",")]
     import detp_bake
 
     detp_bake.register()
-    results = [run_scene(n, a) for n in a.scenes.split(",")]
-    write(results, a)
+    results = list(old) if a.merge else []
+    for n in a.scenes.split(","):
+        r = run_scene(n, a)
+        results = [x for x in results if x["scene"] != n] + [r]
+        results.sort(key=lambda x: list(SCENES).index(x["scene"]))
+        write(results, a)
 
 
 if __name__ == "__main__":

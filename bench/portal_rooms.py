@@ -181,16 +181,36 @@ def time_at(points, err):
 
 def ratios(out):
     """Per Cycles row and bake mode: the bake's seconds at Cycles' clean error over Cycles' seconds, or where
-    even the fewest photons are below that error, an upper bound (their seconds over Cycles'; ``_bound``)."""
-    for c in out["cycles"]:
-        for label, rows in out["detp"].items():
-            pts = [(r["seconds"], r["error_clean"]) for r in rows]
-            t = time_at(pts, c["error_clean"])
-            c[f"time_ratio_{label}"] = None if t is None else t / c["seconds"]
-            c[f"time_ratio_{label}_bound"] = False
-            if t is None and all(e < c["error_clean"] for _, e in pts):
-                c[f"time_ratio_{label}"] = min(t for t, _ in pts) / c["seconds"]
-                c[f"time_ratio_{label}_bound"] = True
+    even the fewest photons are below that error, an upper bound (their seconds over Cycles'; ``_bound``);
+    for the errors over all vertices and (``_off``) off the contact lines."""
+    for m in ("", "_off"):
+        if any(f"error{m}_clean" not in c for c in out["cycles"]):
+            continue
+        for c in out["cycles"]:
+            for label, rows in out["detp"].items():
+                key = f"{label}{m}"
+                pts = [(r["seconds"], r[f"error{m}_clean"]) for r in rows]
+                t = time_at(pts, c[f"error{m}_clean"])
+                c[f"time_ratio_{key}"] = None if t is None else t / c["seconds"]
+                c[f"time_ratio_{key}_bound"] = False
+                if t is None and all(e < c[f"error{m}_clean"] for _, e in pts):
+                    c[f"time_ratio_{key}"] = min(t for t, _ in pts) / c["seconds"]
+                    c[f"time_ratio_{key}_bound"] = True
+                # The photons to that error (the load does not move these).
+                c[f"photons_{key}"] = time_at([(r["photons"], r[f"error{m}_clean"]) for r in rows],
+                                              c[f"error{m}_clean"])
+
+
+def off_contact(objs):
+    """Per object, its vertices that no other baked object has a vertex at (within 0.1 mm): off the contact
+    lines where the two renderers differ by definition (docs/leaks.md), so the error there is the noise's."""
+    keys = [{tuple(k) for k in np.round(S.world_vertices(o) / 1e-4).astype(np.int64)} for o in objs]
+    out = []
+    for i, o in enumerate(objs):
+        others = set().union(*(k for j, k in enumerate(keys) if j != i))
+        q = np.round(S.world_vertices(o) / 1e-4).astype(np.int64)
+        out.append(np.array([tuple(k) not in others for k in q]))
+    return out
 
 
 def run_scene(name, a):
@@ -199,31 +219,37 @@ def run_scene(name, a):
     objs = sc["baked"]
     set_portals(sc["portals"], True)
     ref, ref_s = reference(name, objs, a.ref_spp)
+    off = off_contact(objs)
     out = {"scene": name, "ref_spp": a.ref_spp, "ref_seconds": ref_s, "vertices": int(sum(len(r) for r in ref)),
            "reference_mean": float(np.concatenate(ref).mean()), "cycles": [], "detp": {}}
     for spp in a.spp:
         vals, dt = cycles(objs, spp, seed=7)
-        out["cycles"].append({"spp": spp, "seconds": dt, "error": rel_rmse(vals, ref)})
+        out["cycles"].append({"spp": spp, "seconds": dt, "error": rel_rmse(vals, ref),
+                              "error_off": rel_rmse(vals, ref, off)})
         print(f"{name}: Cycles {spp} spp {dt:.2f} s error {out['cycles'][-1]['error']:.2%}", flush=True)
     modes = [("portals", True), ("no portals", False)] if sc["portals"] else [("no portals", False)]
-    for label, on in modes:
-        set_portals(sc["portals"], on)
-        rows = []
-        for n in a.photons:
+    out["detp"] = {label: [] for label, _ in modes}
+    for n in a.photons:  # the modes alternate, so a change in the machine's load falls on both
+        for label, on in modes:
+            set_portals(sc["portals"], on)
             vals, dt, info = detp(objs, n)
-            rows.append({"photons": n, "seconds": dt, "error": rel_rmse(vals, ref), "segments": info["segments"],
+            rows = out["detp"][label]
+            rows.append({"photons": n, "seconds": dt, "error": rel_rmse(vals, ref),
+                         "error_off": rel_rmse(vals, ref, off), "segments": info["segments"],
                          "expected": info["expected_relative_rmse"], "mean_ratio":
                          float(np.concatenate(vals).mean() / np.concatenate(ref).mean())})
             print(f"{name} {label}: {n:,} photons {dt:.2f} s error {rows[-1]['error']:.2%} segments "
                   f"{info['segments']:,} mean/ref {rows[-1]['mean_ratio']:.4f}", flush=True)
-        out["detp"][label] = rows
     set_portals(sc["portals"], True)
     # The reference's own noise: Cycles' error against it is e^2 = k / spp + k / ref_spp (independent seeds), so
     # its variance is e^2 (1 / ref) / (1 / spp + 1 / ref); every error below also has it removed (in quadrature).
-    r2 = float(np.mean([c["error"] ** 2 * (1 / a.ref_spp) / (1 / c["spp"] + 1 / a.ref_spp) for c in out["cycles"]]))
-    out["reference_noise"] = math.sqrt(r2)
-    for x in out["cycles"] + [r for rows in out["detp"].values() for r in rows]:
-        x["error_clean"] = math.sqrt(max(x["error"] ** 2 - r2, 0.0))
+    out["off_contact_vertices"] = int(sum(m.sum() for m in off))
+    for m in ("", "_off"):
+        r2 = float(np.mean([c[f"error{m}"] ** 2 * (1 / a.ref_spp) / (1 / c["spp"] + 1 / a.ref_spp)
+                            for c in out["cycles"]]))
+        out[f"reference_noise{m}"] = math.sqrt(r2)
+        for x in out["cycles"] + [r for rows in out["detp"].values() for r in rows]:
+            x[f"error{m}_clean"] = math.sqrt(max(x[f"error{m}"] ** 2 - r2, 0.0))
     ratios(out)
     if a.noise_photons:
         import noise_check as N
@@ -245,30 +271,43 @@ def write(results, a):
          "automatic radius), seed 1. Seconds are the whole bake's (operator) and Cycles' bake call (Cycles' include "
          "its fixed start, several seconds here under load). 'clean': the error with the reference's own noise "
          "taken out in quadrature (that noise from Cycles' errors: e^2 = k/spp + k/ref_spp); the time ratios "
-         "use the clean errors.", ""]
+         "use the clean errors. 'off contact lines': the vertices no other baked object has a vertex at (the "
+         "panels' borders, where the two renderers differ by definition: docs/leaks.md), so that error is the "
+         "noise's and the disc blur's.", ""]
     for r in results:
-        L += [f"## {r['scene']}", "", f"{r['vertices']} vertices; reference {r['ref_seconds']:.1f} s, its own "
-              f"noise {r['reference_noise']:.2%}.", "",
-              "| renderer | photons / spp | seconds | error | error, clean | segments | expected error | mean / reference |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        L += [f"## {r['scene']}", "", f"{r['vertices']} vertices ({r.get('off_contact_vertices', '?')} off the "
+              f"contact lines); reference {r['ref_seconds']:.1f} s, its own noise {r['reference_noise']:.2%} "
+              f"({r.get('reference_noise_off', float('nan')):.2%} off the contact lines).", "",
+              "| renderer | photons / spp | seconds | error | error, clean | off contact lines, clean | segments | "
+              "expected error | mean / reference |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for c in r["cycles"]:
             L.append(f"| Cycles (portals) | {c['spp']} spp | {c['seconds']:.2f} | {c['error']:.2%} | "
-                     f"{c['error_clean']:.2%} | | | |")
+                     f"{c['error_clean']:.2%} | {c.get('error_off_clean', float('nan')):.2%} | | | |")
         for label, rows in r["detp"].items():
             for x in rows:
                 exp = "" if x["expected"] is None else f"{x['expected']:.2%}"
                 L.append(f"| detp, {label} | {x['photons']:,} | {x['seconds']:.2f} | {x['error']:.2%} | "
-                         f"{x['error_clean']:.2%} | {x['segments']:,} | {exp} | {x['mean_ratio']:.4f} |")
+                         f"{x['error_clean']:.2%} | {x.get('error_off_clean', float('nan')):.2%} | "
+                         f"{x['segments']:,} | {exp} | {x['mean_ratio']:.4f} |")
         L.append("")
-        for c in r["cycles"]:
-            parts = [f"{label}: " + ("not reached in the measured range" if c.get(f"time_ratio_{label}") is None
-                                     else ("at most " if c.get(f"time_ratio_{label}_bound") else "")
-                                     + f"**{c[f'time_ratio_{label}']:.3f}x**"
-                                     + (" (the fewest photons are already below it)"
-                                        if c.get(f"time_ratio_{label}_bound") else ""))
-                     for label in r["detp"]]
-            L.append(f"- Time to Cycles-{c['spp']}'s clean error ({c['error_clean']:.2%}) over Cycles-{c['spp']}'s time: "
-                     + "; ".join(parts))
+        for m, what in (("", "all vertices"), ("_off", "off the contact lines")):
+            if f"error{m}_clean" not in r["cycles"][0]:
+                continue
+            for c in r["cycles"]:
+                parts = []
+                for label in r["detp"]:
+                    k = f"{label}{m}"
+                    v, bound = c.get(f"time_ratio_{k}"), c.get(f"time_ratio_{k}_bound")
+                    parts.append(f"{label}: " + ("not reached in the measured range" if v is None else
+                                 ("at most " if bound else "") + f"**{v:.3f}x**"
+                                 + (" (the fewest photons are already below it)" if bound else "")))
+                L.append(f"- {what}: time to Cycles-{c['spp']}'s clean error ({c[f'error{m}_clean']:.2%}) over "
+                         f"Cycles-{c['spp']}'s time: " + "; ".join(parts))
+                ph = [f"{label} {c[f'photons_{label}{m}']:,.0f}" for label in r["detp"]
+                      if c.get(f"photons_{label}{m}")]
+                if ph:
+                    L.append("  - photons to that error (interpolated): " + ", ".join(ph))
         if "noise" in r:
             n = r["noise"]
             L.append(f"- Noise check ({n['photons']:,} photons, seeds 1-4): expected {n['expected']:.2%}, measured "
@@ -284,7 +323,19 @@ def write(results, a):
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+    fig, axes = plt.subplots(2, len(results), figsize=(5 * len(results), 8), squeeze=False)
+    for ax, r in zip(axes[1], results):  # against photons: the machine's load does not move these
+        for label, rows in r["detp"].items():
+            ax.loglog([x["photons"] for x in rows], [max(x["error_clean"], 1e-4) for x in rows], "o-",
+                      label=f"detp, {label}")
+            if "error_off_clean" in rows[0]:  # (points under the reference's own noise left out)
+                ok = [x for x in rows if x["error_off_clean"] > 0]
+                ax.loglog([x["photons"] for x in ok], [x["error_off_clean"] for x in ok], ".:",
+                          label=f"detp, {label}, off contact lines")
+        ax.set_title(r["scene"] + ": against photons")
+        ax.set_xlabel("photons")
+        ax.set_ylabel("relative RMSE (reference noise removed)")
+        ax.legend(fontsize=7)
     for ax, r in zip(axes[0], results):
         for label, rows in r["detp"].items():
             ax.loglog([x["seconds"] for x in rows], [max(x["error_clean"], 1e-4) for x in rows], "o-",

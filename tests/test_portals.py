@@ -12,7 +12,10 @@ each photon's own draws), and every tolerance is 4.5 of those sigmas (a false al
   combined noise: with the portal the window; a portal half again as large, its rim on the wall (the wall
   shadows it: the portal photons' shadow rays); the window under a 1 m overhang (it shadows part of the
   window); a portal over half the window (the other half's light comes from the residual disc photons); a
-  second portal 0.4 m inside the room behind the window's (light through both is the first one's only);
+  second portal 0.4 m inside the room behind the window's (light through both is the first one's only); a
+  disk (ellipse) portal inscribed in the window (its corners: the disc photons'), and one round the window
+  on the wall; a portal 1 cm inside a pane of transparency 0.5 (its shadow rays take the pane's
+  transmittance);
 - the portal's photons are many times less noisy than the disc's (the point of it): the floor's bounce-0
   sigma at least 4 times smaller for the same photon count (measured 6x);
 - a portal ignores light that does not pass it going in: a sun shining out through it (from the room's side)
@@ -46,24 +49,32 @@ def wall_with_hole(o, u, v, hole):
 
 
 def window_room(portal_scale=1.0, portal=True, sun=True, world=0.3, sun_dir=SUN_DIR, extra=(), portal_y=1.5,
-                second=False):
-    """The room; the window is y 0.9..2.1, z 1..2 in the wall x = 4; the portal is centred (4, portal_y, 1.5)
-    (``second``: another, 1.6 x 1.4 m, 0.4 m inside the room, parallel to it)."""
+                second=False, shape="RECTANGLE", glass=False, portal_x=X):
+    """The room; the window is y 0.9..2.1, z 1..2 in the wall x = 4; the portal is centred (portal_x,
+    portal_y, 1.5) (``second``: another, 1.6 x 1.4 m, 0.4 m inside the room, parallel to it; ``glass``: a pane
+    of transparency 0.5 and albedo 0 in the window)."""
     T = (quad((0, 0, 0), (X, 0, 0), (0, Y, 0)) + quad((0, 0, Z), (0, Y, 0), (X, 0, 0))
          + quad((0, 0, 0), (0, 0, Z), (0, Y, 0)) + quad((0, 0, 0), (X, 0, 0), (0, 0, Z))
          + quad((0, Y, 0), (0, 0, Z), (X, 0, 0)) + wall_with_hole((X, 0, 0), (0, Y, 0), (0, 0, Z), (0.3, 0.7, 0.4, 0.8))
          + list(extra))
+    n_room = len(T)
+    if glass:
+        T += quad((X, 0.9, 1.0), (0, 1.2, 0), (0, 0, 1.0))
     tris = np.array(T)
+    albedo = np.full((len(tris), 3), 0.5)
+    albedo[n_room:] = 0.0
+    transparency = np.zeros((len(tris), 3))
+    transparency[n_room:] = 0.5
     lights = [SunLight(np.asarray(sun_dir, float), np.full(3, 3.0), 0.0, name="Sun")] if sun else []
     portals = []
     if portal:
-        portals = [Portal(np.array([X, portal_y, 1.5]), np.array([0, 0.6, 0]) * portal_scale,
-                          np.array([0, 0, 0.5]) * portal_scale, np.array([-1.0, 0, 0]), "RECTANGLE", name="Window")]
+        portals = [Portal(np.array([portal_x, portal_y, 1.5]), np.array([0, 0.6, 0]) * portal_scale,
+                          np.array([0, 0, 0.5]) * portal_scale, np.array([-1.0, 0, 0]), shape, name="Window")]
         if second:
             portals.append(Portal(np.array([X - 0.4, 1.5, 1.5]), np.array([0, 0.8, 0]), np.array([0, 0, 0.7]),
                                   np.array([-1.0, 0, 0]), "RECTANGLE", name="Inner"))
-    return Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)), lights=lights,
-                 world=np.full(3, world), portals=portals)
+    return Scene(tris, albedo, np.zeros((len(tris), 3)), lights=lights, world=np.full(3, world), portals=portals,
+                 transparency=transparency)
 
 
 def floor_flux(scene, n, seed, bounces=3):
@@ -98,7 +109,10 @@ OVERHANG = quad((X, 0.5, 2.05), (0, 2.0, 0), (1.0, 0, 0))  # 1 m out over the wi
 
 
 CASES = {"window": {}, "larger, rim on the wall": {"portal_scale": 1.5}, "under an overhang": {"extra": OVERHANG},
-         "half the window": {"portal_scale": 0.5, "portal_y": 1.2}, "a second portal behind it": {"second": True}}
+         "half the window": {"portal_scale": 0.5, "portal_y": 1.2}, "a second portal behind it": {"second": True},
+         "an ellipse inscribed in the window": {"shape": "DISK"},
+         "an ellipse round the window, on the wall": {"portal_scale": 1.6, "shape": "DISK"},
+         "behind a half-transparent pane": {"glass": True, "portal_x": X - 0.01}}
 
 
 @pytest.mark.parametrize("case", list(CASES))

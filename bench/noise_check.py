@@ -73,6 +73,9 @@ def cases():
     out = {f"{k}": S.SCENES[k] for k in S.SCENES}
     out.update({f"interior_{k}": S.INTERIORS[k] for k in S.INTERIORS})
     out.update({f"cornell_{k}": _cornell_variant(k) for k in ("sun0", "sun10", "emissive", "world")})
+    import portal_rooms  # (late: it imports this module's measure) the rooms lit through openings, issue 26
+
+    out.update({f"portal_{k}": S._synced(f) for k, f in portal_rooms.SCENES.items()})
     return out
 
 
@@ -81,7 +84,9 @@ LIGHTS = {"cornell": "area", "sphere_inside": "point (inside a sphere, 40 bounce
           "interior_window": "area (outside a window)", "interior_ceiling_area": "area",
           "interior_neighbour": "point", "interior_furniture": "area", "interior_instances": "spot",
           "cornell_sun0": "sun, angle 0", "cornell_sun10": "sun, 10 deg", "cornell_emissive": "emissive mesh",
-          "cornell_world": "world"}
+          "cornell_world": "world", "portal_window": "sun + world through a window portal",
+          "portal_corridor": "area (through a door)", "portal_courtyard": "sun + world, portal under an overhang",
+          "portal_courtyard_tight": "sun + world, portal on the opening"}
 
 
 def measure(name, builder, photons, target="VERTEX_COLORS", resolution=64):

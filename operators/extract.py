@@ -319,8 +319,8 @@ def extract_scene(depsgraph, *, notes: set | None = None, materials: SceneMateri
         notes.add(f"{len(portals)} portal(s) found, but no sun and no world light: portals only guide the sun's "
                   "and the world's photons, so they change nothing here")
     elif portals:
-        notes.add(f"{len(portals)} portal(s): the sun's and the world's photons start on them (and "
-                  "an eighth from around the scene): every opening should have one")
+        notes.add(f"{len(portals)} portal(s): the sun's and the world's photons start on them (an eighth still "
+                  "from around the scene, so an opening without a portal gets its light too, more noisily)")
     return Scene(T, A, E, lights=lights, world=world, transparency=Tr, surfaces=surfaces, portals=portals)
 
 

@@ -556,7 +556,8 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
 
             def rc(e, sl=sl, off=off, ds=ds):
-                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl])
+                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl],
+                                clip=clip[sl], radii=radii[sl])
 
             flux = rc(E) * area[sl][:, None]
             if delta is not None:

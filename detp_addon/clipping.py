@@ -422,7 +422,27 @@ def centroid_offsets(clip, radii, normals):
     return off
 
 
-def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2):
+ACROSS_TOL = NEAR  # (x r) a neighbour this close to a chord's line counts as on it
+
+
+def beyond_chords(clip, radii, centers, i, j, tol=ACROSS_TOL):
+    """(n,) bool: c_j lies on or beyond one of disc i's chords (u.(c_j - c_i) >= D - tol r_i): a wall stands
+    between the two centres, or c_j is on the wall's line (a vertex under a wall that runs through the
+    surface, which reads the other side as much as this one)."""
+    out = np.zeros(len(i), bool)
+    if clip is None or len(i) == 0:
+        return out
+    ch = as_chords(clip)
+    some = (ch[i, :, 3] < NO_CLIP / 2).any(axis=1)  # only the cut discs' pairs need the chords
+    ii, jj = i[some], j[some]
+    c = ch[ii]
+    proj = np.einsum("nkc,nc->nk", c[..., :3], centers[jj] - centers[ii])
+    out[some] = ((c[..., 3] < NO_CLIP / 2) & (proj >= c[..., 3] - tol * radii[ii][:, None])).any(axis=1)
+    return out
+
+
+def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2,
+             clip=None, radii=None):
     """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
 
     A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
@@ -431,6 +451,12 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     (3.9% -> 3.4%). Discs with no offset, with one over ``max_offset`` (per disc), or whose neighbours do
     not span the plane (det of the normal equations under ``min_det`` of its scale), are unchanged; the
     move is at most ``max_change`` of the value, and values stay >= 0.
+
+    With ``clip`` (the chords) and ``radii``, a disc's gradient is fitted only to neighbours on its side of
+    its chords (``beyond_chords``): where a surface runs on under a wall (a floor under its walls, a wall
+    through a roof) the mesh's edges cross the wall, and the other side's light (a sunlit floor outside)
+    fitted as a gradient moved the row next to the wall by up to ``max_change`` (+10% on the floor's row
+    0.1 m from a wall of bench/user_scenes.py's ``through`` room; docs/user_scenes.md).
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
@@ -452,6 +478,10 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     order = np.argsort(a, kind="stable")
     a, b = a[order], b[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
+    if clip is not None:  # the edges that cross a wall (or end on its line) carry no neighbour
+        walled = beyond_chords(clip, radii, centers, a, b)
+        a, b = a[~walled], b[~walled]
+        start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
     sel = need[a]
     i, j = a[sel], b[sel]
     for _ in range(rings - 1):
@@ -462,6 +492,8 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         key = np.unique(i * M + j)
         i, j = key // M, key % M
         keep = i != j
+        if clip is not None:  # a 2-ring neighbour reached round a wall's end, or along its line
+            keep &= ~beyond_chords(clip, radii, centers, i, j)
         i, j = i[keep], j[keep]
     dx = x[j] - x[i]
     a1 = np.einsum("ij,ij->i", dx, t1[i])

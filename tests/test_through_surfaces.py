@@ -1,0 +1,74 @@
+"""Issue 23, case 2: surfaces that pass through surfaces, as level designers build rooms (a floor running on
+under its walls, a wall through a roof), and columns of long thin quads. Engine level (no bpy), CPU, black
+surfaces lit by point lights, so every vertex's truth is the point formula (no bounces)."""
+import math
+
+import numpy as np
+
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.discs import MeshArrays
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+
+def _grid(n, size):
+    """A grid plane at z = 0 facing +z, (n x n) faces over [-size/2, size/2]^2: (triangles, MeshArrays)."""
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    mesh = MeshArrays("floor", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    return P[tris], mesh
+
+
+def _point_truth(P, light, power):
+    d = np.asarray(light, float) - P
+    dist = np.linalg.norm(d, axis=1)
+    return power / (4 * math.pi) * d[:, 2] / dist ** 3 / math.pi
+
+
+X_WALL = 0.55  # between two rows of the floor's vertices (0.5 and 0.6)
+OUT_W = 300.0
+
+
+def _floor_under_a_wall(photons=200_000, seed=0):
+    """A 2 m floor of 20 x 20 faces running on under a wall (the plane x = X_WALL, from 0.2 m below the
+    floor to 1.5 m above it, wider than the floor); a 30 W point light on the room's side and a 300 W one
+    outside, close to the wall and low, so the floor outside is some 15x brighter next to the wall than
+    inside. Every surface black: each floor vertex inside reads the inside light alone."""
+    tris, mesh = _grid(20, 2.0)
+    wall = np.array([[[X_WALL, -1.5, -0.2], [X_WALL, 1.5, -0.2], [X_WALL, 1.5, 1.5]],
+                     [[X_WALL, -1.5, -0.2], [X_WALL, 1.5, 1.5], [X_WALL, -1.5, 1.5]]])
+    tris = np.concatenate([tris, wall])
+    inside, outside = (-0.3, 0.0, 1.0), (0.8, 0.0, 0.25)
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                          PointLight(np.array(outside), np.full(3, OUT_W))])
+    rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", seed=seed, direct="photons",
+                                           max_bounces=0))
+    return rep, mesh, inside
+
+
+def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
+    """Before: the row of vertices next to the wall (x = 0.5) read the sunny side through recentring (its
+    gradient fitted to the floor's vertices beyond the wall, as the mesh's edges run on under it): +10 to
+    +30% over its truth (the move is capped at 30%); bench/user_scenes.py's room read +10% on that row
+    against Cycles. The row's mean is checked against the point formula within 4 of its standard errors
+    (the bake's own per-vertex noise, over the row's 21 vertices as independent) plus the disc's
+    averaging bias, ~(r / h)^2 / 2 of a light h = 1 m above (under 1%)."""
+    rep, mesh, light = _floor_under_a_wall()
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    truth = _point_truth(P, light, 30.0)
+    for x in (0.5, 0.4):
+        row = np.abs(P[:, 0] - x) < 1e-9
+        ratio = v[row].mean() / truth[row].mean()
+        sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+        bias = 0.5 * (d.radii[d.element_to_disc][row].max() / 1.0) ** 2
+        assert abs(ratio - 1) < 4 * sigma + bias, (x, ratio, sigma, bias)

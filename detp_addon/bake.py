@@ -19,7 +19,7 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, add_batch, batch_clock, batch_flux
 from .clock import Clock
-from .clipping import centroid_offsets, clip_discs, recentre
+from .clipping import MAX_CHORDS, NO_CLIP, centroid_offsets, clip_discs, recentre, region_moments
 from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
@@ -389,6 +389,29 @@ def stage_clip(tracer, targets: Targets, inward, log):
     return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area
 
 
+def stage_strips(discs, targets: Targets, area, log):
+    """Discs on cylinder-like surfaces cut to a strip (``discs.strip_chords``): their two chords go in the last
+    chord slots (the nearest walls' keep the first), and their areas are the cut regions'."""
+    if all(d.strip is None for d in discs):
+        return targets, area
+    S = np.concatenate([d.strip if d.strip is not None else np.tile([0.0, 0.0, 0.0, NO_CLIP], (len(d), 2, 1))
+                        for d in discs])
+    rows = np.nonzero(S[:, 0, 3] < NO_CLIP / 2)[0]
+    if not len(rows):
+        return targets, area
+    clip = np.zeros((len(targets), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    if targets.clip is not None:
+        clip[:] = targets.clip
+    walls = clip[rows]
+    walls = np.take_along_axis(walls, np.argsort(walls[..., 3], axis=1, kind="stable")[..., None], axis=1)
+    clip[rows] = np.concatenate([walls[:, :MAX_CHORDS - 2], S[rows]], axis=1)
+    area = np.array(area, dtype=np.float64, copy=True)
+    area[rows] = region_moments(targets.radii[rows], clip[rows], targets.normals[rows])[0]
+    log(f"{len(rows):,} discs on cylinder-like surfaces cut to strips along them")
+    return dataclasses.replace(targets, clip=clip), area
+
+
 def stage_flush(tracer, targets: Targets, log) -> Targets:
     """Sort the discs by how the estimate finds their crossings: discs that share a plane with others
     (planes.plane_groups) by the plane gather; of the others, those that lie in a flat opaque surface
@@ -755,6 +778,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     area = targets.area
     if settings.clip:
         targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
+    targets, area = stage_strips(discs, targets, area, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))

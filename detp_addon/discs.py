@@ -72,6 +72,9 @@ class DiscSet:
     # the denoise filter's texel grid (denoise.texel_filter). None / 0 for vertex discs.
     texel_island: np.ndarray | None = None
     texel_width: int = 0
+    # (M, 2, 4) chords u.xyz + D (D = STRIP_NONE: none) that cut a disc on a cylinder-like surface to a strip
+    # along its flat direction (``strip_chords``); None: no disc has one.
+    strip: np.ndarray | None = None
 
     def __len__(self):
         return len(self.radii)
@@ -106,8 +109,9 @@ REACH_SAFETY = 1.5
 SMOOTH_COS = float(np.cos(np.radians(30.0)))
 
 
-def _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals):
-    """(disc index, height h above the disc's plane, squared in-plane distance s2) per smooth edge neighbour."""
+def _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals, directions=False):
+    """(disc index, height h above the disc's plane, squared in-plane distance s2) per smooth edge neighbour;
+    with ``directions``, also the unit in-plane direction to each."""
     M = len(disc_vertex)
     a = np.concatenate([edges[:, 0], edges[:, 1]])
     b = np.concatenate([edges[:, 1], edges[:, 0]])
@@ -124,7 +128,57 @@ def _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_norma
     s2 = np.einsum("ij,ij->i", rel, rel) - h * h
     smooth = np.einsum("ij,ij->i", vertex_normals[nb], n) > SMOOTH_COS
     keep = smooth & (s2 > 1e-24)
+    if directions:
+        t = rel - h[:, None] * n
+        t /= np.sqrt(np.maximum(s2, 1e-300))[:, None]
+        return disc[keep], h[keep], s2[keep], t[keep]
     return disc[keep], h[keep], s2[keep]
+
+
+STRIP_NONE = 1e30  # clipping.NO_CLIP
+STRIP_RATIO = 16.0  # a disc is cut to a strip where the curvature across is this many times that along
+STRIP_PERP = 0.5  # neighbours within 60 degrees of the across direction's normal (|t.t1| < this) are "along"
+
+
+def strip_chords(positions, edges, vertex_normals, disc_vertex, disc_normals, radii, bias):
+    """Discs on a cylinder-like surface (a smooth column, a pipe: curved across, flat along) as strips.
+
+    The curvature cap (``build_discs``) shrinks a disc to R sqrt(bias / 0.75) in every direction, R the
+    radius of curvature across: on a low-poly column of 0.12 m radius and 0.46 m tall faces, 1.3 cm discs
+    against 0.26 m of spacing, a 20th of the faces' extent along it, so a vertex sees a few crossings (the
+    column read +13% with vertices 8x Cycles at 1 M photons, 4.6x at 8 M: bench/user_scenes.py ``through``).
+    Where the curvature along (k2, over the neighbours within 30 degrees of the perpendicular to the most
+    curved direction t1) is under 1/STRIP_RATIO of that across (k1), the disc keeps its spacing's radius
+    (capped by k2) and two chords at +-R1 sqrt(bias / 0.75) across cut it to a strip, so the curvature bias
+    across stays what the cap held it to while the area grows by about the ratio of the two. Returns
+    (radii, chords (M, 2, 4) or None)."""
+    M = len(disc_vertex)
+    if len(edges) == 0 or M == 0:
+        return radii, None
+    disc, h, s2, t = _smooth_neighbours(positions, edges, vertex_normals, disc_vertex, disc_normals, True)
+    if len(disc) == 0:
+        return radii, None
+    k = 2.0 * np.abs(h) / s2
+    order = np.lexsort((k, disc))  # per disc, the most curved neighbour last
+    last = np.r_[disc[order][1:] != disc[order][:-1], True]
+    k1, t1 = np.zeros(M), np.zeros((M, 3))
+    k1[disc[order][last]] = k[order][last]
+    t1[disc[order][last]] = t[order][last]
+    perp = np.abs(np.einsum("ij,ij->i", t, t1[disc])) < STRIP_PERP
+    k2 = np.full(M, -1.0)  # -1: no neighbour along (no strip)
+    np.maximum.at(k2, disc[perp], k[perp])
+    scale = np.sqrt(bias / CURVATURE_BIAS_COEFF)
+    w = scale / np.maximum(k1, 1e-300)
+    along = np.where(k2 > 0, scale / np.maximum(k2, 1e-300), np.inf)
+    r = np.minimum(radii, along)
+    use = (k1 > 0) & (k2 >= 0) & (k2 * STRIP_RATIO <= k1) & (r > 2.0 * w)
+    if not use.any():
+        return radii, None
+    chords = np.zeros((M, 2, 4))
+    chords[..., 3] = STRIP_NONE
+    chords[use, 0, :3], chords[use, 1, :3] = t1[use], -t1[use]
+    chords[use, :, 3] = w[use, None]
+    return np.where(use, r, radii), chords
 
 
 def curvature(positions, edges, vertex_normals, disc_vertex, disc_normals):
@@ -203,11 +257,17 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     vn = np.zeros((len(P), 3))
     np.add.at(vn, cv, cn)
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-    cap = None
+    cap = strip = None
     if radius <= 0 and curvature_bias > 0:
-        k = curvature(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals)
+        E2 = np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2)
+        k = curvature(P, E2, vn, gv, normals)
         cap = np.sqrt(curvature_bias / CURVATURE_BIAS_COEFF) / np.maximum(k, 1e-300)
+        wide, strip = strip_chords(P, E2, vn, gv, normals, radii, curvature_bias)
         radii = np.minimum(radii, cap)
+        if strip is not None:
+            on = strip[:, 0, 3] < STRIP_NONE
+            radii = np.where(on & ~degenerate, wide, radii)
+            cap = np.where(on, radii, cap)
     reach = concave_reach(P, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2), vn, gv, normals, radii)
     # Towards the disc's own faces: mean of (face centroid - vertex) over the group's corners, in the plane.
     cf = np.asarray(mesh.corner_faces, dtype=np.int64)
@@ -226,7 +286,7 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         domain, e2d = "CORNER", inv.astype(np.int64)
     pairs = disc_neighbours(gv, normals, np.asarray(mesh.edges, dtype=np.int64).reshape(-1, 2))
     return DiscSet(mesh.name, P[gv], normals, radii, albedo, domain, e2d, int(degenerate.sum()), reach, inward,
-                   cap, pairs)
+                   cap, pairs, strip=strip)
 
 
 def disc_neighbours(gv, normals, edges, min_cos=0.9):

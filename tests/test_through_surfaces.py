@@ -72,3 +72,56 @@ def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
         sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
         bias = 0.5 * (d.radii[d.element_to_disc][row].max() / 1.0) ** 2
         assert abs(ratio - 1) < 4 * sigma + bias, (x, ratio, sigma, bias)
+
+
+def _column(R=0.12, sides=16, rings=4, height=1.84):
+    """A smooth-shaded low-poly column (axis z, from z = 0), ``sides`` faces around of ``height / rings`` tall
+    quads (16 x 4: 0.047 m x 0.46 m, the issue's), corner normals radial: (triangles, MeshArrays)."""
+    a = 2 * np.pi * np.arange(sides) / sides
+    z = np.linspace(0.0, height, rings + 1)
+    P = np.array([(R * np.cos(t), R * np.sin(t), zz) for zz in z for t in a])
+    quads = np.array([(k * sides + s, k * sides + (s + 1) % sides, (k + 1) * sides + (s + 1) % sides,
+                       (k + 1) * sides + s) for k in range(rings) for s in range(sides)])
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    cv = quads.ravel()
+    cn = P[cv] * [1.0, 1.0, 0.0]
+    cn /= np.linalg.norm(cn, axis=1, keepdims=True)
+    mesh = MeshArrays("column", P, edges, cv, np.repeat(np.arange(len(quads)), 4), cn, np.zeros((len(quads), 3)))
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return P[tris], mesh
+
+
+def test_a_low_poly_column_of_tall_thin_quads_bakes_without_spikes():
+    """Issue 23, case 2's column: the curvature cap shrank each disc to 1.3 cm (R sqrt(0.01 / 0.75)) against
+    faces 0.46 m tall, so a vertex saw a few crossings: at 1 M photons in the through room the column read
+    +13% with vertices 8x Cycles (4.6x at 8 M). Now a disc on such a surface is a strip along the column
+    (discs.strip_chords). A 60 W point light 1.2 m from the axis at mid height; every lit vertex (cos > 0.3
+    under its smooth normal, off the terminator where the facets and the smooth normal differ) is checked
+    against the point formula at its smooth normal. At 200 k photons the strips' per-vertex noise is about
+    8% (the bake's own figure, checked below), the 1.3 cm discs' 50%: no vertex may be over 1.5x (the
+    issue's goal; 6 sigma here), and the lit vertices' mean is within 4 of its standard errors plus the
+    strip's averaging bias along the axis, ~(r / d)^2 / 2 of the light at distance d (2-4%)."""
+    tris, mesh = _column()
+    light = np.array([1.2, 0.3, 0.92])
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(light, np.full(3, 60.0))])
+    rep = bake(scene, [mesh], BakeSettings(photons=200_000, backend="CPU", direct="photons", max_bounces=0))
+    d = rep.discs[0]
+    P = mesh.positions
+    n = P * [1.0, 1.0, 0.0]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    to = light - P
+    dist = np.linalg.norm(to, axis=1)
+    cos = np.einsum("ij,ij->i", to, n) / dist
+    truth = 60.0 / (4 * math.pi) * np.maximum(cos, 0) / dist ** 2 / math.pi
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    lit = cos > 0.3
+    assert np.median(noise[lit]) < 0.15, np.median(noise[lit])
+    ratio = v[lit] / truth[lit]
+    assert ratio.max() < 1.5, ratio.max()
+    sigma = np.sqrt(np.mean(noise[lit] ** 2) / lit.sum())
+    r = d.radii[d.element_to_disc][lit].max()
+    bias = 0.5 * (r / dist[lit].min()) ** 2
+    assert abs(v[lit].mean() / truth[lit].mean() - 1) < 4 * sigma + bias, (v[lit].mean() / truth[lit].mean(), sigma, bias)

@@ -380,13 +380,19 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
 
 def stage_clip(tracer, targets: Targets, inward, log):
     """Clip discs against nearby walls (clipping.py): the targets with their chords (None if no disc was
-    cut) and clipped radii, and the discs' areas after clipping."""
+    cut) and clipped radii, the discs' areas after clipping, and (M, 3) the in-plane normal of a surface
+    passing through a disc whose faces lie on both of its sides (0 where none; such a disc is not cut, and
+    its shadow rays are taken on both sides, ``stage_direct``)."""
+    through = np.zeros((len(targets), 3))
     clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
-                                   tracer.intersect, tracer.scene.face_normals, inward)
+                                   tracer.intersect, tracer.scene.face_normals, inward, through)
     cut = (clip[..., 3] < 1e29).sum(axis=1)
     n_clipped = int((cut > 0).sum())
     log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
-    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area
+    n_through = int((np.abs(through) > 0).any(axis=1).sum())
+    if n_through:
+        log(f"{n_through:,} discs on a surface passing through them, its faces on both sides: both sides' mean")
+    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area, through
 
 
 def stage_strips(discs, targets: Targets, area, log):
@@ -437,16 +443,29 @@ def stage_flush(tracer, targets: Targets, log) -> Targets:
                                plane=plane if (plane >= 0).any() else None)
 
 
-def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Direct:
-    """Direct light of the shadow-rayed lights at the disc centres (direct.py)."""
+def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through=None) -> Direct:
+    """Direct light of the shadow-rayed lights at the disc centres (direct.py). A disc with a surface passing
+    through it and its faces on both sides (``through``, stage_clip) takes the mean of the two sides' limits:
+    its rays start a step to either side of that surface, as its photons are counted on both."""
     side = own_side(inward, targets.radii)
     # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
     # The rays per disc: the setting, or (0) from the photon count (direct.samples_for); an automatic quality
     # bake samples the direct light to half its noise target.
     K = samples_for(settings.photons, settings.direct_samples, len(targets))
-    E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.visibility(settings.seed), targets.centers,
-                              targets.normals, tracer.eps, side=side, samples=K, seed=settings.seed,
-                              target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+
+    def light(rows, side_rows, seed):
+        return direct_light(tracer.emitters, shadowed, tracer.visibility(seed), targets.centers[rows],
+                            targets.normals[rows], tracer.eps, side=side_rows, samples=K, seed=seed,
+                            target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+
+    E_d, var_d = light(slice(None), side, settings.seed)
+    both = np.nonzero((np.abs(through) > 0).any(axis=1))[0] if through is not None else np.zeros(0, int)
+    if len(both):
+        u = through[both]
+        Ea, va = light(both, u, settings.seed + 1)
+        Eb, vb = light(both, -u, settings.seed + 2)
+        E_d[both] = 0.5 * (Ea + Eb)
+        var_d[both] = 0.25 * (va + vb)
     log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
         "and area light or sun with an angle)")
     return Direct(E_d * area[:, None], var_d * area * area)
@@ -775,15 +794,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         inward = np.where(part[:, None], cover_side * targets.radii[:, None], inward)
 
     # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
-    area = targets.area
+    area, through = targets.area, None
     if settings.clip:
-        targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
+        targets, area, through = timed("clip", stage_clip, tracer, targets, inward, log)
     targets, area = stage_strips(discs, targets, area, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
     if shadowed:
-        direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
+        direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log,
+                       through)
     check()
 
     # The photons: a fixed budget, or an open-ended one (quality, time) whose stop rule reads the noise.

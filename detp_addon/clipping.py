@@ -61,7 +61,7 @@ def as_chords(clip):
     return a[:, None, :] if a.ndim == 2 else a
 
 
-def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None):
+def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None, through=None):
     """Probe each disc's neighbourhood; return (clip (M, MAX_CHORDS, 4) as u.xyz + D per chord, radii, areas).
 
     ``intersect(origins, directions)`` returns (t, prim) for closest hits (t = inf, prim -1 on a miss);
@@ -78,10 +78,12 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     area = np.zeros(M)
     for a in range(0, M, CHUNK):  # bounded memory: (chunk, PROBES x LAYERS, 3) arrays
         sl = slice(a, a + CHUNK)
-        clip[sl], r[sl], area[sl] = _clip_chunk(
+        clip[sl], r[sl], area[sl], th = _clip_chunk(
             np.asarray(centers, dtype=np.float64)[sl], np.asarray(normals, dtype=np.float64)[sl], r[sl],
             None if reach is None else np.asarray(reach, dtype=np.float64)[sl], intersect, face_normals,
             None if inward is None else np.asarray(inward, dtype=np.float64)[sl])
+        if through is not None:
+            through[sl] = th
     return clip, r, area
 
 
@@ -109,15 +111,16 @@ def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward):
     s, prim = _probe(intersect, orig, dirs, back, r)
     # Only the discs something blocks go on (most, away from walls, have nothing to cut).
     rows = np.nonzero(((s < r[:, None, None] * (1 - 1e-9)) & (prim >= 0)).any(axis=(1, 2)))[0]
+    through = np.zeros((M, 3))
     if len(rows) == 0:
-        return clip, r, np.pi * r * r
+        return clip, r, np.pi * r * r, through
     r_out = r.copy()
     sub = _cut(centers[rows], normals[rows], r[rows], lift[rows], t[rows], b[rows], dirs[rows], s[rows],
                prim[rows], intersect, face_normals, None if inward is None else inward[rows])
-    clip[rows], r_out[rows] = sub
+    clip[rows], r_out[rows], through[rows] = sub
     area = np.pi * r_out * r_out
     area[rows] = region_moments(r_out[rows], clip[rows], normals[rows])[0]
-    return clip, r_out, area
+    return clip, r_out, area, through
 
 
 def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals, inward):
@@ -132,6 +135,7 @@ def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals
     used[0] = True
     s, prim = s[:, :, used], prim[:, :, used]
     cand = _candidates(s, prim, dirs, r[:, None], r, normals, face_normals, side)
+    through = cand["through"]
     nused = np.zeros(M, dtype=np.int64)
     left = _choose(clip, nused, cand, r)
     # Check the corners of what is left: a probe towards each (just inside it) that stops short has met a
@@ -166,7 +170,7 @@ def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals
         left[rows] = np.minimum(left[rows], left_v)
     # Blocked probes no chord explains (more walls than chords, a curved occluder): shrink the radius to them.
     r = np.where(np.isfinite(left), np.minimum(r, np.maximum(left, 1e-3 * r)), r)
-    return clip, r
+    return clip, r, through
 
 
 def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None):
@@ -200,6 +204,19 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     # A wall at the vertex: one whose plane passes within NEAR r of the centre, however far along the probe it
     # was met (an oblique probe meets a wall 0.015 r off the vertex well beyond NEAR r).
     near = blocked & (np.abs(D) < NEAR * rr)
+    through = np.zeros((M, 3))
+    if side is not None:
+        # A surface through a point whose faces lie on both of its sides (a floor running on under a wall, a
+        # wall's vertex at a floor or a roof it passes through: ``side`` 0) does not cut its disc: the point
+        # is on both sides, and its value is both sides' mean, as Cycles' vertex bake averages the corners
+        # around it. The wall's in-plane normal is kept (``through``) for the shadow rays of both sides.
+        both = ~(np.abs(side) > 0).any(axis=1)
+        drop = near & both[:, None]
+        blocked = blocked & ~drop
+        near = near & ~drop
+        first = np.argmax(drop, axis=1)
+        has = drop.any(axis=1)
+        through[has] = u[np.nonzero(has)[0], first[has]]
     if side is not None:
         # Such a wall is met from either side (also by probes that start behind the centre, in the wall or past
         # it): whichever side a probe saw, keep the one the disc's own faces are on, with the chord on the
@@ -213,7 +230,8 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     # Nearest first; a near hit seen from behind (a probe pointing into the disc's own faces) after the
     # others, so the wall's chord comes from a probe that met it from the disc's side.
     score = np.where(blocked, s + np.where(near & towards_own, 10.0 * rr, 0.0), np.inf)
-    return {"blocked": blocked, "s": s, "u": u, "D": D, "hit": hit, "near": near, "score": score}
+    return {"blocked": blocked, "s": s, "u": u, "D": D, "hit": hit, "near": near, "score": score,
+            "through": through}
 
 
 def _explains(c, uj, Dj, r):

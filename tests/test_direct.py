@@ -90,9 +90,14 @@ def test_area_light_direct_is_unbiased_and_within_its_reported_noise():
     assert on_axis == pytest.approx(P / (np.pi * (h * h + a * a)), rel=1e-3)
 
 
-def test_contact_line_vertex_sees_the_light_from_its_own_side():
-    """A wall standing on the floor along x = 0: the floor's vertices on that line see the light on their
-    side (the limit from x < 0), not the wall that passes through them."""
+def test_contact_line_vertex_reads_the_mean_of_its_two_sides():
+    """A wall standing on the floor along x = 0, the floor running on under it: a floor vertex on that line
+    has faces on both sides of the wall, and reads the mean of the two sides' limits, as Cycles' vertex bake
+    averages the corners around it (issue 23, case 2: it read the lit side, the through room's floor under
+    its walls 1.91x Cycles-512, now 0.99x; docs/user_scenes.md). The light is on the x < 0 side, so that
+    mean is half the point formula, to float precision (a radius-0 light's shadow rays are exact, and
+    the floor is black). The line's two end vertices have their faces on one side along the wall, not
+    across it: they read the point formula, as the lit side's vertices do."""
     tris, mesh = _plane_mesh(n=20, size=2.0)
     wall = np.array([[[0, -1, 0], [0, 1, 0], [0, 1, 1]], [[0, -1, 0], [0, 1, 1], [0, -1, 1]]], float)
     all_tris = np.concatenate([tris, wall])
@@ -108,7 +113,9 @@ def test_contact_line_vertex_sees_the_light_from_its_own_side():
     on_line = np.abs(c[:, 0]) < 1e-9
     lit_side = c[:, 0] < -1e-9
     assert on_line.sum() == 21
-    assert np.allclose(v[on_line], truth[on_line], rtol=1e-9)
+    ends = on_line & (np.abs(np.abs(c[:, 1]) - 1) < 1e-9)
+    assert np.allclose(v[on_line & ~ends], 0.5 * truth[on_line & ~ends], rtol=1e-9)
+    assert np.allclose(v[ends], truth[ends], rtol=1e-9)
     assert np.allclose(v[lit_side], truth[lit_side], rtol=1e-9)
     assert np.all(v[c[:, 0] > 1e-9] == 0)  # behind the wall
 

@@ -35,22 +35,22 @@ X_WALL = 0.55  # between two rows of the floor's vertices (0.5 and 0.6)
 OUT_W = 300.0
 
 
-def _floor_under_a_wall(photons=200_000, seed=0):
+def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.0, 0.25)):
     """A 2 m floor of 20 x 20 faces running on under a wall (the plane x = X_WALL, from 0.2 m below the
     floor to 1.5 m above it, wider than the floor); a 30 W point light on the room's side and a 300 W one
     outside, close to the wall and low, so the floor outside is some 15x brighter next to the wall than
     inside. Every surface black: each floor vertex inside reads the inside light alone."""
     tris, mesh = _grid(20, 2.0)
-    wall = np.array([[[X_WALL, -1.5, -0.2], [X_WALL, 1.5, -0.2], [X_WALL, 1.5, 1.5]],
-                     [[X_WALL, -1.5, -0.2], [X_WALL, 1.5, 1.5], [X_WALL, -1.5, 1.5]]])
+    wall = np.array([[[x_wall, -1.5, -0.2], [x_wall, 1.5, -0.2], [x_wall, 1.5, 1.5]],
+                     [[x_wall, -1.5, -0.2], [x_wall, 1.5, 1.5], [x_wall, -1.5, 1.5]]])
     tris = np.concatenate([tris, wall])
-    inside, outside = (-0.3, 0.0, 1.0), (0.8, 0.0, 0.25)
+    inside = (-0.3, 0.0, 1.0)
     scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
                   lights=[PointLight(np.array(inside), np.full(3, 30.0)),
                           PointLight(np.array(outside), np.full(3, OUT_W))])
     rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", seed=seed, direct="photons",
                                            max_bounces=0))
-    return rep, mesh, inside
+    return rep, mesh, inside, outside
 
 
 def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
@@ -60,7 +60,7 @@ def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
     against Cycles. The row's mean is checked against the point formula within 4 of its standard errors
     (the bake's own per-vertex noise, over the row's 21 vertices as independent) plus the disc's
     averaging bias, ~(r / h)^2 / 2 of a light h = 1 m above (under 1%)."""
-    rep, mesh, light = _floor_under_a_wall()
+    rep, mesh, light, _ = _floor_under_a_wall()
     d = rep.discs[0]
     P = mesh.positions
     v = rep.values[0][d.element_to_disc, 0]
@@ -72,6 +72,32 @@ def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
         sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
         bias = 0.5 * (d.radii[d.element_to_disc][row].max() / 1.0) ** 2
         assert abs(ratio - 1) < 4 * sigma + bias, (x, ratio, sigma, bias)
+
+
+def test_the_floor_under_a_wall_reads_the_mean_of_its_two_sides():
+    """The wall through a row of the floor's vertices (x = 0.5): each of them has faces on both sides and
+    reads both sides' mean, as Cycles' vertex bake averages the corners around it; by photons alone (no
+    shadow rays: the disc is what is tested), 0.5 (inside light's formula + outside light's), the outside
+    light raised to 1 m here. Before, the disc was cut by the wall and kept one side (the outside here:
+    0.11x that mean: the inside; the through room's floor under its walls read 1.91x Cycles-512). Within 4
+    standard errors of the row's mean plus the disc's averaging bias: each half of the disc reads its side's
+    light at the half's centroid, 4 r / (3 pi) off the line (the relative gradient of the formula there,
+    5% here), and ~(r / h)^2 / 2 of the curvature of lights h = 1 m up (2%)."""
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 1.0))
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
+    ratio = v[row].mean() / mean[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    r = d.radii[d.element_to_disc][row].max()
+    step = np.array([4 * r / (3 * np.pi), 0.0, 0.0])
+    Q = P[row]
+    shift = (0.5 * (_point_truth(Q - step, inside, 30.0) + _point_truth(Q + step, outside, OUT_W))).mean()
+    bias = abs(shift / mean[row].mean() - 1) + 0.5 * (r / 1.0) ** 2
+    assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)
 
 
 def _column(R=0.12, sides=16, rings=4, height=1.84):

@@ -14,7 +14,16 @@ The corpus (built here, in code):
   between (the mechanism of the issue's overlapping roof slabs);
 - ``flush``: a 500 W point light inside a closed 0.4 m cube standing exactly on a floor (the floor must stay
   dark), and a 60 W light over a floor with the cube flush on it (the floor's outline);
-- ``negative``: a -30 W light beside a +60 W one (refused by name).
+- ``negative``: a -30 W light beside a +60 W one (refused by name);
+- ``through``: surfaces through surfaces, as level designers build rooms (issue 23's case 2): a 4 x 4 x 2.6 m
+  room lit by a sun through a window; one floor plane (0.1 m faces) runs on under the walls and 1 m out
+  into the sun; the walls are single planes from 0.3 m below the floor to 3 m, through a roof at 2.6 m
+  that overhangs by 0.5 m; a smooth-shaded low-poly column (16 sides of 0.047 m x 0.47 m quads) passes
+  through floor and roof in the sun patch, and a 0.6 m block is sunk 0.2 m into the floor. Reported by
+  region: the floor's band along the walls (vertices 0 < d <= 0.2 m inside), the floor's vertices under
+  the walls (d = 0), the walls' rows at the floor and at the roof (the lines they pass through) and the
+  rows next to them, the column's mean and its worst vertex over Cycles', at the photon count and at 8 M.
+  Cycles at ``--through-spp`` (512: the band's indirect light is 5% of the sun patch's).
 Per surface: the mean over its vertices (RGB), the ratio to Cycles' (or to the origin's bake), and the bake's
 warnings. Tables to bench/results/user_scenes.md and .json.
 """
@@ -145,8 +154,103 @@ def run_negative(rows, a):
                  "detp_s": round(secs, 2)})
 
 
+def _grid_rect(name, p0, du, dv, nu, nv, color=(0.8, 0.8, 0.8)):
+    """A grid of nu x nv quads from corner p0 spanning du, dv (facing du x dv), its own object."""
+    p0, du, dv = (np.asarray(x, float) for x in (p0, du, dv))
+    V = [tuple(p0 + du * i / nu + dv * j / nv) for j in range(nv + 1) for i in range(nu + 1)]
+    F = [(j * (nu + 1) + i, j * (nu + 1) + i + 1, (j + 1) * (nu + 1) + i + 1, (j + 1) * (nu + 1) + i)
+         for j in range(nv) for i in range(nu)]
+    return _mesh_object(name, V, F, color)
+
+
+def _mesh_object(name, V, F, color=(0.8, 0.8, 0.8), smooth=False):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(V, [], F)
+    me.update()
+    for poly in me.polygons:
+        poly.use_smooth = smooth
+    me.materials.append(U.diffuse_material(name + "Mat", color))
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def through_room(h=0.1):
+    """The ``through`` scene (module doc); returns {name: object}, the sun added."""
+    n = (lambda L: max(1, int(round(L / h))))
+    z0, z1, L = -0.3, 3.0, 4.6
+    o = {"floor": _grid_rect("floor", (-3, -3, 0), (6, 0, 0), (0, 6, 0), n(6), n(6))}
+    o["wall_x0"] = _grid_rect("wall_x0", (-2, -2.3, z0), (0, L, 0), (0, 0, z1 - z0), n(L), n(z1 - z0))
+    o["wall_x1"] = _grid_rect("wall_x1", (2, 2.3, z0), (0, -L, 0), (0, 0, z1 - z0), n(L), n(z1 - z0))
+    o["wall_y1"] = _grid_rect("wall_y1", (-2.3, 2, z0), (L, 0, 0), (0, 0, z1 - z0), n(L), n(z1 - z0))
+    for name, xa, xb, za, zb in (("win_left", -2.3, -0.8, z0, z1), ("win_right", 0.8, 2.3, z0, z1),
+                                 ("win_below", -0.8, 0.8, z0, 0.8), ("win_above", -0.8, 0.8, 2.0, z1)):
+        o[name] = _grid_rect(name, (xb, -2, za), (-(xb - xa), 0, 0), (0, 0, zb - za), n(xb - xa), n(zb - za))
+    o["roof"] = _grid_rect("roof", (-2.5, -2.5, 2.6), (0, 5, 0), (5, 0, 0), n(5), n(5))
+    sides, rings, R, cx, cy = 16, 7, 0.12, -0.4, -0.5
+    V = [(cx + R * math.cos(2 * math.pi * s / sides), cy + R * math.sin(2 * math.pi * s / sides),
+          z0 + (z1 - z0) * k / rings) for k in range(rings + 1) for s in range(sides)]
+    F = [(k * sides + s, k * sides + (s + 1) % sides, (k + 1) * sides + (s + 1) % sides, (k + 1) * sides + s)
+         for k in range(rings) for s in range(sides)]
+    o["column"] = _mesh_object("column", V, F, smooth=True)
+    bpy.ops.mesh.primitive_cube_add(size=0.6, location=(-0.8, 0.7, 0.1))
+    o["block"] = bpy.context.active_object
+    o["block"].name = "block"
+    o["block"].data.materials.append(U.diffuse_material("BlockMat", (0.8, 0.8, 0.8)))
+    U.add_light("SUN", rotation=(math.radians(50), 0, math.radians(20)), energy=5.0, angle=0.0)
+    return o
+
+
+def through_regions(o):
+    """{region: (object name, vertex mask)} of the ``through`` scene (module doc)."""
+    P = U.world_vertices(o["floor"])
+    d = 2 - np.max(np.abs(P[:, :2]), axis=1)
+    reg = {"floor: band along the walls (0 < d <= 0.2 m)": ("floor", (d > 1e-6) & (d < 0.2 + 1e-6)),
+           "floor: under the walls (d = 0)": ("floor", np.abs(d) < 1e-6),
+           "floor: inside": ("floor", d > 1e-6), "floor: outside": ("floor", d < -1e-6)}
+    for w in ("wall_x0", "wall_x1", "wall_y1"):
+        W = U.world_vertices(o[w])
+        z = W[:, 2]
+        inr = np.minimum(np.abs(W[:, 0]), np.abs(W[:, 1])) < 2 - 1e-6
+        for zz, what in ((0.0, "at the floor"), (0.1, "next to the floor"), (2.5, "next to the roof"),
+                         (2.6, "at the roof")):
+            reg[f"{w}: row {what} (z = {zz})"] = (w, inr & (np.abs(z - zz) < 1e-3))
+        reg[f"{w}: inside"] = (w, inr & (z > -1e-6) & (z < 2.6 + 1e-6))
+    Z = U.world_vertices(o["column"])[:, 2]
+    reg["column: inside"] = ("column", (Z > 0) & (Z < 2.6))
+    return reg
+
+
+def run_through(rows, a):
+    U.reset()
+    o = through_room()
+    names = list(o)
+    objs = [o[k] for k in names]
+    t = time.perf_counter()
+    cyc = dict(zip(names, (c.mean(axis=1) for c in U.cycles_vertex_bake(objs, samples=a.through_spp, bounces=4))))
+    cyc_s = time.perf_counter() - t
+    reg = through_regions(o)
+    for photons in (a.photons, 8_000_000):
+        got, note, secs = detp(objs, photons)
+        if got is None:
+            row(rows, f"through ({photons:,} photons)", objs, None, None, note, secs)
+            continue
+        got = {k: g.mean(axis=1) for k, g in zip(names, got)}
+        for label, (k, m) in reg.items():
+            rows.append({"scene": f"through ({photons:,} photons)", "surface": label,
+                         "ref": f"Cycles {a.through_spp} spp ({cyc_s:.0f} s)", "ref_mean": float(cyc[k][m].mean()),
+                         "detp_mean": float(got[k][m].mean()), "ratio": float(got[k][m].mean() / cyc[k][m].mean()),
+                         "detp_max": float(got[k][m].max()), "ref_max": float(cyc[k][m].max()), "warnings": note,
+                         "detp_s": round(secs, 2)})
+        m = reg["column: inside"][1]
+        worst = float((got["column"][m] / np.maximum(cyc["column"][m], 1e-12)).max())
+        rows.append({"scene": f"through ({photons:,} photons)", "surface": "column: worst vertex / Cycles'",
+                     "ref": f"Cycles {a.through_spp} spp", "ref_mean": None, "detp_mean": None, "ratio": worst,
+                     "detp_max": None, "ref_max": None, "warnings": "", "detp_s": round(secs, 2)})
+
+
 RUNS = {"far": run_far, "lights": run_lights, "scale": run_scale, "slabs": run_slabs, "flush": run_flush,
-        "negative": run_negative}
+        "negative": run_negative, "through": run_through}
 
 
 def fmt(x, spec):
@@ -158,6 +262,7 @@ def main():
     p.add_argument("--spp", type=int, default=64)
     p.add_argument("--photons", type=int, default=1_000_000)
     p.add_argument("--scenes", default=",".join(RUNS))
+    p.add_argument("--through-spp", type=int, default=512, help="Cycles' samples for the through scene")
     p.add_argument("--out", default="user_scenes", help="the tables' file name in bench/results (no suffix)")
     a = p.parse_args()
     import detp_bake

@@ -8,7 +8,9 @@ Cycles' (see docs/reference.md and the tests against Cycles):
 - point / spot: radiant intensity I = P / (4 pi); a spot is a point light cut
   to its cone with Cycles' smoothstep blend (no cosine factor);
 - sphere (point with radius, soft falloff off): uniform radiance P / (4 pi^2 R^2) over the sphere, seen
-  from outside and from inside, as Cycles' sphere light (PointEmitter);
+  from outside and from inside, as Cycles' sphere light (PointEmitter); a spot with a radius and soft
+  falloff off is that sphere, its light cut by the cone where the receiver is outside it and not inside,
+  as Cycles' (SpotEmitter);
 - soft falloff on (Cycles' default for a point or spot with a radius): a disc of
   that radius facing the receiver, E = I cos / (d^2 + R^2) where the disc is above the receiver's horizon.
   A point light's photons leave its centre and take Cycles' irradiance at their first hit
@@ -204,7 +206,7 @@ def soft_falloff_factor(dist, cos_a, R):
 class SpotEmitter(Emitter):
     name = "spot"
 
-    def __init__(self, light: SpotLight):
+    def __init__(self, light: SpotLight, triangles=None):
         self.light = light
         self.cos_half = float(np.cos(min(light.spot_size, np.pi) / 2.0))
         self.smooth = (1.0 - self.cos_half) * float(np.clip(light.blend, 0.0, 1.0))
@@ -214,7 +216,23 @@ class SpotEmitter(Emitter):
         mean_mask = float(np.mean(self._mask(z)))
         self._i_omega = intensity * omega
         self.power = intensity * omega * mean_mask
+        # Soft falloff: photons from a disc facing each photon's direction (the module doc). Tried: the point
+        # light's centre photons with the cone's mask on their direction (centre_soft) read the 2 m box's
+        # floor +4.6% under a radius of 0.5 m (this 0.997) and its walls 0.69-1.01 under 3 m (this 0.19-0.23):
+        # Cycles takes the mask on the direction from the disc's point, which neither does.
         self.soft_radius = light.radius if light.soft_falloff else 0.0
+        # A radius without soft falloff: Cycles' spot is its point light's sphere (uniform radiance
+        # P / (4 pi^2 R^2)) whose light is cut by the cone where the receiver is outside the sphere (the mask
+        # of the direction from the sphere's point to it) and not inside (kernel/light/spot.h, is_sphere): the
+        # point light's sphere photons, the outward ones weighted by the mask of their direction, the inward
+        # ones (receivers inside) not.
+        self.sphere = None
+        if light.radius > 0 and not light.soft_falloff:
+            self.sphere = PointEmitter(PointLight(np.asarray(light.position, dtype=np.float64),
+                                                  np.asarray(light.power, dtype=np.float64), float(light.radius)),
+                                       triangles)
+            self.power = (self.power if self.sphere.outward else 0.0) + (
+                np.asarray(light.power, dtype=np.float64) if self.sphere.inward else 0.0)
 
     def _mask(self, cos_theta):
         if self.smooth <= 0:
@@ -223,15 +241,15 @@ class SpotEmitter(Emitter):
 
     def sample(self, rng, k, n_total):
         axis = S.normalize(np.asarray(self.light.direction, dtype=np.float64))
+        if self.sphere is not None:
+            o, d, phi, *extra = self.sphere.sample(rng, k, n_total)
+            inward = np.isfinite(extra[0]["tmax"]) if extra else np.zeros(k, bool)
+            phi = phi * np.where(inward, 1.0, self._mask(d @ axis))[:, None]
+            return (o, d, phi, *extra)
         d = S.uniform_cone(rng, axis, self.cos_half, k)
         pos = np.asarray(self.light.position, dtype=np.float64)
         if self.soft_radius > 0:
             o = _facing_disc(rng, pos, d, self.soft_radius)
-        elif self.light.radius > 0:
-            # A spot with a radius emits from a disc facing its axis (Cycles' spot is a disc light).
-            t, b = S.orthonormal_basis(axis)
-            xy = S.uniform_disk(rng, k) * self.light.radius
-            o = pos + xy[:, :1] * t + xy[:, 1:2] * b
         else:
             o = np.broadcast_to(pos, (k, 3)).copy()
         w = self._mask(d @ axis)
@@ -365,7 +383,7 @@ def build_emitters(scene: Scene, bounds: Bounds | None = None) -> list[Emitter]:
     out: list[Emitter] = []
     for light in scene.lights:
         if isinstance(light, SpotLight):
-            out.append(SpotEmitter(light))
+            out.append(SpotEmitter(light, scene.triangles))
         elif isinstance(light, PointLight):
             out.append(PointEmitter(light, scene.triangles))
         elif isinstance(light, SunLight):

@@ -29,7 +29,7 @@ TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py te
   tests/test_bake_blender.py tests/test_ui.py tests/test_lightmap.py tests/test_endings.py tests/test_extension.py \
   tests/test_batches.py tests/test_errors.py tests/test_crossings.py tests/test_distributed.py \
   tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py tests/test_clock.py \
-  tests/test_input_validation.py tests/test_through_surfaces.py
+  tests/test_input_validation.py tests/test_through_surfaces.py tests/test_spot_radius.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }

@@ -580,7 +580,7 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     return photons
 
 
-def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
+def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings, through=None):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
     recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
@@ -590,6 +590,7 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     radii, centers, normals = targets.radii, targets.centers, targets.normals
     values, rel_noise, fluxes, deltas = [], [], [], []
     fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
+    both = None if through is None else (np.abs(through) > 0).any(axis=1)  # both sides' mean (stage_clip)
     for ds, sl in zip(discs, target_slices(discs)):
         flux = acc[sl, :3]
         dE = None if delta is None else delta[sl] / np.maximum(area[sl], 1e-300)
@@ -599,7 +600,7 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
 
             def rc(e, sl=sl, off=off, ds=ds):
                 return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl],
-                                clip=clip[sl], radii=radii[sl])
+                                clip=clip[sl], radii=radii[sl], both=None if both is None else both[sl])
 
             flux = rc(E) * area[sl][:, None]
             if delta is not None:
@@ -821,7 +822,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                          photons.delta, settings)
+                                          photons.delta, settings, through)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac

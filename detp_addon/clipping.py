@@ -440,13 +440,12 @@ def centroid_offsets(clip, radii, normals):
     return off
 
 
-ACROSS_TOL = NEAR  # (x r) a neighbour this close to a chord's line counts as on it
+ACROSS_TOL = NEAR  # (x r) a neighbour this far past a chord's line is beyond it
 
 
 def beyond_chords(clip, radii, centers, i, j, tol=ACROSS_TOL):
-    """(n,) bool: c_j lies on or beyond one of disc i's chords (u.(c_j - c_i) >= D - tol r_i): a wall stands
-    between the two centres, or c_j is on the wall's line (a vertex under a wall that runs through the
-    surface, which reads the other side as much as this one)."""
+    """(n,) bool: c_j lies beyond one of disc i's chords (u.(c_j - c_i) > D + tol r_i): a wall stands between
+    the two centres."""
     out = np.zeros(len(i), bool)
     if clip is None or len(i) == 0:
         return out
@@ -455,12 +454,12 @@ def beyond_chords(clip, radii, centers, i, j, tol=ACROSS_TOL):
     ii, jj = i[some], j[some]
     c = ch[ii]
     proj = np.einsum("nkc,nc->nk", c[..., :3], centers[jj] - centers[ii])
-    out[some] = ((c[..., 3] < NO_CLIP / 2) & (proj >= c[..., 3] - tol * radii[ii][:, None])).any(axis=1)
+    out[some] = ((c[..., 3] < NO_CLIP / 2) & (proj > c[..., 3] + tol * radii[ii][:, None])).any(axis=1)
     return out
 
 
 def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2,
-             clip=None, radii=None):
+             clip=None, radii=None, both=None):
     """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
 
     A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
@@ -474,7 +473,9 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     its chords (``beyond_chords``): where a surface runs on under a wall (a floor under its walls, a wall
     through a roof) the mesh's edges cross the wall, and the other side's light (a sunlit floor outside)
     fitted as a gradient moved the row next to the wall by up to ``max_change`` (+10% on the floor's row
-    0.1 m from a wall of bench/user_scenes.py's ``through`` room; docs/user_scenes.md).
+    0.1 m from a wall of bench/user_scenes.py's ``through`` room; docs/user_scenes.md). ``both`` (M,) bool:
+    discs that read both sides' mean (a surface through them, their faces on both sides: stage_clip), which
+    are no one side's neighbour either.
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
@@ -496,8 +497,10 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     order = np.argsort(a, kind="stable")
     a, b = a[order], b[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
-    if clip is not None:  # the edges that cross a wall (or end on its line) carry no neighbour
+    if clip is not None:  # the edges that cross a wall carry no neighbour, nor those to a both-sides disc
         walled = beyond_chords(clip, radii, centers, a, b)
+        if both is not None:
+            walled |= both[b]
         a, b = a[~walled], b[~walled]
         start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
     sel = need[a]
@@ -510,7 +513,7 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         key = np.unique(i * M + j)
         i, j = key // M, key % M
         keep = i != j
-        if clip is not None:  # a 2-ring neighbour reached round a wall's end, or along its line
+        if clip is not None:  # a 2-ring neighbour reached round a wall's end
             keep &= ~beyond_chords(clip, radii, centers, i, j)
         i, j = i[keep], j[keep]
     dx = x[j] - x[i]

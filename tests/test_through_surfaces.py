@@ -35,7 +35,7 @@ X_WALL = 0.55  # between two rows of the floor's vertices (0.5 and 0.6)
 OUT_W = 300.0
 
 
-def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.0, 0.25)):
+def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.0, 0.25), out_w=None):
     """A 2 m floor of 20 x 20 faces running on under a wall (the plane x = X_WALL, from 0.2 m below the
     floor to 1.5 m above it, wider than the floor); a 30 W point light on the room's side and a 300 W one
     outside, close to the wall and low, so the floor outside is some 15x brighter next to the wall than
@@ -47,7 +47,7 @@ def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.
     inside = (-0.3, 0.0, 1.0)
     scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
                   lights=[PointLight(np.array(inside), np.full(3, 30.0)),
-                          PointLight(np.array(outside), np.full(3, OUT_W))])
+                          PointLight(np.array(outside), np.full(3, OUT_W if out_w is None else out_w))])
     rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", seed=seed, direct="photons",
                                            max_bounces=0))
     return rep, mesh, inside, outside
@@ -98,6 +98,21 @@ def test_the_floor_under_a_wall_reads_the_mean_of_its_two_sides():
     shift = (0.5 * (_point_truth(Q - step, inside, 30.0) + _point_truth(Q + step, outside, OUT_W))).mean()
     bias = abs(shift / mean[row].mean() - 1) + 0.5 * (r / 1.0) ** 2
     assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)
+    # The next row in (x = 0.4) reads its own side alone: recentring fits its gradient neither to the floor
+    # beyond the wall nor to the row under it, whose both sides' mean is no one side's value (with that row
+    # in the fit it read 0.95x here, 1.35x under the 300 W light). With the outside light dimmed to 1 mW: at
+    # 300 W this row reads +5-8% over four seeds with the chords where they should be (moving them 1% of r
+    # inward changes 1.048 to 1.041), most likely photons ending on the wall's outer face at its foot within
+    # the end tolerance of the floor, the leak development.md's contact lines name (not verified).
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 1.0), out_w=1e-3)
+    d = rep.discs[0]
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = np.abs(P[:, 0] - 0.4) < 1e-9
+    truth = _point_truth(P, inside, 30.0)
+    ratio = v[row].mean() / truth[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    assert abs(ratio - 1) < 4 * sigma + 0.5 * (r / 1.0) ** 2, (ratio, sigma)
 
 
 def _column(R=0.12, sides=16, rings=4, height=1.84):

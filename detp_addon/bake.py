@@ -19,7 +19,7 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, add_batch, batch_clock, batch_flux
 from .clock import Clock
-from .clipping import centroid_offsets, clip_discs, recentre
+from .clipping import MAX_CHORDS, NO_CLIP, centroid_offsets, clip_discs, recentre, region_moments
 from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
@@ -380,13 +380,42 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
 
 def stage_clip(tracer, targets: Targets, inward, log):
     """Clip discs against nearby walls (clipping.py): the targets with their chords (None if no disc was
-    cut) and clipped radii, and the discs' areas after clipping."""
+    cut) and clipped radii, the discs' areas after clipping, and (M, 3) the in-plane normal of a surface
+    passing through a disc whose faces lie on both of its sides (0 where none; such a disc is not cut, and
+    its shadow rays are taken on both sides, ``stage_direct``)."""
+    through = np.zeros((len(targets), 3))
     clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
-                                   tracer.intersect, tracer.scene.face_normals, inward)
+                                   tracer.intersect, tracer.scene.face_normals, inward, through)
     cut = (clip[..., 3] < 1e29).sum(axis=1)
     n_clipped = int((cut > 0).sum())
     log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
-    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area
+    n_through = int((np.abs(through) > 0).any(axis=1).sum())
+    if n_through:
+        log(f"{n_through:,} discs on a surface passing through them, its faces on both sides: both sides' mean")
+    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area, through
+
+
+def stage_strips(discs, targets: Targets, area, log):
+    """Discs on cylinder-like surfaces cut to a strip (``discs.strip_chords``): their two chords go in the last
+    chord slots (the nearest walls' keep the first), and their areas are the cut regions'."""
+    if all(d.strip is None for d in discs):
+        return targets, area
+    S = np.concatenate([d.strip if d.strip is not None else np.tile([0.0, 0.0, 0.0, NO_CLIP], (len(d), 2, 1))
+                        for d in discs])
+    rows = np.nonzero(S[:, 0, 3] < NO_CLIP / 2)[0]
+    if not len(rows):
+        return targets, area
+    clip = np.zeros((len(targets), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    if targets.clip is not None:
+        clip[:] = targets.clip
+    walls = clip[rows]
+    walls = np.take_along_axis(walls, np.argsort(walls[..., 3], axis=1, kind="stable")[..., None], axis=1)
+    clip[rows] = np.concatenate([walls[:, :MAX_CHORDS - 2], S[rows]], axis=1)
+    area = np.array(area, dtype=np.float64, copy=True)
+    area[rows] = region_moments(targets.radii[rows], clip[rows], targets.normals[rows])[0]
+    log(f"{len(rows):,} discs on cylinder-like surfaces cut to strips along them")
+    return dataclasses.replace(targets, clip=clip), area
 
 
 def stage_flush(tracer, targets: Targets, log) -> Targets:
@@ -414,16 +443,29 @@ def stage_flush(tracer, targets: Targets, log) -> Targets:
                                plane=plane if (plane >= 0).any() else None)
 
 
-def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Direct:
-    """Direct light of the shadow-rayed lights at the disc centres (direct.py)."""
+def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through=None) -> Direct:
+    """Direct light of the shadow-rayed lights at the disc centres (direct.py). A disc with a surface passing
+    through it and its faces on both sides (``through``, stage_clip) takes the mean of the two sides' limits:
+    its rays start a step to either side of that surface, as its photons are counted on both."""
     side = own_side(inward, targets.radii)
     # Through alpha-cut or transparent surfaces, shadow rays pass at random with their transparency.
     # The rays per disc: the setting, or (0) from the photon count (direct.samples_for); an automatic quality
     # bake samples the direct light to half its noise target.
     K = samples_for(settings.photons, settings.direct_samples, len(targets))
-    E_d, var_d = direct_light(tracer.emitters, shadowed, tracer.visibility(settings.seed), targets.centers,
-                              targets.normals, tracer.eps, side=side, samples=K, seed=settings.seed,
-                              target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+
+    def light(rows, side_rows, seed):
+        return direct_light(tracer.emitters, shadowed, tracer.visibility(seed), targets.centers[rows],
+                            targets.normals[rows], tracer.eps, side=side_rows, samples=K, seed=seed,
+                            target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+
+    E_d, var_d = light(slice(None), side, settings.seed)
+    both = np.nonzero((np.abs(through) > 0).any(axis=1))[0] if through is not None else np.zeros(0, int)
+    if len(both):
+        u = through[both]
+        Ea, va = light(both, u, settings.seed + 1)
+        Eb, vb = light(both, -u, settings.seed + 2)
+        E_d[both] = 0.5 * (Ea + Eb)
+        var_d[both] = 0.25 * (va + vb)
     log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
         "and area light or sun with an angle)")
     return Direct(E_d * area[:, None], var_d * area * area)
@@ -538,7 +580,7 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     return photons
 
 
-def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings):
+def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings, through=None):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
     recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
@@ -548,6 +590,7 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     radii, centers, normals = targets.radii, targets.centers, targets.normals
     values, rel_noise, fluxes, deltas = [], [], [], []
     fac = np.ones(len(radii))  # recentring's factor on the photon variance (noise.recentre_noise)
+    both = None if through is None else (np.abs(through) > 0).any(axis=1)  # both sides' mean (stage_clip)
     for ds, sl in zip(discs, target_slices(discs)):
         flux = acc[sl, :3]
         dE = None if delta is None else delta[sl] / np.maximum(area[sl], 1e-300)
@@ -556,7 +599,8 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
             E = flux / np.maximum(area[sl], 1e-300)[:, None]
 
             def rc(e, sl=sl, off=off, ds=ds):
-                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl])
+                return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl],
+                                clip=clip[sl], radii=radii[sl], both=None if both is None else both[sl])
 
             flux = rc(E) * area[sl][:, None]
             if delta is not None:
@@ -751,14 +795,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         inward = np.where(part[:, None], cover_side * targets.radii[:, None], inward)
 
     # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
-    area = targets.area
+    area, through = targets.area, None
     if settings.clip:
-        targets, area = timed("clip", stage_clip, tracer, targets, inward, log)
+        targets, area, through = timed("clip", stage_clip, tracer, targets, inward, log)
+    targets, area = stage_strips(discs, targets, area, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
     if shadowed:
-        direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
+        direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log,
+                       through)
     check()
 
     # The photons: a fixed budget, or an open-ended one (quality, time) whose stop rule reads the noise.
@@ -776,7 +822,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                          photons.delta, settings)
+                                          photons.delta, settings, through)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac

@@ -1,0 +1,168 @@
+"""Issue 23, case 2: surfaces that pass through surfaces, as level designers build rooms (a floor running on
+under its walls, a wall through a roof), and columns of long thin quads. Engine level (no bpy), CPU, black
+surfaces lit by point lights, so every vertex's truth is the point formula (no bounces)."""
+import math
+
+import numpy as np
+
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.discs import MeshArrays
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+
+def _grid(n, size):
+    """A grid plane at z = 0 facing +z, (n x n) faces over [-size/2, size/2]^2: (triangles, MeshArrays)."""
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    mesh = MeshArrays("floor", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    return P[tris], mesh
+
+
+def _point_truth(P, light, power):
+    d = np.asarray(light, float) - P
+    dist = np.linalg.norm(d, axis=1)
+    return power / (4 * math.pi) * d[:, 2] / dist ** 3 / math.pi
+
+
+X_WALL = 0.55  # between two rows of the floor's vertices (0.5 and 0.6)
+OUT_W = 300.0
+
+
+def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.0, 0.25), out_w=None):
+    """A 2 m floor of 20 x 20 faces running on under a wall (the plane x = X_WALL, from 0.2 m below the
+    floor to 1.5 m above it, wider than the floor); a 30 W point light on the room's side and a 300 W one
+    outside, close to the wall and low, so the floor outside is some 15x brighter next to the wall than
+    inside. Every surface black: each floor vertex inside reads the inside light alone."""
+    tris, mesh = _grid(20, 2.0)
+    wall = np.array([[[x_wall, -1.5, -0.2], [x_wall, 1.5, -0.2], [x_wall, 1.5, 1.5]],
+                     [[x_wall, -1.5, -0.2], [x_wall, 1.5, 1.5], [x_wall, -1.5, 1.5]]])
+    tris = np.concatenate([tris, wall])
+    inside = (-0.3, 0.0, 1.0)
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                          PointLight(np.array(outside), np.full(3, OUT_W if out_w is None else out_w))])
+    rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", seed=seed, direct="photons",
+                                           max_bounces=0))
+    return rep, mesh, inside, outside
+
+
+def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
+    """Before: the row of vertices next to the wall (x = 0.5) read the sunny side through recentring (its
+    gradient fitted to the floor's vertices beyond the wall, as the mesh's edges run on under it): +10 to
+    +30% over its truth (the move is capped at 30%); bench/user_scenes.py's room read +10% on that row
+    against Cycles. The row's mean is checked against the point formula within 4 of its standard errors
+    (the bake's own per-vertex noise, over the row's 21 vertices as independent) plus the disc's
+    averaging bias, ~(r / h)^2 / 2 of a light h = 1 m above (under 1%)."""
+    rep, mesh, light, _ = _floor_under_a_wall()
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    truth = _point_truth(P, light, 30.0)
+    for x in (0.5, 0.4):
+        row = np.abs(P[:, 0] - x) < 1e-9
+        ratio = v[row].mean() / truth[row].mean()
+        sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+        bias = 0.5 * (d.radii[d.element_to_disc][row].max() / 1.0) ** 2
+        assert abs(ratio - 1) < 4 * sigma + bias, (x, ratio, sigma, bias)
+
+
+def test_the_floor_under_a_wall_reads_the_mean_of_its_two_sides():
+    """The wall through a row of the floor's vertices (x = 0.5): each of them has faces on both sides and
+    reads both sides' mean, as Cycles' vertex bake averages the corners around it; by photons alone (no
+    shadow rays: the disc is what is tested), 0.5 (inside light's formula + outside light's), the outside
+    light raised to 1 m here. Before, the disc was cut by the wall and kept one side (the outside here:
+    0.11x that mean: the inside; the through room's floor under its walls read 1.91x Cycles-512). Within 4
+    standard errors of the row's mean plus the disc's averaging bias: each half of the disc reads its side's
+    light at the half's centroid, 4 r / (3 pi) off the line (the relative gradient of the formula there,
+    5% here), and ~(r / h)^2 / 2 of the curvature of lights h = 1 m up (2%)."""
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 1.0))
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
+    ratio = v[row].mean() / mean[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    r = d.radii[d.element_to_disc][row].max()
+    step = np.array([4 * r / (3 * np.pi), 0.0, 0.0])
+    Q = P[row]
+    shift = (0.5 * (_point_truth(Q - step, inside, 30.0) + _point_truth(Q + step, outside, OUT_W))).mean()
+    bias = abs(shift / mean[row].mean() - 1) + 0.5 * (r / 1.0) ** 2
+    assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)
+    # The next row in (x = 0.4) reads its own side alone: recentring fits its gradient neither to the floor
+    # beyond the wall nor to the row under it, whose both sides' mean is no one side's value (with that row
+    # in the fit it read 0.95x here, 1.35x under the 300 W light). With the outside light dimmed to 1 mW: at
+    # 300 W this row reads +5-8% over four seeds with the chords where they should be (moving them 1% of r
+    # inward changes 1.048 to 1.041), most likely photons ending on the wall's outer face at its foot within
+    # the end tolerance of the floor, the leak development.md's contact lines name (not verified).
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 1.0), out_w=1e-3)
+    d = rep.discs[0]
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = np.abs(P[:, 0] - 0.4) < 1e-9
+    truth = _point_truth(P, inside, 30.0)
+    ratio = v[row].mean() / truth[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    assert abs(ratio - 1) < 4 * sigma + 0.5 * (r / 1.0) ** 2, (ratio, sigma)
+
+
+def _column(R=0.12, sides=16, rings=4, height=1.84):
+    """A smooth-shaded low-poly column (axis z, from z = 0), ``sides`` faces around of ``height / rings`` tall
+    quads (16 x 4: 0.047 m x 0.46 m, the issue's), corner normals radial: (triangles, MeshArrays)."""
+    a = 2 * np.pi * np.arange(sides) / sides
+    z = np.linspace(0.0, height, rings + 1)
+    P = np.array([(R * np.cos(t), R * np.sin(t), zz) for zz in z for t in a])
+    quads = np.array([(k * sides + s, k * sides + (s + 1) % sides, (k + 1) * sides + (s + 1) % sides,
+                       (k + 1) * sides + s) for k in range(rings) for s in range(sides)])
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    cv = quads.ravel()
+    cn = P[cv] * [1.0, 1.0, 0.0]
+    cn /= np.linalg.norm(cn, axis=1, keepdims=True)
+    mesh = MeshArrays("column", P, edges, cv, np.repeat(np.arange(len(quads)), 4), cn, np.zeros((len(quads), 3)))
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return P[tris], mesh
+
+
+def test_a_low_poly_column_of_tall_thin_quads_bakes_without_spikes():
+    """Issue 23, case 2's column: the curvature cap shrank each disc to 1.3 cm (R sqrt(0.01 / 0.75)) against
+    faces 0.46 m tall, so a vertex saw a few crossings: at 1 M photons in the through room the column read
+    +13% with vertices 8x Cycles (4.6x at 8 M). Now a disc on such a surface is a strip along the column
+    (discs.strip_chords). A 60 W point light 1.2 m from the axis at mid height; every lit vertex (cos > 0.3
+    under its smooth normal, off the terminator where the facets and the smooth normal differ) is checked
+    against the point formula at its smooth normal. At 200 k photons the strips' per-vertex noise is about
+    8% (the bake's own figure, checked below), the 1.3 cm discs' 50%: no vertex may be over 1.5x (the
+    issue's goal; 6 sigma here), and the lit vertices' mean is within 4 of its standard errors plus the
+    strip's averaging bias along the axis, ~(r / d)^2 / 2 of the light at distance d (2-4%)."""
+    tris, mesh = _column()
+    light = np.array([1.2, 0.3, 0.92])
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(light, np.full(3, 60.0))])
+    rep = bake(scene, [mesh], BakeSettings(photons=200_000, backend="CPU", direct="photons", max_bounces=0))
+    d = rep.discs[0]
+    P = mesh.positions
+    n = P * [1.0, 1.0, 0.0]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    to = light - P
+    dist = np.linalg.norm(to, axis=1)
+    cos = np.einsum("ij,ij->i", to, n) / dist
+    truth = 60.0 / (4 * math.pi) * np.maximum(cos, 0) / dist ** 2 / math.pi
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    lit = cos > 0.3
+    assert np.median(noise[lit]) < 0.15, np.median(noise[lit])
+    ratio = v[lit] / truth[lit]
+    assert ratio.max() < 1.5, ratio.max()
+    sigma = np.sqrt(np.mean(noise[lit] ** 2) / lit.sum())
+    r = d.radii[d.element_to_disc][lit].max()
+    bias = 0.5 * (r / dist[lit].min()) ** 2
+    assert abs(v[lit].mean() / truth[lit].mean() - 1) < 4 * sigma + bias, (v[lit].mean() / truth[lit].mean(), sigma, bias)

@@ -169,6 +169,9 @@ class BakeReport:
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
     distributed: dict | None = None  # a cluster's bake: distributed.ClusterBatches.info(); None in process
     denoise: dict | None = None  # stage_denoise's account (mode, strength, measured errors); None: not asked for
+    # (E, var) per disc behind expected_error (the channel-mean irradiance and its variance, E NaN where the disc
+    # has no area): a lightmap baked in pieces (pieces.py) sums them over the texels each piece keeps.
+    error_terms: tuple | None = None
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -644,6 +647,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     E_all = np.concatenate(E_all) if E_all else np.zeros(0)
     var_all = np.concatenate(var_all) if var_all else np.zeros(0)
     ok = area > 0
+    terms = (np.where(ok, E_all, np.nan), var_all) if measured else None
     mean = E_all[ok].mean() if ok.any() else 0.0
     err = float(np.sqrt(np.mean(var_all[ok])) / mean) if mean > 0 else float("nan")
     info = {"mode": "+".join(sorted(modes)) if filtered else "OFF", "strength": float(settings.denoise_strength),
@@ -657,6 +661,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             "objects": stats}
     if not filtered:
         info["note"] = "nothing to denoise"
+    info["_terms"] = terms  # (taken out of the account by bake(): BakeReport.error_terms)
     log(f"denoised {sum(len(discs[m]) for m, *_ in filtered):,} elements: expected error "
         f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
                                                else "not measured"))
@@ -792,10 +797,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             if deltas[k] is not None:
                 deltas[k] = deltas[k] * u
     denoise, written_error = None, noise.expected_error
+    terms = None
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
             direct, parts, values, rel_noise, settings, log)
+        terms = denoise.pop("_terms", None)
+    if terms is None:  # (expected_error's own terms: noise.expected_error's)
+        tot = direct.added_to(noise.acc)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            terms = (np.where(area > 0, tot[:, :3].mean(axis=1) / area, np.nan), tot[:, 3] / (area * area))
         if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
             for k, sl in enumerate(target_slices(discs)):
                 dark = uncovered[sl] <= 0
@@ -807,4 +818,5 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     return BakeReport(with_radii(discs, targets.radii), values, rel_noise, dict(timings), photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
                       warnings, written_error, photons.stop, light_weights,
-                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise)
+                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise,
+                      error_terms=terms)

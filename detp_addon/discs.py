@@ -155,6 +155,25 @@ def concave_reach(positions, edges, vertex_normals, disc_vertex, disc_normals, r
     return REACH_SAFETY * out
 
 
+def corner_groups(cv, cn):
+    """(unit corner normals, (C, 4) keys): corners of one vertex and one normal share a key, and a disc."""
+    ln = np.linalg.norm(cn, axis=1)
+    bad_n = ~np.isfinite(ln) | (ln < 0.5)
+    cn = np.where(bad_n[:, None], 0.0, cn / np.where(bad_n, 1.0, ln)[:, None])
+    q = np.round(cn * 2e4).astype(np.int64)
+    return cn, np.column_stack([cv, q])
+
+
+def disc_count(mesh: MeshArrays) -> int:
+    """How many discs build_discs makes of ``mesh`` (one per corner group: a vertex per normal of its faces),
+    without making them: what a vertex bake holds (memory_budget.check_discs)."""
+    cv = np.asarray(mesh.corner_verts, dtype=np.int64)
+    if len(cv) == 0:
+        return 0
+    _, key = corner_groups(cv, np.asarray(mesh.corner_normals, dtype=np.float64))
+    return int(len(np.unique(key, axis=0)))
+
+
 CURVATURE_BIAS_COEFF = 0.75  # relative bias ~ -0.75 (r/R)^2 on a sphere, inside and out (measured, tests)
 
 
@@ -172,11 +191,7 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         raise DiscError(f"mesh '{mesh.name}' has NaN or infinite vertex coordinates")
     if radius < 0 or not np.isfinite(radius):
         raise DiscError("the disc radius must be >= 0 (0 = automatic)")
-    ln = np.linalg.norm(cn, axis=1)
-    bad_n = ~np.isfinite(ln) | (ln < 0.5)
-    cn = np.where(bad_n[:, None], 0.0, cn / np.where(bad_n, 1.0, ln)[:, None])
-    q = np.round(cn * 2e4).astype(np.int64)
-    key = np.column_stack([cv, q])
+    cn, key = corner_groups(cv, cn)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     G = len(first)

@@ -115,8 +115,24 @@ def scene_from_arrays(meta: dict, a: dict) -> Scene:
 
 
 # -- the job: scene, targets, settings ----------------------------------------
-def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
+SOURCE_ARRAYS = ("tri_pos", "tri_nrm", "tri_uv", "tri_albedo", "tri_verts")  # a pieces.TexelSource's
+SOURCE_META = ("name", "width", "height", "radius", "radius_scale", "min_radius")
+
+
+def save_job(path, scene: Scene, meshes: list, settings: BakeSettings, sources=(), piece_texels: int = 0):
+    """The bake's input; ``sources`` (pieces.TexelSource): lightmaps made and baked in pieces of
+    ``piece_texels`` texels by the worker (``load_pieces``)."""
     smeta, arrays = scene_to_arrays(scene)
+    pieces = []
+    for i, src in enumerate(sources):
+        m = {k: _jsonable(getattr(src, k)) for k in SOURCE_META}
+        for k in SOURCE_ARRAYS:
+            if getattr(src, k) is not None:
+                arrays[f"s{i}_{k}"] = np.asarray(getattr(src, k))
+        if src.surfaces is not None:
+            m["surfaces"], sarrays = src.surfaces.to_arrays(prefix=f"s{i}_surf")
+            arrays.update(sarrays)
+        pieces.append(m)
     targets = []
     for i, m in enumerate(meshes):
         if isinstance(m, DiscSet):
@@ -129,7 +145,22 @@ def save_job(path, scene: Scene, meshes: list, settings: BakeSettings):
             targets.append({"kind": "mesh", "name": m.name})
     meta = {"format": FORMAT, **smeta, "targets": targets,
             "settings": {k: _jsonable(v) for k, v in dataclasses.asdict(settings).items()}}
+    if pieces:
+        meta.update(sources=pieces, piece_texels=int(piece_texels))
     _save(path, meta, arrays)
+
+
+def load_pieces(path):
+    """(sources, piece_texels) of a job file (([], 0) where it has none): the lightmaps to bake in pieces."""
+    from .pieces import TexelSource
+
+    meta, a = _load(path)
+    out = []
+    for i, m in enumerate(meta.get("sources", [])):
+        surf = Surfaces.from_arrays(m["surfaces"], a, prefix=f"s{i}_surf") if "surfaces" in m else None
+        out.append(TexelSource(**{k: m[k] for k in SOURCE_META}, **{k: a.get(f"s{i}_{k}") for k in SOURCE_ARRAYS},
+                               surfaces=surf))
+    return out, int(meta.get("piece_texels", 0))
 
 
 def load_job(path):
@@ -160,7 +191,7 @@ def save_report(path, report: BakeReport):
         arrays[f"d{i}_values"] = np.asarray(v)
         arrays[f"d{i}_noise"] = np.asarray(n)
     for k, v in fields_of(report).items():
-        if k in REPORT_LISTS:
+        if k in REPORT_LISTS or k == "error_terms":  # (the pieces' sums, read in the process that baked)
             continue
         if isinstance(v, np.ndarray):
             arrays[f"r_{k}"] = v

@@ -122,15 +122,25 @@ def _closest_on_segment(p, a, b):
 
 
 def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tri_verts=None,
-                radius=0.0, radius_scale=1.0, min_radius=0.0, chunk=1 << 21) -> TexelDiscs:
+                radius=0.0, radius_scale=1.0, min_radius=0.0, chunk=1 << 21, rows=None,
+                tri_island=None) -> TexelDiscs:
     """Discs for every covered texel of a ``width`` x ``height`` lightmap; see the module doc.
 
     tri_pos (T,3,3) world corner positions, tri_nrm (T,3,3) world corner normals, tri_uv (T,3,2),
     tri_albedo (T,3), tri_verts (T,3) vertex indices (for the islands; default: every triangle its own).
+
+    ``rows = (y0, y1)``: only the texels of rows y0..y1-1 (a piece of the map, pieces.py): the result is that
+    band's, as if cut from the whole map's (the same discs in the same order, bit for bit: each texel's
+    coverage reads only its own square), its grid ``width`` x (y1 - y0); a band its UVs miss gives no discs
+    (no error). ``tri_island``: (labels, count) of uv_islands, computed once by a caller taking many bands.
     """
     W, H = int(width), int(height)
     if W < 1 or H < 1:
         raise DiscError("the lightmap resolution must be at least 1 x 1")
+    y0, y1 = (0, H) if rows is None else (int(rows[0]), int(rows[1]))
+    if not 0 <= y0 < y1 <= H:
+        raise DiscError(f"rows {y0}..{y1} are not within the lightmap's {H}")
+    band = y1 - y0
     if radius < 0 or not np.isfinite(radius):
         raise DiscError("the disc radius must be >= 0 (0 = automatic)")
     P = np.asarray(tri_pos, dtype=np.float64).reshape(-1, 3, 3)
@@ -143,9 +153,11 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
         raise DiscError(f"mesh '{name}' has no faces to bake")
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(UV))):
         raise DiscError(f"mesh '{name}' has NaN or infinite coordinates or UVs")
-    if tri_verts is None:
-        tri_verts = np.arange(3 * T).reshape(T, 3)
-    tri_island, n_islands = uv_islands(tri_verts, UV)
+    if tri_island is None:
+        if tri_verts is None:
+            tri_verts = np.arange(3 * T).reshape(T, 3)
+        tri_island = uv_islands(tri_verts, UV)
+    tri_island, n_islands = tri_island
 
     # Texel-space corners, world areas, UV areas (in texels).
     X = UV * np.array([W, H], dtype=np.float64)
@@ -171,13 +183,17 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     # Candidate texels: each triangle's bounding box (conservative: texel squares touching it).
     lo = np.clip(np.floor(X[use].min(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
     hi = np.clip(np.floor(X[use].max(axis=1)).astype(np.int64), 0, [W - 1, H - 1])
+    if rows is not None:  # a band: the boxes that meet its rows, cut to them
+        meets = (hi[:, 1] >= y0) & (lo[:, 1] <= y1 - 1)
+        use, lo, hi = use[meets], lo[meets], hi[meets]
+        lo[:, 1], hi[:, 1] = np.maximum(lo[:, 1], y0), np.minimum(hi[:, 1], y1 - 1)
     span = hi - lo + 1
     per = span.prod(axis=1)
 
-    best_score = np.full(W * H, -np.inf)
-    best_tri = np.full(W * H, -1, dtype=np.int64)
-    best_pt = np.zeros((W * H, 2))
-    inside_count = np.zeros(W * H, dtype=np.int32)
+    best_score = np.full(W * band, -np.inf)
+    best_tri = np.full(W * band, -1, dtype=np.int64)
+    best_pt = np.zeros((W * band, 2))
+    inside_count = np.zeros(W * band, dtype=np.int32)
     # Edge functions, normalised so they are signed distances in texels (positive inside).
     sign = np.sign(area2_uv)
     starts = np.concatenate([[0], np.cumsum(per)])
@@ -215,7 +231,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
             jb = np.argmin(d2, axis=1)
             pt[out] = np.stack(cands, axis=1)[np.arange(out.size), jb]
             score[out] = -np.sqrt(d2[np.arange(out.size), jb])
-        flat = ty * W + tx
+        flat = (ty - y0) * W + tx
         np.add.at(inside_count, flat[dist_in > INSIDE_EPS], 1)
         # Keep the best candidate per texel: sort by score, last write wins.
         order = np.argsort(score, kind="stable")
@@ -232,6 +248,14 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     if n_overlap:
         warnings.append(f"{name}: {n_overlap} texel(s) are covered by more than one triangle "
                         "(overlapping UV islands or folded UVs); each takes one of them")
+    if M == 0 and rows is not None:
+        e = np.zeros((0, 3))
+        ds = DiscSet(name, e, e.copy(), np.zeros(0), e.copy(), "TEXEL", np.full(W * band, -1, np.int64), 0, None,
+                     e.copy(), texel_island=np.full(W * band, -1, np.int64), texel_width=W)
+        stats = {"texels": 0, "islands": n_islands, "overlap_texels": 0, "zero_uv_triangles": n_zero_uv,
+                 "texel_spacing_median": float("nan")}
+        return TexelDiscs(ds, W, band, ds.texel_island, n_islands, warnings, stats, np.zeros(0, np.int64),
+                          np.zeros((0, 3)))
     if M == 0:
         if len(ok_w) and not ok_w.any():  # (a zero scale component, say: issue 23)
             raise DiscError(f"mesh '{name}' has zero area in the world (is its scale 0 along some axis?): "
@@ -254,9 +278,9 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     bad = ~np.isfinite(nl) | (nl < 1e-6)
     normals = np.where(bad[:, None], face_n, nrm / np.where(bad, 1.0, nl)[:, None])
     radii = np.full(M, float(radius)) if radius > 0 else np.maximum(radius_scale * spacing[t], float(min_radius))
-    e2d = np.full(W * H, -1, dtype=np.int64)
+    e2d = np.full(W * band, -1, dtype=np.int64)
     e2d[covered] = np.arange(M)
-    island = np.full(W * H, -1, dtype=np.int64)
+    island = np.full(W * band, -1, dtype=np.int64)
     island[covered] = tri_island[t]
     # Towards the texel's own triangle (its centroid), in the plane: tells the disc clipping which side of a
     # wall through the sample point is the texel's surface (see clipping.py).
@@ -266,7 +290,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
                  texel_width=W)
     stats = {"texels": M, "islands": n_islands, "overlap_texels": n_overlap, "zero_uv_triangles": n_zero_uv,
              "texel_spacing_median": float(np.median(spacing[t]))}
-    return TexelDiscs(ds, W, H, island, n_islands, warnings, stats, t, bary)
+    return TexelDiscs(ds, W, band, island, n_islands, warnings, stats, t, bary)
 
 
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
@@ -282,12 +306,15 @@ def _shift(a, dy, dx, fill):
     return b
 
 
-def fill_margin(image, island, margin):
+def fill_margin(image, island, margin, copy=True):
     """Grow islands outward by ``margin`` texels, one island per texel; see the module doc.
 
-    image (H, W, C), island (H, W) labels (-1 empty). Returns (filled image, filled labels).
+    image (H, W, C), island (H, W) labels (-1 empty). Returns (filled image, filled labels). ``copy=False``
+    fills ``image`` in place where it is already a float64 array (a 4096^2 map's image is 400 MB). Memory:
+    the labels, a few boolean masks of the map and the frontier's neighbours, never all eight shifted copies
+    of the labels at once (a 4096^2 map's would be 1 GB).
     """
-    img = np.array(image, dtype=np.float64, copy=True)
+    img = np.array(image, dtype=np.float64, copy=copy)
     lab = np.array(island, dtype=np.int64, copy=True)
     H, W = lab.shape
     C = img.shape[2]
@@ -295,12 +322,21 @@ def fill_margin(image, island, margin):
         empty = lab < 0
         if not empty.any():
             break
-        nb_lab = np.stack([_shift(lab, dy, dx, -1) for dy, dx in _NEIGHBOURS])  # (8, H, W)
-        frontier = empty & (nb_lab >= 0).any(axis=0)
+        filled = ~empty
+        near = np.zeros_like(empty)
+        for dy, dx in _NEIGHBOURS:
+            near |= _shift(filled, dy, dx, False)
+        frontier = empty & near
+        del near, filled
         if not frontier.any():
             break
         ys, xs = np.nonzero(frontier)
-        L = nb_lab[:, ys, xs].T  # (F, 8)
+        del frontier
+        L = np.full((len(ys), len(_NEIGHBOURS)), -1, dtype=np.int64)  # (F, 8): what nb_lab[:, ys, xs].T was
+        for k, (dy, dx) in enumerate(_NEIGHBOURS):
+            yy, xx = ys + dy, xs + dx
+            inb = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+            L[inb, k] = lab[yy[inb], xx[inb]]
         # The island with most filled neighbours, ties to the lowest label.
         valid = L >= 0
         big = np.iinfo(np.int64).max

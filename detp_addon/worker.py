@@ -81,15 +81,20 @@ def run(job_path, result_path) -> int:
     t0 = time.perf_counter()
     try:
         scene, meshes, settings = jobio.load_job(job_path)
+        sources, piece_texels = jobio.load_pieces(job_path)
     except Exception as exc:  # noqa: BLE001
         _say("ERROR", f"cannot read the job file: {exc}")
         return 1
     _say("LOG", f"job loaded in {time.perf_counter() - t0:.3f} s")
     _say("PROGRESS", "0 tracing photons")
     try:
-        report = bake(scene, meshes, settings,
-                      progress=lambda f, msg: _say("PROGRESS", f"{float(f):.6f} {msg}"),
-                      log=_log)
+        kw = dict(progress=lambda f, msg: _say("PROGRESS", f"{float(f):.6f} {msg}"), log=_log)
+        if sources:  # lightmaps made and baked in pieces (pieces.py)
+            from .pieces import bake_lightmaps
+
+            report = bake_lightmaps(scene, sources, settings, piece_texels=piece_texels, **kw)[0]
+        else:
+            report = bake(scene, meshes, settings, **kw)
     except Cancelled:
         _say("ERROR", "cancelled")
         return 1

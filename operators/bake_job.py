@@ -16,7 +16,8 @@ import numpy as np
 from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
 from ..detp_addon import memory_budget, ranges
 from ..detp_addon import texels as tx
-from ..detp_addon.discs import MeshArrays
+from ..detp_addon.discs import MeshArrays, disc_count
+from ..detp_addon.pieces import TexelSource, bake_lightmaps, halo_rows
 from ..detp_addon.quantities import UNITS
 from ..detp_addon.scene import Scene
 from ..detp_addon.errors import OutputError
@@ -37,7 +38,11 @@ class BakeJob:
     extract_s: float = 0.0
     write_noise: bool = False
     # Image target only.
-    texels: list = field(default_factory=list)  # TexelDiscs per object
+    texels: list = field(default_factory=list)  # TexelDiscs per object (a map baked in pieces: once run)
+    # A lightmap too large for one piece of the bake memory budget (detp_addon/pieces.py): its TexelSources,
+    # made into texels a piece at a time by ``run``; empty when every map is made in ``prepare`` (meshes).
+    sources: list = field(default_factory=list)
+    piece_texels: int = 0
     uv_maps: list = field(default_factory=list)  # UV map name per object
     # The UV maps this bake made, as (object name, mesh session_uid, UV name, previously active UV): names and
     # ids, not references, which undo or loading a file would leave dangling while a modal bake runs.
@@ -130,8 +135,8 @@ def prepare(context, objects=None, cluster: dict | None = None) -> BakeJob:
     scene.validate()
     depsgraph = context.evaluated_depsgraph_get()
     meshes = [extract_bake_mesh(o, depsgraph, mats) for o in objects]
-    memory_budget.check_vertices({m.name: len(m.positions) for m in meshes},
-                                 *memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0)))
+    memory_budget.check_discs({m.name: disc_count(m) for m in meshes},
+                              *memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0)))
     return BakeJob(scene, objects, meshes, settings, props.target, props.attribute, notes,
                    time.perf_counter() - t, bool(props.write_noise))
 
@@ -169,16 +174,19 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
             memory_budget.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
         else:
             sizes = [int(props.resolution)] * len(objects)
+        job.piece_texels = memory_budget.piece_texels([(r, r) for r in sizes], mem[0])
         for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
-            td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
-                                radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
-            if surf is not None:
-                # COMBINED: the albedo at each texel's own point of its triangle.
-                v = surf.varying("albedo")[td.tri]
-                td.discs.albedo[v] = np.clip(surf.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)
-            job.texels.append(td)
-            job.meshes.append(td.discs)
-            job.warnings.extend(td.warnings)
+            job.sources.append(TexelSource(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv,
+                                           radius=settings.radius, radius_scale=settings.radius_scale or 1.0,
+                                           min_radius=r_min, surfaces=surf))
+        memory_budget.check_halo([(r, r) for r in sizes], [halo_rows(src, settings) for src in job.sources], *mem)
+        if sum(src.texels for src in job.sources) <= job.piece_texels:  # one piece: the texels made here
+            for src in job.sources:
+                td = src.discs()
+                job.texels.append(td)
+                job.meshes.append(td.discs)
+                job.warnings.extend(td.warnings)
+            job.sources = []
     except BaseException:
         discard(job)
         raise
@@ -209,7 +217,11 @@ def discard(job: BakeJob):
 
 
 def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeReport:
-    report = bake(job.scene, job.meshes, job.settings, progress=progress, should_cancel=should_cancel, log=log)
+    if job.sources:  # a map past one piece of the budget: its texels made and baked a piece at a time
+        report, job.texels = bake_lightmaps(job.scene, job.sources, job.settings, piece_texels=job.piece_texels,
+                                            progress=progress, should_cancel=should_cancel, log=log)
+    else:
+        report = bake(job.scene, job.meshes, job.settings, progress=progress, should_cancel=should_cancel, log=log)
     report.warnings[:0] = job.warnings
     return report
 
@@ -217,7 +229,7 @@ def run(job: BakeJob, *, progress=None, should_cancel=None, log=None) -> BakeRep
 def lightmap_pixels(td, values, margin):
     """(H, W, 3) image of a TexelDiscs' values, row 0 at the bottom, islands extended by ``margin`` texels."""
     img = td.image(values)
-    img, _ = tx.fill_margin(img, td.island.reshape(td.height, td.width), margin)
+    img, _ = tx.fill_margin(img, td.island.reshape(td.height, td.width), margin, copy=False)
     return img
 
 

@@ -39,7 +39,7 @@ import tempfile
 import threading
 import time
 
-from ..detp_addon import jobio
+from ..detp_addon import jobio, pieces
 from ..detp_addon.errors import INTERNAL_ERROR
 from . import bake_job
 from .worker_process import popen_kwargs, worker_command, worker_env
@@ -89,7 +89,8 @@ class BakeRunner:
             self.tmp = tempfile.mkdtemp(prefix="detp_bake_")
             self.job_path = os.path.join(self.tmp, "job.npz")
             self.result_path = os.path.join(self.tmp, "result.npz")
-            jobio.save_job(self.job_path, self.job.scene, self.job.meshes, self.job.settings)
+            jobio.save_job(self.job_path, self.job.scene, self.job.meshes, self.job.settings, self.job.sources,
+                           self.job.piece_texels)
             self.proc = subprocess.Popen(worker_command([self.job_path, self.result_path]), env=worker_env(),
                                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                          stderr=subprocess.STDOUT, text=True, encoding="utf-8", errors="replace",
@@ -220,6 +221,8 @@ class BakeRunner:
         try:
             self.report = jobio.load_report(self.result_path)
             self.job = dataclasses.replace(self.job, objects=self.current_objects())
+            if self.job.sources:  # (maps baked in pieces: their grids come back with the result)
+                self.job.texels = pieces.maps_of(self.report)
             lines = bake_job.write(self.job, self.report)
         except BaseException:
             self.state = self.FAILED

@@ -108,10 +108,11 @@ class LightmapWriter:
         self.created_images = []
 
     def stage(self, image_name, pixels, path, header):
-        px = np.asarray(pixels, dtype=np.float32)
+        px = np.array(pixels, dtype=np.float32)  # (a copy: cleaned in place, one float32 image, not two)
         if px.ndim != 3 or px.shape[2] != 3:
             raise ValueError(f"{image_name}: pixels must be (H, W, 3), got {px.shape}")
-        self.staged.append((image_name, np.nan_to_num(px, nan=0.0, posinf=0.0, neginf=0.0), path, dict(header)))
+        np.nan_to_num(px, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        self.staged.append((image_name, px, path, dict(header)))
 
     @staticmethod
     def write_exr(path, pixels_bottom_up, header):

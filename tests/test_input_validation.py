@@ -375,27 +375,16 @@ def test_a_taken_attribute_name_says_where_the_result_went(capfd):
 
 
 # -- lightmap memory ---------------------------------------------------------------------------------------
-def test_the_lightmap_memory_check_names_the_largest_resolution_that_fits():
-    budget = 4 << 30
-    memory_budget.check([(1024, 1024)], budget, "w")  # 1.9 GB: fits
-    with pytest.raises(SettingsError) as info:
-        memory_budget.check([(16384, 16384)], budget, "w")
-    largest = math.isqrt(budget // memory_budget.BYTES_PER_TEXEL)
-    assert f"the largest resolution that fits is {largest:,}" in str(info.value)
-    memory_budget.check([(largest, largest)], budget, "w")  # (it does fit, and one more does not)
-    with pytest.raises(SettingsError):
-        memory_budget.check([(largest + 1, largest + 1)], budget, "w")
-    with pytest.raises(SettingsError, match="texels per metre"):
-        memory_budget.check([(4096, 4096)] * 2, budget, "w", texels_per_meter=2000.0)
+# (The budget's arithmetic, pieces included: tests/test_lightmap_pieces.py.)
 
 
 def test_a_vertex_bake_past_the_budget_is_refused_before_the_bake(monkeypatch):
     from detp_bake.operators import preferences
 
-    plane = _plane()  # 25 vertices: 75,000 bytes by the estimate
-    monkeypatch.setattr(memory_budget, "BYTES_PER_VERTEX", 100_000)  # (so that 25 vertices pass 1 MB)
+    plane = _plane()  # 25 vertices, 25 discs: 75,000 bytes by the estimate
+    monkeypatch.setattr(memory_budget, "BYTES_PER_DISC", 100_000)  # (so that 25 discs pass 1 MB)
     monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
-    with pytest.raises(RuntimeError, match="'Plane': 25 vertices would need about 2 MB .* at most 10 vertices fit"):
+    with pytest.raises(RuntimeError, match="'Plane': 25 discs .* would need about 2 MB .* at most 10 discs fit"):
         bpy.ops.detp.bake()
     assert "DETP_Lighting" not in plane.data.color_attributes
     monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 3)
@@ -411,8 +400,9 @@ def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_
     s = bpy.context.scene.detp
     s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 64, str(tmp_path) + os.sep
     monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
+    monkeypatch.setattr(memory_budget, "PROCESS_BYTES", 0)  # (else not even 8 x 8 fits 1 MB)
     n_uv = len(plane.data.uv_layers)
-    largest = math.isqrt((1 << 20) // memory_budget.BYTES_PER_TEXEL)
+    largest = math.isqrt((1 << 20) // memory_budget.BYTES_PER_TEXEL)  # (at 64^2 and under, one piece is least)
     with pytest.raises(RuntimeError, match=f"the largest resolution that fits is {largest}\n"):
         bpy.ops.detp.bake()
     assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)
@@ -434,6 +424,7 @@ def test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line(pkg_path, tmp_
              "--resolution", "16384", "--output-dir", str(tmp_path / "lm"), "--backend", "CPU",
              preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (lim, lim)))
     assert r.returncode == 1, r.stderr
-    assert len(_errors(r.stderr)) == 1 and "a lightmap of 16,384 x 16,384 would need about 450.0 GB" in r.stderr
+    need = memory_budget.estimate([(16384, 16384)]) / 2 ** 30  # (in pieces: 40.5 GB)
+    assert len(_errors(r.stderr)) == 1 and f"a lightmap of 16,384 x 16,384 would need about {need:.1f} GB" in r.stderr
     assert "the largest resolution that fits is" in r.stderr
     assert sorted(os.listdir(tmp_path)) == ["floor.blend"]

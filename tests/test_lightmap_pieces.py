@@ -1,0 +1,169 @@
+"""Lightmaps baked in pieces (detp_addon/pieces.py, issue 24): a map made and estimated a band of rows at a time
+gives the texels and values of one bake of the whole map, and the bake memory budget's arithmetic
+(detp_addon/memory_budget.py) sizes the pieces and refuses what cannot fit.
+
+The scene: a floor and a back wall (2 m, their corner a contact line: discs clipped, light bounced between
+them) under a point light, each a 128 x 128 lightmap through its own UV square, 10,000 photons, shadow rays.
+"""
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import bake as B
+from detp_bake.detp_addon import memory_budget as MB
+from detp_bake.detp_addon import texels as tx
+from detp_bake.detp_addon.bake import BakeSettings
+from detp_bake.detp_addon.discs import DiscError, MeshArrays, build_discs, disc_count
+from detp_bake.detp_addon.errors import SettingsError
+from detp_bake.detp_addon.pieces import TexelSource, bake_lightmaps, halo_rows
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+RES = 128
+PHOTONS = 10_000
+
+
+def _quad(o, u, v):
+    o, u, v = (np.asarray(x, float) for x in (o, u, v))
+    return np.array([[o, o + u, o + u + v], [o, o + u + v, o + v]])
+
+
+WALLS = [_quad([-1, -1, 0], [2, 0, 0], [0, 2, 0]), _quad([-1, 1, 0], [2, 0, 0], [0, 0, 2])]
+ALBEDO = np.array([(0.8, 0.8, 0.8)] * 2 + [(0.8, 0.2, 0.1)] * 2)
+UV = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], float)
+
+
+def _scene():
+    return Scene(np.concatenate(WALLS), ALBEDO, np.zeros_like(ALBEDO),
+                 lights=[PointLight(np.array([0.2, 0.1, 1.0]), np.full(3, 100.0))])
+
+
+def _sources(scene):
+    r_min = tx.noise_floor_radius(float(scene.areas.sum()), PHOTONS)
+    out = []
+    for k, T in enumerate(WALLS):
+        nrm = np.repeat(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])[:, None, :], 3, axis=1)
+        nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+        out.append(TexelSource(f"wall{k}", T, nrm, UV, ALBEDO[2 * k:2 * k + 2], RES, RES,
+                               tri_verts=np.array([[0, 1, 2], [0, 2, 3]]), min_radius=r_min))
+    return out
+
+
+def _settings(denoise):
+    return BakeSettings(photons=PHOTONS, backend="CPU", direct="shadow_rays", batch_size=10_000, denoise=denoise)
+
+
+def _both(denoise, rows):
+    """(one bake, the same in pieces of ``rows`` rows and their halo, the pieces' log)."""
+    scene = _scene()
+    s = _settings(denoise)
+    one = bake_lightmaps(scene, _sources(scene), s, piece_texels=10 ** 9)
+    halo = halo_rows(_sources(scene)[0], s)
+    lines = []
+    many = bake_lightmaps(scene, _sources(scene), s, piece_texels=RES * (rows + 2 * halo), log=lines.append)
+    return one, many, lines
+
+
+def _same(one, many, rtol):
+    (r1, m1), (r2, m2) = one, many
+    for a, b, t1, t2 in zip(r1.values, r2.values, m1, m2):
+        assert np.array_equal(t1.discs.element_to_disc, t2.discs.element_to_disc)
+        assert np.array_equal(t1.island, t2.island)
+        assert np.array_equal(t1.discs.radii, t2.discs.radii)
+        np.testing.assert_allclose(b, a, rtol=rtol, atol=0)
+        assert a.min() > 0  # (every texel lit: a test of something)
+
+
+def test_a_map_in_many_pieces_is_the_map_in_one():
+    # Each piece traces the same photons (same seeds and batches) and every texel reads the same crossings:
+    # without the denoiser (which is what reads neighbours) the values agree to rounding (sums in another
+    # order: 1e-15 measured, 1e-12 allowed), the texels, islands and radii bit for bit.
+    one, many, lines = _both(denoise=False, rows=48)
+    assert sum("piece" in ln and "texels prepared" in ln for ln in lines) == 2 * 3  # 128 rows in 48s: 3 each
+    _same(one, many, 1e-12)
+    assert one[0].expected_error == pytest.approx(many[0].expected_error, rel=0.1)  # (k2 is per piece)
+
+
+def test_the_denoiser_sees_its_whole_reach_across_pieces(monkeypatch):
+    # The texel filter reads neighbours up to its reach: a piece carries halo_rows of them on either side.
+    # Its weights also read the noise, whose calibration (noise.noise_scale's factor) is measured per piece:
+    # pinned to 1 here, so the halo is all that could differ, and the values agree to rounding. (With it
+    # measured, 20% of the texels differ, rms 0.12 of their noise: an edge test tipping either way.)
+    monkeypatch.setattr(B, "noise_scale", lambda *a, **k: 1.0)
+    one, many, _ = _both(denoise=True, rows=48)
+    assert one[0].denoise["mode"] == "TEXEL"
+    _same(one, many, 1e-12)
+
+
+def test_a_band_of_rows_is_cut_from_the_whole_map():
+    src = _sources(_scene())[0]
+    whole = src.discs()
+    band = src.discs(rows=(37, 90))
+    e = whole.discs.element_to_disc[37 * RES:90 * RES]
+    assert np.array_equal(band.discs.element_to_disc >= 0, e >= 0)
+    sel = e[e >= 0]
+    for name in ("centers", "normals", "radii", "albedo", "inward"):
+        assert np.array_equal(getattr(band.discs, name), getattr(whole.discs, name)[sel]), name
+    with pytest.raises(DiscError):
+        src.discs(rows=(90, 37))
+
+
+def test_the_budget_bakes_4096_in_pieces_and_names_what_fits():
+    GB = 1 << 30
+
+    def need(s):  # the arithmetic, written out: process + max(results held + smallest piece, writing)
+        n = s * s
+        one = MB.PROCESS_BYTES + MB.BYTES_PER_TEXEL * n
+        piece = min(n, MB.MIN_PIECE_ROWS * s)
+        return min(one, MB.PROCESS_BYTES + max(MB.HELD_BYTES_PER_TEXEL * n + MB.BYTES_PER_TEXEL * piece,
+                                               MB.WRITE_BYTES_PER_TEXEL * n))
+
+    MB.check([(4096, 4096)], 4 * GB, "w")  # in pieces: fits
+    pt = MB.piece_texels([(4096, 4096)], 4 * GB)
+    assert 4096 * MB.MIN_PIECE_ROWS <= pt < 4096 * 4096
+    assert MB.PROCESS_BYTES + MB.HELD_BYTES_PER_TEXEL * 4096 ** 2 + MB.BYTES_PER_TEXEL * pt <= 4 * GB
+    assert MB.piece_texels([(512, 512)], 4 * GB) == 512 * 512  # fits at once: one piece, as before
+    largest = max(s for s in range(8, 16384) if need(s) <= 4 * GB)
+    with pytest.raises(SettingsError, match=f"the largest resolution that fits is {largest:,}$"):
+        MB.check([(16384, 16384)], 4 * GB, "w")
+    MB.check([(largest, largest)], 4 * GB, "w")
+    with pytest.raises(SettingsError):
+        MB.check([(largest + 1, largest + 1)], 4 * GB, "w")
+    with pytest.raises(SettingsError, match="not even 8 x 8 fits"):
+        MB.check([(64, 64)], 1 << 20, "w")  # (the process alone is past 1 MB)
+
+
+def test_a_vertex_bake_counts_its_discs_not_its_vertices():
+    # A flat-shaded cube: 8 vertices, 24 discs (a vertex per normal of its faces).
+    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    cv = np.array([i for q in quads for i in q])
+    cf = np.repeat(np.arange(6), 4)
+    fn = np.array([np.cross(v[q[1]] - v[q[0]], v[q[2]] - v[q[0]]) for q in quads])
+    edges = np.array(sorted({tuple(sorted((q[k], q[(k + 1) % 4]))) for q in quads for k in range(4)}))
+    mesh = MeshArrays("Cube", v, edges, cv, cf, fn[cf], np.full((6, 3), 0.5))
+    assert disc_count(mesh) == len(build_discs(mesh)) == 24
+    MB.check_discs({"Cube": 24}, 24 * MB.BYTES_PER_DISC, "w")
+    with pytest.raises(SettingsError, match="'Cube': 24 discs .* at most 23 discs fit"):
+        MB.check_discs({"Cube": 24}, 24 * MB.BYTES_PER_DISC - 1, "w")
+
+
+def test_pieces_cross_the_worker_process_boundary(tmp_path):
+    # The modal bake's worker gets the lightmaps as TexelSources (jobio) and sends back the whole maps' grids.
+    from detp_bake.detp_addon import jobio
+    from detp_bake.detp_addon.pieces import maps_of
+
+    scene = _scene()
+    src = _sources(scene)
+    s = _settings(False)
+    jobio.save_job(tmp_path / "job.npz", scene, [], s, src, 5_000)
+    back, pt = jobio.load_pieces(tmp_path / "job.npz")
+    assert pt == 5_000 and [b.name for b in back] == ["wall0", "wall1"]
+    for a, b in zip(src, back):
+        for k in jobio.SOURCE_ARRAYS + jobio.SOURCE_META:
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    rep, maps = bake_lightmaps(scene, back[:1], s, piece_texels=5_000)
+    jobio.save_report(tmp_path / "r.npz", rep)
+    rep2 = jobio.load_report(tmp_path / "r.npz")
+    got = maps_of(rep2)[0]
+    assert (got.width, got.height) == (RES, RES)
+    assert np.array_equal(got.discs.element_to_disc, maps[0].discs.element_to_disc)
+    assert np.array_equal(got.image(rep2.values[0]), maps[0].image(rep.values[0]))

@@ -2,21 +2,27 @@
 """A bake's memory, estimated before the work, against a budget: lightmaps before any texel is prepared,
 vertex bakes once the meshes are read.
 
-The texel discs of every baked object are held at once (positions, normals, radii, clip chords, albedo,
-the raster's candidates, the estimator's sums), so a bake's peak grows with the sum of its lightmaps' W x H.
-Measured (peak RSS of ``python -m detp_bake bake --target IMAGE_TEXTURES``, a 1 m^2 floor whose UV square
-fills the map, 20,000 photons, CPU backend; issue 24): 393 MB at 8^2 (the process itself), 826 MB at 512^2,
-2,121 MB at 1024^2: 1,730 bytes a texel between the two, rounded up to BYTES_PER_TEXEL. The estimate counts
-every texel of the map as covered, so a map its UVs fill partly is over-estimated (never under).
+Lightmaps. A texel costs about BYTES_PER_TEXEL while it is baked (its disc, clip chords, plane index, shadow
+rays, the photon pass' gathers and the denoiser's filter): measured (peak RSS of ``python -m detp_bake bake
+--target IMAGE_TEXTURES``, a 1 m^2 floor whose UV square fills the map, 20,000 photons, CPU backend; issue 24)
+393 MB at 8^2 (the process itself), 826 MB at 512^2, 2,121 MB at 1024^2: 1,730 bytes a texel between the two,
+rounded up. Maps that do not fit at once are made and baked in pieces of rows (pieces.py): then a piece costs
+that, and the whole maps only their results (HELD_BYTES_PER_TEXEL), until the images are written
+(WRITE_BYTES_PER_TEXEL). ``estimate`` is the peak in the fewest pieces the smallest budget allows (the process,
+the results and the smallest piece, or the writing); ``piece_texels`` sizes the pieces for a budget;
+``check_halo`` refuses, once the radius is known, a budget too small for a piece and the rows of halo the
+denoiser reads beside it. The estimate counts every texel of the map as covered, so a map its UVs fill partly
+is over-estimated (never under).
 
-A vertex bake's peak grows with its discs, one per vertex (more where a vertex's faces disagree on the
-normal): measured 625 MB at 123,201 vertices and 1,612 MB at 491,401 (a grid plane, 20,000 photons, CPU
-backend): 2,810 bytes a vertex between the two, rounded up to BYTES_PER_VERTEX. Counted per vertex, not per
-disc, so a flat-shaded mesh is under-estimated (up to 4x for quads): a refusal is never wrong, a pass may be.
+Vertex bakes: a bake's peak grows with its discs (discs.disc_count: one per vertex and normal of its faces, so
+a flat-shaded mesh has several a vertex): measured 625 MB at 123,201 vertices and 1,612 MB at 491,401 (a smooth
+grid plane, a disc a vertex, 20,000 photons, CPU backend): 2,810 bytes a disc between the two, rounded up to
+BYTES_PER_DISC.
 
-The budget: the preference *Bake Memory* in MB, or with 0 (the default) three quarters of this
-machine's physical memory. Past it the bake is refused, naming the largest resolution (or texel density)
-that fits: a 16384^2 map is refused before its UV map or texels are made, not after minutes of work.
+The budget: the preference *Bake Memory* in MB, or with 0 (the default) the environment variable
+DETP_BAKE_MEMORY_MB if set, else three quarters of this machine's physical memory. Past it the bake is
+refused, naming the largest resolution (or texel density) that fits: a 16384^2 map is refused before its UV
+map or texels are made, not after minutes of work.
 """
 from __future__ import annotations
 

@@ -22,6 +22,7 @@ with every object, bit for bit.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 import numpy as np
@@ -139,6 +140,7 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
     log(f"lightmaps baked in {n_all} pieces of at most {piece_texels:,} texels (the bake memory budget's)")
     reports, maps, values, noise, texel_warnings = [], [], [], [], []
     sums = np.zeros(3)  # texels kept with an area, their sum of E, their sum of variance (the expected error)
+    termless = False
     done = 0
     for src, h, pieces in plans:
         W, H = int(src.width), int(src.height)
@@ -173,7 +175,6 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
                     progress((base + f) / n_all, text)
 
             rep = bake(scene, [td.discs], settings, progress=sub, log=lambda m: log("  " + m), **kw)
-            reports.append(rep)
             n = d1 - d0
             vals[count:count + n] = rep.values[0][d0:d1]
             nz[count:count + n] = rep.noise[0][d0:d1]
@@ -187,6 +188,10 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
                 E, var = E[d0:d1], var[d0:d1]
                 ok = np.isfinite(E)
                 sums += (int(ok.sum()), float(E[ok].sum()), float(var[ok].sum()))
+            else:  # (a cluster's bake has no terms: the expected error is then the pieces' largest)
+                termless = True
+            # Of the piece's report only its figures stay (its discs, values and terms would hold the piece).
+            reports.append(dataclasses.replace(rep, discs=[], values=[], noise=[], error_terms=None))
             del td, rep
             MEMO.clear()  # (what the estimators kept is of this piece's discs: no other piece reads it)
         if count == 0:
@@ -205,7 +210,7 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
         noise.append(nz[:count])
     if progress is not None:
         progress(1.0, "estimated")
-    report = _report(reports, maps, values, noise, sums)
+    report = _report(reports, maps, values, noise, None if termless else sums)
     report.warnings[:0] = texel_warnings
     return report, maps
 
@@ -223,10 +228,10 @@ def _report(reports: list[BakeReport], maps, values, noise, sums) -> BakeReport:
         for w in rep.warnings:
             if w not in warnings:
                 warnings.append(w)
-    n, sE, sV = sums
-    if n > 0 and all(r.error_terms is not None for r in reports):
+    n, sE, sV = sums if sums is not None else (0, 0.0, 0.0)
+    if n > 0:
         err = float(np.sqrt(sV / n) / (sE / n)) if sE > 0 else float("inf")
-    else:  # (a cluster's bake has no terms: the pieces' largest)
+    else:
         err = float(max(r.expected_error for r in reports))
     den = None
     if first.denoise is not None:

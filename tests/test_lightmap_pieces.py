@@ -167,3 +167,39 @@ def test_pieces_cross_the_worker_process_boundary(tmp_path):
     assert (got.width, got.height) == (RES, RES)
     assert np.array_equal(got.discs.element_to_disc, maps[0].discs.element_to_disc)
     assert np.array_equal(got.image(rep2.values[0]), maps[0].image(rep.values[0]))
+
+
+def test_the_operator_and_the_worker_bake_a_map_in_pieces(registered, tmp_path, monkeypatch):
+    # The extension's two paths (bpy.ops.detp.bake in this process, the modal bake's worker process) under a
+    # budget that makes a 128^2 map two pieces (86 and 42 rows): the image is the one-piece bake's (denoise
+    # off: to rounding, float32 in the image).
+    import time
+
+    import bpy
+
+    import blender_util as U
+    from detp_bake.operators import bake_job, preferences
+    from detp_bake.operators.bake_runner import BakeRunner
+
+    plane, s = U.lit_lightmap_plane(tmp_path / "one", cuts=4, resolution=128, photons=10_000, denoise="OFF")
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    one = U.image_pixels(bpy.data.images["Plane_DETP"])
+    monkeypatch.setattr(MB, "PROCESS_BYTES", 0)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 20)  # (29.5 MB at once; pieces of 11,070 texels)
+    for path in ("operator", "worker"):
+        bpy.data.images.remove(bpy.data.images["Plane_DETP"])
+        s.output_dir = str(tmp_path / path) + "/"
+        job = bake_job.prepare(bpy.context)
+        assert job.sources and not job.texels  # (made in pieces by run)
+        if path == "operator":
+            bake_job.write(job, bake_job.run(job))
+        else:
+            runner = BakeRunner(job).start()
+            while runner.poll() == runner.RUNNING:
+                time.sleep(0.02)
+            assert runner.state == runner.DONE, runner.error
+            runner.finish()
+            assert len(runner.report.values[0]) == 128 * 128
+        got = U.image_pixels(bpy.data.images["Plane_DETP"])
+        np.testing.assert_allclose(got, one, rtol=1e-6, atol=0, err_msg=path)
+        assert one.min() > 0

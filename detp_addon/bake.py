@@ -432,15 +432,26 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log) -> Dire
     return Direct(E_d * area[:, None], var_d * area * area)
 
 
-def stage_noise(photons: Photons, area, direct: Direct) -> Noise:
+def stage_noise(photons: Photons, area, direct: Direct, k2=None) -> Noise:
     """The bake's noise: with a measured variance (QMC photons), one factor for all discs scales the
-    independent-photon variance to it (noise_scale); then the expected relative RMSE, direct light included."""
+    independent-photon variance to it (noise_scale, or ``k2`` where the caller measured it over more discs
+    than these: a lightmap's pieces, pieces.py); then the expected relative RMSE, direct light included."""
     acc = photons.acc.copy()
-    k2 = 1.0
+    given, k2 = k2, 1.0
     if photons.measured_var is not None:
-        k2 = noise_scale(photons.measured_var, acc[:, 3], area)
+        k2 = noise_scale(photons.measured_var, acc[:, 3], area) if given is None else float(given)
         acc[:, 3] *= k2
     return Noise(acc, k2, expected_error(direct.added_to(acc), area))
+
+
+def noise_sums(photons: Photons, area):
+    """(usable discs, numerator, denominator) of noise_scale's factor, which add up over pieces of the discs
+    (None without a measured variance)."""
+    if photons.measured_var is None:
+        return None
+    ok = (area > 0) & (photons.acc[:, 3] > 0)
+    w = 1.0 / (area[ok] * area[ok])
+    return int(ok.sum()), float((photons.measured_var[ok] * w).sum()), float((photons.acc[ok, 3] * w).sum())
 
 
 def fixed_pass(tracer, runner, targets, area, weights, settings, progress, log) -> Photons:
@@ -683,13 +694,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
          progress: Callable[[float, str], None] | None = None,
          should_cancel: Callable[[], bool] | None = None,
          log: Callable[[str], None] | None = None,
-         runner: Callable | None = None) -> BakeReport:
+         runner: Callable | None = None, noise_k2: float | None = None, until_noise: bool = False) -> BakeReport:
     """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop.
 
     Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
     ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
     in this process, one after the other; with ``settings.cluster_workers`` or ``settings.scheduler``,
     distributed.ClusterBatches on a Dask cluster, through distributed.bake_on_cluster).
+    ``noise_k2``: the QMC noise factor measured over more discs than these (a lightmap's pieces, pieces.py);
+    ``until_noise``: stop after the photon pass and return its noise_sums instead of a report (what the
+    pieces add up for noise_k2).
     """
     settings = settings or BakeSettings()
     settings.validate()
@@ -698,7 +712,10 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         if log is not None:
             log(f"scene centred at ({origin[0]:.6g}, {origin[1]:.6g}, {origin[2]:.6g}): traced in a local frame")
         report = bake(scene_to_local(scene, origin), [target_to_local(m, origin) for m in meshes], settings,
-                      progress=progress, should_cancel=should_cancel, log=log, runner=runner)
+                      progress=progress, should_cancel=should_cancel, log=log, runner=runner, noise_k2=noise_k2,
+                      until_noise=until_noise)
+        if until_noise:
+            return report
         report.discs = [target_to_local(d, -origin) for d in report.discs]
         far = far_warning(scene, np.concatenate([d.radii for d in report.discs]))
         if far is not None:
@@ -778,8 +795,11 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     timings["trace"] = batches.stats["trace_s"]  # every batch traced, the pilots' included
     timings["estimate"] = batches.stats["estimate_s"]
 
+    if until_noise:
+        return noise_sums(photons, area)
+
     # The noise, then the quantities.
-    noise = stage_noise(photons, area, direct)
+    noise = stage_noise(photons, area, direct, noise_k2)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
                                           photons.delta, settings)
     if (fac != 1).any():  # recentring's noise, in the expected error too

@@ -11,11 +11,15 @@ Each piece is a bake of its own over the same scene with the same settings, so i
 photon passes are re-traced once per piece (time, not memory: tracing is a small share of a lightmap bake).
 The denoiser (denoise.texel_filter) reads a texel's neighbours up to its reach: a piece is baked with a halo of
 that many rows on either side (``halo_rows``) and keeps only its own rows, so its filtered texels see the
-neighbours they would see in one bake. What is per piece rather than per map: the noise calibration
-(noise.noise_scale's factor, measured from the piece's discs), the denoiser's measured noise ratio and the
-photon split over the lights (stage_light_split's pilot of the piece): all three change the values only
-within the noise (the first two move the denoiser's weights slightly; the split changes which photons, not
-what they estimate). The expected error is summed over the texels each piece keeps (BakeReport.error_terms).
+neighbours they would see in one bake. The denoiser's weights also read the noise, whose QMC calibration
+(noise.noise_scale's factor) is one number fitted over all discs: measured per piece it would differ from
+piece to piece (a piece's discs overlap, so few are independent) and so would the denoised values, in bands.
+So a denoised bake in pieces first runs each piece's photon pass for that factor's sums, over every texel
+once, and bakes the pieces with it (``_noise_factor``: the photon pass twice, time not memory). What stays
+per piece: the denoiser's measured noise ratio (the written noise, not the values), and the photon split over
+the lights (stage_light_split's pilot of the piece: which photons, not what they estimate); an open-ended
+(quality, time) bake's stop rule and a cluster's bake measure the factor per piece. The expected error is
+summed over the texels each piece keeps (BakeReport.error_terms).
 
 A map that fits in one piece (``piece_texels`` >= all maps' texels together) is baked as before, in one bake
 with every object, bit for bit.
@@ -138,6 +142,10 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
         plans.append((src, h, row_pieces(src.width, src.height, piece_texels, h)))
     n_all = sum(len(p) for _s, _h, p in plans)
     log(f"lightmaps baked in {n_all} pieces of at most {piece_texels:,} texels (the bake memory budget's)")
+    k2, n_pass = None, 1
+    if _calibrate(settings):
+        n_pass = 2
+        k2 = _noise_factor(scene, plans, settings, kw, progress, log, n_all)
     reports, maps, values, noise, texel_warnings = [], [], [], [], []
     sums = np.zeros(3)  # texels kept with an area, their sum of E, their sum of variance (the expected error)
     termless = False
@@ -161,7 +169,7 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
                    f"{h} rows of halo): {len(got):,} texels prepared")
             log(msg)
             if progress is not None:
-                progress(done / n_all, msg)
+                progress((n_pass - 1 + done / n_all) / n_pass, msg)
             for w in td.warnings:
                 if w not in warnings:
                     warnings.append(w)
@@ -172,9 +180,9 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
 
             def sub(f, text, base=done - 1):
                 if progress is not None:
-                    progress((base + f) / n_all, text)
+                    progress((n_pass - 1 + (base + f) / n_all) / n_pass, text)
 
-            rep = bake(scene, [td.discs], settings, progress=sub, log=lambda m: log("  " + m), **kw)
+            rep = bake(scene, [td.discs], settings, progress=sub, log=lambda m: log("  " + m), noise_k2=k2, **kw)
             n = d1 - d0
             vals[count:count + n] = rep.values[0][d0:d1]
             nz[count:count + n] = rep.noise[0][d0:d1]
@@ -213,6 +221,43 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
     report = _report(reports, maps, values, noise, None if termless else sums)
     report.warnings[:0] = texel_warnings
     return report, maps
+
+
+def _calibrate(settings: BakeSettings) -> bool:
+    """Whether the pieces need one QMC noise factor measured over the whole maps first: where it moves the
+    values (the denoiser's weights read the noise), for a fixed photon count in this process."""
+    adaptive = settings.quality > 0 or settings.time_budget > 0
+    cluster = int(settings.cluster_workers) > 0 or str(settings.scheduler).strip()
+    return bool(settings.denoise and settings.sampler == "qmc" and not adaptive and not cluster)
+
+
+def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
+    """noise.noise_scale's factor over every texel of the maps, as one bake of them all measures it: its sums
+    added over the pieces (without their halo: each texel once), each piece's photon pass run for them
+    (the same photons as the bake's)."""
+    n, num, den = 0, 0.0, 0.0
+    done = 0
+    for src, _h, pieces in plans:
+        for y0, y1 in pieces:
+            if kw.get("should_cancel") is not None and kw["should_cancel"]():
+                raise Cancelled()
+            td = src.discs(rows=(y0, y1))
+            msg = (f"{src.name}: texels of rows {y0:,}-{y1 - 1:,} (piece {done + 1} of {n_all}, the noise's "
+                   f"calibration): {len(td.discs):,} texels prepared")
+            log(msg)
+            if progress is not None:
+                progress(0.5 * done / n_all, msg)
+            done += 1
+            if len(td.discs) == 0:
+                continue
+            sums = bake(scene, [td.discs], settings, log=lambda m: None, until_noise=True, **kw)
+            del td
+            MEMO.clear()
+            if sums is not None:
+                n, num, den = n + sums[0], num + sums[1], den + sums[2]
+    k2 = min(max(num / den, 0.0), 1.0) if n >= 64 and den > 0 else 1.0  # (noise_scale's rule)
+    log(f"noise factor over the {n:,} texels of the pieces: {np.sqrt(k2):.4f}")
+    return k2
 
 
 def _report(reports: list[BakeReport], maps, values, noise, sums) -> BakeReport:

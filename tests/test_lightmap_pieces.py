@@ -82,15 +82,16 @@ def test_a_map_in_many_pieces_is_the_map_in_one():
     assert one[0].expected_error == pytest.approx(many[0].expected_error, rel=0.1)  # (k2 is per piece)
 
 
-def test_the_denoiser_sees_its_whole_reach_across_pieces(monkeypatch):
+def test_the_denoiser_sees_its_whole_reach_and_one_noise_factor_across_pieces():
     # The texel filter reads neighbours up to its reach: a piece carries halo_rows of them on either side.
-    # Its weights also read the noise, whose calibration (noise.noise_scale's factor) is measured per piece:
-    # pinned to 1 here, so the halo is all that could differ, and the values agree to rounding. (With it
-    # measured, 20% of the texels differ, rms 0.12 of their noise: an edge test tipping either way.)
-    monkeypatch.setattr(B, "noise_scale", lambda *a, **k: 1.0)
-    one, many, _ = _both(denoise=True, rows=48)
+    # Its weights also read the noise, whose QMC factor (noise.noise_scale) is fitted over all discs: the
+    # pieces' photon passes measure it over every texel first (measured per piece instead, 20% of the texels
+    # differed, rms 0.12 of their noise, in bands). So the values agree to rounding, the factor too.
+    one, many, lines = _both(denoise=True, rows=48)
     assert one[0].denoise["mode"] == "TEXEL"
+    assert any("the noise's calibration" in ln for ln in lines)
     _same(one, many, 1e-12)
+    assert many[0].noise_factor == pytest.approx(one[0].noise_factor, rel=1e-12)
 
 
 def test_a_band_of_rows_is_cut_from_the_whole_map():

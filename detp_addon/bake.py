@@ -779,7 +779,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
-    if shadowed:
+    if shadowed and not until_noise:  # (the noise factor's sums read the photons only)
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log)
     check()
 

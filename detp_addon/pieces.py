@@ -18,8 +18,10 @@ So a denoised bake in pieces first runs each piece's photon pass for that factor
 once, and bakes the pieces with it (``_noise_factor``: the photon pass twice, time not memory). What stays
 per piece: the denoiser's measured noise ratio (the written noise, not the values), and the photon split over
 the lights (stage_light_split's pilot of the piece: which photons, not what they estimate); an open-ended
-(quality, time) bake's stop rule and a cluster's bake measure the factor per piece. The expected error is
-summed over the texels each piece keeps (BakeReport.error_terms).
+(quality, time) bake's stop rule and a cluster's bake measure the factor per piece. The shadow rays per
+disc are set from every texel's count, as one bake sets them (direct.samples_for), not a piece's; their random
+draws are the piece's own (one stream over a bake's discs), so the direct light's noise is another draw of the
+same size. The expected error is summed over the texels each piece keeps (BakeReport.error_terms).
 
 A map that fits in one piece (``piece_texels`` >= all maps' texels together) is baked as before, in one bake
 with every object, bit for bit.
@@ -33,6 +35,7 @@ import numpy as np
 
 from .bake import BakeReport, BakeSettings, bake
 from .denoise import RADIUS_FACTOR, STENCIL
+from .direct import samples_for
 from .discs import DiscError, DiscSet
 from .memo import MEMO
 from .memory_budget import MIN_KEPT_ROWS
@@ -145,7 +148,13 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
     k2, n_pass = None, 1
     if _calibrate(settings):
         n_pass = 2
-        k2 = _noise_factor(scene, plans, settings, kw, progress, log, n_all)
+        k2, n_discs = _noise_factor(scene, plans, settings, kw, progress, log, n_all)
+    else:
+        n_discs = sum(len(src.discs(rows=band).discs) for src, _h, pieces in plans for band in pieces)
+    if (settings.direct == "shadow_rays" and int(settings.direct_samples) == 0 and settings.quality <= 0):
+        # The shadow rays per disc, as one bake of every texel sets them (from the photons per disc), not per
+        # piece (a piece's fewer discs would get more).
+        settings = dataclasses.replace(settings, direct_samples=samples_for(settings.photons, 0, n_discs))
     reports, maps, values, noise, texel_warnings = [], [], [], [], []
     sums = np.zeros(3)  # texels kept with an area, their sum of E, their sum of variance (the expected error)
     termless = False
@@ -236,7 +245,7 @@ def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
     added over the pieces (without their halo: each texel once), each piece's photon pass run for them
     (the same photons as the bake's)."""
     n, num, den = 0, 0.0, 0.0
-    done = 0
+    done = discs = 0
     for src, _h, pieces in plans:
         for y0, y1 in pieces:
             if kw.get("should_cancel") is not None and kw["should_cancel"]():
@@ -250,6 +259,7 @@ def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
             done += 1
             if len(td.discs) == 0:
                 continue
+            discs += len(td.discs)
             sums = bake(scene, [td.discs], settings, log=lambda m: None, until_noise=True, **kw)
             del td
             MEMO.clear()
@@ -257,7 +267,7 @@ def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
                 n, num, den = n + sums[0], num + sums[1], den + sums[2]
     k2 = min(max(num / den, 0.0), 1.0) if n >= 64 and den > 0 else 1.0  # (noise_scale's rule)
     log(f"noise factor over the {n:,} texels of the pieces: {np.sqrt(k2):.4f}")
-    return k2
+    return k2, discs
 
 
 def _report(reports: list[BakeReport], maps, values, noise, sums) -> BakeReport:

@@ -17,7 +17,9 @@ is over-estimated (never under).
 Vertex bakes: a bake's peak grows with its discs (discs.disc_count: one per vertex and normal of its faces, so
 a flat-shaded mesh has several a vertex): measured 625 MB at 123,201 vertices and 1,612 MB at 491,401 (a smooth
 grid plane, a disc a vertex, 20,000 photons, CPU backend): 2,810 bytes a disc between the two, rounded up to
-BYTES_PER_DISC.
+BYTES_PER_DISC, and the process (PROCESS_BYTES) beside them. A flat-shaded grid of 123,201 vertices has 489,998
+discs: 1,735 MB measured (bench/lightmap_memory.py --vertex 350 --flat), 1,970 MB by the estimate (370 MB
+when it counted vertices).
 
 The budget: the preference *Bake Memory* in MB, or with 0 (the default) the environment variable
 DETP_BAKE_MEMORY_MB if set, else three quarters of this machine's physical memory. Past it the bake is
@@ -175,13 +177,14 @@ def check_discs(counts, budget_bytes: int, where: str):
     """Refuse a vertex bake of meshes with ``counts`` {name: discs} (discs.disc_count: a vertex per normal of
     its faces, so a flat-shaded cube's 8 vertices are 24 discs) past ``budget_bytes``."""
     total = sum(int(n) for n in counts.values())
-    need = BYTES_PER_DISC * total
+    need = PROCESS_BYTES + BYTES_PER_DISC * total
     if need <= budget_bytes:
         return
+    fit = max(0, budget_bytes - PROCESS_BYTES) // BYTES_PER_DISC
     name, n = max(counts.items(), key=lambda kv: kv[1])
     what = f"'{name}'" + (f" and {len(counts) - 1} other meshes" if len(counts) > 1 else "")
     raise SettingsError(f"{what}: {total:,} discs (a disc per vertex and normal of its faces) would need about "
-                        f"{_gb(need)} ({BYTES_PER_DISC:,} bytes a disc), past the bake memory budget of "
-                        f"{_gb(budget_bytes)}, {where}: at most {budget_bytes // BYTES_PER_DISC:,} discs fit; bake "
+                        f"{_gb(need)} ({BYTES_PER_DISC:,} bytes a disc and the process), past the bake memory budget of "
+                        f"{_gb(budget_bytes)}, {where}: at most {fit:,} discs fit; bake "
                         "fewer objects at a time, or smooth-shade them (a flat-shaded quad mesh has 4 discs a "
                         "vertex)")

@@ -383,6 +383,7 @@ def test_a_vertex_bake_past_the_budget_is_refused_before_the_bake(monkeypatch):
 
     plane = _plane()  # 25 vertices, 25 discs: 75,000 bytes by the estimate
     monkeypatch.setattr(memory_budget, "BYTES_PER_DISC", 100_000)  # (so that 25 discs pass 1 MB)
+    monkeypatch.setattr(memory_budget, "PROCESS_BYTES", 0)
     monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
     with pytest.raises(RuntimeError, match="'Plane': 25 discs .* would need about 2 MB .* at most 10 discs fit"):
         bpy.ops.detp.bake()

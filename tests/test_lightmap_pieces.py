@@ -142,9 +142,9 @@ def test_a_vertex_bake_counts_its_discs_not_its_vertices():
     edges = np.array(sorted({tuple(sorted((q[k], q[(k + 1) % 4]))) for q in quads for k in range(4)}))
     mesh = MeshArrays("Cube", v, edges, cv, cf, fn[cf], np.full((6, 3), 0.5))
     assert disc_count(mesh) == len(build_discs(mesh)) == 24
-    MB.check_discs({"Cube": 24}, 24 * MB.BYTES_PER_DISC, "w")
+    MB.check_discs({"Cube": 24}, MB.PROCESS_BYTES + 24 * MB.BYTES_PER_DISC, "w")
     with pytest.raises(SettingsError, match="'Cube': 24 discs .* at most 23 discs fit"):
-        MB.check_discs({"Cube": 24}, 24 * MB.BYTES_PER_DISC - 1, "w")
+        MB.check_discs({"Cube": 24}, MB.PROCESS_BYTES + 24 * MB.BYTES_PER_DISC - 1, "w")
 
 
 def test_pieces_cross_the_worker_process_boundary(tmp_path):

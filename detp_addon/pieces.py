@@ -146,11 +146,17 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
     n_all = sum(len(p) for _s, _h, p in plans)
     log(f"lightmaps baked in {n_all} pieces of at most {piece_texels:,} texels (the bake memory budget's)")
     k2, n_pass = None, 1
+    overlap = {}  # each map's texels of more than one triangle, counted over the pieces without their halo
     if _calibrate(settings):
         n_pass = 2
-        k2, n_discs = _noise_factor(scene, plans, settings, kw, progress, log, n_all)
+        k2, n_discs = _noise_factor(scene, plans, settings, kw, progress, log, n_all, overlap)
     else:
-        n_discs = sum(len(src.discs(rows=band).discs) for src, _h, pieces in plans for band in pieces)
+        n_discs = 0
+        for src, _h, pieces in plans:
+            for band in pieces:
+                td = src.discs(rows=band)
+                n_discs += len(td.discs)
+                overlap[src.name] = overlap.get(src.name, 0) + td.stats["overlap_texels"]
     if (settings.direct == "shadow_rays" and int(settings.direct_samples) == 0 and settings.quality <= 0):
         # The shadow rays per disc, as one bake of every texel sets them (from the photons per disc), not per
         # piece (a piece's fewer discs would get more).
@@ -179,8 +185,8 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
             log(msg)
             if progress is not None:
                 progress((n_pass - 1 + done / n_all) / n_pass, msg)
-            for w in td.warnings:
-                if w not in warnings:
+            for w in td.warnings:  # (the overlap's count is the band's, halo included: the total is added below)
+                if w not in warnings and "covered by more than one triangle" not in w:
                     warnings.append(w)
             done += 1
             if len(got) == 0:
@@ -217,7 +223,10 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
         ds = DiscSet(src.name, none, none, radii[:count], none, "TEXEL", e2d, 0, texel_island=island, texel_width=W)
         n_isl = src.islands()[1]
         spacing = [s["texel_spacing_median"] for s in stats if np.isfinite(s["texel_spacing_median"])]
-        st = {"texels": count, "islands": n_isl, "overlap_texels": int(sum(s["overlap_texels"] for s in stats)),
+        if overlap.get(src.name):
+            warnings.append(f"{src.name}: {overlap[src.name]} texel(s) are covered by more than one triangle "
+                            "(overlapping UV islands or folded UVs); each takes one of them")
+        st = {"texels": count, "islands": n_isl, "overlap_texels": int(overlap.get(src.name, 0)),
               "zero_uv_triangles": stats[0]["zero_uv_triangles"],
               "texel_spacing_median": float(np.median(spacing)) if spacing else float("nan"), "pieces": len(pieces),
               "halo_rows": h}
@@ -240,10 +249,10 @@ def _calibrate(settings: BakeSettings) -> bool:
     return bool(settings.denoise and settings.sampler == "qmc" and not adaptive and not cluster)
 
 
-def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
-    """noise.noise_scale's factor over every texel of the maps, as one bake of them all measures it: its sums
+def _noise_factor(scene, plans, settings, kw, progress, log, n_all, overlap):
+    """(noise.noise_scale's factor over every texel of the maps, as one bake of them all measures it: its sums
     added over the pieces (without their halo: each texel once), each piece's photon pass run for them
-    (the same photons as the bake's)."""
+    (the same photons as the bake's); the texels counted). Adds each map's overlapping texels to ``overlap``."""
     n, num, den = 0, 0.0, 0.0
     done = discs = 0
     for src, _h, pieces in plans:
@@ -251,6 +260,7 @@ def _noise_factor(scene, plans, settings, kw, progress, log, n_all) -> float:
             if kw.get("should_cancel") is not None and kw["should_cancel"]():
                 raise Cancelled()
             td = src.discs(rows=(y0, y1))
+            overlap[src.name] = overlap.get(src.name, 0) + td.stats["overlap_texels"]
             msg = (f"{src.name}: texels of rows {y0:,}-{y1 - 1:,} (piece {done + 1} of {n_all}, the noise's "
                    f"calibration): {len(td.discs):,} texels prepared")
             log(msg)

@@ -204,3 +204,19 @@ def test_the_operator_and_the_worker_bake_a_map_in_pieces(registered, tmp_path, 
         got = U.image_pixels(bpy.data.images["Plane_DETP"])
         np.testing.assert_allclose(got, one, rtol=1e-6, atol=0, err_msg=path)
         assert one.min() > 0
+
+
+def test_overlapping_uvs_are_counted_once_across_pieces():
+    # Both triangles of the floor on one UV triangle: the texels under it are covered twice. Pieces overlap
+    # by their halo, so the count comes from the bands without it: one warning, the one bake's count.
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 0], [1, 1]]], float)
+    s = _settings(True)
+    rep1, m1 = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * (30 + 2 * halo_rows(src, s)))
+    assert m2[0].stats["pieces"] > 2
+    w1 = [w for w in rep1.warnings if "more than one triangle" in w]
+    w2 = [w for w in rep2.warnings if "more than one triangle" in w]
+    assert len(w1) == 1 and w2 == w1, (w1, w2)
+    assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0

@@ -169,6 +169,9 @@ class BakeReport:
     noise_factor: float = 1.0  # measured noise over the independent-photon noise (QMC: < 1; see noise_scale)
     distributed: dict | None = None  # a cluster's bake: distributed.ClusterBatches.info(); None in process
     denoise: dict | None = None  # stage_denoise's account (mode, strength, measured errors); None: not asked for
+    # (E, var) per disc behind expected_error (the channel-mean irradiance and its variance, E NaN where the disc
+    # has no area): a lightmap baked in pieces (pieces.py) sums them over the texels each piece keeps.
+    error_terms: tuple | None = None
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -471,15 +474,26 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through
     return Direct(E_d * area[:, None], var_d * area * area)
 
 
-def stage_noise(photons: Photons, area, direct: Direct) -> Noise:
+def stage_noise(photons: Photons, area, direct: Direct, k2=None) -> Noise:
     """The bake's noise: with a measured variance (QMC photons), one factor for all discs scales the
-    independent-photon variance to it (noise_scale); then the expected relative RMSE, direct light included."""
+    independent-photon variance to it (noise_scale, or ``k2`` where the caller measured it over more discs
+    than these: a lightmap's pieces, pieces.py); then the expected relative RMSE, direct light included."""
     acc = photons.acc.copy()
-    k2 = 1.0
+    given, k2 = k2, 1.0
     if photons.measured_var is not None:
-        k2 = noise_scale(photons.measured_var, acc[:, 3], area)
+        k2 = noise_scale(photons.measured_var, acc[:, 3], area) if given is None else float(given)
         acc[:, 3] *= k2
     return Noise(acc, k2, expected_error(direct.added_to(acc), area))
+
+
+def noise_sums(photons: Photons, area):
+    """(usable discs, numerator, denominator) of noise_scale's factor, which add up over pieces of the discs
+    (None without a measured variance)."""
+    if photons.measured_var is None:
+        return None
+    ok = (area > 0) & (photons.acc[:, 3] > 0)
+    w = 1.0 / (area[ok] * area[ok])
+    return int(ok.sum()), float((photons.measured_var[ok] * w).sum()), float((photons.acc[ok, 3] * w).sum())
 
 
 def fixed_pass(tracer, runner, targets, area, weights, settings, progress, log) -> Photons:
@@ -688,6 +702,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     E_all = np.concatenate(E_all) if E_all else np.zeros(0)
     var_all = np.concatenate(var_all) if var_all else np.zeros(0)
     ok = area > 0
+    terms = (np.where(ok, E_all, np.nan), var_all) if measured else None
     mean = E_all[ok].mean() if ok.any() else 0.0
     err = float(np.sqrt(np.mean(var_all[ok])) / mean) if mean > 0 else float("nan")
     info = {"mode": "+".join(sorted(modes)) if filtered else "OFF", "strength": float(settings.denoise_strength),
@@ -701,6 +716,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             "objects": stats}
     if not filtered:
         info["note"] = "nothing to denoise"
+    info["_terms"] = terms  # (taken out of the account by bake(): BakeReport.error_terms)
     log(f"denoised {sum(len(discs[m]) for m, *_ in filtered):,} elements: expected error "
         f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
                                                else "not measured"))
@@ -722,13 +738,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
          progress: Callable[[float, str], None] | None = None,
          should_cancel: Callable[[], bool] | None = None,
          log: Callable[[str], None] | None = None,
-         runner: Callable | None = None) -> BakeReport:
+         runner: Callable | None = None, noise_k2: float | None = None, until_noise: bool = False) -> BakeReport:
     """Bake the requested quantity at the discs of ``meshes``; raise Cancelled if asked to stop.
 
     Each target is a MeshArrays (discs are built from its vertices) or a ready DiscSet (texels, say).
     ``runner(tracer, backend, should_cancel)`` makes what sums the photon batches (default LocalBatches:
     in this process, one after the other; with ``settings.cluster_workers`` or ``settings.scheduler``,
     distributed.ClusterBatches on a Dask cluster, through distributed.bake_on_cluster).
+    ``noise_k2``: the QMC noise factor measured over more discs than these (a lightmap's pieces, pieces.py);
+    ``until_noise``: stop after the photon pass and return its noise_sums instead of a report (what the
+    pieces add up for noise_k2).
     """
     settings = settings or BakeSettings()
     settings.validate()
@@ -737,7 +756,10 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         if log is not None:
             log(f"scene centred at ({origin[0]:.6g}, {origin[1]:.6g}, {origin[2]:.6g}): traced in a local frame")
         report = bake(scene_to_local(scene, origin), [target_to_local(m, origin) for m in meshes], settings,
-                      progress=progress, should_cancel=should_cancel, log=log, runner=runner)
+                      progress=progress, should_cancel=should_cancel, log=log, runner=runner, noise_k2=noise_k2,
+                      until_noise=until_noise)
+        if until_noise:
+            return report
         report.discs = [target_to_local(d, -origin) for d in report.discs]
         far = far_warning(scene, np.concatenate([d.radii for d in report.discs]))
         if far is not None:
@@ -802,7 +824,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
-    if shadowed:
+    if shadowed and not until_noise:  # (the noise factor's sums read the photons only)
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log,
                        through)
     check()
@@ -819,8 +841,11 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     timings["trace"] = batches.stats["trace_s"]  # every batch traced, the pilots' included
     timings["estimate"] = batches.stats["estimate_s"]
 
+    if until_noise:
+        return noise_sums(photons, area)
+
     # The noise, then the quantities.
-    noise = stage_noise(photons, area, direct)
+    noise = stage_noise(photons, area, direct, noise_k2)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
                                           photons.delta, settings, through)
     if (fac != 1).any():  # recentring's noise, in the expected error too
@@ -838,10 +863,16 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             if deltas[k] is not None:
                 deltas[k] = deltas[k] * u
     denoise, written_error = None, noise.expected_error
+    terms = None
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
             direct, parts, values, rel_noise, settings, log)
+        terms = denoise.pop("_terms", None)
+    if terms is None:  # (expected_error's own terms: noise.expected_error's)
+        tot = direct.added_to(noise.acc)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            terms = (np.where(area > 0, tot[:, :3].mean(axis=1) / area, np.nan), tot[:, 3] / (area * area))
         if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
             for k, sl in enumerate(target_slices(discs)):
                 dark = uncovered[sl] <= 0
@@ -853,4 +884,5 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     return BakeReport(with_radii(discs, targets.radii), values, rel_noise, dict(timings), photons.photons,
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
                       warnings, written_error, photons.stop, light_weights,
-                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise)
+                      noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise,
+                      error_terms=terms)

@@ -742,7 +742,8 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # point under such a face receives nothing (its value is scaled by the share of it left uncovered), a
     # partly covered disc takes its side (clip, shadow rays) from its uncovered part, and a warning.
     uncovered, cover_side = timed("coincident", coverage, targets.centers, targets.normals, targets.radii,
-                                  tracer.scene.triangles, None, tracer.intersect, own_side(inward, targets.radii))
+                                  tracer.scene.triangles, tracer.coincident_pairs, tracer.intersect,
+                                  own_side(inward, targets.radii))
     note = coincident_warning(discs, uncovered < 1)
     if note is not None:
         warnings.append(note)

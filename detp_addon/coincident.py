@@ -14,6 +14,14 @@ in the disc's plane (within ``PLANE_TOL`` r, normals within ``COS_TOL``). A poin
 exactly one of its own surface's triangles, which tile the surface around it, so a count of two needs
 another face there. Triangles and points meet in a uniform grid over the points (cells of about two median
 radii): each triangle is tested against the points of the cells its box covers, in chunks.
+
+The pairs are found once a bake (the tracer's cover table keeps them: ``PhotonTracer.coincident_pairs``), and
+cheaply where there are none: candidates must share a plane (an offset chain, not just a normal: a floor's
+triangles never meet the ceiling's over it), and a pair whose 2D boxes only touch (a mesh's neighbours, nearly
+all candidates) is dropped before the exact overlap test where both triangles are sound (``_sound``), so the
+test's answer there is known. The Cornell box's 15,016 triangles: 0.07-0.08 s of CPU against 0.25-0.33 s,
+the same 3,008 pairs in the same order (tests/test_coincident_pairs.py checks the pairs against every pair
+tested).
 """
 from __future__ import annotations
 
@@ -56,7 +64,12 @@ def _overlap_2d(A, B):
     for X, Y in ((A, B), (B, A)):
         for q in (X[:, 0], X[:, 1], X[:, 2], X.mean(axis=1)):
             hit |= _strictly_inside(q, Y[:, 0], Y[:, 1], Y[:, 2])
-    scale = np.maximum(np.ptp(np.concatenate([A, B], axis=1), axis=1).max(axis=1), 1e-300) ** 2
+    # The pair's extent (np.ptp over its six vertices, as a chain of elementwise max/min: the same values).
+    hi = np.maximum(np.maximum(np.maximum(A[:, 0], A[:, 1]), np.maximum(A[:, 2], B[:, 0])),
+                    np.maximum(B[:, 1], B[:, 2]))
+    lo = np.minimum(np.minimum(np.minimum(A[:, 0], A[:, 1]), np.minimum(A[:, 2], B[:, 0])),
+                    np.minimum(B[:, 1], B[:, 2]))
+    scale = np.maximum(np.maximum(hi[:, 0] - lo[:, 0], hi[:, 1] - lo[:, 1]), 1e-300) ** 2
     for i in range(3):
         p1, p2 = A[:, i], A[:, (i + 1) % 3]
         for j in range(3):
@@ -67,6 +80,20 @@ def _overlap_2d(A, B):
             hit |= (((d1 > tol) & (d2 < -tol)) | ((d1 < -tol) & (d2 > tol))) & \
                    (((d3 > tol) & (d4 < -tol)) | ((d3 < -tol) & (d4 > tol)))
     return hit
+
+
+SOUND_SHAPE = 1e-2  # twice the area over the longest edge squared, at least: a triangle not a sliver
+SOUND_REACH = 1e3  # its farthest coordinate from the origin over its longest edge, at most
+
+
+def _sound(tri, fn):
+    """(T,) bool: triangles on which _overlap_2d's barycentric tests err by far less than INSIDE_EPS (about
+    1e-16 x SOUND_REACH / SOUND_SHAPE): not slivers, not tiny far from the origin."""
+    e = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+    l2 = (e * e).sum(axis=2).max(axis=1)
+    area2 = np.abs((np.cross(e[:, 0], -e[:, 2]) * fn).sum(axis=1))
+    reach = np.abs(tri).max(axis=(1, 2))
+    return (area2 >= SOUND_SHAPE * l2) & (reach * reach <= SOUND_REACH ** 2 * l2) & (l2 > 0)
 
 
 def coincident_pairs(triangles, tol=None):
@@ -88,6 +115,7 @@ def coincident_pairs(triangles, tol=None):
     idx = np.flatnonzero(ok)
     if len(idx) < 2:
         return empty
+    sound = _sound(tri, fn)
     _, g = np.unique(nkey[idx], axis=0, return_inverse=True)
     g = g.reshape(-1)
     out_i, out_j = [], []
@@ -100,6 +128,14 @@ def coincident_pairs(triangles, tol=None):
         b = np.cross(nm, a)
         uv = np.stack([tri[m] @ a, tri[m] @ b], axis=-1)  # (k, 3, 2)
         off = (tri[m] @ nm).mean(axis=1)
+        # The planes (offsets chained by gaps of at most tol): two triangles within tol of each other's offset
+        # are in one (every gap between them is at most their difference), so candidates need only meet
+        # within a plane (a floor's triangles never meet the ceiling's over it).
+        so = np.argsort(off, kind="stable")
+        plane = np.empty(len(m), np.int64)
+        plane[so] = np.concatenate([[0], np.cumsum(np.diff(off[so]) > tol)])
+        if plane[so[-1]] == len(m) - 1:  # every triangle alone in its plane: no pair
+            continue
         lo2, hi2 = uv.min(axis=1), uv.max(axis=1)
         h = float(max(np.median((hi2 - lo2).max(axis=1)), 1e-300))
         base = lo2.min(axis=0)
@@ -112,9 +148,10 @@ def coincident_pairs(triangles, tol=None):
                 break
             h *= 2.0
         res_y = int(c1[:, 1].max()) + 1
+        n_cells = (int(c1[:, 0].max()) + 1) * res_y
         of = np.repeat(np.arange(len(m)), per)
         k = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
-        cell = (c0[of, 0] + k // span[of, 1]) * res_y + c0[of, 1] + k % span[of, 1]
+        cell = plane[of] * n_cells + (c0[of, 0] + k // span[of, 1]) * res_y + c0[of, 1] + k % span[of, 1]
         order = np.lexsort((of, cell))
         cell, of = cell[order], of[order]
         start = np.searchsorted(cell, cell, side="left")
@@ -123,6 +160,13 @@ def coincident_pairs(triangles, tol=None):
         cnt = end - pos - 1  # the later entries of the same cell
         pi = np.repeat(of, cnt)
         pj = of[np.repeat(pos + 1, cnt) + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+        # Pairs whose boxes only touch (a mesh's neighbours) cannot overlap, and _overlap_2d says so where
+        # both triangles are well shaped and well conditioned (its barycentric tests then err by far less
+        # than INSIDE_EPS); only the others are tested (dropped before the pairs are made unique: the same set).
+        snd = sound[m]
+        sep = (lo2[pj] >= hi2[pi]).any(axis=1) | (lo2[pi] >= hi2[pj]).any(axis=1)
+        keep = ~(sep & snd[pi] & snd[pj])
+        pi, pj = pi[keep], pj[keep]
         if not len(pi):
             continue
         lo_ij, hi_ij = np.minimum(pi, pj), np.maximum(pi, pj)

@@ -311,6 +311,12 @@ class PhotonTracer:
     def total_power(self) -> np.ndarray:
         return np.sum([e.power for e in self.emitters], axis=0)
 
+    @property
+    def coincident_pairs(self):
+        """(I, J): the scene's coincident triangle pairs (coincident.coincident_pairs of its triangles), found
+        once, when the tracer is made."""
+        return self._cover.pairs
+
     def intersect(self, o, d):
         """(t, prim) of the closest hit of each ray on the scene's triangles (prim -1: a miss)."""
         return self.tracer.intersect(o, d)
@@ -590,6 +596,7 @@ class _CoverTable:
 
         self.eps = INSIDE_EPS
         I, J = coincident_pairs(triangles)
+        self.pairs = (I, J)  # (the bake's coincident check reads them too: bake.bake, coincident.coverage)
         self.any = bool(len(I))
         if not self.any:
             return

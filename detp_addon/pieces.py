@@ -72,10 +72,11 @@ class TexelSource:
             self._islands = uv_islands(tv, np.asarray(self.tri_uv, dtype=np.float64).reshape(-1, 3, 2))
         return self._islands
 
-    def discs(self, rows=None) -> TexelDiscs:
+    def discs(self, rows=None, progress=None) -> TexelDiscs:
         td = texel_discs(self.name, self.tri_pos, self.tri_nrm, self.tri_uv, self.tri_albedo, self.width,
                          self.height, tri_verts=self.tri_verts, radius=self.radius, radius_scale=self.radius_scale,
-                         min_radius=self.min_radius, rows=rows, tri_island=self.islands() if rows else None)
+                         min_radius=self.min_radius, rows=rows, tri_island=self.islands() if rows else None,
+                         progress=progress)
         if self.surfaces is not None and len(td.discs):
             v = self.surfaces.varying("albedo")[td.tri]
             td.discs.albedo[v] = np.clip(self.surfaces.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)

@@ -123,7 +123,7 @@ def _closest_on_segment(p, a, b):
 
 def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tri_verts=None,
                 radius=0.0, radius_scale=1.0, min_radius=0.0, chunk=1 << 21, rows=None,
-                tri_island=None) -> TexelDiscs:
+                tri_island=None, progress=None) -> TexelDiscs:
     """Discs for every covered texel of a ``width`` x ``height`` lightmap; see the module doc.
 
     tri_pos (T,3,3) world corner positions, tri_nrm (T,3,3) world corner normals, tri_uv (T,3,2),
@@ -133,6 +133,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     band's, as if cut from the whole map's (the same discs in the same order, bit for bit: each texel's
     coverage reads only its own square), its grid ``width`` x (y1 - y0); a band its UVs miss gives no discs
     (no error). ``tri_island``: (labels, count) of uv_islands, computed once by a caller taking many bands.
+    ``progress(done)``: called after each slice of candidate texels with the share done so far (0..1].
     """
     W, H = int(width), int(height)
     if W < 1 or H < 1:
@@ -201,6 +202,8 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     # Candidates are enumerated in fixed-size slices of the concatenated bounding boxes, so memory stays
     # bounded even for one huge triangle at a high resolution.
     for g0 in range(0, total, chunk):
+        if progress is not None and g0:
+            progress(g0 / total)
         g = np.arange(g0, min(g0 + chunk, total))
         k_of = np.searchsorted(starts, g, side="right") - 1
         k = g - starts[k_of]

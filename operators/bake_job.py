@@ -99,9 +99,10 @@ def check_props(props):
     ranges.check_all({name: getattr(props, name) for name in ranges.RANGES if hasattr(props, name)})
 
 
-def prepare(context, objects=None, cluster: dict | None = None) -> BakeJob:
+def prepare(context, objects=None, cluster: dict | None = None, log=None) -> BakeJob:
     """Validate the selection and read the scene; raises a DetpError (ExtractError, SceneError, ...) with a
-    user message. ``cluster``: see ``settings_from``."""
+    user message. ``cluster``: see ``settings_from``. ``log(line)``: progress while a lightmap's texels are
+    made (a large map takes minutes there)."""
     props = context.scene.detp
     check_props(props)
     mode = getattr(context, "mode", "OBJECT")
@@ -122,7 +123,7 @@ def prepare(context, objects=None, cluster: dict | None = None) -> BakeJob:
                            "whether selected or not): deselect it")
     check_bake_objects(objects)
     if props.target == "IMAGE_TEXTURES":
-        return _prepare_images(context, props, objects, cluster)
+        return _prepare_images(context, props, objects, cluster, log)
     if not props.attribute.strip():
         raise ExtractError("the attribute name is empty")
     settings = settings_from(props, cluster=cluster)
@@ -141,7 +142,7 @@ def prepare(context, objects=None, cluster: dict | None = None) -> BakeJob:
                    time.perf_counter() - t, bool(props.write_noise))
 
 
-def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
+def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
     """The lightmap target: UV maps (created where missing), texel discs per object."""
     from . import lightmap
 
@@ -182,7 +183,7 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
         memory_budget.check_halo([(r, r) for r in sizes], [halo_rows(src, settings) for src in job.sources], *mem)
         if sum(src.texels for src in job.sources) <= job.piece_texels:  # one piece: the texels made here
             for src in job.sources:
-                td = src.discs()
+                td = src.discs(progress=texel_progress(src, log))
                 job.texels.append(td)
                 job.meshes.append(td.discs)
                 job.warnings.extend(td.warnings)
@@ -192,6 +193,21 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
         raise
     job.extract_s = time.perf_counter() - t
     return job
+
+
+def texel_progress(src, log, every_s: float = 2.0):
+    """A ``progress(done)`` for ``texel_discs`` that logs "texels of 'Floor' (2048 x 2048): 40% prepared" at
+    most every ``every_s`` seconds (None without a log)."""
+    if log is None:
+        return None
+    last = [time.perf_counter()]
+
+    def progress(done):
+        now = time.perf_counter()
+        if now - last[0] >= every_s:
+            last[0] = now
+            log(f"texels of '{src.name}' ({src.width} x {src.height}): {100 * done:.0f}% prepared")
+    return progress
 
 
 def discard(job: BakeJob):

@@ -70,7 +70,7 @@ def bake_now(context, log=log_line, on_prepared=None, cluster=None):
     t0 = time.perf_counter()
     job = None
     try:
-        job = bake_job.prepare(context, cluster=cluster)
+        job = bake_job.prepare(context, cluster=cluster, log=log)
         if on_prepared is not None:
             on_prepared()
         for note in sorted(job.notes):

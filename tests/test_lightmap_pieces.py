@@ -107,6 +107,26 @@ def test_a_band_of_rows_is_cut_from_the_whole_map():
         src.discs(rows=(90, 37))
 
 
+def test_a_map_made_at_once_reports_its_texels_progress():
+    # A map that fits at once is made in one texel_discs call (minutes at 4096^2): it reports the share of
+    # its candidate texels done after each slice, rising, below 1, and the discs are those made without it.
+    # Slices of 2,000 candidates over a 128^2 wall: about 8 calls (watched failing with the call removed).
+    from detp_bake.operators.bake_job import texel_progress
+
+    src = _sources(_scene())[0]
+    seen = []
+    td = tx.texel_discs(src.name, src.tri_pos, src.tri_nrm, src.tri_uv, src.tri_albedo, RES, RES,
+                        tri_verts=src.tri_verts, min_radius=src.min_radius, chunk=2000, progress=seen.append)
+    assert len(seen) >= 5 and all(0 < a < b < 1 for a, b in zip(seen, seen[1:]))
+    plain = src.discs()
+    for name in ("centers", "normals", "radii"):
+        assert np.array_equal(getattr(td.discs, name), getattr(plain.discs, name)), name
+    lines = []
+    texel_progress(src, lines.append, every_s=0.0)(0.4)
+    assert lines == ["texels of 'wall0' (128 x 128): 40% prepared"]
+    assert texel_progress(src, None) is None
+
+
 def test_the_budget_bakes_4096_in_pieces_and_names_what_fits():
     GB = 1 << 30
 

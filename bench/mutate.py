@@ -64,13 +64,69 @@ MODULES = {
     "predicate": ("detp_addon/estimate.py", ["tests/test_predicate.py",
                                              "tests/test_estimate.py::test_segment_ending_on_disc_counts_once",
                                              "tests/test_estimate.py::test_predicate_edges"], "crossing_mask"),
+    # The modules of issues 23 (real-scene geometry), 24 (bad input) and 27 (denoising) (issue 28).
+    "coincident": ("detp_addon/coincident.py", [
+        "tests/test_coincident.py",
+        "tests/test_user_scenes_blender.py::test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries"], None),
+    "frame": ("detp_addon/frame.py", [
+        "tests/test_far_from_origin.py",
+        "tests/test_user_scenes_blender.py::test_a_box_10_km_from_the_origin_bakes_as_at_the_origin"], None),
+    "ranges": ("detp_addon/ranges.py", ["tests/test_input_validation.py"], None),
+    "memory_budget": ("detp_addon/memory_budget.py", [
+        "tests/test_input_validation.py::test_the_lightmap_memory_check_names_the_largest_resolution_that_fits",
+        "tests/test_input_validation.py::test_a_vertex_bake_past_the_budget_is_refused_before_the_bake",
+        "tests/test_input_validation.py::test_a_lightmap_past_the_budget_is_refused_before_any_work",
+        "tests/test_input_validation.py::test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line"], None),
+    "supervise": ("detp_addon/supervise.py", [
+        "tests/test_input_validation.py::test_the_parent_turns_the_childs_end_into_an_exit_code",
+        "tests/test_input_validation.py::test_a_refusal_by_the_bake_is_printed_once",
+        "tests/test_input_validation.py::test_ctrl_c_is_one_line_cancelled_exit_130_and_nothing_written",
+        "tests/test_input_validation.py::test_a_corrupt_file_is_exit_2_from_the_bake",
+        "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
+    "meshdata": ("operators/meshdata.py", [
+        "tests/test_input_validation.py::test_corrupt_mesh_data_is_refused_not_indexed",
+        "tests/test_user_scenes_blender.py::test_zero_and_negative_scales_bake_with_the_normals_they_show",
+        "tests/test_user_scenes_blender.py::test_a_collapsed_cube_among_the_baked_objects_is_baked_or_named",
+        "tests/test_user_scenes_blender.py::test_a_lightmap_of_a_cube_scaled_to_a_point_is_refused_by_name",
+        "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
+    "denoise": ("detp_addon/denoise.py", ["tests/test_denoise.py"], None),
+    # planes.py: only the plane index's construction (its entry cap per disc, issue 23).
+    "planes_index": ("detp_addon/planes.py", ["tests/test_planes.py"], ("PlaneIndex.__init__",)),
+    # emission.py: the point light as Cycles defines it (sphere, inward emission, soft falloff; issue 23).
+    "lights": ("detp_addon/emission.py", [
+        "tests/test_lights_cycles.py",
+        "tests/test_user_scenes_blender.py::test_a_point_light_whose_radius_encloses_the_box_matches_cycles",
+        "tests/test_direct.py", "tests/test_direct_sampling.py"],
+        ("_facing_disc", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
+         "soft_falloff_factor")),
 }
-ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping"]
+ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
+         "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
+         "denoise"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
 # keeps the whole run to about an hour on 2 shared cores.
 NUMBERS = {"quantities", "predicate"}
+# Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
+# the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
+# the plane index's construction 115: about 20 s a mutant on 2 shared cores.
+SAMPLE = {"coincident": 0.25, "denoise": 0.12, "lights": 0.3, "planes_index": 0.3}
+SAMPLE_SEED = 28
+
+_SAMPLE_CODE = """
+import random, sys
+from cosmic_ray.work_db import use_db
+from cosmic_ray.work_item import WorkResult, WorkerOutcome
+db, share, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+with use_db(db) as w:
+    ids = sorted(item.job_id for item in w.pending_work_items)
+    keep = set(random.Random(seed).sample(ids, round(share * len(ids))))
+    drop = [i for i in ids if i not in keep]
+    if drop:
+        w.set_multiple_results(drop, WorkResult(output="Filtered: not in the sample",
+                                                worker_outcome=WorkerOutcome.SKIPPED))
+"""
 
 KEEP = [
     r"ReplaceBinaryOperator_(Add_Sub|Sub_Add|Mul_Div|Div_Mul|Pow_Mul|Mul_Pow)",
@@ -82,12 +138,22 @@ KEEP = [
 ]
 
 
-def function_lines(path, name):
+def function_lines(path, names):
+    """The line range(s) "a-b" of the bodies (less their docstrings) of the functions or classes ``names``
+    (one name, or a tuple of them; "Class.method" for a method) in the module at ``path``."""
     tree = ast.parse(open(path).read())
-    for node in ast.walk(tree):
-        if isinstance(node, ast.FunctionDef) and node.name == name:
-            return f"{node.body[0].end_lineno + 1 if ast.get_docstring(node) else node.lineno}-{node.end_lineno}"
-    raise SystemExit(f"{path}: no function {name}")
+    out = []
+    for name in (names,) if isinstance(names, str) else names:
+        outer, _, inner = name.rpartition(".")
+        scope = tree
+        if outer:
+            scope = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == outer), None)
+        node = next((n for n in ast.walk(scope) if isinstance(n, (ast.FunctionDef, ast.ClassDef))
+                     and n.name == inner), None) if scope is not None else None
+        if node is None:
+            raise SystemExit(f"{path}: no function or class {name}")
+        out.append(f"{node.body[0].end_lineno + 1 if ast.get_docstring(node) else node.lineno}-{node.end_lineno}")
+    return out if not isinstance(names, str) else out[0]
 
 
 def copy_tree(dst):
@@ -122,7 +188,7 @@ def config(path, module, tests, lines, timeout, numbers=True, python=sys.executa
     if lines:
         text += f"""
     [cosmic-ray.filters.line-filter.lines]
-    "{module}" = ["{lines}"]
+    "{module}" = [{", ".join(f'"{x}"' for x in ([lines] if isinstance(lines, str) else lines))}]
     """
     open(path, "w").write(textwrap.dedent(text))
 
@@ -158,6 +224,8 @@ def run_module(key, work, cr, timeout, python):
     sh(os.path.join(cr, "cr-filter-operators"), db, cfg)
     if lines:
         sh(os.path.join(cr, "cr-filter-lines"), "--config", cfg, db)
+    if key in SAMPLE:
+        sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(SAMPLE[key]), str(SAMPLE_SEED))
     sh(os.path.join(cr, "cosmic-ray"), "baseline", cfg)
     sh(os.path.join(cr, "cosmic-ray"), "exec", cfg, db)
     return survivors(db), time.perf_counter() - t, lines
@@ -177,8 +245,10 @@ def report(results, path):
         killed = sum(r[3] == "killed" for r in rows)
         surv = [r for r in rows if r[3] == "survived"]
         other = len(rows) - killed - len(surv)
-        where = f"{module}" + (f" lines {lines}" if lines else "")
+        where = f"{module}" + (f" lines {lines if isinstance(lines, str) else ', '.join(lines)}" if lines else "")
         mins = f"{secs / 60:.1f}" if secs is not None else "-"
+        if key in SAMPLE:
+            where += f" (a {SAMPLE[key]:.0%} sample)"
         out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {mins} |")
         for r in sorted(surv, key=lambda r: r[2]):
             diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))

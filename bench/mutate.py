@@ -71,13 +71,15 @@ MODULES = {
     "frame": ("detp_addon/frame.py", [
         "tests/test_far_from_origin.py",
         "tests/test_user_scenes_blender.py::test_a_box_10_km_from_the_origin_bakes_as_at_the_origin"], None),
-    "ranges": ("detp_addon/ranges.py", ["tests/test_input_validation.py"], None),
+    "ranges": ("detp_addon/ranges.py", ["tests/test_mutants_new.py", "tests/test_input_validation.py"], None),
     "memory_budget": ("detp_addon/memory_budget.py", [
+        "tests/test_mutants_new.py",
         "tests/test_input_validation.py::test_the_lightmap_memory_check_names_the_largest_resolution_that_fits",
         "tests/test_input_validation.py::test_a_vertex_bake_past_the_budget_is_refused_before_the_bake",
         "tests/test_input_validation.py::test_a_lightmap_past_the_budget_is_refused_before_any_work",
         "tests/test_input_validation.py::test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line"], None),
     "supervise": ("detp_addon/supervise.py", [
+        "tests/test_mutants_new.py",
         "tests/test_input_validation.py::test_the_parent_turns_the_childs_end_into_an_exit_code",
         "tests/test_input_validation.py::test_a_refusal_by_the_bake_is_printed_once",
         "tests/test_input_validation.py::test_ctrl_c_is_one_line_cancelled_exit_130_and_nothing_written",
@@ -113,6 +115,25 @@ NUMBERS = {"quantities", "predicate"}
 # the plane index's construction 115: about 20 s a mutant on 2 shared cores.
 SAMPLE = {"coincident": 0.25, "denoise": 0.12, "lights": 0.3, "planes_index": 0.3}
 SAMPLE_SEED = 28
+
+# Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is
+# its operator and occurrence), to count what tests added since kill.
+_RERUN_CODE = """
+import sqlite3, sys
+from cosmic_ray.work_db import use_db
+from cosmic_ray.work_item import WorkResult, WorkerOutcome
+db, old = sys.argv[1], sys.argv[2]
+con = sqlite3.connect(old)
+keep = set(con.execute("SELECT m.operator_name, m.occurrence FROM mutation_specs m JOIN work_results r "
+                       "ON m.job_id = r.job_id WHERE r.test_outcome = 'SURVIVED'").fetchall())
+con.close()
+with use_db(db) as w:
+    drop = [item.job_id for item in w.pending_work_items
+            if any((m.operator_name, m.occurrence) not in keep for m in item.mutations)]
+    if drop:
+        w.set_multiple_results(drop, WorkResult(output="Filtered: not a survivor of " + old,
+                                                worker_outcome=WorkerOutcome.SKIPPED))
+"""
 
 _SAMPLE_CODE = """
 import random, sys
@@ -205,7 +226,7 @@ def survivors(db):
     return [r for r in norm if r[4] != "skipped"]
 
 
-def run_module(key, work, cr, timeout, python):
+def run_module(key, work, cr, timeout, python, rerun=None):
     module, tests, func = MODULES[key]
     pkg = copy_tree(os.path.join(work, key))
     cfg = os.path.join(work, f"{key}.toml")
@@ -224,7 +245,9 @@ def run_module(key, work, cr, timeout, python):
     sh(os.path.join(cr, "cr-filter-operators"), db, cfg)
     if lines:
         sh(os.path.join(cr, "cr-filter-lines"), "--config", cfg, db)
-    if key in SAMPLE:
+    if rerun:
+        sh(os.path.join(cr, "python"), "-c", _RERUN_CODE, db, os.path.join(rerun, f"{key}.sqlite"))
+    elif key in SAMPLE:
         sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(SAMPLE[key]), str(SAMPLE_SEED))
     sh(os.path.join(cr, "cosmic-ray"), "baseline", cfg)
     sh(os.path.join(cr, "cosmic-ray"), "exec", cfg, db)
@@ -266,6 +289,8 @@ def main():
     ap.add_argument("--timeout", type=float, default=90.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--report", default=os.path.join(ROOT, "bench", "results", "mutation.md"))
     ap.add_argument("--work", default=None, help="scratch folder (default: a new one under the temp folder)")
+    ap.add_argument("--rerun-survivors", metavar="WORK", default=None,
+                    help="run only the survivors of the sessions in this earlier scratch folder (WORK/KEY.sqlite)")
     ap.add_argument("--from-sessions", nargs="+", metavar="KEY=SESSION.sqlite[:MINUTES]",
                     help="write the report from sessions already run (no mutation run)")
     a = ap.parse_args()
@@ -292,7 +317,7 @@ def main():
     results = {}
     for key in a.modules or ORDER:
         print(f"== {key}: {MODULES[key][0]}", flush=True)
-        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python)
+        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python, a.rerun_survivors)
         report(results, a.report)
         rows = results[key][0]
         print(f"   {sum(r[3] == 'survived' for r in rows)} of {len(rows)} survived, "

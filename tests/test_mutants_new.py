@@ -7,6 +7,8 @@ closed forms of a few lines): nothing is statistical unless the test says how it
 import dataclasses
 import math
 import os
+import signal
+import subprocess
 from types import SimpleNamespace
 
 import pytest
@@ -43,6 +45,14 @@ def test_an_estimate_exactly_at_the_budget_passes():
     memory_budget.check_vertices({"a": 1000}, memory_budget.BYTES_PER_VERTEX * 1000, "w")
     with pytest.raises(SettingsError):
         memory_budget.check([(100, 100)], memory_budget.BYTES_PER_TEXEL * 100 * 100 - 1, "w")
+
+
+def test_sizes_from_one_gib_are_said_in_gb():
+    # 1 GiB is "1.0 GB", not "1024 MB" (mutant: the unit switched past 1 GiB only).
+    with pytest.raises(SettingsError, match=r"past the bake memory budget of 1\.0 GB, w: "):
+        memory_budget.check([(1024, 1024)], 1 << 30, "w")
+    with pytest.raises(SettingsError, match=r"past the bake memory budget of 1023 MB, w: "):
+        memory_budget.check([(1024, 1024)], (1 << 30) - (1 << 20), "w")
 
 
 def test_a_budget_of_exactly_eight_squared_texels_names_8_as_the_largest_resolution():
@@ -121,3 +131,105 @@ def test_the_windows_memory_call_is_read_where_sysconf_is_missing(monkeypatch, a
     monkeypatch.setattr(ctypes, "windll", SimpleNamespace(kernel32=SimpleNamespace(GlobalMemoryStatusEx=status)),
                         raising=False)
     assert memory_budget.physical_memory() == ((32 << 30) if answers else None)
+
+
+# -- supervise.py: the parent's reading of the child's end -------------------------------------------------
+_CHILD = """import os, signal, sys
+open(os.environ["DETP_BAKE_PHASE_FILE"], "w").write(sys.argv[2].replace(",", "\\n"))
+end = sys.argv[3]
+if end.startswith("sig"):
+    os.kill(os.getpid(), int(end[3:]))
+sys.exit(int(end))
+"""
+
+
+def _supervised(tmp_path, monkeypatch, phase, end):
+    from detp_bake.detp_addon import supervise
+
+    pkg = tmp_path / "fakechild"
+    pkg.mkdir(exist_ok=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "__main__.py").write_text(_CHILD)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    return supervise.supervise("fakechild", ["bake", phase, end])
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
+@pytest.mark.parametrize("phase, end, rc, says", [
+    # A child that exits 0 has succeeded, whatever phase it last marked (mutant: rc <= 0 read as a crash).
+    ("baking", "0", 0, ""),
+    # A .blend named with digits only is a file name, not an exit code: only "exiting" carries one (mutant:
+    # the phase test or'ed with the digits test).
+    ("reading,2024", "sig11", 2, "error: 2024: unreadable or corrupt .blend (Blender crashed reading it: SIGSEGV)"),
+    # The temporary files of a crash while writing may already be gone: still exit 3 (mutant: the unlink's
+    # OSError not caught).
+    ("writing,/nonexistent/o.blend.tmp", "sig11", 3, "its process crashed (SIGSEGV) while writing"),
+    # A signal Python has no name for (a real-time one) is said by its number (mutant: ValueError not caught).
+    ("baking", "sig35", 3, "its process crashed (signal 35) while baking")])
+def test_the_parents_exit_code_for_more_child_ends(tmp_path, monkeypatch, capfd, phase, end, rc, says):
+    assert _supervised(tmp_path, monkeypatch, phase, end) == rc
+    err = capfd.readouterr().err
+    assert (says in err) if says else err == "", err
+
+
+def test_a_phase_file_that_cannot_be_read_is_the_start(tmp_path):
+    from detp_bake.detp_addon import supervise
+
+    assert supervise._read_phase(str(tmp_path / "gone")) == ("starting", [])
+
+
+class _Child:
+    """A stand-in for the child's Popen: the first wait is cut by a Ctrl-C, then the 2 s grace by another
+    (``second``), then it ends by the SIGINT passed on."""
+
+    def __init__(self, second, end=-signal.SIGINT):
+        self.waits, self.second, self.signals, self.end = 0, second, [], end
+
+    def wait(self, timeout=None):
+        self.waits += 1
+        if self.waits == 1:
+            raise KeyboardInterrupt
+        if self.waits == 2:
+            if self.second:
+                raise KeyboardInterrupt
+            raise subprocess.TimeoutExpired("child", timeout)
+        return self.end
+
+    def send_signal(self, sig):
+        self.signals.append(sig)
+
+
+@pytest.mark.parametrize("second, end", [(False, -signal.SIGINT), (True, -signal.SIGINT),
+                                         (False, -signal.SIGTERM)])
+def test_a_ctrl_c_during_the_grace_is_passed_on_and_is_exit_130(monkeypatch, capfd, second, end):
+    # A SIGINT to this process alone (or a second Ctrl-C in the 2 s the child is given) is passed on to the
+    # child, and the end is one line "cancelled", exit 130, whatever signal the child then ends by (mutants:
+    # a second KeyboardInterrupt not caught; the interruption not remembered, so a child that ends by
+    # SIGTERM after a Ctrl-C reads as a crash).
+    from detp_bake.detp_addon import supervise
+
+    child = _Child(second, end)
+    monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: child)
+    assert supervise.supervise("fakechild", ["bake"]) == 130
+    assert child.signals == [signal.SIGINT]
+    assert capfd.readouterr().err == supervise.CANCELLED + "\n"
+
+
+def test_a_windows_crash_code_is_a_crash_and_named(monkeypatch, capfd):
+    # On Windows a crash is an NTSTATUS exit code (0xC0000005, an access violation), not a signal: exit 3,
+    # naming the code; an ordinary exit code is the child's own (mutants: either half of the NT test).
+    from detp_bake.detp_addon import supervise
+
+    class Ended:
+        def __init__(self, rc):
+            self.rc = rc
+
+        def wait(self, timeout=None):
+            return self.rc
+
+    monkeypatch.setattr(supervise.os, "name", "nt")
+    for rc, want in [(0xC0000005, 3), (2, 2), (0, 0)]:
+        monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: Ended(rc))
+        assert supervise.supervise("fakechild", ["bake"]) == want
+        err = capfd.readouterr().err
+        assert ("crashed (exit code 0xC0000005) while starting" in err) == (want == 3), err

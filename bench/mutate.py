@@ -69,6 +69,7 @@ MODULES = {
         "tests/test_coincident.py",
         "tests/test_user_scenes_blender.py::test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries"], None),
     "frame": ("detp_addon/frame.py", [
+        "tests/test_mutants_new.py",
         "tests/test_far_from_origin.py",
         "tests/test_user_scenes_blender.py::test_a_box_10_km_from_the_origin_bakes_as_at_the_origin"], None),
     "ranges": ("detp_addon/ranges.py", ["tests/test_mutants_new.py", "tests/test_input_validation.py"], None),

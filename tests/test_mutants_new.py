@@ -11,6 +11,7 @@ import signal
 import subprocess
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from detp_bake.detp_addon import memory_budget, ranges
@@ -137,6 +138,8 @@ def test_the_windows_memory_call_is_read_where_sysconf_is_missing(monkeypatch, a
 _CHILD = """import os, signal, sys
 open(os.environ["DETP_BAKE_PHASE_FILE"], "w").write(sys.argv[2].replace(",", "\\n"))
 end = sys.argv[3]
+if sys.argv[2] == "gone":  # (the phase file removed: nothing to read, nothing to remove)
+    os.unlink(os.environ["DETP_BAKE_PHASE_FILE"])
 if end.startswith("sig"):
     os.kill(os.getpid(), int(end[3:]))
 sys.exit(int(end))
@@ -165,7 +168,9 @@ def _supervised(tmp_path, monkeypatch, phase, end):
     # OSError not caught).
     ("writing,/nonexistent/o.blend.tmp", "sig11", 3, "its process crashed (SIGSEGV) while writing"),
     # A signal Python has no name for (a real-time one) is said by its number (mutant: ValueError not caught).
-    ("baking", "sig35", 3, "its process crashed (signal 35) while baking")])
+    ("baking", "sig35", 3, "its process crashed (signal 35) while baking"),
+    # The phase file gone (mutants: the read's or the final unlink's OSError not caught).
+    ("gone", "0", 0, ""), ("gone", "sig11", 3, "its process crashed (SIGSEGV) while starting")])
 def test_the_parents_exit_code_for_more_child_ends(tmp_path, monkeypatch, capfd, phase, end, rc, says):
     assert _supervised(tmp_path, monkeypatch, phase, end) == rc
     err = capfd.readouterr().err
@@ -197,6 +202,7 @@ class _Child:
 
     def send_signal(self, sig):
         self.signals.append(sig)
+        raise ProcessLookupError("the child has just ended")  # (mutant: this OSError not caught)
 
 
 @pytest.mark.parametrize("second, end", [(False, -signal.SIGINT), (True, -signal.SIGINT),
@@ -233,3 +239,19 @@ def test_a_windows_crash_code_is_a_crash_and_named(monkeypatch, capfd):
         assert supervise.supervise("fakechild", ["bake"]) == want
         err = capfd.readouterr().err
         assert ("crashed (exit code 0xC0000005) while starting" in err) == (want == 3), err
+
+
+# -- frame.py: the warning for Blender's own float32 rounding ----------------------------------------------
+def test_the_far_warning_says_the_rounding_as_a_share_of_the_median_radius():
+    from detp_bake.detp_addon.frame import far_warning
+
+    from test_far_from_origin import open_box
+
+    scene, _ = open_box((1e6, 1e6, 0.0))  # 1000 km: float32 rounds to 1e6 x 2^-24 = 0.0596 m
+    w = far_warning(scene, [0.16])
+    assert "rounded to about 0.06 (37.3% of the discs' median radius)" in w, w
+    # Degenerate discs (radius 0, or not finite) are not counted in the median (mutant: r >= 0): at 10 km
+    # the rounding, 6e-4 m, is under 1% of 0.16 m, with or without them.
+    scene, _ = open_box((1e4, 1e4, 0.0))
+    assert far_warning(scene, [0.16, 0.16]) is None
+    assert far_warning(scene, [0.0, 0.0, 0.0, np.nan, 0.16, 0.16]) is None

@@ -87,6 +87,7 @@ MODULES = {
         "tests/test_input_validation.py::test_a_corrupt_file_is_exit_2_from_the_bake",
         "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
     "meshdata": ("operators/meshdata.py", [
+        "tests/test_mutants_new.py",
         "tests/test_input_validation.py::test_corrupt_mesh_data_is_refused_not_indexed",
         "tests/test_user_scenes_blender.py::test_zero_and_negative_scales_bake_with_the_normals_they_show",
         "tests/test_user_scenes_blender.py::test_a_collapsed_cube_among_the_baked_objects_is_baked_or_named",

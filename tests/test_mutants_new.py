@@ -250,8 +250,51 @@ def test_the_far_warning_says_the_rounding_as_a_share_of_the_median_radius():
     scene, _ = open_box((1e6, 1e6, 0.0))  # 1000 km: float32 rounds to 1e6 x 2^-24 = 0.0596 m
     w = far_warning(scene, [0.16])
     assert "rounded to about 0.06 (37.3% of the discs' median radius)" in w, w
+    # The distance said is the farthest coordinate's: the centre's 1e6 plus the bounding radius, 1.75 (mutant:
+    # minus it).
+    assert w.startswith("the scene lies 1,000,002 scene units from the origin"), w
+    # No disc with a usable radius: nothing to compare with, no warning (mutant: "or" as "and").
+    assert far_warning(scene, [0.0, np.nan]) is None
     # Degenerate discs (radius 0, or not finite) are not counted in the median (mutant: r >= 0): at 10 km
     # the rounding, 6e-4 m, is under 1% of 0.16 m, with or without them.
     scene, _ = open_box((1e4, 1e4, 0.0))
     assert far_warning(scene, [0.16, 0.16]) is None
     assert far_warning(scene, [0.0, 0.0, 0.0, np.nan, 0.16, 0.16]) is None
+
+
+# -- operators/meshdata.py: corrupt indices --------------------------------------------------------------
+def _mesh(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
+    """A stand-in for a bpy mesh (foreach_get on its columns), as tests/test_input_validation.py's."""
+    def coll(**cols):
+        n = len(next(iter(cols.values())))
+
+        class C:
+            def __len__(self):
+                return n
+
+            def foreach_get(self, attr, buf):
+                buf[:] = np.asarray(cols[attr]).ravel()
+        return C()
+
+    return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
+                           loops=coll(vertex_index=vertex_index),
+                           polygons=coll(loop_start=loop_start, loop_total=loop_total))
+
+
+def test_an_index_one_past_the_end_is_the_one_named():
+    # The first index out of range is n itself: that is the one said (mutant: max > n, naming the minimum).
+    from detp_bake.detp_addon.errors import CorruptInputError
+    from detp_bake.operators import meshdata
+
+    with pytest.raises(CorruptInputError, match="corner vertex index 3 outside its 3 vertices"):
+        meshdata.check_faces(_mesh(vertex_index=(0, 1, 3)))
+
+
+def test_a_face_starting_before_the_first_corner_is_refused():
+    # loop_start -1 with 3 corners: its end (2) lies inside, its start does not (mutant: ls.min() > 0).
+    from detp_bake.detp_addon.errors import CorruptInputError
+    from detp_bake.operators import meshdata
+
+    meshdata.check_faces(_mesh(loop_start=(0, 3), loop_total=(3, 3), vertex_index=(0, 1, 2, 2, 1, 0)))
+    with pytest.raises(CorruptInputError, match="faces whose corners run outside its 3 corners"):
+        meshdata.check_faces(_mesh(loop_start=(-1,)))

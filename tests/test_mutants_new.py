@@ -17,6 +17,8 @@ import pytest
 from detp_bake.detp_addon import memory_budget, ranges
 from detp_bake.detp_addon.errors import SettingsError
 
+from test_failure_cases import grid, mesh_from
+
 
 # -- ranges.py ---------------------------------------------------------------------------------------------
 def test_each_range_is_said_with_its_ends_as_written():
@@ -298,3 +300,104 @@ def test_a_face_starting_before_the_first_corner_is_refused():
     meshdata.check_faces(_mesh(loop_start=(0, 3), loop_total=(3, 3), vertex_index=(0, 1, 2, 2, 1, 0)))
     with pytest.raises(CorruptInputError, match="faces whose corners run outside its 3 corners"):
         meshdata.check_faces(_mesh(loop_start=(-1,)))
+
+
+# -- coincident.py: coverage, exact cases -------------------------------------------------------------------
+def _rects_intersect(rects):
+    """A closest-hit query straight down onto horizontal rectangles (xlo, xhi, ylo, yhi, z), as EmbreeTracer's
+    ``intersect`` answers (t, prim; prim -1 and t inf for a miss)."""
+    R = np.asarray(rects, float)
+
+    def intersect(o, d):
+        assert np.allclose(d, [0.0, 0.0, -1.0])
+        x, y, z = o[:, 0:1], o[:, 1:2], o[:, 2:3]
+        inside = (x >= R[:, 0]) & (x <= R[:, 1]) & (y >= R[:, 2]) & (y <= R[:, 3]) & (R[:, 4] <= z)
+        t = np.where(inside, z - R[:, 4], np.inf)
+        k = np.argmin(t, axis=1)
+        tk = t[np.arange(len(o)), k]
+        return tk, np.where(np.isfinite(tk), k, -1)
+    return intersect
+
+
+def _slab_tris(x0, x1, n):
+    return mesh_from("s", *grid((x0, -0.5, 0.0), (x1 - x0, 0, 0), (0, 1, 0), n, 10))[1]
+
+
+def _cover(centers, side, tris, rects, r=0.01):
+    from detp_bake.detp_addon.coincident import coverage
+
+    c = np.asarray(centers, float)
+    n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+    return coverage(c, n, np.full(len(c), r), tris, intersect=_rects_intersect(rects),
+                    side=None if side is None else np.asarray(side, float))
+
+
+def test_coverage_of_texels_about_two_overlapping_slabs():
+    """Slabs A (x in [-1, 0.2]) and B (x in [-0.2, 1]), y in [-0.5, 0.5], z = 0, overlap in the strip
+    |x| < 0.2; a floor 5 cm under them. Texel-sized discs (r = 0.01), facing up. Every value is exact: the
+    six test points lie 1e-5 from the centre, 60 degrees apart, none on a mesh line, so each is inside or
+    outside a face for certain."""
+
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(-0.2, 1.0, 12),
+                           mesh_from("floor", *grid((-2, -2, -0.05), (4, 0, 0), (0, 4, 0), 4, 4))[1]])
+    rects = [(-1.0, 0.2, -0.5, 0.5, 0.0), (-0.2, 1.0, -0.5, 0.5, 0.0), (-2, 2, -2, 2, -0.05)]
+    centers = [(0.0, 0.0, 0.0),      # inside the strip: covered
+               (-0.2, 0.0, 0.0),     # on B's edge, inside A: half covered, its free side -x
+               (0.2, 0.0, 0.0),      # A's own open edge, lying on B: its own side (-x) all covered
+               (0.0, 0.5, 0.0),      # the strip's outer edge: its points off both slabs are no surface's
+               (-0.2, 0.495, 0.0)]   # B's edge 5 mm from the outer edge: every point on a surface
+    side = [(0, 0, 0), (0, 0, 0), (-1, 0, 0), (0, 0, 0), (0, 0, 0)]
+    unc, sd = _cover(centers, side, tris, rects)
+    # (mutants: the probe lifted by 1e-3 / r, which reaches the floor 5 cm down from a texel; started at the
+    # mirrored test point; its test point 1e-3 / r out, off the slab 5 mm away)
+    np.testing.assert_array_equal(unc, [0.0, 0.5, 0.0, 0.0, 0.5])
+    assert sd[1, 0] < -0.9 and abs(np.linalg.norm(sd[1]) - 1) < 1e-12 and sd[1, 2] == 0
+    assert sd[4, 0] < -0.9
+    assert not sd[[0, 2, 3]].any()
+    # Without its own side, A's edge counts B's points beyond it too; without the probes, the outer edge's
+    # points off both slabs count as uncovered.
+    from detp_bake.detp_addon.coincident import coverage
+
+    c = np.asarray(centers, float)
+    n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+    unc0, _ = coverage(c, n, np.full(len(c), 0.01), tris)
+    np.testing.assert_array_equal(unc0, [0.0, 0.5, 0.5, 0.5, 0.5])
+
+
+def test_a_disc_whose_covered_points_are_all_on_the_other_side_has_no_cover_side():
+    # A ends at x = 0.2 where two coincident slabs B and C begin: the disc at A's edge (its own side -x) has
+    # its covered points all beyond its own faces: uncovered 1, and no side to take (mutant: part with
+    # uncovered <= 1, which gave it the side of its free points).
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(0.2, 1.0, 8), _slab_tris(0.2, 1.0, 8)])
+    rects = [(-1.0, 0.2, -0.5, 0.5, 0.0), (0.2, 1.0, -0.5, 0.5, 0.0)]
+    unc, sd = _cover([(0.2, 0.0, 0.0), (0.6, 0.0, 0.0)], [(-1, 0, 0), (0, 0, 0)], tris, rects)
+    np.testing.assert_array_equal(unc, [1.0, 0.0])
+    assert not sd.any()
+
+
+def test_every_pair_of_three_stacked_copies_of_a_face_is_found():
+    # Three copies of one triangle share every grid cell: all three pairs (mutant: a cell's later entries
+    # gathered from one position early, which loses the pairs of its last entry).
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    t = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    I, J = coincident_pairs(np.stack([t, t, t, t + [5.0, 0.0, 0.0]]))
+    assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1), (0, 2), (1, 2)]
+
+
+def test_a_cube_flush_against_a_wall_is_found_as_on_a_floor():
+    # test_coincident's cube standing on the floor, and turned on its side (z -> x): the vertices strictly
+    # under the cube's face are wholly covered (every test point: uncovered 0), those beyond its outline not
+    # at all (1). A vertical plane spans cells in y and z of the triangles' grid (mutant: a triangle's cells
+    # keyed with k // (sy / sz), right only where sz is 1: a horizontal floor).
+    from detp_bake.detp_addon.coincident import coverage
+
+    from test_coincident import floor_and_cube
+
+    floor, tris = floor_and_cube(0.0)
+    d = np.abs(floor.positions[:, :2] - 0.1).max(axis=1)
+    P, n = floor.positions, np.tile([0.0, 0.0, 1.0], (len(floor.positions), 1))
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # (x, y, z) -> (z, y, -x)
+    for R in (np.eye(3), turn):
+        unc, _ = coverage(P @ R.T, n @ R.T, np.full(len(P), 0.1), tris @ R.T)
+        assert np.all(unc[d < 0.2 - 1e-9] == 0) and np.all(unc[d > 0.2 + 1e-9] == 1)

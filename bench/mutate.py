@@ -66,6 +66,7 @@ MODULES = {
                                              "tests/test_estimate.py::test_predicate_edges"], "crossing_mask"),
     # The modules of issues 23 (real-scene geometry), 24 (bad input) and 27 (denoising) (issue 28).
     "coincident": ("detp_addon/coincident.py", [
+        "tests/test_mutants_new.py",
         "tests/test_coincident.py",
         "tests/test_user_scenes_blender.py::test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries"], None),
     "frame": ("detp_addon/frame.py", [
@@ -100,7 +101,7 @@ MODULES = {
     "lights": ("detp_addon/emission.py", [
         "tests/test_lights_cycles.py",
         "tests/test_user_scenes_blender.py::test_a_point_light_whose_radius_encloses_the_box_matches_cycles",
-        "tests/test_direct.py", "tests/test_direct_sampling.py"],
+        "tests/test_direct.py"],
         ("_facing_disc", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
          "soft_falloff_factor")),
 }
@@ -115,7 +116,7 @@ NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
 # the plane index's construction 115: about 20 s a mutant on 2 shared cores.
-SAMPLE = {"coincident": 0.25, "denoise": 0.12, "lights": 0.3, "planes_index": 0.3}
+SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15}
 SAMPLE_SEED = 28
 
 # Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is

@@ -381,8 +381,11 @@ def test_every_pair_of_three_stacked_copies_of_a_face_is_found():
     from detp_bake.detp_addon.coincident import coincident_pairs
 
     t = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    I, J = coincident_pairs(np.stack([t, t, t, t + [5.0, 0.0, 0.0]]))
-    assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1), (0, 2), (1, 2)]
+    for off in ([0.0, 0.0, 0.0], [-6.0, 5.0, 0.0], [6.0, -5.0, 0.0], [-6.0, 5.0, 3.0]):
+        # (and wherever they lie in the plane: mutant: the grid's first cells counted from -base, which
+        # loses the pairs whose plane coordinates are all positive)
+        I, J = coincident_pairs(np.stack([t, t, t, t + [5.0, 0.0, 0.0]]) + off)
+        assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1), (0, 2), (1, 2)], off
 
 
 def test_a_cube_flush_against_a_wall_is_found_as_on_a_floor():
@@ -401,3 +404,38 @@ def test_a_cube_flush_against_a_wall_is_found_as_on_a_floor():
     for R in (np.eye(3), turn):
         unc, _ = coverage(P @ R.T, n @ R.T, np.full(len(P), 0.1), tris @ R.T)
         assert np.all(unc[d < 0.2 - 1e-9] == 0) and np.all(unc[d > 0.2 + 1e-9] == 1)
+
+
+def _pairs(*tris2d):
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    t = np.array([[[x, y, 0.0] for x, y in tri] for tri in tris2d], float)
+    I, J = coincident_pairs(t)
+    return sorted(zip(I.tolist(), J.tolist()))
+
+
+def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
+    # B's vertex on the middle of A's long edge, B outside A: they touch, they do not overlap (mutants: the
+    # inside test's margin of the wrong sign on its third edge; a touching end read as a proper crossing).
+    for A in ([(0, 0), (2, 0), (0, 2)], [(0, 0), (0, 2), (2, 0)]):  # (both windings)
+        for B in ([(1, 1), (2, 2), (2.5, 0.5)], [(1, 1), (2.5, 0.5), (2, 2)], [(1, 1), (1.2, 3), (3, 1.2)]):
+            assert _pairs(A, B) == [] and _pairs(B, A) == [], (A, B)
+    # Two slivers crossing like an X, far from each other's vertices and centroids: only their edges cross
+    # (mutant: a power for a product in the 2D cross product).
+    assert _pairs([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)]) == [(0, 1)]
+
+
+def test_a_disc_within_the_plane_tolerance_under_the_cube_is_covered():
+    # A floor vertex under the cube but 5e-5 m off the floor's plane (under 1e-3 r, the plane tolerance, for
+    # r = 0.1; float32 rounding 1 km out is 6e-5): still wholly covered (mutant: the near-overlap boxes grown
+    # without the discs' reach, 8e-6 m for this 2 m scene).
+    from detp_bake.detp_addon.coincident import coverage
+
+    from test_coincident import floor_and_cube
+
+    floor, tris = floor_and_cube(0.0)
+    P = floor.positions
+    under = np.flatnonzero(np.abs(P[:, :2] - 0.1).max(axis=1) < 0.2 - 1e-9)
+    c = P[under] + [0.0, 0.0, 5e-5]
+    unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), 0.1), tris)
+    assert np.all(unc == 0)

@@ -422,7 +422,9 @@ def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
             assert _pairs(A, B) == [] and _pairs(B, A) == [], (A, B)
     # Two slivers crossing like an X, far from each other's vertices and centroids: only their edges cross
     # (mutant: a power for a product in the 2D cross product).
-    assert _pairs([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)]) == [(0, 1)]
+    X = ([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)])
+    for dx, dy in ((0, 0), (7, 3), (-7, -3)):  # (anywhere in the plane: a sign in the cross product)
+        assert _pairs(*[[(x + dx, y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
 
 
 def test_a_disc_within_the_plane_tolerance_under_the_cube_is_covered():
@@ -439,3 +441,16 @@ def test_a_disc_within_the_plane_tolerance_under_the_cube_is_covered():
     c = P[under] + [0.0, 0.0, 5e-5]
     unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), 0.1), tris)
     assert np.all(unc == 0)
+
+
+def test_a_texel_half_a_mm_under_overlapping_slabs_is_not_covered_by_them():
+    # Discs of mixed sizes (a bake's vertices and texels together): a 1 m disc makes every disc within 8 mm
+    # of an overlap a candidate and the faces' grid 1 mm thick, and a texel (r = 0.01) 0.5 mm under the
+    # slabs' overlap is then tested against them: 0.5 mm is far past its own plane tolerance, 1e-3 r = 1e-5 m
+    # (mutant: 1e-3 / r, 0.1 m).
+    from detp_bake.detp_addon.coincident import coverage
+
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(-0.2, 1.0, 12)])
+    c = np.array([[0.0, 0.0, -0.0005], [0.0, 0.0, 0.0], [0.1, 0.3, 0.0]])  # (the 1 m disc in the strip too)
+    unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (3, 1)), np.array([0.01, 0.01, 1.0]), tris)
+    np.testing.assert_array_equal(unc, [1.0, 0.0, 0.0])

@@ -427,6 +427,14 @@ def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
         assert _pairs(*[[(x + dx, y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
 
 
+def test_a_small_face_inside_a_large_one_is_a_pair():
+    # A decal lying on a floor face: no edges cross, only the inside tests see it (mutant: a division for a
+    # product in the inside test's determinant).
+    for big in ([(0, 0), (4, 0.5), (0.5, 4)], [(0, 0), (4, 0), (0, 4)], [(1, -3), (5, 2), (-2, 4)]):
+        assert _pairs(big, [(1, 1), (1.3, 1), (1, 1.3)]) == [(0, 1)]
+        assert _pairs([(1, 1), (1.3, 1), (1, 1.3)], big) == [(0, 1)]
+
+
 def test_a_disc_within_the_plane_tolerance_under_the_cube_is_covered():
     # A floor vertex under the cube but 5e-5 m off the floor's plane (under 1e-3 r, the plane tolerance, for
     # r = 0.1; float32 rounding 1 km out is 6e-5): still wholly covered (mutant: the near-overlap boxes grown

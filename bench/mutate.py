@@ -99,6 +99,7 @@ MODULES = {
     "planes_index": ("detp_addon/planes.py", ["tests/test_planes.py"], ("PlaneIndex.__init__",)),
     # emission.py: the point light as Cycles defines it (sphere, inward emission, soft falloff; issue 23).
     "lights": ("detp_addon/emission.py", [
+        "tests/test_mutants_new.py",
         "tests/test_lights_cycles.py",
         "tests/test_user_scenes_blender.py::test_a_point_light_whose_radius_encloses_the_box_matches_cycles",
         "tests/test_direct.py"],

@@ -462,3 +462,53 @@ def test_a_texel_half_a_mm_under_overlapping_slabs_is_not_covered_by_them():
     c = np.array([[0.0, 0.0, -0.0005], [0.0, 0.0, 0.0], [0.1, 0.3, 0.0]])  # (the 1 m disc in the strip too)
     unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (3, 1)), np.array([0.01, 0.01, 1.0]), tris)
     np.testing.assert_array_equal(unc, [1.0, 0.0, 0.0])
+
+
+# -- emission.py: the point light as Cycles defines it -----------------------------------------------------
+def test_a_soft_spots_photons_leave_a_disc_of_its_radius_facing_them():
+    # Soft falloff on a spot: each photon starts on the disc of radius R about the light facing its direction
+    # (mutant: a disc of radius 1 / R). 4,000 uniform draws: the largest of their distances lies within
+    # 1e-3 R of R (P(all under 0.999 R) = 0.998^4000 ~ 3e-4).
+    from detp_bake.detp_addon.emission import SpotEmitter
+    from detp_bake.detp_addon.scene import SpotLight
+
+    pos = np.array([0.5, -1.0, 2.0])
+    e = SpotEmitter(SpotLight(pos, np.array([0.0, 0.0, -1.0]), np.full(3, 10.0), spot_size=1.0, blend=0.1,
+                              radius=0.25, soft_falloff=True))
+    o, d, _ = e.sample(np.random.default_rng(1), 4000, 4000)
+    off = o - pos
+    ln = np.linalg.norm(off, axis=1)
+    assert ln.max() <= 0.25 * (1 + 1e-12) and ln.max() > 0.25 * 0.999
+    assert np.abs(np.einsum("ij,ij->i", off, d)).max() < 1e-12  # (in the plane facing the photon)
+
+
+def _sphere(R, z, triangles, power=10.0):
+    from detp_bake.detp_addon.emission import PointEmitter
+    from detp_bake.detp_addon.scene import PointLight
+
+    return PointEmitter(PointLight(np.array([0.0, 0.0, z]), np.full(3, power), radius=R), triangles)
+
+
+def test_a_sphere_light_the_floor_cuts_through_emits_its_power_each_way():
+    # A sphere light emits P outward and P inward (the same radiance seen from outside and inside); a floor
+    # through it receives both, so the emitter's power is 2P (mutant: P ** 2), and one above the floor P.
+    floor = mesh_from("floor", *grid((-2, -2, 0), (4, 0, 0), (0, 4, 0), 2, 2))[1]
+    through, above = _sphere(0.5, 0.3, floor), _sphere(0.5, 1.0, floor)
+    assert (through.outward, through.inward) == (True, True)
+    np.testing.assert_array_equal(through.power, [20.0, 20.0, 20.0])
+    assert (above.outward, above.inward) == (True, False)
+    np.testing.assert_array_equal(above.power, [10.0, 10.0, 10.0])
+
+
+def test_an_inward_photon_ends_where_its_chord_meets_the_sphere_again():
+    # tmax = 2 R cos, the chord from the photon's start on the sphere along its inward direction (mutant:
+    # 2 ** R cos, right only for R = 1); outward photons run on (inf).
+    floor = mesh_from("floor", *grid((-2, -2, 0), (4, 0, 0), (0, 4, 0), 2, 2))[1]
+    for R in (0.5, 3.0):
+        e = _sphere(R, 0.3, floor)
+        o, d, phi, extra = e.sample(np.random.default_rng(2), 2000, 2000)
+        t = extra["tmax"]
+        inward = np.isfinite(t)
+        assert 0.4 < inward.mean() < 0.6 if e.outward else inward.all()
+        end = o[inward] + t[inward, None] * d[inward]
+        np.testing.assert_allclose(np.linalg.norm(end - [0.0, 0.0, 0.3], axis=1), R, rtol=1e-9)

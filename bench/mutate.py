@@ -96,7 +96,8 @@ MODULES = {
         "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
     "denoise": ("detp_addon/denoise.py", ["tests/test_denoise.py"], None),
     # planes.py: only the plane index's construction (its entry cap per disc, issue 23).
-    "planes_index": ("detp_addon/planes.py", ["tests/test_planes.py"], ("PlaneIndex.__init__",)),
+    "planes_index": ("detp_addon/planes.py", ["tests/test_mutants_new.py", "tests/test_planes.py"],
+                     ("PlaneIndex.__init__",)),
     # emission.py: the point light as Cycles defines it (sphere, inward emission, soft falloff; issue 23).
     "lights": ("detp_addon/emission.py", [
         "tests/test_mutants_new.py",

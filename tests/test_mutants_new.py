@@ -512,3 +512,16 @@ def test_an_inward_photon_ends_where_its_chord_meets_the_sphere_again():
         assert 0.4 < inward.mean() < 0.6 if e.outward else inward.all()
         end = o[inward] + t[inward, None] * d[inward]
         np.testing.assert_allclose(np.linalg.norm(end - [0.0, 0.0, 0.3], axis=1), R, rtol=1e-9)
+
+
+# -- planes.py: the plane index's construction -------------------------------------------------------------
+def test_a_sparse_plane_groups_cell_table_is_bounded():
+    # Three 1 cm discs 10 m apart in one plane group: cells of 0.35 median radii would be (10 / 0.0035)^2 =
+    # 8 M (64 MB of counts; 100 m apart, 6 GB). They grow until the table is at most max(4 M (2 R / h + 1)^2,
+    # 65,536) cells (mutant: the sparse group's loop never entered).
+    from detp_bake.detp_addon import planes as PL
+
+    c = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    n = np.tile([0.0, 0.0, 1.0], (3, 1))
+    idx = PL.PlaneIndex(c, n, np.full(3, 0.01), np.zeros(3, np.int64))
+    assert int(idx.base[-1]) <= 1 << 16

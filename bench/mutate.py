@@ -94,7 +94,7 @@ MODULES = {
         "tests/test_user_scenes_blender.py::test_a_collapsed_cube_among_the_baked_objects_is_baked_or_named",
         "tests/test_user_scenes_blender.py::test_a_lightmap_of_a_cube_scaled_to_a_point_is_refused_by_name",
         "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
-    "denoise": ("detp_addon/denoise.py", ["tests/test_denoise.py"], None),
+    "denoise": ("detp_addon/denoise.py", ["tests/test_mutants_new.py", "tests/test_denoise.py"], None),
     # planes.py: only the plane index's construction (its entry cap per disc, issue 23).
     "planes_index": ("detp_addon/planes.py", ["tests/test_mutants_new.py", "tests/test_planes.py"],
                      ("PlaneIndex.__init__",)),

@@ -525,3 +525,34 @@ def test_a_sparse_plane_groups_cell_table_is_bounded():
     n = np.tile([0.0, 0.0, 1.0], (3, 1))
     idx = PL.PlaneIndex(c, n, np.full(3, 0.01), np.zeros(3, np.int64))
     assert int(idx.base[-1]) <= 1 << 16
+
+
+# -- denoise.py --------------------------------------------------------------------------------------------
+def _chain(M=9):
+    x = np.arange(M) * 0.1
+    P = np.column_stack([x, np.zeros(M), np.zeros(M)])
+    return x, P, np.tile([0.0, 0.0, 1.0], (M, 1)), np.column_stack([np.arange(M - 1), np.arange(1, M)])
+
+
+def test_a_row_of_vertices_one_wide_is_filtered():
+    # A strip one vertex wide (a thin rail): every neighbour lies on one line, so the fit's sideways slope is
+    # held only by the ridge; the row is filtered all the same and a linear field along it passes (to the
+    # ridge's 7e-4 at the two ends) (mutant: the ridge RIDGE ** S00, which is 0 here: a singular fit, and the
+    # whole row left unfiltered).
+    from detp_bake.detp_addon.denoise import mesh_filter
+
+    x, P, N, E = _chain()
+    f = 1.0 + x
+    F = mesh_filter(f, np.full(len(x), 0.05), E, P, N, np.full(len(x), 0.1), k=np.inf)
+    assert F.stats["filtered"] == len(x) and F.stats["variance_ratio_median"] < 1
+    assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
+
+
+@pytest.mark.parametrize("strength", [0.0, -1.0, np.nan, "strong"])
+def test_the_filter_refuses_a_strength_that_is_not_positive(strength):
+    # strength 0 is no reach at all: refused, as the settings' range (0.05 to 4) does (mutant: >= 0).
+    from detp_bake.detp_addon.denoise import DenoiseError, mesh_filter
+
+    x, P, N, E = _chain()
+    with pytest.raises(DenoiseError, match="the denoise strength must be > 0"):
+        mesh_filter(1.0 + x, np.full(len(x), 0.05), E, P, N, np.full(len(x), 0.1), strength=strength)

@@ -556,3 +556,56 @@ def test_the_filter_refuses_a_strength_that_is_not_positive(strength):
     x, P, N, E = _chain()
     with pytest.raises(DenoiseError, match="the denoise strength must be > 0"):
         mesh_filter(1.0 + x, np.full(len(x), 0.05), E, P, N, np.full(len(x), 0.1), strength=strength)
+
+
+def test_the_3x3_inverses_by_cofactors_are_inverses():
+    # The filter's fits invert their 3 x 3 normal matrices by cofactors; the slopes (the second pass's plane)
+    # read the whole inverse, not only its first column (mutant: one cofactor's product as a quotient).
+    from detp_bake.detp_addon.denoise import _inv3
+
+    A = np.random.default_rng(3).normal(size=(50, 3, 3))
+    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    np.testing.assert_allclose(_inv3(S) @ S, np.broadcast_to(np.eye(3), S.shape), atol=1e-9)
+
+
+def test_a_texel_plan_of_other_settings_is_not_reused():
+    # texel_filter reuses a TexelPlan only if it was made with these settings: one made at strength 1 serves
+    # strength 1, and one asked for at strength 2 gets a new plan (mutant: the match test negated, which
+    # reused the strength-1 neighbourhoods at 2 and rebuilt a matching plan).
+    from detp_bake.detp_addon.denoise import TexelPlan, texel_filter
+
+    W = 8
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.05 * ix, 0.05 * iy, np.zeros(W * W)])
+    N = np.tile([0.0, 0.0, 1.0], (W * W, 1))
+    r = np.full(W * W, 0.05)
+    e2d, island = np.arange(W * W), np.zeros(W * W, np.int64)
+    f = 1.0 + np.random.default_rng(4).normal(0.0, 0.05, W * W)
+    sig = np.full(W * W, 0.05)
+    plan = TexelPlan(e2d, island, W, P, N, r, strength=1.0)
+    for s in (1.0, 2.0):
+        fresh = texel_filter(f, sig, e2d, island, W, P, N, r, strength=s).apply(f)
+        reused = texel_filter(f, sig, e2d, island, W, P, N, r, strength=s, plan=plan).apply(f)
+        np.testing.assert_array_equal(reused, fresh)
+    one = texel_filter(f, sig, e2d, island, W, P, N, r, strength=1.0).apply(f)
+    assert not np.array_equal(one, fresh)  # (the two strengths do differ here)
+
+
+def test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge():
+    # A noise-free plane rising 1.5 per metre on a 9 x 9 grid of 0.1 m (sigma 0.05, reach 0.24 m): the far
+    # neighbours differ from the element by 0.3, past the statistical test's 3 sigma sqrt 2 = 0.21, but lie on
+    # the plane the first pass fits from the near ones, so the second pass (residuals from that plane) keeps
+    # every one (mutant: the first pass without neighbours, so the second tests plain differences: 28% of
+    # the neighbours stopped).
+    from detp_bake.detp_addon.denoise import mesh_filter
+
+    W = 9
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.1 * ix, 0.1 * iy, np.zeros(W * W)])
+    idx = np.arange(W * W).reshape(W, W)
+    E = np.concatenate([np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()]),
+                        np.column_stack([idx[:-1].ravel(), idx[1:].ravel()])])
+    f = 1.0 + 1.5 * P[:, 0]
+    F = mesh_filter(f, np.full(W * W, 0.05), E, P, np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.12))
+    assert F.stats["filtered"] == W * W and F.stats["stopped_fraction"] == 0.0
+    assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()

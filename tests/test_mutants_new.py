@@ -609,3 +609,20 @@ def test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge():
     F = mesh_filter(f, np.full(W * W, 0.05), E, P, np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.12))
     assert F.stats["filtered"] == W * W and F.stats["stopped_fraction"] == 0.0
     assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
+
+
+def test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it():
+    # Texels of 0.05 m with discs of 0.1 m: the reach (0.2 m) is 4 texels, so neighbours are taken on a grid of
+    # steps of 2 texels; an interior texel's filter then reads 8 neighbours placed symmetrically about it
+    # (mutant: dy ** step for dy * step, which folds the rows below onto those above).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    W = 16
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.05 * ix, 0.05 * iy, np.zeros(W * W)])
+    F = texel_filter(np.ones(W * W), np.full(W * W, 0.05), np.arange(W * W), np.zeros(W * W, np.int64), W, P,
+                     np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.1), k=np.inf)
+    e = 8 * W + 8  # an interior texel
+    sel = (F.rows == e) & (F.cols != e) & (F.weights != 0)
+    off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in F.cols[sel]}
+    assert off == {(-dx, -dy) for dx, dy in off} and len(off) == 8, sorted(off)

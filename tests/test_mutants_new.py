@@ -235,7 +235,12 @@ def test_a_windows_crash_code_is_a_crash_and_named(monkeypatch, capfd):
         def wait(self, timeout=None):
             return self.rc
 
-    monkeypatch.setattr(supervise.os, "name", "nt")
+    class NtOs:  # the os module as supervise.py sees it on Windows (os.name itself stays, for pytest's sake)
+        name = "nt"
+
+        def __getattr__(self, attr):
+            return getattr(os, attr)
+    monkeypatch.setattr(supervise, "os", NtOs())
     for rc, want in [(0xC0000005, 3), (2, 2), (0, 0)]:
         monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: Ended(rc))
         assert supervise.supervise("fakechild", ["bake"]) == want

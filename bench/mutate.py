@@ -117,7 +117,7 @@ ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
 NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
-# the plane index's construction 115: about 20 s a mutant on 2 shared cores.
+# the plane index's construction 115: 5 to 25 s a mutant on 2 shared cores.
 SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15}
 SAMPLE_SEED = 28
 
@@ -146,9 +146,10 @@ from cosmic_ray.work_db import use_db
 from cosmic_ray.work_item import WorkResult, WorkerOutcome
 db, share, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 with use_db(db) as w:
-    ids = sorted(item.job_id for item in w.pending_work_items)
-    keep = set(random.Random(seed).sample(ids, round(share * len(ids))))
-    drop = [i for i in ids if i not in keep]
+    # Drawn over the mutants' names (operator, occurrence), not their job ids (new at each init).
+    items = sorted(w.pending_work_items, key=lambda it: [(m.operator_name, m.occurrence) for m in it.mutations])
+    keep = set(random.Random(seed).sample(range(len(items)), round(share * len(items))))
+    drop = [it.job_id for k, it in enumerate(items) if k not in keep]
     if drop:
         w.set_multiple_results(drop, WorkResult(output="Filtered: not in the sample",
                                                 worker_outcome=WorkerOutcome.SKIPPED))
@@ -259,6 +260,9 @@ def run_module(key, work, cr, timeout, python, rerun=None):
     return survivors(db), time.perf_counter() - t, lines
 
 
+END_OF_REPORT = "<!-- end of make mutate's report: what follows is kept when it is rewritten -->"
+
+
 def report(results, path):
     out = ["# Mutation testing (cosmic-ray): survivors", "",
            "Written by `make mutate` (bench/mutate.py). Each module's mutants ran against only the tests that",
@@ -282,7 +286,14 @@ def report(results, path):
             diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
             detail.append(f"### {module}:{r[2]} {r[1].split('/')[-1]}\n\n```diff\n{diff}\n```\n")
     out += ["", "## Survivors", ""] + (detail or ["None."])
-    open(path, "w").write("\n".join(out) + "\n")
+    # What follows the generated part (the hand-written sections: each survivor's fate, hand-made mutants,
+    # other sessions) is kept.
+    kept = ""
+    if os.path.exists(path):
+        text = open(path).read()
+        if END_OF_REPORT in text:
+            kept = text[text.index(END_OF_REPORT) + len(END_OF_REPORT):]
+    open(path, "w").write("\n".join(out) + "\n\n" + END_OF_REPORT + kept)
 
 
 def main():

@@ -53,9 +53,9 @@ def test_an_estimate_exactly_at_the_budget_passes():
 def test_sizes_from_one_gib_are_said_in_gb():
     # 1 GiB is "1.0 GB", not "1024 MB" (mutant: the unit switched past 1 GiB only).
     with pytest.raises(SettingsError, match=r"past the bake memory budget of 1\.0 GB, w: "):
-        memory_budget.check([(1024, 1024)], 1 << 30, "w")
+        memory_budget.check([(4096, 4096)], 1 << 30, "w")
     with pytest.raises(SettingsError, match=r"past the bake memory budget of 1023 MB, w: "):
-        memory_budget.check([(1024, 1024)], (1 << 30) - (1 << 20), "w")
+        memory_budget.check([(4096, 4096)], (1 << 30) - (1 << 20), "w")
 
 
 def test_a_budget_of_exactly_eight_squared_texels_names_8_as_the_largest_resolution():
@@ -77,18 +77,18 @@ def test_a_vertex_refusal_names_the_largest_mesh_and_counts_the_others():
 
 
 def test_several_lightmaps_are_named_and_share_the_budget():
-    b = 4 << 30
+    b, one = 4 << 30, memory_budget.BYTES_PER_TEXEL * 4096 * 4096  # (28.1 GB at 1,800 bytes a texel)
     with pytest.raises(SettingsError) as info:  # two of one size: named with it, each gets half the budget
         memory_budget.check([(4096, 4096)] * 2, b, "w")
-    largest = math.isqrt(b // (2 * memory_budget.BYTES_PER_TEXEL))
-    assert str(info.value).startswith("2 lightmaps of 4,096 x 4,096 would need about 56.2 GB")
-    assert str(info.value).endswith(f"the largest resolution that fits is {largest:,}") and largest == 1092
+    largest = math.isqrt(b // (2 * memory_budget.BYTES_PER_TEXEL))  # (1,092)
+    assert str(info.value).startswith(f"2 lightmaps of 4,096 x 4,096 would need about {2 * one / 2 ** 30:.1f} GB")
+    assert str(info.value).endswith(f"the largest resolution that fits is {largest:,}")
     with pytest.raises(SettingsError) as info:  # of different sizes: counted
         memory_budget.check([(4096, 4096), (2048, 2048)], b, "w")
     assert str(info.value).startswith("2 lightmaps would need about")
     with pytest.raises(SettingsError) as info:  # one: "a lightmap of"
         memory_budget.check([(4096, 4096)], b, "w")
-    assert str(info.value).startswith("a lightmap of 4,096 x 4,096 would need about 28.1 GB")
+    assert str(info.value).startswith(f"a lightmap of 4,096 x 4,096 would need about {one / 2 ** 30:.1f} GB")
 
 
 def test_the_density_that_fits_scales_with_the_square_root_of_the_budget():

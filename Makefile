@@ -144,9 +144,10 @@ clean:
 	rm -rf $(VENV) $(VENV313) .venv-mutate matrix out dist build wheels *.egg-info
 
 # Mutation testing (issue 16), not part of `make test`: cosmic-ray (in its own venv; the tests run in the project's)
-# on quantities, write, bake_job, direct, clipping and estimate's predicate, each against only the tests that cover
-# it, in a scratch copy of the checkout. Survivors' report: bench/results/mutation.md. `make mutate MUTATE=write`
-# runs one module. About 40 minutes on 2 shared cores.
+# on quantities, write, bake_job, direct, clipping and estimate's predicate, and (issue 28) the modules of issues
+# 23, 24 and 27 (bench/mutate.py's MODULES), each against only the tests that cover it, in a scratch copy of the
+# checkout. Survivors' report: bench/results/mutation.md. `make mutate MUTATE=write` runs one module. About 40
+# minutes for the first six and 55 for the nine others (four of them sampled) on 2 shared cores.
 MUTATE ?=
 .venv-mutate/bin/cosmic-ray:
 	$(PYTHON) -m venv .venv-mutate

@@ -130,7 +130,7 @@ def test_the_windows_memory_call_is_read_where_sysconf_is_missing(monkeypatch, a
     def status(ref):
         ref._obj.ullTotalPhys = 32 << 30
         return 1 if answers else 0
-    monkeypatch.setattr(memory_budget.os, "sysconf", no_sysconf)
+    monkeypatch.setattr(memory_budget.os, "sysconf", no_sysconf, raising=False)  # (Windows has none)
     monkeypatch.setattr(ctypes, "windll", SimpleNamespace(kernel32=SimpleNamespace(GlobalMemoryStatusEx=status)),
                         raising=False)
     assert memory_budget.physical_memory() == ((32 << 30) if answers else None)

@@ -64,13 +64,96 @@ MODULES = {
     "predicate": ("detp_addon/estimate.py", ["tests/test_predicate.py",
                                              "tests/test_estimate.py::test_segment_ending_on_disc_counts_once",
                                              "tests/test_estimate.py::test_predicate_edges"], "crossing_mask"),
+    # The modules of issues 23 (real-scene geometry), 24 (bad input) and 27 (denoising) (issue 28).
+    "coincident": ("detp_addon/coincident.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_coincident.py",
+        "tests/test_user_scenes_blender.py::test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries"], None),
+    "frame": ("detp_addon/frame.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_far_from_origin.py",
+        "tests/test_user_scenes_blender.py::test_a_box_10_km_from_the_origin_bakes_as_at_the_origin"], None),
+    "ranges": ("detp_addon/ranges.py", ["tests/test_mutants_new.py", "tests/test_input_validation.py"], None),
+    "memory_budget": ("detp_addon/memory_budget.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_input_validation.py::test_the_lightmap_memory_check_names_the_largest_resolution_that_fits",
+        "tests/test_input_validation.py::test_a_vertex_bake_past_the_budget_is_refused_before_the_bake",
+        "tests/test_input_validation.py::test_a_lightmap_past_the_budget_is_refused_before_any_work",
+        "tests/test_input_validation.py::test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line"], None),
+    "supervise": ("detp_addon/supervise.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_input_validation.py::test_the_parent_turns_the_childs_end_into_an_exit_code",
+        "tests/test_input_validation.py::test_a_refusal_by_the_bake_is_printed_once",
+        "tests/test_input_validation.py::test_ctrl_c_is_one_line_cancelled_exit_130_and_nothing_written",
+        "tests/test_input_validation.py::test_a_corrupt_file_is_exit_2_from_the_bake",
+        "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
+    "meshdata": ("operators/meshdata.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_input_validation.py::test_corrupt_mesh_data_is_refused_not_indexed",
+        "tests/test_user_scenes_blender.py::test_zero_and_negative_scales_bake_with_the_normals_they_show",
+        "tests/test_user_scenes_blender.py::test_a_collapsed_cube_among_the_baked_objects_is_baked_or_named",
+        "tests/test_user_scenes_blender.py::test_a_lightmap_of_a_cube_scaled_to_a_point_is_refused_by_name",
+        "tests/test_input_validation.py::test_fuzzed_blend_files_end_with_a_readme_exit_code"], None),
+    "denoise": ("detp_addon/denoise.py", ["tests/test_mutants_new.py", "tests/test_denoise.py"], None),
+    # planes.py: only the plane index's construction (its entry cap per disc, issue 23).
+    "planes_index": ("detp_addon/planes.py", ["tests/test_mutants_new.py", "tests/test_planes.py"],
+                     ("PlaneIndex.__init__",)),
+    # emission.py: the point light as Cycles defines it (sphere, inward emission, soft falloff; issue 23).
+    "lights": ("detp_addon/emission.py", [
+        "tests/test_mutants_new.py",
+        "tests/test_lights_cycles.py",
+        "tests/test_user_scenes_blender.py::test_a_point_light_whose_radius_encloses_the_box_matches_cycles",
+        "tests/test_direct.py"],
+        ("_facing_disc", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
+         "soft_falloff_factor")),
 }
-ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping"]
+ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
+         "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
+         "denoise"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
 # keeps the whole run to about an hour on 2 shared cores.
 NUMBERS = {"quantities", "predicate"}
+# Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
+# the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
+# the plane index's construction 115: 5 to 25 s a mutant on 2 shared cores.
+SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15}
+SAMPLE_SEED = 28
+
+# Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is
+# its operator and occurrence), to count what tests added since kill.
+_RERUN_CODE = """
+import sqlite3, sys
+from cosmic_ray.work_db import use_db
+from cosmic_ray.work_item import WorkResult, WorkerOutcome
+db, old = sys.argv[1], sys.argv[2]
+con = sqlite3.connect(old)
+keep = set(con.execute("SELECT m.operator_name, m.occurrence FROM mutation_specs m JOIN work_results r "
+                       "ON m.job_id = r.job_id WHERE r.test_outcome = 'SURVIVED'").fetchall())
+con.close()
+with use_db(db) as w:
+    drop = [item.job_id for item in w.pending_work_items
+            if any((m.operator_name, m.occurrence) not in keep for m in item.mutations)]
+    if drop:
+        w.set_multiple_results(drop, WorkResult(output="Filtered: not a survivor of " + old,
+                                                worker_outcome=WorkerOutcome.SKIPPED))
+"""
+
+_SAMPLE_CODE = """
+import random, sys
+from cosmic_ray.work_db import use_db
+from cosmic_ray.work_item import WorkResult, WorkerOutcome
+db, share, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+with use_db(db) as w:
+    # Drawn over the mutants' names (operator, occurrence), not their job ids (new at each init).
+    items = sorted(w.pending_work_items, key=lambda it: [(m.operator_name, m.occurrence) for m in it.mutations])
+    keep = set(random.Random(seed).sample(range(len(items)), round(share * len(items))))
+    drop = [it.job_id for k, it in enumerate(items) if k not in keep]
+    if drop:
+        w.set_multiple_results(drop, WorkResult(output="Filtered: not in the sample",
+                                                worker_outcome=WorkerOutcome.SKIPPED))
+"""
 
 KEEP = [
     r"ReplaceBinaryOperator_(Add_Sub|Sub_Add|Mul_Div|Div_Mul|Pow_Mul|Mul_Pow)",
@@ -82,12 +165,22 @@ KEEP = [
 ]
 
 
-def function_lines(path, name):
+def function_lines(path, names):
+    """The line range(s) "a-b" of the bodies (less their docstrings) of the functions or classes ``names``
+    (one name, or a tuple of them; "Class.method" for a method) in the module at ``path``."""
     tree = ast.parse(open(path).read())
-    for node in ast.walk(tree):
-        if isinstance(node, ast.FunctionDef) and node.name == name:
-            return f"{node.body[0].end_lineno + 1 if ast.get_docstring(node) else node.lineno}-{node.end_lineno}"
-    raise SystemExit(f"{path}: no function {name}")
+    out = []
+    for name in (names,) if isinstance(names, str) else names:
+        outer, _, inner = name.rpartition(".")
+        scope = tree
+        if outer:
+            scope = next((n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == outer), None)
+        node = next((n for n in ast.walk(scope) if isinstance(n, (ast.FunctionDef, ast.ClassDef))
+                     and n.name == inner), None) if scope is not None else None
+        if node is None:
+            raise SystemExit(f"{path}: no function or class {name}")
+        out.append(f"{node.body[0].end_lineno + 1 if ast.get_docstring(node) else node.lineno}-{node.end_lineno}")
+    return out if not isinstance(names, str) else out[0]
 
 
 def copy_tree(dst):
@@ -122,7 +215,7 @@ def config(path, module, tests, lines, timeout, numbers=True, python=sys.executa
     if lines:
         text += f"""
     [cosmic-ray.filters.line-filter.lines]
-    "{module}" = ["{lines}"]
+    "{module}" = [{", ".join(f'"{x}"' for x in ([lines] if isinstance(lines, str) else lines))}]
     """
     open(path, "w").write(textwrap.dedent(text))
 
@@ -139,7 +232,7 @@ def survivors(db):
     return [r for r in norm if r[4] != "skipped"]
 
 
-def run_module(key, work, cr, timeout, python):
+def run_module(key, work, cr, timeout, python, rerun=None):
     module, tests, func = MODULES[key]
     pkg = copy_tree(os.path.join(work, key))
     cfg = os.path.join(work, f"{key}.toml")
@@ -158,9 +251,16 @@ def run_module(key, work, cr, timeout, python):
     sh(os.path.join(cr, "cr-filter-operators"), db, cfg)
     if lines:
         sh(os.path.join(cr, "cr-filter-lines"), "--config", cfg, db)
+    if rerun:
+        sh(os.path.join(cr, "python"), "-c", _RERUN_CODE, db, os.path.join(rerun, f"{key}.sqlite"))
+    elif key in SAMPLE:
+        sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(SAMPLE[key]), str(SAMPLE_SEED))
     sh(os.path.join(cr, "cosmic-ray"), "baseline", cfg)
     sh(os.path.join(cr, "cosmic-ray"), "exec", cfg, db)
     return survivors(db), time.perf_counter() - t, lines
+
+
+END_OF_REPORT = "<!-- end of make mutate's report: what follows is kept when it is rewritten -->"
 
 
 def report(results, path):
@@ -177,14 +277,23 @@ def report(results, path):
         killed = sum(r[3] == "killed" for r in rows)
         surv = [r for r in rows if r[3] == "survived"]
         other = len(rows) - killed - len(surv)
-        where = f"{module}" + (f" lines {lines}" if lines else "")
+        where = f"{module}" + (f" lines {lines if isinstance(lines, str) else ', '.join(lines)}" if lines else "")
         mins = f"{secs / 60:.1f}" if secs is not None else "-"
+        if key in SAMPLE:
+            where += f" (a {SAMPLE[key]:.0%} sample)"
         out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {mins} |")
         for r in sorted(surv, key=lambda r: r[2]):
             diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
             detail.append(f"### {module}:{r[2]} {r[1].split('/')[-1]}\n\n```diff\n{diff}\n```\n")
     out += ["", "## Survivors", ""] + (detail or ["None."])
-    open(path, "w").write("\n".join(out) + "\n")
+    # What follows the generated part (the hand-written sections: each survivor's fate, hand-made mutants,
+    # other sessions) is kept.
+    kept = ""
+    if os.path.exists(path):
+        text = open(path).read()
+        if END_OF_REPORT in text:
+            kept = text[text.index(END_OF_REPORT) + len(END_OF_REPORT):]
+    open(path, "w").write("\n".join(out) + "\n\n" + END_OF_REPORT + kept)
 
 
 def main():
@@ -196,6 +305,8 @@ def main():
     ap.add_argument("--timeout", type=float, default=90.0, help="seconds per mutant before it counts as killed")
     ap.add_argument("--report", default=os.path.join(ROOT, "bench", "results", "mutation.md"))
     ap.add_argument("--work", default=None, help="scratch folder (default: a new one under the temp folder)")
+    ap.add_argument("--rerun-survivors", metavar="WORK", default=None,
+                    help="run only the survivors of the sessions in this earlier scratch folder (WORK/KEY.sqlite)")
     ap.add_argument("--from-sessions", nargs="+", metavar="KEY=SESSION.sqlite[:MINUTES]",
                     help="write the report from sessions already run (no mutation run)")
     a = ap.parse_args()
@@ -222,7 +333,7 @@ def main():
     results = {}
     for key in a.modules or ORDER:
         print(f"== {key}: {MODULES[key][0]}", flush=True)
-        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python)
+        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python, a.rerun_survivors)
         report(results, a.report)
         rows = results[key][0]
         print(f"   {sum(r[3] == 'survived' for r in rows)} of {len(rows)} survived, "

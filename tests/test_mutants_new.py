@@ -1,0 +1,633 @@
+"""Tests for the survivors of ``make mutate`` on the modules of issues 23, 24 and 27 (issue 28).
+
+Each test names what it checks; each was watched failing on the cosmic-ray mutant named in its comment
+(bench/results/mutation.md lists them with their diffs). Everything here is exact (messages, flags, counts,
+closed forms of a few lines): nothing is statistical unless the test says how its tolerance is derived.
+"""
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import memory_budget, ranges
+from detp_bake.detp_addon.errors import SettingsError
+
+from test_failure_cases import grid, mesh_from
+
+
+# -- ranges.py ---------------------------------------------------------------------------------------------
+def test_each_range_is_said_with_its_ends_as_written():
+    # Integers with thousands separators, whole floats as integers, the others as written (mutants of
+    # Range.describe's format test: "0.05" said as "0", 1e6 said as "1e+06").
+    said = {name: r.describe() for name, r in ranges.RANGES.items()}
+    assert said["photons"] == "an integer from 1 to 2,147,483,647"
+    assert said["radius"] == "a number from 0 to 1,000,000 (0 = automatic)"
+    assert said["time_budget"] == "a number from 0 to 10,000,000 (seconds; 0 = off)"
+    assert said["quality"] == "a number from 0 to 1 (0 = off)"
+    assert said["denoise_strength"].startswith("a number from 0.05 to 4 (")
+    with pytest.raises(SettingsError, match=r"^--denoise-strength must be a number from 0\.05 to 4 "):
+        ranges.check("denoise_strength", 0.01, "--denoise-strength")
+
+
+def test_the_range_table_cannot_be_changed_at_run_time():
+    # The properties take their hard limits from the table at registration: a range changed later would let
+    # the check and the property disagree again (mutant: Range not frozen).
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ranges.RANGES["photons"].hi = 10
+
+
+# -- memory_budget.py --------------------------------------------------------------------------------------
+def test_an_estimate_exactly_at_the_budget_passes():
+    # The budget is what may be used: need == budget fits (mutant: need < budget).
+    memory_budget.check([(100, 100)], memory_budget.BYTES_PER_TEXEL * 100 * 100, "w")
+    memory_budget.check_vertices({"a": 1000}, memory_budget.BYTES_PER_VERTEX * 1000, "w")
+    with pytest.raises(SettingsError):
+        memory_budget.check([(100, 100)], memory_budget.BYTES_PER_TEXEL * 100 * 100 - 1, "w")
+
+
+def test_sizes_from_one_gib_are_said_in_gb():
+    # 1 GiB is "1.0 GB", not "1024 MB" (mutant: the unit switched past 1 GiB only).
+    with pytest.raises(SettingsError, match=r"past the bake memory budget of 1\.0 GB, w: "):
+        memory_budget.check([(4096, 4096)], 1 << 30, "w")
+    with pytest.raises(SettingsError, match=r"past the bake memory budget of 1023 MB, w: "):
+        memory_budget.check([(4096, 4096)], (1 << 30) - (1 << 20), "w")
+
+
+def test_a_budget_of_exactly_eight_squared_texels_names_8_as_the_largest_resolution():
+    # 8 is the smallest resolution there is, so it is named; below it "not even 8 x 8 fits" (mutant: > 8).
+    b = memory_budget.BYTES_PER_TEXEL * 64
+    with pytest.raises(SettingsError, match=r"the largest resolution that fits is 8$"):
+        memory_budget.check([(16, 16)], b, "w")
+    with pytest.raises(SettingsError, match=r"not even 8 x 8 fits$"):
+        memory_budget.check([(16, 16)], b - 1, "w")
+
+
+def test_a_vertex_refusal_names_the_largest_mesh_and_counts_the_others():
+    with pytest.raises(SettingsError) as info:
+        memory_budget.check_vertices({"a": 10, "big": 1000, "c": 5}, 100, "w")
+    assert str(info.value).startswith("'big' and 2 other meshes: 1,015 vertices would need about")
+    with pytest.raises(SettingsError) as info:  # one mesh: no "others" (mutant: len(counts) < 1)
+        memory_budget.check_vertices({"big": 1000}, 100, "w")
+    assert str(info.value).startswith("'big': 1,000 vertices would need about")
+
+
+def test_several_lightmaps_are_named_and_share_the_budget():
+    b, one = 4 << 30, memory_budget.BYTES_PER_TEXEL * 4096 * 4096  # (28.1 GB at 1,800 bytes a texel)
+    with pytest.raises(SettingsError) as info:  # two of one size: named with it, each gets half the budget
+        memory_budget.check([(4096, 4096)] * 2, b, "w")
+    largest = math.isqrt(b // (2 * memory_budget.BYTES_PER_TEXEL))  # (1,092)
+    assert str(info.value).startswith(f"2 lightmaps of 4,096 x 4,096 would need about {2 * one / 2 ** 30:.1f} GB")
+    assert str(info.value).endswith(f"the largest resolution that fits is {largest:,}")
+    with pytest.raises(SettingsError) as info:  # of different sizes: counted
+        memory_budget.check([(4096, 4096), (2048, 2048)], b, "w")
+    assert str(info.value).startswith("2 lightmaps would need about")
+    with pytest.raises(SettingsError) as info:  # one: "a lightmap of"
+        memory_budget.check([(4096, 4096)], b, "w")
+    assert str(info.value).startswith(f"a lightmap of 4,096 x 4,096 would need about {one / 2 ** 30:.1f} GB")
+
+
+def test_the_density_that_fits_scales_with_the_square_root_of_the_budget():
+    # A quarter of the memory needed: half the density (texels grow with its square).
+    need = memory_budget.estimate([(1000, 1000)])
+    with pytest.raises(SettingsError, match=r"the largest density that fits is 1,000 texels per metre$"):
+        memory_budget.check([(1000, 1000)], need // 4, "w", texels_per_meter=2000.0)
+
+
+def test_the_automatic_budget_is_three_quarters_of_the_memory_said_in_gb(monkeypatch):
+    monkeypatch.setattr(memory_budget, "physical_memory", lambda: 16 << 30)
+    assert memory_budget.budget(0) == (12 << 30, "3/4 of this machine's 16.0 GB (the preference Bake Memory at 0)")
+    assert memory_budget.budget(100) == (100 << 20, "the preference Bake Memory (100 MB)")
+    # Not a positive number of MB (the preference's minimum is 0): the automatic budget, never a negative one.
+    assert memory_budget.budget(-5) == memory_budget.budget(0)
+
+
+@pytest.mark.skipif(os.name == "nt", reason="the POSIX path")
+@pytest.mark.parametrize("error", [ValueError, OSError, AttributeError])
+def test_an_unreadable_memory_size_falls_back_to_8_gb(monkeypatch, error):
+    # os.sysconf failing (a POSIX system without SC_PHYS_PAGES): the Windows call is tried and its absence
+    # swallowed, so the budget is the fallback, not an AttributeError (mutants: either except narrowed).
+    def no_sysconf(name):
+        raise error(name)
+    monkeypatch.setattr(memory_budget.os, "sysconf", no_sysconf)
+    assert memory_budget.physical_memory() is None
+    assert memory_budget.budget(0)[0] == memory_budget.FALLBACK_BYTES == 8 << 30
+
+
+@pytest.mark.parametrize("answers", [True, False])
+def test_the_windows_memory_call_is_read_where_sysconf_is_missing(monkeypatch, answers):
+    # Windows has no os.sysconf; GlobalMemoryStatusEx fills in the total (a stand-in for kernel32 here):
+    # its answer is read when it succeeds, and None when it fails (mutant: its return value negated).
+    import ctypes
+
+    def no_sysconf(name):
+        raise ValueError(name)
+
+    def status(ref):
+        ref._obj.ullTotalPhys = 32 << 30
+        return 1 if answers else 0
+    monkeypatch.setattr(memory_budget.os, "sysconf", no_sysconf, raising=False)  # (Windows has none)
+    monkeypatch.setattr(ctypes, "windll", SimpleNamespace(kernel32=SimpleNamespace(GlobalMemoryStatusEx=status)),
+                        raising=False)
+    assert memory_budget.physical_memory() == ((32 << 30) if answers else None)
+
+
+# -- supervise.py: the parent's reading of the child's end -------------------------------------------------
+_CHILD = """import os, signal, sys
+open(os.environ["DETP_BAKE_PHASE_FILE"], "w").write(sys.argv[2].replace(",", "\\n"))
+end = sys.argv[3]
+if sys.argv[2] == "gone":  # (the phase file removed: nothing to read, nothing to remove)
+    os.unlink(os.environ["DETP_BAKE_PHASE_FILE"])
+if end.startswith("sig"):
+    os.kill(os.getpid(), int(end[3:]))
+sys.exit(int(end))
+"""
+
+
+def _supervised(tmp_path, monkeypatch, phase, end):
+    from detp_bake.detp_addon import supervise
+
+    pkg = tmp_path / "fakechild"
+    pkg.mkdir(exist_ok=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "__main__.py").write_text(_CHILD)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    return supervise.supervise("fakechild", ["bake", phase, end])
+
+
+@pytest.mark.skipif(os.name == "nt", reason="POSIX signals")
+@pytest.mark.parametrize("phase, end, rc, says", [
+    # A child that exits 0 has succeeded, whatever phase it last marked (mutant: rc <= 0 read as a crash).
+    ("baking", "0", 0, ""),
+    # A .blend named with digits only is a file name, not an exit code: only "exiting" carries one (mutant:
+    # the phase test or'ed with the digits test).
+    ("reading,2024", "sig11", 2, "error: 2024: unreadable or corrupt .blend (Blender crashed reading it: SIGSEGV)"),
+    # The temporary files of a crash while writing may already be gone: still exit 3 (mutant: the unlink's
+    # OSError not caught).
+    ("writing,/nonexistent/o.blend.tmp", "sig11", 3, "its process crashed (SIGSEGV) while writing"),
+    # A signal Python has no name for (a real-time one) is said by its number (mutant: ValueError not caught).
+    ("baking", "sig35", 3, "its process crashed (signal 35) while baking"),
+    # The phase file gone (mutants: the read's or the final unlink's OSError not caught).
+    ("gone", "0", 0, ""), ("gone", "sig11", 3, "its process crashed (SIGSEGV) while starting")])
+def test_the_parents_exit_code_for_more_child_ends(tmp_path, monkeypatch, capfd, phase, end, rc, says):
+    assert _supervised(tmp_path, monkeypatch, phase, end) == rc
+    err = capfd.readouterr().err
+    assert (says in err) if says else err == "", err
+
+
+def test_a_phase_file_that_cannot_be_read_is_the_start(tmp_path):
+    from detp_bake.detp_addon import supervise
+
+    assert supervise._read_phase(str(tmp_path / "gone")) == ("starting", [])
+
+
+class _Child:
+    """A stand-in for the child's Popen: the first wait is cut by a Ctrl-C, then the 2 s grace by another
+    (``second``), then it ends by the SIGINT passed on."""
+
+    def __init__(self, second, end=-signal.SIGINT):
+        self.waits, self.second, self.signals, self.end = 0, second, [], end
+
+    def wait(self, timeout=None):
+        self.waits += 1
+        if self.waits == 1:
+            raise KeyboardInterrupt
+        if self.waits == 2:
+            if self.second:
+                raise KeyboardInterrupt
+            raise subprocess.TimeoutExpired("child", timeout)
+        return self.end
+
+    def send_signal(self, sig):
+        self.signals.append(sig)
+        raise ProcessLookupError("the child has just ended")  # (mutant: this OSError not caught)
+
+
+@pytest.mark.parametrize("second, end", [(False, -signal.SIGINT), (True, -signal.SIGINT),
+                                         (False, -signal.SIGTERM)])
+def test_a_ctrl_c_during_the_grace_is_passed_on_and_is_exit_130(monkeypatch, capfd, second, end):
+    # A SIGINT to this process alone (or a second Ctrl-C in the 2 s the child is given) is passed on to the
+    # child, and the end is one line "cancelled", exit 130, whatever signal the child then ends by (mutants:
+    # a second KeyboardInterrupt not caught; the interruption not remembered, so a child that ends by
+    # SIGTERM after a Ctrl-C reads as a crash).
+    from detp_bake.detp_addon import supervise
+
+    child = _Child(second, end)
+    monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: child)
+    assert supervise.supervise("fakechild", ["bake"]) == 130
+    assert child.signals == [signal.SIGINT]
+    assert capfd.readouterr().err == supervise.CANCELLED + "\n"
+
+
+def test_a_windows_crash_code_is_a_crash_and_named(monkeypatch, capfd):
+    # On Windows a crash is an NTSTATUS exit code (0xC0000005, an access violation), not a signal: exit 3,
+    # naming the code; an ordinary exit code is the child's own (mutants: either half of the NT test).
+    from detp_bake.detp_addon import supervise
+
+    class Ended:
+        def __init__(self, rc):
+            self.rc = rc
+
+        def wait(self, timeout=None):
+            return self.rc
+
+    class NtOs:  # the os module as supervise.py sees it on Windows (os.name itself stays, for pytest's sake)
+        name = "nt"
+
+        def __getattr__(self, attr):
+            return getattr(os, attr)
+    monkeypatch.setattr(supervise, "os", NtOs())
+    for rc, want in [(0xC0000005, 3), (2, 2), (0, 0)]:
+        monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: Ended(rc))
+        assert supervise.supervise("fakechild", ["bake"]) == want
+        err = capfd.readouterr().err
+        assert ("crashed (exit code 0xC0000005) while starting" in err) == (want == 3), err
+
+
+# -- frame.py: the warning for Blender's own float32 rounding ----------------------------------------------
+def test_the_far_warning_says_the_rounding_as_a_share_of_the_median_radius():
+    from detp_bake.detp_addon.frame import far_warning
+
+    from test_far_from_origin import open_box
+
+    scene, _ = open_box((1e6, 1e6, 0.0))  # 1000 km: float32 rounds to 1e6 x 2^-24 = 0.0596 m
+    w = far_warning(scene, [0.16])
+    assert "rounded to about 0.06 (37.3% of the discs' median radius)" in w, w
+    # The distance said is the farthest coordinate's: the centre's 1e6 plus the bounding radius, 1.75 (mutant:
+    # minus it).
+    assert w.startswith("the scene lies 1,000,002 scene units from the origin"), w
+    # No disc with a usable radius: nothing to compare with, no warning (mutant: "or" as "and").
+    assert far_warning(scene, [0.0, np.nan]) is None
+    # Degenerate discs (radius 0, or not finite) are not counted in the median (mutant: r >= 0): at 10 km
+    # the rounding, 6e-4 m, is under 1% of 0.16 m, with or without them.
+    scene, _ = open_box((1e4, 1e4, 0.0))
+    assert far_warning(scene, [0.16, 0.16]) is None
+    assert far_warning(scene, [0.0, 0.0, 0.0, np.nan, 0.16, 0.16]) is None
+
+
+# -- operators/meshdata.py: corrupt indices --------------------------------------------------------------
+def _mesh(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
+    """A stand-in for a bpy mesh (foreach_get on its columns), as tests/test_input_validation.py's."""
+    def coll(**cols):
+        n = len(next(iter(cols.values())))
+
+        class C:
+            def __len__(self):
+                return n
+
+            def foreach_get(self, attr, buf):
+                buf[:] = np.asarray(cols[attr]).ravel()
+        return C()
+
+    return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
+                           loops=coll(vertex_index=vertex_index),
+                           polygons=coll(loop_start=loop_start, loop_total=loop_total))
+
+
+def test_an_index_one_past_the_end_is_the_one_named():
+    # The first index out of range is n itself: that is the one said (mutant: max > n, naming the minimum).
+    from detp_bake.detp_addon.errors import CorruptInputError
+    from detp_bake.operators import meshdata
+
+    with pytest.raises(CorruptInputError, match="corner vertex index 3 outside its 3 vertices"):
+        meshdata.check_faces(_mesh(vertex_index=(0, 1, 3)))
+
+
+def test_a_face_starting_before_the_first_corner_is_refused():
+    # loop_start -1 with 3 corners: its end (2) lies inside, its start does not (mutant: ls.min() > 0).
+    from detp_bake.detp_addon.errors import CorruptInputError
+    from detp_bake.operators import meshdata
+
+    meshdata.check_faces(_mesh(loop_start=(0, 3), loop_total=(3, 3), vertex_index=(0, 1, 2, 2, 1, 0)))
+    with pytest.raises(CorruptInputError, match="faces whose corners run outside its 3 corners"):
+        meshdata.check_faces(_mesh(loop_start=(-1,)))
+
+
+# -- coincident.py: coverage, exact cases -------------------------------------------------------------------
+def _rects_intersect(rects):
+    """A closest-hit query straight down onto horizontal rectangles (xlo, xhi, ylo, yhi, z), as EmbreeTracer's
+    ``intersect`` answers (t, prim; prim -1 and t inf for a miss)."""
+    R = np.asarray(rects, float)
+
+    def intersect(o, d):
+        assert np.allclose(d, [0.0, 0.0, -1.0])
+        x, y, z = o[:, 0:1], o[:, 1:2], o[:, 2:3]
+        inside = (x >= R[:, 0]) & (x <= R[:, 1]) & (y >= R[:, 2]) & (y <= R[:, 3]) & (R[:, 4] <= z)
+        t = np.where(inside, z - R[:, 4], np.inf)
+        k = np.argmin(t, axis=1)
+        tk = t[np.arange(len(o)), k]
+        return tk, np.where(np.isfinite(tk), k, -1)
+    return intersect
+
+
+def _slab_tris(x0, x1, n):
+    return mesh_from("s", *grid((x0, -0.5, 0.0), (x1 - x0, 0, 0), (0, 1, 0), n, 10))[1]
+
+
+def _cover(centers, side, tris, rects, r=0.01):
+    from detp_bake.detp_addon.coincident import coverage
+
+    c = np.asarray(centers, float)
+    n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+    return coverage(c, n, np.full(len(c), r), tris, intersect=_rects_intersect(rects),
+                    side=None if side is None else np.asarray(side, float))
+
+
+def test_coverage_of_texels_about_two_overlapping_slabs():
+    """Slabs A (x in [-1, 0.2]) and B (x in [-0.2, 1]), y in [-0.5, 0.5], z = 0, overlap in the strip
+    |x| < 0.2; a floor 5 cm under them. Texel-sized discs (r = 0.01), facing up. Every value is exact: the
+    six test points lie 1e-5 from the centre, 60 degrees apart, none on a mesh line, so each is inside or
+    outside a face for certain."""
+
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(-0.2, 1.0, 12),
+                           mesh_from("floor", *grid((-2, -2, -0.05), (4, 0, 0), (0, 4, 0), 4, 4))[1]])
+    rects = [(-1.0, 0.2, -0.5, 0.5, 0.0), (-0.2, 1.0, -0.5, 0.5, 0.0), (-2, 2, -2, 2, -0.05)]
+    centers = [(0.0, 0.0, 0.0),      # inside the strip: covered
+               (-0.2, 0.0, 0.0),     # on B's edge, inside A: half covered, its free side -x
+               (0.2, 0.0, 0.0),      # A's own open edge, lying on B: its own side (-x) all covered
+               (0.0, 0.5, 0.0),      # the strip's outer edge: its points off both slabs are no surface's
+               (-0.2, 0.495, 0.0)]   # B's edge 5 mm from the outer edge: every point on a surface
+    side = [(0, 0, 0), (0, 0, 0), (-1, 0, 0), (0, 0, 0), (0, 0, 0)]
+    unc, sd = _cover(centers, side, tris, rects)
+    # (mutants: the probe lifted by 1e-3 / r, which reaches the floor 5 cm down from a texel; started at the
+    # mirrored test point; its test point 1e-3 / r out, off the slab 5 mm away)
+    np.testing.assert_array_equal(unc, [0.0, 0.5, 0.0, 0.0, 0.5])
+    assert sd[1, 0] < -0.9 and abs(np.linalg.norm(sd[1]) - 1) < 1e-12 and sd[1, 2] == 0
+    assert sd[4, 0] < -0.9
+    assert not sd[[0, 2, 3]].any()
+    # Without its own side, A's edge counts B's points beyond it too; without the probes, the outer edge's
+    # points off both slabs count as uncovered.
+    from detp_bake.detp_addon.coincident import coverage
+
+    c = np.asarray(centers, float)
+    n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+    unc0, _ = coverage(c, n, np.full(len(c), 0.01), tris)
+    np.testing.assert_array_equal(unc0, [0.0, 0.5, 0.5, 0.5, 0.5])
+
+
+def test_a_disc_whose_covered_points_are_all_on_the_other_side_has_no_cover_side():
+    # A ends at x = 0.2 where two coincident slabs B and C begin: the disc at A's edge (its own side -x) has
+    # its covered points all beyond its own faces: uncovered 1, and no side to take (mutant: part with
+    # uncovered <= 1, which gave it the side of its free points).
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(0.2, 1.0, 8), _slab_tris(0.2, 1.0, 8)])
+    rects = [(-1.0, 0.2, -0.5, 0.5, 0.0), (0.2, 1.0, -0.5, 0.5, 0.0)]
+    unc, sd = _cover([(0.2, 0.0, 0.0), (0.6, 0.0, 0.0)], [(-1, 0, 0), (0, 0, 0)], tris, rects)
+    np.testing.assert_array_equal(unc, [1.0, 0.0])
+    assert not sd.any()
+
+
+def test_every_pair_of_three_stacked_copies_of_a_face_is_found():
+    # Three copies of one triangle share every grid cell: all three pairs (mutant: a cell's later entries
+    # gathered from one position early, which loses the pairs of its last entry).
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    t = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    for off in ([0.0, 0.0, 0.0], [-6.0, 5.0, 0.0], [6.0, -5.0, 0.0], [-6.0, 5.0, 3.0]):
+        # (and wherever they lie in the plane: mutant: the grid's first cells counted from -base, which
+        # loses the pairs whose plane coordinates are all positive)
+        I, J = coincident_pairs(np.stack([t, t, t, t + [5.0, 0.0, 0.0]]) + off)
+        assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1), (0, 2), (1, 2)], off
+
+
+def test_a_cube_flush_against_a_wall_is_found_as_on_a_floor():
+    # test_coincident's cube standing on the floor, and turned on its side (z -> x): the vertices strictly
+    # under the cube's face are wholly covered (every test point: uncovered 0), those beyond its outline not
+    # at all (1). A vertical plane spans cells in y and z of the triangles' grid (mutant: a triangle's cells
+    # keyed with k // (sy / sz), right only where sz is 1: a horizontal floor).
+    from detp_bake.detp_addon.coincident import coverage
+
+    from test_coincident import floor_and_cube
+
+    floor, tris = floor_and_cube(0.0)
+    d = np.abs(floor.positions[:, :2] - 0.1).max(axis=1)
+    P, n = floor.positions, np.tile([0.0, 0.0, 1.0], (len(floor.positions), 1))
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # (x, y, z) -> (z, y, -x)
+    for R in (np.eye(3), turn):
+        unc, _ = coverage(P @ R.T, n @ R.T, np.full(len(P), 0.1), tris @ R.T)
+        assert np.all(unc[d < 0.2 - 1e-9] == 0) and np.all(unc[d > 0.2 + 1e-9] == 1)
+
+
+def _pairs(*tris2d):
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    t = np.array([[[x, y, 0.0] for x, y in tri] for tri in tris2d], float)
+    I, J = coincident_pairs(t)
+    return sorted(zip(I.tolist(), J.tolist()))
+
+
+def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
+    # B's vertex on the middle of A's long edge, B outside A: they touch, they do not overlap (mutants: the
+    # inside test's margin of the wrong sign on its third edge; a touching end read as a proper crossing).
+    for A in ([(0, 0), (2, 0), (0, 2)], [(0, 0), (0, 2), (2, 0)]):  # (both windings)
+        for B in ([(1, 1), (2, 2), (2.5, 0.5)], [(1, 1), (2.5, 0.5), (2, 2)], [(1, 1), (1.2, 3), (3, 1.2)]):
+            assert _pairs(A, B) == [] and _pairs(B, A) == [], (A, B)
+    # Two slivers crossing like an X, far from each other's vertices and centroids: only their edges cross
+    # (mutant: a power for a product in the 2D cross product).
+    X = ([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)])
+    for dx, dy in ((0, 0), (7, 3), (-7, -3)):  # (anywhere in the plane: a sign in the cross product)
+        assert _pairs(*[[(x + dx, y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
+
+
+def test_a_small_face_inside_a_large_one_is_a_pair():
+    # A decal lying on a floor face: no edges cross, only the inside tests see it (mutant: a division for a
+    # product in the inside test's determinant).
+    for big in ([(0, 0), (4, 0.5), (0.5, 4)], [(0, 0), (4, 0), (0, 4)], [(1, -3), (5, 2), (-2, 4)]):
+        assert _pairs(big, [(1, 1), (1.3, 1), (1, 1.3)]) == [(0, 1)]
+        assert _pairs([(1, 1), (1.3, 1), (1, 1.3)], big) == [(0, 1)]
+
+
+def test_a_disc_within_the_plane_tolerance_under_the_cube_is_covered():
+    # A floor vertex under the cube but 5e-5 m off the floor's plane (under 1e-3 r, the plane tolerance, for
+    # r = 0.1; float32 rounding 1 km out is 6e-5): still wholly covered (mutant: the near-overlap boxes grown
+    # without the discs' reach, 8e-6 m for this 2 m scene).
+    from detp_bake.detp_addon.coincident import coverage
+
+    from test_coincident import floor_and_cube
+
+    floor, tris = floor_and_cube(0.0)
+    P = floor.positions
+    under = np.flatnonzero(np.abs(P[:, :2] - 0.1).max(axis=1) < 0.2 - 1e-9)
+    c = P[under] + [0.0, 0.0, 5e-5]
+    unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), np.full(len(c), 0.1), tris)
+    assert np.all(unc == 0)
+
+
+def test_a_texel_half_a_mm_under_overlapping_slabs_is_not_covered_by_them():
+    # Discs of mixed sizes (a bake's vertices and texels together): a 1 m disc makes every disc within 8 mm
+    # of an overlap a candidate and the faces' grid 1 mm thick, and a texel (r = 0.01) 0.5 mm under the
+    # slabs' overlap is then tested against them: 0.5 mm is far past its own plane tolerance, 1e-3 r = 1e-5 m
+    # (mutant: 1e-3 / r, 0.1 m).
+    from detp_bake.detp_addon.coincident import coverage
+
+    tris = np.concatenate([_slab_tris(-1.0, 0.2, 12), _slab_tris(-0.2, 1.0, 12)])
+    c = np.array([[0.0, 0.0, -0.0005], [0.0, 0.0, 0.0], [0.1, 0.3, 0.0]])  # (the 1 m disc in the strip too)
+    unc, _ = coverage(c, np.tile([0.0, 0.0, 1.0], (3, 1)), np.array([0.01, 0.01, 1.0]), tris)
+    np.testing.assert_array_equal(unc, [1.0, 0.0, 0.0])
+
+
+# -- emission.py: the point light as Cycles defines it -----------------------------------------------------
+def test_a_soft_spots_photons_leave_a_disc_of_its_radius_facing_them():
+    # Soft falloff on a spot: each photon starts on the disc of radius R about the light facing its direction
+    # (mutant: a disc of radius 1 / R). 4,000 uniform draws: the largest of their distances lies within
+    # 1e-3 R of R (P(all under 0.999 R) = 0.998^4000 ~ 3e-4).
+    from detp_bake.detp_addon.emission import SpotEmitter
+    from detp_bake.detp_addon.scene import SpotLight
+
+    pos = np.array([0.5, -1.0, 2.0])
+    e = SpotEmitter(SpotLight(pos, np.array([0.0, 0.0, -1.0]), np.full(3, 10.0), spot_size=1.0, blend=0.1,
+                              radius=0.25, soft_falloff=True))
+    o, d, _ = e.sample(np.random.default_rng(1), 4000, 4000)
+    off = o - pos
+    ln = np.linalg.norm(off, axis=1)
+    assert ln.max() <= 0.25 * (1 + 1e-12) and ln.max() > 0.25 * 0.999
+    assert np.abs(np.einsum("ij,ij->i", off, d)).max() < 1e-12  # (in the plane facing the photon)
+
+
+def _sphere(R, z, triangles, power=10.0):
+    from detp_bake.detp_addon.emission import PointEmitter
+    from detp_bake.detp_addon.scene import PointLight
+
+    return PointEmitter(PointLight(np.array([0.0, 0.0, z]), np.full(3, power), radius=R), triangles)
+
+
+def test_a_sphere_light_the_floor_cuts_through_emits_its_power_each_way():
+    # A sphere light emits P outward and P inward (the same radiance seen from outside and inside); a floor
+    # through it receives both, so the emitter's power is 2P (mutant: P ** 2), and one above the floor P.
+    floor = mesh_from("floor", *grid((-2, -2, 0), (4, 0, 0), (0, 4, 0), 2, 2))[1]
+    through, above = _sphere(0.5, 0.3, floor), _sphere(0.5, 1.0, floor)
+    assert (through.outward, through.inward) == (True, True)
+    np.testing.assert_array_equal(through.power, [20.0, 20.0, 20.0])
+    assert (above.outward, above.inward) == (True, False)
+    np.testing.assert_array_equal(above.power, [10.0, 10.0, 10.0])
+
+
+def test_an_inward_photon_ends_where_its_chord_meets_the_sphere_again():
+    # tmax = 2 R cos, the chord from the photon's start on the sphere along its inward direction (mutant:
+    # 2 ** R cos, right only for R = 1); outward photons run on (inf).
+    floor = mesh_from("floor", *grid((-2, -2, 0), (4, 0, 0), (0, 4, 0), 2, 2))[1]
+    for R in (0.5, 3.0):
+        e = _sphere(R, 0.3, floor)
+        o, d, phi, extra = e.sample(np.random.default_rng(2), 2000, 2000)
+        t = extra["tmax"]
+        inward = np.isfinite(t)
+        assert 0.4 < inward.mean() < 0.6 if e.outward else inward.all()
+        end = o[inward] + t[inward, None] * d[inward]
+        np.testing.assert_allclose(np.linalg.norm(end - [0.0, 0.0, 0.3], axis=1), R, rtol=1e-9)
+
+
+# -- planes.py: the plane index's construction -------------------------------------------------------------
+def test_a_sparse_plane_groups_cell_table_is_bounded():
+    # Three 1 cm discs 10 m apart in one plane group: cells of 0.35 median radii would be (10 / 0.0035)^2 =
+    # 8 M (64 MB of counts; 100 m apart, 6 GB). They grow until the table is at most max(4 M (2 R / h + 1)^2,
+    # 65,536) cells (mutant: the sparse group's loop never entered).
+    from detp_bake.detp_addon import planes as PL
+
+    c = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    n = np.tile([0.0, 0.0, 1.0], (3, 1))
+    idx = PL.PlaneIndex(c, n, np.full(3, 0.01), np.zeros(3, np.int64))
+    assert int(idx.base[-1]) <= 1 << 16
+
+
+# -- denoise.py --------------------------------------------------------------------------------------------
+def _chain(M=9):
+    x = np.arange(M) * 0.1
+    P = np.column_stack([x, np.zeros(M), np.zeros(M)])
+    return x, P, np.tile([0.0, 0.0, 1.0], (M, 1)), np.column_stack([np.arange(M - 1), np.arange(1, M)])
+
+
+def test_a_row_of_vertices_one_wide_is_filtered():
+    # A strip one vertex wide (a thin rail): every neighbour lies on one line, so the fit's sideways slope is
+    # held only by the ridge; the row is filtered all the same and a linear field along it passes (to the
+    # ridge's 7e-4 at the two ends) (mutant: the ridge RIDGE ** S00, which is 0 here: a singular fit, and the
+    # whole row left unfiltered).
+    from detp_bake.detp_addon.denoise import mesh_filter
+
+    x, P, N, E = _chain()
+    f = 1.0 + x
+    F = mesh_filter(f, np.full(len(x), 0.05), E, P, N, np.full(len(x), 0.1), k=np.inf)
+    assert F.stats["filtered"] == len(x) and F.stats["variance_ratio_median"] < 1
+    assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
+
+
+@pytest.mark.parametrize("strength", [0.0, -1.0, np.nan, "strong"])
+def test_the_filter_refuses_a_strength_that_is_not_positive(strength):
+    # strength 0 is no reach at all: refused, as the settings' range (0.05 to 4) does (mutant: >= 0).
+    from detp_bake.detp_addon.denoise import DenoiseError, mesh_filter
+
+    x, P, N, E = _chain()
+    with pytest.raises(DenoiseError, match="the denoise strength must be > 0"):
+        mesh_filter(1.0 + x, np.full(len(x), 0.05), E, P, N, np.full(len(x), 0.1), strength=strength)
+
+
+def test_the_3x3_inverses_by_cofactors_are_inverses():
+    # The filter's fits invert their 3 x 3 normal matrices by cofactors; the slopes (the second pass's plane)
+    # read the whole inverse, not only its first column (mutant: one cofactor's product as a quotient).
+    from detp_bake.detp_addon.denoise import _inv3
+
+    A = np.random.default_rng(3).normal(size=(50, 3, 3))
+    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    np.testing.assert_allclose(_inv3(S) @ S, np.broadcast_to(np.eye(3), S.shape), atol=1e-9)
+
+
+def test_a_texel_plan_of_other_settings_is_not_reused():
+    # texel_filter reuses a TexelPlan only if it was made with these settings: one made at strength 1 serves
+    # strength 1, and one asked for at strength 2 gets a new plan (mutant: the match test negated, which
+    # reused the strength-1 neighbourhoods at 2 and rebuilt a matching plan).
+    from detp_bake.detp_addon.denoise import TexelPlan, texel_filter
+
+    W = 8
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.05 * ix, 0.05 * iy, np.zeros(W * W)])
+    N = np.tile([0.0, 0.0, 1.0], (W * W, 1))
+    r = np.full(W * W, 0.05)
+    e2d, island = np.arange(W * W), np.zeros(W * W, np.int64)
+    f = 1.0 + np.random.default_rng(4).normal(0.0, 0.05, W * W)
+    sig = np.full(W * W, 0.05)
+    plan = TexelPlan(e2d, island, W, P, N, r, strength=1.0)
+    for s in (1.0, 2.0):
+        fresh = texel_filter(f, sig, e2d, island, W, P, N, r, strength=s).apply(f)
+        reused = texel_filter(f, sig, e2d, island, W, P, N, r, strength=s, plan=plan).apply(f)
+        np.testing.assert_array_equal(reused, fresh)
+    one = texel_filter(f, sig, e2d, island, W, P, N, r, strength=1.0).apply(f)
+    assert not np.array_equal(one, fresh)  # (the two strengths do differ here)
+
+
+def test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge():
+    # A noise-free plane rising 1.5 per metre on a 9 x 9 grid of 0.1 m (sigma 0.05, reach 0.24 m): the far
+    # neighbours differ from the element by 0.3, past the statistical test's 3 sigma sqrt 2 = 0.21, but lie on
+    # the plane the first pass fits from the near ones, so the second pass (residuals from that plane) keeps
+    # every one (mutant: the first pass without neighbours, so the second tests plain differences: 28% of
+    # the neighbours stopped).
+    from detp_bake.detp_addon.denoise import mesh_filter
+
+    W = 9
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.1 * ix, 0.1 * iy, np.zeros(W * W)])
+    idx = np.arange(W * W).reshape(W, W)
+    E = np.concatenate([np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()]),
+                        np.column_stack([idx[:-1].ravel(), idx[1:].ravel()])])
+    f = 1.0 + 1.5 * P[:, 0]
+    F = mesh_filter(f, np.full(W * W, 0.05), E, P, np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.12))
+    assert F.stats["filtered"] == W * W and F.stats["stopped_fraction"] == 0.0
+    assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
+
+
+def test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it():
+    # Texels of 0.05 m with discs of 0.1 m: the reach (0.2 m) is 4 texels, so neighbours are taken on a grid of
+    # steps of 2 texels; an interior texel's filter then reads 8 neighbours placed symmetrically about it
+    # (mutant: dy ** step for dy * step, which folds the rows below onto those above).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    W = 16
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([0.05 * ix, 0.05 * iy, np.zeros(W * W)])
+    F = texel_filter(np.ones(W * W), np.full(W * W, 0.05), np.arange(W * W), np.zeros(W * W, np.int64), W, P,
+                     np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.1), k=np.inf)
+    e = 8 * W + 8  # an interior texel
+    sel = (F.rows == e) & (F.cols != e) & (F.weights != 0)
+    off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in F.cols[sel]}
+    assert off == {(-dx, -dy) for dx, dy in off} and len(off) == 8, sorted(off)

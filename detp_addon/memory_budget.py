@@ -162,7 +162,7 @@ def check(sizes, budget_bytes: int, where: str, texels_per_meter: float = 0.0):
         else:
             hi = mid
     if texels_per_meter > 0:
-        fits = f"the largest density that fits is {texels_per_meter * lo:,.0f} texels per metre"
+        fits = f"the largest density that fits is {math.floor(texels_per_meter * lo):,} texels per metre"
     else:
         side = max(sizes)[0]
         largest = int(side * lo)

@@ -44,10 +44,14 @@ def test_the_range_table_cannot_be_changed_at_run_time():
 # -- memory_budget.py --------------------------------------------------------------------------------------
 def test_an_estimate_exactly_at_the_budget_passes():
     # The budget is what may be used: need == budget fits (mutant: need < budget).
-    memory_budget.check([(100, 100)], memory_budget.BYTES_PER_TEXEL * 100 * 100, "w")
-    memory_budget.check_vertices({"a": 1000}, memory_budget.BYTES_PER_VERTEX * 1000, "w")
+    b = memory_budget.estimate([(100, 100)])
+    memory_budget.check([(100, 100)], b, "w")
     with pytest.raises(SettingsError):
-        memory_budget.check([(100, 100)], memory_budget.BYTES_PER_TEXEL * 100 * 100 - 1, "w")
+        memory_budget.check([(100, 100)], b - 1, "w")
+    d = memory_budget.PROCESS_BYTES + memory_budget.BYTES_PER_DISC * 1000
+    memory_budget.check_discs({"a": 1000}, d, "w")
+    with pytest.raises(SettingsError):
+        memory_budget.check_discs({"a": 1000}, d - 1, "w")
 
 
 def test_sizes_from_one_gib_are_said_in_gb():
@@ -60,7 +64,7 @@ def test_sizes_from_one_gib_are_said_in_gb():
 
 def test_a_budget_of_exactly_eight_squared_texels_names_8_as_the_largest_resolution():
     # 8 is the smallest resolution there is, so it is named; below it "not even 8 x 8 fits" (mutant: > 8).
-    b = memory_budget.BYTES_PER_TEXEL * 64
+    b = memory_budget.estimate([(8, 8)])
     with pytest.raises(SettingsError, match=r"the largest resolution that fits is 8$"):
         memory_budget.check([(16, 16)], b, "w")
     with pytest.raises(SettingsError, match=r"not even 8 x 8 fits$"):
@@ -69,33 +73,48 @@ def test_a_budget_of_exactly_eight_squared_texels_names_8_as_the_largest_resolut
 
 def test_a_vertex_refusal_names_the_largest_mesh_and_counts_the_others():
     with pytest.raises(SettingsError) as info:
-        memory_budget.check_vertices({"a": 10, "big": 1000, "c": 5}, 100, "w")
-    assert str(info.value).startswith("'big' and 2 other meshes: 1,015 vertices would need about")
+        memory_budget.check_discs({"a": 10, "big": 1000, "c": 5}, 100, "w")
+    assert str(info.value).startswith("'big' and 2 other meshes: 1,015 discs (a disc per vertex")
     with pytest.raises(SettingsError) as info:  # one mesh: no "others" (mutant: len(counts) < 1)
-        memory_budget.check_vertices({"big": 1000}, 100, "w")
-    assert str(info.value).startswith("'big': 1,000 vertices would need about")
+        memory_budget.check_discs({"big": 1000}, 100, "w")
+    assert str(info.value).startswith("'big': 1,000 discs")
+
+
+def _named(info, what):
+    return int(str(info.value).rsplit(f"the largest {what} that fits is ", 1)[1].split()[0].replace(",", ""))
 
 
 def test_several_lightmaps_are_named_and_share_the_budget():
-    b, one = 4 << 30, memory_budget.BYTES_PER_TEXEL * 4096 * 4096  # (28.1 GB at 1,800 bytes a texel)
-    with pytest.raises(SettingsError) as info:  # two of one size: named with it, each gets half the budget
+    # Two maps of one size are named with it and share the budget: the resolution named fits both, one
+    # texel more does not (the estimate's own arithmetic: tests/test_lightmap_pieces.py).
+    E = memory_budget.estimate
+    b = 4 << 30
+    with pytest.raises(SettingsError) as info:
         memory_budget.check([(4096, 4096)] * 2, b, "w")
-    largest = math.isqrt(b // (2 * memory_budget.BYTES_PER_TEXEL))  # (1,092)
-    assert str(info.value).startswith(f"2 lightmaps of 4,096 x 4,096 would need about {2 * one / 2 ** 30:.1f} GB")
-    assert str(info.value).endswith(f"the largest resolution that fits is {largest:,}")
+    assert str(info.value).startswith(f"2 lightmaps of 4,096 x 4,096 would need about "
+                                      f"{E([(4096, 4096)] * 2) / 2 ** 30:.1f} GB")
+    L = _named(info, "resolution")
+    assert E([(L, L)] * 2) <= b < E([(L + 1, L + 1)] * 2)
+    assert E([(L, L)]) <= b < E([(L + 1, L + 1)] * 2)  # (the two share it: one alone would fit larger)
     with pytest.raises(SettingsError) as info:  # of different sizes: counted
-        memory_budget.check([(4096, 4096), (2048, 2048)], b, "w")
+        memory_budget.check([(4096, 4096), (2048, 2048)], b // 2, "w")
     assert str(info.value).startswith("2 lightmaps would need about")
     with pytest.raises(SettingsError) as info:  # one: "a lightmap of"
-        memory_budget.check([(4096, 4096)], b, "w")
-    assert str(info.value).startswith(f"a lightmap of 4,096 x 4,096 would need about {one / 2 ** 30:.1f} GB")
+        memory_budget.check([(4096, 4096)], b // 2, "w")
+    assert str(info.value).startswith(f"a lightmap of 4,096 x 4,096 would need about {E([(4096, 4096)]) / 2 ** 30:.1f} GB")
 
 
-def test_the_density_that_fits_scales_with_the_square_root_of_the_budget():
-    # A quarter of the memory needed: half the density (texels grow with its square).
-    need = memory_budget.estimate([(1000, 1000)])
-    with pytest.raises(SettingsError, match=r"the largest density that fits is 1,000 texels per metre$"):
-        memory_budget.check([(1000, 1000)], need // 4, "w", texels_per_meter=2000.0)
+def test_the_density_that_fits_is_the_largest_scale_of_the_map_that_fits():
+    # A map made from a density is refused naming the density whose map fits: its map at that density fits
+    # and one 1% denser does not (mutants: the scale's bisection bounds, the density not scaled).
+    size = 3000
+    b = memory_budget.estimate([(size // 2, size // 2)])
+    with pytest.raises(SettingsError) as info:
+        memory_budget.check([(size, size)], b, "w", texels_per_meter=2000.0)
+    d = _named(info, "density")
+    side = lambda dens: int(size * dens / 2000.0)  # noqa: E731
+    assert memory_budget.estimate([(side(d), side(d))]) <= b < memory_budget.estimate([(side(d * 1.01),) * 2])
+    assert 900 <= d <= 1010
 
 
 def test_the_automatic_budget_is_three_quarters_of_the_memory_said_in_gb(monkeypatch):

@@ -53,7 +53,8 @@ import numpy as np
 
 from .errors import DetpError
 
-__all__ = ["MeshFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K", "CREASE_DEG",
+__all__ = ["MeshFilter", "GridFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K",
+           "CREASE_DEG",
            "ALBEDO_TOL"]
 
 RADIUS_FACTOR = 2.0  # the filter's reach at strength 1, in disc radii
@@ -101,6 +102,25 @@ class MeshFilter:
         return cls(M, i, i.copy(), np.ones(M), {"neighbours_mean": 0.0, "filtered": 0})
 
 
+@dataclass
+class GridFilter(MeshFilter):
+    """A MeshFilter in dense form (the texel filter's): ``cols`` and ``weights`` (K + 1, M), row i's weights
+    on elements cols[:, i] (the element itself first, then its K neighbours; weight 0 where there is none);
+    ``rows`` is None. Applied without bincounts."""
+
+    def apply(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape[0] != self.M:
+            raise DenoiseError(f"the filter is over {self.M} elements, not {x.shape[0]}")
+        if x.ndim == 1:
+            return (self.weights * x[self.cols]).sum(axis=0)
+        return np.stack([(self.weights * x[:, c][self.cols]).sum(axis=0) for c in range(x.shape[1])], axis=1)
+
+    def variance(self, v):
+        v = np.asarray(v, dtype=np.float64)
+        return (self.weights * self.weights * v[self.cols]).sum(axis=0)
+
+
 def _both_ways(edges, M):
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if len(e) and (e.min() < 0 or e.max() >= M):
@@ -128,14 +148,15 @@ def _inv3(S):
     return C / det[:, None, None]
 
 
-def _across_wall(clip, i, j, centers, radii):
+def _across_wall(clip, i, j, centers, radii, clipped=None):
     """(n,) bool: c_j lies beyond one of i's clip chords (u.(c_j - c_i) > D: a wall between them), or off the
     band along it (|u.(c_j - c_i)| > CONTACT_BAND r_i: at another distance from the wall, where the light
-    changes fastest)."""
+    changes fastest). ``clipped`` (M,) bool: the elements with a chord, if known."""
     out = np.zeros(len(i), bool)
     if clip is None:
         return out
-    some = (clip[i, :, 3] < NO_CLIP).any(axis=1)  # only the clipped elements' pairs need the chords
+    # only the clipped elements' pairs need the chords
+    some = (clip[i, :, 3] < NO_CLIP).any(axis=1) if clipped is None else clipped[i]
     i, j = i[some], j[some]
     ch = clip[i]  # (n, K, 4)
     cut = ch[..., 3] < NO_CLIP
@@ -158,11 +179,17 @@ def _geo_ok(i, j, normals, albedo, material, clip, centers, radii, cos_crease, a
     return ok
 
 
+def _cross(a, b):
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _basis(n):
-    a = np.where(np.abs(n[:, 0:1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t1 = np.cross(n, a)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(n, t1)
+    x = np.abs(n[:, 0]) < 0.9  # n x (1, 0, 0) where n is not near the x axis, else n x (0, 1, 0)
+    z = np.zeros(len(n))
+    t1 = np.stack([np.where(x, z, -n[:, 2]), np.where(x, n[:, 2], z), np.where(x, -n[:, 1], n[:, 0])], axis=1)
+    t1 /= np.sqrt((t1 * t1).sum(axis=1))[:, None]
+    return t1, _cross(n, t1)
 
 
 class _Ctx:
@@ -348,16 +375,31 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy):
 
 
 STENCIL = 2  # texels: neighbours on a grid of steps within STENCIL steps, the step rho / STENCIL in texels
+OFFSETS = [(dx, dy) for dx in range(-STENCIL, STENCIL + 1) for dy in range(-STENCIL, STENCIL + 1)
+           if (dx, dy) != (0, 0) and dx * dx + dy * dy <= STENCIL * STENCIL]  # 12 steps
+
+
+def _sym3_inverse(s00, s01, s02, s11, s12, s22):
+    """The six distinct entries of the inverses of symmetric 3 x 3 matrices given by their six (arrays)."""
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    inv = 1.0 / det
+    return (c00 * inv, c01 * inv, c02 * inv, (s00 * s22 - s02 * s02) * inv, (s01 * s02 - s00 * s12) * inv,
+            (s00 * s11 - s01 * s01) * inv)
 
 
 class TexelPlan:
-    """What texel_filter's neighbourhoods need that does not read the values: the texel grid, each texel's
-    candidate neighbours (its island's texels on the grid of steps, within rho) with the geometric tests
-    (crease, albedo, contact line) applied, a chunk of elements at a time. Built once per bake, it serves the
-    filter's three builds (the values, and the two perturbations its noise is measured on)."""
+    """What texel_filter's neighbourhoods need that does not read the values, on the image grid: each texel's
+    candidate neighbours are K = 12 texel offsets (a grid of steps around it, within STENCIL steps) in its own
+    UV island and within rho, with the geometric tests (crease, albedo, contact line) applied, kept as dense
+    (K, M) arrays: the neighbour's index (the element itself where there is none), the kernel (0 where there is
+    none or a test failed) and the offset's two tangent coordinates over rho (float32). The filter is then numpy
+    over those arrays, a channel at a time (no pair lists, no bincounts)."""
 
     def __init__(self, e2d, island, width, positions, normals, radii, *, albedo=None, clip=None, strength=1.0,
-                 crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16):
+                 crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 14):
         e2d = np.asarray(e2d, dtype=np.int64).reshape(-1)
         island = np.asarray(island, dtype=np.int64).reshape(-1)
         W = int(width)
@@ -371,47 +413,95 @@ class TexelPlan:
         self.key = (clip, float(strength), float(crease_deg), float(albedo_tol))
         self.args = (positions, normals, radii, albedo, None, clip, strength)
         self.crease_deg, self.albedo_tol = crease_deg, albedo_tol
-        xs, ys, isl = np.empty(M, np.int64), np.empty(M, np.int64), np.empty(M, np.int64)
+        self.chunk = max(1, int(chunk))
+        i32 = np.int32 if max(W, H, M + 1) < 2 ** 30 else np.int64
+        xs, ys, isl = np.empty(M, i32), np.empty(M, i32), np.empty(M, np.int64)
         xs[e2d[tex]], ys[e2d[tex]], isl[e2d[tex]] = tex % W, tex // W, island[tex]
+        isl_img = np.where(e2d >= 0, island, -1)
+        e2d_s = e2d.astype(i32)
 
-        def at(elems, dx, dy):
-            """The disc dx, dy texels from each of ``elems`` in the same island, or -1."""
-            x, y = xs[elems] + dx, ys[elems] + dy
+        def at(dx, dy):
+            """(M,) the disc dx, dy texels from each element in the same island, or -1."""
+            x, y = xs + dx, ys + dy
             inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-            j = np.full(len(elems), -1, np.int64)
-            j[inside] = e2d[(y * W + x)[inside]]
-            hit = j >= 0
-            j[hit] = np.where(isl[j[hit]] == isl[elems[hit]], j[hit], -1)
-            return j
+            idx = np.clip(y, 0, H - 1) * W + np.clip(x, 0, W - 1)
+            j = e2d_s[idx]
+            return np.where(inside & (j >= 0) & (isl_img[idx] == isl), j, -1)
 
         allm = np.arange(M)
-        ring = [(allm, at(allm, dx, dy)) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
-        self.ring1 = (np.concatenate([i[j >= 0] for i, j in ring]), np.concatenate([j[j >= 0] for i, j in ring]))
-        self.chunks = []
+        ring = np.stack([at(dx, dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))])  # (4, M)
+        self.ring1 = (np.concatenate([allm[j >= 0] for j in ring]), np.concatenate([j[j >= 0] for j in ring]))
+        K = len(OFFSETS)
+        self.J = np.zeros((K, M), np.int64)
+        self.kern = np.zeros((K, M), np.float32)
+        self.u1 = np.zeros((K, M), np.float32)
+        self.u2 = np.zeros((K, M), np.float32)
+        self.candidates = [0]  # per chunk: candidates within rho, before the geometric tests
         if M == 0:
             return
         geo = _Ctx(np.zeros(M), np.ones(M), self.ring1, positions, normals, radii, albedo, None, clip, strength,
                    np.inf, crease_deg, albedo_tol)
-        a, b = self.ring1
-        P = geo.P
-        foot = np.bincount(a, np.linalg.norm(P[b] - P[a], axis=1), M) / np.maximum(np.bincount(a, minlength=M), 1)
+        P, N, rho = geo.P, geo.N, geo.rho
+        rc = np.where(ring >= 0, ring, allm)
+        foot = np.sqrt(sum((P[:, c][rc] - P[:, c]) ** 2 for c in range(3))).sum(axis=0) \
+            / np.maximum((ring >= 0).sum(axis=0), 1)
         foot = np.where(foot > 0, foot, np.median(foot[foot > 0]) if (foot > 0).any() else 1.0)
-        step = np.maximum(1, np.floor(geo.rho / foot / STENCIL)).astype(np.int64)
-        offs = [(dx, dy) for dx in range(-STENCIL, STENCIL + 1) for dy in range(-STENCIL, STENCIL + 1)
-                if (dx, dy) != (0, 0) and dx * dx + dy * dy <= STENCIL * STENCIL]
-        for lo in range(0, M, chunk):
-            hi = min(M, lo + chunk)
+        step = np.maximum(1, np.floor(rho / foot / STENCIL)).astype(i32)
+        for k, (dx, dy) in enumerate(OFFSETS):
+            self.J[k] = at(dx * step, dy * step)
+        _n, alb, _m, clip_a, _c, _r, cos_crease, albedo_tol = geo.geo_args
+        clipped = None if clip_a is None else (clip_a[:, :, 3] < NO_CLIP).any(axis=1)
+        f32 = np.float32
+        # float32 from here: positions about the object's middle (a point far from the origin keeps its
+        # offsets to a texel's neighbours to about 1e-7 of the object's size), the offsets over rho.
+        fin = np.isfinite(P).all(axis=1)
+        mid = P[fin].mean(axis=0) if fin.any() else np.zeros(3)
+        PT = np.ascontiguousarray((P - mid).T, dtype=f32)
+        NT = np.ascontiguousarray(N.T, dtype=f32)
+        # The albedo test, where the albedo varies by more than its tolerance over the object (else all pass).
+        AT = None
+        if alb is not None and np.isfinite(albedo_tol) and len(alb):
+            spread = np.max(alb, axis=0) - np.min(alb, axis=0)
+            if not (np.max(spread) <= albedo_tol):
+                AT = np.ascontiguousarray(alb.T)
+        t1, t2 = _basis(N)
+        inv_rho = (1.0 / np.where(rho > 0, rho, 1.0)).astype(f32)
+        T1 = np.ascontiguousarray((t1 * inv_rho[:, None]).T, f32)
+        T2 = np.ascontiguousarray((t2 * inv_rho[:, None]).T, f32)
+        cosc = f32(cos_crease)
+        # The crease test, unless every normal lies within half the crease angle (less a margin) of their mean
+        # (a plane: then any two are within the crease angle).
+        m = N[fin].sum(axis=0)
+        m = m / max(float(np.linalg.norm(m)), 1e-300)
+        half = 0.5 * np.arccos(np.clip(cos_crease, -1.0, 1.0)) - 1e-6
+        crease = not (half > 0 and fin.all() and (N @ m).min() >= np.cos(half))
+        self.candidates = []
+        for lo in range(0, M, self.chunk):
+            hi = min(M, lo + self.chunk)
             el = np.arange(lo, hi)
-            I, J = [], []
-            for dx, dy in offs:
-                j = at(el, dx * step[el], dy * step[el])
-                ok = j >= 0
-                ok[ok] &= np.linalg.norm(P[j[ok]] - P[el[ok]], axis=1) < geo.rho[el[ok]]
-                I.append(el[ok])
-                J.append(j[ok])
-            I, J = np.concatenate(I), np.concatenate(J)
-            keep = geo.geo_ok(I, J)
-            self.chunks.append((lo, hi, I[keep], J[keep], len(I)))
+            J = self.J[:, lo:hi]
+            has = J >= 0
+            Jc = np.where(has, J, el)
+            d = [PT[c][Jc] - PT[c, lo:hi] for c in range(3)]
+            kern = 1.0 - (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * (inv_rho[lo:hi] ** 2)
+            ok = has & (kern > 0)
+            self.candidates.append(int(ok.sum()))
+            if crease:
+                ok &= (NT[0][Jc] * NT[0, lo:hi] + NT[1][Jc] * NT[1, lo:hi] + NT[2][Jc] * NT[2, lo:hi]) >= cosc
+            if AT is not None:
+                for c in range(len(AT)):
+                    ok &= np.abs(AT[c][Jc] - AT[c, lo:hi]) <= albedo_tol
+            if clipped is not None:
+                pick = ok & (clipped[lo:hi] | clipped[Jc])
+                if pick.any():
+                    pk, pi = np.nonzero(pick)
+                    i, j = el[pi], Jc[pk, pi]
+                    ok[pk, pi] = ~(_across_wall(clip_a, i, j, P, geo.r, clipped)
+                                   | _across_wall(clip_a, j, i, P, geo.r, clipped))
+            self.J[:, lo:hi] = Jc
+            self.kern[:, lo:hi] = np.where(ok, kern, f32(0))
+            self.u1[:, lo:hi] = d[0] * T1[0, lo:hi] + d[1] * T1[1, lo:hi] + d[2] * T1[2, lo:hi]
+            self.u2[:, lo:hi] = d[0] * T2[0, lo:hi] + d[1] * T2[1, lo:hi] + d[2] * T2[2, lo:hi]
 
     def matches(self, clip, strength, crease_deg, albedo_tol):
         return self.key[0] is clip and self.key[1:] == (float(strength), float(crease_deg), float(albedo_tol))
@@ -424,22 +514,100 @@ class TexelPlan:
         P, N, r, albedo, material, clip, strength = self.args
         ctx = _Ctx(values, sigma, self.ring1, P, N, r, albedo, material, clip, strength, k, self.crease_deg,
                    self.albedo_tol)
-        parts = []
-        for lo, hi, I, J, cand in self.chunks:
-            sel = ctx.noisy[I]
-            parts.append(_core(ctx, lo, hi, I[sel], J[sel], geo_done=cand))
-        return _finish(self.M, parts)
+        # float32, the values over their mean (the filter does not change with the values' scale)
+        pos = ctx.noisy & (ctx.g > 0)
+        scale = 1.0 / float(ctx.g[pos].mean()) if pos.any() else 1.0
+        f32 = np.float32
+        with np.errstate(over="ignore", invalid="ignore"):
+            ch = np.ascontiguousarray((ctx.ch * scale).T, dtype=f32)  # (C, M)
+            s2 = (ctx.s2 * (scale * scale)).astype(f32)
+            vc = np.ascontiguousarray((s2[:, None] * ctx.ch_scale ** 2).T, dtype=f32)
+        arrays = (ch, s2, vc, ctx.noisy, float(ctx.k))
+        parts = [self._rows(arrays, lo, min(self.M, lo + self.chunk)) for lo in range(0, self.M, self.chunk)]
+        none = np.zeros(0)
+        F = _finish(self.M, [(none, none, none, p[3]) for p in parts])  # the counts
+        return GridFilter(self.M, None, np.concatenate([p[1] for p in parts], axis=1),
+                          np.concatenate([p[2] for p in parts], axis=1), F.stats)
+
+    def _rows(self, arrays, lo, hi):
+        """_core on the dense (K, n) arrays, for elements lo..hi-1: the two-pass local-linear fit and the variance
+        guard. The fit's weights are taken relative to the element's own (1 / s2_i) and the offsets over rho,
+        which leaves the intercept's weights as they are and keeps the 3 x 3 systems of order 1."""
+        ch, s2, vc, noisy_all, k = arrays
+        f32, f64 = np.float32, np.float64
+        J, kern, u1, u2 = self.J[:, lo:hi], self.kern[:, lo:hi], self.u1[:, lo:hi], self.u2[:, lo:hi]
+        C = len(ch)
+        el = np.arange(lo, hi)
+        s2i = s2[lo:hi]
+        noisy = noisy_all[lo:hi]
+        live = (kern > 0) & noisy
+        s2j = s2[J]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            wn = np.where(live, kern * s2i / np.maximum(s2j, f32(1e-2) * s2i), f32(0))
+        chi = ch[:, lo:hi]
+        chJ = [ch[c][J] for c in range(C)]
+        fin = np.isfinite(k)
+        if fin:
+            k2 = f32(k * k)
+            tol2 = [k2 * (vc[c][J] + vc[c, lo:hi]) for c in range(C)]
+
+        def close(dv):
+            if not fin:
+                return live
+            m = live.copy()
+            for c in range(C):
+                m &= dv[c] * dv[c] <= tol2[c]
+            return m
+
+        def solve(w):
+            wu1, wu2 = w * u1, w * u2
+            s00 = 1.0 + w.sum(axis=0).astype(f64)
+            lam = RIDGE * s00
+            inv = _sym3_inverse(s00, wu1.sum(axis=0).astype(f64), wu2.sum(axis=0).astype(f64),
+                                (wu1 * u1).sum(axis=0).astype(f64) + lam, (wu1 * u2).sum(axis=0).astype(f64),
+                                (wu2 * u2).sum(axis=0).astype(f64) + lam)
+            return inv, wu1, wu2
+
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            # First pass: each neighbour's difference from the element tested; its fit gives a plane.
+            w = np.where(close([chJ[c] - chi[c] for c in range(C)]), wn, f32(0))
+            (i00, i01, i02, i11, i12, i22), wu1, wu2 = solve(w)
+            resid = []
+            for c in range(C):
+                b0 = chi[c] + (w * chJ[c]).sum(axis=0).astype(f64)
+                b1 = (wu1 * chJ[c]).sum(axis=0).astype(f64)
+                b2 = (wu2 * chJ[c]).sum(axis=0).astype(f64)
+                a0 = (i00 * b0 + i01 * b1 + i02 * b2).astype(f32)
+                a1 = (i01 * b0 + i11 * b1 + i12 * b2).astype(f32)
+                a2 = (i02 * b0 + i12 * b1 + i22 * b2).astype(f32)
+                resid.append(chJ[c] - (a0 + a1 * u1 + a2 * u2))
+            # Second pass: each neighbour's residual from that plane tested; the intercept's weights.
+            second = close(resid)
+            w = np.where(second, wn, f32(0))
+            (i00, i01, i02, _, _, _), _, _ = solve(w)
+            L_own = i00
+            L = w * (i00.astype(f32) + u1 * i01.astype(f32) + u2 * i02.astype(f32))
+            v_f = L_own * L_own * s2i + (L * L * s2j).sum(axis=0).astype(f64)
+        n_nb = second.sum(axis=0)
+        filt = noisy & (n_nb > 0) & (v_f < s2i) & np.isfinite(v_f)
+        cols = np.concatenate([el[None, :], J])
+        weights = np.concatenate([np.where(filt, L_own, 1.0)[None, :], np.where(second & filt, L, f32(0))]) \
+            .astype(f64)
+        counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()),
+                  "candidates": self.candidates[lo // self.chunk], "kept": int(second.sum()),
+                  "ratios": v_f[filt] / s2i[filt]}
+        return None, cols, weights, counts
 
 
 def texel_filter(values, sigma, e2d, island, width, positions, normals, radii, *, albedo=None, clip=None,
-                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 16,
+                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, chunk=1 << 14,
                  plan=None) -> MeshFilter:
     """The same filter on a lightmap's texels: ``e2d`` (height x width,) the disc of each texel (-1 empty),
     ``island`` (height x width,) its UV island. A texel's candidate neighbours are the texels of its own island on
     a grid of steps around it (a step of rho / STENCIL texels, rho in texels from the distance to its 4-neighbours),
     so the count stays bounded at any resolution (at most 12); everything else is mesh_filter's. Elements are
-    taken ``chunk`` at a time (memory: about 1 kB per element). ``plan``: a TexelPlan of the same grid and
-    geometry, reused if its clip, strength, crease and albedo settings are these (else a new one is made)."""
+    taken ``chunk`` at a time (memory: about 250 bytes per element for the plan). ``plan``: a TexelPlan of the same
+    grid and geometry, reused if its clip, strength, crease and albedo settings are these (else a new one is made)."""
     if plan is None or not plan.matches(clip, strength, crease_deg, albedo_tol):
         plan = TexelPlan(e2d, island, width, positions, normals, radii, albedo=albedo, clip=clip, strength=strength,
                          crease_deg=crease_deg, albedo_tol=albedo_tol, chunk=chunk)

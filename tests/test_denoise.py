@@ -303,3 +303,76 @@ def test_settings_and_report():
     assert _sky_plane(1, False, photons=8_000).summary()["denoise"] == {"mode": "OFF"}
     with pytest.raises(DenoiseError, match="rows"):
         mesh_filter(np.ones(3), np.ones(2), np.zeros((0, 2), int), np.zeros((3, 3)), np.zeros((3, 3)), np.ones(3))
+
+
+def _two_islands(n=30, seed=0, offset=0.0, scale=1.0):
+    """A synthetic n x n lightmap of a plane, its left and right halves two UV islands that meet in 3D (a seam):
+    positions on a grid of spacing h, a smooth field with a step (a shadow edge, 6 sigma: the statistical test
+    stops at it) and a gradient, noise 5% (sigma known), a clip chord along the bottom rows (a wall there)."""
+    h = 2.0 / n
+    y, x = np.mgrid[0:n, 0:n]
+    P = np.stack([x.ravel() * h, y.ravel() * h, np.zeros(n * n)], axis=1) + offset
+    N = np.tile([0.0, 0.0, 1.0], (n * n, 1))
+    r = np.full(n * n, 1.5 * h)
+    island = (x >= n // 2).ravel().astype(np.int64)
+    truth = 1.0 + 0.3 * x.ravel() / n + np.where(y.ravel() > n // 3, 0.3, 0.0)
+    sig = 0.05 * truth
+    rng = np.random.default_rng(seed)
+    v = (truth + sig * rng.standard_normal(n * n))[:, None] * np.array([1.0, 0.9, 1.1])
+    clip = np.full((n * n, 1, 4), 1e30)
+    low = y.ravel() < 2
+    clip[low, 0] = [0.0, -1.0, 0.0, 0.5 * h]  # a wall half a spacing below the first row
+    return dict(values=v * scale, sigma=sig * scale, e2d=np.arange(n * n), island=island, width=n, positions=P,
+                normals=N, radii=r, clip=clip)
+
+
+def test_the_texel_grid_filter_is_the_general_filter_on_its_neighbours():
+    """The texel filter's dense grid arrays (float32) give the filter the general pair-list code (_core, float64:
+    the mesh filter's) gives on the same candidate neighbours: the same weights to float32 rounding (1e-5 of
+    the values, against errors of 5%)."""
+    a = _two_islands()
+    plan = D.TexelPlan(a["e2d"], a["island"], a["width"], a["positions"], a["normals"], a["radii"], clip=a["clip"])
+    F = plan.filter(a["values"], a["sigma"])
+    M = len(a["radii"])
+    ctx = D._Ctx(a["values"], a["sigma"], plan.ring1, a["positions"], a["normals"], a["radii"], None, None,
+                 a["clip"], 1.0, D.EDGE_K, D.CREASE_DEG, D.ALBEDO_TOL)
+    live = plan.kern > 0
+    I = np.broadcast_to(np.arange(M), plan.J.shape)[live]
+    J = plan.J[live]
+    sel = ctx.noisy[I]
+    rows, cols, L, _ = D._core(ctx, 0, M, I[sel], J[sel], geo_done=int(live.sum()))
+    G = D.MeshFilter(M, rows, cols, L)
+    assert F.stats["filtered"] > 0.9 * M and F.stats["stopped_fraction"] > 0.05  # the tests do stop some
+    z = np.random.default_rng(5).standard_normal((M, 3))
+    for x in (a["values"], z):
+        assert np.abs(F.apply(x) - G.apply(x)).max() < 1e-5 * np.abs(x).max()
+    assert np.abs(F.variance(a["sigma"] ** 2) - G.variance(a["sigma"] ** 2)).max() < 1e-5 * a["sigma"].max() ** 2
+
+
+def test_the_texel_filter_keeps_to_its_islands_and_walls_and_to_any_scale():
+    """No weight joins two UV islands (a seam's two sides are filtered apart, though they meet in 3D), none
+    crosses a wall's chord; the filter is the same far from the origin and for values 1e20 times smaller
+    (float32 inside)."""
+    a = _two_islands()
+    F = D.texel_filter(a["values"], a["sigma"], a["e2d"], a["island"], a["width"], a["positions"], a["normals"],
+                       a["radii"], clip=a["clip"])
+    nz = F.weights != 0
+    rows = np.broadcast_to(np.arange(F.M), F.cols.shape)
+    assert nz[1:].sum() > 5 * F.M  # it does filter
+    assert (a["island"][rows[nz]] == a["island"][F.cols[nz]]).all()
+    # The wall lies along -y of the bottom two rows: nothing below it, and their neighbours along it only.
+    y = a["positions"][:, 1]
+    h = 2.0 / a["width"]
+    low = rows[nz] < 2 * a["width"]
+    assert (np.abs(y[F.cols[nz]][low] - y[rows[nz]][low]) <= 0.5 * 1.5 * h + 1e-9).all()
+    one = D.texel_filter(a["values"], a["sigma"], a["e2d"], np.zeros_like(a["island"]), a["width"],
+                         a["positions"], a["normals"], a["radii"], clip=a["clip"])
+    cross = one.weights != 0
+    assert (a["island"][rows[cross]] != a["island"][one.cols[cross]]).any()  # the check above can fail
+    y0 = F.apply(a["values"])
+    for kw in (dict(offset=np.array([3e5, -2e5, 1e5])), dict(scale=1e-20)):
+        b = _two_islands(**kw)
+        G = D.texel_filter(b["values"], b["sigma"], b["e2d"], b["island"], b["width"], b["positions"], b["normals"],
+                           b["radii"], clip=b["clip"])
+        s = kw.get("scale", 1.0)
+        assert np.abs(G.apply(b["values"]) / s - y0).max() < 1e-5 * np.abs(y0).max()

@@ -48,6 +48,7 @@ class BakeJob:
     images: list = field(default_factory=list)  # image names written
     exrs: list = field(default_factory=list)  # EXR paths written
     created_uv_done: list = field(default_factory=list)  # created_uv, once the bake has been written
+    oidn: bool = False  # lightmaps through Blender's Open Image Denoise before they are written (operators/oidn.py)
 
 
 def cluster_from(prefs, override: dict | None = None) -> dict:
@@ -73,10 +74,20 @@ def settings_from(props, prefs=None, cluster: dict | None = None) -> BakeSetting
                         direct=props.direct.lower(), direct_samples=int(props.direct_samples),
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
-                        denoise=props.denoise == "ON", denoise_strength=float(props.denoise_strength),
+                        denoise=engine_denoise(props), denoise_strength=float(props.denoise_strength),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
                         else EXTENSION_DEFAULTS["max_photons"], cache_mb=cache_mb_for(prefs),
                         **cluster_from(prefs, cluster))
+
+
+def engine_denoise(props) -> bool:
+    """Whether the engine's own filter runs: ON; OIDN on color attributes (the mesh filter), and on lightmaps
+    where OIDN runs after the texel filter (oidn.AFTER_TEXEL_FILTER)."""
+    from . import oidn
+
+    if props.denoise == "OIDN":
+        return props.target != "IMAGE_TEXTURES" or oidn.AFTER_TEXEL_FILTER
+    return props.denoise == "ON"
 
 
 def cache_mb_for(prefs) -> int:
@@ -142,12 +153,19 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
 
     settings = settings_from(props, cluster=cluster)
     settings.validate()
+    if props.denoise == "OIDN":
+        from . import oidn
+
+        ok, why = oidn.available()
+        if not ok:
+            raise ExtractError(f"Denoise 'Open Image Denoise' cannot run here: {why}; choose On (the texel filter) "
+                               "or Off")
     mem = memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0))
     if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
         memory_budget.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
-                  output_dir=lightmap.output_dir(props.output_dir))
+                  output_dir=lightmap.output_dir(props.output_dir), oidn=props.denoise == "OIDN")
     try:
         for obj in objects:
             name = lightmap.resolve_uv(obj, props.uv_map.strip())
@@ -236,7 +254,10 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
 
     writer = LightmapWriter()
     lines, paths = [], []
-    for obj, td, uv, values in zip(job.objects, job.texels, job.uv_maps, report.values):
+    values_all = report.values
+    if job.oidn:
+        values_all = _oidn(job, report)
+    for obj, td, uv, values in zip(job.objects, job.texels, job.uv_maps, values_all):
         path = lightmap.exr_path(job.output_dir, obj)
         if path in paths:
             raise ExtractError(f"two objects would write {path}: rename one of them")
@@ -258,6 +279,32 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
     job.created_uv_done = list(job.created_uv)  # the bake is done: keep them (emptied in place, as in discard)
     job.created_uv.clear()
     return lines
+
+
+def _oidn(job: BakeJob, report: BakeReport) -> list:
+    """The lightmaps' values through Blender's OIDN (operators/oidn.py); the report's denoise entry says so.
+    Where it fails after the bake, the bake is written undenoised, with a warning (not lost)."""
+    from . import oidn
+
+    t = time.perf_counter()
+    before = dict(report.denoise or {"mode": "OFF"})
+    try:
+        values = oidn.denoise_lightmaps(job.texels, report.values)
+    except oidn.OIDNError as exc:
+        report.warnings.append(f"Open Image Denoise failed ({exc}): the lightmaps are written "
+                               + ("with the texel filter only" if before.get("mode") != "OFF" else "undenoised"))
+        return report.values
+    inner = before.get("mode", "OFF")
+    before.setdefault("expected_relative_rmse_undenoised", float(report.expected_error))
+    report.denoise = {**before, "mode": "OIDN" if inner == "OFF" else f"{inner}+OIDN", "measured": False,
+                      "expected_relative_rmse": None, "oidn_s": round(time.perf_counter() - t, 4),
+                      "measured_from": "not measured: Open Image Denoise's error is measured against references "
+                                       "(bench/denoise_chart.py), not per bake; the expected error is that of "
+                                       "its input",
+                      "oidn": {"route": "Blender's compositor Denoise node (bundled OIDN), HDR, no prefilter, "
+                                        "high quality", "guides": "albedo and normal in texel space",
+                               "dilate_texels": oidn.DILATE}}
+    return values
 
 
 def write(job: BakeJob, report: BakeReport) -> list[str]:

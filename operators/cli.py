@@ -58,8 +58,9 @@ def _parser():
         sp.add_argument("--shadow-rays", type=integer, dest="direct_samples",
                         help="shadow rays per vertex or texel and area light (default "
                              f"{D['direct_samples']}: automatic, from the photon count, at least 16)")
-        sp.add_argument("--denoise", choices=["ON", "OFF"],
-                        help="denoise the bake: a filter on the mesh or on the lightmap's texels "
+        sp.add_argument("--denoise", choices=["ON", "OIDN", "OFF"],
+                        help="denoise the bake: a filter on the mesh or on the lightmap's texels; OIDN: "
+                             "lightmaps through Blender's Open Image Denoise "
                              f"(default {D['denoise']})")
         sp.add_argument("--denoise-strength", type=float, dest="denoise_strength",
                         help=f"the filter's reach, 1 = twice the disc radius (default {D['denoise_strength']:g})")

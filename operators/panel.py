@@ -63,6 +63,11 @@ def denoise_line(d) -> str:
     before, after = d.get("expected_relative_rmse_undenoised"), d.get("expected_relative_rmse")
     fig = (f", expected error {before:.1%} -> {after:.1%} (measured)" if before is not None and after is not None
            else ", its noise not measured")
+    mode = str(d.get("mode"))
+    if "OIDN" in mode:
+        inner = mode.replace("OIDN", "").strip("+")
+        first = {"MESH": "mesh filter, then ", "TEXEL": "texel filter, then ", "MESH+TEXEL": "filters, then "}
+        return f"Denoise: {first.get(inner, '')}Open Image Denoise, its noise not measured"
     what = {"MESH": "mesh filter", "TEXEL": "texel filter"}.get(d.get("mode"), "mesh and texel filters")
     return f"Denoise: {what}, strength {d.get('strength', 1.0):g}{fig}"
 

@@ -52,6 +52,11 @@ class DETPSettings(bpy.types.PropertyGroup):
         ("ON", "On", "A filter on the mesh (color attributes) or on the texels of each UV island (lightmaps) that "
                      "weighs neighbours by their measured noise and stops at creases, contact lines, albedo "
                      "edges and shadow boundaries; the noise it leaves is measured (docs/denoise.md)"),
+        ("OIDN", "Open Image Denoise", "Lightmaps: Blender's own Open Image Denoise (the compositor's Denoise "
+                                       "node), guided by the texels' albedo and normals, the islands dilated "
+                                       "before and masked after; color attributes: the mesh filter. OIDN knows "
+                                       "nothing of the bake's noise, and the noise it leaves is not measured "
+                                       "(docs/denoise.md)"),
         ("OFF", "Off", "The estimate as it is"),
     ])
     denoise_strength: FloatProperty(name="Denoise Strength", default=D["denoise_strength"],

@@ -1,0 +1,181 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Open Image Denoise on lightmaps, through Blender's own build (issue 27; docs/denoise.md).
+
+Blender bundles OIDN for Cycles and the compositor; Python reaches it through the compositor's Denoise node
+(``CompositorNodeDenoise``: Image, Albedo, Normal inputs). ``denoise_lightmaps`` puts each lightmap and its
+albedo and normal images in texel space into float images, runs a compositor node tree (Image nodes -> Denoise
+-> the group output) by rendering a temporary scene of the same size in the background (the Workbench engine,
+nothing in the scene: the compositor's output replaces the render), reads the EXR it writes back, and removes
+everything it made. The user's scenes, images and node groups are not touched.
+
+UV islands and seams: each lightmap is dilated before (every empty texel takes the value of the nearest
+island, ``texels.fill_margin``, then the mean beyond ``DILATE`` texels), so OIDN sees no black gaps around the
+islands that it would bleed in; after, only the covered texels are read back (masked), and the writer grows
+the margin from them as for any bake. All lightmaps of one bake go through one render, stacked in one image
+(rows of lightmaps, each dilated to its own rectangle), so the render's fixed cost is paid once.
+
+What OIDN does not know: the bake's noise. Its error is measured against references (bench/denoise_chart.py),
+not reported per bake (the report says ``measured: false``).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+from ..detp_addon import texels as tx
+from ..detp_addon.errors import DetpError
+
+DILATE = 16  # texels grown from the islands before denoising; beyond, the image's mean
+AFTER_TEXEL_FILTER = False  # OIDN on the texel filter's output (True) or on the raw estimate (False): measured
+
+
+class OIDNError(DetpError):
+    """Blender's OIDN is not reachable (no compositor Denoise node, a build without OIDN, a failed render)."""
+
+
+def available() -> tuple[bool, str]:
+    """Whether this Blender can run OIDN from Python, and why not."""
+    try:
+        import bpy
+        import _cycles
+    except ImportError as exc:
+        return False, f"no Cycles module ({exc})"
+    if not getattr(_cycles, "with_openimagedenoise", False):
+        return False, "this Blender build has no Open Image Denoise (_cycles.with_openimagedenoise is False)"
+    if not hasattr(bpy.types, "CompositorNodeDenoise"):
+        return False, "this Blender has no compositor Denoise node"
+    if "compositing_node_group" not in bpy.types.Scene.bl_rna.properties:
+        return False, "this Blender's compositor has no node groups (Blender 5.0 or later is needed)"
+    return True, ""
+
+
+def dilate(img, island, fill_to=DILATE):
+    """(H, W, C) image with every empty texel (island -1) filled: from the nearest island up to ``fill_to``
+    texels out (fill_margin), the covered texels' mean beyond."""
+    out, lab = tx.fill_margin(img, island, fill_to)
+    empty = lab < 0
+    if empty.any():
+        cov = ~empty
+        out[empty] = out[cov].mean(axis=0) if cov.any() else 0.0
+    return out
+
+
+def _stack(images):
+    """One (H, W, C) image of the lightmaps in one column, each in its own rows, padded right by repeating
+    its last column; returns it and each one's row offset."""
+    W = max(im.shape[1] for im in images)
+    rows, offs, y = [], [], 0
+    for im in images:
+        if im.shape[1] < W:
+            im = np.concatenate([im, np.repeat(im[:, -1:], W - im.shape[1], axis=1)], axis=1)
+        rows.append(im)
+        offs.append(y)
+        y += im.shape[0]
+    return np.concatenate(rows, axis=0), offs
+
+
+def run_compositor(color, albedo, normal, quality="HIGH"):
+    """OIDN (Blender's compositor Denoise node, HDR) on one (H, W, 3) colour image guided by (H, W, 3) albedo
+    and normal images (noise-free: no prefilter); returns the denoised (H, W, 3). Raises OIDNError."""
+    import bpy
+
+    ok, why = available()
+    if not ok:
+        raise OIDNError(why)
+    H, W = color.shape[:2]
+    made_images, sc, ng = [], None, None
+    had_result = any(im.type == "RENDER_RESULT" for im in bpy.data.images)
+    folder = tempfile.mkdtemp(prefix="detp_oidn_")
+    path = os.path.join(folder, "denoised.exr")
+    try:
+        for name, a in (("color", color), ("albedo", albedo), ("normal", normal)):
+            im = bpy.data.images.new(f"detp_oidn_{name}", W, H, alpha=True, float_buffer=True)
+            im.colorspace_settings.name = "Non-Color"
+            px = np.ones((H, W, 4), np.float32)
+            px[..., :3] = a
+            im.pixels.foreach_set(px.ravel())
+            made_images.append(im)
+        sc = bpy.data.scenes.new("detp_oidn")
+        ng = bpy.data.node_groups.new("detp_oidn", "CompositorNodeTree")
+        sc.compositing_node_group = ng
+        dn = ng.nodes.new("CompositorNodeDenoise")
+        for im, sock in zip(made_images, ("Image", "Albedo", "Normal")):
+            n = ng.nodes.new("CompositorNodeImage")
+            n.image = im
+            ng.links.new(n.outputs["Image"], dn.inputs[sock])
+        for sock, value in (("HDR", True), ("Prefilter", "None"), ("Quality", quality.title())):
+            if sock in dn.inputs:
+                try:
+                    dn.inputs[sock].default_value = value
+                except (TypeError, ValueError):
+                    pass
+        out = ng.nodes.new("NodeGroupOutput")
+        ng.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        ng.links.new(dn.outputs["Image"], out.inputs[0])
+        r = sc.render
+        r.engine = "BLENDER_WORKBENCH"
+        r.resolution_x, r.resolution_y, r.resolution_percentage = W, H, 100
+        r.image_settings.file_format = "OPEN_EXR"
+        r.image_settings.color_depth = "32"
+        r.image_settings.exr_codec = "ZIP"
+        sc.view_settings.view_transform = "Standard"
+        sc.view_settings.look = "None"
+        sc.view_settings.exposure, sc.view_settings.gamma = 0.0, 1.0
+        r.filepath = path
+        r.use_file_extension = False
+        bpy.ops.render.render(write_still=True, scene=sc.name)
+        if not os.path.exists(path):
+            raise OIDNError("the compositor's render wrote no image")
+        res = bpy.data.images.load(path, check_existing=False)
+        made_images.append(res)
+        if tuple(res.size) != (W, H):
+            raise OIDNError(f"the compositor's image is {tuple(res.size)}, not {(W, H)}")
+        px = np.empty(W * H * 4, np.float32)
+        res.pixels.foreach_get(px)
+        return px.reshape(H, W, 4)[..., :3].astype(np.float64)
+    except OIDNError:
+        raise
+    except Exception as exc:  # the render refused (a build without the compositor, no writable temp folder)
+        raise OIDNError(f"Blender's compositor could not denoise: {exc}") from exc
+    finally:
+        for im in made_images:
+            bpy.data.images.remove(im)
+        if sc is not None:
+            bpy.data.scenes.remove(sc)
+        if ng is not None:
+            bpy.data.node_groups.remove(ng)
+        if not had_result:  # the render's 'Render Result', where there was none before
+            for im in [im for im in bpy.data.images if im.type == "RENDER_RESULT"]:
+                bpy.data.images.remove(im)
+        try:
+            if os.path.exists(path):
+                os.remove(path)
+            os.rmdir(folder)
+        except OSError:
+            pass
+
+
+def denoise_lightmaps(texel_discs, values, quality="HIGH"):
+    """OIDN on each TexelDiscs' per-disc values (M, 3): the lightmap, its albedo and its normals in texel
+    space, dilated across the islands' gaps before, read back at the covered texels only. Returns the new
+    per-disc values (M, 3), in the order given."""
+    cols, albs, nrms = [], [], []
+    for td, v in zip(texel_discs, values):
+        lab = td.island.reshape(td.height, td.width)
+        ds = td.discs
+        alb = ds.albedo if ds.albedo is not None else np.ones((len(ds), 3))
+        cols.append(dilate(td.image(np.maximum(v, 0.0)), lab))
+        albs.append(dilate(td.image(np.clip(alb, 0.0, 1.0)), lab))
+        nrms.append(dilate(td.image(ds.normals), lab))
+    big, offs = _stack(cols)
+    out = run_compositor(big, _stack(albs)[0], _stack(nrms)[0], quality)
+    res = []
+    for td, y in zip(texel_discs, offs):
+        img = out[y:y + td.height, :td.width].reshape(-1, 3)
+        idx = td.discs.element_to_disc
+        v = np.zeros((len(td.discs), 3))
+        v[idx[idx >= 0]] = img[idx >= 0]
+        res.append(np.maximum(v, 0.0))
+    return res

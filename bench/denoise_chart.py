@@ -8,9 +8,9 @@ mean of two 512-spp bakes, cached in bench/cache/ as lightmap_error.py caches it
 For each photon count, one bake (seed 1) per mode:
 - ``OFF``: the estimate as it is;
 - ``TEXEL``: the extension's texel filter (denoise ON, the default);
-- ``OIDN``: Open Image Denoise through Blender's compositor (operators/oidn.py) on the OFF bake's texels,
-  guided by the texels' albedo and normals; its time is the OFF bake's plus OIDN's;
-- ``TEXEL+OIDN``: OIDN on the texel-filtered bake.
+- ``OIDN``: the extension's Denoise 'OIDN': discs of half the texel spacing (no noise floor), then Open Image
+  Denoise through Blender's compositor (operators/oidn.py) guided by the texels' albedo and normals; its time
+  includes OIDN's.
 Cycles: its DIFFUSE (DIRECT+INDIRECT) bake at each spp (seed 1), 4 bounces, as lightmap_error.py bakes it.
 
 Error: RMS over the five walls' texels of (value - ref) / mean(ref), red channel; ``corrected``: the reference's
@@ -35,35 +35,30 @@ import bpy  # noqa: E402
 U = LE.U
 
 
-def detp_bake(objs, res, photons, denoise, seed, backend, oidn_too=False):
-    """One bake through the operator's steps; returns {mode: (image stack, seconds)}."""
+def bake_modes(objs, res, photons, mode, seed, backend, channel=0):
+    """One bake through the operator's steps (prepare, run, and for OIDN the writer's denoising,
+    bake_job._oidn) at denoise ``mode`` (OFF, ON = the texel filter, OIDN); returns (images of one channel or
+    all three (None), seconds, expected error reported, median disc radius)."""
     from detp_bake.operators import bake_job as BJ
-    from detp_bake.operators import oidn
 
     s = bpy.context.scene.detp
     s.target, s.resolution, s.uv_map, s.margin = "IMAGE_TEXTURES", res, "UVMap", 16
     s.photons, s.direct, s.backend, s.radius, s.max_bounces, s.seed = (photons, "SHADOW_RAYS", backend, 0.0,
                                                                         LE.BOUNCES, seed)
     s.quantity = "LIGHTING"
-    s.denoise = "ON" if denoise else "OFF"
+    s.denoise = mode
     U.select_only(objs)
     t = time.perf_counter()
     job = BJ.prepare(bpy.context)
     rep = BJ.run(job)
+    values = BJ._oidn(job, rep) if job.oidn else rep.values
     dt = time.perf_counter() - t
-    out = {("TEXEL" if denoise else "OFF"): (np.stack([BJ.lightmap_pixels(td, v, job.margin)[..., 0]
-                                                       for td, v in zip(job.texels, rep.values)]), dt,
-                                             rep.expected_error)}
-    if oidn_too:
-        t = time.perf_counter()
-        vals = oidn.denoise_lightmaps(job.texels, rep.values)
-        dto = time.perf_counter() - t
-        out["TEXEL+OIDN" if denoise else "OIDN"] = (
-            np.stack([BJ.lightmap_pixels(td, v, job.margin)[..., 0] for td, v in zip(job.texels, vals)]),
-            dt + dto, None)
-        out["oidn_s"] = dto
+    ch = slice(None) if channel is None else channel
+    imgs = np.stack([BJ.lightmap_pixels(td, v, job.margin)[..., ch] for td, v in zip(job.texels, values)])
+    r = float(np.median(np.concatenate([td.discs.radii for td in job.texels])))
     BJ.discard(job)
-    return out
+    return imgs, dt, rep.denoise.get("expected_relative_rmse") if rep.denoise else rep.expected_error, r, \
+        (rep.denoise or {}).get("oidn_s")
 
 
 def main():
@@ -75,7 +70,14 @@ def main():
     ap.add_argument("--backend", default="CPU")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=os.path.join(HERE, "results", "denoise_chart"))
+    ap.add_argument("--replot", action="store_true", help="redraw the chart and table from the JSON")
     args = ap.parse_args()
+    if args.replot:
+        with open(args.out + ".json") as f:
+            z = json.load(f)
+        chart(z["rows"], z["meta"], args.out + ".png")
+        table(z["rows"], z["meta"], args.out + ".md")
+        return
     import detp_bake
 
     detp_bake.register()
@@ -93,18 +95,14 @@ def main():
     rows = []
     load0 = LE.load()
     for n in [int(x) for x in args.photons.split(",") if x]:
-        for dn in (False, True):
-            res = detp_bake(objs, args.res, n, dn, args.seed, args.backend, oidn_too=True)
-            for mode, val in res.items():
-                if mode == "oidn_s":
-                    continue
-                img, sec, expected = val
-                e, c = score(img)
-                row = {"method": mode, "photons": n, "seconds": round(sec, 2), "error": e, "corrected": c,
-                       "expected_error": expected, "mean_over_ref": float(img.mean() / ref.mean()),
-                       "oidn_s": round(res["oidn_s"], 2) if "OIDN" in mode else None, "load": LE.load()}
-                rows.append(row)
-                print(row, flush=True)
+        for mode in ("OFF", "ON", "OIDN"):
+            img, sec, expected, radius, oidn_s = bake_modes(objs, args.res, n, mode, args.seed, args.backend)
+            e, c = score(img)
+            row = {"method": {"ON": "TEXEL"}.get(mode, mode), "photons": n, "seconds": round(sec, 2), "error": e,
+                   "corrected": c, "expected_error": expected, "mean_over_ref": float(img.mean() / ref.mean()),
+                   "radius_median": radius, "oidn_s": oidn_s, "load": LE.load()}
+            rows.append(row)
+            print(row, flush=True)
     for spp in [int(x) for x in args.spp.split(",") if x]:
         img, sec = LE.cycles(objs, args.res, spp, args.seed)
         e, c = score(img)
@@ -130,21 +128,21 @@ def chart(rows, meta, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.6))
-    style = {"OFF": ("o-", "detp, undenoised"), "TEXEL": ("s-", "detp + texel filter (default)"),
-             "OIDN": ("^-", "detp + OIDN (Blender's)"), "TEXEL+OIDN": ("v--", "detp + texel filter + OIDN"),
+    style = {"OFF": ("o-", "detp, undenoised (Denoise Off)"), "TEXEL": ("s-", "detp + texel filter (Denoise On)"),
+             "OIDN": ("^-", "detp + Blender's OIDN on discs of half the spacing (the default)"),
              "CYCLES": ("D-", "Cycles bake (no denoising)")}
     for m, (mk, label) in style.items():
-        rr = sorted([r for r in rows if r["method"] == m], key=lambda r: r["seconds"])
+        rr = sorted([r for r in rows if r["method"] == m], key=lambda r: r.get("photons", r.get("spp")))
         if not rr:
             continue
         ax.plot([r["seconds"] for r in rr], [100 * r["corrected"] for r in rr], mk, label=label)
         for r in rr:
             tag = f"{r['photons'] / 1e6:g}M" if m != "CYCLES" else f"{r['spp']}"
-            if m in ("OFF", "CYCLES", "TEXEL"):
+            if m in ("OFF", "CYCLES", "OIDN"):
                 ax.annotate(tag, (r["seconds"], 100 * r["corrected"]), fontsize=7, xytext=(3, 3),
                             textcoords="offset points")
     ax.axhline(2.7, color="grey", lw=0.8, ls=":")
-    ax.text(ax.get_xlim()[0], 2.75, " goal 2.7%", fontsize=7, color="grey")
+    ax.text(0.01, 2.75, "goal 2.7%", fontsize=7, color="grey", transform=ax.get_yaxis_transform())
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("bake time, s (shared 2-core machine, one run)")
@@ -162,15 +160,16 @@ def table(rows, meta, path):
              f"taken out in quadrature: *corrected*); detp {meta['backend']} backend, seed {meta['seed']}; "
              f"{meta['machine']}, load {meta['load_start']:.1f} → {meta['load_end']:.1f}: "
              f"{meta['time_note']}. Chart: `denoise_chart.png`.", "",
-             "| method | photons / spp | time | error | corrected | mean / ref | expected (reported) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| method | photons / spp | time | error | corrected | mean / ref | expected (reported) | disc radius |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         q = f"{r['photons']:,}" if "photons" in r else f"{r['spp']} spp"
         ex = r.get("expected_error")
         lines.append(f"| {r['method']} | {q} | {r['seconds']:.1f} s"
                      + (f" (OIDN {r['oidn_s']:.1f} s)" if r.get("oidn_s") else "")
                      + f" | {r['error']:.2%} | {r['corrected']:.2%} | {r['mean_over_ref']:.4f} | "
-                     + (f"{ex:.2%}" if ex else "") + " |")
+                     + (f"{ex:.2%}" if ex else "") + " | "
+                     + (f"{100 * r['radius_median']:.2f} cm" if r.get("radius_median") else "") + " |")
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 

@@ -128,7 +128,9 @@ EXTENSION_DEFAULTS = {
     "quality": _engine_default("quality"),
     "time_budget": _engine_default("time_budget"),
     "max_photons": _engine_default("max_photons"),  # the cap of an open-ended bake without a photon count
-    "denoise": "ON",  # the extension denoises its bakes (the engine's default is off: see BakeSettings)
+    # the extension denoises its bakes (the engine's default is off: see BakeSettings): lightmaps by Blender's Open
+    # Image Denoise where it has it (else the texel filter), colour attributes by the mesh filter (docs/denoise.md)
+    "denoise": "OIDN",
     "denoise_strength": _engine_default("denoise_strength"),
     # The output: what is written, and where.
     "materials": "FULL",

@@ -7,6 +7,7 @@ user's data before ``write``, and ``write`` is all or nothing.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -81,12 +82,13 @@ def settings_from(props, prefs=None, cluster: dict | None = None) -> BakeSetting
 
 
 def engine_denoise(props) -> bool:
-    """Whether the engine's own filter runs: ON; OIDN on color attributes (the mesh filter), and on lightmaps
-    where OIDN runs after the texel filter (oidn.AFTER_TEXEL_FILTER)."""
+    """Whether the engine's own filter runs: ON; OIDN on color attributes (the mesh filter), on lightmaps where
+    this Blender cannot run OIDN (the texel filter instead), or where OIDN runs after the texel filter
+    (oidn.AFTER_TEXEL_FILTER)."""
     from . import oidn
 
     if props.denoise == "OIDN":
-        return props.target != "IMAGE_TEXTURES" or oidn.AFTER_TEXEL_FILTER
+        return props.target != "IMAGE_TEXTURES" or oidn.AFTER_TEXEL_FILTER or not oidn.available()[0]
     return props.denoise == "ON"
 
 
@@ -153,19 +155,18 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
 
     settings = settings_from(props, cluster=cluster)
     settings.validate()
-    if props.denoise == "OIDN":
-        from . import oidn
+    from . import oidn
 
-        ok, why = oidn.available()
-        if not ok:
-            raise ExtractError(f"Denoise 'Open Image Denoise' cannot run here: {why}; choose On (the texel filter) "
-                               "or Off")
+    use_oidn = props.denoise == "OIDN" and oidn.available()[0]
     mem = memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0))
     if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
         memory_budget.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
-                  output_dir=lightmap.output_dir(props.output_dir), oidn=props.denoise == "OIDN")
+                  output_dir=lightmap.output_dir(props.output_dir), oidn=use_oidn)
+    if props.denoise == "OIDN" and not use_oidn:
+        job.notes.add(f"Open Image Denoise is not available here ({oidn.available()[1]}): the lightmaps get the "
+                      "texel filter")
     try:
         for obj in objects:
             name = lightmap.resolve_uv(obj, props.uv_map.strip())
@@ -187,13 +188,38 @@ def _prepare_images(context, props, objects, cluster=None) -> BakeJob:
             memory_budget.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
         else:
             sizes = [int(props.resolution)] * len(objects)
-        for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
-            td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
-                                radius_scale=settings.radius_scale or 1.0, min_radius=r_min)
-            if surf is not None:
-                # COMBINED: the albedo at each texel's own point of its triangle.
-                v = surf.varying("albedo")[td.tri]
-                td.discs.albedo[v] = np.clip(surf.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)
+        scale = settings.radius_scale or 1.0
+
+        def discs(scale, r_min):
+            out = []
+            for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
+                td = tx.texel_discs(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
+                                    radius_scale=scale, min_radius=r_min)
+                if surf is not None:
+                    # COMBINED: the albedo at each texel's own point of its triangle.
+                    v = surf.varying("albedo")[td.tri]
+                    td.discs.albedo[v] = np.clip(surf.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)
+                out.append(td)
+            return out
+
+        tds = None
+        if job.oidn:  # OIDN wants noise independent from texel to texel: discs that do not overlap (oidn.py)
+            tds = discs(scale * oidn.RADIUS_SCALE, 0.0)
+            r = float(np.median(np.concatenate([td.discs.radii for td in tds]))) if tds else 0.0
+            if settings.radius <= 0 and r < oidn.MIN_FLOOR_RATIO * r_min:
+                # Too few photons for the texels: discs of half their spacing would get so few crossings
+                # (their noise about 1 / sqrt(crossings)) that the texel filter does better than OIDN.
+                crossings = tx.TARGET_CROSSINGS * (r / r_min) ** 2
+                job.notes.add(f"Open Image Denoise left out: at {settings.photons:,} photons discs of half the "
+                              f"texel spacing would get about {crossings:.1f} photon crossings each (noise about "
+                              f"{1 / np.sqrt(max(crossings, 1e-9)):.0%}), where the texel filter does as well or "
+                              "better (docs/denoise.md): the texel filter instead; more photons or a lower "
+                              "resolution bring OIDN back")
+                job.oidn, tds = False, None
+                job.settings = settings = dataclasses.replace(settings, denoise=True)
+        if tds is None:
+            tds = discs(scale, r_min)
+        for td in tds:
             job.texels.append(td)
             job.meshes.append(td.discs)
             job.warnings.extend(td.warnings)
@@ -239,12 +265,23 @@ def lightmap_pixels(td, values, margin):
     return img
 
 
+def _radius_rule(job: BakeJob) -> str:
+    s = job.settings
+    if s.radius > 0:
+        return "fixed"
+    if job.oidn:
+        from . import oidn
+
+        return (f"auto: {(s.radius_scale or 1.0) * oidn.RADIUS_SCALE:g} x sqrt(world area per texel), no noise "
+                "floor (Open Image Denoise)")
+    return f"auto: max({s.radius_scale or 1.0:g} x sqrt(world area per texel), noise floor)"
+
+
 def exr_header(job: BakeJob, report: BakeReport, obj, td, uv) -> dict:
     s = job.settings
     r = td.discs.radii
     return {"detpQuantity": s.quantity, "detpUnits": UNITS[s.quantity], "detpPhotons": int(report.photons),
-            "detpRadius": float(s.radius), "detpRadiusRule": ("fixed" if s.radius > 0 else
-                                f"auto: max({s.radius_scale or 1.0:g} x sqrt(world area per texel), noise floor)"),
+            "detpRadius": float(s.radius), "detpRadiusRule": _radius_rule(job),
             "detpRadiusMedian": float(np.median(r)), "detpSeed": int(s.seed), "detpBounces": int(s.max_bounces),
             "detpObject": obj.name, "detpUVMap": uv, "detpMargin": int(job.margin)}
 
@@ -303,7 +340,9 @@ def _oidn(job: BakeJob, report: BakeReport) -> list:
                                        "its input",
                       "oidn": {"route": "Blender's compositor Denoise node (bundled OIDN), HDR, no prefilter, "
                                         "high quality", "guides": "albedo and normal in texel space",
-                               "dilate_texels": oidn.DILATE}}
+                               "dilate_texels": oidn.DILATE,
+                               "radius": f"automatic radius x {oidn.RADIUS_SCALE:g}, no noise floor: discs that "
+                                         "do not overlap, so the texels' noise is independent"}}
     return values
 
 
@@ -364,4 +403,6 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
 def summary_line(report: BakeReport, total_s: float) -> str:
     err = report.expected_error
     noise = f"expected error {err:.1%}" if np.isfinite(err) else "no light reached the baked objects"
+    if np.isfinite(err) and "OIDN" in str((getattr(report, "denoise", None) or {}).get("mode", "")):
+        noise = f"expected error {err:.1%} before Open Image Denoise (after it: not measured)"
     return f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), {noise}"

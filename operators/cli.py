@@ -59,9 +59,9 @@ def _parser():
                         help="shadow rays per vertex or texel and area light (default "
                              f"{D['direct_samples']}: automatic, from the photon count, at least 16)")
         sp.add_argument("--denoise", choices=["ON", "OIDN", "OFF"],
-                        help="denoise the bake: a filter on the mesh or on the lightmap's texels; OIDN: "
-                             "lightmaps through Blender's Open Image Denoise "
-                             f"(default {D['denoise']})")
+                        help="denoise the bake: ON, a filter on the mesh or on the lightmap's texels; OIDN: "
+                             "lightmaps through Blender's Open Image Denoise (the texel filter where it has none), "
+                             f"colour attributes the mesh filter (default {D['denoise']})")
         sp.add_argument("--denoise-strength", type=float, dest="denoise_strength",
                         help=f"the filter's reach, 1 = twice the disc radius (default {D['denoise_strength']:g})")
         sp.add_argument("--backend", choices=["GPU", "CPU"], help="estimator backend (default: the preference's, "

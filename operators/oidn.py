@@ -8,11 +8,15 @@ albedo and normal images in texel space into float images, runs a compositor nod
 nothing in the scene: the compositor's output replaces the render), reads the EXR it writes back, and removes
 everything it made. The user's scenes, images and node groups are not touched.
 
+The discs: under OIDN the bake's texel discs are half the texel spacing (``RADIUS_SCALE``, no noise floor), so
+they do not overlap and each texel's noise is its own, the noise OIDN is trained on.
+
 UV islands and seams: each lightmap is dilated before (every empty texel takes the value of the nearest
 island, ``texels.fill_margin``, then the mean beyond ``DILATE`` texels), so OIDN sees no black gaps around the
 islands that it would bleed in; after, only the covered texels are read back (masked), and the writer grows
-the margin from them as for any bake. All lightmaps of one bake go through one render, stacked in one image
-(rows of lightmaps, each dilated to its own rectangle), so the render's fixed cost is paid once.
+the margin from them as for any bake. One render per lightmap: OIDN's reach is wide, and lightmaps stacked in
+one image bled into each other (a closed dark room beside a lit one read non-zero); a lightmap that is 0
+everywhere is left as it is.
 
 What OIDN does not know: the bake's noise. Its error is measured against references (bench/denoise_chart.py),
 not reported per bake (the report says ``measured: false``).
@@ -29,6 +33,17 @@ from ..detp_addon.errors import DetpError
 
 DILATE = 16  # texels grown from the islands before denoising; beyond, the image's mean
 AFTER_TEXEL_FILTER = False  # OIDN on the texel filter's output (True) or on the raw estimate (False): measured
+# The discs' radius under OIDN: this times the automatic one (the texel spacing), with no noise floor. OIDN is
+# made for noise that is independent from pixel to pixel; discs of the texel spacing overlap their neighbours,
+# whose texels then share photons and the noise comes in blotches OIDN keeps as detail (measured on the 128²
+# five-wall box at 1 M photons: OIDN on the default discs 5.2% -> 4.9%; on discs of half the spacing 16.7% ->
+# 1.8%; on 0.77 of it, 11.1% -> 8.8%: docs/denoise.md).
+RADIUS_SCALE = 0.5
+# OIDN only where those discs are at least this fraction of the bake's noise-floor radius (texels.
+# noise_floor_radius: TARGET_CROSSINGS crossings), i.e. get at least 1% of its crossings: below, the texel filter
+# on the usual discs does as well or better (the 128² box: OIDN 2.34% / texel filter 2.83% at a ratio of 0.155,
+# 3.36% / 3.41% at 0.076, 4.20% / 3.74% at 0.054: docs/denoise.md).
+MIN_FLOOR_RATIO = 0.1
 
 
 class OIDNError(DetpError):
@@ -60,20 +75,6 @@ def dilate(img, island, fill_to=DILATE):
         cov = ~empty
         out[empty] = out[cov].mean(axis=0) if cov.any() else 0.0
     return out
-
-
-def _stack(images):
-    """One (H, W, C) image of the lightmaps in one column, each in its own rows, padded right by repeating
-    its last column; returns it and each one's row offset."""
-    W = max(im.shape[1] for im in images)
-    rows, offs, y = [], [], 0
-    for im in images:
-        if im.shape[1] < W:
-            im = np.concatenate([im, np.repeat(im[:, -1:], W - im.shape[1], axis=1)], axis=1)
-        rows.append(im)
-        offs.append(y)
-        y += im.shape[0]
-    return np.concatenate(rows, axis=0), offs
 
 
 def run_compositor(color, albedo, normal, quality="HIGH"):
@@ -159,23 +160,23 @@ def run_compositor(color, albedo, normal, quality="HIGH"):
 
 def denoise_lightmaps(texel_discs, values, quality="HIGH"):
     """OIDN on each TexelDiscs' per-disc values (M, 3): the lightmap, its albedo and its normals in texel
-    space, dilated across the islands' gaps before, read back at the covered texels only. Returns the new
-    per-disc values (M, 3), in the order given."""
-    cols, albs, nrms = [], [], []
+    space, dilated across the islands' gaps before, read back at the covered texels only. One render per
+    lightmap (OIDN's reach is wide: stacked in one image, a lit lightmap would bleed into a dark one beside it);
+    a lightmap that is 0 everywhere (a closed dark room) stays 0 exactly. Returns the new per-disc values (M, 3),
+    in the order given."""
+    res = []
     for td, v in zip(texel_discs, values):
+        v = np.maximum(np.asarray(v, dtype=np.float64), 0.0)
+        if not (v > 0).any():
+            res.append(v.copy())
+            continue
         lab = td.island.reshape(td.height, td.width)
         ds = td.discs
         alb = ds.albedo if ds.albedo is not None else np.ones((len(ds), 3))
-        cols.append(dilate(td.image(np.maximum(v, 0.0)), lab))
-        albs.append(dilate(td.image(np.clip(alb, 0.0, 1.0)), lab))
-        nrms.append(dilate(td.image(ds.normals), lab))
-    big, offs = _stack(cols)
-    out = run_compositor(big, _stack(albs)[0], _stack(nrms)[0], quality)
-    res = []
-    for td, y in zip(texel_discs, offs):
-        img = out[y:y + td.height, :td.width].reshape(-1, 3)
-        idx = td.discs.element_to_disc
-        v = np.zeros((len(td.discs), 3))
-        v[idx[idx >= 0]] = img[idx >= 0]
-        res.append(np.maximum(v, 0.0))
+        out = run_compositor(dilate(td.image(v), lab), dilate(td.image(np.clip(alb, 0.0, 1.0)), lab),
+                             dilate(td.image(ds.normals), lab), quality).reshape(-1, 3)
+        idx = ds.element_to_disc
+        got = np.zeros((len(ds), 3))
+        got[idx[idx >= 0]] = out[idx >= 0]
+        res.append(np.maximum(np.nan_to_num(got, nan=0.0, posinf=0.0, neginf=0.0), 0.0))
     return res

@@ -161,7 +161,7 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
             col.prop(props, "write_noise")
             col.prop(props, "denoise")
             sub = col.column()
-            sub.active = props.denoise == "ON"
+            sub.active = props.denoise != "OFF"  # (OIDN: color attributes get the mesh filter)
             sub.prop(props, "denoise_strength", text="Strength")
 
 

@@ -49,14 +49,14 @@ class DETPSettings(bpy.types.PropertyGroup):
                                             "0 = automatic: from the photon count, so the direct light's noise "
                                             "falls with the photons' (at least 16)")
     denoise: EnumProperty(name="Denoise", default=D["denoise"], items=[
-        ("ON", "On", "A filter on the mesh (color attributes) or on the texels of each UV island (lightmaps) that "
-                     "weighs neighbours by their measured noise and stops at creases, contact lines, albedo "
-                     "edges and shadow boundaries; the noise it leaves is measured (docs/denoise.md)"),
+        ("ON", "Filter", "A filter on the mesh (color attributes) or on the texels of each UV island (lightmaps) "
+                         "that weighs neighbours by their measured noise and stops at creases, contact lines, "
+                         "albedo edges and shadow boundaries; the noise it leaves is measured (docs/denoise.md)"),
         ("OIDN", "Open Image Denoise", "Lightmaps: Blender's own Open Image Denoise (the compositor's Denoise "
-                                       "node), guided by the texels' albedo and normals, the islands dilated "
-                                       "before and masked after; color attributes: the mesh filter. OIDN knows "
-                                       "nothing of the bake's noise, and the noise it leaves is not measured "
-                                       "(docs/denoise.md)"),
+                                       "node) on discs of half the texel spacing, guided by the texels' albedo "
+                                       "and normals, the islands dilated before and masked after (the texel "
+                                       "filter where this Blender has no OIDN); color attributes: the mesh "
+                                       "filter. Its noise is not measured per bake (docs/denoise.md)"),
         ("OFF", "Off", "The estimate as it is"),
     ])
     denoise_strength: FloatProperty(name="Denoise Strength", default=D["denoise_strength"],

@@ -48,14 +48,21 @@ def test_settings_from_the_scene_and_the_preferences():
     assert settings_from(_props(), PREFS).cache_mb == 2048
 
 
-@pytest.mark.parametrize("scale, expect", [(0.0, 0.125), (1.0, 0.125), (2.0, 0.25)])
-def test_lightmap_texel_radius_follows_the_scale(tmp_path, scale, expect):
+@pytest.mark.parametrize("scale, expect, denoise", [(0.0, 0.125, "ON"), (1.0, 0.125, "ON"), (2.0, 0.25, "ON"),
+                                                    (0.0, 0.0625, "OIDN"), (2.0, 0.125, "OIDN")])
+def test_lightmap_texel_radius_follows_the_scale(tmp_path, scale, expect, denoise):
     """A 2 m plane at 16 x 16 texels: sqrt(world area per texel) = 0.125 m, times the radius scale (0 means
-    1); the photon count is high enough that the noise floor (~0.02 m) does not bind. The UV map Smart UV
-    Project makes leaves a margin round the island (0.1275 m measured), hence 3%."""
+    1), and under Denoise 'OIDN' half that (operators/oidn.py); the photon count is high enough that the noise
+    floor (~0.02 m) does not bind. The UV map Smart UV Project makes leaves a margin round the island (0.1275 m
+    measured), hence 3%."""
     from detp_bake.operators import bake_job
 
+    from detp_bake.operators import oidn
+
+    if denoise == "OIDN" and not oidn.available()[0]:
+        pytest.skip(f"no OIDN here: {oidn.available()[1]}")
     plane, s = U.lit_lightmap_plane(tmp_path / "lm", photons=2_000_000, radius=0.0, radius_scale=scale)
+    s.denoise = denoise
     job = bake_job.prepare(bpy.context)
     try:
         r = job.texels[0].discs.radii
@@ -94,18 +101,23 @@ def test_exr_header_names_the_radius_rule(tmp_path):
 
     plane, s = U.lit_lightmap_plane(tmp_path / "lm", photons=5_000)
     rules = {}
-    for radius, scale in ((0.1, 0.0), (0.0, 0.0), (0.0, 2.0)):
-        s.radius, s.radius_scale = radius, scale
+    for radius, scale, denoise in ((0.1, 0.0, "ON"), (0.0, 0.0, "ON"), (0.0, 2.0, "ON"), (0.0, 2.0, "OIDN")):
+        s.radius, s.radius_scale, s.denoise = radius, scale, denoise
         job = bake_job.prepare(bpy.context)
         try:
             report = bake_job.run(job)
             hdr = bake_job.exr_header(job, report, plane, job.texels[0], job.uv_maps[0])
         finally:
             bake_job.discard(job)
-        rules[(radius, scale)] = (hdr["detpRadius"], hdr["detpRadiusRule"])
-    assert rules[(0.1, 0.0)] == (pytest.approx(0.1), "fixed")
-    assert rules[(0.0, 0.0)] == (0.0, "auto: max(1 x sqrt(world area per texel), noise floor)")
-    assert rules[(0.0, 2.0)] == (0.0, "auto: max(2 x sqrt(world area per texel), noise floor)")
+        rules[(radius, scale) if denoise == "ON" else denoise] = (hdr["detpRadius"], hdr["detpRadiusRule"], job.oidn)
+    assert rules[(0.1, 0.0)] == (pytest.approx(0.1), "fixed", False)
+    assert rules[(0.0, 0.0)] == (0.0, "auto: max(1 x sqrt(world area per texel), noise floor)", False)
+    assert rules[(0.0, 2.0)] == (0.0, "auto: max(2 x sqrt(world area per texel), noise floor)", False)
+    from detp_bake.operators import oidn
+
+    if oidn.available()[0]:
+        assert rules["OIDN"] == (0.0, "auto: 1 x sqrt(world area per texel), no noise floor (Open Image Denoise)",
+                                 True)
 
 
 def test_texels_per_meter_sets_the_resolution(tmp_path):

@@ -82,11 +82,51 @@ def test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised(tmp_path):
     assert err < np.sqrt(np.mean((raw - truth) ** 2))
 
 
-def test_oidn_where_it_cannot_run_is_refused_before_the_bake(monkeypatch):
+def test_where_oidn_cannot_run_the_lightmaps_get_the_texel_filter(monkeypatch):
+    """Denoise 'OIDN' (the default) on a Blender without it: the texel filter and its discs, and a note says so."""
     from detp_bake.operators import bake_job
-    from detp_bake.operators.extract import ExtractError
 
-    TL.lit_scene(split=True, photons=10_000, denoise="OIDN")
+    TL.lit_scene(split=True, photons=10_000, radius=0.0, denoise="OIDN")
     monkeypatch.setattr(oidn, "available", lambda: (False, "a build without it"))
-    with pytest.raises(ExtractError, match="Open Image Denoise.*a build without it"):
-        bake_job.prepare(bpy.context)
+    job = bake_job.prepare(bpy.context)
+    assert not job.oidn and job.settings.denoise
+    assert any("a build without it" in n and "texel filter" in n for n in job.notes)
+    assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
+
+
+def test_under_oidn_the_automatic_discs_do_not_overlap():
+    """OIDN is made for noise independent from pixel to pixel: under Denoise 'OIDN' the automatic radius is half
+    the texel spacing and the noise floor is off (discs of neighbouring texels share no photons); under 'ON' it is
+    at least the spacing (the texel filter's discs)."""
+    from detp_bake.operators import bake_job
+
+    for mode, lo, hi in (("OIDN", 0.45, 0.55), ("ON", 1.0, np.inf)):
+        TL.lit_scene(split=True, photons=1_000_000, radius=0.0, denoise=mode)
+        job = bake_job.prepare(bpy.context)
+        ratio = np.median(job.texels[0].discs.radii) / job.texels[0].stats["texel_spacing_median"]
+        assert lo <= ratio <= hi, (mode, ratio)
+        assert job.oidn == (mode == "OIDN")
+
+
+def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
+    """Discs of half the spacing getting under 1% of the noise floor's crossings (the ratio of radii under
+    oidn.MIN_FLOOR_RATIO): OIDN does no better than the texel filter there, so the bake takes the texel filter and
+    its discs, and says why; at more photons the same scene keeps OIDN."""
+    from detp_bake.operators import bake_job
+
+    TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="OIDN")  # radii ratio 0.08
+    job = bake_job.prepare(bpy.context)
+    assert not job.oidn and job.settings.denoise
+    assert any("Open Image Denoise left out" in n for n in job.notes)
+    assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
+    TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
+    assert bake_job.prepare(bpy.context).oidn
+
+
+def test_a_dark_lightmap_stays_exactly_dark_beside_a_lit_one():
+    """Two lightmaps denoised in one call: the one that is 0 everywhere (a closed dark room) stays 0 exactly,
+    and the lit one is not darkened by it (each is its own image to OIDN)."""
+    td, v, truth, left = _two_islands()
+    lit, dark = oidn.denoise_lightmaps([td, td], [v, np.zeros_like(v)])
+    assert np.array_equal(dark, np.zeros_like(v))
+    assert abs(lit[left, 0].mean() - 1.0) < 0.01

@@ -74,7 +74,7 @@ def test_property_defaults():
               "resolution": 512, "output_dir": "//detp_bake/", "last_bake": "", "last_bake_json": "",
               "quality": 0.0, "time_budget": 0.0, "write_noise": False, "uv_map": "", "margin": 16,
               "texels_per_meter": 0.0, "radius_scale": 0.0, "sampler": "QMC",
-              "direct": "SHADOW_RAYS", "direct_samples": 0, "materials": "FULL", "denoise": "ON",
+              "direct": "SHADOW_RAYS", "direct_samples": 0, "materials": "FULL", "denoise": "OIDN",
               "denoise_strength": 1.0}
     names = {p.identifier for p in rna if p.identifier not in ("rna_type", "name")}
     assert names == set(expect)

@@ -41,8 +41,8 @@ AFTER_TEXEL_FILTER = False  # OIDN on the texel filter's output (True) or on the
 RADIUS_SCALE = 0.5
 # OIDN only where those discs are at least this fraction of the bake's noise-floor radius (texels.
 # noise_floor_radius: TARGET_CROSSINGS crossings), i.e. get at least 1% of its crossings: below, the texel filter
-# on the usual discs does as well or better (the 128² box: OIDN 2.34% / texel filter 2.83% at a ratio of 0.155,
-# 3.36% / 3.41% at 0.076, 4.20% / 3.74% at 0.054: docs/denoise.md).
+# on the usual discs does about as well, at a third of OIDN's time, and then better (the 128² box, OIDN / texel
+# filter: 1.92% / 2.83% at a ratio of 0.155, 3.11% / 3.41% at 0.076, 3.89% / 3.74% at 0.054: docs/denoise.md).
 MIN_FLOOR_RATIO = 0.1
 
 

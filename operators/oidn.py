@@ -11,9 +11,10 @@ everything it made. The user's scenes, images and node groups are not touched.
 The discs: under OIDN the bake's texel discs are half the texel spacing (``RADIUS_SCALE``, no noise floor), so
 they do not overlap and each texel's noise is its own, the noise OIDN is trained on.
 
-UV islands and seams: each lightmap is dilated before (every empty texel takes the value of the nearest
-island, ``texels.fill_margin``, then the mean beyond ``DILATE`` texels), so OIDN sees no black gaps around the
-islands that it would bleed in; after, only the covered texels are read back (masked), and the writer grows
+UV islands and seams: each lightmap is dilated before (every empty texel within ``DILATE`` texels of an island
+takes the line fitted to the island texels running inward from its nearest one, taken on to it: a ramp, not a
+plateau, which OIDN would pull the border towards, a step at a seam; the albedo and normal the nearest value;
+the mean beyond), so OIDN sees no black gaps around the islands that it would bleed in; after, only the covered texels are read back (masked), and the writer grows
 the margin from them as for any bake. One render per lightmap: OIDN's reach is wide, and lightmaps stacked in
 one image bled into each other (a closed dark room beside a lit one read non-zero); a lightmap that is 0
 everywhere is left as it is.
@@ -66,15 +67,55 @@ def available() -> tuple[bool, str]:
     return True, ""
 
 
-def dilate(img, island, fill_to=DILATE):
+def dilate(img, island, fill_to=DILATE, ramp=False):
     """(H, W, C) image with every empty texel (island -1) filled: from the nearest island up to ``fill_to``
-    texels out (fill_margin), the covered texels' mean beyond."""
+    texels out (fill_margin), the covered texels' mean beyond. ``ramp``: within those texels, the line fitted to
+    the RAMP island texels running inward from the nearest one b (along p -> b), taken on to p: a gradient runs
+    on across the border, with the noise of a fit, instead of stopping in a plateau (a plateau pulls OIDN's
+    border texels towards it: a step at a seam, its two sides pulled opposite ways)."""
+    img = np.asarray(img, dtype=np.float64)
     out, lab = tx.fill_margin(img, island, fill_to)
+    if ramp:
+        H, W = island.shape
+        yy, xx = np.mgrid[0:H, 0:W]
+        src, _ = tx.fill_margin(np.stack([xx, yy], axis=-1).astype(np.float64), island, fill_to)
+        fy, fx = np.nonzero((island < 0) & (lab >= 0))
+        bx = np.rint(src[fy, fx, 0]).astype(np.int64)
+        by = np.rint(src[fy, fx, 1]).astype(np.int64)
+        dx, dy = np.sign(bx - fx), np.sign(by - fy)  # one texel step inward
+        dist = np.maximum(np.abs(bx - fx), np.abs(by - fy)).astype(np.float64)  # p is -dist steps from b
+        L = lab[fy, fx]
+        S = np.zeros((len(fy), 5))  # sums for the line v = a + c t over t = 0..RAMP-1 (t inward from b)
+        for t in range(RAMP):
+            x, y = bx + t * dx, by + t * dy
+            ok = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+            ok[ok] &= island[y[ok], x[ok]] == L[ok]
+            if t == 0:
+                ok[:] = True
+            v = np.zeros((len(fy), img.shape[2]))
+            v[ok] = img[y[ok], x[ok]]
+            w = ok.astype(np.float64)
+            S[:, 0] += w
+            S[:, 1] += w * t
+            S[:, 2] += w * t * t
+            if t == 0:
+                V0, V1 = np.zeros_like(v), np.zeros_like(v)
+            V0 += w[:, None] * v
+            V1 += (w * t)[:, None] * v
+        det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+        good = det > 1e-9
+        c = np.zeros_like(V0)
+        c[good] = (S[good, 0:1] * V1[good] - S[good, 1:2] * V0[good]) / det[good, None]
+        a = (V0 - S[:, 1:2] * c) / S[:, 0:1]
+        out[fy, fx] = np.maximum(a - c * dist[:, None], 0.0)
     empty = lab < 0
     if empty.any():
         cov = ~empty
         out[empty] = out[cov].mean(axis=0) if cov.any() else 0.0
     return out
+
+
+RAMP = 6  # island texels the extension's line is fitted to
 
 
 def run_compositor(color, albedo, normal, quality="HIGH"):
@@ -173,7 +214,7 @@ def denoise_lightmaps(texel_discs, values, quality="HIGH"):
         lab = td.island.reshape(td.height, td.width)
         ds = td.discs
         alb = ds.albedo if ds.albedo is not None else np.ones((len(ds), 3))
-        out = run_compositor(dilate(td.image(v), lab), dilate(td.image(np.clip(alb, 0.0, 1.0)), lab),
+        out = run_compositor(dilate(td.image(v), lab, ramp=True), dilate(td.image(np.clip(alb, 0.0, 1.0)), lab),
                              dilate(td.image(ds.normals), lab), quality).reshape(-1, 3)
         idx = ds.element_to_disc
         got = np.zeros((len(ds), 3))

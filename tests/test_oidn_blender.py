@@ -130,3 +130,25 @@ def test_a_dark_lightmap_stays_exactly_dark_beside_a_lit_one():
     lit, dark = oidn.denoise_lightmaps([td, td], [v, np.zeros_like(v)])
     assert np.array_equal(dark, np.zeros_like(v))
     assert abs(lit[left, 0].mean() - 1.0) < 0.01
+
+
+def test_a_seam_under_oidn_has_no_step(tmp_path):
+    """test_lightmap's split plane (two UV islands meeting at x = 0 on one plane, the light off centre, so the
+    light has a gradient across the seam), Denoise 'OIDN' at 1 M photons: matched texels on the two sides of
+    the seam differ by under 5% of the mean on average (measured 2.9%, as undenoised: 2.8%, the seam texels'
+    shared noise). Extended as a plateau across the island border before OIDN, they differed by 8.2%: OIDN
+    pulls each border towards its plateau, the two sides opposite ways (oidn.dilate's ramp)."""
+    TL.lit_scene(split=True, photons=1_000_000, radius=0.0, res=64, tmp=tmp_path, denoise="OIDN")
+    job, rep = TL.bake_job_run()
+    assert job.oidn
+    td = job.texels[0]
+    img = TL.U.image_pixels(bpy.data.images[job.images[0]]).reshape(-1, 3)[td.covered][:, 0]
+    idx = td.discs.element_to_disc[td.covered]
+    cen, isl = td.discs.centers[idx], td.island[td.covered]
+    sp = td.stats["texel_spacing_median"]
+    ia = np.nonzero((isl == 0) & (np.abs(cen[:, 0]) < 0.5 * sp))[0]
+    ib = np.nonzero((isl == 1) & (np.abs(cen[:, 0]) < 0.5 * sp))[0]
+    assert len(ia) > 20 and len(ib) > 20
+    m = ib[np.argmin(np.abs(cen[ia, 1][:, None] - cen[ib, 1][None]), axis=1)]
+    mean = TL.disc_mean(cen[:, :2], 1e-4).mean()
+    assert abs((img[ia] - img[m]).mean()) < 0.05 * mean

@@ -7,6 +7,7 @@ user's data before ``write``, and ``write`` is all or nothing.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -53,6 +54,7 @@ class BakeJob:
     images: list = field(default_factory=list)  # image names written
     exrs: list = field(default_factory=list)  # EXR paths written
     created_uv_done: list = field(default_factory=list)  # created_uv, once the bake has been written
+    oidn: bool = False  # lightmaps through Blender's Open Image Denoise before they are written (operators/oidn.py)
 
 
 def cluster_from(prefs, override: dict | None = None) -> dict:
@@ -78,10 +80,21 @@ def settings_from(props, prefs=None, cluster: dict | None = None) -> BakeSetting
                         direct=props.direct.lower(), direct_samples=int(props.direct_samples),
                         seed=int(props.seed), batch_size=batch_size_for(prefs.memory_mb),
                         quality=float(props.quality), time_budget=float(props.time_budget),
-                        denoise=props.denoise == "ON", denoise_strength=float(props.denoise_strength),
+                        denoise=engine_denoise(props), denoise_strength=float(props.denoise_strength),
                         max_photons=int(props.photons) if props.quality > 0 or props.time_budget > 0
                         else EXTENSION_DEFAULTS["max_photons"], cache_mb=cache_mb_for(prefs),
                         **cluster_from(prefs, cluster))
+
+
+def engine_denoise(props) -> bool:
+    """Whether the engine's own filter runs: ON; OIDN on color attributes (the mesh filter), on lightmaps where
+    this Blender cannot run OIDN (the texel filter instead), or where OIDN runs after the texel filter
+    (oidn.AFTER_TEXEL_FILTER)."""
+    from . import oidn
+
+    if props.denoise == "OIDN":
+        return props.target != "IMAGE_TEXTURES" or oidn.AFTER_TEXEL_FILTER or not oidn.available()[0]
+    return props.denoise == "ON"
 
 
 def cache_mb_for(prefs) -> int:
@@ -148,12 +161,18 @@ def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
 
     settings = settings_from(props, cluster=cluster)
     settings.validate()
+    from . import oidn
+
+    use_oidn = props.denoise == "OIDN" and oidn.available()[0]
     mem = memory_budget.budget(getattr(get_prefs(), "bake_memory_mb", 0))
     if props.texels_per_meter <= 0:  # (before any UV map is made: a refusal within a second)
         memory_budget.check([(int(props.resolution),) * 2] * len(objects), *mem)
     t = time.perf_counter()
     job = BakeJob(None, objects, [], settings, props.target, "", set(), margin=int(props.margin),
-                  output_dir=lightmap.output_dir(props.output_dir))
+                  output_dir=lightmap.output_dir(props.output_dir), oidn=use_oidn)
+    if props.denoise == "OIDN" and not use_oidn:
+        job.notes.add(f"Open Image Denoise is not available here ({oidn.available()[1]}): the lightmaps get the "
+                      "texel filter")
     try:
         for obj in objects:
             name = lightmap.resolve_uv(obj, props.uv_map.strip())
@@ -175,15 +194,41 @@ def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
             memory_budget.check([(r, r) for r in sizes], *mem, texels_per_meter=float(props.texels_per_meter))
         else:
             sizes = [int(props.resolution)] * len(objects)
+        scale = settings.radius_scale or 1.0
         job.piece_texels = memory_budget.piece_texels([(r, r) for r in sizes], mem[0])
-        for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes):
-            job.sources.append(TexelSource(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv,
-                                           radius=settings.radius, radius_scale=settings.radius_scale or 1.0,
-                                           min_radius=r_min, surfaces=surf))
+
+        def sources(scale, r_min):
+            return [TexelSource(obj.name, pos, nrm, uvs, alb, res, res, tri_verts=tv, radius=settings.radius,
+                                radius_scale=scale, min_radius=r_min, surfaces=surf)
+                    for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes)]
+
+        job.sources = sources(scale, r_min)
+        at_once = sum(src.texels for src in job.sources) <= job.piece_texels
+        if job.oidn and not at_once:  # (OIDN reads a whole map; pieces.py denoises a piece and its halo)
+            job.notes.add("Open Image Denoise left out: the lightmaps are past the bake memory budget at once, so "
+                          "they are baked in pieces of rows, each denoised by the texel filter")
+            job.oidn = False
+            job.settings = settings = dataclasses.replace(settings, denoise=True)
         memory_budget.check_halo([(r, r) for r in sizes], [halo_rows(src, settings) for src in job.sources], *mem)
-        if sum(src.texels for src in job.sources) <= job.piece_texels:  # one piece: the texels made here
-            for src in job.sources:
-                td = src.discs(progress=texel_progress(src, log))
+        if at_once:  # one piece: the texels made here
+            tds = None
+            if job.oidn:  # OIDN wants noise independent from texel to texel: discs that do not overlap (oidn.py)
+                tds = [src.discs(progress=texel_progress(src, log)) for src in sources(scale * oidn.RADIUS_SCALE, 0.0)]
+                r = float(np.median(np.concatenate([td.discs.radii for td in tds]))) if tds else 0.0
+                if settings.radius <= 0 and r < oidn.MIN_FLOOR_RATIO * r_min:
+                    # Too few photons for the texels: discs of half their spacing would get so few crossings
+                    # (their noise about 1 / sqrt(crossings)) that the texel filter does better than OIDN.
+                    crossings = tx.TARGET_CROSSINGS * (r / r_min) ** 2
+                    job.notes.add(f"Open Image Denoise left out: at {settings.photons:,} photons discs of half the "
+                                  f"texel spacing would get about {crossings:.1f} photon crossings each (noise about "
+                                  f"{1 / np.sqrt(max(crossings, 1e-9)):.0%}), where the texel filter does as well or "
+                                  "better (docs/denoise.md): the texel filter instead; more photons or a lower "
+                                  "resolution bring OIDN back")
+                    job.oidn, tds = False, None
+                    job.settings = settings = dataclasses.replace(settings, denoise=True)
+            if tds is None:
+                tds = [src.discs(progress=texel_progress(src, log)) for src in job.sources]
+            for td in tds:
                 job.texels.append(td)
                 job.meshes.append(td.discs)
                 job.warnings.extend(td.warnings)
@@ -249,12 +294,23 @@ def lightmap_pixels(td, values, margin):
     return img
 
 
+def _radius_rule(job: BakeJob) -> str:
+    s = job.settings
+    if s.radius > 0:
+        return "fixed"
+    if job.oidn:
+        from . import oidn
+
+        return (f"auto: {(s.radius_scale or 1.0) * oidn.RADIUS_SCALE:g} x sqrt(world area per texel), no noise "
+                "floor (Open Image Denoise)")
+    return f"auto: max({s.radius_scale or 1.0:g} x sqrt(world area per texel), noise floor)"
+
+
 def exr_header(job: BakeJob, report: BakeReport, obj, td, uv) -> dict:
     s = job.settings
     r = td.discs.radii
     return {"detpQuantity": s.quantity, "detpUnits": UNITS[s.quantity], "detpPhotons": int(report.photons),
-            "detpRadius": float(s.radius), "detpRadiusRule": ("fixed" if s.radius > 0 else
-                                f"auto: max({s.radius_scale or 1.0:g} x sqrt(world area per texel), noise floor)"),
+            "detpRadius": float(s.radius), "detpRadiusRule": _radius_rule(job),
             "detpRadiusMedian": float(np.median(r)), "detpSeed": int(s.seed), "detpBounces": int(s.max_bounces),
             "detpObject": obj.name, "detpUVMap": uv, "detpMargin": int(job.margin)}
 
@@ -264,7 +320,10 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
 
     writer = LightmapWriter()
     lines, paths = [], []
-    for obj, td, uv, values in zip(job.objects, job.texels, job.uv_maps, report.values):
+    values_all = report.values
+    if job.oidn:
+        values_all = _oidn(job, report)
+    for obj, td, uv, values in zip(job.objects, job.texels, job.uv_maps, values_all):
         path = lightmap.exr_path(job.output_dir, obj)
         if path in paths:
             raise ExtractError(f"two objects would write {path}: rename one of them")
@@ -286,6 +345,34 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
     job.created_uv_done = list(job.created_uv)  # the bake is done: keep them (emptied in place, as in discard)
     job.created_uv.clear()
     return lines
+
+
+def _oidn(job: BakeJob, report: BakeReport) -> list:
+    """The lightmaps' values through Blender's OIDN (operators/oidn.py); the report's denoise entry says so.
+    Where it fails after the bake, the bake is written undenoised, with a warning (not lost)."""
+    from . import oidn
+
+    t = time.perf_counter()
+    before = dict(report.denoise or {"mode": "OFF"})
+    try:
+        values = oidn.denoise_lightmaps(job.texels, report.values)
+    except oidn.OIDNError as exc:
+        report.warnings.append(f"Open Image Denoise failed ({exc}): the lightmaps are written "
+                               + ("with the texel filter only" if before.get("mode") != "OFF" else "undenoised"))
+        return report.values
+    inner = before.get("mode", "OFF")
+    before.setdefault("expected_relative_rmse_undenoised", float(report.expected_error))
+    report.denoise = {**before, "mode": "OIDN" if inner == "OFF" else f"{inner}+OIDN", "measured": False,
+                      "expected_relative_rmse": None, "oidn_s": round(time.perf_counter() - t, 4),
+                      "measured_from": "not measured: Open Image Denoise's error is measured against references "
+                                       "(bench/denoise_chart.py), not per bake; the expected error is that of "
+                                       "its input",
+                      "oidn": {"route": "Blender's compositor Denoise node (bundled OIDN), HDR, no prefilter, "
+                                        "high quality", "guides": "albedo and normal in texel space",
+                               "dilate_texels": oidn.DILATE,
+                               "radius": f"automatic radius x {oidn.RADIUS_SCALE:g}, no noise floor: discs that "
+                                         "do not overlap, so the texels' noise is independent"}}
+    return values
 
 
 def write(job: BakeJob, report: BakeReport) -> list[str]:
@@ -345,4 +432,6 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
 def summary_line(report: BakeReport, total_s: float) -> str:
     err = report.expected_error
     noise = f"expected error {err:.1%}" if np.isfinite(err) else "no light reached the baked objects"
+    if np.isfinite(err) and "OIDN" in str((getattr(report, "denoise", None) or {}).get("mode", "")):
+        noise = f"expected error {err:.1%} before Open Image Denoise (after it: not measured)"
     return f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), {noise}"

@@ -63,6 +63,11 @@ def denoise_line(d) -> str:
     before, after = d.get("expected_relative_rmse_undenoised"), d.get("expected_relative_rmse")
     fig = (f", expected error {before:.1%} -> {after:.1%} (measured)" if before is not None and after is not None
            else ", its noise not measured")
+    mode = str(d.get("mode"))
+    if "OIDN" in mode:
+        inner = mode.replace("OIDN", "").strip("+")
+        first = {"MESH": "mesh filter, then ", "TEXEL": "texel filter, then ", "MESH+TEXEL": "filters, then "}
+        return f"Denoise: {first.get(inner, '')}Open Image Denoise, its noise not measured"
     what = {"MESH": "mesh filter", "TEXEL": "texel filter"}.get(d.get("mode"), "mesh and texel filters")
     return f"Denoise: {what}, strength {d.get('strength', 1.0):g}{fig}"
 
@@ -156,7 +161,7 @@ class DETP_PT_bake_output(_DETPPanel, bpy.types.Panel):
             col.prop(props, "write_noise")
             col.prop(props, "denoise")
             sub = col.column()
-            sub.active = props.denoise == "ON"
+            sub.active = props.denoise != "OFF"  # (OIDN: color attributes get the mesh filter)
             sub.prop(props, "denoise_strength", text="Strength")
 
 

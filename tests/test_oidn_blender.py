@@ -1,0 +1,154 @@
+"""Open Image Denoise on lightmaps through Blender's compositor (operators/oidn.py; docs/denoise.md).
+
+Skipped where this Blender cannot run it (oidn.available: no OIDN in the build, no compositor node groups).
+Tolerances: the synthetic lightmap's noise is 5% per texel, independent (what OIDN is made for): the mean of a
+border strip of ~150 texels has 0.4% noise before denoising, so 1% is 2.5 of its standard deviations; the dilation
+it guards moves those means by 1.7-2.8% when the gap is left black (measured).
+"""
+import json
+
+import bpy
+import numpy as np
+import pytest
+
+import test_lightmap as TL
+from detp_bake.operators import oidn
+
+pytestmark = [pytest.mark.usefixtures("registered"),
+              pytest.mark.skipif(not oidn.available()[0], reason=f"no OIDN here: {oidn.available()[1]}")]
+
+
+def _two_islands(res=64, seed=1):
+    """Two 2 x 2 m quads side by side in 3D (touching at x = 0), two UV islands with a gap of 0.1 in u between
+    them; values 1 on the left, 10 on the right, 5% independent noise per texel."""
+    from detp_bake.detp_addon.texels import texel_discs
+
+    quads = [((-2, -1, 0), (0, -1, 0), (0, 1, 0), (-2, 1, 0)), ((0, -1, 0), (2, -1, 0), (2, 1, 0), (0, 1, 0))]
+    uvq = [((0.05, 0.05), (0.45, 0.05), (0.45, 0.95), (0.05, 0.95)),
+           ((0.55, 0.05), (0.95, 0.05), (0.95, 0.95), (0.55, 0.95))]
+    tris, uvs, tv = [], [], []
+    for q, (p, u) in enumerate(zip(quads, uvq)):
+        for a, b, c in ((0, 1, 2), (0, 2, 3)):
+            tris.append([p[a], p[b], p[c]])
+            uvs.append([u[a], u[b], u[c]])
+            tv.append([4 * q + a, 4 * q + b, 4 * q + c])
+    tris = np.array(tris, float)
+    t = texel_discs("P", tris, np.tile([0, 0, 1.0], (4, 3, 1)), np.array(uvs), np.full((4, 3), 0.5), res, res,
+                    radius=0.05, tri_verts=np.array(tv))
+    assert t.n_islands == 2
+    ds = t.discs
+    left = ds.centers[:, 0] < 0
+    truth = np.where(left, 1.0, 10.0)
+    v = truth * (1 + 0.05 * np.random.default_rng(seed).standard_normal(len(ds)))
+    return t, v[:, None] * np.ones(3), truth, left
+
+
+def test_oidn_keeps_the_islands_apart_and_leaves_nothing_behind():
+    """Dilated before, masked after: each island's border texels keep their own island's level (no black gap
+    and no other island bled in); the noise falls; the temporary scene, images and node tree are gone."""
+    before = (len(bpy.data.scenes), len(bpy.data.images), len(bpy.data.node_groups), bpy.context.scene.name)
+    td, v, truth, left = _two_islands()
+    out = oidn.denoise_lightmaps([td], [v])[0][:, 0]
+    after = (len(bpy.data.scenes), len(bpy.data.images), len(bpy.data.node_groups), bpy.context.scene.name)
+    assert after == before
+    x = td.discs.centers[:, 0]
+    h = 4.0 / (0.8 * 64)  # metres per texel
+    for side, level in ((left, 1.0), (~left, 10.0)):
+        border = side & (np.abs(x) < 3 * h)  # the three texel columns at the gap
+        assert border.sum() > 100
+        assert abs(out[border].mean() / level - 1) < 0.01
+        inner = side & (np.abs(x) > 4 * h) & (np.abs(x) < 1.8)
+        assert np.sqrt(np.mean((out[inner] / level - 1) ** 2)) < 0.5 * np.sqrt(np.mean((v[inner, 0] / level - 1) ** 2))
+
+
+def test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised(tmp_path):
+    """Denoise 'OIDN' on the split plane of test_lightmap: the report and the panel name it (not measured), the
+    image written is the denoised one, and its error against the closed form is below the undenoised bake's
+    (the same photons: measured 8.8% against 9.3%)."""
+    from detp_bake.operators import bake_job, panel
+
+    TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path, denoise="OIDN")
+    job, rep = TL.bake_job_run()
+    d = rep.summary()["denoise"]
+    assert d["mode"] == "OIDN" and d["measured"] is False and d["expected_relative_rmse"] is None
+    assert "Open Image Denoise" in panel.denoise_line(json.loads(bake_job.summary_json(job, rep, 1.0))["denoise"])
+    td = job.texels[0]
+    img = TL.U.image_pixels(bpy.data.images[job.images[0]]).reshape(-1, 3)[td.covered][:, 0]
+    idx = td.discs.element_to_disc[td.covered]
+    truth = TL.disc_mean(td.discs.centers[idx, :2], 0.1)
+    raw = rep.values[0][idx, 0]
+    assert not np.allclose(img, raw, rtol=1e-3)
+    err = np.sqrt(np.mean((img - truth) ** 2))
+    assert err < np.sqrt(np.mean((raw - truth) ** 2))
+
+
+def test_where_oidn_cannot_run_the_lightmaps_get_the_texel_filter(monkeypatch):
+    """Denoise 'OIDN' (the default) on a Blender without it: the texel filter and its discs, and a note says so."""
+    from detp_bake.operators import bake_job
+
+    TL.lit_scene(split=True, photons=10_000, radius=0.0, denoise="OIDN")
+    monkeypatch.setattr(oidn, "available", lambda: (False, "a build without it"))
+    job = bake_job.prepare(bpy.context)
+    assert not job.oidn and job.settings.denoise
+    assert any("a build without it" in n and "texel filter" in n for n in job.notes)
+    assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
+
+
+def test_under_oidn_the_automatic_discs_do_not_overlap():
+    """OIDN is made for noise independent from pixel to pixel: under Denoise 'OIDN' the automatic radius is half
+    the texel spacing and the noise floor is off (discs of neighbouring texels share no photons); under 'ON' it is
+    at least the spacing (the texel filter's discs)."""
+    from detp_bake.operators import bake_job
+
+    for mode, lo, hi in (("OIDN", 0.45, 0.55), ("ON", 1.0, np.inf)):
+        TL.lit_scene(split=True, photons=1_000_000, radius=0.0, denoise=mode)
+        job = bake_job.prepare(bpy.context)
+        ratio = np.median(job.texels[0].discs.radii) / job.texels[0].stats["texel_spacing_median"]
+        assert lo <= ratio <= hi, (mode, ratio)
+        assert job.oidn == (mode == "OIDN")
+
+
+def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
+    """Discs of half the spacing getting under 1% of the noise floor's crossings (the ratio of radii under
+    oidn.MIN_FLOOR_RATIO): OIDN does no better than the texel filter there, so the bake takes the texel filter and
+    its discs, and says why; at more photons the same scene keeps OIDN."""
+    from detp_bake.operators import bake_job
+
+    TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="OIDN")  # radii ratio 0.08
+    job = bake_job.prepare(bpy.context)
+    assert not job.oidn and job.settings.denoise
+    assert any("Open Image Denoise left out" in n for n in job.notes)
+    assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
+    TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
+    assert bake_job.prepare(bpy.context).oidn
+
+
+def test_a_dark_lightmap_stays_exactly_dark_beside_a_lit_one():
+    """Two lightmaps denoised in one call: the one that is 0 everywhere (a closed dark room) stays 0 exactly,
+    and the lit one is not darkened by it (each is its own image to OIDN)."""
+    td, v, truth, left = _two_islands()
+    lit, dark = oidn.denoise_lightmaps([td, td], [v, np.zeros_like(v)])
+    assert np.array_equal(dark, np.zeros_like(v))
+    assert abs(lit[left, 0].mean() - 1.0) < 0.01
+
+
+def test_a_seam_under_oidn_has_no_step(tmp_path):
+    """test_lightmap's split plane (two UV islands meeting at x = 0 on one plane, the light off centre, so the
+    light has a gradient across the seam), Denoise 'OIDN' at 1 M photons: matched texels on the two sides of
+    the seam differ by under 5% of the mean on average (measured 2.9%, as undenoised: 2.8%, the seam texels'
+    shared noise). Extended as a plateau across the island border before OIDN, they differed by 8.2%: OIDN
+    pulls each border towards its plateau, the two sides opposite ways (oidn.dilate's ramp)."""
+    TL.lit_scene(split=True, photons=1_000_000, radius=0.0, res=64, tmp=tmp_path, denoise="OIDN")
+    job, rep = TL.bake_job_run()
+    assert job.oidn
+    td = job.texels[0]
+    img = TL.U.image_pixels(bpy.data.images[job.images[0]]).reshape(-1, 3)[td.covered][:, 0]
+    idx = td.discs.element_to_disc[td.covered]
+    cen, isl = td.discs.centers[idx], td.island[td.covered]
+    sp = td.stats["texel_spacing_median"]
+    ia = np.nonzero((isl == 0) & (np.abs(cen[:, 0]) < 0.5 * sp))[0]
+    ib = np.nonzero((isl == 1) & (np.abs(cen[:, 0]) < 0.5 * sp))[0]
+    assert len(ia) > 20 and len(ib) > 20
+    m = ib[np.argmin(np.abs(cen[ia, 1][:, None] - cen[ib, 1][None]), axis=1)]
+    mean = TL.disc_mean(cen[:, :2], 1e-4).mean()
+    assert abs((img[ia] - img[m]).mean()) < 0.05 * mean

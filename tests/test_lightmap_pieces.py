@@ -86,11 +86,14 @@ def test_the_denoiser_sees_its_whole_reach_and_one_noise_factor_across_pieces():
     # The texel filter reads neighbours up to its reach: a piece carries halo_rows of them on either side.
     # Its weights also read the noise, whose QMC factor (noise.noise_scale) is fitted over all discs: the
     # pieces' photon passes measure it over every texel first (measured per piece instead, 20% of the texels
-    # differed, rms 0.12 of their noise, in bands). So the values agree to rounding, the factor too.
+    # differed, rms 0.12 of their noise, in bands). So the values agree to rounding, the factor too. The
+    # filter works in float32 on the texel grid (denoise.GridFilter), and a piece's arrays are of another
+    # shape, so its sums round otherwise: up to 1.5e-5 relative measured, 1e-4 allowed (a missing halo moves the
+    # rows beside a cut by 0.16: watched failing).
     one, many, lines = _both(denoise=True, rows=48)
     assert one[0].denoise["mode"] == "TEXEL"
     assert any("the noise's calibration" in ln for ln in lines)
-    _same(one, many, 1e-12)
+    _same(one, many, 1e-4)
     assert many[0].noise_factor == pytest.approx(one[0].noise_factor, rel=1e-12)
 
 

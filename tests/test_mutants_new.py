@@ -647,6 +647,14 @@ def test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it():
     F = texel_filter(np.ones(W * W), np.full(W * W, 0.05), np.arange(W * W), np.zeros(W * W, np.int64), W, P,
                      np.tile([0.0, 0.0, 1.0], (W * W, 1)), np.full(W * W, 0.1), k=np.inf)
     e = 8 * W + 8  # an interior texel
-    sel = (F.rows == e) & (F.cols != e) & (F.weights != 0)
-    off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in F.cols[sel]}
+    if getattr(F, "rows", None) is None:  # the dense grid form (denoise.GridFilter): column e is its row
+        # (its float32 kernel leaves a weight of rounding, ~1e-8, on one side of the reach's rim at 4 texels:
+        # only weights above 1e-4 of the largest are read as neighbours)
+        cols, w = F.cols[:, e], F.weights[:, e]
+        sel = (cols != e) & (np.abs(w) > 1e-4 * np.abs(w).max())
+        nb = cols[sel]
+    else:
+        sel = (F.rows == e) & (F.cols != e) & (F.weights != 0)
+        nb = F.cols[sel]
+    off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in nb}
     assert off == {(-dx, -dy) for dx, dy in off} and len(off) == 8, sorted(off)

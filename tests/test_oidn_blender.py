@@ -123,6 +123,22 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
     assert bake_job.prepare(bpy.context).oidn
 
 
+def test_lightmaps_baked_in_pieces_get_the_texel_filter(monkeypatch):
+    """OIDN reads a whole map at once; a map past the bake memory budget is baked in pieces of rows
+    (pieces.py), each denoised with its halo by the texel filter: the job says so and keeps its sources for
+    the pieces (watched failing with OIDN kept there)."""
+    from detp_bake.detp_addon import memory_budget as MB
+    from detp_bake.operators import bake_job, preferences
+
+    TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
+    assert bake_job.prepare(bpy.context).oidn  # (at once: OIDN)
+    monkeypatch.setattr(MB, "PROCESS_BYTES", 0)
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 20)  # (29.5 MB at once: pieces)
+    job = bake_job.prepare(bpy.context)
+    assert job.sources and not job.texels and not job.oidn and job.settings.denoise
+    assert any("baked in pieces of rows" in n for n in job.notes)
+
+
 def test_a_dark_lightmap_stays_exactly_dark_beside_a_lit_one():
     """Two lightmaps denoised in one call: the one that is 0 everywhere (a closed dark room) stays 0 exactly,
     and the lit one is not darkened by it (each is its own image to OIDN)."""

@@ -18,7 +18,9 @@ So a denoised bake in pieces first runs each piece's photon pass for that factor
 once, and bakes the pieces with it (``_noise_factor``: the photon pass twice, time not memory). What stays
 per piece: the denoiser's measured noise ratio (the written noise, not the values), and the photon split over
 the lights (stage_light_split's pilot of the piece: which photons, not what they estimate); an open-ended
-(quality, time) bake's stop rule and a cluster's bake measure the factor per piece. The shadow rays per
+(quality, time) bake's stop rule and a cluster's bake measure the factor per piece; a time budget is shared
+out, each piece stopping at its share of it, so the whole bake keeps to about it (the
+texels' preparation outside it). The shadow rays per
 disc are set from every texel's count, as one bake sets them (direct.samples_for), not a piece's; their random
 draws are the piece's own (one stream over a bake's discs), so the direct light's noise is another draw of the
 same size. The expected error is summed over the texels each piece keeps (BakeReport.error_terms).
@@ -146,6 +148,9 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
         plans.append((src, h, row_pieces(src.width, src.height, piece_texels, h)))
     n_all = sum(len(p) for _s, _h, p in plans)
     log(f"lightmaps baked in {n_all} pieces of at most {piece_texels:,} texels (the bake memory budget's)")
+    if settings.time_budget > 0:  # the user's budget is the whole bake's: each piece its share of it
+        settings = dataclasses.replace(settings, time_budget=float(settings.time_budget) / n_all)
+        log(f"time budget: {settings.time_budget:.3g} s a piece ({n_all} pieces)")
     k2, n_pass = None, 1
     overlap = {}  # each map's texels of more than one triangle, counted over the pieces without their halo
     if _calibrate(settings):

@@ -130,6 +130,26 @@ def test_a_map_made_at_once_reports_its_texels_progress():
     assert texel_progress(src, None) is None
 
 
+def test_a_time_budget_is_shared_out_over_the_pieces(monkeypatch):
+    # --time-budget is the whole bake's: each of n pieces stops at 1/n of it (each applied the whole budget
+    # before: a 16-piece bake took 16 times what the user set). The pieces' bakes are recorded, not run.
+    import detp_bake.detp_addon.pieces as P
+
+    seen = []
+
+    def fake_bake(scene, discs, settings, **kw):
+        seen.append(settings.time_budget)
+        raise P.Cancelled()
+    monkeypatch.setattr(P, "bake", fake_bake)
+    scene = _scene()
+    s = BakeSettings(photons=PHOTONS, backend="CPU", direct="shadow_rays", batch_size=10_000, denoise=False,
+                     time_budget=30.0)
+    n = sum(len(P.row_pieces(src.width, src.height, RES * 48, 0)) for src in _sources(scene))
+    with pytest.raises(P.Cancelled):
+        bake_lightmaps(scene, _sources(scene), s, piece_texels=RES * 48)
+    assert n == 6 and seen == [pytest.approx(30.0 / n)]
+
+
 def test_the_budget_bakes_4096_in_pieces_and_names_what_fits():
     GB = 1 << 30
 

@@ -189,14 +189,15 @@ def test_property_defaults_are_the_engine_table():
         assert props[name] == value, name
     assert props["backend"] == "DEFAULT"
     # ... and the engine settings the extension hands over from its defaults are BakeSettings' own but for
-    # the two documented differences (direct light by shadow rays; vertex bakes denoised).
+    # the two documented differences (direct light by shadow rays; bakes denoised: 'OIDN', which is the mesh
+    # filter on vertex colours and Blender's OIDN on lightmaps, docs/denoise.md).
     from detp_bake.operators.bake_job import settings_from
     from detp_bake.operators.preferences import DEFAULTS as PREFS
 
     got = settings_from(SimpleNamespace(**props), SimpleNamespace(**PREFS))
     assert got == BakeSettings(direct="shadow_rays", denoise=True)
     assert EXTENSION_DEFAULTS["direct"] == "SHADOW_RAYS" and BakeSettings().direct == "photons"
-    assert EXTENSION_DEFAULTS["denoise"] == "ON" and BakeSettings().denoise is False
+    assert EXTENSION_DEFAULTS["denoise"] == "OIDN" and BakeSettings().denoise is False
     assert PREFS["default_backend"] == BakeSettings().backend
 
 

@@ -19,7 +19,8 @@ from . import estimate, quantities
 from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, add_batch, batch_clock, batch_flux
 from .clock import Clock
-from .clipping import MAX_CHORDS, NO_CLIP, centroid_offsets, clip_discs, recentre, region_moments
+from .clipping import (MAX_CHORDS, NO_CLIP, centroid_offsets, clip_discs, recentre, region_moments,
+                       through_limits)
 from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
@@ -608,6 +609,16 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
                 if settings.denoise:
                     Em = E.mean(axis=1)[:, None]
                     dE = 0.5 * (rc(Em + dE[:, None]) - rc(Em - dE[:, None]))[:, 0]
+        if both is not None and settings.recentre and ds.neighbours is not None and both[sl].any():
+            # A disc with a surface through it reads each side over a half-disc: its mean moved to the mean
+            # of the two sides' limits at the line (clipping.through_limits), as Cycles bakes the vertex.
+            a_sl = np.maximum(area[sl], 1e-300)[:, None]
+            L, g = through_limits(flux / a_sl, centers[sl], radii[sl], through[sl], ds.neighbours)
+            flux = L * a_sl
+            fac[sl] = fac[sl] * g * g
+            if dE is not None:
+                dE = through_limits(dE[:, None], centers[sl], radii[sl], through[sl], ds.neighbours,
+                                    floor=None)[0][:, 0]
         flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
         fluxes.append(flux)
         deltas.append(dE)

@@ -537,3 +537,54 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         corr = np.clip(g1[ok] * o1[ok] + g2[ok] * o2[ok], -max_change * E[ok, ch], max_change * E[ok, ch])
         out[ok, ch] = np.maximum(E[ok, ch] - corr, 0.0)
     return out
+
+
+def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0):
+    """Both sides' limits at the line for discs with a surface passing through them (``through`` (M, 3), the
+    surface's in-plane normal, 0 where none: stage_clip), from their uncut discs' means ``E`` (M, C).
+
+    Such a disc reads each side over a half-disc whose centroid lies c = 4 r / (3 pi) off the line, not at it:
+    where the light changes fast next to the line (the concave corner a wall makes with the floor or the
+    roof it passes through) the half's mean is far from the limit at the line that Cycles bakes (its corners
+    are shaded a hair inside each face: the two sides' limits, averaged). With each side's light taken as
+    linear between its limit L and the mean E_s of the disc's mesh neighbours on that side (at distance h_s
+    along ``through``), the half reads L_s + (E_s - L_s) k_s, k_s = c / h_s, so the disc's mean
+    E = (L_+ (1 - k_+) + L_- (1 - k_-) + k_+ E_+ + k_- E_-) / 2 gives the limits' mean
+    L = (E - (k_+ E_+ + k_- E_-) / 2) / (1 - (k_+ + k_-) / 2) (exact for k_+ = k_-). Neighbours that are
+    themselves such discs, or lie on the line, are no side's. A disc with no neighbour on one side is left as
+    it is; k is capped at ``max_k``; values stay >= ``floor`` (None: no floor, for a difference of halves).
+
+    Returns (L (M, C), g (M,)): g the factor 1 / (1 - k) on the disc's own value (1 where unchanged), so the
+    disc's photon variance grows by g^2."""
+    E = np.asarray(E, dtype=np.float64)
+    out = E.copy()
+    M = len(E)
+    g = np.ones(M)
+    both = (np.abs(through) > 0).any(axis=1)
+    if pairs is None or len(pairs) == 0 or not both.any():
+        return out, g
+    a = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    keep = both[a] & ~both[b]
+    a, b = a[keep], b[keep]
+    s = np.einsum("ij,ij->i", centers[b] - centers[a], through[a])
+    on_line = np.abs(s) <= 1e-6 * radii[a]
+    a, b, s = a[~on_line], b[~on_line], s[~on_line]
+    k = np.zeros((M, 2))
+    Es = np.zeros((M, 2, E.shape[1]))
+    for side, sel in enumerate((s > 0, s < 0)):
+        n = np.bincount(a[sel], minlength=M)
+        h = np.bincount(a[sel], np.abs(s[sel]), M) / np.maximum(n, 1)
+        for ch in range(E.shape[1]):
+            Es[:, side, ch] = np.bincount(a[sel], E[b[sel], ch], M) / np.maximum(n, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k[:, side] = np.where(n > 0, np.minimum(4 * radii / (3 * np.pi) / h, max_k), 0.0)
+    ok = both & (k > 0).all(axis=1)
+    if not ok.any():
+        return out, g
+    kk = k[ok]
+    kbar = kk.mean(axis=1)
+    L = (E[ok] - 0.5 * (kk[:, 0, None] * Es[ok, 0] + kk[:, 1, None] * Es[ok, 1])) / (1 - kbar)[:, None]
+    out[ok] = L if floor is None else np.maximum(L, floor)
+    g[ok] = 1.0 / (1 - kbar)
+    return out, g

@@ -166,3 +166,30 @@ def test_a_low_poly_column_of_tall_thin_quads_bakes_without_spikes():
     r = d.radii[d.element_to_disc][lit].max()
     bias = 0.5 * (r / dist[lit].min()) ** 2
     assert abs(v[lit].mean() / truth[lit].mean() - 1) < 4 * sigma + bias, (v[lit].mean() / truth[lit].mean(), sigma, bias)
+
+
+def test_the_floor_under_a_wall_reads_its_two_sides_limits_at_the_line_not_the_half_discs():
+    """Each half of a disc with a surface through it reads its side over the half, whose centroid is
+    4 r / (3 pi) off the line: under the 300 W light 0.5 m up and 0.3 m out (the floor there some 10x
+    brighter next to the wall than inside, and falling fast) the half-discs' mean read 1.15x the mean of
+    the two sides' limits at the line, which is what Cycles bakes (its corners shaded a hair inside each face);
+    the through room's wall foot and roof line read 1.31x and 1.81x Cycles-512 so. Now the disc's mean is
+    moved to the limits' mean from its neighbours on each side (clipping.through_limits). The row under
+    the wall (x = 0.5) is checked against the point formulas' mean within 4 of its standard errors (the
+    bake's own per-vertex noise, which counts the move's factor on it) plus the linear model's residue:
+    the curvature of the outside light's formula over the half-disc, (r / d)^2 / 2 at the light's distance
+    d (5% here; the move's noise, 0.6%, is 4.5x the uncorrected disc's). With the light 0.25 m up (d 0.4 m,
+    r 0.19 m) the linear model overshoots: 1.42x -> 0.84x (not checked here)."""
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 0.5))
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
+    ratio = v[row].mean() / mean[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    r = d.radii[d.element_to_disc][row].max()
+    dist = np.linalg.norm(np.asarray(outside) - P[row], axis=1).min()
+    bias = 0.5 * (r / dist) ** 2
+    assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)

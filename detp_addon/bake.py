@@ -20,7 +20,7 @@ from .backends import make_backend
 from .batches import BatchFlux, FluxSum, PhotonPlan, Targets, add_batch, batch_clock, batch_flux
 from .clock import Clock
 from .clipping import (MAX_CHORDS, NO_CLIP, centroid_offsets, clip_discs, recentre, region_moments,
-                       through_limits)
+                       through_chords, through_limits)
 from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
@@ -628,7 +628,7 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
 
 
 def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, parts, values, rel_noise,
-                  settings, log):
+                  settings, log, through=None):
     """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
     leave measured.
 
@@ -640,8 +640,14 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     weights read the values (the edge tests), which the fixed W does not see. Without halves (a cluster's
     open-ended bake, the random sampler's) the denoised noise is not measured: the undenoised figures stay,
     said so in the report. Returns (values, rel_noise, info, expected error of what is written).
+
+    A disc with a surface through it (``through``, stage_clip) is a contact line to the filter (a chord of
+    its surface's in-plane normal that no centre lies beyond): its neighbours are those along the line, and
+    its value, both sides' mean, is no one side's neighbour.
     """
     from . import denoise as dn
+
+    clip_all = through_chords(targets.clip, through, len(targets))
 
     fluxes, deltas = parts
     acc = noise.acc
@@ -657,7 +663,8 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         E = fluxes[m] / np.maximum(area[sl], 1e-300)[:, None]
         var = vp[sl] + vd[sl]
         geo = (targets.centers[sl], targets.normals[sl], targets.radii[sl])
-        kw = dict(albedo=ds.albedo, clip=None if targets.clip is None else targets.clip[sl],
+        ch = clip_all if vertex[m] else targets.clip  # (texels never have a surface through them)
+        kw = dict(albedo=ds.albedo, clip=None if ch is None else ch[sl],
                   strength=float(settings.denoise_strength))
         sig = np.sqrt(var)
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
@@ -852,7 +859,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
-            direct, parts, values, rel_noise, settings, log)
+            direct, parts, values, rel_noise, settings, log, through)
         if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
             for k, sl in enumerate(target_slices(discs)):
                 dark = uncovered[sl] <= 0

@@ -588,3 +588,20 @@ def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0):
     out[ok] = L if floor is None else np.maximum(L, floor)
     g[ok] = 1.0 / (1 - kbar)
     return out, g
+
+
+def through_chords(clip, through, M):
+    """The chords (M, MAX_CHORDS, 4) as the denoise filter reads them, a disc with a surface through it
+    (``through`` (M, 3), stage_clip; None or 0: none) given one more along that surface: a chord of the
+    surface's in-plane normal that no centre lies beyond (D = 1e28, under denoise.NO_CLIP), so the filter's
+    contact-line test keeps its neighbours to those along the line (its value, both sides' mean, is no one
+    side's). ``clip`` None: no disc was cut. Returns ``clip`` itself where no disc has a surface through it."""
+    if through is None or not (np.abs(through) > 0).any():
+        return clip
+    out = np.full((M, MAX_CHORDS, 4), NO_CLIP) if clip is None else np.array(clip, dtype=np.float64)
+    free = out[..., 3] >= 1e29
+    rows = np.nonzero((np.abs(through) > 0).any(axis=1) & free.any(axis=1))[0]
+    slot = np.argmax(free[rows], axis=1)  # the first free slot (such a disc is not cut: all, but a strip's)
+    out[rows, slot, :3] = through[rows]
+    out[rows, slot, 3] = 1e28
+    return out

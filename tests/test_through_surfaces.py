@@ -193,3 +193,33 @@ def test_the_floor_under_a_wall_reads_its_two_sides_limits_at_the_line_not_the_h
     dist = np.linalg.norm(np.asarray(outside) - P[row], axis=1).min()
     bias = 0.5 * (r / dist) ** 2
     assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)
+
+
+def test_the_denoise_filter_keeps_a_through_line_to_itself():
+    """A vertex with a surface through it reads both sides' mean, which is no one side's value: the denoise
+    filter takes it as a contact line (clipping.through_chords: a chord along that surface that no centre
+    lies beyond), so its neighbours are those along the line and the rows beside it do not take its value.
+    Before, with its noise raised by through_limits, the filter blended the through room's roof line into
+    the rows beside it (wall_x1's row 0.1 m under the roof at 8 M photons: 1.015 -> 1.068 of Cycles-512;
+    1.012 with the chord). A 9 x 9 grid (0.1 m, discs 0.13 m) whose middle column has a surface through it
+    and reads 2 where everything else reads 1, with a noise (1) that lets every pair pass the statistical
+    test: only the contact line keeps them apart, so the values stay as they are (to rounding)."""
+    from detp_bake.detp_addon import denoise as dn
+    from detp_bake.detp_addon.clipping import through_chords
+
+    n = 9
+    xs = 0.1 * (np.arange(n) - n // 2)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(n * n).reshape(n, n)
+    edges = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
+                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
+    line = np.abs(P[:, 0]) < 1e-9
+    through = np.zeros((len(P), 3))
+    through[line] = (1.0, 0.0, 0.0)
+    E = np.where(line, 2.0, 1.0)[:, None] * np.ones(3)
+    F = dn.mesh_filter(E, np.ones(len(P)), edges, P, np.tile([0.0, 0.0, 1.0], (len(P), 1)),
+                       np.full(len(P), 0.13), clip=through_chords(None, through, len(P)))
+    out = F.apply(E)[:, 0]
+    assert np.abs(out[line] - 2.0).max() < 1e-6, out[line]
+    assert np.abs(out[~line] - 1.0).max() < 1e-6, out[~line].max()

@@ -25,7 +25,7 @@ from .coincident import coincident_warning, coverage
 from .crossings import flush_discs
 from .planes import plane_groups, snap_normals
 from .direct import DIRECTS, direct_light, samples_for, shadow_ray_lights
-from .discs import DiscError, DiscSet, MeshArrays, build_discs, own_side
+from .discs import DiscError, DiscSet, MeshArrays, build_discs, corner_offsets, own_side
 from .emission import scene_bounds
 from .errors import SettingsError
 from .frame import far_warning, local_origin, scene_to_local, target_to_local
@@ -379,21 +379,24 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
     return dataclasses.replace(targets, radii=new, reach=None if reach is None else reach * g * g)
 
 
-def stage_clip(tracer, targets: Targets, inward, log):
+def stage_clip(tracer, targets: Targets, inward, log, offsets=None):
     """Clip discs against nearby walls (clipping.py): the targets with their chords (None if no disc was
     cut) and clipped radii, the discs' areas after clipping, and (M, 3) the in-plane normal of a surface
     passing through a disc whose faces lie on both of its sides (0 where none; such a disc is not cut, and
-    its shadow rays are taken on both sides, ``stage_direct``)."""
+    its shadow rays are taken on both sides, ``stage_direct``), and (M,) the share of such a disc's corners
+    on that normal's side (``offsets``, discs.corner_offsets: 0.5 without them)."""
     through = np.zeros((len(targets), 3))
+    through_w = np.full(len(targets), 0.5)
     clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
-                                   tracer.intersect, tracer.scene.face_normals, inward, through)
+                                   tracer.intersect, tracer.scene.face_normals, inward, through, offsets,
+                                   through_w)
     cut = (clip[..., 3] < 1e29).sum(axis=1)
     n_clipped = int((cut > 0).sum())
     log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
     n_through = int((np.abs(through) > 0).any(axis=1).sum())
     if n_through:
         log(f"{n_through:,} discs on a surface passing through them, its faces on both sides: both sides' mean")
-    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area, through
+    return dataclasses.replace(targets, radii=radii, clip=clip if n_clipped else None), area, through, through_w
 
 
 def stage_strips(discs, targets: Targets, area, log):
@@ -444,7 +447,7 @@ def stage_flush(tracer, targets: Targets, log) -> Targets:
                                plane=plane if (plane >= 0).any() else None)
 
 
-def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through=None) -> Direct:
+def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through=None, through_w=None) -> Direct:
     """Direct light of the shadow-rayed lights at the disc centres (direct.py). A disc with a surface passing
     through it and its faces on both sides (``through``, stage_clip) takes the mean of the two sides' limits:
     its rays start a step to either side of that surface, as its photons are counted on both."""
@@ -465,8 +468,9 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through
         u = through[both]
         Ea, va = light(both, u, settings.seed + 1)
         Eb, vb = light(both, -u, settings.seed + 2)
-        E_d[both] = 0.5 * (Ea + Eb)
-        var_d[both] = 0.25 * (va + vb)
+        w = np.full(len(both), 0.5) if through_w is None else np.asarray(through_w)[both]
+        E_d[both] = w[:, None] * Ea + (1 - w)[:, None] * Eb  # each side by its share of the corners
+        var_d[both] = w * w * va + (1 - w) * (1 - w) * vb
     log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
         "and area light or sun with an angle)")
     return Direct(E_d * area[:, None], var_d * area * area)
@@ -581,7 +585,8 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
     return photons
 
 
-def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings, through=None):
+def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings, through=None,
+                     through_w=None):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
     recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
@@ -613,12 +618,12 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
             # A disc with a surface through it reads each side over a half-disc: its mean moved to the mean
             # of the two sides' limits at the line (clipping.through_limits), as Cycles bakes the vertex.
             a_sl = np.maximum(area[sl], 1e-300)[:, None]
-            L, g = through_limits(flux / a_sl, centers[sl], radii[sl], through[sl], ds.neighbours)
+            L, g = through_limits(flux / a_sl, centers[sl], radii[sl], through[sl], ds.neighbours,
+                                  weight=None if through_w is None else through_w[sl])
             flux = L * a_sl
             fac[sl] = fac[sl] * g * g
             if dE is not None:
-                dE = through_limits(dE[:, None], centers[sl], radii[sl], through[sl], ds.neighbours,
-                                    floor=None)[0][:, 0]
+                dE = dE * g  # the move's factor on the disc's own noise
         flux = flux + direct.flux[sl]  # taken at the centre: nothing to recentre
         fluxes.append(flux)
         deltas.append(dE)
@@ -806,6 +811,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     uncovered, cover_side = timed("coincident", coverage, targets.centers, targets.normals, targets.radii,
                                   tracer.scene.triangles, None, tracer.intersect, own_side(inward, targets.radii))
     note = coincident_warning(discs, uncovered < 1)
+    part = None
     if note is not None:
         warnings.append(note)
         log("warning: " + note)
@@ -813,16 +819,22 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         inward = np.where(part[:, None], cover_side * targets.radii[:, None], inward)
 
     # Discs cut against nearby walls; the direct light of shadow-rayed lamps.
-    area, through = targets.area, None
+    area, through, through_w = targets.area, None, None
     if settings.clip:
-        targets, area, through = timed("clip", stage_clip, tracer, targets, inward, log)
+        # Which side of a surface through a vertex each of its faces is on; not for a partly covered disc,
+        # whose covered corners read 0 (its uncovered side, scaled by its uncovered share, is that mean).
+        offsets = np.concatenate([corner_offsets(m, d) if isinstance(m, MeshArrays) else np.zeros((len(d), 8, 3))
+                                  for m, d in zip(meshes, discs)])
+        if part is not None:
+            offsets[part] = 0.0
+        targets, area, through, through_w = timed("clip", stage_clip, tracer, targets, inward, log, offsets)
     targets, area = stage_strips(discs, targets, area, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
     if shadowed:
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log,
-                       through)
+                       through, through_w)
     check()
 
     # The photons: a fixed budget, or an open-ended one (quality, time) whose stop rule reads the noise.
@@ -840,7 +852,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                          photons.delta, settings, through)
+                                          photons.delta, settings, through, through_w)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac

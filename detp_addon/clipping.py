@@ -61,7 +61,8 @@ def as_chords(clip):
     return a[:, None, :] if a.ndim == 2 else a
 
 
-def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None, through=None):
+def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=None, through=None, offsets=None,
+               through_w=None):
     """Probe each disc's neighbourhood; return (clip (M, MAX_CHORDS, 4) as u.xyz + D per chord, radii, areas).
 
     ``intersect(origins, directions)`` returns (t, prim) for closest hits (t = inf, prim -1 on a miss);
@@ -78,19 +79,22 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
     area = np.zeros(M)
     for a in range(0, M, CHUNK):  # bounded memory: (chunk, PROBES x LAYERS, 3) arrays
         sl = slice(a, a + CHUNK)
-        clip[sl], r[sl], area[sl], th = _clip_chunk(
+        clip[sl], r[sl], area[sl], th, tw = _clip_chunk(
             np.asarray(centers, dtype=np.float64)[sl], np.asarray(normals, dtype=np.float64)[sl], r[sl],
             None if reach is None else np.asarray(reach, dtype=np.float64)[sl], intersect, face_normals,
-            None if inward is None else np.asarray(inward, dtype=np.float64)[sl])
+            None if inward is None else np.asarray(inward, dtype=np.float64)[sl],
+            None if offsets is None else np.asarray(offsets, dtype=np.float64)[sl])
         if through is not None:
             through[sl] = th
+        if through_w is not None:
+            through_w[sl] = tw
     return clip, r, area
 
 
 CHUNK = 1 << 15
 
 
-def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward):
+def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward, offsets=None):
     M = len(r)
     clip = np.zeros((M, MAX_CHORDS, 4))
     clip[..., 3] = NO_CLIP
@@ -112,18 +116,20 @@ def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward):
     # Only the discs something blocks go on (most, away from walls, have nothing to cut).
     rows = np.nonzero(((s < r[:, None, None] * (1 - 1e-9)) & (prim >= 0)).any(axis=(1, 2)))[0]
     through = np.zeros((M, 3))
+    tw = np.full(M, 0.5)
     if len(rows) == 0:
-        return clip, r, np.pi * r * r, through
+        return clip, r, np.pi * r * r, through, tw
     r_out = r.copy()
     sub = _cut(centers[rows], normals[rows], r[rows], lift[rows], t[rows], b[rows], dirs[rows], s[rows],
-               prim[rows], intersect, face_normals, None if inward is None else inward[rows])
-    clip[rows], r_out[rows], through[rows] = sub
+               prim[rows], intersect, face_normals, None if inward is None else inward[rows],
+               None if offsets is None else offsets[rows])
+    clip[rows], r_out[rows], through[rows], tw[rows] = sub
     area = np.pi * r_out * r_out
     area[rows] = region_moments(r_out[rows], clip[rows], normals[rows])[0]
-    return clip, r_out, area, through
+    return clip, r_out, area, through, tw
 
 
-def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals, inward):
+def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals, inward, offsets=None):
     """(clip, radii) of discs whose probes (s, prim) met something; see clip_discs."""
     M = len(r)
     K = MAX_CHORDS
@@ -134,8 +140,8 @@ def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals
     used = (prim >= 0).any(axis=(0, 1))
     used[0] = True
     s, prim = s[:, :, used], prim[:, :, used]
-    cand = _candidates(s, prim, dirs, r[:, None], r, normals, face_normals, side)
-    through = cand["through"]
+    cand = _candidates(s, prim, dirs, r[:, None], r, normals, face_normals, side, offsets=offsets)
+    through, tw = cand["through"], cand["through_w"]
     nused = np.zeros(M, dtype=np.int64)
     left = _choose(clip, nused, cand, r)
     # Check the corners of what is left: a probe towards each (just inside it) that stops short has met a
@@ -163,17 +169,18 @@ def _cut(centers, normals, r, lift, t, b, dirs, s, prim, intersect, face_normals
         reach_v = np.where(ok_r, length_r * (1 - 1e-3), 0.0)  # 0: no corner in that slot
         reach_v = np.repeat(reach_v[:, :, None], LAYERS, axis=2).reshape(len(rows), -1)
         vc = _candidates(vs, vprim, vdir, reach_v, r[rows], normals[rows], face_normals,
-                         None if side is None else side[rows], q0[rows])
+                         None if side is None else side[rows], q0[rows],
+                         offsets=None if offsets is None else offsets[rows])
         sub_clip, sub_used = clip[rows], nused[rows]
         left_v = _choose(sub_clip, sub_used, vc, r[rows])
         clip[rows], nused[rows] = sub_clip, sub_used
         left[rows] = np.minimum(left[rows], left_v)
     # Blocked probes no chord explains (more walls than chords, a curved occluder): shrink the radius to them.
     r = np.where(np.isfinite(left), np.minimum(r, np.maximum(left, 1e-3 * r)), r)
-    return clip, r, through
+    return clip, r, through, tw
 
 
-def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None):
+def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None, offsets=None):
     """Each probe hit's chord proposal: dict of (M, C) arrays (C = probes x LAYERS) ``blocked`` (a hit
     closer than ``reach``), ``s``, ``u``, ``D``, ``hit`` (the point, from the centre), ``near``,
     ``score`` (the order to take them in). ``start`` (M, 3): where the probes started, from the centre
@@ -205,6 +212,7 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     # was met (an oblique probe meets a wall 0.015 r off the vertex well beyond NEAR r).
     near = blocked & (np.abs(D) < NEAR * rr)
     through = np.zeros((M, 3))
+    through_w = np.full(M, 0.5)
     if side is not None:
         # A surface through a point whose faces lie on both of its sides (a floor running on under a wall, a
         # wall's vertex at a floor or a roof it passes through: ``side`` 0) does not cut its disc: the point
@@ -212,11 +220,26 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
         # around it. The wall's in-plane normal is kept (``through``) for the shadow rays of both sides.
         both = ~(np.abs(side) > 0).any(axis=1)
         drop = near & both[:, None]
+        npos = None
+        if offsets is not None:
+            # Faces on both sides of that surface however the faces are sized (``side`` then leans to the
+            # larger ones): the corners' face centroids (``offsets`` (M, K, 3) from the vertex, 0 for none)
+            # on either side of the surface's plane. Cycles averages the corners, each shaded a hair inside
+            # its face, with equal weights: each side weighs by its corners (``through_w``, the + u side's).
+            proj = np.einsum("mkj,mpj->mpk", offsets, u)
+            tol = 1e-6 * rr[..., None]
+            npos = (proj > tol).sum(axis=2)
+            nneg = (proj < -tol).sum(axis=2)
+            drop = drop | (near & (npos > 0) & (nneg > 0))
         blocked = blocked & ~drop
         near = near & ~drop
         first = np.argmax(drop, axis=1)
         has = drop.any(axis=1)
-        through[has] = u[np.nonzero(has)[0], first[has]]
+        hr = np.nonzero(has)[0]
+        through[has] = u[hr, first[has]]
+        if npos is not None:
+            p_, n_ = npos[hr, first[has]], nneg[hr, first[has]]
+            through_w[has] = np.where(p_ + n_ > 0, p_ / np.maximum(p_ + n_, 1), 0.5)
     if side is not None:
         # Such a wall is met from either side (also by probes that start behind the centre, in the wall or past
         # it): whichever side a probe saw, keep the one the disc's own faces are on, with the chord on the
@@ -231,7 +254,7 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
     # others, so the wall's chord comes from a probe that met it from the disc's side.
     score = np.where(blocked, s + np.where(near & towards_own, 10.0 * rr, 0.0), np.inf)
     return {"blocked": blocked, "s": s, "u": u, "D": D, "hit": hit, "near": near, "score": score,
-            "through": through}
+            "through": through, "through_w": through_w}
 
 
 def _explains(c, uj, Dj, r):
@@ -539,23 +562,25 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     return out
 
 
-def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0):
+def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, weight=None):
     """Both sides' limits at the line for discs with a surface passing through them (``through`` (M, 3), the
     surface's in-plane normal, 0 where none: stage_clip), from their uncut discs' means ``E`` (M, C).
 
     Such a disc reads each side over a half-disc whose centroid lies c = 4 r / (3 pi) off the line, not at it:
     where the light changes fast next to the line (the concave corner a wall makes with the floor or the
     roof it passes through) the half's mean is far from the limit at the line that Cycles bakes (its corners
-    are shaded a hair inside each face: the two sides' limits, averaged). With each side's light taken as
-    linear between its limit L and the mean E_s of the disc's mesh neighbours on that side (at distance h_s
-    along ``through``), the half reads L_s + (E_s - L_s) k_s, k_s = c / h_s, so the disc's mean
-    E = (L_+ (1 - k_+) + L_- (1 - k_-) + k_+ E_+ + k_- E_-) / 2 gives the limits' mean
-    L = (E - (k_+ E_+ + k_- E_-) / 2) / (1 - (k_+ + k_-) / 2) (exact for k_+ = k_-). Neighbours that are
-    themselves such discs, or lie on the line, are no side's. A disc with no neighbour on one side is left as
-    it is; k is capped at ``max_k``; values stay >= ``floor`` (None: no floor, for a difference of halves).
+    are shaded a hair inside each face, and averaged). With each side's light linear between its limit L_s
+    and the mean E_s of the disc's mesh neighbours on that side (at mean distance h_s along ``through``),
+    the half reads L_s (1 - k_s) + k_s E_s, k_s = c / h_s (capped at ``max_k``), and the disc's mean is
+    E = (L_+ (1 - k_+) + L_- (1 - k_-) + k_+ E_+ + k_- E_-) / 2. The photons give that sum, not each side:
+    the sides' limits are taken to split as their neighbours do, L_s = lam E_s, so
+    lam = (2 E - k_+ E_+ - k_- E_-) / (E_+ (1 - k_+) + E_- (1 - k_-)), and the vertex's value is
+    lam (w E_+ + (1 - w) E_-), ``weight`` w (M,) the + side's share of the vertex's corners (clip_discs'
+    ``through_w``; default 0.5). For k_+ = k_-, w = 0.5 that is (E - k (E_+ + E_-) / 2) / (1 - k) whatever the
+    split. Neighbours that are themselves such discs, or lie on the line, are no side's. A disc with no
+    neighbour on one side, or dark neighbours, is left as it is; values stay >= ``floor``.
 
-    Returns (L (M, C), g (M,)): g the factor 1 / (1 - k) on the disc's own value (1 where unchanged), so the
-    disc's photon variance grows by g^2."""
+    Returns (L (M, C), g (M,)): g = dL/dE, the factor on the disc's own noise (1 where unchanged)."""
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
     M = len(E)
@@ -578,15 +603,18 @@ def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0):
         for ch in range(E.shape[1]):
             Es[:, side, ch] = np.bincount(a[sel], E[b[sel], ch], M) / np.maximum(n, 1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            k[:, side] = np.where(n > 0, np.minimum(4 * radii / (3 * np.pi) / h, max_k), 0.0)
-    ok = both & (k > 0).all(axis=1)
+            k[:, side] = np.where(n > 0, np.minimum(4 * radii / (3 * np.pi) / np.maximum(h, 1e-300), max_k), 0.0)
+    w = np.full(M, 0.5) if weight is None else np.asarray(weight, dtype=np.float64)
+    kp, km = k[:, 0, None], k[:, 1, None]
+    den = Es[:, 0] * (1 - kp) + Es[:, 1] * (1 - km)
+    ok = both & (k > 0).all(axis=1) & (den > 0).all(axis=1)
     if not ok.any():
         return out, g
-    kk = k[ok]
-    kbar = kk.mean(axis=1)
-    L = (E[ok] - 0.5 * (kk[:, 0, None] * Es[ok, 0] + kk[:, 1, None] * Es[ok, 1])) / (1 - kbar)[:, None]
+    num = 2 * E - kp * Es[:, 0] - km * Es[:, 1]
+    wE = w[:, None] * Es[:, 0] + (1 - w[:, None]) * Es[:, 1]
+    L = num[ok] / den[ok] * wE[ok]
     out[ok] = L if floor is None else np.maximum(L, floor)
-    g[ok] = 1.0 / (1 - kbar)
+    g[ok] = (2 * wE[ok] / den[ok]).mean(axis=1)
     return out, g
 
 

@@ -310,3 +310,31 @@ def disc_neighbours(gv, normals, edges, min_cos=0.9):
     ib = order[start[b[e]] + k % nb[e]]
     keep = np.einsum("ij,ij->i", normals[ia], normals[ib]) > min_cos
     return np.stack([ia[keep], ib[keep]], axis=1)
+
+
+def corner_offsets(mesh: MeshArrays, ds: DiscSet, K: int = 8) -> np.ndarray:
+    """(M, K, 3) each disc's corners' face centroids from its vertex, in its plane (0 past a disc's corners;
+    at most K per disc, the first by corner order): which side of a surface through the vertex each of
+    its faces lies on (clipping.clip_discs' ``offsets``), as Cycles shades each corner a hair inside its face."""
+    P = np.asarray(mesh.positions, dtype=np.float64)
+    cv = np.asarray(mesh.corner_verts, dtype=np.int64)
+    cf = np.asarray(mesh.corner_faces, dtype=np.int64)
+    out = np.zeros((len(ds), K, 3))
+    if len(cv) == 0 or len(ds) == 0:
+        return out
+    F = int(cf.max()) + 1
+    fc = np.stack([np.bincount(cf, P[cv, k], F) for k in range(3)], axis=1) / np.maximum(
+        np.bincount(cf, minlength=F), 1)[:, None]
+    off = fc[cf] - P[cv]
+    g = ds.element_to_disc[cv] if ds.domain == "POINT" else np.asarray(ds.element_to_disc, dtype=np.int64)
+    ok = g >= 0
+    g, off = g[ok], off[ok]
+    order = np.argsort(g, kind="stable")
+    g, off = g[order], off[order]
+    start = np.concatenate([[0], np.cumsum(np.bincount(g, minlength=len(ds)))])
+    rank = np.arange(len(g)) - start[g]
+    keep = rank < K
+    n = np.asarray(ds.normals, dtype=np.float64)[g[keep]]
+    o = off[keep]
+    out[g[keep], rank[keep]] = o - np.einsum("ij,ij->i", o, n)[:, None] * n
+    return out

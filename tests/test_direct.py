@@ -96,8 +96,9 @@ def test_contact_line_vertex_reads_the_mean_of_its_two_sides():
     averages the corners around it (issue 23, case 2: it read the lit side, the through room's floor under
     its walls 1.91x Cycles-512, now 0.99x; docs/user_scenes.md). The light is on the x < 0 side, so that
     mean is half the point formula, to float precision (a radius-0 light's shadow rays are exact, and
-    the floor is black). The line's two end vertices have their faces on one side along the wall, not
-    across it: they read the point formula, as the lit side's vertices do."""
+    the floor is black). The line's two end vertices too have a face on each side of the wall, and read
+    the mean (Cycles' vertex bake of a wall through a roof reads half the lit side's value at the line's
+    ends as along it; these ends read the lit side before their faces' sides were read corner by corner)."""
     tris, mesh = _plane_mesh(n=20, size=2.0)
     wall = np.array([[[0, -1, 0], [0, 1, 0], [0, 1, 1]], [[0, -1, 0], [0, 1, 1], [0, -1, 1]]], float)
     all_tris = np.concatenate([tris, wall])
@@ -113,9 +114,7 @@ def test_contact_line_vertex_reads_the_mean_of_its_two_sides():
     on_line = np.abs(c[:, 0]) < 1e-9
     lit_side = c[:, 0] < -1e-9
     assert on_line.sum() == 21
-    ends = on_line & (np.abs(np.abs(c[:, 1]) - 1) < 1e-9)
-    assert np.allclose(v[on_line & ~ends], 0.5 * truth[on_line & ~ends], rtol=1e-9)
-    assert np.allclose(v[ends], truth[ends], rtol=1e-9)
+    assert np.allclose(v[on_line], 0.5 * truth[on_line], rtol=1e-9)
     assert np.allclose(v[lit_side], truth[lit_side], rtol=1e-9)
     assert np.all(v[c[:, 0] > 1e-9] == 0)  # behind the wall
 

@@ -223,3 +223,57 @@ def test_the_denoise_filter_keeps_a_through_line_to_itself():
     out = F.apply(E)[:, 0]
     assert np.abs(out[line] - 2.0).max() < 1e-6, out[line]
     assert np.abs(out[~line] - 1.0).max() < 1e-6, out[~line].max()
+
+
+def _floor_mesh(xs, fan_column=None):
+    """A floor (z = 0, facing +z) of quads over xs x (21 rows over [-1, 1]); the quads of the column that
+    starts at x = xs[fan_column] split into two triangles each, so that a vertex on its left edge has three
+    corners in it (two in the quad below, one in the quad above). (triangles, MeshArrays)."""
+    ys = np.linspace(-1, 1, 21)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(X.size).reshape(X.shape)
+    faces = []
+    for i in range(len(xs) - 1):
+        for j in range(len(ys) - 1):
+            q = (idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1])
+            faces += [(q[0], q[1], q[3]), (q[1], q[2], q[3])] if i == fan_column else [q]
+    cv = np.concatenate([np.array(f) for f in faces])
+    cf = np.repeat(np.arange(len(faces)), [len(f) for f in faces])
+    edges = np.unique(np.sort(np.concatenate([np.stack([np.array(f), np.roll(f, -1)], 1) for f in faces]), axis=1),
+                      axis=0)
+    tris = np.concatenate([[f] if len(f) == 3 else [f[:3], (f[0], f[2], f[3])] for f in faces])
+    mesh = MeshArrays("floor", P, edges, cv, cf, np.tile([0.0, 0.0, 1.0], (len(cv), 1)), np.zeros((len(faces), 3)))
+    return P[tris], mesh
+
+
+def test_a_vertex_under_a_wall_weighs_each_side_by_its_corners_as_cycles_does():
+    """Cycles bakes a vertex as the mean of its face corners, each shaded a hair inside its face, with equal
+    weights whatever the faces' areas (measured on a wall through a roof under a sun: 0.5 of the lit side
+    with equal rows, 0.5 with the rows above six times taller, 0.6 with three triangle corners above and two
+    quad corners below). A floor under a wall (x = 0.5) lit by a light on each side, direct light by shadow
+    rays (point lights: no noise) and black surfaces, so each vertex under the wall reads exactly
+    w_out E_out + (1 - w_out) E_in, w_out its share of corners outside. Before: a vertex whose faces were
+    larger on one side (outside rows 0.25 m against 0.1 m inside) leant to that side and was cut by the
+    wall (1.97x the mean; 1.44x by photons), and a vertex with 3 corners outside and 2 inside read the
+    sides' plain mean (0.5 against 0.6)."""
+    inside, outside = (-0.3, 0.0, 1.0), (0.8, 0.0, 1.0)
+    wall = np.array([[[0.5, -1.5, -0.2], [0.5, 1.5, -0.2], [0.5, 1.5, 1.5]],
+                     [[0.5, -1.5, -0.2], [0.5, 1.5, 1.5], [0.5, -1.5, 1.5]]])
+    cases = ((np.concatenate([np.linspace(-1, 0.5, 16), [0.75, 1.0]]), None, 0.5),
+             (np.linspace(-1, 1, 21), 15, 0.6))
+    for xs, fan, w_out in cases:
+        tris, mesh = _floor_mesh(xs, fan)
+        tris = np.concatenate([tris, wall])
+        scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                      lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                              PointLight(np.array(outside), np.full(3, 300.0))])
+        rep = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", seed=0, direct="shadow_rays",
+                                               max_bounces=0))
+        d = rep.discs[0]
+        P = mesh.positions
+        v = rep.values[0][d.element_to_disc, 0]
+        row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+        want = w_out * _point_truth(P, outside, 300.0) + (1 - w_out) * _point_truth(P, inside, 30.0)
+        ratio = v[row] / want[row]
+        assert np.abs(ratio - 1).max() < 1e-6, (w_out, ratio.min(), ratio.max())

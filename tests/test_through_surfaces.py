@@ -166,3 +166,114 @@ def test_a_low_poly_column_of_tall_thin_quads_bakes_without_spikes():
     r = d.radii[d.element_to_disc][lit].max()
     bias = 0.5 * (r / dist[lit].min()) ** 2
     assert abs(v[lit].mean() / truth[lit].mean() - 1) < 4 * sigma + bias, (v[lit].mean() / truth[lit].mean(), sigma, bias)
+
+
+def test_the_floor_under_a_wall_reads_its_two_sides_limits_at_the_line_not_the_half_discs():
+    """Each half of a disc with a surface through it reads its side over the half, whose centroid is
+    4 r / (3 pi) off the line: under the 300 W light 0.5 m up and 0.3 m out (the floor there some 10x
+    brighter next to the wall than inside, and falling fast) the half-discs' mean read 1.15x the mean of
+    the two sides' limits at the line, which is what Cycles bakes (its corners shaded a hair inside each face);
+    the through room's wall foot and roof line read 1.31x and 1.81x Cycles-512 so. Now the disc's mean is
+    moved to the limits' mean from its neighbours on each side (clipping.through_limits). The row under
+    the wall (x = 0.5) is checked against the point formulas' mean within 4 of its standard errors (the
+    bake's own per-vertex noise, which counts the move's factor on it) plus the linear model's residue:
+    the curvature of the outside light's formula over the half-disc, (r / d)^2 / 2 at the light's distance
+    d (5% here; the move's noise, 0.6%, is 4.5x the uncorrected disc's). With the light 0.25 m up (d 0.4 m,
+    r 0.19 m) the linear model overshoots: 1.42x -> 0.84x (not checked here)."""
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 0.5))
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
+    ratio = v[row].mean() / mean[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    r = d.radii[d.element_to_disc][row].max()
+    dist = np.linalg.norm(np.asarray(outside) - P[row], axis=1).min()
+    bias = 0.5 * (r / dist) ** 2
+    assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)
+
+
+def test_the_denoise_filter_keeps_a_through_line_to_itself():
+    """A vertex with a surface through it reads both sides' mean, which is no one side's value: the denoise
+    filter takes it as a contact line (clipping.through_chords: a chord along that surface that no centre
+    lies beyond), so its neighbours are those along the line and the rows beside it do not take its value.
+    Before, with its noise raised by through_limits, the filter blended the through room's roof line into
+    the rows beside it (wall_x1's row 0.1 m under the roof at 8 M photons: 1.015 -> 1.068 of Cycles-512;
+    1.012 with the chord). A 9 x 9 grid (0.1 m, discs 0.13 m) whose middle column has a surface through it
+    and reads 2 where everything else reads 1, with a noise (1) that lets every pair pass the statistical
+    test: only the contact line keeps them apart, so the values stay as they are (to rounding)."""
+    from detp_bake.detp_addon import denoise as dn
+    from detp_bake.detp_addon.clipping import through_chords
+
+    n = 9
+    xs = 0.1 * (np.arange(n) - n // 2)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(n * n).reshape(n, n)
+    edges = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
+                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
+    line = np.abs(P[:, 0]) < 1e-9
+    through = np.zeros((len(P), 3))
+    through[line] = (1.0, 0.0, 0.0)
+    E = np.where(line, 2.0, 1.0)[:, None] * np.ones(3)
+    F = dn.mesh_filter(E, np.ones(len(P)), edges, P, np.tile([0.0, 0.0, 1.0], (len(P), 1)),
+                       np.full(len(P), 0.13), clip=through_chords(None, through, len(P)))
+    out = F.apply(E)[:, 0]
+    assert np.abs(out[line] - 2.0).max() < 1e-6, out[line]
+    assert np.abs(out[~line] - 1.0).max() < 1e-6, out[~line].max()
+
+
+def _floor_mesh(xs, fan_column=None):
+    """A floor (z = 0, facing +z) of quads over xs x (21 rows over [-1, 1]); the quads of the column that
+    starts at x = xs[fan_column] split into two triangles each, so that a vertex on its left edge has three
+    corners in it (two in the quad below, one in the quad above). (triangles, MeshArrays)."""
+    ys = np.linspace(-1, 1, 21)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(X.size).reshape(X.shape)
+    faces = []
+    for i in range(len(xs) - 1):
+        for j in range(len(ys) - 1):
+            q = (idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1])
+            faces += [(q[0], q[1], q[3]), (q[1], q[2], q[3])] if i == fan_column else [q]
+    cv = np.concatenate([np.array(f) for f in faces])
+    cf = np.repeat(np.arange(len(faces)), [len(f) for f in faces])
+    edges = np.unique(np.sort(np.concatenate([np.stack([np.array(f), np.roll(f, -1)], 1) for f in faces]), axis=1),
+                      axis=0)
+    tris = np.concatenate([[f] if len(f) == 3 else [f[:3], (f[0], f[2], f[3])] for f in faces])
+    mesh = MeshArrays("floor", P, edges, cv, cf, np.tile([0.0, 0.0, 1.0], (len(cv), 1)), np.zeros((len(faces), 3)))
+    return P[tris], mesh
+
+
+def test_a_vertex_under_a_wall_weighs_each_side_by_its_corners_as_cycles_does():
+    """Cycles bakes a vertex as the mean of its face corners, each shaded a hair inside its face, with equal
+    weights whatever the faces' areas (measured on a wall through a roof under a sun: 0.5 of the lit side
+    with equal rows, 0.5 with the rows above six times taller, 0.6 with three triangle corners above and two
+    quad corners below). A floor under a wall (x = 0.5) lit by a light on each side, direct light by shadow
+    rays (point lights: no noise) and black surfaces, so each vertex under the wall reads exactly
+    w_out E_out + (1 - w_out) E_in, w_out its share of corners outside. Before: a vertex whose faces were
+    larger on one side (outside rows 0.25 m against 0.1 m inside) leant to that side and was cut by the
+    wall (1.97x the mean; 1.44x by photons), and a vertex with 3 corners outside and 2 inside read the
+    sides' plain mean (0.5 against 0.6)."""
+    inside, outside = (-0.3, 0.0, 1.0), (0.8, 0.0, 1.0)
+    wall = np.array([[[0.5, -1.5, -0.2], [0.5, 1.5, -0.2], [0.5, 1.5, 1.5]],
+                     [[0.5, -1.5, -0.2], [0.5, 1.5, 1.5], [0.5, -1.5, 1.5]]])
+    cases = ((np.concatenate([np.linspace(-1, 0.5, 16), [0.75, 1.0]]), None, 0.5),
+             (np.linspace(-1, 1, 21), 15, 0.6))
+    for xs, fan, w_out in cases:
+        tris, mesh = _floor_mesh(xs, fan)
+        tris = np.concatenate([tris, wall])
+        scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                      lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                              PointLight(np.array(outside), np.full(3, 300.0))])
+        rep = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", seed=0, direct="shadow_rays",
+                                               max_bounces=0))
+        d = rep.discs[0]
+        P = mesh.positions
+        v = rep.values[0][d.element_to_disc, 0]
+        row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+        want = w_out * _point_truth(P, outside, 300.0) + (1 - w_out) * _point_truth(P, inside, 30.0)
+        ratio = v[row] / want[row]
+        assert np.abs(ratio - 1).max() < 1e-6, (w_out, ratio.min(), ratio.max())

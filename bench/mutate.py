@@ -106,10 +106,27 @@ MODULES = {
         "tests/test_direct.py"],
         ("_facing_disc", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
          "soft_falloff_factor")),
+    # What landed after that run (issue 28): lightmaps in pieces (issue 24), the surfaces through walls
+    # (issue 23: the chords' side rule in the recentring, the strip discs of a column, the disc count the
+    # memory check uses), the light portals (issue 26) and coincident_pairs' sound-triangle prefilter. Their
+    # own tests first (the likely killers), the survivors' tests last.
+    "pieces": ("detp_addon/pieces.py", ["tests/test_lightmap_pieces.py", "tests/test_mutants_new.py"], None),
+    "through": ("detp_addon/clipping.py", ["tests/test_through_surfaces.py",
+                                           "tests/test_clipping.py", "tests/test_mutants_new.py"],
+                ("beyond_chords", "recentre", "clip_discs")),
+    "strips": ("detp_addon/discs.py", ["tests/test_through_surfaces.py",
+                                       "tests/test_spot_radius.py", "tests/test_direct.py", "tests/test_mutants_new.py"],
+               ("strip_chords", "disc_count")),
+    "portals": ("detp_addon/emission.py", ["tests/test_portals.py", "tests/test_mutants_new.py"],
+                ("PortalSet", "_cone_dirs", "_disc_origins", "_PortalSplit", "PortalSunEmitter",
+                 "PortalWorldEmitter")),
+    "portal_record": ("detp_addon/scene.py", ["tests/test_portals.py", "tests/test_mutants_new.py"], ("Portal",)),
+    "coincident_sound": ("detp_addon/coincident.py", ["tests/test_coincident_pairs.py",
+                                                      "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
-         "denoise"]
+         "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
@@ -118,7 +135,8 @@ NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
 # the plane index's construction 115: 5 to 25 s a mutant on 2 shared cores.
-SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15}
+SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15,
+          "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3}
 SAMPLE_SEED = 28
 
 # Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is

@@ -650,3 +650,66 @@ def test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it():
     sel = (F.rows == e) & (F.cols != e) & (F.weights != 0)
     off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in F.cols[sel]}
     assert off == {(-dx, -dy) for dx, dy in off} and len(off) == 8, sorted(off)
+
+
+# -- discs.py: the strip discs of a column, the disc count (issue 23) --------------------------------------
+def _patch(k_across, k_along=None, th=0.3):
+    """Two discs at one vertex (the origin, facing +z) with two neighbours across (in the xz plane, at angle th
+    on circles of curvature k_across[0] towards -x and k_across[1] towards +x) and, with ``k_along``, two along
+    (the yz plane, a circle of that curvature): strip_chords' arguments. A neighbour at angle th on a circle of
+    radius R is at h = R (1 - cos th), s = R sin th: k = 2 h / s^2 = 1 / R exactly as strip_chords measures it
+    with R = 2 / (k (1 + cos th))."""
+    R = lambda k: 2.0 / (k * (1 + np.cos(th)))  # noqa: E731
+    P = [[0.0, 0.0, 0.0]] + [[s * R(k) * np.sin(th), 0.0, -R(k) * (1 - np.cos(th))]
+                             for s, k in zip((-1, 1), k_across)]
+    if k_along is not None:
+        P += [[0.0, s * R(k_along) * np.sin(th), -R(k_along) * (1 - np.cos(th))] for s in (-1, 1)]
+    P = np.array(P)
+    edges = np.array([[0, k] for k in range(1, len(P))])
+    up = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    return P, edges, up, np.array([0, 0]), up[:2], np.array([0.5, 0.5])
+
+
+def test_a_strip_is_cut_at_the_curvature_caps_width_across_the_most_curved_direction():
+    # Curvature across from the most curved neighbour (+x here: k1 = 10, the other 8), along k2 = k1 / 20 <=
+    # k1 / 16: a strip. Its two chords: +-x (the most curved direction both ways), at w = sqrt(bias / 0.75) / k1
+    # from the centre; its radius the along cap, sqrt(bias / 0.75) / k2 = 20 w (under the spacing's 0.5). Both
+    # discs alike (the first one's entries end where the second's begin). Exact (mutants: each disc's most
+    # curved neighbour taken as its second most curved, bias * 0.75, both chords on one side, k2 <= 0).
+    from detp_bake.detp_addon.discs import strip_chords
+    bias = 0.01
+    w = np.sqrt(bias / 0.75) / 10.0
+    radii, chords = strip_chords(*_patch((8.0, 10.0), k_along=0.5), bias)
+    assert chords is not None
+    np.testing.assert_allclose(radii, [20 * w, 20 * w], rtol=1e-9)
+    for d in range(2):
+        assert sorted(map(tuple, np.round(chords[d, :, :3], 12))) == [(-1.0, 0.0, 0.0), (1.0, 0.0, 0.0)]
+        np.testing.assert_allclose(chords[d, :, 3], [w, w], rtol=1e-9)
+
+
+def test_a_surface_curved_a_quarter_as_much_along_or_unsupported_along_gets_no_strip():
+    # Curvature along a quarter of that across (k 0.8 and 0.2: a barrel, no cylinder) is no strip, though the
+    # strip would fit (r = 0.5 > 2 w = 0.29): the ratio test alone refuses it (mutants: k2 ** 16 and k2 / 16).
+    # With no neighbour along at all (k2 = -1) nothing says the surface is flat along: no strip either.
+    from detp_bake.detp_addon.discs import strip_chords
+    radii, chords = strip_chords(*_patch((0.8, 0.8), k_along=0.2), 0.01)
+    assert chords is None and list(radii) == [0.5, 0.5]
+    radii, chords = strip_chords(*_patch((8.0, 10.0)), 0.01)
+    assert chords is None and list(radii) == [0.5, 0.5]
+
+
+def test_the_disc_count_is_the_number_of_discs_built():
+    # One disc per vertex and normal of its faces (memory_budget.check_discs counts with it): a flat 3 x 3 grid
+    # has 16 (mutant: 0 for every mesh that has corners).
+    from detp_bake.detp_addon.discs import MeshArrays, build_discs, disc_count
+    n = 3
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    mesh = MeshArrays("grid", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    assert disc_count(mesh) == len(build_discs(mesh)) == 16

@@ -713,3 +713,41 @@ def test_the_disc_count_is_the_number_of_discs_built():
     mesh = MeshArrays("grid", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
                       np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
     assert disc_count(mesh) == len(build_discs(mesh)) == 16
+
+
+# -- clipping.py: the chords' side rule in the recentring (issue 23) ----------------------------------------
+def test_a_neighbour_is_beyond_a_chord_only_past_its_tolerance():
+    # Disc 0 (r = 0.1) is cut by one chord u = +x at D = 0.05; a neighbour is beyond it where u.(c_j - c_0) >
+    # D + ACROSS_TOL r: at D + 0.5 tol r and D - 0.5 tol r it is not (a vertex on the wall's line is on its own
+    # side), at D + 1.5 tol r it is; disc 1 has no chord: nothing is beyond it (mutant: D - tol r).
+    from detp_bake.detp_addon.clipping import ACROSS_TOL, MAX_CHORDS, NO_CLIP, beyond_chords
+    r, D = 0.1, 0.05
+    x = [0.0, 0.0, D + 0.5 * ACROSS_TOL * r, D - 0.5 * ACROSS_TOL * r, D + 1.5 * ACROSS_TOL * r]
+    centers = np.column_stack([x, [0.0, 0.3, 0.01, -0.02, 0.03], np.zeros(5)])
+    clip = np.zeros((5, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    clip[0, 0] = [1.0, 0.0, 0.0, D]
+    radii = np.full(5, r)
+    i, j = np.array([0, 0, 0, 0, 1, 1]), np.array([2, 3, 4, 1, 4, 0])
+    assert beyond_chords(clip, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
+
+
+@pytest.mark.parametrize("h", [0.001, 10.0])
+def test_recentring_a_linear_field_does_not_depend_on_the_meshs_scale(h):
+    # The span test (det of the normal equations against min_det of their squared trace) is scale-free: a
+    # grid of 1 mm or of 10 m spacing is recentred to E(c) exactly, as the 0.1 m grid of test_clipping
+    # (mutant: the trace not squared, which refuses every disc of the 1 mm grid).
+    xs = (np.arange(7) - 3) * h
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(49).reshape(7, 7)
+    pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
+                            np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])])
+    from detp_bake.detp_addon.clipping import recentre
+    rng = np.random.default_rng(3)
+    off = np.zeros_like(c)
+    cut = rng.random(len(c)) < 0.4
+    off[cut, :2] = rng.uniform(-0.2 * h, 0.2 * h, (cut.sum(), 2))
+    field = lambda p: (2 + (3 * p[:, 0] - 1.5 * p[:, 1]) * 0.1 / h)[:, None] * np.ones(3)  # noqa: E731
+    got = recentre(field(c + off), c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), off, pairs)
+    np.testing.assert_allclose(got, field(c), rtol=1e-9)

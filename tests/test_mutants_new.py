@@ -751,3 +751,33 @@ def test_recentring_a_linear_field_does_not_depend_on_the_meshs_scale(h):
     field = lambda p: (2 + (3 * p[:, 0] - 1.5 * p[:, 1]) * 0.1 / h)[:, None] * np.ones(3)  # noqa: E731
     got = recentre(field(c + off), c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), off, pairs)
     np.testing.assert_allclose(got, field(c), rtol=1e-9)
+
+
+def test_recentring_fits_the_gradient_to_the_two_ring_by_least_squares():
+    # A curved field (a linear one is recovered from any neighbours that span the plane, so it cannot tell
+    # which were gathered): E = 1 + x^2 + 0.5 y^2 + xy on a 0.1 m grid, one cut disc at the centre reading E at
+    # its centroid c + o. recentre's value is E(c + o) - g.o with g the least-squares gradient over its
+    # neighbours up to two edges away (the 12 grid points within two steps), each read at its centre: that
+    # fit done here with numpy's lstsq, to float precision (mutant: the second ring gathered at the wrong
+    # offsets).
+    from detp_bake.detp_addon.clipping import recentre
+    xs = (np.arange(7) - 3) * 0.1
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(49).reshape(7, 7)
+    pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
+                            np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])])
+    off = np.zeros_like(c)
+    k = idx[3, 3]
+    off[k, :2] = [0.02, 0.01]
+    E = lambda p: 1 + p[:, 0] ** 2 + 0.5 * p[:, 1] ** 2 + p[:, 0] * p[:, 1]  # noqa: E731
+    vals = (E(c + off)[:, None] * [1.0, 2.0, 0.5])
+    got = recentre(vals, c, np.tile([0.0, 0.0, 1.0], (49, 1)), off, pairs)
+    ring = np.abs(X.ravel() - X.ravel()[k]) + np.abs(Y.ravel() - Y.ravel()[k]) < 0.2 + 1e-9
+    ring[k] = False
+    assert ring.sum() == 12
+    x0 = c[k] + off[k]
+    g, *_ = np.linalg.lstsq(c[ring, :2] - x0[:2], E(c[ring]) - E(x0[None]), rcond=None)
+    want = E(x0[None])[0] - g @ off[k, :2]
+    np.testing.assert_allclose(got[k], want * np.array([1.0, 2.0, 0.5]), rtol=1e-12)
+    np.testing.assert_array_equal(np.delete(got, k, 0), np.delete(vals, k, 0))

@@ -781,3 +781,37 @@ def test_recentring_fits_the_gradient_to_the_two_ring_by_least_squares():
     want = E(x0[None])[0] - g @ off[k, :2]
     np.testing.assert_allclose(got[k], want * np.array([1.0, 2.0, 0.5]), rtol=1e-12)
     np.testing.assert_array_equal(np.delete(got, k, 0), np.delete(vals, k, 0))
+
+
+# -- coincident.py: the sound triangles and the plane prefilter of coincident_pairs (issue 26) -------------
+def test_sound_is_the_same_at_any_size():
+    # _sound is a shape test (twice the area over the longest edge squared) and a conditioning test (reach over
+    # the longest edge): scaling a triangle about the origin changes neither. A right triangle is sound and a
+    # 1 : 1e-3 sliver is not at 0.01x and at 10x as at 1x (mutant: SOUND_SHAPE / l2, which makes the 10x sliver
+    # sound and the 0.01x right triangle not).
+    from detp_bake.detp_addon import coincident as C
+    right = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]) + [0.2, 0.3, 0]
+    sliver = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1e-3, 0]]) + [0.2, 0.3, 0]
+    for s in (0.01, 1.0, 10.0):
+        tri = np.stack([right, sliver]) * s
+        fn, _ = C._unit_normals(tri)
+        assert C._sound(tri, fn).tolist() == [True, False], s
+
+
+def test_faces_tilted_within_the_normal_key_over_each_other_are_a_pair():
+    # Two 0.1 m triangles, one over the other, the second tilted 3e-5 rad about its centroid (within the 1e-4
+    # normal key, so one group): its vertices lie up to ~2e-6 off the first's plane, over the scene's tolerance
+    # (1e-6 x its 0.1 m: 1e-7) but within the allowance the key's spread in normals makes over a face, 4e-4 x
+    # the median face size (4e-5 here): a pair, as the every-pair reference (offsets within the tolerance,
+    # _overlap_2d) finds it (mutant: 1e-4 x h ** 4, 4e-8 here).
+    from detp_bake.detp_addon import coincident as C
+    from test_coincident_pairs import reference_pairs
+    a = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]])
+    cen = a.mean(axis=0)
+    t = 3e-5
+    rot = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    b = (a - cen) @ rot.T + cen
+    tri = np.stack([a, b])
+    assert np.abs(b[:, 2]).max() > 10 * C.SCENE_TOL * 0.1
+    I, J = C.coincident_pairs(tri)
+    assert list(zip(I.tolist(), J.tolist())) == [(0, 1)] == reference_pairs(tri)

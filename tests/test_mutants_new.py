@@ -815,3 +815,21 @@ def test_faces_tilted_within_the_normal_key_over_each_other_are_a_pair():
     assert np.abs(b[:, 2]).max() > 10 * C.SCENE_TOL * 0.1
     I, J = C.coincident_pairs(tri)
     assert list(zip(I.tolist(), J.tolist())) == [(0, 1)] == reference_pairs(tri)
+
+
+# -- scene.py: the Portal record (issue 26) ----------------------------------------------------------------
+def test_a_portals_corners_are_its_centre_plus_and_minus_its_half_extents_and_bound_the_scene():
+    # corners() = c +- u +- v (u, v the half-extent vectors), and the scene's bounds hold them: a portal
+    # outside the geometry's box widens it, so the sun's and the world's disc covers the portal (mutants:
+    # a ** u, b ** v, whose (-1) ** 0.5 are NaN corners the bounds then skip).
+    from detp_bake.detp_addon.scene import Portal, Scene
+    p = Portal(np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, 0.0]), np.array([0.0, 0.25, 0.25]), np.array([0.0, 0, -1]),
+               name="Window")
+    want = [[x, y, z] for x, y, z in ((0.5, 1.75, 2.75), (0.5, 2.25, 3.25), (1.5, 1.75, 2.75), (1.5, 2.25, 3.25))]
+    np.testing.assert_array_equal(p.corners(), want)
+    assert p.area == 4 * 0.5 * np.hypot(0.25, 0.25)
+    tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    sc = Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3)), portals=[p])
+    lo, hi = sc.bounds()
+    np.testing.assert_array_equal(lo, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(hi, [1.5, 2.25, 3.25])

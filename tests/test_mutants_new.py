@@ -819,14 +819,15 @@ def test_faces_tilted_within_the_normal_key_over_each_other_are_a_pair():
 
 # -- scene.py: the Portal record (issue 26) ----------------------------------------------------------------
 def test_a_portals_corners_are_its_centre_plus_and_minus_its_half_extents_and_bound_the_scene():
-    # corners() = c +- u +- v (u, v the half-extent vectors), and the scene's bounds hold them: a portal
-    # outside the geometry's box widens it, so the sun's and the world's disc covers the portal (mutants:
-    # a ** u, b ** v, whose (-1) ** 0.5 are NaN corners the bounds then skip).
+    # corners() = c +- u +- v (u, v the half-extent vectors; their order is no part of it: the bounds read
+    # them), and the scene's bounds hold them: a portal outside the geometry's box widens it, so the sun's and
+    # the world's disc covers the portal (mutants: a ** u, b ** v, whose (-1) ** 0.5 are NaN corners the
+    # bounds then skip; the -u side's corners made +u).
     from detp_bake.detp_addon.scene import Portal, Scene
     p = Portal(np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, 0.0]), np.array([0.0, 0.25, 0.25]), np.array([0.0, 0, -1]),
                name="Window")
     want = [[x, y, z] for x, y, z in ((0.5, 1.75, 2.75), (0.5, 2.25, 3.25), (1.5, 1.75, 2.75), (1.5, 2.25, 3.25))]
-    np.testing.assert_array_equal(p.corners(), want)
+    np.testing.assert_array_equal(sorted(map(tuple, p.corners())), want)
     assert p.area == 4 * 0.5 * np.hypot(0.25, 0.25)
     tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
     sc = Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3)), portals=[p])

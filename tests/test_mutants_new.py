@@ -834,3 +834,38 @@ def test_a_portals_corners_are_its_centre_plus_and_minus_its_half_extents_and_bo
     lo, hi = sc.bounds()
     np.testing.assert_array_equal(lo, [0.0, 0.0, 0.0])
     np.testing.assert_array_equal(hi, [1.5, 2.25, 3.25])
+
+
+# -- pieces.py: lightmaps in pieces (issue 24) -------------------------------------------------------------
+def test_only_a_denoised_fixed_count_qmc_bake_in_this_process_calibrates_the_noise_over_all_pieces():
+    # _calibrate's rule (pieces.py's doc): the pieces share one QMC noise factor, measured first over every
+    # texel, where the denoiser reads the noise and the photon count is fixed; an open-ended bake (quality or
+    # time budget) and a cluster's measure it per piece; random sampling has no QMC factor (mutant: quality < 0
+    # taken for adaptive).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import _calibrate
+    base = dict(backend="CPU", denoise=True)
+    assert _calibrate(BakeSettings(**base))
+    assert not _calibrate(BakeSettings(**dict(base, denoise=False)))
+    assert not _calibrate(BakeSettings(**base, quality=0.05))
+    assert not _calibrate(BakeSettings(**base, time_budget=30.0))
+    assert not _calibrate(BakeSettings(**base, sampler="random"))
+    assert not _calibrate(BakeSettings(**base, cluster_workers=2))
+
+
+def test_a_denoised_map_in_pieces_numbers_its_pieces_and_reports_its_expected_error():
+    # Two 128 x 128 maps in bands of 48 rows: 6 pieces, logged 1 to 6 in order in the noise's calibration and
+    # in the bake; the report's denoise record carries the expected error measured (the report's own, over
+    # the texels the pieces keep), within the 10% that test_lightmap_pieces allows between one bake and the
+    # pieces (the QMC factor of the stop rule's per piece) (mutants: piece {done - 1}; the expected error given
+    # only where it was not measured).
+    import re
+    from test_lightmap_pieces import _both
+    one, many, lines = _both(denoise=True, rows=48)
+    for what in ("the noise's calibration", "rows of halo"):
+        nums = [int(m.group(1)) for ln in lines if what in ln for m in [re.search(r"\(piece (\d+) of 6, ", ln)]]
+        assert nums == [1, 2, 3, 4, 5, 6], (what, lines)
+    d = many[0].denoise
+    assert d["measured"] and d["pieces"] == 6
+    assert d["expected_relative_rmse"] == many[0].expected_error
+    assert d["expected_relative_rmse"] == pytest.approx(one[0].denoise["expected_relative_rmse"], rel=0.1)

@@ -869,3 +869,42 @@ def test_a_denoised_map_in_pieces_numbers_its_pieces_and_reports_its_expected_er
     assert d["measured"] and d["pieces"] == 6
     assert d["expected_relative_rmse"] == many[0].expected_error
     assert d["expected_relative_rmse"] == pytest.approx(one[0].denoise["expected_relative_rmse"], rel=0.1)
+    # The whole map's texel tables are int32 below 2^31 texels, as memory_budget's estimate counts them
+    # (mutant: W ** H for W * H, which made them int64).
+    for td in many[1]:
+        assert td.discs.element_to_disc.dtype == np.int32 and td.island.dtype == np.int32
+
+
+def test_a_source_without_vertex_indices_takes_each_triangles_corners_as_its_own():
+    # tri_verts None: the islands are those of unshared corners, 0..3T-1 (mutant: 3 ** T of them, which
+    # cannot be reshaped), and a band of rows is made from them.
+    from detp_bake.detp_addon import texels as tx
+    from test_lightmap_pieces import RES, UV, _scene, _sources
+    src = _sources(_scene())[0]
+    src.tri_verts = None
+    lab, n = src.islands()
+    want = tx.uv_islands(np.arange(6).reshape(2, 3), UV)
+    assert n == want[1] and np.array_equal(lab, want[0])
+    band = src.discs(rows=(10, 20))
+    assert (band.discs.element_to_disc >= 0).sum() == 10 * RES
+
+
+def test_the_halo_is_the_denoisers_reach_in_texel_steps_of_a_rotated_uv_map():
+    # A UV map turned 45 degrees and scaled by s: one texel step is 1 / (s W) of world length along either
+    # texel axis, so the reach rho = strength x RADIUS_FACTOR x r is rho s W steps; the halo is that rounded up
+    # (at least STENCIL) plus 2 (pieces.halo_rows' doc). A turned map makes both off-diagonal terms of the
+    # texel-space edges non-zero (mutant: the determinant's second product e01 / e10).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.denoise import RADIUS_FACTOR, STENCIL
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+    W = H = 256
+    s = 0.5
+    rot = np.array([[1.0, -1.0], [1.0, 1.0]]) / np.sqrt(2)
+    P = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]], [[1.0, 0, 0], [1, 1, 0], [0, 1, 0]]])
+    uv = 0.5 + s * (P[..., :2] - 0.5) @ rot.T
+    nrm = np.tile([0.0, 0.0, 1.0], (2, 3, 1))
+    src = TexelSource("turned", P, nrm, uv, np.full((2, 3), 0.5), W, H, radius=0.05)
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+    reach = 1.3 * RADIUS_FACTOR * 0.05 * s * W
+    assert reach > STENCIL
+    assert halo_rows(src, st) == min(H, max(STENCIL, math.ceil(reach)) + 2)

@@ -890,21 +890,104 @@ def test_a_source_without_vertex_indices_takes_each_triangles_corners_as_its_own
 
 
 def test_the_halo_is_the_denoisers_reach_in_texel_steps_of_a_rotated_uv_map():
-    # A UV map turned 45 degrees and scaled by s: one texel step is 1 / (s W) of world length along either
+    # A UV map turned 30 degrees and scaled by s: one texel step is 1 / (s W) of world length along either
     # texel axis, so the reach rho = strength x RADIUS_FACTOR x r is rho s W steps; the halo is that rounded up
     # (at least STENCIL) plus 2 (pieces.halo_rows' doc). A turned map makes both off-diagonal terms of the
-    # texel-space edges non-zero (mutant: the determinant's second product e01 / e10).
+    # texel-space edges non-zero (mutants: the determinant's second product e01 / e10, the
+    # inverse's -e10 as +e10).
     from detp_bake.detp_addon.bake import BakeSettings
     from detp_bake.detp_addon.denoise import RADIUS_FACTOR, STENCIL
     from detp_bake.detp_addon.pieces import TexelSource, halo_rows
     W = H = 256
     s = 0.5
-    rot = np.array([[1.0, -1.0], [1.0, 1.0]]) / np.sqrt(2)
-    P = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]], [[1.0, 0, 0], [1, 1, 0], [0, 1, 0]]])
+    a = np.radians(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    rng = np.random.default_rng(5)  # (triangles of every shape: the step is the map's, not the triangle's)
+    P = rng.random((6, 3, 3)) * [1.0, 1.0, 0.0]
     uv = 0.5 + s * (P[..., :2] - 0.5) @ rot.T
-    nrm = np.tile([0.0, 0.0, 1.0], (2, 3, 1))
-    src = TexelSource("turned", P, nrm, uv, np.full((2, 3), 0.5), W, H, radius=0.05)
+    nrm = np.tile([0.0, 0.0, 1.0], (len(P), 3, 1))
+    src = TexelSource("turned", P, nrm, uv, np.full((len(P), 3), 0.5), W, H, radius=0.05)
     st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
     reach = 1.3 * RADIUS_FACTOR * 0.05 * s * W
     assert reach > STENCIL
     assert halo_rows(src, st) == min(H, max(STENCIL, math.ceil(reach)) + 2)
+
+
+def _fake_report(**kw):
+    base = dict(timings={}, warnings=[], photons=1000, segments=2000, backend="CPU", renderer="cpu",
+                emitted_power=np.ones(3), stop_reason="photons", light_weights=None, radius_scale=1.0,
+                distributed=None, denoise=None, noise_factor=1.0, expected_error=0.1)
+    return SimpleNamespace(**dict(base, **kw))
+
+
+def test_the_pieces_report_adds_their_timings_and_keeps_each_warning_once():
+    # _report: timings summed over the pieces, every piece's warnings once in their order, the photon figures
+    # the first piece's (each traces the same photons), the expected error sqrt(sum var / n) / (sum E / n)
+    # over the texels kept, the noise factor the pieces' median (mutant: the warnings' loop never run).
+    from detp_bake.detp_addon.pieces import _report
+    reps = [_fake_report(timings={"trace": 1.0, "estimate": 2.0}, warnings=["a"], noise_factor=0.9),
+            _fake_report(timings={"trace": 0.5}, warnings=["b", "a"], photons=7, noise_factor=0.7),
+            _fake_report(warnings=["c"], noise_factor=0.8)]
+    rep = _report(reps, [], [], [], (4, 2.0, 0.09))
+    assert rep.timings == {"trace": 1.5, "estimate": 2.0}
+    assert rep.warnings == ["a", "b", "c"]
+    assert rep.photons == 1000
+    assert rep.expected_error == pytest.approx(np.sqrt(0.09 / 4) / (2.0 / 4), rel=1e-12)
+    assert rep.noise_factor == pytest.approx(0.8)
+
+
+def test_the_noise_factor_over_the_pieces_is_the_ratio_of_their_summed_sums(monkeypatch):
+    # _noise_factor adds each piece's (n, num, den) (noise.noise_scale's sums over its texels) and applies
+    # noise_scale's rule once: k2 = num / den clamped to [0, 1] where n >= 64, else 1. Each piece's bake is
+    # replaced by its sums here: 2 pieces of (40, 10, 40) give 0.25 (each alone, 40 < 64, would give 1)
+    # (mutant: n <= 64).
+    from detp_bake.detp_addon import pieces as PC
+    from test_lightmap_pieces import _scene, _settings, _sources
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 10.0, 40.0))
+    src = _sources(_scene())[0]
+    plans = [(src, 0, [(0, 48), (48, 96)])]
+    k2, n = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == pytest.approx(0.25) and n == 2 * 48 * 128
+    k2, _ = PC._noise_factor(None, [(src, 0, [(0, 48)])], _settings(True), {}, None, lambda m: None, 1, {})
+    assert k2 == 1.0
+
+
+def test_a_map_in_pieces_reports_its_progress_in_order():
+    # The progress of a bake in pieces runs from 0 to 1 without going back: each piece's own progress is
+    # mapped into its share (mutant: n_pass - 1 - (base + f) / n_all, negative and falling).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+    scene = _scene()
+    seen = []
+    bake_lightmaps(scene, _sources(scene), _settings(False), piece_texels=RES * 64,
+                   progress=lambda f, text=None: seen.append(f))
+    assert len(seen) > 8 and seen[-1] == 1.0
+    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(seen, seen[1:])), seen
+
+
+@pytest.mark.parametrize("direct", ["shadow_rays", "photons"])
+def test_the_pieces_shadow_rays_per_disc_are_set_from_every_texel_of_the_maps(monkeypatch, direct):
+    # With automatic shadow rays (direct_samples 0) every piece gets samples_for(photons, 0, all the maps'
+    # texels), as one bake of them all sets it, not a piece's count (which would get more); a photon-direct
+    # bake's settings are left as they are. The first piece's bake is stopped here, its settings read
+    # (mutants: direct != "shadow_rays"; ... or quality <= 0).
+    from detp_bake.detp_addon import pieces as PC
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.direct import samples_for
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    class Stop(Exception):
+        pass
+
+    def fake(scene, discs, settings, **kw):
+        raise Stop(settings)
+    monkeypatch.setattr(PC, "bake", fake)
+    s = BakeSettings(photons=10 ** 8, backend="CPU", direct=direct, denoise=False)
+    scene = _scene()
+    srcs = _sources(scene)
+    texels = sum(len(src.discs().discs) for src in srcs)
+    with pytest.raises(Stop) as got:
+        PC.bake_lightmaps(scene, srcs, s, piece_texels=RES * 64)
+    want = samples_for(10 ** 8, 0, texels) if direct == "shadow_rays" else 0
+    assert want != samples_for(10 ** 8, 0, texels // 4) or direct == "photons"
+    assert int(got.value.args[0].direct_samples) == want

@@ -991,3 +991,43 @@ def test_the_pieces_shadow_rays_per_disc_are_set_from_every_texel_of_the_maps(mo
     want = samples_for(10 ** 8, 0, texels) if direct == "shadow_rays" else 0
     assert want != samples_for(10 ** 8, 0, texels // 4) or direct == "photons"
     assert int(got.value.args[0].direct_samples) == want
+
+
+# -- emission.py: the portal emitters (issue 26) -----------------------------------------------------------
+def _portal_bounds():
+    from detp_bake.detp_addon.emission import scene_bounds
+    from detp_bake.detp_addon.scene import Scene
+    tri = np.array([[[0.0, 0, 0], [4, 0, 0], [0, 3, 0]]])
+    return scene_bounds(Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3))))
+
+
+def test_a_wide_suns_portals_are_picked_by_their_best_cosine_over_the_suns_cone():
+    # A sun of angular diameter 0.2 rad (half-angle 0.1): a portal facing it (d . n = 1 at the axis) and one
+    # turned 0.05 rad past grazing, which part of the cone still passes inward (its best d . n over the cone
+    # is cos(pi/2 + 0.05 - 0.1) = sin 0.05). Each is picked in proportion to A_p x that best cosine; the
+    # second is not left out (mutant: the cone's half-angle taken as 0, which gives it no photon).
+    from detp_bake.detp_addon.emission import PortalSet, PortalSunEmitter
+    from detp_bake.detp_addon.scene import Portal, SunLight
+    axis = np.array([0.0, 0.0, -1.0])
+    g = np.pi / 2 + 0.05
+    n2 = np.array([np.sin(g), 0.0, -np.cos(g)])  # angle g from the axis
+    portals = PortalSet([Portal(np.array([1.0, 1, 1]), np.array([0.5, 0, 0]), np.array([0, 0.5, 0]), axis),
+                         Portal(np.array([2.0, 1, 1]), np.array([0, 1.0, 0]), np.cross(n2, [0, 1.0, 0]) * 0.5, n2)])
+    sun = PortalSunEmitter(SunLight(axis, np.full(3, 2.0), 0.2), _portal_bounds(), portals)
+    assert sun.usable
+    pick = portals.area * np.array([1.0, np.sin(0.05)])
+    np.testing.assert_allclose(sun.pick_prob, pick / pick.sum(), rtol=1e-9)
+
+
+def test_the_worlds_portal_split_photons_leave_along_unit_directions():
+    # PortalWorldEmitter: the portal part cosine-weighted about the portal's inward normal, the rest (a share
+    # RESIDUAL_SHARE of 20,000) uniform on the sphere: every direction a unit vector (mutant: the rest's
+    # s / sin(ph) for s sin(ph)).
+    from detp_bake.detp_addon.emission import PortalSet, PortalWorldEmitter
+    from detp_bake.detp_addon.scene import Portal
+    portals = PortalSet([Portal(np.array([1.0, 1, 1]), np.array([0.5, 0, 0]), np.array([0, 0.5, 0]),
+                                np.array([0.0, 0, -1]))])
+    em = PortalWorldEmitter(np.full(3, 0.5), _portal_bounds(), portals)
+    o, d, phi, extra = em.sample(np.random.default_rng(1), 20_000, 20_000)
+    assert em.residual * 20_000 > 500
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)

@@ -1031,3 +1031,27 @@ def test_the_worlds_portal_split_photons_leave_along_unit_directions():
     o, d, phi, extra = em.sample(np.random.default_rng(1), 20_000, 20_000)
     assert em.residual * 20_000 > 500
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("size", [0.8, 8.0])
+def test_the_portal_photons_offset_is_the_tracers_epsilon_and_the_split_power_over_its_share(size):
+    # A portal photon starts the tracer's epsilon inside the portal and the rest's first segments end that
+    # far past it, so the two parts meet where the tracer's own epsilon (PhotonTracer.eps) puts them, in a
+    # scene smaller than 1 m as in a larger one (mutant: 1e-5 ** R). The world's split power (what the photon
+    # split over the lights reads) is the portal part's pi L A over its share of the photons, 1 -
+    # RESIDUAL_SHARE (mutant: times it); the sun's likewise.
+    from detp_bake.detp_addon.emission import (RESIDUAL_SHARE, PortalSet, PortalSunEmitter, PortalWorldEmitter,
+                                               scene_bounds)
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.detp_addon.scene import Portal, Scene, SunLight
+    tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]]) * size
+    p = Portal(np.array([0.3, 0.3, 0.5]) * size, np.array([0.1, 0, 0]) * size, np.array([0, 0.1, 0]) * size,
+               np.array([0.0, 0, -1]))
+    scene = Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3)), world=np.full(3, 0.5), portals=[p])
+    em = PortalWorldEmitter(np.full(3, 0.5), scene_bounds(scene), PortalSet([p]))
+    assert em.offset == pytest.approx(PhotonTracer(scene).eps, rel=1e-12)
+    np.testing.assert_allclose(em.power, 0.5 * np.pi * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)
+    # The sun's: strength x the portals' area projected on its axis, over the same share (mutant: 1 + it).
+    sun = PortalSunEmitter(SunLight(np.array([0.0, 0, -1]), np.full(3, 2.0), 0.0), scene_bounds(scene),
+                           PortalSet([p]))
+    np.testing.assert_allclose(sun.power, 2.0 * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)

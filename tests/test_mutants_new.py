@@ -1017,6 +1017,12 @@ def test_a_wide_suns_portals_are_picked_by_their_best_cosine_over_the_suns_cone(
     assert sun.usable
     pick = portals.area * np.array([1.0, np.sin(0.05)])
     np.testing.assert_allclose(sun.pick_prob, pick / pick.sum(), rtol=1e-9)
+    # Its photons' directions fill the cone: all within the half-angle, about 19% of them (1 - 0.9^2 of a
+    # uniform cone) beyond 0.09 rad; at least 10% of 5,000 asked, 16 standard errors under the 19% (mutant:
+    # every photon along the axis, as for a sun of no angle).
+    o, d, phi, extra = sun.sample(np.random.default_rng(2), 5_000, 5_000)
+    c = d @ axis
+    assert c.min() >= np.cos(0.1) - 1e-12 and (c < np.cos(0.09)).mean() > 0.1
 
 
 def test_the_worlds_portal_split_photons_leave_along_unit_directions():

@@ -1023,6 +1023,11 @@ def test_a_wide_suns_portals_are_picked_by_their_best_cosine_over_the_suns_cone(
     o, d, phi, extra = sun.sample(np.random.default_rng(2), 5_000, 5_000)
     c = d @ axis
     assert c.min() >= np.cos(0.1) - 1e-12 and (c < np.cos(0.09)).mean() > 0.1
+    # Unit vectors, uniform about the axis: the mean of each component across it within 5 of its standard
+    # errors of 0 (mutants of _cone_dirs: s / sin(ph), an azimuth 2 pi / u).
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+    for k in (0, 1):
+        assert abs(d[:, k].mean()) < 5 * d[:, k].std() / np.sqrt(len(d)), k
 
 
 def test_the_worlds_portal_split_photons_leave_along_unit_directions():

@@ -658,3 +658,419 @@ def test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it():
         nb = F.cols[sel]
     off = {(int(ix[j] - ix[e]), int(iy[j] - iy[e])) for j in nb}
     assert off == {(-dx, -dy) for dx, dy in off} and len(off) == 8, sorted(off)
+
+
+# -- discs.py: the strip discs of a column, the disc count (issue 23) --------------------------------------
+def _patch(k_across, k_along=None, th=0.3):
+    """Two discs at one vertex (the origin, facing +z) with two neighbours across (in the xz plane, at angle th
+    on circles of curvature k_across[0] towards -x and k_across[1] towards +x) and, with ``k_along``, two along
+    (the yz plane, a circle of that curvature): strip_chords' arguments. A neighbour at angle th on a circle of
+    radius R is at h = R (1 - cos th), s = R sin th: k = 2 h / s^2 = 1 / R exactly as strip_chords measures it
+    with R = 2 / (k (1 + cos th))."""
+    R = lambda k: 2.0 / (k * (1 + np.cos(th)))  # noqa: E731
+    P = [[0.0, 0.0, 0.0]] + [[s * R(k) * np.sin(th), 0.0, -R(k) * (1 - np.cos(th))]
+                             for s, k in zip((-1, 1), k_across)]
+    if k_along is not None:
+        P += [[0.0, s * R(k_along) * np.sin(th), -R(k_along) * (1 - np.cos(th))] for s in (-1, 1)]
+    P = np.array(P)
+    edges = np.array([[0, k] for k in range(1, len(P))])
+    up = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    return P, edges, up, np.array([0, 0]), up[:2], np.array([0.5, 0.5])
+
+
+def test_a_strip_is_cut_at_the_curvature_caps_width_across_the_most_curved_direction():
+    # Curvature across from the most curved neighbour (+x here: k1 = 10, the other 8), along k2 = k1 / 20 <=
+    # k1 / 16: a strip. Its two chords: +-x (the most curved direction both ways), at w = sqrt(bias / 0.75) / k1
+    # from the centre; its radius the along cap, sqrt(bias / 0.75) / k2 = 20 w (under the spacing's 0.5). Both
+    # discs alike (the first one's entries end where the second's begin). Exact (mutants: each disc's most
+    # curved neighbour taken as its second most curved, bias * 0.75, both chords on one side, k2 <= 0).
+    from detp_bake.detp_addon.discs import strip_chords
+    bias = 0.01
+    w = np.sqrt(bias / 0.75) / 10.0
+    radii, chords = strip_chords(*_patch((8.0, 10.0), k_along=0.5), bias)
+    assert chords is not None
+    np.testing.assert_allclose(radii, [20 * w, 20 * w], rtol=1e-9)
+    for d in range(2):
+        assert sorted(map(tuple, np.round(chords[d, :, :3], 12))) == [(-1.0, 0.0, 0.0), (1.0, 0.0, 0.0)]
+        np.testing.assert_allclose(chords[d, :, 3], [w, w], rtol=1e-9)
+
+
+def test_a_surface_curved_a_quarter_as_much_along_or_unsupported_along_gets_no_strip():
+    # Curvature along a quarter of that across (k 0.8 and 0.2: a barrel, no cylinder) is no strip, though the
+    # strip would fit (r = 0.5 > 2 w = 0.29): the ratio test alone refuses it (mutants: k2 ** 16 and k2 / 16).
+    # With no neighbour along at all (k2 = -1) nothing says the surface is flat along: no strip either.
+    from detp_bake.detp_addon.discs import strip_chords
+    radii, chords = strip_chords(*_patch((0.8, 0.8), k_along=0.2), 0.01)
+    assert chords is None and list(radii) == [0.5, 0.5]
+    radii, chords = strip_chords(*_patch((8.0, 10.0)), 0.01)
+    assert chords is None and list(radii) == [0.5, 0.5]
+
+
+def test_the_disc_count_is_the_number_of_discs_built():
+    # One disc per vertex and normal of its faces (memory_budget.check_discs counts with it): a flat 3 x 3 grid
+    # has 16 (mutant: 0 for every mesh that has corners).
+    from detp_bake.detp_addon.discs import MeshArrays, build_discs, disc_count
+    n = 3
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
+                                              quads[:, [3, 0]]]), axis=1), axis=0)
+    mesh = MeshArrays("grid", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    assert disc_count(mesh) == len(build_discs(mesh)) == 16
+
+
+# -- clipping.py: the chords' side rule in the recentring (issue 23) ----------------------------------------
+def test_a_neighbour_is_beyond_a_chord_only_past_its_tolerance():
+    # Disc 0 (r = 0.1) is cut by one chord u = +x at D = 0.05; a neighbour is beyond it where u.(c_j - c_0) >
+    # D + ACROSS_TOL r: at D + 0.5 tol r and D - 0.5 tol r it is not (a vertex on the wall's line is on its own
+    # side), at D + 1.5 tol r it is; disc 1 has no chord: nothing is beyond it (mutant: D - tol r).
+    from detp_bake.detp_addon.clipping import ACROSS_TOL, MAX_CHORDS, NO_CLIP, beyond_chords
+    r, D = 0.1, 0.05
+    x = [0.0, 0.0, D + 0.5 * ACROSS_TOL * r, D - 0.5 * ACROSS_TOL * r, D + 1.5 * ACROSS_TOL * r]
+    centers = np.column_stack([x, [0.0, 0.3, 0.01, -0.02, 0.03], np.zeros(5)])
+    clip = np.zeros((5, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    clip[0, 0] = [1.0, 0.0, 0.0, D]
+    radii = np.full(5, r)
+    i, j = np.array([0, 0, 0, 0, 1, 1]), np.array([2, 3, 4, 1, 4, 0])
+    assert beyond_chords(clip, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
+
+
+@pytest.mark.parametrize("h", [0.001, 10.0])
+def test_recentring_a_linear_field_does_not_depend_on_the_meshs_scale(h):
+    # The span test (det of the normal equations against min_det of their squared trace) is scale-free: a
+    # grid of 1 mm or of 10 m spacing is recentred to E(c) exactly, as the 0.1 m grid of test_clipping
+    # (mutant: the trace not squared, which refuses every disc of the 1 mm grid).
+    xs = (np.arange(7) - 3) * h
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(49).reshape(7, 7)
+    pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
+                            np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])])
+    from detp_bake.detp_addon.clipping import recentre
+    rng = np.random.default_rng(3)
+    off = np.zeros_like(c)
+    cut = rng.random(len(c)) < 0.4
+    off[cut, :2] = rng.uniform(-0.2 * h, 0.2 * h, (cut.sum(), 2))
+    field = lambda p: (2 + (3 * p[:, 0] - 1.5 * p[:, 1]) * 0.1 / h)[:, None] * np.ones(3)  # noqa: E731
+    got = recentre(field(c + off), c, np.tile([0.0, 0.0, 1.0], (len(c), 1)), off, pairs)
+    np.testing.assert_allclose(got, field(c), rtol=1e-9)
+
+
+def test_recentring_fits_the_gradient_to_the_two_ring_by_least_squares():
+    # A curved field (a linear one is recovered from any neighbours that span the plane, so it cannot tell
+    # which were gathered): E = 1 + x^2 + 0.5 y^2 + xy on a 0.1 m grid, one cut disc at the centre reading E at
+    # its centroid c + o. recentre's value is E(c + o) - g.o with g the least-squares gradient over its
+    # neighbours up to two edges away (the 12 grid points within two steps), each read at its centre: that
+    # fit done here with numpy's lstsq, to float precision (mutant: the second ring gathered at the wrong
+    # offsets).
+    from detp_bake.detp_addon.clipping import recentre
+    xs = (np.arange(7) - 3) * 0.1
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(49).reshape(7, 7)
+    pairs = np.concatenate([np.column_stack([idx[:-1].ravel(), idx[1:].ravel()]),
+                            np.column_stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()])])
+    off = np.zeros_like(c)
+    k = idx[3, 3]
+    off[k, :2] = [0.02, 0.01]
+    E = lambda p: 1 + p[:, 0] ** 2 + 0.5 * p[:, 1] ** 2 + p[:, 0] * p[:, 1]  # noqa: E731
+    vals = (E(c + off)[:, None] * [1.0, 2.0, 0.5])
+    got = recentre(vals, c, np.tile([0.0, 0.0, 1.0], (49, 1)), off, pairs)
+    ring = np.abs(X.ravel() - X.ravel()[k]) + np.abs(Y.ravel() - Y.ravel()[k]) < 0.2 + 1e-9
+    ring[k] = False
+    assert ring.sum() == 12
+    x0 = c[k] + off[k]
+    g, *_ = np.linalg.lstsq(c[ring, :2] - x0[:2], E(c[ring]) - E(x0[None]), rcond=None)
+    want = E(x0[None])[0] - g @ off[k, :2]
+    np.testing.assert_allclose(got[k], want * np.array([1.0, 2.0, 0.5]), rtol=1e-12)
+    np.testing.assert_array_equal(np.delete(got, k, 0), np.delete(vals, k, 0))
+
+
+# -- coincident.py: the sound triangles and the plane prefilter of coincident_pairs (issue 26) -------------
+def test_sound_is_the_same_at_any_size():
+    # _sound is a shape test (twice the area over the longest edge squared) and a conditioning test (reach over
+    # the longest edge): scaling a triangle about the origin changes neither. A right triangle is sound and a
+    # 1 : 1e-3 sliver is not at 0.01x and at 10x as at 1x (mutant: SOUND_SHAPE / l2, which makes the 10x sliver
+    # sound and the 0.01x right triangle not).
+    from detp_bake.detp_addon import coincident as C
+    right = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]) + [0.2, 0.3, 0]
+    sliver = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1e-3, 0]]) + [0.2, 0.3, 0]
+    for s in (0.01, 1.0, 10.0):
+        tri = np.stack([right, sliver]) * s
+        fn, _ = C._unit_normals(tri)
+        assert C._sound(tri, fn).tolist() == [True, False], s
+
+
+def test_faces_tilted_within_the_normal_key_over_each_other_are_a_pair():
+    # Two 0.1 m triangles, one over the other, the second tilted 3e-5 rad about its centroid (within the 1e-4
+    # normal key, so one group): its vertices lie up to ~2e-6 off the first's plane, over the scene's tolerance
+    # (1e-6 x its 0.1 m: 1e-7) but within the allowance the key's spread in normals makes over a face, 4e-4 x
+    # the median face size (4e-5 here): a pair, as the every-pair reference (offsets within the tolerance,
+    # _overlap_2d) finds it (mutant: 1e-4 x h ** 4, 4e-8 here).
+    from detp_bake.detp_addon import coincident as C
+    from test_coincident_pairs import reference_pairs
+    a = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]])
+    cen = a.mean(axis=0)
+    t = 3e-5
+    rot = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    b = (a - cen) @ rot.T + cen
+    tri = np.stack([a, b])
+    assert np.abs(b[:, 2]).max() > 10 * C.SCENE_TOL * 0.1
+    I, J = C.coincident_pairs(tri)
+    assert list(zip(I.tolist(), J.tolist())) == [(0, 1)] == reference_pairs(tri)
+
+
+# -- scene.py: the Portal record (issue 26) ----------------------------------------------------------------
+def test_a_portals_corners_are_its_centre_plus_and_minus_its_half_extents_and_bound_the_scene():
+    # corners() = c +- u +- v (u, v the half-extent vectors; their order is no part of it: the bounds read
+    # them), and the scene's bounds hold them: a portal outside the geometry's box widens it, so the sun's and
+    # the world's disc covers the portal (mutants: a ** u, b ** v, whose (-1) ** 0.5 are NaN corners the
+    # bounds then skip; the -u side's corners made +u).
+    from detp_bake.detp_addon.scene import Portal, Scene
+    p = Portal(np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, 0.0]), np.array([0.0, 0.25, 0.25]), np.array([0.0, 0, -1]),
+               name="Window")
+    want = [[x, y, z] for x, y, z in ((0.5, 1.75, 2.75), (0.5, 2.25, 3.25), (1.5, 1.75, 2.75), (1.5, 2.25, 3.25))]
+    np.testing.assert_array_equal(sorted(map(tuple, p.corners())), want)
+    assert p.area == 4 * 0.5 * np.hypot(0.25, 0.25)
+    tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    sc = Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3)), portals=[p])
+    lo, hi = sc.bounds()
+    np.testing.assert_array_equal(lo, [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(hi, [1.5, 2.25, 3.25])
+
+
+# -- pieces.py: lightmaps in pieces (issue 24) -------------------------------------------------------------
+def test_only_a_denoised_fixed_count_qmc_bake_in_this_process_calibrates_the_noise_over_all_pieces():
+    # _calibrate's rule (pieces.py's doc): the pieces share one QMC noise factor, measured first over every
+    # texel, where the denoiser reads the noise and the photon count is fixed; an open-ended bake (quality or
+    # time budget) and a cluster's measure it per piece; random sampling has no QMC factor (mutant: quality < 0
+    # taken for adaptive).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import _calibrate
+    base = dict(backend="CPU", denoise=True)
+    assert _calibrate(BakeSettings(**base))
+    assert not _calibrate(BakeSettings(**dict(base, denoise=False)))
+    assert not _calibrate(BakeSettings(**base, quality=0.05))
+    assert not _calibrate(BakeSettings(**base, time_budget=30.0))
+    assert not _calibrate(BakeSettings(**base, sampler="random"))
+    assert not _calibrate(BakeSettings(**base, cluster_workers=2))
+
+
+def test_a_denoised_map_in_pieces_numbers_its_pieces_and_reports_its_expected_error():
+    # Two 128 x 128 maps in bands of 48 rows: 6 pieces, logged 1 to 6 in order in the noise's calibration and
+    # in the bake; the report's denoise record carries the expected error measured (the report's own, over
+    # the texels the pieces keep), within the 10% that test_lightmap_pieces allows between one bake and the
+    # pieces (the QMC factor of the stop rule's per piece) (mutants: piece {done - 1}; the expected error given
+    # only where it was not measured).
+    import re
+    from test_lightmap_pieces import _both
+    one, many, lines = _both(denoise=True, rows=48)
+    for what in ("the noise's calibration", "rows of halo"):
+        nums = [int(m.group(1)) for ln in lines if what in ln for m in [re.search(r"\(piece (\d+) of 6, ", ln)]]
+        assert nums == [1, 2, 3, 4, 5, 6], (what, lines)
+    d = many[0].denoise
+    assert d["measured"] and d["pieces"] == 6
+    assert d["expected_relative_rmse"] == many[0].expected_error
+    assert d["expected_relative_rmse"] == pytest.approx(one[0].denoise["expected_relative_rmse"], rel=0.1)
+    # The whole map's texel tables are int32 below 2^31 texels, as memory_budget's estimate counts them
+    # (mutant: W ** H for W * H, which made them int64).
+    for td in many[1]:
+        assert td.discs.element_to_disc.dtype == np.int32 and td.island.dtype == np.int32
+
+
+def test_a_source_without_vertex_indices_takes_each_triangles_corners_as_its_own():
+    # tri_verts None: the islands are those of unshared corners, 0..3T-1 (mutant: 3 ** T of them, which
+    # cannot be reshaped), and a band of rows is made from them.
+    from detp_bake.detp_addon import texels as tx
+    from test_lightmap_pieces import RES, UV, _scene, _sources
+    src = _sources(_scene())[0]
+    src.tri_verts = None
+    lab, n = src.islands()
+    want = tx.uv_islands(np.arange(6).reshape(2, 3), UV)
+    assert n == want[1] and np.array_equal(lab, want[0])
+    band = src.discs(rows=(10, 20))
+    assert (band.discs.element_to_disc >= 0).sum() == 10 * RES
+
+
+def test_the_halo_is_the_denoisers_reach_in_texel_steps_of_a_rotated_uv_map():
+    # A UV map turned 30 degrees and scaled by s: one texel step is 1 / (s W) of world length along either
+    # texel axis, so the reach rho = strength x RADIUS_FACTOR x r is rho s W steps; the halo is that rounded up
+    # (at least STENCIL) plus 2 (pieces.halo_rows' doc). A turned map makes both off-diagonal terms of the
+    # texel-space edges non-zero (mutants: the determinant's second product e01 / e10, the
+    # inverse's -e10 as +e10).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.denoise import RADIUS_FACTOR, STENCIL
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+    W = H = 256
+    s = 0.5
+    a = np.radians(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    rng = np.random.default_rng(5)  # (triangles of every shape: the step is the map's, not the triangle's)
+    P = rng.random((6, 3, 3)) * [1.0, 1.0, 0.0]
+    uv = 0.5 + s * (P[..., :2] - 0.5) @ rot.T
+    nrm = np.tile([0.0, 0.0, 1.0], (len(P), 3, 1))
+    src = TexelSource("turned", P, nrm, uv, np.full((len(P), 3), 0.5), W, H, radius=0.05)
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+    reach = 1.3 * RADIUS_FACTOR * 0.05 * s * W
+    assert reach > STENCIL
+    assert halo_rows(src, st) == min(H, max(STENCIL, math.ceil(reach)) + 2)
+
+
+def _fake_report(**kw):
+    base = dict(timings={}, warnings=[], photons=1000, segments=2000, backend="CPU", renderer="cpu",
+                emitted_power=np.ones(3), stop_reason="photons", light_weights=None, radius_scale=1.0,
+                distributed=None, denoise=None, noise_factor=1.0, expected_error=0.1)
+    return SimpleNamespace(**dict(base, **kw))
+
+
+def test_the_pieces_report_adds_their_timings_and_keeps_each_warning_once():
+    # _report: timings summed over the pieces, every piece's warnings once in their order, the photon figures
+    # the first piece's (each traces the same photons), the expected error sqrt(sum var / n) / (sum E / n)
+    # over the texels kept, the noise factor the pieces' median (mutant: the warnings' loop never run).
+    from detp_bake.detp_addon.pieces import _report
+    reps = [_fake_report(timings={"trace": 1.0, "estimate": 2.0}, warnings=["a"], noise_factor=0.9),
+            _fake_report(timings={"trace": 0.5}, warnings=["b", "a"], photons=7, noise_factor=0.7),
+            _fake_report(warnings=["c"], noise_factor=0.8)]
+    rep = _report(reps, [], [], [], (4, 2.0, 0.09))
+    assert rep.timings == {"trace": 1.5, "estimate": 2.0}
+    assert rep.warnings == ["a", "b", "c"]
+    assert rep.photons == 1000
+    assert rep.expected_error == pytest.approx(np.sqrt(0.09 / 4) / (2.0 / 4), rel=1e-12)
+    assert rep.noise_factor == pytest.approx(0.8)
+
+
+def test_the_noise_factor_over_the_pieces_is_the_ratio_of_their_summed_sums(monkeypatch):
+    # _noise_factor adds each piece's (n, num, den) (noise.noise_scale's sums over its texels) and applies
+    # noise_scale's rule once: k2 = num / den clamped to [0, 1] where n >= 64, else 1. Each piece's bake is
+    # replaced by its sums here: 2 pieces of (40, 10, 40) give 0.25 (each alone, 40 < 64, would give 1)
+    # (mutant: n <= 64).
+    from detp_bake.detp_addon import pieces as PC
+    from test_lightmap_pieces import _scene, _settings, _sources
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 10.0, 40.0))
+    src = _sources(_scene())[0]
+    plans = [(src, 0, [(0, 48), (48, 96)])]
+    k2, n = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == pytest.approx(0.25) and n == 2 * 48 * 128
+    k2, _ = PC._noise_factor(None, [(src, 0, [(0, 48)])], _settings(True), {}, None, lambda m: None, 1, {})
+    assert k2 == 1.0
+
+
+def test_a_map_in_pieces_reports_its_progress_in_order():
+    # The progress of a bake in pieces runs from 0 to 1 without going back: each piece's own progress is
+    # mapped into its share (mutant: n_pass - 1 - (base + f) / n_all, negative and falling).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+    scene = _scene()
+    seen = []
+    bake_lightmaps(scene, _sources(scene), _settings(False), piece_texels=RES * 64,
+                   progress=lambda f, text=None: seen.append(f))
+    assert len(seen) > 8 and seen[-1] == 1.0
+    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(seen, seen[1:])), seen
+
+
+@pytest.mark.parametrize("direct", ["shadow_rays", "photons"])
+def test_the_pieces_shadow_rays_per_disc_are_set_from_every_texel_of_the_maps(monkeypatch, direct):
+    # With automatic shadow rays (direct_samples 0) every piece gets samples_for(photons, 0, all the maps'
+    # texels), as one bake of them all sets it, not a piece's count (which would get more); a photon-direct
+    # bake's settings are left as they are. The first piece's bake is stopped here, its settings read
+    # (mutants: direct != "shadow_rays"; ... or quality <= 0).
+    from detp_bake.detp_addon import pieces as PC
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.direct import samples_for
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    class Stop(Exception):
+        pass
+
+    def fake(scene, discs, settings, **kw):
+        raise Stop(settings)
+    monkeypatch.setattr(PC, "bake", fake)
+    s = BakeSettings(photons=10 ** 8, backend="CPU", direct=direct, denoise=False)
+    scene = _scene()
+    srcs = _sources(scene)
+    texels = sum(len(src.discs().discs) for src in srcs)
+    with pytest.raises(Stop) as got:
+        PC.bake_lightmaps(scene, srcs, s, piece_texels=RES * 64)
+    want = samples_for(10 ** 8, 0, texels) if direct == "shadow_rays" else 0
+    assert want != samples_for(10 ** 8, 0, texels // 4) or direct == "photons"
+    assert int(got.value.args[0].direct_samples) == want
+
+
+# -- emission.py: the portal emitters (issue 26) -----------------------------------------------------------
+def _portal_bounds():
+    from detp_bake.detp_addon.emission import scene_bounds
+    from detp_bake.detp_addon.scene import Scene
+    tri = np.array([[[0.0, 0, 0], [4, 0, 0], [0, 3, 0]]])
+    return scene_bounds(Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3))))
+
+
+def test_a_wide_suns_portals_are_picked_by_their_best_cosine_over_the_suns_cone():
+    # A sun of angular diameter 0.2 rad (half-angle 0.1): a portal facing it (d . n = 1 at the axis) and one
+    # turned 0.05 rad past grazing, which part of the cone still passes inward (its best d . n over the cone
+    # is cos(pi/2 + 0.05 - 0.1) = sin 0.05). Each is picked in proportion to A_p x that best cosine; the
+    # second is not left out (mutant: the cone's half-angle taken as 0, which gives it no photon).
+    from detp_bake.detp_addon.emission import PortalSet, PortalSunEmitter
+    from detp_bake.detp_addon.scene import Portal, SunLight
+    axis = np.array([0.0, 0.0, -1.0])
+    g = np.pi / 2 + 0.05
+    n2 = np.array([np.sin(g), 0.0, -np.cos(g)])  # angle g from the axis
+    portals = PortalSet([Portal(np.array([1.0, 1, 1]), np.array([0.5, 0, 0]), np.array([0, 0.5, 0]), axis),
+                         Portal(np.array([2.0, 1, 1]), np.array([0, 1.0, 0]), np.cross(n2, [0, 1.0, 0]) * 0.5, n2)])
+    sun = PortalSunEmitter(SunLight(axis, np.full(3, 2.0), 0.2), _portal_bounds(), portals)
+    assert sun.usable
+    pick = portals.area * np.array([1.0, np.sin(0.05)])
+    np.testing.assert_allclose(sun.pick_prob, pick / pick.sum(), rtol=1e-9)
+    # Its photons' directions fill the cone: all within the half-angle, about 19% of them (1 - 0.9^2 of a
+    # uniform cone) beyond 0.09 rad; at least 10% of 5,000 asked, 16 standard errors under the 19% (mutant:
+    # every photon along the axis, as for a sun of no angle).
+    o, d, phi, extra = sun.sample(np.random.default_rng(2), 5_000, 5_000)
+    c = d @ axis
+    assert c.min() >= np.cos(0.1) - 1e-12 and (c < np.cos(0.09)).mean() > 0.1
+    # Unit vectors, uniform about the axis: the mean of each component across it within 5 of its standard
+    # errors of 0 (mutants of _cone_dirs: s / sin(ph), an azimuth 2 pi / u).
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+    for k in (0, 1):
+        assert abs(d[:, k].mean()) < 5 * d[:, k].std() / np.sqrt(len(d)), k
+
+
+def test_the_worlds_portal_split_photons_leave_along_unit_directions():
+    # PortalWorldEmitter: the portal part cosine-weighted about the portal's inward normal, the rest (a share
+    # RESIDUAL_SHARE of 20,000) uniform on the sphere: every direction a unit vector (mutant: the rest's
+    # s / sin(ph) for s sin(ph)).
+    from detp_bake.detp_addon.emission import PortalSet, PortalWorldEmitter
+    from detp_bake.detp_addon.scene import Portal
+    portals = PortalSet([Portal(np.array([1.0, 1, 1]), np.array([0.5, 0, 0]), np.array([0, 0.5, 0]),
+                                np.array([0.0, 0, -1]))])
+    em = PortalWorldEmitter(np.full(3, 0.5), _portal_bounds(), portals)
+    o, d, phi, extra = em.sample(np.random.default_rng(1), 20_000, 20_000)
+    assert em.residual * 20_000 > 500
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("size", [0.8, 8.0])
+def test_the_portal_photons_offset_is_the_tracers_epsilon_and_the_split_power_over_its_share(size):
+    # A portal photon starts the tracer's epsilon inside the portal and the rest's first segments end that
+    # far past it, so the two parts meet where the tracer's own epsilon (PhotonTracer.eps) puts them, in a
+    # scene smaller than 1 m as in a larger one (mutant: 1e-5 ** R). The world's split power (what the photon
+    # split over the lights reads) is the portal part's pi L A over its share of the photons, 1 -
+    # RESIDUAL_SHARE (mutant: times it); the sun's likewise.
+    from detp_bake.detp_addon.emission import (RESIDUAL_SHARE, PortalSet, PortalSunEmitter, PortalWorldEmitter,
+                                               scene_bounds)
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.detp_addon.scene import Portal, Scene, SunLight
+    tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]]) * size
+    p = Portal(np.array([0.3, 0.3, 0.5]) * size, np.array([0.1, 0, 0]) * size, np.array([0, 0.1, 0]) * size,
+               np.array([0.0, 0, -1]))
+    scene = Scene(tri, np.full((1, 3), 0.5), np.zeros((1, 3)), world=np.full(3, 0.5), portals=[p])
+    em = PortalWorldEmitter(np.full(3, 0.5), scene_bounds(scene), PortalSet([p]))
+    assert em.offset == pytest.approx(PhotonTracer(scene).eps, rel=1e-12)
+    np.testing.assert_allclose(em.power, 0.5 * np.pi * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)
+    # The sun's: strength x the portals' area projected on its axis, over the same share (mutant: 1 + it).
+    sun = PortalSunEmitter(SunLight(np.array([0.0, 0, -1]), np.full(3, 2.0), 0.0), scene_bounds(scene),
+                           PortalSet([p]))
+    np.testing.assert_allclose(sun.power, 2.0 * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)

@@ -72,8 +72,9 @@ def test_emitters_carry_their_nominal_power():
     assert inner < spot.power[0] < outer
 
 
-def _plane_mesh(n=20, size=2.0, albedo=(0.0, 0.0, 0.0)):
-    """A grid plane at z = 0 facing +z, every face of albedo ``albedo``: (triangles, MeshArrays)."""
+def _plane_mesh(n=20, size=2.0, albedo=(0.0, 0.0, 0.0), name="plane"):
+    """A grid plane at z = 0 facing +z, (n x n) faces over [-size/2, size/2]^2, every face of albedo
+    ``albedo``: (triangles, MeshArrays)."""
     xs = np.linspace(-size / 2, size / 2, n + 1)
     X, Y = np.meshgrid(xs, xs, indexing="ij")
     P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
@@ -82,7 +83,7 @@ def _plane_mesh(n=20, size=2.0, albedo=(0.0, 0.0, 0.0)):
     edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
                                               quads[:, [3, 0]]]), axis=1), axis=0)
     tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    mesh = MeshArrays("plane", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
+    mesh = MeshArrays(name, P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
                       np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.tile(np.asarray(albedo, float), (len(quads), 1)))
     return P[tris], mesh
 

@@ -9,20 +9,12 @@ from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.discs import MeshArrays
 from detp_bake.detp_addon.scene import PointLight, Scene
 
+from test_engine import _plane_mesh
+
 
 def _grid(n, size):
-    """A grid plane at z = 0 facing +z, (n x n) faces over [-size/2, size/2]^2: (triangles, MeshArrays)."""
-    xs = np.linspace(-size / 2, size / 2, n + 1)
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
-    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
-    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
-                                              quads[:, [3, 0]]]), axis=1), axis=0)
-    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    mesh = MeshArrays("floor", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
-                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
-    return P[tris], mesh
+    """A grid floor at z = 0 facing +z, (n x n) faces over [-size/2, size/2]^2: (triangles, MeshArrays)."""
+    return _plane_mesh(n, size, name="floor")
 
 
 def _point_truth(P, light, power):

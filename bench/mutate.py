@@ -123,10 +123,22 @@ MODULES = {
     "portal_record": ("detp_addon/scene.py", ["tests/test_portals.py", "tests/test_mutants_new.py"], ("Portal",)),
     "coincident_sound": ("detp_addon/coincident.py", ["tests/test_coincident_pairs.py",
                                                       "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
+    # The texel filter's dense grid code (issue 27) and Blender's OIDN through the compositor (issue 28's last
+    # two keys). The texel key runs test_mutants_new.py's denoise section only.
+    "texel": ("detp_addon/denoise.py", [
+        "tests/test_denoise.py",
+        "tests/test_mutants_new.py::test_the_3x3_inverses_by_cofactors_are_inverses",
+        "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
+        "tests/test_mutants_new.py::test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge",
+        "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it",
+        "tests/test_lightmap_pieces.py"],
+        ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
+    "oidn": ("operators/oidn.py", ["tests/test_oidn_blender.py"], None),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
-         "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound"]
+         "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
+         "texel", "oidn"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
@@ -134,9 +146,11 @@ ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
 NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
-# the plane index's construction 115: 5 to 25 s a mutant on 2 shared cores.
+# the plane index's construction 115, the texel filter's grid code 356, oidn.py 131: 5 to 25 s a mutant on 2
+# shared cores (the OIDN tests, through bpy's compositor, longer).
 SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15,
-          "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3}
+          "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3,
+          "texel": 0.12, "oidn": 0.1}
 SAMPLE_SEED = 28
 
 # Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is

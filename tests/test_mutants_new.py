@@ -1074,3 +1074,43 @@ def test_the_portal_photons_offset_is_the_tracers_epsilon_and_the_split_power_ov
     sun = PortalSunEmitter(SunLight(np.array([0.0, 0, -1]), np.full(3, 2.0), 0.0), scene_bounds(scene),
                            PortalSet([p]))
     np.testing.assert_allclose(sun.power, 2.0 * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)
+
+
+# -- denoise.py, the texel filter's grid code (TexelPlan, GridFilter, _sym3_inverse; issue 28) --------------
+def _texel_plane(W=12, h=0.05, rot=None):
+    """A W x W texel grid on a plane of texels h metres apart, one island, each texel its own disc; ``rot`` a
+    3 x 3 rotation applied to the positions and normals (the plane turned in space, the UV layout the same).
+    Discs of 2.3 h: the reach rho = 4.6 h, a step of 2 texels, every candidate (at most 4 h away) off its rim."""
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)]) + [0.3, -0.2, 0.1]
+    N = np.tile([0.0, 0.0, 1.0], (W * W, 1))
+    if rot is not None:
+        P, N = P @ rot.T, N @ rot.T
+    return np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h)
+
+
+def _rotation(seed=5):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_a_texel_plan_is_the_same_for_its_plane_turned_in_space():
+    # The plan's neighbour kernel 1 - |d|^2 / rho^2 and the offsets' tangent coordinates (u1, u2) = d.(t1, t2) /
+    # rho are distances in the plane: the same grid turned in space (a rotation taking z off every axis) gets
+    # the same neighbours, the same kernel and the same u1^2 + u2^2 (the basis itself turns), and in the plane
+    # u1^2 + u2^2 = |d|^2 / rho^2 = 1 - kernel. float32 offsets of ~0.2 m over rho: 1e-5 is ~100 of their
+    # roundings (mutants: the z term of |d|^2 subtracted; the y term of u2 subtracted).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    flat = TexelPlan(e2d, isl, W, P, N, r)
+    e2d, isl, W, P, N, r = _texel_plane(rot=_rotation())
+    turned = TexelPlan(e2d, isl, W, P, N, r)
+    live = flat.kern > 0
+    assert live.sum() > 6 * W * W  # the 8 x 8 interior texels have their 12 candidates
+    np.testing.assert_array_equal(turned.J, flat.J)
+    np.testing.assert_array_equal(turned.kern > 0, live)
+    np.testing.assert_allclose(turned.kern, flat.kern, atol=1e-5)
+    for plan in (flat, turned):
+        uu = plan.u1.astype(np.float64) ** 2 + plan.u2.astype(np.float64) ** 2
+        np.testing.assert_allclose(uu[live], 1.0 - plan.kern[live], atol=1e-5)

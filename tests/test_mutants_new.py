@@ -1114,3 +1114,21 @@ def test_a_texel_plan_is_the_same_for_its_plane_turned_in_space():
     for plan in (flat, turned):
         uu = plan.u1.astype(np.float64) ** 2 + plan.u2.astype(np.float64) ** 2
         np.testing.assert_allclose(uu[live], 1.0 - plan.kern[live], atol=1e-5)
+
+
+def test_a_texel_never_takes_a_neighbour_across_a_crease_of_its_island():
+    # One UV island folded at a right angle (a floor and a wall in one chart, normals +z and -x): every
+    # neighbour the plan keeps (kernel > 0) faces the way its texel does, and each texel keeps some (mutant:
+    # the crease test's >= cos as <=, which keeps only the neighbours across the fold).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 12, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    wall = ix >= 6
+    P = np.column_stack([np.where(wall, 5.5 * h, h * ix), h * iy, np.where(wall, h * (ix - 5.5), 0.0)])
+    N = np.where(wall[:, None], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
+    live = plan.kern > 0
+    same = wall[plan.J] == wall[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)

@@ -133,7 +133,12 @@ MODULES = {
         "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it",
         "tests/test_lightmap_pieces.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
-    "oidn": ("operators/oidn.py", ["tests/test_oidn_blender.py"], None),
+    # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.
+    "oidn": ("operators/oidn.py", [f"tests/test_oidn_blender.py::test_{t}" for t in (
+        "oidn_keeps_the_islands_apart_and_leaves_nothing_behind", "a_dark_lightmap_stays_exactly_dark_beside_a_lit_one",
+        "where_oidn_cannot_run_the_lightmaps_get_the_texel_filter", "under_oidn_the_automatic_discs_do_not_overlap",
+        "too_few_photons_for_the_texels_bring_the_texel_filter_back", "lightmaps_baked_in_pieces_get_the_texel_filter",
+        "a_seam_under_oidn_has_no_step", "an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised")], None),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",

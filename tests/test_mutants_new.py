@@ -1132,3 +1132,35 @@ def test_a_texel_never_takes_a_neighbour_across_a_crease_of_its_island():
     same = wall[plan.J] == wall[None, :]
     assert not (live & ~same).any()
     assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
+def test_a_texels_neighbours_take_it_as_theirs_the_first_texel_too():
+    # On a uniform grid the plan's neighbourhoods are symmetric: j is a neighbour of i (kernel > 0) exactly
+    # when i is one of j's, texel 0 (the grid's corner) included (mutant: has = J > 0, which drops disc 0 from
+    # every neighbourhood).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    plan = TexelPlan(e2d, isl, W, P, N, r)
+    M = W * W
+    live = plan.kern > 0
+    i = np.broadcast_to(np.arange(M), plan.J.shape)[live]
+    pairs = set(zip(i.tolist(), plan.J[live].tolist()))
+    assert pairs == {(j, i) for i, j in pairs}
+    assert any(j == 0 for _, j in pairs)
+
+
+def test_a_texel_never_takes_a_neighbour_of_another_albedo():
+    # One island, its left half of albedo 0.2 and its right of 0.8 (past the 0.1 tolerance): every neighbour
+    # the plan keeps has its texel's albedo, and each texel keeps some (mutant: the albedo test's <= tol as
+    # >=, which keeps only the neighbours across the step).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    right = P[:, 0] > P[:, 0].mean()
+    alb = np.where(right[:, None], 0.8, 0.2) * np.ones(3)
+    plan = TexelPlan(e2d, isl, W, P, N, r, albedo=alb)
+    live = plan.kern > 0
+    same = right[plan.J] == right[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)

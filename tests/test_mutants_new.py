@@ -1164,3 +1164,50 @@ def test_a_texel_never_takes_a_neighbour_of_another_albedo():
     same = right[plan.J] == right[None, :]
     assert not (live & ~same).any()
     assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
+@pytest.mark.parametrize("n, width", [(10, 3), (9, 0)])
+def test_a_texel_grid_that_does_not_fit_its_width_is_refused(n, width):
+    # A grid of n texels is refused unless its width divides it (mutant: the width test's 'or' as 'and', which
+    # let 10 texels by at width 3 and divided by a width of 0).
+    from detp_bake.detp_addon.denoise import DenoiseError, TexelPlan
+
+    with pytest.raises(DenoiseError, match="the texel grid does not fit its width"):
+        TexelPlan(np.arange(n), np.zeros(n, np.int64), width, np.zeros((n, 3)), np.tile([0.0, 0, 1], (n, 1)),
+                  np.full(n, 0.1))
+
+
+def test_a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing():
+    # A texel whose four 4-neighbours are empty has no spacing of its own; it takes the grid's median (0.05 m),
+    # so with a reach of 4.6 texels its neighbours lie on the same 2-texel grid of steps as everyone's: even
+    # offsets, out to 4 texels (mutant: the fallback taken as 1 m where some spacing is known: a step of one
+    # texel, odd offsets).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    e = 6 * W + 6
+    gone = [e - 1, e + 1, e - W, e + W]
+    keep = np.setdiff1d(np.arange(W * W), gone)
+    grid = np.full(W * W, -1)
+    grid[keep] = np.arange(len(keep))
+    plan = TexelPlan(grid, np.where(grid >= 0, 0, -1), W, P[keep], N[keep], r[keep])
+    me = grid[e]
+    nb = keep[plan.J[:, me][plan.kern[:, me] > 0]]
+    off = np.column_stack([nb % W - e % W, nb // W - e // W])
+    assert len(off) >= 8 and (off % 2 == 0).all() and (np.abs(off).max(axis=1) == 4).any(), off.tolist()
+
+
+def test_the_texel_filters_variance_ratio_is_its_filtered_texels_median():
+    # stats["variance_ratio_median"] (the report's 'noise variance kept') is the median over the filtered texels
+    # of the filter's variance over the texel's own, as GridFilter.variance gives it; float32 weights: to 1e-4
+    # (mutant: the ratio v / s2 as v * s2).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    s2 = np.full(W * W, 0.05 ** 2)
+    f = 1.0 + np.random.default_rng(6).normal(0.0, 0.05, W * W)
+    F = texel_filter(f, np.sqrt(s2), e2d, isl, W, P, N, r)
+    ratio = F.variance(s2) / s2
+    filt = ratio < 1 - 1e-6
+    assert F.stats["filtered"] == filt.sum() > W * W // 2
+    assert F.stats["variance_ratio_median"] == pytest.approx(np.median(ratio[filt]), rel=1e-4)

@@ -152,10 +152,10 @@ NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
 # the plane index's construction 115, the texel filter's grid code 356, oidn.py 131: 5 to 25 s a mutant on 2
-# shared cores (the OIDN tests, through bpy's compositor, longer).
+# shared cores (oidn.py: ~5 s, its tests denoise a 64 x 64 map).
 SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15,
           "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3,
-          "texel": 0.12, "oidn": 0.1}
+          "texel": 0.12, "oidn": 0.5}
 SAMPLE_SEED = 28
 
 # Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is

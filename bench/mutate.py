@@ -131,7 +131,13 @@ MODULES = {
         "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
         "tests/test_mutants_new.py::test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge",
         "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it",
-        "tests/test_lightmap_pieces.py"],
+        "tests/test_lightmap_pieces.py"] + [f"tests/test_mutants_new.py::test_{t}" for t in (
+            "a_texel_plan_is_the_same_for_its_plane_turned_in_space",
+            "a_texel_never_takes_a_neighbour_across_a_crease_of_its_island",
+            "a_texels_neighbours_take_it_as_theirs_the_first_texel_too",
+            "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
+            "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
+            "the_texel_filters_variance_ratio_is_its_filtered_texels_median")],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.
     "oidn": ("operators/oidn.py", [f"tests/test_oidn_blender.py::test_{t}" for t in (

@@ -144,7 +144,12 @@ MODULES = {
         "oidn_keeps_the_islands_apart_and_leaves_nothing_behind", "a_dark_lightmap_stays_exactly_dark_beside_a_lit_one",
         "where_oidn_cannot_run_the_lightmaps_get_the_texel_filter", "under_oidn_the_automatic_discs_do_not_overlap",
         "too_few_photons_for_the_texels_bring_the_texel_filter_back", "lightmaps_baked_in_pieces_get_the_texel_filter",
-        "a_seam_under_oidn_has_no_step", "an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised")], None),
+        "a_seam_under_oidn_has_no_step", "an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised")]
+        + [f"tests/test_mutants_new.py::test_{t}" for t in (
+            "oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn",
+            "the_dilation_ramp_runs_a_gradient_on_across_the_islands_border",
+            "a_compositor_render_that_writes_nothing_is_said_as_such", "the_compositors_temporary_folder_is_removed")],
+        None),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",

@@ -1211,3 +1211,71 @@ def test_the_texel_filters_variance_ratio_is_its_filtered_texels_median():
     filt = ratio < 1 - 1e-6
     assert F.stats["filtered"] == filt.sum() > W * W // 2
     assert F.stats["variance_ratio_median"] == pytest.approx(np.median(ratio[filt]), rel=1e-4)
+
+
+# -- operators/oidn.py: Blender's OIDN through the compositor (issue 27) ------------------------------------
+def test_oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn():
+    # oidn.available() says yes exactly where the build has OIDN, the compositor's Denoise node and node-group
+    # compositing (Blender 5.0.1 here: all three); the OIDN tests skip themselves on its answer, so a wrong
+    # 'no' would pass them all unseen (mutant: the last return True as False).
+    bpy = pytest.importorskip("bpy")
+    import _cycles
+
+    from detp_bake.operators import oidn
+
+    has = (bool(getattr(_cycles, "with_openimagedenoise", False)) and hasattr(bpy.types, "CompositorNodeDenoise")
+           and "compositing_node_group" in bpy.types.Scene.bl_rna.properties)
+    ok, why = oidn.available()
+    assert ok == has and (why == "") == has, why
+
+
+def test_the_dilation_ramp_runs_a_gradient_on_across_the_islands_border():
+    # An island band of 6 rows across a 16 x 16 map, its values rising 0.1 per row: the ramp fits the line to
+    # the RAMP texels running inward from the nearest island texel and takes it on outward, so every gap texel
+    # within the fill gets 1 + 0.1 y exactly (linear data: the fit is exact to rounding) (mutant: the inward
+    # walk's y step taken outward, which reads the gap and leaves a plateau at the border's value).
+    from detp_bake.operators import oidn
+
+    H = W = 16
+    y = np.mgrid[0:H, 0:W][0].astype(float)
+    island = np.where((y >= 5) & (y <= 10), 0, -1)
+    img = np.where(island[..., None] >= 0, (1.0 + 0.1 * y)[..., None], 0.0) * np.ones(3)
+    out = oidn.dilate(img, island, fill_to=4, ramp=True)
+    near = (y >= 1) & (y <= 14)
+    np.testing.assert_allclose(out[near], (1.0 + 0.1 * y[near])[:, None] * np.ones(3), atol=1e-9)
+
+
+def _oidn_or_skip():
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+
+    if not oidn.available()[0]:
+        pytest.skip(f"no OIDN here: {oidn.available()[1]}")
+    return oidn
+
+
+def test_a_compositor_render_that_writes_nothing_is_said_as_such(monkeypatch):
+    # The render writing no image raises OIDNError with that reason as it is, not wrapped as "could not
+    # denoise: ..." by the catch-all for Blender's own failures (mutant: the OIDNError pass-through removed).
+    oidn = _oidn_or_skip()
+    import bpy
+
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=lambda **kw: {"FINISHED"})))
+    a = np.full((8, 8, 3), 0.5)
+    with pytest.raises(oidn.OIDNError, match="^the compositor's render wrote no image$"):
+        oidn.run_compositor(a, a, a)
+
+
+def test_the_compositors_temporary_folder_is_removed(monkeypatch):
+    # run_compositor writes its render into a folder of its own and removes the file and the folder after
+    # (mutant: the file's removal under 'if not exists', which leaves both behind).
+    oidn = _oidn_or_skip()
+    import tempfile
+
+    made = []
+    mk = tempfile.mkdtemp
+    monkeypatch.setattr(oidn.tempfile, "mkdtemp", lambda **kw: made.append(mk(**kw)) or made[-1])
+    a = np.full((8, 8, 3), 0.5)
+    out = oidn.run_compositor(a, a, a)
+    assert out.shape == (8, 8, 3) and len(made) == 1
+    assert not os.path.exists(made[0])

@@ -147,8 +147,11 @@ MODULES = {
         "a_seam_under_oidn_has_no_step", "an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised")]
         + [f"tests/test_mutants_new.py::test_{t}" for t in (
             "oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn",
+            "oidn_is_not_available_without_each_of_its_parts",
             "the_dilation_ramp_runs_a_gradient_on_across_the_islands_border",
-            "a_compositor_render_that_writes_nothing_is_said_as_such", "the_compositors_temporary_folder_is_removed")],
+            "the_lightmap_albedo_and_normals_are_what_oidn_is_guided_by",
+            "a_compositor_render_that_writes_nothing_or_fails_is_said_as_such",
+            "the_compositors_temporary_folder_and_render_result_are_removed")],
         None),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",

@@ -1230,19 +1230,80 @@ def test_oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn():
 
 
 def test_the_dilation_ramp_runs_a_gradient_on_across_the_islands_border():
-    # An island band of 6 rows across a 16 x 16 map, its values rising 0.1 per row: the ramp fits the line to
-    # the RAMP texels running inward from the nearest island texel and takes it on outward, so every gap texel
-    # within the fill gets 1 + 0.1 y exactly (linear data: the fit is exact to rounding) (mutant: the inward
-    # walk's y step taken outward, which reads the gap and leaves a plateau at the border's value).
+    # Three island bands across a 32 x 8 map, filled 3 texels out: band 0 (rows 2-7, noisy values) is kept
+    # exactly; band 1 (rows 14-17, 4 rows, fewer than RAMP = 6, rising 0.1 per row) has the line fitted to its
+    # own texels only and taken on outward, so its gap rows 11-13 and 18-20 get 1 + 0.1 y exactly (linear
+    # data: exact to rounding), column 0 included; band 2 (row 27 alone: no line) extends as its value 0.7
+    # (mutants: the ramp's gap test as lab <= 0 or island <= 0, its distance by + fy, the inward walk's y step
+    # outward, x > 0 for x >= 0, the walk's own texel forced in at every step but the first, or left out).
     from detp_bake.operators import oidn
 
-    H = W = 16
+    H, W = 32, 8
     y = np.mgrid[0:H, 0:W][0].astype(float)
-    island = np.where((y >= 5) & (y <= 10), 0, -1)
-    img = np.where(island[..., None] >= 0, (1.0 + 0.1 * y)[..., None], 0.0) * np.ones(3)
-    out = oidn.dilate(img, island, fill_to=4, ramp=True)
-    near = (y >= 1) & (y <= 14)
-    np.testing.assert_allclose(out[near], (1.0 + 0.1 * y[near])[:, None] * np.ones(3), atol=1e-9)
+    island = np.full((H, W), -1)
+    island[2:8], island[14:18], island[27] = 0, 1, 2
+    noisy = np.random.default_rng(7).uniform(0.5, 1.5, (H, W))
+    val = np.select([island == 0, island == 1, island == 2], [noisy, 1.0 + 0.1 * y, np.full((H, W), 0.7)], 0.0)
+    out = oidn.dilate(val[..., None] * np.ones(3), island, fill_to=3, ramp=True)
+    np.testing.assert_array_equal(out[island >= 0], (val[..., None] * np.ones(3))[island >= 0])
+    rows1 = np.isin(y, [11, 12, 13, 18, 19, 20])
+    np.testing.assert_allclose(out[rows1], (1.0 + 0.1 * y[rows1])[:, None] * np.ones(3), atol=1e-9)
+    rows2 = np.isin(y, [24, 25, 26, 28, 29, 30])
+    np.testing.assert_allclose(out[rows2], 0.7, atol=1e-12)
+
+
+@pytest.mark.parametrize("missing", ["cycles", "oidn_flag", "denoise_node", "node_groups"])
+def test_oidn_is_not_available_without_each_of_its_parts(monkeypatch, missing):
+    # Each part OIDN needs, taken away in turn (no Cycles module, no with_openimagedenoise flag, no compositor
+    # Denoise node, a Scene without compositing_node_group): available() says no, naming it (mutants: the
+    # ImportError not caught, the missing flag read as True, the no-OIDN and no-node-group answers as True).
+    import sys
+
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+
+    cyc = SimpleNamespace(with_openimagedenoise=True)
+    bpy = SimpleNamespace(types=SimpleNamespace(CompositorNodeDenoise=object, Scene=SimpleNamespace(
+        bl_rna=SimpleNamespace(properties={"compositing_node_group": 1}))))
+    monkeypatch.setitem(sys.modules, "bpy", bpy)
+    monkeypatch.setitem(sys.modules, "_cycles", cyc)
+    assert oidn.available() == (True, "")
+    if missing == "cycles":
+        monkeypatch.setitem(sys.modules, "_cycles", None)
+        why = "no Cycles module"
+    elif missing == "oidn_flag":
+        monkeypatch.setitem(sys.modules, "_cycles", SimpleNamespace())
+        why = "no Open Image Denoise"
+    elif missing == "denoise_node":
+        del bpy.types.CompositorNodeDenoise
+        why = "no compositor Denoise node"
+    else:
+        bpy.types.Scene.bl_rna.properties = {}
+        why = "no node groups"
+    ok, said = oidn.available()
+    assert not ok and why in said
+
+
+def test_the_lightmap_albedo_and_normals_are_what_oidn_is_guided_by(monkeypatch):
+    # denoise_lightmaps gives the compositor the map's colour, its discs' albedo (0.5 here) and normals (+z),
+    # dilated, and reads the result back at the covered texels (mutant: the albedo taken as 1 where the discs
+    # have one).
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+    from test_oidn_blender import _two_islands
+
+    td, v, truth, left = _two_islands()
+    seen = {}
+
+    def fake(color, albedo, normal, quality="HIGH"):
+        seen.update(albedo=albedo, normal=normal)
+        return color
+
+    monkeypatch.setattr(oidn, "run_compositor", fake)
+    out = oidn.denoise_lightmaps([td], [v])[0]
+    np.testing.assert_allclose(out, v, rtol=1e-12)
+    np.testing.assert_allclose(seen["albedo"], 0.5, atol=1e-12)
+    np.testing.assert_allclose(seen["normal"], np.broadcast_to([0.0, 0.0, 1.0], seen["normal"].shape), atol=1e-12)
 
 
 def _oidn_or_skip():
@@ -1254,9 +1315,10 @@ def _oidn_or_skip():
     return oidn
 
 
-def test_a_compositor_render_that_writes_nothing_is_said_as_such(monkeypatch):
+def test_a_compositor_render_that_writes_nothing_or_fails_is_said_as_such(monkeypatch):
     # The render writing no image raises OIDNError with that reason as it is, not wrapped as "could not
-    # denoise: ..." by the catch-all for Blender's own failures (mutant: the OIDNError pass-through removed).
+    # denoise: ..." by the catch-all; Blender's own failure (a RuntimeError of the render) is an OIDNError
+    # that says so (mutants: the OIDNError pass-through removed; the catch-all removed).
     oidn = _oidn_or_skip()
     import bpy
 
@@ -1265,12 +1327,25 @@ def test_a_compositor_render_that_writes_nothing_is_said_as_such(monkeypatch):
     with pytest.raises(oidn.OIDNError, match="^the compositor's render wrote no image$"):
         oidn.run_compositor(a, a, a)
 
+    def refuse(**kw):
+        raise RuntimeError("Error: no compositor here")
 
-def test_the_compositors_temporary_folder_is_removed(monkeypatch):
-    # run_compositor writes its render into a folder of its own and removes the file and the folder after
-    # (mutant: the file's removal under 'if not exists', which leaves both behind).
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=refuse)))
+    with pytest.raises(oidn.OIDNError, match="^Blender's compositor could not denoise: Error: no compositor here"):
+        oidn.run_compositor(a, a, a)
+
+
+def test_the_compositors_temporary_folder_and_render_result_are_removed(monkeypatch):
+    # run_compositor writes its render into a folder of its own and removes the file and the folder after, and
+    # the 'Render Result' image its render made where there was none (mutants: the file's removal under 'if not
+    # exists', which leaves both behind; the Render Result's removal loop skipped).
     oidn = _oidn_or_skip()
     import tempfile
+
+    import bpy
+
+    for im in [im for im in bpy.data.images if im.type == "RENDER_RESULT"]:
+        bpy.data.images.remove(im)
 
     made = []
     mk = tempfile.mkdtemp
@@ -1279,3 +1354,4 @@ def test_the_compositors_temporary_folder_is_removed(monkeypatch):
     out = oidn.run_compositor(a, a, a)
     assert out.shape == (8, 8, 3) and len(made) == 1
     assert not os.path.exists(made[0])
+    assert not [im.name for im in bpy.data.images if im.type == "RENDER_RESULT"]

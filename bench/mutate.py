@@ -123,10 +123,41 @@ MODULES = {
     "portal_record": ("detp_addon/scene.py", ["tests/test_portals.py", "tests/test_mutants_new.py"], ("Portal",)),
     "coincident_sound": ("detp_addon/coincident.py", ["tests/test_coincident_pairs.py",
                                                       "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
+    # The texel filter's dense grid code (issue 27) and Blender's OIDN through the compositor (issue 28's last
+    # two keys). The texel key runs test_mutants_new.py's denoise section only.
+    "texel": ("detp_addon/denoise.py", [
+        "tests/test_denoise.py",
+        "tests/test_mutants_new.py::test_the_3x3_inverses_by_cofactors_are_inverses",
+        "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
+        "tests/test_mutants_new.py::test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge",
+        "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it",
+        "tests/test_lightmap_pieces.py"] + [f"tests/test_mutants_new.py::test_{t}" for t in (
+            "a_texel_plan_is_the_same_for_its_plane_turned_in_space",
+            "a_texel_never_takes_a_neighbour_across_a_crease_of_its_island",
+            "a_texels_neighbours_take_it_as_theirs_the_first_texel_too",
+            "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
+            "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
+            "the_texel_filters_variance_ratio_is_its_filtered_texels_median")],
+        ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
+    # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.
+    "oidn": ("operators/oidn.py", [f"tests/test_oidn_blender.py::test_{t}" for t in (
+        "oidn_keeps_the_islands_apart_and_leaves_nothing_behind", "a_dark_lightmap_stays_exactly_dark_beside_a_lit_one",
+        "where_oidn_cannot_run_the_lightmaps_get_the_texel_filter", "under_oidn_the_automatic_discs_do_not_overlap",
+        "too_few_photons_for_the_texels_bring_the_texel_filter_back", "lightmaps_baked_in_pieces_get_the_texel_filter",
+        "a_seam_under_oidn_has_no_step", "an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised")]
+        + [f"tests/test_mutants_new.py::test_{t}" for t in (
+            "oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn",
+            "oidn_is_not_available_without_each_of_its_parts",
+            "the_dilation_ramp_runs_a_gradient_on_across_the_islands_border",
+            "the_lightmap_albedo_and_normals_are_what_oidn_is_guided_by",
+            "a_compositor_render_that_writes_nothing_or_fails_is_said_as_such",
+            "the_compositors_temporary_folder_and_render_result_are_removed")],
+        None),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
-         "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound"]
+         "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
+         "texel", "oidn"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
@@ -134,9 +165,11 @@ ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
 NUMBERS = {"quantities", "predicate"}
 # Modules with too many mutants for a run of minutes: a fixed random share of them (seeded, so a rerun draws
 # the same ones; the report says so). coincident.py has 400, denoise.py 368, the point light's code 176,
-# the plane index's construction 115: 5 to 25 s a mutant on 2 shared cores.
+# the plane index's construction 115, the texel filter's grid code 356, oidn.py 131: 5 to 25 s a mutant on 2
+# shared cores (oidn.py: ~5 s, its tests denoise a 64 x 64 map).
 SAMPLE = {"coincident": 0.25, "denoise": 0.06, "lights": 0.15, "planes_index": 0.15,
-          "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3}
+          "pieces": 0.15, "through": 0.35, "portals": 0.12, "coincident_sound": 0.3,
+          "texel": 0.12, "oidn": 0.5}
 SAMPLE_SEED = 28
 
 # Skip every mutant but the survivors of an earlier session of the same module (the same source: a mutant is

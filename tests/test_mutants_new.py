@@ -1074,3 +1074,284 @@ def test_the_portal_photons_offset_is_the_tracers_epsilon_and_the_split_power_ov
     sun = PortalSunEmitter(SunLight(np.array([0.0, 0, -1]), np.full(3, 2.0), 0.0), scene_bounds(scene),
                            PortalSet([p]))
     np.testing.assert_allclose(sun.power, 2.0 * p.area / (1.0 - RESIDUAL_SHARE), rtol=1e-12)
+
+
+# -- denoise.py, the texel filter's grid code (TexelPlan, GridFilter, _sym3_inverse; issue 28) --------------
+def _texel_plane(W=12, h=0.05, rot=None):
+    """A W x W texel grid on a plane of texels h metres apart, one island, each texel its own disc; ``rot`` a
+    3 x 3 rotation applied to the positions and normals (the plane turned in space, the UV layout the same).
+    Discs of 2.3 h: the reach rho = 4.6 h, a step of 2 texels, every candidate (at most 4 h away) off its rim."""
+    iy, ix = np.divmod(np.arange(W * W), W)
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)]) + [0.3, -0.2, 0.1]
+    N = np.tile([0.0, 0.0, 1.0], (W * W, 1))
+    if rot is not None:
+        P, N = P @ rot.T, N @ rot.T
+    return np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h)
+
+
+def _rotation(seed=5):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_a_texel_plan_is_the_same_for_its_plane_turned_in_space():
+    # The plan's neighbour kernel 1 - |d|^2 / rho^2 and the offsets' tangent coordinates (u1, u2) = d.(t1, t2) /
+    # rho are distances in the plane: the same grid turned in space (a rotation taking z off every axis) gets
+    # the same neighbours, the same kernel and the same u1^2 + u2^2 (the basis itself turns), and in the plane
+    # u1^2 + u2^2 = |d|^2 / rho^2 = 1 - kernel. float32 offsets of ~0.2 m over rho: 1e-5 is ~100 of their
+    # roundings (mutants: the z term of |d|^2 subtracted; the y term of u2 subtracted).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    flat = TexelPlan(e2d, isl, W, P, N, r)
+    e2d, isl, W, P, N, r = _texel_plane(rot=_rotation())
+    turned = TexelPlan(e2d, isl, W, P, N, r)
+    live = flat.kern > 0
+    assert live.sum() > 6 * W * W  # the 8 x 8 interior texels have their 12 candidates
+    np.testing.assert_array_equal(turned.J, flat.J)
+    np.testing.assert_array_equal(turned.kern > 0, live)
+    np.testing.assert_allclose(turned.kern, flat.kern, atol=1e-5)
+    for plan in (flat, turned):
+        uu = plan.u1.astype(np.float64) ** 2 + plan.u2.astype(np.float64) ** 2
+        np.testing.assert_allclose(uu[live], 1.0 - plan.kern[live], atol=1e-5)
+
+
+def test_a_texel_never_takes_a_neighbour_across_a_crease_of_its_island():
+    # One UV island folded at a right angle (a floor and a wall in one chart, normals +z and -x): every
+    # neighbour the plan keeps (kernel > 0) faces the way its texel does, and each texel keeps some (mutant:
+    # the crease test's >= cos as <=, which keeps only the neighbours across the fold).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 12, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    wall = ix >= 6
+    P = np.column_stack([np.where(wall, 5.5 * h, h * ix), h * iy, np.where(wall, h * (ix - 5.5), 0.0)])
+    N = np.where(wall[:, None], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
+    live = plan.kern > 0
+    same = wall[plan.J] == wall[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
+def test_a_texels_neighbours_take_it_as_theirs_the_first_texel_too():
+    # On a uniform grid the plan's neighbourhoods are symmetric: j is a neighbour of i (kernel > 0) exactly
+    # when i is one of j's, texel 0 (the grid's corner) included (mutant: has = J > 0, which drops disc 0 from
+    # every neighbourhood).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    plan = TexelPlan(e2d, isl, W, P, N, r)
+    M = W * W
+    live = plan.kern > 0
+    i = np.broadcast_to(np.arange(M), plan.J.shape)[live]
+    pairs = set(zip(i.tolist(), plan.J[live].tolist()))
+    assert pairs == {(j, i) for i, j in pairs}
+    assert any(j == 0 for _, j in pairs)
+
+
+def test_a_texel_never_takes_a_neighbour_of_another_albedo():
+    # One island, its left half of albedo 0.2 and its right of 0.8 (past the 0.1 tolerance): every neighbour
+    # the plan keeps has its texel's albedo, and each texel keeps some (mutant: the albedo test's <= tol as
+    # >=, which keeps only the neighbours across the step).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    right = P[:, 0] > P[:, 0].mean()
+    alb = np.where(right[:, None], 0.8, 0.2) * np.ones(3)
+    plan = TexelPlan(e2d, isl, W, P, N, r, albedo=alb)
+    live = plan.kern > 0
+    same = right[plan.J] == right[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
+@pytest.mark.parametrize("n, width", [(10, 3), (9, 0)])
+def test_a_texel_grid_that_does_not_fit_its_width_is_refused(n, width):
+    # A grid of n texels is refused unless its width divides it (mutant: the width test's 'or' as 'and', which
+    # let 10 texels by at width 3 and divided by a width of 0).
+    from detp_bake.detp_addon.denoise import DenoiseError, TexelPlan
+
+    with pytest.raises(DenoiseError, match="the texel grid does not fit its width"):
+        TexelPlan(np.arange(n), np.zeros(n, np.int64), width, np.zeros((n, 3)), np.tile([0.0, 0, 1], (n, 1)),
+                  np.full(n, 0.1))
+
+
+def test_a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing():
+    # A texel whose four 4-neighbours are empty has no spacing of its own; it takes the grid's median (0.05 m),
+    # so with a reach of 4.6 texels its neighbours lie on the same 2-texel grid of steps as everyone's: even
+    # offsets, out to 4 texels (mutant: the fallback taken as 1 m where some spacing is known: a step of one
+    # texel, odd offsets).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    e = 6 * W + 6
+    gone = [e - 1, e + 1, e - W, e + W]
+    keep = np.setdiff1d(np.arange(W * W), gone)
+    grid = np.full(W * W, -1)
+    grid[keep] = np.arange(len(keep))
+    plan = TexelPlan(grid, np.where(grid >= 0, 0, -1), W, P[keep], N[keep], r[keep])
+    me = grid[e]
+    nb = keep[plan.J[:, me][plan.kern[:, me] > 0]]
+    off = np.column_stack([nb % W - e % W, nb // W - e // W])
+    assert len(off) >= 8 and (off % 2 == 0).all() and (np.abs(off).max(axis=1) == 4).any(), off.tolist()
+
+
+def test_the_texel_filters_variance_ratio_is_its_filtered_texels_median():
+    # stats["variance_ratio_median"] (the report's 'noise variance kept') is the median over the filtered texels
+    # of the filter's variance over the texel's own, as GridFilter.variance gives it; float32 weights: to 1e-4
+    # (mutant: the ratio v / s2 as v * s2).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    s2 = np.full(W * W, 0.05 ** 2)
+    f = 1.0 + np.random.default_rng(6).normal(0.0, 0.05, W * W)
+    F = texel_filter(f, np.sqrt(s2), e2d, isl, W, P, N, r)
+    ratio = F.variance(s2) / s2
+    filt = ratio < 1 - 1e-6
+    assert F.stats["filtered"] == filt.sum() > W * W // 2
+    assert F.stats["variance_ratio_median"] == pytest.approx(np.median(ratio[filt]), rel=1e-4)
+
+
+# -- operators/oidn.py: Blender's OIDN through the compositor (issue 27) ------------------------------------
+def test_oidn_is_available_where_this_blender_has_its_denoise_node_and_oidn():
+    # oidn.available() says yes exactly where the build has OIDN, the compositor's Denoise node and node-group
+    # compositing (Blender 5.0.1 here: all three); the OIDN tests skip themselves on its answer, so a wrong
+    # 'no' would pass them all unseen (mutant: the last return True as False).
+    bpy = pytest.importorskip("bpy")
+    import _cycles
+
+    from detp_bake.operators import oidn
+
+    has = (bool(getattr(_cycles, "with_openimagedenoise", False)) and hasattr(bpy.types, "CompositorNodeDenoise")
+           and "compositing_node_group" in bpy.types.Scene.bl_rna.properties)
+    ok, why = oidn.available()
+    assert ok == has and (why == "") == has, why
+
+
+def test_the_dilation_ramp_runs_a_gradient_on_across_the_islands_border():
+    # Three island bands across a 32 x 8 map, filled 3 texels out: band 0 (rows 2-7, noisy values) is kept
+    # exactly; band 1 (rows 14-17, 4 rows, fewer than RAMP = 6, rising 0.1 per row) has the line fitted to its
+    # own texels only and taken on outward, so its gap rows 11-13 and 18-20 get 1 + 0.1 y exactly (linear
+    # data: exact to rounding), column 0 included; band 2 (row 27 alone: no line) extends as its value 0.7
+    # (mutants: the ramp's gap test as lab <= 0 or island <= 0, its distance by + fy, the inward walk's y step
+    # outward, x > 0 for x >= 0, the walk's own texel forced in at every step but the first, or left out).
+    from detp_bake.operators import oidn
+
+    H, W = 32, 8
+    y = np.mgrid[0:H, 0:W][0].astype(float)
+    island = np.full((H, W), -1)
+    island[2:8], island[14:18], island[27] = 0, 1, 2
+    noisy = np.random.default_rng(7).uniform(0.5, 1.5, (H, W))
+    val = np.select([island == 0, island == 1, island == 2], [noisy, 1.0 + 0.1 * y, np.full((H, W), 0.7)], 0.0)
+    out = oidn.dilate(val[..., None] * np.ones(3), island, fill_to=3, ramp=True)
+    np.testing.assert_array_equal(out[island >= 0], (val[..., None] * np.ones(3))[island >= 0])
+    rows1 = np.isin(y, [11, 12, 13, 18, 19, 20])
+    np.testing.assert_allclose(out[rows1], (1.0 + 0.1 * y[rows1])[:, None] * np.ones(3), atol=1e-9)
+    rows2 = np.isin(y, [24, 25, 26, 28, 29, 30])
+    np.testing.assert_allclose(out[rows2], 0.7, atol=1e-12)
+
+
+@pytest.mark.parametrize("missing", ["cycles", "oidn_flag", "denoise_node", "node_groups"])
+def test_oidn_is_not_available_without_each_of_its_parts(monkeypatch, missing):
+    # Each part OIDN needs, taken away in turn (no Cycles module, no with_openimagedenoise flag, no compositor
+    # Denoise node, a Scene without compositing_node_group): available() says no, naming it (mutants: the
+    # ImportError not caught, the missing flag read as True, the no-OIDN and no-node-group answers as True).
+    import sys
+
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+
+    cyc = SimpleNamespace(with_openimagedenoise=True)
+    bpy = SimpleNamespace(types=SimpleNamespace(CompositorNodeDenoise=object, Scene=SimpleNamespace(
+        bl_rna=SimpleNamespace(properties={"compositing_node_group": 1}))))
+    monkeypatch.setitem(sys.modules, "bpy", bpy)
+    monkeypatch.setitem(sys.modules, "_cycles", cyc)
+    assert oidn.available() == (True, "")
+    if missing == "cycles":
+        monkeypatch.setitem(sys.modules, "_cycles", None)
+        why = "no Cycles module"
+    elif missing == "oidn_flag":
+        monkeypatch.setitem(sys.modules, "_cycles", SimpleNamespace())
+        why = "no Open Image Denoise"
+    elif missing == "denoise_node":
+        del bpy.types.CompositorNodeDenoise
+        why = "no compositor Denoise node"
+    else:
+        bpy.types.Scene.bl_rna.properties = {}
+        why = "no node groups"
+    ok, said = oidn.available()
+    assert not ok and why in said
+
+
+def test_the_lightmap_albedo_and_normals_are_what_oidn_is_guided_by(monkeypatch):
+    # denoise_lightmaps gives the compositor the map's colour, its discs' albedo (0.5 here) and normals (+z),
+    # dilated, and reads the result back at the covered texels (mutant: the albedo taken as 1 where the discs
+    # have one).
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+    from test_oidn_blender import _two_islands
+
+    td, v, truth, left = _two_islands()
+    seen = {}
+
+    def fake(color, albedo, normal, quality="HIGH"):
+        seen.update(albedo=albedo, normal=normal)
+        return color
+
+    monkeypatch.setattr(oidn, "run_compositor", fake)
+    out = oidn.denoise_lightmaps([td], [v])[0]
+    np.testing.assert_allclose(out, v, rtol=1e-12)
+    np.testing.assert_allclose(seen["albedo"], 0.5, atol=1e-12)
+    np.testing.assert_allclose(seen["normal"], np.broadcast_to([0.0, 0.0, 1.0], seen["normal"].shape), atol=1e-12)
+
+
+def _oidn_or_skip():
+    pytest.importorskip("bpy")
+    from detp_bake.operators import oidn
+
+    if not oidn.available()[0]:
+        pytest.skip(f"no OIDN here: {oidn.available()[1]}")
+    return oidn
+
+
+def test_a_compositor_render_that_writes_nothing_or_fails_is_said_as_such(monkeypatch):
+    # The render writing no image raises OIDNError with that reason as it is, not wrapped as "could not
+    # denoise: ..." by the catch-all; Blender's own failure (a RuntimeError of the render) is an OIDNError
+    # that says so (mutants: the OIDNError pass-through removed; the catch-all removed).
+    oidn = _oidn_or_skip()
+    import bpy
+
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=lambda **kw: {"FINISHED"})))
+    a = np.full((8, 8, 3), 0.5)
+    with pytest.raises(oidn.OIDNError, match="^the compositor's render wrote no image$"):
+        oidn.run_compositor(a, a, a)
+
+    def refuse(**kw):
+        raise RuntimeError("Error: no compositor here")
+
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=refuse)))
+    with pytest.raises(oidn.OIDNError, match="^Blender's compositor could not denoise: Error: no compositor here"):
+        oidn.run_compositor(a, a, a)
+
+
+def test_the_compositors_temporary_folder_and_render_result_are_removed(monkeypatch):
+    # run_compositor writes its render into a folder of its own and removes the file and the folder after, and
+    # the 'Render Result' image its render made where there was none (mutants: the file's removal under 'if not
+    # exists', which leaves both behind; the Render Result's removal loop skipped).
+    oidn = _oidn_or_skip()
+    import tempfile
+
+    import bpy
+
+    for im in [im for im in bpy.data.images if im.type == "RENDER_RESULT"]:
+        bpy.data.images.remove(im)
+
+    made = []
+    mk = tempfile.mkdtemp
+    monkeypatch.setattr(oidn.tempfile, "mkdtemp", lambda **kw: made.append(mk(**kw)) or made[-1])
+    a = np.full((8, 8, 3), 0.5)
+    out = oidn.run_compositor(a, a, a)
+    assert out.shape == (8, 8, 3) and len(made) == 1
+    assert not os.path.exists(made[0])
+    assert not [im.name for im in bpy.data.images if im.type == "RENDER_RESULT"]

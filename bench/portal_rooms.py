@@ -45,8 +45,9 @@ import scenes as S  # noqa: E402
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 import blender_util as U  # noqa: E402
 
-LOAD_NOTE = ("measured while 5 other engineers shared the 2 cores: ratios only indicative (the lead will rerun "
-             "on a quiet machine)")
+LOAD_NOTE = ("the window room rerun alone on the quiet machine (2026-12-24 22:40 UTC, load 0.8 before it); the "
+             "corridor and courtyards measured while 5 other engineers shared the 2 cores: their time ratios only "
+             "indicative (the photon counts are not)")
 
 
 def sun(direction, strength=3.0, angle=math.radians(0.53)):

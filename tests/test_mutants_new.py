@@ -709,17 +709,10 @@ def test_a_surface_curved_a_quarter_as_much_along_or_unsupported_along_gets_no_s
 def test_the_disc_count_is_the_number_of_discs_built():
     # One disc per vertex and normal of its faces (memory_budget.check_discs counts with it): a flat 3 x 3 grid
     # has 16 (mutant: 0 for every mesh that has corners).
-    from detp_bake.detp_addon.discs import MeshArrays, build_discs, disc_count
-    n = 3
-    xs = np.linspace(0, 1, n + 1)
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    P = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
-    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
-    edges = np.unique(np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]],
-                                              quads[:, [3, 0]]]), axis=1), axis=0)
-    mesh = MeshArrays("grid", P, edges, quads.ravel(), np.repeat(np.arange(len(quads)), 4),
-                      np.tile([0.0, 0.0, 1.0], (quads.size, 1)), np.zeros((len(quads), 3)))
+    from detp_bake.detp_addon.discs import build_discs, disc_count
+    from test_engine import _plane_mesh
+
+    _tris, mesh = _plane_mesh(3, 1.0, name="grid")
     assert disc_count(mesh) == len(build_discs(mesh)) == 16
 
 

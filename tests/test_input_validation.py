@@ -289,9 +289,8 @@ def test_the_parent_turns_the_childs_end_into_an_exit_code(tmp_path, monkeypatch
     assert temp.exists() == ("writing" not in phase)  # its temporary files go; nothing else is touched
 
 
-def test_corrupt_mesh_data_is_refused_not_indexed():
-    from detp_bake.operators import meshdata
-
+def mesh_standin(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
+    """A stand-in for a bpy mesh (foreach_get on its columns), its data as given (sound or corrupt)."""
     def coll(**cols):
         n = len(next(iter(cols.values())))
 
@@ -303,11 +302,15 @@ def test_corrupt_mesh_data_is_refused_not_indexed():
                 buf[:] = np.asarray(cols[attr]).ravel()
         return C()
 
-    def mesh(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
-        return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
-                               loops=coll(vertex_index=vertex_index),
-                               polygons=coll(loop_start=loop_start, loop_total=loop_total))
+    return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
+                           loops=coll(vertex_index=vertex_index),
+                           polygons=coll(loop_start=loop_start, loop_total=loop_total))
 
+
+def test_corrupt_mesh_data_is_refused_not_indexed():
+    from detp_bake.operators import meshdata
+
+    mesh = mesh_standin
     meshdata.check_faces(mesh())  # (a sound triangle passes)
     for bad, says in [(dict(loop_start=(1,)), "corners run outside its 3 corners"),
                       (dict(loop_total=(2,)), "corners run outside"),

@@ -289,22 +289,11 @@ def test_the_far_warning_says_the_rounding_as_a_share_of_the_median_radius():
 
 
 # -- operators/meshdata.py: corrupt indices --------------------------------------------------------------
-def _mesh(loop_start=(0,), loop_total=(3,), vertex_index=(0, 1, 2), co=np.zeros(9)):
-    """A stand-in for a bpy mesh (foreach_get on its columns), as tests/test_input_validation.py's."""
-    def coll(**cols):
-        n = len(next(iter(cols.values())))
+def _mesh(**data):
+    """A stand-in for a bpy mesh: tests/test_input_validation.py's."""
+    from test_input_validation import mesh_standin
 
-        class C:
-            def __len__(self):
-                return n
-
-            def foreach_get(self, attr, buf):
-                buf[:] = np.asarray(cols[attr]).ravel()
-        return C()
-
-    return SimpleNamespace(name="M", vertices=coll(co=np.asarray(co).reshape(-1, 3)),
-                           loops=coll(vertex_index=vertex_index),
-                           polygons=coll(loop_start=loop_start, loop_total=loop_total))
+    return mesh_standin(**data)
 
 
 def test_an_index_one_past_the_end_is_the_one_named():

@@ -45,6 +45,23 @@ def _floor_under_a_wall(photons=200_000, seed=0, x_wall=X_WALL, outside=(0.8, 0.
     return rep, mesh, inside, outside
 
 
+def _row_under_the_wall(outside):
+    """_floor_under_a_wall with the wall at x = 0.5, and its row under the wall (its inner vertices): (report,
+    positions, lights, the row's mask, both sides' mean of the point formulas, the row's mean ratio to it,
+    its standard error, the row's largest radius)."""
+    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=outside)
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    noise = rep.noise[0][d.element_to_disc]
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
+    ratio = v[row].mean() / mean[row].mean()
+    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
+    r = d.radii[d.element_to_disc][row].max()
+    return rep, P, inside, outside, row, mean, ratio, sigma, r
+
+
 def test_the_floor_next_to_a_wall_it_runs_under_reads_its_own_side():
     """Before: the row of vertices next to the wall (x = 0.5) read the sunny side through recentring (its
     gradient fitted to the floor's vertices beyond the wall, as the mesh's edges run on under it): +10 to
@@ -75,16 +92,7 @@ def test_the_floor_under_a_wall_reads_the_mean_of_its_two_sides():
     standard errors of the row's mean plus the disc's averaging bias: each half of the disc reads its side's
     light at the half's centroid, 4 r / (3 pi) off the line (the relative gradient of the formula there,
     5% here), and ~(r / h)^2 / 2 of the curvature of lights h = 1 m up (2%)."""
-    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 1.0))
-    d = rep.discs[0]
-    P = mesh.positions
-    v = rep.values[0][d.element_to_disc, 0]
-    noise = rep.noise[0][d.element_to_disc]
-    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
-    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
-    ratio = v[row].mean() / mean[row].mean()
-    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
-    r = d.radii[d.element_to_disc][row].max()
+    rep, P, inside, outside, row, mean, ratio, sigma, r = _row_under_the_wall(outside=(0.8, 0.0, 1.0))
     step = np.array([4 * r / (3 * np.pi), 0.0, 0.0])
     Q = P[row]
     shift = (0.5 * (_point_truth(Q - step, inside, 30.0) + _point_truth(Q + step, outside, OUT_W))).mean()
@@ -172,16 +180,7 @@ def test_the_floor_under_a_wall_reads_its_two_sides_limits_at_the_line_not_the_h
     the curvature of the outside light's formula over the half-disc, (r / d)^2 / 2 at the light's distance
     d (5% here; the move's noise, 0.6%, is 4.5x the uncorrected disc's). With the light 0.25 m up (d 0.4 m,
     r 0.19 m) the linear model overshoots: 1.42x -> 0.84x (not checked here)."""
-    rep, mesh, inside, outside = _floor_under_a_wall(x_wall=0.5, outside=(0.8, 0.0, 0.5))
-    d = rep.discs[0]
-    P = mesh.positions
-    v = rep.values[0][d.element_to_disc, 0]
-    noise = rep.noise[0][d.element_to_disc]
-    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
-    mean = 0.5 * (_point_truth(P, inside, 30.0) + _point_truth(P, outside, OUT_W))
-    ratio = v[row].mean() / mean[row].mean()
-    sigma = np.sqrt(np.mean(noise[row] ** 2) / row.sum())
-    r = d.radii[d.element_to_disc][row].max()
+    rep, P, inside, outside, row, mean, ratio, sigma, r = _row_under_the_wall(outside=(0.8, 0.0, 0.5))
     dist = np.linalg.norm(np.asarray(outside) - P[row], axis=1).min()
     bias = 0.5 * (r / dist) ** 2
     assert abs(ratio - 1) < 4 * sigma + bias, (ratio, sigma, bias)

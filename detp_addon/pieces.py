@@ -44,7 +44,7 @@ from .memory_budget import MIN_KEPT_ROWS
 from .photons import Cancelled
 from .texels import TexelDiscs, texel_discs, uv_islands
 
-__all__ = ["TexelSource", "halo_rows", "row_pieces", "bake_lightmaps", "maps_of"]
+__all__ = ["TexelSource", "at_once", "halo_rows", "row_pieces", "bake_lightmaps", "maps_of"]
 
 
 @dataclass
@@ -87,6 +87,11 @@ class TexelSource:
     @property
     def texels(self):
         return int(self.width) * int(self.height)
+
+
+def at_once(sources: list[TexelSource], piece_texels: int) -> bool:
+    """Whether the maps of ``sources`` fit in one piece of ``piece_texels`` (memory_budget.piece_texels)."""
+    return sum(src.texels for src in sources) <= piece_texels
 
 
 def halo_rows(src: TexelSource, settings: BakeSettings) -> int:
@@ -134,7 +139,7 @@ def bake_lightmaps(scene, sources: list[TexelSource], settings: BakeSettings, *,
     have no centres, normals or albedo) and its tri / bary are None."""
     log = log or (lambda s: None)
     kw = dict(should_cancel=should_cancel, runner=runner)
-    if sum(s.texels for s in sources) <= piece_texels:  # one piece: one bake of every object, as before
+    if at_once(sources, piece_texels):  # one piece: one bake of every object, as before
         tds = []
         for k, src in enumerate(sources):
             tds.append(src.discs())

@@ -18,7 +18,7 @@ from ..detp_addon.bake import EXTENSION_DEFAULTS, BakeReport, BakeSettings, bake
 from ..detp_addon import memory_budget, ranges
 from ..detp_addon import texels as tx
 from ..detp_addon.discs import MeshArrays, disc_count
-from ..detp_addon.pieces import TexelSource, bake_lightmaps, halo_rows
+from ..detp_addon.pieces import TexelSource, at_once, bake_lightmaps, halo_rows
 from ..detp_addon.quantities import UNITS
 from ..detp_addon.scene import Scene
 from ..detp_addon.errors import OutputError
@@ -203,14 +203,14 @@ def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
                     for obj, (pos, nrm, uvs, alb, tv, surf), res in zip(objects, arrays, sizes)]
 
         job.sources = sources(scale, r_min)
-        at_once = sum(src.texels for src in job.sources) <= job.piece_texels
-        if job.oidn and not at_once:  # (OIDN reads a whole map; pieces.py denoises a piece and its halo)
+        one_piece = at_once(job.sources, job.piece_texels)
+        if job.oidn and not one_piece:  # (OIDN reads a whole map; pieces.py denoises a piece and its halo)
             job.notes.add("Open Image Denoise left out: the lightmaps are past the bake memory budget at once, so "
                           "they are baked in pieces of rows, each denoised by the texel filter")
             job.oidn = False
             job.settings = settings = dataclasses.replace(settings, denoise=True)
         memory_budget.check_halo([(r, r) for r in sizes], [halo_rows(src, settings) for src in job.sources], *mem)
-        if at_once:  # one piece: the texels made here
+        if one_piece:  # one piece: the texels made here
             tds = None
             if job.oidn:  # OIDN wants noise independent from texel to texel: discs that do not overlap (oidn.py)
                 tds = [src.discs(progress=texel_progress(src, log)) for src in sources(scale * oidn.RADIUS_SCALE, 0.0)]

@@ -306,19 +306,21 @@ def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
     off32 = off.astype(np.float32)[:, None]
     reach = index.max_reach.any()
     rmax = float(index.max_reach.max()) / REACH_MIN_COS if reach else 0.0
+    # (3, S) columns, made once: contiguous rows for the float32 screen's products and fast column gathers.
+    oT_all, dT_all = np.ascontiguousarray(o.T), np.ascontiguousarray(d.T)
     for s0 in range(0, len(o), chunk):
-        oo, dd, LL = o[s0:s0 + chunk], d[s0:s0 + chunk], L[s0:s0 + chunk]
-        o32 = oo.astype(np.float32)
+        oT, dT, LL = oT_all[:, s0:s0 + chunk], dT_all[:, s0:s0 + chunk], L[s0:s0 + chunk]
         # (G, S) screens: |A32 - A| <= eA, |B32 - B| <= eB; the end test uses each segment's largest t_max.
-        amax = float(np.abs(oo).sum(axis=1).max()) + float(np.abs(off).max())
+        # 3 max|o_k| bounds every segment's |o|_1 (the bound only widens the screen, never narrows it).
+        amax = 3.0 * max(float(oT.max()), -float(oT.min())) + float(np.abs(off).max())
         tcap = LL * (1.0 + end_tolerance) + rmax
         tm = float(tcap.max())
         eA = F32_SCREEN * amax
         eB = F32_SCREEN * 2.0
         eE = eA + (eB + F32_SCREEN) * tm + F32_SCREEN * (amax + tm)
-        A = N32 @ o32.T
+        A = N32 @ oT.astype(np.float32)
         A -= off32
-        B = N32 @ dd.astype(np.float32).T
+        B = N32 @ dT.astype(np.float32)
         steep = B <= (-cos + eB).astype(np.float32)[:, None]
         zf = np.flatnonzero(np.abs(B) < (cos + eB).astype(np.float32)[:, None])  # grazing, screened
         steep &= A > (-delta - eA).astype(np.float32)[:, None]
@@ -326,12 +328,11 @@ def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
         B += A
         steep &= B <= (delta + eE).astype(np.float32)[:, None]
         del A, B
-        S = len(oo)
+        S = oT.shape[1]
         flat = np.flatnonzero(steep)
         del steep
-        gi, si = flat // S, flat % S
+        gi, si = np.divmod(flat, S)
         bounds = np.searchsorted(gi, np.arange(G + 1))
-        oT, dT = np.ascontiguousarray(oo.T), np.ascontiguousarray(dd.T)  # (3, S): fast column gathers
         for g in range(G):
             sg = si[bounds[g]:bounds[g + 1]]
             if len(sg) == 0:
@@ -354,14 +355,14 @@ def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
             res = index.res[g]
             inside = (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
             cid = index.base[g] + ix * res[1] + iy
-            inside[inside] &= index.cell_count[cid[inside]] > 0
+            inside &= index.cell_count[np.where(inside, cid, index.base[g])] > 0
             segs.append(sg[inside] + s0)
             ts.append(t[inside])
             cells.append(cid[inside])
         # Grazing: |b| < cos_g, screened in float32 the same way above.
         zg, zs = zf // S, zf % S
         if len(zs):
-            keep = np.abs(np.einsum("ij,ij->i", dd[zs], N_[zg])) < cos[zg]
+            keep = np.abs(np.einsum("ij,ij->i", np.take(dT, zs, axis=1).T, N_[zg])) < cos[zg]
             gz_s.append(zs[keep] + s0)
             gz_g.append(zg[keep])
     cat = np.concatenate

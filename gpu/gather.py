@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..detp_addon import crossings as X
+from ..detp_addon.grid import stable_order
 from ..detp_addon.clock import Clock, add
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
@@ -281,7 +282,7 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
         cid = cid[seg]
         nz = grid.cell_count[cid] > 0
         seg, cid = seg[nz], cid[nz]
-        order = np.argsort(cid, kind="stable")
+        order = stable_order(cid)
         seg, cid = seg[order], cid[order]
         tested += int(grid.cell_count[cid].sum())
         shift = 0.5 * (grid.bmin + grid.bmax)
@@ -395,7 +396,7 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
             add(T, "gather_prep_s", time.perf_counter() - t)
             continue
         rs, rt, rc_ = si[sel], ts[sel], cid[sel]
-        order = np.argsort(rc_, kind="stable")
+        order = stable_order(rc_)
         rs, rt, rc_ = rs[order], rt[order], rc_[order]
         tested += int(index.cell_count[rc_].sum())
         lo = c[idx].min(axis=0)

@@ -181,3 +181,19 @@ def test_segment_box_window_against_a_scalar_slab_reference():
             a, b = max(a, ta), min(b, tb)
         assert (t0[i], t1[i]) == (a, b), i
     assert (t0 <= t1).sum() > 300 and (t0 > t1).sum() > 300  # both kinds of segment are in the test
+
+
+def test_stable_order_is_numpys_stable_argsort():
+    """grid.stable_order (the gathers' row sort by cell, by 16-bit radix passes) gives exactly the permutation
+    of np.argsort(kind="stable"): ties in their first order, keys across the 2^16 and 2^32 steps, the
+    fallbacks (negative keys, 2^32 and above) and no keys."""
+    from detp_bake.detp_addon.grid import stable_order
+
+    rng = np.random.default_rng(5)
+    cases = [rng.integers(0, 50, 10_000), rng.integers(0, 1 << 16, 10_000), rng.integers(60_000, 200_000, 10_000),
+             rng.integers(0, 1 << 32, 10_000), np.array([65535, 65536, 0, 65536, 65535, (1 << 32) - 1, 0]),
+             np.array([65536, 1, 0, 65536, 1]), np.array([1 << 32, 3, 1 << 32, 0]), np.array([-1, 5, -1, 2]),
+             np.zeros(0, np.int64)]
+    for keys in cases:
+        got = stable_order(keys)
+        assert np.array_equal(got, np.argsort(keys, kind="stable")), keys[:8]

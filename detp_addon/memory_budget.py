@@ -112,11 +112,16 @@ def estimate(sizes) -> int:
     return min(one, pieces)
 
 
+def fits_at_once(sizes, budget_bytes: int) -> bool:
+    """Whether the maps of ``sizes`` are baked in one piece within ``budget_bytes`` (no piece, no halo)."""
+    return PROCESS_BYTES + BYTES_PER_TEXEL * _texels(sizes) <= budget_bytes
+
+
 def piece_texels(sizes, budget_bytes: int) -> int:
     """Texels of a piece (halo included, pieces.py) within ``budget_bytes``: every map's texels if they fit at
     once, else what the budget leaves beside the results held (at least MIN_PIECE_ROWS rows of the widest)."""
     n = _texels(sizes)
-    if PROCESS_BYTES + BYTES_PER_TEXEL * n <= budget_bytes:
+    if fits_at_once(sizes, budget_bytes):
         return n
     free = budget_bytes - PROCESS_BYTES - HELD_BYTES_PER_TEXEL * n
     floor = MIN_PIECE_ROWS * max((int(w) for w, _h in sizes), default=1)
@@ -131,9 +136,9 @@ def check_halo(sizes, halos, budget_bytes: int, where: str):
     """Once the maps' denoise reach is known (pieces.halo_rows, from the radius: the photon count's noise
     floor): refuse maps whose smallest piece, MIN_KEPT_ROWS rows and the halo of rows the denoiser reads on
     either side, does not fit beside the results held. (Not where the maps fit at once: no piece, no halo.)"""
-    n = _texels(sizes)
-    if PROCESS_BYTES + BYTES_PER_TEXEL * n <= budget_bytes:
+    if fits_at_once(sizes, budget_bytes):
         return
+    n = _texels(sizes)
     for (w, h), halo in zip(sizes, halos):
         rows = min(int(h), MIN_KEPT_ROWS + 2 * int(halo))
         need = PROCESS_BYTES + HELD_BYTES_PER_TEXEL * n + BYTES_PER_TEXEL * int(w) * rows

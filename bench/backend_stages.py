@@ -16,7 +16,7 @@ sys.path.insert(0, HERE)
 
 import numpy as np  # noqa: E402
 
-from speed_accuracy import _import_package, machine  # noqa: E402
+from speed_accuracy import _import_package, machine, save_results  # noqa: E402
 
 _import_package()
 import bpy  # noqa: E402
@@ -75,11 +75,7 @@ def main():
         lines.append(f"| {target} | {backend} ({rs[0]['backend']}) | {med['estimate']:.2f} | {med['trace']:.2f} | "
                      f"{med['seconds']:.2f} | " + ", ".join(f"{r['estimate']:.2f}" for r in rs) + " |")
     lines.append("")
-    with open(a.out + ".md", "w") as f:
-        f.write("\n".join(lines))
-    with open(a.out + ".json", "w") as f:
-        json.dump(res, f, indent=1)
-    print("\n".join(lines))
+    save_results(a.out, lines, res)
 
 
 if __name__ == "__main__":

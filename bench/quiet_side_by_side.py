@@ -33,7 +33,7 @@ import portal_rooms as P  # noqa: E402  (links the package and imports bpy)
 import bpy  # noqa: E402
 
 import scenes as S  # noqa: E402
-from speed_accuracy import machine, rel_rmse  # noqa: E402
+from speed_accuracy import machine, rel_rmse, save_results  # noqa: E402
 
 CORNELL_PHOTONS = [10_000, 20_000, 40_000, 80_000]
 WINDOW_PHOTONS = [2_000, 4_000, 8_000, 16_000, 32_000]
@@ -134,10 +134,7 @@ def write(res, path):
                              f"{'at most ' if g['upper_bound'] else ''}{g['detp_seconds_at_that_error']:.2f} s, "
                              f"**{g['ratio']:.3f}x** Cycles' time")
         lines.append("")
-    with open(path + ".md", "w") as f:
-        f.write("\n".join(lines))
-    with open(path + ".json", "w") as f:
-        json.dump(res, f, indent=1)
+    save_results(path, lines, res)
 
 
 def main():
@@ -163,7 +160,6 @@ def main():
         res["scenes"][s]["runs"] = runs[s]
     res["renderer"] = json.loads(bpy.context.scene.detp.last_bake_json or "{}").get("renderer")
     write(res, a.out)
-    print(open(a.out + ".md").read())
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ sys.path.insert(0, HERE)
 import numpy as np  # noqa: E402
 
 import seed_table as T  # noqa: E402
+from speed_accuracy import save_results  # noqa: E402
 
 CASES = [(10 ** 5, 10 ** 5), (10 ** 5, 10 ** 6)]
 
@@ -67,11 +68,7 @@ def main():
                      + ", ".join(f"{x:.2f}" for x in c["gpu_s"]) + f" | {c['cpu_median_s']:.2f} | "
                      + ", ".join(f"{x:.1f}" for x in c["cpu_s"]) + f" | {c['speedup']:.1f}x | {c['max_rel_diff']:.1e} |")
     lines.append("")
-    with open(a.out + ".md", "w") as f:
-        f.write("\n".join(lines))
-    with open(a.out + ".json", "w") as f:
-        json.dump(res, f, indent=1)
-    print("\n".join(lines))
+    save_results(a.out, lines, res)
 
 
 if __name__ == "__main__":

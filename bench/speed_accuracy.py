@@ -34,6 +34,15 @@ from scenes import detp_run  # noqa: E402
 import photon_map  # noqa: E402
 
 
+def save_results(path, lines, res):
+    """A benchmark's table (``lines``) to ``path``.md and its results to ``path``.json; the table printed."""
+    with open(path + ".md", "w") as f:
+        f.write("\n".join(lines))
+    with open(path + ".json", "w") as f:
+        json.dump(res, f, indent=1)
+    print("\n".join(lines))
+
+
 def machine():
     cpu = "unknown CPU"
     try:

@@ -168,3 +168,40 @@ def test_a_seam_under_oidn_has_no_step(tmp_path):
     m = ib[np.argmin(np.abs(cen[ia, 1][:, None] - cen[ib, 1][None]), axis=1)]
     mean = TL.disc_mean(cen[:, :2], 1e-4).mean()
     assert abs((img[ia] - img[m]).mean()) < 0.05 * mean
+
+
+def test_the_modal_bake_denoises_with_oidn_as_the_synchronous_one(tmp_path, monkeypatch):
+    """The Bake button's route (the worker process, then the modal's last step writes in Blender's process,
+    where the compositor runs OIDN) writes the same denoised image as the synchronous bake of the same
+    settings, and its last-bake JSON names OIDN. Tolerance: the worker's values are the synchronous bake's
+    bit for bit (test_ui.test_worker_bake_matches_the_synchronous_bake) and OIDN's CPU filter is deterministic,
+    so the images agree to float32 storage (1e-6 relative); an undenoised or texel-filtered image differs from
+    the denoised one by percents (test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised)."""
+    import time
+
+    import test_ui as UI
+
+    def image():
+        img = bpy.data.images["Plane_DETP"]
+        return TL.U.image_pixels(img).copy()
+
+    TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path / "sync", denoise="OIDN")
+    (tmp_path / "sync").mkdir()
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+    want = image()
+    assert json.loads(bpy.context.scene.detp.last_bake_json)["denoise"]["mode"] == "OIDN"
+
+    TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path / "modal", denoise="OIDN")
+    (tmp_path / "modal").mkdir()
+    op, ctx, wm, texts = UI.fake_operator_and_context(monkeypatch)
+    assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
+    timer = UI.fake_event(type="TIMER", value="NOTHING")
+    t_end = time.perf_counter() + 180
+    while (r := op.modal(ctx, timer)) == {"PASS_THROUGH"} and time.perf_counter() < t_end:
+        time.sleep(0.02)
+    assert r == {"FINISHED"}, op.reports
+    info = json.loads(ctx.scene.detp.last_bake_json)
+    assert info["denoise"]["mode"] == "OIDN" and "Open Image Denoise" in ctx.scene.detp.last_bake_json
+    got = image()
+    assert got.shape == want.shape
+    assert np.allclose(got, want, rtol=1e-6, atol=1e-9), float(np.abs(got - want).max())

@@ -9,6 +9,8 @@ The corpus (built here, in code):
   against the same bake at the origin (Cycles at the origin is the reference for the first row);
 - ``lights``: that box under a point light of radius 3 m (it encloses the box) with and without soft
   falloff, and of radius 0.5 m with soft falloff;
+- ``spots``: that box under a 200 W spot (70 degrees, blend 0.2, tilted 0.3 rad) of radius 3 m and 0.5 m,
+  soft falloff on and off (the CPU backend);
 - ``scale``: a lit grid scaled to z = 0, and one mirrored (scale x = -1);
 - ``slabs``: a floor under two facing-down coplanar slabs that overlap in a 0.4 m strip, a point light
   between (the mechanism of the issue's overlapping roof slabs);
@@ -102,6 +104,21 @@ def run_lights(rows, a):
         cyc = U.cycles_vertex_bake(objs, samples=a.spp, bounces=4)
         got, note, secs = detp(objs, a.photons)
         row(rows, f"lights: {name}", objs, cyc, got, note, secs)
+
+
+def run_spots(rows, a):
+    """The open box under a 200 W spot (70 degrees, blend 0.2) 1.5 m up, tilted 0.3 rad, of radius 3 m (wider
+    than the box) and 0.5 m, soft falloff on and off; the CPU backend (as docs/user_scenes.md's spot table)."""
+    for R, soft in ((3.0, True), (0.5, True), (3.0, False), (0.5, False)):
+        U.reset()
+        objs = open_box(0.0)
+        spot = U.add_light("SPOT", location=(0, 0, 1.5), rotation=(0, 0.3, 0), energy=200.0,
+                           spot_size=math.radians(70), spot_blend=0.2, shadow_soft_size=R)
+        spot.data.use_soft_falloff = soft
+        cyc = U.cycles_vertex_bake(objs, samples=a.spp, bounces=4)
+        bpy.context.scene.detp.backend = "CPU"
+        got, note, secs = detp(objs, a.photons)
+        row(rows, f"spot: R {R:g} m, soft falloff {'on' if soft else 'off'}", objs, cyc, got, note, secs)
 
 
 def run_scale(rows, a):
@@ -249,8 +266,8 @@ def run_through(rows, a):
                      "detp_max": None, "ref_max": None, "warnings": "", "detp_s": round(secs, 2)})
 
 
-RUNS = {"far": run_far, "lights": run_lights, "scale": run_scale, "slabs": run_slabs, "flush": run_flush,
-        "negative": run_negative, "through": run_through}
+RUNS = {"far": run_far, "lights": run_lights, "spots": run_spots, "scale": run_scale, "slabs": run_slabs,
+        "flush": run_flush, "negative": run_negative, "through": run_through}
 
 
 def fmt(x, spec):

@@ -12,10 +12,11 @@ which then carries the indirect light only. The sum is the same irradiance in ex
 - a spot light of radius 0: the same times the cone's smoothstep mask, one ray;
 - a sun of angle 0: E = strength * cos_x, one ray; of angle a > 0: the photons' weighting (d . axis over its
   cone mean), from ``samples`` stratified directions in the cone;
-- a point light with a radius, as Cycles' sphere or soft-falloff disc (``_round_light_samples``), from
-  ``samples`` stratified points on the disc or directions to the sphere.
+- a point or spot light with a radius, as Cycles' sphere or soft-falloff disc (``_round_light_samples``),
+  from ``samples`` stratified points on the disc or directions to the sphere, a spot's times its cone's mask
+  of the direction from the light's point to x (a sphere's only for x outside it).
 
-Spot lights with a radius, emissive meshes and the world stay with the photons.
+Emissive meshes and the world stay with the photons.
 
 What it trades: the direct light is taken at the disc's centre (the vertex or texel) instead of averaged over
 the disc, so it has no blur (no disc-size bias at shadow edges and contact lines) and, for lamps, noise only
@@ -42,7 +43,7 @@ def shadow_ray_lights(emitters) -> list[int]:
     for i, e in enumerate(emitters):
         if isinstance(e, (AreaEmitter, SunEmitter)):
             out.append(i)
-        elif isinstance(e, PointEmitter) or (isinstance(e, SpotEmitter) and e.light.radius <= 0):
+        elif isinstance(e, (PointEmitter, SpotEmitter)):
             out.append(i)
     return out
 
@@ -245,7 +246,7 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
 
     def extent(e):
         return (isinstance(e, AreaEmitter) or (isinstance(e, SunEmitter) and e.cos_max < 1.0 - 1e-12)
-                or (isinstance(e, PointEmitter) and e.light.radius > 0))
+                or (isinstance(e, (PointEmitter, SpotEmitter)) and e.light.radius > 0))
 
     parts = {}
     for i in which:
@@ -344,7 +345,7 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
         g = np.maximum(cx, 0.0) / norm
         g = shadowed(g, lambda k: -d[k], lambda k: np.full(len(k), np.inf))
         return out(g, np.asarray(e.light.strength, dtype=np.float64))
-    if isinstance(e, PointEmitter) and e.light.radius > 0:
+    if isinstance(e, (PointEmitter, SpotEmitter)) and e.light.radius > 0:
         return out(*_round_light_samples(e, rng, x, n, K, shadowed))
     # point or spot of radius 0: one sample (K = 1)
     pos = np.asarray(e.light.position, dtype=np.float64)
@@ -363,7 +364,9 @@ def _light_samples(e, rng, x, n, side, K, tracer, eps):
 
 
 def _round_light_samples(e, rng, x, n, K, shadowed):
-    """A point light of radius R as Cycles defines it (emission.PointEmitter), K stratified samples per point.
+    """A point light of radius R as Cycles defines it (emission.PointEmitter), K stratified samples per point;
+    a spot light's (emission.SpotEmitter) the same, each sample times the cone's mask of the direction from its
+    point of the light to x (kernel/light/spot.h), but for x inside a sphere (Cycles' is_sphere, d <= R).
 
     - Soft falloff: the disc of radius R at the light, facing the point x, of radiance I / (pi R^2):
       E = I x the disc's mean of cos_x+ cos_y / s^2 (uniform points on the disc: pdf 1 / (pi R^2)).
@@ -378,6 +381,7 @@ def _round_light_samples(e, rng, x, n, K, shadowed):
     pos = np.asarray(e.light.position, dtype=np.float64)
     R = float(e.light.radius)
     I = np.asarray(e.light.power, dtype=np.float64) / (4.0 * np.pi)
+    spot = S.normalize(np.asarray(e.light.direction, dtype=np.float64)) if isinstance(e, SpotEmitter) else None
     uv = _grid(rng, m, K)  # (m, K, 2)
     u = pos[None, :] - x  # towards the light's centre
     dist = np.linalg.norm(u, axis=1)
@@ -393,6 +397,8 @@ def _round_light_samples(e, rng, x, n, K, shadowed):
         cx = np.einsum("mki,mi->mk", w, n) / np.maximum(s, 1e-300)
         cy = dist[:, None] / np.maximum(s, 1e-300)  # the disc faces x: cos at y = d / s
         g = np.where(cx > 0, cx * cy / np.maximum(s2, 1e-300), 0.0)
+        if spot is not None:
+            g = g * e._mask(-np.einsum("mki,i->mk", w, spot) / np.maximum(s, 1e-300))
         yk = y.reshape(-1, 3)
         g = shadowed(g, lambda k: yk[k], lambda k: s.reshape(-1)[k])
         return g, I
@@ -417,6 +423,8 @@ def _round_light_samples(e, rng, x, n, K, shadowed):
         cx = np.einsum("mki,mi->mk", D, n[io])
         omega = 2.0 * np.pi * (1.0 - cos_max)
         g[io] = np.maximum(cx, 0.0) * omega[:, None]
+        if spot is not None:
+            g[io] = g[io] * e._mask(-np.einsum("mki,i->mk", D, spot))
     if (~outside).any():
         ii = np.flatnonzero(~outside)
         rad, ph = np.sqrt(uv[ii, :, 0]), 2.0 * np.pi * uv[ii, :, 1]

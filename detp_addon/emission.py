@@ -14,9 +14,8 @@ Cycles' (see docs/reference.md and the tests against Cycles):
 - soft falloff on (Cycles' default for a point or spot with a radius): a disc of
   that radius facing the receiver, E = I cos / (d^2 + R^2) where the disc is above the receiver's horizon.
   A point light's photons leave its centre and take Cycles' irradiance at their first hit
-  (PointEmitter, soft_falloff_factor). A spot's are emitted from a disc facing each photon's direction,
-  the photon's power scaled by d^2 / (d^2 + R^2) with d its first segment's length (exact where the first
-  segment ends, an approximation for discs it crosses before, and for discs the size of the scene);
+  (PointEmitter, soft_falloff_factor). A spot's the same, each disc point's light cut by the cone's mask of
+  its direction to the receiver, as Cycles' (SpotEmitter);
 - sun: irradiance ``strength`` on a surface facing it, over a cone of
   directions of its angular diameter;
 - area: one-sided Lambertian, total power P (``normalize``) or P * area;
@@ -72,19 +71,13 @@ class Emitter:
     def scalar_power(self) -> float:
         return float(np.mean(self.power))
 
-    #: radius of a soft-falloff light (see the module doc); 0 for every other emitter
-    soft_radius = 0.0
+    #: the radius R of a soft-falloff light, whose photons leave its centre and are weighed at their first hit
+    #: by one sample of Cycles' disc facing it (photons.PhotonTracer._soft_weights); 0 for every other emitter
+    centre_soft = 0.0
 
     def sample(self, rng, k, n_total):
         """k photons (origins, directions, powers) of a run drawing n_total from this emitter."""
         raise NotImplementedError
-
-
-def _facing_disc(rng, pos, d, radius):
-    """Points on discs of ``radius`` centred at pos, facing the directions d."""
-    t, b = S.orthonormal_basis(d)
-    xy = S.uniform_disk(rng, len(d)) * radius
-    return pos + xy[:, :1] * t + xy[:, 1:2] * b
 
 
 class PointEmitter(Emitter):
@@ -107,8 +100,6 @@ class PointEmitter(Emitter):
     """
 
     name = "point"
-    soft_radius = 0.0  # (the spot's disc emulation; a point light's soft falloff is ``centre_soft``)
-
     def __init__(self, light: PointLight, triangles=None):
         self.light = light
         p = np.asarray(light.power, dtype=np.float64)
@@ -229,11 +220,27 @@ class SpotEmitter(Emitter):
         mean_mask = float(np.mean(self._mask(z)))
         self._i_omega = intensity * omega
         self.power = intensity * omega * mean_mask
-        # Soft falloff: photons from a disc facing each photon's direction (the module doc). Tried: the point
-        # light's centre photons with the cone's mask on their direction (centre_soft) read the 2 m box's
-        # floor +4.6% under a radius of 0.5 m (this 0.997) and its walls 0.69-1.01 under 3 m (this 0.19-0.23):
-        # Cycles takes the mask on the direction from the disc's point, which neither does.
-        self.soft_radius = light.radius if light.soft_falloff else 0.0
+        # Soft falloff (radius R): Cycles' spot is its point light's disc of radius R at the light facing the
+        # receiving point x, each of the disc's points y cut by the cone's mask of the direction from y to x
+        # (kernel/light/spot.h, not is_sphere). Photons leave the centre as the point light's do (``centre_soft``:
+        # one disc point y per photon at its first hit, photons.py), times the mask of (x - y) (``soft_mask``).
+        # The direction to x is within atan(R / d) of that from y, so only the cone of half-angle
+        # half + atan(R / d_min) (d_min: the nearest triangle's box) can be lit: the photons fill it uniformly.
+        # (Before, photons left a disc facing each photon's direction into the cone only: a radius enclosing
+        # the 2 m box read 0.19-0.23 of Cycles.)
+        if light.radius > 0 and light.soft_falloff:
+            R = float(light.radius)
+            self.centre_soft = R
+            d_min = 0.0
+            if triangles is not None and len(triangles):
+                c = np.asarray(light.position, dtype=np.float64)
+                tri = np.asarray(triangles, dtype=np.float64)
+                gap = np.maximum(np.maximum(tri.min(axis=1) - c, c - tri.max(axis=1)), 0.0)
+                d_min = float(np.sqrt(np.einsum("ij,ij->i", gap, gap).min()))
+            half = min(float(light.spot_size), np.pi) / 2.0
+            beta = min(np.pi, half + (np.arctan(R / d_min) if d_min > 0 else np.pi / 2))
+            self.cos_emit = float(np.cos(beta))
+            self.power = intensity * 2.0 * np.pi * (1.0 - self.cos_emit)
         # A radius without soft falloff: Cycles' spot is its point light's sphere (uniform radiance
         # P / (4 pi^2 R^2)) whose light is cut by the cone where the receiver is outside the sphere (the mask
         # of the direction from the sphere's point to it) and not inside (kernel/light/spot.h, is_sphere): the
@@ -259,14 +266,21 @@ class SpotEmitter(Emitter):
             inward = np.isfinite(extra[0]["tmax"]) if extra else np.zeros(k, bool)
             phi = phi * np.where(inward, 1.0, self._mask(d @ axis))[:, None]
             return (o, d, phi, *extra)
-        d = S.uniform_cone(rng, axis, self.cos_half, k)
         pos = np.asarray(self.light.position, dtype=np.float64)
-        if self.soft_radius > 0:
-            o = _facing_disc(rng, pos, d, self.soft_radius)
-        else:
-            o = np.broadcast_to(pos, (k, 3)).copy()
+        o = np.broadcast_to(pos, (k, 3)).copy()
+        if self.centre_soft > 0:
+            d = S.uniform_cone(rng, axis, self.cos_emit, k)
+            phi = np.broadcast_to(self.power / n_total, (k, 3)).copy()
+            return o, d, phi, {"disc_uv": rng.random((k, 2))}
+        d = S.uniform_cone(rng, axis, self.cos_half, k)
         w = self._mask(d @ axis)
         return o, d, w[:, None] * (self._i_omega / n_total)
+
+    def soft_mask(self, x, y):
+        """(K,) the cone's mask of the directions from the soft-falloff disc's points y to the points x."""
+        axis = S.normalize(np.asarray(self.light.direction, dtype=np.float64))
+        u = x - y
+        return self._mask((u @ axis) / np.maximum(np.linalg.norm(u, axis=1), 1e-300))
 
 
 class SunEmitter(Emitter):

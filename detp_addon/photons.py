@@ -354,14 +354,20 @@ class PhotonTracer:
         w[idx] = vis
         return w
 
-    def _box_exit(self, o, d):
-        """(t, |d . face normal|) where rays from inside the scene's box (triangles and lights) leave it."""
+    def _box_exit(self, o, d, normals=False):
+        """(t, |d . face normal|) where rays from inside the scene's box (triangles and lights) leave it; with
+        ``normals`` also that face's unit normal facing back inside (towards the rays' origins)."""
         lo, hi = self.scene.bounds()
         with np.errstate(divide="ignore", invalid="ignore"):
             tx = np.where(d > 0, (hi - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
         axis = np.argmin(tx, axis=1)
-        t = np.maximum(tx[np.arange(len(o)), axis], 0.0)
-        return t, np.abs(d[np.arange(len(o)), axis])
+        rows = np.arange(len(o))
+        t = np.maximum(tx[rows, axis], 0.0)
+        if not normals:
+            return t, np.abs(d[rows, axis])
+        n = np.zeros((len(o), 3))
+        n[rows, axis] = -np.sign(d[rows, axis])
+        return t, np.abs(d[rows, axis]), n
 
     def _escape_length(self, o, d):
         """Distance from o along d to leave a sphere of 2.5 R around the scene."""
@@ -416,8 +422,9 @@ class PhotonTracer:
         o = np.concatenate([p[0] for p in parts])
         d = S.normalize(np.concatenate([p[1] for p in parts]))
         phi = np.concatenate([p[2] for p in parts])
-        soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
-        csoft = np.concatenate([np.full(k, float(getattr(e, "centre_soft", 0.0))) for e, k, _ in active])
+        # A soft-falloff light's photons: their emitter's index (-1 for the others' photons).
+        src = np.concatenate([np.full(k, self.emitters.index(e) if getattr(e, "centre_soft", 0.0) > 0 else -1)
+                              for e, k, _ in active])
         extra = [p[3] if len(p) > 3 else {} for p in parts]
         tmax = None
         if any("tmax" in e for e in extra):  # a sphere light's inward photons end at its far side
@@ -438,16 +445,16 @@ class PhotonTracer:
             keep = phi.max(axis=1) > 0
             if not keep.all():
                 emitted = phi.sum(axis=0)
-                o, d, phi, soft, csoft = o[keep], d[keep], phi[keep], soft[keep], csoft[keep]
+                o, d, phi, src = o[keep], d[keep], phi[keep], src[keep]
                 paths = None if paths is None else paths[keep]
                 first_seg = None if first_seg is None else first_seg[keep]
                 tmax = None if tmax is None else tmax[keep]
                 disc_uv = None if disc_uv is None else disc_uv[keep]
-                return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
-                                   csoft if csoft.max(initial=0) > 0 else None, tmax, disc_uv), emitted
+                return self._trace(rng, o, d, phi, paths, stream, first_seg,
+                                   src if src.max(initial=-1) >= 0 else None, tmax, disc_uv), emitted
         emitted = phi.sum(axis=0)
-        return self._trace(rng, o, d, phi, soft, paths, stream, first_seg,
-                           csoft if csoft.max(initial=0) > 0 else None, tmax, disc_uv), emitted
+        return self._trace(rng, o, d, phi, paths, stream, first_seg,
+                           src if src.max(initial=-1) >= 0 else None, tmax, disc_uv), emitted
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
@@ -479,7 +486,56 @@ class PhotonTracer:
         # Paths of different emitters follow different sequences: one stream per emitter, gathered.
         return _PathDraws(self.seed, stream, paths, EMIT_DIMS + BOUNCE_DIMS * bounce)
 
-    def _trace(self, rng, o, d, phi, soft=None, paths=None, stream=0, first=None, csoft=None,
+    def _soft_weights(self, o, d, t, prim, hit, src, disc_uv):
+        """(N,) the first-hit weights of soft-falloff lights' photons (``src``: their emitter, -1 for others',
+        whose weight is 1). They leave the light's centre; each takes, at its first hit x, one sample of
+        Cycles' disc facing x (emission.PointEmitter): a point y of the disc, its weight
+        (emission.soft_sample_factor) times a shadow ray from x to y, times a spot's cone mask of the
+        direction from y to x (emission.SpotEmitter.soft_mask).
+
+        A photon that leaves the scene (a long segment, for the discs over open edges) is weighed where it
+        leaves the scene's box, as if that face were the surface (the discs it can cross lie at the scene's
+        border), without a shadow ray: a point light's by the disc's mean there (emission.soft_falloff_factor),
+        a spot's by one sample of the disc with the mask."""
+        f = np.ones(len(o))
+        for ei in np.unique(src[src >= 0]):
+            e = self.emitters[int(ei)]
+            R = float(e.centre_soft)
+            mask = getattr(e, "soft_mask", None)
+            hs = np.flatnonzero((src == ei) & hit)  # hits: one sample of the disc, with its shadow ray
+            if len(hs):
+                ng = self.normals[prim[hs]]
+                dn = np.einsum("ij,ij->i", d[hs], ng)
+                n_l = ng * np.where(dn < 0, 1.0, -1.0)[:, None]  # the side the photon came from
+                x = o[hs] + t[hs, None] * d[hs]
+                y = soft_disc_points(o[hs], d[hs], t[hs], R, disc_uv[hs])
+                w = soft_sample_factor(x, y, n_l, t[hs], dn, R)
+                if mask is not None:
+                    w = w * mask(x, y)
+                go = np.flatnonzero(w > 0)
+                if len(go):
+                    xo = x[go] + self.eps * n_l[go]
+                    ray = y[go] - xo
+                    L = np.linalg.norm(ray, axis=1)
+                    th, ph_ = self.tracer.intersect(xo, ray / np.maximum(L, 1e-300)[:, None])
+                    w[go] *= ((ph_ < 0) | (th >= L * (1.0 - 1e-6) - self.eps))
+                f[hs] = w
+            ms = np.flatnonzero((src == ei) & ~hit)  # photons leaving the scene
+            if len(ms):
+                dist, cos_a, n_box = self._box_exit(o[ms], d[ms], normals=True)
+                if mask is None:
+                    f[ms] = soft_falloff_factor(dist, cos_a, R)
+                else:
+                    # (a photon that leaves the box where it starts, dist 0, can cross no disc: 0)
+                    f[ms[dist <= 0]] = 0.0
+                    out = dist > 0
+                    ms, dist, cos_a, n_box = ms[out], dist[out], cos_a[out], n_box[out]
+                    x = o[ms] + dist[:, None] * d[ms]
+                    y = soft_disc_points(o[ms], d[ms], dist, R, disc_uv[ms])
+                    f[ms] = soft_sample_factor(x, y, n_box, dist, cos_a, R) * mask(x, y)
+        return f
+
+    def _trace(self, rng, o, d, phi, paths=None, stream=0, first=None, src=None,
                tmax=None, disc_uv=None) -> Segments:
         segs, flags = [], []
         bounce = 0
@@ -493,45 +549,8 @@ class PhotonTracer:
                 absorbed = np.isfinite(tmax) & ((prim < 0) | (t > tmax))
                 prim = np.where(absorbed, -1, prim)
             hit = prim >= 0
-            if bounce == 0 and soft is not None and soft.max(initial=0) > 0:
-                # Soft falloff: E = I cos / (d^2 + R^2), see emission.py.
-                tt = np.where(hit, t, np.inf)
-                f = np.where(hit, tt * tt / (np.where(hit, tt * tt, 1.0) + soft * soft), 1.0)
-                phi = phi * f[:, None]
-            if bounce == 0 and csoft is not None:
-                # A soft-falloff point light's photons leave its centre: Cycles' irradiance at the first hit
-                # over the point light's (emission.soft_falloff_factor).
-                # A photon that leaves the scene (a long segment, for the discs over open edges) takes the
-                # factor where it leaves the scene's box, as if that face were the surface: the discs it can
-                # cross lie at the scene's border.
-                sel = np.flatnonzero(csoft > 0)
-                if len(sel):
-                    f = np.ones(len(o))
-                    hs = sel[hit[sel]]  # hits: one sample of the disc, with its shadow ray
-                    if len(hs):
-                        ng = self.normals[prim[hs]]
-                        dn = np.einsum("ij,ij->i", d[hs], ng)
-                        n_l = ng * np.where(dn < 0, 1.0, -1.0)[:, None]  # the side the photon came from
-                        x = o[hs] + t[hs, None] * d[hs]
-                        for R in np.unique(csoft[hs]):
-                            k = np.flatnonzero(csoft[hs] == R)
-                            y = soft_disc_points(o[hs[k]], d[hs[k]], t[hs[k]], float(R), disc_uv[hs[k]])
-                            w = soft_sample_factor(x[k], y, n_l[k], t[hs[k]], dn[k], float(R))
-                            go = np.flatnonzero(w > 0)
-                            if len(go):
-                                xo = x[k[go]] + self.eps * n_l[k[go]]
-                                ray = y[go] - xo
-                                L = np.linalg.norm(ray, axis=1)
-                                th, ph_ = self.tracer.intersect(xo, ray / np.maximum(L, 1e-300)[:, None])
-                                w[go] *= ((ph_ < 0) | (th >= L * (1.0 - 1e-6) - self.eps))
-                            f[hs[k]] = w
-                    ms = sel[~hit[sel]]  # photons leaving the scene: the mean factor where they leave its box
-                    if len(ms):
-                        dist, cos_a = self._box_exit(o[ms], d[ms])
-                        for R in np.unique(csoft[ms]):
-                            k = csoft[ms] == R
-                            f[ms[k]] = soft_falloff_factor(dist[k], cos_a[k], float(R))
-                    phi = phi * f[:, None]
+            if bounce == 0 and src is not None:
+                phi = phi * self._soft_weights(o, d, t, prim, hit, src, disc_uv)[:, None]
             length = np.where(hit, t, 0.0)
             if self._cover.any and hit.any():
                 # A photon that lands where two faces coincide (coincident.py) is absorbed there, as in Cycles,

@@ -65,12 +65,11 @@ def _reference_batches(tracer, n_photons, batch_size, stream):
         o = np.concatenate([p[0] for p in parts])
         d = S.normalize(np.concatenate([p[1] for p in parts]))
         phi = np.concatenate([p[2] for p in parts])
-        soft = np.concatenate([np.full(k, float(e.soft_radius)) for e, k, _ in active])
         first_seg = None
         if tracer.direct_lights:
             first_seg = np.concatenate([np.full(int(k), ei in tracer.direct_lights)
                                         for ei, k in enumerate(per_batch[bi]) if k > 0])
-        yield tracer._trace(rng, o, d, phi, soft, paths, int(stream), first_seg), phi.sum(axis=0)
+        yield tracer._trace(rng, o, d, phi, paths, int(stream), first_seg), phi.sum(axis=0)
 
 
 def _same_segments(a, b):

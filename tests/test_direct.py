@@ -183,16 +183,19 @@ def test_contact_lines_where_the_floor_ends_at_the_wall_take_the_light_of_their_
 
 
 def test_lights_without_a_point_closed_form_stay_with_the_photons():
-    # (Point lights with a radius, sphere or soft falloff, are shadow-rayed since issue 23:
-    # tests/test_lights_cycles.py; spots with a radius are not.)
+    # (Point and spot lights with a radius, sphere or soft falloff, are shadow-rayed since issue 23:
+    # tests/test_lights_cycles.py, tests/test_spot_radius.py; the world and emissive meshes are not.)
     down = np.array([0, 0, -1.0])
     soft = SpotLight(np.array([0, 0, 1.0]), down, np.array([30.0] * 3), 1.0, 0.1, radius=0.1, soft_falloff=True)
     disc = SpotLight(np.array([0, 0, 1.0]), down, np.array([30.0] * 3), 1.0, 0.1, radius=0.1)
-    scene, mesh = _black_plane([soft, disc])
-    assert shadow_ray_lights(build_emitters(scene, scene_bounds(scene))) == []
+    spots, _ = _black_plane([soft, disc])
+    assert shadow_ray_lights(build_emitters(spots, scene_bounds(spots))) == [0, 1]
     spheres, _ = _black_plane([PointLight(np.array([0, 0, 1.0]), np.array([30.0] * 3), radius=0.1, soft_falloff=f)
                                for f in (True, False)])
     assert shadow_ray_lights(build_emitters(spheres, scene_bounds(spheres))) == [0, 1]
+    scene, mesh = _black_plane([])
+    scene.world = np.full(3, 0.5)
+    assert shadow_ray_lights(build_emitters(scene, scene_bounds(scene))) == []
     s = _settings(photons=20_000)
     a = bake(scene, [mesh], s).values[0]
     s.direct = "photons"

@@ -478,21 +478,26 @@ def test_a_texel_half_a_mm_under_overlapping_slabs_is_not_covered_by_them():
 
 
 # -- emission.py: the point light as Cycles defines it -----------------------------------------------------
-def test_a_soft_spots_photons_leave_a_disc_of_its_radius_facing_them():
-    # Soft falloff on a spot: each photon starts on the disc of radius R about the light facing its direction
-    # (mutant: a disc of radius 1 / R). 4,000 uniform draws: the largest of their distances lies within
-    # 1e-3 R of R (P(all under 0.999 R) = 0.998^4000 ~ 3e-4).
+def test_a_soft_spots_photons_fill_the_cone_its_disc_can_light():
+    # Soft falloff on a spot: its photons leave the centre, uniform over the cone of half-angle
+    # spot_size / 2 + atan(R / d_min), d_min the nearest triangle's box (a floor 2 m under it here), that the
+    # disc's points can light through the spot's cone (mutant: spot_size / 2 alone, the cone of the centre).
+    # 4,000 uniform draws: the widest within 1e-3 rad of that half-angle (that rim is 0.31% of the cone's solid
+    # angle: P(no draw in it) = 0.9969^4000 ~ 4e-6), none past it, each carrying I x the cone's solid angle / n.
     from detp_bake.detp_addon.emission import SpotEmitter
     from detp_bake.detp_addon.scene import SpotLight
 
+    floor = mesh_from("floor", *grid((-2, -2, 0), (4, 0, 0), (0, 4, 0), 2, 2))[1]
     pos = np.array([0.5, -1.0, 2.0])
     e = SpotEmitter(SpotLight(pos, np.array([0.0, 0.0, -1.0]), np.full(3, 10.0), spot_size=1.0, blend=0.1,
-                              radius=0.25, soft_falloff=True))
-    o, d, _ = e.sample(np.random.default_rng(1), 4000, 4000)
-    off = o - pos
-    ln = np.linalg.norm(off, axis=1)
-    assert ln.max() <= 0.25 * (1 + 1e-12) and ln.max() > 0.25 * 0.999
-    assert np.abs(np.einsum("ij,ij->i", off, d)).max() < 1e-12  # (in the plane facing the photon)
+                              radius=0.25, soft_falloff=True), floor)
+    o, d, phi, extra = e.sample(np.random.default_rng(1), 4000, 4000)
+    beta = 0.5 + math.atan(0.25 / 2.0)
+    ang = np.arccos(np.clip(-d[:, 2], -1, 1))
+    assert np.array_equal(o, np.broadcast_to(pos, o.shape)) and extra["disc_uv"].shape == (4000, 2)
+    assert ang.max() <= beta + 1e-9 and ang.max() > beta - 1e-3
+    np.testing.assert_allclose(phi.sum(axis=0), 10.0 / (4 * math.pi) * 2 * math.pi * (1 - math.cos(beta)),
+                               rtol=1e-12)
 
 
 def _sphere(R, z, triangles, power=10.0):

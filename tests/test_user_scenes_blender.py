@@ -169,3 +169,23 @@ def test_a_point_light_whose_radius_encloses_the_box_matches_cycles(soft):
     cyc = U.cycles_vertex_bake(objs, samples=16, bounces=4)
     got, _ = _bake_means(objs)
     np.testing.assert_allclose(got, [c.mean() for c in cyc], rtol=0.04)
+
+
+@pytest.mark.parametrize("radius", [3.0, 0.5])
+def test_a_soft_falloff_spot_matches_cycles(radius):
+    """A 200 W spot (70 degrees, blend 0.2) 1.5 m up, tilted 0.3 rad, soft falloff on (Blender's default),
+    over the open 2 m box. With a radius of 3 m (a disc wider than the box) it read 0.19-0.23 of Cycles per
+    surface: its photons left a disc facing their direction into the cone only, while Cycles cuts each of the
+    disc's points' light by the cone's mask of its own direction. Against Cycles at 64 spp, 4 bounces: every
+    surface mean within 5% (both bakes are deterministic; Cycles' noise over a 121-vertex wall half out of the
+    cone is 2-3% here: 0.978-1.037 per surface at R = 3 m, 0.988-1.013 at 0.5 m; 0.985-1.014 and 0.997-1.010
+    at 1 M photons against Cycles-64 on the 20 x 20 box: docs/user_scenes.md)."""
+    objs = open_box(0.0, cuts=10, photons=200_000)
+    for o in [o for o in bpy.data.objects if o.type == "LIGHT"]:
+        bpy.data.objects.remove(o)
+    spot = U.add_light("SPOT", location=(0, 0, 1.5), rotation=(0, 0.3, 0), energy=200.0,
+                       spot_size=math.radians(70), spot_blend=0.2, shadow_soft_size=radius)
+    spot.data.use_soft_falloff = True
+    cyc = U.cycles_vertex_bake(objs, samples=64, bounces=4)
+    got, _ = _bake_means(objs)
+    np.testing.assert_allclose(got, [c.mean() for c in cyc], rtol=0.05)

@@ -427,6 +427,49 @@ def stage_strips(discs, targets: Targets, area, log):
     return dataclasses.replace(targets, clip=clip), area
 
 
+# A disc with a surface through it (stage_clip) is cut to a strip along that surface's line, of half-width
+# THROUGH_STRIP of its radius (stage_through_strips). Each of its halves reads its side over the half, and
+# clipping.through_limits moves that to the side's limit at the line by a linear model from the neighbours;
+# where one side's light changes faster than linearly near the line, the residue grows with the half's
+# centroid's distance from the line: 4 r / (3 pi) = 0.42 r for the half-disc, 0.24 r for a strip of r / 2
+# (0.12 r for r / 4) on 0.61 (0.31) of the disc's area. Measured (docs/user_scenes.md): a floor under a wall with
+# a light 0.18 m from the line read 1.43x the limits' mean with the half-disc, 0.94x with r / 2; the through
+# room's wall_x1 roof line 1.33x -> 1.27x Cycles at 8 M photons (1.24x with r / 4), its lines' noise as
+# before with r / 2 (no vertex over 1.45x its 32 M value) but up with r / 4 (up to 1.61x): so r / 2.
+THROUGH_STRIP = 0.5
+
+
+def stage_through_strips(targets: Targets, area, through, log):
+    """Discs with a surface through them (``through`` (M, 3), its in-plane normal, 0 where none: stage_clip)
+    cut to a strip of half-width THROUGH_STRIP x r along the line, two chords (+-through, a) in their free
+    chord slots (the walls' and cylinder strips' keep theirs; a disc with under two free slots stays whole).
+    Returns (targets, area, half-width (M,): a, r where not cut)."""
+    half = np.array(targets.radii, dtype=np.float64, copy=True)
+    if through is None or THROUGH_STRIP >= 1:
+        return targets, area, half
+    rows = np.nonzero((np.abs(through) > 0).any(axis=1))[0]
+    if not len(rows):
+        return targets, area, half
+    clip = np.zeros((len(targets), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    if targets.clip is not None:
+        clip[:] = targets.clip
+    free = clip[rows, :, 3] >= NO_CLIP / 2
+    rows = rows[free.sum(axis=1) >= 2]
+    if not len(rows):
+        return targets, area, half
+    a = THROUGH_STRIP * targets.radii[rows]
+    for sign in (1.0, -1.0):
+        slot = np.argmax(clip[rows, :, 3] >= NO_CLIP / 2, axis=1)
+        clip[rows, slot, :3] = sign * through[rows]
+        clip[rows, slot, 3] = a
+    half[rows] = a
+    area = np.array(area, dtype=np.float64, copy=True)
+    area[rows] = region_moments(targets.radii[rows], clip[rows], targets.normals[rows])[0]
+    log(f"{len(rows):,} discs on a surface passing through them cut to strips along it")
+    return dataclasses.replace(targets, clip=clip), area, half
+
+
 def stage_flush(tracer, targets: Targets, log) -> Targets:
     """Sort the discs by how the estimate finds their crossings: discs that share a plane with others
     (planes.plane_groups) by the plane gather; of the others, those that lie in a flat opaque surface
@@ -602,7 +645,7 @@ def open_pass(tracer, runner, targets, area, weights, direct: Direct, settings, 
 
 
 def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct, delta, settings, through=None,
-                     through_w=None):
+                     through_w=None, through_half=None):
     """The requested quantity and the relative noise per element of each target (a cut disc's value moved
     from its centroid to its centre, clipping.recentre; the direct light is taken at the centre), and
     recentring's factor on each disc's photon variance, measured on ``delta`` (Photons.delta; None: 1).
@@ -635,7 +678,8 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
             # of the two sides' limits at the line (clipping.through_limits), as Cycles bakes the vertex.
             a_sl = np.maximum(area[sl], 1e-300)[:, None]
             L, g = through_limits(flux / a_sl, centers[sl], radii[sl], through[sl], ds.neighbours,
-                                  weight=None if through_w is None else through_w[sl])
+                                  weight=None if through_w is None else through_w[sl],
+                                  half=None if through_half is None else through_half[sl])
             flux = L * a_sl
             fac[sl] = fac[sl] * g * g
             if dE is not None:
@@ -854,6 +898,9 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
             offsets[part] = 0.0
         targets, area, through, through_w = timed("clip", stage_clip, tracer, targets, inward, log, offsets)
     targets, area = stage_strips(discs, targets, area, log)
+    through_half = None
+    if through is not None:
+        targets, area, through_half = stage_through_strips(targets, area, through, log)
     if settings.flush_gather:
         targets = timed("flush", stage_flush, tracer, targets, log)
     direct = Direct.none(len(targets))
@@ -880,7 +927,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # The noise, then the quantities.
     noise = stage_noise(photons, area, direct, noise_k2)
     values, rel_noise, fac, parts = timed("quantities", stage_quantities, discs, targets, area, noise, direct,
-                                          photons.delta, settings, through, through_w)
+                                          photons.delta, settings, through, through_w, through_half)
     if (fac != 1).any():  # recentring's noise, in the expected error too
         acc = noise.acc.copy()
         acc[:, 3] *= fac

@@ -562,7 +562,18 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     return out
 
 
-def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, weight=None):
+def half_centroid(radii, half):
+    """(M,) the distance from the line of the centroid of one half of a disc of radius r cut to the strip
+    |s| <= a along a line through its centre (``half`` a; a >= r: the half-disc, 4 r / (3 pi)):
+    (2/3) (r^3 - (r^2 - a^2)^(3/2)) / (a sqrt(r^2 - a^2) + r^2 asin(a / r))."""
+    r = np.asarray(radii, dtype=np.float64)
+    a = np.minimum(np.asarray(half, dtype=np.float64), r)
+    q = np.sqrt(np.maximum(r * r - a * a, 0.0))
+    area = a * q + r * r * np.arcsin(np.clip(a / np.maximum(r, 1e-300), 0.0, 1.0))
+    return np.where(area > 0, (2.0 / 3.0) * (r ** 3 - q ** 3) / np.maximum(area, 1e-300), 0.0)
+
+
+def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, weight=None, half=None):
     """Both sides' limits at the line for discs with a surface passing through them (``through`` (M, 3), the
     surface's in-plane normal, 0 where none: stage_clip), from their uncut discs' means ``E`` (M, C).
 
@@ -578,7 +589,9 @@ def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, wei
     lam (w E_+ + (1 - w) E_-), ``weight`` w (M,) the + side's share of the vertex's corners (clip_discs'
     ``through_w``; default 0.5). For k_+ = k_-, w = 0.5 that is (E - k (E_+ + E_-) / 2) / (1 - k) whatever the
     split. Neighbours that are themselves such discs, or lie on the line, are no side's. A disc with no
-    neighbour on one side, or dark neighbours, is left as it is; values stay >= ``floor``.
+    neighbour on one side, or dark neighbours, is left as it is; values stay >= ``floor``. ``half`` (M,): a
+    disc cut to a strip |s| <= a along the line (bake.stage_through_strips), its half-width a, whose halves'
+    centroid lies ``half_centroid`` off the line instead (default: whole discs).
 
     Returns (L (M, C), g (M,)): g = dL/dE, the factor on the disc's own noise (1 where unchanged)."""
     E = np.asarray(E, dtype=np.float64)
@@ -595,6 +608,7 @@ def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, wei
     s = np.einsum("ij,ij->i", centers[b] - centers[a], through[a])
     on_line = np.abs(s) <= 1e-6 * radii[a]
     a, b, s = a[~on_line], b[~on_line], s[~on_line]
+    c = 4 * radii / (3 * np.pi) if half is None else half_centroid(radii, half)
     k = np.zeros((M, 2))
     Es = np.zeros((M, 2, E.shape[1]))
     for side, sel in enumerate((s > 0, s < 0)):
@@ -603,7 +617,7 @@ def through_limits(E, centers, radii, through, pairs, max_k=0.75, floor=0.0, wei
         for ch in range(E.shape[1]):
             Es[:, side, ch] = np.bincount(a[sel], E[b[sel], ch], M) / np.maximum(n, 1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            k[:, side] = np.where(n > 0, np.minimum(4 * radii / (3 * np.pi) / np.maximum(h, 1e-300), max_k), 0.0)
+            k[:, side] = np.where(n > 0, np.minimum(c / np.maximum(h, 1e-300), max_k), 0.0)
     w = np.full(M, 0.5) if weight is None else np.asarray(weight, dtype=np.float64)
     kp, km = k[:, 0, None], k[:, 1, None]
     den = Es[:, 0] * (1 - kp) + Es[:, 1] * (1 - km)

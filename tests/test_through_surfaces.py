@@ -4,6 +4,7 @@ surfaces lit by point lights, so every vertex's truth is the point formula (no b
 import math
 
 import numpy as np
+import pytest
 
 from detp_bake.detp_addon.bake import BakeSettings, bake
 from detp_bake.detp_addon.discs import MeshArrays
@@ -268,3 +269,50 @@ def test_a_vertex_under_a_wall_weighs_each_side_by_its_corners_as_cycles_does():
         want = w_out * _point_truth(P, outside, 300.0) + (1 - w_out) * _point_truth(P, inside, 30.0)
         ratio = v[row] / want[row]
         assert np.abs(ratio - 1).max() < 1e-6, (w_out, ratio.min(), ratio.max())
+
+
+def test_a_through_vertex_where_one_sides_light_changes_fast_reads_near_its_limits():
+    """The row under the wall with the 300 W light outside only 0.1 m up and 0.15 m out (0.18 m from the line,
+    under the disc's radius r = 0.19 m): the outside floor's light changes over the disc far faster than
+    linearly, and clipping.through_limits' linear model from the whole disc's half (its centroid 0.42 r off
+    the line, k capped at 0.75) read 1.43x the limits' mean. Such a disc is a strip of half-width r / 2
+    along the line now (bake.stage_through_strips: its halves' centroids 0.24 r off the line): 0.94x. Checked:
+    within 4 of the row's standard errors (the bake's own noise, the strip's and the move's included) plus
+    8% for the linear model's residue at the strip (measured 5.8%; a light this near is where the model is
+    worst: 0.25 m up, 0.3 m out reads 0.88x with the strip, 0.85x without; 0.5 m up, both within 1%)."""
+    rep, P, inside, outside, row, mean, ratio, sigma, r = _row_under_the_wall(outside=(0.65, 0.0, 0.1))
+    assert abs(ratio - 1) < 4 * sigma + 0.08, (ratio, sigma)
+
+
+def test_a_strips_half_has_its_centroid_where_the_closed_form_says():
+    """clipping.half_centroid against a midpoint rule over the half-strip 0 < s < a of a disc of radius r
+    (chord length 2 sqrt(r^2 - s^2) at s), 20,000 cells: relative error ~1e-8, checked to 1e-5; a >= r is the
+    half-disc's 4 r / (3 pi)."""
+    from detp_bake.detp_addon.clipping import half_centroid
+
+    for r, a in ((1.0, 0.25), (0.3, 0.15), (2.0, 1.9), (0.5, 0.5), (0.5, 2.0)):
+        s = (np.arange(20_000) + 0.5) / 20_000 * min(a, r)
+        w = np.sqrt(r * r - s * s)
+        want = (s * w).sum() / w.sum()
+        assert half_centroid(np.array([r]), np.array([a]))[0] == pytest.approx(want, rel=1e-5), (r, a)
+    assert half_centroid(np.array([0.3]), np.array([0.3]))[0] == pytest.approx(0.4 / np.pi, rel=1e-12)
+
+
+def test_through_limits_recover_linear_sides_limits_from_a_strip():
+    """clipping.through_limits on a disc cut to a strip |s| <= a along the line (``half``): with each side's
+    light linear in the distance s from the line, the strip's halves read it at their centroid c
+    (half_centroid) and the neighbours at h, so the two sides' limits' mean comes back exactly (to rounding).
+    Taking the whole half-disc's centroid 4 r / (3 pi) instead misses it (here 0.52x)."""
+    from detp_bake.detp_addon.clipping import half_centroid, through_limits
+
+    r, a, h = 0.2, 0.05, 0.15
+    Lp, Lm, al, be = 1.0, 0.3, 4.0, 0.5
+    c = half_centroid(np.array([r]), np.array([a]))[0]
+    E = np.array([0.5 * ((Lp + al * c) + (Lm + be * c)), Lp + al * h, Lm + be * h])[:, None] * np.ones(3)
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    pairs = np.array([[0, 1], [0, 2]])
+    out, g = through_limits(E, centers, np.full(3, r), through, pairs, half=np.array([a, r, r]))
+    assert out[0, 0] == pytest.approx(0.5 * (Lp + Lm), rel=1e-12)
+    whole, _ = through_limits(E, centers, np.full(3, r), through, pairs)
+    assert abs(whole[0, 0] / (0.5 * (Lp + Lm)) - 1) > 0.05

@@ -39,8 +39,8 @@ class DETPSettings(bpy.types.PropertyGroup):
         ("RANDOM", "Random", "Independent random photon paths"),
     ])
     direct: EnumProperty(name="Direct Light", default=D["direct"], items=[
-        ("SHADOW_RAYS", "Shadow Rays", "Direct light of lamps (area, sun, point and spot of radius 0) by shadow "
-                                       "rays at each vertex or texel; photons carry the indirect light"),
+        ("SHADOW_RAYS", "Shadow Rays", "Direct light of lamps (area, sun, point and spot) by shadow rays at "
+                                       "each vertex or texel; photons carry the indirect light"),
         ("PHOTONS", "Photons", "All light from the photons"),
     ])
     direct_samples: IntProperty(name="Shadow Rays", default=D["direct_samples"], min=R["direct_samples"].lo,

@@ -103,8 +103,8 @@ MODULES = {
         "tests/test_mutants_new.py",
         "tests/test_lights_cycles.py",
         "tests/test_user_scenes_blender.py::test_a_point_light_whose_radius_encloses_the_box_matches_cycles",
-        "tests/test_direct.py"],
-        ("_facing_disc", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
+        "tests/test_direct.py", "tests/test_spot_radius.py"],
+        ("SpotEmitter", "PointEmitter", "soft_falloff_irradiance", "soft_disc_points", "soft_sample_factor",
          "soft_falloff_factor")),
     # What landed after that run (issue 28): lightmaps in pieces (issue 24), the surfaces through walls
     # (issue 23: the chords' side rule in the recentring, the strip discs of a column, the disc count the

@@ -101,7 +101,7 @@ def main():
                                            rep.denoise["expected_relative_rmse_undenoised"], None))
         for st in strengths:
             s2 = B.BakeSettings(**{**s.__dict__, "denoise_strength": st})
-            a[-2] = s2
+            a[next(i for i, x in enumerate(a) if isinstance(x, B.BakeSettings))] = s2  # (by type: the stage grew arguments)
             vals, _noise, info, err = real(*a)
             runs.setdefault(f"strength {st:g}", []).append(
                 ([vertex_values(d, v, o)[:, 0] for d, v, o in zip(rep.discs, vals, objs)], err, info))

@@ -648,8 +648,11 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
     return values, rel_noise, fac, (fluxes, deltas)
 
 
+SPLIT_DIRECT = True  # vertex targets: the photons' and the shadow rays' parts filtered apart (stage_denoise)
+
+
 def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, parts, values, rel_noise,
-                  settings, log, through=None):
+                  settings, log, through=None, uncovered=None):
     """Vertex targets denoised by the mesh filter, lightmaps by the texel filter (denoise.py), the noise they
     leave measured.
 
@@ -661,6 +664,13 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
     weights read the values (the edge tests), which the fixed W does not see. Without halves (a cluster's
     open-ended bake, the random sampler's) the denoised noise is not measured: the undenoised figures stay,
     said so in the report. Returns (values, rel_noise, info, expected error of what is written).
+
+    A colour-attribute target's photons' part and its shadow rays' part (``direct``) are filtered apart, each by
+    its own noise and edge tests (SPLIT_DIRECT): the direct light is exact or nearly so except in penumbrae,
+    and its edges (a lamp's peak, a sun's shadow) are sharp, while the photons' light is smooth away from the
+    contact lines; one filter on their sum stopped at the direct light's edges the photons' noise needed to
+    cross, or blurred them (docs/denoise.md). ``uncovered`` (M,): the share of each disc not under a coincident
+    face, which scaled the fluxes (bake's covered step), so the direct part is taken the same way.
 
     A disc with a surface through it (``through``, stage_clip) is a contact line to the filter (a chord of
     its surface's in-plane normal that no centre lies beyond): its neighbours are those along the line, and
@@ -688,7 +698,19 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         kw = dict(albedo=ds.albedo, clip=None if ch is None else ch[sl],
                   strength=float(settings.denoise_strength))
         sig = np.sqrt(var)
-        if vertex[m] and ds.neighbours is not None and len(ds) >= 2:
+        Fd = None
+        if vertex[m] and ds.neighbours is not None and len(ds) >= 2 and SPLIT_DIRECT:
+            # The photons' part and the shadow rays' part filtered apart, each by its own noise: the direct
+            # light's edges (shadows, a lamp's falloff) are sharp and its noise lives only in penumbrae, the
+            # photons' light is smooth away from contact lines (docs/denoise.md).
+            u = 1.0 if uncovered is None else uncovered[sl][:, None]
+            Ed = direct.flux[sl] * u / np.maximum(area[sl], 1e-300)[:, None]
+            Ep = E - Ed
+            F = dn.mesh_filter(Ep, np.sqrt(vp[sl]), ds.neighbours, *geo, **kw)
+            Fd = (dn.mesh_filter(Ed, np.sqrt(vd[sl]), ds.neighbours, *geo, **kw) if (vd[sl] > 0).any()
+                  else dn.MeshFilter.identity(len(ds)))
+            modes.add("MESH")
+        elif vertex[m] and ds.neighbours is not None and len(ds) >= 2:
             F = dn.mesh_filter(E, sig, ds.neighbours, *geo, **kw)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
@@ -697,20 +719,27 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         else:
             E_all[m], var_all[m] = E.mean(axis=1), var
             continue
-        Ef = np.maximum(F.apply(E), 0.0)
-        wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
+        if Fd is None:
+            Ef = np.maximum(F.apply(E), 0.0)
+            wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
+        else:
+            Ef = np.maximum(F.apply(Ep), 0.0) + np.maximum(Fd.apply(Ed), 0.0)
+            wp, wd = F.variance(vp[sl]), Fd.variance(vd[sl])
         if measured:
             # The filter applied to a perturbation of the size of the noise: the held-out halves' difference for
             # the photons, plus a draw of the shadow rays' noise (independent per disc, of its variance).
             z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(ds))
             D = deltas[m] + np.sqrt(vd[sl]) * z
             ok = area[sl] > 0
-            num += float((F.apply(D)[ok] ** 2).sum())
+            FD = F.apply(D) if Fd is None else F.apply(deltas[m]) + Fd.apply(np.sqrt(vd[sl]) * z)
+            num += float((FD[ok] ** 2).sum())
             den += float((D[ok] ** 2).sum())
             wsum += float((wp + wd)[ok].sum())
             vsum += float((vp[sl] + vd[sl])[ok].sum())
         filtered.append((m, sl, Ef, wp, wd))
         stats.append({"object": ds.name, **F.stats})
+        if Fd is not None and Fd.stats.get("filtered"):
+            stats[-1]["direct"] = Fd.stats  # the shadow rays' part's filter
     # The filter's measured effect on the noise, |F D| / |D|, scales the undenoised noise (which the same halves
     # calibrate, noise_scale); per element in the shape of sum W^2 v. Never above 1: QMC halves carry the
     # noise's smooth part (which no local filter removes) more than the noise does, and where that part
@@ -900,7 +929,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if settings.denoise:
         values, rel_noise, denoise, written_error = timed(
             "denoise", stage_denoise, discs, [not isinstance(m, DiscSet) for m in meshes], targets, area, noise,
-            direct, parts, values, rel_noise, settings, log, through)
+            direct, parts, values, rel_noise, settings, log, through, uncovered)
         terms = denoise.pop("_terms", None)
         if covered.any():  # a point under a coincident face stays exactly 0, as Cycles reads it
             for k, sl in enumerate(target_slices(discs)):

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .clipping import ACROSS_TOL
 from .errors import DetpError
 
 __all__ = ["MeshFilter", "GridFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K",
@@ -65,6 +66,7 @@ RIDGE = 1e-3
 MAX_RINGS = 8
 CONTACT_BAND = 0.5  # near a wall (a clipped disc), neighbours only this far (in disc radii) off its parallel
 NO_CLIP = 1e29  # clipping.py's "no chord"
+CONTACT_REACH = 2.0  # a clipped element's reach (along its wall) over the others' (mesh_filter)
 
 
 class DenoiseError(DetpError):
@@ -162,7 +164,9 @@ def _across_wall(clip, i, j, centers, radii, clipped=None):
     cut = ch[..., 3] < NO_CLIP
     d = centers[j] - centers[i]
     proj = np.einsum("nkc,nc->nk", ch[..., :3], d)
-    off = (proj > ch[..., 3] * (1 + 1e-9) + 1e-12) | (np.abs(proj) > CONTACT_BAND * radii[i][:, None])
+    # beyond: past the chord's line by more than ACROSS_TOL of the radius (clipping's rule): an element on
+    # the wall's foot itself (its chord through its centre, D about 0 either side) is on the line, not beyond
+    off = (proj > ch[..., 3] + ACROSS_TOL * radii[i][:, None]) | (np.abs(proj) > CONTACT_BAND * radii[i][:, None])
     out[some] = (cut & off).any(axis=1)
     return out
 
@@ -324,6 +328,11 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
                crease_deg, albedo_tol)
     if M == 0:
         return MeshFilter.identity(0)
+    if clip is not None and CONTACT_REACH != 1.0:
+        # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a longer
+        # reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
+        ctx.rho = np.where((np.asarray(clip).reshape(M, -1, 4)[:, :, 3] < NO_CLIP).any(axis=1),
+                           CONTACT_REACH * ctx.rho, ctx.rho)
     P, rho = ctx.P, ctx.rho
     a, b = ctx.ring1
     ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]

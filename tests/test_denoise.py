@@ -157,11 +157,17 @@ def test_denoising_does_not_smear_edges_contact_lines_or_a_thin_strip(texels):
 
 @pytest.mark.parametrize("texels", [False, True])
 def test_without_edge_stopping_it_smears(monkeypatch, texels):
-    """The mutant the test above guards against: every stopping test off. Measured: vertices: shadow edge 4.1,
-    contact line 3.8, thin strip 3.7 (the sun's step averaged into the shadow); texels 3.7, 3.2, 4.1."""
+    """The mutant the test above guards against: every stopping test off. Measured: texels: shadow edge 3.7,
+    contact line 3.2, thin strip 4.1 (the sun's step averaged into the shadow). Vertices: contact line 1.24,
+    thin strip 1.97 (the sky's photons filtered across the walls); the sun's shadow edge stays (0.65): a
+    vertex bake filters the shadow rays' part apart from the photons' (bake.SPLIT_DIRECT), and a sun of angle
+    0 has no noise there to filter (it read 4.1 when the sum was filtered)."""
     ratios = _region_errors(monkeypatch, off=True, texels=texels)
     for name, r in ratios.items():
-        assert r > 1.2, (name, ratios)
+        if name == "shadow edge" and not texels:
+            assert r <= 1.05, (name, ratios)
+        else:
+            assert r > 1.2, (name, ratios)
 
 
 def _sky_plane(seed, denoise, photons=40_000, texels=False, **kw):
@@ -376,3 +382,60 @@ def test_the_texel_filter_keeps_to_its_islands_and_walls_and_to_any_scale():
                            b["radii"], clip=b["clip"])
         s = kw.get("scale", 1.0)
         assert np.abs(G.apply(b["values"]) / s - y0).max() < 1e-5 * np.abs(y0).max()
+
+
+def test_elements_on_a_walls_foot_are_each_others_neighbours():
+    """A floor ending at a wall's foot (y = 0), its last vertex row on the line: each of those discs has the
+    wall's chord through its centre, D about 0 and of either sign in float32 geometry (the Cornell box's
+    ceiling edge read D = -3.2e-8), so with no tolerance every neighbour along the line lay "beyond" it and the
+    row was left unfiltered (3.8% of the box's error was that row's noise). The row's elements take each other
+    (within the contact band), never the rows behind them, and their noise falls; watched failing with the
+    chord test's tolerance back at 1e-9 x D + 1e-12 (no neighbours, variance ratio 1), and with the contact
+    reach at 1 (two neighbours: the longer reach along a wall is what the noisier half discs need)."""
+    _, floor = _panel("P", (-1, -1, 0), (2, 0, 0), (0, 1, 0), n=20)  # y in -1..0, spacing 0.1 by 0.05
+    from detp_bake.detp_addon.discs import build_discs
+
+    ds = build_discs(floor, radius=0.08)  # the contact band (0.04) short of the next row (0.05)
+    c = ds.centers
+    M = len(c)
+    clip = np.full((M, 1, 4), D.NO_CLIP)
+    near = -c[:, 1] < ds.radii  # the wall (y = 0) within the radius
+    rng = np.random.default_rng(3)
+    clip[near, 0, :3] = [0.0, 1.0, 0.0]
+    clip[near, 0, 3] = -c[near, 1] + rng.choice([-3.2e-8, 3.2e-8], near.sum())  # the float32 geometry's D
+    f = 1.0 + 0.05 * rng.standard_normal(M)
+    F = mesh_filter(f, np.full(M, 0.05), ds.neighbours, c, ds.normals, ds.radii, clip=clip, k=np.inf)
+    foot = np.abs(c[:, 1]) < 1e-9
+    nb = np.bincount(F.rows[F.rows != F.cols], minlength=M)
+    # along the line the reach is CONTACT_REACH (2) x rho = 0.32: three each way at 0.1 (rho alone: one)
+    assert foot.sum() == 21 and nb[foot & (np.abs(c[:, 0]) < 0.65)].min() >= 5, nb[foot]
+    pairs = F.rows != F.cols
+    i, j = F.rows[pairs], F.cols[pairs]
+    assert not (foot[i] & ~foot[j]).any()  # the rows behind: off the contact band
+    v = F.variance(np.full(M, 0.05 ** 2))
+    assert np.median(v[foot]) < 0.6 * 0.05 ** 2, np.median(v[foot]) / 0.05 ** 2
+
+
+def test_the_shadow_rays_light_is_not_blurred_with_the_photons():
+    """A black floor under the sky (photons: the noise) and a point light 0.3 m above it (shadow rays: exact,
+    a peak of curvature -6 / h^2): the photons' and the shadow rays' parts are filtered apart, each by its own
+    noise, so the exact peak passes as it is and only the sky's noise is filtered. Truth: 1 + the point
+    light's E / pi. Within 0.4 m of the peak the denoised RMSE over the undenoised (same photons, seeds 1 and
+    2): 0.35 measured; filtering their sum (bake.SPLIT_DIRECT off, the mutant) blurred the peak: 0.80."""
+    from detp_bake.detp_addon.scene import PointLight
+
+    tris, floor = _panel("Floor", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=N, albedo=0.0)
+    zero = np.zeros((len(tris), 3))
+    h, power = 0.3, 6.0
+    scene = Scene(tris, zero, zero.copy(), lights=[PointLight(np.array([0.0, 0.0, h]), np.array([power] * 3))],
+                  world=np.array([1.0, 1.0, 1.0]))
+    sq = {False: [], True: []}
+    for seed in (1, 2):
+        for dn in (False, True):
+            rep = bake(scene, [floor], _settings(dn, seed, photons=40_000))
+            c = rep.discs[0].centers
+            truth = 1.0 + power / (4 * np.pi) * h / ((c ** 2).sum(axis=1) + h * h) ** 1.5 / np.pi
+            near = np.hypot(c[:, 0], c[:, 1]) < 0.4
+            sq[dn].append((rep.values[0][near, 0] - truth[near]) ** 2)
+    ratio = float(np.sqrt(np.mean(np.concatenate(sq[True])) / np.mean(np.concatenate(sq[False]))))
+    assert ratio < 0.5, ratio

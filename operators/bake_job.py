@@ -347,6 +347,31 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
     return lines
 
 
+def oidn_noise(job: BakeJob, report: BakeReport, denoised) -> float | None:
+    """The noise Open Image Denoise leaves, measured: OIDN run once more, on the lightmaps plus a draw of their
+    own noise (each texel's measured standard error, report.noise, independent per texel since the discs under
+    OIDN do not overlap); its output's change, RMS over the covered texels of the channel mean, over the
+    denoised mean. OIDN is not linear, so this is its response to one noise-sized perturbation around the bake
+    (as the mesh filter's is measured on the held-out halves), checked against the noise of bakes that differ
+    in the seed (tests/test_oidn_blender.py). None where the bake has no finite noise figure."""
+    from . import oidn
+
+    rng = np.random.default_rng([int(job.settings.seed), 27, 2])
+    plus, ok = [], True
+    for v, n in zip(report.values, report.noise):
+        v = np.asarray(v, dtype=np.float64)
+        n = np.asarray(n, dtype=np.float64)
+        ok &= bool(np.isfinite(n[v.mean(axis=1) > 0]).all())
+        sig = np.where(np.isfinite(n), n, 0.0)[:, None] * v
+        plus.append(v + sig * rng.standard_normal(len(v))[:, None])
+    if not ok:
+        return None
+    moved = oidn.denoise_lightmaps(job.texels, plus)
+    d = np.concatenate([(a - b).mean(axis=1) for a, b in zip(moved, denoised)])
+    m = float(np.concatenate([np.asarray(b).mean(axis=1) for b in denoised]).mean())
+    return float(np.sqrt(np.mean(d * d)) / m) if m > 0 and len(d) else None
+
+
 def _oidn(job: BakeJob, report: BakeReport) -> list:
     """The lightmaps' values through Blender's OIDN (operators/oidn.py); the report's denoise entry says so.
     Where it fails after the bake, the bake is written undenoised, with a warning (not lost)."""
@@ -362,11 +387,23 @@ def _oidn(job: BakeJob, report: BakeReport) -> list:
         return report.values
     inner = before.get("mode", "OFF")
     before.setdefault("expected_relative_rmse_undenoised", float(report.expected_error))
-    report.denoise = {**before, "mode": "OIDN" if inner == "OFF" else f"{inner}+OIDN", "measured": False,
-                      "expected_relative_rmse": None, "oidn_s": round(time.perf_counter() - t, 4),
-                      "measured_from": "not measured: Open Image Denoise's error is measured against references "
-                                       "(bench/denoise_chart.py), not per bake; the expected error is that of "
-                                       "its input",
+    err = None
+    try:
+        err = oidn_noise(job, report, values)
+    except oidn.OIDNError as exc:
+        report.warnings.append(f"Open Image Denoise's noise was not measured ({exc})")
+    measured = err is not None
+    if measured:
+        # per texel in the shape of its input's noise, scaled to the measurement (as the mesh filter's is)
+        scale = err / report.expected_error if report.expected_error > 0 else 1.0
+        report.noise = [np.asarray(n, dtype=np.float64) * scale for n in report.noise]
+        report.expected_error = err
+    report.denoise = {**before, "mode": "OIDN" if inner == "OFF" else f"{inner}+OIDN", "measured": measured,
+                      "expected_relative_rmse": err, "oidn_s": round(time.perf_counter() - t, 4),
+                      "measured_from": ("Open Image Denoise run again on the lightmaps plus a draw of their "
+                                        "measured noise (independent per texel: the discs do not overlap); the "
+                                        "change of its output, RMS over the texels" if measured else
+                                        "not measured: the expected error is that of its input"),
                       "oidn": {"route": "Blender's compositor Denoise node (bundled OIDN), HDR, no prefilter, "
                                         "high quality", "guides": "albedo and normal in texel space",
                                "dilate_texels": oidn.DILATE,
@@ -432,6 +469,9 @@ def summary_json(job: BakeJob, report: BakeReport, total_s: float) -> str:
 def summary_line(report: BakeReport, total_s: float) -> str:
     err = report.expected_error
     noise = f"expected error {err:.1%}" if np.isfinite(err) else "no light reached the baked objects"
-    if np.isfinite(err) and "OIDN" in str((getattr(report, "denoise", None) or {}).get("mode", "")):
-        noise = f"expected error {err:.1%} before Open Image Denoise (after it: not measured)"
+    d = getattr(report, "denoise", None) or {}
+    if np.isfinite(err) and "OIDN" in str(d.get("mode", "")):
+        noise = (f"expected error {d.get('expected_relative_rmse_undenoised', err):.1%} -> {err:.1%} after Open "
+                 "Image Denoise (measured)" if d.get("measured") else
+                 f"expected error {err:.1%} before Open Image Denoise (after it: not measured)")
     return f"{total_s:.2f} s, {report.photons:,} photons, {report.backend} ({report.renderer}), {noise}"

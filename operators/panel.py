@@ -67,7 +67,8 @@ def denoise_line(d) -> str:
     if "OIDN" in mode:
         inner = mode.replace("OIDN", "").strip("+")
         first = {"MESH": "mesh filter, then ", "TEXEL": "texel filter, then ", "MESH+TEXEL": "filters, then "}
-        return f"Denoise: {first.get(inner, '')}Open Image Denoise, its noise not measured"
+        return f"Denoise: {first.get(inner, '')}Open Image Denoise" + (fig if after is not None else
+                                                                       ", its noise not measured")
     what = {"MESH": "mesh filter", "TEXEL": "texel filter"}.get(d.get("mode"), "mesh and texel filters")
     return f"Denoise: {what}, strength {d.get('strength', 1.0):g}{fig}"
 

@@ -56,7 +56,8 @@ class DETPSettings(bpy.types.PropertyGroup):
                                        "node) on discs of half the texel spacing, guided by the texels' albedo "
                                        "and normals, the islands dilated before and masked after (the texel "
                                        "filter where this Blender has no OIDN); color attributes: the mesh "
-                                       "filter. Its noise is not measured per bake (docs/denoise.md)"),
+                                       "filter. Its noise is measured by running it again on the lightmaps plus a draw of their noise "
+                                       "(docs/denoise.md)"),
         ("OFF", "Off", "The estimate as it is"),
     ])
     denoise_strength: FloatProperty(name="Denoise Strength", default=D["denoise_strength"],

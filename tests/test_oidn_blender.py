@@ -62,7 +62,7 @@ def test_oidn_keeps_the_islands_apart_and_leaves_nothing_behind():
 
 
 def test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised(tmp_path):
-    """Denoise 'OIDN' on the split plane of test_lightmap: the report and the panel name it (not measured), the
+    """Denoise 'OIDN' on the split plane of test_lightmap: the report and the panel name it (its noise measured), the
     image written is the denoised one, and its error against the closed form is below the undenoised bake's
     (the same photons: measured 8.8% against 9.3%)."""
     from detp_bake.operators import bake_job, panel
@@ -70,8 +70,10 @@ def test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised(tmp_path):
     TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path, denoise="OIDN")
     job, rep = TL.bake_job_run()
     d = rep.summary()["denoise"]
-    assert d["mode"] == "OIDN" and d["measured"] is False and d["expected_relative_rmse"] is None
-    assert "Open Image Denoise" in panel.denoise_line(json.loads(bake_job.summary_json(job, rep, 1.0))["denoise"])
+    assert d["mode"] == "OIDN" and d["measured"] is True
+    assert 0 < d["expected_relative_rmse"] < 0.9 * d["expected_relative_rmse_undenoised"]  # (5.9% against 8.9%)
+    line = panel.denoise_line(json.loads(bake_job.summary_json(job, rep, 1.0))["denoise"])
+    assert "Open Image Denoise" in line and "(measured)" in line, line
     td = job.texels[0]
     img = TL.U.image_pixels(bpy.data.images[job.images[0]]).reshape(-1, 3)[td.covered][:, 0]
     idx = td.discs.element_to_disc[td.covered]
@@ -168,3 +170,29 @@ def test_a_seam_under_oidn_has_no_step(tmp_path):
     m = ib[np.argmin(np.abs(cen[ia, 1][:, None] - cen[ib, 1][None]), axis=1)]
     mean = TL.disc_mean(cen[:, :2], 1e-4).mean()
     assert abs((img[ia] - img[m]).mean()) < 0.05 * mean
+
+
+def test_oidns_measured_noise_is_the_noise_of_bakes_that_differ_in_the_seed():
+    """OIDN's noise is measured per bake (bake_job.oidn_noise: OIDN run again on the lightmaps plus a draw of
+    their measured noise, its output's change); against the noise of two OIDN bakes that differ in the seed
+    (test_lightmap's plane, a point light by photons, 300 k photons, the automatic half-spacing discs).
+    Measured: 2.82% expected against 2.46% (1.15; at 1 M photons 1.85% against 1.68%, 1.10), the input's
+    28.4%. Required: 0.75-1.5 (the mesh filter's calibration read 0.88-1.19, docs/denoise.md; the two-seed
+    figure over 4,096 texels is good to about 2%). Watched failing with the draw left out of the second run
+    (a zero change: 0) and with the draw at twice the noise (2.15)."""
+    from detp_bake.operators import bake_job
+
+    outs, exps = [], []
+    for seed in (1, 2):
+        TL.lit_scene(split=False, photons=300_000, radius=0.0, denoise="OIDN")
+        bpy.context.scene.detp.seed = seed
+        job = bake_job.prepare(bpy.context)
+        rep = bake_job.run(job)
+        vals = bake_job._oidn(job, rep)
+        bake_job.discard(job)
+        assert rep.denoise["measured"] and rep.expected_error == rep.denoise["expected_relative_rmse"]
+        outs.append(np.concatenate([v.mean(axis=1) for v in vals]))
+        exps.append(rep.denoise["expected_relative_rmse"])
+    a, b = outs
+    noise = np.sqrt(np.mean((a - b) ** 2) / 2) / (0.5 * (a.mean() + b.mean()))
+    assert 0.75 < np.mean(exps) / noise < 1.5, (exps, noise)

@@ -171,15 +171,33 @@ def _across_wall(clip, i, j, centers, radii, clipped=None):
     return out
 
 
+def _dist(PT, a, b):
+    """|P[a] - P[b]| for index arrays a, b, from the (3, M) columns PT: np.linalg.norm(P[a] - P[b], axis=1)'s
+    values bit for bit (the same squares summed in the same order), several times faster (row gathers and
+    norm's axis reduction are slow on (n, 3))."""
+    s = None
+    for c in range(3):
+        x = np.take(PT[c], a) - np.take(PT[c], b)
+        x *= x
+        s = x if s is None else s + x
+    return np.sqrt(s)
+
+
 def _geo_ok(i, j, normals, albedo, material, clip, centers, radii, cos_crease, albedo_tol):
     """The pair tests that do not read the values: crease, albedo, material, contact line (clip chord)."""
     ok = np.einsum("ij,ij->i", normals[i], normals[j]) >= cos_crease
     if albedo is not None and np.isfinite(albedo_tol):
-        ok &= np.abs(albedo[i] - albedo[j]).max(axis=1) <= albedo_tol
+        A = np.asarray(albedo)
+        worst = None  # max over the channels of |albedo_i - albedo_j|, a column at a time (exact, as max is)
+        for c in range(A.shape[1]):
+            x = np.abs(np.take(A[:, c], i) - np.take(A[:, c], j))
+            worst = x if worst is None else np.maximum(worst, x)
+        ok &= worst <= albedo_tol
     if material is not None:
         ok &= material[i] == material[j]
     if clip is not None:
-        ok &= ~_across_wall(clip, i, j, centers, radii) & ~_across_wall(clip, j, i, centers, radii)
+        clipped = (clip[:, :, 3] < NO_CLIP).any(axis=1)  # once per element, not per pair
+        ok &= ~_across_wall(clip, i, j, centers, radii, clipped) & ~_across_wall(clip, j, i, centers, radii, clipped)
     return ok
 
 
@@ -211,6 +229,7 @@ class _Ctx:
             self.ch_scale = np.where(self.g[:, None] > 0, self.ch / self.g[:, None], 1.0)
         sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
         self.P = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        self.PT = np.ascontiguousarray(self.P.T)  # (3, M): columns for fast pair gathers (_dist)
         self.N = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         self.r = np.asarray(radii, dtype=np.float64).reshape(-1)
         for name, a in (("sigma", sigma), ("positions", self.P), ("normals", self.N), ("radii", self.r)):
@@ -238,6 +257,7 @@ class _Ctx:
         self.s2 = np.where(self.usable, np.maximum(s2, 0.0), np.inf)
         self.rho = strength * RADIUS_FACTOR * self.r
         self.k = k
+        self._var_ch = None  # each channel's variance, made by close() on its first call
         self.geo_args = (self.N, albedo, material, clip, self.P, self.r, cos_crease, albedo_tol)
         self.ring1 = (a, b)
 
@@ -246,8 +266,10 @@ class _Ctx:
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
         dv = self.ch[j] - self.ch[i] if resid is None else resid
-        tol = self.k * np.sqrt(self.s2[i][:, None] * self.ch_scale[i] ** 2
-                               + self.s2[j][:, None] * self.ch_scale[j] ** 2)
+        if self._var_ch is None:
+            with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
+                self._var_ch = self.s2[:, None] * self.ch_scale ** 2
+        tol = self.k * np.sqrt(self._var_ch[i] + self._var_ch[j])
         return (np.abs(dv) <= tol).all(axis=1)
 
     def geo_ok(self, i, j):
@@ -341,7 +363,7 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
     pa, pb = pa[order], pb[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(pa, minlength=M))])
     # Rings: grow each element's set through passing edges while the new elements lie within rho_i.
-    near = np.linalg.norm(P[pb] - P[pa], axis=1) < rho[pa]
+    near = _dist(ctx.PT, pb, pa) < rho[pa]
     I, J = pa[near], pb[near]
     keys = I * M + J
     fi, fj = I, J
@@ -351,7 +373,7 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
         dg = start[fj + 1] - start[fj]
         ii = np.repeat(fi, dg)
         kk = pb[np.repeat(start[fj], dg) + (np.arange(int(dg.sum())) - np.repeat(np.cumsum(dg) - dg, dg))]
-        sel = (kk != ii) & (np.linalg.norm(P[kk] - P[ii], axis=1) < rho[ii])
+        sel = (kk != ii) & (_dist(ctx.PT, kk, ii) < rho[ii])
         new = np.unique(ii[sel] * M + kk[sel])
         new = new[~np.isin(new, keys, assume_unique=True)]
         if len(new) == 0:

@@ -265,12 +265,16 @@ class _Ctx:
         """The statistical edge test in every channel, on the plain difference or on a fit's residual (n, C)."""
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
-        dv = self.ch[j] - self.ch[i] if resid is None else resid
-        if self._var_ch is None:
+        if self._var_ch is None:  # (C, M) columns: the pairs' gathers a channel at a time
             with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
-                self._var_ch = self.s2[:, None] * self.ch_scale ** 2
-        tol = self.k * np.sqrt(self._var_ch[i] + self._var_ch[j])
-        return (np.abs(dv) <= tol).all(axis=1)
+                self._var_ch = np.ascontiguousarray((self.s2[:, None] * self.ch_scale ** 2).T)
+            self._chT = np.ascontiguousarray(self.ch.T)
+        ok = np.ones(len(i), bool)
+        for c, (var, ch) in enumerate(zip(self._var_ch, self._chT)):
+            dv = np.take(ch, j) - np.take(ch, i) if resid is None else resid[:, c]
+            tol = self.k * np.sqrt(np.take(var, i) + np.take(var, j))
+            ok &= np.abs(dv) <= tol
+        return ok
 
     def geo_ok(self, i, j):
         return _geo_ok(i, j, *self.geo_args)

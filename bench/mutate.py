@@ -2,6 +2,8 @@
 
     make mutate                      # every module below, then bench/results/mutation.md
     python bench/mutate.py quantities direct      # some of them
+    python bench/mutate.py --complement texel     # the rest of a sampled key's seeded sample
+    python bench/mutate.py --done OLD/pieces.sqlite pieces   # every mutant an earlier session did not run
 
 Each module gets its own cosmic-ray session, run against only the tests that cover it, in a copy of the
 checkout under a scratch folder: cosmic-ray mutates the file on disk, so an interrupted run can never leave
@@ -125,19 +127,21 @@ MODULES = {
                                                       "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
     # The texel filter's dense grid code (issue 27) and Blender's OIDN through the compositor (issue 28's last
     # two keys). The texel key runs test_mutants_new.py's denoise section only.
+    # (test_mutants_new.py's texel tests first since the rest's run: they take about a second together, the
+    # rest ~15 s.)
     "texel": ("detp_addon/denoise.py", [
-        "tests/test_denoise.py",
         "tests/test_mutants_new.py::test_the_3x3_inverses_by_cofactors_are_inverses",
         "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
         "tests/test_mutants_new.py::test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge",
-        "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it",
-        "tests/test_lightmap_pieces.py"] + [f"tests/test_mutants_new.py::test_{t}" for t in (
+        "tests/test_mutants_new.py::test_a_texels_neighbours_on_a_coarser_step_lie_all_round_it"]
+        + [f"tests/test_mutants_new.py::test_{t}" for t in (
             "a_texel_plan_is_the_same_for_its_plane_turned_in_space",
             "a_texel_never_takes_a_neighbour_across_a_crease_of_its_island",
             "a_texels_neighbours_take_it_as_theirs_the_first_texel_too",
             "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
             "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
-            "the_texel_filters_variance_ratio_is_its_filtered_texels_median")],
+            "the_texel_filters_variance_ratio_is_its_filtered_texels_median")]
+        + ["tests/test_denoise.py", "tests/test_lightmap_pieces.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.
     "oidn": ("operators/oidn.py", [f"tests/test_oidn_blender.py::test_{t}" for t in (
@@ -153,11 +157,44 @@ MODULES = {
             "a_compositor_render_that_writes_nothing_or_fails_is_said_as_such",
             "the_compositors_temporary_folder_and_render_result_are_removed")],
         None),
+    # What the surfaces through walls brought to clipping.py after the through key's run (a vertex on both
+    # sides of a surface through it, by its corners' faces; the through discs' limits and chords for the
+    # denoiser) and discs.py's corner_offsets (issue 23).
+    "through_new": ("detp_addon/clipping.py", ["tests/test_through_surfaces.py", "tests/test_clipping.py",
+                                               "tests/test_mutants_new.py", "tests/test_denoise.py"],
+                    ("_clip_chunk", "_cut", "_candidates", "through_limits", "through_chords")),
+    "corners": ("detp_addon/discs.py", ["tests/test_through_surfaces.py", "tests/test_clipping.py",
+                                        "tests/test_mutants_new.py"], ("corner_offsets",)),
+    # The functions of cli.py, photons.py, direct.py and bake_job.py that issues 23, 24 and 27 changed (git log
+    # -p since d978ad0, the first commit of issue 24; issue 28's last keys): their in-process tests first.
+    "cli": ("operators/cli.py", [f"tests/test_input_validation.py::test_{t}" for t in (
+        "options_in_range_reach_the_properties_unclamped", "an_option_out_of_range_is_exit_2_with_one_line_and_nothing_written",
+        "bad_outputs_and_inputs_are_exit_2_before_the_bake", "an_unwritable_lightmap_folder_is_exit_2_before_the_bake",
+        "the_blend_and_the_json_are_written_together_or_not_at_all", "a_corrupt_file_is_exit_2_from_the_bake")]
+        + ["tests/test_errors.py::test_the_command_line_exit_code_tells_a_bug_from_a_refusal",
+           "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
+           "tests/test_mutants_new.py",
+           "tests/test_input_validation.py::test_a_refusal_by_the_bake_is_printed_once",
+           "tests/test_input_validation.py::test_ctrl_c_is_one_line_cancelled_exit_130_and_nothing_written",
+           "tests/test_distributed.py::test_the_command_lines_workers_reach_the_bake_without_a_global"],
+        ("integer", "check_options", "_apply_options", "cluster_of", "_error", "_bake_selected", "check_input",
+         "_same_file", "check_output", "check_folder", "_temp_beside", "_save", "cmd_bake", "main")),
+    "photons_new": ("detp_addon/photons.py", ["tests/test_coincident.py", "tests/test_coincident_pairs.py",
+                                              "tests/test_textures.py", "tests/test_mutants_new.py"],
+                    ("_CoverTable", "PhotonTracer.coincident_pairs", "PhotonTracer._clear_back",
+                     "PhotonTracer._box_exit", "StochasticShadows.intersect_weighted")),
+    "direct_new": ("detp_addon/direct.py", ["tests/test_lights_cycles.py", "tests/test_direct_sampling.py",
+                                            "tests/test_direct.py", "tests/test_textures.py", "tests/test_mutants_new.py"],
+                   ("_round_light_samples", "_visible_from")),
+    "bake_job_new": ("operators/bake_job.py", ["tests/test_bake_job.py", "tests/test_mutants_new.py",
+                                               "tests/test_oidn_blender.py", "tests/test_lightmap_pieces.py"],
+                     ("cluster_from", "settings_from", "engine_denoise", "cache_mb_for", "check_props",
+                      "_prepare_images", "texel_progress", "_radius_rule", "_oidn")),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
          "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
-         "texel", "oidn"]
+         "texel", "oidn", "through_new", "corners", "cli", "photons_new", "direct_new", "bake_job_new"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out
@@ -195,15 +232,68 @@ _SAMPLE_CODE = """
 import random, sys
 from cosmic_ray.work_db import use_db
 from cosmic_ray.work_item import WorkResult, WorkerOutcome
-db, share, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+db, share, seed, invert = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
 with use_db(db) as w:
     # Drawn over the mutants' names (operator, occurrence), not their job ids (new at each init).
     items = sorted(w.pending_work_items, key=lambda it: [(m.operator_name, m.occurrence) for m in it.mutations])
     keep = set(random.Random(seed).sample(range(len(items)), round(share * len(items))))
-    drop = [it.job_id for k, it in enumerate(items) if k not in keep]
+    # invert: the complement of that draw (the mutants an earlier run of the same sample left out)
+    drop = [it.job_id for k, it in enumerate(items) if (k in keep) == invert]
     if drop:
-        w.set_multiple_results(drop, WorkResult(output="Filtered: not in the sample",
+        w.set_multiple_results(drop, WorkResult(
+            output="Filtered: " + ("in the sample (run before)" if invert else "not in the sample"),
+            worker_outcome=WorkerOutcome.SKIPPED))
+"""
+
+# Skip every mutant an earlier session already ran (any key on the same module): the complement of what was
+# run, so no mutant runs twice. A mutant is matched by its code, not by its occurrence number (which shifts
+# when the module changed since): its operator, the text of its first line, its column from that line's
+# indent and the text it replaces, each taken from the source that session mutated (its own copy,
+# SESSION_DIR/KEY/detp_bake/MODULE). Identical mutants (the same code twice) are matched as a multiset.
+_DONE_CODE = """
+import collections, os, sqlite3, sys
+from cosmic_ray.work_db import use_db
+from cosmic_ray.work_item import WorkResult, WorkerOutcome
+db, module, src = sys.argv[1], sys.argv[2], sys.argv[3]
+def sig(lines, op, r0, c0, r1, c1):
+    line = lines[r0 - 1]
+    indent = len(line) - len(line.lstrip())
+    span = [lines[r - 1] for r in range(r0, r1 + 1)]
+    span[-1] = span[-1][:c1] if r1 > r0 else span[-1][c0:c1]
+    if r1 > r0:
+        span[0] = span[0][c0:]
+    return (op, line.strip(), c0 - indent, "\\n".join(x.strip() for x in span))
+done = collections.Counter()
+for old in sys.argv[4:]:
+    key = os.path.splitext(os.path.basename(old))[0]
+    con = sqlite3.connect(old)
+    rows = con.execute("SELECT m.operator_name, m.start_pos_row, m.start_pos_col, m.end_pos_row, m.end_pos_col "
+                       "FROM mutation_specs m JOIN work_results r ON m.job_id = r.job_id "
+                       "WHERE m.module_path = ? AND r.worker_outcome != 'SKIPPED'", (module,)).fetchall()
+    con.close()
+    if not rows:  # (a session of another module)
+        continue
+    old_src = os.path.join(os.path.dirname(old), key, "detp_bake", module)
+    if not os.path.exists(old_src):
+        raise SystemExit(f"{old}: no copy of {module} beside it ({old_src}): cannot tell its mutants")
+    lines = open(old_src).read().splitlines()
+    done.update(sig(lines, *row) for row in rows)
+    print(f"   {old}: {len(rows)} mutants of {module} run there", flush=True)
+lines = open(src).read().splitlines()
+with use_db(db) as w:
+    drop = []
+    for it in sorted(w.pending_work_items, key=lambda it: [(m.operator_name, m.occurrence) for m in it.mutations]):
+        m = it.mutations[0]
+        s = sig(lines, m.operator_name, m.start_pos[0], m.start_pos[1], m.end_pos[0], m.end_pos[1])
+        if done[s] > 0:
+            done[s] -= 1
+            drop.append(it.job_id)
+    if drop:
+        w.set_multiple_results(drop, WorkResult(output="Filtered: run in an earlier session",
                                                 worker_outcome=WorkerOutcome.SKIPPED))
+    left = sum(done.values())
+    print(f"   {len(drop)} of them found among this key's (skipped); {left} not (other functions, or code "
+          "changed since)", flush=True)
 """
 
 KEEP = [
@@ -283,7 +373,20 @@ def survivors(db):
     return [r for r in norm if r[4] != "skipped"]
 
 
-def run_module(key, work, cr, timeout, python, rerun=None):
+def pending(db):
+    """The mutants of a session not yet run or filtered out."""
+    con = sqlite3.connect(db)
+    n = con.execute("SELECT count(*) FROM work_items WHERE job_id NOT IN (SELECT job_id FROM work_results)"
+                    ).fetchone()[0]
+    con.close()
+    return n
+
+
+def run_module(key, work, cr, timeout, python, rerun=None, complement=False, done=(), share=None,
+               count_only=False):
+    """One cosmic-ray session of ``key``. The mutants run: the survivors of ``rerun``'s session; or the key's
+    seeded SAMPLE (its complement with ``complement``), less every mutant a session in ``done`` ran, then a
+    seeded ``share`` of what is left. Returns (rows, seconds, lines, (mutants of the key, how chosen))."""
     module, tests, func = MODULES[key]
     pkg = copy_tree(os.path.join(work, key))
     cfg = os.path.join(work, f"{key}.toml")
@@ -302,41 +405,92 @@ def run_module(key, work, cr, timeout, python, rerun=None):
     sh(os.path.join(cr, "cr-filter-operators"), db, cfg)
     if lines:
         sh(os.path.join(cr, "cr-filter-lines"), "--config", cfg, db)
+    population = pending(db)
+    how = []
     if rerun:
         sh(os.path.join(cr, "python"), "-c", _RERUN_CODE, db, os.path.join(rerun, f"{key}.sqlite"))
-    elif key in SAMPLE:
-        sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(SAMPLE[key]), str(SAMPLE_SEED))
+        how.append("the survivors of an earlier session")
+    else:
+        if key in SAMPLE and (complement or not (done or share)):
+            sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(SAMPLE[key]), str(SAMPLE_SEED),
+               "1" if complement else "0")
+            how.append(f"the rest of a {SAMPLE[key]:.0%} sample" if complement else f"a {SAMPLE[key]:.0%} sample")
+        if done:
+            sh(os.path.join(cr, "python"), "-c", _DONE_CODE, db, module, os.path.join(pkg, module), *done)
+            how.append("those not run before")
+        if share:
+            n = pending(db)
+            sh(os.path.join(cr, "python"), "-c", _SAMPLE_CODE, db, str(share), str(SAMPLE_SEED), "0")
+            how.append(f"{pending(db)} drawn of those {n}")
+    print(f"   {pending(db)} of {population} mutants to run ({'; '.join(how) or 'all'})", flush=True)
+    if count_only:
+        return [], None, lines, (population, "; ".join(how))
     sh(os.path.join(cr, "cosmic-ray"), "baseline", cfg)
     sh(os.path.join(cr, "cosmic-ray"), "exec", cfg, db)
-    return survivors(db), time.perf_counter() - t, lines
+    return survivors(db), time.perf_counter() - t, lines, (population, "; ".join(how))
 
 
 END_OF_REPORT = "<!-- end of make mutate's report: what follows is kept when it is rewritten -->"
 
 
+def _generated(path):
+    """The generated part of an earlier report: its table's rows (label -> row) in order, its ungrouped
+    survivors (the sessions before the groups) and its survivors grouped by row label."""
+    rows, loose, groups = {}, "", {}
+    if not os.path.exists(path):
+        return rows, loose, groups
+    text = open(path).read()
+    text = text[:text.index(END_OF_REPORT)] if END_OF_REPORT in text else ""
+    head, _, surv = text.partition("\n## Survivors\n")
+    for ln in head.splitlines():
+        if ln.startswith("| ") and not ln.startswith("| module |") and not ln.startswith("| --- "):
+            rows[ln.split(" | ")[0][2:]] = ln
+    parts = surv.split("\n#### ")
+    loose = parts[0].strip()
+    loose = "" if loose == "None." else loose
+    for part in parts[1:]:
+        label, _, body = part.partition("\n")
+        groups[label.strip()] = body.strip()
+    return rows, loose, groups
+
+
 def report(results, path):
+    """Write the report: this run's rows and survivors, and every earlier row of the report that this run
+    did not replace (a row is replaced by one of the same label: the same key, lines and choice of
+    mutants), with its survivors."""
     out = ["# Mutation testing (cosmic-ray): survivors", "",
            "Written by `make mutate` (bench/mutate.py). Each module's mutants ran against only the tests that",
            "cover it; a mutant is *killed* when one of them fails (or it times out), *survived* when all pass.",
            "Each survivor below is either killed by a test added since (say which) or argued equivalent in",
-           "docs/mutation.md.", "",
+           "docs/mutation.md. A run keeps the rows of the earlier ones it does not replace; the label says which",
+           "mutants ran (a sample, the rest of one, those not run before) out of how many the key has.", "",
            "| module | tests | mutants | killed | survived | incompetent or not run | minutes |",
            "| --- | --- | --- | --- | --- | --- | --- |"]
-    detail = []
-    for key, (rows, secs, lines) in results.items():
+    rows, loose, groups = _generated(path)
+    for key, res in results.items():
+        rws, secs, lines = res[:3]
+        population, how = res[3] if len(res) > 3 else (None, "")
         module, tests, _ = MODULES[key]
-        killed = sum(r[3] == "killed" for r in rows)
-        surv = [r for r in rows if r[3] == "survived"]
-        other = len(rows) - killed - len(surv)
+        killed = sum(r[3] == "killed" for r in rws)
+        surv = [r for r in rws if r[3] == "survived"]
+        other = len(rws) - killed - len(surv)
         where = f"{module}" + (f" lines {lines if isinstance(lines, str) else ', '.join(lines)}" if lines else "")
         mins = f"{secs / 60:.1f}" if secs is not None else "-"
-        if key in SAMPLE:
+        if how:  # which mutants ran, of how many the key has
+            where += f" ({how}" + (f"; of {population})" if population is not None else ")")
+        elif key in SAMPLE and population is None:  # a report from old sessions
             where += f" (a {SAMPLE[key]:.0%} sample)"
-        out.append(f"| {where} | {len(tests)} | {len(rows)} | {killed} | {len(surv)} | {other} | {mins} |")
+        rows.pop(where, None)
+        rows[where] = f"| {where} | {len(tests)} | {len(rws)} | {killed} | {len(surv)} | {other} | {mins} |"
+        detail = []
         for r in sorted(surv, key=lambda r: r[2]):
             diff = "\n".join(ln for ln in (r[5] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
             detail.append(f"### {module}:{r[2]} {r[1].split('/')[-1]}\n\n```diff\n{diff}\n```\n")
-    out += ["", "## Survivors", ""] + (detail or ["None."])
+        groups.pop(where, None)
+        groups[where] = "\n".join(detail).strip() or "None survived."
+    out += list(rows.values())
+    body = ([loose, ""] if loose else []) + [f"#### {label}\n\n{text}\n" for label, text in groups.items()]
+    out += ["", "## Survivors", ""] + (body or ["None."])
     # What follows the generated part (the hand-written sections: each survivor's fate, hand-made mutants,
     # other sessions) is kept.
     kept = ""
@@ -358,6 +512,17 @@ def main():
     ap.add_argument("--work", default=None, help="scratch folder (default: a new one under the temp folder)")
     ap.add_argument("--rerun-survivors", metavar="WORK", default=None,
                     help="run only the survivors of the sessions in this earlier scratch folder (WORK/KEY.sqlite)")
+    ap.add_argument("--complement", action="store_true",
+                    help="for a sampled key, run the mutants its seeded SAMPLE leaves out (an earlier sample's "
+                         "rest, exact while the module is the one that sample was drawn from)")
+    ap.add_argument("--done", nargs="+", metavar="SESSION.sqlite", default=(),
+                    help="skip every mutant these earlier sessions ran (any key on the same module; matched by "
+                         "code, so a module changed since loses none): without --complement, every other "
+                         "mutant of the key runs, not its sample")
+    ap.add_argument("--share", type=float, default=None,
+                    help="of the mutants left after --done or --complement, a seeded share (SAMPLE_SEED)")
+    ap.add_argument("--count-only", action="store_true",
+                    help="only say how many mutants each key has and how many would run; no run, no report")
     ap.add_argument("--from-sessions", nargs="+", metavar="KEY=SESSION.sqlite[:MINUTES]",
                     help="write the report from sessions already run (no mutation run)")
     a = ap.parse_args()
@@ -384,12 +549,15 @@ def main():
     results = {}
     for key in a.modules or ORDER:
         print(f"== {key}: {MODULES[key][0]}", flush=True)
-        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python, a.rerun_survivors)
+        results[key] = run_module(key, work, a.cosmic_ray_bin, a.timeout, a.python, a.rerun_survivors,
+                                  a.complement, [os.path.abspath(d) for d in a.done], a.share, a.count_only)
+        if a.count_only:
+            continue
         report(results, a.report)
         rows = results[key][0]
         print(f"   {sum(r[3] == 'survived' for r in rows)} of {len(rows)} survived, "
               f"{results[key][1] / 60:.1f} min", flush=True)
-    print(f"report: {a.report}; sessions in {work}")
+    print(("" if a.count_only else f"report: {a.report}; ") + f"sessions in {work}")
 
 
 if __name__ == "__main__":

@@ -1337,3 +1337,71 @@ def test_the_compositors_temporary_folder_and_render_result_are_removed(monkeypa
     assert out.shape == (8, 8, 3) and len(made) == 1
     assert not os.path.exists(made[0])
     assert not [im.name for im in bpy.data.images if im.type == "RENDER_RESULT"]
+
+
+# -- operators/oidn.py: the rest of its mutants (issue 28, the complement of the 50% sample) -----------------
+def test_without_the_ramp_the_dilation_extends_each_border_value_and_fills_beyond_with_the_mean():
+    # dilate's default (no ramp, the albedo's and normals'): a band of rows 10-17 rising 0.1 a row, filled 3
+    # rows out, takes its border rows' values on (2.0 above, 2.7 below), not the line (the ramp's); every
+    # texel beyond the fill gets the mean of the filled map, (3 x 2.0 + 18.8 + 3 x 2.7) / 14 = 2.35; a map with
+    # no island at all stays 0 (mutants: ramp=True as the default; the fill beyond under 'if not
+    # empty.any()'; the mean only where nothing is covered, 0 otherwise).
+    from detp_bake.operators import oidn
+
+    H, W = 32, 4
+    y = np.mgrid[0:H, 0:W][0].astype(float)
+    island = np.where((y >= 10) & (y <= 17), 0, -1)
+    val = np.where(island == 0, 1.0 + 0.1 * y, 0.0)[..., None] * np.ones(3)
+    out = oidn.dilate(val, island, fill_to=3)
+    want = np.select([y < 7, y < 10, y < 18, y < 21], [2.35, 2.0, 1.0 + 0.1 * y, 2.7], 2.35)
+    np.testing.assert_allclose(out, want[..., None] * np.ones(3), rtol=1e-12)
+    np.testing.assert_array_equal(oidn.dilate(np.ones((4, 4, 3)), np.full((4, 4), -1), fill_to=3), 0.0)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_the_dilation_ramp_of_an_island_at_the_maps_far_edge_stops_at_the_edge(axis):
+    # An island 4 texels wide against the map's last column (or row), rising 0.1 a texel, with its gap on the
+    # inner side: the ramp's walk inward runs past the map's edge (4 < RAMP = 6 steps), so the texels beyond
+    # the edge are left out of the fit, which is then exact on the 4 texels: the gap gets 1 + 0.1 x (mutants:
+    # x <= W and y <= H, which read past the edge).
+    from detp_bake.operators import oidn
+
+    H, W = 8, 16
+    x = np.mgrid[0:H, 0:W][1].astype(float)
+    island = np.where(x >= 12, 0, -1)
+    val = np.where(island == 0, 1.0 + 0.1 * x, 0.0)
+    if axis == "y":
+        x, island, val = x.T, island.T, val.T
+    out = oidn.dilate(val[..., None] * np.ones(3), island, fill_to=3, ramp=True)
+    gap = (x >= 9) & (x < 12)
+    np.testing.assert_allclose(out[gap], (1.0 + 0.1 * x[gap])[:, None] * np.ones(3), atol=1e-9)
+    np.testing.assert_array_equal(out[island >= 0], (val[..., None] * np.ones(3))[island >= 0])
+
+
+def test_a_temporary_folder_that_cannot_be_removed_does_not_hide_the_compositors_answer(monkeypatch):
+    # The clean-up's failure to remove the temporary folder (an OSError of os.rmdir) is swallowed: the caller
+    # gets the compositor's own answer, here its render writing no image (mutant: the OSError not caught,
+    # which raised in the clean-up instead).
+    oidn = _oidn_or_skip()
+    import shutil
+    import tempfile
+
+    import bpy
+
+    made = []
+    mk = tempfile.mkdtemp
+    monkeypatch.setattr(oidn.tempfile, "mkdtemp", lambda **kw: made.append(mk(**kw)) or made[-1])
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=lambda **kw: {"FINISHED"})))
+
+    def refuse(path):
+        raise OSError(39, "Directory not empty", path)
+
+    monkeypatch.setattr(oidn.os, "rmdir", refuse)
+    a = np.full((8, 8, 3), 0.5)
+    try:
+        with pytest.raises(oidn.OIDNError, match="^the compositor's render wrote no image$"):
+            oidn.run_compositor(a, a, a)
+    finally:
+        monkeypatch.undo()
+        for f in made:
+            shutil.rmtree(f, ignore_errors=True)

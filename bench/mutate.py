@@ -112,7 +112,17 @@ MODULES = {
     # (issue 23: the chords' side rule in the recentring, the strip discs of a column, the disc count the
     # memory check uses), the light portals (issue 26) and coincident_pairs' sound-triangle prefilter. Their
     # own tests first (the likely killers), the survivors' tests last.
-    "pieces": ("detp_addon/pieces.py", ["tests/test_lightmap_pieces.py", "tests/test_mutants_new.py"], None),
+    # (test_mutants_new.py's pieces tests by name since the rest's run: the whole file took ~13 s a mutant.)
+    "pieces": ("detp_addon/pieces.py", ["tests/test_lightmap_pieces.py"] + [f"tests/test_mutants_new.py::test_{t}" for t in (
+        "only_a_denoised_fixed_count_qmc_bake_in_this_process_calibrates_the_noise_over_all_pieces",
+        "a_source_without_vertex_indices_takes_each_triangles_corners_as_its_own",
+        "the_halo_is_the_denoisers_reach_in_texel_steps_of_a_rotated_uv_map",
+        "the_pieces_report_adds_their_timings_and_keeps_each_warning_once",
+        "the_noise_factor_over_the_pieces_is_the_ratio_of_their_summed_sums",
+        "a_map_in_pieces_reports_its_progress_in_order",
+        "the_pieces_shadow_rays_per_disc_are_set_from_every_texel_of_the_maps",
+        "the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid",
+        "a_denoised_map_in_pieces_numbers_its_pieces_and_reports_its_expected_error")], None),
     "through": ("detp_addon/clipping.py", ["tests/test_through_surfaces.py",
                                            "tests/test_clipping.py", "tests/test_mutants_new.py"],
                 ("beyond_chords", "recentre", "clip_discs")),
@@ -127,8 +137,9 @@ MODULES = {
                                                       "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
     # The texel filter's dense grid code (issue 27) and Blender's OIDN through the compositor (issue 28's last
     # two keys). The texel key runs test_mutants_new.py's denoise section only.
-    # (test_mutants_new.py's texel tests first since the rest's run: they take about a second together, the
-    # rest ~15 s.)
+    # (Since the rest's run: test_mutants_new.py's texel tests first, they take about a second together; and
+    # without test_lightmap_pieces.py, ~10 s a survivor, which killed none of the 12% sample's 43: test_denoise
+    # killed all 34.)
     "texel": ("detp_addon/denoise.py", [
         "tests/test_mutants_new.py::test_the_3x3_inverses_by_cofactors_are_inverses",
         "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
@@ -141,7 +152,7 @@ MODULES = {
             "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
             "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
             "the_texel_filters_variance_ratio_is_its_filtered_texels_median")]
-        + ["tests/test_denoise.py", "tests/test_lightmap_pieces.py"],
+        + ["tests/test_denoise.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.
     "oidn": ("operators/oidn.py", [f"tests/test_oidn_blender.py::test_{t}" for t in (

@@ -1405,3 +1405,24 @@ def test_a_temporary_folder_that_cannot_be_removed_does_not_hide_the_compositors
         monkeypatch.undo()
         for f in made:
             shutil.rmtree(f, ignore_errors=True)
+
+
+# -- pieces.py: the rest of its mutants (issue 28, those the 15% sample left) --------------------------------
+def test_the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid():
+    # The floor's UVs squeezed into the lower half of its map: the pieces of the upper rows cover no texel and
+    # are skipped, and their rows stay empty in the whole map's grid (disc -1, island -1), as one bake of the
+    # map has them (mutant: the island table started at +1, which the skipped rows kept).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_uv = src.tri_uv * [1.0, 0.5]
+    s = _settings(False)
+    _rep, one = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
+    assert many[0].stats["pieces"] == 4
+    upper = slice(RES * RES // 2 + RES, None)  # (the rows past the squeezed UVs' top, and a row's margin)
+    assert (one[0].island[upper] == -1).all() and (one[0].discs.element_to_disc[upper] == -1).all()
+    assert np.array_equal(many[0].island, one[0].island)
+    assert np.array_equal(many[0].discs.element_to_disc, one[0].discs.element_to_disc)

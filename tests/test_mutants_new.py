@@ -1426,3 +1426,68 @@ def test_the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid():
     assert (one[0].island[upper] == -1).all() and (one[0].discs.element_to_disc[upper] == -1).all()
     assert np.array_equal(many[0].island, one[0].island)
     assert np.array_equal(many[0].discs.element_to_disc, one[0].discs.element_to_disc)
+
+
+def test_the_noise_calibrations_progress_is_the_first_half_in_order_and_a_zero_denominator_is_no_factor(
+        monkeypatch):
+    # _noise_factor's pieces report their progress over the first half of the bake (piece k of n at k / 2n:
+    # 0 and 0.25 for two), and sums with no variance (den = 0) give no factor (1), not a division by zero
+    # (mutants: 0.5 / done / n_all, a division by zero at the first piece; den >= 0).
+    from detp_bake.detp_addon import pieces as PC
+    from test_lightmap_pieces import _scene, _settings, _sources
+
+    src = _sources(_scene())[0]
+    plans = [(src, 0, [(0, 48), (48, 96)])]
+    seen = []
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 10.0, 40.0))
+    PC._noise_factor(None, plans, _settings(True), {}, lambda f, text=None: seen.append(f), lambda m: None, 2, {})
+    assert seen == [0.0, 0.25]
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 0.0, 0.0))
+    k2, _ = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == 1.0
+
+
+def test_the_pieces_denoise_record_lists_every_pieces_objects():
+    # _report's denoise record: the first piece's, with the objects of every piece in order and the pieces
+    # counted (mutant: 'r.denoise and {}', which listed none).
+    from detp_bake.detp_addon.pieces import _report
+
+    reps = [_fake_report(denoise={"mode": "TEXEL", "measured": True, "objects": [{"name": "a"}]}),
+            _fake_report(denoise={"mode": "TEXEL", "measured": True, "objects": [{"name": "b"}]})]
+    rep = _report(reps, [], [], [], (4, 2.0, 0.09))
+    assert rep.denoise["objects"] == [{"name": "a"}, {"name": "b"}]
+    assert rep.denoise["pieces"] == 2 and rep.denoise["mode"] == "TEXEL"
+
+
+def test_a_denoised_map_in_pieces_reports_its_progress_in_order_over_both_passes():
+    # A denoised bake in pieces runs the pieces twice (the noise's calibration, then the bake): the progress
+    # still runs from 0 to 1 without going back, the calibration in the first half and the bake's pieces in
+    # the second (mutant: the pieces' share times n_pass instead of over it, past 1).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    seen = []
+    bake_lightmaps(scene, _sources(scene)[:1], _settings(True), piece_texels=RES * 80,
+                   progress=lambda f, text=None: seen.append((f, text or "")))
+    fs = [f for f, _t in seen]
+    assert len(fs) > 8 and fs[-1] == 1.0
+    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(fs, fs[1:])), fs
+    assert all(f <= 0.5 for f, t in seen if "calibration" in t) and any("calibration" in t for _f, t in seen)
+
+
+def test_a_map_in_pieces_reports_the_texel_spacing_of_one_bake():
+    # The stats of a map in pieces carry the texels' median spacing (the pieces' medians' median): on a square
+    # wall mapped uniformly every texel's spacing is the same, so it is one bake's, 2 m / 128 (mutant:
+    # 'if not spacing', which said nan).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    s = _settings(False)
+    _rep, one = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
+    want = one[0].stats["texel_spacing_median"]
+    assert want == pytest.approx(2.0 / RES, rel=1e-6)
+    assert many[0].stats["texel_spacing_median"] == pytest.approx(want, rel=1e-9)

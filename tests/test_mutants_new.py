@@ -1411,7 +1411,8 @@ def test_a_temporary_folder_that_cannot_be_removed_does_not_hide_the_compositors
 def test_the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid():
     # The floor's UVs squeezed into the lower half of its map: the pieces of the upper rows cover no texel and
     # are skipped, and their rows stay empty in the whole map's grid (disc -1, island -1), as one bake of the
-    # map has them (mutant: the island table started at +1, which the skipped rows kept).
+    # map has them, and so do the empty rows of a piece with texels (mutants: the island table started at +1,
+    # which the skipped rows kept; a piece's empty texels written as disc 1).
     from detp_bake.detp_addon.pieces import bake_lightmaps
     from test_lightmap_pieces import RES, _scene, _settings, _sources
 
@@ -1420,8 +1421,8 @@ def test_the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid():
     src.tri_uv = src.tri_uv * [1.0, 0.5]
     s = _settings(False)
     _rep, one = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
-    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
-    assert many[0].stats["pieces"] == 4
+    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 40)
+    assert many[0].stats["pieces"] == 4  # (rows 0-39, 40-79: its rows from 65 on empty, 80-119, 120-127)
     upper = slice(RES * RES // 2 + RES, None)  # (the rows past the squeezed UVs' top, and a row's margin)
     assert (one[0].island[upper] == -1).all() and (one[0].discs.element_to_disc[upper] == -1).all()
     assert np.array_equal(many[0].island, one[0].island)
@@ -1491,3 +1492,67 @@ def test_a_map_in_pieces_reports_the_texel_spacing_of_one_bake():
     want = one[0].stats["texel_spacing_median"]
     assert want == pytest.approx(2.0 / RES, rel=1e-6)
     assert many[0].stats["texel_spacing_median"] == pytest.approx(want, rel=1e-9)
+
+
+@pytest.mark.parametrize("min_radius", [0.0, 0.1])
+def test_the_halo_of_automatic_discs_is_their_reach_over_the_texel_spacing(min_radius):
+    # With radius 0 (automatic) a texel's disc is radius_scale times the texel spacing, sqrt(world area /
+    # texel area) of its triangle, at least min_radius: on a 2 m square mapped onto a 256^2 map the spacing is
+    # 2 / 256 m, so the reach is strength x RADIUS_FACTOR x radius_scale texel steps (7.8 for 1.3 x 2 x 3), or
+    # min_radius's over the step where that is larger (0.1 m: 33.3) (mutant: the triangles' world area
+    # 0.5 ** |cross| for 0.5 |cross|).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.denoise import RADIUS_FACTOR, STENCIL
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    nrm = np.tile([0.0, 0.0, 1.0], (2, 3, 1))
+    src = TexelSource("square", P, nrm, uv, np.full((2, 3), 0.5), W, H, radius=0.0, radius_scale=3.0,
+                      min_radius=min_radius)
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+    step = 2.0 / W
+    reach = 1.3 * RADIUS_FACTOR * max(3.0 * step, min_radius) / step
+    assert reach > STENCIL
+    assert halo_rows(src, st) == min(H, max(STENCIL, math.ceil(reach)) + 2)
+
+
+def test_a_map_in_pieces_says_each_texel_warning_once_as_one_bake_does():
+    # A triangle of zero UV area added to the floor: texel_discs warns of it in every piece; the map in pieces
+    # says it once, as one bake does (mutant: a piece's warning kept only where it was already there).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_pos = np.concatenate([src.tri_pos, [[[0, 0, 0.5], [0.1, 0, 0.5], [0, 0.1, 0.5]]]])
+    src.tri_nrm = np.concatenate([src.tri_nrm, np.tile([0.0, 0.0, 1.0], (1, 3, 1))])
+    src.tri_uv = np.concatenate([src.tri_uv, np.full((1, 3, 2), 0.3)])
+    src.tri_albedo = np.concatenate([src.tri_albedo, [[0.5, 0.5, 0.5]]])
+    src.tri_verts = np.concatenate([src.tri_verts, [[4, 5, 6]]])
+    s = _settings(False)
+    rep1, _m = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
+    w1 = [w for w in rep1.warnings if "zero UV area" in w]
+    w2 = [w for w in rep2.warnings if "zero UV area" in w]
+    assert m2[0].stats["pieces"] == 4 and len(w1) == 1 and w2 == w1, (w1, w2)
+
+
+def test_overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser():
+    # As test_lightmap_pieces' overlap test, without the denoiser: the pieces then have no calibration pass,
+    # and their bands count the texels covered twice (mutant: that count subtracted).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 0], [1, 1]]], float)
+    s = _settings(False)
+    rep1, m1 = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * 30)
+    assert m2[0].stats["pieces"] > 2
+    w1 = [w for w in rep1.warnings if "more than one triangle" in w]
+    w2 = [w for w in rep2.warnings if "more than one triangle" in w]
+    assert len(w1) == 1 and w2 == w1, (w1, w2)
+    assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0

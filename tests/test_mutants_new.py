@@ -1556,3 +1556,33 @@ def test_overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser():
     w2 = [w for w in rep2.warnings if "more than one triangle" in w]
     assert len(w1) == 1 and w2 == w1, (w1, w2)
     assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0
+
+
+def test_the_maps_fit_at_once_exactly_up_to_one_pieces_texels():
+    # at_once: every map's texels together at most piece_texels is one piece (the budget is what may be used)
+    # (mutant: < for <=).
+    from detp_bake.detp_addon.pieces import at_once
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    srcs = _sources(_scene())
+    assert at_once(srcs, 2 * RES * RES) and not at_once(srcs, 2 * RES * RES - 1)
+
+
+def test_a_triangle_of_no_world_size_does_not_set_the_halo():
+    # A triangle collapsed to a point in the world but not in its UVs has no texel step (0 m a texel): it is
+    # left out of the reach, which is the square's (mutant: step >= 0, which took its reach as infinite).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+
+    def src(P, uv):
+        return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
+                           W, H, radius=0.05)
+    want = halo_rows(src(P, uv), st)
+    dot = np.concatenate([P, np.full((1, 3, 3), 1.0)])
+    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]]]])
+    assert 2 < want < H and halo_rows(src(dot, uv3), st) == want

@@ -1586,3 +1586,25 @@ def test_a_triangle_of_no_world_size_does_not_set_the_halo():
     dot = np.concatenate([P, np.full((1, 3, 3), 1.0)])
     uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]]]])
     assert 2 < want < H and halo_rows(src(dot, uv3), st) == want
+
+
+def test_the_pieces_log_names_each_pieces_own_rows():
+    # Each piece's log line names the rows it keeps, first to last: 0-47, 48-95, 96-127 of 128 in bands of 48
+    # (mutant: the last row said as y1 + 1).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    lines = []
+    bake_lightmaps(scene, _sources(scene)[:1], _settings(False), piece_texels=RES * 48, log=lines.append)
+    said = [ln.split(" (piece")[0] for ln in lines if "(piece" in ln]
+    assert said == [f"wall0: texels of rows {a}-{b} of 128" for a, b in ((0, 47), (48, 95), (96, 127))], lines
+
+
+def test_without_texel_terms_the_pieces_expected_error_is_their_largest():
+    # A cluster's bake has no error terms: the expected error over the pieces is then the largest of theirs
+    # (mutant: n >= 0, which took no terms as a zero sum: an infinite error).
+    from detp_bake.detp_addon.pieces import _report
+
+    reps = [_fake_report(expected_error=0.1), _fake_report(expected_error=0.2)]
+    assert _report(reps, [], [], [], None).expected_error == pytest.approx(0.2)

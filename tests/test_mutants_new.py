@@ -1433,19 +1433,26 @@ def test_the_noise_calibrations_progress_is_the_first_half_in_order_and_a_zero_d
         monkeypatch):
     # _noise_factor's pieces report their progress over the first half of the bake (piece k of n at k / 2n:
     # 0 and 0.25 for two), and sums with no variance (den = 0) give no factor (1), not a division by zero
-    # (mutants: 0.5 / done / n_all, a division by zero at the first piece; den >= 0).
+    # and their log lines name their rows; 64 texels in all are enough for a factor (mutants: 0.5 / done /
+    # n_all, a division by zero at the first piece; den >= 0; n > 64; the log's last row y1 + 1).
     from detp_bake.detp_addon import pieces as PC
     from test_lightmap_pieces import _scene, _settings, _sources
 
     src = _sources(_scene())[0]
     plans = [(src, 0, [(0, 48), (48, 96)])]
-    seen = []
+    seen, lines = [], []
     monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 10.0, 40.0))
-    PC._noise_factor(None, plans, _settings(True), {}, lambda f, text=None: seen.append(f), lambda m: None, 2, {})
+    PC._noise_factor(None, plans, _settings(True), {}, lambda f, text=None: seen.append(f), lines.append, 2, {})
     assert seen == [0.0, 0.25]
+    said = [ln.split(" (piece")[0] for ln in lines if "(piece" in ln]
+    assert said == ["wall0: texels of rows 0-47", "wall0: texels of rows 48-95"], lines
     monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 0.0, 0.0))
     k2, _ = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
     assert k2 == 1.0
+    # noise_scale's rule at its edge: 64 texels in all are enough (2 pieces of 32: 0.25).
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (32, 10.0, 40.0))
+    k2, _ = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == pytest.approx(0.25)
 
 
 def test_the_pieces_denoise_record_lists_every_pieces_objects():
@@ -1590,7 +1597,8 @@ def test_a_triangle_of_no_world_size_does_not_set_the_halo():
 
 def test_the_pieces_log_names_each_pieces_own_rows():
     # Each piece's log line names the rows it keeps, first to last: 0-47, 48-95, 96-127 of 128 in bands of 48
-    # (mutant: the last row said as y1 + 1).
+    # (mutant: the last row said as y1 + 1); without a time budget no share of one is said (mutant:
+    # time_budget >= 0).
     from detp_bake.detp_addon.pieces import bake_lightmaps
     from test_lightmap_pieces import RES, _scene, _settings, _sources
 
@@ -1599,6 +1607,7 @@ def test_the_pieces_log_names_each_pieces_own_rows():
     bake_lightmaps(scene, _sources(scene)[:1], _settings(False), piece_texels=RES * 48, log=lines.append)
     said = [ln.split(" (piece")[0] for ln in lines if "(piece" in ln]
     assert said == [f"wall0: texels of rows {a}-{b} of 128" for a, b in ((0, 47), (48, 95), (96, 127))], lines
+    assert not any("time budget" in ln for ln in lines)  # (no budget, none shared out)
 
 
 def test_without_texel_terms_the_pieces_expected_error_is_their_largest():

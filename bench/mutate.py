@@ -130,6 +130,8 @@ MODULES = {
         "overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser",
         "the_maps_fit_at_once_exactly_up_to_one_pieces_texels", "a_triangle_of_no_world_size_does_not_set_the_halo",
         "the_pieces_log_names_each_pieces_own_rows", "without_texel_terms_the_pieces_expected_error_is_their_largest",
+        "a_map_of_dark_texels_in_pieces_has_an_infinite_expected_error",
+        "an_adaptive_bake_in_pieces_keeps_its_shadow_rays_setting", "a_sliver_of_no_uv_area_does_not_set_the_halo",
         "a_denoised_map_in_pieces_numbers_its_pieces_and_reports_its_expected_error")], None),
     "through": ("detp_addon/clipping.py", ["tests/test_through_surfaces.py",
                                            "tests/test_clipping.py", "tests/test_mutants_new.py"],

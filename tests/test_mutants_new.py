@@ -1617,3 +1617,53 @@ def test_without_texel_terms_the_pieces_expected_error_is_their_largest():
 
     reps = [_fake_report(expected_error=0.1), _fake_report(expected_error=0.2)]
     assert _report(reps, [], [], [], None).expected_error == pytest.approx(0.2)
+
+
+def test_a_map_of_dark_texels_in_pieces_has_an_infinite_expected_error():
+    # Texels kept but no light on them (sum E = 0): the relative error is infinite, as one bake says it
+    # (mutant: sE >= 0, 0 / 0).
+    from detp_bake.detp_addon.pieces import _report
+
+    rep = _report([_fake_report()], [], [], [], np.array([4.0, 0.0, 0.0]))
+    assert rep.expected_error == float("inf")
+
+
+def test_an_adaptive_bake_in_pieces_keeps_its_shadow_rays_setting(monkeypatch):
+    # A quality-target bake's shadow rays per disc are set by its own stop rule, not from the photon count:
+    # the pieces leave direct_samples 0 (mutant: quality >= 0 for <= 0, which set them).
+    from detp_bake.detp_addon import pieces as PC
+    from detp_bake.detp_addon.bake import BakeSettings
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    class Stop(Exception):
+        pass
+
+    def fake(scene, discs, settings, **kw):
+        raise Stop(settings)
+    monkeypatch.setattr(PC, "bake", fake)
+    s = BakeSettings(photons=10 ** 8, backend="CPU", direct="shadow_rays", denoise=False, quality=0.05)
+    scene = _scene()
+    with pytest.raises(Stop) as got:
+        PC.bake_lightmaps(scene, _sources(scene), s, piece_texels=RES * 64)
+    assert int(got.value.args[0].direct_samples) == 0
+
+
+def test_a_sliver_of_no_uv_area_does_not_set_the_halo():
+    # A triangle whose UVs are collinear to rounding (texel-space area 2.6e-10, under the 1e-9 x 256 cut) is
+    # left out of the halo, though its world x edge is 0.1 mm (a texel step of 1e-6 m: the whole map's rows
+    # if it counted) (mutant: the cut 1e-9 ** 256, zero).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+
+    def src(P, uv):
+        return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
+                           W, H, radius=0.05)
+    want = halo_rows(src(P, uv), st)
+    sliver = np.concatenate([P, [[[0, 0, 1], [1e-4, 0, 1], [0, 1, 1]]]])
+    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.5, 0.1], [0.1, 0.1 + 1e-14]]]])
+    assert 2 < want < H and halo_rows(src(sliver, uv3), st) == want

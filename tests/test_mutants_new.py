@@ -1667,3 +1667,24 @@ def test_a_sliver_of_no_uv_area_does_not_set_the_halo():
     sliver = np.concatenate([P, [[[0, 0, 1], [1e-4, 0, 1], [0, 1, 1]]]])
     uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.5, 0.1], [0.1, 0.1 + 1e-14]]]])
     assert 2 < want < H and halo_rows(src(sliver, uv3), st) == want
+
+
+# -- denoise.py, the texel filter: the rest of its mutants (issue 28, those the 12% sample left) -------------
+def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island():
+    # One UV island over a roof: two 45-degree slopes meeting at a ridge along x, normals (0, -1, 1) / sqrt 2
+    # and (0, 1, 1) / sqrt 2 (90 degrees apart: a crease). Every neighbour the plan keeps lies on its texel's
+    # slope, and each texel keeps some (mutant: the crease test's y term subtracted, which made the slopes'
+    # normals 1 apart in cosine and each slope's own 0: the fold test's normals had no y).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 12, 0.05
+    c = s = np.sqrt(0.5)
+    iy, ix = np.divmod(np.arange(W * W), W)
+    b = iy >= 6
+    P = np.column_stack([h * ix, h * iy * c, np.where(b, h * (11 - iy), h * iy) * s])
+    N = np.where(b[:, None], [0.0, s, c], [0.0, -s, c])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
+    live = plan.kern > 0
+    same = b[plan.J] == b[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)

@@ -147,10 +147,12 @@ MODULES = {
                                                       "tests/test_coincident.py", "tests/test_mutants_new.py"], ("_sound", "coincident_pairs")),
     # The texel filter's dense grid code (issue 27) and Blender's OIDN through the compositor (issue 28's last
     # two keys). The texel key runs test_mutants_new.py's denoise section only.
-    # (Since the rest's run: test_mutants_new.py's texel tests first, they take about a second together; and
+    # (Since the rest's run: the grid filter against the general one first (it killed most of _rows' mutants,
+    # 26th of test_denoise: 13 s each), then test_mutants_new.py's texel tests (about a second together); and
     # without test_lightmap_pieces.py, ~10 s a survivor, which killed none of the 12% sample's 43: test_denoise
     # killed all 34.)
     "texel": ("detp_addon/denoise.py", [
+        "tests/test_denoise.py::test_the_texel_grid_filter_is_the_general_filter_on_its_neighbours",
         "tests/test_mutants_new.py::test_the_3x3_inverses_by_cofactors_are_inverses",
         "tests/test_mutants_new.py::test_a_texel_plan_of_other_settings_is_not_reused",
         "tests/test_mutants_new.py::test_a_gradient_steeper_than_the_edge_test_is_not_taken_for_an_edge",
@@ -161,7 +163,8 @@ MODULES = {
             "a_texels_neighbours_take_it_as_theirs_the_first_texel_too",
             "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
             "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
-            "the_texel_filters_variance_ratio_is_its_filtered_texels_median")]
+            "the_texel_filters_variance_ratio_is_its_filtered_texels_median",
+            "a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island")]
         + ["tests/test_denoise.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.

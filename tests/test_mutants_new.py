@@ -1711,3 +1711,19 @@ def test_a_texel_grid_without_4_neighbours_steps_one_texel_to_its_diagonals():
         me = grid[e]
         nb = cells[plan.J[:, me][plan.kern[:, me] > 0]]
         assert {(int(b % W - e % W), int(b // W - e // W)) for b in nb} == want
+
+
+def test_a_texels_one_ring_is_its_four_grid_neighbours_both_ways():
+    # The plan's 1-ring (the pairs the noise is smoothed over, and the 4-neighbours the spacing is measured
+    # to) is each texel's four grid neighbours: symmetric, and an interior texel has the four distinct ones
+    # (mutant: the west neighbour's -1 deleted, the east one taken twice).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    plan = TexelPlan(e2d, isl, W, P, N, r)
+    i, j = (np.asarray(a).tolist() for a in plan.ring1)
+    pairs = list(zip(i, j))
+    assert len(set(pairs)) == len(pairs) == 4 * W * W - 4 * W  # (each interior edge both ways, once each)
+    assert set(pairs) == {(b, a) for a, b in pairs}
+    e = 5 * W + 5
+    assert sorted(b for a, b in pairs if a == e) == sorted([e - 1, e + 1, e - W, e + W])

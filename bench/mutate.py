@@ -164,7 +164,10 @@ MODULES = {
             "a_texel_never_takes_a_neighbour_of_another_albedo", "a_texel_grid_that_does_not_fit_its_width_is_refused",
             "a_texel_without_4_neighbours_takes_its_step_from_the_median_spacing",
             "the_texel_filters_variance_ratio_is_its_filtered_texels_median",
-            "a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island")]
+            "a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island",
+            "a_texel_grid_without_4_neighbours_steps_one_texel_to_its_diagonals",
+            "a_texels_one_ring_is_its_four_grid_neighbours_both_ways",
+            "the_texel_filter_applies_to_one_channel_as_to_each_of_several", "a_texel_grid_naming_a_disc_twice_is_refused")]
         + ["tests/test_denoise.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.

@@ -1727,3 +1727,28 @@ def test_a_texels_one_ring_is_its_four_grid_neighbours_both_ways():
     assert set(pairs) == {(b, a) for a, b in pairs}
     e = 5 * W + 5
     assert sorted(b for a, b in pairs if a == e) == sorted([e - 1, e + 1, e - W, e + W])
+
+
+def test_the_texel_filter_applies_to_one_channel_as_to_each_of_several():
+    # GridFilter.apply on a (M,) vector is its apply on the (M, 1) column: the same weighted sums (mutant:
+    # weights ** x for weights * x in the one-channel branch, which only the variance and colour paths hid).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    f = 1.0 + np.random.default_rng(6).normal(0.0, 0.05, W * W)
+    F = texel_filter(f, np.full(W * W, 0.05), e2d, isl, W, P, N, r)
+    one = F.apply(f)
+    assert one.shape == (W * W,) and not np.allclose(one, f)  # (it filters)
+    np.testing.assert_allclose(one, F.apply(f[:, None])[:, 0], rtol=1e-12)
+
+
+def test_a_texel_grid_naming_a_disc_twice_is_refused():
+    # The grid must name each of the M discs once: the right count with a disc named twice (and one left out)
+    # is refused (mutant: the count test 'and' the permutation test, which let it by).
+    from detp_bake.detp_addon.denoise import DenoiseError, TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    bad = e2d.copy()
+    bad[1] = 0
+    with pytest.raises(DenoiseError, match=f"the texel grid names {W * W} discs for {W * W} elements"):
+        TexelPlan(bad, isl, W, P, N, r)

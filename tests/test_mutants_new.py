@@ -1752,3 +1752,16 @@ def test_a_texel_grid_naming_a_disc_twice_is_refused():
     bad[1] = 0
     with pytest.raises(DenoiseError, match=f"the texel grid names {W * W} discs for {W * W} elements"):
         TexelPlan(bad, isl, W, P, N, r)
+
+
+def test_a_texel_plan_is_reused_for_its_own_chords_only():
+    # A plan matches the settings it was made with, its clip chords by identity (the same array), and not
+    # another chord table (mutant: 'is not clip', which reused a plan for other chords and never for its own).
+    from detp_bake.detp_addon.denoise import ALBEDO_TOL, CREASE_DEG, TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    clip = np.full((W * W, 1, 4), [0.0, 0.0, 1.0, 1e30])
+    plan = TexelPlan(e2d, isl, W, P, N, r, clip=clip)
+    assert plan.matches(clip, 1.0, CREASE_DEG, ALBEDO_TOL)
+    assert not plan.matches(clip.copy(), 1.0, CREASE_DEG, ALBEDO_TOL)
+    assert not plan.matches(None, 1.0, CREASE_DEG, ALBEDO_TOL)

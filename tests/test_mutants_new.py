@@ -1765,3 +1765,30 @@ def test_a_texel_plan_is_reused_for_its_own_chords_only():
     assert plan.matches(clip, 1.0, CREASE_DEG, ALBEDO_TOL)
     assert not plan.matches(clip.copy(), 1.0, CREASE_DEG, ALBEDO_TOL)
     assert not plan.matches(None, 1.0, CREASE_DEG, ALBEDO_TOL)
+
+
+def test_the_spacing_fallback_is_the_median_of_the_known_spacings_only():
+    # A checkerboard of isolated texels (no 4-neighbour: spacing unknown) beside a solid 4 x 4 block (spacing
+    # 0.05 m): the isolated texels take the block's median spacing, so with a reach of 4.6 texels they step 2
+    # texels: their neighbours are the 12 offsets twice over, all of the checkerboard (mutant: the median over the
+    # unknown spacings too, 0 with more isolated texels than known ones). A grid of width 1 is a grid
+    # (mutant: W <= 1 refused).
+    from detp_bake.detp_addon.denoise import OFFSETS, TexelPlan
+
+    W, h = 16, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    block = (ix >= 12) & (iy >= 12)
+    on = block | (((ix + iy) % 2 == 0) & (ix < 11) & (iy < 11))
+    grid = np.full(W * W, -1)
+    grid[on] = np.arange(on.sum())
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
+    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    plan = TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h))
+    cells = np.nonzero(on)[0]
+    e = 6 * W + 6
+    nb = cells[plan.J[:, grid[e]][plan.kern[:, grid[e]] > 0]]
+    got = {(int(b % W - e % W), int(b // W - e // W)) for b in nb}
+    assert got == {(2 * dx, 2 * dy) for dx, dy in OFFSETS}
+    col = TexelPlan(np.arange(5), np.zeros(5, np.int64), 1, np.column_stack([np.zeros(5), h * np.arange(5), np.zeros(5)]),
+                    np.tile([0.0, 0.0, 1.0], (5, 1)), np.full(5, 2.3 * h))
+    assert col.M == 5 and (col.kern > 0).any()

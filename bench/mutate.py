@@ -169,7 +169,7 @@ MODULES = {
             "a_texels_one_ring_is_its_four_grid_neighbours_both_ways",
             "the_texel_filter_applies_to_one_channel_as_to_each_of_several", "a_texel_grid_naming_a_disc_twice_is_refused",
             "a_texel_plan_is_reused_for_its_own_chords_only",
-            "the_spacing_fallback_is_the_median_of_the_known_spacings_only")]
+            "the_spacing_fallback_is_the_median_of_the_known_spacings_only", "each_texel_steps_by_its_own_spacing")]
         + ["tests/test_denoise.py"],
         ("GridFilter", "_sym3_inverse", "TexelPlan", "texel_filter")),
     # oidn: the direct calls of denoise_lightmaps first (seconds), the bakes last.

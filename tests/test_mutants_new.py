@@ -1792,3 +1792,25 @@ def test_the_spacing_fallback_is_the_median_of_the_known_spacings_only():
     col = TexelPlan(np.arange(5), np.zeros(5, np.int64), 1, np.column_stack([np.zeros(5), h * np.arange(5), np.zeros(5)]),
                     np.tile([0.0, 0.0, 1.0], (5, 1)), np.full(5, 2.3 * h))
     assert col.M == 5 and (col.kern > 0).any()
+
+
+def test_each_texel_steps_by_its_own_spacing():
+    # A grid stretched in x on its right: columns 0-4 are 0.05 m apart, the others 0.1 m, so a texel's spacing
+    # (the mean distance to its 4-neighbours) is 0.05 m on the left and 0.075 m on the right. With a reach of
+    # 0.23 m the left texels step 2 texels (even offsets only), the right ones 1 (mutant: every texel given the
+    # median spacing, 0.075 m, which stepped the left ones by 1 too).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 16, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    x = np.where(ix <= 4, h * ix, 4 * h + 2 * h * (ix - 4))
+    P = np.column_stack([x, h * iy, np.zeros(W * W)])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, np.tile([0.0, 0.0, 1.0], (W * W, 1)),
+                     np.full(W * W, 2.3 * h))
+
+    def offsets(e):
+        nb = plan.J[:, e][plan.kern[:, e] > 0]
+        return np.column_stack([nb % W - e % W, nb // W - e // W])
+    left, right = offsets(8 * W + 2), offsets(8 * W + 11)
+    assert len(left) >= 4 and (left % 2 == 0).all(), left.tolist()
+    assert (right % 2 == 1).any(), right.tolist()

@@ -1670,15 +1670,18 @@ def test_a_sliver_of_no_uv_area_does_not_set_the_halo():
 
 
 # -- denoise.py, the texel filter: the rest of its mutants (issue 28, those the 12% sample left) -------------
-def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island():
-    # One UV island over a roof: two 45-degree slopes meeting at a ridge along x, normals (0, -1, 1) / sqrt 2
-    # and (0, 1, 1) / sqrt 2 (90 degrees apart: a crease). Every neighbour the plan keeps lies on its texel's
-    # slope, and each texel keeps some (mutant: the crease test's y term subtracted, which made the slopes'
-    # normals 1 apart in cosine and each slope's own 0: the fold test's normals had no y).
+@pytest.mark.parametrize("slope_deg", [45.0, 20.0])
+def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island(slope_deg):
+    # One UV island over a roof: two slopes meeting at a ridge along x, normals (0, -sin a, cos a) and
+    # (0, sin a, cos a), 2a apart: 90 or 40 degrees, past the 25-degree crease. Every neighbour the plan keeps
+    # lies on its texel's slope, and each texel keeps some (mutants: the crease test's y term subtracted,
+    # which made 45-degree slopes' normals 1 apart in cosine and each slope's own 0: the fold test's normals
+    # had no y; the plane shortcut's half angle 0.5 ** acos for 0.5 acos, 42 degrees, which skipped the
+    # crease test for the 20-degree roof).
     from detp_bake.detp_addon.denoise import TexelPlan
 
     W, h = 12, 0.05
-    c = s = np.sqrt(0.5)
+    c, s = np.cos(np.radians(slope_deg)), np.sin(np.radians(slope_deg))
     iy, ix = np.divmod(np.arange(W * W), W)
     b = iy >= 6
     P = np.column_stack([h * ix, h * iy * c, np.where(b, h * (11 - iy), h * iy) * s])

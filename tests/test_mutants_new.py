@@ -720,6 +720,9 @@ def test_a_neighbour_is_beyond_a_chord_only_past_its_tolerance():
     radii = np.full(5, r)
     i, j = np.array([0, 0, 0, 0, 1, 1]), np.array([2, 3, 4, 1, 4, 0])
     assert beyond_chords(clip, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
+    # No chords at all (a bake without clipping): nothing is beyond anything (mutant: 'clip is None and no
+    # pairs', which read the chords of None).
+    assert beyond_chords(None, radii, centers, i, j).tolist() == [False] * 6
 
 
 @pytest.mark.parametrize("h", [0.001, 10.0])
@@ -1817,3 +1820,25 @@ def test_each_texel_steps_by_its_own_spacing():
     left, right = offsets(8 * W + 2), offsets(8 * W + 11)
     assert len(left) >= 4 and (left % 2 == 0).all(), left.tolist()
     assert (right % 2 == 1).any(), right.tolist()
+
+
+def test_a_two_ring_neighbour_round_a_walls_end_is_not_fitted():
+    # Disc 0 is cut by a chord at x = 0.1 (a wall); its one edge runs to disc 1 beside it, whose edge runs on
+    # to disc 2 past the wall. The 2-ring reaches disc 2 round the wall's end: it is dropped, so disc 0's
+    # neighbours (disc 1 alone) do not span the plane and its value stays 1 (mutant: the 2-ring's chord test
+    # skipped: disc 2's 5 then moved disc 0 by the 0.3 cap).
+    from detp_bake.detp_addon.clipping import MAX_CHORDS, NO_CLIP, recentre
+
+    h = 0.1
+    centers = np.array([[0.0, 0, 0], [0, h, 0], [2 * h, h, 0]])
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    offsets = np.array([[-0.01, 0, 0], [0, 0, 0], [0, 0, 0]])
+    clip = np.zeros((3, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    clip[0, 0] = [1.0, 0.0, 0.0, h]
+    E = np.array([1.0, 1.0, 5.0])[:, None] * np.ones(3)
+    pairs = np.array([[0, 1], [1, 2]])
+    out = recentre(E, centers, normals, offsets, pairs, clip=clip, radii=np.full(3, h))
+    assert (out[0] == 1.0).all()
+    moved = recentre(E, centers, normals, offsets, pairs)  # (without the chords disc 2 is fitted: it moves)
+    assert (moved[0] != 1.0).all()

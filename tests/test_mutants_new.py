@@ -723,6 +723,11 @@ def test_a_neighbour_is_beyond_a_chord_only_past_its_tolerance():
     # No chords at all (a bake without clipping): nothing is beyond anything (mutant: 'clip is None and no
     # pairs', which read the chords of None).
     assert beyond_chords(None, radii, centers, i, j).tolist() == [False] * 6
+    # Disc 0 with every chord slot used (a corner of MAX_CHORDS walls): still cut (mutant: 'some' as the discs
+    # with an unused slot, D > NO_CLIP / 2, which left it out).
+    full = clip.copy()
+    full[0, :] = [1.0, 0.0, 0.0, D]
+    assert beyond_chords(full, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
 
 
 @pytest.mark.parametrize("h", [0.001, 10.0])
@@ -1842,3 +1847,23 @@ def test_a_two_ring_neighbour_round_a_walls_end_is_not_fitted():
     assert (out[0] == 1.0).all()
     moved = recentre(E, centers, normals, offsets, pairs)  # (without the chords disc 2 is fitted: it moves)
     assert (moved[0] != 1.0).all()
+
+
+def test_a_disc_whose_neighbours_lie_on_a_line_is_not_recentred_in_any_direction():
+    # Disc 0's two neighbours lie (to 1e-3 of their distance) on one line through its centroid, at 45 degrees
+    # to the tangent basis: the normal equations' det is 1e-7 of their scale (s11 + s22)^2, under min_det, so
+    # the gradient is not fitted and disc 0 keeps its value (mutant: the scale (s11 - s22)^2, near 0 for a line
+    # at 45 degrees, which took the line's gradient across it).
+    from detp_bake.detp_addon.clipping import recentre
+    from detp_bake.detp_addon.sampling import orthonormal_basis
+
+    h, d = 0.1, 1e-4
+    n = np.array([[0.0, 0.0, 1.0]])
+    t1, t2 = (t[0] for t in orthonormal_basis(n))
+    u, v = (t1 + t2) / np.sqrt(2), (t1 - t2) / np.sqrt(2)
+    o = -0.01 * u
+    centers = np.array([np.zeros(3), h * u, -h * u + d * v])
+    offsets = np.array([o, np.zeros(3), np.zeros(3)])
+    E = np.array([1.0, 1.2, 0.7])[:, None] * np.ones(3)
+    out = recentre(E, centers, np.tile(n, (3, 1)), offsets, np.array([[0, 1], [0, 2]]))
+    assert (out[0] == 1.0).all()

@@ -1867,3 +1867,35 @@ def test_a_disc_whose_neighbours_lie_on_a_line_is_not_recentred_in_any_direction
     E = np.array([1.0, 1.2, 0.7])[:, None] * np.ones(3)
     out = recentre(E, centers, np.tile(n, (3, 1)), offsets, np.array([[0, 1], [0, 2]]))
     assert (out[0] == 1.0).all()
+
+
+# -- discs.py corner_offsets (issue 23: which side of a surface through a vertex each of its faces lies) -----
+def test_corner_offsets_are_each_corners_face_centroid_in_the_discs_plane_the_first_k():
+    # A 3 x 3 grid of vertices with its middle raised 0.3 and every corner normal +z: each disc's offsets are
+    # its corners' face centroids from its vertex, in corner order, less their normal (z) component, the
+    # first K of them, zeros past its corners; the brute-force loop below is the reference (mutants: disc 0
+    # left out (g > 0), the K-th corner written past the table (rank <= K), the normal part added).
+    from detp_bake.detp_addon.discs import MeshArrays, build_discs, corner_offsets
+
+    P = np.array([[x, y, 0.3 if (x, y) == (1, 1) else 0.0] for y in range(3) for x in range(3)], float)
+    quads = [(0, 1, 4, 3), (1, 2, 5, 4), (3, 4, 7, 6), (4, 5, 8, 7)]
+    cv = np.array([v for q in quads for v in q])
+    cf = np.repeat(np.arange(4), 4)
+    edges = np.array(sorted({tuple(sorted((q[k], q[(k + 1) % 4]))) for q in quads for k in range(4)}))
+    mesh = MeshArrays("tent", P, edges, cv, cf, np.tile([0.0, 0.0, 1.0], (len(cv), 1)), np.full((4, 3), 0.5))
+    ds = build_discs(mesh)
+    K = 2
+    got = corner_offsets(mesh, ds, K=K)
+    want = np.zeros((len(ds), K, 3))
+    fill = np.zeros(len(ds), int)
+    fc = np.array([P[list(q)].mean(axis=0) for q in quads])
+    for c, (v, f) in enumerate(zip(cv, cf)):
+        d = ds.element_to_disc[v]
+        if fill[d] < K:
+            o = fc[f] - P[v]
+            n = ds.normals[d]
+            want[d, fill[d]] = o - (o @ n) * n
+            fill[d] += 1
+    assert len(ds) == 9 and ds.element_to_disc[0] == 0 and fill[ds.element_to_disc[4]] == K  # (4 corners, K kept)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.abs(want[..., 2]).max() < 1e-12 < np.abs(want).max()

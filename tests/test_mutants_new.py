@@ -1904,15 +1904,16 @@ def test_corner_offsets_are_each_corners_face_centroid_in_the_discs_plane_the_fi
 def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
     # Disc 0 has a surface through it along y (through = +x); its neighbour on the + side reads 2.0, on the -
     # side 0.5, both h = 0.1 away, r = 0.1: k = 4 r / (3 pi h) = 0.424 each side, and the vertex's value is
-    # (E - k (E+ + E-) / 2) / (1 - k) (through_limits' doc, equal k and w = 0.5) (mutant: the - side's
-    # neighbours taken as s > 0, the + side's again).
+    # (E - k (E+ + E-) / 2) / (1 - k) (through_limits' doc, equal k and w = 0.5), E+ the mean of the two on
+    # the + side (mutants: the - side's neighbours taken as s > 0, the + side's again; a side's sum times its
+    # count for its mean; km / E-; the default weight read from None).
     from detp_bake.detp_addon.clipping import through_limits
 
     h, r = 0.1, 0.1
-    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
-    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
-    E = np.array([1.0, 2.0, 0.5])[:, None] * np.ones(3)
-    L, g = through_limits(E, centers, np.full(3, r), through, np.array([[0, 1], [0, 2]]))
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0], [h, 0.05, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    E = np.array([1.0, 2.0, 0.5, 2.0])[:, None] * np.ones(3)
+    L, g = through_limits(E, centers, np.full(4, r), through, np.array([[0, 1], [0, 2], [0, 3]]))
     k = 4 * r / (3 * np.pi * h)
     np.testing.assert_allclose(L[0], (1.0 - k * 1.25) / (1 - k), rtol=1e-12)
     np.testing.assert_array_equal(L[1:], E[1:])

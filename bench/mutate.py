@@ -184,7 +184,10 @@ MODULES = {
             "the_dilation_ramp_runs_a_gradient_on_across_the_islands_border",
             "the_lightmap_albedo_and_normals_are_what_oidn_is_guided_by",
             "a_compositor_render_that_writes_nothing_or_fails_is_said_as_such",
-            "the_compositors_temporary_folder_and_render_result_are_removed")],
+            "the_compositors_temporary_folder_and_render_result_are_removed",
+            "without_the_ramp_the_dilation_extends_each_border_value_and_fills_beyond_with_the_mean",
+            "the_dilation_ramp_of_an_island_at_the_maps_far_edge_stops_at_the_edge",
+            "a_temporary_folder_that_cannot_be_removed_does_not_hide_the_compositors_answer")],
         None),
     # What the surfaces through walls brought to clipping.py after the through key's run (a vertex on both
     # sides of a surface through it, by its corners' faces; the through discs' limits and chords for the

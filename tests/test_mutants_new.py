@@ -725,6 +725,14 @@ def test_a_neighbour_is_beyond_a_chord_only_past_its_tolerance():
     radii = np.full(5, r)
     i, j = np.array([0, 0, 0, 0, 1, 1]), np.array([2, 3, 4, 1, 4, 0])
     assert beyond_chords(clip, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
+    # No chords at all (a bake without clipping): nothing is beyond anything (mutant: 'clip is None and no
+    # pairs', which read the chords of None).
+    assert beyond_chords(None, radii, centers, i, j).tolist() == [False] * 6
+    # Disc 0 with every chord slot used (a corner of MAX_CHORDS walls): still cut (mutant: 'some' as the discs
+    # with an unused slot, D > NO_CLIP / 2, which left it out).
+    full = clip.copy()
+    full[0, :] = [1.0, 0.0, 0.0, D]
+    assert beyond_chords(full, radii, centers, i, j).tolist() == [False, False, True, False, False, False]
 
 
 @pytest.mark.parametrize("h", [0.001, 10.0])
@@ -1342,3 +1350,575 @@ def test_the_compositors_temporary_folder_and_render_result_are_removed(monkeypa
     assert out.shape == (8, 8, 3) and len(made) == 1
     assert not os.path.exists(made[0])
     assert not [im.name for im in bpy.data.images if im.type == "RENDER_RESULT"]
+
+
+# -- operators/oidn.py: the rest of its mutants (issue 28, the complement of the 50% sample) -----------------
+def test_without_the_ramp_the_dilation_extends_each_border_value_and_fills_beyond_with_the_mean():
+    # dilate's default (no ramp, the albedo's and normals'): a band of rows 10-17 rising 0.1 a row, filled 3
+    # rows out, takes its border rows' values on (2.0 above, 2.7 below), not the line (the ramp's); every
+    # texel beyond the fill gets the mean of the filled map, (3 x 2.0 + 18.8 + 3 x 2.7) / 14 = 2.35; a map with
+    # no island at all stays 0 (mutants: ramp=True as the default; the fill beyond under 'if not
+    # empty.any()'; the mean only where nothing is covered, 0 otherwise).
+    from detp_bake.operators import oidn
+
+    H, W = 32, 4
+    y = np.mgrid[0:H, 0:W][0].astype(float)
+    island = np.where((y >= 10) & (y <= 17), 0, -1)
+    val = np.where(island == 0, 1.0 + 0.1 * y, 0.0)[..., None] * np.ones(3)
+    out = oidn.dilate(val, island, fill_to=3)
+    want = np.select([y < 7, y < 10, y < 18, y < 21], [2.35, 2.0, 1.0 + 0.1 * y, 2.7], 2.35)
+    np.testing.assert_allclose(out, want[..., None] * np.ones(3), rtol=1e-12)
+    np.testing.assert_array_equal(oidn.dilate(np.ones((4, 4, 3)), np.full((4, 4), -1), fill_to=3), 0.0)
+
+
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_the_dilation_ramp_of_an_island_at_the_maps_far_edge_stops_at_the_edge(axis):
+    # An island 4 texels wide against the map's last column (or row), rising 0.1 a texel, with its gap on the
+    # inner side: the ramp's walk inward runs past the map's edge (4 < RAMP = 6 steps), so the texels beyond
+    # the edge are left out of the fit, which is then exact on the 4 texels: the gap gets 1 + 0.1 x (mutants:
+    # x <= W and y <= H, which read past the edge).
+    from detp_bake.operators import oidn
+
+    H, W = 8, 16
+    x = np.mgrid[0:H, 0:W][1].astype(float)
+    island = np.where(x >= 12, 0, -1)
+    val = np.where(island == 0, 1.0 + 0.1 * x, 0.0)
+    if axis == "y":
+        x, island, val = x.T, island.T, val.T
+    out = oidn.dilate(val[..., None] * np.ones(3), island, fill_to=3, ramp=True)
+    gap = (x >= 9) & (x < 12)
+    np.testing.assert_allclose(out[gap], (1.0 + 0.1 * x[gap])[:, None] * np.ones(3), atol=1e-9)
+    np.testing.assert_array_equal(out[island >= 0], (val[..., None] * np.ones(3))[island >= 0])
+
+
+def test_a_temporary_folder_that_cannot_be_removed_does_not_hide_the_compositors_answer(monkeypatch):
+    # The clean-up's failure to remove the temporary folder (an OSError of os.rmdir) is swallowed: the caller
+    # gets the compositor's own answer, here its render writing no image (mutant: the OSError not caught,
+    # which raised in the clean-up instead).
+    oidn = _oidn_or_skip()
+    import shutil
+    import tempfile
+
+    import bpy
+
+    made = []
+    mk = tempfile.mkdtemp
+    monkeypatch.setattr(oidn.tempfile, "mkdtemp", lambda **kw: made.append(mk(**kw)) or made[-1])
+    monkeypatch.setattr(bpy, "ops", SimpleNamespace(render=SimpleNamespace(render=lambda **kw: {"FINISHED"})))
+
+    def refuse(path):
+        raise OSError(39, "Directory not empty", path)
+
+    monkeypatch.setattr(oidn.os, "rmdir", refuse)
+    a = np.full((8, 8, 3), 0.5)
+    try:
+        with pytest.raises(oidn.OIDNError, match="^the compositor's render wrote no image$"):
+            oidn.run_compositor(a, a, a)
+    finally:
+        monkeypatch.undo()
+        for f in made:
+            shutil.rmtree(f, ignore_errors=True)
+
+
+# -- pieces.py: the rest of its mutants (issue 28, those the 15% sample left) --------------------------------
+def test_the_rows_of_a_piece_with_no_texel_are_empty_in_the_whole_maps_grid():
+    # The floor's UVs squeezed into the lower half of its map: the pieces of the upper rows cover no texel and
+    # are skipped, and their rows stay empty in the whole map's grid (disc -1, island -1), as one bake of the
+    # map has them, and so do the empty rows of a piece with texels (mutants: the island table started at +1,
+    # which the skipped rows kept; a piece's empty texels written as disc 1).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_uv = src.tri_uv * [1.0, 0.5]
+    s = _settings(False)
+    _rep, one = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 40)
+    assert many[0].stats["pieces"] == 4  # (rows 0-39, 40-79: its rows from 65 on empty, 80-119, 120-127)
+    upper = slice(RES * RES // 2 + RES, None)  # (the rows past the squeezed UVs' top, and a row's margin)
+    assert (one[0].island[upper] == -1).all() and (one[0].discs.element_to_disc[upper] == -1).all()
+    assert np.array_equal(many[0].island, one[0].island)
+    assert np.array_equal(many[0].discs.element_to_disc, one[0].discs.element_to_disc)
+
+
+def test_the_noise_calibrations_progress_is_the_first_half_in_order_and_a_zero_denominator_is_no_factor(
+        monkeypatch):
+    # _noise_factor's pieces report their progress over the first half of the bake (piece k of n at k / 2n:
+    # 0 and 0.25 for two), and sums with no variance (den = 0) give no factor (1), not a division by zero
+    # and their log lines name their rows; 64 texels in all are enough for a factor (mutants: 0.5 / done /
+    # n_all, a division by zero at the first piece; den >= 0; n > 64; the log's last row y1 + 1).
+    from detp_bake.detp_addon import pieces as PC
+    from test_lightmap_pieces import _scene, _settings, _sources
+
+    src = _sources(_scene())[0]
+    plans = [(src, 0, [(0, 48), (48, 96)])]
+    seen, lines = [], []
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 10.0, 40.0))
+    PC._noise_factor(None, plans, _settings(True), {}, lambda f, text=None: seen.append(f), lines.append, 2, {})
+    assert seen == [0.0, 0.25]
+    said = [ln.split(" (piece")[0] for ln in lines if "(piece" in ln]
+    assert said == ["wall0: texels of rows 0-47", "wall0: texels of rows 48-95"], lines
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (40, 0.0, 0.0))
+    k2, _ = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == 1.0
+    # noise_scale's rule at its edge: 64 texels in all are enough (2 pieces of 32: 0.25).
+    monkeypatch.setattr(PC, "bake", lambda *a, **k: (32, 10.0, 40.0))
+    k2, _ = PC._noise_factor(None, plans, _settings(True), {}, None, lambda m: None, 2, {})
+    assert k2 == pytest.approx(0.25)
+
+
+def test_the_pieces_denoise_record_lists_every_pieces_objects():
+    # _report's denoise record: the first piece's, with the objects of every piece in order and the pieces
+    # counted (mutant: 'r.denoise and {}', which listed none).
+    from detp_bake.detp_addon.pieces import _report
+
+    reps = [_fake_report(denoise={"mode": "TEXEL", "measured": True, "objects": [{"name": "a"}]}),
+            _fake_report(denoise={"mode": "TEXEL", "measured": True, "objects": [{"name": "b"}]})]
+    rep = _report(reps, [], [], [], (4, 2.0, 0.09))
+    assert rep.denoise["objects"] == [{"name": "a"}, {"name": "b"}]
+    assert rep.denoise["pieces"] == 2 and rep.denoise["mode"] == "TEXEL"
+
+
+def test_a_denoised_map_in_pieces_reports_its_progress_in_order_over_both_passes():
+    # A denoised bake in pieces runs the pieces twice (the noise's calibration, then the bake): the progress
+    # still runs from 0 to 1 without going back, the calibration in the first half and the bake's pieces in
+    # the second (mutant: the pieces' share times n_pass instead of over it, past 1).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    seen = []
+    bake_lightmaps(scene, _sources(scene)[:1], _settings(True), piece_texels=RES * 80,
+                   progress=lambda f, text=None: seen.append((f, text or "")))
+    fs = [f for f, _t in seen]
+    assert len(fs) > 8 and fs[-1] == 1.0
+    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(fs, fs[1:])), fs
+    assert all(f <= 0.5 for f, t in seen if "calibration" in t) and any("calibration" in t for _f, t in seen)
+
+
+def test_a_map_in_pieces_reports_the_texel_spacing_of_one_bake():
+    # The stats of a map in pieces carry the texels' median spacing (the pieces' medians' median): on a square
+    # wall mapped uniformly every texel's spacing is the same, so it is one bake's, 2 m / 128 (mutant:
+    # 'if not spacing', which said nan).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    s = _settings(False)
+    _rep, one = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    _rep, many = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
+    want = one[0].stats["texel_spacing_median"]
+    assert want == pytest.approx(2.0 / RES, rel=1e-6)
+    assert many[0].stats["texel_spacing_median"] == pytest.approx(want, rel=1e-9)
+
+
+@pytest.mark.parametrize("min_radius", [0.0, 0.1])
+def test_the_halo_of_automatic_discs_is_their_reach_over_the_texel_spacing(min_radius):
+    # With radius 0 (automatic) a texel's disc is radius_scale times the texel spacing, sqrt(world area /
+    # texel area) of its triangle, at least min_radius: on a 2 m square mapped onto a 256^2 map the spacing is
+    # 2 / 256 m, so the reach is strength x RADIUS_FACTOR x radius_scale texel steps (7.8 for 1.3 x 2 x 3), or
+    # min_radius's over the step where that is larger (0.1 m: 33.3) (mutant: the triangles' world area
+    # 0.5 ** |cross| for 0.5 |cross|).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.denoise import RADIUS_FACTOR, STENCIL
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    nrm = np.tile([0.0, 0.0, 1.0], (2, 3, 1))
+    src = TexelSource("square", P, nrm, uv, np.full((2, 3), 0.5), W, H, radius=0.0, radius_scale=3.0,
+                      min_radius=min_radius)
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+    step = 2.0 / W
+    reach = 1.3 * RADIUS_FACTOR * max(3.0 * step, min_radius) / step
+    assert reach > STENCIL
+    assert halo_rows(src, st) == min(H, max(STENCIL, math.ceil(reach)) + 2)
+
+
+def test_a_map_in_pieces_says_each_texel_warning_once_as_one_bake_does():
+    # A triangle of zero UV area added to the floor: texel_discs warns of it in every piece; the map in pieces
+    # says it once, as one bake does (mutant: a piece's warning kept only where it was already there).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_pos = np.concatenate([src.tri_pos, [[[0, 0, 0.5], [0.1, 0, 0.5], [0, 0.1, 0.5]]]])
+    src.tri_nrm = np.concatenate([src.tri_nrm, np.tile([0.0, 0.0, 1.0], (1, 3, 1))])
+    src.tri_uv = np.concatenate([src.tri_uv, np.full((1, 3, 2), 0.3)])
+    src.tri_albedo = np.concatenate([src.tri_albedo, [[0.5, 0.5, 0.5]]])
+    src.tri_verts = np.concatenate([src.tri_verts, [[4, 5, 6]]])
+    s = _settings(False)
+    rep1, _m = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * 32)
+    w1 = [w for w in rep1.warnings if "zero UV area" in w]
+    w2 = [w for w in rep2.warnings if "zero UV area" in w]
+    assert m2[0].stats["pieces"] == 4 and len(w1) == 1 and w2 == w1, (w1, w2)
+
+
+def test_overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser():
+    # As test_lightmap_pieces' overlap test, without the denoiser: the pieces then have no calibration pass,
+    # and their bands count the texels covered twice (mutant: that count subtracted).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    src = _sources(scene)[0]
+    src.tri_uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 0], [1, 1]]], float)
+    s = _settings(False)
+    rep1, m1 = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
+    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * 30)
+    assert m2[0].stats["pieces"] > 2
+    w1 = [w for w in rep1.warnings if "more than one triangle" in w]
+    w2 = [w for w in rep2.warnings if "more than one triangle" in w]
+    assert len(w1) == 1 and w2 == w1, (w1, w2)
+    assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0
+
+
+def test_the_maps_fit_at_once_exactly_up_to_one_pieces_texels():
+    # at_once: every map's texels together at most piece_texels is one piece (the budget is what may be used)
+    # (mutant: < for <=).
+    from detp_bake.detp_addon.pieces import at_once
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    srcs = _sources(_scene())
+    assert at_once(srcs, 2 * RES * RES) and not at_once(srcs, 2 * RES * RES - 1)
+
+
+def test_a_triangle_of_no_world_size_does_not_set_the_halo():
+    # A triangle collapsed to a point in the world but not in its UVs has no texel step (0 m a texel): it is
+    # left out of the reach, which is the square's (mutant: step >= 0, which took its reach as infinite).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+
+    def src(P, uv):
+        return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
+                           W, H, radius=0.05)
+    want = halo_rows(src(P, uv), st)
+    dot = np.concatenate([P, np.full((1, 3, 3), 1.0)])
+    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]]]])
+    assert 2 < want < H and halo_rows(src(dot, uv3), st) == want
+
+
+def test_the_pieces_log_names_each_pieces_own_rows():
+    # Each piece's log line names the rows it keeps, first to last: 0-47, 48-95, 96-127 of 128 in bands of 48
+    # (mutant: the last row said as y1 + 1); without a time budget no share of one is said (mutant:
+    # time_budget >= 0).
+    from detp_bake.detp_addon.pieces import bake_lightmaps
+    from test_lightmap_pieces import RES, _scene, _settings, _sources
+
+    scene = _scene()
+    lines = []
+    bake_lightmaps(scene, _sources(scene)[:1], _settings(False), piece_texels=RES * 48, log=lines.append)
+    said = [ln.split(" (piece")[0] for ln in lines if "(piece" in ln]
+    assert said == [f"wall0: texels of rows {a}-{b} of 128" for a, b in ((0, 47), (48, 95), (96, 127))], lines
+    assert not any("time budget" in ln for ln in lines)  # (no budget, none shared out)
+
+
+def test_without_texel_terms_the_pieces_expected_error_is_their_largest():
+    # A cluster's bake has no error terms: the expected error over the pieces is then the largest of theirs
+    # (mutant: n >= 0, which took no terms as a zero sum: an infinite error).
+    from detp_bake.detp_addon.pieces import _report
+
+    reps = [_fake_report(expected_error=0.1), _fake_report(expected_error=0.2)]
+    assert _report(reps, [], [], [], None).expected_error == pytest.approx(0.2)
+
+
+def test_a_map_of_dark_texels_in_pieces_has_an_infinite_expected_error():
+    # Texels kept but no light on them (sum E = 0): the relative error is infinite, as one bake says it
+    # (mutant: sE >= 0, 0 / 0).
+    from detp_bake.detp_addon.pieces import _report
+
+    rep = _report([_fake_report()], [], [], [], np.array([4.0, 0.0, 0.0]))
+    assert rep.expected_error == float("inf")
+
+
+def test_an_adaptive_bake_in_pieces_keeps_its_shadow_rays_setting(monkeypatch):
+    # A quality-target bake's shadow rays per disc are set by its own stop rule, not from the photon count:
+    # the pieces leave direct_samples 0 (mutant: quality >= 0 for <= 0, which set them).
+    from detp_bake.detp_addon import pieces as PC
+    from detp_bake.detp_addon.bake import BakeSettings
+    from test_lightmap_pieces import RES, _scene, _sources
+
+    class Stop(Exception):
+        pass
+
+    def fake(scene, discs, settings, **kw):
+        raise Stop(settings)
+    monkeypatch.setattr(PC, "bake", fake)
+    s = BakeSettings(photons=10 ** 8, backend="CPU", direct="shadow_rays", denoise=False, quality=0.05)
+    scene = _scene()
+    with pytest.raises(Stop) as got:
+        PC.bake_lightmaps(scene, _sources(scene), s, piece_texels=RES * 64)
+    assert int(got.value.args[0].direct_samples) == 0
+
+
+def test_a_sliver_of_no_uv_area_does_not_set_the_halo():
+    # A triangle whose UVs are collinear to rounding (texel-space area 2.6e-10, under the 1e-9 x 256 cut) is
+    # left out of the halo, though its world x edge is 0.1 mm (a texel step of 1e-6 m: the whole map's rows
+    # if it counted) (mutant: the cut 1e-9 ** 256, zero).
+    from detp_bake.detp_addon.bake import BakeSettings
+    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
+
+    W = H = 256
+    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
+    uv = P[..., :2] / 2.0
+    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
+
+    def src(P, uv):
+        return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
+                           W, H, radius=0.05)
+    want = halo_rows(src(P, uv), st)
+    sliver = np.concatenate([P, [[[0, 0, 1], [1e-4, 0, 1], [0, 1, 1]]]])
+    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.5, 0.1], [0.1, 0.1 + 1e-14]]]])
+    assert 2 < want < H and halo_rows(src(sliver, uv3), st) == want
+
+
+# -- denoise.py, the texel filter: the rest of its mutants (issue 28, those the 12% sample left) -------------
+@pytest.mark.parametrize("slope_deg", [45.0, 20.0])
+def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island(slope_deg):
+    # One UV island over a roof: two slopes meeting at a ridge along x, normals (0, -sin a, cos a) and
+    # (0, sin a, cos a), 2a apart: 90 or 40 degrees, past the 25-degree crease. Every neighbour the plan keeps
+    # lies on its texel's slope, and each texel keeps some (mutants: the crease test's y term subtracted,
+    # which made 45-degree slopes' normals 1 apart in cosine and each slope's own 0: the fold test's normals
+    # had no y; the plane shortcut's half angle 0.5 ** acos for 0.5 acos, 42 degrees, which skipped the
+    # crease test for the 20-degree roof).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 12, 0.05
+    c, s = np.cos(np.radians(slope_deg)), np.sin(np.radians(slope_deg))
+    iy, ix = np.divmod(np.arange(W * W), W)
+    b = iy >= 6
+    P = np.column_stack([h * ix, h * iy * c, np.where(b, h * (11 - iy), h * iy) * s])
+    N = np.where(b[:, None], [0.0, s, c], [0.0, -s, c])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
+    live = plan.kern > 0
+    same = b[plan.J] == b[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
+def test_a_texel_grid_without_4_neighbours_steps_one_texel_to_its_diagonals():
+    # A checkerboard of texels (every other one empty): no texel has a 4-neighbour, so no spacing is known and
+    # the step falls back to 1 m, which over a reach of 4.6 x 0.05 m is one texel: each interior texel's
+    # neighbours are exactly its 8 offsets of the same colour within 2 steps, (+-1, +-1), (+-2, 0), (0, +-2)
+    # (mutant: the fallback's test (foot >= 0).any(), always true: the median of no spacing, nan).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 12, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    on = (ix + iy) % 2 == 0
+    grid = np.full(W * W, -1)
+    grid[on] = np.arange(on.sum())
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
+    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    plan = TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h))
+    cells = np.nonzero(on)[0]
+    want = {(1, 1), (1, -1), (-1, 1), (-1, -1), (2, 0), (-2, 0), (0, 2), (0, -2)}
+    for e in (5 * W + 5, 6 * W + 6, 4 * W + 6):
+        me = grid[e]
+        nb = cells[plan.J[:, me][plan.kern[:, me] > 0]]
+        assert {(int(b % W - e % W), int(b // W - e // W)) for b in nb} == want
+
+
+def test_a_texels_one_ring_is_its_four_grid_neighbours_both_ways():
+    # The plan's 1-ring (the pairs the noise is smoothed over, and the 4-neighbours the spacing is measured
+    # to) is each texel's four grid neighbours: symmetric, and an interior texel has the four distinct ones
+    # (mutant: the west neighbour's -1 deleted, the east one taken twice).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    plan = TexelPlan(e2d, isl, W, P, N, r)
+    i, j = (np.asarray(a).tolist() for a in plan.ring1)
+    pairs = list(zip(i, j))
+    assert len(set(pairs)) == len(pairs) == 4 * W * W - 4 * W  # (each interior edge both ways, once each)
+    assert set(pairs) == {(b, a) for a, b in pairs}
+    e = 5 * W + 5
+    assert sorted(b for a, b in pairs if a == e) == sorted([e - 1, e + 1, e - W, e + W])
+
+
+def test_the_texel_filter_applies_to_one_channel_as_to_each_of_several():
+    # GridFilter.apply on a (M,) vector is its apply on the (M, 1) column: the same weighted sums (mutant:
+    # weights ** x for weights * x in the one-channel branch, which only the variance and colour paths hid).
+    from detp_bake.detp_addon.denoise import texel_filter
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    f = 1.0 + np.random.default_rng(6).normal(0.0, 0.05, W * W)
+    F = texel_filter(f, np.full(W * W, 0.05), e2d, isl, W, P, N, r)
+    one = F.apply(f)
+    assert one.shape == (W * W,) and not np.allclose(one, f)  # (it filters)
+    np.testing.assert_allclose(one, F.apply(f[:, None])[:, 0], rtol=1e-12)
+
+
+def test_a_texel_grid_naming_a_disc_twice_is_refused():
+    # The grid must name each of the M discs once: the right count with a disc named twice (and one left out)
+    # is refused (mutant: the count test 'and' the permutation test, which let it by).
+    from detp_bake.detp_addon.denoise import DenoiseError, TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    bad = e2d.copy()
+    bad[1] = 0
+    with pytest.raises(DenoiseError, match=f"the texel grid names {W * W} discs for {W * W} elements"):
+        TexelPlan(bad, isl, W, P, N, r)
+
+
+def test_a_texel_plan_is_reused_for_its_own_chords_only():
+    # A plan matches the settings it was made with, its clip chords by identity (the same array), and not
+    # another chord table (mutant: 'is not clip', which reused a plan for other chords and never for its own).
+    from detp_bake.detp_addon.denoise import ALBEDO_TOL, CREASE_DEG, TexelPlan
+
+    e2d, isl, W, P, N, r = _texel_plane()
+    clip = np.full((W * W, 1, 4), [0.0, 0.0, 1.0, 1e30])
+    plan = TexelPlan(e2d, isl, W, P, N, r, clip=clip)
+    assert plan.matches(clip, 1.0, CREASE_DEG, ALBEDO_TOL)
+    assert not plan.matches(clip.copy(), 1.0, CREASE_DEG, ALBEDO_TOL)
+    assert not plan.matches(None, 1.0, CREASE_DEG, ALBEDO_TOL)
+
+
+def test_the_spacing_fallback_is_the_median_of_the_known_spacings_only():
+    # A checkerboard of isolated texels (no 4-neighbour: spacing unknown) beside a solid 4 x 4 block (spacing
+    # 0.05 m): the isolated texels take the block's median spacing, so with a reach of 4.6 texels they step 2
+    # texels: their neighbours are the 12 offsets twice over, all of the checkerboard (mutant: the median over the
+    # unknown spacings too, 0 with more isolated texels than known ones). A grid of width 1 is a grid
+    # (mutant: W <= 1 refused).
+    from detp_bake.detp_addon.denoise import OFFSETS, TexelPlan
+
+    W, h = 16, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    block = (ix >= 12) & (iy >= 12)
+    on = block | (((ix + iy) % 2 == 0) & (ix < 11) & (iy < 11))
+    grid = np.full(W * W, -1)
+    grid[on] = np.arange(on.sum())
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
+    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    plan = TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h))
+    cells = np.nonzero(on)[0]
+    e = 6 * W + 6
+    nb = cells[plan.J[:, grid[e]][plan.kern[:, grid[e]] > 0]]
+    got = {(int(b % W - e % W), int(b // W - e // W)) for b in nb}
+    assert got == {(2 * dx, 2 * dy) for dx, dy in OFFSETS}
+    col = TexelPlan(np.arange(5), np.zeros(5, np.int64), 1, np.column_stack([np.zeros(5), h * np.arange(5), np.zeros(5)]),
+                    np.tile([0.0, 0.0, 1.0], (5, 1)), np.full(5, 2.3 * h))
+    assert col.M == 5 and (col.kern > 0).any()
+
+
+def test_each_texel_steps_by_its_own_spacing():
+    # A grid stretched in x on its right: columns 0-4 are 0.05 m apart, the others 0.1 m, so a texel's spacing
+    # (the mean distance to its 4-neighbours) is 0.05 m on the left and 0.075 m on the right. With a reach of
+    # 0.23 m the left texels step 2 texels (even offsets only), the right ones 1 (mutant: every texel given the
+    # median spacing, 0.075 m, which stepped the left ones by 1 too).
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    W, h = 16, 0.05
+    iy, ix = np.divmod(np.arange(W * W), W)
+    x = np.where(ix <= 4, h * ix, 4 * h + 2 * h * (ix - 4))
+    P = np.column_stack([x, h * iy, np.zeros(W * W)])
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, np.tile([0.0, 0.0, 1.0], (W * W, 1)),
+                     np.full(W * W, 2.3 * h))
+
+    def offsets(e):
+        nb = plan.J[:, e][plan.kern[:, e] > 0]
+        return np.column_stack([nb % W - e % W, nb // W - e // W])
+    left, right = offsets(8 * W + 2), offsets(8 * W + 11)
+    assert len(left) >= 4 and (left % 2 == 0).all(), left.tolist()
+    assert (right % 2 == 1).any(), right.tolist()
+
+
+def test_a_two_ring_neighbour_round_a_walls_end_is_not_fitted():
+    # Disc 0 is cut by a chord at x = 0.1 (a wall); its one edge runs to disc 1 beside it, whose edge runs on
+    # to disc 2 past the wall. The 2-ring reaches disc 2 round the wall's end: it is dropped, so disc 0's
+    # neighbours (disc 1 alone) do not span the plane and its value stays 1 (mutant: the 2-ring's chord test
+    # skipped: disc 2's 5 then moved disc 0 by the 0.3 cap).
+    from detp_bake.detp_addon.clipping import MAX_CHORDS, NO_CLIP, recentre
+
+    h = 0.1
+    centers = np.array([[0.0, 0, 0], [0, h, 0], [2 * h, h, 0]])
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    offsets = np.array([[-0.01, 0, 0], [0, 0, 0], [0, 0, 0]])
+    clip = np.zeros((3, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    clip[0, 0] = [1.0, 0.0, 0.0, h]
+    E = np.array([1.0, 1.0, 5.0])[:, None] * np.ones(3)
+    pairs = np.array([[0, 1], [1, 2]])
+    out = recentre(E, centers, normals, offsets, pairs, clip=clip, radii=np.full(3, h))
+    assert (out[0] == 1.0).all()
+    moved = recentre(E, centers, normals, offsets, pairs)  # (without the chords disc 2 is fitted: it moves)
+    assert (moved[0] != 1.0).all()
+
+
+def test_a_disc_whose_neighbours_lie_on_a_line_is_not_recentred_in_any_direction():
+    # Disc 0's two neighbours lie (to 1e-3 of their distance) on one line through its centroid, at 45 degrees
+    # to the tangent basis: the normal equations' det is 1e-7 of their scale (s11 + s22)^2, under min_det, so
+    # the gradient is not fitted and disc 0 keeps its value (mutant: the scale (s11 - s22)^2, near 0 for a line
+    # at 45 degrees, which took the line's gradient across it).
+    from detp_bake.detp_addon.clipping import recentre
+    from detp_bake.detp_addon.sampling import orthonormal_basis
+
+    h, d = 0.1, 1e-4
+    n = np.array([[0.0, 0.0, 1.0]])
+    t1, t2 = (t[0] for t in orthonormal_basis(n))
+    u, v = (t1 + t2) / np.sqrt(2), (t1 - t2) / np.sqrt(2)
+    o = -0.01 * u
+    centers = np.array([np.zeros(3), h * u, -h * u + d * v])
+    offsets = np.array([o, np.zeros(3), np.zeros(3)])
+    E = np.array([1.0, 1.2, 0.7])[:, None] * np.ones(3)
+    out = recentre(E, centers, np.tile(n, (3, 1)), offsets, np.array([[0, 1], [0, 2]]))
+    assert (out[0] == 1.0).all()
+
+
+# -- discs.py corner_offsets (issue 23: which side of a surface through a vertex each of its faces lies) -----
+def test_corner_offsets_are_each_corners_face_centroid_in_the_discs_plane_the_first_k():
+    # A 3 x 3 grid of vertices with its middle raised 0.3 and every corner normal +z: each disc's offsets are
+    # its corners' face centroids from its vertex, in corner order, less their normal (z) component, the
+    # first K of them, zeros past its corners; the brute-force loop below is the reference (mutants: disc 0
+    # left out (g > 0), the K-th corner written past the table (rank <= K), the normal part added).
+    from detp_bake.detp_addon.discs import MeshArrays, build_discs, corner_offsets
+
+    P = np.array([[x, y, 0.3 if (x, y) == (1, 1) else 0.0] for y in range(3) for x in range(3)], float)
+    quads = [(0, 1, 4, 3), (1, 2, 5, 4), (3, 4, 7, 6), (4, 5, 8, 7)]
+    cv = np.array([v for q in quads for v in q])
+    cf = np.repeat(np.arange(4), 4)
+    edges = np.array(sorted({tuple(sorted((q[k], q[(k + 1) % 4]))) for q in quads for k in range(4)}))
+    mesh = MeshArrays("tent", P, edges, cv, cf, np.tile([0.0, 0.0, 1.0], (len(cv), 1)), np.full((4, 3), 0.5))
+    ds = build_discs(mesh)
+    K = 2
+    got = corner_offsets(mesh, ds, K=K)
+    want = np.zeros((len(ds), K, 3))
+    fill = np.zeros(len(ds), int)
+    fc = np.array([P[list(q)].mean(axis=0) for q in quads])
+    for c, (v, f) in enumerate(zip(cv, cf)):
+        d = ds.element_to_disc[v]
+        if fill[d] < K:
+            o = fc[f] - P[v]
+            n = ds.normals[d]
+            want[d, fill[d]] = o - (o @ n) * n
+            fill[d] += 1
+    assert len(ds) == 9 and ds.element_to_disc[0] == 0 and fill[ds.element_to_disc[4]] == K  # (4 corners, K kept)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert np.abs(want[..., 2]).max() < 1e-12 < np.abs(want).max()
+
+
+def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
+    # Disc 0 has a surface through it along y (through = +x); its neighbour on the + side reads 2.0, on the -
+    # side 0.5, both h = 0.1 away, r = 0.1: k = 4 r / (3 pi h) = 0.424 each side, and the vertex's value is
+    # (E - k (E+ + E-) / 2) / (1 - k) (through_limits' doc, equal k and w = 0.5), E+ the mean of the two on
+    # the + side (mutants: the - side's neighbours taken as s > 0, the + side's again; a side's sum times its
+    # count for its mean; km / E-; the default weight read from None).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0], [h, 0.05, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    E = np.array([1.0, 2.0, 0.5, 2.0])[:, None] * np.ones(3)
+    L, g = through_limits(E, centers, np.full(4, r), through, np.array([[0, 1], [0, 2], [0, 3]]))
+    k = 4 * r / (3 * np.pi * h)
+    np.testing.assert_allclose(L[0], (1.0 - k * 1.25) / (1 - k), rtol=1e-12)
+    np.testing.assert_array_equal(L[1:], E[1:])

@@ -1588,9 +1588,9 @@ def test_the_maps_fit_at_once_exactly_up_to_one_pieces_texels():
     assert at_once(srcs, 2 * RES * RES) and not at_once(srcs, 2 * RES * RES - 1)
 
 
-def test_a_triangle_of_no_world_size_does_not_set_the_halo():
-    # A triangle collapsed to a point in the world but not in its UVs has no texel step (0 m a texel): it is
-    # left out of the reach, which is the square's (mutant: step >= 0, which took its reach as infinite).
+def _square_halo(extra_P, extra_uv):
+    """pieces.halo_rows of a 2 x 2 m square's 256^2 map, alone and with one more triangle (world corners
+    ``extra_P``, UVs ``extra_uv``): (alone, with it, the map's rows)."""
     from detp_bake.detp_addon.bake import BakeSettings
     from detp_bake.detp_addon.pieces import TexelSource, halo_rows
 
@@ -1602,10 +1602,16 @@ def test_a_triangle_of_no_world_size_does_not_set_the_halo():
     def src(P, uv):
         return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
                            W, H, radius=0.05)
-    want = halo_rows(src(P, uv), st)
-    dot = np.concatenate([P, np.full((1, 3, 3), 1.0)])
-    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]]]])
-    assert 2 < want < H and halo_rows(src(dot, uv3), st) == want
+    both = src(np.concatenate([P, np.asarray(extra_P, float)[None]]),
+               np.concatenate([uv, np.asarray(extra_uv, float)[None]]))
+    return halo_rows(src(P, uv), st), halo_rows(both, st), H
+
+
+def test_a_triangle_of_no_world_size_does_not_set_the_halo():
+    # A triangle collapsed to a point in the world but not in its UVs has no texel step (0 m a texel): it is
+    # left out of the reach, which is the square's (mutant: step >= 0, which took its reach as infinite).
+    want, got, H = _square_halo(np.full((3, 3), 1.0), [[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]])
+    assert 2 < want < H and got == want
 
 
 def test_the_pieces_log_names_each_pieces_own_rows():
@@ -1665,21 +1671,9 @@ def test_a_sliver_of_no_uv_area_does_not_set_the_halo():
     # A triangle whose UVs are collinear to rounding (texel-space area 2.6e-10, under the 1e-9 x 256 cut) is
     # left out of the halo, though its world x edge is 0.1 mm (a texel step of 1e-6 m: the whole map's rows
     # if it counted) (mutant: the cut 1e-9 ** 256, zero).
-    from detp_bake.detp_addon.bake import BakeSettings
-    from detp_bake.detp_addon.pieces import TexelSource, halo_rows
-
-    W = H = 256
-    P = np.array([[[0, 0, 0], [2, 0, 0], [2, 2, 0]], [[0, 0, 0], [2, 2, 0], [0, 2, 0]]], float)
-    uv = P[..., :2] / 2.0
-    st = BakeSettings(backend="CPU", denoise=True, denoise_strength=1.3)
-
-    def src(P, uv):
-        return TexelSource("square", P, np.tile([0.0, 0.0, 1.0], (len(P), 3, 1)), uv, np.full((len(P), 3), 0.5),
-                           W, H, radius=0.05)
-    want = halo_rows(src(P, uv), st)
-    sliver = np.concatenate([P, [[[0, 0, 1], [1e-4, 0, 1], [0, 1, 1]]]])
-    uv3 = np.concatenate([uv, [[[0.1, 0.1], [0.5, 0.1], [0.1, 0.1 + 1e-14]]]])
-    assert 2 < want < H and halo_rows(src(sliver, uv3), st) == want
+    want, got, H = _square_halo([[0, 0, 1], [1e-4, 0, 1], [0, 1, 1]],
+                                [[0.1, 0.1], [0.5, 0.1], [0.1, 0.1 + 1e-14]])
+    assert 2 < want < H and got == want
 
 
 # -- denoise.py, the texel filter: the rest of its mutants (issue 28, those the 12% sample left) -------------

@@ -1111,22 +1111,28 @@ def test_a_texel_plan_is_the_same_for_its_plane_turned_in_space():
         np.testing.assert_allclose(uu[live], 1.0 - plan.kern[live], atol=1e-5)
 
 
+def _assert_no_neighbour_across(W, h, P, N, side):
+    """The texel filter's plan on a W x W grid of texels at P, N (reach 2.3 h): no texel takes a neighbour on
+    the other ``side`` of the crease, every texel has one, and candidates across exist (so the test bites)."""
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
+    live = plan.kern > 0
+    same = side[plan.J] == side[None, :]
+    assert not (live & ~same).any()
+    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+
+
 def test_a_texel_never_takes_a_neighbour_across_a_crease_of_its_island():
     # One UV island folded at a right angle (a floor and a wall in one chart, normals +z and -x): every
     # neighbour the plan keeps (kernel > 0) faces the way its texel does, and each texel keeps some (mutant:
     # the crease test's >= cos as <=, which keeps only the neighbours across the fold).
-    from detp_bake.detp_addon.denoise import TexelPlan
-
     W, h = 12, 0.05
     iy, ix = np.divmod(np.arange(W * W), W)
     wall = ix >= 6
     P = np.column_stack([np.where(wall, 5.5 * h, h * ix), h * iy, np.where(wall, h * (ix - 5.5), 0.0)])
     N = np.where(wall[:, None], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0])
-    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
-    live = plan.kern > 0
-    same = wall[plan.J] == wall[None, :]
-    assert not (live & ~same).any()
-    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+    _assert_no_neighbour_across(W, h, P, N, wall)
 
 
 def test_a_texels_neighbours_take_it_as_theirs_the_first_texel_too():
@@ -1685,19 +1691,13 @@ def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island(slope_deg)
     # which made 45-degree slopes' normals 1 apart in cosine and each slope's own 0: the fold test's normals
     # had no y; the plane shortcut's half angle 0.5 ** acos for 0.5 acos, 42 degrees, which skipped the
     # crease test for the 20-degree roof).
-    from detp_bake.detp_addon.denoise import TexelPlan
-
     W, h = 12, 0.05
     c, s = np.cos(np.radians(slope_deg)), np.sin(np.radians(slope_deg))
     iy, ix = np.divmod(np.arange(W * W), W)
     b = iy >= 6
     P = np.column_stack([h * ix, h * iy * c, np.where(b, h * (11 - iy), h * iy) * s])
     N = np.where(b[:, None], [0.0, s, c], [0.0, -s, c])
-    plan = TexelPlan(np.arange(W * W), np.zeros(W * W, np.int64), W, P, N, np.full(W * W, 2.3 * h))
-    live = plan.kern > 0
-    same = b[plan.J] == b[None, :]
-    assert not (live & ~same).any()
-    assert live.any(axis=0).all() and (~same & (plan.J != np.arange(W * W))).sum() > 2 * W  # (there are some)
+    _assert_no_neighbour_across(W, h, P, N, b)
 
 
 def test_a_texel_grid_without_4_neighbours_steps_one_texel_to_its_diagonals():

@@ -1700,22 +1700,28 @@ def test_a_texel_never_takes_a_neighbour_across_a_ridge_of_its_island(slope_deg)
     _assert_no_neighbour_across(W, h, P, N, b)
 
 
+def _flat_plan(W, h, on):
+    """The texel filter's plan of the texels ``on`` (W * W bool) of a flat W x W grid of spacing h, one island,
+    reach 2.3 h: (plan, the grid's texel-to-disc map, the discs' texels)."""
+    from detp_bake.detp_addon.denoise import TexelPlan
+
+    iy, ix = np.divmod(np.arange(W * W), W)
+    grid = np.full(W * W, -1)
+    grid[on] = np.arange(on.sum())
+    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
+    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    return TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h)), grid, np.nonzero(on)[0]
+
+
 def test_a_texel_grid_without_4_neighbours_steps_one_texel_to_its_diagonals():
     # A checkerboard of texels (every other one empty): no texel has a 4-neighbour, so no spacing is known and
     # the step falls back to 1 m, which over a reach of 4.6 x 0.05 m is one texel: each interior texel's
     # neighbours are exactly its 8 offsets of the same colour within 2 steps, (+-1, +-1), (+-2, 0), (0, +-2)
     # (mutant: the fallback's test (foot >= 0).any(), always true: the median of no spacing, nan).
-    from detp_bake.detp_addon.denoise import TexelPlan
-
     W, h = 12, 0.05
     iy, ix = np.divmod(np.arange(W * W), W)
     on = (ix + iy) % 2 == 0
-    grid = np.full(W * W, -1)
-    grid[on] = np.arange(on.sum())
-    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
-    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
-    plan = TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h))
-    cells = np.nonzero(on)[0]
+    plan, grid, cells = _flat_plan(W, h, on)
     want = {(1, 1), (1, -1), (-1, 1), (-1, -1), (2, 0), (-2, 0), (0, 2), (0, -2)}
     for e in (5 * W + 5, 6 * W + 6, 4 * W + 6):
         me = grid[e]
@@ -1789,12 +1795,7 @@ def test_the_spacing_fallback_is_the_median_of_the_known_spacings_only():
     iy, ix = np.divmod(np.arange(W * W), W)
     block = (ix >= 12) & (iy >= 12)
     on = block | (((ix + iy) % 2 == 0) & (ix < 11) & (iy < 11))
-    grid = np.full(W * W, -1)
-    grid[on] = np.arange(on.sum())
-    P = np.column_stack([h * ix, h * iy, np.zeros(W * W)])[on]
-    N = np.tile([0.0, 0.0, 1.0], (len(P), 1))
-    plan = TexelPlan(grid, np.where(on, 0, -1), W, P, N, np.full(len(P), 2.3 * h))
-    cells = np.nonzero(on)[0]
+    plan, grid, cells = _flat_plan(W, h, on)
     e = 6 * W + 6
     nb = cells[plan.J[:, grid[e]][plan.kern[:, grid[e]] > 0]]
     got = {(int(b % W - e % W), int(b // W - e // W)) for b in nb}

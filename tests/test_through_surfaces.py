@@ -316,3 +316,27 @@ def test_through_limits_recover_linear_sides_limits_from_a_strip():
     assert out[0, 0] == pytest.approx(0.5 * (Lp + Lm), rel=1e-12)
     whole, _ = through_limits(E, centers, np.full(3, r), through, pairs)
     assert abs(whole[0, 0] / (0.5 * (Lp + Lm)) - 1) > 0.05
+
+
+def test_the_strips_half_width_reaches_through_limits(monkeypatch):
+    """stage_quantities hands each through disc's strip half-width (bake.stage_through_strips: THROUGH_STRIP
+    x r) to clipping.through_limits, whose model then takes the strip's centroid, not the half-disc's (the
+    row test above bounds the value within noise plus 8%, which that difference, 0.42 r against 0.24 r,
+    can hide: mutation found it). Exact: the widths are r / 2 where the surface passes through, r elsewhere."""
+    from detp_bake.detp_addon import bake as B
+
+    seen = []
+    real = B.through_limits
+
+    def spy(E, centers, radii, through, pairs, **kw):
+        seen.append((np.array(radii), np.array(through), kw.get("half")))
+        return real(E, centers, radii, through, pairs, **kw)
+    monkeypatch.setattr(B, "through_limits", spy)
+    _floor_under_a_wall(photons=20_000, x_wall=0.5)
+    assert seen, "no disc with a surface through it reached through_limits"
+    radii, through, half = seen[0]
+    assert half is not None
+    both = (np.abs(through) > 0).any(axis=1)
+    assert both.sum() >= 15  # the row under the wall
+    np.testing.assert_allclose(half[both], B.THROUGH_STRIP * radii[both], rtol=1e-12)
+    np.testing.assert_array_equal(half[~both], radii[~both])

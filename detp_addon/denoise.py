@@ -183,8 +183,9 @@ def _dist(PT, a, b):
     return np.sqrt(s)
 
 
-def _geo_ok(i, j, normals, albedo, material, clip, centers, radii, cos_crease, albedo_tol):
-    """The pair tests that do not read the values: crease, albedo, material, contact line (clip chord)."""
+def _geo_ok(i, j, normals, albedo, material, clip, clipped, centers, radii, cos_crease, albedo_tol):
+    """The pair tests that do not read the values: crease, albedo, material, contact line (clip chord;
+    ``clipped`` (M,): the elements with one)."""
     ok = np.einsum("ij,ij->i", normals[i], normals[j]) >= cos_crease
     if albedo is not None and np.isfinite(albedo_tol):
         A = np.asarray(albedo)
@@ -196,7 +197,6 @@ def _geo_ok(i, j, normals, albedo, material, clip, centers, radii, cos_crease, a
     if material is not None:
         ok &= material[i] == material[j]
     if clip is not None:
-        clipped = (clip[:, :, 3] < NO_CLIP).any(axis=1)  # once per element, not per pair
         ok &= ~_across_wall(clip, i, j, centers, radii, clipped) & ~_across_wall(clip, j, i, centers, radii, clipped)
     return ok
 
@@ -258,7 +258,9 @@ class _Ctx:
         self.rho = strength * RADIUS_FACTOR * self.r
         self.k = k
         self._var_ch = None  # each channel's variance, made by close() on its first call
-        self.geo_args = (self.N, albedo, material, clip, self.P, self.r, cos_crease, albedo_tol)
+        # the elements with a clip chord (contact lines), once per filter, not per pair or per test
+        self.clipped = None if clip is None else (clip[:, :, 3] < NO_CLIP).any(axis=1)
+        self.geo_args = (self.N, albedo, material, clip, self.clipped, self.P, self.r, cos_crease, albedo_tol)
         self.ring1 = (a, b)
 
     def close(self, i, j, resid=None):
@@ -357,8 +359,7 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
     if clip is not None and CONTACT_REACH != 1.0:
         # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a longer
         # reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
-        ctx.rho = np.where((np.asarray(clip).reshape(M, -1, 4)[:, :, 3] < NO_CLIP).any(axis=1),
-                           CONTACT_REACH * ctx.rho, ctx.rho)
+        ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
     P, rho = ctx.P, ctx.rho
     a, b = ctx.ring1
     ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
@@ -484,8 +485,7 @@ class TexelPlan:
         step = np.maximum(1, np.floor(rho / foot / STENCIL)).astype(i32)
         for k, (dx, dy) in enumerate(OFFSETS):
             self.J[k] = at(dx * step, dy * step)
-        _n, alb, _m, clip_a, _c, _r, cos_crease, albedo_tol = geo.geo_args
-        clipped = None if clip_a is None else (clip_a[:, :, 3] < NO_CLIP).any(axis=1)
+        _n, alb, _m, clip_a, clipped, _c, _r, cos_crease, albedo_tol = geo.geo_args
         f32 = np.float32
         # float32 from here: positions about the object's middle (a point far from the origin keeps its
         # offsets to a texel's neighbours to about 1e-7 of the object's size), the offsets over rho.

@@ -43,6 +43,9 @@ case left to rounding, beyond the float32 rim decisions of the GPU, as with the 
 from __future__ import annotations
 
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from .cache_keys import arrays_key
@@ -64,6 +67,7 @@ LARGE = 1 << 18
 RIM_SLACK = 1e-2       # of the median radius: how far a steep crossing may lie from the plane's
 COS_FLOOR = 1e-7       # the smallest grazing bound (a group lying exactly in its plane)
 COS_CAP = 0.05         # a group whose delta needs a grazing bound above this is dropped (too thick)
+QUERY_THREADS = 8      # the queries' chunks run at once, at most (and at most one a core)
 F64_SLACK = 1e-12      # of the discs' size: rounding of the plane fits in float64
 
 __all__ = ["plane_groups", "PlaneIndex", "plane_index", "plane_gather", "queries", "grazing_pairs"]
@@ -288,88 +292,107 @@ def _dot3(v, X):
     return v[0] * X[0] + v[1] * X[1] + v[2] * X[2]
 
 
-def queries(index: PlaneIndex, rays, *, chunk=1 << 17):
+def queries(index: PlaneIndex, rays, *, chunk=1 << 17, threads=None):
     """The steep crossings' queries of ``rays`` (``inputs.Rays``): (segment, t of the plane crossing, global
     cell id) arrays, and the grazing (segment, group) pairs (see the module doc).
 
     Every (segment, group) pair first goes through a float32 screen, widened by a bound on its rounding
     (F32_SCREEN of the sizes), so that every pair the float64 tests below keep passes it; only the pairs
-    that pass (about one per segment in a bake) are tested in float64, group by group."""
-    o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
+    that pass (about one per segment in a bake) are tested in float64, group by group.
+
+    The segments go in chunks of ``chunk``, independent of each other: numpy lets go of the GIL in its
+    array loops, so they run on ``threads`` threads (default: one a core, at most QUERY_THREADS), and the
+    chunks' results are joined in their order (the same arrays on any number of threads)."""
+    o = rays.origins
     G = index.G
-    segs, ts, cells, gz_s, gz_g = [], [], [], [], []
+    e = np.zeros(0, np.int64)
     if G == 0 or len(o) == 0:
-        e = np.zeros(0, np.int64)
         return e, np.zeros(0), e, e, e
+    # (3, S) columns, made once: contiguous rows for the float32 screen's products and fast column gathers.
+    cols = (np.ascontiguousarray(o.T), np.ascontiguousarray(rays.directions.T))
+    starts = list(range(0, len(o), chunk))
+    workers = max(1, min(len(starts), os.cpu_count() or 1, QUERY_THREADS if threads is None else int(threads)))
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as ex:
+            parts = list(ex.map(lambda s0: _chunk_queries(index, rays, cols, s0, chunk), starts))
+    else:
+        parts = [_chunk_queries(index, rays, cols, s0, chunk) for s0 in starts]
+    cat = np.concatenate
+    segs, ts, cells, gz_s, gz_g = ([p[k] for p in parts] for k in range(5))
+    return cat(segs), cat(ts), cat(cells), cat(gz_s), cat(gz_g)
+
+
+def _chunk_queries(index: PlaneIndex, rays, cols, s0, chunk):
+    """``queries`` of the segments s0 .. s0 + chunk: (segment, t, cell, grazing segment, grazing group)."""
+    L, end_tolerance = rays.lengths, rays.end_tolerance
+    G = index.G
     N_, off, delta, cos = index.normal, index.offset, index.delta, index.cos
     N32 = N_.astype(np.float32)
     off32 = off.astype(np.float32)[:, None]
     reach = index.max_reach.any()
     rmax = float(index.max_reach.max()) / REACH_MIN_COS if reach else 0.0
-    # (3, S) columns, made once: contiguous rows for the float32 screen's products and fast column gathers.
-    oT_all, dT_all = np.ascontiguousarray(o.T), np.ascontiguousarray(d.T)
-    for s0 in range(0, len(o), chunk):
-        oT, dT, LL = oT_all[:, s0:s0 + chunk], dT_all[:, s0:s0 + chunk], L[s0:s0 + chunk]
-        # (G, S) screens: |A32 - A| <= eA, |B32 - B| <= eB; the end test uses each segment's largest t_max.
-        # 3 max|o_k| bounds every segment's |o|_1 (the bound only widens the screen, never narrows it).
-        amax = 3.0 * max(float(oT.max()), -float(oT.min())) + float(np.abs(off).max())
-        tcap = LL * (1.0 + end_tolerance) + rmax
-        tm = float(tcap.max())
-        eA = F32_SCREEN * amax
-        eB = F32_SCREEN * 2.0
-        eE = eA + (eB + F32_SCREEN) * tm + F32_SCREEN * (amax + tm)
-        A = N32 @ oT.astype(np.float32)
-        A -= off32
-        B = N32 @ dT.astype(np.float32)
-        steep = B <= (-cos + eB).astype(np.float32)[:, None]
-        zf = np.flatnonzero(np.abs(B) < (cos + eB).astype(np.float32)[:, None])  # grazing, screened
-        steep &= A > (-delta - eA).astype(np.float32)[:, None]
-        B *= tcap.astype(np.float32)
-        B += A
-        steep &= B <= (delta + eE).astype(np.float32)[:, None]
-        del A, B
-        S = oT.shape[1]
-        flat = np.flatnonzero(steep)
-        del steep
-        gi, si = np.divmod(flat, S)
-        bounds = np.searchsorted(gi, np.arange(G + 1))
-        for g in range(G):
-            sg = si[bounds[g]:bounds[g + 1]]
-            if len(sg) == 0:
-                continue
-            og, dg = np.take(oT, sg, axis=1), np.take(dT, sg, axis=1)
-            a = _dot3(N_[g], og) - off[g]
-            b = _dot3(N_[g], dg)
-            # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
-            # a + b t_max <= delta (b < 0), t_max = L (1 + end_tolerance) + reach_g / max(|b|, REACH_MIN_COS).
-            tmax = LL[sg] * (1.0 + end_tolerance)
-            if reach:
-                tmax = tmax + index.max_reach[g] / np.maximum(-b, REACH_MIN_COS)
-            ok = np.nonzero((b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g]))[0]
-            sg, og, dg = sg[ok], np.take(og, ok, axis=1), np.take(dg, ok, axis=1)
-            t = a[ok] / -b[ok]
-            # In-plane coordinates of p = o + t d.
-            p = og + t * dg
-            ix = np.floor((_dot3(index.u[g], p) - index.lo[g, 0]) / index.h[g]).astype(np.int64)
-            iy = np.floor((_dot3(index.v[g], p) - index.lo[g, 1]) / index.h[g]).astype(np.int64)
-            res = index.res[g]
-            inside = (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
-            cid = index.base[g] + ix * res[1] + iy
-            inside &= index.cell_count[np.where(inside, cid, index.base[g])] > 0
-            segs.append(sg[inside] + s0)
-            ts.append(t[inside])
-            cells.append(cid[inside])
-        # Grazing: |b| < cos_g, screened in float32 the same way above.
-        zg, zs = zf // S, zf % S
-        if len(zs):
-            keep = np.abs(np.einsum("ij,ij->i", np.take(dT, zs, axis=1).T, N_[zg])) < cos[zg]
-            gz_s.append(zs[keep] + s0)
-            gz_g.append(zg[keep])
-    cat = np.concatenate
+    segs, ts, cells = [], [], []
+    oT, dT, LL = cols[0][:, s0:s0 + chunk], cols[1][:, s0:s0 + chunk], L[s0:s0 + chunk]
+    # (G, S) screens: |A32 - A| <= eA, |B32 - B| <= eB; the end test uses each segment's largest t_max.
+    # 3 max|o_k| bounds every segment's |o|_1 (the bound only widens the screen, never narrows it).
+    amax = 3.0 * max(float(oT.max()), -float(oT.min())) + float(np.abs(off).max())
+    tcap = LL * (1.0 + end_tolerance) + rmax
+    tm = float(tcap.max())
+    eA = F32_SCREEN * amax
+    eB = F32_SCREEN * 2.0
+    eE = eA + (eB + F32_SCREEN) * tm + F32_SCREEN * (amax + tm)
+    A = N32 @ oT.astype(np.float32)
+    A -= off32
+    B = N32 @ dT.astype(np.float32)
+    steep = B <= (-cos + eB).astype(np.float32)[:, None]
+    zf = np.flatnonzero(np.abs(B) < (cos + eB).astype(np.float32)[:, None])  # grazing, screened
+    steep &= A > (-delta - eA).astype(np.float32)[:, None]
+    B *= tcap.astype(np.float32)
+    B += A
+    steep &= B <= (delta + eE).astype(np.float32)[:, None]
+    del A, B
+    S = oT.shape[1]
+    flat = np.flatnonzero(steep)
+    del steep
+    gi, si = np.divmod(flat, S)
+    bounds = np.searchsorted(gi, np.arange(G + 1))
+    for g in range(G):
+        sg = si[bounds[g]:bounds[g + 1]]
+        if len(sg) == 0:
+            continue
+        og, dg = np.take(oT, sg, axis=1), np.take(dT, sg, axis=1)
+        a = _dot3(N_[g], og) - off[g]
+        b = _dot3(N_[g], dg)
+        # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
+        # a + b t_max <= delta (b < 0), t_max = L (1 + end_tolerance) + reach_g / max(|b|, REACH_MIN_COS).
+        tmax = LL[sg] * (1.0 + end_tolerance)
+        if reach:
+            tmax = tmax + index.max_reach[g] / np.maximum(-b, REACH_MIN_COS)
+        ok = np.nonzero((b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g]))[0]
+        sg, og, dg = sg[ok], np.take(og, ok, axis=1), np.take(dg, ok, axis=1)
+        t = a[ok] / -b[ok]
+        # In-plane coordinates of p = o + t d.
+        p = og + t * dg
+        ix = np.floor((_dot3(index.u[g], p) - index.lo[g, 0]) / index.h[g]).astype(np.int64)
+        iy = np.floor((_dot3(index.v[g], p) - index.lo[g, 1]) / index.h[g]).astype(np.int64)
+        res = index.res[g]
+        inside = (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
+        cid = index.base[g] + ix * res[1] + iy
+        inside &= index.cell_count[np.where(inside, cid, index.base[g])] > 0
+        segs.append(sg[inside] + s0)
+        ts.append(t[inside])
+        cells.append(cid[inside])
+    # Grazing: |b| < cos_g, screened in float32 the same way above.
+    zg, zs = zf // S, zf % S
     e = np.zeros(0, np.int64)
+    gz_s, gz_g = e, e
+    if len(zs):
+        keep = np.abs(np.einsum("ij,ij->i", np.take(dT, zs, axis=1).T, N_[zg])) < cos[zg]
+        gz_s, gz_g = zs[keep] + s0, zg[keep]
+    cat = np.concatenate
     if not segs:
-        return e, np.zeros(0), e, cat(gz_s) if gz_s else e, cat(gz_g) if gz_g else e
-    return cat(segs), cat(ts), cat(cells), cat(gz_s) if gz_s else e, cat(gz_g) if gz_g else e
+        return e, np.zeros(0), e, gz_s, gz_g
+    return cat(segs), cat(ts), cat(cells), gz_s, gz_g
 
 
 def grazing_pairs(index: PlaneIndex, rays, gz_s, gz_g):

@@ -356,3 +356,22 @@ def test_an_index_of_tiny_and_large_discs_is_sized_by_their_extent():
     ref = disc_flux(o, d, L, P, c, n, r, backend="brute")
     assert (ref[:, 0] > 0).sum() > 0.5 * M
     assert_same(got, ref)
+
+
+def test_the_queries_on_threads_are_the_queries_on_one_thread_in_order(coplanar):
+    """The segments' chunks go to threads (planes.queries); their results are joined in chunk order, so the
+    arrays are the single thread's exactly, whatever chunk finishes first. Small chunks make 15 of them,
+    whose queries are the one-chunk call's (the same rows, each segment's id offset by its chunk's start)."""
+    S = coplanar
+    idx = PL.plane_index(S["c"], S["n"], S["r"], PL.plane_groups(S["c"], S["n"], S["r"]))
+    one = PL.queries(idx, rays_of(S), chunk=512, threads=1)
+    many = PL.queries(idx, rays_of(S), chunk=512, threads=4)
+    assert len(rays_of(S)) > 14 * 512 and len(one[0]) > 1000 and len(one[3]) > 50
+    for a, b in zip(one, many):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    whole = PL.queries(idx, rays_of(S))  # one chunk: 7,200 segments
+
+    def rows(q):
+        return sorted(zip(q[0].tolist(), q[2].tolist(), q[1].tolist())), sorted(zip(q[3].tolist(), q[4].tolist()))
+    assert rows(many) == rows(whole)

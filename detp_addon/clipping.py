@@ -15,8 +15,10 @@ vertex is seen). Every blocked probe proposes a chord: the line where the hit
 face's plane cuts the disc's plane, through the hit point, with the disc's
 side kept (for a wall at the vertex, one whose plane passes within NEAR r of the
 centre however far along the probe it was met, the side of the disc's own faces,
-``discs.own_side``, with the chord on the wall's plane: behind the centre where the
-vertex lies just outside its faces' wall). Up to ``MAX_CHORDS`` chords
+``discs.own_side``, or of its corners' shading points a hair inside them (``hair_offsets``,
+as Cycles shades a vertex), with the chord on the wall's plane: behind the centre where the
+vertex lies just outside its faces' wall; a vertex whose corners' points lie on both sides
+is on both, and is not cut). Up to ``MAX_CHORDS`` chords
 are kept, nearest first, each also *explaining* the probes that hit the same
 wall or stopped beyond it; a blocked probe that no kept chord explains (a
 fifth wall, a curved occluder) shrinks the radius to its hit distance.
@@ -83,7 +85,8 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
             np.asarray(centers, dtype=np.float64)[sl], np.asarray(normals, dtype=np.float64)[sl], r[sl],
             None if reach is None else np.asarray(reach, dtype=np.float64)[sl], intersect, face_normals,
             None if inward is None else np.asarray(inward, dtype=np.float64)[sl],
-            None if offsets is None else np.asarray(offsets, dtype=np.float64)[sl])
+            None if offsets is None else hair_offsets(np.asarray(offsets, dtype=np.float64)[sl],
+                                                      np.asarray(centers, dtype=np.float64)[sl]))
         if through is not None:
             through[sl] = th
         if through_w is not None:
@@ -92,6 +95,21 @@ def clip_discs(centers, normals, radii, reach, intersect, face_normals, inward=N
 
 
 CHUNK = 1 << 15
+HAIR = 1e-4  # Cycles' bake point offset towards a corner's triangle centre, of max(|P|_max, 1) (below)
+
+
+def hair_offsets(offsets, centers):
+    """(M, K, 3) where Cycles shades each corner of a vertex, from the vertex: a hair towards its face
+    (``offsets``, discs.corner_offsets: the corners' face centroids from the vertex, 0 for none), of
+    min(|offset|, HAIR max(|P|_max, 1)). Cycles (kernel/integrator/init_from_bake.h) moves a bake point at a
+    vertex that far towards its triangle's centre, P in world coordinates; here P is the bake's frame
+    (frame.py), which is the world's within the scene's radius of the origin, so a scene far from the origin
+    keeps the origin's hair (Cycles' own grows with the distance: 0.1 m at 1 km)."""
+    o = np.asarray(offsets, dtype=np.float64)
+    ln = np.sqrt((o * o).sum(axis=2))
+    h = HAIR * np.maximum(np.abs(np.asarray(centers, dtype=np.float64)).max(axis=1), 1.0)
+    f = np.where(ln > 0, np.minimum(ln, h[:, None]) / np.maximum(ln, 1e-300), 0.0)
+    return o * f[..., None]
 
 
 def _clip_chunk(centers, normals, r, reach, intersect, face_normals, inward, offsets=None):
@@ -222,15 +240,22 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
         drop = near & both[:, None]
         npos = None
         if offsets is not None:
-            # Faces on both sides of that surface however the faces are sized (``side`` then leans to the
-            # larger ones): the corners' face centroids (``offsets`` (M, K, 3) from the vertex, 0 for none)
-            # on either side of the surface's plane. Cycles averages the corners, each shaded a hair inside
-            # its face, with equal weights: each side weighs by its corners (``through_w``, the + u side's).
-            proj = np.einsum("mkj,mpj->mpk", offsets, u)
+            # Cycles shades each corner of the vertex a hair inside its face (``hair_offsets``: the corners'
+            # shading points, ``offsets`` (M, K, 3) from the vertex, 0 for none) and averages the corners with
+            # equal weights. The vertex is on both sides of the surface when those points are: each side
+            # weighs by its corners (``through_w``, the + u side's). Where the surface passes the vertex
+            # farther than the hair, its corners are all on the vertex's side (however its faces straddle
+            # the surface, ``side`` then leaning to the larger ones), and the chord cuts the disc there.
+            valid = (offsets * offsets).sum(axis=2) > 0  # (M, K)
+            proj = np.einsum("mkj,mpj->mpk", offsets, u) - D[..., None]
             tol = 1e-6 * rr[..., None]
-            npos = (proj > tol).sum(axis=2)
-            nneg = (proj < -tol).sum(axis=2)
-            drop = drop | (near & (npos > 0) & (nneg > 0))
+            pos = (proj > tol) & valid[:, None, :]
+            neg = (proj < -tol) & valid[:, None, :]
+            npos, nneg = pos.sum(axis=2), neg.sum(axis=2)
+            corners = valid.any(axis=1)[:, None]
+            drop = np.where(corners, near & (npos > 0) & (nneg > 0), drop)
+            hair_side = np.where(corners & (nneg == 0) & (npos > 0), 1,
+                                 np.where(corners & (npos == 0) & (nneg > 0), -1, 0))
         blocked = blocked & ~drop
         near = near & ~drop
         first = np.argmax(drop, axis=1)
@@ -245,6 +270,8 @@ def _candidates(s, prim, dirs, reach, r, normals, face_normals, side, start=None
         # it): whichever side a probe saw, keep the one the disc's own faces are on, with the chord on the
         # wall's plane (u -> -u, D -> -D: the same line).
         flip = near & (np.einsum("mpj,mj->mp", u, side) > 0)
+        if offsets is not None:  # the corners' side, where they all lie on one (beyond the chord: flipped)
+            flip = np.where(hair_side != 0, near & (hair_side > 0), flip)
         u = np.where(flip[..., None], -u, u)
         D = np.where(flip, -D, D)
         towards_own = np.einsum("mpj,mj->mp", dirs, side) > 0

@@ -340,3 +340,59 @@ def test_the_strips_half_width_reaches_through_limits(monkeypatch):
     assert both.sum() >= 15  # the row under the wall
     np.testing.assert_allclose(half[both], B.THROUGH_STRIP * radii[both], rtol=1e-12)
     np.testing.assert_array_equal(half[~both], radii[~both])
+
+
+def test_a_surface_passing_a_hair_off_a_vertex_puts_it_on_one_side_as_cycles_shades_its_corners():
+    """Cycles shades each corner of a vertex a hair inside its face (1e-4 of max(|P|, 1) towards its
+    triangle's centre, kernel/integrator/init_from_bake.h) and averages them: a wall passing farther than
+    that from a floor vertex leaves every corner on the vertex's side, however the vertex's faces straddle the
+    wall, and Cycles reads that side alone (bench/through_line.py: a roof 1 mm over the through room's wall line
+    0.0567, at it 0.0773, 1 mm under it 0.1032). Before, a wall within NEAR r (4 mm here) of the vertices counted
+    them on both sides (the sides' mean: outside share 0.49 and 0.51 by photons at +-1 mm, while the shadow rays
+    read one side). The floor under a wall of _floor_mesh lit by a light on each side, black surfaces: the
+    row at x = 0.5 reads w E_out + (1 - w) E_in, w the outside share, 0 with the wall 1 mm or 0.3 mm outside
+    the row, 1 with it 1 mm or 0.15 mm inside (the vertex past the wall by less than the probes' start behind
+the centre, 1e-3 r: a probe meets the wall from the vertex's far side, and the chord keeps the corners' side,
+the vertex's faces being on both). Shadow rays (point lights: exact) to 1e-6; photons alone (the disc is what
+    is tested) within 4 standard errors of the row's mean share plus 0.05, the half disc's centroid bias
+    next to the bright outside light (0.026 measured at 100 k photons)."""
+    inside, outside = (-0.3, 0.0, 1.0), (0.8, 0.0, 1.0)
+    tris0, mesh = _floor_mesh(np.linspace(-1, 1, 21))
+    P = mesh.positions
+    row = (np.abs(P[:, 0] - 0.5) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    e_in, e_out = _point_truth(P, inside, 30.0)[row], _point_truth(P, outside, 300.0)[row]
+    for dx, want in ((1e-3, 0.0), (3e-4, 0.0), (-1e-3, 1.0), (-1.5e-4, 1.0)):
+        xw = 0.5 + dx
+        wall = np.array([[[xw, -1.5, -0.2], [xw, 1.5, -0.2], [xw, 1.5, 1.5]],
+                         [[xw, -1.5, -0.2], [xw, 1.5, 1.5], [xw, -1.5, 1.5]]])
+        tris = np.concatenate([tris0, wall])
+        scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                      lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                              PointLight(np.array(outside), np.full(3, 300.0))])
+        for direct, photons in (("shadow_rays", 20_000), ("photons", 100_000)):
+            rep = bake(scene, [mesh], BakeSettings(photons=photons, backend="CPU", seed=0, direct=direct,
+                                                   max_bounces=0))
+            d = rep.discs[0]
+            v = rep.values[0][d.element_to_disc, 0][row]
+            share = (v - e_in) / (e_out - e_in)
+            if direct == "shadow_rays":
+                assert np.abs(share - want).max() < 1e-6, (dx, share.min(), share.max())
+            else:
+                sig = rep.noise[0][d.element_to_disc][row] * v / np.abs(e_out - e_in)
+                se = np.sqrt(np.mean(sig ** 2) / row.sum())
+                assert abs(share.mean() - want) < 4 * se + 0.05, (dx, share.mean(), se)
+
+
+def test_the_corners_hair_is_cycles_offset_towards_each_face():
+    """clipping.hair_offsets: each corner's shading point moves towards its face by min(|offset|,
+    1e-4 max(max_k |P_k|, 1)), as Cycles' bake_offset_towards_center; empty corner slots stay 0."""
+    from detp_bake.detp_addon.clipping import hair_offsets
+    off = np.zeros((2, 3, 3))
+    off[0, 0] = (0.03, 0.04, 0.0)      # |o| 0.05, centre within |P| 1: hair 1e-4
+    off[0, 1] = (0.0, 2e-5, 0.0)       # shorter than the hair: itself
+    off[1, 0] = (0.0, 0.0, -0.2)       # centre at |P|max 3: hair 3e-4
+    got = hair_offsets(off, np.array([[0.5, -0.2, 0.1], [1.0, -3.0, 2.0]]))
+    np.testing.assert_allclose(got[0, 0], [0.6e-4, 0.8e-4, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(got[0, 1], off[0, 1], rtol=1e-12)
+    np.testing.assert_allclose(got[1, 0], [0.0, 0.0, -3e-4], rtol=1e-12)
+    assert not got[0, 2].any() and not got[1, 1:].any()

@@ -202,7 +202,11 @@ MODULES = {
     "cli": ("operators/cli.py", [f"tests/test_input_validation.py::test_{t}" for t in (
         "options_in_range_reach_the_properties_unclamped", "an_option_out_of_range_is_exit_2_with_one_line_and_nothing_written",
         "bad_outputs_and_inputs_are_exit_2_before_the_bake", "an_unwritable_lightmap_folder_is_exit_2_before_the_bake",
-        "the_blend_and_the_json_are_written_together_or_not_at_all", "a_corrupt_file_is_exit_2_from_the_bake")]
+        "the_blend_and_the_json_are_written_together_or_not_at_all", "a_corrupt_file_is_exit_2_from_the_bake",
+        # (added for the cli key's survivors)
+        "the_command_line_saves_after_the_bake_and_says_what_it_saved",
+        "a_save_that_fails_after_the_bake_is_exit_1_with_one_line_and_nothing_written",
+        "a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake")]
         + ["tests/test_errors.py::test_the_command_line_exit_code_tells_a_bug_from_a_refusal",
            "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
            "tests/test_mutants_new.py",

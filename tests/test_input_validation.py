@@ -209,7 +209,64 @@ def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_pa
     monkeypatch.setattr(os, "replace", real)
     cli._save(bpy, out, js, {"photons": 1})
     assert os.path.getsize(out) > 1000 and open(js).read().strip().startswith("{")
+    # The session's file stays the input: the .blend saved is a copy (mutant: copy=False, after which the
+    # session names the temporary file, renamed away).
+    assert bpy.data.filepath == blend
     assert sorted(os.listdir(tmp_path / "sub")) == ["o.blend", "o.json"]  # (no temporary left)
+
+
+def _baked_in_process(monkeypatch):
+    """cmd_bake with the bake itself replaced by a summary (the CLI's own steps run: the options, the
+    file, the outputs' checks, the save); the extension is registered already (the fixture)."""
+    from detp_bake.operators import cli
+
+    monkeypatch.setattr(cli, "_register", lambda: None)
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (0, {"photons": 1}))
+    return cli
+
+
+def test_the_command_line_saves_after_the_bake_and_says_what_it_saved(blend, tmp_path, monkeypatch, capfd):
+    # Without --json the log says the .blend alone (mutant: the JSON's clause taken when there is none:
+    # os.path.abspath(None), a crash after the save); with it, both.
+    cli = _baked_in_process(monkeypatch)
+    out, js = str(tmp_path / "o.blend"), str(tmp_path / "o.json")
+    assert cli.main(["bake", blend, "--out", out]) == 0
+    assert f"detp_bake: saved {out}\n" in capfd.readouterr().out and os.path.getsize(out) > 1000
+    assert cli.main(["bake", blend, "--out", out, "--json", js]) == 0
+    assert f"detp_bake: saved {out} and {js}\n" in capfd.readouterr().out and os.path.exists(js)
+
+
+def test_a_save_that_fails_after_the_bake_is_exit_1_with_one_line_and_nothing_written(blend, tmp_path,
+                                                                                    monkeypatch, capfd):
+    # A full disk at the rename is the bake's failure, said once (exit 1), not an internal error (mutant:
+    # cmd_bake not catching _save's OutputError: exit 3 and a traceback).
+    cli = _baked_in_process(monkeypatch)
+    out = str(tmp_path / "o.blend")
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    assert cli.main(["bake", blend, "--out", out]) == 1
+    err = capfd.readouterr().err
+    assert _errors(err) == [f"error: cannot write {out}: No space left on device; nothing was written"], err
+    assert sorted(os.listdir(tmp_path)) == ["in.blend"]
+
+
+def test_a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake(tmp_path, monkeypatch, capfd):
+    # The lightmaps' folder saved in the file (not given as --output-dir) is checked once the file is open:
+    # exit 2, one line (mutant: that check's OutputError not caught: exit 3).
+    cli = _baked_in_process(monkeypatch)
+    _plane()
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 16, "/dev/null/lm/"
+    src = str(tmp_path / "lm.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src, compress=False)
+    assert cli.main(["bake", src, "--out", str(tmp_path / "o.blend")]) == 2
+    err = capfd.readouterr().err
+    assert _errors(err) == ["error: cannot write the lightmaps' --output-dir: /dev/null is not a folder; "
+                            "nothing was written"], err
+    assert sorted(os.listdir(tmp_path)) == ["lm.blend"]
 
 
 def _run(pkg_path, *args, **kw):

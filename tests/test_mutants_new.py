@@ -1917,3 +1917,68 @@ def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
     k = 4 * r / (3 * np.pi * h)
     np.testing.assert_allclose(L[0], (1.0 - k * 1.25) / (1 - k), rtol=1e-12)
     np.testing.assert_array_equal(L[1:], E[1:])
+
+
+# -- operators/cli.py (the cli key) ------------------------------------------------------------------------
+def test_an_integer_option_takes_a_whole_number_written_as_a_float_and_leaves_the_rest_to_the_range_check():
+    # `--photons 1e6` is 1,000,000 (an int, as the IntProperty takes it); `--photons 1.5` stays 1.5, so the
+    # range check refuses it rather than baking 1 photon (mutant: `int(v) if not v.is_integer() else v`).
+    from detp_bake.operators import cli
+
+    for text, want in (("1e6", 1_000_000), ("2.0", 2), ("7", 7), ("-3", -3)):
+        got = cli.integer(text)
+        assert got == want and type(got) is int, (text, got)
+    assert cli.integer("1.5") == 1.5 and type(cli.integer("1.5")) is float
+    with pytest.raises(SettingsError, match="--photons must be an integer"):
+        ranges.check("photons", cli.integer("1.5"), "--photons")
+
+
+def test_a_refusal_says_that_nothing_was_written_exactly_once(capsys):
+    # Mutant: `if not "nothing was written" not in msg` (the words dropped from the refusals without them,
+    # said twice in those with them).
+    from detp_bake.operators import cli
+
+    cli._error("  --out x is a folder: give a file name \n")
+    cli._error("the bake was refused; nothing was written")
+    assert capsys.readouterr().err.splitlines() == [
+        "error: --out x is a folder: give a file name; nothing was written",
+        "error: the bake was refused; nothing was written"]
+
+
+def test_an_existing_output_file_is_overwritten_but_an_output_that_is_not_a_file_is_refused(tmp_path):
+    # Baking again to the --out of an earlier bake is allowed; a dangling link or a FIFO at that path is not
+    # a regular file and is refused by name (mutant: `and os.path.isfile(path)`: the earlier output refused,
+    # the link and the FIFO let through).
+    from detp_bake.detp_addon.errors import OutputError
+    from detp_bake.operators import cli
+
+    old = tmp_path / "old.blend"
+    old.write_bytes(b"BLENDER-v500")
+    cli.check_output(str(old), "--out")
+    assert sorted(os.listdir(tmp_path)) == ["old.blend"]  # (the probe removed)
+    link = tmp_path / "gone.blend"
+    os.symlink(tmp_path / "nowhere" / "x.blend", link)
+    targets = [link]
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(tmp_path / "fifo.json")
+        targets.append(tmp_path / "fifo.json")
+    for p in targets:
+        with pytest.raises(OutputError, match=f"^--json {p} exists and is not a regular file$"):
+            cli.check_output(str(p), "--json")
+
+
+def test_a_folder_that_refuses_the_probe_is_named_with_the_systems_reason(tmp_path, monkeypatch):
+    # The message carries the OS's reason, not the exception's repr (mutant: `exc.strerror and exc`, which
+    # says "[Errno 13] Permission denied: '...'"). (mkstemp is made to fail: root may write anywhere.)
+    import tempfile
+
+    from detp_bake.detp_addon.errors import OutputError
+    from detp_bake.operators import cli
+
+    def denied(prefix, dir):
+        raise PermissionError(13, "Permission denied", os.path.join(dir, prefix + "x"))
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    with pytest.raises(OutputError) as info:
+        cli.check_folder(str(tmp_path / "new" / "deeper"), "the lightmaps' --output-dir")
+    assert str(info.value) == f"cannot write the lightmaps' --output-dir: Permission denied in {tmp_path}"

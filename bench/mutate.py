@@ -206,7 +206,9 @@ MODULES = {
         # (added for the cli key's survivors)
         "the_command_line_saves_after_the_bake_and_says_what_it_saved",
         "a_save_that_fails_after_the_bake_is_exit_1_with_one_line_and_nothing_written",
-        "a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake")]
+        "a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake",
+        "the_output_dir_option_reaches_the_property_as_an_absolute_folder",
+        "an_input_that_exists_but_cannot_be_read_is_exit_2_with_the_systems_reason")]
         + ["tests/test_errors.py::test_the_command_line_exit_code_tells_a_bug_from_a_refusal",
            "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
            "tests/test_mutants_new.py",

@@ -269,6 +269,39 @@ def test_a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake(tmp_pa
     assert sorted(os.listdir(tmp_path)) == ["lm.blend"]
 
 
+def test_the_output_dir_option_reaches_the_property_as_an_absolute_folder(tmp_path, monkeypatch):
+    # --output-dir relative to the working directory, stored absolute with its separator (mutant:
+    # `abspath(out_dir) - os.sep`, a TypeError for every bake given the option).
+    from detp_bake.operators import cli
+
+    _plane()
+    monkeypatch.chdir(tmp_path)
+    cli._apply_options(bpy.context.scene.detp, SimpleNamespace(output_dir="maps"))
+    assert bpy.context.scene.detp.output_dir == str(tmp_path / "maps") + os.sep
+
+
+def test_an_input_that_exists_but_cannot_be_read_is_exit_2_with_the_systems_reason(tmp_path, capfd):
+    # A Unix socket at the input's path: it exists, is no folder, and open() fails (ENXIO): a corrupt input
+    # (exit 2) said with the OS's reason (mutants: the OSError not caught, exit 3; `exc.strerror and exc`,
+    # the exception's repr).
+    import errno
+    import socket
+
+    from detp_bake.operators import cli
+
+    if not hasattr(socket, "AF_UNIX"):
+        pytest.skip("no Unix sockets here")
+    path = str(tmp_path / "s.blend")
+    sock = socket.socket(socket.AF_UNIX)
+    try:
+        sock.bind(path)
+        assert cli.main(["bake", path, "--out", str(tmp_path / "o.blend")]) == 2
+    finally:
+        sock.close()
+    err = capfd.readouterr().err
+    assert _errors(err) == [f"error: cannot read {path}: {os.strerror(errno.ENXIO)}; nothing was written"], err
+
+
 def _run(pkg_path, *args, **kw):
     env = dict(os.environ, PYTHONPATH=pkg_path)
     return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,

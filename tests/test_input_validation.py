@@ -302,6 +302,21 @@ def test_an_input_that_exists_but_cannot_be_read_is_exit_2_with_the_systems_reas
     assert _errors(err) == [f"error: cannot read {path}: {os.strerror(errno.ENXIO)}; nothing was written"], err
 
 
+def test_the_bakes_warnings_are_printed_on_stderr_one_a_line(monkeypatch, capfd):
+    # What the bake warns about reaches the command line (mutant: the loop over report.warnings skipped).
+    from detp_bake.operators import bake_job, bake_op, cli
+
+    _plane()
+    job = SimpleNamespace(objects=["Plane"])
+    report = SimpleNamespace(warnings=["the first warning", "the second"])
+    monkeypatch.setattr(bake_op, "bake_now", lambda ctx, **kw: (job, report, ["a line"], 1.0))
+    monkeypatch.setattr(bake_job, "summary_json", lambda job, report, total: '{"photons": 1}')
+    assert cli._bake_selected(bpy) == (0, {"photons": 1})
+    out, err = capfd.readouterr()
+    assert err.splitlines() == ["warning: the first warning", "warning: the second"], err
+    assert "detp_bake: a line\n" in out and "detp_bake: baked 1 object(s): " in out
+
+
 def _run(pkg_path, *args, **kw):
     env = dict(os.environ, PYTHONPATH=pkg_path)
     return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,

@@ -431,3 +431,23 @@ def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(
     off = centroid_offsets(clip, radii, UP[None])[0]
     np.testing.assert_allclose(off, q[inside].mean(axis=0), atol=1e-3 * R)
     assert np.linalg.norm(off) > 0.05 * R  # far enough off the centre for a sign to show
+
+
+@pytest.mark.parametrize("r", [0.02, 0.1, 1.0])
+def test_a_disc_ringed_by_more_walls_than_chords_shrinks_to_the_nearest_probe_hit_left_unexplained(r):
+    """Eight walls round the centre, each at a = r / 2 (a regular octagon), more than MAX_CHORDS = 4: four
+    become chords (each at a), and the radius shrinks to the nearest probe hit they do not explain. The 16
+    probes leave at (k + 1/2) 22.5 degrees, so each meets the wall 11.25 degrees off its normal, at
+    a / cos(11.25 degrees) = 0.5098 r, at every scale (mutants: the shrunk radius' floor 1e-3 ** r, which is
+    0.5 for r = 0.1 and so kept the radius; the probes' angles 2 ** pi / PROBES apart)."""
+    a, N = 0.5 * r, 8
+    quads = []
+    for k in range(N):
+        th = 2 * math.pi * k / N
+        n, along = np.array([math.cos(th), math.sin(th), 0.0]), np.array([-math.sin(th), math.cos(th), 0.0])
+        half = 1.001 * a * math.tan(math.pi / N)  # (a hair wider than the octagon's side: no gap at a corner)
+        quads.append((a * n - half * along - (0, 0, 1), 2 * half * along, (0, 0, 2)))
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals)
+    np.testing.assert_allclose(active(clip[0])[:, 3], [a] * MAX_CHORDS, rtol=1e-5)
+    assert radii[0] == pytest.approx(a / math.cos(math.pi / PROBES), rel=1e-5)  # (float32 hits: 1e-5)

@@ -209,7 +209,8 @@ MODULES = {
         "a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake",
         "the_output_dir_option_reaches_the_property_as_an_absolute_folder",
         "an_input_that_exists_but_cannot_be_read_is_exit_2_with_the_systems_reason",
-        "the_bakes_warnings_are_printed_on_stderr_one_a_line")]
+        "the_bakes_warnings_are_printed_on_stderr_one_a_line",
+        "with_nothing_selected_the_command_line_bakes_every_renderable_mesh_and_nothing_else")]
         + ["tests/test_errors.py::test_the_command_line_exit_code_tells_a_bug_from_a_refusal",
            "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
            "tests/test_mutants_new.py",

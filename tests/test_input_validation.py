@@ -317,6 +317,26 @@ def test_the_bakes_warnings_are_printed_on_stderr_one_a_line(monkeypatch, capfd)
     assert "detp_bake: a line\n" in out and "detp_bake: baked 1 object(s): " in out
 
 
+def test_with_nothing_selected_the_command_line_bakes_every_renderable_mesh_and_nothing_else(tmp_path,
+                                                                                           monkeypatch, capfd):
+    # A file saved with nothing selected: the meshes that render are baked, not one hidden from renders,
+    # not the light (mutant: `o.type == "MESH" or not o.hide_render`, which takes the light too).
+    cli = _baked_in_process(monkeypatch)
+    chosen = []
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (
+        chosen.extend(sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())), (0, {}))[1])
+    _plane()
+    U.grid_plane(name="Hidden", cuts=1, location=(0, 0, 1)).hide_render = True
+    U.grid_plane(name="Second", cuts=1, location=(3, 0, 0))
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    src = str(tmp_path / "none.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src, compress=False)
+    assert cli.main(["bake", src, "--out", str(tmp_path / "o.blend")]) == 0
+    assert chosen == ["Plane", "Second"]
+    assert "detp_bake: nothing selected in the file: baking every renderable mesh (2)" in capfd.readouterr().out
+
+
 def _run(pkg_path, *args, **kw):
     env = dict(os.environ, PYTHONPATH=pkg_path)
     return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,

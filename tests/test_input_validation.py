@@ -337,6 +337,22 @@ def test_with_nothing_selected_the_command_line_bakes_every_renderable_mesh_and_
     assert "detp_bake: nothing selected in the file: baking every renderable mesh (2)" in capfd.readouterr().out
 
 
+def test_the_objects_option_bakes_the_objects_it_names_and_refuses_a_name_the_file_lacks(blend, tmp_path,
+                                                                                         monkeypatch, capfd):
+    # --objects Plane selects the plane (whatever the file selected); a name not in the file is exit 1,
+    # said once, before any bake (mutant: `if not missing`, every named object refused).
+    cli = _baked_in_process(monkeypatch)
+    chosen = []
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (
+        chosen.extend(sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())), (0, {}))[1])
+    out = str(tmp_path / "o.blend")
+    assert cli.main(["bake", blend, "--out", out, "--objects", " Plane ,"]) == 0 and chosen == ["Plane"]
+    capfd.readouterr()
+    assert cli.main(["bake", blend, "--out", out, "--objects", "Plane,Nope"]) == 1
+    assert _errors(capfd.readouterr().err) == [f"error: no object named Nope in {blend}; nothing was written"]
+    assert chosen == ["Plane"]
+
+
 def _run(pkg_path, *args, **kw):
     env = dict(os.environ, PYTHONPATH=pkg_path)
     return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,

@@ -1982,3 +1982,21 @@ def test_a_folder_that_refuses_the_probe_is_named_with_the_systems_reason(tmp_pa
     with pytest.raises(OutputError) as info:
         cli.check_folder(str(tmp_path / "new" / "deeper"), "the lightmaps' --output-dir")
     assert str(info.value) == f"cannot write the lightmaps' --output-dir: Permission denied in {tmp_path}"
+
+
+def test_a_bug_outside_the_bake_is_exit_3_with_its_traceback_and_one_line(monkeypatch, capfd):
+    # A programming error in the command line's own steps (here in cmd_bake, before any bake) is exit 3:
+    # its traceback, then one line saying it is a bug (mutant: main's `except Exception` dropped, so the
+    # exception leaves main and Python's own traceback ends the process with 1).
+    from detp_bake.detp_addon.errors import INTERNAL_ERROR
+    from detp_bake.operators import cli
+
+    def bug(args):
+        raise ZeroDivisionError("a bug in the command line")
+
+    monkeypatch.setattr(cli, "cmd_bake", bug)
+    assert cli.main(["bake", "in.blend", "--out", "o.blend"]) == 3
+    err = capfd.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and "ZeroDivisionError" in err
+    assert err.splitlines()[-1] == (f"error: {INTERNAL_ERROR} (ZeroDivisionError: a bug in the command line); "
+                                    "the traceback is in the output above; nothing was written")

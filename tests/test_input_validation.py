@@ -353,6 +353,18 @@ def test_the_objects_option_bakes_the_objects_it_names_and_refuses_a_name_the_fi
     assert chosen == ["Plane"]
 
 
+def test_the_lightmap_folder_is_checked_only_for_a_lightmap_bake_and_only_where_given(blend, tmp_path,
+                                                                                   monkeypatch, capfd):
+    # --target IMAGE_TEXTURES without --output-dir (the file's own folder, next to it) goes on to the bake;
+    # an --output-dir that cannot be written does not stop a colour-attribute bake, which writes no EXR
+    # (mutant: `args.output_dir or args.target == ...`: the first an internal error, the second refused).
+    cli = _baked_in_process(monkeypatch)
+    out = str(tmp_path / "o.blend")
+    assert cli.main(["bake", blend, "--out", out, "--target", "IMAGE_TEXTURES", "--resolution", "16"]) == 0
+    assert cli.main(["bake", blend, "--out", out, "--output-dir", "/dev/null/lm"]) == 0
+    assert _errors(capfd.readouterr().err) == []
+
+
 def _run(pkg_path, *args, **kw):
     env = dict(os.environ, PYTHONPATH=pkg_path)
     return subprocess.run([sys.executable, "-m", "detp_bake", *args], capture_output=True, text=True, env=env,

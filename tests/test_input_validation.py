@@ -209,7 +209,160 @@ def test_the_blend_and_the_json_are_written_together_or_not_at_all(blend, tmp_pa
     monkeypatch.setattr(os, "replace", real)
     cli._save(bpy, out, js, {"photons": 1})
     assert os.path.getsize(out) > 1000 and open(js).read().strip().startswith("{")
+    # The session's file stays the input: the .blend saved is a copy (mutant: copy=False, after which the
+    # session names the temporary file, renamed away).
+    assert bpy.data.filepath == blend
     assert sorted(os.listdir(tmp_path / "sub")) == ["o.blend", "o.json"]  # (no temporary left)
+
+
+def _baked_in_process(monkeypatch):
+    """cmd_bake with the bake itself replaced by a summary (the CLI's own steps run: the options, the
+    file, the outputs' checks, the save); the extension is registered already (the fixture)."""
+    from detp_bake.operators import cli
+
+    monkeypatch.setattr(cli, "_register", lambda: None)
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (0, {"photons": 1}))
+    return cli
+
+
+def test_the_command_line_saves_after_the_bake_and_says_what_it_saved(blend, tmp_path, monkeypatch, capfd):
+    # Without --json the log says the .blend alone (mutant: the JSON's clause taken when there is none:
+    # os.path.abspath(None), a crash after the save); with it, both.
+    cli = _baked_in_process(monkeypatch)
+    out, js = str(tmp_path / "o.blend"), str(tmp_path / "o.json")
+    assert cli.main(["bake", blend, "--out", out]) == 0
+    assert f"detp_bake: saved {out}\n" in capfd.readouterr().out and os.path.getsize(out) > 1000
+    assert cli.main(["bake", blend, "--out", out, "--json", js]) == 0
+    assert f"detp_bake: saved {out} and {js}\n" in capfd.readouterr().out and os.path.exists(js)
+
+
+def test_a_save_that_fails_after_the_bake_is_exit_1_with_one_line_and_nothing_written(blend, tmp_path,
+                                                                                    monkeypatch, capfd):
+    # A full disk at the rename is the bake's failure, said once (exit 1), not an internal error (mutant:
+    # cmd_bake not catching _save's OutputError: exit 3 and a traceback).
+    cli = _baked_in_process(monkeypatch)
+    out = str(tmp_path / "o.blend")
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    assert cli.main(["bake", blend, "--out", out]) == 1
+    err = capfd.readouterr().err
+    assert _errors(err) == [f"error: cannot write {out}: No space left on device; nothing was written"], err
+    assert sorted(os.listdir(tmp_path)) == ["in.blend"]
+
+
+def test_a_files_own_unwritable_lightmap_folder_is_exit_2_before_the_bake(tmp_path, monkeypatch, capfd):
+    # The lightmaps' folder saved in the file (not given as --output-dir) is checked once the file is open:
+    # exit 2, one line (mutant: that check's OutputError not caught: exit 3).
+    cli = _baked_in_process(monkeypatch)
+    _plane()
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 16, "/dev/null/lm/"
+    src = str(tmp_path / "lm.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src, compress=False)
+    assert cli.main(["bake", src, "--out", str(tmp_path / "o.blend")]) == 2
+    err = capfd.readouterr().err
+    assert _errors(err) == ["error: cannot write the lightmaps' --output-dir: /dev/null is not a folder; "
+                            "nothing was written"], err
+    assert sorted(os.listdir(tmp_path)) == ["lm.blend"]
+
+
+def test_the_output_dir_option_reaches_the_property_as_an_absolute_folder(tmp_path, monkeypatch):
+    # --output-dir relative to the working directory, stored absolute with its separator (mutant:
+    # `abspath(out_dir) - os.sep`, a TypeError for every bake given the option).
+    from detp_bake.operators import cli
+
+    _plane()
+    monkeypatch.chdir(tmp_path)
+    cli._apply_options(bpy.context.scene.detp, SimpleNamespace(output_dir="maps"))
+    assert bpy.context.scene.detp.output_dir == str(tmp_path / "maps") + os.sep
+
+
+def test_an_input_that_exists_but_cannot_be_read_is_exit_2_with_the_systems_reason(tmp_path, capfd):
+    # A Unix socket at the input's path: it exists, is no folder, and open() fails (ENXIO): a corrupt input
+    # (exit 2) said with the OS's reason (mutants: the OSError not caught, exit 3; `exc.strerror and exc`,
+    # the exception's repr).
+    import errno
+    import socket
+
+    from detp_bake.operators import cli
+
+    if not hasattr(socket, "AF_UNIX"):
+        pytest.skip("no Unix sockets here")
+    path = str(tmp_path / "s.blend")
+    sock = socket.socket(socket.AF_UNIX)
+    try:
+        sock.bind(path)
+        assert cli.main(["bake", path, "--out", str(tmp_path / "o.blend")]) == 2
+    finally:
+        sock.close()
+    err = capfd.readouterr().err
+    assert _errors(err) == [f"error: cannot read {path}: {os.strerror(errno.ENXIO)}; nothing was written"], err
+
+
+def test_the_bakes_warnings_are_printed_on_stderr_one_a_line(monkeypatch, capfd):
+    # What the bake warns about reaches the command line (mutant: the loop over report.warnings skipped).
+    from detp_bake.operators import bake_job, bake_op, cli
+
+    _plane()
+    job = SimpleNamespace(objects=["Plane"])
+    report = SimpleNamespace(warnings=["the first warning", "the second"])
+    monkeypatch.setattr(bake_op, "bake_now", lambda ctx, **kw: (job, report, ["a line"], 1.0))
+    monkeypatch.setattr(bake_job, "summary_json", lambda job, report, total: '{"photons": 1}')
+    assert cli._bake_selected(bpy) == (0, {"photons": 1})
+    out, err = capfd.readouterr()
+    assert err.splitlines() == ["warning: the first warning", "warning: the second"], err
+    assert "detp_bake: a line\n" in out and "detp_bake: baked 1 object(s): " in out
+
+
+def test_with_nothing_selected_the_command_line_bakes_every_renderable_mesh_and_nothing_else(tmp_path,
+                                                                                           monkeypatch, capfd):
+    # A file saved with nothing selected: the meshes that render are baked, not one hidden from renders,
+    # not the light (mutant: `o.type == "MESH" or not o.hide_render`, which takes the light too).
+    cli = _baked_in_process(monkeypatch)
+    chosen = []
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (
+        chosen.extend(sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())), (0, {}))[1])
+    _plane()
+    U.grid_plane(name="Hidden", cuts=1, location=(0, 0, 1)).hide_render = True
+    U.grid_plane(name="Second", cuts=1, location=(3, 0, 0))
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    src = str(tmp_path / "none.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=src, compress=False)
+    assert cli.main(["bake", src, "--out", str(tmp_path / "o.blend")]) == 0
+    assert chosen == ["Plane", "Second"]
+    assert "detp_bake: nothing selected in the file: baking every renderable mesh (2)" in capfd.readouterr().out
+
+
+def test_the_objects_option_bakes_the_objects_it_names_and_refuses_a_name_the_file_lacks(blend, tmp_path,
+                                                                                         monkeypatch, capfd):
+    # --objects Plane selects the plane (whatever the file selected); a name not in the file is exit 1,
+    # said once, before any bake (mutant: `if not missing`, every named object refused).
+    cli = _baked_in_process(monkeypatch)
+    chosen = []
+    monkeypatch.setattr(cli, "_bake_selected", lambda bpy, on_prepared=None, cluster=None: (
+        chosen.extend(sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())), (0, {}))[1])
+    out = str(tmp_path / "o.blend")
+    assert cli.main(["bake", blend, "--out", out, "--objects", " Plane ,"]) == 0 and chosen == ["Plane"]
+    capfd.readouterr()
+    assert cli.main(["bake", blend, "--out", out, "--objects", "Plane,Nope"]) == 1
+    assert _errors(capfd.readouterr().err) == [f"error: no object named Nope in {blend}; nothing was written"]
+    assert chosen == ["Plane"]
+
+
+def test_the_lightmap_folder_is_checked_only_for_a_lightmap_bake_and_only_where_given(blend, tmp_path,
+                                                                                   monkeypatch, capfd):
+    # --target IMAGE_TEXTURES without --output-dir (the file's own folder, next to it) goes on to the bake;
+    # an --output-dir that cannot be written does not stop a colour-attribute bake, which writes no EXR
+    # (mutant: `args.output_dir or args.target == ...`: the first an internal error, the second refused).
+    cli = _baked_in_process(monkeypatch)
+    out = str(tmp_path / "o.blend")
+    assert cli.main(["bake", blend, "--out", out, "--target", "IMAGE_TEXTURES", "--resolution", "16"]) == 0
+    assert cli.main(["bake", blend, "--out", out, "--output-dir", "/dev/null/lm"]) == 0
+    assert _errors(capfd.readouterr().err) == []
 
 
 def _run(pkg_path, *args, **kw):

@@ -463,6 +463,9 @@ def centroid_offsets(clip, radii, normals):
     return off
 
 
+EDGE_LOG = True  # recentre: the concave-edge term s ln(s / r) for discs cut by one chord
+EDGE_POOL = 4  # ... its normal equations pooled with the edge discs this many edges away along the edge
+EDGE_RINGS = 4  # ... fitted to neighbours up to this many edges away (the term's fit is noisier than a gradient)
 ACROSS_TOL = NEAR  # (x r) a neighbour this far past a chord's line is beyond it
 
 
@@ -482,7 +485,8 @@ def beyond_chords(clip, radii, centers, i, j, tol=ACROSS_TOL):
 
 
 def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2,
-             clip=None, radii=None, both=None):
+             clip=None, radii=None, both=None, edge_log=EDGE_LOG, edge_rings=EDGE_RINGS,
+             edge_pool=EDGE_POOL):
     """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
 
     A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
@@ -499,6 +503,16 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     0.1 m from a wall of bench/user_scenes.py's ``through`` room; docs/user_scenes.md). ``both`` (M,) bool:
     discs that read both sides' mean (a surface through them, their faces on both sides: stage_clip), which
     are no one side's neighbour either.
+
+    ``edge_log`` (with ``clip`` and ``radii``): a disc cut by exactly one chord (a wall at or near it, a
+    concave edge) is fitted with one more term, beta s ln(s / r), s the distance from the wall's line
+    (``edge_term``), to its neighbours up to ``edge_rings`` edges away, each observation the term's mean over
+    the neighbour's disc as cut by that line (``edge_psi_mean``). Next to a concave edge the light on one
+    surface has that term whenever the other surface's radiance changes with the distance from the edge:
+    from a radiance L0 + a z on the other surface, E / pi = L0 / 2 + (a / 2) (s ln(2 H / s) - s) (H its
+    extent), a slope that is log-infinite at the edge, so a gradient fitted 1-2 rows in under-corrects a
+    cut disc whose centroid lies 0.42 r in (the Cornell box's ceiling edge read 1.12-1.14x Cycles;
+    docs/method.md). Its scale is absorbed by the linear term, so the fit has no free scale.
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
@@ -528,17 +542,42 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
     sel = need[a]
     i, j = a[sel], b[sel]
-    for _ in range(rings - 1):
-        deg = start[j + 1] - start[j]
-        ii = np.repeat(i, deg)
-        kk = b[np.repeat(start[j], deg) + (np.arange(int(deg.sum())) - np.repeat(np.cumsum(deg) - deg, deg))]
-        i, j = np.concatenate([i, ii]), np.concatenate([j, kk])
-        key = np.unique(i * M + j)
-        i, j = key // M, key % M
+    edge = np.zeros(M, bool)
+    if edge_log and clip is not None and radii is not None:
+        ch = as_chords(clip)
+        act = ch[..., 3] < np.asarray(radii, dtype=np.float64)[:, None]
+        edge = need & (act.sum(axis=1) == 1)
+        if both is not None:
+            edge &= ~both
+    # Each pair's ring (the first that reaches it): the edge discs' fit goes on to edge_rings.
+    ring = np.ones(len(i), np.int64)
+    for step in range(max(rings, edge_rings if edge.any() else 0) - 1):
+        far = step + 1 >= rings  # past the linear fit's rings: for the edge discs only
+        src = edge[i] if far else np.ones(len(i), bool)
+        i0, j0 = i[src], j[src]
+        deg = start[j0 + 1] - start[j0]
+        ii = np.repeat(i0, deg)
+        kk = b[np.repeat(start[j0], deg) + (np.arange(int(deg.sum())) - np.repeat(np.cumsum(deg) - deg, deg))]
+        i = np.concatenate([i, ii])
+        j = np.concatenate([j, kk])
+        ring = np.concatenate([ring, np.full(len(ii), step + 2)])
+        key = i * M + j
+        order2 = np.lexsort((ring, key))
+        uk, idx = np.unique(key[order2], return_index=True)
+        sel2 = order2[idx]
+        i, j, ring = i[sel2], j[sel2], ring[sel2]
         keep = i != j
         if clip is not None:  # a 2-ring neighbour reached round a wall's end
             keep &= ~beyond_chords(clip, radii, centers, i, j)
-        i, j = i[keep], j[keep]
+        i, j, ring = i[keep], j[keep], ring[keep]
+    lin = ring <= rings
+    if edge.any():
+        E = np.asarray(E, dtype=np.float64)
+        near = ring <= edge_pool
+        _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, ring <= max(rings, edge_rings), edge,
+                  min_det, max_change, (i[near], j[near]) if edge_pool > 0 else None)
+        lin &= ~edge[i]
+    i, j = i[lin], j[lin]
     dx = x[j] - x[i]
     a1 = np.einsum("ij,ij->i", dx, t1[i])
     a2 = np.einsum("ij,ij->i", dx, t2[i])
@@ -548,7 +587,7 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     s22 = np.bincount(i, a2 * a2, M)
     det = s11 * s22 - s12 * s12
     scale = (s11 + s22) ** 2
-    ok = need & (det > min_det * np.maximum(scale, 1e-300)) & (scale > 0)
+    ok = need & ~edge & (det > min_det * np.maximum(scale, 1e-300)) & (scale > 0)
     o1 = np.einsum("ij,ij->i", offsets, t1)
     o2 = np.einsum("ij,ij->i", offsets, t2)
     for ch in range(E.shape[1]):
@@ -560,6 +599,94 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         corr = np.clip(g1[ok] * o1[ok] + g2[ok] * o2[ok], -max_change * E[ok, ch], max_change * E[ok, ch])
         out[ok, ch] = np.maximum(E[ok, ch] - corr, 0.0)
     return out
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(24)
+
+
+def edge_term(s, scale):
+    """psi(s) = s ln(s / scale) for s > 0, 0 for s <= 0 (its limit at the edge)."""
+    s = np.asarray(s, dtype=np.float64)
+    pos = s > 0
+    return np.where(pos, s * np.log(np.where(pos, s, 1.0) / np.maximum(scale, 1e-300)), 0.0)
+
+
+def edge_psi_mean(sc, R, scale):
+    """(mean of s, mean of psi(s)) over a disc of radius R whose centre lies sc from a line, the part past the
+    line (s < 0) cut off: s = sc + R sin(theta), weight 2 R^2 cos^2(theta), Gauss-Legendre in theta."""
+    sc = np.asarray(sc, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    th0 = np.arcsin(np.clip(-sc / np.maximum(R, 1e-300), -1.0, 1.0))
+    half = 0.5 * (np.pi / 2 - th0)
+    th = th0[..., None] + half[..., None] * (_GL_X + 1.0)
+    w = half[..., None] * _GL_W * np.cos(th) ** 2
+    s = sc[..., None] + R[..., None] * np.sin(th)
+    W = np.maximum(w.sum(axis=-1), 1e-300)
+    return (w * s).sum(axis=-1) / W, (w * edge_term(s, np.asarray(scale)[..., None])).sum(axis=-1) / W
+
+
+def _sum_rows(x, idx, M):
+    out = np.zeros((M,) + x.shape[1:])
+    np.add.at(out, idx, x)
+    return out
+
+
+def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, min_det, max_change, pool=None):
+    """recentre's fit for the discs ``edge`` cut by one chord: E_j - E_i = g.(x_j - x_i) + beta (psi_j - psi_i),
+    psi the mean of edge_term over each disc (cut by disc i's chord), and E(c_i) = E_i - g.o_i - beta (psi_i -
+    psi(D_i)). Writes ``out`` in place for the discs it fits (the others are left to the linear fit)."""
+    M = len(E)
+    sel = use & edge[i]
+    i, j = i[sel], j[sel]
+    if len(i) == 0:
+        return
+    ch = as_chords(clip)
+    r = np.asarray(radii, dtype=np.float64)
+    act = ch[..., 3] < r[:, None]
+    k = np.argmax(act, axis=1)
+    u = ch[np.arange(M), k, :3]
+    u = u - np.einsum("ij,ij->i", u, normals)[:, None] * normals
+    u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
+    Dk = ch[np.arange(M), k, 3]
+    # Each disc's own term (its centre Dk from the line) and each neighbour's, from disc i's line.
+    _, psi_own = edge_psi_mean(Dk, r, r)
+    sj = Dk[i] - np.einsum("ij,ij->i", centers[j] - centers[i], u[i])
+    _, psi_j = edge_psi_mean(sj, r[j], r[i])
+    t1, t2 = orthonormal_basis(normals)
+    x = centers + offsets
+    dx = x[j] - x[i]
+    A = np.stack([np.einsum("ij,ij->i", dx, t1[i]), np.einsum("ij,ij->i", dx, t2[i]), psi_j - psi_own[i]], axis=1)
+    S = np.zeros((M, 3, 3))
+    for p in range(3):
+        for q in range(p, 3):
+            S[:, p, q] = S[:, q, p] = np.bincount(i, A[:, p] * A[:, q], M)
+    bvs = [np.stack([np.bincount(i, A[:, p] * (E[j, c] - E[i, c]), M) for p in range(3)], axis=1)
+           for c in range(E.shape[1])]
+    if pool is not None:
+        # The fit pooled along the edge: each edge disc's normal equations summed with those of the edge discs
+        # near it along the same line (the term's coefficient varies slowly along an edge; alone it is noisy).
+        pi, pj = pool
+        same = edge[pi] & edge[pj] & (np.abs(np.einsum("ij,ij->i", u[pi], u[pj])) > SAME_COS) & (pi != pj)
+        pi, pj = pi[same], pj[same]
+        S = S + _sum_rows(S[pj], pi, M)
+        bvs = [bv + _sum_rows(bv[pj], pi, M) for bv in bvs]
+    rows = np.nonzero(edge)[0]
+    Sr = S[rows]
+    # Normal equations scaled to unit diagonal: a fit whose neighbours do not pin the three terms is skipped.
+    dg = np.sqrt(np.maximum(np.einsum("mii->mi", Sr), 1e-300))
+    Sn = Sr / dg[:, :, None] / dg[:, None, :]
+    good = (np.einsum("mii->mi", Sr) > 0).all(axis=1) & (np.abs(np.linalg.det(Sn)) > min_det)
+    rows, Sr, dg = rows[good], Sr[good], dg[good]
+    if len(rows) == 0:
+        return
+    Sinv = np.linalg.inv(Sr)
+    o = np.stack([np.einsum("ij,ij->i", offsets[rows], t1[rows]), np.einsum("ij,ij->i", offsets[rows], t2[rows]),
+                  psi_own[rows] - edge_term(Dk[rows], r[rows])], axis=1)
+    for c in range(E.shape[1]):
+        bv = bvs[c][rows]
+        coef = np.einsum("mpq,mq->mp", Sinv, bv)
+        corr = np.clip((coef * o).sum(axis=1), -max_change * E[rows, c], max_change * E[rows, c])
+        out[rows, c] = np.maximum(E[rows, c] - corr, 0.0)
 
 
 def half_centroid(radii, half):

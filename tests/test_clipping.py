@@ -431,3 +431,57 @@ def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(
     off = centroid_offsets(clip, radii, UP[None])[0]
     np.testing.assert_allclose(off, q[inside].mean(axis=0), atol=1e-3 * R)
     assert np.linalg.norm(off) > 0.05 * R  # far enough off the centre for a sign to show
+
+
+def _edge_row_means(f, xs, r):
+    """Each disc's mean of f(s) (s the distance from the wall's line x = 0, the part of the disc past it cut off),
+    by a fine sum over s with the chord-length weight 2 sqrt(r^2 - (s - x)^2): a quadrature independent of the
+    code's (Gauss-Legendre in the angle), good to about 1e-6 here."""
+    out = []
+    for x in xs:
+        s = np.linspace(max(x - r, 0.0), x + r, 400001)
+        w = 2 * np.sqrt(np.maximum(r * r - (s - x) ** 2, 0.0))
+        out.append(float((w * f(s)).sum() / w.sum()))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("beta", [1.5, -1.0])
+def test_recentre_takes_the_concave_edges_log_term_out(beta):
+    """Next to a concave edge E has a term s ln(s): from a radiance L0 + a z on the other surface,
+    E / pi = L0 / 2 + (a / 2) (s ln(2 H / s) - s) at a distance s from the edge (docs/method.md), a slope that
+    is log-infinite at the edge. A floor's grid of discs beside a wall at x = 0 (rows 1 h apart, r = 1.265 h as
+    the Cornell box's at 1 M photons), each reading the exact mean of E = 1 + 0.8 s + beta s ln(s / 0.3) over
+    its disc as the wall cuts it: recentring with the edge term recovers E at the wall's row and the next
+    (the field is in the fit's span, so only the two quadratures' error is left: 1e-4 allows it), while the
+    gradient fit alone (edge_log=False, the mutant) leaves the wall's row several per cent off (measured
+    -6.0% for beta 1.5, +4.0% for -1; unrecentred -6.7% and +8.0%)."""
+    h = 0.05
+    r = 1.265 * h
+    nx, ny = 8, 13
+    X, Y = np.meshgrid(np.arange(nx) * h, (np.arange(ny) - ny // 2) * h, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(c.shape[0]).reshape(nx, ny)
+    pairs = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
+                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
+    n = np.tile(UP, (len(c), 1))
+    radii = np.full(len(c), r)
+    clip = np.zeros((len(c), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    cut = c[:, 0] < r
+    clip[cut, 0, :3] = [-1.0, 0.0, 0.0]  # the region kept: u.(p - c) <= D, i.e. p.x >= 0
+    clip[cut, 0, 3] = c[cut, 0]
+    off = centroid_offsets(clip, radii, n)
+
+    def f(s):
+        return 1 + 0.8 * s + beta * np.where(s > 0, s * np.log(np.maximum(s, 1e-300) / 0.3), 0.0)
+    E = _edge_row_means(f, c[:, 0], r)[:, None] * np.array([1.0, 2.0])
+    truth = f(c[:, 0])[:, None] * np.array([1.0, 2.0])
+    inner = np.abs(c[:, 1]) < 3.5 * h  # away from the grid's ends along the edge
+    got = recentre(E, c, n, off, pairs, clip=clip, radii=radii)
+    for row in (0, 1):
+        m = inner & np.isclose(c[:, 0], row * h)
+        np.testing.assert_allclose(got[m], truth[m], rtol=1e-4)
+    lin = recentre(E, c, n, off, pairs, clip=clip, radii=radii, edge_log=False)
+    m = inner & (c[:, 0] == 0)
+    assert np.abs(lin[m] / truth[m] - 1).min() > 0.015  # the term is needed at this size
+    np.testing.assert_array_equal(got[~cut], E[~cut])  # uncut discs are not moved

@@ -112,14 +112,16 @@ def test_expected_error_with_photons_only_is_on_the_safe_side(case):
     """All light from the QMC photons (direct = photons): the photon part with its QMC factor measured from
     the even and the odd batches (noise.noise_scale). The two halves of one Halton sequence are negatively
     correlated, so their difference over-reads the noise where QMC works best, on photons that carry direct
-    light: measured 1.16 (area), 1.22 (point) and 1.58 (point over black walls) of the noise. The test pins
-    that: over 0.75 and under 1.6, each widened by three standard errors of the measurement. Without the
+    light: measured 1.16 (area), 1.22 (point) and 1.58 (point over black walls) of the noise; 1.24 and 1.64 for
+    the last two since recentring's concave-edge term (clipping.edge_term), which lowers the box's edge discs'
+    noise more than the expected error reads (measured 0.0697 -> 0.0660, expected 0.1103 -> 0.1085). The test
+    pins that: over 0.75 and under 1.7, each widened by three standard errors of the measurement. Without the
     QMC factor (Sigma phi^2 alone) they read 1.26, 1.86 and 2.85: the last two fail. Issue 13's 25% holds
     for the default (shadow rays), where photons carry the indirect light only (test above)."""
     expected, measured, se = _measure(case, direct="photons")
     assert measured > 0 and se < 0.05, (measured, se)
     ratio = expected / measured
-    assert 0.75 - 3 * se < ratio < 1.6 + 3 * se, f"{case}: expected {expected:.4f}, measured {measured:.4f} (se {se:.3f})"
+    assert 0.75 - 3 * se < ratio < 1.7 + 3 * se, f"{case}: expected {expected:.4f}, measured {measured:.4f} (se {se:.3f})"
 
 
 def test_direct_samples_follow_the_photons():

@@ -450,7 +450,11 @@ def test_a_disc_ringed_by_more_walls_than_chords_shrinks_to_the_nearest_probe_hi
     scene, hit = walls(*quads)
     clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals)
     np.testing.assert_allclose(active(clip[0])[:, 3], [a] * MAX_CHORDS, rtol=1e-5)
-    assert radii[0] == pytest.approx(a / math.cos(math.pi / PROBES), rel=1e-5)  # (float32 hits: 1e-5)
+    # The nearest hit left unexplained is a fan probe's, a / cos(11.25 deg), or, where the four chords kept
+    # are every other wall (a square, a tie the float noise breaks at some scales), the corner probe's, which
+    # meets the diagonal wall square on at a: one of the two, to the float32 hits' 1e-5.
+    got = radii[0] / a
+    assert got == pytest.approx(1.0, rel=1e-5) or got == pytest.approx(1 / math.cos(math.pi / PROBES), rel=1e-5)
 
 
 def _edge_row_means(f, xs, r):

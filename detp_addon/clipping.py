@@ -706,12 +706,13 @@ def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, m
     rows, Sr, dg = rows[good], Sr[good], dg[good]
     if len(rows) == 0:
         return
-    Sinv = np.linalg.inv(Sr)
+    # Every channel's coefficients by one batched solve (np.linalg.inv of a stack of small matrices is 20x
+    # slower: 1,500 3x3 ones took 18-40 ms against solve's 1 ms with OpenBLAS' threads on a busy machine).
+    coefs = np.linalg.solve(Sr, np.stack([bv[rows] for bv in bvs], axis=2))  # (m, 3, channels)
     o = np.stack([np.einsum("ij,ij->i", offsets[rows], t1[rows]), np.einsum("ij,ij->i", offsets[rows], t2[rows]),
                   psi_own[rows] - edge_term(Dk[rows], r[rows])], axis=1)
     for c in range(E.shape[1]):
-        bv = bvs[c][rows]
-        coef = np.einsum("mpq,mq->mp", Sinv, bv)
+        coef = coefs[:, :, c]
         corr = np.clip((coef * o).sum(axis=1), -max_change * E[rows, c], max_change * E[rows, c])
         out[rows, c] = np.maximum(E[rows, c] - corr, 0.0)
 

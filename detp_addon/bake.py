@@ -29,7 +29,7 @@ from .discs import DiscError, DiscSet, MeshArrays, build_discs, corner_offsets, 
 from .emission import scene_bounds
 from .errors import SettingsError
 from .frame import far_warning, local_origin, scene_to_local, target_to_local
-from .noise import expected_error, half_difference, noise_scale, recentre_noise
+from .noise import expected_error, half_difference, noise_scale, recentre_factor
 from .memo import MEMO
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
@@ -667,12 +667,18 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
                 return recentre(e, centers[sl], normals[sl], off, ds.neighbours, max_offset=0.45 * radii[sl],
                                 clip=clip[sl], radii=radii[sl], both=None if both is None else both[sl])
 
-            flux = rc(E) * area[sl][:, None]
-            if delta is not None:
-                fac[sl] = recentre_noise(rc, E.mean(axis=1), dE)
+            if delta is None:
+                flux = rc(E) * area[sl][:, None]
+            else:
+                # One call for the values, their mean and the mean +- the noise's perturbation: each column is
+                # recentred on its own, the geometry's fit (the rings, the edge terms) is built once.
+                Em, d = E.mean(axis=1)[:, None], dE[:, None]
+                R = rc(np.concatenate([E, Em, Em + d, Em - d], axis=1))
+                flux = R[:, :3] * area[sl][:, None]
+                moved_dE = 0.5 * (R[:, 4] - R[:, 5])
+                fac[sl] = recentre_factor(Em[:, 0], dE, R[:, 3], moved_dE)
                 if settings.denoise:
-                    Em = E.mean(axis=1)[:, None]
-                    dE = 0.5 * (rc(Em + dE[:, None]) - rc(Em - dE[:, None]))[:, 0]
+                    dE = moved_dE
         if both is not None and settings.recentre and ds.neighbours is not None and both[sl].any():
             # A disc with a surface through it reads each side over a half-disc: its mean moved to the mean
             # of the two sides' limits at the line (clipping.through_limits), as Cycles bakes the vertex.

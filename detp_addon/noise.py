@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["expected_error", "noise_scale", "recentre_noise", "half_difference", "two_seed_noise", "pooled_noise"]
+__all__ = ["expected_error", "noise_scale", "recentre_noise", "recentre_factor", "half_difference", "two_seed_noise", "pooled_noise"]
 
 
 def expected_error(acc, area):
@@ -76,14 +76,20 @@ def recentre_noise(recentre_fn, E, delta, min_discs=16):
     """
     E = np.asarray(E, np.float64)[:, None]
     d = np.asarray(delta, np.float64)[:, None]
-    base = recentre_fn(E)
-    moved = (base != E)[:, 0]
+    R = recentre_fn(np.concatenate([E, E + d, E - d], axis=1))  # (its columns are recentred each on its own)
+    return recentre_factor(E[:, 0], d[:, 0], R[:, 0], 0.5 * (R[:, 1] - R[:, 2]), min_discs)
+
+
+def recentre_factor(E, delta, base, moved_delta, min_discs=16):
+    """``recentre_noise`` from the recentred values: ``base`` R(E) and ``moved_delta`` (R(E + delta) -
+    R(E - delta)) / 2, all (M,), for a caller that recentres them with its other columns in one call."""
+    E, d = np.asarray(E, np.float64), np.asarray(delta, np.float64)
+    moved = np.asarray(base) != E
     out = np.ones(len(E))
-    den = float((d[moved, 0] ** 2).sum())
+    den = float((d[moved] ** 2).sum())
     if moved.sum() < min_discs or den <= 0:
         return out
-    dr = 0.5 * (recentre_fn(E + d) - recentre_fn(E - d))[:, 0]
-    out[moved] = float((dr[moved] ** 2).sum()) / den
+    out[moved] = float((np.asarray(moved_delta)[moved] ** 2).sum()) / den
     return out
 
 

@@ -652,6 +652,14 @@ def edge_psi_mean(sc, R, scale):
     return (w * s).sum(axis=-1) / W, (w * edge_term(s, np.asarray(scale)[..., None])).sum(axis=-1) / W
 
 
+def solve_stack(S, b):
+    """(m, n): S[k] x[k] = b[k] for a stack of small systems S (m, n, n), b (m, n), one right-hand side each.
+    (np.linalg.inv of the stack, or solve with several right-hand sides, goes through OpenBLAS' threaded
+    paths: 1,500 3x3 systems took 18-40 ms to invert, 25-250 ms with 3-6 right-hand sides, against 1 ms for
+    one, on this 2-core machine while other work ran.)"""
+    return np.linalg.solve(S, b[..., None])[..., 0]
+
+
 def _sum_rows(x, idx, M):
     out = np.zeros((M,) + x.shape[1:])
     np.add.at(out, idx, x)
@@ -706,9 +714,7 @@ def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, m
     rows, Sr, dg = rows[good], Sr[good], dg[good]
     if len(rows) == 0:
         return
-    # Every channel's coefficients by one batched solve (np.linalg.inv of a stack of small matrices is 20x
-    # slower: 1,500 3x3 ones took 18-40 ms against solve's 1 ms with OpenBLAS' threads on a busy machine).
-    coefs = np.linalg.solve(Sr, np.stack([bv[rows] for bv in bvs], axis=2))  # (m, 3, channels)
+    coefs = np.stack([solve_stack(Sr, bv[rows]) for bv in bvs], axis=2)  # (m, 3, channels)
     o = np.stack([np.einsum("ij,ij->i", offsets[rows], t1[rows]), np.einsum("ij,ij->i", offsets[rows], t2[rows]),
                   psi_own[rows] - edge_term(Dk[rows], r[rows])], axis=1)
     for c in range(E.shape[1]):

@@ -159,16 +159,20 @@ def test_overlapping_coplanar_slabs_carry_the_energy_cycles_carries():
 def test_a_point_light_whose_radius_encloses_the_box_matches_cycles(soft):
     """The issue's case 5: a 60 W point light of radius 3 m over an open 2 m box read 0.19-0.25 of Cycles
     with soft falloff and exactly 0 ("no light reached the baked objects") as a sphere. Against Cycles'
-    own bake at 16 spp, 4 bounces: every surface mean within 4% (measured at 1 M photons and 64 spp,
-    1.001-1.009 for both; here Cycles' 16 spp over a surface's 121 vertices has about 1% noise, the bake's
-    mean about 0.5%)."""
+    own bake at 16 spp, 4 bounces: every surface mean within 6% (measured at 1 M photons and 64 spp,
+    1.001-1.009 for both). The tolerance is the noise's: over six seeds at these 200 k photons the surface
+    means read 0.986-0.993 of Cycles-256 (a common -1.1%), spread 1.2-1.6% (1.0-1.4% before recentring's
+    concave-edge term, which moves the 40 of a surface's 121 vertices next to its edges), and Cycles' 16 spp
+    over a surface has about 1%: the common 1.1% plus twice the combined spread sqrt(1.6^2 + 1^2) = 1.9% is
+    4.9%, three times 6.8%; 6% (the seed is fixed, so the test is deterministic; 4% failed at seed 0's 0.954
+    of Cycles-16, 0.965 of Cycles-64). The bug it guards read 0.17-0.25 and 0."""
     objs = open_box(0.0, cuts=10, photons=200_000)
     light = [o for o in bpy.data.objects if o.type == "LIGHT"][0]
     light.data.shadow_soft_size = 3.0
     light.data.use_soft_falloff = soft
     cyc = U.cycles_vertex_bake(objs, samples=16, bounces=4)
     got, _ = _bake_means(objs)
-    np.testing.assert_allclose(got, [c.mean() for c in cyc], rtol=0.04)
+    np.testing.assert_allclose(got, [c.mean() for c in cyc], rtol=0.06)
 
 
 @pytest.mark.parametrize("radius", [3.0, 0.5])

@@ -25,13 +25,19 @@ import detp_bake  # noqa: E402
 from detp_bake.operators.demo_scene import build_cornell_box  # noqa: E402
 
 
-def bake(target, backend):
+def demo_selected():
+    """The demo Cornell box built anew, its objects selected and the first active; returns them."""
     objs = build_cornell_box()
     vl = bpy.context.view_layer
     vl.update()
     for o in vl.objects:
         o.select_set(o in objs)
     vl.objects.active = objs[0]
+    return objs
+
+
+def bake(target, backend):
+    demo_selected()
     s = bpy.context.scene.detp
     s.target, s.backend = target, backend
     s.output_dir = tempfile.mkdtemp() + os.sep

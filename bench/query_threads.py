@@ -26,7 +26,7 @@ import bpy  # noqa: E402
 
 import detp_bake  # noqa: E402
 from detp_bake.detp_addon import planes  # noqa: E402
-from detp_bake.operators.demo_scene import build_cornell_box  # noqa: E402
+from backend_stages import demo_selected  # noqa: E402
 
 _queries = planes.queries
 SPENT = [0.0]
@@ -43,12 +43,7 @@ def _timed_queries(*a, **k):
 def bake(threads):
     planes.QUERY_THREADS = threads
     SPENT[0] = 0.0
-    objs = build_cornell_box()
-    vl = bpy.context.view_layer
-    vl.update()
-    for o in vl.objects:
-        o.select_set(o in objs)
-    vl.objects.active = objs[0]
+    objs = demo_selected()
     s = bpy.context.scene.detp
     s.target, s.backend = "VERTEX_COLORS", "GPU"
     t = time.perf_counter()

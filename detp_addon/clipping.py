@@ -490,7 +490,7 @@ def centroid_offsets(clip, radii, normals):
     return off
 
 
-EDGE_LOG = True  # recentre: the concave-edge term s ln(s / r) for discs cut by one chord
+EDGE_LOG = True  # recentre: the concave-edge term s ln(s / r) for discs cut by one chord (two at a corner)
 EDGE_POOL = 4  # ... its normal equations pooled with the edge discs this many edges away along the edge
 EDGE_RINGS = 4  # ... fitted to neighbours up to this many edges away (the term's fit is noisier than a gradient)
 ACROSS_TOL = NEAR  # (x r) a neighbour this far past a chord's line is beyond it
@@ -539,7 +539,9 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     from a radiance L0 + a z on the other surface, E / pi = L0 / 2 + (a / 2) (s ln(2 H / s) - s) (H its
     extent), a slope that is log-infinite at the edge, so a gradient fitted 1-2 rows in under-corrects a
     cut disc whose centroid lies 0.42 r in (the Cornell box's ceiling edge read 1.12-1.14x Cycles;
-    docs/method.md). Its scale is absorbed by the linear term, so the fit has no free scale.
+    docs/method.md). Its scale is absorbed by the linear term, so the fit has no free scale. A disc cut by two
+    chords (a corner: a floor's vertex where two walls meet, a quarter disc when both pass through the vertex,
+    moved however far its centroid, 0.6 r, lies) takes both walls' terms (``_edge_fit``).
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
@@ -547,8 +549,17 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         return out
     olen = np.linalg.norm(offsets, axis=1)
     need = olen > 0
+    corner = at_vertex = np.zeros(len(E), bool)
+    if edge_log and clip is not None and radii is not None:
+        # A disc cut by two chords (a corner) is fitted with both walls' edge terms; one with both walls through
+        # the vertex (a quarter disc, its centroid 0.6 r off) is moved however far its centroid lies.
+        ch0 = as_chords(clip)
+        rr = np.asarray(radii, dtype=np.float64)[:, None]
+        act0 = ch0[..., 3] < rr
+        corner = need & (act0.sum(axis=1) == 2)
+        at_vertex = corner & (np.where(act0, np.abs(ch0[..., 3]), 0.0) <= NEAR * rr).all(axis=1)
     if max_offset is not None:
-        need &= olen <= max_offset
+        need &= (olen <= max_offset) | at_vertex
     if not need.any():
         return out
     t1, t2 = orthonormal_basis(normals)
@@ -573,7 +584,7 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     if edge_log and clip is not None and radii is not None:
         ch = as_chords(clip)
         act = ch[..., 3] < np.asarray(radii, dtype=np.float64)[:, None]
-        edge = need & (act.sum(axis=1) == 1)
+        edge = need & ((act.sum(axis=1) == 1) | corner)
         if both is not None:
             edge &= ~both
     # Each pair's ring (the first that reaches it): the edge discs' fit goes on to edge_rings.
@@ -658,10 +669,90 @@ def _sum_rows(x, idx, M):
     return out
 
 
+_GL16_X, _GL16_W = np.polynomial.legendre.leggauss(16)
+
+
+def _corner_psi_means(i, j, centers, t1, t2, u, Dk, r, chunk=8192):
+    """(n, 2): the mean of edge_term(s_k) for disc i's two lines k (in-plane normals u_k, D_k from c_i) over
+    neighbour j's disc as both lines cut it (s_k = D_k - u_k.(p - c_i) >= 0), each k by a 1D quadrature
+    across line k as ``edge_psi_mean``'s (s_k = s_c + R sin(theta)), each chord parallel to line k trimmed
+    by the other line, Gauss-Legendre on the pieces of theta between the trim's kinks (``chunk`` pairs at a
+    time). Against a 48 x 8192-point polar quadrature on 400 random pairs (lines 30-150 degrees apart): 1.8e-4
+    at most, where psi reaches 0.6."""
+    if len(i) > chunk:
+        return np.concatenate([_corner_psi_means(i[k:k + chunk], j[k:k + chunk], centers, t1, t2, u, Dk, r, chunk)
+                               for k in range(0, len(i), chunk)])
+    n = len(i)
+    out = np.zeros((n, 2))
+    if n == 0:
+        return out
+    d = centers[j] - centers[i]
+    X = np.einsum("ij,ij->i", d, t1[i])
+    Y = np.einsum("ij,ij->i", d, t2[i])
+    R = r[j]
+    ab = np.stack([np.einsum("ikj,ij->ik", u[i], t1[i]), np.einsum("ikj,ij->ik", u[i], t2[i])], axis=2)  # (n,2,2)
+    ab /= np.maximum(np.linalg.norm(ab, axis=2), 1e-300)[..., None]
+    sc_all = Dk[i] - (ab[..., 0] * X[:, None] + ab[..., 1] * Y[:, None])  # (n, 2): each line's s at c_j
+    for k in range(2):
+        o = 1 - k
+        a, b = ab[:, k, 0], ab[:, k, 1]
+        ao, bo = ab[:, o, 0], ab[:, o, 1]
+        cuv = ao * a + bo * b  # u_o.u_k
+        cvv = ao * -b + bo * a  # u_o.v, v = (-b, a) along line k
+        sc, so = sc_all[:, k], sc_all[:, o]
+        th0 = np.arcsin(np.clip(-sc / np.maximum(R, 1e-300), -1.0, 1.0))
+        # The trim's kinks: the other line through a chord's end, so / R + sin(theta -+ phi) = 0.
+        phi = np.arctan2(cvv, cuv)
+        q = np.clip(-so / np.maximum(R, 1e-300), -1.0, 1.0)
+        base = np.arcsin(q)
+        cand = np.stack([phi + base, phi + np.pi - base, -phi + base, -phi + np.pi - base], axis=1)
+        cand = np.mod(cand + np.pi, 2 * np.pi) - np.pi  # to [-pi, pi)
+        cand = np.where(np.abs(q)[:, None] < 1.0, cand, np.nan)
+        lo, hi = th0[:, None], np.full((n, 1), np.pi / 2)
+        cand = np.where((cand > lo) & (cand < hi), cand, np.nan)
+        brk = np.sort(np.concatenate([lo, cand, hi], axis=1), axis=1)  # (n, 6), NaNs last
+        brk = np.where(np.isnan(brk), np.pi / 2, brk)
+        a0, a1 = brk[:, :-1], brk[:, 1:]  # (n, 5) pieces
+        half = 0.5 * (a1 - a0)
+        th = (a0 + half)[..., None] + half[..., None] * _GL16_X  # (n, 5, 16)
+        w = half[..., None] * _GL16_W
+        st, ct = np.sin(th), np.cos(th)
+        Rr = R[:, None, None]
+        s = sc[:, None, None] + Rr * st
+        # The chord t in [-R cos, R cos] (from c_j's foot, along v) where so + R sin cuv - t cvv >= 0.
+        lim = so[:, None, None] + Rr * st * cuv[:, None, None]
+        cv = cvv[:, None, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tb = lim / cv
+        half_c = Rr * ct
+        par = np.abs(cv) < 1e-12
+        t_hi = np.where(par | (cv < 0), half_c, np.minimum(half_c, tb))
+        t_lo = np.where(par | (cv > 0), -half_c, np.maximum(-half_c, tb))
+        length = np.maximum(t_hi - t_lo, 0.0) * np.where(par & (lim < 0), 0.0, 1.0)
+        wt = w * length * Rr * ct
+        W = wt.sum(axis=(1, 2))
+        val = (wt * edge_term(s, r[i][:, None, None])).sum(axis=(1, 2))
+        out[:, k] = val / np.maximum(W, 1e-300)
+    return out
+
+
 def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, min_det, max_change, pool=None):
-    """recentre's fit for the discs ``edge`` cut by one chord: E_j - E_i = g.(x_j - x_i) + beta (psi_j - psi_i),
-    psi the mean of edge_term over each disc (cut by disc i's chord), and E(c_i) = E_i - g.o_i - beta (psi_i -
-    psi(D_i)). Writes ``out`` in place for the discs it fits (the others are left to the linear fit)."""
+    """recentre's fit for the discs ``edge`` cut by one chord (along an edge) or by two (at a corner).
+
+    An edge disc: E_j - E_i = g.(x_j - x_i) + beta (psi_j - psi_i), psi the mean of edge_term over each disc of
+    the distance from the chord's line (the disc cut by that line), and E(c_i) = E_i - g.o_i - beta (psi_i -
+    psi(D_i)), its normal equations pooled along the edge (``pool``). A corner (two walls' lines): the same
+    with a term for each wall, sum_k beta_k (psi_jk - psi_ik), each mean over the disc cut by both lines
+    (``_corner_psi_means``). Its quarter disc's neighbours pin four terms only noisily, so each
+    beta_k is the mean of those fitted by the edge discs near it along wall k, and its gradient alone is
+    fitted (its normal equations pooled with the corner discs' near it cut by the same two walls). Those edge
+    discs' betas are fitted with the corner's other wall's term as well (that wall's line from the nearest
+    corner disc): without it, its curvature along the edge (psi'' = 1 / s) biased them (by 10-25% on
+    tests/test_clipping.py's corner). Their own values are moved by the one-wall fit (moved by the four-term
+    fit, the Cornell box's one-chord vertices read noisier: 3.20/3.47% -> 3.28/3.52% RMS against Cycles-4096,
+    1 M photons, seeds 0, 1). Writes ``out``
+    in place for the discs it fits (the others are left to the linear fit).
+    """
     M = len(E)
     sel = use & edge[i]
     i, j = i[sel], j[sel]
@@ -670,50 +761,132 @@ def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, m
     ch = as_chords(clip)
     r = np.asarray(radii, dtype=np.float64)
     act = ch[..., 3] < r[:, None]
-    k = np.argmax(act, axis=1)
-    u = ch[np.arange(M), k, :3]
-    u = u - np.einsum("ij,ij->i", u, normals)[:, None] * normals
-    u /= np.maximum(np.linalg.norm(u, axis=1), 1e-300)[:, None]
-    Dk = ch[np.arange(M), k, 3]
-    # Each disc's own term (its centre Dk from the line) and each neighbour's, from disc i's line.
-    _, psi_own = edge_psi_mean(Dk, r, r)
-    sj = Dk[i] - np.einsum("ij,ij->i", centers[j] - centers[i], u[i])
-    _, psi_j = edge_psi_mean(sj, r[j], r[i])
+    two = act.sum(axis=1) == 2
+    order = np.argsort(~act, axis=1, kind="stable")[:, :2]  # each disc's active chords first
+    u = np.take_along_axis(ch[..., :3], order[..., None], axis=1)  # (M, 2, 3)
+    u = u - np.einsum("ikj,ij->ik", u, normals)[..., None] * normals[:, None, :]
+    u /= np.maximum(np.linalg.norm(u, axis=2), 1e-300)[..., None]
+    Dk = np.take_along_axis(ch[..., 3], order, axis=1)  # (M, 2)
     t1, t2 = orthonormal_basis(normals)
+    C = E.shape[1]
+    # The discs fitted with two walls' terms: the corners, and the edge discs near one along one of its walls
+    # (with the corner's other wall, whose line clears the disc).
+    has2 = two.copy()
+    if pool is not None and (two & edge).any():
+        pi, pj = pool
+        m = edge[pi] & ~two[pi] & edge[pj] & two[pj]
+        pi, pj = pi[m], pj[m]
+        d0 = np.einsum("ij,ij->i", u[pi, 0], u[pj, 0]) > SAME_COS
+        d1 = np.einsum("ij,ij->i", u[pi, 0], u[pj, 1]) > SAME_COS
+        ko = np.where(d0, 1, 0)
+        uo = u[pj, ko]
+        D2 = Dk[pj, ko] - np.einsum("ij,ij->i", uo, centers[pi] - centers[pj])
+        m = (d0 ^ d1) & (D2 >= r[pi])
+        pi, pj, uo, D2 = pi[m], pj[m], uo[m], D2[m]
+        first = np.lexsort((np.linalg.norm(centers[pj] - centers[pi], axis=1), pi))  # the nearest corner first
+        _, k1 = np.unique(pi[first], return_index=True)
+        n1 = pi[first[k1]]
+        u[n1, 1], Dk[n1, 1], has2[n1] = uo[first[k1]], D2[first[k1]], True
+    # Each disc's own terms and each neighbour's, from disc i's lines: one line by the 1D quadrature, two by
+    # the 2D one.
+    psi_own = np.zeros((M, 2))
+    psi_j = np.zeros((len(i), 2))
+    _, psi_own[:, 0] = edge_psi_mean(Dk[:, 0], r, r)
+    sj = Dk[i, 0] - np.einsum("ij,ij->i", centers[j] - centers[i], u[i, 0])
+    _, psi_j[:, 0] = edge_psi_mean(sj, r[j], r[i])
+    c2 = has2[i]
+    if c2.any():
+        rows2 = np.nonzero(has2 & edge)[0]
+        psi_own[rows2] = _corner_psi_means(rows2, rows2, centers, t1, t2, u, Dk, r)
+        # A line that clears disc j leaves the other line's term to the 1D quadrature; only the terms over a
+        # disc the other line cuts take the 2D one.
+        ii, jj = i[c2], j[c2]
+        s2 = Dk[ii, 1] - np.einsum("ij,ij->i", centers[jj] - centers[ii], u[ii, 1])
+        _, p1 = edge_psi_mean(s2, r[jj], r[ii])
+        p2 = np.stack([psi_j[c2, 0], p1], axis=1)
+        cut = np.stack([sj[c2], s2], axis=1) < r[jj][:, None]
+        m = cut.any(axis=1)
+        if m.any():
+            q = _corner_psi_means(ii[m], jj[m], centers, t1, t2, u, Dk, r)
+            p2[m] = np.where(cut[m][:, ::-1], q, p2[m])
+        psi_j[c2] = p2
     x = centers + offsets
     dx = x[j] - x[i]
-    A = np.stack([np.einsum("ij,ij->i", dx, t1[i]), np.einsum("ij,ij->i", dx, t2[i]), psi_j - psi_own[i]], axis=1)
-    S = np.zeros((M, 3, 3))
-    for p in range(3):
-        for q in range(p, 3):
+    A = np.stack([np.einsum("ij,ij->i", dx, t1[i]), np.einsum("ij,ij->i", dx, t2[i]), psi_j[:, 0] - psi_own[i, 0],
+                  np.where(c2, psi_j[:, 1] - psi_own[i, 1], 0.0)], axis=1)
+    P = 4
+    S = np.zeros((M, P, P))
+    for p in range(P):
+        for q in range(p, P):
             S[:, p, q] = S[:, q, p] = np.bincount(i, A[:, p] * A[:, q], M)
-    bvs = [np.stack([np.bincount(i, A[:, p] * (E[j, c] - E[i, c]), M) for p in range(3)], axis=1)
-           for c in range(E.shape[1])]
-    if pool is not None:
-        # The fit pooled along the edge: each edge disc's normal equations summed with those of the edge discs
-        # near it along the same line (the term's coefficient varies slowly along an edge; alone it is noisy).
-        pi, pj = pool
-        same = edge[pi] & edge[pj] & (np.abs(np.einsum("ij,ij->i", u[pi], u[pj])) > SAME_COS) & (pi != pj)
-        pi, pj = pi[same], pj[same]
-        S = S + _sum_rows(S[pj], pi, M)
-        bvs = [bv + _sum_rows(bv[pj], pi, M) for bv in bvs]
-    rows = np.nonzero(edge)[0]
-    Sr = S[rows]
-    # Normal equations scaled to unit diagonal: a fit whose neighbours do not pin the three terms is skipped.
-    dg = np.sqrt(np.maximum(np.einsum("mii->mi", Sr), 1e-300))
-    Sn = Sr / dg[:, :, None] / dg[:, None, :]
-    good = (np.einsum("mii->mi", Sr) > 0).all(axis=1) & (np.abs(np.linalg.det(Sn)) > min_det)
-    rows, Sr, dg = rows[good], Sr[good], dg[good]
-    if len(rows) == 0:
+    bvs = np.stack([np.stack([np.bincount(i, A[:, p] * (E[j, c] - E[i, c]), M) for p in range(P)], axis=1)
+                    for c in range(C)], axis=2)  # (M, P, C)
+    o = np.stack([np.einsum("ij,ij->i", offsets, t1), np.einsum("ij,ij->i", offsets, t2),
+                  psi_own[:, 0] - edge_term(Dk[:, 0], r), psi_own[:, 1] - edge_term(Dk[:, 1], r)], axis=1)
+
+    def pooled(S, bv, same):
+        """S and bv summed over ``pool``'s pairs where ``same``."""
+        if pool is None:
+            return S, bv
+        pi, pj = pool[0][same], pool[1][same]
+        return S + _sum_rows(S[pj], pi, M), bv + _sum_rows(bv[pj], pi, M)
+
+    def solve(rows, S, bv, terms):
+        """The fit's coefficients (len(rows), terms, C) of the rows whose normal equations (scaled to unit
+        diagonal) pin their terms, and those rows."""
+        Sr = S[rows][:, :terms, :terms]
+        d = np.einsum("mii->mi", Sr)
+        dg = np.sqrt(np.maximum(d, 1e-300))
+        good = (d > 0).all(axis=1) & (np.abs(np.linalg.det(Sr / dg[:, :, None] / dg[:, None, :])) > min_det)
+        rows, Sr = rows[good], Sr[good]
+        if len(rows) == 0:
+            return rows, np.zeros((0, terms, C))
+        return rows, np.linalg.solve(Sr, bv[rows][:, :terms])
+
+    def write(rows, corr):
+        lim = max_change * E[rows]
+        out[rows] = np.maximum(E[rows] - np.clip(corr, -lim, lim), 0.0)
+
+    pi, pj = pool if pool is not None else (np.zeros(0, int), np.zeros(0, int))
+    along = edge[pi] & edge[pj] & ~two[pi] & ~two[pj] & (pi != pj) & (
+        np.abs(np.einsum("ij,ij->i", u[pi, 0], u[pj, 0])) > SAME_COS)
+    # The edge discs: moved by the one-wall fit, pooled along the edge.
+    rows, coef = solve(np.nonzero(edge & ~two)[0], *pooled(S, bvs, along), 3)
+    write(rows, np.einsum("mpc,mp->mc", coef, o[rows, :3]))
+    rows2 = np.nonzero(edge & two)[0]
+    if len(rows2) == 0 or pool is None:
         return
-    Sinv = np.linalg.inv(Sr)
-    o = np.stack([np.einsum("ij,ij->i", offsets[rows], t1[rows]), np.einsum("ij,ij->i", offsets[rows], t2[rows]),
-                  psi_own[rows] - edge_term(Dk[rows], r[rows])], axis=1)
-    for c in range(E.shape[1]):
-        bv = bvs[c][rows]
-        coef = np.einsum("mpq,mq->mp", Sinv, bv)
-        corr = np.clip((coef * o).sum(axis=1), -max_change * E[rows, c], max_change * E[rows, c])
-        out[rows, c] = np.maximum(E[rows, c] - corr, 0.0)
+    # Their betas for the corners: the edge discs near one fitted with both walls' terms, pooled with those
+    # along the same two lines.
+    beta = np.full((M, C), np.nan)
+    beta[rows] = coef[:, 2]
+    same2 = along & (has2[pi] == has2[pj]) & (~has2[pi] | (np.einsum("ij,ij->i", u[pi, 1], u[pj, 1]) > SAME_COS))
+    r4, coef4 = solve(np.nonzero(edge & ~two & has2)[0], *pooled(S, bvs, same2), 4)
+    beta[np.nonzero(edge & ~two & has2)[0]] = np.nan
+    beta[r4] = coef4[:, 2]
+    # The corners: each wall's beta the mean of the edge discs' near it along that wall.
+    ok = two[pi] & edge[pi] & ~two[pj] & np.isfinite(beta[pj, 0])
+    qi, qj = pi[ok], pj[ok]
+    bk = np.full((M, 2, C), np.nan)
+    for k in range(2):
+        on = np.einsum("ij,ij->i", u[qi, k], u[qj, 0]) > SAME_COS
+        n_k = np.bincount(qi[on], minlength=M)
+        for c in range(C):
+            bk[:, k, c] = np.where(n_k > 0, np.bincount(qi[on], beta[qj[on], c], M) / np.maximum(n_k, 1), np.nan)
+    # ... and its gradient fitted to the rest, E_j - E_i - sum_k beta_k (psi_jk - psi_ik) = g.(x_j - x_i), its
+    # normal equations pooled with the corner discs' near it cut by the same two walls (in either order).
+    rows2 = rows2[np.isfinite(bk[rows2, :, 0]).all(axis=1)]
+    if len(rows2) == 0:
+        return
+    bvc = bvs - np.einsum("mpk,mkc->mpc", S[:, :, 2:], np.nan_to_num(bk))
+    cs = lambda p, q: np.einsum("ij,ij->i", u[pi, p], u[pj, q]) > SAME_COS  # noqa: E731
+    keep, swap = cs(0, 0) & cs(1, 1), cs(0, 1) & cs(1, 0)
+    same = edge[pi] & edge[pj] & two[pi] & two[pj] & (pi != pj) & (keep | swap)
+    qi, qj = pi[same], pj[same]
+    S2 = S + _sum_rows(S[qj], qi, M)  # (the gradient's rows do not depend on the terms' order)
+    bv2 = bvc + _sum_rows(bvc[qj], qi, M)
+    rows2, g = solve(rows2, S2, bv2, 2)
+    write(rows2, np.einsum("mpc,mp->mc", g, o[rows2, :2]) + np.einsum("mkc,mk->mc", bk[rows2], o[rows2, 2:]))
 
 
 def half_centroid(radii, half):

@@ -509,3 +509,97 @@ def test_recentre_takes_the_concave_edges_log_term_out(beta):
     m = inner & (c[:, 0] == 0)
     assert np.abs(lin[m] / truth[m] - 1).min() > 0.015  # the term is needed at this size
     np.testing.assert_array_equal(got[~cut], E[~cut])  # uncut discs are not moved
+
+
+def _region_means(f, c, r, step=300):
+    """Each disc's mean of f(x, y) over its part in the quadrant x, y >= 0, by the midpoint rule on a grid of
+    r / step cells (a quadrature independent of the code's 2D one)."""
+    g = (np.arange(-step, step) + 0.5) / step
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    inside = X * X + Y * Y <= 1.0
+    X, Y = X[inside] * r, Y[inside] * r
+    out = []
+    for cx, cy in c[:, :2]:
+        x, y = cx + X, cy + Y
+        m = (x >= 0) & (y >= 0)
+        out.append(float(f(x[m], y[m]).mean()))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("b1,b2", [(1.5, 1.0), (-1.0, -1.0)])
+def test_recentre_takes_the_edge_terms_out_at_a_corner(b1, b2):
+    """Two walls at x = 0 and y = 0 meet at a floor's corner vertex (a quarter disc there, its centroid 0.6 r
+    off: not recentred before). E = 1 + 0.5 x + 0.3 y + b1 psi(x) + b2 psi(y), psi(s) = s ln(s / 0.3), each
+    wall's edge term; each disc reads its exact mean over its part of the quadrant (rows 1 h apart, r = 1.265 h
+    as the Cornell box's at 1 M photons). The corner takes each wall's coefficient from the edge discs near it
+    along that wall, fitted with the other wall's term too, and fits its gradient: it and the discs cut by both
+    walls read E at their vertex within 3e-4 (the field is in their fits' span: only the quadratures' error is
+    left, measured 4.7e-5 at most). Mutants, each failing it: the terms off (edge_log=False: the corner
+    unmoved, -12.6% for (1.5, 1), +13.9% for (-1, -1)); the corner's second coefficient dropped (-5.4%,
+    +5.4%); the edge discs' betas fitted without the other wall's term (its curvature along the edge biased
+    them 10-25%: the corner -2.2%, +1.7%); the quarter disc left to max_offset (unmoved)."""
+    h = 0.05
+    r = 1.265 * h
+    n1 = 9
+    X, Y = np.meshgrid(np.arange(n1) * h, np.arange(n1) * h, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(len(c)).reshape(n1, n1)
+    pairs = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
+                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
+    n = np.tile(UP, (len(c), 1))
+    radii = np.full(len(c), r)
+    clip = np.zeros((len(c), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    for k, (axis, u) in enumerate(((0, [-1.0, 0.0, 0.0]), (1, [0.0, -1.0, 0.0]))):
+        cut = c[:, axis] < r
+        clip[cut, k, :3] = u
+        clip[cut, k, 3] = c[cut, axis]
+    off = centroid_offsets(clip, radii, n)
+
+    def psi(s):
+        return np.where(s > 0, s * np.log(np.maximum(s, 1e-300) / 0.3), 0.0)
+
+    def f(x, y):
+        return 1 + 0.5 * x + 0.3 * y + b1 * psi(x) + b2 * psi(y)
+    E = _region_means(f, c, r)[:, None]
+    truth = f(c[:, 0], c[:, 1])[:, None]
+    got = recentre(E, c, n, off, pairs, max_offset=0.45 * radii, clip=clip, radii=radii)
+    both = (c[:, 0] < r) & (c[:, 1] < r)  # the corner and the discs cut by both walls
+    np.testing.assert_allclose(got[both], truth[both], rtol=3e-4)
+    lin = recentre(E, c, n, off, pairs, max_offset=0.45 * radii, clip=clip, radii=radii, edge_log=False)
+    assert abs(lin[0, 0] / truth[0, 0] - 1) > 0.05  # the corner (not moved without the terms)
+    np.testing.assert_array_equal(got[(c[:, 0] >= r) & (c[:, 1] >= r)], E[(c[:, 0] >= r) & (c[:, 1] >= r)])
+
+
+def test_corner_psi_means_against_a_grid():
+    """clipping._corner_psi_means (the mean of each line's edge term over a disc both lines cut, by a 1D
+    quadrature across each line with the chords trimmed by the other) against the midpoint rule on a 1200^2
+    grid over the disc: the walls x = 0 and n.p = 0 through the origin (n at 60 and 110 degrees from the x
+    axis: corners of 150 and 70 degrees), five discs cut by one line, both or neither. Within 2e-5 where psi
+    is of order 0.1 (measured 1e-6 at most). Mutants: the trim's side flipped (0.06 off), the chords not
+    trimmed (2e-3), the theta range not split at the trim's kinks (4e-5)."""
+    from detp_bake.detp_addon.clipping import _corner_psi_means, edge_term
+
+    r0 = 0.06
+    centers = np.array([[0.01, 0.02, 0], [0.05, 0.03, 0], [0.0, 0.08, 0], [0.12, 0.1, 0], [0.03, 0.0, 0]])
+    n = len(centers)
+    t1, t2 = np.tile([1.0, 0, 0], (n, 1)), np.tile([0, 1.0, 0], (n, 1))
+    for deg in (60.0, 110.0):
+        b = math.radians(deg)
+        n1 = np.array([math.cos(b), math.sin(b), 0.0])
+        u = np.zeros((n, 2, 3))
+        u[:, 0] = [-1.0, 0.0, 0.0]  # kept: u.(p - c) <= D, i.e. x >= 0 ...
+        u[:, 1] = -n1  # ... and n1.p >= 0
+        Dk = np.zeros((n, 2))
+        Dk[0] = [centers[0, 0], n1 @ centers[0]]  # disc 0's lines, from its centre
+        got = _corner_psi_means(np.zeros(n, int), np.arange(n), centers, t1, t2, u, Dk, np.full(n, r0))
+        g = (np.arange(-600, 600) + 0.5) / 600
+        X, Y = np.meshgrid(g, g, indexing="ij")
+        inside = X * X + Y * Y <= 1.0
+        X, Y = X[inside] * r0, Y[inside] * r0
+        for k in range(n):
+            p = np.stack([centers[k, 0] + X, centers[k, 1] + Y], axis=1)
+            s = [p[:, 0], p @ n1[:2]]
+            m = (s[0] >= 0) & (s[1] >= 0)
+            want = [edge_term(s[q][m], r0).mean() for q in range(2)]
+            np.testing.assert_allclose(got[k], want, atol=2e-5)

@@ -19,7 +19,7 @@ from . import sampling as S
 from .clock import Clock
 from .inputs import Targets
 
-__all__ = ["PhotonPlan", "Targets", "BatchFlux", "batch_flux", "without_direct", "combine", "tree_sum",
+__all__ = ["PhotonPlan", "Targets", "BatchFlux", "batch_flux", "combine", "tree_sum",
            "FluxSum"]
 
 
@@ -115,14 +115,6 @@ class BatchFlux:
         self.acc = np.asarray(self.acc, dtype=np.float64)
 
 
-def without_direct(seg):
-    """Segments less the first segments of shadow-rayed lights (their direct light is direct.py's)."""
-    if seg.direct is None or not seg.direct.any():
-        return seg
-    keep = ~seg.direct
-    return type(seg)(seg.origins[keep], seg.directions[keep], seg.lengths[keep], seg.power[keep], seg.bounce[keep])
-
-
 def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, squares: bool = False) -> BatchFlux:
     """Trace batch ``i`` of ``plan`` and estimate it at ``targets`` with ``backend``.
 
@@ -130,10 +122,9 @@ def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, s
     switch to its fallback, inside itself). ``squares``: fill ``BatchFlux.sq``.
     """
     t0 = time.perf_counter()
-    seg, emitted = tracer.trace_batch(plan, i)
+    seg, emitted = tracer.trace_batch(plan, i, drop_direct=True)  # (the shadow-rayed lights' first ones: direct.py)
     t1 = time.perf_counter()
-    n_seg = len(seg)
-    seg = without_direct(seg)
+    n_seg = len(seg) + seg.dropped
     scalar = seg.power.mean(axis=1, keepdims=True)
     P = np.concatenate([seg.power, scalar * scalar], axis=1)
     acc = backend.flux(seg.origins, seg.directions, seg.lengths, P, targets)

@@ -45,6 +45,8 @@ class Segments:
     # (N,) bool: a first segment (light to first hit) of a light in ``PhotonTracer.direct_lights``, whose
     # direct light is taken by shadow rays instead (see direct.py); None when there is none
     direct: np.ndarray | None = None
+    # first segments of ``direct_lights`` traced but not kept (``trace_batch(..., drop_direct=True)``)
+    dropped: int = 0
 
     def __len__(self):
         return len(self.lengths)
@@ -385,8 +387,12 @@ class PhotonTracer:
         w = self.weights if weights is None else weights
         return PhotonPlan(int(n_photons), int(batch_size), int(stream), tuple(float(x) for x in w))
 
-    def trace_batch(self, plan: "PhotonPlan", i: int) -> tuple[Segments, np.ndarray]:
+    def trace_batch(self, plan: "PhotonPlan", i: int, drop_direct: bool = False) -> tuple[Segments, np.ndarray]:
         """Batch ``i`` of ``plan``, traced alone: (its Segments, the power it emitted (3,)).
+
+        ``drop_direct``: the first segments of ``direct_lights`` (whose direct light is shadow-rayed) are not
+        kept, only counted (``Segments.dropped``; ``direct`` is None): the segments flagged otherwise, in
+        the same order, without a copy of the whole batch to take them out.
 
         Depends only on (seed, plan, i): the random stream is the i-th child of SeedSequence([seed,
         stream]) and each emitter's Halton sequence starts at the plan's offset for it (the photons of
@@ -451,10 +457,10 @@ class PhotonTracer:
                 tmax = None if tmax is None else tmax[keep]
                 disc_uv = None if disc_uv is None else disc_uv[keep]
                 return self._trace(rng, o, d, phi, paths, stream, first_seg,
-                                   src if src.max(initial=-1) >= 0 else None, tmax, disc_uv), emitted
+                                   src if src.max(initial=-1) >= 0 else None, tmax, disc_uv, drop_direct), emitted
         emitted = phi.sum(axis=0)
         return self._trace(rng, o, d, phi, paths, stream, first_seg,
-                           src if src.max(initial=-1) >= 0 else None, tmax, disc_uv), emitted
+                           src if src.max(initial=-1) >= 0 else None, tmax, disc_uv, drop_direct), emitted
 
     def batches(self, n_photons: int, batch_size: int = 1 << 17,
                 progress: Callable[[float, str], None] | None = None,
@@ -536,8 +542,9 @@ class PhotonTracer:
         return f
 
     def _trace(self, rng, o, d, phi, paths=None, stream=0, first=None, src=None,
-               tmax=None, disc_uv=None) -> Segments:
+               tmax=None, disc_uv=None, drop_direct=False) -> Segments:
         segs, flags = [], []
+        dropped = 0
         bounce = 0
         while len(o):
             t, prim, bary, w = intersect_through(self.tracer, self.scene, o, d, rng, self.eps)
@@ -571,9 +578,15 @@ class PhotonTracer:
                 if self._cover.any:
                     miss &= prim < 0
                 length[miss] = self._escape_length(o[miss], d[miss])
-            segs.append((o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit))
-            if first is not None:
-                flags.append(first if bounce == 0 else np.zeros(len(o), bool))
+            row = (o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit)
+            if drop_direct and first is not None and bounce == 0:
+                keep = ~first
+                dropped = int(first.sum())
+                segs.append(tuple(x[keep] for x in row))
+            else:
+                segs.append(row)
+                if first is not None and not drop_direct:
+                    flags.append(first if bounce == 0 else np.zeros(len(o), bool))
             if bounce >= self.max_bounces:
                 break
             o, d, t, prim, phi, bary = o[hit], d[hit], t[hit], prim[hit], phi[hit], bary[hit]
@@ -603,7 +616,7 @@ class PhotonTracer:
             z = np.zeros((0, 3))
             return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
         return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)),
-                        direct=np.concatenate(flags) if flags else None)
+                        direct=np.concatenate(flags) if flags else None, dropped=dropped)
 
 
 class _CoverTable:

@@ -220,6 +220,13 @@ def test_batch_flux_is_pure_and_drops_shadow_rayed_first_segments():
     assert np.array_equal(a.acc, want)
     assert np.array_equal(a.alt, -want[:, :3].mean(axis=1)) and np.array_equal(a.sq, a.alt ** 2)
     assert np.array_equal(a.emitted, emitted) and a.segments == len(seg) and a.photons == plan.sizes[1]
+    # Traced with drop_direct (as batch_flux traces), the batch is the same segments less the flagged ones, in
+    # the same order, the flagged ones counted.
+    kept, emitted2 = tracer.trace_batch(plan, 1, drop_direct=True)
+    assert kept.direct is None and kept.dropped == int(seg.direct.sum()) > 0
+    assert np.array_equal(emitted2, emitted)
+    for k in ("origins", "directions", "lengths", "power", "bounce", "hit"):
+        assert np.array_equal(getattr(kept, k), getattr(seg, k)[keep]), k
     assert np.array_equal(batch_flux(tracer, targets, cpu, plan, 0).alt,
                           batch_flux(tracer, targets, cpu, plan, 0).acc[:, :3].mean(axis=1))
 

@@ -150,24 +150,40 @@ def _inv3(S):
     return C / det[:, None, None]
 
 
-def _across_wall(clip, i, j, centers, radii, clipped=None):
+def _clip_columns(clip):
+    """The chord slots (M, K, 4) some element uses, each as a contiguous (4, M) array (u.xyz, D): the pair tests
+    gather them a column at a time. A slot no element uses cuts nothing, so leaving it out changes no test."""
+    used = np.nonzero((clip[:, :, 3] < NO_CLIP).any(axis=0))[0]
+    return [np.ascontiguousarray(clip[:, k, :].T) for k in used]
+
+
+def _across_wall(clip, i, j, centers, radii, clipped=None, cols=None, PT=None):
     """(n,) bool: c_j lies beyond one of i's clip chords (u.(c_j - c_i) > D: a wall between them), or off the
     band along it (|u.(c_j - c_i)| > CONTACT_BAND r_i: at another distance from the wall, where the light
-    changes fastest). ``clipped`` (M,) bool: the elements with a chord, if known."""
+    changes fastest). ``clipped`` (M,) bool: the elements with a chord, ``cols`` (_clip_columns) and ``PT``
+    (3, M) (the centres' columns), if known (made here if not)."""
     out = np.zeros(len(i), bool)
     if clip is None:
         return out
     # only the clipped elements' pairs need the chords
     some = (clip[i, :, 3] < NO_CLIP).any(axis=1) if clipped is None else clipped[i]
     i, j = i[some], j[some]
-    ch = clip[i]  # (n, K, 4)
-    cut = ch[..., 3] < NO_CLIP
-    d = centers[j] - centers[i]
-    proj = np.einsum("nkc,nc->nk", ch[..., :3], d)
-    # beyond: past the chord's line by more than ACROSS_TOL of the radius (clipping's rule): an element on
-    # the wall's foot itself (its chord through its centre, D about 0 either side) is on the line, not beyond
-    off = (proj > ch[..., 3] + ACROSS_TOL * radii[i][:, None]) | (np.abs(proj) > CONTACT_BAND * radii[i][:, None])
-    out[some] = (cut & off).any(axis=1)
+    if cols is None:
+        cols = _clip_columns(clip)
+    if PT is None:
+        PT = np.ascontiguousarray(np.asarray(centers).T)
+    d = [np.take(PT[c], j) - np.take(PT[c], i) for c in range(3)]
+    r = np.take(radii, i)
+    tol, band = ACROSS_TOL * r, CONTACT_BAND * r
+    hit = np.zeros(len(i), bool)
+    for ch in cols:
+        D = np.take(ch[3], i)
+        # u.d summed as einsum("nkc,nc->nk") sums its three terms ((x + z) + y), so the same values bit for bit
+        proj = (np.take(ch[0], i) * d[0] + np.take(ch[2], i) * d[2]) + np.take(ch[1], i) * d[1]
+        # beyond: past the chord's line by more than ACROSS_TOL of the radius (clipping's rule): an element on
+        # the wall's foot itself (its chord through its centre, D about 0 either side) is on the line, not beyond
+        hit |= (D < NO_CLIP) & ((proj > D + tol) | (np.abs(proj) > band))
+    out[some] = hit
     return out
 
 
@@ -183,21 +199,34 @@ def _dist(PT, a, b):
     return np.sqrt(s)
 
 
-def _geo_ok(i, j, normals, albedo, material, clip, clipped, centers, radii, cos_crease, albedo_tol):
+def _geo_ok(i, j, normals, albedo, material, clip, clipped, centers, radii, cos_crease, albedo_tol, NT=None,
+            AT=None, PT=None, cols=None):
     """The pair tests that do not read the values: crease, albedo, material, contact line (clip chord;
-    ``clipped`` (M,): the elements with one)."""
-    ok = np.einsum("ij,ij->i", normals[i], normals[j]) >= cos_crease
+    ``clipped`` (M,): the elements with one). ``NT``, ``AT``, ``PT`` (the normals', albedo's and centres'
+    columns) and ``cols`` (_clip_columns): made once by the caller (_Ctx), else here."""
+    if NT is None:
+        NT = np.ascontiguousarray(np.asarray(normals).T)
+    # n_i.n_j a column at a time, summed as einsum("ij,ij->i") sums three terms ((x + z) + y): its values
+    ok = ((np.take(NT[0], i) * np.take(NT[0], j) + np.take(NT[2], i) * np.take(NT[2], j))
+          + np.take(NT[1], i) * np.take(NT[1], j)) >= cos_crease
     if albedo is not None and np.isfinite(albedo_tol):
-        A = np.asarray(albedo)
+        if AT is None:
+            AT = np.ascontiguousarray(np.asarray(albedo).T)
         worst = None  # max over the channels of |albedo_i - albedo_j|, a column at a time (exact, as max is)
-        for c in range(A.shape[1]):
-            x = np.abs(np.take(A[:, c], i) - np.take(A[:, c], j))
+        for a in AT:
+            x = np.abs(np.take(a, i) - np.take(a, j))
             worst = x if worst is None else np.maximum(worst, x)
         ok &= worst <= albedo_tol
     if material is not None:
         ok &= material[i] == material[j]
     if clip is not None:
-        ok &= ~_across_wall(clip, i, j, centers, radii, clipped) & ~_across_wall(clip, j, i, centers, radii, clipped)
+        # the contact line's test on the pairs still passing that have a clipped element (the others pass it)
+        pick = ok & (clipped[i] | clipped[j]) if clipped is not None else ok
+        k = np.nonzero(pick)[0]
+        if len(k):
+            a, b = i[k], j[k]
+            ok[k] = ~(_across_wall(clip, a, b, centers, radii, clipped, cols, PT)
+                      | _across_wall(clip, b, a, centers, radii, clipped, cols, PT))
     return ok
 
 
@@ -261,25 +290,30 @@ class _Ctx:
         # the elements with a clip chord (contact lines), once per filter, not per pair or per test
         self.clipped = None if clip is None else (clip[:, :, 3] < NO_CLIP).any(axis=1)
         self.geo_args = (self.N, albedo, material, clip, self.clipped, self.P, self.r, cos_crease, albedo_tol)
+        # columns for the pair tests' gathers, once per filter
+        self.geo_cols = dict(NT=np.ascontiguousarray(self.N.T),
+                             AT=None if albedo is None else np.ascontiguousarray(albedo.T), PT=self.PT,
+                             cols=None if clip is None else _clip_columns(clip))
+        self._chT = np.ascontiguousarray(self.ch.T)  # (C, M)
         self.ring1 = (a, b)
 
     def close(self, i, j, resid=None):
-        """The statistical edge test in every channel, on the plain difference or on a fit's residual (n, C)."""
+        """The statistical edge test in every channel, on the plain difference or on a fit's residual (C
+        columns (n,))."""
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
         if self._var_ch is None:  # (C, M) columns: the pairs' gathers a channel at a time
             with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
                 self._var_ch = np.ascontiguousarray((self.s2[:, None] * self.ch_scale ** 2).T)
-            self._chT = np.ascontiguousarray(self.ch.T)
         ok = np.ones(len(i), bool)
         for c, (var, ch) in enumerate(zip(self._var_ch, self._chT)):
-            dv = np.take(ch, j) - np.take(ch, i) if resid is None else resid[:, c]
+            dv = np.take(ch, j) - np.take(ch, i) if resid is None else resid[c]
             tol = self.k * np.sqrt(np.take(var, i) + np.take(var, j))
             ok &= np.abs(dv) <= tol
         return ok
 
     def geo_ok(self, i, j):
-        return _geo_ok(i, j, *self.geo_args)
+        return _geo_ok(i, j, *self.geo_args, **self.geo_cols)
 
 
 def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
@@ -293,24 +327,29 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
         I, J = I[keep], J[keep]
     else:
         cand = geo_done
-    P, s2, rho = ctx.P, ctx.s2, ctx.rho
-    d = P[J] - P[I]
-    kern = np.maximum(1.0 - np.einsum("ij,ij->i", d, d) / (rho[I] * rho[I]), 0.0)
-    t1, t2 = _basis(ctx.N[lo:hi])
-    u1 = np.einsum("ij,ij->i", d, t1[I - lo])
-    u2 = np.einsum("ij,ij->i", d, t2[I - lo])
+    PT, s2, rho = ctx.PT, ctx.s2, ctx.rho
+    # A column at a time (row gathers of (n, 3) are slow); each three-term sum in einsum("ij,ij->i")'s order,
+    # ((x + z) + y), so the values are its bit for bit.
+    d = [np.take(PT[c], J) - np.take(PT[c], I) for c in range(3)]
+    rI = np.take(rho, I)
+    kern = np.maximum(1.0 - ((d[0] * d[0] + d[2] * d[2]) + d[1] * d[1]) / (rI * rI), 0.0)
+    t1, t2 = (np.ascontiguousarray(t.T) for t in _basis(ctx.N[lo:hi]))
+    Il = I - lo
+    u1 = (d[0] * np.take(t1[0], Il) + d[2] * np.take(t1[2], Il)) + d[1] * np.take(t1[1], Il)
+    u2 = (d[0] * np.take(t2[0], Il) + d[2] * np.take(t2[2], Il)) + d[1] * np.take(t2[1], Il)
     noisy = ctx.noisy[lo:hi]
     # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
     # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
     first = ctx.close(I, J) & (kern > 0)
-    fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
-    ch = ctx.ch
-    a0, a1, a2 = (np.stack([np.bincount(rr - lo, w * ch[cc, c], n) for c in range(ch.shape[1])], axis=1)
-                  for rr, cc, w in fits)
-    resid = ch[J] - (a0[I - lo] + a1[I - lo] * u1[:, None] + a2[I - lo] * u2[:, None])
+    rows, cols, fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
+    r = rows - lo
+    chc = [np.take(x, cols) for x in ctx._chT]  # each channel at the fit's columns
+    a0, a1, a2 = ([np.bincount(r, w * x, n) for x in chc] for w in fits)  # [channel] (n,)
+    resid = [np.take(x, J) - ((np.take(a0[c], Il) + np.take(a1[c], Il) * u1) + np.take(a2[c], Il) * u2)
+             for c, x in enumerate(ctx._chT)]
     second = ctx.close(I, J, resid) & (kern > 0)
     I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
-    rows, cols, L = _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy)[0]
+    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=False)
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
     v_f = np.bincount(rows - lo, L * L * s2[cols], n)
     n_nb = np.bincount(I - lo, minlength=n)
@@ -360,54 +399,108 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
         # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a longer
         # reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
         ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
-    P, rho = ctx.P, ctx.rho
+    rho = ctx.rho
     a, b = ctx.ring1
     ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
     pa, pb = a[ok], b[ok]  # the edges a neighbourhood grows through
-    order = np.argsort(pa, kind="stable")
-    pa, pb = pa[order], pb[order]
+    if len(pa) > 1 and not (pa[1:] >= pa[:-1]).all():  # (_both_ways' pairs come sorted by their first)
+        order = np.argsort(pa, kind="stable")
+        pa, pb = pa[order], pb[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(pa, minlength=M))])
     # Rings: grow each element's set through passing edges while the new elements lie within rho_i.
     near = _dist(ctx.PT, pb, pa) < rho[pa]
     I, J = pa[near], pb[near]
-    keys = I * M + J
-    fi, fj = I, J
-    for _ in range(max_rings - 1):
-        if len(fi) == 0:
-            break
-        dg = start[fj + 1] - start[fj]
-        ii = np.repeat(fi, dg)
-        kk = pb[np.repeat(start[fj], dg) + (np.arange(int(dg.sum())) - np.repeat(np.cumsum(dg) - dg, dg))]
-        sel = (kk != ii) & (_dist(ctx.PT, kk, ii) < rho[ii])
-        new = np.unique(ii[sel] * M + kk[sel])
-        new = new[~np.isin(new, keys, assume_unique=True)]
-        if len(new) == 0:
-            break
-        keys = np.union1d(keys, new)
-        fi, fj = new // M, new % M
-    return _finish(M, [_core(ctx, 0, M, keys // M, keys % M)])
+    return _finish(M, [_core(ctx, 0, M, *_grow(ctx.PT, rho, pb, start, I, J, M, max_rings))])
 
 
-def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy):
-    """The weighted local-linear fit's coefficients for elements lo..lo+n-1, each as (rows, cols, weights): the
-    intercept at the element's centre (the filter) and the two slopes in its tangent basis."""
-    w = kern / np.maximum(s2[J], 1e-2 * s2[I])
+RING_BLOCK = 1 << 23  # _grow's pair table, in (element, element) entries: rows of elements at a time within it
+
+
+def _grow(PT, rho, pb, start, I, J, M, max_rings):
+    """Each element's neighbourhood grown ring by ring from its 1-ring (I, J sorted by I) through the passing
+    edges (pb, its slices ``start`` by first element), keeping the elements within rho_i: the pairs (I, J) of
+    all rings, sorted by I then J (each once). A block of elements at a time, each block's pairs marked in a
+    dense table of (element in the block, element) (RING_BLOCK entries at most, so memory stays bounded on big
+    meshes): a ring's new pairs are those not marked, one of each kept (stamped with its position), without the
+    sorts of a set union per ring; the pairs are sorted once at the end."""
+    rows = max(1, RING_BLOCK // max(M, 1))
+    seen = np.zeros(min(rows, M) * M, bool)
+    stamp = np.empty(len(seen), np.int32)
+    bounds = np.searchsorted(I, np.arange(0, M + rows, rows))
+    out = []
+    for blk in range(len(bounds) - 1):
+        b0, b1 = bounds[blk], bounds[blk + 1]
+        if b0 == b1:
+            continue
+        r0 = blk * rows
+        fi, fj = I[b0:b1], J[b0:b1]
+        keys = [(fi - r0) * M + fj]
+        seen[keys[0]] = True
+        diag = np.arange(r0, min(r0 + rows, M))
+        seen[(diag - r0) * M + diag] = True  # (i, i): never a pair
+        for _ in range(max_rings - 1):
+            dg = start[fj + 1] - start[fj]
+            ends = np.cumsum(dg)
+            ii = np.repeat(fi, dg)
+            kk = pb[np.repeat(start[fj] - (ends - dg), dg) + np.arange(ends[-1] if len(ends) else 0)]
+            new = (ii - r0) * M + kk
+            new = new[~seen[new]]  # not met before (nor i itself)
+            at = np.arange(len(new), dtype=np.int32)
+            stamp[new] = at
+            new = new[stamp[new] == at]  # one of each
+            ii, kk = new // M + r0, new % M
+            near = _dist(PT, kk, ii) < np.take(rho, ii)  # within rho_i
+            if not near.any():
+                break
+            new = new[near]
+            seen[new] = True
+            keys.append(new)
+            fi, fj = ii[near], kk[near]
+        seen[(diag - r0) * M + diag] = False
+        k = np.concatenate(keys)
+        seen[k] = False
+        k.sort()
+        out.append(k + r0 * M)
+    keys = np.concatenate(out) if out else np.zeros(0, np.int64)
+    return keys // M, keys % M
+
+
+def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True):
+    """The weighted local-linear fit's coefficients for elements lo..lo+n-1 as (rows, cols, [weights]): the
+    intercept at the element's centre (the filter) and (``slopes``) the two slopes in its tangent basis. Rows
+    are the elements themselves (first) then I.
+
+    The sums are those of the plain form (X = (1, u1, u2) per row, the element's own row (1, 0, 0) first, each
+    S_pq a bincount of w X_p X_q) bit for bit: an own row's terms in the slopes' sums are w_own x 0, added
+    after the neighbours' (x + 0 is x; a NaN stays one), and the coefficients sum their three terms in
+    einsum("ij,ij->i")'s order ((x + z) + y)."""
+    w = kern / np.maximum(np.take(s2, J), 1e-2 * np.take(s2, I))
     own = lo + np.arange(n)
     s2o = s2[lo:lo + n]
     rows = np.concatenate([own, I])
     cols = np.concatenate([own, J])
-    ww = np.concatenate([np.where(noisy, 1.0 / np.where(noisy, s2o, 1.0), 0.0), w])
-    X = np.stack([np.ones(len(rows)), np.concatenate([np.zeros(n), u1]), np.concatenate([np.zeros(n), u2])], axis=1)
-    S = np.zeros((n, 3, 3))
-    for p in range(3):
-        for q in range(p, 3):
-            S[:, p, q] = S[:, q, p] = np.bincount(rows - lo, ww * X[:, p] * X[:, q], n)
+    w_own = np.where(noisy, 1.0 / np.where(noisy, s2o, 1.0), 0.0)
+    z = w_own * 0.0
+    Il = I - lo
+    wu1, wu2 = w * u1, w * u2
+    S = np.empty((n, 3, 3))
+    S[:, 0, 0] = np.bincount(rows - lo, np.concatenate([w_own, w]), n)
+    S[:, 0, 1] = S[:, 1, 0] = np.bincount(Il, wu1, n) + z
+    S[:, 0, 2] = S[:, 2, 0] = np.bincount(Il, wu2, n) + z
+    S[:, 1, 1] = np.bincount(Il, wu1 * u1, n) + z
+    S[:, 1, 2] = S[:, 2, 1] = np.bincount(Il, wu1 * u2, n) + z
+    S[:, 2, 2] = np.bincount(Il, wu2 * u2, n) + z
     lam = RIDGE * S[:, 0, 0] * rho[lo:lo + n] ** 2
     S[:, 1, 1] += lam
     S[:, 2, 2] += lam
     S[~noisy] = np.eye(3)
     inv = _inv3(S)
-    return [(rows, cols, ww * np.einsum("ij,ij->i", X, inv[rows - lo, :, e])) for e in range(3)]
+    out = []
+    for e in range(3 if slopes else 1):
+        c0, c1, c2 = (np.ascontiguousarray(inv[:, q, e]) for q in range(3))
+        out.append(np.concatenate([w_own * ((c0 + 0.0 * c2) + 0.0 * c1),
+                                   w * ((np.take(c0, Il) + u2 * np.take(c2, Il)) + u1 * np.take(c1, Il))]))
+    return rows, cols, out
 
 
 STENCIL = 2  # texels: neighbours on a grid of steps within STENCIL steps, the step rho / STENCIL in texels
@@ -531,8 +624,9 @@ class TexelPlan:
                 if pick.any():
                     pk, pi = np.nonzero(pick)
                     i, j = el[pi], Jc[pk, pi]
-                    ok[pk, pi] = ~(_across_wall(clip_a, i, j, P, geo.r, clipped)
-                                   | _across_wall(clip_a, j, i, P, geo.r, clipped))
+                    gc = geo.geo_cols
+                    ok[pk, pi] = ~(_across_wall(clip_a, i, j, P, geo.r, clipped, gc["cols"], gc["PT"])
+                                   | _across_wall(clip_a, j, i, P, geo.r, clipped, gc["cols"], gc["PT"]))
             self.J[:, lo:hi] = Jc
             self.kern[:, lo:hi] = np.where(ok, kern, f32(0))
             self.u1[:, lo:hi] = d[0] * T1[0, lo:hi] + d[1] * T1[1, lo:hi] + d[2] * T1[2, lo:hi]

@@ -439,3 +439,56 @@ def test_the_shadow_rays_light_is_not_blurred_with_the_photons():
             sq[dn].append((rep.values[0][near, 0] - truth[near]) ** 2)
     ratio = float(np.sqrt(np.mean(np.concatenate(sq[True])) / np.mean(np.concatenate(sq[False]))))
     assert ratio < 0.5, ratio
+
+
+def _grow_reference(P, rho, adj, ring1, max_rings):
+    """Each element's neighbourhood by a plain breadth-first search: ring 1 its pairs ``ring1``, then each ring
+    the elements one passing edge further, not i, within rho_i and not met before, for max_rings rings."""
+    out = []
+    for i in range(len(P)):
+        front = [j for j in ring1[i]]
+        met = set(front)
+        for _ in range(max_rings - 1):
+            nxt = set()
+            for j in front:
+                for k in adj[j]:
+                    d = P[k] - P[i]
+                    if k != i and k not in met and np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]) < rho[i]:
+                        nxt.add(k)
+            if not nxt:
+                break
+            met |= nxt
+            front = sorted(nxt)
+        out += [(i, j) for j in sorted(met)]
+    return out
+
+
+@pytest.mark.parametrize("block", [1, 37, 1 << 23])
+def test_the_rings_grow_as_a_breadth_first_search_in_any_block(monkeypatch, block):
+    """_grow (mesh_filter's ring growth: a dense table of pairs, a block of elements at a time) gives the pairs a
+    breadth-first search gives, sorted, each once, with the ring limit binding (3 rings; 8 give more pairs), in
+    blocks of one element, of a few and of all 300. Watched failing with a block's offset left out of its
+    pairs (blocks 1 and 37), and with the pairs already met not removed from a ring's new ones (all blocks)."""
+    rng = np.random.default_rng(11)
+    M = 300
+    P = np.concatenate([rng.random((M, 2)), np.zeros((M, 1))], axis=1)
+    rho = rng.uniform(0.08, 0.25, M)
+    d2 = ((P[:, None, :] - P[None, :, :]) ** 2).sum(axis=2)
+    nn = np.argsort(d2, axis=1)[:, 1:6]  # 5 nearest each, some edges dropped (the tests' failing ones)
+    a = np.repeat(np.arange(M), 5)
+    b = nn.ravel()
+    keep = rng.random(len(a)) > 0.15
+    pa, pb = a[keep], b[keep]  # sorted by pa
+    start = np.concatenate([[0], np.cumsum(np.bincount(pa, minlength=M))])
+    PT = np.ascontiguousarray(P.T)
+    near = D._dist(PT, pb, pa) < rho[pa]
+    I, J = pa[near], pb[near]
+    adj = [pb[start[i]:start[i + 1]].tolist() for i in range(M)]
+    ring1 = [[] for _ in range(M)]
+    for i, j in zip(I, J):
+        ring1[i].append(int(j))
+    monkeypatch.setattr(D, "RING_BLOCK", block)
+    for rings in (3, 8):
+        gi, gj = D._grow(PT, rho, pb, start, I, J, M, rings)
+        assert list(zip(gi.tolist(), gj.tolist())) == _grow_reference(P, rho, adj, ring1, rings)
+    assert len(D._grow(PT, rho, pb, start, I, J, M, 3)[0]) < len(gi)  # the limit binds

@@ -672,9 +672,13 @@ def solve_stack(S, b):
 
 
 def _sum_rows(x, idx, M):
-    out = np.zeros((M,) + x.shape[1:])
-    np.add.at(out, idx, x)
-    return out
+    """(M, ...): the rows of x summed into rows idx (np.add.at's sums in the same order, by a bincount per
+    column: add.at is several times slower)."""
+    x = np.asarray(x, dtype=np.float64)
+    flat = x.reshape(len(x), -1)
+    out = np.stack([np.bincount(idx, flat[:, c], M) for c in range(flat.shape[1])], axis=1) if flat.shape[1] \
+        else np.zeros((M, 0))
+    return out.reshape((M,) + x.shape[1:])
 
 
 _GL16_X, _GL16_W = np.polynomial.legendre.leggauss(16)

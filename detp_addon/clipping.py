@@ -493,6 +493,12 @@ def centroid_offsets(clip, radii, normals):
 EDGE_LOG = True  # recentre: the concave-edge term s ln(s / r) for discs cut by one chord (two at a corner)
 EDGE_POOL = 4  # ... its normal equations pooled with the edge discs this many edges away along the edge
 EDGE_RINGS = 4  # ... fitted to neighbours up to this many edges away (the term's fit is noisier than a gradient)
+# ... and used only where those neighbours reach this many of the disc's radii (EDGE_RINGS times its mean distance
+# to its mesh neighbours). The Cornell box at 64 bounces, denoised, against Cycles-4096 (seeds 0 and 1), without the
+# terms -> with them: 20 k photons (radius 2.5x the spacing: a reach of 1.6 radii) 5.54% -> 5.77%, 80 k (2.0x)
+# 3.72% -> 3.82%, 250 k (1.79x) 3.06% -> 3.13%, 500 k (1.50x, 2.66 radii) 2.37% -> 2.34%, 1 M (1.265x, 3.16)
+# 2.02% -> 1.93%; between 250 k and 500 k.
+EDGE_MIN_REACH = 2.45
 ACROSS_TOL = NEAR  # (x r) a neighbour this far past a chord's line is beyond it
 
 
@@ -549,14 +555,20 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         return out
     olen = np.linalg.norm(offsets, axis=1)
     need = olen > 0
-    corner = at_vertex = np.zeros(len(E), bool)
+    corner = at_vertex = reach = np.zeros(len(E), bool)
     if edge_log and clip is not None and radii is not None:
+        # The edge terms only where their fit's neighbours reach EDGE_MIN_REACH radii (edge_rings times the
+        # disc's mean distance to its mesh neighbours): the terms' fit has too little leverage on wider discs.
+        ea, eb = np.concatenate([pairs[:, 0], pairs[:, 1]]), np.concatenate([pairs[:, 1], pairs[:, 0]])
+        n_nb = np.bincount(ea, minlength=len(E))
+        spacing = np.bincount(ea, np.linalg.norm(centers[eb] - centers[ea], axis=1), len(E)) / np.maximum(n_nb, 1)
+        reach = (n_nb > 0) & (edge_rings * spacing >= EDGE_MIN_REACH * np.asarray(radii, dtype=np.float64))
         # A disc cut by two chords (a corner) is fitted with both walls' edge terms; one with both walls through
         # the vertex (a quarter disc, its centroid 0.6 r off) is moved however far its centroid lies.
         ch0 = as_chords(clip)
         rr = np.asarray(radii, dtype=np.float64)[:, None]
         act0 = ch0[..., 3] < rr
-        corner = need & (act0.sum(axis=1) == 2)
+        corner = need & reach & (act0.sum(axis=1) == 2)
         at_vertex = corner & (np.where(act0, np.abs(ch0[..., 3]), 0.0) <= NEAR * rr).all(axis=1)
     if max_offset is not None:
         need &= (olen <= max_offset) | at_vertex
@@ -584,7 +596,7 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     if edge_log and clip is not None and radii is not None:
         ch = as_chords(clip)
         act = ch[..., 3] < np.asarray(radii, dtype=np.float64)[:, None]
-        edge = need & ((act.sum(axis=1) == 1) | corner)
+        edge = need & reach & ((act.sum(axis=1) == 1) | corner)
         if both is not None:
             edge &= ~both
     # Each pair's ring (the first that reaches it): the edge discs' fit goes on to edge_rings.

@@ -469,18 +469,10 @@ def _edge_row_means(f, xs, r):
     return np.array(out)
 
 
-@pytest.mark.parametrize("beta", [1.5, -1.0])
-def test_recentre_takes_the_concave_edges_log_term_out(beta):
-    """Next to a concave edge E has a term s ln(s): from a radiance L0 + a z on the other surface,
-    E / pi = L0 / 2 + (a / 2) (s ln(2 H / s) - s) at a distance s from the edge (docs/method.md), a slope that
-    is log-infinite at the edge. A floor's grid of discs beside a wall at x = 0 (rows 1 h apart, r = 1.265 h as
-    the Cornell box's at 1 M photons), each reading the exact mean of E = 1 + 0.8 s + beta s ln(s / 0.3) over
-    its disc as the wall cuts it: recentring with the edge term recovers E at the wall's row and the next
-    (the field is in the fit's span, so only the two quadratures' error is left: 1e-4 allows it), while the
-    gradient fit alone (edge_log=False, the mutant) leaves the wall's row several per cent off (measured
-    -6.0% for beta 1.5, +4.0% for -1; unrecentred -6.7% and +8.0%)."""
-    h = 0.05
-    r = 1.265 * h
+def _edge_grid(h, r, beta):
+    """A floor's grid of discs (8 x 13, h apart, radius r) beside a wall at x = 0, each reading the exact mean of
+    E = 1 + 0.8 s + beta s ln(s / 0.3) over its disc as the wall cuts it, in two channels (1x and 2x):
+    (E, centres, normals, offsets, pairs, clip, radii, E at the centres)."""
     nx, ny = 8, 13
     X, Y = np.meshgrid(np.arange(nx) * h, (np.arange(ny) - ny // 2) * h, indexing="ij")
     c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
@@ -499,7 +491,22 @@ def test_recentre_takes_the_concave_edges_log_term_out(beta):
     def f(s):
         return 1 + 0.8 * s + beta * np.where(s > 0, s * np.log(np.maximum(s, 1e-300) / 0.3), 0.0)
     E = _edge_row_means(f, c[:, 0], r)[:, None] * np.array([1.0, 2.0])
-    truth = f(c[:, 0])[:, None] * np.array([1.0, 2.0])
+    return E, c, n, off, pairs, clip, radii, f(c[:, 0])[:, None] * np.array([1.0, 2.0])
+
+
+@pytest.mark.parametrize("beta", [1.5, -1.0])
+def test_recentre_takes_the_concave_edges_log_term_out(beta):
+    """Next to a concave edge E has a term s ln(s): from a radiance L0 + a z on the other surface,
+    E / pi = L0 / 2 + (a / 2) (s ln(2 H / s) - s) at a distance s from the edge (docs/method.md), a slope that
+    is log-infinite at the edge. A floor's grid of discs beside a wall at x = 0 (rows 1 h apart, r = 1.265 h as
+    the Cornell box's at 1 M photons), each reading the exact mean of E = 1 + 0.8 s + beta s ln(s / 0.3) over
+    its disc as the wall cuts it: recentring with the edge term recovers E at the wall's row and the next
+    (the field is in the fit's span, so only the two quadratures' error is left: 1e-4 allows it), while the
+    gradient fit alone (edge_log=False, the mutant) leaves the wall's row several per cent off (measured
+    -6.0% for beta 1.5, +4.0% for -1; unrecentred -6.7% and +8.0%)."""
+    h = 0.05
+    E, c, n, off, pairs, clip, radii, truth = _edge_grid(h, 1.265 * h, beta)
+    cut = clip[:, 0, 3] < NO_CLIP
     inner = np.abs(c[:, 1]) < 3.5 * h  # away from the grid's ends along the edge
     got = recentre(E, c, n, off, pairs, clip=clip, radii=radii)
     for row in (0, 1):
@@ -509,6 +516,24 @@ def test_recentre_takes_the_concave_edges_log_term_out(beta):
     m = inner & (c[:, 0] == 0)
     assert np.abs(lin[m] / truth[m] - 1).min() > 0.015  # the term is needed at this size
     np.testing.assert_array_equal(got[~cut], E[~cut])  # uncut discs are not moved
+
+
+def test_the_edge_term_is_left_out_where_its_neighbours_reach_too_few_radii():
+    """The edge terms are fitted only where EDGE_RINGS edges reach EDGE_MIN_REACH (2.45) of the disc's radii
+    (measured on the Cornell box: with wider discs the term's fit added more noise than it took bias). On the
+    edge grid with r = 2 h (a reach of 4 h = 2 r, as a 20 k-photon bake's 2.5x radius) recentring is the
+    gradient fit's exactly; with r = 1.5 h (2.67 r, as 500 k photons') the term moves the wall's row (mutants:
+    the gate dropped, or inverted)."""
+    h = 0.05
+    for r, used in ((2.0 * h, False), (1.5 * h, True)):
+        E, c, n, off, pairs, clip, radii, _ = _edge_grid(h, r, 1.5)
+        got = recentre(E, c, n, off, pairs, clip=clip, radii=radii)
+        lin = recentre(E, c, n, off, pairs, clip=clip, radii=radii, edge_log=False)
+        row = c[:, 0] == 0
+        if used:
+            assert np.abs(got[row] / lin[row] - 1).max() > 0.01
+        else:
+            np.testing.assert_array_equal(got, lin)
 
 
 def _region_means(f, c, r, step=300):

@@ -433,6 +433,74 @@ def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(
     assert np.linalg.norm(off) > 0.05 * R  # far enough off the centre for a sign to show
 
 
+@pytest.mark.parametrize("case", [0, 1])
+def test_walls_standing_on_the_floor_are_found_by_the_corner_probes_too(case):
+    """SLIVERS' walls standing on the disc's plane (from z = 0 up, as a room's walls on its floor) instead of
+    running on under it: the second wall, which only the probes towards the region's corners see, is still
+    found, its chord written (the corner probes leave from the disc's lifted centre, as the fan does; mutant:
+    their origin lifted below the plane, under the walls' foot, so they passed beneath the sliver's wall)."""
+    quads, truth = zip(*(_wall_at(p, D * R) for p, D in SLIVERS[case]))
+    quads = [(np.asarray(p) + (0, 0, 1), u, v) for p, u, v in quads]  # bottom at z = 0
+    truth = np.array(truth)
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals)
+    got = active(clip[0])
+    assert len(got) == len(truth)
+    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * R)
+    assert radii[0] == R
+
+
+@pytest.mark.parametrize("r, case", [
+    (0.1, [(0.0, 0.0), (10.0, 0.6 * math.sin(math.radians(10)))]),  # the first wall through the centre
+    (3.0, SLIVERS[0]),  # a disc of 3 m
+    (3.0, SLIVERS[3])])
+def test_the_corner_probes_find_a_sliver_past_a_wall_through_the_centre_and_at_any_scale(r, case):
+    """SLIVERS' kind of case (walls' D in r) where the probes towards the region's corners must start from
+    inside it at every scale: past a wall through the vertex (a corner on it), and on a disc of 3 m. The
+    chords are the walls' own (1e-5 r) and the radius is kept (mutant: the start q0 = mom / 2 area made
+    mom area / 2, which is the centre on a small disc (a corner probe from it runs along the wall through
+    it: the sliver's wall was missed) and far outside a large one (chords 115 r behind the centre))."""
+    quads, truth = zip(*(_wall_at(p, D * r) for p, D in case))
+    truth = np.array(truth)
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals)
+    got = active(clip[0])
+    assert len(got) == len(truth), got
+    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * r)
+    assert radii[0] == r
+
+
+def test_a_vertex_of_long_thin_faces_under_a_wall_along_them_is_on_both_sides():
+    """A floor vertex of four long thin quads (1 cm across the wall, 30 cm along it) with a wall through it
+    along their length (the plane x = 0): its corners' shading points (a hair of 1e-4 towards each face's
+    centroid, 0.5 cm, 15 cm off) lie 1.7e-6 either side of the wall, so the vertex is on both sides: nothing
+    cut, the wall's normal kept as ``through``, each side half the corners. The side test's tolerance is
+    1e-6 r = 1e-7 here (mutant: 1e-6 / r = 1e-5, under which every corner lay on the wall, and the wall cut
+    the disc in half)."""
+    r = 0.1
+    through_wall = ((0.0, -10.0, -1.0), (0.0, 20.0, 0.0), (0.0, 0.0, 2.0))
+    scene, hit = walls(through_wall)
+    offsets = np.array([[[sx * 0.005, sy * 0.15, 0.0] for sx in (1, -1) for sy in (1, -1)]])
+    through, tw = np.zeros((1, 3)), np.zeros(1)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals,
+                                   inward=np.zeros((1, 3)), through=through, offsets=offsets, through_w=tw)
+    assert len(active(clip[0])) == 0
+    assert radii[0] == r and area[0] == pytest.approx(math.pi * r * r, rel=1e-12)
+    np.testing.assert_allclose(np.abs(through[0]), [1.0, 0.0, 0.0], atol=1e-6)
+    assert tw[0] == 0.5
+
+
+def _octagon(a, N=8):
+    """N vertical walls round the origin, each at a from it (a regular N-gon, 2 m tall about z = 0)."""
+    quads = []
+    for k in range(N):
+        th = 2 * math.pi * k / N
+        n, along = np.array([math.cos(th), math.sin(th), 0.0]), np.array([-math.sin(th), math.cos(th), 0.0])
+        half = 1.001 * a * math.tan(math.pi / N)  # (a hair wider than the N-gon's side: no gap at a corner)
+        quads.append((a * n - half * along - (0, 0, 1), 2 * half * along, (0, 0, 2)))
+    return quads
+
+
 @pytest.mark.parametrize("r", [0.02, 0.1, 1.0])
 def test_a_disc_ringed_by_more_walls_than_chords_shrinks_to_the_nearest_probe_hit_left_unexplained(r):
     """Eight walls round the centre, each at a = r / 2 (a regular octagon), more than MAX_CHORDS = 4: four
@@ -440,14 +508,8 @@ def test_a_disc_ringed_by_more_walls_than_chords_shrinks_to_the_nearest_probe_hi
     probes leave at (k + 1/2) 22.5 degrees, so each meets the wall 11.25 degrees off its normal, at
     a / cos(11.25 degrees) = 0.5098 r, at every scale (mutants: the shrunk radius' floor 1e-3 ** r, which is
     0.5 for r = 0.1 and so kept the radius; the probes' angles 2 ** pi / PROBES apart)."""
-    a, N = 0.5 * r, 8
-    quads = []
-    for k in range(N):
-        th = 2 * math.pi * k / N
-        n, along = np.array([math.cos(th), math.sin(th), 0.0]), np.array([-math.sin(th), math.cos(th), 0.0])
-        half = 1.001 * a * math.tan(math.pi / N)  # (a hair wider than the octagon's side: no gap at a corner)
-        quads.append((a * n - half * along - (0, 0, 1), 2 * half * along, (0, 0, 2)))
-    scene, hit = walls(*quads)
+    a = 0.5 * r
+    scene, hit = walls(*_octagon(a))
     clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals)
     np.testing.assert_allclose(active(clip[0])[:, 3], [a] * MAX_CHORDS, rtol=1e-5)
     # The nearest hit left unexplained is a fan probe's, a / cos(11.25 deg), or, where the four chords kept
@@ -455,6 +517,25 @@ def test_a_disc_ringed_by_more_walls_than_chords_shrinks_to_the_nearest_probe_hi
     # meets the diagonal wall square on at a: one of the two, to the float32 hits' 1e-5.
     got = radii[0] / a
     assert got == pytest.approx(1.0, rel=1e-5) or got == pytest.approx(1 / math.cos(math.pi / PROBES), rel=1e-5)
+
+
+def test_a_ring_of_walls_behind_a_surface_through_the_vertex_still_cuts_the_disc():
+    """A disc on both sides of a wall through its centre (inward 0: the floor runs on under it), ringed by
+    eight walls at a = r / 2 as above. Every probe meets the wall through the centre first, which cuts
+    nothing (its normal is kept as ``through``), and the ring second: the probes' second layer of hits, read
+    although every probe has one (the mutant ``used = prim <= 0``, which kept only the layers with a miss or
+    triangle 0, dropped it, and the disc kept its whole radius, reading the floor past the ring). The wall
+    through the centre is triangles 0 and 1, so the ring's hits are none of triangle 0."""
+    r, a = R, 0.5 * R
+    through_wall = ((0.0, -10.0, -1.0), (0.0, 20.0, 0.0), (0.0, 0.0, 2.0))  # the plane x = 0
+    scene, hit = walls(through_wall, *_octagon(a))
+    through = np.zeros((1, 3))
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([r]), None, hit, scene.face_normals,
+                                   inward=np.zeros((1, 3)), through=through)
+    np.testing.assert_allclose(np.abs(through[0]), [1.0, 0.0, 0.0], atol=1e-6)
+    got = active(clip[0])
+    np.testing.assert_allclose(got[:, 3], [a] * MAX_CHORDS, rtol=1e-5)
+    assert radii[0] < 0.52 * r  # a, or a / cos(11.25 deg) (the test above)
 
 
 def _edge_row_means(f, xs, r):

@@ -1919,6 +1919,49 @@ def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
     np.testing.assert_array_equal(L[1:], E[1:])
 
 
+def test_a_dark_through_disc_between_bright_sides_is_floored_at_zero_not_negative():
+    # A through disc reading 0.1 between neighbours of 2.0 on both sides (h = r = 0.1, k = 0.424): the limit
+    # (E - k (E+ + E-) / 2) / (1 - k) = -1.30 is negative, and the default floor 0 keeps it at 0; floor=None
+    # leaves it as it is (mutant: `L if not floor is None`, which left the default's negative value and
+    # raised on None).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    E = np.array([0.1, 2.0, 2.0])[:, None] * np.ones(3)
+    pairs = np.array([[0, 1], [0, 2]])
+    k = 4 * r / (3 * np.pi * h)
+    L, _ = through_limits(E, centers, np.full(3, r), through, pairs)
+    np.testing.assert_array_equal(L[0], 0.0)
+    L, _ = through_limits(E, centers, np.full(3, r), through, pairs, floor=None)
+    np.testing.assert_allclose(L[0], (0.1 - k * 2.0) / (1 - k), rtol=1e-12)
+    assert L[0, 0] < 0
+
+
+
+def test_a_through_discs_noise_factor_is_the_derivative_of_its_limit_by_its_own_mean():
+    # g = dL/dE, the factor on the disc's own noise (the bake multiplies its variance by g^2): against a
+    # central difference of L in E[0] (L is linear in E[0]: exact to rounding) on through_limits' own case
+    # of 2.0 and 0.5 beside it, and with 3 : 1 corners on the + side (mutant: 2 wE * den for 2 wE / den).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    pairs = np.array([[0, 1], [0, 2]])
+    for w in (None, np.array([0.75, 0.5, 0.5])):
+        E = np.array([1.0, 2.0, 0.5])[:, None] * np.ones(3)
+        _, g = through_limits(E, centers, np.full(3, r), through, pairs, weight=w)
+        dE = 1e-3
+        up, dn = E.copy(), E.copy()
+        up[0] += dE
+        dn[0] -= dE
+        num = (through_limits(up, centers, np.full(3, r), through, pairs, weight=w)[0][0]
+               - through_limits(dn, centers, np.full(3, r), through, pairs, weight=w)[0][0]) / (2 * dE)
+        np.testing.assert_allclose(g[0], num.mean(), rtol=1e-9)
+        assert g[0] > 1 and g[1] == g[2] == 1.0
+
 # -- operators/cli.py (the cli key) ------------------------------------------------------------------------
 def test_an_integer_option_takes_a_whole_number_written_as_a_float_and_leaves_the_rest_to_the_range_check():
     # `--photons 1e6` is 1,000,000 (an int, as the IntProperty takes it); `--photons 1.5` stays 1.5, so the

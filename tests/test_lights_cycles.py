@@ -141,3 +141,111 @@ def test_soft_falloff_photons_carry_cycles_irradiance_where_the_disc_is_cut():
             want = I * soft_falloff_irradiance(d.ravel(), 0.5 / d.ravel(), 3.0).mean()
             worst = max(worst, abs(got / want - 1) / sigma)
     assert worst < 5
+
+
+def _sphere_bake(pos, R, extra, photons=20_000, samples=64):
+    """The 2 m black floor under a sphere light (position ``pos``, radius R, 60 W) with the black triangles
+    ``extra`` (T, 3, 3) in the scene: each vertex's direct light by shadow rays alone (no bounces)."""
+    P, q = grid((-1, -1, 0), (2, 0, 0), (0, 2, 0), 10, 10)
+    floor, tri = mesh_from("floor", P, q)
+    tri = np.concatenate([tri, extra]) if len(extra) else tri
+    scene = Scene(tri, np.zeros((len(tri), 3)), np.zeros((len(tri), 3)),
+                  lights=[PointLight(np.asarray(pos, float), np.full(3, POWER), R, False, name="Lamp")])
+    rep = bake(scene, [floor], BakeSettings(photons=photons, backend="CPU", direct="shadow_rays",
+                                            direct_samples=samples, max_bounces=0, seed=0))
+    return rep, rep.values[0][:, 0], rep.discs[0].centers
+
+
+def _quad(c, half, z):
+    """A horizontal square of half-width ``half`` about (c, c) at height z, as two triangles."""
+    a = np.array([[c - half, c - half, z], [c + half, c - half, z], [c + half, c + half, z], [c - half, c + half, z]])
+    return a[[[0, 1, 2], [0, 2, 3]]]
+
+
+def test_geometry_inside_a_sphere_light_casts_no_shadow():
+    """A bulb inside its lamp's radius: two black squares wholly inside a sphere light of R = 0.3 m at 0.8 m
+    over the floor (one through its centre, one at 0.6 m, 0.2 m under it). Seen from outside, the sphere
+    is its near side (Cycles samples the cone of directions it fills, each to the near surface), so nothing
+    inside shades the floor: every vertex reads exactly what it reads without them (the same seed, the
+    same samples). The floor's vertices are 0.8 to 1.6 m from the light, so the near side's law-of-cosines
+    length is checked both where d < 1 and d > 1 (mutants: the far side, dd z + sqrt(...); the length
+    with dd / dd for dd * dd)."""
+    pos, R = (0.0, 0.0, 0.8), 0.3
+    bulb = np.concatenate([_quad(0.0, 0.2, 0.8), _quad(0.0, 0.15, 0.6)])
+    assert np.linalg.norm(bulb - pos, axis=2).max() < R  # inside the sphere
+    _, bare, _ = _sphere_bake(pos, R, np.zeros((0, 3, 3)))
+    _, got, _ = _sphere_bake(pos, R, bulb)
+    np.testing.assert_allclose(got, bare, rtol=1e-12)
+
+
+def _share_past_the_wall(x, C, R, n=400):
+    """The share of point x's cosine-weighted directions (normal +z) that reach the far side of the sphere
+    (C, R) before the wall y = 0, |x| <= 10, 0 <= z <= 10: a midpoint rule over (u, phi), d = (sqrt(u) cos
+    phi, sqrt(u) sin phi, sqrt(1 - u)), whose directions are cosine-distributed with equal weights."""
+    u = (np.arange(n) + 0.5) / n
+    ph = (np.arange(2 * n) + 0.5) / (2 * n) * 2 * math.pi
+    U, PH = np.meshgrid(u, ph, indexing="ij")
+    d = np.stack([np.sqrt(U) * np.cos(PH), np.sqrt(U) * np.sin(PH), np.sqrt(1 - U)], axis=-1).reshape(-1, 3)
+    w = x - C
+    b = d @ w
+    t_s = -b + np.sqrt(b * b - (w @ w - R * R))  # x is inside: the larger root
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_w = -x[1] / d[:, 1]
+    hit = x + t_w[:, None] * d
+    blocked = (t_w > 0) & (t_w < t_s) & (np.abs(hit[:, 0]) <= 10) & (hit[:, 2] >= 0) & (hit[:, 2] <= 10)
+    return 1.0 - blocked.mean()
+
+
+def test_a_wall_shades_a_sphere_light_that_encloses_the_floor_as_the_visible_share_of_directions():
+    """The sphere of R = 3 m round the 2 m floor, and a black wall standing on the floor along y = 0, taller
+    and wider than the sphere. Inside the sphere a point reads L pi x the share of its cosine-weighted
+    directions that reach the sphere (Cycles' inside case), from 0.5 beside the wall to 0.65 at 1 m from
+    it. Against that share by a fine quadrature (_share_past_the_wall): the mean ratio on each side of the
+    wall (55 vertices each, the row on the wall left out: a contact line) within 5 standard errors of the
+    reported shadow-ray noise (0.5% here). The wall blocks +y on one side and -y on the other, so a bias in
+    the azimuth shows with opposite signs (mutants: the azimuth 2 ** pi u over 8.8 rad, which put 64% of
+    the samples towards +y: -26% and +21%; the direction's cos term ** t1)."""
+    R = 3.0
+    wall = np.array([[[-10.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 0.0, 10.0]],
+                     [[-10.0, 0.0, 0.0], [10.0, 0.0, 10.0], [-10.0, 0.0, 10.0]]])
+    rep, v, c = _sphere_bake(POS, R, wall, samples=256)
+    truth = POWER / (4 * math.pi * R * R) / math.pi * np.array([_share_past_the_wall(x, POS, R) for x in c])
+    for side in (c[:, 1] < -0.1, c[:, 1] > 0.1):
+        assert side.sum() == 55
+        ratio = (v[side] / truth[side]).mean()
+        se = np.sqrt(np.mean(rep.noise[0][side] ** 2) / side.sum())
+        assert abs(ratio - 1) < 5 * se, (ratio, se)
+
+
+def test_every_shadow_ray_of_a_sphere_light_ends_on_its_surface():
+    """direct._round_light_samples for a sphere light (R = 0.5 m): each sample's shadow ray ends on the
+    sphere, |y - C| = R, at the length it is traced to, its near side from a point outside (d = 0.7, 1.5
+    and 3 m: the law of cosines either side of d = 1) and its far side from a point inside (d = 0, 0.3,
+    0.45), every target at its ray's length along a unit direction (mutants: the near side's length with
+    + sqrt or dd / dd, the far side's with dd ** dd, the cone's directions z u, not unit, for sz = 0)."""
+    from detp_bake.detp_addon import direct
+    from detp_bake.detp_addon.emission import PointEmitter
+
+    C, R = np.array([0.2, -0.1, 1.0]), 0.5
+    e = PointEmitter(PointLight(C, np.full(3, POWER), R, False, name="Lamp"))
+    dirs = np.array([[0.0, 0, -1], [0.6, 0, -0.8], [0, 0.28, -0.96]])
+    x = np.concatenate([C + d * dirs for d in (0.7, 1.5, 3.0, 0.0, 0.3, 0.45)])  # below C
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    seen = []
+
+    def shadowed(g, target, dist):
+        k = np.flatnonzero(g > 0)
+        seen.append((k, target(k), dist(k)))
+        return g
+
+    K = 64
+    direct._round_light_samples(e, np.random.default_rng(0), x, n, K, shadowed)
+    (k, y, t), = seen
+    assert len(k) > 0.4 * len(x) * K and {int(i) for i in k // K} == set(range(len(x)))
+    np.testing.assert_allclose(np.linalg.norm(y - C, axis=1), R, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(y - x[k // K], axis=1), t, rtol=1e-9)
+    inside = np.linalg.norm(x[k // K] - C, axis=1) < R
+    assert inside.any() and (~inside).any()
+    # from outside, the near side: the target is no farther than the sphere's centre's tangent length
+    d_out = np.linalg.norm(x[k // K] - C, axis=1)[~inside]
+    assert np.all(t[~inside] <= np.sqrt(d_out ** 2 - R * R) * (1 + 1e-9))

@@ -221,8 +221,12 @@ MODULES = {
            "tests/test_distributed.py::test_the_command_lines_workers_reach_the_bake_without_a_global"],
         ("integer", "check_options", "_apply_options", "cluster_of", "_error", "_bake_selected", "check_input",
          "_same_file", "check_output", "check_folder", "_temp_beside", "_save", "cmd_bake", "main")),
+    # (Since the photons_new run: test_portals.py, whose portal photons take the shadow ray back,
+    # _clear_back: it killed that function's three survivors; and test_lights_cycles.py, whose soft-falloff
+    # photons leave the scene's box, _box_exit: it killed its survivor. ~20 and ~10 s.)
     "photons_new": ("detp_addon/photons.py", ["tests/test_coincident.py", "tests/test_coincident_pairs.py",
-                                              "tests/test_textures.py", "tests/test_mutants_new.py"],
+                                              "tests/test_textures.py", "tests/test_mutants_new.py",
+                                              "tests/test_portals.py", "tests/test_lights_cycles.py"],
                     ("_CoverTable", "PhotonTracer.coincident_pairs", "PhotonTracer._clear_back",
                      "PhotonTracer._box_exit", "StochasticShadows.intersect_weighted")),
     "direct_new": ("detp_addon/direct.py", ["tests/test_lights_cycles.py", "tests/test_direct_sampling.py",

@@ -2043,3 +2043,29 @@ def test_a_bug_outside_the_bake_is_exit_3_with_its_traceback_and_one_line(monkey
     assert err.startswith("Traceback (most recent call last):") and "ZeroDivisionError" in err
     assert err.splitlines()[-1] == (f"error: {INTERNAL_ERROR} (ZeroDivisionError: a bug in the command line); "
                                     "the traceback is in the output above; nothing was written")
+
+
+# -- photons.py: the coincident faces' cover table (the photons_new key) --------------------------------------
+def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
+    # photons._CoverTable: A = (0,0)-(3,0)-(0,3) and B = (0.5,0.5) + [0,1] e1 + [0,1] e2 lie in the plane
+    # z = 0, B inside A (e1 = (1, 0); e2 = (0, 1), then skewed (0.5, 0.8)), C alone elsewhere. A hit on A is
+    # covered where it lies inside B by more than INSIDE_EPS (1e-9, barycentric) on each of B's three edges,
+    # not within it (a shared edge is no overlap) nor outside; a hit on B is covered by A; C has no partner
+    # (mutants: the hypotenuse's margin 1 + eps; the barycentrics' denominator d00 d11 + d01^2, which only
+    # a skewed triangle shows).
+    from detp_bake.detp_addon.coincident import INSIDE_EPS
+    from detp_bake.detp_addon.photons import _CoverTable
+
+    e = INSIDE_EPS
+    uv = np.array([[0.3, 0.3], [0.5 - 3 * e, 0.5], [0.5 - 0.5 * e, 0.5], [0.5, 0.5 + 0.5 * e],
+                   [3 * e, 0.5], [0.5 * e, 0.5], [0.5, 0.5 * e], [0.5, 3 * e], [0.8, 0.8]])
+    want = [True, True, False, False, True, False, False, True, False]
+    for e2 in ((0.0, 1.0, 0.0), (0.5, 0.8, 0.0)):
+        v0, e1, e2 = np.array([0.5, 0.5, 0.0]), np.array([1.0, 0.0, 0.0]), np.array(e2)
+        tris = np.array([[[0, 0, 0], [3, 0, 0], [0, 3, 0]], [v0, v0 + e1, v0 + e2],
+                         [[5, 5, 1], [6, 5, 1], [5, 6, 1]]], dtype=np.float64)
+        table = _CoverTable(tris)
+        assert table.any
+        p = v0 + uv[:, :1] * e1 + uv[:, 1:] * e2
+        assert table.covered(np.zeros(len(p), dtype=np.int64), p).tolist() == want, e2
+        assert table.covered(np.array([1, 2]), np.array([v0 + 0.3 * (e1 + e2), [5.2, 5.2, 1.0]])).tolist() == [True, False]

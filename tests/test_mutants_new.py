@@ -2047,12 +2047,14 @@ def test_a_bug_outside_the_bake_is_exit_3_with_its_traceback_and_one_line(monkey
 
 # -- photons.py: the coincident faces' cover table (the photons_new key) --------------------------------------
 def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
-    # photons._CoverTable: A = (0,0)-(3,0)-(0,3) and B = (0.5,0.5) + [0,1] e1 + [0,1] e2 lie in the plane
-    # z = 0, B inside A (e1 = (1, 0); e2 = (0, 1), then skewed (0.5, 0.8)), C alone elsewhere. A hit on A is
+    # photons._CoverTable: A = (0,0)-(6,0)-(0,6) and B = (0.5,0.5) + [0,1] e1 + [0,1] e2 lie in the plane
+    # z = 0, B inside A (e1 = (1, 0); e2 = (0, 1), then skewed (0.5, 0.8), then 2 m long (1.2, 1.6)), C alone
+    # elsewhere. A hit on A is
     # covered where it lies inside B by more than INSIDE_EPS (1e-9, barycentric) on each of B's three edges,
     # not within it (a shared edge is no overlap) nor outside; a hit on B is covered by A; C has no partner
-    # (mutants: the hypotenuse's margin 1 + eps; the barycentrics' denominator d00 d11 + d01^2, which only
-    # a skewed triangle shows).
+    # (mutants: the hypotenuse's margin 1 + eps, u - v; the barycentrics' denominator d00 d11 + d01^2 and
+    # d00 / d11, which only a skewed triangle shows, v times it, and its degenerate test d00 / d11 - d01^2 >
+    # 0, which only the long one fails).
     from detp_bake.detp_addon.coincident import INSIDE_EPS
     from detp_bake.detp_addon.photons import _CoverTable
 
@@ -2060,9 +2062,9 @@ def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
     uv = np.array([[0.3, 0.3], [0.5 - 3 * e, 0.5], [0.5 - 0.5 * e, 0.5], [0.5, 0.5 + 0.5 * e],
                    [3 * e, 0.5], [0.5 * e, 0.5], [0.5, 0.5 * e], [0.5, 3 * e], [0.8, 0.8]])
     want = [True, True, False, False, True, False, False, True, False]
-    for e2 in ((0.0, 1.0, 0.0), (0.5, 0.8, 0.0)):
+    for e2 in ((0.0, 1.0, 0.0), (0.5, 0.8, 0.0), (1.2, 1.6, 0.0)):
         v0, e1, e2 = np.array([0.5, 0.5, 0.0]), np.array([1.0, 0.0, 0.0]), np.array(e2)
-        tris = np.array([[[0, 0, 0], [3, 0, 0], [0, 3, 0]], [v0, v0 + e1, v0 + e2],
+        tris = np.array([[[0, 0, 0], [6, 0, 0], [0, 6, 0]], [v0, v0 + e1, v0 + e2],
                          [[5, 5, 1], [6, 5, 1], [5, 6, 1]]], dtype=np.float64)
         table = _CoverTable(tris)
         assert table.any

@@ -440,6 +440,31 @@ def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
         assert _pairs(*[[(x + dx, y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
 
 
+def test_crossing_slivers_a_km_from_the_origin_are_one():
+    # The X of slivers above at a tenth of its size (10 cm long, 2 mm wide) and 1 km from the origin, as at
+    # a large scene's far end: only their edges cross, by cross products of ~2.5e-3 m^2, and the crossing
+    # test's tolerance scales with the pair's own extent (INSIDE_EPS x 0.1^2), not with where it lies
+    # (mutant: the extent's hi + lo for hi - lo along the plane's first axis, world y for a floor: a
+    # tolerance of 4e-3 m^2 at 1 km, which took the crossing for a touch; INSIDE_EPS ** scale, 0.81 m^2 for
+    # this pair).
+    X = ([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)])
+    for dx, dy in ((0, 1000), (1000, 0), (1000, 1000), (-1000, -1000)):
+        assert _pairs(*[[(0.01 * x + dx, 0.01 * y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
+
+def test_faces_of_no_area_are_left_out_of_the_pairs_before_any_arithmetic():
+    # A decal on a face, with three faces of no area in the same plane (two collinear, one a point): the pair
+    # is found, and the empty faces are left out before they make a normal, a frame or a grid cell, so numpy
+    # raises nothing (mutant: the valid-normal flag fl >= 0, which grouped them under a zero normal: a nan
+    # frame and nan cast to grid indices, invalid values whose integer casts numpy leaves undefined).
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    tris = np.array([[[0, 0, 0], [2, 0, 0], [0, 2, 0]], [[0.5, 0.5, 0], [1.0, 0.5, 0], [0.5, 1.0, 0]],
+                     [[0, 0, 0], [1, 1, 0], [2, 2, 0]], [[0, 0, 0], [1, 1, 0], [3, 3, 0]],
+                     [[1, 1, 0], [1, 1, 0], [1, 1, 0]]], float)
+    with np.errstate(all="raise"):
+        I, J = coincident_pairs(tris)
+    assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1)]
+
 def test_a_small_face_inside_a_large_one_is_a_pair():
     # A decal lying on a floor face: no edges cross, only the inside tests see it (mutant: a division for a
     # product in the inside test's determinant).

@@ -2096,3 +2096,26 @@ def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
         p = v0 + uv[:, :1] * e1 + uv[:, 1:] * e2
         assert table.covered(np.zeros(len(p), dtype=np.int64), p).tolist() == want, e2
         assert table.covered(np.array([1, 2]), np.array([v0 + 0.3 * (e1 + e2), [5.2, 5.2, 1.0]])).tolist() == [True, False]
+
+
+# -- emission.py: the portal emitters' residual disc (the portals key, after the lost sessions) ----------------
+def test_the_portal_emitters_disc_photons_start_uniformly_on_the_disc_facing_their_direction():
+    # emission._disc_origins: the sun's and world's photons that go by no portal start on the disc of the
+    # scene's bounding sphere (radius R) facing each direction d, 2 R back from the centre: every origin in
+    # the plane through centre - 2 R d normal to d, within R of its centre, and uniform over that disc (on
+    # a 64 x 64 grid of uv: the mean radius 2 R / 3, the mean position the disc's centre, each to 1%)
+    # (mutant: (r sin ph) ** b for the disc's second axis: origins off the plane, nan for some).
+    from detp_bake.detp_addon.emission import Bounds, _disc_origins
+
+    b = Bounds(np.array([1.0, -2.0, 0.5]), 3.0)
+    g = (np.arange(64) + 0.5) / 64
+    uv = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    for d in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8]), np.array([-0.48, 0.6, -0.64])):
+        o = _disc_origins(b, np.tile(d, (len(uv), 1)), uv)
+        assert np.isfinite(o).all()
+        w = o - (b.center - 2.0 * b.radius * d)
+        np.testing.assert_allclose(w @ d, 0.0, atol=1e-12)
+        rad = np.linalg.norm(w, axis=1)
+        assert rad.max() <= b.radius * (1 + 1e-12)
+        assert abs(rad.mean() / (2 * b.radius / 3) - 1) < 0.01
+        assert np.linalg.norm(w.mean(axis=0)) < 0.01 * b.radius

@@ -473,7 +473,7 @@ def test_the_corner_probes_find_a_sliver_past_a_wall_through_the_centre_and_at_a
 def test_a_vertex_of_long_thin_faces_under_a_wall_along_them_is_on_both_sides():
     """A floor vertex of four long thin quads (1 cm across the wall, 30 cm along it) with a wall through it
     along their length (the plane x = 0): its corners' shading points (a hair of 1e-4 towards each face's
-    centroid, 0.5 cm, 15 cm off) lie 1.7e-6 either side of the wall, so the vertex is on both sides: nothing
+    centroid, 0.5 cm, 15 cm off) lie 3.3e-6 either side of the wall, so the vertex is on both sides: nothing
     cut, the wall's normal kept as ``through``, each side half the corners. The side test's tolerance is
     1e-6 r = 1e-7 here (mutant: 1e-6 / r = 1e-5, under which every corner lay on the wall, and the wall cut
     the disc in half)."""

@@ -202,9 +202,9 @@ def test_a_wall_shades_a_sphere_light_that_encloses_the_floor_as_the_visible_sha
     directions that reach the sphere (Cycles' inside case), from 0.5 beside the wall to 0.65 at 1 m from
     it. Against that share by a fine quadrature (_share_past_the_wall): the mean ratio on each side of the
     wall (55 vertices each, the row on the wall left out: a contact line) within 5 standard errors of the
-    reported shadow-ray noise (0.5% here). The wall blocks +y on one side and -y on the other, so a bias in
+    reported shadow-ray noise (0.3% here). The wall blocks +y on one side and -y on the other, so a bias in
     the azimuth shows with opposite signs (mutants: the azimuth 2 ** pi u over 8.8 rad, which put 64% of
-    the samples towards +y: -26% and +21%; the direction's cos term ** t1)."""
+    the samples towards +y: 0.78x on the first side; the direction's cos term ** t1, 1.69x)."""
     R = 3.0
     wall = np.array([[[-10.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 0.0, 10.0]],
                      [[-10.0, 0.0, 0.0], [10.0, 0.0, 10.0], [-10.0, 0.0, 10.0]]])

@@ -442,7 +442,7 @@ def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
 
 def test_crossing_slivers_a_km_from_the_origin_are_one():
     # The X of slivers above at a tenth of its size (10 cm long, 2 mm wide) and 1 km from the origin, as at
-    # a large scene's far end: only their edges cross, by cross products of ~2.5e-3 m^2, and the crossing
+    # a large scene's far end: only their edges cross, by cross products of a few 1e-3 m^2, and the crossing
     # test's tolerance scales with the pair's own extent (INSIDE_EPS x 0.1^2), not with where it lies
     # (mutant: the extent's hi + lo for hi - lo along the plane's first axis, world y for a floor: a
     # tolerance of 4e-3 m^2 at 1 km, which took the crossing for a touch; INSIDE_EPS ** scale, 0.81 m^2 for

@@ -440,6 +440,31 @@ def test_a_t_junction_is_no_overlap_and_crossing_slivers_are_one():
         assert _pairs(*[[(x + dx, y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
 
 
+def test_crossing_slivers_a_km_from_the_origin_are_one():
+    # The X of slivers above at a tenth of its size (10 cm long, 2 mm wide) and 1 km from the origin, as at
+    # a large scene's far end: only their edges cross, by cross products of a few 1e-3 m^2, and the crossing
+    # test's tolerance scales with the pair's own extent (INSIDE_EPS x 0.1^2), not with where it lies
+    # (mutant: the extent's hi + lo for hi - lo along the plane's first axis, world y for a floor: a
+    # tolerance of 4e-3 m^2 at 1 km, which took the crossing for a touch; INSIDE_EPS ** scale, 0.81 m^2 for
+    # this pair).
+    X = ([(0, 0), (10, 0.1), (10, -0.1)], [(2, -5), (2.1, 5), (1.9, 5)])
+    for dx, dy in ((0, 1000), (1000, 0), (1000, 1000), (-1000, -1000)):
+        assert _pairs(*[[(0.01 * x + dx, 0.01 * y + dy) for x, y in t] for t in X]) == [(0, 1)], (dx, dy)
+
+def test_faces_of_no_area_are_left_out_of_the_pairs_before_any_arithmetic():
+    # A decal on a face, with three faces of no area in the same plane (two collinear, one a point): the pair
+    # is found, and the empty faces are left out before they make a normal, a frame or a grid cell, so numpy
+    # raises nothing (mutant: the valid-normal flag fl >= 0, which grouped them under a zero normal: a nan
+    # frame and nan cast to grid indices, invalid values whose integer casts numpy leaves undefined).
+    from detp_bake.detp_addon.coincident import coincident_pairs
+
+    tris = np.array([[[0, 0, 0], [2, 0, 0], [0, 2, 0]], [[0.5, 0.5, 0], [1.0, 0.5, 0], [0.5, 1.0, 0]],
+                     [[0, 0, 0], [1, 1, 0], [2, 2, 0]], [[0, 0, 0], [1, 1, 0], [3, 3, 0]],
+                     [[1, 1, 0], [1, 1, 0], [1, 1, 0]]], float)
+    with np.errstate(all="raise"):
+        I, J = coincident_pairs(tris)
+    assert sorted(zip(I.tolist(), J.tolist())) == [(0, 1)]
+
 def test_a_small_face_inside_a_large_one_is_a_pair():
     # A decal lying on a floor face: no edges cross, only the inside tests see it (mutant: a division for a
     # product in the inside test's determinant).
@@ -1919,6 +1944,49 @@ def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
     np.testing.assert_array_equal(L[1:], E[1:])
 
 
+def test_a_dark_through_disc_between_bright_sides_is_floored_at_zero_not_negative():
+    # A through disc reading 0.1 between neighbours of 2.0 on both sides (h = r = 0.1, k = 0.424): the limit
+    # (E - k (E+ + E-) / 2) / (1 - k) = -1.30 is negative, and the default floor 0 keeps it at 0; floor=None
+    # leaves it as it is (mutant: `L if not floor is None`, which left the default's negative value and
+    # raised on None).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    E = np.array([0.1, 2.0, 2.0])[:, None] * np.ones(3)
+    pairs = np.array([[0, 1], [0, 2]])
+    k = 4 * r / (3 * np.pi * h)
+    L, _ = through_limits(E, centers, np.full(3, r), through, pairs)
+    np.testing.assert_array_equal(L[0], 0.0)
+    L, _ = through_limits(E, centers, np.full(3, r), through, pairs, floor=None)
+    np.testing.assert_allclose(L[0], (0.1 - k * 2.0) / (1 - k), rtol=1e-12)
+    assert L[0, 0] < 0
+
+
+
+def test_a_through_discs_noise_factor_is_the_derivative_of_its_limit_by_its_own_mean():
+    # g = dL/dE, the factor on the disc's own noise (the bake multiplies its variance by g^2): against a
+    # central difference of L in E[0] (L is linear in E[0]: exact to rounding) on through_limits' own case
+    # of 2.0 and 0.5 beside it, and with 3 : 1 corners on the + side (mutant: 2 wE * den for 2 wE / den).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0], [-h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0], [0, 0, 0]])
+    pairs = np.array([[0, 1], [0, 2]])
+    for w in (None, np.array([0.75, 0.5, 0.5])):
+        E = np.array([1.0, 2.0, 0.5])[:, None] * np.ones(3)
+        _, g = through_limits(E, centers, np.full(3, r), through, pairs, weight=w)
+        dE = 1e-3
+        up, dn = E.copy(), E.copy()
+        up[0] += dE
+        dn[0] -= dE
+        num = (through_limits(up, centers, np.full(3, r), through, pairs, weight=w)[0][0]
+               - through_limits(dn, centers, np.full(3, r), through, pairs, weight=w)[0][0]) / (2 * dE)
+        np.testing.assert_allclose(g[0], num.mean(), rtol=1e-9)
+        assert g[0] > 1 and g[1] == g[2] == 1.0
+
 # -- operators/cli.py (the cli key) ------------------------------------------------------------------------
 def test_an_integer_option_takes_a_whole_number_written_as_a_float_and_leaves_the_rest_to_the_range_check():
     # `--photons 1e6` is 1,000,000 (an int, as the IntProperty takes it); `--photons 1.5` stays 1.5, so the
@@ -2000,3 +2068,54 @@ def test_a_bug_outside_the_bake_is_exit_3_with_its_traceback_and_one_line(monkey
     assert err.startswith("Traceback (most recent call last):") and "ZeroDivisionError" in err
     assert err.splitlines()[-1] == (f"error: {INTERNAL_ERROR} (ZeroDivisionError: a bug in the command line); "
                                     "the traceback is in the output above; nothing was written")
+
+
+# -- photons.py: the coincident faces' cover table (the photons_new key) --------------------------------------
+def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
+    # photons._CoverTable: A = (0,0)-(6,0)-(0,6) and B = (0.5,0.5) + [0,1] e1 + [0,1] e2 lie in the plane
+    # z = 0, B inside A (e1 = (1, 0); e2 = (0, 1), then skewed (0.5, 0.8), then 2 m long (1.2, 1.6)), C alone
+    # elsewhere. A hit on A is
+    # covered where it lies inside B by more than INSIDE_EPS (1e-9, barycentric) on each of B's three edges,
+    # not within it (a shared edge is no overlap) nor outside; a hit on B is covered by A; C has no partner
+    # (mutants: the hypotenuse's margin 1 + eps, u - v; the barycentrics' denominator d00 d11 + d01^2 and
+    # d00 / d11, which only a skewed triangle shows, v times it, and its degenerate test d00 / d11 - d01^2 >
+    # 0, which only the long one fails).
+    from detp_bake.detp_addon.coincident import INSIDE_EPS
+    from detp_bake.detp_addon.photons import _CoverTable
+
+    e = INSIDE_EPS
+    uv = np.array([[0.3, 0.3], [0.5 - 3 * e, 0.5], [0.5 - 0.5 * e, 0.5], [0.5, 0.5 + 0.5 * e],
+                   [3 * e, 0.5], [0.5 * e, 0.5], [0.5, 0.5 * e], [0.5, 3 * e], [0.8, 0.8]])
+    want = [True, True, False, False, True, False, False, True, False]
+    for e2 in ((0.0, 1.0, 0.0), (0.5, 0.8, 0.0), (1.2, 1.6, 0.0)):
+        v0, e1, e2 = np.array([0.5, 0.5, 0.0]), np.array([1.0, 0.0, 0.0]), np.array(e2)
+        tris = np.array([[[0, 0, 0], [6, 0, 0], [0, 6, 0]], [v0, v0 + e1, v0 + e2],
+                         [[5, 5, 1], [6, 5, 1], [5, 6, 1]]], dtype=np.float64)
+        table = _CoverTable(tris)
+        assert table.any
+        p = v0 + uv[:, :1] * e1 + uv[:, 1:] * e2
+        assert table.covered(np.zeros(len(p), dtype=np.int64), p).tolist() == want, e2
+        assert table.covered(np.array([1, 2]), np.array([v0 + 0.3 * (e1 + e2), [5.2, 5.2, 1.0]])).tolist() == [True, False]
+
+
+# -- emission.py: the portal emitters' residual disc (the portals key, after the lost sessions) ----------------
+def test_the_portal_emitters_disc_photons_start_uniformly_on_the_disc_facing_their_direction():
+    # emission._disc_origins: the sun's and world's photons that go by no portal start on the disc of the
+    # scene's bounding sphere (radius R) facing each direction d, 2 R back from the centre: every origin in
+    # the plane through centre - 2 R d normal to d, within R of its centre, and uniform over that disc (on
+    # a 64 x 64 grid of uv: the mean radius 2 R / 3, the mean position the disc's centre, each to 1%)
+    # (mutant: (r sin ph) ** b for the disc's second axis: origins off the plane, nan for some).
+    from detp_bake.detp_addon.emission import Bounds, _disc_origins
+
+    b = Bounds(np.array([1.0, -2.0, 0.5]), 3.0)
+    g = (np.arange(64) + 0.5) / 64
+    uv = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    for d in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8]), np.array([-0.48, 0.6, -0.64])):
+        o = _disc_origins(b, np.tile(d, (len(uv), 1)), uv)
+        assert np.isfinite(o).all()
+        w = o - (b.center - 2.0 * b.radius * d)
+        np.testing.assert_allclose(w @ d, 0.0, atol=1e-12)
+        rad = np.linalg.norm(w, axis=1)
+        assert rad.max() <= b.radius * (1 + 1e-12)
+        assert abs(rad.mean() / (2 * b.radius / 3) - 1) < 0.01
+        assert np.linalg.norm(w.mean(axis=0)) < 0.01 * b.radius

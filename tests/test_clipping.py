@@ -389,6 +389,21 @@ SLIVERS = [
 ]
 
 
+def _sliver_chords(case, lift=0.0):
+    """SLIVERS' walls (raised by ``lift``) clipping one disc of radius R at the origin: the chords written are
+    the walls', nearest first, and the radius kept. Returns (the walls' chords, clip, radii, area, hit)."""
+    quads, truth = zip(*(_wall_at(p, D * R) for p, D in SLIVERS[case]))
+    quads = [(np.asarray(p) + (0, 0, lift), u, v) for p, u, v in quads]
+    truth = np.array(truth)
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals)
+    got = active(clip[0])
+    assert len(got) == len(truth)
+    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * R)
+    assert radii[0] == R
+    return truth, clip, radii, area, hit
+
+
 @pytest.mark.parametrize("case", range(len(SLIVERS)))
 def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(case):
     """A disc (r = R) among 2 or 3 plane walls, one of them seen only past another (SLIVERS): the chords
@@ -400,14 +415,7 @@ def test_multi_chord_clipping_writes_every_walls_chord_and_the_regions_centroid(
     the area, 1e-3 r on the centroid)."""
     from detp_bake.detp_addon.predicate import crossing_mask
 
-    quads, truth = zip(*(_wall_at(p, D * R) for p, D in SLIVERS[case]))
-    truth = np.array(truth)
-    scene, hit = walls(*quads)
-    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals)
-    got = active(clip[0])
-    assert len(got) == len(truth)
-    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * R)
-    assert radii[0] == R
+    truth, clip, radii, area, hit = _sliver_chords(case)
 
     def counted(p):
         return crossing_mask(p + [0, 0, 1.0], np.array([0, 0, -1.0]), 2.0, np.zeros(3), UP, R, clip=clip[0][None])
@@ -439,15 +447,7 @@ def test_walls_standing_on_the_floor_are_found_by_the_corner_probes_too(case):
     running on under it: the second wall, which only the probes towards the region's corners see, is still
     found, its chord written (the corner probes leave from the disc's lifted centre, as the fan does; mutant:
     their origin lifted below the plane, under the walls' foot, so they passed beneath the sliver's wall)."""
-    quads, truth = zip(*(_wall_at(p, D * R) for p, D in SLIVERS[case]))
-    quads = [(np.asarray(p) + (0, 0, 1), u, v) for p, u, v in quads]  # bottom at z = 0
-    truth = np.array(truth)
-    scene, hit = walls(*quads)
-    clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals)
-    got = active(clip[0])
-    assert len(got) == len(truth)
-    np.testing.assert_allclose(got, truth[np.argsort(truth[:, 3])], atol=1e-5 * R)
-    assert radii[0] == R
+    _sliver_chords(case, lift=1.0)  # bottom at z = 0
 
 
 @pytest.mark.parametrize("r, case", [
@@ -550,20 +550,24 @@ def _edge_row_means(f, xs, r):
     return np.array(out)
 
 
+def _floor_grid(xs, ys, r):
+    """Discs of radius r on the floor at the grid xs x ys, their mesh edges along both axes, no chords:
+    (centres, pairs, normals, radii, clip)."""
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    idx = np.arange(len(c)).reshape(X.shape)
+    pairs = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
+                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
+    clip = np.zeros((len(c), MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    return c, pairs, np.tile(UP, (len(c), 1)), np.full(len(c), r), clip
+
+
 def _edge_grid(h, r, beta):
     """A floor's grid of discs (8 x 13, h apart, radius r) beside a wall at x = 0, each reading the exact mean of
     E = 1 + 0.8 s + beta s ln(s / 0.3) over its disc as the wall cuts it, in two channels (1x and 2x):
     (E, centres, normals, offsets, pairs, clip, radii, E at the centres)."""
-    nx, ny = 8, 13
-    X, Y = np.meshgrid(np.arange(nx) * h, (np.arange(ny) - ny // 2) * h, indexing="ij")
-    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    idx = np.arange(c.shape[0]).reshape(nx, ny)
-    pairs = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
-                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
-    n = np.tile(UP, (len(c), 1))
-    radii = np.full(len(c), r)
-    clip = np.zeros((len(c), MAX_CHORDS, 4))
-    clip[..., 3] = NO_CLIP
+    c, pairs, n, radii, clip = _floor_grid(np.arange(8) * h, (np.arange(13) - 13 // 2) * h, r)
     cut = c[:, 0] < r
     clip[cut, 0, :3] = [-1.0, 0.0, 0.0]  # the region kept: u.(p - c) <= D, i.e. p.x >= 0
     clip[cut, 0, 3] = c[cut, 0]
@@ -646,16 +650,7 @@ def test_recentre_takes_the_edge_terms_out_at_a_corner(b1, b2):
     them 10-25%: the corner -2.2%, +1.7%); the quarter disc left to max_offset (unmoved)."""
     h = 0.05
     r = 1.265 * h
-    n1 = 9
-    X, Y = np.meshgrid(np.arange(n1) * h, np.arange(n1) * h, indexing="ij")
-    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    idx = np.arange(len(c)).reshape(n1, n1)
-    pairs = np.concatenate([np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1),
-                            np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)])
-    n = np.tile(UP, (len(c), 1))
-    radii = np.full(len(c), r)
-    clip = np.zeros((len(c), MAX_CHORDS, 4))
-    clip[..., 3] = NO_CLIP
+    c, pairs, n, radii, clip = _floor_grid(np.arange(9) * h, np.arange(9) * h, r)
     for k, (axis, u) in enumerate(((0, [-1.0, 0.0, 0.0]), (1, [0.0, -1.0, 0.0]))):
         cut = c[:, axis] < r
         clip[cut, k, :3] = u

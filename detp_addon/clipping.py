@@ -687,9 +687,10 @@ def _sum_rows(x, idx, M):
     """(M, ...): the rows of x summed into rows idx (np.add.at's sums in the same order, by a bincount per
     column: add.at is several times slower)."""
     x = np.asarray(x, dtype=np.float64)
-    flat = x.reshape(len(x), -1)
-    out = np.stack([np.bincount(idx, flat[:, c], M) for c in range(flat.shape[1])], axis=1) if flat.shape[1] \
-        else np.zeros((M, 0))
+    flat = x.reshape(len(x), int(np.prod(x.shape[1:], dtype=np.int64)))  # (no -1: x may have no rows)
+    out = np.zeros((M, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(idx, flat[:, c], M)
     return out.reshape((M,) + x.shape[1:])
 
 

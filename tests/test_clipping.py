@@ -704,3 +704,16 @@ def test_corner_psi_means_against_a_grid():
             m = (s[0] >= 0) & (s[1] >= 0)
             want = [edge_term(s[q][m], r0).mean() for q in range(2)]
             np.testing.assert_allclose(got[k], want, atol=2e-5)
+
+
+def test_sum_rows_is_add_at_and_takes_no_rows():
+    """clipping._sum_rows (the edge fit's pooled normal equations) sums rows as np.add.at does, bit for bit, and
+    takes an empty stack (a target with no edge discs near another: it crashed the bake with reshape(0, -1))."""
+    from detp_bake.detp_addon.clipping import _sum_rows
+
+    rng = np.random.default_rng(1)
+    x, idx = rng.random((200, 4, 3)), rng.integers(0, 17, 200)
+    want = np.zeros((17, 4, 3))
+    np.add.at(want, idx, x)
+    assert np.array_equal(_sum_rows(x, idx, 17), want)
+    assert np.array_equal(_sum_rows(np.zeros((0, 4, 4)), np.zeros(0, np.int64), 5), np.zeros((5, 4, 4)))

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["expected_error", "noise_scale", "recentre_noise", "recentre_factor", "half_difference", "two_seed_noise", "pooled_noise"]
+__all__ = ["expected_error", "noise_scale", "recentre_noise", "recentre_factor", "half_difference", "two_seed_noise",
+           "pooled_noise"]
 
 
 def expected_error(acc, area):

@@ -127,7 +127,6 @@ MODULES = {
         "the_halo_of_automatic_discs_is_their_reach_over_the_texel_spacing",
         "a_denoised_map_in_pieces_reports_its_progress_in_order_over_both_passes",
         "a_map_in_pieces_says_each_texel_warning_once_as_one_bake_does",
-        "overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser",
         "the_maps_fit_at_once_exactly_up_to_one_pieces_texels", "a_triangle_of_no_world_size_does_not_set_the_halo",
         "the_pieces_log_names_each_pieces_own_rows", "without_texel_terms_the_pieces_expected_error_is_their_largest",
         "a_map_of_dark_texels_in_pieces_has_an_infinite_expected_error",

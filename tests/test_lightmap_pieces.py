@@ -249,13 +249,16 @@ def test_the_operator_and_the_worker_bake_a_map_in_pieces(registered, tmp_path, 
         assert one.min() > 0
 
 
-def test_overlapping_uvs_are_counted_once_across_pieces():
+@pytest.mark.parametrize("denoise", [True, False])
+def test_overlapping_uvs_are_counted_once_across_pieces(denoise):
     # Both triangles of the floor on one UV triangle: the texels under it are covered twice. Pieces overlap
     # by their halo, so the count comes from the bands without it: one warning, the one bake's count.
+    # Without the denoiser (no halo, no calibration pass) the bands still count the texels covered twice
+    # (mutant: that count subtracted).
     scene = _scene()
     src = _sources(scene)[0]
     src.tri_uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 0], [1, 1]]], float)
-    s = _settings(True)
+    s = _settings(denoise)
     rep1, m1 = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
     rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * (30 + 2 * halo_rows(src, s)))
     assert m2[0].stats["pieces"] > 2

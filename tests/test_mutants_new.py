@@ -1590,25 +1590,6 @@ def test_a_map_in_pieces_says_each_texel_warning_once_as_one_bake_does():
     assert m2[0].stats["pieces"] == 4 and len(w1) == 1 and w2 == w1, (w1, w2)
 
 
-def test_overlapping_uvs_are_counted_once_across_pieces_without_the_denoiser():
-    # As test_lightmap_pieces' overlap test, without the denoiser: the pieces then have no calibration pass,
-    # and their bands count the texels covered twice (mutant: that count subtracted).
-    from detp_bake.detp_addon.pieces import bake_lightmaps
-    from test_lightmap_pieces import RES, _scene, _settings, _sources
-
-    scene = _scene()
-    src = _sources(scene)[0]
-    src.tri_uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 0], [1, 1]]], float)
-    s = _settings(False)
-    rep1, m1 = bake_lightmaps(scene, [src], s, piece_texels=10 ** 9)
-    rep2, m2 = bake_lightmaps(scene, [src], s, piece_texels=RES * 30)
-    assert m2[0].stats["pieces"] > 2
-    w1 = [w for w in rep1.warnings if "more than one triangle" in w]
-    w2 = [w for w in rep2.warnings if "more than one triangle" in w]
-    assert len(w1) == 1 and w2 == w1, (w1, w2)
-    assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0
-
-
 def test_the_maps_fit_at_once_exactly_up_to_one_pieces_texels():
     # at_once: every map's texels together at most piece_texels is one piece (the budget is what may be used)
     # (mutant: < for <=).

@@ -273,8 +273,9 @@ def test_clipped_and_reaching_discs(synthetic):
         assert np.all(fl[over] == want), (inset, fl[over].sum(), over.sum())
         ref = disc_flux(*args, backend="brute", clip=clip, reach=reach)
         assert (ref[fl & (reach > 0), 0] > 0).sum() > 50
-        plain = disc_flux(*args, backend="brute", clip=clip)
-        assert np.abs(ref - plain)[fl & under_mat].sum() > 0  # the reach counts segments ending on the mat
+        if inset == 0.0:  # the reach counts segments ending on the mat (once: it does not depend on the inset)
+            plain = disc_flux(*args, backend="brute", clip=clip)
+            assert np.abs(ref - plain)[fl & under_mat].sum() > 0
         assert_same(disc_flux(*args, backend="cpu", clip=clip, reach=reach, flush=fl), ref)
     # Without the chord those discs reach past the edge: not flush.
     fl = X.flush_discs(S["c"], S["n"], S["r"], tri, hit, opaque=opq, reach=reach)

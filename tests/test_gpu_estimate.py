@@ -93,8 +93,10 @@ def flux_bounds(o, d, L, P, c, n, r, end_tolerance=estimate.DEFAULT_END_TOLERANC
     return tight, loose, brute
 
 
-def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02, reach=None, clip=None):
-    tight, loose, brute = flux_bounds(o, d, L, P, c, n, r, reach=reach, clip=clip)
+def check(g, o, d, L, P, c, n, r, max_amb_frac=0.02, reach=None, clip=None, bounds=None):
+    """g within the float32 bounds of brute force. ``bounds``: flux_bounds' (tight, loose, brute) of these same
+    arguments, computed once by a caller that checks several results of one input."""
+    tight, loose, brute = bounds if bounds is not None else flux_bounds(o, d, L, P, c, n, r, reach=reach, clip=clip)
     if reach is None and clip is None:
         np.testing.assert_allclose(
             brute, estimate.disc_flux(o, d, L, P, c, n, r, backend="brute"), rtol=1e-12, atol=1e-12)

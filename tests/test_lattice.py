@@ -139,7 +139,10 @@ def test_reach_on_flat_walls(walls, small_flat):
     o, d, L = np.concatenate([S["o"], o]), np.concatenate([S["d"], dd]), np.concatenate([S["L"], L])
     P = rng.random((len(o), 3))
     ref = disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", reach=reach, clip=S["clip"])
-    assert np.abs(ref - disc_flux(o, d, L, P, S["c"], S["n"], S["r"], backend="brute", clip=S["clip"])).max() > 1.0
+    # The short segments (the last 3000) are the ones only a reach counts: with and without it on them alone.
+    short = (o[-3000:], d[-3000:], L[-3000:], P[-3000:], S["c"], S["n"], S["r"])
+    assert np.abs(disc_flux(*short, backend="brute", reach=reach, clip=S["clip"])
+                  - disc_flux(*short, backend="brute", clip=S["clip"])).max() > 1.0
     rays, targets = Rays(o, d, L, P, 1e-4), Targets(S["c"], S["n"], S["r"], reach=reach, clip=S["clip"])
     got = PL.plane_gather(rays, targets)
     assert_same(got, ref)
@@ -224,17 +227,21 @@ def test_compute_mode_takes_the_lattice(walls, small_flat, gc):
     check; the band is what the rim- and end-aimed segments put in it on purpose), with the lattice's counts
     in the timings; and with the lattice off, every row goes to the GPU."""
     from detp_bake.detp_addon.backends import gpu_disc_flux
-    from test_gpu_estimate import check
+    from test_gpu_estimate import check, flux_bounds
 
     S = walls
     o, d, L, P, c, n, r, clip = (S[k] for k in ("o", "d", "L", "P", "c", "n", "r", "clip"))
     steep = (np.abs(d @ np.unique(n, axis=0).T) > 1e-3).all(axis=1)  # grazing ones: float64 on the host
+    # Every third of them: the brute-force bounds below are 57 M pairs for all (80-175 s loaded); a third
+    # still gives the lattice its two flat groups and thousands of sure rows.
+    steep &= np.arange(len(steep)) % 3 == 0
     o, d, L, P = o[steep], d[steep], L[steep], P[steep]
     lab = PL.plane_groups(c, n, r)
+    bounds = flux_bounds(o, d, L, P, c, n, r, clip=clip)  # the brute-force bounds, once for both runs
     for lattice in (True, False):
         T = {}
         g = gpu_disc_flux(o, d, L, P, c, n, r, mode="compute", clip=clip, plane=lab, timings=T, lattice=lattice)
-        check(g, o, d, L, P, c, n, r, clip=clip, max_amb_frac=0.15)  # the data band is 12.2% here
+        check(g, o, d, L, P, c, n, r, clip=clip, max_amb_frac=0.15, bounds=bounds)  # the data band is 12.2% here
         if lattice:
             assert T["lattice_flat_groups"] == 2 and T["lattice_sure_rows"] > 0.6 * steep.sum()  # of the segments; most meet a wall
         else:

@@ -60,9 +60,13 @@ $(STAMP313): requirements-313.txt pyproject.toml
 	$(PY313) -m pip install -q --no-deps -e .
 	touch $(STAMP313)
 
+# The suite's files spread over one pytest-xdist worker per core (a whole file to a worker: its module
+# fixtures are built once, as in one process). PYTEST_JOBS= (empty) runs in one process.
+PYTEST_JOBS ?= -n auto --dist loadfile
+
 # The whole suite on Python 3.11 (bpy 5.0.1, numpy 1.26), then TESTS_313 on Python 3.13 (bpy 5.3.1, numpy 2).
 test: $(STAMP) egl
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q $(PYTEST_JOBS) tests
 	@$(MAKE) --no-print-directory test-313
 
 test-313:
@@ -71,7 +75,7 @@ test-313:
 	else $(MAKE) --no-print-directory test-313-run; fi
 
 test-313-run: $(STAMP313) egl
-	$(PY313) -m pytest -q -p no:cacheprovider $(TESTS_313)
+	$(PY313) -m pytest -q -p no:cacheprovider $(PYTEST_JOBS) $(TESTS_313)
 
 # The extension built, installed into an empty profile and baked through (test_extension.py), and every ending
 # of a bake (test_endings.py), on each Blender line the manifest admits: the LTS lines 4.2 and 4.5 (Python 3.11)

@@ -30,7 +30,8 @@ from .emission import scene_bounds
 from .errors import SettingsError
 from .frame import far_warning, local_origin, scene_to_local, target_to_local
 from .noise import expected_error, half_difference, noise_scale, recentre_factor
-from .memo import MEMO
+from .cache_keys import arrays_key
+from .memo import MEMO, cached
 from .photons import SAMPLERS, Cancelled, PhotonTracer
 from .scene import Scene
 
@@ -384,17 +385,46 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
     return dataclasses.replace(targets, radii=new, reach=None if reach is None else reach * g * g)
 
 
+_SETUP = MEMO.space("bake.setup")  # the clipping and the coincident coverage, kept for a scene's next bake
+
+
+def setup_key(name: bytes, scene: Scene, *arrays) -> str:
+    """The cache key of a set-up stage that reads ``arrays`` and the scene's triangles (through its
+    intersect): their bytes, dtypes and shapes."""
+    arrays = (scene.triangles,) + arrays
+    shapes = repr([None if a is None else (np.asarray(a).dtype.str, np.shape(a)) for a in arrays]).encode()
+    return arrays_key(*arrays, prefix=name + shapes)
+
+
+def stage_coverage(tracer, targets: Targets, inward):
+    """coincident.coverage of the discs (uncovered share, side), kept for the scene's next bake (it reads
+    only the discs and the scene's triangles)."""
+    side = own_side(inward, targets.radii)
+    key = setup_key(b"coverage", tracer.scene, targets.centers, targets.normals, targets.radii, side)
+    return cached(_SETUP, key, lambda: coverage(targets.centers, targets.normals, targets.radii,
+                                                tracer.scene.triangles, tracer.coincident_pairs, tracer.intersect,
+                                                side))
+
+
 def stage_clip(tracer, targets: Targets, inward, log, offsets=None):
     """Clip discs against nearby walls (clipping.py): the targets with their chords (None if no disc was
     cut) and clipped radii, the discs' areas after clipping, and (M, 3) the in-plane normal of a surface
     passing through a disc whose faces lie on both of its sides (0 where none; such a disc is not cut, and
     its shadow rays are taken on both sides, ``stage_direct``), and (M,) the share of such a disc's corners
     on that normal's side (``offsets``, discs.corner_offsets: 0.5 without them)."""
-    through = np.zeros((len(targets), 3))
-    through_w = np.full(len(targets), 0.5)
-    clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
-                                   tracer.intersect, tracer.scene.face_normals, inward, through, offsets,
-                                   through_w)
+    def make():
+        through = np.zeros((len(targets), 3))
+        through_w = np.full(len(targets), 0.5)
+        clip, radii, area = clip_discs(targets.centers, targets.normals, targets.radii, targets.reach,
+                                       tracer.intersect, tracer.scene.face_normals, inward, through, offsets,
+                                       through_w)
+        return clip, radii, area, through, through_w
+
+    # It reads only the discs and the scene's triangles (tracer.intersect's), so a scene baked again with the
+    # same discs takes it from the cache (memo.cached)
+    key = setup_key(b"clip", tracer.scene, targets.centers, targets.normals, targets.radii, targets.reach,
+                    tracer.scene.face_normals, inward, offsets)
+    clip, radii, area, through, through_w = cached(_SETUP, key, make)
     cut = (clip[..., 3] < 1e29).sum(axis=1)
     n_clipped = int((cut > 0).sum())
     log(f"{n_clipped:,} discs clipped against nearby geometry ({int((cut > 1).sum()):,} by more than one wall)")
@@ -911,9 +941,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     # Faces in a disc's own plane over it, which the clipping cannot see (coincident.py): as in Cycles, a
     # point under such a face receives nothing (its value is scaled by the share of it left uncovered), a
     # partly covered disc takes its side (clip, shadow rays) from its uncovered part, and a warning.
-    uncovered, cover_side = timed("coincident", coverage, targets.centers, targets.normals, targets.radii,
-                                  tracer.scene.triangles, tracer.coincident_pairs, tracer.intersect,
-                                  own_side(inward, targets.radii))
+    uncovered, cover_side = timed("coincident", stage_coverage, tracer, targets, inward)
     note = coincident_warning(discs, uncovered < 1)
     part = None
     if note is not None:

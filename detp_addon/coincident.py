@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cache_keys import arrays_key
+from .memo import MEMO, cached
 from .sampling import orthonormal_basis
 
 NUDGE = 1e-3  # x r: the test points' distance from the centre
@@ -96,12 +98,24 @@ def _sound(tri, fn):
     return (area2 >= SOUND_SHAPE * l2) & (reach * reach <= SOUND_REACH ** 2 * l2) & (l2 > 0)
 
 
+_PAIRS = MEMO.space("coincident.pairs")  # a scene's pairs, kept for its next bake (memo.cached)
+
+
 def coincident_pairs(triangles, tol=None):
     """(I, J) int arrays, I < J: the pairs of ``triangles`` (T, 3, 3) that lie in one plane (their vertices
     within ``tol``, default SCENE_TOL x the scene's size, of each other's plane; normals parallel or opposite
     within 1e-4) and overlap there with positive area. Candidates share a cell of a 2D grid per normal
-    (cells of about the median triangle's size, coarser where a few large triangles would fill too many)."""
-    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    (cells of about the median triangle's size, coarser where a few large triangles would fill too many).
+
+    Kept (memo.cached, keyed by the triangles' bytes and ``tol``) for the scene's next bake: they read only the
+    triangles, and a bake of 15,016 triangles (the Cornell box) spent 0.12 s of CPU finding them each time."""
+    tri = np.ascontiguousarray(np.asarray(triangles, np.float64).reshape(-1, 3, 3))
+    key = arrays_key(tri, prefix=repr(None if tol is None else float(tol)).encode())
+    return cached(_PAIRS, key, lambda: _coincident_pairs(tri, tol))
+
+
+def _coincident_pairs(tri, tol=None):
+    """coincident_pairs, computed."""
     T = len(tri)
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if T < 2:

@@ -15,7 +15,9 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-__all__ = ["Memo", "Space", "MEMO", "DEFAULT_BUDGET"]
+import numpy as np
+
+__all__ = ["Memo", "Space", "MEMO", "DEFAULT_BUDGET", "cached"]
 
 DEFAULT_BUDGET = 2 << 30  # bytes; BakeSettings.cache_mb's default
 
@@ -98,3 +100,34 @@ class Space:
 
 
 MEMO = Memo()
+
+
+def _arrays_in(value):
+    if isinstance(value, np.ndarray):
+        yield value
+    elif isinstance(value, (tuple, list)):
+        for v in value:
+            yield from _arrays_in(v)
+
+
+def _copied(value):
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, tuple):
+        return tuple(_copied(v) for v in value)
+    if isinstance(value, list):
+        return [_copied(v) for v in value]
+    return value
+
+
+def cached(space: Space, key: str, make):
+    """``make()``'s value (arrays, or tuples and lists of them and of immutable values) kept in ``space`` under
+    ``key``: a bake's set-up that reads only the scene and the discs (coincident pairs, the clipping), computed
+    once for a scene baked again. Each call gets its own copy of the arrays (the kept ones are never handed
+    out, so a caller writing into what it got changes no later bake)."""
+    hit = space.get(key)
+    if hit is None:
+        hit = make()
+        space.put(key, _copied(hit), sum(a.nbytes for a in _arrays_in(hit)))
+        return hit
+    return _copied(hit)

@@ -1,0 +1,89 @@
+"""A bake's set-up that reads only the scene and the discs (the coincident pairs, the coincident coverage, the
+clipping) is kept for the scene's next bake (memo.cached, issue 26: the small Cornell bake's fixed cost): a
+second bake of the same scene computes none of it and gives the same bits as a bake that keeps nothing; a
+scene changed in between (the cube moved) computes it again.
+
+Mutants that fail here: the key leaving out the scene's triangles (the moved cube's bake reuses the old
+clipping: its values differ from a fresh bake's), ``cached`` handing out the kept arrays themselves (the write
+into the first copy shows in the second), and no cache at all (the second bake's counts are not 0)."""
+import numpy as np
+
+from detp_bake.detp_addon import bake as B
+from detp_bake.detp_addon import coincident as C
+from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.memo import MEMO, Memo, cached
+from detp_bake.detp_addon.scene import PointLight, Scene
+
+from test_coincident import floor_and_cube
+
+
+def _scene(z0=0.0, shift=0.0):
+    floor, tris = floor_and_cube(z0)
+    tris = tris.copy()
+    tris[len(tris) - 12:, :, 0] += shift  # the cube's 12 triangles (the floor's come first)
+    return floor, Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
+                        lights=[PointLight(np.array([0.1, 0.1, 0.9]), np.full(3, 500.0))])
+
+
+def _counting(monkeypatch):
+    calls = {"pairs": 0, "coverage": 0, "clip": 0}
+
+    def wrap(mod, name, tag):
+        real = getattr(mod, name)
+
+        def f(*a, **k):
+            calls[tag] += 1
+            return real(*a, **k)
+        monkeypatch.setattr(mod, name, f)
+
+    wrap(C, "_coincident_pairs", "pairs")
+    wrap(B, "coverage", "coverage")
+    wrap(B, "clip_discs", "clip")
+    return calls
+
+
+def _values(rep):
+    return np.concatenate([np.asarray(v).ravel() for v in rep.values])
+
+
+def test_a_scene_baked_again_takes_its_set_up_from_the_cache_and_the_same_bits(monkeypatch):
+    s = BakeSettings(photons=4_000, backend="CPU", seed=2, max_bounces=2)
+    floor, scene = _scene()
+    calls = _counting(monkeypatch)
+    MEMO.clear()
+    first = bake(scene, [floor], s)
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}
+    again = bake(scene, [floor], s)
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}  # nothing computed again
+    assert np.array_equal(_values(first), _values(again))
+    MEMO.clear()
+    fresh = bake(scene, [floor], s)
+    assert np.array_equal(_values(first), _values(fresh))
+    assert any("coincides with their surface" in w for w in again.warnings)  # the cover still read
+
+
+def test_a_changed_scene_computes_its_set_up_again(monkeypatch):
+    s = BakeSettings(photons=4_000, backend="CPU", seed=2, max_bounces=2)
+    floor, scene = _scene()
+    floor2, moved = _scene(shift=0.15)  # the same floor's discs, the cube moved along x
+    MEMO.clear()
+    bake(scene, [floor], s)
+    calls = _counting(monkeypatch)
+    after = bake(moved, [floor2], s)
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}
+    MEMO.clear()
+    fresh = bake(moved, [floor2], s)
+    assert np.array_equal(_values(after), _values(fresh))
+    first = bake(scene, [floor], s)
+    assert not np.array_equal(_values(first), _values(fresh))  # (the move matters to the values)
+
+
+def test_cached_hands_out_copies():
+    sp = Memo(1 << 20).space("t")
+    made = cached(sp, "k", lambda: (np.arange(4.0), [np.ones(2)], 3))  # computed: kept as a copy
+    for a in (made, cached(sp, "k", lambda: None)):  # what was made, then a copy of what was kept
+        a[0][0] = 99.0
+        a[1][0][:] = 7.0
+    b = cached(sp, "k", lambda: None)
+    assert b[0].tolist() == [0.0, 1.0, 2.0, 3.0] and b[1][0].tolist() == [1.0, 1.0] and b[2] == 3
+    assert sp.memo.nbytes == 4 * 8 + 2 * 8

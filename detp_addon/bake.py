@@ -302,13 +302,26 @@ class Noise:
     expected_error: float
 
 
+_SETUP = MEMO.space("bake.setup")  # the discs, the clipping and the coincident coverage, kept for a next bake
+
+
+def _discs_of(mesh: MeshArrays, radius, scale, curvature_bias, grow_cap) -> DiscSet:
+    """build_discs, kept for the mesh's next bake with the same radius (it reads only the mesh's arrays)."""
+    args = (float(radius), float(scale), float(curvature_bias), float(grow_cap))
+    arrays = [getattr(mesh, f.name) for f in dataclasses.fields(mesh) if f.name != "name"]
+    key = arrays_key(*arrays, prefix=repr((mesh.name, args, [None if a is None else (np.asarray(a).dtype.str,
+                                                                                      np.shape(a))
+                                                            for a in arrays])).encode())
+    return cached(_SETUP, key, lambda: build_discs(mesh, *args))
+
+
 def stage_discs(scene, meshes, settings):
     """Discs of every target (built from a MeshArrays, or a ready DiscSet used as it is), the radius scale
     used, and warnings."""
     scale = effective_radius_scale(settings)
     grow_cap = AUTO_GROW_CAP * scene_bounds(scene).radius if settings.radius_scale <= 0 else np.inf
-    discs = [m if isinstance(m, DiscSet) else build_discs(m, settings.radius, scale, settings.curvature_bias,
-                                                          grow_cap)
+    discs = [m if isinstance(m, DiscSet) else _discs_of(m, settings.radius, scale, settings.curvature_bias,
+                                                         grow_cap)
              for m in meshes]
     if not discs or sum(len(d) for d in discs) == 0:
         raise DiscError("nothing to bake: no discs")
@@ -383,9 +396,6 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
     g = new / np.maximum(radii, 1e-300)
     log(f"{int((g > 1.001).sum()):,} discs grown for the photon density (median factor {np.median(g):.2f})")
     return dataclasses.replace(targets, radii=new, reach=None if reach is None else reach * g * g)
-
-
-_SETUP = MEMO.space("bake.setup")  # the clipping and the coincident coverage, kept for a scene's next bake
 
 
 def setup_key(name: bytes, scene: Scene, *arrays) -> str:

@@ -218,6 +218,24 @@ def corner_groups(cv, cn):
     return cn, np.column_stack([cv, q])
 
 
+def unique_rows(key):
+    """(first, inverse, count) of the distinct rows of an int (C, K) array: ``np.unique(key, axis=0,
+    return_index=True, return_inverse=True)``'s index and inverse bit for bit (rows in lexicographic order,
+    each one's first occurrence), by a stable lexsort of the columns: np.unique sorts the rows as structured
+    values, three times slower on a mesh's corners (3.0 against 1.0 ms on 4,600 corners)."""
+    key = np.asarray(key)
+    if len(key) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    order = np.lexsort(key.T[::-1])
+    s = key[order]
+    new = np.empty(len(s), bool)
+    new[0] = True
+    np.any(s[1:] != s[:-1], axis=1, out=new[1:])
+    inv = np.empty(len(s), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return order[new], inv, int(new.sum())
+
+
 def disc_count(mesh: MeshArrays) -> int:
     """How many discs build_discs makes of ``mesh`` (one per corner group: a vertex per normal of its faces),
     without making them: what a vertex bake holds (memory_budget.check_discs)."""
@@ -225,7 +243,7 @@ def disc_count(mesh: MeshArrays) -> int:
     if len(cv) == 0:
         return 0
     _, key = corner_groups(cv, np.asarray(mesh.corner_normals, dtype=np.float64))
-    return int(len(np.unique(key, axis=0)))
+    return unique_rows(key)[2]
 
 
 CURVATURE_BIAS_COEFF = 0.75  # relative bias ~ -0.75 (r/R)^2 on a sphere, inside and out (measured, tests)
@@ -246,8 +264,7 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
     if radius < 0 or not np.isfinite(radius):
         raise DiscError("the disc radius must be >= 0 (0 = automatic)")
     cn, key = corner_groups(cv, cn)
-    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
+    first, inv, _ = unique_rows(key)
     G = len(first)
     gv = cv[first]
     nsum = np.zeros((G, 3))

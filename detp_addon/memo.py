@@ -12,6 +12,7 @@ the bake still right). Thread-safe (a Dask worker's threads share it).
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import OrderedDict
 
@@ -102,17 +103,27 @@ class Space:
 MEMO = Memo()
 
 
+def _is_record(value):
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
 def _arrays_in(value):
     if isinstance(value, np.ndarray):
         yield value
     elif isinstance(value, (tuple, list)):
         for v in value:
             yield from _arrays_in(v)
+    elif _is_record(value):
+        for f in dataclasses.fields(value):
+            yield from _arrays_in(getattr(value, f.name))
 
 
 def _copied(value):
     if isinstance(value, np.ndarray):
         return value.copy()
+    if _is_record(value):
+        return dataclasses.replace(value, **{f.name: _copied(getattr(value, f.name))
+                                             for f in dataclasses.fields(value) if f.init})
     if isinstance(value, tuple):
         return tuple(_copied(v) for v in value)
     if isinstance(value, list):
@@ -121,7 +132,7 @@ def _copied(value):
 
 
 def cached(space: Space, key: str, make):
-    """``make()``'s value (arrays, or tuples and lists of them and of immutable values) kept in ``space`` under
+    """``make()``'s value (arrays, or tuples, lists and dataclasses of them and of immutable values) kept in ``space`` under
     ``key``: a bake's set-up that reads only the scene and the discs (coincident pairs, the clipping), computed
     once for a scene baked again. Each call gets its own copy of the arrays (the kept ones are never handed
     out, so a caller writing into what it got changes no later bake)."""

@@ -31,6 +31,8 @@ import numpy as np
 from . import sampling as S
 from .emission import (Bounds, build_emitters, scene_bounds, soft_disc_points, soft_falloff_factor,
                        soft_sample_factor)
+from .cache_keys import arrays_key
+from .memo import MEMO
 from .scene import Scene, SceneError
 
 
@@ -278,6 +280,21 @@ class StochasticShadows:
         return t, prim, weight
 
 
+_EMBREE = MEMO.space("photons.embree")  # a scene's Embree structure, kept for its next bake
+
+
+def embree_of(scene: Scene) -> EmbreeTracer:
+    """The scene's EmbreeTracer, kept (memo.MEMO, keyed by the triangles' bytes) for the next bake of the same
+    triangles: it reads nothing else of the scene, and its queries read it only (embreex's committed scene),
+    so bakes may share it. Building it took 0.03 s of CPU a bake on the Cornell box (15,016 triangles)."""
+    tris = np.ascontiguousarray(scene.triangles)
+    key = arrays_key(tris, prefix=repr((tris.dtype.str, tris.shape)).encode())
+    hit = _EMBREE.get(key)
+    if hit is None:
+        hit = _EMBREE.put(key, EmbreeTracer(scene), 4 * tris.nbytes)  # (its float32 copy and the BVH, about)
+    return hit
+
+
 class PhotonTracer:
     """Emits and traces photons from a Scene; iterate ``batches()`` for Segments."""
 
@@ -299,7 +316,7 @@ class PhotonTracer:
         # Photons per emitter in proportion to these weights (default: its power). Any split is unbiased:
         # each emitter's photons carry its power over their count. An emitter of weight 0 emits nothing.
         self.weights = np.array([e.scalar_power for e in self.emitters] if weights is None else weights, float)
-        self.tracer = EmbreeTracer(scene)
+        self.tracer = embree_of(scene)
         self.normals = scene.face_normals
         self.albedo = scene.albedo
         self.any_transparent = bool(scene.maybe_transparent.any())

@@ -1,5 +1,5 @@
-"""A bake's set-up that reads only the scene and the discs (the coincident pairs, the coincident coverage, the
-clipping) is kept for the scene's next bake (memo.cached, issue 26: the small Cornell bake's fixed cost): a
+"""A bake's set-up that reads only the scene and the discs (the discs themselves, the Embree structure, the coincident
+pairs, the coincident coverage, the clipping) is kept for the scene's next bake (memo.cached, issue 26: the small Cornell bake's fixed cost): a
 second bake of the same scene computes none of it and gives the same bits as a bake that keeps nothing; a
 scene changed in between (the cube moved) computes it again.
 
@@ -10,7 +10,9 @@ import numpy as np
 
 from detp_bake.detp_addon import bake as B
 from detp_bake.detp_addon import coincident as C
+from detp_bake.detp_addon import photons as P
 from detp_bake.detp_addon.bake import BakeSettings, bake
+from detp_bake.detp_addon.discs import unique_rows
 from detp_bake.detp_addon.memo import MEMO, Memo, cached
 from detp_bake.detp_addon.scene import PointLight, Scene
 
@@ -26,7 +28,7 @@ def _scene(z0=0.0, shift=0.0):
 
 
 def _counting(monkeypatch):
-    calls = {"pairs": 0, "coverage": 0, "clip": 0}
+    calls = {"pairs": 0, "coverage": 0, "clip": 0, "discs": 0, "embree": 0}
 
     def wrap(mod, name, tag):
         real = getattr(mod, name)
@@ -39,6 +41,8 @@ def _counting(monkeypatch):
     wrap(C, "_coincident_pairs", "pairs")
     wrap(B, "coverage", "coverage")
     wrap(B, "clip_discs", "clip")
+    wrap(B, "build_discs", "discs")
+    wrap(P, "EmbreeTracer", "embree")
     return calls
 
 
@@ -52,9 +56,9 @@ def test_a_scene_baked_again_takes_its_set_up_from_the_cache_and_the_same_bits(m
     calls = _counting(monkeypatch)
     MEMO.clear()
     first = bake(scene, [floor], s)
-    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1, "discs": 1, "embree": 1}
     again = bake(scene, [floor], s)
-    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}  # nothing computed again
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1, "discs": 1, "embree": 1}  # nothing computed again
     assert np.array_equal(_values(first), _values(again))
     MEMO.clear()
     fresh = bake(scene, [floor], s)
@@ -70,7 +74,7 @@ def test_a_changed_scene_computes_its_set_up_again(monkeypatch):
     bake(scene, [floor], s)
     calls = _counting(monkeypatch)
     after = bake(moved, [floor2], s)
-    assert calls == {"pairs": 1, "coverage": 1, "clip": 1}
+    assert calls == {"pairs": 1, "coverage": 1, "clip": 1, "discs": 0, "embree": 1}  # (the same floor's discs)
     MEMO.clear()
     fresh = bake(moved, [floor2], s)
     assert np.array_equal(_values(after), _values(fresh))
@@ -87,3 +91,29 @@ def test_cached_hands_out_copies():
     b = cached(sp, "k", lambda: None)
     assert b[0].tolist() == [0.0, 1.0, 2.0, 3.0] and b[1][0].tolist() == [1.0, 1.0] and b[2] == 3
     assert sp.memo.nbytes == 4 * 8 + 2 * 8
+
+
+def test_a_second_bake_at_another_radius_builds_its_discs_again(monkeypatch):
+    """The discs' key holds the radius: a bake at another photon count (the automatic radius follows it) or an
+    explicit radius builds them again (mutant: the key without the radius arguments fails here)."""
+    floor, scene = _scene(z0=1e-3)
+    MEMO.clear()
+    bake(scene, [floor], BakeSettings(photons=4_000, backend="CPU", seed=2, max_bounces=1))
+    calls = _counting(monkeypatch)
+    rep = bake(scene, [floor], BakeSettings(photons=4_000, backend="CPU", seed=2, max_bounces=1, radius=0.05))
+    assert calls["discs"] == 1 and np.allclose(rep.discs[0].radii[rep.discs[0].radii > 0], 0.05)
+
+
+def test_unique_rows_is_numpys_bit_for_bit():
+    """discs.unique_rows against np.unique(axis=0, return_index, return_inverse): the same first occurrences
+    and inverse, on rows with negative entries, repeats, one row and none (mutant: an unstable sort's
+    first occurrences differ on the repeats)."""
+    rng = np.random.default_rng(4)
+    for C in (0, 1, 7, 5_000):
+        key = np.column_stack([rng.integers(0, 50, C), rng.integers(-3, 3, (C, 3))]).astype(np.int64)
+        first, inv, n = unique_rows(key)
+        if C == 0:
+            assert n == 0 and len(first) == 0
+            continue
+        _, f0, i0 = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        assert np.array_equal(first, f0) and np.array_equal(inv, i0.reshape(-1)) and n == len(f0)

@@ -200,21 +200,23 @@ def _dist(PT, a, b):
 
 
 def _geo_ok(i, j, normals, albedo, material, clip, clipped, centers, radii, cos_crease, albedo_tol, NT=None,
-            AT=None, PT=None, cols=None):
+            AT=None, PT=None, cols=None, at_i=None):
     """The pair tests that do not read the values: crease, albedo, material, contact line (clip chord;
     ``clipped`` (M,): the elements with one). ``NT``, ``AT``, ``PT`` (the normals', albedo's and centres'
-    columns) and ``cols`` (_clip_columns): made once by the caller (_Ctx), else here."""
+    columns) and ``cols`` (_clip_columns): made once by the caller (_Ctx), else here. ``at_i``: np.take(x, i)
+    for an (M,) column x, done faster by a caller that knows i sorted (_Gather)."""
+    take_i = (lambda x: np.take(x, i)) if at_i is None else at_i
     if NT is None:
         NT = np.ascontiguousarray(np.asarray(normals).T)
     # n_i.n_j a column at a time, summed as einsum("ij,ij->i") sums three terms ((x + z) + y): its values
-    ok = ((np.take(NT[0], i) * np.take(NT[0], j) + np.take(NT[2], i) * np.take(NT[2], j))
-          + np.take(NT[1], i) * np.take(NT[1], j)) >= cos_crease
+    ok = ((take_i(NT[0]) * np.take(NT[0], j) + take_i(NT[2]) * np.take(NT[2], j))
+          + take_i(NT[1]) * np.take(NT[1], j)) >= cos_crease
     if albedo is not None and np.isfinite(albedo_tol):
         if AT is None:
             AT = np.ascontiguousarray(np.asarray(albedo).T)
         worst = None  # max over the channels of |albedo_i - albedo_j|, a column at a time (exact, as max is)
         for a in AT:
-            x = np.abs(np.take(a, i) - np.take(a, j))
+            x = np.abs(take_i(a) - np.take(a, j))
             worst = x if worst is None else np.maximum(worst, x)
         ok &= worst <= albedo_tol
     if material is not None:
@@ -297,23 +299,48 @@ class _Ctx:
         self._chT = np.ascontiguousarray(self.ch.T)  # (C, M)
         self.ring1 = (a, b)
 
-    def close(self, i, j, resid=None):
+    def close(self, i, j, resid=None, at_i=None):
         """The statistical edge test in every channel, on the plain difference or on a fit's residual (C
-        columns (n,))."""
+        columns (n,)). ``at_i``: as _geo_ok's."""
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
         if self._var_ch is None:  # (C, M) columns: the pairs' gathers a channel at a time
             with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
                 self._var_ch = np.ascontiguousarray((self.s2[:, None] * self.ch_scale ** 2).T)
+        take_i = (lambda x: np.take(x, i)) if at_i is None else at_i
         ok = np.ones(len(i), bool)
         for c, (var, ch) in enumerate(zip(self._var_ch, self._chT)):
-            dv = np.take(ch, j) - np.take(ch, i) if resid is None else resid[c]
-            tol = self.k * np.sqrt(np.take(var, i) + np.take(var, j))
+            dv = np.take(ch, j) - take_i(ch) if resid is None else resid[c]
+            tol = self.k * np.sqrt(take_i(var) + np.take(var, j))
             ok &= np.abs(dv) <= tol
         return ok
 
-    def geo_ok(self, i, j):
-        return _geo_ok(i, j, *self.geo_args, **self.geo_cols)
+    def geo_ok(self, i, j, at_i=None):
+        return _geo_ok(i, j, *self.geo_args, **self.geo_cols, at_i=at_i)
+
+
+class _Gather:
+    """np.take(x, I) for pairs of first elements I (in lo..lo+n-1). Where I comes sorted (_grow's, and any
+    subset of them in order), np.repeat of x's rows lo..lo+n-1 by each element's count of pairs: the same
+    values (a copy either way), three times faster than the gather (23 against 73 us on 55 k pairs); else
+    np.take."""
+
+    def __init__(self, I, lo, n):
+        self.I, self.lo, self.n = I, lo, n
+        self.sorted = len(I) < 2 or bool((I[1:] >= I[:-1]).all())
+        self.cnt = np.bincount(I - lo, minlength=n) if self.sorted else None
+
+    def __call__(self, x):
+        """x (M,) at I."""
+        if not self.sorted:
+            return np.take(x, self.I)
+        return np.repeat(x[self.lo:self.lo + self.n], self.cnt)
+
+    def local(self, x):
+        """x (n,) (one per element lo..lo+n-1) at I."""
+        if not self.sorted:
+            return np.take(x, self.I - self.lo)
+        return np.repeat(x, self.cnt)
 
 
 def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
@@ -321,33 +348,34 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     tests against the element, the two-pass local-linear fit, the variance guard. Returns (rows, cols, weights,
     counts): rows global. ``geo_done``: the geometric tests were applied already, to this many candidates."""
     n = hi - lo
+    # I comes sorted from _grow: its gathers by _Gather's repeats, the same values as np.take's
     if geo_done is None:
         cand = len(I)
-        keep = ctx.geo_ok(I, J)
+        keep = ctx.geo_ok(I, J, _Gather(I, lo, n))
         I, J = I[keep], J[keep]
     else:
         cand = geo_done
+    at = _Gather(I, lo, n)
     PT, s2, rho = ctx.PT, ctx.s2, ctx.rho
     # A column at a time (row gathers of (n, 3) are slow); each three-term sum in einsum("ij,ij->i")'s order,
     # ((x + z) + y), so the values are its bit for bit.
-    d = [np.take(PT[c], J) - np.take(PT[c], I) for c in range(3)]
-    rI = np.take(rho, I)
+    d = [np.take(PT[c], J) - at(PT[c]) for c in range(3)]
+    rI = at(rho)
     kern = np.maximum(1.0 - ((d[0] * d[0] + d[2] * d[2]) + d[1] * d[1]) / (rI * rI), 0.0)
     t1, t2 = (np.ascontiguousarray(t.T) for t in _basis(ctx.N[lo:hi]))
-    Il = I - lo
-    u1 = (d[0] * np.take(t1[0], Il) + d[2] * np.take(t1[2], Il)) + d[1] * np.take(t1[1], Il)
-    u2 = (d[0] * np.take(t2[0], Il) + d[2] * np.take(t2[2], Il)) + d[1] * np.take(t2[1], Il)
+    u1 = (d[0] * at.local(t1[0]) + d[2] * at.local(t1[2])) + d[1] * at.local(t1[1])
+    u2 = (d[0] * at.local(t2[0]) + d[2] * at.local(t2[2])) + d[1] * at.local(t2[1])
     noisy = ctx.noisy[lo:hi]
     # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
     # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
-    first = ctx.close(I, J) & (kern > 0)
+    first = ctx.close(I, J, at_i=at) & (kern > 0)
     rows, cols, fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
     r = rows - lo
     chc = [np.take(x, cols) for x in ctx._chT]  # each channel at the fit's columns
     a0, a1, a2 = ([np.bincount(r, w * x, n) for x in chc] for w in fits)  # [channel] (n,)
-    resid = [np.take(x, J) - ((np.take(a0[c], Il) + np.take(a1[c], Il) * u1) + np.take(a2[c], Il) * u2)
+    resid = [np.take(x, J) - ((at.local(a0[c]) + at.local(a1[c]) * u1) + at.local(a2[c]) * u2)
              for c, x in enumerate(ctx._chT)]
-    second = ctx.close(I, J, resid) & (kern > 0)
+    second = ctx.close(I, J, resid, at_i=at) & (kern > 0)
     I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
     rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=False)
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
@@ -474,7 +502,8 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True):
     S_pq a bincount of w X_p X_q) bit for bit: an own row's terms in the slopes' sums are w_own x 0, added
     after the neighbours' (x + 0 is x; a NaN stays one), and the coefficients sum their three terms in
     einsum("ij,ij->i")'s order ((x + z) + y)."""
-    w = kern / np.maximum(np.take(s2, J), 1e-2 * np.take(s2, I))
+    at = _Gather(I, lo, n)
+    w = kern / np.maximum(np.take(s2, J), 1e-2 * at(s2))
     own = lo + np.arange(n)
     s2o = s2[lo:lo + n]
     rows = np.concatenate([own, I])
@@ -499,7 +528,7 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True):
     for e in range(3 if slopes else 1):
         c0, c1, c2 = (np.ascontiguousarray(inv[:, q, e]) for q in range(3))
         out.append(np.concatenate([w_own * ((c0 + 0.0 * c2) + 0.0 * c1),
-                                   w * ((np.take(c0, Il) + u2 * np.take(c2, Il)) + u1 * np.take(c1, Il))]))
+                                   w * ((at.local(c0) + u2 * at.local(c2)) + u1 * at.local(c1))]))
     return rows, cols, out
 
 

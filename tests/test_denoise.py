@@ -492,3 +492,20 @@ def test_the_rings_grow_as_a_breadth_first_search_in_any_block(monkeypatch, bloc
         gi, gj = D._grow(PT, rho, pb, start, I, J, M, rings)
         assert list(zip(gi.tolist(), gj.tolist())) == _grow_reference(P, rho, adj, ring1, rings)
     assert len(D._grow(PT, rho, pb, start, I, J, M, 3)[0]) < len(gi)  # the limit binds
+
+
+def test_the_sorted_pairs_gather_is_nps_take():
+    """denoise._Gather (np.repeat of the elements' rows by their pair counts, where the pairs come sorted by
+    their first element: _grow's) gives np.take's values, with elements of no pair and an offset block (lo >
+    0), and on pairs out of order (the texel test's _core call above) by np.take (mutant: the sortedness
+    check dropped fails the shuffled case)."""
+    rng = np.random.default_rng(3)
+    lo, n = 5, 40
+    I = np.sort(rng.choice(np.arange(lo, lo + n), 300))
+    I = I[(I != lo + 7) & (I != lo + n - 1)]  # two elements without pairs, one of them the last
+    x = rng.random(lo + n + 3)
+    for pairs in (I, rng.permutation(I)):
+        at = D._Gather(pairs, lo, n)
+        assert np.array_equal(at(x), np.take(x, pairs))
+        assert np.array_equal(at.local(x[lo:lo + n]), np.take(x, pairs))
+    assert D._Gather(I, lo, n).sorted and not D._Gather(rng.permutation(I), lo, n).sorted

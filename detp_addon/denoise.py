@@ -442,6 +442,15 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
 
 
 RING_BLOCK = 1 << 23  # _grow's pair table, in (element, element) entries: rows of elements at a time within it
+DENSE_KEYS = 64  # _grow reads a block's sorted pairs off its table where it holds one in this many entries or more
+
+
+def _dense_keys(n_keys, table):
+    """Whether _grow reads a block's sorted pairs off its table (np.flatnonzero: a pass over the table) rather
+    than sorting them (n log n): the same pairs either way (each is marked once). A small mesh's table (a
+    Cornell wall's 1,225 elements: 1.5 M entries, 55 k pairs) takes 1.2 ms read against 3.5 ms sorted; a big
+    mesh's block (8 M entries, a few hundred pairs) is sorted."""
+    return n_keys * DENSE_KEYS >= table
 
 
 def _grow(PT, rho, pb, start, I, J, M, max_rings):
@@ -485,9 +494,14 @@ def _grow(PT, rho, pb, start, I, J, M, max_rings):
             keys.append(new)
             fi, fj = ii[near], kk[near]
         seen[(diag - r0) * M + diag] = False
-        k = np.concatenate(keys)
-        seen[k] = False
-        k.sort()
+        n_keys, table = sum(len(k) for k in keys), len(diag) * M
+        if _dense_keys(n_keys, table):  # the block's pairs, in order, read off its table
+            k = np.flatnonzero(seen[:table])
+            seen[:table] = False
+        else:
+            k = np.concatenate(keys)
+            seen[k] = False
+            k.sort()
         out.append(k + r0 * M)
     keys = np.concatenate(out) if out else np.zeros(0, np.int64)
     return keys // M, keys % M

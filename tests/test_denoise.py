@@ -509,3 +509,36 @@ def test_the_sorted_pairs_gather_is_nps_take():
         assert np.array_equal(at(x), np.take(x, pairs))
         assert np.array_equal(at.local(x[lo:lo + n]), np.take(x, pairs))
     assert D._Gather(I, lo, n).sorted and not D._Gather(rng.permutation(I), lo, n).sorted
+
+
+def test_grow_reads_a_small_meshs_pairs_off_its_table_and_sorts_a_big_ones(monkeypatch):
+    """_grow's two ways to its sorted pairs (read off the block's table, or sorted) give the same pairs, and the
+    choice reads the table where it is dense: a Cornell wall's (55 k pairs in 1,225^2 entries) but not a big
+    mesh's block (500 pairs in 8 M entries). Mutant: the choice inverted fails the last two asserts."""
+    rng = np.random.default_rng(8)
+    n = 30
+    y, x = np.mgrid[0:n, 0:n]
+    P = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1) + 0.01 * rng.standard_normal((n * n, 3))
+    M = n * n
+    idx = np.arange(M).reshape(n, n)
+    edges = np.concatenate([np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1),
+                            np.stack([idx[:-1].ravel(), idx[1:].ravel()], 1)])
+    a, b = D._both_ways(edges, M)
+    start = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=M))])
+    rho = np.full(M, 3.5)
+    PT = np.ascontiguousarray(P.T)
+    near = D._dist(PT, b, a) < rho[a]
+    args = (PT, rho, b, start, a[near], b[near], M, D.MAX_RINGS)
+    got = {}
+    for name, factor in (("dense", 10 ** 12), ("sorted", 0)):  # every block read off its table, or sorted
+        for block in (1 << 23, 5 * M):  # one block, and several
+            monkeypatch.setattr(D, "DENSE_KEYS", factor)
+            monkeypatch.setattr(D, "RING_BLOCK", block)
+            got[name, block] = D._grow(*args)
+    ref = got["sorted", 1 << 23]
+    assert len(ref[0]) > 10 * M
+    for v in got.values():
+        assert np.array_equal(v[0], ref[0]) and np.array_equal(v[1], ref[1])
+    monkeypatch.undo()
+    assert D._dense_keys(55_000, 1225 ** 2)
+    assert not D._dense_keys(500, 1 << 23)

@@ -135,10 +135,17 @@ def cached(space: Space, key: str, make):
     """``make()``'s value (arrays, or tuples, lists and dataclasses of them and of immutable values) kept in ``space`` under
     ``key``: a bake's set-up that reads only the scene and the discs (coincident pairs, the clipping), computed
     once for a scene baked again. Each call gets its own copy of the arrays (the kept ones are never handed
-    out, so a caller writing into what it got changes no later bake)."""
+    out, so a caller writing into what it got changes no later bake). A value over ``SHARE`` of the budget is
+    not kept (a lightmap's million texels, or its pieces, each baked once: they would push out what the
+    estimators reuse between batches)."""
     hit = space.get(key)
     if hit is None:
         hit = make()
-        space.put(key, _copied(hit), sum(a.nbytes for a in _arrays_in(hit)))
+        nbytes = sum(a.nbytes for a in _arrays_in(hit))
+        if nbytes <= SHARE * space.memo.budget:
+            space.put(key, _copied(hit), nbytes)
         return hit
     return _copied(hit)
+
+
+SHARE = 1 / 8  # cached: the largest value kept, as a share of the budget

@@ -117,3 +117,12 @@ def test_unique_rows_is_numpys_bit_for_bit():
             continue
         _, f0, i0 = np.unique(key, axis=0, return_index=True, return_inverse=True)
         assert np.array_equal(first, f0) and np.array_equal(inv, i0.reshape(-1)) and n == len(f0)
+
+
+def test_a_value_over_an_eighth_of_the_budget_is_not_kept():
+    """cached keeps nothing over memo.SHARE of the budget (a lightmap's set-up would push out what the
+    estimators reuse between batches); mutant: the share's test dropped fails here."""
+    sp = Memo(800).space("t")
+    assert cached(sp, "small", lambda: np.zeros(12))[0] == 0 and len(sp) == 1  # 96 bytes of 800: kept
+    big = cached(sp, "big", lambda: np.ones(13))  # 104 bytes: not kept
+    assert big.sum() == 13 and len(sp) == 1 and sp.memo.nbytes == 96

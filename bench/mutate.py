@@ -235,11 +235,18 @@ MODULES = {
                                                "tests/test_oidn_blender.py", "tests/test_lightmap_pieces.py"],
                      ("cluster_from", "settings_from", "engine_denoise", "cache_mb_for", "check_props",
                       "_prepare_images", "texel_progress", "_radius_rule", "_oidn")),
+    # Issue 26's set-up kept for a scene's next bake (memo.cached, its keys in bake.py, discs.unique_rows).
+    "setup_cache": ("detp_addon/memo.py", ["tests/test_setup_cache.py", "tests/test_memo.py"],
+                    ("cached", "_arrays_in", "_copied", "_is_record")),
+    "setup_keys": ("detp_addon/bake.py", ["tests/test_setup_cache.py", "tests/test_leaks.py"],
+                   ("_discs_of", "setup_key", "stage_coverage", "stage_clip")),
+    "unique_rows": ("detp_addon/discs.py", ["tests/test_setup_cache.py"], ("unique_rows",)),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
          "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
-         "texel", "oidn", "through_new", "corners", "cli", "photons_new", "direct_new", "bake_job_new"]
+         "texel", "oidn", "through_new", "corners", "cli", "photons_new", "direct_new", "bake_job_new",
+         "setup_cache", "setup_keys", "unique_rows"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out

@@ -126,3 +126,51 @@ def test_a_value_over_an_eighth_of_the_budget_is_not_kept():
     assert cached(sp, "small", lambda: np.zeros(12))[0] == 0 and len(sp) == 1  # 96 bytes of 800: kept
     big = cached(sp, "big", lambda: np.ones(13))  # 104 bytes: not kept
     assert big.sum() == 13 and len(sp) == 1 and sp.memo.nbytes == 96
+
+
+def test_a_record_is_kept_and_handed_out_as_a_copy_of_its_arrays():
+    """A dataclass record (the discs are a DiscSet) is counted by its arrays' bytes and handed out with copies
+    of them. Mutants that fail here (bench/results/mutation.md, key setup_cache): the record test inverted
+    (the kept record itself handed out: a write into one bake's discs shows in the next), and its fields not
+    walked (the record counted as 0 bytes: kept past the budget's share)."""
+    from detp_bake.detp_addon.discs import DiscSet
+
+    def make():
+        return DiscSet("m", np.zeros((3, 3)), np.tile([0.0, 0.0, 1.0], (3, 1)), np.full(3, 0.1), np.full((3, 3), 0.5),
+                       "POINT", np.arange(3))
+    sp = Memo(1 << 20).space("t")
+    first = cached(sp, "d", make)
+    assert sp.memo.nbytes == 3 * 3 * 3 * 8 + 3 * 8 + 3 * 8  # centres, normals, albedo (3 x 3), radii, element_to_disc
+    got = cached(sp, "d", lambda: None)
+    assert isinstance(got, DiscSet) and got is not first
+    got.radii[:] = 9.0
+    assert cached(sp, "d", lambda: None).radii.tolist() == [0.1] * 3
+    # Over the budget's share (96 bytes of 800): a record of 264 bytes is not kept.
+    small = Memo(800).space("t")
+    cached(small, "d", make)
+    assert len(small) == 0
+
+
+def test_a_mesh_changed_under_the_same_name_builds_its_discs_again(monkeypatch):
+    """The discs' key holds the mesh's arrays, not only its name (a user moves the floor's vertices and bakes
+    again; mutant: the key of the name alone reuses the old discs, at the old positions)."""
+    floor, scene = _scene()
+    s = BakeSettings(photons=4_000, backend="CPU", seed=2, max_bounces=1)
+    MEMO.clear()
+    bake(scene, [floor], s)
+    import dataclasses
+    moved = dataclasses.replace(floor, positions=floor.positions + [0.0, 0.0, 1e-3])
+    calls = _counting(monkeypatch)
+    rep = bake(scene, [moved], s)
+    assert calls["discs"] == 1
+    assert np.allclose(rep.discs[0].centers[:, 2], floor.positions[:, 2].mean() + 1e-3)
+
+
+def test_setup_keys_tell_arrays_of_the_same_bytes_apart_by_shape_and_dtype():
+    """bake.setup_key puts each array's dtype and shape in the key: the same bytes as (2, 6) and (3, 4), or as
+    float64 and int64, are other inputs (mutant: the shapes' test inverted gives them one key)."""
+    _, scene = _scene()
+    a = np.arange(12.0)
+    keys = {B.setup_key(b"x", scene, a.reshape(2, 6)), B.setup_key(b"x", scene, a.reshape(3, 4)),
+            B.setup_key(b"x", scene, a.view(np.int64)), B.setup_key(b"x", scene, None)}
+    assert len(keys) == 4

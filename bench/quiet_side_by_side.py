@@ -39,6 +39,13 @@ CORNELL_PHOTONS = [10_000, 20_000, 40_000, 80_000]
 WINDOW_PHOTONS = [2_000, 4_000, 8_000, 16_000, 32_000]
 
 
+# --first-bakes: each photon count baked twice in a round, first with the in-process caches emptied (a scene's
+# first bake: its discs, clipping and coincident faces computed) and then again (a re-bake of the same scene,
+# which takes them from memo.cached). The GL context stays (made once per Blender session).
+FIRST_BAKES = False
+FIRST = " first bake"
+
+
 def median(xs):
     return float(np.median(xs)) if len(xs) else float("nan")
 
@@ -77,10 +84,14 @@ def one_round(scene, k, out):
         props = bpy.context.scene.detp
         counts = CORNELL_PHOTONS if bounces else [props.photons]  # the default: what a user gets
         for n in counts:
-            vals, dt, info = S.detp_run(objs, n, props.backend, seed=seed)
-            out.setdefault(f"detp {n}", []).append({"seconds": dt, "error": rel_rmse(vals, ref),
-                                                    "backend": info.get("backend"),
-                                                    "photons_traced": info.get("photons")})
+            for first in ((True, False) if FIRST_BAKES else (False,)):
+                if first:  # the scene's first bake: nothing of its set-up kept (memo.cached) from the last one
+                    from detp_bake.detp_addon.memo import MEMO
+                    MEMO.clear()
+                vals, dt, info = S.detp_run(objs, n, props.backend, seed=seed)
+                out.setdefault(f"detp {n}" + (FIRST if first else ""), []).append(
+                    {"seconds": dt, "error": rel_rmse(vals, ref), "backend": info.get("backend"),
+                     "photons_traced": info.get("photons")})
         vals, dt = S.cycles_bake(objs, 64, seed=seed, bounces=bounces or None)
         out.setdefault("Cycles 64", []).append({"seconds": dt, "error": rel_rmse(vals, ref)})
     return ref_spp
@@ -95,16 +106,20 @@ def summarise(runs, ref_spp):
                  for lab, r in cyc.items()])
     for r in rows.values():
         r["error_clean"] = math.sqrt(max(r["error"] ** 2 - r2, 0.0))
-    pts = [(r["seconds"], r["error_clean"]) for lab, r in rows.items() if lab.startswith("detp")]
     goals = {}
-    for lab, c in cyc.items():
-        t = P.time_at(pts, c["error_clean"])
-        bound = t is None and all(e < c["error_clean"] for _, e in pts)
-        if bound:
-            t = min(s for s, _ in pts)
-        goals[lab] = {"error_clean": c["error_clean"], "seconds": c["seconds"],
-                      "detp_seconds_at_that_error": t, "ratio": None if t is None else t / c["seconds"],
-                      "upper_bound": bound}
+    for family in (False, True):  # re-bakes (or every bake without --first-bakes), then first bakes
+        pts = [(r["seconds"], r["error_clean"]) for lab, r in rows.items()
+               if lab.startswith("detp") and lab.endswith(FIRST) == family]
+        if not pts:
+            continue
+        for lab, c in cyc.items():
+            t = P.time_at(pts, c["error_clean"])
+            bound = t is None and all(e < c["error_clean"] for _, e in pts)
+            if bound:
+                t = min(s for s, _ in pts)
+            goals[lab + (" against first bakes" if family else "")] = {
+                "error_clean": c["error_clean"], "seconds": c["seconds"], "detp_seconds_at_that_error": t,
+                "ratio": None if t is None else t / c["seconds"], "upper_bound": bound}
     return {"rows": rows, "reference_noise": math.sqrt(r2), "goals": goals}
 
 
@@ -142,7 +157,11 @@ def main():
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--scenes", default="cornell_default,cornell64,window")
     p.add_argument("--out", default=os.path.join(HERE, "results", "quiet_side_by_side"))
+    p.add_argument("--first-bakes", action="store_true",
+                   help="each Cornell bake also as the scene's first (see FIRST_BAKES)")
     a = p.parse_args()
+    global FIRST_BAKES
+    FIRST_BAKES = a.first_bakes
     scenes = a.scenes.split(",")
     import detp_bake
 

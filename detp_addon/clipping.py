@@ -499,6 +499,7 @@ EDGE_RINGS = 4  # ... fitted to neighbours up to this many edges away (the term'
 # 3.72% -> 3.82%, 250 k (1.79x) 3.06% -> 3.13%, 500 k (1.50x, 2.66 radii) 2.37% -> 2.34%, 1 M (1.265x, 3.16)
 # 2.02% -> 1.93%; between 250 k and 500 k.
 EDGE_MIN_REACH = 2.45
+EDGE_MAX_CHANGE = 0.7  # the edge and corner fits' cap on the move (x the value); recentre's max_change elsewhere
 ACROSS_TOL = NEAR  # (x r) a neighbour this far past a chord's line is beyond it
 
 
@@ -519,7 +520,7 @@ def beyond_chords(clip, radii, centers, i, j, tol=ACROSS_TOL):
 
 def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None, max_change=0.3, rings=2,
              clip=None, radii=None, both=None, edge_log=EDGE_LOG, edge_rings=EDGE_RINGS,
-             edge_pool=EDGE_POOL):
+             edge_pool=EDGE_POOL, edge_max_change=None):
     """E at the disc centres from E averaged over cut discs (their centroid is off the vertex).
 
     A cut disc's value is E near its centroid c + o; with the in-plane gradient g fitted by least squares
@@ -547,7 +548,9 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
     cut disc whose centroid lies 0.42 r in (the Cornell box's ceiling edge read 1.12-1.14x Cycles;
     docs/method.md). Its scale is absorbed by the linear term, so the fit has no free scale. A disc cut by two
     chords (a corner: a floor's vertex where two walls meet, a quarter disc when both pass through the vertex,
-    moved however far its centroid, 0.6 r, lies) takes both walls' terms (``_edge_fit``).
+    moved however far its centroid, 0.6 r, lies) takes both walls' terms (``_edge_fit``). Their move is capped
+    at ``edge_max_change`` (default EDGE_MAX_CHANGE, 0.7: by a concave edge the light can rise fast off a dim
+    line, docs/user_scenes.md), the linear fit's at ``max_change``.
     """
     E = np.asarray(E, dtype=np.float64)
     out = E.copy()
@@ -625,7 +628,8 @@ def recentre(E, centers, normals, offsets, pairs, min_det=1e-3, max_offset=None,
         E = np.asarray(E, dtype=np.float64)
         near = ring <= edge_pool
         _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, ring <= max(rings, edge_rings), edge,
-                  min_det, max_change, (i[near], j[near]) if edge_pool > 0 else None)
+                  min_det, EDGE_MAX_CHANGE if edge_max_change is None else edge_max_change,
+                  (i[near], j[near]) if edge_pool > 0 else None)
         lin &= ~edge[i]
     i, j = i[lin], j[lin]
     dx = x[j] - x[i]

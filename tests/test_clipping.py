@@ -563,9 +563,9 @@ def _floor_grid(xs, ys, r):
     return c, pairs, np.tile(UP, (len(c), 1)), np.full(len(c), r), clip
 
 
-def _edge_grid(h, r, beta):
+def _edge_grid(h, r, beta, base=1.0, slope=0.8):
     """A floor's grid of discs (8 x 13, h apart, radius r) beside a wall at x = 0, each reading the exact mean of
-    E = 1 + 0.8 s + beta s ln(s / 0.3) over its disc as the wall cuts it, in two channels (1x and 2x):
+    E = base + slope s + beta s ln(s / 0.3) over its disc as the wall cuts it, in two channels (1x and 2x):
     (E, centres, normals, offsets, pairs, clip, radii, E at the centres)."""
     c, pairs, n, radii, clip = _floor_grid(np.arange(8) * h, (np.arange(13) - 13 // 2) * h, r)
     cut = c[:, 0] < r
@@ -574,7 +574,7 @@ def _edge_grid(h, r, beta):
     off = centroid_offsets(clip, radii, n)
 
     def f(s):
-        return 1 + 0.8 * s + beta * np.where(s > 0, s * np.log(np.maximum(s, 1e-300) / 0.3), 0.0)
+        return base + slope * s + beta * np.where(s > 0, s * np.log(np.maximum(s, 1e-300) / 0.3), 0.0)
     E = _edge_row_means(f, c[:, 0], r)[:, None] * np.array([1.0, 2.0])
     return E, c, n, off, pairs, clip, radii, f(c[:, 0])[:, None] * np.array([1.0, 2.0])
 
@@ -601,6 +601,26 @@ def test_recentre_takes_the_concave_edges_log_term_out(beta):
     m = inner & (c[:, 0] == 0)
     assert np.abs(lin[m] / truth[m] - 1).min() > 0.015  # the term is needed at this size
     np.testing.assert_array_equal(got[~cut], E[~cut])  # uncut discs are not moved
+
+
+def test_the_edge_fit_moves_a_wall_row_up_to_seventy_per_cent_of_its_value():
+    """The edge and corner fits' move is capped at EDGE_MAX_CHANGE (0.7) of the value, the linear fit's at 0.3:
+    next to a concave edge where the light rises fast off a dim line (the through room's wall under its roof
+    top, whose cut discs read 2.2x the line's value), the wall's row needs a move of some 50%. On the edge
+    grid with E = 0.06 + s - 0.5 s ln(s / 0.3) (the row's cut discs read 1.94x its E) the fit recovers the row (within the quadratures' 1e-4);
+    capped at 0.3 (the mutant: the linear fit's cap on the edge fits) it stops at 0.7 of the cut disc's
+    value, 36% over the row's E. (Measured on the through room, 1 M photons: the roof line 1 mm under the
+    roof top 1.54x Cycles-256 at a 0.3 cap, 1.09x at 0.7; the Cornell box at 64 bounces unchanged at 20 k,
+    250 k, 500 k and 1 M photons, docs/user_scenes.md.)"""
+    h = 0.05
+    E, c, n, off, pairs, clip, radii, truth = _edge_grid(h, 1.265 * h, -0.5, base=0.06, slope=1.0)
+    row = (np.abs(c[:, 1]) < 3.5 * h) & (c[:, 0] == 0)
+    need = 1 - truth[row] / E[row]
+    assert need.min() > 0.35 and need.max() < 0.65  # the move this field asks for (0.48): past 0.3, within 0.7
+    got = recentre(E, c, n, off, pairs, clip=clip, radii=radii)
+    np.testing.assert_allclose(got[row], truth[row], rtol=1e-4)
+    capped = recentre(E, c, n, off, pairs, clip=clip, radii=radii, edge_max_change=0.3)
+    np.testing.assert_allclose(capped[row], 0.7 * E[row], rtol=1e-12)
 
 
 def test_the_edge_term_is_left_out_where_its_neighbours_reach_too_few_radii():

@@ -232,7 +232,11 @@ MODULES = {
                                             "tests/test_direct.py", "tests/test_textures.py", "tests/test_mutants_new.py"],
                    ("_round_light_samples", "_visible_from")),
     "bake_job_new": ("operators/bake_job.py", ["tests/test_bake_job.py", "tests/test_mutants_new.py",
-                                               "tests/test_oidn_blender.py", "tests/test_lightmap_pieces.py"],
+                                               "tests/test_oidn_blender.py", "tests/test_lightmap_pieces.py",
+                                               # (added for the 30% sample's survivors 67 and 236)
+                                               "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
+                                               "tests/test_lightmap.py::test_failed_bake_leaves_nothing_behind",
+                                               "tests/test_lightmap.py::test_cancelled_bake_removes_the_created_uv_map"],
                      ("cluster_from", "settings_from", "engine_denoise", "cache_mb_for", "check_props",
                       "_prepare_images", "texel_progress", "_radius_rule", "_oidn")),
     # Issue 26's set-up kept for a scene's next bake (memo.cached, its keys in bake.py, discs.unique_rows).

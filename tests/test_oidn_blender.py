@@ -233,3 +233,90 @@ def test_oidns_measured_noise_is_the_noise_of_bakes_that_differ_in_the_seed():
     a, b = outs
     noise = np.sqrt(np.mean((a - b) ** 2) / 2) / (0.5 * (a.mean() + b.mean()))
     assert 0.75 < np.mean(exps) / noise < 1.5, (exps, noise)
+
+
+def test_the_texel_filter_or_no_denoiser_on_lightmaps_is_no_missing_oidn(monkeypatch):
+    """Only Denoise 'OIDN' that cannot run is noted as such: a lightmap bake with the texel filter ('ON') or none
+    ('OFF') gets no note about Open Image Denoise (mutant, bake_job 173: ``or`` for ``and`` noted it on every
+    bake where OIDN is not used)."""
+    from detp_bake.operators import bake_job
+
+    for mode in ("ON", "OFF"):
+        TL.lit_scene(split=True, photons=10_000, radius=0.0, denoise=mode)
+        job = bake_job.prepare(bpy.context)
+        try:
+            assert not job.oidn and not any("Open Image Denoise" in n for n in job.notes), (mode, job.notes)
+        finally:
+            bake_job.discard(job)
+
+
+def test_the_engines_filter_follows_the_denoise_setting_and_the_target(monkeypatch):
+    """engine_denoise: under 'OIDN' a color-attribute bake gets the mesh filter (OIDN is for images), a lightmap
+    bake leaves the engine's filter off where OIDN runs (unless it runs after the texel filter) and turns it on
+    where OIDN cannot run; 'ON' and 'OFF' as they say (mutant, bake_job 96: ``and`` for the first ``or`` left
+    color attributes under 'OIDN' undenoised)."""
+    from types import SimpleNamespace
+
+    from detp_bake.operators import bake_job
+
+    def eng(denoise, target):
+        return bake_job.engine_denoise(SimpleNamespace(denoise=denoise, target=target))
+
+    monkeypatch.setattr(oidn, "AFTER_TEXEL_FILTER", False)
+    monkeypatch.setattr(oidn, "available", lambda: (True, ""))
+    assert eng("OIDN", "VERTEX_COLORS") and not eng("OIDN", "IMAGE_TEXTURES")
+    assert eng("ON", "IMAGE_TEXTURES") and not eng("OFF", "VERTEX_COLORS")
+    monkeypatch.setattr(oidn, "available", lambda: (False, "a build without it"))
+    assert eng("OIDN", "IMAGE_TEXTURES") and eng("OIDN", "VERTEX_COLORS")
+
+
+def test_a_failure_of_oidn_after_the_bake_writes_the_lightmap_undenoised_with_a_warning(tmp_path, monkeypatch):
+    """Where OIDN fails after the bake (the compositor errs), the bake is not lost: the lightmap is written
+    undenoised, a warning says why, and the report does not name OIDN; where only its noise measurement fails,
+    the denoised map is written and the report says the noise was not measured (mutants, bake_job 384 and
+    393: the OIDNError not caught, the bake failed)."""
+    from detp_bake.operators import bake_job
+
+    def broken(*a, **k):
+        raise oidn.OIDNError("the compositor said no")
+
+    for where in ("denoise_lightmaps", "oidn_noise"):
+        TL.lit_scene(split=True, photons=20_000, radius=0.1, tmp=tmp_path / where, denoise="OIDN")
+        with monkeypatch.context() as m:
+            m.setattr(oidn if where == "denoise_lightmaps" else bake_job, where, broken)
+            job, rep = TL.bake_job_run()
+        d = rep.summary()["denoise"]
+        assert bpy.data.images[job.images[0]].has_data
+        if where == "denoise_lightmaps":
+            assert any("Open Image Denoise failed (the compositor said no)" in w for w in rep.warnings)
+            assert d["mode"] == "OFF"
+        else:
+            assert any("noise was not measured (the compositor said no)" in w for w in rep.warnings)
+            assert d["mode"] == "OIDN" and d["measured"] is False
+
+
+def test_oidns_measured_error_rescales_the_noise_written_and_its_time_is_its_own(tmp_path, monkeypatch):
+    """After OIDN the per-texel noise written beside the lightmap is its input's shape scaled to the measured
+    error (err / the undenoised expected error), and ``oidn_s`` is the seconds OIDN took (mutants, bake_job
+    398: the scale left at 1; 402: perf_counter's time plus the start, thousands of seconds)."""
+    from detp_bake.operators import bake_job
+
+    seen = {}
+    real = bake_job.oidn_noise
+
+    def spy(job, report, values):
+        seen["noise"] = [np.array(n, dtype=np.float64) for n in report.noise]
+        seen["expected"] = float(report.expected_error)
+        return real(job, report, values)
+
+    monkeypatch.setattr(bake_job, "oidn_noise", spy)
+    TL.lit_scene(split=True, photons=100_000, radius=0.1, tmp=tmp_path, denoise="OIDN")
+    t = __import__("time").perf_counter()
+    job, rep = TL.bake_job_run()
+    took = __import__("time").perf_counter() - t
+    d = rep.summary()["denoise"]
+    assert d["measured"] and 0 < d["oidn_s"] < took
+    scale = d["expected_relative_rmse"] / seen["expected"]
+    assert abs(scale - 1) > 0.05  # OIDN changed the error: the scale is not 1
+    for before, after in zip(seen["noise"], rep.noise):
+        np.testing.assert_allclose(after, before * scale, rtol=1e-12)

@@ -2,8 +2,9 @@
 """Flux backends: the object a bake's estimate runs on.
 
 A backend has ``name`` ('GPU' or 'CPU': what ran), ``renderer`` (for the report) and
-``flux(o, d, L, P, targets) -> (M, C)``, the power of the segments crossing each disc of ``targets``
-(``batches.Targets``) from its front side. ``CPUBackend`` is the grid estimator of estimate.py;
+``flux(o, d, L, P, targets, end_face=None, faces=None) -> (M, C)``, the power of the segments crossing each
+disc of ``targets`` (``batches.Targets``) from its front side (``end_face``, ``faces``: the triangle each
+segment ended on and the scene's ``predicate.face_table``, see estimate.disc_flux; the CPU backend uses them). ``CPUBackend`` is the grid estimator of estimate.py;
 ``GPUBackend`` the moderngl one of ``gpu/`` (this module is the one place the engine reaches ``gpu/``,
 and only when a GPU backend is made); ``FallbackBackend`` runs one and, if it fails, finishes on the
 other with the same settings. ``make_backend(settings)`` builds the backend a bake's settings ask for; a
@@ -27,7 +28,7 @@ class FluxBackend(Protocol):
     name: str
     renderer: str
 
-    def flux(self, o, d, L, P, targets) -> np.ndarray:
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None) -> np.ndarray:
         ...
 
 
@@ -40,10 +41,10 @@ class CPUBackend:
     def __init__(self, end_tolerance: float = estimate.DEFAULT_END_TOLERANCE):
         self.end_tolerance = float(end_tolerance)
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
         return estimate.disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii, backend="cpu",
                                   end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                                  flush=targets.flush, plane=targets.plane)
+                                  flush=targets.flush, plane=targets.plane, end_face=end_face, faces=faces)
 
     def __repr__(self):
         return f"CPUBackend(end_tolerance={self.end_tolerance!r})"
@@ -110,7 +111,9 @@ class GPUBackend:
         self.context_why = gc.context_why
         return self
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
+        # The segments' end faces are not used here: the shaders keep the end tolerance for every disc
+        # (docs/leaks.md), and so do the host parts of the GPU path, to give one answer per backend.
         self.open()
         options = dict(self.options, mode=self.mode, timings=self.timings)
         return gpu_disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii,
@@ -144,10 +147,11 @@ class FallbackBackend:
     def renderer(self):
         return self.active.renderer
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
+        ends = {} if end_face is None else {"end_face": end_face, "faces": faces}
         if self.active is self.primary:
             try:
-                return self.primary.flux(o, d, L, P, targets)
+                return self.primary.flux(o, d, L, P, targets, **ends)
             except Exception as exc:  # a driver or GPU failure: finish on the fallback, said in the report
                 msg = f"{self.primary.name} backend failed ({exc}); finishing on the {self.fallback.name} backend"
                 self.warnings.append(msg)
@@ -155,7 +159,7 @@ class FallbackBackend:
                     # The traceback too: a bug in the GPU path must not pass for a driver's refusal.
                     self.log(f"warning: {msg}\n{traceback.format_exc().rstrip()}")
                 self.active = self.fallback
-        return self.fallback.flux(o, d, L, P, targets)
+        return self.fallback.flux(o, d, L, P, targets, **ends)
 
     def __getstate__(self):
         state = dict(self.__dict__)

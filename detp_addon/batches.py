@@ -127,7 +127,11 @@ def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, s
     n_seg = len(seg) + seg.dropped
     scalar = seg.power.mean(axis=1, keepdims=True)
     P = np.concatenate([seg.power, scalar * scalar], axis=1)
-    acc = backend.flux(seg.origins, seg.directions, seg.lengths, P, targets)
+    # Each segment's end face: a crossing past its end counts only for discs in that face's plane (the CPU
+    # backend; estimate.disc_flux). A tracer or Segments without them: every crossing in the tolerance.
+    faces = getattr(tracer, "faces", None) if getattr(seg, "end_face", None) is not None else None
+    ends = {} if faces is None else {"end_face": seg.end_face, "faces": faces}
+    acc = backend.flux(seg.origins, seg.directions, seg.lengths, P, targets, **ends)
     fm = acc[:, :3].mean(axis=1)
     t2 = time.perf_counter()
     return BatchFlux(acc, np.asarray(emitted, np.float64), int(plan.sizes[int(i)]), n_seg,

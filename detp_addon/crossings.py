@@ -415,6 +415,7 @@ def end_gather(rays, targets, *, chunk=1 << 22, pad=None):
     grid = _gather_grid(c, n, r, pad, reach)
     q = o + L[:, None] * d
     cid = end_cells(grid, q)
+    ends = rays.ends
     rays = np.nonzero(cid >= 0)[0]
     cid = cid[rays]
     cnt = grid.cell_count[cid]
@@ -433,7 +434,8 @@ def end_gather(rays, targets, *, chunk=1 << 22, pad=None):
         front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0  # the predicate's first test, to thin the pairs
         ri, dj = ri[front], dj[front]
         ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], end_tolerance,
-                           None if reach is None else reach[dj], None if clip is None else clip[dj])
+                           None if reach is None else reach[dj], None if clip is None else clip[dj],
+                           **ends(ri))
         ri, dj = ri[ok], dj[ok]
         for ch in range(C):
             out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=M)

@@ -141,9 +141,12 @@ def _brute(rays, targets, chunk=1 << 22):
     step = max(1, chunk // max(1, M))
     for s in range(0, len(o), step):
         sl = slice(s, s + step)
+        ends = rays.ends(sl)
+        if ends:
+            ends["end_face"] = ends["end_face"][:, None]
         hit = crossing_mask(o[sl, None, :], d[sl, None, :], L[sl, None],
                             c[None], n[None], r[None], end_tolerance, None if reach is None else reach[None],
-                            None if clip is None else clip[None])
+                            None if clip is None else clip[None], **ends)
         out += hit.T.astype(np.float64) @ P[sl]
     return out
 
@@ -175,7 +178,8 @@ def _grid(rays, targets, chunk=1 << 21, cell_scale=0.5):
         first = ~np.all((pp >= grid.lo[dd]) & (pp <= grid.hi[dd]), axis=1)
         rr, dd = rr[first], dd[first]
         hit = crossing_mask(o[rr], d[rr], L[rr], c[dd], n[dd], r[dd], end_tolerance,
-                            None if reach is None else reach[dd], None if clip is None else clip[dd])
+                            None if reach is None else reach[dd], None if clip is None else clip[dd],
+                            **rays.ends(rr))
         rr, dd = rr[hit], dd[hit]
         for ch in range(P.shape[1]):
             out[:, ch] += np.bincount(dd, weights=P[rr, ch], minlength=M)
@@ -216,8 +220,24 @@ def validate_plane(plane, M):
     return p.astype(np.int64) if (p >= 0).any() else None
 
 
+def validate_ends(end_face, faces, N):
+    """(end_face int64 (N,), faces float64 (T + 1, 6)), or (None, None) where either is None."""
+    if end_face is None or faces is None:
+        return None, None
+    f = np.asarray(end_face)
+    F = np.asarray(faces, np.float64)
+    if F.ndim != 2 or F.shape[1] != 6 or len(F) < 1:
+        raise EstimatorError(f"faces must have shape (T + 1, 6) (predicate.face_table), got {F.shape}")
+    if f.shape != (N,) or f.dtype.kind not in "iu":
+        raise EstimatorError(f"end_face must be an int array of shape ({N},), got {f.dtype} {f.shape}")
+    if f.size and (f.min() < -1 or f.max() > len(F) - 2):
+        raise EstimatorError(f"end_face must be in [-1, {len(F) - 2}] (-1: no face)")
+    return f.astype(np.int64), F
+
+
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
-              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None):
+              backend="cpu", end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None,
+              end_face=None, faces=None):
     """Power crossing each disc from its front side.
 
     Parameters
@@ -236,6 +256,9 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     plane : optional (M,) int, the discs' plane groups (``planes.plane_groups`` of these discs, -1 for
         none): a grouped disc's crossings are found by the plane gather (``planes.plane_gather``), flush or
         not. Ignored by ``"brute"``. Labels that are not the discs' own planes lose crossings.
+    end_face, faces : optional (N,) int, the triangle each segment ended on (-1: none), and the scene's
+        ``predicate.face_table``: a crossing past a segment's end (t in (L, L (1 + end_tolerance)]) then
+        counts only for the discs whose plane holds that face (predicate.crossing_mask). Every CPU path.
 
     Returns
     -------
@@ -251,7 +274,8 @@ def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
     o, d, L, P, c, n, r = validate_inputs(origins, directions, lengths, power, centers, normals, radii)
     reach = validate_reach(reach, len(c))
     clip = validate_clip(clip, len(c))
-    rays = Rays(o, d, L, P, end_tolerance)
+    end_face, faces = validate_ends(end_face, faces, len(o))
+    rays = Rays(o, d, L, P, end_tolerance, end_face, faces)
     if backend == "brute":
         return _brute(rays, Targets(c, n, r, reach=reach, clip=clip))
     flush = validate_flush(flush, len(c))

@@ -26,9 +26,20 @@ class Rays:
     lengths: np.ndarray  # (N,)
     power: np.ndarray  # (N, C)
     end_tolerance: float = DEFAULT_END_TOLERANCE
+    # (N,) int: the row of ``faces`` each segment ended on (-1: none, it left the scene), and the scene's
+    # (T + 1, 6) ``predicate.face_table``: a crossing past a segment's end counts only for the discs in its
+    # end face's plane (predicate.crossing_mask). None (both): every crossing within the tolerance counts.
+    end_face: np.ndarray | None = None
+    faces: np.ndarray | None = None
 
     def __len__(self):
         return len(self.lengths)
+
+    def ends(self, ri) -> dict:
+        """The end-face arguments of ``predicate.crossing_mask`` for the segments ``ri`` ({} without them)."""
+        if self.end_face is None or self.faces is None:
+            return {}
+        return {"end_face": self.end_face[ri], "faces": self.faces}
 
     @property
     def channels(self) -> int:

@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .cache_keys import arrays_key
-from .predicate import crossing_mask
+from .predicate import FACE_COS_TOL, FACE_PLANE_TOL, crossing_mask
 
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
 BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
@@ -207,7 +207,22 @@ def _sure_points(fg, rays, s):
     # The predicate computes (c - o).n / d.n: a rounding of at most a few ulps of |c| + |o| in the numerator.
     mA = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(o).sum(axis=1))
     mt = mA / np.maximum(-dn, FRONT) + 1e-12 * (np.abs(th) + Ls)
-    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= Ls * (1.0 + end_tolerance))
+    tcap = Ls * (1.0 + end_tolerance)
+    if rays.end_face is not None and rays.faces is not None:
+        # Past its end (t > L) a crossing counts only where the segment ended on a face in the disc's plane
+        # (predicate.on_face): a row is sure with the end tolerance where its end face lies in every
+        # member's plane, with a margin for the predicate's rounding; else only where t <= L for all.
+        fr = rays.faces[rays.end_face[s]]
+        fn, fv = fr[:, :3], fr[:, 3:]
+        cos = np.abs(fn @ nn)
+        x = fv @ nn
+        rnd = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(fv).sum(axis=1))
+        tol = FACE_PLANE_TOL * float(fg.r.min())
+        with np.errstate(invalid="ignore"):
+            in_plane = ((cos >= 1.0 - FACE_COS_TOL + 1e-12)
+                        & (np.maximum(np.abs(x - fg.a0), np.abs(x - fg.a1)) + rnd <= tol))
+        tcap = np.where(in_plane, tcap, Ls)
+    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= tcap)
     tm = 0.5 * (tl + th)
     p = o + np.where(sure, tm, 0.0)[:, None] * d
     du, dv = d @ fg.u, d @ fg.v
@@ -307,7 +322,7 @@ def _group_flux(fg, rays, targets, seg, pu, pv, dl, stats):
                 dj = m[jm]
                 sg = seg[pm]
                 ok = crossing_mask(o[sg], d[sg], L[sg], c[dj], n[dj], r[dj], end_tolerance, None,
-                                   None if clip is None else np.asarray(clip)[dj])
+                                   None if clip is None else np.asarray(clip)[dj], **rays.ends(sg))
                 stats["predicate_pairs"] += len(pm)
                 if ok.any():
                     q = pm[ok]

@@ -47,6 +47,10 @@ class Segments:
     direct: np.ndarray | None = None
     # first segments of ``direct_lights`` traced but not kept (``trace_batch(..., drop_direct=True)``)
     dropped: int = 0
+    # (N,) int32: the scene triangle the segment ended on (Embree's hit, in the scene's triangle indices),
+    # -1 where it ends on none (it left the scene, or was absorbed where two faces coincide); the row of
+    # ``PhotonTracer.faces`` the estimate reads (predicate.crossing_mask). None: not recorded
+    end_face: np.ndarray | None = None
 
     def __len__(self):
         return len(self.lengths)
@@ -308,6 +312,17 @@ class PhotonTracer:
         self.emitted_power = np.zeros(3)
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
         self.direct_lights: set[int] = set(int(e) for e in direct_lights)
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(T + 1, 6) the scene's triangles' unit normals and first vertices, and a NaN row for end face -1
+        (predicate.face_table): what ``Segments.end_face`` indexes for the estimate. Made once, on first use."""
+        f = self.__dict__.get("_faces")
+        if f is None:
+            from .predicate import face_table
+
+            f = self.__dict__["_faces"] = face_table(self.scene.triangles)
+        return f
 
     @property
     def total_power(self) -> np.ndarray:
@@ -578,7 +593,8 @@ class PhotonTracer:
                 if self._cover.any:
                     miss &= prim < 0
                 length[miss] = self._escape_length(o[miss], d[miss])
-            row = (o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit)
+            row = (o, d, length, phi, np.full(len(o), bounce, dtype=np.int16), hit,
+                   np.where(hit, prim, -1).astype(np.int32))
             if drop_direct and first is not None and bounce == 0:
                 keep = ~first
                 dropped = int(first.sum())
@@ -614,9 +630,11 @@ class PhotonTracer:
             bounce += 1
         if not segs:
             z = np.zeros((0, 3))
-            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool))
+            return Segments(z, z, np.zeros(0), z, np.zeros(0, dtype=np.int16), np.zeros(0, dtype=bool),
+                            end_face=np.zeros(0, dtype=np.int32))
         return Segments(*(np.concatenate([s[i] for s in segs]) for i in range(6)),
-                        direct=np.concatenate(flags) if flags else None, dropped=dropped)
+                        direct=np.concatenate(flags) if flags else None, dropped=dropped,
+                        end_face=np.concatenate([s[6] for s in segs]))
 
 
 class _CoverTable:

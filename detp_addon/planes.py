@@ -452,7 +452,8 @@ def _add_pairs(out, rays, targets, ri, dj):
     front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0
     ri, dj = ri[front], dj[front]
     ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], rays.end_tolerance,
-                       None if reach is None else reach[dj], None if clip is None else clip[dj])
+                       None if reach is None else reach[dj], None if clip is None else clip[dj],
+                       **rays.ends(ri))
     ri, dj = ri[ok], dj[ok]
     for ch in range(P.shape[1]):
         out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=len(out))

@@ -9,14 +9,52 @@ from .grid import REACH_MIN_COS
 
 DEFAULT_END_TOLERANCE = 1e-4
 
-__all__ = ["DEFAULT_END_TOLERANCE", "crossing_mask"]
+# The end face (``end_face``, ``faces``): a segment's crossing past its end (L < t <= L (1 + end_tolerance))
+# counts only where the segment ended on a face that lies in the disc's plane: normals within FACE_COS_TOL
+# (1 - |n_f . n_j|) and the face's plane within FACE_PLANE_TOL r_j of the disc's centre (coincident.py's
+# PLANE_TOL and COS_TOL), plus FACE_EPS of the coordinates for rounding.
+FACE_COS_TOL = 1e-4
+FACE_PLANE_TOL = 1e-3
+FACE_EPS = 1e-12
+
+__all__ = ["DEFAULT_END_TOLERANCE", "crossing_mask", "face_table", "on_face"]
 
 
-def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None):
+def face_table(triangles) -> np.ndarray:
+    """(T + 1, 6) float64: each triangle's unit normal and first vertex, and a last row of NaN (the row of
+    end face -1: a segment that ends on no face), the ``faces`` of ``crossing_mask``."""
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fl = np.linalg.norm(fn, axis=1)
+    fn = np.divide(fn, fl[:, None], out=np.zeros_like(fn), where=fl[:, None] > 0)
+    out = np.full((len(tri) + 1, 6), np.nan)
+    out[:-1, :3], out[:-1, 3:] = fn, tri[:, 0]
+    return out
+
+
+def on_face(faces, f, c, n, r):
+    """(K,) bool: the end faces f (K,) (rows of ``faces``; -1 the NaN row) lie in the planes of discs
+    (c, n, r) (K, 3), (K, 3), (K,) (see FACE_COS_TOL). No face (-1) is never in a plane."""
+    fr = faces[f]
+    fn, fv = fr[:, :3], fr[:, 3:]
+    cos = np.abs(np.einsum("ij,ij->i", fn, n))
+    off = np.abs(np.einsum("ij,ij->i", fv - c, n))
+    slack = FACE_EPS * (np.abs(c).sum(axis=1) + np.abs(fv).sum(axis=1))
+    return (cos >= 1.0 - FACE_COS_TOL) & (off <= FACE_PLANE_TOL * r + slack)
+
+
+def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None,
+                  end_face=None, faces=None):
     """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k], clip[k]).
 
     All arguments broadcast; returns a boolean array. ``clip[k]`` is one chord (4,) or K chords (K, 4):
     with K chords, give ``clip`` all the dimensions of the broadcast rows (one more than ``o``'s).
+
+    ``end_face`` (int, broadcast like ``L``: the row of ``faces`` the segment ended on, -1 none) and
+    ``faces`` (``face_table``): a crossing past the segment's end (t > L, within the end tolerance) counts
+    only where that face lies in the disc's plane (``on_face``), or the disc has a reach (a concave disc's
+    segments end on faces that are not its plane: their carry-on is kept as it was). Without them every
+    crossing within L (1 + end_tolerance) counts, as before.
     """
     dn = np.einsum("...i,...i->...", d, n)
     front = dn < 0.0
@@ -40,4 +78,18 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
             cs = np.broadcast_to(clip, ok.shape + clip.shape[-2:])[sel]
             ps = np.broadcast_to(p, ok.shape + (3,))[sel]
             ok[sel] = np.all(np.einsum("ni,nki->nk", ps, cs[..., :3]) <= cs[..., 3], axis=1)
+    if end_face is not None and faces is not None:
+        past = ok & (t > L)
+        if reach is not None:
+            past &= ~(np.asarray(reach) > 0)
+        if np.ndim(past) == 0:
+            if past:
+                ok = bool(on_face(faces, np.reshape(end_face, 1), np.reshape(c, (1, 3)), np.reshape(n, (1, 3)),
+                                  np.reshape(r, 1))[0])
+        else:
+            sel = np.nonzero(past)
+            if len(sel[0]):
+                sh = past.shape
+                ok[sel] = on_face(faces, np.broadcast_to(end_face, sh)[sel], np.broadcast_to(c, sh + (3,))[sel],
+                                  np.broadcast_to(n, sh + (3,))[sel], np.broadcast_to(r, sh)[sel])
     return ok

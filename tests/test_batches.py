@@ -234,7 +234,7 @@ def test_batch_flux_is_pure_and_drops_shadow_rayed_first_segments():
 class _Broken:
     name, renderer = "GPU", "broken"
 
-    def flux(self, *a):
+    def flux(self, *a, **k):
         raise RuntimeError("driver lost")
 
 

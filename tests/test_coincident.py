@@ -81,17 +81,14 @@ def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(dir
     under the cube and 1.8 on average over the whole floor (its outline discs). Cycles reads 0 everywhere:
     the cube's bottom face covers the floor there (a ray from the floor meets it at distance 0), and nothing
     leaves the cube. Now the covered discs are 0, the outline discs take their uncovered side, and photons
-    that land on the covered floor are absorbed. With shadow rays (the extension's default) exactly 0. With
-    photons alone, a few outline discs keep the known end-tolerance leak (docs/leaks.md: a photon that ends
-    on the inside of the cube's wall within 1e-4 L of the floor is carried on through it, onto the floor
-    outside): measured 0.056 at most, 1.8e-4 of the 316 that the cube's inside floor receives (E / pi of
-    500 W at 0.2 m); bounded here at 1e-3 of it."""
+    that land on the covered floor are absorbed. Exactly 0 with shadow rays (the extension's default) and
+    with photons alone: a photon that ends on the inside of the cube's wall within 1e-4 L of the floor was
+    carried on through it by the end tolerance, onto the floor outside (docs/leaks.md; 5 outline discs at up to
+    0.060 at this count and seed, 1.9e-4 of the 316 the cube's inside floor receives), and is not now: a
+    crossing past a segment's end counts only for discs in its end face's plane (predicate.crossing_mask).
+    Mutant: batch_flux without the end faces (today's tolerance for every disc) fails the photons case."""
     floor, tris = floor_and_cube(0.0)
     scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
                   lights=[PointLight(np.array([0.1, 0.1, 0.2]), np.full(3, 500.0))])
     rep = bake(scene, [floor], BakeSettings(photons=50_000, backend="CPU", direct=direct))
-    if direct == "shadow_rays":
-        assert np.all(rep.values[0] == 0.0)
-    else:
-        inside = 500.0 / (4 * np.pi * 0.2 ** 2) / np.pi
-        assert rep.values[0].max() < 1e-3 * inside
+    assert np.all(rep.values[0] == 0.0), (direct, float(rep.values[0].max()))

@@ -1,0 +1,125 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The segments' end faces (predicate.crossing_mask's end_face, faces): a crossing past a segment's end, within
+the end tolerance, counts only for the discs whose plane holds the face it ended on (docs/leaks.md).
+
+A floor (z = 0) of 400 flat discs and a wall of no thickness (x = 0) standing on it. A segment that ends on the
+wall's inside 1e-6 above the floor crosses the floor's plane 1.4e-6 past its end, well inside L (1 + 1e-4), just
+outside the wall: the floor discs there counted it (the leak of a lamp in a closed box standing on a floor). A
+segment that ends on the floor with its length a few ulps short of the plane is the case the tolerance is for:
+it counts, once per disc that holds its point. Each path the CPU bake takes is checked: the brute force, the
+grid walk, the end-point gather (flush discs), the plane gather with and without the lattice's sure rows.
+
+Mutants: crossing_mask without the end-face test (the arguments ignored) fails the wall rows on every path;
+the lattice's sure rows with the end tolerance for every end face (``tcap`` left at L (1 + tol)) fails the
+lattice case; ``on_face`` that rejects every face (the t > L crossings dropped) fails the floor rows.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from detp_bake.detp_addon import lattice as LA
+from detp_bake.detp_addon import planes as PL
+from detp_bake.detp_addon.estimate import disc_flux
+from detp_bake.detp_addon.predicate import face_table
+
+R = 0.08
+
+
+def _floor_and_wall():
+    g = (np.arange(20) - 9.5) * 0.1
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
+    r = np.full(len(c), R)
+    floor = [[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]]
+    wall = [[[0, -1, 0], [0, 1, 0], [0, 1, 1]], [[0, -1, 0], [0, 1, 1], [0, -1, 1]]]
+    return c, n, r, face_table(np.array(floor + wall, np.float64))
+
+
+def _segments(reps=1):
+    """(o, d, L, end_face, expected hits per disc function): rows ending on the wall 1e-6 above the floor (face
+    2) and rows ending on the floor a few ulps short of its plane (face 0), each repeated ``reps`` times with
+    small shifts along y (the lattice's sure rows need many)."""
+    o, d, L, f, ends = [], [], [], [], []
+    rng = np.random.default_rng(5)
+    for k in range(reps):
+        y = rng.uniform(-0.6, 0.6)
+        # On the wall's inside (x = 0, from x < 0), 1e-6 above the floor, heading down and out at 45 degrees.
+        e = np.array([0.0, y, 1e-6])
+        s = e + np.array([-0.5, 0.1, 0.5])
+        dd = (e - s) / np.linalg.norm(e - s)
+        o.append(s), d.append(dd), L.append(np.linalg.norm(e - s)), f.append(2), ends.append(None)
+        # On the floor, its length 4 ulps short of the plane: t = L (1 + ~1e-15) > L.
+        p = np.array([rng.uniform(-0.8, 0.8), y, 0.0])
+        s = p + np.array([0.3, -0.2, 0.7])
+        dd = (p - s) / np.linalg.norm(p - s)
+        t = -s[2] / dd[2]
+        Lf = t
+        for _ in range(4):
+            Lf = np.nextafter(Lf, 0.0)
+        o.append(s), d.append(dd), L.append(Lf), f.append(0), ends.append(s + t * dd)
+    return np.array(o), np.array(d), np.array(L), np.array(f, np.int64), ends
+
+
+def _expected(c, ends, n_rows):
+    """(M, rows) 0/1: the floor rows hit every disc that holds their point, the wall rows none."""
+    want = np.zeros((len(c), n_rows))
+    for k, p in enumerate(ends):
+        if p is not None:
+            want[:, k] = np.linalg.norm(c - p, axis=1) <= R
+    return want
+
+
+PATHS = {
+    "brute": dict(backend="brute"),
+    "grid walk": dict(backend="cpu"),
+    "end-point gather": dict(backend="cpu", flush="all"),
+    "plane gather": dict(backend="cpu", plane="groups"),
+}
+
+
+@pytest.mark.parametrize("path", list(PATHS))
+def test_a_crossing_past_the_end_counts_only_on_the_end_faces_plane(path):
+    c, n, r, faces = _floor_and_wall()
+    o, d, L, f, ends = _segments()
+    kw = dict(PATHS[path])
+    if kw.get("flush") == "all":
+        kw["flush"] = np.ones(len(c), bool)
+    if kw.get("plane") == "groups":
+        kw["plane"] = PL.plane_groups(c, n, r)
+        assert (kw["plane"] == 0).all()
+    P = np.eye(len(o))  # one channel per row: each row's hits seen apart
+    got = disc_flux(o, d, L, P, c, n, r, end_face=f, faces=faces, **kw)
+    want = _expected(c, ends, len(o))
+    assert want[:, 1].sum() >= 1
+    np.testing.assert_array_equal(got, want)
+    # Without the end faces (today's callers) the wall row reaches the floor discs outside the wall.
+    old = disc_flux(o, d, L, P, c, n, r, **kw)
+    assert old[:, 0].sum() >= 1 and np.array_equal(old[:, 1], want[:, 1])
+
+
+def test_the_lattices_sure_rows_keep_the_end_face(monkeypatch):
+    """Enough rows for the lattice's sure rows to run (a gather made to take every group, min_ratio 0): the
+    wall rows are not sure there (their end face is not the floor's plane) and the pair tests drop them."""
+    c, n, r, faces = _floor_and_wall()
+    o, d, L, f, ends = _segments(reps=300)
+    stats = []
+
+    def gather(*a, **k):
+        keep, st = LA.lattice_gather(*a, **dict(k, min_ratio=0.0))
+        stats.append(st)
+        return keep, st
+
+    monkeypatch.setattr(PL, "lattice_gather", gather)
+    labels = PL.plane_groups(c, n, r)
+    P = np.column_stack([np.arange(len(o)) % 2 == 0, np.arange(len(o)) % 2 == 1]).astype(np.float64)
+    got = disc_flux(o, d, L, P, c, n, r, end_face=f, faces=faces, backend="cpu", plane=labels)
+    assert stats and stats[0]["sure_rows"] > 0, stats
+    want = _expected(c, ends, len(o)) @ P
+    assert want[:, 1].sum() > 100
+    np.testing.assert_array_equal(got, want)
+    brute = disc_flux(o, d, L, P, c, n, r, end_face=f, faces=faces, backend="brute")
+    np.testing.assert_array_equal(brute, want)

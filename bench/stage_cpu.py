@@ -26,7 +26,7 @@ STAGES = ["extract", "discs", "tracer_setup", "coincident", "clip", "flush", "di
           "quantities", "denoise"]
 
 
-def child(photons, reps, bounces):
+def child(photons, reps, bounces, backend="GPU"):
     import numpy as np
 
     import detp_bake
@@ -47,7 +47,9 @@ def child(photons, reps, bounces):
     for p in photons:
         for _ in range(reps):
             c = time.process_time()
-            vals, _, info = S.detp_run(objs, p, "GPU", seed=3)
+            vals, _, info = S.detp_run(objs, p, backend, seed=3)
+            if os.environ.get("DETP_STAGE_VALUES"):  # the last bake's values, for --values
+                np.save(os.environ["DETP_STAGE_VALUES"] + f"_{p}.npy", np.concatenate(vals))
             t = {k: info["timings_s"].get(k, 0.0) for k in STAGES}
             t.update(cpu_total=time.process_time() - c, photons=p, first=not runs,
                      hash=hashlib.sha1(np.concatenate(vals).tobytes()).hexdigest()[:12])
@@ -60,8 +62,11 @@ def run_checkout(checkout, args):
     with tempfile.TemporaryDirectory() as tmp:
         os.symlink(os.path.abspath(checkout), os.path.join(tmp, "detp_bake"))
         env = dict(os.environ, PYTHONPATH=tmp)
+        if args.values:
+            name = os.path.basename(os.path.abspath(checkout))
+            env["DETP_STAGE_VALUES"] = os.path.join(os.path.abspath(args.out), f"values_{name}")
         cmd = [sys.executable, os.path.abspath(__file__), "--photons", args.photons, "--reps", str(args.reps),
-               "--bounces", str(args.bounces), "--child"]
+               "--bounces", str(args.bounces), "--backend", args.backend, "--child"]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=HERE).stdout
     line = [x for x in out.splitlines() if x.startswith("RESULT ")]
     if not line:
@@ -94,6 +99,7 @@ def write(res, out_dir, name="stage_cpu"):
     lines = ["# CPU seconds per stage: Cornell box vertex bake", "",
              f"Made by `bench/stage_cpu.py --compare` ({res['rounds']} rounds, the two checkouts alternated, one "
              f"process each a round; {res['reps']} bakes per photon count a process). Bounces: {bounces}. "
+             f"Backend: {res.get('backend', 'GPU')}. "
              f"GL renderer: {res['runs'][0][1].get('renderer')}. "
              f"Machine: {res['machine']}; load average (1 min) {res['load'][0]:.1f} at the start, "
              f"{res['load'][1]:.1f} at the end: shared with other work, so CPU time (process_time, every thread "
@@ -122,6 +128,8 @@ def main():
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     p.add_argument("--name", default="stage_cpu", help="the results' file name, without .md / .json")
     p.add_argument("--rewrite", metavar="JSON", help="only write the table again from this results JSON")
+    p.add_argument("--backend", default="GPU", choices=("GPU", "CPU"))
+    p.add_argument("--values", action="store_true", help="save each checkout's last bake's values (.npy in --out)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     photons = [int(float(x)) for x in a.photons.split(",") if x]
@@ -129,9 +137,10 @@ def main():
         write(json.load(open(a.rewrite)), a.out, a.name)
         return
     if not a.compare:
-        print("RESULT " + json.dumps(child(photons, a.reps, a.bounces)), flush=True)
+        print("RESULT " + json.dumps(child(photons, a.reps, a.bounces, a.backend)), flush=True)
         return
     res = {"old": a.compare[0], "new": a.compare[1], "rounds": a.rounds, "reps": a.reps, "bounces": a.bounces,
+           "backend": a.backend,
            "machine": machine(), "load": [os.getloadavg()[0]], "runs": []}
     for _ in range(a.rounds):
         for label, co in (("old", a.compare[0]), ("new", a.compare[1])):

@@ -142,8 +142,6 @@ def _brute(rays, targets, chunk=1 << 22):
     for s in range(0, len(o), step):
         sl = slice(s, s + step)
         ends = rays.ends(sl)
-        if ends:
-            ends["end_face"] = ends["end_face"][:, None]
         hit = crossing_mask(o[sl, None, :], d[sl, None, :], L[sl, None],
                             c[None], n[None], r[None], end_tolerance, None if reach is None else reach[None],
                             None if clip is None else clip[None], **ends)

@@ -39,7 +39,10 @@ class Rays:
         """The end-face arguments of ``predicate.crossing_mask`` for the segments ``ri`` ({} without them)."""
         if self.end_face is None or self.faces is None:
             return {}
-        return {"end_face": self.end_face[ri], "faces": self.faces}
+        ef = self.end_face
+        if isinstance(ri, slice):  # the brute force's rows (S, 1) against every disc: a pair's row is sel[0]
+            return {"end_face": lambda sel: ef[ri][sel[0]], "faces": self.faces}
+        return {"end_face": lambda sel: ef[ri[sel[0]]], "faces": self.faces}
 
     @property
     def channels(self) -> int:

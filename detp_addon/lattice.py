@@ -192,6 +192,24 @@ def min_ratio_for(renderer: str) -> float:
     return MIN_RATIO_SOFTWARE_GL if soft else MIN_RATIO_HARDWARE_GL
 
 
+def _faces_in_plane(fg, faces):
+    """(T + 1,) bool: the faces (``predicate.face_table``) that lie in every member's plane of group fg
+    (predicate.on_face for each member, with a margin for its rounding), cached on fg for this table."""
+    key = (id(faces), faces.shape)
+    hit = getattr(fg, "_in_plane", None)
+    if hit is not None and hit[0] == key and hit[1] is faces:
+        return hit[2]
+    fn, fv = faces[:, :3], faces[:, 3:]
+    cos = np.abs(fn @ fg.n)
+    x = fv @ fg.n
+    rnd = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(fv).sum(axis=1))
+    tol = FACE_PLANE_TOL * float(fg.r.min())
+    with np.errstate(invalid="ignore"):
+        out = (cos >= 1.0 - FACE_COS_TOL + 1e-12) & (np.maximum(np.abs(x - fg.a0), np.abs(x - fg.a1)) + rnd <= tol)
+    fg._in_plane = (key, faces, out)
+    return out
+
+
 def _sure_points(fg, rays, s):
     """Of the rows' segments s of ``rays``: (sure mask, u, v of p_s, delta_s)."""
     o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
@@ -212,16 +230,7 @@ def _sure_points(fg, rays, s):
         # Past its end (t > L) a crossing counts only where the segment ended on a face in the disc's plane
         # (predicate.on_face): a row is sure with the end tolerance where its end face lies in every
         # member's plane, with a margin for the predicate's rounding; else only where t <= L for all.
-        fr = rays.faces[rays.end_face[s]]
-        fn, fv = fr[:, :3], fr[:, 3:]
-        cos = np.abs(fn @ nn)
-        x = fv @ nn
-        rnd = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(fv).sum(axis=1))
-        tol = FACE_PLANE_TOL * float(fg.r.min())
-        with np.errstate(invalid="ignore"):
-            in_plane = ((cos >= 1.0 - FACE_COS_TOL + 1e-12)
-                        & (np.maximum(np.abs(x - fg.a0), np.abs(x - fg.a1)) + rnd <= tol))
-        tcap = np.where(in_plane, tcap, Ls)
+        tcap = np.where(_faces_in_plane(fg, rays.faces)[rays.end_face[s]], tcap, Ls)
     sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= tcap)
     tm = 0.5 * (tl + th)
     p = o + np.where(sure, tm, 0.0)[:, None] * d

@@ -50,11 +50,13 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
     All arguments broadcast; returns a boolean array. ``clip[k]`` is one chord (4,) or K chords (K, 4):
     with K chords, give ``clip`` all the dimensions of the broadcast rows (one more than ``o``'s).
 
-    ``end_face`` (int, broadcast like ``L``: the row of ``faces`` the segment ended on, -1 none) and
+    ``end_face`` (int, broadcast like ``L``: the row of ``faces`` the segment ended on, -1 none; or a function
+    of ``np.nonzero``'s tuple of the pairs that need it, giving theirs: no gather for every pair) and
     ``faces`` (``face_table``): a crossing past the segment's end (t > L, within the end tolerance) counts
-    only where that face lies in the disc's plane (``on_face``), or the disc has a reach (a concave disc's
-    segments end on faces that are not its plane: their carry-on is kept as it was). Without them every
-    crossing within L (1 + end_tolerance) counts, as before.
+    only where that face lies in the disc's plane (``on_face``), or the disc has a reach past FACE_PLANE_TOL
+    r (a concave disc's segments end on faces that are not its plane: their carry-on is kept as it was; the
+    reach of a flat disc, 1e-24 to 1e-6 r from rounding on the Cornell box's walls, is not one). Without
+    them every crossing within L (1 + end_tolerance) counts, as before.
     """
     dn = np.einsum("...i,...i->...", d, n)
     front = dn < 0.0
@@ -80,16 +82,17 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
             ok[sel] = np.all(np.einsum("ni,nki->nk", ps, cs[..., :3]) <= cs[..., 3], axis=1)
     if end_face is not None and faces is not None:
         past = ok & (t > L)
-        if reach is not None:
-            past &= ~(np.asarray(reach) > 0)
+        if reach is not None:  # a concave disc's reach (not a flat disc's rounding-sized one) keeps its carry
+            past &= ~(np.asarray(reach) > FACE_PLANE_TOL * np.asarray(r))
         if np.ndim(past) == 0:
             if past:
                 ok = bool(on_face(faces, np.reshape(end_face, 1), np.reshape(c, (1, 3)), np.reshape(n, (1, 3)),
-                                  np.reshape(r, 1))[0])
+                                  np.reshape(r, 1))[0])  # (one pair: end_face an int, not a function)
         else:
             sel = np.nonzero(past)
             if len(sel[0]):
                 sh = past.shape
-                ok[sel] = on_face(faces, np.broadcast_to(end_face, sh)[sel], np.broadcast_to(c, sh + (3,))[sel],
+                f = end_face(sel) if callable(end_face) else np.broadcast_to(end_face, sh)[sel]
+                ok[sel] = on_face(faces, f, np.broadcast_to(c, sh + (3,))[sel],
                                   np.broadcast_to(n, sh + (3,))[sel], np.broadcast_to(r, sh)[sel])
     return ok

@@ -15,8 +15,6 @@ lattice case; ``on_face`` that rejects every face (the t > L crossings dropped) 
 """
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 
@@ -123,3 +121,23 @@ def test_the_lattices_sure_rows_keep_the_end_face(monkeypatch):
     np.testing.assert_array_equal(got, want)
     brute = disc_flux(o, d, L, P, c, n, r, end_face=f, faces=faces, backend="brute")
     np.testing.assert_array_equal(brute, want)
+
+
+@pytest.mark.parametrize("path", ["brute", "plane gather"])
+def test_a_rounding_sized_reach_keeps_the_end_face_and_a_concave_one_its_carry(path):
+    """Flat discs get a reach of rounding size (1e-24 to 2e-6 r on the Cornell box's walls): the end face
+    holds for them. A reach past FACE_PLANE_TOL r (a concave disc's) keeps today's carry past the end.
+    Mutant: the exemption for any reach > 0 (as first written) fails the rounding case."""
+    c, n, r, faces = _floor_and_wall()
+    o, d, L, f, ends = _segments()
+    P = np.eye(len(o))
+    kw = dict(PATHS[path])
+    if kw.get("plane") == "groups":
+        kw["plane"] = PL.plane_groups(c, n, r)
+    want = _expected(c, ends, len(o))
+    tiny = np.full(len(c), 1e-6 * R)
+    np.testing.assert_array_equal(disc_flux(o, d, L, P, c, n, r, reach=tiny, end_face=f, faces=faces, **kw), want)
+    big = np.full(len(c), 1e-2 * R)
+    old = disc_flux(o, d, L, P, c, n, r, reach=big, **kw)
+    assert old[:, 0].sum() >= 1
+    np.testing.assert_array_equal(disc_flux(o, d, L, P, c, n, r, reach=big, end_face=f, faces=faces, **kw), old)

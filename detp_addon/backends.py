@@ -4,7 +4,8 @@
 A backend has ``name`` ('GPU' or 'CPU': what ran), ``renderer`` (for the report) and
 ``flux(o, d, L, P, targets, end_face=None, faces=None) -> (M, C)``, the power of the segments crossing each
 disc of ``targets`` (``batches.Targets``) from its front side (``end_face``, ``faces``: the triangle each
-segment ended on and the scene's ``predicate.face_table``, see estimate.disc_flux; the CPU backend uses them). ``CPUBackend`` is the grid estimator of estimate.py;
+segment ended on and the scene's ``predicate.face_table``, see estimate.disc_flux; the CPU backend uses
+them). ``CPUBackend`` is the grid estimator of estimate.py;
 ``GPUBackend`` the moderngl one of ``gpu/`` (this module is the one place the engine reaches ``gpu/``,
 and only when a GPU backend is made); ``FallbackBackend`` runs one and, if it fails, finishes on the
 other with the same settings. ``make_backend(settings)`` builds the backend a bake's settings ask for; a

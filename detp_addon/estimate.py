@@ -27,7 +27,10 @@ photon segment that *ends* on the surface the disc lies on: rounding puts the
 plane crossing a few ulps before or after ``L_i``, and the tolerance makes it
 count exactly once. The next segment of that photon starts at the same point
 going away from the surface (dot(d, n) > 0 for a disc on the side it
-reflects to), so it is never counted again. Grazing rays (dot(d, n) -> 0-)
+reflects to), so it is never counted again. Given the face each segment ended on
+(``end_face``, ``faces``: the bake's ``Segments.end_face``), a crossing past the end (t > L) counts only
+for a disc whose plane holds that face: a photon that ends on a wall of no thickness just above a floor
+is not carried on through the wall onto the floor beyond it (docs/leaks.md). Grazing rays (dot(d, n) -> 0-)
 give a huge t that fails the length test; dot(d, n) == 0 is rejected before
 any division.
 

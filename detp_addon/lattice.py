@@ -60,7 +60,7 @@ MIN_RATIO_CPU = 1.0
 MIN_RATIO_SOFTWARE_GL = 1.0
 MIN_RATIO_HARDWARE_GL = 64.0
 
-__all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather", "min_ratio_for"]
+__all__ = ["FlatGroup", "is_flat", "flat_groups", "faces_in_plane", "plane_holds", "lattice_gather", "min_ratio_for"]
 
 
 class FlatGroup:
@@ -192,20 +192,26 @@ def min_ratio_for(renderer: str) -> float:
     return MIN_RATIO_SOFTWARE_GL if soft else MIN_RATIO_HARDWARE_GL
 
 
-def _faces_in_plane(fg, faces):
-    """(T + 1,) bool: the faces (``predicate.face_table``) that lie in every member's plane of group fg
-    (predicate.on_face for each member, with a margin for its rounding), cached on fg for this table."""
+def plane_holds(faces, nn, a0, a1, rmin, cmax):
+    """(T + 1,) bool: the faces (``predicate.face_table``) that lie in the plane of every disc of normal nn
+    (bit for bit), centre offset c.nn in [a0, a1], radius at least rmin and |c| at most cmax: predicate.on_face
+    for each such disc, with a margin for its rounding (the NaN row: False)."""
+    fn, fv = faces[:, :3], faces[:, 3:]
+    cos = np.abs(fn @ nn)
+    x = fv @ nn
+    rnd = 64.0 * np.finfo(np.float64).eps * (cmax + np.abs(fv).sum(axis=1))
+    with np.errstate(invalid="ignore"):
+        return ((cos >= 1.0 - FACE_COS_TOL + 1e-12)
+                & (np.maximum(np.abs(x - a0), np.abs(x - a1)) + rnd <= FACE_PLANE_TOL * rmin))
+
+
+def faces_in_plane(fg, faces):
+    """``plane_holds`` of flat group fg's members, cached on fg for this face table."""
     key = (id(faces), faces.shape)
     hit = getattr(fg, "_in_plane", None)
     if hit is not None and hit[0] == key and hit[1] is faces:
         return hit[2]
-    fn, fv = faces[:, :3], faces[:, 3:]
-    cos = np.abs(fn @ fg.n)
-    x = fv @ fg.n
-    rnd = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(fv).sum(axis=1))
-    tol = FACE_PLANE_TOL * float(fg.r.min())
-    with np.errstate(invalid="ignore"):
-        out = (cos >= 1.0 - FACE_COS_TOL + 1e-12) & (np.maximum(np.abs(x - fg.a0), np.abs(x - fg.a1)) + rnd <= tol)
+    out = plane_holds(faces, fg.n, fg.a0, fg.a1, float(fg.r.min()), fg.cmax)
     fg._in_plane = (key, faces, out)
     return out
 
@@ -230,7 +236,7 @@ def _sure_points(fg, rays, s):
         # Past its end (t > L) a crossing counts only where the segment ended on a face in the disc's plane
         # (predicate.on_face): a row is sure with the end tolerance where its end face lies in every
         # member's plane, with a margin for the predicate's rounding; else only where t <= L for all.
-        tcap = np.where(_faces_in_plane(fg, rays.faces)[rays.end_face[s]], tcap, Ls)
+        tcap = np.where(faces_in_plane(fg, rays.faces)[rays.end_face[s]], tcap, Ls)
     sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= tcap)
     tm = 0.5 * (tl + th)
     p = o + np.where(sure, tm, 0.0)[:, None] * d

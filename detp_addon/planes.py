@@ -37,6 +37,10 @@ The candidates of a segment (o, d, L) in group g, with a = n_g.o - o_g, b = d.n_
   (each pair once). These are few (b within about 1e-4 of 0), and are tested on the CPU in both backends;
 - b >= cos_g: from behind every member (d.n_j > 0): none.
 
+With the segments' end faces (predicate.crossing_mask), a pair past its end takes the end-face test, but
+``_face_hint`` lists, per group of one normal, the faces in every member's plane: those pairs pass at a
+lookup (on the Cornell box all but 2 of 259,236 in a batch), only the others are tested.
+
 So the plane gather is exact against brute force for every disc of a group: there is no grazing or rim
 case left to rounding, beyond the float32 rim decisions of the GPU, as with the walk.
 """
@@ -51,7 +55,7 @@ import numpy as np
 from .cache_keys import arrays_key
 from .memo import MEMO
 from .grid import REACH_MIN_COS
-from .lattice import is_flat, lattice_gather
+from .lattice import is_flat, lattice_gather, plane_holds
 from .predicate import crossing_mask
 
 MIN_GROUP = 8          # discs: a plane with fewer is not a group
@@ -442,18 +446,50 @@ def grazing_pairs(index: PlaneIndex, rays, gz_s, gz_g):
     return np.concatenate(rs), np.concatenate(rd)
 
 
-def _add_pairs(out, rays, targets, ri, dj):
+def _face_hint(index, rays, targets):
+    """None, or (row (M,), group (T + 1,)) int: for each group whose members share one normal bit for bit
+    (most, after snap_normals), the faces of ``rays.faces`` that lie in every member's plane
+    (lattice.plane_holds, which implies predicate.on_face for each) are given its label; a pair past its
+    end whose disc's group labels its end face needs no test of its own. Other discs' row is -2 (never a
+    face's). Made once per index and face table (cached on the index)."""
+    if rays.end_face is None or rays.faces is None:
+        return None
+    faces = rays.faces
+    key = (id(faces), faces.shape)
+    hit = getattr(index, "_face_hint", None)
+    if hit is not None and hit[0] == key and hit[1] is faces:
+        return hit[2]
+    c, n, r = targets.centers, targets.normals, targets.radii
+    row = np.full(len(c), -2, np.int64)
+    group = np.full(len(faces), -1, np.int64)
+    for g, m in enumerate(index.members):
+        nn = n[m[0]]
+        if not np.all(n[m] == nn):
+            continue
+        off = c[m] @ nn
+        holds = plane_holds(faces, nn, float(off.min()), float(off.max()), float(r[m].min()),
+                            float(np.abs(c[m]).max()))
+        group[holds & (group < 0)] = g  # (a face in two groups' planes: the first; the other's pairs are tested)
+        row[m] = g
+    index._face_hint = (key, faces, (row, group))
+    return row, group
+
+
+def _add_pairs(out, rays, targets, ri, dj, hint=None):
     """Add the power of the pairs (segment ri of ``rays``, disc dj of ``targets``) that pass the predicate
-    to out[dj]."""
+    to out[dj]. ``hint``: ``_face_hint``'s, for the pairs past their end."""
     o, d, L, P = rays.arrays()
     c, n, r, reach, clip = targets.arrays()
     if len(ri) == 0:
         return
     front = np.einsum("ij,ij->i", d[ri], n[dj]) < 0.0
     ri, dj = ri[front], dj[front]
+    ends = rays.ends(ri)
+    if ends and hint is not None:
+        row, group = hint
+        ends["end_sure"] = lambda sel, f: group[f] == row[dj[sel[0]]]
     ok = crossing_mask(o[ri], d[ri], L[ri], c[dj], n[dj], r[dj], rays.end_tolerance,
-                       None if reach is None else reach[dj], None if clip is None else clip[dj],
-                       **rays.ends(ri))
+                       None if reach is None else reach[dj], None if clip is None else clip[dj], **ends)
     ri, dj = ri[ok], dj[ok]
     for ch in range(P.shape[1]):
         out[:, ch] += np.bincount(dj, weights=P[ri, ch], minlength=len(out))
@@ -478,6 +514,7 @@ def plane_gather(rays, targets, *, chunk=1 << 22, lattice=True):
     if np.any(labels < 0):
         raise ValueError("plane_gather: every disc must be in a usable plane group")
     si, _, cid, gz_s, gz_g = queries(index, rays)
+    hint = _face_hint(index, rays, targets)
     if lattice:
         keep, _ = lattice_gather(index, out, rays, targets, si, cid)
         si, cid = si[keep], cid[keep]
@@ -490,8 +527,8 @@ def plane_gather(rays, targets, *, chunk=1 << 22, lattice=True):
         ri = np.repeat(si[s:e], nn_)
         k = np.arange(int(nn_.sum())) - np.repeat(np.cumsum(nn_) - nn_, nn_)
         dj = index.cell_discs[np.repeat(index.cell_start[cid[s:e]], nn_) + k]
-        _add_pairs(out, rays, targets, ri, dj)
+        _add_pairs(out, rays, targets, ri, dj, hint)
         s = e
     ri, dj = grazing_pairs(index, rays, gz_s, gz_g)
-    _add_pairs(out, rays, targets, ri, dj)
+    _add_pairs(out, rays, targets, ri, dj, hint)
     return out

@@ -44,7 +44,7 @@ def on_face(faces, f, c, n, r):
 
 
 def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=None, clip=None,
-                  end_face=None, faces=None):
+                  end_face=None, faces=None, end_sure=None):
     """The crossing predicate for paired rows (o[k], d[k], L[k]) x (c[k], n[k], r[k], reach[k], clip[k]).
 
     All arguments broadcast; returns a boolean array. ``clip[k]`` is one chord (4,) or K chords (K, 4):
@@ -56,7 +56,8 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
     only where that face lies in the disc's plane (``on_face``), or the disc has a reach past FACE_PLANE_TOL
     r (a concave disc's segments end on faces that are not its plane: their carry-on is kept as it was; the
     reach of a flat disc, 1e-24 to 1e-6 r from rounding on the Cornell box's walls, is not one). Without
-    them every crossing within L (1 + end_tolerance) counts, as before.
+    them every crossing within L (1 + end_tolerance) counts, as before. ``end_sure(sel, f)``: optional, the
+    pairs ``sel`` (ending on faces f) known to pass ``on_face`` (a caller's table; the others are tested).
     """
     dn = np.einsum("...i,...i->...", d, n)
     front = dn < 0.0
@@ -93,6 +94,10 @@ def crossing_mask(o, d, L, c, n, r, end_tolerance=DEFAULT_END_TOLERANCE, reach=N
             if len(sel[0]):
                 sh = past.shape
                 f = end_face(sel) if callable(end_face) else np.broadcast_to(end_face, sh)[sel]
+                if end_sure is not None:
+                    yes = end_sure(sel, f)
+                    rest = np.nonzero(~yes)[0]
+                    sel, f = tuple(x[rest] for x in sel), f[rest]
                 ok[sel] = on_face(faces, f, np.broadcast_to(c, sh + (3,))[sel],
                                   np.broadcast_to(n, sh + (3,))[sel], np.broadcast_to(r, sh)[sel])
     return ok

@@ -53,10 +53,15 @@ import blender_util as U  # noqa: E402
 open_box = U.open_box_walls
 
 
+BACKEND = None  # --backend: the bake's backend (None: the extension's default, GPU)
+
+
 def detp(objs, photons):
     U.select_only(objs)
     s = bpy.context.scene.detp
     s.photons = photons
+    if BACKEND:
+        s.backend = BACKEND
     t = time.perf_counter()
     try:
         bpy.ops.detp.bake()
@@ -278,10 +283,13 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--spp", type=int, default=64)
     p.add_argument("--photons", type=int, default=1_000_000)
+    p.add_argument("--backend", choices=("GPU", "CPU"), help="the bake's backend (default: the extension's, GPU)")
     p.add_argument("--scenes", default=",".join(RUNS))
     p.add_argument("--through-spp", type=int, default=512, help="Cycles' samples for the through scene")
     p.add_argument("--out", default="user_scenes", help="the tables' file name in bench/results (no suffix)")
     a = p.parse_args()
+    global BACKEND
+    BACKEND = a.backend
     import detp_bake
 
     detp_bake.register()
@@ -293,7 +301,8 @@ def main():
     with open(os.path.join(out, a.out + ".json"), "w") as f:
         json.dump({"machine": machine(), "spp": a.spp, "photons": a.photons, "rows": rows}, f, indent=1)
     lines = [f"# Scenes as users build them (issue 23): the extension's defaults against Cycles ({a.spp} spp, 4 "
-             f"bounces), {a.photons:,} photons", "", f"Machine: {machine()}", "",
+             f"bounces), {a.photons:,} photons" + (f", {a.backend} backend" if a.backend else ""), "",
+             f"Machine: {machine()}", "",
              "| scene | surface | reference | reference mean | detp mean | detp / reference | detp max | reference max | warnings |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -53,7 +53,7 @@ class CPUBackend:
 
 def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
                   end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None,
-                  **options):
+                  end_face=None, faces=None, **options):
     """estimate.disc_flux's arguments, checked the same way, on the GPU backend (``gpu/estimate.py``).
 
     ``options``: ``mode`` ('compute', 'fragment', None / 'auto'), ``context``, ``limits``, ``timings`` and
@@ -66,6 +66,9 @@ def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, 
     clip = estimate.validate_clip(clip, len(c))
     flush = estimate.validate_flush(flush, len(c))
     plane = estimate.validate_plane(plane, len(c))
+    end_face, faces = estimate.validate_ends(end_face, faces, len(o))
+    if end_face is not None:  # (the compute mode's plane gather: gpu/gather.run_planes)
+        options.update(end_face=end_face, faces=faces)
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional for the engine
 
     if reach is not None:
@@ -113,13 +116,13 @@ class GPUBackend:
         return self
 
     def flux(self, o, d, L, P, targets, end_face=None, faces=None):
-        # The segments' end faces are not used here: the shaders keep the end tolerance for every disc
-        # (docs/leaks.md), and so do the host parts of the GPU path, to give one answer per backend.
+        # The segments' end faces reach the compute mode's plane gather (gpu/gather.run_planes); the walk,
+        # the end-point gather and the fragment mode keep the end tolerance for every disc (docs/leaks.md).
         self.open()
         options = dict(self.options, mode=self.mode, timings=self.timings)
         return gpu_disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii,
                              end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                             flush=targets.flush, plane=targets.plane, **options)
+                             flush=targets.flush, plane=targets.plane, end_face=end_face, faces=faces, **options)
 
     def __getstate__(self):  # the GL context stays in its process; a worker opens its own
         state = dict(self.__dict__)

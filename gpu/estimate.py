@@ -97,6 +97,8 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     plane = options.pop("plane", None)
     lattice = options.pop("lattice", True)  # the plane gather's host lattice (gather.run_planes); else unused
     gather_discs = options.pop("gather_discs", None)  # the gathers' listings per work item (gather.DISCS)
+    end_face = options.pop("end_face", None)  # the segments' end faces (predicate.crossing_mask): the plane
+    faces = options.pop("faces", None)  # gather's only (gather.run_planes); the walk and end gather keep the tolerance
     gc = options.pop("context", None) or GPUContext.get()
     limits = context_limits(gc, options.pop("limits", None))
     mode, _ = choose_mode(gc, limits, options.pop("mode", None))
@@ -113,13 +115,15 @@ def disc_flux(o, d, L, P, c, n, r, *, end_tolerance, **options):
     # in the process (a second copy of the package, Blender's own) must not receive these calls.
     with gc.ctx:
         if mode == "compute":
-            return _compute(gc, rays, targets, limits, options, lattice=lattice, gather_discs=gather_discs)
+            ends = None if end_face is None or faces is None else Rays(o, d, L, P, end_tolerance, end_face, faces)
+            return _compute(gc, rays, targets, limits, options, lattice=lattice, gather_discs=gather_discs,
+                            plane_rays=ends)
         # The fragment mode walks every disc, flush or not.
         from . import fragment
         return fragment.run(gc, Prepared(rays, targets, reach_min_cos), limits=limits, **options)
 
 
-def _compute(gc, rays, targets, limits, options, *, lattice, gather_discs):
+def _compute(gc, rays, targets, limits, options, *, lattice, gather_discs, plane_rays=None):
     """The compute mode: plane groups by the plane gather, other flush discs by the end-point gather, the
     rest by the walk (detp_addon/planes.py, crossings.py)."""
     reach_min_cos = REACH_MIN_COS
@@ -140,7 +144,8 @@ def _compute(gc, rays, targets, limits, options, *, lattice, gather_discs):
         shape = None if targets.clip is None else np.shape(targets.clip)
         targets = targets.having(plane=gather.fit_groups(plane, rays.channels, shape, limits))
     return by_kind(targets, rays.channels,
-                   lambda part: gather.run_planes(gc, rays, part, lattice=lattice, **common),
+                   lambda part: gather.run_planes(gc, rays if plane_rays is None else plane_rays, part,
+                                                  lattice=lattice, **common),
                    lambda part: gather.run(gc, rays, part, **common),
                    lambda part: compute.run_paged(gc, rays, part, reach_min_cos, limits=limits, **options))
 

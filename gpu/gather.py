@@ -32,6 +32,7 @@ from ..detp_addon.clock import Clock, add
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
 from ..detp_addon.inputs import Rays, Targets
+from ..detp_addon.predicate import FACE_COS_TOL, FACE_PLANE_TOL
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
@@ -341,6 +342,40 @@ def plane_pages(labels, M_of_group, C, K, budget):
     return pages
 
 
+def row_past_end(index, rays, targets, si, g):
+    """(rows,) bool: whether the rows (segment si, plane group g) keep the end tolerance past the segment's
+    end. Without end faces, all. With them (predicate.crossing_mask), a row is cut at L only where the
+    segment's end face surely lies in no member's plane (its group of one normal bit for bit, no member with
+    a reach past predicate.FACE_PLANE_TOL r): no face, a normal off by more than FACE_COS_TOL, or the face's
+    plane further than FACE_PLANE_TOL r_max from every member's centre, with a margin for the rounding.
+    Undecided rows keep the tolerance, as before (the GPU decides each pair's window in float32 anyway)."""
+    keep = np.ones(len(si), bool)
+    if rays.end_face is None or rays.faces is None or len(si) == 0:
+        return keep
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
+    f = rays.end_face[si]
+    for gg in np.unique(g):
+        m = index.members[gg]
+        nn = n[m[0]]
+        if not np.all(n[m] == nn):
+            continue
+        if reach is not None and np.any(reach[m] > FACE_PLANE_TOL * r[m]):
+            continue
+        rows = np.nonzero(g == gg)[0]
+        fr = rays.faces[f[rows]]
+        fn, fv = fr[:, :3], fr[:, 3:]
+        off = c[m] @ nn
+        a0, a1 = float(off.min()), float(off.max())
+        x = fv @ nn
+        gap = np.maximum(0.0, np.maximum(a0 - x, x - a1))
+        rnd = 64.0 * np.finfo(np.float64).eps * (float(np.abs(c[m]).max()) + np.abs(fv).sum(axis=1))
+        with np.errstate(invalid="ignore"):
+            no = ((np.abs(fn @ nn) < 1.0 - FACE_COS_TOL - 1e-12)
+                  | (gap - rnd > FACE_PLANE_TOL * float(r[m].max())))
+        keep[rows[no | (f[rows] < 0)]] = False
+    return keep
+
+
 def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_size=64, timings=None,
                lattice=True, gather_discs=DISCS):
     """(M, C) flux of ``rays`` at discs in plane groups (``targets.plane``, all >= 0) by the plane gather
@@ -384,6 +419,7 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
                local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
                d=d, qpow=qall, scale=scale)
     group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
+    past = row_past_end(index, rays, targets, si, group_of_cell[cid])
     tested = 0
     for groups in pages:
         t = time.perf_counter()
@@ -410,8 +446,10 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
         if len(rs) == 0:
             continue
         t = time.perf_counter()
-        # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t].
-        out[idx] += _dispatch(ps, page, _Rows(rc_, rs, ref, -rt, L[rs] * (1.0 + end_tolerance) - rt))
+        # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t], or (-t, L - t] where
+        # the segment's end face surely lies in no member's plane (row_past_end).
+        tcap = np.where(past[sel][order], L[rs] * (1.0 + end_tolerance), L[rs])
+        out[idx] += _dispatch(ps, page, _Rows(rc_, rs, ref, -rt, tcap - rt))
         add(T, "plane_gpu_s", time.perf_counter() - t)
     if not placed.all():
         raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "

@@ -141,3 +141,24 @@ def test_a_rounding_sized_reach_keeps_the_end_face_and_a_concave_one_its_carry(p
     old = disc_flux(o, d, L, P, c, n, r, reach=big, **kw)
     assert old[:, 0].sum() >= 1
     np.testing.assert_array_equal(disc_flux(o, d, L, P, c, n, r, reach=big, end_face=f, faces=faces, **kw), old)
+
+
+@pytest.mark.parametrize("lattice", [False, True])
+def test_the_gpu_plane_gather_keeps_the_end_face(lattice):
+    """The GPU backend's compute mode, plane gather (gather.run_planes): a row whose end face surely lies in no
+    member's plane is cut at L (gather.row_past_end), the rest keep the tolerance. ``lattice`` False: every
+    steep row on the GPU; True with 300 repeats: the host lattice's sure rows too. Mutant: run_planes'
+    window at L (1 + tol) for every row (row_past_end all True) fails the wall rows."""
+    from detp_bake.detp_addon.backends import gpu_disc_flux
+
+    c, n, r, faces = _floor_and_wall()
+    o, d, L, f, ends = _segments(reps=300 if lattice else 1)
+    labels = PL.plane_groups(c, n, r)
+    P = np.column_stack([np.arange(len(o)) % 2 == 0, np.arange(len(o)) % 2 == 1]).astype(np.float64)
+    want = _expected(c, ends, len(o)) @ P
+    got = gpu_disc_flux(o, d, L, P, c, n, r, plane=labels, end_face=f, faces=faces, mode="compute",
+                        lattice=1e-9 if lattice else False)
+    assert np.all(got[:, 0] == 0.0), got[:, 0].max()
+    np.testing.assert_allclose(got[:, 1], want[:, 1], rtol=1e-6, atol=0)
+    old = gpu_disc_flux(o, d, L, P, c, n, r, plane=labels, mode="compute", lattice=1e-9 if lattice else False)
+    assert old[:, 0].sum() >= 1

@@ -126,22 +126,15 @@ def test_sun_through_opening_photon_discs_do_not_reach_outside():
         assert v.max() < 0.01 * e_sun, (name, int((v > 0.01 * e_sun).sum()), v.max() / e_sun, P[v.argmax()])
 
 
-@pytest.mark.xfail(strict=True, reason="the GPU backend keeps the end tolerance for every disc: a photon "
-                   "ending on a wall's outer face within end_tolerance x its length (1e-4 x 7 m) of the floor's "
-                   "plane is counted by the floor discs at the wall's foot, inside the room (a zero-thickness "
-                   "wall); 0.13% of the sun's E/pi at 37 vertices")
-def test_sun_through_opening_photon_discs_read_exactly_zero_far_from_the_patch():
-    far, e_sun = _photon_sun_far_values()
-    for name, (v, P) in far.items():
-        assert np.all(v == 0), (name, int((v != 0).sum()), v.max() / e_sun, P[v != 0][:5])
-
-
-def test_sun_through_opening_photon_discs_read_exactly_zero_far_from_the_patch_on_the_cpu():
-    """The same on the CPU backend, which takes each segment's end face (predicate.crossing_mask): a crossing
-    past a segment's end counts only for discs in its end face's plane, so the wall's outer face no longer
-    passes its photons to the floor inside. Mutant: batch_flux without the end faces fails it (the leak of
-    the GPU case above)."""
-    far, e_sun = _photon_sun_far_values(backend="CPU")
+@pytest.mark.parametrize("backend", ["GPU", "CPU"])
+def test_sun_through_opening_photon_discs_read_exactly_zero_far_from_the_patch(backend):
+    """A photon ending on a wall's outer face within end_tolerance x its length (1e-4 x 7 m) of the floor's
+    plane was counted by the floor discs at the wall's foot, inside the room (a zero-thickness wall): 46 floor
+    vertices at up to 0.49% of the sun's E/pi (a strict xfail until now). Each segment's end face now decides
+    (predicate.crossing_mask; on the GPU backend the compute mode's plane gather, gather.row_past_end): a
+    crossing past a segment's end counts only for discs in its end face's plane. Mutants: batch_flux without
+    the end faces fails both; GPUBackend.flux without them fails the GPU case."""
+    far, e_sun = _photon_sun_far_values(backend=backend)
     for name, (v, P) in far.items():
         assert np.all(v == 0), (name, int((v != 0).sum()), v.max() / e_sun, P[v != 0][:5])
 

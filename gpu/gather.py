@@ -342,38 +342,51 @@ def plane_pages(labels, M_of_group, C, K, budget):
     return pages
 
 
+def _near_groups(index, rays, targets):
+    """(T + 1,) int: per face of ``rays.faces``, the one plane group (of one normal bit for bit, no member
+    with a reach past predicate.FACE_PLANE_TOL r) whose plane it may lie in (not surely out of every
+    member's: a normal within FACE_COS_TOL and the face's plane within FACE_PLANE_TOL r_max of the members'
+    centres, with a margin for the rounding), -1 for none, -2 for two or more; and (G,) bool, the groups so
+    decided. Made once per index and face table (cached on the index)."""
+    faces = rays.faces
+    key = (id(faces), faces.shape)
+    hit = getattr(index, "_near_groups", None)
+    if hit is not None and hit[0] == key and hit[1] is faces:
+        return hit[2]
+    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
+    near = np.full(len(faces), -1, np.int64)
+    decided = np.zeros(index.G, bool)
+    fn, fv = faces[:, :3], faces[:, 3:]
+    afv = np.abs(fv).sum(axis=1)
+    for g, m in enumerate(index.members):
+        nn = n[m[0]]
+        if not np.all(n[m] == nn) or (reach is not None and np.any(reach[m] > FACE_PLANE_TOL * r[m])):
+            continue
+        decided[g] = True
+        off = c[m] @ nn
+        x = fv @ nn
+        gap = np.maximum(0.0, np.maximum(float(off.min()) - x, x - float(off.max())))
+        rnd = 64.0 * np.finfo(np.float64).eps * (float(np.abs(c[m]).max()) + afv)
+        with np.errstate(invalid="ignore"):
+            may = ((np.abs(fn @ nn) >= 1.0 - FACE_COS_TOL - 1e-12)
+                   & (gap - rnd <= FACE_PLANE_TOL * float(r[m].max())))
+        near[may & (near >= 0)] = -2
+        near[may & (near == -1)] = g
+    index._near_groups = (key, faces, (near, decided))
+    return near, decided
+
+
 def row_past_end(index, rays, targets, si, g):
     """(rows,) bool: whether the rows (segment si, plane group g) keep the end tolerance past the segment's
     end. Without end faces, all. With them (predicate.crossing_mask), a row is cut at L only where the
-    segment's end face surely lies in no member's plane (its group of one normal bit for bit, no member with
-    a reach past predicate.FACE_PLANE_TOL r): no face, a normal off by more than FACE_COS_TOL, or the face's
-    plane further than FACE_PLANE_TOL r_max from every member's centre, with a margin for the rounding.
-    Undecided rows keep the tolerance, as before (the GPU decides each pair's window in float32 anyway)."""
-    keep = np.ones(len(si), bool)
+    segment's end face surely lies in no member's plane (``_near_groups``: no face, or a face near no group or
+    near another one only). Undecided rows keep the tolerance, as before (the GPU decides each pair's window
+    in float32 anyway)."""
     if rays.end_face is None or rays.faces is None or len(si) == 0:
-        return keep
-    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
-    f = rays.end_face[si]
-    for gg in np.unique(g):
-        m = index.members[gg]
-        nn = n[m[0]]
-        if not np.all(n[m] == nn):
-            continue
-        if reach is not None and np.any(reach[m] > FACE_PLANE_TOL * r[m]):
-            continue
-        rows = np.nonzero(g == gg)[0]
-        fr = rays.faces[f[rows]]
-        fn, fv = fr[:, :3], fr[:, 3:]
-        off = c[m] @ nn
-        a0, a1 = float(off.min()), float(off.max())
-        x = fv @ nn
-        gap = np.maximum(0.0, np.maximum(a0 - x, x - a1))
-        rnd = 64.0 * np.finfo(np.float64).eps * (float(np.abs(c[m]).max()) + np.abs(fv).sum(axis=1))
-        with np.errstate(invalid="ignore"):
-            no = ((np.abs(fn @ nn) < 1.0 - FACE_COS_TOL - 1e-12)
-                  | (gap - rnd > FACE_PLANE_TOL * float(r[m].max())))
-        keep[rows[no | (f[rows] < 0)]] = False
-    return keep
+        return np.ones(len(si), bool)
+    near, decided = _near_groups(index, rays, targets)
+    ng = near[rays.end_face[si]]
+    return (ng == g) | (ng == -2) | ~decided[g]
 
 
 def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_size=64, timings=None,

@@ -233,7 +233,7 @@ def validate_ends(end_face, faces, N):
         raise EstimatorError(f"end_face must be an int array of shape ({N},), got {f.dtype} {f.shape}")
     if f.size and (f.min() < -1 or f.max() > len(F) - 2):
         raise EstimatorError(f"end_face must be in [-1, {len(F) - 2}] (-1: no face)")
-    return f.astype(np.int64), F
+    return f, F  # (int32 as the tracer records them: 4 bytes a segment, no copy)
 
 
 def disc_flux(origins, directions, lengths, power, centers, normals, radii, *,

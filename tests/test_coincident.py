@@ -75,8 +75,9 @@ def test_the_bake_warns_naming_the_floor_and_not_for_a_clean_box():
     assert not any("coincides" in w for w in rep.warnings)
 
 
+@pytest.mark.parametrize("backend", ["CPU", "GPU"])
 @pytest.mark.parametrize("direct", ["shadow_rays", "photons"])
-def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(direct):
+def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(direct, backend):
     """The issue's case 3: a 500 W light inside a closed cube standing exactly on the floor read up to 481
     under the cube and 1.8 on average over the whole floor (its outline discs). Cycles reads 0 everywhere:
     the cube's bottom face covers the floor there (a ray from the floor meets it at distance 0), and nothing
@@ -86,9 +87,10 @@ def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(dir
     carried on through it by the end tolerance, onto the floor outside (docs/leaks.md; 5 outline discs at up to
     0.060 at this count and seed, 1.9e-4 of the 316 the cube's inside floor receives), and is not now: a
     crossing past a segment's end counts only for discs in its end face's plane (predicate.crossing_mask).
-    Mutant: batch_flux without the end faces (today's tolerance for every disc) fails the photons case."""
+    The GPU backend (its compute mode's plane gather: gather.row_past_end) the same. Mutant: batch_flux without
+    the end faces (today's tolerance for every disc) fails the photons cases (0.0599 on both backends)."""
     floor, tris = floor_and_cube(0.0)
     scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
                   lights=[PointLight(np.array([0.1, 0.1, 0.2]), np.full(3, 500.0))])
-    rep = bake(scene, [floor], BakeSettings(photons=50_000, backend="CPU", direct=direct))
-    assert np.all(rep.values[0] == 0.0), (direct, float(rep.values[0].max()))
+    rep = bake(scene, [floor], BakeSettings(photons=50_000, backend=backend, direct=direct))
+    assert np.all(rep.values[0] == 0.0), (direct, backend, float(rep.values[0].max()))

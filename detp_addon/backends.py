@@ -2,8 +2,10 @@
 """Flux backends: the object a bake's estimate runs on.
 
 A backend has ``name`` ('GPU' or 'CPU': what ran), ``renderer`` (for the report) and
-``flux(o, d, L, P, targets) -> (M, C)``, the power of the segments crossing each disc of ``targets``
-(``batches.Targets``) from its front side. ``CPUBackend`` is the grid estimator of estimate.py;
+``flux(o, d, L, P, targets, end_face=None, faces=None) -> (M, C)``, the power of the segments crossing each
+disc of ``targets`` (``batches.Targets``) from its front side (``end_face``, ``faces``: the triangle each
+segment ended on and the scene's ``predicate.face_table``, see estimate.disc_flux; the CPU backend uses
+them). ``CPUBackend`` is the grid estimator of estimate.py;
 ``GPUBackend`` the moderngl one of ``gpu/`` (this module is the one place the engine reaches ``gpu/``,
 and only when a GPU backend is made); ``FallbackBackend`` runs one and, if it fails, finishes on the
 other with the same settings. ``make_backend(settings)`` builds the backend a bake's settings ask for; a
@@ -27,7 +29,7 @@ class FluxBackend(Protocol):
     name: str
     renderer: str
 
-    def flux(self, o, d, L, P, targets) -> np.ndarray:
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None) -> np.ndarray:
         ...
 
 
@@ -40,10 +42,10 @@ class CPUBackend:
     def __init__(self, end_tolerance: float = estimate.DEFAULT_END_TOLERANCE):
         self.end_tolerance = float(end_tolerance)
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
         return estimate.disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii, backend="cpu",
                                   end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                                  flush=targets.flush, plane=targets.plane)
+                                  flush=targets.flush, plane=targets.plane, end_face=end_face, faces=faces)
 
     def __repr__(self):
         return f"CPUBackend(end_tolerance={self.end_tolerance!r})"
@@ -51,7 +53,7 @@ class CPUBackend:
 
 def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, *,
                   end_tolerance=estimate.DEFAULT_END_TOLERANCE, reach=None, clip=None, flush=None, plane=None,
-                  **options):
+                  end_face=None, faces=None, **options):
     """estimate.disc_flux's arguments, checked the same way, on the GPU backend (``gpu/estimate.py``).
 
     ``options``: ``mode`` ('compute', 'fragment', None / 'auto'), ``context``, ``limits``, ``timings`` and
@@ -64,6 +66,9 @@ def gpu_disc_flux(origins, directions, lengths, power, centers, normals, radii, 
     clip = estimate.validate_clip(clip, len(c))
     flush = estimate.validate_flush(flush, len(c))
     plane = estimate.validate_plane(plane, len(c))
+    end_face, faces = estimate.validate_ends(end_face, faces, len(o))
+    if end_face is not None:  # (the compute mode's plane gather: gpu/gather.run_planes)
+        options.update(end_face=end_face, faces=faces)
     from ..gpu import estimate as gpu_estimate  # imported late: moderngl is optional for the engine
 
     if reach is not None:
@@ -110,12 +115,14 @@ class GPUBackend:
         self.context_why = gc.context_why
         return self
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
+        # The segments' end faces reach the compute mode's plane gather (gpu/gather.run_planes); the walk,
+        # the end-point gather and the fragment mode keep the end tolerance for every disc (docs/leaks.md).
         self.open()
         options = dict(self.options, mode=self.mode, timings=self.timings)
         return gpu_disc_flux(o, d, L, P, targets.centers, targets.normals, targets.radii,
                              end_tolerance=self.end_tolerance, reach=targets.reach, clip=targets.clip,
-                             flush=targets.flush, plane=targets.plane, **options)
+                             flush=targets.flush, plane=targets.plane, end_face=end_face, faces=faces, **options)
 
     def __getstate__(self):  # the GL context stays in its process; a worker opens its own
         state = dict(self.__dict__)
@@ -144,10 +151,11 @@ class FallbackBackend:
     def renderer(self):
         return self.active.renderer
 
-    def flux(self, o, d, L, P, targets):
+    def flux(self, o, d, L, P, targets, end_face=None, faces=None):
+        ends = {} if end_face is None else {"end_face": end_face, "faces": faces}
         if self.active is self.primary:
             try:
-                return self.primary.flux(o, d, L, P, targets)
+                return self.primary.flux(o, d, L, P, targets, **ends)
             except Exception as exc:  # a driver or GPU failure: finish on the fallback, said in the report
                 msg = f"{self.primary.name} backend failed ({exc}); finishing on the {self.fallback.name} backend"
                 self.warnings.append(msg)
@@ -155,7 +163,7 @@ class FallbackBackend:
                     # The traceback too: a bug in the GPU path must not pass for a driver's refusal.
                     self.log(f"warning: {msg}\n{traceback.format_exc().rstrip()}")
                 self.active = self.fallback
-        return self.fallback.flux(o, d, L, P, targets)
+        return self.fallback.flux(o, d, L, P, targets, **ends)
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .cache_keys import arrays_key
-from .predicate import crossing_mask
+from .predicate import FACE_COS_TOL, FACE_PLANE_TOL, crossing_mask
 
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
 BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
@@ -60,7 +60,7 @@ MIN_RATIO_CPU = 1.0
 MIN_RATIO_SOFTWARE_GL = 1.0
 MIN_RATIO_HARDWARE_GL = 64.0
 
-__all__ = ["FlatGroup", "is_flat", "flat_groups", "lattice_gather", "min_ratio_for"]
+__all__ = ["FlatGroup", "is_flat", "flat_groups", "faces_in_plane", "plane_holds", "lattice_gather", "min_ratio_for"]
 
 
 class FlatGroup:
@@ -192,6 +192,30 @@ def min_ratio_for(renderer: str) -> float:
     return MIN_RATIO_SOFTWARE_GL if soft else MIN_RATIO_HARDWARE_GL
 
 
+def plane_holds(faces, nn, a0, a1, rmin, cmax):
+    """(T + 1,) bool: the faces (``predicate.face_table``) that lie in the plane of every disc of normal nn
+    (bit for bit), centre offset c.nn in [a0, a1], radius at least rmin and |c| at most cmax: predicate.on_face
+    for each such disc, with a margin for its rounding (the NaN row: False)."""
+    fn, fv = faces[:, :3], faces[:, 3:]
+    cos = np.abs(fn @ nn)
+    x = fv @ nn
+    rnd = 64.0 * np.finfo(np.float64).eps * (cmax + np.abs(fv).sum(axis=1))
+    with np.errstate(invalid="ignore"):
+        return ((cos >= 1.0 - FACE_COS_TOL + 1e-12)
+                & (np.maximum(np.abs(x - a0), np.abs(x - a1)) + rnd <= FACE_PLANE_TOL * rmin))
+
+
+def faces_in_plane(fg, faces):
+    """``plane_holds`` of flat group fg's members, cached on fg for this face table."""
+    key = (id(faces), faces.shape)
+    hit = getattr(fg, "_in_plane", None)
+    if hit is not None and hit[0] == key and hit[1] is faces:
+        return hit[2]
+    out = plane_holds(faces, fg.n, fg.a0, fg.a1, float(fg.r.min()), fg.cmax)
+    fg._in_plane = (key, faces, out)
+    return out
+
+
 def _sure_points(fg, rays, s):
     """Of the rows' segments s of ``rays``: (sure mask, u, v of p_s, delta_s)."""
     o, d, L, end_tolerance = rays.origins, rays.directions, rays.lengths, rays.end_tolerance
@@ -207,7 +231,13 @@ def _sure_points(fg, rays, s):
     # The predicate computes (c - o).n / d.n: a rounding of at most a few ulps of |c| + |o| in the numerator.
     mA = 64.0 * np.finfo(np.float64).eps * (fg.cmax + np.abs(o).sum(axis=1))
     mt = mA / np.maximum(-dn, FRONT) + 1e-12 * (np.abs(th) + Ls)
-    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= Ls * (1.0 + end_tolerance))
+    tcap = Ls * (1.0 + end_tolerance)
+    if rays.end_face is not None and rays.faces is not None:
+        # Past its end (t > L) a crossing counts only where the segment ended on a face in the disc's plane
+        # (predicate.on_face): a row is sure with the end tolerance where its end face lies in every
+        # member's plane, with a margin for the predicate's rounding; else only where t <= L for all.
+        tcap = np.where(faces_in_plane(fg, rays.faces)[rays.end_face[s]], tcap, Ls)
+    sure = (dn <= -FRONT) & (tl - mt > 0.0) & (th + mt <= tcap)
     tm = 0.5 * (tl + th)
     p = o + np.where(sure, tm, 0.0)[:, None] * d
     du, dv = d @ fg.u, d @ fg.v
@@ -307,7 +337,7 @@ def _group_flux(fg, rays, targets, seg, pu, pv, dl, stats):
                 dj = m[jm]
                 sg = seg[pm]
                 ok = crossing_mask(o[sg], d[sg], L[sg], c[dj], n[dj], r[dj], end_tolerance, None,
-                                   None if clip is None else np.asarray(clip)[dj])
+                                   None if clip is None else np.asarray(clip)[dj], **rays.ends(sg))
                 stats["predicate_pairs"] += len(pm)
                 if ok.any():
                     q = pm[ok]

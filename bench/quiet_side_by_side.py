@@ -141,7 +141,11 @@ def write(res, path):
             lines.append(f"| {lab} | {r['seconds']:.2f} | {', '.join(f'{x:.2f}' for x in r['seconds_all'])} | "
                          f"{r['error']:.2%} | {r['error_clean']:.2%} |")
         lines.append("")
-        for lab, g in s["goals"].items():
+        for key, g in s["goals"].items():
+            first = key.endswith(" against first bakes")
+            lab = key[:-len(" against first bakes")] if first else key
+            lines.append("- first bakes (the caches emptied before each):" if first else "- re-bakes:" if
+                         any(k.endswith(" against first bakes") for k in s["goals"]) else "")
             if g["ratio"] is None:
                 lines.append(f"- {lab}'s clean error {g['error_clean']:.2%}: not reached by the photon counts run")
             else:

@@ -256,6 +256,9 @@ def test_linear_gradients_and_exact_values_pass_unchanged():
     f = 2.0 + 0.7 * c[:, 0] - 0.4 * c[:, 1]
     F = mesh_filter(f, np.full(len(f), 0.05), ds.neighbours, c, ds.normals, ds.radii, k=np.inf)
     assert F.stats["filtered"] == len(f)
+    # The report's mean neighbour count is the filter's own: its off-diagonal entries over the rows filtered
+    # (mutant: times for over).
+    assert F.stats["neighbours_mean"] == (F.rows != F.cols).sum() / F.stats["filtered"] > 4
     # The ridge on the slope (RIDGE) leaves a little at the open border.
     assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean()
     G = mesh_filter(f, np.zeros(len(f)), ds.neighbours, c, ds.normals, ds.radii)
@@ -409,6 +412,7 @@ def test_elements_on_a_walls_foot_are_each_others_neighbours():
     nb = np.bincount(F.rows[F.rows != F.cols], minlength=M)
     # along the line the reach is CONTACT_REACH (2) x rho = 0.32: three each way at 0.1 (rho alone: one)
     assert foot.sum() == 21 and nb[foot & (np.abs(c[:, 0]) < 0.65)].min() >= 5, nb[foot]
+    assert nb[foot].max() <= 6, nb[foot]  # ... and no farther (mutant: CONTACT_REACH / rho, metres of reach)
     pairs = F.rows != F.cols
     i, j = F.rows[pairs], F.cols[pairs]
     assert not (foot[i] & ~foot[j]).any()  # the rows behind: off the contact band
@@ -542,3 +546,15 @@ def test_grow_reads_a_small_meshs_pairs_off_its_table_and_sorts_a_big_ones(monke
     monkeypatch.undo()
     assert D._dense_keys(55_000, 1225 ** 2)
     assert not D._dense_keys(500, 1 << 23)
+
+
+def test_the_pair_gather_takes_unsorted_pairs_as_np_take():
+    """denoise._Gather: np.repeat where the pairs come sorted by their first element, np.take otherwise; pairs
+    out of order whose first is the smallest are not sorted (mutant: each compared with the first, not with
+    the one before, took them for sorted and repeated the wrong rows)."""
+    x = np.arange(10.0) * 1.5
+    for I in (np.array([2, 2, 3, 5, 5, 5, 9]), np.array([2, 5, 3, 3, 9, 2]), np.array([4]), np.zeros(0, int)):
+        g = D._Gather(I, 2, 8)
+        np.testing.assert_array_equal(g(x), np.take(x, I))
+        np.testing.assert_array_equal(g.local(x[2:]), np.take(x[2:], I - 2))
+

@@ -558,3 +558,19 @@ def test_the_pair_gather_takes_unsorted_pairs_as_np_take():
         np.testing.assert_array_equal(g(x), np.take(x, I))
         np.testing.assert_array_equal(g.local(x[2:]), np.take(x[2:], I - 2))
 
+
+def test_a_wall_is_filtered_as_a_floor_is():
+    """The local-linear fit on panels facing each axis and a tilted one: every element filtered, a linear field
+    reproduced (to the ridge's 2e-3 at the open border). The frame (_basis) of a wall facing y has t1 = (0, 0,
+    -1) (mutant, denoise 366: d_y / t1_y for d_y t1_y, infinite there: the wall left unfiltered)."""
+    from detp_bake.detp_addon.discs import build_discs
+
+    for du, dv in (((2, 0, 0), (0, 2, 0)), ((2, 0, 0), (0, 0, 2)), ((0, 2, 0), (0, 0, 2)), ((2, 0, 0.6), (0, 2, 1.0))):
+        _, mesh = _panel("P", (-1, -1, -1), du, dv, n=20)
+        ds = build_discs(mesh, radius=0.13)
+        c = ds.centers
+        f = 2.0 + 0.7 * c[:, 0] - 0.4 * c[:, 1] + 0.3 * c[:, 2]
+        F = mesh_filter(f, np.full(len(f), 0.05), ds.neighbours, c, ds.normals, ds.radii, k=np.inf)
+        assert F.stats["filtered"] == len(f), (du, dv, F.stats)
+        assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean(), (du, dv)
+

@@ -119,9 +119,18 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
     TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="OIDN")  # radii ratio 0.08
     job = bake_job.prepare(bpy.context)
     assert not job.oidn and job.settings.denoise
-    assert any("Open Image Denoise left out" in n for n in job.notes)
+    note = next(n for n in job.notes if "Open Image Denoise left out" in n)
+    # The crossings it names: TARGET_CROSSINGS (100) x the ratio squared, 0.64 here (mutants, bake_job 221: the
+    # ratio divided, 1.6e4; the radii multiplied, 0.0).
+    import re
+    crossings = float(re.search(r"about ([0-9.]+) photon crossings", note).group(1))
+    assert 0.1 < crossings < 100 * oidn.MIN_FLOOR_RATIO ** 2, note
     assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
     TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
+    assert bake_job.prepare(bpy.context).oidn
+    # A radius the user set is kept, and OIDN with it, however few the photons (mutant, bake_job 218: the
+    # automatic radius's test taken for every radius).
+    TL.lit_scene(split=True, photons=10_000, radius=0.004, res=128, denoise="OIDN")
     assert bake_job.prepare(bpy.context).oidn
 
 
@@ -288,7 +297,9 @@ def test_a_failure_of_oidn_after_the_bake_writes_the_lightmap_undenoised_with_a_
         d = rep.summary()["denoise"]
         assert bpy.data.images[job.images[0]].has_data
         if where == "denoise_lightmaps":
-            assert any("Open Image Denoise failed (the compositor said no)" in w for w in rep.warnings)
+            # (OIDN alone, no texel filter before it: written undenoised; mutants, bake_job 386: the other text)
+            assert any("Open Image Denoise failed (the compositor said no): the lightmaps are written undenoised"
+                       in w for w in rep.warnings), rep.warnings
             assert d["mode"] == "OFF"
         else:
             assert any("noise was not measured (the compositor said no)" in w for w in rep.warnings)

@@ -245,6 +245,10 @@ MODULES = {
     "setup_keys": ("detp_addon/bake.py", ["tests/test_setup_cache.py", "tests/test_leaks.py"],
                    ("_discs_of", "setup_key", "stage_coverage", "stage_clip")),
     "unique_rows": ("detp_addon/discs.py", ["tests/test_setup_cache.py"], ("unique_rows",)),
+    # Issue 23's end faces: a crossing past a segment's end counts only for a disc whose plane holds the face
+    # it ended on (the predicate every CPU path shares).
+    "end_faces": ("detp_addon/predicate.py", ["tests/test_end_face.py", "tests/test_predicate.py",
+                                              "tests/test_coincident.py"], ("face_table", "on_face", "crossing_mask")),
     # The vertex (mesh) filter: its gathers and ring growth, rewritten for issue 26's small bake.
     "mesh_filter": ("detp_addon/denoise.py", ["tests/test_denoise.py", "tests/test_mutants_new.py"],
                     ("_Gather", "_grow", "_dense_keys", "_core", "_finish", "mesh_filter", "_local_linear")),
@@ -253,7 +257,7 @@ ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
          "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
          "texel", "oidn", "through_new", "corners", "cli", "photons_new", "direct_new", "bake_job_new",
-         "setup_cache", "setup_keys", "unique_rows", "mesh_filter"]
+         "setup_cache", "setup_keys", "unique_rows", "mesh_filter", "end_faces"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out

@@ -26,18 +26,18 @@ from detp_bake.detp_addon.predicate import face_table
 R = 0.08
 
 
-def _floor_and_wall():
+def _floor_and_wall(z0=0.0):
     g = (np.arange(20) - 9.5) * 0.1
     X, Y = np.meshgrid(g, g, indexing="ij")
-    c = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    c = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z0)])
     n = np.tile([0.0, 0.0, 1.0], (len(c), 1))
     r = np.full(len(c), R)
     floor = [[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]]
     wall = [[[0, -1, 0], [0, 1, 0], [0, 1, 1]], [[0, -1, 0], [0, 1, 1], [0, -1, 1]]]
-    return c, n, r, face_table(np.array(floor + wall, np.float64))
+    return c, n, r, face_table(np.array(floor + wall, np.float64) + [0.0, 0.0, z0])
 
 
-def _segments(reps=1):
+def _segments(reps=1, z0=0.0):
     """(o, d, L, end_face, expected hits per disc function): rows ending on the wall 1e-6 above the floor (face
     2) and rows ending on the floor a few ulps short of its plane (face 0), each repeated ``reps`` times with
     small shifts along y (the lattice's sure rows need many)."""
@@ -46,15 +46,15 @@ def _segments(reps=1):
     for k in range(reps):
         y = rng.uniform(-0.6, 0.6)
         # On the wall's inside (x = 0, from x < 0), 1e-6 above the floor, heading down and out at 45 degrees.
-        e = np.array([0.0, y, 1e-6])
+        e = np.array([0.0, y, z0 + 1e-6])
         s = e + np.array([-0.5, 0.1, 0.5])
         dd = (e - s) / np.linalg.norm(e - s)
         o.append(s), d.append(dd), L.append(np.linalg.norm(e - s)), f.append(2), ends.append(None)
         # On the floor, its length 4 ulps short of the plane: t = L (1 + ~1e-15) > L.
-        p = np.array([rng.uniform(-0.8, 0.8), y, 0.0])
+        p = np.array([rng.uniform(-0.8, 0.8), y, z0])
         s = p + np.array([0.3, -0.2, 0.7])
         dd = (p - s) / np.linalg.norm(p - s)
-        t = -s[2] / dd[2]
+        t = (z0 - s[2]) / dd[2]
         Lf = t
         for _ in range(4):
             Lf = np.nextafter(Lf, 0.0)
@@ -79,10 +79,13 @@ PATHS = {
 }
 
 
+@pytest.mark.parametrize("z0", [0.0, 0.7])
 @pytest.mark.parametrize("path", list(PATHS))
-def test_a_crossing_past_the_end_counts_only_on_the_end_faces_plane(path):
-    c, n, r, faces = _floor_and_wall()
-    o, d, L, f, ends = _segments()
+def test_a_crossing_past_the_end_counts_only_on_the_end_faces_plane(path, z0):
+    """(z0: the floor 0.7 m up, its plane off the origin; mutant, predicate 41: the face's offset from the disc
+    measured by fv + c, which is 0 only on a plane through the origin, lost the floor rows there.)"""
+    c, n, r, faces = _floor_and_wall(z0)
+    o, d, L, f, ends = _segments(z0=z0)
     kw = dict(PATHS[path])
     if kw.get("flush") == "all":
         kw["flush"] = np.ones(len(c), bool)
@@ -162,3 +165,25 @@ def test_the_gpu_plane_gather_keeps_the_end_face(lattice):
     np.testing.assert_allclose(got[:, 1], want[:, 1], rtol=1e-6, atol=0)
     old = gpu_disc_flux(o, d, L, P, c, n, r, plane=labels, mode="compute", lattice=1e-9 if lattice else False)
     assert old[:, 0].sum() >= 1
+
+
+def test_one_pair_at_a_time_keeps_the_end_face():
+    """crossing_mask on one (segment, disc) pair (scalars, as a caller checking a single crossing passes them):
+    the floor row past its end counts on its own face, the wall row does not, a row ending short of the
+    plane counts neither way; with one chord a point on its kept side counts and one beyond does not
+    (mutants, predicate 89 and 77: the end-face test inverted on one pair, the chord's test inverted)."""
+    from detp_bake.detp_addon.predicate import crossing_mask
+
+    c, n, r, faces = _floor_and_wall()
+    o, d, L, f, ends = _segments()
+    j = int(np.argmin(np.linalg.norm(c - ends[1], axis=1)))  # the disc under the floor row's end
+    k = int(np.argmin(np.linalg.norm(c - (o[0] + L[0] * d[0] + [1e-3, 0, 0]), axis=1)))  # outside the wall
+    assert crossing_mask(o[1], d[1], L[1], c[j], n[j], r[j], end_face=int(f[1]), faces=faces)
+    assert not crossing_mask(o[0], d[0], L[0], c[k], n[k], r[k], end_face=int(f[0]), faces=faces)
+    assert crossing_mask(o[0], d[0], L[0], c[k], n[k], r[k])  # (without the end faces: the leak)
+    assert not crossing_mask(o[1], d[1], 0.5 * L[1], c[j], n[j], r[j], end_face=int(f[1]), faces=faces)
+    p = ends[1] - c[j]
+    u = np.array([p[0], p[1], 0.0]) / np.linalg.norm(p[:2])  # a chord across the disc, the point on its u side
+    keep, cut = np.append(u, u @ p + 1e-3), np.append(u, u @ p - 1e-3)
+    assert crossing_mask(o[1], d[1], L[1], c[j], n[j], r[j], clip=keep, end_face=int(f[1]), faces=faces)
+    assert not crossing_mask(o[1], d[1], L[1], c[j], n[j], r[j], clip=cut, end_face=int(f[1]), faces=faces)

@@ -309,9 +309,7 @@ def _discs_of(mesh: MeshArrays, radius, scale, curvature_bias, grow_cap) -> Disc
     """build_discs, kept for the mesh's next bake with the same radius (it reads only the mesh's arrays)."""
     args = (float(radius), float(scale), float(curvature_bias), float(grow_cap))
     arrays = [getattr(mesh, f.name) for f in dataclasses.fields(mesh) if f.name != "name"]
-    key = arrays_key(*arrays, prefix=repr((mesh.name, args, [None if a is None else (np.asarray(a).dtype.str,
-                                                                                      np.shape(a))
-                                                            for a in arrays])).encode())
+    key = arrays_key(*arrays, prefix=repr((mesh.name, args)).encode())
     return cached(_SETUP, key, lambda: build_discs(mesh, *args))
 
 
@@ -400,10 +398,8 @@ def stage_density_radii(tracer, runner, targets, weights, vertex, discs, setting
 
 def setup_key(name: bytes, scene: Scene, *arrays) -> str:
     """The cache key of a set-up stage that reads ``arrays`` and the scene's triangles (through its
-    intersect): their bytes, dtypes and shapes."""
-    arrays = (scene.triangles,) + arrays
-    shapes = repr([None if a is None else (np.asarray(a).dtype.str, np.shape(a)) for a in arrays]).encode()
-    return arrays_key(*arrays, prefix=name + shapes)
+    intersect): their bytes, dtypes and shapes (arrays_key)."""
+    return arrays_key(scene.triangles, *arrays, prefix=name)
 
 
 def stage_coverage(tracer, targets: Targets, inward):

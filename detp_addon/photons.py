@@ -21,6 +21,7 @@ Batches keep memory bounded: 10^7 photons are never held at once.
 from __future__ import annotations
 
 import copy
+import functools
 import os
 import threading
 from dataclasses import dataclass
@@ -292,7 +293,7 @@ def embree_of(scene: Scene) -> EmbreeTracer:
     triangles: it reads nothing else of the scene, and its queries read it only (embreex's committed scene),
     so bakes may share it. Building it took 0.03 s of CPU a bake on the Cornell box (15,016 triangles)."""
     tris = np.ascontiguousarray(scene.triangles)
-    key = arrays_key(tris, prefix=repr((tris.dtype.str, tris.shape)).encode())
+    key = arrays_key(tris)
     hit = _EMBREE.get(key)
     if hit is None:
         hit = _EMBREE.put(key, EmbreeTracer(scene), 4 * tris.nbytes)  # (its float32 copy and the BVH, about)
@@ -330,16 +331,13 @@ class PhotonTracer:
         # Emitters whose first segments are flagged ``Segments.direct`` (their direct light is shadow-rayed).
         self.direct_lights: set[int] = set(int(e) for e in direct_lights)
 
-    @property
+    @functools.cached_property
     def faces(self) -> np.ndarray:
         """(T + 1, 6) the scene's triangles' unit normals and first vertices, and a NaN row for end face -1
         (predicate.face_table): what ``Segments.end_face`` indexes for the estimate. Made once, on first use."""
-        f = self.__dict__.get("_faces")
-        if f is None:
-            from .predicate import face_table
+        from .predicate import face_table
 
-            f = self.__dict__["_faces"] = face_table(self.scene.triangles)
-        return f
+        return face_table(self.scene.triangles)
 
     @property
     def total_power(self) -> np.ndarray:

@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .cache_keys import arrays_key
-from .predicate import FACE_COS_TOL, FACE_PLANE_TOL, crossing_mask
+from .predicate import FACE_COS_TOL, FACE_PLANE_TOL, crossing_mask, kept_for_faces
 
 BIN_Y = 1.0 / 6.0      # the bin rows' height, in the group's median radii (rows per disc: 2 / BIN_Y + 1)
 BIN_X = 1.0 / 24.0     # the bins' width: narrower, so the rim bins at a row's ends hold fewer points
@@ -207,13 +207,8 @@ def plane_holds(faces, nn, a0, a1, rmin, cmax):
 
 def faces_in_plane(fg, faces):
     """``plane_holds`` of flat group fg's members, cached on fg for this face table."""
-    key = (id(faces), faces.shape)
-    hit = getattr(fg, "_in_plane", None)
-    if hit is not None and hit[0] == key and hit[1] is faces:
-        return hit[2]
-    out = plane_holds(faces, fg.n, fg.a0, fg.a1, float(fg.r.min()), fg.cmax)
-    fg._in_plane = (key, faces, out)
-    return out
+    return kept_for_faces(fg, "_in_plane", faces,
+                          lambda: plane_holds(faces, fg.n, fg.a0, fg.a1, float(fg.r.min()), fg.cmax))
 
 
 def _sure_points(fg, rays, s):

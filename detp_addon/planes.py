@@ -56,7 +56,7 @@ from .cache_keys import arrays_key
 from .memo import MEMO
 from .grid import REACH_MIN_COS
 from .lattice import is_flat, lattice_gather, plane_holds
-from .predicate import crossing_mask
+from .predicate import crossing_mask, kept_for_faces
 
 MIN_GROUP = 8          # discs: a plane with fewer is not a group
 MAX_GROUPS = 64        # the largest groups kept (each costs one test per segment)
@@ -455,24 +455,22 @@ def _face_hint(index, rays, targets):
     if rays.end_face is None or rays.faces is None:
         return None
     faces = rays.faces
-    key = (id(faces), faces.shape)
-    hit = getattr(index, "_face_hint", None)
-    if hit is not None and hit[0] == key and hit[1] is faces:
-        return hit[2]
-    c, n, r = targets.centers, targets.normals, targets.radii
-    row = np.full(len(c), -2, np.int64)
-    group = np.full(len(faces), -1, np.int64)
-    for g, m in enumerate(index.members):
-        nn = n[m[0]]
-        if not np.all(n[m] == nn):
-            continue
-        off = c[m] @ nn
-        holds = plane_holds(faces, nn, float(off.min()), float(off.max()), float(r[m].min()),
-                            float(np.abs(c[m]).max()))
-        group[holds & (group < 0)] = g  # (a face in two groups' planes: the first; the other's pairs are tested)
-        row[m] = g
-    index._face_hint = (key, faces, (row, group))
-    return row, group
+
+    def make():
+        c, n, r = targets.centers, targets.normals, targets.radii
+        row = np.full(len(c), -2, np.int64)
+        group = np.full(len(faces), -1, np.int64)
+        for g, m in enumerate(index.members):
+            nn = n[m[0]]
+            if not np.all(n[m] == nn):
+                continue
+            off = c[m] @ nn
+            holds = plane_holds(faces, nn, float(off.min()), float(off.max()), float(r[m].min()),
+                                float(np.abs(c[m]).max()))
+            group[holds & (group < 0)] = g  # (a face in two groups' planes: the first; the other's are tested)
+            row[m] = g
+        return row, group
+    return kept_for_faces(index, "_face_hint", faces, make)
 
 
 def _add_pairs(out, rays, targets, ri, dj, hint=None):

@@ -17,7 +17,7 @@ FACE_COS_TOL = 1e-4
 FACE_PLANE_TOL = 1e-3
 FACE_EPS = 1e-12
 
-__all__ = ["DEFAULT_END_TOLERANCE", "crossing_mask", "face_table", "on_face"]
+__all__ = ["DEFAULT_END_TOLERANCE", "crossing_mask", "face_table", "on_face", "kept_for_faces"]
 
 
 def face_table(triangles) -> np.ndarray:
@@ -29,6 +29,17 @@ def face_table(triangles) -> np.ndarray:
     fn = np.divide(fn, fl[:, None], out=np.zeros_like(fn), where=fl[:, None] > 0)
     out = np.full((len(tri) + 1, 6), np.nan)
     out[:-1, :3], out[:-1, 3:] = fn, tri[:, 0]
+    return out
+
+
+def kept_for_faces(obj, name, faces, make):
+    """``make()``, kept on ``obj`` (a plane index, a flat group) as attribute ``name`` for this face table: made
+    again only for another table (another array object; the kept reference keeps its id from being reused)."""
+    hit = getattr(obj, name, None)
+    if hit is not None and hit[0] is faces:
+        return hit[1]
+    out = make()
+    setattr(obj, name, (faces, out))
     return out
 
 

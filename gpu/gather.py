@@ -32,7 +32,7 @@ from ..detp_addon.clock import Clock, add
 from ..detp_addon import lattice as LA
 from ..detp_addon import planes as PL
 from ..detp_addon.inputs import Rays, Targets
-from ..detp_addon.predicate import FACE_COS_TOL, FACE_PLANE_TOL
+from ..detp_addon.predicate import FACE_COS_TOL, FACE_PLANE_TOL, kept_for_faces
 from .buffers import StorageBuffers, table_capacity, table_width
 from .context import GPUUnavailable
 from .prep import fixed_point, fixed_to_float
@@ -349,31 +349,29 @@ def _near_groups(index, rays, targets):
     centres, with a margin for the rounding), -1 for none, -2 for two or more; and (G,) bool, the groups so
     decided. Made once per index and face table (cached on the index)."""
     faces = rays.faces
-    key = (id(faces), faces.shape)
-    hit = getattr(index, "_near_groups", None)
-    if hit is not None and hit[0] == key and hit[1] is faces:
-        return hit[2]
-    c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
-    near = np.full(len(faces), -1, np.int64)
-    decided = np.zeros(index.G, bool)
-    fn, fv = faces[:, :3], faces[:, 3:]
-    afv = np.abs(fv).sum(axis=1)
-    for g, m in enumerate(index.members):
-        nn = n[m[0]]
-        if not np.all(n[m] == nn) or (reach is not None and np.any(reach[m] > FACE_PLANE_TOL * r[m])):
-            continue
-        decided[g] = True
-        off = c[m] @ nn
-        x = fv @ nn
-        gap = np.maximum(0.0, np.maximum(float(off.min()) - x, x - float(off.max())))
-        rnd = 64.0 * np.finfo(np.float64).eps * (float(np.abs(c[m]).max()) + afv)
-        with np.errstate(invalid="ignore"):
-            may = ((np.abs(fn @ nn) >= 1.0 - FACE_COS_TOL - 1e-12)
-                   & (gap - rnd <= FACE_PLANE_TOL * float(r[m].max())))
-        near[may & (near >= 0)] = -2
-        near[may & (near == -1)] = g
-    index._near_groups = (key, faces, (near, decided))
-    return near, decided
+
+    def make():
+        c, n, r, reach = targets.centers, targets.normals, targets.radii, targets.reach
+        near = np.full(len(faces), -1, np.int64)
+        decided = np.zeros(index.G, bool)
+        fn, fv = faces[:, :3], faces[:, 3:]
+        afv = np.abs(fv).sum(axis=1)
+        for g, m in enumerate(index.members):
+            nn = n[m[0]]
+            if not np.all(n[m] == nn) or (reach is not None and np.any(reach[m] > FACE_PLANE_TOL * r[m])):
+                continue
+            decided[g] = True
+            off = c[m] @ nn
+            x = fv @ nn
+            gap = np.maximum(0.0, np.maximum(float(off.min()) - x, x - float(off.max())))
+            rnd = 64.0 * np.finfo(np.float64).eps * (float(np.abs(c[m]).max()) + afv)
+            with np.errstate(invalid="ignore"):
+                may = ((np.abs(fn @ nn) >= 1.0 - FACE_COS_TOL - 1e-12)
+                       & (gap - rnd <= FACE_PLANE_TOL * float(r[m].max())))
+            near[may & (near >= 0)] = -2
+            near[may & (near == -1)] = g
+        return near, decided
+    return kept_for_faces(index, "_near_groups", faces, make)
 
 
 def row_past_end(index, rays, targets, si, g):

@@ -891,8 +891,9 @@ def _edge_fit(out, E, centers, normals, offsets, clip, radii, i, j, use, edge, m
     beta = np.full((M, C), np.nan)
     beta[rows] = coef[:, 2]
     same2 = along & (has2[pi] == has2[pj]) & (~has2[pi] | (np.einsum("ij,ij->i", u[pi, 1], u[pj, 1]) > SAME_COS))
-    r4, coef4 = solve(np.nonzero(edge & ~two & has2)[0], *pooled(S, bvs, same2), 4)
-    beta[np.nonzero(edge & ~two & has2)[0]] = np.nan
+    rows4 = np.nonzero(edge & ~two & has2)[0]
+    r4, coef4 = solve(rows4, *pooled(S, bvs, same2), 4)
+    beta[rows4] = np.nan
     beta[r4] = coef4[:, 2]
     # The corners: each wall's beta the mean of the edge discs' near it along that wall.
     ok = two[pi] & edge[pi] & ~two[pj] & np.isfinite(beta[pj, 0])

@@ -132,8 +132,8 @@ def _copied(value):
 
 
 def cached(space: Space, key: str, make):
-    """``make()``'s value (arrays, or tuples, lists and dataclasses of them and of immutable values) kept in ``space`` under
-    ``key``: a bake's set-up that reads only the scene and the discs (coincident pairs, the clipping), computed
+    """``make()``'s value (arrays, or tuples, lists and dataclasses of them and of immutable values) kept in
+    ``space`` under ``key``: a bake's set-up that reads only the scene and the discs (coincident pairs, the clipping), computed
     once for a scene baked again. Each call gets its own copy of the arrays (the kept ones are never handed
     out, so a caller writing into what it got changes no later bake). A value over ``SHARE`` of the budget is
     not kept (a lightmap's million texels, or its pieces, each baked once: they would push out what the

@@ -737,3 +737,31 @@ def test_sum_rows_is_add_at_and_takes_no_rows():
     np.add.at(want, idx, x)
     assert np.array_equal(_sum_rows(x, idx, 17), want)
     assert np.array_equal(_sum_rows(np.zeros((0, 4, 4)), np.zeros(0, np.int64), 5), np.zeros((5, 4, 4)))
+
+
+def test_a_narrow_post_seen_by_one_probe_alone_is_found_in_every_probe_direction():
+    """The PROBES probe directions fan evenly round each disc, half a step off its tangent t
+    ((k + 1/2) 2 pi / PROBES in the (t, b) basis): a post only 0.2 rad wide from the disc's centre, straight
+    along one probe's direction, is met by that probe alone, and each of PROBES discs (1 m apart, one post
+    each) finds its own with the post's chord (u its direction, D its distance). Geometry is exact here, so
+    the tolerance is Embree's float32 hit (1e-5 relative)."""
+    from detp_bake.detp_addon.sampling import orthonormal_basis
+
+    d, half = 0.5 * R, 0.1  # the post at d from the centre, its half-width 0.1 rad as seen from there
+    ang = (np.arange(PROBES) + 0.5) * (2 * math.pi / PROBES)
+    centers = np.column_stack([1.0 * np.arange(PROBES), np.zeros(PROBES), np.zeros(PROBES)])
+    t, b = orthonormal_basis(np.tile(UP, (PROBES, 1)))
+    u = np.cos(ang)[:, None] * t + np.sin(ang)[:, None] * b  # each probe's direction
+    quads = []
+    for c, uk in zip(centers, u):
+        side = np.cross(UP, uk) * d * math.tan(half)
+        quads.append((c + d * uk - side + (0, 0, -1), 2 * side, (0, 0, 2)))
+    scene, hit = walls(*quads)
+    clip, radii, area = clip_discs(centers, np.tile(UP, (PROBES, 1)), np.full(PROBES, R), None, hit,
+                                   scene.face_normals)
+    found = [len(active(clip[i])) for i in range(PROBES)]
+    assert found == [1] * PROBES, f"discs whose post no probe met: {[i for i, f in enumerate(found) if f == 0]}"
+    for i in range(PROBES):
+        ch = active(clip[i])[0]
+        np.testing.assert_allclose(ch[:3], u[i], atol=1e-5)
+        assert ch[3] == pytest.approx(d, rel=1e-4)

@@ -2100,3 +2100,30 @@ def test_the_portal_emitters_disc_photons_start_uniformly_on_the_disc_facing_the
         assert rad.max() <= b.radius * (1 + 1e-12)
         assert abs(rad.mean() / (2 * b.radius / 3) - 1) < 0.01
         assert np.linalg.norm(w.mean(axis=0)) < 0.01 * b.radius
+
+
+# -- photons.py: where a soft light's escaping photon leaves the scene's box (photons_new) -----------------------
+def test_a_photon_leaving_the_box_exits_through_the_face_it_meets_first_with_that_faces_inward_normal():
+    # PhotonTracer._box_exit weighs a soft-falloff light's photon that meets nothing where it leaves the scene's
+    # box, as if that face were a surface facing back in (a spot's sample reads n . (y - x) on it). A 2 x 4 x 6
+    # box of two triangles' corners; rays from (0.5, 1, 1) along axes (components exactly 0, as a sun or a
+    # light straight down gives) and oblique: t by hand, |d . n| and n facing the origin. Exact in float64.
+    # Mutants: the inward normal's sign flipped (n = +sign(d)), and d <= 0 taken for d < 0 (a zero component's
+    # (lo - o) / 0 = -inf exit at t = 0).
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.detp_addon.scene import PointLight, Scene
+
+    tris = np.array([[[0, 0, 0], [2, 0, 0], [2, 4, 0]], [[0, 0, 6], [2, 4, 6], [0, 4, 6]]], dtype=np.float64)
+    scene = Scene(tris, np.full((2, 3), 0.5), np.zeros((2, 3)),
+                  lights=[PointLight(np.array([1.0, 2.0, 3.0]), np.array([10.0] * 3))])
+    tr = PhotonTracer(scene)
+    o = np.tile([0.5, 1.0, 1.0], (7, 1))
+    s = 1 / math.sqrt(3)
+    d = np.array([[0, 0, -1], [0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [s, s, s]], float)
+    t, cos_a, n = tr._box_exit(o, d, normals=True)
+    # (s, s, s) from (0.5, 1, 1): x leaves at 2 after 1.5 / s, y at 4 after 3 / s, z at 6 after 5 / s
+    np.testing.assert_allclose(t, [1.0, 5.0, 1.5, 0.5, 3.0, 1.0, 1.5 / s], rtol=1e-12)
+    np.testing.assert_allclose(cos_a, [1, 1, 1, 1, 1, 1, s], rtol=1e-12)
+    np.testing.assert_array_equal(n, [[0, 0, 1], [0, 0, -1], [-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0],
+                                      [-1, 0, 0]])
+    assert np.all(np.einsum("ij,ij->i", n, d) < 0)  # each facing back towards where its ray came from

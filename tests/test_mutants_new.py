@@ -2127,3 +2127,26 @@ def test_a_photon_leaving_the_box_exits_through_the_face_it_meets_first_with_tha
     np.testing.assert_array_equal(n, [[0, 0, 1], [0, 0, -1], [-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0],
                                       [-1, 0, 0]])
     assert np.all(np.einsum("ij,ij->i", n, d) < 0)  # each facing back towards where its ray came from
+
+
+def test_a_portal_photons_back_ray_blocked_by_the_scenes_first_triangle_carries_nothing():
+    # PhotonTracer._clear_back (portal photons: a shadow ray from each start back towards its light): with a
+    # transparent surface in the scene the opaque hit is told by SkipTransparent's prim, and transmittance
+    # leaves opaque triangles to that test. Three photons at z = 0 going down (+ their back rays up): one under
+    # an opaque sheet that is the scene's triangle 0, one under a red glass sheet (triangle 1), one under
+    # nothing. Exact: 0, the glass's T, 1. Mutant: prim <= 0 for prim < 0 (triangle 0 taken for a miss).
+    from detp_bake.detp_addon.photons import PhotonTracer
+    from detp_bake.detp_addon.scene import PointLight, Scene
+
+    def sheet(x, z):
+        return [[x - 0.4, -0.4, z], [x + 0.4, -0.4, z], [x, 0.4, z]]
+
+    tris = np.array([sheet(0.0, 1.0), sheet(1.0, 1.0), sheet(5.0, -3.0)], dtype=np.float64)
+    T = np.array([[0, 0, 0], [0.8, 0.2, 0.2], [0, 0, 0]], float)
+    scene = Scene(tris, np.full((3, 3), 0.3), np.zeros((3, 3)), transparency=T,
+                  lights=[PointLight(np.array([0.0, 0.0, 2.0]), np.array([10.0] * 3))])
+    tr = PhotonTracer(scene)
+    o = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    d = np.tile([0.0, 0.0, -1.0], (3, 1))
+    w = tr._clear_back(o, d, np.ones(3, bool))
+    np.testing.assert_allclose(w, [[0, 0, 0], [0.8, 0.2, 0.2], [1, 1, 1]], atol=1e-12)

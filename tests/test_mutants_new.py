@@ -2079,6 +2079,24 @@ def test_a_hit_is_covered_by_a_coincident_partner_only_strictly_inside_it():
         assert table.covered(np.array([1, 2]), np.array([v0 + 0.3 * (e1 + e2), [5.2, 5.2, 1.0]])).tolist() == [True, False]
 
 
+
+def test_a_hit_on_a_face_under_two_coincident_slabs_is_covered_under_either():
+    # photons._CoverTable reads a triangle's partners from its slice of the partner table (start[prim] + k for
+    # its k-th): floor triangle 0 under slabs 1 and 2 (each inside it, apart), and a coincident pair (3, 4)
+    # elsewhere, last in the table. A hit on the floor inside either slab is covered, one between them is not.
+    # Mutant: start[prim] - k, the second partner read from the slice before (here the table's last, 3).
+    from detp_bake.detp_addon.photons import _CoverTable
+
+    tris = np.array([[[0, 0, 0], [6, 0, 0], [0, 6, 0]],
+                     [[0.5, 0.5, 0], [1.5, 0.5, 0], [0.5, 1.5, 0]],
+                     [[3.0, 0.5, 0], [4.0, 0.5, 0], [3.0, 1.5, 0]],
+                     [[10, 10, 2], [11, 10, 2], [10, 11, 2]],
+                     [[10, 10, 2], [11, 10, 2], [10, 11, 2]]], dtype=np.float64)
+    table = _CoverTable(tris)
+    p = np.array([[0.7, 0.7, 0], [3.2, 0.7, 0], [2.2, 0.7, 0]])
+    assert table.covered(np.zeros(3, dtype=np.int64), p).tolist() == [True, True, False]
+
+
 # -- emission.py: the portal emitters' residual disc (the portals key, after the lost sessions) ----------------
 def test_the_portal_emitters_disc_photons_start_uniformly_on_the_disc_facing_their_direction():
     # emission._disc_origins: the sun's and world's photons that go by no portal start on the disc of the

@@ -228,8 +228,11 @@ MODULES = {
                                               "tests/test_portals.py", "tests/test_lights_cycles.py"],
                     ("_CoverTable", "PhotonTracer.coincident_pairs", "PhotonTracer._clear_back",
                      "PhotonTracer._box_exit", "StochasticShadows.intersect_weighted")),
+    # (test_spot_radius.py added for the 2026-12-25 run's survivor: the sphere spot's mask divided, not
+    # multiplied; it killed it.)
     "direct_new": ("detp_addon/direct.py", ["tests/test_lights_cycles.py", "tests/test_direct_sampling.py",
-                                            "tests/test_direct.py", "tests/test_textures.py", "tests/test_mutants_new.py"],
+                                            "tests/test_direct.py", "tests/test_textures.py", "tests/test_mutants_new.py",
+                                            "tests/test_spot_radius.py"],
                    ("_round_light_samples", "_visible_from")),
     "bake_job_new": ("operators/bake_job.py", ["tests/test_bake_job.py", "tests/test_mutants_new.py",
                                                "tests/test_oidn_blender.py", "tests/test_lightmap_pieces.py",

@@ -2168,3 +2168,68 @@ def test_a_portal_photons_back_ray_blocked_by_the_scenes_first_triangle_carries_
     d = np.tile([0.0, 0.0, -1.0], (3, 1))
     w = tr._clear_back(o, d, np.ones(3, bool))
     np.testing.assert_allclose(w, [[0, 0, 0], [0.8, 0.2, 0.2], [1, 1, 1]], atol=1e-12)
+
+
+# -- direct.py: where a shadow ray's end and start tolerate a surface (the direct_new key) ---------------------
+def _sheet(z, half=3.0):
+    """A horizontal square of two triangles at height z, facing down."""
+    a, b, c, d = ([-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z])
+    return [[a, c, b], [a, d, c]]
+
+
+def test_a_shadow_ray_to_a_light_flush_with_its_ceiling_is_not_blocked_by_the_ceiling():
+    # A ceiling lamp as users place it: an area light lying in the ceiling's plane. Shadow rays from the floor
+    # end on the ceiling itself (Embree's float32 hit at t = L to ~1e-7 L), which must not occlude: _visible
+    # takes a hit at t >= L (1 - 1e-6) - eps as the end. The same light 1 cm above the ceiling is hidden.
+    # Both tracers a bake uses: Embree's (whose occlusion query to L (1 - 1e-6) - eps decides most rays first)
+    # and, in a scene with a glass pane somewhere, StochasticShadows (every ray by the closest-hit loop).
+    # Exact booleans. Mutant: L (1 - 1e-6) + eps (every flush light's shadow rays blocked under glass).
+    from detp_bake.detp_addon.direct import _visible
+    from detp_bake.detp_addon.photons import PhotonTracer, StochasticShadows
+    from detp_bake.detp_addon.scene import PointLight, Scene
+
+    pane = [[[8.0, 0.0, 0.5], [9.0, 0.0, 0.5], [8.0, 0.0, 1.5]]]
+    tris = np.array(_sheet(0.0) + _sheet(2.0) + pane, dtype=np.float64)
+    for glass in (0.0, 0.9):
+        T = np.zeros((5, 3))
+        T[4] = glass
+        scene = Scene(tris, np.full((5, 3), 0.5), np.zeros((5, 3)), transparency=T,
+                      lights=[PointLight(np.array([0.0, 0.0, 1.0]), np.array([1.0] * 3))])
+        pt = PhotonTracer(scene)
+        tracer = pt.visibility(0)
+        assert isinstance(tracer, StochasticShadows) == (glass > 0)
+        rng = np.random.default_rng(4)
+        x = np.column_stack([rng.uniform(-2, 2, (64, 2)), np.zeros(64)])
+        n = np.tile([0.0, 0.0, 1.0], (64, 1))
+        for lift, want in ((0.0, True), (0.01, False)):
+            y = np.column_stack([rng.uniform(-0.5, 0.5, (64, 2)), np.full(64, 2.0 + lift)])
+            dist = np.linalg.norm(y - x, axis=1)
+            vis = _visible(tracer, x, n, y, dist, pt.eps)
+            assert vis.tolist() == [want] * 64, (glass, lift)
+
+
+def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not_occlude():
+    # _visible's near-hit rule: a hit within 10 eps of the ray's origin (the origin is pushed eps off the
+    # surface) is traced past, up to three times; a surface farther than that occludes. A floor with a sheet
+    # 4 eps over it (and a second 8 eps over that: each is near the previous hit's restart), a light 1 m up:
+    # visible; a sheet at 40 eps: hidden. Exact booleans. Mutant: `if len(idx): break` (a ray with a near hit
+    # never traced past it: every such point dark).
+    from detp_bake.detp_addon.direct import _visible
+    from detp_bake.detp_addon.photons import EmbreeTracer, PhotonTracer
+    from detp_bake.detp_addon.scene import PointLight, Scene
+
+    def case(*heights):
+        tris = np.array(_sheet(0.0, 4.0) + sum((_sheet(h) for h in heights), []), dtype=np.float64)
+        scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
+                      lights=[PointLight(np.array([0.0, 0.0, 1.0]), np.array([1.0] * 3))])
+        return scene, EmbreeTracer(scene)
+
+    scene, _ = case()
+    eps = PhotonTracer(scene).eps
+    x = np.array([[0.1, 0.2, 0.0], [-0.5, 0.3, 0.0]])
+    n = np.tile([0.0, 0.0, 1.0], (2, 1))
+    y = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    dist = np.linalg.norm(y - x, axis=1)
+    for heights, want in (((5 * eps,), True), ((5 * eps, 13 * eps), True), ((41 * eps,), False)):
+        _, tracer = case(*heights)
+        assert _visible(tracer, x, n, y, dist, eps).tolist() == [want, want], heights

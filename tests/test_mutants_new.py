@@ -2210,26 +2210,41 @@ def test_a_shadow_ray_to_a_light_flush_with_its_ceiling_is_not_blocked_by_the_ce
 
 def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not_occlude():
     # _visible's near-hit rule: a hit within 10 eps of the ray's origin (the origin is pushed eps off the
-    # surface) is traced past, up to three times; a surface farther than that occludes. A floor with a sheet
-    # 4 eps over it (and a second 8 eps over that: each is near the previous hit's restart), a light 1 m up:
-    # visible; a sheet at 40 eps: hidden. Exact booleans. Mutant: `if len(idx): break` (a ray with a near hit
-    # never traced past it: every such point dark).
-    from detp_bake.detp_addon.direct import _visible
-    from detp_bake.detp_addon.photons import EmbreeTracer, PhotonTracer
+    # surface) is traced past, from just beyond it, up to three times; a surface farther than that occludes. A
+    # floor with a sheet 4 eps over the rays' origins (and one 12 eps over them too), a light 1 m up: visible;
+    # a sheet at 40 eps: hidden. Both tracers (a glass pane far off makes the bake's StochasticShadows, whose
+    # coloured rays take intersect_weighted: its colour stays white here). Exact booleans. Mutants: `if
+    # len(idx): break` (a ray with a near hit never traced past it), the weighted restart from o - start d
+    # (behind the origin, under the floor).
+    from detp_bake.detp_addon.direct import _origins, _visible_from
+    from detp_bake.detp_addon.photons import PhotonTracer, StochasticShadows
     from detp_bake.detp_addon.scene import PointLight, Scene
 
-    def case(*heights):
-        tris = np.array(_sheet(0.0, 4.0) + sum((_sheet(h) for h in heights), []), dtype=np.float64)
-        scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)),
-                      lights=[PointLight(np.array([0.0, 0.0, 1.0]), np.array([1.0] * 3))])
-        return scene, EmbreeTracer(scene)
+    pane = [[[8.0, 0.0, 0.5], [9.0, 0.0, 0.5], [8.0, 0.0, 1.5]]]
 
-    scene, _ = case()
-    eps = PhotonTracer(scene).eps
+    def case(glass, *heights):
+        tris = np.array(_sheet(0.0, 4.0) + pane + sum((_sheet(h) for h in heights), []), dtype=np.float64)
+        T = np.zeros((len(tris), 3))
+        T[2] = glass
+        scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)), transparency=T,
+                      lights=[PointLight(np.array([0.0, 0.0, 1.0]), np.array([1.0] * 3))])
+        return PhotonTracer(scene)
+
+    eps = case(0.0).eps
     x = np.array([[0.1, 0.2, 0.0], [-0.5, 0.3, 0.0]])
     n = np.tile([0.0, 0.0, 1.0], (2, 1))
     y = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
     dist = np.linalg.norm(y - x, axis=1)
-    for heights, want in (((5 * eps,), True), ((5 * eps, 13 * eps), True), ((41 * eps,), False)):
-        _, tracer = case(*heights)
-        assert _visible(tracer, x, n, y, dist, eps).tolist() == [want, want], heights
+    o = _origins(x, n, None, eps)
+    for glass in (0.0, 0.9):
+        for heights, want in (((5 * eps,), True), ((5 * eps, 13 * eps), True), ((41 * eps,), False)):
+            pt = case(glass, *heights)
+            assert pt.eps == eps
+            tracer = pt.visibility(0)
+            assert isinstance(tracer, StochasticShadows) == (glass > 0)
+            if glass:
+                vis, colour = _visible_from(tracer, o, y, dist, eps, tint=True)
+                np.testing.assert_array_equal(colour, np.ones((2, 3)))
+            else:
+                vis = _visible_from(tracer, o, y, dist, eps)
+            assert vis.tolist() == [want, want], (glass, heights)

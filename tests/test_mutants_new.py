@@ -2211,11 +2211,13 @@ def test_a_shadow_ray_to_a_light_flush_with_its_ceiling_is_not_blocked_by_the_ce
 def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not_occlude():
     # _visible's near-hit rule: a hit within 10 eps of the ray's origin (the origin is pushed eps off the
     # surface) is traced past, from just beyond it, up to three times; a surface farther than that occludes. A
-    # floor with a sheet 4 eps over the rays' origins (and one 12 eps over them too), a light 1 m up: visible;
+    # floor with a sheet 4 eps over the rays' origins (and a second 19 eps over them: within 10 eps of the
+    # restart past the first, so near again), a light 1 m up: visible;
     # a sheet at 40 eps: hidden. Both tracers (a glass pane far off makes the bake's StochasticShadows, whose
     # coloured rays take intersect_weighted: its colour stays white here). Exact booleans. Mutants: `if
     # len(idx): break` (a ray with a near hit never traced past it), the weighted restart from o - start d
-    # (behind the origin, under the floor).
+    # (behind the origin, under the floor), the restart before the hit (t - tol), and a second near hit
+    # measured from the origin, not from the restart (t + start < tol).
     from detp_bake.detp_addon.direct import _origins, _visible_from
     from detp_bake.detp_addon.photons import PhotonTracer, StochasticShadows
     from detp_bake.detp_addon.scene import PointLight, Scene
@@ -2237,7 +2239,7 @@ def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not
     dist = np.linalg.norm(y - x, axis=1)
     o = _origins(x, n, None, eps)
     for glass in (0.0, 0.9):
-        for heights, want in (((5 * eps,), True), ((5 * eps, 13 * eps), True), ((41 * eps,), False)):
+        for heights, want in (((5 * eps,), True), ((5 * eps, 20 * eps), True), ((41 * eps,), False)):
             pt = case(glass, *heights)
             assert pt.eps == eps
             tracer = pt.visibility(0)

@@ -2212,12 +2212,13 @@ def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not
     # _visible's near-hit rule: a hit within 10 eps of the ray's origin (the origin is pushed eps off the
     # surface) is traced past, from just beyond it, up to three times; a surface farther than that occludes. A
     # floor with a sheet 4 eps over the rays' origins (and a second 19 eps over them: within 10 eps of the
-    # restart past the first, so near again), a light 1 m up: visible;
-    # a sheet at 40 eps: hidden. Both tracers (a glass pane far off makes the bake's StochasticShadows, whose
-    # coloured rays take intersect_weighted: its colour stays white here). Exact booleans. Mutants: `if
-    # len(idx): break` (a ray with a near hit never traced past it), the weighted restart from o - start d
-    # (behind the origin, under the floor), the restart before the hit (t - tol), and a second near hit
-    # measured from the origin, not from the restart (t + start < tol).
+    # restart past the first, so near again), a light 3 m up: visible; a sheet 24 eps over them: hidden (the
+    # tolerance is a distance: the rays' directions are unit). Both tracers (a glass pane far off makes the
+    # bake's StochasticShadows, whose coloured rays take intersect_weighted: its colour stays white here).
+    # Exact booleans. Mutants: `if len(idx): break` (a ray with a near hit never traced past it), the
+    # restarts from o - start d (behind the origin, under the floor), the restart before the hit (t - tol), a
+    # second near hit measured from the origin, not from the restart (t + start < tol), and L summing dz / dz
+    # for dz^2 (directions 3x too long here: the tolerance 3x too wide, so the sheet at 24 eps passed).
     from detp_bake.detp_addon.direct import _origins, _visible_from
     from detp_bake.detp_addon.photons import PhotonTracer, StochasticShadows
     from detp_bake.detp_addon.scene import PointLight, Scene
@@ -2229,17 +2230,17 @@ def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not
         T = np.zeros((len(tris), 3))
         T[2] = glass
         scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)), transparency=T,
-                      lights=[PointLight(np.array([0.0, 0.0, 1.0]), np.array([1.0] * 3))])
+                      lights=[PointLight(np.array([0.0, 0.0, 3.0]), np.array([1.0] * 3))])
         return PhotonTracer(scene)
 
     eps = case(0.0).eps
     x = np.array([[0.1, 0.2, 0.0], [-0.5, 0.3, 0.0]])
     n = np.tile([0.0, 0.0, 1.0], (2, 1))
-    y = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    y = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
     dist = np.linalg.norm(y - x, axis=1)
     o = _origins(x, n, None, eps)
     for glass in (0.0, 0.9):
-        for heights, want in (((5 * eps,), True), ((5 * eps, 20 * eps), True), ((41 * eps,), False)):
+        for heights, want in (((5 * eps,), True), ((5 * eps, 20 * eps), True), ((25 * eps,), False)):
             pt = case(glass, *heights)
             assert pt.eps == eps
             tracer = pt.visibility(0)

@@ -30,6 +30,7 @@ from speed_accuracy import machine  # noqa: E402
 import bpy  # noqa: E402
 
 U = US.U
+MAX_REF_NOISE = 0.1  # per-vertex ratios only where the reference's own relative noise is under this
 
 
 def cached(cache, name, make):
@@ -96,15 +97,22 @@ def main():
         if k not in ref:
             continue
         m = np.asarray(m) & (ref[k] > 0)
+        # Per vertex only where the reference is known to MAX_REF_NOISE (dim vertices, the floor behind the
+        # walls at 3e-4 of the sun patch, read 30-100% noise in Cycles): their count is said.
+        mw = m & (ref_noise[k] < MAX_REF_NOISE)
         for run, got in runs.items():
-            q = got[k][m] / ref[k][m]
-            row = {"region": label, "run": run, "vertices": int(m.sum()), "ref_spp": f"2 x {spp_of[k]:,}",
-                   "ref_noise_rms": float(np.sqrt(np.mean(ref_noise[k][m] ** 2))),
-                   "mean_ratio": float(got[k][m].mean() / ref[k][m].mean()), "worst": float(q.max()),
-                   "lowest": float(q.min()), "rms": float(np.sqrt(np.mean((q - 1) ** 2)))}
+            q = got[k][mw] / ref[k][mw]
+            row = {"region": label, "run": run, "vertices": int(m.sum()), "per_vertex": int(mw.sum()),
+                   "ref_spp": f"2 x {spp_of[k]:,}", "ref_noise_rms": float(np.sqrt(np.mean(ref_noise[k][m] ** 2))),
+                   "mean_ratio": float(got[k][m].mean() / ref[k][m].mean()),
+                   "worst": float(q.max()) if len(q) else float("nan"),
+                   "lowest": float(q.min()) if len(q) else float("nan"),
+                   "rms": float(np.sqrt(np.mean((q - 1) ** 2))) if len(q) else float("nan")}
             if own is not None:
-                qo = got[k][m] / np.maximum(own[k][m], 1e-300)
-                row.update(own_worst=float(qo.max()), own_mean_ratio=float(own[k][m].mean() / ref[k][m].mean()))
+                mo = mw & (own[k] > 0)
+                qo = got[k][mo] / own[k][mo]
+                row.update(own_worst=float(qo.max()) if len(qo) else float("nan"),
+                           own_mean_ratio=float(own[k][m].mean() / ref[k][m].mean()))
             rows.append(row)
     out = os.path.join(HERE, "results")
     with open(os.path.join(out, a.out + ".json"), "w") as f:
@@ -114,12 +122,14 @@ def main():
              f"Made by `bench/through_converged.py --objects {a.objects}`. Machine: {machine()}. Cycles' DIFFUSE "
              "vertex bake (4 bounces) of each object alone, twice (seeds 0 and 1): the reference is their mean, "
              "its noise half their difference (relative RMS over the region). 'own' is this bake at "
-             f"{a.own:,} photons (seed 0), its own converged value.", "",
-             "| region | run | vertices | reference | its noise (RMS) | mean / reference | worst vertex / reference | "
-             "lowest | RMS | own mean / reference | worst vertex / own |",
+             f"{a.own:,} photons (seed 0), its own converged value. The per-vertex columns (worst, lowest, RMS, worst "
+             f"over own) take only the vertices whose reference noise is under {100 * MAX_REF_NOISE:.0f}% (their count "
+             "in brackets).", "",
+             "| region | run | vertices (per vertex) | reference | its noise (RMS) | mean / reference | "
+             "worst vertex / reference | lowest | RMS | own mean / reference | worst vertex / own |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['region']} | {r['run']} | {r['vertices']} | Cycles {r['ref_spp']} spp | "
+        lines.append(f"| {r['region']} | {r['run']} | {r['vertices']} ({r['per_vertex']}) | Cycles {r['ref_spp']} spp | "
                      f"{100 * r['ref_noise_rms']:.1f}% | {r['mean_ratio']:.3f} | {r['worst']:.3f} | "
                      f"{r['lowest']:.3f} | {100 * r['rms']:.1f}% | {r.get('own_mean_ratio', float('nan')):.3f} | "
                      f"{r.get('own_worst', float('nan')):.3f} |")

@@ -506,6 +506,73 @@ def stage_through_strips(targets: Targets, area, through, log):
     return dataclasses.replace(targets, clip=clip), area, half
 
 
+# A disc with a surface through it whose neighbour along the line reads a shadow-rayed light that differs from
+# its own by more than this share of the larger (a sun's shadow edge crosses the line between them) is cut
+# half way to that neighbour (stage_line_steps).
+LINE_STEP = 0.5
+
+
+def stage_line_steps(discs, targets: Targets, area, through, direct: Direct, log):
+    """Discs with a surface through them (``through``: stage_clip) cut across the line half way to a line
+    neighbour (a mesh neighbour that is such a disc too, on the line) where their shadow-rayed direct light
+    steps (by over LINE_STEP of the larger). A shadow edge that crosses the line crosses both surfaces at the
+    corner they make, so the indirect light there, from the lit part of the other surface, steps along the
+    line too; the through strip runs +-r along the line and its photons averaged across the step (a vertex
+    5 cm into the window wall's shadow read 2.3-2.5x Cycles, docs/user_scenes.md). A chord in a free slot,
+    u the direction to the neighbour, D half the distance; the direct light is per unit area, so its flux
+    follows the new area. Returns (targets, area, direct)."""
+    if through is None or LINE_STEP <= 0 or targets.clip is None:
+        return targets, area, direct
+    both = (np.abs(through) > 0).any(axis=1)
+    if not both.any():
+        return targets, area, direct
+    pairs = [ds.neighbours + sl.start for ds, sl in zip(discs, target_slices(discs))
+             if ds.neighbours is not None and len(ds.neighbours)]
+    if not pairs:
+        return targets, area, direct
+    pairs = np.concatenate(pairs)
+    a = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    keep = both[a] & both[b]
+    a, b = a[keep], b[keep]
+    c, r = targets.centers, targets.radii
+    d = c[b] - c[a]
+    L = np.sqrt((d * d).sum(axis=1))
+    on_line = np.abs(np.einsum("ij,ij->i", d, through[a])) <= 1e-3 * r[a]
+    Ed = direct.flux.mean(axis=1) / np.maximum(area, 1e-300)
+    hi = np.maximum(Ed[a], Ed[b])
+    step = on_line & (hi > 0) & (np.abs(Ed[a] - Ed[b]) > LINE_STEP * hi) & (0.5 * L < r[a]) & (L > 0)
+    a, d, L = a[step], d[step], L[step]
+    if not len(a):
+        return targets, area, direct
+    clip = np.array(targets.clip, dtype=np.float64, copy=True)
+    order = np.argsort(a, kind="stable")
+    a, d, L = a[order], d[order], L[order]
+    first = np.concatenate([[True], a[1:] != a[:-1]])
+    done = []
+    for sel in (first, ~first):  # a line disc has at most two line neighbours: one cut per row a round
+        rows, u, D = a[sel], d[sel] / L[sel, None], 0.5 * L[sel]
+        free = clip[rows, :, 3] >= NO_CLIP / 2
+        some = free.any(axis=1)  # (a disc with every slot taken stays as it is)
+        rows, u, D, free = rows[some], u[some], D[some], free[some]
+        slot = np.argmax(free, axis=1)
+        clip[rows, slot, :3] = u
+        clip[rows, slot, 3] = D
+        done.append(rows)
+    cut = np.unique(np.concatenate(done))
+    if not len(cut):
+        return targets, area, direct
+    area = np.array(area, dtype=np.float64, copy=True)
+    old = area[cut].copy()
+    area[cut] = region_moments(r[cut], clip[cut], targets.normals[cut])[0]
+    flux = direct.flux.copy()
+    flux[cut] *= (area[cut] / np.maximum(old, 1e-300))[:, None]
+    var = direct.var.copy()
+    var[cut] *= (area[cut] / np.maximum(old, 1e-300)) ** 2
+    log(f"{len(cut):,} discs on a line a surface passes through cut where their direct light steps along it")
+    return dataclasses.replace(targets, clip=clip), area, Direct(flux, var)
+
+
 def stage_flush(tracer, targets: Targets, log) -> Targets:
     """Sort the discs by how the estimate finds their crossings: discs that share a plane with others
     (planes.plane_groups) by the plane gather; of the others, those that lie in a flat opaque surface
@@ -976,6 +1043,7 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
     if shadowed and not until_noise:  # (the noise factor's sums read the photons only)
         direct = timed("direct", stage_direct, tracer, shadowed, targets, area, inward, settings, log,
                        through, through_w)
+        targets, area, direct = stage_line_steps(discs, targets, area, through, direct, log)
     check()
 
     # The photons: a fixed budget, or an open-ended one (quality, time) whose stop rule reads the noise.

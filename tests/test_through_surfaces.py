@@ -396,3 +396,94 @@ def test_the_corners_hair_is_cycles_offset_towards_each_face():
     np.testing.assert_allclose(got[0, 1], off[0, 1], rtol=1e-12)
     np.testing.assert_allclose(got[1, 0], [0.0, 0.0, -3e-4], rtol=1e-12)
     assert not got[0, 2].any() and not got[1, 1:].any()
+
+
+class _Rows:
+    """The part of a DiscSet stage_line_steps reads: its length and its mesh neighbours."""
+
+    def __init__(self, n, neighbours):
+        self.n, self.neighbours = n, np.asarray(neighbours, dtype=np.int64)
+
+    def __len__(self):
+        return self.n
+
+
+def test_a_line_disc_is_cut_half_way_to_a_line_neighbour_where_its_direct_light_steps():
+    """bake.stage_line_steps: seven floor discs on the line y = 0 a wall passes through (their through
+    strips' chords +-y at r / 2 already in), 0.1 m apart, r 0.13, and one disc off the line beside the
+    fourth. The shadow-rayed light is 0 up to x = 0.3 and 1 from x = 0.4 (a sun's shadow edge crossing the
+    line between them): those two alone are cut, each half way to the other (u towards it, D 0.05), and keep
+    their direct irradiance (the flux follows the new area). The off-line neighbour's step, and the line's
+    other pairs (no step), cut nothing. A step under LINE_STEP of the larger (0.4 against 0.6) cuts nothing.
+    Exact geometry; areas by region_moments to 1e-12."""
+    from detp_bake.detp_addon.bake import LINE_STEP, Direct, stage_line_steps
+    from detp_bake.detp_addon.clipping import MAX_CHORDS, NO_CLIP, region_moments
+    from detp_bake.detp_addon.inputs import Targets
+
+    r = 0.13
+    c = np.array([[0.1 * k, 0.0, 0.0] for k in range(7)] + [[0.3, 0.1, 0.0]])
+    M = len(c)
+    n = np.tile([0.0, 0.0, 1.0], (M, 1))
+    through = np.zeros((M, 3))
+    through[:7] = [0.0, 1.0, 0.0]
+    clip = np.zeros((M, MAX_CHORDS, 4))
+    clip[..., 3] = NO_CLIP
+    clip[:7, 0] = [0.0, 1.0, 0.0, r / 2]
+    clip[:7, 1] = [0.0, -1.0, 0.0, r / 2]
+    radii = np.full(M, r)
+    area = region_moments(radii, clip, n)[0]
+    t = Targets(c, n, radii, clip=clip)
+    pairs = [(k, k + 1) for k in range(6)] + [(3, 7)]
+    for lo, hi, want in ((0.0, 1.0, {3: [1.0, 0.0, 0.0], 4: [-1.0, 0.0, 0.0]}), (0.4, 0.6, {})):
+        assert (abs(hi - lo) > LINE_STEP * hi) == bool(want)
+        E = np.where(c[:, 0] > 0.35, hi, lo)
+        E[7] = 5.0  # off the line: no line neighbour
+        direct = Direct(np.repeat((E * area)[:, None], 3, axis=1), 0.01 * (E * area) ** 2)
+        t2, area2, d2 = stage_line_steps([_Rows(M, pairs)], t, area, through, direct, lambda *_: None)
+        for i in range(M):
+            used = t2.clip[i, :, 3] < NO_CLIP / 2
+            extra = [ch for ch in t2.clip[i, used] if abs(ch[1]) < 0.5]  # chords other than the strip's
+            if i in want:
+                assert len(extra) == 1, i
+                np.testing.assert_allclose(extra[0], [*want[i], 0.05], atol=1e-12)
+            else:
+                assert extra == [], i
+                assert area2[i] == area[i]
+        np.testing.assert_allclose(area2, region_moments(radii, t2.clip, n)[0], rtol=1e-12)
+        if want:
+            assert area2[3] < area[3] and area2[4] < area[4]
+        np.testing.assert_allclose(d2.flux[:, 0] / area2, E, rtol=1e-12)
+        np.testing.assert_allclose(d2.var / area2 ** 2, 0.01 * E ** 2, rtol=1e-12)
+        assert t.clip is clip and np.all(clip[:, 2:, 3] == NO_CLIP)  # the caller's targets left as they were
+
+
+def test_a_bake_cuts_the_line_discs_where_a_shadow_crosses_the_line_and_keeps_their_direct_light():
+    """The wiring of bake.stage_line_steps: _floor_under_a_wall (wall at x = 0.5) with its outside light at
+    (1.3, 0, 0.25) and a sheet in the plane y = 0.05 (x 0.75-1.29, beyond the discs' 0.2 m reach, so no chord
+    of its own) that hides that light from the line's outer side at y >= 0.1 but not at y <= 0. Shadow rays, no bounces, black surfaces: each value is its direct light alone, the mean of the two
+    sides' (inside: the 30 W light; outside: the 300 W one where the sheet lets it), each a point formula.
+    Exactly the two line discs beside the step are cut, and every line vertex reads its closed form to 1e-6
+    (float rounding; point lights take one exact shadow ray)."""
+    tris, mesh = _grid(20, 2.0)
+    xw = 0.5
+    wall = np.array([[[xw, -1.5, -0.2], [xw, 1.5, -0.2], [xw, 1.5, 1.5]],
+                     [[xw, -1.5, -0.2], [xw, 1.5, 1.5], [xw, -1.5, 1.5]]])
+    sheet = np.array([[[0.75, 0.05, -0.1], [1.29, 0.05, -0.1], [1.29, 0.05, 0.6]],
+                      [[0.75, 0.05, -0.1], [1.29, 0.05, 0.6], [0.75, 0.05, 0.6]]])
+    tris = np.concatenate([tris, wall, sheet])
+    inside, outside = (-0.3, 0.0, 1.0), (1.3, 0.0, 0.25)
+    scene = Scene(tris, np.zeros((len(tris), 3)), np.zeros((len(tris), 3)),
+                  lights=[PointLight(np.array(inside), np.full(3, 30.0)),
+                          PointLight(np.array(outside), np.full(3, OUT_W))])
+    said = []
+    rep = bake(scene, [mesh], BakeSettings(photons=20_000, backend="CPU", direct="shadow_rays", max_bounces=0,
+                                           denoise=False), log=said.append)
+    cut = [x for x in said if "cut where their direct light steps" in x]
+    assert cut and cut[0].startswith("2 discs"), said
+    d = rep.discs[0]
+    P = mesh.positions
+    v = rep.values[0][d.element_to_disc, 0]
+    row = (np.abs(P[:, 0] - xw) < 1e-9) & (np.abs(P[:, 1]) < 1 - 1e-9)
+    lit = P[:, 1] < 0.05
+    truth = 0.5 * (_point_truth(P, inside, 30.0) + np.where(lit, _point_truth(P, outside, OUT_W), 0.0))
+    np.testing.assert_allclose(v[row], truth[row], rtol=1e-6)

@@ -2217,37 +2217,43 @@ def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not
     # bake's StochasticShadows, whose coloured rays take intersect_weighted: its colour stays white here).
     # Exact booleans. Mutants: `if len(idx): break` (a ray with a near hit never traced past it), the
     # restarts from o - start d (behind the origin, under the floor), the restart before the hit (t - tol), a
-    # second near hit measured from the origin, not from the restart (t + start < tol), and L summing dz / dz
-    # for dz^2 (directions 3x too long here: the tolerance 3x too wide, so the sheet at 24 eps passed).
+    # second near hit measured from the origin, not from the restart (t + start < tol), and L summing dx / dx,
+    # dy / dy or dz / dz for a square (directions 3x too long along that axis: the tolerance 3x too wide, so
+    # the sheet at 24 eps passed).
     from detp_bake.detp_addon.direct import _origins, _visible_from
     from detp_bake.detp_addon.photons import PhotonTracer, StochasticShadows
     from detp_bake.detp_addon.scene import PointLight, Scene
 
     pane = [[[8.0, 0.0, 0.5], [9.0, 0.0, 0.5], [8.0, 0.0, 1.5]]]
 
-    def case(glass, *heights):
+    def case(glass, perm, *heights):
         tris = np.array(_sheet(0.0, 4.0) + pane + sum((_sheet(h) for h in heights), []), dtype=np.float64)
         T = np.zeros((len(tris), 3))
         T[2] = glass
-        scene = Scene(tris, np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)), transparency=T,
-                      lights=[PointLight(np.array([0.0, 0.0, 3.0]), np.array([1.0] * 3))])
+        scene = Scene(tris[..., perm], np.full((len(tris), 3), 0.5), np.zeros((len(tris), 3)), transparency=T,
+                      lights=[PointLight(np.array([0.0, 0.0, 3.0])[perm], np.array([1.0] * 3))])
         return PhotonTracer(scene)
 
-    eps = case(0.0).eps
-    x = np.array([[0.1, 0.2, 0.0], [-0.5, 0.3, 0.0]])
-    n = np.tile([0.0, 0.0, 1.0], (2, 1))
-    y = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
-    dist = np.linalg.norm(y - x, axis=1)
-    o = _origins(x, n, None, eps)
-    for glass in (0.0, 0.9):
-        for heights, want in (((5 * eps,), True), ((5 * eps, 20 * eps), True), ((25 * eps,), False)):
-            pt = case(glass, *heights)
-            assert pt.eps == eps
-            tracer = pt.visibility(0)
-            assert isinstance(tracer, StochasticShadows) == (glass > 0)
-            if glass:
-                vis, colour = _visible_from(tracer, o, y, dist, eps, tint=True)
-                np.testing.assert_array_equal(colour, np.ones((2, 3)))
-            else:
-                vis = _visible_from(tracer, o, y, dist, eps)
-            assert vis.tolist() == [want, want], (glass, heights)
+    # The scene along each axis in turn (its coordinates permuted), so each component of the rays' length
+    # is the large one once.
+    for perm in ([0, 1, 2], [1, 2, 0], [2, 0, 1]):
+        eps = case(0.0, perm).eps
+        # (the third point almost under the light: its rays' small components tell start * d from start / d)
+        x = np.array([[0.1, 0.2, 0.0], [-0.5, 0.3, 0.0], [3e-4, 2e-4, 0.0]])[:, perm]
+        n = np.tile([0.0, 0.0, 1.0], (3, 1))[:, perm]
+        y = np.tile([0.0, 0.0, 3.0], (3, 1))[:, perm]
+        dist = np.linalg.norm(y - x, axis=1)
+        o = _origins(x, n, None, eps)
+        for glass in (0.0, 0.9):
+            for heights, want in (((5 * eps,), True), ((5 * eps, 20 * eps), True), ((25 * eps,), False),
+                                  ((5 * eps, 40 * eps), False)):  # (past the restart, a sheet still hides)
+                pt = case(glass, perm, *heights)
+                assert pt.eps == eps
+                tracer = pt.visibility(0)
+                assert isinstance(tracer, StochasticShadows) == (glass > 0)
+                if glass:
+                    vis, colour = _visible_from(tracer, o, y, dist, eps, tint=True)
+                    np.testing.assert_array_equal(colour, np.ones((3, 3)))
+                else:
+                    vis = _visible_from(tracer, o, y, dist, eps)
+                assert vis.tolist() == [want] * 3, (perm, glass, heights)

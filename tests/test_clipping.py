@@ -765,3 +765,27 @@ def test_a_narrow_post_seen_by_one_probe_alone_is_found_in_every_probe_direction
         ch = active(clip[i])[0]
         np.testing.assert_allclose(ch[:3], u[i], atol=1e-5)
         assert ch[3] == pytest.approx(d, rel=1e-4)
+
+
+def test_a_vertex_with_a_surface_a_hair_off_it_weighs_its_sides_by_its_real_corners_only():
+    """clip_discs' both-sides rule reads each corner's shading point, a hair (1e-4 here, at the origin) from
+    the vertex towards its face (``offsets``, 0 in the slots of corners the vertex does not have). A vertex
+    with two corners, their faces' centroids at -+0.05 x (K = 8 slots, six empty), and a wall 3e-5 off it at
+    x = +3e-5 (inside the hair): one corner's point on each side, so the surface passes through the disc
+    (no chord; ``through`` its normal) and each side weighs 1/2 (``through_w``). The empty slots are no corner
+    on either side (they lie at the vertex, 3e-5 from the wall: a mutant that took them would weigh 7 : 1).
+    A second vertex (1 m along the wall) with no corners known (all slots empty, as a partly covered disc's,
+    bake.py) and no side of its own is on both sides too, at 1/2 each. Exact: counts of corners; the wall's
+    hit is float32 (1e-7 of 0.1 m, under the 3e-5 margin)."""
+    scene, hit = walls(((3e-5, -5, -1), (0, 10, 0), (0, 0, 2)))
+    offsets = np.zeros((2, 8, 3))
+    offsets[0, 0] = [-0.05, 0.0, 0.0]
+    offsets[0, 1] = [0.05, 0.0, 0.0]
+    through, tw = np.zeros((2, 3)), np.zeros(2)
+    c = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    clip, radii, area = clip_discs(c, np.tile(UP, (2, 1)), np.full(2, R), None, hit, scene.face_normals,
+                                   np.zeros((2, 3)), through=through, offsets=offsets, through_w=tw)
+    for i in range(2):
+        assert len(active(clip[i])) == 0
+        np.testing.assert_allclose(np.abs(through[i]), [1.0, 0.0, 0.0], atol=1e-6)
+    assert tw.tolist() == [0.5, 0.5]

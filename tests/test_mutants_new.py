@@ -1925,6 +1925,21 @@ def test_a_through_discs_limit_reads_each_side_from_its_own_neighbours():
     np.testing.assert_array_equal(L[1:], E[1:])
 
 
+def test_a_through_disc_with_neighbours_on_one_side_only_is_left_as_it_is():
+    # through_limits needs both sides' neighbours to split the disc's mean between their limits: a disc at a
+    # wall's end (its only neighbour on the + side) keeps its value and a noise factor of 1 (mutant: k taken
+    # where n >= 0, which gave the empty side c / 1e-300 -> max_k and moved the disc).
+    from detp_bake.detp_addon.clipping import through_limits
+
+    h, r = 0.1, 0.1
+    centers = np.array([[0.0, 0, 0], [h, 0, 0]])
+    through = np.array([[1.0, 0, 0], [0, 0, 0]])
+    E = np.array([1.0, 2.0])[:, None] * np.ones(3)
+    L, g = through_limits(E, centers, np.full(2, r), through, np.array([[0, 1]]))
+    np.testing.assert_array_equal(L, E)
+    np.testing.assert_array_equal(g, [1.0, 1.0])
+
+
 def test_a_dark_through_disc_between_bright_sides_is_floored_at_zero_not_negative():
     # A through disc reading 0.1 between neighbours of 2.0 on both sides (h = r = 0.1, k = 0.424): the limit
     # (E - k (E+ + E-) / 2) / (1 - k) = -1.30 is negative, and the default floor 0 keeps it at 0; floor=None

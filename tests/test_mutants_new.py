@@ -1940,6 +1940,20 @@ def test_a_through_disc_with_neighbours_on_one_side_only_is_left_as_it_is():
     np.testing.assert_array_equal(g, [1.0, 1.0])
 
 
+def test_the_denoisers_chords_without_a_surface_through_any_disc_are_the_clips_own():
+    # clipping.through_chords as stage_denoise calls it: without the clip stage (Clip off: through None) or
+    # with no disc on a line a surface passes through (through all 0), the clip's chords come back as they
+    # are, the array itself (mutant: `through is None and ...`, which went on with None and raised).
+    from detp_bake.detp_addon.clipping import MAX_CHORDS, through_chords
+
+    clip = np.zeros((3, MAX_CHORDS, 4))
+    clip[..., 3] = 1e30
+    clip[0, 0] = [1.0, 0.0, 0.0, 0.02]
+    assert through_chords(clip, None, 3) is clip
+    assert through_chords(None, None, 3) is None
+    assert through_chords(clip, np.zeros((3, 3)), 3) is clip
+
+
 def test_a_dark_through_disc_between_bright_sides_is_floored_at_zero_not_negative():
     # A through disc reading 0.1 between neighbours of 2.0 on both sides (h = r = 0.1, k = 0.424): the limit
     # (E - k (E+ + E-) / 2) / (1 - k) = -1.30 is negative, and the default floor 0 keeps it at 0; floor=None

@@ -562,3 +562,24 @@ def test_trimmed_grid_lists_every_disc_in_each_cell_that_holds_a_point_of_it():
                      g.cell_discs.tolist()))
     missing = [(int(k), j) for j in range(M) for k in np.unique(cid[j]) if (int(k), j) not in listed]
     assert not missing, missing[:5]
+
+
+def test_the_process_wide_context_keeps_working_after_other_contexts_come_and_go(gc):
+    """A bake in a process where something else makes a GL context and releases it (a user's script with its
+    own moderngl context, a second GPUContext, a reloaded add-on's) still counts on the process-wide context:
+    each mode's flux is the same, bit for bit, before and after (an earlier session saw 0 for every disc
+    after such a release; not reproduced since, with moderngl 5.13 and glcontext 3.1; this pins it)."""
+    import moderngl
+
+    rng = np.random.default_rng(8)
+    args = random_volume(rng, 50, 300)
+    before = [gpu_disc_flux(*args, mode=m) for m in MODES]
+    assert all(b.sum() > 0 for b in before)
+    other = gpu_context.GPUContext(gc.route)
+    other.ctx.release()
+    own = moderngl.create_standalone_context(backend=gc.route, require=330)
+    own.buffer(reserve=1024).release()
+    own.release()
+    after = [gpu_disc_flux(*args, mode=m) for m in MODES]
+    for b, a in zip(before, after):
+        np.testing.assert_array_equal(a, b)

@@ -1940,7 +1940,7 @@ def test_a_through_disc_with_neighbours_on_one_side_only_is_left_as_it_is():
     np.testing.assert_array_equal(g, [1.0, 1.0])
 
 
-def test_the_denoisers_chords_without_a_surface_through_any_disc_are_the_clips_own():
+def test_the_denoisers_chords_are_the_clips_own_but_for_a_disc_with_a_surface_through_it():
     # clipping.through_chords as stage_denoise calls it: without the clip stage (Clip off: through None) or
     # with no disc on a line a surface passes through (through all 0), the clip's chords come back as they
     # are, the array itself (mutant: `through is None and ...`, which went on with None and raised).
@@ -1952,6 +1952,15 @@ def test_the_denoisers_chords_without_a_surface_through_any_disc_are_the_clips_o
     assert through_chords(clip, None, 3) is clip
     assert through_chords(None, None, 3) is None
     assert through_chords(clip, np.zeros((3, 3)), 3) is clip
+    # With one such disc, it alone gains the chord along its surface (u its in-plane normal, D = 1e28), in
+    # its first free slot; the others' chords stay as they were (mutant: every disc taken, |through| >= 0,
+    # which marked each as on a contact line and gave it the filter's longer contact reach).
+    through = np.zeros((3, 3))
+    through[1] = [0.0, 1.0, 0.0]
+    out = through_chords(clip, through, 3)
+    np.testing.assert_array_equal(out[[0, 2]], clip[[0, 2]])
+    np.testing.assert_array_equal(out[1, 0], [0.0, 1.0, 0.0, 1e28])
+    np.testing.assert_array_equal(out[1, 1:], clip[1, 1:])
 
 
 def test_a_dark_through_disc_between_bright_sides_is_floored_at_zero_not_negative():

@@ -255,12 +255,14 @@ MODULES = {
     # The vertex (mesh) filter: its gathers and ring growth, rewritten for issue 26's small bake.
     "mesh_filter": ("detp_addon/denoise.py", ["tests/test_denoise.py", "tests/test_mutants_new.py"],
                     ("_Gather", "_grow", "_dense_keys", "_core", "_finish", "mesh_filter", "_local_linear")),
+    # Issue 23's line discs cut where their direct light steps along the line (a sun's shadow edge crossing it).
+    "line_steps": ("detp_addon/bake.py", ["tests/test_through_surfaces.py"], ("stage_line_steps",)),
 }
 ORDER = ["quantities", "predicate", "direct", "write", "bake_job", "clipping",
          "ranges", "memory_budget", "supervise", "frame", "coincident", "meshdata", "planes_index", "lights",
          "denoise", "pieces", "through", "strips", "portals", "portal_record", "coincident_sound",
          "texel", "oidn", "through_new", "corners", "cli", "photons_new", "direct_new", "bake_job_new",
-         "setup_cache", "setup_keys", "unique_rows", "mesh_filter", "end_faces"]
+         "setup_cache", "setup_keys", "unique_rows", "mesh_filter", "end_faces", "line_steps"]
 # Constants are mutated (+1 / -1, cosmic-ray's NumberReplacer) in the quantities and the predicate only.
 # Elsewhere they are mostly array indices, axes, shapes and tolerances (NumberReplacer alone made 144 of
 # direct.py's 305 mutants and 152 of clipping.py's 353, most of them crashing at once); leaving them out

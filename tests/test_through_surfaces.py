@@ -402,59 +402,111 @@ class _Rows:
     """The part of a DiscSet stage_line_steps reads: its length and its mesh neighbours."""
 
     def __init__(self, n, neighbours):
-        self.n, self.neighbours = n, np.asarray(neighbours, dtype=np.int64)
+        self.n, self.neighbours = n, None if neighbours is None else np.asarray(neighbours, dtype=np.int64)
 
     def __len__(self):
         return self.n
 
 
-def test_a_line_disc_is_cut_half_way_to_a_line_neighbour_where_its_direct_light_steps():
-    """bake.stage_line_steps: seven floor discs on the line y = 0 a wall passes through (their through
-    strips' chords +-y at r / 2 already in), 0.1 m apart, r 0.13, and one disc off the line beside the
-    fourth. The shadow-rayed light is 0 up to x = 0.3 and 1 from x = 0.4 (a sun's shadow edge crossing the
-    line between them): those two alone are cut, each half way to the other (u towards it, D 0.05), and keep
-    their direct irradiance (the flux follows the new area). The off-line neighbour's step, and the line's
-    other pairs (no step), cut nothing. A step under LINE_STEP of the larger (0.4 against 0.6) cuts nothing.
-    Exact geometry; areas by region_moments to 1e-12."""
-    from detp_bake.detp_addon.bake import LINE_STEP, Direct, stage_line_steps
+def _line_case(E_line, radii_line=None, order=range(7)):
+    """Seven floor discs on the line y = 0 a wall passes through, 0.1 m apart (r 0.13, their through strips'
+    chords +-y at r / 2 already in), one disc off the line beside the fourth (no surface through it), and one
+    on the other side beside the fourth that has a surface through it too (a second wall along the first,
+    0.1 m from it), all in a second mesh after a first one of 3 discs with no neighbours known (a lightmap's):
+    (discs, targets, area, through, direct) for stage_line_steps, the shadow-rayed irradiance E_line on the
+    line's seven, 5 off it. ``order``: the line disc k stands at x = 0.1 order[k] (the mesh's numbering need
+    not follow the line)."""
+    from detp_bake.detp_addon.bake import Direct
     from detp_bake.detp_addon.clipping import MAX_CHORDS, NO_CLIP, region_moments
     from detp_bake.detp_addon.inputs import Targets
 
     r = 0.13
-    c = np.array([[0.1 * k, 0.0, 0.0] for k in range(7)] + [[0.3, 0.1, 0.0]])
+    first = np.array([[5.0, 5.0, 0.0], [5.1, 5.0, 0.0], [5.2, 5.0, 0.0]])
+    order = list(order)
+    c = np.concatenate([first, [[0.1 * k, 0.0, 0.0] for k in order], [[0.3, 0.1, 0.0], [0.3, -0.1, 0.0]]])
     M = len(c)
     n = np.tile([0.0, 0.0, 1.0], (M, 1))
     through = np.zeros((M, 3))
-    through[:7] = [0.0, 1.0, 0.0]
+    through[3:10] = [0.0, 1.0, 0.0]
+    through[11] = [0.0, 1.0, 0.0]
     clip = np.zeros((M, MAX_CHORDS, 4))
     clip[..., 3] = NO_CLIP
-    clip[:7, 0] = [0.0, 1.0, 0.0, r / 2]
-    clip[:7, 1] = [0.0, -1.0, 0.0, r / 2]
+    clip[3:10, 0] = [0.0, 1.0, 0.0, r / 2]
+    clip[3:10, 1] = [0.0, -1.0, 0.0, r / 2]
     radii = np.full(M, r)
+    if radii_line is not None:
+        radii[3:10] = radii_line
     area = region_moments(radii, clip, n)[0]
     t = Targets(c, n, radii, clip=clip)
-    pairs = [(k, k + 1) for k in range(6)] + [(3, 7)]
-    for lo, hi, want in ((0.0, 1.0, {3: [1.0, 0.0, 0.0], 4: [-1.0, 0.0, 0.0]}), (0.4, 0.6, {})):
-        assert (abs(hi - lo) > LINE_STEP * hi) == bool(want)
-        E = np.where(c[:, 0] > 0.35, hi, lo)
-        E[7] = 5.0  # off the line: no line neighbour
-        direct = Direct(np.repeat((E * area)[:, None], 3, axis=1), 0.01 * (E * area) ** 2)
-        t2, area2, d2 = stage_line_steps([_Rows(M, pairs)], t, area, through, direct, lambda *_: None)
-        for i in range(M):
+    at = {x: k for k, x in enumerate(order)}  # the line disc at each position
+    pairs = [(at[x], at[x + 1]) for x in range(6)] + [(at[3], 7), (at[3], 8)]  # (the second mesh's own indices)
+    E = np.concatenate([np.full(3, 5.0), E_line, [5.0, 5.0]])
+    direct = Direct(np.repeat((E * area)[:, None], 3, axis=1), 0.01 * (E * area) ** 2)
+    return [_Rows(3, None), _Rows(M - 3, pairs)], t, area, through, direct, E
+
+
+def test_a_line_disc_is_cut_half_way_to_a_line_neighbour_where_its_direct_light_steps():
+    """bake.stage_line_steps on _line_case's discs. Where the shadow-rayed light steps by over LINE_STEP of the
+    larger between two line discs (a sun's shadow edge crossing the line), each is cut half way to the other
+    (u towards it, D 0.05: a third chord, the strip's two kept), and keeps its direct irradiance (the flux
+    follows the new area; its variance the area's square). Cases: a step between the 4th and 5th (those two
+    cut); a lit line disc between dark ones (it is cut on both sides, they towards it); a step of exactly half
+    (not over it: nothing); the same irradiance on discs of different areas (nothing: irradiance, not flux,
+    is compared). Neighbours off the line cut nothing, whether or not a surface passes through them. Exact
+    geometry; areas by region_moments to 1e-12."""
+    from detp_bake.detp_addon.bake import stage_line_steps
+    from detp_bake.detp_addon.clipping import NO_CLIP, region_moments
+
+    step = [0, 0, 0, 0, 1, 1, 1]
+    spot = [0, 0, 0, 1, 0, 0, 0]
+    cases = [
+        (step, None, {6: [[1.0, 0.0, 0.0]], 7: [[-1.0, 0.0, 0.0]]}),
+        (spot, None, {5: [[1.0, 0.0, 0.0]], 6: [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 7: [[-1.0, 0.0, 0.0]]}),
+        ([0.5, 0.5, 0.5, 0.5, 1.0, 1.0, 1.0], None, {}),
+        ([1.0] * 7, [0.13, 0.13, 0.13, 0.13, 0.13, 0.13, 0.05], {}),
+    ]
+    # The lit disc numbered before both its line neighbours (a mesh's numbering need not follow the line): its
+    # two cuts must still go to two slots (the sorted rows' rounds).
+    cases.append(([1, 0, 0, 0, 0, 0, 0], None, {3: [[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 6: [[1.0, 0.0, 0.0]],
+                                                7: [[-1.0, 0.0, 0.0]]}, [3, 0, 1, 2, 4, 5, 6]))
+    for E_line, radii_line, want, *order in cases:
+        discs, t, area, through, direct, E = _line_case(np.asarray(E_line, float), radii_line, *order)
+        clip0 = t.clip.copy()
+        t2, area2, d2 = stage_line_steps(discs, t, area, through, direct, lambda *_: None)
+        for i in range(len(t)):
             used = t2.clip[i, :, 3] < NO_CLIP / 2
-            extra = [ch for ch in t2.clip[i, used] if abs(ch[1]) < 0.5]  # chords other than the strip's
+            extra = sorted((tuple(ch) for ch in t2.clip[i, used] if abs(ch[1]) < 0.5), key=lambda x: x[0])
+            np.testing.assert_array_equal(t2.clip[i, :2], clip0[i, :2])  # the strip's chords kept
             if i in want:
-                assert len(extra) == 1, i
-                np.testing.assert_allclose(extra[0], [*want[i], 0.05], atol=1e-12)
+                np.testing.assert_allclose(extra, [[*u, 0.05] for u in sorted(want[i])], atol=1e-12)
             else:
-                assert extra == [], i
+                assert extra == [], (E_line, i)
                 assert area2[i] == area[i]
-        np.testing.assert_allclose(area2, region_moments(radii, t2.clip, n)[0], rtol=1e-12)
-        if want:
-            assert area2[3] < area[3] and area2[4] < area[4]
+        np.testing.assert_allclose(area2, region_moments(t.radii, t2.clip, t.normals)[0], rtol=1e-12)
+        assert all(area2[i] < area[i] for i in want)
         np.testing.assert_allclose(d2.flux[:, 0] / area2, E, rtol=1e-12)
         np.testing.assert_allclose(d2.var / area2 ** 2, 0.01 * E ** 2, rtol=1e-12)
-        assert t.clip is clip and np.all(clip[:, 2:, 3] == NO_CLIP)  # the caller's targets left as they were
+        np.testing.assert_array_equal(t.clip, clip0)  # the caller's targets left as they were
+
+
+def test_line_steps_leave_a_bake_without_through_discs_or_chords_or_with_the_rule_off_as_it_is(monkeypatch):
+    """stage_line_steps returns its inputs themselves with no surface through any disc (the clip stage off:
+    None), with no chords at all, and with LINE_STEP set to 0 (the rule off)."""
+    from detp_bake.detp_addon import bake as B
+
+    discs, t, area, through, direct, _ = _line_case(np.array([0, 0, 0, 0, 1, 1, 1], float))
+    for args in ((t, area, None, direct), (dataclasses_replace(t, clip=None), area, through, direct)):
+        out = B.stage_line_steps(discs, *args, lambda *_: None)
+        assert out[0] is args[0] and out[1] is args[1] and out[2] is args[3]
+    monkeypatch.setattr(B, "LINE_STEP", 0.0)
+    out = B.stage_line_steps(discs, t, area, through, direct, lambda *_: None)
+    assert out[0] is t and out[1] is area and out[2] is direct
+
+
+def dataclasses_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
 
 
 def test_a_bake_cuts_the_line_discs_where_a_shadow_crosses_the_line_and_keeps_their_direct_light():

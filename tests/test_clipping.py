@@ -775,17 +775,20 @@ def test_a_vertex_with_a_surface_a_hair_off_it_weighs_its_sides_by_its_real_corn
     (no chord; ``through`` its normal) and each side weighs 1/2 (``through_w``). The empty slots are no corner
     on either side (they lie at the vertex, 3e-5 from the wall: a mutant that took them would weigh 7 : 1).
     A second vertex (1 m along the wall) with no corners known (all slots empty, as a partly covered disc's,
-    bake.py) and no side of its own is on both sides too, at 1/2 each. Exact: counts of corners; the wall's
-    hit is float32 (1e-7 of 0.1 m, under the 3e-5 margin)."""
+    bake.py) and no side of its own is on both sides too, at 1/2 each. A third (2 m along) has one corner
+    beyond the wall and two on its own side: the + through side weighs its share, 1/3 or 2/3 as ``through``
+    points. Exact: counts of corners; the wall's hit is float32 (1e-7 of 0.1 m, under the 3e-5 margin)."""
     scene, hit = walls(((3e-5, -5, -1), (0, 10, 0), (0, 0, 2)))
-    offsets = np.zeros((2, 8, 3))
+    offsets = np.zeros((3, 8, 3))
     offsets[0, 0] = [-0.05, 0.0, 0.0]
     offsets[0, 1] = [0.05, 0.0, 0.0]
-    through, tw = np.zeros((2, 3)), np.zeros(2)
-    c = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    clip, radii, area = clip_discs(c, np.tile(UP, (2, 1)), np.full(2, R), None, hit, scene.face_normals,
-                                   np.zeros((2, 3)), through=through, offsets=offsets, through_w=tw)
-    for i in range(2):
+    offsets[2, :3] = [[0.05, 0.0, 0.0], [-0.05, 0.03, 0.0], [-0.05, -0.03, 0.0]]
+    through, tw = np.zeros((3, 3)), np.zeros(3)
+    c = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 2.0, 0.0]])
+    clip, radii, area = clip_discs(c, np.tile(UP, (3, 1)), np.full(3, R), None, hit, scene.face_normals,
+                                   np.zeros((3, 3)), through=through, offsets=offsets, through_w=tw)
+    for i in range(3):
         assert len(active(clip[i])) == 0
         np.testing.assert_allclose(np.abs(through[i]), [1.0, 0.0, 0.0], atol=1e-6)
-    assert tw.tolist() == [0.5, 0.5]
+    assert tw[:2].tolist() == [0.5, 0.5]
+    assert tw[2] == pytest.approx(1 / 3 if through[2, 0] > 0 else 2 / 3, abs=1e-12)

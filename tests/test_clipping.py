@@ -792,3 +792,38 @@ def test_a_vertex_with_a_surface_a_hair_off_it_weighs_its_sides_by_its_real_corn
         np.testing.assert_allclose(np.abs(through[i]), [1.0, 0.0, 0.0], atol=1e-6)
     assert tw[:2].tolist() == [0.5, 0.5]
     assert tw[2] == pytest.approx(1 / 3 if through[2, 0] > 0 else 2 / 3, abs=1e-12)
+
+
+def test_a_wall_a_millimetre_off_the_vertex_cuts_on_its_corners_side_even_where_its_faces_lean_across():
+    """A wall 1 mm off the vertex (x = +0.001: beyond the corners' hair, 1e-4, within NEAR r): every corner's
+    shading point lies on the vertex's side (x < 0.001), though two of its three faces lie mostly across the
+    wall (their centroids at x = +0.05, so ``inward``, the faces' pull, points across it too). Cycles shades
+    those corners on the vertex's side, so the chord keeps that side: u = +x, D = 0.001. The same with the
+    picture mirrored (the wall at x = -0.001). Exact but for the float32 hit (1e-5 of D)."""
+    for sgn in (1.0, -1.0):
+        scene, hit = walls(((sgn * 0.001, -5, -1), (0, 10, 0), (0, 0, 2)))
+        offsets = np.zeros((1, 8, 3))
+        offsets[0, :3] = [[sgn * 0.05, 0.02, 0.0], [sgn * 0.05, -0.02, 0.0], [-sgn * 0.05, 0.0, 0.0]]
+        through, tw = np.zeros((1, 3)), np.zeros(1)
+        clip, radii, area = clip_discs(np.zeros((1, 3)), UP[None], np.array([R]), None, hit, scene.face_normals,
+                                       np.array([[sgn, 0.0, 0.0]]), through=through, offsets=offsets,
+                                       through_w=tw)
+        ch = active(clip[0])
+        assert len(ch) == 1 and not through.any()
+        np.testing.assert_allclose(ch[0, :3], [sgn, 0, 0], atol=1e-6)
+        assert ch[0, 3] == pytest.approx(0.001, rel=1e-4)
+
+
+def test_a_wall_met_only_past_the_wall_through_the_vertex_is_found_when_it_is_the_scenes_first_triangle():
+    """test_probes_go_on_past_a_wall_through_the_vertex's first disc, its second wall (x = -0.5 r) one triangle
+    and the scene's first: the probes' second layer meets nothing else, and it still counts (layers are kept
+    where any probe met a triangle, index 0 included). Chords as there: (+x, 0) and (-x, 0.5 r)."""
+    x0 = -0.5 * R
+    tris = np.array([[[x0, -10.0, -1.0], [x0, 0.5, -1.0], [x0, 0.5, 10.0]],
+                     [[0.0, -5.0, -1.0], [0.0, 5.0, -1.0], [0.0, 5.0, 1.0]],
+                     [[0.0, -5.0, -1.0], [0.0, 5.0, 1.0], [0.0, -5.0, 1.0]]])
+    scene = Scene(tris, np.zeros((3, 3)), np.zeros((3, 3)))
+    hit = EmbreeTracer(scene).intersect
+    clip, radii, area = clip_discs(np.array([[0.0, -0.25, 0.0]]), UP[None], np.array([R]), None, hit,
+                                   scene.face_normals, np.array([[-1.0, 0, 0]]))
+    np.testing.assert_allclose(active(clip[0]), [[1, 0, 0, 0.0], [-1, 0, 0, 0.5 * R]], atol=1e-5 * R)

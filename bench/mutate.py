@@ -239,7 +239,10 @@ MODULES = {
                                                # (added for the 30% sample's survivors 67 and 236)
                                                "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
                                                "tests/test_lightmap.py::test_failed_bake_leaves_nothing_behind",
-                                               "tests/test_lightmap.py::test_cancelled_bake_removes_the_created_uv_map"],
+                                               "tests/test_lightmap.py::test_cancelled_bake_removes_the_created_uv_map",
+                                               # (added for the 2026-12-25 rest's survivors: the early check)
+                                               "tests/test_input_validation.py::test_a_lightmap_past_the_budget_is_refused_before_any_work",
+                                               "tests/test_input_validation.py::test_a_lightmap_sized_by_texels_per_metre_is_checked_at_its_own_size_not_the_resolution_field"],
                      ("cluster_from", "settings_from", "engine_denoise", "cache_mb_for", "check_props",
                       "_prepare_images", "texel_progress", "_radius_rule", "_oidn")),
     # Issue 26's set-up kept for a scene's next bake (memo.cached, its keys in bake.py, discs.unique_rows).

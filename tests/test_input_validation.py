@@ -371,6 +371,22 @@ def _run(pkg_path, *args, **kw):
                           timeout=300, **kw)
 
 
+def test_a_file_that_starts_as_a_blend_but_blender_cannot_read_is_exit_2_with_its_reason(pkg_path, tmp_path):
+    # check_input passes a file that starts as a .blend (b"BLENDER"); Blender's own reader then refuses the
+    # rest ("Missing DNA block"), a RuntimeError of open_mainfile, which must be the input's exit 2 with
+    # Blender's reason, not an internal error (mutant: that except clause taking another exception), and
+    # nothing written.
+    bad = tmp_path / "truncated.blend"
+    bad.write_bytes(b"BLENDER-v500REND" + b"\0" * 4 + b"garbage " * 8)
+    out = tmp_path / "o.blend"
+    p = _run(pkg_path, "bake", str(bad), "--out", str(out))
+    assert p.returncode == 2, p.stderr
+    err = [x for x in p.stderr.splitlines() if x.startswith("error:")]
+    assert len(err) == 1 and err[0].startswith(f"error: cannot open {bad}: unreadable or corrupt .blend ("), err
+    assert "Missing DNA block" in err[0]
+    assert not out.exists() and not list(tmp_path.glob("o.blend*"))
+
+
 def test_a_refusal_by_the_bake_is_printed_once(pkg_path, tmp_path):
     U.reset()
     U.grid_plane(cuts=2)
@@ -563,6 +579,28 @@ def test_a_lightmap_past_the_budget_is_refused_before_any_work(monkeypatch, tmp_
     with pytest.raises(RuntimeError, match=f"the largest resolution that fits is {largest}\n"):
         bpy.ops.detp.bake()
     assert len(plane.data.uv_layers) == n_uv and not os.listdir(tmp_path)  # (no UV map made, no EXR)
+
+
+def test_a_lightmap_sized_by_texels_per_metre_is_checked_at_its_own_size_not_the_resolution_field(monkeypatch,
+                                                                                                    tmp_path):
+    # With Texels per Metre set, the Resolution field is not the map's size: the early check (before any UV map)
+    # is for a fixed resolution only, and the map made from the texel density is checked at its own size. The
+    # 2 m plane at 4 texels/m fits the 1 MB budget that a 64^2 map does not (mutant: the early check for
+    # texels_per_meter >= 0, which refused this bake by the field's 64).
+    from detp_bake.operators import preferences
+
+    plane = _plane()
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 64, str(tmp_path) + os.sep
+    s.texels_per_meter = 4.0
+    monkeypatch.setitem(preferences.DEFAULTS, "bake_memory_mb", 1)
+    monkeypatch.setattr(memory_budget, "PROCESS_BYTES", 0)
+    try:
+        assert bpy.ops.detp.bake() == {"FINISHED"}
+    finally:
+        s.texels_per_meter = 0.0
+    img = bpy.data.images.get(f"{plane.name}_DETP")
+    assert img is not None and tuple(img.size)[0] < 64 and os.listdir(tmp_path)
 
 
 def test_a_16k_lightmap_of_a_floor_is_refused_on_the_command_line(pkg_path, tmp_path):

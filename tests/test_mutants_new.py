@@ -2295,3 +2295,22 @@ def test_a_surface_within_the_near_hit_tolerance_of_a_shadow_rays_start_does_not
                 else:
                     vis = _visible_from(tracer, o, y, dist, eps)
                 assert vis.tolist() == [want] * 3, (perm, glass, heights)
+
+# -- bake_job.py: the texels' progress lines (the bake_job_new key, the rest of its sample) ---------------------
+def test_the_texels_progress_is_said_at_most_every_so_many_seconds():
+    # bake_job.texel_progress logs "texels of 'Floor' (W x H): N% prepared" at most every every_s seconds, so a
+    # big map's preparation says where it is without flooding the log: calls within the interval say nothing,
+    # and with an interval of 0 each call says its share (mutant: now + last >= every_s, every call logged).
+    from detp_bake.operators import bake_job
+
+    src = SimpleNamespace(name="Floor", width=2048, height=1024)
+    said = []
+    progress = bake_job.texel_progress(src, said.append, every_s=3600.0)
+    for done in (0.1, 0.5, 0.9):
+        progress(done)
+    assert said == []
+    progress = bake_job.texel_progress(src, said.append, every_s=0.0)
+    progress(0.25)
+    progress(0.5)
+    assert said == ["texels of 'Floor' (2048 x 1024): 25% prepared", "texels of 'Floor' (2048 x 1024): 50% prepared"]
+    assert bake_job.texel_progress(src, None) is None

@@ -120,11 +120,12 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
     job = bake_job.prepare(bpy.context)
     assert not job.oidn and job.settings.denoise
     note = next(n for n in job.notes if "Open Image Denoise left out" in n)
-    # The crossings it names: TARGET_CROSSINGS (100) x the ratio squared, 0.64 here (mutants, bake_job 221: the
-    # ratio divided, 1.6e4; the radii multiplied, 0.0).
+    # The crossings it names: TARGET_CROSSINGS (100) x the ratio squared, 0.64 here, printed 0.6 (mutants,
+    # bake_job 221: the ratio divided, 1.6e4; the radii multiplied, 0.0; 100 ** (the ratio squared), 1.0).
     import re
     crossings = float(re.search(r"about ([0-9.]+) photon crossings", note).group(1))
     assert 0.1 < crossings < 100 * oidn.MIN_FLOOR_RATIO ** 2, note
+    assert 0.4 <= crossings <= 0.8, note
     assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
     TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
     assert bake_job.prepare(bpy.context).oidn

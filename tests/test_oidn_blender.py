@@ -126,6 +126,9 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
     crossings = float(re.search(r"about ([0-9.]+) photon crossings", note).group(1))
     assert 0.1 < crossings < 100 * oidn.MIN_FLOOR_RATIO ** 2, note
     assert 0.4 <= crossings <= 0.8, note
+    # ... and its noise, about 1 / sqrt(crossings): 125% (mutant: sqrt(crossings), 80%).
+    noise = float(re.search(r"noise about ([0-9]+)%", note).group(1))
+    assert 110 <= noise <= 160, note
     assert np.median(job.texels[0].discs.radii) >= job.texels[0].stats["texel_spacing_median"]
     TL.lit_scene(split=True, photons=2_000_000, radius=0.0, res=128, denoise="OIDN")
     assert bake_job.prepare(bpy.context).oidn

@@ -211,7 +211,9 @@ MODULES = {
         "the_bakes_warnings_are_printed_on_stderr_one_a_line",
         "with_nothing_selected_the_command_line_bakes_every_renderable_mesh_and_nothing_else",
         "the_objects_option_bakes_the_objects_it_names_and_refuses_a_name_the_file_lacks",
-        "the_lightmap_folder_is_checked_only_for_a_lightmap_bake_and_only_where_given")]
+        "the_lightmap_folder_is_checked_only_for_a_lightmap_bake_and_only_where_given",
+        # (added for the rest's survivor, 2026-12-25: open_mainfile's refusal)
+        "a_file_that_starts_as_a_blend_but_blender_cannot_read_is_exit_2_with_its_reason")]
         + ["tests/test_errors.py::test_the_command_line_exit_code_tells_a_bug_from_a_refusal",
            "tests/test_distributed.py::test_command_line_and_preferences_pick_the_cluster",
            "tests/test_mutants_new.py",

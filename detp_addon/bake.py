@@ -475,6 +475,17 @@ def stage_strips(discs, targets: Targets, area, log):
 THROUGH_STRIP = 0.5
 
 
+def _put_chords(clip, rows, u, D):
+    """Write chord (u[k], D[k]) into the first free slot of each disc rows[k] of ``clip`` (M, MAX_CHORDS, 4), in
+    place; a disc with no free slot is left as it is. Returns the rows written."""
+    free = clip[rows, :, 3] >= NO_CLIP / 2
+    some = free.any(axis=1)
+    rows, slot = rows[some], np.argmax(free[some], axis=1)
+    clip[rows, slot, :3] = np.asarray(u)[some]
+    clip[rows, slot, 3] = np.asarray(D)[some]
+    return rows
+
+
 def stage_through_strips(targets: Targets, area, through, log):
     """Discs with a surface through them (``through`` (M, 3), its in-plane normal, 0 where none: stage_clip)
     cut to a strip of half-width THROUGH_STRIP x r along the line, two chords (+-through, a) in their free
@@ -496,9 +507,7 @@ def stage_through_strips(targets: Targets, area, through, log):
         return targets, area, half
     a = THROUGH_STRIP * targets.radii[rows]
     for sign in (1.0, -1.0):
-        slot = np.argmax(clip[rows, :, 3] >= NO_CLIP / 2, axis=1)
-        clip[rows, slot, :3] = sign * through[rows]
-        clip[rows, slot, 3] = a
+        _put_chords(clip, rows, sign * through[rows], a)
     half[rows] = a
     area = np.array(area, dtype=np.float64, copy=True)
     area[rows] = region_moments(targets.radii[rows], clip[rows], targets.normals[rows])[0]
@@ -549,16 +558,9 @@ def stage_line_steps(discs, targets: Targets, area, through, direct: Direct, log
     order = np.argsort(a, kind="stable")
     a, d, L = a[order], d[order], L[order]
     first = np.concatenate([[True], a[1:] != a[:-1]])
-    done = []
-    for sel in (first, ~first):  # a line disc has at most two line neighbours: one cut per row a round
-        rows, u, D = a[sel], d[sel] / L[sel, None], 0.5 * L[sel]
-        free = clip[rows, :, 3] >= NO_CLIP / 2
-        some = free.any(axis=1)  # (a disc with every slot taken stays as it is)
-        rows, u, D, free = rows[some], u[some], D[some], free[some]
-        slot = np.argmax(free, axis=1)
-        clip[rows, slot, :3] = u
-        clip[rows, slot, 3] = D
-        done.append(rows)
+    # A line disc has at most two line neighbours: one cut per row a round (a disc with every slot taken stays
+    # as it is).
+    done = [_put_chords(clip, a[sel], d[sel] / L[sel, None], 0.5 * L[sel]) for sel in (first, ~first)]
     cut = np.unique(np.concatenate(done))
     if not len(cut):
         return targets, area, direct

@@ -1,6 +1,7 @@
 """Issue 23, case 2: surfaces that pass through surfaces, as level designers build rooms (a floor running on
 under its walls, a wall through a roof), and columns of long thin quads. Engine level (no bpy), CPU, black
 surfaces lit by point lights, so every vertex's truth is the point formula (no bounces)."""
+import dataclasses
 import math
 
 import numpy as np
@@ -495,18 +496,12 @@ def test_line_steps_leave_a_bake_without_through_discs_or_chords_or_with_the_rul
     from detp_bake.detp_addon import bake as B
 
     discs, t, area, through, direct, _ = _line_case(np.array([0, 0, 0, 0, 1, 1, 1], float))
-    for args in ((t, area, None, direct), (dataclasses_replace(t, clip=None), area, through, direct)):
+    for args in ((t, area, None, direct), (dataclasses.replace(t, clip=None), area, through, direct)):
         out = B.stage_line_steps(discs, *args, lambda *_: None)
         assert out[0] is args[0] and out[1] is args[1] and out[2] is args[3]
     monkeypatch.setattr(B, "LINE_STEP", 0.0)
     out = B.stage_line_steps(discs, t, area, through, direct, lambda *_: None)
     assert out[0] is t and out[1] is area and out[2] is direct
-
-
-def dataclasses_replace(obj, **kw):
-    import dataclasses
-
-    return dataclasses.replace(obj, **kw)
 
 
 def test_a_bake_cuts_the_line_discs_where_a_shadow_crosses_the_line_and_keeps_their_direct_light():

@@ -158,6 +158,11 @@ def run_compositor(color, albedo, normal, quality="HIGH"):
         ng.links.new(dn.outputs["Image"], out.inputs[0])
         r = sc.render
         r.engine = "BLENDER_WORKBENCH"
+        # The CPU compositor: the GPU one (a new scene's default in bpy 5.3.1; 5.0.1 made it CPU) needs
+        # Blender's own GPU context, and where Blender has none (no EGL, no display) the render crashed the
+        # process. OIDN runs on the CPU either way; the two gave the same pixels bit for bit (bpy 5.3.1, EGL).
+        if "compositor_device" in r.bl_rna.properties:
+            r.compositor_device = "CPU"
         r.resolution_x, r.resolution_y, r.resolution_percentage = W, H, 100
         r.image_settings.file_format = "OPEN_EXR"
         r.image_settings.color_depth = "32"

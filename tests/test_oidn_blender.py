@@ -335,3 +335,44 @@ def test_oidns_measured_error_rescales_the_noise_written_and_its_time_is_its_own
     assert abs(scale - 1) > 0.05  # OIDN changed the error: the scale is not 1
     for before, after in zip(seen["noise"], rep.noise):
         np.testing.assert_allclose(after, before * scale, rtol=1e-12)
+
+
+# OIDN in a Blender process that has no GPU context of its own: Blender's EGL found no driver (glvnd pointed at no
+# vendor file) and no DISPLAY. Blender 5.3 makes new scenes with the GPU compositor, which then crashed the whole
+# process (a segfault in bpy.ops.render.render, the lightmap bake lost) where the CPU backend would have baked.
+_NO_GPU_OIDN = """
+import sys
+import numpy as np
+import bpy
+from detp_bake.operators import oidn
+seen = []
+bpy.app.handlers.render_init.append(lambda scene, *a: seen.append(scene.render.compositor_device))
+rng = np.random.default_rng(5)
+c, a = rng.random((24, 40, 3)), np.full((24, 40, 3), 0.5)
+n = np.zeros((24, 40, 3)); n[..., 2] = 1.0
+np.save(sys.argv[1], oidn.run_compositor(c, a, n))
+print("DEVICE", seen)
+"""
+
+
+def test_oidn_needs_no_gpu_context_of_blenders_own(tmp_path):
+    """Blender's compositor runs OIDN on its CPU device, so a Blender without a GPU context (no EGL, no display)
+    denoises as any other: no crash, the same pixels bit for bit (the GPU compositor's were the same where it ran:
+    checked on bpy 5.3.1 with EGL)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, __EGL_VENDOR_LIBRARY_FILENAMES=str(tmp_path / "no-vendor.json"))
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    out = tmp_path / "denoised.npy"
+    r = subprocess.run([sys.executable, "-c", _NO_GPU_OIDN, str(out)], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, f"rc {r.returncode}: " + (r.stdout + r.stderr)[-3000:]
+    assert "DEVICE ['CPU']" in r.stdout, r.stdout[-2000:]
+    rng = np.random.default_rng(5)
+    c, a = rng.random((24, 40, 3)), np.full((24, 40, 3), 0.5)
+    n = np.zeros((24, 40, 3))
+    n[..., 2] = 1.0
+    assert np.array_equal(np.load(out), oidn.run_compositor(c, a, n))

@@ -20,17 +20,17 @@ PY313    := $(VENV313)/bin/python
 STAMP313 := $(VENV313)/.installed
 # On Python 3.13 `make test` runs these (the whole suite runs on 3.11): the engine against closed forms and the
 # brute-force estimator, direct light, the GPU backend, the Blender-facing tests (operator, modal runner, every
-# ending of a bake, lightmaps), the extension install and bake, the bake's core and its errors, the end-point gather against brute force,
+# ending of a bake, lightmaps, OIDN on lightmaps: bpy 5.3's compositor is not 5.0's), the extension install and bake, the bake's core and its errors, the end-point gather against brute force,
 # the Dask bake (bit for bit against the in-process one), the bad-input checks (ranges, outputs, exit codes, the
 # child process, Ctrl-C, fuzzed files), the segments' end faces, the set-up kept between bakes, and one bake of
-# the demo scene (test_bake_blender.py::test_demo_writes_blend_and_timings). Left to 3.11 only: test_failure_cases.py (40 s
+# the demo scene (test_bake_blender.py::test_demo_writes_blend_and_timings). Left to 3.11 only, among others: test_failure_cases.py (40 s
 # of the same engine code on harder scenes) and test_sampling.py (the QMC sequences' statistics).
 TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py tests/test_gpu_estimate.py \
   tests/test_bake_blender.py tests/test_ui.py tests/test_lightmap.py tests/test_endings.py tests/test_extension.py \
   tests/test_batches.py tests/test_errors.py tests/test_crossings.py tests/test_distributed.py \
   tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py tests/test_clock.py \
   tests/test_input_validation.py tests/test_portals.py tests/test_through_surfaces.py tests/test_spot_radius.py \
-  tests/test_end_face.py tests/test_setup_cache.py
+  tests/test_end_face.py tests/test_setup_cache.py tests/test_oidn_blender.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }

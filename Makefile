@@ -88,6 +88,10 @@ MATRIX       := 4.2:$(PYTHON):bpy~=4.2.0,numpy==1.26.4 4.5:$(PYTHON):bpy~=4.5.0,
                 5:$(PYTHON313):bpy~=5.0 5-numpy2.2:$(PYTHON313):bpy~=5.0,numpy==2.2.6
 MATRIX_PKGS  := moderngl==5.13.0 glcontext==3.1.0 embreex==4.4.0.post1 OpenEXR==3.5.3 pytest==9.2.0
 MATRIX_TESTS := tests/test_extension.py tests/test_endings.py
+# The tests import the engine as ``detp_bake`` from this checkout (tests/conftest.py): each line's venv gets the
+# editable install of it, as .venv does (again where the venv's ``detp_bake`` is another checkout's or none).
+MATRIX_HERE  := import importlib.util as u, os, sys; s = u.find_spec('detp_bake'); \
+  sys.exit(not s or os.path.realpath(list(s.submodule_search_locations)[0]) != os.path.realpath('.'))
 
 test-matrix: wheels egl
 	@fail=; for spec in $(MATRIX); do \
@@ -98,6 +102,8 @@ test-matrix: wheels egl
 	    && $$v/bin/python -m pip install -q $$req $(MATRIX_PKGS) && touch $$v/.installed \
 	    || { fail="$$fail $$line(install)"; continue; }; \
 	  fi; \
+	  $$v/bin/python -c "$(MATRIX_HERE)" 2>/dev/null || $$v/bin/python -m pip install -q --no-deps -e . \
+	    || { fail="$$fail $$line(install)"; continue; }; \
 	  echo "== Blender $$line: $$($$v/bin/python -c 'import bpy, numpy, sys; print("bpy", bpy.app.version_string, "on Python", sys.version.split()[0], "with numpy", numpy.__version__)')"; \
 	  $$v/bin/python -m pytest -q -p no:cacheprovider $(MATRIX_TESTS) || fail="$$fail $$line"; \
 	done; \

@@ -98,6 +98,7 @@ def main():
     ap.add_argument("--spp", type=int, default=2048)
     ap.add_argument("--photons", type=int, default=1_000_000)
     ap.add_argument("--rows", type=int, default=6)
+    ap.add_argument("--dump", default=None, help="also save every row (npz) here")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "cornell_edge_rows"))
     a = ap.parse_args()
     import detp_bake
@@ -109,6 +110,7 @@ def main():
     runs = [detp_parts(objs, a.photons, seed) for seed in (0, 1)]
     ind = cycles_indirect(objs, list(EDGES), a.spp)
     res = {"spp": a.spp, "photons": a.photons, "objects": {}}
+    dump = {}
     lines = ["# The Cornell box's rows at the back wall's edge with the ceiling (issue 27)", "",
              f"`bench/cornell_edge_rows.py`: 64 bounces; Cycles' indirect light (pass INDIRECT, {a.spp} spp) "
              "beside its 4096-spp total; this bake's photons' part (the indirect light) and shadow rays' part, "
@@ -137,6 +139,12 @@ def main():
                          + (f"{q / cd:.3f}" if cd > 0.02 else "-") + " |")
         lines.append("")
         res["objects"][n] = rows
+        if a.dump:
+            xs = np.unique(d)
+            dump[n] = np.array([[x] + [float(v[(d == x) & mid].mean()) for v in (ref[k], ind[n], dp, dd)]
+                                for x in xs])
+    if a.dump:
+        np.savez(a.dump, **dump)
     with open(a.out + ".json", "w") as f:
         json.dump(res, f, indent=1)
     with open(a.out + ".md", "w") as f:

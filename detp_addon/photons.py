@@ -34,6 +34,7 @@ from .emission import (Bounds, build_emitters, scene_bounds, soft_disc_points, s
                        soft_sample_factor)
 from .cache_keys import arrays_key
 from .memo import MEMO
+from .errors import DetpError
 from .scene import Scene, SceneError
 
 
@@ -79,6 +80,25 @@ def _threads():
     return max(1, min(int(n), 8))
 
 
+class TracerUnavailable(DetpError):
+    """Embree (the embreex package the extension bundles) cannot be loaded in this Python."""
+
+
+def embree_missing(exc: BaseException, platform: str | None = None) -> str:
+    """The reason a bake gives when embreex does not import (``exc``), with what to do on ``platform``
+    (sys.platform by default): the zip's macOS wheel of embreex 4.4.0.post1 is built for macOS 13 or later
+    (macosx_13_0_arm64), while Blender installs it on any macOS it runs on."""
+    import sys
+
+    plat = sys.platform if platform is None else platform
+    what = (f"Embree, the ray tracer the bake needs (the embreex package this extension bundles), could not be "
+            f"loaded here ({type(exc).__name__}: {exc}). ")
+    if plat == "darwin":
+        return what + "The bundled embreex needs macOS 13 or later on Apple Silicon; on an older macOS no bake can run"
+    return what + ("Reinstall the extension from its zip for this Blender (Blender installs the wheels of its own "
+                   "Python and platform), or install embreex 4.4.0.post1 into Blender's Python")
+
+
 class EmbreeTracer:
     """Closest-hit and occlusion queries on the scene's triangles.
 
@@ -89,7 +109,10 @@ class EmbreeTracer:
     THREAD_MIN = 1 << 15  # rays per thread below which a query stays on one thread
 
     def __init__(self, scene: Scene, threads: int | None = None):
-        from embreex import mesh_construction, rtcore_scene  # deferred: heavy import
+        try:
+            from embreex import mesh_construction, rtcore_scene  # deferred: heavy import
+        except ImportError as exc:  # (a wheel this machine cannot load: a user's problem to fix, not a bug)
+            raise TracerUnavailable(embree_missing(exc)) from exc
 
         tris = scene.triangles
         keep = scene.areas > 0

@@ -91,6 +91,33 @@ def test_a_programming_error_in_a_stage_surfaces_with_its_traceback(capfd, monke
     assert bpy.ops.detp.bake() == {"FINISHED"}
 
 
+def test_embree_that_does_not_load_is_a_refusal_with_what_to_do(monkeypatch, capfd):
+    # The zip's macOS embreex wheel is built for macOS 13 (macosx_13_0_arm64) and Blender installs it on any
+    # macOS; a wheel that does not load was an internal error (a ModuleNotFoundError "bug") and the command
+    # line's exit 3. It is the user's machine: a refusal naming Embree and what to do, exit 1, nothing written.
+    from detp_bake.detp_addon import photons
+    from detp_bake.detp_addon.memo import MEMO
+    from detp_bake.operators import bake_op, cli
+
+    plane = _plane()
+    MEMO.clear()  # (no Embree scene kept from an earlier bake)
+    monkeypatch.setitem(sys.modules, "embreex", None)  # import embreex -> ImportError
+    with pytest.raises(RuntimeError, match="Bake failed: Embree, the ray tracer the bake needs") as info:
+        bpy.ops.detp.bake()
+    assert INTERNAL_ERROR not in str(info.value) and "Reinstall the extension" in str(info.value)
+    assert bake_op.last_failure == "user"
+    assert "DETP_Lighting" not in plane.data.color_attributes
+    assert cli._bake_selected(bpy)[0] == 1
+    assert "Traceback" not in capfd.readouterr().err
+    exc = ImportError("dlopen: Symbol not found (built for macOS 13.0)")
+    mac = photons.embree_missing(exc, "darwin")
+    assert "macOS 13 or later" in mac and "Symbol not found" in mac and "Reinstall" not in mac
+    assert issubclass(photons.TracerUnavailable, DetpError)
+    monkeypatch.undo()
+    MEMO.clear()
+    assert bpy.ops.detp.bake() == {"FINISHED"}
+
+
 def test_the_command_line_exit_code_tells_a_bug_from_a_refusal(monkeypatch, capfd):
     from detp_bake.operators import cli
 

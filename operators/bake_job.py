@@ -24,7 +24,7 @@ from ..detp_addon.scene import Scene
 from ..detp_addon.errors import OutputError
 from .extract import ExtractError, SceneMaterials, check_bake_objects, extract_bake_mesh, extract_scene
 from .preferences import batch_size_for, get_prefs
-from .write import ColorAttributeWriter, LightmapWriter
+from .write import ColorAttributeWriter, LightmapWriter, openexr_module
 
 
 @dataclass
@@ -161,6 +161,7 @@ def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
 
     settings = settings_from(props, cluster=cluster)
     settings.validate()
+    openexr_module()  # (the EXRs' writer: refused now, not after the bake)
     from . import oidn
 
     use_oidn = props.denoise == "OIDN" and oidn.available()[0]

@@ -10,6 +10,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..detp_addon.errors import OutputError
+
+
+def openexr_module():
+    """The OpenEXR module the lightmaps are written with, or an OutputError saying it cannot be loaded (asked
+    before a lightmap bake, so a bake is never done only to fail at its writing)."""
+    try:
+        import OpenEXR
+    except ImportError as exc:
+        raise OutputError(f"OpenEXR, which writes the lightmaps' .exr files (the OpenEXR package this extension "
+                          f"bundles), could not be loaded here ({type(exc).__name__}: {exc}). Reinstall the "
+                          f"extension from its zip for this Blender, or bake colour attributes") from exc
+    return OpenEXR
+
 
 def _rgba(values):
     v = np.asarray(values, dtype=np.float32)
@@ -116,7 +130,7 @@ class LightmapWriter:
 
     @staticmethod
     def write_exr(path, pixels_bottom_up, header):
-        import OpenEXR
+        OpenEXR = openexr_module()
 
         h = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **header}
         top_down = np.ascontiguousarray(pixels_bottom_up[::-1], dtype=np.float32)

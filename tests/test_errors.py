@@ -118,6 +118,31 @@ def test_embree_that_does_not_load_is_a_refusal_with_what_to_do(monkeypatch, cap
     assert bpy.ops.detp.bake() == {"FINISHED"}
 
 
+def test_a_lightmap_bake_without_openexr_is_refused_before_the_bake(monkeypatch, tmp_path):
+    # OpenEXR (bundled, imported only to write the EXRs) that does not load failed after the whole bake, as an
+    # internal error. It is refused first: the reason, no bake run, no UV map made, no file, no image.
+    from detp_bake.operators import bake_job, bake_op
+
+    plane = _plane()
+    s = bpy.context.scene.detp
+    s.target, s.resolution, s.output_dir = "IMAGE_TEXTURES", 16, str(tmp_path) + "/"
+    uvs, images = len(plane.data.uv_layers), len(bpy.data.images)
+
+    def ran(*a, **k):
+        raise AssertionError("the bake ran")
+
+    monkeypatch.setattr(bake_job, "bake", ran)
+    monkeypatch.setattr(bake_job, "bake_lightmaps", ran)
+    monkeypatch.setitem(sys.modules, "OpenEXR", None)
+    with pytest.raises(RuntimeError, match="Bake failed: OpenEXR, which writes the lightmaps' .exr files") as info:
+        bpy.ops.detp.bake()
+    assert INTERNAL_ERROR not in str(info.value)
+    assert bake_op.last_failure == "user"
+    assert len(plane.data.uv_layers) == uvs and len(bpy.data.images) == images and not list(tmp_path.iterdir())
+    monkeypatch.undo()
+    s.target = "VERTEX_COLORS"
+
+
 def test_the_command_line_exit_code_tells_a_bug_from_a_refusal(monkeypatch, capfd):
     from detp_bake.operators import cli
 

@@ -96,7 +96,8 @@ class GPUContext:
         """The process-wide context for (backend, require), created on first use.
 
         ``require`` None: GL 4.3 (compute) if the platform gives it, else GL 3.3 core (macOS stops at 4.1;
-        the fragment mode runs there). The first failure's reason is kept in the second's message.
+        the fragment mode runs there). The first failure's reason is kept in the second's message, unless
+        it is the same reason.
         """
         if require is not None:
             return cls._get(backend, int(require))
@@ -106,7 +107,8 @@ class GPUContext:
             try:
                 return cls._get(backend, 330)
             except GPUUnavailable as e330:
-                raise GPUUnavailable(f"{e330} (and {e430})") from e330
+                # (one reason once where both asks failed alike: moderngl not importable, no display)
+                raise GPUUnavailable(str(e330) if str(e330) == str(e430) else f"{e330} (and {e430})") from e330
 
     @classmethod
     def _get(cls, backend, require):

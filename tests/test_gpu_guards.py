@@ -48,6 +48,24 @@ def test_a_context_that_cannot_be_queried_is_gpu_unavailable(monkeypatch):
     assert _BrokenContext.released
 
 
+def test_both_asks_failing_alike_give_their_reason_once(monkeypatch):
+    # get() asks for GL 4.3, then 3.3; where both fail for one reason (moderngl that does not import, no
+    # display) the warning said it twice ("X (and X)"); two different reasons are both kept.
+    reasons = {430: "moderngl cannot be imported: no module", 330: "moderngl cannot be imported: no module"}
+
+    def fail(cls, backend, require):
+        raise gpu_context.GPUUnavailable(reasons[require])
+
+    monkeypatch.setattr(gpu_context.GPUContext, "_get", classmethod(fail))
+    with pytest.raises(gpu_context.GPUUnavailable) as info:
+        gpu_context.GPUContext.get("egl")
+    assert str(info.value) == "moderngl cannot be imported: no module"
+    reasons[430] = "no GL 4.3 context"
+    with pytest.raises(gpu_context.GPUUnavailable) as info:
+        gpu_context.GPUContext.get("egl")
+    assert str(info.value) == "moderngl cannot be imported: no module (and no GL 4.3 context)"
+
+
 def test_a_malformed_limits_environment_is_gpu_unavailable(gc, monkeypatch):
     monkeypatch.setenv("DETP_GPU_LIMITS", "max_texture_size=lots")
     with pytest.raises(gpu_context.GPUUnavailable, match="max_texture_size must be an integer"):

@@ -286,6 +286,7 @@ class _Ctx:
         deg = np.bincount(a, minlength=M).astype(np.float64)
         s2 = (s2_raw + np.bincount(a, s2_raw[b], M)) / (1.0 + deg)
         self.s2 = np.where(self.usable, np.maximum(s2, 0.0), np.inf)
+        self.s2w = self.s2  # the variance the fit's weights read (the texel filter's: 1 where known, TexelPlan)
         self.rho = strength * RADIUS_FACTOR * self.r
         self.k = k
         self._var_ch = None  # each channel's variance, made by close() on its first call
@@ -356,7 +357,7 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     else:
         cand = geo_done
     at = _Gather(I, lo, n)
-    PT, s2, rho = ctx.PT, ctx.s2, ctx.rho
+    PT, s2, s2w, rho = ctx.PT, ctx.s2, ctx.s2w, ctx.rho
     # A column at a time (row gathers of (n, 3) are slow); each three-term sum in einsum("ij,ij->i")'s order,
     # ((x + z) + y), so the values are its bit for bit.
     d = [np.take(PT[c], J) - at(PT[c]) for c in range(3)]
@@ -369,7 +370,7 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
     # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
     first = ctx.close(I, J, at_i=at) & (kern > 0)
-    rows, cols, fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2, rho, noisy)
+    rows, cols, fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2w, rho, noisy)
     r = rows - lo
     chc = [np.take(x, cols) for x in ctx._chT]  # each channel at the fit's columns
     a0, a1, a2 = ([np.bincount(r, w * x, n) for x in chc] for w in fits)  # [channel] (n,)
@@ -377,7 +378,7 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
              for c, x in enumerate(ctx._chT)]
     second = ctx.close(I, J, resid, at_i=at) & (kern > 0)
     I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
-    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=False)
+    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2w, rho, noisy, slopes=False)
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
     v_f = np.bincount(rows - lo, L * L * s2[cols], n)
     n_nb = np.bincount(I - lo, minlength=n)
@@ -715,7 +716,12 @@ class TexelPlan:
         live = (kern > 0) & noisy
         s2j = s2[J]
         with np.errstate(invalid="ignore", divide="ignore"):
-            wn = np.where(live, kern * s2i / np.maximum(s2j, f32(1e-2) * s2i), f32(0))
+            # The kernel alone, not kern / s2_j: a texel's noise s2 (averaged over its 1-ring, whose discs lie a
+            # texel apart, a small fraction of their radius, so they hold nearly its own photons) follows its own
+            # photon count, and weights 1 / s2 favoured the texels that got fewer photons: a harmonic mean, -12%
+            # at 48% noise per disc on a uniformly lit plane (tests/test_denoise.py). Neighbours of unknown
+            # noise are left out, as before.
+            wn = np.where(live & np.isfinite(s2j), kern, f32(0))
         chi = ch[:, lo:hi]
         chJ = [ch[c][J] for c in range(C)]
         fin = np.isfinite(k)

@@ -192,6 +192,26 @@ def test_flat_region_error_is_at_least_one_and_a_half_times_lower(texels):
     assert e[False] / e[True] >= 1.5, e
 
 
+def test_the_texel_filter_keeps_a_dim_planes_mean():
+    """A 128 x 128 lightmap of the sky plane at 2,500 photons: about 48% noise per disc, the discs 6 texels
+    in radius, so a texel's 1-ring holds nearly its own photons. Weights kern / s2 with s2 averaged over that
+    1-ring followed each texel's own photons and took a harmonic mean: the denoised mean read 0.857 and 0.887
+    of the undenoised (seeds 1, 2; 0.859, 0.844 at 3, 4). With the kernel alone: 0.984, 0.996 (0.982,
+    0.988). The fresh L-room's default 512² lightmaps (bench/lightmap_fresh.py, 1 M photons) read 10-21% low
+    on their dimmest faces that way (0.98-1.01 undenoised)."""
+    scene, _ = _walls_scene(walls=False)
+    lm = _lightmap(scene, res=128)
+    m = {}
+    for dn in (False, True):
+        vals = []
+        for seed in (1, 2):
+            rep = bake(scene, [lm], _settings(dn, seed, photons=2_500))
+            assert not dn or rep.denoise["mode"] == "TEXEL"
+            vals.append(rep.values[0][np.abs(rep.discs[0].centers[:, :2]).max(axis=1) < 0.8, 0])
+        m[dn] = float(np.concatenate(vals).mean())
+    assert m[True] / m[False] >= 0.96, m
+
+
 def test_a_texture_edge_stays_sharp_in_the_written_colour():
     """A plane of two albedos (0.9 | 0.1, the edge between vertex columns) under the sky alone, baked as
     COMBINED (albedo x E / pi; truth: albedo x 1): the filter runs on the irradiance, before the albedo is
@@ -345,6 +365,7 @@ def test_the_texel_grid_filter_is_the_general_filter_on_its_neighbours():
     M = len(a["radii"])
     ctx = D._Ctx(a["values"], a["sigma"], plan.ring1, a["positions"], a["normals"], a["radii"], None, None,
                  a["clip"], 1.0, D.EDGE_K, D.CREASE_DEG, D.ALBEDO_TOL)
+    ctx.s2w = np.where(np.isfinite(ctx.s2), 1.0, np.inf)  # (the texel filter's weights: the kernel alone)
     live = plan.kern > 0
     I = np.broadcast_to(np.arange(M), plan.J.shape)[live]
     J = plan.J[live]

@@ -287,6 +287,7 @@ class _Ctx:
         s2 = (s2_raw + np.bincount(a, s2_raw[b], M)) / (1.0 + deg)
         self.s2 = np.where(self.usable, np.maximum(s2, 0.0), np.inf)
         self.s2w = self.s2  # the variance the fit's weights read (the texel filter's: 1 where known, TexelPlan)
+        self.guard_local = False  # the guard against the candidates' mean noise, not the element's (texels)
         self.rho = strength * RADIUS_FACTOR * self.r
         self.k = k
         self._var_ch = None  # each channel's variance, made by close() on its first call
@@ -367,6 +368,11 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     u1 = (d[0] * at.local(t1[0]) + d[2] * at.local(t1[2])) + d[1] * at.local(t1[1])
     u2 = (d[0] * at.local(t2[0]) + d[2] * at.local(t2[2])) + d[1] * at.local(t2[1])
     noisy = ctx.noisy[lo:hi]
+    s2g = s2[lo:hi]  # the guard's variance: the element's own, or (the texel filter) its candidates' mean
+    if ctx.guard_local:
+        known = (kern > 0) & np.isfinite(np.take(s2, J))
+        s2g = (s2g + np.bincount(I - lo, np.where(known, np.take(s2, J), 0.0), n)) \
+            / (1.0 + np.bincount(I - lo, known, n))
     # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
     # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
     first = ctx.close(I, J, at_i=at) & (kern > 0)
@@ -382,14 +388,14 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
     v_f = np.bincount(rows - lo, L * L * s2[cols], n)
     n_nb = np.bincount(I - lo, minlength=n)
-    filt = noisy & (n_nb > 0) & (v_f < s2[lo:hi]) & np.isfinite(v_f)
+    filt = noisy & (n_nb > 0) & (v_f < s2g) & np.isfinite(v_f)
     sel = filt[rows - lo]
     ident = lo + np.nonzero(~filt)[0]
     rows = np.concatenate([rows[sel], ident])
     cols = np.concatenate([cols[sel], ident])
     L = np.concatenate([L[sel], np.ones(len(ident))])
     counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()), "candidates": cand,
-              "kept": len(I), "ratios": v_f[filt] / s2[lo:hi][filt]}
+              "kept": len(I), "ratios": v_f[filt] / s2g[filt]}
     return rows, cols, L, counts
 
 
@@ -767,13 +773,17 @@ class TexelPlan:
             L = w * (i00.astype(f32) + u1 * i01.astype(f32) + u2 * i02.astype(f32))
             v_f = L_own * L_own * s2i + (L * L * s2j).sum(axis=0).astype(f64)
         n_nb = second.sum(axis=0)
-        filt = noisy & (n_nb > 0) & (v_f < s2i) & np.isfinite(v_f)
+        # The guard: against the noise averaged over the element and its candidates, not its own s2 (which
+        # follows its own photons: it kept the texels that got fewer, a downward bias; docs/denoise.md)
+        known = live & np.isfinite(s2j)
+        s2g = (s2i + np.where(known, s2j, f32(0)).sum(axis=0)) / (1 + known.sum(axis=0))
+        filt = noisy & (n_nb > 0) & (v_f < s2g) & np.isfinite(v_f)
         cols = np.concatenate([el[None, :], J])
         weights = np.concatenate([np.where(filt, L_own, 1.0)[None, :], np.where(second & filt, L, f32(0))]) \
             .astype(f64)
         counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()),
                   "candidates": self.candidates[lo // self.chunk], "kept": int(second.sum()),
-                  "ratios": v_f[filt] / s2i[filt]}
+                  "ratios": v_f[filt] / s2g[filt]}
         return None, cols, weights, counts
 
 

@@ -212,6 +212,41 @@ def test_the_texel_filter_keeps_a_dim_planes_mean():
     assert m[True] / m[False] >= 0.96, m
 
 
+def _photon_discs(seed, n=96, crossings=8.0, heavy=0.1, big=10.0):
+    """A synthetic n x n texel grid on a unit plane, discs of 6 texels' radius, each texel the sum of the
+    photons in its disc: a Poisson field of about ``crossings`` photons a disc, a share ``heavy`` of them
+    ``big`` times the others' power (photons of several lights and bounces), and the noise each texel's own
+    sqrt(sum phi^2), as the bake's."""
+    rng = np.random.default_rng(seed)
+    h, r = 1.0 / n, 6.0 / n
+    y, x = np.mgrid[0:n, 0:n]
+    P = np.stack([(x.ravel() + 0.5) * h, (y.ravel() + 0.5) * h, np.zeros(n * n)], axis=1)
+    k = rng.poisson(crossings / (np.pi * r * r))
+    at = rng.random((k, 2))
+    w = np.where(rng.random(k) < heavy, big, 1.0)
+    inside = ((P[:, None, :2] - at[None]) ** 2).sum(axis=-1) < r * r
+    a = np.pi * r * r
+    return (inside * w).sum(axis=1) / a, np.sqrt((inside * w * w).sum(axis=1)) / a, P, r, n
+
+
+def test_the_texel_filters_guard_does_not_keep_the_texels_that_got_fewer_photons():
+    """The guard (an element whose filtered variance would exceed its noise keeps its value) read each texel's
+    own noise, which follows its own photons: with photons of unequal power it kept the texels that got fewer
+    (and the weaker ones) and filtered the others toward their neighbours, a downward bias. Over four seeds
+    of _photon_discs (noise 58-69% per disc) the filtered mean read 0.957 of the unfiltered (0.944-0.971);
+    against the candidates' mean noise, 1.003 (0.994-1.011). The fresh L-room's dimmest faces read 0.93 of
+    Cycles that way (bench/lightmap_fresh.py), 1.00 after."""
+    ratios = []
+    for seed in range(4):
+        v, s, P, r, n = _photon_discs(seed)
+        vals = v[:, None] * np.ones(3)
+        F = D.texel_filter(vals, s, np.arange(n * n), np.zeros(n * n, np.int64), n, P,
+                           np.tile([0.0, 0.0, 1.0], (n * n, 1)), np.full(n * n, r))
+        inner = np.abs(P[:, :2] - 0.5).max(axis=1) < 0.4
+        ratios.append(F.apply(vals)[inner, 0].mean() / v[inner].mean())
+    assert abs(np.mean(ratios) - 1.0) <= 0.02, ratios
+
+
 def test_a_texture_edge_stays_sharp_in_the_written_colour():
     """A plane of two albedos (0.9 | 0.1, the edge between vertex columns) under the sky alone, baked as
     COMBINED (albedo x E / pi; truth: albedo x 1): the filter runs on the irradiance, before the albedo is
@@ -366,6 +401,7 @@ def test_the_texel_grid_filter_is_the_general_filter_on_its_neighbours():
     ctx = D._Ctx(a["values"], a["sigma"], plan.ring1, a["positions"], a["normals"], a["radii"], None, None,
                  a["clip"], 1.0, D.EDGE_K, D.CREASE_DEG, D.ALBEDO_TOL)
     ctx.s2w = np.where(np.isfinite(ctx.s2), 1.0, np.inf)  # (the texel filter's weights: the kernel alone)
+    ctx.guard_local = True  # (and its guard: against its candidates' mean noise)
     live = plan.kern > 0
     I = np.broadcast_to(np.arange(M), plan.J.shape)[live]
     J = plan.J[live]

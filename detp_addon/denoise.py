@@ -395,7 +395,7 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     cols = np.concatenate([cols[sel], ident])
     L = np.concatenate([L[sel], np.ones(len(ident))])
     counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()), "candidates": cand,
-              "kept": len(I), "ratios": v_f[filt] / s2g[filt]}
+              "kept": len(I), "ratios": v_f[filt] / s2[lo:hi][filt]}
     return rows, cols, L, counts
 
 
@@ -783,7 +783,7 @@ class TexelPlan:
             .astype(f64)
         counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()),
                   "candidates": self.candidates[lo // self.chunk], "kept": int(second.sum()),
-                  "ratios": v_f[filt] / s2g[filt]}
+                  "ratios": v_f[filt] / s2i[filt]}
         return None, cols, weights, counts
 
 

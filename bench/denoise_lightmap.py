@@ -40,6 +40,8 @@ def main():
     if args.ref_spp:
         a, b, _s, _hit = LE.cached_reference(objs, args.res, args.ref_spp, os.path.join(HERE, "cache"))
         ref = (a + b) / 2
+        # The reference's own noise, RMS((a - b) / 2) over its mean: taken out of each error in quadrature.
+        ref_noise = float(np.sqrt(np.mean(((a - b) / 2) ** 2)) / ref.mean())
     rows = {}
     for mode in ("OFF", "ON"):
         bpy.context.scene.detp.denoise = mode
@@ -52,14 +54,21 @@ def main():
                "denoise": info.get("denoise"), "timings_s (shared machine, not a claim)": info.get("timings_s")}
         if ref is not None:
             row["error_vs_cycles"] = [LE.rrmse(d, ref) for d in (d1, d2)]
+            row["error_vs_cycles_reference_noise_removed"] = [
+                float(np.sqrt(max(e * e - ref_noise * ref_noise, 0.0))) for e in row["error_vs_cycles"]]
         rows[mode] = row
         print(mode, {k: v for k, v in row.items() if k != "denoise"}, flush=True)
     rows["ON"]["shift"] = rows["ON"]["mean"] / rows["OFF"]["mean"] - 1
     print("noise ratio", rows["OFF"]["noise_two_seeds"] / rows["ON"]["noise_two_seeds"], "shift", rows["ON"]["shift"])
     if args.out:
+        doc = {"scene": "lightmap_error.py's five-wall box", "res": args.res, "backend": args.backend,
+               "photons": 1_000_000, "rows": rows}
+        if ref is not None:
+            doc["reference"] = (f"Cycles {args.ref_spp} spp (two {args.ref_spp // 2}-spp bakes, seeds 101 and 102; "
+                                "bench/lightmap_error.py cached_reference), 4 bounces")
+            doc["reference_noise"] = ref_noise
         with open(args.out, "w") as f:
-            json.dump({"scene": "lightmap_error.py's five-wall box", "res": args.res, "backend": args.backend,
-                       "photons": 1_000_000, "rows": rows}, f, indent=1)
+            json.dump(doc, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -59,6 +59,7 @@ import bpy  # noqa: E402
 from mathutils import Vector  # noqa: E402
 
 import blender_util as U  # noqa: E402
+from scenes import principled  # noqa: E402  (the demo's Principled material, one of each name)
 
 CACHE = os.path.join(HERE, "cache", "lightmap_fresh")
 OUT = os.path.join(HERE, "results")
@@ -68,19 +69,6 @@ H = 2.7
 
 #: name -> list of solids (lo, hi) boxes, for the hidden-texel test; filled by build()
 SOLIDS = []
-
-
-def principled(name, color):
-    mat = bpy.data.materials.get(name)
-    if mat is not None:
-        return mat
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    bsdf = mat.node_tree.nodes.get("Principled BSDF")
-    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
-    bsdf.inputs["Roughness"].default_value = 1.0
-    bsdf.inputs["Specular IOR Level"].default_value = 0.0
-    return mat
 
 
 def _link(name, me, mat):

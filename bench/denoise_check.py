@@ -67,6 +67,7 @@ def main():
         from detp_bake.detp_addon import denoise as D
 
         D.mesh_filter.__kwdefaults__["k"] = args.k
+        D.MeshPlan.filter.__defaults__ = (args.k,)  # (the bake's vertex targets: bake.mesh_plan's plans)
     tag = "" if args.bounces == 4 else f"_{args.bounces}bounces"
     if args.scene == "cornell":
         objs, _ = S.SCENES["cornell"]()

@@ -861,12 +861,12 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             u = 1.0 if uncovered is None else uncovered[sl][:, None]
             Ed = direct.flux[sl] * u / np.maximum(area[sl], 1e-300)[:, None]
             Ep = E - Ed
-            F = dn.mesh_filter(Ep, np.sqrt(vp[sl]), ds.neighbours, *geo, **kw)
-            Fd = (dn.mesh_filter(Ed, np.sqrt(vd[sl]), ds.neighbours, *geo, **kw) if (vd[sl] > 0).any()
-                  else dn.MeshFilter.identity(len(ds)))
+            plan = mesh_plan(ds.neighbours, geo, kw)  # the two parts' neighbourhoods: one geometry
+            F = plan.filter(Ep, np.sqrt(vp[sl]))
+            Fd = plan.filter(Ed, np.sqrt(vd[sl])) if (vd[sl] > 0).any() else dn.MeshFilter.identity(len(ds))
             modes.add("MESH")
         elif vertex[m] and ds.neighbours is not None and len(ds) >= 2:
-            F = dn.mesh_filter(E, sig, ds.neighbours, *geo, **kw)
+            F = mesh_plan(ds.neighbours, geo, kw).filter(E, sig)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
             F = dn.texel_filter(E, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
@@ -930,6 +930,21 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
         f"{noise.expected_error:.2%} -> " + (f"{err:.2%} (measured on the held-out halves)" if measured
                                                else "not measured"))
     return out_v, out_n, info, (err if measured else noise.expected_error)
+
+
+def mesh_plan(neighbours, geo, kw):
+    """denoise.MeshPlan of one vertex target (its neighbourhoods: they read only the discs, their mesh edges,
+    albedo and clip chords), kept for the target's next bake with the same discs and settings (memo.cached)."""
+    from . import denoise as dn
+
+    consts = (dn.RADIUS_FACTOR, dn.MAX_RINGS, dn.CONTACT_BAND, dn.CONTACT_REACH, dn.CREASE_DEG, dn.ALBEDO_TOL,
+              dn.ACROSS_TOL, dn.NO_CLIP, float(kw["strength"]))
+    key = arrays_key(neighbours, *geo, kw["albedo"], kw["clip"], prefix=repr(("mesh_plan", consts)).encode())
+
+    def make():
+        return dn.MeshPlan(neighbours, *geo, **kw).pairs()
+
+    return dn.MeshPlan(neighbours, *geo, **kw, pairs=cached(_SETUP, key, make))
 
 
 def target_slices(discs: list[DiscSet]) -> list[slice]:

@@ -15,9 +15,9 @@ mesh connectivity (pairs of elements across mesh edges), the per-element estimat
 optionally albedo, material ids and clip chords (clipping.py: a chord is a wall through the disc).
 
 Which neighbours count. Element j is a neighbour of i if it is reached from i through at most a few rings of
-mesh edges, each edge passing every test below, lies within rho_i = ``strength`` x RADIUS_FACTOR x r_i of it
-(r_i the disc radius: wider discs at fewer photons, so wider filters), and passes the same tests against i
-itself:
+mesh edges, each edge passing every test below (from a noisy element), lies within rho_i = ``strength`` x
+RADIUS_FACTOR x r_i of it (r_i the disc radius: wider discs at fewer photons, so wider filters), and passes the
+same tests against i itself (``MeshPlan``: what of this reads no values, kept between a mesh's filters):
 
 - **crease**: normals within ``crease_deg`` (25 degrees);
 - **material / albedo edge**: the same material id (if given), albedo within ``albedo_tol`` (0.1, any channel);
@@ -54,7 +54,7 @@ import numpy as np
 from .clipping import ACROSS_TOL
 from .errors import DetpError
 
-__all__ = ["MeshFilter", "GridFilter", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K",
+__all__ = ["MeshFilter", "GridFilter", "MeshPlan", "mesh_filter", "texel_filter", "TexelPlan", "RADIUS_FACTOR", "EDGE_K",
            "CREASE_DEG",
            "ALBEDO_TOL"]
 
@@ -82,6 +82,19 @@ class MeshFilter:
     cols: np.ndarray
     weights: np.ndarray
     stats: dict = field(default_factory=dict)
+    # rows in order, every row 0..M-1 present (mesh_filter's): the row sums by np.add.reduceat over their runs,
+    # a tenth of a bincount's time (_Gather.sum)
+    row_runs: bool = False
+
+    def _row_sum(self, x):
+        if not self.row_runs:
+            return np.bincount(self.rows, x, self.M)
+        if self.M == 0:
+            return np.zeros(0)
+        starts = self.__dict__.get("_starts")
+        if starts is None:
+            starts = self.__dict__["_starts"] = np.searchsorted(self.rows, np.arange(self.M))
+        return np.add.reduceat(x, starts)
 
     def apply(self, x):
         """W x for x of shape (M,) or (M, C)."""
@@ -89,19 +102,18 @@ class MeshFilter:
         if x.shape[0] != self.M:
             raise DenoiseError(f"the filter is over {self.M} elements, not {x.shape[0]}")
         if x.ndim == 1:
-            return np.bincount(self.rows, self.weights * x[self.cols], self.M)
-        return np.stack([np.bincount(self.rows, self.weights * x[self.cols, c], self.M)
-                         for c in range(x.shape[1])], axis=1)
+            return self._row_sum(self.weights * x[self.cols])
+        return np.stack([self._row_sum(self.weights * x[self.cols, c]) for c in range(x.shape[1])], axis=1)
 
     def variance(self, v):
         """(M,) the variance of W x where x's elements are independent with variances v (M,)."""
         v = np.asarray(v, dtype=np.float64)
-        return np.bincount(self.rows, self.weights * self.weights * v[self.cols], self.M)
+        return self._row_sum(self.weights * self.weights * v[self.cols])
 
     @classmethod
     def identity(cls, M):
         i = np.arange(M)
-        return cls(M, i, i.copy(), np.ones(M), {"neighbours_mean": 0.0, "filtered": 0})
+        return cls(M, i, i.copy(), np.ones(M), {"neighbours_mean": 0.0, "filtered": 0}, row_runs=True)
 
 
 @dataclass
@@ -306,16 +318,20 @@ class _Ctx:
         columns (n,)). ``at_i``: as _geo_ok's."""
         if not np.isfinite(self.k):
             return np.ones(len(i), bool)
-        if self._var_ch is None:  # (C, M) columns: the pairs' gathers a channel at a time
-            with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
-                self._var_ch = np.ascontiguousarray((self.s2[:, None] * self.ch_scale ** 2).T)
         take_i = (lambda x: np.take(x, i)) if at_i is None else at_i
         ok = np.ones(len(i), bool)
-        for c, (var, ch) in enumerate(zip(self._var_ch, self._chT)):
+        for c, (var, ch) in enumerate(zip(self.var_channels(), self._chT)):
             dv = np.take(ch, j) - take_i(ch) if resid is None else resid[c]
             tol = self.k * np.sqrt(take_i(var) + np.take(var, j))
             ok &= np.abs(dv) <= tol
         return ok
+
+    def var_channels(self):
+        """(C, M): each channel's variance (the edge test's), made on the first call."""
+        if self._var_ch is None:  # (C, M) columns: the pairs' gathers a channel at a time
+            with np.errstate(invalid="ignore"):  # (an unusable element's inf times a 0 scale: no pair reads it)
+                self._var_ch = np.ascontiguousarray((self.s2[:, None] * self.ch_scale ** 2).T)
+        return self._var_ch
 
     def geo_ok(self, i, j, at_i=None):
         return _geo_ok(i, j, *self.geo_args, **self.geo_cols, at_i=at_i)
@@ -331,6 +347,32 @@ class _Gather:
         self.I, self.lo, self.n = I, lo, n
         self.sorted = len(I) < 2 or bool((I[1:] >= I[:-1]).all())
         self.cnt = np.bincount(I - lo, minlength=n) if self.sorted else None
+        self._segments = None
+
+    def subset(self, keep):
+        """The _Gather of the pairs I[keep] (keep (len(I),) bool): its counts from this one's runs where I is
+        sorted (no bincount of the pairs again)."""
+        if not self.sorted:
+            return _Gather(self.I[keep], self.lo, self.n)
+        g = _Gather.__new__(_Gather)
+        g.I, g.lo, g.n, g.sorted, g._segments = self.I[keep], self.lo, self.n, True, None
+        g.cnt = np.rint(self.sum(keep.astype(np.float64))).astype(np.int64)
+        return g
+
+    def sum(self, x):
+        """(n,) the sums of x (one float per pair) by first element: np.bincount(I - lo, x, n)'s values, where I
+        comes sorted by np.add.reduceat over each element's run of pairs (ten times faster: 0.024 against 0.25 ms
+        on 92 k pairs; the same sums, each left to right)."""
+        if not self.sorted:
+            return np.bincount(self.I - self.lo, x, self.n)
+        if self._segments is None:
+            nz = np.nonzero(self.cnt)[0]
+            self._segments = (nz, (np.cumsum(self.cnt) - self.cnt)[nz])
+        nz, starts = self._segments
+        out = np.zeros(self.n)
+        if len(nz):
+            out[nz] = np.add.reduceat(np.asarray(x, dtype=np.float64), starts)
+        return out
 
     def __call__(self, x):
         """x (M,) at I."""
@@ -345,10 +387,27 @@ class _Gather:
         return np.repeat(x, self.cnt)
 
 
-def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
+def _pair_geometry(ctx: _Ctx, lo, n, I, J, at=None):
+    """(kern, u1, u2) of pairs (I in lo..lo+n-1, J): the Epanechnikov kernel in distance over rho_i and the
+    offset's coordinates in i's tangent basis. ``at``: _Gather(I, lo, n), if made."""
+    at = _Gather(I, lo, n) if at is None else at
+    PT, rho = ctx.PT, ctx.rho
+    # A column at a time (row gathers of (n, 3) are slow); each three-term sum in einsum("ij,ij->i")'s order,
+    # ((x + z) + y), so the values are its bit for bit.
+    d = [np.take(PT[c], J) - at(PT[c]) for c in range(3)]
+    rI = at(rho)
+    kern = np.maximum(1.0 - ((d[0] * d[0] + d[2] * d[2]) + d[1] * d[1]) / (rI * rI), 0.0)
+    t1, t2 = (np.ascontiguousarray(t.T) for t in _basis(ctx.N[lo:lo + n]))
+    u1 = (d[0] * at.local(t1[0]) + d[2] * at.local(t1[2])) + d[1] * at.local(t1[1])
+    u2 = (d[0] * at.local(t2[0]) + d[2] * at.local(t2[2])) + d[1] * at.local(t2[1])
+    return kern, u1, u2
+
+
+def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None, pair_geometry=None):
     """The filter's rows for elements lo..hi-1 from their candidate neighbours (I in lo..hi-1, J): the pair
     tests against the element, the two-pass local-linear fit, the variance guard. Returns (rows, cols, weights,
-    counts): rows global. ``geo_done``: the geometric tests were applied already, to this many candidates."""
+    counts): rows global. ``geo_done``: the geometric tests were applied already, to this many candidates;
+    ``pair_geometry``: the pairs' (kern, u1, u2) (_pair_geometry), if known."""
     n = hi - lo
     # I comes sorted from _grow: its gathers by _Gather's repeats, the same values as np.take's
     if geo_done is None:
@@ -358,15 +417,8 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
     else:
         cand = geo_done
     at = _Gather(I, lo, n)
-    PT, s2, s2w, rho = ctx.PT, ctx.s2, ctx.s2w, ctx.rho
-    # A column at a time (row gathers of (n, 3) are slow); each three-term sum in einsum("ij,ij->i")'s order,
-    # ((x + z) + y), so the values are its bit for bit.
-    d = [np.take(PT[c], J) - at(PT[c]) for c in range(3)]
-    rI = at(rho)
-    kern = np.maximum(1.0 - ((d[0] * d[0] + d[2] * d[2]) + d[1] * d[1]) / (rI * rI), 0.0)
-    t1, t2 = (np.ascontiguousarray(t.T) for t in _basis(ctx.N[lo:hi]))
-    u1 = (d[0] * at.local(t1[0]) + d[2] * at.local(t1[2])) + d[1] * at.local(t1[1])
-    u2 = (d[0] * at.local(t2[0]) + d[2] * at.local(t2[2])) + d[1] * at.local(t2[1])
+    s2, s2w, rho = ctx.s2, ctx.s2w, ctx.rho
+    kern, u1, u2 = _pair_geometry(ctx, lo, n, I, J, at) if pair_geometry is None else pair_geometry
     noisy = ctx.noisy[lo:hi]
     s2g = s2[lo:hi]  # the guard's variance: the element's own, or (the texel filter) its candidates' mean
     if ctx.guard_local:
@@ -374,26 +426,52 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None):
         s2g = (s2g + np.bincount(I - lo, np.where(known, np.take(s2, J), 0.0), n)) \
             / (1.0 + np.bincount(I - lo, known, n))
     # Two passes: the first tests each neighbour's difference from the element, and its fit gives a plane; the
-    # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge).
-    first = ctx.close(I, J, at_i=at) & (kern > 0)
-    rows, cols, fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2w, rho, noisy)
-    r = rows - lo
-    chc = [np.take(x, cols) for x in ctx._chT]  # each channel at the fit's columns
-    a0, a1, a2 = ([np.bincount(r, w * x, n) for x in chc] for w in fits)  # [channel] (n,)
-    resid = [np.take(x, J) - ((at.local(a0[c]) + at.local(a1[c]) * u1) + at.local(a2[c]) * u2)
-             for c, x in enumerate(ctx._chT)]
-    second = ctx.close(I, J, resid, at_i=at) & (kern > 0)
-    I, J, kern, u1, u2 = I[second], J[second], kern[second], u1[second], u2[second]
-    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2w, rho, noisy, slopes=False)
+    # second tests each neighbour's residual from that plane (so a gradient is not taken for an edge). Each
+    # channel's values at the neighbours and the test's tolerance (ctx.close's), once for both.
+    yJ = [np.take(x, J) for x in ctx._chT]
+    first = kern > 0
+    if np.isfinite(ctx.k):
+        tol = [ctx.k * np.sqrt(at(var) + np.take(var, J)) for var in ctx.var_channels()]
+        for c, x in enumerate(ctx._chT):
+            first &= np.abs(yJ[c] - at(x)) <= tol[c]
+    fits = _local_linear(n, lo, I[first], J[first], kern[first], u1[first], u2[first], s2w, rho, noisy,
+                         ys=[(x[lo:hi], yJ[c][first]) for c, x in enumerate(ctx._chT)], at=at.subset(first))
+    second = kern > 0
+    if np.isfinite(ctx.k):
+        for c, (a0, a1, a2) in enumerate(fits):
+            resid = yJ[c] - ((at.local(a0) + at.local(a1) * u1) + at.local(a2) * u2)
+            second &= np.abs(resid) <= tol[c]
+    at2 = at.subset(second)
+    I, J, kern, u1, u2 = at2.I, J[second], kern[second], u1[second], u2[second]
+    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2w, rho, noisy, slopes=False, at=at2)
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
-    v_f = np.bincount(rows - lo, L * L * s2[cols], n)
-    n_nb = np.bincount(I - lo, minlength=n)
+    # (rows: the n elements' own first, then I's: their sums apart)
+    LL = L * L * s2[cols]
+    v_f = LL[:n] + at2.sum(LL[n:])
+    n_nb = at2.cnt if at2.sorted else np.bincount(I - lo, minlength=n)
     filt = noisy & (n_nb > 0) & (v_f < s2g) & np.isfinite(v_f)
-    sel = filt[rows - lo]
-    ident = lo + np.nonzero(~filt)[0]
-    rows = np.concatenate([rows[sel], ident])
-    cols = np.concatenate([cols[sel], ident])
-    L = np.concatenate([L[sel], np.ones(len(ident))])
+    if at2.sorted:
+        # Row by row, in order (MeshFilter.row_runs): each element's own entry (weight 1 where it keeps its
+        # value), then its neighbours' where it is filtered.
+        kept_nb = np.where(filt, n_nb, 0)
+        row_at = np.cumsum(1 + kept_nb) - (1 + kept_nb)  # each row's first entry
+        pair_row = I - lo
+        pick = filt[pair_row]
+        # pair k's place: its row's start, past the own entry, then its rank within the row's pairs
+        rank = np.arange(len(I)) - (np.cumsum(n_nb) - n_nb)[pair_row]
+        pos = (row_at[pair_row] + 1 + rank)[pick]
+        T = int(row_at[-1] + 1 + kept_nb[-1]) if n else 0
+        out_r, out_c, out_L = np.empty(T, np.int64), np.empty(T, np.int64), np.empty(T)
+        own = lo + np.arange(n)
+        out_r[row_at], out_c[row_at], out_L[row_at] = own, own, np.where(filt, L[:n], 1.0)
+        out_r[pos], out_c[pos], out_L[pos] = I[pick], J[pick], L[n:][pick]
+        rows, cols, L = out_r, out_c, out_L
+    else:
+        sel = filt[rows - lo]
+        ident = lo + np.nonzero(~filt)[0]
+        rows = np.concatenate([rows[sel], ident])
+        cols = np.concatenate([cols[sel], ident])
+        L = np.concatenate([L[sel], np.ones(len(ident))])
     counts = {"filtered": int(filt.sum()), "neighbours": int(n_nb[filt].sum()), "candidates": cand,
               "kept": len(I), "ratios": v_f[filt] / s2[lo:hi][filt]}
     return rows, cols, L, counts
@@ -411,41 +489,154 @@ def _finish(M, parts):
              "neighbours_mean": float(sum(x["neighbours"] for x in c) / filtered) if filtered else 0.0,
              "stopped_fraction": float(1.0 - sum(x["kept"] for x in c) / cand) if cand else 0.0,
              "variance_ratio_median": float(np.median(ratios)) if len(ratios) else 1.0}
-    return MeshFilter(M, rows, cols, L, stats)
+    # rows in order, each present, where every part's are (mesh_filter's one part of sorted pairs)
+    d = np.diff(rows)
+    runs = len(rows) > 0 and rows[0] == 0 and rows[-1] == M - 1 and bool(((d == 0) | (d == 1)).all())
+    return MeshFilter(M, rows, cols, L, stats, row_runs=runs)
 
 
 def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None, material=None, clip=None,
                 strength=1.0, k=EDGE_K, crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL,
-                max_rings=MAX_RINGS) -> MeshFilter:
+                max_rings=MAX_RINGS, plan=None) -> MeshFilter:
     """The filter for one mesh's elements (see the module doc).
 
     values (M,) or (M, C): the estimate (the tests' statistic is the channel mean); sigma (M,): its standard
     error (inf or NaN: unknown, the element is left alone and not used); edges (K, 2): element pairs across
     mesh edges; positions, normals (M, 3); radii (M,) > 0 (0: a degenerate element, left alone); albedo (M, 3),
     material (M,) int, clip (M, K, 4) chords u.xyz + D (D >= 1e29: none), each optional. ``k = inf``,
-    ``crease_deg = 180``, ``albedo_tol = inf`` and ``clip = None`` switch the tests off one by one.
+    ``crease_deg = 180``, ``albedo_tol = inf`` and ``clip = None`` switch the tests off one by one. ``plan``: a
+    MeshPlan of these edges and geometry (its neighbourhoods, which read no values), used as it is if given.
     """
-    M = np.asarray(values).shape[0]
-    ctx = _Ctx(values, sigma, _both_ways(edges, M), positions, normals, radii, albedo, material, clip, strength, k,
-               crease_deg, albedo_tol)
-    if M == 0:
-        return MeshFilter.identity(0)
-    if clip is not None and CONTACT_REACH != 1.0:
-        # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a longer
-        # reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
-        ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
-    rho = ctx.rho
-    a, b = ctx.ring1
-    ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
-    pa, pb = a[ok], b[ok]  # the edges a neighbourhood grows through
+    if plan is None:
+        plan = MeshPlan(edges, positions, normals, radii, albedo=albedo, material=material, clip=clip,
+                        strength=strength, crease_deg=crease_deg, albedo_tol=albedo_tol, max_rings=max_rings)
+    return plan.filter(values, sigma, k=k)
+
+
+class MeshPlan:
+    """mesh_filter's half that reads no values, for one mesh, made once for the filters of one mesh's parts (the
+    photons' and the shadow rays' light, bake.stage_denoise) and kept for its next bake (``pairs()``, given back
+    as ``pairs=``): each element's neighbourhood grown ring by ring through the mesh edges that pass the
+    geometric tests (crease, albedo / material, contact line), within rho_i (the pairs before the tests against
+    the element), which of those pairs pass the geometric tests against the element, and their kernel and
+    tangent offsets.
+
+    ``filter(values, sigma)`` gives mesh_filter's filter, whose rings grow only through the edges that also pass
+    the statistical test between noisy elements: an element whose grown set met no edge failing it (nor any of
+    its own) has the plan's set as it is; the others (near a shadow's edge, an outlier, an element of no noise)
+    are grown again through the passing edges (``_grow``) and their pairs tested. So the filter is the one grown
+    from scratch, and a smooth noisy mesh (the photons' light away from edges) costs no growth at all."""
+
+    def __init__(self, edges, positions, normals, radii, *, albedo=None, material=None, clip=None, strength=1.0,
+                 crease_deg=CREASE_DEG, albedo_tol=ALBEDO_TOL, max_rings=MAX_RINGS, pairs=None):
+        r = np.asarray(radii, dtype=np.float64).reshape(-1)
+        M = self.M = len(r)
+        self.args = (positions, normals, radii, albedo, material, clip, strength, crease_deg, albedo_tol)
+        self.ring1 = _both_ways(edges, M)
+        self.max_rings = int(max_rings)
+        (self.edge_ok, self.I_grown, self.J_grown, self.keep, *self.geometry) = \
+            pairs if pairs is not None else self._plan()
+
+    def _context(self, values, sigma, k):
+        P, N, r, albedo, material, clip, strength, crease_deg, albedo_tol = self.args
+        ctx = _Ctx(values, sigma, self.ring1, P, N, r, albedo, material, clip, strength, k, crease_deg,
+                   albedo_tol)
+        if clip is not None and CONTACT_REACH != 1.0:
+            # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a
+            # longer reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
+            ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
+        return ctx
+
+    def _plan(self):
+        M = self.M
+        a, b = self.ring1
+        if M == 0:
+            z, f = np.zeros(0, np.int64), np.zeros(0)
+            return np.zeros(len(a), bool), z, z.copy(), np.zeros(0, bool), f, f.copy(), f.copy()
+        # the geometry's context: unit noise everywhere (its usable elements: a radius and a finite centre)
+        ctx = self._context(np.zeros(M), np.ones(M), EDGE_K)
+        edge_ok = ctx.usable[a] & ctx.usable[b]
+        k = np.nonzero(edge_ok)[0]
+        edge_ok[k] = ctx.geo_ok(a[k], b[k])
+        I, J = _rings(ctx, self.ring1, edge_ok, self.max_rings)
+        keep = ctx.geo_ok(I, J, _Gather(I, 0, M))
+        return (edge_ok, I, J, keep) + _pair_geometry(ctx, 0, M, I[keep], J[keep])
+
+    def pairs(self):
+        """What ``MeshPlan(..., pairs=)`` takes back (arrays: memo.cached keeps them)."""
+        return (self.edge_ok, self.I_grown, self.J_grown, self.keep, *self.geometry)
+
+    def filter(self, values, sigma, k=EDGE_K, regrow_all=False) -> MeshFilter:
+        """The filter of these values and their noise (mesh_filter's). ``regrow_all``: every row's rings grown
+        again (the plan's sets not used; the same filter, for tests and benchmarks)."""
+        if np.asarray(values).shape[0] != self.M:
+            raise DenoiseError(f"the plan is for {self.M} elements, not {np.asarray(values).shape[0]}")
+        ctx = self._context(values, sigma, k)
+        M = self.M
+        if M == 0:
+            return MeshFilter.identity(0)
+        a, b = self.ring1
+        live = self.edge_ok & ctx.usable[a] & ctx.usable[b]
+        passing = live & ctx.noisy[a]
+        k_ = np.nonzero(passing)[0]
+        passing[k_] = ctx.close(a[k_], b[k_])
+        # elements with an edge the plan grew through and the filter's rings do not: a row whose grown set
+        # holds one (or that is one) is grown again
+        blocked = np.zeros(M, bool)
+        blocked[a[self.edge_ok & ~passing]] = True
+        grown = _Gather(self.I_grown, 0, M)
+        hit = np.ones(M, bool) if regrow_all else blocked.copy()
+        if blocked.any() and not regrow_all:
+            hit |= grown.sum(blocked[self.J_grown].astype(np.float64)) > 0
+        as_planned = ctx.noisy & ~hit
+        regrow = ctx.noisy & hit
+        Ik = self.I_grown[self.keep]
+        sel = as_planned[Ik]
+        parts = [(Ik[sel], self.J_grown[self.keep][sel], *(g[sel] for g in self.geometry))]
+        cand = int(grown.cnt[as_planned].sum())
+        if regrow.any():
+            I2, J2 = _rings(ctx, self.ring1, passing, self.max_rings, rows=regrow)
+            cand += len(I2)
+            keep = ctx.geo_ok(I2, J2, _Gather(I2, 0, M))
+            I2, J2 = I2[keep], J2[keep]
+            parts.append((I2, J2, *_pair_geometry(ctx, 0, M, I2, J2)))
+        I, J, *geo = _merge_rows(M, parts)
+        return _finish(M, [_core(ctx, 0, M, I, J, geo_done=cand, pair_geometry=geo)])
+
+
+def _rings(ctx: _Ctx, ring1, edge_ok, max_rings, rows=None):
+    """The pairs (I, J), sorted, of each element's neighbourhood grown through the ring-1 edges ``ring1``
+    (a, b) where ``edge_ok``, within rho_i, from the elements ``rows`` (M,) bool (all if None)."""
+    M = ctx.M
+    a, b = ring1
+    pa, pb = a[edge_ok], b[edge_ok]  # the edges a neighbourhood grows through
     if len(pa) > 1 and not (pa[1:] >= pa[:-1]).all():  # (_both_ways' pairs come sorted by their first)
         order = np.argsort(pa, kind="stable")
         pa, pb = pa[order], pb[order]
     start = np.concatenate([[0], np.cumsum(np.bincount(pa, minlength=M))])
     # Rings: grow each element's set through passing edges while the new elements lie within rho_i.
-    near = _dist(ctx.PT, pb, pa) < rho[pa]
-    I, J = pa[near], pb[near]
-    return _finish(M, [_core(ctx, 0, M, *_grow(ctx.PT, rho, pb, start, I, J, M, max_rings))])
+    near = _dist(ctx.PT, pb, pa) < ctx.rho[pa]
+    if rows is not None:
+        near &= rows[pa]
+    return _grow(ctx.PT, ctx.rho, pb, start, pa[near], pb[near], M, max_rings)
+
+
+def _merge_rows(M, parts):
+    """Pairs (I, J, *per-pair arrays) of parts whose rows are disjoint, each sorted by I, as one set sorted by
+    I (each row's pairs in their part's order)."""
+    parts = [p for p in parts if len(p[0])] or parts[:1]
+    if len(parts) == 1:
+        return parts[0]
+    cnt = [np.bincount(p[0], minlength=M) for p in parts]
+    row_at = np.cumsum(sum(cnt)) - sum(cnt)  # each row's first place
+    n = sum(len(p[0]) for p in parts)
+    out = [np.empty(n, dtype=x.dtype) for x in parts[0]]
+    for p, c in zip(parts, cnt):
+        I = p[0]
+        pos = row_at[I] + np.arange(len(I)) - (np.cumsum(c) - c)[I]
+        for o, x in zip(out, p):
+            o[pos] = x
+    return out
 
 
 RING_BLOCK = 1 << 23  # _grow's pair table, in (element, element) entries: rows of elements at a time within it
@@ -514,16 +705,18 @@ def _grow(PT, rho, pb, start, I, J, M, max_rings):
     return keys // M, keys % M
 
 
-def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True):
+def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True, ys=None, at=None):
     """The weighted local-linear fit's coefficients for elements lo..lo+n-1 as (rows, cols, [weights]): the
     intercept at the element's centre (the filter) and (``slopes``) the two slopes in its tangent basis. Rows
-    are the elements themselves (first) then I.
+    are the elements themselves (first) then I. ``ys``: [(y at the elements (n,), y at J)] per channel: then
+    the fits of those values instead, [(a0, a1, a2)] per channel (each (n,)): inv(S) b, b the weighted sums of
+    X y (the same plane as the weights give, without forming them).
 
     The sums are those of the plain form (X = (1, u1, u2) per row, the element's own row (1, 0, 0) first, each
     S_pq a bincount of w X_p X_q) bit for bit: an own row's terms in the slopes' sums are w_own x 0, added
     after the neighbours' (x + 0 is x; a NaN stays one), and the coefficients sum their three terms in
-    einsum("ij,ij->i")'s order ((x + z) + y)."""
-    at = _Gather(I, lo, n)
+    einsum("ij,ij->i")'s order ((x + z) + y). ``at``: _Gather(I, lo, n), if made."""
+    at = _Gather(I, lo, n) if at is None else at
     w = kern / np.maximum(np.take(s2, J), 1e-2 * at(s2))
     own = lo + np.arange(n)
     s2o = s2[lo:lo + n]
@@ -531,20 +724,26 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True):
     cols = np.concatenate([own, J])
     w_own = np.where(noisy, 1.0 / np.where(noisy, s2o, 1.0), 0.0)
     z = w_own * 0.0
-    Il = I - lo
     wu1, wu2 = w * u1, w * u2
     S = np.empty((n, 3, 3))
-    S[:, 0, 0] = np.bincount(rows - lo, np.concatenate([w_own, w]), n)
-    S[:, 0, 1] = S[:, 1, 0] = np.bincount(Il, wu1, n) + z
-    S[:, 0, 2] = S[:, 2, 0] = np.bincount(Il, wu2, n) + z
-    S[:, 1, 1] = np.bincount(Il, wu1 * u1, n) + z
-    S[:, 1, 2] = S[:, 2, 1] = np.bincount(Il, wu1 * u2, n) + z
-    S[:, 2, 2] = np.bincount(Il, wu2 * u2, n) + z
+    S[:, 0, 0] = w_own + at.sum(w)
+    S[:, 0, 1] = S[:, 1, 0] = at.sum(wu1) + z
+    S[:, 0, 2] = S[:, 2, 0] = at.sum(wu2) + z
+    S[:, 1, 1] = at.sum(wu1 * u1) + z
+    S[:, 1, 2] = S[:, 2, 1] = at.sum(wu1 * u2) + z
+    S[:, 2, 2] = at.sum(wu2 * u2) + z
     lam = RIDGE * S[:, 0, 0] * rho[lo:lo + n] ** 2
     S[:, 1, 1] += lam
     S[:, 2, 2] += lam
     S[~noisy] = np.eye(3)
     inv = _inv3(S)
+    if ys is not None:
+        out = []
+        for y_own, y in ys:
+            wy = w * y
+            b = (at.sum(wy) + w_own * y_own, at.sum(wy * u1), at.sum(wy * u2))
+            out.append(tuple((inv[:, e, 0] * b[0] + inv[:, e, 1] * b[1]) + inv[:, e, 2] * b[2] for e in range(3)))
+        return out
     out = []
     for e in range(3 if slopes else 1):
         c0, c1, c2 = (np.ascontiguousarray(inv[:, q, e]) for q in range(3))
@@ -685,7 +884,9 @@ class TexelPlan:
     def matches(self, clip, strength, crease_deg, albedo_tol):
         return self.key[0] is clip and self.key[1:] == (float(strength), float(crease_deg), float(albedo_tol))
 
-    def filter(self, values, sigma, k=EDGE_K) -> MeshFilter:
+    def filter(self, values, sigma, k=EDGE_K, regrow_all=False) -> MeshFilter:
+        """The filter of these values and their noise (mesh_filter's). ``regrow_all``: every row's rings grown
+        again (the plan's sets not used; the same filter, for tests and benchmarks)."""
         if np.asarray(values).shape[0] != self.M:
             raise DenoiseError(f"the texel plan is for {self.M} elements, not {np.asarray(values).shape[0]}")
         if self.M == 0:

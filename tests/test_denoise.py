@@ -113,6 +113,14 @@ def _region_errors(monkeypatch=None, off=False, seeds=(1, 2), texels=False):
             monkeypatch.setitem(kw, "albedo_tol", np.inf)
             real = getattr(D, name)
             monkeypatch.setattr(D, name, (lambda f: lambda *a, **k: f(*a, **{**k, "clip": None}))(real))
+        # a vertex target's plan (bake.mesh_plan: the rings and the geometric tests), made afresh with them off,
+        # and its filter's statistical test off
+        from detp_bake.detp_addon import bake as B
+
+        monkeypatch.setattr(B, "mesh_plan", lambda nb, geo, kw: D.MeshPlan(
+            nb, *geo, **{**kw, "clip": None}, crease_deg=180.0, albedo_tol=np.inf))
+        real_filter = D.MeshPlan.filter
+        monkeypatch.setattr(D.MeshPlan, "filter", lambda self, v, s, k=None: real_filter(self, v, s, k=np.inf))
     sq = {}
     for seed in seeds:
         for dn in (False, True):
@@ -631,3 +639,88 @@ def test_a_wall_is_filtered_as_a_floor_is():
         assert F.stats["filtered"] == len(f), (du, dv, F.stats)
         assert np.abs(F.apply(f) - f).max() < 2e-3 * f.mean(), (du, dv)
 
+
+
+def test_a_kept_plan_gives_the_filter_a_fresh_one_gives_and_its_key_follows_the_geometry():
+    """bake.mesh_plan keeps a vertex target's MeshPlan (its neighbourhoods, kernel and tangent offsets) for the
+    next bake of the same discs (memo.cached): the kept plan's filter is a fresh plan's (the same rows, columns
+    and weights, bit for bit), one plan serves two parts of other values and noise (the photons' and the shadow
+    rays'), and a bake of another strength, albedo or clip gets its own plan, not the kept one. Watched failing
+    with the strength left out of the key (the strength-2 filter read the strength-1 pairs) and with pairs()
+    giving u1 and u2 swapped (the kept plan's weights differed)."""
+    from detp_bake.detp_addon import bake as B
+    from detp_bake.detp_addon.discs import build_discs
+    from detp_bake.detp_addon.memo import MEMO
+
+    _, mesh = _panel("P", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=16)
+    ds = build_discs(mesh, radius=0.2)
+    c, M = ds.centers, len(ds.centers)
+    rng = np.random.default_rng(5)
+    f = 2.0 + 0.3 * c[:, 0] + 0.1 * rng.standard_normal(M)  # a gradient (the slopes matter) and noise
+    g = 1.0 + 0.05 * rng.standard_normal(M)
+    clip = np.full((M, 1, 4), D.NO_CLIP)
+    near = c[:, 1] > 1 - ds.radii
+    clip[near, 0, :3], clip[near, 0, 3] = [0.0, 1.0, 0.0], 1 - c[near, 1]  # a wall along y = 1
+    geo = (c, ds.normals, ds.radii)
+    MEMO.clear()
+
+    def same(F, G):
+        return all(np.array_equal(getattr(F, k), getattr(G, k)) for k in ("rows", "cols", "weights"))
+
+    variants = [dict(albedo=None, clip=None, strength=1.0), dict(albedo=None, clip=None, strength=2.0),
+                dict(albedo=np.full((M, 3), 0.5), clip=None, strength=1.0),
+                dict(albedo=None, clip=clip, strength=1.0)]
+    for kw in variants:  # each made (and kept) in turn ...
+        B.mesh_plan(ds.neighbours, geo, kw)
+    for kw in variants:  # ... then taken from the cache: each its own geometry's
+        kept = B.mesh_plan(ds.neighbours, geo, kw)
+        fresh = D.MeshPlan(ds.neighbours, *geo, **kw)
+        for vals, sig in ((f, np.full(M, 0.1)), (g, np.full(M, 0.05))):
+            F = kept.filter(vals, sig)
+            assert same(F, fresh.filter(vals, sig)), kw
+            assert same(F, mesh_filter(vals, sig, ds.neighbours, *geo, **kw)), kw
+            assert F.stats["filtered"] > 0.9 * M
+    two = [B.mesh_plan(ds.neighbours, geo, kw).filter(f, np.full(M, 0.1)) for kw in variants[:2]]
+    assert len(two[1].rows) > 1.5 * len(two[0].rows)  # a wider reach: more neighbours (the key's strength)
+    MEMO.clear()
+
+
+def test_the_rings_do_not_grow_through_an_outlier_and_the_plans_sets_are_grown_again_where_they_would():
+    """MeshPlan.filter's rings grow only through edges that pass the statistical test between noisy elements,
+    as from scratch: on a line of elements with one outlier (10 standard deviations off) in the middle, the
+    elements either side of it are not each other's neighbours through it (the plan's geometric sets hold
+    them), and the outlier keeps its value. On a noisy panel with a step, an outlier and a patch of exact
+    values, the plan's filter (its sets reused where no failing edge is met) is the filter with every row
+    grown again (``regrow_all``): the same pairs, the weights to rounding. Watched failing with the rows that
+    meet a failing edge in their grown set not grown again (only the blocked elements' own: (9, 11) came back
+    and the panel's pairs differed)."""
+    n = 21
+    c = np.stack([np.linspace(0, 2, n), np.zeros(n), np.zeros(n)], axis=1)
+    N = np.tile([0.0, 0.0, 1.0], (n, 1))
+    r = np.full(n, 0.11)  # rho 0.22: two steps of 0.1 each way
+    edges = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
+    f = np.ones(n)
+    f[10] = 2.0
+    plan = D.MeshPlan(edges, c, N, r)
+    assert (9, 11) in set(zip(plan.I_grown.tolist(), plan.J_grown.tolist()))  # the geometric set
+    F = plan.filter(f, np.full(n, 0.1))
+    pairs = set(zip(F.rows[F.rows != F.cols].tolist(), F.cols[F.rows != F.cols].tolist()))
+    assert (9, 8) in pairs and (9, 11) not in pairs and (11, 9) not in pairs
+    assert not any(10 in p for p in pairs)
+    assert F.apply(f)[10] == 2.0
+
+    from detp_bake.detp_addon.discs import build_discs
+
+    _, mesh = _panel("P", (-1, -1, 0), (2, 0, 0), (0, 2, 0), n=24)
+    ds = build_discs(mesh, radius=0.17)
+    c, M = ds.centers, len(ds.centers)
+    rng = np.random.default_rng(9)
+    v = np.where(c[:, 0] > 0.2, 2.0, 1.0) + 0.05 * rng.standard_normal(M)  # a step at x = 0.2
+    v[np.argmin(np.abs(c[:, 0] + 0.5) + np.abs(c[:, 1]))] = 3.0  # an outlier
+    sig = np.full(M, 0.05)
+    sig[(c[:, 0] < -0.6) & (c[:, 1] > 0.5)] = 0.0  # exact values (a patch of no noise)
+    plan = D.MeshPlan(ds.neighbours, c, ds.normals, ds.radii)
+    F, G = plan.filter(v, sig), plan.filter(v, sig, regrow_all=True)
+    assert len(F.rows) > 5 * M
+    assert np.array_equal(F.rows, G.rows) and np.array_equal(F.cols, G.cols)
+    np.testing.assert_allclose(F.weights, G.weights, rtol=0, atol=1e-12)

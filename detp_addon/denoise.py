@@ -505,12 +505,31 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
     mesh edges; positions, normals (M, 3); radii (M,) > 0 (0: a degenerate element, left alone); albedo (M, 3),
     material (M,) int, clip (M, K, 4) chords u.xyz + D (D >= 1e29: none), each optional. ``k = inf``,
     ``crease_deg = 180``, ``albedo_tol = inf`` and ``clip = None`` switch the tests off one by one. ``plan``: a
-    MeshPlan of these edges and geometry (its neighbourhoods, which read no values), used as it is if given.
+    MeshPlan of these edges and geometry (what reads no values), used instead of them if given (the same filter).
     """
-    if plan is None:
-        plan = MeshPlan(edges, positions, normals, radii, albedo=albedo, material=material, clip=clip,
-                        strength=strength, crease_deg=crease_deg, albedo_tol=albedo_tol, max_rings=max_rings)
-    return plan.filter(values, sigma, k=k)
+    if plan is not None:
+        return plan.filter(values, sigma, k=k)
+    # grown here through the passing edges alone (a plan grows every geometric ring first, to be kept)
+    M = np.asarray(values).shape[0]
+    ctx = _mesh_context(values, sigma, _both_ways(edges, M), positions, normals, radii, albedo, material, clip,
+                        strength, k, crease_deg, albedo_tol)
+    if M == 0:
+        return MeshFilter.identity(0)
+    a, b = ctx.ring1
+    ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
+    I, J = _rings(ctx, ctx.ring1, ok, max_rings)
+    return _finish(M, [_core(ctx, 0, M, I, J)])
+
+
+def _mesh_context(values, sigma, ring1, positions, normals, radii, albedo, material, clip, strength, k,
+                  crease_deg, albedo_tol) -> "_Ctx":
+    ctx = _Ctx(values, sigma, ring1, positions, normals, radii, albedo, material, clip, strength, k, crease_deg,
+               albedo_tol)
+    if clip is not None and CONTACT_REACH != 1.0:
+        # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a longer
+        # reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
+        ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
+    return ctx
 
 
 class MeshPlan:
@@ -539,13 +558,8 @@ class MeshPlan:
 
     def _context(self, values, sigma, k):
         P, N, r, albedo, material, clip, strength, crease_deg, albedo_tol = self.args
-        ctx = _Ctx(values, sigma, self.ring1, P, N, r, albedo, material, clip, strength, k, crease_deg,
-                   albedo_tol)
-        if clip is not None and CONTACT_REACH != 1.0:
-            # Near a wall the neighbours lie along it (the contact band), where the light changes slowly: a
-            # longer reach there, for elements whose half discs are the noisiest and have the fewest neighbours.
-            ctx.rho = np.where(ctx.clipped, CONTACT_REACH * ctx.rho, ctx.rho)
-        return ctx
+        return _mesh_context(values, sigma, self.ring1, P, N, r, albedo, material, clip, strength, k, crease_deg,
+                             albedo_tol)
 
     def _plan(self):
         M = self.M
@@ -559,6 +573,8 @@ class MeshPlan:
         k = np.nonzero(edge_ok)[0]
         edge_ok[k] = ctx.geo_ok(a[k], b[k])
         I, J = _rings(ctx, self.ring1, edge_ok, self.max_rings)
+        if M < 2 ** 31:  # (kept as int32: half the memory of the pairs the plan keeps)
+            I, J = I.astype(np.int32), J.astype(np.int32)
         keep = ctx.geo_ok(I, J, _Gather(I, 0, M))
         return (edge_ok, I, J, keep) + _pair_geometry(ctx, 0, M, I[keep], J[keep])
 

@@ -511,10 +511,10 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
         return plan.filter(values, sigma, k=k)
     # grown here through the passing edges alone (a plan grows every geometric ring first, to be kept)
     M = np.asarray(values).shape[0]
-    ctx = _mesh_context(values, sigma, _both_ways(edges, M), positions, normals, radii, albedo, material, clip,
-                        strength, k, crease_deg, albedo_tol)
     if M == 0:
         return MeshFilter.identity(0)
+    ctx = _mesh_context(values, sigma, _both_ways(edges, M), positions, normals, radii, albedo, material, clip,
+                        strength, k, crease_deg, albedo_tol)
     a, b = ctx.ring1
     ok = ctx.geo_ok(a, b) & ctx.close(a, b) & ctx.noisy[a]
     I, J = _rings(ctx, ctx.ring1, ok, max_rings)
@@ -587,10 +587,10 @@ class MeshPlan:
         again (the plan's sets not used; the same filter, for tests and benchmarks)."""
         if np.asarray(values).shape[0] != self.M:
             raise DenoiseError(f"the plan is for {self.M} elements, not {np.asarray(values).shape[0]}")
-        ctx = self._context(values, sigma, k)
         M = self.M
         if M == 0:
             return MeshFilter.identity(0)
+        ctx = self._context(values, sigma, k)
         a, b = self.ring1
         live = self.edge_ok & ctx.usable[a] & ctx.usable[b]
         passing = live & ctx.noisy[a]

@@ -724,3 +724,15 @@ def test_the_rings_do_not_grow_through_an_outlier_and_the_plans_sets_are_grown_a
     assert len(F.rows) > 5 * M
     assert np.array_equal(F.rows, G.rows) and np.array_equal(F.cols, G.cols)
     np.testing.assert_allclose(F.weights, G.weights, rtol=0, atol=1e-12)
+
+
+def test_a_plan_of_no_elements_or_one_filters_nothing():
+    """MeshPlan and mesh_filter over 0 elements give the empty identity (the context of no values was built
+    first and failed to reshape them), over one element without edges its value."""
+    z3 = np.zeros((0, 3))
+    for F in (mesh_filter(np.zeros(0), np.zeros(0), np.zeros((0, 2), int), z3, z3, np.zeros(0)),
+              D.MeshPlan(np.zeros((0, 2), int), z3, z3, np.zeros(0)).filter(np.zeros(0), np.zeros(0))):
+        assert F.M == 0 and len(F.apply(np.zeros(0))) == 0
+    P, N, r = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([0.1])
+    F = D.MeshPlan(np.zeros((0, 2), int), P, N, r).filter(np.array([2.5]), np.ones(1))
+    assert F.apply(np.array([2.5])).tolist() == [2.5]

@@ -259,7 +259,8 @@ MODULES = {
                                               "tests/test_coincident.py"], ("face_table", "on_face", "crossing_mask")),
     # The vertex (mesh) filter: its gathers and ring growth, rewritten for issue 26's small bake.
     "mesh_filter": ("detp_addon/denoise.py", ["tests/test_denoise.py", "tests/test_mutants_new.py"],
-                    ("_Gather", "_grow", "_dense_keys", "_core", "_finish", "mesh_filter", "_local_linear")),
+                    ("_Gather", "_grow", "_dense_keys", "_core", "_finish", "mesh_filter", "_local_linear",
+                     "MeshPlan", "_rings", "_merge_rows", "_pair_geometry", "_mesh_context")),
     # Issue 23's line discs cut where their direct light steps along the line (a sun's shadow edge crossing it).
     "line_steps": ("detp_addon/bake.py", ["tests/test_through_surfaces.py"], ("stage_line_steps",)),
 }

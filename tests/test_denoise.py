@@ -736,3 +736,30 @@ def test_a_plan_of_no_elements_or_one_filters_nothing():
     P, N, r = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([0.1])
     F = D.MeshPlan(np.zeros((0, 2), int), P, N, r).filter(np.array([2.5]), np.ones(1))
     assert F.apply(np.array([2.5])).tolist() == [2.5]
+
+
+def test_the_pairs_kernel_and_tangent_offsets_are_their_closed_forms():
+    """_pair_geometry (the plan keeps what it gives): on a tilted panel (every coordinate of the offsets
+    non-zero) each pair's kernel is 1 - |c_j - c_i|^2 / rho_i^2 (0 outside), and its offsets are (c_j - c_i)
+    on i's tangent basis (_basis), to float rounding; the filter a kept plan gives has its rows in order
+    (MeshFilter.row_runs: the reduceat sums). Mutants: a sign in the kernel's squared distance (a local-linear
+    fit still passes a linear field with the wrong kernel, so the other tests passed it), the runs check
+    inverted (the filter still right, by bincount)."""
+    from detp_bake.detp_addon.discs import build_discs
+
+    _, mesh = _panel("P", (-1, -1, -1), (2, 0, 0.6), (0, 2, 1.0), n=12)
+    ds = build_discs(mesh, radius=0.2)
+    c, M = ds.centers, len(ds.centers)
+    rng = np.random.default_rng(2)
+    rho = rng.uniform(0.2, 0.5, M)
+    plan = D.MeshPlan(ds.neighbours, c, ds.normals, rho / (D.RADIUS_FACTOR * 1.0))
+    I, J = plan.I_grown[plan.keep], plan.J_grown[plan.keep]
+    kern, u1, u2 = plan.geometry
+    d = c[J] - c[I]
+    assert (np.abs(d) > 1e-3).mean(axis=0).min() > 0.5 and len(I) > 10 * M  # (each coordinate in play)
+    np.testing.assert_allclose(kern, np.maximum(1 - (d * d).sum(axis=1) / rho[I] ** 2, 0.0), rtol=0, atol=1e-12)
+    t1, t2 = D._basis(ds.normals)
+    np.testing.assert_allclose(u1, (d * t1[I]).sum(axis=1), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(u2, (d * t2[I]).sum(axis=1), rtol=0, atol=1e-12)
+    F = plan.filter(1.0 + 0.05 * rng.standard_normal(M), np.full(M, 0.05))
+    assert F.row_runs and F.stats["filtered"] > 0.9 * M

@@ -608,7 +608,8 @@ class MeshPlan:
         regrow = ctx.noisy & hit
         Ik = self.I_grown[self.keep]
         sel = as_planned[Ik]
-        parts = [(Ik[sel], self.J_grown[self.keep][sel], *(g[sel] for g in self.geometry))]
+        Jk = self.J_grown[self.keep]
+        parts = [(Ik, Jk, *self.geometry) if sel.all() else (Ik[sel], Jk[sel], *(g[sel] for g in self.geometry))]
         cand = int(grown.cnt[as_planned].sum())
         if regrow.any():
             I2, J2 = _rings(ctx, self.ring1, passing, self.max_rings, rows=regrow)

@@ -356,7 +356,7 @@ class _Gather:
             return _Gather(self.I[keep], self.lo, self.n)
         g = _Gather.__new__(_Gather)
         g.I, g.lo, g.n, g.sorted, g._segments = self.I[keep], self.lo, self.n, True, None
-        g.cnt = np.rint(self.sum(keep.astype(np.float64))).astype(np.int64)
+        g.cnt = self._run_sums(keep.astype(np.int64))
         return g
 
     def sum(self, x):
@@ -365,13 +365,17 @@ class _Gather:
         on 92 k pairs; the same sums, each left to right)."""
         if not self.sorted:
             return np.bincount(self.I - self.lo, x, self.n)
+        return self._run_sums(np.asarray(x, dtype=np.float64))
+
+    def _run_sums(self, x):
+        """(n,) x summed over each element's run of pairs (I sorted), in x's dtype."""
         if self._segments is None:
             nz = np.nonzero(self.cnt)[0]
             self._segments = (nz, (np.cumsum(self.cnt) - self.cnt)[nz])
         nz, starts = self._segments
-        out = np.zeros(self.n)
+        out = np.zeros(self.n, dtype=x.dtype)
         if len(nz):
-            out[nz] = np.add.reduceat(np.asarray(x, dtype=np.float64), starts)
+            out[nz] = np.add.reduceat(x, starts)
         return out
 
     def __call__(self, x):
@@ -443,7 +447,7 @@ def _core(ctx: _Ctx, lo, hi, I, J, geo_done=None, pair_geometry=None):
             second &= np.abs(resid) <= tol[c]
     at2 = at.subset(second)
     I, J, kern, u1, u2 = at2.I, J[second], kern[second], u1[second], u2[second]
-    rows, cols, (L,) = _local_linear(n, lo, I, J, kern, u1, u2, s2w, rho, noisy, slopes=False, at=at2)
+    rows, cols, L = _local_linear(n, lo, I, J, kern, u1, u2, s2w, rho, noisy, at=at2)
     # Rows that would be noisier than the element alone (independent neighbours), or that do not filter: kept.
     # (rows: the n elements' own first, then I's: their sums apart)
     LL = L * L * s2[cols]
@@ -523,6 +527,7 @@ def mesh_filter(values, sigma, edges, positions, normals, radii, *, albedo=None,
 
 def _mesh_context(values, sigma, ring1, positions, normals, radii, albedo, material, clip, strength, k,
                   crease_deg, albedo_tol) -> "_Ctx":
+    """The mesh filter's _Ctx: a clipped element's reach CONTACT_REACH times the others'."""
     ctx = _Ctx(values, sigma, ring1, positions, normals, radii, albedo, material, clip, strength, k, crease_deg,
                albedo_tol)
     if clip is not None and CONTACT_REACH != 1.0:
@@ -722,23 +727,19 @@ def _grow(PT, rho, pb, start, I, J, M, max_rings):
     return keys // M, keys % M
 
 
-def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True, ys=None, at=None):
-    """The weighted local-linear fit's coefficients for elements lo..lo+n-1 as (rows, cols, [weights]): the
-    intercept at the element's centre (the filter) and (``slopes``) the two slopes in its tangent basis. Rows
-    are the elements themselves (first) then I. ``ys``: [(y at the elements (n,), y at J)] per channel: then
-    the fits of those values instead, [(a0, a1, a2)] per channel (each (n,)): inv(S) b, b the weighted sums of
-    X y (the same plane as the weights give, without forming them).
+def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, ys=None, at=None):
+    """The weighted local-linear fit for elements lo..lo+n-1 (X = (1, u1, u2) per row, the element's own row
+    (1, 0, 0) first): its intercept at the element's centre (the filter) as (rows, cols, weights), rows the
+    elements themselves (first) then I. ``ys``: [(y at the elements (n,), y at J)] per channel: then the fits
+    of those values instead, [(a0, a1, a2)] per channel (each (n,)): inv(S) b, b the weighted sums of X y (the
+    plane the weights give, without forming them).
 
-    The sums are those of the plain form (X = (1, u1, u2) per row, the element's own row (1, 0, 0) first, each
-    S_pq a bincount of w X_p X_q) bit for bit: an own row's terms in the slopes' sums are w_own x 0, added
-    after the neighbours' (x + 0 is x; a NaN stays one), and the coefficients sum their three terms in
-    einsum("ij,ij->i")'s order ((x + z) + y). ``at``: _Gather(I, lo, n), if made."""
+    The sums are those of the plain form (each S_pq a sum of w X_p X_q) bit for bit: an own row's terms in the
+    slopes' sums are w_own x 0, added after the neighbours' (x + 0 is x; a NaN stays one), and the weights
+    sum their three terms in einsum("ij,ij->i")'s order ((x + z) + y). ``at``: _Gather(I, lo, n), if made."""
     at = _Gather(I, lo, n) if at is None else at
     w = kern / np.maximum(np.take(s2, J), 1e-2 * at(s2))
-    own = lo + np.arange(n)
     s2o = s2[lo:lo + n]
-    rows = np.concatenate([own, I])
-    cols = np.concatenate([own, J])
     w_own = np.where(noisy, 1.0 / np.where(noisy, s2o, 1.0), 0.0)
     z = w_own * 0.0
     wu1, wu2 = w * u1, w * u2
@@ -761,12 +762,11 @@ def _local_linear(n, lo, I, J, kern, u1, u2, s2, rho, noisy, slopes=True, ys=Non
             b = (at.sum(wy) + w_own * y_own, at.sum(wy * u1), at.sum(wy * u2))
             out.append(tuple((inv[:, e, 0] * b[0] + inv[:, e, 1] * b[1]) + inv[:, e, 2] * b[2] for e in range(3)))
         return out
-    out = []
-    for e in range(3 if slopes else 1):
-        c0, c1, c2 = (np.ascontiguousarray(inv[:, q, e]) for q in range(3))
-        out.append(np.concatenate([w_own * ((c0 + 0.0 * c2) + 0.0 * c1),
-                                   w * ((at.local(c0) + u2 * at.local(c2)) + u1 * at.local(c1))]))
-    return rows, cols, out
+    own = lo + np.arange(n)
+    c0, c1, c2 = (np.ascontiguousarray(inv[:, q, 0]) for q in range(3))
+    L = np.concatenate([w_own * ((c0 + 0.0 * c2) + 0.0 * c1),
+                        w * ((at.local(c0) + u2 * at.local(c2)) + u1 * at.local(c1))])
+    return np.concatenate([own, I]), np.concatenate([own, J]), L
 
 
 STENCIL = 2  # texels: neighbours on a grid of steps within STENCIL steps, the step rho / STENCIL in texels

@@ -109,8 +109,8 @@ def _disc_rows(targets, idx, shift):
 
 @dataclass(frozen=True, eq=False)
 class _Pass:
-    """What every dispatch of one gather call shares: the context, program and sizes, the rays' directions
-    and fixed-point power (``qpow`` / ``scale``), and the timings sink."""
+    """What every dispatch of one gather call shares: the context, program and sizes, the fixed-point power's
+    ``scale``, and the timings sink."""
 
     gc: object
     prog: object
@@ -121,8 +121,6 @@ class _Pass:
     C: int
     discs: int  # listings per work item
     reach_min_cos: float
-    d: np.ndarray  # (N, 3) the rays' directions
-    qpow: np.ndarray  # (N, C) int32 fixed-point power
     scale: np.ndarray  # (C,)
 
 
@@ -140,14 +138,10 @@ class _Page:
 
 @dataclass(frozen=True, eq=False)
 class _Rows:
-    """The rows, sorted by cell: segment ``seg``, reference point ``ref`` on its line (shifted), parameter
-    window (t_lo, t_hi] measured from ref, cell ``cid``."""
+    """The rows, sorted by cell: their cell ids ``cid`` and their table ``table`` (``_row_table``)."""
 
     cid: np.ndarray
-    seg: np.ndarray
-    ref: np.ndarray
-    t_lo: np.ndarray
-    t_hi: np.ndarray
+    table: np.ndarray  # (R, K, 4) uint32
 
 
 def _points_on(o, d, s, t, shift):
@@ -163,13 +157,40 @@ def _points_on(o, d, s, t, shift):
     return out
 
 
+def _row_table(ref, t_lo, t_hi, d, qpow, seg):
+    """(R, K, 4) uint32: each row's texels, (point ``ref``, t' low), (direction d[seg], t' high) as float32
+    bits, then the fixed-point power qpow[seg] (K = _row_texels(C))."""
+    R, C = len(seg), qpow.shape[1]
+    rt = np.zeros((R, _row_texels(C), 4), np.uint32)
+    rf = rt[:, :2].view(np.float32)
+    rf[:, 0, :3] = ref
+    rf[:, 0, 3] = t_lo
+    rf[:, 1, :3] = np.take(d, seg, axis=0)
+    rf[:, 1, 3] = t_hi
+    rt[:, 2:].reshape(R, -1)[:, :C] = np.take(qpow, seg, axis=0).view(np.uint32)
+    return rt
+
+
+def _sorted_rows(cid, table):
+    """_Rows of rows listed in any order, sorted (stably) by cell. The table is made in the rows' own order
+    (segment order, or nearly: its gathers from the rays' arrays read memory in step) and then permuted
+    once, a row of 3 texels at a time: gathering the rays' columns in cell order instead missed the cache
+    at every column (about 0.1 s of a default bake)."""
+    order = stable_order(cid)
+    R, K = table.shape[:2]
+    # The rows as opaque records of K texels: numpy then copies each row whole (half the time of a take
+    # along axis 0 of the (R, K, 4) array, which copies element by element).
+    rec = np.ascontiguousarray(table).reshape(R, 4 * K).view(np.dtype((np.void, 16 * K))).reshape(R)
+    return _Rows(cid[order], np.take(rec, order).view(np.uint32).reshape(R, K, 4))
+
+
 def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
     """(Mp, C) flux of one page of discs from the rows. One work item per (cell, disc) listing of a cell
     with rows."""
     gc, prog, T, limits, local_size, budget, C, discs = (ps.gc, ps.prog, ps.T, ps.limits, ps.local_size,
                                                           ps.budget, ps.C, ps.discs)
     disc, cell_start, cell_count, cell_discs = page.disc, page.cell_start, page.cell_count, page.cell_discs
-    cid, seg, ref, t_lo, t_hi, d, qpow = rows.cid, rows.seg, rows.ref, rows.t_lo, rows.t_hi, ps.d, ps.qpow
+    cid, table = rows.cid, rows.table
     Mp = len(disc)
     ctx = gc.ctx
     K = _row_texels(C)
@@ -185,18 +206,11 @@ def _dispatch(ps: _Pass, page: _Page, rows: _Rows):
         buf(page.chords, 7)
         acc = buf(np.zeros(Mp * C * 2, np.uint32), 8)
         prog["reach_min_cos"].value = float(ps.reach_min_cos)
-        for s in range(0, len(seg), seg_chunk):
+        for s in range(0, len(cid), seg_chunk):
             tp = time.perf_counter()
             sl = slice(s, s + seg_chunk)
             cc = cid[sl]
-            # The rows' table: (point, t' low), (direction, t' high) as float32 bits, then the power.
-            rt = np.zeros((len(cc), K, 4), np.uint32)
-            rf = rt[:, :2].view(np.float32)
-            rf[:, 0, :3] = ref[sl]
-            rf[:, 0, 3] = t_lo[sl]
-            rf[:, 1, :3] = np.take(d, seg[sl], axis=0)
-            rf[:, 1, 3] = t_hi[sl]
-            rt[:, 2:].reshape(len(cc), -1)[:, :C] = np.take(qpow, seg[sl], axis=0).view(np.uint32)
+            rt = table[sl]
             # The work: the listings of each cell these rows fall in, DISCS a work item, with the cell's
             # row range. (rows come sorted by cell: the runs of equal cells)
             first = np.flatnonzero(np.concatenate([[True], cc[1:] != cc[:-1]]))
@@ -274,7 +288,7 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
     add(T, "gather_grid_s", time.perf_counter() - t0)
     ps = _Pass(gc=gc, prog=_program(gc, C, local_size, gather_discs, limits), T=T, limits=limits,
                local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
-               d=d, qpow=qall, scale=scale)
+               scale=scale)
     tested = 0
     for idx, grid in pages:
         t = time.perf_counter()
@@ -283,19 +297,19 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
         cid = cid[seg]
         nz = grid.cell_count[cid] > 0
         seg, cid = seg[nz], cid[nz]
-        order = stable_order(cid)
-        seg, cid = seg[order], cid[order]
         tested += int(grid.cell_count[cid].sum())
         shift = 0.5 * (grid.bmin + grid.bmax)
         chord_of, chords = _chord_rows(targets.clip, idx)
         page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, grid.cell_start, grid.cell_count,
                      grid.cell_discs)
-        add(T, "gather_prep_s", time.perf_counter() - t)
         if len(seg) == 0:
+            add(T, "gather_prep_s", time.perf_counter() - t)
             continue
-        t = time.perf_counter()
         # Rows measured from the end point: t' in (-L, L end_tolerance].
-        out[idx] = _dispatch(ps, page, _Rows(cid, seg, q64[seg] - shift, -L[seg], L[seg] * end_tolerance))
+        rows = _sorted_rows(cid, _row_table(q64[seg] - shift, -L[seg], L[seg] * end_tolerance, d, qall, seg))
+        add(T, "gather_prep_s", time.perf_counter() - t)
+        t = time.perf_counter()
+        out[idx] = _dispatch(ps, page, rows)
         add(T, "gather_gpu_s", time.perf_counter() - t)
     T["gather_pages"] = len(pages)
     add(T, "gather_pairs", tested)
@@ -428,7 +442,7 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
     placed = np.zeros(M, bool)
     ps = _Pass(gc=gc, prog=_program(gc, C, local_size, gather_discs, limits), T=T, limits=limits,
                local_size=local_size, budget=budget, C=C, discs=int(gather_discs), reach_min_cos=reach_min_cos,
-               d=d, qpow=qall, scale=scale)
+               scale=scale)
     group_of_cell = np.repeat(np.arange(index.G), np.diff(index.base))
     past = row_past_end(index, rays, targets, si, group_of_cell[cid])
     tested = 0
@@ -443,8 +457,6 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
             add(T, "gather_prep_s", time.perf_counter() - t)
             continue
         rs, rt, rc_ = si[sel], ts[sel], cid[sel]
-        order = stable_order(rc_)
-        rs, rt, rc_ = rs[order], rt[order], rc_[order]
         tested += int(index.cell_count[rc_].sum())
         lo = c[idx].min(axis=0)
         hi = c[idx].max(axis=0)
@@ -452,15 +464,17 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
         chord_of, chords = _chord_rows(clip, idx)
         page = _Page(_disc_rows(targets, idx, shift), chord_of, chords, index.cell_start, index.cell_count,
                      local[index.cell_discs])
-        ref = _points_on(o, d, rs, rt, shift)
-        add(T, "gather_prep_s", time.perf_counter() - t)
         if len(rs) == 0:
+            add(T, "gather_prep_s", time.perf_counter() - t)
             continue
-        t = time.perf_counter()
         # Rows measured from the plane crossing: t' in (-t, L (1 + end_tolerance) - t], or (-t, L - t] where
         # the segment's end face surely lies in no member's plane (row_past_end).
-        tcap = np.where(past[sel][order], L[rs] * (1.0 + end_tolerance), L[rs])
-        out[idx] += _dispatch(ps, page, _Rows(rc_, rs, ref, -rt, tcap - rt))
+        Ls = np.take(L, rs)
+        tcap = np.where(past[sel], Ls * (1.0 + end_tolerance), Ls)
+        rows = _sorted_rows(rc_, _row_table(_points_on(o, d, rs, rt, shift), -rt, tcap - rt, d, qall, rs))
+        add(T, "gather_prep_s", time.perf_counter() - t)
+        t = time.perf_counter()
+        out[idx] += _dispatch(ps, page, rows)
         add(T, "plane_gpu_s", time.perf_counter() - t)
     if not placed.all():
         raise GPUUnavailable("plane gather: a plane group's discs pass the storage-buffer limit "

@@ -364,7 +364,8 @@ def _chunk_queries(index: PlaneIndex, rays, cols, s0, chunk):
         sg = si[bounds[g]:bounds[g + 1]]
         if len(sg) == 0:
             continue
-        og, dg = np.take(oT, sg, axis=1), np.take(dT, sg, axis=1)
+        # The rows one at a time: a 1-D take runs several times faster than np.take(oT, sg, axis=1).
+        og, dg = [np.take(x, sg) for x in oT], [np.take(x, sg) for x in dT]
         a = _dot3(N_[g], og) - off[g]
         b = _dot3(N_[g], dg)
         # A crossing at t in (-delta / |b|, t_max + delta / |b|] from the front: a > -delta and
@@ -373,10 +374,10 @@ def _chunk_queries(index: PlaneIndex, rays, cols, s0, chunk):
         if reach:
             tmax = tmax + index.max_reach[g] / np.maximum(-b, REACH_MIN_COS)
         ok = np.nonzero((b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g]))[0]
-        sg, og, dg = sg[ok], np.take(og, ok, axis=1), np.take(dg, ok, axis=1)
+        sg, og, dg = sg[ok], [np.take(x, ok) for x in og], [np.take(x, ok) for x in dg]
         t = a[ok] / -b[ok]
         # In-plane coordinates of p = o + t d.
-        p = og + t * dg
+        p = [og[k] + t * dg[k] for k in range(3)]
         ix = np.floor((_dot3(index.u[g], p) - index.lo[g, 0]) / index.h[g]).astype(np.int64)
         iy = np.floor((_dot3(index.v[g], p) - index.lo[g, 1]) / index.h[g]).astype(np.int64)
         res = index.res[g]

@@ -125,8 +125,16 @@ def batch_flux(tracer, targets: Targets, backend, plan: PhotonPlan, i: int, *, s
     seg, emitted = tracer.trace_batch(plan, i, drop_direct=True)  # (the shadow-rayed lights' first ones: direct.py)
     t1 = time.perf_counter()
     n_seg = len(seg) + seg.dropped
-    scalar = seg.power.mean(axis=1, keepdims=True)
-    P = np.concatenate([seg.power, scalar * scalar], axis=1)
+    # The power's channels and the square of its scalar (the channels' mean, as power.mean(axis=1), from
+    # columns: a reduction along axis 1 of an (N, 3) array costs several times as much)
+    pw = seg.power
+    P = np.empty((len(pw), pw.shape[1] + 1))
+    P[:, :-1] = pw
+    scalar = pw[:, 0].copy()
+    for k in range(1, pw.shape[1]):
+        scalar += pw[:, k]
+    scalar /= pw.shape[1]
+    P[:, -1] = scalar * scalar
     # Each segment's end face: a crossing past its end counts only for discs in that face's plane (the CPU
     # backend; estimate.disc_flux). A tracer or Segments without them: every crossing in the tolerance.
     faces = getattr(tracer, "faces", None) if getattr(seg, "end_face", None) is not None else None

@@ -130,7 +130,10 @@ def _coincident_pairs(tri, tol=None):
     if len(idx) < 2:
         return empty
     sound = _sound(tri, fn)
-    _, g = np.unique(nkey[idx], axis=0, return_inverse=True)
+    # The normals' keys as one integer each, in the rows' lexicographic order (np.unique over rows, axis=0,
+    # cost 13 ms of the Cornell box's 15,016 triangles): components in [-1e4, 1e4], mixed radix 20,001.
+    kq = nkey[idx] + 10_000
+    _, g = np.unique((kq[:, 0] * 20_001 + kq[:, 1]) * 20_001 + kq[:, 2], return_inverse=True)
     g = g.reshape(-1)
     out_i, out_j = [], []
     for gi in np.flatnonzero(np.bincount(g) >= 2):
@@ -178,7 +181,11 @@ def _coincident_pairs(tri, tol=None):
         # both triangles are well shaped and well conditioned (its barycentric tests then err by far less
         # than INSIDE_EPS); only the others are tested (dropped before the pairs are made unique: the same set).
         snd = sound[m]
-        sep = (lo2[pj] >= hi2[pi]).any(axis=1) | (lo2[pi] >= hi2[pj]).any(axis=1)
+        sep = np.zeros(len(pi), bool)
+        for k in range(2):  # (per column: an (n, 2) comparison and any(axis=1) cost 3x as much)
+            lo_k, hi_k = lo2[:, k], hi2[:, k]
+            sep |= np.take(lo_k, pj) >= np.take(hi_k, pi)
+            sep |= np.take(lo_k, pi) >= np.take(hi_k, pj)
         keep = ~(sep & snd[pi] & snd[pj])
         pi, pj = pi[keep], pj[keep]
         if not len(pi):
@@ -312,11 +319,28 @@ def _near_overlaps(centers, radii, tri, I, J):
     a = np.searchsorted(xs, lo[:, 0], side="left")
     b = np.searchsorted(xs, hi[:, 0], side="right")
     near = np.zeros(len(c), bool)
-    for k in np.flatnonzero(b > a):
+    cnt = b - a
+    # The pairs' (box, disc) candidates, many boxes at once (a Python loop over the Cornell box's 3,008
+    # pairs took 0.04 s); a box with very many candidates (a lightmap's texels under a large overlap) alone.
+    big = cnt > NEAR_CHUNK
+    for k in np.flatnonzero(big):
         idx = order[a[k]:b[k]]
         y, z = c[idx, 1], c[idx, 2]
         near[idx[(y >= lo[k, 1]) & (y <= hi[k, 1]) & (z >= lo[k, 2]) & (z <= hi[k, 2])]] = True
+    ks = np.flatnonzero((cnt > 0) & ~big)
+    cy, cz = c[:, 1], c[:, 2]
+    while len(ks):
+        n_take = max(1, int(np.searchsorted(np.cumsum(cnt[ks]), NEAR_CHUNK, side="right")))
+        kk, ks = ks[:n_take], ks[n_take:]
+        ck = cnt[kk]
+        box = np.repeat(kk, ck)
+        idx = order[np.repeat(a[kk], ck) + np.arange(len(box)) - np.repeat(np.cumsum(ck) - ck, ck)]
+        y, z = np.take(cy, idx), np.take(cz, idx)
+        near[idx[(y >= lo[box, 1]) & (y <= hi[box, 1]) & (z >= lo[box, 2]) & (z <= hi[box, 2])]] = True
     return near
+
+
+NEAR_CHUNK = 1 << 20  # (box, disc) candidates tested at once by _near_overlaps
 
 
 def coverage(centers, normals, radii, triangles, pairs=None, intersect=None, side=None):

@@ -94,3 +94,27 @@ def test_a_light_in_a_cube_standing_flush_on_the_floor_leaves_the_floor_dark(dir
                   lights=[PointLight(np.array([0.1, 0.1, 0.2]), np.full(3, 500.0))])
     rep = bake(scene, [floor], BakeSettings(photons=50_000, backend=backend, direct=direct))
     assert np.all(rep.values[0] == 0.0), (direct, backend, float(rep.values[0].max()))
+
+
+@pytest.mark.parametrize("chunk", [1 << 20, 7, 1])
+def test_near_overlaps_is_every_centre_in_a_pairs_grown_box(monkeypatch, chunk):
+    """_near_overlaps against its definition, pair by pair: the discs whose centre lies in the box where a
+    pair's two triangles' boxes meet, grown by its margin. Many boxes at once, in chunks of any size (1: each
+    box its own chunk; 7: boxes split across chunks), and a box past the chunk alone, give the same set."""
+    from detp_bake.detp_addon import coincident as C
+
+    monkeypatch.setattr(C, "NEAR_CHUNK", chunk)
+    rng = np.random.default_rng(3)
+    T = 300
+    tri = rng.random((T, 1, 3)) * 4 + rng.normal(size=(T, 3, 3)) * 0.4
+    tri = np.concatenate([tri, tri + rng.normal(size=(T, 1, 3)) * 0.1])  # each with a shifted copy: pairs
+    I, J = np.arange(T), T + np.arange(T)
+    c = rng.random((4000, 3)) * 5 - 0.5
+    r = rng.random(4000) * 0.05 + 0.01
+    size = float(np.ptp(tri.reshape(-1, 3), axis=0).max())
+    grow = 4.0 * (C.NUDGE + C.PLANE_TOL) * float(r.max()) + 4.0 * C.SCENE_TOL * size
+    lo = np.maximum(tri[I].min(axis=1), tri[J].min(axis=1)) - grow
+    hi = np.minimum(tri[I].max(axis=1), tri[J].max(axis=1)) + grow
+    want = ((c[:, None] >= lo[None]) & (c[:, None] <= hi[None])).all(axis=2).any(axis=1)
+    assert 100 < want.sum() < len(c)  # (neither none nor all: the test can tell)
+    assert np.array_equal(C._near_overlaps(c, r, tri, I, J), want)

@@ -40,6 +40,13 @@ SCENE_TOL = 1e-6  # x the scene's size: two triangles this close to one plane sh
 INSIDE_EPS = 1e-9  # barycentric (and relative orientation) margin: shared edges and vertices do not overlap
 
 
+def _extent(tri):
+    """The largest side of the triangles' (T, 3, 3) bounding box (np.ptp over axis 0 of their vertices, a
+    coordinate at a time: the same value, several times faster)."""
+    v = tri.reshape(-1, 3)
+    return max(float(v[:, k].max()) - float(v[:, k].min()) for k in range(3))
+
+
 def _unit_normals(tri):
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     fl = np.linalg.norm(fn, axis=1)
@@ -122,7 +129,7 @@ def _coincident_pairs(tri, tol=None):
         return empty
     fn, ok = _unit_normals(tri)
     if tol is None:
-        tol = SCENE_TOL * float(max(np.ptp(tri.reshape(-1, 3), axis=0).max(), 1e-300))
+        tol = SCENE_TOL * float(max(_extent(tri), 1e-300))
     big = np.argmax(np.abs(fn), axis=1)
     nc = fn * np.where(fn[np.arange(T), big] < 0, -1.0, 1.0)[:, None]  # one sign per plane
     nkey = np.round(nc / 1e-4).astype(np.int64)
@@ -153,7 +160,9 @@ def _coincident_pairs(tri, tol=None):
         plane[so] = np.concatenate([[0], np.cumsum(np.diff(off[so]) > tol)])
         if plane[so[-1]] == len(m) - 1:  # every triangle alone in its plane: no pair
             continue
-        lo2, hi2 = uv.min(axis=1), uv.max(axis=1)
+        # (elementwise over the three vertices: the same values as min/max(axis=1), in a fifth of the time)
+        lo2 = np.minimum(np.minimum(uv[:, 0], uv[:, 1]), uv[:, 2])
+        hi2 = np.maximum(np.maximum(uv[:, 0], uv[:, 1]), uv[:, 2])
         h = float(max(np.median((hi2 - lo2).max(axis=1)), 1e-300))
         base = lo2.min(axis=0)
         while True:
@@ -310,7 +319,7 @@ def _near_overlaps(centers, radii, tri, I, J):
     r = np.asarray(radii, np.float64)
     ok = np.isfinite(r)
     rmax = float(r[ok].max()) if ok.any() else 0.0
-    size = float(np.ptp(tri.reshape(-1, 3), axis=0).max()) if len(tri) else 0.0
+    size = _extent(tri) if len(tri) else 0.0
     grow = 4.0 * (NUDGE + PLANE_TOL) * rmax + 4.0 * SCENE_TOL * size
     lo = np.maximum(tri[I].min(axis=1), tri[J].min(axis=1)) - grow
     hi = np.minimum(tri[I].max(axis=1), tri[J].max(axis=1)) + grow

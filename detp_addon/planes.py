@@ -373,15 +373,16 @@ def _chunk_queries(index: PlaneIndex, rays, cols, s0, chunk):
         tmax = LL[sg] * (1.0 + end_tolerance)
         if reach:
             tmax = tmax + index.max_reach[g] / np.maximum(-b, REACH_MIN_COS)
-        ok = np.nonzero((b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g]))[0]
-        sg, og, dg = sg[ok], [np.take(x, ok) for x in og], [np.take(x, ok) for x in dg]
-        t = a[ok] / -b[ok]
+        ok = (b <= -cos[g]) & (a > -delta[g]) & (a + b * tmax <= delta[g])
+        # Nearly every row the screen passes passes here too, so the rows are not compacted until the end:
+        # the others get a finite t (a, over 1) and their cells are dropped with them.
+        t = a / np.where(ok, -b, 1.0)
         # In-plane coordinates of p = o + t d.
         p = [og[k] + t * dg[k] for k in range(3)]
         ix = np.floor((_dot3(index.u[g], p) - index.lo[g, 0]) / index.h[g]).astype(np.int64)
         iy = np.floor((_dot3(index.v[g], p) - index.lo[g, 1]) / index.h[g]).astype(np.int64)
         res = index.res[g]
-        inside = (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
+        inside = ok & (ix >= 0) & (ix < res[0]) & (iy >= 0) & (iy < res[1])
         cid = index.base[g] + ix * res[1] + iy
         inside &= index.cell_count[np.where(inside, cid, index.base[g])] > 0
         segs.append(sg[inside] + s0)

@@ -3,6 +3,8 @@ checkout or two side by side.
 
     .venv/bin/python bench/stage_cpu.py [--photons 30000,1000000] [--reps 2] [--bounces 64]
     .venv/bin/python bench/stage_cpu.py --compare OLD_CHECKOUT NEW_CHECKOUT [--rounds 3] [--out bench/results]
+    .venv/bin/python bench/stage_cpu.py --compare OLD NEW --wall --bounces 0 --photons 1000000   (the demo's
+        estimate / trace goal: wall times, the defaults, on a quiet machine)
 
 Each stage's time is CPU time (``time.process_time``: this process's threads, llvmpipe's included), not wall
 time: the bake's Clock is pointed at process_time for the run, so a machine shared with other work still gives
@@ -26,15 +28,16 @@ STAGES = ["extract", "discs", "tracer_setup", "coincident", "clip", "flush", "di
           "quantities", "denoise"]
 
 
-def child(photons, reps, bounces, backend="GPU"):
+def child(photons, reps, bounces, backend="GPU", wall=False):
     import numpy as np
 
     import detp_bake
     from detp_bake.detp_addon import batches, clock
 
-    cpu = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("__")})
-    cpu.perf_counter = time.process_time  # the stages' clocks read CPU time
-    clock.time = batches.time = cpu
+    if not wall:
+        cpu = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("__")})
+        cpu.perf_counter = time.process_time  # the stages' clocks read CPU time
+        clock.time = batches.time = cpu
     sys.path.insert(0, HERE)
     import bpy
     import scenes as S
@@ -66,7 +69,7 @@ def run_checkout(checkout, args):
             name = os.path.basename(os.path.abspath(checkout))
             env["DETP_STAGE_VALUES"] = os.path.join(os.path.abspath(args.out), f"values_{name}")
         cmd = [sys.executable, os.path.abspath(__file__), "--photons", args.photons, "--reps", str(args.reps),
-               "--bounces", str(args.bounces), "--backend", args.backend, "--child"]
+               "--bounces", str(args.bounces), "--backend", args.backend, "--child"] + (["--wall"] if args.wall else [])
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=HERE).stdout
     line = [x for x in out.splitlines() if x.startswith("RESULT ")]
     if not line:
@@ -96,21 +99,26 @@ def write(res, out_dir, name="stage_cpu"):
             rows.setdefault((r["photons"], r["first"], label), []).append(r)
     bounces = res["runs"][0][1]["bounces"] if res["runs"] else res["bounces"]
     bounces = f"{bounces}" + (" (the default)" if not res["bounces"] else "")
-    lines = ["# CPU seconds per stage: Cornell box vertex bake", "",
+    wall = res.get("wall", False)
+    what = ("wall time per stage (perf_counter: for a quiet machine)" if wall else
+            "CPU time (process_time, every thread of the process) per stage, not wall time")
+    lines = [f"# {'Wall' if wall else 'CPU'} seconds per stage: Cornell box vertex bake", "",
              f"Made by `bench/stage_cpu.py --compare` ({res['rounds']} rounds, the two checkouts alternated, one "
              f"process each a round; {res['reps']} bakes per photon count a process). Bounces: {bounces}. "
              f"Backend: {res.get('backend', 'GPU')}. "
              f"GL renderer: {res['runs'][0][1].get('renderer')}. "
              f"Machine: {res['machine']}; load average (1 min) {res['load'][0]:.1f} at the start, "
-             f"{res['load'][1]:.1f} at the end: shared with other work, so CPU time (process_time, every thread "
-             "of the process) per stage, not wall time; extract is wall time. Medians.", "",
+             f"{res['load'][1]:.1f} at the end; {what}; extract is wall time. Medians; estimate / trace is the "
+             "median of each bake's ratio.", "",
              f"old: {res['old']}; new: {res['new']}.", "",
-             "| photons | bake | checkout | n | " + " | ".join(STAGES) + " | CPU total | values (sha1) |",
-             "| --- | --- | --- | --- | " + " | ".join("---" for _ in STAGES) + " | --- | --- |"]
+             "| photons | bake | checkout | n | " + " | ".join(STAGES) + " | CPU total | estimate / trace | values (sha1) |",
+             "| --- | --- | --- | --- | " + " | ".join("---" for _ in STAGES) + " | --- | --- | --- |"]
     for (p, first, label), rs in sorted(rows.items(), key=lambda x: (x[0][0], not x[0][1], x[0][2] != "old")):
         med = [median([r[k] for r in rs]) for k in STAGES + ["cpu_total"]]
         lines.append(f"| {p:,} | {'first' if first else 'warm'} | {label} | {len(rs)} | "
-                     + " | ".join(f"{v:.3f}" for v in med) + f" | {', '.join(sorted({r['hash'] for r in rs}))} |")
+                     + " | ".join(f"{v:.3f}" for v in med)
+                     + f" | {median([r['estimate'] / r['trace'] for r in rs if r['trace'] > 0]):.3f}"
+                     + f" | {', '.join(sorted({r['hash'] for r in rs}))} |")
     lines.append("")
     with open(os.path.join(out_dir, name + ".md"), "w") as f:
         f.write("\n".join(lines))
@@ -130,6 +138,8 @@ def main():
     p.add_argument("--rewrite", metavar="JSON", help="only write the table again from this results JSON")
     p.add_argument("--backend", default="GPU", choices=("GPU", "CPU"))
     p.add_argument("--values", action="store_true", help="save each checkout's last bake's values (.npy in --out)")
+    p.add_argument("--wall", action="store_true",
+                   help="the stages' wall times instead of CPU times (for a quiet machine: the estimate/trace goal)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     photons = [int(float(x)) for x in a.photons.split(",") if x]
@@ -137,10 +147,10 @@ def main():
         write(json.load(open(a.rewrite)), a.out, a.name)
         return
     if not a.compare:
-        print("RESULT " + json.dumps(child(photons, a.reps, a.bounces, a.backend)), flush=True)
+        print("RESULT " + json.dumps(child(photons, a.reps, a.bounces, a.backend, a.wall)), flush=True)
         return
     res = {"old": a.compare[0], "new": a.compare[1], "rounds": a.rounds, "reps": a.reps, "bounces": a.bounces,
-           "backend": a.backend,
+           "backend": a.backend, "wall": a.wall,
            "machine": machine(), "load": [os.getloadavg()[0]], "runs": []}
     for _ in range(a.rounds):
         for label, co in (("old", a.compare[0]), ("new", a.compare[1])):

@@ -144,28 +144,25 @@ class _Rows:
     table: np.ndarray  # (R, K, 4) uint32
 
 
-def _points_on(o, d, s, t, shift):
-    """(len(s), 3) points o[s] + t d[s] - shift, a column at a time (numpy's (n, 3) row gathers and
-    broadcasts cost several times as much)."""
-    out = np.empty((len(s), 3))
-    for k in range(3):
-        col = np.take(d[:, k], s)
-        col *= t
-        col += np.take(o[:, k], s)
-        col -= shift[k]
-        out[:, k] = col
-    return out
-
-
-def _row_table(ref, t_lo, t_hi, d, qpow, seg):
-    """(R, K, 4) uint32: each row's texels, (point ``ref``, t' low), (direction d[seg], t' high) as float32
-    bits, then the fixed-point power qpow[seg] (K = _row_texels(C))."""
+def _row_table(seg, t_lo, t_hi, d, qpow, ref=None, o=None, t=None, shift=None):
+    """(R, K, 4) uint32: each row's texels, (reference point, t' low), (direction d[seg], t' high) as float32
+    bits, then the fixed-point power qpow[seg] (K = _row_texels(C)). The reference point is ``ref`` (R, 3),
+    or the point o[seg] + t d[seg] - shift on the segment's line, made in float64 a column at a time from
+    the direction's own column (numpy's (n, 3) row gathers and broadcasts cost several times as much)."""
     R, C = len(seg), qpow.shape[1]
     rt = np.zeros((R, _row_texels(C), 4), np.uint32)
     rf = rt[:, :2].view(np.float32)
-    rf[:, 0, :3] = ref
+    for k in range(3):
+        col = np.take(d[:, k], seg)
+        rf[:, 1, k] = col
+        if ref is None:
+            col *= t
+            col += np.take(o[:, k], seg)
+            col -= shift[k]
+            rf[:, 0, k] = col
+        else:
+            rf[:, 0, k] = ref[:, k]
     rf[:, 0, 3] = t_lo
-    rf[:, 1, :3] = np.take(d, seg, axis=0)
     rf[:, 1, 3] = t_hi
     rt[:, 2:].reshape(R, -1)[:, :C] = np.take(qpow, seg, axis=0).view(np.uint32)
     return rt
@@ -306,7 +303,7 @@ def run(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, local_si
             add(T, "gather_prep_s", time.perf_counter() - t)
             continue
         # Rows measured from the end point: t' in (-L, L end_tolerance].
-        rows = _sorted_rows(cid, _row_table(q64[seg] - shift, -L[seg], L[seg] * end_tolerance, d, qall, seg))
+        rows = _sorted_rows(cid, _row_table(seg, -L[seg], L[seg] * end_tolerance, d, qall, ref=q64[seg] - shift))
         add(T, "gather_prep_s", time.perf_counter() - t)
         t = time.perf_counter()
         out[idx] = _dispatch(ps, page, rows)
@@ -471,7 +468,7 @@ def run_planes(gc, rays: Rays, targets: Targets, *, limits, reach_min_cos=0.1, l
         # the segment's end face surely lies in no member's plane (row_past_end).
         Ls = np.take(L, rs)
         tcap = np.where(past[sel], Ls * (1.0 + end_tolerance), Ls)
-        rows = _sorted_rows(rc_, _row_table(_points_on(o, d, rs, rt, shift), -rt, tcap - rt, d, qall, rs))
+        rows = _sorted_rows(rc_, _row_table(rs, -rt, tcap - rt, d, qall, o=o, t=rt, shift=shift))
         add(T, "gather_prep_s", time.perf_counter() - t)
         t = time.perf_counter()
         out[idx] += _dispatch(ps, page, rows)

@@ -16,7 +16,7 @@ def test_row_table_texels_hold_each_rows_point_window_direction_and_power(C):
     q = rng.integers(-2 ** 30, 2 ** 30, (S, C)).astype(np.int32)
     seg = rng.integers(0, S, R)
     ref, t_lo, t_hi = rng.normal(size=(R, 3)), -rng.random(R), rng.random(R)
-    rt = _row_table(ref, t_lo, t_hi, d, q, seg)
+    rt = _row_table(seg, t_lo, t_hi, d, q, ref=ref)
     K = _row_texels(C)
     assert rt.shape == (R, K, 4) and rt.dtype == np.uint32
     f = rt[:, :2].view(np.float32)
@@ -27,6 +27,11 @@ def test_row_table_texels_hold_each_rows_point_window_direction_and_power(C):
     powers = rt[:, 2:].reshape(R, -1)
     assert np.array_equal(powers[:, :C].view(np.int32), q[seg])
     assert not powers[:, C:].any()  # the last texel's unused channels are 0
+    # the reference point made on the segment's line: o + t d - shift in float64, then rounded once
+    o, t, shift = rng.normal(size=(S, 3)) * 100, rng.random(R), np.array([90.0, -40.0, 7.0])
+    on = _row_table(seg, t_lo, t_hi, d, q, o=o, t=t, shift=shift)
+    assert np.array_equal(on[:, 0].view(np.float32)[:, :3], (o[seg] + t[:, None] * d[seg] - shift).astype(np.float32))
+    assert np.array_equal(on[:, 1:], rt[:, 1:])
 
 
 @pytest.mark.parametrize("K", [3, 4])

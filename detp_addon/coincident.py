@@ -254,7 +254,10 @@ def _points_in_two(centers, normals, radii, triangles):
     tol = PLANE_TOL * float(r[ok].max())
     tlo, thi = tri.min(axis=1) - tol, tri.max(axis=1) + tol
     lo = tlo.min(axis=0)
-    h = float(max(np.median((thi - tlo).max(axis=1)), 1e-300))
+    # Cells a quarter of the median triangle: a point's cell then lists about a third of the triangles a
+    # median-sized cell does (where a mesh's triangles tile a surface, each box spans 2 x 2 such cells; 18
+    # candidates a point on a lightmap's texels under a box, 6 at a quarter), at 25 entries a triangle.
+    h = float(max(np.median((thi - tlo).max(axis=1)), 1e-300)) / 4.0
     while True:
         res = np.maximum(1, np.floor((thi.max(axis=0) - lo) / h).astype(np.int64) + 1)
         blo = np.floor((tlo - lo) / h).astype(np.int64)
@@ -284,6 +287,8 @@ def _points_in_two(centers, normals, radii, triangles):
     rr = r[own // NPOINTS]
     count = np.zeros(len(P), np.int64)
     cum = np.cumsum(cnt)
+    Pc, v0c, fnc, ndc = (np.ascontiguousarray(x.T) for x in (P, tri[:, 0], fn, nd))
+    e1c, e2c = np.ascontiguousarray(e1.T), np.ascontiguousarray(e2.T)
     start = 0
     while start < len(P):
         # A chunk of points whose candidate pairs are at most MAX_PAIRS.
@@ -296,17 +301,29 @@ def _points_in_two(centers, normals, radii, triangles):
             continue
         j = np.repeat(sel, cs)
         pt = etri[np.repeat(a[sel], cs) + np.arange(int(cs.sum())) - np.repeat(np.cumsum(cs) - cs, cs)]
-        w = P[j] - tri[pt, 0]
-        dist = np.abs((w * fn[pt]).sum(1))
-        same = (dist <= PLANE_TOL * rr[j]) & (1.0 - np.abs((fn[pt] * nd[j]).sum(1)) <= COS_TOL)
-        j, pt, w = j[same], pt[same], w[same]
-        if not len(j):
+        # A column at a time (the same sums, in the same order, as over (n, 3) rows, at a third of the cost).
+        w = [np.take(Pc[k], j) - np.take(v0c[k], pt) for k in range(3)]
+        fk = [np.take(fnc[k], pt) for k in range(3)]
+        dist = np.abs(w[0] * fk[0] + w[1] * fk[1] + w[2] * fk[2])
+        ndj = [np.take(ndc[k], j) for k in range(3)]
+        same = (dist <= PLANE_TOL * np.take(rr, j)) & (
+            1.0 - np.abs(fk[0] * ndj[0] + fk[1] * ndj[1] + fk[2] * ndj[2]) <= COS_TOL)
+        n_same = int(np.count_nonzero(same))
+        if not n_same:
             continue
-        d20, d21 = (w * e1[pt]).sum(1), (w * e2[pt]).sum(1)
+        if n_same < len(j) // 2:  # compacted only where few pass (on coincident faces nearly all do)
+            keep = np.flatnonzero(same)
+            j, pt, w, same = j[keep], pt[keep], [x[keep] for x in w], None
+        a1 = [np.take(e1c[k], pt) for k in range(3)]
+        a2 = [np.take(e2c[k], pt) for k in range(3)]
+        d20 = w[0] * a1[0] + w[1] * a1[1] + w[2] * a1[2]
+        d21 = w[0] * a2[0] + w[1] * a2[1] + w[2] * a2[2]
         v = (d11[pt] * d20 - d01[pt] * d21) / den[pt]
         u = (d00[pt] * d21 - d01[pt] * d20) / den[pt]
         inside = (v > 0) & (u > 0) & (u + v < 1)
-        np.add.at(count, j[inside], 1)
+        if same is not None:
+            inside &= same
+        count += np.bincount(j[inside], minlength=len(P))
     cov.reshape(-1)[own[count >= 2]] = True
     return cov, dirs
 
@@ -323,29 +340,57 @@ def _near_overlaps(centers, radii, tri, I, J):
     grow = 4.0 * (NUDGE + PLANE_TOL) * rmax + 4.0 * SCENE_TOL * size
     lo = np.maximum(tri[I].min(axis=1), tri[J].min(axis=1)) - grow
     hi = np.minimum(tri[I].max(axis=1), tri[J].max(axis=1)) + grow
-    order = np.argsort(c[:, 0], kind="stable")
-    xs = c[order, 0]
-    a = np.searchsorted(xs, lo[:, 0], side="left")
-    b = np.searchsorted(xs, hi[:, 0], side="right")
     near = np.zeros(len(c), bool)
-    cnt = b - a
-    # The pairs' (box, disc) candidates, many boxes at once (a Python loop over the Cornell box's 3,008
-    # pairs took 0.04 s); a box with very many candidates (a lightmap's texels under a large overlap) alone.
-    big = cnt > NEAR_CHUNK
-    for k in np.flatnonzero(big):
-        idx = order[a[k]:b[k]]
-        y, z = c[idx, 1], c[idx, 2]
-        near[idx[(y >= lo[k, 1]) & (y <= hi[k, 1]) & (z >= lo[k, 2]) & (z <= hi[k, 2])]] = True
-    ks = np.flatnonzero((cnt > 0) & ~big)
-    cy, cz = c[:, 1], c[:, 2]
-    while len(ks):
-        n_take = max(1, int(np.searchsorted(np.cumsum(cnt[ks]), NEAR_CHUNK, side="right")))
-        kk, ks = ks[:n_take], ks[n_take:]
-        ck = cnt[kk]
-        box = np.repeat(kk, ck)
-        idx = order[np.repeat(a[kk], ck) + np.arange(len(box)) - np.repeat(np.cumsum(ck) - ck, ck)]
-        y, z = np.take(cy, idx), np.take(cz, idx)
-        near[idx[(y >= lo[box, 1]) & (y <= hi[box, 1]) & (z >= lo[box, 2]) & (z <= hi[box, 2])]] = True
+    valid = (lo <= hi).all(axis=1)  # boxes where the two triangles' boxes do not meet hold nothing
+    lo, hi = lo[valid], hi[valid]
+    if not len(lo) or not len(c):
+        return near
+    # A uniform grid over the boxes (cells about the median box, coarser where a few large boxes would fill
+    # too many): each box is listed in the cells it covers, each centre looks up its own cell, and only the
+    # centres in a listed cell are tested against that cell's boxes. A centre inside a box lies in one of
+    # its cells (floor is monotone), so the set is exactly the boxes' union. (Sorting the centres by x and
+    # testing each box's x range cost 1.2 s of a 512^2 lightmap's 1.6 M texels under 3,008 boxes.)
+    g0 = lo.min(axis=0)
+    reach = float((hi.max(axis=0) - g0).max())  # (at most 2^20 cells an axis: the keys fit int64)
+    h = float(max(np.median((hi - lo).max(axis=1)), reach * 2.0 ** -20, 1e-300))
+    while True:
+        res = np.floor((hi.max(axis=0) - g0) / h).astype(np.int64) + 1
+        blo = np.floor((lo - g0) / h).astype(np.int64)
+        bhi = np.floor((hi - g0) / h).astype(np.int64)
+        span = bhi - blo + 1
+        per = span.prod(axis=1)
+        if per.sum() <= 16 * len(lo) + (1 << 16):
+            break
+        h *= 2.0
+    bi = np.repeat(np.arange(len(lo)), per)
+    k = np.arange(len(bi)) - np.repeat(np.cumsum(per) - per, per)
+    sy, sz = span[bi, 1], span[bi, 2]
+    key = ((blo[bi, 0] + k // (sy * sz)) * res[1] + blo[bi, 1] + (k // sz) % sy) * res[2] + blo[bi, 2] + k % sz
+    order = np.argsort(key, kind="stable")
+    ekey, ebox = key[order], bi[order]
+    ip = np.floor((c - g0) / h)
+    inside = ((ip >= 0) & (ip < res)).all(axis=1)
+    rows = np.flatnonzero(inside)
+    ip = ip[rows].astype(np.int64)
+    pkey = (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2]
+    a = np.searchsorted(ekey, pkey, side="left")
+    cnt = np.searchsorted(ekey, pkey, side="right") - a
+    has = np.flatnonzero(cnt > 0)
+    rows, a, cnt = rows[has], a[has], cnt[has]
+    cum = np.cumsum(cnt)
+    start = 0
+    while start < len(rows):  # (centre, box) candidates, NEAR_CHUNK at a time
+        base = cum[start - 1] if start else 0
+        stop = max(start + 1, int(np.searchsorted(cum, base + NEAR_CHUNK, side="right")))
+        ck = cnt[start:stop]
+        di = np.repeat(rows[start:stop], ck)
+        box = ebox[np.repeat(a[start:stop], ck) + np.arange(len(di)) - np.repeat(np.cumsum(ck) - ck, ck)]
+        start = stop
+        hit = np.ones(len(di), bool)
+        for ax in range(3):
+            ca = np.take(c[:, ax], di)
+            hit &= (ca >= np.take(lo[:, ax], box)) & (ca <= np.take(hi[:, ax], box))
+        near[di[hit]] = True
     return near
 
 

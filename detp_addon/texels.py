@@ -47,7 +47,7 @@ bleed from one island into another, and covered texels are never overwritten.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,6 +69,18 @@ class TexelDiscs:
     stats: dict = field(default_factory=dict)
     tri: np.ndarray | None = None  # (M,) the triangle of each disc's sample point
     bary: np.ndarray | None = None  # (M, 3) its barycentrics there
+    spacing: np.ndarray | None = None  # (M,) each texel's world spacing (its triangle's), for ``with_radius``
+
+    def with_radius(self, radius=0.0, radius_scale=1.0, min_radius=0.0) -> "TexelDiscs":
+        """These texels with the radii ``texel_discs`` gives them at these settings (bit for bit: the radius
+        is the only thing of a texel they change), without rasterising the map again."""
+        if radius < 0 or not np.isfinite(radius):
+            raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+        if self.spacing is None:
+            raise DiscError("these texels kept no spacing (texel_discs keeps it; a piece's do not)")
+        M = len(self.discs)
+        radii = np.full(M, float(radius)) if radius > 0 else np.maximum(radius_scale * self.spacing, float(min_radius))
+        return replace(self, discs=replace(self.discs, radii=radii))
 
     @property
     def covered(self):
@@ -293,7 +305,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
                  texel_width=W)
     stats = {"texels": M, "islands": n_islands, "overlap_texels": n_overlap, "zero_uv_triangles": n_zero_uv,
              "texel_spacing_median": float(np.median(spacing[t]))}
-    return TexelDiscs(ds, W, band, island, n_islands, warnings, stats, t, bary)
+    return TexelDiscs(ds, W, band, island, n_islands, warnings, stats, t, bary, spacing[t])
 
 
 _NEIGHBOURS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]

@@ -225,11 +225,15 @@ def _prepare_images(context, props, objects, cluster=None, log=None) -> BakeJob:
                                   f"{1 / np.sqrt(max(crossings, 1e-9)):.0%}), where the texel filter does as well or "
                                   "better (docs/denoise.md): the texel filter instead; more photons or a lower "
                                   "resolution bring OIDN back")
-                    job.oidn, tds = False, None
+                    job.oidn = False
                     job.settings = settings = dataclasses.replace(settings, denoise=True)
+                    # The same texels at the texel filter's radii (the radius is all the two differ by: a
+                    # 512² demo map set made twice spent 2 s of its 35)
+                    tds = [td.with_radius(settings.radius, scale, r_min) for td in tds]
             if tds is None:
                 tds = [src.discs(progress=texel_progress(src, log)) for src in job.sources]
             for td in tds:
+                td.spacing = None  # (only with_radius reads it; the bake holds the texels to the end)
                 job.texels.append(td)
                 job.meshes.append(td.discs)
                 job.warnings.extend(td.warnings)

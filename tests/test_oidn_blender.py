@@ -116,9 +116,30 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
     its discs, and says why; at more photons the same scene keeps OIDN."""
     from detp_bake.operators import bake_job
 
+    from detp_bake.detp_addon import pieces
+
+    made = []
+    real = pieces.texel_discs
+
+    def counted(*a, **k):
+        made.append(a[0])
+        return real(*a, **k)
+
     TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="OIDN")  # radii ratio 0.08
-    job = bake_job.prepare(bpy.context)
+    pieces.texel_discs = counted
+    try:
+        job = bake_job.prepare(bpy.context)
+    finally:
+        pieces.texel_discs = real
     assert not job.oidn and job.settings.denoise
+    # Each map rasterised once: the texel filter's discs are OIDN's texels at its own radii, the same bit for
+    # bit as the texel filter's own (Denoise 'ON'), and the spacing they were made from is not kept.
+    assert len(made) == len(job.texels) == len(set(made))
+    TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="ON")
+    ref = bake_job.prepare(bpy.context)
+    for a, b in zip(job.texels, ref.texels):
+        assert np.array_equal(a.discs.radii, b.discs.radii) and np.array_equal(a.discs.centers, b.discs.centers)
+        assert a.spacing is None and b.spacing is None
     note = next(n for n in job.notes if "Open Image Denoise left out" in n)
     # The crossings it names: TARGET_CROSSINGS (100) x the ratio squared, 0.64 here, printed 0.6 (mutants,
     # bake_job 221: the ratio divided, 1.6e4; the radii multiplied, 0.0; 100 ** (the ratio squared), 1.0).

@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from .cache_keys import arrays_key
+from .grid import stable_order
 from .memo import MEMO, cached
 from .sampling import orthonormal_basis
 
@@ -218,6 +219,43 @@ def _coincident_pairs(tri, tol=None):
     return np.minimum(I, J), np.maximum(I, J)
 
 
+class _BoxGrid:
+    """A uniform 3D grid over boxes (B, 3) ``lo`` .. ``hi``: cells of side ``h`` (at least the boxes' reach
+    over 2^20, so the cell keys fit int64; doubled while the (cell, box) entries pass 16 B + 65,536), each box
+    listed in every cell it covers, the entries sorted by cell. A point inside a box lies in one of its cells
+    (floor is monotone), so ``lookup`` gives every box that can hold it."""
+
+    def __init__(self, lo, hi, h):
+        self.g0 = lo.min(axis=0)
+        top = hi.max(axis=0)
+        h = float(max(h, float((top - self.g0).max()) * 2.0 ** -20, 1e-300))
+        while True:
+            res = np.floor((top - self.g0) / h).astype(np.int64) + 1
+            blo = np.floor((lo - self.g0) / h).astype(np.int64)
+            span = np.floor((hi - self.g0) / h).astype(np.int64) - blo + 1
+            per = span.prod(axis=1)
+            if per.sum() <= 16 * len(lo) + (1 << 16):
+                break
+            h *= 2.0
+        self.h, self.res = h, res
+        bi = np.repeat(np.arange(len(lo)), per)
+        k = np.arange(len(bi)) - np.repeat(np.cumsum(per) - per, per)
+        sy, sz = span[bi, 1], span[bi, 2]
+        key = ((blo[bi, 0] + k // (sy * sz)) * res[1] + blo[bi, 1] + (k // sz) % sy) * res[2] + blo[bi, 2] + k % sz
+        order = stable_order(key)
+        self.key, self.box = key[order], bi[order]
+
+    def lookup(self, p):
+        """(first, count): each point's run of entries (``self.box[first:first + count]``), count 0 for the
+        points outside the grid."""
+        ip = np.floor((np.asarray(p, np.float64) - self.g0) / self.h)
+        inside = ((ip >= 0) & (ip < self.res)).all(axis=1)
+        ip = np.where(inside[:, None], ip, 0.0).astype(np.int64)
+        key = (ip[:, 0] * self.res[1] + ip[:, 1]) * self.res[2] + ip[:, 2]
+        first = np.searchsorted(self.key, key, side="left")
+        return first, np.where(inside, np.searchsorted(self.key, key, side="right") - first, 0)
+
+
 def _points_in_two(centers, normals, radii, triangles):
     """((M, NPOINTS) bool, (M, NPOINTS, 3)): which of each disc's test points lie inside two or more of
     ``triangles`` (T, 3, 3) that lie in its plane, and the unit in-plane directions to them.
@@ -253,34 +291,12 @@ def _points_in_two(centers, normals, radii, triangles):
         return cov, dirs
     tol = PLANE_TOL * float(r[ok].max())
     tlo, thi = tri.min(axis=1) - tol, tri.max(axis=1) + tol
-    lo = tlo.min(axis=0)
     # Cells a quarter of the median triangle: a point's cell then lists about a third of the triangles a
     # median-sized cell does (where a mesh's triangles tile a surface, each box spans 2 x 2 such cells; 18
     # candidates a point on a lightmap's texels under a box, 6 at a quarter), at 25 entries a triangle.
-    h = float(max(np.median((thi - tlo).max(axis=1)), 1e-300)) / 4.0
-    while True:
-        res = np.maximum(1, np.floor((thi.max(axis=0) - lo) / h).astype(np.int64) + 1)
-        blo = np.floor((tlo - lo) / h).astype(np.int64)
-        bhi = np.minimum(np.floor((thi - lo) / h).astype(np.int64), res - 1)
-        span = bhi - blo + 1
-        ncell = span.prod(axis=1)
-        if ncell.sum() <= 16 * len(tri) + (1 << 16):
-            break
-        h *= 2.0
-    # The triangles' (cell, triangle) entries, sorted by cell.
-    ti = np.repeat(np.arange(len(tri)), ncell)
-    k = np.arange(len(ti)) - np.repeat(np.cumsum(ncell) - ncell, ncell)
-    sy, sz = span[ti, 1], span[ti, 2]
-    ck = ((blo[ti, 0] + k // (sy * sz)) * res[1] + blo[ti, 1] + (k // sz) % sy) * res[2] + blo[ti, 2] + k % sz
-    order = np.argsort(ck, kind="stable")
-    ekey, etri = ck[order], ti[order]
-    # Each point's cell (points outside the triangles' grid meet none).
-    ip = np.floor((P - lo) / h).astype(np.int64)
-    inside_grid = ((ip >= 0) & (ip < res)).all(axis=1)
-    pkey = np.where(inside_grid, (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2], -1)
-    a = np.searchsorted(ekey, pkey, side="left")
-    b = np.searchsorted(ekey, pkey, side="right")
-    cnt = np.where(inside_grid, b - a, 0)
+    grid = _BoxGrid(tlo, thi, float(np.median((thi - tlo).max(axis=1))) / 4.0)
+    etri = grid.box
+    a, cnt = grid.lookup(P)
     d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     den = d00 * d11 - d01 * d01
     nd = n[own // NPOINTS]
@@ -345,38 +361,14 @@ def _near_overlaps(centers, radii, tri, I, J):
     lo, hi = lo[valid], hi[valid]
     if not len(lo) or not len(c):
         return near
-    # A uniform grid over the boxes (cells about the median box, coarser where a few large boxes would fill
-    # too many): each box is listed in the cells it covers, each centre looks up its own cell, and only the
-    # centres in a listed cell are tested against that cell's boxes. A centre inside a box lies in one of
-    # its cells (floor is monotone), so the set is exactly the boxes' union. (Sorting the centres by x and
-    # testing each box's x range cost 1.2 s of a 512^2 lightmap's 1.6 M texels under 3,008 boxes.)
-    g0 = lo.min(axis=0)
-    reach = float((hi.max(axis=0) - g0).max())  # (at most 2^20 cells an axis: the keys fit int64)
-    h = float(max(np.median((hi - lo).max(axis=1)), reach * 2.0 ** -20, 1e-300))
-    while True:
-        res = np.floor((hi.max(axis=0) - g0) / h).astype(np.int64) + 1
-        blo = np.floor((lo - g0) / h).astype(np.int64)
-        bhi = np.floor((hi - g0) / h).astype(np.int64)
-        span = bhi - blo + 1
-        per = span.prod(axis=1)
-        if per.sum() <= 16 * len(lo) + (1 << 16):
-            break
-        h *= 2.0
-    bi = np.repeat(np.arange(len(lo)), per)
-    k = np.arange(len(bi)) - np.repeat(np.cumsum(per) - per, per)
-    sy, sz = span[bi, 1], span[bi, 2]
-    key = ((blo[bi, 0] + k // (sy * sz)) * res[1] + blo[bi, 1] + (k // sz) % sy) * res[2] + blo[bi, 2] + k % sz
-    order = np.argsort(key, kind="stable")
-    ekey, ebox = key[order], bi[order]
-    ip = np.floor((c - g0) / h)
-    inside = ((ip >= 0) & (ip < res)).all(axis=1)
-    rows = np.flatnonzero(inside)
-    ip = ip[rows].astype(np.int64)
-    pkey = (ip[:, 0] * res[1] + ip[:, 1]) * res[2] + ip[:, 2]
-    a = np.searchsorted(ekey, pkey, side="left")
-    cnt = np.searchsorted(ekey, pkey, side="right") - a
-    has = np.flatnonzero(cnt > 0)
-    rows, a, cnt = rows[has], a[has], cnt[has]
+    # Each centre looks up its own cell of a grid over the boxes (cells about the median box), and only the
+    # centres in a listed cell are tested, against that cell's boxes: exactly the boxes' union. (Sorting the
+    # centres by x and testing each box's x range cost 1.2 s of a 512^2 lightmap's 1.6 M texels.)
+    grid = _BoxGrid(lo, hi, float(np.median((hi - lo).max(axis=1))))
+    a, cnt = grid.lookup(c)
+    ebox = grid.box
+    rows = np.flatnonzero(cnt > 0)
+    a, cnt = a[rows], cnt[rows]
     cum = np.cumsum(cnt)
     start = 0
     while start < len(rows):  # (centre, box) candidates, NEAR_CHUNK at a time

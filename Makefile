@@ -22,7 +22,9 @@ STAMP313 := $(VENV313)/.installed
 # brute-force estimator, direct light, the GPU backend, the Blender-facing tests (operator, modal runner, every
 # ending of a bake, lightmaps, OIDN on lightmaps: bpy 5.3's compositor is not 5.0's), the extension install and bake, the bake's core and its errors, the end-point gather against brute force,
 # the Dask bake (bit for bit against the in-process one), the bad-input checks (ranges, outputs, exit codes, the
-# child process, Ctrl-C, fuzzed files), the segments' end faces, the set-up kept between bakes, and one bake of
+# child process, Ctrl-C, fuzzed files), the segments' end faces, the set-up kept between bakes, the GPU gather's
+# row tables, lightmap texels at other radii and the coincident-face search (numpy 2's takes, records and
+# bincounts), and one bake of
 # the demo scene (test_bake_blender.py::test_demo_writes_blend_and_timings). Left to 3.11 only, among others: test_failure_cases.py (40 s
 # of the same engine code on harder scenes) and test_sampling.py (the QMC sequences' statistics).
 TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py tests/test_gpu_estimate.py \
@@ -30,7 +32,8 @@ TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py te
   tests/test_batches.py tests/test_errors.py tests/test_crossings.py tests/test_distributed.py \
   tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py tests/test_clock.py \
   tests/test_input_validation.py tests/test_portals.py tests/test_through_surfaces.py tests/test_spot_radius.py \
-  tests/test_end_face.py tests/test_setup_cache.py tests/test_oidn_blender.py
+  tests/test_end_face.py tests/test_setup_cache.py tests/test_oidn_blender.py \
+  tests/test_gpu_rows.py tests/test_texel_radius.py tests/test_coincident.py tests/test_coincident_pairs.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }

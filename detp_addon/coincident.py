@@ -12,15 +12,18 @@ A disc is *coincident* when one of six points near its centre (1e-3 r along six 
 60 degrees apart, at an angle no mesh is built on) lies inside two or more triangles of the scene that lie
 in the disc's plane (within ``PLANE_TOL`` r, normals within ``COS_TOL``). A point near a vertex lies inside
 exactly one of its own surface's triangles, which tile the surface around it, so a count of two needs
-another face there. Triangles and points meet in a uniform grid over the points (cells of about two median
-radii): each triangle is tested against the points of the cells its box covers, in chunks.
+another face there. Only the discs whose centre lies where a pair's two triangles' boxes meet are tested at
+all (``_near_overlaps``); their points meet the pairs' triangles in a uniform grid over the triangles
+(``_BoxGrid``, cells a quarter of the median triangle): each point is tested against the triangles listed in
+its own cell, in chunks. Both sets are exact whatever the cell size; the cells only set the cost.
 
 The pairs are found once a bake (the tracer's cover table keeps them: ``PhotonTracer.coincident_pairs``), and
 cheaply where there are none: candidates must share a plane (an offset chain, not just a normal: a floor's
 triangles never meet the ceiling's over it), and a pair whose 2D boxes only touch (a mesh's neighbours, nearly
 all candidates) is dropped before the exact overlap test where both triangles are sound (``_sound``), so the
 test's answer there is known. The Cornell box's 15,016 triangles: 0.07-0.08 s of CPU against 0.25-0.33 s,
-the same 3,008 pairs in the same order (tests/test_coincident_pairs.py checks the pairs against every pair
+and 0.04-0.06 s of wall time since the keys and box tests went per column (2026-12-25), the same 3,008 pairs
+in the same order (tests/test_coincident_pairs.py checks the pairs against every pair
 tested).
 """
 from __future__ import annotations

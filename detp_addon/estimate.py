@@ -105,13 +105,20 @@ def validate_inputs(origins, directions, lengths, power, centers, normals, radii
             raise EstimatorError(f"{name} has {len(a)} rows but centers has {M}")
     for name, a in (("origins", o), ("directions", d), ("lengths", L), ("power", P),
                     ("centers", c), ("normals", n), ("radii", r)):
-        if a.size and not np.all(np.isfinite(a)):
+        if a.size and not _all_finite(a):
             raise EstimatorError(f"{name} contains NaN or infinite values")
     if L.size and L.min() < 0:
         raise EstimatorError("lengths must be >= 0")
     if r.size and r.min() < 0:
         raise EstimatorError("radii must be >= 0")
     return o, d, L, P, c, n, r
+
+
+def _all_finite(a) -> bool:
+    """Whether every value of a (non-empty) float array is finite: its min and max are (a NaN anywhere makes
+    both NaN, an infinity is one of them), two reductions without np.isfinite's array of the same size (the
+    clip chords of a 512² lightmap set are 26 M values a photon batch)."""
+    return bool(np.isfinite(a.min()) and np.isfinite(a.max()))
 
 
 def validate_clip(clip, M):
@@ -126,9 +133,12 @@ def validate_clip(clip, M):
         a = a[:, None, :]
     if a.ndim != 3 or a.shape[0] != M or a.shape[2] != 4:
         raise EstimatorError(f"clip must have shape ({M}, 4) or ({M}, K, 4), got {a.shape}")
-    if a.size and not np.all(np.isfinite(a)):
+    if a.size and not _all_finite(a):
         raise EstimatorError("clip must be finite (use a large D for no clip)")
-    a = a[:, (a[:, :, 3] < 1e29).any(axis=0)] if a.size else a
+    if a.size:
+        used = np.array([bool((a[:, k, 3] < 1e29).any()) for k in range(a.shape[1])])
+        if not used.all():  # (no copy where every slot is in use)
+            a = a[:, used]
     return a if a.size else None
 
 

@@ -197,3 +197,22 @@ def test_stable_order_is_numpys_stable_argsort():
     for keys in cases:
         got = stable_order(keys)
         assert np.array_equal(got, np.argsort(keys, kind="stable")), keys[:8]
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("which", ["origins", "directions", "lengths", "power", "centers", "normals", "radii", "clip"])
+def test_a_non_finite_value_anywhere_is_refused_by_its_arrays_name(which, value):
+    """Every input array, a NaN or an infinity in any one place (the last row: a check of the first rows only
+    would pass it), is refused naming the array; finite chords at 1e30 (a slot no disc uses) are not."""
+    rng = np.random.default_rng(6)
+    o, d, L, P, c, n, r = random_set(rng, 10, 5)
+    arrays = dict(origins=o, directions=d, lengths=L, power=P, centers=c, normals=n, radii=r,
+                  clip=np.tile([1.0, 0.0, 0.0, 1e30], (5, 2, 1)))
+    disc_flux(*(arrays[k] for k in ("origins", "directions", "lengths", "power", "centers", "normals", "radii")),
+              clip=arrays["clip"])  # (finite: accepted)
+    a = arrays[which].copy()
+    a.reshape(-1)[-1] = value
+    arrays[which] = a
+    with pytest.raises(EstimatorError, match=which):
+        disc_flux(*(arrays[k] for k in ("origins", "directions", "lengths", "power", "centers", "normals", "radii")),
+                  clip=arrays["clip"])

@@ -11,6 +11,8 @@ how far away a ray started. Rays that miss the box are dropped.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from ..detp_addon.grid import disc_box, segment_box_window
@@ -90,6 +92,10 @@ def fixed_point(P, bits=30):
 
 def fixed_to_float(words, M, C, scale):
     """Combine (lo, hi) uint32 words into int64 two's complement and divide by the scale."""
-    w = np.asarray(words, dtype=np.uint32).reshape(M, C, 2).astype(np.uint64)
-    v = (w[..., 1] << np.uint64(32)) | w[..., 0]
-    return v.view(np.int64).astype(np.float64) / scale[None, :]
+    w = np.ascontiguousarray(words, dtype=np.uint32).reshape(M, C, 2)
+    if sys.byteorder == "little":  # (lo, hi) in memory is the little-endian int64 itself: no shifts or copies
+        v = w.view(np.int64).reshape(M, C)
+    else:
+        w = w.astype(np.uint64)
+        v = ((w[..., 1] << np.uint64(32)) | w[..., 0]).view(np.int64)
+    return v.astype(np.float64) / scale[None, :]

@@ -59,3 +59,16 @@ def test_fixed_point_scales_each_channel_by_its_largest_magnitude():
     assert np.abs(q).max(axis=0).tolist() == [2 ** 30, 2 ** 30, 0, 2 ** 30]
     q0, s0 = fixed_point(np.zeros((0, 3)))
     assert q0.shape == (0, 3) and np.array_equal(s0, [1.0, 1.0, 1.0])
+
+
+def test_fixed_to_float_joins_the_two_words_as_twos_complement():
+    """The accumulators' (lo, hi) uint32 words back to the signed 64-bit sums, over the scale: values past
+    32 bits, negative sums (hi all ones), zero; the same as the shift-and-or reference."""
+    from detp_bake.gpu.prep import fixed_to_float
+
+    want = np.array([[0, 1, -1], [2 ** 40 + 7, -(2 ** 40) - 3, 2 ** 62], [-(2 ** 63), 123456789, -5]], np.int64)
+    words = want.view(np.uint64)
+    pairs = np.stack([(words & 0xFFFFFFFF).astype(np.uint32), (words >> 32).astype(np.uint32)], axis=-1)
+    scale = np.array([2.0, 4.0, 0.5])
+    got = fixed_to_float(pairs.reshape(-1), 3, 3, scale)
+    assert np.array_equal(got, want.astype(np.float64) / scale)

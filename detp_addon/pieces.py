@@ -39,12 +39,19 @@ from .bake import BakeReport, BakeSettings, bake
 from .denoise import RADIUS_FACTOR, STENCIL
 from .direct import samples_for
 from .discs import DiscError, DiscSet
-from .memo import MEMO
+from .cache_keys import arrays_key
+from .memo import MEMO, cached
 from .memory_budget import MIN_KEPT_ROWS
 from .photons import Cancelled
 from .texels import TexelDiscs, texel_discs, uv_islands
 
 __all__ = ["TexelSource", "at_once", "halo_rows", "row_pieces", "bake_lightmaps", "maps_of"]
+
+
+# A whole map's texels (texels.texel_discs: they read only the object's triangles, UVs, albedo and the map's
+# size and radius settings), kept for the map's next bake: a 512² map set's rasterising took 1.6-2.2 s of each
+# bake of the demo's 7 objects; about 150 bytes a texel, so a map past an eighth of the cache is made each bake.
+_TEXELS = MEMO.space("pieces.texels")
 
 
 @dataclass
@@ -75,10 +82,20 @@ class TexelSource:
         return self._islands
 
     def discs(self, rows=None, progress=None) -> TexelDiscs:
-        td = texel_discs(self.name, self.tri_pos, self.tri_nrm, self.tri_uv, self.tri_albedo, self.width,
-                         self.height, tri_verts=self.tri_verts, radius=self.radius, radius_scale=self.radius_scale,
-                         min_radius=self.min_radius, rows=rows, tri_island=self.islands() if rows else None,
-                         progress=progress)
+        def make():
+            return texel_discs(self.name, self.tri_pos, self.tri_nrm, self.tri_uv, self.tri_albedo, self.width,
+                               self.height, tri_verts=self.tri_verts, radius=self.radius,
+                               radius_scale=self.radius_scale, min_radius=self.min_radius, rows=rows,
+                               tri_island=self.islands() if rows else None, progress=progress)
+
+        if rows is None:  # a whole map: kept for its next bake (a piece's are cleared with the piece's set-up)
+            key = arrays_key(self.tri_pos, self.tri_nrm, self.tri_uv, self.tri_albedo, self.tri_verts,
+                             prefix=repr(("texel_discs", self.name, int(self.width), int(self.height),
+                                          float(self.radius), float(self.radius_scale),
+                                          float(self.min_radius))).encode())
+            td = cached(_TEXELS, key, make)
+        else:
+            td = make()
         if self.surfaces is not None and len(td.discs):
             v = self.surfaces.varying("albedo")[td.tri]
             td.discs.albedo[v] = np.clip(self.surfaces.evaluate("albedo", td.tri[v], td.bary[v]), 0.0, 1.0)

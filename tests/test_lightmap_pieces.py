@@ -266,3 +266,35 @@ def test_overlapping_uvs_are_counted_once_across_pieces(denoise):
     w2 = [w for w in rep2.warnings if "more than one triangle" in w]
     assert len(w1) == 1 and w2 == w1, (w1, w2)
     assert m2[0].stats["overlap_texels"] == m1[0].stats["overlap_texels"] > 0
+
+
+def test_a_whole_maps_texels_are_kept_for_its_next_bake(monkeypatch):
+    """TexelSource.discs keeps a whole map's texels (memo.cached) for the next bake of the same object, map
+    size and radius settings: the second call rasterises nothing and gives the same texels, a copy (writing
+    into it changes no later bake); another radius setting or resolution is made anew; a piece (rows) is never
+    kept. (Watched failing with the radius left out of the key: the second radius read the first's texels.)"""
+    from detp_bake.detp_addon import pieces
+    from detp_bake.detp_addon.memo import MEMO
+
+    made = []
+    real = pieces.texel_discs
+    monkeypatch.setattr(pieces, "texel_discs", lambda *a, **k: made.append(a[0]) or real(*a, **k))
+    MEMO.clear()
+    src = _sources(_scene())[0]
+    first = src.discs()
+    second = src.discs()
+    assert made == ["wall0"]
+    for name in ("centers", "normals", "radii", "albedo", "element_to_disc"):
+        assert np.array_equal(getattr(first.discs, name), getattr(second.discs, name)), name
+    second.discs.radii[:] = -1.0  # a copy: the kept texels are not the caller's
+    assert (src.discs().discs.radii > 0).all() and made == ["wall0"]
+    wider = TexelSource(src.name, src.tri_pos, src.tri_nrm, src.tri_uv, src.tri_albedo, RES, RES,
+                        tri_verts=src.tri_verts, min_radius=2 * src.min_radius)
+    assert not np.array_equal(wider.discs().discs.radii, first.discs.radii) and len(made) == 2
+    finer = TexelSource(src.name, src.tri_pos, src.tri_nrm, src.tri_uv, src.tri_albedo, 2 * RES, 2 * RES,
+                        tri_verts=src.tri_verts, min_radius=src.min_radius)
+    assert len(finer.discs().discs) > 3 * len(first.discs) and len(made) == 3
+    src.discs(rows=(0, 16))
+    src.discs(rows=(0, 16))
+    assert len(made) == 5
+    MEMO.clear()

@@ -125,7 +125,10 @@ def test_too_few_photons_for_the_texels_bring_the_texel_filter_back():
         made.append(a[0])
         return real(*a, **k)
 
+    from detp_bake.detp_addon.memo import MEMO
+
     TL.lit_scene(split=True, photons=10_000, radius=0.0, res=128, denoise="OIDN")  # radii ratio 0.08
+    MEMO.clear()  # (no map kept from an earlier test's bake: pieces.TexelSource.discs)
     pieces.texel_discs = counted
     try:
         job = bake_job.prepare(bpy.context)

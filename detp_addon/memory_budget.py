@@ -33,7 +33,10 @@ import os
 
 from .errors import SettingsError
 
-BYTES_PER_TEXEL = 1_800  # a texel while its piece is baked (discs, chords, plane index, filter, sums)
+BYTES_PER_TEXEL = 1_950  # a texel while its piece is baked (discs, chords, plane index, filter, sums)
+# (1,800 until 2026-12-25; then a whole map's texels are also kept for its next bake, about 150 bytes a texel
+# more: pieces.TexelSource.discs. The demo's 7 maps of 512² at 1 M photons peaked at 3.68 GB, then 3.91 GB,
+# against this estimate's 4.07 GB.)
 # Kept for the whole map while its pieces are baked (pieces.py): the value (3 float64), its noise and radius,
 # the disc index and island label of every texel of the map (int32), 48 bytes, rounded up.
 HELD_BYTES_PER_TEXEL = 64

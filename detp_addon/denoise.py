@@ -901,9 +901,8 @@ class TexelPlan:
     def matches(self, clip, strength, crease_deg, albedo_tol):
         return self.key[0] is clip and self.key[1:] == (float(strength), float(crease_deg), float(albedo_tol))
 
-    def filter(self, values, sigma, k=EDGE_K, regrow_all=False) -> MeshFilter:
-        """The filter of these values and their noise (mesh_filter's). ``regrow_all``: every row's rings grown
-        again (the plan's sets not used; the same filter, for tests and benchmarks)."""
+    def filter(self, values, sigma, k=EDGE_K) -> MeshFilter:
+        """The filter of these values and their noise (texel_filter's), on the plan's fixed neighbours."""
         if np.asarray(values).shape[0] != self.M:
             raise DenoiseError(f"the texel plan is for {self.M} elements, not {np.asarray(values).shape[0]}")
         if self.M == 0:

@@ -258,6 +258,22 @@ class _BoxGrid:
         first = np.searchsorted(self.key, key, side="left")
         return first, np.where(inside, np.searchsorted(self.key, key, side="right") - first, 0)
 
+    def pairs(self, p, chunk):
+        """(point, box) index arrays: each of the points p with every box listed in its cell, point by point,
+        at most ``chunk`` pairs at a time (a point's own boxes never split; bounded memory)."""
+        first, cnt = self.lookup(p)
+        rows = np.flatnonzero(cnt > 0)
+        first, cnt = first[rows], cnt[rows]
+        cum = np.cumsum(cnt)
+        start = 0
+        while start < len(rows):
+            base = cum[start - 1] if start else 0
+            stop = max(start + 1, int(np.searchsorted(cum, base + chunk, side="right")))
+            c = cnt[start:stop]
+            yield (np.repeat(rows[start:stop], c),
+                   self.box[np.repeat(first[start:stop], c) + np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)])
+            start = stop
+
 
 def _points_in_two(centers, normals, radii, triangles):
     """((M, NPOINTS) bool, (M, NPOINTS, 3)): which of each disc's test points lie inside two or more of
@@ -298,28 +314,14 @@ def _points_in_two(centers, normals, radii, triangles):
     # median-sized cell does (where a mesh's triangles tile a surface, each box spans 2 x 2 such cells; 18
     # candidates a point on a lightmap's texels under a box, 6 at a quarter), at 25 entries a triangle.
     grid = _BoxGrid(tlo, thi, float(np.median((thi - tlo).max(axis=1))) / 4.0)
-    etri = grid.box
-    a, cnt = grid.lookup(P)
     d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     den = d00 * d11 - d01 * d01
     nd = n[own // NPOINTS]
     rr = r[own // NPOINTS]
     count = np.zeros(len(P), np.int64)
-    cum = np.cumsum(cnt)
     Pc, v0c, fnc, ndc = (np.ascontiguousarray(x.T) for x in (P, tri[:, 0], fn, nd))
     e1c, e2c = np.ascontiguousarray(e1.T), np.ascontiguousarray(e2.T)
-    start = 0
-    while start < len(P):
-        # A chunk of points whose candidate pairs are at most MAX_PAIRS.
-        base = cum[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(cum, base + MAX_PAIRS, side="right")))
-        sel = np.arange(start, stop)
-        cs = cnt[sel]
-        start = stop
-        if not cs.sum():
-            continue
-        j = np.repeat(sel, cs)
-        pt = etri[np.repeat(a[sel], cs) + np.arange(int(cs.sum())) - np.repeat(np.cumsum(cs) - cs, cs)]
+    for j, pt in grid.pairs(P, MAX_PAIRS):  # (test point, triangle) candidates
         # A column at a time (the same sums, in the same order, as over (n, 3) rows, at a third of the cost).
         w = [np.take(Pc[k], j) - np.take(v0c[k], pt) for k in range(3)]
         fk = [np.take(fnc[k], pt) for k in range(3)]
@@ -368,19 +370,7 @@ def _near_overlaps(centers, radii, tri, I, J):
     # centres in a listed cell are tested, against that cell's boxes: exactly the boxes' union. (Sorting the
     # centres by x and testing each box's x range cost 1.2 s of a 512^2 lightmap's 1.6 M texels.)
     grid = _BoxGrid(lo, hi, float(np.median((hi - lo).max(axis=1))))
-    a, cnt = grid.lookup(c)
-    ebox = grid.box
-    rows = np.flatnonzero(cnt > 0)
-    a, cnt = a[rows], cnt[rows]
-    cum = np.cumsum(cnt)
-    start = 0
-    while start < len(rows):  # (centre, box) candidates, NEAR_CHUNK at a time
-        base = cum[start - 1] if start else 0
-        stop = max(start + 1, int(np.searchsorted(cum, base + NEAR_CHUNK, side="right")))
-        ck = cnt[start:stop]
-        di = np.repeat(rows[start:stop], ck)
-        box = ebox[np.repeat(a[start:stop], ck) + np.arange(len(di)) - np.repeat(np.cumsum(ck) - ck, ck)]
-        start = stop
+    for di, box in grid.pairs(c, NEAR_CHUNK):  # (centre, box) candidates
         hit = np.ones(len(di), bool)
         for ax in range(3):
             ca = np.take(c[:, ax], di)

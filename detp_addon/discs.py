@@ -80,6 +80,12 @@ class DiscSet:
         return len(self.radii)
 
 
+def check_radius(radius):
+    """Refuse a disc radius setting that is not a finite number >= 0 (0: automatic)."""
+    if radius < 0 or not np.isfinite(radius):
+        raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+
+
 def own_side(inward, scale, rel=1e-6):
     """(M, 3) unit in-plane directions into each disc's own faces (from ``DiscSet.inward``), 0 where
     ``inward`` is shorter than ``rel`` x ``scale`` (a vertex inside its surface, where the faces around it
@@ -261,8 +267,7 @@ def build_discs(mesh: MeshArrays, radius: float = 0.0, radius_scale: float = 1.0
         raise DiscError(f"mesh '{mesh.name}' has no faces to bake")
     if not np.all(np.isfinite(P)):
         raise DiscError(f"mesh '{mesh.name}' has NaN or infinite vertex coordinates")
-    if radius < 0 or not np.isfinite(radius):
-        raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+    check_radius(radius)
     cn, key = corner_groups(cv, cn)
     first, inv, _ = unique_rows(key)
     G = len(first)

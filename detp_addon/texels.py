@@ -51,9 +51,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .discs import DiscError, DiscSet
+from .discs import DiscError, DiscSet, check_radius
 
 INSIDE_EPS = 1e-3  # texels: "strictly inside" for the overlap count
+
+
+def _texel_radii(spacing, radius, radius_scale, min_radius):
+    """(M,) the texels' disc radii: ``radius`` where it is set (> 0), else radius_scale x each texel's world
+    spacing, at least ``min_radius``."""
+    if radius > 0:
+        return np.full(len(spacing), float(radius))
+    return np.maximum(radius_scale * spacing, float(min_radius))
 
 
 @dataclass
@@ -74,12 +82,10 @@ class TexelDiscs:
     def with_radius(self, radius=0.0, radius_scale=1.0, min_radius=0.0) -> "TexelDiscs":
         """These texels with the radii ``texel_discs`` gives them at these settings (bit for bit: the radius
         is the only thing of a texel they change), without rasterising the map again."""
-        if radius < 0 or not np.isfinite(radius):
-            raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+        check_radius(radius)
         if self.spacing is None:
             raise DiscError("these texels kept no spacing (texel_discs keeps it; a piece's do not)")
-        M = len(self.discs)
-        radii = np.full(M, float(radius)) if radius > 0 else np.maximum(radius_scale * self.spacing, float(min_radius))
+        radii = _texel_radii(self.spacing, radius, radius_scale, min_radius)
         return replace(self, discs=replace(self.discs, radii=radii))
 
     @property
@@ -154,8 +160,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     if not 0 <= y0 < y1 <= H:
         raise DiscError(f"rows {y0}..{y1} are not within the lightmap's {H}")
     band = y1 - y0
-    if radius < 0 or not np.isfinite(radius):
-        raise DiscError("the disc radius must be >= 0 (0 = automatic)")
+    check_radius(radius)
     P = np.asarray(tri_pos, dtype=np.float64).reshape(-1, 3, 3)
     N = np.asarray(tri_nrm, dtype=np.float64).reshape(-1, 3, 3)
     UV = np.asarray(tri_uv, dtype=np.float64).reshape(-1, 3, 2)
@@ -292,7 +297,7 @@ def texel_discs(name, tri_pos, tri_nrm, tri_uv, tri_albedo, width, height, *, tr
     face_n = fn[t] / np.maximum(2 * area_w[t], 1e-300)[:, None]
     bad = ~np.isfinite(nl) | (nl < 1e-6)
     normals = np.where(bad[:, None], face_n, nrm / np.where(bad, 1.0, nl)[:, None])
-    radii = np.full(M, float(radius)) if radius > 0 else np.maximum(radius_scale * spacing[t], float(min_radius))
+    radii = _texel_radii(spacing[t], radius, radius_scale, min_radius)
     e2d = np.full(W * band, -1, dtype=np.int64)
     e2d[covered] = np.arange(M)
     island = np.full(W * band, -1, dtype=np.int64)

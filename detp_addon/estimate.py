@@ -71,6 +71,13 @@ def _as2d(name, a, cols, dtype=np.float64):
     return a
 
 
+def _all_finite(a) -> bool:
+    """Whether every value of a (non-empty) float array is finite: its min and max are (a NaN anywhere makes
+    both NaN, an infinity is one of them), two reductions without np.isfinite's array of the same size (the
+    clip chords of a 512² lightmap set are 26 M values a photon batch)."""
+    return bool(np.isfinite(a.min()) and np.isfinite(a.max()))
+
+
 def validate_reach(reach, M):
     """None, or a float64 (M,) array of per-disc reach >= 0."""
     if reach is None:
@@ -78,7 +85,7 @@ def validate_reach(reach, M):
     a = np.asarray(reach, dtype=np.float64).reshape(-1)
     if len(a) != M:
         raise EstimatorError(f"reach has {len(a)} values but there are {M} discs")
-    if a.size and (not np.all(np.isfinite(a)) or a.min() < 0):
+    if a.size and (not _all_finite(a) or a.min() < 0):
         raise EstimatorError("reach must be finite and >= 0")
     return a if a.size and a.max() > 0 else None
 
@@ -112,13 +119,6 @@ def validate_inputs(origins, directions, lengths, power, centers, normals, radii
     if r.size and r.min() < 0:
         raise EstimatorError("radii must be >= 0")
     return o, d, L, P, c, n, r
-
-
-def _all_finite(a) -> bool:
-    """Whether every value of a (non-empty) float array is finite: its min and max are (a NaN anywhere makes
-    both NaN, an infinity is one of them), two reductions without np.isfinite's array of the same size (the
-    clip chords of a 512² lightmap set are 26 M values a photon batch)."""
-    return bool(np.isfinite(a.min()) and np.isfinite(a.max()))
 
 
 def validate_clip(clip, M):

@@ -176,6 +176,13 @@ class BakeReport:
     # (E, var) per disc behind expected_error (the channel-mean irradiance and its variance, E NaN where the disc
     # has no area): a lightmap baked in pieces (pieces.py) sums them over the texels each piece keeps.
     error_terms: tuple | None = None
+    # The part of ``values`` (M_k, 3) per mesh, in the same quantity, of the shadow-rayed lights of next to no
+    # noise (direct_light's ``exact``: point and spot lights of radius 0, suns of angle 0, a sun of 0.53 degrees
+    # noisy in its penumbrae only), and its share of each disc's variance (M_k,) in [0, 1]. None where there is
+    # none, or where the engine denoised. A denoiser after the bake that must not blur it (bake_job._oidn:
+    # lightmaps through Open Image Denoise) sets it aside and adds it back after.
+    exact_direct: list | None = None
+    exact_share: list | None = None
 
     def summary(self) -> dict:
         noise = np.concatenate(self.noise) if self.noise else np.zeros(0)
@@ -269,6 +276,8 @@ class Direct:
 
     flux: np.ndarray  # (M, 3)
     var: np.ndarray  # (M,) variance of its channel mean
+    exact: np.ndarray | None = None  # (M, 3) the part of flux of next to no noise (direct_light's ``exact``)
+    exact_var: np.ndarray | None = None  # (M,) its part of var
 
     @classmethod
     def none(cls, M):
@@ -571,8 +580,13 @@ def stage_line_steps(discs, targets: Targets, area, through, direct: Direct, log
     flux[cut] *= (area[cut] / np.maximum(old, 1e-300))[:, None]
     var = direct.var.copy()
     var[cut] *= (area[cut] / np.maximum(old, 1e-300)) ** 2
+    exact, exact_var = direct.exact, direct.exact_var
+    if exact is not None:
+        exact, exact_var = exact.copy(), exact_var.copy()
+        exact[cut] *= (area[cut] / np.maximum(old, 1e-300))[:, None]
+        exact_var[cut] *= (area[cut] / np.maximum(old, 1e-300)) ** 2
     log(f"{len(cut):,} discs on a line a surface passes through cut where their direct light steps along it")
-    return dataclasses.replace(targets, clip=clip), area, Direct(flux, var)
+    return dataclasses.replace(targets, clip=clip), area, Direct(flux, var, exact, exact_var)
 
 
 def stage_flush(tracer, targets: Targets, log) -> Targets:
@@ -613,20 +627,23 @@ def stage_direct(tracer, shadowed, targets, area, inward, settings, log, through
     def light(rows, side_rows, seed):
         return direct_light(tracer.emitters, shadowed, tracer.visibility(seed), targets.centers[rows],
                             targets.normals[rows], tracer.eps, side=side_rows, samples=K, seed=seed,
-                            target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None)
+                            target=0.5 * settings.quality if int(settings.direct_samples) == 0 else None,
+                            exact=True)
 
-    E_d, var_d = light(slice(None), side, settings.seed)
+    E_d, var_d, E_x, var_x = light(slice(None), side, settings.seed)
     both = np.nonzero((np.abs(through) > 0).any(axis=1))[0] if through is not None else np.zeros(0, int)
     if len(both):
         u = through[both]
-        Ea, va = light(both, u, settings.seed + 1)
-        Eb, vb = light(both, -u, settings.seed + 2)
+        Ea, va, Xa, xa = light(both, u, settings.seed + 1)
+        Eb, vb, Xb, xb = light(both, -u, settings.seed + 2)
         w = np.full(len(both), 0.5) if through_w is None else np.asarray(through_w)[both]
         E_d[both] = w[:, None] * Ea + (1 - w)[:, None] * Eb  # each side by its share of the corners
         var_d[both] = w * w * va + (1 - w) * (1 - w) * vb
+        E_x[both] = w[:, None] * Xa + (1 - w)[:, None] * Xb
+        var_x[both] = w * w * xa + (1 - w) * (1 - w) * xb
     log(f"direct light of {len(shadowed)} of {len(tracer.emitters)} light(s) by shadow rays ({K} per disc "
         "and area light or sun with an angle)")
-    return Direct(E_d * area[:, None], var_d * area * area)
+    return Direct(E_d * area[:, None], var_d * area * area, E_x * area[:, None], var_x * area * area)
 
 
 def stage_noise(photons: Photons, area, direct: Direct, k2=None) -> Noise:
@@ -801,6 +818,19 @@ def stage_quantities(discs, targets: Targets, area, noise: Noise, direct: Direct
         values.append(quantities.from_flux(flux, radii[sl], ds.albedo, settings.quantity, area[sl]))
         rel_noise.append(quantities.relative_noise(flux.mean(axis=1), acc[sl, 3] * fac[sl] + direct.var[sl]))
     return values, rel_noise, fac, (fluxes, deltas)
+
+
+def exact_parts(discs, targets: Targets, area, noise: Noise, direct: Direct, uncovered, settings):
+    """Each target's part of the values of next to no noise (Direct.exact), in the values' quantity and scaled
+    by the share of each disc left uncovered, as the values are; and its share of each disc's variance (the
+    photons' variance as the noise stage measured it, recentring's factor in it; 0 where the disc has none)."""
+    vals, share = [], []
+    for ds, sl in zip(discs, target_slices(discs)):
+        vals.append(quantities.from_flux(direct.exact[sl] * uncovered[sl][:, None], targets.radii[sl], ds.albedo,
+                                         settings.quantity, area[sl]))
+        tot = noise.acc[sl, 3] + direct.var[sl]
+        share.append(np.where(tot > 0, direct.exact_var[sl] / np.where(tot > 0, tot, 1.0), 0.0))
+    return vals, share
 
 
 SPLIT_DIRECT = True  # vertex targets: the photons' and the shadow rays' parts filtered apart (stage_denoise)
@@ -1112,6 +1142,9 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
         tot = direct.added_to(noise.acc)
         with np.errstate(invalid="ignore", divide="ignore"):
             terms = (np.where(area > 0, tot[:, :3].mean(axis=1) / area, np.nan), tot[:, 3] / (area * area))
+    exact_direct = exact_share = None
+    if direct.exact is not None and direct.exact.any() and not settings.denoise:  # (for a denoiser after it)
+        exact_direct, exact_share = exact_parts(discs, targets, area, noise, direct, uncovered, settings)
     if progress is not None:
         progress(1.0, "estimated")
     warnings.extend(getattr(backend, "warnings", []))
@@ -1119,4 +1152,4 @@ def bake(scene: Scene, meshes: list[MeshArrays | DiscSet], settings: BakeSetting
                       batches.stats["segments"], backend.name, backend.renderer, np.array(photons.emitted, float),
                       warnings, written_error, photons.stop, light_weights,
                       noise_factor=float(np.sqrt(noise.k2)), radius_scale=scale, denoise=denoise,
-                      error_terms=terms)
+                      error_terms=terms, exact_direct=exact_direct, exact_share=exact_share)

@@ -178,10 +178,24 @@ def _visible_from(tracer, o, y_or_dir, dist, eps, tint=False):
 CHECK_MIN, CHECK_FRACTION = 512, 1 / 8
 
 
+# direct_light's ``exact`` part: the lights whose standard error is at most EXACT_TOL of their light at
+# QUIET_SHARE of the points they light. Measured on the interiors' 64² lightmaps at 1 M photons
+# (bench/denoise_rooms.py's setup), the 10th to 90th percentile over the lit texels: the sun of 0.53 degrees
+# in sun_opening 1e-4 to 2e-4, the area lights of window and furniture 0.3-11% and 0.3-1.4%, an area light
+# 1.5 m over a plane 0.1-0.3% (tests/test_direct_parts.py): a tolerance between.
+EXACT_TOL = 1e-3
+QUIET_SHARE = 0.9
+
+
 def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, samples=16, seed=0,
-                 chunk=1 << 18, target=None):
+                 chunk=1 << 18, target=None, exact=False):
     """(E (M, 3), var (M,)): direct irradiance at the points ``centers`` facing ``normals`` from the
-    emitters ``which`` (indices), and the variance of its channel mean.
+    emitters ``which`` (indices), and the variance of its channel mean. ``exact``: also the part of E (M, 3)
+    and of var (M,) of the lights of next to no noise: those whose standard error is at most EXACT_TOL of their
+    light at QUIET_SHARE of the points they light (a point or spot light of radius 0 or a sun of angle 0, one
+    deterministic ray a point; a sun of Blender's default 0.53 degrees, noisy in its penumbrae only; not an
+    area light in a room). A light is in or out as a whole (a part set aside at scattered points would leave
+    holes in what a denoiser reads).
 
     ``tracer`` is an ``EmbreeTracer`` of the scene (or StochasticShadows); ``eps`` the offset of the shadow
     rays' origins; ``side`` (M, 3) the points' unit in-plane directions into their own faces
@@ -262,11 +276,17 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
             for i in which:
                 if extent(emitters[i]) and g * g > int(samples):
                     parts[i] = one(emitters[i], g * g)
-    E, var = np.zeros((M, 3)), np.zeros(M)
-    for Ei, vi in parts.values():
+    E, var, E_exact, var_exact = np.zeros((M, 3)), np.zeros(M), np.zeros((M, 3)), np.zeros(M)
+    for i, (Ei, vi) in parts.items():
         E += Ei
         var += vi
-    return E, var
+        if exact:
+            lit = Ei.mean(axis=1) > 0
+            quiet = vi <= (EXACT_TOL * Ei.mean(axis=1)) ** 2
+            if lit.any() and (quiet & lit).sum() >= QUIET_SHARE * lit.sum():
+                E_exact += Ei
+                var_exact += vi
+    return (E, var, E_exact, var_exact) if exact else (E, var)
 
 
 def _light_samples(e, rng, x, n, side, K, tracer, eps):

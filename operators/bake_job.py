@@ -352,49 +352,75 @@ def _write_images(job: BakeJob, report: BakeReport) -> list[str]:
     return lines
 
 
-def oidn_noise(job: BakeJob, report: BakeReport, denoised) -> float | None:
-    """The noise Open Image Denoise leaves, measured: OIDN run once more, on the lightmaps plus a draw of their
-    own noise (each texel's measured standard error, report.noise, independent per texel since the discs under
-    OIDN do not overlap); its output's change, RMS over the covered texels of the channel mean, over the
-    denoised mean. OIDN is not linear, so this is its response to one noise-sized perturbation around the bake
-    (as the mesh filter's is measured on the held-out halves), checked against the noise of bakes that differ
-    in the seed (tests/test_oidn_blender.py). None where the bake has no finite noise figure."""
+def oidn_parts(report: BakeReport):
+    """What Open Image Denoise reads and what is added back after it, per lightmap: (the values less ``kept``,
+    ``kept``), ``kept`` the light of the shadow-rayed lights of next to no noise (report.exact_direct: point and
+    spot lights of radius 0, suns), None where there is none. That part has sharp edges (a column's shadow, a
+    sun patch): OIDN on the sum blurred them and left the photons' noise around them (docs/denoise.md). A noisy
+    light's (an area light in a room) goes through OIDN with the photons'."""
+    if report.exact_direct is None:
+        return list(report.values), None
+    kept = [np.asarray(k, dtype=np.float64) for k in report.exact_direct]
+    return [np.asarray(v, dtype=np.float64) - k for v, k in zip(report.values, kept)], kept
+
+
+def oidn_noise(job: BakeJob, report: BakeReport, denoised, inputs=None, kept=None) -> float | None:
+    """The noise Open Image Denoise leaves, measured: OIDN run once more, on what it denoised (``inputs``, the
+    values less the quiet shadow-rayed part ``kept``: oidn_parts; the values where None) plus a draw of its
+    noise (each texel's measured standard error, report.noise, less the kept part's share of its variance,
+    report.exact_share; independent per texel since the discs under OIDN do not overlap); its output's change,
+    RMS over the covered texels of the channel mean, with the kept part's own variance added (it is written
+    undenoised), over the mean of what is written (``denoised``). OIDN is not linear, so this is its response to
+    one noise-sized perturbation around the bake (as the mesh filter's is measured on the held-out halves),
+    checked against the noise of bakes that differ in the seed (tests/test_oidn_blender.py). None where the bake
+    has no finite noise figure."""
     from . import oidn
 
     rng = np.random.default_rng([int(job.settings.seed), 27, 2])
-    plus, ok = [], True
-    for v, n in zip(report.values, report.noise):
+    inputs = report.values if inputs is None else inputs
+    shares = report.exact_share if kept is not None and report.exact_share is not None else [None] * len(inputs)
+    plus, extra, ok = [], [], True
+    for v, x, n, sh in zip(report.values, inputs, report.noise, shares):
         v = np.asarray(v, dtype=np.float64)
         n = np.asarray(n, dtype=np.float64)
         ok &= bool(np.isfinite(n[v.mean(axis=1) > 0]).all())
-        sig = np.where(np.isfinite(n), n, 0.0)[:, None] * v
-        plus.append(v + sig * rng.standard_normal(len(v))[:, None])
+        n = np.where(np.isfinite(n), n, 0.0)
+        sh = np.zeros(len(v)) if sh is None else np.clip(np.asarray(sh, dtype=np.float64), 0.0, 1.0)
+        sig = (n * np.sqrt(1.0 - sh))[:, None] * v
+        plus.append(np.asarray(x, dtype=np.float64) + sig * rng.standard_normal(len(v))[:, None])
+        extra.append(sh * (n * v.mean(axis=1)) ** 2)  # the kept part's variance of the channel mean
     if not ok:
         return None
     moved = oidn.denoise_lightmaps(job.texels, plus)
-    d = np.concatenate([(a - b).mean(axis=1) for a, b in zip(moved, denoised)])
+    if kept is not None:
+        moved = [a + k for a, k in zip(moved, kept)]
+    d2 = np.concatenate([(a - b).mean(axis=1) ** 2 + e for a, b, e in zip(moved, denoised, extra)])
     m = float(np.concatenate([np.asarray(b).mean(axis=1) for b in denoised]).mean())
-    return float(np.sqrt(np.mean(d * d)) / m) if m > 0 and len(d) else None
+    return float(np.sqrt(np.mean(d2)) / m) if m > 0 and len(d2) else None
 
 
 def _oidn(job: BakeJob, report: BakeReport) -> list:
-    """The lightmaps' values through Blender's OIDN (operators/oidn.py); the report's denoise entry says so.
-    Where it fails after the bake, the bake is written undenoised, with a warning (not lost)."""
+    """The lightmaps' values through Blender's OIDN (operators/oidn.py): the shadow rays' exact part set aside
+    and added back after (oidn_parts); the report's denoise entry says so. Where it fails after the bake,
+    the bake is written undenoised, with a warning (not lost)."""
     from . import oidn
 
     t = time.perf_counter()
     before = dict(report.denoise or {"mode": "OFF"})
+    inputs, kept = oidn_parts(report)
     try:
-        values = oidn.denoise_lightmaps(job.texels, report.values)
+        values = oidn.denoise_lightmaps(job.texels, inputs)
     except oidn.OIDNError as exc:
         report.warnings.append(f"Open Image Denoise failed ({exc}): the lightmaps are written "
                                + ("with the texel filter only" if before.get("mode") != "OFF" else "undenoised"))
         return report.values
+    if kept is not None:
+        values = [a + k for a, k in zip(values, kept)]
     inner = before.get("mode", "OFF")
     before.setdefault("expected_relative_rmse_undenoised", float(report.expected_error))
     err = None
     try:
-        err = oidn_noise(job, report, values)
+        err = oidn_noise(job, report, values, inputs, kept)
     except oidn.OIDNError as exc:
         report.warnings.append(f"Open Image Denoise's noise was not measured ({exc})")
     measured = err is not None
@@ -411,6 +437,9 @@ def _oidn(job: BakeJob, report: BakeReport) -> list:
                                         "not measured: the expected error is that of its input"),
                       "oidn": {"route": "Blender's compositor Denoise node (bundled OIDN), HDR, no prefilter, "
                                         "high quality", "guides": "albedo and normal in texel space",
+                               "input": ("the lightmaps less the direct light of the shadow-rayed lights of "
+                                         "next to no noise (point and spot lights of radius 0, suns), added back "
+                                         "after" if kept is not None else "the lightmaps"),
                                "dilate_texels": oidn.DILATE,
                                "radius": f"automatic radius x {oidn.RADIUS_SCALE:g}, no noise floor: discs that "
                                          "do not overlap, so the texels' noise is independent"}}

@@ -343,10 +343,10 @@ def test_oidns_measured_error_rescales_the_noise_written_and_its_time_is_its_own
     seen = {}
     real = bake_job.oidn_noise
 
-    def spy(job, report, values):
+    def spy(job, report, values, *args):
         seen["noise"] = [np.array(n, dtype=np.float64) for n in report.noise]
         seen["expected"] = float(report.expected_error)
-        return real(job, report, values)
+        return real(job, report, values, *args)
 
     monkeypatch.setattr(bake_job, "oidn_noise", spy)
     TL.lit_scene(split=True, photons=100_000, radius=0.1, tmp=tmp_path, denoise="OIDN")
@@ -400,3 +400,48 @@ def test_oidn_needs_no_gpu_context_of_blenders_own(tmp_path):
     n = np.zeros((24, 40, 3))
     n[..., 2] = 1.0
     assert np.array_equal(np.load(out), oidn.run_compositor(c, a, n))
+
+
+def test_oidn_leaves_a_suns_exact_shadow_edge_sharp_and_smears_nothing():
+    """test_denoise's floor between two black walls (a sky by photons, a sun of angle 0 by shadow rays) as a 64²
+    lightmap of half-spacing discs, through bake_job._oidn: the sun's exact light is set aside and added back
+    after OIDN (oidn_parts), so its shadow edges stay its own. RMSE against the closed form over the undenoised
+    bake's, the same photons, seeds 1 and 2 pooled. Measured: shadow edge 0.095, contact line 0.24, thin strip
+    0.31; OIDN on the sum (the mutant: oidn_parts giving the values and no part) 0.26, 0.34, 0.39. Asked: the
+    shadow edge under 0.15 (between the two; the regions hold some 700 texels a seed, so their ratios move by a
+    few hundredths between seeds), every region no worse than undenoised (1.05, as test_denoise asks)."""
+    import types
+
+    import test_denoise as TD
+    from detp_bake.detp_addon.bake import BakeSettings, bake
+    from detp_bake.detp_addon.texels import texel_discs
+    from detp_bake.operators import bake_job
+
+    scene, _ = TD._walls_scene()
+    tris = scene.triangles[:2 * TD.N * TD.N]
+    _, tv = np.unique(np.round(tris.reshape(-1, 3), 9), axis=0, return_inverse=True)
+    res, rad = 64, 0.5 * 2.0 / 64
+    td = texel_discs("Floor", tris, np.tile([0, 0, 1.0], (len(tris), 3, 1)), (tris[..., :2] + 1) / 2,
+                     np.zeros((len(tris), 3)), res, res, radius=rad, tri_verts=tv.reshape(-1, 3))
+    c = td.discs.centers
+    regions = TD._regions(c)
+    need = np.logical_or.reduce(list(regions.values()))
+    truth = np.full(len(c), np.nan)
+    truth[need] = TD._truth(c[need])
+    sq = {}
+    for seed in (1, 2):
+        s = BakeSettings(photons=200_000, backend="CPU", direct="shadow_rays", radius=rad, seed=seed,
+                         batch_size=16_384, denoise=False)
+        rep = bake(scene, [td.discs], s)
+        raw = rep.values[0][:, 0].copy()
+        out = bake_job._oidn(types.SimpleNamespace(texels=[td], settings=s), rep)[0][:, 0]
+        d = rep.denoise
+        assert d["mode"] == "OIDN" and d["measured"] and "less the direct light" in d["oidn"]["input"]
+        assert 0 < d["expected_relative_rmse"] < 0.5 * d["expected_relative_rmse_undenoised"]
+        for name, m in regions.items():
+            for k, v in (("raw", raw), ("oidn", out)):
+                sq.setdefault((name, k), []).append((v[m] - truth[m]) ** 2)
+    ratios = {name: float(np.sqrt(np.mean(np.concatenate(sq[(name, "oidn")])) /
+                                  np.mean(np.concatenate(sq[(name, "raw")])))) for name in regions}
+    assert ratios["shadow edge"] < 0.15, ratios
+    assert max(ratios.values()) <= 1.05, ratios

@@ -33,7 +33,8 @@ TESTS_313 := tests/test_engine.py tests/test_estimate.py tests/test_direct.py te
   tests/test_planes.py tests/test_lattice.py tests/test_gl_opener.py tests/test_records.py tests/test_memo.py tests/test_clock.py \
   tests/test_input_validation.py tests/test_portals.py tests/test_through_surfaces.py tests/test_spot_radius.py \
   tests/test_end_face.py tests/test_setup_cache.py tests/test_oidn_blender.py \
-  tests/test_gpu_rows.py tests/test_texel_radius.py tests/test_coincident.py tests/test_coincident_pairs.py
+  tests/test_gpu_rows.py tests/test_texel_radius.py tests/test_coincident.py tests/test_coincident_pairs.py \
+  tests/test_direct_parts.py
 
 $(STAMP): requirements.txt pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (bpy 5.0.1 needs Python 3.11)"; exit 2; }

@@ -834,6 +834,7 @@ def exact_parts(discs, targets: Targets, area, noise: Noise, direct: Direct, unc
 
 
 SPLIT_DIRECT = True  # vertex targets: the photons' and the shadow rays' parts filtered apart (stage_denoise)
+SPLIT_DIRECT_TEXELS = True  # ... and lightmaps' texels (the texel filter)
 
 
 def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: Direct, parts, values, rel_noise,
@@ -884,6 +885,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
                   strength=float(settings.denoise_strength))
         sig = np.sqrt(var)
         Fd = None
+        vdF, vdK = vd[sl], None  # the direct light's variance in F's input and in Fd's
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2 and SPLIT_DIRECT:
             # The photons' part and the shadow rays' part filtered apart, each by its own noise: the direct
             # light's edges (shadows, a lamp's falloff) are sharp and its noise lives only in penumbrae, the
@@ -894,12 +896,26 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             plan = mesh_plan(ds.neighbours, geo, kw)  # the two parts' neighbourhoods: one geometry
             F = plan.filter(Ep, np.sqrt(vp[sl]))
             Fd = plan.filter(Ed, np.sqrt(vd[sl])) if (vd[sl] > 0).any() else dn.MeshFilter.identity(len(ds))
+            vdF, vdK = None, vd[sl]
             modes.add("MESH")
         elif vertex[m] and ds.neighbours is not None and len(ds) >= 2:
             F = mesh_plan(ds.neighbours, geo, kw).filter(E, sig)
             modes.add("MESH")
         elif not vertex[m] and ds.texel_island is not None and ds.texel_width > 0 and len(ds) >= 2:
-            F = dn.texel_filter(E, sig, ds.element_to_disc, ds.texel_island, ds.texel_width, *geo, **kw)
+            grid = (ds.element_to_disc, ds.texel_island, ds.texel_width, *geo)
+            if SPLIT_DIRECT_TEXELS and direct.exact is not None and direct.exact[sl].any():
+                # The quiet lights' light (Direct.exact: point and spot lights of radius 0, suns) passes as it
+                # is, its edges sharp; the rest (the photons', a noisy light's) is filtered, as under OIDN
+                # (bake_job.oidn_parts). One filter, as before: a second for an area light's own part would
+                # double the stage's time for little (docs/denoise.md).
+                u = 1.0 if uncovered is None else uncovered[sl][:, None]
+                Ed = direct.exact[sl] * u / np.maximum(area[sl], 1e-300)[:, None]
+                Ep = E - Ed
+                vdF, vdK = np.maximum(vd[sl] - direct.exact_var[sl] / a2[sl], 0.0), direct.exact_var[sl] / a2[sl]
+                F = dn.texel_filter(Ep, np.sqrt(vp[sl] + vdF), *grid, **kw)
+                Fd = dn.MeshFilter.identity(len(ds))
+            else:
+                F = dn.texel_filter(E, sig, *grid, **kw)
             modes.add("TEXEL")
         else:
             E_all[m], var_all[m] = E.mean(axis=1), var
@@ -909,14 +925,26 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
         else:
             Ef = np.maximum(F.apply(Ep), 0.0) + np.maximum(Fd.apply(Ed), 0.0)
-            wp, wd = F.variance(vp[sl]), Fd.variance(vd[sl])
+            wp, wd = F.variance(vp[sl]), Fd.variance(vdK)
+            if vdF is not None:
+                wd = wd + F.variance(vdF)
         if measured:
             # The filter applied to a perturbation of the size of the noise: the held-out halves' difference for
-            # the photons, plus a draw of the shadow rays' noise (independent per disc, of its variance).
-            z = np.random.default_rng([int(settings.seed), 27, m]).standard_normal(len(ds))
-            D = deltas[m] + np.sqrt(vd[sl]) * z
+            # the photons, plus a draw of the shadow rays' noise (independent per disc, of its variance): in F's
+            # input where F filters it, else through Fd.
+            rng = np.random.default_rng([int(settings.seed), 27, m])
+            z = rng.standard_normal(len(ds))
             ok = area[sl] > 0
-            FD = F.apply(D) if Fd is None else F.apply(deltas[m]) + Fd.apply(np.sqrt(vd[sl]) * z)
+            if Fd is None:
+                D = deltas[m] + np.sqrt(vd[sl]) * z
+                FD = F.apply(D)
+            elif vdF is None:
+                D = deltas[m] + np.sqrt(vd[sl]) * z
+                FD = F.apply(deltas[m]) + Fd.apply(np.sqrt(vd[sl]) * z)
+            else:
+                zF = np.sqrt(vdF) * rng.standard_normal(len(ds))
+                D = deltas[m] + zF + np.sqrt(vdK) * z
+                FD = F.apply(deltas[m] + zF) + Fd.apply(np.sqrt(vdK) * z)
             num += float((FD[ok] ** 2).sum())
             den += float((D[ok] ** 2).sum())
             wsum += float((wp + wd)[ok].sum())

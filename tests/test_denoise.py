@@ -157,22 +157,40 @@ def test_the_closed_form_is_what_the_undenoised_bake_reads():
 @pytest.mark.parametrize("texels", [False, True])
 def test_denoising_does_not_smear_edges_contact_lines_or_a_thin_strip(texels):
     """The floor's vertices, and its 64 x 64 lightmap (the texel filter). Measured (seeds 1, 2): vertices:
-    shadow edge 0.54, contact line 0.91, thin strip 0.95; texels 0.63, 0.92, 0.93."""
+    shadow edge 0.54, contact line 0.91, thin strip 0.95; texels 0.57, 0.93, 0.95 (0.63, 0.92, 0.93 with the
+    photons' and the shadow rays' parts filtered together, bake.SPLIT_DIRECT_TEXELS off)."""
     ratios = _region_errors(texels=texels)
     for name, r in ratios.items():
         assert r <= 1.05, (name, ratios)
 
 
+def test_a_lightmaps_quiet_light_passes_the_texel_filter_as_it_is(monkeypatch):
+    """The texel filter leaves the quiet lights' light (Direct.exact: the sun of angle 0 here) out of what it
+    filters and adds it back (bake.SPLIT_DIRECT_TEXELS), so the sun's shadow edge is its own: against filtering
+    the sum, the same photons, the shadow edge's denoised error over the undenoised reads 0.57 against 0.63
+    (seeds 1, 2; 0.64 against 0.69 on seeds 3, 4, 0.60 against 0.65 on 5, 6: the pair moves together, the gap
+    stays). Asked: at most 0.97 of the sum's, paired. The other regions read the same to 1e-6 (the sky's photons
+    are what is filtered there either way): within 1%."""
+    from detp_bake.detp_addon import bake as B
+
+    apart = _region_errors(texels=True)
+    monkeypatch.setattr(B, "SPLIT_DIRECT_TEXELS", False)
+    summed = _region_errors(texels=True)
+    assert apart["shadow edge"] <= 0.97 * summed["shadow edge"], (apart, summed)
+    for name in ("contact line", "thin strip"):
+        assert abs(apart[name] / summed[name] - 1) < 0.01, (apart, summed)
+
+
 @pytest.mark.parametrize("texels", [False, True])
 def test_without_edge_stopping_it_smears(monkeypatch, texels):
-    """The mutant the test above guards against: every stopping test off. Measured: texels: shadow edge 3.7,
-    contact line 3.2, thin strip 4.1 (the sun's step averaged into the shadow). Vertices: contact line 1.24,
-    thin strip 1.97 (the sky's photons filtered across the walls); the sun's shadow edge stays (0.65): a
-    vertex bake filters the shadow rays' part apart from the photons' (bake.SPLIT_DIRECT), and a sun of angle
-    0 has no noise there to filter (it read 4.1 when the sum was filtered)."""
+    """The mutant the test above guards against: every stopping test off. Measured: vertices: contact line
+    1.24, thin strip 1.97 (the sky's photons filtered across the walls); texels 1.41, 2.17. The sun's shadow
+    edge stays (vertices 0.65, texels 1.02): the bake filters the shadow rays' part apart from the photons'
+    (bake.SPLIT_DIRECT, SPLIT_DIRECT_TEXELS), and a sun of angle 0 has no noise there to filter (it read 4.1
+    on vertices and 3.7 on texels when the sum was filtered)."""
     ratios = _region_errors(monkeypatch, off=True, texels=texels)
     for name, r in ratios.items():
-        if name == "shadow edge" and not texels:
+        if name == "shadow edge":
             assert r <= 1.05, (name, ratios)
         else:
             assert r > 1.2, (name, ratios)

@@ -281,7 +281,7 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
         E += Ei
         var += vi
         if exact:
-            lit = Ei.mean(axis=1) > 0
+            lit = Ei.mean(axis=1) > 0  # (a negative power is refused: scene.py)
             quiet = vi <= (EXACT_TOL * Ei.mean(axis=1)) ** 2
             if lit.any() and (quiet & lit).sum() >= QUIET_SHARE * lit.sum():
                 E_exact += Ei

@@ -183,6 +183,7 @@ def load_job(path):
 
 # -- the result: a BakeReport --------------------------------------------------
 REPORT_LISTS = ("discs", "values", "noise")  # a BakeReport's per-mesh lists (arrays d{i}_*)
+OPTIONAL_LISTS = ("exact_direct", "exact_share")  # ... and those that may be None (no d{i}_* arrays then)
 
 
 def save_report(path, report: BakeReport):
@@ -193,9 +194,12 @@ def save_report(path, report: BakeReport):
         _disc_to(f"d{i}", ds, arrays, discs)
         arrays[f"d{i}_values"] = np.asarray(v)
         arrays[f"d{i}_noise"] = np.asarray(n)
+    for k in OPTIONAL_LISTS:
+        for i, v in enumerate(getattr(report, k) or []):
+            arrays[f"d{i}_{k}"] = np.asarray(v)
     for k, v in fields_of(report).items():
-        if k in REPORT_LISTS or k == "error_terms":  # (the pieces' sums, read in the process that baked)
-            continue
+        if k in REPORT_LISTS or k in OPTIONAL_LISTS or k == "error_terms":  # (error_terms: the pieces' sums,
+            continue  # read in the process that baked)
         if isinstance(v, np.ndarray):
             arrays[f"r_{k}"] = v
         else:
@@ -209,4 +213,6 @@ def load_report(path) -> BakeReport:
     values = {"discs": [_disc_from(f"d{i}", m, a) for i, m in enumerate(meta["discs"])],
               "values": [a[f"d{i}_values"] for i in range(n)], "noise": [a[f"d{i}_noise"] for i in range(n)],
               **meta["report"], **{k[2:]: v for k, v in a.items() if k.startswith("r_")}}
+    for k in OPTIONAL_LISTS:
+        values[k] = [a[f"d{i}_{k}"] for i in range(n)] if n and f"d0_{k}" in a else None
     return build(BakeReport, values, where=str(path))

@@ -209,10 +209,13 @@ def test_a_seam_under_oidn_has_no_step(tmp_path):
     assert abs((img[ia] - img[m]).mean()) < 0.05 * mean
 
 
-def test_the_modal_bake_denoises_with_oidn_as_the_synchronous_one(tmp_path, monkeypatch):
+@pytest.mark.parametrize("direct", ["PHOTONS", "SHADOW_RAYS"])
+def test_the_modal_bake_denoises_with_oidn_as_the_synchronous_one(tmp_path, monkeypatch, direct):
     """The Bake button's route (the worker process, then the modal's last step writes in Blender's process,
     where the compositor runs OIDN) writes the same denoised image as the synchronous bake of the same
-    settings, and its last-bake JSON names OIDN. Tolerance: the worker's values are the synchronous bake's
+    settings, and its last-bake JSON names OIDN; with the point light shadow-rayed its exact light crosses
+    the result file (jobio's exact_direct) and is set aside there as here (mutant: the result file without
+    it: the modal image differs by percents). Tolerance: the worker's values are the synchronous bake's
     bit for bit (test_ui.test_worker_bake_matches_the_synchronous_bake) and OIDN's CPU filter is deterministic,
     so the images agree to float32 storage (1e-6 relative); an undenoised or texel-filtered image differs from
     the denoised one by percents (test_an_oidn_lightmap_bake_is_named_and_no_worse_than_undenoised)."""
@@ -225,12 +228,15 @@ def test_the_modal_bake_denoises_with_oidn_as_the_synchronous_one(tmp_path, monk
         return TL.U.image_pixels(img).copy()
 
     TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path / "sync", denoise="OIDN")
+    bpy.context.scene.detp.direct = direct
     (tmp_path / "sync").mkdir()
     assert bpy.ops.detp.bake() == {"FINISHED"}
     want = image()
-    assert json.loads(bpy.context.scene.detp.last_bake_json)["denoise"]["mode"] == "OIDN"
+    d = json.loads(bpy.context.scene.detp.last_bake_json)["denoise"]
+    assert d["mode"] == "OIDN" and ("less the direct light" in d["oidn"]["input"]) == (direct == "SHADOW_RAYS")
 
     TL.lit_scene(split=True, photons=300_000, radius=0.1, tmp=tmp_path / "modal", denoise="OIDN")
+    bpy.context.scene.detp.direct = direct
     (tmp_path / "modal").mkdir()
     op, ctx, wm, texts = UI.fake_operator_and_context(monkeypatch)
     assert op.invoke(ctx, None) == {"RUNNING_MODAL"}
@@ -241,6 +247,7 @@ def test_the_modal_bake_denoises_with_oidn_as_the_synchronous_one(tmp_path, monk
     assert r == {"FINISHED"}, op.reports
     info = json.loads(ctx.scene.detp.last_bake_json)
     assert info["denoise"]["mode"] == "OIDN" and "Open Image Denoise" in ctx.scene.detp.last_bake_json
+    assert info["denoise"]["oidn"]["input"] == d["oidn"]["input"]
     got = image()
     assert got.shape == want.shape
     assert np.allclose(got, want, rtol=1e-6, atol=1e-9), float(np.abs(got - want).max())

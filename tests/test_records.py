@@ -45,15 +45,18 @@ def test_the_report_survives_the_result_file_field_by_field(tmp_path):
                      [rng.random(5), rng.random(3)], {"trace_s": 1.5, "estimate_s": 2.25}, 123_456, 654_321,
                      "GPU", "llvmpipe (EGL)", rng.random(3), ["a warning"], expected_error=0.0321,
                      stop_reason="quality", light_weights=[0.25, 0.75], radius_scale=1.375, noise_factor=0.625,
-                     distributed={"workers": 3})
+                     distributed={"workers": 3}, exact_direct=[rng.random((5, 3)), rng.random((3, 3))],
+                     exact_share=[rng.random(5), rng.random(3)])
     path = tmp_path / "r.npz"
     jobio.save_report(path, rep)
     back = jobio.load_report(path)
     for f in dataclasses.fields(BakeReport):
         _same_field(getattr(rep, f.name), getattr(back, f.name))
     rep.expected_error = float("nan")  # no measure: NaN survives too
+    rep.exact_direct = rep.exact_share = None  # (no quiet light: none)
     jobio.save_report(path, rep)
-    assert np.isnan(jobio.load_report(path).expected_error)
+    back = jobio.load_report(path)
+    assert np.isnan(back.expected_error) and back.exact_direct is None and back.exact_share is None
 
 
 def test_the_job_file_keeps_every_setting_and_refuses_an_unknown_one(tmp_path):

@@ -151,7 +151,9 @@ EXTENSION_DEFAULTS = {
 EXPECTED_ERROR_COVERS = ("the noise of the photons and shadow rays only (RMS over the discs of their standard "
                          "error, over the mean); not bias: the disc's average over its area, recentring, "
                          "contact lines, coincident faces and a scene far from the origin (see the warnings), "
-                         "nor a difference of light models from Cycles")
+                         "a denoiser's blur (Open Image Denoise's error against Cycles on the interiors' "
+                         "lightmaps read 1.1-2.8x this figure: docs/denoise.md), nor a difference of light "
+                         "models from Cycles")
 
 
 @dataclass

@@ -181,6 +181,33 @@ def test_a_lightmaps_quiet_light_passes_the_texel_filter_as_it_is(monkeypatch):
         assert abs(apart[name] / summed[name] - 1) < 0.01, (apart, summed)
 
 
+def test_a_lightmap_with_a_quiet_and_a_noisy_light_is_filtered_and_its_noise_measured():
+    """The walls' floor as a lightmap under its sun (quiet: set aside) and an area light (noisy: filtered with the
+    photons, its noise drawn into the filter's input): the filter runs and measures its noise, which falls below
+    the undenoised figure. Measured (seeds 1-4): expected 2.35-2.43% against 1.33% from the seeds (1.8x, on the
+    safe side as this QMC black floor reads in docs/denoise.md's table), undenoised 2.87%. Asked: measured, the
+    figure within [0.9, 2.5] x the seeds' noise and below the undenoised one, the values finite and >= 0."""
+    from detp_bake.detp_addon.scene import AreaLight
+
+    scene, _ = _walls_scene()
+    scene.lights = scene.lights + [AreaLight(np.array([0.3, 0.0, 1.2]), np.array([0.3, 0, 0]),
+                                             np.array([0, 0.3, 0]), np.array([0, 0, -1.0]), np.array([40.0] * 3))]
+    floor = _lightmap(scene)
+    outs, exps = [], []
+    for seed in (1, 2):
+        rep = bake(scene, [floor], _settings(True, seed))
+        d = rep.denoise
+        assert d["mode"] == "TEXEL" and d["measured"]
+        assert 0 < d["expected_relative_rmse"] < d["expected_relative_rmse_undenoised"]
+        v = rep.values[0]
+        assert np.isfinite(v).all() and v.min() >= 0
+        outs.append(v.mean(axis=1))
+        exps.append(d["expected_relative_rmse"])
+    a, b = outs
+    noise = np.sqrt(np.mean((a - b) ** 2) / 2) / (0.5 * (a.mean() + b.mean()))
+    assert 0.9 <= np.mean(exps) / noise <= 2.5, (exps, noise)
+
+
 @pytest.mark.parametrize("texels", [False, True])
 def test_without_edge_stopping_it_smears(monkeypatch, texels):
     """The mutant the test above guards against: every stopping test off. Measured: vertices: contact line

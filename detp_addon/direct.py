@@ -182,9 +182,13 @@ CHECK_MIN, CHECK_FRACTION = 512, 1 / 8
 # QUIET_SHARE of the points they light. Measured on the interiors' 64² lightmaps at 1 M photons
 # (bench/denoise_rooms.py's setup), the 10th to 90th percentile over the lit texels: the sun of 0.53 degrees
 # in sun_opening 1e-4 to 2e-4, the area lights of window and furniture 0.3-11% and 0.3-1.4%, an area light
-# 1.5 m over a plane 0.1-0.3% (tests/test_direct_parts.py): a tolerance between.
+# 1.5 m over a plane 0.1-0.3% (tests/test_direct_parts.py): a tolerance between. The share of points: the area
+# lights of the rooms are quiet at 0-1.3% of theirs, suns at 98% on an open floor (0.53-2 degrees), but in
+# sun_opening a sun of 1 degree at 73% (its patch's penumbrae are a quarter of what it lights), where setting
+# it aside read 15.7% against Cycles (its own reference at 1 degree) and OIDN on the sum 28.7%; at 3 degrees
+# (quiet at 25%) 18.1% against 19.0%. Half, then: every sun tried of up to 2 degrees, no room's area light.
 EXACT_TOL = 1e-3
-QUIET_SHARE = 0.9
+QUIET_SHARE = 0.5
 
 
 def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, samples=16, seed=0,

@@ -96,6 +96,38 @@ def test_an_area_lights_part_is_set_aside_only_where_the_light_is_quiet_nearly_e
         direct.EXACT_TOL = tol
 
 
+def test_a_sun_with_an_angle_is_set_aside_where_it_is_quiet_at_half_its_points():
+    """direct_light's rule (direct.QUIET_SHARE, 0.5): a sun of 1 degree down past the edge of a roof 1 m up, at
+    points along the floor across the edge: its penumbra (1.75 cm wide) holds 28% of the lit points from 5 mm
+    in the shadow to 35 mm out, the rest are quiet (72%): set aside, all of its light (the penumbra's too) and
+    its variance. Points within 8 mm of the edge (22% quiet): not. (Mutant: the share at 0.9, as first set,
+    fails the first.)"""
+    import math
+
+    from detp_bake.detp_addon import direct as DI
+    from detp_bake.detp_addon.emission import build_emitters, scene_bounds
+    from detp_bake.detp_addon.photons import EmbreeTracer
+    from detp_bake.detp_addon.scene import SunLight
+
+    floor = [[[-3, -3, 0], [3, -3, 0], [3, 3, 0]], [[-3, -3, 0], [3, 3, 0], [-3, 3, 0]]]
+    roof = [[[-3, -3, 1], [0, -3, 1], [0, 3, 1]], [[-3, -3, 1], [0, 3, 1], [-3, 3, 1]]]
+    zero = np.zeros((4, 3))
+    scene = Scene(np.array(floor + roof, float), zero, zero.copy(),
+                  lights=[SunLight(np.array([0, 0, -1.0]), np.array([3.0] * 3), angle=math.radians(1.0))])
+    em = build_emitters(scene, scene_bounds(scene))
+    for (lo, hi), kept in (((-0.005, 0.035), True), ((-0.008, 0.008), False)):
+        x = np.column_stack([np.linspace(lo, hi, 200), np.zeros(200), np.full(200, 1e-4)])
+        E, var, Ex, vx = DI.direct_light(em, [0], EmbreeTracer(scene), x, np.tile([0, 0, 1.0], (200, 1)), 1e-6,
+                                         samples=16, seed=1, exact=True)
+        lit = E.mean(axis=1) > 0
+        quiet = (var[lit] <= (DI.EXACT_TOL * E[lit].mean(axis=1)) ** 2).mean()
+        assert (0.5 < quiet < 0.9) if kept else (quiet < 0.5), quiet
+        if kept:
+            assert np.array_equal(Ex, E) and np.array_equal(vx, var) and (var > 0).any()
+        else:
+            assert not Ex.any() and not vx.any()
+
+
 @pytest.mark.parametrize("kw", [dict(direct="photons"), dict(denoise=True)])
 def test_no_part_where_nothing_was_shadow_rayed_or_the_engine_denoised(kw):
     scene, mesh = _black_plane()

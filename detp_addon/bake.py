@@ -179,10 +179,10 @@ class BakeReport:
     # has no area): a lightmap baked in pieces (pieces.py) sums them over the texels each piece keeps.
     error_terms: tuple | None = None
     # The part of ``values`` (M_k, 3) per mesh, in the same quantity, of the shadow-rayed lights of next to no
-    # noise (direct_light's ``exact``: point and spot lights of radius 0, suns of angle 0, a sun of 0.53 degrees
-    # noisy in its penumbrae only), and its share of each disc's variance (M_k,) in [0, 1]. None where there is
-    # none, or where the engine denoised. A denoiser after the bake that must not blur it (bake_job._oidn:
-    # lightmaps through Open Image Denoise) sets it aside and adds it back after.
+    # noise (direct_light's ``exact``: point and spot lights of radius 0, suns, noisy in their penumbrae only),
+    # and its share of each disc's variance (M_k,) in [0, 1]. None where there is none, or where the engine
+    # denoised. A denoiser after the bake that must not blur it (bake_job._oidn: lightmaps through Open Image
+    # Denoise) sets it aside and adds it back after.
     exact_direct: list | None = None
     exact_share: list | None = None
 
@@ -284,6 +284,20 @@ class Direct:
     @classmethod
     def none(cls, M):
         return cls(np.zeros((M, 3)), np.zeros(M))
+
+    def rescaled(self, rows, f):
+        """A new Direct with the flux of ``rows`` times f (their variance times f^2), the exact part with it: a
+        disc's direct light is per unit area, so its flux follows a new area (f = new / old)."""
+        def times(x, g):
+            if x is None:
+                return None
+            x = x.copy()
+            x[rows] *= g
+            return x
+
+        f2 = f * f
+        return Direct(times(self.flux, f[:, None]), times(self.var, f2), times(self.exact, f[:, None]),
+                      times(self.exact_var, f2))
 
     def added_to(self, acc):
         """Photon flux and squared-power sums with the direct light's flux and variance added."""
@@ -578,17 +592,9 @@ def stage_line_steps(discs, targets: Targets, area, through, direct: Direct, log
     area = np.array(area, dtype=np.float64, copy=True)
     old = area[cut].copy()
     area[cut] = region_moments(r[cut], clip[cut], targets.normals[cut])[0]
-    flux = direct.flux.copy()
-    flux[cut] *= (area[cut] / np.maximum(old, 1e-300))[:, None]
-    var = direct.var.copy()
-    var[cut] *= (area[cut] / np.maximum(old, 1e-300)) ** 2
-    exact, exact_var = direct.exact, direct.exact_var
-    if exact is not None:
-        exact, exact_var = exact.copy(), exact_var.copy()
-        exact[cut] *= (area[cut] / np.maximum(old, 1e-300))[:, None]
-        exact_var[cut] *= (area[cut] / np.maximum(old, 1e-300)) ** 2
+    direct = direct.rescaled(cut, area[cut] / np.maximum(old, 1e-300))
     log(f"{len(cut):,} discs on a line a surface passes through cut where their direct light steps along it")
-    return dataclasses.replace(targets, clip=clip), area, Direct(flux, var, exact, exact_var)
+    return dataclasses.replace(targets, clip=clip), area, direct
 
 
 def stage_flush(tracer, targets: Targets, log) -> Targets:
@@ -887,7 +893,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
                   strength=float(settings.denoise_strength))
         sig = np.sqrt(var)
         Fd = None
-        vdF, vdK = vd[sl], None  # the direct light's variance in F's input and in Fd's
+        vdF, vdK = vd[sl], None  # the direct light's variance in F's input and in Fd's (None: none there)
         if vertex[m] and ds.neighbours is not None and len(ds) >= 2 and SPLIT_DIRECT:
             # The photons' part and the shadow rays' part filtered apart, each by its own noise: the direct
             # light's edges (shadows, a lamp's falloff) are sharp and its noise lives only in penumbrae, the
@@ -924,7 +930,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             continue
         if Fd is None:
             Ef = np.maximum(F.apply(E), 0.0)
-            wp, wd = F.variance(vp[sl]), F.variance(vd[sl])
+            wp, wd = F.variance(vp[sl]), F.variance(vdF)
         else:
             Ef = np.maximum(F.apply(Ep), 0.0) + np.maximum(Fd.apply(Ed), 0.0)
             wp, wd = F.variance(vp[sl]), Fd.variance(vdK)
@@ -938,7 +944,7 @@ def stage_denoise(discs, vertex, targets: Targets, area, noise: Noise, direct: D
             z = rng.standard_normal(len(ds))
             ok = area[sl] > 0
             if Fd is None:
-                D = deltas[m] + np.sqrt(vd[sl]) * z
+                D = deltas[m] + np.sqrt(vdF) * z
                 FD = F.apply(D)
             elif vdF is None:
                 D = deltas[m] + np.sqrt(vd[sl]) * z

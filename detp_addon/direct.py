@@ -197,8 +197,8 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
     emitters ``which`` (indices), and the variance of its channel mean. ``exact``: also the part of E (M, 3)
     and of var (M,) of the lights of next to no noise: those whose standard error is at most EXACT_TOL of their
     light at QUIET_SHARE of the points they light (a point or spot light of radius 0 or a sun of angle 0, one
-    deterministic ray a point; a sun of Blender's default 0.53 degrees, noisy in its penumbrae only; not an
-    area light in a room). A light is in or out as a whole (a part set aside at scattered points would leave
+    deterministic ray a point; suns of 0.53-2 degrees, noisy in their penumbrae only; not an area light in a
+    room). A light is in or out as a whole (a part set aside at scattered points would leave
     holes in what a denoiser reads).
 
     ``tracer`` is an ``EmbreeTracer`` of the scene (or StochasticShadows); ``eps`` the offset of the shadow
@@ -285,8 +285,9 @@ def direct_light(emitters, which, tracer, centers, normals, eps, *, side=None, s
         E += Ei
         var += vi
         if exact:
-            lit = Ei.mean(axis=1) > 0  # (a negative power is refused: scene.py)
-            quiet = vi <= (EXACT_TOL * Ei.mean(axis=1)) ** 2
+            Em = Ei.mean(axis=1)
+            lit = Em > 0  # (a negative power is refused: scene.py)
+            quiet = vi <= (EXACT_TOL * Em) ** 2
             if lit.any() and (quiet & lit).sum() >= QUIET_SHARE * lit.sum():
                 E_exact += Ei
                 var_exact += vi

@@ -364,11 +364,11 @@ def oidn_parts(report: BakeReport):
     return [np.asarray(v, dtype=np.float64) - k for v, k in zip(report.values, kept)], kept
 
 
-def oidn_noise(job: BakeJob, report: BakeReport, denoised, inputs=None, kept=None) -> float | None:
-    """The noise Open Image Denoise leaves, measured: OIDN run once more, on what it denoised (``inputs``, the
-    values less the quiet shadow-rayed part ``kept``: oidn_parts; the values where None) plus a draw of its
-    noise (each texel's measured standard error, report.noise, less the kept part's share of its variance,
-    report.exact_share; independent per texel since the discs under OIDN do not overlap); its output's change,
+def oidn_noise(job: BakeJob, report: BakeReport, denoised) -> float | None:
+    """The noise Open Image Denoise leaves, measured: OIDN run once more, on what it denoised (oidn_parts: the
+    values less the quiet shadow-rayed part, which is added back after) plus a draw of its noise (each texel's
+    measured standard error, report.noise, less the kept part's share of its variance, report.exact_share;
+    independent per texel since the discs under OIDN do not overlap); its output's change,
     RMS over the covered texels of the channel mean, with the kept part's own variance added (it is written
     undenoised), over the mean of what is written (``denoised``). OIDN is not linear, so this is its response to
     one noise-sized perturbation around the bake (as the mesh filter's is measured on the held-out halves),
@@ -377,7 +377,7 @@ def oidn_noise(job: BakeJob, report: BakeReport, denoised, inputs=None, kept=Non
     from . import oidn
 
     rng = np.random.default_rng([int(job.settings.seed), 27, 2])
-    inputs = report.values if inputs is None else inputs
+    inputs, kept = oidn_parts(report)
     shares = report.exact_share if kept is not None and report.exact_share is not None else [None] * len(inputs)
     plus, extra, ok = [], [], True
     for v, x, n, sh in zip(report.values, inputs, report.noise, shares):
@@ -420,7 +420,7 @@ def _oidn(job: BakeJob, report: BakeReport) -> list:
     before.setdefault("expected_relative_rmse_undenoised", float(report.expected_error))
     err = None
     try:
-        err = oidn_noise(job, report, values, inputs, kept)
+        err = oidn_noise(job, report, values)
     except oidn.OIDNError as exc:
         report.warnings.append(f"Open Image Denoise's noise was not measured ({exc})")
     measured = err is not None
